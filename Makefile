@@ -1,0 +1,32 @@
+# Quick start: `make demo` and `make test`. Both set up .venv first when it is missing.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# the data beside the checkout, when it is there; override with STACKLSH_DATA=...
+export STACKLSH_DATA ?= $(abspath ../shared/data)
+
+.PHONY: demo test eval bench venv clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/stacklsh demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+eval: $(STAMP)
+	$(BIN)/stacklsh eval oakland --data $(STACKLSH_DATA)/oakland3d --out report.json --plots plots
+
+bench: $(STAMP)
+	$(BIN)/python -m trainer.bench --data $(STACKLSH_DATA)/oakland3d --out bench.json
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,362 @@
+"""Local learners: one classifier per LSH code and stacking fold (the paper's section 4.1.2).
+
+A table holds, for every populated code (a *slot*; slot 0 is the global model that serves
+codes with no data), ``folds + 1`` learners: learner ``f < folds`` is trained on the code's
+points that are *not* in fold f, so it can label fold f's points without having seen them;
+learner ``folds`` (the *full* learner) is trained on all of them and labels new data.
+
+Every table turns rows into class *scores* of shape (n, n_classes): vote fractions for
+majority and k-NN, decision values for the linear SVM. All learned state is plain arrays
+(see ``state``), so tables travel as msgpack snapshots and never as pickles.
+"""
+
+from __future__ import annotations
+
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+from numba import njit, prange
+from sklearn.linear_model import SGDClassifier
+from sklearn.svm import LinearSVC
+
+FULL = -1  # fold index meaning "the full learner"
+
+
+def expand_ball(codes: np.ndarray, masks: np.ndarray):
+    """Every (row, code) pair of the Hamming balls around ``codes``, sorted by code.
+
+    Returns ``rows`` and ``ball_codes`` (both of length ``len(codes) * len(masks)``).
+    """
+    ball = (codes[:, None] ^ masks[None, :]).ravel()
+    rows = np.repeat(np.arange(len(codes), dtype=np.int64), len(masks))
+    order = np.argsort(ball, kind="stable")
+    return rows[order], ball[order]
+
+
+def assign_slots(ball_codes: np.ndarray, n_codes: int, min_points: int):
+    """Slot of every code with at least ``min_points`` rows in its ball (slot 0: global)."""
+    counts = np.bincount(ball_codes, minlength=n_codes)
+    slot_of_code = np.full(n_codes, 0, dtype=np.int64)
+    populated = np.flatnonzero(counts >= min_points)
+    slot_of_code[populated] = np.arange(1, len(populated) + 1)
+    return slot_of_code, populated
+
+
+def learner_index(slots: np.ndarray, folds: np.ndarray | None, n_folds: int) -> np.ndarray:
+    """Flat index ``slot * (n_folds + 1) + fold`` of the learner for each row (FULL -> n_folds)."""
+    if folds is None:
+        f = np.full(len(slots), n_folds, dtype=np.int64)
+    else:
+        f = np.where(folds < 0, n_folds, folds).astype(np.int64)
+    return slots.astype(np.int64) * (n_folds + 1) + f
+
+
+def _groups(codes, masks, slot_of_code):
+    """[(slot, rows)] for the global slot 0 (every row) and every populated slot of the balls."""
+    rows, ball_codes = expand_ball(codes, masks)
+    return [(0, np.arange(len(codes)))] + list(_slot_groups(rows, ball_codes, slot_of_code))
+
+
+def _slot_groups(rows, ball_codes, slot_of_code):
+    """Yield (slot, rows of the slot) for every populated slot, slot 0 excluded."""
+    slots = slot_of_code[ball_codes]
+    keep = slots > 0
+    rows, slots = rows[keep], slots[keep]
+    if len(slots) == 0:
+        return
+    cut = np.flatnonzero(np.diff(slots)) + 1
+    for part_rows, part_slots in zip(np.split(rows, cut), np.split(slots, cut)):
+        yield int(part_slots[0]), part_rows
+
+
+@njit(cache=True, parallel=True)
+def _linear_scores(X, idx, coef, intercept):
+    n, d = X.shape
+    c = coef.shape[1]
+    out = np.empty((n, c), dtype=np.float32)
+    for i in prange(n):
+        w = coef[idx[i]]
+        for k in range(c):
+            s = intercept[idx[i], k]
+            for j in range(d):
+                s += w[k, j] * X[i, j]
+            out[i, k] = s
+    return out
+
+
+class LinearTable:
+    """One linear SVM (one-vs-rest) per code and fold: liblinear in batch, SGD online.
+
+    Parameters
+    ----------
+    n_classes : int
+    folds : int
+        Stacking folds k (0: no fold learners, only the full one).
+    C : float
+        liblinear's C for batch fits; online fits use ``alpha = 1 / (C * n)`` with n the
+        rows of the first batch of that learner.
+    class_weight : None or "balanced"
+    n_jobs : int
+        Threads for batch fits (liblinear releases the GIL).
+    """
+
+    kind = "svm"
+
+    def __init__(self, n_classes, folds, *, C=0.1, class_weight=None, n_jobs=1, max_iter=100, tol=1e-2, **_):
+        self.n_classes = n_classes
+        self.folds = folds
+        self.C = C
+        self.class_weight = class_weight
+        self.n_jobs = n_jobs
+        self.max_iter = max_iter
+        self.tol = tol
+        self._sgd = {}
+
+    # -- fitting ---------------------------------------------------------------------------
+    def _allocate(self, n_slots, n_features):
+        per = self.folds + 1
+        self.coef_ = np.zeros((n_slots * per, self.n_classes, n_features), dtype=np.float32)
+        self.intercept_ = np.full((n_slots * per, self.n_classes), -1.0, dtype=np.float32)
+        self.n_seen_ = np.zeros(n_slots * per, dtype=np.int64)
+
+    def _store(self, index, classes, coef, intercept):
+        self.coef_[index] = 0.0
+        self.intercept_[index] = -1.0  # classes never seen by this learner: "surely not"
+        if len(classes) == 1:
+            self.intercept_[index, classes[0]] = 1.0
+        elif len(classes) == 2:
+            self.coef_[index, classes[1]], self.intercept_[index, classes[1]] = coef[0], intercept[0]
+            self.coef_[index, classes[0]], self.intercept_[index, classes[0]] = -coef[0], -intercept[0]
+        else:
+            self.coef_[index, classes] = coef
+            self.intercept_[index, classes] = intercept
+
+    def _fit_one(self, index, X, y):
+        classes = np.unique(y)
+        self.n_seen_[index] = len(y)
+        if len(classes) < 2:
+            self._store(index, classes, None, None)
+            return
+        # the primal solver with a loose tolerance: as accurate here as the dual, 4x faster
+        svm = LinearSVC(C=self.C, class_weight=self.class_weight, max_iter=self.max_iter, tol=self.tol, dual=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # ConvergenceWarning at the loose tolerance
+            svm.fit(X, y)
+        self._store(index, svm.classes_, svm.coef_, svm.intercept_)
+
+    def fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+        """Batch fit every learner on rows ``X`` of own ``codes``, sent to the Hamming ball ``masks``."""
+        self._allocate(n_slots, X.shape[1])
+        tasks = []
+        groups = _groups(codes, masks, slot_of_code)
+        for slot, members in groups:
+            for f in range(self.folds + 1):
+                sel = members if f == self.folds else members[folds[members] != f]
+                if len(sel):
+                    tasks.append((slot * (self.folds + 1) + f, sel))
+        # biggest first, so the threads finish together
+        tasks.sort(key=lambda t: -len(t[1]))
+        with ThreadPoolExecutor(max_workers=max(1, self.n_jobs)) as pool:
+            list(pool.map(lambda t: self._fit_one(t[0], X[t[1]], y[t[1]]), tasks))
+        return self
+
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+        """One online (SGD, hinge loss) pass over a batch, learner by learner."""
+        if not hasattr(self, "coef_"):
+            self._allocate(n_slots, X.shape[1])
+        self._grow(n_slots)
+        groups = _groups(codes, masks, slot_of_code)
+        classes = np.arange(self.n_classes)
+        for slot, members in groups:
+            for f in range(self.folds + 1):
+                sel = members if f == self.folds else members[folds[members] != f]
+                if len(sel) == 0:
+                    continue
+                index = slot * (self.folds + 1) + f
+                sgd = self._sgd_for(index, len(sel))
+                sgd.partial_fit(X[sel], y[sel], classes=classes)
+                self.coef_[index] = sgd.coef_
+                self.intercept_[index] = sgd.intercept_
+                self.n_seen_[index] += len(sel)
+        return self
+
+    def _grow(self, n_slots):
+        per = self.folds + 1
+        missing = n_slots * per - len(self.n_seen_)
+        if missing > 0:
+            d = self.coef_.shape[2]
+            self.coef_ = np.concatenate([self.coef_, np.zeros((missing, self.n_classes, d), np.float32)])
+            self.intercept_ = np.concatenate([self.intercept_, np.full((missing, self.n_classes), -1.0, np.float32)])
+            self.n_seen_ = np.concatenate([self.n_seen_, np.zeros(missing, np.int64)])
+
+    def _sgd_for(self, index, n_rows):
+        sgd = self._sgd.get(index)
+        if sgd is None:
+            alpha = 1.0 / (self.C * max(n_rows, 1000))
+            sgd = SGDClassifier(loss="hinge", alpha=alpha, learning_rate="optimal", class_weight=None, random_state=0)
+            if self.n_seen_[index] > 0:  # resume from the arrays (a loaded snapshot)
+                sgd.classes_ = np.arange(self.n_classes)
+                sgd.coef_ = self.coef_[index].copy()  # float32, the dtype of the rows
+                sgd.intercept_ = self.intercept_[index].copy()
+                sgd.n_features_in_ = self.coef_.shape[2]
+                sgd.t_ = float(self.n_seen_[index]) + 1.0
+            self._sgd[index] = sgd
+        return sgd
+
+    # -- scoring ---------------------------------------------------------------------------
+    def scores(self, X, slots, folds=None):
+        """Scores of every row by the learner of its slot and fold (``None``: full learners)."""
+        idx = learner_index(slots, folds, self.folds)
+        # a learner that saw nothing defers to the global learner of the same fold
+        empty = self.n_seen_[idx] == 0
+        idx[empty] = idx[empty] % (self.folds + 1)
+        return _linear_scores(np.ascontiguousarray(X, dtype=np.float32), idx, self.coef_, self.intercept_)
+
+    def state(self):
+        return {"coef": self.coef_, "intercept": self.intercept_, "n_seen": self.n_seen_}
+
+    def load_state(self, state):
+        self.coef_ = np.ascontiguousarray(state["coef"], dtype=np.float32)
+        self.intercept_ = np.ascontiguousarray(state["intercept"], dtype=np.float32)
+        self.n_seen_ = np.asarray(state["n_seen"], dtype=np.int64)
+        self._sgd = {}
+        return self
+
+
+class MajorityTable:
+    """Class counts per code and fold; scores are the count fractions."""
+
+    kind = "majority"
+
+    def __init__(self, n_classes, folds, **_):
+        self.n_classes = n_classes
+        self.folds = folds
+
+    def _count(self, y, folds, codes, masks, slot_of_code, n_slots):
+        per = self.folds + 1
+        counts = np.zeros((n_slots, per, self.n_classes), dtype=np.float64)
+        for slot, members in _groups(codes, masks, slot_of_code):
+            counts[slot, per - 1] += np.bincount(y[members], minlength=self.n_classes)
+            for f in range(self.folds):
+                counts[slot, f] += np.bincount(y[members[folds[members] != f]], minlength=self.n_classes)
+        return counts.reshape(n_slots * per, self.n_classes)
+
+    def fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+        self.counts_ = self._count(y, folds, codes, masks, slot_of_code, n_slots)
+        return self
+
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+        new = self._count(y, folds, codes, masks, slot_of_code, n_slots)
+        if hasattr(self, "counts_"):
+            old = self.counts_
+            new[: len(old)] += old
+        self.counts_ = new
+        return self
+
+    def scores(self, X, slots, folds=None):
+        idx = learner_index(slots, folds, self.folds)
+        counts = self.counts_[idx]
+        total = counts.sum(axis=1)
+        empty = total == 0
+        counts[empty] = self.counts_[idx[empty] % (self.folds + 1)]
+        return (counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)).astype(np.float32)
+
+    def state(self):
+        return {"counts": self.counts_}
+
+    def load_state(self, state):
+        self.counts_ = np.asarray(state["counts"], dtype=np.float64)
+        return self
+
+
+class KNNTable:
+    """Exact k-nearest neighbours (Euclidean, brute force) among the rows of each code.
+
+    The table keeps the training rows once, plus for every slot the indices of its rows.
+    Learner (slot, f) searches the slot's rows outside fold f; the full learner all of them.
+    """
+
+    kind = "knn"
+
+    def __init__(self, n_classes, folds, *, k=5, **_):
+        self.n_classes = n_classes
+        self.folds = folds
+        self.k = k
+
+    def fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+        self.X_ = np.ascontiguousarray(X, dtype=np.float32)
+        self.y_ = np.asarray(y, dtype=np.int64)
+        self.fold_ = np.asarray(folds, dtype=np.int64)
+        self.code_ = np.asarray(codes, dtype=np.int64)
+        self._index(masks, slot_of_code, n_slots)
+        return self
+
+    def _index(self, masks, slot_of_code, n_slots):
+        groups = _groups(self.code_, masks, slot_of_code)
+        self.members_ = np.concatenate([m for _, m in groups])
+        sizes = np.zeros(n_slots, np.int64)
+        for slot, m in groups:
+            sizes[slot] = len(m)
+        self.offsets_ = np.concatenate([[0], np.cumsum(sizes)])
+
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+        """Learning is remembering: append the rows and index them again."""
+        if not hasattr(self, "X_"):
+            return self.fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+        self.X_ = np.vstack([self.X_, np.asarray(X, dtype=np.float32)])
+        self.y_ = np.concatenate([self.y_, y])
+        self.fold_ = np.concatenate([self.fold_, folds])
+        self.code_ = np.concatenate([self.code_, codes])
+        self._index(masks, slot_of_code, n_slots)
+        return self
+
+    def scores(self, X, slots, folds=None):
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        out = np.zeros((len(X), self.n_classes), dtype=np.float32)
+        fold_of_query = np.full(len(X), -1, np.int64) if folds is None else np.asarray(folds, np.int64)
+        key = slots.astype(np.int64) * (self.folds + 2) + (fold_of_query + 1)
+        order = np.argsort(key, kind="stable")
+        cut = np.flatnonzero(np.diff(key[order])) + 1
+        for group in np.split(order, cut):
+            if len(group) == 0:
+                continue
+            slot, fold = int(slots[group[0]]), int(fold_of_query[group[0]])
+            cand = self.members_[self.offsets_[slot]:self.offsets_[slot + 1]]
+            if fold >= 0:
+                cand = cand[self.fold_[cand] != fold]
+            if len(cand) == 0:
+                cand = self.members_[self.offsets_[0]:self.offsets_[1]]
+                if fold >= 0:
+                    cand = cand[self.fold_[cand] != fold]
+            out[group] = self._vote(X[group], cand)
+        return out
+
+    def _vote(self, Q, cand, chunk=4096):
+        k = min(self.k, len(cand))
+        R = self.X_[cand]
+        r2 = (R * R).sum(axis=1)
+        votes = np.zeros((len(Q), self.n_classes), dtype=np.float32)
+        for start in range(0, len(Q), chunk):
+            q = Q[start:start + chunk]
+            d = r2[None, :] - 2.0 * (q @ R.T)
+            nearest = np.argpartition(d, k - 1, axis=1)[:, :k] if k < len(cand) else np.broadcast_to(np.arange(len(cand)), (len(q), len(cand)))
+            labels = self.y_[cand[nearest]]
+            for c in range(self.n_classes):
+                votes[start:start + chunk, c] = (labels == c).sum(axis=1)
+        return votes / k
+
+    def state(self):
+        return {"X": self.X_, "y": self.y_, "fold": self.fold_, "code": self.code_, "members": self.members_, "offsets": self.offsets_}
+
+    def load_state(self, state):
+        self.X_ = np.asarray(state["X"], dtype=np.float32)
+        self.y_ = np.asarray(state["y"], dtype=np.int64)
+        self.fold_ = np.asarray(state["fold"], dtype=np.int64)
+        self.code_ = np.asarray(state["code"], dtype=np.int64)
+        self.members_ = np.asarray(state["members"], dtype=np.int64)
+        self.offsets_ = np.asarray(state["offsets"], dtype=np.int64)
+        return self
+
+
+TABLES = {"svm": LinearTable, "majority": MajorityTable, "knn": KNNTable}

@@ -1,0 +1,353 @@
+"""The whole method as one scikit-learn style estimator: :class:`StackedLSHClassifier`."""
+
+from __future__ import annotations
+
+from numbers import Integral, Real
+
+import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.linear_model import LogisticRegression
+from sklearn.svm import LinearSVC
+from sklearn.utils._param_validation import Interval, StrOptions
+from sklearn.utils.validation import check_is_fitted
+
+from stacklsh.classes import UNLABELLED
+from stacklsh.context import context_features
+from stacklsh.features import FeatureConfig, compute_features
+from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
+from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
+
+
+def check_cloud(points, labels=None):
+    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none)."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.number):
+        raise ValueError(f"points must be numeric, got dtype {points.dtype}")
+    points = points.astype(np.float64, copy=False)
+    if len(points) == 0:
+        raise ValueError("the cloud is empty")
+    if not np.isfinite(points).all():
+        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows")
+    if labels is None:
+        return points, None
+    labels = np.asarray(labels)
+    if labels.shape != (len(points),):
+        raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
+    if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > UNLABELLED:
+        raise ValueError("labels must be integers in [0, 255] (255: geometry only)")
+    return points, labels.astype(np.int64)
+
+
+def _softmax(z):
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
+    """Stacked locally hashed learning for point clouds (the paper's method).
+
+    Features of every point, hashed by ``bits`` random hyperplanes into a code; one local
+    learner per code (``local``), trained on the Hamming ball of radius ``hamming_radius``;
+    then, when ``stacked``, a final linear classifier over the label distributions of each
+    point's x-y-z neighbourhood, learned from out-of-fold local labels (``folds`` folds).
+
+    Parameters
+    ----------
+    bits : int, default=8
+        Hash bits b (0: no hashing, the global learner alone).
+    hamming_radius : int, default=1
+        Radius h of the Hamming ball a training point is sent to.
+    folds : int, default=5
+        Stacking folds k.
+    local : {"svm", "knn", "majority"}, default="svm"
+    features : {"paper", "extended"}, default="paper"
+        "paper": the 16 x 16 spin image alone; "extended": see :mod:`stacklsh.features`.
+    stacked : bool, default=True
+    context_radii : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
+        Half-widths (m) of the neighbourhoods of the context.
+    context_with_features : bool, default=False
+        Give the final classifier the point's own features too.
+    final : {"svm", "logistic"}, default="svm"
+        The final (stacked) classifier.
+    C : float, default=0.1
+        Regularisation of the local linear SVMs (liblinear's C).
+    final_C : float, default=1.0
+    knn_k : int, default=5
+    min_code_points : int, default=20
+        A code with fewer training rows in its ball defers to the global learner.
+    class_weight : None or "balanced", default=None
+    random_state : int, default=0
+        Seeds the hyperplanes and the folds.
+    n_jobs : int, default=2
+        Threads for the local fits.
+
+    Attributes
+    ----------
+    classes_ : ndarray
+        Class indices 0 .. n_classes - 1.
+    n_features_in_ : int
+        Always 3: a model takes clouds.
+    hyperplanes_ : ndarray of shape (bits, n_features)
+    slot_of_code_ : ndarray of shape (2**bits,)
+        Learner slot of every code (0: global).
+
+    Examples
+    --------
+    >>> from stacklsh.synthetic import street_scene
+    >>> points, labels = street_scene(20_000, seed=1)
+    >>> model = StackedLSHClassifier(bits=4, folds=3).fit(points, labels)
+    >>> test_points, test_labels = street_scene(20_000, seed=2)
+    >>> float((model.predict(test_points) == test_labels).mean()) > 0.8
+    True
+    """
+
+    _parameter_constraints = {
+        "bits": [Interval(Integral, 0, 16, closed="both")],
+        "hamming_radius": [Interval(Integral, 0, 16, closed="both")],
+        "folds": [Interval(Integral, 2, None, closed="left")],
+        "local": [StrOptions(set(TABLES))],
+        "features": [StrOptions({"paper", "extended"})],
+        "stacked": ["boolean"],
+        "context_radii": [tuple, list],
+        "context_with_features": ["boolean"],
+        "final": [StrOptions({"svm", "logistic"})],
+        "C": [Interval(Real, 0, None, closed="neither")],
+        "final_C": [Interval(Real, 0, None, closed="neither")],
+        "knn_k": [Interval(Integral, 1, None, closed="left")],
+        "min_code_points": [Interval(Integral, 1, None, closed="left")],
+        "class_weight": [StrOptions({"balanced"}), None],
+        "random_state": [Interval(Integral, 0, None, closed="left")],
+        "n_jobs": [Interval(Integral, 1, None, closed="left")],
+    }
+
+    def __init__(
+        self,
+        *,
+        bits=8,
+        hamming_radius=1,
+        folds=5,
+        local="svm",
+        features="paper",
+        stacked=True,
+        context_radii=(0.5, 1.0, 2.0, 4.0),
+        context_with_features=False,
+        final="svm",
+        C=0.1,
+        final_C=1.0,
+        knn_k=5,
+        min_code_points=20,
+        class_weight=None,
+        random_state=0,
+        n_jobs=2,
+    ):
+        self.bits = bits
+        self.hamming_radius = hamming_radius
+        self.folds = folds
+        self.local = local
+        self.features = features
+        self.stacked = stacked
+        self.context_radii = context_radii
+        self.context_with_features = context_with_features
+        self.final = final
+        self.C = C
+        self.final_C = final_C
+        self.knn_k = knn_k
+        self.min_code_points = min_code_points
+        self.class_weight = class_weight
+        self.random_state = random_state
+        self.n_jobs = n_jobs
+
+    # -- features ------------------------------------------------------------------------
+    def compute_features(self, points):
+        """Raw (unscaled) features of every point of a cloud, and the feature report."""
+        points, _ = check_cloud(points)
+        return compute_features(points, FeatureConfig.named(self.features))
+
+    def _scaled(self, F):
+        return ((F - self.feature_mean_) / self.feature_scale_).astype(np.float32)
+
+    def _codes(self, Xs):
+        if self.bits == 0:
+            return np.zeros(len(Xs), dtype=np.int64)
+        return hash_codes(Xs, self.hyperplanes_)
+
+    # -- fitting -------------------------------------------------------------------------
+    def fit(self, points, labels, *, point_features=None):
+        """Fit on one cloud. ``labels`` are class indices, 255 for geometry-only points.
+
+        ``point_features`` may pass precomputed :meth:`compute_features` output.
+        """
+        self._validate_params()
+        points, labels = check_cloud(points, labels)
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+        train = labels != UNLABELLED
+        if train.sum() == 0:
+            raise ValueError("no labelled point to train on (every label is 255)")
+        y = labels[train]
+        self.classes_ = np.arange(int(y.max()) + 1)
+        self.n_features_in_ = 3
+        self.n_point_features_ = F.shape[1]
+        self.feature_mean_ = F.mean(axis=0)
+        self.feature_scale_ = np.where(F.std(axis=0) > 1e-9, F.std(axis=0), 1.0).astype(np.float32)
+        Xs = self._scaled(F)
+        self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
+        self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
+        codes = self._codes(Xs)
+        rng = np.random.default_rng(self.random_state)
+        folds = rng.integers(0, self.folds, int(train.sum()))
+        train_codes = codes[train]
+        _, ball_codes = expand_ball(train_codes, self.masks_)
+        self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits).astype(np.int64)
+        self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits, self.min_code_points)
+        self.n_slots_ = len(populated) + 1
+        self.table_ = self._make_table().fit(Xs[train], y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
+        self.points_learned_ = int(train.sum())
+        if self.stacked:
+            slots = self.slot_of_code_[codes]
+            point_folds = np.full(len(points), FULL, dtype=np.int64)
+            point_folds[train] = folds
+            scores = self.table_.scores(Xs, slots, point_folds)
+            C = self._context(points, scores, Xs)[train]
+            self.context_mean_ = C.mean(axis=0)
+            self.context_scale_ = np.where(C.std(axis=0) > 1e-9, C.std(axis=0), 1.0).astype(np.float32)
+            self._fit_final((C - self.context_mean_) / self.context_scale_, y)
+        return self
+
+    def partial_fit(self, points, labels, classes=None, *, point_features=None):
+        """Learn from one more labelled cloud, online (SGD for the linear learners).
+
+        The first call fixes what later calls build on: ``classes`` (required then), the
+        feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
+        code gets its own learners once its ball has ``min_code_points`` rows; until then the
+        global learner serves it. The final classifier learns by SGD too, from out-of-fold
+        local scores of the same cloud.
+        """
+        first = not hasattr(self, "classes_")
+        points, labels = check_cloud(points, labels)
+        if first:
+            self._validate_params()
+            if classes is None:
+                raise ValueError("classes= is required on the first call to partial_fit")
+            self.classes_ = np.arange(len(classes))
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+        if first:
+            self.n_features_in_ = 3
+            self.n_point_features_ = F.shape[1]
+            std = F.std(axis=0)
+            self.feature_mean_ = F.mean(axis=0)
+            self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
+            self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
+            self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
+            self.code_counts_ = np.zeros(1 << self.bits, dtype=np.int64)
+            self.slot_of_code_ = np.zeros(1 << self.bits, dtype=np.int64)
+            self.n_slots_ = 1
+            self.points_learned_ = 0
+            self.table_ = self._make_table()
+        elif F.shape[1] != self.n_point_features_:
+            raise ValueError(f"{F.shape[1]} features per point, the model has {self.n_point_features_}")
+        train = labels != UNLABELLED
+        if labels[train].size and labels[train].max() >= len(self.classes_):
+            raise ValueError(f"label {labels[train].max()} is not one of the {len(self.classes_)} classes")
+        Xs = self._scaled(F)
+        codes = self._codes(Xs)
+        if train.any():
+            y = labels[train]
+            rng = np.random.default_rng([self.random_state, self.points_learned_])
+            folds = rng.integers(0, self.folds, int(train.sum()))
+            _, ball_codes = expand_ball(codes[train], self.masks_)
+            self.code_counts_ += np.bincount(ball_codes, minlength=1 << self.bits)
+            fresh = np.flatnonzero((self.code_counts_ >= self.min_code_points) & (self.slot_of_code_ == 0))
+            self.slot_of_code_[fresh] = np.arange(self.n_slots_, self.n_slots_ + len(fresh))
+            self.n_slots_ += len(fresh)
+            self.table_.partial_fit(Xs[train], y, folds, codes[train], self.masks_, self.slot_of_code_, self.n_slots_)
+            self.points_learned_ += int(train.sum())
+            if self.stacked:
+                point_folds = np.full(len(points), FULL, dtype=np.int64)
+                point_folds[train] = folds
+                scores = self.table_.scores(Xs, self.slot_of_code_[codes], point_folds)
+                C = self._context(points, scores, Xs)[train]
+                if not hasattr(self, "context_mean_"):
+                    std = C.std(axis=0)
+                    self.context_mean_ = C.mean(axis=0)
+                    self.context_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
+                self._partial_fit_final(((C - self.context_mean_) / self.context_scale_).astype(np.float32), y)
+        return self
+
+    def _partial_fit_final(self, C, y):
+        from sklearn.linear_model import SGDClassifier
+
+        sgd = getattr(self, "_final_sgd", None)
+        if sgd is None:
+            sgd = SGDClassifier(loss="hinge", alpha=1.0 / (self.final_C * max(len(y), 1000)), random_state=self.random_state)
+            if hasattr(self, "final_coef_"):  # resume from a snapshot
+                sgd.classes_ = self.classes_
+                sgd.coef_ = self.final_coef_.copy()  # float32, the dtype of the rows
+                sgd.intercept_ = self.final_intercept_.copy()
+                sgd.n_features_in_ = C.shape[1]
+                sgd.t_ = float(self.points_learned_) + 1.0
+            self._final_sgd = sgd
+        sgd.partial_fit(C, y, classes=self.classes_)
+        coef = sgd.coef_ if sgd.coef_.shape[0] == len(self.classes_) else np.vstack([-sgd.coef_, sgd.coef_])
+        intercept = sgd.intercept_ if len(sgd.intercept_) == len(self.classes_) else np.r_[-sgd.intercept_, sgd.intercept_]
+        self.final_coef_ = coef.astype(np.float32)
+        self.final_intercept_ = intercept.astype(np.float32)
+
+    def _make_table(self):
+        # an unstacked model never asks for out-of-fold scores: only the full learners
+        return TABLES[self.local](
+            len(self.classes_), self.folds if self.stacked else 0, C=self.C, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
+        )
+
+    def _context(self, points, scores, Xs):
+        C = context_features(points, scores, self.context_radii)
+        if self.context_with_features:
+            C = np.hstack([C, Xs])
+        return C
+
+    def _fit_final(self, C, y):
+        if self.final == "svm":
+            est = LinearSVC(C=self.final_C, class_weight=self.class_weight, max_iter=5000, dual="auto")
+        else:
+            est = LogisticRegression(C=self.final_C, class_weight=self.class_weight, max_iter=2000)
+        est.fit(C, y)
+        coef = np.zeros((len(self.classes_), C.shape[1]), dtype=np.float32)
+        intercept = np.full(len(self.classes_), -10.0, dtype=np.float32)
+        present = est.classes_
+        if len(present) == 2 and est.coef_.shape[0] == 1:
+            coef[present[1]], intercept[present[1]] = est.coef_[0], est.intercept_[0]
+            coef[present[0]], intercept[present[0]] = -est.coef_[0], -est.intercept_[0]
+        else:
+            coef[present], intercept[present] = est.coef_, est.intercept_
+        self.final_coef_, self.final_intercept_ = coef, intercept
+
+    # -- inference (the paper's Algorithm 1) ---------------------------------------------
+    def local_scores(self, points, *, point_features=None):
+        """Scores of the full local learners: step one of Algorithm 1."""
+        check_is_fitted(self)
+        points, _ = check_cloud(points)
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+        Xs = self._scaled(F)
+        return self.table_.scores(Xs, self.slot_of_code_[self._codes(Xs)]), Xs
+
+    def decision_function(self, points, *, point_features=None):
+        """Final class scores of every point of a cloud, shape (n, n_classes)."""
+        scores, Xs = self.local_scores(points, point_features=point_features)
+        if not self.stacked:
+            return scores
+        C = (self._context(np.asarray(points, np.float64), scores, Xs) - self.context_mean_) / self.context_scale_
+        return C.astype(np.float32) @ self.final_coef_.T + self.final_intercept_
+
+    def predict_proba(self, points, *, point_features=None):
+        """Class probabilities: vote fractions for unstacked k-NN and majority models, else the
+        softmax of the linear scores (ranked like the labels, not calibrated)."""
+        scores = self.decision_function(points, point_features=point_features)
+        if not self.stacked and self.local in ("knn", "majority"):
+            return scores
+        return _softmax(scores.astype(np.float64)).astype(np.float32)
+
+    def predict(self, points, *, point_features=None):
+        """One class index (uint8) per point of a cloud, in input order."""
+        return self.decision_function(points, point_features=point_features).argmax(axis=1).astype(np.uint8)

@@ -1,0 +1,34 @@
+"""Shared test setup: the repository on sys.path and the Oakland data folder."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# The project is not installed into the venv; make `import stacklsh` / `import trainer`
+# work however pytest is started (its prepend import mode only adds the test folders).
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+
+def find_oakland_dir() -> Path | None:
+    """The oakland3d folder from STACKLSH_DATA or ``<repo>/../shared/data``, or None."""
+    base = Path(os.environ.get("STACKLSH_DATA", REPO_ROOT.parent / "shared" / "data"))
+    for candidate in (base / "oakland3d", base):
+        if (candidate / "raw_xyz_label_conf").is_dir():
+            return candidate
+    return None
+
+
+@pytest.fixture(scope="session")
+def oakland_dir() -> Path:
+    """Path to the oakland3d folder; skips the test when the data is missing."""
+    found = find_oakland_dir()
+    if found is None:
+        pytest.skip("Oakland 3-D data not found (set STACKLSH_DATA to the folder holding oakland3d/)")
+    return found

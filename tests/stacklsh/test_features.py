@@ -1,0 +1,92 @@
+"""Spin images and grid features on shapes whose answer is known."""
+
+import numpy as np
+import pytest
+
+from stacklsh.features import FeatureConfig, SpinImageConfig, compute_features, feature_names, spin_images
+from stacklsh.grid import block_sums, build_grid
+
+RNG = np.random.default_rng(0)
+BINS = 16
+
+
+def image_at(points, index, config=SpinImageConfig()):
+    images, counts = spin_images(points, config)
+    return images[index].reshape(config.bins, config.bins), counts[index]
+
+
+def test_plane_puts_all_mass_at_zero_height_growing_with_alpha():
+    plane = np.c_[RNG.uniform(-2, 2, (20_000, 2)), np.zeros(20_000)]
+    centre = np.argmin(np.linalg.norm(plane, axis=1))
+    image, count = image_at(plane, centre)
+    assert count > 100
+    assert image.sum() == pytest.approx(1.0, abs=1e-5)
+    # beta = 0 falls in the middle beta bin; nothing elsewhere
+    assert image[:, BINS // 2].sum() == pytest.approx(1.0, abs=1e-5)
+    per_alpha = image[:, BINS // 2]
+    # a disc holds more points at larger alpha (ring area grows with alpha)
+    assert per_alpha[-4:].sum() > 3 * per_alpha[:4].sum()
+
+
+def test_line_spreads_mass_evenly_over_alpha():
+    line = np.c_[np.linspace(-2, 2, 4001), np.zeros(4001), np.zeros(4001)]
+    image, count = image_at(line, 2000)
+    per_alpha = image.sum(axis=1)
+    assert count > 100
+    # a line holds the same number of points at every distance along it
+    assert per_alpha.max() < 2.0 * per_alpha.min()
+    # every neighbour lies on the normal plane's trace: zero height
+    assert image[:, BINS // 2].sum() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_sphere_cap_curves_below_the_tangent_plane():
+    radius = 0.6
+    v = RNG.standard_normal((60_000, 3))
+    sphere = radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+    top = np.argmax(sphere[:, 2])
+    image, _ = image_at(sphere, top)
+    beta_centres = (np.arange(BINS) + 0.5) / BINS * 1.0 - 0.5
+    far = image[BINS // 2:]  # alpha beyond half the support
+    mean_beta_far = (far.sum(axis=0) * beta_centres).sum() / far.sum()
+    # the normal points up (away from the centre); the cap falls away: beta ~ -alpha^2 / 2R
+    assert mean_beta_far < -0.05
+    near = image[: BINS // 4]
+    assert (near.sum(axis=0) * beta_centres).sum() / near.sum() > mean_beta_far
+
+
+def test_sparse_points_get_zero_images_and_are_counted():
+    points = np.vstack([np.c_[RNG.uniform(0, 1, (2000, 2)), np.zeros(2000)], [[50.0, 50.0, 50.0]]])
+    F, report = compute_features(points, FeatureConfig.paper())
+    assert report.sparse_points >= 1
+    assert not F[-1].any()
+    assert np.isfinite(F).all()
+
+
+def test_extended_features_are_finite_and_named():
+    plane = np.c_[RNG.uniform(0, 5, (5000, 2)), RNG.normal(0, 0.01, 5000)]
+    config = FeatureConfig.extended()
+    F, _ = compute_features(plane, config)
+    assert F.shape == (5000, len(feature_names(config)))
+    assert np.isfinite(F).all()
+    names = feature_names(config)
+    # away from its border, a plane is planar, not linear
+    inner = (np.abs(plane[:, :2] - 2.5) < 1.5).all(axis=1)
+    assert F[inner, names.index("planarity@0.5")].mean() > 0.8
+    assert F[inner, names.index("linearity@0.5")].mean() < 0.2
+
+
+def test_features_do_not_depend_on_where_the_cloud_sits():
+    cloud = np.c_[RNG.uniform(0, 3, (3000, 2)), RNG.normal(0, 0.02, 3000)]
+    a, _ = compute_features(cloud, FeatureConfig.extended())
+    b, _ = compute_features(cloud + [4.5e5, 4.4e6, 300.0], FeatureConfig.extended())
+    # georeferenced coordinates are centred before the float64 moments
+    assert np.allclose(a, b, atol=1e-3)
+
+
+def test_block_sums_match_a_brute_force_cube():
+    points = RNG.uniform(0, 4, (500, 3))
+    grid = build_grid(points, 1.0)
+    ours = block_sums(grid, np.ones((500, 1)))[grid.point_voxel, 0]
+    vox = np.floor((points - grid.origin) / 1.0).astype(int)
+    brute = (np.abs(vox[:, None, :] - vox[None, :, :]).max(axis=2) <= 1).sum(axis=1)
+    assert np.array_equal(ours, brute)

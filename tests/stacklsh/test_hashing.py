@@ -1,0 +1,49 @@
+"""Random-hyperplane codes and Hamming balls."""
+
+from math import comb
+
+import numpy as np
+import pytest
+
+from stacklsh.hashing import ball_masks, ball_size, hash_codes, information_gain, make_hyperplanes
+
+
+def test_near_duplicate_features_share_a_code():
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((2000, 256)).astype(np.float32)
+    planes = make_hyperplanes(256, 8, seed=3)
+    near = X + 1e-3 * rng.standard_normal(X.shape).astype(np.float32)
+    assert (hash_codes(X, planes) == hash_codes(near, planes)).mean() > 0.99
+    far = rng.standard_normal(X.shape).astype(np.float32)
+    assert (hash_codes(X, planes) == hash_codes(far, planes)).mean() < 0.05
+
+
+def test_codes_are_in_range_and_seeded():
+    X = np.random.default_rng(1).standard_normal((500, 16))
+    a = hash_codes(X, make_hyperplanes(16, 5, seed=7))
+    assert a.min() >= 0 and a.max() < 32
+    assert np.array_equal(a, hash_codes(X, make_hyperplanes(16, 5, seed=7)))
+    assert not np.array_equal(a, hash_codes(X, make_hyperplanes(16, 5, seed=8)))
+
+
+@pytest.mark.parametrize("bits,radius", [(4, 0), (4, 1), (8, 1), (9, 2), (10, 1)])
+def test_hamming_ball_sizes(bits, radius):
+    masks = ball_masks(bits, radius)
+    assert len(masks) == ball_size(bits, radius) == sum(comb(bits, r) for r in range(radius + 1))
+    assert len(set(masks.tolist())) == len(masks)
+    assert masks[0] == 0
+    assert max(bin(int(m)).count("1") for m in masks) == radius
+    assert masks.max() < (1 << bits)
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(ValueError):
+        make_hyperplanes(10, 0)
+    with pytest.raises(ValueError):
+        ball_masks(4, 5)
+
+
+def test_information_gain_is_zero_for_a_useless_split():
+    labels = np.array([0, 1] * 50)
+    assert information_gain(np.zeros(100, int), labels, 2) == pytest.approx(0.0)
+    assert information_gain(labels, labels, 2) == pytest.approx(1.0)

@@ -1,0 +1,87 @@
+"""Local learner tables: out-of-fold learners never see the rows they label."""
+
+import numpy as np
+
+from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
+from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, expand_ball
+
+RNG = np.random.default_rng(0)
+N, D, CLASSES, FOLDS, BITS = 3000, 12, 4, 5, 3
+
+
+def setup():
+    X = RNG.standard_normal((N, D)).astype(np.float32)
+    y = RNG.integers(0, CLASSES, N)  # labels unrelated to X: only memory can predict them
+    folds = RNG.integers(0, FOLDS, N)
+    codes = hash_codes(X, make_hyperplanes(D, BITS, seed=1))
+    masks = ball_masks(BITS, 1)
+    _, ball = expand_ball(codes, masks)
+    slot_of_code, populated = assign_slots(ball, 1 << BITS, 20)
+    return X, y, folds, codes, masks, slot_of_code, len(populated) + 1
+
+
+def test_no_point_is_labelled_by_a_learner_that_saw_it():
+    X, y, folds, codes, masks, slot_of_code, n_slots = setup()
+    table = KNNTable(CLASSES, FOLDS, k=1).fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+    slots = slot_of_code[codes]
+    # the full learner holds every row: 1-NN finds the row itself, at distance 0
+    full = table.scores(X, slots, None).argmax(axis=1)
+    assert (full == y).mean() == 1.0
+    # out of fold, the row is not there: random labels are guessed at chance
+    oof = table.scores(X, slots, folds).argmax(axis=1)
+    assert (oof == y).mean() < 1.0 / CLASSES + 0.05
+
+
+def test_fold_learners_are_trained_without_their_fold():
+    X, y, folds, codes, masks, slot_of_code, n_slots = setup()
+    table = LinearTable(CLASSES, FOLDS, C=0.1).fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+    per = FOLDS + 1
+    # the global learner of fold f saw exactly the rows outside fold f
+    for f in range(FOLDS):
+        assert table.n_seen_[f] == (folds != f).sum()
+    assert table.n_seen_[FOLDS] == N
+    # and a code's learners saw its Hamming ball's rows outside the fold
+    rows, ball = expand_ball(codes, masks)
+    slot = 1
+    members = rows[slot_of_code[ball] == slot]
+    for f in range(FOLDS):
+        assert table.n_seen_[slot * per + f] == (folds[members] != f).sum()
+
+
+def test_majority_counts_match_the_fold_protocol():
+    X, y, folds, codes, masks, slot_of_code, n_slots = setup()
+    table = MajorityTable(CLASSES, FOLDS).fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+    counts = table.counts_.reshape(n_slots, FOLDS + 1, CLASSES)
+    assert np.array_equal(counts[0, FOLDS], np.bincount(y, minlength=CLASSES))
+    assert np.array_equal(counts[0, 2], np.bincount(y[folds != 2], minlength=CLASSES))
+    scores = table.scores(X, slot_of_code[codes], None)
+    assert np.allclose(scores.sum(axis=1), 1.0)
+
+
+def test_online_linear_table_learns_a_separable_problem():
+    centres = np.array([[3.0, 0.0], [-3.0, 0.0], [0.0, 3.0], [0.0, -3.0]])
+    y = RNG.integers(0, 4, 4000)
+    X = (centres[y] + 0.7 * RNG.standard_normal((4000, 2))).astype(np.float32)
+    codes = np.zeros(4000, np.int64)
+    masks = np.array([0])
+    slot_of_code = np.zeros(1, np.int64)
+    table = LinearTable(4, 0, C=1.0)
+    for batch in np.array_split(np.arange(4000), 8):
+        table.partial_fit(X[batch], y[batch], np.zeros(len(batch), np.int64), codes[batch], masks, slot_of_code, 1)
+    predicted = table.scores(X, np.zeros(4000, np.int64), None).argmax(axis=1)
+    assert (predicted == y).mean() > 0.9
+    # a table rebuilt from its arrays resumes where it stopped
+    clone = LinearTable(4, 0, C=1.0).load_state(table.state())
+    assert np.array_equal(clone.scores(X, np.zeros(4000, np.int64), None), table.scores(X, np.zeros(4000, np.int64), None))
+    clone.partial_fit(X[:500], y[:500], np.zeros(500, np.int64), codes[:500], masks, slot_of_code, 1)
+    assert (clone.scores(X, np.zeros(4000, np.int64), None).argmax(axis=1) == y).mean() > 0.9
+
+
+def test_out_of_fold_index_defers_to_global_when_a_learner_is_empty():
+    X, y, folds, codes, masks, slot_of_code, n_slots = setup()
+    table = LinearTable(CLASSES, FOLDS).fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+    table.n_seen_[(FOLDS + 1) * 1 + 0] = 0  # pretend slot 1, fold 0 saw nothing
+    slots = np.ones(5, np.int64)
+    f = np.zeros(5, np.int64)
+    assert np.allclose(table.scores(X[:5], slots, f), table.scores(X[:5], np.zeros(5, np.int64), f))
+    assert FULL == -1

@@ -1,0 +1,115 @@
+"""The whole estimator on synthetic streets: fit, predict, online learning, snapshots."""
+
+import numpy as np
+import pytest
+
+from stacklsh import StackedLSHClassifier, load_model, save_model
+from stacklsh.snapshot import SnapshotError, encode_array, model_from_bytes, model_to_bytes
+from stacklsh.synthetic import street_scene
+
+TRAIN = street_scene(20_000, seed=11)
+TEST = street_scene(20_000, seed=12)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    return StackedLSHClassifier(bits=4, folds=3).fit(*TRAIN)
+
+
+def test_fit_predict_labels_every_point(fitted):
+    points, labels = TEST
+    predicted = fitted.predict(points)
+    assert predicted.shape == (len(points),) and predicted.dtype == np.uint8
+    assert (predicted == labels).mean() > 0.85
+    proba = fitted.predict_proba(points)
+    assert proba.shape == (len(points), 5)
+    assert np.allclose(proba.sum(axis=1), 1.0, atol=1e-4)
+    assert np.array_equal(proba.argmax(axis=1), predicted)
+
+
+def test_prediction_does_not_change_its_input(fitted):
+    points = TEST[0].copy()
+    fitted.predict(points)
+    assert np.array_equal(points, TEST[0])
+
+
+def test_geometry_only_points_are_not_trained_on():
+    points, labels = TRAIN
+    hidden = labels.copy()
+    hidden[::2] = 255
+    model = StackedLSHClassifier(bits=4, folds=3, stacked=False).fit(points, hidden)
+    assert model.points_learned_ == int((hidden != 255).sum())
+
+
+@pytest.mark.parametrize("local", ["svm", "knn", "majority"])
+def test_snapshot_round_trip_predicts_identically(tmp_path, local):
+    model = StackedLSHClassifier(bits=4, folds=3, local=local).fit(*TRAIN)
+    path = tmp_path / "model.slh"
+    save_model(model, path)
+    loaded = load_model(path)
+    points = TEST[0]
+    assert np.array_equal(loaded.predict(points), model.predict(points))
+    assert loaded.get_params() == model.get_params()
+    assert b"pickle" not in path.read_bytes()[:64]
+
+
+def test_hostile_snapshots_are_refused(fitted):
+    with pytest.raises(SnapshotError, match="msgpack"):
+        model_from_bytes(b"\xc1 not msgpack")
+    import msgpack
+
+    with pytest.raises(SnapshotError, match="not a stacklsh-model"):
+        model_from_bytes(msgpack.packb({"format": "something else"}))
+    doc = msgpack.unpackb(model_to_bytes(fitted))
+    doc["version"] = 99
+    with pytest.raises(SnapshotError, match="newer"):
+        model_from_bytes(msgpack.packb(doc))
+    doc = msgpack.unpackb(model_to_bytes(fitted))
+    doc["fitted"]["hyperplanes_"]["__array__"]["dtype"] = "|O"
+    with pytest.raises(SnapshotError, match="not allowed"):
+        model_from_bytes(msgpack.packb(doc))
+    doc = msgpack.unpackb(model_to_bytes(fitted))
+    doc["fitted"]["feature_mean_"] = {"__array__": encode_array(np.zeros(3))} | {}
+    doc["fitted"]["feature_mean_"]["__array__"]["shape"] = [7]
+    with pytest.raises(SnapshotError, match="bytes do not make"):
+        model_from_bytes(msgpack.packb(doc))
+
+
+def test_online_learning_approaches_batch():
+    points, labels = TRAIN
+    online = StackedLSHClassifier(bits=4, folds=3)
+    for seed in range(3):
+        p, l = street_scene(20_000, seed=100 + seed)
+        online.partial_fit(p, l, classes=np.arange(5))
+    assert online.points_learned_ == 60_000
+    accuracy = (online.predict(TEST[0]) == TEST[1]).mean()
+    assert accuracy > 0.8
+
+
+def test_partial_fit_needs_classes_first():
+    with pytest.raises(ValueError, match="classes="):
+        StackedLSHClassifier().partial_fit(*TRAIN)
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.zeros((10, 2)), "shape"),
+    (np.full((10, 3), np.nan), "non-finite"),
+    (np.zeros((0, 3)), "empty"),
+])
+def test_bad_clouds_are_refused_clearly(fitted, bad, match):
+    with pytest.raises(ValueError, match=match):
+        fitted.predict(bad)
+
+
+def test_labels_must_match_the_cloud():
+    with pytest.raises(ValueError, match="labels must have shape"):
+        StackedLSHClassifier().fit(TRAIN[0], TRAIN[1][:10])
+    with pytest.raises(ValueError, match="no labelled point"):
+        StackedLSHClassifier().fit(TRAIN[0], np.full(len(TRAIN[0]), 255, np.uint8))
+
+
+def test_parameters_are_checked_at_fit_time():
+    model = StackedLSHClassifier(bits=99)  # __init__ stores, fit validates
+    assert model.bits == 99
+    with pytest.raises(ValueError):
+        model.fit(*TRAIN)

@@ -1,0 +1,57 @@
+"""Scores of a labelling: overall accuracy, per-class precision, recall, F1 and IoU, confusion."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stacklsh.classes import UNLABELLED
+
+
+def confusion(truth: np.ndarray, predicted: np.ndarray, n_classes: int) -> np.ndarray:
+    """Confusion matrix over scored points (truth != 255): rows truth, columns predicted.
+
+    Examples
+    --------
+    >>> confusion(np.array([0, 0, 1, 255]), np.array([0, 1, 1, 0]), 2).tolist()
+    [[1, 1], [0, 1]]
+    """
+    scored = truth != UNLABELLED
+    t = truth[scored].astype(np.int64)
+    p = np.minimum(predicted[scored].astype(np.int64), n_classes)
+    full = np.bincount(t * (n_classes + 1) + p, minlength=n_classes * (n_classes + 1))
+    return full.reshape(n_classes, n_classes + 1)[:, :n_classes]
+
+
+def scores(truth: np.ndarray, predicted: np.ndarray, classes) -> dict:
+    """Overall accuracy, mean recall, mean F1, per-class metrics and the confusion matrix.
+
+    Examples
+    --------
+    >>> s = scores(np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1]), ["a", "b"])
+    >>> s["overall_accuracy"], s["per_class"]["b"]["precision"]
+    (0.75, 0.6667)
+    """
+    cm = confusion(truth, predicted, len(classes))
+    tp = np.diag(cm).astype(float)
+    support = cm.sum(axis=1)
+    predicted_n = cm.sum(axis=0)
+    precision = np.divide(tp, predicted_n, out=np.zeros_like(tp), where=predicted_n > 0)
+    recall = np.divide(tp, support, out=np.zeros_like(tp), where=support > 0)
+    denom = precision + recall
+    f1 = np.divide(2 * precision * recall, denom, out=np.zeros_like(tp), where=denom > 0)
+    union = support + predicted_n - tp
+    iou = np.divide(tp, union, out=np.zeros_like(tp), where=union > 0)
+    per_class = {
+        name: {"precision": round(float(precision[i]), 4), "recall": round(float(recall[i]), 4),
+               "f1": round(float(f1[i]), 4), "iou": round(float(iou[i]), 4), "support": int(support[i])}
+        for i, name in enumerate(classes)
+    }
+    return {
+        "overall_accuracy": round(float(tp.sum() / max(cm.sum(), 1)), 4),
+        "mean_recall": round(float(recall.mean()), 4),
+        "mean_f1": round(float(f1.mean()), 4),
+        "mean_iou": round(float(iou.mean()), 4),
+        "per_class": per_class,
+        "confusion": cm.tolist(),
+        "points_scored": int(cm.sum()),
+    }
