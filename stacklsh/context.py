@@ -20,7 +20,7 @@ import numpy as np
 from stacklsh.grid import block_sums, build_grid
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
-COLUMN_RADII = (1.0, 4.0)
+COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)
 
 
 def context_names(radii, classes) -> list[str]:

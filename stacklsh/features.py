@@ -42,6 +42,7 @@ class SpinImageConfig:
     max_neighbours: int = 256
     min_neighbours: int = 5
     source_cell: float = 0.0  # > 0: read neighbours from a cloud downsampled to this voxel edge
+    per_voxel: bool = False  # with source_cell: one image per downsampled voxel, shared by its points
 
 
 @dataclass(frozen=True)
@@ -112,14 +113,17 @@ def _cell_of(p, origin, cell):
 
 
 @njit(cache=True, parallel=True)
-def _spin_kernel(queries, source, order, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb):
+def _spin_kernel(queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb):
+    # queries are visited voxel by voxel and the source points are stored voxel by voxel, so
+    # neighbouring queries read the same, contiguous, cached candidates
     n = queries.shape[0]
     images = np.zeros((n, bins * bins), dtype=np.float32)
     counts = np.zeros(n, dtype=np.int64)
     r2 = radius * radius
     inv_a = bins / radius
     inv_b = bins / (2.0 * radius)
-    for i in prange(n):
+    for t_i in prange(n):
+        i = query_order[t_i]
         px, py, pz = queries[i, 0], queries[i, 1], queries[i, 2]
         cx, cy, cz = _cell_of(queries[i], origin, cell)
         slots = np.empty(27, dtype=np.int64)
@@ -135,10 +139,9 @@ def _spin_kernel(queries, source, order, starts, table_keys, table_slots, origin
                     slots[s] = slot
                     s += 1
                     for j in range(starts[slot], starts[slot + 1]):
-                        q = order[j]
-                        ex = source[q, 0] - px
-                        ey = source[q, 1] - py
-                        ez = source[q, 2] - pz
+                        ex = sorted_source[j, 0] - px
+                        ey = sorted_source[j, 1] - py
+                        ez = sorted_source[j, 2] - pz
                         if ex * ex + ey * ey + ez * ez <= r2:
                             cnt += 1
         counts[i] = cnt
@@ -154,10 +157,9 @@ def _spin_kernel(queries, source, order, starts, table_keys, table_slots, origin
         for t in range(s):
             slot = slots[t]
             for j in range(starts[slot], starts[slot + 1]):
-                q = order[j]
-                ex = source[q, 0] - px
-                ey = source[q, 1] - py
-                ez = source[q, 2] - pz
+                ex = sorted_source[j, 0] - px
+                ey = sorted_source[j, 1] - py
+                ez = sorted_source[j, 2] - pz
                 if ex * ex + ey * ey + ez * ez <= r2:
                     if k % stride == 0:
                         offsets[m, 0] = ex
@@ -205,12 +207,21 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig())
     ((2000, 256), True)
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    source = points if config.source_cell <= 0 else voxel_downsample(points, config.source_cell)
+    voxel_of_point = None
+    if config.source_cell <= 0:
+        source = points
+    else:
+        source, voxel_of_point = voxel_downsample(points, config.source_cell, with_voxels=True)
+    queries = source if config.per_voxel and voxel_of_point is not None else points
     grid = build_grid(source, config.radius)
-    return _spin_kernel(
-        points, source, grid.order, grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
+    query_order = grid.order if queries is source else build_grid(queries, config.radius, grid.origin).order
+    images, counts = _spin_kernel(
+        queries, query_order, np.ascontiguousarray(source[grid.order]), grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours),
     )
+    if queries is source and voxel_of_point is not None:
+        return images[voxel_of_point], counts[voxel_of_point]
+    return images, counts
 
 
 def _moment_columns(points: np.ndarray) -> np.ndarray:

@@ -276,8 +276,10 @@ def _sorted_min_max_kernel(values, order, starts):
     return lo, hi
 
 
-def voxel_downsample(points: np.ndarray, cell: float) -> np.ndarray:
-    """Centroids of the occupied voxels of edge ``cell`` (float64)."""
+def voxel_downsample(points: np.ndarray, cell: float, *, with_voxels: bool = False):
+    """Centroids of the occupied voxels of edge ``cell`` (float64), and optionally the
+    centroid index of every input point."""
     grid = build_grid(points, cell)
     sums = voxel_sums(grid, np.hstack([points.astype(np.float64), np.ones((len(points), 1))]))
-    return sums[:, :3] / sums[:, 3:4]
+    centroids = sums[:, :3] / sums[:, 3:4]
+    return (centroids, grid.point_voxel) if with_voxels else centroids

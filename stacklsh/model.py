@@ -72,7 +72,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         Give the final classifier the point's own features too.
     final : {"svm", "logistic"}, default="svm"
         The final (stacked) classifier.
-    C : float, default=0.1
+    C : float, default=0.01
         Regularisation of the local linear SVMs (liblinear's C).
     final_C : float, default=1.0
     knn_k : int, default=5
@@ -135,7 +135,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         context_radii=(0.5, 1.0, 2.0, 4.0),
         context_with_features=False,
         final="svm",
-        C=0.1,
+        C=0.01,
         final_C=1.0,
         knn_k=5,
         min_code_points=20,

@@ -52,15 +52,21 @@ EXTENDED_ROWS = tuple(
 )
 
 #: What ``stacklsh train oakland`` trains: the best extended row.
-BEST = {"method": "stacked-lsh-svm", "bits": 4, "features": "extended"}
+BEST = {"method": "stacked-lsh-svm", "bits": 8, "features": "extended"}
+
+#: Settings per feature set, chosen on Oakland (docs/ARCHITECTURE.md has the measurements).
+#: With ~400 extended features, a code's SVM needs 10x stronger regularisation than with 256
+#: spin-image cells, and the final classifier does best seeing the point's own features too.
+TUNED = {
+    "paper": {"C": 0.01, "final_C": 1.0},
+    "extended": {"C": 0.001, "final_C": 0.01, "context_with_features": True},
+}
 
 
 def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
     """The estimator of a Table 1 method (every method but libsvm is one configuration of it)."""
     local = {"majority": "majority", "lsh-majority": "majority", "lsh-knn": "knn", "stacked-lsh-knn": "knn"}.get(method, "svm")
-    params = dict(bits=bits, local=local, features=features, stacked=method.startswith("stacked"))
-    if features == "extended":
-        params.update(context_with_features=True, final_C=0.01)
+    params = dict(bits=bits, local=local, features=features, stacked=method.startswith("stacked"), **TUNED[features])
     params.update(overrides)
     return StackedLSHClassifier(**params)
 
@@ -238,3 +244,15 @@ def write_plots(report: dict, out_dir) -> list[Path]:
 
 def write_report(report: dict, path) -> None:
     Path(path).write_text(json.dumps(report, indent=2) + "\n")
+
+
+def markdown_table(report: dict) -> str:
+    """Table 1 as Markdown, for the README."""
+    lines = ["| method | bits | features | paper | ours | mean F1 | wire recall | pole recall | wider OA | fit s | predict s |",
+             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in report["rows"]:
+        paper = f"{r['paper_overall_accuracy']:.3f}" if r["paper_overall_accuracy"] is not None else "-"
+        wide = f"{r['wider']['overall_accuracy']:.3f}" if "wider" in r else "-"
+        lines.append(f"| {r['method']} | {r['bits']} | {r['features']} | {paper} | {r['overall_accuracy']:.3f} | {r['mean_f1']:.3f} | "
+                     f"{r['per_class']['wire']['recall']:.3f} | {r['per_class']['pole']['recall']:.3f} | {wide} | {r['fit_seconds']:.1f} | {r['predict_seconds']:.2f} |")
+    return "\n".join(lines)

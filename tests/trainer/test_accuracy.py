@@ -1,0 +1,41 @@
+"""Accuracy on the real Oakland 3-D data, on the paper's split (skipped without the data)."""
+
+import numpy as np
+import pytest
+
+from stacklsh.classes import OAKLAND_CLASSES
+from stacklsh.features import FeatureConfig, compute_features
+from trainer import oakland
+from trainer.evaluate import model_for
+from trainer.metrics import scores
+
+pytestmark = pytest.mark.oakland
+
+
+@pytest.fixture(scope="module")
+def split(oakland_dir):
+    train, test = oakland.load_train(oakland_dir), oakland.load_test(oakland_dir)
+    config = FeatureConfig.paper()
+    return train, test, compute_features(train.points, config)[0], compute_features(test.points, config)[0]
+
+
+def test_stacked_lsh_beats_the_global_linear_svm_on_am(split):
+    train, test, F_train, F_test = split
+    accuracy = {}
+    for method, bits in (("linear-svm-global", 0), ("stacked-lsh-svm", 4)):
+        model = model_for(method, bits, "paper", folds=3)
+        model.fit(train.points, train.labels, point_features=F_train)
+        predicted = model.predict(test.points, point_features=F_test)
+        accuracy[method] = scores(test.labels, predicted, OAKLAND_CLASSES)["overall_accuracy"]
+    # the paper's shape: context lifts the spin-image SVM well clear of its global form
+    assert accuracy["linear-svm-global"] > 0.80
+    assert accuracy["stacked-lsh-svm"] > accuracy["linear-svm-global"] + 0.03, accuracy
+
+
+def test_majority_baseline_is_the_papers(split, oakland_dir):
+    train, test, F_train, F_test = split
+    scene = oakland.load_raw_labelled(oakland_dir, "an")
+    model = model_for("majority", 0, "paper").fit(scene.points, scene.labels, point_features=F_train)
+    result = scores(test.labels, model.predict(test.points, point_features=F_test), OAKLAND_CLASSES)
+    assert result["overall_accuracy"] == pytest.approx(67161 / 89822, abs=1e-4)
+    assert np.array(result["confusion"])[:, 3].sum() == 89822

@@ -1,0 +1,129 @@
+"""Inference speed: points/s of each stage and of the whole inference, on Oakland clouds.
+
+    python -m trainer.bench --data DIR [--model model.slh] [--out bench.json]
+
+Trains the best configuration (or loads ``--model``), then times, on the am cloud and on the
+seven part3 clouds one after another: features (spin images, eigen and column features),
+hashing, local scores, context, the final classifier, and the whole ``predict`` call. JIT
+warm-up (the first call in a fresh process, kernels compiled or loaded from numba's cache) and
+peak memory are reported apart. Each figure is the best of ``--repeat`` runs: this machine is
+shared, and the best run is the least disturbed one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import time
+
+import numba
+import numpy as np
+
+from stacklsh.features import FeatureConfig, column_features, eigen_features, spin_images
+from stacklsh.features import _moment_columns  # noqa: PLC2701 - timing the stages one by one
+
+
+def _best(fn, repeat):
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def stage_times(model, points, repeat=3) -> dict:
+    """Seconds of each inference stage on one cloud (best of ``repeat``), and of ``predict``."""
+    config = FeatureConfig.named(model.features)
+    pts = np.asarray(points, np.float64)
+    pts = pts - pts.mean(axis=0)
+    t = {}
+    for spin in config.spins:
+        t[f"spin_image_{spin.radius:g}m"], _ = _best(lambda: spin_images(pts, spin), repeat)
+    if config.eigen_scales:
+        moments = _moment_columns(pts)
+        t["eigen_features"], _ = _best(lambda: [eigen_features(pts, s, moments) for s in config.eigen_scales], repeat)
+    if config.column_cells:
+        t["column_features"], _ = _best(lambda: [column_features(pts, c) for c in config.column_cells], repeat)
+    t["features_total"], (F, _) = _best(lambda: model.compute_features(points), repeat)
+    Xs = model._scaled(F)
+    t["hash"], codes = _best(lambda: model._codes(Xs), repeat)
+    slots = model.slot_of_code_[codes]
+    t["local"], scores = _best(lambda: model.table_.scores(Xs, slots), repeat)
+    if model.stacked:
+        t["context"], C = _best(lambda: model._context(pts, scores, Xs), repeat)
+        Cs = ((C - model.context_mean_) / model.context_scale_).astype(np.float32)
+        t["final"], _ = _best(lambda: (Cs @ model.final_coef_.T + model.final_intercept_).argmax(axis=1), repeat)
+    t["whole_predict"], _ = _best(lambda: model.predict(points), repeat)
+    return t
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m trainer.bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default=None, help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
+    parser.add_argument("--model", help="a model snapshot (default: train the best configuration)")
+    parser.add_argument("--out", default="bench.json", help="JSON figures (default: %(default)s)")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
+    args = parser.parse_args(argv)
+
+    from stacklsh.io import load_model
+    from trainer import oakland
+    from trainer.evaluate import BEST, model_for
+
+    t0 = time.perf_counter()
+    warm = np.random.default_rng(0).uniform(0, 5, (2000, 3))
+    root = oakland.resolve_data_dir(args.data)
+    if args.model:
+        model = load_model(args.model)
+    else:
+        train = oakland.load_train(root)
+        model = model_for(BEST["method"], BEST["bits"], BEST["features"]).fit(train.points, train.labels)
+    t1 = time.perf_counter()
+    model.predict(warm)
+    warm_up = time.perf_counter() - t1
+    model.predict(warm)
+    steady = time.perf_counter() - t1 - warm_up
+
+    test = oakland.load_test(root)
+    report = {
+        "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
+        "model": {"bits": model.bits, "features": model.features, "local": model.local, "stacked": model.stacked},
+        "setup_seconds": round(t1 - t0, 2),
+        "jit_warm_up_seconds": round(warm_up - steady, 3),
+        "clouds": {},
+    }
+    stages = stage_times(model, test.points, args.repeat)
+    report["clouds"]["am"] = {"points": len(test.points), "seconds": stages,
+                              "points_per_second": {k: round(len(test.points) / v) for k, v in stages.items()}}
+
+    parts = ["aj", "ak", "al", "am", "an", "ao", "ap"]
+    clouds = [oakland.load_raw_labelled(root, p) for p in parts]
+    total_points = sum(len(c.points) for c in clouds)
+    best = float("inf")
+    for _ in range(args.repeat):
+        t1 = time.perf_counter()
+        for c in clouds:
+            model.predict(c.points)
+        best = min(best, time.perf_counter() - t1)
+    report["clouds"]["part3_sequence"] = {"clouds": parts, "points": total_points, "seconds": round(best, 3),
+                                          "points_per_second": round(total_points / best)}
+    report["peak_memory_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+    am = report["clouds"]["am"]
+    print(f"model: {model.local} b={model.bits} features={model.features} stacked={model.stacked}")
+    print(f"JIT warm-up: {report['jit_warm_up_seconds']:.2f} s    peak memory: {report['peak_memory_mib']:.0f} MiB")
+    print(f"am cloud, {am['points']:,} points (best of {args.repeat}):")
+    for k, v in am["seconds"].items():
+        print(f"  {k:<22}{v * 1e3:9.1f} ms {am['points_per_second'][k]:>12,} points/s")
+    seq = report["clouds"]["part3_sequence"]
+    print(f"seven part3 clouds one after another: {seq['points']:,} points in {seq['seconds']:.2f} s = {seq['points_per_second']:,} points/s")
+    with open(args.out, "w") as fh:
+        json.dump(report, fh, indent=2)
+    print(f"figures written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
