@@ -96,4 +96,4 @@ def information_gain(codes: np.ndarray, labels: np.ndarray, n_classes: int) -> f
     np.add.at(table, (inverse, labels), 1)
     sizes = table.sum(axis=1)
     conditional = sum(sizes[i] / sizes.sum() * entropy(table[i]) for i in range(len(uniq)))
-    return total - conditional
+    return float(total - conditional)
