@@ -20,7 +20,8 @@ Eigen and height features (the extended configuration)
     principal axis, the point's height above the block mean, the z extent above and below the
     point, and the log count. Columns (x-y cells over all z) give the height above the lowest
     and below the highest point nearby, a stand-in for height above ground. A second, coarser
-    spin image (1 m support, 8 x 8) reads its neighbours from a 10 cm voxel-downsampled copy.
+    spin image (1 m support, 8 x 8, at most 64 neighbours) is computed once per voxel of a
+    10 cm voxel-downsampled copy, from that copy, and shared by the voxel's points.
 """
 
 from __future__ import annotations
@@ -62,7 +63,9 @@ class FeatureConfig:
     def extended(cls) -> "FeatureConfig":
         return cls(
             name="extended",
-            spins=(SpinImageConfig(), SpinImageConfig(radius=1.0, bins=8, max_neighbours=256, source_cell=0.1)),
+            # the coarse image is one per 10 cm voxel, from 64 neighbours at most: half the cost
+            # of one per point from 256, for -0.001 overall accuracy on Oakland
+            spins=(SpinImageConfig(), SpinImageConfig(radius=1.0, bins=8, max_neighbours=64, source_cell=0.1, per_voxel=True)),
             eigen_scales=(0.25, 0.5, 1.0, 2.0),
             column_cells=(1.0, 4.0),
         )

@@ -337,8 +337,16 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         scores, Xs = self.local_scores(points, point_features=point_features)
         if not self.stacked:
             return scores
-        C = (self._context(np.asarray(points, np.float64), scores, Xs) - self.context_mean_) / self.context_scale_
-        return C.astype(np.float32) @ self.final_coef_.T + self.final_intercept_
+        # the standardisation is folded into the final weights, and the point's own features
+        # meet their weights apart: no standardised copy, no stacked copy of the wide rows
+        ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii)
+        W = self.final_coef_ / self.context_scale_
+        b = self.final_intercept_ - W @ self.context_mean_
+        k = ctx.shape[1]
+        out = ctx @ W[:, :k].T + b
+        if self.context_with_features:
+            out += Xs @ W[:, k:].T
+        return out.astype(np.float32)
 
     def predict_proba(self, points, *, point_features=None):
         """Class probabilities: vote fractions for unstacked k-NN and majority models, else the

@@ -72,8 +72,19 @@ def main(argv=None) -> int:
     from trainer import oakland
     from trainer.evaluate import BEST, model_for
 
+    from stacklsh.synthetic import street_scene
+
+    # JIT warm-up: the first small fit and predict of this process compile the kernels (or load
+    # them from numba's cache); the same work again shows what it costs once warm
+    warm_points, warm_labels = street_scene(3000, seed=0)
+    first_second = []
+    for _ in range(2):
+        t1 = time.perf_counter()
+        model_for(BEST["method"], 2, BEST["features"], folds=2).fit(warm_points, warm_labels).predict(warm_points)
+        first_second.append(time.perf_counter() - t1)
+    warm_up = first_second[0] - first_second[1]
+
     t0 = time.perf_counter()
-    warm = np.random.default_rng(0).uniform(0, 5, (2000, 3))
     root = oakland.resolve_data_dir(args.data)
     if args.model:
         model = load_model(args.model)
@@ -81,17 +92,12 @@ def main(argv=None) -> int:
         train = oakland.load_train(root)
         model = model_for(BEST["method"], BEST["bits"], BEST["features"]).fit(train.points, train.labels)
     t1 = time.perf_counter()
-    model.predict(warm)
-    warm_up = time.perf_counter() - t1
-    model.predict(warm)
-    steady = time.perf_counter() - t1 - warm_up
-
     test = oakland.load_test(root)
     report = {
         "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
         "model": {"bits": model.bits, "features": model.features, "local": model.local, "stacked": model.stacked},
         "setup_seconds": round(t1 - t0, 2),
-        "jit_warm_up_seconds": round(warm_up - steady, 3),
+        "jit_warm_up_seconds": round(warm_up, 3),
         "clouds": {},
     }
     stages = stage_times(model, test.points, args.repeat)
