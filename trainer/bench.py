@@ -65,6 +65,8 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=None, help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--model", help="a model snapshot (default: train the best configuration)")
     parser.add_argument("--out", default="bench.json", help="JSON figures (default: %(default)s)")
+    parser.add_argument("--features", choices=["paper", "extended"], default="extended",
+                        help="feature set of the trained model, when no --model (default: %(default)s)")
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
     args = parser.parse_args(argv)
 
@@ -90,7 +92,7 @@ def main(argv=None) -> int:
         model = load_model(args.model)
     else:
         train = oakland.load_train(root)
-        model = model_for(BEST["method"], BEST["bits"], BEST["features"]).fit(train.points, train.labels)
+        model = model_for(BEST["method"], BEST["bits"], args.features).fit(train.points, train.labels)
     t1 = time.perf_counter()
     test = oakland.load_test(root)
     report = {
