@@ -116,11 +116,10 @@ def _cell_of(p, origin, cell):
 
 
 @njit(cache=True, parallel=True)
-def _spin_kernel(queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb):
+def _spin_kernel(images, queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb):
     # queries are visited voxel by voxel and the source points are stored voxel by voxel, so
     # neighbouring queries read the same, contiguous, cached candidates
     n = queries.shape[0]
-    images = np.zeros((n, bins * bins), dtype=np.float32)
     counts = np.zeros(n, dtype=np.int64)
     r2 = radius * radius
     inv_a = bins / radius
@@ -193,13 +192,15 @@ def _spin_kernel(queries, query_order, sorted_source, starts, table_keys, table_
             ia = min(int(alpha * inv_a), bins - 1)
             ib = min(max(int((beta + radius) * inv_b), 0), bins - 1)
             images[i, ia * bins + ib] += weight
-    return images, counts
+    return counts
 
 
-def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig()):
+def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(), out: np.ndarray | None = None):
     """Spin images of every point of ``points`` (float64 (n, 3)), within the same cloud.
 
     Returns the images, float32 of shape (n, bins * bins), and the neighbour count of each point.
+    ``out``, a zeroed float32 (n, bins * bins) array or a column slice of one, receives the
+    images in place (so the features of a cloud are written once, into one array).
 
     Examples
     --------
@@ -218,12 +219,17 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig())
     queries = source if config.per_voxel and voxel_of_point is not None else points
     grid = build_grid(source, config.radius)
     query_order = grid.order if queries is source else build_grid(queries, config.radius, grid.origin).order
-    images, counts = _spin_kernel(
-        queries, query_order, np.ascontiguousarray(source[grid.order]), grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
+    per_voxel = queries is source and voxel_of_point is not None
+    images = out if out is not None and not per_voxel else np.zeros((len(queries), config.bins**2), np.float32)
+    counts = _spin_kernel(
+        images, queries, query_order, np.ascontiguousarray(source[grid.order]), grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours),
     )
-    if queries is source and voxel_of_point is not None:
-        return images[voxel_of_point], counts[voxel_of_point]
+    if per_voxel:
+        images, counts = images[voxel_of_point], counts[voxel_of_point]
+        if out is not None:
+            out[:] = images
+            images = out
     return images, counts
 
 
@@ -296,17 +302,23 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
     """
     pts = np.asarray(points, dtype=np.float64)
     pts = pts - pts.mean(axis=0)
-    blocks = []
+    widths = [s.bins**2 for s in config.spins] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
+    # one allocation, each block written into its columns: big fresh arrays cost page faults
+    F = np.zeros((len(pts), sum(widths)), dtype=np.float32)
+    edges = np.cumsum([0] + widths)
+    block = iter(zip(edges[:-1], edges[1:]))
     sparse = 0
     for spin in config.spins:
-        images, counts = spin_images(pts, spin)
+        a, b = next(block)
+        _, counts = spin_images(pts, spin, out=F[:, a:b])
         if spin is config.spins[0]:
             sparse = int((counts < spin.min_neighbours).sum())
-        blocks.append(images)
     if config.eigen_scales:
         moments = _moment_columns(pts)
         for scale in config.eigen_scales:
-            blocks.append(eigen_features(pts, scale, moments))
+            a, b = next(block)
+            F[:, a:b] = eigen_features(pts, scale, moments)
     for cell in config.column_cells:
-        blocks.append(column_features(pts, cell))
-    return np.ascontiguousarray(np.hstack(blocks), dtype=np.float32), FeatureReport(sparse_points=sparse)
+        a, b = next(block)
+        F[:, a:b] = column_features(pts, cell)
+    return F, FeatureReport(sparse_points=sparse)

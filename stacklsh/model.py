@@ -166,8 +166,12 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         points, _ = check_cloud(points)
         return compute_features(points, FeatureConfig.named(self.features))
 
-    def _scaled(self, F):
-        return ((F - self.feature_mean_) / self.feature_scale_).astype(np.float32)
+    def _scaled(self, F, inplace=False):
+        # in place when F is our own: a fresh copy of a wide cloud costs more than the arithmetic
+        X = F if inplace else np.array(F, dtype=np.float32)
+        np.subtract(X, self.feature_mean_.astype(np.float32), out=X)
+        np.multiply(X, (1.0 / self.feature_scale_).astype(np.float32), out=X)
+        return X
 
     def _codes(self, Xs):
         if self.bits == 0:
@@ -328,8 +332,10 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         """Scores of the full local learners: step one of Algorithm 1."""
         check_is_fitted(self)
         points, _ = check_cloud(points)
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
-        Xs = self._scaled(F)
+        if point_features is None:
+            Xs = self._scaled(self.compute_features(points)[0], inplace=True)
+        else:
+            Xs = self._scaled(np.asarray(point_features, np.float32))
         return self.table_.scores(Xs, self.slot_of_code_[self._codes(Xs)]), Xs
 
     def decision_function(self, points, *, point_features=None):
