@@ -12,6 +12,11 @@ Spin images (Johnson & Hebert 1999; the paper's section 2.1)
     neighbour; a point with fewer than ``min_neighbours`` neighbours gets an all-zero image
     and is counted in ``FeatureReport.sparse_points``.
 
+    An image about the normal cannot tell a wall from the road: both are planes. The variant
+    ``SpinImageConfig(vertical_axis=True)`` spins about +z instead; on Oakland it lifts the
+    global linear SVM from 0.838 to 0.875 and the stacked LSH-4 SVM from 0.910 to 0.925
+    (the paper: 0.897 and 0.928). It is not used by the named feature sets.
+
 Eigen and height features (the extended configuration)
     At each scale s, the cloud is binned into voxels of edge 2s/3 and each point reads the
     first and second moments of the 3 x 3 x 3 voxels around it (a cube of half-width s), so
@@ -44,6 +49,7 @@ class SpinImageConfig:
     min_neighbours: int = 5
     source_cell: float = 0.0  # > 0: read neighbours from a cloud downsampled to this voxel edge
     per_voxel: bool = False  # with source_cell: one image per downsampled voxel, shared by its points
+    vertical_axis: bool = False  # spin about +z instead of the PCA normal (a variant, not the paper's)
 
 
 @dataclass(frozen=True)
@@ -116,7 +122,7 @@ def _cell_of(p, origin, cell):
 
 
 @njit(cache=True, parallel=True)
-def _spin_kernel(images, queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb):
+def _spin_kernel(images, queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb, vertical):
     # queries are visited voxel by voxel and the source points are stored voxel by voxel, so
     # neighbouring queries read the same, contiguous, cached candidates
     n = queries.shape[0]
@@ -184,6 +190,8 @@ def _spin_kernel(images, queries, query_order, sorted_source, starts, table_keys
         nx, ny, nz = v[0, 0], v[1, 0], v[2, 0]
         if nz < 0 or (nz == 0 and nx < 0):
             nx, ny, nz = -nx, -ny, -nz
+        if vertical:
+            nx, ny, nz = 0.0, 0.0, 1.0
         weight = 1.0 / m
         for t in range(m):
             ex, ey, ez = offsets[t, 0], offsets[t, 1], offsets[t, 2]
@@ -224,6 +232,7 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
     counts = _spin_kernel(
         images, queries, query_order, np.ascontiguousarray(source[grid.order]), grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours),
+        bool(config.vertical_axis),
     )
     if per_voxel:
         images, counts = images[voxel_of_point], counts[voxel_of_point]

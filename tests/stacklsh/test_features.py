@@ -90,3 +90,16 @@ def test_block_sums_match_a_brute_force_cube():
     vox = np.floor((points - grid.origin) / 1.0).astype(int)
     brute = (np.abs(vox[:, None, :] - vox[None, :, :]).max(axis=2) <= 1).sum(axis=1)
     assert np.array_equal(ours, brute)
+
+
+def test_vertical_axis_variant_sees_walls_apart_from_ground():
+    ground = np.c_[RNG.uniform(-2, 2, (8000, 2)), np.zeros(8000)]
+    wall = ground[:, [0, 2, 1]]  # the same points standing up
+    normal_axis = SpinImageConfig()
+    vertical = SpinImageConfig(vertical_axis=True)
+    g = np.argmin(np.linalg.norm(ground, axis=1))
+    # about the PCA normal a wall and the ground give the same image ...
+    assert np.allclose(image_at(ground, g, normal_axis)[0], image_at(wall, g, normal_axis)[0], atol=1e-6)
+    # ... about +z they do not (and on the ground both axes agree)
+    assert np.allclose(image_at(ground, g, vertical)[0], image_at(ground, g, normal_axis)[0], atol=1e-6)
+    assert not np.allclose(image_at(wall, g, vertical)[0], image_at(wall, g, normal_axis)[0], atol=1e-2)
