@@ -21,7 +21,7 @@ def _print_scores(title: str, result: dict, seconds: float, n: int) -> None:
 
 
 def run(data_dir=None) -> int:
-    points, labels = street_scene(80_000, seed=1)
+    points, labels = street_scene(30_000, seed=1)
     test_points, test_labels = street_scene(80_000, seed=2)
     model = model_for(BEST["method"], BEST["bits"], BEST["features"])
     print(f"synthetic street: training {BEST['method']} b={BEST['bits']} ({BEST['features']} features) on {len(points):,} points")
