@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from stacklsh.grid import VoxelGrid, _find, _pack, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
+from stacklsh.grid import _find, _pack, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,6 @@ import numpy as np
 from numba import njit, prange
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
-_EMPTY = np.int64(-1)
 
 
 class VoxelGrid(NamedTuple):

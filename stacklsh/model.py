@@ -192,13 +192,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError("no labelled point to train on (every label is 255)")
         y = labels[train]
         self.classes_ = np.arange(int(y.max()) + 1)
-        self.n_features_in_ = 3
-        self.n_point_features_ = F.shape[1]
-        self.feature_mean_ = F.mean(axis=0)
-        self.feature_scale_ = np.where(F.std(axis=0) > 1e-9, F.std(axis=0), 1.0).astype(np.float32)
+        self._init_encoding(F)
         Xs = self._scaled(F)
-        self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
-        self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
         codes = self._codes(Xs)
         rng = np.random.default_rng(self.random_state)
         folds = rng.integers(0, self.folds, int(train.sum()))
@@ -220,6 +215,16 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
 
+    def _init_encoding(self, F):
+        """Fix what turns features into codes: the scaling (from ``F``), hyperplanes, ball."""
+        std = F.std(axis=0)
+        self.n_features_in_ = 3
+        self.n_point_features_ = F.shape[1]
+        self.feature_mean_ = F.mean(axis=0)
+        self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
+        self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
+        self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
+
     def partial_fit(self, points, labels, classes=None, *, point_features=None):
         """Learn from one more labelled cloud, online (SGD for the linear learners).
 
@@ -235,16 +240,12 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             self._validate_params()
             if classes is None:
                 raise ValueError("classes= is required on the first call to partial_fit")
+            if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
+                raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
             self.classes_ = np.arange(len(classes))
         F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
         if first:
-            self.n_features_in_ = 3
-            self.n_point_features_ = F.shape[1]
-            std = F.std(axis=0)
-            self.feature_mean_ = F.mean(axis=0)
-            self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
-            self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
-            self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
+            self._init_encoding(F)
             self.code_counts_ = np.zeros(1 << self.bits, dtype=np.int64)
             self.slot_of_code_ = np.zeros(1 << self.bits, dtype=np.int64)
             self.n_slots_ = 1

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.synthetic import street_scene
