@@ -147,13 +147,13 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
     return VoxelGrid(origin, cell, keys, starts, order.astype(np.int64), point_voxel, table_keys, table_slots)
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def _voxel_neighbours(keys, table_keys, table_slots, flat):
     """Slots of the 27 voxels around each voxel (-1 where empty); 9 around for flat (column) grids."""
     n = keys.shape[0]
     out = np.full((n, 27), -1, dtype=np.int64)
     mask21 = (1 << 21) - 1
-    for v in range(n):
+    for v in prange(n):
         k = keys[v]
         ix = ((k >> 42) & mask21) - _OFFSET
         iy = ((k >> 21) & mask21) - _OFFSET
