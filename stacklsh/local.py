@@ -293,7 +293,8 @@ class KNNTable:
         return self
 
     def _index(self, masks, slot_of_code, n_slots):
-        groups = _groups(self.code_, masks, slot_of_code)
+        # slots follow code order in a batch fit, not after online growth: concatenate by slot
+        groups = sorted(_groups(self.code_, masks, slot_of_code), key=lambda g: g[0])
         self.members_ = np.concatenate([m for _, m in groups])
         sizes = np.zeros(n_slots, np.int64)
         for slot, m in groups:

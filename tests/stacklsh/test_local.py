@@ -85,3 +85,15 @@ def test_out_of_fold_index_defers_to_global_when_a_learner_is_empty():
     f = np.zeros(5, np.int64)
     assert np.allclose(table.scores(X[:5], slots, f), table.scores(X[:5], np.zeros(5, np.int64), f))
     assert FULL == -1
+
+
+def test_online_knn_index_follows_slots_not_codes():
+    X, y, folds, codes, masks, slot_of_code, n_slots = setup()
+    # slots handed out out of code order, as online growth does
+    reversed_slots = np.zeros_like(slot_of_code)
+    populated = np.flatnonzero(slot_of_code)
+    reversed_slots[populated] = slot_of_code[populated][::-1]
+    table = KNNTable(CLASSES, FOLDS, k=1).fit(X[:1500], y[:1500], folds[:1500], codes[:1500], masks, reversed_slots, n_slots)
+    table.partial_fit(X[1500:], y[1500:], folds[1500:], codes[1500:], masks, reversed_slots, n_slots)
+    full = table.scores(X, reversed_slots[codes], None).argmax(axis=1)
+    assert (full == y).mean() == 1.0
