@@ -33,8 +33,8 @@ def context_names(radii, classes) -> list[str]:
     return names
 
 
-def _shares(sums):
-    return sums / np.maximum(sums.sum(axis=1, keepdims=True), 1.0)
+def _shares(sums, out):
+    np.divide(sums, np.maximum(sums.sum(axis=1, keepdims=True), 1.0), out=out, casting="same_kind")
 
 
 def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarray:
@@ -57,15 +57,20 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarra
     """
     points = np.asarray(points, dtype=np.float64)
     points = points - points.mean(axis=0) if len(points) else points
-    scores = np.asarray(scores, dtype=np.float64)
+    scores = np.asarray(scores)
     n, c = scores.shape
     onehot = np.zeros((n, c))
     onehot[np.arange(n), scores.argmax(axis=1)] = 1.0
-    blocks = [scores]
+    # one float32 array, filled block by block: no wide float64 copy to stack and cast
+    out = np.empty((n, c * (1 + len(radii) + len(COLUMN_RADII))), dtype=np.float32)
+    out[:, :c] = scores
+    col = c
     for r in radii:
         grid = build_grid(points, 2.0 * r / 3.0)
-        blocks.append(_shares(block_sums(grid, onehot)[grid.point_voxel]))
+        _shares(block_sums(grid, onehot)[grid.point_voxel], out[:, col:col + c])
+        col += c
     for r in COLUMN_RADII:
         grid = build_grid(points, (2.0 * r / 3.0, 2.0 * r / 3.0, 1e9))
-        blocks.append(_shares(block_sums(grid, onehot)[grid.point_voxel]))
-    return np.hstack(blocks).astype(np.float32)
+        _shares(block_sums(grid, onehot)[grid.point_voxel], out[:, col:col + c])
+        col += c
+    return out
