@@ -64,13 +64,9 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarra
     # one float32 array, filled block by block: no wide float64 copy to stack and cast
     out = np.empty((n, c * (1 + len(radii) + len(COLUMN_RADII))), dtype=np.float32)
     out[:, :c] = scores
-    col = c
-    for r in radii:
-        grid = build_grid(points, 2.0 * r / 3.0)
-        _shares(block_sums(grid, onehot)[grid.point_voxel], out[:, col:col + c])
-        col += c
-    for r in COLUMN_RADII:
-        grid = build_grid(points, (2.0 * r / 3.0, 2.0 * r / 3.0, 1e9))
-        _shares(block_sums(grid, onehot)[grid.point_voxel], out[:, col:col + c])
-        col += c
+    cubes = [2.0 * r / 3.0 for r in radii]
+    columns = [(2.0 * r / 3.0, 2.0 * r / 3.0, 1e9) for r in COLUMN_RADII]
+    for k, cell in enumerate(cubes + columns, start=1):
+        grid = build_grid(points, cell)
+        _shares(block_sums(grid, onehot)[grid.point_voxel], out[:, k * c:(k + 1) * c])
     return out

@@ -219,26 +219,24 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
     ((2000, 256), True)
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    voxel_of_point = None
+    per_voxel = False
     if config.source_cell <= 0:
         source = points
     else:
         source, voxel_of_point = voxel_downsample(points, config.source_cell, with_voxels=True)
-    queries = source if config.per_voxel and voxel_of_point is not None else points
+        per_voxel = config.per_voxel
+    queries = source if per_voxel else points
     grid = build_grid(source, config.radius)
     query_order = grid.order if queries is source else build_grid(queries, config.radius, grid.origin).order
-    per_voxel = queries is source and voxel_of_point is not None
-    images = out if out is not None and not per_voxel else np.zeros((len(queries), config.bins**2), np.float32)
+    images = np.zeros((len(queries), config.bins**2), np.float32) if per_voxel or out is None else out
     counts = _spin_kernel(
         images, queries, query_order, np.ascontiguousarray(source[grid.order]), grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours),
         bool(config.vertical_axis),
     )
-    if per_voxel:
-        images, counts = images[voxel_of_point], counts[voxel_of_point]
-        if out is not None:
-            out[:] = images
-            images = out
+    if per_voxel:  # every point takes its voxel's image
+        images = np.take(images, voxel_of_point, axis=0, out=out)
+        counts = counts[voxel_of_point]
     return images, counts
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 
-
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.synthetic import street_scene
 from trainer.evaluate import BEST, model_for

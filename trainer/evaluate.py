@@ -179,19 +179,33 @@ def run_oakland(data_dir, rows=PAPER_ROWS + EXTENDED_ROWS, *, wider: bool = True
     }
 
 
+def _row_cells(r: dict) -> list[str]:
+    """The printed cells of one report row, in table order."""
+    return [
+        r["method"], str(r["bits"]), r["features"],
+        f"{r['paper_overall_accuracy']:.3f}" if r["paper_overall_accuracy"] is not None else "-",
+        f"{r['overall_accuracy']:.3f}", f"{r['mean_f1']:.3f}",
+        f"{r['per_class']['wire']['recall']:.3f}", f"{r['per_class']['pole']['recall']:.3f}",
+        f"{r['wider']['overall_accuracy']:.3f}" if "wider" in r else "-",
+        f"{r['fit_seconds']:.1f}", f"{r['predict_seconds']:.2f}",
+    ]
+
+
+_HEADS = ("method", "bits", "features", "paper", "ours", "mean F1", "wire R", "pole R", "wider", "fit s", "pred s")
+_WIDTHS = (18, 5, 9, 7, 8, 9, 8, 8, 8, 8, 8)
+
+
 def format_table(report: dict) -> str:
     """Table 1 as text: ours beside the paper's, with mean F1, wire recall and the wider test."""
-    head = f"{'method':<18}{'bits':>5} {'features':<9}{'paper':>7}{'ours':>8}{'mean F1':>9}{'wire R':>8}{'pole R':>8}{'wider':>8}{'fit s':>8}{'pred s':>8}"
-    lines = [head, "-" * len(head)]
-    for r in report["rows"]:
-        paper = f"{r['paper_overall_accuracy']:.3f}" if r["paper_overall_accuracy"] is not None else "-"
-        wide = f"{r['wider']['overall_accuracy']:.3f}" if "wider" in r else "-"
-        lines.append(
-            f"{r['method']:<18}{r['bits']:>5} {r['features']:<9}{paper:>7}{r['overall_accuracy']:>8.3f}"
-            f"{r['mean_f1']:>9.3f}{r['per_class']['wire']['recall']:>8.3f}{r['per_class']['pole']['recall']:>8.3f}"
-            f"{wide:>8}{r['fit_seconds']:>8.1f}{r['predict_seconds']:>8.2f}"
+
+    def line(cells):
+        method, *rest = cells
+        return f"{method:<{_WIDTHS[0]}}" + "".join(
+            f" {cell:<{w}}" if head == "features" else f"{cell:>{w}}" for head, cell, w in zip(_HEADS[1:], rest, _WIDTHS[1:])
         )
-    return "\n".join(lines)
+
+    head = line(_HEADS)
+    return "\n".join([head, "-" * len(head)] + [line(_row_cells(r)) for r in report["rows"]])
 
 
 def write_plots(report: dict, out_dir) -> list[Path]:
@@ -248,11 +262,7 @@ def write_report(report: dict, path) -> None:
 
 def markdown_table(report: dict) -> str:
     """Table 1 as Markdown, for the README."""
-    lines = ["| method | bits | features | paper | ours | mean F1 | wire recall | pole recall | wider OA | fit s | predict s |",
-             "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for r in report["rows"]:
-        paper = f"{r['paper_overall_accuracy']:.3f}" if r["paper_overall_accuracy"] is not None else "-"
-        wide = f"{r['wider']['overall_accuracy']:.3f}" if "wider" in r else "-"
-        lines.append(f"| {r['method']} | {r['bits']} | {r['features']} | {paper} | {r['overall_accuracy']:.3f} | {r['mean_f1']:.3f} | "
-                     f"{r['per_class']['wire']['recall']:.3f} | {r['per_class']['pole']['recall']:.3f} | {wide} | {r['fit_seconds']:.1f} | {r['predict_seconds']:.2f} |")
-    return "\n".join(lines)
+    heads = ("method", "bits", "features", "paper", "ours", "mean F1", "wire recall", "pole recall", "wider OA", "fit s", "predict s")
+    align = ["---" if h in ("method", "features") else "---:" for h in heads]
+    rows = [heads, align] + [_row_cells(r) for r in report["rows"]]
+    return "\n".join("| " + " | ".join(cells) + " |" for cells in rows)
