@@ -17,8 +17,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from numba import njit, prange
-from sklearn.linear_model import SGDClassifier
 from sklearn.svm import LinearSVC
+
+from stacklsh.sgd import hinge_sgd_pass
 
 FULL = -1  # fold index meaning "the full learner"
 
@@ -94,7 +95,9 @@ class LinearTable:
     folds : int
         Stacking folds k (0: no fold learners, only the full one).
     C : float
-        liblinear's C for batch fits; online fits use ``alpha = 1 / (C * n)`` with n the
+        liblinear's C for batch fits.
+    alpha : float
+        L2 regularisation of online fits (hinge-loss SGD, :mod:`stacklsh.sgd`).
         rows of the first batch of that learner.
     class_weight : None or "balanced"
     n_jobs : int
@@ -103,15 +106,15 @@ class LinearTable:
 
     kind = "svm"
 
-    def __init__(self, n_classes, folds, *, C=0.1, class_weight=None, n_jobs=1, max_iter=100, tol=1e-2, **_):
+    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_iter=100, tol=1e-2, **_):
         self.n_classes = n_classes
+        self.alpha = alpha
         self.folds = folds
         self.C = C
         self.class_weight = class_weight
         self.n_jobs = n_jobs
         self.max_iter = max_iter
         self.tol = tol
-        self._sgd = {}
 
     # -- fitting ---------------------------------------------------------------------------
     def _allocate(self, n_slots, n_features):
@@ -161,25 +164,38 @@ class LinearTable:
             list(pool.map(lambda t: self._fit_one(t[0], X[t[1]], y[t[1]]), tasks))
         return self
 
-    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
-        """One online (SGD, hinge loss) pass over a batch, learner by learner."""
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots, *, seed=0):
+        """One online pass (hinge-loss SGD, :mod:`stacklsh.sgd`) over a batch, every learner at once.
+
+        Rows reach each learner in a shuffled order (seeded by ``seed``).
+        """
         if not hasattr(self, "coef_"):
             self._allocate(n_slots, X.shape[1])
         self._grow(n_slots)
-        groups = _groups(codes, masks, slot_of_code)
-        classes = np.arange(self.n_classes)
-        for slot, members in groups:
-            for f in range(self.folds + 1):
-                sel = members if f == self.folds else members[folds[members] != f]
-                if len(sel) == 0:
-                    continue
-                index = slot * (self.folds + 1) + f
-                sgd = self._sgd_for(index, len(sel))
-                sgd.partial_fit(X[sel], y[sel], classes=classes)
-                self.coef_[index] = sgd.coef_
-                self.intercept_[index] = sgd.intercept_
-                self.n_seen_[index] += len(sel)
+        learners, rows = self.learner_pairs(folds, codes, masks, slot_of_code)
+        rank = np.random.default_rng(seed).permutation(len(X))
+        order = np.lexsort((rank[rows], learners))
+        learners, rows = learners[order], rows[order]
+        if not hasattr(self, "sgd_coef_"):  # go on from the batch solution (or the fresh zeros)
+            self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
+        hinge_sgd_pass(self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, learners, rows, self.alpha)
         return self
+
+    def learner_pairs(self, folds, codes, masks, slot_of_code):
+        """(learner, row) of every update a batch makes: the global slot and the populated slots
+        of each row's ball, each with every fold learner but the row's own fold, and the full one."""
+        ball_rows, ball_codes = expand_ball(codes, masks)
+        slots = slot_of_code[ball_codes]
+        keep = slots > 0
+        rows = np.concatenate([np.arange(len(codes)), ball_rows[keep]])
+        slots = np.concatenate([np.zeros(len(codes), np.int64), slots[keep]])
+        per = self.folds + 1
+        learners, members = [], []
+        for f in range(per):
+            sel = slice(None) if f == self.folds else folds[rows] != f
+            learners.append(slots[sel] * per + f)
+            members.append(rows[sel])
+        return np.concatenate(learners), np.concatenate(members)
 
     def _grow(self, n_slots):
         per = self.folds + 1
@@ -189,20 +205,9 @@ class LinearTable:
             self.coef_ = np.concatenate([self.coef_, np.zeros((missing, self.n_classes, d), np.float32)])
             self.intercept_ = np.concatenate([self.intercept_, np.full((missing, self.n_classes), -1.0, np.float32)])
             self.n_seen_ = np.concatenate([self.n_seen_, np.zeros(missing, np.int64)])
-
-    def _sgd_for(self, index, n_rows):
-        sgd = self._sgd.get(index)
-        if sgd is None:
-            alpha = 1.0 / (self.C * max(n_rows, 1000))
-            sgd = SGDClassifier(loss="hinge", alpha=alpha, learning_rate="optimal", class_weight=None, random_state=0)
-            if self.n_seen_[index] > 0:  # resume from the arrays (a loaded snapshot)
-                sgd.classes_ = np.arange(self.n_classes)
-                sgd.coef_ = self.coef_[index].copy()  # float32, the dtype of the rows
-                sgd.intercept_ = self.intercept_[index].copy()
-                sgd.n_features_in_ = self.coef_.shape[2]
-                sgd.t_ = float(self.n_seen_[index]) + 1.0
-            self._sgd[index] = sgd
-        return sgd
+            if hasattr(self, "sgd_coef_"):
+                self.sgd_coef_ = np.concatenate([self.sgd_coef_, np.zeros((missing, self.n_classes, d), np.float32)])
+                self.sgd_intercept_ = np.concatenate([self.sgd_intercept_, np.full((missing, self.n_classes), -1.0, np.float32)])
 
     # -- scoring ---------------------------------------------------------------------------
     def scores(self, X, slots, folds=None):
@@ -214,13 +219,18 @@ class LinearTable:
         return _linear_scores(np.ascontiguousarray(X, dtype=np.float32), idx, self.coef_, self.intercept_)
 
     def state(self):
-        return {"coef": self.coef_, "intercept": self.intercept_, "n_seen": self.n_seen_}
+        state = {"coef": self.coef_, "intercept": self.intercept_, "n_seen": self.n_seen_}
+        if hasattr(self, "sgd_coef_"):  # what online learning goes on from
+            state.update(sgd_coef=self.sgd_coef_, sgd_intercept=self.sgd_intercept_)
+        return state
 
     def load_state(self, state):
-        self.coef_ = np.ascontiguousarray(state["coef"], dtype=np.float32)
-        self.intercept_ = np.ascontiguousarray(state["intercept"], dtype=np.float32)
-        self.n_seen_ = np.asarray(state["n_seen"], dtype=np.int64)
-        self._sgd = {}
+        self.coef_ = np.array(state["coef"], dtype=np.float32)
+        self.intercept_ = np.array(state["intercept"], dtype=np.float32)
+        self.n_seen_ = np.array(state["n_seen"], dtype=np.int64)
+        if "sgd_coef" in state:
+            self.sgd_coef_ = np.array(state["sgd_coef"], dtype=np.float32)
+            self.sgd_intercept_ = np.array(state["sgd_intercept"], dtype=np.float32)
         return self
 
 
@@ -246,7 +256,7 @@ class MajorityTable:
         self.counts_ = self._count(y, folds, codes, masks, slot_of_code, n_slots)
         return self
 
-    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots, *, seed=0):
         new = self._count(y, folds, codes, masks, slot_of_code, n_slots)
         if hasattr(self, "counts_"):
             old = self.counts_
@@ -301,7 +311,7 @@ class KNNTable:
             sizes[slot] = len(m)
         self.offsets_ = np.concatenate([[0], np.cumsum(sizes)])
 
-    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots, *, seed=0):
         """Learning is remembering: append the rows and index them again."""
         if not hasattr(self, "X_"):
             return self.fit(X, y, folds, codes, masks, slot_of_code, n_slots)

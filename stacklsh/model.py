@@ -16,6 +16,7 @@ from stacklsh.context import context_features
 from stacklsh.features import FeatureConfig, compute_features
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
+from stacklsh.sgd import hinge_sgd_pass
 
 
 def check_cloud(points, labels=None):
@@ -75,6 +76,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     C : float, default=0.01
         Regularisation of the local linear SVMs (liblinear's C).
     final_C : float, default=1.0
+    online_alpha : float, default=0.1
+        L2 regularisation of the online (averaged SGD) fits of the local learners in
+        :meth:`partial_fit` (strong, like the batch C).
+    final_alpha : float, default=1e-3
+        The same for the final classifier.
     knn_k : int, default=5
     min_code_points : int, default=20
         A code with fewer training rows in its ball defers to the global learner.
@@ -116,6 +122,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         "final": [StrOptions({"svm", "logistic"})],
         "C": [Interval(Real, 0, None, closed="neither")],
         "final_C": [Interval(Real, 0, None, closed="neither")],
+        "online_alpha": [Interval(Real, 0, None, closed="neither")],
+        "final_alpha": [Interval(Real, 0, None, closed="neither")],
         "knn_k": [Interval(Integral, 1, None, closed="left")],
         "min_code_points": [Interval(Integral, 1, None, closed="left")],
         "class_weight": [StrOptions({"balanced"}), None],
@@ -137,6 +145,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         final="svm",
         C=0.01,
         final_C=1.0,
+        online_alpha=0.1,
+        final_alpha=1e-3,
         knn_k=5,
         min_code_points=20,
         class_weight=None,
@@ -154,6 +164,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.final = final
         self.C = C
         self.final_C = final_C
+        self.online_alpha = online_alpha
+        self.final_alpha = final_alpha
         self.knn_k = knn_k
         self.min_code_points = min_code_points
         self.class_weight = class_weight
@@ -210,8 +222,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             point_folds[train] = folds
             scores = self.table_.scores(Xs, slots, point_folds)
             C = self._context(points, scores, Xs)[train]
-            self.context_mean_ = C.mean(axis=0)
-            self.context_scale_ = np.where(C.std(axis=0) > 1e-9, C.std(axis=0), 1.0).astype(np.float32)
+            self._update_context_moments(C)
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
 
@@ -267,43 +278,53 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             fresh = np.flatnonzero((self.code_counts_ >= self.min_code_points) & (self.slot_of_code_ == 0))
             self.slot_of_code_[fresh] = np.arange(self.n_slots_, self.n_slots_ + len(fresh))
             self.n_slots_ += len(fresh)
-            self.table_.partial_fit(Xs[train], y, folds, codes[train], self.masks_, self.slot_of_code_, self.n_slots_)
+            self.table_.partial_fit(Xs[train], y, folds, codes[train], self.masks_, self.slot_of_code_, self.n_slots_, seed=self.points_learned_)
             self.points_learned_ += int(train.sum())
             if self.stacked:
                 point_folds = np.full(len(points), FULL, dtype=np.int64)
                 point_folds[train] = folds
                 scores = self.table_.scores(Xs, self.slot_of_code_[codes], point_folds)
                 C = self._context(points, scores, Xs)[train]
-                if not hasattr(self, "context_mean_"):
-                    std = C.std(axis=0)
-                    self.context_mean_ = C.mean(axis=0)
-                    self.context_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
+                self._update_context_moments(C)
                 self._partial_fit_final(((C - self.context_mean_) / self.context_scale_).astype(np.float32), y)
         return self
 
-    def _partial_fit_final(self, C, y):
-        from sklearn.linear_model import SGDClassifier
+    def _update_context_moments(self, C):
+        """Fold a batch of context rows into the running moments that standardise them.
 
-        sgd = getattr(self, "_final_sgd", None)
-        if sgd is None:
-            sgd = SGDClassifier(loss="hinge", alpha=1.0 / (self.final_C * max(len(y), 1000)), random_state=self.random_state)
-            if hasattr(self, "final_coef_"):  # resume from a snapshot
-                sgd.classes_ = self.classes_
-                sgd.coef_ = self.final_coef_.copy()  # float32, the dtype of the rows
-                sgd.intercept_ = self.final_intercept_.copy()
-                sgd.n_features_in_ = C.shape[1]
-                sgd.t_ = float(self.points_learned_) + 1.0
-            self._final_sgd = sgd
-        sgd.partial_fit(C, y, classes=self.classes_)
-        coef = sgd.coef_ if sgd.coef_.shape[0] == len(self.classes_) else np.vstack([-sgd.coef_, sgd.coef_])
-        intercept = sgd.intercept_ if len(sgd.intercept_) == len(self.classes_) else np.r_[-sgd.intercept_, sgd.intercept_]
-        self.final_coef_ = coef.astype(np.float32)
-        self.final_intercept_ = intercept.astype(np.float32)
+        Online, the first cloud may lack whole classes (a tile with no road): moments frozen
+        there would scale every later row wrongly, so they keep running over all rows seen.
+        """
+        if not hasattr(self, "context_moments_"):
+            self.context_moments_ = np.zeros((3, C.shape[1]))
+        m = self.context_moments_
+        m[0] += len(C)
+        m[1] += C.sum(axis=0, dtype=np.float64)
+        m[2] += np.einsum("ij,ij->j", C, C, dtype=np.float64)
+        mean = m[1] / m[0]
+        std = np.sqrt(np.maximum(m[2] / m[0] - mean**2, 0.0))
+        self.context_mean_ = mean
+        self.context_scale_ = np.where(std > 1e-6, std, 1.0).astype(np.float32)
+
+    def _partial_fit_final(self, C, y):
+        if not hasattr(self, "final_coef_"):
+            self.final_coef_ = np.zeros((len(self.classes_), C.shape[1]), np.float32)
+            self.final_intercept_ = np.zeros(len(self.classes_), np.float32)
+        if not hasattr(self, "final_sgd_coef_"):
+            self.final_sgd_coef_, self.final_sgd_intercept_ = self.final_coef_.copy(), self.final_intercept_.copy()
+            self.final_steps_ = 0
+        sgd_coef, sgd_intercept = self.final_sgd_coef_[None].copy(), self.final_sgd_intercept_[None].copy()
+        coef, intercept = self.final_coef_[None].copy(), self.final_intercept_[None].copy()
+        steps = np.array([self.final_steps_], np.int64)
+        order = np.random.default_rng([self.random_state, int(steps[0])]).permutation(len(y))
+        hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, C, y, np.zeros(len(y), np.int64), order, self.final_alpha)
+        self.final_sgd_coef_, self.final_sgd_intercept_ = sgd_coef[0], sgd_intercept[0]
+        self.final_coef_, self.final_intercept_, self.final_steps_ = coef[0], intercept[0], int(steps[0])
 
     def _make_table(self):
         # an unstacked model never asks for out-of-fold scores: only the full learners
         return TABLES[self.local](
-            len(self.classes_), self.folds if self.stacked else 0, C=self.C, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
+            len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
         )
 
     def _context(self, points, scores, Xs):

@@ -25,7 +25,7 @@ _FITTED = (
     "classes_", "n_features_in_", "n_point_features_", "feature_mean_", "feature_scale_", "hyperplanes_",
     "masks_", "code_counts_", "slot_of_code_", "n_slots_", "points_learned_",
 )
-_STACKED = ("context_mean_", "context_scale_", "final_coef_", "final_intercept_")
+_STACKED = ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_")
 
 
 class SnapshotError(ValueError):

@@ -1,0 +1,125 @@
+"""Online linear SVMs in bulk: one hinge-loss SGD pass over many one-vs-rest learners at once.
+
+scikit-learn's ``SGDClassifier.partial_fit`` costs a Python call per learner and batch; a
+table of 256 codes x 6 fold learners made that the whole cost of online learning. Here every
+learner is a row of one array, the (learner, row) pairs of a batch are sorted by learner, and
+one compiled kernel, parallel over learners, runs plain SGD over each learner's rows:
+
+    w <- (1 - eta * alpha) w + eta * y x   when  y (w . x + b) < 1,   per class (y = +-1)
+
+with scikit-learn's "optimal" step ``eta_t = 1 / (alpha * (t0 + t))`` (``t`` counts the
+learner's updates, so a learner resumed from a snapshot goes on where it stopped; ``t0`` at
+least ``d / alpha``, so the first steps move a score by about one on standardised rows of d
+features, where the heuristic's steps overshoot by hundreds) and the
+usual scale trick, so that the decay costs one multiplication per row, not one per weight.
+The weights served are the running mean of the iterates (averaged SGD, sampled every
+:data:`AVERAGE_EVERY` steps): on Oakland, three passes of plain SGD stop 0.05 below the batch
+solver's local accuracy, and the mean closes most of that gap.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+#: steps between two samples of the iterate into the average (every step would double the cost)
+AVERAGE_EVERY = 4
+
+
+def optimal_t0(alpha: float) -> float:
+    """The offset of scikit-learn's "optimal" schedule for the hinge loss (Bottou's heuristic)."""
+    typw = math.sqrt(1.0 / math.sqrt(alpha))
+    return 1.0 / (typw * alpha)  # eta0 = typw: the hinge loss's derivative at -typw is 1
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, starts, pair_learner, pair_row, alpha, t0):
+    n_groups = len(starts) - 1
+    n_classes, d = coef.shape[1], coef.shape[2]
+    for g in prange(n_groups):
+        lo, hi = starts[g], starts[g + 1]
+        L = pair_learner[lo]
+        W = coef[L]
+        b = intercept[L]
+        A = avg_coef[L]
+        a = avg_intercept[L]
+        t = steps[L]
+        scale = 1.0
+        for p in range(lo, hi):
+            x = X[pair_row[p]]
+            label = y[pair_row[p]]
+            eta = 1.0 / (alpha * (t0 + t))
+            scale *= 1.0 - eta * alpha
+            if scale < 1e-6:  # fold the scale back before it underflows
+                for c in range(n_classes):
+                    for j in range(d):
+                        W[c, j] *= scale
+                scale = 1.0
+            for c in range(n_classes):
+                sign = 1.0 if label == c else -1.0
+                s = 0.0
+                for j in range(d):
+                    s += W[c, j] * x[j]
+                if sign * (scale * s + b[c]) < 1.0:
+                    step = eta * sign / scale
+                    for j in range(d):
+                        W[c, j] += step * x[j]
+                    b[c] += eta * sign
+            t += 1
+            # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY steps
+            if t % AVERAGE_EVERY == 0:
+                k = t // AVERAGE_EVERY
+                mix = 1.0 / k
+                for c in range(n_classes):
+                    for j in range(d):
+                        A[c, j] += mix * (scale * W[c, j] - A[c, j])
+                    a[c] += mix * (b[c] - a[c])
+        for c in range(n_classes):
+            for j in range(d):
+                W[c, j] *= scale
+        steps[L] = t
+
+
+def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_learner, pair_row, alpha):
+    """One SGD pass, in place, of the learners ``pair_learner`` over the rows ``pair_row``.
+
+    Parameters
+    ----------
+    coef : float32 ndarray of shape (n_learners, n_classes, d)
+        The iterates of SGD.
+    intercept : float32 ndarray of shape (n_learners, n_classes)
+    avg_coef, avg_intercept : float32 ndarrays of the same shapes
+        The running means of the iterates (averaged SGD): the weights to serve.
+    steps : int64 ndarray of shape (n_learners,)
+        Updates made so far by each learner (the step size follows it).
+    X : float32 ndarray of shape (n, d)
+    y : int ndarray of shape (n,)
+        Class indices 0 .. n_classes - 1.
+    pair_learner, pair_row : int ndarrays of the same length
+        Learner ``pair_learner[p]`` learns row ``pair_row[p]``; each learner sees its rows in
+        the order they are given (shuffle them first).
+    alpha : float
+        L2 regularisation (scikit-learn's ``alpha``).
+
+    Examples
+    --------
+    >>> X = np.array([[1.0, 0.0], [-1.0, 0.0]] * 50, np.float32)
+    >>> y = np.array([1, 0] * 50)
+    >>> coef, b, steps = np.zeros((1, 2, 2), np.float32), np.zeros((1, 2), np.float32), np.zeros(1, np.int64)
+    >>> avg, avg_b = coef.copy(), b.copy()
+    >>> hinge_sgd_pass(coef, b, avg, avg_b, steps, X, y, np.zeros(100, np.int64), np.arange(100), 1e-3)
+    >>> bool(avg[0, 1, 0] > 0 > avg[0, 0, 0]), int(steps[0])
+    (True, 100)
+    """
+    if len(pair_learner) == 0:
+        return
+    pair_learner = np.asarray(pair_learner, dtype=np.int64)
+    order = np.argsort(pair_learner, kind="stable")
+    pair_learner, pair_row = pair_learner[order], np.asarray(pair_row, dtype=np.int64)[order]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(pair_learner)) + 1, [len(pair_learner)]]).astype(np.int64)
+    _hinge_pass(
+        coef, intercept, avg_coef, avg_intercept, steps, np.ascontiguousarray(X, dtype=np.float32), np.asarray(y, dtype=np.int64),
+        starts, pair_learner, pair_row, float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha),
+    )
