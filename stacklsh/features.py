@@ -121,7 +121,7 @@ def _cell_of(p, origin, cell):
     )
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _spin_kernel(images, queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb, vertical):
     # queries are visited voxel by voxel and the source points are stored voxel by voxel, so
     # neighbouring queries read the same, contiguous, cached candidates

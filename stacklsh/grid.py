@@ -74,7 +74,7 @@ def _hash(key, mask):
     return np.int64(h & np.uint64(mask))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _build_table(keys, table_size):
     mask = table_size - 1
     table_keys = np.full(table_size, -1, dtype=np.int64)
@@ -101,7 +101,7 @@ def _find(table_keys, table_slots, key):
         h = (h + 1) & mask
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _voxel_coords(points, origin, cell):
     n = points.shape[0]
     out = np.empty((n, 3), dtype=np.int64)
@@ -147,7 +147,7 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
     return VoxelGrid(origin, cell, keys, starts, order.astype(np.int64), point_voxel, table_keys, table_slots)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _voxel_neighbours(keys, table_keys, table_slots, flat):
     """Slots of the 27 voxels around each voxel (-1 where empty); 9 around for flat (column) grids."""
     n = keys.shape[0]
@@ -180,7 +180,7 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     return _voxel_neighbours(grid.keys, grid.table_keys, grid.table_slots, flat)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _block_sums(voxel_values, neighbours):
     n, k = voxel_values.shape[0], voxel_values.shape[1]
     out = np.zeros((n, k), dtype=voxel_values.dtype)
@@ -193,7 +193,7 @@ def _block_sums(voxel_values, neighbours):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _block_min_max(voxel_min, voxel_max, neighbours):
     n = voxel_min.shape[0]
     lo = np.empty(n, dtype=voxel_min.dtype)
@@ -248,7 +248,7 @@ def block_min_max(grid: VoxelGrid, values: np.ndarray, neighbours: np.ndarray | 
     return _block_min_max(vmin, vmax, neighbours)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _sorted_sums_kernel(values, order, starts):
     # the points are already sorted by voxel: a parallel segmented sum beats np.add.at
     n_vox = starts.shape[0] - 1
@@ -262,7 +262,7 @@ def _sorted_sums_kernel(values, order, starts):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _sorted_min_max_kernel(values, order, starts):
     n_vox = starts.shape[0] - 1
     lo = np.full(n_vox, np.inf)

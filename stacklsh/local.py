@@ -71,7 +71,7 @@ def _slot_groups(rows, ball_codes, slot_of_code):
         yield int(part_slots[0]), part_rows
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _linear_scores(X, idx, coef, intercept):
     n, d = X.shape
     c = coef.shape[1]
@@ -164,15 +164,16 @@ class LinearTable:
             list(pool.map(lambda t: self._fit_one(t[0], X[t[1]], y[t[1]]), tasks))
         return self
 
-    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots, *, seed=0):
+    def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots, *, seed=0, with_global=True):
         """One online pass (hinge-loss SGD, :mod:`stacklsh.sgd`) over a batch, every learner at once.
 
-        Rows reach each learner in a shuffled order (seeded by ``seed``).
+        Rows reach each learner in a shuffled order (seeded by ``seed``). ``with_global=False``
+        leaves the global slot alone (a fleet shard that does not own it).
         """
         if not hasattr(self, "coef_"):
             self._allocate(n_slots, X.shape[1])
         self._grow(n_slots)
-        learners, rows = self.learner_pairs(folds, codes, masks, slot_of_code)
+        learners, rows = self.learner_pairs(folds, codes, masks, slot_of_code, with_global=with_global)
         rank = np.random.default_rng(seed).permutation(len(X))
         order = np.lexsort((rank[rows], learners))
         learners, rows = learners[order], rows[order]
@@ -181,14 +182,16 @@ class LinearTable:
         hinge_sgd_pass(self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, learners, rows, self.alpha)
         return self
 
-    def learner_pairs(self, folds, codes, masks, slot_of_code):
+    def learner_pairs(self, folds, codes, masks, slot_of_code, with_global=True):
         """(learner, row) of every update a batch makes: the global slot and the populated slots
         of each row's ball, each with every fold learner but the row's own fold, and the full one."""
         ball_rows, ball_codes = expand_ball(codes, masks)
         slots = slot_of_code[ball_codes]
         keep = slots > 0
-        rows = np.concatenate([np.arange(len(codes)), ball_rows[keep]])
-        slots = np.concatenate([np.zeros(len(codes), np.int64), slots[keep]])
+        rows, slots = ball_rows[keep], slots[keep]
+        if with_global:
+            rows = np.concatenate([np.arange(len(codes)), rows])
+            slots = np.concatenate([np.zeros(len(codes), np.int64), slots])
         per = self.folds + 1
         learners, members = [], []
         for f in range(per):

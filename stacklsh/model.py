@@ -16,7 +16,7 @@ from stacklsh.context import context_features
 from stacklsh.features import FeatureConfig, compute_features
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
-from stacklsh.sgd import hinge_sgd_pass
+from stacklsh.sgd import fold_moments, single_learner_pass
 
 
 def check_cloud(points, labels=None):
@@ -297,29 +297,22 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         """
         if not hasattr(self, "context_moments_"):
             self.context_moments_ = np.zeros((3, C.shape[1]))
-        m = self.context_moments_
-        m[0] += len(C)
-        m[1] += C.sum(axis=0, dtype=np.float64)
-        m[2] += np.einsum("ij,ij->j", C, C, dtype=np.float64)
-        mean = m[1] / m[0]
-        std = np.sqrt(np.maximum(m[2] / m[0] - mean**2, 0.0))
-        self.context_mean_ = mean
-        self.context_scale_ = np.where(std > 1e-6, std, 1.0).astype(np.float32)
+        self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
 
     def _partial_fit_final(self, C, y):
         if not hasattr(self, "final_coef_"):
             self.final_coef_ = np.zeros((len(self.classes_), C.shape[1]), np.float32)
             self.final_intercept_ = np.zeros(len(self.classes_), np.float32)
-        if not hasattr(self, "final_sgd_coef_"):
+        if not hasattr(self, "final_sgd_coef_"):  # after a batch fit or a snapshot: go on from the served weights
             self.final_sgd_coef_, self.final_sgd_intercept_ = self.final_coef_.copy(), self.final_intercept_.copy()
-            self.final_steps_ = 0
-        sgd_coef, sgd_intercept = self.final_sgd_coef_[None].copy(), self.final_sgd_intercept_[None].copy()
-        coef, intercept = self.final_coef_[None].copy(), self.final_intercept_[None].copy()
-        steps = np.array([self.final_steps_], np.int64)
-        order = np.random.default_rng([self.random_state, int(steps[0])]).permutation(len(y))
-        hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, C, y, np.zeros(len(y), np.int64), order, self.final_alpha)
-        self.final_sgd_coef_, self.final_sgd_intercept_ = sgd_coef[0], sgd_intercept[0]
-        self.final_coef_, self.final_intercept_, self.final_steps_ = coef[0], intercept[0], int(steps[0])
+            self.final_steps_ = self.points_learned_
+        state = {
+            "coef": self.final_coef_, "intercept": self.final_intercept_, "steps": self.final_steps_,
+            "sgd_coef": self.final_sgd_coef_, "sgd_intercept": self.final_sgd_intercept_,
+        }
+        single_learner_pass(state, C, y, self.final_alpha, [self.random_state, self.final_steps_])
+        self.final_coef_, self.final_intercept_, self.final_steps_ = state["coef"], state["intercept"], state["steps"]
+        self.final_sgd_coef_, self.final_sgd_intercept_ = state["sgd_coef"], state["sgd_intercept"]
 
     def _make_table(self):
         # an unstacked model never asks for out-of-fold scores: only the full learners

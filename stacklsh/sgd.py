@@ -34,7 +34,7 @@ def optimal_t0(alpha: float) -> float:
     return 1.0 / (typw * alpha)  # eta0 = typw: the hinge loss's derivative at -typw is 1
 
 
-@njit(cache=True, parallel=True, fastmath=True)
+@njit(cache=True, parallel=True, fastmath=True, nogil=True)
 def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, starts, pair_learner, pair_row, alpha, t0):
     n_groups = len(starts) - 1
     n_classes, d = coef.shape[1], coef.shape[2]
@@ -123,3 +123,25 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_l
         coef, intercept, avg_coef, avg_intercept, steps, np.ascontiguousarray(X, dtype=np.float32), np.asarray(y, dtype=np.int64),
         starts, pair_learner, pair_row, float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha),
     )
+
+
+def fold_moments(moments: np.ndarray, rows: np.ndarray):
+    """Add ``rows`` to running moments (count, sum, sum of squares per column; shape (3, k),
+    float64, in place) and return the mean and scale (std, 1 where flat) they give now."""
+    moments[0] += len(rows)
+    moments[1] += rows.sum(axis=0, dtype=np.float64)
+    moments[2] += np.einsum("ij,ij->j", rows, rows, dtype=np.float64)
+    mean = moments[1] / max(moments[0, 0], 1.0)
+    std = np.sqrt(np.maximum(moments[2] / max(moments[0, 0], 1.0) - mean**2, 0.0))
+    return mean, np.where(std > 1e-6, std, 1.0).astype(np.float32)
+
+
+def single_learner_pass(state: dict, X, y, alpha: float, seed) -> None:
+    """One averaged-SGD pass of one learner over all of ``X`` (shuffled by ``seed``), in place on
+    ``state``: ``coef``/``intercept`` (served means), ``sgd_coef``/``sgd_intercept``, ``steps``."""
+    sgd_coef, sgd_intercept = state["sgd_coef"][None].copy(), state["sgd_intercept"][None].copy()
+    coef, intercept = state["coef"][None].copy(), state["intercept"][None].copy()
+    steps = np.array([state["steps"]], np.int64)
+    order = np.random.default_rng(seed).permutation(len(y))
+    hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, X, y, np.zeros(len(y), np.int64), order, alpha)
+    state.update(sgd_coef=sgd_coef[0], sgd_intercept=sgd_intercept[0], coef=coef[0], intercept=intercept[0], steps=int(steps[0]))

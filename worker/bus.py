@@ -1,0 +1,157 @@
+"""Zenoh sessions, the key expressions of the bus, and the counters every worker reports.
+
+Every config made here turns multicast scouting off and names its endpoints (a router
+listens, a client connects), so nothing is sent to the LAN and nothing is found by chance.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PREFIX = "pcc"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
+    """A Zenoh config: multicast scouting off, the given endpoints and nothing else."""
+    if mode not in ("router", "client", "peer"):
+        raise ValueError(f"unknown Zenoh mode {mode!r}")
+    if mode == "router" and not listen:
+        raise ValueError("a router needs --listen endpoints")
+    if mode == "client" and not connect:
+        raise ValueError("a client needs --connect endpoints")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    return cfg
+
+
+def open_session(connect: list[str] | str) -> zenoh.Session:
+    """A client session to the router(s) (fails at once, clearly, when none answers)."""
+    connect = [connect] if isinstance(connect, str) else list(connect)
+    try:
+        return zenoh.open(zenoh_config(mode="client", connect=connect))
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"cannot reach a Zenoh router at {', '.join(connect)}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions under one prefix (DESIGN.md, "The bus")."""
+
+    prefix: str = DEFAULT_PREFIX
+
+    def __post_init__(self):
+        if not self.prefix or any(c in self.prefix for c in "*$?#") or self.prefix.startswith("/") or self.prefix.endswith("/"):
+            raise ValueError(f"bad key prefix {self.prefix!r}")
+
+    def scan(self, sensor: str = "*") -> str:
+        return f"{self.prefix}/scan/{sensor}"
+
+    def train(self, sensor: str = "*") -> str:
+        return f"{self.prefix}/train/{sensor}"
+
+    def labels(self, sensor: str = "*") -> str:
+        return f"{self.prefix}/labels/{sensor}"
+
+    def learn(self, code: int | str = "*") -> str:
+        return f"{self.prefix}/learn/{code}"
+
+    @property
+    def learn_context(self) -> str:
+        return f"{self.prefix}/learn/context"
+
+    def model(self, part: str = "**") -> str:
+        return f"{self.prefix}/model/{part}"
+
+    def alive(self, role: str = "*", ident: str = "*") -> str:
+        return f"{self.prefix}/alive/{role}/{ident}"
+
+    def status(self, role: str = "*", ident: str = "*") -> str:
+        return f"{self.prefix}/status/{role}/{ident}"
+
+    def sensor_of(self, key: str, kind: str) -> str:
+        """The {sensor} part of ``{prefix}/{kind}/{sensor...}``."""
+        head = f"{self.prefix}/{kind}/"
+        return key[len(head):] if key.startswith(head) else key
+
+
+class Stats:
+    """Thread-safe counters of one worker: what it handled and what it rejected, by reason."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.counts: Counter = Counter()
+        self.rejected: Counter = Counter()
+        self.started = time.time()
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counts[name] += n
+
+    def reject(self, key_kind: str, reason: str) -> None:
+        with self._lock:
+            self.rejected[f"{key_kind}:{reason}"] += 1
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {"counts": dict(self.counts), "rejected": dict(self.rejected), "uptime_s": time.time() - self.started}
+
+
+class Presence:
+    """A worker's liveliness token and its status queryable (JSON: role, id, counters, extra)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str, ident: str, stats: Stats, extra=None):
+        self.role, self.ident, self.stats, self.extra = role, ident, stats, extra
+        self._token = session.liveliness().declare_token(keys.alive(role, ident))
+        self._queryable = session.declare_queryable(keys.status(role, ident), self._answer)
+
+    def _answer(self, query) -> None:
+        doc = {"role": self.role, "id": self.ident, "pid": os.getpid(), "host": socket.gethostname(), **self.stats.snapshot()}
+        if self.extra is not None:
+            doc.update(self.extra())
+        query.reply(query.key_expr, json.dumps(doc))
+
+    def close(self) -> None:
+        for handle in (self._queryable, self._token):
+            try:
+                handle.undeclare()
+            except zenoh.ZError:
+                pass
+
+
+def fleet_status(session: zenoh.Session, keys: Keys, timeout: float = 2.0) -> list[dict]:
+    """The status of every worker that answers within ``timeout``."""
+    out = []
+    for reply in session.get(keys.status("**"), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            try:
+                out.append(json.loads(reply.ok.payload.to_bytes()))
+            except ValueError:
+                log.warning("a status reply that is not JSON on %s", reply.ok.key_expr)
+    return out
+
+
+def parse_fraction(text: str, what: str) -> tuple[int, int]:
+    """``"i/n"`` -> (i, n), checked: 0 <= i < n."""
+    try:
+        i, n = (int(part) for part in text.split("/"))
+    except ValueError:
+        raise ValueError(f"{what} must look like i/n (for example 0/2), got {text!r}") from None
+    if not 0 <= i < n:
+        raise ValueError(f"{what} {text!r}: need 0 <= i < n")
+    return i, n
