@@ -1,4 +1,4 @@
-"""The ``stacklsh`` command: a thin front that dispatches to the trainer (and, later, the fleet).
+"""The ``stacklsh`` command: a thin front that dispatches to the trainer, the workers and the gateway.
 
 Nothing imports this module; it may import any package of the project.
 """
@@ -6,6 +6,7 @@ Nothing imports this module; it may import any package of the project.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -87,6 +88,113 @@ def cmd_demo(args) -> int:
     return run(args.data)
 
 
+def _session_args(p, with_connect=True):
+    from worker.bus import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+
+    if with_connect:
+        p.add_argument("--connect", action="append", help=f"Zenoh router endpoint(s) to connect to (default: $STACKLSH_CONNECT or {DEFAULT_ENDPOINT})")
+    p.add_argument("--prefix", default=os.environ.get("STACKLSH_PREFIX", DEFAULT_PREFIX), help="key prefix of the bus (default: %(default)s)")
+    p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default: $STACKLSH_LOG_LEVEL or INFO)")
+
+
+def _connect(args) -> list[str]:
+    from worker.bus import DEFAULT_ENDPOINT
+
+    return args.connect or os.environ.get("STACKLSH_CONNECT", DEFAULT_ENDPOINT).split(",")
+
+
+def cmd_router(args) -> int:
+    import zenoh
+
+    from worker.bus import zenoh_config
+    from worker.runtime import setup_logging, stop_on_signals
+
+    setup_logging("router", args.log_level)
+    with stop_on_signals() as stop, zenoh.open(zenoh_config(mode="router", listen=args.listen)):
+        print(f"Zenoh router listening on {', '.join(args.listen)}", flush=True)
+        stop.wait()
+    return 0
+
+
+def cmd_learner(args) -> int:
+    from worker.bus import Keys, open_session, parse_fraction
+    from worker.learner import Learner
+    from worker.runtime import setup_logging, stop_on_signals
+
+    setup_logging("learner", args.log_level)
+    shard, shards = parse_fraction(args.shard, "--shard")
+    with stop_on_signals() as stop, open_session(_connect(args)) as session:
+        learner = Learner(
+            session, Keys(args.prefix), role=args.role, shard=shard, shards=shards, state_dir=args.state_dir,
+            bootstrap=args.bootstrap, publish_period=args.publish_period, publish_updates=args.publish_updates,
+        )
+        learner.run(stop)
+    return 0
+
+
+def cmd_hasher(args) -> int:
+    from worker.bus import Keys, open_session, parse_fraction
+    from worker.hasher import Hasher, default_params
+    from worker.runtime import setup_logging, stop_on_signals
+
+    setup_logging("hasher", args.log_level)
+    member, members = parse_fraction(args.member, "--member")
+    params = default_params()
+    if args.bits is not None:
+        params["bits"] = args.bits
+    if args.features is not None:
+        params["features"] = args.features
+    with stop_on_signals() as stop, open_session(_connect(args)) as session:
+        Hasher(session, Keys(args.prefix), member=member, members=members, params=params).run(stop)
+    return 0
+
+
+def cmd_gateway(args) -> int:
+    from service.gateway import GatewaySettings, serve
+    from worker.runtime import setup_logging
+
+    setup_logging("gateway", args.log_level)
+    host, _, port = args.http.rpartition(":")
+    serve(GatewaySettings(connect=_connect(args)[0], prefix=args.prefix, host=host or "127.0.0.1", port=int(port)))
+    return 0
+
+
+def cmd_up(args) -> int:
+    from worker import supervisor
+    from worker.runtime import setup_logging, stop_on_signals
+
+    setup_logging("up", args.log_level)
+    extra = []
+    if args.bits is not None:
+        extra += ["--bits", str(args.bits)]
+    if args.features is not None:
+        extra += ["--features", args.features]
+    if args.model and not Path(args.model).is_file():
+        raise FileNotFoundError(f"no model file {args.model}")
+    children = supervisor.fleet(args.listen, args.http, args.prefix, args.state_dir, args.model, args.shards, args.hashers, extra)
+    host, _, port = args.http.rpartition(":")
+    print(f"fleet on {args.listen}, prefix {args.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
+    with stop_on_signals() as stop:
+        return supervisor.run(children, stop)
+
+
+def cmd_publish_model(args) -> int:
+    from worker.bus import Keys, open_session
+
+    data = Path(args.model).read_bytes()
+    from stacklsh.snapshot import model_from_bytes
+
+    model = model_from_bytes(data)  # refuse a bad file here, not on every learner
+    keys = Keys(args.prefix)
+    with open_session(_connect(args)) as session:
+        from worker.bus import BLOCK
+
+        session.put(keys.model("bootstrap"), data, congestion_control=BLOCK)
+        time.sleep(0.5)  # let the put leave before the session closes
+    print(f"published {args.model} ({model.features} features, b={model.bits}) to {keys.model('bootstrap')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stacklsh", description="Stacked locally hashed learning for point clouds.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -118,6 +226,52 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="labels.npy", help="the labels (.npy, default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_classify)
+
+    from worker.supervisor import state_dir_default
+
+    p = sub.add_parser("up", help="run a Zenoh router and the whole fleet on this host", description="Start a Zenoh router, the learners (code shards and the context learner), the hashers and the HTTP gateway under one supervisor that restarts a crashed child and stops them all on SIGINT or SIGTERM.")
+    p.add_argument("--listen", default=os.environ.get("STACKLSH_LISTEN", "tcp/127.0.0.1:7447"), help="the router's endpoint (default: %(default)s)")
+    p.add_argument("--http", default=os.environ.get("STACKLSH_HTTP", "127.0.0.1:8000"), help="the gateway's HOST:PORT (default: %(default)s)")
+    p.add_argument("--state-dir", default=state_dir_default(), help="where the learners keep their state (default: %(default)s)")
+    p.add_argument("--model", help="bootstrap the learners with a model from `stacklsh train` (used when they have no state)")
+    p.add_argument("--shards", type=int, default=2, help="code learner shards (default: %(default)s)")
+    p.add_argument("--hashers", type=int, default=1, help="hashers (default: %(default)s)")
+    p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: the batch trainer's best)")
+    p.add_argument("--features", choices=["paper", "extended"], help="features of a fresh fleet (default: extended)")
+    _session_args(p, with_connect=False)
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("router", help="run a Zenoh router", description="A Zenoh router (multicast scouting off) for the fleet's clients.")
+    p.add_argument("--listen", action="append", required=True, help="endpoint(s) to listen on, e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--log-level", default=None)
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("learner", help="run a learner (a shard of codes, or the context learner)", description="Learn the rows of the codes this shard owns (code %% n == i; shard 0 also the global learner), or, with --role context, the context rows; publish snapshots and persist state.")
+    p.add_argument("--role", choices=["codes", "context"], default="codes", help="(default: %(default)s)")
+    p.add_argument("--shard", default="0/1", help="i/n: this shard owns the codes with code %% n == i (default: %(default)s)")
+    p.add_argument("--state-dir", default=state_dir_default(), help="state to resume from and write to (default: %(default)s)")
+    p.add_argument("--bootstrap", help="a model file to start from when there is no state")
+    p.add_argument("--publish-period", type=float, default=1.0, help="seconds between snapshots while learning (default: %(default)s)")
+    p.add_argument("--publish-updates", type=int, default=2_000_000, help="learner updates that force a snapshot (default: %(default)s)")
+    _session_args(p)
+    p.set_defaults(func=cmd_learner)
+
+    p = sub.add_parser("hasher", help="run a hasher (labels scans, routes labelled clouds to the learners)", description="Subscribe to scans and labelled clouds: label scans with the live model, turn labelled clouds into learn messages.")
+    p.add_argument("--member", default="0/1", help="i/n: of n hashers, this one takes the clouds with crc32(frame:seq) %% n == i (default: %(default)s)")
+    p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding")
+    p.add_argument("--features", choices=["paper", "extended"], help="features if this hasher proposes the fleet's encoding")
+    _session_args(p)
+    p.set_defaults(func=cmd_hasher)
+
+    p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics.")
+    p.add_argument("--http", default=os.environ.get("STACKLSH_HTTP", "127.0.0.1:8000"), help="HOST:PORT (default: %(default)s)")
+    _session_args(p)
+    p.set_defaults(func=cmd_gateway)
+
+    p = sub.add_parser("publish-model", help="bootstrap a running fleet with a trained model", description="Put a model from `stacklsh train` on the bus; every learner takes its part of it.")
+    p.add_argument("model", help="the model snapshot")
+    _session_args(p)
+    p.set_defaults(func=cmd_publish_model)
     return parser
 
 
@@ -125,7 +279,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, ConnectionError) as exc:
         # bad input (a malformed file, a missing folder): one clear line, no traceback
         print(f"stacklsh {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -137,7 +137,7 @@ class Presence:
 def fleet_status(session: zenoh.Session, keys: Keys, timeout: float = 2.0) -> list[dict]:
     """The status of every worker that answers within ``timeout``."""
     out = []
-    for reply in session.get(keys.status("**"), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in session.get(keys.status(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is not None:
             try:
                 out.append(json.loads(reply.ok.payload.to_bytes()))

@@ -1,0 +1,212 @@
+"""The hasher: labels scans and turns labelled clouds into learn messages.
+
+It subscribes to ``{prefix}/scan/**`` and ``{prefix}/train/**``. A scan is labelled with the
+latest assembled model and answered on ``{prefix}/labels/{sensor}``. A labelled cloud becomes
+feature rows, batched per own code on ``{prefix}/learn/{code}`` (the learners of every code
+of a row's Hamming ball take it from there, so each row travels once), and, once the fleet
+has learners, out-of-fold context rows on ``{prefix}/learn/context``.
+
+``--member i/n``: of n hashers, this one takes the clouds whose ``crc32(frame:seq) % n == i``,
+so several hashers share the load and no point is learned twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import zlib
+
+import numpy as np
+import zenoh
+
+from stacklsh import parts
+from stacklsh.classes import OAKLAND_CLASSES
+from stacklsh.snapshot import SnapshotError, encode_array
+from worker.assembly import Assembler
+from worker.bus import BLOCK, Keys, Presence, Stats
+from worker.messages import MessageError, decode_cloud, encode_labels, pack
+
+log = logging.getLogger(__name__)
+
+
+def default_params() -> dict:
+    """The estimator a fresh fleet learns: the batch trainer's best configuration."""
+    from trainer.evaluate import BEST, model_for
+
+    return model_for(BEST["method"], BEST["bits"], BEST["features"]).get_params()
+
+
+class Hasher:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
+        n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 4, train_queue: int = 8,
+    ):
+        self.session, self.keys = session, keys
+        self.member, self.members = member, members
+        self.ident = f"{member}-of-{members}"
+        self.params = params or default_params()
+        self.n_classes = n_classes
+        self.stats = Stats()
+        self.assembler = Assembler(keys, self.stats)
+        self._scans: queue.Queue = queue.Queue(maxsize=scan_queue)
+        self._trains: queue.Queue = queue.Queue(maxsize=train_queue)
+        self._wake = threading.Event()
+        self._handles = []
+
+    def mine(self, frame: str, seq: int) -> bool:
+        return self.members == 1 or zlib.crc32(f"{frame}:{seq}".encode()) % self.members == self.member
+
+    # -- the bus ------------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self.session
+        self._handles.append(self.assembler.subscribe(s))
+        self._handles.append(s.declare_subscriber(self.keys.scan("**"), self._on_scan))
+        self._handles.append(s.declare_subscriber(self.keys.train("**"), self._on_train))
+        self._presence = Presence(s, self.keys, "hasher", self.ident, self.stats, self._status)
+
+    def _status(self) -> dict:
+        model, version = self.assembler.model()
+        return {"model_version": version, "ready": model is not None, "scan_queue": self._scans.qsize(), "train_queue": self._trains.qsize()}
+
+    def _on_scan(self, sample) -> None:
+        received = time.time()
+        sensor = self.keys.sensor_of(str(sample.key_expr), "scan")
+        try:
+            cloud = decode_cloud(sample.payload.to_bytes())
+        except MessageError as exc:
+            self.stats.reject("scan", exc.reason)
+            log.warning("dropped a scan on %s: %s", sample.key_expr, exc)
+            return
+        if not self.mine(cloud.frame, cloud.seq):
+            return
+        while True:  # a full queue drops the oldest scan: the newest is the one worth labelling
+            try:
+                self._scans.put_nowait((sensor, cloud, received))
+                break
+            except queue.Full:
+                try:
+                    self._scans.get_nowait()
+                    self.stats.add("scans_dropped")
+                except queue.Empty:
+                    pass
+        self._wake.set()
+
+    def _on_train(self, sample) -> None:
+        try:
+            cloud = decode_cloud(sample.payload.to_bytes(), require_labels=True)
+            if ((cloud.labels != 255) & (cloud.labels >= self.n_classes)).any():
+                raise MessageError("labels", f"labels must be class indices below {self.n_classes} or 255")
+        except MessageError as exc:
+            self.stats.reject("train", exc.reason)
+            log.warning("dropped a training cloud on %s: %s", sample.key_expr, exc)
+            return
+        if not self.mine(cloud.frame, cloud.seq):
+            return
+        self._trains.put(cloud)  # blocks when the hasher lags: the publisher's BLOCK slows down
+        self._wake.set()
+
+    # -- the loop -----------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        self.start()
+        try:
+            while not stop.is_set():
+                if not self.step():
+                    self._wake.wait(0.2)
+                    self._wake.clear()
+        finally:
+            self.close()
+
+    def step(self) -> bool:
+        """Handle one message, scans first; False when there was none."""
+        try:
+            sensor, cloud, received = self._scans.get_nowait()
+            self.label(sensor, cloud, received)
+            return True
+        except queue.Empty:
+            pass
+        try:
+            cloud = self._trains.get_nowait()
+        except queue.Empty:
+            return False
+        self.learn(cloud)
+        return True
+
+    def label(self, sensor: str, cloud, received: float) -> None:
+        model, version = self.assembler.model()
+        if model is None:
+            self.stats.reject("scan", "no_model")
+            return
+        try:
+            labels = model.predict(cloud.points)
+        except ValueError as exc:
+            self.stats.reject("scan", "bad_cloud")
+            log.warning("cannot label %s/%d: %s", cloud.frame, cloud.seq, exc)
+            return
+        latency_ms = (time.time() - received) * 1000.0
+        self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms))
+        self.stats.add("scans_labelled")
+        self.stats.add("points_labelled", len(labels))
+
+    def encoding(self, features: np.ndarray) -> dict | None:
+        """The fleet's encoding; proposes one, from this cloud, when the fleet has none."""
+        if self.assembler.encoding is not None:
+            return self.assembler.encoding
+        proposal = parts.pack_part(parts.new_encoding(self.params, features, self.n_classes))
+        for reply in self.session.get(self.keys.model("encoding"), payload=proposal, timeout=5.0):
+            if reply.ok is not None:
+                self.assembler.offer(reply.ok.payload.to_bytes())
+        return self.assembler.encoding
+
+    def learn(self, cloud) -> None:
+        started = time.perf_counter()
+        base_params = self.assembler.encoding["params"] if self.assembler.encoding else self.params
+        base = parts.model_from_encoding(self.assembler.encoding) if self.assembler.encoding else parts._estimator(base_params)
+        try:
+            F = base.compute_features(cloud.points)[0]
+        except ValueError as exc:
+            self.stats.reject("train", "bad_cloud")
+            log.warning("cannot learn %s/%d: %s", cloud.frame, cloud.seq, exc)
+            return
+        enc = self.encoding(F)
+        if enc is None:
+            self.stats.reject("train", "no_encoding")
+            log.warning("no context learner answered with an encoding: %s/%d not learned", cloud.frame, cloud.seq)
+            return
+        if self.assembler.encoding is not None and base.get_params() != parts.model_from_encoding(enc).get_params():
+            F = parts.model_from_encoding(enc).compute_features(cloud.points)[0]  # the fleet chose other features
+        model, _ = self.assembler.model()
+        coder = model if model is not None else parts.model_from_encoding(enc)
+        Xs, codes, folds, train = parts.training_rows(coder, cloud.points, cloud.labels, point_features=F)
+        if not train.any():
+            self.stats.add("clouds_without_labels")
+            return
+        X, y, f, c = Xs[train], cloud.labels[train], folds[train].astype(np.uint8), codes[train]
+        for code, rows in parts.rows_by_code(c):
+            msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(X[rows]), "labels": encode_array(y[rows]), "folds": encode_array(f[rows])}
+            self.session.put(self.keys.learn(code), pack(msg), congestion_control=BLOCK)
+        if model is not None:
+            try:
+                C = parts.context_rows(model, cloud.points, Xs, codes, folds, train)
+            except (ValueError, SnapshotError) as exc:
+                log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
+            else:
+                msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(C.astype(np.float32)), "labels": encode_array(y)}
+                self.session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
+                self.stats.add("context_rows_sent", len(y))
+        else:
+            self.stats.add("clouds_without_context")
+        self.stats.add("clouds_learned")
+        self.stats.add("points_sent", int(train.sum()))
+        self.stats.add("learn_seconds_total_ms", int((time.perf_counter() - started) * 1000))
+
+    def close(self) -> None:
+        for h in self._handles:
+            try:
+                h.undeclare()
+            except zenoh.ZError:
+                pass
+        self._handles.clear()
+        if hasattr(self, "_presence"):
+            self._presence.close()

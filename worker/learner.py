@@ -1,0 +1,361 @@
+"""The learner: a shard of code learners, or the context learner (the stacker), on the bus.
+
+``--shard i/n`` owns the codes with ``code % n == i`` (shard 0 also the global learner) and
+learns the rows of ``{prefix}/learn/{code}`` by ``partial_fit``; ``--role context`` learns the
+context rows of ``{prefix}/learn/context`` and is the fleet's authority on the encoding: the
+first hasher to see a labelled cloud proposes one, by a query with the proposal as payload,
+and every later proposal is answered with the one adopted.
+
+Both publish their part to ``{prefix}/model/...`` on a period and after a count of updates,
+answer queries for it (late joiners), and write it, with what learning goes on from, to
+``--state-dir``, from which they resume after a crash or restart.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from stacklsh import parts
+from stacklsh.io import load_model
+from stacklsh.snapshot import SnapshotError
+from worker.bus import BLOCK, Keys, Presence, Stats
+from worker.messages import MessageError, read_array, unpack
+from worker.runtime import write_atomic
+
+log = logging.getLogger(__name__)
+
+LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
+CONTEXT_FIELDS = {"encoding", "rows", "labels", "frame", "seq"}
+
+
+def decode_rows(payload: bytes, *, with_folds: bool) -> dict:
+    """A learn message: ``{"encoding": id, "rows": f32 n x d, "labels": u1 n, "folds": u1 n}``."""
+    doc = unpack(payload)
+    allowed = LEARN_FIELDS if with_folds else CONTEXT_FIELDS
+    unknown = set(doc) - allowed
+    if unknown:
+        raise MessageError("unknown_field", f"unknown fields {sorted(map(str, unknown))}")
+    if not isinstance(doc.get("encoding"), int):
+        raise MessageError("schema", "a learn message needs its encoding id")
+    rows = read_array(doc.get("rows"), "rows", "f", 2)
+    labels = read_array(doc.get("labels"), "labels", "u", 1)
+    if len(labels) != len(rows):
+        raise MessageError("shape", f"{len(labels)} labels for {len(rows)} rows")
+    if not np.isfinite(rows).all():
+        raise MessageError("nan", "rows hold NaN or infinite values")
+    out = {"encoding": doc["encoding"], "rows": rows, "labels": labels}
+    if with_folds:
+        folds = read_array(doc.get("folds"), "folds", "u", 1)
+        if len(folds) != len(rows):
+            raise MessageError("shape", f"{len(folds)} folds for {len(rows)} rows")
+        out["folds"] = folds
+    return out
+
+
+class Learner:
+    """One learner process's state and loop (``role`` "codes" or "context")."""
+
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, *, role: str = "codes", shard: int = 0, shards: int = 1,
+        state_dir: Path | None = None, bootstrap: str | None = None, publish_period: float = 1.0,
+        publish_updates: int = 2_000_000, queue_size: int = 64,
+    ):
+        if role not in ("codes", "context"):
+            raise ValueError(f"unknown learner role {role!r}")
+        self.session, self.keys, self.role = session, keys, role
+        self.shard, self.shards = shard, shards
+        self.ident = f"shard-{shard}-of-{shards}" if role == "codes" else "context"
+        self.part_key = keys.model(f"shard/{shard}") if role == "codes" else keys.model("context")
+        self.state_path = Path(state_dir) / f"{self.ident}.part" if state_dir else None
+        self.publish_period, self.publish_updates = publish_period, publish_updates
+        self.stats = Stats()
+        self._lock = threading.Lock()  # guards the learner state against the queryable threads
+        self.encoding: dict | None = None
+        self.learner = None  # ShardLearner | ContextLearner
+        self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._published = b""
+        self._pending_updates = 0
+        self._last_publish = 0.0
+        self._resume(bootstrap)
+        self._handles = []
+
+    # -- state --------------------------------------------------------------------------------
+    def _resume(self, bootstrap: str | None) -> None:
+        if self.state_path is not None and self.state_path.exists():
+            try:
+                self._adopt_state(read_state(self.state_path.read_bytes()))
+                log.info("resumed %s from %s (version %d)", self.ident, self.state_path, self.learner.version)
+                return
+            except (SnapshotError, KeyError, ValueError) as exc:
+                log.error("state file %s is unreadable (%s): starting afresh", self.state_path, exc)
+        if bootstrap:
+            self.adopt_model(load_model(bootstrap))
+
+    def _adopt_state(self, doc: dict) -> None:
+        encoding = parts.check_encoding(doc["encoding"])
+        doc = doc["part"]
+        self.encoding = encoding
+        if self.role == "codes":
+            self.learner = parts.ShardLearner.from_part(encoding, doc)
+        else:
+            self.learner = parts.ContextLearner.from_part(encoding, doc) if doc.get("part") == "context" else parts.ContextLearner(encoding)
+
+    def adopt_model(self, model) -> None:
+        """Take this learner's part of a batch-trained model (``stacklsh publish-model``)."""
+        with self._lock:
+            previous = self.learner.version if self.learner is not None else 0
+            if self.role == "codes":
+                self.learner = parts.ShardLearner.from_model(model, self.shard, self.shards)
+            else:
+                self.learner = parts.ContextLearner.from_model(model)
+            self.encoding = self.learner.encoding
+            self.learner.version = previous  # the publication below counts one more
+            self._pending_updates = self.publish_updates  # publish at once
+        log.info("adopted a model (encoding %x)", self.encoding["id"])
+
+    def _adopt_encoding(self, encoding: dict) -> None:
+        with self._lock:
+            if self.encoding is not None and self.encoding["id"] == encoding["id"]:
+                return
+            if self.encoding is not None:
+                log.warning("the fleet's encoding changed: learning starts again on %x", encoding["id"])
+            self.encoding = encoding
+            self.learner = parts.ShardLearner(encoding, self.shard, self.shards) if self.role == "codes" else parts.ContextLearner(encoding)
+
+    def _save(self, part_doc: dict) -> None:
+        if self.state_path is not None:
+            write_atomic(self.state_path, write_state(self.encoding, part_doc))
+
+    # -- the bus ------------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self.session
+        if self.role == "codes":
+            self._handles.append(s.declare_subscriber(self.keys.learn("*"), self._on_learn))
+        else:
+            self._handles.append(s.declare_subscriber(self.keys.learn_context, self._on_learn))
+            self._handles.append(s.declare_queryable(self.keys.model("encoding"), self._on_encoding_query))
+        self._handles.append(s.declare_subscriber(self.keys.model("encoding"), self._on_encoding))
+        self._handles.append(s.declare_subscriber(self.keys.model("bootstrap"), self._on_bootstrap))
+        self._handles.append(s.declare_queryable(self.part_key, self._on_part_query))
+        self._presence = Presence(s, self.keys, "learner", self.ident, self.stats, self._status)
+        if self.role == "codes" and self.encoding is None:
+            self._ask_encoding()
+        if self.role == "context" and self.encoding is not None:
+            self._put_encoding()
+        self._publish(force=True)
+
+    def _status(self) -> dict:
+        with self._lock:
+            doc = {"encoding": f"{self.encoding['id']:x}" if self.encoding else None, "queue": self._inbox.qsize()}
+            if self.learner is not None:
+                doc["version"] = self.learner.version
+                doc["points_learned"] = getattr(self.learner, "points_learned", getattr(self.learner, "rows_learned", 0))
+        return doc
+
+    def _ask_encoding(self) -> None:
+        for reply in self.session.get(self.keys.model("encoding"), timeout=2.0):
+            if reply.ok is not None:
+                self._on_encoding_payload(reply.ok.payload.to_bytes())
+
+    def _on_encoding(self, sample) -> None:
+        self._on_encoding_payload(sample.payload.to_bytes())
+
+    def _on_encoding_payload(self, payload: bytes) -> None:
+        try:
+            enc = parts.check_encoding(parts.unpack_part(payload))
+        except SnapshotError as exc:
+            self.stats.reject("model", "bad_encoding")
+            log.warning("dropped an encoding: %s", exc)
+            return
+        if self.role == "context":
+            return  # the context learner is where encodings come from
+        self._adopt_encoding(enc)
+
+    def _on_encoding_query(self, query) -> None:
+        """The authority: adopt the first proposal, answer every query with the adopted one."""
+        proposal = query.payload.to_bytes() if query.payload is not None else b""
+        adopted = False
+        if proposal:
+            try:
+                enc = parts.check_encoding(parts.unpack_part(proposal))
+                with self._lock:
+                    if self.encoding is None:
+                        self.encoding = enc
+                        self.learner = parts.ContextLearner(enc)
+                        adopted = True
+            except SnapshotError as exc:
+                self.stats.reject("model", "bad_encoding")
+                log.warning("refused an encoding proposal: %s", exc)
+        with self._lock:
+            enc = self.encoding
+        if enc is not None:
+            query.reply(self.keys.model("encoding"), parts.pack_part(enc))
+        if adopted:
+            log.info("adopted encoding %x for the fleet", enc["id"])
+            self._put_encoding()
+
+    def _put_encoding(self) -> None:
+        self.session.put(self.keys.model("encoding"), parts.pack_part(self.encoding), congestion_control=BLOCK)
+
+    def _on_bootstrap(self, sample) -> None:
+        from stacklsh.snapshot import model_from_bytes
+
+        try:
+            model = model_from_bytes(sample.payload.to_bytes())
+            self.adopt_model(model)
+        except (SnapshotError, ValueError) as exc:
+            self.stats.reject("bootstrap", "bad_model")
+            log.warning("refused a bootstrap model: %s", exc)
+            return
+        if self.role == "context":
+            self._put_encoding()
+
+    def _on_part_query(self, query) -> None:
+        if self._published:
+            query.reply(self.part_key, self._published)
+
+    def _on_learn(self, sample) -> None:
+        key = str(sample.key_expr)
+        code = key.rsplit("/", 1)[-1]
+        if self.role == "codes":
+            if code == "context":
+                return
+            if not code.isdigit():
+                self.stats.reject("learn", "bad_key")
+                return
+            code = int(code)
+        # blocks when the learner lags: with BLOCK congestion control the hashers slow down
+        self._inbox.put((code, sample.payload.to_bytes()))
+
+    # -- the loop -----------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        self.start()
+        try:
+            while not stop.is_set():
+                batch = self._drain(timeout=0.2)
+                if batch:
+                    self._learn(batch)
+                self._publish()
+        finally:
+            self._publish(force=True)
+            self.close()
+
+    def _drain(self, timeout: float, max_rows: int = 200_000):
+        try:
+            first = self._inbox.get(timeout=timeout)
+        except queue.Empty:
+            return []
+        batch, rows = [first], 0
+        while rows < max_rows:
+            try:
+                batch.append(self._inbox.get_nowait())
+                rows += 1
+            except queue.Empty:
+                break
+        return batch
+
+    def _learn(self, batch) -> None:
+        docs, codes = [], []
+        for code, payload in batch:
+            try:
+                doc = decode_rows(payload, with_folds=self.role == "codes")
+            except MessageError as exc:
+                self.stats.reject("learn", exc.reason)
+                log.warning("dropped a learn message: %s", exc)
+                continue
+            with self._lock:
+                enc = self.encoding
+            if enc is None or doc["encoding"] != enc["id"]:
+                if enc is None and self.role == "codes":
+                    self._ask_encoding()
+                    with self._lock:
+                        enc = self.encoding
+                if enc is None or doc["encoding"] != enc["id"]:
+                    self.stats.reject("learn", "encoding")
+                    continue
+            if self.role == "codes" and not 0 <= code < len(self.learner.slot_of_code):
+                self.stats.reject("learn", "bad_key")
+                continue
+            docs.append(doc)
+            codes.append(code)
+        if not docs:
+            return
+        with self._lock:
+            try:
+                if self.role == "codes":
+                    all_codes = np.concatenate([np.full(len(d["labels"]), c, np.int64) for d, c in zip(docs, codes, strict=True)])
+                    X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
+                    y = np.concatenate([d["labels"] for d in docs])
+                    folds = np.concatenate([d["folds"] for d in docs])
+                    self._pending_updates += self.learner.learn(all_codes, X, y, folds)
+                else:
+                    X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
+                    y = np.concatenate([d["labels"] for d in docs])
+                    self.learner.learn(X, y)
+                    self._pending_updates += len(y)
+            except ValueError as exc:  # rows that do not fit this model (width, classes, folds)
+                self.stats.reject("learn", "mismatch")
+                log.warning("dropped %d learn messages: %s", len(docs), exc)
+                return
+        self.stats.add("messages_learned", len(docs))
+        self.stats.add("rows_learned", int(sum(len(d["labels"]) for d in docs)))
+
+    def _publish(self, force: bool = False) -> None:
+        """Publish (and save) the part when it changed and is due, or when ``force``d."""
+        now = time.monotonic()
+        with self._lock:
+            if self.learner is None:
+                return
+            changed = self._pending_updates > 0
+            due = changed and (now - self._last_publish >= self.publish_period or self._pending_updates >= self.publish_updates)
+            if not (due or (force and (changed or not self._published))):
+                return
+            if changed:
+                self.learner.version += 1
+            part = self.learner.part()
+            if part is None:  # a context learner that has learned nothing yet
+                return
+            part["stamp"] = time.time()
+            self._published = parts.pack_part(part)
+            saved = {**self.learner.part(with_sgd=True), "stamp": part["stamp"]}
+            self._pending_updates = 0
+            self._last_publish = now
+        self.session.put(self.part_key, self._published, congestion_control=BLOCK)
+        self._save(saved)
+        self.stats.add("snapshots_published")
+
+    def close(self) -> None:
+        for h in self._handles:
+            try:
+                h.undeclare()
+            except zenoh.ZError:
+                pass
+        self._handles.clear()
+        if hasattr(self, "_presence"):
+            self._presence.close()
+
+
+STATE_FORMAT = "stacklsh-learner-state"
+
+
+def write_state(encoding: dict, part: dict) -> bytes:
+    """A learner's state file: its part (with the SGD iterates) and the encoding it rests on."""
+    return msgpack.packb({"format": STATE_FORMAT, "encoding": parts.pack_part(encoding), "part": parts.pack_part(part)}, use_bin_type=True)
+
+
+def read_state(data: bytes) -> dict:
+    try:
+        doc = msgpack.unpackb(data, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types for broken input
+        raise SnapshotError(f"not a learner state file: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
+        raise SnapshotError("not a learner state file")
+    return {"encoding": parts.unpack_part(doc["encoding"]), "part": parts.unpack_part(doc["part"])}

@@ -1,0 +1,50 @@
+"""What every bus process shares: logging, signals, the session's lifetime, atomic state files."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import tempfile
+import threading
+from contextlib import contextmanager
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def setup_logging(role: str, level: str | None = None) -> None:
+    level = (level or os.environ.get("STACKLSH_LOG_LEVEL", "INFO")).upper()
+    logging.basicConfig(level=level, format=f"%(asctime)s {role}[%(process)d] %(levelname)s %(name)s: %(message)s")
+
+
+@contextmanager
+def stop_on_signals():
+    """An event set by SIGINT or SIGTERM (the process then winds down and closes its session)."""
+    stop = threading.Event()
+
+    def handler(signum, _frame):
+        log.info("got %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,138 @@
+"""``stacklsh up``: a Zenoh router and the whole fleet on one host, under one supervisor.
+
+Children are ``stacklsh router|learner|hasher|gateway`` processes. One that dies is started
+again (after a pause that grows if it keeps dying); SIGINT or SIGTERM stops them all, the
+gateway and hashers first and the router last, and kills what has not stopped in time. On
+Linux every child also gets SIGTERM if the supervisor itself dies, so none is left behind.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+log = logging.getLogger(__name__)
+
+STOP_ORDER = ("gateway", "hasher", "learner", "router")
+
+
+def _die_with_parent() -> None:  # runs in the child, between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    role: str
+    argv: list[str]
+    process: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start: float = 0.0
+    started: float = field(default=0.0)
+
+
+def connect_endpoint(listen: str) -> str:
+    """Where the fleet connects for a router listening on ``listen`` (0.0.0.0 -> loopback)."""
+    proto, _, rest = listen.partition("/")
+    host, _, port = rest.rpartition(":")
+    if host in ("0.0.0.0", "[::]", ""):
+        host = "127.0.0.1"
+    return f"{proto}/{host}:{port}"
+
+
+def fleet(listen: str, http: str, prefix: str, state_dir: str, model: str | None, shards: int, hashers: int, extra_hasher: list[str] | None = None) -> list[Child]:
+    """The children of ``stacklsh up``."""
+    exe = [sys.executable, "-m", "cli.main"]
+    connect = connect_endpoint(listen)
+    common = ["--connect", connect, "--prefix", prefix]
+    boot = ["--bootstrap", model] if model else []
+    host, _, port = http.rpartition(":")
+    children = [Child("router", "router", [*exe, "router", "--listen", listen])]
+    for i in range(shards):
+        children.append(Child(f"learner-{i}", "learner", [*exe, "learner", *common, "--shard", f"{i}/{shards}", "--state-dir", state_dir, *boot]))
+    children.append(Child("learner-context", "learner", [*exe, "learner", *common, "--role", "context", "--state-dir", state_dir, *boot]))
+    for i in range(hashers):
+        children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common, "--member", f"{i}/{hashers}", *(extra_hasher or [])]))
+    children.append(Child("gateway", "gateway", [*exe, "gateway", *common, "--http", f"{host or '127.0.0.1'}:{port}"]))
+    return children
+
+
+class Supervisor:
+    def __init__(self, children: list[Child], *, grace_s: float = 10.0):
+        self.children = children
+        self.grace_s = grace_s
+        self.stopping = threading.Event()
+
+    def _start(self, child: Child) -> None:
+        child.process = subprocess.Popen(child.argv, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        child.started = time.monotonic()
+        log.info("started %s (pid %d)", child.name, child.process.pid)
+
+    def start(self) -> None:
+        for child in self.children:
+            self._start(child)
+            if child.role == "router":
+                time.sleep(0.5)  # the clients connect at open(): let the router listen first
+
+    def watch(self, poll_s: float = 0.5) -> None:
+        """Restart children that die, until :meth:`stop`."""
+        while not self.stopping.wait(poll_s):
+            now = time.monotonic()
+            for child in self.children:
+                p = child.process
+                if p is not None and p.poll() is None:
+                    continue
+                if p is not None:
+                    if now - child.started > 60:
+                        child.restarts = 0  # it ran a good while: a fresh failure
+                    delay = min(2.0 ** child.restarts, 30.0)
+                    log.warning("%s exited with %s; restarting in %.0f s", child.name, p.returncode, delay)
+                    child.process, child.next_start = None, now + delay
+                    child.restarts += 1
+                elif now >= child.next_start:
+                    self._start(child)
+
+    def stop(self) -> None:
+        self.stopping.set()
+        for role in STOP_ORDER:
+            group = [c for c in self.children if c.role == role and c.process and c.process.poll() is None]
+            for c in group:
+                c.process.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + self.grace_s
+            for c in group:
+                try:
+                    c.process.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.warning("%s did not stop in %.0f s: killing it", c.name, self.grace_s)
+                    c.process.kill()
+                    c.process.wait()
+
+    def pids(self) -> dict[str, int]:
+        return {c.name: c.process.pid for c in self.children if c.process and c.process.poll() is None}
+
+
+def run(children: list[Child], stop: threading.Event) -> int:
+    sup = Supervisor(children)
+    sup.start()
+    watcher = threading.Thread(target=sup.watch, daemon=True)
+    watcher.start()
+    try:
+        stop.wait()
+    finally:
+        sup.stop()
+    log.info("fleet stopped")
+    return 0
+
+
+def state_dir_default() -> str:
+    return os.environ.get("STACKLSH_STATE_DIR", "state")
