@@ -21,7 +21,14 @@ def _data_dir(value: str | None) -> Path:
 
 
 def cmd_eval(args) -> int:
-    from trainer.evaluate import EXTENDED_ROWS, PAPER_ROWS, format_table, run_oakland, write_plots, write_report
+    from trainer.evaluate import (
+        EXTENDED_ROWS,
+        PAPER_ROWS,
+        format_table,
+        run_oakland,
+        write_plots,
+        write_report,
+    )
 
     rows = PAPER_ROWS + EXTENDED_ROWS
     if args.features != "all":
@@ -37,11 +44,11 @@ def cmd_eval(args) -> int:
 
 
 def cmd_train(args) -> int:
+    from stacklsh.classes import OAKLAND_CLASSES
     from stacklsh.io import save_model
     from trainer import oakland
     from trainer.evaluate import BEST, model_for
     from trainer.metrics import scores
-    from stacklsh.classes import OAKLAND_CLASSES
 
     data = _data_dir(args.data)
     train = oakland.load_train(data)

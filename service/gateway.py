@@ -16,13 +16,35 @@ from contextlib import asynccontextmanager
 import numpy as np
 from fastapi import FastAPI, HTTPException, Query, Request, Response
 from fastapi.responses import JSONResponse
-from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from stacklsh.snapshot import encode_array
 from worker.assembly import Assembler
-from worker.bus import BLOCK, DEFAULT_ENDPOINT, DEFAULT_PREFIX, Keys, Presence, Stats, open_session
-from worker.messages import MAX_POINTS, Cloud, MessageError, decode_cloud, encode_cloud, pack
+from worker.bus import (
+    BLOCK,
+    DEFAULT_ENDPOINT,
+    DEFAULT_PREFIX,
+    Keys,
+    Presence,
+    Stats,
+    open_session,
+)
+from worker.messages import (
+    MAX_POINTS,
+    Cloud,
+    MessageError,
+    decode_cloud,
+    encode_cloud,
+    pack,
+)
 
 log = logging.getLogger(__name__)
 

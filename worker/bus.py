@@ -87,7 +87,7 @@ class Keys:
     def sensor_of(self, key: str, kind: str) -> str:
         """The {sensor} part of ``{prefix}/{kind}/{sensor...}``."""
         head = f"{self.prefix}/{kind}/"
-        return key[len(head):] if key.startswith(head) else key
+        return key.removeprefix(head)
 
 
 class Stats:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import os
 import signal
@@ -14,6 +15,8 @@ log = logging.getLogger(__name__)
 
 
 def setup_logging(role: str, level: str | None = None) -> None:
+    """Log lines that name the role and pid; SIGUSR1 dumps every thread's stack to stderr."""
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     level = (level or os.environ.get("STACKLSH_LOG_LEVEL", "INFO")).upper()
     logging.basicConfig(level=level, format=f"%(asctime)s {role}[%(process)d] %(levelname)s %(name)s: %(message)s")
 

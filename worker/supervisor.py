@@ -74,7 +74,7 @@ class Supervisor:
         self.stopping = threading.Event()
 
     def _start(self, child: Child) -> None:
-        child.process = subprocess.Popen(child.argv, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        child.process = subprocess.Popen(child.argv, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)  # noqa: PLW1509 (one thread)
         child.started = time.monotonic()
         log.info("started %s (pid %d)", child.name, child.process.pid)
 
@@ -84,23 +84,25 @@ class Supervisor:
             if child.role == "router":
                 time.sleep(0.5)  # the clients connect at open(): let the router listen first
 
-    def watch(self, poll_s: float = 0.5) -> None:
-        """Restart children that die, until :meth:`stop`."""
-        while not self.stopping.wait(poll_s):
-            now = time.monotonic()
-            for child in self.children:
-                p = child.process
-                if p is not None and p.poll() is None:
-                    continue
-                if p is not None:
-                    if now - child.started > 60:
-                        child.restarts = 0  # it ran a good while: a fresh failure
-                    delay = min(2.0 ** child.restarts, 30.0)
-                    log.warning("%s exited with %s; restarting in %.0f s", child.name, p.returncode, delay)
-                    child.process, child.next_start = None, now + delay
-                    child.restarts += 1
-                elif now >= child.next_start:
-                    self._start(child)
+    def poll(self) -> None:
+        """Restart children that died (each after its pause)."""
+        if self.stopping.is_set():
+            return
+        now = time.monotonic()
+        for child in self.children:
+            p = child.process
+            if p is not None and p.poll() is None:
+                continue
+            if p is not None:
+                if now - child.started > 60:
+                    child.restarts = 0  # it ran a good while: a fresh failure
+                # at least a second: a Ctrl-C reaches the children first, the supervisor next
+                delay = min(2.0 ** child.restarts, 30.0)
+                log.warning("%s exited with %s; restarting in %.0f s", child.name, p.returncode, delay)
+                child.process, child.next_start = None, now + delay
+                child.restarts += 1
+            elif now >= child.next_start:
+                self._start(child)
 
     def stop(self) -> None:
         self.stopping.set()
@@ -121,13 +123,15 @@ class Supervisor:
         return {c.name: c.process.pid for c in self.children if c.process and c.process.poll() is None}
 
 
-def run(children: list[Child], stop: threading.Event) -> int:
+def run(children: list[Child], stop: threading.Event, poll_s: float = 0.5) -> int:
+    """Start the children and restart those that die until ``stop`` is set; then stop them all.
+
+    One thread does it all, so a signal never meets a restart half done."""
     sup = Supervisor(children)
-    sup.start()
-    watcher = threading.Thread(target=sup.watch, daemon=True)
-    watcher.start()
     try:
-        stop.wait()
+        sup.start()
+        while not stop.wait(poll_s):
+            sup.poll()
     finally:
         sup.stop()
     log.info("fleet stopped")

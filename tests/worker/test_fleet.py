@@ -1,0 +1,198 @@
+"""The fleet end to end, against a real Zenoh router on loopback (`stacklsh up`).
+
+The tests run in file order on one fleet: a fresh fleet is not ready; labelled clouds are
+learned; scans come back labelled; HTTP and the bus agree; bad messages are counted and
+dropped; a learner killed with SIGKILL resumes from its state; and the fleet stops cleanly.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import signal
+import time
+
+import msgpack
+import numpy as np
+from fleet_helpers import alive, child_pids
+
+from stacklsh.snapshot import encode_array
+from stacklsh.synthetic import street_scene
+from worker.messages import decode_labels, encode_cloud
+
+MSGPACK = "application/msgpack"
+TRAIN = [street_scene(15_000, seed=100 + i) for i in range(4)]
+SCAN = street_scene(15_000, seed=200)
+
+
+def by_id(statuses, ident):
+    return next((s for s in statuses if s["id"] == ident), None)
+
+
+def test_a_fresh_fleet_is_alive_but_not_ready(fleet):
+    c = fleet.client
+    assert c.get("/healthz")[0] == 200
+    status, body = c.get("/readyz")
+    assert status == 503 and body["ready"] is False
+    p, _ = SCAN
+    status, body = c.post("/v1/classify", encode_cloud("early", 1, p[:100]), MSGPACK)
+    assert status == 503, body
+
+
+def test_labelled_clouds_are_learned(fleet):
+    c = fleet.client
+    for i, (p, l) in enumerate(TRAIN[:3]):
+        c.train(f"street-{i}", i, p, l)
+    # one more through HTTP: the gateway puts it on the bus
+    p, l = TRAIN[3]
+    status, body = c.post("/v1/train", encode_cloud("street-3", 3, p, l), MSGPACK)
+    assert status == 200, body
+    assert json.loads(body)["accepted"] == int((l != 255).sum())
+    total = sum(int((l != 255).sum()) for _, l in TRAIN)
+    info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= total and m, 120, f"{total} points learned\n{fleet.log()}")
+    assert info["points_learned"] == total  # every labelled point counted once, not once per code of its ball
+    # a second pass: now the hashers have learners to draw out-of-fold context rows from
+    for i, (p, l) in enumerate(TRAIN):
+        c.train(f"street-{i}", 10 + i, p, l)
+    info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= 2 * total and m["stacked"] and m, 120, f"the stacker\n{fleet.log()}")
+    assert info["points_learned"] == 2 * total
+    assert info["version"] > 0 and info["codes_populated"] > 0
+    assert info["bits"] == 4 and info["folds"] == 5 and info["classes"][0] == "vegetation"
+    assert c.get("/readyz")[0] == 200
+
+
+def test_a_scan_comes_back_labelled(fleet):
+    c = fleet.client
+    p, truth = SCAN
+    c.scan("scan-a", 7, p)
+    got = c.labels("scan-a", 7, timeout=60)
+    assert got is not None, fleet.log()
+    doc, _ = got
+    assert doc["frame"] == "scan-a" and doc["seq"] == 7
+    assert doc["labels"].shape == (len(p),) and doc["labels"].dtype == np.uint8
+    assert doc["model_version"] > 0 and doc["latency_ms"] > 0
+    assert (doc["labels"] == truth).mean() > 0.85
+
+
+def _settled_version(c, quiet_s=2.0, timeout=60):
+    """Wait until the model version stops moving (the learners have published their last)."""
+    deadline = time.monotonic() + timeout
+    last, since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        v = c.model_info()["version"]
+        if v != last:
+            last, since = v, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return v
+        time.sleep(0.25)
+    raise TimeoutError("the model version kept moving")
+
+
+def test_http_classify_gives_the_bus_labels(fleet):
+    c = fleet.client
+    p, _ = SCAN
+    for attempt in range(3):
+        version = _settled_version(c)
+        c.scan("scan-b", attempt, p)
+        bus, _ = c.labels("scan-b", attempt, timeout=60)
+        status, body = c.post("/v1/classify", encode_cloud("scan-b", attempt, p), MSGPACK, accept=MSGPACK)
+        assert status == 200, body
+        http = decode_labels(body)
+        if bus["model_version"] == http["model_version"] == version:
+            break
+    assert bus["model_version"] == http["model_version"]
+    assert np.array_equal(bus["labels"], http["labels"])
+    # JSON in, JSON out: the labels msgpack gets for the same points
+    small = p[:2000]
+    status, body = c.post("/v1/classify", json.dumps({"frame": "j", "seq": 1, "points": small.tolist()}).encode(), "application/json")
+    assert status == 200, body
+    as_json = json.loads(body)
+    status, body = c.post("/v1/classify", encode_cloud("j", 1, small), MSGPACK, accept=MSGPACK)
+    as_msgpack = decode_labels(body)
+    if as_json["model_version"] == as_msgpack["model_version"]:
+        assert as_json["labels"] == as_msgpack["labels"].tolist()
+
+
+def test_bad_messages_are_counted_and_dropped(fleet):
+    c = fleet.client
+    k = c.keys
+    garbage = b"\xc1 not msgpack"
+    good = SCAN[0][:1000]
+    bad_clouds = [
+        garbage,
+        msgpack.packb({"frame": "x", "seq": 1, "points": encode_array(good), "colour": 3}),  # unknown field
+        msgpack.packb({"frame": "x", "seq": 1, "points": encode_array(good.ravel())}),  # wrong shape
+        msgpack.packb({"frame": "x", "seq": 1, "points": encode_array(np.full((10, 3), np.nan, np.float32))}),  # NaN
+        msgpack.packb({"frame": "x", "seq": 1, "points": {"dtype": "<f4", "shape": [10, 3], "data": b"short"}}),  # bytes
+    ]
+    for payload in bad_clouds:
+        c.put_raw(k.scan("bad"), payload)
+        c.put_raw(k.train("bad"), payload)
+    c.put_raw(k.train("bad"), encode_cloud("x", 1, good))  # a training cloud without labels
+    c.put_raw(k.learn(3), garbage)
+    c.put_raw(k.learn(3), msgpack.packb({"encoding": 1, "rows": encode_array(np.zeros((2, 2), np.float32)), "labels": encode_array(np.zeros(2, np.uint8)), "folds": encode_array(np.zeros(2, np.uint8))}))
+    c.put_raw(k.learn("banana"), garbage)
+    c.put_raw(k.learn_context, garbage)
+    c.put_raw(k.model("shard/0"), garbage)
+    c.put_raw(k.model("bootstrap"), garbage)
+
+    def rejected():
+        st = c.status()
+        h, l0, ctx, gw = by_id(st, "0-of-1"), by_id(st, "shard-0-of-2"), by_id(st, "context"), by_id(st, "127.0.0.1:" + c.http.rsplit(":", 1)[1])
+        if None in (h, l0, ctx, gw):
+            return None
+        scans = sum(v for key, v in h["rejected"].items() if key.startswith("scan:"))
+        trains = sum(v for key, v in h["rejected"].items() if key.startswith("train:"))
+        learns = sum(v for key, v in l0["rejected"].items() if key.startswith("learn:"))
+        ok = scans >= 5 and trains >= 6 and learns >= 3 and ctx["rejected"].get("learn:not_msgpack", 0) >= 1
+        ok = ok and gw["rejected"].get("model:bad_part", 0) >= 1 and l0["rejected"].get("bootstrap:bad_model", 0) >= 1
+        return (h, l0, ctx, gw) if ok else None
+
+    h, l0, _, _ = c.wait_for(rejected, 30, "the rejections to be counted")
+    assert h["rejected"]["scan:not_msgpack"] >= 1 and h["rejected"]["scan:unknown_field"] >= 1
+    assert h["rejected"]["scan:shape"] >= 1 and h["rejected"]["scan:nan"] >= 1 and h["rejected"]["train:schema"] >= 1
+    assert l0["rejected"]["learn:encoding"] >= 1 and l0["rejected"]["learn:bad_key"] >= 1
+    # and the fleet goes on labelling
+    c.scan("after-bad", 1, SCAN[0])
+    assert c.labels("after-bad", 1, timeout=60) is not None
+    # over HTTP too: clear 4xx answers that name the problem
+    status, body = c.post("/v1/classify", garbage, MSGPACK)
+    assert status == 400 and b"not_msgpack" in body
+    status, body = c.post("/v1/classify", b"{}", "text/csv")
+    assert status == 415
+    # an oversized body is refused from its Content-Length, before it is read
+    host, port = c.http.rsplit(":", 1)
+    conn = http.client.HTTPConnection(host, int(port), timeout=30)
+    conn.putrequest("POST", "/v1/classify")
+    conn.putheader("Content-Type", "application/octet-stream")
+    conn.putheader("Content-Length", str(9 << 20))
+    conn.endheaders()
+    conn.send(b"\0" * 65536)
+    response = conn.getresponse()
+    assert response.status == 413 and b"limit" in response.read()
+    conn.close()
+    assert c.get("/healthz")[0] == 200
+
+
+def test_a_killed_learner_resumes_from_its_state(fleet):
+    c = fleet.client
+    before = c.wait_for(lambda: by_id(c.status(), "shard-0-of-2"), 20, "learner shard 0")
+    os.kill(before["pid"], signal.SIGKILL)
+    after = c.wait_for(lambda: (s := by_id(c.status(), "shard-0-of-2")) and s["pid"] != before["pid"] and s, 60, f"learner shard 0 to come back\n{fleet.log()}")
+    assert after["points_learned"] == before["points_learned"] > 0
+    assert after["version"] >= before["version"]
+    assert c.wait_for(lambda: c.model_info()["points_learned"] == before["points_learned"], 20, "the resumed part")
+    c.scan("after-kill", 1, SCAN[0])
+    assert c.labels("after-kill", 1, timeout=60) is not None
+
+
+def test_the_fleet_stops_cleanly(fleet):
+    pids = child_pids(fleet.process.pid)
+    assert len(pids) >= 6  # router, 2 shards, context learner, hasher, gateway
+    fleet.process.send_signal(signal.SIGTERM)
+    assert fleet.process.wait(timeout=60) == 0
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in pids if alive(p)], fleet.log()

@@ -1,0 +1,123 @@
+"""A client of a running fleet, for the demo, the benchmarks and the tests: it publishes
+labelled clouds and scans on the bus, collects the labels that come back, and talks HTTP to
+the gateway. It speaks only the public contract (scan, train, labels, HTTP)."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+
+from worker.bus import BLOCK, Keys, fleet_status, open_session
+from worker.messages import MessageError, decode_labels, encode_cloud
+
+
+class FleetClient:
+    def __init__(self, connect: str, prefix: str = "pcc", http: str | None = None, sensor: str = "client"):
+        self.connect, self.keys, self.http, self.sensor = connect, Keys(prefix), http, sensor
+        self._labels: dict[tuple[str, int], tuple[dict, float]] = {}
+        self._arrived = threading.Condition()
+        self.session = None
+
+    def __enter__(self) -> FleetClient:
+        self.session = open_session(self.connect)
+        self._sub = self.session.declare_subscriber(self.keys.labels("**"), self._on_labels)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self._sub.undeclare()
+        finally:
+            self.session.close()
+
+    def _on_labels(self, sample) -> None:
+        now = time.perf_counter()
+        try:
+            doc = decode_labels(sample.payload.to_bytes())
+        except (MessageError, KeyError):
+            return
+        with self._arrived:
+            self._labels[(doc["frame"], doc["seq"])] = (doc, now)
+            self._arrived.notify_all()
+
+    # -- the bus ------------------------------------------------------------------------------
+    def train(self, frame: str, seq: int, points, labels, sensor: str | None = None) -> None:
+        self.session.put(self.keys.train(sensor or self.sensor), encode_cloud(frame, seq, points, labels, time.time()), congestion_control=BLOCK)
+
+    def scan(self, frame: str, seq: int, points, sensor: str | None = None) -> float:
+        """Publish a scan; returns the perf_counter time it left."""
+        payload = encode_cloud(frame, seq, points, None, time.time())
+        sent = time.perf_counter()
+        self.session.put(self.keys.scan(sensor or self.sensor), payload)
+        return sent
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, congestion_control=BLOCK)
+
+    def labels(self, frame: str, seq: int, timeout: float = 10.0):
+        """``(labels message, arrival perf_counter time)``, or None after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        with self._arrived:
+            while (frame, seq) not in self._labels:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._arrived.wait(left)
+            return self._labels.pop((frame, seq))
+
+    def status(self, timeout: float = 2.0) -> list[dict]:
+        return fleet_status(self.session, self.keys, timeout)
+
+    # -- HTTP -----------------------------------------------------------------------------------
+    def get(self, path: str, timeout: float = 10.0):
+        """``(status, JSON body)`` of a GET on the gateway."""
+        try:
+            with urllib.request.urlopen(f"http://{self.http}{path}", timeout=timeout) as r:
+                return r.status, json.loads(r.read() or b"null")
+        except urllib.error.HTTPError as e:
+            return e.code, json.loads(e.read() or b"null")
+
+    def post(self, path: str, body: bytes, content_type: str, accept: str = "application/json", timeout: float = 60.0, headers=None):
+        """``(status, raw body)`` of a POST on the gateway."""
+        req = urllib.request.Request(f"http://{self.http}{path}", data=body, method="POST", headers={"Content-Type": content_type, "Accept": accept, **(headers or {})})
+        try:
+            with urllib.request.urlopen(req, timeout=timeout) as r:
+                return r.status, r.read()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read()
+
+    def model_info(self) -> dict:
+        status, body = self.get("/v1/model")
+        if status != 200:
+            raise RuntimeError(f"GET /v1/model answered {status}: {body}")
+        return body
+
+    def wait_for(self, predicate, timeout: float, what: str, poll_s: float = 0.25):
+        """Poll ``predicate()`` until it returns something true; raise TimeoutError naming ``what``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            value = predicate()
+            if value:
+                return value
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+            time.sleep(poll_s)
+
+
+def tiles(points: np.ndarray, labels: np.ndarray, n: int, margin: float = 5.0):
+    """Cut a cloud into ``n`` strips along x, each with a ``margin`` of geometry-only points
+    (label 255) around its core, so that features and context at the core see what the
+    whole cloud would show them. Yields ``(points, labels)``."""
+    x = points[:, 0]
+    edges = np.linspace(x.min(), x.max() + 1e-6, n + 1)
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        sel = (x >= a - margin) & (x < b + margin)
+        lab = labels[sel].copy()
+        core = (x[sel] >= a) & (x[sel] < b)
+        lab[~core] = 255
+        if (lab != 255).any():
+            yield points[sel], lab
