@@ -1,0 +1,101 @@
+"""A local fleet (`stacklsh up` in a child process: a Zenoh router and every worker) on
+loopback ports, for the benchmarks, the online-versus-batch run and the tests."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from trainer.client import FleetClient
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def child_pids(pid: int) -> set[int]:
+    """Every descendant of ``pid`` (from /proc)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parents.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] == "Z")
+
+
+class Fleet:
+    def __init__(self, process, client, log_path):
+        self.process, self.client, self.log_path = process, client, log_path
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")[-6000:]
+
+
+@contextmanager
+def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60):
+    """Start ``stacklsh up`` with its state under ``tmp``; yields a :class:`Fleet` whose client is
+    connected; SIGTERM (then SIGKILL for what is left) at the end."""
+    port, http = free_port(), free_port()
+    log_path = tmp / f"{prefix}.log"
+    argv = [
+        sys.executable, "-m", "cli.main", "up", "--listen", f"tcp/127.0.0.1:{port}", "--http", f"127.0.0.1:{http}",
+        "--prefix", prefix, "--state-dir", str(tmp / f"{prefix}-state"),
+    ]
+    argv += ["--features", features] if features else []
+    argv += ["--bits", str(bits)] if bits is not None else []
+    argv += ["--model", str(model)] if model else []
+    with open(log_path, "wb") as log:
+        process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+    client = None
+    try:
+        deadline = time.monotonic() + timeout
+        while True:  # the router listens half a second after start; the gateway a few seconds later
+            try:
+                client = FleetClient(f"tcp/127.0.0.1:{port}", prefix, f"127.0.0.1:{http}").__enter__()
+                if client.get("/healthz", timeout=2)[0] == 200:
+                    break
+            except (ConnectionError, OSError):
+                pass
+            if client is not None:
+                client.__exit__(None, None, None)
+                client = None
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError(f"the fleet did not come up:\n{log_path.read_text(errors='replace')[-4000:]}")
+            time.sleep(0.5)
+        yield Fleet(process, client, log_path)
+    finally:
+        if client is not None:
+            client.__exit__(None, None, None)
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                for pid in child_pids(process.pid):
+                    os.kill(pid, signal.SIGKILL)
+                process.kill()
+                process.wait()
