@@ -167,8 +167,8 @@ def point_folds(points: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
     True
     """
     q = np.floor(np.asarray(points, np.float64) * 100.0).astype(np.int64).view(np.uint64)
-    h = np.full(len(q), np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(1), dtype=np.uint64)
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
+        h = np.full(len(q), np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(1), dtype=np.uint64)
         for j in range(3):  # a splitmix64 step per coordinate
             h = (h ^ q[:, j]) * np.uint64(0xBF58476D1CE4E5B9)
             h ^= h >> np.uint64(31)
@@ -224,8 +224,8 @@ class ShardLearner:
         d, c = self.encoding["n_point_features"], self.encoding["n_classes"]
         if X.ndim != 2 or X.shape[1] != d or len(y) != len(X) or len(folds) != len(X):
             raise ValueError(f"rows must be n x {d} with n labels and n folds")
-        if len(y) and (y.max() >= c or folds.max() >= self.folds or folds.min() < 0):
-            raise ValueError(f"labels must be < {c} and folds < {self.folds}")
+        if len(y) and (y.max() >= c or y.min() < 0 or folds.max() >= self.folds or folds.min() < 0):
+            raise ValueError(f"labels must be in 0..{c - 1} and folds in 0..{self.folds - 1}")
         if not np.isfinite(X).all():
             raise ValueError("rows hold NaN or infinite values")
         before = int(self.table.n_seen_.sum())
@@ -323,7 +323,7 @@ class ContextLearner:
 
     def learn(self, rows: np.ndarray, y: np.ndarray) -> None:
         c = self.encoding["n_classes"]
-        if rows.ndim != 2 or len(y) != len(rows) or (len(y) and y.max() >= c):
+        if rows.ndim != 2 or len(y) != len(rows) or (len(y) and (y.max() >= c or y.min() < 0)):
             raise ValueError(f"context rows must be n x k with n labels below {c}")
         if not np.isfinite(rows).all():
             raise ValueError("context rows hold NaN or infinite values")

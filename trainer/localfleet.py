@@ -56,10 +56,10 @@ class Fleet:
 
 
 @contextmanager
-def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60):
+def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None):
     """Start ``stacklsh up`` with its state under ``tmp``; yields a :class:`Fleet` whose client is
     connected; SIGTERM (then SIGKILL for what is left) at the end."""
-    port, http = free_port(), free_port()
+    port, http = ports or (free_port(), free_port())
     log_path = tmp / f"{prefix}.log"
     argv = [
         sys.executable, "-m", "cli.main", "up", "--listen", f"tcp/127.0.0.1:{port}", "--http", f"127.0.0.1:{http}",

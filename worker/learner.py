@@ -356,6 +356,6 @@ def read_state(data: bytes) -> dict:
         doc = msgpack.unpackb(data, raw=False)
     except Exception as exc:  # msgpack raises several unrelated types for broken input
         raise SnapshotError(f"not a learner state file: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT:
+    if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT or not {"encoding", "part"} <= doc.keys():
         raise SnapshotError("not a learner state file")
     return {"encoding": parts.unpack_part(doc["encoding"]), "part": parts.unpack_part(doc["part"])}

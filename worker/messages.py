@@ -119,6 +119,8 @@ def decode_cloud(data: bytes, *, require_labels: bool = False, max_points: int =
         labels = read_array(doc["labels"], "labels", "u", 1)
         if labels.shape != (len(points),):
             raise MessageError("shape", f"labels must have shape [{len(points)}], got {list(labels.shape)}")
+        if labels.max() > 255:  # a wider dtype than u1: casting would wrap 256 to 0
+            raise MessageError("shape", "labels must be integers in 0..255")
         labels = labels.astype(np.uint8)
     elif require_labels:
         raise MessageError("schema", "a training cloud needs labels")
