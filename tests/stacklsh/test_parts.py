@@ -43,13 +43,13 @@ def hide_some(labels, step=7):
 
 @pytest.fixture(scope="module")
 def online():
-    """Four labelled clouds streamed through two shards and a context learner, as a fleet does."""
+    """Six labelled clouds streamed through two shards and a context learner, as a fleet does."""
     params = StackedLSHClassifier(**PARAMS).get_params()
     enc, model = None, None
     shards, ctx = None, None
     streamed, batches, context_batches = 0, [], []
-    for s in range(4):
-        points, labels = street_scene(6000, seed=100 + s)
+    for s in range(6):
+        points, labels = street_scene(8000, seed=100 + s)
         labels = hide_some(labels)
         if enc is None:  # the first hasher to see a labelled cloud proposes the encoding
             F = parts._estimator(params).compute_features(points)[0]
@@ -402,9 +402,8 @@ def test_check_context_rejects_bad_parts(online, other_encoding):
 def test_a_fleet_learns_online(online):
     model = online["model"]
     assert model.stacked
-    points, labels = street_scene(6000, seed=999)
+    points, labels = street_scene(8000, seed=999)
     accuracy = float((model.predict(points) == labels).mean())
-    print("ACC", accuracy)
     assert accuracy > 0.8, accuracy
     # every labelled point was learned once by the global learner, and only once
     assert model.points_learned_ == online["streamed"]

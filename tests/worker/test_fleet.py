@@ -1,6 +1,6 @@
 """The fleet end to end, against a real Zenoh router on loopback (`stacklsh up`).
 
-The tests run in file order on one fleet: a fresh fleet is not ready; labelled clouds are
+The tests run in file order on one fleet (two hashers, two code shards): a fresh fleet is not ready; labelled clouds are
 learned; scans come back labelled; HTTP and the bus agree; bad messages are counted and
 dropped; a learner killed with SIGKILL resumes from its state; and the fleet stops cleanly.
 """
@@ -51,7 +51,10 @@ def test_labelled_clouds_are_learned(fleet):
     assert json.loads(body)["accepted"] == int((l != 255).sum())
     total = sum(int((l != 255).sum()) for _, l in TRAIN)
     info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= total and m, 120, f"{total} points learned\n{fleet.log()}")
-    assert info["points_learned"] == total  # every labelled point counted once, not once per code of its ball
+    # every labelled point counted once: not once per code of its ball, nor once per hasher
+    assert info["points_learned"] == total
+    hashers = [s for s in c.status() if s["role"] == "hasher"]
+    assert len(hashers) == 2 and sum(h["counts"].get("points_sent", 0) for h in hashers) == total
     # a second pass: now the hashers have learners to draw out-of-fold context rows from
     for i, (p, l) in enumerate(TRAIN):
         c.train(f"street-{i}", 10 + i, p, l)
@@ -139,7 +142,7 @@ def test_bad_messages_are_counted_and_dropped(fleet):
 
     def rejected():
         st = c.status()
-        h, l0, ctx, gw = by_id(st, "0-of-1"), by_id(st, "shard-0-of-2"), by_id(st, "context"), by_id(st, "127.0.0.1:" + c.http.rsplit(":", 1)[1])
+        h, l0, ctx, gw = by_id(st, "0-of-2"), by_id(st, "shard-0-of-2"), by_id(st, "context"), by_id(st, "127.0.0.1:" + c.http.rsplit(":", 1)[1])
         if None in (h, l0, ctx, gw):
             return None
         scans = sum(v for key, v in h["rejected"].items() if key.startswith("scan:"))
@@ -189,7 +192,7 @@ def test_a_killed_learner_resumes_from_its_state(fleet):
 
 def test_the_fleet_stops_cleanly(fleet):
     pids = child_pids(fleet.process.pid)
-    assert len(pids) >= 6  # router, 2 shards, context learner, hasher, gateway
+    assert len(pids) >= 7  # router, 2 shards, context learner, 2 hashers, gateway
     fleet.process.send_signal(signal.SIGTERM)
     assert fleet.process.wait(timeout=60) == 0
     deadline = time.monotonic() + 10
