@@ -11,6 +11,8 @@ import http.client
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import msgpack
@@ -199,3 +201,35 @@ def test_the_fleet_stops_cleanly(fleet):
     while any(alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not [p for p in pids if alive(p)], fleet.log()
+
+
+def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
+    """`stacklsh up --model` and `stacklsh publish-model`: the fleet serves the batch model."""
+    from fleet_helpers import running_fleet
+
+    from stacklsh.io import save_model
+    from stacklsh.model import StackedLSHClassifier
+
+    first = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*TRAIN[0])
+    second = StackedLSHClassifier(bits=3, folds=3, features="paper", random_state=7).fit(*TRAIN[1])
+    save_model(first, tmp_path / "first.slh")
+    save_model(second, tmp_path / "second.slh")
+    points = SCAN[0]
+    with running_fleet(tmp_path, "boot", features=None, bits=None, model=str(tmp_path / "first.slh")) as f:
+        c = f.client
+        c.wait_for(lambda: c.get("/readyz")[0] == 200 and c.model_info()["stacked"], 60, f"the bootstrapped model\n{f.log()}")
+        assert c.model_info()["bits"] == 4 and c.model_info()["points_learned"] == int((TRAIN[0][1] != 255).sum())
+        c.scan("boot", 1, points)
+        doc, _ = c.labels("boot", 1, timeout=60)
+        assert np.array_equal(doc["labels"], first.predict(points))
+
+        out = subprocess.run(
+            [sys.executable, "-m", "cli.main", "publish-model", str(tmp_path / "second.slh"), "--connect", c.connect, "--prefix", "boot"],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert out.returncode == 0, out.stderr
+        c.wait_for(lambda: c.model_info()["bits"] == 3 and c.model_info()["stacked"], 60, f"the published model\n{f.log()}")
+        time.sleep(1.5)  # every part of the new model has landed in every process
+        c.scan("boot", 2, points)
+        doc, _ = c.labels("boot", 2, timeout=60)
+        assert np.array_equal(doc["labels"], second.predict(points))
