@@ -225,7 +225,7 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
 
         out = subprocess.run(
             [sys.executable, "-m", "cli.main", "publish-model", str(tmp_path / "second.slh"), "--connect", c.connect, "--prefix", "boot"],
-            capture_output=True, text=True, timeout=60,
+            check=False, capture_output=True, text=True, timeout=60,
         )
         assert out.returncode == 0, out.stderr
         c.wait_for(lambda: c.model_info()["bits"] == 3 and c.model_info()["stacked"], 60, f"the published model\n{f.log()}")
