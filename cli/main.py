@@ -100,8 +100,14 @@ def _session_args(p, with_connect=True):
 
     if with_connect:
         p.add_argument("--connect", action="append", help=f"Zenoh router endpoint(s) to connect to (default: $STACKLSH_CONNECT or {DEFAULT_ENDPOINT})")
+        p.add_argument("--zenoh-config", default=os.environ.get("STACKLSH_ZENOH_CONFIG"), help="a Zenoh client config (JSON5) to start from, e.g. with TLS or user/password (default: $STACKLSH_ZENOH_CONFIG)")
     p.add_argument("--prefix", default=os.environ.get("STACKLSH_PREFIX", DEFAULT_PREFIX), help="key prefix of the bus (default: %(default)s)")
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default: $STACKLSH_LOG_LEVEL or INFO)")
+
+
+def _metrics_arg(p):
+    port = os.environ.get("STACKLSH_METRICS_PORT")
+    p.add_argument("--metrics-port", type=int, default=int(port) if port else None, help="serve Prometheus metrics on this port (default: $STACKLSH_METRICS_PORT, else none)")
 
 
 def _connect(args) -> list[str]:
@@ -117,8 +123,8 @@ def cmd_router(args) -> int:
     from worker.runtime import setup_logging, stop_on_signals
 
     setup_logging("router", args.log_level)
-    with stop_on_signals() as stop, zenoh.open(zenoh_config(mode="router", listen=args.listen)):
-        print(f"Zenoh router listening on {', '.join(args.listen)}", flush=True)
+    with stop_on_signals() as stop, zenoh.open(zenoh_config(mode="router", listen=args.listen, file=args.config)):
+        print(f"Zenoh router listening on {', '.join(args.listen or ['the endpoints of ' + str(args.config)])}", flush=True)
         stop.wait()
     return 0
 
@@ -130,10 +136,11 @@ def cmd_learner(args) -> int:
 
     setup_logging("learner", args.log_level)
     shard, shards = parse_fraction(args.shard, "--shard")
-    with stop_on_signals() as stop, open_session(_connect(args)) as session:
+    with stop_on_signals() as stop, open_session(_connect(args), args.zenoh_config) as session:
         learner = Learner(
             session, Keys(args.prefix), role=args.role, shard=shard, shards=shards, state_dir=args.state_dir,
             bootstrap=args.bootstrap, publish_period=args.publish_period, publish_updates=args.publish_updates,
+            metrics_port=args.metrics_port,
         )
         learner.run(stop)
     return 0
@@ -151,8 +158,8 @@ def cmd_hasher(args) -> int:
         params["bits"] = args.bits
     if args.features is not None:
         params["features"] = args.features
-    with stop_on_signals() as stop, open_session(_connect(args)) as session:
-        Hasher(session, Keys(args.prefix), member=member, members=members, params=params).run(stop)
+    with stop_on_signals() as stop, open_session(_connect(args), args.zenoh_config) as session:
+        Hasher(session, Keys(args.prefix), member=member, members=members, params=params, metrics_port=args.metrics_port).run(stop)
     return 0
 
 
@@ -162,7 +169,7 @@ def cmd_gateway(args) -> int:
 
     setup_logging("gateway", args.log_level)
     host, _, port = args.http.rpartition(":")
-    serve(GatewaySettings(connect=_connect(args)[0], prefix=args.prefix, host=host or "127.0.0.1", port=int(port)))
+    serve(GatewaySettings(connect=_connect(args)[0], prefix=args.prefix, host=host or "127.0.0.1", port=int(port), zenoh_config=args.zenoh_config))
     return 0
 
 
@@ -178,7 +185,7 @@ def cmd_up(args) -> int:
         extra += ["--features", args.features]
     if args.model and not Path(args.model).is_file():
         raise FileNotFoundError(f"no model file {args.model}")
-    children = supervisor.fleet(args.listen, args.http, args.prefix, args.state_dir, args.model, args.shards, args.hashers, extra)
+    children = supervisor.fleet(args.listen, args.http, args.prefix, args.state_dir, args.model, args.shards, args.hashers, extra, metrics_base=args.metrics_base)
     host, _, port = args.http.rpartition(":")
     print(f"fleet on {args.listen}, prefix {args.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
     with stop_on_signals() as stop:
@@ -193,7 +200,7 @@ def cmd_publish_model(args) -> int:
 
     model = model_from_bytes(data)  # refuse a bad file here, not on every learner
     keys = Keys(args.prefix)
-    with open_session(_connect(args)) as session:
+    with open_session(_connect(args), args.zenoh_config) as session:
         from worker.bus import BLOCK
 
         session.put(keys.model("bootstrap"), data, congestion_control=BLOCK)
@@ -245,11 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hashers", type=int, default=1, help="hashers (default: %(default)s)")
     p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: the batch trainer's best)")
     p.add_argument("--features", choices=["paper", "extended"], help="features of a fresh fleet (default: extended)")
+    p.add_argument("--metrics-base", type=int, default=int(os.environ.get("STACKLSH_METRICS_BASE", "9101")), help="first port of the workers' metrics endpoints, one per worker (default: %(default)s; 0: none)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="run a Zenoh router", description="A Zenoh router (multicast scouting off) for the fleet's clients.")
-    p.add_argument("--listen", action="append", required=True, help="endpoint(s) to listen on, e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--listen", action="append", help="endpoint(s) to listen on, e.g. tcp/0.0.0.0:7447 (replace the config's)")
+    p.add_argument("--config", default=os.environ.get("STACKLSH_ROUTER_CONFIG"), help="a Zenoh router config (JSON5), e.g. deploy/zenoh/router.json5")
     p.add_argument("--log-level", default=None)
     p.set_defaults(func=cmd_router)
 
@@ -260,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bootstrap", help="a model file to start from when there is no state")
     p.add_argument("--publish-period", type=float, default=1.0, help="seconds between snapshots while learning (default: %(default)s)")
     p.add_argument("--publish-updates", type=int, default=2_000_000, help="learner updates that force a snapshot (default: %(default)s)")
+    _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_learner)
 
@@ -267,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--member", default="0/1", help="i/n: of n hashers, this one takes the clouds with crc32(frame:seq) %% n == i (default: %(default)s)")
     p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding")
     p.add_argument("--features", choices=["paper", "extended"], help="features if this hasher proposes the fleet's encoding")
+    _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)
 

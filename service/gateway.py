@@ -8,6 +8,7 @@ parts HTTP and the bus give the same labels. ``POST /v1/train`` puts the labelle
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
 import time
@@ -16,14 +17,8 @@ from contextlib import asynccontextmanager
 import numpy as np
 from fastapi import FastAPI, HTTPException, Query, Request, Response
 from fastapi.responses import JSONResponse
-from prometheus_client import (
-    CONTENT_TYPE_LATEST,
-    CollectorRegistry,
-    Counter,
-    Gauge,
-    Histogram,
-    generate_latest,
-)
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from stacklsh.snapshot import encode_array
@@ -45,12 +40,11 @@ from worker.messages import (
     encode_cloud,
     pack,
 )
+from worker.metrics import Metrics
 
 log = logging.getLogger(__name__)
 
 MSGPACK = "application/msgpack"
-#: latency buckets (seconds): a 100k-point cloud takes a few hundred ms on two cores
-LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0)
 
 
 class GatewaySettings(BaseSettings):
@@ -65,18 +59,10 @@ class GatewaySettings(BaseSettings):
     max_body_bytes: int = 64 << 20
     max_points: int = MAX_POINTS
     query_timeout_s: float = 2.0
-
-
-class GatewayMetrics:
-    def __init__(self):
-        self.registry = CollectorRegistry()
-        r = self.registry
-        self.latency = Histogram("stacklsh_request_latency_seconds", "HTTP request latency by endpoint and stage", ["endpoint", "stage"], buckets=LATENCY_BUCKETS, registry=r)
-        self.points = Counter("stacklsh_points_classified_total", "Points labelled over HTTP", registry=r)
-        self.trained = Counter("stacklsh_points_trained_total", "Labelled points put on the bus over HTTP", registry=r)
-        self.rejected = Counter("stacklsh_messages_rejected_total", "Requests or messages refused, by reason", ["entry", "reason"], registry=r)
-        self.version = Gauge("stacklsh_model_version", "Version of the assembled model", registry=r)
-        self.age = Gauge("stacklsh_snapshot_age_seconds", "Seconds since the last model part arrived", registry=r)
+    zenoh_config: str | None = None
+    #: guards POST /v1/train (and classify when guard_classify); unset: open, with a warning
+    api_token: str | None = Field(default=None, validation_alias=AliasChoices("STACKLSH_API_TOKEN", "api_token"))
+    guard_classify: bool = False
 
 
 def _cloud_from_json(doc) -> dict:
@@ -103,15 +89,17 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
     """The FastAPI app; it opens (and closes) its own Zenoh session unless given one."""
     settings = settings or GatewaySettings()
     keys = Keys(settings.prefix)
-    stats = Stats()
-    metrics = GatewayMetrics()
+    metrics = Metrics("gateway")
+    stats = Stats(metrics)
+    if not settings.api_token:
+        log.warning("STACKLSH_API_TOKEN is not set: POST /v1/train is open to anyone who can reach %s:%d", settings.host, settings.port)
     assembler = Assembler(keys, stats)
     state = {}
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         own = session is None
-        s = open_session(settings.connect) if own else session
+        s = open_session(settings.connect, settings.zenoh_config) if own else session
         handles = [assembler.subscribe(s)]
         presence = Presence(s, keys, "gateway", f"{settings.host}:{settings.port}", stats)
         state["session"] = s
@@ -160,8 +148,16 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
             return decode_cloud(doc, max_points=settings.max_points)
         raise MessageError("content_type", f"unsupported content type {kind!r}: use {MSGPACK}, application/json or application/octet-stream")
 
+    def authorise(request: Request, entry: str) -> None:
+        if not settings.api_token:
+            return
+        given = request.headers.get("authorization", "")
+        scheme, _, token = given.partition(" ")
+        if scheme.lower() != "bearer" or not hmac.compare_digest(token.strip().encode(), settings.api_token.encode()):
+            stats.reject(entry, "unauthorised")
+            raise HTTPException(401, detail={"reason": "unauthorised", "message": "a valid bearer token is required (Authorization: Bearer <token>)"}, headers={"WWW-Authenticate": "Bearer"})
+
     def refuse(entry: str, exc: MessageError) -> HTTPException:
-        metrics.rejected.labels(entry, exc.reason).inc()
         stats.reject(entry, exc.reason)
         status = 413 if exc.reason == "too_large" else 415 if exc.reason == "content_type" else 400
         return HTTPException(status_code=status, detail={"reason": exc.reason, "message": str(exc)})
@@ -174,24 +170,30 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
     @app.post("/v1/classify", summary="Label every point of a cloud")
     async def classify(request: Request, proba: bool = Query(False, description="also return class probabilities")):
         started = time.perf_counter()
+        if settings.guard_classify:
+            authorise(request, "http_classify")
         try:
             cloud = await read_cloud(request, require_labels=False)
         except MessageError as exc:
             raise refuse("http_classify", exc) from None
         model, version = assembler.model()
         if model is None:
-            metrics.rejected.labels("http_classify", "no_model").inc()
+            stats.reject("http_classify", "no_model")
             raise HTTPException(503, detail={"reason": "no_model", "message": "no model yet: train the fleet or publish a model"})
         decoded = time.perf_counter()
         from starlette.concurrency import run_in_threadpool
 
-        scores = await run_in_threadpool(model.predict_proba if proba else model.decision_function, cloud.points)
+        timings = {}
+        scores = await run_in_threadpool(lambda: model.decision_function(cloud.points, timings=timings))
+        if proba:
+            scores = model.proba_from_scores(scores)
         labels = scores.argmax(axis=1).astype(np.uint8)
         done = time.perf_counter()
-        metrics.latency.labels("classify", "decode").observe(decoded - started)
-        metrics.latency.labels("classify", "model").observe(done - decoded)
-        metrics.latency.labels("classify", "total").observe(done - started)
-        metrics.points.inc(len(labels))
+        timings["total"] = done - started
+        for stage, seconds in timings.items():
+            metrics.stage.labels("gateway", stage).observe(seconds)
+        metrics.latency.labels("http").observe(done - started)
+        metrics.classified.labels("gateway").inc(len(labels))
         doc = {"frame": cloud.frame, "seq": cloud.seq, "model_version": version, "latency_ms": (done - started) * 1000.0,
                "timings": {"decode_ms": (decoded - started) * 1000.0, "model_ms": (done - decoded) * 1000.0}}
         arrays = {"labels": labels}
@@ -201,6 +203,7 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
 
     @app.post("/v1/train", summary="Put a labelled cloud on the bus for the fleet to learn")
     async def train(request: Request, sensor: str = Query("http", pattern=r"^[A-Za-z0-9_.\-]{1,64}$")):
+        authorise(request, "http_train")
         try:
             cloud = await read_cloud(request, require_labels=True)
         except MessageError as exc:
@@ -208,7 +211,7 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
         labelled = int((cloud.labels != 255).sum())
         payload = encode_cloud(cloud.frame, cloud.seq, cloud.points, cloud.labels, cloud.stamp or time.time())
         state["session"].put(keys.train(sensor), payload, congestion_control=BLOCK)
-        metrics.trained.inc(labelled)
+        metrics.trained.labels("gateway").inc(labelled)
         return {"accepted": labelled, "points": len(cloud.points), "key": keys.train(sensor)}
 
     @app.get("/v1/model", summary="The live model: version, parameters, codes populated, points learned")
@@ -220,9 +223,14 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
     @app.get("/metrics", include_in_schema=False)
     def metrics_endpoint():
         _, version = assembler.model()
-        metrics.version.set(version)
+        metrics.version.labels("gateway").set(version)
         if assembler.updated:
-            metrics.age.set(time.time() - assembler.updated)
+            metrics.snapshot_age.labels("gateway").set(time.time() - assembler.updated)
+        try:
+            alive = state["session"].liveliness().get(keys.alive("learner", "*"), timeout=0.5)
+            metrics.learners_alive.set(sum(1 for reply in alive if reply.ok is not None))
+        except Exception:  # noqa: BLE001 - a metrics scrape never fails for the bus
+            log.exception("cannot count the learners")
         return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/healthz", summary="The process is alive")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from numbers import Integral, Real
 
 import numpy as np
@@ -39,6 +40,20 @@ def check_cloud(points, labels=None):
     if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > UNLABELLED:
         raise ValueError("labels must be integers in [0, 255] (255: geometry only)")
     return points, labels.astype(np.int64)
+
+
+class _Clock:
+    """Writes the seconds since the last call into ``timings[stage]`` (nothing without a dict)."""
+
+    def __init__(self, timings):
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def __call__(self, stage):
+        if self.timings is not None:
+            now = time.perf_counter()
+            self.timings[stage] = now - self.last
+            self.last = now
 
 
 def _softmax(z):
@@ -343,21 +358,35 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.final_coef_, self.final_intercept_ = coef, intercept
 
     # -- inference (the paper's Algorithm 1) ---------------------------------------------
-    def local_scores(self, points, *, point_features=None):
-        """Scores of the full local learners: step one of Algorithm 1."""
+    def local_scores(self, points, *, point_features=None, timings=None):
+        """Scores of the full local learners: step one of Algorithm 1.
+
+        ``timings``, a dict, receives the seconds of the stages "features", "hash", "local".
+        """
         check_is_fitted(self)
         points, _ = check_cloud(points)
+        clock = _Clock(timings)
         if point_features is None:
             Xs = self._scaled(self.compute_features(points)[0], inplace=True)
         else:
             Xs = self._scaled(np.asarray(point_features, np.float32))
-        return self.table_.scores(Xs, self.slot_of_code_[self._codes(Xs)]), Xs
+        clock("features")
+        slots = self.slot_of_code_[self._codes(Xs)]
+        clock("hash")
+        scores = self.table_.scores(Xs, slots)
+        clock("local")
+        return scores, Xs
 
-    def decision_function(self, points, *, point_features=None):
-        """Final class scores of every point of a cloud, shape (n, n_classes)."""
-        scores, Xs = self.local_scores(points, point_features=point_features)
+    def decision_function(self, points, *, point_features=None, timings=None):
+        """Final class scores of every point of a cloud, shape (n, n_classes).
+
+        ``timings``, a dict, receives the seconds of each stage: "features", "hash", "local",
+        "context" (the neighbourhood distributions and the final classifier).
+        """
+        scores, Xs = self.local_scores(points, point_features=point_features, timings=timings)
         if not self.stacked:
             return scores
+        clock = _Clock(timings)
         # the standardisation is folded into the final weights, and the point's own features
         # meet their weights apart: no standardised copy, no stacked copy of the wide rows
         ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii)
@@ -367,12 +396,16 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         out = ctx @ W[:, :k].T + b
         if self.context_with_features:
             out += Xs @ W[:, k:].T
+        clock("context")
         return out.astype(np.float32)
 
     def predict_proba(self, points, *, point_features=None):
         """Class probabilities: vote fractions for unstacked k-NN and majority models, else the
         softmax of the linear scores (ranked like the labels, not calibrated)."""
-        scores = self.decision_function(points, point_features=point_features)
+        return self.proba_from_scores(self.decision_function(points, point_features=point_features))
+
+    def proba_from_scores(self, scores):
+        """:meth:`predict_proba` from :meth:`decision_function` output."""
         if not self.stacked and self.local in ("knn", "majority"):
             return scores
         return _softmax(scores.astype(np.float64)).astype(np.float32)

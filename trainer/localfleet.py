@@ -56,7 +56,7 @@ class Fleet:
 
 
 @contextmanager
-def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None, hashers: int = 1):
+def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None, hashers: int = 1, metrics_base: int = 0):
     """Start ``stacklsh up`` with its state under ``tmp``; yields a :class:`Fleet` whose client is
     connected; SIGTERM (then SIGKILL for what is left) at the end."""
     port, http = ports or (free_port(), free_port())
@@ -68,7 +68,7 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
     argv += ["--features", features] if features else []
     argv += ["--bits", str(bits)] if bits is not None else []
     argv += ["--model", str(model)] if model else []
-    argv += ["--hashers", str(hashers)]
+    argv += ["--hashers", str(hashers), "--metrics-base", str(metrics_base)]
     with open(log_path, "wb") as log:
         process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
     client = None

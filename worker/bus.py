@@ -24,29 +24,42 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
-def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None) -> zenoh.Config:
-    """A Zenoh config: multicast scouting off, the given endpoints and nothing else."""
+def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None, file: str | None = None) -> zenoh.Config:
+    """A Zenoh config: multicast scouting off, the given endpoints and nothing else.
+
+    ``file`` (JSON5, e.g. deploy/zenoh/router.json5 with TLS or user/password set) is the
+    base; ``listen`` and ``connect`` replace its endpoints when given, and multicast
+    scouting is turned off whatever it says.
+    """
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"unknown Zenoh mode {mode!r}")
-    if mode == "router" and not listen:
-        raise ValueError("a router needs --listen endpoints")
-    if mode == "client" and not connect:
-        raise ValueError("a client needs --connect endpoints")
-    cfg = zenoh.Config()
+    if file:
+        try:
+            cfg = zenoh.Config.from_file(file)
+        except zenoh.ZError as exc:
+            raise ValueError(f"Zenoh config {file}: {exc}") from None
+    else:
+        cfg = zenoh.Config()
+        if mode == "router" and not listen:
+            raise ValueError("a router needs --listen endpoints (or --config)")
+        if mode == "client" and not connect:
+            raise ValueError("a client needs --connect endpoints (or --zenoh-config)")
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    if listen or not file:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    if connect or not file:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     return cfg
 
 
-def open_session(connect: list[str] | str) -> zenoh.Session:
+def open_session(connect: list[str] | str | None, config_file: str | None = None) -> zenoh.Session:
     """A client session to the router(s) (fails at once, clearly, when none answers)."""
-    connect = [connect] if isinstance(connect, str) else list(connect)
+    connect = [connect] if isinstance(connect, str) else list(connect or [])
     try:
-        return zenoh.open(zenoh_config(mode="client", connect=connect))
+        return zenoh.open(zenoh_config(mode="client", connect=connect, file=config_file))
     except zenoh.ZError as exc:
-        raise ConnectionError(f"cannot reach a Zenoh router at {', '.join(connect)}: {exc}") from None
+        raise ConnectionError(f"cannot reach a Zenoh router at {', '.join(connect) or config_file}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -93,11 +106,12 @@ class Keys:
 class Stats:
     """Thread-safe counters of one worker: what it handled and what it rejected, by reason."""
 
-    def __init__(self):
+    def __init__(self, metrics=None):
         self._lock = threading.Lock()
         self.counts: Counter = Counter()
         self.rejected: Counter = Counter()
         self.started = time.time()
+        self.metrics = metrics  # a worker.metrics.Metrics, which counts rejections too
 
     def add(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -106,6 +120,8 @@ class Stats:
     def reject(self, key_kind: str, reason: str) -> None:
         with self._lock:
             self.rejected[f"{key_kind}:{reason}"] += 1
+        if self.metrics is not None:
+            self.metrics.reject(key_kind, reason)
 
     def snapshot(self) -> dict:
         with self._lock:

@@ -27,6 +27,7 @@ from stacklsh.snapshot import SnapshotError, encode_array
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats
 from worker.messages import MessageError, decode_cloud, encode_labels, pack
+from worker.metrics import Metrics
 
 log = logging.getLogger(__name__)
 
@@ -41,14 +42,16 @@ def default_params() -> dict:
 class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
-        n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 4, train_queue: int = 8,
+        n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 4, train_queue: int = 8, metrics_port: int | None = None,
     ):
         self.session, self.keys = session, keys
         self.member, self.members = member, members
         self.ident = f"{member}-of-{members}"
         self.params = params or default_params()
         self.n_classes = n_classes
-        self.stats = Stats()
+        self.metrics = Metrics("hasher")
+        self.metrics.serve(metrics_port)
+        self.stats = Stats(self.metrics)
         self.assembler = Assembler(keys, self.stats)
         self._scans: queue.Queue = queue.Queue(maxsize=scan_queue)
         self._trains: queue.Queue = queue.Queue(maxsize=train_queue)
@@ -68,7 +71,16 @@ class Hasher:
 
     def _status(self) -> dict:
         model, version = self.assembler.model()
+        self._gauge(version)
         return {"model_version": version, "ready": model is not None, "scan_queue": self._scans.qsize(), "train_queue": self._trains.qsize()}
+
+    def _gauge(self, version: int) -> None:
+        m = self.metrics
+        m.version.labels("hasher").set(version)
+        if self.assembler.updated:
+            m.snapshot_age.labels("hasher").set(time.time() - self.assembler.updated)
+        m.queue.labels("hasher", "scan").set(self._scans.qsize())
+        m.queue.labels("hasher", "train").set(self._trains.qsize())
 
     def _on_scan(self, sample) -> None:
         received = time.time()
@@ -89,6 +101,7 @@ class Hasher:
                 try:
                     self._scans.get_nowait()
                     self.stats.add("scans_dropped")
+                    self.metrics.dropped.labels("hasher").inc()
                 except queue.Empty:
                     pass
         self._wake.set()
@@ -138,14 +151,25 @@ class Hasher:
         if model is None:
             self.stats.reject("scan", "no_model")
             return
+        timings = {}
+        started = time.perf_counter()
         try:
-            labels = model.predict(cloud.points)
+            labels = model.decision_function(cloud.points, timings=timings).argmax(axis=1).astype(np.uint8)
         except ValueError as exc:
             self.stats.reject("scan", "bad_cloud")
             log.warning("cannot label %s/%d: %s", cloud.frame, cloud.seq, exc)
             return
+        timings["total"] = time.perf_counter() - started
         latency_ms = (time.time() - received) * 1000.0
         self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms))
+        m = self.metrics
+        for stage, seconds in timings.items():
+            m.stage.labels("hasher", stage).observe(seconds)
+        m.latency.labels("bus").observe(latency_ms / 1000.0)
+        if cloud.stamp > 0:
+            m.bus_lag.labels("hasher").observe(max(0.0, received - cloud.stamp))
+        m.classified.labels("hasher").inc(len(labels))
+        self._gauge(version)
         self.stats.add("scans_labelled")
         self.stats.add("points_labelled", len(labels))
 
@@ -199,6 +223,7 @@ class Hasher:
             self.stats.add("clouds_without_context")
         self.stats.add("clouds_learned")
         self.stats.add("points_sent", int(train.sum()))
+        self.metrics.trained.labels("hasher").inc(int(train.sum()))
         self.stats.add("learn_seconds_total_ms", int((time.perf_counter() - started) * 1000))
 
     def close(self) -> None:

@@ -28,6 +28,7 @@ from stacklsh.io import load_model
 from stacklsh.snapshot import SnapshotError
 from worker.bus import BLOCK, Keys, Presence, Stats
 from worker.messages import MessageError, read_array, unpack
+from worker.metrics import Metrics
 from worker.runtime import write_atomic
 
 log = logging.getLogger(__name__)
@@ -66,7 +67,7 @@ class Learner:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, role: str = "codes", shard: int = 0, shards: int = 1,
         state_dir: Path | None = None, bootstrap: str | None = None, publish_period: float = 1.0,
-        publish_updates: int = 2_000_000, queue_size: int = 64,
+        publish_updates: int = 2_000_000, queue_size: int = 64, metrics_port: int | None = None,
     ):
         if role not in ("codes", "context"):
             raise ValueError(f"unknown learner role {role!r}")
@@ -76,7 +77,9 @@ class Learner:
         self.part_key = keys.model(f"shard/{shard}") if role == "codes" else keys.model("context")
         self.state_path = Path(state_dir) / f"{self.ident}.part" if state_dir else None
         self.publish_period, self.publish_updates = publish_period, publish_updates
-        self.stats = Stats()
+        self.metrics = Metrics("learner")
+        self.metrics.serve(metrics_port)
+        self.stats = Stats(self.metrics)
         self._lock = threading.Lock()  # guards the learner state against the queryable threads
         self.encoding: dict | None = None
         self.learner = None  # ShardLearner | ContextLearner
@@ -244,6 +247,8 @@ class Learner:
                 if batch:
                     self._learn(batch)
                 self._publish()
+                if self._last_publish:
+                    self.metrics.snapshot_age.labels("learner").set(time.monotonic() - self._last_publish)
         finally:
             self._publish(force=True)
             self.close()
@@ -295,18 +300,24 @@ class Learner:
                     X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
                     y = np.concatenate([d["labels"] for d in docs])
                     folds = np.concatenate([d["folds"] for d in docs])
-                    self._pending_updates += self.learner.learn(all_codes, X, y, folds)
+                    made = self.learner.learn(all_codes, X, y, folds)
                 else:
                     X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
                     y = np.concatenate([d["labels"] for d in docs])
                     self.learner.learn(X, y)
-                    self._pending_updates += len(y)
+                    made = len(y)
+                self._pending_updates += made
             except ValueError as exc:  # rows that do not fit this model (width, classes, folds)
                 self.stats.reject("learn", "mismatch")
                 log.warning("dropped %d learn messages: %s", len(docs), exc)
                 return
+        rows = int(sum(len(d["labels"]) for d in docs))
         self.stats.add("messages_learned", len(docs))
-        self.stats.add("rows_learned", int(sum(len(d["labels"]) for d in docs)))
+        self.stats.add("rows_learned", rows)
+        m = self.metrics
+        m.trained.labels("learner").inc(rows)
+        m.updates.labels(self.ident).inc(made)
+        m.queue.labels("learner", "learn").set(self._inbox.qsize())
 
     def _publish(self, force: bool = False) -> None:
         """Publish (and save) the part when it changed and is due, or when ``force``d."""
@@ -331,6 +342,8 @@ class Learner:
         self.session.put(self.part_key, self._published, congestion_control=BLOCK)
         self._save(saved)
         self.stats.add("snapshots_published")
+        self.metrics.published.labels(self.ident).inc()
+        self.metrics.version.labels("learner").set(saved["version"])
 
     def close(self) -> None:
         for h in self._handles:

@@ -50,8 +50,17 @@ def connect_endpoint(listen: str) -> str:
     return f"{proto}/{host}:{port}"
 
 
-def fleet(listen: str, http: str, prefix: str, state_dir: str, model: str | None, shards: int, hashers: int, extra_hasher: list[str] | None = None) -> list[Child]:
-    """The children of ``stacklsh up``."""
+def fleet(
+    listen: str, http: str, prefix: str, state_dir: str, model: str | None, shards: int, hashers: int,
+    extra_hasher: list[str] | None = None, metrics_base: int = 0,
+) -> list[Child]:
+    """The children of ``stacklsh up``; worker k serves its metrics on ``metrics_base + k``
+    (none when 0), the gateway on its HTTP port."""
+    ports = iter(range(metrics_base, metrics_base + shards + hashers + 1)) if metrics_base else None
+
+    def metrics():
+        return ["--metrics-port", str(next(ports))] if ports else []
+
     exe = [sys.executable, "-m", "cli.main"]
     connect = connect_endpoint(listen)
     common = ["--connect", connect, "--prefix", prefix]
@@ -59,10 +68,10 @@ def fleet(listen: str, http: str, prefix: str, state_dir: str, model: str | None
     host, _, port = http.rpartition(":")
     children = [Child("router", "router", [*exe, "router", "--listen", listen])]
     for i in range(shards):
-        children.append(Child(f"learner-{i}", "learner", [*exe, "learner", *common, "--shard", f"{i}/{shards}", "--state-dir", state_dir, *boot]))
-    children.append(Child("learner-context", "learner", [*exe, "learner", *common, "--role", "context", "--state-dir", state_dir, *boot]))
+        children.append(Child(f"learner-{i}", "learner", [*exe, "learner", *common, "--shard", f"{i}/{shards}", "--state-dir", state_dir, *boot, *metrics()]))
+    children.append(Child("learner-context", "learner", [*exe, "learner", *common, "--role", "context", "--state-dir", state_dir, *boot, *metrics()]))
     for i in range(hashers):
-        children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common, "--member", f"{i}/{hashers}", *(extra_hasher or [])]))
+        children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common, "--member", f"{i}/{hashers}", *(extra_hasher or []), *metrics()]))
     children.append(Child("gateway", "gateway", [*exe, "gateway", *common, "--http", f"{host or '127.0.0.1'}:{port}"]))
     return children
 
