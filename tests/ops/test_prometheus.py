@@ -1,0 +1,113 @@
+"""A real Prometheus scrapes a running fleet; the p99 scan latency is read back through its
+HTTP query API. Prometheus is Debian's package (.ci/run installs it when missing)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import socket
+import subprocess
+import time
+import urllib.parse
+import urllib.request
+
+import pytest
+
+from stacklsh.io import save_model
+from stacklsh.model import StackedLSHClassifier
+from stacklsh.synthetic import street_scene
+from trainer.localfleet import free_port, running_fleet
+from worker.messages import encode_cloud
+
+PROMETHEUS = shutil.which("prometheus")
+pytestmark = pytest.mark.skipif(PROMETHEUS is None, reason="no prometheus binary (apt-get install prometheus; .ci/run does)")
+
+P99 = 'histogram_quantile(0.99, sum by (le) (rate(stacklsh_scan_latency_seconds_bucket{entry="bus"}[1m])))'
+
+
+def free_port_range(n: int) -> int:
+    """A base port with ``n`` free ports from it."""
+    for _ in range(100):
+        base = free_port()
+        if base + n >= 65535:
+            continue
+        socks = []
+        try:
+            for p in range(base, base + n):
+                s = socket.socket()
+                s.bind(("127.0.0.1", p))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+def query(port: int, expr: str):
+    url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
+    with urllib.request.urlopen(url, timeout=10) as r:
+        doc = json.loads(r.read())
+    assert doc["status"] == "success", doc
+    return doc["data"]["result"]
+
+
+def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
+    model = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*street_scene(15_000, seed=1))
+    save_model(model, tmp_path / "model.slh")
+    metrics_base = free_port_range(4)  # 2 shards, the context learner, 1 hasher
+    with running_fleet(tmp_path, "prom", features=None, bits=None, model=str(tmp_path / "model.slh"), metrics_base=metrics_base) as fleet:
+        c = fleet.client
+        c.wait_for(lambda: c.get("/readyz")[0] == 200, 60, f"the fleet\n{fleet.log()}")
+        workers = [f"127.0.0.1:{p}" for p in range(metrics_base, metrics_base + 4)]
+        config = {
+            "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
+            "scrape_configs": [
+                {"job_name": "gateway", "static_configs": [{"targets": [c.http]}]},
+                {"job_name": "workers", "static_configs": [{"targets": workers}]},
+            ],
+        }
+        (tmp_path / "prometheus.yml").write_text(json.dumps(config))  # JSON is YAML
+        port = free_port()
+        prom = subprocess.Popen(
+            [PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}", f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+             f"--web.listen-address=127.0.0.1:{port}", "--log.level=warn"],
+            stdout=subprocess.DEVNULL, stderr=open(tmp_path / "prometheus.log", "wb"),
+        )
+        try:
+            def targets_up():
+                try:
+                    result = query(port, "up")
+                except OSError:
+                    return None
+                return len(result) == 5 and all(r["value"][1] == "1" for r in result) and result
+
+            c.wait_for(targets_up, 60, f"Prometheus to scrape all five targets\n{(tmp_path / 'prometheus.log').read_text()}")
+            points = street_scene(10_000, seed=5)[0]
+            for i in range(20):  # real traffic: scans over the bus, and classify over HTTP
+                c.scan("prom", i, points)
+                assert c.labels("prom", i, timeout=30) is not None
+                if i % 5 == 0:
+                    assert c.post("/v1/classify", encode_cloud("prom-http", i, points), "application/msgpack")[0] == 200
+                time.sleep(0.2)
+
+            def p99():
+                result = query(port, P99)
+                value = float(result[0]["value"][1]) if result else math.nan
+                return value if math.isfinite(value) and value > 0 else None
+
+            seconds = c.wait_for(p99, 30, "a p99 latency from Prometheus")
+            assert 0 < seconds < 30
+            def classified():  # the next scrape brings the last scans in
+                result = query(port, 'sum(stacklsh_points_classified_total{role="hasher"})')
+                return result and float(result[0]["value"][1]) == 20 * len(points)
+
+            c.wait_for(classified, 10, "every labelled point to be counted")
+            stages = {r["metric"]["stage"] for r in query(port, 'stacklsh_stage_seconds_count{role="hasher"}')}
+            assert stages == {"features", "hash", "local", "context", "total"}
+        finally:
+            prom.terminate()
+            prom.wait(timeout=30)
