@@ -65,11 +65,34 @@ def cmd_train(args) -> int:
     return 0
 
 
+#: ``--out`` suffixes of ``classify`` and what each writes.
+_CLASSIFY_OUTPUTS = {".npy": "npy", ".ply": "ply", ".las": "las", ".laz": "las"}
+
+
+def _classify_output(input_path: str, out_path: str) -> str:
+    """The output kind of ``classify --out``; refuses a bad pair before any work is done."""
+    kind = _CLASSIFY_OUTPUTS.get(Path(out_path).suffix.lower())
+    if kind is None:
+        raise ValueError(f"--out {out_path}: the suffix must be .npy (labels), .ply (points and labels), "
+                         ".las or .laz (the input LAS with its classification set)")
+    if kind == "las" and Path(input_path).suffix.lower() not in (".las", ".laz"):
+        raise ValueError(f"--out {out_path}: LAS/LAZ output copies the points and header of a LAS/LAZ input, "
+                         f"and {Path(input_path).name} is not one; use --out with .ply or .npy")
+    return kind
+
+
 def cmd_classify(args) -> int:
     from tqdm.auto import tqdm
 
-    from stacklsh.io import load_model, read_cloud
+    from stacklsh.io import (
+        centred_float32,
+        load_model,
+        read_cloud,
+        write_las,
+        write_ply,
+    )
 
+    kind = _classify_output(args.input, args.out)
     with tqdm(total=4, desc="classify", unit="step", disable=args.quiet) as bar:
         bar.set_postfix_str("loading the model")
         model = load_model(args.model)
@@ -79,13 +102,22 @@ def cmd_classify(args) -> int:
         bar.update()
         bar.set_postfix_str(f"labelling {len(cloud.points):,} points")
         t0 = time.perf_counter()
-        labels = model.predict(cloud.points)
+        points, _offset = centred_float32(cloud)  # float32 without losing georeferenced digits
+        labels = model.predict(points)
         seconds = time.perf_counter() - t0
         bar.update()
         bar.set_postfix_str(f"writing {Path(args.out).name}")
-        np.save(args.out, labels)
+        if kind == "las":
+            write_las(args.out, cloud, labels)
+            what = "LAS classification (ASPRS codes)"
+        elif kind == "ply":
+            write_ply(args.out, cloud.points, labels)
+            what = "points and labels"
+        else:
+            np.save(args.out, labels)
+            what = "labels"
         bar.update()
-    print(f"{len(labels):,} points labelled in {seconds:.2f} s ({len(labels) / seconds:,.0f} points/s); labels written to {args.out}")
+    print(f"{len(labels):,} points labelled in {seconds:.2f} s ({len(labels) / seconds:,.0f} points/s); {what} written to {args.out}")
     return 0
 
 
@@ -234,10 +266,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=["paper", "extended"], help="override the feature set")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("classify", help="label every point of a file", description="Label every point of a cloud file (.xyz_label_conf, .node_features, .pcd, .npy), writing one uint8 class index per input point, in input order.")
-    p.add_argument("input", help="the cloud file")
+    p = sub.add_parser(
+        "classify", help="label every point of a file",
+        description="Label every point of a cloud file: .las/.laz (LAS 1.0-1.4, LAZ via lazrs), .ply (ascii or "
+        "binary), .pcd (ascii or binary), .xyz_label_conf, .node_features or .npy. Coordinates are centred on a "
+        "whole-metre origin before float32, so georeferenced clouds lose no precision. The output follows the "
+        "suffix of --out: .npy, one uint8 class index per input point in input order; .ply, binary PLY of "
+        "double x y z and uchar label; .las/.laz (LAS/LAZ input only), the input points unchanged with the "
+        "classification field set to ASPRS codes (vegetation 5, wire 14, pole 64 (user definable), ground 2, "
+        "facade 6).",
+    )
+    p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .xyz_label_conf .node_features .npy)")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
-    p.add_argument("--out", default="labels.npy", help="the labels (.npy, default: %(default)s)")
+    p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_classify)
 

@@ -1,13 +1,36 @@
 """The stacklsh command, in process: help, classify, errors, and the eval report's shape."""
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cli.main import build_parser, main
 from stacklsh import StackedLSHClassifier, save_model
+from stacklsh.classes import ASPRS_CODE_OF_CLASS
+from stacklsh.io import centred_float32, read_cloud, read_ply
 from stacklsh.synthetic import street_scene
+
+
+@pytest.fixture(scope="module")
+def sample_las() -> Path:
+    """The laspy ASPRS sample tile from STACKLSH_DATA or <repo>/../shared/data; skips when missing."""
+    base = Path(os.environ.get("STACKLSH_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+    path = base / "laspy-asprs-sample" / "file_with_both_wkt_and_geotiff_vlrs.las"
+    if not path.is_file():
+        pytest.skip(f"LAS sample not found at {path} (set STACKLSH_DATA)")
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A small model fitted on a synthetic street, saved; (model, path)."""
+    model = StackedLSHClassifier(bits=3, folds=2, features="paper").fit(*street_scene(5000, seed=1))
+    path = tmp_path_factory.mktemp("model") / "tiny.slh"
+    save_model(model, path)
+    return model, path
 
 
 @pytest.mark.parametrize("command", ["demo", "eval", "train", "classify"])
@@ -29,8 +52,58 @@ def test_classify_writes_one_label_per_point_in_order(tmp_path, capsys):
     assert code == 0
     out = np.load(tmp_path / "labels.npy")
     assert out.dtype == np.uint8 and out.shape == (12_000,)
-    assert np.array_equal(out, model.predict(test_points))
+    # classify labels the centred float32 points; the features are translation-invariant
+    assert np.array_equal(out, model.predict(centred_float32(test_points)[0]))
+    assert (out == model.predict(test_points)).mean() > 0.99
     assert "12,000 points labelled" in capsys.readouterr().out
+
+
+def test_classify_las_in_las_out(sample_las, tiny_model, tmp_path, capsys):
+    laspy = pytest.importorskip("laspy")
+    model, model_path = tiny_model
+    out = tmp_path / "out.las"
+    code = main(["classify", str(sample_las), "--model", str(model_path), "--out", str(out), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    src, got = laspy.read(sample_las), laspy.read(out)
+    assert len(got.points) == len(src.points) == 25408 and got.header.point_count == 25408
+    for axis in "XYZ":  # the scaled integer coordinates, bit for bit
+        np.testing.assert_array_equal(np.asarray(got[axis]), np.asarray(src[axis]), err_msg=axis)
+    assert got.header.scales.tolist() == src.header.scales.tolist()
+    assert got.header.offsets.tolist() == src.header.offsets.tolist()
+    assert [type(v).__name__ for v in got.header.vlrs] == [type(v).__name__ for v in src.header.vlrs]
+    codes = np.asarray(got.classification)
+    assert set(np.unique(codes).tolist()) <= set(ASPRS_CODE_OF_CLASS)
+    expected = model.predict(centred_float32(read_cloud(sample_las))[0])
+    np.testing.assert_array_equal(codes, np.array(ASPRS_CODE_OF_CLASS)[expected])
+    np.testing.assert_array_equal(np.asarray(got.intensity), np.asarray(src.intensity))
+    assert "25,408 points labelled" in capsys.readouterr().out
+
+
+def test_classify_ply_out(tiny_model, tmp_path):
+    model, model_path = tiny_model
+    points = street_scene(3000, seed=5)[0] + [2445180.0, 604300.0, 1352.0]  # georeferenced
+    np.save(tmp_path / "c.npy", points)
+    assert main(["classify", str(tmp_path / "c.npy"), "--model", str(model_path), "--out", str(tmp_path / "o.ply"),
+                 "--quiet"]) == 0
+    cloud = read_ply(tmp_path / "o.ply")
+    np.testing.assert_array_equal(cloud.points, points)  # the input float64 points, not the float32 ones
+    np.testing.assert_array_equal(cloud.labels, model.predict(centred_float32(points)[0]))
+
+
+@pytest.mark.parametrize(("out", "message"), [
+    ("o.las", "LAS/LAZ output copies the points and header of a LAS/LAZ input, and c.npy is not one"),
+    ("o.laz", "LAS/LAZ output"),
+    ("o.txt", "the suffix must be .npy"),
+])
+def test_classify_refuses_an_output_it_cannot_write(tmp_path, capsys, out, message):
+    np.save(tmp_path / "c.npy", np.zeros((10, 3)))
+    # the model is never loaded: the bad --out is refused before any work
+    code = main(["classify", str(tmp_path / "c.npy"), "--model", str(tmp_path / "none.slh"),
+                 "--out", str(tmp_path / out), "--quiet"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert message in err and "none.slh" not in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npy"]
 
 
 def test_a_malformed_input_is_one_clear_error(tmp_path, capsys):

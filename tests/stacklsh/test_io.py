@@ -2,18 +2,27 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from stacklsh.classes import ASPRS_CODE_OF_CLASS, OAKLAND_CLASSES
 from stacklsh.io import (
     SUPPORTED_SUFFIXES,
     CloudFormatError,
     PointCloud,
+    centred_float32,
     read_cloud,
+    read_las,
     read_node_features,
     read_npy,
     read_oakland_raw,
     read_pcd,
+    read_ply,
+    write_las,
+    write_ply,
 )
 
 RAW_HEADER = "#Mon Feb 18 02:22:29 2008 \n#File format: x y z label_id confidence \n#  1001 -- undet \n"
@@ -311,14 +320,364 @@ def test_read_cloud_dispatch(tmp_path):
     assert nodes.labels.tolist() == [1100]
 
 
-@pytest.mark.parametrize("name", ["a.las", "b.LAZ"])
-def test_las_not_supported(tmp_path, name):
-    with pytest.raises(CloudFormatError, match="LAS/LAZ input is not supported yet"):
-        read_cloud(tmp_path / name)
-
-
-@pytest.mark.parametrize("name", ["cloud.ply", "cloud"])
+@pytest.mark.parametrize("name", ["cloud.obj", "cloud"])
 def test_unknown_suffix_lists_supported(tmp_path, name):
     with pytest.raises(CloudFormatError, match="unknown suffix") as info:
         read_cloud(tmp_path / name)
     assert all(s in str(info.value) for s in SUPPORTED_SUFFIXES)
+
+
+def test_every_supported_suffix_has_a_reader(tmp_path):
+    for suffix in SUPPORTED_SUFFIXES:
+        with pytest.raises(CloudFormatError, match="no such file"):
+            read_cloud(tmp_path / f"missing{suffix}")
+
+
+# --------------------------------------------------------------------------- PLY
+
+PLY_TYPES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+             "f4": "float", "f8": "double"}
+
+
+def ply_bytes(records, fmt, *, before=b"", after=b"", before_header="", after_header="", comments=True):
+    """An independent PLY writer for the tests: vertex records (a structured array) plus raw extra elements."""
+    props = "".join(f"property {PLY_TYPES[records.dtype[n].str[1:]]} {n}\n" for n in records.dtype.names)
+    header = "ply\n" + f"format {fmt} 1.0\n" + ("comment made by the tests\nobj_info none\n" if comments else "")
+    header += before_header + f"element vertex {len(records)}\n" + props + after_header + "end_header\n"
+    if fmt == "ascii":
+        body = "".join(" ".join(repr(v.item()) for v in rec) + "\n" for rec in records).encode()
+    else:
+        endian = "<" if fmt == "binary_little_endian" else ">"
+        body = records.astype(records.dtype.newbyteorder(endian)).tobytes()
+    return header.encode() + before + body + after
+
+
+def vertex_records():
+    dtype = np.dtype([("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "f4"), ("red", "u1"), ("label", "i4")])
+    rec = np.zeros(4, dtype=dtype)
+    rec["x"] = [2445180.123, -1.5, 0.0, 1e6 + 0.001]
+    rec["y"] = [604300.987, 2.25, 3.0, -7.0]
+    rec["z"] = [1352.7, 0.5, -0.25, 100.0]
+    rec["intensity"] = [0.5, 1.0, 2.5, 100.0]
+    rec["red"] = [0, 17, 255, 3]
+    rec["label"] = [1004, 1100, 0, -2]
+    return rec
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+def test_ply_round_trip(tmp_path, fmt):
+    rec = vertex_records()
+    path = tmp_path / f"{fmt}.ply"
+    path.write_bytes(ply_bytes(rec, fmt))
+    cloud = read_cloud(path)
+    np.testing.assert_array_equal(cloud.points, np.column_stack([rec["x"], rec["y"], rec["z"]]))
+    assert cloud.points.dtype == np.float64
+    assert cloud.labels.dtype == np.int64 and cloud.labels.tolist() == [1004, 1100, 0, -2]
+    assert set(cloud.fields) == {"intensity", "red"}
+    assert cloud.fields["red"].dtype == np.uint8 and cloud.fields["red"].tolist() == [0, 17, 255, 3]
+    assert cloud.fields["intensity"].dtype == np.float32
+    assert cloud.fields["intensity"].tolist() == [0.5, 1.0, 2.5, 100.0]
+    assert cloud.fields["intensity"].dtype.isnative and cloud.points.dtype.isnative
+    assert cloud.source == str(path) and cloud.offset.tolist() == [0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+def test_ply_other_elements_are_skipped(tmp_path, fmt):
+    # A face element (with a list property) before the vertices and an edge element after them.
+    xyz = np.array([[1.5, -2.0, 3.25], [4.0, 5.0, 6.0], [7.0, 8.0, 9.5]])
+    header = (
+        f"ply\nformat {fmt} 1.0\nelement face 2\nproperty list uchar int vertex_indices\nproperty uchar flag\n"
+        "element vertex 3\nproperty double x\nproperty double y\nproperty double z\n"
+        "element edge 1\nproperty int vertex1\nproperty int vertex2\nend_header\n"
+    ).encode()
+    faces = (([0, 1, 2], 7), ([0, 1, 2, 1], 8))
+    if fmt == "ascii":
+        body = b"3 0 1 2 7\n4 0 1 2 1 8\n" + "".join(f"{float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in xyz).encode() + b"0 1\n"
+    else:
+        e = "<" if fmt == "binary_little_endian" else ">"
+        body = b"".join(
+            np.array([len(f)], "u1").tobytes() + np.array(f, e + "i4").tobytes() + np.array([flag], "u1").tobytes()
+            for f, flag in faces
+        )
+        body += xyz.astype(e + "f8").tobytes() + np.array([0, 1], e + "i4").tobytes()
+    path = tmp_path / "faces.ply"
+    path.write_bytes(header + body)
+    cloud = read_ply(path)
+    np.testing.assert_array_equal(cloud.points, xyz)
+    assert cloud.labels is None and cloud.fields == {}
+
+
+@pytest.mark.parametrize(("name", "type_"), [("classification", "uchar"), ("class", "ushort"), ("label", "float")])
+def test_ply_float_xyz_and_label_names(tmp_path, name, type_):
+    text = (
+        f"ply\r\nformat ascii 1.0\r\nelement vertex 2\r\nproperty float x\r\nproperty float y\r\nproperty float z\r\n"
+        f"property {type_} {name}\r\nend_header\r\n1.5 2.5 3.5 2\r\n4 5 6 5\r\n"
+    )
+    cloud = read_cloud(write(tmp_path, "f.ply", text))
+    assert cloud.points.tolist() == [[1.5, 2.5, 3.5], [4.0, 5.0, 6.0]]
+    assert cloud.labels.tolist() == [2, 5] and cloud.fields == {}
+
+
+def test_write_ply_reads_back_exactly(tmp_path):
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (1000, 3)) * [1e6, 1e5, 1e3] + [2445180.001, 604300.0, 0.0]
+    labels = rng.integers(0, 5, 1000).astype(np.uint8)
+    write_ply(tmp_path / "out.ply", points, labels)
+    data = (tmp_path / "out.ply").read_bytes()
+    header = data[: data.index(b"end_header\n") + 11].decode()
+    assert "format binary_little_endian 1.0" in header and "property double x" in header
+    assert "property uchar label" in header and "element vertex 1000" in header
+    assert len(data) == len(header) + 1000 * 25
+    cloud = read_ply(tmp_path / "out.ply")
+    np.testing.assert_array_equal(cloud.points, points)
+    np.testing.assert_array_equal(cloud.labels, labels)
+    assert cloud.fields == {}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.ply"]  # no temporary file left
+
+
+def test_write_ply_refuses_bad_labels(tmp_path):
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        write_ply(tmp_path / "a.ply", np.zeros((3, 3)), np.zeros(2, np.uint8))
+    with pytest.raises(ValueError, match=r"integers in \[0, 255\]"):
+        write_ply(tmp_path / "a.ply", np.zeros((2, 3)), np.array([0, 256]))
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        write_ply(tmp_path / "a.ply", np.zeros((2, 2)), np.zeros(2, np.uint8))
+    assert not (tmp_path / "a.ply").exists()
+
+
+VERTEX_XYZ = "element vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+
+
+@pytest.mark.parametrize(
+    ("content", "pattern"),
+    [
+        (b"plyx\nformat ascii 1.0\n", r"line 1: not a PLY file"),
+        (b"PCD\n", r"line 1: not a PLY file"),
+        (b"", r"not a PLY file"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode(), r"no end_header line"),
+        (b"ply\n" + VERTEX_XYZ.encode() + b"end_header\n1 2 3\n4 5 6\n", r"no format line"),
+        (b"ply\nformat binary_middle_endian 1.0\nend_header\n", r"line 2: bad PLY format line"),
+        (b"ply\nformat ascii 1.0\nproperty float x\nend_header\n", r"line 3: PLY property before any element"),
+        (b"ply\nformat ascii 1.0\nelement vertex two\nend_header\n", r"line 3: bad PLY element line"),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float128 x\nend_header\n",
+         r"line 4: unknown PLY property type 'float128'"),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float x\nend_header\n",
+         r"line 5: PLY element 'vertex' has property 'x' twice"),
+        (b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int i\nend_header\n3 0 1 2\n",
+         r"no 'element vertex' line"),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n",
+         r"line 3: PLY vertex element has no 'z' property"),
+        (b"ply\nformat ascii 1.0\nelement vertex 0\n" + VERTEX_XYZ.encode()[17:] + b"end_header\n",
+         r"line 3: no points"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"property list uchar int n\nend_header\n",
+         r"list properties in the vertex element are not supported"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"end_header\n1 2 3\n4 5\n",
+         r"line 9: expected 3 columns \(x y z\), found 2"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"end_header\n1 2 3\n4 five 6\n",
+         r"line 9: column 2 \(y\): 'five' is not a number"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"end_header\n1 2 3\n",
+         r"header says element vertex 2 but the file holds 1 vertex lines"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"end_header\n1 2 3\nnan 5 6\n",
+         r"line 9: coordinate is not finite"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"property uchar label\nend_header\n1 2 3 1\n4 5 6 1.5\n",
+         r"line 10: label must be an integer, found 1\.5$"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"property uchar label\nend_header\n1 2 3 1\n4 5 6 256\n",
+         r"line 10: label = 256 does not fit its declared type uint8"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"property float label\nend_header\n1 2 3 1\n4 5 6 1.5\n",
+         r"line 10: label must be an integer, found 1\.5$"),
+        (b"ply\nformat binary_little_endian 1.0\n" + VERTEX_XYZ.encode() + b"end_header\n" + bytes(23),
+         r"binary data truncated: element vertex 2 x 12 bytes = 24 bytes expected, found 23"),
+        (b"ply\nformat binary_big_endian 1.0\nelement face 1\nproperty list uchar int i\n" + VERTEX_XYZ.encode()
+         + b"end_header\n\x03" + bytes(8), r"binary data truncated inside element 'face'"),
+        (b"ply\nformat binary_big_endian 1.0\nelement face 1\nproperty list uchar int i\n" + VERTEX_XYZ.encode()
+         + b"end_header\n\x01" + bytes(4) + bytes(20),
+         r"24 bytes expected after 5 bytes of earlier elements, found 20"),
+        (b"ply\nformat ascii 1.0\n" + VERTEX_XYZ.encode() + b"end_header\n1 2 3 4\n5 6 7 8\n",
+         r"line 8: expected 3 columns \(x y z\), found 4"),
+    ],
+)
+def test_ply_malformed(tmp_path, content, pattern):
+    path = tmp_path / "bad.ply"
+    path.write_bytes(content)
+    with pytest.raises(CloudFormatError, match=pattern) as info:
+        read_cloud(path)
+    assert str(info.value).startswith("bad.ply: ")
+
+
+def test_ply_unexpected_header_line(tmp_path):
+    path = tmp_path / "odd.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nvertices follow\nend_header\n")
+    with pytest.raises(CloudFormatError, match=r"^odd\.ply: line 5: unexpected PLY header line 'vertices follow'"):
+        read_ply(path)
+
+
+# --------------------------------------------------------------------------- LAS / LAZ
+
+SAMPLE_COUNTS = {2: 9808, 3: 158, 4: 724, 5: 10956, 6: 3737, 7: 25}  # from the data's SOURCE.md
+
+
+@pytest.fixture(scope="session")
+def sample_las() -> Path:
+    """The laspy ASPRS sample tile from STACKLSH_DATA or <repo>/../shared/data; skips when missing."""
+    base = Path(os.environ.get("STACKLSH_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+    path = base / "laspy-asprs-sample" / "file_with_both_wkt_and_geotiff_vlrs.las"
+    if not path.is_file():
+        pytest.skip(f"LAS sample not found at {path} (set STACKLSH_DATA)")
+    return path
+
+
+def test_las_sample(sample_las):
+    laspy = pytest.importorskip("laspy")
+    cloud = read_cloud(sample_las)
+    assert len(cloud) == 25408 and cloud.points.dtype == np.float64
+    assert dict(zip(*np.unique(cloud.labels, return_counts=True))) == SAMPLE_COUNTS
+    assert cloud.labels.dtype == np.int64
+    np.testing.assert_allclose(cloud.points.min(axis=0), [2445180.00, 604300.00, 1352.70], atol=1e-6)
+    np.testing.assert_allclose(cloud.points.max(axis=0), [2445239.99, 604339.98, 1403.96], atol=1e-6)
+    assert cloud.offset.tolist() == [2445000.0, 603000.0, 0.0]
+    las = laspy.read(sample_las)
+    np.testing.assert_array_equal(cloud.points[:, 0], las.X * 0.001 + 2445000.0)
+    assert cloud.fields["intensity"].dtype == np.uint16
+    np.testing.assert_array_equal(cloud.fields["intensity"], las.intensity)
+    np.testing.assert_array_equal(cloud.fields["gps_time"], las.gps_time)
+    assert {"return_number", "number_of_returns", "scan_angle", "point_source_id"} <= set(cloud.fields)
+    assert "red" not in cloud.fields  # point format 6 has no colour
+
+
+def test_laz_reads_like_las(sample_las, tmp_path):
+    laspy = pytest.importorskip("laspy")
+    laspy.read(sample_las).write(tmp_path / "tile.LAZ")
+    assert (tmp_path / "tile.LAZ").stat().st_size < sample_las.stat().st_size / 2  # really compressed
+    las, laz = read_las(sample_las), read_cloud(tmp_path / "tile.LAZ")
+    np.testing.assert_array_equal(laz.points, las.points)
+    np.testing.assert_array_equal(laz.labels, las.labels)
+
+
+def test_las_malformed(sample_las, tmp_path):
+    data = sample_las.read_bytes()
+    header_size = 1402  # offset to the point data; 30-byte records
+    cases = {
+        "text.las": (b"x y z\n1 2 3\n", r"not a readable LAS/LAZ file \(Invalid file signature"),
+        "empty.las": (b"", r"not a readable LAS/LAZ file"),
+        "short.las": (data[:100], r"not a readable LAS/LAZ file"),
+        "half.las": (data[: len(data) // 2 + 7], r"not a readable LAS/LAZ file"),
+        "cut.las": (data[: header_size + 30 * 100], r"point data truncated: the header says 25408 points, the file holds 100"),
+        "none.las": (data[:header_size], r"the header says 25408 points, the file holds 0"),
+        "broken.las": (data[:header_size] + b"\x00" * 64, r"not a readable LAS/LAZ file"),
+    }
+    laz = tmp_path / "whole.laz"
+    pytest.importorskip("laspy").read(sample_las).write(laz)
+    cases["cut.laz"] = (laz.read_bytes()[: laz.stat().st_size // 2], r"cannot decompress the LAZ points")
+    for name, (content, pattern) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(CloudFormatError, match=pattern) as info:
+            read_cloud(tmp_path / name)
+        assert str(info.value).startswith(f"{name}: "), name
+
+
+# --------------------------------------------------------------------------- LAS out
+
+
+def test_asprs_mapping_is_the_documented_one():
+    assert dict(zip(OAKLAND_CLASSES, ASPRS_CODE_OF_CLASS)) == {
+        "vegetation": 5, "wire": 14, "pole": 64, "ground": 2, "facade": 6,
+    }
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_write_las_keeps_everything_but_the_classification(sample_las, tmp_path, suffix):
+    laspy = pytest.importorskip("laspy")
+    src = laspy.read(sample_las)
+    n = len(src.points)
+    labels = (np.arange(n) * 7 % 5).astype(np.uint8)
+    out = tmp_path / f"out{suffix}"
+    write_las(out, read_las(sample_las), labels)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [out.name]  # no temporary file left
+    got = laspy.read(out)
+    assert len(got.points) == n and got.header.point_count == n
+    assert got.header.point_format.id == 6 and str(got.header.version) == "1.4"
+    assert got.header.scales.tolist() == src.header.scales.tolist()
+    assert got.header.offsets.tolist() == src.header.offsets.tolist()
+    assert [type(v).__name__ for v in got.header.vlrs] == [type(v).__name__ for v in src.header.vlrs]
+    assert got.header.vlrs.get("WktCoordinateSystemVlr")[0].string == src.header.vlrs.get("WktCoordinateSystemVlr")[0].string
+    np.testing.assert_array_equal(np.asarray(got.classification), np.array(ASPRS_CODE_OF_CLASS)[labels])
+    for name in src.points.array.dtype.names:  # every record byte but the classification is unchanged
+        if name != "classification":
+            np.testing.assert_array_equal(got.points.array[name], src.points.array[name], err_msg=name)
+    assert got.header.are_points_compressed == (suffix == ".laz")
+
+
+def test_write_las_refuses_wrong_labels(sample_las, tmp_path):
+    n = 25408
+    with pytest.raises(ValueError, match=r"has 25408 points but \(10,\) labels"):
+        write_las(tmp_path / "o.las", sample_las, np.zeros(10, np.uint8))
+    with pytest.raises(ValueError, match=r"class indices 0\.\.4"):
+        write_las(tmp_path / "o.las", sample_las, np.full(n, 5, np.uint8))
+    with pytest.raises(ValueError, match=r"class indices 0\.\.4"):
+        write_las(tmp_path / "o.las", sample_las, np.zeros(n, np.float32))
+    with pytest.raises(CloudFormatError, match=r"^c\.pcd: LAS output needs a LAS/LAZ source"):
+        write_las(tmp_path / "o.las", PointCloud(points=np.zeros((1, 3)), source="c.pcd"), np.zeros(1, np.uint8))
+    assert list(tmp_path.iterdir()) == []
+
+
+def legacy_las(path, point_format=3):
+    laspy = pytest.importorskip("laspy")
+    header = laspy.LasHeader(point_format=point_format, version="1.2")
+    header.scales, header.offsets = [0.01, 0.01, 0.01], [500000.0, 4000000.0, 0.0]
+    las = laspy.LasData(header)
+    las.x = np.array([500000.5, 500001.25, 500002.0, 500003.0, 500004.0])
+    las.y = np.array([4000000.0, 4000001.0, 4000002.0, 4000003.0, 4000004.0])
+    las.z = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    las.classification = np.array([1, 2, 5, 6, 9], np.uint8)
+    las.write(path)
+    return laspy
+
+
+def test_write_las_legacy_point_format(tmp_path):
+    laspy = legacy_las(tmp_path / "old.las")
+    cloud = read_cloud(tmp_path / "old.las")
+    assert cloud.labels.tolist() == [1, 2, 5, 6, 9] and cloud.offset.tolist() == [500000.0, 4000000.0, 0.0]
+    write_las(tmp_path / "new.las", tmp_path / "old.las", np.array([0, 1, 3, 4, 0], np.uint8))
+    got = laspy.read(tmp_path / "new.las")
+    assert got.header.point_format.id == 3 and np.asarray(got.classification).tolist() == [5, 14, 2, 6, 5]
+    # a pole (64) does not fit the 5-bit classification of point formats 0-5
+    with pytest.raises(CloudFormatError, match=r"^old\.las: LAS point format 3 .* 5 bits .* pole \(64\), given to 2 points"):
+        write_las(tmp_path / "poles.las", tmp_path / "old.las", np.array([2, 1, 2, 4, 0], np.uint8))
+    assert not (tmp_path / "poles.las").exists()
+
+
+# --------------------------------------------------------------------------- centring
+
+
+def test_centring_keeps_the_sample_tile_to_a_fraction_of_a_millimetre(sample_las):
+    cloud = read_las(sample_las)
+    f32, offset = centred_float32(cloud)
+    assert f32.dtype == np.float32 and f32.shape == cloud.points.shape
+    assert offset.dtype == np.float64 and offset.tolist() == np.round(offset).tolist()
+    # the header offset (2445000, 603000, 0) is 1404 m from z, too far: the bbox centre is used
+    assert offset.tolist() == [2445210.0, 604320.0, 1378.0]
+    assert np.abs(f32.astype(np.float64) + offset - cloud.points).max() < 1e-5  # 0.01 mm
+    assert np.abs(cloud.points.astype(np.float32) - cloud.points).max() > 0.05  # plain float32 loses 5 cm or more
+    np.testing.assert_array_equal(cloud.centred_float32()[0], f32)
+
+
+def test_centring_at_five_thousand_kilometres():
+    rng = np.random.default_rng(1)
+    points = np.round(rng.uniform(0, 1, (20_000, 3)) * [800.0, 600.0, 50.0] + [5e6, 5e6, 200.0], 3)
+    f32, offset = centred_float32(points)
+    assert np.abs(f32.astype(np.float64) + offset - points).max() < 1e-4  # under 0.1 mm
+    assert np.abs(points.astype(np.float32).astype(np.float64) - points).max() > 0.1  # float32 spacing is 0.5 m
+    assert (np.abs(offset - [5_000_400.0, 5_000_300.0, 225.0]) <= 1.0).all()
+
+
+def test_centring_prefers_a_declared_offset_near_the_points():
+    points = np.array([[2445180.0, 604300.0, 1352.7], [2445239.99, 604339.98, 1403.96]])
+    near = PointCloud(points=points, offset=np.array([2445000.0, 604000.0, 1000.0]))
+    f32, offset = centred_float32(near)
+    assert offset.tolist() == [2445000.0, 604000.0, 1000.0]
+    assert np.abs(f32 + offset - points).max() < 1e-4
+    far = PointCloud(points=points, offset=np.array([2445000.0, 603000.0, 0.0]))
+    assert centred_float32(far)[1].tolist() == [2445210.0, 604320.0, 1378.0]
+    assert centred_float32(PointCloud(points=points))[1].tolist() == [2445210.0, 604320.0, 1378.0]
+    with pytest.raises(ValueError, match="shape"):
+        centred_float32(np.zeros((0, 3)))
