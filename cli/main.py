@@ -6,7 +6,6 @@ Nothing imports this module; it may import any package of the project.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -128,24 +127,15 @@ def cmd_demo(args) -> int:
 
 
 def _session_args(p, with_connect=True):
-    from worker.bus import DEFAULT_ENDPOINT, DEFAULT_PREFIX
-
     if with_connect:
-        p.add_argument("--connect", action="append", help=f"Zenoh router endpoint(s) to connect to (default: $STACKLSH_CONNECT or {DEFAULT_ENDPOINT})")
-        p.add_argument("--zenoh-config", default=os.environ.get("STACKLSH_ZENOH_CONFIG"), help="a Zenoh client config (JSON5) to start from, e.g. with TLS or user/password (default: $STACKLSH_ZENOH_CONFIG)")
-    p.add_argument("--prefix", default=os.environ.get("STACKLSH_PREFIX", DEFAULT_PREFIX), help="key prefix of the bus (default: %(default)s)")
-    p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default: $STACKLSH_LOG_LEVEL or INFO)")
+        p.add_argument("--connect", action="append", help="Zenoh router endpoint to connect to, repeatable (env STACKLSH_CONNECT, comma-separated; default: tcp/127.0.0.1:7447)")
+        p.add_argument("--zenoh-config", help="a Zenoh client config (JSON5) to start from, e.g. with TLS or user/password (env STACKLSH_ZENOH_CONFIG)")
+    p.add_argument("--prefix", help="key prefix of the bus (env STACKLSH_PREFIX; default: pcc)")
+    p.add_argument("--log-level", help="DEBUG, INFO, WARNING (env STACKLSH_LOG_LEVEL; default: INFO)")
 
 
 def _metrics_arg(p):
-    port = os.environ.get("STACKLSH_METRICS_PORT")
-    p.add_argument("--metrics-port", type=int, default=int(port) if port else None, help="serve Prometheus metrics on this port (default: $STACKLSH_METRICS_PORT, else none)")
-
-
-def _connect(args) -> list[str]:
-    from worker.bus import DEFAULT_ENDPOINT
-
-    return args.connect or os.environ.get("STACKLSH_CONNECT", DEFAULT_ENDPOINT).split(",")
+    p.add_argument("--metrics-port", type=int, help="serve Prometheus metrics on this port (env STACKLSH_METRICS_PORT; default: none)")
 
 
 def cmd_router(args) -> int:
@@ -153,10 +143,12 @@ def cmd_router(args) -> int:
 
     from worker.bus import zenoh_config
     from worker.runtime import setup_logging, stop_on_signals
+    from worker.settings import RouterSettings, from_args
 
-    setup_logging("router", args.log_level)
-    with stop_on_signals() as stop, zenoh.open(zenoh_config(mode="router", listen=args.listen, file=args.config)):
-        print(f"Zenoh router listening on {', '.join(args.listen or ['the endpoints of ' + str(args.config)])}", flush=True)
+    settings = from_args(RouterSettings, args)
+    setup_logging("router", settings.log_level)
+    with stop_on_signals() as stop, zenoh.open(zenoh_config(mode="router", listen=settings.listen, file=settings.config)):
+        print(f"Zenoh router listening on {', '.join(settings.listen or ['the endpoints of ' + str(settings.config)])}", flush=True)
         stop.wait()
     return 0
 
@@ -165,14 +157,16 @@ def cmd_learner(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.learner import Learner
     from worker.runtime import setup_logging, stop_on_signals
+    from worker.settings import LearnerSettings, from_args
 
-    setup_logging("learner", args.log_level)
-    shard, shards = parse_fraction(args.shard, "--shard")
-    with stop_on_signals() as stop, open_session(_connect(args), args.zenoh_config) as session:
+    s = from_args(LearnerSettings, args)
+    setup_logging("learner", s.log_level)
+    shard, shards = parse_fraction(s.shard, "--shard")
+    with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         learner = Learner(
-            session, Keys(args.prefix), role=args.role, shard=shard, shards=shards, state_dir=args.state_dir,
-            bootstrap=args.bootstrap, publish_period=args.publish_period, publish_updates=args.publish_updates,
-            metrics_port=args.metrics_port,
+            session, Keys(s.prefix), role=s.role, shard=shard, shards=shards, state_dir=s.state_dir,
+            bootstrap=s.bootstrap, publish_period=s.publish_period, publish_updates=s.publish_updates,
+            metrics_port=s.metrics_port,
         )
         learner.run(stop)
     return 0
@@ -182,16 +176,18 @@ def cmd_hasher(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.hasher import Hasher, default_params
     from worker.runtime import setup_logging, stop_on_signals
+    from worker.settings import HasherSettings, from_args
 
-    setup_logging("hasher", args.log_level)
-    member, members = parse_fraction(args.member, "--member")
+    s = from_args(HasherSettings, args)
+    setup_logging("hasher", s.log_level)
+    member, members = parse_fraction(s.member, "--member")
     params = default_params()
-    if args.bits is not None:
-        params["bits"] = args.bits
-    if args.features is not None:
-        params["features"] = args.features
-    with stop_on_signals() as stop, open_session(_connect(args), args.zenoh_config) as session:
-        Hasher(session, Keys(args.prefix), member=member, members=members, params=params, metrics_port=args.metrics_port).run(stop)
+    if s.bits is not None:
+        params["bits"] = s.bits
+    if s.features is not None:
+        params["features"] = s.features
+    with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
+        Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port).run(stop)
     return 0
 
 
@@ -199,42 +195,52 @@ def cmd_gateway(args) -> int:
     from service.gateway import GatewaySettings, serve
     from worker.runtime import setup_logging
 
-    setup_logging("gateway", args.log_level)
-    host, _, port = args.http.rpartition(":")
-    serve(GatewaySettings(connect=_connect(args)[0], prefix=args.prefix, host=host or "127.0.0.1", port=int(port), zenoh_config=args.zenoh_config))
+    given = {}
+    if args.http:
+        host, _, port = args.http.rpartition(":")
+        given.update(host=host or "127.0.0.1", port=int(port))
+    if args.connect:
+        given["connect"] = args.connect[0]
+    for name in ("prefix", "zenoh_config", "log_level"):
+        if getattr(args, name) is not None:
+            given[name] = getattr(args, name)
+    settings = GatewaySettings(**given)
+    setup_logging("gateway", settings.log_level)
+    serve(settings)
     return 0
 
 
 def cmd_up(args) -> int:
     from worker import supervisor
     from worker.runtime import setup_logging, stop_on_signals
+    from worker.settings import UpSettings, from_args
 
-    setup_logging("up", args.log_level)
+    s = from_args(UpSettings, args)
+    setup_logging("up", s.log_level)
     extra = []
-    if args.bits is not None:
-        extra += ["--bits", str(args.bits)]
-    if args.features is not None:
-        extra += ["--features", args.features]
-    if args.model and not Path(args.model).is_file():
-        raise FileNotFoundError(f"no model file {args.model}")
-    children = supervisor.fleet(args.listen, args.http, args.prefix, args.state_dir, args.model, args.shards, args.hashers, extra, metrics_base=args.metrics_base)
-    host, _, port = args.http.rpartition(":")
-    print(f"fleet on {args.listen}, prefix {args.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
+    if s.bits is not None:
+        extra += ["--bits", str(s.bits)]
+    if s.features is not None:
+        extra += ["--features", s.features]
+    if s.model and not Path(s.model).is_file():
+        raise FileNotFoundError(f"no model file {s.model}")
+    children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base)
+    host, _, port = s.http.rpartition(":")
+    print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
     with stop_on_signals() as stop:
         return supervisor.run(children, stop)
 
 
 def cmd_publish_model(args) -> int:
-    from worker.bus import Keys, open_session
-
-    data = Path(args.model).read_bytes()
     from stacklsh.snapshot import model_from_bytes
+    from worker.bus import BLOCK, Keys, open_session
+    from worker.settings import BusSettings, from_args
 
+    s = from_args(BusSettings, args)
+    data = Path(args.model).read_bytes()
     model = model_from_bytes(data)  # refuse a bad file here, not on every learner
-    keys = Keys(args.prefix)
-    with open_session(_connect(args), args.zenoh_config) as session:
-        from worker.bus import BLOCK
-
+    keys = Keys(s.prefix)
+    with open_session(s.connect, s.zenoh_config) as session:
         session.put(keys.model("bootstrap"), data, congestion_control=BLOCK)
         time.sleep(0.5)  # let the put leave before the session closes
     print(f"published {args.model} ({model.features} features, b={model.bits}) to {keys.model('bootstrap')}")
@@ -245,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stacklsh", description="Stacked locally hashed learning for point clouds.")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="train and label a synthetic street (and Oakland, when found)", description="Train on a synthetic street scene, label an unseen one, and, when the Oakland 3-D data is found, train on the paper's split and score the test cloud.")
+    p = sub.add_parser("demo", help="run the fleet, teach it over the bus, label scans", description="Start the fleet (stacklsh up) on loopback, stream labelled clouds to it (Oakland's training cloud when the data is found, else synthetic streets), publish scans it has not seen, and print accuracy and latency; serve until Ctrl-C (DEMO_ONCE=1: exit after the summary).")
     p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.set_defaults(func=cmd_demo)
 
@@ -282,48 +288,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_classify)
 
-    from worker.supervisor import state_dir_default
-
-    p = sub.add_parser("up", help="run a Zenoh router and the whole fleet on this host", description="Start a Zenoh router, the learners (code shards and the context learner), the hashers and the HTTP gateway under one supervisor that restarts a crashed child and stops them all on SIGINT or SIGTERM.")
-    p.add_argument("--listen", default=os.environ.get("STACKLSH_LISTEN", "tcp/127.0.0.1:7447"), help="the router's endpoint (default: %(default)s)")
-    p.add_argument("--http", default=os.environ.get("STACKLSH_HTTP", "127.0.0.1:8000"), help="the gateway's HOST:PORT (default: %(default)s)")
-    p.add_argument("--state-dir", default=state_dir_default(), help="where the learners keep their state (default: %(default)s)")
+    p = sub.add_parser("up", help="run a Zenoh router and the whole fleet on this host", description="Start a Zenoh router, the learners (code shards and the context learner), the hashers and the HTTP gateway under one supervisor that restarts a crashed child and stops them all on SIGINT or SIGTERM. Flags win over the environment (STACKLSH_<FLAG>, e.g. STACKLSH_STATE_DIR).")
+    p.add_argument("--listen", help="the router's endpoint (env STACKLSH_LISTEN; default: tcp/127.0.0.1:7447)")
+    p.add_argument("--http", help="the gateway's HOST:PORT (env STACKLSH_HTTP; default: 127.0.0.1:8000)")
+    p.add_argument("--state-dir", help="where the learners keep their state (env STACKLSH_STATE_DIR; default: state)")
     p.add_argument("--model", help="bootstrap the learners with a model from `stacklsh train` (used when they have no state)")
-    p.add_argument("--shards", type=int, default=2, help="code learner shards (default: %(default)s)")
-    p.add_argument("--hashers", type=int, default=1, help="hashers (default: %(default)s)")
-    p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: the batch trainer's best)")
+    p.add_argument("--shards", type=int, help="code learner shards (env STACKLSH_SHARDS; default: 2)")
+    p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
+    p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: the batch trainer's best, 8)")
     p.add_argument("--features", choices=["paper", "extended"], help="features of a fresh fleet (default: extended)")
-    p.add_argument("--metrics-base", type=int, default=int(os.environ.get("STACKLSH_METRICS_BASE", "9101")), help="first port of the workers' metrics endpoints, one per worker (default: %(default)s; 0: none)")
+    p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="run a Zenoh router", description="A Zenoh router (multicast scouting off) for the fleet's clients.")
-    p.add_argument("--listen", action="append", help="endpoint(s) to listen on, e.g. tcp/0.0.0.0:7447 (replace the config's)")
-    p.add_argument("--config", default=os.environ.get("STACKLSH_ROUTER_CONFIG"), help="a Zenoh router config (JSON5), e.g. deploy/zenoh/router.json5")
-    p.add_argument("--log-level", default=None)
+    p.add_argument("--listen", action="append", help="endpoint to listen on, repeatable, e.g. tcp/0.0.0.0:7447; replaces the config's (env STACKLSH_LISTEN)")
+    p.add_argument("--config", help="a Zenoh router config (JSON5), e.g. deploy/zenoh/router.json5 (env STACKLSH_ROUTER_CONFIG)")
+    p.add_argument("--log-level", help="DEBUG, INFO, WARNING (env STACKLSH_LOG_LEVEL; default: INFO)")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("learner", help="run a learner (a shard of codes, or the context learner)", description="Learn the rows of the codes this shard owns (code %% n == i; shard 0 also the global learner), or, with --role context, the context rows; publish snapshots and persist state.")
-    p.add_argument("--role", choices=["codes", "context"], default="codes", help="(default: %(default)s)")
-    p.add_argument("--shard", default="0/1", help="i/n: this shard owns the codes with code %% n == i (default: %(default)s)")
-    p.add_argument("--state-dir", default=state_dir_default(), help="state to resume from and write to (default: %(default)s)")
-    p.add_argument("--bootstrap", help="a model file to start from when there is no state")
-    p.add_argument("--publish-period", type=float, default=1.0, help="seconds between snapshots while learning (default: %(default)s)")
-    p.add_argument("--publish-updates", type=int, default=2_000_000, help="learner updates that force a snapshot (default: %(default)s)")
+    p.add_argument("--role", choices=["codes", "context"], help="(env STACKLSH_ROLE; default: codes)")
+    p.add_argument("--shard", help="i/n: this shard owns the codes with code %% n == i (env STACKLSH_SHARD; default: 0/1)")
+    p.add_argument("--state-dir", help="state to resume from and write to (env STACKLSH_STATE_DIR; default: state)")
+    p.add_argument("--bootstrap", help="a model file to start from when there is no state (env STACKLSH_BOOTSTRAP)")
+    p.add_argument("--publish-period", type=float, help="seconds between snapshots while learning (env STACKLSH_PUBLISH_PERIOD; default: 1)")
+    p.add_argument("--publish-updates", type=int, help="learner updates that force a snapshot (env STACKLSH_PUBLISH_UPDATES; default: 2000000)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_learner)
 
     p = sub.add_parser("hasher", help="run a hasher (labels scans, routes labelled clouds to the learners)", description="Subscribe to scans and labelled clouds: label scans with the live model, turn labelled clouds into learn messages.")
-    p.add_argument("--member", default="0/1", help="i/n: of n hashers, this one takes the clouds with crc32(frame:seq) %% n == i (default: %(default)s)")
-    p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding")
-    p.add_argument("--features", choices=["paper", "extended"], help="features if this hasher proposes the fleet's encoding")
+    p.add_argument("--member", help="i/n: of n hashers, this one takes the clouds with crc32(frame:seq) %% n == i (env STACKLSH_MEMBER; default: 0/1)")
+    p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding (env STACKLSH_BITS)")
+    p.add_argument("--features", choices=["paper", "extended"], help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)
 
-    p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics.")
-    p.add_argument("--http", default=os.environ.get("STACKLSH_HTTP", "127.0.0.1:8000"), help="HOST:PORT (default: %(default)s)")
+    p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics. Settings: flags, else STACKLSH_GATEWAY_* variables (STACKLSH_GATEWAY_MAX_BODY_BYTES, STACKLSH_GATEWAY_GUARD_CLASSIFY, ...); STACKLSH_API_TOKEN guards POST /v1/train.")
+    p.add_argument("--http", help="HOST:PORT (env STACKLSH_GATEWAY_HOST and STACKLSH_GATEWAY_PORT; default: 127.0.0.1:8000)")
     _session_args(p)
     p.set_defaults(func=cmd_gateway)
 

@@ -52,8 +52,9 @@ class GatewaySettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="STACKLSH_GATEWAY_")
 
-    connect: str = DEFAULT_ENDPOINT
-    prefix: str = DEFAULT_PREFIX
+    connect: str = Field(default=DEFAULT_ENDPOINT, validation_alias=AliasChoices("STACKLSH_GATEWAY_CONNECT", "STACKLSH_CONNECT", "connect"))
+    prefix: str = Field(default=DEFAULT_PREFIX, validation_alias=AliasChoices("STACKLSH_GATEWAY_PREFIX", "STACKLSH_PREFIX", "prefix"))
+    log_level: str = Field(default="INFO", validation_alias=AliasChoices("STACKLSH_LOG_LEVEL", "log_level"))
     host: str = "127.0.0.1"
     port: int = 8000
     max_body_bytes: int = 64 << 20

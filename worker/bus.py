@@ -56,6 +56,8 @@ def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, conne
 def open_session(connect: list[str] | str | None, config_file: str | None = None) -> zenoh.Session:
     """A client session to the router(s) (fails at once, clearly, when none answers)."""
     connect = [connect] if isinstance(connect, str) else list(connect or [])
+    if not connect and not config_file:
+        connect = [DEFAULT_ENDPOINT]
     try:
         return zenoh.open(zenoh_config(mode="client", connect=connect, file=config_file))
     except zenoh.ZError as exc:

@@ -1,0 +1,43 @@
+# Alert rules of the fleet (deploy/README.md lists them). The budget of a scan is 100 ms to
+# 500 ms (worker/metrics.py): the p99 alert fires above its top.
+groups:
+  - name: stacklsh
+    rules:
+      - alert: ScanLatencyP99OverBudget
+        expr: histogram_quantile(0.99, sum by (le) (rate(stacklsh_scan_latency_seconds_bucket[5m]))) > 0.5
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "p99 scan-to-labels latency is {{ $value | humanizeDuration }}, over the 500 ms budget"
+          description: "Over the last 5 minutes, 1% of the clouds took longer than 0.5 s from arrival to labels (bus and HTTP together). Add hashers or shrink the scans."
+
+      - alert: ScansDropped
+        expr: sum by (job, instance) (increase(stacklsh_scans_dropped_total[5m])) > 0
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.instance }} dropped {{ $value | humanize }} scans unlabelled in 5 minutes"
+          description: "A hasher's scan queue was full, so it dropped the oldest scan: the hashers cannot keep up with the sensors."
+
+      - alert: LearnerDown
+        expr: up{job="learners"} == 0
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "learner {{ $labels.instance }} is gone"
+          description: "Prometheus cannot scrape the learner: its share of the codes (or the context rows) is not learned until it is back, and it resumes from its state on restart."
+
+      - alert: SnapshotStale
+        # only while labelled points flow: an idle fleet publishes nothing new, and that is fine
+        expr: |
+          max by (job, instance, role) (stacklsh_snapshot_age_seconds) > 300
+          and on () sum(rate(stacklsh_points_trained_total[10m])) > 0
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "the model of {{ $labels.instance }} ({{ $labels.role }}) is {{ $value | humanizeDuration }} old while training data flows"
+          description: "No model part has been received (hashers, gateway) or published (learners) for over 5 minutes although labelled points are being trained: a learner is stuck or the model key is not reaching this process."

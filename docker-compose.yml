@@ -1,0 +1,135 @@
+# The whole fleet on one Docker host: `docker compose up --build` (deploy/README.md).
+#
+#   router            the Zenoh hub (deploy/zenoh/router.json5)
+#   learner-0, -1     the code learners, in two shards (code % 2 == i)
+#   learner-context   the context (stacking) learner
+#   hasher-0, -1      the hashers: each takes half of the clouds (--member i/2)
+#   gateway           HTTP on :8000 (/docs, /v1/classify, /v1/train, /metrics)
+#   prometheus        :9090 (loopback), scrapes every process by service name
+#   grafana           :3000 (loopback), the provisioned stacklsh dashboard
+#
+# Every stacklsh service runs the same image, built from the Dockerfile; `command` is the
+# arguments of `stacklsh` (the image's ENTRYPOINT). The processes find each other by service
+# name on the compose network: the clients connect to tcp/router:7447, Prometheus scrapes
+# gateway:8000 and <worker>:9100.
+
+x-stacklsh: &stacklsh
+  build: .
+  image: stacklsh:local
+  restart: unless-stopped
+  init: true
+  stop_grace_period: 20s
+  volumes:
+    - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+  depends_on:
+    router:
+      condition: service_healthy
+
+services:
+  router:
+    build: .
+    image: stacklsh:local
+    restart: unless-stopped
+    init: true
+    command: ["router", "--config", "/etc/stacklsh/zenoh/router.json5"]
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/stacklsh/zenoh/router.json5:ro
+    ports:
+      # for `stacklsh publish-model model.slh --connect tcp/127.0.0.1:7447` from this host
+      - "127.0.0.1:7447:7447"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
+      start_period: 5s
+
+  learner-0:
+    <<: *stacklsh
+    command: ["learner", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+              "--shard", "0/2", "--state-dir", "/state", "--metrics-port", "9100"]
+    volumes:
+      - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+      - learner-0-state:/state
+
+  learner-1:
+    <<: *stacklsh
+    command: ["learner", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+              "--shard", "1/2", "--state-dir", "/state", "--metrics-port", "9100"]
+    volumes:
+      - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+      - learner-1-state:/state
+
+  learner-context:
+    <<: *stacklsh
+    command: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+              "--state-dir", "/state", "--metrics-port", "9100"]
+    volumes:
+      - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+      - learner-context-state:/state
+
+  hasher-0:
+    <<: *stacklsh
+    command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+              "--member", "0/2", "--metrics-port", "9100"]
+
+  hasher-1:
+    <<: *stacklsh
+    command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+              "--member", "1/2", "--metrics-port", "9100"]
+
+  gateway:
+    <<: *stacklsh
+    command: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+              "--http", "0.0.0.0:8000"]
+    environment:
+      # guards POST /v1/train; passed from the host's environment (unset: open, with a warning)
+      - STACKLSH_API_TOKEN
+    ports:
+      - "8000:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+      interval: 10s
+      timeout: 3s
+      retries: 6
+      start_period: 20s
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    restart: unless-stopped
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus", "--storage.tsdb.retention.time=15d"]
+    volumes:
+      - ./deploy/prometheus:/etc/prometheus:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "127.0.0.1:9090:9090"
+    depends_on:
+      - gateway
+      - hasher-0
+      - hasher-1
+      - learner-0
+      - learner-1
+      - learner-context
+
+  grafana:
+    image: grafana/grafana:11.1.0
+    restart: unless-stopped
+    environment:
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/stacklsh.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "127.0.0.1:3000:3000"
+    depends_on:
+      - prometheus
+
+volumes:
+  learner-0-state:
+  learner-1-state:
+  learner-context-state:
+  prometheus-data:
+  grafana-data:

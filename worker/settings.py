@@ -1,0 +1,83 @@
+"""One settings class per process: a flag given wins, else the environment variable
+(``STACKLSH_<FIELD>``, e.g. ``STACKLSH_CONNECT``, ``STACKLSH_STATE_DIR``), else the default.
+
+Lists (``connect``, ``listen``) read from the environment as a comma-separated string or a
+JSON list. The gateway's class is :class:`service.gateway.GatewaySettings`.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import BeforeValidator, Field
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from worker.bus import DEFAULT_PREFIX
+
+
+def _split(value):
+    if isinstance(value, str):
+        value = value.strip()
+        if value.startswith("["):
+            import json
+
+            return json.loads(value)
+        return [v.strip() for v in value.split(",") if v.strip()]
+    return value
+
+
+Endpoints = Annotated[list[str], NoDecode, BeforeValidator(_split)]
+
+
+class _Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="STACKLSH_", extra="forbid")
+
+    log_level: str = "INFO"
+
+
+class RouterSettings(_Settings):
+    listen: Endpoints = Field(default_factory=list, description="endpoints to listen on")
+    config: str | None = Field(default=None, validation_alias="STACKLSH_ROUTER_CONFIG", description="a Zenoh router config (JSON5)")
+
+
+class BusSettings(_Settings):
+    #: empty: the --zenoh-config file's endpoints, or tcp/127.0.0.1:7447 without a file
+    connect: Endpoints = Field(default_factory=list, description="router endpoints")
+    zenoh_config: str | None = None
+    prefix: str = DEFAULT_PREFIX
+
+
+class LearnerSettings(BusSettings):
+    role: str = "codes"
+    shard: str = "0/1"
+    state_dir: str = "state"
+    bootstrap: str | None = None
+    publish_period: float = 1.0
+    publish_updates: int = 2_000_000
+    metrics_port: int | None = None
+
+
+class HasherSettings(BusSettings):
+    member: str = "0/1"
+    bits: int | None = None
+    features: str | None = None
+    metrics_port: int | None = None
+
+
+class UpSettings(_Settings):
+    listen: str = "tcp/127.0.0.1:7447"
+    http: str = "127.0.0.1:8000"
+    prefix: str = DEFAULT_PREFIX
+    state_dir: str = "state"
+    model: str | None = None
+    shards: int = Field(default=2, ge=1)
+    hashers: int = Field(default=1, ge=1)
+    bits: int | None = None
+    features: str | None = None
+    metrics_base: int = 9101
+
+
+def from_args(cls, args, **extra):
+    """``cls`` from the flags given (argparse leaves the others None) and the environment."""
+    given = {k: v for k, v in vars(args).items() if v is not None and k in cls.model_fields}
+    return cls(**given, **extra)
