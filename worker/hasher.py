@@ -42,7 +42,7 @@ def default_params() -> dict:
 class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
-        n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 4, train_queue: int = 8, metrics_port: int | None = None,
+        n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
     ):
         self.session, self.keys = session, keys
         self.member, self.members = member, members
