@@ -49,17 +49,30 @@ def cmd_train(args) -> int:
     from trainer.evaluate import BEST, model_for
     from trainer.metrics import scores
 
+    from tqdm.auto import tqdm
+
     data = _data_dir(args.data)
-    train = oakland.load_train(data)
-    model = model_for(BEST["method"], BEST["bits"], args.features or BEST["features"])
-    print(f"training {BEST['method']} b={model.bits} features={model.features} on {int((train.labels != 255).sum())} labelled points")
-    t0 = time.perf_counter()
-    model.fit(train.points, train.labels)
-    print(f"fitted in {time.perf_counter() - t0:.1f} s")
-    save_model(model, args.out)
-    print(f"model written to {args.out} ({Path(args.out).stat().st_size / 1e6:.1f} MB)")
-    test = oakland.load_test(data)
-    result = scores(test.labels, model.predict(test.points), OAKLAND_CLASSES)
+    with tqdm(total=5, desc="train", unit="step", disable=args.quiet) as bar:
+        bar.set_postfix_str("reading the training cloud")
+        train = oakland.load_train(data)
+        bar.update()
+        model = model_for(BEST["method"], BEST["bits"], args.features or BEST["features"])
+        bar.set_postfix_str(f"fitting {BEST['method']} b={model.bits} ({model.features}) on {int((train.labels != 255).sum()):,} labelled points")
+        t0 = time.perf_counter()
+        model.fit(train.points, train.labels)
+        fit_seconds = time.perf_counter() - t0
+        bar.update()
+        bar.set_postfix_str(f"writing {Path(args.out).name}")
+        save_model(model, args.out)
+        bar.update()
+        bar.set_postfix_str("reading the test cloud")
+        test = oakland.load_test(data)
+        bar.update()
+        bar.set_postfix_str("scoring the test cloud")
+        result = scores(test.labels, model.predict(test.points), OAKLAND_CLASSES)
+        bar.update()
+    print(f"fitted {BEST['method']} b={model.bits} ({model.features} features) in {fit_seconds:.1f} s; "
+          f"model written to {args.out} ({Path(args.out).stat().st_size / 1e6:.1f} MB)")
     print(f"test (am): overall accuracy {result['overall_accuracy']:.4f}, mean F1 {result['mean_f1']:.4f}")
     return 0
 
@@ -270,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
     p.add_argument("--features", choices=["paper", "extended"], help="override the feature set")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(

@@ -137,3 +137,20 @@ def test_eval_report_has_the_promised_shape(oakland_dir, tmp_path):
                 "predict_seconds", "features"} <= set(row)
         assert set(row["per_class"]["wire"]) >= {"precision", "recall", "f1", "iou"}
     assert loaded["rows"][0]["overall_accuracy"] == 0.7477
+
+
+def test_every_command_and_flag_has_help():
+    import argparse
+
+    from cli.main import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    helps = {c.dest: c.help for c in sub._choices_actions}
+    assert set(helps) == set(sub.choices), "a subcommand without a help line"
+    for name, command in sub.choices.items():
+        assert helps[name] and command.description, f"stacklsh {name} lacks a help line or a description"
+        for action in command._actions:
+            if not isinstance(action, argparse._HelpAction):
+                assert action.help, f"stacklsh {name} {action.option_strings or action.dest} has no help"
+        assert command.format_help()  # formats without error (%% escapes, defaults)
