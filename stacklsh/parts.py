@@ -98,13 +98,14 @@ def encoding_of(model) -> dict:
 
 def new_encoding(params: dict, point_features: np.ndarray, n_classes: int) -> dict:
     """A fresh encoding for estimator ``params``, scaled from a first cloud's features."""
-    model = _estimator(params)
+    model = estimator_for(params)
     model.classes_ = np.arange(n_classes)
     model._init_encoding(np.asarray(point_features, np.float32))
     return encoding_of(model)
 
 
-def _estimator(params: dict):
+def estimator_for(params: dict):
+    """A fresh estimator of ``params`` that a fleet can learn (stacked linear SVMs), checked."""
     from stacklsh.model import StackedLSHClassifier
 
     params = dict(params)
@@ -125,7 +126,7 @@ def check_encoding(doc: dict) -> dict:
     if doc.get("part") != "encoding":
         raise SnapshotError("not an encoding part")
     params = _need(doc, "params", dict)
-    model = _estimator(params)
+    model = estimator_for(params)
     d = _need(doc, "n_point_features", int)
     _need(doc, "n_classes", int)
     _need(doc, "id", int)
@@ -143,7 +144,7 @@ def check_encoding(doc: dict) -> dict:
 
 def model_from_encoding(encoding: dict):
     """An estimator that can compute features and codes (not yet classify) for ``encoding``."""
-    model = _estimator(encoding["params"])
+    model = estimator_for(encoding["params"])
     model.classes_ = np.arange(encoding["n_classes"])
     model.n_features_in_ = 3
     model.n_point_features_ = encoding["n_point_features"]

@@ -185,8 +185,8 @@ class Hasher:
 
     def learn(self, cloud) -> None:
         started = time.perf_counter()
-        base_params = self.assembler.encoding["params"] if self.assembler.encoding else self.params
-        base = parts.model_from_encoding(self.assembler.encoding) if self.assembler.encoding else parts._estimator(base_params)
+        known = self.assembler.encoding
+        base = parts.model_from_encoding(known) if known else parts.estimator_for(self.params)
         try:
             F = base.compute_features(cloud.points)[0]
         except ValueError as exc:
@@ -198,10 +198,11 @@ class Hasher:
             self.stats.reject("train", "no_encoding")
             log.warning("no context learner answered with an encoding: %s/%d not learned", cloud.frame, cloud.seq)
             return
-        if self.assembler.encoding is not None and base.get_params() != parts.model_from_encoding(enc).get_params():
-            F = parts.model_from_encoding(enc).compute_features(cloud.points)[0]  # the fleet chose other features
+        fleet = parts.model_from_encoding(enc)
+        if fleet.features != base.features:  # the fleet adopted another hasher's proposal
+            F = fleet.compute_features(cloud.points)[0]
         model, _ = self.assembler.model()
-        coder = model if model is not None else parts.model_from_encoding(enc)
+        coder = model if model is not None else fleet
         Xs, codes, folds, train = parts.training_rows(coder, cloud.points, cloud.labels, point_features=F)
         if not train.any():
             self.stats.add("clouds_without_labels")

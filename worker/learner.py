@@ -253,16 +253,15 @@ class Learner:
             self._publish(force=True)
             self.close()
 
-    def _drain(self, timeout: float, max_rows: int = 200_000):
+    def _drain(self, timeout: float, max_messages: int = 512):
         try:
             first = self._inbox.get(timeout=timeout)
         except queue.Empty:
             return []
-        batch, rows = [first], 0
-        while rows < max_rows:
+        batch = [first]
+        while len(batch) < max_messages:
             try:
                 batch.append(self._inbox.get_nowait())
-                rows += 1
             except queue.Empty:
                 break
         return batch

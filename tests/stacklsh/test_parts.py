@@ -52,7 +52,7 @@ def online():
         points, labels = street_scene(8000, seed=100 + s)
         labels = hide_some(labels)
         if enc is None:  # the first hasher to see a labelled cloud proposes the encoding
-            F = parts._estimator(params).compute_features(points)[0]
+            F = parts.estimator_for(params).compute_features(points)[0]
             enc = parts.new_encoding(params, F, N_CLASSES)
             shards = [parts.ShardLearner(enc, i, 2) for i in range(2)]
             ctx = parts.ContextLearner(enc)
@@ -211,7 +211,7 @@ def test_new_encoding_fixes_the_scaling_from_a_first_cloud(online):
     assert parts.check_encoding(enc) is enc
     assert enc["n_classes"] == N_CLASSES
     model = parts.model_from_encoding(enc)
-    assert model.get_params() == parts._estimator(online["params"]).get_params()
+    assert model.get_params() == parts.estimator_for(online["params"]).get_params()
     assert enc["hyperplanes"].shape == (PARAMS["bits"], enc["n_point_features"])
     assert enc["feature_mean"].shape == enc["feature_scale"].shape == (enc["n_point_features"],)
     assert (enc["feature_scale"] > 0).all()

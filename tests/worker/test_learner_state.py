@@ -97,7 +97,7 @@ def learned():
     """An encoding, a shard 1 of 2 and a context learner that have learned a small cloud."""
     params = StackedLSHClassifier(bits=4, folds=3, features="paper").get_params()
     points, labels = street_scene(3000, seed=21)
-    F = parts._estimator(params).compute_features(points)[0]
+    F = parts.estimator_for(params).compute_features(points)[0]
     enc = parts.new_encoding(params, F, 5)
     Xs, codes, folds, train = parts.training_rows(parts.model_from_encoding(enc), points, labels, point_features=F)
     shard = parts.ShardLearner(enc, 1, 2)
