@@ -31,6 +31,7 @@ from worker.bus import (
     Presence,
     Stats,
     open_session,
+    undeclare,
 )
 from worker.messages import (
     MAX_POINTS,
@@ -108,8 +109,7 @@ def create_app(settings: GatewaySettings | None = None, session=None) -> FastAPI
             yield
         finally:
             presence.close()
-            for h in handles:
-                h.undeclare()
+            undeclare(handles)
             if own:
                 s.close()
 

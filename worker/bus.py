@@ -145,11 +145,16 @@ class Presence:
         query.reply(query.key_expr, json.dumps(doc))
 
     def close(self) -> None:
-        for handle in (self._queryable, self._token):
-            try:
-                handle.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare([self._queryable, self._token])
+
+
+def undeclare(handles) -> None:
+    """Undeclare subscribers, queryables and tokens; one already gone (session closed) is fine."""
+    for handle in handles:
+        try:
+            handle.undeclare()
+        except zenoh.ZError:
+            pass
 
 
 def fleet_status(session: zenoh.Session, keys: Keys, timeout: float = 2.0) -> list[dict]:

@@ -25,7 +25,7 @@ from stacklsh import parts
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.snapshot import SnapshotError, encode_array
 from worker.assembly import Assembler
-from worker.bus import BLOCK, Keys, Presence, Stats
+from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, decode_cloud, encode_labels, pack
 from worker.metrics import Metrics
 
@@ -228,11 +228,7 @@ class Hasher:
         self.stats.add("learn_seconds_total_ms", int((time.perf_counter() - started) * 1000))
 
     def close(self) -> None:
-        for h in self._handles:
-            try:
-                h.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare(self._handles)
         self._handles.clear()
         if hasattr(self, "_presence"):
             self._presence.close()

@@ -26,7 +26,7 @@ import zenoh
 from stacklsh import parts
 from stacklsh.io import load_model
 from stacklsh.snapshot import SnapshotError
-from worker.bus import BLOCK, Keys, Presence, Stats
+from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, read_array, unpack
 from worker.metrics import Metrics
 from worker.runtime import write_atomic
@@ -345,11 +345,7 @@ class Learner:
         self.metrics.version.labels("learner").set(saved["version"])
 
     def close(self) -> None:
-        for h in self._handles:
-            try:
-                h.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare(self._handles)
         self._handles.clear()
         if hasattr(self, "_presence"):
             self._presence.close()
