@@ -125,7 +125,13 @@ class Hasher:
         self.start()
         try:
             while not stop.is_set():
-                if not self.step():
+                try:
+                    busy = self.step()
+                except Exception:  # noqa: BLE001 - one bad cloud must not stop the hasher
+                    log.exception("a message failed; the hasher goes on")
+                    self.stats.reject("hasher", "internal_error")
+                    continue
+                if not busy:
                     self._wake.wait(0.2)
                     self._wake.clear()
         finally:

@@ -244,9 +244,13 @@ class Learner:
         try:
             while not stop.is_set():
                 batch = self._drain(timeout=0.2)
-                if batch:
-                    self._learn(batch)
-                self._publish()
+                try:
+                    if batch:
+                        self._learn(batch)
+                    self._publish()
+                except Exception:  # noqa: BLE001 - one bad batch must not stop the learner
+                    log.exception("a batch failed; the learner goes on")
+                    self.stats.reject("learner", "internal_error")
                 if self._last_publish:
                     self.metrics.snapshot_age.labels("learner").set(time.monotonic() - self._last_publish)
         finally:
