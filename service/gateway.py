@@ -8,6 +8,7 @@ parts HTTP and the bus give the same labels. ``POST /v1/train`` puts the labelle
 
 from __future__ import annotations
 
+import base64
 import hmac
 import json
 import logging
@@ -68,12 +69,21 @@ class GatewaySettings(BaseSettings):
 
 
 def _cloud_from_json(doc) -> dict:
-    """A cloud map from JSON: points as a list of [x, y, z], labels as a list of ints."""
+    """A cloud map from JSON: points as a list of [x, y, z] (or the array map with base64
+    data), labels as a list of ints (or the same)."""
     if not isinstance(doc, dict):
         raise MessageError("schema", "expected a JSON object")
     out = dict(doc)
-    for name, dtype, shape in (("points", "<f4", None), ("labels", "|u1", None)):
-        if name not in doc or doc[name] is None or isinstance(doc[name], dict):
+    for name, dtype in (("points", "<f4"), ("labels", "|u1")):
+        if name not in doc or doc[name] is None:
+            continue
+        if isinstance(doc[name], dict):  # the msgpack array map, its data in base64
+            data = doc[name].get("data")
+            if isinstance(data, str):
+                try:
+                    out[name] = {**doc[name], "data": base64.b64decode(data, validate=True)}
+                except ValueError:
+                    raise MessageError("schema", f"{name}: data must be base64 in JSON") from None
             continue
         try:
             arr = np.asarray(doc[name], dtype=np.float64 if name == "points" else np.int64)

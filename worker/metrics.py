@@ -13,7 +13,11 @@ up to 10 s.
 
 from __future__ import annotations
 
+import logging
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+log = logging.getLogger(__name__)
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0)
 #: the stages of Algorithm 1, timed apart
@@ -43,7 +47,14 @@ class Metrics:
     def reject(self, key: str, reason: str) -> None:
         self.rejected.labels(self.role, key, reason).inc()
 
-    def serve(self, port: int | None, host: str = "0.0.0.0") -> None:
-        """Serve this registry on ``host:port`` (no-op without a port)."""
-        if port:
+    def serve(self, port: int | None, host: str = "0.0.0.0") -> bool:
+        """Serve this registry on ``host:port`` (no-op without a port). A port in use is logged
+        and the process goes on without an endpoint: metrics must never stop the work."""
+        if not port:
+            return False
+        try:
             start_http_server(port, addr=host, registry=self.registry)
+        except OSError as exc:
+            log.error("cannot serve metrics on %s:%d (%s): going on without them", host, port, exc)
+            return False
+        return True

@@ -109,3 +109,19 @@ def test_oversized_bodies_and_point_counts_get_413_and_the_gateway_keeps_serving
         assert client.get("/healthz").status_code == 200
         r = client.post("/v1/classify", content=b"[1, 2", headers={"Content-Type": "application/json"})
         assert r.status_code == 400 and r.json()["detail"]["reason"] == "not_json"
+
+
+def test_json_clouds_as_lists_or_as_the_array_map_in_base64(bus):
+    import base64
+    import json
+
+    points, _ = street_scene(300, seed=6)
+    as_lists = json.dumps({"frame": "j", "seq": 1, "points": points.tolist()})
+    as_map = json.dumps({"frame": "j", "seq": 1, "points": {"dtype": "<f4", "shape": [300, 3], "data": base64.b64encode(points.tobytes()).decode()}})
+    bad = json.dumps({"frame": "j", "seq": 1, "points": {"dtype": "<f4", "shape": [300, 3], "data": "not base64!"}})
+    with _client(bus) as client:
+        for body in (as_lists, as_map):  # decoded alike: no model yet, so both reach the model check
+            r = client.post("/v1/classify", content=body, headers={"Content-Type": "application/json"})
+            assert r.status_code == 503, r.text
+        r = client.post("/v1/classify", content=bad, headers={"Content-Type": "application/json"})
+        assert r.status_code == 400 and "base64" in r.json()["detail"]["message"]
