@@ -1,7 +1,8 @@
 """The hasher: labels scans and turns labelled clouds into learn messages.
 
 It subscribes to ``{prefix}/scan/**`` and ``{prefix}/train/**``. A scan is labelled with the
-latest assembled model and answered on ``{prefix}/labels/{sensor}``. A labelled cloud becomes
+latest assembled model and answered on ``{prefix}/labels/{sensor}`` (before the fleet has any
+model: every label 255, model version 0). A labelled cloud becomes
 feature rows, batched per own code on ``{prefix}/learn/{code}`` (the learners of every code
 of a row's Hamming ball take it from there, so each row travels once), and, once the fleet
 has learners, out-of-fold context rows on ``{prefix}/learn/context``.
@@ -22,7 +23,7 @@ import numpy as np
 import zenoh
 
 from stacklsh import parts
-from stacklsh.classes import OAKLAND_CLASSES
+from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.snapshot import SnapshotError, encode_array
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
@@ -154,8 +155,10 @@ class Hasher:
 
     def label(self, sensor: str, cloud, received: float) -> None:
         model, version = self.assembler.model()
-        if model is None:
+        if model is None:  # answered all the same, so a client is not left waiting: no class, version 0
             self.stats.reject("scan", "no_model")
+            labels = np.full(len(cloud.points), UNLABELLED, np.uint8)
+            self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, 0, (time.time() - received) * 1000.0))
             return
         timings = {}
         started = time.perf_counter()

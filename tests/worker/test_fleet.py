@@ -40,6 +40,10 @@ def test_a_fresh_fleet_is_alive_but_not_ready(fleet):
     p, _ = SCAN
     status, body = c.post("/v1/classify", encode_cloud("early", 1, p[:100]), MSGPACK)
     assert status == 503, body
+    # a scan is answered all the same: no class yet, model version 0
+    c.scan("early", 2, p[:100])
+    doc, _ = c.labels("early", 2, timeout=30)
+    assert doc["model_version"] == 0 and (doc["labels"] == 255).all() and len(doc["labels"]) == 100
 
 
 def test_labelled_clouds_are_learned(fleet):
