@@ -1,4 +1,4 @@
-"""Shared test setup: the repository on sys.path and the Oakland data folder."""
+"""Shared test setup: the repository on sys.path, the Oakland data folder, the LAS sample tile."""
 
 from __future__ import annotations
 
@@ -32,3 +32,13 @@ def oakland_dir() -> Path:
     if found is None:
         pytest.skip("Oakland 3-D data not found (set STACKLSH_DATA to the folder holding oakland3d/)")
     return found
+
+
+@pytest.fixture(scope="session")
+def sample_las() -> Path:
+    """The laspy ASPRS sample tile from STACKLSH_DATA or ``<repo>/../shared/data``; skips when missing."""
+    base = Path(os.environ.get("STACKLSH_DATA", REPO_ROOT.parent / "shared" / "data"))
+    path = base / "laspy-asprs-sample" / "file_with_both_wkt_and_geotiff_vlrs.las"
+    if not path.is_file():
+        pytest.skip(f"LAS sample not found at {path} (set STACKLSH_DATA)")
+    return path

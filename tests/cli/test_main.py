@@ -1,8 +1,6 @@
 """The stacklsh command, in process: help, classify, errors, and the eval report's shape."""
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,16 +10,6 @@ from stacklsh import StackedLSHClassifier, save_model
 from stacklsh.classes import ASPRS_CODE_OF_CLASS
 from stacklsh.io import centred_float32, read_cloud, read_ply
 from stacklsh.synthetic import street_scene
-
-
-@pytest.fixture(scope="module")
-def sample_las() -> Path:
-    """The laspy ASPRS sample tile from STACKLSH_DATA or <repo>/../shared/data; skips when missing."""
-    base = Path(os.environ.get("STACKLSH_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
-    path = base / "laspy-asprs-sample" / "file_with_both_wkt_and_geotiff_vlrs.las"
-    if not path.is_file():
-        pytest.skip(f"LAS sample not found at {path} (set STACKLSH_DATA)")
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -173,7 +170,7 @@ def test_pcd_ascii_with_rgb(tmp_path):
         f"1 2 3 {float_bits(0xFF0000FF)!r}\n"
         "4 5 6 205\n"
     )
-    path = write(tmp_path, "j.pcd", pcd_header("x y z rgb".split(), [4] * 4, "FFFF", [1] * 4, 4) + body)
+    path = write(tmp_path, "j.pcd", pcd_header(["x", "y", "z", "rgb"], [4] * 4, "FFFF", [1] * 4, 4) + body)
     cloud = read_pcd(path)
     np.testing.assert_array_equal(cloud.points[0], [221.12, 257.69, 8.31])  # no float32 rounding
     assert cloud.fields["rgb"].dtype == np.uint32
@@ -190,20 +187,20 @@ def test_pcd_ascii_other_fields(tmp_path):
 
 
 def test_pcd_ascii_bad_line(tmp_path):
-    header = pcd_header("x y z rgb".split(), [4] * 4, "FFFF", [1] * 4, 3)
+    header = pcd_header(["x", "y", "z", "rgb"], [4] * 4, "FFFF", [1] * 4, 3)
     path = write(tmp_path, "l.pcd", header + "1 2 3 205\n1 2 205\n1 2 3 205\n")
     with pytest.raises(CloudFormatError, match=r"l\.pcd: line 13: expected 4 columns \(x y z rgb\), found 3"):
         read_pcd(path)
 
 
 def test_pcd_points_mismatch(tmp_path):
-    header = pcd_header("x y z".split(), [4] * 3, "FFF", [1] * 3, 3)
+    header = pcd_header(["x", "y", "z"], [4] * 3, "FFF", [1] * 3, 3)
     with pytest.raises(CloudFormatError, match="POINTS 3 but the file holds 2"):
         read_pcd(write(tmp_path, "m.pcd", header + "1 2 3\n4 5 6\n"))
 
 
 def test_pcd_nan_point(tmp_path):
-    header = pcd_header("x y z".split(), [4] * 3, "FFF", [1] * 3, 2)
+    header = pcd_header(["x", "y", "z"], [4] * 3, "FFF", [1] * 3, 2)
     with pytest.raises(CloudFormatError, match=r"line 13: coordinate is not finite"):
         read_pcd(write(tmp_path, "n.pcd", header + "1 2 3\nnan nan nan\n"))
 
@@ -516,14 +513,6 @@ def test_ply_unexpected_header_line(tmp_path):
 SAMPLE_COUNTS = {2: 9808, 3: 158, 4: 724, 5: 10956, 6: 3737, 7: 25}  # from the data's SOURCE.md
 
 
-@pytest.fixture(scope="session")
-def sample_las() -> Path:
-    """The laspy ASPRS sample tile from STACKLSH_DATA or <repo>/../shared/data; skips when missing."""
-    base = Path(os.environ.get("STACKLSH_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
-    path = base / "laspy-asprs-sample" / "file_with_both_wkt_and_geotiff_vlrs.las"
-    if not path.is_file():
-        pytest.skip(f"LAS sample not found at {path} (set STACKLSH_DATA)")
-    return path
 
 
 def test_las_sample(sample_las):
