@@ -52,7 +52,7 @@ class FleetClient:
         """Publish a scan; returns the perf_counter time it left."""
         payload = encode_cloud(frame, seq, points, None, time.time())
         sent = time.perf_counter()
-        self.session.put(self.keys.scan(sensor or self.sensor), payload)
+        self.session.put(self.keys.scan(sensor or self.sensor), payload, congestion_control=BLOCK)
         return sent
 
     def put_raw(self, key: str, payload: bytes) -> None:

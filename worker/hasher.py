@@ -158,7 +158,7 @@ class Hasher:
         if model is None:  # answered all the same, so a client is not left waiting: no class, version 0
             self.stats.reject("scan", "no_model")
             labels = np.full(len(cloud.points), UNLABELLED, np.uint8)
-            self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, 0, (time.time() - received) * 1000.0))
+            self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, 0, (time.time() - received) * 1000.0), congestion_control=BLOCK)
             return
         timings = {}
         started = time.perf_counter()
@@ -170,7 +170,7 @@ class Hasher:
             return
         timings["total"] = time.perf_counter() - started
         latency_ms = (time.time() - received) * 1000.0
-        self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms))
+        self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms), congestion_control=BLOCK)
         m = self.metrics
         for stage, seconds in timings.items():
             m.stage.labels("hasher", stage).observe(seconds)

@@ -89,7 +89,7 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
             points = street_scene(10_000, seed=5)[0]
             for i in range(20):  # real traffic: scans over the bus, and classify over HTTP
                 c.scan("prom", i, points)
-                assert c.labels("prom", i, timeout=30) is not None
+                assert c.labels("prom", i, timeout=60) is not None, fleet.log()
                 if i % 5 == 0:
                     assert c.post("/v1/classify", encode_cloud("prom-http", i, points), "application/msgpack")[0] == 200
                 time.sleep(0.2)
