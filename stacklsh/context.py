@@ -16,8 +16,9 @@ lost), shares apart for the layer below and the layer above (-0.04), log counts 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
-from stacklsh.grid import block_sums, build_grid
+from stacklsh.grid import grids_for, voxel_neighbours
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
 COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)
@@ -33,8 +34,36 @@ def context_names(radii, classes) -> list[str]:
     return names
 
 
-def _shares(sums, out):
-    np.divide(sums, np.maximum(sums.sum(axis=1, keepdims=True), 1.0), out=out, casting="same_kind")
+@njit(cache=True, parallel=True, nogil=True)
+def _block_label_shares(labels, order, starts, neighbours, n_classes):
+    # label counts per voxel, then the shares over each voxel's block: every point of a voxel
+    # has the same block, so the division runs once a voxel, not once a point
+    n_vox = starts.shape[0] - 1
+    counts = np.zeros((n_vox, n_classes), dtype=np.float64)
+    for v in prange(n_vox):
+        for j in range(starts[v], starts[v + 1]):
+            counts[v, labels[order[j]]] += 1.0
+    shares = np.zeros((n_vox, n_classes), dtype=np.float32)
+    for v in prange(n_vox):
+        total = 0.0
+        block = np.zeros(n_classes)
+        for t in range(neighbours.shape[1]):
+            u = neighbours[v, t]
+            if u >= 0:
+                for c in range(n_classes):
+                    block[c] += counts[u, c]
+                    total += counts[u, c]
+        for c in range(n_classes):
+            shares[v, c] = block[c] / max(total, 1.0)
+    return shares
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _gather_rows(out, first_column, per_voxel, point_voxel):
+    for i in prange(point_voxel.shape[0]):
+        v = point_voxel[i]
+        for c in range(per_voxel.shape[1]):
+            out[i, first_column + c] = per_voxel[v, c]
 
 
 def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarray:
@@ -59,14 +88,14 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarra
     points = points - points.mean(axis=0) if len(points) else points
     scores = np.asarray(scores)
     n, c = scores.shape
-    onehot = np.zeros((n, c))
-    onehot[np.arange(n), scores.argmax(axis=1)] = 1.0
+    labels = scores.argmax(axis=1)
     # one float32 array, filled block by block: no wide float64 copy to stack and cast
     out = np.empty((n, c * (1 + len(radii) + len(COLUMN_RADII))), dtype=np.float32)
     out[:, :c] = scores
-    cubes = [2.0 * r / 3.0 for r in radii]
-    columns = [(2.0 * r / 3.0, 2.0 * r / 3.0, 1e9) for r in COLUMN_RADII]
-    for k, cell in enumerate(cubes + columns, start=1):
-        grid = build_grid(points, cell)
-        _shares(block_sums(grid, onehot)[grid.point_voxel], out[:, k * c:(k + 1) * c])
+    # doubling radii share one sort of the cloud (grid_ladder)
+    cubes = grids_for(points, [2.0 * r / 3.0 for r in radii]) if len(radii) else []
+    columns = grids_for(points, [2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
+    for k, grid in enumerate(cubes + columns, start=1):
+        shares = _block_label_shares(labels, grid.order, grid.starts, voxel_neighbours(grid), c)
+        _gather_rows(out, k * c, shares, grid.point_voxel)
     return out

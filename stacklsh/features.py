@@ -36,7 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from stacklsh.grid import _find, _pack, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
+from stacklsh.grid import block_min_max, block_sums, build_grid, grids_for, voxel_downsample, voxel_neighbours
+from stacklsh.linalg3 import sym3_normal_and_axis
+
+
+_SPIN_CELLS_PER_RADIUS = 2  # voxel edge of the spin images' neighbour grid: radius / 2
 
 
 @dataclass(frozen=True)
@@ -112,95 +116,133 @@ class FeatureReport:
     sparse_points: int
 
 
-@njit(cache=True, inline="always")
-def _cell_of(p, origin, cell):
-    return (
-        np.int64(np.floor((p[0] - origin[0]) / cell[0])),
-        np.int64(np.floor((p[1] - origin[1]) / cell[1])),
-        np.int64(np.floor((p[2] - origin[2]) / cell[2])),
-    )
-
-
 @njit(cache=True, parallel=True, nogil=True)
-def _spin_kernel(images, queries, query_order, sorted_source, starts, table_keys, table_slots, origin, cell, radius, bins, max_nb, min_nb, vertical):
-    # queries are visited voxel by voxel and the source points are stored voxel by voxel, so
-    # neighbouring queries read the same, contiguous, cached candidates
-    n = queries.shape[0]
-    counts = np.zeros(n, dtype=np.int64)
+def _column_ranges(query_keys, keys, starts, reach):
+    """For every query voxel, the runs of source points in the (2 reach + 1)^2 x-y columns
+    around it, each over the 2 reach + 1 voxels in z: [begin, end) into the voxel-sorted points.
+
+    Keys sort by x, then y, then z, so one column's voxels in a z range are consecutive slots
+    and their points one contiguous run. A packed key is linear in the voxel coordinates, so
+    the key range of a column is the query's key plus a constant: walking the sorted query
+    keys, each column's bounds only move forward, a merge instead of a search per voxel.
+    """
+    n, n_keys = query_keys.shape[0], keys.shape[0]
+    side = 2 * reach + 1
+    runs = np.zeros((n, side * side, 2), dtype=np.int64)
+    chunk = 2048
+    for first in prange((n + chunk - 1) // chunk):
+        a, b = first * chunk, min((first + 1) * chunk, n)
+        c = 0
+        for dx in range(-reach, reach + 1):
+            for dy in range(-reach, reach + 1):
+                base = (dx << 42) + (dy << 21)
+                lo = np.searchsorted(keys, query_keys[a] + base - reach)
+                hi = lo
+                for v in range(a, b):
+                    low_key, high_key = query_keys[v] + base - reach, query_keys[v] + base + reach
+                    while lo < n_keys and keys[lo] < low_key:
+                        lo += 1
+                    if hi < lo:
+                        hi = lo
+                    while hi < n_keys and keys[hi] <= high_key:
+                        hi += 1
+                    runs[v, c, 0] = starts[lo]
+                    runs[v, c, 1] = starts[hi]
+                c += 1
+    return runs
+
+
+@njit(cache=True, parallel=True, nogil=True, fastmath=True)
+def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_source, radius, bins, max_nb, min_nb, vertical):
+    # queries are visited voxel by voxel: the queries of a voxel share its runs of candidates,
+    # contiguous and hot in cache
+    counts = np.zeros(queries.shape[0], dtype=np.int64)
     r2 = radius * radius
     inv_a = bins / radius
     inv_b = bins / (2.0 * radius)
-    for t_i in prange(n):
-        i = query_order[t_i]
-        px, py, pz = queries[i, 0], queries[i, 1], queries[i, 2]
-        cx, cy, cz = _cell_of(queries[i], origin, cell)
-        slots = np.empty(27, dtype=np.int64)
-        s = 0
-        cnt = 0
-        # pass 1: find the occupied voxels and count the neighbours, to thin dense supports evenly
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
-                for dz in range(-1, 2):
-                    slot = _find(table_keys, table_slots, _pack(cx + dx, cy + dy, cz + dz))
-                    if slot < 0:
-                        continue
-                    slots[s] = slot
-                    s += 1
-                    for j in range(starts[slot], starts[slot + 1]):
-                        ex = sorted_source[j, 0] - px
-                        ey = sorted_source[j, 1] - py
-                        ez = sorted_source[j, 2] - pz
-                        if ex * ex + ey * ey + ez * ez <= r2:
-                            cnt += 1
-        counts[i] = cnt
-        if cnt < min_nb:
-            continue
-        stride = (cnt + max_nb - 1) // max_nb
-        # pass 2: gather the thinned offsets (about p, for precision) and their moments
-        offsets = np.empty((min(cnt, max_nb) + 1, 3))
-        m = 0
+    n_runs = query_runs.shape[1]
+    for v in prange(query_starts.shape[0] - 1):
+        n_cand = 0
+        for c in range(n_runs):
+            n_cand += query_runs[v, c, 1] - query_runs[v, c, 0]
+        cand = np.empty(n_cand, dtype=np.int64)
+        cx = np.empty(n_cand)
+        cy = np.empty(n_cand)
+        cz = np.empty(n_cand)
         k = 0
-        s1 = np.zeros(3)
-        s2 = np.zeros((3, 3))
-        for t in range(s):
-            slot = slots[t]
-            for j in range(starts[slot], starts[slot + 1]):
+        for c in range(n_runs):
+            for j in range(query_runs[v, c, 0], query_runs[v, c, 1]):
+                cand[k] = j
+                cx[k] = sorted_source[j, 0]
+                cy[k] = sorted_source[j, 1]
+                cz[k] = sorted_source[j, 2]
+                k += 1
+        d2 = np.empty(n_cand)
+        inside = np.empty(n_cand, dtype=np.int64)
+        offsets = np.empty((max_nb, 3))
+        for t in range(query_starts[v], query_starts[v + 1]):
+            i = query_order[t]
+            px, py, pz = queries[i, 0], queries[i, 1], queries[i, 2]
+            # every neighbour within the support, in source order: squared distances in SIMD
+            # lanes, then a branch-free compaction
+            for k in range(n_cand):
+                d2[k] = (cx[k] - px) ** 2 + (cy[k] - py) ** 2 + (cz[k] - pz) ** 2
+            cnt = 0
+            for k in range(n_cand):
+                inside[cnt] = cand[k]
+                cnt += d2[k] <= r2
+            counts[i] = cnt
+            if cnt < min_nb:
+                continue
+            # dense supports are thinned evenly: every stride-th neighbour; offsets about p
+            stride = (cnt + max_nb - 1) // max_nb
+            m = 0
+            s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+            for k in range(0, cnt, stride):
+                j = inside[k]
                 ex = sorted_source[j, 0] - px
                 ey = sorted_source[j, 1] - py
                 ez = sorted_source[j, 2] - pz
-                if ex * ex + ey * ey + ez * ez <= r2:
-                    if k % stride == 0:
-                        offsets[m, 0] = ex
-                        offsets[m, 1] = ey
-                        offsets[m, 2] = ez
-                        m += 1
-                    k += 1
-        for t in range(m):
-            for a in range(3):
-                s1[a] += offsets[t, a]
-                for b in range(a, 3):
-                    s2[a, b] += offsets[t, a] * offsets[t, b]
-        mean = s1 / m
-        cov = np.empty((3, 3))
-        for a in range(3):
-            for b in range(a, 3):
-                cov[a, b] = s2[a, b] / m - mean[a] * mean[b]
-                cov[b, a] = cov[a, b]
-        w, v = np.linalg.eigh(cov)
-        nx, ny, nz = v[0, 0], v[1, 0], v[2, 0]
-        if nz < 0 or (nz == 0 and nx < 0):
-            nx, ny, nz = -nx, -ny, -nz
-        if vertical:
-            nx, ny, nz = 0.0, 0.0, 1.0
-        weight = 1.0 / m
-        for t in range(m):
-            ex, ey, ez = offsets[t, 0], offsets[t, 1], offsets[t, 2]
-            beta = nx * ex + ny * ey + nz * ez
-            alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
-            ia = min(int(alpha * inv_a), bins - 1)
-            ib = min(max(int((beta + radius) * inv_b), 0), bins - 1)
-            images[i, ia * bins + ib] += weight
+                offsets[m, 0], offsets[m, 1], offsets[m, 2] = ex, ey, ez
+                m += 1
+                s0 += ex
+                s1 += ey
+                s2 += ez
+                s00 += ex * ex
+                s01 += ex * ey
+                s02 += ex * ez
+                s11 += ey * ey
+                s12 += ey * ez
+                s22 += ez * ez
+            if vertical:
+                nx, ny, nz = 0.0, 0.0, 1.0
+            else:
+                w = 1.0 / m
+                mx, my, mz = s0 * w, s1 * w, s2 * w
+                _, _, _, nx, ny, nz, _, _, _ = sym3_normal_and_axis(
+                    s00 * w - mx * mx, s01 * w - mx * my, s02 * w - mx * mz,
+                    s11 * w - my * my, s12 * w - my * mz, s22 * w - mz * mz,
+                )
+                if nz < 0 or (nz == 0 and nx < 0):
+                    nx, ny, nz = -nx, -ny, -nz
+            weight = np.float32(1.0 / m)
+            for t2 in range(m):
+                ex, ey, ez = offsets[t2, 0], offsets[t2, 1], offsets[t2, 2]
+                beta = nx * ex + ny * ey + nz * ez
+                alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
+                ia = min(int(alpha * inv_a), bins - 1)
+                ib = min(max(int((beta + radius) * inv_b), 0), bins - 1)
+                images[i, ia * bins + ib] += weight
     return counts
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _copy_rows(out, rows, row_of):
+    # out[i] = rows[row_of[i]], in parallel and into a column slice (np.take is serial)
+    for i in prange(out.shape[0]):
+        r = row_of[i]
+        for c in range(rows.shape[1]):
+            out[i, c] = rows[r, c]
 
 
 def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(), out: np.ndarray | None = None):
@@ -226,16 +268,27 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
         source, voxel_of_point = voxel_downsample(points, config.source_cell, with_voxels=True)
         per_voxel = config.per_voxel
     queries = source if per_voxel else points
-    grid = build_grid(source, config.radius)
-    query_order = grid.order if queries is source else build_grid(queries, config.radius, grid.origin).order
-    images = np.zeros((len(queries), config.bins**2), np.float32) if per_voxel or out is None else out
+    # voxels of half the radius: the candidates of a query fill 2.5 radii a side (15.6 r^3,
+    # against 27 r^3 with voxels of one radius) for the 4.2 r^3 of its ball
+    grid = build_grid(source, config.radius / _SPIN_CELLS_PER_RADIUS)
+    query_grid = grid if queries is source else build_grid(queries, grid.cell, grid.origin)
+    runs = _column_ranges(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
+    if per_voxel or out is None:
+        # zeroed in order before the kernel's scattered writes (see compute_features)
+        images = np.empty((len(queries), config.bins**2), np.float32)
+        images.fill(0.0)
+    else:
+        images = out
     counts = _spin_kernel(
-        images, queries, query_order, np.ascontiguousarray(source[grid.order]), grid.starts, grid.table_keys, grid.table_slots, grid.origin, grid.cell,
+        images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours),
         bool(config.vertical_axis),
     )
     if per_voxel:  # every point takes its voxel's image
-        images = np.take(images, voxel_of_point, axis=0, out=out)
+        if out is None:
+            out = np.empty((len(points), images.shape[1]), np.float32)
+        _copy_rows(out, images, voxel_of_point)
+        images = out
         counts = counts[voxel_of_point]
     return images, counts
 
@@ -245,54 +298,70 @@ def _moment_columns(points: np.ndarray) -> np.ndarray:
     return np.column_stack([np.ones(len(points)), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z])
 
 
-def eigen_features(points: np.ndarray, scale: float, moments: np.ndarray | None = None) -> np.ndarray:
+@njit(cache=True, parallel=True, nogil=True, fastmath=True)
+def _eigen_kernel(out, z, point_voxel, sums, zlo, zhi, scale):
+    n_vox = sums.shape[0]
+    per_voxel = np.empty((n_vox, 11))
+    log_scale = np.log(scale)
+    for v in prange(n_vox):
+        n = sums[v, 0]
+        mx, my, mz = sums[v, 1] / n, sums[v, 2] / n, sums[v, 3] / n
+        l3, l2, l1, nx, ny, nz, ax, ay, az = sym3_normal_and_axis(
+            sums[v, 4] / n - mx * mx, sums[v, 5] / n - mx * my, sums[v, 6] / n - mx * mz,
+            sums[v, 7] / n - my * my, sums[v, 8] / n - my * mz, sums[v, 9] / n - mz * mz,
+        )
+        l3, l2, l1 = max(l3, 1e-12), max(l2, 1e-12), max(l1, 1e-12)
+        total = l1 + l2 + l3
+        e3, e2, e1 = l3 / total, l2 / total, l1 / total
+        per_voxel[v, 0] = (l1 - l2) / l1
+        per_voxel[v, 1] = (l2 - l3) / l1
+        per_voxel[v, 2] = l3 / l1
+        per_voxel[v, 3] = np.cbrt(e1 * e2 * e3)
+        per_voxel[v, 4] = -(e1 * np.log(e1) + e2 * np.log(e2) + e3 * np.log(e3))
+        per_voxel[v, 5] = e3
+        per_voxel[v, 6] = 1.0 - abs(nz)
+        per_voxel[v, 7] = abs(az)
+        per_voxel[v, 8] = np.log(n)
+        per_voxel[v, 9] = 0.5 * np.log(total) - log_scale
+        per_voxel[v, 10] = mz
+    inv = 1.0 / scale
+    for i in prange(z.shape[0]):
+        v = point_voxel[i]
+        for c in range(8):
+            out[i, c] = per_voxel[v, c]
+        out[i, 8] = (z[i] - per_voxel[v, 10]) * inv
+        out[i, 9] = (z[i] - zlo[v]) * inv
+        out[i, 10] = (zhi[v] - z[i]) * inv
+        out[i, 11] = per_voxel[v, 8]
+        out[i, 12] = per_voxel[v, 9]
+
+
+def eigen_features(points: np.ndarray, scale: float, moments: np.ndarray | None = None, out: np.ndarray | None = None, grid=None) -> np.ndarray:
     """The :data:`EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
 
     Every point of a voxel shares its 3 x 3 x 3 block, so the eigen decomposition runs once
-    a voxel; only the point's own height is read per point.
+    a voxel; only the point's own height is read per point. ``out``, float32 (n, 13) or a
+    column slice of a wider array, receives them in place; ``grid``, the cloud's grid of edge
+    ``2 scale / 3``, saves building it.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    grid = build_grid(points, 2.0 * scale / 3.0)
+    if grid is None:
+        grid = build_grid(points, 2.0 * scale / 3.0)
     neighbours = voxel_neighbours(grid)
     sums = block_sums(grid, _moment_columns(points) if moments is None else moments, neighbours)
-    n = sums[:, 0]
-    mean = sums[:, 1:4] / n[:, None]
-    cov = np.empty((len(sums), 3, 3))
-    for a, b, c in ((0, 0, 4), (0, 1, 5), (0, 2, 6), (1, 1, 7), (1, 2, 8), (2, 2, 9)):
-        cov[:, a, b] = cov[:, b, a] = sums[:, c] / n - mean[:, a] * mean[:, b]
-    w, v = np.linalg.eigh(cov)
-    w = np.clip(w, 1e-12, None)
-    l3, l2, l1 = w[:, 0], w[:, 1], w[:, 2]
-    total = l1 + l2 + l3
-    e = w / total[:, None]
-    per_voxel = np.column_stack([
-        (l1 - l2) / l1,
-        (l2 - l3) / l1,
-        l3 / l1,
-        np.cbrt(e[:, 0] * e[:, 1] * e[:, 2]),
-        -(e * np.log(e)).sum(axis=1),
-        e[:, 0],
-        1.0 - np.abs(v[:, 2, 0]),
-        np.abs(v[:, 2, 2]),
-        np.log(n),
-        0.5 * np.log(total) - np.log(scale),
-    ])
     zlo, zhi = block_min_max(grid, points[:, 2], neighbours)
-    pv = grid.point_voxel
-    z = points[:, 2]
-    out = np.empty((len(points), len(EIGEN_NAMES)), dtype=np.float32)
-    out[:, :8] = per_voxel[pv, :8]
-    out[:, 8] = (z - mean[pv, 2]) / scale
-    out[:, 9] = (z - zlo[pv]) / scale
-    out[:, 10] = (zhi[pv] - z) / scale
-    out[:, 11:] = per_voxel[pv, 8:]
+    if out is None:
+        out = np.empty((len(points), len(EIGEN_NAMES)), dtype=np.float32)
+    _eigen_kernel(out, np.ascontiguousarray(points[:, 2]), grid.point_voxel, sums, zlo, zhi, float(scale))
     return out
 
 
-def column_features(points: np.ndarray, cell: float) -> np.ndarray:
-    """The :data:`COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns around each point."""
+def column_features(points: np.ndarray, cell: float, grid=None) -> np.ndarray:
+    """The :data:`COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns around each point.
+    ``grid``, the cloud's column grid of edge ``cell``, saves building it."""
     points = np.ascontiguousarray(points, dtype=np.float64)
-    grid = build_grid(points, (cell, cell, 1e9))
+    if grid is None:
+        grid = build_grid(points, (cell, cell, 1e9))
     neighbours = voxel_neighbours(grid)
     zlo, zhi = block_min_max(grid, points[:, 2], neighbours)
     n = block_sums(grid, np.ones((len(points), 1)), neighbours)[:, 0]
@@ -310,8 +379,10 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
     pts = np.asarray(points, dtype=np.float64)
     pts = pts - pts.mean(axis=0)
     widths = [s.bins**2 for s in config.spins] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
-    # one allocation, each block written into its columns: big fresh arrays cost page faults
-    F = np.zeros((len(pts), sum(widths)), dtype=np.float32)
+    # one allocation, each block written into its columns; zeroed here, in order, because the
+    # spin kernels write rows out of order and fault fresh pages in one by one, slowly
+    F = np.empty((len(pts), sum(widths)), dtype=np.float32)
+    F.fill(0.0)
     edges = np.cumsum([0] + widths)
     block = iter(zip(edges[:-1], edges[1:]))
     sparse = 0
@@ -322,10 +393,11 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
             sparse = int((counts < spin.min_neighbours).sum())
     if config.eigen_scales:
         moments = _moment_columns(pts)
-        for scale in config.eigen_scales:
+        for scale, grid in zip(config.eigen_scales, grids_for(pts, [2.0 * s / 3.0 for s in config.eigen_scales]), strict=True):
             a, b = next(block)
-            F[:, a:b] = eigen_features(pts, scale, moments)
-    for cell in config.column_cells:
-        a, b = next(block)
-        F[:, a:b] = column_features(pts, cell)
+            eigen_features(pts, scale, moments, out=F[:, a:b], grid=grid)
+    if config.column_cells:
+        for cell, grid in zip(config.column_cells, grids_for(pts, config.column_cells, flat=True), strict=True):
+            a, b = next(block)
+            F[:, a:b] = column_features(pts, cell, grid)
     return F, FeatureReport(sparse_points=sparse)

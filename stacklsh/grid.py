@@ -282,3 +282,97 @@ def voxel_downsample(points: np.ndarray, cell: float, *, with_voxels: bool = Fal
     sums = voxel_sums(grid, np.hstack([points.astype(np.float64), np.ones((len(points), 1))]))
     centroids = sums[:, :3] / sums[:, 3:4]
     return (centroids, grid.point_voxel) if with_voxels else centroids
+
+
+@njit(cache=True, inline="always")
+def _spread_bits(v):
+    # the low 21 bits of v, moved to every third bit (Morton interleaving)
+    v &= 0x1FFFFF
+    v = (v | (v << 32)) & 0x1F00000000FFFF
+    v = (v | (v << 16)) & 0x1F0000FF0000FF
+    v = (v | (v << 8)) & 0x100F00F00F00F00F
+    v = (v | (v << 4)) & 0x10C30C30C30C30C3
+    v = (v | (v << 2)) & 0x1249249249249249
+    return v
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _morton_codes(coords):
+    out = np.empty(coords.shape[0], dtype=np.int64)
+    for i in prange(coords.shape[0]):
+        out[i] = (_spread_bits(coords[i, 0]) << 2) | (_spread_bits(coords[i, 1]) << 1) | _spread_bits(coords[i, 2])
+    return out
+
+
+def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) -> dict[int, VoxelGrid]:
+    """Grids of edge ``base * 2**k`` for every k in ``levels``, over one cloud, from one sort.
+
+    Points sorted along a Morton (Z-order) curve of the finest voxels stay sorted, and grouped
+    voxel by voxel, for every coarser edge that doubles it: a voxel of edge 2c is eight voxels
+    of edge c, consecutive on the curve. One sort serves the whole ladder, where a grid each
+    would sort the cloud again. ``flat`` grids are x-y columns (every z in one voxel).
+    Voxel keys are then in curve order, not sorted; everything but
+    :func:`stacklsh.features.spin_images` (which builds its own) only looks keys up.
+
+    Examples
+    --------
+    >>> pts = np.array([[0.1, 0.1, 0.1], [0.6, 0.1, 0.1], [1.5, 0.0, 0.0]])
+    >>> ladder = grid_ladder(pts, 0.5, [0, 1])
+    >>> ladder[0].point_voxel.tolist(), ladder[1].point_voxel.tolist()
+    ([0, 1, 2], [0, 0, 1])
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"points must have shape (n, 3) with n > 0, got {points.shape}")
+    if not base > 0:
+        raise ValueError(f"voxel edge must be positive, got {base}")
+    origin = points.min(axis=0)
+    cell = np.array([base, base, 1e9 if flat else base])
+    coords = _voxel_coords(points, origin, cell)  # flat: z is 0 everywhere
+    if coords.max() >= 1 << 21:
+        raise ValueError("cloud too large for its voxel edge (over 2**21 voxels along an axis)")
+    morton = _morton_codes(coords)
+    order = np.argsort(morton)
+    sorted_codes = morton[order]
+    grids = {}
+    for k in sorted(set(levels)):
+        codes = sorted_codes >> (3 * k)
+        first = np.ones(len(codes), dtype=bool)
+        first[1:] = codes[1:] != codes[:-1]
+        starts = np.append(np.flatnonzero(first), len(codes)).astype(np.int64)
+        point_voxel = np.empty(len(points), dtype=np.int64)
+        point_voxel[order] = np.cumsum(first) - 1
+        voxel_coords = coords[order[starts[:-1]]] >> k
+        keys = ((voxel_coords[:, 0] + _OFFSET) << 42) | ((voxel_coords[:, 1] + _OFFSET) << 21) | (voxel_coords[:, 2] + _OFFSET)
+        table_size = 1 << max(4, int(2 * max(len(keys), 1) - 1).bit_length())
+        table_keys, table_slots = _build_table(keys, table_size)
+        edge = cell * np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
+        grids[k] = VoxelGrid(origin, edge, keys, starts, order.astype(np.int64), point_voxel, table_keys, table_slots)
+    return grids
+
+
+def ladder_levels(cells) -> tuple[float, list[int]] | None:
+    """``(base, levels)`` when every edge of ``cells`` is the smallest times a power of two,
+    else None."""
+    cells = [float(c) for c in cells]
+    if not cells:
+        return None
+    base = min(cells)
+    levels = []
+    for c in cells:
+        k = round(np.log2(c / base))
+        if abs(c - base * 2.0**k) > 1e-9 * c:
+            return None
+        levels.append(k)
+    return base, levels
+
+
+def grids_for(points: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGrid]:
+    """A grid for each voxel edge of ``cells``: one sort for a doubling ladder
+    (:func:`grid_ladder`), else one :func:`build_grid` each. ``flat``: x-y columns."""
+    ladder = ladder_levels(cells)
+    if ladder is None:
+        return [build_grid(points, (c, c, 1e9) if flat else c) for c in cells]
+    base, levels = ladder
+    grids = grid_ladder(points, base, levels, flat=flat)
+    return [grids[k] for k in levels]

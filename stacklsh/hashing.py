@@ -12,6 +12,7 @@ from itertools import combinations
 from math import comb
 
 import numpy as np
+from numba import njit, prange
 
 MAX_BITS = 16
 
@@ -30,6 +31,29 @@ def make_hyperplanes(n_features: int, bits: int, seed: int = 0) -> np.ndarray:
     return rng.standard_normal((bits, n_features)).astype(np.float32)
 
 
+@njit(cache=True, nogil=True, fastmath=True)
+def row_code(x, hyperplanes):
+    """The code of one standardised row: bit j set where its dot product with hyperplane j is
+    positive. Every path that hashes (fitting, online rows, fused inference) goes through this
+    one function, so a row gets the same code whichever path computed it."""
+    code = 0
+    for b in range(hyperplanes.shape[0]):
+        s = np.float32(0.0)
+        for j in range(x.shape[0]):
+            s += hyperplanes[b, j] * x[j]
+        if s > 0:
+            code |= 1 << b
+    return code
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _codes_kernel(X, hyperplanes):
+    out = np.empty(X.shape[0], dtype=np.int64)
+    for i in prange(X.shape[0]):
+        out[i] = row_code(X[i], hyperplanes)
+    return out
+
+
 def hash_codes(X: np.ndarray, hyperplanes: np.ndarray) -> np.ndarray:
     """The integer code of every row of ``X``.
 
@@ -39,9 +63,8 @@ def hash_codes(X: np.ndarray, hyperplanes: np.ndarray) -> np.ndarray:
     >>> hash_codes(np.array([[1.0, -1.0], [-1.0, 1.0], [2.0, 3.0]]), planes).tolist()
     [1, 2, 3]
     """
-    above = (np.asarray(X, dtype=np.float32) @ hyperplanes.T) > 0
-    weights = (1 << np.arange(hyperplanes.shape[0], dtype=np.int64))
-    return above.astype(np.int64) @ weights
+    X = np.ascontiguousarray(X, dtype=np.float32)
+    return _codes_kernel(X, np.ascontiguousarray(hyperplanes, dtype=np.float32))
 
 
 def ball_masks(bits: int, radius: int) -> np.ndarray:

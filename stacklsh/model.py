@@ -13,7 +13,7 @@ from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.classes import UNLABELLED
-from stacklsh.context import context_features
+from stacklsh.context import COLUMN_RADII, context_features
 from stacklsh.features import FeatureConfig, compute_features
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
@@ -380,19 +380,46 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     def decision_function(self, points, *, point_features=None, timings=None):
         """Final class scores of every point of a cloud, shape (n, n_classes).
 
-        ``timings``, a dict, receives the seconds of each stage: "features", "hash", "local",
-        "context" (the neighbourhood distributions and the final classifier).
+        ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
+        codes and the local scores; with k-NN and majority tables "hash" apart), "context"
+        (the neighbourhood distributions and the final classifier).
         """
+        if not hasattr(self.table_, "fused_scores"):
+            return self._decision_by_stages(points, point_features, timings)
+        check_is_fitted(self)
+        points, _ = check_cloud(points)
+        clock = _Clock(timings)
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+        clock("features")
+        inv_scale = (1.0 / self.feature_scale_).astype(np.float32)  # as in _scaled
+        feature_mean = self.feature_mean_.astype(np.float32)
+        W, b, k = self._final_weights() if self.stacked else (None, None, 0)
+        own = W[:, k:] if self.stacked and self.context_with_features else None
+        scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
+        clock("local")
+        if not self.stacked:
+            return scores
+        ctx = context_features(points, scores, self.context_radii)
+        out = ctx @ W[:, :k].T + b
+        if own is not None:
+            out += own_term
+        clock("context")
+        return out.astype(np.float32)
+
+    def _final_weights(self):
+        # the standardisation is folded into the final weights, and the point's own features
+        # meet their weights apart: no standardised copy, no stacked copy of the wide rows
+        W = (self.final_coef_ / self.context_scale_).astype(np.float32)
+        b = self.final_intercept_ - W @ self.context_mean_
+        return W, b, len(self.classes_) * (1 + len(self.context_radii) + len(COLUMN_RADII))
+
+    def _decision_by_stages(self, points, point_features, timings):
         scores, Xs = self.local_scores(points, point_features=point_features, timings=timings)
         if not self.stacked:
             return scores
         clock = _Clock(timings)
-        # the standardisation is folded into the final weights, and the point's own features
-        # meet their weights apart: no standardised copy, no stacked copy of the wide rows
         ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii)
-        W = self.final_coef_ / self.context_scale_
-        b = self.final_intercept_ - W @ self.context_mean_
-        k = ctx.shape[1]
+        W, b, k = self._final_weights()
         out = ctx @ W[:, :k].T + b
         if self.context_with_features:
             out += Xs @ W[:, k:].T

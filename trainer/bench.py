@@ -48,10 +48,14 @@ def stage_times(model, points, repeat=3) -> dict:
     if config.column_cells:
         t["column_features"], _ = _best(lambda: [column_features(pts, c) for c in config.column_cells], repeat)
     t["features_total"], (F, _) = _best(lambda: model.compute_features(points), repeat)
-    Xs = model._scaled(F)
+    t["scale"], Xs = _best(lambda: model._scaled(F), repeat)
     t["hash"], codes = _best(lambda: model._codes(Xs), repeat)
     slots = model.slot_of_code_[codes]
     t["local"], scores = _best(lambda: model.table_.scores(Xs, slots), repeat)
+    if hasattr(model.table_, "fused_scores"):  # what predict runs: scaling, hash and local in one pass
+        inv = (1.0 / model.feature_scale_).astype(np.float32)
+        t["fused_scale_hash_local"], _ = _best(
+            lambda: model.table_.fused_scores(F, model.feature_mean_.astype(np.float32), inv, model.hyperplanes_, model.slot_of_code_), repeat)
     if model.stacked:
         t["context"], C = _best(lambda: model._context(pts, scores, Xs), repeat)
         Cs = ((C - model.context_mean_) / model.context_scale_).astype(np.float32)

@@ -20,7 +20,8 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, star
 log = logging.getLogger(__name__)
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.75, 1.0, 1.5, 2.5, 5.0, 10.0)
-#: the stages of Algorithm 1, timed apart
+#: the stages of Algorithm 1, timed apart ("hash" only with k-NN and majority tables: the linear
+#: table hashes and scores in one pass, timed as "local")
 STAGES = ("features", "hash", "local", "context", "total")
 
 

@@ -103,3 +103,37 @@ def test_vertical_axis_variant_sees_walls_apart_from_ground():
     # ... about +z they do not (and on the ground both axes agree)
     assert np.allclose(image_at(ground, g, vertical)[0], image_at(ground, g, normal_axis)[0], atol=1e-6)
     assert not np.allclose(image_at(wall, g, vertical)[0], image_at(wall, g, normal_axis)[0], atol=1e-2)
+
+
+@pytest.mark.parametrize("radius", [0.5, 1.0])
+def test_spin_neighbour_counts_match_a_kd_tree(radius):
+    from scipy.spatial import cKDTree
+
+    # a street-like mix: a dense road, a wall, and a sparse scatter
+    road = np.c_[RNG.uniform(0, 6, (6000, 2)), RNG.normal(0, 0.01, 6000)]
+    wall = np.c_[RNG.uniform(0, 6, 3000), np.full(3000, 6.0), RNG.uniform(0, 3, 3000)]
+    scatter = RNG.uniform(-1, 7, (500, 3))
+    points = np.vstack([road, wall, scatter])
+    _, counts = spin_images(points, SpinImageConfig(radius=radius))
+    expected = np.array([len(n) for n in cKDTree(points).query_ball_point(points, radius)])
+    # the kernel and the tree may disagree on a pair at exactly the radius, never more
+    assert np.abs(counts - expected).max() <= 1
+    assert (counts == expected).mean() > 0.999
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_a_grid_ladder_groups_points_as_one_grid_per_edge(flat):
+    from stacklsh.grid import grid_ladder, voxel_neighbours
+
+    points = RNG.uniform(-7, 9, (3000, 3))
+    ladder = grid_ladder(points, 0.25, [0, 1, 3], flat=flat)
+    for k, grid in ladder.items():
+        edge = 0.25 * 2**k
+        alone = build_grid(points, (edge, edge, 1e9) if flat else edge)
+        # the same voxels (numbered apart): two points share one in both or in neither
+        pairs = np.unique(np.c_[grid.point_voxel, alone.point_voxel], axis=0)
+        assert len(pairs) == grid.n_voxels == alone.n_voxels
+        # and the same blocks around them
+        ones = np.ones((len(points), 1))
+        assert np.array_equal(block_sums(grid, ones, voxel_neighbours(grid))[grid.point_voxel],
+                              block_sums(alone, ones)[alone.point_voxel])

@@ -113,3 +113,18 @@ def test_parameters_are_checked_at_fit_time():
     assert model.bits == 99
     with pytest.raises(ValueError):
         model.fit(*TRAIN)
+
+
+@pytest.mark.parametrize("with_features", [False, True])
+def test_fused_inference_scores_as_the_stage_by_stage_path(fitted, with_features):
+    # decision_function hashes and scores in one pass over unscaled features; the staged path
+    # (local_scores, then the context) standardises a copy first: they must agree
+    model = fitted
+    if with_features:  # the final classifier reads the point's own features too
+        points, labels = street_scene(8000, seed=4)  # online: a batch final SVM this wide is slow
+        model = StackedLSHClassifier(bits=4, folds=3, context_with_features=True).partial_fit(points, labels, classes=np.arange(5))
+    points, _ = street_scene(8000, seed=5)
+    fused = model.decision_function(points)
+    staged = model._decision_by_stages(points, None, None)
+    np.testing.assert_allclose(fused, staged, rtol=1e-4, atol=1e-4)
+    assert (fused.argmax(axis=1) == staged.argmax(axis=1)).mean() > 0.999
