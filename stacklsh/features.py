@@ -142,8 +142,7 @@ def _column_ranges(query_keys, keys, starts, reach):
                     low_key, high_key = query_keys[v] + base - reach, query_keys[v] + base + reach
                     while lo < n_keys and keys[lo] < low_key:
                         lo += 1
-                    if hi < lo:
-                        hi = lo
+                    hi = max(hi, lo)
                     while hi < n_keys and keys[hi] <= high_key:
                         hi += 1
                     runs[v, c, 0] = starts[lo]
@@ -306,7 +305,7 @@ def _eigen_kernel(out, z, point_voxel, sums, zlo, zhi, scale):
     for v in prange(n_vox):
         n = sums[v, 0]
         mx, my, mz = sums[v, 1] / n, sums[v, 2] / n, sums[v, 3] / n
-        l3, l2, l1, nx, ny, nz, ax, ay, az = sym3_normal_and_axis(
+        l3, l2, l1, _, _, nz, _, _, az = sym3_normal_and_axis(
             sums[v, 4] / n - mx * mx, sums[v, 5] / n - mx * my, sums[v, 6] / n - mx * mz,
             sums[v, 7] / n - my * my, sums[v, 8] / n - my * mz, sums[v, 9] / n - mz * mz,
         )
