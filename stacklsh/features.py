@@ -26,7 +26,7 @@ Eigen and height features (the extended configuration)
     point, and the log count. Columns (x-y cells over all z) give the height above the lowest
     and below the highest point nearby, a stand-in for height above ground. A second, coarser
     spin image (1 m support, 8 x 8, at most 64 neighbours) is computed once per voxel of a
-    10 cm voxel-downsampled copy, from that copy, and shared by the voxel's points.
+    20 cm voxel-downsampled copy, from that copy, and shared by the voxel's points.
 """
 
 from __future__ import annotations
@@ -73,9 +73,9 @@ class FeatureConfig:
     def extended(cls) -> "FeatureConfig":
         return cls(
             name="extended",
-            # the coarse image is one per 10 cm voxel, from 64 neighbours at most: half the cost
-            # of one per point from 256, for -0.001 overall accuracy on Oakland
-            spins=(SpinImageConfig(), SpinImageConfig(radius=1.0, bins=8, max_neighbours=64, source_cell=0.1, per_voxel=True)),
+            # the coarse image is one per 20 cm voxel, from 64 neighbours at most; against 10 cm
+            # voxels: 0.6x the time, -0.0003 overall accuracy and -0.003 mean F1 on Oakland
+            spins=(SpinImageConfig(), SpinImageConfig(radius=1.0, bins=8, max_neighbours=64, source_cell=0.2, per_voxel=True)),
             eigen_scales=(0.25, 0.5, 1.0, 2.0),
             column_cells=(1.0, 4.0),
         )
@@ -367,6 +367,16 @@ def column_features(points: np.ndarray, cell: float, grid=None) -> np.ndarray:
     pv = grid.point_voxel
     z = points[:, 2]
     return np.column_stack([z - zlo[pv], zhi[pv] - z, np.log(n[pv])]).astype(np.float32)
+
+
+def locality_order(points: np.ndarray, config: FeatureConfig) -> np.ndarray:
+    """An order of the points, voxel by voxel of the first spin image's grid, in which the
+    feature kernels read and write memory in sequence. Features computed in it are those of
+    the input order up to which neighbours the thinning of dense supports keeps."""
+    points = np.asarray(points, dtype=np.float64)
+    if not config.spins or len(points) == 0:
+        return np.arange(len(points))
+    return build_grid(points, config.spins[0].radius / _SPIN_CELLS_PER_RADIUS).order
 
 
 def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()) -> tuple[np.ndarray, FeatureReport]:

@@ -14,7 +14,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import COLUMN_RADII, context_features
-from stacklsh.features import FeatureConfig, compute_features
+from stacklsh.features import FeatureConfig, compute_features, locality_order
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.sgd import fold_moments, single_learner_pass
@@ -389,7 +389,15 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         check_is_fitted(self)
         points, _ = check_cloud(points)
         clock = _Clock(timings)
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+        order = None
+        if point_features is None:
+            # work in voxel order: every kernel then writes the wide feature rows in sequence,
+            # where input order scatters them over memory; the scores go back at the end
+            order = locality_order(points, FeatureConfig.named(self.features))
+            points = points[order]
+            F = self.compute_features(points)[0]
+        else:
+            F = np.asarray(point_features, np.float32)
         clock("features")
         inv_scale = (1.0 / self.feature_scale_).astype(np.float32)  # as in _scaled
         feature_mean = self.feature_mean_.astype(np.float32)
@@ -397,14 +405,18 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         own = W[:, k:] if self.stacked and self.context_with_features else None
         scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
-        if not self.stacked:
+        if self.stacked:
+            ctx = context_features(points, scores, self.context_radii)
+            scores = ctx @ W[:, :k].T + b
+            if own is not None:
+                scores += own_term
+            clock("context")
+        scores = scores.astype(np.float32, copy=False)
+        if order is None:
             return scores
-        ctx = context_features(points, scores, self.context_radii)
-        out = ctx @ W[:, :k].T + b
-        if own is not None:
-            out += own_term
-        clock("context")
-        return out.astype(np.float32)
+        out = np.empty_like(scores)
+        out[order] = scores
+        return out
 
     def _final_weights(self):
         # the standardisation is folded into the final weights, and the point's own features

@@ -107,7 +107,8 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
 
             c.wait_for(classified, 10, "every labelled point to be counted")
             stages = {r["metric"]["stage"] for r in query(port, 'stacklsh_stage_seconds_count{role="hasher"}')}
-            assert stages == {"features", "hash", "local", "context", "total"}
+            # a linear table hashes and scores in one pass, timed as "local"
+            assert stages == {"features", "local", "context", "total"}
         finally:
             prom.terminate()
             prom.wait(timeout=30)
