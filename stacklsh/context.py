@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from stacklsh.grid import grids_for, voxel_neighbours
+from stacklsh.grid import GridCache
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
 COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)
@@ -66,7 +66,7 @@ def _gather_rows(out, first_column, per_voxel, point_voxel):
             out[i, first_column + c] = per_voxel[v, c]
 
 
-def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarray:
+def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: GridCache | None = None) -> np.ndarray:
     """Context rows: own scores, then the label shares of the cube of each radius, then those
     of the x-y columns.
 
@@ -76,6 +76,8 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarra
     scores : ndarray of shape (n, n_classes)
         Local scores of every point; a point's local label is their argmax.
     radii : sequence of float
+    grids : GridCache, optional
+        Grids of the centred cloud, shared with the feature stage.
 
     Examples
     --------
@@ -84,18 +86,23 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii) -> np.ndarra
     >>> context_features(pts, s, [0.5])[:, 2:4].tolist()
     [[0.5, 0.5], [0.5, 0.5], [0.0, 1.0]]
     """
-    points = np.asarray(points, dtype=np.float64)
-    points = points - points.mean(axis=0) if len(points) else points
+    if grids is not None:
+        if len(grids.points) != len(points):
+            raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
+    else:
+        points = np.asarray(points, dtype=np.float64)
+        grids = GridCache(points - points.mean(axis=0) if len(points) else points)
     scores = np.asarray(scores)
     n, c = scores.shape
     labels = scores.argmax(axis=1)
     # one float32 array, filled block by block: no wide float64 copy to stack and cast
     out = np.empty((n, c * (1 + len(radii) + len(COLUMN_RADII))), dtype=np.float32)
     out[:, :c] = scores
-    # doubling radii share one sort of the cloud (grid_ladder)
-    cubes = grids_for(points, [2.0 * r / 3.0 for r in radii]) if len(radii) else []
-    columns = grids_for(points, [2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
+    # doubling radii share one sort of the cloud (grid_ladder), and the eigen features' grids
+    # when the caller passes its cache
+    cubes = grids.grids([2.0 * r / 3.0 for r in radii]) if len(radii) else []
+    columns = grids.grids([2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
     for k, grid in enumerate(cubes + columns, start=1):
-        shares = _block_label_shares(labels, grid.order, grid.starts, voxel_neighbours(grid), c)
+        shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)
         _gather_rows(out, k * c, shares, grid.point_voxel)
     return out

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from stacklsh.grid import block_min_max, block_sums, build_grid, grids_for, voxel_downsample, voxel_neighbours
+from stacklsh.grid import GridCache, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
 from stacklsh.linalg3 import sym3_normal_and_axis
 
 
@@ -335,18 +335,19 @@ def _eigen_kernel(out, z, point_voxel, sums, zlo, zhi, scale):
         out[i, 12] = per_voxel[v, 9]
 
 
-def eigen_features(points: np.ndarray, scale: float, moments: np.ndarray | None = None, out: np.ndarray | None = None, grid=None) -> np.ndarray:
+def eigen_features(points: np.ndarray, scale: float, moments: np.ndarray | None = None, out: np.ndarray | None = None, grid=None, neighbours=None) -> np.ndarray:
     """The :data:`EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
 
     Every point of a voxel shares its 3 x 3 x 3 block, so the eigen decomposition runs once
     a voxel; only the point's own height is read per point. ``out``, float32 (n, 13) or a
     column slice of a wider array, receives them in place; ``grid``, the cloud's grid of edge
-    ``2 scale / 3``, saves building it.
+    ``2 scale / 3`` (and its ``neighbours``), saves building it.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     if grid is None:
         grid = build_grid(points, 2.0 * scale / 3.0)
-    neighbours = voxel_neighbours(grid)
+    if neighbours is None:
+        neighbours = voxel_neighbours(grid)
     sums = block_sums(grid, _moment_columns(points) if moments is None else moments, neighbours)
     zlo, zhi = block_min_max(grid, points[:, 2], neighbours)
     if out is None:
@@ -379,14 +380,21 @@ def locality_order(points: np.ndarray, config: FeatureConfig) -> np.ndarray:
     return build_grid(points, config.spins[0].radius / _SPIN_CELLS_PER_RADIUS).order
 
 
-def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()) -> tuple[np.ndarray, FeatureReport]:
+def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig(), *, grids: GridCache | None = None) -> tuple[np.ndarray, FeatureReport]:
     """All features of ``config`` for every point of a cloud, float32 of shape (n, n_features).
 
     Coordinates are centred on the cloud's mean first, so float64 moments stay exact on
-    georeferenced clouds.
+    georeferenced clouds. ``grids``, a :class:`~stacklsh.grid.GridCache` of the centred
+    cloud, shares its grids with later stages (the context).
     """
-    pts = np.asarray(points, dtype=np.float64)
-    pts = pts - pts.mean(axis=0)
+    if grids is not None:
+        if len(grids.points) != len(points):
+            raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
+        pts = grids.points
+    else:
+        pts = np.asarray(points, dtype=np.float64)
+        pts = pts - pts.mean(axis=0)
+        grids = GridCache(pts)
     widths = [s.bins**2 for s in config.spins] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
     # one allocation, each block written into its columns; zeroed here, in order, because the
     # spin kernels write rows out of order and fault fresh pages in one by one, slowly
@@ -402,11 +410,11 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
             sparse = int((counts < spin.min_neighbours).sum())
     if config.eigen_scales:
         moments = _moment_columns(pts)
-        for scale, grid in zip(config.eigen_scales, grids_for(pts, [2.0 * s / 3.0 for s in config.eigen_scales]), strict=True):
+        for scale, grid in zip(config.eigen_scales, grids.grids([2.0 * s / 3.0 for s in config.eigen_scales]), strict=True):
             a, b = next(block)
-            eigen_features(pts, scale, moments, out=F[:, a:b], grid=grid)
+            eigen_features(pts, scale, moments, out=F[:, a:b], grid=grid, neighbours=grids.neighbours(grid))
     if config.column_cells:
-        for cell, grid in zip(config.column_cells, grids_for(pts, config.column_cells, flat=True), strict=True):
+        for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True):
             a, b = next(block)
             F[:, a:b] = column_features(pts, cell, grid)
     return F, FeatureReport(sparse_points=sparse)

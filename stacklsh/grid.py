@@ -376,3 +376,44 @@ def grids_for(points: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGri
     base, levels = ladder
     grids = grid_ladder(points, base, levels, flat=flat)
     return [grids[k] for k in levels]
+
+
+class GridCache:
+    """The voxel grids of one centred cloud, by edge, for the stages of one inference to share.
+
+    The eigen features and the context ask for grids of the same edges (a 0.5 m scale and a
+    0.5 m radius both read voxels of 1/3 m). :meth:`prepare` builds every edge of a doubling
+    ladder from one sort; :meth:`grids` returns them (building what is missing) and
+    :meth:`neighbours` each grid's block table, computed once. It holds arrays of its one
+    cloud and nothing else: made per call, passed explicitly, dropped after.
+    """
+
+    def __init__(self, points: np.ndarray):
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        self._grids: dict[tuple[float, bool], VoxelGrid] = {}
+        self._neighbours: dict[tuple[float, bool], np.ndarray] = {}
+
+    @staticmethod
+    def _key(cell, flat):
+        return (round(float(cell), 12), bool(flat))
+
+    def prepare(self, cells, *, flat: bool = False) -> None:
+        """Build the grids of ``cells`` that are missing, one sort for a doubling ladder."""
+        missing = sorted({c for c in map(float, cells) if self._key(c, flat) not in self._grids})
+        if missing:
+            for cell, grid in zip(missing, grids_for(self.points, missing, flat=flat), strict=True):
+                self._grids[self._key(cell, flat)] = grid
+
+    def grids(self, cells, *, flat: bool = False) -> list[VoxelGrid]:
+        """The grid of every edge of ``cells`` (x-y columns when ``flat``)."""
+        self.prepare(cells, flat=flat)
+        return [self._grids[self._key(c, flat)] for c in cells]
+
+    def neighbours(self, grid: VoxelGrid) -> np.ndarray:
+        """:func:`voxel_neighbours` of one of this cache's grids, computed once."""
+        key = self._key(grid.cell[0], grid.cell[2] >= 1e6)
+        if self._grids.get(key) is not grid:
+            return voxel_neighbours(grid)
+        if key not in self._neighbours:
+            self._neighbours[key] = voxel_neighbours(grid)
+        return self._neighbours[key]

@@ -15,6 +15,7 @@ from sklearn.utils.validation import check_is_fitted
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import COLUMN_RADII, context_features
 from stacklsh.features import FeatureConfig, compute_features, locality_order
+from stacklsh.grid import GridCache
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.sgd import fold_moments, single_learner_pass
@@ -393,11 +394,16 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         if point_features is None:
             # work in voxel order: every kernel then writes the wide feature rows in sequence,
             # where input order scatters them over memory; the scores go back at the end
-            order = locality_order(points, FeatureConfig.named(self.features))
+            config = FeatureConfig.named(self.features)
+            order = locality_order(points, config)
             points = points[order]
-            F = self.compute_features(points)[0]
+            grids = GridCache(points - points.mean(axis=0))
+            # the eigen scales and the context radii in one doubling ladder: one sort
+            grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if self.stacked else []))
+            F = compute_features(points, config, grids=grids)[0]
         else:
             F = np.asarray(point_features, np.float32)
+            grids = None
         clock("features")
         inv_scale = (1.0 / self.feature_scale_).astype(np.float32)  # as in _scaled
         feature_mean = self.feature_mean_.astype(np.float32)
@@ -406,7 +412,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
         if self.stacked:
-            ctx = context_features(points, scores, self.context_radii)
+            ctx = context_features(points, scores, self.context_radii, grids=grids)
             scores = ctx @ W[:, :k].T + b
             if own is not None:
                 scores += own_term

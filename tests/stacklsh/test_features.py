@@ -137,3 +137,24 @@ def test_a_grid_ladder_groups_points_as_one_grid_per_edge(flat):
         ones = np.ones((len(points), 1))
         assert np.array_equal(block_sums(grid, ones, voxel_neighbours(grid))[grid.point_voxel],
                               block_sums(alone, ones)[alone.point_voxel])
+
+
+def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
+    from stacklsh.context import context_features
+    from stacklsh.grid import GridCache
+
+    points = RNG.uniform(-5, 5, (4000, 3))
+    scores = RNG.standard_normal((4000, 5)).astype(np.float32)
+    config = FeatureConfig.extended()
+    grids = GridCache(points - points.mean(axis=0))
+    # one ladder for the eigen scales and the context radii, as predict prepares it
+    grids.prepare([2 * s / 3 for s in config.eigen_scales] + [2 * r / 3 for r in (0.5, 1.0, 2.0, 4.0)])
+    shared, _ = compute_features(points, config, grids=grids)
+    fresh, _ = compute_features(points, config)
+    np.testing.assert_array_equal(shared, fresh)
+    with_cache = context_features(points, scores, (0.5, 1.0, 2.0, 4.0), grids=grids)
+    without = context_features(points, scores, (0.5, 1.0, 2.0, 4.0))
+    # the same voxels, up to a point that sits exactly on a voxel face (rounding)
+    assert (np.abs(with_cache - without).max(axis=1) < 1e-6).mean() > 0.999
+    with pytest.raises(ValueError, match="grid cache holds"):
+        compute_features(points[:10], config, grids=grids)
