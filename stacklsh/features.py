@@ -178,7 +178,10 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
                 k += 1
         d2 = np.empty(n_cand)
         inside = np.empty(n_cand, dtype=np.int64)
-        offsets = np.empty((max_nb, 3))
+        ox = np.empty(max_nb)  # the thinned neighbours' offsets about the query
+        oy = np.empty(max_nb)
+        oz = np.empty(max_nb)
+        cell_of = np.empty(max_nb, dtype=np.int64)
         for t in range(query_starts[v], query_starts[v + 1]):
             i = query_order[t]
             px, py, pz = queries[i, 0], queries[i, 1], queries[i, 2]
@@ -196,14 +199,16 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
             # dense supports are thinned evenly: every stride-th neighbour; offsets about p
             stride = (cnt + max_nb - 1) // max_nb
             m = 0
-            s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
             for k in range(0, cnt, stride):
                 j = inside[k]
-                ex = sorted_source[j, 0] - px
-                ey = sorted_source[j, 1] - py
-                ez = sorted_source[j, 2] - pz
-                offsets[m, 0], offsets[m, 1], offsets[m, 2] = ex, ey, ez
+                ox[m] = sorted_source[j, 0] - px
+                oy[m] = sorted_source[j, 1] - py
+                oz[m] = sorted_source[j, 2] - pz
                 m += 1
+            # the moments in SIMD lanes (fastmath lets the sums reassociate)
+            s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+            for t2 in range(m):
+                ex, ey, ez = ox[t2], oy[t2], oz[t2]
                 s0 += ex
                 s1 += ey
                 s2 += ez
@@ -224,14 +229,18 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
                 )
                 if nz < 0 or (nz == 0 and nx < 0):
                     nx, ny, nz = -nx, -ny, -nz
-            weight = np.float32(1.0 / m)
+            # the cells first, in SIMD lanes (no store in the loop depends on another), then
+            # the scattered additions
             for t2 in range(m):
-                ex, ey, ez = offsets[t2, 0], offsets[t2, 1], offsets[t2, 2]
+                ex, ey, ez = ox[t2], oy[t2], oz[t2]
                 beta = nx * ex + ny * ey + nz * ez
                 alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
-                ia = min(int(alpha * inv_a), bins - 1)
-                ib = min(max(int((beta + radius) * inv_b), 0), bins - 1)
-                images[i, ia * bins + ib] += weight
+                ia = min(np.int64(alpha * inv_a), bins - 1)
+                ib = min(max(np.int64((beta + radius) * inv_b), 0), bins - 1)
+                cell_of[t2] = ia * bins + ib
+            weight = np.float32(1.0 / m)
+            for t2 in range(m):
+                images[i, cell_of[t2]] += weight
     return counts
 
 
