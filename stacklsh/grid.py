@@ -371,7 +371,7 @@ def grids_for(points: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGri
     """A grid for each voxel edge of ``cells``: one sort for a doubling ladder
     (:func:`grid_ladder`), else one :func:`build_grid` each. ``flat``: x-y columns."""
     ladder = ladder_levels(cells)
-    if ladder is None:
+    if ladder is None or len(points) == 0:
         return [build_grid(points, (c, c, 1e9) if flat else c) for c in cells]
     base, levels = ladder
     grids = grid_ladder(points, base, levels, flat=flat)

@@ -385,9 +385,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         codes and the local scores; with k-NN and majority tables "hash" apart), "context"
         (the neighbourhood distributions and the final classifier).
         """
+        check_is_fitted(self)
         if not hasattr(self.table_, "fused_scores"):
             return self._decision_by_stages(points, point_features, timings)
-        check_is_fitted(self)
         points, _ = check_cloud(points)
         clock = _Clock(timings)
         order = None

@@ -128,3 +128,10 @@ def test_fused_inference_scores_as_the_stage_by_stage_path(fitted, with_features
     staged = model._decision_by_stages(points, None, None)
     np.testing.assert_allclose(fused, staged, rtol=1e-4, atol=1e-4)
     assert (fused.argmax(axis=1) == staged.argmax(axis=1)).mean() > 0.999
+
+
+def test_an_unfitted_model_says_so():
+    from sklearn.exceptions import NotFittedError
+
+    with pytest.raises(NotFittedError):
+        StackedLSHClassifier().predict(np.zeros((10, 3)))
