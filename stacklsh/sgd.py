@@ -59,11 +59,13 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, starts, p
                 scale = 1.0
             for c in range(n_classes):
                 sign = 1.0 if label == c else -1.0
-                s = 0.0
+                # float32 sums and steps: the rows and weights are float32, and mixing in
+                # float64 would convert every element (half the SIMD lanes)
+                s = np.float32(0.0)
                 for j in range(d):
                     s += W[c, j] * x[j]
                 if sign * (scale * s + b[c]) < 1.0:
-                    step = eta * sign / scale
+                    step = np.float32(eta * sign / scale)
                     for j in range(d):
                         W[c, j] += step * x[j]
                     b[c] += eta * sign
@@ -72,9 +74,10 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, starts, p
             if t % AVERAGE_EVERY == 0:
                 k = t // AVERAGE_EVERY
                 mix = 1.0 / k
+                mix32, scale32 = np.float32(mix), np.float32(scale)
                 for c in range(n_classes):
                     for j in range(d):
-                        A[c, j] += mix * (scale * W[c, j] - A[c, j])
+                        A[c, j] += mix32 * (scale32 * W[c, j] - A[c, j])
                     a[c] += mix * (b[c] - a[c])
         for c in range(n_classes):
             for j in range(d):
