@@ -211,10 +211,11 @@ class LinearTable:
         if not hasattr(self, "coef_"):
             self._allocate(n_slots, X.shape[1])
         self._grow(n_slots)
-        learners, rows = self.learner_pairs(folds, codes, masks, slot_of_code, with_global=with_global)
-        rank = np.random.default_rng(seed).permutation(len(X))
-        order = np.lexsort((rank[rows], learners))
-        learners, rows = learners[order], rows[order]
+        # pairs made in a shuffled row order stay in it for each learner (the kernel groups
+        # them by learner with a stable counting sort): no sort of the pairs by rank
+        shuffled = np.random.default_rng(seed).permutation(len(X))
+        learners, rows = self.learner_pairs(folds[shuffled], codes[shuffled], masks, slot_of_code, with_global=with_global)
+        rows = shuffled[rows]
         if not hasattr(self, "sgd_coef_"):  # go on from the batch solution (or the fresh zeros)
             self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
         hinge_sgd_pass(self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, learners, rows, self.alpha)

@@ -85,6 +85,22 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, starts, p
         steps[L] = t
 
 
+@njit(cache=True, nogil=True)
+def _stable_group_order(keys, n_keys):
+    # a counting sort: the pairs of each learner together, in the order they were given
+    # (np.argsort(kind="stable") on int64 is a timsort, ~30x slower for millions of pairs)
+    counts = np.zeros(n_keys + 1, dtype=np.int64)
+    for k in keys:
+        counts[k + 1] += 1
+    for i in range(n_keys):
+        counts[i + 1] += counts[i]
+    order = np.empty(keys.shape[0], dtype=np.int64)
+    for i in range(keys.shape[0]):
+        order[counts[keys[i]]] = i
+        counts[keys[i]] += 1
+    return order
+
+
 def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_learner, pair_row, alpha):
     """One SGD pass, in place, of the learners ``pair_learner`` over the rows ``pair_row``.
 
@@ -119,7 +135,9 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_l
     if len(pair_learner) == 0:
         return
     pair_learner = np.asarray(pair_learner, dtype=np.int64)
-    order = np.argsort(pair_learner, kind="stable")
+    if pair_learner.min() < 0 or pair_learner.max() >= coef.shape[0]:
+        raise ValueError(f"learner indices must lie in 0..{coef.shape[0] - 1}")
+    order = _stable_group_order(pair_learner, coef.shape[0])
     pair_learner, pair_row = pair_learner[order], np.asarray(pair_row, dtype=np.int64)[order]
     starts = np.concatenate([[0], np.flatnonzero(np.diff(pair_learner)) + 1, [len(pair_learner)]]).astype(np.int64)
     _hinge_pass(

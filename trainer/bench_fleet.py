@@ -31,7 +31,7 @@ import numpy as np
 from stacklsh.io import save_model
 from stacklsh.synthetic import street_scene
 from trainer.evaluate import BEST, model_for
-from trainer.localfleet import running_fleet
+from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
 
 
@@ -77,7 +77,8 @@ def http_latency(client, cloud, repeat: int) -> dict:
     return {"points": len(cloud), "requests": repeat, "ok": len(times), **percentiles(times)}
 
 
-def training_throughput(client, clouds, repeat: int) -> dict:
+def training_throughput(client, clouds, repeat: int, fleet_pid: int | None = None) -> dict:
+    cpu_before = cpu_seconds_by_role(fleet_pid) if fleet_pid else {}
     base = client.model_info()["points_learned"]
     total = 0
     start = time.perf_counter()
@@ -88,7 +89,10 @@ def training_throughput(client, clouds, repeat: int) -> dict:
     published = time.perf_counter() - start
     client.wait_for(lambda: client.model_info()["points_learned"] >= base + total, 900, f"{total} points learned", poll_s=0.1)
     seconds = time.perf_counter() - start
-    return {"clouds": repeat, "points": total, "publish_seconds": published, "seconds": seconds, "points_per_second": total / seconds}
+    # where the time went: CPU seconds of each role of the fleet while it learned
+    cpu = {role: round(t - cpu_before.get(role, 0.0), 2) for role, t in cpu_seconds_by_role(fleet_pid).items()} if fleet_pid else {}
+    return {"clouds": repeat, "points": total, "publish_seconds": published, "seconds": seconds, "points_per_second": total / seconds,
+            "cpu_seconds_by_role": cpu}
 
 
 def main(argv=None) -> int:
@@ -127,7 +131,7 @@ def main(argv=None) -> int:
             report["http"] = http_latency(c, scans[1], args.http_repeat)
             print(json.dumps(report["http"]))
             print(f"training: {args.train_clouds} labelled clouds of {args.points:,} points")
-            report["train"] = training_throughput(c, train, args.train_clouds)
+            report["train"] = training_throughput(c, train, args.train_clouds, fleet.process.pid)
             print(json.dumps(report["train"]))
             report["fleet_model"] = c.model_info()
     floors = {"scan_p99_ms<=500": (report["scan"]["p99_ms"] or 1e9) <= 500, "no_scan_dropped": report["scan"]["dropped"] == 0,

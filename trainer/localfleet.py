@@ -38,6 +38,25 @@ def child_pids(pid: int) -> set[int]:
     return out
 
 
+def cpu_seconds_by_role(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) used so far by the descendants of ``pid``, summed by role:
+    the word after ``cli.main`` on their command line (``hasher``, ``learner``, ...)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for child in child_pids(pid):
+        try:
+            argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+            fields = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        words = [a.decode(errors="replace") for a in argv if a]
+        role = words[words.index("cli.main") + 1] if "cli.main" in words[:-1] else Path(words[0]).name if words else "?"
+        if role == "learner" and "--role" in words[:-1]:
+            role = f"learner-{words[words.index('--role') + 1]}"
+        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

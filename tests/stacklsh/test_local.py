@@ -1,6 +1,7 @@
 """Local learner tables: out-of-fold learners never see the rows they label."""
 
 import numpy as np
+import pytest
 
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, expand_ball
@@ -97,3 +98,13 @@ def test_online_knn_index_follows_slots_not_codes():
     table.partial_fit(X[1500:], y[1500:], folds[1500:], codes[1500:], masks, reversed_slots, n_slots)
     full = table.scores(X, reversed_slots[codes], None).argmax(axis=1)
     assert (full == y).mean() == 1.0
+
+
+def test_sgd_groups_pairs_by_learner_keeping_their_order():
+    from stacklsh.sgd import _stable_group_order, hinge_sgd_pass
+
+    keys = np.random.default_rng(3).integers(0, 7, 5000)
+    assert np.array_equal(_stable_group_order(keys, 7), np.argsort(keys, kind="stable"))
+    coef, b, steps = np.zeros((2, 3, 4), np.float32), np.zeros((2, 3), np.float32), np.zeros(2, np.int64)
+    with pytest.raises(ValueError, match="learner indices"):
+        hinge_sgd_pass(coef, b, coef.copy(), b.copy(), steps, np.ones((1, 4), np.float32), np.zeros(1, np.int64), np.array([2]), np.array([0]), 0.1)
