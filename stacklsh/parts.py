@@ -23,6 +23,7 @@ import msgpack
 import numpy as np
 
 from stacklsh.classes import UNLABELLED
+from stacklsh.context import context_features
 from stacklsh.local import FULL, LinearTable
 from stacklsh.snapshot import MAX_ARRAY_BYTES, SnapshotError, decode_array, encode_array
 from stacklsh.sgd import fold_moments, single_learner_pass
@@ -336,7 +337,9 @@ class ContextLearner:
         elif rows.shape[1] != self.moments.shape[1]:
             raise ValueError(f"context rows of {rows.shape[1]} columns, the stacker has {self.moments.shape[1]}")
         mean, scale = fold_moments(self.moments, rows)
-        scaled = ((rows - mean) / scale).astype(np.float32)
+        # in float32 throughout: float64 temporaries of a wide batch cost more than the SGD
+        scaled = np.subtract(rows, mean.astype(np.float32), dtype=np.float32)
+        scaled *= (1.0 / scale).astype(np.float32)
         single_learner_pass(self.state, scaled, y.astype(np.int64), self.alpha, [self.seed, self.rows_learned])
         self.rows_learned += len(y)
 
@@ -469,4 +472,6 @@ def context_rows(model, points, Xs, codes, folds, train):
     """Out-of-fold context rows of the labelled points, with the learners of ``model``."""
     point_folds_ = np.where(train, folds, FULL)
     scores = model.table_.scores(Xs, model.slot_of_code_[codes], point_folds_)
-    return model._context(np.asarray(points, np.float64), scores, Xs)[train]
+    # the labelled rows picked before the point's own features join them: one narrow copy
+    C = context_features(np.asarray(points, np.float64), scores, model.context_radii)[train]
+    return np.hstack([C, Xs[train]]) if model.context_with_features else C

@@ -226,7 +226,7 @@ class Hasher:
             except (ValueError, SnapshotError) as exc:
                 log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
             else:
-                msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(C.astype(np.float32)), "labels": encode_array(y)}
+                msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(C.astype(np.float32, copy=False)), "labels": encode_array(y)}
                 self.session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
                 self.stats.add("context_rows_sent", len(y))
         else:
