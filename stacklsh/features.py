@@ -396,6 +396,8 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
     georeferenced clouds. ``grids``, a :class:`~stacklsh.grid.GridCache` of the centred
     cloud, shares its grids with later stages (the context).
     """
+    if len(points) == 0:
+        raise ValueError("the cloud is empty: no features to compute")
     if grids is not None:
         if len(grids.points) != len(points):
             raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")

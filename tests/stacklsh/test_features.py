@@ -158,3 +158,8 @@ def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
     assert (np.abs(with_cache - without).max(axis=1) < 1e-6).mean() > 0.999
     with pytest.raises(ValueError, match="grid cache holds"):
         compute_features(points[:10], config, grids=grids)
+
+
+def test_an_empty_cloud_is_refused_clearly():
+    with pytest.raises(ValueError, match="empty"):
+        compute_features(np.zeros((0, 3)), FeatureConfig.extended())
