@@ -100,7 +100,7 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: Gr
     out[:, :c] = scores
     # doubling radii share one sort of the cloud (grid_ladder), and the eigen features' grids
     # when the caller passes its cache
-    cubes = grids.grids([2.0 * r / 3.0 for r in radii]) if len(radii) else []
+    cubes = grids.grids([2.0 * r / 3.0 for r in radii])
     columns = grids.grids([2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
     for k, grid in enumerate(cubes + columns, start=1):
         shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)

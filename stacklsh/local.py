@@ -254,20 +254,21 @@ class LinearTable:
     # -- scoring ---------------------------------------------------------------------------
     def scores(self, X, slots, folds=None):
         """Scores of every row by the learner of its slot and fold (``None``: full learners)."""
-        idx = learner_index(slots, folds, self.folds)
+        idx = self._serving(learner_index(slots, folds, self.folds))
+        return _linear_scores(np.ascontiguousarray(X, dtype=np.float32), idx, self.coef_, self.intercept_)
+
+    def _serving(self, idx):
         # a learner that saw nothing defers to the global learner of the same fold
         empty = self.n_seen_[idx] == 0
         idx[empty] = idx[empty] % (self.folds + 1)
-        return _linear_scores(np.ascontiguousarray(X, dtype=np.float32), idx, self.coef_, self.intercept_)
+        return idx
 
     def fused_scores(self, F, mean, inv_scale, hyperplanes, slot_of_code, extra_coef=None):
         """Scores of the full learners straight from unscaled features ``F``: standardise
         (``(F - mean) * inv_scale``), hash, and score each row in one pass, never writing the
         standardised rows. Returns the scores and ``Xs @ extra_coef.T`` (zero columns when
         ``extra_coef`` is None). The same labels as :meth:`scores` on the standardised rows."""
-        learner_of_code = learner_index(slot_of_code, None, self.folds)
-        empty = self.n_seen_[learner_of_code] == 0
-        learner_of_code[empty] = learner_of_code[empty] % (self.folds + 1)
+        learner_of_code = self._serving(learner_index(slot_of_code, None, self.folds))
         d = F.shape[1]
         extra_coef = np.zeros((0, d), np.float32) if extra_coef is None else np.ascontiguousarray(extra_coef, np.float32)
         return _fused_scores(
