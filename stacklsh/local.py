@@ -211,33 +211,35 @@ class LinearTable:
         if not hasattr(self, "coef_"):
             self._allocate(n_slots, X.shape[1])
         self._grow(n_slots)
-        # pairs made in a shuffled row order stay in it for each learner (the kernel groups
-        # them by learner with a stable counting sort): no sort of the pairs by rank
+        # each slot's rows in one shuffled order (expand_ball keeps row order within a code)
         shuffled = np.random.default_rng(seed).permutation(len(X))
-        learners, rows = self.learner_pairs(folds[shuffled], codes[shuffled], masks, slot_of_code, with_global=with_global)
-        rows = shuffled[rows]
+        group_slot, group_starts, ranks = self.slot_groups(codes[shuffled], masks, slot_of_code, with_global=with_global)
         if not hasattr(self, "sgd_coef_"):  # go on from the batch solution (or the fresh zeros)
             self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
-        hinge_sgd_pass(self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, learners, rows, self.alpha)
+        hinge_sgd_pass(
+            self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, folds,
+            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha,
+        )
         return self
 
-    def learner_pairs(self, folds, codes, masks, slot_of_code, with_global=True):
-        """(learner, row) of every update a batch makes: the global slot and the populated slots
-        of each row's ball, each with every fold learner but the row's own fold, and the full one."""
+    @staticmethod
+    def slot_groups(codes, masks, slot_of_code, with_global=True):
+        """The rows each slot learns: the global slot 0 every row, a populated slot the rows
+        of its ball. Returns (slots, starts, rows): slot ``slots[g]`` learns ``rows[starts[g]:
+        starts[g + 1]]``, in row order."""
         ball_rows, ball_codes = expand_ball(codes, masks)
         slots = slot_of_code[ball_codes]
         keep = slots > 0
         rows, slots = ball_rows[keep], slots[keep]
+        # expand_ball sorts by code, and a populated code has a slot of its own: runs of one slot
+        bounds = np.flatnonzero(np.diff(slots)) + 1
+        group_slot = slots[np.r_[0, bounds]] if len(slots) else np.zeros(0, np.int64)
+        starts = np.r_[0, bounds, len(slots)] if len(slots) else np.zeros(1, np.int64)
         if with_global:
             rows = np.concatenate([np.arange(len(codes)), rows])
-            slots = np.concatenate([np.zeros(len(codes), np.int64), slots])
-        per = self.folds + 1
-        learners, members = [], []
-        for f in range(per):
-            sel = slice(None) if f == self.folds else folds[rows] != f
-            learners.append(slots[sel] * per + f)
-            members.append(rows[sel])
-        return np.concatenate(learners), np.concatenate(members)
+            group_slot = np.r_[0, group_slot]
+            starts = np.r_[0, starts + len(codes)]
+        return group_slot.astype(np.int64), starts.astype(np.int64), rows.astype(np.int64)
 
     def _grow(self, n_slots):
         per = self.folds + 1

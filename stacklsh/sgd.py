@@ -2,8 +2,9 @@
 
 scikit-learn's ``SGDClassifier.partial_fit`` costs a Python call per learner and batch; a
 table of 256 codes x 6 fold learners made that the whole cost of online learning. Here every
-learner is a row of one array, the (learner, row) pairs of a batch are sorted by learner, and
-one compiled kernel, parallel over learners, runs plain SGD over each learner's rows:
+learner is a row of one array, the rows of a batch are grouped by slot (code), and one
+compiled kernel, parallel over slots, runs plain SGD for each learner of a slot (its fold
+learners and the full one) over the slot's rows:
 
     w <- (1 - eta * alpha) w + eta * y x   when  y (w . x + b) < 1,   per class (y = +-1)
 
@@ -35,74 +36,73 @@ def optimal_t0(alpha: float) -> float:
 
 
 @njit(cache=True, parallel=True, fastmath=True, nogil=True)
-def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, starts, pair_learner, pair_row, alpha, t0):
-    n_groups = len(starts) - 1
+def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, t0):
+    # a group is one slot's rows: each row, read once, steps every fold learner of the slot
+    # but its own fold's, and the full one, while it is hot in cache (by learner, each row was
+    # read from memory once per learner: the pass was bound by memory, not by arithmetic)
+    per = n_folds + 1
     n_classes, d = coef.shape[1], coef.shape[2]
-    for g in prange(n_groups):
-        lo, hi = starts[g], starts[g + 1]
-        L = pair_learner[lo]
-        W = coef[L]
-        b = intercept[L]
-        A = avg_coef[L]
-        a = avg_intercept[L]
-        t = steps[L]
-        scale = 1.0
-        for p in range(lo, hi):
-            x = X[pair_row[p]]
-            label = y[pair_row[p]]
-            eta = 1.0 / (alpha * (t0 + t))
-            scale *= 1.0 - eta * alpha
-            if scale < 1e-6:  # fold the scale back before it underflows
+    for g in prange(group_slot.shape[0]):
+        first = group_slot[g] * per
+        scales = np.ones(per)
+        ts = steps[first:first + per].copy()
+        for p in range(group_starts[g], group_starts[g + 1]):
+            r = group_rows[p]
+            x = X[r]
+            label = y[r]
+            own = row_fold[r]
+            for f in range(per):
+                if f == own and f < n_folds:
+                    continue
+                L = first + f
+                W = coef[L]
+                b = intercept[L]
+                t = ts[f]
+                eta = 1.0 / (alpha * (t0 + t))
+                scale = scales[f] * (1.0 - eta * alpha)
+                if scale < 1e-6:  # fold the scale back before it underflows
+                    for c in range(n_classes):
+                        for j in range(d):
+                            W[c, j] *= scale
+                    scale = 1.0
                 for c in range(n_classes):
+                    sign = 1.0 if label == c else -1.0
+                    # float32 sums and steps: the rows and weights are float32, and mixing in
+                    # float64 would convert every element (half the SIMD lanes)
+                    s = np.float32(0.0)
                     for j in range(d):
-                        W[c, j] *= scale
-                scale = 1.0
+                        s += W[c, j] * x[j]
+                    if sign * (scale * s + b[c]) < 1.0:
+                        step = np.float32(eta * sign / scale)
+                        for j in range(d):
+                            W[c, j] += step * x[j]
+                        b[c] += eta * sign
+                t += 1
+                # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY steps
+                if t % AVERAGE_EVERY == 0:
+                    A = avg_coef[L]
+                    a = avg_intercept[L]
+                    mix = 1.0 / (t // AVERAGE_EVERY)
+                    mix32, scale32 = np.float32(mix), np.float32(scale)
+                    for c in range(n_classes):
+                        for j in range(d):
+                            A[c, j] += mix32 * (scale32 * W[c, j] - A[c, j])
+                        a[c] += mix * (b[c] - a[c])
+                scales[f] = scale
+                ts[f] = t
+        for f in range(per):
+            W = coef[first + f]
             for c in range(n_classes):
-                sign = 1.0 if label == c else -1.0
-                # float32 sums and steps: the rows and weights are float32, and mixing in
-                # float64 would convert every element (half the SIMD lanes)
-                s = np.float32(0.0)
                 for j in range(d):
-                    s += W[c, j] * x[j]
-                if sign * (scale * s + b[c]) < 1.0:
-                    step = np.float32(eta * sign / scale)
-                    for j in range(d):
-                        W[c, j] += step * x[j]
-                    b[c] += eta * sign
-            t += 1
-            # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY steps
-            if t % AVERAGE_EVERY == 0:
-                k = t // AVERAGE_EVERY
-                mix = 1.0 / k
-                mix32, scale32 = np.float32(mix), np.float32(scale)
-                for c in range(n_classes):
-                    for j in range(d):
-                        A[c, j] += mix32 * (scale32 * W[c, j] - A[c, j])
-                    a[c] += mix * (b[c] - a[c])
-        for c in range(n_classes):
-            for j in range(d):
-                W[c, j] *= scale
-        steps[L] = t
+                    W[c, j] *= scales[f]
+            steps[first + f] = ts[f]
 
 
-@njit(cache=True, nogil=True)
-def _stable_group_order(keys, n_keys):
-    # a counting sort: the pairs of each learner together, in the order they were given
-    # (np.argsort(kind="stable") on int64 is a timsort, ~30x slower for millions of pairs)
-    counts = np.zeros(n_keys + 1, dtype=np.int64)
-    for k in keys:
-        counts[k + 1] += 1
-    for i in range(n_keys):
-        counts[i + 1] += counts[i]
-    order = np.empty(keys.shape[0], dtype=np.int64)
-    for i in range(keys.shape[0]):
-        order[counts[keys[i]]] = i
-        counts[keys[i]] += 1
-    return order
+def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha):
+    """One SGD pass, in place, of the learners of the slots ``group_slot`` over their rows.
 
-
-def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_learner, pair_row, alpha):
-    """One SGD pass, in place, of the learners ``pair_learner`` over the rows ``pair_row``.
+    Slot ``s`` has ``n_folds + 1`` learners, ``s * (n_folds + 1) + f``: fold learner ``f`` learns
+    the slot's rows outside fold ``f``, and the last (the full one) all of them.
 
     Parameters
     ----------
@@ -116,9 +116,12 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_l
     X : float32 ndarray of shape (n, d)
     y : int ndarray of shape (n,)
         Class indices 0 .. n_classes - 1.
-    pair_learner, pair_row : int ndarrays of the same length
-        Learner ``pair_learner[p]`` learns row ``pair_row[p]``; each learner sees its rows in
-        the order they are given (shuffle them first).
+    row_fold : int ndarray of shape (n,)
+        The fold of each row (a negative fold: in no fold, learnt by every learner).
+    group_slot, group_starts, group_rows : int ndarrays
+        Group ``g`` is slot ``group_slot[g]`` learning rows ``group_rows[group_starts[g]:
+        group_starts[g + 1]]``, in that order (shuffle them first). A slot is in one group.
+    n_folds : int
     alpha : float
         L2 regularisation (scikit-learn's ``alpha``).
 
@@ -128,21 +131,23 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, pair_l
     >>> y = np.array([1, 0] * 50)
     >>> coef, b, steps = np.zeros((1, 2, 2), np.float32), np.zeros((1, 2), np.float32), np.zeros(1, np.int64)
     >>> avg, avg_b = coef.copy(), b.copy()
-    >>> hinge_sgd_pass(coef, b, avg, avg_b, steps, X, y, np.zeros(100, np.int64), np.arange(100), 1e-3)
+    >>> one_group = np.array([0]), np.array([0, 100]), np.arange(100)
+    >>> hinge_sgd_pass(coef, b, avg, avg_b, steps, X, y, np.zeros(100, np.int64), *one_group, 0, 1e-3)
     >>> bool(avg[0, 1, 0] > 0 > avg[0, 0, 0]), int(steps[0])
     (True, 100)
     """
-    if len(pair_learner) == 0:
+    group_slot = np.asarray(group_slot, dtype=np.int64)
+    if len(group_slot) == 0:
         return
-    pair_learner = np.asarray(pair_learner, dtype=np.int64)
-    if pair_learner.min() < 0 or pair_learner.max() >= coef.shape[0]:
-        raise ValueError(f"learner indices must lie in 0..{coef.shape[0] - 1}")
-    order = _stable_group_order(pair_learner, coef.shape[0])
-    pair_learner, pair_row = pair_learner[order], np.asarray(pair_row, dtype=np.int64)[order]
-    starts = np.concatenate([[0], np.flatnonzero(np.diff(pair_learner)) + 1, [len(pair_learner)]]).astype(np.int64)
+    per = n_folds + 1
+    if group_slot.min() < 0 or (group_slot.max() + 1) * per > coef.shape[0]:
+        raise ValueError(f"slots must lie in 0..{coef.shape[0] // per - 1}")
+    if len(np.unique(group_slot)) != len(group_slot):
+        raise ValueError("a slot may be in one group only (its learners run in one thread)")
     _hinge_pass(
         coef, intercept, avg_coef, avg_intercept, steps, np.ascontiguousarray(X, dtype=np.float32), np.asarray(y, dtype=np.int64),
-        starts, pair_learner, pair_row, float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha),
+        np.asarray(row_fold, dtype=np.int64), group_slot, np.asarray(group_starts, dtype=np.int64), np.asarray(group_rows, dtype=np.int64),
+        int(n_folds), float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha),
     )
 
 
@@ -164,5 +169,6 @@ def single_learner_pass(state: dict, X, y, alpha: float, seed) -> None:
     coef, intercept = state["coef"][None].copy(), state["intercept"][None].copy()
     steps = np.array([state["steps"]], np.int64)
     order = np.random.default_rng(seed).permutation(len(y))
-    hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, X, y, np.zeros(len(y), np.int64), order, alpha)
+    one_group = np.zeros(1, np.int64), np.array([0, len(y)]), order
+    hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, X, y, np.zeros(len(y), np.int64), *one_group, 0, alpha)
     state.update(sgd_coef=sgd_coef[0], sgd_intercept=sgd_intercept[0], coef=coef[0], intercept=intercept[0], steps=int(steps[0]))

@@ -100,11 +100,39 @@ def test_online_knn_index_follows_slots_not_codes():
     assert (full == y).mean() == 1.0
 
 
-def test_sgd_groups_pairs_by_learner_keeping_their_order():
-    from stacklsh.sgd import _stable_group_order, hinge_sgd_pass
+def test_sgd_pass_by_slot_equals_each_learner_alone():
+    """Every learner of a slot steps through the slot's rows outside its fold, in their order,
+    exactly as it would alone; a slot in no group is left as it was."""
+    from stacklsh.sgd import hinge_sgd_pass
 
-    keys = np.random.default_rng(3).integers(0, 7, 5000)
-    assert np.array_equal(_stable_group_order(keys, 7), np.argsort(keys, kind="stable"))
+    rng = np.random.default_rng(3)
+    n_folds, per, c, d = 3, 4, 3, 5
+    X = rng.standard_normal((400, d)).astype(np.float32)
+    y, row_fold = rng.integers(0, c, 400), rng.integers(0, n_folds, 400)
+    rows_of = {0: rng.permutation(400), 2: rng.permutation(400)[:150]}
+    coef, b, steps = np.zeros((3 * per, c, d), np.float32), np.zeros((3 * per, c), np.float32), np.zeros(3 * per, np.int64)
+    avg, avg_b = coef.copy(), b.copy()
+    slots = np.array([2, 0])
+    hinge_sgd_pass(coef, b, avg, avg_b, steps, X, y, row_fold, slots, np.array([0, 150, 550]), np.r_[rows_of[2], rows_of[0]], n_folds, 0.01)
+    assert not coef[per:2 * per].any() and not steps[per:2 * per].any()
+    for slot, rows in rows_of.items():
+        for f in range(per):
+            mine = rows if f == n_folds else rows[row_fold[rows] != f]
+            one = [np.zeros((1, c, d), np.float32), np.zeros((1, c), np.float32), np.zeros((1, c, d), np.float32), np.zeros((1, c), np.float32), np.zeros(1, np.int64)]
+            hinge_sgd_pass(*one, X, y, row_fold, [0], [0, len(mine)], mine, 0, 0.01)
+            L = slot * per + f
+            assert steps[L] == len(mine) == one[4][0]
+            np.testing.assert_allclose(coef[L], one[0][0], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(avg[L], one[2][0], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(avg_b[L], one[3][0], rtol=1e-5, atol=1e-6)
+
+
+def test_sgd_pass_refuses_unknown_or_repeated_slots():
+    from stacklsh.sgd import hinge_sgd_pass
+
     coef, b, steps = np.zeros((2, 3, 4), np.float32), np.zeros((2, 3), np.float32), np.zeros(2, np.int64)
-    with pytest.raises(ValueError, match="learner indices"):
-        hinge_sgd_pass(coef, b, coef.copy(), b.copy(), steps, np.ones((1, 4), np.float32), np.zeros(1, np.int64), np.array([2]), np.array([0]), 0.1)
+    X, y, fold = np.ones((1, 4), np.float32), np.zeros(1, np.int64), np.zeros(1, np.int64)
+    with pytest.raises(ValueError, match="slots must lie"):
+        hinge_sgd_pass(coef, b, coef.copy(), b.copy(), steps, X, y, fold, [2], [0, 1], [0], 0, 0.1)
+    with pytest.raises(ValueError, match="one group only"):
+        hinge_sgd_pass(coef, b, coef.copy(), b.copy(), steps, X, y, fold, [1, 1], [0, 1, 1], [0], 0, 0.1)
