@@ -169,11 +169,12 @@ def cmd_router(args) -> int:
 def cmd_learner(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.learner import Learner
-    from worker.runtime import setup_logging, stop_on_signals
+    from worker.runtime import setup_logging, share_cores, stop_on_signals
     from worker.settings import LearnerSettings, from_args
 
     s = from_args(LearnerSettings, args)
     setup_logging("learner", s.log_level)
+    share_cores()
     shard, shards = parse_fraction(s.shard, "--shard")
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         learner = Learner(
@@ -188,11 +189,12 @@ def cmd_learner(args) -> int:
 def cmd_hasher(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.hasher import Hasher, default_params
-    from worker.runtime import setup_logging, stop_on_signals
+    from worker.runtime import setup_logging, share_cores, stop_on_signals
     from worker.settings import HasherSettings, from_args
 
     s = from_args(HasherSettings, args)
     setup_logging("hasher", s.log_level)
+    share_cores()
     member, members = parse_fraction(s.member, "--member")
     params = default_params()
     if s.bits is not None:
@@ -206,7 +208,7 @@ def cmd_hasher(args) -> int:
 
 def cmd_gateway(args) -> int:
     from service.gateway import GatewaySettings, serve
-    from worker.runtime import setup_logging
+    from worker.runtime import setup_logging, share_cores
 
     given = {}
     if args.http:
@@ -219,6 +221,7 @@ def cmd_gateway(args) -> int:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
+    share_cores()
     serve(settings)
     return 0
 

@@ -151,6 +151,9 @@ def _column_ranges(query_keys, keys, starts, reach):
     return runs
 
 
+_SPIN_VOXELS_PER_TASK = 64  # query voxels of a parallel task (at most): its scratch arrays serve them all
+
+
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
 def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_source, radius, bins, max_nb, min_nb, vertical):
     # queries are visited voxel by voxel: the queries of a voxel share its runs of candidates,
@@ -159,88 +162,88 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
     r2 = radius * radius
     inv_a = bins / radius
     inv_b = bins / (2.0 * radius)
-    n_runs = query_runs.shape[1]
-    for v in prange(query_starts.shape[0] - 1):
-        n_cand = 0
-        for c in range(n_runs):
-            n_cand += query_runs[v, c, 1] - query_runs[v, c, 0]
-        cand = np.empty(n_cand, dtype=np.int64)
-        cx = np.empty(n_cand)
-        cy = np.empty(n_cand)
-        cz = np.empty(n_cand)
-        k = 0
-        for c in range(n_runs):
-            for j in range(query_runs[v, c, 0], query_runs[v, c, 1]):
-                cand[k] = j
-                cx[k] = sorted_source[j, 0]
-                cy[k] = sorted_source[j, 1]
-                cz[k] = sorted_source[j, 2]
-                k += 1
-        d2 = np.empty(n_cand)
-        inside = np.empty(n_cand, dtype=np.int64)
-        ox = np.empty(max_nb)  # the thinned neighbours' offsets about the query
-        oy = np.empty(max_nb)
-        oz = np.empty(max_nb)
+    n_vox, n_runs = query_starts.shape[0] - 1, query_runs.shape[1]
+    per_task = min(_SPIN_VOXELS_PER_TASK, max(1, n_vox // 64))  # a small, dense cloud still makes many tasks
+    for task in prange((n_vox + per_task - 1) // per_task):
+        first, last = task * per_task, min((task + 1) * per_task, n_vox)
+        # scratch for the task's largest candidate set, allocated once (per voxel, the
+        # allocations cost a tenth of the kernel)
+        most = 0
+        for v in range(first, last):
+            n_cand = 0
+            for c in range(n_runs):
+                n_cand += query_runs[v, c, 1] - query_runs[v, c, 0]
+            most = max(most, n_cand)
+        cx, cy, cz = np.empty(most), np.empty(most), np.empty(most)
+        d2 = np.empty(most)
+        inside = np.empty(most, dtype=np.int64)
+        ox, oy, oz = np.empty(max_nb), np.empty(max_nb), np.empty(max_nb)  # the thinned neighbours' offsets
         cell_of = np.empty(max_nb, dtype=np.int64)
-        for t in range(query_starts[v], query_starts[v + 1]):
-            i = query_order[t]
-            px, py, pz = queries[i, 0], queries[i, 1], queries[i, 2]
-            # every neighbour within the support, in source order: squared distances in SIMD
-            # lanes, then a branch-free compaction
-            for k in range(n_cand):
-                d2[k] = (cx[k] - px) ** 2 + (cy[k] - py) ** 2 + (cz[k] - pz) ** 2
-            cnt = 0
-            for k in range(n_cand):
-                inside[cnt] = cand[k]
-                cnt += d2[k] <= r2
-            counts[i] = cnt
-            if cnt < min_nb:
-                continue
-            # dense supports are thinned evenly: every stride-th neighbour; offsets about p
-            stride = (cnt + max_nb - 1) // max_nb
-            m = 0
-            for k in range(0, cnt, stride):
-                j = inside[k]
-                ox[m] = sorted_source[j, 0] - px
-                oy[m] = sorted_source[j, 1] - py
-                oz[m] = sorted_source[j, 2] - pz
-                m += 1
-            # the moments in SIMD lanes (fastmath lets the sums reassociate)
-            s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
-            for t2 in range(m):
-                ex, ey, ez = ox[t2], oy[t2], oz[t2]
-                s0 += ex
-                s1 += ey
-                s2 += ez
-                s00 += ex * ex
-                s01 += ex * ey
-                s02 += ex * ez
-                s11 += ey * ey
-                s12 += ey * ez
-                s22 += ez * ez
-            if vertical:
-                nx, ny, nz = 0.0, 0.0, 1.0
-            else:
-                w = 1.0 / m
-                mx, my, mz = s0 * w, s1 * w, s2 * w
-                _, _, _, nx, ny, nz, _, _, _ = sym3_normal_and_axis(
-                    s00 * w - mx * mx, s01 * w - mx * my, s02 * w - mx * mz,
-                    s11 * w - my * my, s12 * w - my * mz, s22 * w - mz * mz,
-                )
-                if nz < 0 or (nz == 0 and nx < 0):
-                    nx, ny, nz = -nx, -ny, -nz
-            # the cells first, in SIMD lanes (no store in the loop depends on another), then
-            # the scattered additions
-            for t2 in range(m):
-                ex, ey, ez = ox[t2], oy[t2], oz[t2]
-                beta = nx * ex + ny * ey + nz * ez
-                alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
-                ia = min(np.int64(alpha * inv_a), bins - 1)
-                ib = min(max(np.int64((beta + radius) * inv_b), 0), bins - 1)
-                cell_of[t2] = ia * bins + ib
-            weight = np.float32(1.0 / m)
-            for t2 in range(m):
-                images[i, cell_of[t2]] += weight
+        for v in range(first, last):
+            n_cand = 0
+            for c in range(n_runs):
+                for j in range(query_runs[v, c, 0], query_runs[v, c, 1]):
+                    cx[n_cand] = sorted_source[j, 0]
+                    cy[n_cand] = sorted_source[j, 1]
+                    cz[n_cand] = sorted_source[j, 2]
+                    n_cand += 1
+            for t in range(query_starts[v], query_starts[v + 1]):
+                i = query_order[t]
+                px, py, pz = queries[i, 0], queries[i, 1], queries[i, 2]
+                # every neighbour within the support, in source order: squared distances in
+                # SIMD lanes, then a branch-free compaction
+                for k in range(n_cand):
+                    d2[k] = (cx[k] - px) ** 2 + (cy[k] - py) ** 2 + (cz[k] - pz) ** 2
+                cnt = 0
+                for k in range(n_cand):
+                    inside[cnt] = k
+                    cnt += d2[k] <= r2
+                counts[i] = cnt
+                if cnt < min_nb:
+                    continue
+                # dense supports are thinned evenly: every stride-th neighbour; offsets about p
+                stride = (cnt + max_nb - 1) // max_nb
+                m = 0
+                for k in range(0, cnt, stride):
+                    j = inside[k]
+                    ox[m], oy[m], oz[m] = cx[j] - px, cy[j] - py, cz[j] - pz
+                    m += 1
+                # the moments in SIMD lanes (fastmath lets the sums reassociate)
+                s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+                for k in range(m):
+                    ex, ey, ez = ox[k], oy[k], oz[k]
+                    s0 += ex
+                    s1 += ey
+                    s2 += ez
+                    s00 += ex * ex
+                    s01 += ex * ey
+                    s02 += ex * ez
+                    s11 += ey * ey
+                    s12 += ey * ez
+                    s22 += ez * ez
+                if vertical:
+                    nx, ny, nz = 0.0, 0.0, 1.0
+                else:
+                    w = 1.0 / m
+                    mx, my, mz = s0 * w, s1 * w, s2 * w
+                    _, _, _, nx, ny, nz, _, _, _ = sym3_normal_and_axis(
+                        s00 * w - mx * mx, s01 * w - mx * my, s02 * w - mx * mz,
+                        s11 * w - my * my, s12 * w - my * mz, s22 * w - mz * mz,
+                    )
+                    if nz < 0 or (nz == 0 and nx < 0):
+                        nx, ny, nz = -nx, -ny, -nz
+                # the cells first, in SIMD lanes (no store in the loop depends on another),
+                # then the scattered additions
+                for k in range(m):
+                    ex, ey, ez = ox[k], oy[k], oz[k]
+                    beta = nx * ex + ny * ey + nz * ez
+                    alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
+                    ia = min(np.int64(alpha * inv_a), bins - 1)
+                    ib = min(max(np.int64((beta + radius) * inv_b), 0), bins - 1)
+                    cell_of[k] = ia * bins + ib
+                weight = np.float32(1.0 / m)
+                for k in range(m):
+                    images[i, cell_of[k]] += weight
     return counts
 
 

@@ -42,7 +42,15 @@ def percentiles(values) -> dict:
     return {"p50_ms": float(np.percentile(v, 50)), "p95_ms": float(np.percentile(v, 95)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max()), "n": len(v)}
 
 
-def scan_latency(client, clouds, rate: float, seconds: float) -> dict:
+def cpu_delta(fleet_pid: int | None, before: dict) -> dict:
+    """CPU seconds each role of the fleet spent since ``before`` (``cpu_seconds_by_role``)."""
+    if not fleet_pid:
+        return {}
+    return {role: round(t - before.get(role, 0.0), 2) for role, t in cpu_seconds_by_role(fleet_pid).items()}
+
+
+def scan_latency(client, clouds, rate: float, seconds: float, fleet_pid: int | None = None) -> dict:
+    cpu_before = cpu_seconds_by_role(fleet_pid) if fleet_pid else {}
     n = int(rate * seconds)
     sent = {}
     period = 1.0 / rate
@@ -63,7 +71,8 @@ def scan_latency(client, clouds, rate: float, seconds: float) -> dict:
             latencies.append(arrived - sent[i])
             versions.add(doc["model_version"])
     return {"rate_hz": rate, "points": len(clouds[0]), "published": n, "labelled": len(latencies), "dropped": n - len(latencies),
-            "publish_seconds": publish_seconds, "model_versions": sorted(versions), **percentiles(latencies)}
+            "publish_seconds": publish_seconds, "model_versions": sorted(versions), **percentiles(latencies),
+            "cpu_seconds_by_role": cpu_delta(fleet_pid, cpu_before)}
 
 
 def http_latency(client, cloud, repeat: int) -> dict:
@@ -89,8 +98,7 @@ def training_throughput(client, clouds, repeat: int, fleet_pid: int | None = Non
     published = time.perf_counter() - start
     client.wait_for(lambda: client.model_info()["points_learned"] >= base + total, 900, f"{total} points learned", poll_s=0.1)
     seconds = time.perf_counter() - start
-    # where the time went: CPU seconds of each role of the fleet while it learned
-    cpu = {role: round(t - cpu_before.get(role, 0.0), 2) for role, t in cpu_seconds_by_role(fleet_pid).items()} if fleet_pid else {}
+    cpu = cpu_delta(fleet_pid, cpu_before)  # where the time went while the fleet learned
     return {"clouds": repeat, "points": total, "publish_seconds": published, "seconds": seconds, "points_per_second": total / seconds,
             "cpu_seconds_by_role": cpu}
 
@@ -125,7 +133,7 @@ def main(argv=None) -> int:
                 c.labels("warm", i, timeout=60)
             c.post("/v1/classify", encode_cloud("warm", 0, scans[0]), "application/msgpack")
             print(f"scans: {args.points:,} points at {args.rate:g} Hz for {args.seconds:g} s")
-            report["scan"] = scan_latency(c, scans, args.rate, args.seconds)
+            report["scan"] = scan_latency(c, scans, args.rate, args.seconds, fleet.process.pid)
             print(json.dumps(report["scan"]))
             print(f"HTTP classify of {args.points:,} points, {args.http_repeat} requests")
             report["http"] = http_latency(c, scans[1], args.http_repeat)

@@ -14,6 +14,19 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 
+def share_cores() -> None:
+    """Fit this process to cores that the fleet's other processes share: the compiled kernels'
+    idle threads sleep rather than spin (``OMP_WAIT_POLICY=PASSIVE`` unless set), and BLAS
+    runs in the calling thread (its products here are small; an idle pool spins, and on two
+    cores took a third of the hasher's CPU). Call it before the first parallel kernel runs."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # a BLAS loaded later (scipy's) reads it
+    import numpy  # noqa: F401 - its BLAS, loaded now, is the one limited below
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
 def setup_logging(role: str, level: str | None = None) -> None:
     """Log lines that name the role and pid; SIGUSR1 dumps every thread's stack to stderr."""
     faulthandler.register(signal.SIGUSR1, all_threads=True)

@@ -1,0 +1,27 @@
+"""What every bus process sets up for itself."""
+
+import os
+import subprocess
+import sys
+
+
+def test_share_cores_sleeps_idle_kernel_threads_and_keeps_blas_in_the_caller():
+    # a fresh interpreter: the BLAS pool and the OpenMP runtime of this one are already set up
+    probe = (
+        "import os\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from worker.runtime import share_cores\n"
+        "share_cores()\n"
+        "blas = [p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas']\n"
+        "print(os.environ['OMP_WAIT_POLICY'], blas)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
+    assert out[0] == "PASSIVE"
+    assert out[1].strip().startswith("[") and set(eval(out[1])) == {1}  # noqa: S307 - our own probe's list
+
+
+def test_share_cores_keeps_a_wait_policy_the_operator_chose():
+    probe = "import os\nfrom worker.runtime import share_cores\nshare_cores()\nprint(os.environ['OMP_WAIT_POLICY'])\n"
+    env = {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}
+    assert subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.strip() == "ACTIVE"
