@@ -38,6 +38,7 @@ from numba import njit, prange
 
 from stacklsh.grid import GridCache, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
 from stacklsh.linalg3 import sym3_normal_and_axis
+from stacklsh.rowscore import scale_row, score_row
 
 
 _SPIN_CELLS_PER_RADIUS = 2  # voxel edge of the spin images' neighbour grid: radius / 2
@@ -154,14 +155,63 @@ def _column_ranges(query_keys, keys, starts, reach):
 _SPIN_VOXELS_PER_TASK = 64  # query voxels of a parallel task (at most): its scratch arrays serve them all
 
 
-@njit(cache=True, parallel=True, nogil=True, fastmath=True)
-def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_source, radius, bins, max_nb, min_nb, vertical):
-    # queries are visited voxel by voxel: the queries of a voxel share its runs of candidates,
-    # contiguous and hot in cache
-    counts = np.zeros(queries.shape[0], dtype=np.int64)
-    r2 = radius * radius
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _spin_cells(inside, cnt, cx, cy, cz, px, py, pz, max_nb, ox, oy, oz, cell_of, radius, bins, vertical):
+    """The image cells of a query's neighbours ``inside[:cnt]`` (indices into the candidates
+    ``cx, cy, cz``) into ``cell_of``, after thinning to at most ``max_nb``; returns how many."""
+    # dense supports are thinned evenly: every stride-th neighbour; offsets about p
+    stride = (cnt + max_nb - 1) // max_nb
+    m = 0
+    for k in range(0, cnt, stride):
+        j = inside[k]
+        ox[m], oy[m], oz[m] = cx[j] - px, cy[j] - py, cz[j] - pz
+        m += 1
+    # the moments in SIMD lanes (fastmath lets the sums reassociate)
+    s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+    for k in range(m):
+        ex, ey, ez = ox[k], oy[k], oz[k]
+        s0 += ex
+        s1 += ey
+        s2 += ez
+        s00 += ex * ex
+        s01 += ex * ey
+        s02 += ex * ez
+        s11 += ey * ey
+        s12 += ey * ez
+        s22 += ez * ez
+    if vertical:
+        nx, ny, nz = 0.0, 0.0, 1.0
+    else:
+        w = 1.0 / m
+        mx, my, mz = s0 * w, s1 * w, s2 * w
+        _, _, _, nx, ny, nz, _, _, _ = sym3_normal_and_axis(
+            s00 * w - mx * mx, s01 * w - mx * my, s02 * w - mx * mz,
+            s11 * w - my * my, s12 * w - my * mz, s22 * w - mz * mz,
+        )
+        if nz < 0 or (nz == 0 and nx < 0):
+            nx, ny, nz = -nx, -ny, -nz
+    # the cells in SIMD lanes (no store in the loop depends on another)
     inv_a = bins / radius
     inv_b = bins / (2.0 * radius)
+    for k in range(m):
+        ex, ey, ez = ox[k], oy[k], oz[k]
+        beta = nx * ex + ny * ey + nz * ez
+        alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
+        ia = min(np.int64(alpha * inv_a), bins - 1)
+        ib = min(max(np.int64((beta + radius) * inv_b), 0), bins - 1)
+        cell_of[k] = ia * bins + ib
+    return m
+
+
+@njit(cache=True, parallel=True, nogil=True, fastmath=True)
+def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_source, radius, bins, max_nb, min_nb, vertical, scorer, scores, extra):
+    # queries are visited voxel by voxel: the queries of a voxel share its runs of candidates,
+    # contiguous and hot in cache. With rows in ``scores`` (scoring): each image is built in
+    # scratch, standardised and scored by ``scorer`` (LinearTable.row_scorer), never written
+    mean, inv_scale, hyperplanes, learner_of_code, coef, intercept, extra_coef = scorer
+    scoring = scores.shape[0] > 0
+    counts = np.zeros(queries.shape[0], dtype=np.int64)
+    r2 = radius * radius
     n_vox, n_runs = query_starts.shape[0] - 1, query_runs.shape[1]
     per_task = min(_SPIN_VOXELS_PER_TASK, max(1, n_vox // 64))  # a small, dense cloud still makes many tasks
     for task in prange((n_vox + per_task - 1) // per_task):
@@ -179,6 +229,8 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
         inside = np.empty(most, dtype=np.int64)
         ox, oy, oz = np.empty(max_nb), np.empty(max_nb), np.empty(max_nb)  # the thinned neighbours' offsets
         cell_of = np.empty(max_nb, dtype=np.int64)
+        image = np.zeros(bins * bins if scoring else 0, dtype=np.float32)
+        x = np.empty(bins * bins if scoring else 0, dtype=np.float32)
         for v in range(first, last):
             n_cand = 0
             for c in range(n_runs):
@@ -199,51 +251,18 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
                     inside[cnt] = k
                     cnt += d2[k] <= r2
                 counts[i] = cnt
-                if cnt < min_nb:
-                    continue
-                # dense supports are thinned evenly: every stride-th neighbour; offsets about p
-                stride = (cnt + max_nb - 1) // max_nb
-                m = 0
-                for k in range(0, cnt, stride):
-                    j = inside[k]
-                    ox[m], oy[m], oz[m] = cx[j] - px, cy[j] - py, cz[j] - pz
-                    m += 1
-                # the moments in SIMD lanes (fastmath lets the sums reassociate)
-                s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
-                for k in range(m):
-                    ex, ey, ez = ox[k], oy[k], oz[k]
-                    s0 += ex
-                    s1 += ey
-                    s2 += ez
-                    s00 += ex * ex
-                    s01 += ex * ey
-                    s02 += ex * ez
-                    s11 += ey * ey
-                    s12 += ey * ez
-                    s22 += ez * ez
-                if vertical:
-                    nx, ny, nz = 0.0, 0.0, 1.0
+                m = _spin_cells(inside, cnt, cx, cy, cz, px, py, pz, max_nb, ox, oy, oz, cell_of, radius, bins, vertical) if cnt >= min_nb else 0
+                weight = np.float32(1.0 / max(m, 1))
+                if scoring:  # a sparse point's image is all zero, and scored all the same
+                    for k in range(m):
+                        image[cell_of[k]] += weight
+                    scale_row(image, mean, inv_scale, x)
+                    score_row(x, hyperplanes, learner_of_code, coef, intercept, extra_coef, scores, extra, i)
+                    for k in range(m):
+                        image[cell_of[k]] = 0.0
                 else:
-                    w = 1.0 / m
-                    mx, my, mz = s0 * w, s1 * w, s2 * w
-                    _, _, _, nx, ny, nz, _, _, _ = sym3_normal_and_axis(
-                        s00 * w - mx * mx, s01 * w - mx * my, s02 * w - mx * mz,
-                        s11 * w - my * my, s12 * w - my * mz, s22 * w - mz * mz,
-                    )
-                    if nz < 0 or (nz == 0 and nx < 0):
-                        nx, ny, nz = -nx, -ny, -nz
-                # the cells first, in SIMD lanes (no store in the loop depends on another),
-                # then the scattered additions
-                for k in range(m):
-                    ex, ey, ez = ox[k], oy[k], oz[k]
-                    beta = nx * ex + ny * ey + nz * ez
-                    alpha = np.sqrt(max(ex * ex + ey * ey + ez * ez - beta * beta, 0.0))
-                    ia = min(np.int64(alpha * inv_a), bins - 1)
-                    ib = min(max(np.int64((beta + radius) * inv_b), 0), bins - 1)
-                    cell_of[k] = ia * bins + ib
-                weight = np.float32(1.0 / m)
-                for k in range(m):
-                    images[i, cell_of[k]] += weight
+                    for k in range(m):
+                        images[i, cell_of[k]] += weight
     return counts
 
 
@@ -279,22 +298,13 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
         source, voxel_of_point = voxel_downsample(points, config.source_cell, with_voxels=True)
         per_voxel = config.per_voxel
     queries = source if per_voxel else points
-    # voxels of half the radius: the candidates of a query fill 2.5 radii a side (15.6 r^3,
-    # against 27 r^3 with voxels of one radius) for the 4.2 r^3 of its ball
-    grid = build_grid(source, config.radius / _SPIN_CELLS_PER_RADIUS)
-    query_grid = grid if queries is source else build_grid(queries, grid.cell, grid.origin)
-    runs = _column_ranges(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
     if per_voxel or out is None:
         # zeroed in order before the kernel's scattered writes (see compute_features)
         images = np.empty((len(queries), config.bins**2), np.float32)
         images.fill(0.0)
     else:
         images = out
-    counts = _spin_kernel(
-        images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
-        float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours),
-        bool(config.vertical_axis),
-    )
+    counts = _run_spin_kernel(queries, source, config, images, _NO_SCORER)
     if per_voxel:  # every point takes its voxel's image
         if out is None:
             out = np.empty((len(points), images.shape[1]), np.float32)
@@ -302,6 +312,47 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
         images = out
         counts = counts[voxel_of_point]
     return images, counts
+
+
+def spin_scores(points: np.ndarray, config: SpinImageConfig, scorer: tuple):
+    """Every point's spin image standardised, hashed and scored by the linear learners in the
+    kernel that builds it, the images never written: for a model whose features are this one
+    image, the whole local stage in one pass over the cloud, without its n x bins^2 array.
+
+    ``scorer`` is :meth:`stacklsh.local.LinearTable.row_scorer`'s. Returns the scores (n,
+    n_classes), the extra term (n, len(extra_coef)) and each point's neighbour count: what
+    :func:`spin_images` then :meth:`~stacklsh.local.LinearTable.fused_scores` give.
+    """
+    if config.source_cell > 0:
+        raise ValueError("spin_scores takes images of the cloud itself (no source_cell)")
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    coef, extra_coef = scorer[4], scorer[6]
+    if coef.shape[2] != config.bins**2:
+        raise ValueError(f"the learners take {coef.shape[2]} features, the image has {config.bins**2}")
+    scores = np.empty((len(points), coef.shape[1]), np.float32)
+    extra = np.zeros((len(points), extra_coef.shape[0]), np.float32)
+    counts = _run_spin_kernel(points, points, config, np.zeros((0, 0), np.float32), scorer, scores, extra)
+    return scores, extra, counts
+
+
+# imaging, not scoring: no rows to score (the kernel's arguments keep one type either way)
+_NO_SCORER = (
+    np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.int64),
+    np.zeros((0, 0, 0), np.float32), np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32),
+)
+
+
+def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra=None):
+    # voxels of half the radius: the candidates of a query fill 2.5 radii a side (15.6 r^3,
+    # against 27 r^3 with voxels of one radius) for the 4.2 r^3 of its ball
+    grid = build_grid(source, config.radius / _SPIN_CELLS_PER_RADIUS)
+    query_grid = grid if queries is source else build_grid(queries, grid.cell, grid.origin)
+    runs = _column_ranges(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
+    return _spin_kernel(
+        images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
+        float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours), bool(config.vertical_axis),
+        scorer, np.zeros((0, 0), np.float32) if scores is None else scores, np.zeros((0, 0), np.float32) if extra is None else extra,
+    )
 
 
 def _moment_columns(points: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit, prange
 from sklearn.svm import LinearSVC
 
-from stacklsh.hashing import row_code
+from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass
 
 FULL = -1  # fold index meaning "the full learner"
@@ -88,14 +88,6 @@ def _linear_scores(X, idx, coef, intercept):
     return out
 
 
-@njit(cache=True, nogil=True)
-def scale_row(row, mean, inv_scale, x):
-    """``x = (row - mean) * inv_scale`` in float32, the same operations as the model's
-    standardisation of a whole array (no fastmath: the result must match it bit for bit)."""
-    for j in range(row.shape[0]):
-        x[j] = (row[j] - mean[j]) * inv_scale[j]
-
-
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
 def _fused_scores(F, mean, inv_scale, hyperplanes, learner_of_code, coef, intercept, extra_coef):
     # one pass over the wide feature rows, each standardised into a small buffer that stays in
@@ -110,17 +102,7 @@ def _fused_scores(F, mean, inv_scale, hyperplanes, learner_of_code, coef, interc
         x = np.empty(d, dtype=np.float32)
         for i in range(first * chunk, min((first + 1) * chunk, n)):
             scale_row(F[i], mean, inv_scale, x)
-            idx = learner_of_code[row_code(x, hyperplanes)]  # no hyperplanes: code 0
-            for k in range(c):
-                s = intercept[idx, k]
-                for j in range(d):
-                    s += coef[idx, k, j] * x[j]
-                scores[i, k] = s
-            for k in range(extra_coef.shape[0]):
-                s = np.float32(0.0)
-                for j in range(d):
-                    s += extra_coef[k, j] * x[j]
-                extra[i, k] = s
+            score_row(x, hyperplanes, learner_of_code, coef, intercept, extra_coef, scores, extra, i)
     return scores, extra
 
 
@@ -270,11 +252,17 @@ class LinearTable:
         (``(F - mean) * inv_scale``), hash, and score each row in one pass, never writing the
         standardised rows. Returns the scores and ``Xs @ extra_coef.T`` (zero columns when
         ``extra_coef`` is None). The same labels as :meth:`scores` on the standardised rows."""
+        return _fused_scores(np.ascontiguousarray(F, dtype=np.float32), *self.row_scorer(mean, inv_scale, hyperplanes, slot_of_code, extra_coef))
+
+    def row_scorer(self, mean, inv_scale, hyperplanes, slot_of_code, extra_coef=None):
+        """What :func:`stacklsh.rowscore.score_row` needs to score a row by the full learners,
+        after :func:`~stacklsh.rowscore.scale_row`: (mean, inv_scale, hyperplanes,
+        learner_of_code, coef, intercept, extra_coef), contiguous float32 and int64."""
+        d = self.coef_.shape[2]
         learner_of_code = self._serving(learner_index(slot_of_code, None, self.folds))
-        d = F.shape[1]
         extra_coef = np.zeros((0, d), np.float32) if extra_coef is None else np.ascontiguousarray(extra_coef, np.float32)
-        return _fused_scores(
-            np.ascontiguousarray(F, dtype=np.float32), np.ascontiguousarray(mean, np.float32), np.ascontiguousarray(inv_scale, np.float32),
+        return (
+            np.ascontiguousarray(mean, np.float32), np.ascontiguousarray(inv_scale, np.float32),
             np.ascontiguousarray(hyperplanes, np.float32).reshape(-1, d), learner_of_code, self.coef_, self.intercept_, extra_coef,
         )
 

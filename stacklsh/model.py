@@ -14,7 +14,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import COLUMN_RADII, context_features
-from stacklsh.features import FeatureConfig, compute_features, locality_order
+from stacklsh.features import FeatureConfig, compute_features, locality_order, spin_scores
 from stacklsh.grid import GridCache
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
@@ -41,6 +41,12 @@ def check_cloud(points, labels=None):
     if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > UNLABELLED:
         raise ValueError("labels must be integers in [0, 255] (255: geometry only)")
     return points, labels.astype(np.int64)
+
+
+def _image_only(config: FeatureConfig) -> bool:
+    """Whether the features are one spin image of the cloud itself (the paper's set): then
+    inference scores each image in the kernel that builds it (:func:`spin_scores`)."""
+    return len(config.spins) == 1 and config.spins[0].source_cell <= 0 and not config.eigen_scales and not config.column_cells
 
 
 class _Clock:
@@ -383,7 +389,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
         ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
         codes and the local scores; with k-NN and majority tables "hash" apart), "context"
-        (the neighbourhood distributions and the final classifier).
+        (the neighbourhood distributions and the final classifier). With the paper's
+        features (one spin image), the images are scored as they are built: "local" then
+        holds them, and "features" only the voxel order and the grids.
         """
         check_is_fitted(self)
         if not hasattr(self.table_, "fused_scores"):
@@ -400,7 +408,10 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             grids = GridCache(points - points.mean(axis=0))
             # the eigen scales and the context radii in one doubling ladder: one sort
             grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if self.stacked else []))
-            F = compute_features(points, config, grids=grids)[0]
+            if _image_only(config):  # the images are scored in the kernel that builds them
+                F = None
+            else:
+                F = compute_features(points, config, grids=grids)[0]
         else:
             F = np.asarray(point_features, np.float32)
             grids = None
@@ -409,7 +420,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         feature_mean = self.feature_mean_.astype(np.float32)
         W, b, k = self._final_weights() if self.stacked else (None, None, 0)
         own = W[:, k:] if self.stacked and self.context_with_features else None
-        scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
+        if F is None:
+            scorer = self.table_.row_scorer(feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
+            scores, own_term, _ = spin_scores(grids.points, config.spins[0], scorer)
+        else:
+            scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
         if self.stacked:
             ctx = context_features(points, scores, self.context_radii, grids=grids)

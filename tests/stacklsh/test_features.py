@@ -5,6 +5,7 @@ import pytest
 
 from stacklsh.features import FeatureConfig, SpinImageConfig, compute_features, feature_names, spin_images
 from stacklsh.grid import block_sums, build_grid
+from stacklsh.synthetic import street_scene
 
 RNG = np.random.default_rng(0)
 BINS = 16
@@ -163,3 +164,31 @@ def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
 def test_an_empty_cloud_is_refused_clearly():
     with pytest.raises(ValueError, match="empty"):
         compute_features(np.zeros((0, 3)), FeatureConfig.extended())
+
+
+def test_spin_scores_equal_the_images_scored_row_by_row():
+    # the paper's inference scores each image in the kernel that builds it: the same scores,
+    # bit for bit, as writing the images and scoring the rows (sparse points included)
+    from stacklsh.features import spin_scores
+    from stacklsh.local import LinearTable
+
+    rng = np.random.default_rng(7)
+    points = np.r_[street_scene(6000, seed=3)[0], rng.uniform(50, 60, (40, 3))]  # a sparse corner
+    cfg, d, c = SpinImageConfig(), 256, 5
+    table = LinearTable(c, 2)
+    table._allocate(5, d)
+    table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
+    table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
+    table.n_seen_[:] = rng.integers(0, 3, len(table.n_seen_))  # some learners defer to the global one
+    mean, inv = rng.random(d).astype(np.float32) * 0.01, rng.random(d).astype(np.float32) + 0.5
+    planes, slot_of_code, extra = rng.standard_normal((2, d)).astype(np.float32), np.array([0, 1, 3, 4]), rng.standard_normal((3, d))
+    images, counts = spin_images(points, cfg)
+    want_scores, want_extra = table.fused_scores(images, mean, inv, planes, slot_of_code, extra)
+    scores, extra_term, got_counts = spin_scores(points, cfg, table.row_scorer(mean, inv, planes, slot_of_code, extra))
+    assert (counts < cfg.min_neighbours).sum() >= 40
+    assert np.array_equal(got_counts, counts)
+    assert np.array_equal(scores, want_scores) and np.array_equal(extra_term, want_extra)
+    with pytest.raises(ValueError, match="no source_cell"):
+        spin_scores(points, SpinImageConfig(source_cell=0.2), table.row_scorer(mean, inv, planes, slot_of_code))
+    with pytest.raises(ValueError, match="take 256 features"):
+        spin_scores(points, SpinImageConfig(bins=8), table.row_scorer(mean, inv, planes, slot_of_code))
