@@ -22,6 +22,7 @@ import hashlib
 import msgpack
 import numpy as np
 
+from stacklsh.arrays import all_finite
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import context_features
 from stacklsh.local import FULL, LinearTable
@@ -179,13 +180,6 @@ def point_folds(points: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
     return (h % np.uint64(folds)).astype(np.int64)
 
 
-def rows_by_code(codes: np.ndarray):
-    """[(code, row indices)] of rows grouped by their own code."""
-    order = np.argsort(codes, kind="stable")
-    cut = np.flatnonzero(np.diff(codes[order])) + 1
-    return [(int(codes[g[0]]), g) for g in np.split(order, cut) if len(g)]
-
-
 # -- shards ---------------------------------------------------------------------------------
 class ShardLearner:
     """The code learners of shard ``shard`` of ``shards`` (and the global one on shard 0)."""
@@ -228,7 +222,7 @@ class ShardLearner:
             raise ValueError(f"rows must be n x {d} with n labels and n folds")
         if len(y) and (y.max() >= c or y.min() < 0 or folds.max() >= self.folds or folds.min() < 0):
             raise ValueError(f"labels must be in 0..{c - 1} and folds in 0..{self.folds - 1}")
-        if not np.isfinite(X).all():
+        if not all_finite(X):
             raise ValueError("rows hold NaN or infinite values")
         before = int(self.table.n_seen_.sum())
         self.table.partial_fit(
@@ -327,7 +321,7 @@ class ContextLearner:
         c = self.encoding["n_classes"]
         if rows.ndim != 2 or len(y) != len(rows) or (len(y) and (y.max() >= c or y.min() < 0)):
             raise ValueError(f"context rows must be n x k with n labels below {c}")
-        if not np.isfinite(rows).all():
+        if not all_finite(rows):
             raise ValueError("context rows hold NaN or infinite values")
         if self.state is None:
             k = rows.shape[1]

@@ -24,6 +24,7 @@ import zenoh
 
 from stacklsh import parts
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
+from stacklsh.features import FeatureConfig, locality_order
 from stacklsh.snapshot import SnapshotError, encode_array
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
@@ -197,7 +198,11 @@ class Hasher:
         known = self.assembler.encoding
         base = parts.model_from_encoding(known) if known else parts.estimator_for(self.params)
         try:
-            F = base.compute_features(cloud.points)[0]
+            # in voxel order, the feature kernels write their rows in sequence (the learners
+            # shuffle rows anyway, and a point's fold follows its coordinates, not its index)
+            order = locality_order(cloud.points, FeatureConfig.named(base.features))
+            points, labels = cloud.points[order], cloud.labels[order]
+            F = base.compute_features(points)[0]
         except ValueError as exc:
             self.stats.reject("train", "bad_cloud")
             log.warning("cannot learn %s/%d: %s", cloud.frame, cloud.seq, exc)
@@ -209,20 +214,24 @@ class Hasher:
             return
         fleet = parts.model_from_encoding(enc)
         if fleet.features != base.features:  # the fleet adopted another hasher's proposal
-            F = fleet.compute_features(cloud.points)[0]
+            F = fleet.compute_features(points)[0]
         model, _ = self.assembler.model()
         coder = model if model is not None else fleet
-        Xs, codes, folds, train = parts.training_rows(coder, cloud.points, cloud.labels, point_features=F)
+        Xs, codes, folds, train = parts.training_rows(coder, points, labels, point_features=F)
         if not train.any():
             self.stats.add("clouds_without_labels")
             return
-        X, y, f, c = Xs[train], cloud.labels[train], folds[train].astype(np.uint8), codes[train]
-        for code, rows in parts.rows_by_code(c):
-            msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(X[rows]), "labels": encode_array(y[rows]), "folds": encode_array(f[rows])}
-            self.session.put(self.keys.learn(code), pack(msg), congestion_control=BLOCK)
+        y = labels[train]
+        # the rows grouped by code in one gather: each message's rows are then one slice
+        by_code = np.flatnonzero(train)[np.argsort(codes[train], kind="stable")]
+        X, yc, f, c = Xs[by_code], labels[by_code], folds[by_code].astype(np.uint8), codes[by_code]
+        cuts = np.r_[0, np.flatnonzero(np.diff(c)) + 1, len(c)]
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(X[a:b]), "labels": encode_array(yc[a:b]), "folds": encode_array(f[a:b])}
+            self.session.put(self.keys.learn(int(c[a])), pack(msg), congestion_control=BLOCK)
         if model is not None:
             try:
-                C = parts.context_rows(model, cloud.points, Xs, codes, folds, train)
+                C = parts.context_rows(model, points, Xs, codes, folds, train)
             except (ValueError, SnapshotError) as exc:
                 log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
             else:

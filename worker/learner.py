@@ -24,6 +24,7 @@ import numpy as np
 import zenoh
 
 from stacklsh import parts
+from stacklsh.arrays import all_finite
 from stacklsh.io import load_model
 from stacklsh.snapshot import SnapshotError
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
@@ -50,7 +51,7 @@ def decode_rows(payload: bytes, *, with_folds: bool) -> dict:
     labels = read_array(doc.get("labels"), "labels", "u", 1)
     if len(labels) != len(rows):
         raise MessageError("shape", f"{len(labels)} labels for {len(rows)} rows")
-    if not np.isfinite(rows).all():
+    if not all_finite(rows):
         raise MessageError("nan", "rows hold NaN or infinite values")
     out = {"encoding": doc["encoding"], "rows": rows, "labels": labels}
     if with_folds:

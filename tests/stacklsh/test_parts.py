@@ -586,16 +586,6 @@ def test_point_folds_depend_on_the_seed_without_warnings():
     assert np.array_equal(parts.point_folds(points, 5, seed=2), by_seed[2])
 
 
-def test_rows_by_code_groups_every_row_once():
-    codes = np.array([3, 1, 3, 0, 1, 3, 7])
-    groups = parts.rows_by_code(codes)
-    assert [c for c, _ in groups] == [0, 1, 3, 7]
-    for code, rows in groups:
-        assert (codes[rows] == code).all()
-    assert sorted(np.concatenate([rows for _, rows in groups]).tolist()) == list(range(len(codes)))
-    assert parts.rows_by_code(np.array([], np.int64)) == []
-
-
 def test_wanted_follows_the_hamming_ball(online):
     enc = online["encoding"]
     assert all(parts.ShardLearner(enc, 0, 4).wanted(c) for c in range(16))  # the global learner wants all
@@ -605,4 +595,3 @@ def test_wanted_follows_the_hamming_ball(online):
         assert shard.wanted(code) == bool(((code ^ masks) % 4 == 1).any())
     with pytest.raises(ValueError):
         parts.ShardLearner(enc, 4, 4)
-

@@ -1,0 +1,27 @@
+"""Checks of large arrays in compiled code: one pass, no temporary of the array's size."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _count_non_finite(flat):
+    bad = 0
+    for i in prange(flat.shape[0]):
+        bad += not np.isfinite(flat[i])
+    return bad
+
+
+def all_finite(a: np.ndarray) -> bool:
+    """Whether every value of a float array is finite, like ``np.isfinite(a).all()`` without
+    its boolean array (a learner checks about 1 KB of rows per point it learns).
+
+    >>> all_finite(np.array([[1.0, 2.0]], np.float32)), all_finite(np.array([1.0, np.nan]))
+    (True, False)
+    """
+    a = np.asarray(a)
+    if a.dtype.kind != "f":
+        return True  # integers are always finite
+    return _count_non_finite(np.ascontiguousarray(a).reshape(-1)) == 0
