@@ -34,6 +34,8 @@ from worker.runtime import write_atomic
 
 log = logging.getLogger(__name__)
 
+_MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at most
+
 LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
 CONTEXT_FIELDS = {"encoding", "rows", "labels", "frame", "seq"}
 
@@ -85,6 +87,7 @@ class Learner:
         self.encoding: dict | None = None
         self.learner = None  # ShardLearner | ContextLearner
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._rows = np.zeros((0, 0), np.float32)  # the batch's rows, kept between batches (see _stack_rows)
         self._published = b""
         self._pending_updates = 0
         self._last_publish = 0.0
@@ -271,6 +274,20 @@ class Learner:
                 break
         return batch
 
+    def _stack_rows(self, blocks: list) -> np.ndarray:
+        """The rows of a batch in one float32 array, in a buffer that outlives the batch: a
+        fresh array of ~100 MB a batch faulted its pages in anew, at times for 100-200 ms."""
+        n, d = sum(len(b) for b in blocks), blocks[0].shape[1]
+        if any(b.shape[1] != d for b in blocks):
+            raise ValueError("the rows of a batch differ in width")
+        if n * d * 4 > _MAX_KEPT_ROW_BYTES:  # a rare huge batch gets an array of its own
+            return np.concatenate(blocks).astype(np.float32, copy=False)
+        if self._rows.shape[0] < n or self._rows.shape[1] != d:
+            self._rows = np.empty((n, d), np.float32)
+        X = self._rows[:n]
+        np.concatenate(blocks, out=X, casting="same_kind")
+        return X
+
     def _learn(self, batch) -> None:
         docs, codes = [], []
         for code, payload in batch:
@@ -301,7 +318,7 @@ class Learner:
             try:
                 if self.role == "codes":
                     all_codes = np.concatenate([np.full(len(d["labels"]), c, np.int64) for d, c in zip(docs, codes, strict=True)])
-                    X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
+                    X = self._stack_rows([d["rows"] for d in docs])
                     y = np.concatenate([d["labels"] for d in docs])
                     folds = np.concatenate([d["folds"] for d in docs])
                     made = self.learner.learn(all_codes, X, y, folds)

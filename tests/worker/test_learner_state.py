@@ -189,3 +189,14 @@ def test_a_learner_with_an_unreadable_state_file_starts_afresh(learned, tmp_path
     (tmp_path / "context.part").write_bytes(b"\xc1 broken")
     learner = Learner(None, Keys("unit"), role="context", state_dir=tmp_path)
     assert learner.encoding is None and learner.learner is None
+
+
+def test_a_batch_of_rows_is_stacked_into_one_kept_buffer():
+    learner = Learner(None, Keys("unit"), role="codes")
+    first = learner._stack_rows([ROWS[:10], ROWS[10:]])
+    assert first.dtype == np.float32 and np.array_equal(first, ROWS)
+    second = learner._stack_rows([ROWS[:5].astype(np.float16)])  # narrower floats are widened
+    assert np.shares_memory(first, second)  # the same buffer: no fresh pages each batch
+    np.testing.assert_allclose(second, ROWS[:5], atol=1e-2)
+    with pytest.raises(ValueError, match="differ in width"):
+        learner._stack_rows([ROWS, ROWS[:, :3]])
