@@ -20,8 +20,12 @@ def all_finite(a: np.ndarray) -> bool:
 
     >>> all_finite(np.array([[1.0, 2.0]], np.float32)), all_finite(np.array([1.0, np.nan]))
     (True, False)
+    >>> all_finite(np.array([np.inf], np.float16)), all_finite(np.arange(3))
+    (False, True)
     """
     a = np.asarray(a)
     if a.dtype.kind != "f":
         return True  # integers are always finite
+    if a.dtype.itemsize not in (4, 8):  # float16 and long double: numba compiles neither
+        return bool(np.isfinite(a).all())
     return _count_non_finite(np.ascontiguousarray(a).reshape(-1)) == 0

@@ -200,3 +200,11 @@ def test_a_batch_of_rows_is_stacked_into_one_kept_buffer():
     np.testing.assert_allclose(second, ROWS[:5], atol=1e-2)
     with pytest.raises(ValueError, match="differ in width"):
         learner._stack_rows([ROWS, ROWS[:, :3]])
+
+
+def test_half_and_double_precision_rows_are_checked_for_nan_too():
+    for dtype in (np.float16, np.float64):
+        assert decode_rows(learn_doc(rows=encode_array(ROWS.astype(dtype))), with_folds=True)["rows"].dtype == dtype
+        bad = ROWS.astype(dtype)
+        bad[3, 2] = np.nan
+        assert reason_of(learn_doc(rows=encode_array(bad))) == "nan"
