@@ -276,7 +276,7 @@ class Learner:
 
     def _stack_rows(self, blocks: list) -> np.ndarray:
         """The rows of a batch in one float32 array, in a buffer that outlives the batch: a
-        fresh array of ~100 MB a batch faulted its pages in anew, at times for 100-200 ms."""
+        fresh array of ~100 MB a batch faulted its pages in anew, at times for 100 to 240 ms."""
         n, d = sum(len(b) for b in blocks), blocks[0].shape[1]
         if any(b.shape[1] != d for b in blocks):
             raise ValueError("the rows of a batch differ in width")
