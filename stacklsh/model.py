@@ -243,7 +243,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             point_folds = np.full(len(points), FULL, dtype=np.int64)
             point_folds[train] = folds
             scores = self.table_.scores(Xs, slots, point_folds)
-            C = self._context(points, scores, Xs)[train]
+            C = self._context(points, scores, Xs, train)
             self._update_context_moments(C)
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
@@ -306,7 +306,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
                 point_folds = np.full(len(points), FULL, dtype=np.int64)
                 point_folds[train] = folds
                 scores = self.table_.scores(Xs, self.slot_of_code_[codes], point_folds)
-                C = self._context(points, scores, Xs)[train]
+                C = self._context(points, scores, Xs, train)
                 self._update_context_moments(C)
                 self._partial_fit_final(((C - self.context_mean_) / self.context_scale_).astype(np.float32), y)
         return self
@@ -342,11 +342,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
         )
 
-    def _context(self, points, scores, Xs):
-        C = context_features(points, scores, self.context_radii)
-        if self.context_with_features:
-            C = np.hstack([C, Xs])
-        return C
+    def _context(self, points, scores, Xs, rows=slice(None)):
+        # the context rows of the points ``rows``, picked before the point's own features join
+        # them: one narrow copy, not a wide one then a selection
+        C = context_features(points, scores, self.context_radii)[rows]
+        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
 
     def _fit_final(self, C, y):
         if self.final == "svm":

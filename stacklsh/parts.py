@@ -24,7 +24,6 @@ import numpy as np
 
 from stacklsh.arrays import all_finite
 from stacklsh.classes import UNLABELLED
-from stacklsh.context import context_features
 from stacklsh.local import FULL, LinearTable
 from stacklsh.snapshot import MAX_ARRAY_BYTES, SnapshotError, decode_array, encode_array
 from stacklsh.sgd import fold_moments, single_learner_pass
@@ -466,6 +465,4 @@ def context_rows(model, points, Xs, codes, folds, train):
     """Out-of-fold context rows of the labelled points, with the learners of ``model``."""
     point_folds_ = np.where(train, folds, FULL)
     scores = model.table_.scores(Xs, model.slot_of_code_[codes], point_folds_)
-    # the labelled rows picked before the point's own features join them: one narrow copy
-    C = context_features(np.asarray(points, np.float64), scores, model.context_radii)[train]
-    return np.hstack([C, Xs[train]]) if model.context_with_features else C
+    return model._context(np.asarray(points, np.float64), scores, Xs, train)
