@@ -447,14 +447,16 @@ def split(model) -> tuple[dict, ContextLearner]:
 
 
 # -- what a hasher computes for the learners ------------------------------------------------
-def training_rows(model, points: np.ndarray, labels: np.ndarray, point_features=None):
+def training_rows(model, points: np.ndarray, labels: np.ndarray, point_features=None, *, overwrite_features: bool = False):
     """Everything a labelled cloud gives the learners, from a model with an encoding.
 
     Returns ``(Xs, codes, folds, train)``: standardised features of every point, their codes,
     the fold of every point (:func:`point_folds`) and the mask of the labelled ones.
+    ``overwrite_features``: standardise ``point_features`` (float32) in place, when the
+    caller has no further use for them (a wide cloud's copy costs more than the arithmetic).
     """
     F = model.compute_features(points)[0] if point_features is None else point_features
-    Xs = model._scaled(F, inplace=point_features is None)
+    Xs = model._scaled(F, inplace=point_features is None or (overwrite_features and F.dtype == np.float32))
     codes = model._codes(Xs)
     folds = point_folds(points, model.folds, model.random_state)
     train = labels != UNLABELLED

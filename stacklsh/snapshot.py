@@ -32,17 +32,20 @@ class SnapshotError(ValueError):
     """A snapshot that cannot be decoded: wrong format, version, or a malformed array."""
 
 
-def encode_array(a: np.ndarray) -> dict:
+def encode_array(a: np.ndarray, *, copy: bool = True) -> dict:
     """The msgpack map of an array.
+
+    ``copy=False``: "data" is a memoryview of the array's memory (msgpack packs it as bin),
+    not a bytes copy: for a map packed at once, while the array is alive and unchanged.
 
     Examples
     --------
     >>> encode_array(np.arange(3, dtype=np.uint8))
     {'dtype': '|u1', 'shape': [3], 'data': b'\\x00\\x01\\x02'}
     """
-    a = np.asarray(a)
+    a = np.ascontiguousarray(a)
     a = a.astype(a.dtype.newbyteorder("<"), copy=False)
-    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": np.ascontiguousarray(a).tobytes()}
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes() if copy else memoryview(a.reshape(-1)).cast("B")}
 
 
 def decode_array(m, name: str = "array") -> np.ndarray:

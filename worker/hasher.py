@@ -217,7 +217,7 @@ class Hasher:
             F = fleet.compute_features(points)[0]
         model, _ = self.assembler.model()
         coder = model if model is not None else fleet
-        Xs, codes, folds, train = parts.training_rows(coder, points, labels, point_features=F)
+        Xs, codes, folds, train = parts.training_rows(coder, points, labels, point_features=F, overwrite_features=True)
         if not train.any():
             self.stats.add("clouds_without_labels")
             return
@@ -227,7 +227,9 @@ class Hasher:
         X, yc, f, c = Xs[by_code], labels[by_code], folds[by_code].astype(np.uint8), codes[by_code]
         cuts = np.r_[0, np.flatnonzero(np.diff(c)) + 1, len(c)]
         for a, b in zip(cuts[:-1], cuts[1:], strict=True):
-            msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(X[a:b]), "labels": encode_array(yc[a:b]), "folds": encode_array(f[a:b])}
+            # views, not copies: pack() copies the rows into the message anyway
+            msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(X[a:b], copy=False),
+                   "labels": encode_array(yc[a:b], copy=False), "folds": encode_array(f[a:b], copy=False)}
             self.session.put(self.keys.learn(int(c[a])), pack(msg), congestion_control=BLOCK)
         if model is not None:
             try:
@@ -235,7 +237,7 @@ class Hasher:
             except (ValueError, SnapshotError) as exc:
                 log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
             else:
-                msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(C.astype(np.float32, copy=False)), "labels": encode_array(y)}
+                msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(C.astype(np.float32, copy=False), copy=False), "labels": encode_array(y, copy=False)}
                 self.session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
                 self.stats.add("context_rows_sent", len(y))
         else:

@@ -135,3 +135,14 @@ def test_an_unfitted_model_says_so():
 
     with pytest.raises(NotFittedError):
         StackedLSHClassifier().predict(np.zeros((10, 3)))
+
+
+def test_an_array_map_without_a_copy_packs_to_the_same_bytes():
+    import msgpack
+
+    a = np.arange(12, dtype=np.float32).reshape(4, 3)[1:3]
+    view = encode_array(a, copy=False)
+    assert np.shares_memory(np.frombuffer(view["data"], np.float32), a)
+    assert msgpack.packb(view, use_bin_type=True) == msgpack.packb(encode_array(a), use_bin_type=True)
+    big_endian = encode_array(a.astype(">f4"), copy=False)  # converted first: still little-endian bytes
+    assert big_endian["dtype"] == "<f4" and bytes(big_endian["data"]) == a.tobytes()

@@ -595,3 +595,15 @@ def test_wanted_follows_the_hamming_ball(online):
         assert shard.wanted(code) == bool(((code ^ masks) % 4 == 1).any())
     with pytest.raises(ValueError):
         parts.ShardLearner(enc, 4, 4)
+
+
+def test_training_rows_may_standardise_the_callers_features_in_place(online):
+    points, labels = street_scene(3000, seed=7)
+    coder = parts.model_from_encoding(online["encoding"])
+    F = coder.compute_features(points)[0]
+    kept = parts.training_rows(coder, points, labels, point_features=F.copy())
+    mine = F.copy()
+    overwritten = parts.training_rows(coder, points, labels, point_features=mine, overwrite_features=True)
+    assert np.array_equal(kept[0], overwritten[0]) and np.array_equal(kept[1], overwritten[1])
+    assert np.shares_memory(overwritten[0], mine)  # no copy of the wide rows
+    assert not np.shares_memory(parts.training_rows(coder, points, labels, point_features=F)[0], F)
