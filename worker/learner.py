@@ -35,6 +35,9 @@ from worker.runtime import write_atomic
 log = logging.getLogger(__name__)
 
 _MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at most
+# a batch stops taking messages at this many payload bytes, so that its rows fit the kept
+# buffer: a learner that lagged drained batches of 600 MB and more, each one in fresh pages
+_MAX_BATCH_BYTES = 256 << 20
 
 LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
 CONTEXT_FIELDS = {"encoding", "rows", "labels", "frame", "seq"}
@@ -261,17 +264,20 @@ class Learner:
             self._publish(force=True)
             self.close()
 
-    def _drain(self, timeout: float, max_messages: int = 512):
+    def _drain(self, timeout: float, max_messages: int = 512, max_bytes: int = _MAX_BATCH_BYTES):
+        """The messages waiting (after up to ``timeout`` s for the first), at most
+        ``max_messages`` and, past the first, ``max_bytes`` of payload."""
         try:
             first = self._inbox.get(timeout=timeout)
         except queue.Empty:
             return []
-        batch = [first]
-        while len(batch) < max_messages:
+        batch, size = [first], len(first[1])
+        while len(batch) < max_messages and size < max_bytes:
             try:
                 batch.append(self._inbox.get_nowait())
             except queue.Empty:
                 break
+            size += len(batch[-1][1])
         return batch
 
     def _stack_rows(self, blocks: list) -> np.ndarray:

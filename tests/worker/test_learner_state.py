@@ -208,3 +208,13 @@ def test_half_and_double_precision_rows_are_checked_for_nan_too():
         bad = ROWS.astype(dtype)
         bad[3, 2] = np.nan
         assert reason_of(learn_doc(rows=encode_array(bad))) == "nan"
+
+
+def test_a_batch_stops_at_its_byte_budget():
+    learner = Learner(None, Keys("unit"), role="codes")
+    for code in range(5):
+        learner._inbox.put((code, bytes(1000)))
+    first = learner._drain(timeout=0.1, max_bytes=2500)
+    assert [code for code, _ in first] == [0, 1, 2]  # over 2500 bytes after the third
+    assert [code for code, _ in learner._drain(timeout=0.1, max_bytes=2500)] == [3, 4]
+    assert learner._drain(timeout=0.01) == []
