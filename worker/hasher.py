@@ -9,6 +9,11 @@ has learners, out-of-fold context rows on ``{prefix}/learn/context``.
 
 ``--member i/n``: of n hashers, this one takes the clouds whose ``crc32(frame:seq) % n == i``,
 so several hashers share the load and no point is learned twice.
+
+``--workers`` threads (default 2) label scans at once: the serial stretches of one scan's
+inference (sorts, numpy steps between the parallel kernels) leave cores idle that another
+scan's kernels then use. One of them also learns the labelled clouds, one at a time, scans
+first: two clouds learned at once made the learners slower, not faster (see the README).
 """
 
 from __future__ import annotations
@@ -45,7 +50,10 @@ class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
         n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
+        workers: int = 2,
     ):
+        if workers < 1:
+            raise ValueError(f"a hasher needs at least one worker thread, got {workers}")
         self.session, self.keys = session, keys
         self.member, self.members = member, members
         self.ident = f"{member}-of-{members}"
@@ -57,7 +65,11 @@ class Hasher:
         self.assembler = Assembler(keys, self.stats)
         self._scans: queue.Queue = queue.Queue(maxsize=scan_queue)
         self._trains: queue.Queue = queue.Queue(maxsize=train_queue)
-        self._wake = threading.Event()
+        self.workers = workers
+        # one release per message queued, for the worker that takes both kinds: no message waits
+        # while it sleeps (a scan that another worker took, or that was dropped, only wakes it
+        # for nothing); the scan-only workers wait on the scan queue itself
+        self._pending = threading.Semaphore(0)
         self._handles = []
 
     def mine(self, frame: str, seq: int) -> bool:
@@ -106,7 +118,7 @@ class Hasher:
                     self.metrics.dropped.labels("hasher").inc()
                 except queue.Empty:
                     pass
-        self._wake.set()
+        self._pending.release()
 
     def _on_train(self, sample) -> None:
         try:
@@ -120,24 +132,45 @@ class Hasher:
         if not self.mine(cloud.frame, cloud.seq):
             return
         self._trains.put(cloud)  # blocks when the hasher lags: the publisher's BLOCK slows down
-        self._wake.set()
+        self._pending.release()
 
     # -- the loop -----------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
         self.start()
         try:
-            while not stop.is_set():
-                try:
-                    busy = self.step()
-                except Exception:  # noqa: BLE001 - one bad cloud must not stop the hasher
-                    log.exception("a message failed; the hasher goes on")
-                    self.stats.reject("hasher", "internal_error")
-                    continue
-                if not busy:
-                    self._wake.wait(0.2)
-                    self._wake.clear()
+            self.work(stop)
         finally:
             self.close()
+
+    def work(self, stop: threading.Event) -> None:
+        """Handle messages until ``stop``: this thread scans and labelled clouds, ``workers - 1``
+        more threads scans only."""
+        threads = [threading.Thread(target=self._label_scans, args=(stop,), name=f"hasher-scans-{i}", daemon=True) for i in range(1, self.workers)]
+        try:
+            for t in threads:
+                t.start()
+            while not stop.is_set():
+                if self._pending.acquire(timeout=0.2):
+                    self._guarded(self.step)
+        finally:
+            stop.set()  # the other workers too, when this one ends by an error
+            for t in threads:
+                t.join()
+
+    def _label_scans(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                item = self._scans.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self._guarded(self.label, *item)
+
+    def _guarded(self, handle, *args) -> None:
+        try:
+            handle(*args)
+        except Exception:  # noqa: BLE001 - one bad cloud must not stop the hasher
+            log.exception("a message failed; the hasher goes on")
+            self.stats.reject("hasher", "internal_error")
 
     def step(self) -> bool:
         """Handle one message, scans first; False when there was none."""

@@ -1,0 +1,90 @@
+"""The hasher's worker threads (no bus: the queues are fed as the subscribers would feed them)."""
+
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from worker.bus import Keys
+from worker.hasher import Hasher
+from worker.messages import encode_cloud
+
+POINTS = np.random.default_rng(0).uniform(0, 5, (200, 3)).astype(np.float32)
+
+
+def scan_sample(seq: int):
+    data = encode_cloud("unit-frame", seq, POINTS)
+    return SimpleNamespace(key_expr="unit/scan/lidar", payload=SimpleNamespace(to_bytes=lambda: data))
+
+
+def label_in_pairs(hasher: Hasher):
+    """Feed two scans to a hasher whose labelling waits until two scans are in flight; the
+    seqs it labelled, once both are done or after 10 s."""
+    barrier = threading.Barrier(2, timeout=3)
+    labelled = []
+
+    def label(sensor, cloud, received):
+        barrier.wait()  # raises in both when a second scan never joins
+        labelled.append(cloud.seq)
+
+    hasher.label = label
+    for seq in range(2):
+        hasher._on_scan(scan_sample(seq))
+    stop = threading.Event()
+    thread = threading.Thread(target=hasher.work, args=(stop,))
+    thread.start()
+    deadline = time.monotonic() + 10
+    while len(labelled) < 2 and time.monotonic() < deadline and hasher.stats.rejected.get("hasher:internal_error", 0) < 1:
+        time.sleep(0.05)
+    stop.set()
+    thread.join(5)
+    assert not thread.is_alive()
+    return sorted(labelled)
+
+
+def test_two_workers_label_two_scans_at_once():
+    hasher = Hasher(None, Keys("unit"), workers=2)
+    assert label_in_pairs(hasher) == [0, 1]
+
+
+def test_one_worker_labels_one_scan_at_a_time():
+    # the same pair never meets with one worker: its first scan waits alone and fails
+    hasher = Hasher(None, Keys("unit"), workers=1)
+    assert label_in_pairs(hasher) == []
+    assert hasher.stats.rejected["hasher:internal_error"] >= 1
+
+
+def test_a_hasher_needs_a_worker():
+    with pytest.raises(ValueError, match="at least one worker"):
+        Hasher(None, Keys("unit"), workers=0)
+
+
+def test_labelled_clouds_are_learned_one_at_a_time():
+    hasher = Hasher(None, Keys("unit"), workers=3)
+    lock, active, most, learned = threading.Lock(), [0], [0], []
+
+    def learn(cloud):
+        with lock:
+            active[0] += 1
+            most[0] = max(most[0], active[0])
+        time.sleep(0.05)
+        with lock:
+            active[0] -= 1
+        learned.append(cloud.seq)
+
+    hasher.learn = learn
+    labels = np.zeros(len(POINTS), np.uint8)
+    for seq in range(4):
+        data = encode_cloud("unit-frame", seq, POINTS, labels)
+        hasher._on_train(SimpleNamespace(key_expr="unit/train/lidar", payload=SimpleNamespace(to_bytes=lambda d=data: d)))
+    stop = threading.Event()
+    thread = threading.Thread(target=hasher.work, args=(stop,))
+    thread.start()
+    deadline = time.monotonic() + 10
+    while len(learned) < 4 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    stop.set()
+    thread.join(5)
+    assert sorted(learned) == [0, 1, 2, 3] and most[0] == 1
