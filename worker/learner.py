@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 
 _MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at most
 # a batch stops taking messages at this many payload bytes, so that its rows fit the kept
-# buffer: a learner that lagged drained batches of 600 MB and more, each one in fresh pages
+# buffer (512 messages of a b=4 fleet's ~6 MB would be 3 GB, in a fresh array of fresh pages)
 _MAX_BATCH_BYTES = 256 << 20
 
 LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
