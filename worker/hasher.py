@@ -13,7 +13,7 @@ so several hashers share the load and no point is learned twice.
 ``--workers`` threads (default 2) label scans at once: the serial stretches of one scan's
 inference (sorts, numpy steps between the parallel kernels) leave cores idle that another
 scan's kernels then use. One of them also learns the labelled clouds, one at a time, scans
-first: two clouds learned at once made the learners slower, not faster (see the README).
+first: two clouds learned at once made the fleet learn slower (docs/ARCHITECTURE.md).
 """
 
 from __future__ import annotations
@@ -143,8 +143,8 @@ class Hasher:
             self.close()
 
     def work(self, stop: threading.Event) -> None:
-        """Handle messages until ``stop``: this thread scans and labelled clouds, ``workers - 1``
-        more threads scans only."""
+        """Handle messages until ``stop``: this thread takes scans and labelled clouds,
+        ``workers - 1`` more threads take scans only."""
         threads = [threading.Thread(target=self._label_scans, args=(stop,), name=f"hasher-scans-{i}", daemon=True) for i in range(1, self.workers)]
         try:
             for t in threads:
