@@ -43,9 +43,10 @@ def encode_array(a: np.ndarray, *, copy: bool = True) -> dict:
     >>> encode_array(np.arange(3, dtype=np.uint8))
     {'dtype': '|u1', 'shape': [3], 'data': b'\\x00\\x01\\x02'}
     """
-    a = np.ascontiguousarray(a)
+    a = np.asarray(a)
     a = a.astype(a.dtype.newbyteorder("<"), copy=False)
-    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes() if copy else memoryview(a.reshape(-1)).cast("B")}
+    flat = np.ascontiguousarray(a).reshape(-1)  # not of ``a``: ascontiguousarray makes a 0-d array 1-d
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": flat.tobytes() if copy else memoryview(flat).cast("B")}
 
 
 def decode_array(m, name: str = "array") -> np.ndarray:

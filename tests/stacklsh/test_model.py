@@ -146,3 +146,5 @@ def test_an_array_map_without_a_copy_packs_to_the_same_bytes():
     assert msgpack.packb(view, use_bin_type=True) == msgpack.packb(encode_array(a), use_bin_type=True)
     big_endian = encode_array(a.astype(">f4"), copy=False)  # converted first: still little-endian bytes
     assert big_endian["dtype"] == "<f4" and bytes(big_endian["data"]) == a.tobytes()
+    for copy in (True, False):  # a 0-d array keeps its empty shape
+        assert encode_array(np.float32(3.0), copy=copy)["shape"] == []
