@@ -55,22 +55,29 @@ def learner_index(slots: np.ndarray, folds: np.ndarray | None, n_folds: int) -> 
     return slots.astype(np.int64) * (n_folds + 1) + f
 
 
-def _groups(codes, masks, slot_of_code):
-    """[(slot, rows)] for the global slot 0 (every row) and every populated slot of the balls."""
-    rows, ball_codes = expand_ball(codes, masks)
-    return [(0, np.arange(len(codes)))] + list(_slot_groups(rows, ball_codes, slot_of_code))
-
-
-def _slot_groups(rows, ball_codes, slot_of_code):
-    """Yield (slot, rows of the slot) for every populated slot, slot 0 excluded."""
+def slot_groups(codes, masks, slot_of_code, with_global=True):
+    """The rows each slot learns: the global slot 0 every row, a populated slot the rows of its
+    ball. Returns (slots, starts, rows): slot ``slots[g]`` learns ``rows[starts[g]:starts[g +
+    1]]``, in row order."""
+    ball_rows, ball_codes = expand_ball(codes, masks)
     slots = slot_of_code[ball_codes]
     keep = slots > 0
-    rows, slots = rows[keep], slots[keep]
-    if len(slots) == 0:
-        return
-    cut = np.flatnonzero(np.diff(slots)) + 1
-    for part_rows, part_slots in zip(np.split(rows, cut), np.split(slots, cut)):
-        yield int(part_slots[0]), part_rows
+    rows, slots = ball_rows[keep], slots[keep]
+    # expand_ball sorts by code, and a populated code has a slot of its own: runs of one slot
+    bounds = np.flatnonzero(np.diff(slots)) + 1
+    group_slot = slots[np.r_[0, bounds]] if len(slots) else np.zeros(0, np.int64)
+    starts = np.r_[0, bounds, len(slots)] if len(slots) else np.zeros(1, np.int64)
+    if with_global:
+        rows = np.concatenate([np.arange(len(codes)), rows])
+        group_slot = np.r_[0, group_slot]
+        starts = np.r_[0, starts + len(codes)]
+    return group_slot.astype(np.int64), starts.astype(np.int64), rows.astype(np.int64)
+
+
+def _groups(codes, masks, slot_of_code):
+    """[(slot, rows)] for the global slot 0 (every row) and every populated slot of the balls."""
+    slots, starts, rows = slot_groups(codes, masks, slot_of_code)
+    return [(int(s), rows[a:b]) for s, a, b in zip(slots, starts[:-1], starts[1:], strict=True)]
 
 
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
@@ -196,7 +203,7 @@ class LinearTable:
         self._grow(n_slots)
         # each slot's rows in one shuffled order (expand_ball keeps row order within a code)
         shuffled = np.random.default_rng(seed).permutation(len(X))
-        group_slot, group_starts, ranks = self.slot_groups(codes[shuffled], masks, slot_of_code, with_global=with_global)
+        group_slot, group_starts, ranks = slot_groups(codes[shuffled], masks, slot_of_code, with_global=with_global)
         if not hasattr(self, "sgd_coef_"):  # go on from the batch solution (or the fresh zeros)
             self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
         hinge_sgd_pass(
@@ -204,25 +211,6 @@ class LinearTable:
             group_slot, group_starts, shuffled[ranks], self.folds, self.alpha,
         )
         return self
-
-    @staticmethod
-    def slot_groups(codes, masks, slot_of_code, with_global=True):
-        """The rows each slot learns: the global slot 0 every row, a populated slot the rows
-        of its ball. Returns (slots, starts, rows): slot ``slots[g]`` learns ``rows[starts[g]:
-        starts[g + 1]]``, in row order."""
-        ball_rows, ball_codes = expand_ball(codes, masks)
-        slots = slot_of_code[ball_codes]
-        keep = slots > 0
-        rows, slots = ball_rows[keep], slots[keep]
-        # expand_ball sorts by code, and a populated code has a slot of its own: runs of one slot
-        bounds = np.flatnonzero(np.diff(slots)) + 1
-        group_slot = slots[np.r_[0, bounds]] if len(slots) else np.zeros(0, np.int64)
-        starts = np.r_[0, bounds, len(slots)] if len(slots) else np.zeros(1, np.int64)
-        if with_global:
-            rows = np.concatenate([np.arange(len(codes)), rows])
-            group_slot = np.r_[0, group_slot]
-            starts = np.r_[0, starts + len(codes)]
-        return group_slot.astype(np.int64), starts.astype(np.int64), rows.astype(np.int64)
 
     def _grow(self, n_slots):
         per = self.folds + 1
