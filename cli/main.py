@@ -337,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("hasher", help="run a hasher (labels scans, routes labelled clouds to the learners)", description="Subscribe to scans and labelled clouds: label scans with the live model, turn labelled clouds into learn messages.")
     p.add_argument("--member", help="i/n: of n hashers, this one takes the clouds with crc32(frame:seq) %% n == i (env STACKLSH_MEMBER; default: 0/1)")
-    p.add_argument("--workers", type=int, help="threads labelling and learning clouds at once (env STACKLSH_WORKERS; default: 2)")
+    p.add_argument("--workers", type=int, help="threads labelling scans at once; one of them also learns the labelled clouds, one at a time (env STACKLSH_WORKERS; default: 2)")
     p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding (env STACKLSH_BITS)")
     p.add_argument("--features", choices=["paper", "extended"], help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
     _metrics_arg(p)

@@ -59,7 +59,7 @@ class LearnerSettings(BusSettings):
 
 class HasherSettings(BusSettings):
     member: str = "0/1"
-    workers: int = Field(default=2, ge=1, description="threads that take clouds off the queues")
+    workers: int = Field(default=2, ge=1, description="threads labelling scans at once; one also learns the labelled clouds")
     bits: int | None = None
     features: str | None = None
     metrics_port: int | None = None
