@@ -101,6 +101,82 @@ def _find(table_keys, table_slots, key):
         h = (h + 1) & mask
 
 
+def _table_size(n_keys: int) -> int:
+    # a power of two at least twice the keys: short probe runs
+    return 1 << max(4, int(2 * max(n_keys, 1) - 1).bit_length())
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _packed_keys(coords):
+    out = np.empty(coords.shape[0], dtype=np.int64)
+    for i in prange(coords.shape[0]):
+        out[i] = _pack(coords[i, 0], coords[i, 1], coords[i, 2])
+    return out
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _unpacked(keys):
+    out = np.empty((keys.shape[0], 3), dtype=np.int64)
+    mask21 = (1 << 21) - 1
+    for i in prange(keys.shape[0]):
+        k = keys[i]
+        out[i, 0] = ((k >> 42) & mask21) - _OFFSET
+        out[i, 1] = ((k >> 21) & mask21) - _OFFSET
+        out[i, 2] = (k & mask21) - _OFFSET
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _group_keys(keys, table_size):
+    """The distinct values of ``keys`` in order of first appearance, and each entry's index
+    among them: one hash probe an entry (none where it repeats the entry before, as the
+    points of a voxel do in a locality-ordered cloud)."""
+    n = keys.shape[0]
+    mask = table_size - 1
+    table_keys = np.full(mask + 1, -1, dtype=np.int64)
+    table_slots = np.empty(mask + 1, dtype=np.int64)
+    distinct = np.empty(n, dtype=np.int64)
+    group_of = np.empty(n, dtype=np.int64)
+    n_groups = 0
+    last_key, last_group = -1, -1
+    for i in range(n):
+        k = keys[i]
+        if k != last_key:
+            h = _hash(k, mask)
+            while table_keys[h] != -1 and table_keys[h] != k:
+                h = (h + 1) & mask
+            if table_keys[h] == -1:
+                table_keys[h] = k
+                table_slots[h] = n_groups
+                distinct[n_groups] = k
+                n_groups += 1
+            last_key, last_group = k, table_slots[h]
+        group_of[i] = last_group
+    return distinct[:n_groups].copy(), group_of
+
+
+@njit(cache=True, nogil=True)
+def _counting_order(group_of, slot_of_group):
+    """Points sorted by the slot of their group, stably, by counting: the order, the slots'
+    starts into it, and every point's slot."""
+    n, n_slots = group_of.shape[0], slot_of_group.shape[0]
+    point_slot = np.empty(n, dtype=np.int64)
+    starts = np.zeros(n_slots + 1, dtype=np.int64)
+    for i in range(n):
+        s = slot_of_group[group_of[i]]
+        point_slot[i] = s
+        starts[s + 1] += 1
+    for s in range(n_slots):
+        starts[s + 1] += starts[s]
+    fill = starts[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        s = point_slot[i]
+        order[fill[s]] = i
+        fill[s] += 1
+    return order, starts, point_slot
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _voxel_coords(points, origin, cell):
     n = points.shape[0]
@@ -133,18 +209,17 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
     coords = _voxel_coords(points, origin, cell)
     if len(points) and (coords.min() < -_OFFSET or coords.max() >= _OFFSET):
         raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
-    packed = ((coords[:, 0] + _OFFSET) << 42) | ((coords[:, 1] + _OFFSET) << 21) | (coords[:, 2] + _OFFSET)
-    order = np.argsort(packed, kind="stable")
-    sorted_keys = packed[order]
-    first = np.ones(len(sorted_keys), dtype=bool)
-    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
-    keys = sorted_keys[first]
-    starts = np.append(np.flatnonzero(first), len(sorted_keys)).astype(np.int64)
-    point_voxel = np.empty(len(points), dtype=np.int64)
-    point_voxel[order] = np.cumsum(first) - 1
-    table_size = 1 << max(4, int(2 * max(len(keys), 1) - 1).bit_length())
-    table_keys, table_slots = _build_table(keys, table_size)
-    return VoxelGrid(origin, cell, keys, starts, order.astype(np.int64), point_voxel, table_keys, table_slots)
+    packed = _packed_keys(coords)
+    first_seen, group_of = _group_keys(packed, _table_size(len(packed)))
+    # sorting the distinct keys, then placing the points by counting, is a stable argsort
+    # of the points' keys at a fraction of its cost: a voxel holds several points
+    by_key = np.argsort(first_seen)
+    keys = first_seen[by_key]
+    rank = np.empty(len(keys), dtype=np.int64)
+    rank[by_key] = np.arange(len(keys))
+    order, starts, point_voxel = _counting_order(group_of, rank)
+    table_keys, table_slots = _build_table(keys, _table_size(len(keys)))
+    return VoxelGrid(origin, cell, keys, starts, order, point_voxel, table_keys, table_slots)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -284,35 +359,15 @@ def voxel_downsample(points: np.ndarray, cell: float, *, with_voxels: bool = Fal
     return (centroids, grid.point_voxel) if with_voxels else centroids
 
 
-@njit(cache=True, inline="always")
-def _spread_bits(v):
-    # the low 21 bits of v, moved to every third bit (Morton interleaving)
-    v &= 0x1FFFFF
-    v = (v | (v << 32)) & 0x1F00000000FFFF
-    v = (v | (v << 16)) & 0x1F0000FF0000FF
-    v = (v | (v << 8)) & 0x100F00F00F00F00F
-    v = (v | (v << 4)) & 0x10C30C30C30C30C3
-    v = (v | (v << 2)) & 0x1249249249249249
-    return v
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def _morton_codes(coords):
-    out = np.empty(coords.shape[0], dtype=np.int64)
-    for i in prange(coords.shape[0]):
-        out[i] = (_spread_bits(coords[i, 0]) << 2) | (_spread_bits(coords[i, 1]) << 1) | _spread_bits(coords[i, 2])
-    return out
-
-
 def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) -> dict[int, VoxelGrid]:
-    """Grids of edge ``base * 2**k`` for every k in ``levels``, over one cloud, from one sort.
+    """Grids of edge ``base * 2**k`` for every k in ``levels``, over one cloud, without a sort.
 
-    Points sorted along a Morton (Z-order) curve of the finest voxels stay sorted, and grouped
-    voxel by voxel, for every coarser edge that doubles it: a voxel of edge 2c is eight voxels
-    of edge c, consecutive on the curve. One sort serves the whole ladder, where a grid each
-    would sort the cloud again. ``flat`` grids are x-y columns (every z in one voxel).
-    Voxel keys are then in curve order, not sorted; everything but
-    :func:`stacklsh.features.spin_images` (which builds its own) only looks keys up.
+    A voxel of edge 2c is eight voxels of edge c: the points are grouped into the finest
+    voxels by hashing their keys, each coarser level groups the voxels of the level below,
+    and counting places the points voxel by voxel. Voxel slots are in order of first
+    appearance (keys unsorted); everything but :func:`stacklsh.features.spin_images` (which
+    builds its own grid) only looks keys up. ``flat`` grids are x-y columns (every z in one
+    voxel).
 
     Examples
     --------
@@ -329,25 +384,21 @@ def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) 
     origin = points.min(axis=0)
     cell = np.array([base, base, 1e9 if flat else base])
     coords = _voxel_coords(points, origin, cell)  # flat: z is 0 everywhere
-    if coords.max() >= 1 << 21:
-        raise ValueError("cloud too large for its voxel edge (over 2**21 voxels along an axis)")
-    morton = _morton_codes(coords)
-    order = np.argsort(morton)
-    sorted_codes = morton[order]
+    if coords.max() >= _OFFSET:
+        raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
+    wanted = set(levels)
     grids = {}
-    for k in sorted(set(levels)):
-        codes = sorted_codes >> (3 * k)
-        first = np.ones(len(codes), dtype=bool)
-        first[1:] = codes[1:] != codes[:-1]
-        starts = np.append(np.flatnonzero(first), len(codes)).astype(np.int64)
-        point_voxel = np.empty(len(points), dtype=np.int64)
-        point_voxel[order] = np.cumsum(first) - 1
-        voxel_coords = coords[order[starts[:-1]]] >> k
-        keys = ((voxel_coords[:, 0] + _OFFSET) << 42) | ((voxel_coords[:, 1] + _OFFSET) << 21) | (voxel_coords[:, 2] + _OFFSET)
-        table_size = 1 << max(4, int(2 * max(len(keys), 1) - 1).bit_length())
-        table_keys, table_slots = _build_table(keys, table_size)
-        edge = cell * np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
-        grids[k] = VoxelGrid(origin, edge, keys, starts, order.astype(np.int64), point_voxel, table_keys, table_slots)
+    keys, group_of = _group_keys(_packed_keys(coords), _table_size(len(coords)))  # the finest voxels, and each point's
+    for k in range(max(wanted) + 1):
+        if k:  # the voxels of edge base * 2**k group those of the level below
+            keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _table_size(len(keys)))
+            group_of = parent[group_of]
+        if k in wanted:
+            identity = np.arange(len(keys))
+            order, starts, point_voxel = _counting_order(group_of, identity)
+            edge = cell * np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
+            table_keys, table_slots = _build_table(keys, _table_size(len(keys)))
+            grids[k] = VoxelGrid(origin, edge, keys, starts, order, point_voxel, table_keys, table_slots)
     return grids
 
 

@@ -140,6 +140,22 @@ def test_a_grid_ladder_groups_points_as_one_grid_per_edge(flat):
                               block_sums(alone, ones)[alone.point_voxel])
 
 
+@pytest.mark.parametrize("cell", [0.1, 0.5, (0.5, 0.5, 1e9)])
+def test_a_grid_sorts_points_by_voxel_key_as_a_stable_argsort(cell):
+    # the grid groups by hashing and places by counting: the same order, keys and slots as
+    # sorting the packed keys (points of a voxel in input order)
+    points = np.r_[street_scene(3000, seed=2)[0], RNG.uniform(-3, 3, (500, 3))]
+    grid = build_grid(points, cell)
+    coords = np.floor((points - points.min(axis=0)) / np.broadcast_to(cell, (3,))).astype(np.int64)
+    packed = (coords[:, 0] << 42) | (coords[:, 1] << 21) | coords[:, 2]
+    order = np.argsort(packed, kind="stable")
+    keys, slot = np.unique(packed, return_inverse=True)
+    assert np.array_equal(grid.order, order)
+    assert np.array_equal(grid.point_voxel, slot)
+    assert np.array_equal(np.diff(grid.starts), np.bincount(slot))
+    assert np.array_equal(np.argsort(grid.keys), np.arange(len(keys)))
+
+
 def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
     from stacklsh.context import context_features
     from stacklsh.grid import GridCache
