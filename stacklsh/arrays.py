@@ -1,4 +1,5 @@
-"""Checks of large arrays in compiled code: one pass, no temporary of the array's size."""
+"""Checks and row moves of large arrays in compiled code: one parallel pass, no temporary of
+the array's size."""
 
 from __future__ import annotations
 
@@ -29,3 +30,27 @@ def all_finite(a: np.ndarray) -> bool:
     if a.dtype.itemsize not in (4, 8):  # float16 and long double: numba compiles neither
         return bool(np.isfinite(a).all())
     return _count_non_finite(np.ascontiguousarray(a).reshape(-1)) == 0
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def gather_rows(out, rows, row_of, add=False):
+    """``out[i] = rows[row_of[i]]`` (``+=`` with ``add``) for every row of ``out``, in
+    parallel and into any 2-d view (a column slice of a wider array too): per-voxel values
+    handed to the voxels' points, where ``np.take`` is serial and fancy indexing copies."""
+    for i in prange(out.shape[0]):
+        r = row_of[i]
+        for c in range(rows.shape[1]):
+            if add:
+                out[i, c] += rows[r, c]
+            else:
+                out[i, c] = rows[r, c]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def scatter_rows(out, rows, row_at):
+    """``out[row_at[i]] = rows[i]`` for every row of ``rows``, in parallel (``row_at`` a
+    permutation): rows computed in a working order put back in the caller's."""
+    for i in prange(rows.shape[0]):
+        r = row_at[i]
+        for c in range(rows.shape[1]):
+            out[r, c] = rows[i, c]

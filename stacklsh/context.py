@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from stacklsh.arrays import gather_rows
 from stacklsh.grid import GridCache
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
@@ -59,11 +60,59 @@ def _block_label_shares(labels, order, starts, neighbours, n_classes):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _gather_rows(out, first_column, per_voxel, point_voxel):
-    for i in prange(point_voxel.shape[0]):
-        v = point_voxel[i]
-        for c in range(per_voxel.shape[1]):
-            out[i, first_column + c] = per_voxel[v, c]
+def _argmax_rows(scores):
+    out = np.empty(scores.shape[0], dtype=np.int64)
+    for i in prange(scores.shape[0]):
+        best = 0
+        for c in range(1, scores.shape[1]):
+            if scores[i, c] > scores[i, best]:  # the first of equal maxima, as numpy's argmax
+                best = c
+        out[i] = best
+    return out
+
+
+def _neighbourhood_grids(points, radii, grids):
+    # the cubes of every radius, then the x-y columns: the column blocks of the context rows
+    if grids is not None:
+        if len(grids.points) != len(points):
+            raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
+    else:
+        points = np.asarray(points, dtype=np.float64)
+        grids = GridCache(points - points.mean(axis=0) if len(points) else points)
+    # doubling radii share one grouping of the cloud (grid_ladder), and the eigen features'
+    # grids when the caller passes its cache
+    cubes = grids.grids([2.0 * r / 3.0 for r in radii])
+    columns = grids.grids([2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
+    return grids, cubes + columns
+
+
+def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.ndarray, intercept: np.ndarray, *, grids: GridCache | None = None) -> np.ndarray:
+    """A linear classifier's scores of the context rows, ``context_features(...) @ weights.T
+    + intercept`` (up to float rounding), without the rows: every point of a voxel has the
+    same shares, so each voxel's shares meet their weights once and each point adds up the
+    terms of its voxels. Float32 (n, len(weights)).
+
+    Examples
+    --------
+    >>> pts = np.array([[0.0, 0, 0], [0.1, 0, 0], [9.0, 0, 0]])
+    >>> s = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0]])
+    >>> W = np.random.default_rng(0).standard_normal((3, 2 * (2 + len(COLUMN_RADII))))
+    >>> bool(np.allclose(context_scores(pts, s, [0.5], W, np.ones(3)), context_features(pts, s, [0.5]) @ W.T + 1, atol=1e-5))
+    True
+    """
+    grids, blocks = _neighbourhood_grids(points, radii, grids)
+    scores = np.asarray(scores)
+    n, c = scores.shape
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.shape[1:] != (c * (1 + len(blocks)),):
+        raise ValueError(f"the weights take {weights.shape[1:]} columns, the context rows have {c * (1 + len(blocks))}")
+    labels = _argmax_rows(scores)
+    out = (scores @ weights[:, :c].T.astype(np.float32) + np.asarray(intercept, np.float32)).astype(np.float32, copy=False)
+    for k, grid in enumerate(blocks, start=1):
+        shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)
+        terms = (shares @ weights[:, k * c : (k + 1) * c].T).astype(np.float32)
+        gather_rows(out, terms, grid.point_voxel, True)
+    return out
 
 
 def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: GridCache | None = None) -> np.ndarray:
@@ -86,23 +135,14 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: Gr
     >>> context_features(pts, s, [0.5])[:, 2:4].tolist()
     [[0.5, 0.5], [0.5, 0.5], [0.0, 1.0]]
     """
-    if grids is not None:
-        if len(grids.points) != len(points):
-            raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
-    else:
-        points = np.asarray(points, dtype=np.float64)
-        grids = GridCache(points - points.mean(axis=0) if len(points) else points)
+    grids, blocks = _neighbourhood_grids(points, radii, grids)
     scores = np.asarray(scores)
     n, c = scores.shape
-    labels = scores.argmax(axis=1)
+    labels = _argmax_rows(scores)
     # one float32 array, filled block by block: no wide float64 copy to stack and cast
-    out = np.empty((n, c * (1 + len(radii) + len(COLUMN_RADII))), dtype=np.float32)
+    out = np.empty((n, c * (1 + len(blocks))), dtype=np.float32)
     out[:, :c] = scores
-    # doubling radii share one sort of the cloud (grid_ladder), and the eigen features' grids
-    # when the caller passes its cache
-    cubes = grids.grids([2.0 * r / 3.0 for r in radii])
-    columns = grids.grids([2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
-    for k, grid in enumerate(cubes + columns, start=1):
+    for k, grid in enumerate(blocks, start=1):
         shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)
-        _gather_rows(out, k * c, shares, grid.point_voxel)
+        gather_rows(out[:, k * c : (k + 1) * c], shares, grid.point_voxel)
     return out

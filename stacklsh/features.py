@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from stacklsh.arrays import gather_rows
 from stacklsh.grid import GridCache, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
@@ -266,15 +267,6 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
     return counts
 
 
-@njit(cache=True, parallel=True, nogil=True)
-def _copy_rows(out, rows, row_of):
-    # out[i] = rows[row_of[i]], in parallel and into a column slice (np.take is serial)
-    for i in prange(out.shape[0]):
-        r = row_of[i]
-        for c in range(rows.shape[1]):
-            out[i, c] = rows[r, c]
-
-
 def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(), out: np.ndarray | None = None):
     """Spin images of every point of ``points`` (float64 (n, 3)), within the same cloud.
 
@@ -308,7 +300,7 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
     if per_voxel:  # every point takes its voxel's image
         if out is None:
             out = np.empty((len(points), images.shape[1]), np.float32)
-        _copy_rows(out, images, voxel_of_point)
+        gather_rows(out, images, voxel_of_point)
         images = out
         counts = counts[voxel_of_point]
     return images, counts

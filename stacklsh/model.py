@@ -12,8 +12,9 @@ from sklearn.svm import LinearSVC
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
+from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED
-from stacklsh.context import COLUMN_RADII, context_features
+from stacklsh.context import COLUMN_RADII, context_features, context_scores
 from stacklsh.features import FeatureConfig, compute_features, locality_order, spin_scores
 from stacklsh.grid import GridCache
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
@@ -427,8 +428,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
         if self.stacked:
-            ctx = context_features(points, scores, self.context_radii, grids=grids)
-            scores = ctx @ W[:, :k].T + b
+            scores = context_scores(points, scores, self.context_radii, W[:, :k], b, grids=grids)
             if own is not None:
                 scores += own_term
             clock("context")
@@ -436,7 +436,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         if order is None:
             return scores
         out = np.empty_like(scores)
-        out[order] = scores
+        scatter_rows(out, scores, order)
         return out
 
     def _final_weights(self):

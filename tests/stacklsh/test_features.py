@@ -156,6 +156,19 @@ def test_a_grid_sorts_points_by_voxel_key_as_a_stable_argsort(cell):
     assert np.array_equal(np.argsort(grid.keys), np.arange(len(keys)))
 
 
+def test_context_scores_are_the_context_rows_scored():
+    from stacklsh.context import context_features, context_scores
+
+    points, _ = street_scene(5000, seed=8)
+    scores = RNG.standard_normal((5000, 5)).astype(np.float32)
+    radii = (0.5, 1.0, 2.0, 4.0)
+    rows = context_features(points, scores, radii)
+    W, b = RNG.standard_normal((5, rows.shape[1])).astype(np.float32), RNG.standard_normal(5)
+    np.testing.assert_allclose(context_scores(points, scores, radii, W, b), rows @ W.T + b, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="weights take"):
+        context_scores(points, scores, radii[:2], W, b)
+
+
 def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
     from stacklsh.context import context_features
     from stacklsh.grid import GridCache
