@@ -169,12 +169,13 @@ def cmd_router(args) -> int:
 def cmd_learner(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.learner import Learner
-    from worker.runtime import setup_logging, share_cores, stop_on_signals
+    from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
     from worker.settings import LearnerSettings, from_args
 
     s = from_args(LearnerSettings, args)
     setup_logging("learner", s.log_level)
     share_cores()
+    reuse_freed_memory()
     shard, shards = parse_fraction(s.shard, "--shard")
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         learner = Learner(
@@ -189,12 +190,13 @@ def cmd_learner(args) -> int:
 def cmd_hasher(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.hasher import Hasher, default_params
-    from worker.runtime import setup_logging, share_cores, stop_on_signals
+    from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
     from worker.settings import HasherSettings, from_args
 
     s = from_args(HasherSettings, args)
     setup_logging("hasher", s.log_level)
     share_cores()
+    reuse_freed_memory()
     member, members = parse_fraction(s.member, "--member")
     params = default_params()
     if s.bits is not None:
@@ -208,7 +210,7 @@ def cmd_hasher(args) -> int:
 
 def cmd_gateway(args) -> int:
     from service.gateway import GatewaySettings, serve
-    from worker.runtime import setup_logging, share_cores
+    from worker.runtime import reuse_freed_memory, setup_logging, share_cores
 
     given = {}
     if args.http:
@@ -222,6 +224,7 @@ def cmd_gateway(args) -> int:
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
     share_cores()
+    reuse_freed_memory()
     serve(settings)
     return 0
 

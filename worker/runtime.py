@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import faulthandler
 import logging
 import os
@@ -25,6 +27,29 @@ def share_cores() -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")
+
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_KEPT_ALLOCATION = 1 << 30  # arrays below this come from the heap, which keeps what they free
+
+
+def reuse_freed_memory() -> bool:
+    """Let each cloud's arrays reuse the memory the last cloud's freed, instead of mapping
+    fresh pages that fault in one by one. glibc's malloc maps large blocks apart and unmaps
+    them on free, and returns the heap's free top to the kernel; a 100k-point scan then
+    faulted about 10,000 pages (some 15 ms of its 170 on this project's 2-core machine).
+    Here the heap serves blocks up to 1 GiB and is never trimmed: the process keeps its
+    peak memory. Returns False (and changes nothing) where the C library is not glibc."""
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt if name else None
+    except (OSError, AttributeError):
+        mallopt = None
+    if mallopt is None:
+        log.debug("no mallopt in this C library: freed memory goes back as it likes")
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, _KEPT_ALLOCATION)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
 def setup_logging(role: str, level: str | None = None) -> None:

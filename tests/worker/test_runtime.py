@@ -1,8 +1,11 @@
 """What every bus process sets up for itself."""
 
 import os
+import platform
 import subprocess
 import sys
+
+import pytest
 
 
 def test_share_cores_sleeps_idle_kernel_threads_and_keeps_blas_in_the_caller():
@@ -25,3 +28,25 @@ def test_share_cores_keeps_a_wait_policy_the_operator_chose():
     probe = "import os\nfrom worker.runtime import share_cores\nshare_cores()\nprint(os.environ['OMP_WAIT_POLICY'])\n"
     env = {**os.environ, "OMP_WAIT_POLICY": "ACTIVE"}
     assert subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.strip() == "ACTIVE"
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
+def test_freed_arrays_are_reused_without_faulting_in_fresh_pages():
+    # a fresh interpreter each: the faults of a third 64 MB array, after two were freed
+    probe = (
+        "import resource, sys, numpy as np\n"
+        "from worker.runtime import reuse_freed_memory\n"
+        "if sys.argv[1] == 'reuse':\n"
+        "    assert reuse_freed_memory()\n"
+        "for _ in range(2):\n"
+        "    a = np.ones(1 << 23); del a\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "a = np.ones(1 << 23)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)\n"
+    )
+
+    def faults(mode):
+        return int(subprocess.run([sys.executable, "-c", probe, mode], capture_output=True, text=True, check=True).stdout)
+
+    default, reused = faults("default"), faults("reuse")
+    assert reused < 10 < default, (default, reused)
