@@ -77,8 +77,7 @@ def _neighbourhood_grids(points, radii, grids):
         if len(grids.points) != len(points):
             raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
     else:
-        points = np.asarray(points, dtype=np.float64)
-        grids = GridCache(points - points.mean(axis=0) if len(points) else points)
+        grids = GridCache.centred(points)
     # doubling radii share one grouping of the cloud (grid_ladder), and the eigen features'
     # grids when the caller passes its cache
     cubes = grids.grids([2.0 * r / 3.0 for r in radii])

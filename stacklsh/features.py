@@ -449,9 +449,8 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
             raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
         pts = grids.points
     else:
-        pts = np.asarray(points, dtype=np.float64)
-        pts = pts - pts.mean(axis=0)
-        grids = GridCache(pts)
+        grids = GridCache.centred(points)
+        pts = grids.points
     widths = [s.bins**2 for s in config.spins] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
     # one allocation, each block written into its columns; zeroed here, in order, because the
     # spin kernels write rows out of order and fault fresh pages in one by one, slowly

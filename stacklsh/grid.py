@@ -177,6 +177,29 @@ def _counting_order(group_of, slot_of_group):
     return order, starts, point_slot
 
 
+@njit(cache=True, nogil=True)
+def _lower_corner(points):
+    # per-axis minima in one pass (numpy's min(axis=0) of an n x 3 array took 2 ms per 100k)
+    lo0 = lo1 = lo2 = np.inf
+    for i in range(points.shape[0]):
+        lo0, lo1, lo2 = min(lo0, points[i, 0]), min(lo1, points[i, 1]), min(lo2, points[i, 2])
+    return np.array([lo0, lo1, lo2])
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _minus_mean(points):
+    n = points.shape[0]
+    s0 = s1 = s2 = 0.0
+    for i in range(n):
+        s0, s1, s2 = s0 + points[i, 0], s1 + points[i, 1], s2 + points[i, 2]
+    w = 1.0 / max(n, 1)
+    m0, m1, m2 = s0 * w, s1 * w, s2 * w
+    out = np.empty_like(points)
+    for i in prange(n):
+        out[i, 0], out[i, 1], out[i, 2] = points[i, 0] - m0, points[i, 1] - m1, points[i, 2] - m2
+    return out
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _voxel_coords(points, origin, cell):
     n = points.shape[0]
@@ -204,7 +227,7 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
     if not np.all(cell > 0):
         raise ValueError(f"voxel edge must be positive, got {cell}")
     if origin is None:
-        origin = points.min(axis=0) if len(points) else np.zeros(3)
+        origin = _lower_corner(points) if len(points) else np.zeros(3)
     origin = np.asarray(origin, dtype=np.float64)
     coords = _voxel_coords(points, origin, cell)
     if len(points) and (coords.min() < -_OFFSET or coords.max() >= _OFFSET):
@@ -381,7 +404,7 @@ def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) 
         raise ValueError(f"points must have shape (n, 3) with n > 0, got {points.shape}")
     if not base > 0:
         raise ValueError(f"voxel edge must be positive, got {base}")
-    origin = points.min(axis=0)
+    origin = _lower_corner(points)
     cell = np.array([base, base, 1e9 if flat else base])
     coords = _voxel_coords(points, origin, cell)  # flat: z is 0 everywhere
     if coords.max() >= _OFFSET:
@@ -443,6 +466,11 @@ class GridCache:
         self.points = np.ascontiguousarray(points, dtype=np.float64)
         self._grids: dict[tuple[float, bool], VoxelGrid] = {}
         self._neighbours: dict[tuple[float, bool], np.ndarray] = {}
+
+    @classmethod
+    def centred(cls, points: np.ndarray) -> GridCache:
+        """The cache of a cloud moved to its mean: the one centring every stage shares."""
+        return cls(_minus_mean(np.ascontiguousarray(points, dtype=np.float64)))
 
     @staticmethod
     def _key(cell, flat):

@@ -176,7 +176,7 @@ def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
     points = RNG.uniform(-5, 5, (4000, 3))
     scores = RNG.standard_normal((4000, 5)).astype(np.float32)
     config = FeatureConfig.extended()
-    grids = GridCache(points - points.mean(axis=0))
+    grids = GridCache.centred(points)
     # one ladder for the eigen scales and the context radii, as predict prepares it
     grids.prepare([2 * s / 3 for s in config.eigen_scales] + [2 * r / 3 for r in (0.5, 1.0, 2.0, 4.0)])
     shared, _ = compute_features(points, config, grids=grids)
