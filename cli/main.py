@@ -169,13 +169,12 @@ def cmd_router(args) -> int:
 def cmd_learner(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
     from worker.learner import Learner
-    from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
+    from worker.runtime import setup_logging, share_cores, stop_on_signals
     from worker.settings import LearnerSettings, from_args
 
     s = from_args(LearnerSettings, args)
     setup_logging("learner", s.log_level)
     share_cores()
-    reuse_freed_memory()
     shard, shards = parse_fraction(s.shard, "--shard")
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         learner = Learner(

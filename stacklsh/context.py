@@ -101,7 +101,7 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     """
     grids, blocks = _neighbourhood_grids(points, radii, grids)
     scores = np.asarray(scores)
-    n, c = scores.shape
+    c = scores.shape[1]
     weights = np.asarray(weights, dtype=np.float64)
     if weights.shape[1:] != (c * (1 + len(blocks)),):
         raise ValueError(f"the weights take {weights.shape[1:]} columns, the context rows have {c * (1 + len(blocks))}")

@@ -411,7 +411,8 @@ def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) 
         raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
     wanted = set(levels)
     grids = {}
-    keys, group_of = _group_keys(_packed_keys(coords), _table_size(len(coords)))  # the finest voxels, and each point's
+    # the finest voxels, and the voxel of each point
+    keys, group_of = _group_keys(_packed_keys(coords), _table_size(len(coords)))
     for k in range(max(wanted) + 1):
         if k:  # the voxels of edge base * 2**k group those of the level below
             keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _table_size(len(keys)))
