@@ -35,9 +35,12 @@ from worker.runtime import write_atomic
 log = logging.getLogger(__name__)
 
 _MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at most
-# a batch stops taking messages at this many payload bytes, so that its rows fit the kept
-# buffer (512 messages of a b=4 fleet's ~6 MB would be 3 GB, in a fresh array of fresh pages)
-_MAX_BATCH_BYTES = 256 << 20
+# a batch stops taking messages at this many payload bytes (about five of a b=4 fleet's
+# ~6 MB messages). Larger batches cost more CPU a row, not less: a fleet whose learners took
+# batches of up to 256 MB spent 21 to 23 CPU s on 1.5M labelled points, with 32 MB 13.5 to
+# 15 s (and a shard learning in-process, 3.5 against 2.9 s per 1M rows, 400k rows a batch
+# against 25k): the shuffled pass over a slot's rows then reads them from memory, not cache
+_MAX_BATCH_BYTES = 32 << 20
 
 LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
 CONTEXT_FIELDS = {"encoding", "rows", "labels", "frame", "seq"}
