@@ -32,11 +32,12 @@ class VoxelGrid(NamedTuple):
     cell : ndarray of shape (3,)
         Voxel edge along x, y and z (a huge z edge makes x-y columns).
     keys : ndarray of shape (n_voxels,)
-        Packed voxel coordinates, sorted.
+        Packed voxel coordinates: sorted from :func:`build_grid`, in order of first
+        appearance from :func:`grid_ladder`.
     starts : ndarray of shape (n_voxels + 1,)
         ``order[starts[v]:starts[v + 1]]`` are the points of voxel ``v``.
     order : ndarray of shape (n_points,)
-        Point indices sorted by voxel.
+        Point indices grouped by voxel (in input order within a voxel).
     point_voxel : ndarray of shape (n_points,)
         Voxel slot of every point.
     table_keys, table_slots : ndarray of shape (table_size,)
@@ -443,7 +444,7 @@ def ladder_levels(cells) -> tuple[float, list[int]] | None:
 
 
 def grids_for(points: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGrid]:
-    """A grid for each voxel edge of ``cells``: one sort for a doubling ladder
+    """A grid for each voxel edge of ``cells``: one grouping for a doubling ladder
     (:func:`grid_ladder`), else one :func:`build_grid` each. ``flat``: x-y columns."""
     ladder = ladder_levels(cells)
     if ladder is None or len(points) == 0:
@@ -458,7 +459,7 @@ class GridCache:
 
     The eigen features and the context ask for grids of the same edges (a 0.5 m scale and a
     0.5 m radius both read voxels of 1/3 m). :meth:`prepare` builds every edge of a doubling
-    ladder from one sort; :meth:`grids` returns them (building what is missing) and
+    ladder from one grouping; :meth:`grids` returns them (building what is missing) and
     :meth:`neighbours` each grid's block table, computed once. It holds arrays of its one
     cloud and nothing else: made per call, passed explicitly, dropped after.
     """
@@ -478,7 +479,7 @@ class GridCache:
         return (round(float(cell), 12), bool(flat))
 
     def prepare(self, cells, *, flat: bool = False) -> None:
-        """Build the grids of ``cells`` that are missing, one sort for a doubling ladder."""
+        """Build the grids of ``cells`` that are missing, one grouping for a doubling ladder."""
         missing = sorted({c for c in map(float, cells) if self._key(c, flat) not in self._grids})
         if missing:
             for cell, grid in zip(missing, grids_for(self.points, missing, flat=flat), strict=True):

@@ -407,7 +407,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             order = locality_order(points, config)
             points = points[order]
             grids = GridCache.centred(points)
-            # the eigen scales and the context radii in one doubling ladder: one sort
+            # the eigen scales and the context radii in one doubling ladder: one grouping
             grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if self.stacked else []))
             if _image_only(config):  # the images are scored in the kernel that builds them
                 F = None
