@@ -13,6 +13,9 @@ training throughput, on a local fleet (`stacklsh up`) on loopback.
 4. Training throughput: ``--train-clouds`` fully labelled clouds published as fast as the
    bus takes them (BLOCK congestion control), timed until ``points_learned`` counts them all.
 
+Before step 2, three scans, one HTTP request and one labelled cloud warm every process's
+kernels (loaded from numba's cache, or compiled in a fresh checkout).
+
 Every figure is printed and written as JSON. The machine is shared: compare figures of one
 run, not of runs on different days.
 """
@@ -132,6 +135,11 @@ def main(argv=None) -> int:
                 c.scan("warm", i, scans[0], sensor="bench")
                 c.labels("warm", i, timeout=60)
             c.post("/v1/classify", encode_cloud("warm", 0, scans[0]), "application/msgpack")
+            # and the learn path's: a learner's first batch loads (or, in a fresh checkout,
+            # compiles) its kernels, seconds that a steady fleet never pays again
+            learned = c.model_info()["points_learned"] + int((train[0][1] != 255).sum())
+            c.train("warm", 0, *train[0], sensor="bench")
+            c.wait_for(lambda: c.model_info()["points_learned"] >= learned, 300, "the warm-up cloud to be learned", poll_s=0.2)
             print(f"scans: {args.points:,} points at {args.rate:g} Hz for {args.seconds:g} s")
             report["scan"] = scan_latency(c, scans, args.rate, args.seconds, fleet.process.pid)
             print(json.dumps(report["scan"]))
