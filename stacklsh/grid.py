@@ -1,9 +1,9 @@
-"""Voxel hash grids: constant-time neighbourhood look-ups in x-y-z.
+"""Voxel grids: constant-time neighbourhood look-ups in x-y-z.
 
-The paper's future work replaces kD-trees by a grid. Points are binned into voxels; an
-open-addressing hash table maps a voxel's integer coordinates to its slot, so finding the
-voxels around a point costs a fixed number of probes whatever the cloud size. Two kinds of
-query sit on top:
+The paper's future work replaces kD-trees by a grid. Points are binned into voxels, grouped
+by hashing their packed voxel coordinates; the voxels around a voxel come from a merge over
+the sorted keys (one x-y column's voxels are consecutive), so finding them costs a fixed
+amount of work whatever the cloud size. Two kinds of query sit on top:
 
 - gathers (spin images) walk the points of the 27 voxels around a query point, with cell
   edge equal to the search radius;
@@ -23,7 +23,7 @@ _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 
 
 class VoxelGrid(NamedTuple):
-    """A cloud binned into voxels, with a hash table from voxel key to voxel slot.
+    """A cloud binned into voxels.
 
     Attributes
     ----------
@@ -40,8 +40,6 @@ class VoxelGrid(NamedTuple):
         Point indices grouped by voxel (in input order within a voxel).
     point_voxel : ndarray of shape (n_points,)
         Voxel slot of every point.
-    table_keys, table_slots : ndarray of shape (table_size,)
-        Open-addressing hash table (``table_size`` is a power of two).
     """
 
     origin: np.ndarray
@@ -50,8 +48,6 @@ class VoxelGrid(NamedTuple):
     starts: np.ndarray
     order: np.ndarray
     point_voxel: np.ndarray
-    table_keys: np.ndarray
-    table_slots: np.ndarray
 
     @property
     def n_voxels(self) -> int:
@@ -73,33 +69,6 @@ def _hash(key, mask):
     h *= np.uint64(0x81DADEF4BC2DD44D)
     h ^= h >> np.uint64(33)
     return np.int64(h & np.uint64(mask))
-
-
-@njit(cache=True, nogil=True)
-def _build_table(keys, table_size):
-    mask = table_size - 1
-    table_keys = np.full(table_size, -1, dtype=np.int64)
-    table_slots = np.full(table_size, -1, dtype=np.int64)
-    for slot in range(keys.shape[0]):
-        h = _hash(keys[slot], mask)
-        while table_keys[h] != -1:
-            h = (h + 1) & mask
-        table_keys[h] = keys[slot]
-        table_slots[h] = slot
-    return table_keys, table_slots
-
-
-@njit(cache=True, inline="always")
-def _find(table_keys, table_slots, key):
-    mask = table_keys.shape[0] - 1
-    h = _hash(key, mask)
-    while True:
-        k = table_keys[h]
-        if k == key:
-            return table_slots[h]
-        if k == -1:
-            return -1
-        h = (h + 1) & mask
 
 
 def _table_size(n_keys: int) -> int:
@@ -242,29 +211,39 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
     rank = np.empty(len(keys), dtype=np.int64)
     rank[by_key] = np.arange(len(keys))
     order, starts, point_voxel = _counting_order(group_of, rank)
-    table_keys, table_slots = _build_table(keys, _table_size(len(keys)))
-    return VoxelGrid(origin, cell, keys, starts, order, point_voxel, table_keys, table_slots)
+    return VoxelGrid(origin, cell, keys, starts, order, point_voxel)
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _voxel_neighbours(keys, table_keys, table_slots, flat):
-    """Slots of the 27 voxels around each voxel (-1 where empty); 9 around for flat (column) grids."""
-    n = keys.shape[0]
-    out = np.full((n, 27), -1, dtype=np.int64)
-    mask21 = (1 << 21) - 1
-    for v in prange(n):
-        k = keys[v]
-        ix = ((k >> 42) & mask21) - _OFFSET
-        iy = ((k >> 21) & mask21) - _OFFSET
-        iz = (k & mask21) - _OFFSET
-        j = 0
+def _voxel_neighbours(sorted_keys, slot_of_sorted, n_slots, flat):
+    """Slots of the 27 voxels around each voxel (-1 where empty); 9 around for flat (column)
+    grids. Keys sort by x, then y, then z, so the voxels of one x-y column around a voxel
+    are consecutive in ``sorted_keys``, and a packed key is linear in the voxel coordinates:
+    walking the sorted keys, the start of each of the 9 columns only moves forward (a merge,
+    where a hash probe a neighbour cost 16 ns, most of them for empty voxels)."""
+    n = sorted_keys.shape[0]
+    width = 9 if flat else 27
+    out = np.full((n_slots, width), -1, dtype=np.int64)
+    chunk = 4096
+    for first in prange((n + chunk - 1) // chunk):
+        a, b = first * chunk, min((first + 1) * chunk, n)
         for dx in range(-1, 2):
             for dy in range(-1, 2):
-                for dz in range(-1, 2):
-                    if flat and dz != 0:
-                        continue
-                    out[v, j] = _find(table_keys, table_slots, _pack(ix + dx, iy + dy, iz + dz))
-                    j += 1
+                base = (dx << 42) + (dy << 21)
+                lo = np.searchsorted(sorted_keys, sorted_keys[a] + base - 1)
+                for v in range(a, b):
+                    centre = sorted_keys[v] + base
+                    while lo < n and sorted_keys[lo] < centre - 1:
+                        lo += 1
+                    row = slot_of_sorted[v]
+                    j = lo
+                    while j < n and sorted_keys[j] <= centre + 1:
+                        dz = sorted_keys[j] - centre
+                        if flat:
+                            out[row, 3 * (dx + 1) + (dy + 1)] = slot_of_sorted[j]
+                        else:
+                            out[row, 9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)] = slot_of_sorted[j]
+                        j += 1
     return out
 
 
@@ -276,7 +255,8 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     layer above. Flat (column) grids have 9 columns, one a column offset.
     """
     flat = bool(grid.cell[2] >= 1e6)
-    return _voxel_neighbours(grid.keys, grid.table_keys, grid.table_slots, flat)
+    by_key = np.argsort(grid.keys)  # the identity for build_grid's sorted keys
+    return _voxel_neighbours(np.ascontiguousarray(grid.keys[by_key]), by_key, grid.n_voxels, flat)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -422,8 +402,7 @@ def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) 
             identity = np.arange(len(keys))
             order, starts, point_voxel = _counting_order(group_of, identity)
             edge = cell * np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
-            table_keys, table_slots = _build_table(keys, _table_size(len(keys)))
-            grids[k] = VoxelGrid(origin, edge, keys, starts, order, point_voxel, table_keys, table_slots)
+            grids[k] = VoxelGrid(origin, edge, keys, starts, order, point_voxel)
     return grids
 
 

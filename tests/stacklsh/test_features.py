@@ -156,6 +156,22 @@ def test_a_grid_sorts_points_by_voxel_key_as_a_stable_argsort(cell):
     assert np.array_equal(np.argsort(grid.keys), np.arange(len(keys)))
 
 
+@pytest.mark.parametrize("flat", [False, True])
+@pytest.mark.parametrize("ladder", [False, True])
+def test_voxel_neighbours_are_the_occupied_voxels_of_each_block(flat, ladder):
+    # the merge over sorted keys against a dictionary of every voxel's coordinates
+    from stacklsh.grid import grid_ladder, voxel_neighbours
+
+    points = np.r_[street_scene(4000, seed=6)[0], RNG.uniform(-4, 4, (300, 3))]
+    edge = (0.4, 0.4, 1e9) if flat else 0.4
+    grid = grid_ladder(points, 0.2, [1], flat=flat)[1] if ladder else build_grid(points, edge)
+    coords = [((k >> 42) & 0x1FFFFF, (k >> 21) & 0x1FFFFF, k & 0x1FFFFF) for k in grid.keys.tolist()]
+    slot_of = {c: slot for slot, c in enumerate(coords)}
+    offsets = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in ((0,) if flat else (-1, 0, 1))]
+    want = np.array([[slot_of.get((x + dx, y + dy, z + dz), -1) for dx, dy, dz in offsets] for x, y, z in coords])
+    assert np.array_equal(voxel_neighbours(grid), want)
+
+
 def test_context_scores_are_the_context_rows_scored():
     from stacklsh.context import context_features, context_scores
 
