@@ -37,7 +37,7 @@ import numpy as np
 from numba import njit, prange
 
 from stacklsh.arrays import gather_rows
-from stacklsh.grid import GridCache, block_min_max, block_sums, build_grid, voxel_downsample, voxel_neighbours
+from stacklsh.grid import GridCache, block_min_max, block_sums, build_grid, column_runs, voxel_downsample, voxel_neighbours
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
 
@@ -116,41 +116,6 @@ class FeatureReport:
     """What feature computation met: points whose spin support held too few neighbours."""
 
     sparse_points: int
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def _column_ranges(query_keys, keys, starts, reach):
-    """For every query voxel, the runs of source points in the (2 reach + 1)^2 x-y columns
-    around it, each over the 2 reach + 1 voxels in z: [begin, end) into the voxel-sorted points.
-
-    Keys sort by x, then y, then z, so one column's voxels in a z range are consecutive slots
-    and their points one contiguous run. A packed key is linear in the voxel coordinates, so
-    the key range of a column is the query's key plus a constant: walking the sorted query
-    keys, each column's bounds only move forward, a merge instead of a search per voxel.
-    """
-    n, n_keys = query_keys.shape[0], keys.shape[0]
-    side = 2 * reach + 1
-    runs = np.zeros((n, side * side, 2), dtype=np.int64)
-    chunk = 2048
-    for first in prange((n + chunk - 1) // chunk):
-        a, b = first * chunk, min((first + 1) * chunk, n)
-        c = 0
-        for dx in range(-reach, reach + 1):
-            for dy in range(-reach, reach + 1):
-                base = (dx << 42) + (dy << 21)
-                lo = np.searchsorted(keys, query_keys[a] + base - reach)
-                hi = lo
-                for v in range(a, b):
-                    low_key, high_key = query_keys[v] + base - reach, query_keys[v] + base + reach
-                    while lo < n_keys and keys[lo] < low_key:
-                        lo += 1
-                    hi = max(hi, lo)
-                    while hi < n_keys and keys[hi] <= high_key:
-                        hi += 1
-                    runs[v, c, 0] = starts[lo]
-                    runs[v, c, 1] = starts[hi]
-                c += 1
-    return runs
 
 
 _SPIN_VOXELS_PER_TASK = 64  # query voxels of a parallel task (at most): its scratch arrays serve them all
@@ -339,7 +304,7 @@ def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra
     # against 27 r^3 with voxels of one radius) for the 4.2 r^3 of its ball
     grid = build_grid(source, config.radius / _SPIN_CELLS_PER_RADIUS)
     query_grid = grid if queries is source else build_grid(queries, grid.cell, grid.origin)
-    runs = _column_ranges(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
+    runs = column_runs(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
     return _spin_kernel(
         images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours), bool(config.vertical_axis),

@@ -215,35 +215,51 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _voxel_neighbours(sorted_keys, slot_of_sorted, n_slots, flat):
-    """Slots of the 27 voxels around each voxel (-1 where empty); 9 around for flat (column)
-    grids. Keys sort by x, then y, then z, so the voxels of one x-y column around a voxel
-    are consecutive in ``sorted_keys``, and a packed key is linear in the voxel coordinates:
-    walking the sorted keys, the start of each of the 9 columns only moves forward (a merge,
-    where a hash probe a neighbour cost 16 ns, most of them for empty voxels)."""
-    n = sorted_keys.shape[0]
-    width = 9 if flat else 27
-    out = np.full((n_slots, width), -1, dtype=np.int64)
-    chunk = 4096
+def column_runs(query_keys, keys, starts, reach):
+    """For every query voxel, the runs of source points in the (2 reach + 1)^2 x-y columns
+    around it, each over the 2 reach + 1 voxels in z: [begin, end) into the voxel-sorted points.
+
+    Keys sort by x, then y, then z, so one column's voxels in a z range are consecutive slots
+    and their points one contiguous run. A packed key is linear in the voxel coordinates, so
+    the key range of a column is the query's key plus a constant: walking the sorted query
+    keys, each column's bounds only move forward, a merge instead of a search per voxel.
+    """
+    n, n_keys = query_keys.shape[0], keys.shape[0]
+    side = 2 * reach + 1
+    runs = np.empty((n, side * side, 2), dtype=np.int64)  # every entry is written
+    chunk = 2048
     for first in prange((n + chunk - 1) // chunk):
         a, b = first * chunk, min((first + 1) * chunk, n)
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
+        c = 0
+        for dx in range(-reach, reach + 1):
+            for dy in range(-reach, reach + 1):
                 base = (dx << 42) + (dy << 21)
-                lo = np.searchsorted(sorted_keys, sorted_keys[a] + base - 1)
+                lo = np.searchsorted(keys, query_keys[a] + base - reach)
+                hi = lo
                 for v in range(a, b):
-                    centre = sorted_keys[v] + base
-                    while lo < n and sorted_keys[lo] < centre - 1:
+                    low_key, high_key = query_keys[v] + base - reach, query_keys[v] + base + reach
+                    while lo < n_keys and keys[lo] < low_key:
                         lo += 1
-                    row = slot_of_sorted[v]
-                    j = lo
-                    while j < n and sorted_keys[j] <= centre + 1:
-                        dz = sorted_keys[j] - centre
-                        if flat:
-                            out[row, 3 * (dx + 1) + (dy + 1)] = slot_of_sorted[j]
-                        else:
-                            out[row, 9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)] = slot_of_sorted[j]
-                        j += 1
+                    hi = max(hi, lo)
+                    while hi < n_keys and keys[hi] <= high_key:
+                        hi += 1
+                    runs[v, c, 0] = starts[lo]
+                    runs[v, c, 1] = starts[hi]
+                c += 1
+    return runs
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _voxel_neighbours(sorted_keys, slot_of_sorted, runs, n_slots, flat):
+    # column c of ``runs`` is offset (dx, dy) = divmod(c, 3) - 1: its keys in z - 1 .. z + 1
+    mask21 = (1 << 21) - 1
+    out = np.full((n_slots, 9 if flat else 27), -1, dtype=np.int64)
+    for v in prange(sorted_keys.shape[0]):
+        row, z = slot_of_sorted[v], sorted_keys[v] & mask21
+        for c in range(9):
+            for j in range(runs[v, c, 0], runs[v, c, 1]):
+                dz = (sorted_keys[j] & mask21) - z
+                out[row, c if flat else 3 * c + dz + 1] = slot_of_sorted[j]
     return out
 
 
@@ -256,7 +272,12 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     """
     flat = bool(grid.cell[2] >= 1e6)
     by_key = np.argsort(grid.keys)  # the identity for build_grid's sorted keys
-    return _voxel_neighbours(np.ascontiguousarray(grid.keys[by_key]), by_key, grid.n_voxels, flat)
+    sorted_keys = grid.keys[by_key]
+    # the voxels of one x-y column are consecutive among sorted keys: the 9 columns' runs
+    # over z - 1 .. z + 1, from the merge the spin images use (a hash probe a neighbour
+    # cost 16 ns, most of them for empty voxels)
+    runs = column_runs(sorted_keys, sorted_keys, np.arange(len(sorted_keys) + 1), 1)
+    return _voxel_neighbours(sorted_keys, by_key, runs, grid.n_voxels, flat)
 
 
 @njit(cache=True, parallel=True, nogil=True)
