@@ -170,12 +170,14 @@ def _spin_cells(inside, cnt, cx, cy, cz, px, py, pz, max_nb, ox, oy, oz, cell_of
 
 
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
-def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_source, radius, bins, max_nb, min_nb, vertical, scorer, scores, extra):
+def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_source, radius, bins, max_nb, min_nb, vertical, scorer, scores, extra, tail):
     # queries are visited voxel by voxel: the queries of a voxel share its runs of candidates,
     # contiguous and hot in cache. With rows in ``scores`` (scoring): each image is built in
-    # scratch, standardised and scored by ``scorer`` (LinearTable.row_scorer), never written
+    # scratch, followed by the query's ``tail`` features, and that row is standardised and
+    # scored by ``scorer`` (LinearTable.row_scorer), never written
     mean, inv_scale, hyperplanes, learner_of_code, coef, intercept, extra_coef = scorer
     scoring = scores.shape[0] > 0
+    n_cells, n_tail = bins * bins, tail.shape[1]
     counts = np.zeros(queries.shape[0], dtype=np.int64)
     r2 = radius * radius
     n_vox, n_runs = query_starts.shape[0] - 1, query_runs.shape[1]
@@ -195,8 +197,8 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
         inside = np.empty(most, dtype=np.int64)
         ox, oy, oz = np.empty(max_nb), np.empty(max_nb), np.empty(max_nb)  # the thinned neighbours' offsets
         cell_of = np.empty(max_nb, dtype=np.int64)
-        image = np.zeros(bins * bins if scoring else 0, dtype=np.float32)
-        x = np.empty(bins * bins if scoring else 0, dtype=np.float32)
+        row = np.zeros(n_cells + n_tail if scoring else 0, dtype=np.float32)  # the image, then the tail
+        x = np.empty(n_cells + n_tail if scoring else 0, dtype=np.float32)
         for v in range(first, last):
             n_cand = 0
             for c in range(n_runs):
@@ -221,11 +223,13 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
                 weight = np.float32(1.0 / max(m, 1))
                 if scoring:  # a sparse point's image is all zero, and scored all the same
                     for k in range(m):
-                        image[cell_of[k]] += weight
-                    scale_row(image, mean, inv_scale, x)
+                        row[cell_of[k]] += weight
+                    for j in range(n_tail):
+                        row[n_cells + j] = tail[i, j]
+                    scale_row(row, mean, inv_scale, x)
                     score_row(x, hyperplanes, learner_of_code, coef, intercept, extra_coef, scores, extra, i)
                     for k in range(m):
-                        image[cell_of[k]] = 0.0
+                        row[cell_of[k]] = 0.0
                 else:
                     for k in range(m):
                         images[i, cell_of[k]] += weight
@@ -271,24 +275,32 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
     return images, counts
 
 
-def spin_scores(points: np.ndarray, config: SpinImageConfig, scorer: tuple):
+def spin_scores(points: np.ndarray, config: SpinImageConfig, scorer: tuple, tail: np.ndarray | None = None):
     """Every point's spin image standardised, hashed and scored by the linear learners in the
-    kernel that builds it, the images never written: for a model whose features are this one
-    image, the whole local stage in one pass over the cloud, without its n x bins^2 array.
+    kernel that builds it, the images never written: the whole local stage in one pass over
+    the cloud, without its n x bins^2 array.
 
-    ``scorer`` is :meth:`stacklsh.local.LinearTable.row_scorer`'s. Returns the scores (n,
+    ``scorer`` is :meth:`stacklsh.local.LinearTable.row_scorer`'s. ``tail``, float32 (n, t),
+    holds the rest of each point's feature row, after the image (:func:`trailing_features`);
+    without it the image is the whole row (the paper's features). Returns the scores (n,
     n_classes), the extra term (n, len(extra_coef)) and each point's neighbour count: what
-    :func:`spin_images` then :meth:`~stacklsh.local.LinearTable.fused_scores` give.
+    :func:`spin_images`, the tail beside it, then
+    :meth:`~stacklsh.local.LinearTable.fused_scores` give.
     """
     if config.source_cell > 0:
         raise ValueError("spin_scores takes images of the cloud itself (no source_cell)")
     points = np.ascontiguousarray(points, dtype=np.float64)
+    if tail is not None:
+        tail = np.ascontiguousarray(tail, dtype=np.float32)
+        if tail.ndim != 2 or len(tail) != len(points):
+            raise ValueError(f"the tail must have one row per point ({len(points)}), got shape {tail.shape}")
+    width = config.bins**2 + (0 if tail is None else tail.shape[1])
     coef, extra_coef = scorer[4], scorer[6]
-    if coef.shape[2] != config.bins**2:
-        raise ValueError(f"the learners take {coef.shape[2]} features, the image has {config.bins**2}")
+    if coef.shape[2] != width:
+        raise ValueError(f"the learners take {coef.shape[2]} features, the image and its tail have {width}")
     scores = np.empty((len(points), coef.shape[1]), np.float32)
     extra = np.zeros((len(points), extra_coef.shape[0]), np.float32)
-    counts = _run_spin_kernel(points, points, config, np.zeros((0, 0), np.float32), scorer, scores, extra)
+    counts = _run_spin_kernel(points, points, config, np.zeros((0, 0), np.float32), scorer, scores, extra, tail)
     return scores, extra, counts
 
 
@@ -299,7 +311,7 @@ _NO_SCORER = (
 )
 
 
-def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra=None):
+def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra=None, tail=None):
     # voxels of half the radius: the candidates of a query fill 2.5 radii a side (15.6 r^3,
     # against 27 r^3 with voxels of one radius) for the 4.2 r^3 of its ball
     grid = build_grid(source, config.radius / _SPIN_CELLS_PER_RADIUS)
@@ -309,6 +321,7 @@ def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra
         images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
         float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours), bool(config.vertical_axis),
         scorer, np.zeros((0, 0), np.float32) if scores is None else scores, np.zeros((0, 0), np.float32) if extra is None else extra,
+        np.zeros((len(queries), 0), np.float32) if tail is None else tail,
     )
 
 
@@ -400,34 +413,30 @@ def locality_order(points: np.ndarray, config: FeatureConfig) -> np.ndarray:
     return build_grid(points, config.spins[0].radius / _SPIN_CELLS_PER_RADIUS).order
 
 
-def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig(), *, grids: GridCache | None = None) -> tuple[np.ndarray, FeatureReport]:
-    """All features of ``config`` for every point of a cloud, float32 of shape (n, n_features).
-
-    Coordinates are centred on the cloud's mean first, so float64 moments stay exact on
-    georeferenced clouds. ``grids``, a :class:`~stacklsh.grid.GridCache` of the centred
-    cloud, shares its grids with later stages (the context).
-    """
+def _centred_cloud(points, grids):
     if len(points) == 0:
         raise ValueError("the cloud is empty: no features to compute")
-    if grids is not None:
-        if len(grids.points) != len(points):
-            raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
-        pts = grids.points
-    else:
-        grids = GridCache.centred(points)
-        pts = grids.points
-    widths = [s.bins**2 for s in config.spins] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
-    # one allocation, each block written into its columns; zeroed here, in order, because the
-    # spin kernels write rows out of order and fault fresh pages in one by one, slowly
-    F = np.empty((len(pts), sum(widths)), dtype=np.float32)
-    F.fill(0.0)
+    if grids is None:
+        return GridCache.centred(points)
+    if len(grids.points) != len(points):
+        raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
+    return grids
+
+
+def _write_blocks(config: FeatureConfig, grids: GridCache, F: np.ndarray, first_spin: int) -> int:
+    """Writes the feature blocks of ``config`` from spin image ``first_spin`` on into the
+    columns of ``F``, in order; returns the sparse points of spin image 0 (0 if skipped)."""
+    pts = grids.points
+    widths = [s.bins**2 for s in config.spins[first_spin:]] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
+    if F.shape[1] != sum(widths):
+        raise ValueError(f"the feature array has {F.shape[1]} columns, the blocks {sum(widths)}")
     edges = np.cumsum([0] + widths)
     block = iter(zip(edges[:-1], edges[1:]))
     sparse = 0
-    for spin in config.spins:
+    for index, spin in enumerate(config.spins[first_spin:], start=first_spin):
         a, b = next(block)
         _, counts = spin_images(pts, spin, out=F[:, a:b])
-        if spin is config.spins[0]:
+        if index == 0:
             sparse = int((counts < spin.min_neighbours).sum())
     if config.eigen_scales:
         moments = _moment_columns(pts)
@@ -438,4 +447,36 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
         for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True):
             a, b = next(block)
             F[:, a:b] = column_features(pts, cell, grid)
+    return sparse
+
+
+def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig(), *, grids: GridCache | None = None) -> tuple[np.ndarray, FeatureReport]:
+    """All features of ``config`` for every point of a cloud, float32 of shape (n, n_features).
+
+    Coordinates are centred on the cloud's mean first, so float64 moments stay exact on
+    georeferenced clouds. ``grids``, a :class:`~stacklsh.grid.GridCache` of the centred
+    cloud, shares its grids with later stages (the context).
+    """
+    grids = _centred_cloud(points, grids)
+    # one allocation, each block written into its columns; zeroed here, in order, because the
+    # spin kernels write rows out of order and fault fresh pages in one by one, slowly
+    F = np.empty((len(grids.points), len(feature_names(config))), dtype=np.float32)
+    F.fill(0.0)
+    sparse = _write_blocks(config, grids, F, first_spin=0)
     return F, FeatureReport(sparse_points=sparse)
+
+
+def trailing_features(points: np.ndarray, config: FeatureConfig, *, grids: GridCache | None = None) -> np.ndarray:
+    """The features of ``config`` after its first spin image: the columns ``bins**2`` on of
+    :func:`compute_features`, what :func:`spin_scores` reads beside the image it builds.
+
+    Inference then never writes the widest block, nor reads it back to score it.
+    """
+    if not config.spins:
+        raise ValueError("the feature set has no spin image to trail")
+    grids = _centred_cloud(points, grids)
+    F = np.empty((len(grids.points), len(feature_names(config)) - config.spins[0].bins**2), dtype=np.float32)
+    if any(not s.per_voxel for s in config.spins[1:]):
+        F.fill(0.0)  # images of every point are added up in place (shared images are copied whole)
+    _write_blocks(config, grids, F, first_spin=1)
+    return F

@@ -15,7 +15,7 @@ from sklearn.utils.validation import check_is_fitted
 from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import COLUMN_RADII, context_features, context_scores
-from stacklsh.features import FeatureConfig, compute_features, locality_order, spin_scores
+from stacklsh.features import FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
 from stacklsh.grid import GridCache
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
@@ -44,10 +44,11 @@ def check_cloud(points, labels=None):
     return points, labels.astype(np.int64)
 
 
-def _image_only(config: FeatureConfig) -> bool:
-    """Whether the features are one spin image of the cloud itself (the paper's set): then
-    inference scores each image in the kernel that builds it (:func:`spin_scores`)."""
-    return len(config.spins) == 1 and config.spins[0].source_cell <= 0 and not config.eigen_scales and not config.column_cells
+def _spin_first(config: FeatureConfig) -> bool:
+    """Whether the features start with a spin image of the cloud itself (both named sets do):
+    then inference scores each row in the kernel that builds its image (:func:`spin_scores`),
+    the rest of the row read beside it, and the image block is never written."""
+    return bool(config.spins) and config.spins[0].source_cell <= 0
 
 
 class _Clock:
@@ -390,9 +391,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
         ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
         codes and the local scores; with k-NN and majority tables "hash" apart), "context"
-        (the neighbourhood distributions and the final classifier). With the paper's
-        features (one spin image), the images are scored as they are built: "local" then
-        holds them, and "features" only the voxel order and the grids.
+        (the neighbourhood distributions and the final classifier). Both named feature sets
+        start with a spin image, and each row is scored as its image is built: "local" then
+        holds the images, and "features" the voxel order, the grids and the other features.
         """
         check_is_fitted(self)
         if not hasattr(self.table_, "fused_scores"):
@@ -409,8 +410,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             grids = GridCache.centred(points)
             # the eigen scales and the context radii in one doubling ladder: one grouping
             grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if self.stacked else []))
-            if _image_only(config):  # the images are scored in the kernel that builds them
-                F = None
+            if _spin_first(config):  # the rows are scored in the kernel that builds their images
+                F, tail = None, trailing_features(points, config, grids=grids)
             else:
                 F = compute_features(points, config, grids=grids)[0]
         else:
@@ -423,7 +424,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         own = W[:, k:] if self.stacked and self.context_with_features else None
         if F is None:
             scorer = self.table_.row_scorer(feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
-            scores, own_term, _ = spin_scores(grids.points, config.spins[0], scorer)
+            scores, own_term, _ = spin_scores(grids.points, config.spins[0], scorer, tail)
         else:
             scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")

@@ -206,6 +206,38 @@ def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
         compute_features(points[:10], config, grids=grids)
 
 
+def test_spin_scores_read_the_trailing_features_beside_the_image():
+    # the extended inference scores [image | trailing features] as the image is built: the
+    # same scores, bit for bit, as scoring the rows of compute_features
+    from stacklsh.features import spin_scores, trailing_features
+    from stacklsh.grid import GridCache
+    from stacklsh.local import LinearTable
+
+    rng = np.random.default_rng(8)
+    points = street_scene(5000, seed=6)[0]
+    config = FeatureConfig.extended()
+    grids = GridCache.centred(points)
+    F, _ = compute_features(points, config, grids=grids)
+    tail = trailing_features(points, config, grids=grids)
+    np.testing.assert_array_equal(tail, F[:, config.spins[0].bins**2:])
+    d, c = F.shape[1], 5
+    table = LinearTable(c, 2)
+    table._allocate(4, d)
+    table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
+    table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
+    table.n_seen_[:] = 1
+    mean, inv = F.mean(axis=0), (1.0 / (F.std(axis=0) + 1e-3)).astype(np.float32)
+    planes, slot_of_code, extra = rng.standard_normal((6, d)).astype(np.float32), rng.integers(0, 4, 64), rng.standard_normal((5, d))
+    want_scores, want_extra = table.fused_scores(F, mean, inv, planes, slot_of_code, extra)
+    scorer = table.row_scorer(mean, inv, planes, slot_of_code, extra)
+    scores, extra_term, _ = spin_scores(grids.points, config.spins[0], scorer, tail)
+    assert np.array_equal(scores, want_scores) and np.array_equal(extra_term, want_extra)
+    with pytest.raises(ValueError, match="one row per point"):
+        spin_scores(grids.points, config.spins[0], scorer, tail[:10])
+    with pytest.raises(ValueError, match="the image and its tail have 376"):
+        spin_scores(grids.points, config.spins[0], scorer, tail[:, 2:])
+
+
 def test_an_empty_cloud_is_refused_clearly():
     with pytest.raises(ValueError, match="empty"):
         compute_features(np.zeros((0, 3)), FeatureConfig.extended())

@@ -115,14 +115,16 @@ def test_parameters_are_checked_at_fit_time():
         model.fit(*TRAIN)
 
 
-@pytest.mark.parametrize("with_features", [False, True])
-def test_fused_inference_scores_as_the_stage_by_stage_path(fitted, with_features):
-    # decision_function hashes and scores in one pass over unscaled features; the staged path
-    # (local_scores, then the context) standardises a copy first: they must agree
+@pytest.mark.parametrize("features, with_features", [("paper", False), ("paper", True), ("extended", True)])
+def test_fused_inference_scores_as_the_stage_by_stage_path(fitted, features, with_features):
+    # decision_function scores each row as its spin image is built (the other features read
+    # beside it); the staged path (local_scores, then the context) writes the rows and
+    # standardises a copy first: they must agree
     model = fitted
     if with_features:  # the final classifier reads the point's own features too
         points, labels = street_scene(8000, seed=4)  # online: a batch final SVM this wide is slow
-        model = StackedLSHClassifier(bits=4, folds=3, context_with_features=True).partial_fit(points, labels, classes=np.arange(5))
+        model = StackedLSHClassifier(bits=4, folds=3, features=features, context_with_features=True)
+        model.partial_fit(points, labels, classes=np.arange(5))
     points, _ = street_scene(8000, seed=5)
     fused = model.decision_function(points)
     staged = model._decision_by_stages(points, None, None)
