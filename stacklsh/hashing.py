@@ -14,6 +14,8 @@ from math import comb
 import numpy as np
 from numba import njit, prange
 
+from stacklsh.arrays import dot_four, dot_one
+
 MAX_BITS = 16
 
 
@@ -37,12 +39,14 @@ def row_code(x, hyperplanes):
     positive. Every path that hashes (fitting, online rows, fused inference) goes through this
     one function, so a row gets the same code whichever path computed it."""
     code = 0
-    for b in range(hyperplanes.shape[0]):
-        s = np.float32(0.0)
-        for j in range(x.shape[0]):
-            s += hyperplanes[b, j] * x[j]
-        if s > 0:
-            code |= 1 << b
+    b, bits = 0, hyperplanes.shape[0]
+    while b + 4 <= bits:
+        s0, s1, s2, s3 = dot_four(x, hyperplanes, b)
+        code |= (int(s0 > 0) << b) | (int(s1 > 0) << (b + 1)) | (int(s2 > 0) << (b + 2)) | (int(s3 > 0) << (b + 3))
+        b += 4
+    while b < bits:
+        code |= int(dot_one(x, hyperplanes, b) > 0) << b
+        b += 1
     return code
 
 
