@@ -132,22 +132,22 @@ def _spin_cells(inside, cnt, cx, cy, cz, px, py, pz, max_nb, ox, oy, oz, cell_of
         j = inside[k]
         ox[m], oy[m], oz[m] = cx[j] - px, cy[j] - py, cz[j] - pz
         m += 1
-    # the moments in SIMD lanes (fastmath lets the sums reassociate)
-    s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
-    for k in range(m):
-        ex, ey, ez = ox[k], oy[k], oz[k]
-        s0 += ex
-        s1 += ey
-        s2 += ez
-        s00 += ex * ex
-        s01 += ex * ey
-        s02 += ex * ez
-        s11 += ey * ey
-        s12 += ey * ez
-        s22 += ez * ez
-    if vertical:
+    if vertical:  # the image spins about +z: no normal to estimate
         nx, ny, nz = 0.0, 0.0, 1.0
     else:
+        # the moments in SIMD lanes (fastmath lets the sums reassociate)
+        s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+        for k in range(m):
+            ex, ey, ez = ox[k], oy[k], oz[k]
+            s0 += ex
+            s1 += ey
+            s2 += ez
+            s00 += ex * ex
+            s01 += ex * ey
+            s02 += ex * ez
+            s11 += ey * ey
+            s12 += ey * ez
+            s22 += ez * ez
         w = 1.0 / m
         mx, my, mz = s0 * w, s1 * w, s2 * w
         _, _, _, nx, ny, nz, _, _, _ = sym3_normal_and_axis(
