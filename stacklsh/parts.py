@@ -24,6 +24,7 @@ import numpy as np
 
 from stacklsh.arrays import all_finite
 from stacklsh.classes import UNLABELLED
+from stacklsh.features import FEATURE_REVISIONS, check_revision
 from stacklsh.local import FULL, LinearTable
 from stacklsh.snapshot import MAX_ARRAY_BYTES, SnapshotError, decode_array, encode_array
 from stacklsh.sgd import fold_moments, single_learner_pass
@@ -89,7 +90,7 @@ def encoding_of(model) -> dict:
     params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.get_params().items()}
     doc = {
         "part": "encoding", "version": 1, "params": params, "n_classes": len(model.classes_),
-        "n_point_features": int(model.n_point_features_),
+        "n_point_features": int(model.n_point_features_), "feature_revision": FEATURE_REVISIONS[model.features],
         "feature_mean": np.asarray(model.feature_mean_, np.float64), "feature_scale": np.asarray(model.feature_scale_, np.float32),
         "hyperplanes": np.asarray(model.hyperplanes_, np.float32), "masks": np.asarray(model.masks_, np.int64),
     }
@@ -128,6 +129,10 @@ def check_encoding(doc: dict) -> dict:
         raise SnapshotError("not an encoding part")
     params = _need(doc, "params", dict)
     model = estimator_for(params)
+    try:
+        check_revision(model.features, doc.get("feature_revision", 1))  # encodings before revisions: 1
+    except ValueError as exc:
+        raise SnapshotError(f"encoding: {exc}") from None
     d = _need(doc, "n_point_features", int)
     _need(doc, "n_classes", int)
     _need(doc, "id", int)

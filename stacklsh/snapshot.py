@@ -13,6 +13,8 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
+from stacklsh.features import FEATURE_REVISIONS, check_revision
+
 FORMAT = "stacklsh-model"
 VERSION = 1
 
@@ -100,6 +102,7 @@ def model_to_bytes(model) -> bytes:
     doc = {
         "format": FORMAT,
         "version": VERSION,
+        "feature_revision": FEATURE_REVISIONS[model.features],
         "params": {k: _encode_value(v) for k, v in model.get_params().items()},
         "fitted": fitted,
         "table": {"kind": model.table_.kind, "state": table},
@@ -125,6 +128,10 @@ def model_from_bytes(data: bytes):
             params["context_radii"] = tuple(params["context_radii"])
         model = StackedLSHClassifier(**params)
         model._validate_params()
+        try:
+            check_revision(model.features, doc.get("feature_revision", 1))  # snapshots before revisions: 1
+        except ValueError as exc:
+            raise SnapshotError(str(exc)) from None
         keys = _FITTED + (_STACKED if model.stacked else ())
         for k in keys:
             setattr(model, k, _decode_value(doc["fitted"][k], k))

@@ -53,6 +53,19 @@ def test_snapshot_round_trip_predicts_identically(tmp_path, local):
     assert b"pickle" not in path.read_bytes()[:64]
 
 
+def test_a_snapshot_of_another_feature_revision_is_refused(fitted):
+    # a model must not be fed features it never learned from: snapshots name their revision
+    import msgpack
+
+    doc = msgpack.unpackb(model_to_bytes(fitted))
+    assert doc["feature_revision"] == 1 and fitted.features == "paper"
+    del doc["feature_revision"]  # snapshots from before revisions: revision 1, still the paper's
+    assert np.array_equal(model_from_bytes(msgpack.packb(doc)).predict(TEST[0]), fitted.predict(TEST[0]))
+    doc["params"]["features"] = "extended"  # an extended model of then: revision 1, since changed
+    with pytest.raises(SnapshotError, match="revision 1 of the 'extended' features.*retrain"):
+        model_from_bytes(msgpack.packb(doc))
+
+
 def test_hostile_snapshots_are_refused(fitted):
     with pytest.raises(SnapshotError, match="msgpack"):
         model_from_bytes(b"\xc1 not msgpack")

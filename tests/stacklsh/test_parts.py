@@ -244,6 +244,8 @@ def test_check_encoding_rejects_tampering(batch):
         parts.check_encoding(planes)
     with pytest.raises(SnapshotError, match="id"):
         parts.check_encoding(tampered_encoding(enc, params={**enc["params"], "C": 0.5}))
+    with pytest.raises(SnapshotError, match="revision 7 of the 'paper' features"):
+        parts.check_encoding({**enc, "feature_revision": 7})
     with pytest.raises(SnapshotError):  # 5 bits need 5 hyperplanes
         parts.check_encoding(tampered_encoding(enc, params={**enc["params"], "bits": 5}))
     with pytest.raises(SnapshotError):
