@@ -15,7 +15,8 @@ Spin images (Johnson & Hebert 1999; the paper's section 2.1)
     An image about the normal cannot tell a wall from the road: both are planes. The variant
     ``SpinImageConfig(vertical_axis=True)`` spins about +z instead (and needs no normal); on
     Oakland it lifts the global linear SVM from 0.838 to 0.875 and the stacked LSH-4 SVM from
-    0.910 to 0.925 (the paper: 0.897 and 0.928). The extended set uses it; the paper's does not.
+    0.910 to 0.925 (the paper: 0.897 and 0.928). The named sets do not use it: in the
+    extended set it helps batch fits but hurts online ones.
 
 Eigen and height features (the extended configuration)
     At each scale s, the cloud is binned into voxels of edge 2s/3 and each point reads the
@@ -25,7 +26,7 @@ Eigen and height features (the extended configuration)
     principal axis, the point's height above the block mean, the z extent above and below the
     point, and the log count. Columns (x-y cells over all z) give the height above the lowest
     and below the highest point nearby, a stand-in for height above ground. The 0.5 m spin
-    image spins about +z, from at most 64 neighbours. A second, coarser one (1 m support,
+    image is thinned to at most 64 neighbours. A second, coarser one (1 m support,
     8 x 8, at most 32 neighbours) is computed once per voxel of a 40 cm voxel-downsampled
     copy, from that copy, and shared by the voxel's points. (This is revision 2 of the set;
     see :data:`FEATURE_REVISIONS`.)
@@ -77,14 +78,13 @@ class FeatureConfig:
     def extended(cls) -> "FeatureConfig":
         return cls(
             name="extended",
-            # revision 2, against revision 1 (the paper's 0.5 m image, the 1 m one per 20 cm voxel
-            # from 64 neighbours): the fine image spins about +z from 64 neighbours at most, the
-            # coarse one is one per 40 cm voxel from 32. On Oakland (stacked LSH-8 SVM): overall
-            # accuracy 0.9785 -> 0.9825, mean F1 0.883 -> 0.902, and on the wider test set
-            # 0.856 -> 0.877. On a 100k-point street scan, one thread: the fine image 90 -> 70 ms,
-            # the coarse one 39 -> 17 ms
+            # revision 2, against revision 1 (the 0.5 m image from 256 neighbours, the 1 m one per
+            # 20 cm voxel from 64): the fine image from 64 neighbours at most, the coarse one per
+            # 40 cm voxel from 32. Spinning the fine image about +z as well scored higher in
+            # batch (0.983 on am) but online, three passes of partial_fit, 0.944 against 0.970.
+            # Stacked LSH-8 SVM on Oakland: 0.978 -> 0.981 overall accuracy, mean F1 0.886 -> 0.900
             spins=(
-                SpinImageConfig(max_neighbours=64, vertical_axis=True),
+                SpinImageConfig(max_neighbours=64),
                 SpinImageConfig(radius=1.0, bins=8, max_neighbours=32, source_cell=0.4, per_voxel=True),
             ),
             eigen_scales=(0.25, 0.5, 1.0, 2.0),
@@ -103,7 +103,7 @@ class FeatureConfig:
 #: Revision of each named feature set. It goes up whenever the set computes other features;
 #: a model or a fleet's encoding made with another revision is refused (:func:`check_revision`)
 #: rather than fed features it never learned from. Revision 2 of "extended": the 0.5 m image
-#: spins about +z from at most 64 neighbours, the 1 m image is one per 40 cm voxel.
+#: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32.
 FEATURE_REVISIONS = {"paper": 1, "extended": 2}
 
 
