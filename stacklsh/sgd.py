@@ -25,6 +25,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from stacklsh.arrays import dot_four, dot_one
+
 #: steps between two samples of the iterate into the average (every step would double the cost)
 AVERAGE_EVERY = 4
 
@@ -46,6 +48,7 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold,
         first = group_slot[g] * per
         scales = np.ones(per)
         ts = steps[first:first + per].copy()
+        margins = np.empty(n_classes, np.float32)
         for p in range(group_starts[g], group_starts[g + 1]):
             r = group_rows[p]
             x = X[r]
@@ -65,14 +68,18 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold,
                         for j in range(d):
                             W[c, j] *= scale
                     scale = 1.0
+                # every class's score first, four classes per pass over the row (float32 sums:
+                # the rows and weights are float32, and float64 would halve the SIMD lanes)
+                c = 0
+                while c + 4 <= n_classes:
+                    margins[c], margins[c + 1], margins[c + 2], margins[c + 3] = dot_four(x, W, c)
+                    c += 4
+                while c < n_classes:
+                    margins[c] = dot_one(x, W, c)
+                    c += 1
                 for c in range(n_classes):
                     sign = 1.0 if label == c else -1.0
-                    # float32 sums and steps: the rows and weights are float32, and mixing in
-                    # float64 would convert every element (half the SIMD lanes)
-                    s = np.float32(0.0)
-                    for j in range(d):
-                        s += W[c, j] * x[j]
-                    if sign * (scale * s + b[c]) < 1.0:
+                    if sign * (scale * margins[c] + b[c]) < 1.0:
                         step = np.float32(eta * sign / scale)
                         for j in range(d):
                             W[c, j] += step * x[j]
