@@ -77,3 +77,15 @@ def dot_one(x, M, k):
     for j in range(x.shape[0]):
         s += M[k, j] * x[j]
     return s
+
+
+@njit(cache=True, nogil=True, fastmath=True, inline="always")
+def dots_into(x, M, out):
+    """``out[k] = M[k] . x`` for every row of ``M``, four rows per pass over ``x``."""
+    k, rows = 0, M.shape[0]
+    while k + 4 <= rows:
+        out[k], out[k + 1], out[k + 2], out[k + 3] = dot_four(x, M, k)
+        k += 4
+    while k < rows:
+        out[k] = dot_one(x, M, k)
+        k += 1

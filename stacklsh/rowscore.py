@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from stacklsh.arrays import dot_four, dot_one
+from stacklsh.arrays import dots_into
 from stacklsh.hashing import row_code
 
 
@@ -28,18 +28,7 @@ def score_row(x, hyperplanes, learner_of_code, coef, intercept, extra_coef, scor
     dot products with the rows of ``extra_coef`` into ``extra[i]``."""
     idx = learner_of_code[row_code(x, hyperplanes)]  # no hyperplanes: code 0
     w = coef[idx]
-    _dots_into(x, w, scores[i])
+    dots_into(x, w, scores[i])
     for k in range(w.shape[0]):
         scores[i, k] += intercept[idx, k]
-    _dots_into(x, extra_coef, extra[i])
-
-
-@njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _dots_into(x, M, out):
-    k, rows = 0, M.shape[0]
-    while k + 4 <= rows:
-        out[k], out[k + 1], out[k + 2], out[k + 3] = dot_four(x, M, k)
-        k += 4
-    while k < rows:
-        out[k] = dot_one(x, M, k)
-        k += 1
+    dots_into(x, extra_coef, extra[i])

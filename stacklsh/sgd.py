@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from stacklsh.arrays import dot_four, dot_one
+from stacklsh.arrays import dots_into
 
 #: steps between two samples of the iterate into the average (every step would double the cost)
 AVERAGE_EVERY = 4
@@ -70,13 +70,7 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold,
                     scale = 1.0
                 # every class's score first, four classes per pass over the row (float32 sums:
                 # the rows and weights are float32, and float64 would halve the SIMD lanes)
-                c = 0
-                while c + 4 <= n_classes:
-                    margins[c], margins[c + 1], margins[c + 2], margins[c + 3] = dot_four(x, W, c)
-                    c += 4
-                while c < n_classes:
-                    margins[c] = dot_one(x, W, c)
-                    c += 1
+                dots_into(x, W, margins)
                 for c in range(n_classes):
                     sign = 1.0 if label == c else -1.0
                     if sign * (scale * margins[c] + b[c]) < 1.0:
