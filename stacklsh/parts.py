@@ -321,7 +321,9 @@ class ContextLearner:
         self.rows_learned = 0
         self.version = 0
 
-    def learn(self, rows: np.ndarray, y: np.ndarray) -> None:
+    def learn(self, rows: np.ndarray, y: np.ndarray, *, overwrite: bool = False) -> None:
+        """One SGD pass over context ``rows`` and their labels ``y``. ``overwrite``: the rows
+        (float32, writable) may be standardised in place, saving a copy of the batch."""
         c = self.encoding["n_classes"]
         if rows.ndim != 2 or len(y) != len(rows) or (len(y) and (y.max() >= c or y.min() < 0)):
             raise ValueError(f"context rows must be n x k with n labels below {c}")
@@ -336,7 +338,8 @@ class ContextLearner:
             raise ValueError(f"context rows of {rows.shape[1]} columns, the stacker has {self.moments.shape[1]}")
         mean, scale = fold_moments(self.moments, rows)
         # in float32 throughout: float64 temporaries of a wide batch cost more than the SGD
-        scaled = np.subtract(rows, mean.astype(np.float32), dtype=np.float32)
+        in_place = overwrite and rows.dtype == np.float32 and rows.flags.writeable and rows.flags.c_contiguous
+        scaled = np.subtract(rows, mean.astype(np.float32), dtype=np.float32, out=rows if in_place else None)
         scaled *= (1.0 / scale).astype(np.float32)
         single_learner_pass(self.state, scaled, y.astype(np.int64), self.alpha, [self.seed, self.rows_learned])
         self.rows_learned += len(y)

@@ -334,7 +334,7 @@ class Learner:
                 else:
                     X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
                     y = np.concatenate([d["labels"] for d in docs])
-                    self.learner.learn(X, y)
+                    self.learner.learn(X, y, overwrite=True)  # X is this batch's own copy
                     made = len(y)
                 self._pending_updates += made
             except ValueError as exc:  # rows that do not fit this model (width, classes, folds)

@@ -609,3 +609,21 @@ def test_training_rows_may_standardise_the_callers_features_in_place(online):
     assert np.array_equal(kept[0], overwritten[0]) and np.array_equal(kept[1], overwritten[1])
     assert np.shares_memory(overwritten[0], mine)  # no copy of the wide rows
     assert not np.shares_memory(parts.training_rows(coder, points, labels, point_features=F)[0], F)
+
+
+def test_the_context_learner_may_standardise_its_rows_in_place(batch):
+    # the learner worker hands over a batch it owns: scaling it in place learns the same
+    enc = parts.encoding_of(batch["model"])
+    rng = np.random.default_rng(3)
+    rows, y = rng.normal(2.0, 3.0, (500, 12)).astype(np.float32), rng.integers(0, enc["n_classes"], 500)
+    kept, owned = parts.ContextLearner(enc), parts.ContextLearner(enc)
+    untouched, scratch = rows.copy(), rows.copy()
+    kept.learn(untouched, y)
+    owned.learn(scratch, y, overwrite=True)
+    assert np.array_equal(untouched, rows)  # without overwrite the caller's rows stay as they were
+    assert not np.array_equal(scratch, rows)
+    for k in ("coef", "intercept", "sgd_coef", "sgd_intercept"):
+        assert np.array_equal(kept.state[k], owned.state[k])
+    read_only = rows.copy()
+    read_only.flags.writeable = False
+    parts.ContextLearner(enc).learn(read_only, y, overwrite=True)  # not writable: copied, no error
