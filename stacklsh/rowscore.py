@@ -7,7 +7,6 @@ whichever path computed it.
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit
 
 from stacklsh.arrays import dots_into
