@@ -30,6 +30,7 @@ Eigen and height features (the extended configuration)
     8 x 8, at most 32 neighbours) is computed once per voxel of a 40 cm voxel-downsampled
     copy, from that copy, and shared by the voxel's points. (This is revision 2 of the set;
     see :data:`FEATURE_REVISIONS`.)
+
 """
 
 from __future__ import annotations
@@ -354,12 +355,25 @@ def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra
 
 
 def _moment_columns(points: np.ndarray) -> np.ndarray:
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    return np.column_stack([np.ones(len(points)), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z])
+    """Each point's 1, x, y, z, xx, xy, xz, yy, yz, zz (float64, n x 10), in one compiled pass
+    (``np.column_stack`` of the products made ten temporaries of the cloud's size)."""
+    return _moment_kernel(np.ascontiguousarray(points, dtype=np.float64))
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _moment_kernel(points):
+    out = np.empty((points.shape[0], 10))
+    for i in prange(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = 1.0, x, y, z
+        out[i, 4], out[i, 5], out[i, 6] = x * x, x * y, x * z
+        out[i, 7], out[i, 8], out[i, 9] = y * y, y * z, z * z
+    return out
 
 
 @njit(cache=True, parallel=True, nogil=True, fastmath=True)
-def _eigen_kernel(out, z, point_voxel, sums, zlo, zhi, scale):
+def _eigen_voxels(sums, scale):
+    # the features every point of a voxel shares, from its block's moment sums
     n_vox = sums.shape[0]
     per_voxel = np.empty((n_vox, 11))
     log_scale = np.log(scale)
@@ -384,36 +398,59 @@ def _eigen_kernel(out, z, point_voxel, sums, zlo, zhi, scale):
         per_voxel[v, 8] = np.log(n)
         per_voxel[v, 9] = 0.5 * np.log(total) - log_scale
         per_voxel[v, 10] = mz
-    inv = 1.0 / scale
+    return per_voxel
+
+
+@njit(cache=True, parallel=True, nogil=True, fastmath=True)
+def _eigen_points(out, z, point_voxel, per_voxel, zlo, zhi, inv_scale):
+    # every scale's 13 features of a point in one visit of its row: scale s reads voxel
+    # point_voxel[s, i] of the stacked tables and writes columns 13 s to 13 s + 12
+    n_scales = point_voxel.shape[0]
     for i in prange(z.shape[0]):
-        v = point_voxel[i]
-        for c in range(8):
-            out[i, c] = per_voxel[v, c]
-        out[i, 8] = (z[i] - per_voxel[v, 10]) * inv
-        out[i, 9] = (z[i] - zlo[v]) * inv
-        out[i, 10] = (zhi[v] - z[i]) * inv
-        out[i, 11] = per_voxel[v, 8]
-        out[i, 12] = per_voxel[v, 9]
+        for s in range(n_scales):
+            v = point_voxel[s, i]
+            inv = inv_scale[s]
+            c0 = 13 * s
+            for c in range(8):
+                out[i, c0 + c] = per_voxel[v, c]
+            out[i, c0 + 8] = (z[i] - per_voxel[v, 10]) * inv
+            out[i, c0 + 9] = (z[i] - zlo[v]) * inv
+            out[i, c0 + 10] = (zhi[v] - z[i]) * inv
+            out[i, c0 + 11] = per_voxel[v, 8]
+            out[i, c0 + 12] = per_voxel[v, 9]
 
 
-def eigen_features(points: np.ndarray, scale: float, moments: np.ndarray | None = None, out: np.ndarray | None = None, grid=None, neighbours=None) -> np.ndarray:
+def eigen_features(points: np.ndarray, scale, moments: np.ndarray | None = None, out: np.ndarray | None = None, grid=None, neighbours=None) -> np.ndarray:
     """The :data:`EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
 
     Every point of a voxel shares its 3 x 3 x 3 block, so the eigen decomposition runs once
     a voxel; only the point's own height is read per point. ``out``, float32 (n, 13) or a
     column slice of a wider array, receives them in place; ``grid``, the cloud's grid of edge
     ``2 scale / 3`` (and its ``neighbours``), saves building it.
+
+    ``scale`` may be a sequence of scales (``grid`` and ``neighbours`` then sequences too):
+    their blocks of 13 columns side by side, each point's row written in one visit.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    if grid is None:
-        grid = build_grid(points, 2.0 * scale / 3.0)
-    if neighbours is None:
-        neighbours = voxel_neighbours(grid)
-    sums = block_sums(grid, _moment_columns(points) if moments is None else moments, neighbours)
-    zlo, zhi = block_min_max(grid, points[:, 2], neighbours)
+    scales = [float(scale)] if np.ndim(scale) == 0 else [float(s) for s in scale]
+    grids = [grid] if np.ndim(scale) == 0 else list(grid) if grid is not None else [None] * len(scales)
+    blocks = [neighbours] if np.ndim(scale) == 0 else list(neighbours) if neighbours is not None else [None] * len(scales)
+    if moments is None:
+        moments = _moment_columns(points)
+    tables, lows, highs, point_voxel, offset = [], [], [], np.empty((len(scales), len(points)), np.int64), 0
+    for k, (s, g, nb) in enumerate(zip(scales, grids, blocks, strict=True)):
+        g = build_grid(points, 2.0 * s / 3.0) if g is None else g
+        nb = voxel_neighbours(g) if nb is None else nb
+        tables.append(_eigen_voxels(block_sums(g, moments, nb), s))
+        zlo, zhi = block_min_max(g, points[:, 2], nb)
+        lows.append(zlo)
+        highs.append(zhi)
+        np.add(g.point_voxel, offset, out=point_voxel[k])
+        offset += g.n_voxels
     if out is None:
-        out = np.empty((len(points), len(EIGEN_NAMES)), dtype=np.float32)
-    _eigen_kernel(out, np.ascontiguousarray(points[:, 2]), grid.point_voxel, sums, zlo, zhi, float(scale))
+        out = np.empty((len(points), len(EIGEN_NAMES) * len(scales)), dtype=np.float32)
+    inv_scale = np.array([1.0 / s for s in scales])
+    _eigen_points(out, np.ascontiguousarray(points[:, 2]), point_voxel, np.concatenate(tables), np.concatenate(lows), np.concatenate(highs), inv_scale)
     return out
 
 
@@ -466,11 +503,13 @@ def _write_blocks(config: FeatureConfig, grids: GridCache, F: np.ndarray, first_
         _, counts = spin_images(pts, spin, out=F[:, a:b])
         if index == 0:
             sparse = int((counts < spin.min_neighbours).sum())
-    if config.eigen_scales:
-        moments = _moment_columns(pts)
-        for scale, grid in zip(config.eigen_scales, grids.grids([2.0 * s / 3.0 for s in config.eigen_scales]), strict=True):
-            a, b = next(block)
-            eigen_features(pts, scale, moments, out=F[:, a:b], grid=grid, neighbours=grids.neighbours(grid))
+    if config.eigen_scales:  # all scales at once: each point's row is visited once
+        a = b = None
+        for _ in config.eigen_scales:
+            first, b = next(block)
+            a = first if a is None else a
+        eigen_grids = grids.grids([2.0 * s / 3.0 for s in config.eigen_scales])
+        eigen_features(pts, config.eigen_scales, _moment_columns(pts), out=F[:, a:b], grid=eigen_grids, neighbours=[grids.neighbours(g) for g in eigen_grids])
     if config.column_cells:
         for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True):
             a, b = next(block)
@@ -486,10 +525,12 @@ def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig()
     cloud, shares its grids with later stages (the context).
     """
     grids = _centred_cloud(points, grids)
-    # one allocation, each block written into its columns; zeroed here, in order, because the
-    # spin kernels write rows out of order and fault fresh pages in one by one, slowly
+    # one allocation, each block written into its columns; zeroed here, in order, where a spin
+    # kernel adds its images up in place: it writes rows out of order, and faults fresh pages
+    # in one by one, slowly (images shared by a voxel's points are copied whole, in order)
     F = np.empty((len(grids.points), len(feature_names(config))), dtype=np.float32)
-    F.fill(0.0)
+    if any(not s.per_voxel for s in config.spins):
+        F.fill(0.0)
     sparse = _write_blocks(config, grids, F, first_spin=0)
     return F, FeatureReport(sparse_points=sparse)
 
@@ -505,6 +546,6 @@ def trailing_features(points: np.ndarray, config: FeatureConfig, *, grids: GridC
     grids = _centred_cloud(points, grids)
     F = np.empty((len(grids.points), len(feature_names(config)) - config.spins[0].bins**2), dtype=np.float32)
     if any(not s.per_voxel for s in config.spins[1:]):
-        F.fill(0.0)  # images of every point are added up in place (shared images are copied whole)
+        F.fill(0.0)  # as in compute_features
     _write_blocks(config, grids, F, first_spin=1)
     return F
