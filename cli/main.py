@@ -12,6 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+#: stacklsh.features.FEATURE_SETS, named here so that building the parser does not import
+#: numba (a test keeps the two equal)
+FEATURE_SETS = ("paper", "compact", "extended")
+
 
 def _data_dir(value: str | None) -> Path:
     from trainer.oakland import default_data_dir
@@ -21,6 +25,7 @@ def _data_dir(value: str | None) -> Path:
 
 def cmd_eval(args) -> int:
     from trainer.evaluate import (
+        COMPACT_ROWS,
         EXTENDED_ROWS,
         PAPER_ROWS,
         format_table,
@@ -29,7 +34,7 @@ def cmd_eval(args) -> int:
         write_report,
     )
 
-    rows = PAPER_ROWS + EXTENDED_ROWS
+    rows = PAPER_ROWS + EXTENDED_ROWS + COMPACT_ROWS
     if args.features != "all":
         rows = tuple(r for r in rows if r.features == args.features)
     report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, progress=not args.quiet)
@@ -278,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
     p.add_argument("--plots", help="a folder for the confusion matrix and per-class gain PNGs")
-    p.add_argument("--features", choices=["all", "paper", "extended"], default="all", help="which rows (default: %(default)s)")
+    p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="which rows (default: %(default)s)")
     p.add_argument("--no-wider", action="store_true", help="skip the wider test set (parts aj, ak, al, ao, ap)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
@@ -287,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataset", choices=["oakland"], help="the benchmark")
     p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
-    p.add_argument("--features", choices=["paper", "extended"], help="override the feature set")
+    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -314,8 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="bootstrap the learners with a model from `stacklsh train` (used when they have no state)")
     p.add_argument("--shards", type=int, help="code learner shards (env STACKLSH_SHARDS; default: 2)")
     p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
-    p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: the batch trainer's best, 8)")
-    p.add_argument("--features", choices=["paper", "extended"], help="features of a fresh fleet (default: extended)")
+    p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: 8)")
+    p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
@@ -341,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--member", help="i/n: of n hashers, this one takes the clouds with crc32(frame:seq) %% n == i (env STACKLSH_MEMBER; default: 0/1)")
     p.add_argument("--workers", type=int, help="threads labelling scans at once; one of them also learns the labelled clouds, one at a time (env STACKLSH_WORKERS; default: 2)")
     p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding (env STACKLSH_BITS)")
-    p.add_argument("--features", choices=["paper", "extended"], help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
+    p.add_argument("--features", choices=FEATURE_SETS, help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)

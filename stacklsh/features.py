@@ -31,6 +31,11 @@ Eigen and height features (the extended configuration)
     copy, from that copy, and shared by the voxel's points. (This is revision 2 of the set;
     see :data:`FEATURE_REVISIONS`.)
 
+The compact set
+    The extended set without its 0.5 m spin image: the 1 m image, the eigen and the column
+    features, 122 a point against 378. Nearly as accurate on Oakland's test cloud, less so on
+    the rest of the city; about a third of the extended set's work to learn a point, and
+    two thirds to label one.
 """
 
 from __future__ import annotations
@@ -64,7 +69,8 @@ class SpinImageConfig:
 
 @dataclass(frozen=True)
 class FeatureConfig:
-    """What features a model computes. ``paper()`` and ``extended()`` are the two named sets."""
+    """What features a model computes. ``paper()``, ``compact()`` and ``extended()`` are the
+    named sets (:data:`FEATURE_SETS`)."""
 
     name: str = "paper"
     spins: tuple[SpinImageConfig, ...] = (SpinImageConfig(),)
@@ -93,19 +99,30 @@ class FeatureConfig:
         )
 
     @classmethod
+    def compact(cls) -> "FeatureConfig":
+        # the extended set without its 0.5 m image: rows of 122 features, not 378. On Oakland
+        # (stacked LSH-8 SVM) 0.980 overall accuracy on am against 0.981, but 0.833 on the
+        # wider test set against 0.856; a fleet on two cores labels 10 Hz of 100k-point scans
+        # with it and learns at over 100k labelled points/s (the extended set does neither)
+        extended = cls.extended()
+        return cls(name="compact", spins=extended.spins[1:], eigen_scales=extended.eigen_scales, column_cells=extended.column_cells)
+
+    @classmethod
     def named(cls, name: str) -> "FeatureConfig":
-        if name == "paper":
-            return cls.paper()
-        if name == "extended":
-            return cls.extended()
-        raise ValueError(f"unknown feature set {name!r}: expected 'paper' or 'extended'")
+        if name not in FEATURE_SETS:
+            raise ValueError(f"unknown feature set {name!r}: expected one of {', '.join(FEATURE_SETS)}")
+        return getattr(cls, name)()
+
+
+#: The named feature sets, cheapest first.
+FEATURE_SETS = ("paper", "compact", "extended")
 
 
 #: Revision of each named feature set. It goes up whenever the set computes other features;
 #: a model or a fleet's encoding made with another revision is refused (:func:`check_revision`)
 #: rather than fed features it never learned from. Revision 2 of "extended": the 0.5 m image
 #: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32.
-FEATURE_REVISIONS = {"paper": 1, "extended": 2}
+FEATURE_REVISIONS = {"paper": 1, "compact": 1, "extended": 2}
 
 
 def check_revision(name: str, revision: int) -> None:

@@ -15,7 +15,7 @@ from sklearn.utils.validation import check_is_fitted
 from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import COLUMN_RADII, context_features, context_scores
-from stacklsh.features import FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
+from stacklsh.features import FEATURE_SETS, FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
 from stacklsh.grid import GridCache
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
@@ -88,8 +88,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     folds : int, default=5
         Stacking folds k.
     local : {"svm", "knn", "majority"}, default="svm"
-    features : {"paper", "extended"}, default="paper"
-        "paper": the 16 x 16 spin image alone; "extended": see :mod:`stacklsh.features`.
+    features : {"paper", "compact", "extended"}, default="paper"
+        "paper": the 16 x 16 spin image alone; "extended": see :mod:`stacklsh.features`;
+        "compact": the extended set without its 0.5 m spin image.
     stacked : bool, default=True
     context_radii : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
         Half-widths (m) of the neighbourhoods of the context.
@@ -139,7 +140,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         "hamming_radius": [Interval(Integral, 0, 16, closed="both")],
         "folds": [Interval(Integral, 2, None, closed="left")],
         "local": [StrOptions(set(TABLES))],
-        "features": [StrOptions({"paper", "extended"})],
+        "features": [StrOptions(set(FEATURE_SETS))],
         "stacked": ["boolean"],
         "context_radii": [tuple, list],
         "context_with_features": ["boolean"],

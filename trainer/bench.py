@@ -21,7 +21,7 @@ import time
 import numba
 import numpy as np
 
-from stacklsh.features import FeatureConfig, column_features, eigen_features, spin_images
+from stacklsh.features import FEATURE_SETS, FeatureConfig, column_features, eigen_features, spin_images
 from stacklsh.features import _moment_columns  # noqa: PLC2701 - timing the stages one by one
 
 
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=None, help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--model", help="a model snapshot (default: train the best configuration)")
     parser.add_argument("--out", default="bench.json", help="JSON figures (default: %(default)s)")
-    parser.add_argument("--features", choices=["paper", "extended"], default="extended",
+    parser.add_argument("--features", choices=FEATURE_SETS, default="extended",
                         help="feature set of the trained model, when no --model (default: %(default)s)")
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
     args = parser.parse_args(argv)

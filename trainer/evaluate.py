@@ -51,8 +51,16 @@ EXTENDED_ROWS = tuple(
     if r.method in ("majority", "linear-svm-global", "lsh-svm", "stacked-lsh-knn", "stacked-lsh-svm")
 )
 
+#: The compact set (the extended one without its 0.5 m image): the fleet's default.
+COMPACT_ROWS = (Row("stacked-lsh-svm", 8, 0.929, "Stacked Locally Hashed SVM (LSH-8bit)", "compact"),)
+
 #: What ``stacklsh train oakland`` trains: the best extended row.
 BEST = {"method": "stacked-lsh-svm", "bits": 8, "features": "extended"}
+
+#: What a fresh fleet learns (``stacklsh up``): the compact set, which a fleet on two cores can
+#: run at sensor rate (10 Hz of 100k-point scans, training at over 100k labelled points/s),
+#: where the extended set needs about 1.6x the CPU to label a scan and 3x to learn a point.
+FLEET = {"method": "stacked-lsh-svm", "bits": 8, "features": "compact"}
 
 #: Settings per feature set, chosen on Oakland (docs/ARCHITECTURE.md has the measurements).
 #: With ~400 extended features, a code's SVM needs 10x stronger regularisation than with 256
@@ -61,6 +69,7 @@ TUNED = {
     "paper": {"C": 0.01, "final_C": 1.0},
     "extended": {"C": 0.001, "final_C": 0.01, "context_with_features": True},
 }
+TUNED["compact"] = TUNED["extended"]  # not tuned apart: the same structure, fewer features
 
 
 def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
@@ -157,7 +166,7 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
     return result
 
 
-def run_oakland(data_dir, rows=PAPER_ROWS + EXTENDED_ROWS, *, wider: bool = True, progress: bool = True) -> dict:
+def run_oakland(data_dir, rows=PAPER_ROWS + EXTENDED_ROWS + COMPACT_ROWS, *, wider: bool = True, progress: bool = True) -> dict:
     """Every row of ``rows`` on the paper's protocol; the report as a dict (see README)."""
     train = oakland.load_train(data_dir)
     test = oakland.load_test(data_dir)

@@ -40,10 +40,11 @@ log = logging.getLogger(__name__)
 
 
 def default_params() -> dict:
-    """The estimator a fresh fleet learns: the batch trainer's best configuration."""
-    from trainer.evaluate import BEST, model_for
+    """The estimator a fresh fleet learns (``trainer.evaluate.FLEET``: compact features, the
+    set a fleet on two cores can run at sensor rate)."""
+    from trainer.evaluate import FLEET, model_for
 
-    return model_for(BEST["method"], BEST["bits"], BEST["features"]).get_params()
+    return model_for(FLEET["method"], FLEET["bits"], FLEET["features"]).get_params()
 
 
 class Hasher:

@@ -269,3 +269,13 @@ def test_spin_scores_equal_the_images_scored_row_by_row():
         spin_scores(points, SpinImageConfig(source_cell=0.2), table.row_scorer(mean, inv, planes, slot_of_code))
     with pytest.raises(ValueError, match="take 256 features"):
         spin_scores(points, SpinImageConfig(bins=8), table.row_scorer(mean, inv, planes, slot_of_code))
+
+
+def test_the_compact_set_is_the_extended_set_without_its_first_image():
+    points = street_scene(4000, seed=9)[0]
+    extended, _ = compute_features(points, FeatureConfig.extended())
+    compact, _ = compute_features(points, FeatureConfig.named("compact"))
+    assert feature_names(FeatureConfig.compact()) == feature_names(FeatureConfig.extended())[256:]
+    np.testing.assert_array_equal(compact, extended[:, 256:])
+    with pytest.raises(ValueError, match="expected one of paper, compact, extended"):
+        FeatureConfig.named("fast")

@@ -128,7 +128,7 @@ def test_parameters_are_checked_at_fit_time():
         model.fit(*TRAIN)
 
 
-@pytest.mark.parametrize("features, with_features", [("paper", False), ("paper", True), ("extended", True)])
+@pytest.mark.parametrize("features, with_features", [("paper", False), ("paper", True), ("compact", True), ("extended", True)])
 def test_fused_inference_scores_as_the_stage_by_stage_path(fitted, features, with_features):
     # decision_function scores each row as its spin image is built (the other features read
     # beside it); the staged path (local_scores, then the context) writes the rows and
