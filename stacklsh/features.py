@@ -46,7 +46,7 @@ import numpy as np
 from numba import njit, prange
 
 from stacklsh.arrays import gather_rows
-from stacklsh.grid import GridCache, block_min_max, block_sums, build_grid, column_runs, voxel_downsample, voxel_neighbours
+from stacklsh.grid import GridCache, block_counts, block_min_max, block_sums, build_grid, column_runs, voxel_downsample, voxel_neighbours
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
 
@@ -471,18 +471,29 @@ def eigen_features(points: np.ndarray, scale, moments: np.ndarray | None = None,
     return out
 
 
-def column_features(points: np.ndarray, cell: float, grid=None) -> np.ndarray:
+@njit(cache=True, parallel=True, nogil=True)
+def _column_points(out, z, point_voxel, zlo, zhi, count):
+    for i in prange(z.shape[0]):
+        v = point_voxel[i]
+        out[i, 0] = z[i] - zlo[v]
+        out[i, 1] = zhi[v] - z[i]
+        out[i, 2] = np.log(count[v])
+
+
+def column_features(points: np.ndarray, cell: float, grid=None, out: np.ndarray | None = None) -> np.ndarray:
     """The :data:`COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns around each point.
-    ``grid``, the cloud's column grid of edge ``cell``, saves building it."""
+    ``grid``, the cloud's column grid of edge ``cell``, saves building it; ``out``, float32
+    (n, 3) or a column slice of a wider array, receives them in place."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     if grid is None:
         grid = build_grid(points, (cell, cell, 1e9))
     neighbours = voxel_neighbours(grid)
     zlo, zhi = block_min_max(grid, points[:, 2], neighbours)
-    n = block_sums(grid, np.ones((len(points), 1)), neighbours)[:, 0]
-    pv = grid.point_voxel
-    z = points[:, 2]
-    return np.column_stack([z - zlo[pv], zhi[pv] - z, np.log(n[pv])]).astype(np.float32)
+    count = block_counts(grid, neighbours)
+    if out is None:
+        out = np.empty((len(points), len(COLUMN_NAMES)), dtype=np.float32)
+    _column_points(out, np.ascontiguousarray(points[:, 2]), grid.point_voxel, zlo, zhi, count)
+    return out
 
 
 def locality_order(points: np.ndarray, config: FeatureConfig) -> np.ndarray:
@@ -530,7 +541,7 @@ def _write_blocks(config: FeatureConfig, grids: GridCache, F: np.ndarray, first_
     if config.column_cells:
         for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True):
             a, b = next(block)
-            F[:, a:b] = column_features(pts, cell, grid)
+            column_features(pts, cell, grid, out=F[:, a:b])
     return sparse
 
 

@@ -340,6 +340,14 @@ def block_sums(grid: VoxelGrid, values: np.ndarray, neighbours: np.ndarray | Non
     return _block_sums(voxel_sums(grid, values), np.ascontiguousarray(neighbours))
 
 
+def block_counts(grid: VoxelGrid, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """For every voxel, the number of points in its 3x3x3 block (float64): ``block_sums`` of
+    ones, from each voxel's run of the sorted points."""
+    if neighbours is None:
+        neighbours = voxel_neighbours(grid)
+    return _block_sums(np.diff(grid.starts).astype(np.float64)[:, None], np.ascontiguousarray(neighbours))[:, 0]
+
+
 def block_min_max(grid: VoxelGrid, values: np.ndarray, neighbours: np.ndarray | None = None):
     """For every voxel, the minimum and maximum of a per-point scalar over its 3x3x3 block."""
     if neighbours is None:

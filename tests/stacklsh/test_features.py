@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stacklsh.features import FeatureConfig, SpinImageConfig, compute_features, feature_names, spin_images
-from stacklsh.grid import block_sums, build_grid
+from stacklsh.grid import block_counts, block_sums, build_grid
 from stacklsh.synthetic import street_scene
 
 RNG = np.random.default_rng(0)
@@ -91,6 +91,7 @@ def test_block_sums_match_a_brute_force_cube():
     vox = np.floor((points - grid.origin) / 1.0).astype(int)
     brute = (np.abs(vox[:, None, :] - vox[None, :, :]).max(axis=2) <= 1).sum(axis=1)
     assert np.array_equal(ours, brute)
+    assert np.array_equal(block_counts(grid)[grid.point_voxel], brute)  # the counts from the voxels' runs
 
 
 def test_vertical_axis_variant_sees_walls_apart_from_ground():
