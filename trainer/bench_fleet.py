@@ -14,7 +14,8 @@ training throughput, on a local fleet (`stacklsh up`) on loopback.
    bus takes them (BLOCK congestion control), timed until ``points_learned`` counts them all.
 
 Before step 2, three scans, one HTTP request and one labelled cloud warm every process's
-kernels (loaded from numba's cache, or compiled in a fresh checkout).
+kernels (loaded from numba's cache, or compiled in a fresh checkout); the scans start once
+that cloud is learned and the model has not changed for 2 s.
 
 Every figure is printed and written as JSON. The machine is shared: compare figures of one
 run, not of runs on different days.
@@ -37,6 +38,19 @@ from stacklsh.features import FEATURE_SETS
 from trainer.evaluate import FLEET, model_for
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
+
+
+def _model_settled(client, quiet_s: float):
+    """A predicate: true once the fleet's model version has not moved for ``quiet_s`` s."""
+    last = {"version": None, "since": time.monotonic()}
+
+    def settled() -> bool:
+        version = client.model_info()["version"]
+        if version != last["version"]:
+            last.update(version=version, since=time.monotonic())
+        return time.monotonic() - last["since"] >= quiet_s
+
+    return settled
 
 
 def percentiles(values) -> dict:
@@ -141,6 +155,10 @@ def main(argv=None) -> int:
             learned = c.model_info()["points_learned"] + int((train[0][1] != 255).sum())
             c.train("warm", 0, *train[0], sensor="bench")
             c.wait_for(lambda: c.model_info()["points_learned"] >= learned, 300, "the warm-up cloud to be learned", poll_s=0.2)
+            # its context rows and snapshots land after its rows: time nothing until the model
+            # has stopped changing, or the scans share the cores with the warm-up's learning
+            settled = _model_settled(c, quiet_s=2.0)
+            c.wait_for(settled, 120, "the model to settle after the warm-up", poll_s=0.2)
             print(f"scans: {args.points:,} points at {args.rate:g} Hz for {args.seconds:g} s")
             report["scan"] = scan_latency(c, scans, args.rate, args.seconds, fleet.process.pid)
             print(json.dumps(report["scan"]))
