@@ -532,10 +532,8 @@ def _write_blocks(config: FeatureConfig, grids: GridCache, F: np.ndarray, first_
         if index == 0:
             sparse = int((counts < spin.min_neighbours).sum())
     if config.eigen_scales:  # all scales at once: each point's row is visited once
-        a = b = None
-        for _ in config.eigen_scales:
-            first, b = next(block)
-            a = first if a is None else a
+        spans = [next(block) for _ in config.eigen_scales]
+        a, b = spans[0][0], spans[-1][1]
         eigen_grids = grids.grids([2.0 * s / 3.0 for s in config.eigen_scales])
         eigen_features(pts, config.eigen_scales, _moment_columns(pts), out=F[:, a:b], grid=eigen_grids, neighbours=[grids.neighbours(g) for g in eigen_grids])
     if config.column_cells:
