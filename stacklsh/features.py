@@ -78,11 +78,11 @@ class FeatureConfig:
     column_cells: tuple[float, ...] = ()
 
     @classmethod
-    def paper(cls) -> "FeatureConfig":
+    def paper(cls) -> FeatureConfig:
         return cls()
 
     @classmethod
-    def extended(cls) -> "FeatureConfig":
+    def extended(cls) -> FeatureConfig:
         return cls(
             name="extended",
             # revision 2, against revision 1 (the 0.5 m image from 256 neighbours, the 1 m one per
@@ -99,7 +99,7 @@ class FeatureConfig:
         )
 
     @classmethod
-    def compact(cls) -> "FeatureConfig":
+    def compact(cls) -> FeatureConfig:
         # the extended set without its 0.5 m image: rows of 122 features, not 378. On Oakland
         # (stacked LSH-8 SVM) 0.980 overall accuracy on am against 0.981, but 0.833 on the
         # wider test set against 0.856; a fleet on two cores labels 10 Hz of 100k-point scans
@@ -108,7 +108,7 @@ class FeatureConfig:
         return cls(name="compact", spins=extended.spins[1:], eigen_scales=extended.eigen_scales, column_cells=extended.column_cells)
 
     @classmethod
-    def named(cls, name: str) -> "FeatureConfig":
+    def named(cls, name: str) -> FeatureConfig:
         if name not in FEATURE_SETS:
             raise ValueError(f"unknown feature set {name!r}: expected one of {', '.join(FEATURE_SETS)}")
         return getattr(cls, name)()

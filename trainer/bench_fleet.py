@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
+from stacklsh.features import FEATURE_SETS
 from stacklsh.io import save_model
 from stacklsh.synthetic import street_scene
-from stacklsh.features import FEATURE_SETS
 from trainer.evaluate import FLEET, model_for
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud

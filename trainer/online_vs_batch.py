@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.classes import OAKLAND_CLASSES
+from stacklsh.features import FEATURE_SETS
 from trainer import oakland
 from trainer.client import tiles
-from stacklsh.features import FEATURE_SETS
 from trainer.evaluate import FLEET, model_for
 from trainer.localfleet import running_fleet
 from trainer.metrics import scores
