@@ -45,9 +45,10 @@ def check_cloud(points, labels=None):
 
 
 def _spin_first(config: FeatureConfig) -> bool:
-    """Whether the features start with a spin image of the cloud itself (both named sets do):
-    then inference scores each row in the kernel that builds its image (:func:`spin_scores`),
-    the rest of the row read beside it, and the image block is never written."""
+    """Whether the features start with a spin image of the cloud itself (the paper's and the
+    extended set; the compact one starts with a per-voxel image): then inference scores each
+    row in the kernel that builds its image (:func:`spin_scores`), the rest of the row read
+    beside it, and the image block is never written."""
     return bool(config.spins) and config.spins[0].source_cell <= 0
 
 
@@ -392,9 +393,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
         ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
         codes and the local scores; with k-NN and majority tables "hash" apart), "context"
-        (the neighbourhood distributions and the final classifier). Both named feature sets
-        start with a spin image, and each row is scored as its image is built: "local" then
-        holds the images, and "features" the voxel order, the grids and the other features.
+        (the neighbourhood distributions and the final classifier). With the paper's and the
+        extended features each row is scored as its first spin image is built: "local" then
+        holds those images, and "features" the voxel order, the grids and the other features.
         """
         check_is_fitted(self)
         if not hasattr(self.table_, "fused_scores"):

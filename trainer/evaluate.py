@@ -52,7 +52,7 @@ EXTENDED_ROWS = tuple(
 )
 
 #: The compact set (the extended one without its 0.5 m image): the fleet's default.
-COMPACT_ROWS = (Row("stacked-lsh-svm", 8, 0.929, "Stacked Locally Hashed SVM (LSH-8bit)", "compact"),)
+COMPACT_ROWS = tuple(Row(r.method, r.bits, r.paper, r.title, "compact") for r in PAPER_ROWS if (r.method, r.bits) == ("stacked-lsh-svm", 8))
 
 #: What ``stacklsh train oakland`` trains: the best extended row.
 BEST = {"method": "stacked-lsh-svm", "bits": 8, "features": "extended"}
