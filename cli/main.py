@@ -14,7 +14,7 @@ import numpy as np
 
 #: stacklsh.features.FEATURE_SETS, named here so that building the parser does not import
 #: numba (a test keeps the two equal)
-FEATURE_SETS = ("paper", "compact", "extended")
+FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
 
 
 def _data_dir(value: str | None) -> Path:
@@ -25,16 +25,14 @@ def _data_dir(value: str | None) -> Path:
 
 def cmd_eval(args) -> int:
     from trainer.evaluate import (
-        COMPACT_ROWS,
-        EXTENDED_ROWS,
-        PAPER_ROWS,
+        ALL_ROWS,
         format_table,
         run_oakland,
         write_plots,
         write_report,
     )
 
-    rows = PAPER_ROWS + EXTENDED_ROWS + COMPACT_ROWS
+    rows = ALL_ROWS
     if args.features != "all":
         rows = tuple(r for r in rows if r.features == args.features)
     report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, progress=not args.quiet)
@@ -51,7 +49,7 @@ def cmd_train(args) -> int:
     from stacklsh.classes import OAKLAND_CLASSES
     from stacklsh.io import save_model
     from trainer import oakland
-    from trainer.evaluate import BEST, model_for
+    from stacklsh.configs import BEST, Config
     from trainer.metrics import scores
 
     from tqdm.auto import tqdm
@@ -61,8 +59,8 @@ def cmd_train(args) -> int:
         bar.set_postfix_str("reading the training cloud")
         train = oakland.load_train(data)
         bar.update()
-        model = model_for(BEST["method"], BEST["bits"], args.features or BEST["features"])
-        bar.set_postfix_str(f"fitting {BEST['method']} b={model.bits} ({model.features}) on {int((train.labels != 255).sum()):,} labelled points")
+        model = Config(BEST.method, BEST.bits, args.features or BEST.features).estimator()
+        bar.set_postfix_str(f"fitting {BEST.method} b={model.bits} ({model.features}) on {int((train.labels != 255).sum()):,} labelled points")
         t0 = time.perf_counter()
         model.fit(train.points, train.labels)
         fit_seconds = time.perf_counter() - t0
@@ -76,7 +74,7 @@ def cmd_train(args) -> int:
         bar.set_postfix_str("scoring the test cloud")
         result = scores(test.labels, model.predict(test.points), OAKLAND_CLASSES)
         bar.update()
-    print(f"fitted {BEST['method']} b={model.bits} ({model.features} features) in {fit_seconds:.1f} s; "
+    print(f"fitted {BEST.method} b={model.bits} ({model.features} features) in {fit_seconds:.1f} s; "
           f"model written to {args.out} ({Path(args.out).stat().st_size / 1e6:.1f} MB)")
     print(f"test (am): overall accuracy {result['overall_accuracy']:.4f}, mean F1 {result['mean_f1']:.4f}")
     return 0
@@ -193,7 +191,8 @@ def cmd_learner(args) -> int:
 
 def cmd_hasher(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
-    from worker.hasher import Hasher, default_params
+    from stacklsh.configs import FLEET, Config
+    from worker.hasher import Hasher
     from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
     from worker.settings import HasherSettings, from_args
 
@@ -202,11 +201,9 @@ def cmd_hasher(args) -> int:
     share_cores()
     reuse_freed_memory()
     member, members = parse_fraction(s.member, "--member")
-    params = default_params()
-    if s.bits is not None:
-        params["bits"] = s.bits
-    if s.features is not None:
-        params["features"] = s.features
+    # the fleet's configuration, with the settings tuned for the feature set asked for
+    config = Config(FLEET.method, FLEET.bits if s.bits is None else s.bits, s.features or FLEET.features)
+    params = config.estimator().get_params()
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, workers=s.workers).run(stop)
     return 0

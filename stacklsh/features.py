@@ -13,10 +13,10 @@ Spin images (Johnson & Hebert 1999; the paper's section 2.1)
     and is counted in ``FeatureReport.sparse_points``.
 
     An image about the normal cannot tell a wall from the road: both are planes. The variant
-    ``SpinImageConfig(vertical_axis=True)`` spins about +z instead (and needs no normal); on
-    Oakland it lifts the global linear SVM from 0.838 to 0.875 and the stacked LSH-4 SVM from
-    0.910 to 0.925 (the paper: 0.897 and 0.928). The named sets do not use it: in the
-    extended set it helps batch fits but hurts online ones.
+    ``SpinImageConfig(vertical_axis=True)`` spins about +z instead (and needs no normal): the
+    feature set "paper-z", our variant beside the paper's (docs/BENCHMARKS.md has its rows).
+    The extended and compact sets spin about the normal: about +z their fine image helps
+    batch fits but hurts online ones.
 
 Eigen and height features (the extended configuration)
     At each scale s, the cloud is binned into voxels of edge 2s/3 and each point reads the
@@ -82,6 +82,11 @@ class FeatureConfig:
         return cls()
 
     @classmethod
+    def paper_z(cls) -> FeatureConfig:
+        """The paper's spin image spun about +z instead of the normal: our variant."""
+        return cls(name="paper-z", spins=(SpinImageConfig(vertical_axis=True),))
+
+    @classmethod
     def extended(cls) -> FeatureConfig:
         return cls(
             name="extended",
@@ -111,18 +116,18 @@ class FeatureConfig:
     def named(cls, name: str) -> FeatureConfig:
         if name not in FEATURE_SETS:
             raise ValueError(f"unknown feature set {name!r}: expected one of {', '.join(FEATURE_SETS)}")
-        return getattr(cls, name)()
+        return getattr(cls, name.replace("-", "_"))()
 
 
-#: The named feature sets, cheapest first.
-FEATURE_SETS = ("paper", "compact", "extended")
+#: The named feature sets, cheapest first ("paper-z": the paper's image spun about +z).
+FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
 
 
 #: Revision of each named feature set. It goes up whenever the set computes other features;
 #: a model or a fleet's encoding made with another revision is refused (:func:`check_revision`)
 #: rather than fed features it never learned from. Revision 2 of "extended": the 0.5 m image
 #: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32.
-FEATURE_REVISIONS = {"paper": 1, "compact": 1, "extended": 2}
+FEATURE_REVISIONS = {"paper": 1, "paper-z": 1, "compact": 1, "extended": 2}
 
 
 def check_revision(name: str, revision: int) -> None:

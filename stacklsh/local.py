@@ -145,7 +145,8 @@ class LinearTable:
         self.tol = tol
 
     # -- fitting ---------------------------------------------------------------------------
-    def _allocate(self, n_slots, n_features):
+    def allocate(self, n_slots, n_features):
+        """Zero learners for ``n_slots`` slots of rows of ``n_features`` (learners that saw nothing)."""
         per = self.folds + 1
         self.coef_ = np.zeros((n_slots * per, self.n_classes, n_features), dtype=np.float32)
         self.intercept_ = np.full((n_slots * per, self.n_classes), -1.0, dtype=np.float32)
@@ -178,7 +179,7 @@ class LinearTable:
 
     def fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
         """Batch fit every learner on rows ``X`` of own ``codes``, sent to the Hamming ball ``masks``."""
-        self._allocate(n_slots, X.shape[1])
+        self.allocate(n_slots, X.shape[1])
         tasks = []
         groups = _groups(codes, masks, slot_of_code)
         for slot, members in groups:
@@ -199,7 +200,7 @@ class LinearTable:
         leaves the global slot alone (a fleet shard that does not own it).
         """
         if not hasattr(self, "coef_"):
-            self._allocate(n_slots, X.shape[1])
+            self.allocate(n_slots, X.shape[1])
         self._grow(n_slots)
         # each slot's rows in one shuffled order (expand_ball keeps row order within a code)
         shuffled = np.random.default_rng(seed).permutation(len(X))

@@ -15,11 +15,12 @@ from sklearn.utils.validation import check_is_fitted
 from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED
 from stacklsh.context import COLUMN_RADII, context_features, context_scores
-from stacklsh.features import FEATURE_SETS, FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
+from stacklsh.features import FEATURE_REVISIONS, FEATURE_SETS, FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
 from stacklsh.grid import GridCache
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
-from stacklsh.sgd import fold_moments, single_learner_pass
+from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
+from stacklsh.sgd import fold_moments, moments_scaling
 
 
 def check_cloud(points, labels=None):
@@ -230,30 +231,27 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError("no labelled point to train on (every label is 255)")
         y = labels[train]
         self.classes_ = np.arange(int(y.max()) + 1)
-        self._init_encoding(F)
-        Xs = self._scaled(F)
-        codes = self._codes(Xs)
-        rng = np.random.default_rng(self.random_state)
-        folds = rng.integers(0, self.folds, int(train.sum()))
-        train_codes = codes[train]
+        self._forget_online()
+        self.init_encoding(F)
+        rows = self.training_rows(points, labels, point_features=F)
+        train_codes = rows.codes[train]
         _, ball_codes = expand_ball(train_codes, self.masks_)
         self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits).astype(np.int64)
         self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits, self.min_code_points)
         self.n_slots_ = len(populated) + 1
-        self.table_ = self._make_table().fit(Xs[train], y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
+        self.table_ = self._make_table().fit(rows.X[train], y, rows.folds[train], train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
         self.points_learned_ = int(train.sum())
         if self.stacked:
-            slots = self.slot_of_code_[codes]
-            point_folds = np.full(len(points), FULL, dtype=np.int64)
-            point_folds[train] = folds
-            scores = self.table_.scores(Xs, slots, point_folds)
-            C = self._context(points, scores, Xs, train)
-            self._update_context_moments(C)
+            C = self.context_rows(points, rows)
+            self.context_moments_ = np.zeros((3, C.shape[1]))
+            self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
 
-    def _init_encoding(self, F):
-        """Fix what turns features into codes: the scaling (from ``F``), hyperplanes, ball."""
+    def init_encoding(self, point_features):
+        """Fix what turns features into codes, from a first cloud's ``point_features``: the
+        feature scaling, the hyperplanes and the Hamming ball. Returns self."""
+        F = np.asarray(point_features, np.float32)
         std = F.std(axis=0)
         self.n_features_in_ = 3
         self.n_point_features_ = F.shape[1]
@@ -261,15 +259,83 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
         self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
         self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
+        return self
+
+    def encoding(self) -> dict:
+        """What fixes this model's codes, as a plain map: its parameters, class count, feature
+        width and revision, scaling, hyperplanes and ball, and ``id``, a digest of them. Every
+        learner built on it (:mod:`stacklsh.online`) is tagged with that id."""
+        params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.get_params().items()}
+        doc = {
+            "part": "encoding", "version": 1, "params": params, "n_classes": len(self.classes_),
+            "n_point_features": int(self.n_point_features_), "feature_revision": FEATURE_REVISIONS[self.features],
+            "feature_mean": np.asarray(self.feature_mean_, np.float64), "feature_scale": np.asarray(self.feature_scale_, np.float32),
+            "hyperplanes": np.asarray(self.hyperplanes_, np.float32), "masks": np.asarray(self.masks_, np.int64),
+        }
+        doc["id"] = encoding_id(doc)
+        return doc
+
+    @classmethod
+    def from_encoding(cls, encoding: dict) -> StackedLSHClassifier:
+        """A model that computes the features and codes of ``encoding`` (it labels clouds once
+        :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
+        params = dict(encoding["params"])
+        if isinstance(params.get("context_radii"), list):
+            params["context_radii"] = tuple(params["context_radii"])
+        model = cls(**params)
+        model._validate_params()
+        model.classes_ = np.arange(encoding["n_classes"])
+        model.n_features_in_ = 3
+        model.n_point_features_ = encoding["n_point_features"]
+        model.feature_mean_ = np.asarray(encoding["feature_mean"], np.float64)
+        model.feature_scale_ = np.asarray(encoding["feature_scale"], np.float32)
+        model.hyperplanes_ = np.asarray(encoding["hyperplanes"], np.float32)
+        model.masks_ = np.asarray(encoding["masks"], np.int64)
+        return model
+
+    def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSHClassifier:
+        """Label clouds with the learners of ``shards`` (``{i: part}``, shard 0 among them,
+        see :class:`~stacklsh.online.CodeLearners`) and, when given, the final classifier of
+        ``context`` (a :class:`~stacklsh.online.ContextLearner` part). Without it the model
+        labels by its local learners alone. Parts are taken as they are: check them first."""
+        encoding = self.encoding()
+        self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(encoding, shards)
+        self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
+        for k in ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_"):
+            self.__dict__.pop(k, None)
+        if context is not None:
+            self.context_moments_ = context["moments"]
+            self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
+            self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
+        return self
+
+    def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
+        """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
+        from a model with an encoding. ``overwrite``: standardise ``point_features`` (float32)
+        in place, when the caller has no further use for them (a copy of a wide cloud costs
+        more than the arithmetic); features computed here are always standardised in place."""
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features)
+        X = self._scaled(F, inplace=point_features is None or (overwrite and F.dtype == np.float32))
+        folds = point_folds(points, self.folds, self.random_state)
+        return TrainingRows(X, self._codes(X), folds, np.asarray(labels) != UNLABELLED)
+
+    def context_rows(self, points, rows: TrainingRows) -> np.ndarray:
+        """Context rows of the labelled points of ``rows``, from out-of-fold local scores (each
+        point scored by the learners of its code that never saw its fold)."""
+        folds = np.where(rows.labelled, rows.folds, FULL)
+        scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
+        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled)
 
     def partial_fit(self, points, labels, classes=None, *, point_features=None):
-        """Learn from one more labelled cloud, online (SGD for the linear learners).
+        """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
+        learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
 
         The first call fixes what later calls build on: ``classes`` (required then), the
         feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
-        code gets its own learners once its ball has ``min_code_points`` rows; until then the
-        global learner serves it. The final classifier learns by SGD too, from out-of-fold
-        local scores of the same cloud.
+        code serves once its ball has brought it ``min_code_points`` rows; until then the
+        global learner serves it. The final classifier learns from out-of-fold local scores
+        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
+        Linear local learners only (``local="svm"``).
         """
         first = not hasattr(self, "classes_")
         points, labels = check_cloud(points, labels)
@@ -279,66 +345,58 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
                 raise ValueError("classes= is required on the first call to partial_fit")
             if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
                 raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
-            self.classes_ = np.arange(len(classes))
+        if self.local != "svm":
+            raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {self.local!r}: fit k-NN and majority tables in batch")
         F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
         if first:
-            self._init_encoding(F)
-            self.code_counts_ = np.zeros(1 << self.bits, dtype=np.int64)
-            self.slot_of_code_ = np.zeros(1 << self.bits, dtype=np.int64)
-            self.n_slots_ = 1
-            self.points_learned_ = 0
-            self.table_ = self._make_table()
+            self.classes_ = np.arange(len(classes))
+            self.init_encoding(F)
         elif F.shape[1] != self.n_point_features_:
             raise ValueError(f"{F.shape[1]} features per point, the model has {self.n_point_features_}")
         train = labels != UNLABELLED
         if labels[train].size and labels[train].max() >= len(self.classes_):
             raise ValueError(f"label {labels[train].max()} is not one of the {len(self.classes_)} classes")
-        Xs = self._scaled(F)
-        codes = self._codes(Xs)
-        if train.any():
-            y = labels[train]
-            rng = np.random.default_rng([self.random_state, self.points_learned_])
-            folds = rng.integers(0, self.folds, int(train.sum()))
-            _, ball_codes = expand_ball(codes[train], self.masks_)
-            self.code_counts_ += np.bincount(ball_codes, minlength=1 << self.bits)
-            fresh = np.flatnonzero((self.code_counts_ >= self.min_code_points) & (self.slot_of_code_ == 0))
-            self.slot_of_code_[fresh] = np.arange(self.n_slots_, self.n_slots_ + len(fresh))
-            self.n_slots_ += len(fresh)
-            self.table_.partial_fit(Xs[train], y, folds, codes[train], self.masks_, self.slot_of_code_, self.n_slots_, seed=self.points_learned_)
-            self.points_learned_ += int(train.sum())
-            if self.stacked:
-                point_folds = np.full(len(points), FULL, dtype=np.int64)
-                point_folds[train] = folds
-                scores = self.table_.scores(Xs, self.slot_of_code_[codes], point_folds)
-                C = self._context(points, scores, Xs, train)
-                self._update_context_moments(C)
-                self._partial_fit_final(((C - self.context_mean_) / self.context_scale_).astype(np.float32), y)
+        if not train.any():
+            return self
+        codes_learner, context_learner = self._online_learners()
+        rows = self.training_rows(points, labels, point_features=F, overwrite=point_features is None)
+        y = labels[train]
+        codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
+        self.serve_parts({0: codes_learner.part()}, context_learner.part() if context_learner else None)
+        if self.stacked:
+            context_learner.learn(self.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
+            self.serve_parts({0: codes_learner.part()}, context_learner.part())
         return self
 
-    def _update_context_moments(self, C):
-        """Fold a batch of context rows into the running moments that standardise them.
+    def _online_learners(self):
+        """The learners ``partial_fit`` goes on with (made on its first call)."""
+        if not hasattr(self, "online_codes_"):
+            self.online_codes_ = self.code_learners()
+            self.online_context_ = self.context_learner() if self.stacked else None
+        return self.online_codes_, self.online_context_
 
-        Online, the first cloud may lack whole classes (a tile with no road): moments frozen
-        there would scale every later row wrongly, so they keep running over all rows seen.
-        """
-        if not hasattr(self, "context_moments_"):
-            self.context_moments_ = np.zeros((3, C.shape[1]))
-        self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
+    def code_learners(self, shard: int = 0, shards: int = 1) -> CodeLearners:
+        """The code learners of shard ``shard`` of ``shards``, going on from this model's
+        learners once it has any (a batch fit, a snapshot), fresh before."""
+        encoding = self.encoding()
+        if not hasattr(self, "table_"):
+            return CodeLearners(encoding, shard, shards)
+        return CodeLearners.from_table(encoding, self.table_, self.slot_of_code_, self.points_learned_, shard, shards)
 
-    def _partial_fit_final(self, C, y):
+    def context_learner(self) -> ContextLearner:
+        """The final classifier as an online learner, going on from this model's once it has one."""
+        encoding = self.encoding()
         if not hasattr(self, "final_coef_"):
-            self.final_coef_ = np.zeros((len(self.classes_), C.shape[1]), np.float32)
-            self.final_intercept_ = np.zeros(len(self.classes_), np.float32)
-        if not hasattr(self, "final_sgd_coef_"):  # after a batch fit or a snapshot: go on from the served weights
-            self.final_sgd_coef_, self.final_sgd_intercept_ = self.final_coef_.copy(), self.final_intercept_.copy()
-            self.final_steps_ = self.points_learned_
-        state = {
-            "coef": self.final_coef_, "intercept": self.final_intercept_, "steps": self.final_steps_,
-            "sgd_coef": self.final_sgd_coef_, "sgd_intercept": self.final_sgd_intercept_,
-        }
-        single_learner_pass(state, C, y, self.final_alpha, [self.random_state, self.final_steps_])
-        self.final_coef_, self.final_intercept_, self.final_steps_ = state["coef"], state["intercept"], state["steps"]
-        self.final_sgd_coef_, self.final_sgd_intercept_ = state["sgd_coef"], state["sgd_intercept"]
+            return ContextLearner(encoding)
+        moments = getattr(self, "context_moments_", None)
+        if moments is None:  # a model that never kept moments: rebuilt from mean and scale
+            n = float(self.points_learned_)
+            moments = np.vstack([np.full_like(self.context_mean_, n), self.context_mean_ * n, (self.context_scale_**2 + self.context_mean_**2) * n])
+        return ContextLearner.from_weights(encoding, self.final_coef_, self.final_intercept_, moments, self.points_learned_)
+
+    def _forget_online(self):
+        for k in ("online_codes_", "online_context_"):
+            self.__dict__.pop(k, None)
 
     def _make_table(self):
         # an unstacked model never asks for out-of-fold scores: only the full learners
@@ -369,6 +427,12 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.final_coef_, self.final_intercept_ = coef, intercept
 
     # -- inference (the paper's Algorithm 1) ---------------------------------------------
+    @property
+    def serves_stacked(self) -> bool:
+        """Whether labels come through the final classifier: a stacked model that has one (a
+        fleet's model before its first context part labels by its local learners alone)."""
+        return self.stacked and hasattr(self, "final_coef_")
+
     def local_scores(self, points, *, point_features=None, timings=None):
         """Scores of the full local learners: step one of Algorithm 1.
 
@@ -400,6 +464,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         check_is_fitted(self)
         if not hasattr(self.table_, "fused_scores"):
             return self._decision_by_stages(points, point_features, timings)
+        stacked = self.serves_stacked
         points, _ = check_cloud(points)
         clock = _Clock(timings)
         order = None
@@ -411,7 +476,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             points = points[order]
             grids = GridCache.centred(points)
             # the eigen scales and the context radii in one doubling ladder: one grouping
-            grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if self.stacked else []))
+            grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if stacked else []))
             if _spin_first(config):  # the rows are scored in the kernel that builds their images
                 F, tail = None, trailing_features(points, config, grids=grids)
             else:
@@ -422,15 +487,15 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         clock("features")
         inv_scale = (1.0 / self.feature_scale_).astype(np.float32)  # as in _scaled
         feature_mean = self.feature_mean_.astype(np.float32)
-        W, b, k = self._final_weights() if self.stacked else (None, None, 0)
-        own = W[:, k:] if self.stacked and self.context_with_features else None
+        W, b, k = self._final_weights() if stacked else (None, None, 0)
+        own = W[:, k:] if stacked and self.context_with_features else None
         if F is None:
             scorer = self.table_.row_scorer(feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
             scores, own_term, _ = spin_scores(grids.points, config.spins[0], scorer, tail)
         else:
             scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
-        if self.stacked:
+        if stacked:
             scores = context_scores(points, scores, self.context_radii, W[:, :k], b, grids=grids)
             if own is not None:
                 scores += own_term
@@ -451,7 +516,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
     def _decision_by_stages(self, points, point_features, timings):
         scores, Xs = self.local_scores(points, point_features=point_features, timings=timings)
-        if not self.stacked:
+        if not self.serves_stacked:
             return scores
         clock = _Clock(timings)
         ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii)
@@ -469,7 +534,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
     def proba_from_scores(self, scores):
         """:meth:`predict_proba` from :meth:`decision_function` output."""
-        if not self.stacked and self.local in ("knn", "majority"):
+        if not self.serves_stacked and self.local in ("knn", "majority"):
             return scores
         return _softmax(scores.astype(np.float64)).astype(np.float32)
 

@@ -158,8 +158,14 @@ def fold_moments(moments: np.ndarray, rows: np.ndarray):
     moments[0] += len(rows)
     moments[1] += rows.sum(axis=0, dtype=np.float64)
     moments[2] += np.einsum("ij,ij->j", rows, rows, dtype=np.float64)
-    mean = moments[1] / max(moments[0, 0], 1.0)
-    std = np.sqrt(np.maximum(moments[2] / max(moments[0, 0], 1.0) - mean**2, 0.0))
+    return moments_scaling(moments)
+
+
+def moments_scaling(moments: np.ndarray):
+    """The mean and scale (std, 1 where flat) of running moments (count, sum, sum of squares)."""
+    count = max(float(moments[0, 0]), 1.0)
+    mean = moments[1] / count
+    std = np.sqrt(np.maximum(moments[2] / count - mean**2, 0.0))
     return mean, np.where(std > 1e-6, std, 1.0).astype(np.float32)
 
 

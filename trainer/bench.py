@@ -76,7 +76,7 @@ def main(argv=None) -> int:
 
     from stacklsh.io import load_model
     from trainer import oakland
-    from trainer.evaluate import BEST, model_for
+    from stacklsh.configs import BEST, model_for
 
     from stacklsh.synthetic import street_scene
 
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     first_second = []
     for _ in range(2):
         t1 = time.perf_counter()
-        model_for(BEST["method"], 2, BEST["features"], folds=2).fit(warm_points, warm_labels).predict(warm_points)
+        model_for(BEST.method, 2, BEST.features, folds=2).fit(warm_points, warm_labels).predict(warm_points)
         first_second.append(time.perf_counter() - t1)
     warm_up = first_second[0] - first_second[1]
 
@@ -96,7 +96,7 @@ def main(argv=None) -> int:
         model = load_model(args.model)
     else:
         train = oakland.load_train(root)
-        model = model_for(BEST["method"], BEST["bits"], args.features).fit(train.points, train.labels)
+        model = model_for(BEST.method, BEST.bits, args.features).fit(train.points, train.labels)
     t1 = time.perf_counter()
     test = oakland.load_test(root)
     report = {

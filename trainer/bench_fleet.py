@@ -35,7 +35,7 @@ import numpy as np
 from stacklsh.features import FEATURE_SETS
 from stacklsh.io import save_model
 from stacklsh.synthetic import street_scene
-from trainer.evaluate import FLEET, model_for
+from stacklsh.configs import FLEET, model_for
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
 
@@ -123,8 +123,8 @@ def training_throughput(client, clouds, repeat: int, fleet_pid: int | None = Non
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m trainer.bench_fleet", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--features", default=FLEET["features"], choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
-    parser.add_argument("--bits", type=int, default=FLEET["bits"])
+    parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
+    parser.add_argument("--bits", type=int, default=FLEET.bits)
     parser.add_argument("--rate", type=float, default=10.0, help="scans per second (default: %(default)s)")
     parser.add_argument("--points", type=int, default=100_000, help="points per scan (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds of scans (default: %(default)s)")
@@ -137,7 +137,7 @@ def main(argv=None) -> int:
     report = {"features": args.features, "bits": args.bits}
     with tempfile.TemporaryDirectory() as tmp:
         print(f"training a {args.features} b={args.bits} model on a synthetic street for the fleet to start from")
-        model = model_for(FLEET["method"], args.bits, args.features)
+        model = model_for(FLEET.method, args.bits, args.features)
         model.fit(*street_scene(40_000, seed=1))
         model_path = Path(tmp) / "bench.slh"
         save_model(model, model_path)

@@ -13,8 +13,8 @@ from sklearn.svm import SVC
 from tqdm.auto import tqdm
 
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
+from stacklsh.configs import model_for
 from stacklsh.features import FeatureConfig, compute_features
-from stacklsh.model import StackedLSHClassifier
 from trainer import oakland
 from trainer.metrics import scores
 
@@ -54,30 +54,14 @@ EXTENDED_ROWS = tuple(
 #: The compact set (the extended one without its 0.5 m image): the fleet's default.
 COMPACT_ROWS = tuple(Row(r.method, r.bits, r.paper, r.title, "compact") for r in PAPER_ROWS if (r.method, r.bits) == ("stacked-lsh-svm", 8))
 
-#: What ``stacklsh train oakland`` trains: the best extended row.
-BEST = {"method": "stacked-lsh-svm", "bits": 8, "features": "extended"}
+#: Our variant of the paper's features, the spin image about +z (feature set "paper-z"),
+#: beside the paper's rows: the global linear SVM and the stacked LSH SVMs.
+PAPER_Z_ROWS = tuple(
+    Row(r.method, r.bits, r.paper, r.title, "paper-z") for r in PAPER_ROWS if r.method in ("linear-svm-global", "stacked-lsh-svm")
+)
 
-#: What a fresh fleet learns (``stacklsh up``): the compact set, which a fleet on two cores can
-#: run at sensor rate (10 Hz of 100k-point scans, training at over 100k labelled points/s),
-#: where the extended set needs about 1.6x the CPU to label a scan and 3x to learn a point.
-FLEET = {"method": "stacked-lsh-svm", "bits": 8, "features": "compact"}
-
-#: Settings per feature set, chosen on Oakland (docs/ARCHITECTURE.md has the measurements).
-#: With ~400 extended features, a code's SVM needs 10x stronger regularisation than with 256
-#: spin-image cells, and the final classifier does best seeing the point's own features too.
-TUNED = {
-    "paper": {"C": 0.01, "final_C": 1.0},
-    "extended": {"C": 0.001, "final_C": 0.01, "context_with_features": True},
-}
-TUNED["compact"] = TUNED["extended"]  # not tuned apart: the same structure, fewer features
-
-
-def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
-    """The estimator of a Table 1 method (every method but libsvm is one configuration of it)."""
-    local = {"majority": "majority", "lsh-majority": "majority", "lsh-knn": "knn", "stacked-lsh-knn": "knn"}.get(method, "svm")
-    params = dict(bits=bits, local=local, features=features, stacked=method.startswith("stacked"), **TUNED[features])
-    params.update(overrides)
-    return StackedLSHClassifier(**params)
+#: every row ``stacklsh eval oakland`` runs, in the order it prints them
+ALL_ROWS = PAPER_ROWS + PAPER_Z_ROWS + EXTENDED_ROWS + COMPACT_ROWS
 
 
 class LibsvmGlobal:
@@ -166,7 +150,7 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
     return result
 
 
-def run_oakland(data_dir, rows=PAPER_ROWS + EXTENDED_ROWS + COMPACT_ROWS, *, wider: bool = True, progress: bool = True) -> dict:
+def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, progress: bool = True) -> dict:
     """Every row of ``rows`` on the paper's protocol; the report as a dict (see README)."""
     train = oakland.load_train(data_dir)
     test = oakland.load_test(data_dir)

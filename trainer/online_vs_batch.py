@@ -26,7 +26,7 @@ from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.features import FEATURE_SETS
 from trainer import oakland
 from trainer.client import tiles
-from trainer.evaluate import FLEET, model_for
+from stacklsh.configs import FLEET, model_for
 from trainer.localfleet import running_fleet
 from trainer.metrics import scores
 from worker.messages import decode_labels, encode_cloud
@@ -63,8 +63,8 @@ def main(argv=None) -> int:
     parser.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--passes", type=int, default=3)
     parser.add_argument("--tiles", type=int, default=4)
-    parser.add_argument("--features", default=FLEET["features"], choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
-    parser.add_argument("--bits", type=int, default=FLEET["bits"])
+    parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
+    parser.add_argument("--bits", type=int, default=FLEET.bits)
     parser.add_argument("--out", default="online.json")
     args = parser.parse_args(argv)
 
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                             "classify_seconds": time.perf_counter() - t0, "per_class": online["per_class"]}
 
     print("batch model on the same points")
-    batch_model = model_for(FLEET["method"], args.bits, args.features)
+    batch_model = model_for(FLEET.method, args.bits, args.features)
     t0 = time.perf_counter()
     batch_model.fit(train.points, train.labels)
     fit_seconds = time.perf_counter() - t0

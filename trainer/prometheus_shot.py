@@ -19,9 +19,9 @@ import time
 import urllib.parse
 from pathlib import Path
 
+from stacklsh.configs import BEST
 from stacklsh.io import save_model
 from stacklsh.synthetic import street_scene
-from trainer.evaluate import BEST, model_for
 from trainer.localfleet import free_port, running_fleet
 
 P99 = 'histogram_quantile(0.99, sum by (le) (rate(stacklsh_scan_latency_seconds_bucket{entry="bus"}[30s])))'
@@ -40,7 +40,7 @@ def main(argv=None) -> int:
         return 2
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        model = model_for(BEST["method"], BEST["bits"], BEST["features"])
+        model = BEST.estimator()
         model.fit(*street_scene(30_000, seed=1))
         save_model(model, tmp / "model.slh")
         base = free_port()

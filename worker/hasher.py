@@ -29,6 +29,7 @@ import zenoh
 
 from stacklsh import parts
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
+from stacklsh.configs import FLEET
 from stacklsh.features import FeatureConfig, locality_order
 from stacklsh.snapshot import SnapshotError, encode_array
 from worker.assembly import Assembler
@@ -37,14 +38,6 @@ from worker.messages import MessageError, decode_cloud, encode_labels, pack
 from worker.metrics import Metrics
 
 log = logging.getLogger(__name__)
-
-
-def default_params() -> dict:
-    """The estimator a fresh fleet learns (``trainer.evaluate.FLEET``: compact features, the
-    set a fleet on two cores can run at sensor rate)."""
-    from trainer.evaluate import FLEET, model_for
-
-    return model_for(FLEET["method"], FLEET["bits"], FLEET["features"]).get_params()
 
 
 class Hasher:
@@ -58,7 +51,7 @@ class Hasher:
         self.session, self.keys = session, keys
         self.member, self.members = member, members
         self.ident = f"{member}-of-{members}"
-        self.params = params or default_params()
+        self.params = params or FLEET.estimator().get_params()  # a fresh fleet's estimator
         self.n_classes = n_classes
         self.metrics = Metrics("hasher")
         self.metrics.serve(metrics_port)
@@ -251,14 +244,15 @@ class Hasher:
             F = fleet.compute_features(points)[0]
         model, _ = self.assembler.model()
         coder = model if model is not None else fleet
-        Xs, codes, folds, train = parts.training_rows(coder, points, labels, point_features=F, overwrite_features=True)
+        rows = coder.training_rows(points, labels, point_features=F, overwrite=True)
+        train = rows.labelled
         if not train.any():
             self.stats.add("clouds_without_labels")
             return
         y = labels[train]
         # the rows grouped by code in one gather: each message's rows are then one slice
-        by_code = np.flatnonzero(train)[np.argsort(codes[train], kind="stable")]
-        X, yc, f, c = Xs[by_code], labels[by_code], folds[by_code].astype(np.uint8), codes[by_code]
+        by_code = np.flatnonzero(train)[np.argsort(rows.codes[train], kind="stable")]
+        X, yc, f, c = rows.X[by_code], labels[by_code], rows.folds[by_code].astype(np.uint8), rows.codes[by_code]
         cuts = np.r_[0, np.flatnonzero(np.diff(c)) + 1, len(c)]
         for a, b in zip(cuts[:-1], cuts[1:], strict=True):
             # views, not copies: pack() copies the rows into the message anyway
@@ -267,7 +261,7 @@ class Hasher:
             self.session.put(self.keys.learn(int(c[a])), pack(msg), congestion_control=BLOCK)
         if model is not None:
             try:
-                C = parts.context_rows(model, points, Xs, codes, folds, train)
+                C = model.context_rows(points, rows)
             except (ValueError, SnapshotError) as exc:
                 log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
             else:

@@ -1,9 +1,10 @@
 """The learner: a shard of code learners, or the context learner (the stacker), on the bus.
 
 ``--shard i/n`` owns the codes with ``code % n == i`` (shard 0 also the global learner) and
-learns the rows of ``{prefix}/learn/{code}`` by ``partial_fit``; ``--role context`` learns the
-context rows of ``{prefix}/learn/context`` and is the fleet's authority on the encoding: the
-first hasher to see a labelled cloud proposes one, by a query with the proposal as payload,
+learns the rows of ``{prefix}/learn/{code}`` with :class:`stacklsh.online.CodeLearners`, the
+online method of ``partial_fit`` too; ``--role context`` learns the context rows of
+``{prefix}/learn/context`` (:class:`stacklsh.online.ContextLearner`) and is the fleet's
+authority on the encoding: the first hasher to see a labelled cloud proposes one, by a query with the proposal as payload,
 and every later proposal is answered with the one adopted.
 
 Both publish their part to ``{prefix}/model/...`` on a period and after a count of updates,
@@ -26,6 +27,7 @@ import zenoh
 from stacklsh import parts
 from stacklsh.arrays import all_finite
 from stacklsh.io import load_model
+from stacklsh.online import CodeLearners, ContextLearner
 from stacklsh.snapshot import SnapshotError
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, read_array, unpack
@@ -117,18 +119,18 @@ class Learner:
         doc = doc["part"]
         self.encoding = encoding
         if self.role == "codes":
-            self.learner = parts.ShardLearner.from_part(encoding, doc)
+            self.learner = parts.shard_learners(encoding, doc)
         else:
-            self.learner = parts.ContextLearner.from_part(encoding, doc) if doc.get("part") == "context" else parts.ContextLearner(encoding)
+            self.learner = parts.context_learner(encoding, doc) if doc.get("part") == "context" else ContextLearner(encoding)
 
     def adopt_model(self, model) -> None:
         """Take this learner's part of a batch-trained model (``stacklsh publish-model``)."""
         with self._lock:
             previous = self.learner.version if self.learner is not None else 0
             if self.role == "codes":
-                self.learner = parts.ShardLearner.from_model(model, self.shard, self.shards)
+                self.learner = model.code_learners(self.shard, self.shards)
             else:
-                self.learner = parts.ContextLearner.from_model(model)
+                self.learner = model.context_learner()
             self.encoding = self.learner.encoding
             self.learner.version = previous  # the publication below counts one more
             self._pending_updates = self.publish_updates  # publish at once
@@ -141,7 +143,7 @@ class Learner:
             if self.encoding is not None:
                 log.warning("the fleet's encoding changed: learning starts again on %x", encoding["id"])
             self.encoding = encoding
-            self.learner = parts.ShardLearner(encoding, self.shard, self.shards) if self.role == "codes" else parts.ContextLearner(encoding)
+            self.learner = CodeLearners(encoding, self.shard, self.shards) if self.role == "codes" else ContextLearner(encoding)
 
     def _save(self, part_doc: dict) -> None:
         if self.state_path is not None:
@@ -202,7 +204,7 @@ class Learner:
                 with self._lock:
                     if self.encoding is None:
                         self.encoding = enc
-                        self.learner = parts.ContextLearner(enc)
+                        self.learner = ContextLearner(enc)
                         adopted = True
             except SnapshotError as exc:
                 self.stats.reject("model", "bad_encoding")

@@ -223,7 +223,7 @@ def test_spin_scores_read_the_trailing_features_beside_the_image():
     np.testing.assert_array_equal(tail, F[:, config.spins[0].bins**2:])
     d, c = F.shape[1], 5
     table = LinearTable(c, 2)
-    table._allocate(4, d)
+    table.allocate(4, d)
     table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
     table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
     table.n_seen_[:] = 1
@@ -254,7 +254,7 @@ def test_spin_scores_equal_the_images_scored_row_by_row():
     points = np.r_[street_scene(6000, seed=3)[0], rng.uniform(50, 60, (40, 3))]  # a sparse corner
     cfg, d, c = SpinImageConfig(), 256, 5
     table = LinearTable(c, 2)
-    table._allocate(5, d)
+    table.allocate(5, d)
     table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
     table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
     table.n_seen_[:] = rng.integers(0, 3, len(table.n_seen_))  # some learners defer to the global one

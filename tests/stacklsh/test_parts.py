@@ -12,6 +12,7 @@ import pytest
 from stacklsh import parts
 from stacklsh.classes import UNLABELLED
 from stacklsh.model import StackedLSHClassifier
+from stacklsh.online import CodeLearners, ContextLearner, point_folds
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
 
@@ -32,7 +33,7 @@ def batch():
 
 
 def cut(model, n):
-    return {i: parts.ShardLearner.from_model(model, i, n).part() for i in range(n)}
+    return {i: model.code_learners(i, n).part() for i in range(n)}
 
 
 def hide_some(labels, step=7):
@@ -54,18 +55,19 @@ def online():
         if enc is None:  # the first hasher to see a labelled cloud proposes the encoding
             F = parts.estimator_for(params).compute_features(points)[0]
             enc = parts.new_encoding(params, F, N_CLASSES)
-            shards = [parts.ShardLearner(enc, i, 2) for i in range(2)]
-            ctx = parts.ContextLearner(enc)
+            shards = [CodeLearners(enc, i, 2) for i in range(2)]
+            ctx = ContextLearner(enc)
         F = parts.model_from_encoding(enc).compute_features(points)[0]
         coder = model if model is not None else parts.model_from_encoding(enc)
-        Xs, codes, folds, train = parts.training_rows(coder, points, labels, point_features=F)
-        rows = (codes[train], Xs[train], labels[train], folds[train])
-        batches.append(rows)
+        rows = coder.training_rows(points, labels, point_features=F)
+        train = rows.labelled
+        batch_rows = (rows.codes[train], rows.X[train], labels[train], rows.folds[train])
+        batches.append(batch_rows)
         for shard in shards:
-            shard.learn(*rows)
+            shard.learn(*batch_rows)
         streamed += int(train.sum())
         if model is not None:  # context rows need a model to score with
-            C = parts.context_rows(model, points, Xs, codes, folds, train)
+            C = model.context_rows(points, rows)
             context_batches.append((C, labels[train]))
             ctx.learn(C, labels[train])
         model, _ = parts.assemble(enc, {i: sh.part() for i, sh in enumerate(shards)}, ctx.part())
@@ -90,9 +92,9 @@ def assert_same_part(a: dict, b: dict):
 @pytest.mark.parametrize("n", [1, 2, 3])
 def test_assembled_parts_predict_like_the_batch_model(batch, n):
     model = batch["model"]
-    encoding = parts.encoding_of(model)
+    encoding = model.encoding()
     shards = cut(model, n)
-    context = parts.ContextLearner.from_model(model).part()
+    context = model.context_learner().part()
     assembled, version = parts.assemble(encoding, shards, context)
     assert assembled.stacked
     assert np.array_equal(assembled.predict(batch["test_points"]), batch["predicted"])
@@ -130,19 +132,19 @@ def test_each_shard_holds_the_learners_of_its_own_codes(batch):
 
 def test_assemble_waits_for_shard_zero(batch):
     model = batch["model"]
-    encoding = parts.encoding_of(model)
+    encoding = model.encoding()
     shards = cut(model, 2)
-    context = parts.ContextLearner.from_model(model).part()
+    context = model.context_learner().part()
     assert parts.assemble(encoding, {1: shards[1]}, context) == (None, 0)
     assert parts.assemble(encoding, {}, None) == (None, 0)
 
 
 def test_assemble_without_context_labels_by_the_local_learners(batch):
     model = batch["model"]
-    encoding = parts.encoding_of(model)
+    encoding = model.encoding()
     shards = cut(model, 2)
     assembled, version = parts.assemble(encoding, shards)
-    assert assembled.stacked is False
+    assert assembled.stacked and not assembled.serves_stacked  # the parameter stays; no final classifier yet
     predicted = assembled.predict(batch["test_points"])
     assert predicted.shape == (len(batch["test_points"]),) and predicted.dtype == np.uint8
     local = model.local_scores(batch["test_points"])[0].argmax(axis=1)
@@ -152,10 +154,10 @@ def test_assemble_without_context_labels_by_the_local_learners(batch):
 
 def test_assemble_ignores_parts_of_another_split(batch):
     model = batch["model"]
-    encoding = parts.encoding_of(model)
-    context = parts.ContextLearner.from_model(model).part()
+    encoding = model.encoding()
+    context = model.context_learner().part()
     shards = cut(model, 2)
-    stale = parts.ShardLearner.from_model(model, 2, 3).part()
+    stale = model.code_learners(2, 3).part()
     stale["version"] = 50
     assembled, version = parts.assemble(encoding, {**shards, 2: stale}, context)
     assert np.array_equal(assembled.predict(batch["test_points"]), batch["predicted"])
@@ -164,10 +166,10 @@ def test_assemble_ignores_parts_of_another_split(batch):
 
 def test_a_missing_shard_leaves_its_codes_to_the_global_learner(batch):
     model = batch["model"]
-    encoding = parts.encoding_of(model)
+    encoding = model.encoding()
     shards = cut(model, 3)
     del shards[2]
-    assembled, _ = parts.assemble(encoding, shards, parts.ContextLearner.from_model(model).part())
+    assembled, _ = parts.assemble(encoding, shards, model.context_learner().part())
     codes = np.arange(1 << model.bits)
     assert not assembled.slot_of_code_[codes % 3 == 2].any()
     assert np.array_equal(assembled.slot_of_code_[codes % 3 != 2] > 0, model.slot_of_code_[codes % 3 != 2] > 0)
@@ -175,21 +177,15 @@ def test_a_missing_shard_leaves_its_codes_to_the_global_learner(batch):
     assert predicted.shape == batch["predicted"].shape and predicted.max() < N_CLASSES
 
 
-def test_split_gives_the_encoding_and_context(batch):
-    encoding, context = parts.split(batch["model"])
-    assert encoding["id"] == parts.encoding_of(batch["model"])["id"]
-    assert_same_part(context.part(), parts.ContextLearner.from_model(batch["model"]).part())
-
-
 def test_context_from_a_model_without_moments_rebuilds_them(batch):
     model = batch["model"]
     saved = model.context_moments_
     try:
         del model.context_moments_
-        rebuilt = parts.ContextLearner.from_model(model).part()
+        rebuilt = model.context_learner().part()
     finally:
         model.context_moments_ = saved
-    encoding = parts.encoding_of(model)
+    encoding = model.encoding()
     assembled, _ = parts.assemble(encoding, cut(model, 1), rebuilt)
     assert np.allclose(assembled.context_mean_, model.context_mean_)
     assert np.allclose(assembled.context_scale_, model.context_scale_, rtol=1e-4)
@@ -197,13 +193,13 @@ def test_context_from_a_model_without_moments_rebuilds_them(batch):
 
 # -- the encoding ---------------------------------------------------------------------------
 def test_the_encoding_id_follows_its_content(batch):
-    a = parts.encoding_of(batch["model"])
-    b = parts.encoding_of(batch["model"])
+    a = batch["model"].encoding()
+    b = batch["model"].encoding()
     assert a["id"] == b["id"] and a["id"] >= 0 and a["id"] < 1 << 63
     other = StackedLSHClassifier(**PARAMS, min_code_points=400, random_state=1)
     other.classes_ = np.arange(N_CLASSES)
-    other._init_encoding(np.asarray(np.random.default_rng(0).normal(size=(100, a["n_point_features"])), np.float32))
-    assert parts.encoding_of(other)["id"] != a["id"]
+    other.init_encoding(np.asarray(np.random.default_rng(0).normal(size=(100, a["n_point_features"])), np.float32))
+    assert other.encoding()["id"] != a["id"]
 
 
 def test_new_encoding_fixes_the_scaling_from_a_first_cloud(online):
@@ -231,7 +227,7 @@ def tampered_encoding(enc, **changes):
 
 
 def test_check_encoding_rejects_tampering(batch):
-    enc = parts.encoding_of(batch["model"])
+    enc = batch["model"].encoding()
     assert parts.check_encoding(parts.unpack_part(parts.pack_part(enc)))["id"] == enc["id"]
 
     moved = tampered_encoding(enc)
@@ -266,13 +262,13 @@ def test_check_encoding_rejects_tampering(batch):
 def part_of_kind(kind, batch, online):
     model = batch["model"]
     if kind == "encoding":
-        return parts.encoding_of(model)
+        return model.encoding()
     if kind == "shard":
-        return parts.ShardLearner.from_model(model, 1, 2).part()
+        return model.code_learners(1, 2).part()
     if kind == "online shard with sgd":
         return online["shards"][0].part(with_sgd=True)
     if kind == "context":
-        return parts.ContextLearner.from_model(model).part()
+        return model.context_learner().part()
     return online["context"].part(with_sgd=True)
 
 
@@ -283,7 +279,7 @@ def test_pack_unpack_round_trip(kind, batch, online):
     assert isinstance(data, bytes)
     back = parts.unpack_part(data)
     assert_same_part(part, back)
-    enc = parts.encoding_of(batch["model"]) if "online" not in kind else online["encoding"]
+    enc = batch["model"].encoding() if "online" not in kind else online["encoding"]
     if back["part"] == "encoding":
         parts.check_encoding(back)
     elif back["part"] == "shard":
@@ -319,7 +315,7 @@ def test_unpack_part_rejects_garbage(data):
 
 
 def test_unpack_part_rejects_truncated_parts(batch):
-    data = parts.pack_part(parts.encoding_of(batch["model"]))
+    data = parts.pack_part(batch["model"].encoding())
     with pytest.raises(SnapshotError):
         parts.unpack_part(data[: len(data) // 2])
 
@@ -337,12 +333,12 @@ def other_encoding(online):
 
 def test_check_shard_rejects_a_part_of_another_encoding(online, other_encoding):
     enc = online["encoding"]
-    part = parts.ShardLearner(other_encoding, 0, 2).part()
+    part = CodeLearners(other_encoding, 0, 2).part()
     parts.check_shard(other_encoding, part)
     with pytest.raises(SnapshotError, match="another encoding"):
         parts.check_shard(enc, part)
     with pytest.raises(SnapshotError):
-        parts.ShardLearner.from_part(enc, part)
+        parts.shard_learners(enc, part)
 
 
 def test_check_shard_rejects_misshapen_parts(online):
@@ -375,10 +371,10 @@ def test_from_part_rejects_misshapen_sgd_iterates(online):
     enc = online["encoding"]
     doc = online["shards"][0].part(with_sgd=True)
     with pytest.raises(SnapshotError):
-        parts.ShardLearner.from_part(enc, {**doc, "sgd_coef": doc["sgd_coef"][:-1]})
+        parts.shard_learners(enc, {**doc, "sgd_coef": doc["sgd_coef"][:-1]})
     without = {k: v for k, v in doc.items() if k != "sgd_intercept"}
     with pytest.raises(SnapshotError):
-        parts.ShardLearner.from_part(enc, without)
+        parts.shard_learners(enc, without)
 
 
 def test_check_context_rejects_bad_parts(online, other_encoding):
@@ -439,7 +435,7 @@ def fresh(online):
     """A fresh shard 0 and a batch of valid rows."""
     codes, X, y, folds = online["batches"][0]
     n = 200
-    return parts.ShardLearner(online["encoding"], 0, 2), (codes[:n], X[:n], y[:n], folds[:n])
+    return CodeLearners(online["encoding"], 0, 2), (codes[:n], X[:n], y[:n], folds[:n])
 
 
 def test_learn_accepts_valid_rows(fresh):
@@ -500,7 +496,7 @@ def test_learn_rejects_bad_rows_and_learns_nothing(fresh, case):
 
 def test_context_learn_rejects_bad_rows(online):
     C, y = online["context_batches"][0]
-    ctx = parts.ContextLearner(online["encoding"])
+    ctx = ContextLearner(online["encoding"])
     assert ctx.part() is None  # nothing to serve yet
     bad_label = y.astype(np.int64)
     bad_label[0] = N_CLASSES
@@ -520,11 +516,11 @@ def test_a_restored_shard_goes_on_learning_identically(online):
     enc = online["encoding"]
     first, second = online["batches"][0], online["batches"][1]
     for i in range(2):
-        original = parts.ShardLearner(enc, i, 2)
+        original = CodeLearners(enc, i, 2)
         original.learn(*first)
         original.version = 4
         state = parts.pack_part(original.part(with_sgd=True))
-        restored = parts.ShardLearner.from_part(enc, parts.unpack_part(state))
+        restored = parts.shard_learners(enc, parts.unpack_part(state))
         assert restored.updates == original.updates and restored.version == 4
         coef_before = original.table.coef_.copy()
         assert original.learn(*second) == restored.learn(*second) > 0
@@ -540,9 +536,9 @@ def test_a_restored_shard_goes_on_learning_identically(online):
 def test_a_restored_context_goes_on_learning_identically(online):
     enc = online["encoding"]
     (C1, y1), (C2, y2) = online["context_batches"][:2]
-    original = parts.ContextLearner(enc)
+    original = ContextLearner(enc)
     original.learn(C1, y1)
-    restored = parts.ContextLearner.from_part(enc, parts.unpack_part(parts.pack_part(original.part(with_sgd=True))))
+    restored = parts.context_learner(enc, parts.unpack_part(parts.pack_part(original.part(with_sgd=True))))
     original.learn(C2, y2)
     restored.learn(C2, y2)
     assert_same_part(original.part(with_sgd=True), restored.part(with_sgd=True))
@@ -552,27 +548,27 @@ def test_a_restored_context_goes_on_learning_identically(online):
 def test_point_folds_follow_the_coordinates_not_the_position():
     rng = np.random.default_rng(5)
     points = rng.uniform(-50, 50, size=(2000, 3))
-    folds = parts.point_folds(points, 5)
+    folds = point_folds(points, 5)
     assert folds.dtype == np.int64 and folds.shape == (2000,)
     assert folds.min() >= 0 and folds.max() < 5
     order = rng.permutation(len(points))
-    assert np.array_equal(parts.point_folds(points[order], 5), folds[order])
+    assert np.array_equal(point_folds(points[order], 5), folds[order])
     twice = np.vstack([points, points[::-1]])
-    assert np.array_equal(parts.point_folds(twice, 5), np.concatenate([folds, folds[::-1]]))
-    assert np.array_equal(parts.point_folds(points[17:18], 5), folds[17:18])  # alone, too
+    assert np.array_equal(point_folds(twice, 5), np.concatenate([folds, folds[::-1]]))
+    assert np.array_equal(point_folds(points[17:18], 5), folds[17:18])  # alone, too
 
 
 def test_point_folds_have_centimetre_cells():
     rng = np.random.default_rng(6)
     centres = (rng.integers(-5000, 5000, size=(500, 3)) + 0.5) / 100.0
     jitter = rng.uniform(-0.004, 0.004, size=centres.shape)
-    assert np.array_equal(parts.point_folds(centres + jitter, 4), parts.point_folds(centres, 4))
+    assert np.array_equal(point_folds(centres + jitter, 4), point_folds(centres, 4))
 
 
 @pytest.mark.parametrize("k", [3, 5])
 def test_point_folds_are_roughly_uniform(k):
     points = np.random.default_rng(k).uniform(-100, 100, size=(30_000, 3))
-    counts = np.bincount(parts.point_folds(points, k), minlength=k)
+    counts = np.bincount(point_folds(points, k), minlength=k)
     expected = len(points) / k
     assert len(counts) == k
     assert (np.abs(counts - expected) < 0.06 * expected).all(), counts
@@ -582,41 +578,41 @@ def test_point_folds_depend_on_the_seed_without_warnings():
     points = np.random.default_rng(8).uniform(-100, 100, size=(5000, 3))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the hash's wrap-around must not warn, whatever the seed
-        by_seed = [parts.point_folds(points, 5, seed=s) for s in (0, 1, 2, 12345)]
+        by_seed = [point_folds(points, 5, seed=s) for s in (0, 1, 2, 12345)]
     for other in by_seed[1:]:
         assert (other != by_seed[0]).mean() > 0.6
-    assert np.array_equal(parts.point_folds(points, 5, seed=2), by_seed[2])
+    assert np.array_equal(point_folds(points, 5, seed=2), by_seed[2])
 
 
 def test_wanted_follows_the_hamming_ball(online):
     enc = online["encoding"]
-    assert all(parts.ShardLearner(enc, 0, 4).wanted(c) for c in range(16))  # the global learner wants all
-    shard = parts.ShardLearner(enc, 1, 4)
+    assert all(CodeLearners(enc, 0, 4).wanted(c) for c in range(16))  # the global learner wants all
+    shard = CodeLearners(enc, 1, 4)
     masks = parts.model_from_encoding(enc).masks_
     for code in range(16):
         assert shard.wanted(code) == bool(((code ^ masks) % 4 == 1).any())
     with pytest.raises(ValueError):
-        parts.ShardLearner(enc, 4, 4)
+        CodeLearners(enc, 4, 4)
 
 
 def test_training_rows_may_standardise_the_callers_features_in_place(online):
     points, labels = street_scene(3000, seed=7)
     coder = parts.model_from_encoding(online["encoding"])
     F = coder.compute_features(points)[0]
-    kept = parts.training_rows(coder, points, labels, point_features=F.copy())
+    kept = coder.training_rows(points, labels, point_features=F.copy())
     mine = F.copy()
-    overwritten = parts.training_rows(coder, points, labels, point_features=mine, overwrite_features=True)
-    assert np.array_equal(kept[0], overwritten[0]) and np.array_equal(kept[1], overwritten[1])
-    assert np.shares_memory(overwritten[0], mine)  # no copy of the wide rows
-    assert not np.shares_memory(parts.training_rows(coder, points, labels, point_features=F)[0], F)
+    overwritten = coder.training_rows(points, labels, point_features=mine, overwrite=True)
+    assert np.array_equal(kept.X, overwritten.X) and np.array_equal(kept.codes, overwritten.codes)
+    assert np.shares_memory(overwritten.X, mine)  # no copy of the wide rows
+    assert not np.shares_memory(coder.training_rows(points, labels, point_features=F).X, F)
 
 
 def test_the_context_learner_may_standardise_its_rows_in_place(batch):
     # the learner worker hands over a batch it owns: scaling it in place learns the same
-    enc = parts.encoding_of(batch["model"])
+    enc = batch["model"].encoding()
     rng = np.random.default_rng(3)
     rows, y = rng.normal(2.0, 3.0, (500, 12)).astype(np.float32), rng.integers(0, enc["n_classes"], 500)
-    kept, owned = parts.ContextLearner(enc), parts.ContextLearner(enc)
+    kept, owned = ContextLearner(enc), ContextLearner(enc)
     untouched, scratch = rows.copy(), rows.copy()
     kept.learn(untouched, y)
     owned.learn(scratch, y, overwrite=True)
@@ -626,4 +622,4 @@ def test_the_context_learner_may_standardise_its_rows_in_place(batch):
         assert np.array_equal(kept.state[k], owned.state[k])
     read_only = rows.copy()
     read_only.flags.writeable = False
-    parts.ContextLearner(enc).learn(read_only, y, overwrite=True)  # not writable: copied, no error
+    ContextLearner(enc).learn(read_only, y, overwrite=True)  # not writable: copied, no error

@@ -6,7 +6,7 @@ import pytest
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
-from trainer.evaluate import model_for
+from stacklsh.configs import model_for
 from trainer.metrics import scores
 
 pytestmark = pytest.mark.oakland
@@ -19,16 +19,17 @@ def split(oakland_dir):
     return train, test, compute_features(train.points, config)[0], compute_features(test.points, config)[0]
 
 
-def test_stacked_lsh_beats_the_global_linear_svm_on_am(split):
+def test_the_papers_stacked_lsh_svm_reaches_its_accuracy_on_am(split):
     train, test, F_train, F_test = split
     accuracy = {}
     for method, bits in (("linear-svm-global", 0), ("stacked-lsh-svm", 4)):
-        model = model_for(method, bits, "paper", folds=3)
+        model = model_for(method, bits, "paper")
         model.fit(train.points, train.labels, point_features=F_train)
         predicted = model.predict(test.points, point_features=F_test)
         accuracy[method] = scores(test.labels, predicted, OAKLAND_CLASSES)["overall_accuracy"]
-    # the paper's shape: context lifts the spin-image SVM well clear of its global form
-    assert accuracy["linear-svm-global"] > 0.80
+    # the paper's spin images about the normal, its Table 1 row (0.928): context lifts the
+    # spin-image SVM well clear of its global form (the paper: 0.897)
+    assert accuracy["stacked-lsh-svm"] >= 0.90, accuracy
     assert accuracy["stacked-lsh-svm"] > accuracy["linear-svm-global"] + 0.03, accuracy
 
 
@@ -37,5 +38,5 @@ def test_majority_baseline_is_the_papers(split, oakland_dir):
     scene = oakland.load_raw_labelled(oakland_dir, "an")
     model = model_for("majority", 0, "paper").fit(scene.points, scene.labels, point_features=F_train)
     result = scores(test.labels, model.predict(test.points, point_features=F_test), OAKLAND_CLASSES)
-    assert result["overall_accuracy"] == pytest.approx(67161 / 89822, abs=1e-4)
+    assert result["overall_accuracy"] == pytest.approx(67161 / 89822, abs=1e-4)  # the paper's 0.748
     assert np.array(result["confusion"])[:, 3].sum() == 89822

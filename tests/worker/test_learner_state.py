@@ -6,6 +6,7 @@ import pytest
 
 from stacklsh import parts
 from stacklsh.model import StackedLSHClassifier
+from stacklsh.online import CodeLearners, ContextLearner
 from stacklsh.snapshot import SnapshotError, encode_array
 from stacklsh.synthetic import street_scene
 from worker.bus import Keys
@@ -99,11 +100,12 @@ def learned():
     points, labels = street_scene(3000, seed=21)
     F = parts.estimator_for(params).compute_features(points)[0]
     enc = parts.new_encoding(params, F, 5)
-    Xs, codes, folds, train = parts.training_rows(parts.model_from_encoding(enc), points, labels, point_features=F)
-    shard = parts.ShardLearner(enc, 1, 2)
-    shard.learn(codes[train], Xs[train], labels[train], folds[train])
+    rows = parts.model_from_encoding(enc).training_rows(points, labels, point_features=F)
+    train = rows.labelled
+    shard = CodeLearners(enc, 1, 2)
+    shard.learn(rows.codes[train], rows.X[train], labels[train], rows.folds[train])
     shard.version = 3
-    ctx = parts.ContextLearner(enc)
+    ctx = ContextLearner(enc)
     ctx.learn(np.random.default_rng(0).normal(size=(500, 12)), labels[train][:500])
     ctx.version = 2
     return enc, shard, ctx
@@ -127,7 +129,7 @@ def test_state_round_trip_of_a_shard(learned):
     assert set(state) == {"encoding", "part"}
     assert parts.check_encoding(state["encoding"])["id"] == enc["id"]
     assert_same(part, state["part"])
-    restored = parts.ShardLearner.from_part(state["encoding"], state["part"])
+    restored = parts.shard_learners(state["encoding"], state["part"])
     assert restored.version == 3 and restored.points_learned == shard.points_learned and restored.updates == shard.updates
     assert np.array_equal(restored.table.sgd_coef_, shard.table.sgd_coef_)
     assert np.array_equal(restored.table.coef_, shard.table.coef_)
@@ -137,7 +139,7 @@ def test_state_round_trip_of_the_context(learned):
     enc, _, ctx = learned
     state = read_state(write_state(enc, ctx.part(with_sgd=True)))
     assert_same(ctx.part(with_sgd=True), state["part"])
-    restored = parts.ContextLearner.from_part(state["encoding"], state["part"])
+    restored = parts.context_learner(state["encoding"], state["part"])
     assert restored.rows_learned == ctx.rows_learned and restored.version == 2
     assert_same(ctx.part(with_sgd=True), restored.part(with_sgd=True))
 

@@ -1,0 +1,80 @@
+"""Named configurations of the estimator, one place for the trainer, the command and the fleet.
+
+A method of the paper's Table 1 is one configuration of :class:`StackedLSHClassifier`
+(:func:`model_for`); :data:`TUNED` holds the settings chosen per feature set; three named
+configurations pick what each part of the product runs:
+
+- :data:`PAPER`: the paper's best row (stacked LSH-8 SVM over its 16 x 16 spin images).
+- :data:`BEST`: the tuned batch model, what ``stacklsh train oakland`` trains (extended features).
+- :data:`FLEET`: what a fresh fleet learns (compact features: the extended set without its
+  0.5 m spin image, which a fleet on two cores can label and learn at sensor rate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from stacklsh.model import StackedLSHClassifier
+
+#: local learner and stacking of each method of Table 1 that is a configuration of the estimator
+METHODS = {
+    "majority": ("majority", False),
+    "linear-svm-global": ("svm", False),
+    "lsh-majority": ("majority", False),
+    "lsh-knn": ("knn", False),
+    "lsh-svm": ("svm", False),
+    "stacked-lsh-knn": ("knn", True),
+    "stacked-lsh-svm": ("svm", True),
+}
+
+#: Settings per feature set, chosen on Oakland's training cloud. With ~400 extended features a
+#: code's SVM needs 10x stronger regularisation than with 256 spin-image cells, and the final
+#: classifier does best seeing the point's own features too.
+TUNED = {
+    "paper": {"C": 0.01, "final_C": 1.0},
+    "paper-z": {"C": 0.01, "final_C": 1.0},
+    "extended": {"C": 0.001, "final_C": 0.01, "context_with_features": True},
+    "compact": {"C": 0.001, "final_C": 0.01, "context_with_features": True},  # the extended set's: same structure, fewer features
+}
+
+
+def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
+    """The estimator of a Table 1 ``method`` with ``bits`` hash bits over feature set ``features``.
+
+    Examples
+    --------
+    >>> model_for("stacked-lsh-knn", 9, "paper").get_params()["local"]
+    'knn'
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}: expected one of {', '.join(METHODS)}")
+    if features not in TUNED:
+        raise ValueError(f"unknown feature set {features!r}: expected one of {', '.join(TUNED)}")
+    local, stacked = METHODS[method]
+    params = dict(bits=bits, local=local, features=features, stacked=stacked, **TUNED[features])
+    params.update(overrides)
+    return StackedLSHClassifier(**params)
+
+
+@dataclass(frozen=True)
+class Config:
+    """A named configuration: a method of Table 1, its hash bits and its feature set."""
+
+    method: str
+    bits: int
+    features: str
+
+    def estimator(self, **overrides) -> StackedLSHClassifier:
+        """A fresh estimator of this configuration (``overrides``: any estimator parameter)."""
+        return model_for(self.method, self.bits, self.features, **overrides)
+
+
+#: the paper's best row of Table 1
+PAPER = Config("stacked-lsh-svm", 8, "paper")
+#: the tuned batch model (``stacklsh train oakland``)
+BEST = Config("stacked-lsh-svm", 8, "extended")
+#: what a fresh fleet learns (``stacklsh up``)
+FLEET = Config("stacked-lsh-svm", 8, "compact")
+
+#: the named configurations by name
+CONFIGS = {"paper": PAPER, "best": BEST, "fleet": FLEET}

@@ -1,0 +1,294 @@
+"""Online learning: the one method that :meth:`StackedLSHClassifier.partial_fit
+<stacklsh.model.StackedLSHClassifier.partial_fit>` and the fleet's learners share.
+
+A labelled cloud becomes :class:`TrainingRows` (the estimator's ``training_rows``): the
+standardised features of every point, its code, its stacking fold (:func:`point_folds`, from
+the point's coordinates, so every process computes the same fold for the same point) and the
+mask of the labelled points. Then:
+
+- :class:`CodeLearners` learn the rows of the codes they own: shard ``i`` of ``n`` owns the
+  codes ``c`` with ``c % n == i``, each with ``folds + 1`` linear learners that take the rows
+  whose Hamming ball reaches the code; shard 0 also owns the global learner, which every
+  labelled row trains once. The estimator learns as shard 0 of 1; a fleet spreads the shards
+  over learner processes.
+- :func:`serving_table` turns the learners of every shard into the table that labels
+  clouds: a code serves once its full learner has seen ``min_code_points`` rows, the global
+  learner serves the rest.
+- A :class:`ContextLearner` learns the final (stacked) classifier from the out-of-fold
+  context rows of the same cloud (the estimator's ``context_rows``), standardised by running
+  moments of every row it has seen.
+
+An *encoding* (a plain map, see :meth:`StackedLSHClassifier.encoding
+<stacklsh.model.StackedLSHClassifier.encoding>`) fixes how a cloud becomes codes; learners are
+built on one and tagged with its ``id``. Pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from stacklsh.arrays import all_finite
+from stacklsh.local import LinearTable
+from stacklsh.sgd import fold_moments, moments_scaling, single_learner_pass
+
+#: the arrays of an encoding that its id digests, beside its parameters
+ENCODING_ARRAYS = ("feature_mean", "feature_scale", "hyperplanes", "masks")
+
+
+def encoding_id(doc: dict) -> int:
+    """The digest of an encoding's parameters and arrays: a non-negative int64."""
+    h = hashlib.blake2b(digest_size=8)
+    h.update(repr(sorted(doc["params"].items())).encode())
+    for k in ENCODING_ARRAYS:
+        h.update(np.ascontiguousarray(doc[k]).tobytes())
+    return int.from_bytes(h.digest(), "little") >> 1
+
+
+def point_folds(points: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
+    """Stacking fold of every point from its coordinates (1 cm), not its position in a message.
+
+    A point streamed again, in another tile or pass, keeps its fold, so a fold learner never
+    meets, out of fold, a point it has learned; and a batch fit, ``partial_fit`` and a fleet
+    give the same point the same fold.
+
+    Examples
+    --------
+    >>> p = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    >>> bool((point_folds(p, 5) == point_folds(p[::-1], 5)[::-1]).all())
+    True
+    """
+    q = np.floor(np.asarray(points, np.float64) * 100.0).astype(np.int64).view(np.uint64)
+    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
+        h = np.full(len(q), np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(1), dtype=np.uint64)
+        for j in range(3):  # a splitmix64 step per coordinate
+            h = (h ^ q[:, j]) * np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(31)
+            h *= np.uint64(0x94D049BB133111EB)
+            h ^= h >> np.uint64(29)
+    return (h % np.uint64(folds)).astype(np.int64)
+
+
+@dataclass
+class TrainingRows:
+    """What a labelled cloud gives the learners: for every point its standardised features
+    ``X`` (float32), its ``code``, its stacking ``fold``, and whether it is labelled."""
+
+    X: np.ndarray
+    codes: np.ndarray
+    folds: np.ndarray
+    labelled: np.ndarray
+
+
+def _learners_per_code(params: dict) -> int:
+    # an unstacked model never asks for out-of-fold scores: its full learner alone
+    return params["folds"] + 1 if params.get("stacked", True) else 1
+
+
+class CodeLearners:
+    """The code learners of shard ``shard`` of ``shards`` (and the global one on shard 0)."""
+
+    def __init__(self, encoding: dict, shard: int = 0, shards: int = 1):
+        if not 0 <= shard < shards:
+            raise ValueError(f"shard {shard} of {shards}")
+        params = encoding["params"]
+        self.encoding, self.shard, self.shards = encoding, shard, shards
+        self.per_code = _learners_per_code(params)
+        self.masks = np.asarray(encoding["masks"], np.int64)
+        n_codes = 1 << params["bits"]
+        self.codes = np.arange(shard, n_codes, shards, dtype=np.int64)
+        self.slot_of_code = np.zeros(n_codes, np.int64)
+        self.slot_of_code[self.codes] = np.arange(1, len(self.codes) + 1)
+        self.table = LinearTable(encoding["n_classes"], self.per_code - 1, alpha=params["online_alpha"])
+        self.table.allocate(len(self.codes) + 1, encoding["n_point_features"])
+        self.points_learned = 0
+        self.version = 0
+        self.updates = 0
+
+    @property
+    def owns_global(self) -> bool:
+        return self.shard == 0
+
+    def wanted(self, code: int) -> bool:
+        """Whether rows of own code ``code`` reach any learner of this shard."""
+        if self.owns_global:
+            return True
+        return bool((self.slot_of_code[(code ^ self.masks) & (len(self.slot_of_code) - 1)] > 0).any())
+
+    def learn(self, codes, X: np.ndarray, y: np.ndarray, folds: np.ndarray) -> int:
+        """One SGD pass over labelled rows of own codes ``codes`` (one per row, or one for
+        all); returns the learner updates made. Rows of many clouds may learn in one call."""
+        n_codes = len(self.slot_of_code)
+        codes = np.broadcast_to(np.asarray(codes, np.int64), (len(y),))
+        if len(codes) and (codes.min() < 0 or codes.max() >= n_codes):
+            raise ValueError(f"codes must lie in 0..{n_codes - 1}")
+        d, c = self.encoding["n_point_features"], self.encoding["n_classes"]
+        n_folds = self.encoding["params"]["folds"]
+        if X.ndim != 2 or X.shape[1] != d or len(y) != len(X) or len(folds) != len(X):
+            raise ValueError(f"rows must be n x {d} with n labels and n folds")
+        if len(y) and (y.max() >= c or y.min() < 0 or folds.max() >= n_folds or folds.min() < 0):
+            raise ValueError(f"labels must be in 0..{c - 1} and folds in 0..{n_folds - 1}")
+        if not all_finite(X):
+            raise ValueError("rows hold NaN or infinite values")
+        before = int(self.table.n_seen_.sum())
+        self.table.partial_fit(
+            np.ascontiguousarray(X, np.float32), np.asarray(y, np.int64), np.asarray(folds, np.int64), np.ascontiguousarray(codes),
+            self.masks, self.slot_of_code, len(self.codes) + 1, seed=[self.shard, self.updates], with_global=self.owns_global,
+        )
+        if self.owns_global:
+            self.points_learned += len(y)
+        made = int(self.table.n_seen_.sum()) - before
+        self.updates += made
+        return made
+
+    def part(self, *, with_sgd: bool = False) -> dict:
+        """The shard's part (served weights); ``with_sgd`` adds what learning goes on from."""
+        t = self.table
+        doc = {
+            "part": "shard", "encoding": self.encoding["id"], "shard": self.shard, "shards": self.shards,
+            "version": self.version, "points_learned": self.points_learned, "updates": self.updates,
+            "coef": t.coef_, "intercept": t.intercept_, "n_seen": t.n_seen_,
+        }
+        if with_sgd and hasattr(t, "sgd_coef_"):
+            doc.update(sgd_coef=t.sgd_coef_, sgd_intercept=t.sgd_intercept_)
+        return doc
+
+    @classmethod
+    def from_part(cls, encoding: dict, doc: dict) -> CodeLearners:
+        """Learners resumed from a part of this encoding (checked by the caller)."""
+        self = cls(encoding, doc["shard"], doc["shards"])
+        state = {"coef": doc["coef"], "intercept": doc["intercept"], "n_seen": doc["n_seen"]}
+        if "sgd_coef" in doc:
+            state.update(sgd_coef=doc["sgd_coef"], sgd_intercept=doc["sgd_intercept"])
+        self.table.load_state(state)
+        self.points_learned, self.version, self.updates = doc["points_learned"], doc["version"], doc.get("updates", 0)
+        return self
+
+    @classmethod
+    def from_table(cls, encoding: dict, table, slot_of_code: np.ndarray, points_learned: int, shard: int = 0, shards: int = 1) -> CodeLearners:
+        """This shard's learners cut out of a fitted model's table (``slot_of_code``: its slot
+        of every code, 0 for the global learner), to go on learning from a batch fit."""
+        self = cls(encoding, shard, shards)
+        per = self.per_code
+        for local_slot, code in enumerate(self.codes, start=1):
+            slot = slot_of_code[code]
+            if slot > 0:
+                self._copy(table, slot * per, local_slot * per, per)
+        if self.owns_global:
+            self._copy(table, 0, 0, per)
+            self.points_learned = int(points_learned)
+        self.version = 1
+        return self
+
+    def _copy(self, src, src_start, dst_start, n):
+        t = self.table
+        t.coef_[dst_start:dst_start + n] = src.coef_[src_start:src_start + n]
+        t.intercept_[dst_start:dst_start + n] = src.intercept_[src_start:src_start + n]
+        t.n_seen_[dst_start:dst_start + n] = src.n_seen_[src_start:src_start + n]
+
+
+def serving_table(encoding: dict, shards: dict):
+    """The table that labels clouds, from the parts ``{i: part}`` of the shards of one
+    encoding (shard 0 among them): every code whose full learner has seen
+    ``min_code_points`` rows gets a slot, in shard then code order; the others are served by
+    the global learner (slot 0).
+
+    Returns ``(table, slot_of_code, code_counts, points_learned)``.
+    """
+    params = encoding["params"]
+    n = shards[0]["shards"]
+    per = _learners_per_code(params)
+    c, d = encoding["n_classes"], encoding["n_point_features"]
+    n_codes = 1 << params["bits"]
+    slot_of_code = np.zeros(n_codes, np.int64)
+    code_counts = np.zeros(n_codes, np.int64)
+    coef, intercept, n_seen = [shards[0]["coef"][:per]], [shards[0]["intercept"][:per]], [shards[0]["n_seen"][:per]]
+    next_slot = 1
+    for i in sorted(shards):
+        part = shards[i]
+        codes = np.arange(i, n_codes, n, dtype=np.int64)
+        full = part["n_seen"].reshape(-1, per)[1:, per - 1]
+        code_counts[codes] = full
+        for local_slot in np.flatnonzero(full >= params["min_code_points"]) + 1:
+            slot_of_code[codes[local_slot - 1]] = next_slot
+            rows = slice(local_slot * per, (local_slot + 1) * per)
+            coef.append(part["coef"][rows])
+            intercept.append(part["intercept"][rows])
+            n_seen.append(part["n_seen"][rows])
+            next_slot += 1
+    table = LinearTable(c, per - 1, C=params["C"], alpha=params["online_alpha"])
+    table.load_state({"coef": np.concatenate(coef).reshape(-1, c, d), "intercept": np.concatenate(intercept), "n_seen": np.concatenate(n_seen)})
+    return table, slot_of_code, code_counts, int(shards[0]["points_learned"])
+
+
+class ContextLearner:
+    """The final classifier of the stack, learning online from context rows."""
+
+    def __init__(self, encoding: dict):
+        self.encoding = encoding
+        self.alpha, self.seed = encoding["params"]["final_alpha"], encoding["params"]["random_state"]
+        self.state: dict | None = None
+        self.moments: np.ndarray | None = None
+        self.rows_learned = 0
+        self.version = 0
+
+    def learn(self, rows: np.ndarray, y: np.ndarray, *, overwrite: bool = False) -> None:
+        """One SGD pass over context ``rows`` and their labels ``y``. ``overwrite``: the rows
+        (float32, writable) may be standardised in place, saving a copy of the batch."""
+        c = self.encoding["n_classes"]
+        if rows.ndim != 2 or len(y) != len(rows) or (len(y) and (y.max() >= c or y.min() < 0)):
+            raise ValueError(f"context rows must be n x k with n labels below {c}")
+        if not all_finite(rows):
+            raise ValueError("context rows hold NaN or infinite values")
+        if self.state is None:
+            k = rows.shape[1]
+            zeros = np.zeros((c, k), np.float32)
+            self.state = {"coef": zeros, "intercept": np.zeros(c, np.float32), "sgd_coef": zeros.copy(), "sgd_intercept": np.zeros(c, np.float32), "steps": 0}
+            self.moments = np.zeros((3, k))
+        elif rows.shape[1] != self.moments.shape[1]:
+            raise ValueError(f"context rows of {rows.shape[1]} columns, the stacker has {self.moments.shape[1]}")
+        mean, scale = fold_moments(self.moments, rows)
+        # in float32 throughout: float64 temporaries of a wide batch cost more than the SGD
+        in_place = overwrite and rows.dtype == np.float32 and rows.flags.writeable and rows.flags.c_contiguous
+        scaled = np.subtract(rows, mean.astype(np.float32), dtype=np.float32, out=rows if in_place else None)
+        scaled *= (1.0 / scale).astype(np.float32)
+        single_learner_pass(self.state, scaled, y.astype(np.int64), self.alpha, [self.seed, self.rows_learned])
+        self.rows_learned += len(y)
+
+    def part(self, *, with_sgd: bool = False) -> dict | None:
+        """The context part (``None`` before the first rows); ``with_sgd`` adds the iterates."""
+        if self.state is None:
+            return None
+        doc = {
+            "part": "context", "encoding": self.encoding["id"], "version": self.version, "rows_learned": self.rows_learned,
+            "moments": self.moments, "coef": self.state["coef"], "intercept": self.state["intercept"], "steps": self.state["steps"],
+        }
+        if with_sgd:
+            doc.update(sgd_coef=self.state["sgd_coef"], sgd_intercept=self.state["sgd_intercept"])
+        return doc
+
+    @classmethod
+    def from_part(cls, encoding: dict, doc: dict) -> ContextLearner:
+        """A learner resumed from a context part of this encoding (checked by the caller)."""
+        self = cls(encoding)
+        self.moments = np.array(doc["moments"], np.float64)
+        coef, intercept = np.array(doc["coef"], np.float32), np.array(doc["intercept"], np.float32)
+        self.state = {
+            "coef": coef, "intercept": intercept, "steps": int(doc["steps"]),
+            "sgd_coef": np.array(doc.get("sgd_coef", coef), np.float32), "sgd_intercept": np.array(doc.get("sgd_intercept", intercept), np.float32),
+        }
+        self.rows_learned, self.version = doc["rows_learned"], doc["version"]
+        return self
+
+    @classmethod
+    def from_weights(cls, encoding: dict, coef, intercept, moments, rows_learned: int) -> ContextLearner:
+        """A learner that goes on from a fitted final classifier and its row moments."""
+        self = cls(encoding)
+        self.moments = np.array(moments, np.float64)
+        coef, intercept = np.array(coef, np.float32), np.array(intercept, np.float32)
+        self.state = {"coef": coef, "intercept": intercept, "sgd_coef": coef.copy(), "sgd_intercept": intercept.copy(), "steps": int(rows_learned)}
+        self.rows_learned, self.version = int(rows_learned), 1
+        return self
+

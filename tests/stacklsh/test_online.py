@@ -1,0 +1,81 @@
+"""One online method: ``partial_fit`` learns exactly as a fleet's learners do."""
+
+import numpy as np
+
+from stacklsh import parts
+from stacklsh.classes import UNLABELLED
+from stacklsh.model import StackedLSHClassifier
+from stacklsh.online import CodeLearners, ContextLearner, point_folds
+from stacklsh.synthetic import street_scene
+
+PARAMS = dict(bits=4, folds=3, min_code_points=50)
+
+
+def clouds(n=3, size=6000):
+    for seed in range(n):
+        points, labels = street_scene(size, seed=300 + seed)
+        labels = labels.astype(np.int64)
+        labels[::7] = UNLABELLED  # geometry-only points travel too
+        yield points, labels
+
+
+def test_partial_fit_is_the_fleets_online_method_with_one_shard():
+    online = StackedLSHClassifier(**PARAMS)
+    for points, labels in clouds():
+        online.partial_fit(points, labels, classes=np.arange(5))
+
+    # the same clouds the way a fleet takes them: the hasher's rows, one shard's learners,
+    # the context learner, and the assembly of the parts
+    model = StackedLSHClassifier(**PARAMS)
+    codes = context = encoding = None
+    for points, labels in clouds():
+        F = model.compute_features(points)[0]
+        if encoding is None:
+            model.classes_ = np.arange(5)
+            encoding = model.init_encoding(F).encoding()
+            codes, context = CodeLearners(encoding), ContextLearner(encoding)
+        coder = parts.model_from_encoding(encoding) if not hasattr(model, "table_") else model
+        rows = coder.training_rows(points, labels, point_features=F)
+        y = labels[rows.labelled]
+        codes.learn(rows.codes[rows.labelled], rows.X[rows.labelled], y, rows.folds[rows.labelled])
+        model = parts.model_from_encoding(encoding).serve_parts({0: codes.part()}, context.part())
+        context.learn(model.context_rows(points, rows).astype(np.float32), y)
+        model = model.serve_parts({0: codes.part()}, context.part())
+
+    assert online.encoding()["id"] == encoding["id"]
+    assert online.points_learned_ == model.points_learned_ == sum(int((l != UNLABELLED).sum()) for _, l in clouds())
+    np.testing.assert_array_equal(online.slot_of_code_, model.slot_of_code_)
+    np.testing.assert_array_equal(online.table_.coef_, model.table_.coef_)
+    np.testing.assert_array_equal(online.final_coef_, model.final_coef_)
+    test_points, _ = street_scene(4000, seed=9)
+    np.testing.assert_array_equal(online.predict(test_points), model.predict(test_points))
+
+
+def test_fit_and_partial_fit_draw_folds_from_the_points_themselves():
+    points, labels = street_scene(4000, seed=3)
+    model = StackedLSHClassifier(**PARAMS).fit(points, labels)
+    rows = model.training_rows(points, labels)
+    np.testing.assert_array_equal(rows.folds, point_folds(points, PARAMS["folds"], model.random_state))
+    # a point keeps its fold in another cloud, in another order
+    shuffled = np.random.default_rng(0).permutation(len(points))
+    np.testing.assert_array_equal(model.training_rows(points[shuffled], labels[shuffled]).folds, rows.folds[shuffled])
+
+
+def test_partial_fit_goes_on_from_a_batch_fit():
+    points, labels = street_scene(6000, seed=4)
+    model = StackedLSHClassifier(**PARAMS).fit(points, labels)
+    test_points, test_labels = street_scene(4000, seed=6)
+    batch = (model.predict(test_points) == test_labels).mean()
+    more, more_labels = street_scene(6000, seed=5)
+    model.partial_fit(more, more_labels)
+    assert model.points_learned_ == len(labels) + len(more_labels)
+    # from the batch solution, not from zeros: one more cloud does not undo the fit
+    assert (model.predict(test_points) == test_labels).mean() > batch - 0.005
+
+
+def test_partial_fit_refuses_tables_it_cannot_learn_online():
+    import pytest
+
+    points, labels = street_scene(2000, seed=1)
+    with pytest.raises(ValueError, match="linear local learners"):
+        StackedLSHClassifier(local="knn", **PARAMS).partial_fit(points, labels, classes=np.arange(5))
