@@ -25,16 +25,6 @@ from stacklsh.grid import GridCache
 COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)
 
 
-def context_names(radii, classes) -> list[str]:
-    """Column names of :func:`context_features`."""
-    names = [f"own_score_{c}" for c in classes]
-    for r in radii:
-        names += [f"share_{c}@{r:g}" for c in classes]
-    for r in COLUMN_RADII:
-        names += [f"column_share_{c}@{r:g}" for c in classes]
-    return names
-
-
 @njit(cache=True, parallel=True, nogil=True)
 def _block_label_shares(labels, order, starts, neighbours, n_classes):
     # label counts per voxel, then the shares over each voxel's block: every point of a voxel

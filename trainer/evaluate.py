@@ -267,11 +267,3 @@ def write_plots(report: dict, out_dir) -> list[Path]:
 
 def write_report(report: dict, path) -> None:
     Path(path).write_text(json.dumps(report, indent=2) + "\n")
-
-
-def markdown_table(report: dict) -> str:
-    """Table 1 as Markdown, for the README."""
-    heads = ("method", "bits", "features", "paper", "ours", "mean F1", "wire recall", "pole recall", "wider OA", "fit s", "predict s")
-    align = ["---" if h in ("method", "features") else "---:" for h in heads]
-    rows = [heads, align] + [_row_cells(r) for r in report["rows"]]
-    return "\n".join("| " + " | ".join(cells) + " |" for cells in rows)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import ctypes
 import logging
-import os
 import signal
 import subprocess
 import sys
@@ -128,9 +127,6 @@ class Supervisor:
                     c.process.kill()
                     c.process.wait()
 
-    def pids(self) -> dict[str, int]:
-        return {c.name: c.process.pid for c in self.children if c.process and c.process.poll() is None}
-
 
 def run(children: list[Child], stop: threading.Event, poll_s: float = 0.5) -> int:
     """Start the children and restart those that die until ``stop`` is set; then stop them all.
@@ -145,7 +141,3 @@ def run(children: list[Child], stop: threading.Event, poll_s: float = 0.5) -> in
         sup.stop()
     log.info("fleet stopped")
     return 0
-
-
-def state_dir_default() -> str:
-    return os.environ.get("STACKLSH_STATE_DIR", "state")
