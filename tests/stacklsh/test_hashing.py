@@ -37,9 +37,9 @@ def test_hamming_ball_sizes(bits, radius):
 
 
 def test_bad_parameters_are_refused():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="bits must be in"):
         make_hyperplanes(10, 0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="hamming radius must be in"):
         ball_masks(4, 5)
 
 

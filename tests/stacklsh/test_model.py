@@ -50,7 +50,32 @@ def test_snapshot_round_trip_predicts_identically(tmp_path, local):
     points = TEST[0]
     assert np.array_equal(loaded.predict(points), model.predict(points))
     assert loaded.get_params() == model.get_params()
-    assert b"pickle" not in path.read_bytes()[:64]
+
+
+def test_loading_a_snapshot_never_unpickles(tmp_path, fitted, monkeypatch):
+    # a snapshot file may be hostile: a pickle in its place is refused, not run, and reading
+    # a good snapshot never reaches pickle (nor numpy's pickle path)
+    import pickle
+
+    class Boom:
+        def __reduce__(self):
+            return (pytest.fail, ("a pickle in a snapshot file was unpickled",))
+
+    path = tmp_path / "model.slh"
+    for payload in (pickle.dumps(fitted), pickle.dumps(Boom()), pickle.dumps(Boom(), protocol=0)):
+        path.write_bytes(payload)
+        with pytest.raises(SnapshotError):
+            load_model(path)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("snapshot decoding called pickle")
+
+    save_model(fitted, path)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "Unpickler", refuse)
+    monkeypatch.setattr(np, "load", refuse)
+    assert np.array_equal(load_model(path).predict(TEST[0]), fitted.predict(TEST[0]))
 
 
 def test_a_snapshot_of_another_feature_revision_is_refused(fitted):
@@ -124,8 +149,9 @@ def test_labels_must_match_the_cloud():
 def test_parameters_are_checked_at_fit_time():
     model = StackedLSHClassifier(bits=99)  # __init__ stores, fit validates
     assert model.bits == 99
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="'bits' parameter"):
         model.fit(*TRAIN)
+    assert not hasattr(model, "classes_")  # nothing learned from a refused fit
 
 
 @pytest.mark.parametrize("features, with_features", [("paper", False), ("paper", True), ("compact", True), ("extended", True)])

@@ -179,7 +179,8 @@ def test_unpack_rejects_oversized_messages_before_decoding():
     with pytest.raises(MessageError) as info:
         unpack(data, max_bytes=len(data) - 1)
     assert info.value.reason == "too_large"
-    assert isinstance(unpack(data, max_bytes=len(data)), dict)
+    doc = unpack(data, max_bytes=len(data))  # at the limit: decoded whole
+    assert doc["frame"] == "f" and doc["seq"] == 1 and doc["points"]["shape"] == [len(POINTS), 3]
     assert len(data) < MAX_MESSAGE_BYTES
 
 
