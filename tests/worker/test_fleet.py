@@ -71,6 +71,14 @@ def test_labelled_clouds_are_learned(fleet):
     assert c.get("/readyz")[0] == 200
 
 
+def assert_labelled_well(c, frame, fleet):
+    got = c.labels(frame, 1, timeout=60)
+    assert got is not None, fleet.log()
+    doc, _ = got
+    assert doc["frame"] == frame and doc["model_version"] > 0
+    assert (doc["labels"] == SCAN[1]).mean() > 0.85
+
+
 def test_a_scan_comes_back_labelled(fleet):
     c = fleet.client
     p, truth = SCAN
@@ -164,7 +172,7 @@ def test_bad_messages_are_counted_and_dropped(fleet):
     assert l0["rejected"]["learn:encoding"] >= 1 and l0["rejected"]["learn:bad_key"] >= 1
     # and the fleet goes on labelling
     c.scan("after-bad", 1, SCAN[0])
-    assert c.labels("after-bad", 1, timeout=60) is not None
+    assert_labelled_well(c, "after-bad", fleet)
     # over HTTP too: clear 4xx answers that name the problem
     status, body = c.post("/v1/classify", garbage, MSGPACK)
     assert status == 400 and b"not_msgpack" in body
@@ -193,7 +201,7 @@ def test_a_killed_learner_resumes_from_its_state(fleet):
     assert after["version"] >= before["version"]
     assert c.wait_for(lambda: c.model_info()["points_learned"] == before["points_learned"], 20, "the resumed part")
     c.scan("after-kill", 1, SCAN[0])
-    assert c.labels("after-kill", 1, timeout=60) is not None
+    assert_labelled_well(c, "after-kill", fleet)
 
 
 def test_the_fleet_stops_cleanly(fleet):
