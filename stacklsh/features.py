@@ -90,11 +90,9 @@ class FeatureConfig:
     def extended(cls) -> FeatureConfig:
         return cls(
             name="extended",
-            # revision 2, against revision 1 (the 0.5 m image from 256 neighbours, the 1 m one per
-            # 20 cm voxel from 64): the fine image from 64 neighbours at most, the coarse one per
-            # 40 cm voxel from 32. Spinning the fine image about +z as well scored higher in
-            # batch (0.983 on am) but online, three passes of partial_fit, 0.944 against 0.970.
-            # Stacked LSH-8 SVM on Oakland: 0.978 -> 0.981 overall accuracy, mean F1 0.886 -> 0.900
+            # revision 2: the fine image from 64 neighbours at most, the coarse one per 40 cm
+            # voxel from 32. The fine image spins about the normal: about +z it helps batch
+            # fits and hurts online ones (docs/BENCHMARKS.md)
             spins=(
                 SpinImageConfig(max_neighbours=64),
                 SpinImageConfig(radius=1.0, bins=8, max_neighbours=32, source_cell=0.4, per_voxel=True),
@@ -105,10 +103,8 @@ class FeatureConfig:
 
     @classmethod
     def compact(cls) -> FeatureConfig:
-        # the extended set without its 0.5 m image: rows of 122 features, not 378. On Oakland
-        # (stacked LSH-8 SVM) 0.980 overall accuracy on am against 0.981, but 0.833 on the
-        # wider test set against 0.856; a fleet on two cores labels 10 Hz of 100k-point scans
-        # with it and learns at over 100k labelled points/s (the extended set does neither)
+        # the extended set without its 0.5 m image: rows of 122 features, not 378, and the
+        # set a fleet on two cores labels and learns at sensor rate (docs/BENCHMARKS.md)
         extended = cls.extended()
         return cls(name="compact", spins=extended.spins[1:], eigen_scales=extended.eigen_scales, column_cells=extended.column_cells)
 

@@ -149,7 +149,7 @@ def _counting_order(group_of, slot_of_group):
 
 @njit(cache=True, nogil=True)
 def _lower_corner(points):
-    # per-axis minima in one pass (numpy's min(axis=0) of an n x 3 array took 2 ms per 100k)
+    # per-axis minima in one pass: numpy's min(axis=0) of an n x 3 array walks it by column
     lo0 = lo1 = lo2 = np.inf
     for i in range(points.shape[0]):
         lo0, lo1, lo2 = min(lo0, points[i, 0]), min(lo1, points[i, 1]), min(lo2, points[i, 2])
@@ -274,8 +274,8 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     by_key = np.argsort(grid.keys)  # the identity for build_grid's sorted keys
     sorted_keys = grid.keys[by_key]
     # the voxels of one x-y column are consecutive among sorted keys: the 9 columns' runs
-    # over z - 1 .. z + 1, from the merge the spin images use (a hash probe a neighbour
-    # cost 16 ns, most of them for empty voxels)
+    # over z - 1 .. z + 1, from the merge the spin images use (no hash probe per neighbour,
+    # most of which would find an empty voxel)
     runs = column_runs(sorted_keys, sorted_keys, np.arange(len(sorted_keys) + 1), 1)
     return _voxel_neighbours(sorted_keys, by_key, runs, grid.n_voxels, flat)
 

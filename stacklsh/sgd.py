@@ -40,8 +40,8 @@ def optimal_t0(alpha: float) -> float:
 @njit(cache=True, parallel=True, fastmath=True, nogil=True)
 def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, t0):
     # a group is one slot's rows: each row, read once, steps every fold learner of the slot
-    # but its own fold's, and the full one, while it is hot in cache (by learner, each row was
-    # read from memory once per learner: the pass was bound by memory, not by arithmetic)
+    # but its own fold's, and the full one, while it is hot in cache (a pass by learner reads
+    # each row from memory once per learner, and is bound by memory, not by arithmetic)
     per = n_folds + 1
     n_classes, d = coef.shape[1], coef.shape[2]
     for g in prange(group_slot.shape[0]):

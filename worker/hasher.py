@@ -13,7 +13,7 @@ so several hashers share the load and no point is learned twice.
 ``--workers`` threads (default 2) label scans at once: the serial stretches of one scan's
 inference (sorts, numpy steps between the parallel kernels) leave cores idle that another
 scan's kernels then use. One of them also learns the labelled clouds, one at a time, scans
-first: two clouds learned at once made the fleet learn slower (docs/ARCHITECTURE.md).
+first: two clouds learned at once make the fleet learn slower (docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
