@@ -125,7 +125,7 @@ class Assembler:
         if model is not None:
             doc.update(
                 codes_populated=int((model.slot_of_code_ > 0).sum()), points_learned=int(model.points_learned_),
-                stacked=bool(model.stacked),
+                stacked=bool(model.serves_stacked),
             )
         else:
             doc.update(codes_populated=0, points_learned=0, stacked=False)
