@@ -74,11 +74,10 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
     args = parser.parse_args(argv)
 
-    from stacklsh.io import load_model
-    from trainer import oakland
     from stacklsh.configs import BEST, model_for
-
+    from stacklsh.io import load_model
     from stacklsh.synthetic import street_scene
+    from trainer import oakland
 
     # JIT warm-up: the first small fit and predict of this process compile the kernels (or load
     # them from numba's cache); the same work again shows what it costs once warm

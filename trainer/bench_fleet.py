@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from stacklsh.configs import FLEET, model_for
 from stacklsh.features import FEATURE_SETS
 from stacklsh.io import save_model
 from stacklsh.synthetic import street_scene
-from stacklsh.configs import FLEET, model_for
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
 

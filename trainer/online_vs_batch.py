@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.classes import OAKLAND_CLASSES
+from stacklsh.configs import FLEET, model_for
 from stacklsh.features import FEATURE_SETS
 from trainer import oakland
 from trainer.client import tiles
-from stacklsh.configs import FLEET, model_for
 from trainer.localfleet import running_fleet
 from trainer.metrics import scores
 from worker.messages import decode_labels, encode_cloud
