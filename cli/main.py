@@ -213,7 +213,8 @@ def cmd_hasher(args) -> int:
 
 
 def cmd_gateway(args) -> int:
-    from service.gateway import GatewaySettings, serve
+    from service.gateway import serve
+    from service.settings import GatewaySettings
     from worker.runtime import reuse_freed_memory, setup_logging, share_cores
 
     given = {}
@@ -221,7 +222,7 @@ def cmd_gateway(args) -> int:
         host, _, port = args.http.rpartition(":")
         given.update(host=host or "127.0.0.1", port=int(port))
     if args.connect:
-        given["connect"] = args.connect[0]
+        given["connect"] = args.connect
     for name in ("prefix", "zenoh_config", "log_level"):
         if getattr(args, name) is not None:
             given[name] = getattr(args, name)

@@ -2,7 +2,7 @@
 (``STACKLSH_<FIELD>``, e.g. ``STACKLSH_CONNECT``, ``STACKLSH_STATE_DIR``), else the default.
 
 Lists (``connect``, ``listen``) read from the environment as a comma-separated string or a
-JSON list. The gateway's class is :class:`service.gateway.GatewaySettings`.
+JSON list. The gateway's class is :class:`service.settings.GatewaySettings`.
 """
 
 from __future__ import annotations

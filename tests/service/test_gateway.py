@@ -11,7 +11,8 @@ import pytest
 import zenoh
 from fastapi.testclient import TestClient
 
-from service.gateway import GatewaySettings, create_app
+from service.gateway import create_app
+from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
 from worker.bus import Keys, open_session, zenoh_config
 from worker.messages import decode_cloud, encode_cloud

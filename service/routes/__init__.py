@@ -1,0 +1,9 @@
+"""The gateway's routers, one per resource, collected in :data:`api_router`."""
+
+from fastapi import APIRouter
+
+from service.routes import classify, health, metrics, model, train
+
+api_router = APIRouter()
+for _module in (classify, train, model, health, metrics):
+    api_router.include_router(_module.router)

@@ -1,0 +1,187 @@
+"""What the gateway answers (response models) and the request bodies it declares."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MSGPACK = "application/msgpack"
+
+
+# -- answers ------------------------------------------------------------------------------------
+class Problem(BaseModel):
+    """Why a request was refused."""
+
+    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, nan, ...", examples=["shape"])
+    message: str = Field(description="what is wrong, for a person", examples=["points must have shape [N, 3], got [10, 2]"])
+
+
+class ErrorAnswer(BaseModel):
+    """A refused request."""
+
+    detail: Problem
+
+
+class Timings(BaseModel):
+    decode_ms: float = Field(description="reading and checking the body")
+    model_ms: float = Field(description="labelling the points")
+
+
+class ClassifyResult(BaseModel):
+    """The labels of a cloud, one per point in order (255: no class)."""
+
+    frame: str
+    seq: int
+    model_version: int
+    latency_ms: float
+    timings: Timings
+    labels: list[Annotated[int, Field(ge=0, le=255)]]
+    proba: list[list[float]] | None = Field(default=None, description="N x classes, with ?proba=true only")
+
+
+class TrainAccepted(BaseModel):
+    """A labelled cloud put on the bus."""
+
+    accepted: int = Field(description="labelled points (label != 255)")
+    points: int
+    key: str = Field(description="the bus key the cloud went to", examples=["pcc/train/http"])
+
+
+class PartAge(BaseModel):
+    version: int
+    age_s: float
+
+
+class ModelInfo(BaseModel):
+    """The live model; the encoding's parameters appear once an encoding part has arrived."""
+
+    version: int
+    ready: bool
+    encoding: str | None = Field(description="the encoding id in hex, None before the first part")
+    bits: int | None = None
+    hamming_radius: int | None = None
+    folds: int | None = None
+    features: str | None = None
+    n_classes: int | None = None
+    codes_populated: int
+    points_learned: int
+    stacked: bool
+    parts: dict[str, PartAge] = Field(description="shard/<i> and context: version and age of each part")
+    classes: list[str]
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Ready(BaseModel):
+    ready: Literal[True] = True
+    model_version: int
+
+
+class NotReady(BaseModel):
+    ready: Literal[False] = False
+    reason: str
+
+
+_DESCRIPTIONS = {
+    400: "a malformed body: the message names the problem",
+    401: "no valid bearer token (when STACKLSH_API_TOKEN is set)",
+    413: "a body over max_body_bytes or a cloud over max_points",
+    415: "a content type other than the declared ones",
+    503: "no model assembled yet",
+}
+
+
+def errors(*codes: int) -> dict:
+    """``responses=`` for the given status codes, each an :class:`ErrorAnswer`."""
+    return {code: {"model": ErrorAnswer, "description": _DESCRIPTIONS[code]} for code in codes}
+
+
+# -- request bodies -----------------------------------------------------------------------------
+class ArrayBase64(BaseModel):
+    """An array as in msgpack, its little-endian bytes in base64."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dtype: str = Field(examples=["<f4"])
+    shape: list[Annotated[int, Field(ge=0)]]
+    data: str = Field(json_schema_extra={"contentEncoding": "base64"})
+
+
+class ArrayBytes(BaseModel):
+    """An array: dtype, shape and its little-endian bytes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dtype: str = Field(examples=["<f4"])
+    shape: list[Annotated[int, Field(ge=0)]]
+    data: bytes
+
+
+Point = Annotated[list[float], Field(min_length=3, max_length=3)]
+Label = Annotated[int, Field(ge=0, le=255)]
+
+
+class CloudJSON(BaseModel):
+    """A cloud in JSON: points as [[x, y, z], ...] or an array map; labels (255: unlabelled) likewise."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    frame: str = Field(min_length=1, max_length=256)
+    seq: int
+    stamp: float = 0.0
+    points: Annotated[list[Point], Field(min_length=1)] | ArrayBase64
+    labels: list[Label] | ArrayBase64 | None = None
+
+
+class LabelledCloudJSON(CloudJSON):
+    labels: list[Label] | ArrayBase64
+
+
+class CloudMsgpack(BaseModel):
+    """A cloud in msgpack, as on the bus."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    frame: str = Field(min_length=1, max_length=256)
+    seq: int
+    stamp: float = 0.0
+    points: ArrayBytes
+    labels: ArrayBytes | None = None
+
+
+class LabelledCloudMsgpack(CloudMsgpack):
+    labels: ArrayBytes
+
+
+def inline_schema(model: type[BaseModel]) -> dict:
+    """The JSON schema of ``model`` with its ``$defs`` inlined (for ``openapi_extra``)."""
+    schema = model.model_json_schema()
+    defs = schema.pop("$defs", {})
+
+    def resolve(node):
+        if isinstance(node, dict):
+            if "$ref" in node:
+                return resolve(defs[node["$ref"].rsplit("/", 1)[-1]])
+            return {k: resolve(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [resolve(v) for v in node]
+        return node
+
+    return resolve(schema)
+
+
+RAW_POINTS = {"type": "string", "format": "binary", "description": "float32 N x 3, little-endian, x y z per point (?frame= and ?seq= name it)"}
+
+
+def request_body(*, labelled: bool) -> dict:
+    """``openapi_extra`` declaring the bodies a route reads itself (the handler reads the raw body)."""
+    content = {
+        MSGPACK: {"schema": inline_schema(LabelledCloudMsgpack if labelled else CloudMsgpack)},
+        "application/json": {"schema": inline_schema(LabelledCloudJSON if labelled else CloudJSON)},
+    }
+    if not labelled:
+        content["application/octet-stream"] = {"schema": RAW_POINTS}
+    return {"requestBody": {"required": True, "content": content}}

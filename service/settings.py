@@ -1,0 +1,40 @@
+"""The gateway's one settings class: a flag given wins, else the environment, else the default."""
+
+from __future__ import annotations
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from worker.bus import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+from worker.messages import MAX_POINTS
+from worker.settings import Endpoints
+
+
+def _env(name: str, *shared: str) -> AliasChoices:
+    """``STACKLSH_GATEWAY_<NAME>``, then the fleet-wide ``STACKLSH_<NAME>`` variables, then the field name."""
+    return AliasChoices(f"STACKLSH_GATEWAY_{name.upper()}", *shared, name)
+
+
+class GatewaySettings(BaseSettings):
+    """The gateway's settings, from flags or ``STACKLSH_GATEWAY_*`` environment variables.
+
+    ``connect``, ``prefix``, ``zenoh_config`` and ``log_level`` also read the fleet-wide
+    ``STACKLSH_CONNECT``, ``STACKLSH_PREFIX``, ``STACKLSH_ZENOH_CONFIG`` and
+    ``STACKLSH_LOG_LEVEL``; the token is ``STACKLSH_API_TOKEN``.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="STACKLSH_GATEWAY_")
+
+    #: replaces the endpoints of ``zenoh_config``; a comma-separated list or a JSON list in the environment
+    connect: Endpoints = Field(default_factory=lambda: [DEFAULT_ENDPOINT], validation_alias=_env("connect", "STACKLSH_CONNECT"))
+    prefix: str = Field(default=DEFAULT_PREFIX, validation_alias=_env("prefix", "STACKLSH_PREFIX"))
+    zenoh_config: str | None = Field(default=None, validation_alias=_env("zenoh_config", "STACKLSH_ZENOH_CONFIG"))
+    log_level: str = Field(default="INFO", validation_alias=AliasChoices("STACKLSH_LOG_LEVEL", "log_level"))
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    max_body_bytes: int = Field(default=64 << 20, gt=0, description="bodies over this get 413")
+    max_points: int = Field(default=MAX_POINTS, gt=0, description="clouds with more points get 413")
+    query_timeout_s: float = 2.0
+    #: guards POST /v1/train (and classify when guard_classify); unset: open, with a warning
+    api_token: str | None = Field(default=None, validation_alias=AliasChoices("STACKLSH_API_TOKEN", "api_token"))
+    guard_classify: bool = False
