@@ -126,3 +126,111 @@ def test_json_clouds_as_lists_or_as_the_array_map_in_base64(bus):
             assert r.status_code == 503, r.text
         r = client.post("/v1/classify", content=bad, headers={"Content-Type": "application/json"})
         assert r.status_code == 400 and "base64" in r.json()["detail"]["message"]
+
+
+#: the routes anyone may call; every other route must depend on the bearer token
+OPEN_ROUTES = {"/healthz", "/readyz", "/metrics", "/v1/model"}
+
+
+def _api_routes(app) -> list:
+    """The app's FastAPI routes, through included routers (``iter_route_contexts`` where FastAPI has it)."""
+    from fastapi import routing
+
+    walk = getattr(routing, "iter_route_contexts", None)
+    return [r for r in (walk(app.routes) if walk else app.routes) if hasattr(r, "dependant")]
+
+
+def _depends_on(dependant, call) -> bool:
+    return any(d.call is call or _depends_on(d, call) for d in dependant.dependencies)
+
+
+def test_every_route_but_the_open_ones_refuses_a_request_without_the_token(bus):
+    from service.deps import bearer
+
+    _, _, body = _labelled()
+    with _client(bus, api_token=TOKEN, guard_classify=True) as client:
+        routes = _api_routes(client.app)
+        assert {r.path for r in routes} >= OPEN_ROUTES
+        guarded = [r for r in routes if r.path not in OPEN_ROUTES]
+        assert {r.path for r in guarded} >= {"/v1/classify", "/v1/train"}
+        for route in guarded:
+            assert _depends_on(route.dependant, bearer), f"{route.path} does not depend on the bearer token"
+            for method in route.methods:
+                r = client.request(method, route.path, content=body, headers={"Content-Type": MSGPACK})
+                assert r.status_code == 401, (method, route.path, r.text)
+                assert r.json()["detail"]["reason"] == "unauthorised" and r.headers["www-authenticate"] == "Bearer"
+                r = client.request(method, route.path, content=body, headers={"Content-Type": MSGPACK, "Authorization": "Basic " + TOKEN})
+                assert r.status_code == 401, (method, route.path, r.text)
+        metrics = client.get("/metrics").text
+        assert 'stacklsh_messages_rejected_total{key="http_classify",reason="unauthorised",role="gateway"} 2.0' in metrics
+
+
+class _StubModel:
+    """Scores that favour class 4 for every point: enough of a model for the routes."""
+
+    slot_of_code_ = np.array([0, 1, 2, 0])
+    points_learned_ = 1234
+    stacked = True
+
+    def decision_function(self, points, timings=None):
+        scores = np.zeros((len(points), 5))
+        scores[:, 4] = 1.0
+        if timings is not None:
+            timings["hash"] = 0.001
+        return scores
+
+    def proba_from_scores(self, scores):
+        e = np.exp(scores)
+        return e / e.sum(axis=1, keepdims=True)
+
+
+def _with_stub_model(client, monkeypatch):
+    assembler = client.app.state.gateway.assembler
+    assembler.encoding = {"id": 0xABC, "n_classes": 5, "params": {"bits": 4, "hamming_radius": 1, "folds": 5, "features": "paper"}}
+    assembler._shards[0xABC] = {0: {"version": 3, "stamp": time.time() - 2.0}}
+    monkeypatch.setattr(assembler, "model", lambda: (_StubModel(), 3))
+    return assembler
+
+
+def test_get_model_validates_against_its_model_with_and_without_a_model(bus, monkeypatch):
+    from service.schemas import ModelInfo
+
+    with _client(bus) as client:
+        r = client.get("/v1/model")
+        assert r.status_code == 200
+        before = ModelInfo.model_validate(r.json())
+        assert before.ready is False and before.encoding is None and "bits" not in r.json()
+        assert set(r.json()) == set(client.app.state.gateway.assembler.info()) | {"classes"}
+        assembler = _with_stub_model(client, monkeypatch)
+        r = client.get("/v1/model")
+        doc = r.json()
+        info = ModelInfo.model_validate(doc)
+        assert set(doc) == set(assembler.info()) | {"classes"}  # nothing the assembler reports is dropped
+        assert info.ready and info.version == 3 and info.bits == 4 and info.encoding == "abc" and info.codes_populated == 2
+        assert info.parts["shard/0"].version == 3 and info.classes[0] == "vegetation"
+        assert client.get("/readyz").json() == {"ready": True, "model_version": 3}
+
+
+def test_classify_answers_validate_against_the_result_model(bus, monkeypatch):
+    from service.schemas import ClassifyResult
+    from worker.messages import decode_labels
+
+    points, _ = street_scene(200, seed=8)
+    with _client(bus) as client:
+        r = client.get("/readyz")
+        assert r.status_code == 503 and r.json() == {"ready": False, "reason": "no model assembled yet"}
+        _with_stub_model(client, monkeypatch)
+        r = client.post("/v1/classify", content=encode_cloud("s", 5, points), headers={"Content-Type": MSGPACK})
+        assert r.status_code == 200, r.text
+        result = ClassifyResult.model_validate(r.json())
+        assert "proba" not in r.json() and result.frame == "s" and result.seq == 5 and result.model_version == 3
+        assert result.labels == [4] * len(points)
+        r = client.post("/v1/classify?proba=true&frame=raw&seq=9", content=points.astype("<f4").tobytes(), headers={"Content-Type": "application/octet-stream"})
+        result = ClassifyResult.model_validate(r.json())
+        assert result.frame == "raw" and result.seq == 9 and len(result.proba) == len(points) and len(result.proba[0]) == 5
+        r = client.post("/v1/classify", content=encode_cloud("s", 6, points), headers={"Content-Type": MSGPACK, "Accept": MSGPACK})
+        assert r.headers["content-type"] == MSGPACK
+        doc = decode_labels(r.content)
+        ClassifyResult.model_validate({**doc, "labels": doc["labels"].tolist()})
+        r = client.post("/v1/classify?seq=nine", content=points.astype("<f4").tobytes(), headers={"Content-Type": "application/octet-stream"})
+        assert r.status_code == 422

@@ -1,0 +1,53 @@
+"""The gateway's OpenAPI schema: response models, error answers and request bodies."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.gateway import create_app
+from service.settings import GatewaySettings
+
+MSGPACK = "application/msgpack"
+
+
+@pytest.fixture(scope="module")
+def schema():
+    return create_app(GatewaySettings(api_token="t")).openapi()
+
+
+def _ref(response: dict, media="application/json") -> str:
+    return response["content"][media]["schema"]["$ref"].rsplit("/", 1)[-1]
+
+
+@pytest.mark.parametrize(("path", "model", "codes", "media"), [
+    ("/v1/classify", "ClassifyResult", (400, 401, 413, 415, 503), {MSGPACK, "application/json", "application/octet-stream"}),
+    ("/v1/train", "TrainAccepted", (400, 401, 413, 415), {MSGPACK, "application/json"}),
+])
+def test_the_schema_declares_answers_errors_and_bodies(schema, path, model, codes, media):
+    op = schema["paths"][path]["post"]
+    assert _ref(op["responses"]["200"]) == model
+    for code in codes:
+        assert _ref(op["responses"][str(code)]) == "ErrorAnswer", code
+    assert op["security"] == [{"HTTPBearer": []}]
+    body = op["requestBody"]
+    assert body["required"] and set(body["content"]) == media
+    cloud = body["content"]["application/json"]["schema"]
+    assert {"frame", "seq", "points"} <= set(cloud["required"]) and "$ref" not in str(cloud)
+    assert ("labels" in cloud["required"]) == (path == "/v1/train")
+
+
+def test_classify_names_no_model_as_503_and_the_error_shape_is_a_component(schema):
+    assert "503" not in schema["paths"]["/v1/train"]["post"]["responses"]
+    error = schema["components"]["schemas"]["ErrorAnswer"]
+    assert error["required"] == ["detail"]
+    problem = schema["components"]["schemas"]["Problem"]
+    assert set(problem["required"]) == {"reason", "message"}
+
+
+@pytest.mark.parametrize(("path", "model"), [("/v1/model", "ModelInfo"), ("/healthz", "Health"), ("/readyz", "Ready")])
+def test_every_json_get_has_a_response_model(schema, path, model):
+    assert _ref(schema["paths"][path]["get"]["responses"]["200"]) == model
+
+
+def test_readyz_declares_its_503(schema):
+    assert _ref(schema["paths"]["/readyz"]["get"]["responses"]["503"]) == "NotReady"
