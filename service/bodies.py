@@ -33,7 +33,7 @@ def cloud_from_json(doc) -> dict:
             continue
         try:
             arr = np.asarray(doc[name], dtype=np.float64 if name == "points" else np.int64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise MessageError("schema", f"{name} must be a list of numbers") from None
         if name == "points" and (arr.ndim != 2 or arr.shape[1:] != (3,)):
             raise MessageError("shape", f"points must be a list of [x, y, z], got shape {list(arr.shape)}")
@@ -41,6 +41,17 @@ def cloud_from_json(doc) -> dict:
             raise MessageError("shape", "labels must be a list of integers in 0..255")
         out[name] = encode_array(arr.astype(dtype))
     return out
+
+
+def _fits_msgpack(cloud: Cloud) -> Cloud:
+    """A JSON cloud whose frame and seq msgpack can carry (the bus and the answers need them)."""
+    if not -(1 << 63) <= cloud.seq < 1 << 64:
+        raise MessageError("schema", "seq must fit in 64 bits")
+    try:
+        cloud.frame.encode("utf-8")
+    except UnicodeEncodeError:
+        raise MessageError("schema", "frame must be valid Unicode (no lone surrogates)") from None
+    return cloud
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -67,7 +78,7 @@ async def read_cloud(request: Request, settings: GatewaySettings, *, require_lab
             doc = json.loads(body)
         except ValueError as exc:
             raise MessageError("not_json", f"not JSON: {exc}") from None
-        return decode_cloud(cloud_from_json(doc), require_labels=require_labels, max_points=settings.max_points)
+        return _fits_msgpack(decode_cloud(cloud_from_json(doc), require_labels=require_labels, max_points=settings.max_points))
     if kind == "application/octet-stream":
         if require_labels:
             raise MessageError("schema", "raw float32 bodies carry no labels: train with msgpack or JSON")

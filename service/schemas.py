@@ -121,6 +121,7 @@ class ArrayBytes(BaseModel):
 
 
 Point = Annotated[list[float], Field(min_length=3, max_length=3)]
+Seq = Annotated[int, Field(ge=-(1 << 63), le=(1 << 64) - 1)]
 Label = Annotated[int, Field(ge=0, le=255)]
 
 
@@ -130,7 +131,7 @@ class CloudJSON(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     frame: str = Field(min_length=1, max_length=256)
-    seq: int
+    seq: Seq
     stamp: float = 0.0
     points: Annotated[list[Point], Field(min_length=1)] | ArrayBase64
     labels: list[Label] | ArrayBase64 | None = None
@@ -146,7 +147,7 @@ class CloudMsgpack(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     frame: str = Field(min_length=1, max_length=256)
-    seq: int
+    seq: Seq
     stamp: float = 0.0
     points: ArrayBytes
     labels: ArrayBytes | None = None

@@ -234,3 +234,18 @@ def test_classify_answers_validate_against_the_result_model(bus, monkeypatch):
         ClassifyResult.model_validate({**doc, "labels": doc["labels"].tolist()})
         r = client.post("/v1/classify?seq=nine", content=points.astype("<f4").tobytes(), headers={"Content-Type": "application/octet-stream"})
         assert r.status_code == 422
+
+
+@pytest.mark.parametrize("doc", [
+    {"frame": "j", "seq": 1, "points": [[1, 2, 2 ** 1100]]},  # an int no float holds
+    {"frame": "j", "seq": 1, "points": [[1, 2, 3]], "labels": [2 ** 70]},
+    {"frame": "j", "seq": 2 ** 70, "points": [[1, 2, 3]], "labels": [1]},  # no msgpack int holds it
+    {"frame": "\ud800", "seq": 1, "points": [[1, 2, 3]], "labels": [1]},  # a lone surrogate: not UTF-8
+])
+def test_json_that_msgpack_cannot_carry_gets_400_on_both_routes(bus, doc):
+    import json
+
+    with _client(bus) as client:
+        for path in ("/v1/train", "/v1/classify"):
+            r = client.post(path, content=json.dumps(doc).encode(), headers={"Content-Type": "application/json"})
+            assert r.status_code == 400 and r.json()["detail"]["reason"] == "schema", (path, r.text)
