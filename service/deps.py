@@ -87,6 +87,8 @@ async def _received(request: Request, gateway: Gateway, entry: str, **kwargs) ->
         cloud = await read_cloud(request, gateway.settings, **kwargs)
     except MessageError as exc:
         raise refuse(gateway.stats, entry, exc) from None
+    except ValueError as exc:  # numpy refusing what the checks let through, e.g. a shape of 2**63 x 0
+        raise refuse(gateway.stats, entry, MessageError("shape", f"not a cloud: {exc}")) from None
     return Received(cloud, started, time.perf_counter())
 
 

@@ -249,3 +249,13 @@ def test_json_that_msgpack_cannot_carry_gets_400_on_both_routes(bus, doc):
         for path in ("/v1/train", "/v1/classify"):
             r = client.post(path, content=json.dumps(doc).encode(), headers={"Content-Type": "application/json"})
             assert r.status_code == 400 and r.json()["detail"]["reason"] == "schema", (path, r.text)
+
+
+def test_shapes_numpy_cannot_make_get_400_not_500(bus):
+    import msgpack
+
+    with _client(bus) as client:
+        for shape in ([2 ** 63, 0], [0, 2 ** 62]):
+            body = msgpack.packb({"frame": "x", "seq": 1, "points": {"dtype": "<f4", "shape": shape, "data": b""}})
+            r = client.post("/v1/classify", content=body, headers={"Content-Type": MSGPACK})
+            assert r.status_code == 400 and r.json()["detail"]["reason"] == "shape", r.text
