@@ -13,7 +13,7 @@ MSGPACK = "application/msgpack"
 class Problem(BaseModel):
     """Why a request was refused."""
 
-    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, nan, ...", examples=["shape"])
+    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, dtype, nan, bad_cloud, ...", examples=["shape"])
     message: str = Field(description="what is wrong, for a person", examples=["points must have shape [N, 3], got [10, 2]"])
 
 

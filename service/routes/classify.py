@@ -9,10 +9,10 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from service.deps import GatewayDep, LiveModel, ScanBody, classify_token
+from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
 from service.schemas import MSGPACK, ClassifyResult, errors, request_body
 from stacklsh.snapshot import encode_array
-from worker.messages import pack
+from worker.messages import MessageError, pack
 
 router = APIRouter(prefix="/v1", tags=["classify"])
 
@@ -38,7 +38,10 @@ async def classify(
     proba: bool = Query(False, description="also return class probabilities"),
 ) -> Response:
     timings = {}
-    scores = await run_in_threadpool(lambda: live.model.decision_function(body.cloud.points, timings=timings))
+    try:
+        scores = await run_in_threadpool(lambda: live.model.decision_function(body.cloud.points, timings=timings))
+    except ValueError as exc:  # a cloud the model cannot take, e.g. one too wide for its voxel grid (as on the bus)
+        raise refuse(gateway.stats, "http_classify", MessageError("bad_cloud", f"cannot label this cloud: {exc}")) from None
     if proba:
         scores = live.model.proba_from_scores(scores)
     labels = scores.argmax(axis=1).astype(np.uint8)

@@ -173,6 +173,8 @@ class _StubModel:
     stacked = True
 
     def decision_function(self, points, timings=None):
+        if np.ptp(points, axis=0).max() > 1e5:
+            raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
         scores = np.zeros((len(points), 5))
         scores[:, 4] = 1.0
         if timings is not None:
@@ -259,3 +261,13 @@ def test_shapes_numpy_cannot_make_get_400_not_500(bus):
             body = msgpack.packb({"frame": "x", "seq": 1, "points": {"dtype": "<f4", "shape": shape, "data": b""}})
             r = client.post("/v1/classify", content=body, headers={"Content-Type": MSGPACK})
             assert r.status_code == 400 and r.json()["detail"]["reason"] == "shape", r.text
+
+
+def test_a_cloud_the_model_cannot_take_gets_400_and_is_counted(bus, monkeypatch):
+    points = np.array([[0, 0, 0], [3e6, 0, 0]], np.float32)
+    with _client(bus) as client:
+        _with_stub_model(client, monkeypatch)
+        r = client.post("/v1/classify", content=encode_cloud("wide", 1, points), headers={"Content-Type": MSGPACK})
+        assert r.status_code == 400 and r.json()["detail"]["reason"] == "bad_cloud" and "voxel" in r.json()["detail"]["message"]
+        assert client.get("/healthz").status_code == 200
+        assert 'stacklsh_messages_rejected_total{key="http_classify",reason="bad_cloud",role="gateway"} 1.0' in client.get("/metrics").text
