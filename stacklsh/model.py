@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from numbers import Integral, Real
 
@@ -9,7 +10,6 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
-from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.arrays import scatter_rows
@@ -70,6 +70,28 @@ def _softmax(z):
     z = z - z.max(axis=1, keepdims=True)
     e = np.exp(z)
     return e / e.sum(axis=1, keepdims=True)
+
+
+def _check_int(model, name, low, high=None):
+    value = getattr(model, name)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if value < low or (high is not None and value > high):
+        span = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise ValueError(f"{name} must be {span}, got {value!r}")
+
+
+def _check_option(model, name, options):
+    value = getattr(model, name)
+    if not any(value is o or (isinstance(value, str) and value == o) for o in options):
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+
+
+def _check_positive(name, value):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a float, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
@@ -136,27 +158,6 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     True
     """
 
-    _parameter_constraints = {
-        "bits": [Interval(Integral, 0, 16, closed="both")],
-        "hamming_radius": [Interval(Integral, 0, 16, closed="both")],
-        "folds": [Interval(Integral, 2, None, closed="left")],
-        "local": [StrOptions(set(TABLES))],
-        "features": [StrOptions(set(FEATURE_SETS))],
-        "stacked": ["boolean"],
-        "context_radii": [tuple, list],
-        "context_with_features": ["boolean"],
-        "final": [StrOptions({"svm", "logistic"})],
-        "C": [Interval(Real, 0, None, closed="neither")],
-        "final_C": [Interval(Real, 0, None, closed="neither")],
-        "online_alpha": [Interval(Real, 0, None, closed="neither")],
-        "final_alpha": [Interval(Real, 0, None, closed="neither")],
-        "knn_k": [Interval(Integral, 1, None, closed="left")],
-        "min_code_points": [Interval(Integral, 1, None, closed="left")],
-        "class_weight": [StrOptions({"balanced"}), None],
-        "random_state": [Interval(Integral, 0, None, closed="left")],
-        "n_jobs": [Interval(Integral, 1, None, closed="left")],
-    }
-
     def __init__(
         self,
         *,
@@ -198,6 +199,29 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.random_state = random_state
         self.n_jobs = n_jobs
 
+    def validate_params(self) -> None:
+        """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
+        for name in ("bits", "hamming_radius"):
+            _check_int(self, name, 0, 16)
+        _check_int(self, "folds", 2)
+        _check_int(self, "knn_k", 1)
+        _check_int(self, "min_code_points", 1)
+        _check_int(self, "random_state", 0)
+        _check_int(self, "n_jobs", 1)
+        _check_option(self, "local", tuple(TABLES))
+        _check_option(self, "features", FEATURE_SETS)
+        _check_option(self, "final", ("svm", "logistic"))
+        _check_option(self, "class_weight", (None, "balanced"))
+        for name in ("stacked", "context_with_features"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        for name in ("C", "final_C", "online_alpha", "final_alpha"):
+            _check_positive(name, getattr(self, name))
+        if not isinstance(self.context_radii, (tuple, list)):
+            raise TypeError(f"context_radii must be a tuple or list of floats, got {self.context_radii!r}")
+        for r in self.context_radii:
+            _check_positive("a context_radii entry", r)
+
     # -- features ------------------------------------------------------------------------
     def compute_features(self, points):
         """Raw (unscaled) features of every point of a cloud, and the feature report."""
@@ -222,7 +246,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
         ``point_features`` may pass precomputed :meth:`compute_features` output.
         """
-        self._validate_params()
+        self.validate_params()
         points, labels = check_cloud(points, labels)
         F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
         train = labels != UNLABELLED
@@ -274,7 +298,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         first = not hasattr(self, "classes_")
         points, labels = check_cloud(points, labels)
         if first:
-            self._validate_params()
+            self.validate_params()
             if classes is None:
                 raise ValueError("classes= is required on the first call to partial_fit")
             if not np.array_equal(np.asarray(classes), np.arange(len(classes))):

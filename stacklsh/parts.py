@@ -115,7 +115,7 @@ def estimator_for(params: dict):
         params["context_radii"] = tuple(params["context_radii"])
     try:
         model = StackedLSHClassifier(**params)
-        model._validate_params()
+        model.validate_params()
     except (TypeError, ValueError) as exc:
         raise SnapshotError(f"encoding: bad estimator parameters: {exc}") from None
     if model.local != "svm" or not model.stacked:

@@ -127,7 +127,7 @@ def model_from_bytes(data: bytes):
         if isinstance(params.get("context_radii"), list):
             params["context_radii"] = tuple(params["context_radii"])
         model = StackedLSHClassifier(**params)
-        model._validate_params()
+        model.validate_params()
         try:
             check_revision(model.features, doc.get("feature_revision", 1))  # snapshots before revisions: 1
         except ValueError as exc:
