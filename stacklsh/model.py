@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from numbers import Integral, Real
 
 import numpy as np
+from scipy import sparse
 from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.exceptions import DataConversionWarning
 from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
 from sklearn.utils.validation import check_is_fitted
@@ -22,26 +25,70 @@ from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.sgd import fold_moments, single_learner_pass
 
 
-def check_cloud(points, labels=None):
-    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none)."""
+#: ``labels`` left out of :func:`check_cloud`: a cloud alone
+_NO_LABELS = object()
+
+
+def check_cloud(points, labels=_NO_LABELS):
+    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none).
+
+    Without ``labels`` it checks the cloud alone; ``labels=None`` is refused. Integral float
+    labels are taken as indices, a column of labels (N x 1) with a warning.
+    """
+    if sparse.issparse(points):
+        raise ValueError("sparse input is not supported: points must be a dense (n, 3) array")
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+    if np.iscomplexobj(points):
+        raise ValueError("Complex data not supported: points must be real x, y, z")
     if not np.issubdtype(points.dtype, np.number):
         raise ValueError(f"points must be numeric, got dtype {points.dtype}")
+    if labels is not _NO_LABELS:
+        labels = _check_labels(labels)
+    if points.ndim == 1:
+        raise ValueError(f"points must have shape (n, 3), got a 1-d array of shape {points.shape}; Reshape your data: points.reshape(1, -1) if it is one point")
+    if points.ndim != 2 or points.shape[1] != 3:
+        detail = f"{points.shape[0]} sample(s) of {points.shape[1]} feature(s) (shape={points.shape})" if points.ndim == 2 else f"shape {points.shape}"
+        minimum = " while a minimum of 3 is required" if points.ndim == 2 and points.shape[1] < 3 else ""
+        raise ValueError(f"points must have shape (n, 3) (x, y, z), got {detail}{minimum}.")
     points = points.astype(np.float64, copy=False)
     if len(points) == 0:
         raise ValueError("the cloud is empty")
     if not np.isfinite(points).all():
-        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows")
-    if labels is None:
+        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows (NaN or inf)")
+    if labels is _NO_LABELS:
         return points, None
-    labels = np.asarray(labels)
     if labels.shape != (len(points),):
         raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
-    if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > UNLABELLED:
-        raise ValueError("labels must be integers in [0, 255] (255: geometry only)")
-    return points, labels.astype(np.int64)
+    return points, labels
+
+
+def _check_labels(labels):
+    """Labels as int64 class indices in [0, 255]; ValueError, with the reason, if they are not."""
+    if labels is None:
+        raise ValueError("StackedLSHClassifier requires y to be passed, but the target y is None (labels: one class index per point)")
+    if sparse.issparse(labels):
+        raise ValueError("sparse labels are not supported: labels must be a dense array")
+    labels = np.asarray(labels)
+    if np.iscomplexobj(labels):
+        raise ValueError("Complex data not supported: labels must be integer class indices")
+    if labels.ndim == 2 and labels.shape[1] == 1:
+        warnings.warn(
+            "A column-vector y was passed when a 1d array was expected: labels of shape (n, 1) taken as (n,)",
+            DataConversionWarning, stacklevel=4,
+        )
+        labels = labels[:, 0]
+    if labels.ndim != 1:
+        raise ValueError(f"labels must be a 1d array of class indices, got shape {labels.shape}")
+    if labels.size and np.issubdtype(labels.dtype, np.floating):
+        if not np.isfinite(labels).all():
+            raise ValueError("labels hold NaN or inf: labels must be integer class indices in [0, 255]")
+        if (labels != np.round(labels)).any():
+            raise ValueError("Unknown label type: continuous; labels must be integer class indices in [0, 255] (255: geometry only)")
+    elif labels.size and not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"Unknown label type: dtype {labels.dtype}; labels must be integer class indices in [0, 255] (255: geometry only)")
+    if labels.size and (labels.min() < 0 or labels.max() > UNLABELLED):
+        raise ValueError("labels must be integer class indices in [0, 255] (255: geometry only)")
+    return labels.astype(np.int64)
 
 
 def _spin_first(config: FeatureConfig) -> bool:
