@@ -294,6 +294,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         ``point_features`` may pass precomputed :meth:`compute_features` output.
         """
         self.validate_params()
+        self._forget_fit()
         points, labels = check_cloud(points, labels)
         F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
         train = labels != UNLABELLED
@@ -322,6 +323,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             self._update_context_moments(C)
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
+
+    def _forget_fit(self):
+        """Drop what an earlier fit learned (every attribute ending in ``_``): fit starts afresh."""
+        for name in [k for k in vars(self) if k.endswith("_") and not k.startswith("__")]:
+            delattr(self, name)
 
     def _init_encoding(self, F):
         """Fix what turns features into codes: the scaling (from ``F``), hyperplanes, ball."""
