@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import math
 import time
+import warnings
 from numbers import Integral, Real
 
 import numpy as np
+from scipy import sparse
 from sklearn.base import BaseEstimator, ClassifierMixin
+from sklearn.exceptions import DataConversionWarning
 from sklearn.linear_model import LogisticRegression
 from sklearn.svm import LinearSVC
-from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.arrays import scatter_rows
@@ -23,26 +26,70 @@ from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding
 from stacklsh.sgd import fold_moments, moments_scaling
 
 
-def check_cloud(points, labels=None):
-    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none)."""
+#: ``labels`` left out of :func:`check_cloud`: a cloud alone
+_NO_LABELS = object()
+
+
+def check_cloud(points, labels=_NO_LABELS):
+    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none).
+
+    Without ``labels`` it checks the cloud alone; ``labels=None`` is refused. Integral float
+    labels are taken as indices, a column of labels (N x 1) with a warning.
+    """
+    if sparse.issparse(points):
+        raise ValueError("sparse input is not supported: points must be a dense (n, 3) array")
     points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+    if np.iscomplexobj(points):
+        raise ValueError("Complex data not supported: points must be real x, y, z")
     if not np.issubdtype(points.dtype, np.number):
         raise ValueError(f"points must be numeric, got dtype {points.dtype}")
+    if labels is not _NO_LABELS:
+        labels = _check_labels(labels)
+    if points.ndim == 1:
+        raise ValueError(f"points must have shape (n, 3), got a 1-d array of shape {points.shape}; Reshape your data: points.reshape(1, -1) if it is one point")
+    if points.ndim != 2 or points.shape[1] != 3:
+        detail = f"{points.shape[0]} sample(s) of {points.shape[1]} feature(s) (shape={points.shape})" if points.ndim == 2 else f"shape {points.shape}"
+        minimum = " while a minimum of 3 is required" if points.ndim == 2 and points.shape[1] < 3 else ""
+        raise ValueError(f"points must have shape (n, 3) (x, y, z), got {detail}{minimum}.")
     points = points.astype(np.float64, copy=False)
     if len(points) == 0:
         raise ValueError("the cloud is empty")
     if not np.isfinite(points).all():
-        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows")
-    if labels is None:
+        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows (NaN or inf)")
+    if labels is _NO_LABELS:
         return points, None
-    labels = np.asarray(labels)
     if labels.shape != (len(points),):
         raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
-    if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > UNLABELLED:
-        raise ValueError("labels must be integers in [0, 255] (255: geometry only)")
-    return points, labels.astype(np.int64)
+    return points, labels
+
+
+def _check_labels(labels):
+    """Labels as int64 class indices in [0, 255]; ValueError, with the reason, if they are not."""
+    if labels is None:
+        raise ValueError("StackedLSHClassifier requires y to be passed, but the target y is None (labels: one class index per point)")
+    if sparse.issparse(labels):
+        raise ValueError("sparse labels are not supported: labels must be a dense array")
+    labels = np.asarray(labels)
+    if np.iscomplexobj(labels):
+        raise ValueError("Complex data not supported: labels must be integer class indices")
+    if labels.ndim == 2 and labels.shape[1] == 1:
+        warnings.warn(
+            "A column-vector y was passed when a 1d array was expected: labels of shape (n, 1) taken as (n,)",
+            DataConversionWarning, stacklevel=4,
+        )
+        labels = labels[:, 0]
+    if labels.ndim != 1:
+        raise ValueError(f"labels must be a 1d array of class indices, got shape {labels.shape}")
+    if labels.size and np.issubdtype(labels.dtype, np.floating):
+        if not np.isfinite(labels).all():
+            raise ValueError("labels hold NaN or inf: labels must be integer class indices in [0, 255]")
+        if (labels != np.round(labels)).any():
+            raise ValueError("Unknown label type: continuous; labels must be integer class indices in [0, 255] (255: geometry only)")
+    elif labels.size and not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"Unknown label type: dtype {labels.dtype}; labels must be integer class indices in [0, 255] (255: geometry only)")
+    if labels.size and (labels.min() < 0 or labels.max() > UNLABELLED):
+        raise ValueError("labels must be integer class indices in [0, 255] (255: geometry only)")
+    return labels.astype(np.int64)
 
 
 def _spin_first(config: FeatureConfig) -> bool:
@@ -71,6 +118,28 @@ def _softmax(z):
     z = z - z.max(axis=1, keepdims=True)
     e = np.exp(z)
     return e / e.sum(axis=1, keepdims=True)
+
+
+def _check_int(model, name, low, high=None):
+    value = getattr(model, name)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if value < low or (high is not None and value > high):
+        span = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise ValueError(f"{name} must be {span}, got {value!r}")
+
+
+def _check_option(model, name, options):
+    value = getattr(model, name)
+    if not any(value is o or (isinstance(value, str) and value == o) for o in options):
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+
+
+def _check_positive(name, value):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a float, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
@@ -137,27 +206,6 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     True
     """
 
-    _parameter_constraints = {
-        "bits": [Interval(Integral, 0, 16, closed="both")],
-        "hamming_radius": [Interval(Integral, 0, 16, closed="both")],
-        "folds": [Interval(Integral, 2, None, closed="left")],
-        "local": [StrOptions(set(TABLES))],
-        "features": [StrOptions(set(FEATURE_SETS))],
-        "stacked": ["boolean"],
-        "context_radii": [tuple, list],
-        "context_with_features": ["boolean"],
-        "final": [StrOptions({"svm", "logistic"})],
-        "C": [Interval(Real, 0, None, closed="neither")],
-        "final_C": [Interval(Real, 0, None, closed="neither")],
-        "online_alpha": [Interval(Real, 0, None, closed="neither")],
-        "final_alpha": [Interval(Real, 0, None, closed="neither")],
-        "knn_k": [Interval(Integral, 1, None, closed="left")],
-        "min_code_points": [Interval(Integral, 1, None, closed="left")],
-        "class_weight": [StrOptions({"balanced"}), None],
-        "random_state": [Interval(Integral, 0, None, closed="left")],
-        "n_jobs": [Interval(Integral, 1, None, closed="left")],
-    }
-
     def __init__(
         self,
         *,
@@ -199,6 +247,29 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.random_state = random_state
         self.n_jobs = n_jobs
 
+    def validate_params(self) -> None:
+        """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
+        for name in ("bits", "hamming_radius"):
+            _check_int(self, name, 0, 16)
+        _check_int(self, "folds", 2)
+        _check_int(self, "knn_k", 1)
+        _check_int(self, "min_code_points", 1)
+        _check_int(self, "random_state", 0)
+        _check_int(self, "n_jobs", 1)
+        _check_option(self, "local", tuple(TABLES))
+        _check_option(self, "features", FEATURE_SETS)
+        _check_option(self, "final", ("svm", "logistic"))
+        _check_option(self, "class_weight", (None, "balanced"))
+        for name in ("stacked", "context_with_features"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        for name in ("C", "final_C", "online_alpha", "final_alpha"):
+            _check_positive(name, getattr(self, name))
+        if not isinstance(self.context_radii, (tuple, list)):
+            raise TypeError(f"context_radii must be a tuple or list of floats, got {self.context_radii!r}")
+        for r in self.context_radii:
+            _check_positive("a context_radii entry", r)
+
     # -- features ------------------------------------------------------------------------
     def compute_features(self, points):
         """Raw (unscaled) features of every point of a cloud, and the feature report."""
@@ -223,7 +294,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
         ``point_features`` may pass precomputed :meth:`compute_features` output.
         """
-        self._validate_params()
+        self.validate_params()
+        self._forget_fit()
         points, labels = check_cloud(points, labels)
         F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
         train = labels != UNLABELLED
@@ -231,7 +303,6 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError("no labelled point to train on (every label is 255)")
         y = labels[train]
         self.classes_ = np.arange(int(y.max()) + 1)
-        self._forget_online()
         self.init_encoding(F)
         rows = self.training_rows(points, labels, point_features=F)
         train_codes = rows.codes[train]
@@ -247,6 +318,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
+
+    def _forget_fit(self):
+        """Drop what an earlier fit learned (every attribute ending in ``_``): fit starts afresh."""
+        for name in [k for k in vars(self) if k.endswith("_") and not k.startswith("__")]:
+            delattr(self, name)
 
     def init_encoding(self, point_features):
         """Fix what turns features into codes, from a first cloud's ``point_features``: the
@@ -283,7 +359,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         if isinstance(params.get("context_radii"), list):
             params["context_radii"] = tuple(params["context_radii"])
         model = cls(**params)
-        model._validate_params()
+        model.validate_params()
         model.classes_ = np.arange(encoding["n_classes"])
         model.n_features_in_ = 3
         model.n_point_features_ = encoding["n_point_features"]
@@ -340,7 +416,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         first = not hasattr(self, "classes_")
         points, labels = check_cloud(points, labels)
         if first:
-            self._validate_params()
+            self.validate_params()
             if classes is None:
                 raise ValueError("classes= is required on the first call to partial_fit")
             if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
@@ -393,10 +469,6 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             n = float(self.points_learned_)
             moments = np.vstack([np.full_like(self.context_mean_, n), self.context_mean_ * n, (self.context_scale_**2 + self.context_mean_**2) * n])
         return ContextLearner.from_weights(encoding, self.final_coef_, self.final_intercept_, moments, self.points_learned_)
-
-    def _forget_online(self):
-        for k in ("online_codes_", "online_context_"):
-            self.__dict__.pop(k, None)
 
     def _make_table(self):
         # an unstacked model never asks for out-of-fold scores: only the full learners

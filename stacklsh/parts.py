@@ -83,7 +83,7 @@ def estimator_for(params: dict) -> StackedLSHClassifier:
         params["context_radii"] = tuple(params["context_radii"])
     try:
         model = StackedLSHClassifier(**params)
-        model._validate_params()
+        model.validate_params()
     except (TypeError, ValueError) as exc:
         raise SnapshotError(f"encoding: bad estimator parameters: {exc}") from None
     if model.local != "svm" or not model.stacked:
