@@ -170,7 +170,7 @@ class _StubModel:
 
     slot_of_code_ = np.array([0, 1, 2, 0])
     points_learned_ = 1234
-    stacked = True
+    stacked = serves_stacked = True
 
     def decision_function(self, points, timings=None):
         if np.ptp(points, axis=0).max() > 1e5:

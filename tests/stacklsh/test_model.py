@@ -149,7 +149,7 @@ def test_labels_must_match_the_cloud():
 def test_parameters_are_checked_at_fit_time():
     model = StackedLSHClassifier(bits=99)  # __init__ stores, fit validates
     assert model.bits == 99
-    with pytest.raises(ValueError, match="'bits' parameter"):
+    with pytest.raises(ValueError, match=r"bits must be in \[0, 16\], got 99"):
         model.fit(*TRAIN)
     assert not hasattr(model, "classes_")  # nothing learned from a refused fit
 
