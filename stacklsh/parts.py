@@ -19,14 +19,14 @@ from __future__ import annotations
 
 import hashlib
 
-import msgpack
 import numpy as np
 
 from stacklsh.arrays import all_finite
 from stacklsh.classes import UNLABELLED
+from stacklsh.codec import pack, unpack
 from stacklsh.features import FEATURE_REVISIONS, check_revision
 from stacklsh.local import FULL, LinearTable
-from stacklsh.snapshot import MAX_ARRAY_BYTES, SnapshotError, decode_array, encode_array
+from stacklsh.snapshot import SnapshotError
 from stacklsh.sgd import fold_moments, single_learner_pass
 
 #: the estimator's attributes an encoding fixes
@@ -35,31 +35,15 @@ _ENCODING_ARRAYS = ("feature_mean", "feature_scale", "hyperplanes", "masks")
 
 # -- the wire form --------------------------------------------------------------------------
 def pack_part(doc: dict) -> bytes:
-    """msgpack of a part: arrays as ``{"dtype", "shape", "data"}`` maps, one level deep."""
-    out = {}
-    for k, v in doc.items():
-        if isinstance(v, np.ndarray):
-            out[k] = {"__array__": encode_array(v)}
-        elif isinstance(v, np.generic):
-            out[k] = v.item()
-        elif isinstance(v, tuple):
-            out[k] = list(v)
-        else:
-            out[k] = v
-    return msgpack.packb(out, use_bin_type=True)
+    """msgpack of a part: arrays as tagged ``{"dtype", "shape", "data"}`` maps (:func:`stacklsh.codec.pack`)."""
+    return pack(doc)
 
 
 def unpack_part(data: bytes) -> dict:
     """A part from :func:`pack_part` output; :class:`SnapshotError` if it is not one."""
-    try:
-        doc = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=MAX_ARRAY_BYTES)
-    except Exception as exc:  # msgpack raises several unrelated types for broken input
-        raise SnapshotError(f"not a msgpack part: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("part") not in ("encoding", "shard", "context"):
+    doc = unpack(data, what="part")
+    if doc.get("part") not in ("encoding", "shard", "context"):
         raise SnapshotError("not a model part (no part: encoding | shard | context)")
-    for k, v in list(doc.items()):
-        if isinstance(v, dict) and set(v) == {"__array__"}:
-            doc[k] = decode_array(v["__array__"], k)
     return doc
 
 

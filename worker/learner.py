@@ -19,11 +19,10 @@ import threading
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import zenoh
 
-from stacklsh import parts
+from stacklsh import codec, parts
 from stacklsh.arrays import all_finite
 from stacklsh.io import load_model
 from stacklsh.snapshot import SnapshotError
@@ -387,14 +386,12 @@ STATE_FORMAT = "stacklsh-learner-state"
 
 def write_state(encoding: dict, part: dict) -> bytes:
     """A learner's state file: its part (with the SGD iterates) and the encoding it rests on."""
-    return msgpack.packb({"format": STATE_FORMAT, "encoding": parts.pack_part(encoding), "part": parts.pack_part(part)}, use_bin_type=True)
+    return codec.pack({"format": STATE_FORMAT, "encoding": parts.pack_part(encoding), "part": parts.pack_part(part)})
 
 
 def read_state(data: bytes) -> dict:
-    try:
-        doc = msgpack.unpackb(data, raw=False)
-    except Exception as exc:  # msgpack raises several unrelated types for broken input
-        raise SnapshotError(f"not a learner state file: {exc}") from None
-    if not isinstance(doc, dict) or doc.get("format") != STATE_FORMAT or not {"encoding", "part"} <= doc.keys():
+    """The encoding and part of a state file; :class:`SnapshotError` if it is not one."""
+    doc = codec.unpack(data, what="learner state file")
+    if doc.get("format") != STATE_FORMAT or not {"encoding", "part"} <= doc.keys():
         raise SnapshotError("not a learner state file")
     return {"encoding": parts.unpack_part(doc["encoding"]), "part": parts.unpack_part(doc["part"])}

@@ -8,18 +8,21 @@ finite coordinates and a bounded size; anything else raises :class:`MessageError
 A cloud: ``{"frame": str, "seq": int, "stamp": float, "points": f32 N x 3, "labels": u1 N}``
 (labels only when training; 255 = geometry only). Labels: ``{"frame", "seq", "labels": u1 N,
 "model_version": int, "latency_ms": float}`` and optionally ``"proba"`` (f16 N x C).
-An array: ``{"dtype": "<f4", "shape": [N, 3], "data": <bytes>}``.
+An array: ``{"dtype": "<f4", "shape": [N, 3], "data": <bytes>}``. Arrays, dtypes and size
+limits are those of :mod:`stacklsh.codec`; its errors reach callers as :class:`MessageError`.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
-import msgpack
 import numpy as np
 
-from stacklsh.snapshot import encode_array
+from stacklsh import codec
+from stacklsh.codec import CodecError, encode_array, pack
 
 #: the most points one cloud may carry (a Velodyne HDL-64E turn is about 130k)
 MAX_POINTS = 2_000_000
@@ -30,12 +33,22 @@ CLOUD_FIELDS = {"frame", "seq", "stamp", "points", "labels"}
 CLOUD_REQUIRED = {"frame", "seq", "points"}
 
 
-class MessageError(ValueError):
+class MessageError(CodecError):
     """A message that breaks the contract; ``reason`` labels the rejection in the metrics."""
 
     def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
+        super().__init__(message, reason)
+
+
+@contextmanager
+def _as_message_error() -> Iterator[None]:
+    """The codec's errors as :class:`MessageError`, with their reason."""
+    try:
+        yield
+    except MessageError:
+        raise
+    except CodecError as exc:
+        raise MessageError(exc.reason, str(exc)) from None
 
 
 @dataclass
@@ -49,41 +62,16 @@ class Cloud:
 
 def unpack(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> dict:
     """The msgpack map of a message (:class:`MessageError` if it is not one)."""
-    if len(data) > max_bytes:
-        raise MessageError("too_large", f"message of {len(data):,} bytes is over the {max_bytes:,} byte limit")
-    try:
-        doc = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=max_bytes)
-    except Exception as exc:  # msgpack raises several unrelated types for broken input
-        raise MessageError("not_msgpack", f"not a msgpack message: {exc}") from None
-    if not isinstance(doc, dict):
-        raise MessageError("schema", f"expected a msgpack map, got {type(doc).__name__}")
-    return doc
-
-
-def pack(doc: dict) -> bytes:
-    return msgpack.packb(doc, use_bin_type=True)
+    with _as_message_error():
+        return codec.unpack(data, max_bytes, what="message")
 
 
 def read_array(m, name: str, kinds: str, ndim: int) -> np.ndarray:
-    """An array from its map: a numeric dtype of one of ``kinds`` ("f", "u", "i"), ``ndim``
-    dimensions, and exactly the bytes its shape needs."""
-    if not isinstance(m, dict) or set(m) != {"dtype", "shape", "data"}:
-        raise MessageError("schema", f"{name}: expected a map with exactly dtype, shape and data")
-    dtype, shape, data = m["dtype"], m["shape"], m["data"]
-    try:
-        dt = np.dtype(dtype) if isinstance(dtype, str) else None
-    except TypeError:
-        dt = None
-    if dt is None or dt.kind not in kinds or dt.itemsize > 8:
-        raise MessageError("dtype", f"{name}: dtype {dtype!r} is not allowed (kinds {kinds!r})")
-    if not isinstance(shape, list) or len(shape) != ndim or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
-        raise MessageError("shape", f"{name}: shape {shape!r} is not {ndim} non-negative integers")
-    if not isinstance(data, bytes):
-        raise MessageError("schema", f"{name}: data must be bytes, got {type(data).__name__}")
-    expected = math.prod(shape) * dt.itemsize
-    if expected != len(data):
-        raise MessageError("shape", f"{name}: {len(data):,} bytes do not make shape {shape} of {dt.str}")
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+    """An array from its map: a dtype of :data:`stacklsh.codec.ALLOWED_DTYPES` of one of
+    ``kinds`` ("f", "u", "i"), ``ndim`` dimensions, and exactly the bytes its shape needs
+    (a read-only view of them)."""
+    with _as_message_error():
+        return codec.decode_array(m, name, kind=kinds, ndim=ndim, copy=False)
 
 
 def decode_cloud(data: bytes, *, require_labels: bool = False, max_points: int = MAX_POINTS) -> Cloud:
