@@ -49,7 +49,7 @@ def cmd_eval(args) -> int:
 
 def cmd_train(args) -> int:
     from stacklsh.classes import OAKLAND_CLASSES
-    from stacklsh.io import save_model
+    from stacklsh.snapshot import save_model
     from trainer import oakland
     from trainer.evaluate import BEST, model_for
     from trainer.metrics import scores
@@ -101,13 +101,9 @@ def _classify_output(input_path: str, out_path: str) -> str:
 def cmd_classify(args) -> int:
     from tqdm.auto import tqdm
 
-    from stacklsh.io import (
-        centred_float32,
-        load_model,
-        read_cloud,
-        write_las,
-        write_ply,
-    )
+    from stacklsh.io import centred_float32, write_las, write_ply
+    from stacklsh.snapshot import load_model
+    from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
 
     kind = _classify_output(args.input, args.out)
     with tqdm(total=4, desc="classify", unit="step", disable=args.quiet) as bar:

@@ -1,4 +1,5 @@
-"""Model snapshots as msgpack: plain maps of numbers, strings and typed arrays, never pickles.
+"""Model snapshots as msgpack: plain maps of numbers, strings and typed arrays, never pickles;
+and their files (:func:`save_model`, :func:`load_model`).
 
 Anything on the bus or on disk may be hostile, so snapshots go through :mod:`stacklsh.codec`
 (its dtypes, size limits and checks), and decoding rejects an unknown format or a newer
@@ -11,10 +12,11 @@ from __future__ import annotations
 from stacklsh.codec import ALLOWED_DTYPES, MAX_ARRAY_BYTES, decode_array, encode_array, pack, unpack
 from stacklsh.codec import CodecError as SnapshotError
 from stacklsh.features import FEATURE_REVISIONS, check_revision
+from stacklsh.io import read_file, write_atomic
 
 __all__ = [
     "ALLOWED_DTYPES", "FORMAT", "MAX_ARRAY_BYTES", "VERSION", "SnapshotError", "decode_array", "encode_array",
-    "model_from_bytes", "model_to_bytes",
+    "load_model", "model_from_bytes", "model_to_bytes", "save_model",
 ]
 
 FORMAT = "stacklsh-model"
@@ -77,3 +79,20 @@ def model_from_bytes(data: bytes):
         raise SnapshotError(f"malformed snapshot: {exc!r}") from None
     return model
 
+
+def save_model(model, path) -> None:
+    """Write a fitted model as a snapshot file, atomically (a crash never leaves half a model)."""
+    write_atomic(path, model_to_bytes(model))
+
+
+def load_model(path):
+    """A fitted model from a snapshot file; its ``predict(points)`` labels a whole cloud.
+
+    :class:`SnapshotError` (naming the file) if it is no snapshot,
+    :class:`~stacklsh.io.CloudFormatError` if there is no such file.
+    """
+    path, data = read_file(path)
+    try:
+        return model_from_bytes(data)
+    except SnapshotError as exc:
+        raise SnapshotError(f"{path.name}: {exc}", exc.reason) from None

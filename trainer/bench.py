@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
     args = parser.parse_args(argv)
 
-    from stacklsh.io import load_model
+    from stacklsh.snapshot import load_model
     from trainer import oakland
     from trainer.evaluate import BEST, model_for
 

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.features import FEATURE_SETS
-from stacklsh.io import save_model
+from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from trainer.evaluate import FLEET, model_for
 from trainer.localfleet import cpu_seconds_by_role, running_fleet

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
-from stacklsh.io import read_node_features, read_oakland_raw, read_pcd
+from stacklsh.io import read_pcd
+from trainer.oakland_files import read_node_features, read_oakland_raw
 
 __all__ = [
     "HOMEWORK_TO_CLASS",

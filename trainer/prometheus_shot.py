@@ -19,7 +19,7 @@ import time
 import urllib.parse
 from pathlib import Path
 
-from stacklsh.io import save_model
+from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from trainer.evaluate import BEST, model_for
 from trainer.localfleet import free_port, running_fleet

@@ -24,12 +24,11 @@ import zenoh
 
 from stacklsh import codec, parts
 from stacklsh.arrays import all_finite
-from stacklsh.io import load_model
-from stacklsh.snapshot import SnapshotError
+from stacklsh.io import write_atomic
+from stacklsh.snapshot import SnapshotError, load_model
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, read_array, unpack
 from worker.metrics import Metrics
-from worker.runtime import write_atomic
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""What every bus process shares: logging, signals, the session's lifetime, atomic state files."""
+"""What every bus process shares: logging, signals, the session's lifetime."""
 
 from __future__ import annotations
 
@@ -8,10 +8,8 @@ import faulthandler
 import logging
 import os
 import signal
-import tempfile
 import threading
 from contextlib import contextmanager
-from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -74,18 +72,3 @@ def stop_on_signals():
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one, never half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -14,8 +14,8 @@ import urllib.request
 
 import pytest
 
-from stacklsh.io import save_model
 from stacklsh.model import StackedLSHClassifier
+from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from trainer.localfleet import free_port, running_fleet
 from worker.messages import encode_cloud

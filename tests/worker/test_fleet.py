@@ -211,7 +211,7 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     """`stacklsh up --model` and `stacklsh publish-model`: the fleet serves the batch model."""
     from fleet_helpers import running_fleet
 
-    from stacklsh.io import save_model
+    from stacklsh.snapshot import save_model
     from stacklsh.model import StackedLSHClassifier
 
     first = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*TRAIN[0])

@@ -1,0 +1,57 @@
+"""Point-cloud readers and writers, and whole files: the only package of the core that
+touches files.
+
+Every reader returns a :class:`PointCloud` and raises :class:`CloudFormatError` (a
+``ValueError``) for anything it cannot read: missing file, wrong column count, a
+token that is not a number, NaN/inf coordinates, an empty cloud, a truncated binary
+PCD, PLY or LAS. The message names the file, the 1-based line where one applies, and
+what was wrong, so that a user can fix the file without a debugger.
+
+Supported inputs (by suffix, see :func:`read_cloud`), one module each:
+
+- ``.pcd`` (:mod:`~stacklsh.io.pcd`): PCD v0.7, ``DATA ascii`` or ``DATA binary``.
+- ``.ply`` (:mod:`~stacklsh.io.ply`): PLY ``ascii``, ``binary_little_endian`` or
+  ``binary_big_endian``; the ``vertex`` element's x, y, z and an optional integer
+  ``label`` / ``classification`` / ``class`` property.
+- ``.las``, ``.laz`` (:mod:`~stacklsh.io.las`): LAS 1.0-1.4 (laspy; LAZ through lazrs);
+  labels are the classification field (raw ASPRS codes).
+- ``.npy`` (:mod:`~stacklsh.io.npy`): a numeric ``(N, >=3)`` array.
+
+The Oakland benchmark's text files are read beside the benchmark (``trainer.oakland_files``).
+
+Outputs: :func:`write_las` copies a LAS/LAZ file with the classification field set
+from class indices (ASPRS codes of :data:`stacklsh.classes.ASPRS_CODE_OF_CLASS`:
+vegetation 5, wire 14, pole 64, ground 2, facade 6); :func:`write_ply` writes a
+binary PLY of double x, y, z and a uchar label. Both, and every other file the project
+writes, go through :func:`atomic_writer` (:mod:`~stacklsh.io.files`).
+
+Precision: coordinates are read as float64 and stay so in :attr:`PointCloud.points`.
+Georeferenced coordinates (x ~ 1e5..1e6 m) lose decimetres in float32, whose spacing
+at 2.4e6 m is 0.25 m; :func:`centred_float32` subtracts a whole-metre centre first,
+so that a tile of up to 2 km keeps its coordinates to better than 0.1 mm.
+"""
+
+from stacklsh.io.common import CloudFormatError, PointCloud, centred_float32
+from stacklsh.io.dispatch import SUPPORTED_SUFFIXES, read_cloud
+from stacklsh.io.files import atomic_writer, read_file, write_atomic
+from stacklsh.io.las import read_las, write_las
+from stacklsh.io.npy import read_npy
+from stacklsh.io.pcd import read_pcd
+from stacklsh.io.ply import read_ply, write_ply
+
+__all__ = [
+    "SUPPORTED_SUFFIXES",
+    "CloudFormatError",
+    "PointCloud",
+    "atomic_writer",
+    "centred_float32",
+    "read_cloud",
+    "read_file",
+    "read_las",
+    "read_npy",
+    "read_pcd",
+    "read_ply",
+    "write_atomic",
+    "write_las",
+    "write_ply",
+]

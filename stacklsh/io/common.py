@@ -1,0 +1,177 @@
+"""What every reader shares: :class:`PointCloud`, :class:`CloudFormatError`, the float32
+centring of :func:`centred_float32`, and the checks of a file and of its points."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class CloudFormatError(ValueError):
+    """A point-cloud file that cannot be read.
+
+    The message has the form ``"<file name>: line <n>: <what was wrong>"`` (the line
+    part only where a line applies).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file; its name (not its full path) starts the message.
+    message : str
+        What was wrong.
+    line : int, optional
+        1-based line number of the problem in the file.
+
+    Attributes
+    ----------
+    path : str
+        The file as given.
+    line : int or None
+        1-based line number, or None where no single line is at fault.
+    """
+
+    def __init__(self, path, message: str, line: int | None = None):
+        self.path = str(path)
+        self.line = line
+        where = f"line {line}: " if line is not None else ""
+        super().__init__(f"{Path(path).name}: {where}{message}")
+
+
+@dataclass(frozen=True, eq=False)
+class PointCloud:
+    """A point cloud as read from a file.
+
+    ``eq=False`` because element-wise array comparison has no single truth value;
+    compare the arrays explicitly.
+
+    Attributes
+    ----------
+    points : numpy.ndarray
+        float64, shape (N, 3): x, y, z.
+    labels : numpy.ndarray or None
+        int64, shape (N,): raw label ids as stored in the file, or None when the
+        format has no labels.
+    fields : dict of str to numpy.ndarray
+        Any other per-point columns (first axis N), e.g. ``"confidence"``, ``"rgb"``.
+    source : str
+        The path the cloud was read from.
+    offset : numpy.ndarray
+        float64, shape (3,): the origin the file declares for its coordinates (the
+        LAS header's x, y, z offset), zeros for formats that declare none. ``points``
+        are absolute: the offset is already added. :func:`centred_float32` uses it as
+        the centre when it lies close enough to the points.
+    """
+
+    points: np.ndarray
+    labels: np.ndarray | None = None
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+    source: str = ""
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def centred_float32(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(points_f32, offset)``: see :func:`centred_float32`."""
+        return centred_float32(self)
+
+
+# --------------------------------------------------------------------------- precision
+
+#: Largest distance (m) from a declared offset to any point for which that offset is
+#: used as the centre: float32 spacing below 1024 is 2**-14 m, a rounding error of at
+#: most 0.03 mm.
+_F32_SAFE_HALF_EXTENT = 1024.0
+
+
+def centred_float32(cloud) -> tuple[np.ndarray, np.ndarray]:
+    """The points as float32 relative to a whole-metre centre, and that centre.
+
+    float32 has 24 significant bits: at x = 2.4e6 m its spacing is 0.25 m, at 5e6 m
+    0.5 m, so casting georeferenced coordinates loses decimetres. Subtracting a centre
+    first keeps them: the centre is the cloud's declared :attr:`PointCloud.offset`
+    when that is non-zero and within 1024 m of every point on every axis (tiles of a
+    survey then share one frame), else the bounding-box midpoint rounded to a whole
+    metre. ``points_f32 + offset`` (in float64) then reproduces the input to half the
+    float32 spacing at the cloud's half extent: under 0.03 mm for a tile of up to
+    2 km, under 1 mm for up to 60 km.
+
+    The classifier's features are translation-invariant, so labels do not depend on
+    the centre chosen.
+
+    Parameters
+    ----------
+    cloud : PointCloud or array_like
+        A cloud, or float (N, 3) points (no declared offset).
+
+    Returns
+    -------
+    points_f32 : numpy.ndarray
+        float32, shape (N, 3): ``points - offset``.
+    offset : numpy.ndarray
+        float64, shape (3,): the centre subtracted, whole metres or the declared offset.
+
+    Examples
+    --------
+    >>> pts = np.array([[5_000_000.123, 10.0, 1.5], [5_000_100.456, 20.0, 2.5]])
+    >>> f32, offset = centred_float32(pts)
+    >>> offset.tolist()
+    [5000050.0, 15.0, 2.0]
+    >>> bool(np.abs(f32 + offset - pts).max() < 1e-5)
+    True
+    """
+    if isinstance(cloud, PointCloud):
+        points, declared = cloud.points, np.asarray(cloud.offset, dtype=np.float64)
+    else:
+        points, declared = np.asarray(cloud, dtype=np.float64), np.zeros(3)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"points must have shape (N>0, 3), got {points.shape}")
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    reach = np.maximum(np.abs(lo - declared), np.abs(hi - declared))
+    if declared.shape == (3,) and declared.any() and (reach <= _F32_SAFE_HALF_EXTENT).all():
+        offset = declared.copy()
+    else:
+        offset = np.round((lo + hi) / 2.0)
+    return (points - offset).astype(np.float32), offset
+
+
+
+def check_points(path: Path, points: np.ndarray, line_of_row) -> None:
+    """Raise for NaN/inf coordinates, naming the line of the first bad point.
+
+    ``line_of_row`` maps a row index to its 1-based file line (or None); it is
+    only called on the error path, where it may be slow.
+    """
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        row = int(np.argmin(finite))
+        raise CloudFormatError(
+            path,
+            f"coordinate is not finite ({', '.join(str(v) for v in points[row])}); "
+            f"{int((~finite).sum())} such point(s) in the file",
+            line=line_of_row(row),
+        )
+
+
+def integral_column(path: Path, table: np.ndarray, col: int, name: str, line_of_row) -> np.ndarray:
+    """Return ``table[:, col]`` as int64, raising if any value is not an integer."""
+    values = table[:, col]
+    bad = ~np.isfinite(values) | (values != np.round(values))
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise CloudFormatError(
+            path, f"{name} must be an integer, found {values[row].item()!r}", line=line_of_row(row)
+        )
+    return values.astype(np.int64)
+
+
+
+def as_path(path) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise CloudFormatError(p, "no such file")
+    if p.is_dir():
+        raise CloudFormatError(p, "is a directory, not a point-cloud file")
+    return p

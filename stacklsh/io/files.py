@@ -1,0 +1,77 @@
+"""Whole files: the one atomic writer of the project, and checked reads.
+
+A file written here is whole or absent: the data goes to a temporary file beside the
+target, is fsynced, renamed over the target, and the directory is fsynced, so that neither
+a crash nor a power cut leaves half a file, and an error leaves the old file as it was.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import BinaryIO
+
+from stacklsh.io.common import as_path
+
+
+@contextmanager
+def atomic_writer(path) -> Iterator[BinaryIO]:
+    """A binary file whose content replaces ``path`` when the block ends without an error.
+
+    The parent directories are made if missing. The temporary file (``.{name}.{random}.tmp``
+    in the same directory) gets the permissions a plain ``open`` would give; it is removed
+    if the block raises.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     with atomic_writer(Path(tmp) / "a.bin") as f:
+    ...         _ = f.write(b"whole")
+    ...     sorted(p.name for p in Path(tmp).iterdir()), (Path(tmp) / "a.bin").read_bytes()
+    (['a.bin'], b'whole')
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_directory(path.parent)
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make a rename in ``directory`` durable."""
+    fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through :func:`atomic_writer`: the old file or the new one, never half."""
+    with atomic_writer(path) as f:
+        f.write(data)
+
+
+def read_file(path) -> tuple[Path, bytes]:
+    """``(path, its bytes)``; :class:`~stacklsh.io.CloudFormatError` if there is no such file
+    or it is a directory."""
+    path = as_path(path)
+    return path, path.read_bytes()

@@ -1,0 +1,139 @@
+"""LAS and LAZ files (laspy; LAZ through lazrs): read, and write back with new classes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points
+from stacklsh.io.files import atomic_writer
+
+
+#: Point dimensions :func:`read_las` copies to ``fields`` when the point format has them.
+_LAS_FIELDS = (
+    "intensity", "return_number", "number_of_returns", "scan_angle", "scan_angle_rank",
+    "user_data", "point_source_id", "gps_time", "red", "green", "blue", "nir",
+)
+
+
+def _read_las_data(path: Path):
+    """The whole file as a ``laspy.LasData``, every failure a CloudFormatError."""
+    import laspy
+
+    try:
+        # a corrupt LAZ stream raises lazrs' own error through laspy
+        from lazrs import LazrsError as lazrs_error
+    except ImportError:  # without lazrs, laspy reports LAZ input as a LazError
+        lazrs_error = laspy.errors.LazError
+    try:
+        with laspy.open(path) as reader:
+            las = reader.read()
+    except (laspy.errors.LazError, lazrs_error) as exc:
+        raise CloudFormatError(path, f"cannot decompress the LAZ points ({exc})") from None
+    except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as exc:
+        raise CloudFormatError(path, f"not a readable LAS/LAZ file ({exc})") from None
+    declared, found = int(las.header.point_count), len(las.points)
+    if found != declared:  # laspy reads a file cut at a record boundary without a word
+        raise CloudFormatError(path, f"point data truncated: the header says {declared} points, the file holds {found}")
+    if found == 0:
+        raise CloudFormatError(path, "no points (the header's point count is 0)")
+    return las
+
+
+def read_las(path) -> PointCloud:
+    """Read a LAS or LAZ file (LAS 1.0-1.4, any point format; LAZ through lazrs).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A ``.las`` or ``.laz`` file.
+
+    Returns
+    -------
+    PointCloud
+        ``points``: the scaled coordinates (integer record x scale + offset) in
+        float64; ``labels``: the classification field as stored (raw ASPRS codes,
+        int64; 0-31 in point formats 0-5, 0-255 in 6-10); ``offset``: the header's
+        x, y, z offset; ``fields``: those of ``intensity``, ``return_number``,
+        ``number_of_returns``, ``scan_angle`` / ``scan_angle_rank``, ``user_data``,
+        ``point_source_id``, ``gps_time``, ``red``, ``green``, ``blue``, ``nir`` that
+        the point format has, and any extra-bytes dimensions, by name.
+
+    Raises
+    ------
+    CloudFormatError
+        Missing file, not a LAS/LAZ file, point data shorter than the header's point
+        count, LAZ that cannot be decompressed, or no points.
+    """
+    path = as_path(path)
+    las = _read_las_data(path)
+    points = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+                              np.asarray(las.z, dtype=np.float64)])
+    check_points(path, points, lambda row: None)
+    present = set(las.point_format.dimension_names)
+    names = [nm for nm in _LAS_FIELDS if nm in present] + list(las.point_format.extra_dimension_names)
+    fields = {nm: np.array(las[nm]) for nm in names}
+    return PointCloud(
+        points=points,
+        labels=np.asarray(las.classification).astype(np.int64),
+        fields=fields,
+        source=str(path),
+        offset=np.asarray(las.header.offsets, dtype=np.float64).copy(),
+    )
+
+
+def write_las(path, source, labels) -> None:
+    """Write a LAS/LAZ file's points back with their classification set from class indices.
+
+    The source file is read again and written whole: every point record, the header
+    (version, point format, scales, offsets, bounds, system and software ids), the
+    VLRs (CRS included) and EVLRs are kept; only the classification field changes,
+    to the ASPRS code of each point's class (:data:`stacklsh.classes.ASPRS_CODE_OF_CLASS`:
+    vegetation 5, wire 14, pole 64, ground 2, facade 6). The output is LAZ when
+    ``path`` ends in ``.laz``, whatever the source was.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The ``.las`` or ``.laz`` file to write (replaced atomically).
+    source : str, os.PathLike or PointCloud
+        The LAS/LAZ file the points came from, or a cloud read from one (its
+        ``source``).
+    labels : array_like
+        One class index (0..4, of :data:`stacklsh.classes.OAKLAND_CLASSES`) per
+        point of the source, in file order, e.g. ``model.predict(...)``.
+
+    Raises
+    ------
+    CloudFormatError
+        The source is not a readable LAS/LAZ file, or it has point format 0-5
+        (classification in 5 bits, 0-31) and some label is a pole (code 64).
+    ValueError
+        Not one label per source point, or a label that is no class index.
+    """
+    from stacklsh.classes import ASPRS_CODE_OF_CLASS, OAKLAND_CLASSES
+
+    src = Path(source.source if isinstance(source, PointCloud) else source)
+    if src.suffix.lower() not in (".las", ".laz"):
+        raise CloudFormatError(src, "LAS output needs a LAS/LAZ source file to copy the points and header from")
+    las = _read_las_data(as_path(src))
+    labels = np.asarray(labels)
+    if labels.shape != (len(las.points),):
+        raise ValueError(f"{src.name} has {len(las.points)} points but {labels.shape} labels were given")
+    if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(ASPRS_CODE_OF_CLASS):
+        raise ValueError(f"labels must be class indices 0..{len(ASPRS_CODE_OF_CLASS) - 1} ({', '.join(OAKLAND_CLASSES)})")
+    codes = np.asarray(ASPRS_CODE_OF_CLASS, dtype=np.uint8)[labels]
+    fmt = las.point_format.id
+    if fmt < 6 and codes.max() > 31:
+        too_big = sorted({int(c) for c in codes[codes > 31]})
+        what = ", ".join(f"{OAKLAND_CLASSES[ASPRS_CODE_OF_CLASS.index(c)]} ({c})" for c in too_big)
+        raise CloudFormatError(
+            src,
+            f"LAS point format {fmt} keeps the classification in 5 bits (0-31) and cannot hold the code of "
+            f"{what}, given to {int((codes > 31).sum())} points; write .ply or .npy instead, or convert the "
+            "file to point format 6-10 (LAS 1.4) first",
+        )
+    las.classification = codes
+    with atomic_writer(path) as out:
+        las.write(out, do_compress=Path(path).suffix.lower() == ".laz")
