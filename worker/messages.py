@@ -45,8 +45,6 @@ def _as_message_error() -> Iterator[None]:
     """The codec's errors as :class:`MessageError`, with their reason."""
     try:
         yield
-    except MessageError:
-        raise
     except CodecError as exc:
         raise MessageError(exc.reason, str(exc)) from None
 
