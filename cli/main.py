@@ -101,7 +101,7 @@ def _classify_output(input_path: str, out_path: str) -> str:
 def cmd_classify(args) -> int:
     from tqdm.auto import tqdm
 
-    from stacklsh.io import centred_float32, write_las, write_ply
+    from stacklsh.io import atomic_writer, centred_float32, write_las, write_ply
     from stacklsh.snapshot import load_model
     from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
 
@@ -127,7 +127,8 @@ def cmd_classify(args) -> int:
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"
         else:
-            np.save(args.out, labels)
+            with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
+                np.save(f, labels)
             what = "labels"
         bar.update()
     print(f"{len(labels):,} points labelled in {seconds:.2f} s ({len(labels) / seconds:,.0f} points/s); {what} written to {args.out}")
