@@ -46,13 +46,13 @@ def cmd_eval(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from stacklsh.classes import OAKLAND_CLASSES
-    from stacklsh.io import save_model
-    from trainer import oakland
-    from stacklsh.configs import BEST, Config
-    from trainer.metrics import scores
-
     from tqdm.auto import tqdm
+
+    from stacklsh.classes import OAKLAND_CLASSES
+    from stacklsh.configs import BEST, Config
+    from stacklsh.snapshot import save_model
+    from trainer import oakland
+    from trainer.metrics import scores
 
     data = _data_dir(args.data)
     with tqdm(total=5, desc="train", unit="step", disable=args.quiet) as bar:
@@ -99,13 +99,9 @@ def _classify_output(input_path: str, out_path: str) -> str:
 def cmd_classify(args) -> int:
     from tqdm.auto import tqdm
 
-    from stacklsh.io import (
-        centred_float32,
-        load_model,
-        read_cloud,
-        write_las,
-        write_ply,
-    )
+    from stacklsh.io import atomic_writer, centred_float32, write_las, write_ply
+    from stacklsh.snapshot import load_model
+    from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
 
     kind = _classify_output(args.input, args.out)
     with tqdm(total=4, desc="classify", unit="step", disable=args.quiet) as bar:
@@ -129,7 +125,8 @@ def cmd_classify(args) -> int:
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"
         else:
-            np.save(args.out, labels)
+            with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
+                np.save(f, labels)
             what = "labels"
         bar.update()
     print(f"{len(labels):,} points labelled in {seconds:.2f} s ({len(labels) / seconds:,.0f} points/s); {what} written to {args.out}")
@@ -190,8 +187,8 @@ def cmd_learner(args) -> int:
 
 
 def cmd_hasher(args) -> int:
-    from worker.bus import Keys, open_session, parse_fraction
     from stacklsh.configs import FLEET, Config
+    from worker.bus import Keys, open_session, parse_fraction
     from worker.hasher import Hasher
     from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
     from worker.settings import HasherSettings, from_args

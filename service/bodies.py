@@ -10,7 +10,7 @@ from starlette.requests import Request
 
 from service.schemas import MSGPACK
 from service.settings import GatewaySettings
-from stacklsh.snapshot import encode_array
+from stacklsh.codec import encode_array
 from worker.messages import Cloud, MessageError, decode_cloud
 
 

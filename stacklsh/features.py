@@ -50,7 +50,6 @@ from stacklsh.grid import GridCache, block_counts, block_min_max, block_sums, bu
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
 
-
 _SPIN_CELLS_PER_RADIUS = 2  # voxel edge of the spin images' neighbour grid: radius / 2
 
 

@@ -25,7 +25,6 @@ from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
 from stacklsh.sgd import fold_moments, moments_scaling
 
-
 #: ``labels`` left out of :func:`check_cloud`: a cloud alone
 _NO_LABELS = object()
 

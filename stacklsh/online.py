@@ -32,7 +32,7 @@ import numpy as np
 
 from stacklsh.arrays import all_finite
 from stacklsh.local import LinearTable
-from stacklsh.sgd import fold_moments, moments_scaling, single_learner_pass
+from stacklsh.sgd import fold_moments, single_learner_pass
 
 #: the arrays of an encoding that its id digests, beside its parameters
 ENCODING_ARRAYS = ("feature_mean", "feature_scale", "hyperplanes", "masks")

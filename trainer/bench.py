@@ -21,8 +21,14 @@ import time
 import numba
 import numpy as np
 
-from stacklsh.features import FEATURE_SETS, FeatureConfig, column_features, eigen_features, spin_images
-from stacklsh.features import _moment_columns  # noqa: PLC2701 - timing the stages one by one
+from stacklsh.features import (
+    FEATURE_SETS,
+    FeatureConfig,
+    _moment_columns,  # noqa: PLC2701 - timing the stages one by one
+    column_features,
+    eigen_features,
+    spin_images,
+)
 
 
 def _best(fn, repeat):
@@ -75,7 +81,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from stacklsh.configs import BEST, model_for
-    from stacklsh.io import load_model
+    from stacklsh.snapshot import load_model
     from stacklsh.synthetic import street_scene
     from trainer import oakland
 

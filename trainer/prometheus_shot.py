@@ -20,7 +20,7 @@ import urllib.parse
 from pathlib import Path
 
 from stacklsh.configs import BEST
-from stacklsh.io import save_model
+from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from trainer.localfleet import free_port, running_fleet
 

@@ -29,9 +29,10 @@ import zenoh
 
 from stacklsh import parts
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
+from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
 from stacklsh.features import FeatureConfig, locality_order
-from stacklsh.snapshot import SnapshotError, encode_array
+from stacklsh.snapshot import SnapshotError
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, decode_cloud, encode_labels, pack

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
 from service.schemas import MSGPACK, ClassifyResult, errors, request_body
-from stacklsh.snapshot import encode_array
+from stacklsh.codec import encode_array
 from worker.messages import MessageError, pack
 
 router = APIRouter(prefix="/v1", tags=["classify"])

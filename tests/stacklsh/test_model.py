@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from stacklsh import StackedLSHClassifier, load_model, save_model
-from stacklsh.snapshot import SnapshotError, encode_array, model_from_bytes, model_to_bytes
+from stacklsh.codec import encode_array
+from stacklsh.snapshot import SnapshotError, model_from_bytes, model_to_bytes
 from stacklsh.synthetic import street_scene
 
 TRAIN = street_scene(20_000, seed=11)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from stacklsh.classes import OAKLAND_CLASSES
+from stacklsh.configs import model_for
 from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
-from stacklsh.configs import model_for
 from trainer.metrics import scores
 
 pytestmark = pytest.mark.oakland

@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 from fleet_helpers import alive, child_pids
 
-from stacklsh.snapshot import encode_array
+from stacklsh.codec import encode_array
 from stacklsh.synthetic import street_scene
 from worker.messages import decode_labels, encode_cloud
 
@@ -219,8 +219,8 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     """`stacklsh up --model` and `stacklsh publish-model`: the fleet serves the batch model."""
     from fleet_helpers import running_fleet
 
-    from stacklsh.io import save_model
     from stacklsh.model import StackedLSHClassifier
+    from stacklsh.snapshot import save_model
 
     first = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*TRAIN[0])
     second = StackedLSHClassifier(bits=3, folds=3, features="paper", random_state=7).fit(*TRAIN[1])

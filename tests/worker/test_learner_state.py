@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from stacklsh import parts
+from stacklsh.codec import encode_array
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.online import CodeLearners, ContextLearner
-from stacklsh.snapshot import SnapshotError, encode_array
+from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
 from worker.bus import Keys
 from worker.learner import STATE_FORMAT, Learner, decode_rows, read_state, write_state

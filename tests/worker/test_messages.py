@@ -7,7 +7,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from stacklsh.snapshot import encode_array
+from stacklsh.codec import encode_array
 from worker.messages import (
     MAX_MESSAGE_BYTES,
     MessageError,
