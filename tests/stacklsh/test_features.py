@@ -278,5 +278,15 @@ def test_the_compact_set_is_the_extended_set_without_its_first_image():
     compact, _ = compute_features(points, FeatureConfig.named("compact"))
     assert feature_names(FeatureConfig.compact()) == feature_names(FeatureConfig.extended())[256:]
     np.testing.assert_array_equal(compact, extended[:, 256:])
-    with pytest.raises(ValueError, match="expected one of paper, compact, extended"):
+    with pytest.raises(ValueError, match="expected one of paper, paper-z, compact, extended"):
         FeatureConfig.named("fast")
+
+
+def test_paper_z_spins_the_papers_image_about_z():
+    # a wall and the road are both planes: about the normal their images match, about +z not
+    points = street_scene(4000, seed=9)[0]
+    about_normal, _ = compute_features(points, FeatureConfig.named("paper"))
+    about_z, _ = compute_features(points, FeatureConfig.named("paper-z"))
+    assert about_z.shape == about_normal.shape == (len(points), 256)
+    assert not np.allclose(about_z, about_normal)
+    assert FeatureConfig.named("paper-z").spins[0].vertical_axis and not FeatureConfig.named("paper").spins[0].vertical_axis
