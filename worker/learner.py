@@ -145,7 +145,7 @@ class Learner:
 
     def _save(self, part_doc: dict) -> None:
         if self.state_path is not None:
-            write_atomic(self.state_path, write_state(self.encoding, part_doc))
+            write_atomic(self.state_path, write_state(self.encoding, part_doc), mode=0o600)  # the model: its owner only
 
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:

@@ -18,12 +18,13 @@ from stacklsh.io.common import as_path
 
 
 @contextmanager
-def atomic_writer(path) -> Iterator[BinaryIO]:
+def atomic_writer(path, mode: int = 0o666) -> Iterator[BinaryIO]:
     """A binary file whose content replaces ``path`` when the block ends without an error.
 
     The parent directories are made if missing. The temporary file (``.{name}.{random}.tmp``
-    in the same directory) gets the permissions a plain ``open`` would give; it is removed
-    if the block raises.
+    in the same directory) is created with permissions ``mode`` less the umask (``0o666``: what
+    a plain ``open`` gives; ``0o600`` for what only its owner may read); it is removed if
+    the block raises.
 
     Examples
     --------
@@ -39,7 +40,7 @@ def atomic_writer(path) -> Iterator[BinaryIO]:
     while True:
         tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
         try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
             break
         except FileExistsError:
             continue
@@ -64,9 +65,9 @@ def _fsync_directory(directory: Path) -> None:
         os.close(fd)
 
 
-def write_atomic(path, data: bytes) -> None:
+def write_atomic(path, data: bytes, mode: int = 0o666) -> None:
     """Write ``data`` to ``path`` through :func:`atomic_writer`: the old file or the new one, never half."""
-    with atomic_writer(path) as f:
+    with atomic_writer(path, mode) as f:
         f.write(data)
 
 

@@ -146,3 +146,15 @@ def test_the_writer_fsyncs_the_file_and_then_the_directory(tmp_path, monkeypatch
     monkeypatch.setattr(os, "fsync", fsync)
     write_atomic(tmp_path / "a", b"x")
     assert synced == [False, True]
+
+
+def test_write_atomic_can_keep_a_file_to_its_owner(tmp_path):
+    private, plain = tmp_path / "state.bin", tmp_path / "model.slh"
+    old = os.umask(0o022)
+    try:
+        write_atomic(private, b"x", mode=0o600)
+        write_atomic(plain, b"y")
+    finally:
+        os.umask(old)
+    assert private.stat().st_mode & 0o777 == 0o600
+    assert plain.stat().st_mode & 0o777 == 0o644
