@@ -91,7 +91,7 @@ class Learner:
         self.stats = Stats(self.metrics)
         self._lock = threading.Lock()  # guards the learner state against the queryable threads
         self.encoding: dict | None = None
-        self.learner = None  # ShardLearner | ContextLearner
+        self.learner = None  # CodeLearners | ContextLearner
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
         self._rows = np.zeros((0, 0), np.float32)  # the batch's rows, kept between batches (see _stack_rows)
         self._published = b""
