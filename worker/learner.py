@@ -36,10 +36,8 @@ log = logging.getLogger(__name__)
 
 _MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at most
 # a batch stops taking messages at this many payload bytes (about five of a b=4 fleet's
-# ~6 MB messages). Larger batches cost more CPU a row, not less: a fleet whose learners took
-# batches of up to 256 MB spent 21 to 23 CPU s on 1.5M labelled points, with 32 MB 13.5 to
-# 15 s (and a shard learning in-process, 3.5 against 2.9 s per 1M rows, 400k rows a batch
-# against 25k): the shuffled pass over a slot's rows then reads them from memory, not cache
+# ~6 MB messages). Larger batches cost more CPU a row, not less: the shuffled pass over a
+# slot's rows then reads them from memory, not cache (docs/BENCHMARKS.md)
 _MAX_BATCH_BYTES = 32 << 20
 
 LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
@@ -285,7 +283,7 @@ class Learner:
 
     def _stack_rows(self, blocks: list) -> np.ndarray:
         """The rows of a batch in one float32 array, in a buffer that outlives the batch: a
-        fresh array of ~100 MB a batch faulted its pages in anew, at times for 100 to 240 ms."""
+        fresh array of ~100 MB a batch faults its pages in anew, a stall of a tenth of a second or more."""
         n, d = sum(len(b) for b in blocks), blocks[0].shape[1]
         if any(b.shape[1] != d for b in blocks):
             raise ValueError("the rows of a batch differ in width")

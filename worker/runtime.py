@@ -35,8 +35,8 @@ _KEPT_ALLOCATION = 1 << 30  # arrays below this come from the heap, which keeps 
 def reuse_freed_memory() -> bool:
     """Let each cloud's arrays reuse the memory the last cloud's freed, instead of mapping
     fresh pages that fault in one by one. glibc's malloc maps large blocks apart and unmaps
-    them on free, and returns the heap's free top to the kernel; a 100k-point scan then
-    faulted about 10,000 pages (some 15 ms of its 170 on this project's 2-core machine).
+    them on free, and returns the heap's free top to the kernel, so that a 100k-point scan
+    faults some 10,000 pages anew (docs/BENCHMARKS.md).
     Here the heap serves blocks up to 1 GiB and is never trimmed: the process keeps its
     peak memory. Returns False (and changes nothing) where the C library is not glibc."""
     name = ctypes.util.find_library("c")
