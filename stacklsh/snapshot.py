@@ -35,7 +35,7 @@ def model_to_bytes(model) -> bytes:
 
     check_is_fitted(model)
     fitted = {k: getattr(model, k) for k in _FITTED}
-    if model.stacked:
+    if model.serves_stacked:  # a stacked model before its first context rows has no final classifier
         fitted.update({k: getattr(model, k) for k in _STACKED})
     doc = {
         "format": FORMAT,
@@ -67,7 +67,7 @@ def model_from_bytes(data: bytes):
             check_revision(model.features, doc.get("feature_revision", 1))  # snapshots before revisions: 1
         except ValueError as exc:
             raise SnapshotError(str(exc)) from None
-        keys = _FITTED + (_STACKED if model.stacked else ())
+        keys = _FITTED + (_STACKED if model.stacked and "final_coef_" in doc["fitted"] else ())
         for k in keys:
             setattr(model, k, doc["fitted"][k])
         if doc["table"]["kind"] != model.local:

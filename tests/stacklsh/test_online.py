@@ -79,3 +79,20 @@ def test_partial_fit_refuses_tables_it_cannot_learn_online():
     points, labels = street_scene(2000, seed=1)
     with pytest.raises(ValueError, match="linear local learners"):
         StackedLSHClassifier(local="knn", **PARAMS).partial_fit(points, labels, classes=np.arange(5))
+
+
+def test_a_fleet_model_without_its_context_part_saves_and_loads():
+    from stacklsh.snapshot import model_from_bytes, model_to_bytes
+
+    points, labels = street_scene(4000, seed=8)
+    model = StackedLSHClassifier(**PARAMS)
+    model.classes_ = np.arange(5)
+    encoding = model.init_encoding(model.compute_features(points)[0]).encoding()
+    codes = CodeLearners(encoding)
+    rows = model.training_rows(points, labels)
+    codes.learn(rows.codes, rows.X, labels.astype(np.int64), rows.folds)
+    local_only = parts.assemble(encoding, {0: codes.part()})[0]
+    assert local_only.stacked and not local_only.serves_stacked
+    loaded = model_from_bytes(model_to_bytes(local_only))
+    assert not loaded.serves_stacked
+    np.testing.assert_array_equal(loaded.predict(points), local_only.predict(points))
