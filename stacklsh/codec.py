@@ -98,7 +98,10 @@ def decode_array(m, name: str = "array", *, kind: str | None = None, ndim: int |
         raise CodecError(f"{name}: shape {shape} of {dtype} is over the {MAX_ARRAY_BYTES:,} byte limit", "too_large")
     if expected != len(data):
         raise CodecError(f"{name}: {len(data):,} bytes do not make shape {shape} of {dtype}", "shape")
-    a = np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        a = np.frombuffer(data, dtype=dtype).reshape(shape)
+    except ValueError as exc:  # an empty array of a shape numpy cannot make, e.g. 2**63 x 0
+        raise CodecError(f"{name}: shape {shape} cannot be made: {exc}", "shape") from None
     return a.copy() if copy else a
 
 

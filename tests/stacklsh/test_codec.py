@@ -158,3 +158,10 @@ def test_write_atomic_can_keep_a_file_to_its_owner(tmp_path):
         os.umask(old)
     assert private.stat().st_mode & 0o777 == 0o600
     assert plain.stat().st_mode & 0o777 == 0o644
+
+
+def test_an_empty_array_of_a_shape_numpy_cannot_make_is_refused():
+    for shape in ([2**63, 0], [0, 2**62]):
+        with pytest.raises(CodecError, match="cannot be made") as refused:
+            decode_array({"dtype": "<f4", "shape": shape, "data": b""})
+        assert refused.value.reason == "shape"
