@@ -1,5 +1,12 @@
 """Class tables shared by the core, the trainer and the fleet.
 
+A :class:`ClassTable` names a model's classes and maps them to the codes of the files they
+come from and go to: each class *reads* one or more source codes (LAS classification codes,
+or a PLY/PCD label field) and *writes* one; the codes it *ignores* mean "not labelled" (255:
+the point shapes features and context but is never trained on). Labels on the bus and over
+HTTP are indices into the table. A table travels as a plain map (:meth:`ClassTable.to_doc`),
+in a model's parameters and so in its snapshots and its fleet's encoding.
+
 ASPRS codes
 -----------
 ``stacklsh classify ... --out out.las`` writes each point's class into the LAS
@@ -24,13 +31,174 @@ the first user-definable code (64-255). Point formats 0-5 keep the class in 5 bi
 :func:`stacklsh.io.write_las`).
 """
 
-#: The five Oakland 3-D classes, in the index order the project uses everywhere.
-OAKLAND_CLASSES = ("vegetation", "wire", "pole", "ground", "facade")
+from __future__ import annotations
 
-#: ASPRS LAS classification code of each class, indexed like :data:`OAKLAND_CLASSES`:
-#: vegetation 5 (high vegetation), wire 14 (wire - conductor), pole 64 (user definable:
-#: ASPRS has no pole class), ground 2, facade 6 (building).
-ASPRS_CODE_OF_CLASS = (5, 14, 64, 2, 6)
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
 
 #: Label value meaning "geometry only": the point shapes features and context but is never trained on.
 UNLABELLED = 255
+
+#: The ASPRS standard point classes of LAS 1.4 R15 (codes 19-63 reserved, 64-255 user definable).
+ASPRS_STANDARD_CLASSES = {
+    0: "never classified", 1: "unclassified", 2: "ground", 3: "low vegetation", 4: "medium vegetation",
+    5: "high vegetation", 6: "building", 7: "low point (noise)", 8: "model key-point", 9: "water", 10: "rail",
+    11: "road surface", 12: "overlap", 13: "wire - guard (shield)", 14: "wire - conductor (phase)",
+    15: "transmission tower", 16: "wire-structure connector", 17: "bridge deck", 18: "high noise",
+}
+
+#: ASPRS codes that mean "not labelled" unless a table says otherwise: never classified, unclassified
+ASPRS_UNLABELLED = (0, 1)
+
+
+@dataclass(frozen=True)
+class ClassSpec:
+    """One class: its name, the source codes read as it, the code written for it."""
+
+    name: str
+    reads: tuple[int, ...]
+    writes: int
+
+
+@dataclass(frozen=True)
+class ClassTable:
+    """A model's classes, in index order, and the codes they read, write and ignore.
+
+    Examples
+    --------
+    >>> table = ClassTable.from_doc({"classes": [{"name": "ground", "reads": [2, 11]}, {"name": "building", "reads": [6]}]})
+    >>> table.names, table.labels_of([2, 11, 6, 1]).tolist(), table.codes_of([0, 1, 255]).tolist()
+    (('ground', 'building'), [0, 0, 1, 255], [2, 6, 1])
+    """
+
+    classes: tuple[ClassSpec, ...]
+    ignore: tuple[int, ...] = ASPRS_UNLABELLED
+
+    def __post_init__(self):
+        if not 1 <= len(self.classes) < UNLABELLED:
+            raise ValueError(f"a class table needs 1 to {UNLABELLED - 1} classes, got {len(self.classes)}")
+        seen: dict[int, str] = {c: "ignore" for c in self.ignore}
+        if len(seen) != len(self.ignore):
+            raise ValueError(f"ignore lists a code twice: {list(self.ignore)}")
+        names, written = set(), {}
+        for spec in self.classes:
+            if not isinstance(spec.name, str) or not spec.name.strip() or spec.name in names:
+                raise ValueError(f"class names must be distinct, non-empty strings; {spec.name!r} is not")
+            names.add(spec.name)
+            for code in (*spec.reads, spec.writes):
+                if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code <= 255:
+                    raise ValueError(f"class {spec.name!r}: codes are integers 0..255, got {code!r}")
+            if not spec.reads:
+                raise ValueError(f"class {spec.name!r} reads no code")
+            for code in spec.reads:
+                if code in seen:
+                    raise ValueError(f"code {code} is read by {spec.name!r} and {seen[code]!r}: a code means one class")
+                seen[code] = spec.name
+            if spec.writes in written:
+                raise ValueError(f"{spec.name!r} and {written[spec.writes]!r} both write code {spec.writes}")
+            written[spec.writes] = spec.name
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.classes)
+
+    @property
+    def writes(self) -> tuple[int, ...]:
+        """The code written for each class, in index order."""
+        return tuple(c.writes for c in self.classes)
+
+    def labels_of(self, codes) -> np.ndarray:
+        """Class indices (uint8; 255 for ignored codes) of source ``codes``; ValueError, naming
+        them, for codes the table neither reads nor ignores."""
+        codes = np.asarray(codes)
+        if codes.size and (codes.min() < 0 or codes.max() > 255):
+            raise ValueError(f"codes must lie in 0..255, got {int(codes.min())}..{int(codes.max())}")
+        lookup = np.full(256, -1, np.int16)
+        lookup[list(self.ignore)] = UNLABELLED
+        for index, spec in enumerate(self.classes):
+            lookup[list(spec.reads)] = index
+        labels = lookup[codes.astype(np.int64)]
+        if (labels < 0).any():
+            unknown = sorted(int(c) for c in np.unique(codes[labels < 0]))
+            raise ValueError(f"codes {unknown} are neither read by a class nor ignored ({self.describe_codes(unknown)}); add them to the table or to ignore")
+        return labels.astype(np.uint8)
+
+    def codes_of(self, labels) -> np.ndarray:
+        """The code written for each class index (uint8); 255 (not labelled) writes 1 (ASPRS
+        "unclassified") unless the table reads 1 as a class, then its first ignored code."""
+        labels = np.asarray(labels)
+        if labels.size and (labels.min() < 0 or (labels.max() >= len(self) and labels.max() != UNLABELLED)):
+            raise ValueError(f"labels must be class indices 0..{len(self) - 1} or {UNLABELLED}")
+        read = {c for spec in self.classes for c in spec.reads}
+        lookup = np.full(256, 1 if 1 not in read or not self.ignore else self.ignore[0], np.uint8)
+        lookup[: len(self)] = self.writes
+        return lookup[labels.astype(np.int64)]
+
+    @staticmethod
+    def describe_codes(codes) -> str:
+        return ", ".join(f"{c} {ASPRS_STANDARD_CLASSES.get(c, 'user definable' if c >= 64 else 'reserved')}" for c in codes)
+
+    def to_doc(self) -> dict:
+        """The table as a plain map (lists, ints, strings): what models and files carry."""
+        return {"classes": [{"name": c.name, "reads": list(c.reads), "writes": c.writes} for c in self.classes], "ignore": list(self.ignore)}
+
+    @classmethod
+    def from_doc(cls, doc) -> ClassTable:
+        """A table from its map (:meth:`to_doc`; ``writes`` defaults to the first code read,
+        ``reads`` to the code written, ``ignore`` to ASPRS 0 and 1); ValueError saying what is wrong."""
+        if isinstance(doc, ClassTable):
+            return doc
+        if not isinstance(doc, Mapping) or not isinstance(doc.get("classes"), list):
+            raise ValueError("a class table is a map with a list of classes: {classes: [{name, reads, writes}, ...], ignore: [...]}")
+        unknown = set(doc) - {"classes", "ignore"}
+        if unknown:
+            raise ValueError(f"unknown fields in the class table: {sorted(map(str, unknown))}")
+        specs = []
+        for i, c in enumerate(doc["classes"]):
+            if isinstance(c, str):
+                raise ValueError(f"class {i} ({c!r}): give its codes, e.g. {{name: {c}, reads: [2]}}")
+            if not isinstance(c, Mapping) or "name" not in c or not ({"reads", "writes"} & set(c)):
+                raise ValueError(f"class {i}: needs a name and its codes (reads and/or writes), got {c!r}")
+            extra = set(c) - {"name", "reads", "writes"}
+            if extra:
+                raise ValueError(f"class {i} ({c.get('name')!r}): unknown fields {sorted(map(str, extra))}")
+            reads = c.get("reads", [c.get("writes")])
+            reads = [reads] if isinstance(reads, int) else reads
+            if not isinstance(reads, list | tuple):
+                raise ValueError(f"class {c['name']!r}: reads must be a list of codes")
+            specs.append(ClassSpec(c["name"], tuple(reads), c.get("writes", reads[0] if reads else None)))
+        ignore = doc.get("ignore", list(ASPRS_UNLABELLED))
+        if not isinstance(ignore, list | tuple) or not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 255 for x in ignore):
+            raise ValueError(f"ignore must be a list of codes 0..255, got {ignore!r}")
+        return cls(tuple(specs), tuple(ignore))
+
+    @classmethod
+    def from_codes(cls, codes) -> ClassTable:
+        """The ASPRS standard classes present among ``codes`` (a user-definable or reserved
+        code becomes a class named after it), each reading and writing its own code; ASPRS 0
+        and 1 are ignored."""
+        present = sorted(int(c) for c in np.unique(np.asarray(codes)) if int(c) not in ASPRS_UNLABELLED)
+        if not present:
+            raise ValueError("no labelled point: every code is 0 (never classified) or 1 (unclassified)")
+        return cls(tuple(ClassSpec(ASPRS_STANDARD_CLASSES.get(c, f"code {c}"), (c,), c) for c in present))
+
+
+#: The five Oakland 3-D classes, in the index order the project uses everywhere; as written to
+#: LAS: vegetation 5 (high vegetation; reads low, medium and high), wire 14 (wire - conductor;
+#: reads guard and conductor), pole 64 (user definable: ASPRS has no pole class), ground 2
+#: (reads road surface too), facade 6 (building).
+OAKLAND_TABLE = ClassTable((
+    ClassSpec("vegetation", (3, 4, 5), 5), ClassSpec("wire", (13, 14), 14), ClassSpec("pole", (64,), 64),
+    ClassSpec("ground", (2, 11), 2), ClassSpec("facade", (6,), 6),
+))
+
+#: The names of :data:`OAKLAND_TABLE`'s classes.
+OAKLAND_CLASSES = OAKLAND_TABLE.names
+
+#: ASPRS LAS classification code of each class, indexed like :data:`OAKLAND_CLASSES`.
+ASPRS_CODE_OF_CLASS = OAKLAND_TABLE.writes

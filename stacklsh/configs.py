@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.model import StackedLSHClassifier
 
 #: local learner and stacking of each method of Table 1 that is a configuration of the estimator
@@ -39,7 +40,8 @@ TUNED = {
 
 
 def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
-    """The estimator of a Table 1 ``method`` with ``bits`` hash bits over feature set ``features``.
+    """The estimator of a Table 1 ``method`` with ``bits`` hash bits over feature set ``features``,
+    for Oakland's five classes unless ``class_table`` says otherwise.
 
     Examples
     --------
@@ -51,7 +53,7 @@ def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHC
     if features not in TUNED:
         raise ValueError(f"unknown feature set {features!r}: expected one of {', '.join(TUNED)}")
     local, stacked = METHODS[method]
-    params = dict(bits=bits, local=local, features=features, stacked=stacked, **TUNED[features])
+    params = dict(bits=bits, local=local, features=features, stacked=stacked, class_table=OAKLAND_TABLE.to_doc(), **TUNED[features])
     params.update(overrides)
     return StackedLSHClassifier(**params)
 

@@ -16,7 +16,7 @@ from sklearn.svm import LinearSVC
 from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.arrays import scatter_rows
-from stacklsh.classes import UNLABELLED
+from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import COLUMN_RADII, context_features, context_scores
 from stacklsh.features import FEATURE_REVISIONS, FEATURE_SETS, FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
 from stacklsh.grid import GridCache
@@ -184,6 +184,10 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         Seeds the hyperplanes and the folds.
     n_jobs : int, default=2
         Threads for the local fits.
+    class_table : dict or None, default=None
+        The classes, as a :class:`~stacklsh.classes.ClassTable` map (``to_doc()``): a name per
+        class and the codes it reads and writes. Labels are indices into it. None: classes
+        are the indices 0 .. max label.
 
     Attributes
     ----------
@@ -226,6 +230,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         class_weight=None,
         random_state=0,
         n_jobs=2,
+        class_table=None,
     ):
         self.bits = bits
         self.hamming_radius = hamming_radius
@@ -245,6 +250,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.class_weight = class_weight
         self.random_state = random_state
         self.n_jobs = n_jobs
+        self.class_table = class_table
 
     def validate_params(self) -> None:
         """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
@@ -255,6 +261,10 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         _check_int(self, "min_code_points", 1)
         _check_int(self, "random_state", 0)
         _check_int(self, "n_jobs", 1)
+        if self.class_table is not None:
+            if not isinstance(self.class_table, dict):
+                raise TypeError(f"class_table must be a class table map (ClassTable.to_doc()) or None, got {type(self.class_table).__name__}")
+            ClassTable.from_doc(self.class_table)  # ValueError saying what is wrong
         _check_option(self, "local", tuple(TABLES))
         _check_option(self, "features", FEATURE_SETS)
         _check_option(self, "final", ("svm", "logistic"))
@@ -268,6 +278,16 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             raise TypeError(f"context_radii must be a tuple or list of floats, got {self.context_radii!r}")
         for r in self.context_radii:
             _check_positive("a context_radii entry", r)
+
+    # -- classes -------------------------------------------------------------------------
+    def classes_table(self) -> ClassTable | None:
+        """The :class:`~stacklsh.classes.ClassTable` of ``class_table``, or None."""
+        return None if self.class_table is None else ClassTable.from_doc(self.class_table)
+
+    def class_names(self) -> list[str]:
+        """The name of each class, by index: the class table's, else the index itself."""
+        table = self.classes_table()
+        return list(table.names) if table is not None else [str(i) for i in getattr(self, "classes_", [])]
 
     # -- features ------------------------------------------------------------------------
     def compute_features(self, points):
@@ -301,7 +321,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         if train.sum() == 0:
             raise ValueError("no labelled point to train on (every label is 255)")
         y = labels[train]
-        self.classes_ = np.arange(int(y.max()) + 1)
+        self.classes_ = np.arange(int(y.max()) + 1) if self.class_table is None else np.arange(len(self.class_table["classes"]))
+        if y.max() >= len(self.classes_):
+            raise ValueError(f"label {int(y.max())} is not one of the {len(self.classes_)} classes of the class table")
         self.init_encoding(F)
         rows = self.training_rows(points, labels, point_features=F)
         train_codes = rows.codes[train]
@@ -416,8 +438,10 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         points, labels = check_cloud(points, labels)
         if first:
             self.validate_params()
+            if classes is None and self.class_table is not None:
+                classes = np.arange(len(self.class_table["classes"]))
             if classes is None:
-                raise ValueError("classes= is required on the first call to partial_fit")
+                raise ValueError("classes= (or a class_table) is required on the first call to partial_fit")
             if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
                 raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
         if self.local != "svm":

@@ -31,6 +31,7 @@ at 2.4e6 m is 0.25 m; :func:`centred_float32` subtracts a whole-metre centre fir
 so that a tile of up to 2 km keeps its coordinates to better than 0.1 mm.
 """
 
+from stacklsh.io.classes import ClassTableError, read_class_table
 from stacklsh.io.common import CloudFormatError, PointCloud, centred_float32
 from stacklsh.io.dispatch import SUPPORTED_SUFFIXES, read_cloud
 from stacklsh.io.files import atomic_writer, read_file, write_atomic
@@ -41,10 +42,12 @@ from stacklsh.io.ply import read_ply, write_ply
 
 __all__ = [
     "SUPPORTED_SUFFIXES",
+    "ClassTableError",
     "CloudFormatError",
     "PointCloud",
     "atomic_writer",
     "centred_float32",
+    "read_class_table",
     "read_cloud",
     "read_file",
     "read_las",
