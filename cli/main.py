@@ -188,6 +188,7 @@ def cmd_learner(args) -> int:
 
 def cmd_hasher(args) -> int:
     from stacklsh.configs import FLEET, Config
+    from stacklsh.io import read_class_table
     from worker.bus import Keys, open_session, parse_fraction
     from worker.hasher import Hasher
     from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
@@ -200,7 +201,8 @@ def cmd_hasher(args) -> int:
     member, members = parse_fraction(s.member, "--member")
     # the fleet's configuration, with the settings tuned for the feature set asked for
     config = Config(FLEET.method, FLEET.bits if s.bits is None else s.bits, s.features or FLEET.features)
-    params = config.estimator().get_params()
+    overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
+    params = config.estimator(**overrides).get_params()
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, workers=s.workers).run(stop)
     return 0
@@ -240,6 +242,11 @@ def cmd_up(args) -> int:
         extra += ["--bits", str(s.bits)]
     if s.features is not None:
         extra += ["--features", s.features]
+    if s.classes is not None:
+        from stacklsh.io import read_class_table
+
+        read_class_table(s.classes)  # a bad file is refused here, not by every hasher
+        extra += ["--classes", str(Path(s.classes).resolve())]
     if s.model and not Path(s.model).is_file():
         raise FileNotFoundError(f"no model file {s.model}")
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base)
@@ -247,6 +254,17 @@ def cmd_up(args) -> int:
     print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
     with stop_on_signals() as stop:
         return supervisor.run(children, stop)
+
+
+def cmd_info(args) -> int:
+    import json
+
+    from stacklsh.snapshot import load_model
+    from trainer.describe import describe_model, format_description
+
+    doc = describe_model(load_model(args.model))
+    print(json.dumps(doc, indent=2) if args.json else format_description(doc))
+    return 0
 
 
 def cmd_publish_model(args) -> int:
@@ -316,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
     p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: 8)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")
+    p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet (env STACKLSH_CLASSES; default: Oakland's five)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
@@ -342,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="threads labelling scans at once; one of them also learns the labelled clouds, one at a time (env STACKLSH_WORKERS; default: 2)")
     p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding (env STACKLSH_BITS)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
+    p.add_argument("--classes", help="the class table (YAML or JSON) if this hasher proposes the fleet's encoding (env STACKLSH_CLASSES)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)
@@ -350,6 +370,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--http", help="HOST:PORT (env STACKLSH_GATEWAY_HOST and STACKLSH_GATEWAY_PORT; default: 127.0.0.1:8000)")
     _session_args(p)
     p.set_defaults(func=cmd_gateway)
+
+    p = sub.add_parser("info", help="what a model is: its configuration, classes and codes", description="Print a model snapshot's configuration, feature set, class table (names and the codes each class reads and writes) and what it has learned; --json for the same as JSON.")
+    p.add_argument("model", help="the model snapshot")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("publish-model", help="bootstrap a running fleet with a trained model", description="Put a model from `stacklsh train` on the bus; every learner takes its part of it.")
     p.add_argument("model", help="the model snapshot")

@@ -53,6 +53,17 @@ class PartAge(BaseModel):
     age_s: float
 
 
+class ClassEntry(BaseModel):
+    name: str
+    reads: list[int]
+    writes: int | None
+
+
+class ClassTableDoc(BaseModel):
+    classes: list[ClassEntry]
+    ignore: list[int]
+
+
 class ModelInfo(BaseModel):
     """The live model; the encoding's parameters appear once an encoding part has arrived."""
 
@@ -68,7 +79,8 @@ class ModelInfo(BaseModel):
     points_learned: int
     stacked: bool
     parts: dict[str, PartAge] = Field(description="shard/<i> and context: version and age of each part")
-    classes: list[str]
+    classes: list[str] = Field(description="the name of each class, by index: labels are indices into it")
+    class_table: ClassTableDoc = Field(description="each class's name and the codes it reads (from files) and writes, and the codes read as not labelled")
 
 
 class Health(BaseModel):

@@ -289,6 +289,28 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         table = self.classes_table()
         return list(table.names) if table is not None else [str(i) for i in getattr(self, "classes_", [])]
 
+    def describe(self) -> dict:
+        """What this model is, as plain data: its configuration, feature set and revision,
+        class table (names and the codes each class reads and writes) and, once fitted, what
+        it has learned."""
+        table = self.classes_table()
+        doc = {
+            "method": {"local": self.local, "bits": self.bits, "hamming_radius": self.hamming_radius, "folds": self.folds, "stacked": self.stacked},
+            "features": {"set": self.features, "revision": FEATURE_REVISIONS[self.features]},
+            "classes": [{"index": i, "name": name} for i, name in enumerate(self.class_names())],
+            "ignore": list(table.ignore) if table is not None else [],
+        }
+        if table is not None:
+            for entry, spec in zip(doc["classes"], table.classes, strict=True):
+                entry.update(reads=list(spec.reads), writes=spec.writes)
+        if hasattr(self, "classes_"):
+            doc["features"]["per_point"] = int(self.n_point_features_)
+            doc["learned"] = {
+                "points": int(getattr(self, "points_learned_", 0)), "codes_populated": int((self.slot_of_code_ > 0).sum()) if hasattr(self, "slot_of_code_") else 0,
+                "codes": 1 << self.bits, "final_classifier": self.serves_stacked,
+            }
+        return doc
+
     # -- features ------------------------------------------------------------------------
     def compute_features(self, points):
         """Raw (unscaled) features of every point of a cloud, and the feature report."""

@@ -122,6 +122,8 @@ class Assembler:
         if enc:
             p = enc["params"]
             doc.update(bits=p["bits"], hamming_radius=p["hamming_radius"], folds=p["folds"], features=p["features"], n_classes=enc["n_classes"])
+            if p.get("class_table") is not None:
+                doc["class_table"] = p["class_table"]
         if model is not None:
             doc.update(
                 codes_populated=int((model.slot_of_code_ > 0).sum()), points_learned=int(model.points_learned_),

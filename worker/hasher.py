@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
-        n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
+        n_classes: int | None = None, scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
         workers: int = 2,
     ):
         if workers < 1:
@@ -53,7 +53,9 @@ class Hasher:
         self.member, self.members = member, members
         self.ident = f"{member}-of-{members}"
         self.params = params or FLEET.estimator().get_params()  # a fresh fleet's estimator
-        self.n_classes = n_classes
+        # the classes of the class table the estimator carries (Oakland's without one)
+        table = self.params.get("class_table")
+        self.n_classes = n_classes or (len(table["classes"]) if table else len(OAKLAND_CLASSES))
         self.metrics = Metrics("hasher")
         self.metrics.serve(metrics_port)
         self.stats = Stats(self.metrics)

@@ -62,6 +62,7 @@ class HasherSettings(BusSettings):
     workers: int = Field(default=2, ge=1, description="threads labelling scans at once; one also learns the labelled clouds")
     bits: int | None = None
     features: str | None = None
+    classes: str | None = None
     metrics_port: int | None = None
 
 
@@ -75,6 +76,7 @@ class UpSettings(_Settings):
     hashers: int = Field(default=1, ge=1)
     bits: int | None = None
     features: str | None = None
+    classes: str | None = None
     metrics_base: int = 9101
 
 

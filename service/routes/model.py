@@ -10,13 +10,16 @@ from service.schemas import ModelInfo
 router = APIRouter(prefix="/v1", tags=["model"])
 
 
-def class_names(n: int | None) -> list[str]:
-    """Oakland's class names for its class count, else ``class_<i>``."""
-    from stacklsh.classes import OAKLAND_CLASSES
+def class_table(info: dict) -> dict:
+    """The fleet's class table, from its encoding: Oakland's before there is one or when it
+    carries none, ``class_<i>`` for a class count without a table."""
+    from stacklsh.classes import OAKLAND_TABLE
 
-    if n is None or n == len(OAKLAND_CLASSES):
-        return list(OAKLAND_CLASSES)
-    return [f"class_{i}" for i in range(n)]
+    table = info.pop("class_table", None)
+    n = info.get("n_classes")
+    if table is None and n is not None and n != len(OAKLAND_TABLE):
+        return {"classes": [{"name": f"class_{i}", "reads": [], "writes": None} for i in range(n)], "ignore": []}
+    return table or OAKLAND_TABLE.to_doc()
 
 
 @router.get(
@@ -25,5 +28,7 @@ def class_names(n: int | None) -> list[str]:
 )
 def model_info(gateway: GatewayDep) -> dict:
     info = gateway.assembler.info()
-    info["classes"] = class_names(info.get("n_classes"))
+    table = class_table(info)
+    info["classes"] = [c["name"] for c in table["classes"]]
+    info["class_table"] = table
     return info

@@ -1,0 +1,24 @@
+"""``stacklsh info``: a model's description (:meth:`StackedLSHClassifier.describe
+<stacklsh.model.StackedLSHClassifier.describe>`) as text."""
+
+from __future__ import annotations
+
+
+def format_description(doc: dict) -> str:
+    """The description as a few lines and a class table, for a terminal."""
+    m, f = doc["method"], doc["features"]
+    lines = [
+        f"method: {'stacked ' if m['stacked'] else ''}LSH {m['local']}, b={m['bits']}, h={m['hamming_radius']}, {m['folds']} folds",
+        f"features: {f['set']} (revision {f['revision']}" + (f", {f['per_point']} per point)" if "per_point" in f else ")"),
+    ]
+    if "learned" in doc:
+        learned = doc["learned"]
+        lines.append(f"learned: {learned['points']:,} labelled points, {learned['codes_populated']} of {learned['codes']} codes populated"
+                     + ("" if learned["final_classifier"] else ", no final classifier yet"))
+    lines.append(f"classes ({len(doc['classes'])}):")
+    for c in doc["classes"]:
+        codes = f"  reads {', '.join(map(str, c['reads']))}  writes {c['writes']}" if "reads" in c else ""
+        lines.append(f"  {c['index']:>3}  {c['name']:<24}{codes}")
+    if doc["ignore"]:
+        lines.append(f"ignored codes (not labelled): {', '.join(map(str, doc['ignore']))}")
+    return "\n".join(lines)
