@@ -25,32 +25,45 @@ vegetation 5, wire 14, pole 64, ground 2, facade 6); :func:`write_ply` writes a
 binary PLY of double x, y, z and a uchar label. Both, and every other file the project
 writes, go through :func:`atomic_writer` (:mod:`~stacklsh.io.files`).
 
+Files held in memory (an upload): :func:`read_las_bytes` and :func:`read_ply_bytes` read
+them as the path readers do, and refuse a declared point count over ``max_points``
+(:class:`TooManyPoints`) before reading the points; :func:`las_bytes_with_classes` and
+:func:`ply_bytes` give the written file as bytes. ``las_bytes_with_classes`` moves a file of
+point format 0-5 to the LAS 1.4 format of :data:`WIDE_POINT_FORMAT` where a code does not
+fit in 5 bits, where :func:`write_las` refuses.
+
 Precision: coordinates are read as float64 and stay so in :attr:`PointCloud.points`.
 Georeferenced coordinates (x ~ 1e5..1e6 m) lose decimetres in float32, whose spacing
 at 2.4e6 m is 0.25 m; :func:`centred_float32` subtracts a whole-metre centre first,
 so that a tile of up to 2 km keeps its coordinates to better than 0.1 mm.
 """
 
-from stacklsh.io.common import CloudFormatError, PointCloud, centred_float32
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, centred_float32
 from stacklsh.io.dispatch import SUPPORTED_SUFFIXES, read_cloud
 from stacklsh.io.files import atomic_writer, read_file, write_atomic
-from stacklsh.io.las import read_las, write_las
+from stacklsh.io.las import WIDE_POINT_FORMAT, las_bytes_with_classes, read_las, read_las_bytes, write_las
 from stacklsh.io.npy import read_npy
 from stacklsh.io.pcd import read_pcd
-from stacklsh.io.ply import read_ply, write_ply
+from stacklsh.io.ply import ply_bytes, read_ply, read_ply_bytes, write_ply
 
 __all__ = [
     "SUPPORTED_SUFFIXES",
+    "WIDE_POINT_FORMAT",
     "CloudFormatError",
     "PointCloud",
+    "TooManyPoints",
     "atomic_writer",
     "centred_float32",
     "read_cloud",
+    "las_bytes_with_classes",
+    "ply_bytes",
     "read_file",
     "read_las",
+    "read_las_bytes",
     "read_npy",
     "read_pcd",
     "read_ply",
+    "read_ply_bytes",
     "write_atomic",
     "write_las",
     "write_ply",

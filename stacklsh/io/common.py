@@ -39,6 +39,20 @@ class CloudFormatError(ValueError):
         super().__init__(f"{Path(path).name}: {where}{message}")
 
 
+class TooManyPoints(CloudFormatError):
+    """A file whose header declares more points than the reader was asked to take.
+
+    Attributes
+    ----------
+    count, limit : int
+        The declared point count and the limit.
+    """
+
+    def __init__(self, path, count: int, limit: int):
+        super().__init__(path, f"{count:,} points is over the limit of {limit:,} per cloud")
+        self.count, self.limit = count, limit
+
+
 @dataclass(frozen=True, eq=False)
 class PointCloud:
     """A point cloud as read from a file.

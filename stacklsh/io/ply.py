@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points, integral_column
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, integral_column
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.text import load_table, text_line_mapper
 
@@ -170,11 +170,24 @@ def read_ply(path) -> PointCloud:
         data = path.read_bytes()
     except OSError as exc:
         raise CloudFormatError(path, f"cannot read file ({exc.strerror or exc})") from None
+    return _read_ply_data(path, data)
+
+
+def read_ply_bytes(data: bytes, name: str = "cloud.ply", *, max_points: int | None = None) -> PointCloud:
+    """Read a PLY file held in memory, as :func:`read_ply` reads one on disk (``source`` is
+    ``name``, which names it in messages); ``max_points`` refuses (:class:`TooManyPoints`)
+    a larger vertex count before the vertices are read."""
+    return _read_ply_data(Path(name), bytes(data), max_points=max_points)
+
+
+def _read_ply_data(path: Path, data: bytes, *, max_points: int | None = None) -> PointCloud:
     fmt, elements, n_header_lines, body_start = _parse_ply_header(path, data)
     index = next((i for i, e in enumerate(elements) if e.name == "vertex"), None)
     if index is None:
         raise CloudFormatError(path, "PLY header has no 'element vertex' line")
     vertex = elements[index]
+    if max_points is not None and vertex.count > max_points:
+        raise TooManyPoints(path, vertex.count, max_points)
     names = [name for name, _, _ in vertex.props]
     for axis in "xyz":
         if axis not in names:
@@ -273,6 +286,13 @@ def write_ply(path, points, labels) -> None:
     ValueError
         Points not (N, 3), labels not N integers in [0, 255].
     """
+    data = ply_bytes(points, labels)
+    with atomic_writer(path) as out:
+        out.write(data)
+
+
+def ply_bytes(points, labels) -> bytes:
+    """The file :func:`write_ply` writes, as bytes."""
     from stacklsh.classes import OAKLAND_CLASSES
 
     points = np.asarray(points)
@@ -290,9 +310,7 @@ def write_ply(path, points, labels) -> None:
         f"comment label: {classes}\nelement vertex {len(points)}\n"
         "property double x\nproperty double y\nproperty double z\nproperty uchar label\nend_header\n"
     )
-    with atomic_writer(path) as out:
-        out.write(header.encode("ascii"))
-        out.write(records.tobytes())
+    return header.encode("ascii") + records.tobytes()
 
 
 def _check_labels(labels: np.ndarray, n: int) -> np.ndarray:

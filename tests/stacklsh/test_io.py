@@ -10,15 +10,20 @@ from stacklsh.io import (
     SUPPORTED_SUFFIXES,
     CloudFormatError,
     PointCloud,
+    TooManyPoints,
     centred_float32,
+    las_bytes_with_classes,
     read_cloud,
     read_las,
+    read_las_bytes,
     read_npy,
     read_pcd,
     read_ply,
+    read_ply_bytes,
     write_las,
     write_ply,
 )
+from stacklsh.io import ply_bytes as io_ply_bytes  # beside this module's own ply_bytes, an independent writer
 
 
 def write(tmp_path, name, text):
@@ -425,10 +430,10 @@ def test_las_malformed(sample_las, tmp_path):
         "text.las": (b"x y z\n1 2 3\n", r"not a readable LAS/LAZ file \(Invalid file signature"),
         "empty.las": (b"", r"not a readable LAS/LAZ file"),
         "short.las": (data[:100], r"not a readable LAS/LAZ file"),
-        "half.las": (data[: len(data) // 2 + 7], r"not a readable LAS/LAZ file"),
+        "half.las": (data[: len(data) // 2 + 7], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 381,828"),
         "cut.las": (data[: header_size + 30 * 100], r"point data truncated: the header says 25408 points, the file holds 100"),
         "none.las": (data[:header_size], r"the header says 25408 points, the file holds 0"),
-        "broken.las": (data[:header_size] + b"\x00" * 64, r"not a readable LAS/LAZ file"),
+        "broken.las": (data[:header_size] + b"\x00" * 64, r"point data truncated: the header says 25408 points"),
     }
     laz = tmp_path / "whole.laz"
     pytest.importorskip("laspy").read(sample_las).write(laz)
@@ -509,6 +514,40 @@ def test_write_las_legacy_point_format(tmp_path):
     with pytest.raises(CloudFormatError, match=r"^old\.las: LAS point format 3 .* 5 bits .* pole \(64\), given to 2 points"):
         write_las(tmp_path / "poles.las", tmp_path / "old.las", np.array([2, 1, 2, 4, 0], np.uint8))
     assert not (tmp_path / "poles.las").exists()
+
+
+def test_las_bytes_read_like_the_file_and_move_to_format_7_for_poles(tmp_path):
+    laspy = legacy_las(tmp_path / "old.las")
+    data = (tmp_path / "old.las").read_bytes()
+    cloud, las = read_las_bytes(data, "upload.las")
+    on_disk = read_las(tmp_path / "old.las")
+    assert np.array_equal(cloud.points, on_disk.points) and np.array_equal(cloud.labels, on_disk.labels)
+    out, moved_to = las_bytes_with_classes(las, np.array([2, 1, 2, 4, 0], np.uint8))
+    got = laspy.read(__import__("io").BytesIO(out))
+    assert moved_to == 7 and got.header.point_format.id == 7 and str(got.header.version) == "1.4"
+    assert np.asarray(got.classification).tolist() == [64, 14, 64, 6, 5]
+    assert np.array_equal(got.X, laspy.read(tmp_path / "old.las").X)
+    _, las = read_las_bytes(data)
+    assert las_bytes_with_classes(las, np.array([0, 1, 3, 4, 0], np.uint8))[1] is None  # fits: format kept
+    with pytest.raises(TooManyPoints, match="5 points is over the limit of 4"):
+        read_las_bytes(data, max_points=4)
+    with pytest.raises(CloudFormatError, match=r"^upload\.las: point data truncated"):
+        read_las_bytes(data[:-20], "upload.las")  # cut inside a record
+    with pytest.raises(CloudFormatError, match=r"^upload\.las: point data truncated"):
+        read_las_bytes(data[:-34], "upload.las")  # cut at a record boundary (34 bytes a point in format 3)
+
+
+def test_ply_bytes_are_what_write_ply_writes_and_read_back(tmp_path):
+    points, labels = np.array([[1.5, 2.0, 3.0], [4.0, 5.0, 6.25]]), np.array([2, 4], np.uint8)
+    write_ply(tmp_path / "a.ply", points, labels)
+    data = io_ply_bytes(points, labels)
+    assert data == (tmp_path / "a.ply").read_bytes()
+    cloud = read_ply_bytes(data, "upload.ply")
+    assert np.array_equal(cloud.points, points) and cloud.labels.tolist() == [2, 4] and cloud.source == "upload.ply"
+    with pytest.raises(TooManyPoints):
+        read_ply_bytes(data, max_points=1)
+    with pytest.raises(CloudFormatError, match=r"^upload\.ply: binary data truncated"):
+        read_ply_bytes(data[:-3], "upload.ply")
 
 
 # --------------------------------------------------------------------------- centring
