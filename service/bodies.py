@@ -1,17 +1,33 @@
-"""Clouds from HTTP bodies: msgpack, JSON or raw float32, read within the size limit."""
+"""Clouds from HTTP bodies: msgpack, JSON, raw float32, or a LAS/LAZ or PLY file (kept to
+answer with itself), read within the size limit."""
 
 from __future__ import annotations
 
 import base64
 import json
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
-from service.schemas import MSGPACK
+from service.schemas import LAS, LAZ, MSGPACK, PLY
 from service.settings import GatewaySettings
 from stacklsh.codec import encode_array
+from stacklsh.io import (
+    CloudFormatError,
+    TooManyPoints,
+    centred_float32,
+    las_bytes_with_classes,
+    ply_bytes,
+    read_las_bytes,
+    read_ply_bytes,
+)
 from worker.messages import Cloud, MessageError, decode_cloud
+
+#: the file bodies ``POST /v1/classify`` answers in kind
+FILE_TYPES = (LAS, LAZ, PLY)
 
 
 def cloud_from_json(doc) -> dict:
@@ -67,10 +83,58 @@ async def read_body(request: Request, limit: int) -> bytes:
     return bytes(body)
 
 
-async def read_cloud(request: Request, settings: GatewaySettings, *, require_labels: bool, frame: str = "http", seq: int = 0) -> Cloud:
-    """The checked cloud of a request; ``frame`` and ``seq`` name a raw float32 body."""
+@dataclass(frozen=True)
+class FileBody:
+    """A LAS/LAZ or PLY body, kept to answer with the same file, its points labelled."""
+
+    media_type: str
+    points: np.ndarray  # float64 (n, 3), as in the file
+    las: Any = None  # the laspy.LasData of a LAS/LAZ body
+
+    def answer(self, labels: np.ndarray) -> tuple[bytes, str, str | None]:
+        """``(file, media type, note)``: a LAS/LAZ body with its classification set to the
+        ASPRS codes of ``labels`` (the rest of the file kept; the note says when the point
+        format had to change to hold a code), a PLY body as :func:`stacklsh.io.write_ply`
+        writes its points and labels."""
+        if self.las is None:
+            return ply_bytes(self.points, labels), PLY, None
+        before = self.las.point_format.id
+        data, moved_to = las_bytes_with_classes(self.las, labels)
+        note = None
+        if moved_to is not None:
+            note = (f"point format {before} holds classes 0-31 only: the file was moved to point format {moved_to} "
+                    "(LAS 1.4) to hold the code of pole (64)")
+        return data, LAZ if self.las.header.are_points_compressed else LAS, note
+
+
+def read_file_body(body: bytes, kind: str, settings: GatewaySettings, frame: str, seq: int) -> tuple[Cloud, FileBody]:
+    """The cloud of a LAS/LAZ or PLY body (blocking: run it in a thread) and the file to answer with."""
+    try:
+        if kind == PLY:
+            cloud, las = read_ply_bytes(body, "body.ply", max_points=settings.max_points), None
+        else:
+            cloud, las = read_las_bytes(body, "body.laz" if kind == LAZ else "body.las", max_points=settings.max_points)
+    except TooManyPoints as exc:
+        raise MessageError("too_large", f"{exc.count:,} points is over the limit of {exc.limit:,} per cloud") from None
+    except CloudFormatError as exc:
+        raise MessageError("bad_file", str(exc)) from None
+    points, _centre = centred_float32(cloud)  # float32 without losing georeferenced digits; labels do not depend on it
+    return Cloud(frame, seq, 0.0, points), FileBody(kind, cloud.points, las)
+
+
+async def read_cloud(
+    request: Request, settings: GatewaySettings, *, require_labels: bool, frame: str = "http", seq: int = 0, files: bool = False,
+) -> tuple[Cloud, FileBody | None]:
+    """The checked cloud of a request, and with ``files`` the LAS/LAZ or PLY file it came in
+    (None for the other bodies); ``frame`` and ``seq`` name a raw float32 or file body."""
     body = await read_body(request, settings.max_body_bytes)
     kind = request.headers.get("content-type", MSGPACK).split(";")[0].strip().lower()
+    if files and kind in FILE_TYPES:
+        return await run_in_threadpool(read_file_body, body, kind, settings, frame, seq)
+    return _decode(body, kind, settings, require_labels=require_labels, frame=frame, seq=seq, files=files), None
+
+
+def _decode(body: bytes, kind: str, settings: GatewaySettings, *, require_labels: bool, frame: str, seq: int, files: bool) -> Cloud:
     if kind in (MSGPACK, "application/x-msgpack"):
         return decode_cloud(body, require_labels=require_labels, max_points=settings.max_points)
     if kind == "application/json":
@@ -86,4 +150,7 @@ async def read_cloud(request: Request, settings: GatewaySettings, *, require_lab
             raise MessageError("shape", f"a raw body is float32 N x 3: {len(body)} bytes is not a multiple of 12")
         doc = {"frame": frame, "seq": seq, "points": {"dtype": "<f4", "shape": [len(body) // 12, 3], "data": body}}
         return decode_cloud(doc, max_points=settings.max_points)
+    if files:
+        raise MessageError("content_type", f"unsupported content type {kind!r}: use {MSGPACK}, application/json, "
+                           f"application/octet-stream, {LAS}, {LAZ} or {PLY}")
     raise MessageError("content_type", f"unsupported content type {kind!r}: use {MSGPACK}, application/json or application/octet-stream")

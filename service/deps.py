@@ -11,7 +11,7 @@ import zenoh
 from fastapi import Depends, HTTPException, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service.bodies import read_cloud
+from service.bodies import FileBody, read_cloud
 from service.settings import GatewaySettings
 from worker.assembly import Assembler
 from worker.bus import Keys, Stats
@@ -79,26 +79,27 @@ class Received:
     cloud: Cloud
     started: float
     decoded: float
+    file: FileBody | None = None  # the LAS/LAZ or PLY file the cloud came in, to answer with
 
 
 async def _received(request: Request, gateway: Gateway, entry: str, **kwargs) -> Received:
     started = time.perf_counter()
     try:
-        cloud = await read_cloud(request, gateway.settings, **kwargs)
+        cloud, file = await read_cloud(request, gateway.settings, **kwargs)
     except MessageError as exc:
         raise refuse(gateway.stats, entry, exc) from None
     except ValueError as exc:  # numpy refusing what the checks let through, e.g. a shape of 2**63 x 0
         raise refuse(gateway.stats, entry, MessageError("shape", f"not a cloud: {exc}")) from None
-    return Received(cloud, started, time.perf_counter())
+    return Received(cloud, started, time.perf_counter(), file)
 
 
 async def scan_body(
     request: Request, gateway: GatewayDep,
-    frame: Annotated[str, Query(description="the frame of a raw float32 body")] = "http",
-    seq: Annotated[int, Query(description="the sequence number of a raw float32 body")] = 0,
+    frame: Annotated[str, Query(description="the frame of a raw float32 or file body")] = "http",
+    seq: Annotated[int, Query(description="the sequence number of a raw float32 or file body")] = 0,
 ) -> Received:
-    """The cloud to label, from a msgpack, JSON or raw float32 body."""
-    return await _received(request, gateway, "http_classify", require_labels=False, frame=frame, seq=seq)
+    """The cloud to label, from a msgpack, JSON, raw float32, LAS/LAZ or PLY body."""
+    return await _received(request, gateway, "http_classify", require_labels=False, frame=frame, seq=seq, files=True)
 
 
 async def labelled_body(request: Request, gateway: GatewayDep) -> Received:

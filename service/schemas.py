@@ -7,13 +7,16 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 MSGPACK = "application/msgpack"
+LAS = "application/vnd.las"
+LAZ = "application/vnd.laszip"
+PLY = "application/x-ply"
 
 
 # -- answers ------------------------------------------------------------------------------------
 class Problem(BaseModel):
     """Why a request was refused."""
 
-    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, dtype, nan, bad_cloud, ...", examples=["shape"])
+    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, dtype, nan, bad_cloud, bad_file, ...", examples=["shape"])
     message: str = Field(description="what is wrong, for a person", examples=["points must have shape [N, 3], got [10, 2]"])
 
 
@@ -86,7 +89,7 @@ class NotReady(BaseModel):
 
 
 _DESCRIPTIONS = {
-    400: "a malformed body: the message names the problem",
+    400: "a malformed body (bad_file: a corrupt or truncated LAS/LAZ or PLY file): the message names the problem",
     401: "no valid bearer token (when STACKLSH_API_TOKEN is set)",
     413: "a body over max_body_bytes or a cloud over max_points",
     415: "a content type other than the declared ones",
@@ -177,6 +180,14 @@ def inline_schema(model: type[BaseModel]) -> dict:
 RAW_POINTS = {"type": "string", "format": "binary", "description": "float32 N x 3, little-endian, x y z per point (?frame= and ?seq= name it)"}
 
 
+#: the file bodies of ``POST /v1/classify``, each answered with the same kind of file
+FILES = {
+    LAS: {"type": "string", "format": "binary", "description": "a LAS file (1.0-1.4, any point format); answered with the same file, its classification set to ASPRS codes"},
+    LAZ: {"type": "string", "format": "binary", "description": "a LAZ file; answered as LAZ, like a LAS file"},
+    PLY: {"type": "string", "format": "binary", "description": "a PLY file (ascii or binary); answered with a binary PLY of double x, y, z and a uchar label (the class index)"},
+}
+
+
 def request_body(*, labelled: bool) -> dict:
     """``openapi_extra`` declaring the bodies a route reads itself (the handler reads the raw body)."""
     content = {
@@ -185,4 +196,5 @@ def request_body(*, labelled: bool) -> dict:
     }
     if not labelled:
         content["application/octet-stream"] = {"schema": RAW_POINTS}
+        content.update({media: {"schema": schema} for media, schema in FILES.items()})
     return {"requestBody": {"required": True, "content": content}}

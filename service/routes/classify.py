@@ -1,4 +1,5 @@
-"""``POST /v1/classify``: label every point of a cloud."""
+"""``POST /v1/classify``: label every point of a cloud; a LAS/LAZ or PLY body is answered
+with the same file, labelled."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
-from service.schemas import MSGPACK, ClassifyResult, errors, request_body
+from service.schemas import FILES, MSGPACK, ClassifyResult, errors, request_body
 from stacklsh.codec import encode_array
 from worker.messages import MessageError, pack
 
@@ -28,7 +29,13 @@ def respond(request: Request, doc: dict, arrays: dict) -> Response:
     "/classify", summary="Label every point of a cloud", dependencies=[Depends(classify_token)],
     response_model=ClassifyResult, response_model_exclude_none=True,
     responses={
-        200: {"content": {MSGPACK: {"schema": {"type": "string", "format": "binary", "description": "the same map, arrays as msgpack array maps (Accept: application/msgpack)"}}}},
+        200: {
+            "description": "the labels; for a LAS/LAZ or PLY body the same kind of file, labelled (X-Stacklsh-Note: a point format change)",
+            "content": {
+                MSGPACK: {"schema": {"type": "string", "format": "binary", "description": "the same map, arrays as msgpack array maps (Accept: application/msgpack)"}},
+                **{media: {"schema": schema} for media, schema in FILES.items()},
+            },
+        },
         **errors(400, 401, 413, 415, 503),
     },
     openapi_extra=request_body(labelled=False),
@@ -37,7 +44,13 @@ async def classify(
     request: Request, gateway: GatewayDep, body: ScanBody, live: LiveModel,
     proba: bool = Query(False, description="also return class probabilities"),
 ) -> Response:
+    """The labels of every point, as JSON or msgpack; a LAS/LAZ body comes back as the same
+    file with its classification set (ASPRS codes; a point format 0-5 file that gets a pole
+    moves to the matching format 6-10, said in ``X-Stacklsh-Note``), a PLY body as a binary
+    PLY of its points and a ``label`` property (the class index). ``proba`` applies to
+    JSON and msgpack answers only."""
     timings = {}
+    proba = proba and body.file is None
     try:
         scores = await run_in_threadpool(lambda: live.model.decision_function(body.cloud.points, timings=timings))
     except ValueError as exc:  # a cloud the model cannot take, e.g. one too wide for its voxel grid (as on the bus)
@@ -52,6 +65,12 @@ async def classify(
         metrics.stage.labels("gateway", stage).observe(seconds)
     metrics.latency.labels("http").observe(done - started)
     metrics.classified.labels("gateway").inc(len(labels))
+    if body.file is not None:
+        data, media_type, note = await run_in_threadpool(body.file.answer, labels)
+        headers = {"X-Stacklsh-Model-Version": str(live.version), "X-Stacklsh-Latency-Ms": f"{(done - started) * 1000.0:.3f}"}
+        if note:
+            headers["X-Stacklsh-Note"] = note
+        return Response(data, media_type=media_type, headers=headers)
     doc = {"frame": body.cloud.frame, "seq": body.cloud.seq, "model_version": live.version, "latency_ms": (done - started) * 1000.0,
            "timings": {"decode_ms": (decoded - started) * 1000.0, "model_ms": (done - decoded) * 1000.0}}
     arrays = {"labels": labels}

@@ -8,6 +8,7 @@ from service.gateway import create_app
 from service.settings import GatewaySettings
 
 MSGPACK = "application/msgpack"
+FILES = {"application/vnd.las", "application/vnd.laszip", "application/x-ply"}
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +21,7 @@ def _ref(response: dict, media="application/json") -> str:
 
 
 @pytest.mark.parametrize(("path", "model", "codes", "media"), [
-    ("/v1/classify", "ClassifyResult", (400, 401, 413, 415, 503), {MSGPACK, "application/json", "application/octet-stream"}),
+    ("/v1/classify", "ClassifyResult", (400, 401, 413, 415, 503), {MSGPACK, "application/json", "application/octet-stream", *FILES}),
     ("/v1/train", "TrainAccepted", (400, 401, 413, 415), {MSGPACK, "application/json"}),
 ])
 def test_the_schema_declares_answers_errors_and_bodies(schema, path, model, codes, media):
@@ -34,6 +35,15 @@ def test_the_schema_declares_answers_errors_and_bodies(schema, path, model, code
     cloud = body["content"]["application/json"]["schema"]
     assert {"frame", "seq", "points"} <= set(cloud["required"]) and "$ref" not in str(cloud)
     assert ("labels" in cloud["required"]) == (path == "/v1/train")
+
+
+def test_classify_answers_a_file_body_with_the_same_kind_of_file(schema):
+    op = schema["paths"]["/v1/classify"]["post"]
+    answers = op["responses"]["200"]["content"]
+    assert FILES <= set(answers) and FILES <= set(op["requestBody"]["content"])
+    for media in FILES:
+        assert answers[media]["schema"]["format"] == "binary"
+    assert "bad_file" in schema["components"]["schemas"]["Problem"]["properties"]["reason"]["description"]
 
 
 def test_classify_names_no_model_as_503_and_the_error_shape_is_a_component(schema):
