@@ -119,7 +119,7 @@ def cmd_classify(args) -> int:
         bar.update()
         bar.set_postfix_str(f"writing {Path(args.out).name}")
         if kind == "las":
-            write_las(args.out, cloud, labels)
+            write_las(args.out, cloud, labels, table=model.classes_table())
             what = "LAS classification (ASPRS codes)"
         elif kind == "ply":
             write_ply(args.out, cloud.points, labels)

@@ -14,6 +14,7 @@ from starlette.requests import Request
 
 from service.schemas import LAS, LAZ, MSGPACK, PLY
 from service.settings import GatewaySettings
+from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.codec import encode_array
 from stacklsh.io import (
     CloudFormatError,
@@ -91,19 +92,21 @@ class FileBody:
     points: np.ndarray  # float64 (n, 3), as in the file
     las: Any = None  # the laspy.LasData of a LAS/LAZ body
 
-    def answer(self, labels: np.ndarray) -> tuple[bytes, str, str | None]:
+    def answer(self, labels: np.ndarray, table=None) -> tuple[bytes, str, str | None]:
         """``(file, media type, note)``: a LAS/LAZ body with its classification set to the
-        ASPRS codes of ``labels`` (the rest of the file kept; the note says when the point
-        format had to change to hold a code), a PLY body as :func:`stacklsh.io.write_ply`
-        writes its points and labels."""
+        codes ``table`` (the model's class table; default Oakland's) writes for ``labels``
+        (the rest of the file kept; the note says when the point format had to change to
+        hold a code), a PLY body as :func:`stacklsh.io.write_ply` writes its points and labels."""
         if self.las is None:
             return ply_bytes(self.points, labels), PLY, None
         before = self.las.point_format.id
-        data, moved_to = las_bytes_with_classes(self.las, labels)
+        data, moved_to = las_bytes_with_classes(self.las, labels, table=table)
         note = None
         if moved_to is not None:
+            t = OAKLAND_TABLE if table is None else table
+            wide = ", ".join(f"{t.names[i]} ({t.writes[i]})" for i in np.unique(labels) if i < len(t) and t.writes[i] > 31)
             note = (f"point format {before} holds classes 0-31 only: the file was moved to point format {moved_to} "
-                    "(LAS 1.4) to hold the code of pole (64)")
+                    f"(LAS 1.4) to hold the codes of {wide}")
         return data, LAZ if self.las.header.are_points_compressed else LAS, note
 
 

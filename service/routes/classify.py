@@ -66,7 +66,7 @@ async def classify(
     metrics.latency.labels("http").observe(done - started)
     metrics.classified.labels("gateway").inc(len(labels))
     if body.file is not None:
-        data, media_type, note = await run_in_threadpool(body.file.answer, labels)
+        data, media_type, note = await run_in_threadpool(body.file.answer, labels, live.model.classes_table())
         headers = {"X-Stacklsh-Model-Version": str(live.version), "X-Stacklsh-Latency-Ms": f"{(done - started) * 1000.0:.3f}"}
         if note:
             headers["X-Stacklsh-Note"] = note

@@ -110,14 +110,14 @@ def read_las(path) -> PointCloud:
     return _cloud_of_las(path, _read_las_data(path))
 
 
-def write_las(path, source, labels) -> None:
+def write_las(path, source, labels, *, table=None) -> None:
     """Write a LAS/LAZ file's points back with their classification set from class indices.
 
     The source file is read again and written whole: every point record, the header
     (version, point format, scales, offsets, bounds, system and software ids), the
     VLRs (CRS included) and EVLRs are kept; only the classification field changes,
-    to the ASPRS code of each point's class (:data:`stacklsh.classes.ASPRS_CODE_OF_CLASS`:
-    vegetation 5, wire 14, pole 64, ground 2, facade 6). The output is LAZ when
+    to the code each point's class writes in ``table`` (a :class:`~stacklsh.classes.ClassTable`;
+    default Oakland's: vegetation 5, wire 14, pole 64, ground 2, facade 6). The output is LAZ when
     ``path`` ends in ``.laz``, whatever the source was.
 
     Parameters
@@ -128,8 +128,10 @@ def write_las(path, source, labels) -> None:
         The LAS/LAZ file the points came from, or a cloud read from one (its
         ``source``).
     labels : array_like
-        One class index (0..4, of :data:`stacklsh.classes.OAKLAND_CLASSES`) per
-        point of the source, in file order, e.g. ``model.predict(...)``.
+        One class index of ``table`` per point of the source, in file order, e.g.
+        ``model.predict(...)``.
+    table : ClassTable, optional
+        The model's classes (``model.classes_table()``); default Oakland's.
 
     Raises
     ------
@@ -142,7 +144,7 @@ def write_las(path, source, labels) -> None:
     src = Path(source.source if isinstance(source, PointCloud) else source)
     if src.suffix.lower() not in (".las", ".laz"):
         raise CloudFormatError(src, "LAS output needs a LAS/LAZ source file to copy the points and header from")
-    las = _with_classes(src, _read_las_data(as_path(src)), labels, convert=False)
+    las = _with_classes(src, _read_las_data(as_path(src)), labels, convert=False, table=table)
     with atomic_writer(path) as out:
         las.write(out, do_compress=Path(path).suffix.lower() == ".laz")
 
@@ -151,18 +153,20 @@ def write_las(path, source, labels) -> None:
 WIDE_POINT_FORMAT = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10}
 
 
-def _with_classes(src: Path, las, labels, *, convert: bool):
-    """``las`` with its classification set to the ASPRS codes of ``labels`` (class indices),
-    moved to the :data:`WIDE_POINT_FORMAT` of its point format when ``convert`` and a code
-    does not fit in 5 bits (a new LasData; else ``las`` itself, changed in place)."""
-    from stacklsh.classes import ASPRS_CODE_OF_CLASS, OAKLAND_CLASSES
+def _with_classes(src: Path, las, labels, *, convert: bool, table=None):
+    """``las`` with its classification set to the codes ``table`` writes for ``labels``
+    (class indices; Oakland's table by default), moved to the :data:`WIDE_POINT_FORMAT` of
+    its point format when ``convert`` and a code does not fit in 5 bits (a new LasData;
+    else ``las`` itself, changed in place)."""
+    from stacklsh.classes import OAKLAND_TABLE
 
+    table = OAKLAND_TABLE if table is None else table
     labels = np.asarray(labels)
     if labels.shape != (len(las.points),):
         raise ValueError(f"{src.name} has {len(las.points)} points but {labels.shape} labels were given")
-    if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(ASPRS_CODE_OF_CLASS):
-        raise ValueError(f"labels must be class indices 0..{len(ASPRS_CODE_OF_CLASS) - 1} ({', '.join(OAKLAND_CLASSES)})")
-    codes = np.asarray(ASPRS_CODE_OF_CLASS, dtype=np.uint8)[labels]
+    if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(table):
+        raise ValueError(f"labels must be class indices 0..{len(table) - 1} ({', '.join(table.names)})")
+    codes = table.codes_of(labels)
     fmt = las.point_format.id
     if fmt < 6 and codes.max() > 31:
         if convert:
@@ -171,7 +175,7 @@ def _with_classes(src: Path, las, labels, *, convert: bool):
             las = laspy.convert(las, point_format_id=WIDE_POINT_FORMAT[fmt])
         else:
             too_big = sorted({int(c) for c in codes[codes > 31]})
-            what = ", ".join(f"{OAKLAND_CLASSES[ASPRS_CODE_OF_CLASS.index(c)]} ({c})" for c in too_big)
+            what = ", ".join(f"{table.names[table.writes.index(c)]} ({c})" for c in too_big)
             raise CloudFormatError(
                 src,
                 f"LAS point format {fmt} keeps the classification in 5 bits (0-31) and cannot hold the code of "
@@ -212,12 +216,12 @@ def read_las_bytes(data: bytes, name: str = "cloud.las", *, max_points: int | No
     return _cloud_of_las(Path(name), las), las
 
 
-def las_bytes_with_classes(las, labels, *, name: str = "cloud.las") -> tuple[bytes, int | None]:
+def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) -> tuple[bytes, int | None]:
     """The file of ``las`` (from :func:`read_las_bytes`) with its classification set, as bytes.
 
     As :func:`write_las`: every point record, the header, scales, offsets, VLRs (CRS
     included) and EVLRs kept, only the classification set to the ASPRS code of each
-    point's class; LAZ when the input was. Where the point format (0-5) cannot hold a code
+    point's class (in ``table``, default Oakland's); LAZ when the input was. Where the point format (0-5) cannot hold a code
     (pole, 64), the file moves to the matching LAS 1.4 format of :data:`WIDE_POINT_FORMAT`
     (3 to 7, ...), every other field carried over.
 
@@ -236,7 +240,7 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las") -> tuple[byt
     import io
 
     before = las.point_format.id
-    las = _with_classes(Path(name), las, labels, convert=True)
+    las = _with_classes(Path(name), las, labels, convert=True, table=table)
     out = io.BytesIO()
     las.write(out, do_compress=bool(las.header.are_points_compressed))
     after = las.point_format.id

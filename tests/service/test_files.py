@@ -42,6 +42,9 @@ def bus():
 class _StubModel:
     """Class ``i % 5`` for point ``i``: every class, pole included, and the order shows."""
 
+    def classes_table(self):
+        return None  # Oakland's
+
     def decision_function(self, points, timings=None):
         scores = np.zeros((len(points), 5))
         scores[np.arange(len(points)), np.arange(len(points)) % 5] = 1.0

@@ -172,6 +172,9 @@ class _StubModel:
     points_learned_ = 1234
     stacked = serves_stacked = True
 
+    def classes_table(self):
+        return None  # Oakland's
+
     def decision_function(self, points, timings=None):
         if np.ptp(points, axis=0).max() > 1e5:
             raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
