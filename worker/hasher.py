@@ -10,6 +10,12 @@ has learners, out-of-fold context rows on ``{prefix}/learn/context``.
 ``--member i/n``: of n hashers, this one takes the clouds whose ``crc32(frame:seq) % n == i``,
 so several hashers share the load and no point is learned twice.
 
+A scan is a msgpack cloud or a CDR ``sensor_msgs/msg/PointCloud2`` (``worker.messages.decode_scan``);
+the labels of a PointCloud2 cover all its ``height x width`` points, 255 for those with NaN
+coordinates. ``--ros-labels``: every answer also goes out as a PointCloud2 (x, y, z float32
+and a uint8 ``label`` field) on ``{prefix}/labels/{sensor}/ros``, for ROS 2 subscribers
+through zenoh-bridge-ros2dds or rmw_zenoh.
+
 ``--workers`` threads (default 2) label scans at once: the serial stretches of one scan's
 inference (sorts, numpy steps between the parallel kernels) leave cores idle that another
 scan's kernels then use. One of them also learns the labelled clouds, one at a time, scans
@@ -35,7 +41,7 @@ from stacklsh.features import FeatureConfig, locality_order
 from stacklsh.snapshot import SnapshotError
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
-from worker.messages import MessageError, decode_cloud, encode_labels, pack
+from worker.messages import MessageError, decode_cloud, decode_scan, encode_labels, encode_pointcloud2_labels, pack
 from worker.metrics import Metrics
 
 log = logging.getLogger(__name__)
@@ -45,7 +51,7 @@ class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
         n_classes: int = len(OAKLAND_CLASSES), scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
-        workers: int = 2,
+        workers: int = 2, ros_labels: bool = False,
     ):
         if workers < 1:
             raise ValueError(f"a hasher needs at least one worker thread, got {workers}")
@@ -61,6 +67,7 @@ class Hasher:
         self._scans: queue.Queue = queue.Queue(maxsize=scan_queue)
         self._trains: queue.Queue = queue.Queue(maxsize=train_queue)
         self.workers = workers
+        self.ros_labels = ros_labels
         # one release per message queued, for the worker that takes both kinds: no message waits
         # while it sleeps (a scan that another worker took, or that was dropped, only wakes it
         # for nothing); the scan-only workers wait on the scan queue itself
@@ -95,7 +102,7 @@ class Hasher:
         received = time.time()
         sensor = self.keys.sensor_of(str(sample.key_expr), "scan")
         try:
-            cloud = decode_cloud(sample.payload.to_bytes())
+            cloud = decode_scan(sample.payload.to_bytes())
         except MessageError as exc:
             self.stats.reject("scan", exc.reason)
             log.warning("dropped a scan on %s: %s", sample.key_expr, exc)
@@ -187,7 +194,7 @@ class Hasher:
         if model is None:  # answered all the same, so a client is not left waiting: no class, version 0
             self.stats.reject("scan", "no_model")
             labels = np.full(len(cloud.points), UNLABELLED, np.uint8)
-            self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, 0, (time.time() - received) * 1000.0), congestion_control=BLOCK)
+            self.answer(sensor, cloud, labels, 0, (time.time() - received) * 1000.0)
             return
         timings = {}
         started = time.perf_counter()
@@ -199,7 +206,7 @@ class Hasher:
             return
         timings["total"] = time.perf_counter() - started
         latency_ms = (time.time() - received) * 1000.0
-        self.session.put(self.keys.labels(sensor), encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms), congestion_control=BLOCK)
+        self.answer(sensor, cloud, labels, version, latency_ms)
         m = self.metrics
         for stage, seconds in timings.items():
             m.stage.labels("hasher", stage).observe(seconds)
@@ -210,6 +217,16 @@ class Hasher:
         self._gauge(version)
         self.stats.add("scans_labelled")
         self.stats.add("points_labelled", len(labels))
+
+    def answer(self, sensor: str, cloud, labels: np.ndarray, version: int, latency_ms: float) -> None:
+        """Put the labels of ``cloud.points`` on ``labels/{sensor}`` (all the points of a
+        PointCloud2, 255 for those left out), and with ``ros_labels`` on ``labels/{sensor}/ros``."""
+        if cloud.ros is not None:
+            labels = cloud.ros.full_labels(labels)
+        key = self.keys.labels(sensor)
+        self.session.put(key, encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms), congestion_control=BLOCK)
+        if self.ros_labels:
+            self.session.put(f"{key}/ros", encode_pointcloud2_labels(cloud, labels), congestion_control=BLOCK)
 
     def encoding(self, features: np.ndarray) -> dict | None:
         """The fleet's encoding; proposes one, from this cloud, when the fleet has none."""

@@ -63,6 +63,7 @@ class HasherSettings(BusSettings):
     bits: int | None = None
     features: str | None = None
     metrics_port: int | None = None
+    ros_labels: bool = Field(default=False, description="also answer every scan as a PointCloud2 on labels/{sensor}/ros")
 
 
 class UpSettings(_Settings):
@@ -76,6 +77,7 @@ class UpSettings(_Settings):
     bits: int | None = None
     features: str | None = None
     metrics_base: int = 9101
+    ros_labels: bool = False
 
 
 def from_args(cls, args, **extra):
