@@ -202,7 +202,7 @@ def cmd_hasher(args) -> int:
     config = Config(FLEET.method, FLEET.bits if s.bits is None else s.bits, s.features or FLEET.features)
     params = config.estimator().get_params()
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
-        Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, workers=s.workers).run(stop)
+        Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, workers=s.workers, ros_labels=s.ros_labels).run(stop)
     return 0
 
 
@@ -240,6 +240,8 @@ def cmd_up(args) -> int:
         extra += ["--bits", str(s.bits)]
     if s.features is not None:
         extra += ["--features", s.features]
+    if s.ros_labels:
+        extra += ["--ros-labels"]
     if s.model and not Path(s.model).is_file():
         raise FileNotFoundError(f"no model file {s.model}")
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base)
@@ -262,6 +264,17 @@ def cmd_publish_model(args) -> int:
         session.put(keys.model("bootstrap"), data, congestion_control=BLOCK)
         time.sleep(0.5)  # let the put leave before the session closes
     print(f"published {args.model} ({model.features} features, b={model.bits}) to {keys.model('bootstrap')}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from trainer.replay import format_summary, replay
+    from worker.settings import BusSettings, from_args
+
+    s = from_args(BusSettings, args)
+    summary = replay(args.bag, args.topic, connect=s.connect, zenoh_config=s.zenoh_config, prefix=s.prefix, sensor=args.sensor,
+                     rate=args.rate, wait=args.wait, progress=not args.quiet)
+    print(format_summary(summary))
     return 0
 
 
@@ -316,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
     p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: 8)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")
+    p.add_argument("--ros-labels", action="store_true", default=None, help="the hashers also answer every scan as a PointCloud2 on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
@@ -342,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="threads labelling scans at once; one of them also learns the labelled clouds, one at a time (env STACKLSH_WORKERS; default: 2)")
     p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding (env STACKLSH_BITS)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
+    p.add_argument("--ros-labels", action="store_true", default=None, help="also answer every scan as a PointCloud2 (x, y, z float32, label uint8) on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)
@@ -355,6 +370,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="the model snapshot")
     _session_args(p)
     p.set_defaults(func=cmd_publish_model)
+
+    p = sub.add_parser("replay", help="stream a rosbag2 of PointCloud2 scans to a running fleet", description="Put the PointCloud2 messages of one topic of a rosbag2 (sqlite3 or MCAP) on {prefix}/scan/{sensor}, at the recorded rate or --rate, collect their labels from {prefix}/labels/{sensor} and print scans sent, scans labelled and the p50/p99 latency.")
+    p.add_argument("bag", help="the bag folder (or an .mcap / .db3 file in it)")
+    p.add_argument("--topic", required=True, help="the PointCloud2 topic, e.g. /velodyne_points")
+    p.add_argument("--sensor", help="the {sensor} of the scan key (default: the topic without its leading slash)")
+    p.add_argument("--rate", type=float, help="scans per second (default: the recorded rate)")
+    p.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the last labels (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _session_args(p)
+    p.set_defaults(func=cmd_replay)
     return parser
 
 
