@@ -140,3 +140,21 @@ def test_a_msgpack_scan_can_be_answered_as_a_pointcloud2():
     back = decode_pointcloud2(encode_pointcloud2_labels(cloud, np.zeros(len(POINTS), np.uint8)))
     assert np.array_equal(back.points, POINTS) and back.frame == "a" and back.stamp == 2.5
     assert ros_header("a", 2.5).stamp.nanosec == 500_000_000
+
+
+def test_the_hasher_counts_a_bad_pointcloud2_and_queues_a_good_one():
+    from types import SimpleNamespace
+
+    from worker.bus import Keys
+    from worker.hasher import Hasher
+
+    def sample(data):
+        return SimpleNamespace(key_expr="unit/scan/lidar", payload=SimpleNamespace(to_bytes=lambda: data))
+
+    hasher = Hasher(None, Keys("unit"), workers=1)
+    hasher._on_scan(sample(pointcloud2(POINTS, layout=SPREAD, data_cut=1)))
+    hasher._on_scan(sample(pointcloud2(POINTS, layout=([("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, 99)], 12))))
+    assert hasher.stats.rejected == {"scan:truncated": 1, "scan:datatype": 1}
+    hasher._on_scan(sample(pointcloud2(POINTS, layout=SPREAD)))
+    sensor, cloud, _ = hasher._scans.get_nowait()
+    assert sensor == "lidar" and np.array_equal(cloud.points, POINTS)
