@@ -64,6 +64,7 @@ class HasherSettings(BusSettings):
     features: str | None = None
     classes: str | None = None
     metrics_port: int | None = None
+    ros_labels: bool = Field(default=False, description="also answer every scan as a PointCloud2 on labels/{sensor}/ros")
 
 
 class UpSettings(_Settings):
@@ -78,6 +79,7 @@ class UpSettings(_Settings):
     features: str | None = None
     classes: str | None = None
     metrics_base: int = 9101
+    ros_labels: bool = False
 
 
 def from_args(cls, args, **extra):
