@@ -236,6 +236,12 @@ def cmd_up(args) -> int:
     from worker.settings import UpSettings, from_args
 
     s = from_args(UpSettings, args)
+    if s.classes is not None:
+        from stacklsh.io import read_class_table
+
+        read_class_table(s.classes)  # a bad file is refused here, not by every hasher
+    if s.model and not Path(s.model).is_file():
+        raise FileNotFoundError(f"no model file {s.model}")
     setup_logging("up", s.log_level)
     extra = []
     if s.bits is not None:
@@ -243,14 +249,9 @@ def cmd_up(args) -> int:
     if s.features is not None:
         extra += ["--features", s.features]
     if s.classes is not None:
-        from stacklsh.io import read_class_table
-
-        read_class_table(s.classes)  # a bad file is refused here, not by every hasher
         extra += ["--classes", str(Path(s.classes).resolve())]
     if s.ros_labels:
         extra += ["--ros-labels"]
-    if s.model and not Path(s.model).is_file():
-        raise FileNotFoundError(f"no model file {s.model}")
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base)
     host, _, port = s.http.rpartition(":")
     print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
@@ -262,9 +263,9 @@ def cmd_info(args) -> int:
     import json
 
     from stacklsh.snapshot import load_model
-    from trainer.describe import describe_model, format_description
+    from trainer.describe import format_description
 
-    doc = describe_model(load_model(args.model))
+    doc = load_model(args.model).describe()
     print(json.dumps(doc, indent=2) if args.json else format_description(doc))
     return 0
 

@@ -93,8 +93,10 @@ class ClassTable:
             if not spec.reads:
                 raise ValueError(f"class {spec.name!r} reads no code")
             for code in spec.reads:
+                if code in seen and seen[code] == "ignore":
+                    raise ValueError(f"code {code} is both read by {spec.name!r} and ignored")
                 if code in seen:
-                    raise ValueError(f"code {code} is read by {spec.name!r} and {seen[code]!r}: a code means one class")
+                    raise ValueError(f"code {code} is read by both {seen[code]!r} and {spec.name!r}: a code means one class")
                 seen[code] = spec.name
             if spec.writes in written:
                 raise ValueError(f"{spec.name!r} and {written[spec.writes]!r} both write code {spec.writes}")

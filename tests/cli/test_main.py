@@ -21,7 +21,7 @@ def tiny_model(tmp_path_factory):
     return model, path
 
 
-@pytest.mark.parametrize("command", ["demo", "eval", "train", "classify"])
+@pytest.mark.parametrize("command", ["demo", "eval", "train", "classify", "info", "replay"])
 def test_every_command_has_help(command, capsys):
     with pytest.raises(SystemExit) as exit_info:
         build_parser().parse_args([command, "--help"])
@@ -151,3 +151,25 @@ def test_the_parser_offers_every_named_feature_set():
 
     assert FEATURE_SETS == CORE_SETS
     assert build_parser().parse_args(["up", "--features", "compact"]).features == "compact"
+
+
+def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
+    from stacklsh.configs import model_for
+
+    model = model_for("stacked-lsh-svm", 2, "paper", folds=2).fit(*street_scene(3000, seed=4))
+    save_model(model, tmp_path / "m.slh")
+    assert main(["info", str(tmp_path / "m.slh")]) == 0
+    text = capsys.readouterr().out
+    assert "paper (revision 1, 256 per point)" in text and "3,000 labelled points" in text
+    assert any(line.split()[:2] == ["2", "pole"] and "reads 64  writes 64" in line for line in text.splitlines())
+    assert main(["info", str(tmp_path / "m.slh"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [c["writes"] for c in doc["classes"]] == list(ASPRS_CODE_OF_CLASS) and doc["ignore"] == [0, 1]
+    assert main(["info", str(tmp_path / "missing.slh")]) == 2
+    assert "missing.slh" in capsys.readouterr().err
+
+
+def test_a_bad_class_table_stops_the_fleet_before_it_starts(tmp_path, capsys):
+    (tmp_path / "bad.yaml").write_text("classes: [{name: a, reads: [2]}, {name: b, reads: [2]}]")
+    assert main(["up", "--classes", str(tmp_path / "bad.yaml"), "--state-dir", str(tmp_path / "state")]) == 2
+    assert "bad.yaml: code 2 is read by both 'a' and 'b'" in capsys.readouterr().err

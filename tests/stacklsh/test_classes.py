@@ -39,8 +39,8 @@ def test_codes_the_table_does_not_know_are_named():
 @pytest.mark.parametrize("doc, match", [
     ({"classes": []}, "1 to 254 classes"),
     ({"classes": [{"name": "a", "reads": [2]}, {"name": "a", "reads": [3]}]}, "distinct"),
-    ({"classes": [{"name": "a", "reads": [2]}, {"name": "b", "reads": [2]}]}, "code 2 is read by"),
-    ({"classes": [{"name": "a", "reads": [1]}]}, "code 1 is read by 'a' and 'ignore'"),
+    ({"classes": [{"name": "a", "reads": [2]}, {"name": "b", "reads": [2]}]}, "code 2 is read by both 'a' and 'b'"),
+    ({"classes": [{"name": "a", "reads": [1]}]}, "code 1 is both read by 'a' and ignored"),
     ({"classes": [{"name": "a", "reads": [2], "writes": 9}, {"name": "b", "reads": [3], "writes": 9}]}, "both write code 9"),
     ({"classes": [{"name": "a", "reads": [300]}]}, "integers 0..255"),
     ({"classes": ["ground"]}, "give its codes"),
@@ -81,7 +81,7 @@ def test_class_table_files(tmp_path, suffix):
 @pytest.mark.parametrize("name, text, match", [
     ("bad.yaml", "classes: [name: {", "bad.yaml: not YAML"),
     ("bad.json", "{", "bad.json: Expecting"),
-    ("codes.yaml", "classes: [{name: a, reads: [2]}, {name: b, reads: [2]}]", "codes.yaml: code 2 is read by"),
+    ("codes.yaml", "classes: [{name: a, reads: [2]}, {name: b, reads: [2]}]", "codes.yaml: code 2 is read by both"),
     ("table.txt", "classes: []", "table.txt: a class table is .yaml"),
 ])
 def test_bad_class_table_files_name_the_file_and_the_fault(tmp_path, name, text, match):
