@@ -4,39 +4,23 @@ from __future__ import annotations
 
 import io
 import json
-import socket
 
 import laspy
 import numpy as np
-from laspy.vlrs.known import WktCoordinateSystemVlr
 import pytest
-import zenoh
 from fastapi.testclient import TestClient
+from laspy.vlrs.known import WktCoordinateSystemVlr
 
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.classes import ASPRS_CODE_OF_CLASS
 from stacklsh.io import read_ply_bytes, write_ply
 from stacklsh.synthetic import street_scene
-from worker.bus import zenoh_config
 
 LAS, LAZ, PLY = "application/vnd.las", "application/vnd.laszip", "application/x-ply"
 TOKEN = "s3cret-token"
 CODES = np.asarray(ASPRS_CODE_OF_CLASS)
 WKT = 'PROJCS["ETRS89 / UTM zone 32N",GEOGCS["ETRS89",DATUM["European_Terrestrial_Reference_System_1989"]]]'
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def bus():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])):
-        yield endpoint
 
 
 class _StubModel:

@@ -2,36 +2,21 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
-import zenoh
 from fastapi.testclient import TestClient
 
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
-from worker.bus import Keys, open_session, zenoh_config
+from worker.bus import Keys, open_session
 from worker.messages import decode_cloud, encode_cloud
 
 MSGPACK = "application/msgpack"
 TOKEN = "s3cret-token"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def bus():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])):
-        yield endpoint
 
 
 @pytest.fixture
