@@ -57,14 +57,21 @@ def test_a_fleet_learns_and_serves_the_classes_of_its_table(tmp_path):
         assert info["class_table"]["classes"][0] == {"name": "road", "reads": [11], "writes": 11}
         test_points, test_labels = street_scene(8_000, seed=49)
         truth = seven_classes(test_points, test_labels)
-        status, body = c.post("/v1/classify", json.dumps({"frame": "http", "seq": 1, "points": test_points.tolist()}).encode(), "application/json")
-        assert status == 200, body
-        over_http = np.array(json.loads(body)["labels"])
+        # the last context rows may still be landing: HTTP and the bus are compared under one
+        # model version (a few tries, each a fresh pair of requests)
+        for attempt in range(10):
+            status, body = c.post("/v1/classify", json.dumps({"frame": "http", "seq": attempt, "points": test_points.tolist()}).encode(), "application/json")
+            assert status == 200, body
+            answer = json.loads(body)
+            c.scan("scan", attempt, test_points)
+            over_bus, _ = c.labels("scan", attempt, timeout=60)
+            if over_bus["model_version"] == answer["model_version"]:
+                break
+        assert over_bus["model_version"] == answer["model_version"], "the model kept changing"
+        over_http = np.array(answer["labels"])
+        assert np.array_equal(over_bus["labels"], over_http)
         assert over_http.max() < 7 and len(np.unique(over_http)) >= 5
         # the splits of ground and vegetation are not all geometry: scored with them merged
         merged = np.array([0, 0, 1, 1, 2, 3, 4])
         assert (merged[over_http] == merged[truth]).mean() > 0.8, (merged[over_http] == merged[truth]).mean()
         assert (over_http == truth).mean() > 0.5
-        c.scan("scan", 1, test_points)
-        over_bus, _ = c.labels("scan", 1, timeout=60)
-        assert (over_bus["labels"] == over_http).mean() > 0.99  # the same model, or one a snapshot newer
