@@ -417,16 +417,23 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         see :class:`~stacklsh.online.CodeLearners`) and, when given, the final classifier of
         ``context`` (a :class:`~stacklsh.online.ContextLearner` part). Without it the model
         labels by its local learners alone. Parts are taken as they are: check them first."""
-        encoding = self.encoding()
+        self._serve_codes(shards)
+        self._serve_context(context)
+        return self
+
+    def _serve_codes(self, shards: dict) -> None:
+        # what serving_table reads of an encoding: no need for its digest
+        encoding = {"params": self.get_params(), "n_classes": len(self.classes_), "n_point_features": self.n_point_features_}
         self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(encoding, shards)
         self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
+
+    def _serve_context(self, context: dict | None) -> None:
         for k in ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_"):
             self.__dict__.pop(k, None)
         if context is not None:
             self.context_moments_ = context["moments"]
             self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
             self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
-        return self
 
     def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
         """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
@@ -483,10 +490,10 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         rows = self.training_rows(points, labels, point_features=F, overwrite=point_features is None)
         y = labels[train]
         codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
-        self.serve_parts({0: codes_learner.part()}, context_learner.part() if context_learner else None)
+        self._serve_codes({0: codes_learner.part()})  # the context rows come from the learners just updated
         if self.stacked:
             context_learner.learn(self.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
-            self.serve_parts({0: codes_learner.part()}, context_learner.part())
+            self._serve_context(context_learner.part())
         return self
 
     def _online_learners(self):
