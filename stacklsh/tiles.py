@@ -1,0 +1,200 @@
+"""X-y tiles with a halo: a cloud of any size labelled piece by piece, each point as in the whole.
+
+A model's label of a point depends only on the points within :attr:`StackedLSHClassifier.reach
+<stacklsh.model.StackedLSHClassifier.reach>` of it (in x and y; every height counts). A tile is
+a square of a fixed lattice of cells; it is labelled together with its halo, every point
+within ``halo`` of the square, and keeps the labels of its own points (its core). With a halo
+of at least the model's reach, every point then gets the label the whole cloud would give it,
+and memory holds one tile at a time, whatever the size of the cloud.
+
+Tiles come from a quadtree over the occupied cells (:func:`plan_tiles`): squares of
+``root_cells`` cells are split in four until each holds at most ``max_points`` points (or is a
+single cell), so sparse country gets big tiles and a dense street small ones. The plan is a
+pure function of the cells' point counts: the same cloud gives the same tiles, wherever it
+lies in a file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["TilePlan", "cell_counts", "cells_of", "merge_counts", "plan_tiles"]
+
+_BIAS = np.int64(1 << 30)  # cell indices are packed biased, 31 bits an axis: the keys stay positive
+
+
+def cells_of(xy: np.ndarray, cell: float) -> np.ndarray:
+    """The lattice cell (ix, iy) of every point, int64 (n, 2): ``floor(xy / cell)``."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] < 2:
+        raise ValueError(f"points must have shape (n, 2) or (n, 3), got {xy.shape}")
+    return np.floor(xy[:, :2] / cell).astype(np.int64)
+
+
+def _pack(cx: np.ndarray, cy: np.ndarray) -> np.ndarray:
+    return ((cx + _BIAS) << np.int64(32)) | (cy + _BIAS)
+
+
+def _unpack(keys: np.ndarray) -> np.ndarray:
+    return np.column_stack([(keys >> np.int64(32)) - _BIAS, (keys & np.int64(0xFFFFFFFF)) - _BIAS])
+
+
+def cell_counts(xy: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """The occupied cells of ``xy`` and their point counts: ``(cells (m, 2) int64, counts (m,))``."""
+    keys, counts = np.unique(_pack(*cells_of(xy, cell).T), return_counts=True)
+    return _unpack(keys), counts.astype(np.int64)
+
+
+def merge_counts(*parts: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Cell counts of several chunks added up, as :func:`cell_counts` of their union gives them."""
+    if not parts:
+        return np.empty((0, 2), np.int64), np.empty(0, np.int64)
+    keys = np.concatenate([_pack(c[:, 0], c[:, 1]) for c, _ in parts])
+    counts = np.concatenate([n for _, n in parts])
+    merged, inverse = np.unique(keys, return_inverse=True)
+    return _unpack(merged), np.bincount(inverse.ravel(), weights=counts, minlength=len(merged)).astype(np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class TilePlan:
+    """Square tiles of a cell lattice, and the halo each is labelled with.
+
+    Attributes
+    ----------
+    cell : float
+        Edge (m) of the lattice cells tiles are made of.
+    halo : float
+        Width (m) of the band around a tile whose points are labelled with it.
+    tiles : ndarray of shape (n_tiles, 3), int64
+        Lower-left cell (ix, iy) and edge in cells of every tile.
+    counts : ndarray of shape (n_tiles,), int64
+        Points of every tile's core.
+    """
+
+    cell: float
+    halo: float
+    tiles: np.ndarray
+    counts: np.ndarray
+
+    def __post_init__(self):
+        if not self.cell > 0 or not self.halo >= 0:
+            raise ValueError(f"the cell must be positive and the halo not negative, got {self.cell} and {self.halo}")
+        edges = self.tiles[:, 2]
+        covered = np.concatenate([
+            _pack(*(np.stack(np.meshgrid(np.arange(s), np.arange(s), indexing="ij"), -1).reshape(-1, 2) + (x, y)).T)
+            for x, y, s in self.tiles
+        ]) if len(self.tiles) else np.empty(0, np.int64)
+        tile_of = np.repeat(np.arange(len(self.tiles)), edges**2)
+        order = np.argsort(covered, kind="stable")
+        if len(covered) and (np.diff(covered[order]) == 0).any():
+            raise ValueError("tiles overlap")
+        object.__setattr__(self, "_keys", covered[order])
+        object.__setattr__(self, "_tile_of_key", tile_of[order])
+
+    def __len__(self) -> int:
+        return len(self.tiles)
+
+    @property
+    def reach_cells(self) -> int:
+        """Cells a halo spans beyond a tile's edge (rounded up)."""
+        return int(np.ceil(self.halo / self.cell))
+
+    def bounds(self, tile: int) -> tuple[float, float, float, float]:
+        """A tile's core square in metres: ``(x0, y0, x1, y1)``."""
+        x, y, s = (int(v) for v in self.tiles[tile])
+        return x * self.cell, y * self.cell, (x + s) * self.cell, (y + s) * self.cell
+
+    def _lookup(self, cells: np.ndarray) -> np.ndarray:
+        keys = _pack(cells[:, 0], cells[:, 1])
+        pos = np.minimum(np.searchsorted(self._keys, keys), max(len(self._keys) - 1, 0))
+        if not len(self._keys):
+            return np.full(len(keys), -1, np.int64)
+        return np.where(self._keys[pos] == keys, self._tile_of_key[pos], -1)
+
+    def core_tile(self, xy: np.ndarray) -> np.ndarray:
+        """The tile whose core holds every point, int64 (-1: a cell no tile covers)."""
+        return self._lookup(cells_of(xy, self.cell))
+
+    def members(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every (point, tile) pair where the tile's core or halo holds the point: ``(rows,
+        tiles)``, int64, each pair once. A tile's halo is the band of width ``halo`` around its
+        core square (x and y; the square's lower edges in, upper edges out)."""
+        xy = np.asarray(xy, dtype=np.float64)[:, :2]
+        cells = cells_of(xy, self.cell)
+        rows_out, tiles_out = [], []
+        k = self.reach_cells
+        for dx in range(-k, k + 1):
+            for dy in range(-k, k + 1):
+                tile = self._lookup(cells + (dx, dy))
+                hit = np.flatnonzero(tile >= 0)
+                if not len(hit):
+                    continue
+                t = tile[hit]
+                x0, y0, s = self.tiles[t, 0], self.tiles[t, 1], self.tiles[t, 2]
+                c = cells[hit]
+                # a tile is met through each of its cells near the point: keep the pair only
+                # through the tile's cell nearest the point's cell, so it comes once
+                nearest_x = np.clip(c[:, 0], x0, x0 + s - 1)
+                nearest_y = np.clip(c[:, 1], y0, y0 + s - 1)
+                first = (nearest_x == c[:, 0] + dx) & (nearest_y == c[:, 1] + dy)
+                p = xy[hit]
+                inside = (
+                    (p[:, 0] >= x0 * self.cell - self.halo) & (p[:, 0] < (x0 + s) * self.cell + self.halo)
+                    & (p[:, 1] >= y0 * self.cell - self.halo) & (p[:, 1] < (y0 + s) * self.cell + self.halo)
+                )
+                keep = first & inside
+                rows_out.append(hit[keep])
+                tiles_out.append(t[keep])
+        if not rows_out:
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        return np.concatenate(rows_out), np.concatenate(tiles_out)
+
+
+def plan_tiles(cells: np.ndarray, counts: np.ndarray, *, cell: float, halo: float, max_points: int, root_cells: int = 64) -> TilePlan:
+    """Tiles over the occupied ``cells`` (from :func:`cell_counts`): a quadtree of squares of
+    ``root_cells`` cells (a power of two), each split in four while it holds more than
+    ``max_points`` points and is wider than one cell; empty squares dropped.
+
+    Examples
+    --------
+    >>> cells = np.array([[0, 0], [1, 0], [5, 5]])
+    >>> plan = plan_tiles(cells, np.array([10, 10, 3]), cell=8.0, halo=4.0, max_points=15, root_cells=8)
+    >>> plan.tiles.tolist(), plan.counts.tolist()
+    [[0, 0, 1], [1, 0, 1], [4, 4, 4]]
+    """
+    if root_cells < 1 or root_cells & (root_cells - 1):
+        raise ValueError(f"root_cells must be a power of two, got {root_cells}")
+    if max_points < 1:
+        raise ValueError(f"max_points must be positive, got {max_points}")
+    cells = np.asarray(cells, np.int64).reshape(-1, 2)
+    counts = np.asarray(counts, np.int64)
+    out: list[tuple[int, int, int, int]] = []
+    # squares as (x0, y0, edge) with the cells inside; split depth first, in a fixed order
+    stack = []
+    roots = np.floor_divide(cells, root_cells)
+    keys, inverse = np.unique(_pack(roots[:, 0], roots[:, 1]), return_inverse=True)
+    inverse = inverse.ravel()
+    for r, key in enumerate(keys):
+        inside = np.flatnonzero(inverse == r)
+        rx, ry = _unpack(np.array([key]))[0]
+        stack.append((int(rx) * root_cells, int(ry) * root_cells, root_cells, inside))
+    stack.reverse()
+    while stack:
+        x0, y0, edge, inside = stack.pop()
+        total = int(counts[inside].sum())
+        if total == 0:
+            continue
+        if total <= max_points or edge == 1:
+            out.append((x0, y0, edge, total))
+            continue
+        half = edge // 2
+        c = cells[inside]
+        quarter = (c[:, 0] >= x0 + half).astype(np.int64) * 2 + (c[:, 1] >= y0 + half)
+        children = []
+        for q in range(4):
+            children.append((x0 + half * (q // 2), y0 + half * (q % 2), half, inside[quarter == q]))
+        stack.extend(reversed(children))
+    tiles = np.array([t[:3] for t in out], np.int64).reshape(-1, 3)
+    return TilePlan(cell=float(cell), halo=float(halo), tiles=tiles, counts=np.array([t[3] for t in out], np.int64))
