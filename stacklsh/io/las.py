@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -110,78 +111,88 @@ def read_las(path) -> PointCloud:
     return _cloud_of_las(path, _read_las_data(path))
 
 
-def write_las(path, source, labels, *, table=None) -> None:
+def write_las(path, source, labels, *, table=None, point_format: int | None = None, chunk_points: int = 1_000_000) -> int | None:
     """Write a LAS/LAZ file's points back with their classification set from class indices.
 
-    The source file is read again and written whole: every point record, the header
-    (version, point format, scales, offsets, bounds, system and software ids), the
-    VLRs (CRS included) and EVLRs are kept; only the classification field changes,
-    to the code each point's class writes in ``table`` (a :class:`~stacklsh.classes.ClassTable`;
-    default Oakland's: vegetation 5, wire 14, pole 64, ground 2, facade 6). The output is LAZ when
-    ``path`` ends in ``.laz``, whatever the source was.
+    The source file is read again in chunks and written as it goes: every point record, the
+    header (version, scales, offsets, system and software ids), the VLRs (CRS included) and
+    EVLRs are kept; only the classification field changes, to the code each point's class
+    writes in ``table`` (a :class:`~stacklsh.classes.ClassTable`; default Oakland's:
+    vegetation 5, wire 14, pole 64, ground 2, facade 6). Where the point format (0-5, codes
+    0-31) cannot hold a code written, the file moves to the LAS 1.4 format of
+    :data:`WIDE_POINT_FORMAT` that carries the same fields, or to ``point_format`` when given.
+    The output is LAZ when ``path`` ends in ``.laz``, whatever the source was.
 
     Parameters
     ----------
     path : str or os.PathLike
         The ``.las`` or ``.laz`` file to write (replaced atomically).
     source : str, os.PathLike or PointCloud
-        The LAS/LAZ file the points came from, or a cloud read from one (its
-        ``source``).
+        The LAS/LAZ file the points came from, or a cloud read from one (its ``source``).
     labels : array_like
         One class index of ``table`` per point of the source, in file order, e.g.
         ``model.predict(...)``.
     table : ClassTable, optional
         The model's classes (``model.classes_table()``); default Oakland's.
+    point_format : int, optional
+        The output's point format (0-10); by default the source's, or its LAS 1.4 counterpart.
+
+    Returns
+    -------
+    int or None
+        The point format moved to, None when the source's is kept.
 
     Raises
     ------
     CloudFormatError
-        The source is not a readable LAS/LAZ file, or it has point format 0-5
-        (classification in 5 bits, 0-31) and some label is a pole (code 64).
+        The source is not a readable LAS/LAZ file.
     ValueError
-        Not one label per source point, or a label that is no class index.
+        Not one label per source point, a label that is no class index, or a
+        ``point_format`` that cannot hold the codes.
     """
+    from stacklsh.classes import OAKLAND_TABLE
+
+    table = OAKLAND_TABLE if table is None else table
     src = Path(source.source if isinstance(source, PointCloud) else source)
     if src.suffix.lower() not in (".las", ".laz"):
         raise CloudFormatError(src, "LAS output needs a LAS/LAZ source file to copy the points and header from")
-    las = _with_classes(src, _read_las_data(as_path(src)), labels, convert=False, table=table)
-    with atomic_writer(path) as out:
-        las.write(out, do_compress=Path(path).suffix.lower() == ".laz")
+    with LasChunks(src, chunk_points) as chunks:
+        labels = _class_indices(src, labels, chunks.point_count, table)
+        codes = table.codes_of(labels)
+        fmt = wide_point_format(chunks.header.point_format.id, np.unique(codes), point_format)
+        with LasChunkWriter(path, chunks.header, point_format=fmt) as writer:
+            for start, points in chunks:
+                writer.write(points, codes[start : start + len(points)])
+    return fmt if writer.moved else None
+
+
+def _class_indices(src: Path, labels, n: int, table) -> np.ndarray:
+    labels = np.asarray(labels)
+    if labels.shape != (n,):
+        raise ValueError(f"{src.name} has {n} points but {labels.shape} labels were given")
+    if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(table):
+        raise ValueError(f"labels must be class indices 0..{len(table) - 1} ({', '.join(table.names)})")
+    return labels
 
 
 #: The point format of LAS 1.4 (classification 0-255) that carries what each of 0-5 does.
 WIDE_POINT_FORMAT = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10}
 
 
-def _with_classes(src: Path, las, labels, *, convert: bool, table=None):
+def _with_classes(src: Path, las, labels, *, table=None):
     """``las`` with its classification set to the codes ``table`` writes for ``labels``
     (class indices; Oakland's table by default), moved to the :data:`WIDE_POINT_FORMAT` of
-    its point format when ``convert`` and a code does not fit in 5 bits (a new LasData;
-    else ``las`` itself, changed in place)."""
+    its point format where a code does not fit in 5 bits (a new LasData; else ``las``
+    itself, changed in place)."""
+    import laspy
+
     from stacklsh.classes import OAKLAND_TABLE
 
     table = OAKLAND_TABLE if table is None else table
-    labels = np.asarray(labels)
-    if labels.shape != (len(las.points),):
-        raise ValueError(f"{src.name} has {len(las.points)} points but {labels.shape} labels were given")
-    if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(table):
-        raise ValueError(f"labels must be class indices 0..{len(table) - 1} ({', '.join(table.names)})")
-    codes = table.codes_of(labels)
-    fmt = las.point_format.id
-    if fmt < 6 and codes.max() > 31:
-        if convert:
-            import laspy
-
-            las = laspy.convert(las, point_format_id=WIDE_POINT_FORMAT[fmt])
-        else:
-            too_big = sorted({int(c) for c in codes[codes > 31]})
-            what = ", ".join(f"{table.names[table.writes.index(c)]} ({c})" for c in too_big)
-            raise CloudFormatError(
-                src,
-                f"LAS point format {fmt} keeps the classification in 5 bits (0-31) and cannot hold the code of "
-                f"{what}, given to {int((codes > 31).sum())} points; write .ply or .npy instead, or convert the "
-                "file to point format 6-10 (LAS 1.4) first",
-            )
+    codes = table.codes_of(_class_indices(src, labels, len(las.points), table))
+    fmt = wide_point_format(las.point_format.id, codes)
+    if fmt != las.point_format.id:
+        las = laspy.convert(las, point_format_id=fmt)
     las.classification = codes
     return las
 
@@ -240,8 +251,166 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) 
     import io
 
     before = las.point_format.id
-    las = _with_classes(Path(name), las, labels, convert=True, table=table)
+    las = _with_classes(Path(name), las, labels, table=table)
     out = io.BytesIO()
     las.write(out, do_compress=bool(las.header.are_points_compressed))
     after = las.point_format.id
     return out.getvalue(), (after if after != before else None)
+
+
+# --------------------------------------------------------------------------- in chunks
+
+def _lazrs_error():
+    import laspy
+
+    try:
+        from lazrs import LazrsError
+    except ImportError:  # without lazrs, laspy reports LAZ input as a LazError
+        return laspy.errors.LazError
+    return LazrsError
+
+
+def _laz_backends():
+    import laspy
+
+    # lazrs on every core where it is there: LAZ decoding is the costliest part of reading
+    return (laspy.LazBackend.LazrsParallel, laspy.LazBackend.Lazrs)
+
+
+class LasChunks:
+    """A LAS/LAZ file read in chunks of at most ``chunk_points`` points, every failure a
+    :class:`CloudFormatError` naming the file and the points that could not be read.
+
+    ``header`` is the file's (``laspy.LasHeader``: point format, scales, offsets, VLRs and
+    EVLRs); iterating gives ``(start, points)``, ``points`` a ``laspy.ScaleAwarePointRecord``
+    of the points ``start`` to ``start + len(points)``. Use as a context manager, or
+    :meth:`close`.
+    """
+
+    def __init__(self, path, chunk_points: int = 1_000_000):
+        import laspy
+
+        if chunk_points < 1:
+            raise ValueError(f"chunk_points must be positive, got {chunk_points}")
+        self.path = as_path(path)
+        self.chunk_points = int(chunk_points)
+        try:
+            self._reader = laspy.open(self.path, laz_backend=_laz_backends())
+        except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as exc:
+            raise CloudFormatError(self.path, f"not a readable LAS/LAZ file ({exc})") from None
+        self.header = self._reader.header
+        self.point_count = int(self.header.point_count)
+        if self.point_count == 0:
+            self.close()
+            raise CloudFormatError(self.path, "no points (the header's point count is 0)")
+
+    def __enter__(self) -> LasChunks:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._reader.close()
+
+    def __iter__(self):
+        import laspy
+
+        start = 0
+        while start < self.point_count:
+            want = min(self.chunk_points, self.point_count - start)
+            try:
+                if start == 0:  # a second pass starts over (LAZ: this reads the chunk table)
+                    self._reader.seek(0)
+                points = self._reader.read_points(want)
+            except (laspy.errors.LazError, _lazrs_error()) as exc:
+                raise CloudFormatError(self.path, f"cannot decompress the LAZ points {start:,} to {start + want:,} ({exc})") from None
+            except (laspy.errors.LaspyException, ValueError, EOFError, OSError) as exc:
+                raise CloudFormatError(self.path, f"cannot read the points {start:,} to {start + want:,} ({exc})") from None
+            if len(points) < want:
+                raise CloudFormatError(
+                    self.path, f"point data truncated: the header says {self.point_count:,} points, the file holds {start + len(points):,}")
+            yield start, points
+            start += len(points)
+
+    def xyz(self, points) -> np.ndarray:
+        """The scaled coordinates of a chunk, float64 (n, 3); CloudFormatError for NaN/inf."""
+        xyz = np.column_stack([np.asarray(points.x, np.float64), np.asarray(points.y, np.float64), np.asarray(points.z, np.float64)])
+        check_points(self.path, xyz, lambda row: None)
+        return xyz
+
+
+def wide_point_format(point_format: int, codes, requested: int | None = None) -> int:
+    """The point format to write ``codes`` (ASPRS, the classes of one file) in: ``requested``
+    when given (ValueError if it cannot hold them), else ``point_format`` where every code
+    fits, else its LAS 1.4 counterpart (:data:`WIDE_POINT_FORMAT`), which holds 0-255."""
+    codes = np.asarray(codes)
+    top = int(codes.max()) if codes.size else 0
+    if requested is not None:
+        if not 0 <= requested <= 10:
+            raise ValueError(f"--point-format must be 0-10, got {requested}")
+        if requested < 6 and top > 31:
+            raise ValueError(f"point format {requested} keeps the classification in 5 bits (0-31) and cannot hold code {top}; choose 6-10")
+        return requested
+    if point_format < 6 and top > 31:
+        return WIDE_POINT_FORMAT[point_format]
+    return point_format
+
+
+class LasChunkWriter:
+    """A LAS/LAZ file written chunk by chunk as a copy of a source header: scales, offsets,
+    VLRs, EVLRs, system and software ids kept, the point format moved to ``point_format`` when
+    given (every dimension the two formats share carried over). The file replaces ``path``
+    only when the block ends without an error (:func:`~stacklsh.io.files.atomic_writer`);
+    LAZ when ``path`` ends in ``.laz``."""
+
+    def __init__(self, path, header, *, point_format: int | None = None):
+        self.path = Path(path)
+        self.source_header = header
+        self.point_format = header.point_format.id if point_format is None else int(point_format)
+        self.moved = self.point_format != header.point_format.id
+
+    def __enter__(self) -> LasChunkWriter:
+        import copy
+
+        import laspy
+        from laspy.header import Version
+        from laspy.point import dims
+
+        header = copy.deepcopy(self.source_header)
+        if self.moved:
+            version = max(str(header.version), dims.preferred_file_version_for_point_format(self.point_format))
+            fmt = laspy.PointFormat(self.point_format)
+            fmt.dimensions.extend(self.source_header.point_format.extra_dimensions)
+            header.set_version_and_point_format(Version.from_str(version), fmt)
+        self.header = header
+        self._atomic = atomic_writer(self.path)
+        out = self._atomic.__enter__()
+        try:
+            self._writer = laspy.open(out, mode="w", header=header, closefd=False,
+                                      do_compress=self.path.suffix.lower() == ".laz", laz_backend=_laz_backends())
+        except BaseException:
+            self._atomic.__exit__(*sys.exc_info())
+            raise
+        return self
+
+    def write(self, points, codes) -> None:
+        """Write a chunk of source points (``LasChunks``) with their classification set to ``codes``."""
+        from laspy import PackedPointRecord
+
+        if self.moved:
+            points = PackedPointRecord.from_point_record(points, self.header.point_format)
+        points.classification = np.asarray(codes, np.uint8)
+        self._writer.write_points(points)
+
+    def __exit__(self, kind, value, tb) -> None:
+        try:
+            if kind is None:
+                evlrs = getattr(self.source_header, "evlrs", None)
+                if evlrs and self.header.version.minor >= 4:
+                    self._writer.write_evlrs(evlrs)
+            self._writer.close()
+        except BaseException:
+            self._atomic.__exit__(*sys.exc_info())
+            raise
+        self._atomic.__exit__(kind, value, tb)

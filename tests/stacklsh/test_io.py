@@ -510,10 +510,18 @@ def test_write_las_legacy_point_format(tmp_path):
     write_las(tmp_path / "new.las", tmp_path / "old.las", np.array([0, 1, 3, 4, 0], np.uint8))
     got = laspy.read(tmp_path / "new.las")
     assert got.header.point_format.id == 3 and np.asarray(got.classification).tolist() == [5, 14, 2, 6, 5]
-    # a pole (64) does not fit the 5-bit classification of point formats 0-5
-    with pytest.raises(CloudFormatError, match=r"^old\.las: LAS point format 3 .* 5 bits .* pole \(64\), given to 2 points"):
-        write_las(tmp_path / "poles.las", tmp_path / "old.las", np.array([2, 1, 2, 4, 0], np.uint8))
-    assert not (tmp_path / "poles.las").exists()
+    # a pole (64) does not fit the 5-bit classification of point formats 0-5: the file moves
+    # to format 7 (LAS 1.4), every other field carried over, or to the format asked for
+    assert write_las(tmp_path / "poles.las", tmp_path / "old.las", np.array([2, 1, 2, 4, 0], np.uint8)) == 7
+    got = laspy.read(tmp_path / "poles.las")
+    assert got.header.point_format.id == 7 and str(got.header.version) == "1.4"
+    assert np.asarray(got.classification).tolist() == [64, 14, 64, 6, 5]
+    assert np.array_equal(got.X, laspy.read(tmp_path / "old.las").X) and got.header.offsets.tolist() == [500000.0, 4000000.0, 0.0]
+    assert write_las(tmp_path / "p8.las", tmp_path / "old.las", np.array([2, 1, 2, 4, 0], np.uint8), point_format=8) == 8
+    assert laspy.read(tmp_path / "p8.las").header.point_format.id == 8
+    with pytest.raises(ValueError, match="point format 1 keeps the classification in 5 bits .* code 64"):
+        write_las(tmp_path / "p1.las", tmp_path / "old.las", np.array([2, 1, 2, 4, 0], np.uint8), point_format=1)
+    assert not (tmp_path / "p1.las").exists()
 
 
 def test_las_bytes_read_like_the_file_and_move_to_format_7_for_poles(tmp_path):
