@@ -123,7 +123,16 @@ class TilePlan:
         core square (x and y; the square's lower edges in, upper edges out)."""
         xy = np.asarray(xy, dtype=np.float64)[:, :2]
         cells = cells_of(xy, self.cell)
-        rows_out, tiles_out = [], []
+        core = self._lookup(cells)
+        # a point farther than the halo from its own tile's edges is in no other tile's halo
+        # (another tile lies beyond those edges): only the points near an edge are looked at
+        x0, y0, s = (self.tiles[core, i] * self.cell for i in range(3))
+        margin = np.minimum(np.minimum(xy[:, 0] - x0, x0 + s - xy[:, 0]), np.minimum(xy[:, 1] - y0, y0 + s - xy[:, 1]))
+        near_edge = (core < 0) | (margin <= self.halo + 1e-6)  # 1 um: float rounding of the two tests
+        inner = np.flatnonzero(~near_edge)
+        rows_out, tiles_out = [inner], [core[inner]]
+        edge = np.flatnonzero(near_edge)
+        xy, cells = xy[edge], cells[edge]
         k = self.reach_cells
         for dx in range(-k, k + 1):
             for dy in range(-k, k + 1):
@@ -145,10 +154,8 @@ class TilePlan:
                     & (p[:, 1] >= y0 * self.cell - self.halo) & (p[:, 1] < (y0 + s) * self.cell + self.halo)
                 )
                 keep = first & inside
-                rows_out.append(hit[keep])
+                rows_out.append(edge[hit[keep]])
                 tiles_out.append(t[keep])
-        if not rows_out:
-            return np.empty(0, np.int64), np.empty(0, np.int64)
         return np.concatenate(rows_out), np.concatenate(tiles_out)
 
 
