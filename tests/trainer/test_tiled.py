@@ -1,0 +1,130 @@
+"""Tiled labelling: a cloud of any size, in tiles with a halo, labelled as the whole cloud."""
+
+import numpy as np
+import pytest
+
+from stacklsh.configs import model_for
+from stacklsh.io import CloudFormatError
+from stacklsh.synthetic import street_scene
+from trainer.tiled import classify_las, classify_points
+
+laspy = pytest.importorskip("laspy")
+
+
+@pytest.fixture(scope="module")
+def model():
+    points, labels = street_scene(20_000, seed=1)
+    return model_for("stacked-lsh-svm", 4, "compact", folds=3).fit(points, labels)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    points, _ = street_scene(20_000, seed=2)
+    # on a LAS file's 1 cm grid, as a survey in UTM: many points sit on voxel borders
+    return np.round(points * 100.0) / 100.0 + np.array([512_000.0, 4_400_000.0, 200.0])
+
+
+def test_small_tiles_with_the_models_halo_label_as_the_whole_cloud(model, scene):
+    whole = model.predict(scene)
+    tiled = classify_points(model, scene, tile_points=2_000)
+    assert np.array_equal(tiled, whole)
+    # the halo is what makes it so: a thin one changes labels near the tile borders
+    assert not np.array_equal(classify_points(model, scene, tile_points=2_000, halo=model.reach / 4), whole)
+
+
+def _las(path, points, *, point_format=3, version="1.2", evlr=False):
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    header.scales, header.offsets = [0.01, 0.01, 0.01], [512_000.0, 4_400_000.0, 0.0]
+    header.vlrs.append(laspy.VLR(user_id="stacklsh-test", record_id=7, description="kept", record_data=b"vlr bytes"))
+    if evlr:
+        header.evlrs = laspy.VLRList([laspy.VLR(user_id="stacklsh-test", record_id=8, description="ev", record_data=b"evlr bytes")])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.intensity = np.arange(len(points)) % 65_000
+    las.classification = np.full(len(points), 1, np.uint8)
+    las.write(path)
+    return laspy.read(path)
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_a_las_file_in_chunks_and_tiles_keeps_every_record_and_header(model, scene, tmp_path, suffix):
+    src = _las(tmp_path / f"in{suffix}", scene)
+    summary = classify_las(model, tmp_path / f"in{suffix}", tmp_path / f"out{suffix}", tile_points=2_000, chunk_points=3_000)
+    got = laspy.read(tmp_path / f"out{suffix}")
+    assert summary.points == len(scene) and summary.tiles > 4
+    codes = model.classes_table().codes_of(model.predict(scene))
+    assert np.array_equal(np.asarray(got.classification), codes)
+    # pole (64) does not fit point format 3's 5 bits: the file moved to 7, which carries its fields
+    assert summary.moved_from == 3 and got.header.point_format.id == 7 == summary.point_format
+    for dim in ("X", "Y", "Z", "intensity", "return_number", "gps_time", "red"):
+        assert np.array_equal(np.asarray(got[dim]), np.asarray(src[dim])), dim
+    assert np.allclose(got.header.scales, src.header.scales) and np.allclose(got.header.offsets, src.header.offsets)
+    assert [(v.user_id, v.record_id, v.record_data) for v in got.header.vlrs if v.user_id == "stacklsh-test"] == [("stacklsh-test", 7, b"vlr bytes")]
+    assert got.header.point_count == len(scene)
+
+
+def test_a_format_that_holds_the_codes_is_kept_and_evlrs_too(model, scene, tmp_path):
+    _las(tmp_path / "in.las", scene, point_format=6, version="1.4", evlr=True)
+    summary = classify_las(model, tmp_path / "in.las", tmp_path / "out.las", chunk_points=7_000)
+    got = laspy.read(tmp_path / "out.las")
+    assert summary.moved_from is None and got.header.point_format.id == 6
+    assert [(v.record_id, v.record_data) for v in got.evlrs] == [(8, b"evlr bytes")]
+
+
+def test_labels_out_and_the_point_format_asked_for(model, scene, tmp_path):
+    _las(tmp_path / "in.las", scene)
+    classify_las(model, tmp_path / "in.las", tmp_path / "labels.npy", tile_points=5_000)
+    assert np.array_equal(np.load(tmp_path / "labels.npy"), model.predict(scene))
+    assert classify_las(model, tmp_path / "in.las", tmp_path / "o.las", point_format=8).point_format == 8
+    with pytest.raises(ValueError, match="point format 2 keeps the classification in 5 bits"):
+        classify_las(model, tmp_path / "in.las", tmp_path / "o2.las", point_format=2)
+    assert not (tmp_path / "o2.las").exists()
+
+
+def test_a_corrupt_laz_chunk_is_named_and_nothing_is_written(model, tmp_path):
+    points, _ = street_scene(120_000, seed=3)
+    _las(tmp_path / "in.laz", points)
+    data = bytearray((tmp_path / "in.laz").read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 4000] = bytes(b ^ 0xFF for b in data[middle : middle + 4000])
+    (tmp_path / "bad.laz").write_bytes(bytes(data))
+    with pytest.raises(CloudFormatError, match=r"^bad\.laz: cannot decompress the LAZ points [\d,]+ to [\d,]+"):
+        classify_las(model, tmp_path / "bad.laz", tmp_path / "out.laz", chunk_points=50_000)
+    assert not (tmp_path / "out.laz").exists()
+    (tmp_path / "cut.laz").write_bytes(bytes(data[: len(data) // 3]))
+    with pytest.raises(CloudFormatError, match=r"^cut\.laz: "):
+        classify_las(model, tmp_path / "cut.laz", tmp_path / "out.laz")
+
+
+def test_training_tiles_give_every_labelled_point_once_with_its_neighbourhood(tmp_path):
+    from stacklsh.classes import ClassTable
+    from trainer.tiled import LasTiles
+
+    points, _ = street_scene(30_000, seed=4)
+    points = np.round(points * 100.0) / 100.0 + np.array([512_000.0, 4_400_000.0, 0.0])
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales, header.offsets = [0.01] * 3, [512_000.0, 4_400_000.0, 0.0]
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    codes = np.random.default_rng(0).choice([1, 2, 6, 64], len(points)).astype(np.uint8)
+    las.classification = codes
+    las.write(tmp_path / "in.laz")
+    table = ClassTable.from_codes([2, 6, 64])
+    assert table.labels_of([1]).tolist() == [255]  # ASPRS 1, unclassified: no label
+    with LasTiles(tmp_path / "in.laz", table, halo=6.0, tile_points=4_000, chunk_points=7_000) as tiles:
+        seen = []
+        for xyz, labels in tiles:
+            assert xyz.dtype == np.float64 and len(xyz) == len(labels)
+            seen.append((xyz[labels != 255], labels[labels != 255]))
+        assert len(tiles) > 4
+        assert np.array_equal(tiles.code_counts()[[1, 2, 6, 64]], np.bincount(codes, minlength=65)[[1, 2, 6, 64]])
+        again = sum(len(xyz) for xyz, _ in tiles)  # a second pass reads the same tiles
+    assert not any(p.name.startswith("stacklsh-tiles-") for p in tmp_path.iterdir())
+    labelled_xyz = np.vstack([xyz for xyz, _ in seen])
+    labelled = np.concatenate([lab for _, lab in seen])
+    assert len(labelled) == int((codes != 1).sum())  # each labelled point once
+    order = np.lexsort(labelled_xyz.T[::-1])
+    expected = np.lexsort(points[codes != 1].T[::-1])
+    assert np.allclose(labelled_xyz[order], points[codes != 1][expected])
+    assert np.array_equal(labelled[order], table.labels_of(codes[codes != 1])[expected])
+    assert again > len(points)  # halos: points near tile edges come in two tiles or more

@@ -1,0 +1,279 @@
+"""Clouds of any size labelled in x-y tiles with a halo (:mod:`stacklsh.tiles`).
+
+:func:`classify_points` labels a cloud held in memory tile by tile; :func:`classify_las` labels
+a LAS/LAZ file of any size in bounded memory, in four passes:
+
+1. read the file in chunks: the coordinates go to a scratch file, the points of every 8 m cell
+   are counted;
+2. plan the tiles (a quadtree over the cells, at most ``tile_points`` points a tile) and sort
+   every point into the scratch file of each tile whose core or halo holds it;
+3. label the tiles one at a time, keeping the labels of each tile's core;
+4. read the file again and write it out chunk by chunk, every point record, the header, its
+   scales, offsets, VLRs and EVLRs kept, the classification set to the codes of the model's
+   class table (in a wider point format where the input's cannot hold them).
+
+Memory holds a chunk or a tile at a time, and one byte a point of the file (its label) on
+disk. With a halo of the model's reach every point gets the label the whole cloud would give it.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from stacklsh.io import atomic_writer
+from stacklsh.io.las import LasChunks, LasChunkWriter, wide_point_format
+from stacklsh.tiles import TilePlan, cell_counts, merge_counts, plan_tiles
+
+#: Edge (m) of the cells tiles are made of: the features' lattice unit, so tile borders fall
+#: on voxel borders (labels do not need it; it keeps the plan of a cloud the same wherever
+#: the cloud lies, by multiples of it).
+TILE_CELL = 8.0
+
+#: Points a tile holds at most (its core; the halo comes on top), by default.
+TILE_POINTS = 400_000
+
+#: Points read or written at a time, by default.
+CHUNK_POINTS = 1_000_000
+
+
+@dataclass
+class TiledSummary:
+    """What :func:`classify_las` did."""
+
+    points: int
+    tiles: int
+    halo_points: int
+    seconds: float
+    label_seconds: float
+    point_format: int
+    moved_from: int | None
+
+    @property
+    def points_per_second(self) -> float:
+        return self.points / max(self.seconds, 1e-9)
+
+
+def model_halo(model) -> float:
+    """The halo (m) a model's tiles need: its reach, what its labels can depend on."""
+    return float(model.reach)
+
+
+def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, labels) -> int:
+    # rows ascending: the tile's points in input order, as the whole cloud has them
+    predicted = model.predict(xyz)
+    core = plan.core_tile(xyz) == tile
+    labels[rows[core]] = predicted[core]
+    return int(core.sum())
+
+
+def classify_points(model, points: np.ndarray, *, tile_points: int = TILE_POINTS, halo: float | None = None,
+                    cell: float = TILE_CELL, root_cells: int = 64, progress: bool = False) -> np.ndarray:
+    """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile:
+    with the default halo, ``model.predict(points)``'s labels."""
+    points = np.asarray(points, dtype=np.float64)
+    halo = model_halo(model) if halo is None else float(halo)
+    cells, counts = cell_counts(points, cell)
+    plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points, root_cells=root_cells)
+    rows, tiles = plan.members(points)
+    order = np.lexsort((rows, tiles))
+    rows, tiles = rows[order], tiles[order]
+    bounds = np.searchsorted(tiles, np.arange(len(plan) + 1))
+    labels = np.full(len(points), 255, np.uint8)
+    with tqdm(total=len(points), desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
+        for t in range(len(plan)):
+            idx = rows[bounds[t] : bounds[t + 1]]
+            bar.update(_label_tile(model, plan, t, idx, points[idx], labels))
+    return labels
+
+
+class _TileSpill:
+    """Per-tile scratch files of (row, x, y, z, code) records, appended chunk by chunk."""
+
+    _RECORD = np.dtype([("row", "<i8"), ("xyz", "<f8", (3,)), ("code", "u1")])
+
+    def __init__(self, folder: Path, n_tiles: int):
+        self.folder, self.n_tiles = folder, n_tiles
+        self.points = 0
+
+    def _path(self, tile: int) -> Path:
+        return self.folder / f"tile-{tile}.bin"
+
+    def add(self, rows: np.ndarray, tiles: np.ndarray, xyz: np.ndarray, codes: np.ndarray | None = None) -> None:
+        order = np.lexsort((rows, tiles))
+        rows, tiles, xyz = rows[order], tiles[order], xyz[order]
+        codes = None if codes is None else codes[order]
+        cuts = np.flatnonzero(np.diff(tiles)) + 1
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(tiles)]):
+            rec = np.zeros(b - a, self._RECORD)
+            rec["row"], rec["xyz"] = rows[a:b], xyz[a:b]
+            if codes is not None:
+                rec["code"] = codes[a:b]
+            with open(self._path(int(tiles[a])), "ab") as f:
+                rec.tofile(f)
+        self.points += len(rows)
+
+    def read(self, tile: int, *, remove: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A tile's rows (ascending), coordinates and codes."""
+        path = self._path(tile)
+        if not path.exists():
+            return np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.uint8)
+        rec = np.fromfile(path, self._RECORD)
+        if remove:
+            path.unlink()
+        return rec["row"].copy(), np.ascontiguousarray(rec["xyz"]), rec["code"].copy()
+
+
+def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress: bool, with_codes: bool = False):
+    """Passes 1 and 2: the tile plan of a LAS/LAZ file, and every point in the scratch file of
+    each tile that holds it (with its classification code when ``with_codes``)."""
+    n, chunk_points = chunks.point_count, chunks.chunk_points
+    xyz_path = scratch / "xyz.f8"
+    code_path = scratch / "codes.u1"
+    parts = []
+    with open(xyz_path, "wb") as f, open(code_path, "wb") as fc, \
+            tqdm(total=n, desc="read", unit="pt", unit_scale=True, disable=not progress) as bar:
+        for _, points in chunks:
+            xyz = chunks.xyz(points)
+            xyz.tofile(f)
+            if with_codes:
+                np.asarray(points.classification, np.uint8).tofile(fc)
+            parts.append(cell_counts(xyz, cell))
+            if len(parts) > 16:  # keep the partial counts small
+                parts = [merge_counts(*parts)]
+            bar.update(len(xyz))
+    cells, counts = merge_counts(*parts)
+    plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points)
+    spill = _TileSpill(scratch, len(plan))
+    with open(xyz_path, "rb") as f, open(code_path, "rb") as fc:
+        for start in range(0, n, chunk_points):
+            count = min(chunk_points, n - start)
+            xyz = np.fromfile(f, np.float64, count=3 * count).reshape(-1, 3)
+            codes = np.fromfile(fc, np.uint8, count=count) if with_codes else None
+            rows, tiles = plan.members(xyz)
+            spill.add(rows + start, tiles, xyz[rows], None if codes is None else codes[rows])
+    xyz_path.unlink()
+    code_path.unlink()
+    return plan, spill
+
+
+class LasTiles:
+    """A labelled LAS/LAZ file of any size as tiles to train on, one at a time.
+
+    Iterating gives ``(points, labels)`` a tile: its core and halo points (float64, file
+    order), the labels of the core points through ``table`` (codes it does not read: 255),
+    the halo's 255, so that every labelled point is learned once, from features computed with
+    its whole neighbourhood. It can be iterated more than once (a fit takes two passes); the
+    scratch files live until the block ends. ``code_counts`` counts the points of each code.
+    """
+
+    def __init__(self, path, table, *, halo: float, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS,
+                 work_dir=None, progress: bool = False, cell: float = TILE_CELL):
+        self.path, self.table, self.halo = Path(path), table, float(halo)
+        self.tile_points, self.chunk_points, self.work_dir, self.progress, self.cell = tile_points, chunk_points, work_dir, progress, cell
+
+    def __enter__(self) -> LasTiles:
+        self._scratch = tempfile.TemporaryDirectory(prefix="stacklsh-tiles-", dir=self.work_dir)
+        try:
+            with LasChunks(self.path, self.chunk_points) as chunks:
+                self.points = chunks.point_count
+                self.plan, self._spill = _spill_las(chunks, Path(self._scratch.name), tile_points=self.tile_points, halo=self.halo,
+                                                    cell=self.cell, progress=self.progress, with_codes=True)
+        except BaseException:
+            self._scratch.cleanup()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._scratch.cleanup()
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def __iter__(self):
+        for t in range(len(self.plan)):
+            rows, xyz, codes = self._spill.read(t)
+            if not len(rows):
+                continue
+            labels = self.table.labels_of(codes)
+            labels[self.plan.core_tile(xyz) != t] = 255
+            yield xyz, labels
+
+    def code_counts(self) -> np.ndarray:
+        """Points of every classification code 0-255 in the file (core points only)."""
+        counts = np.zeros(256, np.int64)
+        for t in range(len(self.plan)):
+            _, xyz, codes = self._spill.read(t)
+            core = self.plan.core_tile(xyz) == t
+            counts += np.bincount(codes[core], minlength=256)
+        return counts
+
+
+def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
+                 point_format: int | None = None, work_dir=None, progress: bool = False, cell: float = TILE_CELL) -> TiledSummary:
+    """Label every point of the LAS/LAZ file ``source`` and write ``out``: a LAS/LAZ copy of
+    the source (LAZ when ``out`` ends in ``.laz``) with the classification set to the codes of
+    ``model.classes_table()``, or, for a ``.npy`` ``out``, the class indices (uint8, file order).
+
+    ``point_format``: the LAS output's; by default the input's, or the LAS 1.4 format that
+    carries the same fields where a code written does not fit in the input's 5 bits
+    (``moved_from`` then names the input's). Scratch files go to ``work_dir`` (default: the
+    system's temporary folder), about 30 bytes a point with the halos; they are removed at
+    the end.
+
+    Raises
+    ------
+    CloudFormatError
+        The source cannot be read (a corrupt LAZ chunk, truncated points, NaN coordinates).
+    ValueError
+        ``point_format`` cannot hold the codes written.
+    """
+    t0 = time.perf_counter()
+    table = model.classes_table()
+    halo = model_halo(model) if halo is None else float(halo)
+    as_npy = Path(out).suffix.lower() == ".npy"
+    with LasChunks(source, chunk_points) as chunks, tempfile.TemporaryDirectory(prefix="stacklsh-tiles-", dir=work_dir) as scratch:
+        scratch = Path(scratch)
+        fmt = chunks.header.point_format.id
+        if point_format is not None and not as_npy:
+            wide_point_format(fmt, [], point_format)  # a bad --point-format is refused before any work
+        labels, plan, spill, label_seconds = _label_las(model, chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
+        moved_from = None
+        if as_npy:
+            with atomic_writer(out) as f:
+                np.save(f, labels)
+        else:
+            present = np.flatnonzero(np.bincount(labels, minlength=len(table)))
+            fmt = wide_point_format(fmt, table.codes_of(present), point_format)
+            with LasChunkWriter(out, chunks.header, point_format=fmt) as writer, \
+                    tqdm(total=chunks.point_count, desc="write", unit="pt", unit_scale=True, disable=not progress) as bar:
+                for start, points in chunks:
+                    writer.write(points, table.codes_of(labels[start : start + len(points)]))
+                    bar.update(len(points))
+            moved_from = chunks.header.point_format.id if writer.moved else None
+        del labels  # the scratch folder goes with it
+    return TiledSummary(points=chunks.point_count, tiles=len(plan), halo_points=spill.points - chunks.point_count, seconds=time.perf_counter() - t0,
+                        label_seconds=label_seconds, point_format=fmt, moved_from=moved_from)
+
+
+def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress: bool):
+    """Passes 1 to 3 of :func:`classify_las`: the labels of every point, a uint8 array mapped
+    on a scratch file."""
+    n = chunks.point_count
+    plan, spill = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
+    labels = np.lib.format.open_memmap(scratch / "labels.npy", mode="w+", dtype=np.uint8, shape=(n,))
+    labels[:] = 255
+    t_label = time.perf_counter()
+    with tqdm(total=n, desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
+        for t in range(len(plan)):
+            rows, xyz, _ = spill.read(t, remove=True)
+            if len(rows):
+                bar.update(_label_tile(model, plan, t, rows, xyz, labels))
+    if (labels == 255).any():  # cannot happen: every point's cell is in a tile
+        raise RuntimeError(f"{int((labels == 255).sum())} points were in no tile")
+    return labels, plan, spill, time.perf_counter() - t_label
