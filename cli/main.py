@@ -97,39 +97,37 @@ def _classify_output(input_path: str, out_path: str) -> str:
 
 
 def cmd_classify(args) -> int:
-    from tqdm.auto import tqdm
-
-    from stacklsh.io import atomic_writer, centred_float32, write_las, write_ply
+    from stacklsh.io import atomic_writer, write_ply
     from stacklsh.snapshot import load_model
     from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
+    from trainer.tiled import classify_las, classify_points
 
     kind = _classify_output(args.input, args.out)
-    with tqdm(total=4, desc="classify", unit="step", disable=args.quiet) as bar:
-        bar.set_postfix_str("loading the model")
-        model = load_model(args.model)
-        bar.update()
-        bar.set_postfix_str(f"reading {Path(args.input).name}")
+    model = load_model(args.model)
+    t0 = time.perf_counter()
+    if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
+        # any size: read in chunks, labelled in tiles, written as it goes
+        summary = classify_las(model, args.input, args.out, tile_points=args.tile_points, point_format=args.point_format,
+                               work_dir=args.work_dir, progress=not args.quiet)
+        if summary.moved_from is not None:
+            print(f"stacklsh classify: note: point format {summary.moved_from} keeps classes in 5 bits (0-31) and the model "
+                  f"writes larger codes; {args.out} has point format {summary.point_format} (LAS 1.4) with the same fields",
+                  file=sys.stderr)
+        n, what = summary.points, ("labels" if kind == "npy" else f"LAS classification (codes of the model's class table, point format {summary.point_format})")
+        detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
+    else:
         cloud = read_cloud(args.input)
-        bar.update()
-        bar.set_postfix_str(f"labelling {len(cloud.points):,} points")
-        t0 = time.perf_counter()
-        points, _offset = centred_float32(cloud)  # float32 without losing georeferenced digits
-        labels = model.predict(points)
-        seconds = time.perf_counter() - t0
-        bar.update()
-        bar.set_postfix_str(f"writing {Path(args.out).name}")
-        if kind == "las":
-            write_las(args.out, cloud, labels, table=model.classes_table())
-            what = "LAS classification (ASPRS codes)"
-        elif kind == "ply":
+        labels = classify_points(model, cloud.points, tile_points=args.tile_points, progress=not args.quiet)
+        if kind == "ply":
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"
         else:
             with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
                 np.save(f, labels)
             what = "labels"
-        bar.update()
-    print(f"{len(labels):,} points labelled in {seconds:.2f} s ({len(labels) / seconds:,.0f} points/s); {what} written to {args.out}")
+        n, detail = len(labels), ""
+    seconds = time.perf_counter() - t0
+    print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
     return 0
 
 
@@ -324,18 +322,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
-        "classify", help="label every point of a file",
+        "classify", help="label every point of a file, of any size",
         description="Label every point of a cloud file: .las/.laz (LAS 1.0-1.4, LAZ via lazrs), .ply (ascii or "
-        "binary), .pcd (ascii or binary), .xyz_label_conf, .node_features or .npy. Coordinates are centred on a "
-        "whole-metre origin before float32, so georeferenced clouds lose no precision. The output follows the "
-        "suffix of --out: .npy, one uint8 class index per input point in input order; .ply, binary PLY of "
-        "double x y z and uchar label; .las/.laz (LAS/LAZ input only), the input points unchanged with the "
-        "classification field set to ASPRS codes (vegetation 5, wire 14, pole 64 (user definable), ground 2, "
-        "facade 6).",
+        "binary), .pcd (ascii or binary), .xyz_label_conf, .node_features or .npy. The cloud is labelled in x-y "
+        "tiles of at most --tile-points points, each with a halo as wide as the model's reach, so every point gets "
+        "the label of the whole cloud; a LAS/LAZ input is read in chunks and its output written as it goes, in "
+        "bounded memory whatever its size. The output follows the suffix of --out: .npy, one uint8 class index per "
+        "input point in input order; .ply, binary PLY of double x y z and uchar label; .las/.laz (LAS/LAZ input "
+        "only), the input points, header, scales, offsets and VLRs unchanged with the classification field set to "
+        "the codes of the model's class table (see `stacklsh info`). Where the input's point format (0-5) cannot "
+        "hold a code (above 31), the output moves to the LAS 1.4 format with the same fields (6, 7, 9 or 10) and "
+        "says so on stderr; --point-format chooses it instead.",
     )
     p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .xyz_label_conf .node_features .npy)")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
     p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
+    p.add_argument("--tile-points", type=int, default=400_000, help="points a tile holds at most, before its halo: memory grows with it (default: %(default)s)")
+    p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")
+    p.add_argument("--work-dir", help="where a LAS/LAZ input's scratch files go, about 30 bytes a point (default: the system's temporary folder)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_classify)
 

@@ -8,7 +8,7 @@ import pytest
 from cli.main import build_parser, main
 from stacklsh import StackedLSHClassifier, save_model
 from stacklsh.classes import ASPRS_CODE_OF_CLASS
-from stacklsh.io import centred_float32, read_cloud, read_ply
+from stacklsh.io import read_cloud, read_ply
 from stacklsh.synthetic import street_scene
 
 
@@ -40,9 +40,8 @@ def test_classify_writes_one_label_per_point_in_order(tmp_path, capsys):
     assert code == 0
     out = np.load(tmp_path / "labels.npy")
     assert out.dtype == np.uint8 and out.shape == (12_000,)
-    # classify labels the centred float32 points; the features are translation-invariant
-    assert np.array_equal(out, model.predict(centred_float32(test_points)[0]))
-    assert (out == model.predict(test_points)).mean() > 0.99
+    # in tiles with the model's halo: the labels of the whole cloud
+    assert np.array_equal(out, model.predict(test_points))
     assert "12,000 points labelled" in capsys.readouterr().out
 
 
@@ -61,7 +60,7 @@ def test_classify_las_in_las_out(sample_las, tiny_model, tmp_path, capsys):
     assert [type(v).__name__ for v in got.header.vlrs] == [type(v).__name__ for v in src.header.vlrs]
     codes = np.asarray(got.classification)
     assert set(np.unique(codes).tolist()) <= set(ASPRS_CODE_OF_CLASS)
-    expected = model.predict(centred_float32(read_cloud(sample_las))[0])
+    expected = model.predict(read_cloud(sample_las).points)
     np.testing.assert_array_equal(codes, np.array(ASPRS_CODE_OF_CLASS)[expected])
     np.testing.assert_array_equal(np.asarray(got.intensity), np.asarray(src.intensity))
     assert "25,408 points labelled" in capsys.readouterr().out
@@ -75,7 +74,45 @@ def test_classify_ply_out(tiny_model, tmp_path):
                  "--quiet"]) == 0
     cloud = read_ply(tmp_path / "o.ply")
     np.testing.assert_array_equal(cloud.points, points)  # the input float64 points, not the float32 ones
-    np.testing.assert_array_equal(cloud.labels, model.predict(centred_float32(points)[0]))
+    np.testing.assert_array_equal(cloud.labels, model.predict(points))
+
+
+def test_classify_moves_a_las_to_a_format_that_holds_its_codes_and_says_so(tiny_model, tmp_path, capsys):
+    laspy = pytest.importorskip("laspy")
+    model, model_path = tiny_model
+    points = street_scene(4000, seed=6)[0] + [512000.0, 4400000.0, 100.0]
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales, header.offsets = [0.01] * 3, [512000.0, 4400000.0, 0.0]
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.write(tmp_path / "in.laz")
+    labels = model.predict(read_cloud(tmp_path / "in.laz").points)
+    assert (labels == 2).any()  # a pole: code 64, which format 1 cannot hold
+    assert main(["classify", str(tmp_path / "in.laz"), "--model", str(model_path), "--out", str(tmp_path / "o.laz"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "point format 1 keeps classes in 5 bits" in err and "point format 6" in err
+    got = laspy.read(tmp_path / "o.laz")
+    assert got.header.point_format.id == 6 and np.array_equal(np.asarray(got.classification), np.array(ASPRS_CODE_OF_CLASS)[labels])
+    assert main(["classify", str(tmp_path / "in.laz"), "--model", str(model_path), "--out", str(tmp_path / "o8.las"), "--point-format", "8", "--quiet"]) == 0
+    assert laspy.read(tmp_path / "o8.las").header.point_format.id == 8
+    assert main(["classify", str(tmp_path / "in.laz"), "--model", str(model_path), "--out", str(tmp_path / "o0.las"), "--point-format", "0", "--quiet"]) == 2
+    assert "point format 0 keeps the classification in 5 bits" in capsys.readouterr().err
+    assert not (tmp_path / "o0.las").exists()
+
+
+def test_a_corrupt_laz_is_one_clear_error(tiny_model, tmp_path, capsys):
+    laspy = pytest.importorskip("laspy")
+    _, model_path = tiny_model
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = street_scene(60_000, seed=7)[0].T
+    las.write(tmp_path / "in.laz")
+    data = (tmp_path / "in.laz").read_bytes()
+    (tmp_path / "cut.laz").write_bytes(data[: len(data) // 2])
+    assert main(["classify", str(tmp_path / "cut.laz"), "--model", str(model_path), "--out", str(tmp_path / "o.laz"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "cut.laz: cannot decompress the LAZ points" in err and "Traceback" not in err
+    assert not (tmp_path / "o.laz").exists()
 
 
 @pytest.mark.parametrize(("out", "message"), [
