@@ -141,6 +141,137 @@ def _check_positive(name, value):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
+#: points of several clouds from which :meth:`StackedLSHClassifier.fit_clouds` fixes its encoding
+ENCODING_POINTS = 100_000
+
+# salts of the point hashes: the encoding sample and the thinning of labelled points draw apart
+_SAMPLE_SALT, _THIN_SALT = 0x5A3C, 0xC3A5
+
+
+def _which(index, n_clouds):
+    """"cloud i: " before a message about one of several clouds, nothing for a single one."""
+    return f"cloud {index}: " if n_clouds > 1 else ""
+
+
+def _point_keys(cloud, index, salt, seed):
+    """A seeded hash (splitmix64, a bijection) of each point's cloud and index: distinct keys,
+    spread evenly, the same on every run; the smallest keys are an even sample."""
+    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
+        h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
+        h ^= np.uint64((seed * 0x9E3779B97F4A7C15 + salt) % (1 << 64))
+        h = h + np.uint64(0x9E3779B97F4A7C15)
+        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return h ^ (h >> np.uint64(31))
+
+
+def _water_level(counts, cap):
+    """The largest q >= 1 with sum(min(counts, q)) <= cap: each class keeps min(count, q)."""
+    counts = np.asarray(counts, np.int64)
+    lo, hi = 1, max(int(counts.max()), 1)
+    if np.minimum(counts, hi).sum() <= cap:
+        return hi
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if np.minimum(counts, mid).sum() <= cap:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+class _LabelledRows:
+    """The labelled points of every cloud that :meth:`StackedLSHClassifier.fit_clouds` learns
+    from, with their raw features, labels and folds, in cloud then point order; over ``cap``
+    the classes with the most points are thinned to the points of the smallest keys, so the
+    final choice does not depend on the order in which the clouds came."""
+
+    def __init__(self, cap, seed):
+        self.cap, self.seed = cap, seed
+        self.parts: dict[int, list] = {}  # cloud -> [index, features, labels, folds, keys]
+        self.sizes: dict[int, int] = {}
+        self.seen = np.zeros(UNLABELLED + 1, np.int64)  # labelled points per class, kept or not
+        self.width = None
+
+    @property
+    def total(self) -> int:
+        return sum(len(p[0]) for p in self.parts.values())
+
+    @property
+    def max_label(self) -> int:
+        return int(np.flatnonzero(self.seen).max())
+
+    def add(self, cloud, size, index, F, y, folds):
+        self.sizes[cloud] = size
+        keys = _point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
+        self.parts[cloud] = [index, F, y, folds, keys]
+        self.seen += np.bincount(y, minlength=len(self.seen))
+        if self.cap is not None and self.total > self.cap:
+            self._thin()
+
+    def _thin(self):
+        # q only falls as clouds come: the points a class keeps are always among those it kept
+        q = _water_level(self.seen, self.cap)
+        y = np.concatenate([p[2] for p in self.parts.values()])
+        keys = np.concatenate([p[4] for p in self.parts.values()])
+        limit = np.full(len(self.seen), np.iinfo(np.uint64).max, np.uint64)
+        for c in np.flatnonzero(np.bincount(y, minlength=len(self.seen)) > q):
+            limit[c] = np.partition(keys[y == c], q - 1)[q - 1]
+        for cloud in list(self.parts):
+            part = self.parts[cloud]
+            keep = part[4] <= limit[part[2]]
+            if not keep.all():
+                self.parts[cloud] = [a[keep] for a in part]
+            if not keep.any():
+                del self.parts[cloud]
+
+    def chosen(self, cloud):
+        """Indices (ascending) of the points of ``cloud`` learned from, or None."""
+        part = self.parts.get(cloud)
+        return None if part is None else part[0]
+
+    def rows(self):
+        """The raw features, labels and folds of every point kept, concatenated (and let go)."""
+        parts = [self.parts[c] for c in sorted(self.parts)]
+        if len(parts) == 1:
+            _, F, y, folds, _ = parts[0]
+        else:
+            F = np.concatenate([p[1] for p in parts])
+            y = np.concatenate([p[2] for p in parts])
+            folds = np.concatenate([p[3] for p in parts])
+        for p in parts:
+            p[1] = None  # the concatenated copy is the only one kept
+        return F, y, folds
+
+
+class _EncodingSample:
+    """An even sample of the points of several clouds (the ``size`` smallest keys over all),
+    their raw features: what the encoding of a fit on several clouds comes from."""
+
+    def __init__(self, size, seed):
+        self.size, self.seed = size, seed
+        self.keys = np.empty(0, np.uint64)
+        self.F = None
+
+    def add(self, cloud, F):
+        keys = _point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
+        if len(keys) > self.size:
+            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
+            keys, F = keys[pick], F[pick]
+        F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
+        if self.F is None:
+            self.keys, self.F = keys, F
+            return
+        keys, F = np.concatenate([self.keys, keys]), np.concatenate([self.F, F])
+        if len(keys) > self.size:
+            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
+            keys, F = keys[pick], F[pick]
+        self.keys, self.F = keys, F
+
+    def rows(self):
+        return self.F
+
+
 class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     """Stacked locally hashed learning for point clouds (the paper's method).
 
@@ -333,34 +464,137 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     def fit(self, points, labels, *, point_features=None):
         """Fit on one cloud. ``labels`` are class indices, 255 for geometry-only points.
 
-        ``point_features`` may pass precomputed :meth:`compute_features` output.
+        ``point_features`` may pass precomputed :meth:`compute_features` output. The same as
+        ``fit_clouds([(points, labels)])`` (or ``[(points, labels, point_features)]``).
+        """
+        return self.fit_clouds([(points, labels) if point_features is None else (points, labels, point_features)])
+
+    def fit_clouds(self, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, on_step=None):
+        """Fit on several clouds, each cloud's features and context computed within it.
+
+        Parameters
+        ----------
+        clouds : sequence of (points, labels) or (points, labels, point_features)
+            Read by index (``len(clouds)``, ``clouds[i]``), in two passes when ``stacked``: a
+            lazy sequence (files read on access) keeps one cloud in memory at a time. Each
+            pass must give the same cloud.
+        max_points : int or None
+            Most labelled points to learn from. Above it the classes with the most points are
+            thinned, evenly (a seeded hash of each point's cloud and index picks them): each
+            class keeps min(its count, q) points, q as large as the cap allows, so every class
+            is kept. None: every labelled point.
+        encoding_points : int
+            With several clouds, the feature scaling and hyperplanes (:meth:`init_encoding`)
+            come from this many points drawn evenly across every cloud (the same hash); with
+            one cloud, from all of its points.
+        on_step : callable, optional
+            Called as ``on_step(step, index)`` before each step: ``("features", i)`` for the
+            first pass over cloud i, ``("local", None)`` before the local learners are fitted,
+            ``("context", i)`` for the second pass, ``("final", None)`` before the final
+            classifier.
+
+        Memory between clouds: the raw features of the labelled points kept (at most
+        ``max_points``) and the encoding sample, never every point's features. The second
+        pass recomputes each cloud's features to score its points out of fold and build its
+        context rows (one cloud alone keeps its features from the first pass).
         """
         self.validate_params()
         self._forget_fit()
-        points, labels = check_cloud(points, labels)
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
-        train = labels != UNLABELLED
-        if train.sum() == 0:
+        n_clouds = len(clouds)
+        if n_clouds == 0:
+            raise ValueError("no cloud to fit on")
+        if max_points is not None:
+            if isinstance(max_points, (bool, np.bool_)) or not isinstance(max_points, Integral) or max_points < 1:
+                raise ValueError(f"max_points must be an int >= 1 or None, got {max_points!r}")
+        if isinstance(encoding_points, (bool, np.bool_)) or not isinstance(encoding_points, Integral) or encoding_points < 1:
+            raise ValueError(f"encoding_points must be an int >= 1, got {encoding_points!r}")
+        step = on_step or (lambda name, index: None)
+        n_table = None if self.class_table is None else len(self.class_table["classes"])
+        kept = _LabelledRows(max_points, self.random_state)
+        sample = _EncodingSample(encoding_points, self.random_state)
+        single = None  # one cloud: its points and features, kept for the second pass
+        for i in range(n_clouds):
+            step("features", i)
+            points, labels, F, own = self._cloud_features(clouds[i], i, n_clouds)
+            train = np.flatnonzero(labels != UNLABELLED)
+            if train.size and n_table is not None and labels[train].max() >= n_table:
+                raise ValueError(f"{_which(i, n_clouds)}label {int(labels[train].max())} is not one of the {n_table} classes of the class table")
+            if kept.width is not None and F.shape[1] != kept.width:
+                raise ValueError(f"{_which(i, n_clouds)}{F.shape[1]} features per point, the clouds before had {kept.width}")
+            kept.width = F.shape[1]
+            if n_clouds == 1:
+                single = (points, F, own)
+            else:
+                sample.add(i, F)
+            if train.size:
+                kept.add(i, len(points), train, F[train], labels[train], point_folds(points[train], self.folds, self.random_state))
+            del points, labels, F
+        if kept.total == 0:
             raise ValueError("no labelled point to train on (every label is 255)")
-        y = labels[train]
-        self.classes_ = np.arange(int(y.max()) + 1) if self.class_table is None else np.arange(len(self.class_table["classes"]))
-        if y.max() >= len(self.classes_):
-            raise ValueError(f"label {int(y.max())} is not one of the {len(self.classes_)} classes of the class table")
-        self.init_encoding(F)
-        rows = self.training_rows(points, labels, point_features=F)
-        train_codes = rows.codes[train]
+        self.classes_ = np.arange(kept.max_label + 1) if n_table is None else np.arange(n_table)
+        self.init_encoding(single[1] if single is not None else sample.rows())
+        del sample
+        X, y, folds = kept.rows()
+        X = self._scaled(X, inplace=True)
+        train_codes = self._codes(X)
+        step("local", None)
         _, ball_codes = expand_ball(train_codes, self.masks_)
         self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits).astype(np.int64)
         self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits, self.min_code_points)
+        del ball_codes
         self.n_slots_ = len(populated) + 1
-        self.table_ = self._make_table().fit(rows.X[train], y, rows.folds[train], train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
-        self.points_learned_ = int(train.sum())
+        self.table_ = self._make_table().fit(X, y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
+        self.points_learned_ = len(y)
+        self.class_counts_ = np.bincount(y, minlength=len(self.classes_)).astype(np.int64)
+        del X, folds, train_codes
         if self.stacked:
-            C = self.context_rows(points, rows)
+            parts = []
+            for i in range(n_clouds):
+                step("context", i)
+                chosen = kept.chosen(i)
+                if chosen is None:  # no labelled point of this cloud is learned: not read again
+                    continue
+                if single is not None:
+                    points, F, own = single
+                    single = None
+                else:
+                    points, _, F, own = self._cloud_features(clouds[i], i, n_clouds)
+                    if len(points) != kept.sizes[i]:
+                        raise ValueError(f"{_which(i, n_clouds)}{len(points)} points in the second pass, {kept.sizes[i]} in the first: each pass must give the same cloud")
+                X = self._scaled(F, inplace=own)
+                mask = np.zeros(len(points), dtype=bool)
+                mask[chosen] = True
+                parts.append(self.context_rows(points, TrainingRows(X, self._codes(X), point_folds(points, self.folds, self.random_state), mask)))
+                del points, F, X
+            C = parts[0] if len(parts) == 1 else np.concatenate(parts)
+            del parts
+            step("final", None)
             self.context_moments_ = np.zeros((3, C.shape[1]))
             self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
             self._fit_final((C - self.context_mean_) / self.context_scale_, y)
         return self
+
+    def _cloud_features(self, cloud, index, n_clouds):
+        """A cloud of :meth:`fit_clouds`, checked: its float64 points, labels, float32 features
+        and whether those are ours (computed here, so they may be overwritten)."""
+        try:
+            points, labels, *rest = cloud
+        except (TypeError, ValueError):
+            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)") from None
+        if len(rest) > 1:
+            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)")
+        try:
+            points, labels = check_cloud(points, labels)
+        except ValueError as exc:
+            if n_clouds == 1:
+                raise
+            raise ValueError(f"{_which(index, n_clouds)}{exc}") from None
+        if rest and rest[0] is not None:
+            F = np.asarray(rest[0], np.float32)
+            if F.ndim != 2 or len(F) != len(points):
+                raise ValueError(f"{_which(index, n_clouds)}point_features must have one row per point ({len(points)}), got shape {F.shape}")
+            return points, labels, F, False
+        return points, labels, self.compute_features(points)[0], True
 
     def _forget_fit(self):
         """Drop what an earlier fit learned (every attribute ending in ``_``): fit starts afresh."""
