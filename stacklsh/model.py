@@ -183,8 +183,8 @@ def _water_level(counts, cap):
 class _LabelledRows:
     """The labelled points of every cloud that :meth:`StackedLSHClassifier.fit_clouds` learns
     from, with their raw features, labels and folds, in cloud then point order; over ``cap``
-    the classes with the most points are thinned to the points of the smallest keys, so the
-    final choice does not depend on the order in which the clouds came."""
+    the classes with the most points are thinned to the points of the smallest keys: thinning
+    as clouds come keeps what thinning all of them at once would."""
 
     def __init__(self, cap, seed):
         self.cap, self.seed = cap, seed
