@@ -23,20 +23,38 @@ def _data_dir(value: str | None) -> Path:
     return Path(value) if value else default_data_dir()
 
 
-def cmd_eval(args) -> int:
-    from trainer.evaluate import (
-        ALL_ROWS,
-        format_table,
-        run_oakland,
-        write_plots,
-        write_report,
-    )
+def _benchmark(args, flags: dict) -> bool:
+    """Whether the inputs are the benchmark (``oakland``, alone) rather than files; ValueError
+    for ``oakland`` among files, or a flag (name: given) of the other kind."""
+    if "oakland" in args.inputs and len(args.inputs) > 1:
+        raise ValueError("oakland names the benchmark: give it alone, or only files and folders")
+    benchmark = args.inputs == ["oakland"]
+    for flag, (given, for_benchmark) in flags.items():
+        if given and for_benchmark != benchmark:
+            raise ValueError(f"{flag} is for {'the benchmark (oakland)' if for_benchmark else 'files'}, not {'files' if for_benchmark else 'oakland'}")
+    return benchmark
 
-    rows = ALL_ROWS
-    if args.features != "all":
-        rows = tuple(r for r in rows if r.features == args.features)
-    report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, progress=not args.quiet)
-    print(format_table(report))
+
+def cmd_eval(args) -> int:
+    from trainer.evaluate import write_plots, write_report
+
+    benchmark = _benchmark(args, {"--model": (args.model is not None, False), "--data": (args.data is not None, True),
+                                  "--features": (args.features != "all", True), "--no-wider": (args.no_wider, True)})
+    if benchmark:
+        from trainer.evaluate import ALL_ROWS, format_table, run_oakland
+
+        rows = ALL_ROWS
+        if args.features != "all":
+            rows = tuple(r for r in rows if r.features == args.features)
+        report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, progress=not args.quiet)
+        print(format_table(report))
+    else:
+        from trainer.evaluate import evaluate_files, format_files_table
+
+        if args.model is None:
+            raise ValueError("--model is required to score files (a model from `stacklsh train`)")
+        report = evaluate_files(args.model, args.inputs, progress=not args.quiet)
+        print(format_files_table(report))
     write_report(report, args.out)
     print(f"report written to {args.out}")
     if args.plots:
@@ -46,37 +64,17 @@ def cmd_eval(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from tqdm.auto import tqdm
+    from trainer.train import format_summary, train_files, train_oakland
 
-    from stacklsh.classes import OAKLAND_CLASSES
-    from stacklsh.configs import BEST, Config
-    from stacklsh.snapshot import save_model
-    from trainer import oakland
-    from trainer.metrics import scores
-
-    data = _data_dir(args.data)
-    with tqdm(total=5, desc="train", unit="step", disable=args.quiet) as bar:
-        bar.set_postfix_str("reading the training cloud")
-        train = oakland.load_train(data)
-        bar.update()
-        model = Config(BEST.method, BEST.bits, args.features or BEST.features).estimator()
-        bar.set_postfix_str(f"fitting {BEST.method} b={model.bits} ({model.features}) on {int((train.labels != 255).sum()):,} labelled points")
-        t0 = time.perf_counter()
-        model.fit(train.points, train.labels)
-        fit_seconds = time.perf_counter() - t0
-        bar.update()
-        bar.set_postfix_str(f"writing {Path(args.out).name}")
-        save_model(model, args.out)
-        bar.update()
-        bar.set_postfix_str("reading the test cloud")
-        test = oakland.load_test(data)
-        bar.update()
-        bar.set_postfix_str("scoring the test cloud")
-        result = scores(test.labels, model.predict(test.points), OAKLAND_CLASSES)
-        bar.update()
-    print(f"fitted {BEST.method} b={model.bits} ({model.features} features) in {fit_seconds:.1f} s; "
-          f"model written to {args.out} ({Path(args.out).stat().st_size / 1e6:.1f} MB)")
-    print(f"test (am): overall accuracy {result['overall_accuracy']:.4f}, mean F1 {result['mean_f1']:.4f}")
+    benchmark = _benchmark(args, {"--data": (args.data is not None, True), "--classes": (args.classes is not None, False)})
+    if args.max_points < 1:
+        raise ValueError(f"--max-points must be at least 1, got {args.max_points}")
+    options = {"features": args.features, "bits": args.bits, "max_points": args.max_points, "progress": not args.quiet}
+    if benchmark:
+        summary = train_oakland(_data_dir(args.data), args.out, **options)
+    else:
+        summary = train_files(args.inputs, args.out, classes=args.classes, **options)
+    print(format_summary(summary))
     return 0
 
 
@@ -305,21 +303,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("eval", help="reproduce the paper's Table 1", description="Every row of the paper's Table 1 on a dataset's protocol, printed beside the paper's numbers and written as JSON.")
-    p.add_argument("dataset", choices=["oakland"], help="the benchmark")
-    p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
+    p = sub.add_parser(
+        "eval", help="score a model on labelled files, or reproduce the paper's Table 1",
+        description="With files: label every point of each file with --model and score it against the file's own labels, "
+        "per file and pooled (overall accuracy, mean F1, per-class precision, recall, F1 and IoU, confusion), printed "
+        "and written as JSON. The file's codes go through the model's class table (`stacklsh info`); points of a code "
+        "it does not read are not scored. Formats and codes as for `stacklsh train`. With `oakland`: every row of the "
+        "paper's Table 1 on the Oakland 3-D protocol, beside the paper's numbers.",
+    )
+    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders (every labelled file directly in a folder), or `oakland` for Table 1")
+    p.add_argument("--model", help="the model snapshot to score (from `stacklsh train`); required with files")
+    p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
-    p.add_argument("--plots", help="a folder for the confusion matrix and per-class gain PNGs")
-    p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="which rows (default: %(default)s)")
-    p.add_argument("--no-wider", action="store_true", help="skip the wider test set (parts aj, ak, al, ao, ap)")
+    p.add_argument("--plots", help="a folder for the PNGs: confusion matrices (files: pooled and per file; oakland: the best row) and, for oakland, per-class gains")
+    p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="oakland: which rows (default: %(default)s)")
+    p.add_argument("--no-wider", action="store_true", help="oakland: skip the wider test set (parts aj, ak, al, ao, ap)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("train", help="train the best configuration", description="Train the best configuration (stacked LSH SVM, extended features) on the paper's training set and save it as a snapshot.")
-    p.add_argument("dataset", choices=["oakland"], help="the benchmark")
-    p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
+    p = sub.add_parser(
+        "train", help="train the best configuration on labelled files, or on Oakland's training set",
+        description="Train the best configuration (stacked LSH SVM, extended features) and save it as a snapshot. "
+        "Inputs are labelled files or folders (every labelled file directly in a folder, sorted): .las/.laz (the "
+        "classification field), .ply (a vertex property label, classification or class), .pcd (a field label, "
+        "classification or class), .npy (X.npy: points (N, 3); X.labels.npy beside it: one integer code per point) "
+        "and Oakland raw .xyz_label_conf (the Oakland protocol's mapping and classes). Each point's label is a code "
+        "0..255, read as an ASPRS code (2 ground, 3/4/5 low/medium/high vegetation, 6 building, 14 wire, 64-255 user "
+        "definable; 0 never classified and 1 unclassified mean not labelled) unless --classes gives a class table; "
+        "without one the classes are the codes present. Points of a code the table does not read shape the features "
+        "and context of their file but are not trained on; stderr says how many. Each file's features are computed "
+        "within that file. `oakland` trains on the benchmark's training set and scores the test cloud.",
+    )
+    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders, or `oakland` for the benchmark's training set")
     p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
-    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set")
+    p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored); default: the classes of the codes present")
+    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: extended)")
+    p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
+    p.add_argument("--max-points", type=int, default=2_000_000, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
+    p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

@@ -42,3 +42,29 @@ def sample_las() -> Path:
     if not path.is_file():
         pytest.skip(f"LAS sample not found at {path} (set STACKLSH_DATA)")
     return path
+
+
+def _asprs_street(n_points: int, seed: int, *, unclassified_every: int = 10):
+    """A synthetic street (float64 points) and ASPRS codes for it, seven classes: ground 2;
+    vegetation split by height into low 3, medium 4 and high 5 (thirds of its points); building
+    6; wire 14; pole 64 (user definable); and every ``unclassified_every``-th point 1."""
+    import numpy as np
+
+    from stacklsh.synthetic import street_scene
+
+    points, labels = street_scene(n_points, seed=seed)
+    codes = np.array([5, 14, 64, 2, 6])[labels]
+    vegetation = np.flatnonzero(labels == 0)
+    z = points[vegetation, 2]
+    low, high = np.quantile(z, [1 / 3, 2 / 3])
+    codes[vegetation[z < low]] = 3
+    codes[vegetation[(z >= low) & (z < high)]] = 4
+    if unclassified_every:
+        codes[::unclassified_every] = 1
+    return points.astype(np.float64), codes
+
+
+@pytest.fixture(scope="session")
+def asprs_street():
+    """``asprs_street(n_points, seed)``: a synthetic street and ASPRS codes of seven classes."""
+    return _asprs_street

@@ -1,4 +1,6 @@
-"""The paper's Table 1 on Oakland 3-D: every method, paper features and ours, one report."""
+"""Reports of accuracy: the paper's Table 1 on Oakland 3-D (every method, paper features and
+ours, :func:`run_oakland`), and a trained model scored on labelled files of your own
+(:func:`evaluate_files`); their text tables, JSON and plots."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.configs import model_for
 from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
+from trainer.files import LabelledFiles, check_read, expand_inputs, label_codes, note, unread_note
 from trainer.metrics import scores
 
 
@@ -172,6 +175,79 @@ def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, progress: bool =
     }
 
 
+def evaluate_files(model_path, inputs, *, progress: bool = True) -> dict:
+    """Score the model of ``model_path`` on labelled files (the inputs of
+    :func:`trainer.files.expand_inputs`): per file and pooled, the scores of
+    :func:`trainer.metrics.scores`. File codes go through the model's class table; points of
+    a code it does not read are not scored, and stderr says how many. ValueError
+    naming the file for a file without a point to score, before any is labelled."""
+    from stacklsh.snapshot import load_model
+
+    model = load_model(model_path)
+    table = model.classes_table()
+    names = model.class_names()
+    paths, notes = expand_inputs(inputs)
+    for line in notes:
+        note(line)
+    files = LabelledFiles(paths)
+    with tqdm(total=2 * len(paths), desc="eval", unit="step", disable=not progress) as bar:
+
+        def reading(i):
+            if i:
+                bar.update()
+            bar.set_postfix_str(f"reading {paths[i].name}")
+
+        scans = files.scan(reading)  # every file checked before any is labelled
+        bar.update()
+        check_read(scans, table, "score", len(names))
+        per_file, truth, predicted, seconds = [], [], [], 0.0
+        for i, path in enumerate(paths):
+            bar.set_postfix_str(f"labelling {path.name}")
+            points, codes = files.read(i)
+            labels = label_codes(table, codes, len(names))
+            t0 = time.perf_counter()
+            pred = model.predict(points)
+            took = time.perf_counter() - t0
+            seconds += took
+            scored = labels != UNLABELLED
+            truth.append(labels[scored])
+            predicted.append(pred[scored])
+            unread = {str(c): n for c, n in sorted(scans[i].codes.items()) if c not in scans[i].read_by(table, len(names))}
+            per_file.append({"file": path.name, "path": str(path), "points": len(points), **scores(labels, pred, names),
+                             "codes_not_scored": unread, "predict_seconds": round(took, 3)})
+            bar.update()
+    message = unread_note(scans, table, "not scored", len(names))
+    if message:
+        note(message)
+    pooled = scores(np.concatenate(truth), np.concatenate(predicted), names)
+    pooled.update(files=len(paths), points=sum(f["points"] for f in per_file), predict_seconds=round(seconds, 3))
+    return {
+        "model": str(model_path),
+        "configuration": {k: v for k, v in model.describe().items() if k != "classes"},
+        "classes": names,
+        "class_table": table.to_doc() if table is not None else None,
+        "files": per_file,
+        "pooled": pooled,
+    }
+
+
+def format_files_table(report: dict) -> str:
+    """A files report as text: each file and the pooled scores, then per-class scores pooled."""
+    width = max([len("pooled")] + [len(f["file"]) for f in report["files"]])
+    head = f"{'file':<{width}} {'points':>11} {'scored':>11} {'accuracy':>9} {'mean F1':>8} {'mean IoU':>9} {'pred s':>8}"
+    lines = [head, "-" * len(head)]
+    for f in [*report["files"], {**report["pooled"], "file": "pooled"}]:
+        lines.append(f"{f['file']:<{width}} {f['points']:>11,} {f['points_scored']:>11,} {f['overall_accuracy']:>9.4f} "
+                     f"{f['mean_f1']:>8.4f} {f['mean_iou']:>9.4f} {f['predict_seconds']:>8.2f}")
+    name_width = max(len("class"), *(len(c) for c in report["classes"]))
+    head = f"{'class':<{name_width}} {'precision':>9} {'recall':>7} {'F1':>7} {'IoU':>7} {'support':>11}"
+    lines += ["", head, "-" * len(head)]
+    for name in report["classes"]:
+        c = report["pooled"]["per_class"][name]
+        lines.append(f"{name:<{name_width}} {c['precision']:>9.4f} {c['recall']:>7.4f} {c['f1']:>7.4f} {c['iou']:>7.4f} {c['support']:>11,}")
+    return "\n".join(lines)
+
+
 def _row_cells(r: dict) -> list[str]:
     """The printed cells of one report row, in table order."""
     return [
@@ -201,33 +277,53 @@ def format_table(report: dict) -> str:
     return "\n".join([head, "-" * len(head)] + [line(_row_cells(r)) for r in report["rows"]])
 
 
-def write_plots(report: dict, out_dir) -> list[Path]:
-    """A confusion-matrix PNG of the best row, and per-class recall gains over libsvm (Figure 8)."""
+def _confusion_figure(cm, classes, title, path) -> Path:
+    """A confusion matrix as a PNG: counts in the cells, shaded by the share of each truth row."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    classes = report["classes"]
-    best = max(report["rows"], key=lambda r: r["overall_accuracy"])
-    cm = np.array(best["confusion"], dtype=float)
-    fig, ax = plt.subplots(figsize=(6, 5))
+    cm = np.array(cm, dtype=float)
+    fig, ax = plt.subplots(figsize=(max(6, 0.8 * len(classes) + 2), max(5, 0.7 * len(classes) + 1.5)))
     norm = cm / np.maximum(cm.sum(axis=1, keepdims=True), 1)
     ax.imshow(norm, cmap="Blues", vmin=0, vmax=1)
     for i in range(len(classes)):
         for j in range(len(classes)):
             ax.text(j, i, f"{int(cm[i, j])}", ha="center", va="center", color="white" if norm[i, j] > 0.5 else "black", fontsize=8)
-    ax.set_xticks(range(len(classes)), classes, rotation=30)
+    ax.set_xticks(range(len(classes)), classes, rotation=30, ha="right")
     ax.set_yticks(range(len(classes)), classes)
     ax.set_xlabel("predicted")
     ax.set_ylabel("truth")
-    ax.set_title(f"{best['method']} b={best['bits']} ({best['features']}): OA {best['overall_accuracy']:.3f}")
+    ax.set_title(title)
     fig.tight_layout()
-    paths = [out_dir / "confusion.png"]
-    fig.savefig(paths[0], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+    return Path(path)
+
+
+def write_plots(report: dict, out_dir) -> list[Path]:
+    """The report's plots as PNGs in ``out_dir``. Table 1 (:func:`run_oakland`): a confusion
+    matrix of the best row, and per-class recall gains over libsvm (Figure 8). Files
+    (:func:`evaluate_files`): the pooled confusion matrix, and one per file when there are several."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    classes = report["classes"]
+    if "rows" not in report:
+        pooled = report["pooled"]
+        paths = [_confusion_figure(pooled["confusion"], classes, f"{len(report['files'])} file(s): OA {pooled['overall_accuracy']:.3f}, mean F1 {pooled['mean_f1']:.3f}", out_dir / "confusion.png")]
+        if len(report["files"]) > 1:
+            for f in report["files"]:
+                paths.append(_confusion_figure(f["confusion"], classes, f"{f['file']}: OA {f['overall_accuracy']:.3f}", out_dir / f"confusion_{Path(f['file']).name}.png"))
+        return paths
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    best = max(report["rows"], key=lambda r: r["overall_accuracy"])
+    paths = [_confusion_figure(best["confusion"], classes, f"{best['method']} b={best['bits']} ({best['features']}): OA {best['overall_accuracy']:.3f}", out_dir / "confusion.png")]
 
     base = next((r for r in report["rows"] if r["method"] == "libsvm-global" and r["features"] == "paper"), None)
     if base is not None:

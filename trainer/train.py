@@ -1,0 +1,161 @@
+"""``stacklsh train``: the best configuration (:data:`stacklsh.configs.BEST`) fitted on
+labelled files of your own (:func:`train_files`) or on Oakland's training set
+(:func:`train_oakland`, the benchmark's shortcut), both through :func:`fit_model`:
+:meth:`~stacklsh.model.StackedLSHClassifier.fit_clouds` under a progress bar."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
+from stacklsh.configs import BEST, Config
+from stacklsh.model import StackedLSHClassifier
+from stacklsh.snapshot import save_model
+from trainer import oakland
+from trainer.files import LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
+from trainer.metrics import scores
+
+#: labelled points a model learns from at most, by default (``--max-points``)
+DEFAULT_MAX_POINTS = 2_000_000
+
+
+def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None) -> StackedLSHClassifier:
+    """BEST's estimator for the classes of ``table`` (``features``, ``bits``: overrides)."""
+    config = Config(BEST.method, BEST.bits if bits is None else bits, features or BEST.features)
+    model = config.estimator(class_table=table.to_doc())
+    model.validate_params()  # a bad --bits is refused before any file is read
+    return model
+
+
+class _Steps:
+    """A tqdm bar that shows the step going on; each step started completes the one before."""
+
+    def __init__(self, bar):
+        self.bar, self.started = bar, False
+
+    def start(self, text: str) -> None:
+        if self.started:
+            self.bar.update()
+        self.bar.set_postfix_str(text, refresh=True)
+        self.started = True
+
+    def finish(self) -> None:
+        if self.started:
+            self.bar.update()
+        self.started = False
+
+
+def fit_model(model: StackedLSHClassifier, clouds, names, steps: _Steps, *, max_points: int | None = DEFAULT_MAX_POINTS) -> float:
+    """Fit ``model`` on ``clouds`` (see ``fit_clouds``; ``names`` name them in the bar); the
+    seconds it took."""
+
+    def on_step(step, index):
+        where = f" of {names[index]} ({index + 1}/{len(names)})" if index is not None else ""
+        steps.start({"features": "features", "local": "fitting the local learners", "context": "context",
+                     "final": "fitting the final classifier"}[step] + where)
+
+    t0 = time.perf_counter()
+    model.fit_clouds(clouds, max_points=max_points, on_step=on_step)
+    return time.perf_counter() - t0
+
+
+def _passes(model: StackedLSHClassifier) -> int:
+    return 2 if model.stacked else 1
+
+
+def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
+    table = model.classes_table()
+    learned = model.class_counts_
+    return {
+        "model": str(out), "bytes": Path(out).stat().st_size, "method": BEST.method, "bits": model.bits,
+        "features": model.features, "fit_seconds": round(fit_seconds, 2), "files": list(names), "points": int(n_points),
+        "classes": [
+            {"index": i, "name": spec.name, "reads": list(spec.reads), "writes": spec.writes,
+             "labelled": int(labelled[i]), "learned": int(learned[i])}
+            for i, spec in enumerate(table.classes)
+        ],
+        "points_learned": int(model.points_learned_),
+    }
+
+
+def train_files(inputs, out, *, classes=None, features=None, bits=None, max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
+    """Train BEST on the labelled files and folders ``inputs`` (see :mod:`trainer.files`) and
+    write the model to ``out``; a summary of what was learned.
+
+    ``classes``: a class table file, else the table of the codes present. Notes for the
+    user (files skipped, codes not read, classes without a point) go to stderr. ValueError
+    naming the file for bad input, before any training.
+    """
+    paths, notes = expand_inputs(inputs)
+    for line in notes:
+        note(line)
+    files = LabelledFiles(paths)
+    names = [p.name for p in paths]
+    with tqdm(total=len(paths), desc="reading", unit="file", disable=not progress) as bar:
+        steps = _Steps(bar)
+        scans = files.scan(lambda i: steps.start(names[i]))
+        steps.finish()
+    table = training_table(scans, classes)
+    model = best_estimator(table, features=features, bits=bits)
+    labelled = class_counts(scans, table, len(table))
+    message = unread_note(scans, table, "geometry only (not trained on)")
+    if message:
+        note(message)
+    for spec, n in zip(table.classes, labelled, strict=True):
+        if n == 0:
+            note(f"class {spec.name!r} (reads {', '.join(map(str, spec.reads))}): no labelled point in the training files; the model will not predict it")
+    files.table = table
+    total = len(paths) * _passes(model) + (2 if model.stacked else 1) + 1
+    with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
+        steps = _Steps(bar)
+        fit_seconds = fit_model(model, files, names, steps, max_points=max_points)
+        steps.start(f"writing {Path(out).name}")
+        save_model(model, out)
+        steps.finish()
+    return _summary(model, out, fit_seconds, names, sum(s.points for s in scans), labelled)
+
+
+def train_oakland(data_dir, out, *, features=None, bits=None, max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
+    """Train BEST on Oakland's training set (part3_an, labelled at the protocol's 36,397
+    points), write it to ``out`` and score it on the test cloud (part3_am); the summary of
+    :func:`train_files` with ``test``, the test cloud's scores."""
+    model = best_estimator(OAKLAND_TABLE, features=features, bits=bits)
+    total = 1 + _passes(model) + (2 if model.stacked else 1) + 1 + 2
+    with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
+        steps = _Steps(bar)
+        steps.start("reading the training cloud")
+        train = oakland.load_train(data_dir)
+        fit_seconds = fit_model(model, [(train.points, train.labels)], [train.name], steps, max_points=max_points)
+        steps.start(f"writing {Path(out).name}")
+        save_model(model, out)
+        steps.start("reading the test cloud")
+        test = oakland.load_test(data_dir)
+        steps.start("scoring the test cloud")
+        result = scores(test.labels, model.predict(test.points), OAKLAND_TABLE.names)
+        steps.finish()
+    labelled = np.bincount(train.labels[train.labels != UNLABELLED], minlength=len(OAKLAND_TABLE))
+    summary = _summary(model, out, fit_seconds, [train.name], len(train), labelled)
+    summary["test"] = {"cloud": test.name, **result}
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """What ``stacklsh train`` prints: the model written, its classes and their point counts,
+    the fit time (and, for Oakland, the test accuracy)."""
+    n_files = len(summary["files"])
+    lines = [
+        f"fitted {summary['method']} b={summary['bits']} ({summary['features']} features) in {summary['fit_seconds']:.1f} s "
+        f"on {n_files} {'cloud' if n_files == 1 else 'clouds'} ({summary['points']:,} points, {summary['points_learned']:,} labelled points learned); "
+        f"model written to {summary['model']} ({summary['bytes'] / 1e6:.1f} MB)",
+        f"{'class':<4} {'name':<26} {'reads':<12} {'writes':>6} {'labelled':>11} {'learned':>11}",
+    ]
+    for c in summary["classes"]:
+        lines.append(f"{c['index']:<4} {c['name']:<26} {' '.join(map(str, c['reads'])):<12} {c['writes']:>6} {c['labelled']:>11,} {c['learned']:>11,}")
+    if "test" in summary:
+        t = summary["test"]
+        lines.append(f"test ({t['cloud'].rsplit('_', 1)[-1]}): overall accuracy {t['overall_accuracy']:.4f}, mean F1 {t['mean_f1']:.4f}")
+    return "\n".join(lines)
