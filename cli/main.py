@@ -15,6 +15,8 @@ import numpy as np
 #: stacklsh.features.FEATURE_SETS, named here so that building the parser does not import
 #: numba (a test keeps the two equal)
 FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
+#: trainer.train.DEFAULT_MAX_POINTS, named here for the same reason (a test keeps them equal)
+DEFAULT_MAX_POINTS = 2_000_000
 
 
 def _data_dir(value: str | None) -> Path:
@@ -339,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored); default: the classes of the codes present")
     p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: extended)")
     p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
-    p.add_argument("--max-points", type=int, default=2_000_000, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
+    p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
     p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)

@@ -1,0 +1,163 @@
+"""stacklsh train FILE_OR_DIR ... and stacklsh eval --model M FILE ...: labelled files of your
+own, in process, on small synthetic streets (the fit is kept small: --bits 2, compact features)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cli.main import main
+from stacklsh.configs import model_for
+from stacklsh.io import write_ply
+from stacklsh.snapshot import load_model, save_model
+from stacklsh.synthetic import street_scene
+from trainer.bench_files import write_coded_las
+
+SMALL = ["--bits", "2", "--features", "compact", "--quiet"]
+
+SEVEN = """classes:
+  - {name: ground, reads: [2, 11]}
+  - {name: low vegetation, reads: [3]}
+  - {name: medium vegetation, reads: [4]}
+  - {name: high vegetation, reads: [5]}
+  - {name: building, reads: [6]}
+  - {name: wire, reads: [13, 14], writes: 14}
+  - {name: other, reads: [64]}
+"""
+
+
+@pytest.fixture(scope="module")
+def las_files(tmp_path_factory, asprs_street):
+    """Three streets as LAS with ASPRS codes of seven classes (and code 1 every tenth point);
+    the third has a few points of code 7 (noise), which neither model reads."""
+    folder = tmp_path_factory.mktemp("las")
+    for seed, name in ((1, "a"), (2, "b"), (3, "c")):
+        points, codes = asprs_street(2000, seed)
+        if name == "c":
+            codes[1:30:2] = 7
+        write_coded_las(folder / f"{name}.las", points + [500_000.0, 4_200_000.0, 120.0], codes)
+    (folder / "seven.yaml").write_text(SEVEN)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def seven_class_model(las_files):
+    """The model of `stacklsh train a.las b.las --classes seven.yaml`, and what it printed."""
+    out = las_files / "seven.slh"
+    code = main(["train", str(las_files / "a.las"), str(las_files / "b.las"), "--classes", str(las_files / "seven.yaml"), "--out", str(out), *SMALL])
+    assert code == 0
+    return out
+
+
+def test_train_on_two_las_files_with_a_class_table_and_eval_on_a_third(las_files, seven_class_model, capsys):
+    model = load_model(seven_class_model)
+    assert model.class_names() == ["ground", "low vegetation", "medium vegetation", "high vegetation", "building", "wire", "other"]
+    assert model.bits == 2 and model.features == "compact" and model.points_learned_ == 2 * 1800
+    report_path, plots = las_files / "report.json", las_files / "plots"
+    code = main(["eval", "--model", str(seven_class_model), str(las_files / "c.las"), "--out", str(report_path), "--plots", str(plots), "--quiet"])
+    assert code == 0
+    out, err = capsys.readouterr()
+    assert "c.las" in out and "pooled" in out and "report written to" in out
+    assert "have codes the class table does not read, not scored: code 1 (unclassified) 200 points, code 7 (low point (noise)) 15 points" in err
+    report = json.loads(report_path.read_text())
+    assert report["classes"] == model.class_names() and report["class_table"]["classes"][5]["reads"] == [13, 14]
+    (only,) = report["files"]
+    assert only["file"] == "c.las" and only["points"] == 2000 and only["points_scored"] == 1785
+    assert only["codes_not_scored"] == {"1": 200, "7": 15}
+    pooled = report["pooled"]
+    assert pooled["points_scored"] == 1785 and pooled["confusion"] == only["confusion"]
+    assert pooled["overall_accuracy"] > 0.85, pooled
+    assert set(pooled["per_class"]) == set(model.class_names())
+    assert {"precision", "recall", "f1", "iou"} <= set(pooled["per_class"]["wire"])
+    assert (plots / "confusion.png").is_file()
+
+
+def test_train_with_the_table_of_the_codes_present(las_files, capsys):
+    out = las_files / "codes.slh"
+    assert main(["train", str(las_files / "a.las"), str(las_files / "b.las"), "--out", str(out), *SMALL]) == 0
+    printed, err = capsys.readouterr()
+    assert "code 1 (unclassified) 400 points" in err and "geometry only (not trained on)" in err
+    model = load_model(out)
+    assert model.class_names() == ["ground", "low vegetation", "medium vegetation", "high vegetation", "building",
+                                   "wire - conductor (phase)", "code 64"]
+    assert [c["reads"] for c in model.describe()["classes"]] == [[2], [3], [4], [5], [6], [14], [64]]
+    assert f"model written to {out}" in printed and "fitted stacked-lsh-svm b=2 (compact features)" in printed
+    rows = [line.split() for line in printed.splitlines() if line[:1].isdigit()]  # index name reads writes labelled learned
+    assert [r[0] for r in rows] == [str(i) for i in range(7)] and rows[4][1:5] == ["building", "6", "6", rows[4][4]]
+    assert all(r[-2] == r[-1] for r in rows)  # under --max-points: every labelled point learned
+    assert sum(int(r[-1].replace(",", "")) for r in rows) == 3600
+    # the folder of the files is the same input as the files (c.las too, so the model differs)
+    assert main(["eval", "--model", str(out), str(las_files), "--out", str(las_files / "r.json"), "--quiet"]) == 0
+    report = json.loads((las_files / "r.json").read_text())
+    assert [f["file"] for f in report["files"]] == ["a.las", "b.las", "c.las"]
+    assert report["pooled"]["overall_accuracy"] > 0.85
+
+
+def test_train_on_ply_with_a_label_field_and_on_npy_pairs(tmp_path, asprs_street, capsys):
+    for seed in (1, 2):
+        points, codes = asprs_street(2000, seed)
+        write_ply(tmp_path / f"s{seed}.ply", points, codes)  # a uchar `label` property
+        np.save(tmp_path / f"n{seed}.npy", points)
+        np.save(tmp_path / f"n{seed}.labels.npy", codes)
+    assert main(["train", str(tmp_path / "s1.ply"), "--out", str(tmp_path / "ply.slh"), *SMALL]) == 0
+    assert main(["eval", "--model", str(tmp_path / "ply.slh"), str(tmp_path / "s2.ply"), "--out", str(tmp_path / "ply.json"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "ply.json").read_text())["pooled"]["overall_accuracy"] > 0.8
+    assert main(["train", str(tmp_path / "n1.npy"), "--out", str(tmp_path / "npy.slh"), *SMALL]) == 0
+    assert main(["eval", "--model", str(tmp_path / "npy.slh"), str(tmp_path / "n2.npy"), "--out", str(tmp_path / "npy.json"), "--quiet"]) == 0
+    ply, npy = (json.loads((tmp_path / f"{k}.json").read_text())["pooled"] for k in ("ply", "npy"))
+    assert npy == {**ply, "predict_seconds": npy["predict_seconds"]}  # the same points and codes: the same model
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["train", "{d}/none.las"], "none.las: no labelled point to train on: code 1 (unclassified) 500 points, and ASPRS 0 and 1 mean not labelled"),
+    (["train", "{d}/a.las", "--classes", "{d}/water.yaml"], "a.las: no labelled point to train on: "),
+    (["train", "{d}/notes.txt"], "notes.txt: unknown suffix '.txt'; a labelled cloud is .las, .laz, .ply, .pcd, .npy"),
+    (["train", "{d}/a.las", "--classes", "{d}/bad.yaml"], "bad.yaml: class 'x': codes are integers 0..255, got 300"),
+    (["train", "{d}/empty"], "empty: no labelled point-cloud file in this folder (it is empty)"),
+    (["train", "{d}/a.npy"], "a.npy: no codes: expected a.labels.npy beside it"),
+    (["train", "oakland", "{d}/a.las"], "oakland names the benchmark: give it alone"),
+    (["train", "oakland", "--classes", "{d}/water.yaml"], "--classes is for files, not oakland"),
+    (["train", "{d}/a.las", "--data", "{d}"], "--data is for the benchmark (oakland), not files"),
+    (["train", "{d}/a.las", "--bits", "40"], "bits must be in [0, 16], got 40"),
+    (["train", "{d}/a.las", "--max-points", "0"], "--max-points must be at least 1"),
+    (["eval", "{d}/a.las"], "--model is required to score files"),
+    (["eval", "oakland", "--model", "{d}/m.slh"], "--model is for files, not oakland"),
+    (["eval", "{d}/a.las", "--model", "{d}/missing.slh"], "missing.slh"),
+    (["eval", "{d}/none.las", "--model", "{d}/m.slh"], "none.las: no labelled point to score: code 1 (unclassified) 500 points; the class table reads codes"),
+])
+def test_bad_input_is_one_clear_line(tmp_path, asprs_street, capsys, argv, message):
+    points, codes = asprs_street(500, 1)
+    write_coded_las(tmp_path / "a.las", points, codes)
+    write_coded_las(tmp_path / "none.las", points, np.ones(len(points), np.uint8))
+    np.save(tmp_path / "a.npy", points)
+    (tmp_path / "notes.txt").write_text("not a cloud")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "water.yaml").write_text("classes: [{name: water, reads: [9]}]")
+    (tmp_path / "bad.yaml").write_text("classes: [{name: x, reads: [300]}]")
+    if "m.slh" in " ".join(argv):
+        save_model(model_for("stacked-lsh-svm", 2, "paper", folds=2, local="knn").fit(*street_scene(1000, seed=1)), tmp_path / "m.slh")
+    argv = [a.format(d=tmp_path) for a in argv]
+    assert main([*argv, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "model.slh").exists()
+
+
+def test_the_parser_defaults_are_the_trainers():
+    from cli.main import DEFAULT_MAX_POINTS, build_parser
+    from trainer.train import DEFAULT_MAX_POINTS as TRAINER_MAX_POINTS
+
+    assert DEFAULT_MAX_POINTS == TRAINER_MAX_POINTS
+    args = build_parser().parse_args(["train", "a.las", "b/"])
+    assert args.inputs == ["a.las", "b/"] and args.max_points == TRAINER_MAX_POINTS and args.classes is None
+
+
+@pytest.mark.oakland
+def test_train_oakland_is_the_benchmark_as_before(oakland_dir, tmp_path, capsys):
+    # the figures `stacklsh train oakland` printed before it went through fit_clouds
+    assert main(["train", "oakland", "--data", str(oakland_dir), "--out", str(tmp_path / "m.slh"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "test (am): overall accuracy 0.9803, mean F1 0.8963" in out
+    assert "on 1 cloud (100,000 points, 36,397 labelled points learned)" in out
