@@ -500,6 +500,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         """
         self.validate_params()
         self._forget_fit()
+        if not (hasattr(clouds, "__len__") and hasattr(clouds, "__getitem__")):
+            raise TypeError(f"clouds must be a sequence (len and indexing, read in two passes), got {type(clouds).__name__}: make it a list, or a lazy sequence")
         n_clouds = len(clouds)
         if n_clouds == 0:
             raise ValueError("no cloud to fit on")

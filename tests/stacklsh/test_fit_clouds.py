@@ -115,6 +115,8 @@ def test_bad_clouds_are_named(two_streets):
     (a, la), (b, lb) = two_streets
     with pytest.raises(ValueError, match="no cloud to fit on"):
         StackedLSHClassifier(**_params()).fit_clouds([])
+    with pytest.raises(TypeError, match="clouds must be a sequence"):
+        StackedLSHClassifier(**_params()).fit_clouds(iter(two_streets))
     with pytest.raises(ValueError, match="cloud 1: 2990 points in the second pass, 3000 in the first"):
         StackedLSHClassifier(**_params()).fit_clouds(_Changing(two_streets))
     with pytest.raises(ValueError, match="cloud 1: labels must have shape"):
