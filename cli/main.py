@@ -75,7 +75,7 @@ def cmd_train(args) -> int:
     if benchmark:
         summary = train_oakland(_data_dir(args.data), args.out, **options)
     else:
-        summary = train_files(args.inputs, args.out, classes=args.classes, **options)
+        summary = train_files(args.inputs, args.out, classes=args.classes, tile_points=args.tile_points, **options)
     print(format_summary(summary))
     return 0
 
@@ -340,6 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: extended)")
     p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
     p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
+    p.add_argument("--tile-points", type=int, default=400_000, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: %(default)s)")
     p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)

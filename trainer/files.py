@@ -34,8 +34,10 @@ import numpy as np
 
 from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.io import CloudFormatError, read_class_table
+from stacklsh.io.las import LasChunks
 from trainer.oakland import map_raw_labels
 from trainer.oakland_files import read_cloud
+from trainer.tiled import TILE_POINTS, LasTiles
 
 #: suffixes of the labelled clouds a model trains on and is scored on (lower case)
 LABELLED_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".npy", ".xyz_label_conf")
@@ -189,17 +191,52 @@ class FileCodes:
 
 class LabelledFiles(Sequence):
     """Labelled files as a sequence of clouds, each read on access (the last one kept):
-    ``files[i]`` is ``(points, labels)``, file i's float64 points and their class indices
+    ``files[i]`` is ``(points, labels)``, cloud i's float64 points and their class indices
     through :attr:`table` (set it first), the clouds of
-    :meth:`~stacklsh.model.StackedLSHClassifier.fit_clouds`."""
+    :meth:`~stacklsh.model.StackedLSHClassifier.fit_clouds`.
 
-    def __init__(self, paths, table: ClassTable | None = None):
+    A LAS/LAZ file of more than ``tile_points`` points is read in chunks (:meth:`scan`) and,
+    once :meth:`split` knows the model's halo, is several clouds: its x-y tiles
+    (:class:`trainer.tiled.LasTiles`), each with the points of its halo unlabelled, so memory
+    holds one tile whatever the file's size. Use as a context manager: the tiles' scratch
+    files live until the block ends.
+    """
+
+    def __init__(self, paths, table: ClassTable | None = None, *, tile_points: int = TILE_POINTS):
         self.paths = [Path(p) for p in paths]
         self.table = table
+        self.tile_points = tile_points
         self._last = None
+        self._tiles: dict[int, LasTiles] = {}
+        self._clouds = [(i, None) for i in range(len(self.paths))]  # cloud -> (file, tile)
+
+    def __enter__(self) -> LabelledFiles:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Remove the tiles' scratch files."""
+        for tiles in self._tiles.values():
+            tiles.__exit__(None, None, None)
+        self._tiles.clear()
+        self._clouds = [(i, None) for i in range(len(self.paths))]
 
     def __len__(self) -> int:
-        return len(self.paths)
+        return len(self._clouds)
+
+    def name(self, j: int) -> str:
+        """What cloud j is called: the file's name, and the tile's place for a tiled file."""
+        i, t = self._clouds[j]
+        return self.paths[i].name if t is None else f"{self.paths[i].name} tile {t + 1}/{len(self._tiles[i])}"
+
+    def _large(self, i: int) -> int | None:
+        """File i's point count when it is a LAS/LAZ file to read in chunks, else None."""
+        if self.paths[i].suffix.lower() not in (".las", ".laz"):
+            return None
+        with LasChunks(self.paths[i]) as chunks:
+            return chunks.point_count if chunks.point_count > self.tile_points else None
 
     def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """File i's points and codes (:func:`read_codes`)."""
@@ -208,13 +245,19 @@ class LabelledFiles(Sequence):
             self._last = (i, *read_codes(self.paths[i]))
         return self._last[1], self._last[2]
 
-    def __getitem__(self, i):
-        if isinstance(i, slice):
+    def __getitem__(self, j):
+        if isinstance(j, slice):
             raise TypeError("LabelledFiles are read one file at a time")
         if self.table is None:
             raise ValueError("no class table yet: set LabelledFiles.table")
-        points, codes = self.read(i)
-        return points, label_codes(self.table, codes)
+        i, t = self._clouds[j]
+        if t is None:
+            points, codes = self.read(i)
+            return points, label_codes(self.table, codes)
+        points, codes, core = self._tiles[i].tile(t)
+        labels = label_codes(self.table, codes)
+        labels[~core] = UNLABELLED  # the halo: features and context only, learned in its own tile
+        return points, labels
 
     def scan(self, on_file=None) -> list[FileCodes]:
         """Every file read once: its point count and codes (a bad file fails here, before
@@ -223,10 +266,32 @@ class LabelledFiles(Sequence):
         for i, path in enumerate(self.paths):
             if on_file is not None:
                 on_file(i)
+            if self._large(i) is not None:
+                counts = np.zeros(256, np.int64)
+                with LasChunks(path) as chunks:
+                    for _, points in chunks:
+                        chunks.xyz(points)  # NaN coordinates are refused here, as read_codes does
+                        counts += np.bincount(np.asarray(points.classification, np.int64), minlength=256)
+                found.append(FileCodes(path, int(counts.sum()), {int(c): int(counts[c]) for c in np.flatnonzero(counts)}))
+                continue
             points, codes = self.read(i)
             values, counts = np.unique(codes, return_counts=True)
             found.append(FileCodes(path, len(points), {int(c): int(n) for c, n in zip(values, counts, strict=True)}))
         return found
+
+    def split(self, halo: float, *, work_dir=None, progress: bool = False) -> None:
+        """Tile every LAS/LAZ file of more than ``tile_points`` points with a halo of ``halo``
+        metres (a model's :attr:`~stacklsh.model.StackedLSHClassifier.reach`)."""
+        self.close()
+        clouds = []
+        for i, path in enumerate(self.paths):
+            if self._large(i) is None:
+                clouds.append((i, None))
+                continue
+            tiles = LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=progress).__enter__()
+            self._tiles[i] = tiles
+            clouds.extend((i, t) for t in range(len(tiles)))
+        self._clouds = clouds
 
 
 def _codes_text(codes: dict[int, int]) -> str:

@@ -18,6 +18,7 @@ from stacklsh.snapshot import save_model
 from trainer import oakland
 from trainer.files import LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
 from trainer.metrics import scores
+from trainer.tiled import TILE_POINTS
 
 #: labelled points a model learns from at most, by default (``--max-points``)
 DEFAULT_MAX_POINTS = 2_000_000
@@ -82,18 +83,19 @@ def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
     }
 
 
-def train_files(inputs, out, *, classes=None, features=None, bits=None, max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
+def train_files(inputs, out, *, classes=None, features=None, bits=None, max_points=DEFAULT_MAX_POINTS, tile_points=TILE_POINTS, progress=True) -> dict:
     """Train BEST on the labelled files and folders ``inputs`` (see :mod:`trainer.files`) and
     write the model to ``out``; a summary of what was learned.
 
-    ``classes``: a class table file, else the table of the codes present. Notes for the
+    ``classes``: a class table file, else the table of the codes present. A LAS/LAZ file of
+    more than ``tile_points`` points is read in chunks and learned tile by tile. Notes for the
     user (files skipped, codes not read, classes without a point) go to stderr. ValueError
     naming the file for bad input, before any training.
     """
     paths, notes = expand_inputs(inputs)
     for line in notes:
         note(line)
-    files = LabelledFiles(paths)
+    files = LabelledFiles(paths, tile_points=tile_points)
     names = [p.name for p in paths]
     with tqdm(total=len(paths), desc="reading", unit="file", disable=not progress) as bar:
         steps = _Steps(bar)
@@ -109,13 +111,16 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, max_poin
         if n == 0:
             note(f"class {spec.name!r} (reads {', '.join(map(str, spec.reads))}): no labelled point in the training files; the model will not predict it")
     files.table = table
-    total = len(paths) * _passes(model) + (2 if model.stacked else 1) + 1
-    with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
-        steps = _Steps(bar)
-        fit_seconds = fit_model(model, files, names, steps, max_points=max_points)
-        steps.start(f"writing {Path(out).name}")
-        save_model(model, out)
-        steps.finish()
+    with files:
+        files.split(model.reach, progress=progress)  # large LAS/LAZ files: tiles with the model's halo
+        clouds = [files.name(j) for j in range(len(files))]
+        total = len(clouds) * _passes(model) + (2 if model.stacked else 1) + 1
+        with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
+            steps = _Steps(bar)
+            fit_seconds = fit_model(model, files, clouds, steps, max_points=max_points)
+            steps.start(f"writing {Path(out).name}")
+            save_model(model, out)
+            steps.finish()
     return _summary(model, out, fit_seconds, names, sum(s.points for s in scans), labelled)
 
 

@@ -96,8 +96,7 @@ def test_a_corrupt_laz_chunk_is_named_and_nothing_is_written(model, tmp_path):
         classify_las(model, tmp_path / "cut.laz", tmp_path / "out.laz")
 
 
-def test_training_tiles_give_every_labelled_point_once_with_its_neighbourhood(tmp_path):
-    from stacklsh.classes import ClassTable
+def test_training_tiles_give_every_point_to_one_core_with_its_neighbourhood(tmp_path):
     from trainer.tiled import LasTiles
 
     points, _ = street_scene(30_000, seed=4)
@@ -109,22 +108,43 @@ def test_training_tiles_give_every_labelled_point_once_with_its_neighbourhood(tm
     codes = np.random.default_rng(0).choice([1, 2, 6, 64], len(points)).astype(np.uint8)
     las.classification = codes
     las.write(tmp_path / "in.laz")
-    table = ClassTable.from_codes([2, 6, 64])
-    assert table.labels_of([1]).tolist() == [255]  # ASPRS 1, unclassified: no label
-    with LasTiles(tmp_path / "in.laz", table, halo=6.0, tile_points=4_000, chunk_points=7_000) as tiles:
-        seen = []
-        for xyz, labels in tiles:
-            assert xyz.dtype == np.float64 and len(xyz) == len(labels)
-            seen.append((xyz[labels != 255], labels[labels != 255]))
-        assert len(tiles) > 4
-        assert np.array_equal(tiles.code_counts()[[1, 2, 6, 64]], np.bincount(codes, minlength=65)[[1, 2, 6, 64]])
-        again = sum(len(xyz) for xyz, _ in tiles)  # a second pass reads the same tiles
+    with LasTiles(tmp_path / "in.laz", halo=6.0, tile_points=4_000, chunk_points=7_000, work_dir=tmp_path) as tiles:
+        cores, halo_points = [], 0
+        for xyz, tile_codes, core in tiles:
+            assert xyz.dtype == np.float64 and len(xyz) == len(tile_codes) == len(core)
+            cores.append((xyz[core], tile_codes[core]))
+            halo_points += int((~core).sum())
+        assert len(tiles) > 4 and halo_points > 0
+        again = sum(len(xyz) for xyz, _, _ in tiles)  # a second pass reads the same tiles
     assert not any(p.name.startswith("stacklsh-tiles-") for p in tmp_path.iterdir())
-    labelled_xyz = np.vstack([xyz for xyz, _ in seen])
-    labelled = np.concatenate([lab for _, lab in seen])
-    assert len(labelled) == int((codes != 1).sum())  # each labelled point once
-    order = np.lexsort(labelled_xyz.T[::-1])
-    expected = np.lexsort(points[codes != 1].T[::-1])
-    assert np.allclose(labelled_xyz[order], points[codes != 1][expected])
-    assert np.array_equal(labelled[order], table.labels_of(codes[codes != 1])[expected])
-    assert again > len(points)  # halos: points near tile edges come in two tiles or more
+    core_xyz = np.vstack([xyz for xyz, _ in cores])
+    core_codes = np.concatenate([c for _, c in cores])
+    assert len(core_xyz) == len(points) and again == len(points) + halo_points  # each point in one core
+    centimetres = lambda xyz: np.rint((xyz - header.offsets) * 100.0).astype(np.int64)  # noqa: E731
+    order, expected = np.lexsort(centimetres(core_xyz).T[::-1]), np.lexsort(centimetres(points).T[::-1])
+    assert np.array_equal(centimetres(core_xyz)[order], centimetres(points)[expected])
+    assert np.array_equal(core_codes[order], codes[expected])
+
+
+def test_a_large_las_trains_tile_by_tile_each_labelled_point_once(tmp_path, asprs_street):
+    from trainer.bench_files import write_coded_las
+    from trainer.train import train_files
+
+    points, codes = asprs_street(12_000, 1)
+    write_coded_las(tmp_path / "big.las", points + [512_000.0, 4_400_000.0, 0.0], codes, scale=0.01)
+    options = {"features": "compact", "bits": 2, "progress": False}
+    tiled = train_files([tmp_path / "big.las"], tmp_path / "tiled.slh", tile_points=2_000, **options)
+    whole = train_files([tmp_path / "big.las"], tmp_path / "whole.slh", **options)
+    assert tiled["files"] == whole["files"] == ["big.las"]
+    labelled = int(np.isin(codes, [c for c in np.unique(codes) if c > 1]).sum())
+    assert tiled["points_learned"] == whole["points_learned"] == labelled
+    assert [c["learned"] for c in tiled["classes"]] == [c["learned"] for c in whole["classes"]]
+    from stacklsh.snapshot import load_model
+
+    test_points, test_codes = asprs_street(12_000, 2)
+    a, b = load_model(tmp_path / "tiled.slh"), load_model(tmp_path / "whole.slh")
+    truth = a.classes_table().labels_of(np.where(test_codes > 1, test_codes, 1))
+    scored = truth != 255
+    acc_tiled = (a.predict(test_points)[scored] == truth[scored]).mean()
+    acc_whole = (b.predict(test_points)[scored] == truth[scored]).mean()
+    assert acc_tiled > acc_whole - 0.03, (acc_tiled, acc_whole)
