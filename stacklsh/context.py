@@ -7,6 +7,11 @@ time per point at any radius and with no neighbour list in memory. The same is r
 x-y columns around the point (all heights: a facade's column is full of facade, the road's
 is not), at the half-widths of :data:`COLUMN_RADII`.
 
+The grids are the lattice's (:mod:`stacklsh.grid`): a radius' voxels, 2r/3, must be a whole
+number of lattice quanta (r a multiple of 0.5 mm), and a point's shares are the same in every
+frame moved by a multiple of :func:`context_lattice_unit` and in every part of the cloud that
+holds its blocks (:func:`context_reach` around it).
+
 What was tried on Oakland and left out, because it fits the training cloud better and the
 test cloud worse (the final classifier learns from one scene): the mean local *scores* of a
 neighbourhood (they carry the training subset's class mix; up to half the test accuracy
@@ -19,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from stacklsh.arrays import gather_rows
-from stacklsh.grid import GridCache
+from stacklsh.grid import GridCache, lattice_unit
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
 COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)
@@ -61,13 +66,30 @@ def _argmax_rows(scores):
     return out
 
 
+def context_cells(radii) -> list[float]:
+    """The voxel edges (m) of the context of ``radii``: the cubes', then the columns' (2r/3)."""
+    return [2.0 * r / 3.0 for r in radii] + [2.0 * r / 3.0 for r in COLUMN_RADII]
+
+
+def context_lattice_unit(radii) -> float:
+    """The lattice unit (m) of the context's grids (:func:`~stacklsh.grid.lattice_unit`)."""
+    return lattice_unit(context_cells(radii))
+
+
+def context_reach(radii) -> float:
+    """The largest x-y distance (m) from a point to a point of its context blocks: a block of
+    3 x 3 voxels (or columns) of edge c ends within 2c of the point along x and along y,
+    2 c sqrt 2 away at most, for the largest c of :func:`context_cells`."""
+    return 2.0 * float(np.sqrt(2.0)) * max(context_cells(radii))
+
+
 def _neighbourhood_grids(points, radii, grids):
     # the cubes of every radius, then the x-y columns: the column blocks of the context rows
     if grids is not None:
-        if len(grids.points) != len(points):
-            raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
+        if points is not None and len(grids) != len(points):
+            raise ValueError(f"the grid cache holds {len(grids)} points, the cloud {len(points)}")
     else:
-        grids = GridCache.centred(points)
+        grids = GridCache.centred(points, context_lattice_unit(radii))
     # doubling radii share one grouping of the cloud (grid_ladder), and the eigen features'
     # grids when the caller passes its cache
     cubes = grids.grids([2.0 * r / 3.0 for r in radii])
@@ -115,7 +137,8 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: Gr
         Local scores of every point; a point's local label is their argmax.
     radii : sequence of float
     grids : GridCache, optional
-        Grids of the centred cloud, shared with the feature stage.
+        Grids of the cloud on the lattice, shared with the feature stage (``points`` may
+        then be None).
 
     Examples
     --------

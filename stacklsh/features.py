@@ -21,21 +21,34 @@ Spin images (Johnson & Hebert 1999; the paper's section 2.1)
 Eigen and height features (the extended configuration)
     At each scale s, the cloud is binned into voxels of edge 2s/3 and each point reads the
     first and second moments of the 3 x 3 x 3 voxels around it (a cube of half-width s), so
-    the cost does not grow with s. From the covariance: linearity, planarity, scattering,
+    the cost does not grow with s. From the covariance (of whole quanta about the voxel's
+    corner, summed exactly): linearity, planarity, scattering,
     omnivariance, eigen-entropy, change of curvature, verticality of the normal and of the
     principal axis, the point's height above the block mean, the z extent above and below the
     point, and the log count. Columns (x-y cells over all z) give the height above the lowest
     and below the highest point nearby, a stand-in for height above ground. The 0.5 m spin
     image is thinned to at most 64 neighbours. A second, coarser one (1 m support,
     8 x 8, at most 32 neighbours) is computed once per voxel of a 40 cm voxel-downsampled
-    copy, from that copy, and shared by the voxel's points. (This is revision 2 of the set;
-    see :data:`FEATURE_REVISIONS`.)
+    copy, from that copy, and shared by the voxel's points. (Revision 2 of the set brought
+    these limits and the per-voxel image, revision 3 the lattice below; see
+    :data:`FEATURE_REVISIONS`.)
 
 The compact set
     The extended set without its 0.5 m spin image: the 1 m image, the eigen and the column
     features, 122 a point against 378. Nearly as accurate on Oakland's test cloud, less so on
     the rest of the city; about a third of the extended set's work to learn a point, and
     two thirds to label one.
+
+The lattice (revision 2 of "paper", "paper-z" and "compact", revision 3 of "extended")
+    Every feature is computed from the cloud's coordinates in lattice quanta of 1/3000 m
+    (:mod:`stacklsh.grid`), moved to a lattice point near its mean: every grid (spin images'
+    neighbour grids, the 40 cm downsampling, eigen and column grids, the context's) is
+    aligned to multiples of its edge, a point on a voxel face always falls on the same side,
+    spin image offsets, distances and bins are computed from whole quanta, downsampled
+    centroids and eigen moments are exact sums. Moving the cloud by a multiple of the lattice
+    unit (8 m for the named sets) or cutting it into parts, each with every point within
+    :func:`feature_reach` of it, leaves every feature as it was, bit for bit. Revisions before
+    binned voxels from the cloud's lower corner and centred it on its mean.
 """
 
 from __future__ import annotations
@@ -46,7 +59,19 @@ import numpy as np
 from numba import njit, prange
 
 from stacklsh.arrays import gather_rows
-from stacklsh.grid import GridCache, block_counts, block_min_max, block_sums, build_grid, column_runs, voxel_downsample, voxel_neighbours
+from stacklsh.grid import (
+    UNITS_PER_METRE,
+    GridCache,
+    block_counts,
+    block_min_max,
+    cell_units,
+    column_runs,
+    downsample_units,
+    grid_of_units,
+    lattice_unit,
+    quantise,
+    voxel_neighbours,
+)
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
 
@@ -121,8 +146,10 @@ FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
 #: Revision of each named feature set. It goes up whenever the set computes other features;
 #: a model or a fleet's encoding made with another revision is refused (:func:`check_revision`)
 #: rather than fed features it never learned from. Revision 2 of "extended": the 0.5 m image
-#: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32.
-FEATURE_REVISIONS = {"paper": 1, "paper-z": 1, "compact": 1, "extended": 2}
+#: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32. Revision 2
+#: of "paper", "paper-z" and "compact", 3 of "extended": every grid on the fixed lattice,
+#: features from quantised coordinates (see the module notes).
+FEATURE_REVISIONS = {"paper": 2, "paper-z": 2, "compact": 2, "extended": 3}
 
 
 def check_revision(name: str, revision: int) -> None:
@@ -282,12 +309,16 @@ def _spin_kernel(images, queries, query_order, query_starts, query_runs, sorted_
     return counts
 
 
-def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(), out: np.ndarray | None = None):
+def spin_images(points: np.ndarray | None, config: SpinImageConfig = SpinImageConfig(), out: np.ndarray | None = None, *, units: np.ndarray | None = None):
     """Spin images of every point of ``points`` (float64 (n, 3)), within the same cloud.
 
     Returns the images, float32 of shape (n, bins * bins), and the neighbour count of each point.
     ``out``, a zeroed float32 (n, bins * bins) array or a column slice of one, receives the
     images in place (so the features of a cloud are written once, into one array).
+    ``units``, the cloud in lattice quanta (:class:`~stacklsh.grid.GridCache`), stands for
+    ``points``. The images are made from the quantised coordinates: every offset ``q - p``,
+    distance test and bin is computed from whole numbers of quanta, exactly, so an image is
+    the same in every frame and in every part of the cloud that holds its support.
 
     Examples
     --------
@@ -297,12 +328,13 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
     >>> images.shape, bool(np.allclose(images.sum(axis=1)[counts >= 5], 1.0))
     ((2000, 256), True)
     """
-    points = np.ascontiguousarray(points, dtype=np.float64)
+    points = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     per_voxel = False
     if config.source_cell <= 0:
         source = points
     else:
-        source, voxel_of_point = voxel_downsample(points, config.source_cell, with_voxels=True)
+        source, voxels = downsample_units(points, config.source_cell)
+        voxel_of_point = voxels.point_voxel
         per_voxel = config.per_voxel
     queries = source if per_voxel else points
     if per_voxel or out is None:
@@ -321,7 +353,7 @@ def spin_images(points: np.ndarray, config: SpinImageConfig = SpinImageConfig(),
     return images, counts
 
 
-def spin_scores(points: np.ndarray, config: SpinImageConfig, scorer: tuple, tail: np.ndarray | None = None):
+def spin_scores(points: np.ndarray | None, config: SpinImageConfig, scorer: tuple, tail: np.ndarray | None = None, *, units: np.ndarray | None = None):
     """Every point's spin image standardised, hashed and scored by the linear learners in the
     kernel that builds it, the images never written: the whole local stage in one pass over
     the cloud, without its n x bins^2 array.
@@ -331,11 +363,11 @@ def spin_scores(points: np.ndarray, config: SpinImageConfig, scorer: tuple, tail
     without it the image is the whole row (the paper's features). Returns the scores (n,
     n_classes), the extra term (n, len(extra_coef)) and each point's neighbour count: what
     :func:`spin_images`, the tail beside it, then
-    :meth:`~stacklsh.local.LinearTable.fused_scores` give.
+    :meth:`~stacklsh.local.LinearTable.fused_scores` give. ``units``: as for :func:`spin_images`.
     """
     if config.source_cell > 0:
         raise ValueError("spin_scores takes images of the cloud itself (no source_cell)")
-    points = np.ascontiguousarray(points, dtype=np.float64)
+    points = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     if tail is not None:
         tail = np.ascontiguousarray(tail, dtype=np.float32)
         if tail.ndim != 2 or len(tail) != len(points):
@@ -358,48 +390,90 @@ _NO_SCORER = (
 
 
 def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra=None, tail=None):
-    # voxels of half the radius: the candidates of a query fill 2.5 radii a side (15.6 r^3,
-    # against 27 r^3 with voxels of one radius) for the 4.2 r^3 of its ball
-    grid = build_grid(source, config.radius / _SPIN_CELLS_PER_RADIUS)
-    query_grid = grid if queries is source else build_grid(queries, grid.cell, grid.origin)
+    # queries and source in lattice quanta: the kernel measures in quanta (whole numbers, so
+    # offsets, squared distances and the neighbours' moments are exact). Voxels of half the
+    # radius: the candidates of a query fill 2.5 radii a side (15.6 r^3, against 27 r^3 with
+    # voxels of one radius) for the 4.2 r^3 of its ball
+    grid = grid_of_units(source, config.radius / _SPIN_CELLS_PER_RADIUS)
+    query_grid = grid if queries is source else grid_of_units(queries, grid.cell, base=grid.base)
     runs = column_runs(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
     return _spin_kernel(
         images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
-        float(config.radius), int(config.bins), int(config.max_neighbours), int(config.min_neighbours), bool(config.vertical_axis),
+        float(config.radius) * UNITS_PER_METRE, int(config.bins), int(config.max_neighbours), int(config.min_neighbours), bool(config.vertical_axis),
         scorer, np.zeros((0, 0), np.float32) if scores is None else scores, np.zeros((0, 0), np.float32) if extra is None else extra,
         np.zeros((len(queries), 0), np.float32) if tail is None else tail,
     )
 
 
-def _moment_columns(points: np.ndarray) -> np.ndarray:
-    """Each point's 1, x, y, z, xx, xy, xz, yy, yz, zz (float64, n x 10), in one compiled pass
-    (``np.column_stack`` of the products made ten temporaries of the cloud's size)."""
-    return _moment_kernel(np.ascontiguousarray(points, dtype=np.float64))
+@njit(cache=True, parallel=True, nogil=True)
+def _voxel_moments(units, order, starts, cell, on_lattice):
+    # every voxel's reference (its lower corner on the lattice, else its first point) and
+    # the count, first and second moments of its points' offsets from it, in quanta: whole
+    # numbers, summed exactly whatever the order, the same in every frame
+    n_vox = starts.shape[0] - 1
+    ref = np.empty((n_vox, 3))
+    mom = np.empty((n_vox, 10))
+    for v in prange(n_vox):
+        first = order[starts[v]]
+        if on_lattice:
+            r0 = np.floor(units[first, 0] / cell) * cell
+            r1 = np.floor(units[first, 1] / cell) * cell
+            r2 = np.floor(units[first, 2] / cell) * cell
+        else:
+            r0, r1, r2 = units[first, 0], units[first, 1], units[first, 2]
+        s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+        for j in range(starts[v], starts[v + 1]):
+            i = order[j]
+            x, y, z = units[i, 0] - r0, units[i, 1] - r1, units[i, 2] - r2
+            s0 += x
+            s1 += y
+            s2 += z
+            s00 += x * x
+            s01 += x * y
+            s02 += x * z
+            s11 += y * y
+            s12 += y * z
+            s22 += z * z
+        ref[v, 0], ref[v, 1], ref[v, 2] = r0, r1, r2
+        mom[v, 0] = starts[v + 1] - starts[v]
+        mom[v, 1], mom[v, 2], mom[v, 3] = s0, s1, s2
+        mom[v, 4], mom[v, 5], mom[v, 6] = s00, s01, s02
+        mom[v, 7], mom[v, 8], mom[v, 9] = s11, s12, s22
+    return ref, mom
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _moment_kernel(points):
-    out = np.empty((points.shape[0], 10))
-    for i in prange(points.shape[0]):
-        x, y, z = points[i, 0], points[i, 1], points[i, 2]
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = 1.0, x, y, z
-        out[i, 4], out[i, 5], out[i, 6] = x * x, x * y, x * z
-        out[i, 7], out[i, 8], out[i, 9] = y * y, y * z, z * z
-    return out
-
-
-@njit(cache=True, parallel=True, nogil=True, fastmath=True)
-def _eigen_voxels(sums, scale):
-    # the features every point of a voxel shares, from its block's moment sums
-    n_vox = sums.shape[0]
+def _eigen_voxels(ref, mom, neighbours, scale):
+    # the features every point of a voxel shares, from its block's moments about the voxel's
+    # reference: each neighbour's sums moved by the offset between references, in whole
+    # quanta (exact: the block's moments are the same in every frame). No fastmath here: a
+    # reassociation could mix the references' absolute values into the sums
+    n_vox = mom.shape[0]
     per_voxel = np.empty((n_vox, 11))
     log_scale = np.log(scale)
+    per_m2 = 1.0 / (UNITS_PER_METRE * UNITS_PER_METRE)
     for v in prange(n_vox):
-        n = sums[v, 0]
-        mx, my, mz = sums[v, 1] / n, sums[v, 2] / n, sums[v, 3] / n
+        n = s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+        for t in range(neighbours.shape[1]):
+            u = neighbours[v, t]
+            if u < 0:
+                continue
+            dx, dy, dz = ref[u, 0] - ref[v, 0], ref[u, 1] - ref[v, 1], ref[u, 2] - ref[v, 2]
+            m, ax, ay, az = mom[u, 0], mom[u, 1], mom[u, 2], mom[u, 3]
+            n += m
+            s0 += ax + m * dx
+            s1 += ay + m * dy
+            s2 += az + m * dz
+            s00 += mom[u, 4] + 2.0 * dx * ax + m * dx * dx
+            s01 += mom[u, 5] + dx * ay + dy * ax + m * dx * dy
+            s02 += mom[u, 6] + dx * az + dz * ax + m * dx * dz
+            s11 += mom[u, 7] + 2.0 * dy * ay + m * dy * dy
+            s12 += mom[u, 8] + dy * az + dz * ay + m * dy * dz
+            s22 += mom[u, 9] + 2.0 * dz * az + m * dz * dz
+        mx, my, mz = s0 / n, s1 / n, s2 / n
         l3, l2, l1, _, _, nz, _, _, az = sym3_normal_and_axis(
-            sums[v, 4] / n - mx * mx, sums[v, 5] / n - mx * my, sums[v, 6] / n - mx * mz,
-            sums[v, 7] / n - my * my, sums[v, 8] / n - my * mz, sums[v, 9] / n - mz * mz,
+            (s00 / n - mx * mx) * per_m2, (s01 / n - mx * my) * per_m2, (s02 / n - mx * mz) * per_m2,
+            (s11 / n - my * my) * per_m2, (s12 / n - my * mz) * per_m2, (s22 / n - mz * mz) * per_m2,
         )
         l3, l2, l1 = max(l3, 1e-12), max(l2, 1e-12), max(l1, 1e-12)
         total = l1 + l2 + l3
@@ -414,14 +488,15 @@ def _eigen_voxels(sums, scale):
         per_voxel[v, 7] = abs(az)
         per_voxel[v, 8] = np.log(n)
         per_voxel[v, 9] = 0.5 * np.log(total) - log_scale
-        per_voxel[v, 10] = mz
+        per_voxel[v, 10] = mz  # quanta above the voxel's reference
     return per_voxel
 
 
-@njit(cache=True, parallel=True, nogil=True, fastmath=True)
-def _eigen_points(out, z, point_voxel, per_voxel, zlo, zhi, inv_scale):
+@njit(cache=True, parallel=True, nogil=True)
+def _eigen_points(out, z, point_voxel, per_voxel, ref_z, zlo, zhi, inv_scale):
     # every scale's 13 features of a point in one visit of its row: scale s reads voxel
-    # point_voxel[s, i] of the stacked tables and writes columns 13 s to 13 s + 12
+    # point_voxel[s, i] of the stacked tables and writes columns 13 s to 13 s + 12. Heights in
+    # quanta (whole numbers but the block mean), inv_scale 1 / (scale in quanta)
     n_scales = point_voxel.shape[0]
     for i in prange(z.shape[0]):
         for s in range(n_scales):
@@ -430,96 +505,162 @@ def _eigen_points(out, z, point_voxel, per_voxel, zlo, zhi, inv_scale):
             c0 = 13 * s
             for c in range(8):
                 out[i, c0 + c] = per_voxel[v, c]
-            out[i, c0 + 8] = (z[i] - per_voxel[v, 10]) * inv
+            out[i, c0 + 8] = ((z[i] - ref_z[v]) - per_voxel[v, 10]) * inv
             out[i, c0 + 9] = (z[i] - zlo[v]) * inv
             out[i, c0 + 10] = (zhi[v] - z[i]) * inv
             out[i, c0 + 11] = per_voxel[v, 8]
             out[i, c0 + 12] = per_voxel[v, 9]
 
 
-def eigen_features(points: np.ndarray, scale, moments: np.ndarray | None = None, out: np.ndarray | None = None, grid=None, neighbours=None) -> np.ndarray:
+def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = None, grid=None, neighbours=None, *, units: np.ndarray | None = None) -> np.ndarray:
     """The :data:`EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
 
     Every point of a voxel shares its 3 x 3 x 3 block, so the eigen decomposition runs once
     a voxel; only the point's own height is read per point. ``out``, float32 (n, 13) or a
     column slice of a wider array, receives them in place; ``grid``, the cloud's grid of edge
-    ``2 scale / 3`` (and its ``neighbours``), saves building it.
+    ``2 scale / 3`` (and its ``neighbours``), saves building it; ``units``, the cloud in
+    lattice quanta (the grids' own), stands for ``points``.
+
+    The moments are sums of whole quanta about each voxel's lower corner, so exact: the
+    features are the same in every frame, whatever the points' order.
 
     ``scale`` may be a sequence of scales (``grid`` and ``neighbours`` then sequences too):
     their blocks of 13 columns side by side, each point's row written in one visit.
     """
-    points = np.ascontiguousarray(points, dtype=np.float64)
+    units = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     scales = [float(scale)] if np.ndim(scale) == 0 else [float(s) for s in scale]
     grids = [grid] if np.ndim(scale) == 0 else list(grid) if grid is not None else [None] * len(scales)
     blocks = [neighbours] if np.ndim(scale) == 0 else list(neighbours) if neighbours is not None else [None] * len(scales)
-    if moments is None:
-        moments = _moment_columns(points)
-    tables, lows, highs, point_voxel, offset = [], [], [], np.empty((len(scales), len(points)), np.int64), 0
+    z = np.ascontiguousarray(units[:, 2])
+    tables, refs, lows, highs, point_voxel, offset = [], [], [], [], np.empty((len(scales), len(units)), np.int64), 0
     for k, (s, g, nb) in enumerate(zip(scales, grids, blocks, strict=True)):
-        g = build_grid(points, 2.0 * s / 3.0) if g is None else g
+        cell = 2.0 * s / 3.0
+        g = grid_of_units(units, cell) if g is None else g
         nb = voxel_neighbours(g) if nb is None else nb
-        tables.append(_eigen_voxels(block_sums(g, moments, nb), s))
-        zlo, zhi = block_min_max(g, points[:, 2], nb)
+        edge = cell_units(cell)
+        ref, mom = _voxel_moments(units, g.order, g.starts, float(edge or cell * UNITS_PER_METRE), edge is not None)
+        tables.append(_eigen_voxels(ref, mom, np.ascontiguousarray(nb), s))
+        refs.append(ref[:, 2].copy())
+        zlo, zhi = block_min_max(g, z, nb)
         lows.append(zlo)
         highs.append(zhi)
         np.add(g.point_voxel, offset, out=point_voxel[k])
         offset += g.n_voxels
     if out is None:
-        out = np.empty((len(points), len(EIGEN_NAMES) * len(scales)), dtype=np.float32)
-    inv_scale = np.array([1.0 / s for s in scales])
-    _eigen_points(out, np.ascontiguousarray(points[:, 2]), point_voxel, np.concatenate(tables), np.concatenate(lows), np.concatenate(highs), inv_scale)
+        out = np.empty((len(units), len(EIGEN_NAMES) * len(scales)), dtype=np.float32)
+    inv_scale = np.array([1.0 / (s * UNITS_PER_METRE) for s in scales])
+    _eigen_points(out, z, point_voxel, np.concatenate(tables), np.concatenate(refs), np.concatenate(lows), np.concatenate(highs), inv_scale)
     return out
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _column_points(out, z, point_voxel, zlo, zhi, count):
+def _column_points(out, z, point_voxel, zlo, zhi, count, per_metre):
+    # heights in whole quanta: their differences are exact
     for i in prange(z.shape[0]):
         v = point_voxel[i]
-        out[i, 0] = z[i] - zlo[v]
-        out[i, 1] = zhi[v] - z[i]
+        out[i, 0] = (z[i] - zlo[v]) / per_metre
+        out[i, 1] = (zhi[v] - z[i]) / per_metre
         out[i, 2] = np.log(count[v])
 
 
-def column_features(points: np.ndarray, cell: float, grid=None, out: np.ndarray | None = None) -> np.ndarray:
+def column_features(points: np.ndarray | None, cell: float, grid=None, out: np.ndarray | None = None, *, units: np.ndarray | None = None) -> np.ndarray:
     """The :data:`COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns around each point.
     ``grid``, the cloud's column grid of edge ``cell``, saves building it; ``out``, float32
-    (n, 3) or a column slice of a wider array, receives them in place."""
-    points = np.ascontiguousarray(points, dtype=np.float64)
+    (n, 3) or a column slice of a wider array, receives them in place; ``units``, the cloud in
+    lattice quanta (the grid's own), stands for ``points``."""
+    units = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     if grid is None:
-        grid = build_grid(points, (cell, cell, 1e9))
+        grid = grid_of_units(units, (cell, cell, 1e9))
     neighbours = voxel_neighbours(grid)
-    zlo, zhi = block_min_max(grid, points[:, 2], neighbours)
+    z = np.ascontiguousarray(units[:, 2])
+    zlo, zhi = block_min_max(grid, z, neighbours)
     count = block_counts(grid, neighbours)
     if out is None:
-        out = np.empty((len(points), len(COLUMN_NAMES)), dtype=np.float32)
-    _column_points(out, np.ascontiguousarray(points[:, 2]), grid.point_voxel, zlo, zhi, count)
+        out = np.empty((len(units), len(COLUMN_NAMES)), dtype=np.float32)
+    _column_points(out, z, grid.point_voxel, zlo, zhi, count, float(UNITS_PER_METRE))
     return out
 
 
-def locality_order(points: np.ndarray, config: FeatureConfig) -> np.ndarray:
-    """An order of the points, voxel by voxel of the first spin image's grid, in which the
-    feature kernels read and write memory in sequence. Features computed in it are those of
-    the input order up to which neighbours the thinning of dense supports keeps."""
-    points = np.asarray(points, dtype=np.float64)
-    if not config.spins or len(points) == 0:
-        return np.arange(len(points))
-    return build_grid(points, config.spins[0].radius / _SPIN_CELLS_PER_RADIUS).order
+def locality_cell(config: FeatureConfig) -> float | None:
+    """The voxel edge of :func:`locality_order` (m): the first spin image's grid; None
+    without a spin image."""
+    return config.spins[0].radius / _SPIN_CELLS_PER_RADIUS if config.spins else None
 
 
-def _centred_cloud(points, grids):
-    if len(points) == 0:
-        raise ValueError("the cloud is empty: no features to compute")
+def locality_order(points: np.ndarray | None, config: FeatureConfig, *, units: np.ndarray | None = None) -> np.ndarray:
+    """An order of the points, voxel by voxel of the first spin image's grid (on the lattice:
+    the same order whatever frame the cloud is given in), in which the feature kernels read
+    and write memory in sequence. Features computed in it are those of the input order up to
+    which neighbours the thinning of dense supports keeps (within a voxel, points keep their
+    input order). ``units``: the cloud in lattice quanta, for ``points``."""
+    n = len(units) if units is not None else len(points)
+    if not config.spins or n == 0:
+        return np.arange(n)
+    units = quantise(points) if units is None else units
+    return grid_of_units(units, locality_cell(config)).order
+
+
+def feature_cells(config: FeatureConfig) -> list[float]:
+    """Every voxel edge (m) the features of ``config`` use: each spin image's neighbour grid
+    (radius / 2) and downsampling, the eigen scales' grids (2 s / 3), the columns."""
+    cells = []
+    for s in config.spins:
+        cells.append(s.radius / _SPIN_CELLS_PER_RADIUS)
+        if s.source_cell > 0:
+            cells.append(s.source_cell)
+    return cells + [2.0 * s / 3.0 for s in config.eigen_scales] + list(config.column_cells)
+
+
+def features_lattice_unit(config: FeatureConfig) -> float:
+    """The lattice unit (m) of ``config``'s grids (:func:`~stacklsh.grid.lattice_unit`)."""
+    return lattice_unit(feature_cells(config))
+
+
+_ROOT2 = float(np.sqrt(2.0))
+
+
+def feature_reach(config: FeatureConfig) -> float:
+    """The largest x-y distance (m) from a point to any point whose coordinates can change its
+    features under ``config``.
+
+    - a spin image of the cloud itself: its support radius r (neighbours within r; their
+      count sets the thinning, which keeps neighbours within r only);
+    - a spin image of a cloud downsampled to voxels of edge c: r from the query (a point, or
+      the centroid of its own voxel, which lies within the voxel's x-y diagonal c sqrt 2 of
+      it) to the centroids it reads, each a voxel's whose points lie within c sqrt 2 of it
+      (a voxel cut short would move its centroid): r + 2 c sqrt 2 per voxel, r + c sqrt 2
+      from a point;
+    - a 3 x 3 x 3 block of voxels of edge c (eigen scales, c = 2 s / 3) or of x-y columns
+      (column cells): the block ends within 2 c of the point along x and along y, so within
+      2 c sqrt 2.
+    """
+    reach = 0.0
+    for s in config.spins:
+        if s.source_cell <= 0:
+            reach = max(reach, s.radius)
+        else:
+            reach = max(reach, s.radius + (2.0 if s.per_voxel else 1.0) * _ROOT2 * s.source_cell)
+    for cell in [2.0 * s / 3.0 for s in config.eigen_scales] + list(config.column_cells):
+        reach = max(reach, 2.0 * _ROOT2 * cell)
+    return reach
+
+
+def _centred_cloud(points, grids, config):
     if grids is None:
-        return GridCache.centred(points)
-    if len(grids.points) != len(points):
-        raise ValueError(f"the grid cache holds {len(grids.points)} points, the cloud {len(points)}")
+        if points is None or len(points) == 0:
+            raise ValueError("the cloud is empty: no features to compute")
+        return GridCache.centred(points, features_lattice_unit(config))
+    if points is not None and len(grids) != len(points):
+        raise ValueError(f"the grid cache holds {len(grids)} points, the cloud {len(points)}")
+    if len(grids) == 0:
+        raise ValueError("the cloud is empty: no features to compute")
     return grids
 
 
 def _write_blocks(config: FeatureConfig, grids: GridCache, F: np.ndarray, first_spin: int) -> int:
     """Writes the feature blocks of ``config`` from spin image ``first_spin`` on into the
     columns of ``F``, in order; returns the sparse points of spin image 0 (0 if skipped)."""
-    pts = grids.points
+    units = grids.units
     widths = [s.bins**2 for s in config.spins[first_spin:]] + [len(EIGEN_NAMES)] * len(config.eigen_scales) + [len(COLUMN_NAMES)] * len(config.column_cells)
     if F.shape[1] != sum(widths):
         raise ValueError(f"the feature array has {F.shape[1]} columns, the blocks {sum(widths)}")
@@ -528,33 +669,36 @@ def _write_blocks(config: FeatureConfig, grids: GridCache, F: np.ndarray, first_
     sparse = 0
     for index, spin in enumerate(config.spins[first_spin:], start=first_spin):
         a, b = next(block)
-        _, counts = spin_images(pts, spin, out=F[:, a:b])
+        _, counts = spin_images(None, spin, out=F[:, a:b], units=units)
         if index == 0:
             sparse = int((counts < spin.min_neighbours).sum())
     if config.eigen_scales:  # all scales at once: each point's row is visited once
         spans = [next(block) for _ in config.eigen_scales]
         a, b = spans[0][0], spans[-1][1]
         eigen_grids = grids.grids([2.0 * s / 3.0 for s in config.eigen_scales])
-        eigen_features(pts, config.eigen_scales, _moment_columns(pts), out=F[:, a:b], grid=eigen_grids, neighbours=[grids.neighbours(g) for g in eigen_grids])
+        eigen_features(None, config.eigen_scales, out=F[:, a:b], grid=eigen_grids, neighbours=[grids.neighbours(g) for g in eigen_grids], units=units)
     if config.column_cells:
         for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True):
             a, b = next(block)
-            column_features(pts, cell, grid, out=F[:, a:b])
+            column_features(None, cell, grid, out=F[:, a:b], units=units)
     return sparse
 
 
-def compute_features(points: np.ndarray, config: FeatureConfig = FeatureConfig(), *, grids: GridCache | None = None) -> tuple[np.ndarray, FeatureReport]:
+def compute_features(points: np.ndarray | None, config: FeatureConfig = FeatureConfig(), *, grids: GridCache | None = None) -> tuple[np.ndarray, FeatureReport]:
     """All features of ``config`` for every point of a cloud, float32 of shape (n, n_features).
 
-    Coordinates are centred on the cloud's mean first, so float64 moments stay exact on
-    georeferenced clouds. ``grids``, a :class:`~stacklsh.grid.GridCache` of the centred
-    cloud, shares its grids with later stages (the context).
+    The cloud is moved to a lattice point near its mean and quantised
+    (:meth:`~stacklsh.grid.GridCache.centred`), so its grids are the lattice's and the
+    features are the same in every frame moved by a multiple of the lattice unit.
+    ``grids``, a :class:`~stacklsh.grid.GridCache` of the cloud (a multiple of
+    :func:`features_lattice_unit` from the world's origin), shares its grids with later
+    stages (the context); ``points`` may then be None.
     """
-    grids = _centred_cloud(points, grids)
+    grids = _centred_cloud(points, grids, config)
     # one allocation, each block written into its columns; zeroed here, in order, where a spin
     # kernel adds its images up in place: it writes rows out of order, and faults fresh pages
     # in one by one, slowly (images shared by a voxel's points are copied whole, in order)
-    F = np.empty((len(grids.points), len(feature_names(config))), dtype=np.float32)
+    F = np.empty((len(grids), len(feature_names(config))), dtype=np.float32)
     if any(not s.per_voxel for s in config.spins):
         F.fill(0.0)
     sparse = _write_blocks(config, grids, F, first_spin=0)
@@ -569,8 +713,8 @@ def trailing_features(points: np.ndarray, config: FeatureConfig, *, grids: GridC
     """
     if not config.spins:
         raise ValueError("the feature set has no spin image to trail")
-    grids = _centred_cloud(points, grids)
-    F = np.empty((len(grids.points), len(feature_names(config)) - config.spins[0].bins**2), dtype=np.float32)
+    grids = _centred_cloud(points, grids, config)
+    F = np.empty((len(grids), len(feature_names(config)) - config.spins[0].bins**2), dtype=np.float32)
     if any(not s.per_voxel for s in config.spins[1:]):
         F.fill(0.0)  # as in compute_features
     _write_blocks(config, grids, F, first_spin=1)

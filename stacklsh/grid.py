@@ -1,25 +1,132 @@
-"""Voxel grids: constant-time neighbourhood look-ups in x-y-z.
+"""Voxel grids: constant-time neighbourhood look-ups in x-y-z, on one fixed lattice.
 
 The paper's future work replaces kD-trees by a grid. Points are binned into voxels, grouped
 by hashing their packed voxel coordinates; the voxels around a voxel come from a merge over
 the sorted keys (one x-y column's voxels are consecutive), so finding them costs a fixed
 amount of work whatever the cloud size. Two kinds of query sit on top:
 
-- gathers (spin images) walk the points of the 27 voxels around a query point, with cell
-  edge equal to the search radius;
+- gathers (spin images) walk the points of the voxels around a query point;
 - aggregates (eigen features, context) never touch single neighbours: every voxel keeps
   sums (or minima and maxima) of per-point values, and a point adds up the 27 voxels around
   it. Large radii then cost the same as small ones, and no neighbour list is ever stored.
+
+The lattice
+    Coordinates are read as whole numbers of lattice quanta of 1/3000 m
+    (:data:`UNITS_PER_METRE`, :func:`quantise`: ``rint(x * 3000)``), held in float64 (exact
+    integers). Every voxel edge the model uses is a whole number of quanta (1/6 m = 500,
+    0.25 m = 750, 0.4 m = 1200, 2/3 m = 2000, 4 m = 12000, ...), and a voxel index is the
+    floor of a quantised coordinate over the edge: exact, so a point on a voxel face (LAS
+    coordinates are multiples of 0.01 or 0.001 m, 30 or 3 quanta) goes to the same side in
+    every frame. Voxels are aligned to multiples of their edge in the points' frame, which
+    is the world's frame moved by a lattice point: :meth:`GridCache.centred` moves a cloud
+    to ``rint(mean / U) * U`` for a lattice unit ``U`` that every edge divides
+    (:func:`lattice_unit`, the least common multiple of the edges: 8 m for the named feature
+    sets and the default context). Moving a cloud by a multiple of ``U``, or taking part of
+    it, then leaves every voxel where it was. An edge that is not a whole number of quanta
+    falls back to the float floor of ``quantised / (edge * 3000)``: such a grid is not on the
+    lattice, and a point within rounding of one of its faces may fall on either side.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
+
+#: Lattice quanta per metre: coordinates are read as whole numbers of 1/3000 m.
+UNITS_PER_METRE = 3000
+
+#: Voxel edges of this size or more (m) are x-y columns: every z in one voxel.
+FLAT_EDGE = 1e6
+
+#: The lattice unit of the named feature sets with the default context radii (m).
+LATTICE_UNIT = 8.0
+
+
+def cell_units(cell: float) -> int | None:
+    """The voxel edge ``cell`` (m) in lattice quanta, or None when it is not a whole number of
+    them (or is a column's edge).
+
+    >>> cell_units(2 / 3), cell_units(0.4), cell_units(0.3333), cell_units(1e9)
+    (2000, 1200, None, None)
+    """
+    cell = float(cell)
+    if not (math.isfinite(cell) and 0 < cell < FLAT_EDGE):
+        return None
+    units = cell * UNITS_PER_METRE
+    whole = round(units)
+    return int(whole) if whole >= 1 and abs(units - whole) <= 1e-9 * units else None
+
+
+def lattice_unit(cells) -> float:
+    """The least common multiple (m) of the voxel edges ``cells``: moving a cloud by a multiple
+    of it moves every one of their grids by whole voxels. ValueError for an edge that is not a
+    whole number of lattice quanta (columns' edges, :data:`FLAT_EDGE` and over, are skipped:
+    a column grid uses its x-y edge).
+
+    >>> lattice_unit([1 / 6, 0.25, 0.4, 8 / 3, 4.0])
+    8.0
+    """
+    lcm = 1
+    for cell in cells:
+        if float(cell) >= FLAT_EDGE:
+            continue
+        units = cell_units(cell)
+        if units is None:
+            raise ValueError(f"voxel edge {float(cell)!r} m is not a whole number of lattice quanta (1/{UNITS_PER_METRE} m)")
+        lcm = math.lcm(lcm, units)
+    return lcm / UNITS_PER_METRE
+
+
+@njit(cache=True, nogil=True)
+def _mean(points):
+    n = points.shape[0]
+    s0 = s1 = s2 = 0.0
+    for i in range(n):
+        s0, s1, s2 = s0 + points[i, 0], s1 + points[i, 1], s2 + points[i, 2]
+    w = 1.0 / max(n, 1)
+    return np.array([s0 * w, s1 * w, s2 * w])
+
+
+def lattice_centre(points: np.ndarray, unit: float = LATTICE_UNIT) -> np.ndarray:
+    """The lattice point near a cloud's mean: ``rint(mean / unit) * unit`` (float64 (3,)).
+
+    For float64 coordinates ``x``, ``x - centre`` is exact: a multiple of 8 m is a multiple
+    of the spacing of every float64 near a georeferenced coordinate.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if not unit > 0:
+        raise ValueError(f"the lattice unit must be positive, got {unit!r}")
+    if len(points) == 0:
+        return np.zeros(3)
+    return np.rint(_mean(points) / unit) * unit
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _quantised(points, centre, per_metre):
+    out = np.empty(points.shape, dtype=np.float64)
+    for i in prange(points.shape[0]):
+        for a in range(3):
+            out[i, a] = np.rint((points[i, a] - centre[a]) * per_metre)
+    return out
+
+
+def quantise(points: np.ndarray, centre=None) -> np.ndarray:
+    """Coordinates in lattice quanta, ``rint((points - centre) * 3000)``, float64 of exact
+    integers (``centre``, metres, a lattice point; the frame's own origin by default).
+
+    >>> quantise(np.array([[0.01, -0.25, 1 / 6]])).tolist()
+    [[30.0, -750.0, 500.0]]
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+    centre = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
+    return _quantised(points, centre, float(UNITS_PER_METRE))
 
 
 class VoxelGrid(NamedTuple):
@@ -28,7 +135,7 @@ class VoxelGrid(NamedTuple):
     Attributes
     ----------
     origin : ndarray of shape (3,)
-        Lower corner of voxel (0, 0, 0).
+        Lower corner of voxel (0, 0, 0), metres in the points' frame (``base * cell``).
     cell : ndarray of shape (3,)
         Voxel edge along x, y and z (a huge z edge makes x-y columns).
     keys : ndarray of shape (n_voxels,)
@@ -40,6 +147,9 @@ class VoxelGrid(NamedTuple):
         Point indices grouped by voxel (in input order within a voxel).
     point_voxel : ndarray of shape (n_points,)
         Voxel slot of every point.
+    base : ndarray of shape (3,)
+        Lattice index of voxel (0, 0, 0): a point's voxel along an axis is
+        ``floor(quantised / cell_in_quanta)``, its packed key holds that minus ``base``.
     """
 
     origin: np.ndarray
@@ -48,6 +158,7 @@ class VoxelGrid(NamedTuple):
     starts: np.ndarray
     order: np.ndarray
     point_voxel: np.ndarray
+    base: np.ndarray
 
     @property
     def n_voxels(self) -> int:
@@ -81,6 +192,14 @@ def _packed_keys(coords):
     out = np.empty(coords.shape[0], dtype=np.int64)
     for i in prange(coords.shape[0]):
         out[i] = _pack(coords[i, 0], coords[i, 1], coords[i, 2])
+    return out
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _packed_keys_from(coords, base):
+    out = np.empty(coords.shape[0], dtype=np.int64)
+    for i in prange(coords.shape[0]):
+        out[i] = _pack(coords[i, 0] - base[0], coords[i, 1] - base[1], coords[i, 2] - base[2])
     return out
 
 
@@ -147,62 +266,62 @@ def _counting_order(group_of, slot_of_group):
     return order, starts, point_slot
 
 
-@njit(cache=True, nogil=True)
-def _lower_corner(points):
-    # per-axis minima in one pass: numpy's min(axis=0) of an n x 3 array walks it by column
-    lo0 = lo1 = lo2 = np.inf
-    for i in range(points.shape[0]):
-        lo0, lo1, lo2 = min(lo0, points[i, 0]), min(lo1, points[i, 1]), min(lo2, points[i, 2])
-    return np.array([lo0, lo1, lo2])
-
-
 @njit(cache=True, parallel=True, nogil=True)
-def _minus_mean(points):
-    n = points.shape[0]
-    s0 = s1 = s2 = 0.0
-    for i in range(n):
-        s0, s1, s2 = s0 + points[i, 0], s1 + points[i, 1], s2 + points[i, 2]
-    w = 1.0 / max(n, 1)
-    m0, m1, m2 = s0 * w, s1 * w, s2 * w
-    out = np.empty_like(points)
-    for i in prange(n):
-        out[i, 0], out[i, 1], out[i, 2] = points[i, 0] - m0, points[i, 1] - m1, points[i, 2] - m2
-    return out
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def _voxel_coords(points, origin, cell):
-    n = points.shape[0]
+def _voxel_coords(units, cell):
+    # the floor of an exact integer over an exact integer edge is exact in float64 (the
+    # quotient is within 2**-52 of itself, an edge below 2**20 keeps a non-integer one more
+    # than 2**-20 from the next integer); a column's z is voxel 0
+    n = units.shape[0]
     out = np.empty((n, 3), dtype=np.int64)
+    flat = cell[2] >= 1e6
     for i in prange(n):
-        for a in range(3):
-            out[i, a] = np.int64(np.floor((points[i, a] - origin[a]) / cell[a]))
+        out[i, 0] = np.int64(np.floor(units[i, 0] / cell[0]))
+        out[i, 1] = np.int64(np.floor(units[i, 1] / cell[1]))
+        out[i, 2] = 0 if flat else np.int64(np.floor(units[i, 2] / cell[2]))
     return out
 
 
-def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> VoxelGrid:
-    """Bin ``points`` into voxels of edge ``cell`` (a number, or one edge per axis).
+@njit(cache=True, nogil=True)
+def _coords_range(coords):
+    # per-axis minima and maxima in one pass: numpy's min(axis=0) of an n x 3 array walks it by column
+    lo = coords[0].copy()
+    hi = coords[0].copy()
+    for i in range(coords.shape[0]):
+        for a in range(3):
+            lo[a] = min(lo[a], coords[i, a])
+            hi[a] = max(hi[a], coords[i, a])
+    return lo, hi
 
-    Examples
-    --------
-    >>> pts = np.array([[0.1, 0.1, 0.1], [0.2, 0.1, 0.1], [1.5, 0.0, 0.0]])
-    >>> grid = build_grid(pts, 1.0)
-    >>> grid.n_voxels, grid.point_voxel.tolist()
-    (2, [0, 0, 1])
-    """
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+
+def _edges(cell) -> tuple[np.ndarray, np.ndarray]:
+    """``(cell (m), cell in quanta)`` per axis, float64 (3,): a column's z edge stays huge."""
     cell = np.broadcast_to(np.asarray(cell, dtype=np.float64), (3,)).copy()
     if not np.all(cell > 0):
         raise ValueError(f"voxel edge must be positive, got {cell}")
-    if origin is None:
-        origin = _lower_corner(points) if len(points) else np.zeros(3)
-    origin = np.asarray(origin, dtype=np.float64)
-    coords = _voxel_coords(points, origin, cell)
-    if len(points) and (coords.min() < -_OFFSET or coords.max() >= _OFFSET):
-        raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
-    packed = _packed_keys(coords)
+    units = np.array([c if c >= FLAT_EDGE else (cell_units(c) or c * UNITS_PER_METRE) for c in cell], dtype=np.float64)
+    return cell, units
+
+
+def _check_range(coords, base):
+    if len(coords):
+        lo, hi = _coords_range(coords)
+        if (lo - base).min() < -_OFFSET or (hi - base).max() >= _OFFSET:
+            raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
+
+
+def grid_of_units(units: np.ndarray, cell, base: np.ndarray | None = None) -> VoxelGrid:
+    """:func:`build_grid` of coordinates already in lattice quanta (:func:`quantise`).
+    ``base``, another grid's, numbers the voxels as that grid does (keys comparable)."""
+    units = np.ascontiguousarray(units, dtype=np.float64)
+    if units.ndim != 2 or units.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {units.shape}")
+    cell, edge = _edges(cell)
+    coords = _voxel_coords(units, edge)
+    if base is None:
+        base = _coords_range(coords)[0] if len(coords) else np.zeros(3, np.int64)
+    base = np.asarray(base, dtype=np.int64)
+    _check_range(coords, base)
+    packed = _packed_keys_from(coords, base)
     first_seen, group_of = _group_keys(packed, _table_size(len(packed)))
     # sorting the distinct keys, then placing the points by counting, is a stable argsort
     # of the points' keys at a fraction of its cost: a voxel holds several points
@@ -211,7 +330,29 @@ def build_grid(points: np.ndarray, cell, origin: np.ndarray | None = None) -> Vo
     rank = np.empty(len(keys), dtype=np.int64)
     rank[by_key] = np.arange(len(keys))
     order, starts, point_voxel = _counting_order(group_of, rank)
-    return VoxelGrid(origin, cell, keys, starts, order, point_voxel)
+    return VoxelGrid(base * np.where(cell >= FLAT_EDGE, 0.0, cell), cell, keys, starts, order, point_voxel, base)
+
+
+def build_grid(points: np.ndarray, cell) -> VoxelGrid:
+    """Bin ``points`` (m) into voxels of edge ``cell`` (a number, or one edge per axis; a z
+    edge of :data:`FLAT_EDGE` or more makes x-y columns), aligned to multiples of the edge in
+    the points' frame, by their quantised coordinates (see the module notes).
+
+    Examples
+    --------
+    >>> pts = np.array([[0.1, 0.1, 0.1], [0.2, 0.1, 0.1], [1.5, 0.0, 0.0]])
+    >>> grid = build_grid(pts, 1.0)
+    >>> grid.n_voxels, grid.point_voxel.tolist()
+    (2, [0, 0, 1])
+
+    A point on a face belongs to the voxel above it, whatever the frame (in float,
+    0.3 / 0.1 is 2.9999999999999996):
+
+    >>> pts = np.array([[0.29, 0, 0], [0.3, 0, 0]])
+    >>> [build_grid(pts + [x, 0, 0], 0.1).point_voxel.tolist() for x in (0.0, 1000.0, 4.4e6)]
+    [[0, 1], [0, 1], [0, 1]]
+    """
+    return grid_of_units(quantise(points), cell)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -383,13 +524,73 @@ def _sorted_min_max_kernel(values, order, starts):
     return lo, hi
 
 
+@njit(cache=True, parallel=True, nogil=True)
+def _voxel_centroids(units, order, starts, cell, on_lattice):
+    # each voxel's centroid in quanta, rounded to a whole quantum: the sums are of offsets
+    # from the voxel's lower corner (from its first point off the lattice), whole numbers and
+    # exact, so a centroid is the same in every frame and whatever the points' order
+    n_vox = starts.shape[0] - 1
+    out = np.empty((n_vox, 3))
+    for v in prange(n_vox):
+        first = order[starts[v]]
+        n = starts[v + 1] - starts[v]
+        for a in range(3):
+            ref = np.floor(units[first, a] / cell[a]) * cell[a] if on_lattice else units[first, a]
+            s = 0.0
+            for j in range(starts[v], starts[v + 1]):
+                s += units[order[j], a] - ref
+            out[v, a] = ref + np.rint(s / n)
+    return out
+
+
+def downsample_units(units: np.ndarray, cell: float) -> tuple[np.ndarray, VoxelGrid]:
+    """The centroids (quanta, rounded to whole quanta) of the occupied voxels of edge ``cell``
+    of a cloud in lattice quanta, and its grid (``grid.point_voxel``: every point's centroid)."""
+    grid = grid_of_units(units, cell)
+    _, edge = _edges(cell)
+    return _voxel_centroids(units, grid.order, grid.starts, edge, cell_units(cell) is not None), grid
+
+
 def voxel_downsample(points: np.ndarray, cell: float, *, with_voxels: bool = False):
-    """Centroids of the occupied voxels of edge ``cell`` (float64), and optionally the
-    centroid index of every input point."""
-    grid = build_grid(points, cell)
-    sums = voxel_sums(grid, np.hstack([points.astype(np.float64), np.ones((len(points), 1))]))
-    centroids = sums[:, :3] / sums[:, 3:4]
+    """Centroids (m, to a lattice quantum) of the occupied voxels of edge ``cell``, and
+    optionally the centroid index of every input point."""
+    centroids, grid = downsample_units(quantise(points), cell)
+    centroids = centroids / UNITS_PER_METRE
     return (centroids, grid.point_voxel) if with_voxels else centroids
+
+
+def ladder_of_units(units: np.ndarray, base: float, levels, *, flat: bool = False) -> dict[int, VoxelGrid]:
+    """:func:`grid_ladder` of coordinates already in lattice quanta. ``base`` must be a whole
+    number of quanta: the coarser voxels are then the lattice's voxels of their edge."""
+    units = np.ascontiguousarray(units, dtype=np.float64)
+    if units.ndim != 2 or units.shape[1] != 3 or len(units) == 0:
+        raise ValueError(f"points must have shape (n, 3) with n > 0, got {units.shape}")
+    if not base > 0:
+        raise ValueError(f"voxel edge must be positive, got {base}")
+    if cell_units(base) is None:
+        raise ValueError(f"a ladder's voxel edge must be a whole number of lattice quanta, got {base!r} m")
+    wanted = set(levels)
+    top = max(wanted)
+    cell, edge = _edges((base, base, 1e9 if flat else base))
+    coords = _voxel_coords(units, edge)  # flat: z is 0 everywhere
+    # voxel (0, 0, 0) at a multiple of the coarsest edge: halving the indices (>> 1, a floor
+    # also below zero) then gives each level's own lattice voxels
+    origin = (_coords_range(coords)[0] >> top) << top
+    _check_range(coords, origin)
+    grids = {}
+    # the finest voxels, and the voxel of each point
+    keys, group_of = _group_keys(_packed_keys_from(coords, origin), _table_size(len(coords)))
+    for k in range(top + 1):
+        if k:  # the voxels of edge base * 2**k group those of the level below
+            keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _table_size(len(keys)))
+            group_of = parent[group_of]
+        if k in wanted:
+            identity = np.arange(len(keys))
+            order, starts, point_voxel = _counting_order(group_of, identity)
+            scale = np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
+            level_base = origin >> k
+            grids[k] = VoxelGrid(level_base * np.where(flat, [1, 1, 0], 1) * cell * scale, cell * scale, keys, starts, order, point_voxel, level_base)
+    return grids
 
 
 def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) -> dict[int, VoxelGrid]:
@@ -400,7 +601,8 @@ def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) 
     and counting places the points voxel by voxel. Voxel slots are in order of first
     appearance (keys unsorted); everything but :func:`stacklsh.features.spin_images` (which
     builds its own grid) only looks keys up. ``flat`` grids are x-y columns (every z in one
-    voxel).
+    voxel). Every level is the grid :func:`build_grid` makes of its edge (``base`` must be a
+    whole number of lattice quanta).
 
     Examples
     --------
@@ -409,39 +611,18 @@ def grid_ladder(points: np.ndarray, base: float, levels, *, flat: bool = False) 
     >>> ladder[0].point_voxel.tolist(), ladder[1].point_voxel.tolist()
     ([0, 1, 2], [0, 0, 1])
     """
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"points must have shape (n, 3) with n > 0, got {points.shape}")
-    if not base > 0:
-        raise ValueError(f"voxel edge must be positive, got {base}")
-    origin = _lower_corner(points)
-    cell = np.array([base, base, 1e9 if flat else base])
-    coords = _voxel_coords(points, origin, cell)  # flat: z is 0 everywhere
-    if coords.max() >= _OFFSET:
-        raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
-    wanted = set(levels)
-    grids = {}
-    # the finest voxels, and the voxel of each point
-    keys, group_of = _group_keys(_packed_keys(coords), _table_size(len(coords)))
-    for k in range(max(wanted) + 1):
-        if k:  # the voxels of edge base * 2**k group those of the level below
-            keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _table_size(len(keys)))
-            group_of = parent[group_of]
-        if k in wanted:
-            identity = np.arange(len(keys))
-            order, starts, point_voxel = _counting_order(group_of, identity)
-            edge = cell * np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
-            grids[k] = VoxelGrid(origin, edge, keys, starts, order, point_voxel)
-    return grids
+    return ladder_of_units(quantise(points), base, levels, flat=flat)
 
 
 def ladder_levels(cells) -> tuple[float, list[int]] | None:
     """``(base, levels)`` when every edge of ``cells`` is the smallest times a power of two,
-    else None."""
+    and the smallest a whole number of lattice quanta, else None."""
     cells = [float(c) for c in cells]
     if not cells:
         return None
     base = min(cells)
+    if cell_units(base) is None:
+        return None
     levels = []
     for c in cells:
         k = round(np.log2(c / base))
@@ -451,36 +632,61 @@ def ladder_levels(cells) -> tuple[float, list[int]] | None:
     return base, levels
 
 
-def grids_for(points: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGrid]:
-    """A grid for each voxel edge of ``cells``: one grouping for a doubling ladder
-    (:func:`grid_ladder`), else one :func:`build_grid` each. ``flat``: x-y columns."""
+def grids_of_units(units: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGrid]:
+    """A grid for each voxel edge of ``cells`` over a cloud in lattice quanta: one grouping for
+    a doubling ladder (:func:`ladder_of_units`), else one :func:`grid_of_units` each."""
     ladder = ladder_levels(cells)
-    if ladder is None or len(points) == 0:
-        return [build_grid(points, (c, c, 1e9) if flat else c) for c in cells]
+    if ladder is None or len(units) == 0:
+        return [grid_of_units(units, (c, c, 1e9) if flat else c) for c in cells]
     base, levels = ladder
-    grids = grid_ladder(points, base, levels, flat=flat)
+    grids = ladder_of_units(units, base, levels, flat=flat)
     return [grids[k] for k in levels]
 
 
-class GridCache:
-    """The voxel grids of one centred cloud, by edge, for the stages of one inference to share.
+def grids_for(points: np.ndarray, cells, *, flat: bool = False) -> list[VoxelGrid]:
+    """A grid for each voxel edge of ``cells`` (points in m): see :func:`grids_of_units`."""
+    return grids_of_units(quantise(points), cells, flat=flat)
 
-    The eigen features and the context ask for grids of the same edges (a 0.5 m scale and a
+
+class GridCache:
+    """The voxel grids of one cloud in lattice quanta, by edge, for the stages of one
+    inference to share.
+
+    ``units`` are the cloud's coordinates in lattice quanta (float64 of whole numbers) in a
+    frame whose origin, ``centre`` (m), is a lattice point: :meth:`centred` makes them. The
+    eigen features and the context ask for grids of the same edges (a 0.5 m scale and a
     0.5 m radius both read voxels of 1/3 m). :meth:`prepare` builds every edge of a doubling
     ladder from one grouping; :meth:`grids` returns them (building what is missing) and
     :meth:`neighbours` each grid's block table, computed once. It holds arrays of its one
     cloud and nothing else: made per call, passed explicitly, dropped after.
     """
 
-    def __init__(self, points: np.ndarray):
-        self.points = np.ascontiguousarray(points, dtype=np.float64)
+    def __init__(self, units: np.ndarray, centre=None):
+        self.units = np.ascontiguousarray(units, dtype=np.float64)
+        self.centre = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
         self._grids: dict[tuple[float, bool], VoxelGrid] = {}
         self._neighbours: dict[tuple[float, bool], np.ndarray] = {}
 
     @classmethod
-    def centred(cls, points: np.ndarray) -> GridCache:
-        """The cache of a cloud moved to its mean: the one centring every stage shares."""
-        return cls(_minus_mean(np.ascontiguousarray(points, dtype=np.float64)))
+    def centred(cls, points: np.ndarray, unit: float = LATTICE_UNIT) -> GridCache:
+        """The cache of a cloud (m) moved to the lattice point near its mean
+        (:func:`lattice_centre` of ``unit``, a multiple of every edge the caller asks for) and
+        quantised: the one frame every stage shares."""
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        centre = lattice_centre(points, unit)
+        return cls(quantise(points, centre), centre)
+
+    def __len__(self) -> int:
+        return len(self.units)
+
+    @property
+    def points(self) -> np.ndarray:
+        """The quantised coordinates in metres, in the cache's frame."""
+        return self.units / UNITS_PER_METRE
+
+    def take(self, order: np.ndarray) -> GridCache:
+        """A cache (no grids yet) of the points in ``order``, in the same frame."""
+        return GridCache(self.units[order], self.centre)
 
     @staticmethod
     def _key(cell, flat):
@@ -490,7 +696,7 @@ class GridCache:
         """Build the grids of ``cells`` that are missing, one grouping for a doubling ladder."""
         missing = sorted({c for c in map(float, cells) if self._key(c, flat) not in self._grids})
         if missing:
-            for cell, grid in zip(missing, grids_for(self.points, missing, flat=flat), strict=True):
+            for cell, grid in zip(missing, grids_of_units(self.units, missing, flat=flat), strict=True):
                 self._grids[self._key(cell, flat)] = grid
 
     def grids(self, cells, *, flat: bool = False) -> list[VoxelGrid]:
@@ -500,7 +706,7 @@ class GridCache:
 
     def neighbours(self, grid: VoxelGrid) -> np.ndarray:
         """:func:`voxel_neighbours` of one of this cache's grids, computed once."""
-        key = self._key(grid.cell[0], grid.cell[2] >= 1e6)
+        key = self._key(grid.cell[0], grid.cell[2] >= FLAT_EDGE)
         if self._grids.get(key) is not grid:
             return voxel_neighbours(grid)
         if key not in self._neighbours:

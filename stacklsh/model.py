@@ -17,9 +17,19 @@ from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED, ClassTable
-from stacklsh.context import COLUMN_RADII, context_features, context_scores
-from stacklsh.features import FEATURE_REVISIONS, FEATURE_SETS, FeatureConfig, compute_features, locality_order, spin_scores, trailing_features
-from stacklsh.grid import GridCache
+from stacklsh.context import COLUMN_RADII, context_cells, context_features, context_reach, context_scores
+from stacklsh.features import (
+    FEATURE_REVISIONS,
+    FEATURE_SETS,
+    FeatureConfig,
+    compute_features,
+    feature_cells,
+    feature_reach,
+    locality_order,
+    spin_scores,
+    trailing_features,
+)
+from stacklsh.grid import UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
@@ -278,6 +288,37 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             raise TypeError(f"context_radii must be a tuple or list of floats, got {self.context_radii!r}")
         for r in self.context_radii:
             _check_positive("a context_radii entry", r)
+            if cell_units(2.0 * r / 3.0) is None:
+                raise ValueError(
+                    f"context radius {r!r} m: its voxels of 2r/3 = {2.0 * r / 3.0:.6g} m are not a whole number of lattice quanta "
+                    f"(1/{UNITS_PER_METRE} m), so its grid would not sit on the lattice; use a multiple of 0.0005 m (0.5, 1, 2, 4)"
+                )
+
+    # -- the lattice and the reach ---------------------------------------------------------
+    def _cells(self) -> list[float]:
+        cells = feature_cells(FeatureConfig.named(self.features))
+        return cells + context_cells(self.context_radii) if self.stacked else cells
+
+    @property
+    def lattice_unit(self) -> float:
+        """The lattice unit U (m): the least common multiple of every voxel edge the model uses
+        (spin images' neighbour grids and downsampling, eigen and column grids, the context's
+        cubes and columns, the locality order's grid). Labels do not change when a cloud is
+        moved by a multiple of U (8 m for the named feature sets and the default context)."""
+        return lattice_unit(self._cells())
+
+    @property
+    def reach(self) -> float:
+        """The largest x-y distance (m) from a point to any point whose coordinates can change
+        its label: the feature reach (:func:`~stacklsh.features.feature_reach`: the support
+        of its spin images, the 3 x 3 x 3 blocks of its eigen and column grids), plus, when
+        stacked, the context's (:func:`~stacklsh.context.context_reach`: the context reads
+        the local labels of the points of its blocks, each of them the label of that point's
+        own features). A tile classified with every point within ``reach`` of it gets the
+        labels of the whole cloud, given in the same order (the thinning of dense spin image
+        supports keeps neighbours by their order within a voxel)."""
+        reach = feature_reach(FeatureConfig.named(self.features))
+        return reach + context_reach(self.context_radii) if self.stacked else reach
 
     # -- classes -------------------------------------------------------------------------
     def classes_table(self) -> ClassTable | None:
@@ -593,18 +634,19 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         clock = _Clock(timings)
         order = None
         if point_features is None:
-            # work in voxel order: every kernel then writes the wide feature rows in sequence,
-            # where input order scatters them over memory; the scores go back at the end
+            # on the lattice, then in voxel order: every kernel then writes the wide feature
+            # rows in sequence, where input order scatters them over memory; the scores go
+            # back at the end
             config = FeatureConfig.named(self.features)
-            order = locality_order(points, config)
-            points = points[order]
-            grids = GridCache.centred(points)
+            grids = GridCache.centred(points, self.lattice_unit)
+            order = locality_order(None, config, units=grids.units)
+            grids = grids.take(order)
             # the eigen scales and the context radii in one doubling ladder: one grouping
             grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if stacked else []))
             if _spin_first(config):  # the rows are scored in the kernel that builds their images
-                F, tail = None, trailing_features(points, config, grids=grids)
+                F, tail = None, trailing_features(None, config, grids=grids)
             else:
-                F = compute_features(points, config, grids=grids)[0]
+                F = compute_features(None, config, grids=grids)[0]
         else:
             F = np.asarray(point_features, np.float32)
             grids = None
@@ -615,12 +657,12 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         own = W[:, k:] if stacked and self.context_with_features else None
         if F is None:
             scorer = self.table_.row_scorer(feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
-            scores, own_term, _ = spin_scores(grids.points, config.spins[0], scorer, tail)
+            scores, own_term, _ = spin_scores(None, config.spins[0], scorer, tail, units=grids.units)
         else:
             scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
         if stacked:
-            scores = context_scores(points, scores, self.context_radii, W[:, :k], b, grids=grids)
+            scores = context_scores(None if grids is not None else points, scores, self.context_radii, W[:, :k], b, grids=grids)
             if own is not None:
                 scores += own_term
             clock("context")

@@ -24,7 +24,6 @@ import numpy as np
 from stacklsh.features import (
     FEATURE_SETS,
     FeatureConfig,
-    _moment_columns,  # noqa: PLC2701 - timing the stages one by one
     column_features,
     eigen_features,
     spin_images,
@@ -49,8 +48,7 @@ def stage_times(model, points, repeat=3) -> dict:
     for spin in config.spins:
         t[f"spin_image_{spin.radius:g}m"], _ = _best(lambda: spin_images(pts, spin), repeat)
     if config.eigen_scales:
-        moments = _moment_columns(pts)
-        t["eigen_features"], _ = _best(lambda: [eigen_features(pts, s, moments) for s in config.eigen_scales], repeat)
+        t["eigen_features"], _ = _best(lambda: [eigen_features(pts, s) for s in config.eigen_scales], repeat)
     if config.column_cells:
         t["column_features"], _ = _best(lambda: [column_features(pts, c) for c in config.column_cells], repeat)
     t["features_total"], (F, _) = _best(lambda: model.compute_features(points), repeat)

@@ -160,7 +160,7 @@ def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
     save_model(model, tmp_path / "m.slh")
     assert main(["info", str(tmp_path / "m.slh")]) == 0
     text = capsys.readouterr().out
-    assert "paper (revision 1, 256 per point)" in text and "3,000 labelled points" in text
+    assert "paper (revision 2, 256 per point)" in text and "3,000 labelled points" in text
     assert any(line.split()[:2] == ["2", "pole"] and "reads 64  writes 64" in line for line in text.splitlines())
     assert main(["info", str(tmp_path / "m.slh"), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)

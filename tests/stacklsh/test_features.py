@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stacklsh.features import FeatureConfig, SpinImageConfig, compute_features, feature_names, spin_images
-from stacklsh.grid import block_counts, block_sums, build_grid
+from stacklsh.grid import block_counts, block_sums, build_grid, quantise
 from stacklsh.synthetic import street_scene
 
 RNG = np.random.default_rng(0)
@@ -117,10 +117,10 @@ def test_spin_neighbour_counts_match_a_kd_tree(radius):
     scatter = RNG.uniform(-1, 7, (500, 3))
     points = np.vstack([road, wall, scatter])
     _, counts = spin_images(points, SpinImageConfig(radius=radius))
-    expected = np.array([len(n) for n in cKDTree(points).query_ball_point(points, radius)])
-    # the kernel and the tree may disagree on a pair at exactly the radius, never more
-    assert np.abs(counts - expected).max() <= 1
-    assert (counts == expected).mean() > 0.999
+    # the kernel measures whole lattice quanta (1/3000 m), exactly: so does a tree over them
+    units = quantise(points)
+    expected = np.array([len(n) for n in cKDTree(units).query_ball_point(units, radius * 3000)])
+    assert np.array_equal(counts, expected)
 
 
 @pytest.mark.parametrize("flat", [False, True])
@@ -144,10 +144,13 @@ def test_a_grid_ladder_groups_points_as_one_grid_per_edge(flat):
 @pytest.mark.parametrize("cell", [0.1, 0.5, (0.5, 0.5, 1e9)])
 def test_a_grid_sorts_points_by_voxel_key_as_a_stable_argsort(cell):
     # the grid groups by hashing and places by counting: the same order, keys and slots as
-    # sorting the packed keys (points of a voxel in input order)
+    # sorting the packed keys (points of a voxel in input order) of the lattice's voxels
     points = np.r_[street_scene(3000, seed=2)[0], RNG.uniform(-3, 3, (500, 3))]
     grid = build_grid(points, cell)
-    coords = np.floor((points - points.min(axis=0)) / np.broadcast_to(cell, (3,))).astype(np.int64)
+    edges = np.broadcast_to(np.asarray(cell, float), (3,))
+    coords = np.floor(quantise(points) / (edges * 3000)).astype(np.int64)
+    coords[:, edges >= 1e6] = 0  # columns: one voxel in z
+    coords -= coords.min(axis=0)
     packed = (coords[:, 0] << 42) | (coords[:, 1] << 21) | coords[:, 2]
     order = np.argsort(packed, kind="stable")
     keys, slot = np.unique(packed, return_inverse=True)

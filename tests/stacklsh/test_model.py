@@ -84,11 +84,14 @@ def test_a_snapshot_of_another_feature_revision_is_refused(fitted):
     import msgpack
 
     doc = msgpack.unpackb(model_to_bytes(fitted))
-    assert doc["feature_revision"] == 1 and fitted.features == "paper"
-    del doc["feature_revision"]  # snapshots from before revisions: revision 1, still the paper's
+    assert doc["feature_revision"] == 2 and fitted.features == "paper"
     assert np.array_equal(model_from_bytes(msgpack.packb(doc)).predict(TEST[0]), fitted.predict(TEST[0]))
-    doc["params"]["features"] = "extended"  # an extended model of then: revision 1, since changed
-    with pytest.raises(SnapshotError, match="revision 1 of the 'extended' features.*retrain"):
+    del doc["feature_revision"]  # snapshots from before revisions: revision 1, since changed (the lattice)
+    with pytest.raises(SnapshotError, match="revision 1 of the 'paper' features.*retrain"):
+        model_from_bytes(msgpack.packb(doc))
+    doc["feature_revision"] = 2
+    doc["params"]["features"] = "extended"  # an extended model of revision 2: since changed
+    with pytest.raises(SnapshotError, match="revision 2 of the 'extended' features.*retrain"):
         model_from_bytes(msgpack.packb(doc))
 
 
