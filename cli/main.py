@@ -113,7 +113,7 @@ def cmd_classify(args) -> int:
         bar.update()
         bar.set_postfix_str(f"labelling {len(cloud.points):,} points")
         t0 = time.perf_counter()
-        points, _offset = centred_float32(cloud)  # float32 without losing georeferenced digits
+        points, _offset = centred_float32(cloud, model.lattice_unit)  # float32 without losing georeferenced digits, on the model's lattice
         labels = model.predict(points)
         seconds = time.perf_counter() - t0
         bar.update()
@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
         "classify", help="label every point of a file",
         description="Label every point of a cloud file: .las/.laz (LAS 1.0-1.4, LAZ via lazrs), .ply (ascii or "
         "binary), .pcd (ascii or binary), .xyz_label_conf, .node_features or .npy. Coordinates are centred on a "
-        "whole-metre origin before float32, so georeferenced clouds lose no precision. The output follows the "
+        "lattice point (a multiple of the model's lattice unit) before float32, so georeferenced clouds lose no precision. The output follows the "
         "suffix of --out: .npy, one uint8 class index per input point in input order; .ply, binary PLY of "
         "double x y z and uchar label; .las/.laz (LAS/LAZ input only), the input points unchanged with the "
         "classification field set to ASPRS codes (vegetation 5, wire 14, pole 64 (user definable), ground 2, "

@@ -121,7 +121,7 @@ def read_file_body(body: bytes, kind: str, settings: GatewaySettings, frame: str
         raise MessageError("too_large", f"{exc.count:,} points is over the limit of {exc.limit:,} per cloud") from None
     except CloudFormatError as exc:
         raise MessageError("bad_file", str(exc)) from None
-    points, _centre = centred_float32(cloud)  # float32 without losing georeferenced digits; labels do not depend on it
+    points, _centre = centred_float32(cloud)  # float32 without losing georeferenced digits; on the lattice (8 m), labels do not depend on it
     return Cloud(frame, seq, 0.0, points), FileBody(kind, cloud.points, las)
 
 

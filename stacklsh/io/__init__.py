@@ -34,8 +34,9 @@ fit in 5 bits, where :func:`write_las` refuses.
 
 Precision: coordinates are read as float64 and stay so in :attr:`PointCloud.points`.
 Georeferenced coordinates (x ~ 1e5..1e6 m) lose decimetres in float32, whose spacing
-at 2.4e6 m is 0.25 m; :func:`centred_float32` subtracts a whole-metre centre first,
-so that a tile of up to 2 km keeps its coordinates to better than 0.1 mm.
+at 2.4e6 m is 0.25 m; :func:`centred_float32` subtracts a centre on the lattice (a
+multiple of 8 m, so labels do not depend on it) first, so that a tile of up to 2 km
+keeps its coordinates to better than 0.1 mm.
 """
 
 from stacklsh.io.classes import ClassTableError, read_class_table

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stacklsh.grid import LATTICE_UNIT
+
 
 class CloudFormatError(ValueError):
     """A point-cloud file that cannot be read.
@@ -87,9 +89,9 @@ class PointCloud:
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
-    def centred_float32(self) -> tuple[np.ndarray, np.ndarray]:
+    def centred_float32(self, unit: float = LATTICE_UNIT) -> tuple[np.ndarray, np.ndarray]:
         """``(points_f32, offset)``: see :func:`centred_float32`."""
-        return centred_float32(self)
+        return centred_float32(self, unit)
 
 
 # --------------------------------------------------------------------------- precision
@@ -100,39 +102,44 @@ class PointCloud:
 _F32_SAFE_HALF_EXTENT = 1024.0
 
 
-def centred_float32(cloud) -> tuple[np.ndarray, np.ndarray]:
-    """The points as float32 relative to a whole-metre centre, and that centre.
+def centred_float32(cloud, unit: float = LATTICE_UNIT) -> tuple[np.ndarray, np.ndarray]:
+    """The points as float32 relative to a centre on the lattice, and that centre.
 
     float32 has 24 significant bits: at x = 2.4e6 m its spacing is 0.25 m, at 5e6 m
     0.5 m, so casting georeferenced coordinates loses decimetres. Subtracting a centre
-    first keeps them: the centre is the cloud's declared :attr:`PointCloud.offset`
-    when that is non-zero and within 1024 m of every point on every axis (tiles of a
-    survey then share one frame), else the bounding-box midpoint rounded to a whole
-    metre. ``points_f32 + offset`` (in float64) then reproduces the input to half the
-    float32 spacing at the cloud's half extent: under 0.03 mm for a tile of up to
-    2 km, under 1 mm for up to 60 km.
+    first keeps them: the centre is the cloud's declared :attr:`PointCloud.offset`,
+    rounded to a multiple of ``unit``, when that is non-zero and within 1024 m of every
+    point on every axis (tiles of a survey then share one frame), else the
+    bounding-box midpoint rounded to a multiple of ``unit``. ``points_f32 + offset``
+    (in float64) then reproduces the input to half the float32 spacing at the cloud's
+    half extent: under 0.03 mm for a tile of up to 2 km, under 1 mm for up to 60 km.
 
-    The classifier's features are translation-invariant, so labels do not depend on
-    the centre chosen.
+    The centre is a multiple of ``unit``, the lattice unit (8 m: the named feature
+    sets' with the default context, :attr:`StackedLSHClassifier.lattice_unit`), so
+    the classifier's grids do not move with it and labels do not depend on the centre
+    chosen (for coordinates on whole lattice quanta, such as a LAS file's of 1 mm or
+    1 cm, which float32 keeps to a tenth of a quantum within 1024 m).
 
     Parameters
     ----------
     cloud : PointCloud or array_like
         A cloud, or float (N, 3) points (no declared offset).
+    unit : float, default 8.0
+        The centre is a multiple of it (m).
 
     Returns
     -------
     points_f32 : numpy.ndarray
         float32, shape (N, 3): ``points - offset``.
     offset : numpy.ndarray
-        float64, shape (3,): the centre subtracted, whole metres or the declared offset.
+        float64, shape (3,): the centre subtracted, a multiple of ``unit``.
 
     Examples
     --------
     >>> pts = np.array([[5_000_000.123, 10.0, 1.5], [5_000_100.456, 20.0, 2.5]])
     >>> f32, offset = centred_float32(pts)
     >>> offset.tolist()
-    [5000050.0, 15.0, 2.0]
+    [5000048.0, 16.0, 0.0]
     >>> bool(np.abs(f32 + offset - pts).max() < 1e-5)
     True
     """
@@ -142,12 +149,16 @@ def centred_float32(cloud) -> tuple[np.ndarray, np.ndarray]:
         points, declared = np.asarray(cloud, dtype=np.float64), np.zeros(3)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
         raise ValueError(f"points must have shape (N>0, 3), got {points.shape}")
+    if not unit > 0:
+        raise ValueError(f"the lattice unit must be positive, got {unit!r}")
     lo, hi = points.min(axis=0), points.max(axis=0)
+    if declared.shape == (3,) and declared.any():
+        declared = np.round(declared / unit) * unit
     reach = np.maximum(np.abs(lo - declared), np.abs(hi - declared))
     if declared.shape == (3,) and declared.any() and (reach <= _F32_SAFE_HALF_EXTENT).all():
         offset = declared.copy()
     else:
-        offset = np.round((lo + hi) / 2.0)
+        offset = np.round((lo + hi) / 2.0 / unit) * unit
     return (points - offset).astype(np.float32), offset
 
 

@@ -557,9 +557,10 @@ def test_centring_keeps_the_sample_tile_to_a_fraction_of_a_millimetre(sample_las
     cloud = read_las(sample_las)
     f32, offset = centred_float32(cloud)
     assert f32.dtype == np.float32 and f32.shape == cloud.points.shape
-    assert offset.dtype == np.float64 and offset.tolist() == np.round(offset).tolist()
-    # the header offset (2445000, 603000, 0) is 1404 m from z, too far: the bbox centre is used
-    assert offset.tolist() == [2445210.0, 604320.0, 1378.0]
+    assert offset.dtype == np.float64 and offset.tolist() == (np.round(offset / 8) * 8).tolist()
+    # the header offset (2445000, 603000, 0) is 1404 m from z, too far: the bbox centre is
+    # used, to a multiple of the lattice unit (2445210, 604320, 1378 m to the metre)
+    assert offset.tolist() == [2445208.0, 604320.0, 1376.0]
     assert np.abs(f32.astype(np.float64) + offset - cloud.points).max() < 1e-5  # 0.01 mm
     assert np.abs(cloud.points.astype(np.float32) - cloud.points).max() > 0.05  # plain float32 loses 5 cm or more
     np.testing.assert_array_equal(cloud.centred_float32()[0], f32)
@@ -571,7 +572,7 @@ def test_centring_at_five_thousand_kilometres():
     f32, offset = centred_float32(points)
     assert np.abs(f32.astype(np.float64) + offset - points).max() < 1e-4  # under 0.1 mm
     assert np.abs(points.astype(np.float32).astype(np.float64) - points).max() > 0.1  # float32 spacing is 0.5 m
-    assert (np.abs(offset - [5_000_400.0, 5_000_300.0, 225.0]) <= 1.0).all()
+    assert (np.abs(offset - [5_000_400.0, 5_000_300.0, 225.0]) <= 4.0).all() and (offset % 8 == 0).all()
 
 
 def test_centring_prefers_a_declared_offset_near_the_points():
@@ -581,7 +582,11 @@ def test_centring_prefers_a_declared_offset_near_the_points():
     assert offset.tolist() == [2445000.0, 604000.0, 1000.0]
     assert np.abs(f32 + offset - points).max() < 1e-4
     far = PointCloud(points=points, offset=np.array([2445000.0, 603000.0, 0.0]))
-    assert centred_float32(far)[1].tolist() == [2445210.0, 604320.0, 1378.0]
-    assert centred_float32(PointCloud(points=points))[1].tolist() == [2445210.0, 604320.0, 1378.0]
+    assert centred_float32(far)[1].tolist() == [2445208.0, 604320.0, 1376.0]
+    assert centred_float32(PointCloud(points=points))[1].tolist() == [2445208.0, 604320.0, 1376.0]
+    # a declared offset off the lattice is rounded to it; another unit, to its multiples
+    odd = PointCloud(points=points, offset=np.array([2445003.0, 604001.0, 1001.0]))
+    assert centred_float32(odd)[1].tolist() == [2445000.0, 604000.0, 1000.0]
+    assert centred_float32(PointCloud(points=points), unit=40.0)[1].tolist() == [2445200.0, 604320.0, 1360.0]
     with pytest.raises(ValueError, match="shape"):
         centred_float32(np.zeros((0, 3)))
