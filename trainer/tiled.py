@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io import atomic_writer
 from stacklsh.io.las import LasChunks, LasChunkWriter, wide_point_format
 from stacklsh.tiles import TilePlan, cell_counts, merge_counts, plan_tiles
@@ -165,16 +166,16 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
 class LasTiles:
     """A labelled LAS/LAZ file of any size as tiles to train on, one at a time.
 
-    Iterating gives ``(points, labels)`` a tile: its core and halo points (float64, file
-    order), the labels of the core points through ``table`` (codes it does not read: 255),
-    the halo's 255, so that every labelled point is learned once, from features computed with
-    its whole neighbourhood. It can be iterated more than once (a fit takes two passes); the
-    scratch files live until the block ends. ``code_counts`` counts the points of each code.
+    :meth:`tile` gives a tile's core and halo points (float64, file order), their
+    classification codes and which of them are its core: a fit learns the core points'
+    labels only, from features computed with their whole neighbourhood, so every labelled
+    point is learned once. Tiles can be read more than once (a fit takes two passes); the
+    scratch files live until the block ends.
     """
 
-    def __init__(self, path, table, *, halo: float, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS,
+    def __init__(self, path, *, halo: float, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS,
                  work_dir=None, progress: bool = False, cell: float = TILE_CELL):
-        self.path, self.table, self.halo = Path(path), table, float(halo)
+        self.path, self.halo = Path(path), float(halo)
         self.tile_points, self.chunk_points, self.work_dir, self.progress, self.cell = tile_points, chunk_points, work_dir, progress, cell
 
     def __enter__(self) -> LasTiles:
@@ -195,23 +196,14 @@ class LasTiles:
     def __len__(self) -> int:
         return len(self.plan)
 
+    def tile(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tile ``t``'s points, their codes, and a mask of its core points."""
+        _, xyz, codes = self._spill.read(t)
+        return xyz, codes, self.plan.core_tile(xyz) == t
+
     def __iter__(self):
         for t in range(len(self.plan)):
-            rows, xyz, codes = self._spill.read(t)
-            if not len(rows):
-                continue
-            labels = self.table.labels_of(codes)
-            labels[self.plan.core_tile(xyz) != t] = 255
-            yield xyz, labels
-
-    def code_counts(self) -> np.ndarray:
-        """Points of every classification code 0-255 in the file (core points only)."""
-        counts = np.zeros(256, np.int64)
-        for t in range(len(self.plan)):
-            _, xyz, codes = self._spill.read(t)
-            core = self.plan.core_tile(xyz) == t
-            counts += np.bincount(codes[core], minlength=256)
-        return counts
+            yield self.tile(t)
 
 
 def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
@@ -234,7 +226,7 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
         ``point_format`` cannot hold the codes written.
     """
     t0 = time.perf_counter()
-    table = model.classes_table()
+    table = model.classes_table() or OAKLAND_TABLE  # a model without a table has Oakland's classes, as write_las
     halo = model_halo(model) if halo is None else float(halo)
     as_npy = Path(out).suffix.lower() == ".npy"
     with LasChunks(source, chunk_points) as chunks, tempfile.TemporaryDirectory(prefix="stacklsh-tiles-", dir=work_dir) as scratch:

@@ -37,7 +37,9 @@ def _las(path, points, *, point_format=3, version="1.2", evlr=False):
     header.scales, header.offsets = [0.01, 0.01, 0.01], [512_000.0, 4_400_000.0, 0.0]
     header.vlrs.append(laspy.VLR(user_id="stacklsh-test", record_id=7, description="kept", record_data=b"vlr bytes"))
     if evlr:
-        header.evlrs = laspy.VLRList([laspy.VLR(user_id="stacklsh-test", record_id=8, description="ev", record_data=b"evlr bytes")])
+        from laspy.vlrs.vlrlist import VLRList
+
+        header.evlrs = VLRList([laspy.VLR(user_id="stacklsh-test", record_id=8, description="ev", record_data=b"evlr bytes")])
     las = laspy.LasData(header)
     las.x, las.y, las.z = points.T
     las.intensity = np.arange(len(points)) % 65_000
