@@ -469,6 +469,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         doc = {
             "method": {"local": self.local, "bits": self.bits, "hamming_radius": self.hamming_radius, "folds": self.folds, "stacked": self.stacked},
             "features": {"set": self.features, "revision": FEATURE_REVISIONS[self.features]},
+            "reach_m": self.reach, "lattice_unit_m": self.lattice_unit,
             "classes": [{"index": i, "name": name} for i, name in enumerate(self.class_names())],
             "ignore": list(table.ignore) if table is not None else [],
         }

@@ -198,10 +198,12 @@ def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
     assert main(["info", str(tmp_path / "m.slh")]) == 0
     text = capsys.readouterr().out
     assert "paper (revision 2, 256 per point)" in text and "3,000 labelled points" in text
+    assert f"reach: {model.reach:.1f} m" in text and "lattice unit 8 m" in text
     assert any(line.split()[:2] == ["2", "pole"] and "reads 64  writes 64" in line for line in text.splitlines())
     assert main(["info", str(tmp_path / "m.slh"), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert [c["writes"] for c in doc["classes"]] == list(ASPRS_CODE_OF_CLASS) and doc["ignore"] == [0, 1]
+    assert doc["reach_m"] == model.reach and doc["lattice_unit_m"] == 8.0
     assert main(["info", str(tmp_path / "missing.slh")]) == 2
     assert "missing.slh" in capsys.readouterr().err
 
