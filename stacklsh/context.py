@@ -66,6 +66,22 @@ def _argmax_rows(scores):
     return out
 
 
+@njit(cache=True, parallel=True, nogil=True)
+def _linear_rows(rows, weights, intercept):
+    # rows @ weights.T + intercept, summed in float64 row by row: a row's scores do not depend
+    # on where it sits in the array (a BLAS product may round a row at a block's edge apart),
+    # so a point scores the same in a tile as in the whole cloud
+    n, c, k = rows.shape[0], rows.shape[1], weights.shape[0]
+    out = np.empty((n, k), dtype=np.float32)
+    for i in prange(n):
+        for j in range(k):
+            s = intercept[j]
+            for t in range(c):
+                s += rows[i, t] * weights[j, t]
+            out[i, j] = s
+    return out
+
+
 def context_cells(radii) -> list[float]:
     """The voxel edges (m) of the context of ``radii``: the cubes', then the columns' (2r/3)."""
     return [2.0 * r / 3.0 for r in radii] + [2.0 * r / 3.0 for r in COLUMN_RADII]
@@ -118,10 +134,11 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     if weights.shape[1:] != (c * (1 + len(blocks)),):
         raise ValueError(f"the weights take {weights.shape[1:]} columns, the context rows have {c * (1 + len(blocks))}")
     labels = _argmax_rows(scores)
-    out = (scores @ weights[:, :c].T.astype(np.float32) + np.asarray(intercept, np.float32)).astype(np.float32, copy=False)
+    out = _linear_rows(np.ascontiguousarray(scores), np.ascontiguousarray(weights[:, :c]), np.asarray(intercept, np.float64))
+    no_intercept = np.zeros(len(weights))
     for k, grid in enumerate(blocks, start=1):
         shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)
-        terms = (shares @ weights[:, k * c : (k + 1) * c].T).astype(np.float32)
+        terms = _linear_rows(shares, np.ascontiguousarray(weights[:, k * c : (k + 1) * c]), no_intercept)
         gather_rows(out, terms, grid.point_voxel, True)
     return out
 
