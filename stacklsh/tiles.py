@@ -81,17 +81,24 @@ class TilePlan:
     def __post_init__(self):
         if not self.cell > 0 or not self.halo >= 0:
             raise ValueError(f"the cell must be positive and the halo not negative, got {self.cell} and {self.halo}")
-        edges = self.tiles[:, 2]
-        covered = np.concatenate([
-            _pack(*(np.stack(np.meshgrid(np.arange(s), np.arange(s), indexing="ij"), -1).reshape(-1, 2) + (x, y)).T)
-            for x, y, s in self.tiles
-        ]) if len(self.tiles) else np.empty(0, np.int64)
-        tile_of = np.repeat(np.arange(len(self.tiles)), edges**2)
-        order = np.argsort(covered, kind="stable")
-        if len(covered) and (np.diff(covered[order]) == 0).any():
+        # the tiles of each edge, by lower-left cell: a cell's tile is found with one search an
+        # edge (tiles sit on multiples of their edge), in memory that grows with the tiles, not
+        # with the area they cover
+        by_edge = {}
+        for edge in np.unique(self.tiles[:, 2]):
+            ids = np.flatnonzero(self.tiles[:, 2] == edge)
+            if edge < 1 or edge & (edge - 1) or ((self.tiles[ids, :2] % edge) != 0).any():
+                raise ValueError(f"tile edges must be powers of two, each tile on multiples of its edge (edge {int(edge)})")
+            keys = _pack(self.tiles[ids, 0], self.tiles[ids, 1])
+            order = np.argsort(keys, kind="stable")
+            if (np.diff(keys[order]) == 0).any():
+                raise ValueError("tiles overlap")
+            by_edge[int(edge)] = (keys[order], ids[order])
+        object.__setattr__(self, "_by_edge", by_edge)
+        # aligned squares of power-of-two edges are apart or nested: two overlap when the
+        # lower-left cell of one lies in another
+        if len(self.tiles) and (self._lookup(self.tiles[:, :2], many=True) > 1).any():
             raise ValueError("tiles overlap")
-        object.__setattr__(self, "_keys", covered[order])
-        object.__setattr__(self, "_tile_of_key", tile_of[order])
 
     def __len__(self) -> int:
         return len(self.tiles)
@@ -106,12 +113,19 @@ class TilePlan:
         x, y, s = (int(v) for v in self.tiles[tile])
         return x * self.cell, y * self.cell, (x + s) * self.cell, (y + s) * self.cell
 
-    def _lookup(self, cells: np.ndarray) -> np.ndarray:
-        keys = _pack(cells[:, 0], cells[:, 1])
-        pos = np.minimum(np.searchsorted(self._keys, keys), max(len(self._keys) - 1, 0))
-        if not len(self._keys):
-            return np.full(len(keys), -1, np.int64)
-        return np.where(self._keys[pos] == keys, self._tile_of_key[pos], -1)
+    def _lookup(self, cells: np.ndarray, *, many: bool = False) -> np.ndarray:
+        # the tile of every cell (-1: none); ``many``: how many tiles hold it instead
+        cells = np.asarray(cells, np.int64).reshape(-1, 2)
+        tile = np.full(len(cells), -1, np.int64)
+        count = np.zeros(len(cells), np.int64)
+        for edge, (keys, ids) in self._by_edge.items():
+            corner = np.floor_divide(cells, edge) * edge
+            want = _pack(corner[:, 0], corner[:, 1])
+            pos = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+            hit = keys[pos] == want
+            tile[hit] = ids[pos[hit]]
+            count += hit
+        return count if many else tile
 
     def core_tile(self, xy: np.ndarray) -> np.ndarray:
         """The tile whose core holds every point, int64 (-1: a cell no tile covers)."""

@@ -76,3 +76,7 @@ def test_bad_plans_are_refused():
         TilePlan(cell=8.0, halo=-1.0, tiles=np.zeros((0, 3), np.int64), counts=np.zeros(0, np.int64))
     with pytest.raises(ValueError, match="overlap"):
         TilePlan(cell=8.0, halo=1.0, tiles=np.array([[0, 0, 2], [1, 1, 1]]), counts=np.ones(2, np.int64))
+    with pytest.raises(ValueError, match="overlap"):
+        TilePlan(cell=8.0, halo=1.0, tiles=np.array([[4, 4, 4], [4, 4, 4]]), counts=np.ones(2, np.int64))
+    with pytest.raises(ValueError, match="powers of two"):
+        TilePlan(cell=8.0, halo=1.0, tiles=np.array([[0, 0, 3]]), counts=np.ones(1, np.int64))
