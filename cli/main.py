@@ -217,7 +217,7 @@ def cmd_gateway(args) -> int:
         given.update(host=host or "127.0.0.1", port=int(port))
     if args.connect:
         given["connect"] = args.connect
-    for name in ("prefix", "zenoh_config", "log_level"):
+    for name in ("prefix", "zenoh_config", "log_level", "classes"):
         if getattr(args, name) is not None:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
@@ -250,7 +250,9 @@ def cmd_up(args) -> int:
         extra += ["--classes", str(Path(s.classes).resolve())]
     if s.ros_labels:
         extra += ["--ros-labels"]
-    children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base)
+    gateway_extra = [] if s.classes is None else ["--classes", str(Path(s.classes).resolve())]
+    children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base,
+                                extra_gateway=gateway_extra)
     host, _, port = s.http.rpartition(":")
     print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
     with stop_on_signals() as stop:
@@ -412,6 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics. Settings: flags, else STACKLSH_GATEWAY_* variables (STACKLSH_GATEWAY_MAX_BODY_BYTES, STACKLSH_GATEWAY_GUARD_CLASSIFY, ...); STACKLSH_API_TOKEN guards POST /v1/train.")
     p.add_argument("--http", help="HOST:PORT (env STACKLSH_GATEWAY_HOST and STACKLSH_GATEWAY_PORT; default: 127.0.0.1:8000)")
+    p.add_argument("--classes", help="the class table (YAML or JSON) the fleet was started with: GET /v1/model shows it until the fleet's encoding exists (env STACKLSH_CLASSES)")
     _session_args(p)
     p.set_defaults(func=cmd_gateway)
 

@@ -29,6 +29,7 @@ class Gateway:
     stats: Stats
     assembler: Assembler
     session: zenoh.Session | None = None  # set by the lifespan
+    class_table: dict | None = None  # the table the fleet was started with (settings.classes), until its encoding says
 
 
 def get_gateway(request: Request) -> Gateway:

@@ -32,6 +32,10 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
     metrics = Metrics("gateway")
     stats = Stats(metrics)
     gateway = Gateway(settings, keys, metrics, stats, Assembler(keys, stats))
+    if settings.classes is not None:
+        from stacklsh.io import read_class_table
+
+        gateway.class_table = read_class_table(settings.classes).to_doc()
     if not settings.api_token:
         log.warning("STACKLSH_API_TOKEN is not set: POST /v1/train is open to anyone who can reach %s:%d", settings.host, settings.port)
 

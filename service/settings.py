@@ -38,3 +38,5 @@ class GatewaySettings(BaseSettings):
     #: guards POST /v1/train (and classify when guard_classify); unset: open, with a warning
     api_token: str | None = Field(default=None, validation_alias=AliasChoices("STACKLSH_API_TOKEN", "api_token"))
     guard_classify: bool = False
+    #: the class table (YAML or JSON) the fleet was started with: what GET /v1/model shows before the fleet's encoding exists
+    classes: str | None = Field(default=None, validation_alias=_env("classes", "STACKLSH_CLASSES"))

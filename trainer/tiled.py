@@ -65,11 +65,13 @@ def model_halo(model) -> float:
     return float(model.reach)
 
 
-def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, labels) -> int:
+def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, labels, counts: np.ndarray | None = None) -> int:
     # rows ascending: the tile's points in input order, as the whole cloud has them
     predicted = model.predict(xyz)
     core = plan.core_tile(xyz) == tile
     labels[rows[core]] = predicted[core]
+    if counts is not None:  # points of each class, counted as they come: no pass over every label
+        counts += np.bincount(predicted[core], minlength=len(counts))[: len(counts)]
     return int(core.sum())
 
 
@@ -234,13 +236,14 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
         fmt = chunks.header.point_format.id
         if point_format is not None and not as_npy:
             wide_point_format(fmt, [], point_format)  # a bad --point-format is refused before any work
-        labels, plan, spill, label_seconds = _label_las(model, chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
+        labels, counts, plan, spill, label_seconds = _label_las(model, chunks, scratch, n_classes=len(table), tile_points=tile_points, halo=halo,
+                                                                cell=cell, progress=progress)
         moved_from = None
         if as_npy:
             with atomic_writer(out) as f:
                 np.save(f, labels)
         else:
-            present = np.flatnonzero(np.bincount(labels, minlength=len(table)))
+            present = np.flatnonzero(counts)
             fmt = wide_point_format(fmt, table.codes_of(present), point_format)
             with LasChunkWriter(out, chunks.header, point_format=fmt) as writer, \
                     tqdm(total=chunks.point_count, desc="write", unit="pt", unit_scale=True, disable=not progress) as bar:
@@ -253,19 +256,22 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
                         label_seconds=label_seconds, point_format=fmt, moved_from=moved_from)
 
 
-def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress: bool):
+def _label_las(model, chunks: LasChunks, scratch: Path, *, n_classes: int, tile_points: int, halo: float, cell: float, progress: bool):
     """Passes 1 to 3 of :func:`classify_las`: the labels of every point, a uint8 array mapped
-    on a scratch file."""
+    on a scratch file, and the points of each class. Nothing here holds a value per point
+    of the file in memory."""
     n = chunks.point_count
     plan, spill = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
     labels = np.lib.format.open_memmap(scratch / "labels.npy", mode="w+", dtype=np.uint8, shape=(n,))
-    labels[:] = 255
     t_label = time.perf_counter()
+    counts, done = np.zeros(n_classes, np.int64), 0
     with tqdm(total=n, desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
         for t in range(len(plan)):
             rows, xyz, _ = spill.read(t, remove=True)
             if len(rows):
-                bar.update(_label_tile(model, plan, t, rows, xyz, labels))
-    if (labels == 255).any():  # cannot happen: every point's cell is in a tile
-        raise RuntimeError(f"{int((labels == 255).sum())} points were in no tile")
-    return labels, plan, spill, time.perf_counter() - t_label
+                core = _label_tile(model, plan, t, rows, xyz, labels, counts)
+                done += core
+                bar.update(core)
+    if done != n:  # cannot happen: every point's cell is in one tile
+        raise RuntimeError(f"{n - done} points were in no tile")
+    return labels, counts, plan, spill, time.perf_counter() - t_label

@@ -51,7 +51,7 @@ def connect_endpoint(listen: str) -> str:
 
 def fleet(
     listen: str, http: str, prefix: str, state_dir: str, model: str | None, shards: int, hashers: int,
-    extra_hasher: list[str] | None = None, metrics_base: int = 0,
+    extra_hasher: list[str] | None = None, metrics_base: int = 0, extra_gateway: list[str] | None = None,
 ) -> list[Child]:
     """The children of ``stacklsh up``; worker k serves its metrics on ``metrics_base + k``
     (none when 0), the gateway on its HTTP port."""
@@ -71,7 +71,7 @@ def fleet(
     children.append(Child("learner-context", "learner", [*exe, "learner", *common, "--role", "context", "--state-dir", state_dir, *boot, *metrics()]))
     for i in range(hashers):
         children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common, "--member", f"{i}/{hashers}", *(extra_hasher or []), *metrics()]))
-    children.append(Child("gateway", "gateway", [*exe, "gateway", *common, "--http", f"{host or '127.0.0.1'}:{port}"]))
+    children.append(Child("gateway", "gateway", [*exe, "gateway", *common, "--http", f"{host or '127.0.0.1'}:{port}", *(extra_gateway or [])]))
     return children
 
 

@@ -260,3 +260,14 @@ def test_a_cloud_the_model_cannot_take_gets_400_and_is_counted(bus, monkeypatch)
         assert r.status_code == 400 and r.json()["detail"]["reason"] == "bad_cloud" and "voxel" in r.json()["detail"]["message"]
         assert client.get("/healthz").status_code == 200
         assert 'stacklsh_messages_rejected_total{key="http_classify",reason="bad_cloud",role="gateway"} 1.0' in client.get("/metrics").text
+
+
+def test_the_model_shows_the_table_the_fleet_was_started_with_until_its_encoding_says():
+    from service.routes.model import class_table
+    from stacklsh.classes import OAKLAND_TABLE, ClassTable
+
+    seven = ClassTable.from_codes([2, 3, 4, 5, 6, 14, 64]).to_doc()
+    assert class_table({}, seven) == seven  # no encoding yet
+    assert class_table({}) == OAKLAND_TABLE.to_doc()
+    assert class_table({"n_classes": 7, "class_table": seven}, None) == seven  # the encoding's
+    assert class_table({"n_classes": 5}, seven) == OAKLAND_TABLE.to_doc()  # an encoding without a table: Oakland's five

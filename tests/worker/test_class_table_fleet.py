@@ -40,6 +40,8 @@ def test_a_fleet_learns_and_serves_the_classes_of_its_table(tmp_path):
     clouds = [(p, seven_classes(p, l)) for p, l in clouds]
     with running_fleet(tmp_path, "seven", features="paper", bits=4, env={"STACKLSH_CLASSES": str(table)}) as fleet:
         c = fleet.client
+        # the gateway shows the table the fleet was started with from the start
+        assert c.model_info()["classes"] == [entry["name"] for entry in SEVEN["classes"]]
         # over HTTP, then over the bus, each cloud once the one before is learned: context
         # rows need a model to score with
         learned = 0
