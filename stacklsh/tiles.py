@@ -183,7 +183,7 @@ def plan_tiles(cells: np.ndarray, counts: np.ndarray, *, cell: float, halo: floa
     >>> cells = np.array([[0, 0], [1, 0], [5, 5]])
     >>> plan = plan_tiles(cells, np.array([10, 10, 3]), cell=8.0, halo=4.0, max_points=15, root_cells=8)
     >>> plan.tiles.tolist(), plan.counts.tolist()
-    [[0, 0, 1], [1, 0, 1], [4, 4, 4]]
+    ([[0, 0, 1], [1, 0, 1], [4, 4, 4]], [10, 10, 3])
     """
     if root_cells < 1 or root_cells & (root_cells - 1):
         raise ValueError(f"root_cells must be a power of two, got {root_cells}")
