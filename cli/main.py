@@ -365,7 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
     p.add_argument("--tile-points", type=int, default=400_000, help="points a tile holds at most, before its halo: memory grows with it (default: %(default)s)")
     p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")
-    p.add_argument("--work-dir", help="where a LAS/LAZ input's scratch files go, about 30 bytes a point (default: the system's temporary folder)")
+    p.add_argument("--work-dir", help="where a LAS/LAZ input's scratch files go, up to about 60 bytes a point (default: the system's temporary folder)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_classify)
 

@@ -217,7 +217,7 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
     ``point_format``: the LAS output's; by default the input's, or the LAS 1.4 format that
     carries the same fields where a code written does not fit in the input's 5 bits
     (``moved_from`` then names the input's). Scratch files go to ``work_dir`` (default: the
-    system's temporary folder), about 30 bytes a point with the halos; they are removed at
+    system's temporary folder), up to about 60 bytes a point (the halos included); they are removed at
     the end.
 
     Raises
