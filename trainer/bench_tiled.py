@@ -30,9 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.snapshot import load_model
-from stacklsh.tiles import cell_counts, plan_tiles
 from trainer.oakland import load_raw_labelled
-from trainer.tiled import TILE_CELL, classify_points
+from trainer.tiled import classify_points, plan_points
 
 PARTS = ("aj", "ak", "al", "am", "an", "ao", "ap")
 #: the frame of the files: a UTM-like offset, 1 cm scale, as survey tiles have
@@ -143,7 +142,7 @@ def main(argv=None) -> int:
     for part, pts in clouds.items():
         whole = model.predict(pts + OFFSET)
         tiled = classify_points(model, pts + OFFSET, tile_points=args.tile_points)
-        plan = plan_tiles(*cell_counts(pts + OFFSET, TILE_CELL), cell=TILE_CELL, halo=model.reach, max_points=args.tile_points)
+        plan = plan_points(pts + OFFSET, tile_points=args.tile_points, halo=model.reach)
         report["tiled_vs_whole"][part] = {"points": len(pts), "tiles": len(plan), "differ": int((whole != tiled).sum())}
         print(f"{part}: {len(pts):,} points in {len(plan)} tiles: {int((whole != tiled).sum())} labels differ from the whole cloud's", flush=True)
     Path(args.out).write_text(json.dumps(report, indent=2))

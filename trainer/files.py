@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -208,6 +209,7 @@ class LabelledFiles(Sequence):
         self.tile_points = tile_points
         self._last = None
         self._tiles: dict[int, LasTiles] = {}
+        self._scratch = ExitStack()  # the tiles' scratch files
         self._clouds = [(i, None) for i in range(len(self.paths))]  # cloud -> (file, tile)
 
     def __enter__(self) -> LabelledFiles:
@@ -218,8 +220,7 @@ class LabelledFiles(Sequence):
 
     def close(self) -> None:
         """Remove the tiles' scratch files."""
-        for tiles in self._tiles.values():
-            tiles.__exit__(None, None, None)
+        self._scratch.close()
         self._tiles.clear()
         self._clouds = [(i, None) for i in range(len(self.paths))]
 
@@ -288,7 +289,7 @@ class LabelledFiles(Sequence):
             if self._large(i) is None:
                 clouds.append((i, None))
                 continue
-            tiles = LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=progress).__enter__()
+            tiles = self._scratch.enter_context(LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=progress))
             self._tiles[i] = tiles
             clouds.extend((i, t) for t in range(len(tiles)))
         self._clouds = clouds

@@ -8,7 +8,7 @@ a LAS/LAZ file of any size in bounded memory, in four passes:
 2. plan the tiles (a quadtree over the cells, at most ``tile_points`` points a tile) and sort
    every point into the scratch file of each tile whose core or halo holds it;
 3. label the tiles one at a time, keeping the labels of each tile's core;
-4. read the file again and write it out chunk by chunk, every point record, the header, its
+4. read the file again and write it out chunk by chunk (:func:`~stacklsh.io.write_las`), every point record, the header, its
    scales, offsets, VLRs and EVLRs kept, the classification set to the codes of the model's
    class table (in a wider point format where the input's cannot hold them).
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from tqdm.auto import tqdm
 
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io import atomic_writer
-from stacklsh.io.las import LasChunks, LasChunkWriter, wide_point_format
+from stacklsh.io.las import LasChunks, wide_point_format, write_las
 from stacklsh.tiles import TilePlan, cell_counts, merge_counts, plan_tiles
 
 #: Edge (m) of the cells tiles are made of: the features' lattice unit, so tile borders fall
@@ -55,34 +56,26 @@ class TiledSummary:
     point_format: int
     moved_from: int | None
 
-    @property
-    def points_per_second(self) -> float:
-        return self.points / max(self.seconds, 1e-9)
 
-
-def model_halo(model) -> float:
-    """The halo (m) a model's tiles need: its reach, what its labels can depend on."""
-    return float(model.reach)
-
-
-def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, labels, counts: np.ndarray | None = None) -> int:
+def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, labels) -> int:
     # rows ascending: the tile's points in input order, as the whole cloud has them
     predicted = model.predict(xyz)
     core = plan.core_tile(xyz) == tile
     labels[rows[core]] = predicted[core]
-    if counts is not None:  # points of each class, counted as they come: no pass over every label
-        counts += np.bincount(predicted[core], minlength=len(counts))[: len(counts)]
     return int(core.sum())
 
 
+def plan_points(points: np.ndarray, *, tile_points: int = TILE_POINTS, halo: float, cell: float = TILE_CELL) -> TilePlan:
+    """The tiles :func:`classify_points` labels a cloud held in memory in."""
+    return plan_tiles(*cell_counts(points, cell), cell=cell, halo=halo, max_points=tile_points)
+
+
 def classify_points(model, points: np.ndarray, *, tile_points: int = TILE_POINTS, halo: float | None = None,
-                    cell: float = TILE_CELL, root_cells: int = 64, progress: bool = False) -> np.ndarray:
+                    cell: float = TILE_CELL, progress: bool = False) -> np.ndarray:
     """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile:
-    with the default halo, ``model.predict(points)``'s labels."""
+    with the default halo (the model's reach), ``model.predict(points)``'s labels."""
     points = np.asarray(points, dtype=np.float64)
-    halo = model_halo(model) if halo is None else float(halo)
-    cells, counts = cell_counts(points, cell)
-    plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points, root_cells=root_cells)
+    plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
     rows, tiles = plan.members(points)
     order = np.lexsort((rows, tiles))
     rows, tiles = rows[order], tiles[order]
@@ -100,8 +93,8 @@ class _TileSpill:
 
     _RECORD = np.dtype([("row", "<i8"), ("xyz", "<f8", (3,)), ("code", "u1")])
 
-    def __init__(self, folder: Path, n_tiles: int):
-        self.folder, self.n_tiles = folder, n_tiles
+    def __init__(self, folder: Path):
+        self.folder = folder
         self.points = 0
 
     def _path(self, tile: int) -> Path:
@@ -139,7 +132,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     xyz_path = scratch / "xyz.f8"
     code_path = scratch / "codes.u1"
     parts = []
-    with open(xyz_path, "wb") as f, open(code_path, "wb") as fc, \
+    with open(xyz_path, "wb") as f, open(code_path, "wb") if with_codes else nullcontext() as fc, \
             tqdm(total=n, desc="read", unit="pt", unit_scale=True, disable=not progress) as bar:
         for _, points in chunks:
             xyz = chunks.xyz(points)
@@ -152,8 +145,8 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             bar.update(len(xyz))
     cells, counts = merge_counts(*parts)
     plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points)
-    spill = _TileSpill(scratch, len(plan))
-    with open(xyz_path, "rb") as f, open(code_path, "rb") as fc:
+    spill = _TileSpill(scratch)
+    with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc:
         for start in range(0, n, chunk_points):
             count = min(chunk_points, n - start)
             xyz = np.fromfile(f, np.float64, count=3 * count).reshape(-1, 3)
@@ -161,7 +154,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             rows, tiles = plan.members(xyz)
             spill.add(rows + start, tiles, xyz[rows], None if codes is None else codes[rows])
     xyz_path.unlink()
-    code_path.unlink()
+    code_path.unlink(missing_ok=True)
     return plan, spill
 
 
@@ -229,49 +222,43 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
     """
     t0 = time.perf_counter()
     table = model.classes_table() or OAKLAND_TABLE  # a model without a table has Oakland's classes, as write_las
-    halo = model_halo(model) if halo is None else float(halo)
+    halo = model.reach if halo is None else float(halo)
     as_npy = Path(out).suffix.lower() == ".npy"
     with LasChunks(source, chunk_points) as chunks, tempfile.TemporaryDirectory(prefix="stacklsh-tiles-", dir=work_dir) as scratch:
         scratch = Path(scratch)
         fmt = chunks.header.point_format.id
         if point_format is not None and not as_npy:
             wide_point_format(fmt, [], point_format)  # a bad --point-format is refused before any work
-        labels, counts, plan, spill, label_seconds = _label_las(model, chunks, scratch, n_classes=len(table), tile_points=tile_points, halo=halo,
-                                                                cell=cell, progress=progress)
+        labels, plan, spill, label_seconds = _label_las(model, chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
         moved_from = None
         if as_npy:
             with atomic_writer(out) as f:
                 np.save(f, labels)
         else:
-            present = np.flatnonzero(counts)
-            fmt = wide_point_format(fmt, table.codes_of(present), point_format)
-            with LasChunkWriter(out, chunks.header, point_format=fmt) as writer, \
-                    tqdm(total=chunks.point_count, desc="write", unit="pt", unit_scale=True, disable=not progress) as bar:
-                for start, points in chunks:
-                    writer.write(points, table.codes_of(labels[start : start + len(points)]))
-                    bar.update(len(points))
-            moved_from = chunks.header.point_format.id if writer.moved else None
+            with tqdm(total=chunks.point_count, desc="write", unit="pt", unit_scale=True, disable=not progress) as bar:
+                moved_to = write_las(out, source, labels, table=table, point_format=point_format, chunk_points=chunk_points, on_chunk=bar.update)
+            if moved_to is not None:
+                moved_from, fmt = fmt, moved_to
         del labels  # the scratch folder goes with it
     return TiledSummary(points=chunks.point_count, tiles=len(plan), halo_points=spill.points - chunks.point_count, seconds=time.perf_counter() - t0,
                         label_seconds=label_seconds, point_format=fmt, moved_from=moved_from)
 
 
-def _label_las(model, chunks: LasChunks, scratch: Path, *, n_classes: int, tile_points: int, halo: float, cell: float, progress: bool):
+def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress: bool):
     """Passes 1 to 3 of :func:`classify_las`: the labels of every point, a uint8 array mapped
-    on a scratch file, and the points of each class. Nothing here holds a value per point
-    of the file in memory."""
+    on a scratch file. Nothing here holds a value per point of the file in memory."""
     n = chunks.point_count
     plan, spill = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
     labels = np.lib.format.open_memmap(scratch / "labels.npy", mode="w+", dtype=np.uint8, shape=(n,))
     t_label = time.perf_counter()
-    counts, done = np.zeros(n_classes, np.int64), 0
+    done = 0
     with tqdm(total=n, desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
         for t in range(len(plan)):
             rows, xyz, _ = spill.read(t, remove=True)
             if len(rows):
-                core = _label_tile(model, plan, t, rows, xyz, labels, counts)
+                core = _label_tile(model, plan, t, rows, xyz, labels)
                 done += core
                 bar.update(core)
     if done != n:  # cannot happen: every point's cell is in one tile
         raise RuntimeError(f"{n - done} points were in no tile")
-    return labels, counts, plan, spill, time.perf_counter() - t_label
+    return labels, plan, spill, time.perf_counter() - t_label

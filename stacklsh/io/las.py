@@ -17,6 +17,16 @@ _LAS_FIELDS = (
 )
 
 
+def _lazrs_error():
+    import laspy
+
+    try:  # a corrupt LAZ stream raises lazrs' own error through laspy
+        from lazrs import LazrsError
+    except ImportError:  # without lazrs, laspy reports LAZ input as a LazError
+        return laspy.errors.LazError
+    return LazrsError
+
+
 def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     """The whole file as a ``laspy.LasData``, every failure a CloudFormatError.
 
@@ -25,11 +35,7 @@ def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     """
     import laspy
 
-    try:
-        # a corrupt LAZ stream raises lazrs' own error through laspy
-        from lazrs import LazrsError as lazrs_error
-    except ImportError:  # without lazrs, laspy reports LAZ input as a LazError
-        lazrs_error = laspy.errors.LazError
+    lazrs_error = _lazrs_error()
     try:
         with laspy.open(path if source is None else source, closefd=source is None) as reader:
             declared = int(reader.header.point_count)
@@ -111,7 +117,7 @@ def read_las(path) -> PointCloud:
     return _cloud_of_las(path, _read_las_data(path))
 
 
-def write_las(path, source, labels, *, table=None, point_format: int | None = None, chunk_points: int = 1_000_000) -> int | None:
+def write_las(path, source, labels, *, table=None, point_format: int | None = None, chunk_points: int = 1_000_000, on_chunk=None) -> int | None:
     """Write a LAS/LAZ file's points back with their classification set from class indices.
 
     The source file is read again in chunks and written as it goes: every point record, the
@@ -131,11 +137,13 @@ def write_las(path, source, labels, *, table=None, point_format: int | None = No
         The LAS/LAZ file the points came from, or a cloud read from one (its ``source``).
     labels : array_like
         One class index of ``table`` per point of the source, in file order, e.g.
-        ``model.predict(...)``.
+        ``model.predict(...)``; read a chunk at a time (a ``numpy.memmap`` of a file stays on disk).
     table : ClassTable, optional
         The model's classes (``model.classes_table()``); default Oakland's.
     point_format : int, optional
         The output's point format (0-10); by default the source's, or its LAS 1.4 counterpart.
+    on_chunk : callable, optional
+        Called with the number of points of each chunk written (a progress bar's ``update``).
 
     Returns
     -------
@@ -158,16 +166,20 @@ def write_las(path, source, labels, *, table=None, point_format: int | None = No
         raise CloudFormatError(src, "LAS output needs a LAS/LAZ source file to copy the points and header from")
     with LasChunks(src, chunk_points) as chunks:
         labels = _class_indices(src, labels, chunks.point_count, table)
-        codes = table.codes_of(labels)
-        fmt = wide_point_format(chunks.header.point_format.id, np.unique(codes), point_format)
+        present = np.zeros(len(table), np.int64)
+        for start in range(0, len(labels), chunk_points):
+            present += np.bincount(labels[start : start + chunk_points], minlength=len(table))
+        fmt = wide_point_format(chunks.header.point_format.id, table.codes_of(np.flatnonzero(present)), point_format)
         with LasChunkWriter(path, chunks.header, point_format=fmt) as writer:
             for start, points in chunks:
-                writer.write(points, codes[start : start + len(points)])
+                writer.write(points, table.codes_of(labels[start : start + len(points)]))
+                if on_chunk is not None:
+                    on_chunk(len(points))
     return fmt if writer.moved else None
 
 
 def _class_indices(src: Path, labels, n: int, table) -> np.ndarray:
-    labels = np.asarray(labels)
+    labels = np.asarray(labels)  # a memmap's view, not a copy
     if labels.shape != (n,):
         raise ValueError(f"{src.name} has {n} points but {labels.shape} labels were given")
     if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(table):
@@ -259,16 +271,6 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) 
 
 
 # --------------------------------------------------------------------------- in chunks
-
-def _lazrs_error():
-    import laspy
-
-    try:
-        from lazrs import LazrsError
-    except ImportError:  # without lazrs, laspy reports LAZ input as a LazError
-        return laspy.errors.LazError
-    return LazrsError
-
 
 def _laz_backends():
     import laspy
