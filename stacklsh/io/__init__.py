@@ -19,9 +19,10 @@ Supported inputs (by suffix, see :func:`read_cloud`), one module each:
 
 The Oakland benchmark's text files are read beside the benchmark (``trainer.oakland_files``).
 
-Outputs: :func:`write_las` copies a LAS/LAZ file with the classification field set
-from class indices (ASPRS codes of :data:`stacklsh.classes.ASPRS_CODE_OF_CLASS`:
-vegetation 5, wire 14, pole 64, ground 2, facade 6); :func:`write_ply` writes a
+Outputs: :func:`write_las` copies a LAS/LAZ file, chunk by chunk, with the classification
+field set from class indices (the codes of a class table; Oakland's by default: vegetation 5,
+wire 14, pole 64, ground 2, facade 6); :class:`~stacklsh.io.las.LasChunks` and :class:`~stacklsh.io.las.LasChunkWriter` read
+and write a file of any size in chunks; :func:`write_ply` writes a
 binary PLY of double x, y, z and a uchar label. Both, and every other file the project
 writes, go through :func:`atomic_writer` (:mod:`~stacklsh.io.files`).
 
@@ -30,7 +31,7 @@ them as the path readers do, and refuse a declared point count over ``max_points
 (:class:`TooManyPoints`) before reading the points; :func:`las_bytes_with_classes` and
 :func:`ply_bytes` give the written file as bytes. ``las_bytes_with_classes`` moves a file of
 point format 0-5 to the LAS 1.4 format of :data:`WIDE_POINT_FORMAT` where a code does not
-fit in 5 bits, where :func:`write_las` refuses.
+fit in 5 bits, as :func:`write_las` does.
 
 Precision: coordinates are read as float64 and stay so in :attr:`PointCloud.points`.
 Georeferenced coordinates (x ~ 1e5..1e6 m) lose decimetres in float32, whose spacing
