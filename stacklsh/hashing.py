@@ -22,10 +22,16 @@ MAX_BITS = 16
 def make_hyperplanes(n_features: int, bits: int, seed: int = 0) -> np.ndarray:
     """``bits`` seeded random hyperplanes (normals), float32 of shape (bits, n_features).
 
+    Prefix-stable: the hyperplanes for ``bits`` are the first ``bits`` rows of those for any
+    larger ``bits`` (the same seed and width), so a code under the first b hyperplanes is the
+    low b bits of the code under more of them (what :func:`held_out_information_gain` reads).
+
     Examples
     --------
     >>> make_hyperplanes(256, 8, seed=1).shape
     (8, 256)
+    >>> bool((make_hyperplanes(16, 12, seed=1)[:5] == make_hyperplanes(16, 5, seed=1)).all())
+    True
     """
     if not 1 <= bits <= MAX_BITS:
         raise ValueError(f"bits must be in [1, {MAX_BITS}], got {bits}")
@@ -124,3 +130,86 @@ def information_gain(codes: np.ndarray, labels: np.ndarray, n_classes: int) -> f
     sizes = table.sum(axis=1)
     conditional = sum(sizes[i] / sizes.sum() * entropy(table[i]) for i in range(len(uniq)))
     return float(total - conditional)
+
+
+def _flip_bit(table: np.ndarray, bit: int) -> np.ndarray:
+    """``table`` (folds x codes x classes) with codes c and c ^ (1 << bit) swapped."""
+    k, n, c = table.shape
+    return table.reshape(k, n >> (bit + 1), 2, 1 << bit, c)[:, :, ::-1].reshape(k, n, c)
+
+
+def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=None, n_folds=None, alpha=1.0) -> np.ndarray:
+    """Out-of-fold information gain (bits) of each code shape (b, h) of ``candidates``.
+
+    ``codes`` are the rows' codes under the hyperplanes of the largest b among the
+    candidates; a row's code under the first b of them is its low b bits (hyperplanes are
+    prefix-stable, :func:`make_hyperplanes`). For a shape (b, h), the rows of each stacking
+    fold are labelled by the class counts of the *other* folds' rows in the Hamming ball of
+    radius h around their code (the rows its local learner would learn from), smoothed
+    additively (``alpha`` per class, Laplace for 1). The gain is H(labels) minus the mean
+    cross-entropy, in bits, of the held-out labels under those distributions. Unlike the
+    in-sample gain (:func:`information_gain`), which only grows with b, this one falls once
+    the cells grow too small to be estimated from the other folds.
+
+    ``folds``: fold indices 0 .. n_folds - 1 (rows of no fold, < 0, are not allowed).
+    The same per candidate H(labels), so the order of the gains is that of the
+    cross-entropies. Counts per fold, code and class are pooled over the ball one bit at a
+    time: O(b h 2**b folds classes) per shape, a fraction of a second for 12 bits.
+
+    Examples
+    --------
+    >>> codes = np.array([0, 1, 2, 3] * 50)
+    >>> labels = codes & 1  # bit 0 is the class, bit 1 noise
+    >>> folds = np.arange(200) % 5
+    >>> gains = held_out_information_gain(codes, labels, folds, [(0, 0), (1, 0), (2, 0), (2, 1)])
+    >>> [round(float(g), 2) for g in gains]  # the noise bit costs a little, a ball that reaches the other class a lot
+    [0.0, 0.98, 0.97, 0.41]
+    """
+    codes = np.asarray(codes, np.int64)
+    labels = np.asarray(labels, np.int64)
+    folds = np.asarray(folds, np.int64)
+    n = len(labels)
+    if codes.shape != (n,) or folds.shape != (n,):
+        raise ValueError(f"codes, labels and folds must be 1-d of one length, got {codes.shape}, {labels.shape}, {folds.shape}")
+    if n == 0:
+        raise ValueError("no labelled row to measure an information gain on")
+    n_classes = int(labels.max()) + 1 if n_classes is None else int(n_classes)
+    n_folds = int(folds.max()) + 1 if n_folds is None else int(n_folds)
+    if labels.min() < 0 or labels.max() >= n_classes:
+        raise ValueError(f"labels must be in 0..{n_classes - 1}")
+    if folds.min() < 0 or folds.max() >= n_folds:
+        raise ValueError(f"folds must be in 0..{n_folds - 1}")
+    if not alpha > 0:
+        raise ValueError(f"alpha must be > 0, got {alpha!r}")
+    candidates = [(int(b), int(h)) for b, h in candidates]
+    for b, h in candidates:
+        if not 0 <= b <= MAX_BITS or not 0 <= h <= b:
+            raise ValueError(f"a candidate (bits, radius) must have 0 <= radius <= bits <= {MAX_BITS}, got {(b, h)}")
+    if codes.min() < 0 or (candidates and codes.max() >= 1 << max(b for b, _ in candidates)):
+        raise ValueError("codes must be non-negative and fit the largest bits of the candidates")
+    prior = np.bincount(labels, minlength=n_classes) / n
+    entropy = float(-(prior[prior > 0] * np.log2(prior[prior > 0])).sum())
+    gains = np.empty(len(candidates))
+    for b in sorted({b for b, _ in candidates}):
+        size = 1 << b
+        own = np.bincount((folds * size + (codes & (size - 1))) * n_classes + labels, minlength=n_folds * size * n_classes)
+        own = own.reshape(n_folds, size, n_classes).astype(np.float64)
+        wanted = {h: i for i, (bb, h) in enumerate(candidates) if bb == b}
+        top = max(wanted)
+        # shells[w]: the counts of the codes at distance exactly w, over the bits seen so far
+        shells = [own] + [np.zeros_like(own) for _ in range(top)]
+        for bit in range(b):
+            for w in range(top, 0, -1):
+                shells[w] = shells[w] + _flip_bit(shells[w - 1], bit)
+        ball = np.zeros_like(own)
+        for h in range(top + 1):
+            ball += shells[h]
+            if h not in wanted:
+                continue
+            other = ball.sum(axis=0, keepdims=True) - ball  # each fold's ball, counted from the other folds
+            log_p = np.log2(other + alpha) - np.log2(other.sum(axis=2, keepdims=True) + alpha * n_classes)
+            cross_entropy = -float((own * log_p).sum()) / n
+            for i, (bb, hh) in enumerate(candidates):
+                if (bb, hh) == (b, h):
+                    gains[i] = entropy - cross_entropy
+    return gains
