@@ -30,7 +30,7 @@ from stacklsh.features import (
     trailing_features,
 )
 from stacklsh.grid import UNITS_PER_METRE, GridCache, cell_units, lattice_unit
-from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
+from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
 from stacklsh.sgd import fold_moments, moments_scaling
@@ -138,6 +138,18 @@ def _check_int(model, name, low, high=None):
         raise ValueError(f"{name} must be {span}, got {value!r}")
 
 
+def _check_int_or_auto(model, name, low, high):
+    value = getattr(model, name)
+    if isinstance(value, str):
+        if value != AUTO:
+            raise ValueError(f"{name} must be an int in [{low}, {high}] or exactly {AUTO!r} (chosen by information gain), got {value!r}")
+        return
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int in [{low}, {high}] or {AUTO!r}, got {value!r}")
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}; or {AUTO!r}, chosen by information gain")
+
+
 def _check_option(model, name, options):
     value = getattr(model, name)
     if not any(value is o or (isinstance(value, str) and value == o) for o in options):
@@ -149,6 +161,33 @@ def _check_positive(name, value):
         raise TypeError(f"{name} must be a float, got {value!r}")
     if not (math.isfinite(value) and value > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+#: the value of ``bits`` or ``hamming_radius`` that has it chosen from the training rows
+AUTO = "auto"
+#: the bits ``bits="auto"`` chooses among
+AUTO_BITS = tuple(range(2, 13))
+#: the largest radius ``hamming_radius="auto"`` tries (never above the bits)
+AUTO_MAX_RADIUS = 3
+
+
+def code_shape_candidates(bits, hamming_radius) -> list[tuple[int, int]]:
+    """The (bits, radius) pairs that ``bits`` and ``hamming_radius`` (each an int or
+    ``"auto"``) leave to choose among, fewer bits first, then smaller radii: b over
+    :data:`AUTO_BITS` when ``bits`` is "auto", h over 0 .. min(3, b) when the radius is.
+
+    Examples
+    --------
+    >>> code_shape_candidates(2, "auto")
+    [(2, 0), (2, 1), (2, 2)]
+    >>> len(code_shape_candidates("auto", 1)), code_shape_candidates("auto", "auto")[-1]
+    (11, (12, 3))
+    """
+    out = []
+    for b in AUTO_BITS if bits == AUTO else (int(bits),):
+        for h in range(min(AUTO_MAX_RADIUS, b) + 1) if hamming_radius == AUTO else (int(hamming_radius),):
+            out.append((b, h))
+    return out
 
 
 #: points of several clouds from which :meth:`StackedLSHClassifier.fit_clouds` fixes its encoding
@@ -292,10 +331,25 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
     Parameters
     ----------
-    bits : int, default=8
-        Hash bits b (0: no hashing, the global learner alone).
-    hamming_radius : int, default=1
-        Radius h of the Hamming ball a training point is sent to.
+    bits : int or "auto", default=8
+        Hash bits b, 0 to 16 (0: no hashing, the global learner alone). "auto": chosen at fit
+        time among 2 .. 12 (:data:`AUTO_BITS`) by held-out information gain, see below.
+    hamming_radius : int or "auto", default=1
+        Radius h of the Hamming ball a training point is sent to (0 to 16; above ``bits``,
+        the whole cube). "auto": chosen at fit time among 0 .. min(3, b).
+
+        With either "auto", :meth:`fit` (:meth:`fit_clouds`), once the feature scaling is
+        fixed, hashes the labelled training rows with the hyperplanes of the largest
+        candidate b (those of fewer bits are their first rows) and scores every candidate
+        (b, h) by its out-of-fold information gain
+        (:func:`~stacklsh.hashing.held_out_information_gain`): each stacking fold's labels
+        under the smoothed class counts of the other folds in their code's Hamming ball.
+        Too many bits leave the cells empty and noisy and lower it. The highest gain wins
+        (ties: fewer bits, then a smaller radius); the choice is ``bits_`` and
+        ``hamming_radius_``, the table ``information_gains_``. The parameters stay "auto"
+        (a refit chooses again); the encoding (:meth:`encoding`), what fleets build on,
+        records the chosen ints. :meth:`partial_fit` chooses on its first cloud's labelled
+        points, and refuses a first cloud without any.
     folds : int, default=5
         Stacking folds k.
     local : {"svm", "knn", "majority"}, default="svm"
@@ -336,8 +390,15 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         Class indices 0 .. n_classes - 1.
     n_features_in_ : int
         Always 3: a model takes clouds.
-    hyperplanes_ : ndarray of shape (bits, n_features)
-    slot_of_code_ : ndarray of shape (2**bits,)
+    bits_ : int
+        The hash bits in use: ``bits``, or the bits chosen for "auto".
+    hamming_radius_ : int
+        The Hamming radius in use: ``hamming_radius``, or the radius chosen for "auto".
+    information_gains_ : list of dict
+        Only with an "auto" parameter: every candidate ``{"bits", "hamming_radius",
+        "gain_bits"}`` and its held-out information gain (bits), fewer bits first.
+    hyperplanes_ : ndarray of shape (bits_, n_features)
+    slot_of_code_ : ndarray of shape (2**bits_,)
         Learner slot of every code (0: global).
 
     Examples
@@ -396,7 +457,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     def validate_params(self) -> None:
         """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
         for name in ("bits", "hamming_radius"):
-            _check_int(self, name, 0, 16)
+            _check_int_or_auto(self, name, 0, 16)
         _check_int(self, "folds", 2)
         _check_int(self, "knn_k", 1)
         _check_int(self, "min_code_points", 1)
@@ -466,8 +527,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         class table (names and the codes each class reads and writes) and, once fitted, what
         it has learned."""
         table = self.classes_table()
+        bits, radius = getattr(self, "bits_", self.bits), getattr(self, "hamming_radius_", self.hamming_radius)
         doc = {
-            "method": {"local": self.local, "bits": self.bits, "hamming_radius": self.hamming_radius, "folds": self.folds, "stacked": self.stacked},
+            "method": {"local": self.local, "bits": bits, "hamming_radius": radius, "folds": self.folds, "stacked": self.stacked},
             "features": {"set": self.features, "revision": FEATURE_REVISIONS[self.features]},
             "reach_m": self.reach, "lattice_unit_m": self.lattice_unit,
             "classes": [{"index": i, "name": name} for i, name in enumerate(self.class_names())],
@@ -476,11 +538,17 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         if table is not None:
             for entry, spec in zip(doc["classes"], table.classes, strict=True):
                 entry.update(reads=list(spec.reads), writes=spec.writes)
+        if self._auto():
+            # "method" holds the choice once made (the parameters until then)
+            doc["code_choice"] = {"by": "held-out information gain", "bits": self.bits, "hamming_radius": self.hamming_radius}
+            if hasattr(self, "information_gains_"):
+                best = next(g for g in self.information_gains_ if (g["bits"], g["hamming_radius"]) == (self.bits_, self.hamming_radius_))
+                doc["code_choice"].update(chosen=dict(best), candidates=[dict(g) for g in self.information_gains_])
         if hasattr(self, "classes_"):
             doc["features"]["per_point"] = int(self.n_point_features_)
             doc["learned"] = {
                 "points": int(getattr(self, "points_learned_", 0)), "codes_populated": int((self.slot_of_code_ > 0).sum()) if hasattr(self, "slot_of_code_") else 0,
-                "codes": 1 << self.bits, "final_classifier": self.serves_stacked,
+                "codes": 1 << self.bits_, "final_classifier": self.serves_stacked,
             }
         return doc
 
@@ -498,7 +566,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         return X
 
     def _codes(self, Xs):
-        if self.bits == 0:
+        if len(self.hyperplanes_) == 0:
             return np.zeros(len(Xs), dtype=np.int64)
         return hash_codes(Xs, self.hyperplanes_)
 
@@ -531,7 +599,8 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             one cloud, from all of its points.
         on_step : callable, optional
             Called as ``on_step(step, index)`` before each step: ``("features", i)`` for the
-            first pass over cloud i, ``("local", None)`` before the local learners are fitted,
+            first pass over cloud i, ``("choose", None)`` before an "auto" ``bits`` or
+            ``hamming_radius`` is chosen, ``("local", None)`` before the local learners are fitted,
             ``("context", i)`` for the second pass, ``("final", None)`` before the final
             classifier.
 
@@ -580,11 +649,14 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         del sample
         X, y, folds = kept.rows()
         X = self._scaled(X, inplace=True)
+        if self._auto():
+            step("choose", None)
+            self.choose_code_shape(X, y, folds)
         train_codes = self._codes(X)
         step("local", None)
         _, ball_codes = expand_ball(train_codes, self.masks_)
-        self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits).astype(np.int64)
-        self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits, self.min_code_points)
+        self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits_).astype(np.int64)
+        self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits_, self.min_code_points)
         del ball_codes
         self.n_slots_ = len(populated) + 1
         self.table_ = self._make_table().fit(X, y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
@@ -647,22 +719,70 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
     def init_encoding(self, point_features):
         """Fix what turns features into codes, from a first cloud's ``point_features``: the
-        feature scaling, the hyperplanes and the Hamming ball. Returns self."""
+        feature scaling, the hyperplanes and the Hamming ball. With an "auto" ``bits`` or
+        ``hamming_radius``, the scaling alone: the hyperplanes and the ball wait for
+        :meth:`choose_code_shape`. Returns self."""
         F = np.asarray(point_features, np.float32)
         std = F.std(axis=0)
+        for name in ("bits_", "hamming_radius_", "information_gains_", "hyperplanes_", "masks_"):
+            self.__dict__.pop(name, None)
         self.n_features_in_ = 3
         self.n_point_features_ = F.shape[1]
         self.feature_mean_ = F.mean(axis=0)
         self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
-        self.hyperplanes_ = make_hyperplanes(F.shape[1], max(self.bits, 1), self.random_state)[: self.bits]
-        self.masks_ = ball_masks(self.bits, min(self.hamming_radius, self.bits))
+        if not self._auto():
+            self._set_code_shape(self.bits, self.hamming_radius)
         return self
+
+    def _auto(self) -> bool:
+        """Whether ``bits`` or ``hamming_radius`` is "auto" (chosen from the training rows)."""
+        return any(isinstance(v, str) and v == AUTO for v in (self.bits, self.hamming_radius))
+
+    def _set_code_shape(self, bits, radius):
+        # the first ``bits`` hyperplanes of the seed (make_hyperplanes is prefix-stable)
+        self.bits_, self.hamming_radius_ = bits, radius
+        self.hyperplanes_ = make_hyperplanes(self.n_point_features_, max(bits, 1), self.random_state)[:bits]
+        self.masks_ = ball_masks(bits, min(radius, bits))
+
+    def choose_code_shape(self, X, y, folds) -> StackedLSHClassifier:
+        """Choose the "auto" ``bits`` and ``hamming_radius`` from labelled training rows: ``X``
+        standardised by this model's scaling (:meth:`init_encoding`), ``y`` their classes,
+        ``folds`` their stacking folds. Every candidate of :func:`code_shape_candidates` is
+        scored by :func:`~stacklsh.hashing.held_out_information_gain`; the highest gain wins
+        (ties, within 1e-9 bits: fewer bits, then a smaller radius). Sets ``bits_``,
+        ``hamming_radius_``, ``information_gains_``, the hyperplanes and the ball. Returns self."""
+        candidates = code_shape_candidates(self.bits, self.hamming_radius)
+        y = np.asarray(y, np.int64)
+        if len(y) == 0:
+            raise ValueError("bits or hamming_radius 'auto' is chosen from labelled rows: there are none")
+        top = max(b for b, _ in candidates)
+        planes = make_hyperplanes(self.n_point_features_, max(top, 1), self.random_state)[:top]
+        codes = hash_codes(X, planes) if top else np.zeros(len(y), np.int64)
+        gains = held_out_information_gain(codes, y, folds, candidates, n_classes=max(len(self.classes_), int(y.max()) + 1), n_folds=self.folds)
+        best = 0
+        for i in range(1, len(candidates)):  # candidates come fewer bits first, then smaller radii
+            if gains[i] > gains[best] + 1e-9:
+                best = i
+        self.information_gains_ = [{"bits": b, "hamming_radius": h, "gain_bits": float(g)} for (b, h), g in zip(candidates, gains, strict=True)]
+        self._set_code_shape(*candidates[best])
+        return self
+
+    def _encoding_params(self) -> dict:
+        """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen."""
+        params = self.get_params()
+        if self._auto():
+            if not hasattr(self, "bits_"):
+                raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
+            params.update(bits=int(self.bits_), hamming_radius=int(self.hamming_radius_))
+        return params
 
     def encoding(self) -> dict:
         """What fixes this model's codes, as a plain map: its parameters, class count, feature
         width and revision, scaling, hyperplanes and ball, and ``id``, a digest of them. Every
-        learner built on it (:mod:`stacklsh.online`) is tagged with that id."""
-        params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.get_params().items()}
+        learner built on it (:mod:`stacklsh.online`) is tagged with that id. An "auto"
+        ``bits`` or ``hamming_radius`` is recorded as the int chosen: the encoding of an auto
+        model is that of a model given those ints (the same codes, the same id)."""
+        params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._encoding_params().items()}
         doc = {
             "part": "encoding", "version": 1, "params": params, "n_classes": len(self.classes_),
             "n_point_features": int(self.n_point_features_), "feature_revision": FEATURE_REVISIONS[self.features],
@@ -688,6 +808,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         model.feature_scale_ = np.asarray(encoding["feature_scale"], np.float32)
         model.hyperplanes_ = np.asarray(encoding["hyperplanes"], np.float32)
         model.masks_ = np.asarray(encoding["masks"], np.int64)
+        model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
         return model
 
     def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSHClassifier:
@@ -701,7 +822,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
 
     def _serve_codes(self, shards: dict) -> None:
         # what serving_table reads of an encoding: no need for its digest
-        encoding = {"params": self.get_params(), "n_classes": len(self.classes_), "n_point_features": self.n_point_features_}
+        encoding = {"params": self._encoding_params(), "n_classes": len(self.classes_), "n_point_features": self.n_point_features_}
         self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(encoding, shards)
         self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
 
@@ -740,6 +861,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         global learner serves it. The final classifier learns from out-of-fold local scores
         of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
         Linear local learners only (``local="svm"``).
+
+        An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
+        labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
+        first cloud without labelled points is refused (ValueError), since nothing could be
+        chosen from it.
         """
         first = not hasattr(self, "classes_")
         points, labels = check_cloud(points, labels)
@@ -754,14 +880,19 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         if self.local != "svm":
             raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {self.local!r}: fit k-NN and majority tables in batch")
         F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
-        if first:
-            self.classes_ = np.arange(len(classes))
-            self.init_encoding(F)
-        elif F.shape[1] != self.n_point_features_:
+        if not first and F.shape[1] != self.n_point_features_:
             raise ValueError(f"{F.shape[1]} features per point, the model has {self.n_point_features_}")
         train = labels != UNLABELLED
-        if labels[train].size and labels[train].max() >= len(self.classes_):
-            raise ValueError(f"label {labels[train].max()} is not one of the {len(self.classes_)} classes")
+        n_classes = len(classes) if first else len(self.classes_)
+        if labels[train].size and labels[train].max() >= n_classes:
+            raise ValueError(f"label {labels[train].max()} is not one of the {n_classes} classes")
+        if first:
+            if self._auto() and not train.any():
+                raise ValueError("bits or hamming_radius 'auto' is chosen from the labelled points of the first cloud given to partial_fit, and this one has none")
+            self.classes_ = np.arange(n_classes)
+            self.init_encoding(F)
+            if self._auto():
+                self.choose_code_shape(self._scaled(F[train], inplace=True), labels[train], point_folds(points[train], self.folds, self.random_state))
         if not train.any():
             return self
         codes_learner, context_learner = self._online_learners()

@@ -72,6 +72,9 @@ def estimator_for(params: dict) -> StackedLSHClassifier:
         raise SnapshotError(f"encoding: bad estimator parameters: {exc}") from None
     if model.local != "svm" or not model.stacked:
         raise SnapshotError("a fleet learns stacked linear SVMs (local='svm', stacked=True) only")
+    if model._auto():
+        # a fleet fixes its encoding from one cloud's features, before it learns any label
+        raise SnapshotError("a fleet's bits and hamming_radius are ints: 'auto' is chosen by a batch fit (the encoding of the model it fits records the ints chosen)")
     return model
 
 

@@ -27,6 +27,10 @@ _FITTED = (
     "masks_", "code_counts_", "slot_of_code_", "n_slots_", "points_learned_",
 )
 _STACKED = ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_")
+#: the code shape in use and, for an "auto" bits or radius, the gains it was chosen by (a
+#: snapshot without them, from before "auto", has the int parameters)
+_SHAPE = ("bits_", "hamming_radius_")
+_CHOICE = "information_gains_"
 
 
 def model_to_bytes(model) -> bytes:
@@ -34,7 +38,9 @@ def model_to_bytes(model) -> bytes:
     from sklearn.utils.validation import check_is_fitted
 
     check_is_fitted(model)
-    fitted = {k: getattr(model, k) for k in _FITTED}
+    fitted = {k: getattr(model, k) for k in _FITTED + _SHAPE}
+    if hasattr(model, _CHOICE):
+        fitted[_CHOICE] = model.information_gains_
     if model.serves_stacked:  # a stacked model before its first context rows has no final classifier
         fitted.update({k: getattr(model, k) for k in _STACKED})
     doc = {
@@ -70,6 +76,16 @@ def model_from_bytes(data: bytes):
         keys = _FITTED + (_STACKED if model.stacked and "final_coef_" in doc["fitted"] else ())
         for k in keys:
             setattr(model, k, doc["fitted"][k])
+        fitted = doc["fitted"]
+        model.bits_, model.hamming_radius_ = (fitted["bits_"], fitted["hamming_radius_"]) if "bits_" in fitted else (model.bits, model.hamming_radius)
+        for name in _SHAPE:
+            value = getattr(model, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 16:
+                raise SnapshotError(f"malformed snapshot: {name} must be an int in [0, 16], got {value!r}")
+        if model.hyperplanes_.shape != (model.bits_, model.n_point_features_):
+            raise SnapshotError(f"malformed snapshot: hyperplanes of shape {model.hyperplanes_.shape}, not ({model.bits_}, {model.n_point_features_})")
+        if _CHOICE in fitted:
+            model.information_gains_ = [dict(g) for g in fitted[_CHOICE]]
         if doc["table"]["kind"] != model.local:
             raise SnapshotError(f"table kind {doc['table']['kind']!r} does not match local={model.local!r}")
         model.table_ = model._make_table().load_state(dict(doc["table"]["state"]))

@@ -12,6 +12,15 @@ def format_description(doc: dict) -> str:
         f"features: {f['set']} (revision {f['revision']}" + (f", {f['per_point']} per point)" if "per_point" in f else ")"),
         f"reach: {doc['reach_m']:.1f} m (a label depends on the points this near; the halo of a tile), lattice unit {doc['lattice_unit_m']:g} m",
     ]
+    if "code_choice" in doc:
+        choice = doc["code_choice"]
+        asked = f"bits={choice['bits']!r}, hamming_radius={choice['hamming_radius']!r}"
+        if "chosen" in choice:
+            best = choice["chosen"]
+            lines.append(f"code shape: {asked}, chosen by {choice['by']}: b={best['bits']}, h={best['hamming_radius']} "
+                         f"(gain {best['gain_bits']:.3f} bits, the best of {len(choice['candidates'])} candidates)")
+        else:
+            lines.append(f"code shape: {asked}, chosen by {choice['by']} at fit time")
     if "learned" in doc:
         learned = doc["learned"]
         lines.append(f"learned: {learned['points']:,} labelled points, {learned['codes_populated']} of {learned['codes']} codes populated"
