@@ -138,7 +138,7 @@ def _flip_bit(table: np.ndarray, bit: int) -> np.ndarray:
     return table.reshape(k, n >> (bit + 1), 2, 1 << bit, c)[:, :, ::-1].reshape(k, n, c)
 
 
-def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=None, n_folds=None, alpha=1.0) -> np.ndarray:
+def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=None, n_folds=None, alpha=1.0, return_stderr=False):
     """Out-of-fold information gain (bits) of each code shape (b, h) of ``candidates``.
 
     ``codes`` are the rows' codes under the hyperplanes of the largest b among the
@@ -156,6 +156,12 @@ def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=Non
     cross-entropies. Counts per fold, code and class are pooled over the ball one bit at a
     time: O(b h 2**b folds classes) per shape, a fraction of a second for 12 bits.
 
+    ``return_stderr``: also return the standard error of each gain, the standard deviation
+    (n - 1 in the denominator) of the rows' held-out log-losses (bits; the gain is H(labels)
+    minus their mean) over sqrt(n), what the one-standard-error rule reads
+    (:func:`one_standard_error_choice`). Read from the same counts, at no extra pass over
+    the rows.
+
     Examples
     --------
     >>> codes = np.array([0, 1, 2, 3] * 50)
@@ -164,6 +170,10 @@ def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=Non
     >>> gains = held_out_information_gain(codes, labels, folds, [(0, 0), (1, 0), (2, 0), (2, 1)])
     >>> [round(float(g), 2) for g in gains]  # the noise bit costs a little, a ball that reaches the other class a lot
     [0.0, 0.98, 0.97, 0.41]
+    >>> labels[::7] ^= 1  # one label in seven wrong: the rows' losses now spread
+    >>> gains, stderr = held_out_information_gain(codes, labels, folds, [(0, 0), (1, 0), (2, 0), (2, 1)], return_stderr=True)
+    >>> [round(float(g), 2) + 0 for g in gains], [round(float(s), 2) for s in stderr]
+    ([0.0, 0.4, 0.39, 0.2], [0.0, 0.06, 0.06, 0.02])
     """
     codes = np.asarray(codes, np.int64)
     labels = np.asarray(labels, np.int64)
@@ -190,6 +200,7 @@ def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=Non
     prior = np.bincount(labels, minlength=n_classes) / n
     entropy = float(-(prior[prior > 0] * np.log2(prior[prior > 0])).sum())
     gains = np.empty(len(candidates))
+    stderr = np.empty(len(candidates))
     for b in sorted({b for b, _ in candidates}):
         size = 1 << b
         own = np.bincount((folds * size + (codes & (size - 1))) * n_classes + labels, minlength=n_folds * size * n_classes)
@@ -209,7 +220,36 @@ def held_out_information_gain(codes, labels, folds, candidates, *, n_classes=Non
             other = ball.sum(axis=0, keepdims=True) - ball  # each fold's ball, counted from the other folds
             log_p = np.log2(other + alpha) - np.log2(other.sum(axis=2, keepdims=True) + alpha * n_classes)
             cross_entropy = -float((own * log_p).sum()) / n
+            # the rows' losses are -log_p of their (fold, code, class), own[...] rows each
+            spread = float((own * (log_p + cross_entropy) ** 2).sum()) / (n - 1) if n > 1 else 0.0
             for i, (bb, hh) in enumerate(candidates):
                 if (bb, hh) == (b, h):
                     gains[i] = entropy - cross_entropy
-    return gains
+                    stderr[i] = np.sqrt(spread / n)
+    return (gains, stderr) if return_stderr else gains
+
+
+def one_standard_error_choice(gains, stderr) -> tuple[int, int]:
+    """The one-standard-error rule (Breiman et al., *Classification and Regression Trees*):
+    ``(best, chosen)``, the indices of the highest of ``gains`` (the first on a tie) and of
+    the first candidate whose gain is within one standard error of it,
+    ``gains[i] >= gains[best] - stderr[best]``. Candidates come simplest first, so the
+    chosen one is the simplest that the best does not beat by more than its noise.
+
+    Examples
+    --------
+    >>> one_standard_error_choice([0.50, 0.70, 0.78, 0.80], [0.01, 0.01, 0.01, 0.03])
+    (3, 2)
+    >>> one_standard_error_choice([0.5, 0.9, 0.8], [0.0, 0.0, 0.0])  # no noise: the best
+    (1, 1)
+    """
+    gains = np.asarray(gains, np.float64)
+    stderr = np.asarray(stderr, np.float64)
+    if gains.ndim != 1 or gains.shape != stderr.shape or len(gains) == 0:
+        raise ValueError(f"gains and stderr must be 1-d of one non-zero length, got {gains.shape}, {stderr.shape}")
+    if not (np.isfinite(gains).all() and np.isfinite(stderr).all() and (stderr >= 0).all()):
+        raise ValueError("gains must be finite and standard errors finite and >= 0")
+    best = int(np.argmax(gains))
+    # a hair of slack so that the best itself (and exact ties) always pass
+    chosen = int(np.argmax(gains >= gains[best] - stderr[best] - 1e-12))
+    return best, chosen

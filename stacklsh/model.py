@@ -30,7 +30,7 @@ from stacklsh.features import (
     trailing_features,
 )
 from stacklsh.grid import UNITS_PER_METRE, GridCache, cell_units, lattice_unit
-from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes
+from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
 from stacklsh.sgd import fold_moments, moments_scaling
@@ -169,6 +169,9 @@ AUTO = "auto"
 AUTO_BITS = tuple(range(2, 13))
 #: the largest radius ``hamming_radius="auto"`` tries (never above the bits)
 AUTO_MAX_RADIUS = 3
+#: how "auto" picks among the candidates' held-out gains
+#: (:func:`~stacklsh.hashing.one_standard_error_choice`)
+AUTO_RULE = "one standard error"
 
 
 def code_shape_candidates(bits, hamming_radius) -> list[tuple[int, int]]:
@@ -333,10 +336,11 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     ----------
     bits : int or "auto", default=8
         Hash bits b, 0 to 16 (0: no hashing, the global learner alone). "auto": chosen at fit
-        time among 2 .. 12 (:data:`AUTO_BITS`) by held-out information gain, see below.
+        time among 2 .. 12 (:data:`AUTO_BITS`) by held-out information gain and the
+        one-standard-error rule, see below.
     hamming_radius : int or "auto", default=1
         Radius h of the Hamming ball a training point is sent to (0 to 16; above ``bits``,
-        the whole cube). "auto": chosen at fit time among 0 .. min(3, b).
+        the whole cube). "auto": chosen at fit time among 0 .. min(3, b), by the same rule.
 
         With either "auto", :meth:`fit` (:meth:`fit_clouds`), once the feature scaling is
         fixed, hashes the labelled training rows with the hyperplanes of the largest
@@ -344,12 +348,17 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         (b, h) by its out-of-fold information gain
         (:func:`~stacklsh.hashing.held_out_information_gain`): each stacking fold's labels
         under the smoothed class counts of the other folds in their code's Hamming ball.
-        Too many bits leave the cells empty and noisy and lower it. The highest gain wins
-        (ties: fewer bits, then a smaller radius); the choice is ``bits_`` and
-        ``hamming_radius_``, the table ``information_gains_``. The parameters stay "auto"
-        (a refit chooses again); the encoding (:meth:`encoding`), what fleets build on,
-        records the chosen ints. :meth:`partial_fit` chooses on its first cloud's labelled
-        points, and refuses a first cloud without any.
+        Too many bits leave the cells empty and noisy and lower it. Near its top the gain
+        is often nearly flat, while more bits and wider balls cost far more to fit (more,
+        larger local fits), often for no measurable gain in accuracy. So the
+        one-standard-error rule (Breiman et al., CART) chooses: the simplest candidate
+        (fewest bits, then the smallest radius) whose gain is within one standard error of
+        the best gain, that of the best's mean held-out log-loss (the rows' standard
+        deviation over sqrt(n)). The choice is ``bits_`` and ``hamming_radius_``, the table
+        ``information_gains_``. The parameters stay "auto" (a refit chooses again); the
+        encoding (:meth:`encoding`), what fleets build on, records the chosen ints.
+        :meth:`partial_fit` chooses on its first cloud's labelled points, and refuses a
+        first cloud without any.
     folds : int, default=5
         Stacking folds k.
     local : {"svm", "knn", "majority"}, default="svm"
@@ -396,7 +405,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         The Hamming radius in use: ``hamming_radius``, or the radius chosen for "auto".
     information_gains_ : list of dict
         Only with an "auto" parameter: every candidate ``{"bits", "hamming_radius",
-        "gain_bits"}`` and its held-out information gain (bits), fewer bits first.
+        "gain_bits", "stderr_bits", "best", "chosen"}``, fewer bits first: its held-out
+        information gain and the standard error of it (bits), whether it has the highest
+        gain and whether the one-standard-error rule chose it.
     hyperplanes_ : ndarray of shape (bits_, n_features)
     slot_of_code_ : ndarray of shape (2**bits_,)
         Learner slot of every code (0: global).
@@ -540,10 +551,12 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
                 entry.update(reads=list(spec.reads), writes=spec.writes)
         if self._auto():
             # "method" holds the choice once made (the parameters until then)
-            doc["code_choice"] = {"by": "held-out information gain", "bits": self.bits, "hamming_radius": self.hamming_radius}
+            doc["code_choice"] = {"by": "held-out information gain", "rule": AUTO_RULE, "bits": self.bits, "hamming_radius": self.hamming_radius}
             if hasattr(self, "information_gains_"):
-                best = next(g for g in self.information_gains_ if (g["bits"], g["hamming_radius"]) == (self.bits_, self.hamming_radius_))
-                doc["code_choice"].update(chosen=dict(best), candidates=[dict(g) for g in self.information_gains_])
+                gains = self.information_gains_
+                chosen = next(g for g in gains if (g["bits"], g["hamming_radius"]) == (self.bits_, self.hamming_radius_))
+                best = next((g for g in gains if g.get("best")), None) or max(gains, key=lambda g: g["gain_bits"])
+                doc["code_choice"].update(chosen=dict(chosen), best=dict(best), candidates=[dict(g) for g in gains])
         if hasattr(self, "classes_"):
             doc["features"]["per_point"] = int(self.n_point_features_)
             doc["learned"] = {
@@ -748,9 +761,12 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         """Choose the "auto" ``bits`` and ``hamming_radius`` from labelled training rows: ``X``
         standardised by this model's scaling (:meth:`init_encoding`), ``y`` their classes,
         ``folds`` their stacking folds. Every candidate of :func:`code_shape_candidates` is
-        scored by :func:`~stacklsh.hashing.held_out_information_gain`; the highest gain wins
-        (ties, within 1e-9 bits: fewer bits, then a smaller radius). Sets ``bits_``,
-        ``hamming_radius_``, ``information_gains_``, the hyperplanes and the ball. Returns self."""
+        scored by :func:`~stacklsh.hashing.held_out_information_gain`, its gain and the
+        standard error of it; the one-standard-error rule
+        (:func:`~stacklsh.hashing.one_standard_error_choice`) takes the simplest candidate
+        (fewest bits, then the smallest radius) within one standard error of the best gain.
+        Sets ``bits_``, ``hamming_radius_``, ``information_gains_``, the hyperplanes and the
+        ball. Returns self."""
         candidates = code_shape_candidates(self.bits, self.hamming_radius)
         y = np.asarray(y, np.int64)
         if len(y) == 0:
@@ -758,13 +774,13 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         top = max(b for b, _ in candidates)
         planes = make_hyperplanes(self.n_point_features_, max(top, 1), self.random_state)[:top]
         codes = hash_codes(X, planes) if top else np.zeros(len(y), np.int64)
-        gains = held_out_information_gain(codes, y, folds, candidates, n_classes=max(len(self.classes_), int(y.max()) + 1), n_folds=self.folds)
-        best = 0
-        for i in range(1, len(candidates)):  # candidates come fewer bits first, then smaller radii
-            if gains[i] > gains[best] + 1e-9:
-                best = i
-        self.information_gains_ = [{"bits": b, "hamming_radius": h, "gain_bits": float(g)} for (b, h), g in zip(candidates, gains, strict=True)]
-        self._set_code_shape(*candidates[best])
+        gains, stderr = held_out_information_gain(codes, y, folds, candidates, n_classes=max(len(self.classes_), int(y.max()) + 1), n_folds=self.folds, return_stderr=True)
+        best, chosen = one_standard_error_choice(gains, stderr)  # candidates come fewer bits first, then smaller radii
+        self.information_gains_ = [
+            {"bits": b, "hamming_radius": h, "gain_bits": float(g), "stderr_bits": float(e), "best": i == best, "chosen": i == chosen}
+            for i, ((b, h), g, e) in enumerate(zip(candidates, gains, stderr, strict=True))
+        ]
+        self._set_code_shape(*candidates[chosen])
         return self
 
     def _encoding_params(self) -> dict:

@@ -4,6 +4,12 @@
 from __future__ import annotations
 
 
+def _gain(candidate: dict) -> str:
+    """A code-shape candidate's held-out gain and its standard error, in bits."""
+    stderr = f" +/- {candidate['stderr_bits']:.3f}" if "stderr_bits" in candidate else ""
+    return f"{candidate['gain_bits']:.3f}{stderr} bits"
+
+
 def format_description(doc: dict) -> str:
     """The description as a few lines and a class table, for a terminal."""
     m, f = doc["method"], doc["features"]
@@ -15,12 +21,17 @@ def format_description(doc: dict) -> str:
     if "code_choice" in doc:
         choice = doc["code_choice"]
         asked = f"bits={choice['bits']!r}, hamming_radius={choice['hamming_radius']!r}"
+        by = choice["by"] + (f", {choice['rule']} rule" if "rule" in choice else "")
         if "chosen" in choice:
-            best = choice["chosen"]
-            lines.append(f"code shape: {asked}, chosen by {choice['by']}: b={best['bits']}, h={best['hamming_radius']} "
-                         f"(gain {best['gain_bits']:.3f} bits, the best of {len(choice['candidates'])} candidates)")
+            chosen, best = choice["chosen"], choice.get("best", choice["chosen"])
+            of = f"of {len(choice['candidates'])} candidates"
+            if (best["bits"], best["hamming_radius"]) == (chosen["bits"], chosen["hamming_radius"]):
+                why = f"the best {of}"
+            else:  # the simplest within one standard error of the best
+                why = f"the best {of}: b={best['bits']}, h={best['hamming_radius']}, {_gain(best)}"
+            lines.append(f"code shape: {asked}, chosen by {by}: b={chosen['bits']}, h={chosen['hamming_radius']} (gain {_gain(chosen)}; {why})")
         else:
-            lines.append(f"code shape: {asked}, chosen by {choice['by']} at fit time")
+            lines.append(f"code shape: {asked}, chosen by {by} at fit time")
     if "learned" in doc:
         learned = doc["learned"]
         lines.append(f"learned: {learned['points']:,} labelled points, {learned['codes_populated']} of {learned['codes']} codes populated"

@@ -1,11 +1,12 @@
-"""bits="auto" and hamming_radius="auto": the code shape chosen by held-out information gain."""
+"""bits="auto" and hamming_radius="auto": the code shape chosen by held-out information gain,
+the simplest within one standard error of the best."""
 
 import numpy as np
 import pytest
 
 from stacklsh import StackedLSHClassifier, load_model, save_model
-from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, information_gain, make_hyperplanes
-from stacklsh.model import AUTO_BITS, code_shape_candidates
+from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, information_gain, make_hyperplanes, one_standard_error_choice
+from stacklsh.model import AUTO_BITS, AUTO_RULE, code_shape_candidates
 from stacklsh.parts import estimator_for
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
@@ -17,17 +18,18 @@ TEST = street_scene(8_000, seed=22)
 
 def _direct_gain(codes, labels, folds, bits, radius, n_classes, alpha=1.0):
     """The held-out gain row by row: each row's label under the Laplace-smoothed counts of
-    the other folds' rows whose code lies in its code's ball."""
+    the other folds' rows whose code lies in its code's ball; and its standard error, the
+    rows' log-losses' standard deviation over sqrt(n)."""
     codes = codes & ((1 << bits) - 1)
     prior = np.bincount(labels, minlength=n_classes) / len(labels)
     entropy = -sum(p * np.log2(p) for p in prior if p > 0)
     masks = ball_masks(bits, radius)
-    total = 0.0
+    losses = np.empty(len(labels))
     for i in range(len(labels)):
         near = np.isin(codes, codes[i] ^ masks) & (folds != folds[i])
         counts = np.bincount(labels[near], minlength=n_classes)
-        total -= np.log2((counts[labels[i]] + alpha) / (counts.sum() + alpha * n_classes))
-    return entropy - total / len(labels)
+        losses[i] = -np.log2((counts[labels[i]] + alpha) / (counts.sum() + alpha * n_classes))
+    return entropy - losses.mean(), losses.std(ddof=1) / np.sqrt(len(losses))
 
 
 def test_the_gain_is_the_row_by_row_held_out_gain():
@@ -38,9 +40,13 @@ def test_the_gain_is_the_row_by_row_held_out_gain():
     labels[noisy] = rng.integers(0, 3, noisy.sum())
     folds = rng.integers(0, 4, 300)
     candidates = [(0, 0), (2, 0), (3, 1), (5, 0), (5, 2), (5, 5)]
-    gains = held_out_information_gain(codes, labels, folds, candidates, n_classes=3, n_folds=4)
-    for (b, h), g in zip(candidates, gains, strict=True):
-        assert g == pytest.approx(_direct_gain(codes, labels, folds, b, h, 3), abs=1e-9)
+    gains, stderr = held_out_information_gain(codes, labels, folds, candidates, n_classes=3, n_folds=4, return_stderr=True)
+    assert np.array_equal(gains, held_out_information_gain(codes, labels, folds, candidates, n_classes=3, n_folds=4))
+    for (b, h), g, e in zip(candidates, gains, stderr, strict=True):
+        direct_gain, direct_stderr = _direct_gain(codes, labels, folds, b, h, 3)
+        assert g == pytest.approx(direct_gain, abs=1e-9)
+        assert e == pytest.approx(direct_stderr, abs=1e-9)
+    assert stderr[0] > 0  # one cell: the rows of the rarer classes lose more
 
 
 def test_labels_independent_of_the_codes_gain_nothing():
@@ -84,6 +90,33 @@ def test_more_bits_eventually_lower_the_held_out_gain_on_noisy_data():
     assert in_sample[-1] > held_out[-1] + 0.2  # in-sample gain at 12 bits is mostly noise
 
 
+def test_one_standard_error_takes_the_simplest_within_one_se_of_the_best():
+    gains = [0.10, 0.30, 0.36, 0.20, 0.38, 0.40, 0.39]
+    stderr = [0.01, 0.01, 0.01, 0.01, 0.01, 0.02, 0.01]
+    assert one_standard_error_choice(gains, stderr) == (5, 4)  # 0.38 >= 0.40 - 0.02; 0.36 is not
+    assert one_standard_error_choice(gains, [0.0] * 7) == (5, 5)  # no noise: the argmax
+    assert one_standard_error_choice(gains, [0.5] * 7) == (5, 0)  # all noise: the simplest
+    assert one_standard_error_choice([0.2, 0.3, 0.3], [0.0] * 3) == (1, 1)  # a tie: the simpler
+    with pytest.raises(ValueError, match="one non-zero length"):
+        one_standard_error_choice([], [])
+    with pytest.raises(ValueError, match=">= 0"):
+        one_standard_error_choice([0.1, 0.2], [0.01, -0.01])
+
+
+def test_a_flat_gain_curve_chooses_fewer_bits_than_its_argmax():
+    rng = np.random.default_rng(4)
+    codes = rng.integers(0, 1 << 6, 20_000)
+    # bit 0 is the class, 25% of labels wrong; each other set bit takes 2% of the errors off:
+    # a little to gain from more bits, and a little more lost to smaller cells
+    flip = 0.25 - 0.02 * np.array([bin(c >> 1).count("1") for c in codes])
+    labels = (codes & 1) ^ (rng.random(len(codes)) < flip)
+    folds = rng.integers(0, 5, len(codes))
+    gains, stderr = held_out_information_gain(codes, labels, folds, [(b, 0) for b in range(1, 7)], return_stderr=True)
+    best, chosen = one_standard_error_choice(gains, stderr)
+    assert best > 0 and gains[best] - gains.min() < stderr.min()  # flat: all within one SE
+    assert chosen == 0  # the argmax is more bits, the rule takes one
+
+
 def test_bad_gain_inputs_are_refused():
     with pytest.raises(ValueError, match="radius"):
         held_out_information_gain(np.zeros(4, int), np.zeros(4, int), np.zeros(4, int), [(2, 3)])
@@ -118,8 +151,8 @@ def test_features():
 
 @pytest.fixture(scope="module")
 def auto_model(train_features):
-    # majority tables: the street chooses many bits and a wide ball, which linear SVMs take
-    # minutes to fit on this machine, count tables a second
+    # majority tables: count tables fit in a second whatever the shape chosen (many bits:
+    # linear SVMs take most of a minute on this street)
     return StackedLSHClassifier(bits="auto", hamming_radius="auto", folds=3, local="majority").fit(*TRAIN, point_features=train_features)
 
 
@@ -133,9 +166,18 @@ def test_auto_fits_and_chooses_a_shape_in_range(auto_model, test_features):
     assert m.get_params()["bits"] == "auto" and m.get_params()["hamming_radius"] == "auto"
     assert m.bits_ in AUTO_BITS and 0 <= m.hamming_radius_ <= min(3, m.bits_)
     assert [(g["bits"], g["hamming_radius"]) for g in m.information_gains_] == code_shape_candidates("auto", "auto")
-    best = max(g["gain_bits"] for g in m.information_gains_)
-    chosen = next(g for g in m.information_gains_ if (g["bits"], g["hamming_radius"]) == (m.bits_, m.hamming_radius_))
-    assert chosen["gain_bits"] == best > 0
+    gains = m.information_gains_
+    best = max(gains, key=lambda g: g["gain_bits"])
+    chosen = next(g for g in gains if (g["bits"], g["hamming_radius"]) == (m.bits_, m.hamming_radius_))
+    assert [g["best"] for g in gains] == [g is best for g in gains]
+    assert [g["chosen"] for g in gains] == [g is chosen for g in gains]
+    assert all(g["stderr_bits"] > 0 for g in gains)
+    # the one-standard-error rule: within one SE of the best, and nothing simpler is
+    threshold = best["gain_bits"] - best["stderr_bits"]
+    assert best["gain_bits"] >= chosen["gain_bits"] >= threshold and chosen["gain_bits"] > 0
+    assert all(g["gain_bits"] < threshold for g in gains[: gains.index(chosen)])
+    # the street's curve is flat near its top: the rule takes a smaller shape than the best
+    assert (chosen["bits"], chosen["hamming_radius"]) < (best["bits"], best["hamming_radius"])
     assert m.hyperplanes_.shape == (m.bits_, m.n_point_features_)
     assert len(m.slot_of_code_) == 1 << m.bits_
     assert (m.predict(TEST[0], point_features=test_features) == TEST[1]).mean() > 0.7
@@ -194,15 +236,24 @@ def test_a_snapshot_of_an_auto_model_without_its_choice_is_refused(auto_model):
         model_from_bytes(msgpack.packb(doc))
 
 
-def test_describe_shows_the_choice_and_the_gains(auto_model):
+def test_describe_shows_the_choice_and_the_gains(auto_model, svm_model):
     doc = auto_model.describe()
     assert doc["method"]["bits"] == auto_model.bits_ and doc["method"]["hamming_radius"] == auto_model.hamming_radius_
     choice = doc["code_choice"]
     assert choice["bits"] == choice["hamming_radius"] == "auto"
-    assert choice["chosen"]["bits"] == auto_model.bits_
+    assert choice["by"] == "held-out information gain" and choice["rule"] == AUTO_RULE == "one standard error"
+    assert choice["chosen"]["bits"] == auto_model.bits_ and choice["chosen"]["chosen"]
+    assert choice["best"] == next(g for g in auto_model.information_gains_ if g["best"])
     assert choice["candidates"] == auto_model.information_gains_
     text = format_description(doc)
-    assert f"chosen by held-out information gain: b={auto_model.bits_}, h={auto_model.hamming_radius_}" in text
+    chosen, best = choice["chosen"], choice["best"]
+    assert (f"chosen by held-out information gain, one standard error rule: b={auto_model.bits_}, h={auto_model.hamming_radius_} "
+            f"(gain {chosen['gain_bits']:.3f} +/- {chosen['stderr_bits']:.3f} bits; the best of {len(choice['candidates'])} candidates: "
+            f"b={best['bits']}, h={best['hamming_radius']}, {best['gain_bits']:.3f} +/- {best['stderr_bits']:.3f} bits)") in text
+    # at 4 bits a wider ball only loses: the best is chosen, and the line names no other
+    chosen = svm_model.describe()["code_choice"]["chosen"]
+    assert chosen["best"]
+    assert f"b=4, h={chosen['hamming_radius']} (gain {chosen['gain_bits']:.3f} +/- {chosen['stderr_bits']:.3f} bits; the best of 4 candidates)" in format_description(svm_model.describe())
     before = StackedLSHClassifier(bits="auto").describe()
     assert before["method"]["bits"] == "auto" and "chosen" not in before["code_choice"]
     assert "code_choice" not in StackedLSHClassifier(bits=4).describe()
