@@ -28,14 +28,15 @@ METHODS = {
     "stacked-lsh-svm": ("svm", True),
 }
 
-#: Settings per feature set, chosen on Oakland's training cloud. With ~400 extended features a
-#: code's SVM needs 10x stronger regularisation than with 256 spin-image cells, and the final
-#: classifier does best seeing the point's own features too.
+#: Settings per feature set. With ~400 extended features a code's SVM needs 10x stronger
+#: regularisation than with 256 spin-image cells; the final classifier reads the context
+#: alone: given the point's own features too it fits Oakland's training street better and
+#: the rest of the city worse (docs/BENCHMARKS.md, "Across the city").
 TUNED = {
     "paper": {"C": 0.01, "final_C": 1.0},
     "paper-z": {"C": 0.01, "final_C": 1.0},
-    "extended": {"C": 0.001, "final_C": 0.01, "context_with_features": True},
-    "compact": {"C": 0.001, "final_C": 0.01, "context_with_features": True},  # the extended set's: same structure, fewer features
+    "extended": {"C": 0.001, "final_C": 0.01},
+    "compact": {"C": 0.001, "final_C": 0.01},  # the extended set's: same structure, fewer features
 }
 
 

@@ -25,17 +25,24 @@ Eigen and height features (the extended configuration)
     corner, summed exactly): linearity, planarity, scattering,
     omnivariance, eigen-entropy, change of curvature, verticality of the normal and of the
     principal axis, the point's height above the block mean, the z extent above and below the
-    point, and the log count. Columns (x-y cells over all z) give the height above the lowest
-    and below the highest point nearby, a stand-in for height above ground. The 0.5 m spin
+    point (in units of the scale: bounded, a height above the local ground within the block),
+    and the log of the block's spread against its scale. No feature counts points: how many a
+    neighbourhood holds depends on the range to the scanner and its speed, not on what the
+    surface is, and a model that reads counts learns the training street's distances. Nor
+    does a named set read heights that grow without bound: columns (``column_cells``: x-y
+    cells over all z, the height above the lowest and below the highest point nearby) tell
+    a building's height, which a linear learner carries from the training street into every
+    other street (revision 4 left both out; docs/BENCHMARKS.md has what each was worth). The 0.5 m spin
     image is thinned to at most 64 neighbours. A second, coarser one (1 m support,
     8 x 8, at most 32 neighbours) is computed once per voxel of a 40 cm voxel-downsampled
     copy, from that copy, and shared by the voxel's points. (Revision 2 of the set brought
-    these limits and the per-voxel image, revision 3 the lattice below; see
+    these limits and the per-voxel image, revision 3 the lattice below, revision 4 the 4 m
+    scale and no counts; see
     :data:`FEATURE_REVISIONS`.)
 
 The compact set
-    The extended set without its 0.5 m spin image: the 1 m image, the eigen and the column
-    features, 122 a point against 378. Nearly as accurate on Oakland's test cloud, less so on
+    The extended set without its 0.5 m spin image: the 1 m image and the eigen features, 124
+    a point against 380. Nearly as accurate on Oakland's test cloud, less so on
     the rest of the city; about a third of the extended set's work to learn a point, and
     two thirds to label one.
 
@@ -62,7 +69,6 @@ from stacklsh.arrays import gather_rows
 from stacklsh.grid import (
     UNITS_PER_METRE,
     GridCache,
-    block_counts,
     block_min_max,
     cell_units,
     column_runs,
@@ -121,13 +127,15 @@ class FeatureConfig:
                 SpinImageConfig(max_neighbours=64),
                 SpinImageConfig(radius=1.0, bins=8, max_neighbours=32, source_cell=0.4, per_voxel=True),
             ),
-            eigen_scales=(0.25, 0.5, 1.0, 2.0),
-            column_cells=(1.0, 4.0),
+            # revision 4: a 4 m scale (a tree crown, a storey), no columns: their heights above
+            # the lowest point nearby grow with the building, and a linear learner carries the
+            # training street's building heights into every street (docs/BENCHMARKS.md)
+            eigen_scales=(0.25, 0.5, 1.0, 2.0, 4.0),
         )
 
     @classmethod
     def compact(cls) -> FeatureConfig:
-        # the extended set without its 0.5 m image: rows of 122 features, not 378, and the
+        # the extended set without its 0.5 m image: rows of 124 features, not 380, and the
         # set a fleet on two cores labels and learns at sensor rate (docs/BENCHMARKS.md)
         extended = cls.extended()
         return cls(name="compact", spins=extended.spins[1:], eigen_scales=extended.eigen_scales, column_cells=extended.column_cells)
@@ -148,8 +156,9 @@ FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
 #: rather than fed features it never learned from. Revision 2 of "extended": the 0.5 m image
 #: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32. Revision 2
 #: of "paper", "paper-z" and "compact", 3 of "extended": every grid on the fixed lattice,
-#: features from quantised coordinates (see the module notes).
-FEATURE_REVISIONS = {"paper": 2, "paper-z": 2, "compact": 2, "extended": 3}
+#: features from quantised coordinates (see the module notes). Revision 3 of "compact", 4 of
+#: "extended": no point counts, no columns, a 4 m eigen scale.
+FEATURE_REVISIONS = {"paper": 2, "paper-z": 2, "compact": 3, "extended": 4}
 
 
 def check_revision(name: str, revision: int) -> None:
@@ -167,9 +176,9 @@ def check_revision(name: str, revision: int) -> None:
 EIGEN_NAMES = (
     "linearity", "planarity", "scattering", "omnivariance", "eigenentropy", "curvature",
     "normal_verticality", "axis_verticality", "z_above_mean", "z_above_min", "z_below_max",
-    "log_count", "log_spread",
+    "log_spread",
 )
-COLUMN_NAMES = ("z_above_column_min", "z_below_column_max", "column_log_count")
+COLUMN_NAMES = ("z_above_column_min", "z_below_column_max")
 
 
 def feature_names(config: FeatureConfig) -> list[str]:
@@ -449,7 +458,7 @@ def _eigen_voxels(ref, mom, neighbours, scale):
     # quanta (exact: the block's moments are the same in every frame). No fastmath here: a
     # reassociation could mix the references' absolute values into the sums
     n_vox = mom.shape[0]
-    per_voxel = np.empty((n_vox, 11))
+    per_voxel = np.empty((n_vox, 10))
     log_scale = np.log(scale)
     per_m2 = 1.0 / (UNITS_PER_METRE * UNITS_PER_METRE)
     for v in prange(n_vox):
@@ -486,37 +495,35 @@ def _eigen_voxels(ref, mom, neighbours, scale):
         per_voxel[v, 5] = e3
         per_voxel[v, 6] = 1.0 - abs(nz)
         per_voxel[v, 7] = abs(az)
-        per_voxel[v, 8] = np.log(n)
-        per_voxel[v, 9] = 0.5 * np.log(total) - log_scale
-        per_voxel[v, 10] = mz  # quanta above the voxel's reference
+        per_voxel[v, 8] = 0.5 * np.log(total) - log_scale
+        per_voxel[v, 9] = mz  # quanta above the voxel's reference
     return per_voxel
 
 
 @njit(cache=True, parallel=True, nogil=True)
 def _eigen_points(out, z, point_voxel, per_voxel, ref_z, zlo, zhi, inv_scale):
-    # every scale's 13 features of a point in one visit of its row: scale s reads voxel
-    # point_voxel[s, i] of the stacked tables and writes columns 13 s to 13 s + 12. Heights in
+    # every scale's 12 features of a point in one visit of its row: scale s reads voxel
+    # point_voxel[s, i] of the stacked tables and writes columns 12 s to 12 s + 11. Heights in
     # quanta (whole numbers but the block mean), inv_scale 1 / (scale in quanta)
     n_scales = point_voxel.shape[0]
     for i in prange(z.shape[0]):
         for s in range(n_scales):
             v = point_voxel[s, i]
             inv = inv_scale[s]
-            c0 = 13 * s
+            c0 = 12 * s
             for c in range(8):
                 out[i, c0 + c] = per_voxel[v, c]
-            out[i, c0 + 8] = ((z[i] - ref_z[v]) - per_voxel[v, 10]) * inv
+            out[i, c0 + 8] = ((z[i] - ref_z[v]) - per_voxel[v, 9]) * inv
             out[i, c0 + 9] = (z[i] - zlo[v]) * inv
             out[i, c0 + 10] = (zhi[v] - z[i]) * inv
             out[i, c0 + 11] = per_voxel[v, 8]
-            out[i, c0 + 12] = per_voxel[v, 9]
 
 
 def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = None, grid=None, neighbours=None, *, units: np.ndarray | None = None) -> np.ndarray:
     """The :data:`EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
 
     Every point of a voxel shares its 3 x 3 x 3 block, so the eigen decomposition runs once
-    a voxel; only the point's own height is read per point. ``out``, float32 (n, 13) or a
+    a voxel; only the point's own height is read per point. ``out``, float32 (n, 12) or a
     column slice of a wider array, receives them in place; ``grid``, the cloud's grid of edge
     ``2 scale / 3`` (and its ``neighbours``), saves building it; ``units``, the cloud in
     lattice quanta (the grids' own), stands for ``points``.
@@ -525,7 +532,7 @@ def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = No
     features are the same in every frame, whatever the points' order.
 
     ``scale`` may be a sequence of scales (``grid`` and ``neighbours`` then sequences too):
-    their blocks of 13 columns side by side, each point's row written in one visit.
+    their blocks of 12 columns side by side, each point's row written in one visit.
     """
     units = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     scales = [float(scale)] if np.ndim(scale) == 0 else [float(s) for s in scale]
@@ -554,19 +561,18 @@ def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = No
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _column_points(out, z, point_voxel, zlo, zhi, count, per_metre):
+def _column_points(out, z, point_voxel, zlo, zhi, per_metre):
     # heights in whole quanta: their differences are exact
     for i in prange(z.shape[0]):
         v = point_voxel[i]
         out[i, 0] = (z[i] - zlo[v]) / per_metre
         out[i, 1] = (zhi[v] - z[i]) / per_metre
-        out[i, 2] = np.log(count[v])
 
 
 def column_features(points: np.ndarray | None, cell: float, grid=None, out: np.ndarray | None = None, *, units: np.ndarray | None = None) -> np.ndarray:
     """The :data:`COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns around each point.
     ``grid``, the cloud's column grid of edge ``cell``, saves building it; ``out``, float32
-    (n, 3) or a column slice of a wider array, receives them in place; ``units``, the cloud in
+    (n, 2) or a column slice of a wider array, receives them in place; ``units``, the cloud in
     lattice quanta (the grid's own), stands for ``points``."""
     units = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     if grid is None:
@@ -574,10 +580,9 @@ def column_features(points: np.ndarray | None, cell: float, grid=None, out: np.n
     neighbours = voxel_neighbours(grid)
     z = np.ascontiguousarray(units[:, 2])
     zlo, zhi = block_min_max(grid, z, neighbours)
-    count = block_counts(grid, neighbours)
     if out is None:
         out = np.empty((len(units), len(COLUMN_NAMES)), dtype=np.float32)
-    _column_points(out, z, grid.point_voxel, zlo, zhi, count, float(UNITS_PER_METRE))
+    _column_points(out, z, grid.point_voxel, zlo, zhi, float(UNITS_PER_METRE))
     return out
 
 

@@ -238,7 +238,7 @@ def test_spin_scores_read_the_trailing_features_beside_the_image():
     assert np.array_equal(scores, want_scores) and np.array_equal(extra_term, want_extra)
     with pytest.raises(ValueError, match="one row per point"):
         spin_scores(grids.points, config.spins[0], scorer, tail[:10])
-    with pytest.raises(ValueError, match="the image and its tail have 376"):
+    with pytest.raises(ValueError, match="the image and its tail have 378"):
         spin_scores(grids.points, config.spins[0], scorer, tail[:, 2:])
 
 

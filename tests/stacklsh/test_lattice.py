@@ -40,12 +40,13 @@ def model(request, compact, paper):
 def test_the_lattice_unit_and_reach_of_the_named_configurations():
     best, fleet, first = BEST.estimator(), FLEET.estimator(), PAPER.estimator()
     assert best.lattice_unit == fleet.lattice_unit == first.lattice_unit == 8.0
-    # the 4 m columns' blocks (8 sqrt 2) and the context's 8/3 m blocks (16/3 sqrt 2)
-    assert best.reach == fleet.reach == pytest.approx(8 * np.sqrt(2) + 16 / 3 * np.sqrt(2))
+    # the 4 m eigen scale's 8/3 m blocks (16/3 sqrt 2) and the context's, the same
+    assert best.reach == fleet.reach == pytest.approx(2 * 16 / 3 * np.sqrt(2))
     # the 0.5 m spin image and the context
     assert first.reach == pytest.approx(0.5 + 16 / 3 * np.sqrt(2))
     unstacked = StackedLSHClassifier(features="compact", stacked=False)
-    assert unstacked.reach == pytest.approx(8 * np.sqrt(2)) and unstacked.lattice_unit == 4.0
+    assert unstacked.reach == pytest.approx(16 / 3 * np.sqrt(2)) and unstacked.lattice_unit == 8.0
+    assert StackedLSHClassifier(features="paper", stacked=False).lattice_unit == 0.25
     # the reach follows the configuration: a 1 m coarse image per 40 cm voxel reaches 1 + 0.8 sqrt 2
     assert feature_reach(FeatureConfig(spins=FeatureConfig.compact().spins)) == pytest.approx(1 + 0.8 * np.sqrt(2))
 
