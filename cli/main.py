@@ -17,6 +17,8 @@ import numpy as np
 FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
 #: trainer.train.DEFAULT_MAX_POINTS, named here for the same reason (a test keeps them equal)
 DEFAULT_MAX_POINTS = 2_000_000
+#: trainer.evaluate.DEFAULT_LOCO_MAX_POINTS, likewise
+DEFAULT_LOCO_MAX_POINTS = 100_000
 
 
 def _data_dir(value: str | None) -> Path:
@@ -41,15 +43,23 @@ def cmd_eval(args) -> int:
     from trainer.evaluate import write_plots, write_report
 
     benchmark = _benchmark(args, {"--model": (args.model is not None, False), "--data": (args.data is not None, True),
-                                  "--features": (args.features != "all", True), "--no-wider": (args.no_wider, True)})
+                                  "--features": (args.features != "all", True), "--no-wider": (args.no_wider, True),
+                                  "--no-loco": (args.no_loco, True), "--loco-max-points": (args.loco_max_points is not None, True)})
     if benchmark:
-        from trainer.evaluate import ALL_ROWS, format_table, run_oakland
+        from trainer.evaluate import ALL_ROWS, format_oakland, run_oakland
 
+        if args.loco_max_points is not None:
+            if args.no_loco:
+                raise ValueError("--loco-max-points caps the leave-one-cloud-out fits, which --no-loco skips: give one of them")
+            if args.loco_max_points < 1:
+                raise ValueError(f"--loco-max-points must be at least 1, got {args.loco_max_points}")
         rows = ALL_ROWS
         if args.features != "all":
             rows = tuple(r for r in rows if r.features == args.features)
-        report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, progress=not args.quiet)
-        print(format_table(report))
+        max_points = DEFAULT_LOCO_MAX_POINTS if args.loco_max_points is None else args.loco_max_points
+        report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, loco=not args.no_loco,
+                             loco_max_points=max_points, progress=not args.quiet)
+        print(format_oakland(report))
     else:
         from trainer.evaluate import evaluate_files, format_files_table
 
@@ -311,15 +321,24 @@ def build_parser() -> argparse.ArgumentParser:
         "per file and pooled (overall accuracy, mean F1, per-class precision, recall, F1 and IoU, confusion), printed "
         "and written as JSON. The file's codes go through the model's class table (`stacklsh info`); points of a code "
         "it does not read are not scored. Formats and codes as for `stacklsh train`. With `oakland`: every row of the "
-        "paper's Table 1 on the Oakland 3-D protocol, beside the paper's numbers.",
+        "paper's Table 1 on the Oakland 3-D protocol (trained on part3_an's labelled subset, scored on am.pcd), beside "
+        "the paper's numbers, each row also scored on the wider test set (parts aj, ak, al, ao, ap) pooled and per "
+        "cloud; then the best configuration (what `train oakland` trains) per wider cloud, with each class's recall "
+        "and precision; then leave-one-cloud-out rows: the best configuration trained on every other part3 cloud "
+        "(fully labelled) and scored on the one left out (am at the protocol's test points, the wider clouds whole, "
+        "and those pooled), beside it trained on an alone; and, for a row that picks its bits by information gain, "
+        "the candidates and the choice. JSON keys: rows[] (scores, wider{..., per_cloud{aj..ap}}, information_gain), "
+        "best, leave_one_out{max_points, clouds{am, aj..ap: scores, trained_on}, pooled_wider}.",
     )
     p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders (every labelled file directly in a folder), or `oakland` for Table 1")
     p.add_argument("--model", help="the model snapshot to score (from `stacklsh train`); required with files")
     p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
-    p.add_argument("--plots", help="a folder for the PNGs: confusion matrices (files: pooled and per file; oakland: the best row) and, for oakland, per-class gains")
+    p.add_argument("--plots", help="a folder for the PNGs: confusion matrices (files: pooled and per file; oakland: the best row) and, for oakland, per-class gains and the leave-one-cloud-out scores")
     p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="oakland: which rows (default: %(default)s)")
-    p.add_argument("--no-wider", action="store_true", help="oakland: skip the wider test set (parts aj, ak, al, ao, ap)")
+    p.add_argument("--no-wider", action="store_true", help="oakland: do not score the rows on the wider test set (parts aj, ak, al, ao, ap)")
+    p.add_argument("--no-loco", action="store_true", help="oakland: skip the leave-one-cloud-out rows (six fits of the best configuration, whichever rows --features picks; the longest part)")
+    p.add_argument("--loco-max-points", type=int, metavar="N", help=f"oakland: most labelled points each leave-one-cloud-out fit learns from; above it the biggest classes are thinned evenly (default: {DEFAULT_LOCO_MAX_POINTS:,})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval)
 

@@ -1,5 +1,6 @@
 """Reports of accuracy: the paper's Table 1 on Oakland 3-D (every method, paper features and
-ours, :func:`run_oakland`), and a trained model scored on labelled files of your own
+ours, :func:`run_oakland`; the wider test set per cloud and pooled; leave-one-cloud-out rows,
+:func:`leave_one_out`), and a trained model scored on labelled files of your own
 (:func:`evaluate_files`); their text tables, JSON and plots."""
 
 from __future__ import annotations
@@ -15,19 +16,30 @@ from sklearn.svm import SVC
 from tqdm.auto import tqdm
 
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
-from stacklsh.configs import model_for
+from stacklsh.configs import BEST, Config, model_for
 from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
 from trainer.files import LabelledFiles, check_read, expand_inputs, label_codes, note, unread_note
 from trainer.metrics import scores
+from trainer.train import _Steps, fit_model
+
+#: labelled points each leave-one-cloud-out fit learns from at most, by default (``--loco-max-points``)
+DEFAULT_LOCO_MAX_POINTS = 100_000
+
+#: the part3 clouds the leave-one-cloud-out models learn from (each fully labelled)
+LOCO_TRAIN_PARTS = ("aj", "ak", "al", "am", "an", "ao", "ap")
+
+#: the clouds each scored by a model of the others: am (at the protocol's test points) and the wider set
+LOCO_SCORED_PARTS = ("am", *oakland.WIDER_PARTS)
 
 
 @dataclass(frozen=True)
 class Row:
-    """One row of Table 1: a method, its bits, the paper's accuracy (None beyond the paper)."""
+    """One row of Table 1: a method, its bits (or ``"auto"``: the estimator picks them by
+    information gain), the paper's accuracy (None beyond the paper)."""
 
     method: str
-    bits: int
+    bits: int | str
     paper: float | None
     title: str
     features: str = "paper"
@@ -106,8 +118,34 @@ class FeatureCache:
         return self._store[key]
 
 
+def part_name(cloud: oakland.LabelledCloud) -> str:
+    """The part of a part3 cloud (``"aj"`` for ``oakland_part3_aj``); any other name as it is."""
+    return cloud.name.removeprefix("oakland_part3_")
+
+
+def _plain(value):
+    """A numpy scalar as the Python number JSON writes; a list or dict of them, element-wise."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def information_gain(model) -> dict | None:
+    """What an estimator fitted with ``bits="auto"`` (or ``hamming_radius="auto"``) chose: the
+    candidates it weighed (``information_gains_``: bits, hamming_radius, gain_bits) and the
+    bits and radius it kept; None for a model without ``information_gains_``."""
+    gains = getattr(model, "information_gains_", None)
+    if gains is None:
+        return None
+    return {"candidates": _plain(list(gains)),
+            "chosen": {"bits": _plain(getattr(model, "bits_", None)), "hamming_radius": _plain(getattr(model, "hamming_radius_", None))}}
+
+
 def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_train=None) -> dict:
-    """Fit one row on the training cloud; score it on the test cloud and the wider test set."""
+    """Fit one row on the training cloud; score it on the test cloud and the wider test set
+    (``result["wider"]``: pooled, and per cloud under ``per_cloud``, keyed by part)."""
     F_train, feat_train_s, _ = cache.get(train, row.features)
     if row.method == "libsvm-global":
         model = LibsvmGlobal(row.features)
@@ -138,8 +176,11 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
         "predict_seconds": round(predict_s, 3),
         "points_predicted": int(len(test.points)),
     }
+    gain = information_gain(model)
+    if gain is not None:
+        result["information_gain"] = gain
     if wider:
-        truth, pred, seconds, n = [], [], 0.0, 0
+        truth, pred, per_cloud, seconds, n = [], [], {}, 0.0, 0
         for cloud in wider:
             F, fs, _ = cache.get(cloud, row.features)
             t0 = time.perf_counter()
@@ -147,14 +188,87 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
             seconds += time.perf_counter() - t0 + fs
             truth.append(cloud.labels)
             n += len(cloud.points)
+            per_cloud[part_name(cloud)] = scores(truth[-1], pred[-1], OAKLAND_CLASSES)
         wide = scores(np.concatenate(truth), np.concatenate(pred), OAKLAND_CLASSES)
-        wide.update(clouds=[c.name for c in wider], predict_seconds=round(seconds, 3), points_predicted=n)
+        wide.update(clouds=[c.name for c in wider], predict_seconds=round(seconds, 3), points_predicted=n, per_cloud=per_cloud)
         result["wider"] = wide
     return result
 
 
-def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, progress: bool = True) -> dict:
-    """Every row of ``rows`` on the paper's protocol; the report as a dict (see README)."""
+def _config_of(config: Config) -> dict:
+    return {"method": config.method, "bits": config.bits, "features": config.features}
+
+
+def leave_one_out(clouds, scored, cache: FeatureCache, *, config: Config = BEST, max_points: int | None = DEFAULT_LOCO_MAX_POINTS,
+                  pooled=oakland.WIDER_PARTS, progress: bool = True) -> dict:
+    """Leave-one-cloud-out rows: for each cloud X of ``scored``, ``config``'s estimator fitted
+    (``fit_clouds``, at most ``max_points`` labelled points) on every cloud of ``clouds`` but X,
+    then scored on ``scored[X]``.
+
+    Parameters
+    ----------
+    clouds : dict of str to LabelledCloud
+        The training clouds by part, in order, each as labelled as it may be learned from.
+    scored : dict of str to LabelledCloud
+        The cloud scored for each part left out, by part: the same points as ``clouds[part]``
+        where both hold it (their features are shared through ``cache``, by cloud name), its
+        labels the points scored.
+    cache : FeatureCache
+        Each cloud's features, computed once for every fit (and the Table 1 rows).
+    pooled : sequence of str
+        The parts whose predictions are also scored together (``pooled_wider``).
+
+    Returns
+    -------
+    dict
+        ``configuration``, ``max_points``, ``clouds`` (part left out: the scores of
+        :func:`trainer.metrics.scores`, with ``trained_on``, ``points_learned``,
+        ``fit_seconds``, ``predict_seconds``) and ``pooled_wider`` (the parts of ``pooled``
+        that were scored, their predictions pooled; None when none was).
+    """
+    features = config.features
+    names = list(clouds)
+    for part in tqdm(names, desc="features", unit="cloud", disable=not progress):
+        cache.get(clouds[part], features)
+    results, truth, pred = {}, [], []
+    for held in scored:
+        trained_on = [p for p in names if p != held]
+        model = config.estimator()
+        passes = 2 if model.stacked else 1
+        with tqdm(total=len(trained_on) * passes + passes + 1, desc=f"leave out {held}", unit="step", disable=not progress) as bar:
+            steps = _Steps(bar)
+            fit_clouds = [(clouds[p].points, clouds[p].labels, cache.get(clouds[p], features)[0]) for p in trained_on]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit_s = fit_model(model, fit_clouds, trained_on, steps, max_points=max_points)
+            steps.start(f"scoring {held}")
+            cloud = scored[held]
+            t0 = time.perf_counter()
+            predicted = model.predict(cloud.points, point_features=cache.get(cloud, features)[0])
+            predict_s = time.perf_counter() - t0
+            steps.finish()
+        results[held] = {**scores(cloud.labels, predicted, OAKLAND_CLASSES), "trained_on": trained_on,
+                         "points_learned": int(model.points_learned_), "fit_seconds": round(fit_s, 2),
+                         "predict_seconds": round(predict_s, 3)}
+        if held in pooled:
+            truth.append(cloud.labels)
+            pred.append(predicted)
+    wide = None
+    if truth:
+        wide = scores(np.concatenate(truth), np.concatenate(pred), OAKLAND_CLASSES)
+        wide["clouds"] = [p for p in scored if p in pooled]
+    return {"configuration": _config_of(config), "max_points": max_points, "clouds": results, "pooled_wider": wide}
+
+
+def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, loco: bool = False,
+                loco_max_points: int | None = DEFAULT_LOCO_MAX_POINTS, best: Config = BEST, progress: bool = True) -> dict:
+    """Every row of ``rows`` on the paper's protocol; the report as a dict (see README).
+
+    ``wider``: score each row on the wider test set too (per cloud and pooled). ``loco``: add
+    the leave-one-cloud-out rows of ``best`` (:func:`leave_one_out` over the part3 clouds,
+    ``loco_max_points`` a fit; ``stacklsh eval oakland`` turns them on unless ``--no-loco``).
+    ``best``: the configuration of the per-cloud table and of those rows, :data:`BEST` (what
+    ``stacklsh train oakland`` trains)."""
     train = oakland.load_train(data_dir)
     test = oakland.load_test(data_dir)
     majority_train = oakland.load_raw_labelled(data_dir, "an")
@@ -165,14 +279,21 @@ def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, progress: bool =
     for row in bar:
         bar.set_postfix_str(f"{row.method} b={row.bits} {row.features}")
         results.append(evaluate_row(row, train, test, wider_clouds, cache, majority_train))
-    return {
+    report = {
         "dataset": "oakland3d",
         "protocol": "train: oakland_part3_an_rf.node_features within part3_an; test: am.pcd within part3_am",
         "classes": list(OAKLAND_CLASSES),
         "test_points_scored": int((test.labels != UNLABELLED).sum()),
         "wider_test": [c.name for c in wider_clouds],
+        "best": _config_of(best),
         "rows": results,
     }
+    if loco:
+        known = {part_name(c): c for c in [majority_train, *wider_clouds]}
+        clouds = {p: known[p] if p in known else oakland.load_raw_labelled(data_dir, p) for p in LOCO_TRAIN_PARTS}
+        scored = {p: test if p == "am" else clouds[p] for p in LOCO_SCORED_PARTS}
+        report["leave_one_out"] = leave_one_out(clouds, scored, cache, config=best, max_points=loco_max_points, progress=progress)
+    return report
 
 
 def evaluate_files(model_path, inputs, *, progress: bool = True) -> dict:
@@ -277,6 +398,112 @@ def format_table(report: dict) -> str:
     return "\n".join([head, "-" * len(head)] + [line(_row_cells(r)) for r in report["rows"]])
 
 
+def best_row(report: dict) -> dict | None:
+    """The row of a Table 1 report whose method, bits and features are the report's ``best``
+    (:data:`BEST` for a report without it); None when it was not run."""
+    best = report.get("best") or _config_of(BEST)
+    return next((r for r in report["rows"] if all(r[k] == best[k] for k in ("method", "bits", "features"))), None)
+
+
+def _class_heads(classes) -> list[str]:
+    return [f"{c} {m}" for c in classes for m in ("R", "P")]
+
+
+def format_wider_table(report: dict) -> str:
+    """The best row on the wider test set as text: a line per cloud and one pooled, overall
+    accuracy, mean F1 and each class's recall (R) and precision (P); "" when the best row or
+    its wider scores are not in the report."""
+    row = best_row(report)
+    if row is None or "wider" not in row:
+        return ""
+    wide, classes = row["wider"], report["classes"]
+    heads = ["cloud", "points", "OA", "mean F1", *_class_heads(classes)]
+    widths = [max(6, *(len(k) for k in wide.get("per_cloud", {}))), 9, 6, 7, *(max(len(h), 5) for h in heads[4:])]
+
+    def line(cells):
+        return " ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}" for i, (c, w) in enumerate(zip(cells, widths)))
+
+    def cells(name, s):
+        return [name, f"{s['points_scored']:,}", f"{s['overall_accuracy']:.3f}", f"{s['mean_f1']:.3f}",
+                *(f"{s['per_class'][c][k]:.3f}" for c in classes for k in ("recall", "precision"))]
+
+    title = f"wider test set, {row['method']} b={row['bits']} {row['features']} (trained on an, the protocol's points):"
+    head = line(heads)
+    lines = [title, head, "-" * len(head)]
+    lines += [line(cells(name, s)) for name, s in wide.get("per_cloud", {}).items()]
+    lines.append(line(cells("pooled", wide)))
+    return "\n".join(lines)
+
+
+def format_loco_table(report: dict) -> str:
+    """The leave-one-cloud-out rows as text, beside the best row trained on an alone: per
+    cloud left out (and the wider clouds pooled) overall accuracy and mean F1 of each, the
+    clouds trained on and the fit time; "" without them."""
+    loco = report.get("leave_one_out")
+    if not loco:
+        return ""
+    row = best_row(report)
+
+    def an_only(part):
+        if row is None:
+            return None
+        if part == "am":
+            return row
+        wide = row.get("wider")
+        if wide is None:
+            return None
+        return wide if part == "pooled" else wide.get("per_cloud", {}).get(part)
+
+    def num(s, key):
+        return f"{s[key]:.3f}" if s is not None else "-"
+
+    config = loco["configuration"]
+    cap = f"{loco['max_points']:,}" if loco["max_points"] is not None else "every"
+    lines = [f"leave one cloud out, {config['method']} b={config['bits']} {config['features']} "
+             f"(each fit on every other part3 cloud, at most {cap} labelled points; an: trained on an alone, at the protocol's "
+             f"points; pooled: the wider clouds, each scored by its own fit):"]
+    width = max(len("left out"), *(len(k) for k in loco["clouds"]))
+    head = (f"{'left out':<{width}} {'an OA':>7} {'LOO OA':>7} {'an F1':>7} {'LOO F1':>7} {'learned':>9} {'fit s':>8}  trained on")
+    lines += [head, "-" * len(head)]
+    entries = list(loco["clouds"].items())
+    if loco.get("pooled_wider") is not None:
+        entries.append(("pooled", loco["pooled_wider"]))
+    for part, s in entries:
+        base = an_only(part)
+        learned = f"{s['points_learned']:,}" if "points_learned" in s else ""
+        fit = f"{s['fit_seconds']:.1f}" if "fit_seconds" in s else ""
+        lines.append(f"{part:<{width}} {num(base, 'overall_accuracy'):>7} {num(s, 'overall_accuracy'):>7} "
+                     f"{num(base, 'mean_f1'):>7} {num(s, 'mean_f1'):>7} {learned:>9} {fit:>8}  {' '.join(s.get('trained_on', s.get('clouds', [])))}")
+    return "\n".join(lines)
+
+
+def format_information_gain(report: dict) -> str:
+    """For each row whose model chose its bits or radius by information gain: the candidates
+    weighed (bits, Hamming radius, gain in bits) and the choice; "" when no row did."""
+    blocks = []
+    for r in report["rows"]:
+        gain = r.get("information_gain")
+        if gain is None:
+            continue
+        chosen = gain["chosen"]
+        lines = [f"information gain, {r['method']} b={r['bits']} {r['features']}: chose bits {chosen['bits']}, "
+                 f"Hamming radius {chosen['hamming_radius']}",
+                 f"{'bits':>5} {'radius':>7} {'gain (bits)':>12}", "-" * 26]
+        for c in gain["candidates"]:
+            mark = "  <- chosen" if (c.get("bits"), c.get("hamming_radius")) == (chosen["bits"], chosen["hamming_radius"]) else ""
+            g = c.get("gain_bits")
+            lines.append(f"{c.get('bits')!s:>5} {c.get('hamming_radius')!s:>7} {(f'{g:.4f}' if g is not None else '-'):>12}{mark}")
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
+
+
+def format_oakland(report: dict) -> str:
+    """Everything ``stacklsh eval oakland`` prints: Table 1, then (where the report has them)
+    the best row per wider cloud, the leave-one-cloud-out rows and the information gains."""
+    return "\n\n".join(t for t in (format_table(report), format_wider_table(report), format_loco_table(report),
+                                     format_information_gain(report)) if t)
+
+
 def _confusion_figure(cm, classes, title, path) -> Path:
     """A confusion matrix as a PNG: counts in the cells, shaded by the share of each truth row."""
     import matplotlib
@@ -304,7 +531,9 @@ def _confusion_figure(cm, classes, title, path) -> Path:
 
 def write_plots(report: dict, out_dir) -> list[Path]:
     """The report's plots as PNGs in ``out_dir``. Table 1 (:func:`run_oakland`): a confusion
-    matrix of the best row, and per-class recall gains over libsvm (Figure 8). Files
+    matrix of the best row, per-class recall gains over libsvm (Figure 8) and, with the
+    leave-one-cloud-out rows, each cloud's accuracy and mean F1 trained on an alone and on
+    every other cloud (``leave_one_out.png``). Files
     (:func:`evaluate_files`): the pooled confusion matrix, and one per file when there are several."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -340,6 +569,31 @@ def write_plots(report: dict, out_dir) -> list[Path]:
         ax.legend(fontsize=6, ncol=2)
         fig.tight_layout()
         paths.append(out_dir / "per_class_gain.png")
+        fig.savefig(paths[-1], dpi=120)
+        plt.close(fig)
+
+    loco = report.get("leave_one_out")
+    if loco:
+        row = best_row(report)
+        parts = list(loco["clouds"]) + (["pooled"] if loco.get("pooled_wider") is not None else [])
+        mine = [loco["pooled_wider"] if p == "pooled" else loco["clouds"][p] for p in parts]
+        base = []
+        for p in parts:
+            wide = (row or {}).get("wider") or {}
+            base.append(row if p == "am" else wide if p == "pooled" else wide.get("per_cloud", {}).get(p))
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        x = np.arange(len(parts))
+        for ax, key, name in zip(axes, ("overall_accuracy", "mean_f1"), ("overall accuracy", "mean F1")):
+            ax.bar(x - 0.2, [b[key] if b is not None else 0 for b in base], 0.4, label="trained on an (the protocol)")
+            ax.bar(x + 0.2, [m[key] for m in mine], 0.4, label="trained on every other cloud")
+            ax.set_xticks(x, ["pooled wider" if p == "pooled" else p for p in parts])
+            ax.set_ylim(0, 1)
+            ax.set_ylabel(name)
+        axes[0].legend(fontsize=7, loc="lower left")
+        config = loco["configuration"]
+        fig.suptitle(f"Leave one cloud out: {config['method']} b={config['bits']} {config['features']}, each cloud scored")
+        fig.tight_layout()
+        paths.append(out_dir / "leave_one_out.png")
         fig.savefig(paths[-1], dpi=120)
         plt.close(fig)
     return paths

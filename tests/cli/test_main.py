@@ -150,6 +150,7 @@ def test_a_missing_model_is_one_clear_error(tmp_path, capsys):
 
 @pytest.mark.oakland
 def test_eval_report_has_the_promised_shape(oakland_dir, tmp_path):
+    from stacklsh.configs import BEST
     from trainer.evaluate import PAPER_ROWS, run_oakland, write_report
 
     rows = [r for r in PAPER_ROWS if r.method in ("majority", "linear-svm-global")]
@@ -157,6 +158,8 @@ def test_eval_report_has_the_promised_shape(oakland_dir, tmp_path):
     write_report(report, tmp_path / "r.json")
     loaded = json.loads((tmp_path / "r.json").read_text())
     assert loaded["dataset"] == "oakland3d" and loaded["classes"] == ["vegetation", "wire", "pole", "ground", "facade"]
+    assert loaded["best"] == {"method": BEST.method, "bits": BEST.bits, "features": BEST.features}
+    assert "leave_one_out" not in loaded  # run_oakland adds them when asked (the command asks unless --no-loco)
     for row in loaded["rows"]:
         assert {"method", "bits", "overall_accuracy", "mean_recall", "per_class", "confusion", "fit_seconds",
                 "predict_seconds", "features"} <= set(row)
