@@ -76,7 +76,11 @@ PAPER_Z_ROWS = tuple(
 )
 
 #: every row ``stacklsh eval oakland`` runs, in the order it prints them
-ALL_ROWS = PAPER_ROWS + PAPER_Z_ROWS + EXTENDED_ROWS + COMPACT_ROWS
+#: The paper's future work: the best row with b and h chosen by held-out information gain
+#: on the training cloud (``bits="auto"``, ``hamming_radius="auto"``).
+AUTO_ROWS = (Row("stacked-lsh-svm", "auto", None, "Stacked LSH SVM (b and h by information gain)", "extended"),)
+
+ALL_ROWS = PAPER_ROWS + PAPER_Z_ROWS + EXTENDED_ROWS + COMPACT_ROWS + AUTO_ROWS
 
 
 class LibsvmGlobal:
@@ -150,7 +154,8 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
     if row.method == "libsvm-global":
         model = LibsvmGlobal(row.features)
     else:
-        model = model_for(row.method, row.bits, row.features)
+        # "auto": b and h both chosen, by held-out information gain
+        model = model_for(row.method, row.bits, row.features, **({"hamming_radius": "auto"} if row.bits == "auto" else {}))
     fit_labels = train.labels
     if row.method == "majority" and majority_train is not None:
         # the node_features subset was thinned per class (vegetation outnumbers ground in it
