@@ -82,38 +82,38 @@ def _linear_rows(rows, weights, intercept):
     return out
 
 
-def context_cells(radii) -> list[float]:
-    """The voxel edges (m) of the context of ``radii``: the cubes', then the columns' (2r/3)."""
-    return [2.0 * r / 3.0 for r in radii] + [2.0 * r / 3.0 for r in COLUMN_RADII]
+def context_cells(radii, columns=COLUMN_RADII) -> list[float]:
+    """The voxel edges (m) of the context of cube half-widths ``radii`` and column half-widths
+    ``columns``: the cubes', then the columns' (2r/3)."""
+    return [2.0 * r / 3.0 for r in radii] + [2.0 * r / 3.0 for r in columns]
 
 
-def context_lattice_unit(radii) -> float:
+def context_lattice_unit(radii, columns=COLUMN_RADII) -> float:
     """The lattice unit (m) of the context's grids (:func:`~stacklsh.grid.lattice_unit`)."""
-    return lattice_unit(context_cells(radii))
+    return lattice_unit(context_cells(radii, columns))
 
 
-def context_reach(radii) -> float:
+def context_reach(radii, columns=COLUMN_RADII) -> float:
     """The largest x-y distance (m) from a point to a point of its context blocks: a block of
     3 x 3 voxels (or columns) of edge c ends within 2c of the point along x and along y,
     2 c sqrt 2 away at most, for the largest c of :func:`context_cells`."""
-    return 2.0 * float(np.sqrt(2.0)) * max(context_cells(radii))
+    return 2.0 * float(np.sqrt(2.0)) * max(context_cells(radii, columns), default=0.0)
 
 
-def _neighbourhood_grids(points, radii, grids):
+def _neighbourhood_grids(points, radii, columns, grids):
     # the cubes of every radius, then the x-y columns: the column blocks of the context rows
     if grids is not None:
         if points is not None and len(grids) != len(points):
             raise ValueError(f"the grid cache holds {len(grids)} points, the cloud {len(points)}")
     else:
-        grids = GridCache.centred(points, context_lattice_unit(radii))
+        grids = GridCache.centred(points, context_lattice_unit(radii, columns))
     # doubling radii share one grouping of the cloud (grid_ladder), and the eigen features'
     # grids when the caller passes its cache
     cubes = grids.grids([2.0 * r / 3.0 for r in radii])
-    columns = grids.grids([2.0 * r / 3.0 for r in COLUMN_RADII], flat=True)
-    return grids, cubes + columns
+    return grids, cubes + (grids.grids([2.0 * r / 3.0 for r in columns], flat=True) if columns else [])
 
 
-def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.ndarray, intercept: np.ndarray, *, grids: GridCache | None = None) -> np.ndarray:
+def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.ndarray, intercept: np.ndarray, *, columns=COLUMN_RADII, grids: GridCache | None = None) -> np.ndarray:
     """A linear classifier's scores of the context rows, ``context_features(...) @ weights.T
     + intercept`` (up to float rounding), without the rows: every point of a voxel has the
     same shares, so each voxel's shares meet their weights once and each point adds up the
@@ -127,7 +127,7 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     >>> bool(np.allclose(context_scores(pts, s, [0.5], W, np.ones(3)), context_features(pts, s, [0.5]) @ W.T + 1, atol=1e-5))
     True
     """
-    grids, blocks = _neighbourhood_grids(points, radii, grids)
+    grids, blocks = _neighbourhood_grids(points, radii, columns, grids)
     scores = np.asarray(scores)
     c = scores.shape[1]
     weights = np.asarray(weights, dtype=np.float64)
@@ -143,9 +143,9 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     return out
 
 
-def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: GridCache | None = None) -> np.ndarray:
+def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=COLUMN_RADII, grids: GridCache | None = None) -> np.ndarray:
     """Context rows: own scores, then the label shares of the cube of each radius, then those
-    of the x-y columns.
+    of the x-y column of each half-width of ``columns``.
 
     Parameters
     ----------
@@ -153,6 +153,8 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: Gr
     scores : ndarray of shape (n, n_classes)
         Local scores of every point; a point's local label is their argmax.
     radii : sequence of float
+    columns : sequence of float
+        Half-widths (m) of the x-y columns (:data:`COLUMN_RADII` unless given; may be empty).
     grids : GridCache, optional
         Grids of the cloud on the lattice, shared with the feature stage (``points`` may
         then be None).
@@ -164,7 +166,7 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, grids: Gr
     >>> context_features(pts, s, [0.5])[:, 2:4].tolist()
     [[0.5, 0.5], [0.5, 0.5], [0.0, 1.0]]
     """
-    grids, blocks = _neighbourhood_grids(points, radii, grids)
+    grids, blocks = _neighbourhood_grids(points, radii, columns, grids)
     scores = np.asarray(scores)
     n, c = scores.shape
     labels = _argmax_rows(scores)

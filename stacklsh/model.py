@@ -17,7 +17,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED, ClassTable
-from stacklsh.context import COLUMN_RADII, context_cells, context_features, context_reach, context_scores
+from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.features import (
     FEATURE_REVISIONS,
     FEATURE_SETS,
@@ -367,7 +367,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         "compact": the extended set without its 0.5 m spin image.
     stacked : bool, default=True
     context_radii : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
-        Half-widths (m) of the neighbourhoods of the context.
+        Half-widths (m) of the neighbourhoods (cubes) of the context.
+    context_columns : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
+        Half-widths (m) of the x-y columns (all heights) of the context; may be empty.
     context_with_features : bool, default=False
         Give the final classifier the point's own features too.
     final : {"svm", "logistic"}, default="svm"
@@ -432,6 +434,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         features="paper",
         stacked=True,
         context_radii=(0.5, 1.0, 2.0, 4.0),
+        context_columns=(0.5, 1.0, 2.0, 4.0),
         context_with_features=False,
         final="svm",
         C=0.01,
@@ -452,6 +455,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         self.features = features
         self.stacked = stacked
         self.context_radii = context_radii
+        self.context_columns = context_columns
         self.context_with_features = context_with_features
         self.final = final
         self.C = C
@@ -487,20 +491,22 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("C", "final_C", "online_alpha", "final_alpha"):
             _check_positive(name, getattr(self, name))
-        if not isinstance(self.context_radii, (tuple, list)):
-            raise TypeError(f"context_radii must be a tuple or list of floats, got {self.context_radii!r}")
-        for r in self.context_radii:
-            _check_positive("a context_radii entry", r)
-            if cell_units(2.0 * r / 3.0) is None:
-                raise ValueError(
-                    f"context radius {r!r} m: its voxels of 2r/3 = {2.0 * r / 3.0:.6g} m are not a whole number of lattice quanta "
-                    f"(1/{UNITS_PER_METRE} m), so its grid would not sit on the lattice; use a multiple of 0.0005 m (0.5, 1, 2, 4)"
-                )
+        for name, what in (("context_radii", "context radius"), ("context_columns", "context column half-width")):
+            radii = getattr(self, name)
+            if not isinstance(radii, (tuple, list)):
+                raise TypeError(f"{name} must be a tuple or list of floats, got {radii!r}")
+            for r in radii:
+                _check_positive(f"a {name} entry", r)
+                if cell_units(2.0 * r / 3.0) is None:
+                    raise ValueError(
+                        f"{what} {r!r} m: its voxels of 2r/3 = {2.0 * r / 3.0:.6g} m are not a whole number of lattice quanta "
+                        f"(1/{UNITS_PER_METRE} m), so its grid would not sit on the lattice; use a multiple of 0.0005 m (0.5, 1, 2, 4)"
+                    )
 
     # -- the lattice and the reach ---------------------------------------------------------
     def _cells(self) -> list[float]:
         cells = feature_cells(FeatureConfig.named(self.features))
-        return cells + context_cells(self.context_radii) if self.stacked else cells
+        return cells + context_cells(self.context_radii, self.context_columns) if self.stacked else cells
 
     @property
     def lattice_unit(self) -> float:
@@ -521,7 +527,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         labels of the whole cloud, given in the same order (the thinning of dense spin image
         supports keeps neighbours by their order within a voxel)."""
         reach = feature_reach(FeatureConfig.named(self.features))
-        return reach + context_reach(self.context_radii) if self.stacked else reach
+        return reach + context_reach(self.context_radii, self.context_columns) if self.stacked else reach
 
     # -- classes -------------------------------------------------------------------------
     def classes_table(self) -> ClassTable | None:
@@ -813,8 +819,9 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         """A model that computes the features and codes of ``encoding`` (it labels clouds once
         :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
         params = dict(encoding["params"])
-        if isinstance(params.get("context_radii"), list):
-            params["context_radii"] = tuple(params["context_radii"])
+        for name in ("context_radii", "context_columns"):
+            if isinstance(params.get(name), list):
+                params[name] = tuple(params[name])
         model = cls(**params)
         model.validate_params()
         model.classes_ = np.arange(encoding["n_classes"])
@@ -956,7 +963,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
     def _context(self, points, scores, Xs, rows=slice(None)):
         # the context rows of the points ``rows``, picked before the point's own features join
         # them: one narrow copy, not a wide one then a selection
-        C = context_features(points, scores, self.context_radii)[rows]
+        C = context_features(points, scores, self.context_radii, columns=self.context_columns)[rows]
         return np.hstack([C, Xs[rows]]) if self.context_with_features else C
 
     def _fit_final(self, C, y):
@@ -1046,7 +1053,7 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
             scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
         if stacked:
-            scores = context_scores(None if grids is not None else points, scores, self.context_radii, W[:, :k], b, grids=grids)
+            scores = context_scores(None if grids is not None else points, scores, self.context_radii, W[:, :k], b, columns=self.context_columns, grids=grids)
             if own is not None:
                 scores += own_term
             clock("context")
@@ -1062,14 +1069,14 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         # meet their weights apart: no standardised copy, no stacked copy of the wide rows
         W = (self.final_coef_ / self.context_scale_).astype(np.float32)
         b = self.final_intercept_ - W @ self.context_mean_
-        return W, b, len(self.classes_) * (1 + len(self.context_radii) + len(COLUMN_RADII))
+        return W, b, len(self.classes_) * (1 + len(self.context_radii) + len(self.context_columns))
 
     def _decision_by_stages(self, points, point_features, timings):
         scores, Xs = self.local_scores(points, point_features=point_features, timings=timings)
         if not self.serves_stacked:
             return scores
         clock = _Clock(timings)
-        ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii)
+        ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii, columns=self.context_columns)
         W, b, k = self._final_weights()
         out = ctx @ W[:, :k].T + b
         if self.context_with_features:

@@ -63,8 +63,9 @@ def new_encoding(params: dict, point_features: np.ndarray, n_classes: int) -> di
 def estimator_for(params: dict) -> StackedLSHClassifier:
     """A fresh estimator of ``params`` that a fleet can learn (stacked linear SVMs), checked."""
     params = dict(params)
-    if isinstance(params.get("context_radii"), list):
-        params["context_radii"] = tuple(params["context_radii"])
+    for name in ("context_radii", "context_columns"):
+        if isinstance(params.get(name), list):
+            params[name] = tuple(params[name])
     try:
         model = StackedLSHClassifier(**params)
         model.validate_params()

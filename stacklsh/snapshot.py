@@ -65,8 +65,9 @@ def model_from_bytes(data: bytes):
         raise SnapshotError(f"snapshot version {doc.get('version')!r} is newer than this reader ({VERSION})")
     try:
         params = dict(doc["params"])
-        if isinstance(params.get("context_radii"), list):
-            params["context_radii"] = tuple(params["context_radii"])
+        for name in ("context_radii", "context_columns"):
+            if isinstance(params.get(name), list):
+                params[name] = tuple(params[name])
         model = StackedLSHClassifier(**params)
         model.validate_params()
         try:

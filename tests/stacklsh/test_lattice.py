@@ -8,6 +8,7 @@ from stacklsh.configs import BEST, FLEET, PAPER
 from stacklsh.features import FeatureConfig, compute_features, feature_reach
 from stacklsh.grid import build_grid, cell_units, grid_ladder, lattice_unit, quantise
 from stacklsh.model import StackedLSHClassifier
+from stacklsh.snapshot import load_model, save_model
 from stacklsh.synthetic import street_scene
 
 
@@ -49,6 +50,26 @@ def test_the_lattice_unit_and_reach_of_the_named_configurations():
     assert StackedLSHClassifier(features="paper", stacked=False).lattice_unit == 0.25
     # the reach follows the configuration: a 1 m coarse image per 40 cm voxel reaches 1 + 0.8 sqrt 2
     assert feature_reach(FeatureConfig(spins=FeatureConfig.compact().spins)) == pytest.approx(1 + 0.8 * np.sqrt(2))
+
+
+def test_context_columns_are_a_parameter_and_may_be_left_out(tmp_path):
+    points, labels = street_scene(6_000, seed=3)
+    with pytest.raises(ValueError, match=r"context column half-width 0.3333 m: its voxels"):
+        StackedLSHClassifier(context_columns=(0.3333,)).validate_params()
+    with pytest.raises(ValueError, match="a context_columns entry must be a finite number > 0"):
+        StackedLSHClassifier(context_columns=(-1.0,)).validate_params()
+    without = StackedLSHClassifier(bits=3, folds=2, context_columns=()).fit(points, labels)
+    with_them = StackedLSHClassifier(bits=3, folds=2).fit(points, labels)
+    n_classes = len(without.classes_)
+    # own scores and a share block per cube; the columns add a block each
+    assert without.final_coef_.shape[1] == n_classes * (1 + 4) and with_them.final_coef_.shape[1] == n_classes * (1 + 4 + 4)
+    assert (without.predict(points) != with_them.predict(points)).any()
+    save_model(without, tmp_path / "m.slh")
+    loaded = load_model(tmp_path / "m.slh")
+    assert loaded.context_columns == () and np.array_equal(loaded.predict(points), without.predict(points))
+    # the reach and the lattice come from the cubes alone: 4 m cubes reach as far as 4 m columns
+    assert without.reach == with_them.reach and without.lattice_unit == with_them.lattice_unit
+    assert StackedLSHClassifier(context_radii=(0.5,), context_columns=()).reach < StackedLSHClassifier(context_radii=(0.5,)).reach
 
 
 def test_context_radii_off_the_lattice_are_refused():
