@@ -344,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "train", help="train the best configuration on labelled files, or on Oakland's training set",
-        description="Train the best configuration (stacked LSH SVM, extended features) and save it as a snapshot. "
+        description="Train the best configuration (stacked LSH SVM, compact features) and save it as a snapshot. "
         "Inputs are labelled files or folders (every labelled file directly in a folder, sorted): .las/.laz (the "
         "classification field), .ply (a vertex property label, classification or class), .pcd (a field label, "
         "classification or class), .npy (X.npy: points (N, 3); X.labels.npy beside it: one integer code per point) "
@@ -358,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders, or `oakland` for the benchmark's training set")
     p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
     p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored); default: the classes of the codes present")
-    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: extended)")
+    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: compact)")
     p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
     p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
     p.add_argument("--tile-points", type=int, default=400_000, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: %(default)s)")

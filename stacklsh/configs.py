@@ -5,9 +5,11 @@ A method of the paper's Table 1 is one configuration of :class:`StackedLSHClassi
 configurations pick what each part of the product runs:
 
 - :data:`PAPER`: the paper's best row (stacked LSH-8 SVM over its 16 x 16 spin images).
-- :data:`BEST`: the tuned batch model, what ``stacklsh train oakland`` trains (extended features).
-- :data:`FLEET`: what a fresh fleet learns (compact features: the extended set without its
-  0.5 m spin image, which a fleet on two cores can label and learn at sensor rate).
+- :data:`BEST`: the tuned batch model, what ``stacklsh train`` trains (compact features: the
+  extended set without its 0.5 m spin image; the fine image fits the training street and
+  carries worst to the rest of the city, docs/BENCHMARKS.md "Across the city").
+- :data:`FLEET`: what a fresh fleet learns: the same configuration, which a fleet on two
+  cores can label and learn at sensor rate.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ class Config:
 #: the paper's best row of Table 1
 PAPER = Config("stacked-lsh-svm", 8, "paper")
 #: the tuned batch model (``stacklsh train oakland``)
-BEST = Config("stacked-lsh-svm", 8, "extended")
+BEST = Config("stacked-lsh-svm", 8, "compact")
 #: what a fresh fleet learns (``stacklsh up``)
 FLEET = Config("stacked-lsh-svm", 8, "compact")
 

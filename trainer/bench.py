@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=None, help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--model", help="a model snapshot (default: train the best configuration)")
     parser.add_argument("--out", default="bench.json", help="JSON figures (default: %(default)s)")
-    parser.add_argument("--features", choices=FEATURE_SETS, default="extended",
+    parser.add_argument("--features", choices=FEATURE_SETS, default="compact",
                         help="feature set of the trained model, when no --model (default: %(default)s)")
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
     args = parser.parse_args(argv)

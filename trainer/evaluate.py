@@ -78,7 +78,7 @@ PAPER_Z_ROWS = tuple(
 #: every row ``stacklsh eval oakland`` runs, in the order it prints them
 #: The paper's future work: the best row with b and h chosen by held-out information gain
 #: on the training cloud (``bits="auto"``, ``hamming_radius="auto"``).
-AUTO_ROWS = (Row("stacked-lsh-svm", "auto", None, "Stacked LSH SVM (b and h by information gain)", "extended"),)
+AUTO_ROWS = (Row("stacked-lsh-svm", "auto", None, "Stacked LSH SVM (b and h by information gain)", "compact"),)
 
 ALL_ROWS = PAPER_ROWS + PAPER_Z_ROWS + EXTENDED_ROWS + COMPACT_ROWS + AUTO_ROWS
 
