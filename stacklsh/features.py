@@ -42,9 +42,9 @@ Eigen and height features (the extended configuration)
 
 The compact set
     The extended set without its 0.5 m spin image: the 1 m image and the eigen features, 124
-    a point against 380. Nearly as accurate on Oakland's test cloud, less so on
-    the rest of the city; about a third of the extended set's work to learn a point, and
-    two thirds to label one.
+    a point against 380. As accurate on Oakland's test cloud, more so on the rest of the
+    city (the fine image learns the training street): BEST's set and FLEET's. About a third
+    of the extended set's work to learn a point, and two thirds to label one.
 
 The lattice (revision 2 of "paper", "paper-z" and "compact", revision 3 of "extended")
     Every feature is computed from the cloud's coordinates in lattice quanta of 1/3000 m
