@@ -814,15 +814,21 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         doc["id"] = encoding_id(doc)
         return doc
 
+    @staticmethod
+    def params_from_doc(params: dict) -> dict:
+        """Parameters as a snapshot or an encoding stores them (msgpack gives tuples back as
+        lists) as the constructor takes them: a copy, the neighbourhood half-widths tuples."""
+        params = dict(params)
+        for name in ("context_radii", "context_columns"):
+            if isinstance(params.get(name), list):
+                params[name] = tuple(params[name])
+        return params
+
     @classmethod
     def from_encoding(cls, encoding: dict) -> StackedLSHClassifier:
         """A model that computes the features and codes of ``encoding`` (it labels clouds once
         :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
-        params = dict(encoding["params"])
-        for name in ("context_radii", "context_columns"):
-            if isinstance(params.get(name), list):
-                params[name] = tuple(params[name])
-        model = cls(**params)
+        model = cls(**cls.params_from_doc(encoding["params"]))
         model.validate_params()
         model.classes_ = np.arange(encoding["n_classes"])
         model.n_features_in_ = 3

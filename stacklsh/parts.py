@@ -62,10 +62,7 @@ def new_encoding(params: dict, point_features: np.ndarray, n_classes: int) -> di
 
 def estimator_for(params: dict) -> StackedLSHClassifier:
     """A fresh estimator of ``params`` that a fleet can learn (stacked linear SVMs), checked."""
-    params = dict(params)
-    for name in ("context_radii", "context_columns"):
-        if isinstance(params.get(name), list):
-            params[name] = tuple(params[name])
+    params = StackedLSHClassifier.params_from_doc(params)
     try:
         model = StackedLSHClassifier(**params)
         model.validate_params()

@@ -64,11 +64,7 @@ def model_from_bytes(data: bytes):
     if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
         raise SnapshotError(f"snapshot version {doc.get('version')!r} is newer than this reader ({VERSION})")
     try:
-        params = dict(doc["params"])
-        for name in ("context_radii", "context_columns"):
-            if isinstance(params.get(name), list):
-                params[name] = tuple(params[name])
-        model = StackedLSHClassifier(**params)
+        model = StackedLSHClassifier(**StackedLSHClassifier.params_from_doc(doc["params"]))
         model.validate_params()
         try:
             check_revision(model.features, doc.get("feature_revision", 1))  # snapshots before revisions: 1

@@ -21,7 +21,7 @@ from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
 from trainer.files import LabelledFiles, check_read, expand_inputs, label_codes, note, unread_note
 from trainer.metrics import scores
-from trainer.train import _Steps, fit_model
+from trainer.train import Steps, fit_model, fit_step_count
 
 #: labelled points each leave-one-cloud-out fit learns from at most, by default (``--loco-max-points``)
 DEFAULT_LOCO_MAX_POINTS = 100_000
@@ -239,9 +239,8 @@ def leave_one_out(clouds, scored, cache: FeatureCache, *, config: Config = BEST,
     for held in scored:
         trained_on = [p for p in names if p != held]
         model = config.estimator()
-        passes = 2 if model.stacked else 1
-        with tqdm(total=len(trained_on) * passes + passes + 1, desc=f"leave out {held}", unit="step", disable=not progress) as bar:
-            steps = _Steps(bar)
+        with tqdm(total=fit_step_count(model, len(trained_on)) + 1, desc=f"leave out {held}", unit="step", disable=not progress) as bar:
+            steps = Steps(bar)
             fit_clouds = [(clouds[p].points, clouds[p].labels, cache.get(clouds[p], features)[0]) for p in trained_on]
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -410,6 +409,20 @@ def best_row(report: dict) -> dict | None:
     return next((r for r in report["rows"] if all(r[k] == best[k] for k in ("method", "bits", "features"))), None)
 
 
+def _an_only_scores(row: dict | None, part: str) -> dict | None:
+    """The scores of the best row (trained on an alone) for a part a leave-one-out row left
+    out: am's are the row's own, "pooled" its wider scores, a wider part its ``per_cloud``
+    entry; None where the report lacks them."""
+    if row is None:
+        return None
+    if part == "am":
+        return row
+    wide = row.get("wider")
+    if wide is None:
+        return None
+    return wide if part == "pooled" else wide.get("per_cloud", {}).get(part)
+
+
 def _class_heads(classes) -> list[str]:
     return [f"{c} {m}" for c in classes for m in ("R", "P")]
 
@@ -449,16 +462,6 @@ def format_loco_table(report: dict) -> str:
         return ""
     row = best_row(report)
 
-    def an_only(part):
-        if row is None:
-            return None
-        if part == "am":
-            return row
-        wide = row.get("wider")
-        if wide is None:
-            return None
-        return wide if part == "pooled" else wide.get("per_cloud", {}).get(part)
-
     def num(s, key):
         return f"{s[key]:.3f}" if s is not None else "-"
 
@@ -474,7 +477,7 @@ def format_loco_table(report: dict) -> str:
     if loco.get("pooled_wider") is not None:
         entries.append(("pooled", loco["pooled_wider"]))
     for part, s in entries:
-        base = an_only(part)
+        base = _an_only_scores(row, part)
         learned = f"{s['points_learned']:,}" if "points_learned" in s else ""
         fit = f"{s['fit_seconds']:.1f}" if "fit_seconds" in s else ""
         lines.append(f"{part:<{width}} {num(base, 'overall_accuracy'):>7} {num(s, 'overall_accuracy'):>7} "
@@ -582,10 +585,7 @@ def write_plots(report: dict, out_dir) -> list[Path]:
         row = best_row(report)
         parts = list(loco["clouds"]) + (["pooled"] if loco.get("pooled_wider") is not None else [])
         mine = [loco["pooled_wider"] if p == "pooled" else loco["clouds"][p] for p in parts]
-        base = []
-        for p in parts:
-            wide = (row or {}).get("wider") or {}
-            base.append(row if p == "am" else wide if p == "pooled" else wide.get("per_cloud", {}).get(p))
+        base = [_an_only_scores(row, p) for p in parts]
         fig, axes = plt.subplots(1, 2, figsize=(11, 4))
         x = np.arange(len(parts))
         for ax, key, name in zip(axes, ("overall_accuracy", "mean_f1"), ("overall accuracy", "mean F1")):

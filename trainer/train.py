@@ -32,7 +32,7 @@ def best_estimator(table: ClassTable, *, features: str | None = None, bits: int 
     return model
 
 
-class _Steps:
+class Steps:
     """A tqdm bar that shows the step going on; each step started completes the one before."""
 
     def __init__(self, bar):
@@ -50,7 +50,7 @@ class _Steps:
         self.started = False
 
 
-def fit_model(model: StackedLSHClassifier, clouds, names, steps: _Steps, *, max_points: int | None = DEFAULT_MAX_POINTS) -> float:
+def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS) -> float:
     """Fit ``model`` on ``clouds`` (see ``fit_clouds``; ``names`` name them in the bar); the
     seconds it took."""
 
@@ -64,8 +64,11 @@ def fit_model(model: StackedLSHClassifier, clouds, names, steps: _Steps, *, max_
     return time.perf_counter() - t0
 
 
-def _passes(model: StackedLSHClassifier) -> int:
-    return 2 if model.stacked else 1
+def fit_step_count(model: StackedLSHClassifier, n_clouds: int) -> int:
+    """The steps :func:`fit_model` shows for ``n_clouds`` clouds: a pass over each cloud (two
+    when stacked), then the local learners (and the final classifier)."""
+    passes = 2 if model.stacked else 1
+    return n_clouds * passes + passes
 
 
 def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
@@ -98,7 +101,7 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, max_poin
     files = LabelledFiles(paths, tile_points=tile_points)
     names = [p.name for p in paths]
     with tqdm(total=len(paths), desc="reading", unit="file", disable=not progress) as bar:
-        steps = _Steps(bar)
+        steps = Steps(bar)
         scans = files.scan(lambda i: steps.start(names[i]))
         steps.finish()
     table = training_table(scans, classes)
@@ -114,9 +117,9 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, max_poin
     with files:
         files.split(model.reach, progress=progress)  # large LAS/LAZ files: tiles with the model's halo
         clouds = [files.name(j) for j in range(len(files))]
-        total = len(clouds) * _passes(model) + (2 if model.stacked else 1) + 1
+        total = fit_step_count(model, len(clouds)) + 1
         with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
-            steps = _Steps(bar)
+            steps = Steps(bar)
             fit_seconds = fit_model(model, files, clouds, steps, max_points=max_points)
             steps.start(f"writing {Path(out).name}")
             save_model(model, out)
@@ -129,9 +132,9 @@ def train_oakland(data_dir, out, *, features=None, bits=None, max_points=DEFAULT
     points), write it to ``out`` and score it on the test cloud (part3_am); the summary of
     :func:`train_files` with ``test``, the test cloud's scores."""
     model = best_estimator(OAKLAND_TABLE, features=features, bits=bits)
-    total = 1 + _passes(model) + (2 if model.stacked else 1) + 1 + 2
+    total = 1 + fit_step_count(model, 1) + 1 + 2
     with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
-        steps = _Steps(bar)
+        steps = Steps(bar)
         steps.start("reading the training cloud")
         train = oakland.load_train(data_dir)
         fit_seconds = fit_model(model, [(train.points, train.labels)], [train.name], steps, max_points=max_points)
