@@ -56,7 +56,7 @@ def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_p
 
     def on_step(step, index):
         where = f" of {names[index]} ({index + 1}/{len(names)})" if index is not None else ""
-        steps.start({"features": "features", "local": "fitting the local learners", "context": "context",
+        steps.start({"features": "features", "choose": "choosing b and h by information gain", "local": "fitting the local learners", "context": "context",
                      "final": "fitting the final classifier"}[step] + where)
 
     t0 = time.perf_counter()
@@ -66,16 +66,17 @@ def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_p
 
 def fit_step_count(model: StackedLSHClassifier, n_clouds: int) -> int:
     """The steps :func:`fit_model` shows for ``n_clouds`` clouds: a pass over each cloud (two
-    when stacked), then the local learners (and the final classifier)."""
+    when stacked), the choice of an "auto" bits or radius, then the local learners (and the
+    final classifier)."""
     passes = 2 if model.stacked else 1
-    return n_clouds * passes + passes
+    return n_clouds * passes + passes + (1 if "auto" in (model.bits, model.hamming_radius) else 0)
 
 
 def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
     table = model.classes_table()
     learned = model.class_counts_
     return {
-        "model": str(out), "bytes": Path(out).stat().st_size, "method": BEST.method, "bits": model.bits,
+        "model": str(out), "bytes": Path(out).stat().st_size, "method": BEST.method, "bits": model.bits_,
         "features": model.features, "fit_seconds": round(fit_seconds, 2), "files": list(names), "points": int(n_points),
         "classes": [
             {"index": i, "name": spec.name, "reads": list(spec.reads), "writes": spec.writes,

@@ -145,3 +145,25 @@ def test_train_and_eval_files_through_the_trainer(tmp_path, asprs_street):
     assert {"precision", "recall", "f1", "iou", "support"} <= set(report["pooled"]["per_class"]["building"])
     json.dumps(report)  # plain data
     assert [p.name for p in write_plots(report, tmp_path / "plots")] == ["confusion.png", "confusion_b.las.png", "confusion_a.las.png"]
+
+
+@pytest.mark.parametrize("stacked", [False, True])
+def test_fit_model_shows_every_step_of_an_auto_fit(stacked):
+    import io
+
+    from tqdm import tqdm
+
+    from stacklsh.model import StackedLSHClassifier
+    from stacklsh.synthetic import street_scene
+    from trainer.train import Steps, fit_model, fit_step_count
+
+    points, labels = street_scene(4_000, seed=5)
+    model = StackedLSHClassifier(bits="auto", hamming_radius=1, local="majority", folds=2, stacked=stacked)
+    total = fit_step_count(model, 1)
+    assert total == fit_step_count(StackedLSHClassifier(bits=4, stacked=stacked), 1) + 1  # the choice is a step
+    with tqdm(total=total, file=io.StringIO()) as bar:
+        steps = Steps(bar)
+        fit_model(model, [(points, labels)], ["scene"], steps)
+        steps.finish()
+        assert bar.n == total
+    assert model.bits_ in range(2, 13)
