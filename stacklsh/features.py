@@ -193,6 +193,40 @@ def feature_names(config: FeatureConfig) -> list[str]:
     return names
 
 
+#: Slack on every bound of :func:`feature_bounds`, for the rounding of float32 features.
+BOUND_SLACK = 1e-3
+
+
+def feature_bounds(config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The least and greatest value each feature of ``config`` can take, by construction,
+    whatever the cloud (float64 arrays in :func:`feature_names` order, with
+    :data:`BOUND_SLACK` of room): spin image cells are shares (0..1); eigenvalue ratios and
+    verticalities 0..1, omnivariance and change of curvature up to 1/3, eigen-entropy up to
+    ln 3; heights within a block of three voxels of ``2 s / 3`` lie within two scales; the
+    spread of a block is at most its width, and at least the floor of its eigenvalues
+    (1e-12 m^2 each). Column heights, in metres, are bounded by nothing but the cloud. A
+    feature row outside them was not computed by this code: the learners refuse it.
+
+    Examples
+    --------
+    >>> lo, hi = feature_bounds(FeatureConfig.compact())
+    >>> len(lo) == len(feature_names(FeatureConfig.compact())), float(hi[0])
+    (True, 1.001)
+    """
+    low, high = [], []
+    for s in config.spins:
+        low += [0.0] * s.bins**2
+        high += [1.0] * s.bins**2
+    for scale in config.eigen_scales:
+        spread_floor = 0.5 * np.log(3e-12) - np.log(scale)
+        low += [0, 0, 0, 0, 0, 0, 0, 0, -2, 0, 0, spread_floor]
+        high += [1, 1, 1, 1 / 3, np.log(3), 1 / 3, 1, 1, 2, 2, 2, 0.5 * np.log(3)]
+    for _ in config.column_cells:
+        low += [0.0, 0.0]
+        high += [np.inf, np.inf]
+    return np.asarray(low, np.float64) - BOUND_SLACK, np.asarray(high, np.float64) + BOUND_SLACK
+
+
 @dataclass(frozen=True)
 class FeatureReport:
     """What feature computation met: points whose spin support held too few neighbours."""

@@ -31,11 +31,64 @@ from dataclasses import dataclass
 import numpy as np
 
 from stacklsh.arrays import all_finite
+from stacklsh.features import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import LinearTable
 from stacklsh.sgd import fold_moments, single_learner_pass
 
 #: the arrays of an encoding that its id digests, beside its parameters
 ENCODING_ARRAYS = ("feature_mean", "feature_scale", "hyperplanes", "masks")
+
+#: The greatest local score a context row may carry. A linear learner's score of features
+#: within their bounds stays in the tens (Oakland: below 40); rows past this were not made
+#: by a model.
+SCORE_BOUND = 1e4
+
+
+class RowsRefused(ValueError):
+    """Rows that a learner will not learn; ``reason`` labels the refusal in the metrics
+    (width, labels, folds, code, nan, out_of_range)."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def row_bounds(encoding: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of a training row of ``encoding`` (float32, one per feature): the bounds
+    every feature of its set has by construction (:func:`~stacklsh.features.feature_bounds`),
+    standardised by its scaling."""
+    lo, hi = feature_bounds(FeatureConfig.named(encoding["params"]["features"]))
+    mean, scale = np.asarray(encoding["feature_mean"], np.float64), np.asarray(encoding["feature_scale"], np.float64)
+    return ((lo - mean) / scale).astype(np.float32), ((hi - mean) / scale).astype(np.float32)
+
+
+def context_row_bounds(encoding: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of a context row of ``encoding``, in the order of the estimator's context
+    rows: the point's local scores (within :data:`SCORE_BOUND`), the label shares of each
+    cube and column (0..1), then, with ``context_with_features``, the point's row
+    (:func:`row_bounds`)."""
+    params, c = encoding["params"], encoding["n_classes"]
+    blocks = len(params["context_radii"]) + len(params["context_columns"])
+    lo = [np.full(c, -SCORE_BOUND), np.full(c * blocks, -BOUND_SLACK)]
+    hi = [np.full(c, SCORE_BOUND), np.full(c * blocks, 1.0 + BOUND_SLACK)]
+    if params.get("context_with_features"):
+        flo, fhi = row_bounds(encoding)
+        lo.append(flo)
+        hi.append(fhi)
+    return np.concatenate(lo).astype(np.float32), np.concatenate(hi).astype(np.float32)
+
+
+def check_within(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str) -> None:
+    """:class:`RowsRefused` unless every value of rows ``X`` is finite and within ``lo`` .. ``hi``."""
+    if X.ndim != 2 or X.shape[1] != len(lo):
+        raise RowsRefused("width", f"{what} must be n x {len(lo)}, got {list(X.shape)}")
+    if not all_finite(X):
+        raise RowsRefused("nan", f"{what} hold NaN or infinite values")
+    outside = ~((X >= lo) & (X <= hi)).all(axis=1)
+    if outside.any():
+        j = int(np.flatnonzero(((X < lo) | (X > hi)).any(axis=0))[0])
+        raise RowsRefused("out_of_range", f"{int(outside.sum())} of {len(X)} {what} lie outside what the features can be "
+                          f"(column {j}: {lo[j]:.4g} .. {hi[j]:.4g})")
 
 
 def encoding_id(doc: dict) -> int:
@@ -106,6 +159,7 @@ class CodeLearners:
         self.points_learned = 0
         self.version = 0
         self.updates = 0
+        self._bounds = None  # row_bounds, made when first needed
 
     @property
     def owns_global(self) -> bool:
@@ -117,21 +171,32 @@ class CodeLearners:
             return True
         return bool((self.slot_of_code[(code ^ self.masks) & (len(self.slot_of_code) - 1)] > 0).any())
 
-    def learn(self, codes, X: np.ndarray, y: np.ndarray, folds: np.ndarray) -> int:
-        """One SGD pass over labelled rows of own codes ``codes`` (one per row, or one for
-        all); returns the learner updates made. Rows of many clouds may learn in one call."""
+    def check(self, codes, X: np.ndarray, y: np.ndarray, folds: np.ndarray) -> np.ndarray:
+        """:class:`RowsRefused` unless labelled rows of own codes ``codes`` (one per row, or
+        one for all) are rows of this encoding: n x features, finite and within
+        :func:`row_bounds`, labels below its class count, folds below its fold count, codes
+        in range. Returns the codes, one per row."""
         n_codes = len(self.slot_of_code)
         codes = np.broadcast_to(np.asarray(codes, np.int64), (len(y),))
         if len(codes) and (codes.min() < 0 or codes.max() >= n_codes):
-            raise ValueError(f"codes must lie in 0..{n_codes - 1}")
-        d, c = self.encoding["n_point_features"], self.encoding["n_classes"]
-        n_folds = self.encoding["params"]["folds"]
-        if X.ndim != 2 or X.shape[1] != d or len(y) != len(X) or len(folds) != len(X):
-            raise ValueError(f"rows must be n x {d} with n labels and n folds")
-        if len(y) and (y.max() >= c or y.min() < 0 or folds.max() >= n_folds or folds.min() < 0):
-            raise ValueError(f"labels must be in 0..{c - 1} and folds in 0..{n_folds - 1}")
-        if not all_finite(X):
-            raise ValueError("rows hold NaN or infinite values")
+            raise RowsRefused("code", f"codes must lie in 0..{n_codes - 1}")
+        c, n_folds = self.encoding["n_classes"], self.encoding["params"]["folds"]
+        if len(y) != len(X) or len(folds) != len(X):
+            raise RowsRefused("width", f"{len(X)} rows with {len(y)} labels and {len(folds)} folds")
+        if len(y) and (y.max() >= c or y.min() < 0):
+            raise RowsRefused("labels", f"labels must be class indices in 0..{c - 1}")
+        if len(y) and (folds.max() >= n_folds or folds.min() < 0):
+            raise RowsRefused("folds", f"folds must be in 0..{n_folds - 1}")
+        if self._bounds is None:
+            self._bounds = row_bounds(self.encoding)
+        check_within(X, *self._bounds, "rows")
+        return codes
+
+    def learn(self, codes, X: np.ndarray, y: np.ndarray, folds: np.ndarray) -> int:
+        """One SGD pass over labelled rows of own codes ``codes`` (one per row, or one for
+        all); returns the learner updates made. Rows of many clouds may learn in one call.
+        Rows that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing."""
+        codes = self.check(codes, X, y, folds)
         before = int(self.table.n_seen_.sum())
         self.table.partial_fit(
             np.ascontiguousarray(X, np.float32), np.asarray(y, np.int64), np.asarray(folds, np.int64), np.ascontiguousarray(codes),
@@ -233,22 +298,31 @@ class ContextLearner:
         self.moments: np.ndarray | None = None
         self.rows_learned = 0
         self.version = 0
+        self._bounds = None  # context_row_bounds, made when first needed
+
+    def check(self, rows: np.ndarray, y: np.ndarray) -> None:
+        """:class:`RowsRefused` unless ``rows`` are context rows of this encoding (n x its
+        width, within :func:`context_row_bounds`) with ``y`` class indices below its count."""
+        c = self.encoding["n_classes"]
+        if len(y) != len(rows):
+            raise RowsRefused("width", f"{len(rows)} context rows with {len(y)} labels")
+        if len(y) and (y.max() >= c or y.min() < 0):
+            raise RowsRefused("labels", f"labels must be class indices in 0..{c - 1}")
+        if self._bounds is None:
+            self._bounds = context_row_bounds(self.encoding)
+        check_within(rows, *self._bounds, "context rows")
 
     def learn(self, rows: np.ndarray, y: np.ndarray, *, overwrite: bool = False) -> None:
         """One SGD pass over context ``rows`` and their labels ``y``. ``overwrite``: the rows
-        (float32, writable) may be standardised in place, saving a copy of the batch."""
+        (float32, writable) may be standardised in place, saving a copy of the batch. Rows
+        that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing."""
+        self.check(rows, y)
         c = self.encoding["n_classes"]
-        if rows.ndim != 2 or len(y) != len(rows) or (len(y) and (y.max() >= c or y.min() < 0)):
-            raise ValueError(f"context rows must be n x k with n labels below {c}")
-        if not all_finite(rows):
-            raise ValueError("context rows hold NaN or infinite values")
         if self.state is None:
             k = rows.shape[1]
             zeros = np.zeros((c, k), np.float32)
             self.state = {"coef": zeros, "intercept": np.zeros(c, np.float32), "sgd_coef": zeros.copy(), "sgd_intercept": np.zeros(c, np.float32), "steps": 0}
             self.moments = np.zeros((3, k))
-        elif rows.shape[1] != self.moments.shape[1]:
-            raise ValueError(f"context rows of {rows.shape[1]} columns, the stacker has {self.moments.shape[1]}")
         mean, scale = fold_moments(self.moments, rows)
         # in float32 throughout: float64 temporaries of a wide batch cost more than the SGD
         in_place = overwrite and rows.dtype == np.float32 and rows.flags.writeable and rows.flags.c_contiguous

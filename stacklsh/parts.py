@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stacklsh.arrays import all_finite
 from stacklsh.codec import pack, unpack
 from stacklsh.features import check_revision
 from stacklsh.model import StackedLSHClassifier
@@ -50,6 +51,12 @@ def _need(doc, key, kind=None, shape=None):
     elif kind is not None and (not isinstance(v, kind) or isinstance(v, bool)):
         raise SnapshotError(f"{doc.get('part')} part: {key!r} must be {kind.__name__}")
     return v
+
+
+def _finite(doc, *keys):
+    for key in keys:
+        if not all_finite(np.asarray(doc[key])):
+            raise SnapshotError(f"{doc.get('part')} part: {key!r} holds NaN or infinite values")
 
 
 # -- the encoding ---------------------------------------------------------------------------
@@ -96,6 +103,9 @@ def check_encoding(doc: dict) -> dict:
     _need(doc, "masks", "array")
     if not 2 <= doc["n_classes"] <= 255 or d <= 0:
         raise SnapshotError("encoding: n_classes must be 2..255 and n_point_features positive")
+    _finite(doc, "feature_mean", "feature_scale", "hyperplanes")
+    if not (doc["feature_scale"] > 0).all():
+        raise SnapshotError("encoding: feature_scale must be positive")
     if encoding_id(doc) != doc["id"]:
         raise SnapshotError("encoding: id does not match its content")
     return doc
@@ -135,6 +145,9 @@ def check_shard(encoding: dict, doc: dict) -> dict:
     _need(doc, "coef", "array", (n_learners, c, d))
     _need(doc, "intercept", "array", (n_learners, c))
     _need(doc, "n_seen", "array", (n_learners,))
+    _finite(doc, "coef", "intercept")
+    if doc["points_learned"] < 0 or doc["version"] < 0 or (doc["n_seen"] < 0).any():
+        raise SnapshotError("shard part: negative counts")
     return doc
 
 
@@ -157,6 +170,9 @@ def check_context(encoding: dict, doc: dict) -> dict:
     k, c = moments.shape[1], encoding["n_classes"]
     _need(doc, "coef", "array", (c, k))
     _need(doc, "intercept", "array", (c,))
+    _finite(doc, "moments", "coef", "intercept")
+    if doc["rows_learned"] < 0 or doc["version"] < 0:
+        raise SnapshotError("context part: negative counts")
     return doc
 
 

@@ -16,13 +16,34 @@ from worker.bus import Keys, Stats
 log = logging.getLogger(__name__)
 
 
+class PartRefused(SnapshotError):
+    """A part not taken; ``reason`` labels the refusal in the metrics."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+#: encodings kept aside, beside the current one, until parts of theirs arrive
+_KEPT_ENCODINGS = 4
+
+
 class Assembler:
-    """Holds the latest encoding, shard and context parts; :meth:`model` assembles them."""
+    """Holds the latest encoding, shard and context parts; :meth:`model` assembles them.
+
+    What it takes is checked: a part must come on its own key (``model/shard/{i}`` for shard
+    i, ``model/context``, ``model/encoding``), be consistent with its encoding, and be newer
+    than the one held (a replay of the same version changes nothing, an older one is
+    refused). A new encoding replaces the current one only once the fleet has learned on it
+    (its shard 0 part arrived), or when the current one cannot label yet: an encoding alone
+    never takes the live model away.
+    """
 
     def __init__(self, keys: Keys, stats: Stats):
         self.keys, self.stats = keys, stats
         self._lock = threading.Lock()
         self.encoding: dict | None = None
+        self._waiting: dict[int, dict] = {}  # encoding id -> encodings not current yet
         self._shards: dict[int, dict[int, dict]] = {}  # encoding id -> shard -> part
         self._context: dict[int, dict] = {}  # encoding id -> part
         self._cached = (None, 0)
@@ -30,50 +51,78 @@ class Assembler:
         self.updated = 0.0  # when a part last arrived
 
     # -- intake -----------------------------------------------------------------------------
-    def offer(self, payload: bytes) -> bool:
-        """Take one part (raw bytes from the bus); a bad one is counted and dropped."""
+    def offer(self, payload: bytes, key: str | None = None) -> bool:
+        """Take one part (raw bytes from the bus, and the key it came on); a bad one is
+        counted and dropped."""
+        if key == self.keys.model("bootstrap"):
+            return False  # a whole model for the learners, not a part
         try:
             doc = parts.unpack_part(payload)
+            if key is not None:
+                self._check_key(doc, key)
             with self._lock:
                 self._take(doc)
             return True
         except SnapshotError as exc:
-            self.stats.reject("model", "bad_part")
+            self.stats.reject("model", getattr(exc, "reason", "bad_part"))
             log.warning("dropped a model part: %s", exc)
             return False
+
+    def _check_key(self, doc: dict, key: str) -> None:
+        kind = doc["part"]
+        own = self.keys.model(f"shard/{doc.get('shard')}" if kind == "shard" else kind)
+        if key != own:
+            raise PartRefused("wrong_key", f"a {kind} part on {key}: its key is {own}")
 
     def _take(self, doc: dict) -> None:
         kind = doc["part"]
         if kind == "encoding":
-            doc = parts.check_encoding(doc)
-            if self.encoding is None or self.encoding["id"] != doc["id"]:
-                if self.encoding is not None:
-                    log.info("the fleet's encoding changed (%x -> %x)", self.encoding["id"], doc["id"])
-                self.encoding = doc
-                self._dirty = True
+            self._take_encoding(parts.check_encoding(doc))
             return
-        enc = doc.get("encoding")
-        if not isinstance(enc, int):
+        enc_id = doc.get("encoding")
+        if not isinstance(enc_id, int):
             raise SnapshotError(f"{kind} part without an encoding id")
-        if self.encoding is not None and enc == self.encoding["id"]:
-            if kind == "shard":
-                parts.check_shard(self.encoding, doc)
-            else:
-                parts.check_context(self.encoding, doc)
-        store = self._shards.setdefault(enc, {}) if kind == "shard" else self._context
-        key = doc.get("shard") if kind == "shard" else enc
+        enc = self.encoding if self.encoding is not None and self.encoding["id"] == enc_id else self._waiting.get(enc_id)
+        if enc is not None:
+            (parts.check_shard if kind == "shard" else parts.check_context)(enc, doc)
+        store = self._shards.setdefault(enc_id, {}) if kind == "shard" else self._context
+        key = doc.get("shard") if kind == "shard" else enc_id
         old = store.get(key)
-        if old is None or doc["version"] >= old["version"]:
-            store[key] = doc
+        if old is not None and doc["version"] <= old["version"]:
+            if doc["version"] < old["version"]:
+                raise PartRefused("stale", f"{kind} part version {doc['version']}: version {old['version']} is held")
+            return  # the same version again: nothing new
+        store[key] = doc
+        self.updated = time.time()
+        if enc_id in self._waiting and kind == "shard" and key == 0:
+            self._switch(self._waiting.pop(enc_id))
+        if self.encoding is not None and enc_id == self.encoding["id"]:
             self._dirty = True
-            self.updated = time.time()
-        if len(self._shards) > 4:  # parts of long-gone encodings
-            for stale in [e for e in self._shards if self.encoding is None or e != self.encoding["id"]][:-2]:
-                del self._shards[stale]
+        for stale in [e for e in self._shards if e != enc_id and (self.encoding is None or e != self.encoding["id"])][:-_KEPT_ENCODINGS]:
+            del self._shards[stale]
+            self._context.pop(stale, None)
+
+    def _take_encoding(self, doc: dict) -> None:
+        if self.encoding is not None and self.encoding["id"] == doc["id"]:
+            return
+        if self.encoding is None or 0 not in self._shards.get(self.encoding["id"], {}) or 0 in self._shards.get(doc["id"], {}):
+            self._switch(doc)  # the current one cannot label, or the fleet has learned on the new one
+            return
+        self._waiting[doc["id"]] = doc
+        while len(self._waiting) > _KEPT_ENCODINGS:
+            self._waiting.pop(next(iter(self._waiting)))
+        log.info("encoding %x waits for parts learned on it; %x labels meanwhile", doc["id"], self.encoding["id"])
+
+    def _switch(self, doc: dict) -> None:
+        if self.encoding is not None:
+            log.info("the fleet's encoding changed (%x -> %x)", self.encoding["id"], doc["id"])
+        self.encoding = doc
+        self._waiting.pop(doc["id"], None)
+        self._dirty = True
 
     def subscribe(self, session: zenoh.Session):
         """Subscribe to the parts and ask the fleet for the current ones (late joiner)."""
-        sub = session.declare_subscriber(self.keys.model("**"), lambda s: self.offer(s.payload.to_bytes()))
+        sub = session.declare_subscriber(self.keys.model("**"), lambda s: self.offer(s.payload.to_bytes(), str(s.key_expr)))
         self.query(session)
         return sub
 
@@ -81,7 +130,7 @@ class Assembler:
         n = 0
         for reply in session.get(self.keys.model("**"), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
-                n += self.offer(reply.ok.payload.to_bytes())
+                n += self.offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
         return n
 
     # -- the model ----------------------------------------------------------------------------

@@ -127,8 +127,10 @@ class Hasher:
     def _on_train(self, sample) -> None:
         try:
             cloud = decode_cloud(sample.payload.to_bytes(), require_labels=True)
-            if ((cloud.labels != 255) & (cloud.labels >= self.n_classes)).any():
-                raise MessageError("labels", f"labels must be class indices below {self.n_classes} or 255")
+            enc = self.assembler.encoding
+            n_classes = enc["n_classes"] if enc is not None else self.n_classes  # the fleet's table, once it has one
+            if ((cloud.labels != UNLABELLED) & (cloud.labels >= n_classes)).any():
+                raise MessageError("labels", f"labels must be class indices below {n_classes} or {UNLABELLED}")
         except MessageError as exc:
             self.stats.reject("train", exc.reason)
             log.warning("dropped a training cloud on %s: %s", sample.key_expr, exc)
@@ -237,7 +239,7 @@ class Hasher:
         proposal = parts.pack_part(parts.new_encoding(self.params, features, self.n_classes))
         for reply in self.session.get(self.keys.model("encoding"), payload=proposal, timeout=5.0):
             if reply.ok is not None:
-                self.assembler.offer(reply.ok.payload.to_bytes())
+                self.assembler.offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
         return self.assembler.encoding
 
     def learn(self, cloud) -> None:

@@ -26,7 +26,7 @@ import zenoh
 from stacklsh import codec, parts
 from stacklsh.arrays import all_finite
 from stacklsh.io import write_atomic
-from stacklsh.online import CodeLearners, ContextLearner
+from stacklsh.online import CodeLearners, ContextLearner, RowsRefused
 from stacklsh.snapshot import SnapshotError, load_model
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, read_array, unpack
@@ -132,14 +132,23 @@ class Learner:
             self._pending_updates = self.publish_updates  # publish at once
         log.info("adopted a model (encoding %x)", self.encoding["id"])
 
-    def _adopt_encoding(self, encoding: dict) -> None:
+    def _has_learned(self) -> bool:
+        return self.learner is not None and (self.learner.version > 0 or getattr(self.learner, "points_learned", getattr(self.learner, "rows_learned", 0)) > 0)
+
+    def _adopt_encoding(self, encoding: dict) -> bool:
+        """Learn on ``encoding`` from now on, unless this learner has learned on another: what
+        it learned is kept (a new encoding comes with ``stacklsh publish-model``, by
+        ``model/bootstrap``), and the refusal is counted."""
         with self._lock:
             if self.encoding is not None and self.encoding["id"] == encoding["id"]:
-                return
-            if self.encoding is not None:
-                log.warning("the fleet's encoding changed: learning starts again on %x", encoding["id"])
+                return True
+            if self._has_learned():
+                self.stats.reject("model", "encoding_conflict")
+                log.warning("refused encoding %x: this learner has learned on %x", encoding["id"], self.encoding["id"])
+                return False
             self.encoding = encoding
             self.learner = CodeLearners(encoding, self.shard, self.shards) if self.role == "codes" else ContextLearner(encoding)
+            return True
 
     def _save(self, part_doc: dict) -> None:
         if self.state_path is not None:
@@ -148,8 +157,13 @@ class Learner:
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
         s = self.session
+        if self.role == "context" and self.encoding is None:
+            self._ask_encoding()  # before it answers proposals: the shards' encoding wins
         if self.role == "codes":
             self._handles.append(s.declare_subscriber(self.keys.learn("*"), self._on_learn))
+            # a code shard that has learned answers for its encoding too: a context learner
+            # that lost its state takes the fleet's encoding back from the shards
+            self._handles.append(s.declare_queryable(self.keys.model("encoding"), self._on_encoding_query_of_shard))
         else:
             self._handles.append(s.declare_subscriber(self.keys.learn_context, self._on_learn))
             self._handles.append(s.declare_queryable(self.keys.model("encoding"), self._on_encoding_query))
@@ -172,23 +186,32 @@ class Learner:
         return doc
 
     def _ask_encoding(self) -> None:
+        """The fleet's encoding, from the context learner (asked by a code shard) or from the
+        shards that have learned (asked by a context learner without one)."""
         for reply in self.session.get(self.keys.model("encoding"), timeout=2.0):
             if reply.ok is not None:
-                self._on_encoding_payload(reply.ok.payload.to_bytes())
+                self._on_encoding_payload(reply.ok.payload.to_bytes(), asked=True)
 
     def _on_encoding(self, sample) -> None:
         self._on_encoding_payload(sample.payload.to_bytes())
 
-    def _on_encoding_payload(self, payload: bytes) -> None:
+    def _on_encoding_payload(self, payload: bytes, *, asked: bool = False) -> None:
         try:
             enc = parts.check_encoding(parts.unpack_part(payload))
         except SnapshotError as exc:
             self.stats.reject("model", "bad_encoding")
             log.warning("dropped an encoding: %s", exc)
             return
-        if self.role == "context":
-            return  # the context learner is where encodings come from
-        self._adopt_encoding(enc)
+        if self.role == "context" and not asked:
+            return  # the context learner is where encodings come from (its own puts come back)
+        if self._adopt_encoding(enc) and asked and self.role == "context":
+            log.info("took the fleet's encoding %x from its shards", enc["id"])
+
+    def _on_encoding_query_of_shard(self, query) -> None:
+        with self._lock:
+            enc = self.encoding if self._has_learned() else None
+        if enc is not None:
+            query.reply(self.keys.model("encoding"), parts.pack_part(enc))
 
     def _on_encoding_query(self, query) -> None:
         """The authority: adopt the first proposal, answer every query with the adopted one."""
@@ -281,6 +304,29 @@ class Learner:
             size += len(batch[-1][1])
         return batch
 
+    def _checked(self, code, payload: bytes) -> dict:
+        """A learn message decoded and checked against this learner's encoding and model
+        (:class:`MessageError` naming the reason, else the message's map)."""
+        doc = decode_rows(payload, with_folds=self.role == "codes")
+        with self._lock:
+            enc = self.encoding
+        if enc is None and self.role == "codes":
+            self._ask_encoding()
+            with self._lock:
+                enc = self.encoding
+        if enc is None or doc["encoding"] != enc["id"]:
+            raise MessageError("encoding", "rows of another encoding than this learner's" if enc else "no encoding yet")
+        with self._lock:
+            learner = self.learner
+        try:
+            if self.role == "codes":
+                learner.check(code, doc["rows"], doc["labels"], doc["folds"])
+            else:
+                learner.check(doc["rows"], doc["labels"])
+        except RowsRefused as exc:
+            raise MessageError(exc.reason, str(exc)) from None
+        return doc
+
     def _stack_rows(self, blocks: list) -> np.ndarray:
         """The rows of a batch in one float32 array, in a buffer that outlives the batch: a
         fresh array of ~100 MB a batch faults its pages in anew, a stall of a tenth of a second or more."""
@@ -296,26 +342,15 @@ class Learner:
         return X
 
     def _learn(self, batch) -> None:
+        # every message is checked on its own, so one bad message never costs the others of
+        # its batch, and what is refused never reaches the saved state
         docs, codes = [], []
         for code, payload in batch:
             try:
-                doc = decode_rows(payload, with_folds=self.role == "codes")
+                doc = self._checked(code, payload)
             except MessageError as exc:
                 self.stats.reject("learn", exc.reason)
                 log.warning("dropped a learn message: %s", exc)
-                continue
-            with self._lock:
-                enc = self.encoding
-            if enc is None or doc["encoding"] != enc["id"]:
-                if enc is None and self.role == "codes":
-                    self._ask_encoding()
-                    with self._lock:
-                        enc = self.encoding
-                if enc is None or doc["encoding"] != enc["id"]:
-                    self.stats.reject("learn", "encoding")
-                    continue
-            if self.role == "codes" and not 0 <= code < len(self.learner.slot_of_code):
-                self.stats.reject("learn", "bad_key")
                 continue
             docs.append(doc)
             codes.append(code)
@@ -335,9 +370,9 @@ class Learner:
                     self.learner.learn(X, y, overwrite=True)  # X is this batch's own copy
                     made = len(y)
                 self._pending_updates += made
-            except ValueError as exc:  # rows that do not fit this model (width, classes, folds)
+            except ValueError as exc:  # not seen here: every message was checked on its own
                 self.stats.reject("learn", "mismatch")
-                log.warning("dropped %d learn messages: %s", len(docs), exc)
+                log.error("dropped %d checked learn messages: %s", len(docs), exc)
                 return
         rows = int(sum(len(d["labels"]) for d in docs))
         self.stats.add("messages_learned", len(docs))

@@ -12,7 +12,7 @@ import pytest
 from stacklsh import parts
 from stacklsh.classes import UNLABELLED
 from stacklsh.model import StackedLSHClassifier
-from stacklsh.online import CodeLearners, ContextLearner, point_folds
+from stacklsh.online import CodeLearners, ContextLearner, context_row_bounds, point_folds
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
 
@@ -611,7 +611,8 @@ def test_the_context_learner_may_standardise_its_rows_in_place(batch):
     # the learner worker hands over a batch it owns: scaling it in place learns the same
     enc = batch["model"].encoding()
     rng = np.random.default_rng(3)
-    rows, y = rng.normal(2.0, 3.0, (500, 12)).astype(np.float32), rng.integers(0, enc["n_classes"], 500)
+    width = len(context_row_bounds(enc)[0])
+    rows, y = rng.uniform(0.0, 1.0, (500, width)).astype(np.float32), rng.integers(0, enc["n_classes"], 500)
     kept, owned = ContextLearner(enc), ContextLearner(enc)
     untouched, scratch = rows.copy(), rows.copy()
     kept.learn(untouched, y)

@@ -163,7 +163,7 @@ def test_bad_messages_are_counted_and_dropped(fleet):
         trains = sum(v for key, v in h["rejected"].items() if key.startswith("train:"))
         learns = sum(v for key, v in l0["rejected"].items() if key.startswith("learn:"))
         ok = scans >= 5 and trains >= 6 and learns >= 3 and ctx["rejected"].get("learn:not_msgpack", 0) >= 1
-        ok = ok and gw["rejected"].get("model:bad_part", 0) >= 1 and l0["rejected"].get("bootstrap:bad_model", 0) >= 1
+        ok = ok and gw["rejected"].get("model:not_msgpack", 0) >= 1 and l0["rejected"].get("bootstrap:bad_model", 0) >= 1
         return (h, l0, ctx, gw) if ok else None
 
     h, l0, _, _ = c.wait_for(rejected, 30, "the rejections to be counted")

@@ -7,7 +7,7 @@ import pytest
 from stacklsh import parts
 from stacklsh.codec import encode_array
 from stacklsh.model import StackedLSHClassifier
-from stacklsh.online import CodeLearners, ContextLearner
+from stacklsh.online import CodeLearners, ContextLearner, context_row_bounds
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
 from worker.bus import Keys
@@ -107,7 +107,7 @@ def learned():
     shard.learn(rows.codes[train], rows.X[train], labels[train], rows.folds[train])
     shard.version = 3
     ctx = ContextLearner(enc)
-    ctx.learn(np.random.default_rng(0).normal(size=(500, 12)), labels[train][:500])
+    ctx.learn(np.random.default_rng(0).uniform(size=(500, len(context_row_bounds(enc)[0]))), labels[train][:500])
     ctx.version = 2
     return enc, shard, ctx
 
