@@ -106,6 +106,10 @@ def lattice_centre(points: np.ndarray, unit: float = LATTICE_UNIT) -> np.ndarray
     return np.rint(_mean(points) / unit) * unit
 
 
+#: the largest coordinate, in quanta, that :func:`quantise` takes (whole numbers in float64)
+MAX_QUANTA = float(2**52)
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _quantised(points, centre, per_metre):
     out = np.empty(points.shape, dtype=np.float64)
@@ -126,7 +130,12 @@ def quantise(points: np.ndarray, centre=None) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {points.shape}")
     centre = np.zeros(3) if centre is None else np.asarray(centre, dtype=np.float64)
-    return _quantised(points, centre, float(UNITS_PER_METRE))
+    units = _quantised(points, centre, float(UNITS_PER_METRE))
+    # past 2**52 quanta float64 holds no whole numbers, and a voxel index would wrap around
+    # its int64: such a cloud is refused, not gridded into nonsense
+    if len(units) and not np.abs(units).max() < MAX_QUANTA:
+        raise ValueError(f"cloud too large: a coordinate lies over {MAX_QUANTA / UNITS_PER_METRE:.3g} m from the cloud's centre")
+    return units
 
 
 class VoxelGrid(NamedTuple):

@@ -56,7 +56,7 @@ def _need(doc, key, kind=None, shape=None):
 def _finite(doc, *keys):
     for key in keys:
         if not all_finite(np.asarray(doc[key])):
-            raise SnapshotError(f"{doc.get('part')} part: {key!r} holds NaN or infinite values")
+            raise SnapshotError(f"{doc.get('part')} part: {key!r} holds NaN or infinite values", "nan")
 
 
 # -- the encoding ---------------------------------------------------------------------------

@@ -20,8 +20,7 @@ class PartRefused(SnapshotError):
     """A part not taken; ``reason`` labels the refusal in the metrics."""
 
     def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
+        super().__init__(message, reason)
 
 
 #: encodings kept aside, beside the current one, until parts of theirs arrive
@@ -64,7 +63,7 @@ class Assembler:
                 self._take(doc)
             return True
         except SnapshotError as exc:
-            self.stats.reject("model", getattr(exc, "reason", "bad_part"))
+            self.stats.reject("model", "bad_part" if exc.reason == "malformed" else exc.reason)
             log.warning("dropped a model part: %s", exc)
             return False
 
