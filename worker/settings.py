@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from pydantic import BeforeValidator, Field
+from pydantic import AliasChoices, BeforeValidator, Field
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from worker.bus import DEFAULT_PREFIX
@@ -37,7 +37,7 @@ class _Settings(BaseSettings):
 
 class RouterSettings(_Settings):
     listen: Endpoints = Field(default_factory=list, description="endpoints to listen on")
-    config: str | None = Field(default=None, validation_alias="STACKLSH_ROUTER_CONFIG", description="a Zenoh router config (JSON5)")
+    config: str | None = Field(default=None, validation_alias=AliasChoices("STACKLSH_ROUTER_CONFIG", "config"), description="a Zenoh router config (JSON5)")
 
 
 class BusSettings(_Settings):
