@@ -136,13 +136,14 @@ class Presence:
     def __init__(self, session: zenoh.Session, keys: Keys, role: str, ident: str, stats: Stats, extra=None):
         self.role, self.ident, self.stats, self.extra = role, ident, stats, extra
         self._token = session.liveliness().declare_token(keys.alive(role, ident))
-        self._queryable = session.declare_queryable(keys.status(role, ident), self._answer)
+        self.key = keys.status(role, ident)
+        self._queryable = session.declare_queryable(self.key, self._answer)
 
     def _answer(self, query) -> None:
         doc = {"role": self.role, "id": self.ident, "pid": os.getpid(), "host": socket.gethostname(), **self.stats.snapshot()}
         if self.extra is not None:
             doc.update(self.extra())
-        query.reply(query.key_expr, json.dumps(doc))
+        query.reply(self.key, json.dumps(doc))  # its own key, which a closed bus lets it answer on
 
     def close(self) -> None:
         undeclare([self._queryable, self._token])
