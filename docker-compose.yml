@@ -12,6 +12,10 @@
 # arguments of `stacklsh` (the image's ENTRYPOINT). The processes find each other by service
 # name on the compose network: the clients connect to tcp/router:7447, Prometheus scrapes
 # gateway:8000 and <worker>:9100.
+#
+# The bus is closed: the router lets in only the users of deploy/bus/credentials.txt and lets
+# each do only what its role does; every service mounts its role's client config from
+# deploy/bus/. Write that folder first (deploy/README.md): stacklsh bus-credentials deploy/bus
 
 x-stacklsh: &stacklsh
   build: .
@@ -19,8 +23,6 @@ x-stacklsh: &stacklsh
   restart: unless-stopped
   init: true
   stop_grace_period: 20s
-  volumes:
-    - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
   depends_on:
     router:
       condition: service_healthy
@@ -34,8 +36,9 @@ services:
     command: ["router", "--config", "/etc/stacklsh/zenoh/router.json5"]
     volumes:
       - ./deploy/zenoh/router.json5:/etc/stacklsh/zenoh/router.json5:ro
+      - ./deploy/bus/credentials.txt:/etc/stacklsh/bus/credentials.txt:ro
     ports:
-      # for `stacklsh publish-model model.slh --connect tcp/127.0.0.1:7447` from this host
+      # for `stacklsh publish-model model.slh --zenoh-config deploy/bus/operator.json5 --connect tcp/127.0.0.1:7447` from this host
       - "127.0.0.1:7447:7447"
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"]
@@ -46,45 +49,52 @@ services:
 
   learner-0:
     <<: *stacklsh
-    command: ["learner", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
-              "--shard", "0/2", "--state-dir", "/state", "--metrics-port", "9100"]
+    command: ["learner", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
+              "--shard", "0/2", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
-      - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+      - ./deploy/bus/learner.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - learner-0-state:/state
 
   learner-1:
     <<: *stacklsh
-    command: ["learner", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
-              "--shard", "1/2", "--state-dir", "/state", "--metrics-port", "9100"]
+    command: ["learner", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
+              "--shard", "1/2", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
-      - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+      - ./deploy/bus/learner.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - learner-1-state:/state
 
   learner-context:
     <<: *stacklsh
-    command: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
-              "--state-dir", "/state", "--metrics-port", "9100"]
+    command: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
+              "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
-      - ./deploy/zenoh/client.json5:/etc/stacklsh/zenoh/client.json5:ro
+      - ./deploy/bus/context.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - learner-context-state:/state
 
   hasher-0:
     <<: *stacklsh
-    command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
-              "--member", "0/2", "--metrics-port", "9100"]
+    command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
+              "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+    volumes:
+      - ./deploy/bus/hasher.json5:/etc/stacklsh/bus/zenoh.json5:ro
 
   hasher-1:
     <<: *stacklsh
-    command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
-              "--member", "1/2", "--metrics-port", "9100"]
+    command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
+              "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+    volumes:
+      - ./deploy/bus/hasher.json5:/etc/stacklsh/bus/zenoh.json5:ro
 
   gateway:
     <<: *stacklsh
-    command: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5",
+    command: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--http", "0.0.0.0:8000"]
+    volumes:
+      - ./deploy/bus/gateway.json5:/etc/stacklsh/bus/zenoh.json5:ro
     environment:
-      # guards POST /v1/train; passed from the host's environment (unset: open, with a warning)
+      # guards POST /v1/train and POST /v1/classify; passed from the host's environment (unset: open, with a warning)
       - STACKLSH_API_TOKEN
+      - STACKLSH_GATEWAY_GUARD_CLASSIFY=true
     ports:
       - "8000:8000"
     healthcheck:

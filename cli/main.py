@@ -157,6 +157,7 @@ def _session_args(p, with_connect=True):
 
 def _metrics_arg(p):
     p.add_argument("--metrics-port", type=int, help="serve Prometheus metrics on this port (env STACKLSH_METRICS_PORT; default: none)")
+    p.add_argument("--metrics-host", help="the address the metrics endpoint listens on, e.g. 0.0.0.0 for every interface (env STACKLSH_METRICS_HOST; default: 127.0.0.1)")
 
 
 def cmd_router(args) -> int:
@@ -188,7 +189,7 @@ def cmd_learner(args) -> int:
         learner = Learner(
             session, Keys(s.prefix), role=s.role, shard=shard, shards=shards, state_dir=s.state_dir,
             bootstrap=s.bootstrap, publish_period=s.publish_period, publish_updates=s.publish_updates,
-            metrics_port=s.metrics_port,
+            metrics_port=s.metrics_port, metrics_host=s.metrics_host,
         )
         learner.run(stop)
     return 0
@@ -212,7 +213,8 @@ def cmd_hasher(args) -> int:
     overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
     params = config.estimator(**overrides).get_params()
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
-        Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, workers=s.workers, ros_labels=s.ros_labels).run(stop)
+        Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, metrics_host=s.metrics_host,
+               workers=s.workers, ros_labels=s.ros_labels).run(stop)
     return 0
 
 
@@ -261,12 +263,30 @@ def cmd_up(args) -> int:
     if s.ros_labels:
         extra += ["--ros-labels"]
     gateway_extra = [] if s.classes is None else ["--classes", str(Path(s.classes).resolve())]
+    bus = None
+    if s.closed_bus:
+        from worker.closedbus import write_closed_bus
+
+        bus = write_closed_bus(Path(s.state_dir) / "bus", s.listen, supervisor.connect_endpoint(s.listen), s.prefix)
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base,
-                                extra_gateway=gateway_extra)
+                                extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus)
     host, _, port = s.http.rpartition(":")
     print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
+    if bus is not None:
+        print(f"closed bus: connect with --zenoh-config {bus.client('client')} (scans, training clouds, labels), "
+              f"{bus.client('operator')} for publish-model; a fresh password per role at every start", flush=True)
     with stop_on_signals() as stop:
         return supervisor.run(children, stop)
+
+
+def cmd_bus_credentials(args) -> int:
+    from worker.bus import DEFAULT_PREFIX
+    from worker.closedbus import ROLES, write_closed_bus
+
+    bus = write_closed_bus(args.out, args.listen, args.connect, args.prefix or DEFAULT_PREFIX)
+    print(f"wrote {bus.dictionary} (a random password per role), {bus.router} and the client configs "
+          f"{', '.join(bus.client(role).name for role in ROLES)} in {bus.folder} (mode 0600)")
+    return 0
 
 
 def cmd_info(args) -> int:
@@ -400,8 +420,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet (env STACKLSH_CLASSES; default: Oakland's five)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="the hashers also answer every scan as a PointCloud2 on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
+    p.add_argument("--metrics-host", help="the address the workers' metrics endpoints listen on (env STACKLSH_METRICS_HOST; default: the host of --http)")
+    p.add_argument("--closed-bus", action="store_true", default=None, help="close the bus: the router lets in only the fleet's roles, by user/password, and lets each do only what it does (access control); "
+                   "the credentials, the router's config and a client config per role are written to STATE_DIR/bus (env STACKLSH_CLOSED_BUS)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("bus-credentials", help="write the credentials and configs of a closed bus", description="Write into OUT (mode 0600) what closes the bus: credentials.txt, the router's user:password dictionary with a fresh random password for each role (hasher, learner, context, gateway, client, operator); router.json5, a router that lets in those users and lets each do only what its role does (Zenoh access control, default deny); and <role>.json5, the client config of each role, for --zenoh-config. deploy/README.md says how compose and Kubernetes take them.")
+    p.add_argument("out", help="the folder to write (made if missing; files there are replaced)")
+    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="the router's endpoint in router.json5 (default: %(default)s)")
+    p.add_argument("--connect", default="tcp/router:7447", help="the router endpoint in the client configs; a client's --connect replaces it (default: %(default)s)")
+    p.add_argument("--prefix", help="key prefix of the bus (default: pcc)")
+    p.set_defaults(func=cmd_bus_credentials)
 
     p = sub.add_parser("router", help="run a Zenoh router", description="A Zenoh router (multicast scouting off) for the fleet's clients.")
     p.add_argument("--listen", action="append", help="endpoint to listen on, repeatable, e.g. tcp/0.0.0.0:7447; replaces the config's (env STACKLSH_LISTEN)")

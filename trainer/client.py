@@ -17,14 +17,17 @@ from worker.messages import MessageError, decode_labels, encode_cloud
 
 
 class FleetClient:
-    def __init__(self, connect: str, prefix: str = "pcc", http: str | None = None, sensor: str = "client"):
+    def __init__(self, connect: str, prefix: str = "pcc", http: str | None = None, sensor: str = "client", zenoh_config: str | None = None):
+        """``zenoh_config``: a Zenoh client config to start from, e.g. a closed bus's ``client.json5``
+        (``connect`` replaces its endpoints)."""
         self.connect, self.keys, self.http, self.sensor = connect, Keys(prefix), http, sensor
+        self.zenoh_config = zenoh_config
         self._labels: dict[tuple[str, int], tuple[dict, float]] = {}
         self._arrived = threading.Condition()
         self.session = None
 
     def __enter__(self) -> FleetClient:
-        self.session = open_session(self.connect)
+        self.session = open_session(self.connect, self.zenoh_config)
         self._sub = self.session.declare_subscriber(self.keys.labels("**"), self._on_labels)
         return self
 

@@ -13,12 +13,34 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from trainer.client import FleetClient
+from worker.closedbus import ClosedBus
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_port_range(n: int) -> int:
+    """A base port with ``n`` free ports from it."""
+    for _ in range(100):
+        base = free_port()
+        if base + n >= 65535:
+            continue
+        socks = []
+        try:
+            for p in range(base, base + n):
+                s = socket.socket()
+                s.bind(("127.0.0.1", p))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
 
 
 def child_pids(pid: int) -> set[int]:
@@ -67,27 +89,34 @@ def alive(pid: int) -> bool:
 
 
 class Fleet:
-    def __init__(self, process, client, log_path):
+    def __init__(self, process, client, log_path, bus: ClosedBus | None = None):
         self.process, self.client, self.log_path = process, client, log_path
+        self.bus = bus  # the closed bus's files (credentials, configs per role), or None on an open bus
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")[-6000:]
 
 
 @contextmanager
-def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None, hashers: int = 1, metrics_base: int = 0):
+def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None, hashers: int = 1, metrics_base: int = 0,
+                  closed_bus: bool = False):
     """Start ``stacklsh up`` with its state under ``tmp``; yields a :class:`Fleet` whose client is
-    connected; SIGTERM (then SIGKILL for what is left) at the end."""
+    connected (with ``closed_bus``, as the client role of ``stacklsh up --closed-bus``); SIGTERM
+    (then SIGKILL for what is left) at the end."""
     port, http = ports or (free_port(), free_port())
     log_path = tmp / f"{prefix}.log"
+    state = tmp / f"{prefix}-state"
     argv = [
         sys.executable, "-m", "cli.main", "up", "--listen", f"tcp/127.0.0.1:{port}", "--http", f"127.0.0.1:{http}",
-        "--prefix", prefix, "--state-dir", str(tmp / f"{prefix}-state"),
+        "--prefix", prefix, "--state-dir", str(state),
     ]
     argv += ["--features", features] if features else []
     argv += ["--bits", str(bits)] if bits is not None else []
     argv += ["--model", str(model)] if model else []
     argv += ["--hashers", str(hashers), "--metrics-base", str(metrics_base)]
+    argv += ["--closed-bus"] if closed_bus else []
+    bus = ClosedBus(state / "bus") if closed_bus else None
+    config = bus.client("client") if bus else None
     with open(log_path, "wb") as log:
         process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
     client = None
@@ -95,9 +124,10 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
         deadline = time.monotonic() + timeout
         while True:  # the router listens half a second after start; the gateway a few seconds later
             try:
-                client = FleetClient(f"tcp/127.0.0.1:{port}", prefix, f"127.0.0.1:{http}").__enter__()
-                if client.get("/healthz", timeout=2)[0] == 200:
-                    break
+                if config is None or config.exists():  # `up` writes it as it starts
+                    client = FleetClient(f"tcp/127.0.0.1:{port}", prefix, f"127.0.0.1:{http}", zenoh_config=config and str(config)).__enter__()
+                    if client.get("/healthz", timeout=2)[0] == 200:
+                        break
             except (ConnectionError, OSError):
                 pass
             if client is not None:
@@ -106,7 +136,7 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
             if time.monotonic() > deadline or process.poll() is not None:
                 raise RuntimeError(f"the fleet did not come up:\n{log_path.read_text(errors='replace')[-4000:]}")
             time.sleep(0.5)
-        yield Fleet(process, client, log_path)
+        yield Fleet(process, client, log_path, bus)
     finally:
         if client is not None:
             client.__exit__(None, None, None)

@@ -51,7 +51,7 @@ class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
         n_classes: int | None = None, scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
-        workers: int = 2, ros_labels: bool = False,
+        workers: int = 2, ros_labels: bool = False, metrics_host: str = "127.0.0.1",
     ):
         if workers < 1:
             raise ValueError(f"a hasher needs at least one worker thread, got {workers}")
@@ -63,7 +63,7 @@ class Hasher:
         table = self.params.get("class_table")
         self.n_classes = n_classes or (len(table["classes"]) if table else len(OAKLAND_CLASSES))
         self.metrics = Metrics("hasher")
-        self.metrics.serve(metrics_port)
+        self.metrics.serve(metrics_port, metrics_host)
         self.stats = Stats(self.metrics)
         self.assembler = Assembler(keys, self.stats)
         self._scans: queue.Queue = queue.Queue(maxsize=scan_queue)

@@ -75,6 +75,7 @@ class Learner:
         self, session: zenoh.Session, keys: Keys, *, role: str = "codes", shard: int = 0, shards: int = 1,
         state_dir: Path | None = None, bootstrap: str | None = None, publish_period: float = 1.0,
         publish_updates: int = 2_000_000, queue_size: int = 64, metrics_port: int | None = None,
+        metrics_host: str = "127.0.0.1",
     ):
         if role not in ("codes", "context"):
             raise ValueError(f"unknown learner role {role!r}")
@@ -85,7 +86,7 @@ class Learner:
         self.state_path = Path(state_dir) / f"{self.ident}.part" if state_dir else None
         self.publish_period, self.publish_updates = publish_period, publish_updates
         self.metrics = Metrics("learner")
-        self.metrics.serve(metrics_port)
+        self.metrics.serve(metrics_port, metrics_host)
         self.stats = Stats(self.metrics)
         self._lock = threading.Lock()  # guards the learner state against the queryable threads
         self.encoding: dict | None = None

@@ -48,7 +48,7 @@ class Metrics:
     def reject(self, key: str, reason: str) -> None:
         self.rejected.labels(self.role, key, reason).inc()
 
-    def serve(self, port: int | None, host: str = "0.0.0.0") -> bool:
+    def serve(self, port: int | None, host: str = "127.0.0.1") -> bool:
         """Serve this registry on ``host:port`` (no-op without a port). A port in use is logged
         and the process goes on without an endpoint: metrics must never stop the work."""
         if not port:

@@ -55,6 +55,7 @@ class LearnerSettings(BusSettings):
     publish_period: float = 1.0
     publish_updates: int = 2_000_000
     metrics_port: int | None = None
+    metrics_host: str = "127.0.0.1"
 
 
 class HasherSettings(BusSettings):
@@ -64,6 +65,7 @@ class HasherSettings(BusSettings):
     features: str | None = None
     classes: str | None = None
     metrics_port: int | None = None
+    metrics_host: str = "127.0.0.1"
     ros_labels: bool = Field(default=False, description="also answer every scan as a PointCloud2 on labels/{sensor}/ros")
 
 
@@ -79,7 +81,11 @@ class UpSettings(_Settings):
     features: str | None = None
     classes: str | None = None
     metrics_base: int = 9101
+    #: the workers' metrics endpoints listen here (default: the host of ``http``)
+    metrics_host: str | None = None
     ros_labels: bool = False
+    #: user/password and access control by role on the router (worker.closedbus), files under state_dir/bus
+    closed_bus: bool = False
 
 
 def from_args(cls, args, **extra):

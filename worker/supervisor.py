@@ -17,6 +17,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from worker.closedbus import ClosedBus
+
 log = logging.getLogger(__name__)
 
 STOP_ORDER = ("gateway", "hasher", "learner", "router")
@@ -52,26 +54,32 @@ def connect_endpoint(listen: str) -> str:
 def fleet(
     listen: str, http: str, prefix: str, state_dir: str, model: str | None, shards: int, hashers: int,
     extra_hasher: list[str] | None = None, metrics_base: int = 0, extra_gateway: list[str] | None = None,
+    metrics_host: str | None = None, bus: ClosedBus | None = None,
 ) -> list[Child]:
-    """The children of ``stacklsh up``; worker k serves its metrics on ``metrics_base + k``
-    (none when 0), the gateway on its HTTP port."""
+    """The children of ``stacklsh up``; worker k serves its metrics on ``metrics_host`` (default:
+    the host of ``http``) and port ``metrics_base + k`` (none when 0), the gateway on its HTTP
+    port. With ``bus`` (a closed bus's files) the router takes its config and every client the
+    config of its role."""
+    host, _, port = http.rpartition(":")
+    host = host or "127.0.0.1"
     ports = iter(range(metrics_base, metrics_base + shards + hashers + 1)) if metrics_base else None
 
     def metrics():
-        return ["--metrics-port", str(next(ports))] if ports else []
+        return ["--metrics-port", str(next(ports)), "--metrics-host", metrics_host or host] if ports else []
+
+    def common(role):
+        return ["--connect", connect, "--prefix", prefix, *(["--zenoh-config", str(bus.client(role))] if bus else [])]
 
     exe = [sys.executable, "-m", "cli.main"]
     connect = connect_endpoint(listen)
-    common = ["--connect", connect, "--prefix", prefix]
     boot = ["--bootstrap", model] if model else []
-    host, _, port = http.rpartition(":")
-    children = [Child("router", "router", [*exe, "router", "--listen", listen])]
+    children = [Child("router", "router", [*exe, "router", "--listen", listen, *(["--config", str(bus.router)] if bus else [])])]
     for i in range(shards):
-        children.append(Child(f"learner-{i}", "learner", [*exe, "learner", *common, "--shard", f"{i}/{shards}", "--state-dir", state_dir, *boot, *metrics()]))
-    children.append(Child("learner-context", "learner", [*exe, "learner", *common, "--role", "context", "--state-dir", state_dir, *boot, *metrics()]))
+        children.append(Child(f"learner-{i}", "learner", [*exe, "learner", *common("learner"), "--shard", f"{i}/{shards}", "--state-dir", state_dir, *boot, *metrics()]))
+    children.append(Child("learner-context", "learner", [*exe, "learner", *common("context"), "--role", "context", "--state-dir", state_dir, *boot, *metrics()]))
     for i in range(hashers):
-        children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common, "--member", f"{i}/{hashers}", *(extra_hasher or []), *metrics()]))
-    children.append(Child("gateway", "gateway", [*exe, "gateway", *common, "--http", f"{host or '127.0.0.1'}:{port}", *(extra_gateway or [])]))
+        children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common("hasher"), "--member", f"{i}/{hashers}", *(extra_hasher or []), *metrics()]))
+    children.append(Child("gateway", "gateway", [*exe, "gateway", *common("gateway"), "--http", f"{host}:{port}", *(extra_gateway or [])]))
     return children
 
 

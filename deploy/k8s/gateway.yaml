@@ -1,5 +1,5 @@
-# The HTTP gateway. POST /v1/train is guarded by the token in the Secret `stacklsh-api`
-# (key `token`), which is not part of these manifests: create it first,
+# The HTTP gateway. POST /v1/train and POST /v1/classify are guarded by the token in the
+# Secret `stacklsh-api` (key `token`), which is not part of these manifests: create it first,
 #   kubectl -n stacklsh create secret generic stacklsh-api --from-literal=token="$(openssl rand -hex 32)"
 apiVersion: apps/v1
 kind: Deployment
@@ -29,13 +29,15 @@ spec:
       containers:
         - name: gateway
           image: stacklsh
-          args: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5", "--http", "0.0.0.0:8000"]
+          args: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--http", "0.0.0.0:8000"]
           env:
             - name: STACKLSH_API_TOKEN
               valueFrom:
                 secretKeyRef:
                   name: stacklsh-api
                   key: token
+            - name: STACKLSH_GATEWAY_GUARD_CLASSIFY
+              value: "true"
           ports:
             - name: http
               containerPort: 8000
@@ -62,13 +64,18 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
-            - name: zenoh
-              mountPath: /etc/stacklsh/zenoh
+            - name: bus
+              mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
-        - name: zenoh
-          configMap:
-            name: zenoh
+        - name: bus
+          secret:
+            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: gateway.json5
+                path: zenoh.json5
 ---
 apiVersion: v1
 kind: Service

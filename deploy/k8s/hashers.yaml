@@ -31,7 +31,7 @@ spec:
       containers:
         - name: hasher
           image: stacklsh
-          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5", "--member", "0/2", "--metrics-port", "9100"]
+          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           env:
             - name: NUMBA_NUM_THREADS
               value: "2"
@@ -53,13 +53,18 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
-            - name: zenoh
-              mountPath: /etc/stacklsh/zenoh
+            - name: bus
+              mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
-        - name: zenoh
-          configMap:
-            name: zenoh
+        - name: bus
+          secret:
+            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: hasher.json5
+                path: zenoh.json5
 ---
 apiVersion: v1
 kind: Service
@@ -109,7 +114,7 @@ spec:
       containers:
         - name: hasher
           image: stacklsh
-          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5", "--member", "1/2", "--metrics-port", "9100"]
+          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           env:
             - name: NUMBA_NUM_THREADS
               value: "2"
@@ -131,13 +136,18 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
-            - name: zenoh
-              mountPath: /etc/stacklsh/zenoh
+            - name: bus
+              mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
-        - name: zenoh
-          configMap:
-            name: zenoh
+        - name: bus
+          secret:
+            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: hasher.json5
+                path: zenoh.json5
 ---
 apiVersion: v1
 kind: Service

@@ -51,7 +51,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--shard", "0/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5", "--state-dir", "/state", "--metrics-port", "9100"]
+          args: ["learner", "--shard", "0/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -72,13 +72,18 @@ spec:
           volumeMounts:
             - name: state
               mountPath: /state
-            - name: zenoh
-              mountPath: /etc/stacklsh/zenoh
+            - name: bus
+              mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
-        - name: zenoh
-          configMap:
-            name: zenoh
+        - name: bus
+          secret:
+            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: learner.json5
+                path: zenoh.json5
   volumeClaimTemplates:
     - metadata:
         name: state
@@ -122,7 +127,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--shard", "1/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5", "--state-dir", "/state", "--metrics-port", "9100"]
+          args: ["learner", "--shard", "1/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -143,13 +148,18 @@ spec:
           volumeMounts:
             - name: state
               mountPath: /state
-            - name: zenoh
-              mountPath: /etc/stacklsh/zenoh
+            - name: bus
+              mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
-        - name: zenoh
-          configMap:
-            name: zenoh
+        - name: bus
+          secret:
+            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: learner.json5
+                path: zenoh.json5
   volumeClaimTemplates:
     - metadata:
         name: state
@@ -193,7 +203,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/zenoh/client.json5", "--state-dir", "/state", "--metrics-port", "9100"]
+          args: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -214,13 +224,18 @@ spec:
           volumeMounts:
             - name: state
               mountPath: /state
-            - name: zenoh
-              mountPath: /etc/stacklsh/zenoh
+            - name: bus
+              mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
-        - name: zenoh
-          configMap:
-            name: zenoh
+        - name: bus
+          secret:
+            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: context.json5
+                path: zenoh.json5
   volumeClaimTemplates:
     - metadata:
         name: state

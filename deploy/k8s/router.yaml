@@ -1,5 +1,8 @@
-# The Zenoh router and the Zenoh configs of the fleet: router.json5 and client.json5 are
-# deploy/zenoh/*.json5 verbatim (tests/deploy checks it); edit both together.
+# The Zenoh router and its config: router.json5 is deploy/zenoh/router.json5 verbatim (tests/deploy
+# checks it); edit both together. The bus is closed: the router's credentials.txt and every
+# client's config come from the Secret `stacklsh-bus`, which is not part of these manifests:
+# create it first from the files of `stacklsh bus-credentials` (deploy/README.md),
+#   stacklsh bus-credentials bus && kubectl -n stacklsh create secret generic stacklsh-bus --from-file=bus/
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -15,9 +18,16 @@ data:
     /// (`stacklsh router` turns multicast scouting off whatever this file says; `--listen`
     /// replaces the endpoints below.)
     ///
-    /// Two sections are commented out: TLS (with client certificates: mTLS) and user/password
-    /// authentication. deploy/README.md says how to turn them on. Lines that start with `// `
-    /// are settings to uncomment; lines that start with `///` are explanations and stay comments.
+    /// The bus is closed: only the users of credentials.txt get in (user/password), and each
+    /// may do only what its role does (access control, default deny, below). The roles' passwords
+    /// are not here: `stacklsh bus-credentials deploy/bus` writes credentials.txt and a client
+    /// config per role (deploy/README.md). The access control is `worker.closedbus.access_control`
+    /// of the prefix `pcc`, what `stacklsh up --closed-bus` gives its own router (a test checks
+    /// that they are the same); another prefix needs its own rules.
+    ///
+    /// One section is commented out: TLS (with client certificates: mTLS); deploy/README.md says
+    /// how to turn it on. Lines that start with `// ` are settings to uncomment; lines that start
+    /// with `///` are explanations and stay comments.
     {
       mode: "router",
 
@@ -63,76 +73,83 @@ data:
           // <<< tls
         },
         auth: {
-          // >>> usrpwd
-          // usrpwd: {
-          //   /// The router's own credentials, used when it connects to another router.
-          //   user: "router",
-          //   password: "change-me",
-          //   /// One `user:password` per line: the clients allowed in.
-          //   dictionary_file: "/etc/stacklsh/zenoh/credentials.txt",
-          // },
-          // <<< usrpwd
+          usrpwd: {
+            /// One `user:password` per line: the clients allowed in, one user per role.
+            dictionary_file: "/etc/stacklsh/bus/credentials.txt",
+          },
         },
       },
-    }
-  client.json5: |
-    /// A Zenoh client of the fleet (learner, hasher, gateway, publish-model):
-    /// `stacklsh learner --zenoh-config deploy/zenoh/client.json5 --connect tcp/router:7447 ...`.
-    ///
-    /// Multicast and gossip scouting are off: the client finds the router by name only.
-    /// `--connect` replaces the endpoints below (and always wins: the CLI falls back to
-    /// $STACKLSH_CONNECT, then tcp/127.0.0.1:7447), so with TLS on pass `--connect tls/router:7447`.
-    ///
-    /// Two sections are commented out: TLS (with a client certificate: mTLS) and user/password
-    /// authentication, the client side of those in router.json5. deploy/README.md says how to turn
-    /// them on. Lines that start with `// ` are settings to uncomment; lines that start with `///`
-    /// are explanations and stay comments.
-    {
-      mode: "client",
 
-      connect: {
-        endpoints: [
-          /// Plain TCP. With TLS on, delete this line: a tls/ endpoint replaces the tcp/ one.
-          "tcp/router:7447",
-          // >>> tls
-          // "tls/router:7447",
-          // <<< tls
+      /// What each role may do (worker/closedbus.py says why each rule is there). ingress: what
+      /// the role's session sends; egress: what the router sends it.
+      access_control: {
+        enabled: true,
+        default_permission: "deny",
+        rules: [
+          {"id": "hasher-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/labels/**", "pcc/learn/*"]},
+          {"id": "hasher-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/**", "pcc/scan/**", "pcc/train/**"]},
+          {"id": "hasher-subscribe-egress", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**", "pcc/scan/**", "pcc/train/**"]},
+          {"id": "hasher-query-ingress", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
+          {"id": "hasher-query-egress", "messages": ["reply"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
+          {"id": "hasher-answer-ingress", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/status/hasher/*"]},
+          {"id": "hasher-token-ingress", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/hasher/*"]},
+          {"id": "hasher-asked-egress", "messages": ["query"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
+          {"id": "learner-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/shard/*"]},
+          {"id": "learner-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/learn/*", "pcc/model/bootstrap", "pcc/model/encoding"]},
+          {"id": "learner-subscribe-egress", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/learn/*", "pcc/model/bootstrap", "pcc/model/encoding"]},
+          {"id": "learner-query-ingress", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/encoding"]},
+          {"id": "learner-query-egress", "messages": ["reply"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/encoding"]},
+          {"id": "learner-answer-ingress", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/shard/*", "pcc/status/learner/*"]},
+          {"id": "learner-token-ingress", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/learner/*"]},
+          {"id": "learner-asked-egress", "messages": ["query"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**", "pcc/status/**"]},
+          {"id": "context-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/context", "pcc/model/encoding"]},
+          {"id": "context-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/learn/context", "pcc/model/bootstrap", "pcc/model/encoding"]},
+          {"id": "context-subscribe-egress", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/learn/context", "pcc/model/bootstrap", "pcc/model/encoding"]},
+          {"id": "context-answer-ingress", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/context", "pcc/model/encoding", "pcc/status/learner/*"]},
+          {"id": "context-token-ingress", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/learner/*"]},
+          {"id": "context-asked-egress", "messages": ["query"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**", "pcc/status/**"]},
+          {"id": "gateway-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/train/*"]},
+          {"id": "gateway-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
+          {"id": "gateway-subscribe-egress", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
+          {"id": "gateway-query-ingress", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
+          {"id": "gateway-query-egress", "messages": ["reply"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
+          {"id": "gateway-answer-ingress", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/status/gateway/*"]},
+          {"id": "gateway-token-ingress", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/gateway/*"]},
+          {"id": "gateway-watch-ingress", "messages": ["liveliness_query", "declare_liveliness_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/**"]},
+          {"id": "gateway-watch-egress", "messages": ["liveliness_token"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/alive/**"]},
+          {"id": "gateway-asked-egress", "messages": ["query"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
+          {"id": "client-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/scan/**", "pcc/train/**"]},
+          {"id": "client-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/labels/**", "pcc/model/**"]},
+          {"id": "client-subscribe-egress", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/labels/**", "pcc/model/**"]},
+          {"id": "client-query-ingress", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
+          {"id": "client-query-egress", "messages": ["reply"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
+          {"id": "client-watch-ingress", "messages": ["liveliness_query", "declare_liveliness_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/**"]},
+          {"id": "client-watch-egress", "messages": ["liveliness_token"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/alive/**"]},
+          {"id": "operator-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/model/bootstrap", "pcc/scan/**", "pcc/train/**"]},
+          {"id": "operator-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/labels/**", "pcc/model/**"]},
+          {"id": "operator-subscribe-egress", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/labels/**", "pcc/model/**"]},
+          {"id": "operator-query-ingress", "messages": ["query"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
+          {"id": "operator-query-egress", "messages": ["reply"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
+          {"id": "operator-watch-ingress", "messages": ["liveliness_query", "declare_liveliness_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/**"]},
+          {"id": "operator-watch-egress", "messages": ["liveliness_token"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/alive/**"]},
         ],
-      },
-
-      scouting: {
-        multicast: {
-          enabled: false,
-        },
-        gossip: {
-          enabled: false,
-        },
-      },
-
-      transport: {
-        link: {
-          // >>> tls
-          // tls: {
-          //   /// The CA that signed the router's certificate.
-          //   root_ca_certificate: "/etc/stacklsh/tls/ca.pem",
-          //   /// The router's certificate must name the host in the tls/ endpoint.
-          //   verify_name_on_connect: true,
-          //   /// mTLS: this client's key and certificate, signed by the same CA.
-          //   enable_mtls: true,
-          //   connect_private_key: "/etc/stacklsh/tls/client-key.pem",
-          //   connect_certificate: "/etc/stacklsh/tls/client.pem",
-          // },
-          // <<< tls
-        },
-        auth: {
-          // >>> usrpwd
-          // usrpwd: {
-          //   /// One of the `user:password` lines of the router's dictionary_file.
-          //   user: "stacklsh",
-          //   password: "change-me",
-          // },
-          // <<< usrpwd
-        },
+        /// A user's role is its name: the users of credentials.txt.
+        subjects: [
+          {"id": "hasher", "usernames": ["hasher"]},
+          {"id": "learner", "usernames": ["learner"]},
+          {"id": "context", "usernames": ["context"]},
+          {"id": "gateway", "usernames": ["gateway"]},
+          {"id": "client", "usernames": ["client"]},
+          {"id": "operator", "usernames": ["operator"]},
+        ],
+        policies: [
+          {"id": "hasher", "rules": ["hasher-put-ingress", "hasher-subscribe-ingress", "hasher-subscribe-egress", "hasher-query-ingress", "hasher-query-egress", "hasher-answer-ingress", "hasher-token-ingress", "hasher-asked-egress"], "subjects": ["hasher"]},
+          {"id": "learner", "rules": ["learner-put-ingress", "learner-subscribe-ingress", "learner-subscribe-egress", "learner-query-ingress", "learner-query-egress", "learner-answer-ingress", "learner-token-ingress", "learner-asked-egress"], "subjects": ["learner"]},
+          {"id": "context", "rules": ["context-put-ingress", "context-subscribe-ingress", "context-subscribe-egress", "context-answer-ingress", "context-token-ingress", "context-asked-egress"], "subjects": ["context"]},
+          {"id": "gateway", "rules": ["gateway-put-ingress", "gateway-subscribe-ingress", "gateway-subscribe-egress", "gateway-query-ingress", "gateway-query-egress", "gateway-answer-ingress", "gateway-token-ingress", "gateway-watch-ingress", "gateway-watch-egress", "gateway-asked-egress"], "subjects": ["gateway"]},
+          {"id": "client", "rules": ["client-put-ingress", "client-subscribe-ingress", "client-subscribe-egress", "client-query-ingress", "client-query-egress", "client-watch-ingress", "client-watch-egress"], "subjects": ["client"]},
+          {"id": "operator", "rules": ["operator-put-ingress", "operator-subscribe-ingress", "operator-subscribe-egress", "operator-query-ingress", "operator-query-egress", "operator-watch-ingress", "operator-watch-egress"], "subjects": ["operator"]},
+        ],
       },
     }
 ---
@@ -193,10 +210,20 @@ spec:
             - name: zenoh
               mountPath: /etc/stacklsh/zenoh
               readOnly: true
+            - name: bus
+              mountPath: /etc/stacklsh/bus
+              readOnly: true
       volumes:
         - name: zenoh
           configMap:
             name: zenoh
+        - name: bus
+          secret:
+            secretName: stacklsh-bus
+            defaultMode: 0440
+            items:
+              - key: credentials.txt
+                path: credentials.txt
 ---
 apiVersion: v1
 kind: Service

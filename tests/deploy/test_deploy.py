@@ -29,8 +29,9 @@ import pytest
 import yaml
 import zenoh
 
-from cli.main import build_parser
+from cli.main import build_parser, main
 from worker.bus import zenoh_config
+from worker.closedbus import ROLES, ClosedBus, access_control, write_closed_bus
 from worker.metrics import STAGES
 
 REPO = Path(__file__).resolve().parents[2]
@@ -48,6 +49,10 @@ WORKLOAD_KINDS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
 JOB_OF_ROLE = {"gateway": "gateway", "hasher": "hashers", "learner": "learners"}
 REQUIRED_SERVICES = {"router", "learner-0", "learner-1", "learner-context", "hasher-0", "hasher-1", "gateway", "prometheus", "grafana"}
 ALERTS = {"ScanLatencyP99OverBudget", "ScansDropped", "LearnerDown", "SnapshotStale"}
+#: `stacklsh bus-credentials deploy/bus` writes the closed bus's files there; they hold the
+#: passwords, so they are not in git
+BUS = ClosedBus(DEPLOY / "bus")
+BUS_FILES = {BUS.dictionary.name, *(BUS.client(role).name for role in ROLES)}
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -81,6 +86,25 @@ def parse(args: list[str], where: str):
     except SystemExit:
         pass  # fail outside the handler: argparse's exit is not the story
     pytest.fail(f"{where}: `stacklsh {shlex.join(args)}` is not a valid stacklsh command:\n{err.getvalue()}")
+
+
+def bus_role(args) -> str:
+    """The closed bus's role of a stacklsh process (worker/closedbus.py)."""
+    if args.command == "learner":
+        return "context" if args.role == "context" else "learner"
+    return args.command
+
+
+def generated(path: Path) -> bool:
+    """Whether ``path`` is one of the files `stacklsh bus-credentials deploy/bus` writes."""
+    return path.parent == BUS.folder and path.name in BUS_FILES
+
+
+def test_bus_credentials_writes_the_files_deploy_takes(tmp_path):
+    out = tmp_path / "bus"
+    assert main(["bus-credentials", str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == BUS_FILES | {BUS.router.name}
+    assert "deploy/bus/" in (REPO / ".gitignore").read_text().splitlines(), "the passwords stay out of git"
 
 
 def compose_mounts(service: str) -> list[tuple[str, str, str]]:
@@ -273,7 +297,15 @@ def test_every_compose_command_is_a_real_stacklsh_command(service):
             assert host in SERVICES and parse(compose_args(host), host).command == "router", f"{service} connects to {locator}, which is not the router"
     for path in filter(None, (getattr(args, "config", None), getattr(args, "zenoh_config", None))):
         source = host_file_behind(service, path)
-        assert source is not None and source.is_file(), f"{service}: {path} is not mounted from a file of the repository"
+        assert source is not None and (source.is_file() or generated(source)), f"{service}: {path} is not mounted from a file of the repository"
+    if args.command != "router":
+        assert args.zenoh_config and host_file_behind(service, args.zenoh_config) == BUS.client(bus_role(args)), f"{service} has not its role's credentials"
+
+
+def test_compose_router_has_its_dictionary():
+    router = parse(compose_args("router"), "router")
+    dictionary = get(load(host_file_behind("router", router.config)), "transport/auth/usrpwd/dictionary_file")
+    assert host_file_behind("router", dictionary) == BUS.dictionary
 
 
 def test_compose_clients_reach_the_router_where_it_listens():
@@ -305,7 +337,7 @@ def test_every_compose_mount_exists():
     for service in SERVICES:
         for kind, source, target in compose_mounts(service):
             if kind == "bind":
-                assert (REPO / source).exists(), f"{service} mounts {source}, which does not exist"
+                assert (REPO / source).exists() or generated(REPO / source), f"{service} mounts {source}, which does not exist"
             else:
                 assert source in declared, f"{service} uses volume {source!r}, not declared under volumes:"
 
@@ -332,6 +364,8 @@ def test_compose_gateway_is_published_and_takes_the_token_from_the_host():
         assert "STACKLSH_API_TOKEN" in env and (env["STACKLSH_API_TOKEN"] is None or "${STACKLSH_API_TOKEN" in str(env["STACKLSH_API_TOKEN"]))
     else:
         assert any(e == "STACKLSH_API_TOKEN" or e.startswith("STACKLSH_API_TOKEN=${STACKLSH_API_TOKEN") for e in env)
+        env = dict(e.split("=", 1) for e in env if "=" in e)
+    assert env["STACKLSH_GATEWAY_GUARD_CLASSIFY"] == "true", "classify is guarded by the token too"
 
 
 def test_compose_depends_on_names_services():
@@ -370,6 +404,7 @@ def test_prometheus_scrapes_every_compose_process_by_service_name():
         args = parse(compose_args(service), service)
         port = metrics_port(args)
         assert port, f"{service} serves no metrics (--metrics-port)"
+        assert args.command == "gateway" or args.metrics_host == "0.0.0.0", f"{service}: Prometheus scrapes it by service name, so --metrics-host 0.0.0.0"
         job = targets.get((service, port))
         assert job is not None, f"{service} (metrics on :{port}) is not scraped"
         assert job["job_name"] == JOB_OF_ROLE[args.command]
@@ -487,9 +522,13 @@ def test_the_zenoh_configs_load_with_scouting_off(mode):
 
 @pytest.mark.parametrize("mode", sorted(ZENOH))
 def test_the_commented_tls_and_password_sections_load_once_uncommented(mode, tmp_path):
+    """The router's user/password is on (the bus is closed), its TLS commented; the client's both commented."""
     text = ZENOH[mode].read_text()
-    for tag in ("tls", "usrpwd"):
+    for tag in ("tls", "usrpwd") if mode == "client" else ("tls",):
         assert f"// >>> {tag}" in text, f"{mode}.json5 has no commented {tag} section"
+    if mode == "router":
+        assert "// >>> usrpwd" not in text and get(load(ZENOH[mode]), "transport/auth/usrpwd/dictionary_file")
+        assert get(load(ZENOH[mode]), "access_control/enabled") is True
     path = tmp_path / f"{mode}.json5"
     path.write_text(uncomment(uncomment(text, "tls"), "usrpwd"))
     cfg = load(path)  # a misspelt key is an error here
@@ -502,7 +541,7 @@ def test_the_commented_tls_and_password_sections_load_once_uncommented(mode, tmp
     else:
         assert tls["connect_private_key"] and tls["connect_certificate"]
         assert "tls/router:7447" in get(cfg, "connect/endpoints")
-    assert get(cfg, "transport/auth/usrpwd/user") and get(cfg, "transport/auth/usrpwd/password")
+        assert get(cfg, "transport/auth/usrpwd/user") in ROLES and get(cfg, "transport/auth/usrpwd/password")
     assert get(cfg, "scouting/multicast/enabled") is False
 
 
@@ -531,7 +570,7 @@ def secured(mode: str, tags: tuple[str, ...], folder: Path, replace: dict[str, s
     text = ZENOH[mode].read_text()
     for tag in tags:
         text = uncomment(text, tag)
-    text = text.replace("/etc/stacklsh/tls/", f"{folder}/").replace("/etc/stacklsh/zenoh/credentials.txt", f"{folder}/credentials.txt")
+    text = text.replace("/etc/stacklsh/tls/", f"{folder}/").replace("/etc/stacklsh/bus/credentials.txt", f"{folder}/credentials.txt")
     for old, new in (replace or {}).items():
         assert old in text
         text = text.replace(old, new)
@@ -540,15 +579,16 @@ def secured(mode: str, tags: tuple[str, ...], folder: Path, replace: dict[str, s
     return path
 
 
-def round_trip(locator: str, client_file: Path) -> list[bytes]:
-    """What a subscriber gets of one put, both clients opened from ``client_file``."""
+def round_trip(locator: str, client_file: Path, key: str = "pcc/model/bootstrap", publisher_file: Path | None = None, wait: float = 3) -> list[bytes]:
+    """What a subscriber gets of one put on ``key`` within ``wait`` seconds, the subscriber
+    opened from ``client_file``, the publisher from ``publisher_file`` (default: the same)."""
     got = []
     with zenoh.open(zenoh_config(mode="client", connect=[locator], file=str(client_file))) as sub_session:
-        sub = sub_session.declare_subscriber("stacklsh/test/deploy", lambda sample: got.append(sample.payload.to_bytes()))
-        with zenoh.open(zenoh_config(mode="client", connect=[locator], file=str(client_file))) as pub_session:
+        sub = sub_session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
+        with zenoh.open(zenoh_config(mode="client", connect=[locator], file=str(publisher_file or client_file))) as pub_session:
             time.sleep(0.2)
-            pub_session.put("stacklsh/test/deploy", b"hello")
-            deadline = time.monotonic() + 3
+            pub_session.put(key, b"hello")
+            deadline = time.monotonic() + wait
             while not got and time.monotonic() < deadline:
                 time.sleep(0.05)
         sub.undeclare()
@@ -565,24 +605,51 @@ def refused(locator: str, client_file: Path) -> bool:
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not on PATH")
 def test_tls_mtls_and_password_work_between_a_router_and_clients(tmp_path):
-    """The README's recipe on loopback: a router and clients with both sections on talk; a
-    client without a certificate, over plain TCP, or with a wrong password is refused."""
+    """The README's recipe on loopback: a router with TLS on and clients with both sections on
+    talk (the operator, whose role puts and hears model/bootstrap); a client without a
+    certificate, over plain TCP, or with a wrong password is refused."""
     make_certificates(tmp_path)
-    (tmp_path / "credentials.txt").write_text("stacklsh:change-me\n")
+    (tmp_path / "credentials.txt").write_text("operator:change-me\n")
     both = ("tls", "usrpwd")
-    router_file = secured("router", both, tmp_path)
+    operator = {'user: "client"': 'user: "operator"'}
+    router_file = secured("router", ("tls",), tmp_path)
     locator = f"tls/localhost:{free_port()}"
     # --listen replaces the file's endpoints, as `stacklsh router --listen` does
     with zenoh.open(zenoh_config(mode="router", listen=[locator], file=str(router_file))):
-        assert round_trip(locator, secured("client", both, tmp_path)) == [b"hello"]
-        no_cert = secured("client", both, tmp_path, {"enable_mtls: true": "enable_mtls: false",
+        assert round_trip(locator, secured("client", both, tmp_path, operator)) == [b"hello"]
+        no_cert = secured("client", both, tmp_path, {**operator, "enable_mtls: true": "enable_mtls: false",
                                                      'connect_private_key: "': '// connect_private_key: "',
                                                      'connect_certificate: "': '// connect_certificate: "'})
         assert refused(locator, no_cert), "a client without a certificate got in"
-        wrong = secured("client", both, tmp_path, {'password: "change-me"': 'password: "wrong"'})
+        wrong = secured("client", both, tmp_path, {**operator, 'password: "change-me"': 'password: "wrong"'})
         assert refused(locator, wrong), "a client with a wrong password got in"
         assert refused(locator, secured("client", ("tls",), tmp_path)), "a client without a password got in"
         assert refused(locator.replace("tls/", "tcp/"), ZENOH["client"]), "a plain TCP client got in"
+
+
+def test_the_deployed_access_control_is_the_closed_bus_of_pcc():
+    """deploy/zenoh/router.json5's rules are worker.closedbus's, which `stacklsh up --closed-bus` runs."""
+    made = zenoh.Config()
+    made.insert_json5("access_control", json.dumps(access_control("pcc")))
+    assert get(load(ZENOH["router"]), "access_control") == get(made, "access_control")
+
+
+def test_the_deployed_router_closes_the_bus(tmp_path):
+    """deploy/zenoh/router.json5 on loopback with the files of `stacklsh bus-credentials`: no
+    client gets in without a password; a scan (client) role cannot put learn rows or model
+    parts; the hasher's learn rows reach the learners and the learners' parts the hashers."""
+    bus = write_closed_bus(tmp_path / "bus", "tcp/0.0.0.0:7447", "tcp/router:7447")
+    router_file = tmp_path / "router.json5"
+    router_file.write_text(ZENOH["router"].read_text().replace("/etc/stacklsh/bus/credentials.txt", str(bus.dictionary)))
+    locator = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config(mode="router", listen=[locator], file=str(router_file))):
+        assert refused(locator, ZENOH["client"]), "a client without a password got in"
+        hasher, learner, client = bus.client("hasher"), bus.client("learner"), bus.client("client")
+        assert round_trip(locator, hasher, "pcc/scan/lidar", client) == [b"hello"]
+        for listener, key in ((learner, "pcc/learn/3"), (hasher, "pcc/model/shard/0"), (hasher, "pcc/model/encoding"), (learner, "pcc/model/bootstrap")):
+            assert round_trip(locator, listener, key, client, wait=1) == [], f"a client's put on {key} got through"
+        assert round_trip(locator, learner, "pcc/learn/3", hasher) == [b"hello"]
+        assert round_trip(locator, hasher, "pcc/model/shard/0", learner) == [b"hello"]
 
 
 # -- Kubernetes --------------------------------------------------------------------------------
@@ -613,13 +680,26 @@ def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container):
     volumes = {v["name"]: v for v in pod.get("volumes", [])}
     claims = {c["metadata"]["name"] for c in doc["spec"].get("volumeClaimTemplates", [])}
     mounts = container.get("volumeMounts", [])
-    for path in filter(None, (getattr(args, "config", None), getattr(args, "zenoh_config", None))):
+
+    def mounted(path: str) -> str:
+        """The ConfigMap's text of ``path``, or the key of the Secret `stacklsh-bus` behind it."""
         mount = next((m for m in mounts if PurePosixPath(m["mountPath"]) in PurePosixPath(path).parents), None)
         assert mount is not None, f"{path} is not mounted"
-        config_map = volumes[mount["name"]]["configMap"]["name"]
-        (cm,) = k8s("ConfigMap", config_map)
-        assert str(PurePosixPath(path).relative_to(mount["mountPath"])) in cm["data"], f"ConfigMap {config_map} has no {path}"
-    if args.command != "router":
+        volume, name = volumes[mount["name"]], str(PurePosixPath(path).relative_to(mount["mountPath"]))
+        if "secret" in volume:
+            assert volume["secret"]["secretName"] == "stacklsh-bus"
+            (key,) = [i["key"] for i in volume["secret"]["items"] if i["path"] == name]
+            assert key in BUS_FILES, f"{path}: the Secret stacklsh-bus has no {key} (stacklsh bus-credentials)"
+            return key
+        (cm,) = k8s("ConfigMap", volume["configMap"]["name"])
+        assert name in cm["data"], f"ConfigMap {cm['metadata']['name']} has no {path}"
+        return cm["data"][name]
+
+    if args.command == "router":
+        dictionary = get(zenoh.Config.from_json5(mounted(args.config)), "transport/auth/usrpwd/dictionary_file")
+        assert mounted(dictionary) == BUS.dictionary.name, "the router's dictionary comes from the Secret"
+    else:
+        assert args.zenoh_config and mounted(args.zenoh_config) == BUS.client(bus_role(args)).name, "not its role's credentials"
         for proto, host, port in map(endpoint, args.connect or []):
             (service,) = k8s("Service", host)
             assert port in [p["port"] for p in service["spec"]["ports"]]
@@ -631,9 +711,11 @@ def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container):
         assert args.http.startswith("0.0.0.0:")
         env = {e["name"]: e for e in container.get("env", [])}
         assert "secretKeyRef" in env["STACKLSH_API_TOKEN"]["valueFrom"], "the API token comes from a Secret"
+        assert env["STACKLSH_GATEWAY_GUARD_CLASSIFY"]["value"] == "true", "classify is guarded by the token too"
     port = metrics_port(args)
     if port:
         assert port in [p["containerPort"] for p in container.get("ports", [])]
+        assert args.command == "gateway" or args.metrics_host == "0.0.0.0", "Prometheus scrapes it by Service, so --metrics-host 0.0.0.0"
 
 
 def test_k8s_shards_and_members_cover_the_codes_and_clouds():
@@ -648,8 +730,7 @@ def test_k8s_shards_and_members_cover_the_codes_and_clouds():
 
 def test_k8s_config_maps_are_the_files_of_deploy():
     (zenoh_cm,) = k8s("ConfigMap", "zenoh")
-    for mode, path in ZENOH.items():
-        assert zenoh_cm["data"][f"{mode}.json5"] == path.read_text(), f"ConfigMap zenoh differs from {path.name}"
+    assert zenoh_cm["data"] == {"router.json5": ZENOH["router"].read_text()}, "ConfigMap zenoh differs from router.json5"
     (prom_cm,) = k8s("ConfigMap", "prometheus")
     assert prom_cm["data"]["alerts.yml"] == (DEPLOY / "prometheus" / "alerts.yml").read_text()
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import socket
 import subprocess
 import time
 import urllib.parse
@@ -17,34 +16,13 @@ import pytest
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import free_port, running_fleet
+from trainer.localfleet import free_port, free_port_range, running_fleet
 from worker.messages import encode_cloud
 
 PROMETHEUS = shutil.which("prometheus")
 pytestmark = pytest.mark.skipif(PROMETHEUS is None, reason="no prometheus binary (apt-get install prometheus; .ci/run does)")
 
 P99 = 'histogram_quantile(0.99, sum by (le) (rate(stacklsh_scan_latency_seconds_bucket{entry="bus"}[1m])))'
-
-
-def free_port_range(n: int) -> int:
-    """A base port with ``n`` free ports from it."""
-    for _ in range(100):
-        base = free_port()
-        if base + n >= 65535:
-            continue
-        socks = []
-        try:
-            for p in range(base, base + n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", p))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 def query(port: int, expr: str):
