@@ -6,11 +6,13 @@ The roles, and what each does on the bus under ``{prefix}``:
 =========  ==================================================================================
 hasher     puts ``labels/**`` and ``learn/*``; subscribes to ``scan/**``, ``train/**`` and
            ``model/**``; queries ``model/**`` (with an encoding proposal on ``model/encoding``)
-learner    a code learner: puts, and answers queries for, ``model/shard/*``; subscribes to
-           ``learn/*``, ``model/encoding`` and ``model/bootstrap``; queries ``model/encoding``
+learner    a code learner: puts, and answers queries for, ``model/shard/*``; answers for
+           ``model/encoding`` once it has learned on one; subscribes to ``learn/*``,
+           ``model/encoding`` and ``model/bootstrap``; queries ``model/encoding``
 context    the context learner, the encoding's authority: puts, and answers queries for,
            ``model/encoding`` and ``model/context``; subscribes to ``learn/context``,
-           ``model/encoding`` and ``model/bootstrap``
+           ``model/encoding`` and ``model/bootstrap``; queries ``model/encoding`` (the
+           shards' encoding, when it starts without one)
 gateway    puts ``train/*``; subscribes to and queries ``model/**``; asks which learners are alive
 client     a user: puts ``scan/**`` and ``train/**``; subscribes to ``labels/**`` and
            ``model/**``; queries ``status/**``; asks which workers are alive
@@ -50,9 +52,9 @@ GRANTS: dict[str, dict[str, list[str]]] = {
     "hasher": {"put": ["labels/**", "learn/*"], "subscribe": ["scan/**", "train/**", "model/**"], "query": ["model/**"],
                "answer": ["status/hasher/*"], "token": ["alive/hasher/*"]},
     "learner": {"put": ["model/shard/*"], "subscribe": ["learn/*", "model/encoding", "model/bootstrap"], "query": ["model/encoding"],
-                "answer": ["model/shard/*", "status/learner/*"], "token": ["alive/learner/*"]},
+                "answer": ["model/shard/*", "model/encoding", "status/learner/*"], "token": ["alive/learner/*"]},
     "context": {"put": ["model/encoding", "model/context"], "subscribe": ["learn/context", "model/encoding", "model/bootstrap"],
-                "answer": ["model/encoding", "model/context", "status/learner/*"], "token": ["alive/learner/*"]},
+                "query": ["model/encoding"], "answer": ["model/encoding", "model/context", "status/learner/*"], "token": ["alive/learner/*"]},
     "gateway": {"put": ["train/*"], "subscribe": ["model/**"], "query": ["model/**"], "answer": ["status/gateway/*"],
                 "token": ["alive/gateway/*"], "watch": ["alive/**"]},
     "client": _CLIENT,
