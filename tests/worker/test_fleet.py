@@ -204,6 +204,28 @@ def test_a_killed_learner_resumes_from_its_state(fleet):
     assert_labelled_well(c, "after-kill", fleet)
 
 
+def test_a_context_learner_that_lost_its_state_takes_the_encoding_back_from_the_shards(fleet):
+    c = fleet.client
+    before = c.wait_for(lambda: by_id(c.status(), "context"), 20, "the context learner")
+    encoding = c.model_info()["encoding"]
+    (fleet.log_path.parent / "test-state" / "context.part").unlink()
+    os.kill(before["pid"], signal.SIGKILL)
+    after = c.wait_for(lambda: (s := by_id(c.status(), "context")) and s["pid"] != before["pid"] and s, 60, f"the context learner to come back\n{fleet.log()}")
+    assert after["encoding"] == before["encoding"] == encoding
+    # and the fleet learns on: a hasher's rows of the same encoding reach every learner
+    def refused_for_encoding():
+        return sum(v for s in c.status() for k, v in s["rejected"].items() if k == "learn:encoding")
+
+    refused = refused_for_encoding()
+    learned = c.model_info()["points_learned"]
+    p, lab = TRAIN[0]
+    c.train("after-context-loss", 1, p, lab)
+    total = learned + int((lab != 255).sum())
+    c.wait_for(lambda: c.model_info()["points_learned"] >= total, 60, f"{total} points learned\n{fleet.log()}")
+    assert c.model_info()["encoding"] == encoding
+    assert refused_for_encoding() == refused
+
+
 def test_the_fleet_stops_cleanly(fleet):
     pids = child_pids(fleet.process.pid)
     assert len(pids) >= 7  # router, 2 shards, context learner, 2 hashers, gateway
