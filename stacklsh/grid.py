@@ -37,6 +37,10 @@ from numba import njit, prange
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 
+#: Voxels a grid numbers along one axis at most: a cloud wider than this many voxels of a
+#: grid's edge is refused (ValueError) when the grid is built.
+MAX_AXIS_VOXELS = _OFFSET
+
 #: Lattice quanta per metre: coordinates are read as whole numbers of 1/3000 m.
 UNITS_PER_METRE = 3000
 

@@ -29,7 +29,7 @@ from stacklsh.features import (
     spin_scores,
     trailing_features,
 )
-from stacklsh.grid import UNITS_PER_METRE, GridCache, cell_units, lattice_unit
+from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
@@ -515,6 +515,14 @@ class StackedLSHClassifier(ClassifierMixin, BaseEstimator):
         cubes and columns, the locality order's grid). Labels do not change when a cloud is
         moved by a multiple of U (8 m for the named feature sets and the default context)."""
         return lattice_unit(self._cells())
+
+    @property
+    def max_extent(self) -> float:
+        """The widest cloud (m, along any axis) the model labels or learns whole: its finest
+        voxel grid numbers :data:`~stacklsh.grid.MAX_AXIS_VOXELS` voxels an axis (two are kept
+        for the alignment of the grid and the rounding to the lattice); a wider cloud raises
+        ValueError. Label such a cloud in tiles (:mod:`stacklsh.tiles`) if only x and y are wide."""
+        return (MAX_AXIS_VOXELS - 2) * min(self._cells())
 
     @property
     def reach(self) -> float:
