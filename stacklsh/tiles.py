@@ -16,11 +16,17 @@ lies in a file.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TilePlan", "cell_counts", "cells_of", "merge_counts", "plan_tiles"]
+__all__ = ["TILE_CELL", "TilePlan", "cell_counts", "cells_of", "merge_counts", "plan_points", "plan_tiles", "tile_rows", "tiled_scores"]
+
+#: Edge (m) of the cells tiles are made of: the features' lattice unit, so tile borders fall
+#: on voxel borders (labels do not need it; it keeps the plan of a cloud the same wherever
+#: the cloud lies, by multiples of it).
+TILE_CELL = 8.0
 
 _BIAS = np.int64(1 << 30)  # cell indices are packed biased, 31 bits an axis: the keys stay positive
 
@@ -219,3 +225,40 @@ def plan_tiles(cells: np.ndarray, counts: np.ndarray, *, cell: float, halo: floa
         stack.extend(reversed(children))
     tiles = np.array([t[:3] for t in out], np.int64).reshape(-1, 3)
     return TilePlan(cell=float(cell), halo=float(halo), tiles=tiles, counts=np.array([t[3] for t in out], np.int64))
+
+
+def plan_points(points: np.ndarray, *, tile_points: int, halo: float, cell: float = TILE_CELL) -> TilePlan:
+    """The tiles of a cloud held in memory: at most ``tile_points`` points a core."""
+    return plan_tiles(*cell_counts(points, cell), cell=cell, halo=halo, max_points=tile_points)
+
+
+def tile_rows(plan: TilePlan, points: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """``(tile, rows)`` for every tile of ``plan``: the rows of ``points`` its core or halo
+    holds, ascending (so a tile's points keep the order the whole cloud has them in)."""
+    rows, tiles = plan.members(points)
+    order = np.lexsort((rows, tiles))
+    rows, tiles = rows[order], tiles[order]
+    bounds = np.searchsorted(tiles, np.arange(len(plan) + 1))
+    for t in range(len(plan)):
+        yield t, rows[bounds[t] : bounds[t + 1]]
+
+
+def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict | None = None) -> np.ndarray:
+    """``model.decision_function(points)`` computed tile by tile with a halo of the model's
+    reach (float32 (n, n_classes)): every point gets the scores the whole cloud gives it,
+    and memory holds one tile's working set at a time. ``timings`` adds up the stages of
+    every tile."""
+    plan = plan_points(points, tile_points=tile_points, halo=model.reach)
+    scores = None
+    for t, rows in tile_rows(plan, points):
+        xyz = points[rows]
+        stages = {}
+        got = model.decision_function(xyz, timings=stages)
+        core = plan.core_tile(xyz) == t
+        if scores is None:
+            scores = np.empty((len(points), got.shape[1]), np.float32)
+        scores[rows[core]] = got[core]
+        if timings is not None:
+            for stage, seconds in stages.items():
+                timings[stage] = timings.get(stage, 0.0) + seconds
+    return scores

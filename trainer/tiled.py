@@ -30,12 +30,7 @@ from tqdm.auto import tqdm
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io import atomic_writer
 from stacklsh.io.las import LasChunks, wide_point_format, write_las
-from stacklsh.tiles import TilePlan, cell_counts, merge_counts, plan_tiles
-
-#: Edge (m) of the cells tiles are made of: the features' lattice unit, so tile borders fall
-#: on voxel borders (labels do not need it; it keeps the plan of a cloud the same wherever
-#: the cloud lies, by multiples of it).
-TILE_CELL = 8.0
+from stacklsh.tiles import TILE_CELL, TilePlan, cell_counts, merge_counts, plan_points, plan_tiles, tile_rows
 
 #: Points a tile holds at most (its core; the halo comes on top), by default.
 TILE_POINTS = 400_000
@@ -65,25 +60,15 @@ def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndar
     return int(core.sum())
 
 
-def plan_points(points: np.ndarray, *, tile_points: int = TILE_POINTS, halo: float, cell: float = TILE_CELL) -> TilePlan:
-    """The tiles :func:`classify_points` labels a cloud held in memory in."""
-    return plan_tiles(*cell_counts(points, cell), cell=cell, halo=halo, max_points=tile_points)
-
-
 def classify_points(model, points: np.ndarray, *, tile_points: int = TILE_POINTS, halo: float | None = None,
                     cell: float = TILE_CELL, progress: bool = False) -> np.ndarray:
     """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile:
     with the default halo (the model's reach), ``model.predict(points)``'s labels."""
     points = np.asarray(points, dtype=np.float64)
     plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
-    rows, tiles = plan.members(points)
-    order = np.lexsort((rows, tiles))
-    rows, tiles = rows[order], tiles[order]
-    bounds = np.searchsorted(tiles, np.arange(len(plan) + 1))
     labels = np.full(len(points), 255, np.uint8)
     with tqdm(total=len(points), desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
-        for t in range(len(plan)):
-            idx = rows[bounds[t] : bounds[t + 1]]
+        for t, idx in tile_rows(plan, points):
             bar.update(_label_tile(model, plan, t, idx, points[idx], labels))
     return labels
 
