@@ -39,15 +39,28 @@ def reuse_freed_memory() -> bool:
     faults some 10,000 pages anew (docs/BENCHMARKS.md).
     Here the heap serves blocks up to 1 GiB and is never trimmed: the process keeps its
     peak memory. Returns False (and changes nothing) where the C library is not glibc."""
-    name = ctypes.util.find_library("c")
-    try:
-        mallopt = ctypes.CDLL(name).mallopt if name else None
-    except (OSError, AttributeError):
-        mallopt = None
+    mallopt = _libc("mallopt")
     if mallopt is None:
         log.debug("no mallopt in this C library: freed memory goes back as it likes")
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, _KEPT_ALLOCATION)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def return_freed_memory() -> bool:
+    """Give the memory freed in every malloc arena back to the kernel now (glibc's
+    ``malloc_trim``): after a big request, the gateway shrinks back to its working size
+    instead of keeping its peak. Returns False where the C library has no malloc_trim."""
+    trim = _libc("malloc_trim")
+    return bool(trim(0)) if trim is not None else False
+
+
+def _libc(function: str):
+    """A function of the C library, or None where it has none (not glibc)."""
+    name = ctypes.util.find_library("c")
+    try:
+        return getattr(ctypes.CDLL(name), function) if name else None
+    except (OSError, AttributeError):
+        return None
 
 
 def setup_logging(role: str, level: str | None = None) -> None:
