@@ -3,14 +3,16 @@ answer with itself), read within the size limit."""
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from starlette.concurrency import run_in_threadpool
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 
 from service.schemas import LAS, LAZ, MSGPACK, PLY
 from service.settings import GatewaySettings
@@ -49,9 +51,11 @@ def cloud_from_json(doc) -> dict:
                     raise MessageError("schema", f"{name}: data must be base64 in JSON") from None
             continue
         try:
-            arr = np.asarray(doc[name], dtype=np.float64 if name == "points" else np.int64)
+            arr = np.asarray(doc[name], dtype=np.float64) if name == "points" else np.asarray(doc[name])
         except (TypeError, ValueError, OverflowError):
             raise MessageError("schema", f"{name} must be a list of numbers") from None
+        if name == "labels" and arr.size and arr.dtype.kind not in "iu":  # floats would be truncated, 2**70 is an object
+            raise MessageError("schema", "labels must be a list of integers (class indices, 255: not labelled)")
         if name == "points" and (arr.ndim != 2 or arr.shape[1:] != (3,)):
             raise MessageError("shape", f"points must be a list of [x, y, z], got shape {list(arr.shape)}")
         if name == "labels" and (arr.ndim != 1 or (arr.size and (arr.min() < 0 or arr.max() > 255))):
@@ -71,16 +75,23 @@ def _fits_msgpack(cloud: Cloud) -> Cloud:
     return cloud
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, refused (``too_large``) from its Content-Length or once past ``limit`` bytes."""
+async def read_body(request: Request, limit: int, timeout_s: float = math.inf) -> bytes:
+    """The body, refused (``too_large``) from its Content-Length or once past ``limit``
+    bytes, and (``body_timeout``) when it has not all come within ``timeout_s``."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise MessageError("too_large", f"body of {int(declared):,} bytes is over the {limit:,} byte limit")
     body = bytearray()
-    async for chunk in request.stream():
-        body += chunk
-        if len(body) > limit:
-            raise MessageError("too_large", f"body is over the {limit:,} byte limit")
+    try:
+        async with asyncio.timeout(timeout_s if math.isfinite(timeout_s) else None):
+            async for chunk in request.stream():
+                body += chunk
+                if len(body) > limit:
+                    raise MessageError("too_large", f"body is over the {limit:,} byte limit")
+    except TimeoutError:
+        raise MessageError("body_timeout", f"the body did not all come within {timeout_s:g} s ({len(body):,} bytes came)") from None
+    except ClientDisconnect:
+        raise MessageError("disconnected", f"the client went away after {len(body):,} bytes of its body") from None
     return bytes(body)
 
 
@@ -130,7 +141,7 @@ async def read_cloud(
 ) -> tuple[Cloud, FileBody | None]:
     """The checked cloud of a request, and with ``files`` the LAS/LAZ or PLY file it came in
     (None for the other bodies); ``frame`` and ``seq`` name a raw float32 or file body."""
-    body = await read_body(request, settings.max_body_bytes)
+    body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
     kind = request.headers.get("content-type", MSGPACK).split(";")[0].strip().lower()
     if files and kind in FILE_TYPES:
         return await run_in_threadpool(read_file_body, body, kind, settings, frame, seq)
@@ -145,6 +156,8 @@ def _decode(body: bytes, kind: str, settings: GatewaySettings, *, require_labels
             doc = json.loads(body)
         except ValueError as exc:
             raise MessageError("not_json", f"not JSON: {exc}") from None
+        except RecursionError:  # the parser's stack, not ours: arrays or objects nested thousands deep
+            raise MessageError("too_deep", "not a cloud: the JSON nests too deeply (a cloud nests three levels)") from None
         return _fits_msgpack(decode_cloud(cloud_from_json(doc), require_labels=require_labels, max_points=settings.max_points))
     if kind == "application/octet-stream":
         if require_labels:

@@ -3,20 +3,69 @@
 from __future__ import annotations
 
 import hmac
+import threading
 import time
-from dataclasses import dataclass
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
 from typing import Annotated, Any
 
+import numpy as np
 import zenoh
 from fastapi import Depends, HTTPException, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 
 from service.bodies import FileBody, read_cloud
 from service.settings import GatewaySettings
+from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
+from stacklsh.features import FEATURE_SETS
+from stacklsh.model import StackedLSHClassifier
+from stacklsh.parts import estimator_for
 from worker.assembly import Assembler
 from worker.bus import Keys, Stats
 from worker.messages import Cloud, MessageError
 from worker.metrics import Metrics
+from worker.runtime import return_freed_memory
+
+#: seconds a client refused for the point budget is asked to wait (Retry-After)
+RETRY_AFTER_S = 1
+#: the widest cloud any named feature set can take: the limit before the fleet has an encoding
+_NARROWEST_EXTENT = min(StackedLSHClassifier(features=f).max_extent for f in FEATURE_SETS)
+
+
+def class_table(info: dict, started_with: dict | None = None) -> dict:
+    """The fleet's class table, from its encoding; before there is one, the table the fleet
+    was started with (``started_with``), else Oakland's; Oakland's for an encoding that
+    carries none, ``class_<i>`` for a class count without a table."""
+    table = info.pop("class_table", None)
+    n = info.get("n_classes")
+    if table is None and n is None and started_with is not None:
+        return started_with
+    if table is None and n is not None and n != len(OAKLAND_TABLE):
+        return {"classes": [{"name": f"class_{i}", "reads": [], "writes": None} for i in range(n)], "ignore": []}
+    return table or OAKLAND_TABLE.to_doc()
+
+
+class PointBudget:
+    """The points of the bodies in flight, held against a limit (thread-safe)."""
+
+    def __init__(self, limit: int, metrics: Metrics):
+        self.limit, self.metrics = limit, metrics
+        self.held = 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> bool:
+        with self._lock:
+            if self.held + n > self.limit:
+                return False
+            self.held += n
+        self.metrics.queue.labels("gateway", "points_in_flight").set(self.held)
+        return True
+
+    def give(self, n: int) -> None:
+        with self._lock:
+            self.held -= n
+        self.metrics.queue.labels("gateway", "points_in_flight").set(self.held)
 
 
 @dataclass
@@ -30,6 +79,28 @@ class Gateway:
     assembler: Assembler
     session: zenoh.Session | None = None  # set by the lifespan
     class_table: dict | None = None  # the table the fleet was started with (settings.classes), until its encoding says
+    budget: PointBudget = field(init=False)
+    _extents: dict = field(default_factory=dict, init=False)  # encoding id -> its max extent
+
+    def __post_init__(self):
+        self.budget = PointBudget(self.settings.max_points_in_flight, self.metrics)
+
+    def classes(self) -> dict:
+        """The class table labels index into (:func:`class_table` of the fleet's encoding)."""
+        enc = self.assembler.encoding
+        info = {} if enc is None else {"n_classes": enc["n_classes"], "class_table": enc["params"].get("class_table")}
+        return class_table(info, self.class_table)
+
+    def max_extent(self) -> float:
+        """The widest cloud (m, any axis) the fleet's model takes
+        (:attr:`~stacklsh.model.StackedLSHClassifier.max_extent`); before an encoding, the
+        narrowest of the named feature sets'."""
+        enc = self.assembler.encoding
+        if enc is None:
+            return _NARROWEST_EXTENT
+        if enc["id"] not in self._extents:
+            self._extents[enc["id"]] = estimator_for(enc["params"]).max_extent
+        return self._extents[enc["id"]]
 
 
 def get_gateway(request: Request) -> Gateway:
@@ -66,11 +137,66 @@ train_token = require_token("http_train")
 classify_token = require_token("http_classify", only_if="guard_classify")
 
 
+#: the status of a refusal by its reason; 400 for the others
+_STATUS = {"too_large": 413, "content_type": 415, "body_timeout": 408, "busy": 429}
+
+
 def refuse(stats: Stats, entry: str, exc: MessageError) -> HTTPException:
     """The 4xx for a bad body, counted under ``entry``."""
     stats.reject(entry, exc.reason)
-    status = 413 if exc.reason == "too_large" else 415 if exc.reason == "content_type" else 400
-    return HTTPException(status_code=status, detail={"reason": exc.reason, "message": str(exc)})
+    status = _STATUS.get(exc.reason, 400)
+    headers = {"Retry-After": str(RETRY_AFTER_S)} if status == 429 else {"Connection": "close"} if status == 408 else None
+    return HTTPException(status_code=status, detail={"reason": exc.reason, "message": str(exc)}, headers=headers)
+
+
+class Reservation:
+    """A request's points held in the budget: a guess from its Content-Length before its
+    body is read, the cloud's count once it is decoded."""
+
+    def __init__(self, gateway: Gateway, entry: str, points: int):
+        self.gateway, self.entry, self.points = gateway, entry, 0
+        self.resize(points)
+
+    def resize(self, points: int) -> None:
+        budget = self.gateway.budget
+        if points > self.points and not budget.take(points - self.points):
+            raise refuse(self.gateway.stats, self.entry, MessageError(
+                "busy", f"{budget.held:,} points are in flight and this request needs {points - self.points:,} more: "
+                        f"over the gateway's budget of {budget.limit:,} (max_points_in_flight); retry in {RETRY_AFTER_S} s"))
+        if points < self.points:
+            budget.give(self.points - points)
+        self.points = points
+
+    def release(self) -> None:
+        self.gateway.budget.give(self.points)
+        self.points = 0
+
+
+def _points_guess(request: Request, settings: GatewaySettings) -> int:
+    """The most points a body can hold, from its declared size (12 bytes a point, float32
+    x y z: the leanest of the bodies but LAZ and ASCII PLY, which are counted again once
+    decoded); the size limit's worth without a Content-Length."""
+    declared = request.headers.get("content-length", "")
+    size = int(declared) if declared.isdigit() and len(declared) < 20 else settings.max_body_bytes
+    return max(1, min(settings.max_points, settings.max_body_bytes, size) // 12)
+
+
+def points_reserved(entry: str):
+    """A dependency holding the points of a request's body in the budget (429 with
+    Retry-After over it) until its answer is made, then giving back the memory a big one freed."""
+
+    async def reserve(request: Request, gateway: GatewayDep) -> AsyncIterator[Reservation]:
+        held = Reservation(gateway, entry, _points_guess(request, gateway.settings))
+        try:
+            yield held
+        finally:
+            big = held.points > gateway.settings.tile_points
+            held.release()
+            if big:
+                await run_in_threadpool(return_freed_memory)
+
+    reserve.__name__ = f"points_for_{entry}"
+    return reserve
 
 
 @dataclass(frozen=True)
@@ -83,10 +209,31 @@ class Received:
     file: FileBody | None = None  # the LAS/LAZ or PLY file the cloud came in, to answer with
 
 
-async def _received(request: Request, gateway: Gateway, entry: str, **kwargs) -> Received:
+def check_fleet_can_take(gateway: Gateway, cloud: Cloud) -> None:
+    """Refuse what the fleet would drop: a cloud wider than its model's voxel grids number,
+    labels outside its class table."""
+    extent = np.ptp(cloud.points, axis=0)
+    axis = int(extent.argmax())
+    limit = gateway.max_extent()
+    if float(extent[axis]) >= limit:
+        raise MessageError("extent", f"points: the cloud spans {float(extent[axis]):,.0f} m along {'xyz'[axis]}; "
+                           f"the model's finest voxel grid spans {limit:,.0f} m at most: send it in pieces")
+    if cloud.labels is not None:
+        table = gateway.classes()
+        n = len(table["classes"])
+        wrong = cloud.labels[(cloud.labels >= n) & (cloud.labels != UNLABELLED)]
+        if len(wrong):
+            names = ", ".join(f"{i} {c['name']}" for i, c in enumerate(table["classes"]))
+            raise MessageError("label", f"labels: {len(wrong):,} of them (e.g. {int(wrong[0])}) are not classes of the fleet's table "
+                               f"({names}; {UNLABELLED}: not labelled)")
+
+
+async def _received(request: Request, gateway: Gateway, entry: str, held: Reservation, **kwargs) -> Received:
     started = time.perf_counter()
     try:
         cloud, file = await read_cloud(request, gateway.settings, **kwargs)
+        held.resize(len(cloud.points))
+        check_fleet_can_take(gateway, cloud)
     except MessageError as exc:
         raise refuse(gateway.stats, entry, exc) from None
     except ValueError as exc:  # numpy refusing what the checks let through, e.g. a shape of 2**63 x 0
@@ -94,18 +241,22 @@ async def _received(request: Request, gateway: Gateway, entry: str, **kwargs) ->
     return Received(cloud, started, time.perf_counter(), file)
 
 
+#: a seq: what msgpack (the bus, the answers) carries
+Seq = Annotated[int, Query(ge=-(1 << 63), le=(1 << 64) - 1, description="the sequence number of a raw float32 or file body")]
+
+
 async def scan_body(
-    request: Request, gateway: GatewayDep,
-    frame: Annotated[str, Query(description="the frame of a raw float32 or file body")] = "http",
-    seq: Annotated[int, Query(description="the sequence number of a raw float32 or file body")] = 0,
+    request: Request, gateway: GatewayDep, held: Annotated[Reservation, Depends(points_reserved("http_classify"))],
+    frame: Annotated[str, Query(min_length=1, max_length=256, description="the frame of a raw float32 or file body")] = "http",
+    seq: Seq = 0,
 ) -> Received:
     """The cloud to label, from a msgpack, JSON, raw float32, LAS/LAZ or PLY body."""
-    return await _received(request, gateway, "http_classify", require_labels=False, frame=frame, seq=seq, files=True)
+    return await _received(request, gateway, "http_classify", held, require_labels=False, frame=frame, seq=seq, files=True)
 
 
-async def labelled_body(request: Request, gateway: GatewayDep) -> Received:
+async def labelled_body(request: Request, gateway: GatewayDep, held: Annotated[Reservation, Depends(points_reserved("http_train"))]) -> Received:
     """The labelled cloud to learn, from a msgpack or JSON body."""
-    return await _received(request, gateway, "http_train", require_labels=True)
+    return await _received(request, gateway, "http_train", held, require_labels=True)
 
 
 @dataclass(frozen=True)

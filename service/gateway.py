@@ -13,7 +13,9 @@ import logging
 from contextlib import asynccontextmanager
 
 import zenoh
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 
 from service.deps import Gateway
 from service.routes import api_router
@@ -62,11 +64,25 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
     )
     app.state.gateway = gateway
     app.include_router(api_router)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_query(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI validates the query parameters only (the routes read their bodies): one
+        # problem, in the shape of every other refusal, naming the parameter; counted
+        first = exc.errors()[0]
+        where = " ".join(str(part) for part in first.get("loc", ()))
+        gateway.stats.reject(_ENTRIES.get(request.url.path, "http"), "invalid_query")
+        return JSONResponse({"detail": {"reason": "invalid_query", "message": f"{where}: {first.get('msg', 'invalid')}"}}, status_code=422)
+
     return app
+
+
+#: the key refusals are counted under, by path
+_ENTRIES = {"/v1/classify": "http_classify", "/v1/train": "http_train"}
 
 
 def serve(settings: GatewaySettings) -> None:
     """Run the gateway until SIGINT or SIGTERM (uvicorn handles both)."""
-    import uvicorn
+    from service.server import http_server
 
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="warning")
+    http_server(create_app(settings), settings).run()

@@ -16,7 +16,8 @@ PLY = "application/x-ply"
 class Problem(BaseModel):
     """Why a request was refused."""
 
-    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, dtype, nan, bad_cloud, bad_file, ...", examples=["shape"])
+    reason: str = Field(description="a short code: unauthorised, no_model, too_large, content_type, not_json, not_msgpack, schema, shape, dtype, nan, "
+                                    "bad_cloud, bad_file, extent, label, too_deep, busy, body_timeout, invalid_query, ...", examples=["shape"])
     message: str = Field(description="what is wrong, for a person", examples=["points must have shape [N, 3], got [10, 2]"])
 
 
@@ -101,17 +102,28 @@ class NotReady(BaseModel):
 
 
 _DESCRIPTIONS = {
-    400: "a malformed body (bad_file: a corrupt or truncated LAS/LAZ or PLY file): the message names the problem",
+    400: "a malformed body (bad_file: a corrupt or truncated LAS/LAZ or PLY file; extent: a cloud wider than the model's "
+         "voxel grids span; label: a label outside the fleet's class table): the message names the field",
     401: "no valid bearer token (when STACKLSH_API_TOKEN is set)",
+    408: "the body did not all come within body_timeout_s (the connection is closed)",
     413: "a body over max_body_bytes or a cloud over max_points",
     415: "a content type other than the declared ones",
+    422: "a query parameter out of its range (reason invalid_query: the message names it)",
+    429: "the points in flight are at max_points_in_flight: retry after Retry-After seconds",
     503: "no model assembled yet",
+}
+
+#: the answers that carry a header a client acts on
+_HEADERS = {
+    429: {"Retry-After": {"description": "seconds to wait before retrying", "schema": {"type": "integer"}}},
+    401: {"WWW-Authenticate": {"description": "Bearer", "schema": {"type": "string"}}},
 }
 
 
 def errors(*codes: int) -> dict:
     """``responses=`` for the given status codes, each an :class:`ErrorAnswer`."""
-    return {code: {"model": ErrorAnswer, "description": _DESCRIPTIONS[code]} for code in codes}
+    return {code: {"model": ErrorAnswer, "description": _DESCRIPTIONS[code], **({"headers": _HEADERS[code]} if code in _HEADERS else {})}
+            for code in codes}
 
 
 # -- request bodies -----------------------------------------------------------------------------

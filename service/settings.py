@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from worker.bus import DEFAULT_ENDPOINT, DEFAULT_PREFIX
@@ -34,9 +34,26 @@ class GatewaySettings(BaseSettings):
     port: int = Field(default=8000, ge=0, le=65535)
     max_body_bytes: int = Field(default=64 << 20, gt=0, description="bodies over this get 413")
     max_points: int = Field(default=MAX_POINTS, gt=0, description="clouds with more points get 413")
+    #: the points of every body being read, decoded or labelled at once (bodies of classify and
+    #: train); a request that would go over it gets 429 with Retry-After. Memory grows with it:
+    #: about 30 bytes a point held, and one tile's working set for each cloud being labelled.
+    max_points_in_flight: int = Field(default=2 * MAX_POINTS, gt=0, description="points in flight at most; over it 429")
+    #: clouds with more points are labelled in tiles of about this many points (and a halo of
+    #: the model's reach; same labels as whole): a labelling's working set is about 1 kB a point of a tile
+    tile_points: int = Field(default=250_000, gt=0)
+    #: a connection whose request headers are not all in within this many seconds of its first byte is closed
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    #: a request body not all in within this many seconds of its headers gets 408 and its connection is closed
+    body_timeout_s: float = Field(default=60.0, gt=0)
     query_timeout_s: float = 2.0
     #: guards POST /v1/train (and classify when guard_classify); unset: open, with a warning
     api_token: str | None = Field(default=None, validation_alias=AliasChoices("STACKLSH_API_TOKEN", "api_token"))
     guard_classify: bool = False
     #: the class table (YAML or JSON) the fleet was started with: what GET /v1/model shows before the fleet's encoding exists
     classes: str | None = Field(default=None, validation_alias=_env("classes", "STACKLSH_CLASSES"))
+
+    @model_validator(mode="after")
+    def _one_cloud_fits_the_budget(self):
+        if self.max_points_in_flight < self.max_points:
+            raise ValueError(f"max_points_in_flight ({self.max_points_in_flight:,}) must be at least max_points ({self.max_points:,}): a largest cloud could never be taken")
+        return self

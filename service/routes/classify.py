@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
 from service.schemas import FILES, MSGPACK, ClassifyResult, errors, request_body
 from stacklsh.codec import encode_array
+from stacklsh.tiles import tiled_scores
 from worker.messages import MessageError, pack
 
 router = APIRouter(prefix="/v1", tags=["classify"])
@@ -36,7 +37,7 @@ def respond(request: Request, doc: dict, arrays: dict) -> Response:
                 **{media: {"schema": schema} for media, schema in FILES.items()},
             },
         },
-        **errors(400, 401, 413, 415, 503),
+        **errors(400, 401, 408, 413, 415, 422, 429, 503),
     },
     openapi_extra=request_body(labelled=False),
 )
@@ -51,8 +52,12 @@ async def classify(
     JSON and msgpack answers only."""
     timings = {}
     proba = proba and body.file is None
+    points, tile_points = body.cloud.points, gateway.settings.tile_points
     try:
-        scores = await run_in_threadpool(lambda: live.model.decision_function(body.cloud.points, timings=timings))
+        if len(points) > tile_points:  # in tiles: the same scores, in a working set of one tile
+            scores = await run_in_threadpool(lambda: tiled_scores(live.model, points, tile_points=tile_points, timings=timings))
+        else:
+            scores = await run_in_threadpool(lambda: live.model.decision_function(points, timings=timings))
     except ValueError as exc:  # a cloud the model cannot take, e.g. one too wide for its voxel grid (as on the bus)
         raise refuse(gateway.stats, "http_classify", MessageError("bad_cloud", f"cannot label this cloud: {exc}")) from None
     if proba:

@@ -16,7 +16,7 @@ router = APIRouter(prefix="/v1", tags=["train"])
 
 @router.post(
     "/train", summary="Put a labelled cloud on the bus for the fleet to learn", dependencies=[Depends(train_token)],
-    response_model=TrainAccepted, responses=errors(400, 401, 413, 415),
+    response_model=TrainAccepted, responses=errors(400, 401, 408, 413, 415, 422, 429),
     openapi_extra=request_body(labelled=True),
 )
 async def train(

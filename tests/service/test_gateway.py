@@ -253,13 +253,18 @@ def test_shapes_numpy_cannot_make_get_400_not_500(bus):
 
 
 def test_a_cloud_the_model_cannot_take_gets_400_and_is_counted(bus, monkeypatch):
-    points = np.array([[0, 0, 0], [3e6, 0, 0]], np.float32)
+    wider_than_any_grid = np.array([[0, 0, 0], [3e6, 0, 0]], np.float32)
+    wider_than_the_stub_takes = np.array([[0, 0, 0], [1.2e5, 0, 0]], np.float32)  # within the paper features' 262 km
     with _client(bus) as client:
         _with_stub_model(client, monkeypatch)
-        r = client.post("/v1/classify", content=encode_cloud("wide", 1, points), headers={"Content-Type": MSGPACK})
+        r = client.post("/v1/classify", content=encode_cloud("wide", 1, wider_than_any_grid), headers={"Content-Type": MSGPACK})
+        assert r.status_code == 400 and r.json()["detail"]["reason"] == "extent" and "262,144 m" in r.json()["detail"]["message"]
+        r = client.post("/v1/classify", content=encode_cloud("wide", 2, wider_than_the_stub_takes), headers={"Content-Type": MSGPACK})
         assert r.status_code == 400 and r.json()["detail"]["reason"] == "bad_cloud" and "voxel" in r.json()["detail"]["message"]
         assert client.get("/healthz").status_code == 200
-        assert 'stacklsh_messages_rejected_total{key="http_classify",reason="bad_cloud",role="gateway"} 1.0' in client.get("/metrics").text
+        metrics = client.get("/metrics").text
+        for reason in ("extent", "bad_cloud"):
+            assert f'stacklsh_messages_rejected_total{{key="http_classify",reason="{reason}",role="gateway"}} 1.0' in metrics
 
 
 def test_the_model_shows_the_table_the_fleet_was_started_with_until_its_encoding_says():
