@@ -227,8 +227,8 @@ def cmd_gateway(args) -> int:
         given.update(host=host or "127.0.0.1", port=int(port))
     if args.connect:
         given["connect"] = args.connect
-    for name in ("prefix", "zenoh_config", "log_level", "classes"):
-        if getattr(args, name) is not None:
+    for name in ("prefix", "zenoh_config", "log_level", "classes", "guard_classify", "max_points_in_flight", "tile_points", "header_timeout_s", "body_timeout_s"):
+        if getattr(args, name, None) is not None:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
@@ -261,6 +261,8 @@ def cmd_up(args) -> int:
     if s.ros_labels:
         extra += ["--ros-labels"]
     gateway_extra = [] if s.classes is None else ["--classes", str(Path(s.classes).resolve())]
+    if args.guard_classify:
+        gateway_extra += ["--guard-classify"]
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base,
                                 extra_gateway=gateway_extra)
     host, _, port = s.http.rpartition(":")
@@ -400,6 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet (env STACKLSH_CLASSES; default: Oakland's five)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="the hashers also answer every scan as a PointCloud2 on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
+    p.add_argument("--guard-classify", action="store_true", help="the gateway's POST /v1/classify needs the token too (env STACKLSH_GATEWAY_GUARD_CLASSIFY)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
 
@@ -434,6 +437,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics. Settings: flags, else STACKLSH_GATEWAY_* variables (STACKLSH_GATEWAY_MAX_BODY_BYTES, STACKLSH_GATEWAY_GUARD_CLASSIFY, ...); STACKLSH_API_TOKEN guards POST /v1/train.")
     p.add_argument("--http", help="HOST:PORT (env STACKLSH_GATEWAY_HOST and STACKLSH_GATEWAY_PORT; default: 127.0.0.1:8000)")
     p.add_argument("--classes", help="the class table (YAML or JSON) the fleet was started with: GET /v1/model shows it until the fleet's encoding exists (env STACKLSH_CLASSES)")
+    p.add_argument("--guard-classify", action="store_true", default=None, help="POST /v1/classify needs the token too (env STACKLSH_GATEWAY_GUARD_CLASSIFY; default: open)")
+    p.add_argument("--max-points-in-flight", type=int, help="points of the bodies being read, decoded or labelled at once; over it 429 (env STACKLSH_GATEWAY_MAX_POINTS_IN_FLIGHT; default: 4000000)")
+    p.add_argument("--tile-points", type=int, help="bigger clouds are labelled in tiles of about this many points (env STACKLSH_GATEWAY_TILE_POINTS; default: 250000)")
+    p.add_argument("--header-timeout-s", type=float, help="seconds a request's headers may take (env STACKLSH_GATEWAY_HEADER_TIMEOUT_S; default: 10)")
+    p.add_argument("--body-timeout-s", type=float, help="seconds a request's body may take; then 408 (env STACKLSH_GATEWAY_BODY_TIMEOUT_S; default: 60)")
     _session_args(p)
     p.set_defaults(func=cmd_gateway)
 

@@ -119,3 +119,24 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
                     os.kill(pid, signal.SIGKILL)
                 process.kill()
                 process.wait()
+
+
+@contextmanager
+def serving_model(endpoint: str, prefix: str, model):
+    """A model's parts (encoding, one shard, context) on the bus while the block runs, as a
+    fleet's learners hold them: put once, and answered to the queries of late joiners."""
+    from stacklsh.parts import pack_part
+    from worker.bus import BLOCK, Keys, open_session
+
+    keys = Keys(prefix)
+    parts = {keys.model(name): pack_part(part) for name, part in (
+        ("encoding", model.encoding()), ("shard/0", model.code_learners(0, 1).part()), ("context", model.context_learner().part()))}
+    with open_session(endpoint) as session:
+        queryables = [session.declare_queryable(key, lambda query, key=key, data=data: query.reply(key, data)) for key, data in parts.items()]
+        for key, data in parts.items():
+            session.put(key, data, congestion_control=BLOCK)
+        try:
+            yield
+        finally:
+            for q in queryables:
+                q.undeclare()
