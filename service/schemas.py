@@ -214,9 +214,12 @@ FILES = {
 
 def request_body(*, labelled: bool) -> dict:
     """``openapi_extra`` declaring the bodies a route reads itself (the handler reads the raw body)."""
+    example = {"frame": "scan", "seq": 1, "points": [[0.0, 0.0, 0.0], [1.0, 0.5, 0.2], [0.5, 1.0, 2.0]]}
+    if labelled:
+        example["labels"] = [3, 3, 255]
     content = {
         MSGPACK: {"schema": inline_schema(LabelledCloudMsgpack if labelled else CloudMsgpack)},
-        "application/json": {"schema": inline_schema(LabelledCloudJSON if labelled else CloudJSON)},
+        "application/json": {"schema": inline_schema(LabelledCloudJSON if labelled else CloudJSON), "example": example},
     }
     if not labelled:
         content["application/octet-stream"] = {"schema": RAW_POINTS}
