@@ -21,8 +21,8 @@ def _ref(response: dict, media="application/json") -> str:
 
 
 @pytest.mark.parametrize(("path", "model", "codes", "media"), [
-    ("/v1/classify", "ClassifyResult", (400, 401, 413, 415, 503), {MSGPACK, "application/json", "application/octet-stream", *FILES}),
-    ("/v1/train", "TrainAccepted", (400, 401, 413, 415), {MSGPACK, "application/json"}),
+    ("/v1/classify", "ClassifyResult", (400, 401, 408, 413, 415, 422, 429, 503), {MSGPACK, "application/json", "application/octet-stream", *FILES}),
+    ("/v1/train", "TrainAccepted", (400, 401, 408, 413, 415, 422, 429), {MSGPACK, "application/json"}),
 ])
 def test_the_schema_declares_answers_errors_and_bodies(schema, path, model, codes, media):
     op = schema["paths"][path]["post"]
@@ -35,6 +35,8 @@ def test_the_schema_declares_answers_errors_and_bodies(schema, path, model, code
     cloud = body["content"]["application/json"]["schema"]
     assert {"frame", "seq", "points"} <= set(cloud["required"]) and "$ref" not in str(cloud)
     assert ("labels" in cloud["required"]) == (path == "/v1/train")
+    assert "Retry-After" in op["responses"]["429"]["headers"] and "WWW-Authenticate" in op["responses"]["401"]["headers"]
+    assert "HTTPValidationError" not in str(op)  # query errors answer as every refusal does
 
 
 def test_classify_answers_a_file_body_with_the_same_kind_of_file(schema):
