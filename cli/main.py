@@ -227,7 +227,7 @@ def cmd_gateway(args) -> int:
         given.update(host=host or "127.0.0.1", port=int(port))
     if args.connect:
         given["connect"] = args.connect
-    for name in ("prefix", "zenoh_config", "log_level", "classes", "guard_classify", "max_points_in_flight", "tile_points", "header_timeout_s", "body_timeout_s"):
+    for name in ("prefix", "zenoh_config", "log_level", "classes", "guard_classify", "max_points_in_flight", "tile_points", "labelling_slots", "header_timeout_s", "body_timeout_s"):
         if getattr(args, name, None) is not None:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
@@ -440,6 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guard-classify", action="store_true", default=None, help="POST /v1/classify needs the token too (env STACKLSH_GATEWAY_GUARD_CLASSIFY; default: open)")
     p.add_argument("--max-points-in-flight", type=int, help="points of the bodies being read, decoded or labelled at once; over it 429 (env STACKLSH_GATEWAY_MAX_POINTS_IN_FLIGHT; default: 4000000)")
     p.add_argument("--tile-points", type=int, help="bigger clouds are labelled in tiles of about this many points (env STACKLSH_GATEWAY_TILE_POINTS; default: 250000)")
+    p.add_argument("--labelling-slots", type=int, help="clouds or tiles labelled at once (env STACKLSH_GATEWAY_LABELLING_SLOTS; default: 1)")
     p.add_argument("--header-timeout-s", type=float, help="seconds a request's headers may take (env STACKLSH_GATEWAY_HEADER_TIMEOUT_S; default: 10)")
     p.add_argument("--body-timeout-s", type=float, help="seconds a request's body may take; then 408 (env STACKLSH_GATEWAY_BODY_TIMEOUT_S; default: 60)")
     _session_args(p)

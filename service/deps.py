@@ -80,10 +80,12 @@ class Gateway:
     session: zenoh.Session | None = None  # set by the lifespan
     class_table: dict | None = None  # the table the fleet was started with (settings.classes), until its encoding says
     budget: PointBudget = field(init=False)
+    labelling: threading.Semaphore = field(init=False)  # a slot for each cloud or tile being labelled
     _extents: dict = field(default_factory=dict, init=False)  # encoding id -> its max extent
 
     def __post_init__(self):
         self.budget = PointBudget(self.settings.max_points_in_flight, self.metrics)
+        self.labelling = threading.Semaphore(self.settings.labelling_slots)
 
     def classes(self) -> dict:
         """The class table labels index into (:func:`class_table` of the fleet's encoding)."""
@@ -178,7 +180,7 @@ def _points_guess(request: Request, settings: GatewaySettings) -> int:
     decoded); the size limit's worth without a Content-Length."""
     declared = request.headers.get("content-length", "")
     size = int(declared) if declared.isdigit() and len(declared) < 20 else settings.max_body_bytes
-    return max(1, min(settings.max_points, settings.max_body_bytes, size) // 12)
+    return max(1, min(settings.max_points, min(size, settings.max_body_bytes) // 12))
 
 
 def points_reserved(entry: str):

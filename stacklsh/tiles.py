@@ -17,6 +17,7 @@ lies in a file.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,17 +244,19 @@ def tile_rows(plan: TilePlan, points: np.ndarray) -> Iterator[tuple[int, np.ndar
         yield t, rows[bounds[t] : bounds[t + 1]]
 
 
-def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict | None = None) -> np.ndarray:
+def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict | None = None, each_tile=None) -> np.ndarray:
     """``model.decision_function(points)`` computed tile by tile with a halo of the model's
     reach (float32 (n, n_classes)): every point gets the scores the whole cloud gives it,
     and memory holds one tile's working set at a time. ``timings`` adds up the stages of
-    every tile."""
+    every tile; ``each_tile``, a context manager (e.g. a semaphore), is held while a tile is
+    labelled."""
     plan = plan_points(points, tile_points=tile_points, halo=model.reach)
     scores = None
     for t, rows in tile_rows(plan, points):
         xyz = points[rows]
         stages = {}
-        got = model.decision_function(xyz, timings=stages)
+        with each_tile if each_tile is not None else nullcontext():
+            got = model.decision_function(xyz, timings=stages)
         core = plan.core_tile(xyz) == t
         if scores is None:
             scores = np.empty((len(points), got.shape[1]), np.float32)

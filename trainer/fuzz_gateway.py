@@ -215,7 +215,7 @@ def main(argv=None) -> int:
 
     if args.mode == "fuzz":
         model = _street_model(3000, "paper", 4)
-        gateway_args = ("--guard-classify", "--max-points-in-flight", "20000", *args.gateway_arg)
+        gateway_args = ("--guard-classify", *args.gateway_arg)
         with served_gateway(model, gateway_args=gateway_args) as (base, _pid):
             doc = fuzz(base, cases=args.cases, seed=args.seed)
         print(f"{doc['cases']:,} cases over {doc['operations']} operations in {doc['seconds']:.0f} s: "

@@ -26,6 +26,16 @@ def respond(request: Request, doc: dict, arrays: dict) -> Response:
     return JSONResponse({**doc, **{k: v.tolist() for k, v in arrays.items()}})
 
 
+def _label(model, points, tile_points: int, slot, timings: dict):
+    """The scores of every point, holding a labelling slot for the cloud, or for each tile of
+    one over ``tile_points`` (the same scores, in the working set of one tile; a small cloud
+    waits one tile at most behind a big one)."""
+    if len(points) > tile_points:
+        return tiled_scores(model, points, tile_points=tile_points, timings=timings, each_tile=slot)
+    with slot:
+        return model.decision_function(points, timings=timings)
+
+
 @router.post(
     "/classify", summary="Label every point of a cloud", dependencies=[Depends(classify_token)],
     response_model=ClassifyResult, response_model_exclude_none=True,
@@ -54,10 +64,7 @@ async def classify(
     proba = proba and body.file is None
     points, tile_points = body.cloud.points, gateway.settings.tile_points
     try:
-        if len(points) > tile_points:  # in tiles: the same scores, in a working set of one tile
-            scores = await run_in_threadpool(lambda: tiled_scores(live.model, points, tile_points=tile_points, timings=timings))
-        else:
-            scores = await run_in_threadpool(lambda: live.model.decision_function(points, timings=timings))
+        scores = await run_in_threadpool(_label, live.model, points, tile_points, gateway.labelling, timings)
     except ValueError as exc:  # a cloud the model cannot take, e.g. one too wide for its voxel grid (as on the bus)
         raise refuse(gateway.stats, "http_classify", MessageError("bad_cloud", f"cannot label this cloud: {exc}")) from None
     if proba:
