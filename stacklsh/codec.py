@@ -147,7 +147,7 @@ def unpack(data, max_bytes: int = MAX_DOCUMENT_BYTES, *, what: str = "document")
     try:
         doc = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=min(max_bytes, MAX_ARRAY_BYTES))
     except Exception as exc:  # msgpack raises several unrelated types for broken input
-        raise CodecError(f"not a msgpack {what}: {exc}", "not_msgpack") from None
+        raise CodecError(f"not a msgpack {what}: {str(exc) or type(exc).__name__}", "not_msgpack") from None  # StackError (too deep) has no message
     if not isinstance(doc, dict):
         raise CodecError(f"expected a msgpack map, got {type(doc).__name__}", "schema")
     _decode_tagged(doc)
