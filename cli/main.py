@@ -219,7 +219,7 @@ def cmd_hasher(args) -> int:
 def cmd_gateway(args) -> int:
     from service.gateway import serve
     from service.settings import GatewaySettings
-    from worker.runtime import reuse_freed_memory, setup_logging, share_cores
+    from worker.runtime import setup_logging, share_cores
 
     given = {}
     if args.http:
@@ -232,8 +232,7 @@ def cmd_gateway(args) -> int:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
-    share_cores()
-    reuse_freed_memory()
+    share_cores()  # not reuse_freed_memory: each labelling thread's arena would keep its peak, and the gateway's memory is bounded
     serve(settings)
     return 0
 

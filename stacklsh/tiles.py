@@ -249,13 +249,16 @@ def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict |
     reach (float32 (n, n_classes)): every point gets the scores the whole cloud gives it,
     and memory holds one tile's working set at a time. ``timings`` adds up the stages of
     every tile; ``each_tile``, a context manager (e.g. a semaphore), is held while a tile is
-    labelled."""
-    plan = plan_points(points, tile_points=tile_points, halo=model.reach)
+    labelled, and while the tiles are planned (which takes as much memory as a tile)."""
+    guard = each_tile if each_tile is not None else nullcontext()
+    with guard:
+        plan = plan_points(points, tile_points=tile_points, halo=model.reach)
+        tiles = list(tile_rows(plan, points))
     scores = None
-    for t, rows in tile_rows(plan, points):
+    for t, rows in tiles:
         xyz = points[rows]
         stages = {}
-        with each_tile if each_tile is not None else nullcontext():
+        with guard:
             got = model.decision_function(xyz, timings=stages)
         core = plan.core_tile(xyz) == t
         if scores is None:
