@@ -60,7 +60,8 @@ def cloud_from_json(doc) -> dict:
             raise MessageError("shape", f"points must be a list of [x, y, z], got shape {list(arr.shape)}")
         if name == "labels" and (arr.ndim != 1 or (arr.size and (arr.min() < 0 or arr.max() > 255))):
             raise MessageError("shape", "labels must be a list of integers in 0..255")
-        out[name] = encode_array(arr.astype(dtype))
+        with np.errstate(over="ignore"):  # a coordinate float32 cannot hold becomes inf, refused as such by decode_cloud
+            out[name] = encode_array(arr.astype(dtype))
     return out
 
 
