@@ -221,7 +221,7 @@ def cmd_hasher(args) -> int:
 def cmd_gateway(args) -> int:
     from service.gateway import serve
     from service.settings import GatewaySettings
-    from worker.runtime import reuse_freed_memory, setup_logging, share_cores
+    from worker.runtime import setup_logging, share_cores
 
     given = {}
     if args.http:
@@ -229,13 +229,12 @@ def cmd_gateway(args) -> int:
         given.update(host=host or "127.0.0.1", port=int(port))
     if args.connect:
         given["connect"] = args.connect
-    for name in ("prefix", "zenoh_config", "log_level", "classes"):
-        if getattr(args, name) is not None:
+    for name in ("prefix", "zenoh_config", "log_level", "classes", "guard_classify", "max_points_in_flight", "tile_points", "labelling_slots", "header_timeout_s", "body_timeout_s"):
+        if getattr(args, name, None) is not None:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
-    share_cores()
-    reuse_freed_memory()
+    share_cores()  # not reuse_freed_memory: each labelling thread's arena would keep its peak, and the gateway's memory is bounded
     serve(settings)
     return 0
 
@@ -268,6 +267,8 @@ def cmd_up(args) -> int:
         from worker.closedbus import write_closed_bus
 
         bus = write_closed_bus(Path(s.state_dir) / "bus", s.listen, supervisor.connect_endpoint(s.listen), s.prefix)
+    if args.guard_classify:
+        gateway_extra += ["--guard-classify"]
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base,
                                 extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus)
     host, _, port = s.http.rpartition(":")
@@ -423,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics-host", help="the address the workers' metrics endpoints listen on (env STACKLSH_METRICS_HOST; default: the host of --http)")
     p.add_argument("--closed-bus", action="store_true", default=None, help="close the bus: the router lets in only the fleet's roles, by user/password, and lets each do only what it does (access control); "
                    "the credentials, the router's config and a client config per role are written to STATE_DIR/bus (env STACKLSH_CLOSED_BUS)")
+    p.add_argument("--guard-classify", action="store_true", help="the gateway's POST /v1/classify needs the token too (env STACKLSH_GATEWAY_GUARD_CLASSIFY)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
 
@@ -464,6 +466,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics. Settings: flags, else STACKLSH_GATEWAY_* variables (STACKLSH_GATEWAY_MAX_BODY_BYTES, STACKLSH_GATEWAY_GUARD_CLASSIFY, ...); STACKLSH_API_TOKEN guards POST /v1/train.")
     p.add_argument("--http", help="HOST:PORT (env STACKLSH_GATEWAY_HOST and STACKLSH_GATEWAY_PORT; default: 127.0.0.1:8000)")
     p.add_argument("--classes", help="the class table (YAML or JSON) the fleet was started with: GET /v1/model shows it until the fleet's encoding exists (env STACKLSH_CLASSES)")
+    p.add_argument("--guard-classify", action="store_true", default=None, help="POST /v1/classify needs the token too (env STACKLSH_GATEWAY_GUARD_CLASSIFY; default: open)")
+    p.add_argument("--max-points-in-flight", type=int, help="points of the bodies being read, decoded or labelled at once; over it 429 (env STACKLSH_GATEWAY_MAX_POINTS_IN_FLIGHT; default: 4000000)")
+    p.add_argument("--tile-points", type=int, help="bigger clouds are labelled in tiles of about this many points (env STACKLSH_GATEWAY_TILE_POINTS; default: 250000)")
+    p.add_argument("--labelling-slots", type=int, help="clouds or tiles labelled at once (env STACKLSH_GATEWAY_LABELLING_SLOTS; default: 1)")
+    p.add_argument("--header-timeout-s", type=float, help="seconds a request's headers may take (env STACKLSH_GATEWAY_HEADER_TIMEOUT_S; default: 10)")
+    p.add_argument("--body-timeout-s", type=float, help="seconds a request's body may take; then 408 (env STACKLSH_GATEWAY_BODY_TIMEOUT_S; default: 60)")
     _session_args(p)
     p.set_defaults(func=cmd_gateway)
 

@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
 from service.schemas import FILES, MSGPACK, ClassifyResult, errors, request_body
 from stacklsh.codec import encode_array
+from stacklsh.tiles import tiled_scores
 from worker.messages import MessageError, pack
 
 router = APIRouter(prefix="/v1", tags=["classify"])
@@ -23,6 +24,16 @@ def respond(request: Request, doc: dict, arrays: dict) -> Response:
     if MSGPACK in request.headers.get("accept", ""):
         return Response(pack({**doc, **{k: encode_array(v) for k, v in arrays.items()}}), media_type=MSGPACK)
     return JSONResponse({**doc, **{k: v.tolist() for k, v in arrays.items()}})
+
+
+def _label(model, points, tile_points: int, slot, timings: dict):
+    """The scores of every point, holding a labelling slot for the cloud, or for each tile of
+    one over ``tile_points`` (the same scores, in the working set of one tile; a small cloud
+    waits one tile at most behind a big one)."""
+    if len(points) > tile_points:
+        return tiled_scores(model, points, tile_points=tile_points, timings=timings, each_tile=slot)
+    with slot:
+        return model.decision_function(points, timings=timings)
 
 
 @router.post(
@@ -36,7 +47,7 @@ def respond(request: Request, doc: dict, arrays: dict) -> Response:
                 **{media: {"schema": schema} for media, schema in FILES.items()},
             },
         },
-        **errors(400, 401, 413, 415, 503),
+        **errors(400, 401, 408, 413, 415, 422, 429, 503),
     },
     openapi_extra=request_body(labelled=False),
 )
@@ -51,8 +62,9 @@ async def classify(
     JSON and msgpack answers only."""
     timings = {}
     proba = proba and body.file is None
+    points, tile_points = body.cloud.points, gateway.settings.tile_points
     try:
-        scores = await run_in_threadpool(lambda: live.model.decision_function(body.cloud.points, timings=timings))
+        scores = await run_in_threadpool(_label, live.model, points, tile_points, gateway.labelling, timings)
     except ValueError as exc:  # a cloud the model cannot take, e.g. one too wide for its voxel grid (as on the bus)
         raise refuse(gateway.stats, "http_classify", MessageError("bad_cloud", f"cannot label this cloud: {exc}")) from None
     if proba:
