@@ -140,44 +140,39 @@ class TilePlan:
 
     def members(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every (point, tile) pair where the tile's core or halo holds the point: ``(rows,
-        tiles)``, int64, each pair once. A tile's halo is the band of width ``halo`` around its
-        core square (x and y; the square's lower edges in, upper edges out)."""
+        tiles)``, int64, each pair once, by tile and then by row. A tile's halo is the band of
+        width ``halo`` around its core square (x and y; the square's lower edges in, upper
+        edges out)."""
         xy = np.asarray(xy, dtype=np.float64)[:, :2]
-        cells = cells_of(xy, self.cell)
-        core = self._lookup(cells)
-        # a point farther than the halo from its own tile's edges is in no other tile's halo
-        # (another tile lies beyond those edges): only the points near an edge are looked at
-        x0, y0, s = (self.tiles[core, i] * self.cell for i in range(3))
-        margin = np.minimum(np.minimum(xy[:, 0] - x0, x0 + s - xy[:, 0]), np.minimum(xy[:, 1] - y0, y0 + s - xy[:, 1]))
-        near_edge = (core < 0) | (margin <= self.halo + 1e-6)  # 1 um: float rounding of the two tests
-        inner = np.flatnonzero(~near_edge)
-        rows_out, tiles_out = [inner], [core[inner]]
-        edge = np.flatnonzero(near_edge)
-        xy, cells = xy[edge], cells[edge]
+        n = len(xy)
+        keys, inverse = np.unique(_pack(*cells_of(xy, self.cell).T), return_inverse=True)
+        inverse = inverse.ravel()
+        cells = _unpack(keys)
+        # the tiles that may hold a point of each occupied cell: those with a cell within the
+        # halo's reach of it, found once a cell (cells are few, points many)
         k = self.reach_cells
+        pair_cell, pair_tile = [], []
         for dx in range(-k, k + 1):
             for dy in range(-k, k + 1):
                 tile = self._lookup(cells + (dx, dy))
                 hit = np.flatnonzero(tile >= 0)
-                if not len(hit):
-                    continue
-                t = tile[hit]
-                x0, y0, s = self.tiles[t, 0], self.tiles[t, 1], self.tiles[t, 2]
-                c = cells[hit]
-                # a tile is met through each of its cells near the point: keep the pair only
-                # through the tile's cell nearest the point's cell, so it comes once
-                nearest_x = np.clip(c[:, 0], x0, x0 + s - 1)
-                nearest_y = np.clip(c[:, 1], y0, y0 + s - 1)
-                first = (nearest_x == c[:, 0] + dx) & (nearest_y == c[:, 1] + dy)
-                p = xy[hit]
-                inside = (
-                    (p[:, 0] >= x0 * self.cell - self.halo) & (p[:, 0] < (x0 + s) * self.cell + self.halo)
-                    & (p[:, 1] >= y0 * self.cell - self.halo) & (p[:, 1] < (y0 + s) * self.cell + self.halo)
-                )
-                keep = first & inside
-                rows_out.append(edge[hit[keep]])
-                tiles_out.append(t[keep])
-        return np.concatenate(rows_out), np.concatenate(tiles_out)
+                pair_cell.append(hit)
+                pair_tile.append(tile[hit])
+        pairs = np.unique(np.concatenate(pair_tile) * len(keys) + np.concatenate(pair_cell))  # a tile is met through several of its cells
+        pair_tile, pair_cell = np.divmod(pairs, len(keys))
+        # every point of each pair's cell, then the test of the tile's expanded square
+        by_cell = np.argsort(inverse, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(np.bincount(inverse, minlength=len(keys)))])
+        lengths = starts[pair_cell + 1] - starts[pair_cell]
+        first = np.repeat(starts[pair_cell] - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        rows = by_cell[first + np.arange(len(first))]
+        tiles = np.repeat(pair_tile, lengths)
+        x0, y0, s = (self.tiles[tiles, i] * self.cell for i in range(3))
+        p = xy[rows]
+        inside = (p[:, 0] >= x0 - self.halo) & (p[:, 0] < x0 + s + self.halo) & (p[:, 1] >= y0 - self.halo) & (p[:, 1] < y0 + s + self.halo)
+        ordered = np.sort(tiles[inside] * max(n, 1) + rows[inside])
+        tiles, rows = np.divmod(ordered, max(n, 1))
+        return rows, tiles
 
 
 def plan_tiles(cells: np.ndarray, counts: np.ndarray, *, cell: float, halo: float, max_points: int, root_cells: int = 64) -> TilePlan:
@@ -237,8 +232,6 @@ def tile_rows(plan: TilePlan, points: np.ndarray) -> Iterator[tuple[int, np.ndar
     """``(tile, rows)`` for every tile of ``plan``: the rows of ``points`` its core or halo
     holds, ascending (so a tile's points keep the order the whole cloud has them in)."""
     rows, tiles = plan.members(points)
-    order = np.lexsort((rows, tiles))
-    rows, tiles = rows[order], tiles[order]
     bounds = np.searchsorted(tiles, np.arange(len(plan) + 1))
     for t in range(len(plan)):
         yield t, rows[bounds[t] : bounds[t + 1]]
