@@ -3,6 +3,8 @@
 #   router            the Zenoh hub (deploy/zenoh/router.json5)
 #   learner-0, -1     the code learners, in two shards (code % 2 == i)
 #   learner-context   the context (stacking) learner
+#   trainlog          the training log (SQLite on the trainlog-state volume): labelled clouds
+#                     are acknowledged once committed there, and kept until every learner has them
 #   hasher-0, -1      the hashers: each takes half of the clouds (--member i/2)
 #   gateway           HTTP on :8000 (/docs, /v1/classify, /v1/train, /metrics)
 #   prometheus        :9090 (loopback), scrapes every process by service name
@@ -71,6 +73,14 @@ services:
       - ./deploy/bus/context.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - learner-context-state:/state
 
+  trainlog:
+    <<: *stacklsh
+    command: ["trainlog", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
+              "--db", "/state/trainlog.sqlite", "--shards", "2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+    volumes:
+      - ./deploy/bus/trainlog.json5:/etc/stacklsh/bus/zenoh.json5:ro
+      - trainlog-state:/state
+
   hasher-0:
     <<: *stacklsh
     command: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
@@ -120,6 +130,7 @@ services:
       - learner-0
       - learner-1
       - learner-context
+      - trainlog
 
   grafana:
     image: grafana/grafana:11.1.0
@@ -141,5 +152,6 @@ volumes:
   learner-0-state:
   learner-1-state:
   learner-context-state:
+  trainlog-state:
   prometheus-data:
   grafana-data:

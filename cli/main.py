@@ -195,6 +195,26 @@ def cmd_learner(args) -> int:
     return 0
 
 
+def cmd_trainlog(args) -> int:
+    from stacklsh.io import read_class_table
+    from worker.bus import Keys, open_session
+    from worker.runtime import setup_logging, stop_on_signals
+    from worker.settings import LogSettings, from_args
+    from worker.trainlog import LogWorker, TrainingLog, learner_idents
+
+    s = from_args(LogSettings, args)
+    setup_logging("trainlog", s.log_level)
+    n_classes = len(read_class_table(s.classes)) if s.classes is not None else None
+    store = TrainingLog(s.db, synchronous=s.synchronous)
+    try:
+        with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
+            LogWorker(session, Keys(s.prefix), store, learners=learner_idents(s.shards), n_classes=n_classes, redeliver_s=s.redeliver_s,
+                      metrics_port=s.metrics_port, metrics_host=s.metrics_host).run(stop)
+    finally:
+        store.close()
+    return 0
+
+
 def cmd_hasher(args) -> int:
     from stacklsh.configs import FLEET, Config
     from stacklsh.io import read_class_table
@@ -270,7 +290,8 @@ def cmd_up(args) -> int:
     if args.guard_classify:
         gateway_extra += ["--guard-classify"]
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base,
-                                extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus)
+                                extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus,
+                                classes=str(Path(s.classes).resolve()) if s.classes is not None else None)
     host, _, port = s.http.rpartition(":")
     print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
     if bus is not None:
@@ -462,6 +483,16 @@ def build_parser() -> argparse.ArgumentParser:
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)
+
+    p = sub.add_parser("trainlog", help="run the training log (labelled clouds, durable, until every learner learned them)", description="The fleet's training log: a labelled cloud sent to {prefix}/log/append/{sensor} (POST /v1/train, FleetClient.train) is acknowledged once committed to an SQLite file in WAL mode, then handed to the hashers on {prefix}/log/entry/{lsn}, again and again until every learner has learned it; a cloud of a frame and seq already in the log is not added twice. Plain puts on {prefix}/train/** are appended too, unacknowledged.")
+    p.add_argument("--db", help="the SQLite file (env STACKLSH_DB; default: state/trainlog.sqlite)")
+    p.add_argument("--shards", type=int, help="the fleet's code shards: an entry goes out again until each shard and the context learner learned it (env STACKLSH_SHARDS; default: 2)")
+    p.add_argument("--synchronous", choices=("FULL", "NORMAL"), help="SQLite's synchronous: FULL survives a power cut, NORMAL a crash of any process (env STACKLSH_SYNCHRONOUS; default: FULL)")
+    p.add_argument("--redeliver-s", type=float, help="seconds after which an entry some learner lacks goes out again (env STACKLSH_REDELIVER_S; default: 5)")
+    p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet: labels outside it are refused (env STACKLSH_CLASSES; default: Oakland's five; the fleet's encoding's once it exists)")
+    _metrics_arg(p)
+    _session_args(p)
+    p.set_defaults(func=cmd_trainlog)
 
     p = sub.add_parser("gateway", help="run the HTTP gateway", description="Classification and training over HTTP, the live model, Prometheus metrics. Settings: flags, else STACKLSH_GATEWAY_* variables (STACKLSH_GATEWAY_MAX_BODY_BYTES, STACKLSH_GATEWAY_GUARD_CLASSIFY, ...); STACKLSH_API_TOKEN guards POST /v1/train.")
     p.add_argument("--http", help="HOST:PORT (env STACKLSH_GATEWAY_HOST and STACKLSH_GATEWAY_PORT; default: 127.0.0.1:8000)")

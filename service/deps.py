@@ -9,7 +9,6 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
-import numpy as np
 import zenoh
 from fastapi import Depends, HTTPException, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -17,13 +16,13 @@ from starlette.concurrency import run_in_threadpool
 
 from service.bodies import FileBody, read_cloud
 from service.settings import GatewaySettings
-from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
+from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.features import FEATURE_SETS
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.parts import estimator_for
 from worker.assembly import Assembler
 from worker.bus import Keys, Stats
-from worker.messages import Cloud, MessageError
+from worker.messages import Cloud, MessageError, check_cloud_fits
 from worker.metrics import Metrics
 from worker.runtime import return_freed_memory
 
@@ -140,14 +139,14 @@ classify_token = require_token("http_classify", only_if="guard_classify")
 
 
 #: the status of a refusal by its reason; 400 for the others
-_STATUS = {"too_large": 413, "content_type": 415, "body_timeout": 408, "busy": 429}
+_STATUS = {"too_large": 413, "content_type": 415, "body_timeout": 408, "busy": 429, "no_log": 503, "store": 503}
 
 
 def refuse(stats: Stats, entry: str, exc: MessageError) -> HTTPException:
     """The 4xx for a bad body, counted under ``entry``."""
     stats.reject(entry, exc.reason)
     status = _STATUS.get(exc.reason, 400)
-    headers = {"Retry-After": str(RETRY_AFTER_S)} if status == 429 else {"Connection": "close"} if status == 408 else None
+    headers = {"Retry-After": str(RETRY_AFTER_S)} if status in (429, 503) else {"Connection": "close"} if status == 408 else None
     return HTTPException(status_code=status, detail={"reason": exc.reason, "message": str(exc)}, headers=headers)
 
 
@@ -214,20 +213,8 @@ class Received:
 def check_fleet_can_take(gateway: Gateway, cloud: Cloud) -> None:
     """Refuse what the fleet would drop: a cloud wider than its model's voxel grids number,
     labels outside its class table."""
-    extent = np.ptp(cloud.points, axis=0)
-    axis = int(extent.argmax())
-    limit = gateway.max_extent()
-    if float(extent[axis]) >= limit:
-        raise MessageError("extent", f"points: the cloud spans {float(extent[axis]):,.0f} m along {'xyz'[axis]}; "
-                           f"the model's finest voxel grid spans {limit:,.0f} m at most: send it in pieces")
-    if cloud.labels is not None:
-        table = gateway.classes()
-        n = len(table["classes"])
-        wrong = cloud.labels[(cloud.labels >= n) & (cloud.labels != UNLABELLED)]
-        if len(wrong):
-            names = ", ".join(f"{i} {c['name']}" for i, c in enumerate(table["classes"]))
-            raise MessageError("label", f"labels: {len(wrong):,} of them (e.g. {int(wrong[0])}) are not classes of the fleet's table "
-                               f"({names}; {UNLABELLED}: not labelled)")
+    table = gateway.classes()
+    check_cloud_fits(cloud, len(table["classes"]), gateway.max_extent(), [c["name"] for c in table["classes"]])
 
 
 async def _received(request: Request, gateway: Gateway, entry: str, held: Reservation, **kwargs) -> Received:
@@ -274,7 +261,8 @@ def live_model(gateway: GatewayDep) -> Live:
     model, version = gateway.assembler.model()
     if model is None:
         gateway.stats.reject("http_classify", "no_model")
-        raise HTTPException(503, detail={"reason": "no_model", "message": "no model yet: train the fleet or publish a model"})
+        raise HTTPException(503, detail={"reason": "no_model", "message": "no model yet: train the fleet or publish a model"},
+                            headers={"Retry-After": str(RETRY_AFTER_S)})
     return Live(model, version)
 
 

@@ -45,11 +45,13 @@ class ClassifyResult(BaseModel):
 
 
 class TrainAccepted(BaseModel):
-    """A labelled cloud put on the bus."""
+    """A labelled cloud committed to the training log: acknowledged."""
 
     accepted: int = Field(description="labelled points (label != 255)")
     points: int
-    key: str = Field(description="the bus key the cloud went to", examples=["pcc/train/http"])
+    key: str = Field(description="the training log's key the cloud went to", examples=["pcc/log/append/http"])
+    lsn: int = Field(description="the cloud's place in the training log")
+    duplicate: bool = Field(description="the log held a cloud of this frame and seq already: it is learned once")
 
 
 class PartAge(BaseModel):
@@ -68,6 +70,13 @@ class ClassTableDoc(BaseModel):
     ignore: list[int]
 
 
+class LearnerLag(BaseModel):
+    through: int = Field(description="every entry of the training log up to this lsn is learned")
+    points_behind: int = Field(description="labelled points of the log this learner has not learned yet")
+    seconds_behind: float = Field(description="age of the oldest entry it has not learned (0: caught up)")
+    reported: bool = Field(description="whether the log has heard from this learner since it started")
+
+
 class ModelInfo(BaseModel):
     """The live model; the encoding's parameters appear once an encoding part has arrived."""
 
@@ -80,7 +89,9 @@ class ModelInfo(BaseModel):
     features: str | None = None
     n_classes: int | None = None
     codes_populated: int
-    points_learned: int
+    points_learned: int = Field(description="labelled points the model has learned, each once (with a published model's, learned in batch)")
+    points_acknowledged: int | None = Field(default=None, description="labelled points in the training log: acknowledged to their senders (None: no log answered)")
+    learners: dict[str, LearnerLag] | None = Field(default=None, description="each learner's lag behind the training log (None: no log answered)")
     stacked: bool
     parts: dict[str, PartAge] = Field(description="shard/<i> and context: version and age of each part")
     classes: list[str] = Field(description="the name of each class, by index: labels are indices into it")
@@ -110,12 +121,13 @@ _DESCRIPTIONS = {
     415: "a content type other than the declared ones",
     422: "a query parameter out of its range (reason invalid_query: the message names it)",
     429: "the points in flight are at max_points_in_flight: retry after Retry-After seconds",
-    503: "no model assembled yet",
+    503: "no model assembled yet (classify), no training log answered in time (train: not acknowledged, retry)",
 }
 
 #: the answers that carry a header a client acts on
 _HEADERS = {
     429: {"Retry-After": {"description": "seconds to wait before retrying", "schema": {"type": "integer"}}},
+    503: {"Retry-After": {"description": "seconds to wait before retrying", "schema": {"type": "integer"}}},
     401: {"WWW-Authenticate": {"description": "Bearer", "schema": {"type": "string"}}},
 }
 

@@ -49,6 +49,8 @@ class GatewaySettings(BaseSettings):
     #: a request body not all in within this many seconds of its headers gets 408 and its connection is closed
     body_timeout_s: float = Field(default=60.0, gt=0)
     query_timeout_s: float = 2.0
+    #: how long POST /v1/train waits for the training log to commit a cloud (then 503: not acknowledged)
+    log_timeout_s: float = Field(default=10.0, gt=0)
     #: guards POST /v1/train (and classify when guard_classify); unset: open, with a warning
     api_token: str | None = Field(default=None, validation_alias=AliasChoices("STACKLSH_API_TOKEN", "api_token"))
     guard_classify: bool = False

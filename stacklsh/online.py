@@ -317,6 +317,8 @@ class ContextLearner:
         (float32, writable) may be standardised in place, saving a copy of the batch. Rows
         that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing."""
         self.check(rows, y)
+        if len(y) == 0:  # nothing to learn: a learner that has seen no rows has no part yet
+            return
         c = self.encoding["n_classes"]
         if self.state is None:
             k = rows.shape[1]

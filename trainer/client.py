@@ -14,6 +14,7 @@ import numpy as np
 
 from worker.bus import BLOCK, Keys, fleet_status, open_session
 from worker.messages import MessageError, decode_labels, encode_cloud
+from worker.trainlog import append
 
 
 class FleetClient:
@@ -48,8 +49,10 @@ class FleetClient:
             self._arrived.notify_all()
 
     # -- the bus ------------------------------------------------------------------------------
-    def train(self, frame: str, seq: int, points, labels, sensor: str | None = None) -> None:
-        self.session.put(self.keys.train(sensor or self.sensor), encode_cloud(frame, seq, points, labels, time.time()), congestion_control=BLOCK)
+    def train(self, frame: str, seq: int, points, labels, sensor: str | None = None, timeout: float = 30.0) -> dict:
+        """Send a labelled cloud to the training log and wait for it to be acknowledged (its
+        lsn, committed); :class:`worker.trainlog.NotAcknowledged` when it is not."""
+        return append(self.session, self.keys, sensor or self.sensor, encode_cloud(frame, seq, points, labels, time.time()), timeout)
 
     def scan(self, frame: str, seq: int, points, sensor: str | None = None) -> float:
         """Publish a scan; returns the perf_counter time it left."""

@@ -152,6 +152,33 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
 
 
 @contextmanager
+def serving_log(endpoint: str, prefix: str, db, *, shards: int = 1, n_classes: int | None = None):
+    """A training log (:class:`worker.trainlog.LogWorker`, in a thread) on the bus while the
+    block runs, its entries in the SQLite file ``db``; yields the worker."""
+    import threading
+
+    from worker.bus import Keys, open_session
+    from worker.trainlog import LogWorker, TrainingLog, learner_idents
+
+    store = TrainingLog(db)
+    stop = threading.Event()
+    try:
+        with open_session(endpoint) as session:
+            worker = LogWorker(session, Keys(prefix), store, learners=learner_idents(shards), n_classes=n_classes)
+            worker.start()
+            thread = threading.Thread(target=worker.serve, args=(stop,), daemon=True)
+            thread.start()
+            try:
+                yield worker
+            finally:
+                stop.set()
+                thread.join()
+                worker.close()
+    finally:
+        store.close()
+
+
+@contextmanager
 def serving_model(endpoint: str, prefix: str, model):
     """A model's parts (encoding, one shard, context) on the bus while the block runs, as a
     fleet's learners hold them: put once, and answered to the queries of late joiners."""

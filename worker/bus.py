@@ -93,6 +93,16 @@ class Keys:
     def model(self, part: str = "**") -> str:
         return f"{self.prefix}/model/{part}"
 
+    def log_append(self, sensor: str = "*") -> str:
+        """The training log's queryable: a labelled cloud in, its lsn back once committed."""
+        return f"{self.prefix}/log/append/{sensor}"
+
+    def log_entry(self, lsn: int | str = "*") -> str:
+        return f"{self.prefix}/log/entry/{lsn}"
+
+    def log_progress(self, learner: str = "*") -> str:
+        return f"{self.prefix}/log/progress/{learner}"
+
     def alive(self, role: str = "*", ident: str = "*") -> str:
         return f"{self.prefix}/alive/{role}/{ident}"
 
@@ -158,10 +168,10 @@ def undeclare(handles) -> None:
             pass
 
 
-def fleet_status(session: zenoh.Session, keys: Keys, timeout: float = 2.0) -> list[dict]:
-    """The status of every worker that answers within ``timeout``."""
+def fleet_status(session: zenoh.Session, keys: Keys, timeout: float = 2.0, role: str = "*") -> list[dict]:
+    """The status of every worker (of ``role``) that answers within ``timeout``."""
     out = []
-    for reply in session.get(keys.status(), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
+    for reply in session.get(keys.status(role), timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is not None:
             try:
                 out.append(json.loads(reply.ok.payload.to_bytes()))

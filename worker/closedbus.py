@@ -4,18 +4,23 @@ authentication) and lets each do only what its role does (Zenoh's access control
 The roles, and what each does on the bus under ``{prefix}``:
 
 =========  ==================================================================================
-hasher     puts ``labels/**`` and ``learn/*``; subscribes to ``scan/**``, ``train/**`` and
+hasher     puts ``labels/**`` and ``learn/*``; subscribes to ``scan/**``, ``log/entry/*`` and
            ``model/**``; queries ``model/**`` (with an encoding proposal on ``model/encoding``)
 learner    a code learner: puts, and answers queries for, ``model/shard/*``; answers for
-           ``model/encoding`` once it has learned on one; subscribes to ``learn/*``,
-           ``model/encoding`` and ``model/bootstrap``; queries ``model/encoding``
+           ``model/encoding`` once it has learned on one; puts ``log/progress/*``; subscribes
+           to ``learn/*``, ``model/encoding`` and ``model/bootstrap``; queries ``model/encoding``
 context    the context learner, the encoding's authority: puts, and answers queries for,
-           ``model/encoding`` and ``model/context``; subscribes to ``learn/context``,
-           ``model/encoding`` and ``model/bootstrap``; queries ``model/encoding`` (the
-           shards' encoding, when it starts without one)
-gateway    puts ``train/*``; subscribes to and queries ``model/**``; asks which learners are alive
-client     a user: puts ``scan/**`` and ``train/**``; subscribes to ``labels/**`` and
-           ``model/**``; queries ``status/**``; asks which workers are alive
+           ``model/encoding`` and ``model/context``; puts ``log/progress/*``; subscribes to
+           ``learn/context``, ``model/encoding`` and ``model/bootstrap``; queries
+           ``model/encoding`` (the shards' encoding, when it starts without one)
+trainlog   the training log: answers ``log/append/*`` (a labelled cloud in, its lsn out) and
+           puts ``log/entry/*``; subscribes to ``train/**``, ``log/progress/*`` and
+           ``model/encoding``
+gateway    subscribes to and queries ``model/**``; queries ``log/append/*`` (``POST /v1/train``)
+           and ``status/trainlog/*``; asks which learners are alive
+client     a user: puts ``scan/**`` and ``train/**``; queries ``log/append/*`` (a training
+           cloud, acknowledged) and ``status/**``; subscribes to ``labels/**`` and
+           ``model/**``; asks which workers are alive
 operator   what a client does, and puts ``model/bootstrap`` (``stacklsh publish-model``)
 =========  ==================================================================================
 
@@ -42,20 +47,22 @@ from stacklsh.io import write_atomic
 from worker.bus import DEFAULT_PREFIX, Keys
 
 #: the roles, in the order of the files and the dictionary
-ROLES = ("hasher", "learner", "context", "gateway", "client", "operator")
+ROLES = ("hasher", "learner", "context", "trainlog", "gateway", "client", "operator")
 #: what a role does on the bus; key expressions under the prefix. ``put``: publications it
 #: makes; ``subscribe``: what it subscribes to (and so receives); ``query``: what it queries (and
 #: the replies it receives); ``answer``: its queryables (it receives the queries of their section
 #: and replies on their keys); ``token``: its liveliness tokens; ``watch``: liveliness it asks for
-_CLIENT = {"put": ["scan/**", "train/**"], "subscribe": ["labels/**", "model/**"], "query": ["status/**"], "watch": ["alive/**"]}
+_CLIENT = {"put": ["scan/**", "train/**"], "subscribe": ["labels/**", "model/**"], "query": ["status/**", "log/append/*"], "watch": ["alive/**"]}
 GRANTS: dict[str, dict[str, list[str]]] = {
-    "hasher": {"put": ["labels/**", "learn/*"], "subscribe": ["scan/**", "train/**", "model/**"], "query": ["model/**"],
+    "hasher": {"put": ["labels/**", "learn/*"], "subscribe": ["scan/**", "log/entry/*", "model/**"], "query": ["model/**"],
                "answer": ["status/hasher/*"], "token": ["alive/hasher/*"]},
-    "learner": {"put": ["model/shard/*"], "subscribe": ["learn/*", "model/encoding", "model/bootstrap"], "query": ["model/encoding"],
+    "learner": {"put": ["model/shard/*", "log/progress/*"], "subscribe": ["learn/*", "model/encoding", "model/bootstrap"], "query": ["model/encoding"],
                 "answer": ["model/shard/*", "model/encoding", "status/learner/*"], "token": ["alive/learner/*"]},
-    "context": {"put": ["model/encoding", "model/context"], "subscribe": ["learn/context", "model/encoding", "model/bootstrap"],
+    "context": {"put": ["model/encoding", "model/context", "log/progress/*"], "subscribe": ["learn/context", "model/encoding", "model/bootstrap"],
                 "query": ["model/encoding"], "answer": ["model/encoding", "model/context", "status/learner/*"], "token": ["alive/learner/*"]},
-    "gateway": {"put": ["train/*"], "subscribe": ["model/**"], "query": ["model/**"], "answer": ["status/gateway/*"],
+    "trainlog": {"put": ["log/entry/*"], "subscribe": ["train/**", "log/progress/*", "model/encoding"], "answer": ["log/append/*", "status/trainlog/*"],
+                 "token": ["alive/trainlog/*"]},
+    "gateway": {"subscribe": ["model/**"], "query": ["model/**", "log/append/*", "status/trainlog/*"], "answer": ["status/gateway/*"],
                 "token": ["alive/gateway/*"], "watch": ["alive/**"]},
     "client": _CLIENT,
     "operator": {**_CLIENT, "put": [*_CLIENT["put"], "model/bootstrap"]},

@@ -38,10 +38,11 @@ from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
 from stacklsh.features import FeatureConfig, locality_order
+from stacklsh.online import context_row_bounds
 from stacklsh.snapshot import SnapshotError
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
-from worker.messages import MessageError, decode_cloud, decode_scan, encode_labels, encode_pointcloud2_labels, pack
+from worker.messages import MessageError, check_cloud_fits, decode_cloud, decode_scan, encode_labels, encode_pointcloud2_labels, pack
 from worker.metrics import Metrics
 
 log = logging.getLogger(__name__)
@@ -84,7 +85,7 @@ class Hasher:
         s = self.session
         self._handles.append(self.assembler.subscribe(s))
         self._handles.append(s.declare_subscriber(self.keys.scan("**"), self._on_scan))
-        self._handles.append(s.declare_subscriber(self.keys.train("**"), self._on_train))
+        self._handles.append(s.declare_subscriber(self.keys.log_entry("*"), self._on_entry))
         self._presence = Presence(s, self.keys, "hasher", self.ident, self.stats, self._status)
 
     def _status(self) -> dict:
@@ -124,20 +125,22 @@ class Hasher:
                     pass
         self._pending.release()
 
-    def _on_train(self, sample) -> None:
+    def _on_entry(self, sample) -> None:
+        """An entry of the training log (``log/entry/{lsn}``): a labelled cloud to learn."""
+        lsn = str(sample.key_expr).rsplit("/", 1)[-1]
         try:
+            if not lsn.isdigit() or int(lsn) < 1:
+                raise MessageError("bad_key", f"an entry on {sample.key_expr}: its lsn must be a positive integer")
             cloud = decode_cloud(sample.payload.to_bytes(), require_labels=True)
             enc = self.assembler.encoding
-            n_classes = enc["n_classes"] if enc is not None else self.n_classes  # the fleet's table, once it has one
-            if ((cloud.labels != UNLABELLED) & (cloud.labels >= n_classes)).any():
-                raise MessageError("labels", f"labels must be class indices below {n_classes} or {UNLABELLED}")
+            check_cloud_fits(cloud, enc["n_classes"] if enc is not None else self.n_classes)  # the fleet's table, once it has one
         except MessageError as exc:
             self.stats.reject("train", exc.reason)
             log.warning("dropped a training cloud on %s: %s", sample.key_expr, exc)
             return
         if not self.mine(cloud.frame, cloud.seq):
             return
-        self._trains.put(cloud)  # blocks when the hasher lags: the publisher's BLOCK slows down
+        self._trains.put((cloud, int(lsn)))  # blocks when the hasher lags: the publisher's BLOCK slows down
         self._pending.release()
 
     # -- the loop -----------------------------------------------------------------------------
@@ -187,10 +190,10 @@ class Hasher:
         except queue.Empty:
             pass
         try:
-            cloud = self._trains.get_nowait()
+            cloud, lsn = self._trains.get_nowait()
         except queue.Empty:
             return False
-        self.learn(cloud)
+        self.learn(cloud, lsn)
         return True
 
     def label(self, sensor: str, cloud, received: float) -> None:
@@ -242,7 +245,12 @@ class Hasher:
                 self.assembler.offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
         return self.assembler.encoding
 
-    def learn(self, cloud) -> None:
+    def learn(self, cloud, lsn: int | None = None) -> None:
+        """Turn a labelled cloud into learn messages. With its ``lsn`` (an entry of the
+        training log) every message carries it, with its ``part`` of ``parts`` (the code
+        messages; the context message is one part of its own), and an entry always gives at
+        least one code message and one context message, empty if need be: a learner knows
+        an entry is complete, and learns it once, when all its parts are in."""
         started = time.perf_counter()
         known = self.assembler.encoding
         base = parts.model_from_encoding(known) if known else parts.estimator_for(self.params)
@@ -255,12 +263,14 @@ class Hasher:
         except ValueError as exc:
             self.stats.reject("train", "bad_cloud")
             log.warning("cannot learn %s/%d: %s", cloud.frame, cloud.seq, exc)
+            if lsn is not None and known is not None:
+                self._send_entry(known, cloud, lsn, [], None)  # it would fail again: the entry is done, with nothing learned
             return
         enc = self.encoding(F)
         if enc is None:
             self.stats.reject("train", "no_encoding")
             log.warning("no context learner answered with an encoding: %s/%d not learned", cloud.frame, cloud.seq)
-            return
+            return  # an entry of the log comes again
         fleet = parts.model_from_encoding(enc)
         if fleet.features != base.features:  # the fleet adopted another hasher's proposal
             F = fleet.compute_features(points)[0]
@@ -270,32 +280,52 @@ class Hasher:
         train = rows.labelled
         if not train.any():
             self.stats.add("clouds_without_labels")
+            if lsn is not None:
+                self._send_entry(enc, cloud, lsn, [], None)
             return
         y = labels[train]
         # the rows grouped by code in one gather: each message's rows are then one slice
         by_code = np.flatnonzero(train)[np.argsort(rows.codes[train], kind="stable")]
         X, yc, f, c = rows.X[by_code], labels[by_code], rows.folds[by_code].astype(np.uint8), rows.codes[by_code]
         cuts = np.r_[0, np.flatnonzero(np.diff(c)) + 1, len(c)]
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
-            # views, not copies: pack() copies the rows into the message anyway
-            msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(X[a:b], copy=False),
-                   "labels": encode_array(yc[a:b], copy=False), "folds": encode_array(f[a:b], copy=False)}
-            self.session.put(self.keys.learn(int(c[a])), pack(msg), congestion_control=BLOCK)
+        # views, not copies: pack() copies the rows into the message anyway
+        code_rows = [(int(c[a]), X[a:b], yc[a:b], f[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+        context = None
         if model is not None:
             try:
-                C = model.context_rows(points, rows)
+                context = (model.context_rows(points, rows).astype(np.float32, copy=False), y)
             except (ValueError, SnapshotError) as exc:
                 log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
-            else:
-                msg = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq, "rows": encode_array(C.astype(np.float32, copy=False), copy=False), "labels": encode_array(y, copy=False)}
-                self.session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
-                self.stats.add("context_rows_sent", len(y))
         else:
             self.stats.add("clouds_without_context")
+        self._send_entry(enc, cloud, lsn, code_rows, context)
         self.stats.add("clouds_learned")
         self.stats.add("points_sent", int(train.sum()))
         self.metrics.trained.labels("hasher").inc(int(train.sum()))
         self.stats.add("learn_seconds_total_ms", int((time.perf_counter() - started) * 1000))
+
+    def _send_entry(self, enc: dict, cloud, lsn: int | None, code_rows: list, context) -> None:
+        """Put the code messages ``(code, rows, labels, folds)`` and the context message
+        ``(rows, labels)`` of a cloud (see :meth:`learn`)."""
+        head = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq}
+        if lsn is not None:
+            if not code_rows:
+                d = enc["n_point_features"]
+                code_rows = [(0, np.zeros((0, d), np.float32), np.zeros(0, np.uint8), np.zeros(0, np.uint8))]
+            if context is None:
+                context = (np.zeros((0, len(context_row_bounds(enc)[0])), np.float32), np.zeros(0, np.uint8))
+        for i, (code, X, y, folds) in enumerate(code_rows):
+            msg = {**head, "rows": encode_array(X, copy=False), "labels": encode_array(y, copy=False), "folds": encode_array(folds, copy=False)}
+            if lsn is not None:
+                msg.update(lsn=lsn, part=i, parts=len(code_rows))
+            self.session.put(self.keys.learn(code), pack(msg), congestion_control=BLOCK)
+        if context is not None:
+            C, y = context
+            msg = {**head, "rows": encode_array(C, copy=False), "labels": encode_array(y, copy=False)}
+            if lsn is not None:
+                msg.update(lsn=lsn, part=0, parts=1)
+            self.session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
+            self.stats.add("context_rows_sent", len(y))
 
     def close(self) -> None:
         undeclare(self._handles)

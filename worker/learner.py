@@ -14,6 +14,7 @@ answer queries for it (late joiners), and write it, with what learning goes on f
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -31,6 +32,7 @@ from stacklsh.snapshot import SnapshotError, load_model
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, read_array, unpack
 from worker.metrics import Metrics
+from worker.trainlog import LogProgress
 
 log = logging.getLogger(__name__)
 
@@ -40,8 +42,14 @@ _MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at mos
 # slot's rows then reads them from memory, not cache (docs/BENCHMARKS.md)
 _MAX_BATCH_BYTES = 32 << 20
 
-LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq"}
-CONTEXT_FIELDS = {"encoding", "rows", "labels", "frame", "seq"}
+LEARN_FIELDS = {"encoding", "rows", "labels", "folds", "frame", "seq", "lsn", "part", "parts"}
+CONTEXT_FIELDS = {"encoding", "rows", "labels", "frame", "seq", "lsn", "part", "parts"}
+#: seconds an entry of the log waits for its missing parts before they are given up on (the
+#: log puts the entry out again)
+_PENDING_S = 120.0
+#: seconds between two puts of a learner's progress when it has not changed (a restarted log
+#: hears of every learner within this)
+_PROGRESS_EVERY_S = 5.0
 
 
 def decode_rows(payload: bytes, *, with_folds: bool) -> dict:
@@ -60,6 +68,11 @@ def decode_rows(payload: bytes, *, with_folds: bool) -> dict:
     if not all_finite(rows):
         raise MessageError("nan", "rows hold NaN or infinite values")
     out = {"encoding": doc["encoding"], "rows": rows, "labels": labels}
+    if "lsn" in doc:  # an entry of the training log: part ``part`` of its ``parts`` messages
+        lsn, part, n = doc.get("lsn"), doc.get("part"), doc.get("parts")
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (lsn, part, n)) or not (lsn >= 1 and 0 <= part < n <= 1 << 20):
+            raise MessageError("schema", "lsn, part and parts must be integers with lsn >= 1 and 0 <= part < parts")
+        out.update(lsn=lsn, part=part, parts=n)
     if with_folds:
         folds = read_array(doc.get("folds"), "folds", "u", 1)
         if len(folds) != len(rows):
@@ -96,6 +109,10 @@ class Learner:
         self._published = b""
         self._pending_updates = 0
         self._last_publish = 0.0
+        self.progress = LogProgress()  # how far into the training log this learner has learned
+        self._pending: dict[int, dict] = {}  # lsn -> the parts of an entry that are in
+        self._progress_saved = self.progress.to_doc()
+        self._progress_put = 0.0
         self._resume(bootstrap)
         self._handles = []
 
@@ -113,12 +130,15 @@ class Learner:
 
     def _adopt_state(self, doc: dict) -> None:
         encoding = parts.check_encoding(doc["encoding"])
+        progress = LogProgress.from_doc(doc.get("log"))
         doc = doc["part"]
         self.encoding = encoding
         if self.role == "codes":
             self.learner = parts.shard_learners(encoding, doc)
         else:
-            self.learner = parts.context_learner(encoding, doc) if doc.get("part") == "context" else ContextLearner(encoding)
+            self.learner = parts.context_learner(encoding, doc) if doc is not None and doc.get("part") == "context" else ContextLearner(encoding)
+        self.progress = progress
+        self._progress_saved = progress.to_doc()
 
     def adopt_model(self, model) -> None:
         """Take this learner's part of a batch-trained model (``stacklsh publish-model``)."""
@@ -151,9 +171,11 @@ class Learner:
             self.learner = CodeLearners(encoding, self.shard, self.shards) if self.role == "codes" else ContextLearner(encoding)
             return True
 
-    def _save(self, part_doc: dict) -> None:
+    def _save(self, part_doc: dict | None, progress: dict) -> None:
         if self.state_path is not None:
-            write_atomic(self.state_path, write_state(self.encoding, part_doc), mode=0o600)  # the model: its owner only
+            # the part and how far into the log it has learned, in one atomic write: a restart
+            # learns again exactly what the saved part lacks
+            write_atomic(self.state_path, write_state(self.encoding, part_doc, progress), mode=0o600)  # the model: its owner only
 
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -180,7 +202,8 @@ class Learner:
 
     def _status(self) -> dict:
         with self._lock:
-            doc = {"encoding": f"{self.encoding['id']:x}" if self.encoding else None, "queue": self._inbox.qsize()}
+            doc = {"encoding": f"{self.encoding['id']:x}" if self.encoding else None, "queue": self._inbox.qsize(),
+                   "log": self.progress.to_doc() | {"saved": self._progress_saved["through"], "pending_entries": len(self._pending)}}
             if self.learner is not None:
                 doc["version"] = self.learner.version
                 doc["points_learned"] = getattr(self.learner, "points_learned", getattr(self.learner, "rows_learned", 0))
@@ -328,6 +351,29 @@ class Learner:
             raise MessageError(exc.reason, str(exc)) from None
         return doc
 
+    def _entry_part(self, code, doc: dict):
+        """Keep one part of an entry of the log; all its ``(code, message)`` once the last is
+        in, else None. A part of an entry already learned is dropped (a redelivery)."""
+        lsn = doc["lsn"]
+        if self.progress.has(lsn):
+            self.stats.add("parts_already_learned")
+            return None
+        entry = self._pending.setdefault(lsn, {"parts": doc["parts"], "in": {}, "since": time.monotonic()})
+        if entry["parts"] != doc["parts"]:  # another hasher's cut of it, with another model: start the entry again
+            entry.update(parts=doc["parts"], since=time.monotonic())
+            entry["in"].clear()
+        entry["in"][doc["part"]] = (code, doc)
+        if len(entry["in"]) < entry["parts"]:
+            return None
+        del self._pending[lsn]
+        return [entry["in"][i] for i in range(entry["parts"])]
+
+    def _forget_stale_entries(self) -> None:
+        now = time.monotonic()
+        for lsn in [k for k, e in self._pending.items() if now - e["since"] > _PENDING_S]:
+            del self._pending[lsn]
+            self.stats.add("entries_given_up")
+
     def _stack_rows(self, blocks: list) -> np.ndarray:
         """The rows of a batch in one float32 array, in a buffer that outlives the batch: a
         fresh array of ~100 MB a batch faults its pages in anew, a stall of a tenth of a second or more."""
@@ -345,7 +391,7 @@ class Learner:
     def _learn(self, batch) -> None:
         # every message is checked on its own, so one bad message never costs the others of
         # its batch, and what is refused never reaches the saved state
-        docs, codes = [], []
+        docs, codes, completed = [], [], []
         for code, payload in batch:
             try:
                 doc = self._checked(code, payload)
@@ -353,9 +399,22 @@ class Learner:
                 self.stats.reject("learn", exc.reason)
                 log.warning("dropped a learn message: %s", exc)
                 continue
-            docs.append(doc)
-            codes.append(code)
-        if not docs:
+            if "lsn" not in doc:  # not of the log: learned as it comes
+                docs.append(doc)
+                codes.append(code)
+                continue
+            entry = self._entry_part(code, doc)
+            if entry is not None:  # the entry's last part: all of it learns in this batch
+                for c, d in entry:
+                    docs.append(d)
+                    codes.append(c)
+                completed.append(doc["lsn"])
+        self._forget_stale_entries()
+        if not any(len(d["labels"]) for d in docs):  # entries with no rows (clouds learned before a model): done all the same
+            with self._lock:
+                for lsn in completed:
+                    self.progress.add(lsn)
+            self.stats.add("entries_learned", len(completed))
             return
         with self._lock:
             try:
@@ -371,10 +430,13 @@ class Learner:
                     self.learner.learn(X, y, overwrite=True)  # X is this batch's own copy
                     made = len(y)
                 self._pending_updates += made
+                for lsn in completed:
+                    self.progress.add(lsn)
             except ValueError as exc:  # not seen here: every message was checked on its own
                 self.stats.reject("learn", "mismatch")
                 log.error("dropped %d checked learn messages: %s", len(docs), exc)
                 return
+        self.stats.add("entries_learned", len(completed))
         rows = int(sum(len(d["labels"]) for d in docs))
         self.stats.add("messages_learned", len(docs))
         self.stats.add("rows_learned", rows)
@@ -384,30 +446,42 @@ class Learner:
         m.queue.labels("learner", "learn").set(self._inbox.qsize())
 
     def _publish(self, force: bool = False) -> None:
-        """Publish (and save) the part when it changed and is due, or when ``force``d."""
+        """Save and publish the part when it changed and is due, or when ``force``d; then put
+        how far into the log the saved state has learned (also every few seconds unchanged)."""
         now = time.monotonic()
         with self._lock:
             if self.learner is None:
                 return
-            changed = self._pending_updates > 0
+            progress = self.progress.to_doc()
+            learned = self._pending_updates > 0
+            changed = learned or progress != self._progress_saved  # entries may be learned with no rows
             due = changed and (now - self._last_publish >= self.publish_period or self._pending_updates >= self.publish_updates)
-            if not (due or (force and (changed or not self._published))):
-                return
-            if changed:
-                self.learner.version += 1
-            part = self.learner.part()
-            if part is None:  # a context learner that has learned nothing yet
-                return
-            part["stamp"] = time.time()
-            self._published = parts.pack_part(part)
-            saved = {**self.learner.part(with_sgd=True), "stamp": part["stamp"]}
-            self._pending_updates = 0
-            self._last_publish = now
-        self.session.put(self.part_key, self._published, congestion_control=BLOCK)
-        self._save(saved)
-        self.stats.add("snapshots_published")
-        self.metrics.published.labels(self.ident).inc()
-        self.metrics.version.labels("learner").set(saved["version"])
+            save = due or (force and (changed or not self._published))
+            if save:
+                if learned:
+                    self.learner.version += 1
+                part = self.learner.part()
+                saved = None
+                if part is not None:  # None: a context learner that has learned no rows yet
+                    part["stamp"] = time.time()
+                    saved = {**self.learner.part(with_sgd=True), "stamp": part["stamp"]}
+                    self._published = parts.pack_part(part)
+                self._pending_updates = 0
+                self._last_publish = now
+        if save:
+            # the part and its progress saved before either goes out: nothing is published
+            # that a restart would forget
+            self._save(saved, progress)
+            self._progress_saved = progress
+            if saved is not None:
+                self.session.put(self.part_key, self._published, congestion_control=BLOCK)
+                self.stats.add("snapshots_published")
+                self.metrics.published.labels(self.ident).inc()
+                self.metrics.version.labels("learner").set(saved["version"])
+        elif now - self._progress_put < _PROGRESS_EVERY_S:
+            return
+        self.session.put(self.keys.log_progress(self.ident), json.dumps(self._progress_saved), congestion_control=BLOCK)
+        self._progress_put = now
 
     def close(self) -> None:
         undeclare(self._handles)
@@ -419,9 +493,14 @@ class Learner:
 STATE_FORMAT = "stacklsh-learner-state"
 
 
-def write_state(encoding: dict, part: dict) -> bytes:
-    """A learner's state file: its part (with the SGD iterates) and the encoding it rests on."""
-    return codec.pack({"format": STATE_FORMAT, "encoding": parts.pack_part(encoding), "part": parts.pack_part(part)})
+def write_state(encoding: dict, part: dict | None, progress: dict | None = None) -> bytes:
+    """A learner's state file: its part (with the SGD iterates; None for a context learner
+    that has learned no rows), the encoding it rests on, and how far into the training log
+    it has learned (:class:`~worker.trainlog.LogProgress`)."""
+    doc = {"format": STATE_FORMAT, "encoding": parts.pack_part(encoding), "part": None if part is None else parts.pack_part(part)}
+    if progress is not None:
+        doc["log"] = progress
+    return codec.pack(doc)
 
 
 def read_state(data: bytes) -> dict:
@@ -429,4 +508,4 @@ def read_state(data: bytes) -> dict:
     doc = codec.unpack(data, what="learner state file")
     if doc.get("format") != STATE_FORMAT or not {"encoding", "part"} <= doc.keys():
         raise SnapshotError("not a learner state file")
-    return {"encoding": parts.unpack_part(doc["encoding"]), "part": parts.unpack_part(doc["part"])}
+    return {"encoding": parts.unpack_part(doc["encoding"]), "part": None if doc["part"] is None else parts.unpack_part(doc["part"]), "log": doc.get("log")}

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from stacklsh import codec
+from stacklsh.classes import UNLABELLED
 from stacklsh.codec import CodecError, encode_array, pack
 
 #: the most points one cloud may carry (a Velodyne HDL-64E turn is about 130k)
@@ -143,6 +144,24 @@ def decode_cloud(data: bytes, *, require_labels: bool = False, max_points: int =
     elif require_labels:
         raise MessageError("schema", "a training cloud needs labels")
     return Cloud(frame, seq, float(stamp), points, labels)
+
+
+def check_cloud_fits(cloud: Cloud, n_classes: int, max_extent: float | None = None, class_names=None) -> None:
+    """:class:`MessageError` for what the fleet would drop: a cloud wider than ``max_extent``
+    (m, any axis: its model's voxel grids number no more), labels outside a class table of
+    ``n_classes`` (``class_names`` name them in the message)."""
+    if max_extent is not None:
+        extent = np.ptp(cloud.points, axis=0)
+        axis = int(extent.argmax())
+        if float(extent[axis]) >= max_extent:
+            raise MessageError("extent", f"points: the cloud spans {float(extent[axis]):,.0f} m along {'xyz'[axis]}; "
+                               f"the model's finest voxel grid spans {max_extent:,.0f} m at most: send it in pieces")
+    if cloud.labels is not None:
+        wrong = cloud.labels[(cloud.labels >= n_classes) & (cloud.labels != UNLABELLED)]
+        if len(wrong):
+            names = ", ".join(f"{i} {name}" for i, name in enumerate(class_names)) if class_names else f"0..{n_classes - 1}"
+            raise MessageError("label", f"labels: {len(wrong):,} of them (e.g. {int(wrong[0])}) are not classes of the fleet's table "
+                               f"({names}; {UNLABELLED}: not labelled)")
 
 
 def encode_cloud(frame: str, seq: int, points, labels=None, stamp: float = 0.0) -> bytes:

@@ -43,6 +43,9 @@ class Metrics:
         self.updates = Counter("stacklsh_learner_updates_total", "Learner updates (row x learner) made", ["learner"], registry=r)
         self.published = Counter("stacklsh_snapshots_published_total", "Model parts published", ["learner"], registry=r)
         self.queue = Gauge("stacklsh_queue_depth", "Messages waiting, by queue", ["role", "queue"], registry=r)
+        self.acknowledged = Counter("stacklsh_points_acknowledged_total", "Labelled points committed to the training log (acknowledged to their senders)", registry=r)
+        self.lag_points = Gauge("stacklsh_learning_lag_points", "Labelled points in the training log a learner has not learned yet", ["learner"], registry=r)
+        self.lag_seconds = Gauge("stacklsh_learning_lag_seconds", "Age of the oldest entry of the training log a learner has not learned yet", ["learner"], registry=r)
         self.learners_alive = Gauge("stacklsh_learners_alive", "Learners whose liveliness token is up (seen by the gateway)", registry=r)
 
     def reject(self, key: str, reason: str) -> None:

@@ -58,6 +58,16 @@ class LearnerSettings(BusSettings):
     metrics_host: str = "127.0.0.1"
 
 
+class LogSettings(BusSettings):
+    db: str = Field(default="state/trainlog.sqlite", description="the training log's SQLite file")
+    shards: int = Field(default=2, ge=1, description="the fleet's code shards: the log keeps an entry until each of them and the context learner learned it")
+    synchronous: str = Field(default="FULL", pattern="^(FULL|NORMAL)$", description="SQLite's synchronous: FULL survives a power cut, NORMAL a crash of any process")
+    redeliver_s: float = Field(default=5.0, gt=0, description="seconds after which an entry a learner lacks goes out again")
+    classes: str | None = None
+    metrics_port: int | None = None
+    metrics_host: str = "127.0.0.1"
+
+
 class HasherSettings(BusSettings):
     member: str = "0/1"
     workers: int = Field(default=2, ge=1, description="threads labelling scans at once; one also learns the labelled clouds")

@@ -16,12 +16,13 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from worker.closedbus import ClosedBus
 
 log = logging.getLogger(__name__)
 
-STOP_ORDER = ("gateway", "hasher", "learner", "router")
+STOP_ORDER = ("gateway", "hasher", "trainlog", "learner", "router")
 
 
 def _die_with_parent() -> None:  # runs in the child, between fork and exec
@@ -54,7 +55,7 @@ def connect_endpoint(listen: str) -> str:
 def fleet(
     listen: str, http: str, prefix: str, state_dir: str, model: str | None, shards: int, hashers: int,
     extra_hasher: list[str] | None = None, metrics_base: int = 0, extra_gateway: list[str] | None = None,
-    metrics_host: str | None = None, bus: ClosedBus | None = None,
+    metrics_host: str | None = None, bus: ClosedBus | None = None, classes: str | None = None,
 ) -> list[Child]:
     """The children of ``stacklsh up``; worker k serves its metrics on ``metrics_host`` (default:
     the host of ``http``) and port ``metrics_base + k`` (none when 0), the gateway on its HTTP
@@ -62,7 +63,7 @@ def fleet(
     config of its role."""
     host, _, port = http.rpartition(":")
     host = host or "127.0.0.1"
-    ports = iter(range(metrics_base, metrics_base + shards + hashers + 1)) if metrics_base else None
+    ports = iter(range(metrics_base, metrics_base + shards + hashers + 2)) if metrics_base else None
 
     def metrics():
         return ["--metrics-port", str(next(ports)), "--metrics-host", metrics_host or host] if ports else []
@@ -77,6 +78,8 @@ def fleet(
     for i in range(shards):
         children.append(Child(f"learner-{i}", "learner", [*exe, "learner", *common("learner"), "--shard", f"{i}/{shards}", "--state-dir", state_dir, *boot, *metrics()]))
     children.append(Child("learner-context", "learner", [*exe, "learner", *common("context"), "--role", "context", "--state-dir", state_dir, *boot, *metrics()]))
+    log_args = ["--db", str(Path(state_dir) / "trainlog.sqlite"), "--shards", str(shards), *(["--classes", classes] if classes else [])]
+    children.append(Child("trainlog", "trainlog", [*exe, "trainlog", *common("trainlog"), *log_args, *metrics()]))
     for i in range(hashers):
         children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common("hasher"), "--member", f"{i}/{hashers}", *(extra_hasher or []), *metrics()]))
     children.append(Child("gateway", "gateway", [*exe, "gateway", *common("gateway"), "--http", f"{host}:{port}", *(extra_gateway or [])]))

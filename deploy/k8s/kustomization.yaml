@@ -7,6 +7,7 @@ resources:
   - namespace.yaml
   - router.yaml
   - learners.yaml
+  - trainlog.yaml
   - hashers.yaml
   - gateway.yaml
   - prometheus.yaml

@@ -32,6 +32,10 @@ data:
       - job_name: learners
         static_configs:
           - targets: ["learner-0-0.learners:9100", "learner-1-0.learners:9100", "learner-context-0.learners:9100"]
+
+      - job_name: trainlog
+        static_configs:
+          - targets: ["trainlog-0.trainlog:9100"]
   alerts.yml: |
     # Alert rules of the fleet (deploy/README.md lists them). The budget of a scan is 100 ms to
     # 500 ms (worker/metrics.py): the p99 alert fires above its top.
@@ -76,6 +80,26 @@ data:
             annotations:
               summary: "the model of {{ $labels.instance }} ({{ $labels.role }}) is {{ $value | humanizeDuration }} old while training data flows"
               description: "No model part has been received (hashers, gateway) or published (learners) for over 5 minutes although labelled points are being trained: a learner is stuck or the model key is not reaching this process."
+
+          - alert: LearningLag
+            # a learner more than a minute behind the training log: what it lacks is safe in the log
+            # and comes again, but the live model does not have it yet
+            expr: max by (learner) (stacklsh_learning_lag_seconds) > 60
+            for: 5m
+            labels:
+              severity: warning
+            annotations:
+              summary: "learner {{ $labels.learner }} is {{ $value | humanizeDuration }} behind the training log"
+              description: "The oldest labelled cloud acknowledged to its sender that this learner has not learned is over a minute old: the learner is down, stuck or too slow for the labelled stream. Nothing is lost (the log keeps the entries until every learner has learned them)."
+
+          - alert: TrainingLogDown
+            expr: up{job="trainlog"} == 0
+            for: 1m
+            labels:
+              severity: critical
+            annotations:
+              summary: "the training log {{ $labels.instance }} is gone"
+              description: "Labelled clouds are not acknowledged (POST /v1/train answers 503) until it is back; what it committed is on its volume."
 ---
 apiVersion: apps/v1
 kind: Deployment

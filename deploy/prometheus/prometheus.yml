@@ -25,3 +25,8 @@ scrape_configs:
   - job_name: learners
     static_configs:
       - targets: ["learner-0:9100", "learner-1:9100", "learner-context:9100"]
+
+  # `stacklsh trainlog --metrics-port 9100`: points acknowledged, each learner's lag
+  - job_name: trainlog
+    static_configs:
+      - targets: ["trainlog:9100"]

@@ -6,6 +6,7 @@ from fastapi import APIRouter
 
 from service.deps import GatewayDep, class_table
 from service.schemas import ModelInfo
+from worker.bus import fleet_status
 
 router = APIRouter(prefix="/v1", tags=["model"])
 
@@ -19,4 +20,15 @@ def model_info(gateway: GatewayDep) -> dict:
     table = class_table(info, gateway.class_table)
     info["classes"] = [c["name"] for c in table["classes"]]
     info["class_table"] = table
+    log = log_status(gateway)
+    if log is not None:
+        info["points_acknowledged"] = log["points_acknowledged"]
+        info["learners"] = log["learners"]
     return info
+
+
+def log_status(gateway, timeout: float = 1.0) -> dict | None:
+    """The training log's status (its lag report), or None when none answers."""
+    for doc in fleet_status(gateway.session, gateway.keys, timeout, role="trainlog"):
+        return doc
+    return None

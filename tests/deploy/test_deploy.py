@@ -46,9 +46,9 @@ K8S_DOCS = [doc for path in sorted(K8S.glob("*.yaml")) if path.name != "kustomiz
             for doc in yaml.safe_load_all(path.read_text()) if doc]
 WORKLOAD_KINDS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
 #: the job each role is scraped under (the alerts name them)
-JOB_OF_ROLE = {"gateway": "gateway", "hasher": "hashers", "learner": "learners"}
-REQUIRED_SERVICES = {"router", "learner-0", "learner-1", "learner-context", "hasher-0", "hasher-1", "gateway", "prometheus", "grafana"}
-ALERTS = {"ScanLatencyP99OverBudget", "ScansDropped", "LearnerDown", "SnapshotStale"}
+JOB_OF_ROLE = {"gateway": "gateway", "hasher": "hashers", "learner": "learners", "trainlog": "trainlog"}
+REQUIRED_SERVICES = {"router", "learner-0", "learner-1", "learner-context", "trainlog", "hasher-0", "hasher-1", "gateway", "prometheus", "grafana"}
+ALERTS = {"ScanLatencyP99OverBudget", "ScansDropped", "LearnerDown", "SnapshotStale", "LearningLag", "TrainingLogDown"}
 #: `stacklsh bus-credentials deploy/bus` writes the closed bus's files there; they hold the
 #: passwords, so they are not in git
 BUS = ClosedBus(DEPLOY / "bus")
@@ -282,7 +282,7 @@ def test_compose_has_the_fleet():
         dockerfile = "Dockerfile" if isinstance(build, str) else build.get("dockerfile", "Dockerfile")
         assert (REPO / context / dockerfile).is_file(), f"{name}: no {context}/{dockerfile}"
     roles = {parse(compose_args(n), n).command for n in STACKLSH_SERVICES}
-    assert roles == {"router", "learner", "hasher", "gateway"}
+    assert roles == {"router", "learner", "trainlog", "hasher", "gateway"}
     assert SERVICES["prometheus"]["image"].startswith("prom/prometheus")
     assert SERVICES["grafana"]["image"].startswith("grafana/grafana")
 
@@ -290,7 +290,7 @@ def test_compose_has_the_fleet():
 @pytest.mark.parametrize("service", STACKLSH_SERVICES)
 def test_every_compose_command_is_a_real_stacklsh_command(service):
     args = parse(compose_args(service), f"docker-compose.yml service {service}")
-    assert args.command in ("router", "learner", "hasher", "gateway")
+    assert args.command in ("router", "learner", "trainlog", "hasher", "gateway")
     if args.command != "router":
         for locator in args.connect or []:
             _, host, _ = endpoint(locator)
@@ -720,7 +720,7 @@ def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container):
 
 def test_k8s_shards_and_members_cover_the_codes_and_clouds():
     parsed = [parse([str(a) for a in c["args"]], container_id(d, c)) for d, c in STACKLSH_CONTAINERS]
-    assert {a.command for a in parsed} == {"router", "learner", "hasher", "gateway"}
+    assert {a.command for a in parsed} == {"router", "learner", "trainlog", "hasher", "gateway"}
     for role, attr in (("learner", "shard"), ("hasher", "member")):
         fractions = sorted(getattr(a, attr) for a in parsed if a.command == role and (getattr(a, "role", None) or "codes") == "codes")
         n = int(fractions[0].split("/")[1])

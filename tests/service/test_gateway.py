@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
+from trainer.localfleet import serving_log
 from worker.bus import Keys, open_session
 from worker.messages import decode_cloud, encode_cloud
 
@@ -20,15 +21,15 @@ TOKEN = "s3cret-token"
 
 
 @pytest.fixture
-def received(bus):
-    """Training clouds that reach the bus (key, decoded cloud)."""
+def received(bus, tmp_path):
+    """Training clouds committed to a training log on the bus, as the hashers get them (key, decoded cloud)."""
     got, lock = [], threading.Lock()
-    with open_session(bus) as session:
+    with serving_log(bus, "gw", tmp_path / "log.sqlite"), open_session(bus) as session:
         def take(sample):
             with lock:
                 got.append((str(sample.key_expr), decode_cloud(sample.payload.to_bytes(), require_labels=True)))
 
-        sub = session.declare_subscriber(Keys("gw").train("**"), take)
+        sub = session.declare_subscriber(Keys("gw").log_entry("*"), take)
         time.sleep(0.3)
         yield got
         sub.undeclare()
@@ -56,13 +57,18 @@ def test_train_needs_the_token_and_nothing_reaches_the_bus_without_it(bus, recei
         assert received == []
         r = client.post("/v1/train?sensor=van", content=body, headers={"Content-Type": MSGPACK, "Authorization": f"Bearer {TOKEN}"})
         assert r.status_code == 200, r.text
-        assert r.json() == {"accepted": int((labels != 255).sum()), "points": len(points), "key": "gw/train/van"}
+        assert r.json() == {"accepted": int((labels != 255).sum()), "points": len(points), "key": "gw/log/append/van", "lsn": 1, "duplicate": False}
         deadline = time.monotonic() + 5
         while not received and time.monotonic() < deadline:
             time.sleep(0.05)
         assert len(received) == 1
         key, cloud = received[0]
-        assert key == "gw/train/van" and np.array_equal(cloud.labels, labels) and np.allclose(cloud.points, points)
+        assert key == "gw/log/entry/1" and np.array_equal(cloud.labels, labels) and np.allclose(cloud.points, points)
+        # the same cloud again (a retry): acknowledged, not logged twice
+        r = client.post("/v1/train?sensor=van", content=body, headers={"Content-Type": MSGPACK, "Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 200 and r.json()["lsn"] == 1 and r.json()["duplicate"] is True
+        time.sleep(0.5)
+        assert len(received) == 1
         metrics = client.get("/metrics").text
         assert 'stacklsh_messages_rejected_total{key="http_train",reason="unauthorised",role="gateway"} 2.0' in metrics
 
@@ -83,6 +89,13 @@ def test_without_a_token_train_is_open_with_a_warning(bus, received, caplog):
     with caplog.at_level("WARNING"), _client(bus) as client:
         assert client.post("/v1/train", content=body, headers={"Content-Type": MSGPACK}).status_code == 200
     assert any("STACKLSH_API_TOKEN is not set" in m for m in caplog.messages)
+
+
+def test_train_without_a_training_log_is_not_acknowledged(bus):
+    _, _, body = _labelled()
+    with _client(bus, log_timeout_s=0.5) as client:
+        r = client.post("/v1/train", content=body, headers={"Content-Type": MSGPACK})
+    assert r.status_code == 503 and r.json()["detail"]["reason"] == "no_log" and r.headers["retry-after"] == "1"
 
 
 def test_oversized_bodies_and_point_counts_get_413_and_the_gateway_keeps_serving(bus):

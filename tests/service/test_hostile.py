@@ -17,7 +17,7 @@ from gateway_helpers import served, wait_until_ready
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import serving_model
+from trainer.localfleet import serving_log, serving_model
 from worker.messages import encode_cloud
 
 MSGPACK, JSON = "application/msgpack", {"Content-Type": "application/json"}
@@ -25,8 +25,8 @@ PREFIX = "hostile"
 
 
 @pytest.fixture(scope="module")
-def fleet_bus(bus, street_model):
-    with serving_model(bus, PREFIX, street_model):
+def fleet_bus(bus, street_model, tmp_path_factory):
+    with serving_model(bus, PREFIX, street_model), serving_log(bus, PREFIX, tmp_path_factory.mktemp("log") / "log.sqlite"):
         yield bus
 
 

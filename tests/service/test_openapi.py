@@ -22,7 +22,7 @@ def _ref(response: dict, media="application/json") -> str:
 
 @pytest.mark.parametrize(("path", "model", "codes", "media"), [
     ("/v1/classify", "ClassifyResult", (400, 401, 408, 413, 415, 422, 429, 503), {MSGPACK, "application/json", "application/octet-stream", *FILES}),
-    ("/v1/train", "TrainAccepted", (400, 401, 408, 413, 415, 422, 429), {MSGPACK, "application/json"}),
+    ("/v1/train", "TrainAccepted", (400, 401, 408, 413, 415, 422, 429, 503), {MSGPACK, "application/json"}),
 ])
 def test_the_schema_declares_answers_errors_and_bodies(schema, path, model, codes, media):
     op = schema["paths"][path]["post"]
@@ -48,8 +48,7 @@ def test_classify_answers_a_file_body_with_the_same_kind_of_file(schema):
     assert "bad_file" in schema["components"]["schemas"]["Problem"]["properties"]["reason"]["description"]
 
 
-def test_classify_names_no_model_as_503_and_the_error_shape_is_a_component(schema):
-    assert "503" not in schema["paths"]["/v1/train"]["post"]["responses"]
+def test_the_error_shape_is_a_component(schema):
     error = schema["components"]["schemas"]["ErrorAnswer"]
     assert error["required"] == ["detail"]
     problem = schema["components"]["schemas"]["Problem"]

@@ -9,14 +9,14 @@ from gateway_helpers import served, wait_until_ready
 
 from service.settings import GatewaySettings
 from trainer.fuzz_gateway import TOKEN, fuzz
-from trainer.localfleet import serving_model
+from trainer.localfleet import serving_log, serving_model
 
 PREFIX = "fuzz"
 
 
-def test_every_operation_answers_as_its_schema_says_and_never_5xx(bus, street_model):
+def test_every_operation_answers_as_its_schema_says_and_never_5xx(bus, street_model, tmp_path):
     settings = GatewaySettings(connect=bus, prefix=PREFIX, api_token=TOKEN, guard_classify=True, max_points=5000, max_points_in_flight=20_000, tile_points=2000)
-    with serving_model(bus, PREFIX, street_model), served(settings) as (base, app):
+    with serving_model(bus, PREFIX, street_model), serving_log(bus, PREFIX, tmp_path / "log.sqlite"), served(settings) as (base, app):
         wait_until_ready(app.state.gateway)
         doc = fuzz(base, cases=400)
     assert doc["operations"] == 6 and doc["cases"] >= 300

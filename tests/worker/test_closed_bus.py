@@ -97,9 +97,10 @@ class Ears:
     """Subscribers of every role on the keys each subscribes to; what each heard, by payload."""
 
     SUBSCRIBE = {
-        "hasher": [KEYS.scan("**"), KEYS.train("**"), KEYS.model("**")],
+        "hasher": [KEYS.scan("**"), KEYS.log_entry("*"), KEYS.model("**")],
         "learner": [KEYS.learn("*"), KEYS.model("encoding"), KEYS.model("bootstrap")],
         "context": [KEYS.learn_context, KEYS.model("encoding"), KEYS.model("bootstrap")],
+        "trainlog": [KEYS.train("**"), KEYS.log_progress("*"), KEYS.model("encoding")],
         "gateway": [KEYS.model("**")],
         "client": [KEYS.labels("**"), KEYS.model("**")],
     }
@@ -123,7 +124,9 @@ class Ears:
 #: (role, key, the roles that hear it): every put a role makes, and the poison it is refused
 PUTS = [
     ("client", KEYS.scan("lidar"), {"hasher"}),
-    ("client", KEYS.train("lidar"), {"hasher"}),
+    ("client", KEYS.train("lidar"), {"trainlog"}),
+    ("client", KEYS.log_entry(1), set()),
+    ("client", KEYS.log_progress("shard-0-of-1"), set()),
     ("client", KEYS.learn(3), set()),
     ("client", KEYS.learn_context, set()),
     ("client", KEYS.model("shard/0"), set()),
@@ -138,12 +141,17 @@ PUTS = [
     ("hasher", KEYS.model("shard/0"), set()),
     ("hasher", KEYS.model("encoding"), set()),
     ("learner", KEYS.model("shard/0"), {"hasher", "gateway", "client"}),
+    ("learner", KEYS.log_progress("shard-0-of-1"), {"trainlog"}),
+    ("learner", KEYS.log_entry(1), set()),
     ("learner", KEYS.model("encoding"), set()),
     ("learner", KEYS.model("context"), set()),
-    ("context", KEYS.model("encoding"), {"hasher", "gateway", "client", "learner"}),
+    ("context", KEYS.model("encoding"), {"hasher", "gateway", "client", "learner", "trainlog"}),
     ("context", KEYS.model("context"), {"hasher", "gateway", "client"}),
     ("context", KEYS.model("shard/0"), set()),
-    ("gateway", KEYS.train("http"), {"hasher"}),
+    ("gateway", KEYS.train("http"), set()),
+    ("trainlog", KEYS.log_entry(1), {"hasher"}),
+    ("trainlog", KEYS.learn(3), set()),
+    ("trainlog", KEYS.model("encoding"), set()),
     ("gateway", KEYS.learn(3), set()),
     ("gateway", KEYS.scan("http"), set()),
     ("operator", KEYS.model("bootstrap"), {"learner", "context", "hasher", "gateway", "client"}),
@@ -268,7 +276,7 @@ def poison(points) -> bytes:
 
 
 def test_a_closed_fleet_learns_and_labels_and_listens_on_loopback_only(tmp_path):
-    metrics_base = free_port_range(4)  # 2 shards, the context learner, 1 hasher
+    metrics_base = free_port_range(5)  # 2 shards, the context learner, the training log, 1 hasher
     with running_fleet(tmp_path, "closed", hashers=1, metrics_base=metrics_base, closed_bus=True) as fleet:
         c = fleet.client
         assert fleet.bus is not None and c.zenoh_config == str(fleet.bus.client("client"))
@@ -309,4 +317,4 @@ def test_a_closed_fleet_learns_and_labels_and_listens_on_loopback_only(tmp_path)
             for proto, ip, port in socks:
                 assert ip in ("127.0.0.1", "0000:0000:0000:0000:0000:0000:0000:0001"), f"{role_of(pid)} (pid {pid}) listens on {proto} {ip}:{port}"
         ports = {port for socks in sockets.values() for _, _, port in socks}
-        assert {int(locator.rsplit(":", 1)[1]), int(c.http.rsplit(":", 1)[1]), *range(metrics_base, metrics_base + 4)} <= ports
+        assert {int(locator.rsplit(":", 1)[1]), int(c.http.rsplit(":", 1)[1]), *range(metrics_base, metrics_base + 5)} <= ports

@@ -156,19 +156,19 @@ def test_bad_messages_are_counted_and_dropped(fleet):
 
     def rejected():
         st = c.status()
-        h, l0, ctx, gw = by_id(st, "0-of-2"), by_id(st, "shard-0-of-2"), by_id(st, "context"), by_id(st, "127.0.0.1:" + c.http.rsplit(":", 1)[1])
-        if None in (h, l0, ctx, gw):
+        h, l0, ctx, gw, tl = by_id(st, "0-of-2"), by_id(st, "shard-0-of-2"), by_id(st, "context"), by_id(st, "127.0.0.1:" + c.http.rsplit(":", 1)[1]), by_id(st, "log")
+        if None in (h, l0, ctx, gw, tl):
             return None
         scans = sum(v for key, v in h["rejected"].items() if key.startswith("scan:"))
-        trains = sum(v for key, v in h["rejected"].items() if key.startswith("train:"))
+        trains = sum(v for key, v in tl["rejected"].items() if key.startswith("train:"))  # the training log takes the puts on train/**
         learns = sum(v for key, v in l0["rejected"].items() if key.startswith("learn:"))
         ok = scans >= 5 and trains >= 6 and learns >= 3 and ctx["rejected"].get("learn:not_msgpack", 0) >= 1
         ok = ok and gw["rejected"].get("model:not_msgpack", 0) >= 1 and l0["rejected"].get("bootstrap:bad_model", 0) >= 1
-        return (h, l0, ctx, gw) if ok else None
+        return (h, l0, tl) if ok else None
 
-    h, l0, _, _ = c.wait_for(rejected, 30, "the rejections to be counted")
+    h, l0, tl = c.wait_for(rejected, 30, "the rejections to be counted")
     assert h["rejected"]["scan:not_msgpack"] >= 1 and h["rejected"]["scan:unknown_field"] >= 1
-    assert h["rejected"]["scan:shape"] >= 1 and h["rejected"]["scan:nan"] >= 1 and h["rejected"]["train:schema"] >= 1
+    assert h["rejected"]["scan:shape"] >= 1 and h["rejected"]["scan:nan"] >= 1 and tl["rejected"]["train:schema"] >= 1
     assert l0["rejected"]["learn:encoding"] >= 1 and l0["rejected"]["learn:bad_key"] >= 1
     # and the fleet goes on labelling
     c.scan("after-bad", 1, SCAN[0])

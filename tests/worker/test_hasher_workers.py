@@ -65,7 +65,7 @@ def test_labelled_clouds_are_learned_one_at_a_time():
     hasher = Hasher(None, Keys("unit"), workers=3)
     lock, active, most, learned = threading.Lock(), [0], [0], []
 
-    def learn(cloud):
+    def learn(cloud, lsn=None):
         with lock:
             active[0] += 1
             most[0] = max(most[0], active[0])
@@ -78,7 +78,7 @@ def test_labelled_clouds_are_learned_one_at_a_time():
     labels = np.zeros(len(POINTS), np.uint8)
     for seq in range(4):
         data = encode_cloud("unit-frame", seq, POINTS, labels)
-        hasher._on_train(SimpleNamespace(key_expr="unit/train/lidar", payload=SimpleNamespace(to_bytes=lambda d=data: d)))
+        hasher._on_entry(SimpleNamespace(key_expr=f"unit/log/entry/{seq + 1}", payload=SimpleNamespace(to_bytes=lambda d=data: d)))
     stop = threading.Event()
     thread = threading.Thread(target=hasher.work, args=(stop,))
     thread.start()

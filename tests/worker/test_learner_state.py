@@ -124,10 +124,10 @@ def assert_same(a: dict, b: dict):
 def test_state_round_trip_of_a_shard(learned):
     enc, shard, _ = learned
     part = {**shard.part(with_sgd=True), "stamp": 1700000000.5}
-    data = write_state(enc, part)
+    data = write_state(enc, part, {"through": 4, "done": [6]})
     assert isinstance(data, bytes)
     state = read_state(data)
-    assert set(state) == {"encoding", "part"}
+    assert set(state) == {"encoding", "part", "log"} and state["log"] == {"through": 4, "done": [6]}
     assert parts.check_encoding(state["encoding"])["id"] == enc["id"]
     assert_same(part, state["part"])
     restored = parts.shard_learners(state["encoding"], state["part"])

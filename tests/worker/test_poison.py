@@ -176,7 +176,7 @@ def poison(encoding: dict, old_parts: dict[str, bytes], keys):
         rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
         labels = np.zeros(n, np.uint8)
         labels[draw(st.integers(0, n - 1))] = draw(st.integers(c, 254))
-        return keys.train("poison"), encode_cloud("poison", 1, rng.normal(size=(n, 3)), labels), {"hashers": "train:labels"}
+        return keys.train("poison"), encode_cloud("poison", 1, rng.normal(size=(n, 3)), labels), {"log": "train:label"}
 
     @st.composite
     def too_wide(draw):
@@ -188,7 +188,8 @@ def poison(encoding: dict, old_parts: dict[str, bytes], keys):
 
     garbage = st.tuples(
         st.sampled_from([keys.scan("poison"), keys.train("poison"), keys.learn(3), keys.learn_context, keys.model("encoding"),
-                         keys.model("shard/0"), keys.model("context"), keys.model("bootstrap"), keys.learn("banana")]),
+                         keys.model("shard/0"), keys.model("context"), keys.model("bootstrap"), keys.learn("banana"),
+                         keys.log_entry(10**6), keys.log_entry("x"), keys.log_progress("shard-0-of-2"), keys.log_progress("nobody")]),
         st.binary(max_size=96),
     ).map(lambda kp: (kp[0], kp[1], {}))
     return st.one_of(huge_rows(), bad_labels(), bad_folds(), wrong_width(), forged_encoding_id(), code_out_of_range(), context_poison(),
@@ -266,7 +267,7 @@ def test_poison_on_every_key_costs_nothing(tmp_path, oakland_model, data):
     def delta(who, reason):
         return after.get(who, Counter())[reason] - before.get(who, Counter())[reason]
 
-    hashers = [w for w in after if w not in (*SHARDS, "context", "gateway")]
+    hashers = [w for w in after if w not in (*SHARDS, "context", "gateway", "log")]
     for (who, reason), n in ((k, v) for k, v in sent.items() if k != "messages"):
         if who == "shards":
             for shard in SHARDS:
