@@ -234,7 +234,7 @@ def cmd_hasher(args) -> int:
     params = config.estimator(**overrides).get_params()
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, metrics_host=s.metrics_host,
-               workers=s.workers, ros_labels=s.ros_labels).run(stop)
+               workers=s.workers, ros_labels=s.ros_labels, max_scan_age_s=s.max_scan_age_s).run(stop)
     return 0
 
 
@@ -480,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=FEATURE_SETS, help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
     p.add_argument("--classes", help="the class table (YAML or JSON) if this hasher proposes the fleet's encoding (env STACKLSH_CLASSES)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="also answer every scan as a PointCloud2 (x, y, z float32, label uint8) on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
+    p.add_argument("--max-scan-age-s", type=float, help="a scan that waited longer is answered with status too_old, not labelled (env STACKLSH_MAX_SCAN_AGE_S; default: 2; 0: never)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)

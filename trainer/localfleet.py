@@ -60,21 +60,31 @@ def child_pids(pid: int) -> set[int]:
     return out
 
 
+def role_of(pid: int) -> str:
+    """The role of a fleet process: the word after ``cli.main`` on its command line
+    (``router``, ``hasher``, ``trainlog``, ...; ``learner-context`` for the context learner),
+    else its program's name ("?" once it is gone)."""
+    try:
+        words = [a.decode(errors="replace") for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
+    except OSError:
+        return "?"
+    role = words[words.index("cli.main") + 1] if "cli.main" in words[:-1] else Path(words[0]).name if words else "?"
+    if role == "learner" and "--role" in words[:-1]:
+        role = f"learner-{words[words.index('--role') + 1]}"
+    return role
+
+
 def cpu_seconds_by_role(pid: int) -> dict[str, float]:
-    """CPU seconds (user + system) used so far by the descendants of ``pid``, summed by role:
-    the word after ``cli.main`` on their command line (``hasher``, ``learner``, ...)."""
+    """CPU seconds (user + system) used so far by the descendants of ``pid``, summed by
+    :func:`role_of`."""
     tick = os.sysconf("SC_CLK_TCK")
     out: dict[str, float] = {}
     for child in child_pids(pid):
         try:
-            argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
             fields = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        words = [a.decode(errors="replace") for a in argv if a]
-        role = words[words.index("cli.main") + 1] if "cli.main" in words[:-1] else Path(words[0]).name if words else "?"
-        if role == "learner" and "--role" in words[:-1]:
-            role = f"learner-{words[words.index('--role') + 1]}"
+        role = role_of(child)
         out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
     return out
 

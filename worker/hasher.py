@@ -52,7 +52,7 @@ class Hasher:
     def __init__(
         self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
         n_classes: int | None = None, scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
-        workers: int = 2, ros_labels: bool = False, metrics_host: str = "127.0.0.1",
+        workers: int = 2, ros_labels: bool = False, metrics_host: str = "127.0.0.1", max_scan_age_s: float = 2.0,
     ):
         if workers < 1:
             raise ValueError(f"a hasher needs at least one worker thread, got {workers}")
@@ -71,6 +71,11 @@ class Hasher:
         self._trains: queue.Queue = queue.Queue(maxsize=train_queue)
         self.workers = workers
         self.ros_labels = ros_labels
+        self.max_scan_age_s = max_scan_age_s  # a scan waiting longer is answered "too_old" (0: never)
+        # the members whose liveliness token went away: until a token is seen to go, every
+        # member counts as alive, so no cloud is taken twice at start
+        self._gone: set[int] = set()
+        self._peers_lock = threading.Lock()
         # one release per message queued, for the worker that takes both kinds: no message waits
         # while it sleeps (a scan that another worker took, or that was dropped, only wakes it
         # for nothing); the scan-only workers wait on the scan queue itself
@@ -78,7 +83,36 @@ class Hasher:
         self._handles = []
 
     def mine(self, frame: str, seq: int) -> bool:
-        return self.members == 1 or zlib.crc32(f"{frame}:{seq}".encode()) % self.members == self.member
+        """Whether this member takes the cloud: the member ``crc32(frame:seq) % n``, or, while
+        that member's liveliness token is gone (killed, restarting), the next member alive
+        after it, so its share of the scans goes on being labelled."""
+        if self.members == 1:
+            return True
+        owner = zlib.crc32(f"{frame}:{seq}".encode()) % self.members
+        if owner == self.member:
+            return True
+        with self._peers_lock:
+            gone = set(self._gone)
+        if owner not in gone:
+            return False
+        for step in range(1, self.members):
+            taker = (owner + step) % self.members
+            if taker not in gone:
+                return taker == self.member
+        return False
+
+    def _on_peer(self, sample) -> None:
+        """A hasher's liveliness token came or went (``alive/hasher/{i}-of-{n}``)."""
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        i, _, n = ident.partition("-of-")
+        if not (i.isdigit() and n.isdigit() and int(n) == self.members and int(i) != self.member):
+            return
+        with self._peers_lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._gone.add(int(i))
+                log.info("hasher %s is gone: this member takes its share", ident)
+            else:
+                self._gone.discard(int(i))
 
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -86,6 +120,8 @@ class Hasher:
         self._handles.append(self.assembler.subscribe(s))
         self._handles.append(s.declare_subscriber(self.keys.scan("**"), self._on_scan))
         self._handles.append(s.declare_subscriber(self.keys.log_entry("*"), self._on_entry))
+        if self.members > 1:  # which members are alive, so a dead one's share is taken
+            self._handles.append(s.liveliness().declare_subscriber(self.keys.alive("hasher", "*"), self._on_peer, history=True))
         self._presence = Presence(s, self.keys, "hasher", self.ident, self.stats, self._status)
 
     def _status(self) -> dict:
@@ -118,11 +154,12 @@ class Hasher:
                 break
             except queue.Full:
                 try:
-                    self._scans.get_nowait()
-                    self.stats.add("scans_dropped")
-                    self.metrics.dropped.labels("hasher").inc()
+                    old_sensor, old, old_received = self._scans.get_nowait()
                 except queue.Empty:
-                    pass
+                    continue
+                self.stats.add("scans_dropped")
+                self.metrics.dropped.labels("hasher").inc()
+                self._unlabelled(old_sensor, old, old_received, "dropped")
         self._pending.release()
 
     def _on_entry(self, sample) -> None:
@@ -196,12 +233,20 @@ class Hasher:
         self.learn(cloud, lsn)
         return True
 
+    def _unlabelled(self, sensor: str, cloud, received: float, status: str) -> None:
+        """Answer a scan that is not labelled, so no client is left waiting: every label 255,
+        model version 0, and why (``status``)."""
+        self.answer(sensor, cloud, np.full(len(cloud.points), UNLABELLED, np.uint8), 0, (time.time() - received) * 1000.0, status)
+
     def label(self, sensor: str, cloud, received: float) -> None:
+        if self.max_scan_age_s and time.time() - received > self.max_scan_age_s:  # its answer would come too late to use
+            self.stats.add("scans_too_old")
+            self._unlabelled(sensor, cloud, received, "too_old")
+            return
         model, version = self.assembler.model()
-        if model is None:  # answered all the same, so a client is not left waiting: no class, version 0
+        if model is None:
             self.stats.reject("scan", "no_model")
-            labels = np.full(len(cloud.points), UNLABELLED, np.uint8)
-            self.answer(sensor, cloud, labels, 0, (time.time() - received) * 1000.0)
+            self._unlabelled(sensor, cloud, received, "no_model")
             return
         timings = {}
         started = time.perf_counter()
@@ -210,6 +255,7 @@ class Hasher:
         except ValueError as exc:
             self.stats.reject("scan", "bad_cloud")
             log.warning("cannot label %s/%d: %s", cloud.frame, cloud.seq, exc)
+            self._unlabelled(sensor, cloud, received, "refused")
             return
         timings["total"] = time.perf_counter() - started
         latency_ms = (time.time() - received) * 1000.0
@@ -225,13 +271,13 @@ class Hasher:
         self.stats.add("scans_labelled")
         self.stats.add("points_labelled", len(labels))
 
-    def answer(self, sensor: str, cloud, labels: np.ndarray, version: int, latency_ms: float) -> None:
+    def answer(self, sensor: str, cloud, labels: np.ndarray, version: int, latency_ms: float, status: str = "labelled") -> None:
         """Put the labels of ``cloud.points`` on ``labels/{sensor}`` (all the points of a
         PointCloud2, 255 for those left out), and with ``ros_labels`` on ``labels/{sensor}/ros``."""
         if cloud.ros is not None:
             labels = cloud.ros.full_labels(labels)
         key = self.keys.labels(sensor)
-        self.session.put(key, encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms), congestion_control=BLOCK)
+        self.session.put(key, encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms, status=status), congestion_control=BLOCK)
         if self.ros_labels:
             self.session.put(f"{key}/ros", encode_pointcloud2_labels(cloud, labels), congestion_control=BLOCK)
 

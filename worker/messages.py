@@ -7,7 +7,8 @@ finite coordinates and a bounded size; anything else raises :class:`MessageError
 
 A cloud: ``{"frame": str, "seq": int, "stamp": float, "points": f32 N x 3, "labels": u1 N}``
 (labels only when training; 255 = geometry only). Labels: ``{"frame", "seq", "labels": u1 N,
-"model_version": int, "latency_ms": float}`` and optionally ``"proba"`` (f16 N x C).
+"model_version": int, "latency_ms": float, "status": str}`` (:data:`SCAN_STATUSES`) and
+optionally ``"proba"`` (f16 N x C).
 An array: ``{"dtype": "<f4", "shape": [N, 3], "data": <bytes>}``. Arrays, dtypes and size
 limits are those of :mod:`stacklsh.codec`; its errors reach callers as :class:`MessageError`.
 
@@ -171,10 +172,18 @@ def encode_cloud(frame: str, seq: int, points, labels=None, stamp: float = 0.0) 
     return pack(doc)
 
 
-def encode_labels(frame: str, seq: int, labels, model_version: int, latency_ms: float, proba=None) -> bytes:
+#: what became of a scan, in its answer: labelled, or not (every label 255) because the fleet
+#: has no model yet, a newer scan took its place in a full queue, it waited past its age
+#: limit, or it cannot be labelled (a cloud too wide, say)
+SCAN_STATUSES = ("labelled", "no_model", "dropped", "too_old", "refused")
+
+
+def encode_labels(frame: str, seq: int, labels, model_version: int, latency_ms: float, proba=None, status: str = "labelled") -> bytes:
+    if status not in SCAN_STATUSES:
+        raise ValueError(f"unknown scan status {status!r}")
     doc = {
         "frame": frame, "seq": int(seq), "labels": encode_array(np.asarray(labels, np.uint8)),
-        "model_version": int(model_version), "latency_ms": float(latency_ms),
+        "model_version": int(model_version), "latency_ms": float(latency_ms), "status": status,
     }
     if proba is not None:
         doc["proba"] = encode_array(np.asarray(proba, np.float16))

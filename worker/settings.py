@@ -77,6 +77,7 @@ class HasherSettings(BusSettings):
     metrics_port: int | None = None
     metrics_host: str = "127.0.0.1"
     ros_labels: bool = Field(default=False, description="also answer every scan as a PointCloud2 on labels/{sensor}/ros")
+    max_scan_age_s: float = Field(default=2.0, ge=0, description="a scan that waited longer is answered with status too_old, not labelled (0: never)")
 
 
 class UpSettings(_Settings):

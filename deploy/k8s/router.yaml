@@ -93,6 +93,8 @@ data:
           {"id": "hasher-query-egress", "messages": ["reply"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/model/**"]},
           {"id": "hasher-answer-ingress", "messages": ["declare_queryable", "reply"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/status/hasher/*"]},
           {"id": "hasher-token-ingress", "messages": ["liveliness_token"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/hasher/*"]},
+          {"id": "hasher-watch-ingress", "messages": ["liveliness_query", "declare_liveliness_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/alive/hasher/*"]},
+          {"id": "hasher-watch-egress", "messages": ["liveliness_token"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/alive/hasher/*"]},
           {"id": "hasher-asked-egress", "messages": ["query"], "flows": ["egress"], "permission": "allow", "key_exprs": ["pcc/status/**"]},
           {"id": "learner-put-ingress", "messages": ["put"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/log/progress/*", "pcc/model/shard/*"]},
           {"id": "learner-subscribe-ingress", "messages": ["declare_subscriber"], "flows": ["ingress"], "permission": "allow", "key_exprs": ["pcc/learn/*", "pcc/model/bootstrap", "pcc/model/encoding"]},
@@ -151,7 +153,7 @@ data:
           {"id": "operator", "usernames": ["operator"]},
         ],
         policies: [
-          {"id": "hasher", "rules": ["hasher-put-ingress", "hasher-subscribe-ingress", "hasher-subscribe-egress", "hasher-query-ingress", "hasher-query-egress", "hasher-answer-ingress", "hasher-token-ingress", "hasher-asked-egress"], "subjects": ["hasher"]},
+          {"id": "hasher", "rules": ["hasher-put-ingress", "hasher-subscribe-ingress", "hasher-subscribe-egress", "hasher-query-ingress", "hasher-query-egress", "hasher-answer-ingress", "hasher-token-ingress", "hasher-watch-ingress", "hasher-watch-egress", "hasher-asked-egress"], "subjects": ["hasher"]},
           {"id": "learner", "rules": ["learner-put-ingress", "learner-subscribe-ingress", "learner-subscribe-egress", "learner-query-ingress", "learner-query-egress", "learner-answer-ingress", "learner-token-ingress", "learner-asked-egress"], "subjects": ["learner"]},
           {"id": "context", "rules": ["context-put-ingress", "context-subscribe-ingress", "context-subscribe-egress", "context-query-ingress", "context-query-egress", "context-answer-ingress", "context-token-ingress", "context-asked-egress"], "subjects": ["context"]},
           {"id": "trainlog", "rules": ["trainlog-put-ingress", "trainlog-subscribe-ingress", "trainlog-subscribe-egress", "trainlog-answer-ingress", "trainlog-token-ingress", "trainlog-asked-egress"], "subjects": ["trainlog"]},

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from fleet_helpers import child_pids, free_port, free_port_range, running_fleet
+from fleet_helpers import child_pids, free_port, free_port_range, role_of, running_fleet
 
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config
@@ -262,11 +262,6 @@ def listening(pid: int) -> list[tuple[str, str, int]]:
             ip = ".".join(map(str, words)) if len(words) == 4 else words.hex(":", 2)
             out.append((proto, ip, int(port, 16)))
     return out
-
-
-def role_of(pid: int) -> str:
-    words = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    return words[words.index(b"cli.main") + 1].decode() if b"cli.main" in words else "?"
 
 
 def poison(points) -> bytes:

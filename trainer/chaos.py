@@ -1,0 +1,263 @@
+"""Chaos: a fleet that is killed process by process while it labels scans and learns.
+
+    python -m trainer.chaos [--seconds 120] [--scan-hz 10] [--train-hz 1] [--kill-every 10]
+                            [--data DIR] [--no-baseline] [--out chaos.json]
+
+A local fleet (`stacklsh up`, the fleet's default model, two hashers) labels scans of
+``--scan-points`` points published at ``--scan-hz`` Hz and learns labelled clouds sent at
+``--train-hz`` Hz (``FleetClient.train``: acknowledged by the training log, retried with the
+same frame and seq until it is), while every ``--kill-every`` s a random process of the
+fleet (the router, a hasher, a code shard, the context learner, the training log or the
+gateway) is SIGKILLed; the supervisor brings it back. The scans are Oakland's test cloud
+(part3_am) when the data is found, cut to ``--scan-points``, the labelled clouds tiles of its
+training cloud; else synthetic streets.
+
+At the end, with the kills stopped, the fleet is given time to catch up, then:
+
+- labelled points acknowledged (the training log) against labelled points learned (the
+  global learner counts each labelled row it learns): equal when nothing was lost or
+  learned twice, and every learner's lag 0;
+- each recovery: from a kill to the first scan sent after it that comes back labelled;
+- scans answered (any status) and labelled, of those sent;
+- the final model's overall accuracy on the test cloud, against a run without faults
+  (``--no-baseline`` skips that run).
+
+Figures are printed and written as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trainer.client import tiles
+from trainer.localfleet import child_pids, role_of, running_fleet
+from worker.trainlog import NotAcknowledged
+
+#: the processes a kill picks from, by role_of (a code shard is any "learner")
+VICTIMS = ("router", "hasher", "learner", "learner-context", "trainlog", "gateway")
+
+
+def workload(data_dir, scan_points: int, seed: int = 0):
+    """``(scan points, labelled tiles [(points, labels)], test (points, labels) or None)``."""
+    from trainer.oakland import load_test, load_train, resolve_data_dir
+
+    try:
+        found = resolve_data_dir(data_dir)
+    except FileNotFoundError:
+        found = None
+    if found is not None:
+        train, test = load_train(found), load_test(found)
+        rng = np.random.default_rng(seed)
+        keep = np.sort(rng.choice(len(test.points), min(scan_points, len(test.points)), replace=False))
+        scan = test.points[keep].astype(np.float32)
+        clouds = [(p.astype(np.float32), lab) for p, lab in tiles(train.points, train.labels, 24)]
+        return scan, clouds, (test.points.astype(np.float32), test.labels)
+    from stacklsh.synthetic import street_scene
+
+    scan, _ = street_scene(scan_points, seed=seed + 1)
+    clouds = [street_scene(20_000, seed=seed + 10 + i) for i in range(16)]
+    test = street_scene(50_000, seed=seed + 99)
+    return scan.astype(np.float32), clouds, test
+
+
+class Run:
+    """One run: scans, labelled clouds and (with ``kill_every``) kills, on one fleet."""
+
+    def __init__(self, fleet, scan, clouds, *, seconds: float, scan_hz: float, train_hz: float, kill_every: float | None, seed: int):
+        self.fleet, self.client = fleet, fleet.client
+        self.scan, self.clouds = scan, clouds
+        self.seconds, self.scan_hz, self.train_hz, self.kill_every = seconds, scan_hz, train_hz, kill_every
+        self.rng = random.Random(seed)
+        self.sent: dict[int, float] = {}  # scan seq -> when it left (monotonic)
+        self.acknowledged = 0
+        self.retries = 0
+        self.kills: list[dict] = []
+        self.stop = threading.Event()
+
+    def _scans(self) -> None:
+        period, seq, t0 = 1.0 / self.scan_hz, 0, time.monotonic()
+        while not self.stop.is_set():
+            try:
+                self.client.scan("chaos", seq, self.scan)
+                self.sent[seq] = time.monotonic()
+            except Exception:  # noqa: BLE001 - the router may be down: the scan is not sent, and not counted
+                pass
+            seq += 1
+            time.sleep(max(0.0, t0 + seq * period - time.monotonic()))
+
+    def _trains(self) -> None:
+        period, i, t0 = 1.0 / self.train_hz, 0, time.monotonic()
+        while not self.stop.is_set():
+            points, labels = self.clouds[i % len(self.clouds)]
+            while not self.stop.is_set():  # until acknowledged: a retry of the same frame and seq is learned once
+                try:
+                    self.acknowledged += self.client.train("chaos-train", i, points, labels, timeout=5.0)["accepted"]
+                    break
+                except NotAcknowledged:  # the log is down, or the router: the same cloud again
+                    self.retries += 1
+                    time.sleep(0.5)
+                except Exception:  # noqa: BLE001 - a session cut by the router's death fails in Zenoh's own ways
+                    self.retries += 1
+                    time.sleep(0.5)
+            i += 1
+            time.sleep(max(0.0, t0 + i * period - time.monotonic()))
+
+    def _kills(self) -> None:
+        while not self.stop.wait(self.kill_every):
+            pids = {p: role_of(p) for p in child_pids(self.fleet.process.pid)}
+            role = self.rng.choice(VICTIMS)
+            chosen = [p for p, r in pids.items() if r == role]
+            if not chosen:
+                continue
+            pid = self.rng.choice(chosen)
+            at = time.monotonic()
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+            self.kills.append({"role": role, "pid": pid, "at": at})
+
+    def go(self) -> None:
+        threads = [threading.Thread(target=self._scans, daemon=True), threading.Thread(target=self._trains, daemon=True)]
+        if self.kill_every:
+            threads.append(threading.Thread(target=self._kills, daemon=True))
+        for t in threads:
+            t.start()
+        time.sleep(self.seconds)
+        self.stop.set()
+        for t in threads:
+            t.join(30)
+
+    def answers(self, wait_s: float = 10.0) -> dict[int, tuple[str, float]]:
+        """Every scan's answer: seq -> (status, arrival monotonic)."""
+        deadline = time.monotonic() + wait_s
+        out = {}
+        for seq in sorted(self.sent):
+            got = self.client.labels("chaos", seq, timeout=max(0.0, deadline - time.monotonic()))
+            if got is not None:
+                doc, arrived_perf = got
+                out[seq] = (doc.get("status", "labelled"), arrived_perf)
+        return out
+
+
+def recoveries(kills, sent: dict[int, float], answered: dict[int, tuple[str, float]], run_of: int = 5) -> list[dict]:
+    """From each kill, the time until labels flow again: to the first scan sent after it that
+    starts a run of ``run_of`` scans all labelled (one of two hashers alone would answer
+    only half of them)."""
+    order = sorted((t, seq) for seq, t in sent.items())
+    labelled = [answered.get(seq, ("", 0))[0] == "labelled" for _, seq in order]
+    out = []
+    for k in kills:
+        start = next((i for i, (t, _) in enumerate(order) if t >= k["at"]), len(order))
+        back = next((i for i in range(start, len(order) - run_of + 1) if all(labelled[i:i + run_of])), None)
+        out.append({"role": k["role"], "recovery_s": None if back is None else order[back][0] - k["at"]})
+    return out
+
+
+def accuracy(client, test) -> float | None:
+    from stacklsh.codec import decode_array, unpack
+    from worker.messages import encode_cloud
+
+    if test is None:
+        return None
+    points, labels = test
+    status, body = client.post("/v1/classify", encode_cloud("test", 1, points), "application/msgpack", accept="application/msgpack", timeout=300)
+    if status != 200:
+        return None
+    got = decode_array(unpack(body)["labels"], "labels")
+    known = labels != 255
+    return float((got[known] == labels[known]).mean())
+
+
+def caught_up(client, timeout: float) -> dict:
+    """``/v1/model`` once every learner has learned every acknowledged point (or at the timeout)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            info = client.model_info()
+            lag = info.get("learners") or {}
+            if lag and all(v["points_behind"] == 0 and v["reported"] for v in lag.values()):
+                return info
+        except (RuntimeError, OSError):
+            info = {}
+        if time.monotonic() > deadline:
+            return info
+        time.sleep(1.0)
+
+
+def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
+    with tempfile.TemporaryDirectory(prefix="stacklsh-chaos-") as tmp, running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, timeout=120) as fleet:
+        c = fleet.client
+        # warm: a first labelled cloud learned and a scan labelled before the clock starts
+        c.train("chaos-warm", 0, *clouds[0])
+        c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")
+        run = Run(fleet, scan, clouds, seconds=args.seconds, scan_hz=args.scan_hz, train_hz=args.train_hz,
+                  kill_every=args.kill_every if faults else None, seed=args.seed)
+        run.go()
+        answered = run.answers()
+        info = caught_up(c, args.catch_up_s)
+        acknowledged = info.get("points_acknowledged")
+        learned = info.get("points_learned")
+        statuses: dict[str, int] = {}
+        for status, _ in answered.values():
+            statuses[status] = statuses.get(status, 0) + 1
+        rec = recoveries(run.kills, run.sent, answered)
+        doc = {
+            "faults": faults, "seconds": args.seconds, "scans_sent": len(run.sent), "scans_answered": len(answered),
+            "scans_answered_share": len(answered) / max(1, len(run.sent)), "statuses": statuses,
+            "points_acknowledged": acknowledged, "points_learned": learned,
+            "learned_equals_acknowledged": acknowledged is not None and learned == acknowledged,
+            "learners": info.get("learners"), "train_retries": run.retries, "kills": rec,
+            "worst_recovery_s": max((r["recovery_s"] for r in rec if r["recovery_s"] is not None), default=None),
+            "unrecovered": sum(1 for r in rec if r["recovery_s"] is None),
+            "accuracy": accuracy(c, test),
+        }
+        return doc
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m trainer.chaos", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seconds", type=float, default=120.0)
+    parser.add_argument("--scan-hz", type=float, default=10.0)
+    parser.add_argument("--scan-points", type=int, default=100_000)
+    parser.add_argument("--train-hz", type=float, default=1.0)
+    parser.add_argument("--kill-every", type=float, default=10.0)
+    parser.add_argument("--catch-up-s", type=float, default=120.0, help="how long the fleet may take to learn what it lacks once the kills stop")
+    parser.add_argument("--data", help="the folder holding oakland3d/ (default: STACKLSH_DATA or ../shared/data); synthetic streets without it")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-baseline", action="store_true", help="skip the run without faults")
+    parser.add_argument("--out", help="write the figures as JSON here")
+    args = parser.parse_args(argv)
+    scan, clouds, test = workload(args.data, args.scan_points, args.seed)
+    runs = {"chaos": one_run(args, scan, clouds, test, faults=True)}
+    if not args.no_baseline:
+        runs["baseline"] = one_run(args, scan, clouds, test, faults=False)
+    for name, r in runs.items():
+        worst = "-" if r["worst_recovery_s"] is None else f"{r['worst_recovery_s']:.2f} s"
+        print(f"{name}: {r['scans_answered']}/{r['scans_sent']} scans answered ({r['scans_answered_share']:.1%}; {r['statuses']}), "
+              f"acknowledged {r['points_acknowledged']} learned {r['points_learned']} (equal: {r['learned_equals_acknowledged']}), "
+              f"{len(r['kills'])} kills, worst recovery {worst}, {r['unrecovered']} unrecovered, retries {r['train_retries']}, "
+              f"accuracy {r['accuracy']}")
+        for k in r["kills"]:
+            print(f"  killed {k['role']}: labels again after {k['recovery_s']}")
+    if "baseline" in runs and runs["chaos"]["accuracy"] is not None and runs["baseline"]["accuracy"] is not None:
+        runs["accuracy_gap"] = runs["baseline"]["accuracy"] - runs["chaos"]["accuracy"]
+        print(f"accuracy: {runs['chaos']['accuracy']:.4f} with faults, {runs['baseline']['accuracy']:.4f} without ({runs['accuracy_gap']:+.4f})")
+    if args.out:
+        Path(args.out).write_text(json.dumps(runs, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
