@@ -30,6 +30,7 @@ import yaml
 import zenoh
 
 from cli.main import build_parser, main
+from trainer.certs import make_certificates
 from worker.bus import zenoh_config
 from worker.closedbus import ROLES, ClosedBus, access_control, write_closed_bus
 from worker.metrics import STAGES
@@ -549,20 +550,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def make_certificates(folder: Path) -> None:
-    """A CA, and router and client certificates for localhost, as deploy/README.md makes them."""
-    def run(*args):
-        subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
-
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
-    run("req", "-x509", *ec, "-days", "2", "-subj", "/CN=stacklsh-test-ca", "-keyout", "ca-key.pem", "-out", "ca.pem")
-    for name in ("router", "client"):
-        run("req", *ec, "-subj", f"/CN={name}", "-keyout", f"{name}-key.pem", "-out", f"{name}.csr")
-        (folder / f"{name}.ext").write_text("subjectAltName=DNS:localhost\n")
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
-            "-days", "2", "-extfile", f"{name}.ext", "-out", f"{name}.pem")
 
 
 def secured(mode: str, tags: tuple[str, ...], folder: Path, replace: dict[str, str] | None = None) -> Path:
