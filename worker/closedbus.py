@@ -72,14 +72,21 @@ _MESSAGES = {
 }
 
 
+#: every kind of message access control filters: what a router of a mesh passes on to another
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
+                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
 def _keys(prefix: str, exprs) -> list[str]:
     Keys(prefix)  # a bad prefix is refused here
     return sorted({f"{prefix}/{e}" for e in exprs})
 
 
-def access_control(prefix: str = DEFAULT_PREFIX) -> dict:
+def access_control(prefix: str = DEFAULT_PREFIX, routers=()) -> dict:
     """Zenoh's ``access_control`` section for the roles of :data:`GRANTS` (subjects by user
-    name: the user of a role is the role's name), default deny."""
+    name: the user of a role is the role's name), default deny. ``routers``: the common names of
+    the certificates of the other routers of a mesh, which may send and be sent everything under
+    the prefix (module docstring, "A mesh")."""
     rules, policies = [], []
     for role, grants in GRANTS.items():
         ids = []
@@ -95,60 +102,97 @@ def access_control(prefix: str = DEFAULT_PREFIX) -> dict:
             rules.append({"id": f"{role}-asked-egress", "messages": ["query"], "flows": ["egress"], "permission": "allow", "key_exprs": _keys(prefix, sections)})
             ids.append(f"{role}-asked-egress")
         policies.append({"id": role, "rules": ids, "subjects": [role]})
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": [{"id": role, "usernames": [role]} for role in GRANTS],
-        "policies": policies,
-    }
+    subjects = [{"id": role, "usernames": [role]} for role in GRANTS]
+    if routers:
+        rules.append({"id": "router-all", "messages": _ALL_MESSAGES, "flows": ["ingress", "egress"], "permission": "allow", "key_exprs": _keys(prefix, ["**"])})
+        subjects.append({"id": "router", "cert_common_names": sorted(routers)})
+        policies.append({"id": "router", "rules": ["router-all"], "subjects": ["router"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 def _scouting_off() -> dict:
     return {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 
-def router_config(listen: list[str], dictionary_file: str, prefix: str = DEFAULT_PREFIX) -> dict:
-    """A router that lets in the users of ``dictionary_file`` and applies the roles' access control."""
+@dataclass(frozen=True)
+class TLSFiles:
+    """One end's TLS: the CA that signs the bus's certificates, and this end's certificate and key (PEM files)."""
+
+    ca: str
+    certificate: str
+    key: str
+
+
+def _tls(tls: TLSFiles, *, listen: bool) -> dict:
+    """``transport.link`` with TLS only, mTLS, names checked on connect; a router's certificate
+    serves both the links it accepts and those it opens."""
+    section = {"root_ca_certificate": str(tls.ca), "enable_mtls": True, "verify_name_on_connect": True,
+               "connect_private_key": str(tls.key), "connect_certificate": str(tls.certificate)}
+    if listen:
+        section.update(listen_private_key=str(tls.key), listen_certificate=str(tls.certificate))
+    return {"protocols": ["tls"], "tls": section}
+
+
+def router_config(listen: list[str], dictionary_file: str, prefix: str = DEFAULT_PREFIX, *, connect=(), user: str | None = None,
+                  password: str | None = None, tls: TLSFiles | None = None, routers=(), lease_s: float | None = None) -> dict:
+    """A router that lets in the users of ``dictionary_file`` and applies the roles' access
+    control. In a mesh: it connects to the routers ``connect`` as ``user``/``password``, with
+    TLS ``tls``, lets the routers whose certificates' common names are ``routers`` pass
+    everything on, and gives up a link it has heard nothing on for ``lease_s`` (Zenoh's default: 10 s)."""
+    transport = {"auth": {"usrpwd": {"dictionary_file": dictionary_file, **({"user": user, "password": password} if user else {})}}}
+    if tls is not None:
+        transport["link"] = _tls(tls, listen=True)
+    if lease_s is not None:
+        transport.setdefault("link", {})["tx"] = {"lease": round(lease_s * 1000), "keep_alive": 4}
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
-        "connect": {"endpoints": []},
+        "connect": {"endpoints": list(connect)},
         "scouting": _scouting_off(),
-        "transport": {"auth": {"usrpwd": {"dictionary_file": dictionary_file}}},
-        "access_control": access_control(prefix),
+        "transport": transport,
+        "access_control": access_control(prefix, routers),
     }
 
 
-def client_config(connect: list[str], user: str, password: str) -> dict:
-    """A client of the closed bus: its endpoints, scouting off, its user and password."""
+def client_config(connect: list[str], user: str, password: str, tls: TLSFiles | None = None) -> dict:
+    """A client of the closed bus: its endpoints, scouting off, its user and password (and its TLS)."""
+    transport = {"auth": {"usrpwd": {"user": user, "password": password}}}
+    if tls is not None:
+        transport["link"] = _tls(tls, listen=False)
     return {
         "mode": "client",
         "connect": {"endpoints": list(connect)},
         "listen": {"endpoints": []},
         "scouting": _scouting_off(),
-        "transport": {"auth": {"usrpwd": {"user": user, "password": password}}},
+        "transport": transport,
     }
 
 
 @dataclass(frozen=True)
-class ClosedBus:
-    """The files of a closed bus, in one folder."""
-
+class _Files:
     folder: Path
 
     @property
     def dictionary(self) -> Path:
         return self.folder / "credentials.txt"
 
+
+def _role_file(role: str) -> str:
+    if role not in GRANTS:
+        raise ValueError(f"unknown bus role {role!r}: one of {', '.join(ROLES)}")
+    return f"{role}.json5"
+
+
+@dataclass(frozen=True)
+class ClosedBus(_Files):
+    """The files of a closed bus, in one folder."""
+
     @property
     def router(self) -> Path:
         return self.folder / "router.json5"
 
     def client(self, role: str) -> Path:
-        if role not in GRANTS:
-            raise ValueError(f"unknown bus role {role!r}: one of {', '.join(ROLES)}")
-        return self.folder / f"{role}.json5"
+        return self.folder / _role_file(role)
 
 
 def write_closed_bus(folder, listen: str, connect: str | None = None, prefix: str = DEFAULT_PREFIX) -> ClosedBus:
@@ -157,13 +201,70 @@ def write_closed_bus(folder, listen: str, connect: str | None = None, prefix: st
     ``listen``) and one client config per role (connecting to ``connect``, else ``listen``).
     Files of an earlier call are replaced, passwords and all."""
     bus = ClosedBus(Path(folder))
-    bus.folder.mkdir(parents=True, exist_ok=True, mode=0o700)
-    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
-    write_atomic(bus.dictionary, "".join(f"{role}:{pw}\n" for role, pw in passwords.items()).encode(), mode=0o600)
+    passwords = _write_dictionary(bus, ROLES)
     write_atomic(bus.router, _json(router_config([listen], str(bus.dictionary.resolve()), prefix)), mode=0o600)
-    for role, pw in passwords.items():
-        write_atomic(bus.client(role), _json(client_config([connect or listen], role, pw)), mode=0o600)
+    for role in ROLES:
+        write_atomic(bus.client(role), _json(client_config([connect or listen], role, passwords[role])), mode=0o600)
     return bus
+
+
+def _write_dictionary(bus: _Files, users) -> dict[str, str]:
+    """The folder (0700 if new) and the dictionary, a fresh random password per user; returns them."""
+    bus.folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+    passwords = {user: secrets.token_urlsafe(24) for user in users}
+    write_atomic(bus.dictionary, "".join(f"{user}:{pw}\n" for user, pw in passwords.items()).encode(), mode=0o600)
+    return passwords
+
+
+@dataclass(frozen=True)
+class MeshRouter:
+    """One router of a mesh: its name (its user on the other routers and its certificate's
+    common name), the ``tls/`` endpoints it listens on, the other routers' endpoints it connects
+    to, its TLS, and the endpoint and TLS of its own clients."""
+
+    name: str
+    listen: list[str]
+    connect: list[str]
+    tls: TLSFiles
+    client_connect: str
+    client_tls: TLSFiles
+
+
+@dataclass(frozen=True)
+class Mesh(_Files):
+    """The files of a mesh of routers, in one folder: the dictionary, which every router takes,
+    ``{name}.json5`` per router and ``{name}/{role}.json5``, the client configs of the
+    clients of router ``name``."""
+
+    def router(self, name: str) -> Path:
+        return self.folder / f"{name}.json5"
+
+    def client(self, role: str, router: str) -> Path:
+        return self.folder / router / _role_file(role)
+
+
+#: how long a router of a mesh waits on a silent link before it gives it up and routes around it
+MESH_LEASE_S = 4.0
+
+
+def write_mesh(folder, routers: list[MeshRouter], prefix: str = DEFAULT_PREFIX, lease_s: float = MESH_LEASE_S) -> Mesh:
+    """Write a mesh's files into ``folder`` (module docstring, "A mesh"): the dictionary of
+    the roles and of the routers, a fresh random password each; every router's config; and
+    the client configs of every router's clients."""
+    names = [r.name for r in routers]
+    if len(set(names)) != len(names) or set(names) & set(ROLES) or not all(n and n.replace("-", "").isalnum() for n in names):
+        raise ValueError(f"router names must be distinct, not a role, letters, digits and '-': {names}")
+    mesh = Mesh(Path(folder))
+    passwords = _write_dictionary(mesh, [*ROLES, *names])
+    dictionary = str(mesh.dictionary.resolve())
+    for r in routers:
+        others = [n for n in names if n != r.name]
+        write_atomic(mesh.router(r.name), _json(router_config(r.listen, dictionary, prefix, connect=r.connect, user=r.name, password=passwords[r.name],
+                                                                  tls=r.tls, routers=others, lease_s=lease_s)), mode=0o600)
+        (mesh.folder / r.name).mkdir(exist_ok=True, mode=0o700)
+        for role in ROLES:
+            write_atomic(mesh.client(role, r.name), _json(client_config([r.client_connect], role, passwords[role], r.client_tls)), mode=0o600)
+    return mesh
 
 
 def _json(doc: dict) -> bytes:

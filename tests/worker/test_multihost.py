@@ -1,0 +1,262 @@
+"""The fleet across three hosts: network namespaces made here (trainer/netfleet.py), a router
+on each, meshed over TLS with user/password and the roles' access control on every router
+(worker/closedbus.py, "A mesh"); shard 0 of 2 and the context learner on host a, shard 1 on
+b, a hasher and the gateway on c. This process talks to c over a link of its own: HTTP to the
+gateway, and the bus as the client role.
+
+The scenario runs once (the fixture): the fleet learns labelled clouds over HTTP and labels
+scans; the link between c and a is cut for 10 s while training clouds and scans keep coming,
+then restored. The tests then check that the fleet recovered by itself, that what was
+acknowledged while the link was up is learned, and (xfail until the durable training log
+lands) that what was acknowledged during the cut is learned too; and that a router refuses a
+client or a router without the right password or with a certificate of another CA.
+
+Skipped where namespaces cannot be made (not root, no iproute2) or openssl is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import pytest
+import zenoh
+
+from stacklsh.synthetic import street_scene
+from trainer.certs import make_ca, make_certificate, openssl_missing
+from trainer.netfleet import ROOT, mesh_fleet, unavailable
+from worker.messages import encode_cloud
+
+REASON = unavailable() or openssl_missing()
+pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
+
+PREFIX = "mh"
+MSGPACK = "application/msgpack"
+CUT = ("c", "a")  # the hasher's and the gateway's host, and the host of shard 0 and the context learner
+CUT_S = 10.0
+POINTS = 6000  # a cloud's points: small, so that the two cores of a CI runner keep up
+RECOVER_S = 60.0  # the bound on every step of the recovery
+
+
+def cloud(seed: int):
+    return street_scene(POINTS, seed=seed)
+
+
+@dataclass
+class Run:
+    """What the scenario saw: clouds acknowledged by window (frame -> points accepted), scans, times."""
+
+    fleet: object
+    before: dict[str, int] = field(default_factory=dict)
+    during: dict[str, int] = field(default_factory=dict)
+    after: dict[str, int] = field(default_factory=dict)
+    refused_during: int = 0  # training clouds not acknowledged during the cut (an error, or no answer in time)
+    first_accuracy: float = 0.0
+    scans_during: list[bool] = field(default_factory=list)  # labelled or not, each scan of the cut
+    classified_during: list[int] = field(default_factory=list)  # HTTP statuses of the cut's classify requests (0: no answer)
+    cut_at: float = 0.0
+    restored_at: float = 0.0
+    relinked_s: float | None = None  # restore -> the routers of c and a hold a TCP connection again
+    labelled_s: float | None = None  # restore -> the first scan sent after the restore labelled
+    caught_up_s: float | None = None  # restore -> learning caught up: the clouds trained after the relink learned, both shards' parts fresh
+    learned_before_after: int = 0  # points learned once the cut's clouds were (learned or lost), before the clouds after it
+    after_learned_s: float | None = None  # the clouds after the relink: sent -> learned
+    model_after: dict = field(default_factory=dict)
+
+    def total(self, *windows: str) -> int:
+        return sum(sum(getattr(self, w).values()) for w in windows)
+
+
+def train(c, frame: str, seq: int, timeout: float = 8.0) -> int | None:
+    """POST /v1/train; the points the gateway acknowledged, or None (refused or no answer in time)."""
+    points, labels = cloud(seq)
+    try:
+        status, body = c.post("/v1/train", encode_cloud(frame, seq, points, labels), MSGPACK, timeout=timeout)
+    except OSError:
+        return None
+    return json.loads(body)["accepted"] if status == 200 else None
+
+
+def classify(c, seq: int, timeout: float = 5.0) -> int:
+    points, _ = cloud(10_000 + seq)
+    try:
+        return c.post("/v1/classify", encode_cloud("probe", seq, points[:2000]), MSGPACK, timeout=timeout)[0]
+    except OSError:
+        return 0
+
+
+def scan_labelled(c, seq: int, timeout: float) -> dict | None:
+    """A scan on the bus and its labels (from a model), or None within ``timeout``."""
+    points, _ = cloud(20_000 + seq)
+    c.scan("probe", seq, points)
+    got = c.labels("probe", seq, timeout=timeout)
+    return got[0] if got is not None and got[0]["model_version"] > 0 else None
+
+
+def _s(seconds: float | None) -> str:
+    return "never" if seconds is None else f"{seconds:.1f} s"
+
+
+def learned(c) -> int:
+    return c.model_info()["points_learned"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("multihost")
+    with mesh_fleet(tmp, PREFIX) as fleet:
+        c, hosts = fleet.client, fleet.hosts
+        r = Run(fleet)
+        # -- the link up: learn, label ------------------------------------------------------------
+        for seq in range(3):
+            r.before[f"before-{seq}"] = train(c, f"before-{seq}", seq)
+        assert None not in r.before.values(), r.before
+        c.wait_for(lambda: learned(c) >= r.total("before"), RECOVER_S, f"{r.total('before')} points learned\n{fleet.log()}")
+        scan = c.wait_for(lambda: scan_labelled(c, 0, 2.0), RECOVER_S, f"a scan labelled\n{fleet.log()}")
+        r.first_accuracy = float((scan["labels"] == cloud(20_000)[1]).mean())
+        assert classify(c, 0) == 200
+        # -- the cut: training clouds and scans keep coming ----------------------------------------
+        restored = threading.Event()
+
+        def restore():
+            hosts.restore(*CUT)
+            r.restored_at = time.monotonic()
+            restored.set()
+
+        timer = threading.Timer(CUT_S, restore)
+        hosts.cut(*CUT)
+        r.cut_at = time.monotonic()
+        timer.start()
+        try:
+            seq = 100
+            while not restored.is_set():
+                tick = time.monotonic()
+                accepted = train(c, f"during-{seq}", seq)  # one answered after the restore was sent during the cut
+                if accepted is None:
+                    r.refused_during += 1
+                else:
+                    r.during[f"during-{seq}"] = accepted
+                if restored.is_set():
+                    break
+                r.classified_during.append(classify(c, seq))
+                r.scans_during.append(scan_labelled(c, seq, 0.5) is not None)
+                seq += 1
+                restored.wait(max(0.0, 1.0 - (time.monotonic() - tick)))
+        finally:
+            timer.join()
+        # -- the restore: the fleet recovers by itself ---------------------------------------------
+        deadline = r.restored_at + RECOVER_S
+        seq = 1000
+        while (r.relinked_s is None or r.labelled_s is None) and time.monotonic() < deadline:
+            if r.relinked_s is None and hosts.linked(*CUT):
+                r.relinked_s = time.monotonic() - r.restored_at
+            if r.labelled_s is None and scan_labelled(c, seq, 0.5) is not None:
+                r.labelled_s = time.monotonic() - r.restored_at
+            seq += 1
+            time.sleep(0.1)
+        if r.relinked_s is not None:
+            # what the cut's clouds left to learn is learned (nothing changes for a second): then
+            # what comes next is learned, or not, on its own
+            last, since = learned(c), time.monotonic()
+            while time.monotonic() - since < 1.0 and time.monotonic() < deadline:
+                time.sleep(0.1)
+                if (now := learned(c)) != last:
+                    last, since = now, time.monotonic()
+            r.learned_before_after = last
+            sent = time.monotonic()
+            for seq in range(200, 202):
+                r.after[f"after-{seq}"] = train(c, f"after-{seq}", seq)
+
+            def caught_up():
+                info = c.model_info()
+                age = time.monotonic() - r.restored_at
+                fresh = all(info["parts"].get(f"shard/{i}", {}).get("age_s", age) < age for i in (0, 1))
+                return info["points_learned"] >= r.learned_before_after + r.total("after") and fresh
+
+            while time.monotonic() < deadline and not r.caught_up_s:
+                if caught_up():
+                    r.caught_up_s = time.monotonic() - r.restored_at
+                    r.after_learned_s = time.monotonic() - sent
+                time.sleep(0.1)
+        r.model_after = c.model_info()
+        print(f"\nseveral hosts: cut {CUT[0]}-{CUT[1]} for {CUT_S:.0f} s; restore -> routers relinked {_s(r.relinked_s)}, "
+              f"-> first scan labelled {_s(r.labelled_s)}, -> learning caught up {_s(r.caught_up_s)} (the clouds after the relink learned in {_s(r.after_learned_s)}); during the cut "
+              f"{sum(r.scans_during)}/{len(r.scans_during)} bus scans labelled, {r.classified_during.count(200)}/{len(r.classified_during)} "
+              f"HTTP classify answered, {len(r.during)}/{len(r.during) + r.refused_during} training clouds acknowledged; "
+              f"points learned {r.model_after['points_learned']} of {r.total('before', 'during', 'after')} acknowledged "
+              f"({r.total('before', 'after')} while the link was up)")
+        yield r
+
+
+def test_the_fleet_learns_and_labels_across_three_hosts(run):
+    assert set(run.fleet.hosts.names) == {"a", "b", "c"} and run.fleet.hosts.neighbours("c") == ["a", "b", ROOT]
+    statuses = {(s["role"], s["id"]) for s in run.fleet.client.status()}
+    assert {("learner", "shard-0-of-2"), ("learner", "shard-1-of-2"), ("learner", "context"), ("hasher", "0-of-1")} <= statuses, statuses
+    assert run.first_accuracy > 0.6, run.first_accuracy
+
+
+def test_the_fleet_recovers_by_itself_after_a_cut_link(run):
+    """Within a bound of the restore: the routers link again, a scan is labelled, and what was
+    accepted while the link was up is learned, both shards' parts published since the restore."""
+    log = run.fleet.log()
+    assert run.relinked_s is not None, f"the routers of {CUT} did not link again\n{log}"
+    assert run.labelled_s is not None, f"no scan labelled after the restore\n{log}"
+    assert run.caught_up_s is not None, f"learning did not catch up: {run.model_after}, {run.total('before', 'after')} accepted while up\n{log}"
+    assert run.model_after["points_learned"] >= run.learned_before_after + run.total("after") >= run.total("before", "after")
+    assert {"shard/0", "shard/1"} <= set(run.model_after["parts"])
+
+
+@pytest.mark.xfail(strict=True, reason="needs the durable training log (issue 17)")
+def test_clouds_acknowledged_during_the_cut_are_learned(run):
+    """Every cloud the gateway acknowledged during the cut is learned once the link is back.
+    Today the learn rows the hasher sent towards host a before the routers gave the dead
+    link up (the lease) were dropped with it, and nothing sends them again."""
+    assert run.during, "no training cloud was acknowledged during the cut"
+    c, want = run.fleet.client, run.total("before", "during", "after")
+    deadline = time.monotonic() + 5
+    while learned(c) < want and time.monotonic() < deadline:
+        time.sleep(0.25)
+    assert learned(c) >= want
+
+
+def _with(path, change) -> str:
+    doc = json.loads(path.read_text())
+    change(doc)
+    return json.dumps(doc)
+
+
+def _opens(doc: str, endpoint: str, mode: str) -> bool:
+    cfg = zenoh.Config.from_json5(doc)
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    if mode == "router":  # a router retries for ever; this one gives up, and listens nowhere
+        cfg.insert_json5("listen/endpoints", "[]")
+        cfg.insert_json5("connect/exit_on_failure", "true")
+        cfg.insert_json5("connect/timeout_ms", "2000")
+    try:
+        zenoh.open(cfg).close()
+        return True
+    except zenoh.ZError:
+        return False
+
+
+def test_a_router_refuses_a_client_or_router_without_its_password_or_with_another_cas_certificate(run, tmp_path):
+    fleet = run.fleet
+    entry = fleet.router_endpoint(fleet.entry)
+    make_ca(tmp_path, "rogue-ca")
+    rogue_cert, rogue_key = make_certificate(tmp_path, "router-b", ["IP:127.0.0.1"], ca="rogue-ca")
+
+    def password(doc):
+        doc["transport"]["auth"]["usrpwd"]["password"] = "wrong"
+
+    def rogue_tls(doc):
+        doc["transport"]["link"]["tls"].update(connect_certificate=str(rogue_cert), connect_private_key=str(rogue_key))
+
+    client, router = fleet.mesh.client("client", "router-c"), fleet.mesh.router("router-b")
+    assert _opens(_with(client, lambda d: None), entry, "client")
+    assert not _opens(_with(client, password), entry, "client"), "a client with a wrong password got in"
+    assert not _opens(_with(client, rogue_tls), entry, "client"), "a client with a certificate of another CA got in"
+    assert _opens(_with(router, lambda d: None), entry, "router"), "router b's own files do not reach router c"
+    assert not _opens(_with(router, password), entry, "router"), "a router with a wrong password got in"
+    assert not _opens(_with(router, rogue_tls), entry, "router"), "a router with a certificate of another CA got in"
