@@ -27,6 +27,7 @@ import zenoh
 from stacklsh.synthetic import street_scene
 from trainer.certs import make_ca, make_certificate, openssl_missing
 from trainer.netfleet import ROOT, mesh_fleet, unavailable
+from worker.bus import zenoh_config
 from worker.messages import encode_cloud
 
 REASON = unavailable() or openssl_missing()
@@ -260,3 +261,22 @@ def test_a_router_refuses_a_client_or_router_without_its_password_or_with_anothe
     assert _opens(_with(router, lambda d: None), entry, "router"), "router b's own files do not reach router c"
     assert not _opens(_with(router, password), entry, "router"), "a router with a wrong password got in"
     assert not _opens(_with(router, rogue_tls), entry, "router"), "a router with a certificate of another CA got in"
+
+
+def test_the_roles_access_control_holds_across_routers(run):
+    """Learn rows for shard 0 (on a) from the client role on c are dropped at c's router; the
+    same from the hasher role, whose rows they are, reach shard 0 (which refuses the garbage, counted)."""
+    fleet, c = run.fleet, run.fleet.client
+
+    def refused_by_shard_0() -> int:
+        status = next(s for s in c.status() if s["id"] == "shard-0-of-2")
+        return sum(n for reason, n in status["rejected"].items() if reason.startswith("learn:"))
+
+    before = refused_by_shard_0()
+    c.put_raw(f"{PREFIX}/learn/0", b"not a learn message")
+    time.sleep(1.5)
+    assert refused_by_shard_0() == before, "a client's learn rows reached shard 0"
+    hasher = zenoh_config(mode="client", connect=[fleet.router_endpoint(fleet.entry)], file=str(fleet.mesh.client("hasher", "router-c")))
+    with zenoh.open(hasher) as session:
+        session.put(f"{PREFIX}/learn/0", b"not a learn message")
+        c.wait_for(lambda: refused_by_shard_0() > before, 10, "shard 0 to count the hasher's garbage")
