@@ -29,6 +29,35 @@ encoding, and the router drops what it tries.
 ``stacklsh up --closed-bus`` and ``stacklsh bus-credentials`` use it, and
 ``deploy/zenoh/router.json5`` holds :func:`access_control` of the prefix ``pcc`` (a test
 checks that they are the same).
+
+A mesh (:func:`write_mesh`): a fleet across hosts runs a router on each host, its workers
+clients of their host's router. The routers speak TLS only, with client certificates (mTLS),
+to each other and to their clients; every router takes the same dictionary, the roles' users
+and one user per router (the router's name), and the roles' access control; each router logs
+in to those it connects to as its own user. Each pair of routers is named once, in the
+``connect`` of one of them: Zenoh refuses a second link between the same two routers, and the
+router that asked for it logs an error at every retry. What Zenoh 1.10 does here, found by
+experiment and held by tests/worker/test_multihost.py:
+
+- User/password authenticates only the end that opens a link: the accepting router checks the
+  connecting router's user against its dictionary, but the connecting router learns no user
+  name for the router it reached. Access control that names the routers by user name matched
+  on the accepting end only; with default deny the connecting end then dropped everything
+  that crossed the link, both ways (a subject of user name and common name together, the
+  same). TLS names both ends: each router sees the other's certificate common name (the client
+  certificate on the accepting end, the server's on the connecting end). So the routers'
+  policy (``router``) names them by ``cert_common_names``: the other routers may send and be
+  sent every kind of message under the prefix. The router rights come with a router's
+  certificate from the fleet's CA, not with any password: keep the routers' names for the
+  routers' certificates.
+- The roles' rules hold across routers: a router checks what its own clients send (ingress)
+  and what it sends them (egress), and passes on what other routers send. A client on one host
+  cannot put learn rows that reach a learner on another: its own router drops them.
+- A link that goes silent (a cut cable: nothing is reset) is given up after the lease
+  (:data:`MESH_LEASE_S`, 4 s; Zenoh's default is 10 s), and what was queued on it is dropped:
+  the routers keep no copy. Then they route around it through the other routers, where a path
+  is left (in a triangle, through the third host). When the link is back, the router that
+  connected reconnects by itself (its retries: 1 s, doubling up to 4 s).
 """
 
 from __future__ import annotations
