@@ -41,7 +41,9 @@ data:
         ],
       },
 
-      /// A router connects to nobody here; in a multi-host mesh, name the other routers.
+      /// A router connects to nobody here; in a mesh of routers (one per host) it names the
+      /// others, and needs its own user, a connect certificate, a lease and a router policy too
+      /// (deploy/README.md, "Several hosts").
       connect: {
         endpoints: [],
       },

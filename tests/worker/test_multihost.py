@@ -59,6 +59,7 @@ class Run:
     classified_during: list[int] = field(default_factory=list)  # HTTP statuses of the cut's classify requests (0: no answer)
     cut_at: float = 0.0
     restored_at: float = 0.0
+    rerouted_s: float | None = None  # cut -> the first of the cut's clouds learned (through b, once the routers gave the link up)
     relinked_s: float | None = None  # restore -> the routers of c and a hold a TCP connection again
     labelled_s: float | None = None  # restore -> the first scan sent after the restore labelled
     caught_up_s: float | None = None  # restore -> learning caught up: the clouds trained after the relink learned, both shards' parts fresh
@@ -127,6 +128,7 @@ def run(tmp_path_factory):
             restored.set()
 
         timer = threading.Timer(CUT_S, restore)
+        at_cut = learned(c)
         hosts.cut(*CUT)
         r.cut_at = time.monotonic()
         timer.start()
@@ -143,6 +145,8 @@ def run(tmp_path_factory):
                     break
                 r.classified_during.append(classify(c, seq))
                 r.scans_during.append(scan_labelled(c, seq, 0.5) is not None)
+                if r.rerouted_s is None and learned(c) > at_cut:
+                    r.rerouted_s = time.monotonic() - r.cut_at
                 seq += 1
                 restored.wait(max(0.0, 1.0 - (time.monotonic() - tick)))
         finally:
@@ -182,7 +186,7 @@ def run(tmp_path_factory):
                     r.after_learned_s = time.monotonic() - sent
                 time.sleep(0.1)
         r.model_after = c.model_info()
-        print(f"\nseveral hosts: cut {CUT[0]}-{CUT[1]} for {CUT_S:.0f} s; restore -> routers relinked {_s(r.relinked_s)}, "
+        print(f"\nseveral hosts: cut {CUT[0]}-{CUT[1]} for {CUT_S:.0f} s; cut -> learning again through b {_s(r.rerouted_s)}; restore -> routers relinked {_s(r.relinked_s)}, "
               f"-> first scan labelled {_s(r.labelled_s)}, -> learning caught up {_s(r.caught_up_s)} (the clouds after the relink learned in {_s(r.after_learned_s)}); during the cut "
               f"{sum(r.scans_during)}/{len(r.scans_during)} bus scans labelled, {r.classified_during.count(200)}/{len(r.classified_during)} "
               f"HTTP classify answered, {len(r.during)}/{len(r.during) + r.refused_during} training clouds acknowledged; "
