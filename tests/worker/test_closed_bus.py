@@ -3,8 +3,10 @@
 A router with the generated config lets in only the users of its dictionary, and lets each
 role do only what it does: a client puts scans and training clouds and hears labels, and
 the router drops its learn rows, its model parts, its answers for model parts and its
-encoding proposals; every role still does its own work. Then a whole `stacklsh up
---closed-bus` learns and labels end to end, and every socket it listens on is on loopback.
+encoding proposals; every role still does its own work. Two routers meshed over mTLS
+(worker.closedbus.write_mesh) hold each role to the same across them, and would pass nothing
+with a router policy by user name. Then a whole `stacklsh up --closed-bus` learns and labels
+end to end, and every socket it listens on is on loopback.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import os
 import stat
 import threading
 import time
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
@@ -23,8 +26,9 @@ from fleet_helpers import child_pids, free_port, free_port_range, running_fleet
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config
 from stacklsh.synthetic import street_scene
+from trainer.certs import make_ca, make_certificate, openssl_missing
 from worker.bus import Keys, Presence, Stats, fleet_status, open_session, undeclare, zenoh_config
-from worker.closedbus import GRANTS, ROLES, write_closed_bus
+from worker.closedbus import GRANTS, ROLES, MeshRouter, TLSFiles, write_closed_bus, write_mesh
 from worker.messages import encode_cloud
 
 PREFIX = "cb"
@@ -154,22 +158,74 @@ PUTS = [
 def test_each_role_puts_only_what_it_does(sessions):
     """The test of the issue: a client's learn rows and model parts never reach anyone;
     the hasher's rows reach the learners, the learners' parts the hashers and the gateway."""
-    ears = Ears(sessions)
+    assert heard_of_puts(sessions, sessions) == {(role, key): hear for role, key, hear in PUTS}
+
+
+def heard_of_puts(publishers, listeners, wait: bool = True) -> dict[tuple[str, str], set[str]]:
+    """Every put of :data:`PUTS`, made by ``publishers[role]``: which roles of ``listeners`` heard it
+    (others than the putting role: a session's own subscribers hear its puts without the router).
+    Waits for the expected to arrive (``wait``), then a while longer for what should not."""
+    ears = Ears(listeners)
     try:
         for i, (role, key, _) in enumerate(PUTS):
-            sessions[role].put(key, f"{i}".encode())
+            publishers[role].put(key, f"{i}".encode())
 
-        def heard():  # by others: a session's own subscribers hear its puts without the router
+        def heard():
             return {(role, key): ears.who(f"{i}".encode()) - {role} for i, (role, key, _) in enumerate(PUTS)}
 
-        expected = {(role, key): hear for role, key, hear in PUTS}
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and any(heard()[k] != hear for k, hear in expected.items() if hear):
+        while wait and time.monotonic() < deadline and any(heard()[(role, key)] != hear for role, key, hear in PUTS if hear):
             time.sleep(0.05)
         time.sleep(QUIET_S)  # and what should not arrive has had its time
-        assert heard() == expected
+        return heard()
     finally:
         undeclare(ears.handles)
+
+
+@contextmanager
+def two_router_mesh(folder: Path, policy_by: str = "cert_common_names"):
+    """Routers a and b on loopback, meshed by :func:`write_mesh` (b connects to a), and every
+    role's session on each: yields (sessions on a, sessions on b). ``policy_by="usernames"``
+    rewrites the routers' policy to name them by user instead of certificate."""
+    make_ca(folder)
+    for name in ("router-a", "router-b", "client"):
+        make_certificate(folder, name, ["IP:127.0.0.1"])
+    tls = {name: TLSFiles(str(folder / "ca.pem"), str(folder / f"{name}.pem"), str(folder / f"{name}-key.pem")) for name in ("router-a", "router-b", "client")}
+    pa, pb = free_port(), free_port()
+    mesh = write_mesh(folder / "mesh", [
+        MeshRouter("router-a", [f"tls/127.0.0.1:{pa}"], [], tls["router-a"], f"tls/127.0.0.1:{pa}", tls["client"]),
+        MeshRouter("router-b", [f"tls/127.0.0.1:{pb}"], [f"tls/127.0.0.1:{pa}"], tls["router-b"], f"tls/127.0.0.1:{pb}", tls["client"]),
+    ], prefix=PREFIX)
+    with ExitStack() as stack:
+        routers = []
+        for name in ("router-a", "router-b"):
+            doc = json.loads(mesh.router(name).read_text())
+            (subject,) = [s for s in doc["access_control"]["subjects"] if s["id"] == "router"]
+            if policy_by != "cert_common_names":
+                subject[policy_by] = subject.pop("cert_common_names")
+            routers.append(stack.enter_context(zenoh.open(zenoh.Config.from_json5(json.dumps(doc)))))
+        deadline = time.monotonic() + 10
+        while not list(routers[1].info.routers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert list(routers[1].info.routers_zid()), "router b did not link to router a"
+        yield tuple({role: stack.enter_context(open_session(None, str(mesh.client(role, name)))) for role in ROLES} for name in ("router-a", "router-b"))
+
+
+@pytest.mark.skipif(openssl_missing() is not None, reason=openssl_missing() or "")
+def test_across_a_mesh_each_role_puts_only_what_it_does(tmp_path):
+    """Two routers meshed over mTLS: what each role puts on one is heard on the other exactly
+    as on one router (each router holds its own clients to their roles, and the routers'
+    policy, by certificate, lets the rest through)."""
+    with two_router_mesh(tmp_path) as (on_a, on_b):
+        assert heard_of_puts(on_a, on_b) == {(role, key): hear for role, key, hear in PUTS}
+
+
+@pytest.mark.skipif(openssl_missing() is not None, reason=openssl_missing() or "")
+def test_a_mesh_whose_router_policy_names_users_passes_nothing(tmp_path):
+    """Why the routers' policy names certificates: user/password names only the router that
+    connects (b, to a), so on b the link to a has no user, and default deny drops all of it."""
+    with two_router_mesh(tmp_path, policy_by="usernames") as (on_a, on_b):
+        assert heard_of_puts(on_a, on_b, wait=False) == {(role, key): set() for role, key, _ in PUTS}
 
 
 def replies(session, key, payload=None) -> list[tuple[str, bytes]]:
