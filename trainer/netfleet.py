@@ -4,10 +4,10 @@ and benchmarks that run the fleet across hosts and cut the links between them.
 Topology. ``Hosts(["a", "b", "c"])`` makes one network namespace per name and, unless
 ``links`` says fewer, a veth pair between every two of them: for three, a triangle, every host
 reaching every other directly, as hosts on one network do. Every link is a /30 of its own in
-198.18.0.0/15 (RFC 2544's range for benchmarks); each namespace has its loopback up and no IP
+198.18.0.0/16 (of RFC 2544's range for benchmarks); each namespace has its loopback up and no IP
 forwarding, so a host reaches only its direct neighbours, and whatever routes around a cut
 link is the fleet's (Zenoh's routers), not the kernel's. ``root="c"`` also joins this process's
-own namespace to ``c`` by one more pair (its end here on 198.19.x.x, checked unused here), so
+own namespace to ``c`` by one more pair (in 198.19.0.0/16, checked unused here), so
 that the caller can talk to c's services, over HTTP and on the bus, without entering a namespace.
 
 ``cut(a, b)`` sets both ends of the a-b pair down (the kernel then has no route between them:
@@ -53,9 +53,10 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], check=check, capture_output=True, text=True, timeout=30)
 
 
-def unavailable() -> str | None:
+def unavailable(root_link: bool = False) -> str | None:
     """Why network namespaces cannot be made here (not Linux, not root, no iproute2, or making
-    one fails), or None when they can."""
+    one fails; with ``root_link``, also the addresses of a link from this namespace in use
+    here), or None when they can."""
     if not sys.platform.startswith("linux"):
         return f"network namespaces need Linux, not {sys.platform}"
     if os.geteuid() != 0:
@@ -67,6 +68,18 @@ def unavailable() -> str | None:
     if made.returncode != 0:
         return f"ip netns add fails here: {made.stderr.strip()}"
     _ip("netns", "del", probe, check=False)
+    return _root_net_in_use() if root_link else None
+
+
+def _root_net_in_use() -> str | None:
+    for line in (_ip("-4", "route", "show", "table", "all").stdout + _ip("-4", "-o", "addr").stdout).splitlines():
+        for word in line.split():
+            try:
+                net = ipaddress.ip_network(word, strict=False)
+            except ValueError:
+                continue
+            if net.prefixlen > 0 and net.overlaps(_ROOT_NET):
+                return f"{_ROOT_NET} is in use here ({line.strip()})"
     return None
 
 
@@ -84,6 +97,7 @@ class Hosts:
         self._ends: dict[tuple[str, str], tuple[str, str]] = {}  # (host, peer) -> (interface, address)
         self._processes: list[subprocess.Popen] = []
         self._made: list[str] = []
+        self._veths: list[str] = []  # one end of every pair made, named as when it was made here
         try:
             self._make()
         except BaseException:
@@ -98,21 +112,19 @@ class Hosts:
         return f"nf-{self.tag}-{host}"
 
     def _make(self) -> None:
-        reason = unavailable()
+        reason = unavailable(root_link=any(ROOT in link for link in self.links))
         if reason:
             raise HostsUnavailable(reason)
-        if any(ROOT in link for link in self.links):
-            self._root_net_unused()
         for host in self.names:
             _ip("netns", "add", self.ns(host))
             self._made.append(self.ns(host))
             _ip("-n", self.ns(host), "link", "set", "dev", "lo", "up")
         for k, (a, b) in enumerate(self.links):
             net = _ROOT_NET if ROOT in (a, b) else _LINK_NET
-            subnet = list(net.subnets(new_prefix=30))[k]
-            hosts = list(subnet.hosts())
+            hosts = list(ipaddress.ip_network((int(net.network_address) + 4 * k, 30)).hosts())
             ifa, ifb = f"nf{self.tag}{k}x", f"nf{self.tag}{k}y"  # at most 15 characters
             _ip("link", "add", ifa, "type", "veth", "peer", "name", ifb)
+            self._veths.append(ifa)
             for host, ifname, addr, peer in ((a, ifa, hosts[0], b), (b, ifb, hosts[1], a)):
                 where = [] if host == ROOT else ["-n", self.ns(host)]
                 if host != ROOT:
@@ -120,17 +132,6 @@ class Hosts:
                 _ip(*where, "addr", "add", f"{addr}/30", "dev", ifname)
                 _ip(*where, "link", "set", "dev", ifname, "up")
                 self._ends[(host, peer)] = (ifname, str(addr))
-
-    @staticmethod
-    def _root_net_unused() -> None:
-        for line in (_ip("-4", "route", "show", "table", "all").stdout + _ip("-4", "-o", "addr").stdout).splitlines():
-            for word in line.split():
-                try:
-                    net = ipaddress.ip_network(word, strict=False)
-                except ValueError:
-                    continue
-                if net.version == 4 and net.overlaps(_ROOT_NET) and net.prefixlen > 0:
-                    raise HostsUnavailable(f"{_ROOT_NET} is in use here ({line.strip()})")
 
     def close(self) -> None:
         """Stop the processes started here, then whatever is left in the namespaces; delete them."""
@@ -152,11 +153,14 @@ class Hosts:
                     pass
         for ns in self._made:
             _ip("netns", "del", ns, check=False)
-        # the root end of a pair goes with its peer; one that has not (a failed make) goes here
-        for (host, _peer), (ifname, _addr) in self._ends.items():
-            if host == ROOT:
+        # a pair goes with the namespace of either end; one still here (the root's, or a make that
+        # failed half way) goes now
+        here = _ip("-o", "link", "show").stdout
+        for ifname in self._veths:
+            if f" {ifname}@" in here or f" {ifname}:" in here:
                 _ip("link", "del", ifname, check=False)
         self._made.clear()
+        self._veths.clear()
 
     def __enter__(self) -> Hosts:
         return self
@@ -254,9 +258,8 @@ def _router_name(host: str) -> str:
 
 
 def _worker_argv(worker: tuple, host: str, mesh: Mesh, prefix: str, state: Path, hasher_args: list[str]) -> tuple[str, list[str]]:
-    kind, *args = worker
-    role = {"learner": "learner", "context": "context", "hasher": "hasher", "gateway": "gateway"}[kind]
-    common = ["--connect", f"tls/127.0.0.1:{ROUTER_PORT}", "--zenoh-config", str(mesh.client(role, _router_name(host))), "--prefix", prefix]
+    kind, *args = worker  # the kind of worker is its role on the bus
+    common = ["--connect", f"tls/127.0.0.1:{ROUTER_PORT}", "--zenoh-config", str(mesh.client(kind, _router_name(host))), "--prefix", prefix]
     exe = [sys.executable, "-m", "cli.main"]
     if kind == "learner":
         return f"learner-{args[0].replace('/', '-of-')}", [*exe, "learner", *common, "--shard", args[0], "--state-dir", str(state)]
@@ -264,7 +267,9 @@ def _worker_argv(worker: tuple, host: str, mesh: Mesh, prefix: str, state: Path,
         return "learner-context", [*exe, "learner", *common, "--role", "context", "--state-dir", str(state)]
     if kind == "hasher":
         return f"hasher-{args[0].replace('/', '-of-')}", [*exe, "hasher", *common, "--member", args[0], *hasher_args]
-    return "gateway", [*exe, "gateway", *common, "--http", f"0.0.0.0:{HTTP_PORT}"]
+    if kind == "gateway":
+        return "gateway", [*exe, "gateway", *common, "--http", f"0.0.0.0:{HTTP_PORT}"]
+    raise ValueError(f"unknown worker {worker!r}")
 
 
 def _wait_listening(hosts: Hosts, host: str, port: int, deadline: float) -> None:

@@ -30,7 +30,7 @@ from trainer.netfleet import ROOT, mesh_fleet, unavailable
 from worker.bus import zenoh_config
 from worker.messages import encode_cloud
 
-REASON = unavailable() or openssl_missing()
+REASON = unavailable(root_link=True) or openssl_missing()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
 
 PREFIX = "mh"
