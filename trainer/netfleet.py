@@ -38,7 +38,7 @@ from pathlib import Path
 
 from trainer.certs import make_ca, make_certificate
 from trainer.client import FleetClient
-from worker.closedbus import MESH_LEASE_S, Mesh, MeshRouter, TLSFiles, write_mesh
+from worker.closedbus import MESH_LEASE_S, ROLES, Mesh, MeshRouter, TLSFiles, write_mesh
 
 ROOT = "root"  # this process's own namespace, as a link's end
 _LINK_NET = ipaddress.ip_network("198.18.0.0/16")  # the links between hosts: in their namespaces only
@@ -220,8 +220,10 @@ class Hosts:
 
 # -- the fleet across hosts ---------------------------------------------------------------------
 #: where the fleet runs by default: the learners on a (shard 0 of 2 and the context learner) and b
-#: (shard 1), a hasher and the gateway on c, the host the caller reaches
-PLACEMENT = {"a": [("learner", "0/2"), ("context",)], "b": [("learner", "1/2")], "c": [("hasher", "0/1"), ("gateway",)]}
+#: (shard 1), a hasher and the gateway on c, the host the caller reaches, and the training log
+#: there too where the fleet has one (its bus role; it lands with issue 17)
+PLACEMENT = {"a": [("learner", "0/2"), ("context",)], "b": [("learner", "1/2")],
+             "c": [("hasher", "0/1"), ("gateway",), *([("trainlog",)] if "trainlog" in ROLES else [])]}
 ROUTER_PORT, HTTP_PORT = 7447, 8000
 REPO = Path(__file__).resolve().parents[1]
 
@@ -257,7 +259,7 @@ def _router_name(host: str) -> str:
     return f"router-{host}"
 
 
-def _worker_argv(worker: tuple, host: str, mesh: Mesh, prefix: str, state: Path, hasher_args: list[str]) -> tuple[str, list[str]]:
+def _worker_argv(worker: tuple, host: str, mesh: Mesh, prefix: str, state: Path, hasher_args: list[str], shards: int) -> tuple[str, list[str]]:
     kind, *args = worker  # the kind of worker is its role on the bus
     common = ["--connect", f"tls/127.0.0.1:{ROUTER_PORT}", "--zenoh-config", str(mesh.client(kind, _router_name(host))), "--prefix", prefix]
     exe = [sys.executable, "-m", "cli.main"]
@@ -269,6 +271,8 @@ def _worker_argv(worker: tuple, host: str, mesh: Mesh, prefix: str, state: Path,
         return f"hasher-{args[0].replace('/', '-of-')}", [*exe, "hasher", *common, "--member", args[0], *hasher_args]
     if kind == "gateway":
         return "gateway", [*exe, "gateway", *common, "--http", f"0.0.0.0:{HTTP_PORT}"]
+    if kind == "trainlog":
+        return "trainlog", [*exe, "trainlog", *common, "--db", str(state / "trainlog.sqlite"), "--shards", str(shards)]
     raise ValueError(f"unknown worker {worker!r}")
 
 
@@ -283,7 +287,7 @@ def _wait_listening(hosts: Hosts, host: str, port: int, deadline: float) -> None
 def mesh_fleet(tmp: Path, prefix: str, placement: dict[str, list[tuple]] | None = None, *, entry: str = "c", features: str = "paper", bits: int = 4,
                lease_s: float = MESH_LEASE_S, timeout: float = 120):
     """The fleet of ``placement`` (host -> workers: ``("learner", "i/n")``, ``("context",)``,
-    ``("hasher", "i/n")``, ``("gateway",)``) on a triangle of :class:`Hosts`, the gateway's
+    ``("hasher", "i/n")``, ``("gateway",)``, ``("trainlog",)``) on a triangle of :class:`Hosts`, the gateway's
     host ``entry`` joined to this namespace; its CA, certificates, mesh files and logs under
     ``tmp``. Yields a :class:`MeshFleet` once the gateway answers and every worker reports its
     status on the bus; stops everything and deletes the hosts at the end."""
@@ -318,10 +322,11 @@ def mesh_fleet(tmp: Path, prefix: str, placement: dict[str, list[tuple]] | None 
         for host in hosts.names:
             _wait_listening(hosts, host, ROUTER_PORT, deadline)
         hasher_args = ["--features", features, "--bits", str(bits)]
+        shards = max((int(w[1].split("/")[1]) for ws in placement.values() for w in ws if w[0] == "learner"), default=1)
         workers = 0
         for host, wanted in placement.items():
             for worker in wanted:
-                name, argv = _worker_argv(worker, host, mesh, prefix, tmp / f"state-{host}", hasher_args)
+                name, argv = _worker_argv(worker, host, mesh, prefix, tmp / f"state-{host}", hasher_args, shards)
                 start(name, host, argv)
                 workers += 1
         address = hosts.address(entry, ROOT)
