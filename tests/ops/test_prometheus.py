@@ -36,11 +36,11 @@ def query(port: int, expr: str):
 def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
     model = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*street_scene(15_000, seed=1))
     save_model(model, tmp_path / "model.slh")
-    metrics_base = free_port_range(4)  # 2 shards, the context learner, 1 hasher
+    metrics_base = free_port_range(5)  # 2 shards, the context learner, the training log, 1 hasher
     with running_fleet(tmp_path, "prom", features=None, bits=None, model=str(tmp_path / "model.slh"), metrics_base=metrics_base) as fleet:
         c = fleet.client
         c.wait_for(lambda: c.get("/readyz")[0] == 200, 60, f"the fleet\n{fleet.log()}")
-        workers = [f"127.0.0.1:{p}" for p in range(metrics_base, metrics_base + 4)]
+        workers = [f"127.0.0.1:{p}" for p in range(metrics_base, metrics_base + 5)]
         config = {
             "global": {"scrape_interval": "1s", "evaluation_interval": "1s"},
             "scrape_configs": [
@@ -61,9 +61,9 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
                     result = query(port, "up")
                 except OSError:
                     return None
-                return len(result) == 5 and all(r["value"][1] == "1" for r in result) and result
+                return len(result) == 6 and all(r["value"][1] == "1" for r in result) and result
 
-            c.wait_for(targets_up, 60, f"Prometheus to scrape all five targets\n{(tmp_path / 'prometheus.log').read_text()}")
+            c.wait_for(targets_up, 60, f"Prometheus to scrape all six targets\n{(tmp_path / 'prometheus.log').read_text()}")
             points = street_scene(10_000, seed=5)[0]
             for i in range(20):  # real traffic: scans over the bus, and classify over HTTP
                 c.scan("prom", i, points)

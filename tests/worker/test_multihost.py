@@ -7,9 +7,10 @@ gateway, and the bus as the client role.
 The scenario runs once (the fixture): the fleet learns labelled clouds over HTTP and labels
 scans; the link between c and a is cut for 10 s while training clouds and scans keep coming,
 then restored. The tests then check that the fleet recovered by itself, that what was
-acknowledged while the link was up is learned, and (xfail until the durable training log
-lands) that what was acknowledged during the cut is learned too; and that a router refuses a
-client or a router without the right password or with a certificate of another CA.
+acknowledged while the link was up is learned, and that what was acknowledged during the cut
+is learned too (the training log sends again what the learners on host a lack); and that a
+router refuses a client or a router without the right password or with a certificate of
+another CA.
 
 Skipped where namespaces cannot be made (not root, no iproute2) or openssl is missing.
 """
@@ -213,17 +214,16 @@ def test_the_fleet_recovers_by_itself_after_a_cut_link(run):
     assert {"shard/0", "shard/1"} <= set(run.model_after["parts"])
 
 
-@pytest.mark.xfail(strict=True, reason="needs the durable training log (issue 17)")
 def test_clouds_acknowledged_during_the_cut_are_learned(run):
-    """Every cloud the gateway acknowledged during the cut is learned once the link is back.
-    Today the learn rows the hasher sent towards host a before the routers gave the dead
-    link up (the lease) were dropped with it, and nothing sends them again."""
+    """Every cloud the gateway acknowledged during the cut is learned once the link is back:
+    the learn rows the hasher sent towards host a before the routers gave the dead link up
+    (the lease) were dropped with it, and the training log sends their entries again."""
     assert run.during, "no training cloud was acknowledged during the cut"
     c, want = run.fleet.client, run.total("before", "during", "after")
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 30
     while learned(c) < want and time.monotonic() < deadline:
         time.sleep(0.25)
-    assert learned(c) >= want
+    assert learned(c) == want
 
 
 def _with(path, change) -> str:
