@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/stacklsh demo
 
+# two workers (one per core here), a test file each at a time: a file's fleet stays in one worker
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 eval: $(STAMP)
 	$(BIN)/stacklsh eval oakland --data $(STACKLSH_DATA)/oakland3d --out report.json --plots plots

@@ -2,13 +2,14 @@
 
     python -m trainer.chaos [--seconds 120] [--scan-hz 10] [--train-hz 1] [--kill-every 10]
                             [--data DIR] [--no-baseline] [--out chaos.json]
+    python -m trainer.chaos --soak [--seconds 600] [--warmup-s 60] [--out soak.json]
 
 A local fleet (`stacklsh up`, the fleet's default model, two hashers) labels scans of
 ``--scan-points`` points published at ``--scan-hz`` Hz and learns labelled clouds sent at
 ``--train-hz`` Hz (``FleetClient.train``: acknowledged by the training log, retried with the
 same frame and seq until it is), while every ``--kill-every`` s a random process of the
 fleet (the router, a hasher, a code shard, the context learner, the training log or the
-gateway) is SIGKILLed; the supervisor brings it back. The scans are Oakland's test cloud
+gateway, every role in turn in a shuffled order) is SIGKILLed; the supervisor brings it back. The scans are Oakland's test cloud
 (part3_am) when the data is found, cut to ``--scan-points``, the labelled clouds tiles of its
 training cloud; else synthetic streets.
 
@@ -21,6 +22,10 @@ At the end, with the kills stopped, the fleet is given time to catch up, then:
 - scans answered (any status) and labelled, of those sent;
 - the final model's overall accuracy on the test cloud, against a run without faults
   (``--no-baseline`` skips that run).
+
+``--soak``: no kills and no baseline; the resident memory of every process of the fleet
+(VmRSS) is sampled every 5 s, and its growth from the end of ``--warmup-s`` to the end of
+the run is reported.
 
 Figures are printed and written as JSON.
 """
@@ -41,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from trainer.client import tiles
-from trainer.localfleet import child_pids, role_of, running_fleet
+from trainer.localfleet import child_pids, role_of, rss_bytes, running_fleet
 from worker.trainlog import NotAcknowledged
 
 #: the processes a kill picks from, by role_of (a code shard is any "learner")
@@ -114,9 +119,13 @@ class Run:
             time.sleep(max(0.0, t0 + i * period - time.monotonic()))
 
     def _kills(self) -> None:
+        # every role in turn, in a shuffled order each round: each is killed about as often
+        order: list[str] = []
         while not self.stop.wait(self.kill_every):
+            if not order:
+                order = self.rng.sample(VICTIMS, len(VICTIMS))
             pids = {p: role_of(p) for p in child_pids(self.fleet.process.pid)}
-            role = self.rng.choice(VICTIMS)
+            role = order.pop()
             chosen = [p for p, r in pids.items() if r == role]
             if not chosen:
                 continue
@@ -226,6 +235,39 @@ def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
         return doc
 
 
+def soak(args, scan, clouds) -> dict:
+    """Scans and labelled clouds with no faults, every process's memory sampled."""
+    with tempfile.TemporaryDirectory(prefix="stacklsh-soak-") as tmp, running_fleet(Path(tmp), "soak", features=None, bits=None, hashers=2, timeout=120) as fleet:
+        c = fleet.client
+        c.train("soak-warm", 0, *clouds[0])
+        c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")
+        run = Run(fleet, scan, clouds, seconds=args.seconds, scan_hz=args.scan_hz, train_hz=args.train_hz, kill_every=None, seed=args.seed)
+        samples: list[tuple[float, dict[int, int]]] = []
+        roles = {p: role_of(p) for p in child_pids(fleet.process.pid)}
+
+        def sample():
+            t0 = time.monotonic()
+            while not run.stop.wait(5.0):
+                samples.append((time.monotonic() - t0, {p: rss_bytes(p) for p in roles}))
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        run.go()
+        sampler.join(10)
+        answered = run.answers()
+        warm = next((s for t, s in samples if t >= args.warmup_s), samples[0][1] if samples else {})
+        end = samples[-1][1] if samples else {}
+        processes = []
+        for pid, role in sorted(roles.items(), key=lambda kv: kv[1]):
+            a, b = warm.get(pid, 0), end.get(pid, 0)
+            peak = max((s.get(pid, 0) for _, s in samples), default=0)
+            processes.append({"role": role, "pid": pid, "rss_after_warmup_bytes": a, "rss_end_bytes": b, "rss_peak_bytes": peak,
+                              "growth": (b - a) / a if a else None})
+        return {"seconds": args.seconds, "warmup_s": args.warmup_s, "scans_sent": len(run.sent), "scans_answered": len(answered),
+                "processes": processes, "worst_growth": max((p["growth"] for p in processes if p["growth"] is not None), default=None),
+                "samples": [{"t": t, "rss": {str(p): v for p, v in s.items()}} for t, s in samples]}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m trainer.chaos", description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=120.0)
@@ -237,9 +279,22 @@ def main(argv=None) -> int:
     parser.add_argument("--data", help="the folder holding oakland3d/ (default: STACKLSH_DATA or ../shared/data); synthetic streets without it")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-baseline", action="store_true", help="skip the run without faults")
+    parser.add_argument("--soak", action="store_true", help="no faults: every process's memory over the run (default --seconds 600)")
+    parser.add_argument("--warmup-s", type=float, default=60.0, help="with --soak: memory growth is measured from here")
     parser.add_argument("--out", help="write the figures as JSON here")
     args = parser.parse_args(argv)
     scan, clouds, test = workload(args.data, args.scan_points, args.seed)
+    if args.soak:
+        if "--seconds" not in (argv if argv is not None else sys.argv[1:]):
+            args.seconds = 600.0
+        doc = soak(args, scan, clouds)
+        print(f"soak: {doc['seconds']:.0f} s, {doc['scans_answered']}/{doc['scans_sent']} scans answered; memory from {doc['warmup_s']:.0f} s to the end:")
+        for p in doc["processes"]:
+            growth = "-" if p["growth"] is None else f"{p['growth']:+.1%}"
+            print(f"  {p['role']:16s} {p['rss_after_warmup_bytes'] / 2**20:7.0f} MiB -> {p['rss_end_bytes'] / 2**20:7.0f} MiB ({growth}), peak {p['rss_peak_bytes'] / 2**20:.0f} MiB")
+        if args.out:
+            Path(args.out).write_text(json.dumps(doc, indent=2))
+        return 0
     runs = {"chaos": one_run(args, scan, clouds, test, faults=True)}
     if not args.no_baseline:
         runs["baseline"] = one_run(args, scan, clouds, test, faults=False)

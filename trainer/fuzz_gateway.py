@@ -37,7 +37,7 @@ from schemathesis.specs.openapi.checks import (
 )
 
 from service.schemas import FILES, MSGPACK
-from trainer.localfleet import free_port, serving_model
+from trainer.localfleet import free_port, rss_bytes, serving_model
 
 #: what every answer passes
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance, response_schema_conformance]
@@ -104,14 +104,6 @@ def fuzz(base_url: str, *, cases: int, token: str = TOKEN, seed: int = 0) -> dic
 
 
 # -- a served gateway ---------------------------------------------------------------------------
-def rss_bytes(pid: int) -> int:
-    """The resident memory of process ``pid`` (VmRSS of /proc/<pid>/status)."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    return 0
-
-
 @contextmanager
 def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TOKEN, timeout: float = 120):
     """A Zenoh router here, ``model``'s parts on it, and ``stacklsh gateway`` in a child

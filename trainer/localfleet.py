@@ -60,6 +60,17 @@ def child_pids(pid: int) -> set[int]:
     return out
 
 
+def rss_bytes(pid: int) -> int:
+    """The resident memory of process ``pid`` (VmRSS of /proc/<pid>/status; 0 once it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
 def role_of(pid: int) -> str:
     """The role of a fleet process: the word after ``cli.main`` on its command line
     (``router``, ``hasher``, ``trainlog``, ...; ``learner-context`` for the context learner),

@@ -27,6 +27,17 @@ class PartRefused(SnapshotError):
 _KEPT_ENCODINGS = 4
 
 
+class _Handles:
+    """Several declarations undeclared as one."""
+
+    def __init__(self, *handles):
+        self.handles = handles
+
+    def undeclare(self) -> None:
+        for h in self.handles:
+            h.undeclare()
+
+
 class Assembler:
     """Holds the latest encoding, shard and context parts; :meth:`model` assembles them.
 
@@ -120,10 +131,19 @@ class Assembler:
         self._dirty = True
 
     def subscribe(self, session: zenoh.Session):
-        """Subscribe to the parts and ask the fleet for the current ones (late joiner)."""
+        """Subscribe to the parts and ask the fleet for the current ones (late joiner), and
+        again whenever a learner's liveliness token appears: a learner back from a restart, or
+        every learner once this process's router is back (parts put while it was away are
+        lost to it). Returns a handle with ``undeclare``."""
         sub = session.declare_subscriber(self.keys.model("**"), lambda s: self.offer(s.payload.to_bytes(), str(s.key_expr)))
+
+        def on_learner(sample):
+            if sample.kind == zenoh.SampleKind.PUT:  # not from Zenoh's own thread: a query waits for replies
+                threading.Thread(target=self.query, args=(session,), daemon=True).start()
+
+        tokens = session.liveliness().declare_subscriber(self.keys.alive("learner", "*"), on_learner)
         self.query(session)
-        return sub
+        return _Handles(sub, tokens)
 
     def query(self, session: zenoh.Session, timeout: float = 2.0) -> int:
         n = 0

@@ -21,6 +21,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PREFIX = "pcc"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: how a client tries its router again once the link is gone
+RECONNECT = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}
 BLOCK = zenoh.CongestionControl.BLOCK
 
 
@@ -46,6 +48,10 @@ def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, conne
             raise ValueError("a client needs --connect endpoints (or --zenoh-config)")
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "client":
+        # back within a tenth of a second of the router's return (Zenoh's default first waits
+        # 1 s, then 2 s, then 4 s: a router restarted in under a second cost its clients 3 s)
+        cfg.insert_json5("connect/retry", json.dumps(RECONNECT))
     if listen or not file:
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     if connect or not file:

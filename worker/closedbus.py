@@ -84,7 +84,7 @@ ROLES = ("hasher", "learner", "context", "trainlog", "gateway", "client", "opera
 _CLIENT = {"put": ["scan/**", "train/**"], "subscribe": ["labels/**", "model/**"], "query": ["status/**", "log/append/*"], "watch": ["alive/**"]}
 GRANTS: dict[str, dict[str, list[str]]] = {
     "hasher": {"put": ["labels/**", "learn/*"], "subscribe": ["scan/**", "log/entry/*", "model/**"], "query": ["model/**"],
-               "answer": ["status/hasher/*"], "token": ["alive/hasher/*"], "watch": ["alive/hasher/*"]},
+               "answer": ["status/hasher/*"], "token": ["alive/hasher/*"], "watch": ["alive/hasher/*", "alive/learner/*"]},
     "learner": {"put": ["model/shard/*", "log/progress/*"], "subscribe": ["learn/*", "model/encoding", "model/bootstrap"], "query": ["model/encoding"],
                 "answer": ["model/shard/*", "model/encoding", "status/learner/*"], "token": ["alive/learner/*"]},
     "context": {"put": ["model/encoding", "model/context", "log/progress/*"], "subscribe": ["learn/context", "model/encoding", "model/bootstrap"],

@@ -115,9 +115,10 @@ class Supervisor:
             if p is not None:
                 if now - child.started > 60:
                     child.restarts = 0  # it ran a good while: a fresh failure
-                # at least a second: a Ctrl-C reaches the children first, the supervisor next
-                delay = min(2.0 ** child.restarts, 30.0)
-                log.warning("%s exited with %s; restarting in %.0f s", child.name, p.returncode, delay)
+                # a quarter of a second first (a Ctrl-C reaches the children first and the
+                # supervisor a moment later, within it), doubling while it keeps dying
+                delay = min(0.25 * 2.0 ** child.restarts, 30.0)
+                log.warning("%s exited with %s; restarting in %.2f s", child.name, p.returncode, delay)
                 child.process, child.next_start = None, now + delay
                 child.restarts += 1
             elif now >= child.next_start:
