@@ -403,6 +403,9 @@ class Learner:
                 docs.append(doc)
                 codes.append(code)
                 continue
+            if doc["lsn"] in completed:  # a second copy of an entry this batch learns (two hashers made it)
+                self.stats.add("parts_already_learned")
+                continue
             entry = self._entry_part(code, doc)
             if entry is not None:  # the entry's last part: all of it learns in this batch
                 for c, d in entry:
