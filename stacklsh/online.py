@@ -78,6 +78,12 @@ def context_row_bounds(encoding: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(lo).astype(np.float32), np.concatenate(hi).astype(np.float32)
 
 
+def check_labels(y: np.ndarray, n_classes: int) -> None:
+    """:class:`RowsRefused` unless every label is a class index below ``n_classes``."""
+    if len(y) and (y.max() >= n_classes or y.min() < 0):
+        raise RowsRefused("labels", f"labels must be class indices in 0..{n_classes - 1}")
+
+
 def check_within(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str) -> None:
     """:class:`RowsRefused` unless every value of rows ``X`` is finite and within ``lo`` .. ``hi``."""
     if X.ndim != 2 or X.shape[1] != len(lo):
@@ -183,8 +189,7 @@ class CodeLearners:
         c, n_folds = self.encoding["n_classes"], self.encoding["params"]["folds"]
         if len(y) != len(X) or len(folds) != len(X):
             raise RowsRefused("width", f"{len(X)} rows with {len(y)} labels and {len(folds)} folds")
-        if len(y) and (y.max() >= c or y.min() < 0):
-            raise RowsRefused("labels", f"labels must be class indices in 0..{c - 1}")
+        check_labels(y, c)
         if len(y) and (folds.max() >= n_folds or folds.min() < 0):
             raise RowsRefused("folds", f"folds must be in 0..{n_folds - 1}")
         if self._bounds is None:
@@ -303,11 +308,9 @@ class ContextLearner:
     def check(self, rows: np.ndarray, y: np.ndarray) -> None:
         """:class:`RowsRefused` unless ``rows`` are context rows of this encoding (n x its
         width, within :func:`context_row_bounds`) with ``y`` class indices below its count."""
-        c = self.encoding["n_classes"]
         if len(y) != len(rows):
             raise RowsRefused("width", f"{len(rows)} context rows with {len(y)} labels")
-        if len(y) and (y.max() >= c or y.min() < 0):
-            raise RowsRefused("labels", f"labels must be class indices in 0..{c - 1}")
+        check_labels(y, self.encoding["n_classes"])
         if self._bounds is None:
             self._bounds = context_row_bounds(self.encoding)
         check_within(rows, *self._bounds, "context rows")

@@ -260,11 +260,12 @@ class LogWorker:
             return
         head = self.store.head()
         if progress.through > head or any(lsn > head for lsn in progress.done):
-            # a learner cannot have learned what the log does not hold: believing it would let
-            # the log forget entries no one learned
+            # a learner cannot have learned what the log does not hold (an entry forged on an
+            # open bus): believing it would let the log forget entries no one learned, so only
+            # the part up to the head counts
             self.stats.reject("progress", "beyond_log")
-            log.warning("dropped the progress of %s: past the log's head %d", ident, head)
-            return
+            log.warning("the progress of %s goes past the log's head %d: counted up to it", ident, head)
+            progress = LogProgress(min(progress.through, head), {lsn for lsn in progress.done if lsn <= head})
         with self._lock:
             self.progress[ident] = progress
 
@@ -299,8 +300,8 @@ class LogWorker:
             sent += 1
         if known and floor:
             self.store.forget_payloads(floor)
-        for lsn in [k for k in self._sent if k <= floor]:
-            del self._sent[lsn]
+        for lsn in [k for k in list(self._sent) if k <= floor]:  # a copy: appends add to it from Zenoh's threads
+            self._sent.pop(lsn, None)
         self.lag()  # the gauges
         return sent
 

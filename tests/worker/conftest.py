@@ -4,6 +4,20 @@ import pytest
 from fleet_helpers import running_fleet
 
 
+@pytest.fixture(scope="session")
+def street_rows():
+    """An encoding (paper features, b = 4, 5 classes) of a small synthetic street, its labels and its training rows."""
+    from stacklsh import parts
+    from stacklsh.model import StackedLSHClassifier
+    from stacklsh.synthetic import street_scene
+
+    params = StackedLSHClassifier(bits=4, folds=3, features="paper").get_params()
+    points, labels = street_scene(3000, seed=21)
+    F = parts.estimator_for(params).compute_features(points)[0]
+    enc = parts.new_encoding(params, F, 5)
+    return enc, labels, parts.model_from_encoding(enc).training_rows(points, labels, point_features=F)
+
+
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fleet")

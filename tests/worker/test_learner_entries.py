@@ -6,22 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stacklsh import parts
 from stacklsh.codec import encode_array, pack
-from stacklsh.model import StackedLSHClassifier
-from stacklsh.synthetic import street_scene
 from worker.bus import Keys
 from worker.learner import Learner
 
 
 @pytest.fixture(scope="module")
-def entry():
+def entry(street_rows):
     """An encoding and the code messages a hasher makes of one labelled cloud (lsn 7)."""
-    params = StackedLSHClassifier(bits=4, folds=3, features="paper").get_params()
-    points, labels = street_scene(3000, seed=21)
-    F = parts.estimator_for(params).compute_features(points)[0]
-    enc = parts.new_encoding(params, F, 5)
-    rows = parts.model_from_encoding(enc).training_rows(points, labels, point_features=F)
+    enc, labels, rows = street_rows
     t = rows.labelled
     X, y, f, c = rows.X[t], labels[t], rows.folds[t].astype(np.uint8), rows.codes[t]
     codes = np.unique(c)

@@ -6,10 +6,8 @@ import pytest
 
 from stacklsh import parts
 from stacklsh.codec import encode_array
-from stacklsh.model import StackedLSHClassifier
 from stacklsh.online import CodeLearners, ContextLearner, context_row_bounds
 from stacklsh.snapshot import SnapshotError
-from stacklsh.synthetic import street_scene
 from worker.bus import Keys
 from worker.learner import STATE_FORMAT, Learner, decode_rows, read_state, write_state
 from worker.messages import MessageError
@@ -95,13 +93,9 @@ def test_decode_rows_rejects_bad_dtypes_and_garbage():
 
 # -- state files ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def learned():
+def learned(street_rows):
     """An encoding, a shard 1 of 2 and a context learner that have learned a small cloud."""
-    params = StackedLSHClassifier(bits=4, folds=3, features="paper").get_params()
-    points, labels = street_scene(3000, seed=21)
-    F = parts.estimator_for(params).compute_features(points)[0]
-    enc = parts.new_encoding(params, F, 5)
-    rows = parts.model_from_encoding(enc).training_rows(points, labels, point_features=F)
+    enc, labels, rows = street_rows
     train = rows.labelled
     shard = CodeLearners(enc, 1, 2)
     shard.learn(rows.codes[train], rows.X[train], labels[train], rows.folds[train])
