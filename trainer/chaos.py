@@ -85,7 +85,6 @@ class Run:
         self.seconds, self.scan_hz, self.train_hz, self.kill_every = seconds, scan_hz, train_hz, kill_every
         self.rng = random.Random(seed)
         self.sent: dict[int, float] = {}  # scan seq -> when it left (monotonic)
-        self.acknowledged = 0
         self.retries = 0
         self.kills: list[dict] = []
         self.stop = threading.Event()
@@ -107,7 +106,7 @@ class Run:
             points, labels = self.clouds[i % len(self.clouds)]
             while not self.stop.is_set():  # until acknowledged: a retry of the same frame and seq is learned once
                 try:
-                    self.acknowledged += self.client.train("chaos-train", i, points, labels, timeout=5.0)["accepted"]
+                    self.client.train("chaos-train", i, points, labels, timeout=5.0)
                     break
                 except NotAcknowledged:  # the log is down, or the router: the same cloud again
                     self.retries += 1

@@ -351,11 +351,12 @@ class Learner:
             raise MessageError(exc.reason, str(exc)) from None
         return doc
 
-    def _entry_part(self, code, doc: dict):
+    def _entry_part(self, code, doc: dict, completing: set[int]):
         """Keep one part of an entry of the log; all its ``(code, message)`` once the last is
-        in, else None. A part of an entry already learned is dropped (a redelivery)."""
+        in, else None. A part of an entry already learned, or that the batch being made
+        learns (``completing``: two hashers made it), is dropped."""
         lsn = doc["lsn"]
-        if self.progress.has(lsn):
+        if self.progress.has(lsn) or lsn in completing:
             self.stats.add("parts_already_learned")
             return None
         entry = self._pending.setdefault(lsn, {"parts": doc["parts"], "in": {}, "since": time.monotonic()})
@@ -391,7 +392,7 @@ class Learner:
     def _learn(self, batch) -> None:
         # every message is checked on its own, so one bad message never costs the others of
         # its batch, and what is refused never reaches the saved state
-        docs, codes, completed = [], [], []
+        docs, codes, completed = [], [], set()
         for code, payload in batch:
             try:
                 doc = self._checked(code, payload)
@@ -403,15 +404,12 @@ class Learner:
                 docs.append(doc)
                 codes.append(code)
                 continue
-            if doc["lsn"] in completed:  # a second copy of an entry this batch learns (two hashers made it)
-                self.stats.add("parts_already_learned")
-                continue
-            entry = self._entry_part(code, doc)
+            entry = self._entry_part(code, doc, completed)
             if entry is not None:  # the entry's last part: all of it learns in this batch
                 for c, d in entry:
                     docs.append(d)
                     codes.append(c)
-                completed.append(doc["lsn"])
+                completed.add(doc["lsn"])
         self._forget_stale_entries()
         if not any(len(d["labels"]) for d in docs):  # entries with no rows (clouds learned before a model): done all the same
             with self._lock:

@@ -317,17 +317,15 @@ class LogWorker:
         for ident in self.learners:
             p = progress.get(ident, LogProgress())
             behind = self.store.labelled(after=p.through) - self.store.labelled_of(p.done)
-            first = next((lsn for lsn, _, _ in self.store.entries_after(p.through, len(p.done) + 1) if lsn not in p.done), None)
-            seconds = 0.0
-            if first is not None:
-                entry = self.store.entries_after(first - 1, 1)
-                seconds = max(0.0, now - entry[0][2]) if entry else 0.0
+            # the oldest entry it lacks: among the first len(done) + 1 after its ``through``
+            appended = next((t for lsn, _, t in self.store.entries_after(p.through, len(p.done) + 1) if lsn not in p.done), None)
+            seconds = 0.0 if appended is None else max(0.0, now - appended)
             learners[ident] = {"through": p.through, "points_behind": behind, "seconds_behind": seconds, "reported": ident in progress}
             self.metrics.lag_points.labels(ident).set(behind)
             self.metrics.lag_seconds.labels(ident).set(seconds)
         floor = min(v["through"] for v in learners.values()) if learners else 0
-        above = [lsn for lsn, _, _ in self.store.entries_after(floor, 10_000) if all(progress.get(i, LogProgress()).has(lsn) for i in self.learners)]
-        learned = self.store.labelled(upto=floor) + self.store.labelled_of(above)
+        learned = self.store.labelled(upto=floor) + sum(
+            n for lsn, n, _ in self.store.entries_after(floor, 10_000) if all(progress.get(i, LogProgress()).has(lsn) for i in self.learners))
         return {"head": head, "points_acknowledged": acknowledged, "points_learned": learned, "learners": learners}
 
     def run(self, stop: threading.Event, tick_s: float = 0.5) -> None:
