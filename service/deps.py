@@ -5,7 +5,7 @@ from __future__ import annotations
 import hmac
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -16,6 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.bodies import FileBody, read_cloud
 from service.settings import GatewaySettings
+from service.view import Viewer
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.features import FEATURE_SETS
 from stacklsh.model import StackedLSHClassifier
@@ -76,11 +77,13 @@ class Gateway:
     metrics: Metrics
     stats: Stats
     assembler: Assembler
+    viewer: Viewer
     session: zenoh.Session | None = None  # set by the lifespan
     class_table: dict | None = None  # the table the fleet was started with (settings.classes), until its encoding says
     budget: PointBudget = field(init=False)
     labelling: threading.Semaphore = field(init=False)  # a slot for each cloud or tile being labelled
     _extents: dict = field(default_factory=dict, init=False)  # encoding id -> its max extent
+    stopping: threading.Event = field(default_factory=threading.Event, init=False)  # set as the server shuts down: streams end
 
     def __post_init__(self):
         self.budget = PointBudget(self.settings.max_points_in_flight, self.metrics)
@@ -114,13 +117,16 @@ GatewayDep = Annotated[Gateway, Depends(get_gateway)]
 bearer = HTTPBearer(auto_error=False, description="the token of STACKLSH_API_TOKEN; routes are open while it is unset")
 
 
-def require_token(entry: str, *, only_if: str | None = None):
+def require_token(entry: str, *, only_if: str | Callable[[Request], bool] | None = None):
     """A dependency refusing (401) requests without the bearer token, when a token is set
-    (and, with ``only_if``, when that boolean setting is on); refusals count under ``entry``."""
+    (and, with ``only_if``, when that boolean setting is on, or that test of the request is
+    true); refusals count under ``entry``."""
 
-    def check(gateway: GatewayDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+    def check(request: Request, gateway: GatewayDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
         settings = gateway.settings
-        if not settings.api_token or (only_if and not getattr(settings, only_if)):
+        if not settings.api_token:
+            return
+        if isinstance(only_if, str) and not getattr(settings, only_if) or callable(only_if) and not only_if(request):
             return
         token = credentials.credentials.strip() if credentials else ""
         if not hmac.compare_digest(token.encode(), settings.api_token.encode()):
@@ -136,6 +142,9 @@ def require_token(entry: str, *, only_if: str | None = None):
 
 train_token = require_token("http_train")
 classify_token = require_token("http_classify", only_if="guard_classify")
+#: the viewer's clouds are the fleet's scans: the token guards them, and what classify adds to them (``?show=``)
+view_token = require_token("http_view")
+show_token = require_token("http_classify", only_if=lambda request: "show" in request.query_params)
 
 
 #: the status of a refusal by its reason; 400 for the others

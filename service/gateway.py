@@ -16,10 +16,13 @@ import zenoh
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 from service.deps import Gateway
 from service.routes import api_router
+from service.routes.view import STATIC
 from service.settings import GatewaySettings
+from service.view import Viewer
 from worker.assembly import Assembler
 from worker.bus import Keys, Presence, Stats, open_session, undeclare
 from worker.metrics import Metrics
@@ -33,7 +36,8 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
     keys = Keys(settings.prefix)
     metrics = Metrics("gateway")
     stats = Stats(metrics)
-    gateway = Gateway(settings, keys, metrics, stats, Assembler(keys, stats))
+    viewer = Viewer(keys, stats, view_points=settings.view_points, max_sensors=settings.view_sensors, max_points=settings.max_points)
+    gateway = Gateway(settings, keys, metrics, stats, Assembler(keys, stats), viewer)
     if settings.classes is not None:
         from stacklsh.io import read_class_table
 
@@ -45,12 +49,13 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
     async def lifespan(app: FastAPI):
         own = session is None
         s = open_session(settings.connect, settings.zenoh_config) if own else session
-        handles = [gateway.assembler.subscribe(s)]
+        handles = [gateway.assembler.subscribe(s), *(viewer.subscribe(s) if settings.view else ())]
         presence = Presence(s, keys, "gateway", f"{settings.host}:{settings.port}", stats)
         gateway.session = s
         try:
             yield
         finally:
+            gateway.stopping.set()
             presence.close()
             undeclare(handles)
             gateway.session = None
@@ -59,11 +64,13 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
 
     app = FastAPI(
         title="stacklsh gateway", version="1",
-        description="Label point clouds with the live stacked-LSH model; feed labelled clouds to the fleet.",
+        description="Label point clouds with the live stacked-LSH model; feed labelled clouds to the fleet. "
+                    "[The viewer](/): the latest labelled scan of each sensor in 3-D, the live model, and files dropped to classify.",
         lifespan=lifespan,
     )
     app.state.gateway = gateway
     app.include_router(api_router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.exception_handler(RequestValidationError)
     async def invalid_query(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -78,7 +85,7 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
 
 
 #: the key refusals are counted under, by path
-_ENTRIES = {"/v1/classify": "http_classify", "/v1/train": "http_train"}
+_ENTRIES = {"/v1/classify": "http_classify", "/v1/train": "http_train", "/v1/view": "http_view", "/v1/view/events": "http_view", "/v1/view/scan": "http_view"}
 
 
 def serve(settings: GatewaySettings) -> None:

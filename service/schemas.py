@@ -98,6 +98,47 @@ class ModelInfo(BaseModel):
     class_table: ClassTableDoc = Field(description="each class's name and the codes it reads (from files) and writes, and the codes read as not labelled")
 
 
+class ViewClass(BaseModel):
+    name: str
+    colour: str = Field(description="RGB hex, as the viewer draws it", examples=["#2ca02c"])
+
+
+class ViewSensor(BaseModel):
+    """The latest labelled cloud of a sensor (or of a file shown with POST /v1/classify?show=)."""
+
+    id: int = Field(description="a later cloud has a larger id")
+    sensor: str
+    source: Literal["bus", "file"] = Field(description="bus: a scan and its labels message; file: POST /v1/classify?show=")
+    frame: str
+    seq: int
+    model_version: int
+    latency_ms: float = Field(description="the labels message's latency (its hasher's; for a file, the gateway's)")
+    age_s: float = Field(description="seconds since its labels came")
+    points: int = Field(description="points of the labels message")
+    shown: int = Field(description="points drawn: every point, or view_points of them drawn evenly")
+    counts: list[int] = Field(description="points of each class (by index) in the labels message")
+    unlabelled: int = Field(description="points labelled 255 (a PointCloud2's NaN points)")
+
+
+class ViewLatency(BaseModel):
+    window_s: float
+    scans: int = Field(description="scans labelled in the window")
+    p50_ms: float | None = Field(description="None without a scan in the window")
+    p99_ms: float | None
+
+
+class ViewState(BaseModel):
+    """What the viewer shows: the classes, the latest cloud of each sensor, the scan latency."""
+
+    version: int = Field(description="grows with every cloud the viewer takes")
+    live: bool = Field(description="the gateway follows the scans and labels on the bus (setting view)")
+    view_points: int = Field(description="the most points drawn of a cloud")
+    classes: list[ViewClass]
+    unlabelled_colour: str
+    sensors: list[ViewSensor]
+    latency: ViewLatency = Field(description="the scans labelled in the last minute")
+
+
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
 
@@ -119,6 +160,7 @@ _DESCRIPTIONS = {
     408: "the body did not all come within body_timeout_s (the connection is closed)",
     413: "a body over max_body_bytes or a cloud over max_points",
     415: "a content type other than the declared ones",
+    404: "no such sensor in the viewer (none of its scans has been labelled, or it was forgotten)",
     422: "a query parameter out of its range (reason invalid_query: the message names it)",
     429: "the points in flight are at max_points_in_flight: retry after Retry-After seconds",
     503: "no model assembled yet (classify), no training log answered in time (train: not acknowledged, retry)",

@@ -80,8 +80,21 @@ class DeadlineH11Protocol(H11Protocol):
             self.transport.close()
 
 
+class GatewayServer(uvicorn.Server):
+    """uvicorn's server, which first tells the app's endless streams (``GET /v1/view/events``)
+    to end as it shuts down: its graceful shutdown waits for every response to finish."""
+
+    def __init__(self, config: uvicorn.Config, stopping):
+        super().__init__(config)
+        self.stopping = stopping
+
+    async def shutdown(self, sockets=None) -> None:
+        self.stopping.set()
+        await super().shutdown(sockets)
+
+
 def http_server(app, settings: GatewaySettings) -> uvicorn.Server:
-    """A uvicorn server of ``app`` on the settings' host and port, with their deadlines."""
+    """A uvicorn server of ``app`` (the gateway's) on the settings' host and port, with their deadlines."""
     protocol = functools.partial(DeadlineH11Protocol, header_timeout_s=settings.header_timeout_s, body_timeout_s=settings.body_timeout_s)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, http=protocol, log_level="warning")
-    return uvicorn.Server(config)
+    return GatewayServer(config, app.state.gateway.stopping)

@@ -57,6 +57,13 @@ class GatewaySettings(BaseSettings):
     #: the class table (YAML or JSON) the fleet was started with: what GET /v1/model shows before the fleet's encoding exists
     classes: str | None = Field(default=None, validation_alias=_env("classes", "STACKLSH_CLASSES"))
 
+    #: the viewer (``GET /``): subscribe to the scans and labels on the bus and keep the latest of each sensor
+    view: bool = True
+    #: the most points the viewer draws of a cloud (more are thinned, evenly, for display only: every point is labelled)
+    view_points: int = Field(default=200_000, gt=0)
+    #: the most sensors (and clouds shown from POST /v1/classify?show=) the viewer keeps; the one updated longest ago goes first
+    view_sensors: int = Field(default=16, gt=0)
+
     @model_validator(mode="after")
     def _one_cloud_fits_the_budget(self):
         if self.max_points_in_flight < self.max_points:

@@ -59,6 +59,12 @@ def _msgpack_body(ctx, value):
 schemathesis.serializer.alias(list(FILES), "application/octet-stream")
 
 
+def _endless(op) -> bool:
+    """Whether an operation answers with an endless stream (server-sent events): no case of it
+    would end, so it is not fuzzed (tests/service/test_view.py checks it)."""
+    return "text/event-stream" in op.definition.raw.get("responses", {}).get("200", {}).get("content", {})
+
+
 def fuzz(base_url: str, *, cases: int, token: str = TOKEN, seed: int = 0) -> dict:
     """``cases`` schemathesis cases spread over every operation of ``base_url``'s schema,
     half of each operation's positive, half negative; every answer checked (:data:`CHECKS`).
@@ -69,7 +75,8 @@ def fuzz(base_url: str, *, cases: int, token: str = TOKEN, seed: int = 0) -> dic
     from schemathesis import GenerationMode
 
     schema = schemathesis.openapi.from_url(f"{base_url}/openapi.json")
-    operations = [result.ok() for result in schema.get_all_operations()]
+    every = [result.ok() for result in schema.get_all_operations()]
+    operations = [op for op in every if not _endless(op)]
     with_input = [op for op in operations if op.body or op.query]  # the others have one case: their only request
     per_mode = max(1, (cases - len(operations) + len(with_input)) // (2 * max(1, len(with_input))))
     statuses: dict[str, dict[str, int]] = {}
@@ -99,7 +106,8 @@ def fuzz(base_url: str, *, cases: int, token: str = TOKEN, seed: int = 0) -> dic
                 pass
     ran = sum(sum(c.values()) for c in statuses.values())
     server_errors = sum(n for c in statuses.values() for code, n in c.items() if code.startswith("5"))
-    return {"cases": ran, "operations": len(operations), "server_errors": server_errors, "failures": failures,
+    return {"cases": ran, "operations": len(operations), "not_fuzzed": [f"{op.method.upper()} {op.path}" for op in every if _endless(op)],
+            "server_errors": server_errors, "failures": failures,
             "statuses": statuses, "seconds": time.perf_counter() - started}
 
 

@@ -16,8 +16,9 @@ context    the context learner, the encoding's authority: puts, and answers quer
 trainlog   the training log: answers ``log/append/*`` (a labelled cloud in, its lsn out) and
            puts ``log/entry/*``; subscribes to ``train/**``, ``log/progress/*`` and
            ``model/encoding``
-gateway    subscribes to and queries ``model/**``; queries ``log/append/*`` (``POST /v1/train``)
-           and ``status/trainlog/*``; asks which learners are alive
+gateway    subscribes to and queries ``model/**``; subscribes to ``scan/**`` and ``labels/**`` (the
+           viewer); queries ``log/append/*`` (``POST /v1/train``) and ``status/trainlog/*``;
+           asks which learners are alive
 client     a user: puts ``scan/**`` and ``train/**``; queries ``log/append/*`` (a training
            cloud, acknowledged) and ``status/**``; subscribes to ``labels/**`` and
            ``model/**``; asks which workers are alive
@@ -91,7 +92,7 @@ GRANTS: dict[str, dict[str, list[str]]] = {
                 "query": ["model/encoding"], "answer": ["model/encoding", "model/context", "status/learner/*"], "token": ["alive/learner/*"]},
     "trainlog": {"put": ["log/entry/*"], "subscribe": ["train/**", "log/progress/*", "model/encoding"], "answer": ["log/append/*", "status/trainlog/*"],
                  "token": ["alive/trainlog/*"]},
-    "gateway": {"subscribe": ["model/**"], "query": ["model/**", "log/append/*", "status/trainlog/*"], "answer": ["status/gateway/*"],
+    "gateway": {"subscribe": ["model/**", "scan/**", "labels/**"], "query": ["model/**", "log/append/*", "status/trainlog/*"], "answer": ["status/gateway/*"],
                 "token": ["alive/gateway/*"], "watch": ["alive/**"]},
     "client": _CLIENT,
     "operator": {**_CLIENT, "put": [*_CLIENT["put"], "model/bootstrap"]},

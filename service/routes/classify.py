@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
+from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse, show_token
 from service.schemas import FILES, MSGPACK, ClassifyResult, errors, request_body
 from stacklsh.codec import encode_array
 from stacklsh.tiles import tiled_scores
@@ -37,7 +37,7 @@ def _label(model, points, tile_points: int, slot, timings: dict):
 
 
 @router.post(
-    "/classify", summary="Label every point of a cloud", dependencies=[Depends(classify_token)],
+    "/classify", summary="Label every point of a cloud", dependencies=[Depends(classify_token), Depends(show_token)],
     response_model=ClassifyResult, response_model_exclude_none=True,
     responses={
         200: {
@@ -54,12 +54,14 @@ def _label(model, points, tile_points: int, slot, timings: dict):
 async def classify(
     request: Request, gateway: GatewayDep, body: ScanBody, live: LiveModel,
     proba: bool = Query(False, description="also return class probabilities"),
+    show: str | None = Query(None, pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
+                             description="also show the labelled cloud on the viewer (GET /) as this sensor (needs the token when one is set)"),
 ) -> Response:
     """The labels of every point, as JSON or msgpack; a LAS/LAZ body comes back as the same
     file with its classification set (ASPRS codes; a point format 0-5 file that gets a pole
     moves to the matching format 6-10, said in ``X-Stacklsh-Note``), a PLY body as a binary
     PLY of its points and a ``label`` property (the class index). ``proba`` applies to
-    JSON and msgpack answers only."""
+    JSON and msgpack answers only; ``show`` puts the labelled cloud on the viewer."""
     timings = {}
     proba = proba and body.file is None
     points, tile_points = body.cloud.points, gateway.settings.tile_points
@@ -77,6 +79,9 @@ async def classify(
         metrics.stage.labels("gateway", stage).observe(seconds)
     metrics.latency.labels("http").observe(done - started)
     metrics.classified.labels("gateway").inc(len(labels))
+    if show is not None:
+        cloud = body.cloud
+        await run_in_threadpool(gateway.viewer.show, show, cloud.frame, cloud.seq, cloud.points, labels, live.version, timings["total"] * 1000.0)
     if body.file is not None:
         data, media_type, note = await run_in_threadpool(body.file.answer, labels, live.model.classes_table())
         headers = {"X-Stacklsh-Model-Version": str(live.version), "X-Stacklsh-Latency-Ms": f"{(done - started) * 1000.0:.3f}"}

@@ -126,8 +126,9 @@ def test_json_clouds_as_lists_or_as_the_array_map_in_base64(bus):
         assert r.status_code == 400 and "base64" in r.json()["detail"]["message"]
 
 
-#: the routes anyone may call; every other route must depend on the bearer token
-OPEN_ROUTES = {"/healthz", "/readyz", "/metrics", "/v1/model"}
+#: the routes anyone may call; every other route must depend on the bearer token (the viewer's page
+#: holds no data: its clouds come from /v1/view/*, which do)
+OPEN_ROUTES = {"/healthz", "/readyz", "/metrics", "/v1/model", "/"}
 
 
 def _api_routes(app) -> list:
@@ -150,7 +151,7 @@ def test_every_route_but_the_open_ones_refuses_a_request_without_the_token(bus):
         routes = _api_routes(client.app)
         assert {r.path for r in routes} >= OPEN_ROUTES
         guarded = [r for r in routes if r.path not in OPEN_ROUTES]
-        assert {r.path for r in guarded} >= {"/v1/classify", "/v1/train"}
+        assert {r.path for r in guarded} >= {"/v1/classify", "/v1/train", "/v1/view", "/v1/view/events", "/v1/view/scan"}
         for route in guarded:
             assert _depends_on(route.dependant, bearer), f"{route.path} does not depend on the bearer token"
             for method in route.methods:

@@ -62,3 +62,20 @@ def test_every_json_get_has_a_response_model(schema, path, model):
 
 def test_readyz_declares_its_503(schema):
     assert _ref(schema["paths"]["/readyz"]["get"]["responses"]["503"]) == "NotReady"
+
+
+def test_the_viewer_routes_declare_their_answers(schema):
+    paths = schema["paths"]
+    assert "/" not in paths  # the page itself is not an API operation; /docs links to it
+    view = paths["/v1/view"]["get"]["responses"]
+    assert _ref(view["200"]) == "ViewState" and _ref(view["401"]) == "ErrorAnswer"
+    events = paths["/v1/view/events"]["get"]["responses"]
+    assert set(events["200"]["content"]) == {"text/event-stream"} and _ref(events["401"]) == "ErrorAnswer"
+    scan = paths["/v1/view/scan"]["get"]
+    assert scan["responses"]["200"]["content"]["application/octet-stream"]["schema"]["format"] == "binary"
+    assert {code: _ref(scan["responses"][code]) for code in ("401", "404", "422")} == dict.fromkeys(("401", "404", "422"), "ErrorAnswer")
+    assert [p["name"] for p in scan["parameters"]] == ["sensor"] and scan["parameters"][0]["required"]
+    for path in ("/v1/view", "/v1/view/events", "/v1/view/scan"):
+        assert paths[path]["get"]["security"] == [{"HTTPBearer": []}], path
+    show = next(p for p in paths["/v1/classify"]["post"]["parameters"] if p["name"] == "show")
+    assert show["schema"]["anyOf"][0]["pattern"] and not show["required"]

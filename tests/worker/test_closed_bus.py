@@ -105,7 +105,7 @@ class Ears:
         "learner": [KEYS.learn("*"), KEYS.model("encoding"), KEYS.model("bootstrap")],
         "context": [KEYS.learn_context, KEYS.model("encoding"), KEYS.model("bootstrap")],
         "trainlog": [KEYS.train("**"), KEYS.log_progress("*"), KEYS.model("encoding")],
-        "gateway": [KEYS.model("**")],
+        "gateway": [KEYS.model("**"), KEYS.scan("**"), KEYS.labels("**")],
         "client": [KEYS.labels("**"), KEYS.model("**")],
     }
 
@@ -127,7 +127,7 @@ class Ears:
 
 #: (role, key, the roles that hear it): every put a role makes, and the poison it is refused
 PUTS = [
-    ("client", KEYS.scan("lidar"), {"hasher"}),
+    ("client", KEYS.scan("lidar"), {"hasher", "gateway"}),
     ("client", KEYS.train("lidar"), {"trainlog"}),
     ("client", KEYS.log_entry(1), set()),
     ("client", KEYS.log_progress("shard-0-of-1"), set()),
@@ -138,8 +138,8 @@ PUTS = [
     ("client", KEYS.model("encoding"), set()),
     ("client", KEYS.model("bootstrap"), set()),
     ("client", KEYS.labels("lidar"), set()),
-    ("hasher", KEYS.labels("lidar"), {"client"}),
-    ("hasher", KEYS.labels("lidar/ros"), {"client"}),
+    ("hasher", KEYS.labels("lidar"), {"client", "gateway"}),
+    ("hasher", KEYS.labels("lidar/ros"), {"client", "gateway"}),
     ("hasher", KEYS.learn(3), {"learner"}),
     ("hasher", KEYS.learn_context, {"learner", "context"}),  # the code learners subscribe to learn/* and skip it
     ("hasher", KEYS.model("shard/0"), set()),
@@ -159,7 +159,7 @@ PUTS = [
     ("gateway", KEYS.learn(3), set()),
     ("gateway", KEYS.scan("http"), set()),
     ("operator", KEYS.model("bootstrap"), {"learner", "context", "hasher", "gateway", "client"}),
-    ("operator", KEYS.scan("lidar"), {"hasher"}),
+    ("operator", KEYS.scan("lidar"), {"hasher", "gateway"}),
 ]
 
 
