@@ -45,6 +45,7 @@ def cmd_eval(args) -> int:
     benchmark = _benchmark(args, {"--model": (args.model is not None, False), "--data": (args.data is not None, True),
                                   "--features": (args.features != "all", True), "--no-wider": (args.no_wider, True),
                                   "--no-loco": (args.no_loco, True), "--loco-max-points": (args.loco_max_points is not None, True)})
+    clouds = [] if args.plots else None  # each scored cloud, for its top-down picture
     if benchmark:
         from trainer.evaluate import ALL_ROWS, format_oakland, run_oakland
 
@@ -58,19 +59,19 @@ def cmd_eval(args) -> int:
             rows = tuple(r for r in rows if r.features == args.features)
         max_points = DEFAULT_LOCO_MAX_POINTS if args.loco_max_points is None else args.loco_max_points
         report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, loco=not args.no_loco,
-                             loco_max_points=max_points, progress=not args.quiet)
+                             loco_max_points=max_points, progress=not args.quiet, scored_clouds=clouds)
         print(format_oakland(report))
     else:
         from trainer.evaluate import evaluate_files, format_files_table
 
         if args.model is None:
             raise ValueError("--model is required to score files (a model from `stacklsh train`)")
-        report = evaluate_files(args.model, args.inputs, progress=not args.quiet)
+        report = evaluate_files(args.model, args.inputs, progress=not args.quiet, scored_clouds=clouds)
         print(format_files_table(report))
     write_report(report, args.out)
     print(f"report written to {args.out}")
     if args.plots:
-        for path in write_plots(report, args.plots):
+        for path in write_plots(report, args.plots, clouds):
             print(f"plot written to {path}")
     return 0
 
@@ -376,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="the model snapshot to score (from `stacklsh train`); required with files")
     p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
-    p.add_argument("--plots", help="a folder for the PNGs: confusion matrices (files: pooled and per file; oakland: the best row) and, for oakland, per-class gains and the leave-one-cloud-out scores")
+    p.add_argument("--plots", help="a folder for the PNGs: confusion matrices (files: pooled and per file; oakland: the most accurate row), a top-down picture of each scored cloud (truth beside prediction, errors marked; oakland: the test cloud by that row) and, for oakland, per-class gains and the leave-one-cloud-out scores")
     p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="oakland: which rows (default: %(default)s)")
     p.add_argument("--no-wider", action="store_true", help="oakland: do not score the rows on the wider test set (parts aj, ak, al, ao, ap)")
     p.add_argument("--no-loco", action="store_true", help="oakland: skip the leave-one-cloud-out rows (six fits of the best configuration, whichever rows --features picks; the longest part)")

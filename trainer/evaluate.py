@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.configs import BEST, Config, model_for
+from stacklsh.display import UNLABELLED_COLOUR, class_colours, rgb_bytes, thinned
 from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
 from trainer.files import LabelledFiles, check_read, expand_inputs, label_codes, note, unread_note
@@ -31,6 +32,27 @@ LOCO_TRAIN_PARTS = ("aj", "ak", "al", "am", "an", "ao", "ap")
 
 #: the clouds each scored by a model of the others: am (at the protocol's test points) and the wider set
 LOCO_SCORED_PARTS = ("am", *oakland.WIDER_PARTS)
+
+#: the most points a top-down picture draws of a scored cloud (more are thinned, evenly)
+TOPDOWN_POINTS = 400_000
+
+
+@dataclass(frozen=True)
+class ScoredCloud:
+    """A scored cloud, for its top-down picture: points, truth (255: not scored) and predictions."""
+
+    name: str
+    points: np.ndarray
+    truth: np.ndarray
+    predicted: np.ndarray
+
+    @classmethod
+    def of(cls, name: str, points, truth, predicted) -> ScoredCloud:
+        """The cloud kept to :data:`TOPDOWN_POINTS` of its points (what its picture draws)."""
+        keep = thinned(len(points), TOPDOWN_POINTS)
+        if keep is not None:
+            points, truth, predicted = points[keep], truth[keep], predicted[keep]
+        return cls(name, np.asarray(points[:, :3], np.float64), np.asarray(truth, np.uint8), np.asarray(predicted, np.uint8))
 
 
 @dataclass(frozen=True)
@@ -147,9 +169,10 @@ def information_gain(model) -> dict | None:
             "chosen": {"bits": _plain(getattr(model, "bits_", None)), "hamming_radius": _plain(getattr(model, "hamming_radius_", None))}}
 
 
-def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_train=None) -> dict:
+def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_train=None, predictions: list | None = None) -> dict:
     """Fit one row on the training cloud; score it on the test cloud and the wider test set
-    (``result["wider"]``: pooled, and per cloud under ``per_cloud``, keyed by part)."""
+    (``result["wider"]``: pooled, and per cloud under ``per_cloud``, keyed by part). The
+    test cloud's predictions are appended to ``predictions`` when given."""
     F_train, feat_train_s, _ = cache.get(train, row.features)
     if row.method == "libsvm-global":
         model = LibsvmGlobal(row.features)
@@ -170,6 +193,8 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
     t0 = time.perf_counter()
     predicted = model.predict(test.points, point_features=F_test)
     predict_s = time.perf_counter() - t0 + feat_test_s
+    if predictions is not None:
+        predictions.append(predicted)
     result = {
         "method": row.method,
         "bits": row.bits,
@@ -265,24 +290,29 @@ def leave_one_out(clouds, scored, cache: FeatureCache, *, config: Config = BEST,
 
 
 def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, loco: bool = False,
-                loco_max_points: int | None = DEFAULT_LOCO_MAX_POINTS, best: Config = BEST, progress: bool = True) -> dict:
+                loco_max_points: int | None = DEFAULT_LOCO_MAX_POINTS, best: Config = BEST, progress: bool = True,
+                scored_clouds: list | None = None) -> dict:
     """Every row of ``rows`` on the paper's protocol; the report as a dict (see README).
 
     ``wider``: score each row on the wider test set too (per cloud and pooled). ``loco``: add
     the leave-one-cloud-out rows of ``best`` (:func:`leave_one_out` over the part3 clouds,
     ``loco_max_points`` a fit; ``stacklsh eval oakland`` turns them on unless ``--no-loco``).
     ``best``: the configuration of the per-cloud table and of those rows, :data:`BEST` (what
-    ``stacklsh train oakland`` trains)."""
+    ``stacklsh train oakland`` trains). ``scored_clouds``: a list to which the test cloud, scored by
+    the most accurate row, is appended (a :class:`ScoredCloud`, for :func:`write_plots`)."""
     train = oakland.load_train(data_dir)
     test = oakland.load_test(data_dir)
     majority_train = oakland.load_raw_labelled(data_dir, "an")
     wider_clouds = oakland.load_wider(data_dir) if wider else []
     cache = FeatureCache()
-    results = []
+    results, predictions = [], []
     bar = tqdm(rows, desc="Table 1", unit="row", disable=not progress)
     for row in bar:
         bar.set_postfix_str(f"{row.method} b={row.bits} {row.features}")
-        results.append(evaluate_row(row, train, test, wider_clouds, cache, majority_train))
+        results.append(evaluate_row(row, train, test, wider_clouds, cache, majority_train, predictions))
+    if scored_clouds is not None and results:
+        top = results.index(most_accurate(results))  # the row of the confusion matrix write_plots draws
+        scored_clouds.append(ScoredCloud.of(test.name, test.points, test.labels, predictions[top]))
     report = {
         "dataset": "oakland3d",
         "protocol": "train: oakland_part3_an_rf.node_features within part3_an; test: am.pcd within part3_am",
@@ -300,12 +330,14 @@ def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, loco: bool = Fal
     return report
 
 
-def evaluate_files(model_path, inputs, *, progress: bool = True) -> dict:
+def evaluate_files(model_path, inputs, *, progress: bool = True, scored_clouds: list | None = None) -> dict:
     """Score the model of ``model_path`` on labelled files (the inputs of
     :func:`trainer.files.expand_inputs`): per file and pooled, the scores of
     :func:`trainer.metrics.scores`. File codes go through the model's class table; points of
     a code it does not read are not scored, and stderr says how many. ValueError
-    naming the file for a file without a point to score, before any is labelled."""
+    naming the file for a file without a point to score, before any is labelled.
+    ``scored_clouds``: a list to which each file, scored, is appended (a :class:`ScoredCloud`, for
+    :func:`write_plots`)."""
     from stacklsh.snapshot import load_model
 
     model = load_model(model_path)
@@ -334,9 +366,11 @@ def evaluate_files(model_path, inputs, *, progress: bool = True) -> dict:
             pred = model.predict(points)
             took = time.perf_counter() - t0
             seconds += took
-            scored = labels != UNLABELLED
-            truth.append(labels[scored])
-            predicted.append(pred[scored])
+            if scored_clouds is not None:
+                scored_clouds.append(ScoredCloud.of(path.name, points, labels, pred))
+            kept = labels != UNLABELLED
+            truth.append(labels[kept])
+            predicted.append(pred[kept])
             unread = {str(c): n for c, n in sorted(scans[i].codes.items()) if c not in scans[i].read_by(table, len(names))}
             per_file.append({"file": path.name, "path": str(path), "points": len(points), **scores(labels, pred, names),
                              "codes_not_scored": unread, "predict_seconds": round(took, 3)})
@@ -400,6 +434,11 @@ def format_table(report: dict) -> str:
 
     head = line(_HEADS)
     return "\n".join([head, "-" * len(head)] + [line(_row_cells(r)) for r in report["rows"]])
+
+
+def most_accurate(rows: list[dict]) -> dict:
+    """The row of Table 1 of the highest overall accuracy on the test cloud (the first of equals)."""
+    return max(rows, key=lambda r: r["overall_accuracy"])
 
 
 def best_row(report: dict) -> dict | None:
@@ -537,29 +576,89 @@ def _confusion_figure(cm, classes, title, path) -> Path:
     return Path(path)
 
 
-def write_plots(report: dict, out_dir) -> list[Path]:
+#: the colour of a point predicted wrong, on the prediction of a top-down picture (magenta: no class has it)
+ERROR_COLOUR = "#ff00ff"
+
+
+def _topdown_figure(cloud: ScoredCloud, classes, title: str, path) -> Path:
+    """A scored cloud seen from above, its truth beside its prediction, coloured by class as
+    the viewer colours them; on the prediction each point predicted wrong is marked (magenta,
+    drawn over the rest). Points not scored (truth 255) are grey on the truth and never marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    colours = class_colours(classes)
+    palette = np.repeat(rgb_bytes([UNLABELLED_COLOUR]), 256, axis=0)
+    palette[:len(classes)] = rgb_bytes(colours)
+    order = np.argsort(cloud.points[:, 2], kind="stable")  # the highest point of a column drawn last, as seen from above
+    x, y = cloud.points[order, 0], cloud.points[order, 1]
+    truth, predicted = cloud.truth[order], cloud.predicted[order]
+    wrong = (truth != UNLABELLED) & (truth != predicted)
+    scored = int((truth != UNLABELLED).sum())
+    extent = max(float(np.ptp(x)), float(np.ptp(y)), 1.0)
+    size = float(np.clip(6e4 / max(len(x), 1), 1.0, 12.0))  # marker area (pt^2): denser clouds, finer points
+    fig, axes = plt.subplots(1, 2, figsize=(14, max(4.0, 7 * float(np.ptp(y)) / extent + 1.5)), sharex=True, sharey=True)
+    for ax, labels, name in ((axes[0], truth, "truth"), (axes[1], predicted, "predicted")):
+        ax.scatter(x, y, c=palette[labels] / 255.0, s=size, marker=".", linewidths=0, rasterized=True)
+        ax.set_aspect("equal")
+        ax.set_title(name)
+        ax.set_xlabel("x (m)")
+    axes[1].scatter(x[wrong], y[wrong], c=ERROR_COLOUR, s=size * 2, marker=".", linewidths=0, rasterized=True)
+    axes[0].set_ylabel("y (m)")
+    share = wrong.sum() / max(scored, 1)
+    axes[1].set_title(f"predicted: {int(wrong.sum()):,} of {scored:,} scored points wrong ({100 * share:.1f} %, magenta)")
+    handles = [Patch(color=c, label=n) for n, c in zip(classes, colours)]
+    handles += [Patch(color=UNLABELLED_COLOUR, label="not scored"), Patch(color=ERROR_COLOUR, label="predicted wrong")]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), fontsize=8, frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def write_plots(report: dict, out_dir, clouds=()) -> list[Path]:
     """The report's plots as PNGs in ``out_dir``. Table 1 (:func:`run_oakland`): a confusion
-    matrix of the best row, per-class recall gains over libsvm (Figure 8) and, with the
+    matrix of the most accurate row, per-class recall gains over libsvm (Figure 8) and, with the
     leave-one-cloud-out rows, each cloud's accuracy and mean F1 trained on an alone and on
     every other cloud (``leave_one_out.png``). Files
-    (:func:`evaluate_files`): the pooled confusion matrix, and one per file when there are several."""
+    (:func:`evaluate_files`): the pooled confusion matrix, and one per file when there are several.
+    For each of ``clouds`` (the :class:`ScoredCloud` of those functions' ``scored_clouds``), a
+    top-down picture, truth beside prediction, errors marked (``topdown_<name>.png``)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     classes = report["classes"]
+    paths = []
     if "rows" not in report:
         pooled = report["pooled"]
-        paths = [_confusion_figure(pooled["confusion"], classes, f"{len(report['files'])} file(s): OA {pooled['overall_accuracy']:.3f}, mean F1 {pooled['mean_f1']:.3f}", out_dir / "confusion.png")]
+        paths.append(_confusion_figure(pooled["confusion"], classes, f"{len(report['files'])} file(s): OA {pooled['overall_accuracy']:.3f}, mean F1 {pooled['mean_f1']:.3f}", out_dir / "confusion.png"))
         if len(report["files"]) > 1:
             for f in report["files"]:
                 paths.append(_confusion_figure(f["confusion"], classes, f"{f['file']}: OA {f['overall_accuracy']:.3f}", out_dir / f"confusion_{Path(f['file']).name}.png"))
-        return paths
+        scored_by = {f["file"]: f for f in report["files"]}
+    else:
+        paths += _table_plots(report, out_dir)
+        scored_by = {c.name: most_accurate(report["rows"]) for c in clouds}
+    for cloud in clouds:
+        s = scored_by[cloud.name]
+        what = f"{s['method']} b={s['bits']} ({s['features']})" if "method" in s else "the model"
+        paths.append(_topdown_figure(cloud, classes, f"{cloud.name}, seen from above: {what}, OA {s['overall_accuracy']:.3f}",
+                                     out_dir / f"topdown_{Path(cloud.name).name}.png"))
+    return paths
 
+
+def _table_plots(report: dict, out_dir: Path) -> list[Path]:
+    """The plots of Table 1 (:func:`write_plots`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    best = max(report["rows"], key=lambda r: r["overall_accuracy"])
+    classes = report["classes"]
+    best = most_accurate(report["rows"])
     paths = [_confusion_figure(best["confusion"], classes, f"{best['method']} b={best['bits']} ({best['features']}): OA {best['overall_accuracy']:.3f}", out_dir / "confusion.png")]
 
     base = next((r for r in report["rows"] if r["method"] == "libsvm-global" and r["features"] == "paper"), None)

@@ -69,7 +69,8 @@ def test_train_on_two_las_files_with_a_class_table_and_eval_on_a_third(las_files
     assert pooled["overall_accuracy"] > 0.85, pooled
     assert set(pooled["per_class"]) == set(model.class_names())
     assert {"precision", "recall", "f1", "iou"} <= set(pooled["per_class"]["wire"])
-    assert (plots / "confusion.png").is_file()
+    assert (plots / "confusion.png").is_file() and (plots / "topdown_c.las.png").is_file()  # the scored cloud from above
+    assert f"plot written to {plots / 'topdown_c.las.png'}" in out
 
 
 def test_train_with_the_table_of_the_codes_present(las_files, capsys):

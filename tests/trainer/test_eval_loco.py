@@ -215,3 +215,18 @@ def test_the_loco_flags_are_refused_where_they_mean_nothing(tmp_path, capsys, ar
     assert main([a.format(d=tmp_path) for a in argv] + ["--quiet"]) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_test_cloud_scored_by_the_most_accurate_row_is_pictured_from_above(tmp_path):
+    from trainer.metrics import scores
+
+    clouds = []
+    with pytest.MonkeyPatch.context() as mp:
+        _patch_loaders(mp)
+        report = evaluate.run_oakland("synthetic", ROWS, wider=False, progress=False, scored_clouds=clouds)
+    (cloud,) = clouds
+    assert cloud.name == "oakland_part3_am" and len(cloud.points) == N_POINTS
+    best = evaluate.most_accurate(report["rows"])
+    assert scores(cloud.truth, cloud.predicted, OAKLAND_CLASSES)["confusion"] == best["confusion"]
+    names = [p.name for p in evaluate.write_plots(report, tmp_path / "plots", clouds)]
+    assert names[0] == "confusion.png" and names[-1] == "topdown_oakland_part3_am.png"

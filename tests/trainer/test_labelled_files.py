@@ -135,7 +135,8 @@ def test_train_and_eval_files_through_the_trainer(tmp_path, asprs_street):
     assert all(c["learned"] > 0 for c in summary["classes"]) and len(summary["classes"]) == 8
     model = load_model(tmp_path / "m.slh")
     assert model.class_names()[5] == "low point (noise)" and model.bits == 2
-    report = evaluate_files(tmp_path / "m.slh", [tmp_path / "b.las", tmp_path / "a.las"], progress=False)
+    clouds = []
+    report = evaluate_files(tmp_path / "m.slh", [tmp_path / "b.las", tmp_path / "a.las"], progress=False, scored_clouds=clouds)
     assert [f["file"] for f in report["files"]] == ["b.las", "a.las"]
     assert report["pooled"]["points_scored"] == sum(f["points_scored"] for f in report["files"]) == 4000 - sum(unclassified.values())
     assert report["files"][0]["codes_not_scored"] == {"1": unclassified["b"]}  # code 7 is a class of this model
@@ -145,6 +146,33 @@ def test_train_and_eval_files_through_the_trainer(tmp_path, asprs_street):
     assert {"precision", "recall", "f1", "iou", "support"} <= set(report["pooled"]["per_class"]["building"])
     json.dumps(report)  # plain data
     assert [p.name for p in write_plots(report, tmp_path / "plots")] == ["confusion.png", "confusion_b.las.png", "confusion_a.las.png"]
+    # with the scored clouds, a top-down picture of each: truth beside prediction, errors marked
+    assert [c.name for c in clouds] == ["b.las", "a.las"] and len(clouds[0].points) == 2000
+    for cloud, f in zip(clouds, report["files"]):
+        assert int(((cloud.truth != UNLABELLED) & (cloud.truth != cloud.predicted)).sum()) == f["points_scored"] - int(np.trace(f["confusion"]))
+    paths = write_plots(report, tmp_path / "plots", clouds)
+    assert [p.name for p in paths][-2:] == ["topdown_b.las.png", "topdown_a.las.png"]
+    assert_topdown_picture(paths[-2], model.class_names(), errors=True)
+
+
+def assert_topdown_picture(path, classes, *, errors: bool):
+    """The picture's left half (truth) and right half (prediction) draw class colours; the
+    error colour is on the right only (and there, only if there are errors)."""
+    from PIL import Image
+
+    from stacklsh.display import class_colours, rgb_bytes
+    from trainer.evaluate import ERROR_COLOUR
+
+    image = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    body = image[: int(image.shape[0] * 0.88)]  # above the legend, which shows every colour
+    halves = body[:, : body.shape[1] // 2], body[:, body.shape[1] // 2:]
+
+    def count(half, colour):
+        return int((np.abs(half - rgb_bytes([colour])[0].astype(int)).max(axis=2) <= 10).sum())
+
+    for half in halves:
+        assert sum(count(half, c) > 0 for c in class_colours(classes)) >= 3
+    assert count(halves[0], ERROR_COLOUR) == 0 and (count(halves[1], ERROR_COLOUR) > 0) == errors
 
 
 @pytest.mark.parametrize("stacked", [False, True])
