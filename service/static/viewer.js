@@ -113,9 +113,16 @@ function fit() {
   if (!box || box.isEmpty()) return draw();
   const centre = box.getCenter(new Vector3());
   if (camera === perspective) {
-    const radius = Math.max(box.getSize(new Vector3()).length() / 2, 1);
-    const distance = radius / Math.sin((perspective.fov * Math.PI) / 360);
-    perspective.position.copy(centre).add(new Vector3(-0.45, -0.75, 0.5).normalize().multiplyScalar(distance));
+    // from the side of the cloud's longer horizontal axis, 30 degrees up: the whole box in view
+    const size = box.getSize(new Vector3());
+    const along = Math.max(size.x, size.y), across = Math.min(size.x, size.y);
+    const elevation = Math.PI / 6, vfov = (perspective.fov * Math.PI) / 180;
+    const hfov = 2 * Math.atan(Math.tan(vfov / 2) * perspective.aspect);
+    const high = across * Math.sin(elevation) + size.z * Math.cos(elevation);
+    const distance = Math.max(along / 2 / Math.tan(hfov / 2), high / 2 / Math.tan(vfov / 2), 1) * 1.05 + across / 2;
+    const side = size.x >= size.y ? new Vector3(0, -1, 0) : new Vector3(1, 0, 0);
+    const direction = side.multiplyScalar(Math.cos(elevation)).add(new Vector3(0, 0, Math.sin(elevation)));
+    perspective.position.copy(centre).addScaledVector(direction, distance);
     perspective.lookAt(centre);
     controls.target.copy(centre);
   } else {
@@ -292,7 +299,7 @@ function showModel(info) {
   const n = (x) => (x == null ? "-" : Number(x).toLocaleString("en"));
   $("m-version").textContent = `${info.version}${info.ready ? "" : " (not ready)"}${info.features ? `, ${info.features} b=${info.bits}` : ""}`;
   $("m-codes").textContent = n(info.codes_populated);
-  $("m-learned").textContent = `${n(info.points_learned)}${info.points_acknowledged != null ? ` of ${n(info.points_acknowledged)} acknowledged` : ""}`;
+  $("m-learned").textContent = `${n(info.points_learned)}${info.points_acknowledged != null ? ` (training log: ${n(info.points_acknowledged)})` : ""}`;
   const lags = Object.values(info.learners || {});
   $("m-lag").textContent = lags.length
     ? `${n(Math.max(...lags.map((l) => l.points_behind)))} points, ${Math.max(...lags.map((l) => l.seconds_behind)).toFixed(1)} s`
