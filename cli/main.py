@@ -294,7 +294,7 @@ def cmd_up(args) -> int:
                                 extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus,
                                 classes=str(Path(s.classes).resolve()) if s.classes is not None else None)
     host, _, port = s.http.rpartition(":")
-    print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, metrics http://{host}:{port}/metrics", flush=True)
+    print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, viewer http://{host}:{port}/, metrics http://{host}:{port}/metrics", flush=True)
     if bus is not None:
         print(f"closed bus: connect with --zenoh-config {bus.client('client')} (scans, training clouds, labels), "
               f"{bus.client('operator')} for publish-model; a fresh password per role at every start", flush=True)
