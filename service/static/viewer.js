@@ -207,7 +207,7 @@ function legend(head) {
 // fetch the selected sensor's latest cloud, unless it is drawn or a fetch is on its way; once
 // drawn (the next animation frame), look again: clouds that came meanwhile are skipped
 async function pull(force = false) {
-  if (busy || !selected) return;
+  if (busy || !selected || !state) return; // the first state (classes, colours) comes before any cloud
   const entry = state && state.sensors.find((s) => s.sensor === selected);
   if (!force && (!entry || entry.id <= shownId)) return;
   busy = true;

@@ -198,7 +198,7 @@ def test_the_command_runs_the_loco_rows_unless_told_not_to(run, monkeypatch, tmp
 
     monkeypatch.setattr(evaluate, "run_oakland", ran)
     assert main(["eval", "oakland", "--data", str(tmp_path), "--out", str(tmp_path / "r.json"), "--quiet", *flags]) == 0
-    assert asked == {"wider": True, "loco": loco, "loco_max_points": max_points, "progress": False}
+    assert asked == {"wider": True, "loco": loco, "loco_max_points": max_points, "progress": False, "scored_clouds": None}  # no --plots: no picture
     out = capsys.readouterr().out
     report = json.loads((tmp_path / "r.json").read_text())
     assert ("leave_one_out" in report) == loco and ("leave one cloud out" in out) == loco
