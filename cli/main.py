@@ -303,9 +303,22 @@ def cmd_up(args) -> int:
 
 def cmd_bus_credentials(args) -> int:
     from worker.bus import DEFAULT_PREFIX
-    from worker.closedbus import ROLES, write_closed_bus
+    from worker.closedbus import ROLES, write_closed_bus, write_deploy_mesh
 
-    bus = write_closed_bus(args.out, args.listen, args.connect, args.prefix or DEFAULT_PREFIX)
+    prefix = args.prefix or DEFAULT_PREFIX
+    if args.mesh:
+        names = [n.strip() for n in args.mesh.split(",") if n.strip()]
+        try:
+            mesh = write_deploy_mesh(args.out, {n: f"{n}:{args.port}" for n in names}, args.connect or f"tls/router:{args.port}",
+                                     aliases=args.alias or (), mount=args.mount, prefix=prefix, days=args.days)
+        except (ValueError, RuntimeError) as e:
+            raise SystemExit(f"stacklsh bus-credentials: {e}") from None
+        print(f"wrote a mesh of {len(names)} routers in {mesh.folder} (mode 0600): {mesh.dictionary.name} (a random password per role and router), "
+              f"{', '.join(mesh.router(n).name for n in names)}, the client configs {', '.join(mesh.client(r).name for r in ROLES)}, "
+              f"and the TLS files {mesh.ca.name}, {', '.join(mesh.certificate(n).name for n in [*names, 'client'])} with their keys; "
+              f"the client configs for this machine in {mesh.local('client').parent}; the CA's key is in {mesh.authority}: keep it off the fleet's hosts")
+        return 0
+    bus = write_closed_bus(args.out, args.listen, args.connect or "tcp/router:7447", prefix)
     print(f"wrote {bus.dictionary} (a random password per role), {bus.router} and the client configs "
           f"{', '.join(bus.client(role).name for role in ROLES)} in {bus.folder} (mode 0600)")
     return 0
@@ -449,16 +462,23 @@ def build_parser() -> argparse.ArgumentParser:
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
 
-    p = sub.add_parser("bus-credentials", help="write the credentials and configs of a closed bus", description="Write into OUT (mode 0600) what closes the bus: credentials.txt, the router's user:password dictionary with a fresh random password for each role (hasher, learner, context, gateway, client, operator); router.json5, a router that lets in those users and lets each do only what its role does (Zenoh access control, default deny); and <role>.json5, the client config of each role, for --zenoh-config. deploy/README.md says how compose and Kubernetes take them.")
+    p = sub.add_parser("bus-credentials", help="write the credentials and configs of a closed bus", description="Write into OUT (mode 0600) what closes the bus: credentials.txt, the router's user:password dictionary with a fresh random password for each role (hasher, learner, context, trainlog, gateway, client, operator); router.json5, a router that lets in those users and lets each do only what its role does (Zenoh access control, default deny); and <role>.json5, the client config of each role, for --zenoh-config. With --mesh, a mesh of routers meshed over TLS instead, as deploy/ runs it: <name>.json5 per router, a CA and the routers' and clients' certificates. deploy/README.md says how compose and Kubernetes take them.")
     p.add_argument("out", help="the folder to write (made if missing; files there are replaced)")
-    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="the router's endpoint in router.json5 (default: %(default)s)")
-    p.add_argument("--connect", default="tcp/router:7447", help="the router endpoint in the client configs; a client's --connect replaces it (default: %(default)s)")
+    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="the router's endpoint in router.json5 (default: %(default)s; not with --mesh)")
+    p.add_argument("--connect", help="the router endpoint in the client configs; a client's --connect replaces it (default: tcp/router:7447, with --mesh tls/router:PORT)")
     p.add_argument("--prefix", help="key prefix of the bus (default: pcc)")
+    p.add_argument("--mesh", metavar="NAMES", help="comma-separated router names, e.g. router-0,router-1,router-2: a mesh of routers, each reached by the others at NAME:PORT over TLS with client certificates (mTLS), "
+                   "each pair linked once, every router's certificate naming NAME and the host of --connect")
+    p.add_argument("--alias", action="append", metavar="HOST", help="another host name or address every router's certificate of --mesh holds, repeatable, for clients that reach a router by it "
+                   "(e.g. localhost, through a port published on the host)")
+    p.add_argument("--port", type=int, default=7447, help="the port every router of --mesh listens on (default: %(default)s)")
+    p.add_argument("--mount", default="/etc/stacklsh/bus", help="where the processes of --mesh see OUT: the configs name their files there (default: %(default)s)")
+    p.add_argument("--days", type=int, default=825, help="how long the certificates of --mesh are valid (default: %(default)s)")
     p.set_defaults(func=cmd_bus_credentials)
 
     p = sub.add_parser("router", help="run a Zenoh router", description="A Zenoh router (multicast scouting off) for the fleet's clients.")
     p.add_argument("--listen", action="append", help="endpoint to listen on, repeatable, e.g. tcp/0.0.0.0:7447; replaces the config's (env STACKLSH_LISTEN)")
-    p.add_argument("--config", help="a Zenoh router config (JSON5), e.g. deploy/zenoh/router.json5 (env STACKLSH_ROUTER_CONFIG)")
+    p.add_argument("--config", help="a Zenoh router config (JSON5), e.g. a router's file of `stacklsh bus-credentials --mesh` (env STACKLSH_ROUTER_CONFIG)")
     p.add_argument("--log-level", help="DEBUG, INFO, WARNING (env STACKLSH_LOG_LEVEL; default: INFO)")
     p.set_defaults(func=cmd_router)
 

@@ -36,9 +36,9 @@ from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
 
-from trainer.certs import make_ca, make_certificate
 from trainer.client import FleetClient
 from worker.closedbus import MESH_LEASE_S, ROLES, Mesh, MeshRouter, TLSFiles, write_mesh
+from worker.tls import make_ca, make_certificate
 
 ROOT = "root"  # this process's own namespace, as a link's end
 _LINK_NET = ipaddress.ip_network("198.18.0.0/16")  # the links between hosts: in their namespaces only

@@ -29,7 +29,7 @@ BLOCK = zenoh.CongestionControl.BLOCK
 def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None, file: str | None = None) -> zenoh.Config:
     """A Zenoh config: multicast scouting off, the given endpoints and nothing else.
 
-    ``file`` (JSON5, e.g. deploy/zenoh/router.json5 with TLS or user/password set) is the
+    ``file`` (JSON5, e.g. a router's or a role's file of ``stacklsh bus-credentials``) is the
     base; ``listen`` and ``connect`` replace its endpoints when given, and multicast
     scouting is turned off whatever it says.
     """

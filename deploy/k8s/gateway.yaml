@@ -29,7 +29,7 @@ spec:
       containers:
         - name: gateway
           image: stacklsh
-          args: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--http", "0.0.0.0:8000"]
+          args: ["gateway", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--http", "0.0.0.0:8000"]
           env:
             - name: STACKLSH_API_TOKEN
               valueFrom:
@@ -70,12 +70,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: gateway.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
 ---
 apiVersion: v1
 kind: Service

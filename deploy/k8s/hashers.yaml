@@ -31,7 +31,7 @@ spec:
       containers:
         - name: hasher
           image: stacklsh
-          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["hasher", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           env:
             - name: NUMBA_NUM_THREADS
               value: "2"
@@ -59,12 +59,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: hasher.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
 ---
 apiVersion: v1
 kind: Service
@@ -114,7 +120,7 @@ spec:
       containers:
         - name: hasher
           image: stacklsh
-          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["hasher", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           env:
             - name: NUMBA_NUM_THREADS
               value: "2"
@@ -142,12 +148,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: hasher.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
 ---
 apiVersion: v1
 kind: Service

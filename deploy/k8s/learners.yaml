@@ -51,7 +51,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--shard", "0/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["learner", "--shard", "0/2", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -78,12 +78,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: learner.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state
@@ -127,7 +133,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--shard", "1/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["learner", "--shard", "1/2", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -154,12 +160,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: learner.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state
@@ -203,7 +215,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["learner", "--role", "context", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -230,12 +242,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: context.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state

@@ -48,7 +48,7 @@ spec:
       containers:
         - name: trainlog
           image: stacklsh
-          args: ["trainlog", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--db", "/state/trainlog.sqlite", "--shards", "2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["trainlog", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--db", "/state/trainlog.sqlite", "--shards", "2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -75,12 +75,18 @@ spec:
       volumes:
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: trainlog.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state

@@ -3,9 +3,9 @@
 What can be checked is: the files parse; every command of a stacklsh container is a real
 subcommand with real flags; every mounted file exists; Prometheus scrapes every process on its
 real metrics port; every metric on the dashboard and in the alerts is one the fleet exports
-(worker/metrics.py); the Zenoh configs load, scouting off, and their commented TLS and
-user/password sections load too once uncommented, and work between a router and clients on
-loopback. Where the tools are on PATH, promtool checks the Prometheus files, `docker compose`
+(worker/metrics.py); every process mounts the files its bus config names, from what
+`stacklsh bus-credentials --mesh` writes, and those files make a mesh of routers on loopback
+that speaks TLS only, lets in only the roles' users and lets each do only what it does. Where the tools are on PATH, promtool checks the Prometheus files, `docker compose`
 (or docker-compose) validates the compose file and `kubectl kustomize` renders the manifests;
 the tests that need them skip otherwise.
 """
@@ -15,6 +15,7 @@ from __future__ import annotations
 import ast
 import contextlib
 import io
+import itertools
 import json
 import re
 import shlex
@@ -30,10 +31,10 @@ import yaml
 import zenoh
 
 from cli.main import build_parser, main
-from trainer.certs import make_certificates
 from worker.bus import zenoh_config
-from worker.closedbus import ROLES, ClosedBus, access_control, write_closed_bus
+from worker.closedbus import CLIENT_CERTIFICATE, ROLES, DeployMesh, access_control, write_deploy_mesh
 from worker.metrics import STAGES
+from worker.tls import openssl_missing
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -48,12 +49,15 @@ K8S_DOCS = [doc for path in sorted(K8S.glob("*.yaml")) if path.name != "kustomiz
 WORKLOAD_KINDS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
 #: the job each role is scraped under (the alerts name them)
 JOB_OF_ROLE = {"gateway": "gateway", "hasher": "hashers", "learner": "learners", "trainlog": "trainlog"}
-REQUIRED_SERVICES = {"router", "learner-0", "learner-1", "learner-context", "trainlog", "hasher-0", "hasher-1", "gateway", "prometheus", "grafana"}
+REQUIRED_SERVICES = {"router-0", "router-1", "router-2", "learner-0", "learner-1", "learner-context", "trainlog", "hasher-0", "hasher-1", "gateway", "prometheus", "grafana"}
 ALERTS = {"ScanLatencyP99OverBudget", "ScansDropped", "LearnerDown", "SnapshotStale", "LearningLag", "TrainingLogDown"}
-#: `stacklsh bus-credentials deploy/bus` writes the closed bus's files there; they hold the
-#: passwords, so they are not in git
-BUS = ClosedBus(DEPLOY / "bus")
-BUS_FILES = {BUS.dictionary.name, *(BUS.client(role).name for role in ROLES)}
+#: the routers, the same names in compose and Kubernetes
+ROUTERS = sorted(name for name in STACKLSH_SERVICES if SERVICES[name]["command"][0] == "router")
+#: `stacklsh bus-credentials deploy/bus --mesh <ROUTERS>` writes the closed bus's files there;
+#: they hold the passwords and keys, so they are not in git
+BUS = DeployMesh(DEPLOY / "bus")
+BUS_FILES = {BUS.dictionary.name, BUS.ca.name, *(BUS.client(role).name for role in ROLES), *(BUS.router(name).name for name in ROUTERS),
+             *(f(name).name for name in [*ROUTERS, CLIENT_CERTIFICATE] for f in (BUS.certificate, BUS.key))}
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -101,11 +105,47 @@ def generated(path: Path) -> bool:
     return path.parent == BUS.folder and path.name in BUS_FILES
 
 
-def test_bus_credentials_writes_the_files_deploy_takes(tmp_path):
-    out = tmp_path / "bus"
-    assert main(["bus-credentials", str(out)]) == 0
-    assert {p.name for p in out.iterdir()} == BUS_FILES | {BUS.router.name}
+@pytest.fixture(scope="module")
+def written_bus(tmp_path_factory) -> DeployMesh:
+    """What `stacklsh bus-credentials deploy/bus --mesh ...` writes, as deploy/README.md runs it."""
+    if why := openssl_missing():
+        pytest.skip(why)
+    out = tmp_path_factory.mktemp("deploy") / "bus"
+    assert main(["bus-credentials", str(out), "--mesh", ",".join(ROUTERS), "--alias", "localhost"]) == 0
+    return DeployMesh(out)
+
+
+def named_files(config: Path) -> list[PurePosixPath]:
+    """The files a Zenoh config of the bus names: its dictionary and its TLS files."""
+    cfg = load(config)  # Zenoh fills in every key it has, unset ones as null
+    tls = get(cfg, "transport/link/tls")
+    named = [get(cfg, "transport/auth/usrpwd/dictionary_file")]
+    named += [tls[k] for k in ("root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate", "connect_private_key")]
+    return [PurePosixPath(p) for p in dict.fromkeys(named) if p]
+
+
+def config_of(args, bus: DeployMesh, service: str) -> Path:
+    """The file of ``bus`` a stacklsh process takes as its bus config: a router's own, or its role's."""
+    return bus.router(service) if args.command == "router" else bus.client(bus_role(args))
+
+
+def test_bus_credentials_writes_the_files_deploy_takes(written_bus):
+    assert {p.name for p in written_bus.folder.iterdir() if p.is_file()} == BUS_FILES
+    assert (written_bus.authority / "ca-key.pem").is_file() and not written_bus.key("ca").exists(), "the CA's key stays in ca/, off the fleet"
+    assert {p.name for p in (written_bus.folder / "local").iterdir()} == {written_bus.client(role).name for role in ROLES}
+    secrets = [*written_bus.folder.iterdir(), *(written_bus.folder / "local").iterdir()]
+    assert all(p.stat().st_mode & 0o077 == 0 for p in secrets), "the secrets are the owner's only"
     assert "deploy/bus/" in (REPO / ".gitignore").read_text().splitlines(), "the passwords stay out of git"
+
+
+def test_the_routers_certificates_name_every_host_they_are_reached_by(written_bus):
+    """Each router's certificate names the router (its peers and compose's clients reach it so),
+    `router` (Kubernetes's clients reach any router so) and localhost (the published port)."""
+    for name in ROUTERS:
+        done = subprocess.run(["openssl", "x509", "-in", str(written_bus.certificate(name)), "-noout", "-subject", "-ext", "subjectAltName"],
+                              check=True, capture_output=True, text=True, timeout=60)
+        assert re.search(rf"CN\s*=\s*{name}\b", done.stdout), done.stdout
+        assert set(re.findall(r"DNS:([\w.-]+)", done.stdout)) == {name, "router", "localhost"}, done.stdout
 
 
 def compose_mounts(service: str) -> list[tuple[str, str, str]]:
@@ -289,37 +329,40 @@ def test_compose_has_the_fleet():
 
 
 @pytest.mark.parametrize("service", STACKLSH_SERVICES)
-def test_every_compose_command_is_a_real_stacklsh_command(service):
+def test_every_compose_command_is_a_real_stacklsh_command(service, written_bus):
     args = parse(compose_args(service), f"docker-compose.yml service {service}")
     assert args.command in ("router", "learner", "trainlog", "hasher", "gateway")
     if args.command != "router":
-        for locator in args.connect or []:
+        assert args.connect, f"{service} names no router (--connect)"
+        for locator in args.connect:
             _, host, _ = endpoint(locator)
-            assert host in SERVICES and parse(compose_args(host), host).command == "router", f"{service} connects to {locator}, which is not the router"
-    for path in filter(None, (getattr(args, "config", None), getattr(args, "zenoh_config", None))):
-        source = host_file_behind(service, path)
-        assert source is not None and (source.is_file() or generated(source)), f"{service}: {path} is not mounted from a file of the repository"
-    if args.command != "router":
-        assert args.zenoh_config and host_file_behind(service, args.zenoh_config) == BUS.client(bus_role(args)), f"{service} has not its role's credentials"
+            assert host in ROUTERS, f"{service} connects to {locator}, which is no router"
+    config = args.config if args.command == "router" else args.zenoh_config
+    assert config, f"{service} takes no bus config"
+    assert host_file_behind(service, config) == config_of(args, BUS, service), f"{service} has not its own bus config"
+    for path in named_files(config_of(args, written_bus, service)):
+        assert host_file_behind(service, str(path)) == BUS.folder / path.name, f"{service}: {path}, which its bus config names, is not mounted from deploy/bus/"
 
 
-def test_compose_router_has_its_dictionary():
-    router = parse(compose_args("router"), "router")
-    dictionary = get(load(host_file_behind("router", router.config)), "transport/auth/usrpwd/dictionary_file")
-    assert host_file_behind("router", dictionary) == BUS.dictionary
-
-
-def test_compose_clients_reach_the_router_where_it_listens():
-    router = parse(compose_args("router"), "router")
-    listens = router.listen or get(load(host_file_behind("router", router.config)), "listen/endpoints")
-    listening = {(proto, port) for proto, _, port in map(endpoint, listens)}
+def test_compose_clients_reach_their_router_where_it_listens(written_bus):
     for service in STACKLSH_SERVICES:
         args = parse(compose_args(service), service)
         if args.command == "router":
             continue
-        assert args.connect, f"{service} names no router (--connect)"
-        for proto, _, port in map(endpoint, args.connect):
-            assert (proto, port) in listening, f"{service} connects over {proto} to :{port}; the router listens on {sorted(listening)}"
+        for proto, host, port in map(endpoint, args.connect):
+            listening = {(p, n) for p, _, n in map(endpoint, get(load(written_bus.router(host)), "listen/endpoints"))}
+            assert (proto, port) in listening, f"{service} connects over {proto} to {host}:{port}; {host} listens on {sorted(listening)}"
+
+
+def test_the_routers_are_meshed_each_pair_once(written_bus):
+    links = []
+    for name in ROUTERS:
+        for proto, host, port in map(endpoint, get(load(written_bus.router(name)), "connect/endpoints")):
+            assert proto == "tls" and host in ROUTERS and host != name, f"{name} connects to {proto}/{host}"
+            assert (proto, port) in {(p, n) for p, _, n in map(endpoint, get(load(written_bus.router(host)), "listen/endpoints"))}
+            links.append(frozenset((name, host)))
+    assert len(links) == len(set(links)), "a pair of routers is linked twice: Zenoh refuses the second link"
+    assert set(links) == {frozenset(pair) for pair in itertools.combinations(ROUTERS, 2)}, "every pair of routers is linked"
 
 
 def test_compose_shards_and_members_cover_the_codes_and_clouds():
@@ -498,9 +541,6 @@ def test_the_dashboard_has_the_latency_quantiles_and_every_stage():
 
 
 # -- Zenoh -------------------------------------------------------------------------------------
-ZENOH = {"router": DEPLOY / "zenoh" / "router.json5", "client": DEPLOY / "zenoh" / "client.json5"}
-
-
 def load(path: Path) -> zenoh.Config:
     return zenoh.Config.from_file(str(path))
 
@@ -509,70 +549,19 @@ def get(cfg: zenoh.Config, key: str):
     return json.loads(cfg.get_json(key))
 
 
-@pytest.mark.parametrize("mode", sorted(ZENOH))
-def test_the_zenoh_configs_load_with_scouting_off(mode):
-    cfg = load(ZENOH[mode])
-    assert get(cfg, "mode") == mode
-    assert get(cfg, "scouting/multicast/enabled") is False
-    assert get(cfg, "scouting/gossip/enabled") is False
-    if mode == "router":
-        assert get(cfg, "listen/endpoints") == ["tcp/0.0.0.0:7447"]
-    else:
-        assert get(cfg, "connect/endpoints") == ["tcp/router:7447"]
-
-
-@pytest.mark.parametrize("mode", sorted(ZENOH))
-def test_the_commented_tls_and_password_sections_load_once_uncommented(mode, tmp_path):
-    """The router's user/password is on (the bus is closed), its TLS commented; the client's both commented."""
-    text = ZENOH[mode].read_text()
-    for tag in ("tls", "usrpwd") if mode == "client" else ("tls",):
-        assert f"// >>> {tag}" in text, f"{mode}.json5 has no commented {tag} section"
-    if mode == "router":
-        assert "// >>> usrpwd" not in text and get(load(ZENOH[mode]), "transport/auth/usrpwd/dictionary_file")
-        assert get(load(ZENOH[mode]), "access_control/enabled") is True
-    path = tmp_path / f"{mode}.json5"
-    path.write_text(uncomment(uncomment(text, "tls"), "usrpwd"))
-    cfg = load(path)  # a misspelt key is an error here
-    tls = get(cfg, "transport/link/tls")
-    assert tls["root_ca_certificate"] and tls["enable_mtls"] is True
-    if mode == "router":
-        assert tls["listen_private_key"] and tls["listen_certificate"]
-        assert "tls/0.0.0.0:7447" in get(cfg, "listen/endpoints")
-        assert get(cfg, "transport/auth/usrpwd/dictionary_file")
-    else:
-        assert tls["connect_private_key"] and tls["connect_certificate"]
-        assert "tls/router:7447" in get(cfg, "connect/endpoints")
-        assert get(cfg, "transport/auth/usrpwd/user") in ROLES and get(cfg, "transport/auth/usrpwd/password")
-    assert get(cfg, "scouting/multicast/enabled") is False
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def secured(mode: str, tags: tuple[str, ...], folder: Path, replace: dict[str, str] | None = None) -> Path:
-    """deploy/zenoh/<mode>.json5 with the sections ``tags`` on and the example paths pointed at ``folder``."""
-    text = ZENOH[mode].read_text()
-    for tag in tags:
-        text = uncomment(text, tag)
-    text = text.replace("/etc/stacklsh/tls/", f"{folder}/").replace("/etc/stacklsh/bus/credentials.txt", f"{folder}/credentials.txt")
-    for old, new in (replace or {}).items():
-        assert old in text
-        text = text.replace(old, new)
-    path = folder / f"{mode}-{'-'.join(tags)}-{len(list(folder.glob('*.json5')))}.json5"
-    path.write_text(text)
-    return path
-
-
-def round_trip(locator: str, client_file: Path, key: str = "pcc/model/bootstrap", publisher_file: Path | None = None, wait: float = 3) -> list[bytes]:
-    """What a subscriber gets of one put on ``key`` within ``wait`` seconds, the subscriber
-    opened from ``client_file``, the publisher from ``publisher_file`` (default: the same)."""
+def round_trip(locator: str, client_file: Path, key: str, publisher_file: Path, publisher_locator: str, wait: float = 3) -> list[bytes]:
+    """What a subscriber (opened from ``client_file``, at ``locator``) gets of one put on ``key``
+    within ``wait`` seconds, the publisher opened from ``publisher_file`` at ``publisher_locator``."""
     got = []
     with zenoh.open(zenoh_config(mode="client", connect=[locator], file=str(client_file))) as sub_session:
         sub = sub_session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
-        with zenoh.open(zenoh_config(mode="client", connect=[locator], file=str(publisher_file or client_file))) as pub_session:
+        with zenoh.open(zenoh_config(mode="client", connect=[publisher_locator], file=str(publisher_file))) as pub_session:
             time.sleep(0.2)
             pub_session.put(key, b"hello")
             deadline = time.monotonic() + wait
@@ -590,53 +579,63 @@ def refused(locator: str, client_file: Path) -> bool:
         return True
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not on PATH")
-def test_tls_mtls_and_password_work_between_a_router_and_clients(tmp_path):
-    """The README's recipe on loopback: a router with TLS on and clients with both sections on
-    talk (the operator, whose role puts and hears model/bootstrap); a client without a
-    certificate, over plain TCP, or with a wrong password is refused."""
-    make_certificates(tmp_path)
-    (tmp_path / "credentials.txt").write_text("operator:change-me\n")
-    both = ("tls", "usrpwd")
-    operator = {'user: "client"': 'user: "operator"'}
-    router_file = secured("router", ("tls",), tmp_path)
-    locator = f"tls/localhost:{free_port()}"
-    # --listen replaces the file's endpoints, as `stacklsh router --listen` does
-    with zenoh.open(zenoh_config(mode="router", listen=[locator], file=str(router_file))):
-        assert round_trip(locator, secured("client", both, tmp_path, operator)) == [b"hello"]
-        no_cert = secured("client", both, tmp_path, {**operator, "enable_mtls: true": "enable_mtls: false",
-                                                     'connect_private_key: "': '// connect_private_key: "',
-                                                     'connect_certificate: "': '// connect_certificate: "'})
-        assert refused(locator, no_cert), "a client without a certificate got in"
-        wrong = secured("client", both, tmp_path, {**operator, 'password: "change-me"': 'password: "wrong"'})
-        assert refused(locator, wrong), "a client with a wrong password got in"
-        assert refused(locator, secured("client", ("tls",), tmp_path)), "a client without a password got in"
-        assert refused(locator.replace("tls/", "tcp/"), ZENOH["client"]), "a plain TCP client got in"
+def edited(config: Path, out: Path, edit) -> Path:
+    """A copy of a JSON bus config, ``edit`` applied to its document."""
+    doc = json.loads(config.read_text())
+    edit(doc)
+    out.write_text(json.dumps(doc))
+    return out
 
 
-def test_the_deployed_access_control_is_the_closed_bus_of_pcc():
-    """deploy/zenoh/router.json5's rules are worker.closedbus's, which `stacklsh up --closed-bus` runs."""
-    made = zenoh.Config()
-    made.insert_json5("access_control", json.dumps(access_control("pcc")))
-    assert get(load(ZENOH["router"]), "access_control") == get(made, "access_control")
-
-
-def test_the_deployed_router_closes_the_bus(tmp_path):
-    """deploy/zenoh/router.json5 on loopback with the files of `stacklsh bus-credentials`: no
-    client gets in without a password; a scan (client) role cannot put learn rows or model
-    parts; the hasher's learn rows reach the learners and the learners' parts the hashers."""
-    bus = write_closed_bus(tmp_path / "bus", "tcp/0.0.0.0:7447", "tcp/router:7447")
-    router_file = tmp_path / "router.json5"
-    router_file.write_text(ZENOH["router"].read_text().replace("/etc/stacklsh/bus/credentials.txt", str(bus.dictionary)))
-    locator = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(zenoh_config(mode="router", listen=[locator], file=str(router_file))):
-        assert refused(locator, ZENOH["client"]), "a client without a password got in"
-        hasher, learner, client = bus.client("hasher"), bus.client("learner"), bus.client("client")
-        assert round_trip(locator, hasher, "pcc/scan/lidar", client) == [b"hello"]
+@pytest.mark.skipif(openssl_missing() is not None, reason=str(openssl_missing()))
+def test_the_deployed_mesh_is_closed_and_encrypted(tmp_path):
+    """The mesh `stacklsh bus-credentials --mesh` writes, on loopback (its routers at
+    localhost:<port>): the roles' rows and parts cross it from router to router; a client's
+    learn rows and model parts do not; no client gets in without a certificate, its password,
+    or over plain TCP."""
+    ports = dict(zip(ROUTERS, (free_port() for _ in ROUTERS)))
+    folder = tmp_path / "bus"
+    bus = write_deploy_mesh(folder, {name: f"localhost:{port}" for name, port in ports.items()}, f"tls/localhost:{ports[ROUTERS[-1]]}",
+                            mount=str(folder.resolve()))
+    first, last = (f"tls/localhost:{ports[name]}" for name in (ROUTERS[0], ROUTERS[-1]))
+    hasher, learner, client, operator = (bus.client(role) for role in ("hasher", "learner", "client", "operator"))
+    with contextlib.ExitStack() as routers:
+        for name in ROUTERS:
+            routers.enter_context(zenoh.open(load(bus.router(name))))
+        deadline = time.monotonic() + 20  # the later routers connect to the earlier ones as they come up
+        while not round_trip(first, learner, "pcc/learn/3", hasher, last, wait=1):
+            assert time.monotonic() < deadline, f"the hasher's learn rows never crossed the mesh from {ROUTERS[-1]} to {ROUTERS[0]}"
+        assert round_trip(last, hasher, "pcc/model/shard/0", learner, first) == [b"hello"]
+        assert round_trip(first, learner, "pcc/model/bootstrap", bus.local("operator"), last) == [b"hello"]
         for listener, key in ((learner, "pcc/learn/3"), (hasher, "pcc/model/shard/0"), (hasher, "pcc/model/encoding"), (learner, "pcc/model/bootstrap")):
-            assert round_trip(locator, listener, key, client, wait=1) == [], f"a client's put on {key} got through"
-        assert round_trip(locator, learner, "pcc/learn/3", hasher) == [b"hello"]
-        assert round_trip(locator, hasher, "pcc/model/shard/0", learner) == [b"hello"]
+            assert round_trip(first, listener, key, client, last, wait=1) == [], f"a client's put on {key} crossed the mesh"
+
+        def no_password(doc):
+            del doc["transport"]["auth"]
+
+        def wrong_password(doc):
+            doc["transport"]["auth"]["usrpwd"]["password"] = "wrong"
+
+        def no_certificate(doc):
+            tls = doc["transport"]["link"]["tls"]
+            tls.update(enable_mtls=False)
+            del tls["connect_certificate"], tls["connect_private_key"]
+
+        def plain_tcp(doc):
+            del doc["transport"]["link"]
+
+        for name, edit in (("no_password", no_password), ("wrong_password", wrong_password), ("no_certificate", no_certificate)):
+            assert refused(last, edited(operator, tmp_path / f"{name}.json", edit)), f"a client with {name} got in"
+        assert refused(last.replace("tls/", "tcp/"), edited(operator, tmp_path / "tcp.json", plain_tcp)), "a plain TCP client got in"
+
+
+def test_the_deployed_access_control_is_the_closed_bus_of_pcc(written_bus):
+    """Every router's rules are worker.closedbus's of the prefix pcc, which `stacklsh up --closed-bus` runs, and the other routers'."""
+    for name in ROUTERS:
+        made = zenoh.Config()
+        made.insert_json5("access_control", json.dumps(access_control("pcc", routers=[r for r in ROUTERS if r != name])))
+        assert get(load(written_bus.router(name)), "access_control") == get(made, "access_control")
+        assert get(load(written_bus.router(name)), "transport/link/protocols") == ["tls"], "the routers speak TLS only"
 
 
 # -- Kubernetes --------------------------------------------------------------------------------
@@ -660,7 +659,7 @@ def test_kustomization_lists_every_manifest():
 
 
 @pytest.mark.parametrize("doc,container", STACKLSH_CONTAINERS, ids=[container_id(d, c) for d, c in STACKLSH_CONTAINERS])
-def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container):
+def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container, written_bus):
     assert "command" not in container, "the image's ENTRYPOINT is stacklsh: give args only"
     args = parse([str(a) for a in container["args"]], container_id(doc, container))
     pod = doc["spec"]["template"]["spec"]
@@ -669,27 +668,26 @@ def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container):
     mounts = container.get("volumeMounts", [])
 
     def mounted(path: str) -> str:
-        """The ConfigMap's text of ``path``, or the key of the Secret `stacklsh-bus` behind it."""
+        """The key of the Secret `stacklsh-bus` behind ``path``."""
         mount = next((m for m in mounts if PurePosixPath(m["mountPath"]) in PurePosixPath(path).parents), None)
         assert mount is not None, f"{path} is not mounted"
         volume, name = volumes[mount["name"]], str(PurePosixPath(path).relative_to(mount["mountPath"]))
-        if "secret" in volume:
-            assert volume["secret"]["secretName"] == "stacklsh-bus"
-            (key,) = [i["key"] for i in volume["secret"]["items"] if i["path"] == name]
-            assert key in BUS_FILES, f"{path}: the Secret stacklsh-bus has no {key} (stacklsh bus-credentials)"
-            return key
-        (cm,) = k8s("ConfigMap", volume["configMap"]["name"])
-        assert name in cm["data"], f"ConfigMap {cm['metadata']['name']} has no {path}"
-        return cm["data"][name]
+        assert volume["secret"]["secretName"] == "stacklsh-bus"
+        (key,) = [i["key"] for i in volume["secret"]["items"] if i["path"] == name]
+        assert key in BUS_FILES, f"{path}: the Secret stacklsh-bus has no {key} (stacklsh bus-credentials --mesh)"
+        return key
 
-    if args.command == "router":
-        dictionary = get(zenoh.Config.from_json5(mounted(args.config)), "transport/auth/usrpwd/dictionary_file")
-        assert mounted(dictionary) == BUS.dictionary.name, "the router's dictionary comes from the Secret"
-    else:
-        assert args.zenoh_config and mounted(args.zenoh_config) == BUS.client(bus_role(args)).name, "not its role's credentials"
+    name = doc["metadata"]["name"]
+    config = args.config if args.command == "router" else args.zenoh_config
+    assert config and mounted(config) == config_of(args, BUS, name).name, "not its own bus config"
+    for path in named_files(config_of(args, written_bus, name)):
+        assert mounted(str(path)) == path.name, f"{path}, which its bus config names, is not its file of the Secret"
+    if args.command != "router":
         for proto, host, port in map(endpoint, args.connect or []):
             (service,) = k8s("Service", host)
             assert port in [p["port"] for p in service["spec"]["ports"]]
+            routers = [d for d in k8s("Deployment") if service["spec"]["selector"].items() <= d["spec"]["template"]["metadata"]["labels"].items()]
+            assert sorted(d["metadata"]["name"] for d in routers) == ROUTERS, f"{host}:{port} is not every router"
     if args.command == "learner":
         assert doc["kind"] == "StatefulSet" and doc["spec"]["replicas"] == 1
         state = [m for m in mounts if m["mountPath"] == args.state_dir]
@@ -715,9 +713,17 @@ def test_k8s_shards_and_members_cover_the_codes_and_clouds():
     assert sum(1 for a in parsed if a.command == "learner" and a.role == "context") == 1
 
 
+def test_k8s_routers_are_the_compose_routers_each_behind_its_own_service():
+    """One `stacklsh bus-credentials --mesh` serves both: the same router names, each reached by its name."""
+    routers = [d for d, c in STACKLSH_CONTAINERS if c["args"][0] == "router"]
+    assert sorted(d["metadata"]["name"] for d in routers) == ROUTERS
+    for doc in routers:
+        (service,) = k8s("Service", doc["metadata"]["name"])
+        assert service["spec"]["selector"].items() <= doc["spec"]["template"]["metadata"]["labels"].items()
+        assert [d["metadata"]["name"] for d in routers if service["spec"]["selector"].items() <= d["spec"]["template"]["metadata"]["labels"].items()] == [doc["metadata"]["name"]]
+
+
 def test_k8s_config_maps_are_the_files_of_deploy():
-    (zenoh_cm,) = k8s("ConfigMap", "zenoh")
-    assert zenoh_cm["data"] == {"router.json5": ZENOH["router"].read_text()}, "ConfigMap zenoh differs from router.json5"
     (prom_cm,) = k8s("ConfigMap", "prometheus")
     assert prom_cm["data"]["alerts.yml"] == (DEPLOY / "prometheus" / "alerts.yml").read_text()
 
@@ -786,6 +792,6 @@ def test_the_dockerfile_builds_a_non_root_stacklsh_image():
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     assert pyproject["project"]["scripts"]["stacklsh"] == "cli.main:main"
     ignored = {line.strip() for line in (REPO / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")}
-    assert {".venv", ".git", "state", "**/*.slh"} <= ignored
+    assert {".venv", ".git", "state", "**/*.slh", "deploy"} <= ignored, "deploy/bus holds the passwords and keys: never in the image"
     needed = {"pyproject.toml", "README.md", *pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
     assert not {n.rstrip("*") for n in needed} & ignored, "the image needs what .dockerignore leaves out"

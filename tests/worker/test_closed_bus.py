@@ -26,7 +26,7 @@ from fleet_helpers import child_pids, free_port, free_port_range, role_of, runni
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config
 from stacklsh.synthetic import street_scene
-from trainer.certs import make_ca, make_certificate, openssl_missing
+from worker.tls import make_ca, make_certificate, openssl_missing
 from worker.bus import Keys, Presence, Stats, fleet_status, open_session, undeclare, zenoh_config
 from worker.closedbus import GRANTS, ROLES, MeshRouter, TLSFiles, write_closed_bus, write_mesh
 from worker.messages import encode_cloud

@@ -26,7 +26,7 @@ import pytest
 import zenoh
 
 from stacklsh.synthetic import street_scene
-from trainer.certs import make_ca, make_certificate, openssl_missing
+from worker.tls import make_ca, make_certificate, openssl_missing
 from trainer.netfleet import ROOT, mesh_fleet, unavailable
 from worker.bus import zenoh_config
 from worker.messages import encode_cloud

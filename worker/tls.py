@@ -1,5 +1,6 @@
-"""Test certificates: a CA and certificates it signs, made with the ``openssl`` command as
-deploy/README.md makes them (EC P-256 keys, no passphrase), for the TLS tests and benchmarks.
+"""The bus's certificates: a CA and certificates it signs, made with the ``openssl`` command
+as deploy/README.md makes them (EC P-256 keys, no passphrase), for a mesh of routers
+(``stacklsh bus-credentials --mesh``) and for the TLS tests and benchmarks.
 
 The ``cryptography`` package is not a dependency of the project, so this takes the CLI.
 """
@@ -19,13 +20,17 @@ def openssl_missing() -> str | None:
 
 
 def _openssl(folder: Path, *args: str) -> None:
-    subprocess.run(["openssl", *args], cwd=folder, check=True, capture_output=True, timeout=60)
+    if (why := openssl_missing()) is not None:
+        raise RuntimeError(f"cannot make certificates: {why}")
+    done = subprocess.run(["openssl", *args], cwd=folder, check=False, capture_output=True, text=True, timeout=60)
+    if done.returncode != 0:
+        raise RuntimeError(f"openssl {args[0]} failed: {done.stderr.strip()}")
 
 
 def make_ca(folder: Path, name: str = "ca", days: int = 2) -> Path:
     """A self-signed CA in ``folder``: ``{name}.pem`` and ``{name}-key.pem``; returns the certificate."""
     folder.mkdir(parents=True, exist_ok=True)
-    _openssl(folder, "req", "-x509", *_EC, "-days", str(days), "-subj", f"/CN=stacklsh-test-{name}", "-keyout", f"{name}-key.pem", "-out", f"{name}.pem")
+    _openssl(folder, "req", "-x509", *_EC, "-days", str(days), "-subj", f"/CN=stacklsh-{name}", "-keyout", f"{name}-key.pem", "-out", f"{name}.pem")
     return folder / f"{name}.pem"
 
 
