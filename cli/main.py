@@ -113,7 +113,7 @@ def cmd_classify(args) -> int:
     from trainer.tiled import classify_las, classify_points
 
     kind = _classify_output(args.input, args.out)
-    model = load_model(args.model)
+    model = load_model(args.model, estimator=False)  # labels only: no scikit-learn to import
     t0 = time.perf_counter()
     if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
         # any size: read in chunks, labelled in tiles, written as it goes

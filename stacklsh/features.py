@@ -372,28 +372,27 @@ def spin_images(points: np.ndarray | None, config: SpinImageConfig = SpinImageCo
     ((2000, 256), True)
     """
     points = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
-    per_voxel = False
-    if config.source_cell <= 0:
-        source = points
-    else:
-        source, voxels = downsample_units(points, config.source_cell)
-        voxel_of_point = voxels.point_voxel
-        per_voxel = config.per_voxel
-    queries = source if per_voxel else points
-    if per_voxel or out is None:
-        # zeroed in order before the kernel's scattered writes (see compute_features)
-        images = np.empty((len(queries), config.bins**2), np.float32)
-        images.fill(0.0)
-    else:
-        images = out
-    counts = _run_spin_kernel(queries, source, config, images, _NO_SCORER)
-    if per_voxel:  # every point takes its voxel's image
+    if config.source_cell > 0 and config.per_voxel:  # every point takes its voxel's image
+        images, counts, voxel_of_point = _voxel_images(points, config)
         if out is None:
             out = np.empty((len(points), images.shape[1]), np.float32)
         gather_rows(out, images, voxel_of_point)
-        images = out
-        counts = counts[voxel_of_point]
-    return images, counts
+        return out, counts[voxel_of_point]
+    source = points if config.source_cell <= 0 else downsample_units(points, config.source_cell)[0]
+    if out is None:
+        out = np.empty((len(points), config.bins**2), np.float32)
+        out.fill(0.0)  # in order, before the kernel's scattered writes (see compute_features)
+    return out, _run_spin_kernel(points, source, config, out, _NO_SCORER)
+
+
+def _voxel_images(units: np.ndarray, config: SpinImageConfig):
+    """The images of a per-voxel spin image (``config.per_voxel``): one per voxel of edge
+    ``config.source_cell``, of the cloud downsampled to those voxels; with each voxel's
+    neighbour count and the voxel of every point."""
+    source, voxels = downsample_units(units, config.source_cell)
+    images = np.empty((len(source), config.bins**2), np.float32)
+    images.fill(0.0)  # in order, before the kernel's scattered writes (see compute_features)
+    return images, _run_spin_kernel(source, source, config, images, _NO_SCORER), voxels.point_voxel
 
 
 def spin_scores(points: np.ndarray | None, config: SpinImageConfig, scorer: tuple, tail: np.ndarray | None = None, *, units: np.ndarray | None = None):
@@ -572,6 +571,17 @@ def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = No
     scales = [float(scale)] if np.ndim(scale) == 0 else [float(s) for s in scale]
     grids = [grid] if np.ndim(scale) == 0 else list(grid) if grid is not None else [None] * len(scales)
     blocks = [neighbours] if np.ndim(scale) == 0 else list(neighbours) if neighbours is not None else [None] * len(scales)
+    tables = _eigen_tables(units, scales, grids, blocks)
+    if out is None:
+        out = np.empty((len(units), len(EIGEN_NAMES) * len(scales)), dtype=np.float32)
+    _eigen_points(out, np.ascontiguousarray(units[:, 2]), *tables)
+    return out
+
+
+def _eigen_tables(units, scales, grids, blocks):
+    """What :func:`_eigen_points` reads beside the heights: every point's voxel at each scale
+    (one numbering over the scales), each voxel's shared features, reference height and its
+    block's lowest and highest point, and each scale's inverse, in quanta."""
     z = np.ascontiguousarray(units[:, 2])
     tables, refs, lows, highs, point_voxel, offset = [], [], [], [], np.empty((len(scales), len(units)), np.int64), 0
     for k, (s, g, nb) in enumerate(zip(scales, grids, blocks, strict=True)):
@@ -587,11 +597,8 @@ def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = No
         highs.append(zhi)
         np.add(g.point_voxel, offset, out=point_voxel[k])
         offset += g.n_voxels
-    if out is None:
-        out = np.empty((len(units), len(EIGEN_NAMES) * len(scales)), dtype=np.float32)
     inv_scale = np.array([1.0 / (s * UNITS_PER_METRE) for s in scales])
-    _eigen_points(out, z, point_voxel, np.concatenate(tables), np.concatenate(refs), np.concatenate(lows), np.concatenate(highs), inv_scale)
-    return out
+    return point_voxel, np.concatenate(tables), np.concatenate(refs), np.concatenate(lows), np.concatenate(highs), inv_scale
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -609,15 +616,19 @@ def column_features(points: np.ndarray | None, cell: float, grid=None, out: np.n
     (n, 2) or a column slice of a wider array, receives them in place; ``units``, the cloud in
     lattice quanta (the grid's own), stands for ``points``."""
     units = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
-    if grid is None:
-        grid = grid_of_units(units, (cell, cell, 1e9))
-    neighbours = voxel_neighbours(grid)
-    z = np.ascontiguousarray(units[:, 2])
-    zlo, zhi = block_min_max(grid, z, neighbours)
     if out is None:
         out = np.empty((len(units), len(COLUMN_NAMES)), dtype=np.float32)
-    _column_points(out, z, grid.point_voxel, zlo, zhi, float(UNITS_PER_METRE))
+    _column_points(out, np.ascontiguousarray(units[:, 2]), *_column_tables(units, cell, grid), float(UNITS_PER_METRE))
     return out
+
+
+def _column_tables(units, cell, grid=None):
+    """Every point's column of edge ``cell`` (``grid``, or one made) and each column's block's
+    lowest and highest point, in quanta: what :func:`_column_points` reads beside the heights."""
+    if grid is None:
+        grid = grid_of_units(units, (cell, cell, 1e9))
+    zlo, zhi = block_min_max(grid, np.ascontiguousarray(units[:, 2]), voxel_neighbours(grid))
+    return grid.point_voxel, zlo, zhi
 
 
 def locality_cell(config: FeatureConfig) -> float | None:
@@ -742,6 +753,93 @@ def compute_features(points: np.ndarray | None, config: FeatureConfig = FeatureC
         F.fill(0.0)
     sparse = _write_blocks(config, grids, F, first_spin=0)
     return F, FeatureReport(sparse_points=sparse)
+
+
+def scores_from_blocks(config: FeatureConfig) -> bool:
+    """Whether :func:`block_scores` takes ``config``: every spin image per voxel (the compact set)."""
+    return all(s.source_cell > 0 and s.per_voxel for s in config.spins)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _block_rows_scores(spin_voxel, spin_table, z, eigen_voxel, eigen_table, ref_z, eigen_lo, eigen_hi, eigen_inv,
+                       column_voxel, column_lo, column_hi, per_metre, mean, inv_scale, hyperplanes, learner_of_code, coef,
+                       intercept, extra_coef):
+    # every point's feature row put together from its voxels' blocks in a buffer that stays
+    # in cache, the same values :func:`compute_features` writes (the images, _eigen_points,
+    # _column_points), then standardised, hashed and scored as _fused_scores does: the rows
+    # never written, nor read back
+    n, d = z.shape[0], mean.shape[0]
+    width = spin_table.shape[1]
+    c = coef.shape[1]
+    scores = np.empty((n, c), dtype=np.float32)
+    extra = np.zeros((n, extra_coef.shape[0]), dtype=np.float32)
+    chunk = 1024
+    for first in prange((n + chunk - 1) // chunk):
+        row = np.empty(d, dtype=np.float32)
+        x = np.empty(d, dtype=np.float32)
+        for i in range(first * chunk, min((first + 1) * chunk, n)):
+            at = 0
+            for s in range(spin_voxel.shape[0]):
+                v = spin_voxel[s, i]
+                for j in range(width):
+                    row[at + j] = spin_table[v, j]
+                at += width
+            for s in range(eigen_voxel.shape[0]):
+                v = eigen_voxel[s, i]
+                inv = eigen_inv[s]
+                for j in range(8):
+                    row[at + j] = eigen_table[v, j]
+                row[at + 8] = ((z[i] - ref_z[v]) - eigen_table[v, 9]) * inv
+                row[at + 9] = (z[i] - eigen_lo[v]) * inv
+                row[at + 10] = (eigen_hi[v] - z[i]) * inv
+                row[at + 11] = eigen_table[v, 8]
+                at += 12
+            for s in range(column_voxel.shape[0]):
+                v = column_voxel[s, i]
+                row[at] = (z[i] - column_lo[s, v]) / per_metre
+                row[at + 1] = (column_hi[s, v] - z[i]) / per_metre
+                at += 2
+            scale_row(row, mean, inv_scale, x)
+            score_row(x, hyperplanes, learner_of_code, coef, intercept, extra_coef, scores, extra, i)
+    return scores, extra
+
+
+def block_scores(config: FeatureConfig, grids: GridCache, scorer: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Every point's feature row standardised, hashed and scored by the linear learners, the
+    rows never written: each is put together from its voxels' blocks (the per-voxel images,
+    the eigen and column features) as it is scored. The scores and the extra term of
+    :meth:`~stacklsh.local.LinearTable.fused_scores` on :func:`compute_features`' rows, for
+    a ``config`` of :func:`scores_from_blocks`, without the n x n_features array (124 floats
+    a point for the compact set). ``scorer`` is :meth:`~stacklsh.local.LinearTable.row_scorer`'s."""
+    if not scores_from_blocks(config):
+        raise ValueError(f"the {config.name!r} features have spin images of points, not of voxels: score their rows (compute_features)")
+    units, n = grids.units, len(grids)
+    spin_voxel = np.empty((len(config.spins), n), np.int64)
+    spin_tables, offset = [], 0
+    for k, spin in enumerate(config.spins):
+        images, _, voxel_of_point = _voxel_images(units, spin)
+        spin_tables.append(images)
+        np.add(voxel_of_point, offset, out=spin_voxel[k])
+        offset += len(images)
+    if len({s.bins for s in config.spins}) > 1:
+        raise ValueError("block_scores takes spin images of one size")
+    width = config.spins[0].bins ** 2 if config.spins else 0
+    spin_table = np.concatenate(spin_tables) if spin_tables else np.zeros((1, 0), np.float32)
+    eigen_grids = grids.grids([2.0 * s / 3.0 for s in config.eigen_scales])
+    if config.eigen_scales:
+        eigen = _eigen_tables(units, [float(s) for s in config.eigen_scales], eigen_grids, [grids.neighbours(g) for g in eigen_grids])
+    else:
+        eigen = (np.zeros((0, n), np.int64), np.zeros((1, 10)), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(0))
+    columns = [_column_tables(units, cell, grid) for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True)]
+    column_voxel = np.array([col[0] for col in columns], np.int64).reshape(len(columns), n)
+    most = max((len(col[1]) for col in columns), default=1)
+    column_lo, column_hi = np.zeros((len(columns), most)), np.zeros((len(columns), most))
+    for k, (_, lo, hi) in enumerate(columns):
+        column_lo[k, : len(lo)], column_hi[k, : len(hi)] = lo, hi
+    if scorer[0].shape[0] != width * len(config.spins) + len(EIGEN_NAMES) * len(config.eigen_scales) + len(COLUMN_NAMES) * len(columns):
+        raise ValueError(f"the learners take {scorer[0].shape[0]} features, not the {config.name!r} set's")
+    return _block_rows_scores(spin_voxel, spin_table, np.ascontiguousarray(units[:, 2]), *eigen, column_voxel, column_lo, column_hi,
+                              float(UNITS_PER_METRE), *scorer)
 
 
 def trailing_features(points: np.ndarray, config: FeatureConfig, *, grids: GridCache | None = None) -> np.ndarray:

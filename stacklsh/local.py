@@ -17,7 +17,6 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from numba import njit, prange
-from sklearn.svm import LinearSVC
 
 from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass
@@ -170,6 +169,8 @@ class LinearTable:
         if len(classes) < 2:
             self._store(index, classes, None, None)
             return
+        from sklearn.svm import LinearSVC  # training only: labelling never imports scikit-learn
+
         # the primal solver with a loose tolerance: as accurate here as the dual, 4x faster
         svm = LinearSVC(C=self.C, class_weight=self.class_weight, max_iter=self.max_iter, tol=self.tol, dual=False)
         with warnings.catch_warnings():

@@ -34,10 +34,8 @@ _CHOICE = "information_gains_"
 
 
 def model_to_bytes(model) -> bytes:
-    """Serialise a fitted :class:`~stacklsh.model.StackedLSHClassifier`."""
-    from sklearn.utils.validation import check_is_fitted
-
-    check_is_fitted(model)
+    """Serialise a fitted :class:`~stacklsh.stacked.StackedLSH` (or its scikit-learn estimator)."""
+    model._check_fitted()
     fitted = {k: getattr(model, k) for k in _FITTED + _SHAPE}
     if hasattr(model, _CHOICE):
         fitted[_CHOICE] = model.information_gains_
@@ -47,16 +45,23 @@ def model_to_bytes(model) -> bytes:
         "format": FORMAT,
         "version": VERSION,
         "feature_revision": FEATURE_REVISIONS[model.features],
-        "params": model.get_params(),
+        "params": model.params(),
         "fitted": fitted,
         "table": {"kind": model.table_.kind, "state": model.table_.state()},
     }
     return pack(doc)
 
 
-def model_from_bytes(data: bytes):
-    """A fitted model from :func:`model_to_bytes` output; :class:`SnapshotError` if invalid."""
-    from stacklsh.model import StackedLSHClassifier
+def model_from_bytes(data: bytes, *, estimator: bool = True):
+    """A fitted model from :func:`model_to_bytes` output; :class:`SnapshotError` if invalid.
+
+    ``estimator``: a :class:`~stacklsh.model.StackedLSHClassifier` (scikit-learn's estimator);
+    False: a :class:`~stacklsh.stacked.StackedLSH`, which labels the same and never imports
+    scikit-learn (it trains too, importing it then)."""
+    if estimator:
+        from stacklsh.model import StackedLSHClassifier as cls
+    else:
+        from stacklsh.stacked import StackedLSH as cls
 
     doc = unpack(data, what="snapshot")
     if doc.get("format") != FORMAT:
@@ -64,7 +69,7 @@ def model_from_bytes(data: bytes):
     if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
         raise SnapshotError(f"snapshot version {doc.get('version')!r} is newer than this reader ({VERSION})")
     try:
-        model = StackedLSHClassifier(**StackedLSHClassifier.params_from_doc(doc["params"]))
+        model = cls(**cls.params_from_doc(doc["params"]))
         model.validate_params()
         try:
             check_revision(model.features, doc.get("feature_revision", 1))  # snapshots before revisions: 1
@@ -98,14 +103,15 @@ def save_model(model, path) -> None:
     write_atomic(path, model_to_bytes(model))
 
 
-def load_model(path):
+def load_model(path, *, estimator: bool = True):
     """A fitted model from a snapshot file; its ``predict(points)`` labels a whole cloud.
+    ``estimator``: as :func:`model_from_bytes`.
 
     :class:`SnapshotError` (naming the file) if it is no snapshot,
     :class:`~stacklsh.io.CloudFormatError` if there is no such file.
     """
     path, data = read_file(path)
     try:
-        return model_from_bytes(data)
+        return model_from_bytes(data, estimator=estimator)
     except SnapshotError as exc:
         raise SnapshotError(f"{path.name}: {exc}", exc.reason) from None

@@ -308,7 +308,7 @@ def evaluate_files(model_path, inputs, *, progress: bool = True) -> dict:
     naming the file for a file without a point to score, before any is labelled."""
     from stacklsh.snapshot import load_model
 
-    model = load_model(model_path)
+    model = load_model(model_path, estimator=False)  # it only labels
     table = model.classes_table()
     names = model.class_names()
     paths, notes = expand_inputs(inputs)

@@ -242,6 +242,40 @@ def test_spin_scores_read_the_trailing_features_beside_the_image():
         spin_scores(grids.points, config.spins[0], scorer, tail[:, 2:])
 
 
+@pytest.mark.parametrize("columns", [(), (0.5, 2.0)], ids=["compact", "compact-with-columns"])
+def test_block_scores_equal_the_written_rows_scored(columns):
+    # the compact inference puts each row together from its voxels' blocks as it scores it:
+    # the same scores, bit for bit, as writing the rows of compute_features and scoring them
+    from dataclasses import replace
+
+    from stacklsh.features import block_scores, scores_from_blocks
+    from stacklsh.grid import GridCache
+    from stacklsh.local import LinearTable
+
+    rng = np.random.default_rng(9)
+    points = np.r_[street_scene(5000, seed=4)[0], rng.uniform(40, 50, (30, 3))]  # a sparse corner
+    config = replace(FeatureConfig.compact(), column_cells=columns)
+    assert scores_from_blocks(config) and not scores_from_blocks(FeatureConfig.extended())
+    grids = GridCache.centred(points)
+    F, _ = compute_features(points, config, grids=grids)
+    d, c = F.shape[1], 5
+    table = LinearTable(c, 2)
+    table.allocate(4, d)
+    table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
+    table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
+    table.n_seen_[:] = 1
+    mean, inv = F.mean(axis=0), (1.0 / (F.std(axis=0) + 1e-3)).astype(np.float32)
+    planes, slot_of_code, extra = rng.standard_normal((6, d)).astype(np.float32), rng.integers(0, 4, 64), rng.standard_normal((3, d))
+    want_scores, want_extra = table.fused_scores(F, mean, inv, planes, slot_of_code, extra)
+    scores, extra_term = block_scores(config, grids, table.row_scorer(mean, inv, planes, slot_of_code, extra))
+    assert np.array_equal(scores, want_scores) and np.array_equal(extra_term, want_extra)
+    with pytest.raises(ValueError, match="spin images of points"):
+        block_scores(FeatureConfig.extended(), grids, table.row_scorer(mean, inv, planes, slot_of_code))
+    wrong = replace(config, eigen_scales=config.eigen_scales[1:])
+    with pytest.raises(ValueError, match="take 124|take 128"):
+        block_scores(wrong, grids, table.row_scorer(mean, inv, planes, slot_of_code))
+
+
 def test_an_empty_cloud_is_refused_clearly():
     with pytest.raises(ValueError, match="empty"):
         compute_features(np.zeros((0, 3)), FeatureConfig.extended())

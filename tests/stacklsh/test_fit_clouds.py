@@ -4,7 +4,7 @@ context computed within it."""
 import numpy as np
 import pytest
 
-import stacklsh.model as model_module
+import stacklsh.stacked as model_module
 from stacklsh import StackedLSHClassifier
 from stacklsh.classes import UNLABELLED
 from stacklsh.features import FeatureConfig, compute_features

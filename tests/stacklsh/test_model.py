@@ -193,3 +193,29 @@ def test_an_array_map_without_a_copy_packs_to_the_same_bytes():
     assert big_endian["dtype"] == "<f4" and bytes(big_endian["data"]) == a.tobytes()
     for copy in (True, False):  # a 0-d array keeps its empty shape
         assert encode_array(np.float32(3.0), copy=copy)["shape"] == []
+
+
+def test_a_model_loaded_to_label_is_the_same_model_without_scikit_learn(fitted, tmp_path):
+    """``load_model(..., estimator=False)`` gives a StackedLSH: the same parameters, labels and
+    snapshot as the estimator, and labelling with it imports no scikit-learn (a fresh process)."""
+    import subprocess
+    import sys
+
+    from stacklsh.stacked import StackedLSH
+
+    path = tmp_path / "m.slh"
+    save_model(fitted, path)
+    bare = load_model(path, estimator=False)
+    assert type(bare) is StackedLSH and not isinstance(bare, StackedLSHClassifier)
+    assert bare.params() == fitted.get_params()
+    assert np.array_equal(bare.predict(TEST[0]), fitted.predict(TEST[0]))
+    assert model_to_bytes(bare) == model_to_bytes(fitted)
+    script = (
+        "import sys; import numpy as np; from stacklsh.snapshot import load_model; from stacklsh.synthetic import street_scene; "
+        f"m = load_model({str(path)!r}, estimator=False); m.predict(street_scene(3000, seed=3)[0]); "
+        "print(sorted(n for n in sys.modules if n.split('.')[0] == 'sklearn'))"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=True)
+    assert done.stdout.strip() == "[]", f"labelling imported scikit-learn: {done.stdout.strip()}"
+    with pytest.raises(AttributeError, match="not fitted"):
+        StackedLSH().predict(TEST[0])

@@ -1,0 +1,1141 @@
+"""The whole method as one estimator: :class:`StackedLSH`, which imports no scikit-learn.
+
+Training takes scikit-learn's linear models, imported when it needs them; loading a snapshot
+and labelling never do, so a process that only labels starts without them (importing
+scikit-learn takes about 0.7 s and 70 MiB here). :class:`stacklsh.model.StackedLSHClassifier`
+is the same estimator with scikit-learn's bases (``get_params``, ``clone``, ``score``,
+the estimator checks).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import time
+import warnings
+from numbers import Integral, Real
+
+import numpy as np
+from scipy import sparse
+
+from stacklsh.arrays import scatter_rows
+from stacklsh.classes import UNLABELLED, ClassTable
+from stacklsh.context import context_cells, context_features, context_reach, context_scores
+from stacklsh.features import (
+    FEATURE_REVISIONS,
+    FEATURE_SETS,
+    FeatureConfig,
+    block_scores,
+    compute_features,
+    feature_cells,
+    feature_reach,
+    locality_order,
+    scores_from_blocks,
+    spin_scores,
+    trailing_features,
+)
+from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
+from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
+from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
+from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
+from stacklsh.sgd import fold_moments, moments_scaling
+
+#: ``labels`` left out of :func:`check_cloud`: a cloud alone
+_NO_LABELS = object()
+
+
+def check_cloud(points, labels=_NO_LABELS):
+    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none).
+
+    Without ``labels`` it checks the cloud alone; ``labels=None`` is refused. Integral float
+    labels are taken as indices, a column of labels (N x 1) with a warning.
+    """
+    if sparse.issparse(points):
+        raise ValueError("sparse input is not supported: points must be a dense (n, 3) array")
+    points = np.asarray(points)
+    if np.iscomplexobj(points):
+        raise ValueError("Complex data not supported: points must be real x, y, z")
+    if not np.issubdtype(points.dtype, np.number):
+        raise ValueError(f"points must be numeric, got dtype {points.dtype}")
+    if labels is not _NO_LABELS:
+        labels = _check_labels(labels)
+    if points.ndim == 1:
+        raise ValueError(f"points must have shape (n, 3), got a 1-d array of shape {points.shape}; Reshape your data: points.reshape(1, -1) if it is one point")
+    if points.ndim != 2 or points.shape[1] != 3:
+        detail = f"{points.shape[0]} sample(s) of {points.shape[1]} feature(s) (shape={points.shape})" if points.ndim == 2 else f"shape {points.shape}"
+        minimum = " while a minimum of 3 is required" if points.ndim == 2 and points.shape[1] < 3 else ""
+        raise ValueError(f"points must have shape (n, 3) (x, y, z), got {detail}{minimum}.")
+    points = points.astype(np.float64, copy=False)
+    if len(points) == 0:
+        raise ValueError("the cloud is empty")
+    if not np.isfinite(points).all():
+        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows (NaN or inf)")
+    if labels is _NO_LABELS:
+        return points, None
+    if labels.shape != (len(points),):
+        raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
+    return points, labels
+
+
+def _check_labels(labels):
+    """Labels as int64 class indices in [0, 255]; ValueError, with the reason, if they are not."""
+    if labels is None:
+        raise ValueError("StackedLSHClassifier requires y to be passed, but the target y is None (labels: one class index per point)")
+    if sparse.issparse(labels):
+        raise ValueError("sparse labels are not supported: labels must be a dense array")
+    labels = np.asarray(labels)
+    if np.iscomplexobj(labels):
+        raise ValueError("Complex data not supported: labels must be integer class indices")
+    if labels.ndim == 2 and labels.shape[1] == 1:
+        from sklearn.exceptions import DataConversionWarning  # training: scikit-learn is loaded anyway
+
+        warnings.warn(
+            "A column-vector y was passed when a 1d array was expected: labels of shape (n, 1) taken as (n,)",
+            DataConversionWarning, stacklevel=4,
+        )
+        labels = labels[:, 0]
+    if labels.ndim != 1:
+        raise ValueError(f"labels must be a 1d array of class indices, got shape {labels.shape}")
+    if labels.size and np.issubdtype(labels.dtype, np.floating):
+        if not np.isfinite(labels).all():
+            raise ValueError("labels hold NaN or inf: labels must be integer class indices in [0, 255]")
+        if (labels != np.round(labels)).any():
+            raise ValueError("Unknown label type: continuous; labels must be integer class indices in [0, 255] (255: geometry only)")
+    elif labels.size and not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"Unknown label type: dtype {labels.dtype}; labels must be integer class indices in [0, 255] (255: geometry only)")
+    if labels.size and (labels.min() < 0 or labels.max() > UNLABELLED):
+        raise ValueError("labels must be integer class indices in [0, 255] (255: geometry only)")
+    return labels.astype(np.int64)
+
+
+def _spin_first(config: FeatureConfig) -> bool:
+    """Whether the features start with a spin image of the cloud itself (the paper's and the
+    extended set; the compact one starts with a per-voxel image): then inference scores each
+    row in the kernel that builds its image (:func:`spin_scores`), the rest of the row read
+    beside it, and the image block is never written."""
+    return bool(config.spins) and config.spins[0].source_cell <= 0
+
+
+class _Clock:
+    """Writes the seconds since the last call into ``timings[stage]`` (nothing without a dict)."""
+
+    def __init__(self, timings):
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def __call__(self, stage):
+        if self.timings is not None:
+            now = time.perf_counter()
+            self.timings[stage] = now - self.last
+            self.last = now
+
+
+def _softmax(z):
+    z = z - z.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def _check_int(model, name, low, high=None):
+    value = getattr(model, name)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int, got {value!r}")
+    if value < low or (high is not None and value > high):
+        span = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise ValueError(f"{name} must be {span}, got {value!r}")
+
+
+def _check_int_or_auto(model, name, low, high):
+    value = getattr(model, name)
+    if isinstance(value, str):
+        if value != AUTO:
+            raise ValueError(f"{name} must be an int in [{low}, {high}] or exactly {AUTO!r} (chosen by information gain), got {value!r}")
+        return
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
+        raise TypeError(f"{name} must be an int in [{low}, {high}] or {AUTO!r}, got {value!r}")
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}; or {AUTO!r}, chosen by information gain")
+
+
+def _check_option(model, name, options):
+    value = getattr(model, name)
+    if not any(value is o or (isinstance(value, str) and value == o) for o in options):
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+
+
+def _check_positive(name, value):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a float, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+#: the value of ``bits`` or ``hamming_radius`` that has it chosen from the training rows
+AUTO = "auto"
+#: the bits ``bits="auto"`` chooses among
+AUTO_BITS = tuple(range(2, 13))
+#: the largest radius ``hamming_radius="auto"`` tries (never above the bits)
+AUTO_MAX_RADIUS = 3
+#: how "auto" picks among the candidates' held-out gains
+#: (:func:`~stacklsh.hashing.one_standard_error_choice`)
+AUTO_RULE = "one standard error"
+
+
+def code_shape_candidates(bits, hamming_radius) -> list[tuple[int, int]]:
+    """The (bits, radius) pairs that ``bits`` and ``hamming_radius`` (each an int or
+    ``"auto"``) leave to choose among, fewer bits first, then smaller radii: b over
+    :data:`AUTO_BITS` when ``bits`` is "auto", h over 0 .. min(3, b) when the radius is.
+
+    Examples
+    --------
+    >>> code_shape_candidates(2, "auto")
+    [(2, 0), (2, 1), (2, 2)]
+    >>> len(code_shape_candidates("auto", 1)), code_shape_candidates("auto", "auto")[-1]
+    (11, (12, 3))
+    """
+    out = []
+    for b in AUTO_BITS if bits == AUTO else (int(bits),):
+        for h in range(min(AUTO_MAX_RADIUS, b) + 1) if hamming_radius == AUTO else (int(hamming_radius),):
+            out.append((b, h))
+    return out
+
+
+#: points of several clouds from which :meth:`StackedLSH.fit_clouds` fixes its encoding
+ENCODING_POINTS = 100_000
+
+# salts of the point hashes: the encoding sample and the thinning of labelled points draw apart
+_SAMPLE_SALT, _THIN_SALT = 0x5A3C, 0xC3A5
+
+
+def _which(index, n_clouds):
+    """"cloud i: " before a message about one of several clouds, nothing for a single one."""
+    return f"cloud {index}: " if n_clouds > 1 else ""
+
+
+def _point_keys(cloud, index, salt, seed):
+    """A seeded hash (splitmix64, a bijection) of each point's cloud and index: distinct keys,
+    spread evenly, the same on every run; the smallest keys are an even sample."""
+    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
+        h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
+        h ^= np.uint64((seed * 0x9E3779B97F4A7C15 + salt) % (1 << 64))
+        h = h + np.uint64(0x9E3779B97F4A7C15)
+        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return h ^ (h >> np.uint64(31))
+
+
+def _water_level(counts, cap):
+    """The largest q >= 1 with sum(min(counts, q)) <= cap: each class keeps min(count, q)."""
+    counts = np.asarray(counts, np.int64)
+    lo, hi = 1, max(int(counts.max()), 1)
+    if np.minimum(counts, hi).sum() <= cap:
+        return hi
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if np.minimum(counts, mid).sum() <= cap:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+class _LabelledRows:
+    """The labelled points of every cloud that :meth:`StackedLSH.fit_clouds` learns
+    from, with their raw features, labels and folds, in cloud then point order; over ``cap``
+    the classes with the most points are thinned to the points of the smallest keys: thinning
+    as clouds come keeps what thinning all of them at once would."""
+
+    def __init__(self, cap, seed):
+        self.cap, self.seed = cap, seed
+        self.parts: dict[int, list] = {}  # cloud -> [index, features, labels, folds, keys]
+        self.sizes: dict[int, int] = {}
+        self.seen = np.zeros(UNLABELLED + 1, np.int64)  # labelled points per class, kept or not
+        self.width = None
+
+    @property
+    def total(self) -> int:
+        return sum(len(p[0]) for p in self.parts.values())
+
+    @property
+    def max_label(self) -> int:
+        return int(np.flatnonzero(self.seen).max())
+
+    def add(self, cloud, size, index, F, y, folds):
+        self.sizes[cloud] = size
+        keys = _point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
+        self.parts[cloud] = [index, F, y, folds, keys]
+        self.seen += np.bincount(y, minlength=len(self.seen))
+        if self.cap is not None and self.total > self.cap:
+            self._thin()
+
+    def _thin(self):
+        # q only falls as clouds come: the points a class keeps are always among those it kept
+        q = _water_level(self.seen, self.cap)
+        y = np.concatenate([p[2] for p in self.parts.values()])
+        keys = np.concatenate([p[4] for p in self.parts.values()])
+        limit = np.full(len(self.seen), np.iinfo(np.uint64).max, np.uint64)
+        for c in np.flatnonzero(np.bincount(y, minlength=len(self.seen)) > q):
+            limit[c] = np.partition(keys[y == c], q - 1)[q - 1]
+        for cloud in list(self.parts):
+            part = self.parts[cloud]
+            keep = part[4] <= limit[part[2]]
+            if not keep.all():
+                self.parts[cloud] = [a[keep] for a in part]
+            if not keep.any():
+                del self.parts[cloud]
+
+    def chosen(self, cloud):
+        """Indices (ascending) of the points of ``cloud`` learned from, or None."""
+        part = self.parts.get(cloud)
+        return None if part is None else part[0]
+
+    def rows(self):
+        """The raw features, labels and folds of every point kept, concatenated (and let go)."""
+        parts = [self.parts[c] for c in sorted(self.parts)]
+        if len(parts) == 1:
+            _, F, y, folds, _ = parts[0]
+        else:
+            F = np.concatenate([p[1] for p in parts])
+            y = np.concatenate([p[2] for p in parts])
+            folds = np.concatenate([p[3] for p in parts])
+        for p in parts:
+            p[1] = None  # the concatenated copy is the only one kept
+        return F, y, folds
+
+
+class _EncodingSample:
+    """An even sample of the points of several clouds (the ``size`` smallest keys over all),
+    their raw features: what the encoding of a fit on several clouds comes from."""
+
+    def __init__(self, size, seed):
+        self.size, self.seed = size, seed
+        self.keys = np.empty(0, np.uint64)
+        self.F = None
+
+    def add(self, cloud, F):
+        keys = _point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
+        if len(keys) > self.size:
+            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
+            keys, F = keys[pick], F[pick]
+        F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
+        if self.F is None:
+            self.keys, self.F = keys, F
+            return
+        keys, F = np.concatenate([self.keys, keys]), np.concatenate([self.F, F])
+        if len(keys) > self.size:
+            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
+            keys, F = keys[pick], F[pick]
+        self.keys, self.F = keys, F
+
+    def rows(self):
+        return self.F
+
+
+class StackedLSH:
+    """Stacked locally hashed learning for point clouds (the paper's method).
+
+    Features of every point, hashed by ``bits`` random hyperplanes into a code; one local
+    learner per code (``local``), trained on the Hamming ball of radius ``hamming_radius``;
+    then, when ``stacked``, a final linear classifier over the label distributions of each
+    point's x-y-z neighbourhood, learned from out-of-fold local labels (``folds`` folds).
+
+    Parameters
+    ----------
+    bits : int or "auto", default=8
+        Hash bits b, 0 to 16 (0: no hashing, the global learner alone). "auto": chosen at fit
+        time among 2 .. 12 (:data:`AUTO_BITS`) by held-out information gain and the
+        one-standard-error rule, see below.
+    hamming_radius : int or "auto", default=1
+        Radius h of the Hamming ball a training point is sent to (0 to 16; above ``bits``,
+        the whole cube). "auto": chosen at fit time among 0 .. min(3, b), by the same rule.
+
+        With either "auto", :meth:`fit` (:meth:`fit_clouds`), once the feature scaling is
+        fixed, hashes the labelled training rows with the hyperplanes of the largest
+        candidate b (those of fewer bits are their first rows) and scores every candidate
+        (b, h) by its out-of-fold information gain
+        (:func:`~stacklsh.hashing.held_out_information_gain`): each stacking fold's labels
+        under the smoothed class counts of the other folds in their code's Hamming ball.
+        Too many bits leave the cells empty and noisy and lower it. Near its top the gain
+        is often nearly flat, while more bits and wider balls cost far more to fit (more,
+        larger local fits), often for no measurable gain in accuracy. So the
+        one-standard-error rule (Breiman et al., CART) chooses: the simplest candidate
+        (fewest bits, then the smallest radius) whose gain is within one standard error of
+        the best gain, that of the best's mean held-out log-loss (the rows' standard
+        deviation over sqrt(n)). The choice is ``bits_`` and ``hamming_radius_``, the table
+        ``information_gains_``. The parameters stay "auto" (a refit chooses again); the
+        encoding (:meth:`encoding`), what fleets build on, records the chosen ints.
+        :meth:`partial_fit` chooses on its first cloud's labelled points, and refuses a
+        first cloud without any.
+    folds : int, default=5
+        Stacking folds k.
+    local : {"svm", "knn", "majority"}, default="svm"
+    features : {"paper", "compact", "extended"}, default="paper"
+        "paper": the 16 x 16 spin image alone; "extended": see :mod:`stacklsh.features`;
+        "compact": the extended set without its 0.5 m spin image.
+    stacked : bool, default=True
+    context_radii : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
+        Half-widths (m) of the neighbourhoods (cubes) of the context.
+    context_columns : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
+        Half-widths (m) of the x-y columns (all heights) of the context; may be empty.
+    context_with_features : bool, default=False
+        Give the final classifier the point's own features too.
+    final : {"svm", "logistic"}, default="svm"
+        The final (stacked) classifier.
+    C : float, default=0.01
+        Regularisation of the local linear SVMs (liblinear's C).
+    final_C : float, default=1.0
+    online_alpha : float, default=0.1
+        L2 regularisation of the online (averaged SGD) fits of the local learners in
+        :meth:`partial_fit` (strong, like the batch C).
+    final_alpha : float, default=1e-3
+        The same for the final classifier.
+    knn_k : int, default=5
+    min_code_points : int, default=20
+        A code with fewer training rows in its ball defers to the global learner.
+    class_weight : None or "balanced", default=None
+    random_state : int, default=0
+        Seeds the hyperplanes and the folds.
+    n_jobs : int, default=2
+        Threads for the local fits.
+    class_table : dict or None, default=None
+        The classes, as a :class:`~stacklsh.classes.ClassTable` map (``to_doc()``): a name per
+        class and the codes it reads and writes. Labels are indices into it. None: classes
+        are the indices 0 .. max label.
+
+    Attributes
+    ----------
+    classes_ : ndarray
+        Class indices 0 .. n_classes - 1.
+    n_features_in_ : int
+        Always 3: a model takes clouds.
+    bits_ : int
+        The hash bits in use: ``bits``, or the bits chosen for "auto".
+    hamming_radius_ : int
+        The Hamming radius in use: ``hamming_radius``, or the radius chosen for "auto".
+    information_gains_ : list of dict
+        Only with an "auto" parameter: every candidate ``{"bits", "hamming_radius",
+        "gain_bits", "stderr_bits", "best", "chosen"}``, fewer bits first: its held-out
+        information gain and the standard error of it (bits), whether it has the highest
+        gain and whether the one-standard-error rule chose it.
+    hyperplanes_ : ndarray of shape (bits_, n_features)
+    slot_of_code_ : ndarray of shape (2**bits_,)
+        Learner slot of every code (0: global).
+
+    Examples
+    --------
+    >>> from stacklsh.synthetic import street_scene
+    >>> points, labels = street_scene(20_000, seed=1)
+    >>> model = StackedLSH(bits=4, folds=3).fit(points, labels)
+    >>> test_points, test_labels = street_scene(20_000, seed=2)
+    >>> float((model.predict(test_points) == test_labels).mean()) > 0.8
+    True
+    """
+
+    def __init__(
+        self,
+        *,
+        bits=8,
+        hamming_radius=1,
+        folds=5,
+        local="svm",
+        features="paper",
+        stacked=True,
+        context_radii=(0.5, 1.0, 2.0, 4.0),
+        context_columns=(0.5, 1.0, 2.0, 4.0),
+        context_with_features=False,
+        final="svm",
+        C=0.01,
+        final_C=1.0,
+        online_alpha=0.1,
+        final_alpha=1e-3,
+        knn_k=5,
+        min_code_points=20,
+        class_weight=None,
+        random_state=0,
+        n_jobs=2,
+        class_table=None,
+    ):
+        self.bits = bits
+        self.hamming_radius = hamming_radius
+        self.folds = folds
+        self.local = local
+        self.features = features
+        self.stacked = stacked
+        self.context_radii = context_radii
+        self.context_columns = context_columns
+        self.context_with_features = context_with_features
+        self.final = final
+        self.C = C
+        self.final_C = final_C
+        self.online_alpha = online_alpha
+        self.final_alpha = final_alpha
+        self.knn_k = knn_k
+        self.min_code_points = min_code_points
+        self.class_weight = class_weight
+        self.random_state = random_state
+        self.n_jobs = n_jobs
+        self.class_table = class_table
+
+    def params(self) -> dict:
+        """The constructor's parameters as they are set (scikit-learn's ``get_params``, for a
+        :class:`StackedLSH` without scikit-learn's bases)."""
+        return {name: getattr(self, name) for name in inspect.signature(StackedLSH.__init__).parameters if name != "self"}
+
+    def _check_fitted(self) -> None:
+        """AttributeError before :meth:`fit` (scikit-learn's NotFittedError in
+        :class:`~stacklsh.model.StackedLSHClassifier`)."""
+        if not hasattr(self, "table_"):
+            raise AttributeError(f"This {type(self).__name__} instance is not fitted yet: fit it, or load a fitted one (stacklsh.snapshot.load_model)")
+
+    def validate_params(self) -> None:
+        """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
+        for name in ("bits", "hamming_radius"):
+            _check_int_or_auto(self, name, 0, 16)
+        _check_int(self, "folds", 2)
+        _check_int(self, "knn_k", 1)
+        _check_int(self, "min_code_points", 1)
+        _check_int(self, "random_state", 0)
+        _check_int(self, "n_jobs", 1)
+        if self.class_table is not None:
+            if not isinstance(self.class_table, dict):
+                raise TypeError(f"class_table must be a class table map (ClassTable.to_doc()) or None, got {type(self.class_table).__name__}")
+            ClassTable.from_doc(self.class_table)  # ValueError saying what is wrong
+        _check_option(self, "local", tuple(TABLES))
+        _check_option(self, "features", FEATURE_SETS)
+        _check_option(self, "final", ("svm", "logistic"))
+        _check_option(self, "class_weight", (None, "balanced"))
+        for name in ("stacked", "context_with_features"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        for name in ("C", "final_C", "online_alpha", "final_alpha"):
+            _check_positive(name, getattr(self, name))
+        for name, what in (("context_radii", "context radius"), ("context_columns", "context column half-width")):
+            radii = getattr(self, name)
+            if not isinstance(radii, (tuple, list)):
+                raise TypeError(f"{name} must be a tuple or list of floats, got {radii!r}")
+            for r in radii:
+                _check_positive(f"a {name} entry", r)
+                if cell_units(2.0 * r / 3.0) is None:
+                    raise ValueError(
+                        f"{what} {r!r} m: its voxels of 2r/3 = {2.0 * r / 3.0:.6g} m are not a whole number of lattice quanta "
+                        f"(1/{UNITS_PER_METRE} m), so its grid would not sit on the lattice; use a multiple of 0.0005 m (0.5, 1, 2, 4)"
+                    )
+
+    # -- the lattice and the reach ---------------------------------------------------------
+    def _cells(self) -> list[float]:
+        cells = feature_cells(FeatureConfig.named(self.features))
+        return cells + context_cells(self.context_radii, self.context_columns) if self.stacked else cells
+
+    @property
+    def lattice_unit(self) -> float:
+        """The lattice unit U (m): the least common multiple of every voxel edge the model uses
+        (spin images' neighbour grids and downsampling, eigen and column grids, the context's
+        cubes and columns, the locality order's grid). Labels do not change when a cloud is
+        moved by a multiple of U (8 m for the named feature sets and the default context)."""
+        return lattice_unit(self._cells())
+
+    @property
+    def max_extent(self) -> float:
+        """The widest cloud (m, along any axis) the model labels or learns whole: its finest
+        voxel grid numbers :data:`~stacklsh.grid.MAX_AXIS_VOXELS` voxels an axis (two are kept
+        for the alignment of the grid and the rounding to the lattice); a wider cloud raises
+        ValueError. Label such a cloud in tiles (:mod:`stacklsh.tiles`) if only x and y are wide."""
+        return (MAX_AXIS_VOXELS - 2) * min(self._cells())
+
+    @property
+    def reach(self) -> float:
+        """The largest x-y distance (m) from a point to any point whose coordinates can change
+        its label: the feature reach (:func:`~stacklsh.features.feature_reach`: the support
+        of its spin images, the 3 x 3 x 3 blocks of its eigen and column grids), plus, when
+        stacked, the context's (:func:`~stacklsh.context.context_reach`: the context reads
+        the local labels of the points of its blocks, each of them the label of that point's
+        own features). A tile classified with every point within ``reach`` of it gets the
+        labels of the whole cloud, given in the same order (the thinning of dense spin image
+        supports keeps neighbours by their order within a voxel)."""
+        reach = feature_reach(FeatureConfig.named(self.features))
+        return reach + context_reach(self.context_radii, self.context_columns) if self.stacked else reach
+
+    # -- classes -------------------------------------------------------------------------
+    def classes_table(self) -> ClassTable | None:
+        """The :class:`~stacklsh.classes.ClassTable` of ``class_table``, or None."""
+        return None if self.class_table is None else ClassTable.from_doc(self.class_table)
+
+    def class_names(self) -> list[str]:
+        """The name of each class, by index: the class table's, else the index itself."""
+        table = self.classes_table()
+        return list(table.names) if table is not None else [str(i) for i in getattr(self, "classes_", [])]
+
+    def describe(self) -> dict:
+        """What this model is, as plain data: its configuration, feature set and revision,
+        class table (names and the codes each class reads and writes) and, once fitted, what
+        it has learned."""
+        table = self.classes_table()
+        bits, radius = getattr(self, "bits_", self.bits), getattr(self, "hamming_radius_", self.hamming_radius)
+        doc = {
+            "method": {"local": self.local, "bits": bits, "hamming_radius": radius, "folds": self.folds, "stacked": self.stacked},
+            "features": {"set": self.features, "revision": FEATURE_REVISIONS[self.features]},
+            "reach_m": self.reach, "lattice_unit_m": self.lattice_unit,
+            "classes": [{"index": i, "name": name} for i, name in enumerate(self.class_names())],
+            "ignore": list(table.ignore) if table is not None else [],
+        }
+        if table is not None:
+            for entry, spec in zip(doc["classes"], table.classes, strict=True):
+                entry.update(reads=list(spec.reads), writes=spec.writes)
+        if self._auto():
+            # "method" holds the choice once made (the parameters until then)
+            doc["code_choice"] = {"by": "held-out information gain", "rule": AUTO_RULE, "bits": self.bits, "hamming_radius": self.hamming_radius}
+            if hasattr(self, "information_gains_"):
+                gains = self.information_gains_
+                chosen = next(g for g in gains if (g["bits"], g["hamming_radius"]) == (self.bits_, self.hamming_radius_))
+                best = next((g for g in gains if g.get("best")), None) or max(gains, key=lambda g: g["gain_bits"])
+                doc["code_choice"].update(chosen=dict(chosen), best=dict(best), candidates=[dict(g) for g in gains])
+        if hasattr(self, "classes_"):
+            doc["features"]["per_point"] = int(self.n_point_features_)
+            doc["learned"] = {
+                "points": int(getattr(self, "points_learned_", 0)), "codes_populated": int((self.slot_of_code_ > 0).sum()) if hasattr(self, "slot_of_code_") else 0,
+                "codes": 1 << self.bits_, "final_classifier": self.serves_stacked,
+            }
+        return doc
+
+    # -- features ------------------------------------------------------------------------
+    def compute_features(self, points):
+        """Raw (unscaled) features of every point of a cloud, and the feature report."""
+        points, _ = check_cloud(points)
+        return compute_features(points, FeatureConfig.named(self.features))
+
+    def _scaled(self, F, inplace=False):
+        # in place when F is our own: a fresh copy of a wide cloud costs more than the arithmetic
+        X = F if inplace else np.array(F, dtype=np.float32)
+        np.subtract(X, self.feature_mean_.astype(np.float32), out=X)
+        np.multiply(X, (1.0 / self.feature_scale_).astype(np.float32), out=X)
+        return X
+
+    def _codes(self, Xs):
+        if len(self.hyperplanes_) == 0:
+            return np.zeros(len(Xs), dtype=np.int64)
+        return hash_codes(Xs, self.hyperplanes_)
+
+    # -- fitting -------------------------------------------------------------------------
+    def fit(self, points, labels, *, point_features=None):
+        """Fit on one cloud. ``labels`` are class indices, 255 for geometry-only points.
+
+        ``point_features`` may pass precomputed :meth:`compute_features` output. The same as
+        ``fit_clouds([(points, labels)])`` (or ``[(points, labels, point_features)]``).
+        """
+        return self.fit_clouds([(points, labels) if point_features is None else (points, labels, point_features)])
+
+    def fit_clouds(self, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, on_step=None):
+        """Fit on several clouds, each cloud's features and context computed within it.
+
+        Parameters
+        ----------
+        clouds : sequence of (points, labels) or (points, labels, point_features)
+            Read by index (``len(clouds)``, ``clouds[i]``), in two passes when ``stacked``: a
+            lazy sequence (files read on access) keeps one cloud in memory at a time. Each
+            pass must give the same cloud.
+        max_points : int or None
+            Most labelled points to learn from. Above it the classes with the most points are
+            thinned, evenly (a seeded hash of each point's cloud and index picks them): each
+            class keeps min(its count, q) points, q as large as the cap allows, so every class
+            is kept. None: every labelled point.
+        encoding_points : int
+            With several clouds, the feature scaling and hyperplanes (:meth:`init_encoding`)
+            come from this many points drawn evenly across every cloud (the same hash); with
+            one cloud, from all of its points.
+        on_step : callable, optional
+            Called as ``on_step(step, index)`` before each step: ``("features", i)`` for the
+            first pass over cloud i, ``("choose", None)`` before an "auto" ``bits`` or
+            ``hamming_radius`` is chosen, ``("local", None)`` before the local learners are fitted,
+            ``("context", i)`` for the second pass, ``("final", None)`` before the final
+            classifier.
+
+        Memory between clouds: the raw features of the labelled points kept (at most
+        ``max_points``) and the encoding sample, never every point's features. The second
+        pass recomputes each cloud's features to score its points out of fold and build its
+        context rows (one cloud alone keeps its features from the first pass).
+        """
+        self.validate_params()
+        self._forget_fit()
+        if not (hasattr(clouds, "__len__") and hasattr(clouds, "__getitem__")):
+            raise TypeError(f"clouds must be a sequence (len and indexing, read in two passes), got {type(clouds).__name__}: make it a list, or a lazy sequence")
+        n_clouds = len(clouds)
+        if n_clouds == 0:
+            raise ValueError("no cloud to fit on")
+        if max_points is not None:
+            if isinstance(max_points, (bool, np.bool_)) or not isinstance(max_points, Integral) or max_points < 1:
+                raise ValueError(f"max_points must be an int >= 1 or None, got {max_points!r}")
+        if isinstance(encoding_points, (bool, np.bool_)) or not isinstance(encoding_points, Integral) or encoding_points < 1:
+            raise ValueError(f"encoding_points must be an int >= 1, got {encoding_points!r}")
+        step = on_step or (lambda name, index: None)
+        n_table = None if self.class_table is None else len(self.class_table["classes"])
+        kept = _LabelledRows(max_points, self.random_state)
+        sample = _EncodingSample(encoding_points, self.random_state)
+        single = None  # one cloud: its points and features, kept for the second pass
+        for i in range(n_clouds):
+            step("features", i)
+            points, labels, F, own = self._cloud_features(clouds[i], i, n_clouds)
+            train = np.flatnonzero(labels != UNLABELLED)
+            if train.size and n_table is not None and labels[train].max() >= n_table:
+                raise ValueError(f"{_which(i, n_clouds)}label {int(labels[train].max())} is not one of the {n_table} classes of the class table")
+            if kept.width is not None and F.shape[1] != kept.width:
+                raise ValueError(f"{_which(i, n_clouds)}{F.shape[1]} features per point, the clouds before had {kept.width}")
+            kept.width = F.shape[1]
+            if n_clouds == 1:
+                single = (points, F, own)
+            else:
+                sample.add(i, F)
+            if train.size:
+                kept.add(i, len(points), train, F[train], labels[train], point_folds(points[train], self.folds, self.random_state))
+            del points, labels, F
+        if kept.total == 0:
+            raise ValueError("no labelled point to train on (every label is 255)")
+        self.classes_ = np.arange(kept.max_label + 1) if n_table is None else np.arange(n_table)
+        self.init_encoding(single[1] if single is not None else sample.rows())
+        del sample
+        X, y, folds = kept.rows()
+        X = self._scaled(X, inplace=True)
+        if self._auto():
+            step("choose", None)
+            self.choose_code_shape(X, y, folds)
+        train_codes = self._codes(X)
+        step("local", None)
+        _, ball_codes = expand_ball(train_codes, self.masks_)
+        self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits_).astype(np.int64)
+        self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits_, self.min_code_points)
+        del ball_codes
+        self.n_slots_ = len(populated) + 1
+        self.table_ = self._make_table().fit(X, y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
+        self.points_learned_ = len(y)
+        self.class_counts_ = np.bincount(y, minlength=len(self.classes_)).astype(np.int64)
+        del X, folds, train_codes
+        if self.stacked:
+            parts = []
+            for i in range(n_clouds):
+                step("context", i)
+                chosen = kept.chosen(i)
+                if chosen is None:  # no labelled point of this cloud is learned: not read again
+                    continue
+                if single is not None:
+                    points, F, own = single
+                    single = None
+                else:
+                    points, _, F, own = self._cloud_features(clouds[i], i, n_clouds)
+                    if len(points) != kept.sizes[i]:
+                        raise ValueError(f"{_which(i, n_clouds)}{len(points)} points in the second pass, {kept.sizes[i]} in the first: each pass must give the same cloud")
+                X = self._scaled(F, inplace=own)
+                mask = np.zeros(len(points), dtype=bool)
+                mask[chosen] = True
+                parts.append(self.context_rows(points, TrainingRows(X, self._codes(X), point_folds(points, self.folds, self.random_state), mask)))
+                del points, F, X
+            C = parts[0] if len(parts) == 1 else np.concatenate(parts)
+            del parts
+            step("final", None)
+            self.context_moments_ = np.zeros((3, C.shape[1]))
+            self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
+            self._fit_final((C - self.context_mean_) / self.context_scale_, y)
+        return self
+
+    def _cloud_features(self, cloud, index, n_clouds):
+        """A cloud of :meth:`fit_clouds`, checked: its float64 points, labels, float32 features
+        and whether those are ours (computed here, so they may be overwritten)."""
+        try:
+            points, labels, *rest = cloud
+        except (TypeError, ValueError):
+            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)") from None
+        if len(rest) > 1:
+            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)")
+        try:
+            points, labels = check_cloud(points, labels)
+        except ValueError as exc:
+            if n_clouds == 1:
+                raise
+            raise ValueError(f"{_which(index, n_clouds)}{exc}") from None
+        if rest and rest[0] is not None:
+            F = np.asarray(rest[0], np.float32)
+            if F.ndim != 2 or len(F) != len(points):
+                raise ValueError(f"{_which(index, n_clouds)}point_features must have one row per point ({len(points)}), got shape {F.shape}")
+            return points, labels, F, False
+        return points, labels, self.compute_features(points)[0], True
+
+    def _forget_fit(self):
+        """Drop what an earlier fit learned (every attribute ending in ``_``): fit starts afresh."""
+        for name in [k for k in vars(self) if k.endswith("_") and not k.startswith("__")]:
+            delattr(self, name)
+
+    def init_encoding(self, point_features):
+        """Fix what turns features into codes, from a first cloud's ``point_features``: the
+        feature scaling, the hyperplanes and the Hamming ball. With an "auto" ``bits`` or
+        ``hamming_radius``, the scaling alone: the hyperplanes and the ball wait for
+        :meth:`choose_code_shape`. Returns self."""
+        F = np.asarray(point_features, np.float32)
+        std = F.std(axis=0)
+        for name in ("bits_", "hamming_radius_", "information_gains_", "hyperplanes_", "masks_"):
+            self.__dict__.pop(name, None)
+        self.n_features_in_ = 3
+        self.n_point_features_ = F.shape[1]
+        self.feature_mean_ = F.mean(axis=0)
+        self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
+        if not self._auto():
+            self._set_code_shape(self.bits, self.hamming_radius)
+        return self
+
+    def _auto(self) -> bool:
+        """Whether ``bits`` or ``hamming_radius`` is "auto" (chosen from the training rows)."""
+        return any(isinstance(v, str) and v == AUTO for v in (self.bits, self.hamming_radius))
+
+    def _set_code_shape(self, bits, radius):
+        # the first ``bits`` hyperplanes of the seed (make_hyperplanes is prefix-stable)
+        self.bits_, self.hamming_radius_ = bits, radius
+        self.hyperplanes_ = make_hyperplanes(self.n_point_features_, max(bits, 1), self.random_state)[:bits]
+        self.masks_ = ball_masks(bits, min(radius, bits))
+
+    def choose_code_shape(self, X, y, folds) -> StackedLSH:
+        """Choose the "auto" ``bits`` and ``hamming_radius`` from labelled training rows: ``X``
+        standardised by this model's scaling (:meth:`init_encoding`), ``y`` their classes,
+        ``folds`` their stacking folds. Every candidate of :func:`code_shape_candidates` is
+        scored by :func:`~stacklsh.hashing.held_out_information_gain`, its gain and the
+        standard error of it; the one-standard-error rule
+        (:func:`~stacklsh.hashing.one_standard_error_choice`) takes the simplest candidate
+        (fewest bits, then the smallest radius) within one standard error of the best gain.
+        Sets ``bits_``, ``hamming_radius_``, ``information_gains_``, the hyperplanes and the
+        ball. Returns self."""
+        candidates = code_shape_candidates(self.bits, self.hamming_radius)
+        y = np.asarray(y, np.int64)
+        if len(y) == 0:
+            raise ValueError("bits or hamming_radius 'auto' is chosen from labelled rows: there are none")
+        top = max(b for b, _ in candidates)
+        planes = make_hyperplanes(self.n_point_features_, max(top, 1), self.random_state)[:top]
+        codes = hash_codes(X, planes) if top else np.zeros(len(y), np.int64)
+        gains, stderr = held_out_information_gain(codes, y, folds, candidates, n_classes=max(len(self.classes_), int(y.max()) + 1), n_folds=self.folds, return_stderr=True)
+        best, chosen = one_standard_error_choice(gains, stderr)  # candidates come fewer bits first, then smaller radii
+        self.information_gains_ = [
+            {"bits": b, "hamming_radius": h, "gain_bits": float(g), "stderr_bits": float(e), "best": i == best, "chosen": i == chosen}
+            for i, ((b, h), g, e) in enumerate(zip(candidates, gains, stderr, strict=True))
+        ]
+        self._set_code_shape(*candidates[chosen])
+        return self
+
+    def _encoding_params(self) -> dict:
+        """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen."""
+        params = self.params()
+        if self._auto():
+            if not hasattr(self, "bits_"):
+                raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
+            params.update(bits=int(self.bits_), hamming_radius=int(self.hamming_radius_))
+        return params
+
+    def encoding(self) -> dict:
+        """What fixes this model's codes, as a plain map: its parameters, class count, feature
+        width and revision, scaling, hyperplanes and ball, and ``id``, a digest of them. Every
+        learner built on it (:mod:`stacklsh.online`) is tagged with that id. An "auto"
+        ``bits`` or ``hamming_radius`` is recorded as the int chosen: the encoding of an auto
+        model is that of a model given those ints (the same codes, the same id)."""
+        params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._encoding_params().items()}
+        doc = {
+            "part": "encoding", "version": 1, "params": params, "n_classes": len(self.classes_),
+            "n_point_features": int(self.n_point_features_), "feature_revision": FEATURE_REVISIONS[self.features],
+            "feature_mean": np.asarray(self.feature_mean_, np.float64), "feature_scale": np.asarray(self.feature_scale_, np.float32),
+            "hyperplanes": np.asarray(self.hyperplanes_, np.float32), "masks": np.asarray(self.masks_, np.int64),
+        }
+        doc["id"] = encoding_id(doc)
+        return doc
+
+    @staticmethod
+    def params_from_doc(params: dict) -> dict:
+        """Parameters as a snapshot or an encoding stores them (msgpack gives tuples back as
+        lists) as the constructor takes them: a copy, the neighbourhood half-widths tuples."""
+        params = dict(params)
+        for name in ("context_radii", "context_columns"):
+            if isinstance(params.get(name), list):
+                params[name] = tuple(params[name])
+        return params
+
+    @classmethod
+    def from_encoding(cls, encoding: dict) -> StackedLSH:
+        """A model that computes the features and codes of ``encoding`` (it labels clouds once
+        :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
+        model = cls(**cls.params_from_doc(encoding["params"]))
+        model.validate_params()
+        model.classes_ = np.arange(encoding["n_classes"])
+        model.n_features_in_ = 3
+        model.n_point_features_ = encoding["n_point_features"]
+        model.feature_mean_ = np.asarray(encoding["feature_mean"], np.float64)
+        model.feature_scale_ = np.asarray(encoding["feature_scale"], np.float32)
+        model.hyperplanes_ = np.asarray(encoding["hyperplanes"], np.float32)
+        model.masks_ = np.asarray(encoding["masks"], np.int64)
+        model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
+        return model
+
+    def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSH:
+        """Label clouds with the learners of ``shards`` (``{i: part}``, shard 0 among them,
+        see :class:`~stacklsh.online.CodeLearners`) and, when given, the final classifier of
+        ``context`` (a :class:`~stacklsh.online.ContextLearner` part). Without it the model
+        labels by its local learners alone. Parts are taken as they are: check them first."""
+        self._serve_codes(shards)
+        self._serve_context(context)
+        return self
+
+    def _serve_codes(self, shards: dict) -> None:
+        # what serving_table reads of an encoding: no need for its digest
+        encoding = {"params": self._encoding_params(), "n_classes": len(self.classes_), "n_point_features": self.n_point_features_}
+        self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(encoding, shards)
+        self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
+
+    def _serve_context(self, context: dict | None) -> None:
+        for k in ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_"):
+            self.__dict__.pop(k, None)
+        if context is not None:
+            self.context_moments_ = context["moments"]
+            self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
+            self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
+
+    def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
+        """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
+        from a model with an encoding. ``overwrite``: standardise ``point_features`` (float32)
+        in place, when the caller has no further use for them (a copy of a wide cloud costs
+        more than the arithmetic); features computed here are always standardised in place."""
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features)
+        X = self._scaled(F, inplace=point_features is None or (overwrite and F.dtype == np.float32))
+        folds = point_folds(points, self.folds, self.random_state)
+        return TrainingRows(X, self._codes(X), folds, np.asarray(labels) != UNLABELLED)
+
+    def context_rows(self, points, rows: TrainingRows) -> np.ndarray:
+        """Context rows of the labelled points of ``rows``, from out-of-fold local scores (each
+        point scored by the learners of its code that never saw its fold)."""
+        folds = np.where(rows.labelled, rows.folds, FULL)
+        scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
+        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled)
+
+    def partial_fit(self, points, labels, classes=None, *, point_features=None):
+        """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
+        learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
+
+        The first call fixes what later calls build on: ``classes`` (required then), the
+        feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
+        code serves once its ball has brought it ``min_code_points`` rows; until then the
+        global learner serves it. The final classifier learns from out-of-fold local scores
+        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
+        Linear local learners only (``local="svm"``).
+
+        An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
+        labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
+        first cloud without labelled points is refused (ValueError), since nothing could be
+        chosen from it.
+        """
+        first = not hasattr(self, "classes_")
+        points, labels = check_cloud(points, labels)
+        if first:
+            self.validate_params()
+            if classes is None and self.class_table is not None:
+                classes = np.arange(len(self.class_table["classes"]))
+            if classes is None:
+                raise ValueError("classes= (or a class_table) is required on the first call to partial_fit")
+            if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
+                raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
+        if self.local != "svm":
+            raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {self.local!r}: fit k-NN and majority tables in batch")
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+        if not first and F.shape[1] != self.n_point_features_:
+            raise ValueError(f"{F.shape[1]} features per point, the model has {self.n_point_features_}")
+        train = labels != UNLABELLED
+        n_classes = len(classes) if first else len(self.classes_)
+        if labels[train].size and labels[train].max() >= n_classes:
+            raise ValueError(f"label {labels[train].max()} is not one of the {n_classes} classes")
+        if first:
+            if self._auto() and not train.any():
+                raise ValueError("bits or hamming_radius 'auto' is chosen from the labelled points of the first cloud given to partial_fit, and this one has none")
+            self.classes_ = np.arange(n_classes)
+            self.init_encoding(F)
+            if self._auto():
+                self.choose_code_shape(self._scaled(F[train], inplace=True), labels[train], point_folds(points[train], self.folds, self.random_state))
+        if not train.any():
+            return self
+        codes_learner, context_learner = self._online_learners()
+        rows = self.training_rows(points, labels, point_features=F, overwrite=point_features is None)
+        y = labels[train]
+        codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
+        self._serve_codes({0: codes_learner.part()})  # the context rows come from the learners just updated
+        if self.stacked:
+            context_learner.learn(self.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
+            self._serve_context(context_learner.part())
+        return self
+
+    def _online_learners(self):
+        """The learners ``partial_fit`` goes on with (made on its first call)."""
+        if not hasattr(self, "online_codes_"):
+            self.online_codes_ = self.code_learners()
+            self.online_context_ = self.context_learner() if self.stacked else None
+        return self.online_codes_, self.online_context_
+
+    def code_learners(self, shard: int = 0, shards: int = 1) -> CodeLearners:
+        """The code learners of shard ``shard`` of ``shards``, going on from this model's
+        learners once it has any (a batch fit, a snapshot), fresh before."""
+        encoding = self.encoding()
+        if not hasattr(self, "table_"):
+            return CodeLearners(encoding, shard, shards)
+        return CodeLearners.from_table(encoding, self.table_, self.slot_of_code_, self.points_learned_, shard, shards)
+
+    def context_learner(self) -> ContextLearner:
+        """The final classifier as an online learner, going on from this model's once it has one."""
+        encoding = self.encoding()
+        if not hasattr(self, "final_coef_"):
+            return ContextLearner(encoding)
+        moments = getattr(self, "context_moments_", None)
+        if moments is None:  # a model that never kept moments: rebuilt from mean and scale
+            n = float(self.points_learned_)
+            moments = np.vstack([np.full_like(self.context_mean_, n), self.context_mean_ * n, (self.context_scale_**2 + self.context_mean_**2) * n])
+        return ContextLearner.from_weights(encoding, self.final_coef_, self.final_intercept_, moments, self.points_learned_)
+
+    def _make_table(self):
+        # an unstacked model never asks for out-of-fold scores: only the full learners
+        return TABLES[self.local](
+            len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
+        )
+
+    def _context(self, points, scores, Xs, rows=slice(None)):
+        # the context rows of the points ``rows``, picked before the point's own features join
+        # them: one narrow copy, not a wide one then a selection
+        C = context_features(points, scores, self.context_radii, columns=self.context_columns)[rows]
+        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
+
+    def _fit_final(self, C, y):
+        from sklearn.linear_model import LogisticRegression
+        from sklearn.svm import LinearSVC
+
+        if self.final == "svm":
+            est = LinearSVC(C=self.final_C, class_weight=self.class_weight, max_iter=5000, dual="auto")
+        else:
+            est = LogisticRegression(C=self.final_C, class_weight=self.class_weight, max_iter=2000)
+        est.fit(C, y)
+        coef = np.zeros((len(self.classes_), C.shape[1]), dtype=np.float32)
+        intercept = np.full(len(self.classes_), -10.0, dtype=np.float32)
+        present = est.classes_
+        if len(present) == 2 and est.coef_.shape[0] == 1:
+            coef[present[1]], intercept[present[1]] = est.coef_[0], est.intercept_[0]
+            coef[present[0]], intercept[present[0]] = -est.coef_[0], -est.intercept_[0]
+        else:
+            coef[present], intercept[present] = est.coef_, est.intercept_
+        self.final_coef_, self.final_intercept_ = coef, intercept
+
+    # -- inference (the paper's Algorithm 1) ---------------------------------------------
+    @property
+    def serves_stacked(self) -> bool:
+        """Whether labels come through the final classifier: a stacked model that has one (a
+        fleet's model before its first context part labels by its local learners alone)."""
+        return self.stacked and hasattr(self, "final_coef_")
+
+    def local_scores(self, points, *, point_features=None, timings=None):
+        """Scores of the full local learners: step one of Algorithm 1.
+
+        ``timings``, a dict, receives the seconds of the stages "features", "hash", "local".
+        """
+        self._check_fitted()
+        points, _ = check_cloud(points)
+        clock = _Clock(timings)
+        if point_features is None:
+            Xs = self._scaled(self.compute_features(points)[0], inplace=True)
+        else:
+            Xs = self._scaled(np.asarray(point_features, np.float32))
+        clock("features")
+        slots = self.slot_of_code_[self._codes(Xs)]
+        clock("hash")
+        scores = self.table_.scores(Xs, slots)
+        clock("local")
+        return scores, Xs
+
+    def decision_function(self, points, *, point_features=None, timings=None):
+        """Final class scores of every point of a cloud, shape (n, n_classes).
+
+        ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
+        codes and the local scores; with k-NN and majority tables "hash" apart), "context"
+        (the neighbourhood distributions and the final classifier). With the paper's and the
+        extended features each row is scored as its first spin image is built: "local" then
+        holds those images, and "features" the voxel order, the grids and the other features.
+        """
+        self._check_fitted()
+        if not hasattr(self.table_, "fused_scores"):
+            return self._decision_by_stages(points, point_features, timings)
+        stacked = self.serves_stacked
+        points, _ = check_cloud(points)
+        clock = _Clock(timings)
+        order = None
+        if point_features is None:
+            # on the lattice, then in voxel order: every kernel then writes the wide feature
+            # rows in sequence, where input order scatters them over memory; the scores go
+            # back at the end
+            config = FeatureConfig.named(self.features)
+            grids = GridCache.centred(points, self.lattice_unit)
+            order = locality_order(None, config, units=grids.units)
+            grids = grids.take(order)
+            # the eigen scales and the context radii in one doubling ladder: one grouping
+            grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if stacked else []))
+            # the rows are scored where they are made, never written out: in the kernel that
+            # builds their first images, or put together from their voxels' blocks
+            F = None
+            if _spin_first(config):
+                tail = trailing_features(None, config, grids=grids)
+            elif not scores_from_blocks(config):
+                F = compute_features(None, config, grids=grids)[0]
+        else:
+            F = np.asarray(point_features, np.float32)
+            grids = None
+        clock("features")
+        inv_scale = (1.0 / self.feature_scale_).astype(np.float32)  # as in _scaled
+        feature_mean = self.feature_mean_.astype(np.float32)
+        W, b, k = self._final_weights() if stacked else (None, None, 0)
+        own = W[:, k:] if stacked and self.context_with_features else None
+        if F is None:
+            scorer = self.table_.row_scorer(feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
+            if _spin_first(config):
+                scores, own_term, _ = spin_scores(None, config.spins[0], scorer, tail, units=grids.units)
+            else:
+                scores, own_term = block_scores(config, grids, scorer)
+        else:
+            scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
+        clock("local")
+        if stacked:
+            scores = context_scores(None if grids is not None else points, scores, self.context_radii, W[:, :k], b, columns=self.context_columns, grids=grids)
+            if own is not None:
+                scores += own_term
+            clock("context")
+        scores = scores.astype(np.float32, copy=False)
+        if order is None:
+            return scores
+        out = np.empty_like(scores)
+        scatter_rows(out, scores, order)
+        return out
+
+    def _final_weights(self):
+        # the standardisation is folded into the final weights, and the point's own features
+        # meet their weights apart: no standardised copy, no stacked copy of the wide rows
+        W = (self.final_coef_ / self.context_scale_).astype(np.float32)
+        b = self.final_intercept_ - W @ self.context_mean_
+        return W, b, len(self.classes_) * (1 + len(self.context_radii) + len(self.context_columns))
+
+    def _decision_by_stages(self, points, point_features, timings):
+        scores, Xs = self.local_scores(points, point_features=point_features, timings=timings)
+        if not self.serves_stacked:
+            return scores
+        clock = _Clock(timings)
+        ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii, columns=self.context_columns)
+        W, b, k = self._final_weights()
+        out = ctx @ W[:, :k].T + b
+        if self.context_with_features:
+            out += Xs @ W[:, k:].T
+        clock("context")
+        return out.astype(np.float32)
+
+    def predict_proba(self, points, *, point_features=None):
+        """Class probabilities: vote fractions for unstacked k-NN and majority models, else the
+        softmax of the linear scores (ranked like the labels, not calibrated)."""
+        return self.proba_from_scores(self.decision_function(points, point_features=point_features))
+
+    def proba_from_scores(self, scores):
+        """:meth:`predict_proba` from :meth:`decision_function` output."""
+        if not self.serves_stacked and self.local in ("knn", "majority"):
+            return scores
+        return _softmax(scores.astype(np.float64)).astype(np.float32)
+
+    def predict(self, points, *, point_features=None):
+        """One class index (uint8) per point of a cloud, in input order."""
+        return self.decision_function(points, point_features=point_features).argmax(axis=1).astype(np.uint8)
