@@ -210,12 +210,23 @@ def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
         compute_features(points[:10], config, grids=grids)
 
 
+def random_linear_table(rng, d, slots, classes=5):
+    """A linear table of ``slots`` slots of random learners, every one of which has seen rows."""
+    from stacklsh.local import LinearTable
+
+    table = LinearTable(classes, 2)
+    table.allocate(slots, d)
+    table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
+    table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
+    table.n_seen_[:] = 1
+    return table
+
+
 def test_spin_scores_read_the_trailing_features_beside_the_image():
     # the extended inference scores [image | trailing features] as the image is built: the
     # same scores, bit for bit, as scoring the rows of compute_features
     from stacklsh.features import spin_scores, trailing_features
     from stacklsh.grid import GridCache
-    from stacklsh.local import LinearTable
 
     rng = np.random.default_rng(8)
     points = street_scene(5000, seed=6)[0]
@@ -224,12 +235,8 @@ def test_spin_scores_read_the_trailing_features_beside_the_image():
     F, _ = compute_features(points, config, grids=grids)
     tail = trailing_features(points, config, grids=grids)
     np.testing.assert_array_equal(tail, F[:, config.spins[0].bins**2:])
-    d, c = F.shape[1], 5
-    table = LinearTable(c, 2)
-    table.allocate(4, d)
-    table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
-    table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
-    table.n_seen_[:] = 1
+    d = F.shape[1]
+    table = random_linear_table(rng, d, slots=4)
     mean, inv = F.mean(axis=0), (1.0 / (F.std(axis=0) + 1e-3)).astype(np.float32)
     planes, slot_of_code, extra = rng.standard_normal((6, d)).astype(np.float32), rng.integers(0, 4, 64), rng.standard_normal((5, d))
     want_scores, want_extra = table.fused_scores(F, mean, inv, planes, slot_of_code, extra)
@@ -250,7 +257,6 @@ def test_block_scores_equal_the_written_rows_scored(columns):
 
     from stacklsh.features import block_scores, scores_from_blocks
     from stacklsh.grid import GridCache
-    from stacklsh.local import LinearTable
 
     rng = np.random.default_rng(9)
     points = np.r_[street_scene(5000, seed=4)[0], rng.uniform(40, 50, (30, 3))]  # a sparse corner
@@ -258,12 +264,8 @@ def test_block_scores_equal_the_written_rows_scored(columns):
     assert scores_from_blocks(config) and not scores_from_blocks(FeatureConfig.extended())
     grids = GridCache.centred(points)
     F, _ = compute_features(points, config, grids=grids)
-    d, c = F.shape[1], 5
-    table = LinearTable(c, 2)
-    table.allocate(4, d)
-    table.coef_[:] = rng.standard_normal(table.coef_.shape).astype(np.float32)
-    table.intercept_[:] = rng.standard_normal(table.intercept_.shape).astype(np.float32)
-    table.n_seen_[:] = 1
+    d = F.shape[1]
+    table = random_linear_table(rng, d, slots=4)
     mean, inv = F.mean(axis=0), (1.0 / (F.std(axis=0) + 1e-3)).astype(np.float32)
     planes, slot_of_code, extra = rng.standard_normal((6, d)).astype(np.float32), rng.integers(0, 4, 64), rng.standard_normal((3, d))
     want_scores, want_extra = table.fused_scores(F, mean, inv, planes, slot_of_code, extra)
