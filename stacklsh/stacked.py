@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import inspect
 import math
+import sys
 import time
 import warnings
 from numbers import Integral, Real
 
 import numpy as np
-from scipy import sparse
 
 from stacklsh.arrays import scatter_rows
 from stacklsh.classes import UNLABELLED, ClassTable
@@ -40,6 +40,14 @@ from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
 from stacklsh.sgd import fold_moments, moments_scaling
 
+
+def _is_sparse(a) -> bool:
+    """Whether ``a`` is a SciPy sparse array, without importing SciPy (60 ms): no one made
+    one where scipy.sparse was never imported."""
+    sparse = sys.modules.get("scipy.sparse")
+    return sparse is not None and sparse.issparse(a)
+
+
 #: ``labels`` left out of :func:`check_cloud`: a cloud alone
 _NO_LABELS = object()
 
@@ -50,7 +58,7 @@ def check_cloud(points, labels=_NO_LABELS):
     Without ``labels`` it checks the cloud alone; ``labels=None`` is refused. Integral float
     labels are taken as indices, a column of labels (N x 1) with a warning.
     """
-    if sparse.issparse(points):
+    if _is_sparse(points):
         raise ValueError("sparse input is not supported: points must be a dense (n, 3) array")
     points = np.asarray(points)
     if np.iscomplexobj(points):
@@ -81,7 +89,7 @@ def _check_labels(labels):
     """Labels as int64 class indices in [0, 255]; ValueError, with the reason, if they are not."""
     if labels is None:
         raise ValueError("StackedLSHClassifier requires y to be passed, but the target y is None (labels: one class index per point)")
-    if sparse.issparse(labels):
+    if _is_sparse(labels):
         raise ValueError("sparse labels are not supported: labels must be a dense array")
     labels = np.asarray(labels)
     if np.iscomplexobj(labels):

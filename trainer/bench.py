@@ -6,8 +6,11 @@ Trains the best configuration (or loads ``--model``), then times, on the am clou
 seven part3 clouds one after another: features (spin images, eigen and column features),
 hashing, local scores, context, the final classifier, and the whole ``predict`` call. JIT
 warm-up (the first call in a fresh process, kernels compiled or loaded from numba's cache) and
-peak memory are reported apart. Each figure is the best of ``--repeat`` runs: this machine is
-shared, and the best run is the least disturbed one.
+peak memory are reported apart. Then the command as a user runs it, each run a fresh process
+(start, imports, model load, read, label, write): ``stacklsh classify`` of the am cloud and
+of the seven part3 clouds concatenated, as binary PLY files, its wall time and peak memory.
+Each figure is the best of ``--repeat`` runs: this machine is shared, and the best run is the
+least disturbed one.
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ import argparse
 import json
 import os
 import resource
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -66,6 +72,34 @@ def stage_times(model, points, repeat=3) -> dict:
         t["final"], _ = _best(lambda: (Cs @ model.final_coef_.T + model.final_intercept_).argmax(axis=1), repeat)
     t["whole_predict"], _ = _best(lambda: model.predict(points), repeat)
     return t
+
+
+def command_runs(model_path, clouds: dict, repeat: int) -> dict:
+    """``stacklsh classify`` of each cloud of ``clouds`` (name -> points) written as a binary
+    PLY file, each run a fresh process: the best wall time of ``repeat`` and the peak resident
+    memory of that run."""
+    from stacklsh.io import write_ply
+
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="stacklsh-bench-") as work:
+        for name, points in clouds.items():
+            source, labelled = Path(work) / f"{name}.ply", Path(work) / f"{name}-labelled.ply"
+            write_ply(source, points, np.zeros(len(points), np.uint8))
+            argv = [sys.executable, "-m", "cli.main", "classify", str(source), "--model", str(model_path), "--out", str(labelled)]
+            best = None
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                # posix_spawn, not fork: a forked child's peak would count this process's memory
+                with open(os.devnull, "wb") as null:
+                    pid = os.posix_spawn(argv[0], argv, os.environ, file_actions=[(os.POSIX_SPAWN_DUP2, null.fileno(), 1), (os.POSIX_SPAWN_DUP2, null.fileno(), 2)])
+                    _, status, usage = os.wait4(pid, 0)
+                seconds = time.perf_counter() - t0
+                if os.waitstatus_to_exitcode(status) != 0:
+                    raise RuntimeError(f"`stacklsh classify {source.name}` exited with {os.waitstatus_to_exitcode(status)}")
+                if best is None or seconds < best["seconds"]:
+                    best = {"points": len(points), "seconds": round(seconds, 3), "peak_memory_mib": round(usage.ru_maxrss / 1024, 1)}
+            out[name] = best
+    return out
 
 
 def main(argv=None) -> int:
@@ -125,6 +159,14 @@ def main(argv=None) -> int:
     report["clouds"]["part3_sequence"] = {"clouds": parts, "points": total_points, "seconds": round(best, 3),
                                           "points_per_second": round(total_points / best)}
     report["peak_memory_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    with tempfile.TemporaryDirectory(prefix="stacklsh-bench-") as work:
+        model_path = args.model or str(Path(work) / "model.slh")
+        if not args.model:
+            from stacklsh.snapshot import save_model
+
+            save_model(model, model_path)
+        report["classify_command"] = command_runs(model_path, {"am": clouds[parts.index("am")].points,
+                                                               "part3": np.concatenate([c.points for c in clouds])}, args.repeat)
 
     am = report["clouds"]["am"]
     print(f"model: {model.local} b={model.bits} features={model.features} stacked={model.stacked}")
@@ -134,6 +176,8 @@ def main(argv=None) -> int:
         print(f"  {k:<22}{v * 1e3:9.1f} ms {am['points_per_second'][k]:>12,} points/s")
     seq = report["clouds"]["part3_sequence"]
     print(f"seven part3 clouds one after another: {seq['points']:,} points in {seq['seconds']:.2f} s = {seq['points_per_second']:,} points/s")
+    for name, run in report["classify_command"].items():
+        print(f"`stacklsh classify` of {name} ({run['points']:,} points, binary PLY), a fresh process: {run['seconds']:.2f} s, peak memory {run['peak_memory_mib']:.0f} MiB")
     with open(args.out, "w") as fh:
         json.dump(report, fh, indent=2)
     print(f"figures written to {args.out}")
