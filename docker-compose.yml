@@ -90,6 +90,7 @@ services:
     command: ["learner", "--connect", "tls/router-0:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--shard", "0/2", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/learner.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -101,6 +102,7 @@ services:
     command: ["learner", "--connect", "tls/router-1:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--shard", "1/2", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/learner.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -112,6 +114,7 @@ services:
     command: ["learner", "--role", "context", "--connect", "tls/router-0:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/context.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -123,6 +126,7 @@ services:
     command: ["trainlog", "--connect", "tls/router-0:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--db", "/state/trainlog.sqlite", "--shards", "2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/trainlog.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -134,6 +138,7 @@ services:
     command: ["hasher", "--connect", "tls/router-2:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/hasher.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -144,6 +149,7 @@ services:
     command: ["hasher", "--connect", "tls/router-2:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/hasher.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -154,6 +160,7 @@ services:
     command: ["gateway", "--connect", "tls/router-2:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5",
               "--http", "0.0.0.0:8000"]
     volumes:
+      - numba-cache:/var/cache/stacklsh/numba
       - ./deploy/bus/gateway.json5:/etc/stacklsh/bus/zenoh.json5:ro
       - ./deploy/bus/ca.pem:/etc/stacklsh/bus/ca.pem:ro
       - ./deploy/bus/client.pem:/etc/stacklsh/bus/client.pem:ro
@@ -206,6 +213,9 @@ services:
       - prometheus
 
 volumes:
+  # numba's JIT cache, shared by every worker: a kernel compiled once on this host is
+  # loaded by every later process (a restart, a new worker) instead of compiled again
+  numba-cache:
   learner-0-state:
   learner-1-state:
   learner-context-state:

@@ -67,12 +67,18 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: state
               mountPath: /state
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
             # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate

@@ -365,6 +365,19 @@ def test_the_routers_are_meshed_each_pair_once(written_bus):
     assert set(links) == {frozenset(pair) for pair in itertools.combinations(ROUTERS, 2)}, "every pair of routers is linked"
 
 
+NUMBA_CACHE_DIR = re.search(r"NUMBA_CACHE_DIR=(\S+)", (REPO / "Dockerfile").read_text())[1]
+
+
+def test_every_compose_worker_shares_one_jit_cache():
+    """Each worker mounts the named volume at the image's NUMBA_CACHE_DIR: what one process
+    compiled, every later one loads (a restart costs no compile)."""
+    for service in STACKLSH_SERVICES:
+        if parse(compose_args(service), service).command == "router":
+            continue
+        mine = [source for kind, source, target in compose_mounts(service) if target == NUMBA_CACHE_DIR]
+        assert mine == ["numba-cache"], f"{service} does not mount the numba-cache volume at {NUMBA_CACHE_DIR}"
+
+
 def test_compose_shards_and_members_cover_the_codes_and_clouds():
     parsed = [parse(compose_args(n), n) for n in STACKLSH_SERVICES]
     for role, attr in (("learner", "shard"), ("hasher", "member")):
@@ -701,6 +714,16 @@ def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container, wri
     if port:
         assert port in [p["containerPort"] for p in container.get("ports", [])]
         assert args.command == "gateway" or args.metrics_host == "0.0.0.0", "Prometheus scrapes it by Service, so --metrics-host 0.0.0.0"
+
+
+K8S_WORKERS = [(d, c) for d, c in STACKLSH_CONTAINERS if c["args"][0] != "router"]
+
+
+@pytest.mark.parametrize("doc,container", K8S_WORKERS, ids=[container_id(d, c) for d, c in K8S_WORKERS])
+def test_every_k8s_worker_keeps_its_jit_cache_while_its_pod_lives(doc, container):
+    volumes = {v["name"]: v for v in doc["spec"]["template"]["spec"]["volumes"]}
+    (mount,) = [m for m in container["volumeMounts"] if m["mountPath"] == NUMBA_CACHE_DIR]
+    assert "emptyDir" in volumes[mount["name"]], f"{container_id(doc, container)}: {NUMBA_CACHE_DIR} is not an emptyDir"
 
 
 def test_k8s_shards_and_members_cover_the_codes_and_clouds():
