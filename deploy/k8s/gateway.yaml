@@ -29,7 +29,7 @@ spec:
       containers:
         - name: gateway
           image: stacklsh
-          args: ["gateway", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--http", "0.0.0.0:8000"]
+          args: ["gateway", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--http", "0.0.0.0:8000"]
           env:
             - name: STACKLSH_API_TOKEN
               valueFrom:
@@ -64,18 +64,30 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: gateway.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
 ---
 apiVersion: v1
 kind: Service

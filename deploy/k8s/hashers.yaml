@@ -31,7 +31,7 @@ spec:
       containers:
         - name: hasher
           image: stacklsh
-          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["hasher", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "0/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           env:
             - name: NUMBA_NUM_THREADS
               value: "2"
@@ -53,18 +53,30 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: hasher.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
 ---
 apiVersion: v1
 kind: Service
@@ -114,7 +126,7 @@ spec:
       containers:
         - name: hasher
           image: stacklsh
-          args: ["hasher", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["hasher", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--member", "1/2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           env:
             - name: NUMBA_NUM_THREADS
               value: "2"
@@ -136,18 +148,30 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: hasher.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
 ---
 apiVersion: v1
 kind: Service

@@ -51,7 +51,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--shard", "0/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["learner", "--shard", "0/2", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -70,20 +70,32 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: state
               mountPath: /state
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: learner.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state
@@ -127,7 +139,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--shard", "1/2", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["learner", "--shard", "1/2", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -146,20 +158,32 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: state
               mountPath: /state
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: learner.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state
@@ -203,7 +227,7 @@ spec:
       containers:
         - name: learner
           image: stacklsh
-          args: ["learner", "--role", "context", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["learner", "--role", "context", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--state-dir", "/state", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -222,20 +246,32 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: state
               mountPath: /state
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: context.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state

@@ -48,7 +48,7 @@ spec:
       containers:
         - name: trainlog
           image: stacklsh
-          args: ["trainlog", "--connect", "tcp/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--db", "/state/trainlog.sqlite", "--shards", "2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
+          args: ["trainlog", "--connect", "tls/router:7447", "--zenoh-config", "/etc/stacklsh/bus/zenoh.json5", "--db", "/state/trainlog.sqlite", "--shards", "2", "--metrics-port", "9100", "--metrics-host", "0.0.0.0"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -67,20 +67,32 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            - name: numba-cache
+              mountPath: /var/cache/stacklsh/numba
             - name: state
               mountPath: /state
             - name: bus
               mountPath: /etc/stacklsh/bus
               readOnly: true
       volumes:
+        # numba's JIT cache: kept while the pod lives, so a restarted container loads the
+        # kernels it compiled instead of compiling them again
+        - name: numba-cache
+          emptyDir: {}
         - name: bus
           secret:
-            # `stacklsh bus-credentials`'s files (deploy/README.md): this role's client config
+            # `stacklsh bus-credentials --mesh`'s files (deploy/README.md): this role's client config and the clients' certificate
             secretName: stacklsh-bus
             defaultMode: 0440
             items:
               - key: trainlog.json5
                 path: zenoh.json5
+              - key: ca.pem
+                path: ca.pem
+              - key: client.pem
+                path: client.pem
+              - key: client-key.pem
+                path: client-key.pem
   volumeClaimTemplates:
     - metadata:
         name: state
