@@ -1,7 +1,8 @@
 """What the viewer (``GET /``) shows: the latest labelled scan of each sensor, from the bus.
 
-The gateway subscribes to ``{prefix}/scan/**`` and ``{prefix}/labels/**``. A scan's points
-wait (thinned to ``view_points`` for display: the fleet labels every point) until its labels
+The gateway subscribes to ``{prefix}/scan/**`` and ``{prefix}/labels/**``. While someone
+watches (a request of the viewer's in the last :data:`WATCHING_S` seconds, an event stream
+open) a scan's points wait (thinned to ``view_points`` for display: the fleet labels every point) until its labels
 come; the labelled scan then replaces the one its sensor showed. Only the latest scan of a
 sensor is kept, and each browser fetches it when it has drawn the last one, so a slow browser
 skips scans rather than fall behind. ``POST /v1/classify?show=NAME`` shows its cloud here too.
@@ -27,6 +28,9 @@ from worker.messages import MessageError, decode_labels, decode_scan, is_cdr
 
 #: scans of one sensor waiting for their labels (the hasher's queue of two and its workers)
 PENDING_PER_SENSOR = 4
+#: how long after the viewer's last request scans are still kept for it: with no one watching,
+#: a scan costs the gateway nothing (decoding every 100k-point scan at 10 Hz took 5% of a core)
+WATCHING_S = 30.0
 #: the scan latencies kept for the last minute's percentiles
 LATENCY_WINDOW_S = 60.0
 _LATENCIES_KEPT = 50_000
@@ -102,6 +106,15 @@ class Viewer:
         self._waiting: OrderedDict[str, OrderedDict[tuple[str, int], _Waiting]] = OrderedDict()
         self._latencies: deque[tuple[float, float]] = deque(maxlen=_LATENCIES_KEPT)
         self._lock = threading.Lock()
+        self._watched = -math.inf  # time.monotonic() of the viewer's last request
+
+    def watched(self) -> None:
+        """Someone looks (a request of the viewer's): keep the scans for :data:`WATCHING_S` s."""
+        self._watched = time.monotonic()
+
+    @property
+    def watching(self) -> bool:
+        return time.monotonic() - self._watched < WATCHING_S
 
     def subscribe(self, session) -> list:
         """Subscribe to the scans and their labels; the handles to undeclare."""
@@ -109,6 +122,8 @@ class Viewer:
                 session.declare_subscriber(self.keys.labels("**"), self._on_labels)]
 
     def _on_scan(self, sample) -> None:
+        if not self.watching:
+            return
         sensor = self.keys.sensor_of(str(sample.key_expr), "scan")
         try:
             cloud = decode_scan(sample.payload.to_bytes(), max_points=self.max_points)

@@ -19,6 +19,7 @@ import argparse
 import json
 import os
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -74,6 +75,17 @@ def stage_times(model, points, repeat=3) -> dict:
     return t
 
 
+#: runs argv[1:], its output to /dev/null; prints [wall seconds, peak resident KiB]; exits with its code
+_TIMED_RUN = """
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+child = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+_, status, usage = os.wait4(child.pid, 0)
+print(json.dumps([time.perf_counter() - t0, usage.ru_maxrss]))
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
 def command_runs(model_path, clouds: dict, repeat: int) -> dict:
     """``stacklsh classify`` of each cloud of ``clouds`` (name -> points) written as a binary
     PLY file, each run a fresh process: the best wall time of ``repeat`` and the peak resident
@@ -88,16 +100,14 @@ def command_runs(model_path, clouds: dict, repeat: int) -> dict:
             argv = [sys.executable, "-m", "cli.main", "classify", str(source), "--model", str(model_path), "--out", str(labelled)]
             best = None
             for _ in range(repeat):
-                t0 = time.perf_counter()
-                # posix_spawn, not fork: a forked child's peak would count this process's memory
-                with open(os.devnull, "wb") as null:
-                    pid = os.posix_spawn(argv[0], argv, os.environ, file_actions=[(os.POSIX_SPAWN_DUP2, null.fileno(), 1), (os.POSIX_SPAWN_DUP2, null.fileno(), 2)])
-                    _, status, usage = os.wait4(pid, 0)
-                seconds = time.perf_counter() - t0
-                if os.waitstatus_to_exitcode(status) != 0:
-                    raise RuntimeError(f"`stacklsh classify {source.name}` exited with {os.waitstatus_to_exitcode(status)}")
+                # the command is started by a small process that reports its wall time and
+                # peak: a child's peak counts the memory of the process it was forked from
+                done = subprocess.run([sys.executable, "-c", _TIMED_RUN, *argv], capture_output=True, text=True, check=False)
+                if done.returncode != 0:
+                    raise RuntimeError(f"`stacklsh classify {source.name}` failed: {done.stderr.strip()[-500:]}")
+                seconds, peak_kib = json.loads(done.stdout)
                 if best is None or seconds < best["seconds"]:
-                    best = {"points": len(points), "seconds": round(seconds, 3), "peak_memory_mib": round(usage.ru_maxrss / 1024, 1)}
+                    best = {"points": len(points), "seconds": round(seconds, 3), "peak_memory_mib": round(peak_kib / 1024, 1)}
             out[name] = best
     return out
 

@@ -30,6 +30,7 @@ def view_state(gateway) -> dict:
     """What ``GET /v1/view`` answers (:class:`service.schemas.ViewState`)."""
     names = [c["name"] for c in gateway.classes()["classes"]]
     viewer = gateway.viewer
+    viewer.watched()
     return {"version": viewer.version, "live": gateway.settings.view, "view_points": viewer.view_points,
             "classes": [{"name": n, "colour": c} for n, c in zip(names, class_colours(names))],
             "unlabelled_colour": UNLABELLED_COLOUR, "sensors": [f.entry(len(names)) for f in viewer.frames()],
@@ -37,7 +38,8 @@ def view_state(gateway) -> dict:
 
 
 @router.get("/", include_in_schema=False)
-def page() -> FileResponse:
+def page(gateway: GatewayDep) -> FileResponse:
+    gateway.viewer.watched()  # the scans from now on: the page's first state has one soon
     return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
 
 
@@ -80,6 +82,7 @@ async def events(gateway: GatewayDep) -> StreamingResponse:
                **errors(401, 404, 422)},
 )
 def scan(gateway: GatewayDep, sensor: Annotated[str, Query(min_length=1, max_length=256, description="a sensor of GET /v1/view")]) -> Response:
+    gateway.viewer.watched()
     frame = gateway.viewer.frame(sensor)
     if frame is None:
         gateway.stats.reject("http_view", "no_sensor")

@@ -98,6 +98,7 @@ def test_only_a_labelled_answer_to_a_scan_seen_is_shown_and_bad_labels_are_count
     points, truth = street_scene(500, seed=3)
     with _client(bus) as client:
         time.sleep(0.3)
+        client.get("/v1/view")  # someone watches
         _put(bus_session, KEYS.labels("ghost"), encode_labels("g", 1, truth, 1, 1.0))  # no scan seen
         _put(bus_session, KEYS.scan("s"), encode_cloud("s", 1, points))
         time.sleep(0.1)
@@ -125,6 +126,7 @@ def test_a_pointcloud2_scan_shows_its_finite_points_and_counts_every_label(bus, 
     labels = np.where(np.isfinite(xyz).all(axis=1), truth, 255)
     with _client(bus) as client:
         time.sleep(0.3)
+        client.get("/")  # the page opened
         _put(bus_session, KEYS.scan("lidar"), encode_pointcloud2(ros_header("lidar", 12.5), xyz))
         time.sleep(0.1)
         _put(bus_session, KEYS.labels("lidar"), encode_labels("lidar", 12_500_000_000, labels, 2, 3.0))
@@ -138,6 +140,7 @@ def test_the_newest_sensors_are_kept_and_view_off_follows_no_scans(bus, bus_sess
     points, truth = street_scene(200, seed=5)
     with _client(bus, view_sensors=2) as client:
         time.sleep(0.3)
+        client.get("/v1/view")
         for i, sensor in enumerate(("a", "b", "c")):
             _put(bus_session, KEYS.scan(sensor), encode_cloud(sensor, i, points))
             time.sleep(0.05)
@@ -146,12 +149,35 @@ def test_the_newest_sensors_are_kept_and_view_off_follows_no_scans(bus, bus_sess
         assert [s["sensor"] for s in client.get("/v1/view").json()["sensors"]] == ["b", "c"]
     with _client(bus, view=False) as client:
         time.sleep(0.3)
+        client.get("/v1/view")
         _put(bus_session, KEYS.scan("d"), encode_cloud("d", 1, points))
         time.sleep(0.05)
         _put(bus_session, KEYS.labels("d"), encode_labels("d", 1, truth, 1, 1.0))
         time.sleep(0.4)
         state = client.get("/v1/view").json()
         assert state["live"] is False and state["sensors"] == []
+
+
+def test_scans_cost_nothing_while_no_one_watches(bus, bus_session, monkeypatch):
+    """Before the viewer's first request, and WATCHING_S after its last, a scan is not kept
+    (its labels still count in the latency); a request of the viewer's starts keeping them."""
+    import service.view
+
+    points, truth = street_scene(300, seed=6)
+    with _client(bus) as client:
+        time.sleep(0.3)
+        for seq, sensor in enumerate(("unwatched", "watched", "forgotten")):
+            if sensor == "watched":
+                client.get("/v1/view/scan", params={"sensor": "none"})  # a 404, but someone looks
+            if sensor == "forgotten":
+                monkeypatch.setattr(service.view, "WATCHING_S", 0.0)
+            _put(bus_session, KEYS.scan(sensor), encode_cloud(sensor, seq, points))
+            time.sleep(0.1)
+            _put(bus_session, KEYS.labels(sensor), encode_labels(sensor, seq, truth, 1, 2.0))
+            time.sleep(0.3)
+        monkeypatch.setattr(service.view, "WATCHING_S", 30.0)
+        state = client.get("/v1/view").json()
+        assert [s["sensor"] for s in state["sensors"]] == ["watched"] and state["latency"]["scans"] == 3
 
 
 def test_the_page_is_open_and_the_clouds_need_the_token(bus):
