@@ -438,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .xyz_label_conf .node_features .npy)")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
     p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
-    p.add_argument("--tile-points", type=int, default=400_000, help="points a tile holds at most, before its halo: memory grows with it (default: %(default)s)")
+    p.add_argument("--tile-points", type=int, default=1_000_000, help="points a tile holds at most, before its halo: memory grows with it, about 1 KiB a point (default: %(default)s, trainer.tiled.LABEL_TILE_POINTS)")
     p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")
     p.add_argument("--work-dir", help="where a LAS/LAZ input's scratch files go, up to about 60 bytes a point (default: the system's temporary folder)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

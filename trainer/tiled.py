@@ -32,8 +32,11 @@ from stacklsh.io import atomic_writer
 from stacklsh.io.las import LasChunks, wide_point_format, write_las
 from stacklsh.tiles import TILE_CELL, TilePlan, cell_counts, merge_counts, plan_points, plan_tiles, tile_rows
 
-#: Points a tile holds at most (its core; the halo comes on top), by default.
+#: Points a tile holds at most (its core; the halo comes on top), by default, to learn.
 TILE_POINTS = 400_000
+#: The same, to label: a cloud of up to this many is labelled whole (no plan, no halo: 615k
+#: points 0.64 s, against 0.78 s in two tiles), in about 1 KiB a point at its peak
+LABEL_TILE_POINTS = 1_000_000
 
 #: Points read or written at a time, by default.
 CHUNK_POINTS = 1_000_000
@@ -60,14 +63,18 @@ def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndar
     return int(core.sum())
 
 
-def classify_points(model, points: np.ndarray, *, tile_points: int = TILE_POINTS, halo: float | None = None,
+def classify_points(model, points: np.ndarray, *, tile_points: int = LABEL_TILE_POINTS, halo: float | None = None,
                     cell: float = TILE_CELL, progress: bool = False) -> np.ndarray:
     """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile:
     with the default halo (the model's reach), ``model.predict(points)``'s labels."""
     points = np.asarray(points, dtype=np.float64)
-    plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
-    labels = np.full(len(points), 255, np.uint8)
     with tqdm(total=len(points), desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
+        if len(points) <= tile_points:  # one tile, its halo empty: the cloud whole, without planning it
+            labels = model.predict(points)
+            bar.update(len(points))
+            return labels
+        plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
+        labels = np.full(len(points), 255, np.uint8)
         for t, idx in tile_rows(plan, points):
             bar.update(_label_tile(model, plan, t, idx, points[idx], labels))
     return labels
@@ -186,7 +193,7 @@ class LasTiles:
             yield self.tile(t)
 
 
-def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
+def classify_las(model, source, out, *, tile_points: int = LABEL_TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
                  point_format: int | None = None, work_dir=None, progress: bool = False, cell: float = TILE_CELL) -> TiledSummary:
     """Label every point of the LAS/LAZ file ``source`` and write ``out``: a LAS/LAZ copy of
     the source (LAZ when ``out`` ends in ``.laz``) with the classification set to the codes of
