@@ -111,14 +111,14 @@ def cmd_classify(args) -> int:
     from stacklsh.io import atomic_writer, write_ply
     from stacklsh.snapshot import load_model
     from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
-    from trainer.tiled import classify_las, classify_points
+    from trainer.tiled import LABEL_TILE_POINTS, TILE_POINTS, classify_las, classify_points
 
     kind = _classify_output(args.input, args.out)
     model = load_model(args.model, estimator=False)  # labels only: no scikit-learn to import
     t0 = time.perf_counter()
     if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
         # any size: read in chunks, labelled in tiles, written as it goes
-        summary = classify_las(model, args.input, args.out, tile_points=args.tile_points, point_format=args.point_format,
+        summary = classify_las(model, args.input, args.out, tile_points=TILE_POINTS if args.tile_points is None else args.tile_points, point_format=args.point_format,
                                work_dir=args.work_dir, progress=not args.quiet)
         if summary.moved_from is not None:
             print(f"stacklsh classify: note: point format {summary.moved_from} keeps classes in 5 bits (0-31) and the model "
@@ -128,7 +128,7 @@ def cmd_classify(args) -> int:
         detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
     else:
         cloud = read_cloud(args.input)
-        labels = classify_points(model, cloud.points, tile_points=args.tile_points, progress=not args.quiet)
+        labels = classify_points(model, cloud.points, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points, progress=not args.quiet)
         if kind == "ply":
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"
@@ -438,7 +438,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .xyz_label_conf .node_features .npy)")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
     p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
-    p.add_argument("--tile-points", type=int, default=1_000_000, help="points a tile holds at most, before its halo: memory grows with it, about 1 KiB a point (default: %(default)s, trainer.tiled.LABEL_TILE_POINTS)")
+    p.add_argument("--tile-points", type=int, help="points a tile holds at most, before its halo: memory grows with it, about 1 KiB a point "
+                   "(default: 400000 for LAS/LAZ, read in chunks in bounded memory; 1000000 for the other formats, whose points are read whole anyway)")
     p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")
     p.add_argument("--work-dir", help="where a LAS/LAZ input's scratch files go, up to about 60 bytes a point (default: the system's temporary folder)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -34,8 +34,9 @@ from stacklsh.tiles import TILE_CELL, TilePlan, cell_counts, merge_counts, plan_
 
 #: Points a tile holds at most (its core; the halo comes on top), by default, to learn.
 TILE_POINTS = 400_000
-#: The same, to label: a cloud of up to this many is labelled whole (no plan, no halo: 615k
-#: points 0.64 s, against 0.78 s in two tiles), in about 1 KiB a point at its peak
+#: The same, to label a cloud held whole in memory: one of up to this many is labelled whole
+#: (no plan, no halo: 615k points 0.64 s, against 0.78 s in two tiles), in about 1 KiB a point
+#: at its peak. A LAS/LAZ file, read in chunks in bounded memory, keeps TILE_POINTS.
 LABEL_TILE_POINTS = 1_000_000
 
 #: Points read or written at a time, by default.
@@ -193,7 +194,7 @@ class LasTiles:
             yield self.tile(t)
 
 
-def classify_las(model, source, out, *, tile_points: int = LABEL_TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
+def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
                  point_format: int | None = None, work_dir=None, progress: bool = False, cell: float = TILE_CELL) -> TiledSummary:
     """Label every point of the LAS/LAZ file ``source`` and write ``out``: a LAS/LAZ copy of
     the source (LAZ when ``out`` ends in ``.laz``) with the classification set to the codes of
