@@ -204,23 +204,6 @@ def scrape_targets(config: dict) -> dict[tuple[str, int], dict]:
     return out
 
 
-def uncomment(text: str, tag: str) -> str:
-    """The JSON5 text with the ``// >>> tag`` ... ``// <<< tag`` sections uncommented, the way
-    deploy/README.md says: delete the ``// `` at the start of each of their lines."""
-    out, inside = [], False
-    for line in text.splitlines():
-        stripped = line.strip()
-        if stripped in (f"// >>> {tag}", f"// <<< {tag}"):
-            inside = stripped.startswith("// >>>")
-            out.append(line)
-            continue
-        if inside and stripped.startswith("// "):
-            line = line.replace("// ", "", 1)
-        out.append(line)
-    assert not inside, f"section {tag} is not closed"
-    return "\n".join(out) + "\n"
-
-
 # -- the metrics the fleet exports, read from worker/metrics.py --------------------------------
 def exported_series() -> dict[str, set[str]]:
     """Series name -> its labels, for every Histogram, Counter and Gauge made in worker/metrics.py."""
