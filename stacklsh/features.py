@@ -533,23 +533,26 @@ def _eigen_voxels(ref, mom, neighbours, scale):
     return per_voxel
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _put_eigen(row, at, z, v, per_voxel, ref_z, zlo, zhi, inv):
+    # one scale's 12 features of a point of height z, in voxel v, into row[at:at + 12]. Heights
+    # in quanta (whole numbers but the block mean), inv 1 / (scale in quanta)
+    for c in range(8):
+        row[at + c] = per_voxel[v, c]
+    row[at + 8] = ((z - ref_z[v]) - per_voxel[v, 9]) * inv
+    row[at + 9] = (z - zlo[v]) * inv
+    row[at + 10] = (zhi[v] - z) * inv
+    row[at + 11] = per_voxel[v, 8]
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _eigen_points(out, z, point_voxel, per_voxel, ref_z, zlo, zhi, inv_scale):
     # every scale's 12 features of a point in one visit of its row: scale s reads voxel
-    # point_voxel[s, i] of the stacked tables and writes columns 12 s to 12 s + 11. Heights in
-    # quanta (whole numbers but the block mean), inv_scale 1 / (scale in quanta)
-    n_scales = point_voxel.shape[0]
+    # point_voxel[s, i] of the stacked tables and writes columns 12 s to 12 s + 11
     for i in prange(z.shape[0]):
-        for s in range(n_scales):
-            v = point_voxel[s, i]
-            inv = inv_scale[s]
-            c0 = 12 * s
-            for c in range(8):
-                out[i, c0 + c] = per_voxel[v, c]
-            out[i, c0 + 8] = ((z[i] - ref_z[v]) - per_voxel[v, 9]) * inv
-            out[i, c0 + 9] = (z[i] - zlo[v]) * inv
-            out[i, c0 + 10] = (zhi[v] - z[i]) * inv
-            out[i, c0 + 11] = per_voxel[v, 8]
+        row = out[i]
+        for s in range(point_voxel.shape[0]):
+            _put_eigen(row, 12 * s, z[i], point_voxel[s, i], per_voxel, ref_z, zlo, zhi, inv_scale[s])
 
 
 def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = None, grid=None, neighbours=None, *, units: np.ndarray | None = None) -> np.ndarray:
@@ -601,13 +604,18 @@ def _eigen_tables(units, scales, grids, blocks):
     return point_voxel, np.concatenate(tables), np.concatenate(refs), np.concatenate(lows), np.concatenate(highs), inv_scale
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _put_column(row, at, z, v, zlo, zhi, per_metre):
+    # the 2 column features of a point of height z, in column v, into row[at:at + 2]: heights
+    # in whole quanta, so their differences are exact
+    row[at] = (z - zlo[v]) / per_metre
+    row[at + 1] = (zhi[v] - z) / per_metre
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _column_points(out, z, point_voxel, zlo, zhi, per_metre):
-    # heights in whole quanta: their differences are exact
     for i in prange(z.shape[0]):
-        v = point_voxel[i]
-        out[i, 0] = (z[i] - zlo[v]) / per_metre
-        out[i, 1] = (zhi[v] - z[i]) / per_metre
+        _put_column(out[i], 0, z[i], point_voxel[i], zlo, zhi, per_metre)
 
 
 def column_features(points: np.ndarray | None, cell: float, grid=None, out: np.ndarray | None = None, *, units: np.ndarray | None = None) -> np.ndarray:
@@ -765,8 +773,8 @@ def _block_rows_scores(spin_voxel, spin_table, z, eigen_voxel, eigen_table, ref_
                        column_voxel, column_lo, column_hi, per_metre, mean, inv_scale, hyperplanes, learner_of_code, coef,
                        intercept, extra_coef):
     # every point's feature row put together from its voxels' blocks in a buffer that stays
-    # in cache, the same values :func:`compute_features` writes (the images, _eigen_points,
-    # _column_points), then standardised, hashed and scored as _fused_scores does: the rows
+    # in cache, the same values :func:`compute_features` writes (the images, and through the
+    # row functions of _eigen_points and _column_points), then standardised, hashed and scored as _fused_scores does: the rows
     # never written, nor read back
     n, d = z.shape[0], mean.shape[0]
     width = spin_table.shape[1]
@@ -785,19 +793,10 @@ def _block_rows_scores(spin_voxel, spin_table, z, eigen_voxel, eigen_table, ref_
                     row[at + j] = spin_table[v, j]
                 at += width
             for s in range(eigen_voxel.shape[0]):
-                v = eigen_voxel[s, i]
-                inv = eigen_inv[s]
-                for j in range(8):
-                    row[at + j] = eigen_table[v, j]
-                row[at + 8] = ((z[i] - ref_z[v]) - eigen_table[v, 9]) * inv
-                row[at + 9] = (z[i] - eigen_lo[v]) * inv
-                row[at + 10] = (eigen_hi[v] - z[i]) * inv
-                row[at + 11] = eigen_table[v, 8]
+                _put_eigen(row, at, z[i], eigen_voxel[s, i], eigen_table, ref_z, eigen_lo, eigen_hi, eigen_inv[s])
                 at += 12
             for s in range(column_voxel.shape[0]):
-                v = column_voxel[s, i]
-                row[at] = (z[i] - column_lo[s, v]) / per_metre
-                row[at + 1] = (column_hi[s, v] - z[i]) / per_metre
+                _put_column(row, at, z[i], column_voxel[s, i], column_lo, column_hi, per_metre)
                 at += 2
             scale_row(row, mean, inv_scale, x)
             score_row(x, hyperplanes, learner_of_code, coef, intercept, extra_coef, scores, extra, i)
@@ -813,6 +812,8 @@ def block_scores(config: FeatureConfig, grids: GridCache, scorer: tuple) -> tupl
     a point for the compact set). ``scorer`` is :meth:`~stacklsh.local.LinearTable.row_scorer`'s."""
     if not scores_from_blocks(config):
         raise ValueError(f"the {config.name!r} features have spin images of points, not of voxels: score their rows (compute_features)")
+    if len({s.bins for s in config.spins}) > 1:
+        raise ValueError("block_scores takes spin images of one size")
     units, n = grids.units, len(grids)
     spin_voxel = np.empty((len(config.spins), n), np.int64)
     spin_tables, offset = [], 0
@@ -821,8 +822,6 @@ def block_scores(config: FeatureConfig, grids: GridCache, scorer: tuple) -> tupl
         spin_tables.append(images)
         np.add(voxel_of_point, offset, out=spin_voxel[k])
         offset += len(images)
-    if len({s.bins for s in config.spins}) > 1:
-        raise ValueError("block_scores takes spin images of one size")
     width = config.spins[0].bins ** 2 if config.spins else 0
     spin_table = np.concatenate(spin_tables) if spin_tables else np.zeros((1, 0), np.float32)
     eigen_grids = grids.grids([2.0 * s / 3.0 for s in config.eigen_scales])
@@ -830,16 +829,18 @@ def block_scores(config: FeatureConfig, grids: GridCache, scorer: tuple) -> tupl
         eigen = _eigen_tables(units, [float(s) for s in config.eigen_scales], eigen_grids, [grids.neighbours(g) for g in eigen_grids])
     else:
         eigen = (np.zeros((0, n), np.int64), np.zeros((1, 10)), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(0))
-    columns = [_column_tables(units, cell, grid) for cell, grid in zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True)]
-    column_voxel = np.array([col[0] for col in columns], np.int64).reshape(len(columns), n)
-    most = max((len(col[1]) for col in columns), default=1)
-    column_lo, column_hi = np.zeros((len(columns), most)), np.zeros((len(columns), most))
-    for k, (_, lo, hi) in enumerate(columns):
-        column_lo[k, : len(lo)], column_hi[k, : len(hi)] = lo, hi
-    if scorer[0].shape[0] != width * len(config.spins) + len(EIGEN_NAMES) * len(config.eigen_scales) + len(COLUMN_NAMES) * len(columns):
+    # the columns in one numbering, as the eigen scales
+    column_voxel, lows, highs, offset = np.empty((len(config.column_cells), n), np.int64), [np.zeros(0)], [np.zeros(0)], 0
+    for k, (cell, grid) in enumerate(zip(config.column_cells, grids.grids(config.column_cells, flat=True), strict=True)):
+        point_voxel, lo, hi = _column_tables(units, cell, grid)
+        np.add(point_voxel, offset, out=column_voxel[k])
+        lows.append(lo)
+        highs.append(hi)
+        offset += len(lo)
+    if scorer[0].shape[0] != width * len(config.spins) + len(EIGEN_NAMES) * len(config.eigen_scales) + len(COLUMN_NAMES) * len(config.column_cells):
         raise ValueError(f"the learners take {scorer[0].shape[0]} features, not the {config.name!r} set's")
-    return _block_rows_scores(spin_voxel, spin_table, np.ascontiguousarray(units[:, 2]), *eigen, column_voxel, column_lo, column_hi,
-                              float(UNITS_PER_METRE), *scorer)
+    return _block_rows_scores(spin_voxel, spin_table, np.ascontiguousarray(units[:, 2]), *eigen, column_voxel, np.concatenate(lows),
+                              np.concatenate(highs), float(UNITS_PER_METRE), *scorer)
 
 
 def trailing_features(points: np.ndarray, config: FeatureConfig, *, grids: GridCache | None = None) -> np.ndarray:

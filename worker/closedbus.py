@@ -285,6 +285,14 @@ class Mesh(_Files):
         return self.folder / (router or "") / _role_file(role)
 
 
+def _router_names(names: list[str]) -> list[str]:
+    """``names``; ValueError unless they are distinct, no role's, and letters, digits and '-'
+    (each is a user name and a certificate's common name)."""
+    if len(set(names)) != len(names) or set(names) & set(ROLES) or not all(n and n.replace("-", "").isalnum() for n in names):
+        raise ValueError(f"router names must be distinct, not a role, letters, digits and '-': {names}")
+    return names
+
+
 #: how long a router of a mesh waits on a silent link before it gives it up and routes around it
 MESH_LEASE_S = 4.0
 
@@ -296,9 +304,7 @@ def write_mesh(folder, routers: list[MeshRouter], prefix: str = DEFAULT_PREFIX, 
     client configs of every router's clients that has its own; and those of ``clients``:
     subfolder (``""``: the folder itself) -> an endpoint and its TLS. ``dictionary_file``:
     the dictionary's path as the routers see it (default: where it is written)."""
-    names = [r.name for r in routers]
-    if len(set(names)) != len(names) or set(names) & set(ROLES) or not all(n and n.replace("-", "").isalnum() for n in names):
-        raise ValueError(f"router names must be distinct, not a role, letters, digits and '-': {names}")
+    names = _router_names([r.name for r in routers])
     mesh = Mesh(Path(folder))
     passwords = _write_dictionary(mesh, [*ROLES, *names])
     dictionary = dictionary_file or str(mesh.dictionary.resolve())
@@ -382,6 +388,7 @@ def write_deploy_mesh(folder, routers: dict[str, str], client_connect: str, *, a
     client_host, _ = _host_port(client_address)
     if proto != "tls":
         raise ValueError(f"the clients connect over TLS: a tls/HOST:PORT endpoint, not {client_connect!r}")
+    _router_names(list(routers))  # before any certificate is made for them
     addresses = {name: _host_port(address) for name, address in routers.items()}
     if len(addresses) < 2:
         raise ValueError("a mesh has two routers or more")
