@@ -33,7 +33,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import get_num_threads, njit, prange
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 
@@ -195,9 +195,13 @@ def _hash(key, mask):
     return np.int64(h & np.uint64(mask))
 
 
-def _table_size(n_keys: int) -> int:
-    # a power of two at least twice the keys: short probe runs
-    return 1 << max(4, int(2 * max(n_keys, 1) - 1).bit_length())
+@njit(cache=True, nogil=True)
+def _table_width(n_keys):
+    # a hash table's width: a power of two at least twice the keys (short probe runs), 16 at least
+    width = 16
+    while width < 2 * n_keys:
+        width <<= 1
+    return width
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -228,20 +232,25 @@ def _unpacked(keys):
     return out
 
 
-@njit(cache=True, nogil=True)
-def _group_keys(keys, table_size):
-    """The distinct values of ``keys`` in order of first appearance, and each entry's index
-    among them: one hash probe an entry (none where it repeats the entry before, as the
-    points of a voxel do in a locality-ordered cloud)."""
-    n = keys.shape[0]
-    mask = table_size - 1
-    table_keys = np.full(mask + 1, -1, dtype=np.int64)
-    table_slots = np.empty(mask + 1, dtype=np.int64)
-    distinct = np.empty(n, dtype=np.int64)
-    group_of = np.empty(n, dtype=np.int64)
+#: Entries below which a grouping or a counting sort runs in one piece (splitting costs a merge).
+_SPLIT_ENTRIES = 16384
+
+
+def _n_pieces(n: int) -> int:
+    # one piece a thread, and none smaller than _SPLIT_ENTRIES (numba caches no kernel that
+    # asks for its thread count itself)
+    return max(1, min(get_num_threads(), n // _SPLIT_ENTRIES))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _group_range(keys, a, b, table_keys, table_slots, distinct, first, group_of):
+    # groups keys[a:b] into the hash table: new keys go to distinct[first + j] in order of
+    # first appearance, each entry's group (numbered from 0) to group_of[i]; no probe where an
+    # entry repeats the one before, as the points of a voxel do in a locality-ordered cloud
+    mask = table_keys.shape[0] - 1
     n_groups = 0
     last_key, last_group = -1, -1
-    for i in range(n):
+    for i in range(a, b):
         k = keys[i]
         if k != last_key:
             h = _hash(k, mask)
@@ -250,60 +259,137 @@ def _group_keys(keys, table_size):
             if table_keys[h] == -1:
                 table_keys[h] = k
                 table_slots[h] = n_groups
-                distinct[n_groups] = k
+                distinct[first + n_groups] = k
                 n_groups += 1
             last_key, last_group = k, table_slots[h]
         group_of[i] = last_group
+    return n_groups
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _group_keys(keys, pieces):
+    """The distinct values of ``keys`` in order of first appearance, and each entry's index
+    among them: one hash probe an entry. Long inputs are grouped piece by piece in parallel,
+    then the pieces' distinct keys, in piece order, into one table: the order of first
+    appearance over the whole."""
+    n = keys.shape[0]
+    group_of = np.empty(n, dtype=np.int64)
+    distinct = np.empty(n, dtype=np.int64)
+    if pieces == 1:
+        width = _table_width(n)
+        n_groups = _group_range(keys, 0, n, np.full(width, -1, dtype=np.int64), np.empty(width, dtype=np.int64), distinct, 0, group_of)
+        return distinct[:n_groups].copy(), group_of
+    size = (n + pieces - 1) // pieces
+    local_keys = np.empty(n, dtype=np.int64)
+    local_counts = np.zeros(pieces, dtype=np.int64)
+    local_group = np.empty(n, dtype=np.int64)
+    for p in prange(pieces):
+        a, b = p * size, min(n, (p + 1) * size)
+        width = _table_width(max(b - a, 0))
+        local_counts[p] = _group_range(keys, a, b, np.full(width, -1, dtype=np.int64), np.empty(width, dtype=np.int64), local_keys, a, local_group)
+    # the pieces' groups into the whole's, numbered in order of first appearance; its table
+    # sized by the pieces' groups, often a fraction of the entries
+    table_size = _table_width(local_counts.sum())
+    table_keys = np.full(table_size, -1, dtype=np.int64)
+    table_slots = np.empty(table_size, dtype=np.int64)
+    to_whole = np.empty(n, dtype=np.int64)
+    mask = table_size - 1
+    n_groups = 0
+    for p in range(pieces):
+        a = p * size
+        for j in range(local_counts[p]):
+            k = local_keys[a + j]
+            h = _hash(k, mask)
+            while table_keys[h] != -1 and table_keys[h] != k:
+                h = (h + 1) & mask
+            if table_keys[h] == -1:
+                table_keys[h] = k
+                table_slots[h] = n_groups
+                distinct[n_groups] = k
+                n_groups += 1
+            to_whole[a + j] = table_slots[h]
+    for p in prange(pieces):
+        a, b = p * size, min(n, (p + 1) * size)
+        for i in range(a, b):
+            group_of[i] = to_whole[a + local_group[i]]
     return distinct[:n_groups].copy(), group_of
 
 
-@njit(cache=True, nogil=True)
-def _counting_order(group_of, slot_of_group):
+@njit(cache=True, parallel=True, nogil=True)
+def _counting_order(group_of, slot_of_group, pieces):
     """Points sorted by the slot of their group, stably, by counting: the order, the slots'
-    starts into it, and every point's slot."""
+    starts into it, and every point's slot. Long inputs count piece by piece in parallel,
+    each piece's points of a slot placed after those of the pieces before it."""
     n, n_slots = group_of.shape[0], slot_of_group.shape[0]
+    size = (n + pieces - 1) // pieces
     point_slot = np.empty(n, dtype=np.int64)
-    starts = np.zeros(n_slots + 1, dtype=np.int64)
-    for i in range(n):
-        s = slot_of_group[group_of[i]]
-        point_slot[i] = s
-        starts[s + 1] += 1
+    fill = np.zeros((pieces, n_slots), dtype=np.int64)
+    for p in prange(pieces):
+        for i in range(p * size, min(n, (p + 1) * size)):
+            s = slot_of_group[group_of[i]]
+            point_slot[i] = s
+            fill[p, s] += 1
+    starts = np.empty(n_slots + 1, dtype=np.int64)
+    total = 0
     for s in range(n_slots):
-        starts[s + 1] += starts[s]
-    fill = starts[:-1].copy()
+        starts[s] = total
+        for p in range(pieces):
+            count = fill[p, s]
+            fill[p, s] = total
+            total += count
+    starts[n_slots] = total
     order = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        s = point_slot[i]
-        order[fill[s]] = i
-        fill[s] += 1
+    for p in prange(pieces):
+        at = fill[p]
+        for i in range(p * size, min(n, (p + 1) * size)):
+            s = point_slot[i]
+            order[at[s]] = i
+            at[s] += 1
     return order, starts, point_slot
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _voxel_coords(units, cell):
-    # the floor of an exact integer over an exact integer edge is exact in float64 (the
-    # quotient is within 2**-52 of itself, an edge below 2**20 keeps a non-integer one more
-    # than 2**-20 from the next integer); a column's z is voxel 0
-    n = units.shape[0]
-    out = np.empty((n, 3), dtype=np.int64)
-    flat = cell[2] >= 1e6
-    for i in prange(n):
-        out[i, 0] = np.int64(np.floor(units[i, 0] / cell[0]))
-        out[i, 1] = np.int64(np.floor(units[i, 1] / cell[1]))
-        out[i, 2] = 0 if flat else np.int64(np.floor(units[i, 2] / cell[2]))
+def _composed(parent, group_of):
+    # parent[group_of], in parallel (fancy indexing is serial)
+    out = np.empty(group_of.shape[0], dtype=np.int64)
+    for i in prange(group_of.shape[0]):
+        out[i] = parent[group_of[i]]
     return out
 
 
-@njit(cache=True, nogil=True)
-def _coords_range(coords):
-    # per-axis minima and maxima in one pass: numpy's min(axis=0) of an n x 3 array walks it by column
-    lo = coords[0].copy()
-    hi = coords[0].copy()
-    for i in range(coords.shape[0]):
-        for a in range(3):
-            lo[a] = min(lo[a], coords[i, a])
-            hi[a] = max(hi[a], coords[i, a])
-    return lo, hi
+@njit(cache=True, parallel=True, nogil=True)
+def _voxel_coords(units, cell, pieces):
+    # the floor of an exact integer over an exact integer edge is exact in float64 (the
+    # quotient is within 2**-52 of itself, an edge below 2**20 keeps a non-integer one more
+    # than 2**-20 from the next integer); a column's z is voxel 0. With the per-axis minima
+    # and maxima of the voxel coordinates (zeros for no points), piece by piece in the same pass
+    n = units.shape[0]
+    out = np.empty((n, 3), dtype=np.int64)
+    flat = cell[2] >= 1e6
+    size = (n + pieces - 1) // pieces
+    lows = np.zeros((pieces, 3), dtype=np.int64)
+    highs = np.zeros((pieces, 3), dtype=np.int64)
+    for p in prange(pieces):
+        a, b = p * size, min(n, (p + 1) * size)
+        if a >= b:
+            continue
+        lo = np.full(3, np.iinfo(np.int64).max)
+        hi = np.full(3, np.iinfo(np.int64).min)
+        for i in range(a, b):
+            for axis in range(3):
+                c = 0 if flat and axis == 2 else np.int64(np.floor(units[i, axis] / cell[axis]))
+                out[i, axis] = c
+                lo[axis] = min(lo[axis], c)
+                hi[axis] = max(hi[axis], c)
+        lows[p] = lo
+        highs[p] = hi
+    lo, hi = lows[0].copy(), highs[0].copy()
+    for p in range(1, pieces):
+        if p * size < n:
+            for axis in range(3):
+                lo[axis] = min(lo[axis], lows[p, axis])
+                hi[axis] = max(hi[axis], highs[p, axis])
+    return out, lo, hi
 
 
 def _edges(cell) -> tuple[np.ndarray, np.ndarray]:
@@ -315,11 +401,10 @@ def _edges(cell) -> tuple[np.ndarray, np.ndarray]:
     return cell, units
 
 
-def _check_range(coords, base):
-    if len(coords):
-        lo, hi = _coords_range(coords)
-        if (lo - base).min() < -_OFFSET or (hi - base).max() >= _OFFSET:
-            raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
+def _check_range(lo, hi, base):
+    # lo, hi: the voxel coordinates' per-axis minima and maxima
+    if (lo - base).min() < -_OFFSET or (hi - base).max() >= _OFFSET:
+        raise ValueError("cloud too large for its voxel edge (over 2**20 voxels along an axis)")
 
 
 def grid_of_units(units: np.ndarray, cell, base: np.ndarray | None = None) -> VoxelGrid:
@@ -329,20 +414,19 @@ def grid_of_units(units: np.ndarray, cell, base: np.ndarray | None = None) -> Vo
     if units.ndim != 2 or units.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {units.shape}")
     cell, edge = _edges(cell)
-    coords = _voxel_coords(units, edge)
-    if base is None:
-        base = _coords_range(coords)[0] if len(coords) else np.zeros(3, np.int64)
-    base = np.asarray(base, dtype=np.int64)
-    _check_range(coords, base)
+    coords, lo, hi = _voxel_coords(units, edge, _n_pieces(len(units)))
+    base = lo if base is None else np.asarray(base, dtype=np.int64)
+    if len(coords):
+        _check_range(lo, hi, base)
     packed = _packed_keys_from(coords, base)
-    first_seen, group_of = _group_keys(packed, _table_size(len(packed)))
+    first_seen, group_of = _group_keys(packed, _n_pieces(len(packed)))
     # sorting the distinct keys, then placing the points by counting, is a stable argsort
     # of the points' keys at a fraction of its cost: a voxel holds several points
     by_key = np.argsort(first_seen)
     keys = first_seen[by_key]
     rank = np.empty(len(keys), dtype=np.int64)
     rank[by_key] = np.arange(len(keys))
-    order, starts, point_voxel = _counting_order(group_of, rank)
+    order, starts, point_voxel = _counting_order(group_of, rank, _n_pieces(len(group_of)))
     return VoxelGrid(base * np.where(cell >= FLAT_EDGE, 0.0, cell), cell, keys, starts, order, point_voxel, base)
 
 
@@ -407,7 +491,7 @@ def column_runs(query_keys, keys, starts, reach):
 def _voxel_neighbours(sorted_keys, slot_of_sorted, runs, n_slots, flat):
     # column c of ``runs`` is offset (dx, dy) = divmod(c, 3) - 1: its keys in z - 1 .. z + 1
     mask21 = (1 << 21) - 1
-    out = np.full((n_slots, 9 if flat else 27), -1, dtype=np.int64)
+    out = np.full((n_slots, 9 if flat else 27), -1, dtype=np.int32)  # half the bytes of int64 to write and read
     for v in prange(sorted_keys.shape[0]):
         row, z = slot_of_sorted[v], sorted_keys[v] & mask21
         for c in range(9):
@@ -418,7 +502,7 @@ def _voxel_neighbours(sorted_keys, slot_of_sorted, runs, n_slots, flat):
 
 
 def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
-    """For every voxel, the slots of the voxels of its 3x3x3 block (-1 where empty).
+    """For every voxel, the slots of the voxels of its 3x3x3 block (-1 where empty), int32.
 
     Column j is the offset (dx, dy, dz) with j = 9 (dx + 1) + 3 (dy + 1) + (dz + 1), so
     ``[:, 0::3]`` is the layer below, ``[:, 1::3]`` the voxel's own layer, ``[:, 2::3]`` the
@@ -582,24 +666,50 @@ def ladder_of_units(units: np.ndarray, base: float, levels, *, flat: bool = Fals
         raise ValueError(f"voxel edge must be positive, got {base}")
     if cell_units(base) is None:
         raise ValueError(f"a ladder's voxel edge must be a whole number of lattice quanta, got {base!r} m")
-    wanted = set(levels)
-    top = max(wanted)
+    top = max(levels)
     cell, edge = _edges((base, base, 1e9 if flat else base))
-    coords = _voxel_coords(units, edge)  # flat: z is 0 everywhere
+    coords, lo, hi = _voxel_coords(units, edge, _n_pieces(len(units)))  # flat: z is 0 everywhere
     # voxel (0, 0, 0) at a multiple of the coarsest edge: halving the indices (>> 1, a floor
     # also below zero) then gives each level's own lattice voxels
-    origin = (_coords_range(coords)[0] >> top) << top
-    _check_range(coords, origin)
-    grids = {}
+    origin = (lo >> top) << top
+    _check_range(lo, hi, origin)
     # the finest voxels, and the voxel of each point
-    keys, group_of = _group_keys(_packed_keys_from(coords, origin), _table_size(len(coords)))
+    keys, group_of = _group_keys(_packed_keys_from(coords, origin), _n_pieces(len(coords)))
+    return _ladder_above(keys, group_of, origin, cell, levels, flat)
+
+
+def column_ladder_of_grid(grid: VoxelGrid, levels) -> dict[int, VoxelGrid]:
+    """:func:`ladder_of_units` of x-y columns (``flat``) whose base edge is ``grid``'s, a grid
+    of cubes: its columns group the grid's voxels by x-y, so only its voxels are grouped, not
+    the points (the same grids, slots in the same order: a column's first point is the first
+    point of the first of its voxels)."""
+    if grid.cell[2] >= FLAT_EDGE:
+        raise ValueError("the grid is of columns already")
+    top = max(levels)
+    coords = _unpacked(grid.keys)
+    coords += grid.base
+    coords[:, 2] = 0
+    lo, hi = (coords.min(axis=0), coords.max(axis=0)) if len(coords) else (np.zeros(3, np.int64),) * 2
+    origin = (lo >> top) << top
+    _check_range(lo, hi, origin)
+    keys, parent = _group_keys(_packed_keys_from(coords, origin), _n_pieces(len(coords)))
+    cell = np.array([grid.cell[0], grid.cell[1], 1e9])
+    return _ladder_above(keys, _composed(parent, grid.point_voxel), origin, cell, levels, True)
+
+
+def _ladder_above(keys, group_of, origin, cell, levels, flat):
+    # the grids of the levels wanted, from the finest voxels' keys (packed from ``origin``, a
+    # multiple of the coarsest edge) and every point's voxel among them
+    wanted = set(levels)
+    top = max(wanted)
+    grids = {}
     for k in range(top + 1):
         if k:  # the voxels of edge base * 2**k group those of the level below
-            keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _table_size(len(keys)))
-            group_of = parent[group_of]
+            keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _n_pieces(len(keys)))
+            group_of = _composed(parent, group_of)
         if k in wanted:
             identity = np.arange(len(keys))
-            order, starts, point_voxel = _counting_order(group_of, identity)
+            order, starts, point_voxel = _counting_order(group_of, identity, _n_pieces(len(group_of)))
             scale = np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
             level_base = origin >> k
             grids[k] = VoxelGrid(level_base * np.where(flat, [1, 1, 0], 1) * cell * scale, cell * scale, keys, starts, order, point_voxel, level_base)
@@ -708,9 +818,17 @@ class GridCache:
     def prepare(self, cells, *, flat: bool = False) -> None:
         """Build the grids of ``cells`` that are missing, one grouping for a doubling ladder."""
         missing = sorted({c for c in map(float, cells) if self._key(c, flat) not in self._grids})
-        if missing:
-            for cell, grid in zip(missing, grids_of_units(self.units, missing, flat=flat), strict=True):
-                self._grids[self._key(cell, flat)] = grid
+        if not missing:
+            return
+        ladder = ladder_levels(missing) if flat and len(self.units) else None
+        cubes = self._grids.get(self._key(ladder[0], False)) if ladder else None
+        if cubes is not None:  # columns over the cubes of their base edge: voxels grouped, not points
+            by_level = column_ladder_of_grid(cubes, ladder[1])
+            made = [by_level[k] for k in ladder[1]]
+        else:
+            made = grids_of_units(self.units, missing, flat=flat)
+        for cell, grid in zip(missing, made, strict=True):
+            self._grids[self._key(cell, flat)] = grid
 
     def grids(self, cells, *, flat: bool = False) -> list[VoxelGrid]:
         """The grid of every edge of ``cells`` (x-y columns when ``flat``)."""

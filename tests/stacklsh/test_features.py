@@ -141,6 +141,48 @@ def test_a_grid_ladder_groups_points_as_one_grid_per_edge(flat):
                               block_sums(alone, ones)[alone.point_voxel])
 
 
+@pytest.mark.parametrize("pieces", [1, 2, 3])
+def test_grouping_and_counting_in_pieces_give_what_one_pass_gives(pieces):
+    # long inputs are grouped and counted piece by piece in parallel: the same distinct keys
+    # in order of first appearance, groups, stable order and voxel ranges as numpy's
+    from stacklsh.grid import _counting_order, _group_keys, _voxel_coords
+
+    rng = np.random.default_rng(pieces)
+    for n in (0, 1, 7, 40_000):
+        keys = rng.integers(0, max(n // 3, 1), n)
+        distinct, group_of = _group_keys(keys, min(pieces, max(n, 1)))
+        values, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        by_first = np.argsort(first)
+        rank = np.empty_like(by_first)
+        rank[by_first] = np.arange(len(by_first))
+        assert np.array_equal(distinct, values[by_first])
+        assert np.array_equal(group_of, rank[inverse.ravel()])
+        slots = rng.permutation(len(distinct))
+        order, starts, point_slot = _counting_order(group_of, slots, pieces)
+        assert np.array_equal(order, np.argsort(slots[group_of], kind="stable"))
+        assert np.array_equal(point_slot, slots[group_of])
+        assert np.array_equal(starts, np.r_[0, np.cumsum(np.bincount(slots[group_of], minlength=len(distinct)))])
+        units = rng.integers(-10**6, 10**6, (n, 3)).astype(float)
+        for edge in ([7.0, 9.0, 11.0], [7.0, 9.0, 1e9]):
+            coords, lo, hi = _voxel_coords(units, np.array(edge), pieces)
+            want = np.floor(units / edge).astype(np.int64)
+            want[:, 2] *= edge[2] < 1e6  # columns: z voxel 0
+            assert np.array_equal(coords, want)
+            assert np.array_equal(lo, want.min(axis=0) if n else np.zeros(3)) and np.array_equal(hi, want.max(axis=0) if n else np.zeros(3))
+
+
+def test_columns_from_the_cubes_of_their_edge_are_the_columns_of_the_points():
+    # the cache groups a column ladder from the cube grid of its base edge when it has it
+    from stacklsh.grid import GridCache, grids_of_units
+
+    cache = GridCache.centred(street_scene(40_000, seed=3)[0], 8.0)
+    cache.prepare([1 / 6, 1 / 3, 2 / 3])
+    edges = [1 / 3, 2 / 3, 4 / 3]
+    for from_cubes, alone in zip(cache.grids(edges, flat=True), grids_of_units(cache.units, edges, flat=True), strict=True):
+        for field, value in from_cubes._asdict().items():
+            assert np.array_equal(value, getattr(alone, field)), field
+
+
 @pytest.mark.parametrize("cell", [0.1, 0.5, (0.5, 0.5, 1e9)])
 def test_a_grid_sorts_points_by_voxel_key_as_a_stable_argsort(cell):
     # the grid groups by hashing and places by counting: the same order, keys and slots as
