@@ -4,7 +4,7 @@ the array's size), and the dot products of one row with the rows of a small matr
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from stacklsh.jit import njit, prange
 
 
 @njit(cache=True, parallel=True, nogil=True)

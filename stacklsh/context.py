@@ -21,7 +21,7 @@ lost), shares apart for the layer below and the layer above (-0.04), log counts 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import gather_rows
 from stacklsh.grid import GridCache, lattice_unit

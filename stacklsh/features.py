@@ -63,7 +63,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
+from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import gather_rows
 from stacklsh.grid import (

@@ -33,7 +33,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import get_num_threads, njit, prange
+from stacklsh.jit import get_num_threads, njit, prange
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 

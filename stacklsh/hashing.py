@@ -12,7 +12,7 @@ from itertools import combinations
 from math import comb
 
 import numpy as np
-from numba import njit, prange
+from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import dot_four, dot_one
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from stacklsh.jit import njit
 
 _THIRD_TURN = 2.0 * math.pi / 3.0
 

@@ -16,7 +16,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from numba import njit, prange
+from stacklsh.jit import njit, prange
 
 from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass

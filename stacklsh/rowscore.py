@@ -7,7 +7,7 @@ whichever path computed it.
 
 from __future__ import annotations
 
-from numba import njit
+from stacklsh.jit import njit
 
 from stacklsh.arrays import dots_into
 from stacklsh.hashing import row_code

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import dots_into
 

@@ -213,9 +213,10 @@ def test_a_model_loaded_to_label_is_the_same_model_without_scikit_learn(fitted, 
     script = (
         "import sys; import numpy as np; from stacklsh.snapshot import load_model; from stacklsh.synthetic import street_scene; "
         f"m = load_model({str(path)!r}, estimator=False); m.predict(street_scene(3000, seed=3)[0]); "
-        "print(sorted(n for n in sys.modules if n.split('.')[0] == 'sklearn'))"
+        "print(sorted(n for n in sys.modules if n.split('.')[0] == 'sklearn' or n.startswith('scipy.linalg')))"
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=True)
-    assert done.stdout.strip() == "[]", f"labelling imported scikit-learn: {done.stdout.strip()}"
+    # nor scipy.linalg, which numba's start imports to probe for BLAS (stacklsh.jit)
+    assert done.stdout.strip() == "[]", f"labelling imported scikit-learn or scipy.linalg: {done.stdout.strip()}"
     with pytest.raises(AttributeError, match="not fitted"):
         StackedLSH().predict(TEST[0])
