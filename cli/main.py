@@ -242,7 +242,7 @@ def cmd_hasher(args) -> int:
 def cmd_gateway(args) -> int:
     from service.gateway import serve
     from service.settings import GatewaySettings
-    from worker.runtime import setup_logging, share_cores
+    from worker.runtime import reuse_freed_memory, setup_logging, share_cores
 
     given = {}
     if args.http:
@@ -255,7 +255,11 @@ def cmd_gateway(args) -> int:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
-    share_cores()  # not reuse_freed_memory: each labelling thread's arena would keep its peak, and the gateway's memory is bounded
+    share_cores()
+    # its labelling threads' arenas keep a cloud's working set (a 100k scan: 4,800 page faults
+    # and 27 ms of system time a request without, 960 and 8 ms with); after a cloud over a
+    # tile, return_freed_memory gives it back
+    reuse_freed_memory()
     serve(settings)
     return 0
 

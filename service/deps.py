@@ -6,6 +6,7 @@ import hmac
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -81,13 +82,20 @@ class Gateway:
     session: zenoh.Session | None = None  # set by the lifespan
     class_table: dict | None = None  # the table the fleet was started with (settings.classes), until its encoding says
     budget: PointBudget = field(init=False)
-    labelling: threading.Semaphore = field(init=False)  # a slot for each cloud or tile being labelled
+    labelling: ThreadPoolExecutor = field(init=False)  # a thread for each cloud or tile being labelled at once
     _extents: dict = field(default_factory=dict, init=False)  # encoding id -> its max extent
     stopping: threading.Event = field(default_factory=threading.Event, init=False)  # set as the server shuts down: streams end
 
     def __post_init__(self):
         self.budget = PointBudget(self.settings.max_points_in_flight, self.metrics)
-        self.labelling = threading.Semaphore(self.settings.labelling_slots)
+        # labelling on threads of its own: their OpenMP teams stay warm from one cloud to the
+        # next, and their malloc arenas are the only ones that keep a cloud's working set
+        # (reuse_freed_memory; return_freed_memory gives a big one's back)
+        self.labelling = ThreadPoolExecutor(self.settings.labelling_slots, thread_name_prefix="labelling")
+
+    def label(self, work):
+        """``work()`` on a labelling thread, once one is free (jobs wait in order); its result."""
+        return self.labelling.submit(work).result()
 
     def classes(self) -> dict:
         """The class table labels index into (:func:`class_table` of the fleet's encoding)."""

@@ -41,8 +41,8 @@ class GatewaySettings(BaseSettings):
     #: clouds with more points are labelled in tiles of about this many points (and a halo of
     #: the model's reach; same labels as whole): a labelling's working set is about 1 kB a point of a tile
     tile_points: int = Field(default=250_000, gt=0)
-    #: clouds (or tiles) labelled at once; the rest wait their turn. The model already runs on
-    #: every core, so more only adds a working set of memory each
+    #: clouds (or tiles) labelled at once, each on a labelling thread; the rest wait their turn.
+    #: The model already runs on every core, so more only adds a working set of memory each
     labelling_slots: int = Field(default=1, gt=0)
     #: a connection whose request headers are not all in within this many seconds of its first byte is closed
     header_timeout_s: float = Field(default=10.0, gt=0)

@@ -17,7 +17,6 @@ lies in a file.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,22 +236,24 @@ def tile_rows(plan: TilePlan, points: np.ndarray) -> Iterator[tuple[int, np.ndar
         yield t, rows[bounds[t] : bounds[t + 1]]
 
 
-def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict | None = None, each_tile=None) -> np.ndarray:
+def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict | None = None, run=None) -> np.ndarray:
     """``model.decision_function(points)`` computed tile by tile with a halo of the model's
     reach (float32 (n, n_classes)): every point gets the scores the whole cloud gives it,
     and memory holds one tile's working set at a time. ``timings`` adds up the stages of
-    every tile; ``each_tile``, a context manager (e.g. a semaphore), is held while a tile is
-    labelled, and while the tiles are planned (which takes as much memory as a tile)."""
-    guard = each_tile if each_tile is not None else nullcontext()
-    with guard:
+    every tile; ``run(work)``, which calls ``work()`` and returns what it returns (by default
+    here), does the labelling of each tile and the tile plan (which takes as much memory as a
+    tile): the gateway runs them on its labelling threads, one job a tile."""
+    run = run if run is not None else (lambda work: work())
+    def planned():
         plan = plan_points(points, tile_points=tile_points, halo=model.reach)
-        tiles = list(tile_rows(plan, points))
+        return plan, list(tile_rows(plan, points))
+
+    plan, tiles = run(planned)
     scores = None
     for t, rows in tiles:
         xyz = points[rows]
         stages = {}
-        with guard:
-            got = model.decision_function(xyz, timings=stages)
+        got = run(lambda xyz=xyz, stages=stages: model.decision_function(xyz, timings=stages))
         core = plan.core_tile(xyz) == t
         if scores is None:
             scores = np.empty((len(points), got.shape[1]), np.float32)

@@ -26,14 +26,13 @@ def respond(request: Request, doc: dict, arrays: dict) -> Response:
     return JSONResponse({**doc, **{k: v.tolist() for k, v in arrays.items()}})
 
 
-def _label(model, points, tile_points: int, slot, timings: dict):
-    """The scores of every point, holding a labelling slot for the cloud, or for each tile of
-    one over ``tile_points`` (the same scores, in the working set of one tile; a small cloud
-    waits one tile at most behind a big one)."""
+def _label(model, points, tile_points: int, label, timings: dict):
+    """The scores of every point, labelled by ``label`` (the gateway's labelling threads) as one
+    job for the cloud, or one for each tile of a cloud over ``tile_points`` (the same scores, in
+    the working set of one tile; a small cloud waits one tile at most behind a big one)."""
     if len(points) > tile_points:
-        return tiled_scores(model, points, tile_points=tile_points, timings=timings, each_tile=slot)
-    with slot:
-        return model.decision_function(points, timings=timings)
+        return tiled_scores(model, points, tile_points=tile_points, timings=timings, run=label)
+    return label(lambda: model.decision_function(points, timings=timings))
 
 
 @router.post(
@@ -66,7 +65,7 @@ async def classify(
     proba = proba and body.file is None
     points, tile_points = body.cloud.points, gateway.settings.tile_points
     try:
-        scores = await run_in_threadpool(_label, live.model, points, tile_points, gateway.labelling, timings)
+        scores = await run_in_threadpool(_label, live.model, points, tile_points, gateway.label, timings)
     except ValueError as exc:  # a cloud the model cannot take, e.g. one too wide for its voxel grid (as on the bus)
         raise refuse(gateway.stats, "http_classify", MessageError("bad_cloud", f"cannot label this cloud: {exc}")) from None
     if proba:

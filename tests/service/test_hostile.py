@@ -103,6 +103,43 @@ def test_a_big_cloud_is_labelled_in_tiles_as_the_whole_cloud_is(client, street_m
     assert np.allclose(r.json()["proba"], street_model.proba_from_scores(whole), atol=1e-3)
 
 
+def test_a_small_cloud_is_labelled_between_the_tiles_of_a_big_one(client, monkeypatch):
+    # a big cloud's plan and each of its tiles are jobs of the labelling thread, so a small
+    # cloud posted meanwhile is labelled before the big one's next tile, not after its last
+    gateway, real = client.app.state.gateway, client.app.state.gateway.label
+    done, big, small_queued = [], [], threading.Event()
+
+    def label(work):
+        me = threading.get_ident()  # the thread handling one request
+        if not big:
+            big.append(me)
+        if me != big[0]:
+            small_queued.set()
+        elif done.count(me) == 2:  # the plan and one tile done: the next waits for the small cloud
+            assert small_queued.wait(30)
+        out = real(work)
+        done.append(me)
+        return out
+
+    monkeypatch.setattr(gateway, "label", label)
+    points, _ = street_scene(4000, seed=9, length=120.0)  # tile_points=800: several tiles
+    answers = {}
+
+    def post(name, pts):
+        answers[name] = client.post("/v1/classify", content=encode_cloud(name, 1, pts), headers={"Content-Type": MSGPACK})
+
+    worker = threading.Thread(target=post, args=("big", points))
+    worker.start()
+    deadline = time.monotonic() + 30
+    while len(done) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    post("small", points[:300])
+    worker.join(60)
+    assert answers["big"].status_code == answers["small"].status_code == 200
+    small = next(i for i, ident in enumerate(done) if ident != big[0])
+    assert 2 <= small < len(done) - 1 and done.count(big[0]) >= 4  # the plan, two tiles or more
+
+
 def _partial_request(base: str, path: str, body_bytes: int, sent: int) -> socket.socket:
     """A request whose headers are complete and whose body stops after ``sent`` of ``body_bytes`` bytes."""
     host, port = base.removeprefix("http://").split(":")
