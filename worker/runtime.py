@@ -14,21 +14,12 @@ from contextlib import contextmanager
 log = logging.getLogger(__name__)
 
 
-#: Busy-wait spins of an OpenMP thread between two parallel kernels before it sleeps: about
-#: 0.3 ms here. One inference runs some 80 kernels back to back; a thread that sleeps at once
-#: is woken for each (100k points: 92 against 78 ms), one that spins glibc's default 300,000
-#: burns 5 ms of CPU after the last (docs/BENCHMARKS.md).
-KERNEL_SPIN_COUNT = 10_000
-
-
 def share_cores() -> None:
     """Fit this process to cores that the fleet's other processes share: the compiled kernels'
-    idle threads wait :data:`KERNEL_SPIN_COUNT` spins for the next kernel, then sleep
-    (``OMP_WAIT_POLICY=PASSIVE`` and ``GOMP_SPINCOUNT``, each unless set), and BLAS runs in the
-    calling thread (its products here are small; an idle pool spins, and on two cores took a
-    third of the hasher's CPU). Call it before the first parallel kernel runs."""
+    idle threads sleep rather than spin (``OMP_WAIT_POLICY=PASSIVE`` unless set), and BLAS
+    runs in the calling thread (its products here are small; an idle pool spins, and on two
+    cores took a third of the hasher's CPU). Call it before the first parallel kernel runs."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    os.environ.setdefault("GOMP_SPINCOUNT", str(KERNEL_SPIN_COUNT))  # libgomp's; it overrides the policy's spin count
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # a BLAS loaded later (scipy's) reads it
     import numpy  # noqa: F401 - its BLAS, loaded now, is the one limited below
     from threadpoolctl import threadpool_limits

@@ -16,39 +16,12 @@ def test_share_cores_sleeps_idle_kernel_threads_and_keeps_blas_in_the_caller():
         "from worker.runtime import share_cores\n"
         "share_cores()\n"
         "blas = [p['num_threads'] for p in threadpool_info() if p['user_api'] == 'blas']\n"
-        "print(os.environ['OMP_WAIT_POLICY'], os.environ['GOMP_SPINCOUNT'], blas)\n"
+        "print(os.environ['OMP_WAIT_POLICY'], blas)\n"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.split(maxsplit=2)
-    assert out[:2] == ["PASSIVE", "10000"]
-    assert out[2].strip().startswith("[") and set(eval(out[2])) == {1}  # noqa: S307 - our own probe's list
-
-
-def test_idle_kernel_threads_spin_briefly_then_sleep():
-    # after a parallel kernel its idle OpenMP thread spins KERNEL_SPIN_COUNT times, then sleeps:
-    # CPU time per kernel, 10 ms apart, well under libgomp's default spin (about 5 ms here)
-    probe = (
-        "import time, numpy as np\n"
-        "from worker.runtime import share_cores\n"
-        "share_cores()\n"
-        "from numba import njit, prange, set_num_threads\n"
-        "@njit(parallel=True)\n"
-        "def fill(a):\n"
-        "    for i in prange(a.shape[0]):\n"
-        "        a[i] = i\n"
-        "a = np.empty(1000)\n"
-        "set_num_threads(2)\n"
-        "fill(a)\n"
-        "cpu = time.process_time()\n"
-        "for _ in range(50):\n"
-        "    fill(a)\n"
-        "    time.sleep(0.01)\n"
-        "print((time.process_time() - cpu) / 50)\n"
-    )
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
-    env["NUMBA_NUM_THREADS"] = "2"
-    seconds = float(subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout)
-    assert seconds < 2e-3
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.split(maxsplit=1)
+    assert out[0] == "PASSIVE"
+    assert out[1].strip().startswith("[") and set(eval(out[1])) == {1}  # noqa: S307 - our own probe's list
 
 
 def test_share_cores_keeps_a_wait_policy_the_operator_chose():
