@@ -88,9 +88,9 @@ class Gateway:
 
     def __post_init__(self):
         self.budget = PointBudget(self.settings.max_points_in_flight, self.metrics)
-        # labelling on threads of its own: their OpenMP teams stay warm from one cloud to the
-        # next, and their malloc arenas are the only ones that keep a cloud's working set
-        # (reuse_freed_memory; return_freed_memory gives a big one's back)
+        # labelling on threads of its own: their malloc arenas are the only ones that keep a
+        # cloud's working set (reuse_freed_memory; return_freed_memory gives a big one's back),
+        # and the same OpenMP teams serve every cloud
         self.labelling = ThreadPoolExecutor(self.settings.labelling_slots, thread_name_prefix="labelling")
 
     def label(self, work):
