@@ -243,25 +243,33 @@ def _n_pieces(n: int) -> int:
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _group_of_key(table_keys, table_slots, k, n_groups):
+    # the group of key k in an open-addressing table (width a power of two), new group
+    # n_groups where the table does not hold k yet
+    mask = table_keys.shape[0] - 1
+    h = _hash(k, mask)
+    while table_keys[h] != -1 and table_keys[h] != k:
+        h = (h + 1) & mask
+    if table_keys[h] == -1:
+        table_keys[h] = k
+        table_slots[h] = n_groups
+    return table_slots[h]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _group_range(keys, a, b, table_keys, table_slots, distinct, first, group_of):
     # groups keys[a:b] into the hash table: new keys go to distinct[first + j] in order of
     # first appearance, each entry's group (numbered from 0) to group_of[i]; no probe where an
     # entry repeats the one before, as the points of a voxel do in a locality-ordered cloud
-    mask = table_keys.shape[0] - 1
     n_groups = 0
     last_key, last_group = -1, -1
     for i in range(a, b):
         k = keys[i]
         if k != last_key:
-            h = _hash(k, mask)
-            while table_keys[h] != -1 and table_keys[h] != k:
-                h = (h + 1) & mask
-            if table_keys[h] == -1:
-                table_keys[h] = k
-                table_slots[h] = n_groups
+            last_key, last_group = k, _group_of_key(table_keys, table_slots, k, n_groups)
+            if last_group == n_groups:
                 distinct[first + n_groups] = k
                 n_groups += 1
-            last_key, last_group = k, table_slots[h]
         group_of[i] = last_group
     return n_groups
 
@@ -293,21 +301,15 @@ def _group_keys(keys, pieces):
     table_keys = np.full(table_size, -1, dtype=np.int64)
     table_slots = np.empty(table_size, dtype=np.int64)
     to_whole = np.empty(n, dtype=np.int64)
-    mask = table_size - 1
     n_groups = 0
     for p in range(pieces):
         a = p * size
         for j in range(local_counts[p]):
             k = local_keys[a + j]
-            h = _hash(k, mask)
-            while table_keys[h] != -1 and table_keys[h] != k:
-                h = (h + 1) & mask
-            if table_keys[h] == -1:
-                table_keys[h] = k
-                table_slots[h] = n_groups
+            to_whole[a + j] = _group_of_key(table_keys, table_slots, k, n_groups)
+            if to_whole[a + j] == n_groups:
                 distinct[n_groups] = k
                 n_groups += 1
-            to_whole[a + j] = table_slots[h]
     for p in prange(pieces):
         a, b = p * size, min(n, (p + 1) * size)
         for i in range(a, b):
