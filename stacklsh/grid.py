@@ -351,15 +351,6 @@ def _counting_order(group_of, slot_of_group, pieces):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _composed(parent, group_of):
-    # parent[group_of], in parallel (fancy indexing is serial)
-    out = np.empty(group_of.shape[0], dtype=np.int64)
-    for i in prange(group_of.shape[0]):
-        out[i] = parent[group_of[i]]
-    return out
-
-
-@njit(cache=True, parallel=True, nogil=True)
 def _voxel_coords(units, cell, pieces):
     # the floor of an exact integer over an exact integer edge is exact in float64 (the
     # quotient is within 2**-52 of itself, an edge below 2**20 keeps a non-integer one more
@@ -696,7 +687,7 @@ def column_ladder_of_grid(grid: VoxelGrid, levels) -> dict[int, VoxelGrid]:
     _check_range(lo, hi, origin)
     keys, parent = _group_keys(_packed_keys_from(coords, origin), _n_pieces(len(coords)))
     cell = np.array([grid.cell[0], grid.cell[1], 1e9])
-    return _ladder_above(keys, _composed(parent, grid.point_voxel), origin, cell, levels, True)
+    return _ladder_above(keys, parent[grid.point_voxel], origin, cell, levels, True)
 
 
 def _ladder_above(keys, group_of, origin, cell, levels, flat):
@@ -708,7 +699,7 @@ def _ladder_above(keys, group_of, origin, cell, levels, flat):
     for k in range(top + 1):
         if k:  # the voxels of edge base * 2**k group those of the level below
             keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _n_pieces(len(keys)))
-            group_of = _composed(parent, group_of)
+            group_of = parent[group_of]
         if k in wanted:
             identity = np.arange(len(keys))
             order, starts, point_voxel = _counting_order(group_of, identity, _n_pieces(len(group_of)))
