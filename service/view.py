@@ -116,6 +116,11 @@ class Viewer:
     def watching(self) -> bool:
         return time.monotonic() - self._watched < WATCHING_S
 
+    def pending(self, sensor: str) -> int:
+        """Scans of ``sensor`` kept, waiting for their labels."""
+        with self._lock:
+            return len(self._waiting.get(sensor, ()))
+
     def subscribe(self, session) -> list:
         """Subscribe to the scans and their labels; the handles to undeclare."""
         return [session.declare_subscriber(self.keys.scan("**"), self._on_scan),

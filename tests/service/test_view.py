@@ -51,6 +51,13 @@ def _wait(predicate, what: str, timeout: float = 5.0):
     return value
 
 
+def _seen(client, sensor):
+    """Wait until the gateway holds a scan of ``sensor`` for its labels (not a fixed sleep: the
+    scan's decoding may lag on a busy machine, and labels of a scan not seen are dropped)."""
+    viewer = client.app.state.gateway.viewer
+    _wait(lambda: viewer.pending(sensor), f"the scan of {sensor} is not held for its labels")
+
+
 def _sensor(client, name):
     return next((s for s in client.get("/v1/view").json()["sensors"] if s["sensor"] == name), None)
 
@@ -71,7 +78,7 @@ def test_a_labelled_scan_is_shown_whole_or_thinned_and_counted_from_its_labels(b
         time.sleep(0.3)  # the gateway's subscriptions reach the router
         assert client.get("/v1/view").json()["sensors"] == []
         _put(bus_session, KEYS.scan("van/front"), encode_cloud("f", 7, points))
-        time.sleep(0.1)
+        _seen(client, "van/front")
         _put(bus_session, KEYS.labels("van/front"), encode_labels("f", 7, truth, 5, 42.0))
         entry = _wait(lambda: _sensor(client, "van/front"), "the labelled scan is not shown")
         assert entry["points"] == 5000 and entry["shown"] == 1000 and entry["source"] == "bus"
@@ -101,16 +108,15 @@ def test_only_a_labelled_answer_to_a_scan_seen_is_shown_and_bad_labels_are_count
         client.get("/v1/view")  # someone watches
         _put(bus_session, KEYS.labels("ghost"), encode_labels("g", 1, truth, 1, 1.0))  # no scan seen
         _put(bus_session, KEYS.scan("s"), encode_cloud("s", 1, points))
-        time.sleep(0.1)
+        _seen(client, "s")
         _put(bus_session, KEYS.labels("s"), encode_labels("s", 1, np.full(500, 255), 0, 1.0, status="no_model"))
         _put(bus_session, KEYS.labels("s"), encode_labels("s", 1, truth[:400], 1, 1.0))  # the wrong length
         _put(bus_session, KEYS.labels("s"), b"\x93not a map")
         _put(bus_session, KEYS.scan("s"), b"\x81\xa3bad\x01")
-        time.sleep(0.5)
+        counted = [f'stacklsh_messages_rejected_total{{key="{key}",reason="{reason}",role="gateway"}} 1.0'
+                   for key, reason in (("view_labels", "shape"), ("view_labels", "schema"), ("view_scan", "unknown_field"))]
+        _wait(lambda: all(line in client.get("/metrics").text for line in counted), "every bad message counted")
         assert client.get("/v1/view").json()["sensors"] == []
-        metrics = client.get("/metrics").text
-        for key, reason in (("view_labels", "shape"), ("view_labels", "schema"), ("view_scan", "unknown_field")):
-            assert f'stacklsh_messages_rejected_total{{key="{key}",reason="{reason}",role="gateway"}} 1.0' in metrics, (key, reason)
         assert client.get("/v1/view/scan", params={"sensor": "ghost"}).status_code == 404
         r = client.get("/v1/view/scan", params={"sensor": ""})
         assert r.status_code == 422 and r.json()["detail"]["reason"] == "invalid_query"
@@ -128,7 +134,7 @@ def test_a_pointcloud2_scan_shows_its_finite_points_and_counts_every_label(bus, 
         time.sleep(0.3)
         client.get("/")  # the page opened
         _put(bus_session, KEYS.scan("lidar"), encode_pointcloud2(ros_header("lidar", 12.5), xyz))
-        time.sleep(0.1)
+        _seen(client, "lidar")
         _put(bus_session, KEYS.labels("lidar"), encode_labels("lidar", 12_500_000_000, labels, 2, 3.0))
         entry = _wait(lambda: _sensor(client, "lidar"), "the PointCloud2 scan is not shown")
         assert entry["points"] == 300 and entry["shown"] == 270 and entry["unlabelled"] == 30
@@ -172,7 +178,10 @@ def test_scans_cost_nothing_while_no_one_watches(bus, bus_session, monkeypatch):
             if sensor == "forgotten":
                 monkeypatch.setattr(service.view, "WATCHING_S", 0.0)
             _put(bus_session, KEYS.scan(sensor), encode_cloud(sensor, seq, points))
-            time.sleep(0.1)
+            if sensor == "watched":
+                _seen(client, sensor)
+            else:
+                time.sleep(0.1)  # a scan not kept leaves nothing to wait for
             _put(bus_session, KEYS.labels(sensor), encode_labels(sensor, seq, truth, 1, 2.0))
             time.sleep(0.3)
         monkeypatch.setattr(service.view, "WATCHING_S", 30.0)
