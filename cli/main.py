@@ -257,7 +257,7 @@ def cmd_gateway(args) -> int:
     setup_logging("gateway", settings.log_level)
     share_cores()
     # its labelling threads' arenas keep a cloud's working set (a 100k scan: 4,800 page faults
-    # and 27 ms of system time a request without, 960 and 8 ms with); after a cloud over a
+    # and 27 ms of system time a request without, none and 7 ms with); after a cloud over a
     # tile, return_freed_memory gives it back
     reuse_freed_memory()
     serve(settings)

@@ -244,6 +244,7 @@ def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict |
     here), does the labelling of each tile and the tile plan (which takes as much memory as a
     tile): the gateway runs them on its labelling threads, one job a tile."""
     run = run if run is not None else (lambda work: work())
+
     def planned():
         plan = plan_points(points, tile_points=tile_points, halo=model.reach)
         return plan, list(tile_rows(plan, points))
