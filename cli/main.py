@@ -6,6 +6,7 @@ Nothing imports this module; it may import any package of the project.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 import time
 from pathlib import Path
@@ -567,5 +568,17 @@ def main(argv=None) -> int:
         return 130
 
 
+def command() -> int:
+    """The ``stacklsh`` process: :func:`main`, then a quick exit."""
+    try:
+        return main()
+    finally:
+        # numba and llvmlite leave a heap of small objects, and the collections the interpreter
+        # runs as it exits walk them all: 0.2 s of a 0.9 s `stacklsh classify` here
+        # (docs/BENCHMARKS.md). Frozen, they are skipped; the process is ending, so nothing they
+        # would free matters, and atexit handlers and files closing run as before.
+        gc.freeze()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command())

@@ -215,3 +215,22 @@ def test_a_bad_class_table_stops_the_fleet_before_it_starts(tmp_path, capsys):
     (tmp_path / "bad.yaml").write_text("classes: [{name: a, reads: [2]}, {name: b, reads: [2]}]")
     assert main(["up", "--classes", str(tmp_path / "bad.yaml"), "--state-dir", str(tmp_path / "state")]) == 2
     assert "bad.yaml: code 2 is read by both 'a' and 'b'" in capsys.readouterr().err
+
+
+def test_the_command_freezes_its_heap_as_it_ends_so_that_exit_does_not_walk_it(tiny_model, monkeypatch, capsys):
+    import gc
+
+    from cli.main import command
+
+    monkeypatch.setattr("sys.argv", ["stacklsh", "info", str(tiny_model[1])])
+    gc.unfreeze()
+    try:
+        assert command() == 0
+        assert gc.get_freeze_count() > 0
+        monkeypatch.setattr("sys.argv", ["stacklsh", "info", "missing.slh"])
+        gc.unfreeze()
+        assert command() == 2  # a failed command ends the same way
+        assert gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()  # this test process goes on collecting
+    assert "classes" in capsys.readouterr().out

@@ -796,7 +796,7 @@ def test_the_dockerfile_builds_a_non_root_stacklsh_image():
             for source in line.split()[1:-1]:
                 assert source == "." or (REPO / source).exists(), f"COPY {source}: no such file"
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
-    assert pyproject["project"]["scripts"]["stacklsh"] == "cli.main:main"
+    assert pyproject["project"]["scripts"]["stacklsh"] == "cli.main:command"
     ignored = {line.strip() for line in (REPO / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")}
     assert {".venv", ".git", "state", "**/*.slh", "deploy"} <= ignored, "deploy/bus holds the passwords and keys: never in the image"
     needed = {"pyproject.toml", "README.md", *pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
