@@ -415,7 +415,7 @@ def grid_of_units(units: np.ndarray, cell, base: np.ndarray | None = None) -> Vo
     first_seen, group_of = _group_keys(packed, _n_pieces(len(packed)))
     # sorting the distinct keys, then placing the points by counting, is a stable argsort
     # of the points' keys at a fraction of its cost: a voxel holds several points
-    by_key = np.argsort(first_seen)
+    by_key = np.argsort(first_seen, kind="stable")
     keys = first_seen[by_key]
     rank = np.empty(len(keys), dtype=np.int64)
     rank[by_key] = np.arange(len(keys))
@@ -502,7 +502,7 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     layer above. Flat (column) grids have 9 columns, one a column offset.
     """
     flat = bool(grid.cell[2] >= 1e6)
-    by_key = np.argsort(grid.keys)  # the identity for build_grid's sorted keys
+    by_key = np.argsort(grid.keys, kind="stable")
     sorted_keys = grid.keys[by_key]
     # the voxels of one x-y column are consecutive among sorted keys: the 9 columns' runs
     # over z - 1 .. z + 1, from the merge the spin images use (no hash probe per neighbour,
