@@ -16,6 +16,7 @@ least disturbed one.
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import os
 import resource
@@ -92,6 +93,11 @@ def command_runs(model_path, clouds: dict, repeat: int) -> dict:
     memory of that run."""
     from stacklsh.io import write_ply
 
+    # an installed stacklsh has its bytecode (pip compiles it as it installs); a checkout run
+    # with PYTHONDONTWRITEBYTECODE set would compile the project's modules at every start
+    root = Path(__file__).resolve().parents[1]
+    for package in ("cli", "stacklsh", "trainer"):
+        compileall.compile_dir(root / package, quiet=1)
     out = {}
     with tempfile.TemporaryDirectory(prefix="stacklsh-bench-") as work:
         for name, points in clouds.items():

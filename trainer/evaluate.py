@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from sklearn.svm import SVC
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.configs import BEST, Config, model_for

@@ -52,7 +52,7 @@ _FORMATS = ".las, .laz, .ply, .pcd, .npy (with X.labels.npy beside X.npy) or .xy
 
 def note(message: str) -> None:
     """A line for the user on stderr, clear of any progress bar."""
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     tqdm.write(message, file=sys.stderr)
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from worker.bus import BLOCK, Keys, open_session
 from worker.messages import POINTCLOUD2, MessageError, decode_labels, decode_pointcloud2

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io import atomic_writer

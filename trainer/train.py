@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
+from tqdm import tqdm
 
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.configs import BEST, Config
