@@ -10,7 +10,8 @@ peak memory are reported apart. Then the command as a user runs it, each run a f
 (start, imports, model load, read, label, write): ``stacklsh classify`` of the am cloud and
 of the seven part3 clouds concatenated, as binary PLY files, its wall time and peak memory.
 Each figure is the best of ``--repeat`` runs: this machine is shared, and the best run is the
-least disturbed one.
+least disturbed one. The report ends with the sensor-rate floors, met or not: 700k points/s
+over the seven clouds, and the command's 300 MiB peak, 0.8 s (am) and 1.5 s (part3).
 """
 
 from __future__ import annotations
@@ -184,6 +185,10 @@ def main(argv=None) -> int:
         report["classify_command"] = command_runs(model_path, {"am": clouds[parts.index("am")].points,
                                                                "part3": np.concatenate([c.points for c in clouds])}, args.repeat)
 
+    command = report["classify_command"]
+    report["floors"] = {"part3_sequence>=700k/s": report["clouds"]["part3_sequence"]["points_per_second"] >= 700_000,
+                        "classify_am_peak_mib<=300": command["am"]["peak_memory_mib"] <= 300,
+                        "classify_am_s<=0.8": command["am"]["seconds"] <= 0.8, "classify_part3_s<=1.5": command["part3"]["seconds"] <= 1.5}
     am = report["clouds"]["am"]
     print(f"model: {model.local} b={model.bits} features={model.features} stacked={model.stacked}")
     print(f"JIT warm-up: {report['jit_warm_up_seconds']:.2f} s    peak memory: {report['peak_memory_mib']:.0f} MiB")
@@ -194,6 +199,7 @@ def main(argv=None) -> int:
     print(f"seven part3 clouds one after another: {seq['points']:,} points in {seq['seconds']:.2f} s = {seq['points_per_second']:,} points/s")
     for name, run in report["classify_command"].items():
         print(f"`stacklsh classify` of {name} ({run['points']:,} points, binary PLY), a fresh process: {run['seconds']:.2f} s, peak memory {run['peak_memory_mib']:.0f} MiB")
+    print(f"floors: {report['floors']}")
     with open(args.out, "w") as fh:
         json.dump(report, fh, indent=2)
     print(f"figures written to {args.out}")

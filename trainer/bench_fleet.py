@@ -17,8 +17,10 @@ Before step 2, three scans, one HTTP request and one labelled cloud warm every p
 kernels (loaded from numba's cache, or compiled in a fresh checkout); the scans start once
 that cloud is learned and the model has not changed for 2 s.
 
-Every figure is printed and written as JSON. The machine is shared: compare figures of one
-run, not of runs on different days.
+Every figure is printed and written as JSON, with the sensor-rate floors, met or not: every
+scan labelled, p99 scan to labels at most 150 ms, HTTP p50 at most 80 ms, training at 250k
+labelled points/s. The machine is shared: compare figures of one run, not of runs on
+different days.
 """
 
 from __future__ import annotations
@@ -169,8 +171,9 @@ def main(argv=None) -> int:
             report["train"] = training_throughput(c, train, args.train_clouds, fleet.process.pid)
             print(json.dumps(report["train"]))
             report["fleet_model"] = c.model_info()
-    floors = {"scan_p99_ms<=500": (report["scan"]["p99_ms"] or 1e9) <= 500, "no_scan_dropped": report["scan"]["dropped"] == 0,
-              "train>=100k/s": report["train"]["points_per_second"] >= 100_000}
+    # the sensor-rate floors: a Velodyne HDL-64E's scans labelled live, learning at 250k points/s
+    floors = {"no_scan_dropped": report["scan"]["dropped"] == 0, "scan_p99_ms<=150": (report["scan"]["p99_ms"] or 1e9) <= 150,
+              "http_p50_ms<=80": (report["http"]["p50_ms"] or 1e9) <= 80, "train>=250k/s": report["train"]["points_per_second"] >= 250_000}
     report["floors"] = floors
     Path(args.out).write_text(json.dumps(report, indent=2))
     print(f"floors: {floors}\nreport written to {args.out}")
