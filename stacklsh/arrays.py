@@ -7,10 +7,23 @@ import numpy as np
 from stacklsh.jit import njit, prange
 
 
+#: values from which a check runs on every core: below, waking the idle threads (about 50 us
+#: each time, as the fleet's processes let them sleep) costs more than the pass
+PARALLEL_FROM = 1 << 20
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _count_non_finite(flat):
     bad = 0
     for i in prange(flat.shape[0]):
+        bad += not np.isfinite(flat[i])
+    return bad
+
+
+@njit(cache=True, nogil=True)
+def _count_non_finite_serial(flat):
+    bad = 0
+    for i in range(flat.shape[0]):
         bad += not np.isfinite(flat[i])
     return bad
 
@@ -29,7 +42,37 @@ def all_finite(a: np.ndarray) -> bool:
         return True  # integers are always finite
     if a.dtype.itemsize not in (4, 8):  # float16 and long double: numba compiles neither
         return bool(np.isfinite(a).all())
-    return _count_non_finite(np.ascontiguousarray(a).reshape(-1)) == 0
+    flat = np.ascontiguousarray(a).reshape(-1)
+    return (_count_non_finite(flat) if flat.size >= PARALLEL_FROM else _count_non_finite_serial(flat)) == 0
+
+
+@njit(cache=True, nogil=True)
+def _rows_outside(X, lo, hi):
+    # no fastmath: it may assume no NaN and drop the comparisons that catch them. Serial: a
+    # learn message is a few hundred rows (see PARALLEL_FROM)
+    outside = 0
+    for i in range(X.shape[0]):
+        inside = True
+        for j in range(X.shape[1]):
+            v = X[i, j]
+            inside &= (v >= lo[j]) & (v <= hi[j])
+        outside += not inside
+    return outside
+
+
+def rows_outside(X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
+    """The rows of ``X`` (n x k) with a value outside ``lo[j]`` .. ``hi[j]`` or not finite (NaN
+    compares false with both bounds), in one pass with no temporary: numpy's
+    ``~((X >= lo) & (X <= hi)).all(axis=1)`` makes three boolean arrays of the rows' size.
+
+    >>> lo, hi = np.zeros(2, np.float32), np.ones(2, np.float32)
+    >>> rows_outside(np.array([[0.5, 1.0], [0.5, 2.0], [np.nan, 0.5]], np.float32), lo, hi)
+    2
+    """
+    X = np.ascontiguousarray(X)
+    if X.ndim != 2 or X.shape[1] != len(lo) or len(hi) != len(lo):
+        raise ValueError(f"rows must be n x {len(lo)}, got {list(X.shape)}")
+    return int(_rows_outside(X, np.ascontiguousarray(lo, X.dtype), np.ascontiguousarray(hi, X.dtype)))
 
 
 @njit(cache=True, parallel=True, nogil=True)

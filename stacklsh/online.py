@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stacklsh.arrays import all_finite
+from stacklsh.arrays import all_finite, rows_outside
 from stacklsh.features import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import LinearTable
 from stacklsh.sgd import fold_moments, single_learner_pass
@@ -88,6 +88,8 @@ def check_within(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str) -> No
     """:class:`RowsRefused` unless every value of rows ``X`` is finite and within ``lo`` .. ``hi``."""
     if X.ndim != 2 or X.shape[1] != len(lo):
         raise RowsRefused("width", f"{what} must be n x {len(lo)}, got {list(X.shape)}")
+    if rows_outside(X, lo, hi) == 0:  # one pass over the rows; the reason only when it fails
+        return
     if not all_finite(X):
         raise RowsRefused("nan", f"{what} hold NaN or infinite values")
     outside = ~((X >= lo) & (X <= hi)).all(axis=1)
@@ -197,11 +199,13 @@ class CodeLearners:
         check_within(X, *self._bounds, "rows")
         return codes
 
-    def learn(self, codes, X: np.ndarray, y: np.ndarray, folds: np.ndarray) -> int:
+    def learn(self, codes, X: np.ndarray, y: np.ndarray, folds: np.ndarray, *, checked: bool = False) -> int:
         """One SGD pass over labelled rows of own codes ``codes`` (one per row, or one for
         all); returns the learner updates made. Rows of many clouds may learn in one call.
-        Rows that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing."""
-        codes = self.check(codes, X, y, folds)
+        Rows that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing;
+        ``checked``: every row has passed :meth:`check` already (a fleet learner checks each
+        message on its own), so it is not checked again."""
+        codes = np.broadcast_to(np.asarray(codes, np.int64), (len(y),)) if checked else self.check(codes, X, y, folds)
         before = int(self.table.n_seen_.sum())
         self.table.partial_fit(
             np.ascontiguousarray(X, np.float32), np.asarray(y, np.int64), np.asarray(folds, np.int64), np.ascontiguousarray(codes),
@@ -315,11 +319,13 @@ class ContextLearner:
             self._bounds = context_row_bounds(self.encoding)
         check_within(rows, *self._bounds, "context rows")
 
-    def learn(self, rows: np.ndarray, y: np.ndarray, *, overwrite: bool = False) -> None:
+    def learn(self, rows: np.ndarray, y: np.ndarray, *, overwrite: bool = False, checked: bool = False) -> None:
         """One SGD pass over context ``rows`` and their labels ``y``. ``overwrite``: the rows
         (float32, writable) may be standardised in place, saving a copy of the batch. Rows
-        that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing."""
-        self.check(rows, y)
+        that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing; ``checked``:
+        every row has passed :meth:`check` already, so it is not checked again."""
+        if not checked:
+            self.check(rows, y)
         if len(y) == 0:  # nothing to learn: a learner that has seen no rows has no part yet
             return
         c = self.encoding["n_classes"]

@@ -424,11 +424,11 @@ class Learner:
                     X = self._stack_rows([d["rows"] for d in docs])
                     y = np.concatenate([d["labels"] for d in docs])
                     folds = np.concatenate([d["folds"] for d in docs])
-                    made = self.learner.learn(all_codes, X, y, folds)
+                    made = self.learner.learn(all_codes, X, y, folds, checked=True)  # each message was checked in _checked
                 else:
                     X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
                     y = np.concatenate([d["labels"] for d in docs])
-                    self.learner.learn(X, y, overwrite=True)  # X is this batch's own copy
+                    self.learner.learn(X, y, overwrite=True, checked=True)  # X is this batch's own copy
                     made = len(y)
                 self._pending_updates += made
                 for lsn in completed:

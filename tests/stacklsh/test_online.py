@@ -96,3 +96,53 @@ def test_a_fleet_model_without_its_context_part_saves_and_loads():
     loaded = model_from_bytes(model_to_bytes(local_only))
     assert not loaded.serves_stacked
     np.testing.assert_array_equal(loaded.predict(points), local_only.predict(points))
+
+
+def _rows_with_bad_values(rng, n, k, nan_at=(), inf_at=(), far_at=()):
+    X = rng.uniform(-1, 1, (n, k)).astype(np.float32)
+    for at, value in ((nan_at, np.nan), (inf_at, np.inf), (far_at, 5.0)):
+        for i, j in at:
+            X[i, j] = value
+    return X
+
+
+def test_rows_outside_counts_the_rows_numpy_finds_outside_or_not_finite():
+    from stacklsh.arrays import rows_outside
+
+    rng = np.random.default_rng(0)
+    lo, hi = np.full(7, -1.0, np.float32), np.full(7, 1.0, np.float32)
+    X = _rows_with_bad_values(rng, 200, 7, nan_at=[(3, 0), (3, 6)], inf_at=[(10, 2)], far_at=[(50, 6), (199, 1)])
+    X[20] = hi  # on the bounds is inside
+    X[21] = lo
+    expected = int((~((X >= lo) & (X <= hi)).all(axis=1)).sum())
+    assert rows_outside(X, lo, hi) == expected == 4
+    assert rows_outside(X[[20, 21, 0]], lo, hi) == 0
+
+
+def test_all_finite_is_the_same_below_and_above_the_size_that_goes_parallel():
+    from stacklsh.arrays import PARALLEL_FROM, all_finite
+
+    for n in (PARALLEL_FROM // 8 - 1, PARALLEL_FROM // 8 + 1):  # rows of 8 values
+        X = np.ones((n, 8), np.float32)
+        assert all_finite(X)
+        X[n // 2, 3] = -np.inf
+        assert not all_finite(X)
+
+
+def test_a_learner_refuses_rows_with_nan_or_out_of_their_bounds_by_reason():
+    import pytest
+
+    from stacklsh.online import RowsRefused, row_bounds
+
+    model = StackedLSHClassifier(**PARAMS).fit(*street_scene(6000, seed=1))
+    learners = model.code_learners()
+    lo, hi = row_bounds(learners.encoding)
+    X = np.random.default_rng(1).uniform(lo, hi, size=(40, len(lo))).astype(np.float32)
+    y, folds = np.zeros(40, np.int64), np.zeros(40, np.int64)
+    learners.check(0, X, y, folds)  # within the bounds: taken
+    for bad, reason in ((np.nan, "nan"), (np.inf, "nan"), (lo[2] - 1.0, "out_of_range")):
+        rows = X.copy()
+        rows[17, 2] = bad
+        with pytest.raises(RowsRefused) as refused:
+            learners.learn(0, rows, y, folds)
+        assert refused.value.reason == reason
