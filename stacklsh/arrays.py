@@ -69,9 +69,12 @@ def rows_outside(X: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> int:
     >>> rows_outside(np.array([[0.5, 1.0], [0.5, 2.0], [np.nan, 0.5]], np.float32), lo, hi)
     2
     """
-    X = np.ascontiguousarray(X)
+    X = np.asarray(X)
     if X.ndim != 2 or X.shape[1] != len(lo) or len(hi) != len(lo):
         raise ValueError(f"rows must be n x {len(lo)}, got {list(X.shape)}")
+    if X.dtype not in (np.float32, np.float64):  # float16 (a message may carry it), integers: numba compiles one kernel a dtype
+        return int((~((X >= lo) & (X <= hi)).all(axis=1)).sum())
+    X = np.ascontiguousarray(X)
     return int(_rows_outside(X, np.ascontiguousarray(lo, X.dtype), np.ascontiguousarray(hi, X.dtype)))
 
 

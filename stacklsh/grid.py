@@ -502,7 +502,7 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     layer above. Flat (column) grids have 9 columns, one a column offset.
     """
     flat = bool(grid.cell[2] >= 1e6)
-    by_key = np.argsort(grid.keys, kind="stable")
+    by_key = np.argsort(grid.keys, kind="stable")  # the identity for build_grid's sorted keys, which timsort sees at once
     sorted_keys = grid.keys[by_key]
     # the voxels of one x-y column are consecutive among sorted keys: the 9 columns' runs
     # over z - 1 .. z + 1, from the merge the spin images use (no hash probe per neighbour,

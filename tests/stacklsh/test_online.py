@@ -117,6 +117,9 @@ def test_rows_outside_counts_the_rows_numpy_finds_outside_or_not_finite():
     expected = int((~((X >= lo) & (X <= hi)).all(axis=1)).sum())
     assert rows_outside(X, lo, hi) == expected == 4
     assert rows_outside(X[[20, 21, 0]], lo, hi) == 0
+    # the other dtypes a message may carry, and a view that is not contiguous
+    assert rows_outside(X.astype(np.float16), lo, hi) == rows_outside(X.astype(np.float64), lo, hi) == 4
+    assert rows_outside(np.asfortranarray(X), lo, hi) == 4
 
 
 def test_all_finite_is_the_same_below_and_above_the_size_that_goes_parallel():
