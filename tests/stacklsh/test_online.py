@@ -137,8 +137,9 @@ def test_a_learner_refuses_rows_with_nan_or_out_of_their_bounds_by_reason():
 
     from stacklsh.online import RowsRefused, row_bounds
 
-    model = StackedLSHClassifier(**PARAMS).fit(*street_scene(6000, seed=1))
-    learners = model.code_learners()
+    model = StackedLSHClassifier(**PARAMS)
+    model.classes_ = np.arange(5)
+    learners = CodeLearners(model.init_encoding(model.compute_features(street_scene(2000, seed=1)[0])[0]).encoding())
     lo, hi = row_bounds(learners.encoding)
     X = np.random.default_rng(1).uniform(lo, hi, size=(40, len(lo))).astype(np.float32)
     y, folds = np.zeros(40, np.int64), np.zeros(40, np.int64)
