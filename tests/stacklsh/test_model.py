@@ -43,8 +43,9 @@ def test_geometry_only_points_are_not_trained_on():
 
 
 @pytest.mark.parametrize("local", ["svm", "knn", "majority"])
-def test_snapshot_round_trip_predicts_identically(tmp_path, local):
-    model = StackedLSHClassifier(bits=4, folds=3, local=local).fit(*TRAIN)
+def test_snapshot_round_trip_predicts_identically(tmp_path, fitted, local):
+    # the svm model is the module's: fitting it again cost a minute of CI
+    model = fitted if local == "svm" else StackedLSHClassifier(bits=4, folds=3, local=local).fit(*TRAIN)
     path = tmp_path / "model.slh"
     save_model(model, path)
     loaded = load_model(path)

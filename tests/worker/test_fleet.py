@@ -244,15 +244,17 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     from stacklsh.model import StackedLSHClassifier
     from stacklsh.snapshot import save_model
 
-    first = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*TRAIN[0])
-    second = StackedLSHClassifier(bits=3, folds=3, features="paper", random_state=7).fit(*TRAIN[1])
+    # small clouds: any model will do, and two fits of TRAIN's size cost a minute of CI
+    train = [street_scene(6_000, seed=300 + i) for i in range(2)]
+    first = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*train[0])
+    second = StackedLSHClassifier(bits=3, folds=3, features="paper", random_state=7).fit(*train[1])
     save_model(first, tmp_path / "first.slh")
     save_model(second, tmp_path / "second.slh")
     points = SCAN[0]
     with running_fleet(tmp_path, "boot", features=None, bits=None, model=str(tmp_path / "first.slh")) as f:
         c = f.client
         c.wait_for(lambda: c.get("/readyz")[0] == 200 and c.model_info()["stacked"], 60, f"the bootstrapped model\n{f.log()}")
-        assert c.model_info()["bits"] == 4 and c.model_info()["points_learned"] == int((TRAIN[0][1] != 255).sum())
+        assert c.model_info()["bits"] == 4 and c.model_info()["points_learned"] == int((train[0][1] != 255).sum())
         c.scan("boot", 1, points)
         doc, _ = c.labels("boot", 1, timeout=60)
         assert np.array_equal(doc["labels"], first.predict(points))
