@@ -59,8 +59,15 @@ def test_labelled_clouds_are_learned(fleet):
     info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= total and m, 120, f"{total} points learned\n{fleet.log()}")
     # every labelled point counted once: not once per code of its ball, nor once per hasher
     assert info["points_learned"] == total
-    hashers = [s for s in c.status() if s["role"] == "hasher"]
-    assert len(hashers) == 2 and sum(h["counts"].get("points_sent", 0) for h in hashers) == total
+    # a hasher busy compiling its kernels (a fresh checkout) may miss one status query
+    status = c.wait_for(lambda: (st := c.status()) and sum(s["role"] == "hasher" for s in st) == 2 and st, 60, "both hashers' status")
+    hashers = [s for s in status if s["role"] == "hasher"]
+    # an entry the learners are slow to take (their first batch compiles its kernels in a
+    # fresh checkout) goes out again after 5 s, and a hasher sends its points a second time
+    redelivered = (by_id(status, "log") or {}).get("counts", {}).get("entries_redelivered", 0)
+    sent = sum(h["counts"].get("points_sent", 0) for h in hashers)
+    most = max(int((l != 255).sum()) for _, l in TRAIN)
+    assert len(hashers) == 2 and total <= sent <= total + redelivered * most, (sent, total, redelivered)
     # a second pass: now the hashers have learners to draw out-of-fold context rows from
     for i, (p, l) in enumerate(TRAIN):
         c.train(f"street-{i}", 10 + i, p, l)
@@ -71,10 +78,23 @@ def test_labelled_clouds_are_learned(fleet):
     assert c.get("/readyz")[0] == 200
 
 
+def labelled_by_the_settled_model(c, frame, points, fleet, seq=1):
+    """The labels of a scan of ``points``, sent once the model has settled and sent again (at
+    most twice more) while the hasher that labels it still holds an older one."""
+    for attempt in range(3):
+        version = _settled_version(c)
+        c.scan(frame, seq + attempt, points)
+        got = c.labels(frame, seq + attempt, timeout=60)
+        assert got is not None, fleet.log()
+        doc, _ = got
+        if doc["model_version"] >= version:
+            break
+    assert doc["model_version"] >= version, f"labelled by version {doc['model_version']}, the fleet's is {version}\n{fleet.log()}"
+    return doc
+
+
 def assert_labelled_well(c, frame, fleet):
-    got = c.labels(frame, 1, timeout=60)
-    assert got is not None, fleet.log()
-    doc, _ = got
+    doc = labelled_by_the_settled_model(c, frame, SCAN[0], fleet)
     assert doc["frame"] == frame and doc["model_version"] > 0
     assert (doc["labels"] == SCAN[1]).mean() > 0.85
 
@@ -82,11 +102,8 @@ def assert_labelled_well(c, frame, fleet):
 def test_a_scan_comes_back_labelled(fleet):
     c = fleet.client
     p, truth = SCAN
-    c.scan("scan-a", 7, p)
-    got = c.labels("scan-a", 7, timeout=60)
-    assert got is not None, fleet.log()
-    doc, _ = got
-    assert doc["frame"] == "scan-a" and doc["seq"] == 7
+    doc = labelled_by_the_settled_model(c, "scan-a", p, fleet, seq=7)
+    assert doc["frame"] == "scan-a" and doc["seq"] >= 7
     assert doc["labels"].shape == (len(p),) and doc["labels"].dtype == np.uint8
     assert doc["model_version"] > 0 and doc["latency_ms"] > 0
     assert (doc["labels"] == truth).mean() > 0.85
@@ -171,7 +188,6 @@ def test_bad_messages_are_counted_and_dropped(fleet):
     assert h["rejected"]["scan:shape"] >= 1 and h["rejected"]["scan:nan"] >= 1 and tl["rejected"]["train:schema"] >= 1
     assert l0["rejected"]["learn:encoding"] >= 1 and l0["rejected"]["learn:bad_key"] >= 1
     # and the fleet goes on labelling
-    c.scan("after-bad", 1, SCAN[0])
     assert_labelled_well(c, "after-bad", fleet)
     # over HTTP too: clear 4xx answers that name the problem
     status, body = c.post("/v1/classify", garbage, MSGPACK)
@@ -200,7 +216,6 @@ def test_a_killed_learner_resumes_from_its_state(fleet):
     assert after["points_learned"] == before["points_learned"] > 0
     assert after["version"] >= before["version"]
     assert c.wait_for(lambda: c.model_info()["points_learned"] == before["points_learned"], 20, "the resumed part")
-    c.scan("after-kill", 1, SCAN[0])
     assert_labelled_well(c, "after-kill", fleet)
 
 
