@@ -99,6 +99,11 @@ def check_within(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str) -> No
                           f"(column {j}: {lo[j]:.4g} .. {hi[j]:.4g})")
 
 
+def _code_per_row(codes, n: int) -> np.ndarray:
+    """Codes given one per row, or one for all, as one int64 code per row of ``n``."""
+    return np.broadcast_to(np.asarray(codes, np.int64), (n,))
+
+
 def encoding_id(doc: dict) -> int:
     """The digest of an encoding's parameters and arrays: a non-negative int64."""
     h = hashlib.blake2b(digest_size=8)
@@ -185,7 +190,7 @@ class CodeLearners:
         :func:`row_bounds`, labels below its class count, folds below its fold count, codes
         in range. Returns the codes, one per row."""
         n_codes = len(self.slot_of_code)
-        codes = np.broadcast_to(np.asarray(codes, np.int64), (len(y),))
+        codes = _code_per_row(codes, len(y))
         if len(codes) and (codes.min() < 0 or codes.max() >= n_codes):
             raise RowsRefused("code", f"codes must lie in 0..{n_codes - 1}")
         c, n_folds = self.encoding["n_classes"], self.encoding["params"]["folds"]
@@ -205,7 +210,7 @@ class CodeLearners:
         Rows that :meth:`check` refuses raise :class:`RowsRefused` and teach nothing;
         ``checked``: every row has passed :meth:`check` already (a fleet learner checks each
         message on its own), so it is not checked again."""
-        codes = np.broadcast_to(np.asarray(codes, np.int64), (len(y),)) if checked else self.check(codes, X, y, folds)
+        codes = _code_per_row(codes, len(y)) if checked else self.check(codes, X, y, folds)
         before = int(self.table.n_seen_.sum())
         self.table.partial_fit(
             np.ascontiguousarray(X, np.float32), np.asarray(y, np.int64), np.asarray(folds, np.int64), np.ascontiguousarray(codes),
