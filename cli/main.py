@@ -218,7 +218,9 @@ def cmd_trainlog(args) -> int:
 
 
 def cmd_hasher(args) -> int:
-    from stacklsh.configs import FLEET, Config
+    from dataclasses import replace
+
+    from stacklsh.configs import FLEET
     from stacklsh.io import read_class_table
     from worker.bus import Keys, open_session, parse_fraction
     from worker.hasher import Hasher
@@ -231,7 +233,7 @@ def cmd_hasher(args) -> int:
     reuse_freed_memory()
     member, members = parse_fraction(s.member, "--member")
     # the fleet's configuration, with the settings tuned for the feature set asked for
-    config = Config(FLEET.method, FLEET.bits if s.bits is None else s.bits, s.features or FLEET.features)
+    config = replace(FLEET, bits=FLEET.bits if s.bits is None else s.bits, features=s.features or FLEET.features)
     overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
     params = config.estimator(**overrides).get_params()
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:

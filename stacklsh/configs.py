@@ -8,8 +8,10 @@ configurations pick what each part of the product runs:
 - :data:`BEST`: the tuned batch model, what ``stacklsh train`` trains (compact features: the
   extended set without its 0.5 m spin image; the fine image fits the training street and
   carries worst to the rest of the city, docs/BENCHMARKS.md "Across the city").
-- :data:`FLEET`: what a fresh fleet learns: the same configuration, which a fleet on two
-  cores can label and learn at sensor rate.
+- :data:`FLEET`: what a fresh fleet learns: the same configuration with 2 stacking folds, not
+  5: online, a labelled row steps, in each code of its ball, the full learner and every fold
+  learner but its own fold's (2 steps a code, not 5), so learning costs half as much, at the
+  same accuracy (docs/BENCHMARKS.md, "Stacking folds online").
 """
 
 from __future__ import annotations
@@ -63,15 +65,17 @@ def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHC
 
 @dataclass(frozen=True)
 class Config:
-    """A named configuration: a method of Table 1, its hash bits and its feature set."""
+    """A named configuration: a method of Table 1, its hash bits, its feature set and its
+    stacking folds."""
 
     method: str
     bits: int
     features: str
+    folds: int = 5
 
     def estimator(self, **overrides) -> StackedLSHClassifier:
         """A fresh estimator of this configuration (``overrides``: any estimator parameter)."""
-        return model_for(self.method, self.bits, self.features, **overrides)
+        return model_for(self.method, self.bits, self.features, **{"folds": self.folds, **overrides})
 
 
 #: the paper's best row of Table 1
@@ -79,7 +83,7 @@ PAPER = Config("stacked-lsh-svm", 8, "paper")
 #: the tuned batch model (``stacklsh train oakland``)
 BEST = Config("stacked-lsh-svm", 8, "compact")
 #: what a fresh fleet learns (``stacklsh up``)
-FLEET = Config("stacked-lsh-svm", 8, "compact")
+FLEET = Config("stacked-lsh-svm", 8, "compact", folds=2)
 
 #: the named configurations by name
 CONFIGS = {"paper": PAPER, "best": BEST, "fleet": FLEET}

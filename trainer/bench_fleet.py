@@ -127,6 +127,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m trainer.bench_fleet", description=__doc__.split("\n\n")[0])
     parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
     parser.add_argument("--bits", type=int, default=FLEET.bits)
+    parser.add_argument("--folds", type=int, default=FLEET.folds, help="stacking folds of the model (default: the fleet's, %(default)s)")
     parser.add_argument("--rate", type=float, default=10.0, help="scans per second (default: %(default)s)")
     parser.add_argument("--points", type=int, default=100_000, help="points per scan (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds of scans (default: %(default)s)")
@@ -136,10 +137,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="bench_fleet.json")
     args = parser.parse_args(argv)
 
-    report = {"features": args.features, "bits": args.bits}
+    report = {"features": args.features, "bits": args.bits, "folds": args.folds}
     with tempfile.TemporaryDirectory() as tmp:
-        print(f"training a {args.features} b={args.bits} model on a synthetic street for the fleet to start from")
-        model = model_for(FLEET.method, args.bits, args.features)
+        print(f"training a {args.features} b={args.bits} model with {args.folds} folds on a synthetic street for the fleet to start from")
+        model = model_for(FLEET.method, args.bits, args.features, folds=args.folds)
         model.fit(*street_scene(40_000, seed=1))
         model_path = Path(tmp) / "bench.slh"
         save_model(model, model_path)

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                             "classify_seconds": time.perf_counter() - t0, "per_class": online["per_class"]}
 
     print("batch model on the same points")
-    batch_model = model_for(FLEET.method, args.bits, args.features)
+    batch_model = model_for(FLEET.method, args.bits, args.features, folds=FLEET.folds)
     t0 = time.perf_counter()
     batch_model.fit(train.points, train.labels)
     fit_seconds = time.perf_counter() - t0

@@ -20,6 +20,7 @@ import numpy as np
 from fleet_helpers import alive, child_pids
 
 from stacklsh.codec import encode_array
+from stacklsh.configs import FLEET
 from stacklsh.synthetic import street_scene
 from worker.messages import decode_labels, encode_cloud
 
@@ -74,7 +75,7 @@ def test_labelled_clouds_are_learned(fleet):
     info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= 2 * total and m["stacked"] and m, 120, f"the stacker\n{fleet.log()}")
     assert info["points_learned"] == 2 * total
     assert info["version"] > 0 and info["codes_populated"] > 0
-    assert info["bits"] == 4 and info["folds"] == 5 and info["classes"][0] == "vegetation"
+    assert info["bits"] == 4 and info["folds"] == FLEET.folds and info["classes"][0] == "vegetation"
     assert c.get("/readyz")[0] == 200
 
 
