@@ -57,20 +57,51 @@ def learner_index(slots: np.ndarray, folds: np.ndarray | None, n_folds: int) -> 
 def slot_groups(codes, masks, slot_of_code, with_global=True):
     """The rows each slot learns: the global slot 0 every row, a populated slot the rows of its
     ball. Returns (slots, starts, rows): slot ``slots[g]`` learns ``rows[starts[g]:starts[g +
-    1]]``, in row order."""
-    ball_rows, ball_codes = expand_ball(codes, masks)
-    slots = slot_of_code[ball_codes]
-    keep = slots > 0
-    rows, slots = ball_rows[keep], slots[keep]
-    # expand_ball sorts by code, and a populated code has a slot of its own: runs of one slot
-    bounds = np.flatnonzero(np.diff(slots)) + 1
-    group_slot = slots[np.r_[0, bounds]] if len(slots) else np.zeros(0, np.int64)
-    starts = np.r_[0, bounds, len(slots)] if len(slots) else np.zeros(1, np.int64)
-    if with_global:
-        rows = np.concatenate([np.arange(len(codes)), rows])
-        group_slot = np.r_[0, group_slot]
-        starts = np.r_[0, starts + len(codes)]
-    return group_slot.astype(np.int64), starts.astype(np.int64), rows.astype(np.int64)
+    1]]``, in row order; the slots in increasing order, each once."""
+    codes = np.ascontiguousarray(codes, dtype=np.int64)
+    masks = np.ascontiguousarray(masks, dtype=np.int64)
+    slot_of_code = np.ascontiguousarray(slot_of_code, dtype=np.int64)
+    # c ^ m <= c | m: every ball code within the table, or the kernel would read past it
+    if len(codes) and (min(codes.min(), masks.min(initial=0)) < 0 or (codes | np.bitwise_or.reduce(masks)).max() >= len(slot_of_code)):
+        raise ValueError(f"codes and masks must lie in 0..{len(slot_of_code) - 1}")
+    return _slot_groups(codes, masks, slot_of_code, with_global)
+
+
+@njit(cache=True, nogil=True)
+def _slot_groups(codes, masks, slot_of_code, with_global):
+    # a counting sort of the (row, ball code) pairs by the code's slot, rows in order within a
+    # slot: two passes over the pairs, where argsorting them made the grouping a fifth of a
+    # fleet learner's time
+    n = len(codes)
+    counts = np.zeros(slot_of_code.max() + 1 if len(slot_of_code) else 1, np.int64)
+    for i in range(n):
+        for m in masks:
+            counts[slot_of_code[codes[i] ^ m]] += 1
+    counts[0] = n if with_global else 0  # slot 0 above counted the unpopulated codes: the global slot takes every row once
+    n_groups = 0
+    for c in counts:
+        n_groups += c > 0
+    group_slot = np.empty(n_groups, np.int64)
+    starts = np.empty(n_groups + 1, np.int64)
+    at = np.empty(len(counts), np.int64)
+    g, total = 0, 0
+    for slot in range(len(counts)):
+        if counts[slot] > 0:
+            group_slot[g], starts[g], at[slot] = slot, total, total
+            total += counts[slot]
+            g += 1
+    starts[n_groups] = total
+    rows = np.empty(total, np.int64)
+    for i in range(n):
+        if with_global:
+            rows[at[0]] = i
+            at[0] += 1
+        for m in masks:
+            slot = slot_of_code[codes[i] ^ m]
+            if slot > 0:
+                rows[at[slot]] = i
+                at[slot] += 1
+    return group_slot, starts, rows
 
 
 def _groups(codes, masks, slot_of_code):
@@ -203,7 +234,7 @@ class LinearTable:
         if not hasattr(self, "coef_"):
             self.allocate(n_slots, X.shape[1])
         self._grow(n_slots)
-        # each slot's rows in one shuffled order (expand_ball keeps row order within a code)
+        # each slot's rows in one shuffled order (slot_groups keeps row order within a slot)
         shuffled = np.random.default_rng(seed).permutation(len(X))
         group_slot, group_starts, ranks = slot_groups(codes[shuffled], masks, slot_of_code, with_global=with_global)
         if not hasattr(self, "sgd_coef_"):  # go on from the batch solution (or the fresh zeros)

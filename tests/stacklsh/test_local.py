@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
-from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, expand_ball
+from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, expand_ball, slot_groups
 
 RNG = np.random.default_rng(0)
 N, D, CLASSES, FOLDS, BITS = 3000, 12, 4, 5, 3
@@ -47,6 +47,37 @@ def test_fold_learners_are_trained_without_their_fold():
     members = rows[slot_of_code[ball] == slot]
     for f in range(FOLDS):
         assert table.n_seen_[slot * per + f] == (folds[members] != f).sum()
+
+
+@pytest.mark.parametrize("shard", [(0, 1), (0, 2), (1, 2)])
+@pytest.mark.parametrize("with_global", [True, False])
+def test_slot_groups_give_each_slot_the_rows_of_its_ball_in_row_order(shard, with_global):
+    codes = RNG.integers(0, 1 << BITS, 500)
+    masks = ball_masks(BITS, 1)
+    own = np.arange(shard[0], 1 << BITS, shard[1])  # a shard's codes; the others have no slot here
+    slot_of_code = np.zeros(1 << BITS, np.int64)
+    slot_of_code[own] = np.arange(1, len(own) + 1)
+    slots, starts, rows = slot_groups(codes, masks, slot_of_code, with_global=with_global)
+    expected = {0: np.arange(len(codes))} if with_global else {}
+    for code in own:
+        in_ball = np.flatnonzero(((codes[:, None] ^ masks[None, :]) == code).any(axis=1))
+        if len(in_ball):
+            expected[int(slot_of_code[code])] = in_ball
+    assert slots.tolist() == sorted(expected)
+    assert len(starts) == len(slots) + 1 and starts[0] == 0 and starts[-1] == len(rows)
+    for g, slot in enumerate(slots):
+        assert np.array_equal(rows[starts[g]:starts[g + 1]], expected[int(slot)]), slot
+
+
+def test_slot_groups_of_no_rows_are_none_and_codes_beyond_the_table_are_refused():
+    masks = ball_masks(BITS, 1)
+    slot_of_code = np.arange(1 << BITS)
+    slots, starts, rows = slot_groups(np.zeros(0, np.int64), masks, slot_of_code)
+    assert len(slots) == len(rows) == 0 and starts.tolist() == [0]
+    with pytest.raises(ValueError, match="must lie in 0..7"):
+        slot_groups(np.array([8]), masks, slot_of_code)
+    with pytest.raises(ValueError, match="must lie in 0..2"):  # 2 ^ 1 is 3: past a table of 3
+        slot_groups(np.array([2]), np.array([1, 2]), np.arange(3))
 
 
 def test_majority_counts_match_the_fold_protocol():
