@@ -70,8 +70,8 @@ def slot_groups(codes, masks, slot_of_code, with_global=True):
 @njit(cache=True, nogil=True)
 def _slot_groups(codes, masks, slot_of_code, with_global):
     # a counting sort of the (row, ball code) pairs by the code's slot, rows in order within a
-    # slot: two passes over the pairs, where argsorting them made the grouping a fifth of a
-    # fleet learner's time
+    # slot: two passes over the pairs, with neither a sort nor a temporary of them (argsorting
+    # them took 4x as long)
     n = len(codes)
     counts = np.zeros(slot_of_code.max() + 1 if len(slot_of_code) else 1, np.int64)
     for i in range(n):

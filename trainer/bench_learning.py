@@ -3,11 +3,12 @@
     python -m trainer.bench_learning --data DIR [--configs 5:1,3:1,2:1,5:0] [--seeds 0,1,2]
                                      [--out learning.json]
 
-A fleet's learners spend their time in SGD steps: a labelled row steps every learner of every
-code in its Hamming ball (radius ``h``: the own code and its neighbours within ``h`` bits) and
-of the global learner, each slot's fold learners but the row's own fold and its full one, so
-``k`` folds make ``k`` steps a slot. For each ``folds:radius`` pair of ``--configs`` (first
-the fleet's), a model of the fleet's configuration learns online as a fleet does
+A fleet's learners spend their time in SGD steps: a labelled row steps, in each code of its
+Hamming ball (radius ``h``: its own code and those within ``h`` bits) and in the global
+learner, the full learner and every fold learner but its own fold's, so ``k`` folds make
+``k`` steps a slot. For each ``folds:radius`` pair of ``--configs`` (by default a batch fit's
+5:1, fewer folds, the fleet's 2:1 among them, and a ball of the own code alone), the fleet's
+configuration with them learns online as a fleet does
 (``partial_fit``, :mod:`stacklsh.online`): ``--passes`` passes over the Oakland training cloud
 in ``--tiles`` strips (as ``trainer.online_vs_batch`` streams it). Then:
 
@@ -52,6 +53,10 @@ def parse_configs(text: str) -> list[tuple[int, int]]:
             pairs.append((int(folds), int(radius)))
         except ValueError:
             raise argparse.ArgumentTypeError(f"{item!r} is not FOLDS:RADIUS, e.g. 5:1") from None
+        try:
+            FLEET.estimator(folds=pairs[-1][0], hamming_radius=pairs[-1][1]).validate_params()
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{item}: {exc}") from None
     return pairs
 
 
@@ -93,11 +98,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m trainer.bench_learning", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--configs", type=parse_configs, default=parse_configs("5:1,3:1,2:1,5:0"),
-                        help="FOLDS:RADIUS pairs, comma-separated (default: 5:1,3:1,2:1,5:0; the fleet's is 5:1)")
+                        help=f"FOLDS:RADIUS pairs, comma-separated (default: 5:1,3:1,2:1,5:0; the fleet's is {FLEET.folds}:1)")
     parser.add_argument("--seeds", type=lambda text: [int(v) for v in text.split(",")], default=[0, 1, 2],
                         help="random_state of each run of a configuration, comma-separated (default: 0,1,2)")
-    parser.add_argument("--passes", type=int, default=3)
-    parser.add_argument("--tiles", type=int, default=4)
+    parser.add_argument("--passes", type=int, default=3, help="passes over the training cloud (default: %(default)s)")
+    parser.add_argument("--tiles", type=int, default=4, help="strips along x a pass streams, one at a time (default: %(default)s)")
     parser.add_argument("--repeat", type=int, default=3, help="timed SGD passes per configuration, the best kept (default: %(default)s)")
     parser.add_argument("--out", default="learning.json")
     args = parser.parse_args(argv)
