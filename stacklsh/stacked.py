@@ -433,9 +433,9 @@ class StackedLSH:
     --------
     >>> from stacklsh.synthetic import street_scene
     >>> points, labels = street_scene(8_000, seed=1)
-    >>> model = StackedLSH(bits=4, folds=3).fit(points, labels)
+    >>> model = StackedLSH(bits=4, folds=3, features="compact", C=0.001).fit(points, labels)
     >>> test_points, test_labels = street_scene(8_000, seed=2)
-    >>> float((model.predict(test_points) == test_labels).mean()) > 0.8
+    >>> float((model.predict(test_points) == test_labels).mean()) > 0.9
     True
     """
 
