@@ -115,7 +115,7 @@ class Gateway:
         return self._extents[enc["id"]]
 
 
-def get_gateway(request: Request) -> Gateway:
+async def get_gateway(request: Request) -> Gateway:  # async: a sync dependency costs a thread pool hop a request
     return request.app.state.gateway
 
 
@@ -130,7 +130,9 @@ def require_token(entry: str, *, only_if: str | Callable[[Request], bool] | None
     (and, with ``only_if``, when that boolean setting is on, or that test of the request is
     true); refusals count under ``entry``."""
 
-    def check(request: Request, gateway: GatewayDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+    # async, as it never blocks: a sync dependency waits for a worker thread, and under load a
+    # request could wait out its body's deadline before it started reading the body
+    async def check(request: Request, gateway: GatewayDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
         settings = gateway.settings
         if not settings.api_token:
             return
