@@ -245,7 +245,7 @@ def cmd_hasher(args) -> int:
 def cmd_gateway(args) -> int:
     from service.gateway import serve
     from service.settings import GatewaySettings
-    from worker.runtime import reuse_freed_memory, setup_logging, share_cores
+    from worker.runtime import ONE_CLOUD_SPINS, reuse_freed_memory, setup_logging, share_cores
 
     given = {}
     if args.http:
@@ -258,7 +258,8 @@ def cmd_gateway(args) -> int:
             given[name] = getattr(args, name)
     settings = GatewaySettings(**given)
     setup_logging("gateway", settings.log_level)
-    share_cores()
+    # one labelling slot: no other cloud of its own waits for the cores its spinning team holds
+    share_cores(ONE_CLOUD_SPINS if settings.labelling_slots == 1 else 0)
     # its labelling threads' arenas keep a cloud's working set (a 100k scan: 4,800 page faults
     # and 27 ms of system time a request without, none and 7 ms with); after a cloud over a
     # tile, return_freed_memory gives it back

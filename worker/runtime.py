@@ -14,11 +14,23 @@ from contextlib import contextmanager
 log = logging.getLogger(__name__)
 
 
-def share_cores() -> None:
+#: spins of an idle OpenMP thread before it sleeps in a process that labels one cloud at a
+#: time (the gateway): libgomp reckons 100,000 a millisecond, so its team waits out the serial
+#: stretches between one cloud's kernels awake and sleeps between clouds (docs/BENCHMARKS.md)
+ONE_CLOUD_SPINS = 30_000
+
+
+def share_cores(spins: int = 0) -> None:
     """Fit this process to cores that the fleet's other processes share: the compiled kernels'
-    idle threads sleep rather than spin (``OMP_WAIT_POLICY=PASSIVE`` unless set), and BLAS
+    idle threads sleep rather than spin (``OMP_WAIT_POLICY=PASSIVE``), after ``spins`` spins
+    (``GOMP_SPINCOUNT``) when that is above 0, unless the environment chose either; and BLAS
     runs in the calling thread (its products here are small; an idle pool spins, and on two
-    cores took a third of the hasher's CPU). Call it before the first parallel kernel runs."""
+    cores took a third of the hasher's CPU). Call it before the first parallel kernel runs.
+
+    ``spins`` is for a process whose clouds are labelled one at a time: where several are (a
+    hasher's), one cloud's spinning team takes the core another's needs."""
+    if spins > 0 and "OMP_WAIT_POLICY" not in os.environ:
+        os.environ.setdefault("GOMP_SPINCOUNT", str(spins))
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # a BLAS loaded later (scipy's) reads it
     import numpy  # noqa: F401 - its BLAS, loaded now, is the one limited below

@@ -30,6 +30,26 @@ def test_share_cores_keeps_a_wait_policy_the_operator_chose():
     assert subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True).stdout.strip() == "ACTIVE"
 
 
+SPIN_PROBE = (
+    "import os, sys\n"
+    "from worker.runtime import share_cores\n"
+    "share_cores(int(sys.argv[1]))\n"
+    "print(os.environ['OMP_WAIT_POLICY'], os.environ.get('GOMP_SPINCOUNT', '-'))\n"
+)
+
+
+@pytest.mark.parametrize(("given", "spins", "expected"), [
+    ({}, 0, "PASSIVE -"),                                  # a hasher, a learner: asleep at once
+    ({}, 30_000, "PASSIVE 30000"),                         # the gateway: awake through one cloud's kernels
+    ({"GOMP_SPINCOUNT": "500"}, 30_000, "PASSIVE 500"),    # the operator's spin count stands
+    ({"OMP_WAIT_POLICY": "PASSIVE"}, 30_000, "PASSIVE -"),  # and so does the operator's passive policy
+])
+def test_share_cores_spins_only_where_asked_and_the_environment_did_not_choose(given, spins, expected):
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    out = subprocess.run([sys.executable, "-c", SPIN_PROBE, str(spins)], env={**env, **given}, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == expected
+
+
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's")
 def test_freed_arrays_are_reused_without_faulting_in_fresh_pages():
     # a fresh interpreter each: the faults of a third 64 MB array, after two were freed
