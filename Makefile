@@ -19,11 +19,8 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/stacklsh demo
 
-# the kernels compiled once, first (`stacklsh warm`): the two workers and the fleets the tests
-# start then load them from numba's cache instead of each compiling them at the same time;
 # two workers (one per core here), a test file each at a time: a file's fleet stays in one worker
 test: $(STAMP)
-	$(BIN)/stacklsh warm
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 eval: $(STAMP)

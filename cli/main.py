@@ -344,17 +344,6 @@ def cmd_info(args) -> int:
     return 0
 
 
-def cmd_warm(args) -> int:
-    from stacklsh.warmup import warm_kernels
-
-    print(f"compiling the kernels of {', '.join(args.features)} into numba's cache", flush=True)
-    started = time.perf_counter()
-    for features in args.features:
-        print(f"  {features}: {warm_kernels(features):.1f} s", flush=True)
-    print(f"kernels ready in {time.perf_counter() - started:.1f} s")
-    return 0
-
-
 def cmd_publish_model(args) -> int:
     from stacklsh.snapshot import model_from_bytes
     from worker.bus import BLOCK, Keys, open_session
@@ -552,10 +541,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="the model snapshot")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_info)
-
-    p = sub.add_parser("warm", help="compile the kernels into numba's cache before first use", description="Run each path of a model of every feature set once on a small synthetic street, so that numba compiles its kernels into its cache (beside the package's sources, or NUMBA_CACHE_DIR): the fleet's processes, the commands and the tests that start after it load them instead of each compiling them (about a minute on one core). Seconds when the cache is warm.")
-    p.add_argument("--features", nargs="+", default=list(FEATURE_SETS), choices=FEATURE_SETS, help="feature sets (default: all)")
-    p.set_defaults(func=cmd_warm)
 
     p = sub.add_parser("publish-model", help="bootstrap a running fleet with a trained model", description="Put a model from `stacklsh train` on the bus; every learner takes its part of it.")
     p.add_argument("model", help="the model snapshot")
