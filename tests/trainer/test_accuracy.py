@@ -22,8 +22,9 @@ def split(oakland_dir):
 def test_the_papers_stacked_lsh_svm_reaches_its_accuracy_on_am(split):
     train, test, F_train, F_test = split
     accuracy = {}
-    # two stacking folds (the paper leaves k open; its example has five): the same method (each point's context from
-    # learners that never saw it) at 40% of the fit's CPU, 0.908 where five folds give 0.911
+    # two stacking folds (the paper leaves k open; its example has five): the same method
+    # (each point's context from learners that never saw it) at 40% of the fit's CPU, 0.908
+    # where five folds give 0.911
     for method, bits, folds in (("linear-svm-global", 0, 5), ("stacked-lsh-svm", 4, 2)):
         model = model_for(method, bits, "paper", folds=folds)
         model.fit(train.points, train.labels, point_features=F_train)
