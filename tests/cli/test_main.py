@@ -31,7 +31,8 @@ def test_every_command_has_help(command, capsys):
 
 def test_classify_writes_one_label_per_point_in_order(tmp_path, capsys):
     points, labels = street_scene(15_000, seed=3)
-    model = StackedLSHClassifier(bits=4, folds=3).fit(points, labels)
+    # C=0.001 and 2 folds: 7 s of fit where the defaults and 3 folds take 21 s
+    model = StackedLSHClassifier(bits=4, folds=2, C=0.001).fit(points, labels)
     save_model(model, tmp_path / "m.slh")
     test_points, _ = street_scene(12_000, seed=4)
     np.save(tmp_path / "cloud.npy", test_points)

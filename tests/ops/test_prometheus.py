@@ -34,7 +34,8 @@ def query(port: int, expr: str):
 
 
 def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
-    model = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*street_scene(15_000, seed=1))
+    # any model will do: C=0.001 and 2 folds fit in 6 s where the defaults and 3 folds take 19 s
+    model = StackedLSHClassifier(bits=4, folds=2, C=0.001, features="paper").fit(*street_scene(15_000, seed=1))
     save_model(model, tmp_path / "model.slh")
     metrics_base = free_port_range(5)  # 2 shards, the context learner, the training log, 1 hasher
     with running_fleet(tmp_path, "prom", features=None, bits=None, model=str(tmp_path / "model.slh"), metrics_base=metrics_base) as fleet:

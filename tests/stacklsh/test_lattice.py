@@ -25,12 +25,13 @@ TEST_LAS = las_like(TEST[0])
 
 @pytest.fixture(scope="module")
 def compact():
-    return StackedLSHClassifier(bits=4, folds=3, features="compact", C=0.001, final_C=0.01, context_with_features=True).fit(las_like(TRAIN[0]), TRAIN[1])
+    return StackedLSHClassifier(bits=4, folds=2, features="compact", C=0.001, final_C=0.01, context_with_features=True).fit(las_like(TRAIN[0]), TRAIN[1])
 
 
 @pytest.fixture(scope="module")
 def paper():
-    return StackedLSHClassifier(bits=4, folds=3, C=0.001).fit(*TRAIN)  # C=0.001: 20 s of fit where the default 0.01 takes 32 s, as accurate
+    # C=0.001 and 2 folds: 10 s of fit where 3 folds take 15 s (the default C, more), as accurate
+    return StackedLSHClassifier(bits=4, folds=2, C=0.001).fit(*TRAIN)
 
 
 @pytest.fixture(scope="module", params=["compact", "paper"])
@@ -58,8 +59,9 @@ def test_context_columns_are_a_parameter_and_may_be_left_out(tmp_path):
         StackedLSHClassifier(context_columns=(0.3333,)).validate_params()
     with pytest.raises(ValueError, match="a context_columns entry must be a finite number > 0"):
         StackedLSHClassifier(context_columns=(-1.0,)).validate_params()
-    without = StackedLSHClassifier(bits=3, folds=2, context_columns=()).fit(points, labels)
-    with_them = StackedLSHClassifier(bits=3, folds=2).fit(points, labels)
+    # C=0.001: 1.7 s a fit, the default 5.8 s
+    without = StackedLSHClassifier(bits=3, folds=2, C=0.001, context_columns=()).fit(points, labels)
+    with_them = StackedLSHClassifier(bits=3, folds=2, C=0.001).fit(points, labels)
     n_classes = len(without.classes_)
     # own scores and a share block per cube; the columns add a block each
     assert without.final_coef_.shape[1] == n_classes * (1 + 4) and with_them.final_coef_.shape[1] == n_classes * (1 + 4 + 4)

@@ -14,7 +14,8 @@ TEST = street_scene(20_000, seed=12)
 
 @pytest.fixture(scope="module")
 def fitted():
-    return StackedLSHClassifier(bits=4, folds=3, C=0.001).fit(*TRAIN)  # C=0.001: 20 s of fit where the default 0.01 takes 32 s, as accurate
+    # C=0.001 and 2 folds: 9 s of fit where 3 folds take 14 s (the default C, more), as accurate
+    return StackedLSHClassifier(bits=4, folds=2, C=0.001).fit(*TRAIN)
 
 
 def test_fit_predict_labels_every_point(fitted):
@@ -38,14 +39,14 @@ def test_geometry_only_points_are_not_trained_on():
     points, labels = TRAIN
     hidden = labels.copy()
     hidden[::2] = 255
-    model = StackedLSHClassifier(bits=4, folds=3, stacked=False).fit(points, hidden)
+    model = StackedLSHClassifier(bits=4, folds=3, stacked=False, C=0.001).fit(points, hidden)  # C=0.001: 2 s of fit, the default 3 s
     assert model.points_learned_ == int((hidden != 255).sum())
 
 
 @pytest.mark.parametrize("local", ["svm", "knn", "majority"])
 def test_snapshot_round_trip_predicts_identically(tmp_path, fitted, local):
     # the svm model is the module's: fitting it again cost a minute of CI
-    model = fitted if local == "svm" else StackedLSHClassifier(bits=4, folds=3, local=local).fit(*TRAIN)
+    model = fitted if local == "svm" else StackedLSHClassifier(bits=4, folds=2, local=local).fit(*TRAIN)
     path = tmp_path / "model.slh"
     save_model(model, path)
     loaded = load_model(path)

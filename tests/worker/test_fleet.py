@@ -260,10 +260,11 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     from stacklsh.model import StackedLSHClassifier
     from stacklsh.snapshot import save_model
 
-    # small clouds: any model will do, and two fits of TRAIN's size cost a minute of CI
+    # small clouds, C=0.001 and 2 folds: any model will do (2 s a fit, where the defaults and
+    # 3 folds take 7 s, and two fits of TRAIN's size a minute of CI)
     train = [street_scene(6_000, seed=300 + i) for i in range(2)]
-    first = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*train[0])
-    second = StackedLSHClassifier(bits=3, folds=3, features="paper", random_state=7).fit(*train[1])
+    first = StackedLSHClassifier(bits=4, folds=2, C=0.001, features="paper").fit(*train[0])
+    second = StackedLSHClassifier(bits=3, folds=2, C=0.001, features="paper", random_state=7).fit(*train[1])
     save_model(first, tmp_path / "first.slh")
     save_model(second, tmp_path / "second.slh")
     points = SCAN[0]

@@ -24,7 +24,8 @@ SCAN = street_scene(4_000, seed=12)[0]
 @pytest.fixture(scope="module")
 def ros_fleet(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ros2")
-    model = StackedLSHClassifier(bits=4, folds=3, features="paper").fit(*TRAIN)
+    # any model will do: C=0.001 and 2 folds fit in 3 s where the defaults and 3 folds take 11 s
+    model = StackedLSHClassifier(bits=4, folds=2, C=0.001, features="paper").fit(*TRAIN)
     save_model(model, tmp / "model.slh")
     with running_fleet(tmp, "ros", features=None, bits=None, model=str(tmp / "model.slh"), env={"STACKLSH_ROS_LABELS": "1"}) as f:
         c = f.client
