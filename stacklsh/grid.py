@@ -35,6 +35,8 @@ from typing import NamedTuple
 import numpy as np
 from stacklsh.jit import get_num_threads, njit, prange
 
+from stacklsh.arrays import gather_rows
+
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 
 #: Voxels a grid numbers along one axis at most: a cloud wider than this many voxels of a
@@ -802,7 +804,9 @@ class GridCache:
 
     def take(self, order: np.ndarray) -> GridCache:
         """A cache (no grids yet) of the points in ``order``, in the same frame."""
-        return GridCache(self.units[order], self.centre)
+        units = np.empty((len(order), 3), dtype=np.float64)
+        gather_rows(units, self.units, order)  # in parallel: fancy indexing took 2 ms of a 100k inference
+        return GridCache(units, self.centre)
 
     @staticmethod
     def _key(cell, flat):
