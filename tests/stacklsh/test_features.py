@@ -183,6 +183,17 @@ def test_columns_from_the_cubes_of_their_edge_are_the_columns_of_the_points():
             assert np.array_equal(value, getattr(alone, field)), field
 
 
+@pytest.mark.parametrize("n", [0, 1, 40_000])
+def test_a_cache_taken_in_an_order_holds_the_points_in_that_order(n):
+    from stacklsh.grid import GridCache
+
+    cache = GridCache.centred(street_scene(40_000, seed=3)[0][:n], 8.0)
+    order = RNG.permutation(n)
+    taken = cache.take(order)
+    assert np.array_equal(taken.units, cache.units[order]) and taken.units.flags.c_contiguous
+    assert np.array_equal(taken.centre, cache.centre)
+
+
 @pytest.mark.parametrize("cell", [0.1, 0.5, (0.5, 0.5, 1e9)])
 def test_a_grid_sorts_points_by_voxel_key_as_a_stable_argsort(cell):
     # the grid groups by hashing and places by counting: the same order, keys and slots as
