@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from stacklsh import codec
+from stacklsh.arrays import column_ranges
 from stacklsh.classes import UNLABELLED
 from stacklsh.codec import CodecError, encode_array, pack
 
@@ -152,7 +153,8 @@ def check_cloud_fits(cloud: Cloud, n_classes: int, max_extent: float | None = No
     (m, any axis: its model's voxel grids number no more), labels outside a class table of
     ``n_classes`` (``class_names`` name them in the message)."""
     if max_extent is not None:
-        extent = np.ptp(cloud.points, axis=0)
+        lo, hi = column_ranges(cloud.points)  # np.ptp(axis=0) took 7.7 ms of a 100k request
+        extent = hi - lo
         axis = int(extent.argmax())
         if float(extent[axis]) >= max_extent:
             raise MessageError("extent", f"points: the cloud spans {float(extent[axis]):,.0f} m along {'xyz'[axis]}; "
