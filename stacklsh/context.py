@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from stacklsh.jit import njit, prange
 
-from stacklsh.arrays import gather_rows
+from stacklsh.arrays import argmax_rows, gather_rows
 from stacklsh.grid import GridCache, lattice_unit
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
@@ -52,18 +52,6 @@ def _block_label_shares(labels, order, starts, neighbours, n_classes):
         for c in range(n_classes):
             shares[v, c] = block[c] / max(total, 1.0)
     return shares
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def _argmax_rows(scores):
-    out = np.empty(scores.shape[0], dtype=np.int64)
-    for i in prange(scores.shape[0]):
-        best = 0
-        for c in range(1, scores.shape[1]):
-            if scores[i, c] > scores[i, best]:  # the first of equal maxima, as numpy's argmax
-                best = c
-        out[i] = best
-    return out
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -133,7 +121,7 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     weights = np.asarray(weights, dtype=np.float64)
     if weights.shape[1:] != (c * (1 + len(blocks)),):
         raise ValueError(f"the weights take {weights.shape[1:]} columns, the context rows have {c * (1 + len(blocks))}")
-    labels = _argmax_rows(scores)
+    labels = argmax_rows(scores)
     out = _linear_rows(np.ascontiguousarray(scores), np.ascontiguousarray(weights[:, :c]), np.asarray(intercept, np.float64))
     no_intercept = np.zeros(len(weights))
     for k, grid in enumerate(blocks, start=1):
@@ -169,7 +157,7 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=C
     grids, blocks = _neighbourhood_grids(points, radii, columns, grids)
     scores = np.asarray(scores)
     n, c = scores.shape
-    labels = _argmax_rows(scores)
+    labels = argmax_rows(scores)
     # one float32 array, filled block by block: no wide float64 copy to stack and cast
     out = np.empty((n, c * (1 + len(blocks))), dtype=np.float32)
     out[:, :c] = scores

@@ -18,7 +18,7 @@ from numbers import Integral, Real
 
 import numpy as np
 
-from stacklsh.arrays import scatter_rows
+from stacklsh.arrays import argmax_rows, scatter_rows
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.features import (
@@ -1146,4 +1146,4 @@ class StackedLSH:
 
     def predict(self, points, *, point_features=None):
         """One class index (uint8) per point of a cloud, in input order."""
-        return self.decision_function(points, point_features=point_features).argmax(axis=1).astype(np.uint8)
+        return argmax_rows(self.decision_function(points, point_features=point_features), np.uint8)

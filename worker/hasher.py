@@ -34,6 +34,7 @@ import numpy as np
 import zenoh
 
 from stacklsh import parts
+from stacklsh.arrays import argmax_rows
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
@@ -251,7 +252,7 @@ class Hasher:
         timings = {}
         started = time.perf_counter()
         try:
-            labels = model.decision_function(cloud.points, timings=timings).argmax(axis=1).astype(np.uint8)
+            labels = argmax_rows(model.decision_function(cloud.points, timings=timings), np.uint8)
         except ValueError as exc:
             self.stats.reject("scan", "bad_cloud")
             log.warning("cannot label %s/%d: %s", cloud.frame, cloud.seq, exc)

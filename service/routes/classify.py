@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse, show_token
 from service.schemas import FILES, MSGPACK, ClassifyResult, errors, request_body
+from stacklsh.arrays import argmax_rows
 from stacklsh.codec import encode_array
 from stacklsh.tiles import tiled_scores
 from worker.messages import MessageError, pack
@@ -70,7 +71,7 @@ async def classify(
         raise refuse(gateway.stats, "http_classify", MessageError("bad_cloud", f"cannot label this cloud: {exc}")) from None
     if proba:
         scores = live.model.proba_from_scores(scores)
-    labels = scores.argmax(axis=1).astype(np.uint8)
+    labels = argmax_rows(scores, np.uint8)
     started, decoded, done = body.started, body.decoded, time.perf_counter()
     timings["total"] = done - started
     metrics = gateway.metrics

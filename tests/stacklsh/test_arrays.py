@@ -17,3 +17,19 @@ def test_column_ranges_are_numpys_least_and_greatest_of_each_column(dtype, shape
     for bad in (np.zeros((0, 3), dtype), np.zeros(3, dtype), np.zeros((4, 3), np.int64)):
         with pytest.raises(ValueError, match="non-empty n x k float32 or float64"):
             column_ranges(bad)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_argmax_rows_is_numpys_argmax_of_each_row_ties_to_the_first(dtype):
+    from stacklsh.arrays import argmax_rows
+
+    rng = np.random.default_rng(2)
+    scores = rng.integers(0, 3, (5000, 5)).astype(dtype)  # many ties: the first of equal maxima wins
+    for view in (scores, np.asfortranarray(scores), scores[::3]):
+        want = view.argmax(axis=1)
+        assert np.array_equal(argmax_rows(view), want) and argmax_rows(view).dtype == np.int64
+        assert np.array_equal(argmax_rows(view, np.uint8), want) and argmax_rows(view, np.uint8).dtype == np.uint8
+    assert argmax_rows(np.zeros((0, 5), dtype)).shape == (0,)
+    for bad in (np.zeros(5, dtype), np.zeros((4, 0), dtype)):
+        with pytest.raises(ValueError, match="n x c scores"):
+            argmax_rows(bad)
