@@ -90,7 +90,7 @@ def _argmax_rows(scores, out):
 
 def argmax_rows(scores: np.ndarray, dtype=np.int64) -> np.ndarray:
     """numpy's ``scores.argmax(axis=1)`` (the first of equal maxima) as ``dtype``, in parallel:
-    numpy's pass over rows of a few classes took 2.1 ms of a 100k scan's labels, this one 0.2 ms.
+    numpy's pass over rows of a few classes took 2.1 ms of a 100k scan's labels, this one 0.3 ms.
 
     >>> argmax_rows(np.array([[0.0, 2.0, 1.0], [3.0, 3.0, 0.0]], np.float32), np.uint8).tolist()
     [1, 0]
