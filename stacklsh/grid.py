@@ -483,16 +483,38 @@ def column_runs(query_keys, keys, starts, reach):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _voxel_neighbours(sorted_keys, slot_of_sorted, runs, n_slots, flat):
-    # column c of ``runs`` is offset (dx, dy) = divmod(c, 3) - 1: its keys in z - 1 .. z + 1
+def _voxel_neighbours(sorted_keys, slot_of_sorted, n_slots, flat):
+    # the merge of column_runs, each voxel's neighbours written as its 9 columns' bounds move
+    # on: no runs array of the voxels' size written and read back (at 1/6 m, 52k voxels, the
+    # two passes took 3.8 and 2.3 ms). Column c is offset (dx, dy) = divmod(c, 3) - 1, its
+    # keys in z - 1 .. z + 1 consecutive among the sorted keys
     mask21 = (1 << 21) - 1
-    out = np.full((n_slots, 9 if flat else 27), -1, dtype=np.int32)  # half the bytes of int64 to write and read
-    for v in prange(sorted_keys.shape[0]):
-        row, z = slot_of_sorted[v], sorted_keys[v] & mask21
-        for c in range(9):
-            for j in range(runs[v, c, 0], runs[v, c, 1]):
-                dz = (sorted_keys[j] & mask21) - z
-                out[row, c if flat else 3 * c + dz + 1] = slot_of_sorted[j]
+    n = sorted_keys.shape[0]
+    width = 9 if flat else 27
+    out = np.empty((n_slots, width), dtype=np.int32)  # half the bytes of int64 to write and read
+    chunk = 2048
+    for first in prange((n + chunk - 1) // chunk):
+        a, b = first * chunk, min((first + 1) * chunk, n)
+        for v in range(a, b):
+            out[slot_of_sorted[v]] = -1
+        c = 0
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                base = (dx << 42) + (dy << 21)
+                lo = np.searchsorted(sorted_keys, sorted_keys[a] + base - 1)
+                hi = lo
+                for v in range(a, b):
+                    low_key, high_key = sorted_keys[v] + base - 1, sorted_keys[v] + base + 1
+                    while lo < n and sorted_keys[lo] < low_key:
+                        lo += 1
+                    hi = max(hi, lo)
+                    while hi < n and sorted_keys[hi] <= high_key:
+                        hi += 1
+                    row, z = slot_of_sorted[v], sorted_keys[v] & mask21
+                    for j in range(lo, hi):
+                        dz = (sorted_keys[j] & mask21) - z
+                        out[row, c if flat else 3 * c + dz + 1] = slot_of_sorted[j]
+                c += 1
     return out
 
 
@@ -509,8 +531,7 @@ def voxel_neighbours(grid: VoxelGrid) -> np.ndarray:
     # the voxels of one x-y column are consecutive among sorted keys: the 9 columns' runs
     # over z - 1 .. z + 1, from the merge the spin images use (no hash probe per neighbour,
     # most of which would find an empty voxel)
-    runs = column_runs(sorted_keys, sorted_keys, np.arange(len(sorted_keys) + 1), 1)
-    return _voxel_neighbours(sorted_keys, by_key, runs, grid.n_voxels, flat)
+    return _voxel_neighbours(sorted_keys, by_key, grid.n_voxels, flat)
 
 
 @njit(cache=True, parallel=True, nogil=True)
