@@ -447,6 +447,19 @@ def build_grid(points: np.ndarray, cell) -> VoxelGrid:
     return grid_of_units(quantise(points), cell)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _column_bounds(keys, lo, hi, low_key, high_key):
+    # one step of the merge: [lo, hi) moved forward to the sorted keys in low_key .. high_key
+    # (the next query's range starts and ends no earlier than this one's)
+    n_keys = keys.shape[0]
+    while lo < n_keys and keys[lo] < low_key:
+        lo += 1
+    hi = max(hi, lo)
+    while hi < n_keys and keys[hi] <= high_key:
+        hi += 1
+    return lo, hi
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def column_runs(query_keys, keys, starts, reach):
     """For every query voxel, the runs of source points in the (2 reach + 1)^2 x-y columns
@@ -457,7 +470,7 @@ def column_runs(query_keys, keys, starts, reach):
     the key range of a column is the query's key plus a constant: walking the sorted query
     keys, each column's bounds only move forward, a merge instead of a search per voxel.
     """
-    n, n_keys = query_keys.shape[0], keys.shape[0]
+    n = query_keys.shape[0]
     side = 2 * reach + 1
     runs = np.empty((n, side * side, 2), dtype=np.int64)  # every entry is written
     chunk = 2048
@@ -470,12 +483,7 @@ def column_runs(query_keys, keys, starts, reach):
                 lo = np.searchsorted(keys, query_keys[a] + base - reach)
                 hi = lo
                 for v in range(a, b):
-                    low_key, high_key = query_keys[v] + base - reach, query_keys[v] + base + reach
-                    while lo < n_keys and keys[lo] < low_key:
-                        lo += 1
-                    hi = max(hi, lo)
-                    while hi < n_keys and keys[hi] <= high_key:
-                        hi += 1
+                    lo, hi = _column_bounds(keys, lo, hi, query_keys[v] + base - reach, query_keys[v] + base + reach)
                     runs[v, c, 0] = starts[lo]
                     runs[v, c, 1] = starts[hi]
                 c += 1
@@ -484,7 +492,7 @@ def column_runs(query_keys, keys, starts, reach):
 
 @njit(cache=True, parallel=True, nogil=True)
 def _voxel_neighbours(sorted_keys, slot_of_sorted, n_slots, flat):
-    # the merge of column_runs, each voxel's neighbours written as its 9 columns' bounds move
+    # column_runs' merge, each voxel's neighbours written as its 9 columns' bounds move
     # on: no runs array of the voxels' size written and read back (at 1/6 m, 52k voxels, the
     # two passes took 3.8 and 2.3 ms). Column c is offset (dx, dy) = divmod(c, 3) - 1, its
     # keys in z - 1 .. z + 1 consecutive among the sorted keys
@@ -504,12 +512,7 @@ def _voxel_neighbours(sorted_keys, slot_of_sorted, n_slots, flat):
                 lo = np.searchsorted(sorted_keys, sorted_keys[a] + base - 1)
                 hi = lo
                 for v in range(a, b):
-                    low_key, high_key = sorted_keys[v] + base - 1, sorted_keys[v] + base + 1
-                    while lo < n and sorted_keys[lo] < low_key:
-                        lo += 1
-                    hi = max(hi, lo)
-                    while hi < n and sorted_keys[hi] <= high_key:
-                        hi += 1
+                    lo, hi = _column_bounds(sorted_keys, lo, hi, sorted_keys[v] + base - 1, sorted_keys[v] + base + 1)
                     row, z = slot_of_sorted[v], sorted_keys[v] & mask21
                     for j in range(lo, hi):
                         dz = (sorted_keys[j] & mask21) - z
