@@ -14,9 +14,12 @@ from __future__ import annotations
 import importlib.util
 import sys
 
-from numba import get_num_threads, njit, prange
+from llvmlite import ir
+from numba import get_num_threads, njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
-__all__ = ["get_num_threads", "njit", "prange"]
+__all__ = ["get_num_threads", "njit", "prange", "prefetch"]
 
 
 def _scipy_installed() -> None:
@@ -41,3 +44,28 @@ def _probe_blas_cheaply() -> None:
 
 
 _probe_blas_cheaply()
+
+
+@intrinsic
+def prefetch(typingctx, array, index):
+    """Ask the cache for the line that holds ``array[index]`` (an integer, or a tuple of one
+    integer a dimension), without waiting for it: a kernel that walks rows in a shuffled order
+    asks for a later row while it works on this one (LLVM's ``llvm.prefetch``: for reading,
+    kept in every cache level). Only a hint: it reads nothing, and an index out of bounds is
+    never read."""
+    indices = index.types if isinstance(index, types.BaseTuple) else (index,)
+    if not (isinstance(array, types.Array) and len(indices) == array.ndim and all(isinstance(t, types.Integer) for t in indices)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        array_type, index_type = signature.args
+        view = context.make_array(array_type)(context, builder, args[0])
+        values = cgutils.unpack_tuple(builder, args[1]) if isinstance(index_type, types.BaseTuple) else [args[1]]
+        at = [context.cast(builder, v, t, types.intp) for v, t in zip(values, indices, strict=True)]
+        pointer = cgutils.get_item_pointer(context, builder, array_type, view, at, wraparound=False)
+        byte_pointer, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+        llvm_prefetch = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [byte_pointer, i32, i32, i32]), "llvm.prefetch.p0")
+        builder.call(llvm_prefetch, [builder.bitcast(pointer, byte_pointer), i32(0), i32(3), i32(1)])  # read, every level, data
+        return context.get_dummy_value()
+
+    return types.void(array, index), codegen

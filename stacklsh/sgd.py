@@ -23,12 +23,16 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from stacklsh.jit import njit, prange
+from stacklsh.jit import njit, prange, prefetch
 
 from stacklsh.arrays import dots_into
 
+
 #: steps between two samples of the iterate into the average (every step would double the cost)
 AVERAGE_EVERY = 4
+
+#: how many rows ahead of the one it learns the pass asks the cache for
+PREFETCH_AHEAD = 2
 
 
 def optimal_t0(alpha: float) -> float:
@@ -49,8 +53,16 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold,
         scales = np.ones(per)
         ts = steps[first:first + per].copy()
         margins = np.empty(n_classes, np.float32)
-        for p in range(group_starts[g], group_starts[g + 1]):
+        end = group_starts[g + 1]
+        for p in range(group_starts[g], end):
             r = group_rows[p]
+            if p + PREFETCH_AHEAD < end:  # the rows come in a shuffled order: ask for a later one now
+                ahead = group_rows[p + PREFETCH_AHEAD]
+                for j in range(0, d, 16):  # one ask per 64-byte line of float32
+                    prefetch(X, (ahead, j))
+                prefetch(X, (ahead, d - 1))
+                prefetch(y, ahead)
+                prefetch(row_fold, ahead)
             x = X[r]
             label = y[r]
             own = row_fold[r]

@@ -2,6 +2,9 @@
 
 import numpy as np
 import pytest
+from numba import njit
+
+from stacklsh.arrays import dots_into
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -33,3 +36,18 @@ def test_argmax_rows_is_numpys_argmax_of_each_row_ties_to_the_first(dtype):
     for bad in (np.zeros(5, dtype), np.zeros((4, 0), dtype)):
         with pytest.raises(ValueError, match="n x c scores"):
             argmax_rows(bad)
+
+
+@njit(cache=False)
+def _dots(x, M):
+    out = np.empty(M.shape[0], np.float32)
+    dots_into(x, M, out)
+    return out
+
+
+@pytest.mark.parametrize("rows", range(1, 11))
+def test_dots_into_is_every_rows_dot_product_whatever_the_row_count(rows):
+    rng = np.random.default_rng(rows)
+    x = rng.normal(size=124).astype(np.float32)
+    M = rng.normal(size=(rows, 124)).astype(np.float32)
+    assert np.allclose(_dots(x, M), M.astype(np.float64) @ x.astype(np.float64), rtol=1e-5, atol=1e-4)
