@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--http", help="the gateway's HOST:PORT (env STACKLSH_HTTP; default: 127.0.0.1:8000)")
     p.add_argument("--state-dir", help="where the learners keep their state (env STACKLSH_STATE_DIR; default: state)")
     p.add_argument("--model", help="bootstrap the learners with a model from `stacklsh train` (used when they have no state)")
-    p.add_argument("--shards", type=int, help="code learner shards (env STACKLSH_SHARDS; default: 2)")
+    p.add_argument("--shards", type=int, help="code learner shards, one process each (env STACKLSH_SHARDS; default: 1, as one host gains nothing from more: each shard gets and checks every row of the Hamming balls)")
     p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
     p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: 8)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")
@@ -517,7 +517,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("trainlog", help="run the training log (labelled clouds, durable, until every learner learned them)", description="The fleet's training log: a labelled cloud sent to {prefix}/log/append/{sensor} (POST /v1/train, FleetClient.train) is acknowledged once committed to an SQLite file in WAL mode, then handed to the hashers on {prefix}/log/entry/{lsn}, again and again until every learner has learned it; a cloud of a frame and seq already in the log is not added twice. Plain puts on {prefix}/train/** are appended too, unacknowledged.")
     p.add_argument("--db", help="the SQLite file (env STACKLSH_DB; default: state/trainlog.sqlite)")
-    p.add_argument("--shards", type=int, help="the fleet's code shards: an entry goes out again until each shard and the context learner learned it (env STACKLSH_SHARDS; default: 2)")
+    p.add_argument("--shards", type=int, help="the fleet's code shards: an entry goes out again until each shard and the context learner learned it (env STACKLSH_SHARDS; default: 1)")
     p.add_argument("--synchronous", choices=("FULL", "NORMAL"), help="SQLite's synchronous: FULL survives a power cut, NORMAL a crash of any process (env STACKLSH_SYNCHRONOUS; default: FULL)")
     p.add_argument("--redeliver-s", type=float, help="seconds after which an entry some learner lacks goes out again (env STACKLSH_REDELIVER_S; default: 5)")
     p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet: labels outside it are refused (env STACKLSH_CLASSES; default: Oakland's five; the fleet's encoding's once it exists)")

@@ -205,7 +205,7 @@ def caught_up(client, timeout: float) -> dict:
 
 
 def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
-    with tempfile.TemporaryDirectory(prefix="stacklsh-chaos-") as tmp, running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, timeout=120) as fleet:
+    with tempfile.TemporaryDirectory(prefix="stacklsh-chaos-") as tmp, running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
         c = fleet.client
         # warm: a first labelled cloud learned and a scan labelled before the clock starts
         c.train("chaos-warm", 0, *clouds[0])
@@ -236,7 +236,7 @@ def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
 
 def soak(args, scan, clouds) -> dict:
     """Scans and labelled clouds with no faults, every process's memory sampled."""
-    with tempfile.TemporaryDirectory(prefix="stacklsh-soak-") as tmp, running_fleet(Path(tmp), "soak", features=None, bits=None, hashers=2, timeout=120) as fleet:
+    with tempfile.TemporaryDirectory(prefix="stacklsh-soak-") as tmp, running_fleet(Path(tmp), "soak", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
         c = fleet.client
         c.train("soak-warm", 0, *clouds[0])
         c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")

@@ -120,7 +120,7 @@ class Fleet:
 
 @contextmanager
 def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None, hashers: int = 1, metrics_base: int = 0,
-                  closed_bus: bool = False):
+                  closed_bus: bool = False, shards: int | None = None):
     """Start ``stacklsh up`` with its state under ``tmp``; yields a :class:`Fleet` whose client is
     connected (with ``closed_bus``, as the client role of ``stacklsh up --closed-bus``); SIGTERM
     (then SIGKILL for what is left) at the end."""
@@ -134,6 +134,7 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
     argv += ["--features", features] if features else []
     argv += ["--bits", str(bits)] if bits is not None else []
     argv += ["--model", str(model)] if model else []
+    argv += ["--shards", str(shards)] if shards is not None else []
     argv += ["--hashers", str(hashers), "--metrics-base", str(metrics_base)]
     argv += ["--closed-bus"] if closed_bus else []
     bus = ClosedBus(state / "bus") if closed_bus else None

@@ -60,7 +60,7 @@ class LearnerSettings(BusSettings):
 
 class LogSettings(BusSettings):
     db: str = Field(default="state/trainlog.sqlite", description="the training log's SQLite file")
-    shards: int = Field(default=2, ge=1, description="the fleet's code shards: the log keeps an entry until each of them and the context learner learned it")
+    shards: int = Field(default=1, ge=1, description="the fleet's code shards: the log keeps an entry until each of them and the context learner learned it")
     synchronous: str = Field(default="FULL", pattern="^(FULL|NORMAL)$", description="SQLite's synchronous: FULL survives a power cut, NORMAL a crash of any process")
     redeliver_s: float = Field(default=5.0, gt=0, description="seconds after which an entry a learner lacks goes out again")
     classes: str | None = None
@@ -86,7 +86,9 @@ class UpSettings(_Settings):
     prefix: str = DEFAULT_PREFIX
     state_dir: str = "state"
     model: str | None = None
-    shards: int = Field(default=2, ge=1)
+    #: one host gains nothing from more: every shard gets and checks every row of the Hamming
+    #: balls, and one learner's SGD runs on all the host's cores anyway
+    shards: int = Field(default=1, ge=1)
     hashers: int = Field(default=1, ge=1)
     bits: int | None = None
     features: str | None = None

@@ -38,7 +38,7 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
     model = StackedLSHClassifier(bits=4, folds=2, C=0.001, features="paper").fit(*street_scene(15_000, seed=1))
     save_model(model, tmp_path / "model.slh")
     metrics_base = free_port_range(5)  # 2 shards, the context learner, the training log, 1 hasher
-    with running_fleet(tmp_path, "prom", features=None, bits=None, model=str(tmp_path / "model.slh"), metrics_base=metrics_base) as fleet:
+    with running_fleet(tmp_path, "prom", features=None, bits=None, model=str(tmp_path / "model.slh"), metrics_base=metrics_base, shards=2) as fleet:
         c = fleet.client
         c.wait_for(lambda: c.get("/readyz")[0] == 200, 60, f"the fleet\n{fleet.log()}")
         workers = [f"127.0.0.1:{p}" for p in range(metrics_base, metrics_base + 5)]

@@ -21,5 +21,5 @@ def street_rows():
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fleet")
-    with running_fleet(tmp, "test", hashers=2, env={"STACKLSH_GATEWAY_MAX_BODY_BYTES": str(8 << 20)}) as f:
+    with running_fleet(tmp, "test", hashers=2, shards=2, env={"STACKLSH_GATEWAY_MAX_BODY_BYTES": str(8 << 20)}) as f:
         yield f

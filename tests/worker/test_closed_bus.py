@@ -328,7 +328,7 @@ def poison(points) -> bytes:
 
 def test_a_closed_fleet_learns_and_labels_and_listens_on_loopback_only(tmp_path):
     metrics_base = free_port_range(5)  # 2 shards, the context learner, the training log, 1 hasher
-    with running_fleet(tmp_path, "closed", hashers=1, metrics_base=metrics_base, closed_bus=True) as fleet:
+    with running_fleet(tmp_path, "closed", hashers=1, metrics_base=metrics_base, closed_bus=True, shards=2) as fleet:
         c = fleet.client
         assert fleet.bus is not None and c.zenoh_config == str(fleet.bus.client("client"))
         locator = c.connect

@@ -40,7 +40,7 @@ def kill(client, ident: str, fleet) -> int:
 
 
 def test_every_acknowledged_point_is_learned_once_through_kills_and_restarts(tmp_path):
-    with running_fleet(tmp_path, "durable") as fleet:
+    with running_fleet(tmp_path, "durable", shards=2) as fleet:
         c = fleet.client
         acknowledged = 0
         for i, (points, labels) in enumerate(CLOUDS):
@@ -71,7 +71,7 @@ def test_every_acknowledged_point_is_learned_once_through_kills_and_restarts(tmp
         assert time.monotonic() - started < 10
         assert not [p for p in pids if alive(p)]
     # the same state again: nothing learned twice, and the log knows every entry
-    with running_fleet(tmp_path, "durable") as fleet:
+    with running_fleet(tmp_path, "durable", shards=2) as fleet:
         c = fleet.client
         info = c.wait_for(lambda: caught_up(c, acknowledged), 60, f"the restarted fleet's report\n{fleet.log()}")
         time.sleep(2.0)  # a redelivery period: what the log would send again, it has sent

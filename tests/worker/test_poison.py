@@ -204,7 +204,7 @@ def run(tmp_path, model_path, train, test, *, poisoned: bool) -> dict:
     """A fleet started from ``model_path`` learns :data:`VALID_TILES` tiles of the training
     cloud, each waited for, and with ``poisoned`` the fuzz's messages between them."""
     prefix = "poison" if poisoned else "clean"
-    with running_fleet(tmp_path, prefix, features=None, bits=None, model=model_path, timeout=120) as fleet:
+    with running_fleet(tmp_path, prefix, features=None, bits=None, model=model_path, timeout=120, shards=2) as fleet:
         c = fleet.client
         c.wait_for(lambda: c.get("/readyz")[0] == 200, 60, "the bootstrapped model")
         encoding = load_model(model_path).encoding()
