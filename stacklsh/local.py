@@ -16,6 +16,7 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+from stacklsh.hashing import code_order
 from stacklsh.jit import njit, prange
 
 from stacklsh.rowscore import scale_row, score_row
@@ -31,8 +32,7 @@ def expand_ball(codes: np.ndarray, masks: np.ndarray):
     """
     ball = (codes[:, None] ^ masks[None, :]).ravel()
     rows = np.repeat(np.arange(len(codes), dtype=np.int64), len(masks))
-    # codes of at most 16 bits sort as uint16, by radix: 6x faster than int64's merge sort
-    order = np.argsort(ball.astype(np.uint16) if len(ball) and 0 <= ball.min() and ball.max() < 1 << 16 else ball, kind="stable")
+    order = code_order(ball)
     return rows[order], ball[order]
 
 

@@ -5,7 +5,7 @@ from math import comb
 import numpy as np
 import pytest
 
-from stacklsh.hashing import ball_masks, ball_size, hash_codes, information_gain, make_hyperplanes
+from stacklsh.hashing import ball_masks, ball_size, code_order, hash_codes, information_gain, make_hyperplanes
 
 
 def test_near_duplicate_features_share_a_code():
@@ -47,3 +47,11 @@ def test_information_gain_is_zero_for_a_useless_split():
     labels = np.array([0, 1] * 50)
     assert information_gain(np.zeros(100, int), labels, 2) == pytest.approx(0.0)
     assert information_gain(labels, labels, 2) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("high", [2, 256, 1 << 16, 1 << 20])
+def test_code_order_is_numpys_stable_argsort_whatever_the_codes_width(high):
+    codes = np.random.default_rng(high).integers(0, high, 50_000)
+    assert np.array_equal(code_order(codes), np.argsort(codes, kind="stable"))
+    assert np.array_equal(code_order(codes[::-1] - 1), np.argsort(codes[::-1] - 1, kind="stable"))  # -1 among them: not uint16
+    assert len(code_order(np.zeros(0, np.int64))) == 0
