@@ -116,6 +116,13 @@ def _check_labels(labels):
     return labels.astype(np.int64)
 
 
+def _same_cloud(grids: GridCache, points) -> GridCache:
+    """``grids`` if it holds as many points as the cloud ``points``, else ValueError."""
+    if len(grids) != len(points):
+        raise ValueError(f"the grid cache holds {len(grids)} points, the cloud {len(points)}")
+    return grids
+
+
 def _spin_first(config: FeatureConfig) -> bool:
     """Whether the features start with a spin image of the cloud itself (the paper's and the
     extended set; the compact one starts with a per-voxel image): then inference scores each
@@ -606,10 +613,27 @@ class StackedLSH:
         return doc
 
     # -- features ------------------------------------------------------------------------
-    def compute_features(self, points):
-        """Raw (unscaled) features of every point of a cloud, and the feature report."""
+    def compute_features(self, points, *, grids: GridCache | None = None):
+        """Raw (unscaled) features of every point of a cloud, and the feature report;
+        ``grids``: the cloud's cache from :meth:`voxel_ordered_grids`, shared with the context."""
         points, _ = check_cloud(points)
+        if grids is not None:
+            return compute_features(None, FeatureConfig.named(self.features), grids=_same_cloud(grids, points))
         return compute_features(points, FeatureConfig.named(self.features))
+
+    def voxel_ordered_grids(self, points, *, with_context: bool = True) -> tuple[np.ndarray, GridCache]:
+        """The order in which a cloud's points are labelled or learned, voxel by voxel
+        (:func:`~stacklsh.features.locality_order`: the feature kernels then write their
+        rows in sequence), and the cloud's grid cache in that order, on the lattice, its
+        eigen scales and (``with_context``) context cubes grouped in one doubling ladder: one
+        set of grids that the features and the context share."""
+        config = FeatureConfig.named(self.features)
+        grids = GridCache.centred(points, self.lattice_unit)
+        order = locality_order(None, config, units=grids.units)
+        grids = grids.take(order)
+        context = [2.0 * r / 3.0 for r in self.context_radii] if with_context and self.stacked else []
+        grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + context)
+        return order, grids
 
     def _scaled(self, F, inplace=False):
         # in place when F is our own: a fresh copy of a wide cloud costs more than the arithmetic
@@ -907,11 +931,14 @@ class StackedLSH:
         folds = point_folds(points, self.folds, self.random_state)
         return TrainingRows(X, self._codes(X), folds, np.asarray(labels) != UNLABELLED)
 
-    def context_rows(self, points, rows: TrainingRows) -> np.ndarray:
+    def context_rows(self, points, rows: TrainingRows, *, grids: GridCache | None = None) -> np.ndarray:
         """Context rows of the labelled points of ``rows``, from out-of-fold local scores (each
-        point scored by the learners of its code that never saw its fold)."""
+        point scored by the learners of its code that never saw its fold); ``grids``: the
+        cloud's cache from :meth:`voxel_ordered_grids`, shared with the features."""
         folds = np.where(rows.labelled, rows.folds, FULL)
         scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
+        if grids is not None:
+            return self._context(None, scores, rows.X, rows.labelled, grids=_same_cloud(grids, points))
         return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled)
 
     def partial_fit(self, points, labels, classes=None, *, point_features=None):
@@ -1000,10 +1027,10 @@ class StackedLSH:
             len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
         )
 
-    def _context(self, points, scores, Xs, rows=slice(None)):
+    def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
         # the context rows of the points ``rows``, picked before the point's own features join
         # them: one narrow copy, not a wide one then a selection
-        C = context_features(points, scores, self.context_radii, columns=self.context_columns)[rows]
+        C = context_features(points, scores, self.context_radii, columns=self.context_columns, grids=grids)[rows]
         return np.hstack([C, Xs[rows]]) if self.context_with_features else C
 
     def _fit_final(self, C, y):
@@ -1072,11 +1099,7 @@ class StackedLSH:
             # rows in sequence, where input order scatters them over memory; the scores go
             # back at the end
             config = FeatureConfig.named(self.features)
-            grids = GridCache.centred(points, self.lattice_unit)
-            order = locality_order(None, config, units=grids.units)
-            grids = grids.take(order)
-            # the eigen scales and the context radii in one doubling ladder: one grouping
-            grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + ([2.0 * r / 3.0 for r in self.context_radii] if stacked else []))
+            order, grids = self.voxel_ordered_grids(points, with_context=stacked)
             # the rows are scored where they are made, never written out: in the kernel that
             # builds their first images, or put together from their voxels' blocks
             F = None

@@ -38,7 +38,6 @@ from stacklsh.arrays import argmax_rows, gather_rows
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
-from stacklsh.features import FeatureConfig, locality_order
 from stacklsh.hashing import code_order
 from stacklsh.online import context_row_bounds
 from stacklsh.snapshot import SnapshotError
@@ -305,10 +304,11 @@ class Hasher:
         base = parts.model_from_encoding(known) if known else parts.estimator_for(self.params)
         try:
             # in voxel order, the feature kernels write their rows in sequence (the learners
-            # shuffle rows anyway, and a point's fold follows its coordinates, not its index)
-            order = locality_order(cloud.points, FeatureConfig.named(base.features))
+            # shuffle rows anyway, and a point's fold follows its coordinates, not its index);
+            # one grid cache for the features and the context rows, as labelling has
+            order, grids = base.voxel_ordered_grids(cloud.points)
             points, labels = cloud.points[order], cloud.labels[order]
-            F = base.compute_features(points)[0]
+            F = base.compute_features(points, grids=grids)[0]
         except ValueError as exc:
             self.stats.reject("train", "bad_cloud")
             log.warning("cannot learn %s/%d: %s", cloud.frame, cloud.seq, exc)
@@ -323,6 +323,7 @@ class Hasher:
         fleet = parts.model_from_encoding(enc)
         if fleet.features != base.features:  # the fleet adopted another hasher's proposal
             F = fleet.compute_features(points)[0]
+            grids = None
         model, _ = self.assembler.model()
         coder = model if model is not None else fleet
         rows = coder.training_rows(points, labels, point_features=F, overwrite=True)
@@ -346,7 +347,8 @@ class Hasher:
         context = None
         if model is not None:
             try:
-                context = (model.context_rows(points, rows).astype(np.float32, copy=False), y)
+                shared = grids if grids is not None and model.lattice_unit == base.lattice_unit else None  # the same frame
+                context = (model.context_rows(points, rows, grids=shared).astype(np.float32, copy=False), y)
             except (ValueError, SnapshotError) as exc:
                 log.warning("no context rows for %s/%d: %s", cloud.frame, cloud.seq, exc)
         else:

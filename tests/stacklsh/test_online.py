@@ -1,6 +1,7 @@
 """One online method: ``partial_fit`` learns exactly as a fleet's learners do."""
 
 import numpy as np
+import pytest
 
 from stacklsh import parts
 from stacklsh.classes import UNLABELLED
@@ -150,3 +151,21 @@ def test_a_learner_refuses_rows_with_nan_or_out_of_their_bounds_by_reason():
         with pytest.raises(RowsRefused) as refused:
             learners.learn(0, rows, y, folds)
         assert refused.value.reason == reason
+
+
+def test_a_learned_clouds_features_and_context_rows_are_the_same_from_one_shared_grid_cache():
+    model = StackedLSHClassifier(**PARAMS, C=0.001)
+    points, labels = street_scene(8000, seed=310)
+    model.fit(points, labels)
+    cloud, cloud_labels = street_scene(5000, seed=311)
+    order, grids = model.voxel_ordered_grids(cloud)
+    assert np.array_equal(np.sort(order), np.arange(len(cloud)))
+    ordered = cloud[order]
+    F = model.compute_features(ordered, grids=grids)[0]
+    assert np.array_equal(F, model.compute_features(ordered)[0])
+    rows = model.training_rows(ordered, cloud_labels[order], point_features=F)
+    assert np.array_equal(model.context_rows(ordered, rows, grids=grids), model.context_rows(ordered, rows))
+    with pytest.raises(ValueError, match="grid cache holds 5000 points, the cloud 10"):
+        model.compute_features(ordered[:10], grids=grids)
+    with pytest.raises(ValueError, match="grid cache holds 5000 points"):
+        model.context_rows(ordered[:10], rows, grids=grids)
