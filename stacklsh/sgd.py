@@ -27,7 +27,6 @@ from stacklsh.jit import njit, prange, prefetch
 
 from stacklsh.arrays import dots_into
 
-
 #: steps between two samples of the iterate into the average (every step would double the cost)
 AVERAGE_EVERY = 4
 

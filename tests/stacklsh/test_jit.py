@@ -28,6 +28,12 @@ def test_prefetch_of_2d_and_1d_arrays_compiles_in_a_kernel_over_any_layout_and_c
         assert _sum_of_rows_prefetching(view, rows) == pytest.approx(float(view[rows].sum()))
 
 
+@njit(cache=False)
+def _prefetch_at(a, i):
+    prefetch(a, (i, 0))
+
+
 def test_prefetch_is_refused_for_an_index_of_another_dimension_than_the_array():
-    with pytest.raises(TypingError):  # a 1-d array asked for at a 2-d index
-        _sum_of_rows_prefetching(np.zeros(5), np.arange(5))
+    _prefetch_at(np.zeros((5, 2)), 3)  # a 2-d array at a 2-d index
+    with pytest.raises(TypingError, match="prefetch"):  # a 1-d array at a 2-d index
+        _prefetch_at(np.zeros(5), 3)
