@@ -281,6 +281,7 @@ def cmd_up(args) -> int:
     if s.model and not Path(s.model).is_file():
         raise FileNotFoundError(f"no model file {s.model}")
     setup_logging("up", s.log_level)
+    shards = s.shards or supervisor.shards_of_state(s.state_dir) or 1
     extra = []
     if s.bits is not None:
         extra += ["--bits", str(s.bits)]
@@ -298,7 +299,7 @@ def cmd_up(args) -> int:
         bus = write_closed_bus(Path(s.state_dir) / "bus", s.listen, supervisor.connect_endpoint(s.listen), s.prefix)
     if args.guard_classify:
         gateway_extra += ["--guard-classify"]
-    children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, s.shards, s.hashers, extra, metrics_base=s.metrics_base,
+    children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, shards, s.hashers, extra, metrics_base=s.metrics_base,
                                 extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus,
                                 classes=str(Path(s.classes).resolve()) if s.classes is not None else None)
     host, _, port = s.http.rpartition(":")
@@ -458,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--http", help="the gateway's HOST:PORT (env STACKLSH_HTTP; default: 127.0.0.1:8000)")
     p.add_argument("--state-dir", help="where the learners keep their state (env STACKLSH_STATE_DIR; default: state)")
     p.add_argument("--model", help="bootstrap the learners with a model from `stacklsh train` (used when they have no state)")
-    p.add_argument("--shards", type=int, help="code learner shards, one process each (env STACKLSH_SHARDS; default: 1, as one host gains nothing from more: each shard gets and checks every row of the Hamming balls)")
+    p.add_argument("--shards", type=int, help="code learner shards, one process each (env STACKLSH_SHARDS; default: the shards whose state files --state-dir holds, else 1, as one host gains nothing from more: each shard gets and checks every row of the Hamming balls)")
     p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
     p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: 8)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")

@@ -86,9 +86,10 @@ class UpSettings(_Settings):
     prefix: str = DEFAULT_PREFIX
     state_dir: str = "state"
     model: str | None = None
-    #: one host gains nothing from more: every shard gets and checks every row of the Hamming
-    #: balls, and one learner's SGD runs on all the host's cores anyway
-    shards: int = Field(default=1, ge=1)
+    #: None: the shards of the learners' state files in ``state_dir``, else 1 (one host gains
+    #: nothing from more: every shard gets and checks every row of the Hamming balls, and one
+    #: learner's SGD runs on all the host's cores anyway)
+    shards: int | None = Field(default=None, ge=1)
     hashers: int = Field(default=1, ge=1)
     bits: int | None = None
     features: str | None = None

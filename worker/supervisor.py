@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import re
 import signal
 import subprocess
 import sys
@@ -41,6 +42,21 @@ class Child:
     restarts: int = 0
     next_start: float = 0.0
     started: float = field(default=0.0)
+
+
+#: a code shard's state file (worker.learner): ``shard-{i}-of-{n}.part``
+_SHARD_STATE = re.compile(r"shard-(\d+)-of-(\d+)\.part")
+
+
+def shards_of_state(state_dir) -> int | None:
+    """The shard count of the code learners whose state files ``state_dir`` holds (the
+    largest, if several), None for none: a fleet started again on its state keeps the shards
+    that learned it, whatever the default, since a shard resumes only from its own file."""
+    directory = Path(state_dir)
+    if not directory.is_dir():
+        return None
+    counts = [int(m[2]) for p in directory.iterdir() if (m := _SHARD_STATE.fullmatch(p.name))]
+    return max(counts) if counts else None
 
 
 def connect_endpoint(listen: str) -> str:
