@@ -130,6 +130,26 @@ def column_ranges(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return _column_ranges(np.ascontiguousarray(X))
 
 
+class KeptRows:
+    """A float32 buffer of rows kept from one use to the next: a fresh array of tens of MB
+    faults its pages in anew each time (about 100 ms for 100 MB).
+
+    >>> kept = KeptRows()
+    >>> a, b = kept.rows(4, 3), kept.rows(2, 3)
+    >>> b.shape, bool(np.shares_memory(a, b))
+    ((2, 3), True)
+    """
+
+    def __init__(self):
+        self._buffer = np.zeros((0, 0), np.float32)
+
+    def rows(self, n: int, d: int) -> np.ndarray:
+        """The buffer's first ``n`` rows of ``d`` (a new, larger buffer when it is too small)."""
+        if self._buffer.shape[0] < n or self._buffer.shape[1] != d:
+            self._buffer = np.empty((n, d), np.float32)
+        return self._buffer[:n]
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def gather_rows(out, rows, row_of, add=False):
     """``out[i] = rows[row_of[i]]`` (``+=`` with ``add``) for every row of ``out``, in

@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from stacklsh import parts
-from stacklsh.arrays import argmax_rows, gather_rows
+from stacklsh.arrays import KeptRows, argmax_rows, gather_rows
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
@@ -82,7 +82,7 @@ class Hasher:
         # for nothing); the scan-only workers wait on the scan queue itself
         self._pending = threading.Semaphore(0)
         self._handles = []
-        self._code_rows = np.zeros((0, 0), np.float32)  # the rows of a cloud by code, kept (see learn)
+        self._code_rows = KeptRows()  # a labelled cloud's rows by code (see learn)
 
     def mine(self, frame: str, seq: int) -> bool:
         """Whether this member takes the cloud: the member ``crc32(frame:seq) % n``, or, while
@@ -338,7 +338,7 @@ class Hasher:
         # a buffer kept from cloud to cloud (only this thread learns, and every message is
         # packed before the next cloud): a fresh one faults in 50 MB of pages a 100k cloud
         by_code = np.flatnonzero(train)[code_order(rows.codes[train])]
-        X = self._code_rows_buffer(len(by_code), rows.X.shape[1])
+        X = self._code_rows.rows(len(by_code), rows.X.shape[1])
         gather_rows(X, rows.X, by_code)
         yc, f, c = labels[by_code], rows.folds[by_code].astype(np.uint8), rows.codes[by_code]
         cuts = np.r_[0, np.flatnonzero(np.diff(c)) + 1, len(c)]
@@ -358,12 +358,6 @@ class Hasher:
         self.stats.add("points_sent", int(train.sum()))
         self.metrics.trained.labels("hasher").inc(int(train.sum()))
         self.stats.add("learn_seconds_total_ms", int((time.perf_counter() - started) * 1000))
-
-    def _code_rows_buffer(self, n: int, d: int) -> np.ndarray:
-        """The kept buffer's first ``n`` rows of ``d`` float32 (a new buffer when it is too small)."""
-        if self._code_rows.shape[0] < n or self._code_rows.shape[1] != d:
-            self._code_rows = np.empty((n, d), np.float32)
-        return self._code_rows[:n]
 
     def _send_entry(self, enc: dict, cloud, lsn: int | None, code_rows: list, context) -> None:
         """Put the code messages ``(code, rows, labels, folds)`` and the context message

@@ -25,7 +25,7 @@ import numpy as np
 import zenoh
 
 from stacklsh import codec, parts
-from stacklsh.arrays import all_finite
+from stacklsh.arrays import KeptRows, all_finite
 from stacklsh.io import write_atomic
 from stacklsh.online import CodeLearners, ContextLearner, RowsRefused
 from stacklsh.snapshot import SnapshotError, load_model
@@ -105,7 +105,7 @@ class Learner:
         self.encoding: dict | None = None
         self.learner = None  # CodeLearners | ContextLearner
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._rows = np.zeros((0, 0), np.float32)  # the batch's rows, kept between batches (see _stack_rows)
+        self._rows = KeptRows()  # the batch's rows, kept between batches (see _stack_rows)
         self._published = b""
         self._pending_updates = 0
         self._last_publish = 0.0
@@ -383,9 +383,7 @@ class Learner:
             raise ValueError("the rows of a batch differ in width")
         if n * d * 4 > _MAX_KEPT_ROW_BYTES:  # a rare huge batch gets an array of its own
             return np.concatenate(blocks).astype(np.float32, copy=False)
-        if self._rows.shape[0] < n or self._rows.shape[1] != d:
-            self._rows = np.empty((n, d), np.float32)
-        X = self._rows[:n]
+        X = self._rows.rows(n, d)
         np.concatenate(blocks, out=X, casting="same_kind")
         return X
 
