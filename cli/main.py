@@ -113,8 +113,11 @@ def cmd_classify(args) -> int:
     from stacklsh.snapshot import load_model
     from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
     from trainer.tiled import LABEL_TILE_POINTS, TILE_POINTS, classify_las, classify_points
+    from worker.runtime import reuse_freed_memory
 
     kind = _classify_output(args.input, args.out)
+    # each stage's arrays reuse the memory the last one freed, instead of faulting fresh pages in
+    reuse_freed_memory()
     model = load_model(args.model, estimator=False)  # labels only: no scikit-learn to import
     t0 = time.perf_counter()
     if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
