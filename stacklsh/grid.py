@@ -245,30 +245,46 @@ def _n_pieces(n: int) -> int:
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _group_of_key(table_keys, table_slots, k, n_groups):
-    # the group of key k in an open-addressing table (width a power of two), new group
-    # n_groups where the table does not hold k yet
-    mask = table_keys.shape[0] - 1
+def _group_of_key(table, k, n_groups):
+    # the group of key k in an open-addressing table (width a power of two; each slot's key
+    # and group side by side, so a probe reads one cache line), new group n_groups where the
+    # table does not hold k yet
+    mask = table.shape[0] - 1
     h = _hash(k, mask)
-    while table_keys[h] != -1 and table_keys[h] != k:
+    while table[h, 0] != -1 and table[h, 0] != k:
         h = (h + 1) & mask
-    if table_keys[h] == -1:
-        table_keys[h] = k
-        table_slots[h] = n_groups
-    return table_slots[h]
+    if table[h, 0] == -1:
+        table[h, 0] = k
+        table[h, 1] = n_groups
+    return table[h, 1]
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _group_range(keys, a, b, table_keys, table_slots, distinct, first, group_of):
-    # groups keys[a:b] into the hash table: new keys go to distinct[first + j] in order of
+def _runs(keys, a, b):
+    # the entries of keys[a:b] that differ from the one before: at least its distinct keys,
+    # often a fraction of the entries in a locality-ordered cloud, so a table sized by them
+    # is smaller and stays more in cache
+    runs = 0
+    last = -1
+    for i in range(a, b):
+        if keys[i] != last:
+            runs += 1
+            last = keys[i]
+    return runs
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _group_range(keys, a, b, distinct, first, group_of):
+    # groups keys[a:b] into a hash table: new keys go to distinct[first + j] in order of
     # first appearance, each entry's group (numbered from 0) to group_of[i]; no probe where an
     # entry repeats the one before, as the points of a voxel do in a locality-ordered cloud
+    table = np.full((_table_width(_runs(keys, a, b)), 2), -1, dtype=np.int64)
     n_groups = 0
     last_key, last_group = -1, -1
     for i in range(a, b):
         k = keys[i]
         if k != last_key:
-            last_key, last_group = k, _group_of_key(table_keys, table_slots, k, n_groups)
+            last_key, last_group = k, _group_of_key(table, k, n_groups)
             if last_group == n_groups:
                 distinct[first + n_groups] = k
                 n_groups += 1
@@ -286,8 +302,7 @@ def _group_keys(keys, pieces):
     group_of = np.empty(n, dtype=np.int64)
     distinct = np.empty(n, dtype=np.int64)
     if pieces == 1:
-        width = _table_width(n)
-        n_groups = _group_range(keys, 0, n, np.full(width, -1, dtype=np.int64), np.empty(width, dtype=np.int64), distinct, 0, group_of)
+        n_groups = _group_range(keys, 0, n, distinct, 0, group_of)
         return distinct[:n_groups].copy(), group_of
     size = (n + pieces - 1) // pieces
     local_keys = np.empty(n, dtype=np.int64)
@@ -295,20 +310,17 @@ def _group_keys(keys, pieces):
     local_group = np.empty(n, dtype=np.int64)
     for p in prange(pieces):
         a, b = p * size, min(n, (p + 1) * size)
-        width = _table_width(max(b - a, 0))
-        local_counts[p] = _group_range(keys, a, b, np.full(width, -1, dtype=np.int64), np.empty(width, dtype=np.int64), local_keys, a, local_group)
+        local_counts[p] = _group_range(keys, a, b, local_keys, a, local_group)
     # the pieces' groups into the whole's, numbered in order of first appearance; its table
     # sized by the pieces' groups, often a fraction of the entries
-    table_size = _table_width(local_counts.sum())
-    table_keys = np.full(table_size, -1, dtype=np.int64)
-    table_slots = np.empty(table_size, dtype=np.int64)
+    table = np.full((_table_width(local_counts.sum()), 2), -1, dtype=np.int64)
     to_whole = np.empty(n, dtype=np.int64)
     n_groups = 0
     for p in range(pieces):
         a = p * size
         for j in range(local_counts[p]):
             k = local_keys[a + j]
-            to_whole[a + j] = _group_of_key(table_keys, table_slots, k, n_groups)
+            to_whole[a + j] = _group_of_key(table, k, n_groups)
             if to_whole[a + j] == n_groups:
                 distinct[n_groups] = k
                 n_groups += 1

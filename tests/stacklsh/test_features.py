@@ -148,8 +148,11 @@ def test_grouping_and_counting_in_pieces_give_what_one_pass_gives(pieces):
     from stacklsh.grid import _counting_order, _group_keys, _voxel_coords
 
     rng = np.random.default_rng(pieces)
-    for n in (0, 1, 7, 40_000):
-        keys = rng.integers(0, max(n // 3, 1), n)
+    # keys at random, and in runs (a voxel's points one after another, as in a locality-ordered
+    # cloud), where the tables are sized by the runs, not by the entries
+    in_runs = np.repeat(rng.integers(0, 5_000, 12_000), rng.integers(1, 9, 12_000))
+    for keys in [rng.integers(0, max(n // 3, 1), n) for n in (0, 1, 7, 40_000)] + [in_runs]:
+        n = len(keys)
         distinct, group_of = _group_keys(keys, min(pieces, max(n, 1)))
         values, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
         by_first = np.argsort(first)
