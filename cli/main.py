@@ -108,7 +108,24 @@ def _classify_output(input_path: str, out_path: str) -> str:
     return kind
 
 
+#: Allocations between two collections of the youngest generation while ``classify`` runs.
+#: numba's imports and cache loads leave some 150k objects that live to the end, and at
+#: Python's default (700) the collector walked them over 200 times: 60 to 90 ms of a 0.9 s
+#: run here (docs/BENCHMARKS.md). Collections this rare still bound what a long tiled run
+#: leaves in reference cycles.
+CLASSIFY_GC_THRESHOLD = 500_000
+
+
 def cmd_classify(args) -> int:
+    threshold = gc.get_threshold()
+    gc.set_threshold(CLASSIFY_GC_THRESHOLD, *threshold[1:])
+    try:
+        return _classify(args)
+    finally:
+        gc.set_threshold(*threshold)
+
+
+def _classify(args) -> int:
     from stacklsh.io import atomic_writer, write_ply
     from stacklsh.snapshot import load_model
     from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files

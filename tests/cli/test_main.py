@@ -46,6 +46,24 @@ def test_classify_writes_one_label_per_point_in_order(tmp_path, capsys):
     assert "12,000 points labelled" in capsys.readouterr().out
 
 
+def test_classify_collects_rarely_and_gives_the_collector_back_as_it_was(monkeypatch, tmp_path, capsys):
+    import gc
+
+    import cli.main as cli
+
+    seen = []
+
+    def failing_run(args):
+        seen.append(gc.get_threshold()[0])
+        raise ValueError("a malformed cloud")
+
+    before = gc.get_threshold()
+    monkeypatch.setattr(cli, "_classify", failing_run)
+    assert main(["classify", str(tmp_path / "c.npy"), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "o.npy"), "--quiet"]) == 2
+    assert seen == [cli.CLASSIFY_GC_THRESHOLD] and gc.get_threshold() == before
+    assert "a malformed cloud" in capsys.readouterr().err
+
+
 def test_classify_las_in_las_out(sample_las, tiny_model, tmp_path, capsys):
     laspy = pytest.importorskip("laspy")
     model, model_path = tiny_model
