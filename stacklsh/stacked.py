@@ -116,13 +116,6 @@ def _check_labels(labels):
     return labels.astype(np.int64)
 
 
-def _same_cloud(grids: GridCache, points) -> GridCache:
-    """``grids`` if it holds as many points as the cloud ``points``, else ValueError."""
-    if len(grids) != len(points):
-        raise ValueError(f"the grid cache holds {len(grids)} points, the cloud {len(points)}")
-    return grids
-
-
 def _spin_first(config: FeatureConfig) -> bool:
     """Whether the features start with a spin image of the cloud itself (the paper's and the
     extended set; the compact one starts with a per-voxel image): then inference scores each
@@ -617,9 +610,7 @@ class StackedLSH:
         """Raw (unscaled) features of every point of a cloud, and the feature report;
         ``grids``: the cloud's cache from :meth:`voxel_ordered_grids`, shared with the context."""
         points, _ = check_cloud(points)
-        if grids is not None:
-            return compute_features(None, FeatureConfig.named(self.features), grids=_same_cloud(grids, points))
-        return compute_features(points, FeatureConfig.named(self.features))
+        return compute_features(points, FeatureConfig.named(self.features), grids=grids)  # which checks the two agree
 
     def voxel_ordered_grids(self, points, *, with_context: bool = True) -> tuple[np.ndarray, GridCache]:
         """The order in which a cloud's points are labelled or learned, voxel by voxel
@@ -937,9 +928,7 @@ class StackedLSH:
         cloud's cache from :meth:`voxel_ordered_grids`, shared with the features."""
         folds = np.where(rows.labelled, rows.folds, FULL)
         scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
-        if grids is not None:
-            return self._context(None, scores, rows.X, rows.labelled, grids=_same_cloud(grids, points))
-        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled)
+        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled, grids=grids)  # which checks the two agree
 
     def partial_fit(self, points, labels, classes=None, *, point_features=None):
         """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
