@@ -1,6 +1,6 @@
 """Inference speed: points/s of each stage and of the whole inference, on Oakland clouds.
 
-    python -m trainer.bench --data DIR [--model model.slh] [--out bench.json]
+    python -m trainer.bench --data DIR [--model model.slh] [--out bench.json] [--against REV]
 
 Trains the best configuration (or loads ``--model``), then times, on the am cloud and on the
 seven part3 clouds one after another: features (spin images, eigen and column features),
@@ -12,6 +12,12 @@ of the seven part3 clouds concatenated, as binary PLY files, its wall time and p
 Each figure is the best of ``--repeat`` runs: this machine is shared, and the best run is the
 least disturbed one. The report ends with the sensor-rate floors, met or not: 700k points/s
 over the seven clouds, and the command's 300 MiB peak, 0.8 s (am) and 1.5 s (part3).
+
+A change is measured with ``--against REV``: the seven clouds' inference and the command are
+then also timed by a checkout of ``REV`` (the commit before, say), in turns with this tree for
+``--rounds`` rounds, and reported as medians and the median of the rounds' ratios
+(:mod:`trainer.against`). On a machine whose speed drifts, best-of figures of two runs rank
+two trees at random; ratios of runs in turns do not.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from stacklsh.features import (
     eigen_features,
     spin_images,
 )
+from trainer.against import ROOT, PredictWorker, paired_rounds, revision_tree
 
 
 def _best(fn, repeat):
@@ -88,35 +95,73 @@ sys.exit(os.waitstatus_to_exitcode(status))
 """
 
 
-def command_runs(model_path, clouds: dict, repeat: int) -> dict:
-    """``stacklsh classify`` of each cloud of ``clouds`` (name -> points) written as a binary
-    PLY file, each run a fresh process: the best wall time of ``repeat`` and the peak resident
-    memory of that run."""
+def compile_tree(tree: Path = ROOT) -> None:
+    """Compile the bytecode of ``tree``'s packages: an installed stacklsh has its bytecode (pip
+    compiles it as it installs); a checkout run with PYTHONDONTWRITEBYTECODE set would compile
+    the project's modules at every start of the command."""
+    for package in ("cli", "stacklsh", "trainer", "worker"):
+        if (tree / package).is_dir():
+            compileall.compile_dir(tree / package, quiet=1)
+
+
+def write_command_inputs(work: Path, clouds: dict) -> dict[str, Path]:
+    """Each cloud of ``clouds`` (name -> points) as a binary PLY file in ``work``."""
     from stacklsh.io import write_ply
 
-    # an installed stacklsh has its bytecode (pip compiles it as it installs); a checkout run
-    # with PYTHONDONTWRITEBYTECODE set would compile the project's modules at every start
-    root = Path(__file__).resolve().parents[1]
-    for package in ("cli", "stacklsh", "trainer"):
-        compileall.compile_dir(root / package, quiet=1)
+    paths = {}
+    for name, points in clouds.items():
+        paths[name] = Path(work) / f"{name}.ply"
+        write_ply(paths[name], points, np.zeros(len(points), np.uint8))
+    return paths
+
+
+def timed_classify(source: Path, model_path, tree: Path = ROOT) -> tuple[float, float]:
+    """One ``stacklsh classify`` of ``source`` by ``tree``'s code, a fresh process: its wall
+    seconds and peak resident memory (MiB)."""
+    labelled = source.with_name(f"{source.stem}-labelled.ply")
+    argv = [sys.executable, "-m", "cli.main", "classify", str(source), "--model", str(model_path), "--out", str(labelled)]
+    # the command is started by a small process that reports its wall time and peak (a
+    # child's peak counts the memory of the process it was forked from); in the tree, whose
+    # packages then come first on its path
+    done = subprocess.run([sys.executable, "-c", _TIMED_RUN, *argv], cwd=tree, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"`stacklsh classify {source.name}` in {tree} failed: {done.stderr.strip()[-500:]}")
+    seconds, peak_kib = json.loads(done.stdout)
+    return seconds, peak_kib / 1024
+
+
+def command_runs(model_path, inputs: dict[str, Path], points: dict[str, int], repeat: int) -> dict:
+    """``stacklsh classify`` of each file of ``inputs`` (name -> binary PLY), each run a fresh
+    process: the best wall time of ``repeat`` and the peak resident memory of that run."""
+    compile_tree()
     out = {}
-    with tempfile.TemporaryDirectory(prefix="stacklsh-bench-") as work:
-        for name, points in clouds.items():
-            source, labelled = Path(work) / f"{name}.ply", Path(work) / f"{name}-labelled.ply"
-            write_ply(source, points, np.zeros(len(points), np.uint8))
-            argv = [sys.executable, "-m", "cli.main", "classify", str(source), "--model", str(model_path), "--out", str(labelled)]
-            best = None
-            for _ in range(repeat):
-                # the command is started by a small process that reports its wall time and
-                # peak: a child's peak counts the memory of the process it was forked from
-                done = subprocess.run([sys.executable, "-c", _TIMED_RUN, *argv], capture_output=True, text=True, check=False)
-                if done.returncode != 0:
-                    raise RuntimeError(f"`stacklsh classify {source.name}` failed: {done.stderr.strip()[-500:]}")
-                seconds, peak_kib = json.loads(done.stdout)
-                if best is None or seconds < best["seconds"]:
-                    best = {"points": len(points), "seconds": round(seconds, 3), "peak_memory_mib": round(peak_kib / 1024, 1)}
-            out[name] = best
+    for name, source in inputs.items():
+        best = None
+        for _ in range(repeat):
+            seconds, peak = timed_classify(source, model_path)
+            if best is None or seconds < best["seconds"]:
+                best = {"points": points[name], "seconds": round(seconds, 3), "peak_memory_mib": round(peak, 1)}
+        out[name] = best
     return out
+
+
+def against_revision(revision: str, model_path, cloud_files: list[Path], inputs: dict[str, Path], rounds: int) -> dict:
+    """The whole inference of the clouds of ``cloud_files`` (.npy) one after another, and
+    ``stacklsh classify`` of each file of ``inputs``, by this tree and by a checkout of
+    ``revision`` in turns: :func:`trainer.against.paired_rounds` of each."""
+    with revision_tree(revision) as (tree, commit):
+        print(f"against {commit[:12]}: its kernels load from numba's cache, or compile in its fresh checkout first (minutes)", flush=True)
+        compile_tree(tree)
+        compile_tree()
+        with PredictWorker(ROOT, model_path, cloud_files) as mine, PredictWorker(tree, model_path, cloud_files) as theirs:
+            sequence = paired_rounds(mine, theirs, rounds)
+        commands = {}
+        for name, source in inputs.items():
+            for where in (ROOT, tree):  # one untimed run each: the kernels in each tree's cache
+                timed_classify(source, model_path, where)
+            commands[name] = paired_rounds(lambda: timed_classify(source, model_path)[0],
+                                           lambda: timed_classify(source, model_path, tree)[0], rounds)
+    return {"revision": commit, "part3_sequence": sequence, "classify_command": commands}
 
 
 def main(argv=None) -> int:
@@ -127,7 +172,13 @@ def main(argv=None) -> int:
     parser.add_argument("--features", choices=FEATURE_SETS, default="compact",
                         help="feature set of the trained model, when no --model (default: %(default)s)")
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
+    parser.add_argument("--against", metavar="REV",
+                        help="also time the seven clouds' inference and the classify command by a checkout of this git revision "
+                             "(e.g. HEAD~1), in turns with this tree: medians and paired ratios (see trainer.against)")
+    parser.add_argument("--rounds", type=int, default=6, help="rounds of --against, each tree once a round (default: %(default)s)")
     args = parser.parse_args(argv)
+    if args.rounds < 1:
+        parser.error(f"--rounds must be at least 1, got {args.rounds}")
 
     from stacklsh.configs import BEST, model_for
     from stacklsh.snapshot import load_model
@@ -182,8 +233,15 @@ def main(argv=None) -> int:
             from stacklsh.snapshot import save_model
 
             save_model(model, model_path)
-        report["classify_command"] = command_runs(model_path, {"am": clouds[parts.index("am")].points,
-                                                               "part3": np.concatenate([c.points for c in clouds])}, args.repeat)
+        command_clouds = {"am": clouds[parts.index("am")].points, "part3": np.concatenate([c.points for c in clouds])}
+        inputs = write_command_inputs(Path(work), command_clouds)
+        report["classify_command"] = command_runs(model_path, inputs, {k: len(v) for k, v in command_clouds.items()}, args.repeat)
+        if args.against:
+            cloud_files = []
+            for part, c in zip(parts, clouds, strict=True):
+                cloud_files.append(Path(work) / f"{part}.npy")
+                np.save(cloud_files[-1], np.asarray(c.points, np.float64))
+            report["against"] = against_revision(args.against, model_path, cloud_files, inputs, args.rounds)
 
     command = report["classify_command"]
     report["floors"] = {"part3_sequence>=700k/s": report["clouds"]["part3_sequence"]["points_per_second"] >= 700_000,
@@ -199,6 +257,13 @@ def main(argv=None) -> int:
     print(f"seven part3 clouds one after another: {seq['points']:,} points in {seq['seconds']:.2f} s = {seq['points_per_second']:,} points/s")
     for name, run in report["classify_command"].items():
         print(f"`stacklsh classify` of {name} ({run['points']:,} points, binary PLY), a fresh process: {run['seconds']:.2f} s, peak memory {run['peak_memory_mib']:.0f} MiB")
+    if "against" in report:
+        against = report["against"]
+        print(f"against {against['revision'][:12]}, {args.rounds} rounds in turns (ratio: this tree / the revision, median of the rounds'):")
+        rows = [("seven part3 clouds one after another", against["part3_sequence"])]
+        rows += [(f"`stacklsh classify` of {name}", run) for name, run in against["classify_command"].items()]
+        for label, run in rows:
+            print(f"  {label:<38}{run['median']:7.3f} s against {run['revision_median']:7.3f} s, ratio {run['ratio_median']:.3f}")
     print(f"floors: {report['floors']}")
     with open(args.out, "w") as fh:
         json.dump(report, fh, indent=2)
