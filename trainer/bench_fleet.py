@@ -38,6 +38,7 @@ from stacklsh.configs import FLEET, model_for
 from stacklsh.features import FEATURE_SETS
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
+from trainer.against import in_turns, paired_figures, revision_tree
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
 
@@ -123,6 +124,69 @@ def training_throughput(client, clouds, repeat: int, fleet_pid: int | None = Non
             "cpu_seconds_by_role": cpu}
 
 
+def fleet_run(tmp: Path, model_path: Path, scans, train, args, *, tree: Path | None = None, prefix: str = "bench") -> dict:
+    """One fleet (``stacklsh up --model``, by ``tree``'s code) warmed, then timed: scans at
+    ``args.rate`` Hz, HTTP classify, training. Its ``scan``, ``http`` and ``train`` figures."""
+    report = {}
+    with running_fleet(tmp, prefix, features=None, bits=None, model=str(model_path), timeout=120, tree=tree) as fleet:
+        c = fleet.client
+        c.wait_for(lambda: c.get("/readyz")[0] == 200, 120, "the fleet to be ready")
+        for i in range(3):  # warm the kernels of every process (in a fresh checkout, compiled: minutes)
+            c.scan("warm", i, scans[0], sensor="bench")
+            if c.labels("warm", i, timeout=600) is None:
+                raise RuntimeError(f"the fleet did not label a warm-up scan in 600 s:\n{fleet.log()}")
+        c.post("/v1/classify", encode_cloud("warm", 0, scans[0]), "application/msgpack", timeout=600)
+        # and the learn path's: a learner's first batch loads (or, in a fresh checkout,
+        # compiles) its kernels, seconds that a steady fleet never pays again
+        learned = c.model_info()["points_learned"] + int((train[0][1] != 255).sum())
+        c.train("warm", 0, *train[0], sensor="bench")
+        c.wait_for(lambda: c.model_info()["points_learned"] >= learned, 600, "the warm-up cloud to be learned", poll_s=0.2)
+        # its context rows and snapshots land after its rows: time nothing until the model
+        # has stopped changing, or the scans share the cores with the warm-up's learning
+        settled = _model_settled(c, quiet_s=2.0)
+        c.wait_for(settled, 120, "the model to settle after the warm-up", poll_s=0.2)
+        print(f"scans: {args.points:,} points at {args.rate:g} Hz for {args.seconds:g} s", flush=True)
+        report["scan"] = scan_latency(c, scans, args.rate, args.seconds, fleet.process.pid)
+        print(json.dumps(report["scan"]), flush=True)
+        print(f"HTTP classify of {args.points:,} points, {args.http_repeat} requests", flush=True)
+        report["http"] = http_latency(c, scans[1], args.http_repeat)
+        print(json.dumps(report["http"]), flush=True)
+        print(f"training: {args.train_clouds} labelled clouds of {args.points:,} points", flush=True)
+        report["train"] = training_throughput(c, train, args.train_clouds, fleet.process.pid)
+        print(json.dumps(report["train"]), flush=True)
+        report["fleet_model"] = c.model_info()
+    return report
+
+
+#: what ``--against`` compares, run by run: (name, figure of a run's report), each lower the
+#: better (training as seconds per million points, so that its ratio reads as the others')
+AGAINST_FIGURES = (
+    ("scan_p50_ms", lambda r: r["scan"]["p50_ms"]),
+    ("scan_p99_ms", lambda r: r["scan"]["p99_ms"]),
+    ("http_p50_ms", lambda r: r["http"]["p50_ms"]),
+    ("train_seconds_per_million_points", lambda r: 1e6 / r["train"]["points_per_second"]),
+)
+
+
+def against_revision(revision: str, tmp: Path, model_path: Path, scans, train, args) -> dict:
+    """Whole fleet runs (:func:`fleet_run`) of this tree and of a checkout of ``revision``
+    :func:`~trainer.against.in_turns`, ``args.rounds`` rounds: each figure of
+    :data:`AGAINST_FIGURES` as :func:`~trainer.against.paired_figures`, and every run's
+    labelled scans."""
+    runs = {"this": [], "revision": []}
+    with revision_tree(revision) as (tree, commit):
+        print(f"against {commit[:12]}: its fleet's kernels load from numba's cache, or compile in its fresh checkout first (minutes)", flush=True)
+        for order in in_turns(args.rounds):
+            for name in order:
+                print(f"--- {name if name == 'this' else commit[:12]}, run {len(runs[name]) + 1} of {args.rounds}", flush=True)
+                runs[name].append(fleet_run(tmp, model_path, scans, train, args, tree=tree if name == "revision" else None,
+                                            prefix=f"{name}{len(runs[name])}"))
+    figures = {name: paired_figures([figure(r) for r in runs["this"]], [figure(r) for r in runs["revision"]], digits=2)
+               for name, figure in AGAINST_FIGURES}
+    labelled = {name: [f"{r['scan']['labelled']} of {r['scan']['published']}" for r in rs] for name, rs in runs.items()}
+    return {"revision": commit, "rounds": args.rounds, "figures": figures, "labelled": labelled}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m trainer.bench_fleet", description=__doc__.split("\n\n")[0])
     parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
@@ -134,8 +198,14 @@ def main(argv=None) -> int:
     parser.add_argument("--http-repeat", type=int, default=10)
     parser.add_argument("--train-clouds", type=int, default=10)
     parser.add_argument("--hashers", type=int, default=1)
+    parser.add_argument("--against", metavar="REV",
+                        help="then run the fleet of this tree and of a checkout of this git revision (e.g. HEAD~1) in turns, "
+                             "--rounds rounds: medians and paired ratios of the latencies and of training (see trainer.against)")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of --against, each tree's fleet once a round (default: %(default)s)")
     parser.add_argument("--out", default="bench_fleet.json")
     args = parser.parse_args(argv)
+    if args.rounds < 1:
+        parser.error(f"--rounds must be at least 1, got {args.rounds}")
 
     report = {"features": args.features, "bits": args.bits, "folds": args.folds}
     with tempfile.TemporaryDirectory() as tmp:
@@ -146,37 +216,20 @@ def main(argv=None) -> int:
         save_model(model, model_path)
         scans = [street_scene(args.points, seed=50 + i)[0] for i in range(4)]
         train = [street_scene(args.points, seed=80 + i) for i in range(4)]
-        with running_fleet(Path(tmp), "bench", features=None, bits=None, model=str(model_path), timeout=120) as fleet:
-            c = fleet.client
-            c.wait_for(lambda: c.get("/readyz")[0] == 200, 120, "the fleet to be ready")
-            for i in range(3):  # warm the kernels of every process
-                c.scan("warm", i, scans[0], sensor="bench")
-                c.labels("warm", i, timeout=60)
-            c.post("/v1/classify", encode_cloud("warm", 0, scans[0]), "application/msgpack")
-            # and the learn path's: a learner's first batch loads (or, in a fresh checkout,
-            # compiles) its kernels, seconds that a steady fleet never pays again
-            learned = c.model_info()["points_learned"] + int((train[0][1] != 255).sum())
-            c.train("warm", 0, *train[0], sensor="bench")
-            c.wait_for(lambda: c.model_info()["points_learned"] >= learned, 300, "the warm-up cloud to be learned", poll_s=0.2)
-            # its context rows and snapshots land after its rows: time nothing until the model
-            # has stopped changing, or the scans share the cores with the warm-up's learning
-            settled = _model_settled(c, quiet_s=2.0)
-            c.wait_for(settled, 120, "the model to settle after the warm-up", poll_s=0.2)
-            print(f"scans: {args.points:,} points at {args.rate:g} Hz for {args.seconds:g} s")
-            report["scan"] = scan_latency(c, scans, args.rate, args.seconds, fleet.process.pid)
-            print(json.dumps(report["scan"]))
-            print(f"HTTP classify of {args.points:,} points, {args.http_repeat} requests")
-            report["http"] = http_latency(c, scans[1], args.http_repeat)
-            print(json.dumps(report["http"]))
-            print(f"training: {args.train_clouds} labelled clouds of {args.points:,} points")
-            report["train"] = training_throughput(c, train, args.train_clouds, fleet.process.pid)
-            print(json.dumps(report["train"]))
-            report["fleet_model"] = c.model_info()
+        report.update(fleet_run(Path(tmp), model_path, scans, train, args))
+        if args.against:
+            report["against"] = against_revision(args.against, Path(tmp), model_path, scans, train, args)
     # the sensor-rate floors: a Velodyne HDL-64E's scans labelled live, learning at 250k points/s
     floors = {"no_scan_dropped": report["scan"]["dropped"] == 0, "scan_p99_ms<=150": (report["scan"]["p99_ms"] or 1e9) <= 150,
               "http_p50_ms<=80": (report["http"]["p50_ms"] or 1e9) <= 80, "train>=250k/s": report["train"]["points_per_second"] >= 250_000}
     report["floors"] = floors
     Path(args.out).write_text(json.dumps(report, indent=2))
+    if "against" in report:
+        against = report["against"]
+        print(f"against {against['revision'][:12]}, {against['rounds']} rounds in turns (ratio: this tree / the revision, median of the rounds'):")
+        for name, f in against["figures"].items():
+            print(f"  {name:<34}{f['median']:9.2f} against {f['revision_median']:9.2f}, ratio {f['ratio_median']:.3f}")
+        print(f"  scans labelled: {against['labelled']}")
     print(f"floors: {floors}\nreport written to {args.out}")
     return 0
 

@@ -120,10 +120,12 @@ class Fleet:
 
 @contextmanager
 def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bits: int | None = 4, model: str | None = None, env=None, timeout: float = 60, ports: tuple[int, int] | None = None, hashers: int = 1, metrics_base: int = 0,
-                  closed_bus: bool = False, shards: int | None = None):
+                  closed_bus: bool = False, shards: int | None = None, tree: Path | None = None):
     """Start ``stacklsh up`` with its state under ``tmp``; yields a :class:`Fleet` whose client is
     connected (with ``closed_bus``, as the client role of ``stacklsh up --closed-bus``); SIGTERM
-    (then SIGKILL for what is left) at the end."""
+    (then SIGKILL for what is left) at the end. ``tree``, a checkout of this repository (by
+    default the working directory's): the code every process of the fleet runs, started there
+    so that its packages come first on their path."""
     port, http = ports or (free_port(), free_port())
     log_path = tmp / f"{prefix}.log"
     state = tmp / f"{prefix}-state"
@@ -140,7 +142,7 @@ def running_fleet(tmp: Path, prefix: str, *, features: str | None = "paper", bit
     bus = ClosedBus(state / "bus") if closed_bus else None
     config = bus.client("client") if bus else None
     with open(log_path, "wb") as log:
-        process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+        process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}, cwd=tree)
     client = None
     try:
         deadline = time.monotonic() + timeout
