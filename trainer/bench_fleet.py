@@ -2,7 +2,7 @@
 training throughput, on a local fleet (`stacklsh up`) on loopback.
 
     python -m trainer.bench_fleet [--features extended] [--rate 10] [--points 100000]
-                                  [--seconds 30] [--out bench_fleet.json]
+                                  [--seconds 30] [--out bench_fleet.json] [--against REV]
 
 1. A model is trained in batch on a synthetic street and the fleet is started with it
    (``stacklsh up --model``), so that scans are labelled from the first one.
@@ -20,7 +20,9 @@ that cloud is learned and the model has not changed for 2 s.
 Every figure is printed and written as JSON, with the sensor-rate floors, met or not: every
 scan labelled, p99 scan to labels at most 150 ms, HTTP p50 at most 80 ms, training at 250k
 labelled points/s. The machine is shared: compare figures of one run, not of runs on
-different days.
+different days. ``--against REV`` then runs the same fleet of this tree and of a checkout of
+``REV`` in turns, ``--rounds`` times each, and reports the latencies and training as medians
+and paired ratios (:mod:`trainer.against`).
 """
 
 from __future__ import annotations
