@@ -24,21 +24,28 @@ import numpy as np
 from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import argmax_rows, gather_rows
-from stacklsh.grid import GridCache, lattice_unit
+from stacklsh.grid import GridCache, finer_sums, lattice_unit
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
 COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _block_label_shares(labels, order, starts, neighbours, n_classes):
-    # label counts per voxel, then the shares over each voxel's block: every point of a voxel
-    # has the same block, so the division runs once a voxel, not once a point
+def _label_counts(labels, order, starts, n_classes):
+    # every voxel's count of each label among its points
     n_vox = starts.shape[0] - 1
     counts = np.zeros((n_vox, n_classes), dtype=np.float64)
     for v in prange(n_vox):
         for j in range(starts[v], starts[v + 1]):
             counts[v, labels[order[j]]] += 1.0
+    return counts
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _block_shares(counts, neighbours):
+    # the label shares over each voxel's block: every point of a voxel has the same block, so
+    # the division runs once a voxel, not once a point
+    n_vox, n_classes = counts.shape
     shares = np.zeros((n_vox, n_classes), dtype=np.float32)
     for v in prange(n_vox):
         total = 0.0
@@ -52,6 +59,18 @@ def _block_label_shares(labels, order, starts, neighbours, n_classes):
         for c in range(n_classes):
             shares[v, c] = block[c] / max(total, 1.0)
     return shares
+
+
+def _label_shares_by_grid(grids, blocks, labels, n_classes):
+    """The label shares of every grid of ``blocks`` over each voxel's block, one grid at a
+    time. A grid whose finer level came before it counts its voxels' labels from that
+    level's voxels (whole numbers: the same counts), not from the points."""
+    counted = {}
+    for grid in blocks:
+        below = counted.get(id(grid.finer)) if grid.finer is not None else None
+        counts = finer_sums(grid, below) if below is not None else _label_counts(labels, grid.order, grid.starts, n_classes)
+        counted[id(grid)] = counts
+        yield grid, _block_shares(counts, grids.neighbours(grid))
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -124,8 +143,7 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     labels = argmax_rows(scores)
     out = _linear_rows(np.ascontiguousarray(scores), np.ascontiguousarray(weights[:, :c]), np.asarray(intercept, np.float64))
     no_intercept = np.zeros(len(weights))
-    for k, grid in enumerate(blocks, start=1):
-        shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)
+    for k, (grid, shares) in enumerate(_label_shares_by_grid(grids, blocks, labels, c), start=1):
         terms = _linear_rows(shares, np.ascontiguousarray(weights[:, k * c : (k + 1) * c]), no_intercept)
         gather_rows(out, terms, grid.point_voxel, True)
     return out
@@ -161,7 +179,6 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=C
     # one float32 array, filled block by block: no wide float64 copy to stack and cast
     out = np.empty((n, c * (1 + len(blocks))), dtype=np.float32)
     out[:, :c] = scores
-    for k, grid in enumerate(blocks, start=1):
-        shares = _block_label_shares(labels, grid.order, grid.starts, grids.neighbours(grid), c)
+    for k, (grid, shares) in enumerate(_label_shares_by_grid(grids, blocks, labels, c), start=1):
         gather_rows(out[:, k * c : (k + 1) * c], shares, grid.point_voxel)
     return out

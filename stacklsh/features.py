@@ -73,9 +73,11 @@ from stacklsh.grid import (
     cell_units,
     column_runs,
     downsample_units,
+    finer_min_max,
     grid_of_units,
     lattice_unit,
     quantise,
+    voxel_min_max,
     voxel_neighbours,
 )
 from stacklsh.linalg3 import sym3_normal_and_axis
@@ -447,6 +449,20 @@ def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra
     )
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _lattice_corner(xyz, i, cell):
+    # the lower corner of the lattice voxel of edge ``cell`` (quanta) that holds row i of xyz
+    return np.floor(xyz[i, 0] / cell) * cell, np.floor(xyz[i, 1] / cell) * cell, np.floor(xyz[i, 2] / cell) * cell
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put_moments(ref, mom, v, r, sums):
+    # voxel v's reference r and its count and moments ``sums`` (n, s0 .. s22), a row each
+    ref[v, 0], ref[v, 1], ref[v, 2] = r
+    for c in range(10):
+        mom[v, c] = sums[c]
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _voxel_moments(units, order, starts, cell, on_lattice):
     # every voxel's reference (its lower corner on the lattice, else its first point) and
@@ -458,9 +474,7 @@ def _voxel_moments(units, order, starts, cell, on_lattice):
     for v in prange(n_vox):
         first = order[starts[v]]
         if on_lattice:
-            r0 = np.floor(units[first, 0] / cell) * cell
-            r1 = np.floor(units[first, 1] / cell) * cell
-            r2 = np.floor(units[first, 2] / cell) * cell
+            r0, r1, r2 = _lattice_corner(units, first, cell)
         else:
             r0, r1, r2 = units[first, 0], units[first, 1], units[first, 2]
         s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
@@ -476,11 +490,41 @@ def _voxel_moments(units, order, starts, cell, on_lattice):
             s11 += y * y
             s12 += y * z
             s22 += z * z
-        ref[v, 0], ref[v, 1], ref[v, 2] = r0, r1, r2
-        mom[v, 0] = starts[v + 1] - starts[v]
-        mom[v, 1], mom[v, 2], mom[v, 3] = s0, s1, s2
-        mom[v, 4], mom[v, 5], mom[v, 6] = s00, s01, s02
-        mom[v, 7], mom[v, 8], mom[v, 9] = s11, s12, s22
+        _put_moments(ref, mom, v, (r0, r1, r2), (float(starts[v + 1] - starts[v]), s0, s1, s2, s00, s01, s02, s11, s12, s22))
+    return ref, mom
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _shifted_moments(mom, u, dx, dy, dz):
+    # voxel u's count and first and second moments (a row of _voxel_moments) about a
+    # reference moved by -(dx, dy, dz): (dx, dy, dz) is u's reference minus the new one. In
+    # whole quanta, exact
+    m, ax, ay, az = mom[u, 0], mom[u, 1], mom[u, 2], mom[u, 3]
+    return (
+        m, ax + m * dx, ay + m * dy, az + m * dz,
+        mom[u, 4] + 2.0 * dx * ax + m * dx * dx, mom[u, 5] + dx * ay + dy * ax + m * dx * dy, mom[u, 6] + dx * az + dz * ax + m * dx * dz,
+        mom[u, 7] + 2.0 * dy * ay + m * dy * dy, mom[u, 8] + dy * az + dz * ay + m * dy * dz, mom[u, 9] + 2.0 * dz * az + m * dz * dz,
+    )
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _moments_from_finer(finer_ref, finer_mom, order, starts, cell):
+    # _voxel_moments of a ladder level's voxels (lattice voxels of edge ``cell`` quanta) from
+    # those of the level below: each voxel's reference is its lower corner, where the corner
+    # of any of its finer voxels rounds down to, and its sums are its finer voxels' moved
+    # there, whole numbers summed exactly: the same as from its points, bit for bit
+    n_vox = starts.shape[0] - 1
+    ref = np.empty((n_vox, 3))
+    mom = np.empty((n_vox, 10))
+    for v in prange(n_vox):
+        r0, r1, r2 = _lattice_corner(finer_ref, order[starts[v]], cell)
+        n = s0 = s1 = s2 = s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+        for j in range(starts[v], starts[v + 1]):
+            u = order[j]
+            t = _shifted_moments(finer_mom, u, finer_ref[u, 0] - r0, finer_ref[u, 1] - r1, finer_ref[u, 2] - r2)
+            n, s0, s1, s2 = n + t[0], s0 + t[1], s1 + t[2], s2 + t[3]
+            s00, s01, s02, s11, s12, s22 = s00 + t[4], s01 + t[5], s02 + t[6], s11 + t[7], s12 + t[8], s22 + t[9]
+        _put_moments(ref, mom, v, (r0, r1, r2), (n, s0, s1, s2, s00, s01, s02, s11, s12, s22))
     return ref, mom
 
 
@@ -500,18 +544,9 @@ def _eigen_voxels(ref, mom, neighbours, scale):
             u = neighbours[v, t]
             if u < 0:
                 continue
-            dx, dy, dz = ref[u, 0] - ref[v, 0], ref[u, 1] - ref[v, 1], ref[u, 2] - ref[v, 2]
-            m, ax, ay, az = mom[u, 0], mom[u, 1], mom[u, 2], mom[u, 3]
-            n += m
-            s0 += ax + m * dx
-            s1 += ay + m * dy
-            s2 += az + m * dz
-            s00 += mom[u, 4] + 2.0 * dx * ax + m * dx * dx
-            s01 += mom[u, 5] + dx * ay + dy * ax + m * dx * dy
-            s02 += mom[u, 6] + dx * az + dz * ax + m * dx * dz
-            s11 += mom[u, 7] + 2.0 * dy * ay + m * dy * dy
-            s12 += mom[u, 8] + dy * az + dz * ay + m * dy * dz
-            s22 += mom[u, 9] + 2.0 * dz * az + m * dz * dz
+            m = _shifted_moments(mom, u, ref[u, 0] - ref[v, 0], ref[u, 1] - ref[v, 1], ref[u, 2] - ref[v, 2])
+            n, s0, s1, s2 = n + m[0], s0 + m[1], s1 + m[2], s2 + m[3]
+            s00, s01, s02, s11, s12, s22 = s00 + m[4], s01 + m[5], s02 + m[6], s11 + m[7], s12 + m[8], s22 + m[9]
         mx, my, mz = s0 / n, s1 / n, s2 / n
         l3, l2, l1, _, _, nz, _, _, az = sym3_normal_and_axis(
             (s00 / n - mx * mx) * per_m2, (s01 / n - mx * my) * per_m2, (s02 / n - mx * mz) * per_m2,
@@ -587,15 +622,23 @@ def _eigen_tables(units, scales, grids, blocks):
     block's lowest and highest point, and each scale's inverse, in quanta."""
     z = np.ascontiguousarray(units[:, 2])
     tables, refs, lows, highs, point_voxel, offset = [], [], [], [], np.empty((len(scales), len(units)), np.int64), 0
+    finer = None  # the last scale's grid, moments, and its voxels' own lowest and highest points
     for k, (s, g, nb) in enumerate(zip(scales, grids, blocks, strict=True)):
         cell = 2.0 * s / 3.0
         g = grid_of_units(units, cell) if g is None else g
         nb = voxel_neighbours(g) if nb is None else nb
         edge = cell_units(cell)
-        ref, mom = _voxel_moments(units, g.order, g.starts, float(edge or cell * UNITS_PER_METRE), edge is not None)
+        if finer is not None and g.finer is finer[0] and edge is not None:
+            # a ladder's level above the last scale's: its sums from that level's voxels
+            ref, mom = _moments_from_finer(finer[1], finer[2], *g.children(), float(edge))
+            own = finer_min_max(g, *finer[3])
+        else:
+            ref, mom = _voxel_moments(units, g.order, g.starts, float(edge or cell * UNITS_PER_METRE), edge is not None)
+            own = voxel_min_max(g, z)
+        finer = (g, ref, mom, own) if edge is not None else None
         tables.append(_eigen_voxels(ref, mom, np.ascontiguousarray(nb), s))
         refs.append(ref[:, 2].copy())
-        zlo, zhi = block_min_max(g, z, nb)
+        zlo, zhi = block_min_max(g, z, nb, per_voxel=own)
         lows.append(zlo)
         highs.append(zhi)
         np.add(g.point_voxel, offset, out=point_voxel[k])

@@ -30,8 +30,6 @@ The lattice
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
-
 import numpy as np
 from stacklsh.jit import get_num_threads, njit, prange
 
@@ -144,7 +142,7 @@ def quantise(points: np.ndarray, centre=None) -> np.ndarray:
     return units
 
 
-class VoxelGrid(NamedTuple):
+class VoxelGrid:
     """A cloud binned into voxels.
 
     Attributes
@@ -165,19 +163,55 @@ class VoxelGrid(NamedTuple):
     base : ndarray of shape (3,)
         Lattice index of voxel (0, 0, 0): a point's voxel along an axis is
         ``floor(quantised / cell_in_quanta)``, its packed key holds that minus ``base``.
+    finer : VoxelGrid or None
+        A ladder level's grid one rung below whose voxels make up this one's (the finer
+        level the ladder built, or the cubes a column ladder groups): what is summed over
+        this grid's voxels can be summed over those instead of over the points
+        (:meth:`children`).
+
+    A ladder level's ``order`` and ``starts`` are counted when first read: where every sum
+    over its voxels comes from the finer level's, no pass over the points places them.
     """
 
-    origin: np.ndarray
-    cell: np.ndarray
-    keys: np.ndarray
-    starts: np.ndarray
-    order: np.ndarray
-    point_voxel: np.ndarray
-    base: np.ndarray
+    __slots__ = ("origin", "cell", "keys", "point_voxel", "base", "finer", "_parent", "_order", "_starts", "_children")
+
+    def __init__(self, origin, cell, keys, starts, order, point_voxel, base, *, finer: VoxelGrid | None = None, parent: np.ndarray | None = None):
+        if (finer is None) != (parent is None):
+            raise ValueError("a finer grid comes with the parent slot of each of its voxels")
+        self.origin, self.cell, self.keys, self.point_voxel, self.base = origin, cell, keys, point_voxel, base
+        self.finer, self._parent = finer, parent
+        self._order, self._starts, self._children = order, starts, None
+
+    def _count_points(self) -> None:
+        # the points by voxel, stably: point_voxel is every point's slot already
+        self._order, self._starts, _ = _counting_order(self.point_voxel, np.arange(self.n_voxels), _n_pieces(len(self.point_voxel)))
+
+    @property
+    def order(self) -> np.ndarray:
+        if self._order is None:
+            self._count_points()
+        return self._order
+
+    @property
+    def starts(self) -> np.ndarray:
+        if self._starts is None:
+            self._count_points()
+        return self._starts
 
     @property
     def n_voxels(self) -> int:
         return int(self.keys.shape[0])
+
+    def children(self) -> tuple[np.ndarray, np.ndarray]:
+        """The voxels of :attr:`finer` grouped by this grid's voxel: ``(order, starts)``, as
+        ``order`` and ``starts`` group the points (the finer slots of voxel ``v`` are
+        ``order[starts[v]:starts[v + 1]]``), counted once."""
+        if self.finer is None:
+            raise ValueError("this grid has no finer level")
+        if self._children is None:
+            order, starts, _ = _counting_order(self._parent, np.arange(self.n_voxels), _n_pieces(len(self._parent)))
+            self._children = (order, starts)
+        return self._children
 
 
 @njit(cache=True, inline="always")
@@ -591,6 +625,24 @@ def voxel_min_max(grid: VoxelGrid, values: np.ndarray):
     return _sorted_min_max_kernel(np.ascontiguousarray(values, dtype=np.float64), grid.order, grid.starts)
 
 
+def finer_sums(grid: VoxelGrid, finer_values: np.ndarray) -> np.ndarray:
+    """Per-voxel sums of values per voxel of ``grid.finer`` (n_finer_voxels, k), float64
+    (n_voxels, k): :func:`voxel_sums` of the points' values where those are each finer voxel's
+    sums, and the same bit for bit where they are whole numbers (counts, moments in quanta),
+    at the cost of a pass over the finer voxels instead of the points."""
+    values = np.ascontiguousarray(finer_values, dtype=np.float64)
+    return _sorted_sums_kernel(values.reshape(len(values), -1), *grid.children())
+
+
+def finer_min_max(grid: VoxelGrid, finer_min: np.ndarray, finer_max: np.ndarray):
+    """Per-voxel minimum and maximum from those of each voxel of ``grid.finer``: what
+    :func:`voxel_min_max` gives, from the finer voxels instead of the points."""
+    order, starts = grid.children()
+    lo, _ = _sorted_min_max_kernel(np.ascontiguousarray(finer_min, dtype=np.float64), order, starts)
+    _, hi = _sorted_min_max_kernel(np.ascontiguousarray(finer_max, dtype=np.float64), order, starts)
+    return lo, hi
+
+
 def block_sums(grid: VoxelGrid, values: np.ndarray, neighbours: np.ndarray | None = None) -> np.ndarray:
     """For every voxel, the sum of per-point ``values`` over its 3x3x3 voxel block.
 
@@ -617,11 +669,13 @@ def block_counts(grid: VoxelGrid, neighbours: np.ndarray | None = None) -> np.nd
     return _block_sums(np.diff(grid.starts).astype(np.float64)[:, None], np.ascontiguousarray(neighbours))[:, 0]
 
 
-def block_min_max(grid: VoxelGrid, values: np.ndarray, neighbours: np.ndarray | None = None):
-    """For every voxel, the minimum and maximum of a per-point scalar over its 3x3x3 block."""
+def block_min_max(grid: VoxelGrid, values: np.ndarray, neighbours: np.ndarray | None = None, *, per_voxel=None):
+    """For every voxel, the minimum and maximum of a per-point scalar over its 3x3x3 block.
+    ``per_voxel``, each voxel's own (minimum, maximum) where known already (from
+    :func:`finer_min_max`), spares the pass over the points."""
     if neighbours is None:
         neighbours = voxel_neighbours(grid)
-    vmin, vmax = voxel_min_max(grid, values)
+    vmin, vmax = voxel_min_max(grid, values) if per_voxel is None else per_voxel
     return _block_min_max(vmin, vmax, neighbours)
 
 
@@ -725,25 +779,30 @@ def column_ladder_of_grid(grid: VoxelGrid, levels) -> dict[int, VoxelGrid]:
     _check_range(lo, hi, origin)
     keys, parent = _group_keys(_packed_keys_from(coords, origin), _n_pieces(len(coords)))
     cell = np.array([grid.cell[0], grid.cell[1], 1e9])
-    return _ladder_above(keys, parent[grid.point_voxel], origin, cell, levels, True)
+    return _ladder_above(keys, parent[grid.point_voxel], origin, cell, levels, True, grid, parent)
 
 
-def _ladder_above(keys, group_of, origin, cell, levels, flat):
+def _ladder_above(keys, group_of, origin, cell, levels, flat, finer=None, finer_parent=None):
     # the grids of the levels wanted, from the finest voxels' keys (packed from ``origin``, a
-    # multiple of the coarsest edge) and every point's voxel among them
+    # multiple of the coarsest edge) and every point's voxel among them; each wanted level
+    # linked to the wanted level below it (or to ``finer``, whose voxel v lies in voxel
+    # finer_parent[v] of the finest level), its points placed in order only when read
     wanted = set(levels)
     top = max(wanted)
     grids = {}
+    below, slot_here = finer, finer_parent  # the last grid linked, and the slot here of each of its voxels
     for k in range(top + 1):
         if k:  # the voxels of edge base * 2**k group those of the level below
             keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _n_pieces(len(keys)))
             group_of = parent[group_of]
+            if slot_here is not None:
+                slot_here = parent[slot_here]
         if k in wanted:
-            identity = np.arange(len(keys))
-            order, starts, point_voxel = _counting_order(group_of, identity, _n_pieces(len(group_of)))
             scale = np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
             level_base = origin >> k
-            grids[k] = VoxelGrid(level_base * np.where(flat, [1, 1, 0], 1) * cell * scale, cell * scale, keys, starts, order, point_voxel, level_base)
+            grids[k] = VoxelGrid(level_base * np.where(flat, [1, 1, 0], 1) * cell * scale, cell * scale, keys, None, None, group_of, level_base,
+                                 finer=below, parent=slot_here)
+            below, slot_here = grids[k], np.arange(len(keys))
     return grids
 
 

@@ -182,8 +182,44 @@ def test_columns_from_the_cubes_of_their_edge_are_the_columns_of_the_points():
     cache.prepare([1 / 6, 1 / 3, 2 / 3])
     edges = [1 / 3, 2 / 3, 4 / 3]
     for from_cubes, alone in zip(cache.grids(edges, flat=True), grids_of_units(cache.units, edges, flat=True), strict=True):
-        for field, value in from_cubes._asdict().items():
-            assert np.array_equal(value, getattr(alone, field)), field
+        for field in ("origin", "cell", "keys", "starts", "order", "point_voxel", "base"):
+            assert np.array_equal(getattr(from_cubes, field), getattr(alone, field)), field
+
+
+def test_a_ladder_level_sums_its_finer_voxels_as_its_points_bit_for_bit():
+    # each level of a ladder (cubes, and the columns grouped from the cubes) is linked to the
+    # level below: its counts, lowest and highest points and eigen moments come from that
+    # level's voxels, and must be what its points give, to the last bit
+    from stacklsh.features import _moments_from_finer, _voxel_moments
+    from stacklsh.grid import GridCache, VoxelGrid, cell_units, finer_min_max, finer_sums, voxel_min_max, voxel_sums
+
+    cache = GridCache.centred(street_scene(30_000, seed=5)[0], 8.0)
+    cubes = cache.grids([1 / 6, 1 / 3, 2 / 3, 4 / 3])
+    columns = cache.grids([1 / 3, 2 / 3], flat=True)
+    assert cubes[0].finer is None and columns[0].finer is cubes[1]
+    labels = RNG.integers(0, 5, len(cache))
+    counts = np.eye(5)[labels]
+    z = cache.units[:, 2]
+    heights = RNG.standard_normal(len(cache))  # not whole numbers: minima and maxima are exact anyway
+    for grid in cubes[1:] + columns:
+        finer = grid.finer
+        # a ladder level's points, placed when first read: by voxel, in input order within one
+        assert np.array_equal(grid.order, np.argsort(grid.point_voxel, kind="stable"))
+        assert np.array_equal(grid.starts, np.r_[0, np.cumsum(np.bincount(grid.point_voxel, minlength=grid.n_voxels))])
+        assert np.array_equal(finer_sums(grid, voxel_sums(finer, counts)), voxel_sums(grid, counts))
+        for values in (z, heights):
+            got, want = finer_min_max(grid, *voxel_min_max(finer, values)), voxel_min_max(grid, values)
+            assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    for grid in cubes[1:]:
+        edge, finer_edge = float(cell_units(grid.cell[0])), float(cell_units(grid.finer.cell[0]))
+        ref, mom = _voxel_moments(cache.units, grid.finer.order, grid.finer.starts, finer_edge, True)
+        got = _moments_from_finer(ref, mom, *grid.children(), edge)
+        want = _voxel_moments(cache.units, grid.order, grid.starts, edge, True)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    with pytest.raises(ValueError, match="no finer level"):
+        cubes[0].children()
+    with pytest.raises(ValueError, match="parent slot"):
+        VoxelGrid(cubes[1].origin, cubes[1].cell, cubes[1].keys, None, None, cubes[1].point_voxel, cubes[1].base, finer=cubes[0])
 
 
 @pytest.mark.parametrize("n", [0, 1, 40_000])
