@@ -30,6 +30,7 @@ The lattice
 from __future__ import annotations
 
 import math
+
 import numpy as np
 from stacklsh.jit import get_num_threads, njit, prange
 
