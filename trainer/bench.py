@@ -228,7 +228,8 @@ def main(argv=None) -> int:
                                           "points_per_second": round(total_points / best)}
     report["peak_memory_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     with tempfile.TemporaryDirectory(prefix="stacklsh-bench-") as work:
-        model_path = args.model or str(Path(work) / "model.slh")
+        # absolute: the command runs in a tree of its own, which --against may make elsewhere
+        model_path = str(Path(args.model).resolve()) if args.model else str(Path(work) / "model.slh")
         if not args.model:
             from stacklsh.snapshot import save_model
 
