@@ -40,7 +40,7 @@ from stacklsh.configs import FLEET, model_for
 from stacklsh.features import FEATURE_SETS
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
-from trainer.against import in_turns, paired_figures, revision_tree
+from trainer.against import ROOT, in_turns, paired_figures, revision_tree
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
 
@@ -181,7 +181,7 @@ def against_revision(revision: str, tmp: Path, model_path: Path, scans, train, a
         for order in in_turns(args.rounds):
             for name in order:
                 print(f"--- {name if name == 'this' else commit[:12]}, run {len(runs[name]) + 1} of {args.rounds}", flush=True)
-                runs[name].append(fleet_run(tmp, model_path, scans, train, args, tree=tree if name == "revision" else None,
+                runs[name].append(fleet_run(tmp, model_path, scans, train, args, tree=tree if name == "revision" else ROOT,
                                             prefix=f"{name}{len(runs[name])}"))
     figures = {name: paired_figures([figure(r) for r in runs["this"]], [figure(r) for r in runs["revision"]], digits=2)
                for name, figure in AGAINST_FIGURES}
