@@ -173,8 +173,8 @@ AGAINST_FIGURES = (
 def against_revision(revision: str, tmp: Path, model_path: Path, scans, train, args) -> dict:
     """Whole fleet runs (:func:`fleet_run`) of this tree and of a checkout of ``revision``
     :func:`~trainer.against.in_turns`, ``args.rounds`` rounds: each figure of
-    :data:`AGAINST_FIGURES` as :func:`~trainer.against.paired_figures`, and every run's
-    labelled scans."""
+    :data:`AGAINST_FIGURES` as :func:`~trainer.against.paired_figures`, every run's labelled
+    scans, and every run's report."""
     runs = {"this": [], "revision": []}
     with revision_tree(revision) as (tree, commit):
         print(f"against {commit[:12]}: its fleet's kernels load from numba's cache, or compile in its fresh checkout first (minutes)", flush=True)
@@ -186,7 +186,8 @@ def against_revision(revision: str, tmp: Path, model_path: Path, scans, train, a
     figures = {name: paired_figures([figure(r) for r in runs["this"]], [figure(r) for r in runs["revision"]], digits=2)
                for name, figure in AGAINST_FIGURES}
     labelled = {name: [f"{r['scan']['labelled']} of {r['scan']['published']}" for r in rs] for name, rs in runs.items()}
-    return {"revision": commit, "rounds": args.rounds, "figures": figures, "labelled": labelled}
+    # and every run's whole report (CPU by role, the model learned), in the order run
+    return {"revision": commit, "rounds": args.rounds, "figures": figures, "labelled": labelled, "runs": runs}
 
 
 def main(argv=None) -> int:
