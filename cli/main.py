@@ -255,7 +255,7 @@ def cmd_hasher(args) -> int:
     # the fleet's configuration, with the settings tuned for the feature set asked for
     config = replace(FLEET, bits=FLEET.bits if s.bits is None else s.bits, features=s.features or FLEET.features)
     overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
-    params = config.estimator(**overrides).get_params()
+    params = config.params(**overrides)
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
         Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, metrics_host=s.metrics_host,
                workers=s.workers, ros_labels=s.ros_labels, max_scan_age_s=s.max_scan_age_s).run(stop)

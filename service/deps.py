@@ -20,8 +20,8 @@ from service.settings import GatewaySettings
 from service.view import Viewer
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.features import FEATURE_SETS
-from stacklsh.model import StackedLSHClassifier
 from stacklsh.parts import estimator_for
+from stacklsh.stacked import StackedLSH
 from worker.assembly import Assembler
 from worker.bus import Keys, Stats
 from worker.messages import Cloud, MessageError, check_cloud_fits
@@ -31,7 +31,7 @@ from worker.runtime import return_freed_memory
 #: seconds a client refused for the point budget is asked to wait (Retry-After)
 RETRY_AFTER_S = 1
 #: the widest cloud any named feature set can take: the limit before the fleet has an encoding
-_NARROWEST_EXTENT = min(StackedLSHClassifier(features=f).max_extent for f in FEATURE_SETS)
+_NARROWEST_EXTENT = min(StackedLSH(features=f).max_extent for f in FEATURE_SETS)
 
 
 def class_table(info: dict, started_with: dict | None = None) -> dict:
@@ -105,7 +105,7 @@ class Gateway:
 
     def max_extent(self) -> float:
         """The widest cloud (m, any axis) the fleet's model takes
-        (:attr:`~stacklsh.model.StackedLSHClassifier.max_extent`); before an encoding, the
+        (:attr:`~stacklsh.stacked.StackedLSH.max_extent`); before an encoding, the
         narrowest of the named feature sets'."""
         enc = self.assembler.encoding
         if enc is None:

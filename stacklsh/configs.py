@@ -1,7 +1,8 @@
 """Named configurations of the estimator, one place for the trainer, the command and the fleet.
 
 A method of the paper's Table 1 is one configuration of :class:`StackedLSHClassifier`
-(:func:`model_for`); :data:`TUNED` holds the settings chosen per feature set; three named
+(:func:`model_for`; its parameters alone, :func:`params_for`, for a process that never imports
+scikit-learn: a fleet's); :data:`TUNED` holds the settings chosen per feature set; three named
 configurations pick what each part of the product runs:
 
 - :data:`PAPER`: the paper's best row (stacked LSH-8 SVM over its 16 x 16 spin images).
@@ -17,9 +18,13 @@ configurations pick what each part of the product runs:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from stacklsh.classes import OAKLAND_TABLE
-from stacklsh.model import StackedLSHClassifier
+from stacklsh.stacked import StackedLSH
+
+if TYPE_CHECKING:
+    from stacklsh.model import StackedLSHClassifier
 
 #: local learner and stacking of each method of Table 1 that is a configuration of the estimator
 METHODS = {
@@ -44,13 +49,14 @@ TUNED = {
 }
 
 
-def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
-    """The estimator of a Table 1 ``method`` with ``bits`` hash bits over feature set ``features``,
-    for Oakland's five classes unless ``class_table`` says otherwise.
+def params_for(method: str, bits: int, features: str, **overrides) -> dict:
+    """The estimator parameters (every one, as ``get_params`` gives them) of a Table 1
+    ``method`` with ``bits`` hash bits over feature set ``features``, for Oakland's five
+    classes unless ``class_table`` says otherwise.
 
     Examples
     --------
-    >>> model_for("stacked-lsh-knn", 9, "paper").get_params()["local"]
+    >>> params_for("stacked-lsh-knn", 9, "paper")["local"]
     'knn'
     """
     if method not in METHODS:
@@ -60,7 +66,20 @@ def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHC
     local, stacked = METHODS[method]
     params = dict(bits=bits, local=local, features=features, stacked=stacked, class_table=OAKLAND_TABLE.to_doc(), **TUNED[features])
     params.update(overrides)
-    return StackedLSHClassifier(**params)
+    return StackedLSH(**params).params()
+
+
+def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHClassifier:
+    """The estimator of :func:`params_for`.
+
+    Examples
+    --------
+    >>> model_for("stacked-lsh-knn", 9, "paper").get_params()["local"]
+    'knn'
+    """
+    from stacklsh.model import StackedLSHClassifier  # scikit-learn: only where an estimator is made
+
+    return StackedLSHClassifier(**params_for(method, bits, features, **overrides))
 
 
 @dataclass(frozen=True)
@@ -72,6 +91,10 @@ class Config:
     bits: int
     features: str
     folds: int = 5
+
+    def params(self, **overrides) -> dict:
+        """The estimator parameters of this configuration (``overrides``: any of them)."""
+        return params_for(self.method, self.bits, self.features, **{"folds": self.folds, **overrides})
 
     def estimator(self, **overrides) -> StackedLSHClassifier:
         """A fresh estimator of this configuration (``overrides``: any estimator parameter)."""

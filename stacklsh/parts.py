@@ -1,9 +1,9 @@
 """The model in parts, as a fleet holds it: one *encoding*, one *shard* of code learners per
 learner process, one *context* part; their checks, and the assembly of a labelling
-:class:`~stacklsh.model.StackedLSHClassifier` from them.
+:class:`~stacklsh.stacked.StackedLSH` from them (the method without scikit-learn's bases: a
+fleet's processes never import scikit-learn).
 
-- The encoding (:meth:`StackedLSHClassifier.encoding
-  <stacklsh.model.StackedLSHClassifier.encoding>`) fixes how a cloud becomes codes. It never
+- The encoding (:meth:`StackedLSH.encoding <stacklsh.stacked.StackedLSH.encoding>`) fixes how a cloud becomes codes. It never
   changes once a fleet has one (codes must not move); its ``id`` tags every other part.
 - A shard part is the state of :class:`~stacklsh.online.CodeLearners` (shard i of n); a
   context part that of a :class:`~stacklsh.online.ContextLearner`. Both learn by the one
@@ -21,9 +21,9 @@ import numpy as np
 from stacklsh.arrays import all_finite
 from stacklsh.codec import pack, unpack
 from stacklsh.features import check_revision
-from stacklsh.model import StackedLSHClassifier
 from stacklsh.online import CodeLearners, ContextLearner, encoding_id
 from stacklsh.snapshot import SnapshotError
+from stacklsh.stacked import StackedLSH
 
 
 # -- the wire form --------------------------------------------------------------------------
@@ -67,11 +67,11 @@ def new_encoding(params: dict, point_features: np.ndarray, n_classes: int) -> di
     return model.init_encoding(point_features).encoding()
 
 
-def estimator_for(params: dict) -> StackedLSHClassifier:
-    """A fresh estimator of ``params`` that a fleet can learn (stacked linear SVMs), checked."""
-    params = StackedLSHClassifier.params_from_doc(params)
+def estimator_for(params: dict) -> StackedLSH:
+    """A fresh model of estimator ``params`` that a fleet can learn (stacked linear SVMs), checked."""
+    params = StackedLSH.params_from_doc(params)
     try:
-        model = StackedLSHClassifier(**params)
+        model = StackedLSH(**params)
         model.validate_params()
     except (TypeError, ValueError) as exc:
         raise SnapshotError(f"encoding: bad estimator parameters: {exc}") from None
@@ -111,10 +111,10 @@ def check_encoding(doc: dict) -> dict:
     return doc
 
 
-def model_from_encoding(encoding: dict) -> StackedLSHClassifier:
-    """A fleet estimator that computes the features and codes of a checked ``encoding``."""
+def model_from_encoding(encoding: dict) -> StackedLSH:
+    """A fleet model that computes the features and codes of a checked ``encoding``."""
     estimator_for(encoding["params"])  # a fleet's kind of estimator, or SnapshotError
-    return StackedLSHClassifier.from_encoding(encoding)
+    return StackedLSH.from_encoding(encoding)
 
 
 # -- shards ---------------------------------------------------------------------------------

@@ -126,7 +126,7 @@ class Learner:
             except (SnapshotError, KeyError, ValueError) as exc:
                 log.error("state file %s is unreadable (%s): starting afresh", self.state_path, exc)
         if bootstrap:
-            self.adopt_model(load_model(bootstrap))
+            self.adopt_model(load_model(bootstrap, estimator=False))
 
     def _adopt_state(self, doc: dict) -> None:
         encoding = parts.check_encoding(doc["encoding"])
@@ -267,7 +267,7 @@ class Learner:
         from stacklsh.snapshot import model_from_bytes
 
         try:
-            model = model_from_bytes(sample.payload.to_bytes())
+            model = model_from_bytes(sample.payload.to_bytes(), estimator=False)
             self.adopt_model(model)
         except (SnapshotError, ValueError) as exc:
             self.stats.reject("bootstrap", "bad_model")

@@ -222,3 +222,26 @@ def test_a_model_loaded_to_label_is_the_same_model_without_scikit_learn(fitted, 
     assert done.stdout.strip() == "[]", f"labelling imported scikit-learn or scipy.linalg: {done.stdout.strip()}"
     with pytest.raises(AttributeError, match="not fitted"):
         StackedLSH().predict(TEST[0])
+
+
+def test_a_configurations_parameters_are_its_estimators_and_need_no_scikit_learn():
+    """What a fleet's processes take instead of an estimator (they never import scikit-learn):
+    ``Config.params`` is the estimator's ``get_params``, overrides included, and neither it nor
+    the model a fleet builds from the parts imports scikit-learn (a fresh process)."""
+    import subprocess
+    import sys
+
+    from stacklsh.configs import CONFIGS
+
+    for config in CONFIGS.values():
+        assert config.params() == config.estimator().get_params()
+        assert config.params(folds=3, final_C=2.0) == config.estimator(folds=3, final_C=2.0).get_params()
+    script = (
+        "import sys; from stacklsh import parts; from stacklsh.configs import FLEET; from stacklsh.synthetic import street_scene; "
+        "params = FLEET.params(); points, _ = street_scene(3000, seed=3); "
+        "enc = parts.new_encoding(params, parts.estimator_for(params).compute_features(points)[0], 5); "
+        "parts.model_from_encoding(enc).compute_features(points); "
+        "print(sorted(n for n in sys.modules if n.split('.')[0] == 'sklearn'))"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=True)
+    assert done.stdout.strip() == "[]", f"a fleet's model imported scikit-learn: {done.stdout.strip()}"

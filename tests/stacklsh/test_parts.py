@@ -207,7 +207,7 @@ def test_new_encoding_fixes_the_scaling_from_a_first_cloud(online):
     assert parts.check_encoding(enc) is enc
     assert enc["n_classes"] == N_CLASSES
     model = parts.model_from_encoding(enc)
-    assert model.get_params() == parts.estimator_for(online["params"]).get_params()
+    assert model.params() == parts.estimator_for(online["params"]).params() == online["params"]
     assert enc["hyperplanes"].shape == (PARAMS["bits"], enc["n_point_features"])
     assert enc["feature_mean"].shape == enc["feature_scale"].shape == (enc["n_point_features"],)
     assert (enc["feature_scale"] > 0).all()

@@ -1,8 +1,8 @@
 """The fleet end to end, against a real Zenoh router on loopback (`stacklsh up`).
 
 The tests run in file order on one fleet (two hashers, two code shards): a fresh fleet is not ready; labelled clouds are
-learned; scans come back labelled; HTTP and the bus agree; bad messages are counted and
-dropped; a learner killed with SIGKILL resumes from its state; and the fleet stops cleanly.
+learned; scans come back labelled; HTTP and the bus agree; no process has scikit-learn loaded;
+bad messages are counted and dropped; a learner killed with SIGKILL resumes from its state; and the fleet stops cleanly.
 """
 
 from __future__ import annotations
@@ -14,10 +14,11 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
-from fleet_helpers import alive, child_pids
+from fleet_helpers import alive, child_pids, role_of
 
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
@@ -147,6 +148,25 @@ def test_http_classify_gives_the_bus_labels(fleet):
     as_msgpack = decode_labels(body)
     if as_json["model_version"] == as_msgpack["model_version"]:
         assert as_json["labels"] == as_msgpack["labels"].tolist()
+
+
+def roles_with_scikit_learn(fleet) -> list[str]:
+    """The roles of the fleet's processes (the supervisor's among them) that have scikit-learn
+    mapped: about 1.2 s and 70 MiB of imports a process, which a fleet never needs."""
+    roles = []
+    for pid in [fleet.process.pid, *child_pids(fleet.process.pid)]:
+        try:
+            maps = Path(f"/proc/{pid}/maps").read_text()
+        except OSError:
+            continue
+        if "/sklearn/" in maps:
+            roles.append(role_of(pid))
+    return sorted(roles)
+
+
+def test_no_process_of_the_fleet_loads_scikit_learn(fleet):
+    # by now every role has worked: learned, labelled scans, answered HTTP
+    assert roles_with_scikit_learn(fleet) == []
 
 
 def test_bad_messages_are_counted_and_dropped(fleet):
@@ -286,3 +306,4 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
         c.scan("boot", 2, points)
         doc, _ = c.labels("boot", 2, timeout=60)
         assert np.array_equal(doc["labels"], second.predict(points))
+        assert roles_with_scikit_learn(f) == []  # nor to take a model in, at start or published
