@@ -6,7 +6,8 @@ Trains the best configuration (or loads ``--model``), then times, on the am clou
 seven part3 clouds one after another: features (spin images, eigen and column features),
 hashing, local scores, context, the final classifier, and the whole ``predict`` call. JIT
 warm-up (the first call in a fresh process, kernels compiled or loaded from numba's cache) and
-peak memory are reported apart. Then the command as a user runs it, each run a fresh process
+peak memory are reported apart, and what two cores give here over one (two single-threaded
+``predict`` calls at once against one alone: every figure of a 2-core host is read with it). Then the command as a user runs it, each run a fresh process
 (start, imports, model load, read, label, write): ``stacklsh classify`` of the am cloud and
 of the seven part3 clouds concatenated, as binary PLY files, its wall time and peak memory.
 Each figure is the best of ``--repeat`` runs: this machine is shared, and the best run is the
@@ -53,6 +54,38 @@ def _best(fn, repeat):
         out = fn()
         best = min(best, time.perf_counter() - t0)
     return best, out
+
+
+def core_scaling(model, points, repeat=3) -> dict:
+    """What two cores give here over one: a single-threaded ``predict`` of ``points`` alone, and
+    two at once (two threads, one kernel thread each), best of ``repeat``. ``speedup`` is the
+    points labelled a second by the two against the one: 2 where the cores are free and
+    independent, less where they share a physical core or the host is busy."""
+    import threading
+
+    def single(box=None):
+        numba.set_num_threads(1)  # this thread's kernels only
+        t0 = time.perf_counter()
+        model.predict(points)
+        if box is not None:
+            box.append(time.perf_counter() - t0)
+
+    model.predict(points)  # kernels loaded and the arenas grown before any run is timed
+    alone, together = float("inf"), float("inf")
+    for _ in range(repeat):
+        thread = threading.Thread(target=single)
+        t0 = time.perf_counter()
+        thread.start()
+        thread.join()
+        alone = min(alone, time.perf_counter() - t0)
+        pair = [threading.Thread(target=single) for _ in range(2)]
+        t0 = time.perf_counter()
+        for t in pair:
+            t.start()
+        for t in pair:
+            t.join()
+        together = min(together, time.perf_counter() - t0)
+    return {"one_alone_seconds": round(alone, 4), "two_together_seconds": round(together, 4), "speedup": round(2 * alone / together, 3)}
 
 
 def stage_times(model, points, repeat=3) -> dict:
@@ -212,6 +245,7 @@ def main(argv=None) -> int:
         "clouds": {},
     }
     stages = stage_times(model, test.points, args.repeat)
+    report["machine"]["two_cores"] = core_scaling(model, test.points, args.repeat)
     report["clouds"]["am"] = {"points": len(test.points), "seconds": stages,
                               "points_per_second": {k: round(len(test.points) / v) for k, v in stages.items()}}
 
@@ -251,6 +285,9 @@ def main(argv=None) -> int:
     am = report["clouds"]["am"]
     print(f"model: {model.local} b={model.bits} features={model.features} stacked={model.stacked}")
     print(f"JIT warm-up: {report['jit_warm_up_seconds']:.2f} s    peak memory: {report['peak_memory_mib']:.0f} MiB")
+    cores = report["machine"]["two_cores"]
+    print(f"two single-threaded predicts of am at once: {cores['two_together_seconds']:.3f} s against {cores['one_alone_seconds']:.3f} s for one alone, "
+          f"{cores['speedup']:.2f} times one core's points/s (2 on two free cores)")
     print(f"am cloud, {am['points']:,} points (best of {args.repeat}):")
     for k, v in am["seconds"].items():
         print(f"  {k:<22}{v * 1e3:9.1f} ms {am['points_per_second'][k]:>12,} points/s")

@@ -17,7 +17,9 @@ Before step 2, three scans, one HTTP request and one labelled cloud warm every p
 kernels (loaded from numba's cache, or compiled in a fresh checkout); the scans start once
 that cloud is learned and the model has not changed for 2 s.
 
-Every figure is printed and written as JSON, with the sensor-rate floors, met or not: every
+Before the fleets and after them, what two cores give here over one (two single-threaded
+labellings of a scan at once against one alone, :func:`trainer.bench.core_scaling`): the
+host's share of the figures. Every figure is printed and written as JSON, with the sensor-rate floors, met or not: every
 scan labelled, p99 scan to labels at most 150 ms, HTTP p50 at most 80 ms, training at 250k
 labelled points/s. The machine is shared: compare figures of one run, not of runs on
 different days. ``--against REV`` then runs the same fleet of this tree and of a checkout of
@@ -41,6 +43,7 @@ from stacklsh.features import FEATURE_SETS
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from trainer.against import ROOT, in_turns, paired_figures, revision_tree
+from trainer.bench import core_scaling
 from trainer.localfleet import cpu_seconds_by_role, running_fleet
 from worker.messages import encode_cloud
 
@@ -219,9 +222,13 @@ def main(argv=None) -> int:
         save_model(model, model_path)
         scans = [street_scene(args.points, seed=50 + i)[0] for i in range(4)]
         train = [street_scene(args.points, seed=80 + i) for i in range(4)]
+        # what two cores give over one, before the fleets and after them: the host's share of
+        # the figures (2 where the cores are free)
+        report["two_cores"] = {"before": core_scaling(model, scans[0])}
         report.update(fleet_run(Path(tmp), model_path, scans, train, args))
         if args.against:
             report["against"] = against_revision(args.against, Path(tmp), model_path, scans, train, args)
+    report["two_cores"]["after"] = core_scaling(model, scans[0])
     # the sensor-rate floors: a Velodyne HDL-64E's scans labelled live, learning at 250k points/s
     floors = {"no_scan_dropped": report["scan"]["dropped"] == 0, "scan_p99_ms<=150": (report["scan"]["p99_ms"] or 1e9) <= 150,
               "http_p50_ms<=80": (report["http"]["p50_ms"] or 1e9) <= 80, "train>=250k/s": report["train"]["points_per_second"] >= 250_000}
@@ -233,6 +240,8 @@ def main(argv=None) -> int:
         for name, f in against["figures"].items():
             print(f"  {name:<34}{f['median']:9.2f} against {f['revision_median']:9.2f}, ratio {f['ratio_median']:.3f}")
         print(f"  scans labelled: {against['labelled']}")
+    cores = report["two_cores"]
+    print(f"two cores against one (2 on two free cores): {cores['before']['speedup']:.2f} before the fleets, {cores['after']['speedup']:.2f} after")
     print(f"floors: {floors}\nreport written to {args.out}")
     return 0
 
