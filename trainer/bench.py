@@ -7,9 +7,10 @@ seven part3 clouds one after another: features (spin images, eigen and column fe
 hashing, local scores, context, the final classifier, and the whole ``predict`` call. JIT
 warm-up (the first call in a fresh process, kernels compiled or loaded from numba's cache) and
 peak memory are reported apart, and what two cores give here over one (two single-threaded
-``predict`` calls at once against one alone: every figure of a 2-core host is read with it). Then the command as a user runs it, each run a fresh process
-(start, imports, model load, read, label, write): ``stacklsh classify`` of the am cloud and
-of the seven part3 clouds concatenated, as binary PLY files, its wall time and peak memory.
+``predict`` calls at once against one alone: every figure of a 2-core host is read with it).
+Then the command as a user runs it, each run a fresh process (start, imports, model load,
+read, label, write): ``stacklsh classify`` of the am cloud and of the seven part3 clouds
+concatenated, as binary PLY files, its wall time and peak memory.
 Each figure is the best of ``--repeat`` runs: this machine is shared, and the best run is the
 least disturbed one. The report ends with the sensor-rate floors, met or not: 700k points/s
 over the seven clouds, and the command's 300 MiB peak, 0.8 s (am) and 1.5 s (part3).
@@ -63,12 +64,9 @@ def core_scaling(model, points, repeat=3) -> dict:
     independent, less where they share a physical core or the host is busy."""
     import threading
 
-    def single(box=None):
+    def single():
         numba.set_num_threads(1)  # this thread's kernels only
-        t0 = time.perf_counter()
         model.predict(points)
-        if box is not None:
-            box.append(time.perf_counter() - t0)
 
     model.predict(points)  # kernels loaded and the arenas grown before any run is timed
     alone, together = float("inf"), float("inf")

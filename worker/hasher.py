@@ -60,7 +60,7 @@ class Hasher:
         self.session, self.keys = session, keys
         self.member, self.members = member, members
         self.ident = f"{member}-of-{members}"
-        self.params = params or FLEET.params()  # a fresh fleet's estimator
+        self.params = params or FLEET.params()  # a fresh fleet's estimator parameters
         # the classes of the class table the estimator carries (Oakland's without one)
         table = self.params.get("class_table")
         self.n_classes = n_classes or (len(table["classes"]) if table else len(OAKLAND_CLASSES))
