@@ -5,7 +5,9 @@ FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    # numba's JIT cache (cache=True kernels): site-packages is not writable by the user
+    # numba's JIT cache (cache=True kernels): site-packages is not writable by the user. Each
+    # kernel is stamped with its package's modules (stacklsh/jit.py): after an upgrade the
+    # volume's kernels are compiled anew, never served stale
     NUMBA_CACHE_DIR=/var/cache/stacklsh/numba \
     STACKLSH_STATE_DIR=/state
 

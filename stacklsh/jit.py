@@ -2,6 +2,15 @@
 from here, so that what numba's start needs is set once, before the first kernel is compiled
 or loaded from its cache.
 
+numba stamps a kernel's cache with the kernel's own source file, while the kernel holds the
+compiled code of the helpers it calls from the modules beside it: after an edit of
+``rowscore.py`` alone, the fused kernels of ``features.py`` would load the old ``score_row``
+from their cache (on a developer's tree, or from a deployment's persistent cache volume
+after an upgrade). So here every cached kernel is stamped with its file and with a digest of
+every module in its folder (:class:`StampedInTreeLocator` and its siblings, numba's own
+locators with that stamp): an edit of any of them compiles every kernel of the folder anew,
+once. An operator's ``NUMBA_CACHE_LOCATOR_CLASSES`` wins.
+
 numba's first compile or cache load imports ``numba.np.arraymath``, which imports
 ``scipy.linalg`` only to learn whether ``np.dot`` in a kernel may call BLAS. That import was
 0.15 s of the 0.92 s a fresh ``stacklsh classify`` took here (docs/BENCHMARKS.md), and no
@@ -11,12 +20,15 @@ costs nothing to ask; its answer, and everything else of numba, stays as it was.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import importlib.util
+import os
 import sys
 
 from llvmlite import ir
 from numba import get_num_threads, njit, prange, types
-from numba.core import cgutils
+from numba.core import caching, cgutils, config
 from numba.extending import intrinsic
 
 __all__ = ["get_num_threads", "njit", "prange", "prefetch"]
@@ -44,6 +56,41 @@ def _probe_blas_cheaply() -> None:
 
 
 _probe_blas_cheaply()
+
+
+@functools.cache
+def folder_digest(folder: str) -> bytes:
+    """SHA-256 of the names and bytes of every ``.py`` module in ``folder``."""
+    digest = hashlib.sha256()
+    for name in sorted(n for n in os.listdir(folder) if n.endswith(".py")):
+        with open(os.path.join(folder, name), "rb") as f:
+            digest.update(name.encode() + b"\0" + f.read() + b"\0")
+    return digest.digest()
+
+
+class _FolderStamp:
+    # numba's stamp of the kernel's own file, and the digest of the modules beside it
+    def get_source_stamp(self):
+        return super().get_source_stamp(), folder_digest(os.path.dirname(os.path.abspath(self._py_file)))
+
+
+class StampedUserProvidedLocator(_FolderStamp, caching.UserProvidedCacheLocator):
+    """numba's locator under ``NUMBA_CACHE_DIR``, stamped with the kernel's folder."""
+
+
+class StampedInTreeLocator(_FolderStamp, caching.InTreeCacheLocator):
+    """numba's locator in the ``__pycache__`` beside the source, stamped with the kernel's folder."""
+
+
+class StampedUserWideLocator(_FolderStamp, caching.UserWideCacheLocator):
+    """numba's per-user locator (a source tree that is not writable), stamped with the kernel's folder."""
+
+
+if not config.CACHE_LOCATOR_CLASSES:  # read as each kernel is decorated: before any of this package's
+    config.CACHE_LOCATOR_CLASSES = ",".join(
+        [f"{__name__}.{cls.__name__}" for cls in (StampedUserProvidedLocator, StampedInTreeLocator, StampedUserWideLocator)]
+        + ["IPythonCacheLocator", "ZipCacheLocator"]  # numba's own, for sources of neither kind
+    )
 
 
 @intrinsic
