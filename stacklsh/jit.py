@@ -60,11 +60,15 @@ _probe_blas_cheaply()
 
 @functools.cache
 def folder_digest(folder: str) -> bytes:
-    """SHA-256 of the names and bytes of every ``.py`` module in ``folder``."""
+    """SHA-256 of the names and bytes of every ``.py`` module in ``folder`` (empty where the
+    folder cannot be read: numba's stamp of the file alone then)."""
     digest = hashlib.sha256()
-    for name in sorted(n for n in os.listdir(folder) if n.endswith(".py")):
-        with open(os.path.join(folder, name), "rb") as f:
-            digest.update(name.encode() + b"\0" + f.read() + b"\0")
+    try:
+        for name in sorted(n for n in os.listdir(folder) if n.endswith(".py")):
+            with open(os.path.join(folder, name), "rb") as f:
+                digest.update(name.encode() + b"\0" + f.read() + b"\0")
+    except OSError:
+        return b""
     return digest.digest()
 
 

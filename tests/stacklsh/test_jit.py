@@ -82,3 +82,4 @@ def test_the_folder_digest_follows_every_module_and_nothing_else(tmp_path):
     assert second != first
     (tmp_path / "b.py").write_text("")
     assert digest() not in (first, second)
+    assert folder_digest(str(tmp_path / "gone")) == b""  # a folder that cannot be read: the file's own stamp alone
