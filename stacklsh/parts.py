@@ -3,8 +3,9 @@ learner process, one *context* part; their checks, and the assembly of a labelli
 :class:`~stacklsh.stacked.StackedLSH` from them (the method without scikit-learn's bases: a
 fleet's processes never import scikit-learn).
 
-- The encoding (:meth:`StackedLSH.encoding <stacklsh.stacked.StackedLSH.encoding>`) fixes how a cloud becomes codes. It never
-  changes once a fleet has one (codes must not move); its ``id`` tags every other part.
+- The encoding (:meth:`StackedLSH.encoding <stacklsh.stacked.StackedLSH.encoding>`) fixes
+  how a cloud becomes codes. It never changes once a fleet has one (codes must not move); its
+  ``id`` tags every other part.
 - A shard part is the state of :class:`~stacklsh.online.CodeLearners` (shard i of n); a
   context part that of a :class:`~stacklsh.online.ContextLearner`. Both learn by the one
   online method of :mod:`stacklsh.online`, the one ``partial_fit`` uses.
