@@ -183,9 +183,13 @@ class VoxelGrid:
         self.finer, self._parent = finer, parent
         self._order, self._starts, self._children = order, starts, None
 
+    def _by_slot(self, slot_of: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # the entries of slot_of grouped by their slot here, stably: (order, starts)
+        order, starts, _ = _counting_order(slot_of, np.arange(self.n_voxels), _n_pieces(len(slot_of)))
+        return order, starts
+
     def _count_points(self) -> None:
-        # the points by voxel, stably: point_voxel is every point's slot already
-        self._order, self._starts, _ = _counting_order(self.point_voxel, np.arange(self.n_voxels), _n_pieces(len(self.point_voxel)))
+        self._order, self._starts = self._by_slot(self.point_voxel)
 
     @property
     def order(self) -> np.ndarray:
@@ -210,8 +214,7 @@ class VoxelGrid:
         if self.finer is None:
             raise ValueError("this grid has no finer level")
         if self._children is None:
-            order, starts, _ = _counting_order(self._parent, np.arange(self.n_voxels), _n_pieces(len(self._parent)))
-            self._children = (order, starts)
+            self._children = self._by_slot(self._parent)
         return self._children
 
 
@@ -791,19 +794,20 @@ def _ladder_above(keys, group_of, origin, cell, levels, flat, finer=None, finer_
     wanted = set(levels)
     top = max(wanted)
     grids = {}
-    below, slot_here = finer, finer_parent  # the last grid linked, and the slot here of each of its voxels
+    # the last grid linked, and the slot here of each of its voxels (None: its own slots)
+    below, slot_here = finer, finer_parent
     for k in range(top + 1):
         if k:  # the voxels of edge base * 2**k group those of the level below
             keys, parent = _group_keys(_packed_keys(_unpacked(keys) >> 1), _n_pieces(len(keys)))
             group_of = parent[group_of]
-            if slot_here is not None:
-                slot_here = parent[slot_here]
+            if below is not None:
+                slot_here = parent if slot_here is None else parent[slot_here]
         if k in wanted:
             scale = np.array([2.0**k, 2.0**k, 1.0 if flat else 2.0**k])
             level_base = origin >> k
             grids[k] = VoxelGrid(level_base * np.where(flat, [1, 1, 0], 1) * cell * scale, cell * scale, keys, None, None, group_of, level_base,
                                  finer=below, parent=slot_here)
-            below, slot_here = grids[k], np.arange(len(keys))
+            below, slot_here = grids[k], None
     return grids
 
 
