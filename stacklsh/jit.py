@@ -90,7 +90,9 @@ class StampedUserWideLocator(_FolderStamp, caching.UserWideCacheLocator):
     """numba's per-user locator (a source tree that is not writable), stamped with the kernel's folder."""
 
 
-if not config.CACHE_LOCATOR_CLASSES:  # read as each kernel is decorated: before any of this package's
+# numba reads this as each kernel is decorated, so it is set here, before any kernel of this
+# package is; an operator's setting wins
+if not config.CACHE_LOCATOR_CLASSES:
     config.CACHE_LOCATOR_CLASSES = ",".join(
         [f"{__name__}.{cls.__name__}" for cls in (StampedUserProvidedLocator, StampedInTreeLocator, StampedUserWideLocator)]
         + ["IPythonCacheLocator", "ZipCacheLocator"]  # numba's own, for sources of neither kind
