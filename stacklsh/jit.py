@@ -16,6 +16,14 @@ numba's first compile or cache load imports ``numba.np.arraymath``, which import
 0.15 s of the 0.92 s a fresh ``stacklsh classify`` took here (docs/BENCHMARKS.md), and no
 kernel of this package calls BLAS. So numba asks, once, whether scipy is installed, which
 costs nothing to ask; its answer, and everything else of numba, stays as it was.
+
+Before each load of a kernel from its cache, numba refreshes its whole target context: it
+imports and installs every lowering and typing registry it has (typed containers, random
+generators, polynomials...). Only a compile reads them; loading a cached kernel needs the
+runtime its code calls, and the symbols its code links against. The refresh was about 0.1 s
+of the 0.86 s a fresh ``stacklsh classify`` of am took here (docs/BENCHMARKS.md). So a cache
+load here starts numba's runtime alone (:func:`_load_overload_without_registries`); a
+compile refreshes the context itself, as numba always does.
 """
 
 from __future__ import annotations
@@ -26,9 +34,11 @@ import importlib.util
 import os
 import sys
 
+import numba.cpython.hashing  # noqa: F401 - registers the symbols a cached kernel that hashes links against
 from llvmlite import ir
 from numba import get_num_threads, njit, prange, types
 from numba.core import caching, cgutils, config
+from numba.core.runtime import rtsys
 from numba.extending import intrinsic
 
 __all__ = ["get_num_threads", "njit", "prange", "prefetch"]
@@ -56,6 +66,19 @@ def _probe_blas_cheaply() -> None:
 
 
 _probe_blas_cheaply()
+
+
+def _load_overload_without_registries(self, sig, target_context):
+    # numba's Cache.load_overload, less its target_context.refresh(): the NRT, which a cached
+    # kernel's code calls, started instead (once a process, as numba's refresh would)
+    rtsys.initialize(target_context)
+    with self._guard_against_spurious_io_errors():
+        return self._load_overload(sig, target_context)
+
+
+# a numba whose cache has other internals keeps its own load
+if all(hasattr(caching.Cache, name) for name in ("load_overload", "_load_overload", "_guard_against_spurious_io_errors")):
+    caching.Cache.load_overload = _load_overload_without_registries
 
 
 @functools.cache

@@ -83,3 +83,50 @@ def test_the_folder_digest_follows_every_module_and_nothing_else(tmp_path):
     (tmp_path / "b.py").write_text("")
     assert digest() not in (first, second)
     assert folder_digest(str(tmp_path / "gone")) == b""  # a folder that cannot be read: the file's own stamp alone
+
+
+KERNELS = """import numpy as np
+from stacklsh.jit import njit, prange
+
+
+@njit(cache=True)
+def doubled(n):
+    return np.arange(n) * 2  # an array: numba's runtime (NRT) allocates it
+
+
+@njit(cache=True, parallel=True)
+def squares(n):
+    out = np.empty(n)
+    for i in prange(n):
+        out[i] = i * i
+    return out
+
+
+@njit(cache=True)
+def distinct(a):
+    return len(set(a))  # hashed: linked against the hash secret's symbols
+"""
+LOAD = (
+    "import sys; sys.path.insert(0, sys.argv[1]); import numpy as np; from kernels import distinct, doubled, squares; "
+    "cached = (int(doubled(5).sum()), float(squares(4).sum()), distinct(np.array([3, 1, 3, 2])), sum(sum(k.stats.cache_hits.values()) for k in (doubled, squares, distinct))); "
+    "registries = 'numba.np.polynomial.polynomial_core' in sys.modules; "
+    "from numba import njit; fresh = njit(lambda a: np.cumsum(np.sort(a))[-1])(np.arange(4.0)); "  # a compile after the loads
+    "print(*cached, registries, fresh)"
+)
+
+
+def test_a_kernel_loads_from_the_cache_without_numbas_registries_and_compiles_after_it(tmp_path):
+    """A cache load starts numba's runtime alone, not every registry numba has (a compile
+    reads them, and installs them itself): cached kernels that allocate, run in parallel and
+    hash give their values, and a kernel compiled afterwards in the same process works."""
+    import subprocess
+    import sys
+
+    (tmp_path / "kernels.py").write_text(KERNELS)
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", LOAD, str(tmp_path)], capture_output=True, text=True, timeout=120, check=True)
+        return out.stdout.split()
+
+    assert run()[:4] == ["20", "14.0", "3", "0"]  # compiled, and saved
+    assert run() == ["20", "14.0", "3", "3", "False", "6.0"]  # both from the cache, no registries until the compile
