@@ -21,9 +21,10 @@ Before each load of a kernel from its cache, numba refreshes its whole target co
 imports and installs every lowering and typing registry it has (typed containers, random
 generators, polynomials...). Only a compile reads them; loading a cached kernel needs the
 runtime its code calls, and the symbols its code links against. The refresh was about 0.1 s
-of the 0.86 s a fresh ``stacklsh classify`` of am took here (docs/BENCHMARKS.md). So a cache
-load here starts numba's runtime alone (:func:`_load_overload_without_registries`); a
-compile refreshes the context itself, as numba always does.
+of the 0.86 s a fresh ``stacklsh classify`` of am took here (docs/BENCHMARKS.md). So once
+this module is imported, every cache load of the process (this package's kernels or any
+other's) starts numba's runtime alone (:func:`_load_overload_without_registries`); a compile
+refreshes the context itself, as numba always does.
 """
 
 from __future__ import annotations
