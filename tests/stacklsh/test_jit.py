@@ -129,4 +129,4 @@ def test_a_kernel_loads_from_the_cache_without_numbas_registries_and_compiles_af
         return out.stdout.split()
 
     assert run()[:4] == ["20", "14.0", "3", "0"]  # compiled, and saved
-    assert run() == ["20", "14.0", "3", "3", "False", "6.0"]  # both from the cache, no registries until the compile
+    assert run() == ["20", "14.0", "3", "3", "False", "6.0"]  # all three from the cache, no registries until the compile
