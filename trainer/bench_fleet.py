@@ -22,9 +22,9 @@ labellings of a scan at once against one alone, :func:`trainer.bench.core_scalin
 host's share of the figures. Every figure is printed and written as JSON, with the
 sensor-rate floors, met or not: every scan labelled, p99 scan to labels at most 150 ms, HTTP
 p50 at most 80 ms, training at 250k labelled points/s. The machine is shared: compare
-figures of one run, not of runs on different days. ``--against REV`` then runs the same fleet of this tree and of a checkout of
-``REV`` in turns, ``--rounds`` times each, and reports the latencies and training as medians
-and paired ratios (:mod:`trainer.against`).
+figures of one run, not of runs on different days. ``--against REV`` then runs the same
+fleet of this tree and of a checkout of ``REV`` in turns, ``--rounds`` times each, and
+reports the latencies and training as medians and paired ratios (:mod:`trainer.against`).
 """
 
 from __future__ import annotations

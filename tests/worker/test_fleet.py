@@ -1,8 +1,9 @@
 """The fleet end to end, against a real Zenoh router on loopback (`stacklsh up`).
 
-The tests run in file order on one fleet (two hashers, two code shards): a fresh fleet is not ready; labelled clouds are
-learned; scans come back labelled; HTTP and the bus agree; no process has scikit-learn loaded;
-bad messages are counted and dropped; a learner killed with SIGKILL resumes from its state; and the fleet stops cleanly.
+The tests run in file order on one fleet (two hashers, two code shards): a fresh fleet is
+not ready; labelled clouds are learned; scans come back labelled; HTTP and the bus agree; no
+process has scikit-learn loaded; bad messages are counted and dropped; a learner killed with
+SIGKILL resumes from its state; and the fleet stops cleanly.
 """
 
 from __future__ import annotations
