@@ -31,6 +31,7 @@ CORE_FORBIDDEN = frozenset(
         "starlette",
         "uvicorn",
         "httpx",
+        "httpx2",
         "requests",
         "aiohttp",
         "prometheus_client",

@@ -116,7 +116,7 @@ def fuzz(base_url: str, *, cases: int, token: str = TOKEN, seed: int = 0) -> dic
 def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TOKEN, timeout: float = 120):
     """A Zenoh router here, ``model``'s parts on it, and ``stacklsh gateway`` in a child
     process on a loopback port: yields ``(base url, pid)``."""
-    import httpx
+    import httpx2
     import zenoh
 
     from worker.bus import zenoh_config
@@ -131,9 +131,9 @@ def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TO
             deadline = time.monotonic() + timeout
             while True:
                 try:
-                    if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    if httpx2.get(f"{base}/readyz", timeout=2).status_code == 200:
                         break
-                except httpx.HTTPError:
+                except httpx2.HTTPError:
                     pass
                 if child.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError("the gateway did not come up with a model")
@@ -154,7 +154,7 @@ def _street_model(points: int, features: str, bits: int):
 def memory(base_url: str, pid: int, *, requests: int, points: int, token: str = TOKEN, settle_s: float = 3.0) -> dict:
     """``requests`` classify requests of ``points`` points at once, the gateway's RSS sampled
     every 20 ms: before, peak, and ``settle_s`` after the last answer."""
-    import httpx
+    import httpx2
     import numpy as np
 
     from stacklsh.synthetic import street_scene
@@ -173,7 +173,7 @@ def memory(base_url: str, pid: int, *, requests: int, points: int, token: str = 
 
     def send(i):
         t = time.perf_counter()
-        r = httpx.post(f"{base_url}/v1/classify", content=body, timeout=600,
+        r = httpx2.post(f"{base_url}/v1/classify", content=body, timeout=600,
                        headers={"Content-Type": "application/octet-stream", "Accept": MSGPACK, "Authorization": f"Bearer {token}"})
         answers[i] = {"status": r.status_code, "seconds": time.perf_counter() - t, "retry_after": r.headers.get("retry-after"),
                       "reason": r.json()["detail"]["reason"] if r.status_code >= 400 else None}

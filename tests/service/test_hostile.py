@@ -149,7 +149,7 @@ def _partial_request(base: str, path: str, body_bytes: int, sent: int) -> socket
 
 
 def test_the_point_budget_is_taken_before_the_body_is_read_and_over_it_429_with_retry_after(fleet_bus):
-    import httpx
+    import httpx2
 
     settings = GatewaySettings(connect=fleet_bus, prefix=PREFIX, max_points=1000, max_points_in_flight=1500)
     with served(settings) as (base, app):
@@ -158,18 +158,18 @@ def test_the_point_budget_is_taken_before_the_body_is_read_and_over_it_429_with_
         try:
             time.sleep(0.5)
             points = np.zeros((600, 3), "<f4").tobytes()
-            r = httpx.post(f"{base}/v1/classify", content=points, headers={"Content-Type": "application/octet-stream"})
+            r = httpx2.post(f"{base}/v1/classify", content=points, headers={"Content-Type": "application/octet-stream"})
             assert r.status_code == 429 and r.headers["retry-after"] == "1" and r.json()["detail"]["reason"] == "busy", r.text
             assert "max_points_in_flight" in r.json()["detail"]["message"]
             small = np.zeros((400, 3), "<f4").tobytes()
-            assert httpx.post(f"{base}/v1/classify", content=small, headers={"Content-Type": "application/octet-stream"}).status_code == 200
+            assert httpx2.post(f"{base}/v1/classify", content=small, headers={"Content-Type": "application/octet-stream"}).status_code == 200
         finally:
             stalled.close()
         deadline = time.monotonic() + 5
         while app.state.gateway.budget.held and time.monotonic() < deadline:
             time.sleep(0.05)
         assert app.state.gateway.budget.held == 0  # the stalled request gave its points back when it went away
-        assert httpx.post(f"{base}/v1/classify", content=points, headers={"Content-Type": "application/octet-stream"}).status_code == 200
+        assert httpx2.post(f"{base}/v1/classify", content=points, headers={"Content-Type": "application/octet-stream"}).status_code == 200
 
 
 def _closed_by_server(s: socket.socket, within: float) -> bytes | None:

@@ -10,7 +10,7 @@ import struct
 import threading
 import time
 
-import httpx
+import httpx2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -220,7 +220,7 @@ def test_classify_shows_its_cloud_and_events_stream_each_change_until_shutdown(b
         events, opened = [], threading.Event()
 
         def listen():
-            with httpx.stream("GET", f"{base}/v1/view/events", timeout=30) as r:
+            with httpx2.stream("GET", f"{base}/v1/view/events", timeout=30) as r:
                 assert r.headers["content-type"].startswith("text/event-stream")
                 opened.set()
                 for line in r.iter_lines():
@@ -233,9 +233,9 @@ def test_classify_shows_its_cloud_and_events_stream_each_change_until_shutdown(b
         _wait(lambda: events, "no first event")
         assert events[0]["sensors"] == []
         raw = {"content": np.ascontiguousarray(points, "<f4").tobytes(), "headers": {"Content-Type": "application/octet-stream"}, "timeout": 60}
-        r = httpx.post(f"{base}/v1/classify?show=not%20a%20name", **raw)
+        r = httpx2.post(f"{base}/v1/classify?show=not%20a%20name", **raw)
         assert r.status_code == 422 and r.json()["detail"]["reason"] == "invalid_query"
-        r = httpx.post(f"{base}/v1/classify?show=upload&frame=f.ply&seq=3", **raw)
+        r = httpx2.post(f"{base}/v1/classify?show=upload&frame=f.ply&seq=3", **raw)
         assert r.status_code == 200, r.text
         labels = np.array(r.json()["labels"])
         entry = _wait(lambda: next((s for e in events for s in e["sensors"] if s["sensor"] == "upload"), None), "no event of the classified cloud")
