@@ -149,7 +149,7 @@ def test_the_newest_sensors_are_kept_and_view_off_follows_no_scans(bus, bus_sess
         client.get("/v1/view")
         for i, sensor in enumerate(("a", "b", "c")):
             _put(bus_session, KEYS.scan(sensor), encode_cloud(sensor, i, points))
-            time.sleep(0.05)
+            _seen(client, sensor)
             _put(bus_session, KEYS.labels(sensor), encode_labels(sensor, i, truth, 1, 1.0))
             _wait(lambda sensor=sensor: _sensor(client, sensor), f"sensor {sensor} is not shown")
         assert [s["sensor"] for s in client.get("/v1/view").json()["sensors"]] == ["b", "c"]
