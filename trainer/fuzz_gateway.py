@@ -174,7 +174,7 @@ def memory(base_url: str, pid: int, *, requests: int, points: int, token: str = 
     def send(i):
         t = time.perf_counter()
         r = httpx2.post(f"{base_url}/v1/classify", content=body, timeout=600,
-                       headers={"Content-Type": "application/octet-stream", "Accept": MSGPACK, "Authorization": f"Bearer {token}"})
+                        headers={"Content-Type": "application/octet-stream", "Accept": MSGPACK, "Authorization": f"Bearer {token}"})
         answers[i] = {"status": r.status_code, "seconds": time.perf_counter() - t, "retry_after": r.headers.get("retry-after"),
                       "reason": r.json()["detail"]["reason"] if r.status_code >= 400 else None}
 
