@@ -1,5 +1,8 @@
 """The kernels' shared numba pieces (stacklsh.jit)."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from numba import njit
@@ -44,18 +47,21 @@ KERNEL = "from stacklsh.jit import njit\nfrom helper import helper\n\n\n@njit(ca
 RUN = "import sys; sys.path.insert(0, sys.argv[1]); from kernel import kernel; print(kernel(1), sum(kernel.stats.cache_hits.values()))"
 
 
+def _printed_in_a_fresh_process(script: str, folder) -> list[str]:
+    """What ``script`` prints, run by a new interpreter with ``folder`` as its argument (a
+    fresh process, as every user's: numba's in-memory state left behind)."""
+    out = subprocess.run([sys.executable, "-c", script, str(folder)], capture_output=True, text=True, timeout=120, check=True)
+    return out.stdout.split()
+
+
 def test_a_cached_kernel_is_compiled_anew_when_a_module_beside_it_changes(tmp_path):
     """numba stamps a kernel's cache with its own file; the kernel holds the code of the helper
     it calls from another module. Stamped with its folder, it takes the helper's edit, and
     loads from the cache while nothing beside it changed (fresh processes, as every user's)."""
-    import subprocess
-    import sys
-
     (tmp_path / "kernel.py").write_text(KERNEL)
 
     def run():
-        out = subprocess.run([sys.executable, "-c", RUN, str(tmp_path)], capture_output=True, text=True, timeout=120, check=True)
-        value, hits = out.stdout.split()
+        value, hits = _printed_in_a_fresh_process(RUN, tmp_path)
         return int(value), int(hits)
 
     (tmp_path / "helper.py").write_text(HELPER.format(step=1))
@@ -119,14 +125,7 @@ def test_a_kernel_loads_from_the_cache_without_numbas_registries_and_compiles_af
     """A cache load starts numba's runtime alone, not every registry numba has (a compile
     reads them, and installs them itself): cached kernels that allocate, run in parallel and
     hash give their values, and a kernel compiled afterwards in the same process works."""
-    import subprocess
-    import sys
-
     (tmp_path / "kernels.py").write_text(KERNELS)
-
-    def run():
-        out = subprocess.run([sys.executable, "-c", LOAD, str(tmp_path)], capture_output=True, text=True, timeout=120, check=True)
-        return out.stdout.split()
-
-    assert run()[:4] == ["20", "14.0", "3", "0"]  # compiled, and saved
-    assert run() == ["20", "14.0", "3", "3", "False", "6.0"]  # all three from the cache, no registries until the compile
+    assert _printed_in_a_fresh_process(LOAD, tmp_path)[:4] == ["20", "14.0", "3", "0"]  # compiled, and saved
+    # all three from the cache, no registries until the compile
+    assert _printed_in_a_fresh_process(LOAD, tmp_path) == ["20", "14.0", "3", "3", "False", "6.0"]

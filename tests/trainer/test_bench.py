@@ -8,12 +8,17 @@ import time
 
 from trainer.bench import core_scaling
 
+#: seconds a fake labelling waits: long beside a busy host's wake-up delays (milliseconds),
+#: and the best of ``REPEAT`` runs taken
+LABELLING_S = 0.2
+REPEAT = 5
+
 
 class Sleeps:
     """A model whose labelling waits without holding the GIL: two at once take as long as one."""
 
     def predict(self, points):
-        time.sleep(0.2)  # long beside a busy host's wake-up delays (milliseconds), and the best of 5 taken
+        time.sleep(LABELLING_S)
 
 
 class Queues:
@@ -25,12 +30,12 @@ class Queues:
 
     def predict(self, points):
         with self._turn:
-            time.sleep(0.2)  # long beside a busy host's wake-up delays (milliseconds), and the best of 5 taken
+            time.sleep(LABELLING_S)
 
 
 def test_two_labellings_that_overlap_count_twice_and_ones_that_queue_once():
-    free = core_scaling(Sleeps(), None, repeat=5)
+    free = core_scaling(Sleeps(), None, repeat=REPEAT)
     assert set(free) == {"one_alone_seconds", "two_together_seconds", "speedup"}
     assert free["one_alone_seconds"] >= 0.05 and 1.7 <= free["speedup"] <= 2.1
-    queued = core_scaling(Queues(), None, repeat=5)
+    queued = core_scaling(Queues(), None, repeat=REPEAT)
     assert queued["speedup"] <= 1.2
