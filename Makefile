@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # the data beside the checkout, when it is there; override with STACKLSH_DATA=...
 export STACKLSH_DATA ?= $(abspath ../shared/data)
 
-.PHONY: demo test eval bench venv clean
+.PHONY: demo test test-system eval bench venv clean
 
 venv: $(STAMP)
 
@@ -19,15 +19,19 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/stacklsh demo
 
+# what the tests need beyond Python: Debian's Prometheus and Chromium, installed when missing
+test-system:
+	tests/system-packages.sh
+
 # two workers (one per core here), a test file each at a time: a file's fleet stays in one worker
-test: $(STAMP)
+test: $(STAMP) test-system
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 eval: $(STAMP)
 	$(BIN)/stacklsh eval oakland --data $(STACKLSH_DATA)/oakland3d --out report.json --plots plots
 
 bench: $(STAMP)
-	$(BIN)/python -m trainer.bench --data $(STACKLSH_DATA)/oakland3d --out bench.json
+	$(BIN)/python -m bench.bench_inference --data $(STACKLSH_DATA)/oakland3d --out bench.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -11,15 +11,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from trainer.defaults import DEFAULT_LOCO_MAX_POINTS, DEFAULT_MAX_POINTS
 
 #: stacklsh.features.FEATURE_SETS, named here so that building the parser does not import
 #: numba (a test keeps the two equal)
 FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
-#: trainer.train.DEFAULT_MAX_POINTS, named here for the same reason (a test keeps them equal)
-DEFAULT_MAX_POINTS = 2_000_000
-#: trainer.evaluate.DEFAULT_LOCO_MAX_POINTS, likewise
-DEFAULT_LOCO_MAX_POINTS = 100_000
 
 
 def _data_dir(value: str | None) -> Path:
@@ -28,143 +24,81 @@ def _data_dir(value: str | None) -> Path:
     return Path(value) if value else default_data_dir()
 
 
-def _benchmark(args, flags: dict) -> bool:
-    """Whether the inputs are the benchmark (``oakland``, alone) rather than files; ValueError
-    for ``oakland`` among files, or a flag (name: given) of the other kind."""
-    if "oakland" in args.inputs and len(args.inputs) > 1:
-        raise ValueError("oakland names the benchmark: give it alone, or only files and folders")
-    benchmark = args.inputs == ["oakland"]
-    for flag, (given, for_benchmark) in flags.items():
-        if given and for_benchmark != benchmark:
-            raise ValueError(f"{flag} is for {'the benchmark (oakland)' if for_benchmark else 'files'}, not {'files' if for_benchmark else 'oakland'}")
-    return benchmark
+def _files(inputs: list[str]) -> list[str]:
+    """``inputs`` of ``train`` or ``eval`` with files; ValueError for the benchmark's name among them."""
+    if "oakland" in inputs and not Path("oakland").exists():
+        raise ValueError("oakland names the benchmark: `stacklsh train oakland` or `stacklsh eval oakland`, alone")
+    return inputs
 
 
-def cmd_eval(args) -> int:
+def _write_report(report: dict, args, clouds) -> None:
     from trainer.evaluate import write_plots, write_report
 
-    benchmark = _benchmark(args, {"--model": (args.model is not None, False), "--data": (args.data is not None, True),
-                                  "--features": (args.features != "all", True), "--no-wider": (args.no_wider, True),
-                                  "--no-loco": (args.no_loco, True), "--loco-max-points": (args.loco_max_points is not None, True)})
-    clouds = [] if args.plots else None  # each scored cloud, for its top-down picture
-    if benchmark:
-        from trainer.evaluate import ALL_ROWS, format_oakland, run_oakland
-
-        if args.loco_max_points is not None:
-            if args.no_loco:
-                raise ValueError("--loco-max-points caps the leave-one-cloud-out fits, which --no-loco skips: give one of them")
-            if args.loco_max_points < 1:
-                raise ValueError(f"--loco-max-points must be at least 1, got {args.loco_max_points}")
-        rows = ALL_ROWS
-        if args.features != "all":
-            rows = tuple(r for r in rows if r.features == args.features)
-        max_points = DEFAULT_LOCO_MAX_POINTS if args.loco_max_points is None else args.loco_max_points
-        report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, loco=not args.no_loco,
-                             loco_max_points=max_points, progress=not args.quiet, scored_clouds=clouds)
-        print(format_oakland(report))
-    else:
-        from trainer.evaluate import evaluate_files, format_files_table
-
-        if args.model is None:
-            raise ValueError("--model is required to score files (a model from `stacklsh train`)")
-        report = evaluate_files(args.model, args.inputs, progress=not args.quiet, scored_clouds=clouds)
-        print(format_files_table(report))
     write_report(report, args.out)
     print(f"report written to {args.out}")
     if args.plots:
         for path in write_plots(report, args.plots, clouds):
             print(f"plot written to {path}")
+
+
+def cmd_eval_files(args) -> int:
+    from trainer.evaluate import evaluate_files, format_files_table
+
+    clouds = [] if args.plots else None  # each scored cloud, for its top-down picture
+    report = evaluate_files(args.model, _files(args.inputs), progress=not args.quiet, scored_clouds=clouds)
+    print(format_files_table(report))
+    _write_report(report, args, clouds)
     return 0
 
 
-def cmd_train(args) -> int:
-    from trainer.train import format_summary, train_files, train_oakland
+def cmd_eval_oakland(args) -> int:
+    from trainer.evaluate import ALL_ROWS, format_oakland, run_oakland
 
-    benchmark = _benchmark(args, {"--data": (args.data is not None, True), "--classes": (args.classes is not None, False)})
+    if args.loco_max_points is not None:
+        if args.no_loco:
+            raise ValueError("--loco-max-points caps the leave-one-cloud-out fits, which --no-loco skips: give one of them")
+        if args.loco_max_points < 1:
+            raise ValueError(f"--loco-max-points must be at least 1, got {args.loco_max_points}")
+    rows = ALL_ROWS if args.features == "all" else tuple(r for r in ALL_ROWS if r.features == args.features)
+    clouds = [] if args.plots else None
+    max_points = DEFAULT_LOCO_MAX_POINTS if args.loco_max_points is None else args.loco_max_points
+    report = run_oakland(_data_dir(args.data), rows, wider=not args.no_wider, loco=not args.no_loco,
+                         loco_max_points=max_points, progress=not args.quiet, scored_clouds=clouds)
+    print(format_oakland(report))
+    _write_report(report, args, clouds)
+    return 0
+
+
+def _train_options(args) -> dict:
     if args.max_points < 1:
         raise ValueError(f"--max-points must be at least 1, got {args.max_points}")
-    options = {"features": args.features, "bits": args.bits, "max_points": args.max_points, "progress": not args.quiet}
-    if benchmark:
-        summary = train_oakland(_data_dir(args.data), args.out, **options)
-    else:
-        summary = train_files(args.inputs, args.out, classes=args.classes, tile_points=args.tile_points, **options)
+    return {"features": args.features, "bits": args.bits, "max_points": args.max_points, "progress": not args.quiet}
+
+
+def cmd_train_files(args) -> int:
+    from trainer.train import format_summary, train_files
+
+    tiles = {} if args.tile_points is None else {"tile_points": args.tile_points}
+    summary = train_files(_files(args.inputs), args.out, classes=args.classes, **tiles, **_train_options(args))
     print(format_summary(summary))
     return 0
 
 
-#: ``--out`` suffixes of ``classify`` and what each writes.
-_CLASSIFY_OUTPUTS = {".npy": "npy", ".ply": "ply", ".las": "las", ".laz": "las"}
+def cmd_train_oakland(args) -> int:
+    from trainer.train import format_summary, train_oakland
 
-
-def _classify_output(input_path: str, out_path: str) -> str:
-    """The output kind of ``classify --out``; refuses a bad pair before any work is done."""
-    kind = _CLASSIFY_OUTPUTS.get(Path(out_path).suffix.lower())
-    if kind is None:
-        raise ValueError(f"--out {out_path}: the suffix must be .npy (labels), .ply (points and labels), "
-                         ".las or .laz (the input LAS with its classification set)")
-    if kind == "las" and Path(input_path).suffix.lower() not in (".las", ".laz"):
-        raise ValueError(f"--out {out_path}: LAS/LAZ output copies the points and header of a LAS/LAZ input, "
-                         f"and {Path(input_path).name} is not one; use --out with .ply or .npy")
-    return kind
-
-
-#: Allocations between two collections of the youngest generation while ``classify`` runs.
-#: numba's imports and cache loads leave some 150k objects that live to the end, and at
-#: Python's default (700) the collector walked them over 200 times: 60 to 90 ms of a 0.9 s
-#: run here (docs/BENCHMARKS.md). Collections this rare still bound what a long tiled run
-#: leaves in reference cycles.
-CLASSIFY_GC_THRESHOLD = 500_000
-
-
-def cmd_classify(args) -> int:
-    threshold = gc.get_threshold()
-    gc.set_threshold(CLASSIFY_GC_THRESHOLD, *threshold[1:])
-    try:
-        return _classify(args)
-    finally:
-        gc.set_threshold(*threshold)
-
-
-def _classify(args) -> int:
-    from stacklsh.io import atomic_writer, write_ply
-    from stacklsh.snapshot import load_model
-    from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
-    from trainer.tiled import LABEL_TILE_POINTS, TILE_POINTS, classify_las, classify_points
-    from worker.runtime import reuse_freed_memory
-
-    kind = _classify_output(args.input, args.out)
-    # each stage's arrays reuse the memory the last one freed, instead of faulting fresh pages in
-    reuse_freed_memory()
-    model = load_model(args.model, estimator=False)  # labels only: no scikit-learn to import
-    t0 = time.perf_counter()
-    if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
-        # any size: read in chunks, labelled in tiles, written as it goes
-        summary = classify_las(model, args.input, args.out, tile_points=TILE_POINTS if args.tile_points is None else args.tile_points, point_format=args.point_format,
-                               work_dir=args.work_dir, progress=not args.quiet)
-        if summary.moved_from is not None:
-            print(f"stacklsh classify: note: point format {summary.moved_from} keeps classes in 5 bits (0-31) and the model "
-                  f"writes larger codes; {args.out} has point format {summary.point_format} (LAS 1.4) with the same fields",
-                  file=sys.stderr)
-        n, what = summary.points, ("labels" if kind == "npy" else f"LAS classification (codes of the model's class table, point format {summary.point_format})")
-        detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
-    else:
-        cloud = read_cloud(args.input)
-        labels = classify_points(model, cloud.points, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points, progress=not args.quiet)
-        if kind == "ply":
-            write_ply(args.out, cloud.points, labels)
-            what = "points and labels"
-        else:
-            with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
-                np.save(f, labels)
-            what = "labels"
-        n, detail = len(labels), ""
-    seconds = time.perf_counter() - t0
-    print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
+    print(format_summary(train_oakland(_data_dir(args.data), args.out, **_train_options(args))))
     return 0
 
 
+def cmd_classify(args) -> int:
+    from cli.classify import classify
+
+    return classify(args)
+
+
 def cmd_demo(args) -> int:
-    from trainer.demo import run
+    from cli.demo import run
 
     return run(args.data)
 
@@ -357,8 +291,8 @@ def cmd_bus_credentials(args) -> int:
 def cmd_info(args) -> int:
     import json
 
+    from cli.info import format_description
     from stacklsh.snapshot import load_model
-    from trainer.describe import format_description
 
     doc = load_model(args.model).describe()
     print(json.dumps(doc, indent=2) if args.json else format_description(doc))
@@ -382,7 +316,7 @@ def cmd_publish_model(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from trainer.replay import format_summary, replay
+    from worker.replay import format_summary, replay
     from worker.settings import BusSettings, from_args
 
     s = from_args(BusSettings, args)
@@ -401,34 +335,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(
-        "eval", help="score a model on labelled files, or reproduce the paper's Table 1",
-        description="With files: label every point of each file with --model and score it against the file's own labels, "
-        "per file and pooled (overall accuracy, mean F1, per-class precision, recall, F1 and IoU, confusion), printed "
-        "and written as JSON. The file's codes go through the model's class table (`stacklsh info`); points of a code "
-        "it does not read are not scored. Formats and codes as for `stacklsh train`. With `oakland`: every row of the "
-        "paper's Table 1 on the Oakland 3-D protocol (trained on part3_an's labelled subset, scored on am.pcd), beside "
-        "the paper's numbers, each row also scored on the wider test set (parts aj, ak, al, ao, ap) pooled and per "
-        "cloud; then the best configuration (what `train oakland` trains) per wider cloud, with each class's recall "
-        "and precision; then leave-one-cloud-out rows: the best configuration trained on every other part3 cloud "
-        "(fully labelled) and scored on the one left out (am at the protocol's test points, the wider clouds whole, "
-        "and those pooled), beside it trained on an alone; and, for a row that picks its bits by information gain, "
-        "the candidates and the choice. JSON keys: rows[] (scores, wider{..., per_cloud{aj..ap}}, information_gain), "
-        "best, leave_one_out{max_points, clouds{am, aj..ap: scores, trained_on}, pooled_wider}.",
+        "eval", help="score a model on labelled files (`eval oakland`: the paper's Table 1)",
+        description="Label every point of each file with --model and score it against the file's own labels, "
+        "per file and pooled (overall accuracy, mean F1, mean IoU, per-class precision, recall, F1 and IoU, "
+        "confusion), printed and written as JSON. The file's codes go through the model's class table (`stacklsh "
+        "info`); points of a code it does not read are not scored. Formats and codes as for `stacklsh train`.",
+        epilog="stacklsh eval oakland [--data DIR] ...: the benchmark's Table 1 instead (see `stacklsh eval oakland --help`).",
     )
-    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders (every labelled file directly in a folder), or `oakland` for Table 1")
-    p.add_argument("--model", help="the model snapshot to score (from `stacklsh train`); required with files")
-    p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
-    p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
-    p.add_argument("--plots", help="a folder for the PNGs: confusion matrices (files: pooled and per file; oakland: the most accurate row), a top-down picture of each scored cloud (truth beside prediction, errors marked; oakland: the test cloud by that row) and, for oakland, per-class gains and the leave-one-cloud-out scores")
-    p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="oakland: which rows (default: %(default)s)")
-    p.add_argument("--no-wider", action="store_true", help="oakland: do not score the rows on the wider test set (parts aj, ak, al, ao, ap)")
-    p.add_argument("--no-loco", action="store_true", help="oakland: skip the leave-one-cloud-out rows (six fits of the best configuration, whichever rows --features picks; the longest part)")
-    p.add_argument("--loco-max-points", type=int, metavar="N", help=f"oakland: most labelled points each leave-one-cloud-out fit learns from; above it the biggest classes are thinned evenly (default: {DEFAULT_LOCO_MAX_POINTS:,})")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_eval)
+    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders (every labelled file directly in a folder)")
+    p.add_argument("--model", required=True, help="the model snapshot to score (from `stacklsh train`)")
+    _report_args(p, plots="a folder for the PNGs: confusion matrices (pooled and per file) and a top-down picture of each scored cloud (truth beside prediction, errors marked)")
+    p.set_defaults(func=cmd_eval_files)
 
     p = sub.add_parser(
-        "train", help="train the best configuration on labelled files, or on Oakland's training set",
+        "train", help="train the best configuration on labelled files (`train oakland`: on Oakland's training set)",
         description="Train the best configuration (stacked LSH SVM, compact features) and save it as a snapshot. "
         "Inputs are labelled files or folders (every labelled file directly in a folder, sorted): .las/.laz (the "
         "classification field), .ply (a vertex property label, classification or class), .pcd (a field label, "
@@ -438,18 +358,14 @@ def build_parser() -> argparse.ArgumentParser:
         "definable; 0 never classified and 1 unclassified mean not labelled) unless --classes gives a class table; "
         "without one the classes are the codes present. Points of a code the table does not read shape the features "
         "and context of their file but are not trained on; stderr says how many. Each file's features are computed "
-        "within that file. `oakland` trains on the benchmark's training set and scores the test cloud.",
+        "within that file.",
+        epilog="stacklsh train oakland [--data DIR] ...: the benchmark's training set instead (see `stacklsh train oakland --help`).",
     )
-    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders, or `oakland` for the benchmark's training set")
-    p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
+    p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders")
     p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored); default: the classes of the codes present")
-    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: compact)")
-    p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
-    p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
-    p.add_argument("--tile-points", type=int, default=400_000, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: %(default)s)")
-    p.add_argument("--data", help="oakland: the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_train)
+    p.add_argument("--tile-points", type=int, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: 400000)")
+    _fit_args(p)
+    p.set_defaults(func=cmd_train_files)
 
     p = sub.add_parser(
         "classify", help="label every point of a file, of any size",
@@ -580,8 +496,63 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _report_args(p, *, plots: str) -> None:
+    p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
+    p.add_argument("--plots", help=plots)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _fit_args(p) -> None:
+    p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
+    p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: compact)")
+    p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
+    p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def benchmark_parser(command: str) -> argparse.ArgumentParser:
+    """The parser of ``stacklsh train oakland`` or ``stacklsh eval oakland``: the Oakland 3-D
+    benchmark, with flags of its own."""
+    data = "the oakland3d folder (default: $STACKLSH_DATA/oakland3d, else ../shared/data/oakland3d beside the checkout)"
+    if command == "train":
+        p = argparse.ArgumentParser(prog="stacklsh train oakland", description="Train the best configuration on the Oakland 3-D "
+                                    "protocol's training set (part3_an's labelled subset) and score it on the test cloud (am).")
+        p.add_argument("--data", help=data)
+        _fit_args(p)
+        p.set_defaults(func=cmd_train_oakland, command="train oakland")
+        return p
+    p = argparse.ArgumentParser(
+        prog="stacklsh eval oakland",
+        description="Every row of the paper's Table 1 on the Oakland 3-D protocol (trained on part3_an's labelled subset, "
+        "scored on am.pcd), beside the paper's numbers, each row also scored on the wider test set (parts aj, ak, al, ao, "
+        "ap) pooled and per cloud; then the best configuration (what `train oakland` trains) per wider cloud, with each "
+        "class's recall and precision; then leave-one-cloud-out rows: the best configuration trained on every other "
+        "part3 cloud (fully labelled) and scored on the one left out (am at the protocol's test points, the wider clouds "
+        "whole, and those pooled), beside it trained on an alone; and, for a row that picks its bits by information "
+        "gain, the candidates and the choice. JSON keys: rows[] (scores, wider{..., per_cloud{aj..ap}}, "
+        "information_gain), best, leave_one_out{max_points, clouds{am, aj..ap: scores, trained_on}, pooled_wider}.",
+    )
+    p.add_argument("--data", help=data)
+    p.add_argument("--features", choices=["all", *FEATURE_SETS], default="all", help="which rows (default: %(default)s)")
+    p.add_argument("--no-wider", action="store_true", help="do not score the rows on the wider test set (parts aj, ak, al, ao, ap)")
+    p.add_argument("--no-loco", action="store_true", help="skip the leave-one-cloud-out rows (six fits of the best configuration, whichever rows --features picks; the longest part)")
+    p.add_argument("--loco-max-points", type=int, metavar="N", help=f"most labelled points each leave-one-cloud-out fit learns from; above it the biggest classes are thinned evenly (default: {DEFAULT_LOCO_MAX_POINTS:,})")
+    _report_args(p, plots="a folder for the PNGs: the confusion matrix of the most accurate row, a top-down picture of the test cloud by that row, per-class gains and the leave-one-cloud-out scores")
+    p.set_defaults(func=cmd_eval_oakland, command="eval oakland")
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line: ``train oakland`` and ``eval oakland`` by their own parsers, every other
+    command by :func:`build_parser`'s."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if len(argv) >= 2 and argv[0] in ("train", "eval") and argv[1] == "oakland":
+        return benchmark_parser(argv[0]).parse_args(argv[2:])
+    return build_parser().parse_args(argv)
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_args(argv)
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError, ConnectionError) as exc:

@@ -21,7 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TILE_CELL", "TilePlan", "cell_counts", "cells_of", "merge_counts", "plan_points", "plan_tiles", "tile_rows", "tiled_scores"]
+__all__ = [
+    "LABEL_TILE_POINTS", "TILE_CELL", "TilePlan", "cell_counts", "cells_of", "keep_core", "merge_counts", "plan_points", "plan_tiles",
+    "silent_progress", "tile_rows", "tiled_labels", "tiled_scores",
+]
 
 #: Edge (m) of the cells tiles are made of: the features' lattice unit, so tile borders fall
 #: on voxel borders (labels do not need it; it keeps the plan of a cloud the same wherever
@@ -236,6 +239,60 @@ def tile_rows(plan: TilePlan, points: np.ndarray) -> Iterator[tuple[int, np.ndar
         yield t, rows[bounds[t] : bounds[t + 1]]
 
 
+#: Points of a cloud held in memory labelled whole, without tiles, by default: a cloud of up
+#: to this many is labelled in one piece (615k points 0.64 s, against 0.78 s in two tiles),
+#: in about 1 KiB a point at its peak.
+LABEL_TILE_POINTS = 1_000_000
+
+
+class _Silent:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def update(self, n: int) -> None:
+        pass
+
+
+def silent_progress(stage: str, total: int) -> _Silent:
+    """The progress of a pass that nobody watches. A *progress* argument of this package is a
+    callable ``progress(stage, total)`` (``stage``: "read", "label", "write"; ``total``: the
+    points of the pass) that returns a context manager whose value has ``update(points)``, as
+    a ``tqdm`` bar has: the callers outside the core make their bars from it."""
+    return _Silent()
+
+
+def keep_core(plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, values: np.ndarray, out: np.ndarray) -> int:
+    """Write the values of tile ``tile``'s core points into ``out`` (``rows``: the tile's rows of
+    the whole cloud, ``xyz`` their coordinates, ``values`` one row of results each); returns
+    how many points the core holds."""
+    core = plan.core_tile(xyz) == tile
+    out[rows[core]] = values[core]
+    return int(core.sum())
+
+
+def tiled_labels(model, points: np.ndarray, *, tile_points: int = LABEL_TILE_POINTS, halo: float | None = None,
+                 cell: float = TILE_CELL, progress=silent_progress) -> np.ndarray:
+    """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile
+    with a halo (by default the model's reach, which gives ``model.predict(points)``'s labels);
+    a cloud of at most ``tile_points`` points is labelled whole. ``progress``: see
+    :func:`silent_progress`."""
+    points = np.asarray(points, dtype=np.float64)
+    with progress("label", len(points)) as bar:
+        if len(points) <= tile_points:  # one tile, its halo empty: the cloud whole, without planning it
+            labels = model.predict(points)
+            bar.update(len(points))
+            return labels
+        plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
+        labels = np.full(len(points), 255, np.uint8)
+        for t, rows in tile_rows(plan, points):
+            xyz = points[rows]
+            bar.update(keep_core(plan, t, rows, xyz, model.predict(xyz), labels))
+    return labels
+
+
 def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict | None = None, run=None) -> np.ndarray:
     """``model.decision_function(points)`` computed tile by tile with a halo of the model's
     reach (float32 (n, n_classes)): every point gets the scores the whole cloud gives it,
@@ -255,10 +312,9 @@ def tiled_scores(model, points: np.ndarray, *, tile_points: int, timings: dict |
         xyz = points[rows]
         stages = {}
         got = run(lambda xyz=xyz, stages=stages: model.decision_function(xyz, timings=stages))
-        core = plan.core_tile(xyz) == t
         if scores is None:
             scores = np.empty((len(points), got.shape[1]), np.float32)
-        scores[rows[core]] = got[core]
+        keep_core(plan, t, rows, xyz, got, scores)
         if timings is not None:
             for stage, seconds in stages.items():
                 timings[stage] = timings.get(stage, 0.0) + seconds

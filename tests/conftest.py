@@ -1,4 +1,4 @@
-"""Shared test setup: the repository on sys.path, the Oakland data folder, the LAS sample tile."""
+"""Shared test setup: the repository on sys.path, the Oakland data folder, the LAS sample tile, small models."""
 
 from __future__ import annotations
 
@@ -68,3 +68,36 @@ def _asprs_street(n_points: int, seed: int, *, unclassified_every: int = 10):
 def asprs_street():
     """``asprs_street(n_points, seed)``: a synthetic street and ASPRS codes of seven classes."""
     return _asprs_street
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    """A small model fitted on a synthetic street, saved; (model, path)."""
+    from stacklsh import StackedLSHClassifier, save_model
+    from stacklsh.synthetic import street_scene
+
+    model = StackedLSHClassifier(bits=3, folds=2, features="paper").fit(*street_scene(5000, seed=1))
+    path = tmp_path_factory.mktemp("model") / "tiny.slh"
+    save_model(model, path)
+    return model, path
+
+
+@pytest.fixture(scope="session")
+def tiled_model():
+    """Stacked LSH-4 SVM of the compact features, fitted on a synthetic street (labelling in tiles)."""
+    from stacklsh.configs import model_for
+    from stacklsh.synthetic import street_scene
+
+    points, labels = street_scene(20_000, seed=1)
+    return model_for("stacked-lsh-svm", 4, "compact", folds=3).fit(points, labels)
+
+
+@pytest.fixture(scope="session")
+def utm_scene():
+    """Another synthetic street on a LAS file's 1 cm grid, as a survey in UTM: many points sit on voxel borders."""
+    import numpy as np
+
+    from stacklsh.synthetic import street_scene
+
+    points, _ = street_scene(20_000, seed=2)
+    return np.round(points * 100.0) / 100.0 + np.array([512_000.0, 4_400_000.0, 200.0])

@@ -1,9 +1,15 @@
-"""The layers of the project, checked from the source (parsed with ``ast``, never imported).
+"""The layers of the project, checked from the source (parsed with ``ast``, never imported),
+and the wheel that ships it.
 
-- ``stacklsh/`` (the core) imports none of ``worker``, ``service``, ``trainer``, ``cli``, and no
-  network, HTTP, bus or progress library.
+- ``stacklsh/`` (the core) imports none of ``worker``, ``service``, ``trainer``, ``cli``,
+  ``bench``, and no network, HTTP, bus or progress library.
 - ``worker/`` and ``service/`` do not import ``trainer``.
-- Nothing imports ``cli`` (``cli`` may import everything).
+- ``trainer/`` (training and evaluation) imports of the project the core alone.
+- Nothing imports ``cli`` (``cli`` may import every package of the product) or ``bench`` (the
+  benchmarks and rigs, which may import everything but ``cli``).
+- The product (every package but ``bench``) imports none of the test tools, has no module
+  that runs as a script (only ``cli.main``: the product is reached through the ``stacklsh``
+  command) and no module named as a benchmark; the wheel holds the product's packages alone.
 
 Imports inside functions count: a lazy import is an import.
 """
@@ -11,12 +17,20 @@ Imports inside functions count: a lazy import is an import.
 from __future__ import annotations
 
 import ast
+import re
+import shutil
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("stacklsh", "worker", "service", "trainer", "cli")
+PRODUCT = ("stacklsh", "worker", "service", "trainer", "cli")
+PACKAGES = (*PRODUCT, "bench")
+# the test tools (the test extra of pyproject.toml): none is a dependency of the product
+TEST_TOOLS = frozenset({"pytest", "_pytest", "xdist", "hypothesis", "schemathesis", "playwright", "httpx2", "httpx"})
 
 # Top-level names the core may not import: the other packages, and network, HTTP, bus,
 # metrics-server and progress libraries.
@@ -26,6 +40,7 @@ CORE_FORBIDDEN = frozenset(
         "service",
         "trainer",
         "cli",
+        "bench",
         "zenoh",
         "fastapi",
         "starlette",
@@ -50,11 +65,12 @@ CORE_FORBIDDEN = frozenset(
 CORE_FORBIDDEN_DOTTED = ("urllib.request", "urllib.error", "urllib3")
 
 FORBIDDEN = {
-    "stacklsh": CORE_FORBIDDEN,
-    "worker": frozenset({"trainer", "cli"}),
-    "service": frozenset({"trainer", "cli"}),
-    "trainer": frozenset({"cli"}),
-    "cli": frozenset(),
+    "stacklsh": CORE_FORBIDDEN | TEST_TOOLS,
+    "worker": frozenset({"trainer", "cli", "bench"}) | TEST_TOOLS,
+    "service": frozenset({"trainer", "cli", "bench"}) | TEST_TOOLS,
+    "trainer": frozenset({"worker", "service", "cli", "bench"}) | TEST_TOOLS,
+    "cli": frozenset({"bench"}) | TEST_TOOLS,
+    "bench": frozenset({"cli"}),
 }
 
 
@@ -116,6 +132,61 @@ def test_module_keeps_its_layer(package, path):
     assert not bad, "layer violations:\n" + "\n".join(bad)
 
 
+# the names benchmarks and rigs go by (bench/ has them all)
+BENCHMARK_NAME = re.compile(r"^(bench.*|.*_bench|against|chaos|fuzz.*|.*_shot|netfleet|rigs|online_vs_batch)\.py$")
+
+
+def runs_as_script(source: str) -> bool:
+    """Whether a module has an ``if __name__ == "__main__":`` block."""
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Compare):
+            names = [n.id for n in ast.walk(node.test) if isinstance(n, ast.Name)]
+            texts = [n.value for n in ast.walk(node.test) if isinstance(n, ast.Constant)]
+            if "__name__" in names and "__main__" in texts:
+                return True
+    return False
+
+
+@pytest.mark.parametrize("path", [path for package, path in modules() if package in PRODUCT], ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_module_of_the_product_is_a_benchmark(path):
+    assert not BENCHMARK_NAME.match(path.name), f"{path.relative_to(ROOT)} is named as a benchmark: it belongs in bench/"
+    if path.relative_to(ROOT) != Path("cli/main.py"):
+        assert not runs_as_script(path.read_text(encoding="utf-8")), (
+            f"{path.relative_to(ROOT)} runs as a script: the product runs through the stacklsh command (cli/), benchmarks from bench/")
+
+
+def test_the_checks_of_a_benchmark_catch_one():
+    assert BENCHMARK_NAME.match("bench_fleet.py") and BENCHMARK_NAME.match("viewer_shot.py") and not BENCHMARK_NAME.match("tiles.py")
+    assert runs_as_script('if __name__ == "__main__":\n    main()\n') and not runs_as_script("x = __name__\n")
+
+
+@pytest.fixture(scope="module")
+def wheel_files(tmp_path_factory) -> list[str]:
+    # built from a copy of the tree (setuptools writes build/ beside the sources), the
+    # benchmarks and tests in it too, as a checkout has them
+    tree, out = tmp_path_factory.mktemp("tree"), tmp_path_factory.mktemp("wheel")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, tree / name)
+    for package in (*PACKAGES, "tests"):
+        shutil.copytree(ROOT / package, tree / package, ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--quiet", "--wheel-dir", str(out), str(tree)],
+                   check=True, capture_output=True, text=True, timeout=600)
+    (wheel,) = out.glob("stacklsh-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        return z.namelist()
+
+
+def test_the_wheel_holds_the_product_alone(wheel_files):
+    tops = {name.split("/")[0] for name in wheel_files}
+    assert tops == {*PRODUCT, next(t for t in tops if t.endswith(".dist-info"))}, tops
+    assert not [n for n in wheel_files if BENCHMARK_NAME.match(n.rsplit("/", 1)[-1])]
+    # what the product serves and runs is in it: the viewer's page, every module of every package
+    assert "service/static/index.html" in wheel_files
+    for package in PRODUCT:
+        for path in (ROOT / package).rglob("*.py"):
+            assert str(path.relative_to(ROOT)) in wheel_files, path
+
+
 @pytest.mark.parametrize(
     ("package", "source", "name"),
     [
@@ -127,7 +198,11 @@ def test_module_keeps_its_layer(package, path):
         ("worker", "def f():\n    from trainer.evaluate import x\n    return x\n", "trainer.evaluate"),
         ("service", "import trainer\n", "trainer"),
         ("trainer", "from cli import main\n", "cli"),
+        ("trainer", "from worker.client import FleetClient\n", "worker.client"),
         ("worker", "from cli.main import main\n", "cli.main"),
+        ("service", "from bench.rigs import serving_log\n", "bench.rigs"),
+        ("worker", "import pytest\n", "pytest"),
+        ("bench", "from cli.main import main\n", "cli.main"),
     ],
 )
 def test_checker_catches_a_violation(package, source, name):
@@ -142,6 +217,7 @@ def test_checker_catches_a_violation(package, source, name):
         ("stacklsh", "from . import grid\nfrom .features import x\n"),
         ("worker", "import zenoh\nfrom stacklsh import model\n"),
         ("cli", "import trainer\nimport worker\nimport service\n"),
+        ("bench", "import trainer\nimport worker\nimport service\nimport pytest\n"),
     ],
 )
 def test_checker_lets_allowed_imports_pass(package, source):

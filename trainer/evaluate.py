@@ -20,12 +20,10 @@ from stacklsh.configs import BEST, Config, model_for
 from stacklsh.display import UNLABELLED_COLOUR, class_colours, rgb_bytes, thinned
 from stacklsh.features import FeatureConfig, compute_features
 from trainer import oakland
+from trainer.defaults import DEFAULT_LOCO_MAX_POINTS
 from trainer.files import LabelledFiles, check_read, expand_inputs, label_codes, note, unread_note
 from trainer.metrics import scores
 from trainer.train import Steps, fit_model, fit_step_count
-
-#: labelled points each leave-one-cloud-out fit learns from at most, by default (``--loco-max-points``)
-DEFAULT_LOCO_MAX_POINTS = 100_000
 
 #: the part3 clouds the leave-one-cloud-out models learn from (each fully labelled)
 LOCO_TRAIN_PARTS = ("aj", "ak", "al", "am", "an", "ao", "ap")

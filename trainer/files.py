@@ -36,9 +36,9 @@ import numpy as np
 from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.io import CloudFormatError, read_class_table
 from stacklsh.io.las import LasChunks
+from stacklsh.io.lastiles import TILE_POINTS, LasTiles
 from trainer.oakland import map_raw_labels
 from trainer.oakland_files import read_cloud
-from trainer.tiled import TILE_POINTS, LasTiles
 
 #: suffixes of the labelled clouds a model trains on and is scored on (lower case)
 LABELLED_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".npy", ".xyz_label_conf")
@@ -55,6 +55,18 @@ def note(message: str) -> None:
     from tqdm import tqdm
 
     tqdm.write(message, file=sys.stderr)
+
+
+def point_progress(shown: bool = True):
+    """The core's passes over points (reading, labelling, writing a file of any size: the
+    ``progress`` argument of :mod:`stacklsh.io.lastiles` and :func:`stacklsh.tiles.tiled_labels`)
+    as tqdm bars, one a pass; none when not ``shown``."""
+    from tqdm import tqdm
+
+    def bar(stage: str, total: int):
+        return tqdm(total=total, desc=stage, unit="pt", unit_scale=True, disable=not shown)
+
+    return bar
 
 
 def _is_labels(path: Path) -> bool:
@@ -289,7 +301,7 @@ class LabelledFiles(Sequence):
             if self._large(i) is None:
                 clouds.append((i, None))
                 continue
-            tiles = self._scratch.enter_context(LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=progress))
+            tiles = self._scratch.enter_context(LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=point_progress(progress)))
             self._tiles[i] = tiles
             clouds.extend((i, t) for t in range(len(tiles)))
         self._clouds = clouds

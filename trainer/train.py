@@ -13,15 +13,13 @@ from tqdm import tqdm
 
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.configs import BEST, Config
+from stacklsh.io.lastiles import TILE_POINTS
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import save_model
 from trainer import oakland
+from trainer.defaults import DEFAULT_MAX_POINTS
 from trainer.files import LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
 from trainer.metrics import scores
-from trainer.tiled import TILE_POINTS
-
-#: labelled points a model learns from at most, by default (``--max-points``)
-DEFAULT_MAX_POINTS = 2_000_000
 
 
 def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None) -> StackedLSHClassifier:

@@ -2,16 +2,19 @@
 own, in process, on small synthetic streets (the fit is kept small: --bits 2, compact features)."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from bench.bench_files import write_coded_las
 from cli.main import main
 from stacklsh.configs import model_for
 from stacklsh.io import write_ply
 from stacklsh.snapshot import load_model, save_model
 from stacklsh.synthetic import street_scene
-from trainer.bench_files import write_coded_las
 
 SMALL = ["--bits", "2", "--features", "compact", "--quiet"]
 
@@ -117,13 +120,9 @@ def test_train_on_ply_with_a_label_field_and_on_npy_pairs(tmp_path, asprs_street
     (["train", "{d}/a.las", "--classes", "{d}/bad.yaml"], "bad.yaml: class 'x': codes are integers 0..255, got 300"),
     (["train", "{d}/empty"], "empty: no labelled point-cloud file in this folder (it is empty)"),
     (["train", "{d}/a.npy"], "a.npy: no codes: expected a.labels.npy beside it"),
-    (["train", "oakland", "{d}/a.las"], "oakland names the benchmark: give it alone"),
-    (["train", "oakland", "--classes", "{d}/water.yaml"], "--classes is for files, not oakland"),
-    (["train", "{d}/a.las", "--data", "{d}"], "--data is for the benchmark (oakland), not files"),
+    (["train", "{d}/a.las", "oakland"], "oakland names the benchmark: `stacklsh train oakland` or `stacklsh eval oakland`, alone"),
     (["train", "{d}/a.las", "--bits", "40"], "bits must be in [0, 16], got 40"),
     (["train", "{d}/a.las", "--max-points", "0"], "--max-points must be at least 1"),
-    (["eval", "{d}/a.las"], "--model is required to score files"),
-    (["eval", "oakland", "--model", "{d}/m.slh"], "--model is for files, not oakland"),
     (["eval", "{d}/a.las", "--model", "{d}/missing.slh"], "missing.slh"),
     (["eval", "{d}/none.las", "--model", "{d}/m.slh"], "none.las: no labelled point to score: code 1 (unclassified) 500 points; the class table reads codes"),
 ])
@@ -146,13 +145,40 @@ def test_bad_input_is_one_clear_line(tmp_path, asprs_street, capsys, argv, messa
     assert not (tmp_path / "model.slh").exists()
 
 
-def test_the_parser_defaults_are_the_trainers():
-    from cli.main import DEFAULT_MAX_POINTS, build_parser
-    from trainer.train import DEFAULT_MAX_POINTS as TRAINER_MAX_POINTS
+@pytest.mark.parametrize(("argv", "message"), [
+    (["train", "oakland", "{d}/a.las"], "stacklsh train oakland: error: unrecognized arguments: {d}/a.las"),
+    (["train", "oakland", "--classes", "{d}/water.yaml"], "stacklsh train oakland: error: unrecognized arguments: --classes"),
+    (["train", "{d}/a.las", "--data", "{d}"], "stacklsh: error: unrecognized arguments: --data"),
+    (["eval", "{d}/a.las"], "stacklsh eval: error: the following arguments are required: --model"),
+    (["eval", "oakland", "--model", "{d}/m.slh"], "stacklsh eval oakland: error: unrecognized arguments: --model"),
+    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--no-loco"], "stacklsh: error: unrecognized arguments: --no-loco"),
+    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--loco-max-points", "10"], "stacklsh: error: unrecognized arguments: --loco-max-points 10"),
+])
+def test_each_command_has_its_own_flags(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as exit:
+        main([a.format(d=tmp_path) for a in argv])
+    assert exit.value.code == 2
+    assert message.format(d=tmp_path) in capsys.readouterr().err
 
-    assert DEFAULT_MAX_POINTS == TRAINER_MAX_POINTS
-    args = build_parser().parse_args(["train", "a.las", "b/"])
-    assert args.inputs == ["a.las", "b/"] and args.max_points == TRAINER_MAX_POINTS and args.classes is None
+
+def test_train_and_eval_take_files_or_the_benchmark():
+    from cli.main import cmd_eval_files, cmd_eval_oakland, cmd_train_files, cmd_train_oakland, parse_args
+    from trainer.defaults import DEFAULT_MAX_POINTS
+
+    args = parse_args(["train", "a.las", "b/"])
+    assert args.func is cmd_train_files and args.inputs == ["a.las", "b/"] and args.max_points == DEFAULT_MAX_POINTS and args.classes is None
+    args = parse_args(["train", "oakland", "--data", "d", "--bits", "4"])
+    assert args.func is cmd_train_oakland and args.data == "d" and args.bits == 4 and not hasattr(args, "inputs")
+    assert parse_args(["eval", "a.las", "--model", "m.slh"]).func is cmd_eval_files
+    assert parse_args(["eval", "oakland", "--no-loco"]).func is cmd_eval_oakland
+
+
+def test_the_command_line_is_parsed_without_the_kernels():
+    # `stacklsh --help`, and every command before it runs, never imports numba (0.2 s)
+    code = ("import sys\nfrom cli.main import benchmark_parser, build_parser\nbuild_parser(); benchmark_parser('train'); benchmark_parser('eval')\n"
+            "print(sorted(m for m in ('numba', 'sklearn', 'zenoh') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parents[2]).stdout
+    assert out.strip() == "[]"
 
 
 @pytest.mark.oakland

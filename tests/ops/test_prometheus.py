@@ -16,7 +16,7 @@ import pytest
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import free_port, free_port_range, running_fleet
+from worker.localfleet import free_port, free_port_range, running_fleet
 from worker.messages import encode_cloud
 
 PROMETHEUS = shutil.which("prometheus")

@@ -4,8 +4,8 @@ model (helpers to put it on the bus and to serve a gateway: gateway_helpers)."""
 import pytest
 import zenoh
 
-from trainer.localfleet import free_port
 from worker.bus import zenoh_config
+from worker.localfleet import free_port
 
 
 @pytest.fixture(scope="module")

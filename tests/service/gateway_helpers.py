@@ -4,7 +4,7 @@ import threading
 import time
 from contextlib import contextmanager
 
-from trainer.localfleet import free_port
+from worker.localfleet import free_port
 
 
 def wait_until_ready(gateway, timeout: float = 10.0) -> None:

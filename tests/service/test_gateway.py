@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.rigs import serving_log
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import serving_log
 from worker.bus import Keys, open_session
 from worker.messages import decode_cloud, encode_cloud
 

@@ -14,10 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 from gateway_helpers import served, wait_until_ready
 
+from bench.rigs import serving_log, serving_model
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import serving_log, serving_model
 from worker.messages import encode_cloud
 
 MSGPACK, JSON = "application/msgpack", {"Content-Type": "application/json"}

@@ -1,15 +1,15 @@
 """Schemathesis over every operation of the schema the served gateway gives (uvicorn on
 loopback, a real model on a real Zenoh router, the token on, classify guarded): no 5xx, and
 every answer's status, content type, headers and body as the schema declares them. The
-benchmark runs 10,000 of these cases (``python -m trainer.fuzz_gateway fuzz``)."""
+benchmark runs 10,000 of these cases (``python -m bench.fuzz_gateway fuzz``)."""
 
 from __future__ import annotations
 
 from gateway_helpers import served, wait_until_ready
 
+from bench.fuzz_gateway import TOKEN, fuzz
+from bench.rigs import serving_log, serving_model
 from service.settings import GatewaySettings
-from trainer.fuzz_gateway import TOKEN, fuzz
-from trainer.localfleet import serving_log, serving_model
 
 PREFIX = "fuzz"
 

@@ -16,11 +16,11 @@ import pytest
 from fastapi.testclient import TestClient
 from gateway_helpers import served, wait_until_ready
 
+from bench.rigs import serving_model
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.display import class_colours
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import serving_model
 from worker.bus import BLOCK, Keys, open_session
 from worker.messages import encode_cloud, encode_labels, encode_pointcloud2, ros_header
 

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from gateway_helpers import served
 
+from bench.viewer_shot import chromium_path, launch_chromium, wait_for_frame
 from service.settings import GatewaySettings
 from stacklsh.display import rgb_bytes
 from stacklsh.io import read_ply_bytes, write_ply
-from trainer.localfleet import running_fleet
-from trainer.viewer_shot import chromium_path, launch_chromium, wait_for_frame
+from worker.localfleet import running_fleet
 
 pytestmark = pytest.mark.skipif(chromium_path() is None, reason="Debian's chromium is not installed (apt-get install chromium): the viewer's browser test needs it")
 

@@ -10,7 +10,7 @@ from stacklsh.stacked import AUTO_BITS, AUTO_RULE, code_shape_candidates
 from stacklsh.parts import estimator_for
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
-from trainer.describe import format_description
+from cli.info import format_description
 
 TRAIN = street_scene(12_000, seed=21)
 TEST = street_scene(8_000, seed=22)

@@ -1,9 +1,9 @@
-"""Tile plans: every point in one core, every (point, tile) pair of a halo found once."""
+"""Tile plans: every point in one core, every (point, tile) pair of a halo found once; a cloud labelled in tiles as whole."""
 
 import numpy as np
 import pytest
 
-from stacklsh.tiles import TilePlan, cell_counts, merge_counts, plan_tiles
+from stacklsh.tiles import TilePlan, cell_counts, merge_counts, plan_tiles, tiled_labels
 
 
 def _cloud(seed=0, n=5000):
@@ -80,3 +80,30 @@ def test_bad_plans_are_refused():
         TilePlan(cell=8.0, halo=1.0, tiles=np.array([[4, 4, 4], [4, 4, 4]]), counts=np.ones(2, np.int64))
     with pytest.raises(ValueError, match="powers of two"):
         TilePlan(cell=8.0, halo=1.0, tiles=np.array([[0, 0, 3]]), counts=np.ones(1, np.int64))
+
+
+def test_small_tiles_with_the_models_halo_label_as_the_whole_cloud(tiled_model, utm_scene):
+    whole = tiled_model.predict(utm_scene)
+    assert np.array_equal(tiled_labels(tiled_model, utm_scene, tile_points=2_000), whole)
+    # the halo is what makes it so: a thin one changes labels near the tile borders
+    assert not np.array_equal(tiled_labels(tiled_model, utm_scene, tile_points=2_000, halo=tiled_model.reach / 4), whole)
+
+
+def test_tiled_labels_report_every_point_labelled(tiled_model, utm_scene):
+    seen = []
+
+    class Bar:
+        def __init__(self, stage, total):
+            seen.append([stage, total, 0])
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+        def update(self, n):
+            seen[-1][2] += n
+
+    tiled_labels(tiled_model, utm_scene, tile_points=2_000, progress=Bar)
+    assert seen == [["label", len(utm_scene), len(utm_scene)]]

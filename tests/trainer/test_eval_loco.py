@@ -187,9 +187,6 @@ def test_a_row_that_chose_its_bits_reports_the_candidates(monkeypatch):
 @pytest.mark.parametrize(("flags", "loco", "max_points"), [([], True, 100_000), (["--no-loco"], False, 100_000),
                                                            (["--loco-max-points", "1500"], True, 1_500)])
 def test_the_command_runs_the_loco_rows_unless_told_not_to(run, monkeypatch, tmp_path, capsys, flags, loco, max_points):
-    from cli.main import DEFAULT_LOCO_MAX_POINTS
-
-    assert DEFAULT_LOCO_MAX_POINTS == evaluate.DEFAULT_LOCO_MAX_POINTS
     asked = {}
 
     def ran(data_dir, rows, **kwargs):  # the report of the fixture's run, as asked
@@ -206,8 +203,6 @@ def test_the_command_runs_the_loco_rows_unless_told_not_to(run, monkeypatch, tmp
 
 
 @pytest.mark.parametrize(("argv", "message"), [
-    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--no-loco"], "--no-loco is for the benchmark (oakland), not files"),
-    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--loco-max-points", "10"], "--loco-max-points is for the benchmark (oakland), not files"),
     (["eval", "oakland", "--loco-max-points", "0"], "--loco-max-points must be at least 1, got 0"),
     (["eval", "oakland", "--no-loco", "--loco-max-points", "10"], "--loco-max-points caps the leave-one-cloud-out fits, which --no-loco skips"),
 ])

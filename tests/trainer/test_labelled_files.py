@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
+from bench.bench_files import write_coded_las
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.io import write_ply
-from trainer.bench_files import write_coded_las
 from trainer.files import (
     LabelledFiles,
     check_read,
@@ -195,3 +195,26 @@ def test_fit_model_shows_every_step_of_an_auto_fit(stacked):
         steps.finish()
         assert bar.n == total
     assert model.bits_ in range(2, 13)
+
+
+def test_a_large_las_trains_tile_by_tile_each_labelled_point_once(tmp_path, asprs_street):
+    from trainer.train import train_files
+
+    points, codes = asprs_street(12_000, 1)
+    write_coded_las(tmp_path / "big.las", points + [512_000.0, 4_400_000.0, 0.0], codes, scale=0.01)
+    options = {"features": "compact", "bits": 2, "progress": False}
+    tiled = train_files([tmp_path / "big.las"], tmp_path / "tiled.slh", tile_points=2_000, **options)
+    whole = train_files([tmp_path / "big.las"], tmp_path / "whole.slh", **options)
+    assert tiled["files"] == whole["files"] == ["big.las"]
+    labelled = int(np.isin(codes, [c for c in np.unique(codes) if c > 1]).sum())
+    assert tiled["points_learned"] == whole["points_learned"] == labelled
+    assert [c["learned"] for c in tiled["classes"]] == [c["learned"] for c in whole["classes"]]
+    from stacklsh.snapshot import load_model
+
+    test_points, test_codes = asprs_street(12_000, 2)
+    a, b = load_model(tmp_path / "tiled.slh"), load_model(tmp_path / "whole.slh")
+    truth = a.classes_table().labels_of(np.where(test_codes > 1, test_codes, 1))
+    scored = truth != 255
+    acc_tiled = (a.predict(test_points)[scored] == truth[scored]).mean()
+    acc_whole = (b.predict(test_points)[scored] == truth[scored]).mean()
+    assert acc_tiled > acc_whole - 0.03, (acc_tiled, acc_whole)

@@ -1,7 +1,8 @@
-"""A real fleet on loopback for the bus tests (see fleet_helpers)."""
+"""A real fleet on loopback for the bus tests (worker.localfleet)."""
 
 import pytest
-from fleet_helpers import running_fleet
+
+from worker.localfleet import running_fleet
 
 
 @pytest.fixture(scope="session")

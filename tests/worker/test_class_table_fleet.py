@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import yaml
-from fleet_helpers import running_fleet
 
 from stacklsh.synthetic import street_scene
+from worker.localfleet import running_fleet
 from worker.messages import encode_cloud
 
 SEVEN = {

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from fleet_helpers import child_pids, free_port, free_port_range, role_of, running_fleet
+from bench.rigs import child_pids, role_of
+from worker.localfleet import free_port, free_port_range, running_fleet
 
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config

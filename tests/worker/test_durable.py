@@ -10,9 +10,10 @@ import signal
 import time
 
 import numpy as np
-from fleet_helpers import alive, child_pids, running_fleet
 
+from bench.rigs import alive, child_pids
 from stacklsh.synthetic import street_scene
+from worker.localfleet import running_fleet
 
 CLOUDS = [street_scene(6000, seed=300 + i) for i in range(12)]
 LEARNERS = ("shard-0-of-2", "shard-1-of-2", "context")

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import msgpack
 import numpy as np
-from fleet_helpers import alive, child_pids, role_of
 
+from bench.rigs import alive, child_pids, role_of
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
 from stacklsh.synthetic import street_scene
@@ -276,10 +276,9 @@ def test_the_fleet_stops_cleanly(fleet):
 
 def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     """`stacklsh up --model` and `stacklsh publish-model`: the fleet serves the batch model."""
-    from fleet_helpers import running_fleet
-
     from stacklsh.model import StackedLSHClassifier
     from stacklsh.snapshot import save_model
+    from worker.localfleet import running_fleet
 
     # small clouds, C=0.001 and 2 folds: any model will do (2 s a fit, where the defaults and
     # 3 folds take 7 s, and two fits of TRAIN's size a minute of CI)

@@ -1,4 +1,4 @@
-"""The fleet across three hosts: network namespaces made here (trainer/netfleet.py), a router
+"""The fleet across three hosts: network namespaces made here (bench/netfleet.py), a router
 on each, meshed over TLS with user/password and the roles' access control on every router
 (worker/closedbus.py, "A mesh"); shard 0 of 2 and the context learner on host a, shard 1 on
 b, a hasher and the gateway on c. This process talks to c over a link of its own: HTTP to the
@@ -27,7 +27,7 @@ import zenoh
 
 from stacklsh.synthetic import street_scene
 from worker.tls import make_ca, make_certificate, openssl_missing
-from trainer.netfleet import ROOT, mesh_fleet, unavailable
+from bench.netfleet import ROOT, mesh_fleet, unavailable
 from worker.bus import zenoh_config
 from worker.messages import encode_cloud
 

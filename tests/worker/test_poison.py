@@ -17,17 +17,18 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from fleet_helpers import child_pids, running_fleet
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bench.rigs import child_pids
 from stacklsh import parts
 from stacklsh.codec import decode_array, encode_array, pack, unpack
 from stacklsh.online import context_row_bounds
 from stacklsh.snapshot import load_model
 from trainer import oakland
-from trainer.client import tiles
 from trainer.train import train_oakland
+from worker.client import strips
+from worker.localfleet import running_fleet
 from worker.messages import encode_cloud
 
 pytestmark = pytest.mark.oakland
@@ -213,7 +214,7 @@ def run(tmp_path, model_path, train, test, *, poisoned: bool) -> dict:
         out = {"before_accuracy": am_accuracy(c, test), "before": rejected(c), "sent": Counter()}
         pids = child_pids(fleet.process.pid)
         learned = [c.model_info()["points_learned"]]
-        valid = [(p.astype(np.float32), lab) for p, lab in tiles(train.points, train.labels, 24)]
+        valid = [(p.astype(np.float32), lab) for p, lab in strips(train.points, train.labels, 24)]
         sent_valid = [0]
 
         def send_valid():

@@ -9,12 +9,12 @@ import sys
 
 import numpy as np
 import pytest
-from fleet_helpers import running_fleet
 from test_ros2 import SPREAD, pointcloud2
 
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
+from worker.localfleet import running_fleet
 from worker.messages import decode_pointcloud2, typestore
 
 TRAIN = street_scene(8_000, seed=11)

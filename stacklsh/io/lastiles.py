@@ -1,7 +1,7 @@
-"""Clouds of any size labelled in x-y tiles with a halo (:mod:`stacklsh.tiles`).
+"""LAS/LAZ files of any size in x-y tiles with a halo (:mod:`stacklsh.tiles`), in bounded memory.
 
-:func:`classify_points` labels a cloud held in memory tile by tile; :func:`classify_las` labels
-a LAS/LAZ file of any size in bounded memory, in four passes:
+:class:`LasTiles` gives a labelled file's tiles to train on, one at a time; :func:`classify_las`
+labels a file in four passes (a cloud held in memory: :func:`stacklsh.tiles.tiled_labels`):
 
 1. read the file in chunks: the coordinates go to a scratch file, the points of every 8 m cell
    are counted;
@@ -25,19 +25,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from stacklsh.classes import OAKLAND_TABLE
-from stacklsh.io import atomic_writer
+from stacklsh.io.files import atomic_writer
 from stacklsh.io.las import LasChunks, wide_point_format, write_las
-from stacklsh.tiles import TILE_CELL, TilePlan, cell_counts, merge_counts, plan_points, plan_tiles, tile_rows
+from stacklsh.tiles import TILE_CELL, cell_counts, keep_core, merge_counts, plan_tiles, silent_progress
 
-#: Points a tile holds at most (its core; the halo comes on top), by default, to learn.
+#: Points a tile of a LAS/LAZ file holds at most (its core; the halo comes on top), by default,
+#: to learn or to label.
 TILE_POINTS = 400_000
-#: The same, to label a cloud held whole in memory: one of up to this many is labelled whole
-#: (no plan, no halo: 615k points 0.64 s, against 0.78 s in two tiles), in about 1 KiB a point
-#: at its peak. A LAS/LAZ file, read in chunks in bounded memory, keeps TILE_POINTS.
-LABEL_TILE_POINTS = 1_000_000
 
 #: Points read or written at a time, by default.
 CHUNK_POINTS = 1_000_000
@@ -54,31 +50,6 @@ class TiledSummary:
     label_seconds: float
     point_format: int
     moved_from: int | None
-
-
-def _label_tile(model, plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, labels) -> int:
-    # rows ascending: the tile's points in input order, as the whole cloud has them
-    predicted = model.predict(xyz)
-    core = plan.core_tile(xyz) == tile
-    labels[rows[core]] = predicted[core]
-    return int(core.sum())
-
-
-def classify_points(model, points: np.ndarray, *, tile_points: int = LABEL_TILE_POINTS, halo: float | None = None,
-                    cell: float = TILE_CELL, progress: bool = False) -> np.ndarray:
-    """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile:
-    with the default halo (the model's reach), ``model.predict(points)``'s labels."""
-    points = np.asarray(points, dtype=np.float64)
-    with tqdm(total=len(points), desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
-        if len(points) <= tile_points:  # one tile, its halo empty: the cloud whole, without planning it
-            labels = model.predict(points)
-            bar.update(len(points))
-            return labels
-        plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
-        labels = np.full(len(points), 255, np.uint8)
-        for t, idx in tile_rows(plan, points):
-            bar.update(_label_tile(model, plan, t, idx, points[idx], labels))
-    return labels
 
 
 class _TileSpill:
@@ -118,7 +89,7 @@ class _TileSpill:
         return rec["row"].copy(), np.ascontiguousarray(rec["xyz"]), rec["code"].copy()
 
 
-def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress: bool, with_codes: bool = False):
+def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, with_codes: bool = False):
     """Passes 1 and 2: the tile plan of a LAS/LAZ file, and every point in the scratch file of
     each tile that holds it (with its classification code when ``with_codes``)."""
     n, chunk_points = chunks.point_count, chunks.chunk_points
@@ -126,7 +97,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     code_path = scratch / "codes.u1"
     parts = []
     with open(xyz_path, "wb") as f, open(code_path, "wb") if with_codes else nullcontext() as fc, \
-            tqdm(total=n, desc="read", unit="pt", unit_scale=True, disable=not progress) as bar:
+            progress("read", n) as bar:
         for _, points in chunks:
             xyz = chunks.xyz(points)
             xyz.tofile(f)
@@ -158,11 +129,12 @@ class LasTiles:
     classification codes and which of them are its core: a fit learns the core points'
     labels only, from features computed with their whole neighbourhood, so every labelled
     point is learned once. Tiles can be read more than once (a fit takes two passes); the
-    scratch files live until the block ends.
+    scratch files live until the block ends. ``progress``: the reading pass's, as
+    :func:`stacklsh.tiles.silent_progress` says.
     """
 
     def __init__(self, path, *, halo: float, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS,
-                 work_dir=None, progress: bool = False, cell: float = TILE_CELL):
+                 work_dir=None, progress=silent_progress, cell: float = TILE_CELL):
         self.path, self.halo = Path(path), float(halo)
         self.tile_points, self.chunk_points, self.work_dir, self.progress, self.cell = tile_points, chunk_points, work_dir, progress, cell
 
@@ -195,7 +167,7 @@ class LasTiles:
 
 
 def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
-                 point_format: int | None = None, work_dir=None, progress: bool = False, cell: float = TILE_CELL) -> TiledSummary:
+                 point_format: int | None = None, work_dir=None, progress=silent_progress, cell: float = TILE_CELL) -> TiledSummary:
     """Label every point of the LAS/LAZ file ``source`` and write ``out``: a LAS/LAZ copy of
     the source (LAZ when ``out`` ends in ``.laz``) with the classification set to the codes of
     ``model.classes_table()``, or, for a ``.npy`` ``out``, the class indices (uint8, file order).
@@ -204,7 +176,7 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
     carries the same fields where a code written does not fit in the input's 5 bits
     (``moved_from`` then names the input's). Scratch files go to ``work_dir`` (default: the
     system's temporary folder), up to about 60 bytes a point (the halos included); they are removed at
-    the end.
+    the end. ``progress``: the passes' (read, label, write), as :func:`stacklsh.tiles.silent_progress` says.
 
     Raises
     ------
@@ -228,7 +200,7 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
             with atomic_writer(out) as f:
                 np.save(f, labels)
         else:
-            with tqdm(total=chunks.point_count, desc="write", unit="pt", unit_scale=True, disable=not progress) as bar:
+            with progress("write", chunks.point_count) as bar:
                 moved_to = write_las(out, source, labels, table=table, point_format=point_format, chunk_points=chunk_points, on_chunk=bar.update)
             if moved_to is not None:
                 moved_from, fmt = fmt, moved_to
@@ -237,7 +209,7 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
                         label_seconds=label_seconds, point_format=fmt, moved_from=moved_from)
 
 
-def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress: bool):
+def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress):
     """Passes 1 to 3 of :func:`classify_las`: the labels of every point, a uint8 array mapped
     on a scratch file. Nothing here holds a value per point of the file in memory."""
     n = chunks.point_count
@@ -245,11 +217,11 @@ def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, hal
     labels = np.lib.format.open_memmap(scratch / "labels.npy", mode="w+", dtype=np.uint8, shape=(n,))
     t_label = time.perf_counter()
     done = 0
-    with tqdm(total=n, desc="label", unit="pt", unit_scale=True, disable=not progress) as bar:
+    with progress("label", n) as bar:
         for t in range(len(plan)):
             rows, xyz, _ = spill.read(t, remove=True)
-            if len(rows):
-                core = _label_tile(model, plan, t, rows, xyz, labels)
+            if len(rows):  # rows ascending: the tile's points in input order, as the whole cloud has them
+                core = keep_core(plan, t, rows, xyz, model.predict(xyz), labels)
                 done += core
                 bar.update(core)
     if done != n:  # cannot happen: every point's cell is in one tile

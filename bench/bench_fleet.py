@@ -1,7 +1,7 @@
 """The fleet's benchmark: scan-to-labels latency over the bus, HTTP classify latency, and
 training throughput, on a local fleet (`stacklsh up`) on loopback.
 
-    python -m trainer.bench_fleet [--features extended] [--rate 10] [--points 100000]
+    python -m bench.bench_fleet [--features extended] [--rate 10] [--points 100000]
                                   [--seconds 30] [--out bench_fleet.json] [--against REV]
 
 1. A model is trained in batch on a synthetic street and the fleet is started with it
@@ -18,13 +18,13 @@ kernels (loaded from numba's cache, or compiled in a fresh checkout); the scans 
 that cloud is learned and the model has not changed for 2 s.
 
 Before the fleets and after them, what two cores give here over one (two single-threaded
-labellings of a scan at once against one alone, :func:`trainer.bench.core_scaling`): the
+labellings of a scan at once against one alone, :func:`bench.bench_inference.core_scaling`): the
 host's share of the figures. Every figure is printed and written as JSON, with the
 sensor-rate floors, met or not: every scan labelled, p99 scan to labels at most 150 ms, HTTP
 p50 at most 80 ms, training at 250k labelled points/s. The machine is shared: compare
 figures of one run, not of runs on different days. ``--against REV`` then runs the same
 fleet of this tree and of a checkout of ``REV`` in turns, ``--rounds`` times each, and
-reports the latencies and training as medians and paired ratios (:mod:`trainer.against`).
+reports the latencies and training as medians and paired ratios (:mod:`bench.against`).
 """
 
 from __future__ import annotations
@@ -38,13 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.against import ROOT, in_turns, paired_figures, revision_tree
+from bench.bench_inference import core_scaling
+from bench.rigs import cpu_seconds_by_role
 from stacklsh.configs import FLEET, model_for
 from stacklsh.features import FEATURE_SETS
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
-from trainer.against import ROOT, in_turns, paired_figures, revision_tree
-from trainer.bench import core_scaling
-from trainer.localfleet import cpu_seconds_by_role, running_fleet
+from worker.localfleet import running_fleet
 from worker.messages import encode_cloud
 
 
@@ -175,8 +176,8 @@ AGAINST_FIGURES = (
 
 def against_revision(revision: str, tmp: Path, model_path: Path, scans, train, args) -> dict:
     """Whole fleet runs (:func:`fleet_run`) of this tree and of a checkout of ``revision``
-    :func:`~trainer.against.in_turns`, ``args.rounds`` rounds: each figure of
-    :data:`AGAINST_FIGURES` as :func:`~trainer.against.paired_figures`, every run's labelled
+    :func:`~bench.against.in_turns`, ``args.rounds`` rounds: each figure of
+    :data:`AGAINST_FIGURES` as :func:`~bench.against.paired_figures`, every run's labelled
     scans, and every run's report."""
     runs = {"this": [], "revision": []}
     with revision_tree(revision) as (tree, commit):
@@ -194,7 +195,7 @@ def against_revision(revision: str, tmp: Path, model_path: Path, scans, train, a
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.bench_fleet", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_fleet", description=__doc__.split("\n\n")[0])
     parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
     parser.add_argument("--bits", type=int, default=FLEET.bits)
     parser.add_argument("--folds", type=int, default=FLEET.folds, help="stacking folds of the model (default: the fleet's, %(default)s)")
@@ -206,7 +207,7 @@ def main(argv=None) -> int:
     parser.add_argument("--hashers", type=int, default=1)
     parser.add_argument("--against", metavar="REV",
                         help="then run the fleet of this tree and of a checkout of this git revision (e.g. HEAD~1) in turns, "
-                             "--rounds rounds: medians and paired ratios of the latencies and of training (see trainer.against)")
+                             "--rounds rounds: medians and paired ratios of the latencies and of training (see bench.against)")
     parser.add_argument("--rounds", type=int, default=2, help="rounds of --against, each tree's fleet once a round (default: %(default)s)")
     parser.add_argument("--out", default="bench_fleet.json")
     args = parser.parse_args(argv)

@@ -1,8 +1,8 @@
 """Chaos: a fleet that is killed process by process while it labels scans and learns.
 
-    python -m trainer.chaos [--seconds 120] [--scan-hz 10] [--train-hz 1] [--kill-every 10]
+    python -m bench.chaos [--seconds 120] [--scan-hz 10] [--train-hz 1] [--kill-every 10]
                             [--data DIR] [--no-baseline] [--out chaos.json]
-    python -m trainer.chaos --soak [--seconds 600] [--warmup-s 60] [--out soak.json]
+    python -m bench.chaos --soak [--seconds 600] [--warmup-s 60] [--out soak.json]
 
 A local fleet (`stacklsh up`, the fleet's default model, two hashers) labels scans of
 ``--scan-points`` points published at ``--scan-hz`` Hz and learns labelled clouds sent at
@@ -45,8 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.client import tiles
-from trainer.localfleet import child_pids, role_of, rss_bytes, running_fleet
+from bench.rigs import child_pids, role_of, rss_bytes
+from worker.client import strips
+from worker.localfleet import running_fleet
 from worker.trainlog import NotAcknowledged
 
 #: the processes a kill picks from, by role_of (a code shard is any "learner")
@@ -66,7 +67,7 @@ def workload(data_dir, scan_points: int, seed: int = 0):
         rng = np.random.default_rng(seed)
         keep = np.sort(rng.choice(len(test.points), min(scan_points, len(test.points)), replace=False))
         scan = test.points[keep].astype(np.float32)
-        clouds = [(p.astype(np.float32), lab) for p, lab in tiles(train.points, train.labels, 24)]
+        clouds = [(p.astype(np.float32), lab) for p, lab in strips(train.points, train.labels, 24)]
         return scan, clouds, (test.points.astype(np.float32), test.labels)
     from stacklsh.synthetic import street_scene
 
@@ -268,7 +269,7 @@ def soak(args, scan, clouds) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.chaos", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.chaos", description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=120.0)
     parser.add_argument("--scan-hz", type=float, default=10.0)
     parser.add_argument("--scan-points", type=int, default=100_000)

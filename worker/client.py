@@ -1,6 +1,7 @@
-"""A client of a running fleet, for the demo, the benchmarks and the tests: it publishes
-labelled clouds and scans on the bus, collects the labels that come back, and talks HTTP to
-the gateway. It speaks only the public contract (scan, train, labels, HTTP)."""
+"""The scan client: a Python program's way to a running fleet. It sends labelled clouds to the
+training log and scans to the hashers, collects the labels that come back, and talks HTTP to
+the gateway, speaking only the public contract (scan, train, labels, HTTP), so it is what a
+sensor's script, the demo, the benchmarks and the tests use alike."""
 
 from __future__ import annotations
 
@@ -12,15 +13,21 @@ import urllib.request
 
 import numpy as np
 
-from worker.bus import BLOCK, Keys, fleet_status, open_session
+from worker.bus import BLOCK, DEFAULT_PREFIX, Keys, fleet_status, open_session
 from worker.messages import MessageError, decode_labels, encode_cloud
 from worker.trainlog import append
 
 
 class FleetClient:
-    def __init__(self, connect: str, prefix: str = "pcc", http: str | None = None, sensor: str = "client", zenoh_config: str | None = None):
-        """``zenoh_config``: a Zenoh client config to start from, e.g. a closed bus's ``client.json5``
-        (``connect`` replaces its endpoints)."""
+    """A connection to a fleet: its Zenoh router (``connect``, e.g. ``tcp/127.0.0.1:7447``), under
+    the bus's key ``prefix``, and its gateway (``http``, ``HOST:PORT``) when given.
+
+    ``zenoh_config``: a Zenoh client config to start from, e.g. a closed bus's ``client.json5``
+    (``connect`` replaces its endpoints). Use it as a context manager: the Zenoh session opens
+    on entry and closes on exit.
+    """
+
+    def __init__(self, connect: str, prefix: str = DEFAULT_PREFIX, http: str | None = None, sensor: str = "client", zenoh_config: str | None = None):
         self.connect, self.keys, self.http, self.sensor = connect, Keys(prefix), http, sensor
         self.zenoh_config = zenoh_config
         self._labels: dict[tuple[str, int], tuple[dict, float]] = {}
@@ -102,6 +109,25 @@ class FleetClient:
             raise RuntimeError(f"GET /v1/model answered {status}: {body}")
         return body
 
+    def wait_caught_up(self, timeout: float = 60.0) -> dict:
+        """Wait until every learner has learned all the training log holds and the gateway's
+        model has taken their last parts (its version the same in two looks 0.5 s apart);
+        returns ``GET /v1/model``'s answer."""
+
+        def learned_all():
+            info = self.model_info()
+            learners = info.get("learners") or {}
+            return info if learners and all(lag["reported"] and lag["points_behind"] == 0 for lag in learners.values()) else None
+
+        last = self.wait_for(learned_all, timeout, "every learner to learn the training log")
+        deadline = time.monotonic() + timeout
+        while True:
+            time.sleep(0.5)
+            info = self.model_info()
+            if info["version"] == last["version"] or time.monotonic() > deadline:
+                return info
+            last = info
+
     def wait_for(self, predicate, timeout: float, what: str, poll_s: float = 0.25):
         """Poll ``predicate()`` until it returns something true; raise TimeoutError naming ``what``."""
         deadline = time.monotonic() + timeout
@@ -114,10 +140,10 @@ class FleetClient:
             time.sleep(poll_s)
 
 
-def tiles(points: np.ndarray, labels: np.ndarray, n: int, margin: float = 5.0):
-    """Cut a cloud into ``n`` strips along x, each with a ``margin`` of geometry-only points
-    (label 255) around its core, so that features and context at the core see what the
-    whole cloud would show them. Yields ``(points, labels)``."""
+def strips(points: np.ndarray, labels: np.ndarray, n: int, margin: float = 5.0):
+    """Cut a labelled cloud into ``n`` strips along x to send one at a time, each with a
+    ``margin`` of geometry-only points (label 255) around its core, so that features and
+    context at the core see what the whole cloud would show them. Yields ``(points, labels)``."""
     x = points[:, 0]
     edges = np.linspace(x.min(), x.max() + 1e-6, n + 1)
     for a, b in zip(edges[:-1], edges[1:], strict=True):

@@ -1,6 +1,6 @@
 """Any size: a 20M-point LAZ classified read to written, tiles against whole clouds.
 
-    python -m trainer.bench_tiled --data DIR --model model.slh [--points 20000000] [--out bench_tiled.json]
+    python -m bench.bench_tiled --data DIR --model model.slh [--points 20000000] [--out bench_tiled.json]
 
 ``--model`` is a snapshot from ``stacklsh train oakland``. The benchmark
 
@@ -11,7 +11,7 @@
 3. classifies the am cloud alone (as a LAZ with the same scale and offset) and compares its
    labels with those of its first copy inside the big file;
 4. labels each of the seven clouds whole (``model.predict``) and in small tiles
-   (:func:`trainer.tiled.classify_points`) and counts the labels that differ.
+   (:func:`stacklsh.tiles.tiled_labels`) and counts the labels that differ.
 
 It prints the figures and writes them as JSON.
 """
@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.snapshot import load_model
+from stacklsh.tiles import plan_points, tiled_labels
 from trainer.oakland import load_raw_labelled
-from trainer.tiled import classify_points, plan_points
 
 PARTS = ("aj", "ak", "al", "am", "an", "ao", "ap")
 #: the frame of the files: a UTM-like offset, 1 cm scale, as survey tiles have
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     report["tiled_vs_whole"] = {}
     for part, pts in clouds.items():
         whole = model.predict(pts + OFFSET)
-        tiled = classify_points(model, pts + OFFSET, tile_points=args.tile_points)
+        tiled = tiled_labels(model, pts + OFFSET, tile_points=args.tile_points)
         plan = plan_points(pts + OFFSET, tile_points=args.tile_points, halo=model.reach)
         report["tiled_vs_whole"][part] = {"points": len(pts), "tiles": len(plan), "differ": int((whole != tiled).sum())}
         print(f"{part}: {len(pts):,} points in {len(plan)} tiles: {int((whole != tiled).sum())} labels differ from the whole cloud's", flush=True)

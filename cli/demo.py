@@ -17,9 +17,8 @@ from pathlib import Path
 
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import running_fleet
 from trainer.metrics import scores
-from trainer.online_vs_batch import stream
+from worker.localfleet import running_fleet
 
 
 def _port(preferred: int) -> int:
@@ -66,7 +65,7 @@ def run(data_dir=None, once: bool | None = None) -> int:
         with running_fleet(Path(tmp), "pcc", features=None, bits=None, timeout=120, ports=(bus, http)) as fleet:
             c = fleet.client
             print(f"teaching it over the bus: {title}, 3 passes of {n_tiles} labelled strips")
-            s = stream(fleet, train, 3, n_tiles)
+            s = fleet.teach(train.points, train.labels, passes=3, strips=n_tiles, frame="an-strip")
             print(f"learned {s['points_streamed']:,} labelled points in {s['seconds']:.0f} s (each strip waits for the last to be learned)")
             for i, (name, points, labels) in enumerate(scans):
                 sent = c.scan(name, i, points, sensor="demo")

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
 
-from trainer.client import FleetClient
+from worker.client import FleetClient
 from worker.closedbus import MESH_LEASE_S, ROLES, Mesh, MeshRouter, TLSFiles, write_mesh
 from worker.tls import make_ca, make_certificate
 

@@ -1,6 +1,6 @@
 """What online learning costs, and what it gives, per stacking-fold count and Hamming radius.
 
-    python -m trainer.bench_learning --data DIR [--configs 5:1,3:1,2:1,5:0] [--seeds 0,1,2]
+    python -m bench.bench_learning --data DIR [--configs 5:1,3:1,2:1,5:0] [--seeds 0,1,2]
                                      [--out learning.json]
 
 A fleet's learners spend their time in SGD steps: a labelled row steps, in each code of its
@@ -10,11 +10,11 @@ learner, the full learner and every fold learner but its own fold's, so ``k`` fo
 5:1, fewer folds, the fleet's 2:1 among them, and a ball of the own code alone), the fleet's
 configuration with them learns online as a fleet does
 (``partial_fit``, :mod:`stacklsh.online`): ``--passes`` passes over the Oakland training cloud
-in ``--tiles`` strips (as ``trainer.online_vs_batch`` streams it). Then:
+in ``--tiles`` strips (as ``bench.online_vs_batch`` streams it). Then:
 
 - the code learners' CPU seconds per 1M labelled rows, and their updates per row, over the
   rows of the whole training cloud (the fleet's learners run this; the hasher, the router and
-  the gateway are apart, ``trainer.bench_fleet``);
+  the gateway are apart, ``bench.bench_fleet``);
 - overall accuracy and mean F1 on the test cloud (part3_am) and on the wider test set (parts
   aj, ak, al, ao, ap, every point), as ``stacklsh eval oakland`` scores them.
 
@@ -40,8 +40,8 @@ import numpy as np
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.configs import FLEET
 from trainer import oakland
-from trainer.client import tiles
 from trainer.metrics import scores
+from worker.client import strips
 
 
 def parse_configs(text: str) -> list[tuple[int, int]]:
@@ -63,9 +63,9 @@ def parse_configs(text: str) -> list[tuple[int, int]]:
 def learn_online(folds: int, radius: int, seed: int, train, passes: int, n_tiles: int):
     """The fleet's configuration with ``folds``, ``radius`` and ``seed``, learnt online from ``train``."""
     model = FLEET.estimator(folds=folds, hamming_radius=radius, random_state=seed)
-    strips = list(tiles(train.points, train.labels, n_tiles))
+    pieces = list(strips(train.points, train.labels, n_tiles))
     for _ in range(passes):
-        for points, labels in strips:
+        for points, labels in pieces:
             model.partial_fit(points, labels)
     return model
 
@@ -95,7 +95,7 @@ def accuracy(model, clouds) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.bench_learning", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_learning", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--configs", type=parse_configs, default=parse_configs("5:1,3:1,2:1,5:0"),
                         help=f"FOLDS:RADIUS pairs, comma-separated (default: 5:1,3:1,2:1,5:0; the fleet's is {FLEET.folds}:1)")

@@ -1,13 +1,13 @@
 """Online equals batch: stream the Oakland training cloud through a fleet, three passes, and
 score the fleet's model on the test cloud beside the batch model trained on the same points.
 
-    python -m trainer.online_vs_batch --data DIR [--passes 3] [--tiles 4] [--out online.json]
+    python -m bench.online_vs_batch --data DIR [--passes 3] [--tiles 4] [--out online.json]
 
 The training cloud (part3_an, 36,397 labelled points among 100,000) goes over the bus as
 ``--tiles`` strips along x, each with a 5 m margin of geometry-only points (label 255), so
 features and context at a strip's core see what the whole cloud shows. Each strip waits for
 the previous one to be learned (the fleet learns online; a stream faster than it is a
-throughput question, see ``trainer.bench_fleet``). Both models are then scored on part3_am:
+throughput question, see ``bench.bench_fleet``). Both models are then scored on part3_am:
 the fleet's through ``POST /v1/classify``, the batch one in process.
 """
 
@@ -26,28 +26,9 @@ from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.configs import FLEET, model_for
 from stacklsh.features import FEATURE_SETS
 from trainer import oakland
-from trainer.client import tiles
-from trainer.localfleet import running_fleet
 from trainer.metrics import scores
+from worker.localfleet import running_fleet
 from worker.messages import decode_labels, encode_cloud
-
-
-def stream(fleet, train, passes: int, n_tiles: int, log=print) -> dict:
-    c = fleet.client
-    strips = list(tiles(train.points, train.labels, n_tiles))
-    learned, started = 0, time.perf_counter()
-    for p in range(passes):
-        for i, (points, labels) in enumerate(strips):
-            c.train(f"an-strip-{i}", p * len(strips) + i, points, labels)
-            learned += int((labels != 255).sum())
-            c.wait_for(lambda n=learned: c.model_info()["points_learned"] >= n, 600, f"{learned} points learned\n{fleet.log()}")
-        info = c.model_info()
-        log(f"pass {p + 1}: {info['points_learned']:,} points learned, model version {info['version']}, {time.perf_counter() - started:.0f} s")
-    seconds = time.perf_counter() - started
-    # the last context rows and snapshots land a moment after the last rows
-    c.wait_for(lambda: c.model_info()["stacked"], 60, "the stacker")
-    time.sleep(3)
-    return {"seconds": seconds, "points_streamed": learned, "clouds": passes * len(strips)}
 
 
 def classify_over_http(fleet, points) -> tuple[np.ndarray, int]:
@@ -59,7 +40,7 @@ def classify_over_http(fleet, points) -> tuple[np.ndarray, int]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.online_vs_batch", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.online_vs_batch", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--passes", type=int, default=3)
     parser.add_argument("--tiles", type=int, default=4)
@@ -74,7 +55,7 @@ def main(argv=None) -> int:
 
     with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "online", features=args.features, bits=args.bits, timeout=120) as fleet:
         print(f"fleet up; streaming {args.passes} passes of {args.tiles} strips of the training cloud")
-        report["stream"] = stream(fleet, train, args.passes, args.tiles)
+        report["stream"] = fleet.teach(train.points, train.labels, passes=args.passes, strips=args.tiles, frame="an-strip")
         report["fleet_model"] = fleet.client.model_info()
         t0 = time.perf_counter()
         labels, version = classify_over_http(fleet, test.points)

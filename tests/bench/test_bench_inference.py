@@ -1,4 +1,4 @@
-"""trainer.bench's measure of what two cores give over one (its reports and bench_fleet's).
+"""bench.bench_inference's measure of what two cores give over one (its reports and bench_fleet's).
 
 The fake models wait rather than compute, so that the test reads the same on a busy host
 (the other test workers share its cores)."""
@@ -6,7 +6,7 @@ The fake models wait rather than compute, so that the test reads the same on a b
 import threading
 import time
 
-from trainer.bench import core_scaling
+from bench.bench_inference import core_scaling
 
 #: seconds a fake labelling waits: long beside a busy host's wake-up delays (milliseconds),
 #: and the best of ``REPEAT`` runs taken

@@ -1,7 +1,7 @@
 """The README's picture: a local fleet under traffic, scraped by a real Prometheus, and
 Prometheus's graph of the p99 scan-to-labels latency taken in headless Chromium.
 
-    python -m trainer.prometheus_shot [--seconds 90] [--out docs/prometheus-p99.png]
+    python -m bench.prometheus_shot [--seconds 90] [--out docs/prometheus-p99.png]
 
 Needs the ``prometheus`` and ``chromium`` binaries (Debian packages). Grafana is not
 packaged for Debian, so the dashboard (deploy/grafana) cannot be shown running here.
@@ -22,13 +22,13 @@ from pathlib import Path
 from stacklsh.configs import BEST
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
-from trainer.localfleet import free_port, running_fleet
+from worker.localfleet import free_port, running_fleet
 
 P99 = 'histogram_quantile(0.99, sum by (le) (rate(stacklsh_scan_latency_seconds_bucket{entry="bus"}[30s])))'
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.prometheus_shot", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.prometheus_shot", description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=90.0, help="seconds of traffic (default: %(default)s)")
     parser.add_argument("--rate", type=float, default=2.0, help="scans per second (default: %(default)s)")
     parser.add_argument("--points", type=int, default=30_000, help="points per scan (default: %(default)s)")

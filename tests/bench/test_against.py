@@ -5,9 +5,9 @@ import subprocess
 import numpy as np
 import pytest
 
+from bench.against import ROOT, PredictWorker, in_turns, paired_rounds, revision_tree
 from stacklsh import StackedLSHClassifier, save_model
 from stacklsh.synthetic import street_scene
-from trainer.against import ROOT, PredictWorker, in_turns, paired_rounds, revision_tree
 
 
 def test_rounds_alternate_which_tree_goes_first_and_pair_their_ratios():

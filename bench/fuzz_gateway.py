@@ -1,13 +1,13 @@
 """Hostile input against a served gateway: schemathesis over every operation, and big
 classify requests at once with the gateway's memory sampled.
 
-``python -m trainer.fuzz_gateway fuzz --cases 10000 --out fuzz.json`` serves a gateway
+``python -m bench.fuzz_gateway fuzz --cases 10000 --out fuzz.json`` serves a gateway
 (``stacklsh gateway`` in a child process: uvicorn on loopback) with a real model on a real
 Zenoh router, the token on and classify guarded, and runs schemathesis cases (positive and
 negative) spread over every operation of the schema it serves; every answer is checked: no
 5xx, status code, content type, headers and body as the schema declares them.
 
-``python -m trainer.fuzz_gateway memory --requests 3 --points 2000000 --out memory.json``
+``python -m bench.fuzz_gateway memory --requests 3 --points 2000000 --out memory.json``
 sends that many classify requests of that many points at once (raw float32 bodies of a
 synthetic street) and samples the gateway's resident memory from /proc: before, at its
 peak, and after the requests; the answers' statuses say which were taken and which refused
@@ -36,8 +36,9 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
+from bench.rigs import rss_bytes, serving_model
 from service.schemas import FILES, MSGPACK
-from trainer.localfleet import free_port, rss_bytes, serving_model
+from worker.localfleet import free_port
 
 #: what every answer passes
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance, response_schema_conformance]
@@ -199,7 +200,7 @@ def _mib(n: int) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.fuzz_gateway", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.fuzz_gateway", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="mode", required=True)
     f = sub.add_parser("fuzz", help="schemathesis over every operation")
     f.add_argument("--cases", type=int, default=10_000)

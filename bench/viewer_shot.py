@@ -1,7 +1,7 @@
 """A screenshot of the gateway's viewer (``GET /``) on an Oakland cloud, with Debian's headless
 Chromium driven by playwright: what the README shows.
 
-``python -m trainer.viewer_shot --data DIR --out docs/viewer.png`` trains BEST on Oakland's
+``python -m bench.viewer_shot --data DIR --out docs/viewer.png`` trains BEST on Oakland's
 training cloud (or takes ``--model``), starts the fleet on loopback (``stacklsh up``) with it,
 sends a raw part3 cloud (``--cloud``, ak by default) as a scan, waits for the page to draw its
 labels and writes the screenshot (a PNG of at most 256 colours). The browser helpers here
@@ -47,8 +47,8 @@ def shoot(data_dir, out, *, model: str | None = None, cloud: str = "ak", width: 
     from playwright.sync_api import sync_playwright
 
     from trainer import oakland
-    from trainer.localfleet import running_fleet
     from trainer.train import train_oakland
+    from worker.localfleet import running_fleet
 
     with tempfile.TemporaryDirectory(prefix="stacklsh-shot-") as tmp:
         tmp = Path(tmp)
@@ -81,7 +81,7 @@ def shoot(data_dir, out, *, model: str | None = None, cloud: str = "ak", width: 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.viewer_shot", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.viewer_shot", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", help="the oakland3d folder (default: STACKLSH_DATA, else ../shared/data beside the checkout)")
     parser.add_argument("--out", default="docs/viewer.png")
     parser.add_argument("--model", help="a model to serve (default: BEST trained on Oakland's training cloud)")

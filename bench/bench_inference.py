@@ -1,6 +1,6 @@
 """Inference speed: points/s of each stage and of the whole inference, on Oakland clouds.
 
-    python -m trainer.bench --data DIR [--model model.slh] [--out bench.json] [--against REV]
+    python -m bench.bench_inference --data DIR [--model model.slh] [--out bench.json] [--against REV]
 
 Trains the best configuration (or loads ``--model``), then times, on the am cloud and on the
 seven part3 clouds one after another: features (spin images, eigen and column features),
@@ -18,7 +18,7 @@ over the seven clouds, and the command's 300 MiB peak, 0.8 s (am) and 1.5 s (par
 A change is measured with ``--against REV``: the seven clouds' inference and the command are
 then also timed by a checkout of ``REV`` (the commit before, say), in turns with this tree for
 ``--rounds`` rounds, and reported as medians and the median of the rounds' ratios
-(:mod:`trainer.against`). On a machine whose speed drifts, best-of figures of two runs rank
+(:mod:`bench.against`). On a machine whose speed drifts, best-of figures of two runs rank
 two trees at random; ratios of runs in turns do not.
 """
 
@@ -38,6 +38,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from bench.against import ROOT, PredictWorker, paired_rounds, revision_tree
 from stacklsh.features import (
     FEATURE_SETS,
     FeatureConfig,
@@ -45,7 +46,6 @@ from stacklsh.features import (
     eigen_features,
     spin_images,
 )
-from trainer.against import ROOT, PredictWorker, paired_rounds, revision_tree
 
 
 def _best(fn, repeat):
@@ -179,7 +179,7 @@ def command_runs(model_path, inputs: dict[str, Path], points: dict[str, int], re
 def against_revision(revision: str, model_path, cloud_files: list[Path], inputs: dict[str, Path], rounds: int) -> dict:
     """The whole inference of the clouds of ``cloud_files`` (.npy) one after another, and
     ``stacklsh classify`` of each file of ``inputs``, by this tree and by a checkout of
-    ``revision`` in turns: :func:`trainer.against.paired_rounds` of each."""
+    ``revision`` in turns: :func:`bench.against.paired_rounds` of each."""
     with revision_tree(revision) as (tree, commit):
         print(f"against {commit[:12]}: its kernels load from numba's cache, or compile in its fresh checkout first (minutes)", flush=True)
         compile_tree(tree)
@@ -196,7 +196,7 @@ def against_revision(revision: str, model_path, cloud_files: list[Path], inputs:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.bench", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_inference", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=None, help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--model", help="a model snapshot (default: train the best configuration)")
     parser.add_argument("--out", default="bench.json", help="JSON figures (default: %(default)s)")
@@ -205,7 +205,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default: %(default)s)")
     parser.add_argument("--against", metavar="REV",
                         help="also time the seven clouds' inference and the classify command by a checkout of this git revision "
-                             "(e.g. HEAD~1), in turns with this tree: medians and paired ratios (see trainer.against)")
+                             "(e.g. HEAD~1), in turns with this tree: medians and paired ratios (see bench.against)")
     parser.add_argument("--rounds", type=int, default=6, help="rounds of --against, each tree once a round (default: %(default)s)")
     args = parser.parse_args(argv)
     if args.rounds < 1:

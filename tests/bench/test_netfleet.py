@@ -1,4 +1,4 @@
-"""trainer/netfleet.py's hosts: why they cannot be made, and (as root) a triangle whose links
+"""bench/netfleet.py's hosts: why they cannot be made, and (as root) a triangle whose links
 carry TCP, cut and restored, and that leaves nothing behind."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from trainer import netfleet
-from trainer.netfleet import ROOT, Hosts, HostsUnavailable, unavailable
+from bench import netfleet
+from bench.netfleet import ROOT, Hosts, HostsUnavailable, unavailable
 
 REASON = unavailable()
 

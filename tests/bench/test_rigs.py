@@ -5,7 +5,7 @@ import subprocess
 import sys
 import time
 
-from trainer.localfleet import cpu_seconds_by_role
+from bench.rigs import cpu_seconds_by_role
 
 BURN = "import time\nend = time.process_time() + 0.3\nwhile time.process_time() < end: pass\ntime.sleep(10)"
 

@@ -2,7 +2,7 @@
 trained on with ``stacklsh train FILE.las`` and scored with ``stacklsh eval --model M am.las``,
 beside ``stacklsh train oakland``: the two must agree (overall accuracy within 0.002).
 
-    python -m trainer.bench_files --data DIR --out bench_files.json [--work /tmp/stacklsh-files]
+    python -m bench.bench_files --data DIR --out bench_files.json [--work /tmp/stacklsh-files]
 
 The clouds are the whole raw parts (an: 100,000 points, am: 99,976), coordinates as read
 (float64, written at 1 mm); a point of the protocol's labelled subset gets the code its class
@@ -128,7 +128,7 @@ def _agreement(benchmark_model: Path, las_model: Path, am_las: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.bench_files", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_files", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--out", default="bench_files.json", help="the JSON of the figures (default: %(default)s)")
     parser.add_argument("--work", help="where the LAS files, models and reports go (default: a new folder under /tmp)")

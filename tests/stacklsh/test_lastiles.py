@@ -1,35 +1,23 @@
-"""Tiled labelling: a cloud of any size, in tiles with a halo, labelled as the whole cloud."""
+"""LAS/LAZ files of any size in tiles with a halo: labelled as the whole cloud, and tiles to train on."""
 
 import numpy as np
 import pytest
 
-from stacklsh.configs import model_for
 from stacklsh.io import CloudFormatError
+from stacklsh.io.lastiles import LasTiles, classify_las
 from stacklsh.synthetic import street_scene
-from trainer.tiled import classify_las, classify_points
 
 laspy = pytest.importorskip("laspy")
 
 
-@pytest.fixture(scope="module")
-def model():
-    points, labels = street_scene(20_000, seed=1)
-    return model_for("stacked-lsh-svm", 4, "compact", folds=3).fit(points, labels)
+@pytest.fixture
+def model(tiled_model):
+    return tiled_model
 
 
-@pytest.fixture(scope="module")
-def scene():
-    points, _ = street_scene(20_000, seed=2)
-    # on a LAS file's 1 cm grid, as a survey in UTM: many points sit on voxel borders
-    return np.round(points * 100.0) / 100.0 + np.array([512_000.0, 4_400_000.0, 200.0])
-
-
-def test_small_tiles_with_the_models_halo_label_as_the_whole_cloud(model, scene):
-    whole = model.predict(scene)
-    tiled = classify_points(model, scene, tile_points=2_000)
-    assert np.array_equal(tiled, whole)
-    # the halo is what makes it so: a thin one changes labels near the tile borders
-    assert not np.array_equal(classify_points(model, scene, tile_points=2_000, halo=model.reach / 4), whole)
+@pytest.fixture
+def scene(utm_scene):
+    return utm_scene
 
 
 def _las(path, points, *, point_format=3, version="1.2", evlr=False):
@@ -99,8 +87,6 @@ def test_a_corrupt_laz_chunk_is_named_and_nothing_is_written(model, tmp_path):
 
 
 def test_training_tiles_give_every_point_to_one_core_with_its_neighbourhood(tmp_path):
-    from trainer.tiled import LasTiles
-
     points, _ = street_scene(30_000, seed=4)
     points = np.round(points * 100.0) / 100.0 + np.array([512_000.0, 4_400_000.0, 0.0])
     header = laspy.LasHeader(point_format=6, version="1.4")
@@ -126,27 +112,3 @@ def test_training_tiles_give_every_point_to_one_core_with_its_neighbourhood(tmp_
     order, expected = np.lexsort(centimetres(core_xyz).T[::-1]), np.lexsort(centimetres(points).T[::-1])
     assert np.array_equal(centimetres(core_xyz)[order], centimetres(points)[expected])
     assert np.array_equal(core_codes[order], codes[expected])
-
-
-def test_a_large_las_trains_tile_by_tile_each_labelled_point_once(tmp_path, asprs_street):
-    from trainer.bench_files import write_coded_las
-    from trainer.train import train_files
-
-    points, codes = asprs_street(12_000, 1)
-    write_coded_las(tmp_path / "big.las", points + [512_000.0, 4_400_000.0, 0.0], codes, scale=0.01)
-    options = {"features": "compact", "bits": 2, "progress": False}
-    tiled = train_files([tmp_path / "big.las"], tmp_path / "tiled.slh", tile_points=2_000, **options)
-    whole = train_files([tmp_path / "big.las"], tmp_path / "whole.slh", **options)
-    assert tiled["files"] == whole["files"] == ["big.las"]
-    labelled = int(np.isin(codes, [c for c in np.unique(codes) if c > 1]).sum())
-    assert tiled["points_learned"] == whole["points_learned"] == labelled
-    assert [c["learned"] for c in tiled["classes"]] == [c["learned"] for c in whole["classes"]]
-    from stacklsh.snapshot import load_model
-
-    test_points, test_codes = asprs_street(12_000, 2)
-    a, b = load_model(tmp_path / "tiled.slh"), load_model(tmp_path / "whole.slh")
-    truth = a.classes_table().labels_of(np.where(test_codes > 1, test_codes, 1))
-    scored = truth != 255
-    acc_tiled = (a.predict(test_points)[scored] == truth[scored]).mean()
-    acc_whole = (b.predict(test_points)[scored] == truth[scored]).mean()
-    assert acc_tiled > acc_whole - 0.03, (acc_tiled, acc_whole)

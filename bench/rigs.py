@@ -1,0 +1,122 @@
+"""Rigs of the benchmarks and the tests: a training log or a model's parts on the bus in this
+process, and what the processes of a fleet are and use (from /proc)."""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from pathlib import Path
+
+
+def child_pids(pid: int) -> set[int]:
+    """Every descendant of ``pid`` (from /proc)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parents.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def rss_bytes(pid: int) -> int:
+    """The resident memory of process ``pid`` (VmRSS of /proc/<pid>/status; 0 once it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def role_of(pid: int) -> str:
+    """The role of a fleet process: the word after ``cli.main`` on its command line
+    (``router``, ``hasher``, ``trainlog``, ...; ``learner-context`` for the context learner),
+    else its program's name ("?" once it is gone)."""
+    try:
+        words = [a.decode(errors="replace") for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
+    except OSError:
+        return "?"
+    role = words[words.index("cli.main") + 1] if "cli.main" in words[:-1] else Path(words[0]).name if words else "?"
+    if role == "learner" and "--role" in words[:-1]:
+        role = f"learner-{words[words.index('--role') + 1]}"
+    return role
+
+
+def cpu_seconds_by_role(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) used so far by the descendants of ``pid``, summed by
+    :func:`role_of`."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for child in child_pids(pid):
+        try:
+            fields = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        role = role_of(child)
+        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] == "Z")
+
+
+@contextmanager
+def serving_log(endpoint: str, prefix: str, db, *, shards: int = 1, n_classes: int | None = None):
+    """A training log (:class:`worker.trainlog.LogWorker`, in a thread) on the bus while the
+    block runs, its entries in the SQLite file ``db``; yields the worker."""
+    import threading
+
+    from worker.bus import Keys, open_session
+    from worker.trainlog import LogWorker, TrainingLog, learner_idents
+
+    store = TrainingLog(db)
+    stop = threading.Event()
+    try:
+        with open_session(endpoint) as session:
+            worker = LogWorker(session, Keys(prefix), store, learners=learner_idents(shards), n_classes=n_classes)
+            worker.start()
+            thread = threading.Thread(target=worker.serve, args=(stop,), daemon=True)
+            thread.start()
+            try:
+                yield worker
+            finally:
+                stop.set()
+                thread.join()
+                worker.close()
+    finally:
+        store.close()
+
+
+@contextmanager
+def serving_model(endpoint: str, prefix: str, model):
+    """A model's parts (encoding, one shard, context) on the bus while the block runs, as a
+    fleet's learners hold them: put once, and answered to the queries of late joiners."""
+    from stacklsh.parts import pack_part
+    from worker.bus import BLOCK, Keys, open_session
+
+    keys = Keys(prefix)
+    parts = {keys.model(name): pack_part(part) for name, part in (
+        ("encoding", model.encoding()), ("shard/0", model.code_learners(0, 1).part()), ("context", model.context_learner().part()))}
+    with open_session(endpoint) as session:
+        queryables = [session.declare_queryable(key, lambda query, key=key, data=data: query.reply(key, data)) for key, data in parts.items()]
+        for key, data in parts.items():
+            session.put(key, data, congestion_control=BLOCK)
+        try:
+            yield
+        finally:
+            for q in queryables:
+                q.undeclare()

@@ -1,0 +1,83 @@
+"""``stacklsh classify``: every point of a file of any size labelled, and written as the user asks."""
+
+from __future__ import annotations
+
+import gc
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: ``--out`` suffixes of ``classify`` and what each writes.
+_CLASSIFY_OUTPUTS = {".npy": "npy", ".ply": "ply", ".las": "las", ".laz": "las"}
+
+
+def _classify_output(input_path: str, out_path: str) -> str:
+    """The output kind of ``classify --out``; refuses a bad pair before any work is done."""
+    kind = _CLASSIFY_OUTPUTS.get(Path(out_path).suffix.lower())
+    if kind is None:
+        raise ValueError(f"--out {out_path}: the suffix must be .npy (labels), .ply (points and labels), "
+                         ".las or .laz (the input LAS with its classification set)")
+    if kind == "las" and Path(input_path).suffix.lower() not in (".las", ".laz"):
+        raise ValueError(f"--out {out_path}: LAS/LAZ output copies the points and header of a LAS/LAZ input, "
+                         f"and {Path(input_path).name} is not one; use --out with .ply or .npy")
+    return kind
+
+
+#: Allocations between two collections of the youngest generation while ``classify`` runs.
+#: numba's imports and cache loads leave some 150k objects that live to the end, and at
+#: Python's default (700) the collector walked them over 200 times: 60 to 90 ms of a 0.9 s
+#: run here (docs/BENCHMARKS.md). Collections this rare still bound what a long tiled run
+#: leaves in reference cycles.
+CLASSIFY_GC_THRESHOLD = 500_000
+
+
+def classify(args) -> int:
+    """``stacklsh classify``: label every point of ``args.input`` with ``args.model``, written to ``args.out``."""
+    threshold = gc.get_threshold()
+    gc.set_threshold(CLASSIFY_GC_THRESHOLD, *threshold[1:])
+    try:
+        return _classify(args)
+    finally:
+        gc.set_threshold(*threshold)
+
+
+def _classify(args) -> int:
+    from stacklsh.io import atomic_writer, write_ply
+    from stacklsh.io.lastiles import TILE_POINTS, classify_las
+    from stacklsh.snapshot import load_model
+    from stacklsh.tiles import LABEL_TILE_POINTS, tiled_labels
+    from trainer.files import point_progress
+    from trainer.oakland_files import read_cloud  # every format of stacklsh.io, and the Oakland files
+    from worker.runtime import reuse_freed_memory
+
+    kind = _classify_output(args.input, args.out)
+    # each stage's arrays reuse the memory the last one freed, instead of faulting fresh pages in
+    reuse_freed_memory()
+    model = load_model(args.model, estimator=False)  # labels only: no scikit-learn to import
+    t0 = time.perf_counter()
+    if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
+        # any size: read in chunks, labelled in tiles, written as it goes
+        summary = classify_las(model, args.input, args.out, tile_points=TILE_POINTS if args.tile_points is None else args.tile_points, point_format=args.point_format,
+                               work_dir=args.work_dir, progress=point_progress(not args.quiet))
+        if summary.moved_from is not None:
+            print(f"stacklsh classify: note: point format {summary.moved_from} keeps classes in 5 bits (0-31) and the model "
+                  f"writes larger codes; {args.out} has point format {summary.point_format} (LAS 1.4) with the same fields",
+                  file=sys.stderr)
+        n, what = summary.points, ("labels" if kind == "npy" else f"LAS classification (codes of the model's class table, point format {summary.point_format})")
+        detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
+    else:
+        cloud = read_cloud(args.input)
+        labels = tiled_labels(model, cloud.points, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points, progress=point_progress(not args.quiet))
+        if kind == "ply":
+            write_ply(args.out, cloud.points, labels)
+            what = "points and labels"
+        else:
+            with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
+                np.save(f, labels)
+            what = "labels"
+        n, detail = len(labels), ""
+    seconds = time.perf_counter() - t0
+    print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
+    return 0
