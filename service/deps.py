@@ -19,7 +19,7 @@ from service.bodies import FileBody, read_cloud
 from service.settings import GatewaySettings
 from service.view import Viewer
 from stacklsh.classes import OAKLAND_TABLE
-from stacklsh.features import FEATURE_SETS
+from stacklsh.featureset import FEATURE_SETS
 from stacklsh.parts import estimator_for
 from stacklsh.stacked import StackedLSH
 from worker.assembly import Assembler

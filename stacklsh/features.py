@@ -38,7 +38,7 @@ Eigen and height features (the extended configuration)
     copy, from that copy, and shared by the voxel's points. (Revision 2 of the set brought
     these limits and the per-voxel image, revision 3 the lattice below, revision 4 the 4 m
     scale and no counts; see
-    :data:`FEATURE_REVISIONS`.)
+    :data:`~stacklsh.featureset.FEATURE_REVISIONS`.)
 
 The compact set
     The extended set without its 0.5 m spin image: the 1 m image and the eigen features, 124
@@ -54,7 +54,7 @@ The lattice (revision 2 of "paper", "paper-z" and "compact", revision 3 of "exte
     spin image offsets, distances and bins are computed from whole quanta, downsampled
     centroids and eigen moments are exact sums. Moving the cloud by a multiple of the lattice
     unit (8 m for the named sets) or cutting it into parts, each with every point within
-    :func:`feature_reach` of it, leaves every feature as it was, bit for bit. Revisions before
+    :func:`~stacklsh.featureset.feature_reach` of it, leaves every feature as it was, bit for bit. Revisions before
     binned voxels from the cloud's lower corner and centred it on its mean.
 """
 
@@ -66,6 +66,7 @@ import numpy as np
 from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import gather_rows
+from stacklsh.featureset import COLUMN_NAMES, EIGEN_NAMES, SPIN_CELLS_PER_RADIUS, FeatureConfig, SpinImageConfig, feature_cells, feature_names, locality_cell
 from stacklsh.grid import (
     UNITS_PER_METRE,
     GridCache,
@@ -82,151 +83,6 @@ from stacklsh.grid import (
 )
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
-
-_SPIN_CELLS_PER_RADIUS = 2  # voxel edge of the spin images' neighbour grid: radius / 2
-
-
-@dataclass(frozen=True)
-class SpinImageConfig:
-    """One spin image: support radius (m), bins a side, and neighbour limits."""
-
-    radius: float = 0.5
-    bins: int = 16
-    max_neighbours: int = 256
-    min_neighbours: int = 5
-    source_cell: float = 0.0  # > 0: read neighbours from a cloud downsampled to this voxel edge
-    per_voxel: bool = False  # with source_cell: one image per downsampled voxel, shared by its points
-    vertical_axis: bool = False  # spin about +z instead of the PCA normal (a variant, not the paper's)
-
-
-@dataclass(frozen=True)
-class FeatureConfig:
-    """What features a model computes. ``paper()``, ``compact()`` and ``extended()`` are the
-    named sets (:data:`FEATURE_SETS`)."""
-
-    name: str = "paper"
-    spins: tuple[SpinImageConfig, ...] = (SpinImageConfig(),)
-    eigen_scales: tuple[float, ...] = ()
-    column_cells: tuple[float, ...] = ()
-
-    @classmethod
-    def paper(cls) -> FeatureConfig:
-        return cls()
-
-    @classmethod
-    def paper_z(cls) -> FeatureConfig:
-        """The paper's spin image spun about +z instead of the normal: our variant."""
-        return cls(name="paper-z", spins=(SpinImageConfig(vertical_axis=True),))
-
-    @classmethod
-    def extended(cls) -> FeatureConfig:
-        return cls(
-            name="extended",
-            # revision 2: the fine image from 64 neighbours at most, the coarse one per 40 cm
-            # voxel from 32. The fine image spins about the normal: about +z it helps batch
-            # fits and hurts online ones (docs/BENCHMARKS.md)
-            spins=(
-                SpinImageConfig(max_neighbours=64),
-                SpinImageConfig(radius=1.0, bins=8, max_neighbours=32, source_cell=0.4, per_voxel=True),
-            ),
-            # revision 4: a 4 m scale (a tree crown, a storey), no columns: their heights above
-            # the lowest point nearby grow with the building, and a linear learner carries the
-            # training street's building heights into every street (docs/BENCHMARKS.md)
-            eigen_scales=(0.25, 0.5, 1.0, 2.0, 4.0),
-        )
-
-    @classmethod
-    def compact(cls) -> FeatureConfig:
-        # the extended set without its 0.5 m image: rows of 124 features, not 380, and the
-        # set a fleet on two cores labels and learns at sensor rate (docs/BENCHMARKS.md)
-        extended = cls.extended()
-        return cls(name="compact", spins=extended.spins[1:], eigen_scales=extended.eigen_scales, column_cells=extended.column_cells)
-
-    @classmethod
-    def named(cls, name: str) -> FeatureConfig:
-        if name not in FEATURE_SETS:
-            raise ValueError(f"unknown feature set {name!r}: expected one of {', '.join(FEATURE_SETS)}")
-        return getattr(cls, name.replace("-", "_"))()
-
-
-#: The named feature sets, cheapest first ("paper-z": the paper's image spun about +z).
-FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
-
-
-#: Revision of each named feature set. It goes up whenever the set computes other features;
-#: a model or a fleet's encoding made with another revision is refused (:func:`check_revision`)
-#: rather than fed features it never learned from. Revision 2 of "extended": the 0.5 m image
-#: from at most 64 neighbours, the 1 m image one per 40 cm voxel from at most 32. Revision 2
-#: of "paper", "paper-z" and "compact", 3 of "extended": every grid on the fixed lattice,
-#: features from quantised coordinates (see the module notes). Revision 3 of "compact", 4 of
-#: "extended": no point counts, no columns, a 4 m eigen scale.
-FEATURE_REVISIONS = {"paper": 2, "paper-z": 2, "compact": 3, "extended": 4}
-
-
-def check_revision(name: str, revision: int) -> None:
-    """ValueError unless ``revision`` is the current revision of feature set ``name``."""
-    current = FEATURE_REVISIONS.get(name)
-    if current is None:
-        raise ValueError(f"unknown feature set {name!r}: expected one of {sorted(FEATURE_REVISIONS)}")
-    if revision != current:
-        raise ValueError(
-            f"made with revision {revision} of the {name!r} features, and this version computes revision {current}: "
-            "retrain the model (stacklsh train) and start the fleet from it"
-        )
-
-
-EIGEN_NAMES = (
-    "linearity", "planarity", "scattering", "omnivariance", "eigenentropy", "curvature",
-    "normal_verticality", "axis_verticality", "z_above_mean", "z_above_min", "z_below_max",
-    "log_spread",
-)
-COLUMN_NAMES = ("z_above_column_min", "z_below_column_max")
-
-
-def feature_names(config: FeatureConfig) -> list[str]:
-    """Column names of :func:`compute_features` for ``config``."""
-    names = []
-    for s in config.spins:
-        names += [f"spin{s.radius:g}_a{a}_b{b}" for a in range(s.bins) for b in range(s.bins)]
-    for scale in config.eigen_scales:
-        names += [f"{n}@{scale:g}" for n in EIGEN_NAMES]
-    for cell in config.column_cells:
-        names += [f"{n}@{cell:g}" for n in COLUMN_NAMES]
-    return names
-
-
-#: Slack on every bound of :func:`feature_bounds`, for the rounding of float32 features.
-BOUND_SLACK = 1e-3
-
-
-def feature_bounds(config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The least and greatest value each feature of ``config`` can take, by construction,
-    whatever the cloud (float64 arrays in :func:`feature_names` order, with
-    :data:`BOUND_SLACK` of room): spin image cells are shares (0..1); eigenvalue ratios and
-    verticalities 0..1, omnivariance and change of curvature up to 1/3, eigen-entropy up to
-    ln 3; heights within a block of three voxels of ``2 s / 3`` lie within two scales; the
-    spread of a block is at most its width, and at least the floor of its eigenvalues
-    (1e-12 m^2 each). Column heights, in metres, are bounded by nothing but the cloud. A
-    feature row outside them was not computed by this code: the learners refuse it.
-
-    Examples
-    --------
-    >>> lo, hi = feature_bounds(FeatureConfig.compact())
-    >>> len(lo) == len(feature_names(FeatureConfig.compact())), float(hi[0])
-    (True, 1.001)
-    """
-    low, high = [], []
-    for s in config.spins:
-        low += [0.0] * s.bins**2
-        high += [1.0] * s.bins**2
-    for scale in config.eigen_scales:
-        spread_floor = 0.5 * np.log(3e-12) - np.log(scale)
-        low += [0, 0, 0, 0, 0, 0, 0, 0, -2, 0, 0, spread_floor]
-        high += [1, 1, 1, 1 / 3, np.log(3), 1 / 3, 1, 1, 2, 2, 2, 0.5 * np.log(3)]
-    for _ in config.column_cells:
-        low += [0.0, 0.0]
-        high += [np.inf, np.inf]
-    return np.asarray(low, np.float64) - BOUND_SLACK, np.asarray(high, np.float64) + BOUND_SLACK
 
 
 @dataclass(frozen=True)
@@ -438,9 +294,9 @@ def _run_spin_kernel(queries, source, config, images, scorer, scores=None, extra
     # offsets, squared distances and the neighbours' moments are exact). Voxels of half the
     # radius: the candidates of a query fill 2.5 radii a side (15.6 r^3, against 27 r^3 with
     # voxels of one radius) for the 4.2 r^3 of its ball
-    grid = grid_of_units(source, config.radius / _SPIN_CELLS_PER_RADIUS)
+    grid = grid_of_units(source, config.radius / SPIN_CELLS_PER_RADIUS)
     query_grid = grid if queries is source else grid_of_units(queries, grid.cell, base=grid.base)
-    runs = column_runs(query_grid.keys, grid.keys, grid.starts, _SPIN_CELLS_PER_RADIUS)
+    runs = column_runs(query_grid.keys, grid.keys, grid.starts, SPIN_CELLS_PER_RADIUS)
     return _spin_kernel(
         images, queries, query_grid.order, query_grid.starts, runs, np.ascontiguousarray(source[grid.order]),
         float(config.radius) * UNITS_PER_METRE, int(config.bins), int(config.max_neighbours), int(config.min_neighbours), bool(config.vertical_axis),
@@ -591,7 +447,7 @@ def _eigen_points(out, z, point_voxel, per_voxel, ref_z, zlo, zhi, inv_scale):
 
 
 def eigen_features(points: np.ndarray | None, scale, out: np.ndarray | None = None, grid=None, neighbours=None, *, units: np.ndarray | None = None) -> np.ndarray:
-    """The :data:`EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
+    """The :data:`~stacklsh.featureset.EIGEN_NAMES` features of every point, over a cube of half-width ``scale``.
 
     Every point of a voxel shares its 3 x 3 x 3 block, so the eigen decomposition runs once
     a voxel; only the point's own height is read per point. ``out``, float32 (n, 12) or a
@@ -662,10 +518,10 @@ def _column_points(out, z, point_voxel, zlo, zhi, per_metre):
 
 
 def column_features(points: np.ndarray | None, cell: float, grid=None, out: np.ndarray | None = None, *, units: np.ndarray | None = None) -> np.ndarray:
-    """The :data:`COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns around each point.
-    ``grid``, the cloud's column grid of edge ``cell``, saves building it; ``out``, float32
-    (n, 2) or a column slice of a wider array, receives them in place; ``units``, the cloud in
-    lattice quanta (the grid's own), stands for ``points``."""
+    """The :data:`~stacklsh.featureset.COLUMN_NAMES` features: z extent of the 3 x 3 x-y columns
+    around each point. ``grid``, the cloud's column grid of edge ``cell``, saves building it;
+    ``out``, float32 (n, 2) or a column slice of a wider array, receives them in place;
+    ``units``, the cloud in lattice quanta (the grid's own), stands for ``points``."""
     units = quantise(points) if units is None else np.ascontiguousarray(units, dtype=np.float64)
     if out is None:
         out = np.empty((len(units), len(COLUMN_NAMES)), dtype=np.float32)
@@ -682,12 +538,6 @@ def _column_tables(units, cell, grid=None):
     return grid.point_voxel, zlo, zhi
 
 
-def locality_cell(config: FeatureConfig) -> float | None:
-    """The voxel edge of :func:`locality_order` (m): the first spin image's grid; None
-    without a spin image."""
-    return config.spins[0].radius / _SPIN_CELLS_PER_RADIUS if config.spins else None
-
-
 def locality_order(points: np.ndarray | None, config: FeatureConfig, *, units: np.ndarray | None = None) -> np.ndarray:
     """An order of the points, voxel by voxel of the first spin image's grid (on the lattice:
     the same order whatever frame the cloud is given in), in which the feature kernels read
@@ -701,49 +551,9 @@ def locality_order(points: np.ndarray | None, config: FeatureConfig, *, units: n
     return grid_of_units(units, locality_cell(config)).order
 
 
-def feature_cells(config: FeatureConfig) -> list[float]:
-    """Every voxel edge (m) the features of ``config`` use: each spin image's neighbour grid
-    (radius / 2) and downsampling, the eigen scales' grids (2 s / 3), the columns."""
-    cells = []
-    for s in config.spins:
-        cells.append(s.radius / _SPIN_CELLS_PER_RADIUS)
-        if s.source_cell > 0:
-            cells.append(s.source_cell)
-    return cells + [2.0 * s / 3.0 for s in config.eigen_scales] + list(config.column_cells)
-
-
 def features_lattice_unit(config: FeatureConfig) -> float:
     """The lattice unit (m) of ``config``'s grids (:func:`~stacklsh.grid.lattice_unit`)."""
     return lattice_unit(feature_cells(config))
-
-
-_ROOT2 = float(np.sqrt(2.0))
-
-
-def feature_reach(config: FeatureConfig) -> float:
-    """The largest x-y distance (m) from a point to any point whose coordinates can change its
-    features under ``config``.
-
-    - a spin image of the cloud itself: its support radius r (neighbours within r; their
-      count sets the thinning, which keeps neighbours within r only);
-    - a spin image of a cloud downsampled to voxels of edge c: r from the query (a point, or
-      the centroid of its own voxel, which lies within the voxel's x-y diagonal c sqrt 2 of
-      it) to the centroids it reads, each a voxel's whose points lie within c sqrt 2 of it
-      (a voxel cut short would move its centroid): r + 2 c sqrt 2 per voxel, r + c sqrt 2
-      from a point;
-    - a 3 x 3 x 3 block of voxels of edge c (eigen scales, c = 2 s / 3) or of x-y columns
-      (column cells): the block ends within 2 c of the point along x and along y, so within
-      2 c sqrt 2.
-    """
-    reach = 0.0
-    for s in config.spins:
-        if s.source_cell <= 0:
-            reach = max(reach, s.radius)
-        else:
-            reach = max(reach, s.radius + (2.0 if s.per_voxel else 1.0) * _ROOT2 * s.source_cell)
-    for cell in [2.0 * s / 3.0 for s in config.eigen_scales] + list(config.column_cells):
-        reach = max(reach, 2.0 * _ROOT2 * cell)
-    return reach
 
 
 def _centred_cloud(points, grids, config):

@@ -35,6 +35,7 @@ import numpy as np
 from stacklsh.jit import get_num_threads, njit, prange
 
 from stacklsh.arrays import gather_rows
+from stacklsh.featureset import LATTICE_UNIT
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 
@@ -47,10 +48,6 @@ UNITS_PER_METRE = 3000
 
 #: Voxel edges of this size or more (m) are x-y columns: every z in one voxel.
 FLAT_EDGE = 1e6
-
-#: The lattice unit of the named feature sets with the default context radii (m).
-LATTICE_UNIT = 8.0
-
 
 def cell_units(cell: float) -> int | None:
     """The voxel edge ``cell`` (m) in lattice quanta, or None when it is not a whole number of

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stacklsh.arrays import all_finite, rows_outside
-from stacklsh.features import BOUND_SLACK, FeatureConfig, feature_bounds
+from stacklsh.featureset import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import LinearTable
 from stacklsh.sgd import fold_moments, single_learner_pass
 
@@ -55,7 +55,7 @@ class RowsRefused(ValueError):
 
 def row_bounds(encoding: dict) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of a training row of ``encoding`` (float32, one per feature): the bounds
-    every feature of its set has by construction (:func:`~stacklsh.features.feature_bounds`),
+    every feature of its set has by construction (:func:`~stacklsh.featureset.feature_bounds`),
     standardised by its scaling."""
     lo, hi = feature_bounds(FeatureConfig.named(encoding["params"]["features"]))
     mean, scale = np.asarray(encoding["feature_mean"], np.float64), np.asarray(encoding["feature_scale"], np.float64)

@@ -21,7 +21,7 @@ import numpy as np
 
 from stacklsh.arrays import all_finite
 from stacklsh.codec import pack, unpack
-from stacklsh.features import check_revision
+from stacklsh.featureset import check_revision
 from stacklsh.online import CodeLearners, ContextLearner, encoding_id
 from stacklsh.snapshot import SnapshotError
 from stacklsh.stacked import StackedLSH

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from stacklsh.codec import ALLOWED_DTYPES, MAX_ARRAY_BYTES, decode_array, encode_array, pack, unpack
 from stacklsh.codec import CodecError as SnapshotError  # a snapshot's faults are the codec's
-from stacklsh.features import FEATURE_REVISIONS, check_revision
+from stacklsh.featureset import FEATURE_REVISIONS, check_revision
 from stacklsh.io import read_file, write_atomic
 
 __all__ = [

@@ -22,18 +22,14 @@ from stacklsh.arrays import argmax_rows, scatter_rows
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.features import (
-    FEATURE_REVISIONS,
-    FEATURE_SETS,
-    FeatureConfig,
     block_scores,
     compute_features,
-    feature_cells,
-    feature_reach,
     locality_order,
     scores_from_blocks,
     spin_scores,
     trailing_features,
 )
+from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, FeatureConfig, feature_cells, feature_reach
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
@@ -553,7 +549,7 @@ class StackedLSH:
     @property
     def reach(self) -> float:
         """The largest x-y distance (m) from a point to any point whose coordinates can change
-        its label: the feature reach (:func:`~stacklsh.features.feature_reach`: the support
+        its label: the feature reach (:func:`~stacklsh.featureset.feature_reach`: the support
         of its spin images, the 3 x 3 x 3 blocks of its eigen and column grids), plus, when
         stacked, the context's (:func:`~stacklsh.context.context_reach`: the context reads
         the local labels of the points of its blocks, each of them the label of that point's

@@ -39,12 +39,11 @@ import numba
 import numpy as np
 
 from stacklsh.features import (
-    FEATURE_SETS,
-    FeatureConfig,
     column_features,
     eigen_features,
     spin_images,
 )
+from stacklsh.featureset import FEATURE_SETS, FeatureConfig
 from trainer.against import ROOT, PredictWorker, paired_rounds, revision_tree
 
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.configs import FLEET, model_for
-from stacklsh.features import FEATURE_SETS
+from stacklsh.featureset import FEATURE_SETS
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from trainer.against import ROOT, in_turns, paired_figures, revision_tree

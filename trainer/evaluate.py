@@ -18,7 +18,8 @@ from tqdm import tqdm
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.configs import BEST, Config, model_for
 from stacklsh.display import UNLABELLED_COLOUR, class_colours, rgb_bytes, thinned
-from stacklsh.features import FeatureConfig, compute_features
+from stacklsh.features import compute_features
+from stacklsh.featureset import FeatureConfig
 from trainer import oakland
 from trainer.files import LabelledFiles, check_read, expand_inputs, label_codes, note, unread_note
 from trainer.metrics import scores

@@ -24,7 +24,7 @@ import numpy as np
 
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.configs import FLEET, model_for
-from stacklsh.features import FEATURE_SETS
+from stacklsh.featureset import FEATURE_SETS
 from trainer import oakland
 from trainer.client import tiles
 from trainer.localfleet import running_fleet

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.grid import LATTICE_UNIT
+from stacklsh.featureset import LATTICE_UNIT
 
 
 class CloudFormatError(ValueError):

@@ -206,7 +206,7 @@ def test_every_command_and_flag_has_help():
 def test_the_parser_offers_every_named_feature_set():
     # the parser names the sets itself (no numba at parse time): they must be the core's
     from cli.main import FEATURE_SETS
-    from stacklsh.features import FEATURE_SETS as CORE_SETS
+    from stacklsh.featureset import FEATURE_SETS as CORE_SETS
 
     assert FEATURE_SETS == CORE_SETS
     assert build_parser().parse_args(["up", "--features", "compact"]).features == "compact"

@@ -7,7 +7,8 @@ import pytest
 import stacklsh.stacked as model_module
 from stacklsh import StackedLSHClassifier
 from stacklsh.classes import UNLABELLED
-from stacklsh.features import FeatureConfig, compute_features
+from stacklsh.features import compute_features
+from stacklsh.featureset import FeatureConfig
 from stacklsh.synthetic import street_scene
 
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from stacklsh.configs import BEST, FLEET, PAPER
-from stacklsh.features import FeatureConfig, compute_features, feature_reach
+from stacklsh.features import compute_features
+from stacklsh.featureset import FeatureConfig, feature_reach
 from stacklsh.grid import build_grid, cell_units, grid_ladder, lattice_unit, quantise
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import load_model, save_model

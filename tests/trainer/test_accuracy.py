@@ -5,7 +5,8 @@ import pytest
 
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.configs import model_for
-from stacklsh.features import FeatureConfig, compute_features
+from stacklsh.features import compute_features
+from stacklsh.featureset import FeatureConfig
 from trainer import oakland
 from trainer.metrics import scores
 
