@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-#: stacklsh.features.FEATURE_SETS, named here so that building the parser does not import
-#: numba (a test keeps the two equal)
-FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
-#: trainer.train.DEFAULT_MAX_POINTS, named here for the same reason (a test keeps them equal)
+from stacklsh.featureset import FEATURE_SETS
+
+#: trainer.train.DEFAULT_MAX_POINTS, named here so that building the parser does not import
+#: numba (a test keeps them equal)
 DEFAULT_MAX_POINTS = 2_000_000
 #: trainer.evaluate.DEFAULT_LOCO_MAX_POINTS, likewise
 DEFAULT_LOCO_MAX_POINTS = 100_000

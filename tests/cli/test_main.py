@@ -203,13 +203,15 @@ def test_every_command_and_flag_has_help():
         assert command.format_help()  # formats without error (%% escapes, defaults)
 
 
-def test_the_parser_offers_every_named_feature_set():
-    # the parser names the sets itself (no numba at parse time): they must be the core's
-    from cli.main import FEATURE_SETS
-    from stacklsh.featureset import FEATURE_SETS as CORE_SETS
+def test_the_parser_offers_every_named_feature_set_and_imports_no_numba():
+    import subprocess
+    import sys
 
-    assert FEATURE_SETS == CORE_SETS
     assert build_parser().parse_args(["up", "--features", "compact"]).features == "compact"
+    # the sets come from their numba-free configuration: building the parser loads no JIT (a fresh process)
+    script = "import sys; from cli.main import build_parser; build_parser(); print('numba' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=True)
+    assert done.stdout.strip() == "False", "building the parser imported numba"
 
 
 def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
