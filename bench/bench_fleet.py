@@ -42,7 +42,7 @@ from bench.against import ROOT, in_turns, paired_figures, revision_tree
 from bench.bench_inference import core_scaling
 from bench.rigs import cpu_seconds_by_role
 from stacklsh.configs import FLEET, model_for
-from stacklsh.features import FEATURE_SETS
+from stacklsh.featureset import FEATURE_SETS
 from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from worker.localfleet import running_fleet

@@ -40,12 +40,11 @@ import numpy as np
 
 from bench.against import ROOT, PredictWorker, paired_rounds, revision_tree
 from stacklsh.features import (
-    FEATURE_SETS,
-    FeatureConfig,
     column_features,
     eigen_features,
     spin_images,
 )
+from stacklsh.featureset import FEATURE_SETS, FeatureConfig
 
 
 def _best(fn, repeat):

@@ -24,7 +24,7 @@ import numpy as np
 
 from stacklsh.classes import OAKLAND_CLASSES
 from stacklsh.configs import FLEET, model_for
-from stacklsh.features import FEATURE_SETS
+from stacklsh.featureset import FEATURE_SETS
 from trainer import oakland
 from trainer.metrics import scores
 from worker.localfleet import running_fleet

@@ -11,11 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+from stacklsh.featureset import FEATURE_SETS
 from trainer.defaults import DEFAULT_LOCO_MAX_POINTS, DEFAULT_MAX_POINTS
-
-#: stacklsh.features.FEATURE_SETS, named here so that building the parser does not import
-#: numba (a test keeps the two equal)
-FEATURE_SETS = ("paper", "paper-z", "compact", "extended")
 
 
 def _data_dir(value: str | None) -> Path:

@@ -40,13 +40,15 @@ def test_eval_report_has_the_promised_shape(oakland_dir, tmp_path):
 def test_every_command_and_flag_has_help():
     import argparse
 
-    from cli.main import build_parser
+    from cli.main import benchmark_parser, build_parser
 
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     helps = {c.dest: c.help for c in sub._choices_actions}
     assert set(helps) == set(sub.choices), "a subcommand without a help line"
-    for name, command in sub.choices.items():
+    commands = {**sub.choices, "train oakland": benchmark_parser("train"), "eval oakland": benchmark_parser("eval")}
+    helps.update({name: commands[name].description for name in ("train oakland", "eval oakland")})
+    for name, command in commands.items():
         assert helps[name] and command.description, f"stacklsh {name} lacks a help line or a description"
         for action in command._actions:
             if not isinstance(action, argparse._HelpAction):
@@ -55,12 +57,10 @@ def test_every_command_and_flag_has_help():
 
 
 def test_the_parser_offers_every_named_feature_set():
-    # the parser names the sets itself (no numba at parse time): they must be the core's
-    from cli.main import FEATURE_SETS
-    from stacklsh.features import FEATURE_SETS as CORE_SETS
+    from stacklsh.featureset import FEATURE_SETS
 
-    assert FEATURE_SETS == CORE_SETS
-    assert build_parser().parse_args(["up", "--features", "compact"]).features == "compact"
+    for name in FEATURE_SETS:  # the sets come from their numba-free configuration (test_train_eval_files: no JIT is loaded)
+        assert build_parser().parse_args(["up", "--features", name]).features == name
 
 
 def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
