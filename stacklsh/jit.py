@@ -24,7 +24,9 @@ runtime its code calls, and the symbols its code links against. The refresh was 
 of the 0.86 s a fresh ``stacklsh classify`` of am took here (docs/BENCHMARKS.md). So once
 this module is imported, every cache load of the process (this package's kernels or any
 other's) starts numba's runtime alone (:func:`_load_overload_without_registries`); a compile
-refreshes the context itself, as numba always does.
+refreshes the context itself, as numba always does. That load stands on numba's private
+internals, so it is made only on the numba versions it is tested on (:data:`TESTED_NUMBA`,
+which ``pyproject.toml`` pins); any other numba keeps its own load, with a warning.
 """
 
 from __future__ import annotations
@@ -33,8 +35,11 @@ import functools
 import hashlib
 import importlib.util
 import os
+import re
 import sys
+import warnings
 
+import numba
 import numba.cpython.hashing  # noqa: F401 - registers the symbols a cached kernel that hashes links against
 from llvmlite import ir
 from numba import get_num_threads, njit, prange, types
@@ -42,7 +47,11 @@ from numba.core import caching, cgutils, config
 from numba.core.runtime import rtsys
 from numba.extending import intrinsic
 
-__all__ = ["get_num_threads", "njit", "prange", "prefetch"]
+__all__ = ["TESTED_NUMBA", "get_num_threads", "njit", "prange", "prefetch"]
+
+#: The numba versions, ``(first, past)`` as (major, minor), that the cache load of this module
+#: is tested on: ``first`` included, ``past`` not (``pyproject.toml`` pins ``numba>=0.67,<0.69``).
+TESTED_NUMBA = ((0, 67), (0, 69))
 
 
 def _scipy_installed() -> None:
@@ -77,9 +86,33 @@ def _load_overload_without_registries(self, sig, target_context):
         return self._load_overload(sig, target_context)
 
 
-# a numba whose cache has other internals keeps its own load
-if all(hasattr(caching.Cache, name) for name in ("load_overload", "_load_overload", "_guard_against_spurious_io_errors")):
-    caching.Cache.load_overload = _load_overload_without_registries
+def numba_is_tested(version: str) -> bool:
+    """Whether numba ``version`` (``"0.68.1"``, ``"0.69.0rc1"``) is one of :data:`TESTED_NUMBA`.
+
+    Examples
+    --------
+    >>> numba_is_tested("0.68.1"), numba_is_tested("0.69.0rc1"), numba_is_tested("0.66.0")
+    (True, False, False)
+    """
+    found = re.match(r"(\d+)\.(\d+)", version)
+    first, past = TESTED_NUMBA
+    return found is not None and first <= (int(found[1]), int(found[2])) < past
+
+
+def _load_without_registries_where_tested() -> None:
+    if numba_is_tested(numba.__version__):
+        caching.Cache.load_overload = _load_overload_without_registries
+        return
+    # another numba may have other internals: it keeps its own load
+    first, past = (".".join(map(str, v)) for v in TESTED_NUMBA)
+    warnings.warn(
+        f"numba {numba.__version__} is not one of the versions stacklsh's cache load is tested on "
+        f"(>={first},<{past}): numba's own cache load is used (a process loads its kernels about 0.1 s slower)",
+        RuntimeWarning,
+    )
+
+
+_load_without_registries_where_tested()
 
 
 @functools.cache

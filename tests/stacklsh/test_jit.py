@@ -2,7 +2,10 @@
 
 import subprocess
 import sys
+import tomllib
+from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 from numba import njit
@@ -129,3 +132,53 @@ def test_a_kernel_loads_from_the_cache_without_numbas_registries_and_compiles_af
     assert _printed_in_a_fresh_process(LOAD, tmp_path)[:4] == ["20", "14.0", "3", "0"]  # compiled, and saved
     # all three from the cache, no registries until the compile
     assert _printed_in_a_fresh_process(LOAD, tmp_path) == ["20", "14.0", "3", "3", "False", "6.0"]
+
+
+def test_the_installed_numba_is_one_the_cache_load_is_tested_on_and_the_one_pyproject_pins():
+    """The cache load stands on numba's private internals: a numba it was not tested on fails
+    here (test the load on it, then move :data:`TESTED_NUMBA` and the pin together)."""
+    from numba.core import caching
+    from packaging.requirements import Requirement
+    from packaging.specifiers import SpecifierSet
+
+    from stacklsh import jit
+
+    with open(Path(jit.__file__).parents[1] / "pyproject.toml", "rb") as f:
+        pins = [Requirement(d) for d in tomllib.load(f)["project"]["dependencies"]]
+    first, past = (".".join(map(str, v)) for v in jit.TESTED_NUMBA)
+    assert next(p.specifier for p in pins if p.name == "numba") == SpecifierSet(f">={first},<{past}")
+    assert jit.numba_is_tested(numba.__version__), f"numba {numba.__version__} is outside >={first},<{past}"
+    assert caching.Cache.load_overload is jit._load_overload_without_registries
+
+
+def _pretending_numba(version: str, script: str) -> str:
+    """``script`` in a process whose numba says it is ``version`` (read as stacklsh.jit is imported)."""
+    return f"import numba; numba.__version__ = {version!r}\n{script}"
+
+
+IMPORT = """import warnings
+from numba.core import caching
+numbas = caching.Cache.load_overload
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    import stacklsh.jit
+said = [str(w.message) for w in caught if w.category is RuntimeWarning]
+print(caching.Cache.load_overload is numbas, len(said), *(m.startswith(f"numba {numba.__version__} is not one") for m in said))
+"""
+
+
+@pytest.mark.parametrize(
+    ("version", "printed"),
+    [("0.68.1", ["False", "0"]), ("0.69.0rc1", ["True", "1", "True"]), ("0.66.0", ["True", "1", "True"]), ("1.0", ["True", "1", "True"])],
+)
+def test_a_numba_outside_the_tested_versions_keeps_its_own_cache_load_with_a_warning(version, printed, tmp_path):
+    assert _printed_in_a_fresh_process(_pretending_numba(version, IMPORT), tmp_path) == printed
+
+
+def test_kernels_load_from_the_cache_with_numbas_own_load_on_an_untested_numba(tmp_path):
+    """The fallback breaks nothing: the kernels compile, then load from the cache with numba's
+    own load (which installs numba's registries, as numba always does)."""
+    (tmp_path / "kernels.py").write_text(KERNELS)
+    load = _pretending_numba("0.99.0", "import warnings; warnings.simplefilter('ignore'); " + LOAD)
+    assert _printed_in_a_fresh_process(load, tmp_path)[:4] == ["20", "14.0", "3", "0"]
+    assert _printed_in_a_fresh_process(load, tmp_path) == ["20", "14.0", "3", "3", "True", "6.0"]
