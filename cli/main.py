@@ -454,8 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "classify", help="label every point of a file, of any size",
         description="Label every point of a cloud file: .las/.laz (LAS 1.0-1.4, LAZ via lazrs), .ply (ascii or "
-        "binary), .pcd (ascii or binary), .xyz_label_conf, .node_features or .npy. The cloud is labelled in x-y "
-        "tiles of at most --tile-points points, each with a halo as wide as the model's reach, so every point gets "
+        "binary), .pcd (ascii, binary or binary_compressed), .xyz_label_conf, .node_features or .npy. The cloud is "
+        "labelled in x-y tiles of at most --tile-points points, each with a halo as wide as the model's reach, so every point gets "
         "the label of the whole cloud; a LAS/LAZ input is read in chunks and its output written as it goes, in "
         "bounded memory whatever its size. The output follows the suffix of --out: .npy, one uint8 class index per "
         "input point in input order; .ply, binary PLY of double x y z and uchar label; .las/.laz (LAS/LAZ input "

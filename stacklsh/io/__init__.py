@@ -9,7 +9,8 @@ what was wrong, so that a user can fix the file without a debugger.
 
 Supported inputs (by suffix, see :func:`read_cloud`), one module each:
 
-- ``.pcd`` (:mod:`~stacklsh.io.pcd`): PCD v0.7, ``DATA ascii`` or ``DATA binary``.
+- ``.pcd`` (:mod:`~stacklsh.io.pcd`): PCD v0.7, ``DATA ascii``, ``binary`` or
+  ``binary_compressed`` (LZF, what PCL saves by default).
 - ``.ply`` (:mod:`~stacklsh.io.ply`): PLY ``ascii``, ``binary_little_endian`` or
   ``binary_big_endian``; the ``vertex`` element's x, y, z and an optional integer
   ``label`` / ``classification`` / ``class`` property.

@@ -1,9 +1,11 @@
-"""PCD v0.7 files, ``DATA ascii`` or ``DATA binary``."""
+"""PCD v0.7 files, ``DATA ascii``, ``DATA binary`` or ``DATA binary_compressed``."""
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
+import lzf
 import numpy as np
 
 from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points
@@ -12,6 +14,9 @@ from stacklsh.io.text import load_table, text_line_mapper
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 _PCD_TYPES = {("F", 4), ("F", 8)} | {(k, s) for k in "IU" for s in (1, 2, 4, 8)}
 _PCD_KIND = {"F": "f", "I": "i", "U": "u"}
+#: The most bytes LZF gives back for each compressed byte: a back-reference of 3 bytes copies
+#: at most 264 (liblzf's longest match), so a header that needs more from a body lies.
+_LZF_MAX_EXPANSION = 88
 
 
 def _parse_pcd_header(path: Path, data: bytes) -> tuple[dict, int, int]:
@@ -114,13 +119,78 @@ def _decode_ascii_rgb(values: np.ndarray) -> np.ndarray:
     return np.where(as_int, np.where(as_int, values, 0).astype(np.uint32), bits)
 
 
+def _binary_columns(path: Path, body: memoryview, dtype: np.dtype, n_points: int) -> dict:
+    """The fields of a ``DATA binary`` body (one packed record a point), by name."""
+    need = n_points * dtype.itemsize
+    if len(body) < need:
+        raise CloudFormatError(
+            path,
+            f"binary data truncated: POINTS {n_points} x {dtype.itemsize} bytes = {need} bytes "
+            f"expected after the DATA line, found {len(body)}",
+        )
+    records = np.frombuffer(body, dtype=dtype, count=n_points)
+    return {nm: records[nm] for nm in dtype.names}
+
+
+def _compressed_columns(path: Path, body: memoryview, names: list[str], dtype: np.dtype, n_points: int) -> dict:
+    """The fields of a ``DATA binary_compressed`` body, by name, as arrays of N rows.
+
+    The body is two little-endian uint32 (the compressed and the uncompressed size), then
+    that many LZF-compressed bytes: each field's values of every point in turn, in FIELDS
+    order; padding fields (``_``) are not stored, as PCL writes and reads them. Every size
+    is checked against the header before anything is decompressed, so a lying header
+    costs no more memory than the body could hold.
+    """
+    stored = [(nm, dtype[i]) for i, nm in enumerate(names) if nm != "_"]
+    need = n_points * sum(field.itemsize for _nm, field in stored)
+    if len(body) < 8:
+        raise CloudFormatError(
+            path, f"binary_compressed data truncated: 8 bytes of sizes expected after the DATA line, found {len(body)}"
+        )
+    compressed_size, uncompressed_size = struct.unpack_from("<II", body)
+    if uncompressed_size != need:
+        raise CloudFormatError(
+            path,
+            f"binary_compressed data says it holds {uncompressed_size} bytes, but POINTS {n_points} x "
+            f"{need // n_points} bytes (the fields other than _) = {need}",
+        )
+    if compressed_size > len(body) - 8:
+        raise CloudFormatError(
+            path,
+            f"binary_compressed data truncated: {compressed_size} compressed bytes expected after the sizes, "
+            f"found {len(body) - 8}",
+        )
+    if need > compressed_size * _LZF_MAX_EXPANSION:
+        raise CloudFormatError(
+            path, f"binary_compressed data: {compressed_size} compressed bytes cannot hold {need} (LZF gives back "
+            f"at most {_LZF_MAX_EXPANSION} bytes a byte)",
+        )
+    try:
+        raw = lzf.decompress(bytes(body[8 : 8 + compressed_size]), need)  # None where it would give back more
+    except ValueError:  # liblzf's "error in compressed data"
+        raw = None
+    if raw is None or len(raw) != need:
+        raise CloudFormatError(
+            path, f"binary_compressed data is corrupt: its {compressed_size} compressed bytes do not decompress "
+            f"to the {need} bytes the header needs",
+        )
+    columns, at = {}, 0
+    for nm, field in stored:
+        # a field of COUNT c comes as (N, c); copied, so writable as the binary fields are
+        columns[nm] = np.frombuffer(raw, dtype=field, count=n_points, offset=at).copy()
+        at += n_points * field.itemsize
+    return columns
+
+
 def read_pcd(path) -> PointCloud:
-    """Read a PCD v0.7 file with ``DATA ascii`` or ``DATA binary``.
+    """Read a PCD v0.7 file with ``DATA ascii``, ``DATA binary`` or ``DATA binary_compressed``.
 
     Binary data is little-endian, one packed record per point laid out as
-    FIELDS/SIZE/TYPE/COUNT say. A field named ``rgb`` holds a packed colour and is
-    decoded to uint32 in ``fields["rgb"]``: in binary files the float32 bits are
-    the colour; in ascii files an integral value below 2**24 (e.g. ``65280``) is
+    FIELDS/SIZE/TYPE/COUNT say; compressed data (what PCL saves by default) is the
+    same values LZF-compressed, field by field (each field's values of every point
+    in turn, padding fields not stored). A field named ``rgb`` holds a packed colour
+    and is decoded to uint32 in ``fields["rgb"]``: in binary files the float32 bits
+    are the colour; in ascii files an integral value below 2**24 (e.g. ``65280``) is
     the colour itself, anything else is a float whose bits are the colour. Fields
     named ``_`` (padding) are dropped; all other fields go to ``fields`` by name,
     with their declared dtype, shape (N,) or (N, COUNT).
@@ -139,8 +209,9 @@ def read_pcd(path) -> PointCloud:
     ------
     CloudFormatError
         Malformed header, wrong column count or non-numeric token (ascii),
-        truncated data (binary), ``DATA binary_compressed``, non-finite
-        coordinates, or no points.
+        truncated data (binary), truncated or corrupt LZF data or sizes that do
+        not match the header (binary_compressed), non-finite coordinates, or no
+        points.
     """
     path = as_path(path)
     try:
@@ -154,12 +225,17 @@ def read_pcd(path) -> PointCloud:
 
     # Padding fields may repeat the name "_"; give them unique names to build a dtype.
     col_names = [f"_pad{i}" if nm == "_" else nm for i, nm in enumerate(names)]
-    dtype = np.dtype(
-        [
-            (nm, f"<{_PCD_KIND[t]}{s}", (c,) if c > 1 else ())
-            for nm, t, s, c in zip(col_names, types, sizes, counts)
-        ]
-    )
+    try:
+        dtype = np.dtype(
+            [
+                (nm, f"<{_PCD_KIND[t]}{s}", (c,) if c > 1 else ())
+                for nm, t, s, c in zip(col_names, types, sizes, counts)
+            ]
+        )
+    except ValueError:  # numpy lays out records of under 2**31 bytes
+        raise CloudFormatError(
+            path, "SIZE x COUNT of the fields make a point of 2**31 bytes or more", line=header["_lines"].get("COUNT")
+        ) from None
 
     if kind == "ascii":
         text = data.decode("latin-1")
@@ -188,33 +264,27 @@ def read_pcd(path) -> PointCloud:
                     raise CloudFormatError(path, f"field {nm!r} is declared TYPE {t} but holds a non-integer",
                                            line=line_of_row(row))
                 record_cols[nm] = values.astype(dtype[nm].base)
-    elif kind == "binary":
+    elif kind in ("binary", "binary_compressed"):
         body = memoryview(data)[body_start:]
-        need = n_points * dtype.itemsize
-        if len(body) < need:
-            raise CloudFormatError(
-                path,
-                f"binary data truncated: POINTS {n_points} x {dtype.itemsize} bytes = {need} bytes "
-                f"expected after the DATA line, found {len(body)}",
-            )
-        records = np.frombuffer(body, dtype=dtype, count=n_points)
+        if kind == "binary":
+            columns = _binary_columns(path, body, dtype, n_points)
+        else:
+            columns = _compressed_columns(path, body, names, dtype, n_points)
         line_of_row = lambda row: None  # noqa: E731 - binary data has no lines
         rgb = None
-        if "rgb" in col_names and counts[col_names.index("rgb")] == 1:
-            raw = records["rgb"]
+        if "rgb" in columns and columns["rgb"].ndim == 1:
+            raw = columns["rgb"]
             # A float rgb stores the colour in its bit pattern; an integer one is the colour.
             rgb = raw.astype("<f4").view(np.uint32) if raw.dtype.kind == "f" else raw.astype(np.uint32)
             rgb = np.ascontiguousarray(rgb)
-        record_cols = {
-            nm: np.ascontiguousarray(records[nm]) for nm in col_names if nm != "rgb" or rgb is None
-        }
-    elif kind == "binary_compressed":
-        raise CloudFormatError(path, "DATA binary_compressed is not supported (save as ascii or binary)",
-                               line=data_line)
+        record_cols = {nm: np.ascontiguousarray(v) for nm, v in columns.items() if nm != "rgb" or rgb is None}
     else:
-        raise CloudFormatError(path, f"unknown DATA kind {kind!r} (expected ascii or binary)", line=data_line)
+        raise CloudFormatError(
+            path, f"unknown DATA kind {kind!r} (expected ascii, binary or binary_compressed)", line=data_line
+        )
 
-    points = np.column_stack([record_cols[a].astype(np.float64) for a in "xyz"])
+    with np.errstate(invalid="ignore"):  # a signalling NaN warns as it is cast; check_points refuses it
+        points = np.column_stack([record_cols[a].astype(np.float64) for a in "xyz"])
     check_points(path, points, line_of_row)
     fields = {
         nm: arr for nm, arr in record_cols.items() if nm not in ("x", "y", "z") and not nm.startswith("_pad")

@@ -1,4 +1,4 @@
-"""Readers of stacklsh.io (PCD, npy, PLY, LAS/LAZ): good files round-trip, malformed files fail with clear messages."""
+"""Readers of stacklsh.io (npy, PLY, LAS/LAZ; PCD in test_pcd.py): good files round-trip, malformed files fail with clear messages."""
 
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from stacklsh.io import (
     read_las,
     read_las_bytes,
     read_npy,
-    read_pcd,
     read_ply,
     read_ply_bytes,
     write_las,
@@ -30,131 +29,6 @@ def write(tmp_path, name, text):
     path = tmp_path / name
     path.write_text(text)
     return path
-
-
-# --------------------------------------------------------------------------- PCD
-
-
-def pcd_header(fields, size, type_, count, n, data="ascii"):
-    return (
-        "# .PCD v0.7 - Point Cloud Data file format\n"
-        "VERSION .7\n"
-        f"FIELDS {' '.join(fields)}\nSIZE {' '.join(map(str, size))}\n"
-        f"TYPE {' '.join(type_)}\nCOUNT {' '.join(map(str, count))}\n"
-        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n"
-    )
-
-
-def float_bits(colour):
-    """The float32 whose bit pattern is the packed colour (what PCL writes)."""
-    return float(np.array([colour], dtype=np.uint32).view(np.float32)[0])
-
-
-def test_pcd_ascii_with_rgb(tmp_path):
-    # rgb as an integer (am.pcd style) and as a float whose bits are the colour (PCL style).
-    body = (
-        "221.12 257.69 8.31 65280\n"
-        f"220.95 257.2 7.67 {float_bits(16777215)!r}\n"
-        f"1 2 3 {float_bits(0xFF0000FF)!r}\n"
-        "4 5 6 205\n"
-    )
-    path = write(tmp_path, "j.pcd", pcd_header(["x", "y", "z", "rgb"], [4] * 4, "FFFF", [1] * 4, 4) + body)
-    cloud = read_pcd(path)
-    np.testing.assert_array_equal(cloud.points[0], [221.12, 257.69, 8.31])  # no float32 rounding
-    assert cloud.fields["rgb"].dtype == np.uint32
-    assert cloud.fields["rgb"].tolist() == [65280, 16777215, 0xFF0000FF, 205]
-    assert cloud.labels is None and set(cloud.fields) == {"rgb"}
-
-
-def test_pcd_ascii_other_fields(tmp_path):
-    header = pcd_header(["x", "y", "z", "intensity", "normal"], [4, 4, 4, 2, 4], "FFFUF", [1, 1, 1, 1, 3], 2)
-    body = "1 2 3 7 0 0 1\n4 5 6 9 1 0 0\n"
-    cloud = read_cloud(write(tmp_path, "k.pcd", header + body))
-    assert cloud.fields["intensity"].dtype == np.uint16 and cloud.fields["intensity"].tolist() == [7, 9]
-    assert cloud.fields["normal"].shape == (2, 3) and cloud.fields["normal"].dtype == np.float32
-
-
-def test_pcd_ascii_bad_line(tmp_path):
-    header = pcd_header(["x", "y", "z", "rgb"], [4] * 4, "FFFF", [1] * 4, 3)
-    path = write(tmp_path, "l.pcd", header + "1 2 3 205\n1 2 205\n1 2 3 205\n")
-    with pytest.raises(CloudFormatError, match=r"l\.pcd: line 13: expected 4 columns \(x y z rgb\), found 3"):
-        read_pcd(path)
-
-
-def test_pcd_points_mismatch(tmp_path):
-    header = pcd_header(["x", "y", "z"], [4] * 3, "FFF", [1] * 3, 3)
-    with pytest.raises(CloudFormatError, match="POINTS 3 but the file holds 2"):
-        read_pcd(write(tmp_path, "m.pcd", header + "1 2 3\n4 5 6\n"))
-
-
-def test_pcd_nan_point(tmp_path):
-    header = pcd_header(["x", "y", "z"], [4] * 3, "FFF", [1] * 3, 2)
-    with pytest.raises(CloudFormatError, match=r"line 13: coordinate is not finite"):
-        read_pcd(write(tmp_path, "n.pcd", header + "1 2 3\nnan nan nan\n"))
-
-
-@pytest.mark.parametrize(
-    ("header", "pattern"),
-    [
-        ("VERSION .7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "SIZE has 2 entries"),
-        ("VERSION .7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n", "no 'z' field"),
-        ("VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\n", "no DATA line"),
-        ("VERSION .7\nFIELDS x y z\nSIZE 4 4 3\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "unsupported TYPE F with SIZE 3"),
-        ("VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 0\nDATA ascii\n", "no points"),
-        ("VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 2\nPOINTS 1\nDATA ascii\n1 2 3\n", "does not match POINTS"),
-        ("VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA binary_compressed\n", "not supported"),
-        ("1 2 3\n", "unexpected PCD header line"),
-    ],
-)
-def test_pcd_bad_header(tmp_path, header, pattern):
-    with pytest.raises(CloudFormatError, match=pattern) as info:
-        read_pcd(write(tmp_path, "o.pcd", header))
-    assert str(info.value).startswith("o.pcd: ")
-
-
-def binary_records():
-    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<f4"), ("label", "<u2"), ("n", "<f8", (2,))])
-    rec = np.zeros(3, dtype=dtype)
-    rec["x"], rec["y"], rec["z"] = [1.5, -2.25, 300.0], [4.0, 5.0, 6.0], [0.0, 0.5, 1e-3]
-    rec["rgb"] = np.array([65280, 8421504, 0xFF0000FF], dtype=np.uint32).view(np.float32)
-    rec["label"] = [1, 2, 65535]
-    rec["n"] = [[0.5, 1.0], [2.0, 3.0], [-1.0, 1e10]]
-    header = pcd_header(["x", "y", "z", "rgb", "label", "n"], [4, 4, 4, 4, 2, 8], "FFFFUF", [1, 1, 1, 1, 1, 2], 3, "binary")
-    return rec, header.encode()
-
-
-def test_pcd_binary_round_trip(tmp_path):
-    rec, header = binary_records()
-    assert rec.dtype.itemsize == 34  # packed, no alignment padding
-    path = tmp_path / "p.pcd"
-    path.write_bytes(header + rec.tobytes())
-    cloud = read_cloud(path)
-    np.testing.assert_array_equal(cloud.points, np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(np.float64))
-    assert cloud.points.dtype == np.float64
-    assert cloud.fields["rgb"].dtype == np.uint32
-    assert cloud.fields["rgb"].tolist() == [65280, 8421504, 0xFF0000FF]
-    assert cloud.fields["label"].dtype == np.uint16 and cloud.fields["label"].tolist() == [1, 2, 65535]
-    np.testing.assert_array_equal(cloud.fields["n"], rec["n"])
-    assert cloud.labels is None
-
-
-def test_pcd_binary_padding_field_is_dropped(tmp_path):
-    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_", "u1", (4,))])
-    rec = np.zeros(2, dtype=dtype)
-    rec["x"] = [1, 2]
-    header = pcd_header(["x", "y", "z", "_"], [4, 4, 4, 1], "FFFU", [1, 1, 1, 4], 2, "binary").encode()
-    path = tmp_path / "q.pcd"
-    path.write_bytes(header + rec.tobytes())
-    cloud = read_pcd(path)
-    assert cloud.points[:, 0].tolist() == [1.0, 2.0] and cloud.fields == {}
-
-
-def test_pcd_binary_truncated(tmp_path):
-    rec, header = binary_records()
-    path = tmp_path / "r.pcd"
-    path.write_bytes(header + rec.tobytes()[:-5])
-    with pytest.raises(CloudFormatError, match=r"r\.pcd: binary data truncated: .* 102 bytes expected .* found 97"):
-        read_pcd(path)
 
 
 # --------------------------------------------------------------------------- npy
