@@ -333,7 +333,9 @@ def cmd_up(args) -> int:
 
 def cmd_bus_credentials(args) -> int:
     from worker.bus import DEFAULT_PREFIX
-    from worker.closedbus import ROLES, write_closed_bus, write_deploy_mesh
+    from worker.buspolicy import ROLES
+    from worker.closedbus import write_closed_bus
+    from worker.mesh import write_deploy_mesh
 
     prefix = args.prefix or DEFAULT_PREFIX
     if args.mesh:

@@ -37,7 +37,9 @@ from itertools import combinations
 from pathlib import Path
 
 from trainer.client import FleetClient
-from worker.closedbus import MESH_LEASE_S, ROLES, Mesh, MeshRouter, TLSFiles, write_mesh
+from worker.buspolicy import ROLES
+from worker.closedbus import TLSFiles
+from worker.mesh import MESH_LEASE_S, Mesh, MeshRouter, write_mesh
 from worker.tls import make_ca, make_certificate
 
 ROOT = "root"  # this process's own namespace, as a link's end
@@ -230,7 +232,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @dataclass
 class MeshFleet:
-    """A fleet on :class:`Hosts`: a router per host, meshed (worker.closedbus.write_mesh), and
+    """A fleet on :class:`Hosts`: a router per host, meshed (worker.mesh.write_mesh), and
     the workers of the placement, each a client of its host's router; ``client`` is connected
     from this namespace to the entry host's router and gateway."""
 

@@ -32,7 +32,8 @@ import zenoh
 
 from cli.main import build_parser, main
 from worker.bus import zenoh_config
-from worker.closedbus import CLIENT_CERTIFICATE, ROLES, DeployMesh, access_control, write_deploy_mesh
+from worker.buspolicy import ROLES, access_control
+from worker.mesh import CLIENT_CERTIFICATE, DeployMesh, write_deploy_mesh
 from worker.metrics import STAGES
 from worker.tls import openssl_missing
 
@@ -94,7 +95,7 @@ def parse(args: list[str], where: str):
 
 
 def bus_role(args) -> str:
-    """The closed bus's role of a stacklsh process (worker/closedbus.py)."""
+    """The closed bus's role of a stacklsh process (worker/buspolicy.py)."""
     if args.command == "learner":
         return "context" if args.role == "context" else "learner"
     return args.command
@@ -626,7 +627,7 @@ def test_the_deployed_mesh_is_closed_and_encrypted(tmp_path):
 
 
 def test_the_deployed_access_control_is_the_closed_bus_of_pcc(written_bus):
-    """Every router's rules are worker.closedbus's of the prefix pcc, which `stacklsh up --closed-bus` runs, and the other routers'."""
+    """Every router's rules are worker.buspolicy's of the prefix pcc, which `stacklsh up --closed-bus` runs, and the other routers'."""
     for name in ROUTERS:
         made = zenoh.Config()
         made.insert_json5("access_control", json.dumps(access_control("pcc", routers=[r for r in ROUTERS if r != name])))

@@ -1,10 +1,10 @@
-"""The closed bus (worker/closedbus.py) against a real Zenoh router on loopback.
+"""The closed bus (worker/closedbus.py, worker/buspolicy.py) against a real Zenoh router on loopback.
 
 A router with the generated config lets in only the users of its dictionary, and lets each
 role do only what it does: a client puts scans and training clouds and hears labels, and
 the router drops its learn rows, its model parts, its answers for model parts and its
 encoding proposals; every role still does its own work. Two routers meshed over mTLS
-(worker.closedbus.write_mesh) hold each role to the same across them, and would pass nothing
+(worker.mesh.write_mesh) hold each role to the same across them, and would pass nothing
 with a router policy by user name. Then a whole `stacklsh up --closed-bus` learns and labels
 end to end, and every socket it listens on is on loopback.
 """
@@ -26,10 +26,12 @@ from fleet_helpers import child_pids, free_port, free_port_range, role_of, runni
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config
 from stacklsh.synthetic import street_scene
-from worker.tls import make_ca, make_certificate, openssl_missing
 from worker.bus import Keys, Presence, Stats, fleet_status, open_session, undeclare, zenoh_config
-from worker.closedbus import GRANTS, ROLES, MeshRouter, TLSFiles, write_closed_bus, write_mesh
+from worker.buspolicy import GRANTS, ROLES
+from worker.closedbus import TLSFiles, write_closed_bus
+from worker.mesh import MeshRouter, write_mesh
 from worker.messages import encode_cloud
+from worker.tls import make_ca, make_certificate, openssl_missing
 
 PREFIX = "cb"
 KEYS = Keys(PREFIX)

@@ -1,8 +1,8 @@
 """The fleet across three hosts: network namespaces made here (trainer/netfleet.py), a router
 on each, meshed over TLS with user/password and the roles' access control on every router
-(worker/closedbus.py, "A mesh"); shard 0 of 2 and the context learner on host a, shard 1 on
-b, a hasher and the gateway on c. This process talks to c over a link of its own: HTTP to the
-gateway, and the bus as the client role.
+(worker/mesh.py; docs/SECURITY.md, "A mesh of routers"); shard 0 of 2 and the context learner
+on host a, shard 1 on b, a hasher and the gateway on c. This process talks to c over a link of
+its own: HTTP to the gateway, and the bus as the client role.
 
 The scenario runs once (the fixture): the fleet learns labelled clouds over HTTP and labels
 scans; the link between c and a is cut for 10 s while training clouds and scans keep coming,
@@ -26,10 +26,10 @@ import pytest
 import zenoh
 
 from stacklsh.synthetic import street_scene
-from worker.tls import make_ca, make_certificate, openssl_missing
 from trainer.netfleet import ROOT, mesh_fleet, unavailable
 from worker.bus import zenoh_config
 from worker.messages import encode_cloud
+from worker.tls import make_ca, make_certificate, openssl_missing
 
 REASON = unavailable(root_link=True) or openssl_missing()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
