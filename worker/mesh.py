@@ -98,7 +98,7 @@ class DeployMesh(Mesh):
     configs, and the TLS files ``ca.pem``, ``{name}.pem`` and ``{name}-key.pem`` for every
     router and for :data:`CLIENT_CERTIFICATE`; ``local/{role}.json5``, the same client configs
     with the files named where they are written, for clients on the machine that wrote them;
-    the CA's key and what made the certificates are under ``ca/``, which no process of the
+    the CA's key, and the certificates it signed, are under ``ca/``, which no process of the
     fleet needs."""
 
     def local(self, role: str) -> Path:

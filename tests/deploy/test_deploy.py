@@ -29,13 +29,14 @@ from pathlib import Path, PurePosixPath
 import pytest
 import yaml
 import zenoh
+from cryptography import x509
+from cryptography.x509.oid import NameOID
 
 from cli.main import build_parser, main
 from worker.bus import zenoh_config
 from worker.buspolicy import ROLES, access_control
 from worker.mesh import CLIENT_CERTIFICATE, DeployMesh, write_deploy_mesh
 from worker.metrics import STAGES
-from worker.tls import openssl_missing
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -109,8 +110,6 @@ def generated(path: Path) -> bool:
 @pytest.fixture(scope="module")
 def written_bus(tmp_path_factory) -> DeployMesh:
     """What `stacklsh bus-credentials deploy/bus --mesh ...` writes, as deploy/README.md runs it."""
-    if why := openssl_missing():
-        pytest.skip(why)
     out = tmp_path_factory.mktemp("deploy") / "bus"
     assert main(["bus-credentials", str(out), "--mesh", ",".join(ROUTERS), "--alias", "localhost"]) == 0
     return DeployMesh(out)
@@ -143,10 +142,10 @@ def test_the_routers_certificates_name_every_host_they_are_reached_by(written_bu
     """Each router's certificate names the router (its peers and compose's clients reach it so),
     `router` (Kubernetes's clients reach any router so) and localhost (the published port)."""
     for name in ROUTERS:
-        done = subprocess.run(["openssl", "x509", "-in", str(written_bus.certificate(name)), "-noout", "-subject", "-ext", "subjectAltName"],
-                              check=True, capture_output=True, text=True, timeout=60)
-        assert re.search(rf"CN\s*=\s*{name}\b", done.stdout), done.stdout
-        assert set(re.findall(r"DNS:([\w.-]+)", done.stdout)) == {name, "router", "localhost"}, done.stdout
+        certificate = x509.load_pem_x509_certificate(written_bus.certificate(name).read_bytes())
+        assert certificate.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert set(names.get_values_for_type(x509.DNSName)) == {name, "router", "localhost"}, names
 
 
 def compose_mounts(service: str) -> list[tuple[str, str, str]]:
@@ -584,7 +583,6 @@ def edited(config: Path, out: Path, edit) -> Path:
     return out
 
 
-@pytest.mark.skipif(openssl_missing() is not None, reason=str(openssl_missing()))
 def test_the_deployed_mesh_is_closed_and_encrypted(tmp_path):
     """The mesh `stacklsh bus-credentials --mesh` writes, on loopback (its routers at
     localhost:<port>): the roles' rows and parts cross it from router to router; a client's

@@ -31,7 +31,7 @@ from worker.buspolicy import GRANTS, ROLES
 from worker.closedbus import TLSFiles, write_closed_bus
 from worker.mesh import MeshRouter, write_mesh
 from worker.messages import encode_cloud
-from worker.tls import make_ca, make_certificate, openssl_missing
+from worker.tls import make_ca, make_certificate
 
 PREFIX = "cb"
 KEYS = Keys(PREFIX)
@@ -221,7 +221,6 @@ def two_router_mesh(folder: Path, policy_by: str = "cert_common_names"):
         yield tuple({role: stack.enter_context(open_session(None, str(mesh.client(role, name)))) for role in ROLES} for name in ("router-a", "router-b"))
 
 
-@pytest.mark.skipif(openssl_missing() is not None, reason=openssl_missing() or "")
 def test_across_a_mesh_each_role_puts_only_what_it_does(tmp_path):
     """Two routers meshed over mTLS: what each role puts on one is heard on the other exactly
     as on one router (each router holds its own clients to their roles, and the routers'
@@ -230,7 +229,6 @@ def test_across_a_mesh_each_role_puts_only_what_it_does(tmp_path):
         assert heard_of_puts(on_a, on_b) == {(role, key): hear for role, key, hear in PUTS}
 
 
-@pytest.mark.skipif(openssl_missing() is not None, reason=openssl_missing() or "")
 def test_a_mesh_whose_router_policy_names_users_passes_nothing(tmp_path):
     """Why the routers' policy names certificates: user/password names only the router that
     connects (b, to a), so on b the link to a has no user, and default deny drops all of it."""

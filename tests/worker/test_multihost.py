@@ -12,7 +12,7 @@ is learned too (the training log sends again what the learners on host a lack); 
 router refuses a client or a router without the right password or with a certificate of
 another CA.
 
-Skipped where namespaces cannot be made (not root, no iproute2) or openssl is missing.
+Skipped where namespaces cannot be made (not root, no iproute2).
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ from stacklsh.synthetic import street_scene
 from trainer.netfleet import ROOT, mesh_fleet, unavailable
 from worker.bus import zenoh_config
 from worker.messages import encode_cloud
-from worker.tls import make_ca, make_certificate, openssl_missing
+from worker.tls import make_ca, make_certificate
 
-REASON = unavailable(root_link=True) or openssl_missing()
+REASON = unavailable(root_link=True)
 pytestmark = pytest.mark.skipif(REASON is not None, reason=REASON or "")
 
 PREFIX = "mh"
