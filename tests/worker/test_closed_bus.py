@@ -1,10 +1,10 @@
-"""The closed bus (worker/closedbus.py) against a real Zenoh router on loopback.
+"""The closed bus (worker/closedbus.py, worker/buspolicy.py) against a real Zenoh router on loopback.
 
 A router with the generated config lets in only the users of its dictionary, and lets each
 role do only what it does: a client puts scans and training clouds and hears labels, and
 the router drops its learn rows, its model parts, its answers for model parts and its
 encoding proposals; every role still does its own work. Two routers meshed over mTLS
-(worker.closedbus.write_mesh) hold each role to the same across them, and would pass nothing
+(worker.mesh.write_mesh) hold each role to the same across them, and would pass nothing
 with a router policy by user name. Then a whole `stacklsh up --closed-bus` learns and labels
 end to end, and every socket it listens on is on loopback.
 """
@@ -27,10 +27,12 @@ from worker.localfleet import free_port, free_port_range, running_fleet
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config
 from stacklsh.synthetic import street_scene
-from worker.tls import make_ca, make_certificate, openssl_missing
 from worker.bus import Keys, Presence, Stats, fleet_status, open_session, undeclare, zenoh_config
-from worker.closedbus import GRANTS, ROLES, MeshRouter, TLSFiles, write_closed_bus, write_mesh
+from worker.buspolicy import GRANTS, ROLES
+from worker.closedbus import TLSFiles, write_closed_bus
+from worker.mesh import MeshRouter, write_mesh
 from worker.messages import encode_cloud
+from worker.tls import make_ca, make_certificate
 
 PREFIX = "cb"
 KEYS = Keys(PREFIX)
@@ -220,7 +222,6 @@ def two_router_mesh(folder: Path, policy_by: str = "cert_common_names"):
         yield tuple({role: stack.enter_context(open_session(None, str(mesh.client(role, name)))) for role in ROLES} for name in ("router-a", "router-b"))
 
 
-@pytest.mark.skipif(openssl_missing() is not None, reason=openssl_missing() or "")
 def test_across_a_mesh_each_role_puts_only_what_it_does(tmp_path):
     """Two routers meshed over mTLS: what each role puts on one is heard on the other exactly
     as on one router (each router holds its own clients to their roles, and the routers'
@@ -229,7 +230,6 @@ def test_across_a_mesh_each_role_puts_only_what_it_does(tmp_path):
         assert heard_of_puts(on_a, on_b) == {(role, key): hear for role, key, hear in PUTS}
 
 
-@pytest.mark.skipif(openssl_missing() is not None, reason=openssl_missing() or "")
 def test_a_mesh_whose_router_policy_names_users_passes_nothing(tmp_path):
     """Why the routers' policy names certificates: user/password names only the router that
     connects (b, to a), so on b the link to a has no user, and default deny drops all of it."""
