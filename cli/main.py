@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 
 from stacklsh.featureset import FEATURE_SETS
+from stacklsh.io.lastiles import TILE_POINTS
+from stacklsh.tiles import LABEL_TILE_POINTS
 from trainer.defaults import DEFAULT_LOCO_MAX_POINTS, DEFAULT_MAX_POINTS
 
 
@@ -75,8 +77,7 @@ def _train_options(args) -> dict:
 def cmd_train_files(args) -> int:
     from trainer.train import format_summary, train_files
 
-    tiles = {} if args.tile_points is None else {"tile_points": args.tile_points}
-    summary = train_files(_files(args.inputs), args.out, classes=args.classes, **tiles, **_train_options(args))
+    summary = train_files(_files(args.inputs), args.out, classes=args.classes, tile_points=args.tile_points, **_train_options(args))
     print(format_summary(summary))
     return 0
 
@@ -362,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders")
     p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored); default: the classes of the codes present")
-    p.add_argument("--tile-points", type=int, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: 400000)")
+    p.add_argument("--tile-points", type=int, default=TILE_POINTS, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: %(default)s)")
     _fit_args(p)
     p.set_defaults(func=cmd_train_files)
 
@@ -383,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
     p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
     p.add_argument("--tile-points", type=int, help="points a tile holds at most, before its halo: memory grows with it, about 1 KiB a point "
-                   "(default: 400000 for LAS/LAZ, read in chunks in bounded memory; 1000000 for the other formats, whose points are read whole anyway)")
+                   f"(default: {TILE_POINTS} for LAS/LAZ, read in chunks in bounded memory; {LABEL_TILE_POINTS} for the other formats, whose points are read whole anyway)")
     p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")
     p.add_argument("--work-dir", help="where a LAS/LAZ input's scratch files go, up to about 60 bytes a point (default: the system's temporary folder)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
