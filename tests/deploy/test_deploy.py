@@ -798,5 +798,6 @@ def test_the_dockerfile_builds_a_non_root_stacklsh_image():
     assert pyproject["project"]["scripts"]["stacklsh"] == "cli.main:command"
     ignored = {line.strip() for line in (REPO / ".dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")}
     assert {".venv", ".git", "state", "**/*.slh", "deploy"} <= ignored, "deploy/bus holds the passwords and keys: never in the image"
+    assert {"bench", "tests"} <= ignored, "the benchmarks and tests are not shipped"
     needed = {"pyproject.toml", "README.md", *pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
     assert not {n.rstrip("*") for n in needed} & ignored, "the image needs what .dockerignore leaves out"
