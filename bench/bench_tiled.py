@@ -97,7 +97,7 @@ def run_classify(model: Path, src: Path, out: Path, extra=()) -> dict:
 def main(argv=None) -> int:
     import laspy
 
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_tiled", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA)")
     parser.add_argument("--model", required=True, help="a snapshot from `stacklsh train oakland`")
     parser.add_argument("--points", type=int, default=20_000_000, help="points of the big file (default: %(default)s)")
