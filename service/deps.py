@@ -100,7 +100,7 @@ class Gateway:
     def classes(self) -> dict:
         """The class table labels index into (:func:`class_table` of the fleet's encoding)."""
         enc = self.assembler.encoding
-        info = {} if enc is None else {"n_classes": enc["n_classes"], "class_table": enc["params"].get("class_table")}
+        info = {} if enc is None else {"n_classes": enc.n_classes, "class_table": enc.params.get("class_table")}
         return class_table(info, self.class_table)
 
     def max_extent(self) -> float:
@@ -110,9 +110,9 @@ class Gateway:
         enc = self.assembler.encoding
         if enc is None:
             return _NARROWEST_EXTENT
-        if enc["id"] not in self._extents:
-            self._extents[enc["id"]] = estimator_for(enc["params"]).max_extent
-        return self._extents[enc["id"]]
+        if enc.id not in self._extents:
+            self._extents[enc.id] = estimator_for(enc.params).max_extent
+        return self._extents[enc.id]
 
 
 async def get_gateway(request: Request) -> Gateway:  # async: a sync dependency costs a thread pool hop a request

@@ -18,25 +18,22 @@ mask of the labelled points. Then:
   context rows of the same cloud (the estimator's ``context_rows``), standardised by running
   moments of every row it has seen.
 
-An *encoding* (a plain map, see :meth:`StackedLSHClassifier.encoding
+An *encoding* (:class:`~stacklsh.encoding.Encoding`, see :meth:`StackedLSHClassifier.encoding
 <stacklsh.model.StackedLSHClassifier.encoding>`) fixes how a cloud becomes codes; learners are
 built on one and tagged with its ``id``. Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from stacklsh.arrays import all_finite, rows_outside
+from stacklsh.encoding import Encoding
 from stacklsh.features import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import LinearTable
 from stacklsh.sgd import fold_moments, single_learner_pass
-
-#: the arrays of an encoding that its id digests, beside its parameters
-ENCODING_ARRAYS = ("feature_mean", "feature_scale", "hyperplanes", "masks")
 
 #: The greatest local score a context row may carry. A linear learner's score of features
 #: within their bounds stays in the tens (Oakland: below 40); rows past this were not made
@@ -53,21 +50,21 @@ class RowsRefused(ValueError):
         self.reason = reason
 
 
-def row_bounds(encoding: dict) -> tuple[np.ndarray, np.ndarray]:
+def row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of a training row of ``encoding`` (float32, one per feature): the bounds
     every feature of its set has by construction (:func:`~stacklsh.features.feature_bounds`),
     standardised by its scaling."""
-    lo, hi = feature_bounds(FeatureConfig.named(encoding["params"]["features"]))
-    mean, scale = np.asarray(encoding["feature_mean"], np.float64), np.asarray(encoding["feature_scale"], np.float64)
+    lo, hi = feature_bounds(FeatureConfig.named(encoding.params["features"]))
+    mean, scale = encoding.feature_mean, encoding.feature_scale.astype(np.float64)
     return ((lo - mean) / scale).astype(np.float32), ((hi - mean) / scale).astype(np.float32)
 
 
-def context_row_bounds(encoding: dict) -> tuple[np.ndarray, np.ndarray]:
+def context_row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of a context row of ``encoding``, in the order of the estimator's context
     rows: the point's local scores (within :data:`SCORE_BOUND`), the label shares of each
     cube and column (0..1), then, with ``context_with_features``, the point's row
     (:func:`row_bounds`)."""
-    params, c = encoding["params"], encoding["n_classes"]
+    params, c = encoding.params, encoding.n_classes
     blocks = len(params["context_radii"]) + len(params["context_columns"])
     lo = [np.full(c, -SCORE_BOUND), np.full(c * blocks, -BOUND_SLACK)]
     hi = [np.full(c, SCORE_BOUND), np.full(c * blocks, 1.0 + BOUND_SLACK)]
@@ -102,15 +99,6 @@ def check_within(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str) -> No
 def _code_per_row(codes, n: int) -> np.ndarray:
     """Codes given one per row, or one for all, as one int64 code per row of ``n``."""
     return np.broadcast_to(np.asarray(codes, np.int64), (n,))
-
-
-def encoding_id(doc: dict) -> int:
-    """The digest of an encoding's parameters and arrays: a non-negative int64."""
-    h = hashlib.blake2b(digest_size=8)
-    h.update(repr(sorted(doc["params"].items())).encode())
-    for k in ENCODING_ARRAYS:
-        h.update(np.ascontiguousarray(doc[k]).tobytes())
-    return int.from_bytes(h.digest(), "little") >> 1
 
 
 def point_folds(points: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
@@ -156,19 +144,19 @@ def _learners_per_code(params: dict) -> int:
 class CodeLearners:
     """The code learners of shard ``shard`` of ``shards`` (and the global one on shard 0)."""
 
-    def __init__(self, encoding: dict, shard: int = 0, shards: int = 1):
+    def __init__(self, encoding: Encoding, shard: int = 0, shards: int = 1):
         if not 0 <= shard < shards:
             raise ValueError(f"shard {shard} of {shards}")
-        params = encoding["params"]
+        params = encoding.params
         self.encoding, self.shard, self.shards = encoding, shard, shards
         self.per_code = _learners_per_code(params)
-        self.masks = np.asarray(encoding["masks"], np.int64)
+        self.masks = np.array(encoding.masks)  # writable, as the kernels are compiled for
         n_codes = 1 << params["bits"]
         self.codes = np.arange(shard, n_codes, shards, dtype=np.int64)
         self.slot_of_code = np.zeros(n_codes, np.int64)
         self.slot_of_code[self.codes] = np.arange(1, len(self.codes) + 1)
-        self.table = LinearTable(encoding["n_classes"], self.per_code - 1, alpha=params["online_alpha"])
-        self.table.allocate(len(self.codes) + 1, encoding["n_point_features"])
+        self.table = LinearTable(encoding.n_classes, self.per_code - 1, alpha=params["online_alpha"])
+        self.table.allocate(len(self.codes) + 1, encoding.n_point_features)
         self.points_learned = 0
         self.version = 0
         self.updates = 0
@@ -193,7 +181,7 @@ class CodeLearners:
         codes = _code_per_row(codes, len(y))
         if len(codes) and (codes.min() < 0 or codes.max() >= n_codes):
             raise RowsRefused("code", f"codes must lie in 0..{n_codes - 1}")
-        c, n_folds = self.encoding["n_classes"], self.encoding["params"]["folds"]
+        c, n_folds = self.encoding.n_classes, self.encoding.params["folds"]
         if len(y) != len(X) or len(folds) != len(X):
             raise RowsRefused("width", f"{len(X)} rows with {len(y)} labels and {len(folds)} folds")
         check_labels(y, c)
@@ -226,7 +214,7 @@ class CodeLearners:
         """The shard's part (served weights); ``with_sgd`` adds what learning goes on from."""
         t = self.table
         doc = {
-            "part": "shard", "encoding": self.encoding["id"], "shard": self.shard, "shards": self.shards,
+            "part": "shard", "encoding": self.encoding.id, "shard": self.shard, "shards": self.shards,
             "version": self.version, "points_learned": self.points_learned, "updates": self.updates,
             "coef": t.coef_, "intercept": t.intercept_, "n_seen": t.n_seen_,
         }
@@ -235,7 +223,7 @@ class CodeLearners:
         return doc
 
     @classmethod
-    def from_part(cls, encoding: dict, doc: dict) -> CodeLearners:
+    def from_part(cls, encoding: Encoding, doc: dict) -> CodeLearners:
         """Learners resumed from a part of this encoding (checked by the caller)."""
         self = cls(encoding, doc["shard"], doc["shards"])
         state = {"coef": doc["coef"], "intercept": doc["intercept"], "n_seen": doc["n_seen"]}
@@ -246,7 +234,7 @@ class CodeLearners:
         return self
 
     @classmethod
-    def from_table(cls, encoding: dict, table, slot_of_code: np.ndarray, points_learned: int, shard: int = 0, shards: int = 1) -> CodeLearners:
+    def from_table(cls, encoding: Encoding, table, slot_of_code: np.ndarray, points_learned: int, shard: int = 0, shards: int = 1) -> CodeLearners:
         """This shard's learners cut out of a fitted model's table (``slot_of_code``: its slot
         of every code, 0 for the global learner), to go on learning from a batch fit."""
         self = cls(encoding, shard, shards)
@@ -268,7 +256,7 @@ class CodeLearners:
         t.n_seen_[dst_start:dst_start + n] = src.n_seen_[src_start:src_start + n]
 
 
-def serving_table(encoding: dict, shards: dict):
+def serving_table(encoding: Encoding, shards: dict):
     """The table that labels clouds, from the parts ``{i: part}`` of the shards of one
     encoding (shard 0 among them): every code whose full learner has seen
     ``min_code_points`` rows gets a slot, in shard then code order; the others are served by
@@ -276,10 +264,10 @@ def serving_table(encoding: dict, shards: dict):
 
     Returns ``(table, slot_of_code, code_counts, points_learned)``.
     """
-    params = encoding["params"]
+    params = encoding.params
     n = shards[0]["shards"]
     per = _learners_per_code(params)
-    c, d = encoding["n_classes"], encoding["n_point_features"]
+    c, d = encoding.n_classes, encoding.n_point_features
     n_codes = 1 << params["bits"]
     slot_of_code = np.zeros(n_codes, np.int64)
     code_counts = np.zeros(n_codes, np.int64)
@@ -305,9 +293,9 @@ def serving_table(encoding: dict, shards: dict):
 class ContextLearner:
     """The final classifier of the stack, learning online from context rows."""
 
-    def __init__(self, encoding: dict):
+    def __init__(self, encoding: Encoding):
         self.encoding = encoding
-        self.alpha, self.seed = encoding["params"]["final_alpha"], encoding["params"]["random_state"]
+        self.alpha, self.seed = encoding.params["final_alpha"], encoding.params["random_state"]
         self.state: dict | None = None
         self.moments: np.ndarray | None = None
         self.rows_learned = 0
@@ -319,7 +307,7 @@ class ContextLearner:
         width, within :func:`context_row_bounds`) with ``y`` class indices below its count."""
         if len(y) != len(rows):
             raise RowsRefused("width", f"{len(rows)} context rows with {len(y)} labels")
-        check_labels(y, self.encoding["n_classes"])
+        check_labels(y, self.encoding.n_classes)
         if self._bounds is None:
             self._bounds = context_row_bounds(self.encoding)
         check_within(rows, *self._bounds, "context rows")
@@ -333,7 +321,7 @@ class ContextLearner:
             self.check(rows, y)
         if len(y) == 0:  # nothing to learn: a learner that has seen no rows has no part yet
             return
-        c = self.encoding["n_classes"]
+        c = self.encoding.n_classes
         if self.state is None:
             k = rows.shape[1]
             zeros = np.zeros((c, k), np.float32)
@@ -352,7 +340,7 @@ class ContextLearner:
         if self.state is None:
             return None
         doc = {
-            "part": "context", "encoding": self.encoding["id"], "version": self.version, "rows_learned": self.rows_learned,
+            "part": "context", "encoding": self.encoding.id, "version": self.version, "rows_learned": self.rows_learned,
             "moments": self.moments, "coef": self.state["coef"], "intercept": self.state["intercept"], "steps": self.state["steps"],
         }
         if with_sgd:
@@ -360,7 +348,7 @@ class ContextLearner:
         return doc
 
     @classmethod
-    def from_part(cls, encoding: dict, doc: dict) -> ContextLearner:
+    def from_part(cls, encoding: Encoding, doc: dict) -> ContextLearner:
         """A learner resumed from a context part of this encoding (checked by the caller)."""
         self = cls(encoding)
         self.moments = np.array(doc["moments"], np.float64)
@@ -373,7 +361,7 @@ class ContextLearner:
         return self
 
     @classmethod
-    def from_weights(cls, encoding: dict, coef, intercept, moments, rows_learned: int) -> ContextLearner:
+    def from_weights(cls, encoding: Encoding, coef, intercept, moments, rows_learned: int) -> ContextLearner:
         """A learner that goes on from a fitted final classifier and its row moments."""
         self = cls(encoding)
         self.moments = np.array(moments, np.float64)

@@ -21,6 +21,7 @@ import numpy as np
 from stacklsh.arrays import argmax_rows, scatter_rows
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
+from stacklsh.encoding import Encoding
 from stacklsh.features import (
     FEATURE_REVISIONS,
     FEATURE_SETS,
@@ -37,7 +38,7 @@ from stacklsh.features import (
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
-from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
+from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
 from stacklsh.sgd import fold_moments, moments_scaling
 
 
@@ -847,21 +848,18 @@ class StackedLSH:
             params.update(bits=int(self.bits_), hamming_radius=int(self.hamming_radius_))
         return params
 
-    def encoding(self) -> dict:
-        """What fixes this model's codes, as a plain map: its parameters, class count, feature
-        width and revision, scaling, hyperplanes and ball, and ``id``, a digest of them. Every
-        learner built on it (:mod:`stacklsh.online`) is tagged with that id. An "auto"
-        ``bits`` or ``hamming_radius`` is recorded as the int chosen: the encoding of an auto
-        model is that of a model given those ints (the same codes, the same id)."""
-        params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._encoding_params().items()}
-        doc = {
-            "part": "encoding", "version": 1, "params": params, "n_classes": len(self.classes_),
-            "n_point_features": int(self.n_point_features_), "feature_revision": FEATURE_REVISIONS[self.features],
-            "feature_mean": np.asarray(self.feature_mean_, np.float64), "feature_scale": np.asarray(self.feature_scale_, np.float32),
-            "hyperplanes": np.asarray(self.hyperplanes_, np.float32), "masks": np.asarray(self.masks_, np.int64),
-        }
-        doc["id"] = encoding_id(doc)
-        return doc
+    def encoding(self) -> Encoding:
+        """What fixes this model's codes (:class:`~stacklsh.encoding.Encoding`): its
+        parameters, class count, feature width and revision, scaling, hyperplanes and ball,
+        and ``id``, a digest of them. Every learner built on it (:mod:`stacklsh.online`) is
+        tagged with that id. An "auto" ``bits`` or ``hamming_radius`` is recorded as the int
+        chosen: the encoding of an auto model is that of a model given those ints (the same
+        codes, the same id)."""
+        return Encoding(
+            params=self._encoding_params(), n_classes=len(self.classes_), n_point_features=int(self.n_point_features_),
+            feature_revision=FEATURE_REVISIONS[self.features], feature_mean=self.feature_mean_, feature_scale=self.feature_scale_,
+            hyperplanes=self.hyperplanes_, masks=self.masks_,
+        )
 
     @staticmethod
     def params_from_doc(params: dict) -> dict:
@@ -874,18 +872,19 @@ class StackedLSH:
         return params
 
     @classmethod
-    def from_encoding(cls, encoding: dict) -> StackedLSH:
+    def from_encoding(cls, encoding: Encoding) -> StackedLSH:
         """A model that computes the features and codes of ``encoding`` (it labels clouds once
         :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
-        model = cls(**cls.params_from_doc(encoding["params"]))
+        model = cls(**cls.params_from_doc(encoding.params))
         model.validate_params()
-        model.classes_ = np.arange(encoding["n_classes"])
+        model.classes_ = np.arange(encoding.n_classes)
         model.n_features_in_ = 3
-        model.n_point_features_ = encoding["n_point_features"]
-        model.feature_mean_ = np.asarray(encoding["feature_mean"], np.float64)
-        model.feature_scale_ = np.asarray(encoding["feature_scale"], np.float32)
-        model.hyperplanes_ = np.asarray(encoding["hyperplanes"], np.float32)
-        model.masks_ = np.asarray(encoding["masks"], np.int64)
+        model.n_point_features_ = encoding.n_point_features
+        # writable copies: the kernels are compiled for writable arrays
+        model.feature_mean_ = np.array(encoding.feature_mean)
+        model.feature_scale_ = np.array(encoding.feature_scale)
+        model.hyperplanes_ = np.array(encoding.hyperplanes)
+        model.masks_ = np.array(encoding.masks)
         model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
         return model
 
@@ -899,9 +898,7 @@ class StackedLSH:
         return self
 
     def _serve_codes(self, shards: dict) -> None:
-        # what serving_table reads of an encoding: no need for its digest
-        encoding = {"params": self._encoding_params(), "n_classes": len(self.classes_), "n_point_features": self.n_point_features_}
-        self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(encoding, shards)
+        self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(self.encoding(), shards)
         self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
 
     def _serve_context(self, context: dict | None) -> None:

@@ -211,7 +211,7 @@ def serving_model(endpoint: str, prefix: str, model):
 
     keys = Keys(prefix)
     parts = {keys.model(name): pack_part(part) for name, part in (
-        ("encoding", model.encoding()), ("shard/0", model.code_learners(0, 1).part()), ("context", model.context_learner().part()))}
+        ("encoding", model.encoding().to_doc()), ("shard/0", model.code_learners(0, 1).part()), ("context", model.context_learner().part()))}
     with open_session(endpoint) as session:
         queryables = [session.declare_queryable(key, lambda query, key=key, data=data: query.reply(key, data)) for key, data in parts.items()]
         for key, data in parts.items():

@@ -10,6 +10,7 @@ import time
 import zenoh
 
 from stacklsh import parts
+from stacklsh.encoding import Encoding
 from stacklsh.snapshot import SnapshotError
 from worker.bus import Keys, Stats
 
@@ -52,8 +53,8 @@ class Assembler:
     def __init__(self, keys: Keys, stats: Stats):
         self.keys, self.stats = keys, stats
         self._lock = threading.Lock()
-        self.encoding: dict | None = None
-        self._waiting: dict[int, dict] = {}  # encoding id -> encodings not current yet
+        self.encoding: Encoding | None = None
+        self._waiting: dict[int, Encoding] = {}  # encoding id -> encodings not current yet
         self._shards: dict[int, dict[int, dict]] = {}  # encoding id -> shard -> part
         self._context: dict[int, dict] = {}  # encoding id -> part
         self._cached = (None, 0)
@@ -92,7 +93,7 @@ class Assembler:
         enc_id = doc.get("encoding")
         if not isinstance(enc_id, int):
             raise SnapshotError(f"{kind} part without an encoding id")
-        enc = self.encoding if self.encoding is not None and self.encoding["id"] == enc_id else self._waiting.get(enc_id)
+        enc = self.encoding if self.encoding is not None and self.encoding.id == enc_id else self._waiting.get(enc_id)
         if enc is not None:
             (parts.check_shard if kind == "shard" else parts.check_context)(enc, doc)
         store = self._shards.setdefault(enc_id, {}) if kind == "shard" else self._context
@@ -106,28 +107,28 @@ class Assembler:
         self.updated = time.time()
         if enc_id in self._waiting and kind == "shard" and key == 0:
             self._switch(self._waiting.pop(enc_id))
-        if self.encoding is not None and enc_id == self.encoding["id"]:
+        if self.encoding is not None and enc_id == self.encoding.id:
             self._dirty = True
-        for stale in [e for e in self._shards if e != enc_id and (self.encoding is None or e != self.encoding["id"])][:-_KEPT_ENCODINGS]:
+        for stale in [e for e in self._shards if e != enc_id and (self.encoding is None or e != self.encoding.id)][:-_KEPT_ENCODINGS]:
             del self._shards[stale]
             self._context.pop(stale, None)
 
-    def _take_encoding(self, doc: dict) -> None:
-        if self.encoding is not None and self.encoding["id"] == doc["id"]:
+    def _take_encoding(self, encoding: Encoding) -> None:
+        if self.encoding is not None and self.encoding.id == encoding.id:
             return
-        if self.encoding is None or 0 not in self._shards.get(self.encoding["id"], {}) or 0 in self._shards.get(doc["id"], {}):
-            self._switch(doc)  # the current one cannot label, or the fleet has learned on the new one
+        if self.encoding is None or 0 not in self._shards.get(self.encoding.id, {}) or 0 in self._shards.get(encoding.id, {}):
+            self._switch(encoding)  # the current one cannot label, or the fleet has learned on the new one
             return
-        self._waiting[doc["id"]] = doc
+        self._waiting[encoding.id] = encoding
         while len(self._waiting) > _KEPT_ENCODINGS:
             self._waiting.pop(next(iter(self._waiting)))
-        log.info("encoding %x waits for parts learned on it; %x labels meanwhile", doc["id"], self.encoding["id"])
+        log.info("encoding %x waits for parts learned on it; %x labels meanwhile", encoding.id, self.encoding.id)
 
-    def _switch(self, doc: dict) -> None:
+    def _switch(self, encoding: Encoding) -> None:
         if self.encoding is not None:
-            log.info("the fleet's encoding changed (%x -> %x)", self.encoding["id"], doc["id"])
-        self.encoding = doc
-        self._waiting.pop(doc["id"], None)
+            log.info("the fleet's encoding changed (%x -> %x)", self.encoding.id, encoding.id)
+        self.encoding = encoding
+        self._waiting.pop(encoding.id, None)
         self._dirty = True
 
     def subscribe(self, session: zenoh.Session):
@@ -161,8 +162,8 @@ class Assembler:
             enc = self.encoding
             if enc is None:
                 return None, 0
-            shards = dict(self._shards.get(enc["id"], {}))
-            context = self._context.get(enc["id"])
+            shards = dict(self._shards.get(enc.id, {}))
+            context = self._context.get(enc.id)
             self._dirty = False
         try:
             for part in shards.values():
@@ -183,13 +184,13 @@ class Assembler:
         model, version = self.model()
         with self._lock:
             enc = self.encoding
-            shards = dict(self._shards.get(enc["id"], {})) if enc else {}
-            context = self._context.get(enc["id"]) if enc else None
+            shards = dict(self._shards.get(enc.id, {})) if enc else {}
+            context = self._context.get(enc.id) if enc else None
         now = time.time()
-        doc = {"version": version, "ready": model is not None, "encoding": f"{enc['id']:x}" if enc else None}
+        doc = {"version": version, "ready": model is not None, "encoding": f"{enc.id:x}" if enc else None}
         if enc:
-            p = enc["params"]
-            doc.update(bits=p["bits"], hamming_radius=p["hamming_radius"], folds=p["folds"], features=p["features"], n_classes=enc["n_classes"])
+            p = enc.params
+            doc.update(bits=p["bits"], hamming_radius=p["hamming_radius"], folds=p["folds"], features=p["features"], n_classes=enc.n_classes)
             if p.get("class_table") is not None:
                 doc["class_table"] = p["class_table"]
         if model is not None:

@@ -38,6 +38,7 @@ from stacklsh.arrays import KeptRows, argmax_rows, gather_rows
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
+from stacklsh.encoding import Encoding
 from stacklsh.hashing import code_order
 from stacklsh.online import context_row_bounds
 from stacklsh.snapshot import SnapshotError
@@ -172,7 +173,7 @@ class Hasher:
                 raise MessageError("bad_key", f"an entry on {sample.key_expr}: its lsn must be a positive integer")
             cloud = decode_cloud(sample.payload.to_bytes(), require_labels=True)
             enc = self.assembler.encoding
-            check_cloud_fits(cloud, enc["n_classes"] if enc is not None else self.n_classes)  # the fleet's table, once it has one
+            check_cloud_fits(cloud, enc.n_classes if enc is not None else self.n_classes)  # the fleet's table, once it has one
         except MessageError as exc:
             self.stats.reject("train", exc.reason)
             log.warning("dropped a training cloud on %s: %s", sample.key_expr, exc)
@@ -283,11 +284,11 @@ class Hasher:
         if self.ros_labels:
             self.session.put(f"{key}/ros", encode_pointcloud2_labels(cloud, labels), congestion_control=BLOCK)
 
-    def encoding(self, features: np.ndarray) -> dict | None:
+    def encoding(self, features: np.ndarray) -> Encoding | None:
         """The fleet's encoding; proposes one, from this cloud, when the fleet has none."""
         if self.assembler.encoding is not None:
             return self.assembler.encoding
-        proposal = parts.pack_part(parts.new_encoding(self.params, features, self.n_classes))
+        proposal = parts.pack_part(parts.new_encoding(self.params, features, self.n_classes).to_doc())
         for reply in self.session.get(self.keys.model("encoding"), payload=proposal, timeout=5.0):
             if reply.ok is not None:
                 self.assembler.offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
@@ -359,13 +360,13 @@ class Hasher:
         self.metrics.trained.labels("hasher").inc(int(train.sum()))
         self.stats.add("learn_seconds_total_ms", int((time.perf_counter() - started) * 1000))
 
-    def _send_entry(self, enc: dict, cloud, lsn: int | None, code_rows: list, context) -> None:
+    def _send_entry(self, enc: Encoding, cloud, lsn: int | None, code_rows: list, context) -> None:
         """Put the code messages ``(code, rows, labels, folds)`` and the context message
         ``(rows, labels)`` of a cloud (see :meth:`learn`)."""
-        head = {"encoding": enc["id"], "frame": cloud.frame, "seq": cloud.seq}
+        head = {"encoding": enc.id, "frame": cloud.frame, "seq": cloud.seq}
         if lsn is not None:
             if not code_rows:
-                d = enc["n_point_features"]
+                d = enc.n_point_features
                 code_rows = [(0, np.zeros((0, d), np.float32), np.zeros(0, np.uint8), np.zeros(0, np.uint8))]
             if context is None:
                 context = (np.zeros((0, len(context_row_bounds(enc)[0])), np.float32), np.zeros(0, np.uint8))

@@ -26,6 +26,7 @@ import zenoh
 
 from stacklsh import codec, parts
 from stacklsh.arrays import KeptRows, all_finite
+from stacklsh.encoding import Encoding
 from stacklsh.io import write_atomic
 from stacklsh.online import CodeLearners, ContextLearner, RowsRefused
 from stacklsh.snapshot import SnapshotError, load_model
@@ -102,7 +103,7 @@ class Learner:
         self.metrics.serve(metrics_port, metrics_host)
         self.stats = Stats(self.metrics)
         self._lock = threading.Lock()  # guards the learner state against the queryable threads
-        self.encoding: dict | None = None
+        self.encoding: Encoding | None = None
         self.learner = None  # CodeLearners | ContextLearner
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
         self._rows = KeptRows()  # the batch's rows, kept between batches (see _stack_rows)
@@ -151,21 +152,21 @@ class Learner:
             self.encoding = self.learner.encoding
             self.learner.version = previous  # the publication below counts one more
             self._pending_updates = self.publish_updates  # publish at once
-        log.info("adopted a model (encoding %x)", self.encoding["id"])
+        log.info("adopted a model (encoding %x)", self.encoding.id)
 
     def _has_learned(self) -> bool:
         return self.learner is not None and (self.learner.version > 0 or getattr(self.learner, "points_learned", getattr(self.learner, "rows_learned", 0)) > 0)
 
-    def _adopt_encoding(self, encoding: dict) -> bool:
+    def _adopt_encoding(self, encoding: Encoding) -> bool:
         """Learn on ``encoding`` from now on, unless this learner has learned on another: what
         it learned is kept (a new encoding comes with ``stacklsh publish-model``, by
         ``model/bootstrap``), and the refusal is counted."""
         with self._lock:
-            if self.encoding is not None and self.encoding["id"] == encoding["id"]:
+            if self.encoding is not None and self.encoding.id == encoding.id:
                 return True
             if self._has_learned():
                 self.stats.reject("model", "encoding_conflict")
-                log.warning("refused encoding %x: this learner has learned on %x", encoding["id"], self.encoding["id"])
+                log.warning("refused encoding %x: this learner has learned on %x", encoding.id, self.encoding.id)
                 return False
             self.encoding = encoding
             self.learner = CodeLearners(encoding, self.shard, self.shards) if self.role == "codes" else ContextLearner(encoding)
@@ -202,7 +203,7 @@ class Learner:
 
     def _status(self) -> dict:
         with self._lock:
-            doc = {"encoding": f"{self.encoding['id']:x}" if self.encoding else None, "queue": self._inbox.qsize(),
+            doc = {"encoding": f"{self.encoding.id:x}" if self.encoding else None, "queue": self._inbox.qsize(),
                    "log": self.progress.to_doc() | {"saved": self._progress_saved["through"], "pending_entries": len(self._pending)}}
             if self.learner is not None:
                 doc["version"] = self.learner.version
@@ -229,13 +230,13 @@ class Learner:
         if self.role == "context" and not asked:
             return  # the context learner is where encodings come from (its own puts come back)
         if self._adopt_encoding(enc) and asked and self.role == "context":
-            log.info("took the fleet's encoding %x from its shards", enc["id"])
+            log.info("took the fleet's encoding %x from its shards", enc.id)
 
     def _on_encoding_query_of_shard(self, query) -> None:
         with self._lock:
             enc = self.encoding if self._has_learned() else None
         if enc is not None:
-            query.reply(self.keys.model("encoding"), parts.pack_part(enc))
+            query.reply(self.keys.model("encoding"), parts.pack_part(enc.to_doc()))
 
     def _on_encoding_query(self, query) -> None:
         """The authority: adopt the first proposal, answer every query with the adopted one."""
@@ -255,13 +256,13 @@ class Learner:
         with self._lock:
             enc = self.encoding
         if enc is not None:
-            query.reply(self.keys.model("encoding"), parts.pack_part(enc))
+            query.reply(self.keys.model("encoding"), parts.pack_part(enc.to_doc()))
         if adopted:
-            log.info("adopted encoding %x for the fleet", enc["id"])
+            log.info("adopted encoding %x for the fleet", enc.id)
             self._put_encoding()
 
     def _put_encoding(self) -> None:
-        self.session.put(self.keys.model("encoding"), parts.pack_part(self.encoding), congestion_control=BLOCK)
+        self.session.put(self.keys.model("encoding"), parts.pack_part(self.encoding.to_doc()), congestion_control=BLOCK)
 
     def _on_bootstrap(self, sample) -> None:
         from stacklsh.snapshot import model_from_bytes
@@ -338,7 +339,7 @@ class Learner:
             self._ask_encoding()
             with self._lock:
                 enc = self.encoding
-        if enc is None or doc["encoding"] != enc["id"]:
+        if enc is None or doc["encoding"] != enc.id:
             raise MessageError("encoding", "rows of another encoding than this learner's" if enc else "no encoding yet")
         with self._lock:
             learner = self.learner
@@ -492,11 +493,11 @@ class Learner:
 STATE_FORMAT = "stacklsh-learner-state"
 
 
-def write_state(encoding: dict, part: dict | None, progress: dict | None = None) -> bytes:
+def write_state(encoding: Encoding, part: dict | None, progress: dict | None = None) -> bytes:
     """A learner's state file: its part (with the SGD iterates; None for a context learner
     that has learned no rows), the encoding it rests on, and how far into the training log
     it has learned (:class:`~worker.trainlog.LogProgress`)."""
-    doc = {"format": STATE_FORMAT, "encoding": parts.pack_part(encoding), "part": None if part is None else parts.pack_part(part)}
+    doc = {"format": STATE_FORMAT, "encoding": parts.pack_part(encoding.to_doc()), "part": None if part is None else parts.pack_part(part)}
     if progress is not None:
         doc["log"] = progress
     return codec.pack(doc)

@@ -201,8 +201,8 @@ class LogWorker:
 
         try:
             enc = parts.check_encoding(parts.unpack_part(sample.payload.to_bytes()))
-            self.n_classes = enc["n_classes"]
-            self.max_extent = parts.estimator_for(enc["params"]).max_extent
+            self.n_classes = enc.n_classes
+            self.max_extent = parts.estimator_for(enc.params).max_extent
         except SnapshotError as exc:
             self.stats.reject("model", "bad_encoding")
             log.warning("dropped an encoding: %s", exc)

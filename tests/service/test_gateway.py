@@ -11,6 +11,9 @@ from fastapi.testclient import TestClient
 
 from service.gateway import create_app
 from service.settings import GatewaySettings
+from stacklsh.encoding import Encoding
+from stacklsh.features import FEATURE_REVISIONS
+from stacklsh.hashing import ball_masks
 from stacklsh.synthetic import street_scene
 from trainer.localfleet import serving_log
 from worker.bus import Keys, open_session
@@ -188,10 +191,18 @@ class _StubModel:
         return e / e.sum(axis=1, keepdims=True)
 
 
+#: the stub model's encoding: what the gateway reads of one, with arrays of one feature
+STUB_ENCODING = Encoding(
+    params={"bits": 4, "hamming_radius": 1, "folds": 5, "features": "paper"}, n_classes=5, n_point_features=1,
+    feature_revision=FEATURE_REVISIONS["paper"], feature_mean=np.zeros(1), feature_scale=np.ones(1, np.float32),
+    hyperplanes=np.ones((4, 1), np.float32), masks=ball_masks(4, 1),
+)
+
+
 def _with_stub_model(client, monkeypatch):
     assembler = client.app.state.gateway.assembler
-    assembler.encoding = {"id": 0xABC, "n_classes": 5, "params": {"bits": 4, "hamming_radius": 1, "folds": 5, "features": "paper"}}
-    assembler._shards[0xABC] = {0: {"version": 3, "stamp": time.time() - 2.0}}
+    assembler.encoding = STUB_ENCODING
+    assembler._shards[STUB_ENCODING.id] = {0: {"version": 3, "stamp": time.time() - 2.0}}
     monkeypatch.setattr(assembler, "model", lambda: (_StubModel(), 3))
     return assembler
 
@@ -211,7 +222,7 @@ def test_get_model_validates_against_its_model_with_and_without_a_model(bus, mon
         doc = r.json()
         info = ModelInfo.model_validate(doc)
         assert set(doc) == set(assembler.info()) | {"classes", "class_table"}  # nothing the assembler reports is dropped
-        assert info.ready and info.version == 3 and info.bits == 4 and info.encoding == "abc" and info.codes_populated == 2
+        assert info.ready and info.version == 3 and info.bits == 4 and info.encoding == f"{STUB_ENCODING.id:x}" and info.codes_populated == 2
         assert info.parts["shard/0"].version == 3 and info.classes[0] == "vegetation"
         assert client.get("/readyz").json() == {"ready": True, "model_version": 3}
 

@@ -191,9 +191,9 @@ def test_auto_is_the_model_of_the_ints_it_chose(auto_model, train_features, test
     assert np.array_equal(fixed.predict(TEST[0], point_features=test_features), auto_model.predict(TEST[0], point_features=test_features))
     # the encoding records the ints: the same encoding, the same id, as the fixed model's
     encoding = auto_model.encoding()
-    assert encoding["params"]["bits"] == auto_model.bits_
-    assert encoding["params"]["hamming_radius"] == auto_model.hamming_radius_
-    assert encoding["id"] == fixed.encoding()["id"]
+    assert encoding.params["bits"] == auto_model.bits_
+    assert encoding.params["hamming_radius"] == auto_model.hamming_radius_
+    assert encoding.id == fixed.encoding().id
     assert fixed.bits_ == fixed.bits and not hasattr(fixed, "information_gains_")
 
 
@@ -206,7 +206,7 @@ def test_an_auto_svm_model_labels_the_street(svm_model, test_features):
 def test_a_fleet_model_built_from_an_auto_encoding_labels_as_the_auto_model(svm_model, test_features):
     fleet = StackedLSHClassifier.from_encoding(svm_model.encoding())
     assert (fleet.bits, fleet.hamming_radius) == (svm_model.bits_, svm_model.hamming_radius_) == (fleet.bits_, fleet.hamming_radius_)
-    assert fleet.encoding()["id"] == svm_model.encoding()["id"]
+    assert fleet.encoding().id == svm_model.encoding().id
     fleet.serve_parts({0: svm_model.code_learners().part()}, svm_model.context_learner().part())
     agree = fleet.predict(TEST[0], point_features=test_features) == svm_model.predict(TEST[0], point_features=test_features)
     assert agree.mean() > 0.99

@@ -43,7 +43,7 @@ def test_partial_fit_is_the_fleets_online_method_with_one_shard():
         context.learn(model.context_rows(points, rows).astype(np.float32), y)
         model = model.serve_parts({0: codes.part()}, context.part())
 
-    assert online.encoding()["id"] == encoding["id"]
+    assert online.encoding().id == encoding.id
     assert online.points_learned_ == model.points_learned_ == sum(int((l != UNLABELLED).sum()) for _, l in clouds())
     np.testing.assert_array_equal(online.slot_of_code_, model.slot_of_code_)
     np.testing.assert_array_equal(online.table_.coef_, model.table_.coef_)

@@ -103,7 +103,7 @@ def test_assembled_parts_predict_like_the_batch_model(batch, n):
     assert np.array_equal(assembled.slot_of_code_ > 0, model.slot_of_code_ > 0)
     assert assembled.points_learned_ == model.points_learned_
     # the version is the sum of the parts' versions
-    assert version == encoding["version"] + sum(p["version"] for p in shards.values()) + context["version"]
+    assert version == encoding.version + sum(p["version"] for p in shards.values()) + context["version"]
 
 
 def test_each_shard_holds_the_learners_of_its_own_codes(batch):
@@ -149,7 +149,7 @@ def test_assemble_without_context_labels_by_the_local_learners(batch):
     assert predicted.shape == (len(batch["test_points"]),) and predicted.dtype == np.uint8
     local = model.local_scores(batch["test_points"])[0].argmax(axis=1)
     assert np.array_equal(predicted, local)
-    assert version == encoding["version"] + shards[0]["version"] + shards[1]["version"]
+    assert version == encoding.version + shards[0]["version"] + shards[1]["version"]
 
 
 def test_assemble_ignores_parts_of_another_split(batch):
@@ -195,22 +195,22 @@ def test_context_from_a_model_without_moments_rebuilds_them(batch):
 def test_the_encoding_id_follows_its_content(batch):
     a = batch["model"].encoding()
     b = batch["model"].encoding()
-    assert a["id"] == b["id"] and a["id"] >= 0 and a["id"] < 1 << 63
+    assert a.id == b.id and a.id >= 0 and a.id < 1 << 63
     other = StackedLSHClassifier(**PARAMS, min_code_points=400, random_state=1)
     other.classes_ = np.arange(N_CLASSES)
-    other.init_encoding(np.asarray(np.random.default_rng(0).normal(size=(100, a["n_point_features"])), np.float32))
-    assert other.encoding()["id"] != a["id"]
+    other.init_encoding(np.asarray(np.random.default_rng(0).normal(size=(100, a.n_point_features)), np.float32))
+    assert other.encoding().id != a.id
 
 
 def test_new_encoding_fixes_the_scaling_from_a_first_cloud(online):
     enc = online["encoding"]
-    assert parts.check_encoding(enc) is enc
-    assert enc["n_classes"] == N_CLASSES
+    assert parts.check_encoding(enc.to_doc()) == enc
+    assert enc.n_classes == N_CLASSES
     model = parts.model_from_encoding(enc)
     assert model.params() == parts.estimator_for(online["params"]).params() == online["params"]
-    assert enc["hyperplanes"].shape == (PARAMS["bits"], enc["n_point_features"])
-    assert enc["feature_mean"].shape == enc["feature_scale"].shape == (enc["n_point_features"],)
-    assert (enc["feature_scale"] > 0).all()
+    assert enc.hyperplanes.shape == (PARAMS["bits"], enc.n_point_features)
+    assert enc.feature_mean.shape == enc.feature_scale.shape == (enc.n_point_features,)
+    assert (enc.feature_scale > 0).all()
 
 
 def test_new_encoding_refuses_what_a_fleet_cannot_learn(online):
@@ -221,14 +221,14 @@ def test_new_encoding_refuses_what_a_fleet_cannot_learn(online):
 
 
 def tampered_encoding(enc, **changes):
-    doc = parts.unpack_part(parts.pack_part(enc))  # a deep copy
+    doc = parts.unpack_part(parts.pack_part(enc.to_doc()))  # a deep copy
     doc.update(changes)
     return doc
 
 
 def test_check_encoding_rejects_tampering(batch):
     enc = batch["model"].encoding()
-    assert parts.check_encoding(parts.unpack_part(parts.pack_part(enc)))["id"] == enc["id"]
+    assert parts.check_encoding(parts.unpack_part(parts.pack_part(enc.to_doc()))).id == enc.id
 
     moved = tampered_encoding(enc)
     moved["feature_mean"][0] += 1.0  # the arrays no longer match the id
@@ -239,13 +239,13 @@ def test_check_encoding_rejects_tampering(batch):
     with pytest.raises(SnapshotError, match="id"):
         parts.check_encoding(planes)
     with pytest.raises(SnapshotError, match="id"):
-        parts.check_encoding(tampered_encoding(enc, params={**enc["params"], "C": 0.5}))
+        parts.check_encoding(tampered_encoding(enc, params={**enc.params, "C": 0.5}))
     with pytest.raises(SnapshotError, match="revision 7 of the 'paper' features"):
-        parts.check_encoding({**enc, "feature_revision": 7})
+        parts.check_encoding({**enc.to_doc(), "feature_revision": 7})
     with pytest.raises(SnapshotError):  # 5 bits need 5 hyperplanes
-        parts.check_encoding(tampered_encoding(enc, params={**enc["params"], "bits": 5}))
+        parts.check_encoding(tampered_encoding(enc, params={**enc.params, "bits": 5}))
     with pytest.raises(SnapshotError):
-        parts.check_encoding(tampered_encoding(enc, feature_scale=enc["feature_scale"][:-1]))
+        parts.check_encoding(tampered_encoding(enc, feature_scale=enc.feature_scale[:-1]))
     with pytest.raises(SnapshotError):
         parts.check_encoding(tampered_encoding(enc, n_classes=1))
     with pytest.raises(SnapshotError):
@@ -262,7 +262,7 @@ def test_check_encoding_rejects_tampering(batch):
 def part_of_kind(kind, batch, online):
     model = batch["model"]
     if kind == "encoding":
-        return model.encoding()
+        return model.encoding().to_doc()
     if kind == "shard":
         return model.code_learners(1, 2).part()
     if kind == "online shard with sgd":
@@ -315,7 +315,7 @@ def test_unpack_part_rejects_garbage(data):
 
 
 def test_unpack_part_rejects_truncated_parts(batch):
-    data = parts.pack_part(batch["model"].encoding())
+    data = parts.pack_part(batch["model"].encoding().to_doc())
     with pytest.raises(SnapshotError):
         parts.unpack_part(data[: len(data) // 2])
 
@@ -325,9 +325,9 @@ def test_unpack_part_rejects_truncated_parts(batch):
 def other_encoding(online):
     """An encoding of the same shapes as the online one, but another id."""
     enc = online["encoding"]
-    F = np.random.default_rng(3).normal(size=(200, enc["n_point_features"])).astype(np.float32)
+    F = np.random.default_rng(3).normal(size=(200, enc.n_point_features)).astype(np.float32)
     other = parts.new_encoding(online["params"], F, N_CLASSES)
-    assert other["id"] != enc["id"]
+    assert other.id != enc.id
     return other
 
 
@@ -612,7 +612,7 @@ def test_the_context_learner_may_standardise_its_rows_in_place(batch):
     enc = batch["model"].encoding()
     rng = np.random.default_rng(3)
     width = len(context_row_bounds(enc)[0])
-    rows, y = rng.uniform(0.0, 1.0, (500, width)).astype(np.float32), rng.integers(0, enc["n_classes"], 500)
+    rows, y = rng.uniform(0.0, 1.0, (500, width)).astype(np.float32), rng.integers(0, enc.n_classes, 500)
     kept, owned = ContextLearner(enc), ContextLearner(enc)
     untouched, scratch = rows.copy(), rows.copy()
     kept.learn(untouched, y)

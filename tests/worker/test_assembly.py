@@ -25,7 +25,7 @@ def fleet_parts():
     out = []
     for seed in (1, 2):
         model = fitted(seed)
-        doc = {"encoding": model.encoding()}
+        doc = {"encoding": model.encoding().to_doc()}
         for i in range(2):
             part = model.code_learners(i, 2).part()
             doc[f"shard/{i}"] = part
@@ -54,11 +54,11 @@ def test_an_encoding_alone_never_takes_the_live_model_away(fleet_parts):
     _, version = a.model()
     assert offer(a, second["encoding"])  # kept aside
     model, now = a.model()
-    assert model is not None and now == version and a.encoding["id"] == first["encoding"]["id"]
+    assert model is not None and now == version and a.encoding.id == first["encoding"]["id"]
     # once the fleet has learned on it (its shard 0 arrived), the new encoding labels
     assert offer(a, second["shard/0"]) and offer(a, second["shard/1"])
     model, _ = a.model()
-    assert model is not None and a.encoding["id"] == second["encoding"]["id"]
+    assert model is not None and a.encoding.id == second["encoding"]["id"]
 
 
 def test_a_part_on_another_key_older_or_not_finite_is_refused_and_counted(fleet_parts):

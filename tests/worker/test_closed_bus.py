@@ -323,7 +323,7 @@ def listening(pid: int) -> list[tuple[str, str, int]]:
 def poison(points) -> bytes:
     """A fresh encoding, valid, that a hasher or the gateway would adopt (and then have no model for)."""
     params = Config(FLEET.method, 4, "paper").estimator().get_params()
-    return parts.pack_part(parts.new_encoding(params, parts.estimator_for(params).compute_features(points)[0], 5))
+    return parts.pack_part(parts.new_encoding(params, parts.estimator_for(params).compute_features(points)[0], 5).to_doc())
 
 
 def test_a_closed_fleet_learns_and_labels_and_listens_on_loopback_only(tmp_path):

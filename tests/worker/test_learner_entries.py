@@ -21,7 +21,7 @@ def entry(street_rows):
     messages = []
     for i, code in enumerate(codes):
         m = c == code
-        doc = {"encoding": enc["id"], "frame": "f", "seq": 1, "rows": encode_array(X[m]), "labels": encode_array(y[m]),
+        doc = {"encoding": enc.id, "frame": "f", "seq": 1, "rows": encode_array(X[m]), "labels": encode_array(y[m]),
                "folds": encode_array(f[m]), "lsn": 7, "part": i, "parts": len(codes)}
         messages.append((int(code), pack(doc)))
     return enc, messages, int(t.sum())

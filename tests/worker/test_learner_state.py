@@ -122,9 +122,9 @@ def test_state_round_trip_of_a_shard(learned):
     assert isinstance(data, bytes)
     state = read_state(data)
     assert set(state) == {"encoding", "part", "log"} and state["log"] == {"through": 4, "done": [6]}
-    assert parts.check_encoding(state["encoding"])["id"] == enc["id"]
+    assert parts.check_encoding(state["encoding"]) == enc
     assert_same(part, state["part"])
-    restored = parts.shard_learners(state["encoding"], state["part"])
+    restored = parts.shard_learners(parts.check_encoding(state["encoding"]), state["part"])
     assert restored.version == 3 and restored.points_learned == shard.points_learned and restored.updates == shard.updates
     assert np.array_equal(restored.table.sgd_coef_, shard.table.sgd_coef_)
     assert np.array_equal(restored.table.coef_, shard.table.coef_)
@@ -134,7 +134,7 @@ def test_state_round_trip_of_the_context(learned):
     enc, _, ctx = learned
     state = read_state(write_state(enc, ctx.part(with_sgd=True)))
     assert_same(ctx.part(with_sgd=True), state["part"])
-    restored = parts.context_learner(state["encoding"], state["part"])
+    restored = parts.context_learner(parts.check_encoding(state["encoding"]), state["part"])
     assert restored.rows_learned == ctx.rows_learned and restored.version == 2
     assert_same(ctx.part(with_sgd=True), restored.part(with_sgd=True))
 
@@ -177,7 +177,7 @@ def test_a_learner_resumes_from_its_state_file(learned, tmp_path):
     enc, shard, _ = learned
     (tmp_path / "shard-1-of-2.part").write_bytes(write_state(enc, shard.part(with_sgd=True)))
     learner = Learner(None, Keys("unit"), role="codes", shard=1, shards=2, state_dir=tmp_path)
-    assert learner.encoding["id"] == enc["id"]
+    assert learner.encoding.id == enc.id
     assert learner.learner.version == shard.version
     assert np.array_equal(learner.learner.table.coef_, shard.table.coef_)
 

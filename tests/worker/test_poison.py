@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 
 from stacklsh import parts
 from stacklsh.codec import decode_array, encode_array, pack, unpack
+from stacklsh.encoding import Encoding
 from stacklsh.online import context_row_bounds
 from stacklsh.snapshot import load_model
 from trainer import oakland
@@ -71,12 +72,12 @@ def current_parts(client) -> dict[str, bytes]:
     return {str(r.ok.key_expr): r.ok.payload.to_bytes() for r in client.session.get(client.keys.model("**"), timeout=3.0) if r.ok is not None}
 
 
-def poison(encoding: dict, old_parts: dict[str, bytes], keys):
+def poison(encoding: Encoding, old_parts: dict[str, bytes], keys):
     """A strategy of ``(key, payload, expected)``: ``expected`` maps a worker (or "hashers",
     "shards") to the ``key:reason`` it counts the message under, or to ``"any"``."""
-    d, c, n_folds = encoding["n_point_features"], encoding["n_classes"], encoding["params"]["folds"]
-    enc_id = encoding["id"]
-    n_codes = 1 << encoding["params"]["bits"]
+    d, c, n_folds = encoding.n_point_features, encoding.n_classes, encoding.params["folds"]
+    enc_id = encoding.id
+    n_codes = 1 << encoding.params["bits"]
     ctx_width = len(context_row_bounds(encoding)[0])
     sizes = st.integers(1, 64)
     huge = st.floats(1e5, 3e38, allow_nan=False, allow_infinity=False) | st.floats(-3e38, -1e5, allow_nan=False, allow_infinity=False)
@@ -148,7 +149,7 @@ def poison(encoding: dict, old_parts: dict[str, bytes], keys):
         # passes, but the fleet has learned on its own
         rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
         F = rng.normal(size=(64, d)).astype(np.float32)
-        doc = parts.new_encoding(encoding["params"], F, c)
+        doc = parts.new_encoding(encoding.params, F, c).to_doc()
         return keys.model("encoding"), parts.pack_part(doc), {"shards": "model:encoding_conflict"}
 
     @st.composite
