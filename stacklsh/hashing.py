@@ -266,3 +266,62 @@ def one_standard_error_choice(gains, stderr) -> tuple[int, int]:
     # a hair of slack so that the best itself (and exact ties) always pass
     chosen = int(np.argmax(gains >= gains[best] - stderr[best] - 1e-12))
     return best, chosen
+
+
+# -- the code shape chosen from the training rows ("auto") -------------------------------------
+#: the value of ``bits`` or ``hamming_radius`` that has it chosen from the training rows
+AUTO = "auto"
+#: the bits ``bits="auto"`` chooses among
+AUTO_BITS = tuple(range(2, 13))
+#: the largest radius ``hamming_radius="auto"`` tries (never above the bits)
+AUTO_MAX_RADIUS = 3
+#: how "auto" picks among the candidates' held-out gains (:func:`one_standard_error_choice`)
+AUTO_RULE = "one standard error"
+
+
+def code_shape_candidates(bits, hamming_radius) -> list[tuple[int, int]]:
+    """The (bits, radius) pairs that ``bits`` and ``hamming_radius`` (each an int or
+    ``"auto"``) leave to choose among, fewer bits first, then smaller radii: b over
+    :data:`AUTO_BITS` when ``bits`` is "auto", h over 0 .. min(3, b) when the radius is.
+
+    Examples
+    --------
+    >>> code_shape_candidates(2, "auto")
+    [(2, 0), (2, 1), (2, 2)]
+    >>> len(code_shape_candidates("auto", 1)), code_shape_candidates("auto", "auto")[-1]
+    (11, (12, 3))
+    """
+    out = []
+    for b in AUTO_BITS if bits == AUTO else (int(bits),):
+        for h in range(min(AUTO_MAX_RADIUS, b) + 1) if hamming_radius == AUTO else (int(hamming_radius),):
+            out.append((b, h))
+    return out
+
+
+def choose_code_shape(X, y, folds, bits, hamming_radius, *, seed: int, n_classes: int, n_folds: int) -> tuple[tuple[int, int], list[dict]]:
+    """The code shape (b, h) that ``bits`` and ``hamming_radius`` (an int or "auto" each)
+    choose from labelled, standardised training rows ``X``, their classes ``y`` and
+    stacking ``folds``, and the table of the choice.
+
+    The rows are hashed once, by the ``seed``'s hyperplanes of the largest candidate b
+    (:func:`make_hyperplanes` is prefix-stable); every candidate of
+    :func:`code_shape_candidates` is scored by :func:`held_out_information_gain` (over at
+    least ``n_classes`` classes and ``n_folds`` folds) and :func:`one_standard_error_choice`
+    takes the simplest (fewest bits, then the smallest radius) within one standard error of
+    the best gain. The table has one map a candidate, ``{"bits", "hamming_radius",
+    "gain_bits", "stderr_bits", "best", "chosen"}``, fewer bits first.
+    """
+    candidates = code_shape_candidates(bits, hamming_radius)
+    X, y = np.asarray(X, np.float32), np.asarray(y, np.int64)
+    if len(y) == 0:
+        raise ValueError("bits or hamming_radius 'auto' is chosen from labelled rows: there are none")
+    top = max(b for b, _ in candidates)
+    planes = make_hyperplanes(X.shape[1], max(top, 1), seed)[:top]
+    codes = hash_codes(X, planes) if top else np.zeros(len(y), np.int64)
+    gains, stderr = held_out_information_gain(codes, y, folds, candidates, n_classes=max(n_classes, int(y.max()) + 1), n_folds=n_folds, return_stderr=True)
+    best, chosen = one_standard_error_choice(gains, stderr)  # candidates come fewer bits first, then smaller radii
+    table = [
+        {"bits": b, "hamming_radius": h, "gain_bits": float(g), "stderr_bits": float(e), "best": i == best, "chosen": i == chosen}
+        for i, ((b, h), g, e) in enumerate(zip(candidates, gains, stderr, strict=True))
+    ]
+    return candidates[chosen], table

@@ -10,15 +10,12 @@ the estimator checks).
 from __future__ import annotations
 
 import inspect
-import math
-import sys
 import time
-import warnings
-from numbers import Integral, Real
 
 import numpy as np
 
 from stacklsh.arrays import argmax_rows, scatter_rows
+from stacklsh.checks import check_cloud, check_count, check_int, check_int_or_auto, check_option, check_positive
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.encoding import Encoding
@@ -36,85 +33,11 @@ from stacklsh.features import (
     trailing_features,
 )
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
-from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
+from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
+from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows
 from stacklsh.sgd import fold_moments, moments_scaling
-
-
-def _is_sparse(a) -> bool:
-    """Whether ``a`` is a SciPy sparse array, without importing SciPy (60 ms): no one made
-    one where scipy.sparse was never imported."""
-    sparse = sys.modules.get("scipy.sparse")
-    return sparse is not None and sparse.issparse(a)
-
-
-#: ``labels`` left out of :func:`check_cloud`: a cloud alone
-_NO_LABELS = object()
-
-
-def check_cloud(points, labels=_NO_LABELS):
-    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none).
-
-    Without ``labels`` it checks the cloud alone; ``labels=None`` is refused. Integral float
-    labels are taken as indices, a column of labels (N x 1) with a warning.
-    """
-    if _is_sparse(points):
-        raise ValueError("sparse input is not supported: points must be a dense (n, 3) array")
-    points = np.asarray(points)
-    if np.iscomplexobj(points):
-        raise ValueError("Complex data not supported: points must be real x, y, z")
-    if not np.issubdtype(points.dtype, np.number):
-        raise ValueError(f"points must be numeric, got dtype {points.dtype}")
-    if labels is not _NO_LABELS:
-        labels = _check_labels(labels)
-    if points.ndim == 1:
-        raise ValueError(f"points must have shape (n, 3), got a 1-d array of shape {points.shape}; Reshape your data: points.reshape(1, -1) if it is one point")
-    if points.ndim != 2 or points.shape[1] != 3:
-        detail = f"{points.shape[0]} sample(s) of {points.shape[1]} feature(s) (shape={points.shape})" if points.ndim == 2 else f"shape {points.shape}"
-        minimum = " while a minimum of 3 is required" if points.ndim == 2 and points.shape[1] < 3 else ""
-        raise ValueError(f"points must have shape (n, 3) (x, y, z), got {detail}{minimum}.")
-    points = points.astype(np.float64, copy=False)
-    if len(points) == 0:
-        raise ValueError("the cloud is empty")
-    if not np.isfinite(points).all():
-        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows (NaN or inf)")
-    if labels is _NO_LABELS:
-        return points, None
-    if labels.shape != (len(points),):
-        raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
-    return points, labels
-
-
-def _check_labels(labels):
-    """Labels as int64 class indices in [0, 255]; ValueError, with the reason, if they are not."""
-    if labels is None:
-        raise ValueError("StackedLSHClassifier requires y to be passed, but the target y is None (labels: one class index per point)")
-    if _is_sparse(labels):
-        raise ValueError("sparse labels are not supported: labels must be a dense array")
-    labels = np.asarray(labels)
-    if np.iscomplexobj(labels):
-        raise ValueError("Complex data not supported: labels must be integer class indices")
-    if labels.ndim == 2 and labels.shape[1] == 1:
-        from sklearn.exceptions import DataConversionWarning  # training: scikit-learn is loaded anyway
-
-        warnings.warn(
-            "A column-vector y was passed when a 1d array was expected: labels of shape (n, 1) taken as (n,)",
-            DataConversionWarning, stacklevel=4,
-        )
-        labels = labels[:, 0]
-    if labels.ndim != 1:
-        raise ValueError(f"labels must be a 1d array of class indices, got shape {labels.shape}")
-    if labels.size and np.issubdtype(labels.dtype, np.floating):
-        if not np.isfinite(labels).all():
-            raise ValueError("labels hold NaN or inf: labels must be integer class indices in [0, 255]")
-        if (labels != np.round(labels)).any():
-            raise ValueError("Unknown label type: continuous; labels must be integer class indices in [0, 255] (255: geometry only)")
-    elif labels.size and not np.issubdtype(labels.dtype, np.integer):
-        raise ValueError(f"Unknown label type: dtype {labels.dtype}; labels must be integer class indices in [0, 255] (255: geometry only)")
-    if labels.size and (labels.min() < 0 or labels.max() > UNLABELLED):
-        raise ValueError("labels must be integer class indices in [0, 255] (255: geometry only)")
-    return labels.astype(np.int64)
 
 
 def _spin_first(config: FeatureConfig) -> bool:
@@ -145,199 +68,9 @@ def _softmax(z):
     return e / e.sum(axis=1, keepdims=True)
 
 
-def _check_int(model, name, low, high=None):
-    value = getattr(model, name)
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int, got {value!r}")
-    if value < low or (high is not None and value > high):
-        span = f"in [{low}, {high}]" if high is not None else f">= {low}"
-        raise ValueError(f"{name} must be {span}, got {value!r}")
-
-
-def _check_int_or_auto(model, name, low, high):
-    value = getattr(model, name)
-    if isinstance(value, str):
-        if value != AUTO:
-            raise ValueError(f"{name} must be an int in [{low}, {high}] or exactly {AUTO!r} (chosen by information gain), got {value!r}")
-        return
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int in [{low}, {high}] or {AUTO!r}, got {value!r}")
-    if not low <= value <= high:
-        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}; or {AUTO!r}, chosen by information gain")
-
-
-def _check_option(model, name, options):
-    value = getattr(model, name)
-    if not any(value is o or (isinstance(value, str) and value == o) for o in options):
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
-
-
-def _check_positive(name, value):
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
-        raise TypeError(f"{name} must be a float, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-
-
-#: the value of ``bits`` or ``hamming_radius`` that has it chosen from the training rows
-AUTO = "auto"
-#: the bits ``bits="auto"`` chooses among
-AUTO_BITS = tuple(range(2, 13))
-#: the largest radius ``hamming_radius="auto"`` tries (never above the bits)
-AUTO_MAX_RADIUS = 3
-#: how "auto" picks among the candidates' held-out gains
-#: (:func:`~stacklsh.hashing.one_standard_error_choice`)
-AUTO_RULE = "one standard error"
-
-
-def code_shape_candidates(bits, hamming_radius) -> list[tuple[int, int]]:
-    """The (bits, radius) pairs that ``bits`` and ``hamming_radius`` (each an int or
-    ``"auto"``) leave to choose among, fewer bits first, then smaller radii: b over
-    :data:`AUTO_BITS` when ``bits`` is "auto", h over 0 .. min(3, b) when the radius is.
-
-    Examples
-    --------
-    >>> code_shape_candidates(2, "auto")
-    [(2, 0), (2, 1), (2, 2)]
-    >>> len(code_shape_candidates("auto", 1)), code_shape_candidates("auto", "auto")[-1]
-    (11, (12, 3))
-    """
-    out = []
-    for b in AUTO_BITS if bits == AUTO else (int(bits),):
-        for h in range(min(AUTO_MAX_RADIUS, b) + 1) if hamming_radius == AUTO else (int(hamming_radius),):
-            out.append((b, h))
-    return out
-
-
-#: points of several clouds from which :meth:`StackedLSH.fit_clouds` fixes its encoding
-ENCODING_POINTS = 100_000
-
-# salts of the point hashes: the encoding sample and the thinning of labelled points draw apart
-_SAMPLE_SALT, _THIN_SALT = 0x5A3C, 0xC3A5
-
-
 def _which(index, n_clouds):
     """"cloud i: " before a message about one of several clouds, nothing for a single one."""
     return f"cloud {index}: " if n_clouds > 1 else ""
-
-
-def _point_keys(cloud, index, salt, seed):
-    """A seeded hash (splitmix64, a bijection) of each point's cloud and index: distinct keys,
-    spread evenly, the same on every run; the smallest keys are an even sample."""
-    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
-        h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
-        h ^= np.uint64((seed * 0x9E3779B97F4A7C15 + salt) % (1 << 64))
-        h = h + np.uint64(0x9E3779B97F4A7C15)
-        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return h ^ (h >> np.uint64(31))
-
-
-def _water_level(counts, cap):
-    """The largest q >= 1 with sum(min(counts, q)) <= cap: each class keeps min(count, q)."""
-    counts = np.asarray(counts, np.int64)
-    lo, hi = 1, max(int(counts.max()), 1)
-    if np.minimum(counts, hi).sum() <= cap:
-        return hi
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if np.minimum(counts, mid).sum() <= cap:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo
-
-
-class _LabelledRows:
-    """The labelled points of every cloud that :meth:`StackedLSH.fit_clouds` learns
-    from, with their raw features, labels and folds, in cloud then point order; over ``cap``
-    the classes with the most points are thinned to the points of the smallest keys: thinning
-    as clouds come keeps what thinning all of them at once would."""
-
-    def __init__(self, cap, seed):
-        self.cap, self.seed = cap, seed
-        self.parts: dict[int, list] = {}  # cloud -> [index, features, labels, folds, keys]
-        self.sizes: dict[int, int] = {}
-        self.seen = np.zeros(UNLABELLED + 1, np.int64)  # labelled points per class, kept or not
-        self.width = None
-
-    @property
-    def total(self) -> int:
-        return sum(len(p[0]) for p in self.parts.values())
-
-    @property
-    def max_label(self) -> int:
-        return int(np.flatnonzero(self.seen).max())
-
-    def add(self, cloud, size, index, F, y, folds):
-        self.sizes[cloud] = size
-        keys = _point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
-        self.parts[cloud] = [index, F, y, folds, keys]
-        self.seen += np.bincount(y, minlength=len(self.seen))
-        if self.cap is not None and self.total > self.cap:
-            self._thin()
-
-    def _thin(self):
-        # q only falls as clouds come: the points a class keeps are always among those it kept
-        q = _water_level(self.seen, self.cap)
-        y = np.concatenate([p[2] for p in self.parts.values()])
-        keys = np.concatenate([p[4] for p in self.parts.values()])
-        limit = np.full(len(self.seen), np.iinfo(np.uint64).max, np.uint64)
-        for c in np.flatnonzero(np.bincount(y, minlength=len(self.seen)) > q):
-            limit[c] = np.partition(keys[y == c], q - 1)[q - 1]
-        for cloud in list(self.parts):
-            part = self.parts[cloud]
-            keep = part[4] <= limit[part[2]]
-            if not keep.all():
-                self.parts[cloud] = [a[keep] for a in part]
-            if not keep.any():
-                del self.parts[cloud]
-
-    def chosen(self, cloud):
-        """Indices (ascending) of the points of ``cloud`` learned from, or None."""
-        part = self.parts.get(cloud)
-        return None if part is None else part[0]
-
-    def rows(self):
-        """The raw features, labels and folds of every point kept, concatenated (and let go)."""
-        parts = [self.parts[c] for c in sorted(self.parts)]
-        if len(parts) == 1:
-            _, F, y, folds, _ = parts[0]
-        else:
-            F = np.concatenate([p[1] for p in parts])
-            y = np.concatenate([p[2] for p in parts])
-            folds = np.concatenate([p[3] for p in parts])
-        for p in parts:
-            p[1] = None  # the concatenated copy is the only one kept
-        return F, y, folds
-
-
-class _EncodingSample:
-    """An even sample of the points of several clouds (the ``size`` smallest keys over all),
-    their raw features: what the encoding of a fit on several clouds comes from."""
-
-    def __init__(self, size, seed):
-        self.size, self.seed = size, seed
-        self.keys = np.empty(0, np.uint64)
-        self.F = None
-
-    def add(self, cloud, F):
-        keys = _point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
-        if len(keys) > self.size:
-            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
-            keys, F = keys[pick], F[pick]
-        F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
-        if self.F is None:
-            self.keys, self.F = keys, F
-            return
-        keys, F = np.concatenate([self.keys, keys]), np.concatenate([self.F, F])
-        if len(keys) > self.size:
-            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
-            keys, F = keys[pick], F[pick]
-        self.keys, self.F = keys, F
-
-    def rows(self):
-        return self.F
 
 
 class StackedLSH:
@@ -352,7 +85,7 @@ class StackedLSH:
     ----------
     bits : int or "auto", default=8
         Hash bits b, 0 to 16 (0: no hashing, the global learner alone). "auto": chosen at fit
-        time among 2 .. 12 (:data:`AUTO_BITS`) by held-out information gain and the
+        time among 2 .. 12 (:data:`~stacklsh.hashing.AUTO_BITS`) by held-out information gain and the
         one-standard-error rule, see below.
     hamming_radius : int or "auto", default=1
         Radius h of the Hamming ball a training point is sent to (0 to 16; above ``bits``,
@@ -499,31 +232,31 @@ class StackedLSH:
     def validate_params(self) -> None:
         """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
         for name in ("bits", "hamming_radius"):
-            _check_int_or_auto(self, name, 0, 16)
-        _check_int(self, "folds", 2)
-        _check_int(self, "knn_k", 1)
-        _check_int(self, "min_code_points", 1)
-        _check_int(self, "random_state", 0)
-        _check_int(self, "n_jobs", 1)
+            check_int_or_auto(self, name, 0, 16)
+        check_int(self, "folds", 2)
+        check_int(self, "knn_k", 1)
+        check_int(self, "min_code_points", 1)
+        check_int(self, "random_state", 0)
+        check_int(self, "n_jobs", 1)
         if self.class_table is not None:
             if not isinstance(self.class_table, dict):
                 raise TypeError(f"class_table must be a class table map (ClassTable.to_doc()) or None, got {type(self.class_table).__name__}")
             ClassTable.from_doc(self.class_table)  # ValueError saying what is wrong
-        _check_option(self, "local", tuple(TABLES))
-        _check_option(self, "features", FEATURE_SETS)
-        _check_option(self, "final", ("svm", "logistic"))
-        _check_option(self, "class_weight", (None, "balanced"))
+        check_option(self, "local", tuple(TABLES))
+        check_option(self, "features", FEATURE_SETS)
+        check_option(self, "final", ("svm", "logistic"))
+        check_option(self, "class_weight", (None, "balanced"))
         for name in ("stacked", "context_with_features"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("C", "final_C", "online_alpha", "final_alpha"):
-            _check_positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         for name, what in (("context_radii", "context radius"), ("context_columns", "context column half-width")):
             radii = getattr(self, name)
             if not isinstance(radii, (tuple, list)):
                 raise TypeError(f"{name} must be a tuple or list of floats, got {radii!r}")
             for r in radii:
-                _check_positive(f"a {name} entry", r)
+                check_positive(f"a {name} entry", r)
                 if cell_units(2.0 * r / 3.0) is None:
                     raise ValueError(
                         f"{what} {r!r} m: its voxels of 2r/3 = {2.0 * r / 3.0:.6g} m are not a whole number of lattice quanta "
@@ -685,15 +418,12 @@ class StackedLSH:
         n_clouds = len(clouds)
         if n_clouds == 0:
             raise ValueError("no cloud to fit on")
-        if max_points is not None:
-            if isinstance(max_points, (bool, np.bool_)) or not isinstance(max_points, Integral) or max_points < 1:
-                raise ValueError(f"max_points must be an int >= 1 or None, got {max_points!r}")
-        if isinstance(encoding_points, (bool, np.bool_)) or not isinstance(encoding_points, Integral) or encoding_points < 1:
-            raise ValueError(f"encoding_points must be an int >= 1, got {encoding_points!r}")
+        check_count("max_points", max_points, or_none=True)
+        check_count("encoding_points", encoding_points)
         step = on_step or (lambda name, index: None)
         n_table = None if self.class_table is None else len(self.class_table["classes"])
-        kept = _LabelledRows(max_points, self.random_state)
-        sample = _EncodingSample(encoding_points, self.random_state)
+        kept = LabelledRows(max_points, self.random_state)
+        sample = EncodingSample(encoding_points, self.random_state)
         single = None  # one cloud: its points and features, kept for the second pass
         for i in range(n_clouds):
             step("features", i)
@@ -816,27 +546,18 @@ class StackedLSH:
     def choose_code_shape(self, X, y, folds) -> StackedLSH:
         """Choose the "auto" ``bits`` and ``hamming_radius`` from labelled training rows: ``X``
         standardised by this model's scaling (:meth:`init_encoding`), ``y`` their classes,
-        ``folds`` their stacking folds. Every candidate of :func:`code_shape_candidates` is
-        scored by :func:`~stacklsh.hashing.held_out_information_gain`, its gain and the
-        standard error of it; the one-standard-error rule
-        (:func:`~stacklsh.hashing.one_standard_error_choice`) takes the simplest candidate
-        (fewest bits, then the smallest radius) within one standard error of the best gain.
-        Sets ``bits_``, ``hamming_radius_``, ``information_gains_``, the hyperplanes and the
-        ball. Returns self."""
-        candidates = code_shape_candidates(self.bits, self.hamming_radius)
-        y = np.asarray(y, np.int64)
-        if len(y) == 0:
-            raise ValueError("bits or hamming_radius 'auto' is chosen from labelled rows: there are none")
-        top = max(b for b, _ in candidates)
-        planes = make_hyperplanes(self.n_point_features_, max(top, 1), self.random_state)[:top]
-        codes = hash_codes(X, planes) if top else np.zeros(len(y), np.int64)
-        gains, stderr = held_out_information_gain(codes, y, folds, candidates, n_classes=max(len(self.classes_), int(y.max()) + 1), n_folds=self.folds, return_stderr=True)
-        best, chosen = one_standard_error_choice(gains, stderr)  # candidates come fewer bits first, then smaller radii
-        self.information_gains_ = [
-            {"bits": b, "hamming_radius": h, "gain_bits": float(g), "stderr_bits": float(e), "best": i == best, "chosen": i == chosen}
-            for i, ((b, h), g, e) in enumerate(zip(candidates, gains, stderr, strict=True))
-        ]
-        self._set_code_shape(*candidates[chosen])
+        ``folds`` their stacking folds. Every candidate of
+        :func:`~stacklsh.hashing.code_shape_candidates` is scored by
+        :func:`~stacklsh.hashing.held_out_information_gain`, its gain and the standard error
+        of it; the one-standard-error rule (:func:`~stacklsh.hashing.one_standard_error_choice`)
+        takes the simplest candidate (fewest bits, then the smallest radius) within one
+        standard error of the best gain (:func:`~stacklsh.hashing.choose_code_shape`). Sets
+        ``bits_``, ``hamming_radius_``, ``information_gains_``, the hyperplanes and the ball.
+        Returns self."""
+        shape, self.information_gains_ = choose_code_shape(
+            X, y, folds, self.bits, self.hamming_radius, seed=self.random_state, n_classes=len(self.classes_), n_folds=self.folds,
+        )
+        self._set_code_shape(*shape)
         return self
 
     def _encoding_params(self) -> dict:

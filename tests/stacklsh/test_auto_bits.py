@@ -5,8 +5,17 @@ import numpy as np
 import pytest
 
 from stacklsh import StackedLSHClassifier, load_model, save_model
-from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, information_gain, make_hyperplanes, one_standard_error_choice
-from stacklsh.stacked import AUTO_BITS, AUTO_RULE, code_shape_candidates
+from stacklsh.hashing import (
+    AUTO_BITS,
+    AUTO_RULE,
+    ball_masks,
+    code_shape_candidates,
+    hash_codes,
+    held_out_information_gain,
+    information_gain,
+    make_hyperplanes,
+    one_standard_error_choice,
+)
 from stacklsh.parts import estimator_for
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene

@@ -5,7 +5,16 @@ from math import comb
 import numpy as np
 import pytest
 
-from stacklsh.hashing import ball_masks, ball_size, code_order, hash_codes, information_gain, make_hyperplanes
+from stacklsh.hashing import (
+    ball_masks,
+    ball_size,
+    choose_code_shape,
+    code_order,
+    code_shape_candidates,
+    hash_codes,
+    information_gain,
+    make_hyperplanes,
+)
 
 
 def test_near_duplicate_features_share_a_code():
@@ -55,3 +64,18 @@ def test_code_order_is_numpys_stable_argsort_whatever_the_codes_width(high):
     assert np.array_equal(code_order(codes), np.argsort(codes, kind="stable"))
     assert np.array_equal(code_order(codes[::-1] - 1), np.argsort(codes[::-1] - 1, kind="stable"))  # -1 among them: not uint16
     assert len(code_order(np.zeros(0, np.int64))) == 0
+
+
+def test_choose_code_shape_takes_the_simplest_shape_within_one_standard_error():
+    rng = np.random.default_rng(4)
+    X = rng.standard_normal((3000, 6)).astype(np.float32)
+    planes = make_hyperplanes(6, 3, seed=5)
+    y = hash_codes(X, planes[:2]) % 3  # the first two hyperplanes of the seed say the class
+    folds = rng.integers(0, 3, len(y))
+    shape, table = choose_code_shape(X, y, folds, "auto", 0, seed=5, n_classes=3, n_folds=3)
+    assert [(g["bits"], g["hamming_radius"]) for g in table] == code_shape_candidates("auto", 0)
+    assert sum(g["chosen"] for g in table) == sum(g["best"] for g in table) == 1
+    assert shape == (2, 0) and next(g for g in table if g["chosen"])["bits"] == 2
+    assert table[0]["gain_bits"] > 0.9  # the two bits that say the class carry most of its entropy
+    with pytest.raises(ValueError, match="there are none"):
+        choose_code_shape(X[:0], y[:0], folds[:0], "auto", 0, seed=5, n_classes=3, n_folds=3)

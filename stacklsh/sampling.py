@@ -1,0 +1,167 @@
+"""The rows a batch fit keeps of its clouds, drawn by a seeded hash of each point's cloud and
+index (:func:`point_keys`), so that a draw is even, the same on every run, and the same
+whether the clouds come one by one or all at once:
+
+- :class:`LabelledRows`: the labelled points learned from; over a cap, the classes with the
+  most points are thinned, each class keeping min(its count, q) points, q as large as the cap
+  allows (:func:`water_level`), so every class is kept.
+- :class:`EncodingSample`: an even sample of the points of several clouds, from which the
+  feature scaling and hyperplanes of the fit come.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stacklsh.classes import UNLABELLED
+
+#: points of several clouds from which :meth:`StackedLSH.fit_clouds
+#: <stacklsh.stacked.StackedLSH.fit_clouds>` fixes its encoding
+ENCODING_POINTS = 100_000
+
+# salts of the point hashes: the encoding sample and the thinning of labelled points draw apart
+_SAMPLE_SALT, _THIN_SALT = 0x5A3C, 0xC3A5
+
+
+def point_keys(cloud: int, index, salt: int, seed: int) -> np.ndarray:
+    """A seeded hash (splitmix64, a bijection) of each point's cloud and index: distinct keys,
+    spread evenly, the same on every run; the smallest keys are an even sample.
+
+    Examples
+    --------
+    >>> keys = point_keys(0, np.arange(1000), salt=1, seed=0)
+    >>> len(np.unique(keys)), bool((keys == point_keys(0, np.arange(1000), salt=1, seed=0)).all())
+    (1000, True)
+    """
+    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
+        h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
+        h ^= np.uint64((seed * 0x9E3779B97F4A7C15 + salt) % (1 << 64))
+        h = h + np.uint64(0x9E3779B97F4A7C15)
+        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return h ^ (h >> np.uint64(31))
+
+
+def water_level(counts, cap: int) -> int:
+    """The largest q >= 1 with sum(min(counts, q)) <= cap: each class keeps min(count, q).
+
+    Examples
+    --------
+    >>> water_level([10, 500, 2000], 1000)  # the rare class whole, the others 495 each
+    495
+    >>> water_level([10, 20], 1000)  # under the cap: everything
+    20
+    """
+    counts = np.asarray(counts, np.int64)
+    lo, hi = 1, max(int(counts.max()), 1)
+    if np.minimum(counts, hi).sum() <= cap:
+        return hi
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if np.minimum(counts, mid).sum() <= cap:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
+class LabelledRows:
+    """The labelled points of every cloud that a batch fit learns from, with their raw
+    features, labels and folds, in cloud then point order; over ``cap`` (None: no cap) the
+    classes with the most points are thinned to the points of the smallest keys: thinning as
+    clouds come keeps what thinning all of them at once would. ``seed`` seeds the keys.
+
+    ``width`` is for the caller: the feature width of the clouds added so far.
+    """
+
+    def __init__(self, cap: int | None, seed: int):
+        self.cap, self.seed = cap, seed
+        self.parts: dict[int, list] = {}  # cloud -> [index, features, labels, folds, keys]
+        self.sizes: dict[int, int] = {}
+        self.seen = np.zeros(UNLABELLED + 1, np.int64)  # labelled points per class, kept or not
+        self.width = None
+
+    @property
+    def total(self) -> int:
+        """The points kept."""
+        return sum(len(p[0]) for p in self.parts.values())
+
+    @property
+    def max_label(self) -> int:
+        """The largest class seen, kept or not."""
+        return int(np.flatnonzero(self.seen).max())
+
+    def add(self, cloud: int, size: int, index, F, y, folds) -> None:
+        """Add the labelled points ``index`` (ascending) of cloud ``cloud`` (of ``size``
+        points), their raw features ``F``, labels ``y`` and folds; thinned over the cap."""
+        self.sizes[cloud] = size
+        keys = point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
+        self.parts[cloud] = [index, F, y, folds, keys]
+        self.seen += np.bincount(y, minlength=len(self.seen))
+        if self.cap is not None and self.total > self.cap:
+            self._thin()
+
+    def _thin(self):
+        # q only falls as clouds come: the points a class keeps are always among those it kept
+        q = water_level(self.seen, self.cap)
+        y = np.concatenate([p[2] for p in self.parts.values()])
+        keys = np.concatenate([p[4] for p in self.parts.values()])
+        limit = np.full(len(self.seen), np.iinfo(np.uint64).max, np.uint64)
+        for c in np.flatnonzero(np.bincount(y, minlength=len(self.seen)) > q):
+            limit[c] = np.partition(keys[y == c], q - 1)[q - 1]
+        for cloud in list(self.parts):
+            part = self.parts[cloud]
+            keep = part[4] <= limit[part[2]]
+            if not keep.all():
+                self.parts[cloud] = [a[keep] for a in part]
+            if not keep.any():
+                del self.parts[cloud]
+
+    def chosen(self, cloud: int):
+        """Indices (ascending) of the points of ``cloud`` learned from, or None."""
+        part = self.parts.get(cloud)
+        return None if part is None else part[0]
+
+    def rows(self):
+        """The raw features, labels and folds of every point kept, concatenated (and let go)."""
+        parts = [self.parts[c] for c in sorted(self.parts)]
+        if len(parts) == 1:
+            _, F, y, folds, _ = parts[0]
+        else:
+            F = np.concatenate([p[1] for p in parts])
+            y = np.concatenate([p[2] for p in parts])
+            folds = np.concatenate([p[3] for p in parts])
+        for p in parts:
+            p[1] = None  # the concatenated copy is the only one kept
+        return F, y, folds
+
+
+class EncodingSample:
+    """An even sample of the points of several clouds (the ``size`` smallest keys over all,
+    seeded by ``seed``), their raw features: what the encoding of a fit on several clouds
+    comes from."""
+
+    def __init__(self, size: int, seed: int):
+        self.size, self.seed = size, seed
+        self.keys = np.empty(0, np.uint64)
+        self.F = None
+
+    def add(self, cloud: int, F) -> None:
+        """Draw from the raw features ``F`` of every point of cloud ``cloud``."""
+        keys, F = self._smallest(point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed), F)
+        F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
+        if self.F is None:
+            self.keys, self.F = keys, F
+            return
+        self.keys, self.F = self._smallest(np.concatenate([self.keys, keys]), np.concatenate([self.F, F]))
+
+    def _smallest(self, keys, F):
+        """The ``size`` rows of the smallest keys, in their order, and their keys."""
+        if len(keys) <= self.size:
+            return keys, F
+        pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
+        return keys[pick], F[pick]
+
+    def rows(self):
+        """The raw features of the points drawn."""
+        return self.F

@@ -1,0 +1,96 @@
+"""The rows a batch fit keeps (stacklsh.sampling): per-class thinning of the labelled points
+over a cap, and the even sample the encoding comes from, the same however the clouds come."""
+
+import numpy as np
+import pytest
+
+from stacklsh.sampling import _SAMPLE_SALT, _THIN_SALT, EncodingSample, LabelledRows, point_keys, water_level
+
+SEED = 3
+
+
+def clouds(sizes=(700, 1200, 300), seed=0):
+    """Labelled clouds of skewed classes: index, features, labels, folds of each."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n in sizes:
+        y = rng.choice(4, size=n, p=[0.6, 0.3, 0.08, 0.02]).astype(np.int64)
+        out.append((np.arange(n), rng.normal(size=(n, 5)).astype(np.float32), y, rng.integers(0, 3, n)))
+    return out
+
+
+def test_point_keys_are_distinct_seeded_and_salted():
+    index = np.arange(5000)
+    keys = [point_keys(c, index, 7, SEED) for c in range(3)]
+    assert len(np.unique(np.concatenate(keys))) == 15_000  # a bijection of (cloud, index)
+    assert np.array_equal(keys[1], point_keys(1, index, 7, SEED))
+    assert (keys[1] != point_keys(1, index, 8, SEED)).all()
+    assert (keys[1] != point_keys(1, index, 7, SEED + 1)).all()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_water_level_is_the_highest_level_under_the_cap(seed):
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(0, 3000, size=rng.integers(1, 8))
+    cap = int(rng.integers(1, max(counts.sum(), 2)))
+    q = water_level(counts, cap)
+    best = max([1] + [level for level in range(1, counts.max() + 1) if np.minimum(counts, level).sum() <= cap])
+    assert q == best
+
+
+def test_thinning_as_clouds_come_keeps_what_thinning_all_at_once_would():
+    cap = 900
+    kept = LabelledRows(cap, SEED)
+    for i, (index, F, y, folds) in enumerate(clouds()):
+        kept.add(i, len(index) + 5, index, F, y, folds)
+    # at once: each class keeps its q points of the smallest keys over every cloud
+    everything = clouds()
+    y_all = np.concatenate([y for _, _, y, _ in everything])
+    keys = np.concatenate([point_keys(i, index, _THIN_SALT, SEED) for i, (index, *_) in enumerate(everything)])
+    q = water_level(np.bincount(y_all), cap)
+    chosen = np.zeros(len(y_all), bool)
+    for c in np.unique(y_all):
+        members = np.flatnonzero(y_all == c)
+        chosen[members[np.argsort(keys[members])[:q]]] = True
+    starts = np.cumsum([0] + [len(index) for index, *_ in everything])
+    for i in range(len(everything)):
+        np.testing.assert_array_equal(kept.chosen(i), np.flatnonzero(chosen[starts[i]:starts[i + 1]]))
+    assert kept.total == chosen.sum() <= cap
+    counts = np.bincount(y_all[chosen], minlength=4)
+    np.testing.assert_array_equal(counts, np.minimum(np.bincount(y_all), q))  # every class kept, the rare ones whole
+    assert kept.sizes == {0: 705, 1: 1205, 2: 305} and kept.max_label == 3
+
+
+def test_rows_are_the_kept_rows_in_cloud_then_point_order():
+    data = clouds()
+    kept = LabelledRows(None, SEED)
+    for i, (index, F, y, folds) in enumerate(data):
+        kept.add(i, len(index), index, F, y, folds)
+    assert kept.total == sum(len(index) for index, *_ in data)
+    F, y, folds = kept.rows()
+    np.testing.assert_array_equal(F, np.concatenate([F for _, F, _, _ in data]))
+    np.testing.assert_array_equal(y, np.concatenate([y for _, _, y, _ in data]))
+    np.testing.assert_array_equal(folds, np.concatenate([f for *_, f in data]))
+    assert all(part[1] is None for part in kept.parts.values())  # the concatenated copy is the only one kept
+    thinned = LabelledRows(50, SEED)
+    index, F, y, folds = data[0]
+    thinned.add(4, len(index), index, F, y, folds)
+    rows = thinned.rows()
+    np.testing.assert_array_equal(rows[0], F[thinned.chosen(4)])
+    assert thinned.chosen(0) is None
+
+
+def test_the_encoding_sample_is_the_smallest_keys_over_every_cloud():
+    data = clouds()
+    sample = EncodingSample(1000, SEED)
+    for i, (_, F, _, _) in enumerate(data):
+        sample.add(i, F.astype(np.float64))
+    keys = np.concatenate([point_keys(i, np.arange(len(F)), _SAMPLE_SALT, SEED) for i, (_, F, _, _) in enumerate(data)])
+    everything = np.concatenate([F for _, F, _, _ in data])
+    expected = everything[np.sort(np.argsort(keys)[:1000])]
+    assert sample.rows().dtype == np.float32
+    np.testing.assert_array_equal(sample.rows(), expected)
+    whole = EncodingSample(10_000, SEED)
+    whole.add(0, data[0][1])
+    assert whole.rows() is not data[0][1]  # a copy: the cloud's features are let go
+    np.testing.assert_array_equal(whole.rows(), data[0][1])
