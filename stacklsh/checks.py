@@ -87,7 +87,7 @@ def _check_labels(labels):
 
         warnings.warn(
             "A column-vector y was passed when a 1d array was expected: labels of shape (n, 1) taken as (n,)",
-            DataConversionWarning, stacklevel=4,
+            DataConversionWarning, stacklevel=5,
         )
         labels = labels[:, 0]
     if labels.ndim != 1:

@@ -5,6 +5,12 @@ and labelling never do, so a process that only labels starts without them (impor
 scikit-learn takes about 0.7 s and 70 MiB here). :class:`stacklsh.model.StackedLSHClassifier`
 is the same estimator with scikit-learn's bases (``get_params``, ``clone``, ``score``,
 the estimator checks).
+
+Here are its parameters and their validation, inference (the paper's Algorithm 1) and the
+public methods of the API; the work of fitting is :mod:`stacklsh.fitting`'s, the checks of
+its input :mod:`stacklsh.checks`', the choice of an "auto" code shape
+:func:`stacklsh.hashing.choose_code_shape`'s, and its encoding an
+:class:`~stacklsh.encoding.Encoding`.
 """
 
 from __future__ import annotations
@@ -14,8 +20,9 @@ import time
 
 import numpy as np
 
+from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
-from stacklsh.checks import check_cloud, check_count, check_int, check_int_or_auto, check_option, check_positive
+from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.encoding import Encoding
@@ -34,10 +41,10 @@ from stacklsh.features import (
 )
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
-from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
+from stacklsh.local import FULL, TABLES
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
-from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows
-from stacklsh.sgd import fold_moments, moments_scaling
+from stacklsh.sampling import ENCODING_POINTS
+from stacklsh.sgd import moments_scaling
 
 
 def _spin_first(config: FeatureConfig) -> bool:
@@ -66,11 +73,6 @@ def _softmax(z):
     z = z - z.max(axis=1, keepdims=True)
     e = np.exp(z)
     return e / e.sum(axis=1, keepdims=True)
-
-
-def _which(index, n_clouds):
-    """"cloud i: " before a message about one of several clouds, nothing for a single one."""
-    return f"cloud {index}: " if n_clouds > 1 else ""
 
 
 class StackedLSH:
@@ -372,7 +374,7 @@ class StackedLSH:
             return np.zeros(len(Xs), dtype=np.int64)
         return hash_codes(Xs, self.hyperplanes_)
 
-    # -- fitting -------------------------------------------------------------------------
+    # -- fitting (stacklsh.fitting) ------------------------------------------------------
     def fit(self, points, labels, *, point_features=None):
         """Fit on one cloud. ``labels`` are class indices, 255 for geometry-only points.
 
@@ -409,128 +411,18 @@ class StackedLSH:
         Memory between clouds: the raw features of the labelled points kept (at most
         ``max_points``) and the encoding sample, never every point's features. The second
         pass recomputes each cloud's features to score its points out of fold and build its
-        context rows (one cloud alone keeps its features from the first pass).
+        context rows (one cloud alone keeps its features from the first pass). The steps:
+        :class:`stacklsh.fitting.CloudsFit`.
         """
-        self.validate_params()
-        self._forget_fit()
-        if not (hasattr(clouds, "__len__") and hasattr(clouds, "__getitem__")):
-            raise TypeError(f"clouds must be a sequence (len and indexing, read in two passes), got {type(clouds).__name__}: make it a list, or a lazy sequence")
-        n_clouds = len(clouds)
-        if n_clouds == 0:
-            raise ValueError("no cloud to fit on")
-        check_count("max_points", max_points, or_none=True)
-        check_count("encoding_points", encoding_points)
-        step = on_step or (lambda name, index: None)
-        n_table = None if self.class_table is None else len(self.class_table["classes"])
-        kept = LabelledRows(max_points, self.random_state)
-        sample = EncodingSample(encoding_points, self.random_state)
-        single = None  # one cloud: its points and features, kept for the second pass
-        for i in range(n_clouds):
-            step("features", i)
-            points, labels, F, own = self._cloud_features(clouds[i], i, n_clouds)
-            train = np.flatnonzero(labels != UNLABELLED)
-            if train.size and n_table is not None and labels[train].max() >= n_table:
-                raise ValueError(f"{_which(i, n_clouds)}label {int(labels[train].max())} is not one of the {n_table} classes of the class table")
-            if kept.width is not None and F.shape[1] != kept.width:
-                raise ValueError(f"{_which(i, n_clouds)}{F.shape[1]} features per point, the clouds before had {kept.width}")
-            kept.width = F.shape[1]
-            if n_clouds == 1:
-                single = (points, F, own)
-            else:
-                sample.add(i, F)
-            if train.size:
-                kept.add(i, len(points), train, F[train], labels[train], point_folds(points[train], self.folds, self.random_state))
-            del points, labels, F
-        if kept.total == 0:
-            raise ValueError("no labelled point to train on (every label is 255)")
-        self.classes_ = np.arange(kept.max_label + 1) if n_table is None else np.arange(n_table)
-        self.init_encoding(single[1] if single is not None else sample.rows())
-        del sample
-        X, y, folds = kept.rows()
-        X = self._scaled(X, inplace=True)
-        if self._auto():
-            step("choose", None)
-            self.choose_code_shape(X, y, folds)
-        train_codes = self._codes(X)
-        step("local", None)
-        _, ball_codes = expand_ball(train_codes, self.masks_)
-        self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits_).astype(np.int64)
-        self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits_, self.min_code_points)
-        del ball_codes
-        self.n_slots_ = len(populated) + 1
-        self.table_ = self._make_table().fit(X, y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
-        self.points_learned_ = len(y)
-        self.class_counts_ = np.bincount(y, minlength=len(self.classes_)).astype(np.int64)
-        del X, folds, train_codes
-        if self.stacked:
-            parts = []
-            for i in range(n_clouds):
-                step("context", i)
-                chosen = kept.chosen(i)
-                if chosen is None:  # no labelled point of this cloud is learned: not read again
-                    continue
-                if single is not None:
-                    points, F, own = single
-                    single = None
-                else:
-                    points, _, F, own = self._cloud_features(clouds[i], i, n_clouds)
-                    if len(points) != kept.sizes[i]:
-                        raise ValueError(f"{_which(i, n_clouds)}{len(points)} points in the second pass, {kept.sizes[i]} in the first: each pass must give the same cloud")
-                X = self._scaled(F, inplace=own)
-                mask = np.zeros(len(points), dtype=bool)
-                mask[chosen] = True
-                parts.append(self.context_rows(points, TrainingRows(X, self._codes(X), point_folds(points, self.folds, self.random_state), mask)))
-                del points, F, X
-            C = parts[0] if len(parts) == 1 else np.concatenate(parts)
-            del parts
-            step("final", None)
-            self.context_moments_ = np.zeros((3, C.shape[1]))
-            self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
-            self._fit_final((C - self.context_mean_) / self.context_scale_, y)
+        fitting.fit_clouds(self, clouds, max_points=max_points, encoding_points=encoding_points, on_step=on_step)
         return self
-
-    def _cloud_features(self, cloud, index, n_clouds):
-        """A cloud of :meth:`fit_clouds`, checked: its float64 points, labels, float32 features
-        and whether those are ours (computed here, so they may be overwritten)."""
-        try:
-            points, labels, *rest = cloud
-        except (TypeError, ValueError):
-            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)") from None
-        if len(rest) > 1:
-            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)")
-        try:
-            points, labels = check_cloud(points, labels)
-        except ValueError as exc:
-            if n_clouds == 1:
-                raise
-            raise ValueError(f"{_which(index, n_clouds)}{exc}") from None
-        if rest and rest[0] is not None:
-            F = np.asarray(rest[0], np.float32)
-            if F.ndim != 2 or len(F) != len(points):
-                raise ValueError(f"{_which(index, n_clouds)}point_features must have one row per point ({len(points)}), got shape {F.shape}")
-            return points, labels, F, False
-        return points, labels, self.compute_features(points)[0], True
-
-    def _forget_fit(self):
-        """Drop what an earlier fit learned (every attribute ending in ``_``): fit starts afresh."""
-        for name in [k for k in vars(self) if k.endswith("_") and not k.startswith("__")]:
-            delattr(self, name)
 
     def init_encoding(self, point_features):
         """Fix what turns features into codes, from a first cloud's ``point_features``: the
         feature scaling, the hyperplanes and the Hamming ball. With an "auto" ``bits`` or
         ``hamming_radius``, the scaling alone: the hyperplanes and the ball wait for
         :meth:`choose_code_shape`. Returns self."""
-        F = np.asarray(point_features, np.float32)
-        std = F.std(axis=0)
-        for name in ("bits_", "hamming_radius_", "information_gains_", "hyperplanes_", "masks_"):
-            self.__dict__.pop(name, None)
-        self.n_features_in_ = 3
-        self.n_point_features_ = F.shape[1]
-        self.feature_mean_ = F.mean(axis=0)
-        self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
-        if not self._auto():
-            self._set_code_shape(self.bits, self.hamming_radius)
+        fitting.init_encoding(self, point_features)
         return self
 
     def _auto(self) -> bool:
@@ -560,6 +452,56 @@ class StackedLSH:
         self._set_code_shape(*shape)
         return self
 
+    def partial_fit(self, points, labels, classes=None, *, point_features=None):
+        """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
+        learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
+
+        The first call fixes what later calls build on: ``classes`` (required then), the
+        feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
+        code serves once its ball has brought it ``min_code_points`` rows; until then the
+        global learner serves it. The final classifier learns from out-of-fold local scores
+        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
+        Linear local learners only (``local="svm"``).
+
+        An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
+        labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
+        first cloud without labelled points is refused (ValueError), since nothing could be
+        chosen from it.
+        """
+        fitting.partial_fit(self, points, labels, classes, point_features=point_features)
+        return self
+
+    def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
+        """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
+        from a model with an encoding. ``overwrite``: standardise ``point_features`` (float32)
+        in place, when the caller has no further use for them (a copy of a wide cloud costs
+        more than the arithmetic); features computed here are always standardised in place."""
+        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features)
+        X = self._scaled(F, inplace=point_features is None or (overwrite and F.dtype == np.float32))
+        folds = point_folds(points, self.folds, self.random_state)
+        return TrainingRows(X, self._codes(X), folds, np.asarray(labels) != UNLABELLED)
+
+    def context_rows(self, points, rows: TrainingRows, *, grids: GridCache | None = None) -> np.ndarray:
+        """Context rows of the labelled points of ``rows``, from out-of-fold local scores (each
+        point scored by the learners of its code that never saw its fold); ``grids``: the
+        cloud's cache from :meth:`voxel_ordered_grids`, shared with the features."""
+        folds = np.where(rows.labelled, rows.folds, FULL)
+        scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
+        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled, grids=grids)  # which checks the two agree
+
+    def _make_table(self):
+        # an unstacked model never asks for out-of-fold scores: only the full learners
+        return TABLES[self.local](
+            len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
+        )
+
+    def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
+        # the context rows of the points ``rows``, picked before the point's own features join
+        # them: one narrow copy, not a wide one then a selection
+        C = context_features(points, scores, self.context_radii, columns=self.context_columns, grids=grids)[rows]
+        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
+
+    # -- the encoding and the model in parts (stacklsh.encoding, stacklsh.parts) ----------
     def _encoding_params(self) -> dict:
         """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen."""
         params = self.params()
@@ -630,85 +572,6 @@ class StackedLSH:
             self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
             self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
 
-    def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
-        """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
-        from a model with an encoding. ``overwrite``: standardise ``point_features`` (float32)
-        in place, when the caller has no further use for them (a copy of a wide cloud costs
-        more than the arithmetic); features computed here are always standardised in place."""
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features)
-        X = self._scaled(F, inplace=point_features is None or (overwrite and F.dtype == np.float32))
-        folds = point_folds(points, self.folds, self.random_state)
-        return TrainingRows(X, self._codes(X), folds, np.asarray(labels) != UNLABELLED)
-
-    def context_rows(self, points, rows: TrainingRows, *, grids: GridCache | None = None) -> np.ndarray:
-        """Context rows of the labelled points of ``rows``, from out-of-fold local scores (each
-        point scored by the learners of its code that never saw its fold); ``grids``: the
-        cloud's cache from :meth:`voxel_ordered_grids`, shared with the features."""
-        folds = np.where(rows.labelled, rows.folds, FULL)
-        scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
-        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled, grids=grids)  # which checks the two agree
-
-    def partial_fit(self, points, labels, classes=None, *, point_features=None):
-        """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
-        learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
-
-        The first call fixes what later calls build on: ``classes`` (required then), the
-        feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
-        code serves once its ball has brought it ``min_code_points`` rows; until then the
-        global learner serves it. The final classifier learns from out-of-fold local scores
-        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
-        Linear local learners only (``local="svm"``).
-
-        An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
-        labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
-        first cloud without labelled points is refused (ValueError), since nothing could be
-        chosen from it.
-        """
-        first = not hasattr(self, "classes_")
-        points, labels = check_cloud(points, labels)
-        if first:
-            self.validate_params()
-            if classes is None and self.class_table is not None:
-                classes = np.arange(len(self.class_table["classes"]))
-            if classes is None:
-                raise ValueError("classes= (or a class_table) is required on the first call to partial_fit")
-            if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
-                raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
-        if self.local != "svm":
-            raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {self.local!r}: fit k-NN and majority tables in batch")
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
-        if not first and F.shape[1] != self.n_point_features_:
-            raise ValueError(f"{F.shape[1]} features per point, the model has {self.n_point_features_}")
-        train = labels != UNLABELLED
-        n_classes = len(classes) if first else len(self.classes_)
-        if labels[train].size and labels[train].max() >= n_classes:
-            raise ValueError(f"label {labels[train].max()} is not one of the {n_classes} classes")
-        if first:
-            if self._auto() and not train.any():
-                raise ValueError("bits or hamming_radius 'auto' is chosen from the labelled points of the first cloud given to partial_fit, and this one has none")
-            self.classes_ = np.arange(n_classes)
-            self.init_encoding(F)
-            if self._auto():
-                self.choose_code_shape(self._scaled(F[train], inplace=True), labels[train], point_folds(points[train], self.folds, self.random_state))
-        if not train.any():
-            return self
-        codes_learner, context_learner = self._online_learners()
-        rows = self.training_rows(points, labels, point_features=F, overwrite=point_features is None)
-        y = labels[train]
-        codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
-        self._serve_codes({0: codes_learner.part()})  # the context rows come from the learners just updated
-        if self.stacked:
-            context_learner.learn(self.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
-            self._serve_context(context_learner.part())
-        return self
-
-    def _online_learners(self):
-        """The learners ``partial_fit`` goes on with (made on its first call)."""
-        if not hasattr(self, "online_codes_"):
-            self.online_codes_ = self.code_learners()
-            self.online_context_ = self.context_learner() if self.stacked else None
-        return self.online_codes_, self.online_context_
-
     def code_learners(self, shard: int = 0, shards: int = 1) -> CodeLearners:
         """The code learners of shard ``shard`` of ``shards``, going on from this model's
         learners once it has any (a batch fit, a snapshot), fresh before."""
@@ -727,37 +590,6 @@ class StackedLSH:
             n = float(self.points_learned_)
             moments = np.vstack([np.full_like(self.context_mean_, n), self.context_mean_ * n, (self.context_scale_**2 + self.context_mean_**2) * n])
         return ContextLearner.from_weights(encoding, self.final_coef_, self.final_intercept_, moments, self.points_learned_)
-
-    def _make_table(self):
-        # an unstacked model never asks for out-of-fold scores: only the full learners
-        return TABLES[self.local](
-            len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
-        )
-
-    def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
-        # the context rows of the points ``rows``, picked before the point's own features join
-        # them: one narrow copy, not a wide one then a selection
-        C = context_features(points, scores, self.context_radii, columns=self.context_columns, grids=grids)[rows]
-        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
-
-    def _fit_final(self, C, y):
-        from sklearn.linear_model import LogisticRegression
-        from sklearn.svm import LinearSVC
-
-        if self.final == "svm":
-            est = LinearSVC(C=self.final_C, class_weight=self.class_weight, max_iter=5000, dual="auto")
-        else:
-            est = LogisticRegression(C=self.final_C, class_weight=self.class_weight, max_iter=2000)
-        est.fit(C, y)
-        coef = np.zeros((len(self.classes_), C.shape[1]), dtype=np.float32)
-        intercept = np.full(len(self.classes_), -10.0, dtype=np.float32)
-        present = est.classes_
-        if len(present) == 2 and est.coef_.shape[0] == 1:
-            coef[present[1]], intercept[present[1]] = est.coef_[0], est.intercept_[0]
-            coef[present[0]], intercept[present[0]] = -est.coef_[0], -est.intercept_[0]
-        else:
-            coef[present], intercept[present] = est.coef_, est.intercept_
-        self.final_coef_, self.final_intercept_ = coef, intercept
 
     # -- inference (the paper's Algorithm 1) ---------------------------------------------
     @property

@@ -1,5 +1,6 @@
-"""StackedLSHClassifier.fit_clouds: one model from several clouds, each cloud's features and
-context computed within it."""
+"""The batch fit (stacklsh.fitting) through StackedLSHClassifier.fit_clouds: one model from
+several clouds, each cloud's features and context computed within it. The thinning and the
+encoding sample on their own: test_sampling.py."""
 
 import numpy as np
 import pytest

@@ -1,0 +1,299 @@
+"""How a :class:`~stacklsh.stacked.StackedLSH` learns: in batch, on a sequence of clouds
+(:func:`fit_clouds`, in the steps of :class:`CloudsFit`), and online, one cloud at a time
+(:func:`partial_fit`); and the first step of both, the fixing of the feature scaling and code
+shape (:func:`init_encoding`).
+
+The estimator's public methods of the same names call these. They set the model's fitted
+attributes (trailing underscores) and use its own helpers (scaling, hashing, its table),
+which stay on the estimator since inference uses them too. scikit-learn is imported only by
+the fit of the final classifier.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stacklsh.checks import check_cloud, check_count
+from stacklsh.classes import UNLABELLED
+from stacklsh.local import assign_slots, expand_ball
+from stacklsh.online import TrainingRows, point_folds
+from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows
+from stacklsh.sgd import fold_moments
+
+
+def _which(index, n_clouds):
+    """"cloud i: " before a message about one of several clouds, nothing for a single one."""
+    return f"cloud {index}: " if n_clouds > 1 else ""
+
+
+def init_encoding(model, point_features) -> None:
+    """Fix what turns features into codes, from a first cloud's ``point_features``: the
+    feature scaling, the hyperplanes and the Hamming ball (see
+    :meth:`StackedLSH.init_encoding <stacklsh.stacked.StackedLSH.init_encoding>`)."""
+    F = np.asarray(point_features, np.float32)
+    std = F.std(axis=0)
+    for name in ("bits_", "hamming_radius_", "information_gains_", "hyperplanes_", "masks_"):
+        model.__dict__.pop(name, None)
+    model.n_features_in_ = 3
+    model.n_point_features_ = F.shape[1]
+    model.feature_mean_ = F.mean(axis=0)
+    model.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
+    if not model._auto():
+        model._set_code_shape(model.bits, model.hamming_radius)
+
+
+# -- in batch ---------------------------------------------------------------------------------
+def fit_clouds(model, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, on_step=None) -> None:
+    """Fit ``model`` on ``clouds`` afresh (:meth:`StackedLSH.fit_clouds
+    <stacklsh.stacked.StackedLSH.fit_clouds>`, which documents the arguments): the
+    parameters and arguments checked, then the steps of :class:`CloudsFit`."""
+    model.validate_params()
+    for name in [k for k in vars(model) if k.endswith("_") and not k.startswith("__")]:
+        delattr(model, name)  # what an earlier fit learned: fit starts afresh
+    if not (hasattr(clouds, "__len__") and hasattr(clouds, "__getitem__")):
+        raise TypeError(f"clouds must be a sequence (len and indexing, read in two passes), got {type(clouds).__name__}: make it a list, or a lazy sequence")
+    if len(clouds) == 0:
+        raise ValueError("no cloud to fit on")
+    check_count("max_points", max_points, or_none=True)
+    check_count("encoding_points", encoding_points)
+    CloudsFit(model, clouds, max_points, encoding_points, on_step).run()
+
+
+class CloudsFit:
+    """One batch fit of ``model`` on a sequence of ``clouds`` (checked by :func:`fit_clouds`),
+    step by step (:meth:`run`); ``on_step(step, index)`` is called before each.
+
+    1. :meth:`first_pass` (``"features"``, each cloud): its features; the raw rows of its
+       labelled points kept, thinned per class over ``max_points``
+       (:class:`~stacklsh.sampling.LabelledRows`); with several clouds, its share of the
+       sample the encoding comes from (:class:`~stacklsh.sampling.EncodingSample`).
+    2. :meth:`fix_encoding`: the classes, the feature scaling and hyperplanes, from that sample
+       (from the whole cloud when there is one); an "auto" code shape chosen on the kept
+       rows (``"choose"``); those rows standardised.
+    3. :meth:`local_learners` (``"local"``): the Hamming balls of the rows' codes, a slot
+       for each code whose ball holds ``min_code_points`` rows, and the table of local
+       learners.
+    4. :meth:`second_pass` (``"context"``, each cloud; stacked models only): each cloud
+       with rows kept, its features again, and the out-of-fold context rows of those rows.
+    5. :meth:`final_classifier` (``"final"``; stacked models only): the classifier of the
+       standardised context rows.
+    """
+
+    def __init__(self, model, clouds, max_points: int | None, encoding_points: int, on_step=None):
+        self.model, self.clouds, self.n_clouds = model, clouds, len(clouds)
+        self.step = on_step or (lambda name, index: None)
+        self.n_table = None if model.class_table is None else len(model.class_table["classes"])
+        self.kept = LabelledRows(max_points, model.random_state)
+        self.sample = EncodingSample(encoding_points, model.random_state)
+        self.single = None  # one cloud: its points and features, kept for the second pass
+
+    def run(self) -> None:
+        """Every step, in order."""
+        self.first_pass()
+        X, y, folds = self.fix_encoding()
+        self.local_learners(X, y, folds)
+        del X, folds  # the second pass needs the labels alone
+        if self.model.stacked:
+            self.final_classifier(self.second_pass(), y)
+
+    def cloud(self, index: int):
+        """Cloud ``index``, checked: its float64 points, labels, float32 features and whether
+        those are ours (computed here, so they may be overwritten)."""
+        which = _which(index, self.n_clouds)
+        try:
+            points, labels, *rest = self.clouds[index]
+        except (TypeError, ValueError):
+            raise ValueError(f"{which}a cloud is (points, labels) or (points, labels, point_features)") from None
+        if len(rest) > 1:
+            raise ValueError(f"{which}a cloud is (points, labels) or (points, labels, point_features)")
+        try:
+            points, labels = check_cloud(points, labels)
+        except ValueError as exc:
+            if self.n_clouds == 1:
+                raise
+            raise ValueError(f"{which}{exc}") from None
+        if rest and rest[0] is not None:
+            F = np.asarray(rest[0], np.float32)
+            if F.ndim != 2 or len(F) != len(points):
+                raise ValueError(f"{which}point_features must have one row per point ({len(points)}), got shape {F.shape}")
+            return points, labels, F, False
+        return points, labels, self.model.compute_features(points)[0], True
+
+    def first_pass(self) -> None:
+        """Step 1: every cloud's features; its labelled rows kept and its encoding sample drawn."""
+        model, kept = self.model, self.kept
+        for i in range(self.n_clouds):
+            self.step("features", i)
+            points, labels, F, own = self.cloud(i)
+            train = np.flatnonzero(labels != UNLABELLED)
+            if train.size and self.n_table is not None and labels[train].max() >= self.n_table:
+                raise ValueError(f"{_which(i, self.n_clouds)}label {int(labels[train].max())} is not one of the {self.n_table} classes of the class table")
+            if kept.width is not None and F.shape[1] != kept.width:
+                raise ValueError(f"{_which(i, self.n_clouds)}{F.shape[1]} features per point, the clouds before had {kept.width}")
+            kept.width = F.shape[1]
+            if self.n_clouds == 1:
+                self.single = (points, F, own)
+            else:
+                self.sample.add(i, F)
+            if train.size:
+                kept.add(i, len(points), train, F[train], labels[train], point_folds(points[train], model.folds, model.random_state))
+            del points, labels, F
+        if kept.total == 0:
+            raise ValueError("no labelled point to train on (every label is 255)")
+
+    def fix_encoding(self):
+        """Step 2: the classes and the encoding; the kept rows, standardised, with their
+        labels and folds."""
+        model = self.model
+        model.classes_ = np.arange(self.kept.max_label + 1) if self.n_table is None else np.arange(self.n_table)
+        model.init_encoding(self.single[1] if self.single is not None else self.sample.rows())
+        self.sample = None  # let go: the encoding is fixed
+        X, y, folds = self.kept.rows()
+        X = model._scaled(X, inplace=True)
+        if model._auto():
+            self.step("choose", None)
+            model.choose_code_shape(X, y, folds)
+        return X, y, folds
+
+    def local_learners(self, X, y, folds) -> None:
+        """Step 3: the slots of the codes and the local learners, from the standardised rows
+        ``X``, their labels ``y`` and folds."""
+        model = self.model
+        train_codes = model._codes(X)
+        self.step("local", None)
+        _, ball_codes = expand_ball(train_codes, model.masks_)
+        model.code_counts_ = np.bincount(ball_codes, minlength=1 << model.bits_).astype(np.int64)
+        model.slot_of_code_, populated = assign_slots(ball_codes, 1 << model.bits_, model.min_code_points)
+        del ball_codes
+        model.n_slots_ = len(populated) + 1
+        model.table_ = model._make_table().fit(X, y, folds, train_codes, model.masks_, model.slot_of_code_, model.n_slots_)
+        model.points_learned_ = len(y)
+        model.class_counts_ = np.bincount(y, minlength=len(model.classes_)).astype(np.int64)
+
+    def second_pass(self) -> np.ndarray:
+        """Step 4: the context rows of the kept rows, cloud by cloud, in their order."""
+        parts = []
+        for i in range(self.n_clouds):
+            self.step("context", i)
+            chosen = self.kept.chosen(i)
+            if chosen is not None:  # else no labelled point of this cloud is learned: not read again
+                parts.append(self.cloud_context_rows(i, chosen))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def cloud_context_rows(self, index: int, chosen) -> np.ndarray:
+        """The context rows of the points ``chosen`` of cloud ``index``, scored out of fold."""
+        model = self.model
+        if self.single is not None:
+            points, F, own = self.single
+            self.single = None
+        else:
+            points, _, F, own = self.cloud(index)
+            if len(points) != self.kept.sizes[index]:
+                raise ValueError(f"{_which(index, self.n_clouds)}{len(points)} points in the second pass, {self.kept.sizes[index]} in the first: each pass must give the same cloud")
+        X = model._scaled(F, inplace=own)
+        mask = np.zeros(len(points), dtype=bool)
+        mask[chosen] = True
+        return model.context_rows(points, TrainingRows(X, model._codes(X), point_folds(points, model.folds, model.random_state), mask))
+
+    def final_classifier(self, C, y) -> None:
+        """Step 5: the final classifier, on the context rows ``C`` standardised by their
+        moments, and their labels ``y``."""
+        model = self.model
+        self.step("final", None)
+        model.context_moments_ = np.zeros((3, C.shape[1]))
+        model.context_mean_, model.context_scale_ = fold_moments(model.context_moments_, C)
+        _fit_final(model, (C - model.context_mean_) / model.context_scale_, y)
+
+
+def _fit_final(model, C, y) -> None:
+    """Fit the final classifier of ``model`` (``final``: a linear SVM or a logistic
+    regression, scikit-learn's) on standardised context rows ``C`` and labels ``y``; a class
+    absent from ``y`` gets zero weights and an intercept of -10."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.svm import LinearSVC
+
+    if model.final == "svm":
+        est = LinearSVC(C=model.final_C, class_weight=model.class_weight, max_iter=5000, dual="auto")
+    else:
+        est = LogisticRegression(C=model.final_C, class_weight=model.class_weight, max_iter=2000)
+    est.fit(C, y)
+    coef = np.zeros((len(model.classes_), C.shape[1]), dtype=np.float32)
+    intercept = np.full(len(model.classes_), -10.0, dtype=np.float32)
+    present = est.classes_
+    if len(present) == 2 and est.coef_.shape[0] == 1:
+        coef[present[1]], intercept[present[1]] = est.coef_[0], est.intercept_[0]
+        coef[present[0]], intercept[present[0]] = -est.coef_[0], -est.intercept_[0]
+    else:
+        coef[present], intercept[present] = est.coef_, est.intercept_
+    model.final_coef_, model.final_intercept_ = coef, intercept
+
+
+# -- online -----------------------------------------------------------------------------------
+def partial_fit(model, points, labels, classes=None, *, point_features=None) -> None:
+    """Learn from one more labelled cloud, online (:meth:`StackedLSH.partial_fit
+    <stacklsh.stacked.StackedLSH.partial_fit>`, which documents it): the cloud checked, on
+    the first call the classes and the encoding fixed (:func:`_start_online`), then one pass
+    of the code learners and, stacked, of the context learner."""
+    first = not hasattr(model, "classes_")
+    points, labels = check_cloud(points, labels)
+    if first:
+        classes = _first_classes(model, classes)
+    if model.local != "svm":
+        raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {model.local!r}: fit k-NN and majority tables in batch")
+    F = model.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+    if not first and F.shape[1] != model.n_point_features_:
+        raise ValueError(f"{F.shape[1]} features per point, the model has {model.n_point_features_}")
+    train = labels != UNLABELLED
+    n_classes = len(classes) if first else len(model.classes_)
+    if labels[train].size and labels[train].max() >= n_classes:
+        raise ValueError(f"label {labels[train].max()} is not one of the {n_classes} classes")
+    if first:
+        _start_online(model, points, labels, F, n_classes)
+    if train.any():
+        _learn_online(model, points, labels, F, overwrite=point_features is None)
+
+
+def _first_classes(model, classes):
+    """The classes of a first call to :func:`partial_fit`, checked, with the parameters."""
+    model.validate_params()
+    if classes is None and model.class_table is not None:
+        classes = np.arange(len(model.class_table["classes"]))
+    if classes is None:
+        raise ValueError("classes= (or a class_table) is required on the first call to partial_fit")
+    if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
+        raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
+    return classes
+
+
+def _start_online(model, points, labels, F, n_classes: int) -> None:
+    """The first call's classes and encoding, from the first cloud's features ``F``; an
+    "auto" code shape chosen on its labelled points."""
+    train = labels != UNLABELLED
+    if model._auto() and not train.any():
+        raise ValueError("bits or hamming_radius 'auto' is chosen from the labelled points of the first cloud given to partial_fit, and this one has none")
+    model.classes_ = np.arange(n_classes)
+    model.init_encoding(F)
+    if model._auto():
+        model.choose_code_shape(model._scaled(F[train], inplace=True), labels[train], point_folds(points[train], model.folds, model.random_state))
+
+
+def _learn_online(model, points, labels, F, *, overwrite: bool) -> None:
+    """One pass of the online learners over the labelled points of a cloud, each served as
+    soon as it has learned (the context rows come from the code learners just updated)."""
+    codes_learner, context_learner = _online_learners(model)
+    rows = model.training_rows(points, labels, point_features=F, overwrite=overwrite)
+    train = labels != UNLABELLED
+    y = labels[train]
+    codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
+    model._serve_codes({0: codes_learner.part()})
+    if model.stacked:
+        context_learner.learn(model.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
+        model._serve_context(context_learner.part())
+
+
+def _online_learners(model):
+    """The learners ``partial_fit`` goes on with (made on its first call)."""
+    if not hasattr(model, "online_codes_"):
+        model.online_codes_ = model.code_learners()
+        model.online_context_ = model.context_learner() if model.stacked else None
+    return model.online_codes_, model.online_context_
