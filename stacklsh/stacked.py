@@ -5,22 +5,27 @@ and labelling never do, so a process that only labels starts without them (impor
 scikit-learn takes about 0.7 s and 70 MiB here). :class:`stacklsh.model.StackedLSHClassifier`
 is the same estimator with scikit-learn's bases (``get_params``, ``clone``, ``score``,
 the estimator checks).
+
+Here are its parameters and their validation, inference (the paper's Algorithm 1) and the
+public methods of the API; the work of fitting is :mod:`stacklsh.fitting`'s, the checks of
+its input :mod:`stacklsh.checks`', the choice of an "auto" code shape
+:func:`stacklsh.hashing.choose_code_shape`'s, and its encoding an
+:class:`~stacklsh.encoding.Encoding`.
 """
 
 from __future__ import annotations
 
 import inspect
-import math
-import sys
 import time
-import warnings
-from numbers import Integral, Real
 
 import numpy as np
 
+from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
+from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
+from stacklsh.encoding import Encoding
 from stacklsh.features import (
     block_scores,
     compute_features,
@@ -31,85 +36,11 @@ from stacklsh.features import (
 )
 from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, FeatureConfig, feature_cells, feature_reach
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
-from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, make_hyperplanes, one_standard_error_choice
-from stacklsh.local import FULL, TABLES, assign_slots, expand_ball
-from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, encoding_id, point_folds, serving_table
-from stacklsh.sgd import fold_moments, moments_scaling
-
-
-def _is_sparse(a) -> bool:
-    """Whether ``a`` is a SciPy sparse array, without importing SciPy (60 ms): no one made
-    one where scipy.sparse was never imported."""
-    sparse = sys.modules.get("scipy.sparse")
-    return sparse is not None and sparse.issparse(a)
-
-
-#: ``labels`` left out of :func:`check_cloud`: a cloud alone
-_NO_LABELS = object()
-
-
-def check_cloud(points, labels=_NO_LABELS):
-    """Validate a cloud (float N x 3, finite) and its labels (N class indices, 255 = none).
-
-    Without ``labels`` it checks the cloud alone; ``labels=None`` is refused. Integral float
-    labels are taken as indices, a column of labels (N x 1) with a warning.
-    """
-    if _is_sparse(points):
-        raise ValueError("sparse input is not supported: points must be a dense (n, 3) array")
-    points = np.asarray(points)
-    if np.iscomplexobj(points):
-        raise ValueError("Complex data not supported: points must be real x, y, z")
-    if not np.issubdtype(points.dtype, np.number):
-        raise ValueError(f"points must be numeric, got dtype {points.dtype}")
-    if labels is not _NO_LABELS:
-        labels = _check_labels(labels)
-    if points.ndim == 1:
-        raise ValueError(f"points must have shape (n, 3), got a 1-d array of shape {points.shape}; Reshape your data: points.reshape(1, -1) if it is one point")
-    if points.ndim != 2 or points.shape[1] != 3:
-        detail = f"{points.shape[0]} sample(s) of {points.shape[1]} feature(s) (shape={points.shape})" if points.ndim == 2 else f"shape {points.shape}"
-        minimum = " while a minimum of 3 is required" if points.ndim == 2 and points.shape[1] < 3 else ""
-        raise ValueError(f"points must have shape (n, 3) (x, y, z), got {detail}{minimum}.")
-    points = points.astype(np.float64, copy=False)
-    if len(points) == 0:
-        raise ValueError("the cloud is empty")
-    if not np.isfinite(points).all():
-        raise ValueError(f"points hold {int((~np.isfinite(points)).any(axis=1).sum())} non-finite rows (NaN or inf)")
-    if labels is _NO_LABELS:
-        return points, None
-    if labels.shape != (len(points),):
-        raise ValueError(f"labels must have shape ({len(points)},), got {labels.shape}")
-    return points, labels
-
-
-def _check_labels(labels):
-    """Labels as int64 class indices in [0, 255]; ValueError, with the reason, if they are not."""
-    if labels is None:
-        raise ValueError("StackedLSHClassifier requires y to be passed, but the target y is None (labels: one class index per point)")
-    if _is_sparse(labels):
-        raise ValueError("sparse labels are not supported: labels must be a dense array")
-    labels = np.asarray(labels)
-    if np.iscomplexobj(labels):
-        raise ValueError("Complex data not supported: labels must be integer class indices")
-    if labels.ndim == 2 and labels.shape[1] == 1:
-        from sklearn.exceptions import DataConversionWarning  # training: scikit-learn is loaded anyway
-
-        warnings.warn(
-            "A column-vector y was passed when a 1d array was expected: labels of shape (n, 1) taken as (n,)",
-            DataConversionWarning, stacklevel=4,
-        )
-        labels = labels[:, 0]
-    if labels.ndim != 1:
-        raise ValueError(f"labels must be a 1d array of class indices, got shape {labels.shape}")
-    if labels.size and np.issubdtype(labels.dtype, np.floating):
-        if not np.isfinite(labels).all():
-            raise ValueError("labels hold NaN or inf: labels must be integer class indices in [0, 255]")
-        if (labels != np.round(labels)).any():
-            raise ValueError("Unknown label type: continuous; labels must be integer class indices in [0, 255] (255: geometry only)")
-    elif labels.size and not np.issubdtype(labels.dtype, np.integer):
-        raise ValueError(f"Unknown label type: dtype {labels.dtype}; labels must be integer class indices in [0, 255] (255: geometry only)")
-    if labels.size and (labels.min() < 0 or labels.max() > UNLABELLED):
-        raise ValueError("labels must be integer class indices in [0, 255] (255: geometry only)")
-    return labels.astype(np.int64)
+from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
+from stacklsh.local import FULL, TABLES
+from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
+from stacklsh.sampling import ENCODING_POINTS
+from stacklsh.sgd import moments_scaling
 
 
 def _spin_first(config: FeatureConfig) -> bool:
@@ -140,201 +71,6 @@ def _softmax(z):
     return e / e.sum(axis=1, keepdims=True)
 
 
-def _check_int(model, name, low, high=None):
-    value = getattr(model, name)
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int, got {value!r}")
-    if value < low or (high is not None and value > high):
-        span = f"in [{low}, {high}]" if high is not None else f">= {low}"
-        raise ValueError(f"{name} must be {span}, got {value!r}")
-
-
-def _check_int_or_auto(model, name, low, high):
-    value = getattr(model, name)
-    if isinstance(value, str):
-        if value != AUTO:
-            raise ValueError(f"{name} must be an int in [{low}, {high}] or exactly {AUTO!r} (chosen by information gain), got {value!r}")
-        return
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Integral):
-        raise TypeError(f"{name} must be an int in [{low}, {high}] or {AUTO!r}, got {value!r}")
-    if not low <= value <= high:
-        raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}; or {AUTO!r}, chosen by information gain")
-
-
-def _check_option(model, name, options):
-    value = getattr(model, name)
-    if not any(value is o or (isinstance(value, str) and value == o) for o in options):
-        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
-
-
-def _check_positive(name, value):
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
-        raise TypeError(f"{name} must be a float, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-
-
-#: the value of ``bits`` or ``hamming_radius`` that has it chosen from the training rows
-AUTO = "auto"
-#: the bits ``bits="auto"`` chooses among
-AUTO_BITS = tuple(range(2, 13))
-#: the largest radius ``hamming_radius="auto"`` tries (never above the bits)
-AUTO_MAX_RADIUS = 3
-#: how "auto" picks among the candidates' held-out gains
-#: (:func:`~stacklsh.hashing.one_standard_error_choice`)
-AUTO_RULE = "one standard error"
-
-
-def code_shape_candidates(bits, hamming_radius) -> list[tuple[int, int]]:
-    """The (bits, radius) pairs that ``bits`` and ``hamming_radius`` (each an int or
-    ``"auto"``) leave to choose among, fewer bits first, then smaller radii: b over
-    :data:`AUTO_BITS` when ``bits`` is "auto", h over 0 .. min(3, b) when the radius is.
-
-    Examples
-    --------
-    >>> code_shape_candidates(2, "auto")
-    [(2, 0), (2, 1), (2, 2)]
-    >>> len(code_shape_candidates("auto", 1)), code_shape_candidates("auto", "auto")[-1]
-    (11, (12, 3))
-    """
-    out = []
-    for b in AUTO_BITS if bits == AUTO else (int(bits),):
-        for h in range(min(AUTO_MAX_RADIUS, b) + 1) if hamming_radius == AUTO else (int(hamming_radius),):
-            out.append((b, h))
-    return out
-
-
-#: points of several clouds from which :meth:`StackedLSH.fit_clouds` fixes its encoding
-ENCODING_POINTS = 100_000
-
-# salts of the point hashes: the encoding sample and the thinning of labelled points draw apart
-_SAMPLE_SALT, _THIN_SALT = 0x5A3C, 0xC3A5
-
-
-def _which(index, n_clouds):
-    """"cloud i: " before a message about one of several clouds, nothing for a single one."""
-    return f"cloud {index}: " if n_clouds > 1 else ""
-
-
-def _point_keys(cloud, index, salt, seed):
-    """A seeded hash (splitmix64, a bijection) of each point's cloud and index: distinct keys,
-    spread evenly, the same on every run; the smallest keys are an even sample."""
-    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
-        h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
-        h ^= np.uint64((seed * 0x9E3779B97F4A7C15 + salt) % (1 << 64))
-        h = h + np.uint64(0x9E3779B97F4A7C15)
-        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return h ^ (h >> np.uint64(31))
-
-
-def _water_level(counts, cap):
-    """The largest q >= 1 with sum(min(counts, q)) <= cap: each class keeps min(count, q)."""
-    counts = np.asarray(counts, np.int64)
-    lo, hi = 1, max(int(counts.max()), 1)
-    if np.minimum(counts, hi).sum() <= cap:
-        return hi
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if np.minimum(counts, mid).sum() <= cap:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo
-
-
-class _LabelledRows:
-    """The labelled points of every cloud that :meth:`StackedLSH.fit_clouds` learns
-    from, with their raw features, labels and folds, in cloud then point order; over ``cap``
-    the classes with the most points are thinned to the points of the smallest keys: thinning
-    as clouds come keeps what thinning all of them at once would."""
-
-    def __init__(self, cap, seed):
-        self.cap, self.seed = cap, seed
-        self.parts: dict[int, list] = {}  # cloud -> [index, features, labels, folds, keys]
-        self.sizes: dict[int, int] = {}
-        self.seen = np.zeros(UNLABELLED + 1, np.int64)  # labelled points per class, kept or not
-        self.width = None
-
-    @property
-    def total(self) -> int:
-        return sum(len(p[0]) for p in self.parts.values())
-
-    @property
-    def max_label(self) -> int:
-        return int(np.flatnonzero(self.seen).max())
-
-    def add(self, cloud, size, index, F, y, folds):
-        self.sizes[cloud] = size
-        keys = _point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
-        self.parts[cloud] = [index, F, y, folds, keys]
-        self.seen += np.bincount(y, minlength=len(self.seen))
-        if self.cap is not None and self.total > self.cap:
-            self._thin()
-
-    def _thin(self):
-        # q only falls as clouds come: the points a class keeps are always among those it kept
-        q = _water_level(self.seen, self.cap)
-        y = np.concatenate([p[2] for p in self.parts.values()])
-        keys = np.concatenate([p[4] for p in self.parts.values()])
-        limit = np.full(len(self.seen), np.iinfo(np.uint64).max, np.uint64)
-        for c in np.flatnonzero(np.bincount(y, minlength=len(self.seen)) > q):
-            limit[c] = np.partition(keys[y == c], q - 1)[q - 1]
-        for cloud in list(self.parts):
-            part = self.parts[cloud]
-            keep = part[4] <= limit[part[2]]
-            if not keep.all():
-                self.parts[cloud] = [a[keep] for a in part]
-            if not keep.any():
-                del self.parts[cloud]
-
-    def chosen(self, cloud):
-        """Indices (ascending) of the points of ``cloud`` learned from, or None."""
-        part = self.parts.get(cloud)
-        return None if part is None else part[0]
-
-    def rows(self):
-        """The raw features, labels and folds of every point kept, concatenated (and let go)."""
-        parts = [self.parts[c] for c in sorted(self.parts)]
-        if len(parts) == 1:
-            _, F, y, folds, _ = parts[0]
-        else:
-            F = np.concatenate([p[1] for p in parts])
-            y = np.concatenate([p[2] for p in parts])
-            folds = np.concatenate([p[3] for p in parts])
-        for p in parts:
-            p[1] = None  # the concatenated copy is the only one kept
-        return F, y, folds
-
-
-class _EncodingSample:
-    """An even sample of the points of several clouds (the ``size`` smallest keys over all),
-    their raw features: what the encoding of a fit on several clouds comes from."""
-
-    def __init__(self, size, seed):
-        self.size, self.seed = size, seed
-        self.keys = np.empty(0, np.uint64)
-        self.F = None
-
-    def add(self, cloud, F):
-        keys = _point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
-        if len(keys) > self.size:
-            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
-            keys, F = keys[pick], F[pick]
-        F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
-        if self.F is None:
-            self.keys, self.F = keys, F
-            return
-        keys, F = np.concatenate([self.keys, keys]), np.concatenate([self.F, F])
-        if len(keys) > self.size:
-            pick = np.sort(np.argpartition(keys, self.size - 1)[: self.size])
-            keys, F = keys[pick], F[pick]
-        self.keys, self.F = keys, F
-
-    def rows(self):
-        return self.F
-
-
 class StackedLSH:
     """Stacked locally hashed learning for point clouds (the paper's method).
 
@@ -347,7 +83,7 @@ class StackedLSH:
     ----------
     bits : int or "auto", default=8
         Hash bits b, 0 to 16 (0: no hashing, the global learner alone). "auto": chosen at fit
-        time among 2 .. 12 (:data:`AUTO_BITS`) by held-out information gain and the
+        time among 2 .. 12 (:data:`~stacklsh.hashing.AUTO_BITS`) by held-out information gain and the
         one-standard-error rule, see below.
     hamming_radius : int or "auto", default=1
         Radius h of the Hamming ball a training point is sent to (0 to 16; above ``bits``,
@@ -494,31 +230,31 @@ class StackedLSH:
     def validate_params(self) -> None:
         """Check every parameter; TypeError for a wrong type, ValueError for a wrong value."""
         for name in ("bits", "hamming_radius"):
-            _check_int_or_auto(self, name, 0, 16)
-        _check_int(self, "folds", 2)
-        _check_int(self, "knn_k", 1)
-        _check_int(self, "min_code_points", 1)
-        _check_int(self, "random_state", 0)
-        _check_int(self, "n_jobs", 1)
+            check_int_or_auto(self, name, 0, 16)
+        check_int(self, "folds", 2)
+        check_int(self, "knn_k", 1)
+        check_int(self, "min_code_points", 1)
+        check_int(self, "random_state", 0)
+        check_int(self, "n_jobs", 1)
         if self.class_table is not None:
             if not isinstance(self.class_table, dict):
                 raise TypeError(f"class_table must be a class table map (ClassTable.to_doc()) or None, got {type(self.class_table).__name__}")
             ClassTable.from_doc(self.class_table)  # ValueError saying what is wrong
-        _check_option(self, "local", tuple(TABLES))
-        _check_option(self, "features", FEATURE_SETS)
-        _check_option(self, "final", ("svm", "logistic"))
-        _check_option(self, "class_weight", (None, "balanced"))
+        check_option(self, "local", tuple(TABLES))
+        check_option(self, "features", FEATURE_SETS)
+        check_option(self, "final", ("svm", "logistic"))
+        check_option(self, "class_weight", (None, "balanced"))
         for name in ("stacked", "context_with_features"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("C", "final_C", "online_alpha", "final_alpha"):
-            _check_positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         for name, what in (("context_radii", "context radius"), ("context_columns", "context column half-width")):
             radii = getattr(self, name)
             if not isinstance(radii, (tuple, list)):
                 raise TypeError(f"{name} must be a tuple or list of floats, got {radii!r}")
             for r in radii:
-                _check_positive(f"a {name} entry", r)
+                check_positive(f"a {name} entry", r)
                 if cell_units(2.0 * r / 3.0) is None:
                     raise ValueError(
                         f"{what} {r!r} m: its voxels of 2r/3 = {2.0 * r / 3.0:.6g} m are not a whole number of lattice quanta "
@@ -634,7 +370,7 @@ class StackedLSH:
             return np.zeros(len(Xs), dtype=np.int64)
         return hash_codes(Xs, self.hyperplanes_)
 
-    # -- fitting -------------------------------------------------------------------------
+    # -- fitting (stacklsh.fitting) ------------------------------------------------------
     def fit(self, points, labels, *, point_features=None):
         """Fit on one cloud. ``labels`` are class indices, 255 for geometry-only points.
 
@@ -671,131 +407,18 @@ class StackedLSH:
         Memory between clouds: the raw features of the labelled points kept (at most
         ``max_points``) and the encoding sample, never every point's features. The second
         pass recomputes each cloud's features to score its points out of fold and build its
-        context rows (one cloud alone keeps its features from the first pass).
+        context rows (one cloud alone keeps its features from the first pass). The steps:
+        :class:`stacklsh.fitting.CloudsFit`.
         """
-        self.validate_params()
-        self._forget_fit()
-        if not (hasattr(clouds, "__len__") and hasattr(clouds, "__getitem__")):
-            raise TypeError(f"clouds must be a sequence (len and indexing, read in two passes), got {type(clouds).__name__}: make it a list, or a lazy sequence")
-        n_clouds = len(clouds)
-        if n_clouds == 0:
-            raise ValueError("no cloud to fit on")
-        if max_points is not None:
-            if isinstance(max_points, (bool, np.bool_)) or not isinstance(max_points, Integral) or max_points < 1:
-                raise ValueError(f"max_points must be an int >= 1 or None, got {max_points!r}")
-        if isinstance(encoding_points, (bool, np.bool_)) or not isinstance(encoding_points, Integral) or encoding_points < 1:
-            raise ValueError(f"encoding_points must be an int >= 1, got {encoding_points!r}")
-        step = on_step or (lambda name, index: None)
-        n_table = None if self.class_table is None else len(self.class_table["classes"])
-        kept = _LabelledRows(max_points, self.random_state)
-        sample = _EncodingSample(encoding_points, self.random_state)
-        single = None  # one cloud: its points and features, kept for the second pass
-        for i in range(n_clouds):
-            step("features", i)
-            points, labels, F, own = self._cloud_features(clouds[i], i, n_clouds)
-            train = np.flatnonzero(labels != UNLABELLED)
-            if train.size and n_table is not None and labels[train].max() >= n_table:
-                raise ValueError(f"{_which(i, n_clouds)}label {int(labels[train].max())} is not one of the {n_table} classes of the class table")
-            if kept.width is not None and F.shape[1] != kept.width:
-                raise ValueError(f"{_which(i, n_clouds)}{F.shape[1]} features per point, the clouds before had {kept.width}")
-            kept.width = F.shape[1]
-            if n_clouds == 1:
-                single = (points, F, own)
-            else:
-                sample.add(i, F)
-            if train.size:
-                kept.add(i, len(points), train, F[train], labels[train], point_folds(points[train], self.folds, self.random_state))
-            del points, labels, F
-        if kept.total == 0:
-            raise ValueError("no labelled point to train on (every label is 255)")
-        self.classes_ = np.arange(kept.max_label + 1) if n_table is None else np.arange(n_table)
-        self.init_encoding(single[1] if single is not None else sample.rows())
-        del sample
-        X, y, folds = kept.rows()
-        X = self._scaled(X, inplace=True)
-        if self._auto():
-            step("choose", None)
-            self.choose_code_shape(X, y, folds)
-        train_codes = self._codes(X)
-        step("local", None)
-        _, ball_codes = expand_ball(train_codes, self.masks_)
-        self.code_counts_ = np.bincount(ball_codes, minlength=1 << self.bits_).astype(np.int64)
-        self.slot_of_code_, populated = assign_slots(ball_codes, 1 << self.bits_, self.min_code_points)
-        del ball_codes
-        self.n_slots_ = len(populated) + 1
-        self.table_ = self._make_table().fit(X, y, folds, train_codes, self.masks_, self.slot_of_code_, self.n_slots_)
-        self.points_learned_ = len(y)
-        self.class_counts_ = np.bincount(y, minlength=len(self.classes_)).astype(np.int64)
-        del X, folds, train_codes
-        if self.stacked:
-            parts = []
-            for i in range(n_clouds):
-                step("context", i)
-                chosen = kept.chosen(i)
-                if chosen is None:  # no labelled point of this cloud is learned: not read again
-                    continue
-                if single is not None:
-                    points, F, own = single
-                    single = None
-                else:
-                    points, _, F, own = self._cloud_features(clouds[i], i, n_clouds)
-                    if len(points) != kept.sizes[i]:
-                        raise ValueError(f"{_which(i, n_clouds)}{len(points)} points in the second pass, {kept.sizes[i]} in the first: each pass must give the same cloud")
-                X = self._scaled(F, inplace=own)
-                mask = np.zeros(len(points), dtype=bool)
-                mask[chosen] = True
-                parts.append(self.context_rows(points, TrainingRows(X, self._codes(X), point_folds(points, self.folds, self.random_state), mask)))
-                del points, F, X
-            C = parts[0] if len(parts) == 1 else np.concatenate(parts)
-            del parts
-            step("final", None)
-            self.context_moments_ = np.zeros((3, C.shape[1]))
-            self.context_mean_, self.context_scale_ = fold_moments(self.context_moments_, C)
-            self._fit_final((C - self.context_mean_) / self.context_scale_, y)
+        fitting.fit_clouds(self, clouds, max_points=max_points, encoding_points=encoding_points, on_step=on_step)
         return self
-
-    def _cloud_features(self, cloud, index, n_clouds):
-        """A cloud of :meth:`fit_clouds`, checked: its float64 points, labels, float32 features
-        and whether those are ours (computed here, so they may be overwritten)."""
-        try:
-            points, labels, *rest = cloud
-        except (TypeError, ValueError):
-            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)") from None
-        if len(rest) > 1:
-            raise ValueError(f"{_which(index, n_clouds)}a cloud is (points, labels) or (points, labels, point_features)")
-        try:
-            points, labels = check_cloud(points, labels)
-        except ValueError as exc:
-            if n_clouds == 1:
-                raise
-            raise ValueError(f"{_which(index, n_clouds)}{exc}") from None
-        if rest and rest[0] is not None:
-            F = np.asarray(rest[0], np.float32)
-            if F.ndim != 2 or len(F) != len(points):
-                raise ValueError(f"{_which(index, n_clouds)}point_features must have one row per point ({len(points)}), got shape {F.shape}")
-            return points, labels, F, False
-        return points, labels, self.compute_features(points)[0], True
-
-    def _forget_fit(self):
-        """Drop what an earlier fit learned (every attribute ending in ``_``): fit starts afresh."""
-        for name in [k for k in vars(self) if k.endswith("_") and not k.startswith("__")]:
-            delattr(self, name)
 
     def init_encoding(self, point_features):
         """Fix what turns features into codes, from a first cloud's ``point_features``: the
         feature scaling, the hyperplanes and the Hamming ball. With an "auto" ``bits`` or
         ``hamming_radius``, the scaling alone: the hyperplanes and the ball wait for
         :meth:`choose_code_shape`. Returns self."""
-        F = np.asarray(point_features, np.float32)
-        std = F.std(axis=0)
-        for name in ("bits_", "hamming_radius_", "information_gains_", "hyperplanes_", "masks_"):
-            self.__dict__.pop(name, None)
-        self.n_features_in_ = 3
-        self.n_point_features_ = F.shape[1]
-        self.feature_mean_ = F.mean(axis=0)
-        self.feature_scale_ = np.where(std > 1e-9, std, 1.0).astype(np.float32)
-        if not self._auto():
-            self._set_code_shape(self.bits, self.hamming_radius)
+        fitting.init_encoding(self, point_features)
         return self
 
     def _auto(self) -> bool:
@@ -811,102 +434,38 @@ class StackedLSH:
     def choose_code_shape(self, X, y, folds) -> StackedLSH:
         """Choose the "auto" ``bits`` and ``hamming_radius`` from labelled training rows: ``X``
         standardised by this model's scaling (:meth:`init_encoding`), ``y`` their classes,
-        ``folds`` their stacking folds. Every candidate of :func:`code_shape_candidates` is
-        scored by :func:`~stacklsh.hashing.held_out_information_gain`, its gain and the
-        standard error of it; the one-standard-error rule
-        (:func:`~stacklsh.hashing.one_standard_error_choice`) takes the simplest candidate
-        (fewest bits, then the smallest radius) within one standard error of the best gain.
-        Sets ``bits_``, ``hamming_radius_``, ``information_gains_``, the hyperplanes and the
-        ball. Returns self."""
-        candidates = code_shape_candidates(self.bits, self.hamming_radius)
-        y = np.asarray(y, np.int64)
-        if len(y) == 0:
-            raise ValueError("bits or hamming_radius 'auto' is chosen from labelled rows: there are none")
-        top = max(b for b, _ in candidates)
-        planes = make_hyperplanes(self.n_point_features_, max(top, 1), self.random_state)[:top]
-        codes = hash_codes(X, planes) if top else np.zeros(len(y), np.int64)
-        gains, stderr = held_out_information_gain(codes, y, folds, candidates, n_classes=max(len(self.classes_), int(y.max()) + 1), n_folds=self.folds, return_stderr=True)
-        best, chosen = one_standard_error_choice(gains, stderr)  # candidates come fewer bits first, then smaller radii
-        self.information_gains_ = [
-            {"bits": b, "hamming_radius": h, "gain_bits": float(g), "stderr_bits": float(e), "best": i == best, "chosen": i == chosen}
-            for i, ((b, h), g, e) in enumerate(zip(candidates, gains, stderr, strict=True))
-        ]
-        self._set_code_shape(*candidates[chosen])
+        ``folds`` their stacking folds. Every candidate of
+        :func:`~stacklsh.hashing.code_shape_candidates` is scored by
+        :func:`~stacklsh.hashing.held_out_information_gain`, its gain and the standard error
+        of it; the one-standard-error rule (:func:`~stacklsh.hashing.one_standard_error_choice`)
+        takes the simplest candidate (fewest bits, then the smallest radius) within one
+        standard error of the best gain (:func:`~stacklsh.hashing.choose_code_shape`). Sets
+        ``bits_``, ``hamming_radius_``, ``information_gains_``, the hyperplanes and the ball.
+        Returns self."""
+        shape, self.information_gains_ = choose_code_shape(
+            X, y, folds, self.bits, self.hamming_radius, seed=self.random_state, n_classes=len(self.classes_), n_folds=self.folds,
+        )
+        self._set_code_shape(*shape)
         return self
 
-    def _encoding_params(self) -> dict:
-        """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen."""
-        params = self.params()
-        if self._auto():
-            if not hasattr(self, "bits_"):
-                raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
-            params.update(bits=int(self.bits_), hamming_radius=int(self.hamming_radius_))
-        return params
+    def partial_fit(self, points, labels, classes=None, *, point_features=None):
+        """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
+        learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
 
-    def encoding(self) -> dict:
-        """What fixes this model's codes, as a plain map: its parameters, class count, feature
-        width and revision, scaling, hyperplanes and ball, and ``id``, a digest of them. Every
-        learner built on it (:mod:`stacklsh.online`) is tagged with that id. An "auto"
-        ``bits`` or ``hamming_radius`` is recorded as the int chosen: the encoding of an auto
-        model is that of a model given those ints (the same codes, the same id)."""
-        params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._encoding_params().items()}
-        doc = {
-            "part": "encoding", "version": 1, "params": params, "n_classes": len(self.classes_),
-            "n_point_features": int(self.n_point_features_), "feature_revision": FEATURE_REVISIONS[self.features],
-            "feature_mean": np.asarray(self.feature_mean_, np.float64), "feature_scale": np.asarray(self.feature_scale_, np.float32),
-            "hyperplanes": np.asarray(self.hyperplanes_, np.float32), "masks": np.asarray(self.masks_, np.int64),
-        }
-        doc["id"] = encoding_id(doc)
-        return doc
+        The first call fixes what later calls build on: ``classes`` (required then), the
+        feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
+        code serves once its ball has brought it ``min_code_points`` rows; until then the
+        global learner serves it. The final classifier learns from out-of-fold local scores
+        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
+        Linear local learners only (``local="svm"``).
 
-    @staticmethod
-    def params_from_doc(params: dict) -> dict:
-        """Parameters as a snapshot or an encoding stores them (msgpack gives tuples back as
-        lists) as the constructor takes them: a copy, the neighbourhood half-widths tuples."""
-        params = dict(params)
-        for name in ("context_radii", "context_columns"):
-            if isinstance(params.get(name), list):
-                params[name] = tuple(params[name])
-        return params
-
-    @classmethod
-    def from_encoding(cls, encoding: dict) -> StackedLSH:
-        """A model that computes the features and codes of ``encoding`` (it labels clouds once
-        :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
-        model = cls(**cls.params_from_doc(encoding["params"]))
-        model.validate_params()
-        model.classes_ = np.arange(encoding["n_classes"])
-        model.n_features_in_ = 3
-        model.n_point_features_ = encoding["n_point_features"]
-        model.feature_mean_ = np.asarray(encoding["feature_mean"], np.float64)
-        model.feature_scale_ = np.asarray(encoding["feature_scale"], np.float32)
-        model.hyperplanes_ = np.asarray(encoding["hyperplanes"], np.float32)
-        model.masks_ = np.asarray(encoding["masks"], np.int64)
-        model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
-        return model
-
-    def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSH:
-        """Label clouds with the learners of ``shards`` (``{i: part}``, shard 0 among them,
-        see :class:`~stacklsh.online.CodeLearners`) and, when given, the final classifier of
-        ``context`` (a :class:`~stacklsh.online.ContextLearner` part). Without it the model
-        labels by its local learners alone. Parts are taken as they are: check them first."""
-        self._serve_codes(shards)
-        self._serve_context(context)
+        An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
+        labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
+        first cloud without labelled points is refused (ValueError), since nothing could be
+        chosen from it.
+        """
+        fitting.partial_fit(self, points, labels, classes, point_features=point_features)
         return self
-
-    def _serve_codes(self, shards: dict) -> None:
-        # what serving_table reads of an encoding: no need for its digest
-        encoding = {"params": self._encoding_params(), "n_classes": len(self.classes_), "n_point_features": self.n_point_features_}
-        self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(encoding, shards)
-        self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
-
-    def _serve_context(self, context: dict | None) -> None:
-        for k in ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_"):
-            self.__dict__.pop(k, None)
-        if context is not None:
-            self.context_moments_ = context["moments"]
-            self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
-            self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
 
     def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
         """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
@@ -926,66 +485,88 @@ class StackedLSH:
         scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
         return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled, grids=grids)  # which checks the two agree
 
-    def partial_fit(self, points, labels, classes=None, *, point_features=None):
-        """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
-        learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
+    def _make_table(self):
+        # an unstacked model never asks for out-of-fold scores: only the full learners
+        return TABLES[self.local](
+            len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
+        )
 
-        The first call fixes what later calls build on: ``classes`` (required then), the
-        feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
-        code serves once its ball has brought it ``min_code_points`` rows; until then the
-        global learner serves it. The final classifier learns from out-of-fold local scores
-        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
-        Linear local learners only (``local="svm"``).
+    def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
+        # the context rows of the points ``rows``, picked before the point's own features join
+        # them: one narrow copy, not a wide one then a selection
+        C = context_features(points, scores, self.context_radii, columns=self.context_columns, grids=grids)[rows]
+        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
 
-        An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
-        labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
-        first cloud without labelled points is refused (ValueError), since nothing could be
-        chosen from it.
-        """
-        first = not hasattr(self, "classes_")
-        points, labels = check_cloud(points, labels)
-        if first:
-            self.validate_params()
-            if classes is None and self.class_table is not None:
-                classes = np.arange(len(self.class_table["classes"]))
-            if classes is None:
-                raise ValueError("classes= (or a class_table) is required on the first call to partial_fit")
-            if not np.array_equal(np.asarray(classes), np.arange(len(classes))):
-                raise ValueError(f"classes must be the indices 0 .. n_classes - 1, got {classes!r}")
-        if self.local != "svm":
-            raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {self.local!r}: fit k-NN and majority tables in batch")
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
-        if not first and F.shape[1] != self.n_point_features_:
-            raise ValueError(f"{F.shape[1]} features per point, the model has {self.n_point_features_}")
-        train = labels != UNLABELLED
-        n_classes = len(classes) if first else len(self.classes_)
-        if labels[train].size and labels[train].max() >= n_classes:
-            raise ValueError(f"label {labels[train].max()} is not one of the {n_classes} classes")
-        if first:
-            if self._auto() and not train.any():
-                raise ValueError("bits or hamming_radius 'auto' is chosen from the labelled points of the first cloud given to partial_fit, and this one has none")
-            self.classes_ = np.arange(n_classes)
-            self.init_encoding(F)
-            if self._auto():
-                self.choose_code_shape(self._scaled(F[train], inplace=True), labels[train], point_folds(points[train], self.folds, self.random_state))
-        if not train.any():
-            return self
-        codes_learner, context_learner = self._online_learners()
-        rows = self.training_rows(points, labels, point_features=F, overwrite=point_features is None)
-        y = labels[train]
-        codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
-        self._serve_codes({0: codes_learner.part()})  # the context rows come from the learners just updated
-        if self.stacked:
-            context_learner.learn(self.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
-            self._serve_context(context_learner.part())
+    # -- the encoding and the model in parts (stacklsh.encoding, stacklsh.parts) ----------
+    def _encoding_params(self) -> dict:
+        """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen."""
+        params = self.params()
+        if self._auto():
+            if not hasattr(self, "bits_"):
+                raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
+            params.update(bits=int(self.bits_), hamming_radius=int(self.hamming_radius_))
+        return params
+
+    def encoding(self) -> Encoding:
+        """What fixes this model's codes (:class:`~stacklsh.encoding.Encoding`): its
+        parameters, class count, feature width and revision, scaling, hyperplanes and ball,
+        and ``id``, a digest of them. Every learner built on it (:mod:`stacklsh.online`) is
+        tagged with that id. An "auto" ``bits`` or ``hamming_radius`` is recorded as the int
+        chosen: the encoding of an auto model is that of a model given those ints (the same
+        codes, the same id)."""
+        return Encoding(
+            params=self._encoding_params(), n_classes=len(self.classes_), n_point_features=int(self.n_point_features_),
+            feature_revision=FEATURE_REVISIONS[self.features], feature_mean=self.feature_mean_, feature_scale=self.feature_scale_,
+            hyperplanes=self.hyperplanes_, masks=self.masks_,
+        )
+
+    @staticmethod
+    def params_from_doc(params: dict) -> dict:
+        """Parameters as a snapshot or an encoding stores them (msgpack gives tuples back as
+        lists) as the constructor takes them: a copy, the neighbourhood half-widths tuples."""
+        params = dict(params)
+        for name in ("context_radii", "context_columns"):
+            if isinstance(params.get(name), list):
+                params[name] = tuple(params[name])
+        return params
+
+    @classmethod
+    def from_encoding(cls, encoding: Encoding) -> StackedLSH:
+        """A model that computes the features and codes of ``encoding`` (it labels clouds once
+        :meth:`serve_parts` gave it learners). ValueError or TypeError for bad parameters."""
+        model = cls(**cls.params_from_doc(encoding.params))
+        model.validate_params()
+        model.classes_ = np.arange(encoding.n_classes)
+        model.n_features_in_ = 3
+        model.n_point_features_ = encoding.n_point_features
+        # writable copies: the kernels are compiled for writable arrays
+        model.feature_mean_ = np.array(encoding.feature_mean)
+        model.feature_scale_ = np.array(encoding.feature_scale)
+        model.hyperplanes_ = np.array(encoding.hyperplanes)
+        model.masks_ = np.array(encoding.masks)
+        model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
+        return model
+
+    def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSH:
+        """Label clouds with the learners of ``shards`` (``{i: part}``, shard 0 among them,
+        see :class:`~stacklsh.online.CodeLearners`) and, when given, the final classifier of
+        ``context`` (a :class:`~stacklsh.online.ContextLearner` part). Without it the model
+        labels by its local learners alone. Parts are taken as they are: check them first."""
+        self._serve_codes(shards)
+        self._serve_context(context)
         return self
 
-    def _online_learners(self):
-        """The learners ``partial_fit`` goes on with (made on its first call)."""
-        if not hasattr(self, "online_codes_"):
-            self.online_codes_ = self.code_learners()
-            self.online_context_ = self.context_learner() if self.stacked else None
-        return self.online_codes_, self.online_context_
+    def _serve_codes(self, shards: dict) -> None:
+        self.table_, self.slot_of_code_, self.code_counts_, self.points_learned_ = serving_table(self.encoding(), shards)
+        self.n_slots_ = len(self.table_.n_seen_) // (self.table_.folds + 1)
+
+    def _serve_context(self, context: dict | None) -> None:
+        for k in ("context_moments_", "context_mean_", "context_scale_", "final_coef_", "final_intercept_"):
+            self.__dict__.pop(k, None)
+        if context is not None:
+            self.context_moments_ = context["moments"]
+            self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
+            self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
 
     def code_learners(self, shard: int = 0, shards: int = 1) -> CodeLearners:
         """The code learners of shard ``shard`` of ``shards``, going on from this model's
@@ -1005,37 +586,6 @@ class StackedLSH:
             n = float(self.points_learned_)
             moments = np.vstack([np.full_like(self.context_mean_, n), self.context_mean_ * n, (self.context_scale_**2 + self.context_mean_**2) * n])
         return ContextLearner.from_weights(encoding, self.final_coef_, self.final_intercept_, moments, self.points_learned_)
-
-    def _make_table(self):
-        # an unstacked model never asks for out-of-fold scores: only the full learners
-        return TABLES[self.local](
-            len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
-        )
-
-    def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
-        # the context rows of the points ``rows``, picked before the point's own features join
-        # them: one narrow copy, not a wide one then a selection
-        C = context_features(points, scores, self.context_radii, columns=self.context_columns, grids=grids)[rows]
-        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
-
-    def _fit_final(self, C, y):
-        from sklearn.linear_model import LogisticRegression
-        from sklearn.svm import LinearSVC
-
-        if self.final == "svm":
-            est = LinearSVC(C=self.final_C, class_weight=self.class_weight, max_iter=5000, dual="auto")
-        else:
-            est = LogisticRegression(C=self.final_C, class_weight=self.class_weight, max_iter=2000)
-        est.fit(C, y)
-        coef = np.zeros((len(self.classes_), C.shape[1]), dtype=np.float32)
-        intercept = np.full(len(self.classes_), -10.0, dtype=np.float32)
-        present = est.classes_
-        if len(present) == 2 and est.coef_.shape[0] == 1:
-            coef[present[1]], intercept[present[1]] = est.coef_[0], est.intercept_[0]
-            coef[present[0]], intercept[present[0]] = -est.coef_[0], -est.intercept_[0]
-        else:
-            coef[present], intercept[present] = est.coef_, est.intercept_
-        self.final_coef_, self.final_intercept_ = coef, intercept
 
     # -- inference (the paper's Algorithm 1) ---------------------------------------------
     @property

@@ -5,8 +5,17 @@ import numpy as np
 import pytest
 
 from stacklsh import StackedLSHClassifier, load_model, save_model
-from stacklsh.hashing import ball_masks, hash_codes, held_out_information_gain, information_gain, make_hyperplanes, one_standard_error_choice
-from stacklsh.stacked import AUTO_BITS, AUTO_RULE, code_shape_candidates
+from stacklsh.hashing import (
+    AUTO_BITS,
+    AUTO_RULE,
+    ball_masks,
+    code_shape_candidates,
+    hash_codes,
+    held_out_information_gain,
+    information_gain,
+    make_hyperplanes,
+    one_standard_error_choice,
+)
 from stacklsh.parts import estimator_for
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
@@ -191,9 +200,9 @@ def test_auto_is_the_model_of_the_ints_it_chose(auto_model, train_features, test
     assert np.array_equal(fixed.predict(TEST[0], point_features=test_features), auto_model.predict(TEST[0], point_features=test_features))
     # the encoding records the ints: the same encoding, the same id, as the fixed model's
     encoding = auto_model.encoding()
-    assert encoding["params"]["bits"] == auto_model.bits_
-    assert encoding["params"]["hamming_radius"] == auto_model.hamming_radius_
-    assert encoding["id"] == fixed.encoding()["id"]
+    assert encoding.params["bits"] == auto_model.bits_
+    assert encoding.params["hamming_radius"] == auto_model.hamming_radius_
+    assert encoding.id == fixed.encoding().id
     assert fixed.bits_ == fixed.bits and not hasattr(fixed, "information_gains_")
 
 
@@ -206,7 +215,7 @@ def test_an_auto_svm_model_labels_the_street(svm_model, test_features):
 def test_a_fleet_model_built_from_an_auto_encoding_labels_as_the_auto_model(svm_model, test_features):
     fleet = StackedLSHClassifier.from_encoding(svm_model.encoding())
     assert (fleet.bits, fleet.hamming_radius) == (svm_model.bits_, svm_model.hamming_radius_) == (fleet.bits_, fleet.hamming_radius_)
-    assert fleet.encoding()["id"] == svm_model.encoding()["id"]
+    assert fleet.encoding().id == svm_model.encoding().id
     fleet.serve_parts({0: svm_model.code_learners().part()}, svm_model.context_learner().part())
     agree = fleet.predict(TEST[0], point_features=test_features) == svm_model.predict(TEST[0], point_features=test_features)
     assert agree.mean() > 0.99
