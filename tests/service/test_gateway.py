@@ -13,7 +13,7 @@ from bench.rigs import serving_log
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.encoding import Encoding
-from stacklsh.features import FEATURE_REVISIONS
+from stacklsh.featureset import FEATURE_REVISIONS
 from stacklsh.hashing import ball_masks
 from stacklsh.synthetic import street_scene
 from worker.bus import Keys, open_session

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from stacklsh.encoding import Encoding, encoding_id
-from stacklsh.features import FEATURE_REVISIONS
+from stacklsh.featureset import FEATURE_REVISIONS
 from stacklsh.parts import pack_part, unpack_part
 from stacklsh.snapshot import SnapshotError
 from stacklsh.stacked import StackedLSH
