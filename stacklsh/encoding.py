@@ -89,7 +89,7 @@ class Encoding:
     n_point_features : int
         The feature width d.
     feature_revision : int
-        The revision of the feature set (:data:`~stacklsh.features.FEATURE_REVISIONS`).
+        The revision of the feature set (:data:`~stacklsh.featureset.FEATURE_REVISIONS`).
     feature_mean : ndarray of float64, shape (d,)
     feature_scale : ndarray of float32, shape (d,)
         The standardisation of the features: ``(F - feature_mean) / feature_scale``.
