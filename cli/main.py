@@ -131,20 +131,24 @@ def cmd_router(args) -> int:
 
 def cmd_learner(args) -> int:
     from worker.bus import Keys, open_session, parse_fraction
-    from worker.learner import Learner
+    from worker.context import ContextWorker
     from worker.runtime import setup_logging, share_cores, stop_on_signals
     from worker.settings import LearnerSettings, from_args
+    from worker.shard import CodeShardWorker
 
     s = from_args(LearnerSettings, args)
     setup_logging("learner", s.log_level)
     share_cores()
     shard, shards = parse_fraction(s.shard, "--shard")
+    if s.role not in ("codes", "context"):  # STACKLSH_ROLE is not checked by the parser's choices
+        raise ValueError(f"unknown learner role {s.role!r}")
+    options = dict(state_dir=s.state_dir, bootstrap=s.bootstrap, publish_period=s.publish_period, publish_updates=s.publish_updates,
+                   metrics_port=s.metrics_port, metrics_host=s.metrics_host)
     with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
-        learner = Learner(
-            session, Keys(s.prefix), role=s.role, shard=shard, shards=shards, state_dir=s.state_dir,
-            bootstrap=s.bootstrap, publish_period=s.publish_period, publish_updates=s.publish_updates,
-            metrics_port=s.metrics_port, metrics_host=s.metrics_host,
-        )
+        if s.role == "codes":
+            learner = CodeShardWorker(session, Keys(s.prefix), shard=shard, shards=shards, **options)
+        else:
+            learner = ContextWorker(session, Keys(s.prefix), **options)
         learner.run(stop)
     return 0
 

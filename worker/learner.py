@@ -1,15 +1,12 @@
-"""The learner: a shard of code learners, or the context learner (the stacker), on the bus.
+"""What every learner process does, whichever part of the model it learns, on the bus.
 
-``--shard i/n`` owns the codes with ``code % n == i`` (shard 0 also the global learner) and
-learns the rows of ``{prefix}/learn/{code}`` with :class:`stacklsh.online.CodeLearners`, the
-online method of ``partial_fit`` too; ``--role context`` learns the context rows of
-``{prefix}/learn/context`` (:class:`stacklsh.online.ContextLearner`) and is the fleet's
-authority on the encoding: the first hasher to see a labelled cloud proposes one, by a query with the proposal as payload,
-and every later proposal is answered with the one adopted.
-
-Both publish their part to ``{prefix}/model/...`` on a period and after a count of updates,
-answer queries for it (late joiners), and write it, with what learning goes on from, to
-``--state-dir``, from which they resume after a crash or restart.
+A learner learns the rows of its learn messages, entry by entry of the training log, and
+publishes its part to ``{prefix}/model/...`` on a period and after a count of updates,
+answers queries for it (late joiners), and writes it, with what learning goes on from, to
+``--state-dir``, from which it resumes after a crash or restart. :class:`LearnerWorker` is
+all of that; its two workers say what they learn: :class:`~worker.shard.CodeShardWorker`
+(``--shard i/n``, the code learners of a shard) and :class:`~worker.context.ContextWorker`
+(``--role context``, the final classifier, and the fleet's authority on the encoding).
 """
 
 from __future__ import annotations
@@ -19,13 +16,13 @@ import logging
 import queue
 import threading
 import time
+from abc import ABC, abstractmethod
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from stacklsh import codec, parts
-from stacklsh.arrays import KeptRows, all_finite
+from stacklsh.arrays import all_finite
 from stacklsh.encoding import Encoding
 from stacklsh.io import write_atomic
 from stacklsh.online import CodeLearners, ContextLearner, RowsRefused
@@ -37,7 +34,6 @@ from worker.trainlog import LogProgress
 
 log = logging.getLogger(__name__)
 
-_MAX_KEPT_ROW_BYTES = 512 << 20  # the batch buffer kept between batches, at most
 # a batch stops taking messages at this many payload bytes (about five of a b=4 fleet's
 # ~6 MB messages). Larger batches cost more CPU a row, not less: the shuffled pass over a
 # slot's rows then reads them from memory, not cache (docs/BENCHMARKS.md)
@@ -82,21 +78,42 @@ def decode_rows(payload: bytes, *, with_folds: bool) -> dict:
     return out
 
 
-class Learner:
-    """One learner process's state and loop (``role`` "codes" or "context")."""
+class LearnerWorker(ABC):
+    """One learner process's state and loop; a subclass says what it learns and how it takes
+    the fleet's encoding.
+
+    Parameters
+    ----------
+    session, keys
+        The bus and its keys.
+    ident
+        The learner's name in the training log's progress, its status and its state file.
+    part_key
+        Where its part is published and answered for.
+    learn_key
+        The learn messages it subscribes to.
+    state_dir
+        Where its state is written and resumed from (None: nowhere).
+    bootstrap
+        A model file to start from when there is no state.
+    publish_period, publish_updates
+        Seconds between publications while learning, and the learner updates that force one.
+    queue_size
+        Learn messages waiting for the loop at most (the subscriber blocks beyond).
+    metrics_port, metrics_host
+        Where its Prometheus metrics are served (None: not served).
+    """
+
+    #: whether its learn messages carry the rows' folds
+    with_folds: bool
 
     def __init__(
-        self, session: zenoh.Session, keys: Keys, *, role: str = "codes", shard: int = 0, shards: int = 1,
-        state_dir: Path | None = None, bootstrap: str | None = None, publish_period: float = 1.0,
-        publish_updates: int = 2_000_000, queue_size: int = 64, metrics_port: int | None = None,
-        metrics_host: str = "127.0.0.1",
+        self, session: zenoh.Session, keys: Keys, *, ident: str, part_key: str, learn_key: str, state_dir: Path | None = None,
+        bootstrap: str | None = None, publish_period: float = 1.0, publish_updates: int = 2_000_000, queue_size: int = 64,
+        metrics_port: int | None = None, metrics_host: str = "127.0.0.1",
     ):
-        if role not in ("codes", "context"):
-            raise ValueError(f"unknown learner role {role!r}")
-        self.session, self.keys, self.role = session, keys, role
-        self.shard, self.shards = shard, shards
-        self.ident = f"shard-{shard}-of-{shards}" if role == "codes" else "context"
-        self.part_key = keys.model(f"shard/{shard}") if role == "codes" else keys.model("context")
+        self.session, self.keys = session, keys
+        self.ident, self.part_key, self.learn_key = ident, part_key, learn_key
         self.state_path = Path(state_dir) / f"{self.ident}.part" if state_dir else None
         self.publish_period, self.publish_updates = publish_period, publish_updates
         self.metrics = Metrics("learner")
@@ -104,9 +121,8 @@ class Learner:
         self.stats = Stats(self.metrics)
         self._lock = threading.Lock()  # guards the learner state against the queryable threads
         self.encoding: Encoding | None = None
-        self.learner = None  # CodeLearners | ContextLearner
+        self.learner: CodeLearners | ContextLearner | None = None
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._rows = KeptRows()  # the batch's rows, kept between batches (see _stack_rows)
         self._published = b""
         self._pending_updates = 0
         self._last_publish = 0.0
@@ -116,6 +132,50 @@ class Learner:
         self._progress_put = 0.0
         self._resume(bootstrap)
         self._handles = []
+
+    # -- what a worker learns -----------------------------------------------------------------
+    @abstractmethod
+    def _new_learner(self, encoding: Encoding) -> CodeLearners | ContextLearner:
+        """A learner of this worker's part on ``encoding`` that has learned nothing."""
+
+    @abstractmethod
+    def _learner_of_state(self, encoding: Encoding, part: dict | None) -> CodeLearners | ContextLearner:
+        """The learner of a state file's part (checked against ``encoding``)."""
+
+    @abstractmethod
+    def _learner_of_model(self, model) -> CodeLearners | ContextLearner:
+        """This worker's part of a batch-trained model."""
+
+    @abstractmethod
+    def _points_learned(self) -> int:
+        """The rows the learner has learned (its status's ``points_learned``)."""
+
+    @abstractmethod
+    def _code(self, name: str) -> int | str | None:
+        """The code of a learn message sent to ``learn/{name}``, None for one not to learn."""
+
+    @abstractmethod
+    def _check_rows(self, learner, code, doc: dict) -> None:
+        """:class:`RowsRefused` unless the rows of message ``doc`` fit ``learner``."""
+
+    @abstractmethod
+    def _learn_rows(self, docs: list[dict], codes: list) -> int:
+        """Learn the checked messages of a batch (the lock held); the updates made."""
+
+    @abstractmethod
+    def _take_encoding(self, encoding: Encoding, *, asked: bool) -> None:
+        """What it does with an encoding put on ``model/encoding``, or one it ``asked`` for."""
+
+    @abstractmethod
+    def _on_encoding_query(self, query) -> None:
+        """Answer a query of ``model/encoding``."""
+
+    @abstractmethod
+    def _join(self) -> None:
+        """What it does once its subscriptions and queryables are up, before it first publishes."""
+
+    def _after_bootstrap(self) -> None:
+        """What follows the adoption of a model put on ``model/bootstrap``."""
 
     # -- state --------------------------------------------------------------------------------
     def _resume(self, bootstrap: str | None) -> None:
@@ -132,12 +192,8 @@ class Learner:
     def _adopt_state(self, doc: dict) -> None:
         encoding = parts.check_encoding(doc["encoding"])
         progress = LogProgress.from_doc(doc.get("log"))
-        doc = doc["part"]
         self.encoding = encoding
-        if self.role == "codes":
-            self.learner = parts.shard_learners(encoding, doc)
-        else:
-            self.learner = parts.context_learner(encoding, doc) if doc is not None and doc.get("part") == "context" else ContextLearner(encoding)
+        self.learner = self._learner_of_state(encoding, doc["part"])
         self.progress = progress
         self._progress_saved = progress.to_doc()
 
@@ -145,17 +201,14 @@ class Learner:
         """Take this learner's part of a batch-trained model (``stacklsh publish-model``)."""
         with self._lock:
             previous = self.learner.version if self.learner is not None else 0
-            if self.role == "codes":
-                self.learner = model.code_learners(self.shard, self.shards)
-            else:
-                self.learner = model.context_learner()
+            self.learner = self._learner_of_model(model)
             self.encoding = self.learner.encoding
             self.learner.version = previous  # the publication below counts one more
             self._pending_updates = self.publish_updates  # publish at once
         log.info("adopted a model (encoding %x)", self.encoding.id)
 
     def _has_learned(self) -> bool:
-        return self.learner is not None and (self.learner.version > 0 or getattr(self.learner, "points_learned", getattr(self.learner, "rows_learned", 0)) > 0)
+        return self.learner is not None and (self.learner.version > 0 or self._points_learned() > 0)
 
     def _adopt_encoding(self, encoding: Encoding) -> bool:
         """Learn on ``encoding`` from now on, unless this learner has learned on another: what
@@ -169,7 +222,7 @@ class Learner:
                 log.warning("refused encoding %x: this learner has learned on %x", encoding.id, self.encoding.id)
                 return False
             self.encoding = encoding
-            self.learner = CodeLearners(encoding, self.shard, self.shards) if self.role == "codes" else ContextLearner(encoding)
+            self.learner = self._new_learner(encoding)
             return True
 
     def _save(self, part_doc: dict | None, progress: dict) -> None:
@@ -181,24 +234,13 @@ class Learner:
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
         s = self.session
-        if self.role == "context" and self.encoding is None:
-            self._ask_encoding()  # before it answers proposals: the shards' encoding wins
-        if self.role == "codes":
-            self._handles.append(s.declare_subscriber(self.keys.learn("*"), self._on_learn))
-            # a code shard that has learned answers for its encoding too: a context learner
-            # that lost its state takes the fleet's encoding back from the shards
-            self._handles.append(s.declare_queryable(self.keys.model("encoding"), self._on_encoding_query_of_shard))
-        else:
-            self._handles.append(s.declare_subscriber(self.keys.learn_context, self._on_learn))
-            self._handles.append(s.declare_queryable(self.keys.model("encoding"), self._on_encoding_query))
+        self._handles.append(s.declare_subscriber(self.learn_key, self._on_learn))
+        self._handles.append(s.declare_queryable(self.keys.model("encoding"), self._on_encoding_query))
         self._handles.append(s.declare_subscriber(self.keys.model("encoding"), self._on_encoding))
         self._handles.append(s.declare_subscriber(self.keys.model("bootstrap"), self._on_bootstrap))
         self._handles.append(s.declare_queryable(self.part_key, self._on_part_query))
         self._presence = Presence(s, self.keys, "learner", self.ident, self.stats, self._status)
-        if self.role == "codes" and self.encoding is None:
-            self._ask_encoding()
-        if self.role == "context" and self.encoding is not None:
-            self._put_encoding()
+        self._join()
         self._publish(force=True)
 
     def _status(self) -> dict:
@@ -207,12 +249,11 @@ class Learner:
                    "log": self.progress.to_doc() | {"saved": self._progress_saved["through"], "pending_entries": len(self._pending)}}
             if self.learner is not None:
                 doc["version"] = self.learner.version
-                doc["points_learned"] = getattr(self.learner, "points_learned", getattr(self.learner, "rows_learned", 0))
+                doc["points_learned"] = self._points_learned()
         return doc
 
     def _ask_encoding(self) -> None:
-        """The fleet's encoding, from the context learner (asked by a code shard) or from the
-        shards that have learned (asked by a context learner without one)."""
+        """The fleet's encoding, from those that answer for ``model/encoding``."""
         for reply in self.session.get(self.keys.model("encoding"), timeout=2.0):
             if reply.ok is not None:
                 self._on_encoding_payload(reply.ok.payload.to_bytes(), asked=True)
@@ -227,42 +268,7 @@ class Learner:
             self.stats.reject("model", "bad_encoding")
             log.warning("dropped an encoding: %s", exc)
             return
-        if self.role == "context" and not asked:
-            return  # the context learner is where encodings come from (its own puts come back)
-        if self._adopt_encoding(enc) and asked and self.role == "context":
-            log.info("took the fleet's encoding %x from its shards", enc.id)
-
-    def _on_encoding_query_of_shard(self, query) -> None:
-        with self._lock:
-            enc = self.encoding if self._has_learned() else None
-        if enc is not None:
-            query.reply(self.keys.model("encoding"), parts.pack_part(enc.to_doc()))
-
-    def _on_encoding_query(self, query) -> None:
-        """The authority: adopt the first proposal, answer every query with the adopted one."""
-        proposal = query.payload.to_bytes() if query.payload is not None else b""
-        adopted = False
-        if proposal:
-            try:
-                enc = parts.check_encoding(parts.unpack_part(proposal))
-                with self._lock:
-                    if self.encoding is None:
-                        self.encoding = enc
-                        self.learner = ContextLearner(enc)
-                        adopted = True
-            except SnapshotError as exc:
-                self.stats.reject("model", "bad_encoding")
-                log.warning("refused an encoding proposal: %s", exc)
-        with self._lock:
-            enc = self.encoding
-        if enc is not None:
-            query.reply(self.keys.model("encoding"), parts.pack_part(enc.to_doc()))
-        if adopted:
-            log.info("adopted encoding %x for the fleet", enc.id)
-            self._put_encoding()
-
-    def _put_encoding(self) -> None:
-        self.session.put(self.keys.model("encoding"), parts.pack_part(self.encoding.to_doc()), congestion_control=BLOCK)
+        self._take_encoding(enc, asked=asked)
 
     def _on_bootstrap(self, sample) -> None:
         from stacklsh.snapshot import model_from_bytes
@@ -274,23 +280,16 @@ class Learner:
             self.stats.reject("bootstrap", "bad_model")
             log.warning("refused a bootstrap model: %s", exc)
             return
-        if self.role == "context":
-            self._put_encoding()
+        self._after_bootstrap()
 
     def _on_part_query(self, query) -> None:
         if self._published:
             query.reply(self.part_key, self._published)
 
     def _on_learn(self, sample) -> None:
-        key = str(sample.key_expr)
-        code = key.rsplit("/", 1)[-1]
-        if self.role == "codes":
-            if code == "context":
-                return
-            if not code.isdigit():
-                self.stats.reject("learn", "bad_key")
-                return
-            code = int(code)
+        code = self._code(str(sample.key_expr).rsplit("/", 1)[-1])
+        if code is None:
+            return
         # blocks when the learner lags: with BLOCK congestion control the hashers slow down
         self._inbox.put((code, sample.payload.to_bytes()))
 
@@ -329,25 +328,22 @@ class Learner:
             size += len(batch[-1][1])
         return batch
 
+    def _encoding_of_rows(self) -> Encoding | None:
+        """The encoding learn messages are checked against: this learner's."""
+        with self._lock:
+            return self.encoding
+
     def _checked(self, code, payload: bytes) -> dict:
         """A learn message decoded and checked against this learner's encoding and model
         (:class:`MessageError` naming the reason, else the message's map)."""
-        doc = decode_rows(payload, with_folds=self.role == "codes")
-        with self._lock:
-            enc = self.encoding
-        if enc is None and self.role == "codes":
-            self._ask_encoding()
-            with self._lock:
-                enc = self.encoding
+        doc = decode_rows(payload, with_folds=self.with_folds)
+        enc = self._encoding_of_rows()
         if enc is None or doc["encoding"] != enc.id:
             raise MessageError("encoding", "rows of another encoding than this learner's" if enc else "no encoding yet")
         with self._lock:
             learner = self.learner
         try:
-            if self.role == "codes":
-                learner.check(code, doc["rows"], doc["labels"], doc["folds"])
-            else:
-                learner.check(doc["rows"], doc["labels"])
+            self._check_rows(learner, code, doc)
         except RowsRefused as exc:
             raise MessageError(exc.reason, str(exc)) from None
         return doc
@@ -375,18 +371,6 @@ class Learner:
         for lsn in [k for k, e in self._pending.items() if now - e["since"] > _PENDING_S]:
             del self._pending[lsn]
             self.stats.add("entries_given_up")
-
-    def _stack_rows(self, blocks: list) -> np.ndarray:
-        """The rows of a batch in one float32 array, in a buffer that outlives the batch: a
-        fresh array of ~100 MB a batch faults its pages in anew, a stall of a tenth of a second or more."""
-        n, d = sum(len(b) for b in blocks), blocks[0].shape[1]
-        if any(b.shape[1] != d for b in blocks):
-            raise ValueError("the rows of a batch differ in width")
-        if n * d * 4 > _MAX_KEPT_ROW_BYTES:  # a rare huge batch gets an array of its own
-            return np.concatenate(blocks).astype(np.float32, copy=False)
-        X = self._rows.rows(n, d)
-        np.concatenate(blocks, out=X, casting="same_kind")
-        return X
 
     def _learn(self, batch) -> None:
         # every message is checked on its own, so one bad message never costs the others of
@@ -418,17 +402,7 @@ class Learner:
             return
         with self._lock:
             try:
-                if self.role == "codes":
-                    all_codes = np.concatenate([np.full(len(d["labels"]), c, np.int64) for d, c in zip(docs, codes, strict=True)])
-                    X = self._stack_rows([d["rows"] for d in docs])
-                    y = np.concatenate([d["labels"] for d in docs])
-                    folds = np.concatenate([d["folds"] for d in docs])
-                    made = self.learner.learn(all_codes, X, y, folds, checked=True)  # each message was checked in _checked
-                else:
-                    X = np.concatenate([d["rows"] for d in docs]).astype(np.float32, copy=False)
-                    y = np.concatenate([d["labels"] for d in docs])
-                    self.learner.learn(X, y, overwrite=True, checked=True)  # X is this batch's own copy
-                    made = len(y)
+                made = self._learn_rows(docs, codes)
                 self._pending_updates += made
                 for lsn in completed:
                     self.progress.add(lsn)

@@ -1,5 +1,7 @@
 """A real fleet on loopback for the bus tests (worker.localfleet)."""
 
+from types import SimpleNamespace
+
 import pytest
 
 from worker.localfleet import running_fleet
@@ -24,3 +26,23 @@ def fleet(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fleet")
     with running_fleet(tmp, "test", hashers=2, shards=2, env={"STACKLSH_GATEWAY_MAX_BODY_BYTES": str(8 << 20)}) as f:
         yield f
+
+
+class FakeSession:
+    """What a worker's handlers ask of its Zenoh session, without a bus: its puts are kept in
+    ``puts`` (key, payload), and a get is answered with the payloads of ``replies``."""
+
+    def __init__(self):
+        self.puts, self.replies = [], []
+
+    def put(self, key, payload, congestion_control=None):
+        self.puts.append((key, payload))
+
+    def get(self, key, timeout=None):
+        return [SimpleNamespace(ok=SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda p=p: p))) for p in self.replies]
+
+
+@pytest.fixture
+def session():
+    """A :class:`FakeSession`."""
+    return FakeSession()

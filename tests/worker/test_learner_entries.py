@@ -8,7 +8,7 @@ import pytest
 
 from stacklsh.codec import encode_array, pack
 from worker.bus import Keys
-from worker.learner import Learner
+from worker.shard import CodeShardWorker
 
 
 @pytest.fixture(scope="module")
@@ -27,8 +27,8 @@ def entry(street_rows):
     return enc, messages, int(t.sum())
 
 
-def learner(enc) -> Learner:
-    got = Learner(None, Keys("unit"), role="codes", shard=0, shards=1)
+def learner(enc) -> CodeShardWorker:
+    got = CodeShardWorker(None, Keys("unit"), shard=0, shards=1)
     assert got._adopt_encoding(enc)
     return got
 

@@ -9,8 +9,10 @@ from stacklsh.codec import encode_array
 from stacklsh.online import CodeLearners, ContextLearner, context_row_bounds
 from stacklsh.snapshot import SnapshotError
 from worker.bus import Keys
-from worker.learner import STATE_FORMAT, Learner, decode_rows, read_state, write_state
+from worker.context import ContextWorker
+from worker.learner import STATE_FORMAT, decode_rows, read_state, write_state
 from worker.messages import MessageError
+from worker.shard import CodeShardWorker
 
 RNG = np.random.default_rng(11)
 ROWS = RNG.normal(size=(40, 6)).astype(np.float32)
@@ -176,7 +178,7 @@ def test_read_state_rejects_a_truncated_file(learned):
 def test_a_learner_resumes_from_its_state_file(learned, tmp_path):
     enc, shard, _ = learned
     (tmp_path / "shard-1-of-2.part").write_bytes(write_state(enc, shard.part(with_sgd=True)))
-    learner = Learner(None, Keys("unit"), role="codes", shard=1, shards=2, state_dir=tmp_path)
+    learner = CodeShardWorker(None, Keys("unit"), shard=1, shards=2, state_dir=tmp_path)
     assert learner.encoding.id == enc.id
     assert learner.learner.version == shard.version
     assert np.array_equal(learner.learner.table.coef_, shard.table.coef_)
@@ -184,19 +186,8 @@ def test_a_learner_resumes_from_its_state_file(learned, tmp_path):
 
 def test_a_learner_with_an_unreadable_state_file_starts_afresh(learned, tmp_path):
     (tmp_path / "context.part").write_bytes(b"\xc1 broken")
-    learner = Learner(None, Keys("unit"), role="context", state_dir=tmp_path)
+    learner = ContextWorker(None, Keys("unit"), state_dir=tmp_path)
     assert learner.encoding is None and learner.learner is None
-
-
-def test_a_batch_of_rows_is_stacked_into_one_kept_buffer():
-    learner = Learner(None, Keys("unit"), role="codes")
-    first = learner._stack_rows([ROWS[:10], ROWS[10:]])
-    assert first.dtype == np.float32 and np.array_equal(first, ROWS)
-    second = learner._stack_rows([ROWS[:5].astype(np.float16)])  # narrower floats are widened
-    assert np.shares_memory(first, second)  # the same buffer: no fresh pages each batch
-    np.testing.assert_allclose(second, ROWS[:5], atol=1e-2)
-    with pytest.raises(ValueError, match="differ in width"):
-        learner._stack_rows([ROWS, ROWS[:, :3]])
 
 
 def test_half_and_double_precision_rows_are_checked_for_nan_too():
@@ -208,7 +199,7 @@ def test_half_and_double_precision_rows_are_checked_for_nan_too():
 
 
 def test_a_batch_stops_at_its_byte_budget():
-    learner = Learner(None, Keys("unit"), role="codes")
+    learner = CodeShardWorker(None, Keys("unit"))
     for code in range(5):
         learner._inbox.put((code, bytes(1000)))
     first = learner._drain(timeout=0.1, max_bytes=2500)

@@ -1,7 +1,7 @@
 """``stacklsh up``'s supervisor (worker.supervisor), without starting a fleet."""
 
 from worker.bus import Keys
-from worker.learner import Learner
+from worker.shard import CodeShardWorker
 from worker.supervisor import shards_of_state
 
 
@@ -18,6 +18,6 @@ def test_a_fleet_started_again_keeps_the_shard_count_of_its_learners_state_files
 
 
 def test_the_state_file_pattern_is_the_learners_own(tmp_path):
-    learner = Learner(None, Keys("unit"), role="codes", shard=3, shards=4, state_dir=tmp_path)
+    learner = CodeShardWorker(None, Keys("unit"), shard=3, shards=4, state_dir=tmp_path)
     learner.state_path.write_bytes(b"")
     assert shards_of_state(tmp_path) == 4
