@@ -192,8 +192,10 @@ class LearnerWorker(ABC):
     def _adopt_state(self, doc: dict) -> None:
         encoding = parts.check_encoding(doc["encoding"])
         progress = LogProgress.from_doc(doc.get("log"))
-        self.encoding = encoding
-        self.learner = self._learner_of_state(encoding, doc["part"])
+        # the encoding only with its learner: a state whose part is bad starts afresh, its
+        # encoding not half taken (one held without a learner would never build one)
+        learner = self._learner_of_state(encoding, doc["part"])
+        self.encoding, self.learner = encoding, learner
         self.progress = progress
         self._progress_saved = progress.to_doc()
 

@@ -190,6 +190,14 @@ def test_a_learner_with_an_unreadable_state_file_starts_afresh(learned, tmp_path
     assert learner.encoding is None and learner.learner is None
 
 
+def test_a_state_whose_part_is_bad_leaves_no_half_taken_encoding(learned, tmp_path):
+    enc, _, ctx = learned
+    (tmp_path / "shard-1-of-2.part").write_bytes(write_state(enc, ctx.part()))  # the context's part where a shard's belongs
+    learner = CodeShardWorker(None, Keys("unit"), shard=1, shards=2, state_dir=tmp_path)
+    assert learner.encoding is None and learner.learner is None
+    assert learner._adopt_encoding(enc) and learner.learner is not None  # so the encoding is taken, with a learner, when it comes
+
+
 def test_half_and_double_precision_rows_are_checked_for_nan_too():
     for dtype in (np.float16, np.float64):
         assert decode_rows(learn_doc(rows=encode_array(ROWS.astype(dtype))), with_folds=True)["rows"].dtype == dtype
