@@ -24,7 +24,7 @@ import numpy as np
 
 from stacklsh.arrays import all_finite
 from stacklsh.featureset import FEATURE_REVISIONS, check_revision
-from stacklsh.hashing import MAX_BITS
+from stacklsh.hashing import MAX_BITS, ball_masks
 from stacklsh.snapshot import SnapshotError
 
 #: the arrays of an encoding that its id digests, beside its parameters, and their dtypes
@@ -163,6 +163,9 @@ class Encoding:
         features, bits = params.get("features"), params.get("bits")
         if not isinstance(features, str) or isinstance(bits, bool) or not isinstance(bits, int) or not 0 <= bits <= MAX_BITS:
             raise SnapshotError(f"encoding: its params must name a feature set and bits 0..{MAX_BITS}, got {features!r} and {bits!r}")
+        radius = params.get("hamming_radius")
+        if isinstance(radius, bool) or not isinstance(radius, int) or not 0 <= radius <= bits:
+            raise SnapshotError(f"encoding: its params must give a hamming_radius 0..{bits} (its bits), got {radius!r}")
         try:
             check_revision(features, doc.get("feature_revision", 1))  # encodings before revisions: 1
         except ValueError as exc:
@@ -182,6 +185,8 @@ class Encoding:
         for name, dtype in ENCODING_ARRAYS.items():
             if doc[name].dtype != dtype:  # the id digests the bytes: another dtype is other content
                 raise SnapshotError(f"encoding part: {name!r} must be {np.dtype(dtype)}, got {doc[name].dtype}")
+        if not np.array_equal(doc["masks"], ball_masks(bits, radius)):  # the ball the params say, or codes would train other learners
+            raise SnapshotError(f"encoding: masks must be the Hamming ball of radius {radius} in {bits} bits")
         encoding = cls(
             params=params, n_classes=doc["n_classes"], n_point_features=d, feature_revision=FEATURE_REVISIONS[features],
             **{name: doc[name] for name in ENCODING_ARRAYS}, version=doc["version"],
