@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # the data beside the checkout, when it is there; override with STACKLSH_DATA=...
 export STACKLSH_DATA ?= $(abspath ../shared/data)
 
-.PHONY: demo test test-system eval bench venv clean
+.PHONY: demo test test-each test-system eval bench venv clean
 
 venv: $(STAMP)
 
@@ -23,9 +23,14 @@ demo: $(STAMP)
 test-system:
 	tests/system-packages.sh
 
-# two workers (one per core here), a test file each at a time: a file's fleet stays in one worker
+# two workers (one per core here), a test file each at a time: a file's fleet stays in one worker;
+# in a random order every time (pytest-randomly prints its seed: --randomly-seed=N replays it)
 test: $(STAMP) test-system
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
+
+# every test file alone, in a pytest process of its own: which files fail alone
+test-each: $(STAMP) test-system
+	PYTHON=$(BIN)/python tests/each-file.sh
 
 eval: $(STAMP)
 	$(BIN)/stacklsh eval oakland --data $(STACKLSH_DATA)/oakland3d --out report.json --plots plots

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PRODUCT = ("stacklsh", "worker", "service", "trainer", "cli")
 PACKAGES = (*PRODUCT, "bench")
 # the test tools (the test extra of pyproject.toml): none is a dependency of the product
-TEST_TOOLS = frozenset({"pytest", "_pytest", "xdist", "hypothesis", "schemathesis", "playwright", "httpx2", "httpx"})
+TEST_TOOLS = frozenset({"pytest", "_pytest", "xdist", "pytest_randomly", "hypothesis", "schemathesis", "playwright", "httpx2", "httpx"})
 
 # Top-level names the core may not import: the other packages, and network, HTTP, bus,
 # metrics-server and progress libraries.
