@@ -1,11 +1,23 @@
 """Rigs of the benchmarks and the tests: a training log or a model's parts on the bus in this
-process, and what the processes of a fleet are and use (from /proc)."""
+process, what the processes of a fleet are and use (from /proc), and a wait for a condition."""
 
 from __future__ import annotations
 
 import os
+import time
 from contextlib import contextmanager
 from pathlib import Path
+
+
+def wait_until(predicate, what: str, timeout: float = 10.0, poll_s: float = 0.02):
+    """Poll ``predicate()`` until it returns something true, and return that; TimeoutError naming
+    ``what`` after ``timeout`` s (a deadline for a condition, never a wait for a time)."""
+    deadline = time.monotonic() + timeout
+    while not (value := predicate()):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(poll_s)
+    return value
 
 
 def child_pids(pid: int) -> set[int]:

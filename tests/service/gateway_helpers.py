@@ -1,9 +1,11 @@
-"""Helpers of the gateway tests: a gateway served by uvicorn on loopback, waiting for its model."""
+"""Helpers of the gateway tests: a gateway served by uvicorn on loopback, waiting for its model
+or for its subscriptions to reach the router."""
 
 import threading
 import time
 from contextlib import contextmanager
 
+from worker.bus import fleet_status
 from worker.localfleet import free_port
 
 
@@ -11,6 +13,17 @@ def wait_until_ready(gateway, timeout: float = 10.0) -> None:
     deadline = time.monotonic() + timeout
     while gateway.assembler.model()[0] is None:
         assert time.monotonic() < deadline, "the gateway assembled no model"
+        time.sleep(0.05)
+
+
+def wait_on_the_bus(session, keys, timeout: float = 10.0) -> None:
+    """Wait until a gateway answers ``session``'s query of its status on the bus. It declares
+    its status queryable after its subscriptions, and the router takes a session's
+    declarations in order: once the query reaches the gateway, so do the puts on the keys it
+    subscribes to (not a fixed sleep, which a busy machine outlasts)."""
+    deadline = time.monotonic() + timeout
+    while not fleet_status(session, keys, timeout=1.0, role="gateway"):
+        assert time.monotonic() < deadline, "the gateway does not answer on the bus"
         time.sleep(0.05)
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from bench.rigs import serving_log
+from bench.rigs import serving_log, wait_until
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
@@ -23,14 +23,23 @@ TOKEN = "s3cret-token"
 @pytest.fixture
 def received(bus, tmp_path):
     """Training clouds committed to a training log on the bus, as the hashers get them (key, decoded cloud)."""
-    got, lock = [], threading.Lock()
+    got, lock, probed = [], threading.Lock(), threading.Event()
+    probe = Keys("gw").log_entry("probe")
     with serving_log(bus, "gw", tmp_path / "log.sqlite"), open_session(bus) as session:
         def take(sample):
+            if str(sample.key_expr) == probe:
+                probed.set()
+                return
             with lock:
                 got.append((str(sample.key_expr), decode_cloud(sample.payload.to_bytes(), require_labels=True)))
 
         sub = session.declare_subscriber(Keys("gw").log_entry("*"), take)
-        time.sleep(0.3)
+        # the subscription has reached the router once a put of another session's reaches it
+        with open_session(bus) as other:
+            deadline = time.monotonic() + 10
+            while not probed.wait(0.2):
+                assert time.monotonic() < deadline, "the subscription did not reach the router"
+                other.put(probe, b"probe")
         yield got
         sub.undeclare()
 
@@ -53,22 +62,22 @@ def test_train_needs_the_token_and_nothing_reaches_the_bus_without_it(bus, recei
         assert r.headers["www-authenticate"] == "Bearer"
         r = client.post("/v1/train", content=body, headers={"Content-Type": MSGPACK, "Authorization": "Bearer wrong"})
         assert r.status_code == 401
-        time.sleep(0.5)
-        assert received == []
+        # the first cloud with the token is the log's first entry: nothing came before it
         r = client.post("/v1/train?sensor=van", content=body, headers={"Content-Type": MSGPACK, "Authorization": f"Bearer {TOKEN}"})
         assert r.status_code == 200, r.text
         assert r.json() == {"accepted": int((labels != 255).sum()), "points": len(points), "key": "gw/log/append/van", "lsn": 1, "duplicate": False}
-        deadline = time.monotonic() + 5
-        while not received and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert len(received) == 1
+        wait_until(lambda: received, "the entry on the bus")
         key, cloud = received[0]
         assert key == "gw/log/entry/1" and np.array_equal(cloud.labels, labels) and np.allclose(cloud.points, points)
-        # the same cloud again (a retry): acknowledged, not logged twice
+        # the same cloud again (a retry): acknowledged, not logged twice; the next cloud is entry 2
         r = client.post("/v1/train?sensor=van", content=body, headers={"Content-Type": MSGPACK, "Authorization": f"Bearer {TOKEN}"})
         assert r.status_code == 200 and r.json()["lsn"] == 1 and r.json()["duplicate"] is True
-        time.sleep(0.5)
-        assert len(received) == 1
+        other = encode_cloud("tile", 2, points, labels)
+        r = client.post("/v1/train?sensor=van", content=other, headers={"Content-Type": MSGPACK, "Authorization": f"Bearer {TOKEN}"})
+        assert r.status_code == 200 and r.json()["lsn"] == 2 and r.json()["duplicate"] is False
+        wait_until(lambda: any(key == "gw/log/entry/2" for key, _ in received), "the next entry on the bus")
+        # (entry 1 may go out again: the log redelivers what no learner took, after 5 s)
+        assert {key for key, _ in received} == {"gw/log/entry/1", "gw/log/entry/2"}
         metrics = client.get("/metrics").text
         assert 'stacklsh_messages_rejected_total{key="http_train",reason="unauthorised",role="gateway"} 2.0' in metrics
 

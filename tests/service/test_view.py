@@ -8,15 +8,14 @@ from __future__ import annotations
 import json
 import struct
 import threading
-import time
 
 import httpx2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from gateway_helpers import served, wait_until_ready
+from gateway_helpers import served, wait_on_the_bus, wait_until_ready
 
-from bench.rigs import serving_model
+from bench.rigs import serving_model, wait_until
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.display import class_colours
@@ -43,19 +42,11 @@ def _client(bus, **settings):
     return TestClient(create_app(GatewaySettings(connect=bus, prefix=PREFIX, **settings)))
 
 
-def _wait(predicate, what: str, timeout: float = 5.0):
-    deadline = time.monotonic() + timeout
-    while not (value := predicate()):
-        assert time.monotonic() < deadline, what
-        time.sleep(0.02)
-    return value
-
-
 def _seen(client, sensor):
     """Wait until the gateway holds a scan of ``sensor`` for its labels (not a fixed sleep: the
     scan's decoding may lag on a busy machine, and labels of a scan not seen are dropped)."""
     viewer = client.app.state.gateway.viewer
-    _wait(lambda: viewer.pending(sensor), f"the scan of {sensor} is not held for its labels")
+    wait_until(lambda: viewer.pending(sensor), f"the scan of {sensor} is not held for its labels")
 
 
 def _sensor(client, name):
@@ -75,12 +66,12 @@ def _put(session, key, payload):
 def test_a_labelled_scan_is_shown_whole_or_thinned_and_counted_from_its_labels(bus, bus_session):
     points, truth = street_scene(5000, seed=2)
     with _client(bus, view_points=1000) as client:
-        time.sleep(0.3)  # the gateway's subscriptions reach the router
+        wait_on_the_bus(bus_session, KEYS)  # the gateway's subscriptions have reached the router
         assert client.get("/v1/view").json()["sensors"] == []
         _put(bus_session, KEYS.scan("van/front"), encode_cloud("f", 7, points))
         _seen(client, "van/front")
         _put(bus_session, KEYS.labels("van/front"), encode_labels("f", 7, truth, 5, 42.0))
-        entry = _wait(lambda: _sensor(client, "van/front"), "the labelled scan is not shown")
+        entry = wait_until(lambda: _sensor(client, "van/front"), "the labelled scan is not shown")
         assert entry["points"] == 5000 and entry["shown"] == 1000 and entry["source"] == "bus"
         assert entry["counts"] == np.bincount(truth, minlength=5).tolist() and entry["unlabelled"] == 0
         assert (entry["frame"], entry["seq"], entry["model_version"], entry["latency_ms"]) == ("f", 7, 5, 42.0)
@@ -104,7 +95,7 @@ def test_a_labelled_scan_is_shown_whole_or_thinned_and_counted_from_its_labels(b
 def test_only_a_labelled_answer_to_a_scan_seen_is_shown_and_bad_labels_are_counted(bus, bus_session):
     points, truth = street_scene(500, seed=3)
     with _client(bus) as client:
-        time.sleep(0.3)
+        wait_on_the_bus(bus_session, KEYS)
         client.get("/v1/view")  # someone watches
         _put(bus_session, KEYS.labels("ghost"), encode_labels("g", 1, truth, 1, 1.0))  # no scan seen
         _put(bus_session, KEYS.scan("s"), encode_cloud("s", 1, points))
@@ -115,7 +106,7 @@ def test_only_a_labelled_answer_to_a_scan_seen_is_shown_and_bad_labels_are_count
         _put(bus_session, KEYS.scan("s"), b"\x81\xa3bad\x01")
         counted = [f'stacklsh_messages_rejected_total{{key="{key}",reason="{reason}",role="gateway"}} 1.0'
                    for key, reason in (("view_labels", "shape"), ("view_labels", "schema"), ("view_scan", "unknown_field"))]
-        _wait(lambda: all(line in client.get("/metrics").text for line in counted), "every bad message counted")
+        wait_until(lambda: all(line in client.get("/metrics").text for line in counted), "every bad message counted")
         assert client.get("/v1/view").json()["sensors"] == []
         assert client.get("/v1/view/scan", params={"sensor": "ghost"}).status_code == 404
         r = client.get("/v1/view/scan", params={"sensor": ""})
@@ -131,12 +122,12 @@ def test_a_pointcloud2_scan_shows_its_finite_points_and_counts_every_label(bus, 
     xyz[::10] = np.nan
     labels = np.where(np.isfinite(xyz).all(axis=1), truth, 255)
     with _client(bus) as client:
-        time.sleep(0.3)
+        wait_on_the_bus(bus_session, KEYS)
         client.get("/")  # the page opened
         _put(bus_session, KEYS.scan("lidar"), encode_pointcloud2(ros_header("lidar", 12.5), xyz))
         _seen(client, "lidar")
         _put(bus_session, KEYS.labels("lidar"), encode_labels("lidar", 12_500_000_000, labels, 2, 3.0))
-        entry = _wait(lambda: _sensor(client, "lidar"), "the PointCloud2 scan is not shown")
+        entry = wait_until(lambda: _sensor(client, "lidar"), "the PointCloud2 scan is not shown")
         assert entry["points"] == 300 and entry["shown"] == 270 and entry["unlabelled"] == 30
         _, shown, drawn = parse_frame(client.get("/v1/view/scan", params={"sensor": "lidar"}).content)
         assert (drawn != 255).all() and np.array_equal(drawn, labels[labels != 255])
@@ -145,23 +136,28 @@ def test_a_pointcloud2_scan_shows_its_finite_points_and_counts_every_label(bus, 
 def test_the_newest_sensors_are_kept_and_view_off_follows_no_scans(bus, bus_session):
     points, truth = street_scene(200, seed=5)
     with _client(bus, view_sensors=2) as client:
-        time.sleep(0.3)
+        wait_on_the_bus(bus_session, KEYS)
         client.get("/v1/view")
         for i, sensor in enumerate(("a", "b", "c")):
             _put(bus_session, KEYS.scan(sensor), encode_cloud(sensor, i, points))
             _seen(client, sensor)
             _put(bus_session, KEYS.labels(sensor), encode_labels(sensor, i, truth, 1, 1.0))
-            _wait(lambda sensor=sensor: _sensor(client, sensor), f"sensor {sensor} is not shown")
+            wait_until(lambda sensor=sensor: _sensor(client, sensor), f"sensor {sensor} is not shown")
         assert [s["sensor"] for s in client.get("/v1/view").json()["sensors"]] == ["b", "c"]
     with _client(bus, view=False) as client:
-        time.sleep(0.3)
-        client.get("/v1/view")
+        wait_on_the_bus(bus_session, KEYS)
+        client.get("/v1/view")  # someone watches
         _put(bus_session, KEYS.scan("d"), encode_cloud("d", 1, points))
-        time.sleep(0.05)
         _put(bus_session, KEYS.labels("d"), encode_labels("d", 1, truth, 1, 1.0))
-        time.sleep(0.4)
+        # then a marker on a key the gateway follows all the same (its model's parts): the
+        # router passes one session's puts on in order, so once the marker is counted the scan
+        # and its labels, put before it, have reached the gateway's session too, had it followed them
+        _put(bus_session, KEYS.model("shard/0"), b"\xc1 not msgpack")
+        marker = 'stacklsh_messages_rejected_total{key="model",reason="not_msgpack",role="gateway"} 1.0'
+        wait_until(lambda: marker in client.get("/metrics").text, "the marker behind the scan is not counted")
         state = client.get("/v1/view").json()
-        assert state["live"] is False and state["sensors"] == []
+        assert state["live"] is False and state["sensors"] == [] and state["latency"]["scans"] == 0
+        assert client.app.state.gateway.viewer.pending("d") == 0
 
 
 def test_scans_cost_nothing_while_no_one_watches(bus, bus_session, monkeypatch):
@@ -171,7 +167,8 @@ def test_scans_cost_nothing_while_no_one_watches(bus, bus_session, monkeypatch):
 
     points, truth = street_scene(300, seed=6)
     with _client(bus) as client:
-        time.sleep(0.3)
+        viewer = client.app.state.gateway.viewer
+        wait_on_the_bus(bus_session, KEYS)
         for seq, sensor in enumerate(("unwatched", "watched", "forgotten")):
             if sensor == "watched":
                 client.get("/v1/view/scan", params={"sensor": "none"})  # a 404, but someone looks
@@ -180,10 +177,10 @@ def test_scans_cost_nothing_while_no_one_watches(bus, bus_session, monkeypatch):
             _put(bus_session, KEYS.scan(sensor), encode_cloud(sensor, seq, points))
             if sensor == "watched":
                 _seen(client, sensor)
-            else:
-                time.sleep(0.1)  # a scan not kept leaves nothing to wait for
+            # a scan not kept leaves nothing to wait for, but its labels come after it and count
+            # in the latency, kept or not (read here, not over HTTP: a request of the viewer's watches)
             _put(bus_session, KEYS.labels(sensor), encode_labels(sensor, seq, truth, 1, 2.0))
-            time.sleep(0.3)
+            wait_until(lambda seq=seq: viewer.latency()["scans"] == seq + 1, f"the labels of {sensor} are not counted")
         monkeypatch.setattr(service.view, "WATCHING_S", 30.0)
         state = client.get("/v1/view").json()
         assert [s["sensor"] for s in state["sensors"]] == ["watched"] and state["latency"]["scans"] == 3
@@ -217,7 +214,7 @@ def test_classify_shows_its_cloud_and_events_stream_each_change_until_shutdown(b
     with serving_model(bus, PREFIX, street_model), served(settings) as (base, app):
         gateway = app.state.gateway
         wait_until_ready(gateway)
-        events, opened = [], threading.Event()
+        events, opened, ended = [], threading.Event(), threading.Event()
 
         def listen():
             with httpx2.stream("GET", f"{base}/v1/view/events", timeout=30) as r:
@@ -226,11 +223,12 @@ def test_classify_shows_its_cloud_and_events_stream_each_change_until_shutdown(b
                 for line in r.iter_lines():
                     if line.startswith("data: "):
                         events.append(json.loads(line[6:]))
+            ended.set()  # the stream's own end, not a connection cut (which raises)
 
         listener = threading.Thread(target=listen, daemon=True)
         listener.start()
         assert opened.wait(10)
-        _wait(lambda: events, "no first event")
+        wait_until(lambda: events, "no first event")
         assert events[0]["sensors"] == []
         raw = {"content": np.ascontiguousarray(points, "<f4").tobytes(), "headers": {"Content-Type": "application/octet-stream"}, "timeout": 60}
         r = httpx2.post(f"{base}/v1/classify?show=not%20a%20name", **raw)
@@ -238,12 +236,13 @@ def test_classify_shows_its_cloud_and_events_stream_each_change_until_shutdown(b
         r = httpx2.post(f"{base}/v1/classify?show=upload&frame=f.ply&seq=3", **raw)
         assert r.status_code == 200, r.text
         labels = np.array(r.json()["labels"])
-        entry = _wait(lambda: next((s for e in events for s in e["sensors"] if s["sensor"] == "upload"), None), "no event of the classified cloud")
+        entry = wait_until(lambda: next((s for e in events for s in e["sensors"] if s["sensor"] == "upload"), None), "no event of the classified cloud")
         assert entry["source"] == "file" and entry["points"] == 3000 and entry["shown"] == 500 and (entry["frame"], entry["seq"]) == ("f.ply", 3)
         assert entry["counts"] == np.bincount(labels, minlength=5).tolist()  # every point labelled; only the drawing is thinned
-        started = time.monotonic()
+    # the open stream did not hold the shutdown (uvicorn's waits for every response to end):
+    # the server ended it
     listener.join(10)
-    assert not listener.is_alive() and time.monotonic() - started < 5  # the open stream did not hold the shutdown
+    assert not listener.is_alive() and ended.is_set()
 
 
 def test_the_wheel_carries_every_file_of_the_page():

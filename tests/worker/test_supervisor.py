@@ -6,12 +6,12 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
+from bench.rigs import wait_until
 from worker import supervisor
 from worker.bus import Keys
 from worker.learner import Learner
@@ -47,14 +47,6 @@ while True:
 #: a child that exits at once, and one that stays up until it is killed
 EXITS = [sys.executable, "-c", "raise SystemExit(1)"]
 STAYS = [sys.executable, "-c", "import signal\nwhile True: signal.pause()"]
-
-
-def wait_until(predicate, what: str, timeout: float = 20.0):
-    deadline = time.monotonic() + timeout
-    while not (value := predicate()):
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.02)
-    return value
 
 
 def lines(path) -> list[str]:
