@@ -234,10 +234,12 @@ def main(argv=None) -> int:
         model = model_for(BEST.method, BEST.bits, args.features).fit(train.points, train.labels)
     t1 = time.perf_counter()
     test = oakland.load_test(root)
+    t2 = time.perf_counter()
     report = {
         "machine": {"cpus": os.cpu_count(), "numba_threads": numba.get_num_threads()},
         "model": {"bits": model.bits, "features": model.features, "local": model.local, "stacked": model.stacked},
         "setup_seconds": round(t1 - t0, 2),
+        "test_load_seconds": round(t2 - t1, 2),  # the raw part and am.pcd, parsed and matched (about 0.1 s a file)
         "jit_warm_up_seconds": round(warm_up, 3),
         "clouds": {},
     }
@@ -281,7 +283,7 @@ def main(argv=None) -> int:
                         "classify_am_s<=0.8": command["am"]["seconds"] <= 0.8, "classify_part3_s<=1.5": command["part3"]["seconds"] <= 1.5}
     am = report["clouds"]["am"]
     print(f"model: {model.local} b={model.bits} features={model.features} stacked={model.stacked}")
-    print(f"JIT warm-up: {report['jit_warm_up_seconds']:.2f} s    peak memory: {report['peak_memory_mib']:.0f} MiB")
+    print(f"JIT warm-up: {report['jit_warm_up_seconds']:.2f} s    peak memory: {report['peak_memory_mib']:.0f} MiB    am loaded in {report['test_load_seconds']:.2f} s")
     cores = report["machine"]["two_cores"]
     print(f"two single-threaded predicts of am at once: {cores['two_together_seconds']:.3f} s against {cores['one_alone_seconds']:.3f} s for one alone, "
           f"{cores['speedup']:.2f} times one core's points/s (2 on two free cores)")

@@ -1,41 +1,53 @@
 """bench.bench_inference's measure of what two cores give over one (its reports and bench_fleet's).
 
-The fake models wait rather than compute, so that the test reads the same on a busy host
-(the other test workers share its cores)."""
+How fast is the benchmark's to print; the test checks how it measures, from a fake model that
+sees the calls: each timed labelling runs on one kernel thread, the lone one alone, the two of
+a pair at once. No time is asserted: the test reads the same on a busy host (the other test
+workers share its cores)."""
 
 import threading
-import time
+
+import numba
 
 from bench.bench_inference import core_scaling
 
-#: seconds a fake labelling waits: long beside a busy host's wake-up delays (milliseconds),
-#: and the best of ``REPEAT`` runs taken
-LABELLING_S = 0.2
-REPEAT = 5
+REPEAT = 3
 
 
-class Sleeps:
-    """A model whose labelling waits without holding the GIL: two at once take as long as one."""
-
-    def predict(self, points):
-        time.sleep(LABELLING_S)
-
-
-class Queues:
-    """A model whose labellings take turns on one resource (as Python that holds the GIL
-    would): two at once take twice as long."""
+class Witness:
+    """A model that notes every ``predict``'s start and end, in order, and its kernel threads.
+    core_scaling calls it once first (the warm-up), then, each round, once alone and twice at
+    once: each call of a pair waits (30 s at most) until the other has started."""
 
     def __init__(self):
-        self._turn = threading.Lock()
+        self.events: list[tuple[str, int]] = []  # ("start" or "end", call)
+        self.threads: dict[int, int] = {}  # call -> numba.get_num_threads() in it
+        self._cond = threading.Condition()
 
     def predict(self, points):
-        with self._turn:
-            time.sleep(LABELLING_S)
+        with self._cond:
+            call = sum(kind == "start" for kind, _ in self.events)
+            self.events.append(("start", call))
+            self.threads[call] = numba.get_num_threads()
+            self._cond.notify_all()
+            if call > 0 and (call - 1) % 3:  # the second or third call of a round: a pair's
+                last = (call - 2) // 3 * 3 + 3
+                self._cond.wait_for(lambda: ("start", last) in self.events, 30)
+            self.events.append(("end", call))
 
 
-def test_two_labellings_that_overlap_count_twice_and_ones_that_queue_once():
-    free = core_scaling(Sleeps(), None, repeat=REPEAT)
-    assert set(free) == {"one_alone_seconds", "two_together_seconds", "speedup"}
-    assert free["one_alone_seconds"] >= 0.05 and 1.7 <= free["speedup"] <= 2.1
-    queued = core_scaling(Queues(), None, repeat=REPEAT)
-    assert queued["speedup"] <= 1.2
+def test_the_lone_labelling_runs_alone_and_the_two_of_a_pair_at_once_on_one_kernel_thread_each():
+    model = Witness()
+    report = core_scaling(model, None, repeat=REPEAT)
+    assert set(report) == {"one_alone_seconds", "two_together_seconds", "speedup"} and report["speedup"] > 0
+    at = {event: i for i, event in enumerate(model.events)}
+    assert len(at) == 2 * (1 + 3 * REPEAT)  # the warm-up, then a lone call and a pair each round
+    assert at["end", 0] < at["start", 1]  # the warm-up first
+    for r in range(REPEAT):
+        alone, first, second = 1 + 3 * r, 2 + 3 * r, 3 + 3 * r
+        # the lone call ends before the pair starts, the pair's both start before either ends,
+        # and the round ends before the next starts
+        assert at["start", alone] < at["end", alone] < min(at["start", first], at["start", second])
+        assert max(at["start", first], at["start", second]) < min(at["end", first], at["end", second])
+        assert r == REPEAT - 1 or max(at["end", first], at["end", second]) < at["start", alone + 3]
+    assert all(model.threads[call] == 1 for call in range(1, 1 + 3 * REPEAT))  # each timed call on one kernel thread

@@ -14,7 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 from gateway_helpers import served, wait_until_ready
 
-from bench.rigs import serving_log, serving_model
+from bench.rigs import serving_log, serving_model, wait_until
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.synthetic import street_scene
@@ -156,7 +156,8 @@ def test_the_point_budget_is_taken_before_the_body_is_read_and_over_it_429_with_
         wait_until_ready(app.state.gateway)
         stalled = _partial_request(base, "/v1/classify", 12 * 1000, 12)  # 1,000 points declared, one sent
         try:
-            time.sleep(0.5)
+            # its points are taken from its Content-Length, before its body is read
+            wait_until(lambda: app.state.gateway.budget.held >= 1000, "the stalled request to take its points")
             points = np.zeros((600, 3), "<f4").tobytes()
             r = httpx2.post(f"{base}/v1/classify", content=points, headers={"Content-Type": "application/octet-stream"})
             assert r.status_code == 429 and r.headers["retry-after"] == "1" and r.json()["detail"]["reason"] == "busy", r.text
@@ -193,7 +194,6 @@ def test_stalled_headers_and_bodies_are_closed_by_the_server_within_their_deadli
             s.sendall(b"POST /v1/classify HTTP/1.1\r\nHost: x\r\nContent-")  # headers never finished
         bodies = [_partial_request(base, "/v1/classify", 12_000, 100) for _ in range(40)]  # a route reading its body
         unread = [_partial_request(base, "/healthz", 12_000, 100) for _ in range(10)]  # a route that never reads it
-        started = time.monotonic()
         results = {}
 
         def watch(name, s, within):
@@ -206,7 +206,6 @@ def test_stalled_headers_and_bodies_are_closed_by_the_server_within_their_deadli
             t.start()
         for t in threads:
             t.join()
-        elapsed = time.monotonic() - started
         try:
             assert all(results[("silent", i)] == b"" for i in range(40)), "a connection without its headers stayed open"
             for i in range(40):
@@ -214,7 +213,6 @@ def test_stalled_headers_and_bodies_are_closed_by_the_server_within_their_deadli
                 assert answer is not None and answer.startswith(b"HTTP/1.1 408"), answer
                 assert b'"reason":"body_timeout"' in answer
             assert all(results[("unread", i)] is not None for i in range(10)), "a body nobody reads kept its connection"
-            assert elapsed < 9.0
         finally:
             for s in silent + bodies + unread:
                 s.close()

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -23,8 +21,6 @@ from trainer.oakland import (
     match_subset,
 )
 
-# Wall-clock bound per loader; measured around 0.1 s per file on the dev machine.
-MAX_LOAD_S = 3.0
 
 
 # --------------------------------------------------------------------------- pure functions
@@ -104,12 +100,19 @@ def test_unknown_part_lists_available(tmp_path):
 # --------------------------------------------------------------------------- real data
 
 
-def timed(fn, *args):
-    start = time.perf_counter()
-    out = fn(*args)
-    elapsed = time.perf_counter() - start
-    assert elapsed < MAX_LOAD_S, f"{fn.__name__} took {elapsed:.2f} s"
-    return out
+@pytest.fixture
+def numpy_parser_only(monkeypatch):
+    """The text readers' line-by-line Python paths, which only an error message needs (which
+    line is bad, the file line of a row), made to fail: a good file is parsed by numpy's C
+    parser alone, about 0.1 s a file (the time bench.bench_inference reports as
+    test_load_seconds), where reading it line by line in Python takes many times that."""
+    import stacklsh.io.text
+
+    def refused(*args, **kwargs):
+        raise AssertionError("a good file was read line by line")
+
+    monkeypatch.setattr(stacklsh.io.text, "data_lines", refused)
+    monkeypatch.setattr(stacklsh.io.text, "locate_bad_line", refused)
 
 
 def check_cloud(cloud: LabelledCloud, n_points: int):
@@ -120,8 +123,8 @@ def check_cloud(cloud: LabelledCloud, n_points: int):
 
 
 @pytest.mark.oakland
-def test_load_train(oakland_dir):
-    cloud = timed(load_train, oakland_dir)
+def test_load_train(oakland_dir, numpy_parser_only):
+    cloud = load_train(oakland_dir)
     check_cloud(cloud, 100_000)
     assert cloud.name == "oakland_part3_an"
     assert int((cloud.labels != UNLABELLED).sum()) == 36_397
@@ -130,8 +133,8 @@ def test_load_train(oakland_dir):
 
 
 @pytest.mark.oakland
-def test_load_test(oakland_dir):
-    cloud = timed(load_test, oakland_dir)
+def test_load_test(oakland_dir, numpy_parser_only):
+    cloud = load_test(oakland_dir)
     check_cloud(cloud, 99_976)
     counts = cloud.class_counts()
     assert counts.tolist() == [8322, 818, 1429, 67161, 12092]
@@ -150,8 +153,8 @@ def test_load_test_rejects_wrong_counts(oakland_dir, monkeypatch):
 
 
 @pytest.mark.oakland
-def test_load_wider(oakland_dir):
-    clouds = timed(load_wider, oakland_dir.parent)  # the folder holding oakland3d/ works too
+def test_load_wider(oakland_dir, numpy_parser_only):
+    clouds = load_wider(oakland_dir.parent)  # the folder holding oakland3d/ works too
     assert [c.name for c in clouds] == [f"oakland_part3_{p}" for p in ("aj", "ak", "al", "ao", "ap")]
     for cloud, n in zip(clouds, (83459, 100000, 90366, 100000, 40826)):
         check_cloud(cloud, n)

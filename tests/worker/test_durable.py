@@ -7,9 +7,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
-
-import numpy as np
 
 from bench.rigs import alive, child_pids
 from stacklsh.synthetic import street_scene
@@ -66,20 +63,28 @@ def test_every_acknowledged_point_is_learned_once_through_kills_and_restarts(tmp
             assert by_id(statuses, ident)["log"]["through"] == len(CLOUDS), ident
         learned_before_restart = {ident: by_id(statuses, ident)["version"] for ident in LEARNERS}
         pids = child_pids(fleet.process.pid)
-        started = time.monotonic()
         fleet.process.send_signal(signal.SIGTERM)
-        assert fleet.process.wait(timeout=10) == 0
-        assert time.monotonic() - started < 10
+        assert fleet.process.wait(timeout=60) == 0
         assert not [p for p in pids if alive(p)]
+        # every process stopped on SIGTERM (its state saved): none had to be killed
+        assert "killing it" not in fleet.log_path.read_text(errors="replace"), fleet.log()
     # the same state again: nothing learned twice, and the log knows every entry
     with running_fleet(tmp_path, "durable", shards=2) as fleet:
         c = fleet.client
         info = c.wait_for(lambda: caught_up(c, acknowledged), 60, f"the restarted fleet's report\n{fleet.log()}")
-        time.sleep(2.0)  # a redelivery period: what the log would send again, it has sent
+        assert info["points_learned"] == acknowledged
         statuses = c.status()
-        assert c.model_info()["points_learned"] == acknowledged
         for ident in LEARNERS:
             s = by_id(statuses, ident)
             assert s["counts"].get("entries_learned", 0) == 0, (ident, s["counts"])
             assert s["version"] >= learned_before_restart[ident]
-        assert np.isclose(info["points_learned"], acknowledged)
+        # one cloud more, the log's next entry: once every learner has learned it, whatever the
+        # log would have sent again of the old entries (before it) has been learned too
+        answer = c.train("street", len(CLOUDS), *CLOUDS[0])
+        assert answer["lsn"] == len(CLOUDS) + 1 and not answer["duplicate"]
+        info = c.wait_for(lambda: caught_up(c, acknowledged + answer["accepted"]), 60, f"the next entry learned\n{fleet.log()}")
+        assert info["points_learned"] == acknowledged + answer["accepted"]
+        statuses = c.status()
+        for ident in LEARNERS:
+            s = by_id(statuses, ident)
+            assert s["counts"].get("entries_learned", 0) == 1, (ident, s["counts"])  # that one alone

@@ -1,9 +1,11 @@
 """The fleet end to end, against a real Zenoh router on loopback (`stacklsh up`).
 
-The tests run in file order on one fleet (two hashers, two code shards): a fresh fleet is
-not ready; labelled clouds are learned; scans come back labelled; HTTP and the bus agree; no
-process has scikit-learn loaded; bad messages are counted and dropped; a learner killed with
-SIGKILL resumes from its state; and the fleet stops cleanly.
+One fleet (two hashers, two code shards) serves the file's tests, in any order: the tests that
+need a model take the ``lesson`` fixture, which teaches the fleet its model once. Labelled clouds
+are learned; scans come back labelled; HTTP and the bus agree; no process has scikit-learn
+loaded; bad messages are counted and dropped; a learner killed with SIGKILL resumes from its
+state. A fleet of their own: a fresh fleet is not ready, and stops cleanly; a fleet started with
+a model serves it.
 """
 
 from __future__ import annotations
@@ -16,69 +18,102 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import msgpack
 import numpy as np
+import pytest
 
-from bench.rigs import alive, child_pids, role_of
+from bench.rigs import alive, child_pids, role_of, wait_until
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
 from stacklsh.synthetic import street_scene
+from worker.localfleet import running_fleet
 from worker.messages import decode_labels, encode_cloud
 
 MSGPACK = "application/msgpack"
 TRAIN = [street_scene(15_000, seed=100 + i) for i in range(4)]
 SCAN = street_scene(15_000, seed=200)
+TOTAL = sum(int((l != 255).sum()) for _, l in TRAIN)
 
 
 def by_id(statuses, ident):
     return next((s for s in statuses if s["id"] == ident), None)
 
 
-def test_a_fresh_fleet_is_alive_but_not_ready(fleet):
-    c = fleet.client
-    assert c.get("/healthz")[0] == 200
-    status, body = c.get("/readyz")
-    assert status == 503 and body["ready"] is False
-    p, _ = SCAN
-    status, body = c.post("/v1/classify", encode_cloud("early", 1, p[:100]), MSGPACK)
-    assert status == 503, body
-    # a scan is answered all the same: no class yet, model version 0
-    c.scan("early", 2, p[:100])
-    doc, _ = c.labels("early", 2, timeout=30)
-    assert doc["model_version"] == 0 and (doc["labels"] == 255).all() and len(doc["labels"]) == 100
-
-
-def test_labelled_clouds_are_learned(fleet):
+@pytest.fixture(scope="module")
+def lesson(fleet):
+    """The shared fleet taught its model, once for the file: TRAIN (three clouds on the bus, one
+    over HTTP), then TRAIN again, now that the hashers have learners to draw out-of-fold context
+    rows from. What was seen on the way: the HTTP answer, the model and the fleet's status after
+    the first pass, the model after the second."""
     c = fleet.client
     for i, (p, l) in enumerate(TRAIN[:3]):
         c.train(f"street-{i}", i, p, l)
     # one more through HTTP: the gateway puts it on the bus
     p, l = TRAIN[3]
-    status, body = c.post("/v1/train", encode_cloud("street-3", 3, p, l), MSGPACK)
-    assert status == 200, body
-    assert json.loads(body)["accepted"] == int((l != 255).sum())
-    total = sum(int((l != 255).sum()) for _, l in TRAIN)
-    info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= total and m, 120, f"{total} points learned\n{fleet.log()}")
-    # every labelled point counted once: not once per code of its ball, nor once per hasher
-    assert info["points_learned"] == total
+    http_answer = c.post("/v1/train", encode_cloud("street-3", 3, p, l), MSGPACK)
+    first = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= TOTAL and m, 120, f"{TOTAL} points learned\n{fleet.log()}")
     # a hasher busy compiling its kernels (a fresh checkout) may miss one status query
     status = c.wait_for(lambda: (st := c.status()) and sum(s["role"] == "hasher" for s in st) == 2 and st, 60, "both hashers' status")
-    hashers = [s for s in status if s["role"] == "hasher"]
-    # an entry the learners are slow to take (their first batch compiles its kernels in a
-    # fresh checkout) goes out again after 5 s, and a hasher sends its points a second time
-    redelivered = (by_id(status, "log") or {}).get("counts", {}).get("entries_redelivered", 0)
-    sent = sum(h["counts"].get("points_sent", 0) for h in hashers)
-    most = max(int((l != 255).sum()) for _, l in TRAIN)
-    assert len(hashers) == 2 and total <= sent <= total + redelivered * most, (sent, total, redelivered)
-    # a second pass: now the hashers have learners to draw out-of-fold context rows from
     for i, (p, l) in enumerate(TRAIN):
         c.train(f"street-{i}", 10 + i, p, l)
-    info = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= 2 * total and m["stacked"] and m, 120, f"the stacker\n{fleet.log()}")
-    assert info["points_learned"] == 2 * total
+    second = c.wait_for(lambda: (m := c.model_info())["points_learned"] >= 2 * TOTAL and m["stacked"] and m, 120, f"the stacker\n{fleet.log()}")
+    return SimpleNamespace(http_answer=http_answer, first=first, status=status, second=second)
+
+
+@pytest.fixture
+def taught(fleet, lesson):
+    """The shared fleet with its model, every learner caught up with the training log (what a
+    test before trained included)."""
+    fleet.client.wait_caught_up()
+    return fleet
+
+
+def test_a_fresh_fleet_is_alive_but_not_ready_and_stops_cleanly(tmp_path):
+    with running_fleet(tmp_path, "fresh", hashers=2, shards=2) as fleet:
+        c = fleet.client
+        assert c.get("/healthz")[0] == 200
+        status, body = c.get("/readyz")
+        assert status == 503 and body["ready"] is False
+        p, _ = SCAN
+        status, body = c.post("/v1/classify", encode_cloud("early", 1, p[:100]), MSGPACK)
+        assert status == 503, body
+        # a scan is answered all the same: no class yet, model version 0
+        c.scan("early", 2, p[:100])
+        doc, _ = c.labels("early", 2, timeout=30)
+        assert doc["model_version"] == 0 and (doc["labels"] == 255).all() and len(doc["labels"]) == 100
+        # and once it has learned (its learners hold state to keep), SIGTERM stops every process
+        p, l = TRAIN[0]
+        c.train("street-0", 0, p, l)
+        learned = int((l != 255).sum())
+        c.wait_for(lambda: c.model_info()["points_learned"] >= learned, 120, f"{learned} points learned\n{fleet.log()}")
+        pids = child_pids(fleet.process.pid)
+        assert len(pids) >= 7  # router, 2 shards, context learner, training log, 2 hashers, gateway
+        fleet.process.send_signal(signal.SIGTERM)
+        assert fleet.process.wait(timeout=60) == 0
+        wait_until(lambda: not any(alive(p) for p in pids), f"every process of the fleet to end\n{fleet.log()}", timeout=10, poll_s=0.2)
+
+
+def test_labelled_clouds_are_learned(fleet, lesson):
+    status, body = lesson.http_answer
+    assert status == 200, body
+    assert json.loads(body)["accepted"] == int((TRAIN[3][1] != 255).sum())
+    # every labelled point counted once: not once per code of its ball, nor once per hasher
+    assert lesson.first["points_learned"] == TOTAL
+    hashers = [s for s in lesson.status if s["role"] == "hasher"]
+    # an entry the learners are slow to take (their first batch compiles its kernels in a
+    # fresh checkout) goes out again after 5 s, and a hasher sends its points a second time
+    redelivered = (by_id(lesson.status, "log") or {}).get("counts", {}).get("entries_redelivered", 0)
+    sent = sum(h["counts"].get("points_sent", 0) for h in hashers)
+    most = max(int((l != 255).sum()) for _, l in TRAIN)
+    assert len(hashers) == 2 and TOTAL <= sent <= TOTAL + redelivered * most, (sent, TOTAL, redelivered)
+    # the second pass
+    info = lesson.second
+    assert info["points_learned"] == 2 * TOTAL
     assert info["version"] > 0 and info["codes_populated"] > 0
     assert info["bits"] == 4 and info["folds"] == FLEET.folds and info["classes"][0] == "vegetation"
-    assert c.get("/readyz")[0] == 200
+    assert fleet.client.get("/readyz")[0] == 200
 
 
 def labelled_by_the_settled_model(c, frame, points, fleet, seq=1):
@@ -102,7 +137,8 @@ def assert_labelled_well(c, frame, fleet):
     assert (doc["labels"] == SCAN[1]).mean() > 0.85
 
 
-def test_a_scan_comes_back_labelled(fleet):
+def test_a_scan_comes_back_labelled(taught):
+    fleet = taught
     c = fleet.client
     p, truth = SCAN
     doc = labelled_by_the_settled_model(c, "scan-a", p, fleet, seq=7)
@@ -126,8 +162,8 @@ def _settled_version(c, quiet_s=2.0, timeout=60):
     raise TimeoutError("the model version kept moving")
 
 
-def test_http_classify_gives_the_bus_labels(fleet):
-    c = fleet.client
+def test_http_classify_gives_the_bus_labels(taught):
+    c = taught.client
     p, _ = SCAN
     for attempt in range(3):
         version = _settled_version(c)
@@ -165,12 +201,19 @@ def roles_with_scikit_learn(fleet) -> list[str]:
     return sorted(roles)
 
 
-def test_no_process_of_the_fleet_loads_scikit_learn(fleet):
-    # by now every role has worked: learned, labelled scans, answered HTTP
-    assert roles_with_scikit_learn(fleet) == []
+def test_no_process_of_the_fleet_loads_scikit_learn(taught):
+    # every role has worked: learned (the lesson), labelled a scan, answered HTTP
+    c = taught.client
+    p, _ = SCAN
+    c.scan("sklearn", 1, p)
+    assert c.labels("sklearn", 1, timeout=60) is not None, taught.log()
+    status, body = c.post("/v1/classify", encode_cloud("sklearn", 2, p), MSGPACK)
+    assert status == 200, body
+    assert roles_with_scikit_learn(taught) == []
 
 
-def test_bad_messages_are_counted_and_dropped(fleet):
+def test_bad_messages_are_counted_and_dropped(taught):
+    fleet = taught
     c = fleet.client
     k = c.keys
     garbage = b"\xc1 not msgpack"
@@ -230,7 +273,8 @@ def test_bad_messages_are_counted_and_dropped(fleet):
     assert c.get("/healthz")[0] == 200
 
 
-def test_a_killed_learner_resumes_from_its_state(fleet):
+def test_a_killed_learner_resumes_from_its_state(taught):
+    fleet = taught
     c = fleet.client
     before = c.wait_for(lambda: by_id(c.status(), "shard-0-of-2"), 20, "learner shard 0")
     os.kill(before["pid"], signal.SIGKILL)
@@ -241,7 +285,8 @@ def test_a_killed_learner_resumes_from_its_state(fleet):
     assert_labelled_well(c, "after-kill", fleet)
 
 
-def test_a_context_learner_that_lost_its_state_takes_the_encoding_back_from_the_shards(fleet):
+def test_a_context_learner_that_lost_its_state_takes_the_encoding_back_from_the_shards(taught):
+    fleet = taught
     c = fleet.client
     before = c.wait_for(lambda: by_id(c.status(), "context"), 20, "the context learner")
     encoding = c.model_info()["encoding"]
@@ -263,22 +308,18 @@ def test_a_context_learner_that_lost_its_state_takes_the_encoding_back_from_the_
     assert refused_for_encoding() == refused
 
 
-def test_the_fleet_stops_cleanly(fleet):
-    pids = child_pids(fleet.process.pid)
-    assert len(pids) >= 7  # router, 2 shards, context learner, 2 hashers, gateway
-    fleet.process.send_signal(signal.SIGTERM)
-    assert fleet.process.wait(timeout=60) == 0
-    deadline = time.monotonic() + 10
-    while any(alive(p) for p in pids) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert not [p for p in pids if alive(p)], fleet.log()
+def served_by_every_process(c, bits: int) -> bool:
+    """The gateway's model is stacked, of ``bits`` bits, and every hasher holds the same (its
+    version, the sum of its parts' versions, is the gateway's): every part has landed."""
+    info = c.model_info()
+    hashers = [s.get("model_version") for s in c.status() if s["role"] == "hasher"]
+    return info.get("bits") == bits and bool(info.get("stacked")) and bool(hashers) and set(hashers) == {info["version"]}
 
 
 def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     """`stacklsh up --model` and `stacklsh publish-model`: the fleet serves the batch model."""
     from stacklsh.model import StackedLSHClassifier
     from stacklsh.snapshot import save_model
-    from worker.localfleet import running_fleet
 
     # small clouds, C=0.001 and 2 folds: any model will do (2 s a fit, where the defaults and
     # 3 folds take 7 s, and two fits of TRAIN's size a minute of CI)
@@ -290,7 +331,7 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
     points = SCAN[0]
     with running_fleet(tmp_path, "boot", features=None, bits=None, model=str(tmp_path / "first.slh")) as f:
         c = f.client
-        c.wait_for(lambda: c.get("/readyz")[0] == 200 and c.model_info()["stacked"], 60, f"the bootstrapped model\n{f.log()}")
+        c.wait_for(lambda: c.get("/readyz")[0] == 200 and served_by_every_process(c, bits=4), 60, f"the bootstrapped model\n{f.log()}")
         assert c.model_info()["bits"] == 4 and c.model_info()["points_learned"] == int((train[0][1] != 255).sum())
         c.scan("boot", 1, points)
         doc, _ = c.labels("boot", 1, timeout=60)
@@ -301,8 +342,7 @@ def test_a_fleet_bootstrapped_with_a_model_labels_as_the_model_does(tmp_path):
             check=False, capture_output=True, text=True, timeout=60,
         )
         assert out.returncode == 0, out.stderr
-        c.wait_for(lambda: c.model_info()["bits"] == 3 and c.model_info()["stacked"], 60, f"the published model\n{f.log()}")
-        time.sleep(1.5)  # every part of the new model has landed in every process
+        c.wait_for(lambda: served_by_every_process(c, bits=3), 60, f"the published model in every process\n{f.log()}")
         c.scan("boot", 2, points)
         doc, _ = c.labels("boot", 2, timeout=60)
         assert np.array_equal(doc["labels"], second.predict(points))

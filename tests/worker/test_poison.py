@@ -12,7 +12,6 @@ clouds alone move it.
 
 from __future__ import annotations
 
-import time
 from collections import Counter
 
 import numpy as np
@@ -70,6 +69,34 @@ def rejected(client) -> dict[str, Counter]:
 def current_parts(client) -> dict[str, bytes]:
     """The parts the fleet serves now, by key."""
     return {str(r.ok.key_expr): r.ok.payload.to_bytes() for r in client.session.get(client.keys.model("**"), timeout=3.0) if r.ok is not None}
+
+
+def versions(parts_by_key: dict[str, bytes], keys) -> dict[str, int]:
+    """The version of each learned part (the shards' and the context's) of ``parts_by_key``."""
+    return {k: parts.unpack_part(v)["version"] for k, v in parts_by_key.items() if k != keys.model("encoding")}
+
+
+def miscounted(before: dict, after: dict, sent: Counter) -> list[tuple]:
+    """The poison's refusals not counted as expected between the ``rejected`` of ``before``
+    and ``after``: ``(who, reason, counted, sent)`` of each (none: every refusal counted)."""
+
+    def delta(who, reason):
+        return after.get(who, Counter())[reason] - before.get(who, Counter())[reason]
+
+    hashers = [w for w in after if w not in (*SHARDS, "context", "gateway", "log")]
+    out = []
+    for (who, reason), n in ((k, v) for k, v in sent.items() if k != "messages"):
+        if who == "shards":
+            out += [(shard, reason, delta(shard, reason), n) for shard in SHARDS if delta(shard, reason) != n]
+        elif who == "hashers":
+            if reason == "scan:bad_cloud":  # the scans a hasher labels, and those it dropped for newer ones
+                counted, want = sum(delta(h, reason) + delta(h, "scans_dropped") for h in hashers), n
+            else:
+                counted, want = sum(delta(h, reason) for h in hashers), n * len(hashers)
+            out += [("hashers", reason, counted, want)] if counted != want else []
+        elif delta(who, reason) != n:
+            out.append((who, reason, delta(who, reason), n))
+    return out
 
 
 def poison(encoding: dict, old_parts: dict[str, bytes], keys):
@@ -231,7 +258,9 @@ def run(tmp_path, model_path, train, test, *, poisoned: bool) -> dict:
             sent_valid[0] += 1
 
         send_valid()
-        time.sleep(1.5)  # a publish period: every part has moved on from the parts kept
+        # every learned part has moved on from the parts kept (their replays are then stale)
+        kept = versions(old_parts, c.keys)
+        c.wait_for(lambda: all(versions(current_parts(c), c.keys).get(k, 0) > v for k, v in kept.items()), 60, f"every part published again\n{fleet.log()}")
         if poisoned:
             sent = out["sent"]
 
@@ -250,7 +279,13 @@ def run(tmp_path, model_path, train, test, *, poisoned: bool) -> dict:
             put_poison()
         while sent_valid[0] < VALID_TILES:
             send_valid()
-        time.sleep(2.0)  # the last refusals and the last publication
+        # the last refusals counted (or, past the deadline, the test names what is missing) and
+        # the last publication taken: every learner caught up, the gateway's model settled
+        try:
+            c.wait_for(lambda: not miscounted(out["before"], rejected(c), out["sent"]), 60, "every refusal counted")
+        except TimeoutError:
+            pass
+        c.wait_caught_up()
         out.update(after=rejected(c), after_accuracy=am_accuracy(c, test), points_learned=c.model_info()["points_learned"], expected_learned=learned[-1])
         out["restarted"] = child_pids(fleet.process.pid) != pids
     return out
@@ -263,23 +298,8 @@ def test_poison_on_every_key_costs_nothing(tmp_path, oakland_model, data):
     assert not got["restarted"], "a fleet process died and was restarted"
     # every valid labelled point learned, once
     assert got["points_learned"] == got["expected_learned"] and clean["points_learned"] == clean["expected_learned"]
-    before, after, sent = got["before"], got["after"], got["sent"]
-
-    def delta(who, reason):
-        return after.get(who, Counter())[reason] - before.get(who, Counter())[reason]
-
-    hashers = [w for w in after if w not in (*SHARDS, "context", "gateway", "log")]
-    for (who, reason), n in ((k, v) for k, v in sent.items() if k != "messages"):
-        if who == "shards":
-            for shard in SHARDS:
-                assert delta(shard, reason) == n, (shard, reason, delta(shard, reason), n)
-        elif who == "hashers":
-            if reason == "scan:bad_cloud":  # the scans a hasher labels, and those it dropped for newer ones
-                assert sum(delta(h, reason) + delta(h, "scans_dropped") for h in hashers) == n, (reason, n)
-            else:
-                assert sum(delta(h, reason) for h in hashers) == n * len(hashers), (reason, n)
-        else:
-            assert delta(who, reason) == n, (who, reason, delta(who, reason), n)
+    sent = got["sent"]
+    assert miscounted(got["before"], got["after"], sent) == []  # every refusal counted, by every worker that met it
     print(f"poison: {sent['messages']} messages, {VALID_TILES} valid tiles; am {got['before_accuracy']:.4f} -> {got['after_accuracy']:.4f}, "
           f"without poison {clean['before_accuracy']:.4f} -> {clean['after_accuracy']:.4f}")
     assert got["before_accuracy"] == clean["before_accuracy"]
