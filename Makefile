@@ -23,10 +23,15 @@ demo: $(STAMP)
 test-system:
 	tests/system-packages.sh
 
-# two workers (one per core here), a test file each at a time: a file's fleet stays in one worker;
-# in a random order every time (pytest-randomly prints its seed: --randomly-seed=N replays it)
+# the tests' random order (pytest-randomly): a fresh seed every run, printed; SEED=N replays one
+ifndef SEED
+SEED := $(shell od -An -N4 -tu4 /dev/urandom | tr -d ' ')
+endif
+
+# two workers (one per core here), a test file each at a time: a file's fleet stays in one worker
 test: $(STAMP) test-system
-	$(BIN)/python -m pytest -q -n auto --dist loadfile
+	@echo "tests in a random order: seed $(SEED) (make test SEED=$(SEED) runs them in the same order)"
+	$(BIN)/python -m pytest -q -n auto --dist loadfile --randomly-seed=$(SEED)
 
 # every test file alone, in a pytest process of its own: which files fail alone
 test-each: $(STAMP) test-system

@@ -552,19 +552,20 @@ def free_port() -> int:
 
 
 def round_trip(locator: str, client_file: Path, key: str, publisher_file: Path, publisher_locator: str, wait: float = 3) -> list[bytes]:
-    """What a subscriber (opened from ``client_file``, at ``locator``) gets of one put on ``key``
-    within ``wait`` seconds, the publisher opened from ``publisher_file`` at ``publisher_locator``."""
+    """What a subscriber (opened from ``client_file``, at ``locator``) gets of a put on ``key``
+    within ``wait`` seconds, the publisher opened from ``publisher_file`` at ``publisher_locator``:
+    the put again every 0.1 s until the first arrives (the subscription may not have crossed
+    the mesh yet when the first goes out), the rest of them dropped."""
     got = []
     with zenoh.open(zenoh_config(mode="client", connect=[locator], file=str(client_file))) as sub_session:
         sub = sub_session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
         with zenoh.open(zenoh_config(mode="client", connect=[publisher_locator], file=str(publisher_file))) as pub_session:
-            time.sleep(0.2)
-            pub_session.put(key, b"hello")
             deadline = time.monotonic() + wait
             while not got and time.monotonic() < deadline:
-                time.sleep(0.05)
+                pub_session.put(key, b"hello")
+                time.sleep(0.1)
         sub.undeclare()
-    return got
+    return got[:1]
 
 
 def refused(locator: str, client_file: Path) -> bool:

@@ -18,6 +18,7 @@ from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from worker.localfleet import free_port, free_port_range, running_fleet
 from worker.messages import encode_cloud
+from worker.metrics import LATENCY_BUCKETS
 
 PROMETHEUS = shutil.which("prometheus")
 pytestmark = pytest.mark.skipif(PROMETHEUS is None, reason="no prometheus binary (apt-get install prometheus; .ci/run does)")
@@ -79,7 +80,7 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
                 return value if math.isfinite(value) and value > 0 else None
 
             seconds = c.wait_for(p99, 30, "a p99 latency from Prometheus")
-            assert 0 < seconds < 30
+            assert 0 < seconds <= LATENCY_BUCKETS[-1]  # a quantile of the histogram's buckets, in seconds
             def classified():  # the next scrape brings the last scans in
                 result = query(port, 'sum(stacklsh_points_classified_total{role="hasher"})')
                 return result and float(result[0]["value"][1]) == 20 * len(points)

@@ -12,7 +12,6 @@ share of the labels."""
 from __future__ import annotations
 
 import base64
-import time
 
 import numpy as np
 import pytest
@@ -111,12 +110,15 @@ def _class_pixels(page, colours) -> np.ndarray:
 
 
 def test_scans_are_drawn_in_their_class_colours_in_proportion_to_their_labels_and_followed_live(fleet, page):
-    page.goto(f"http://{fleet.client.http}/")
-    page.wait_for_function("document.getElementById('status').textContent.startsWith('live')")
+    # the scan first, then the page, which opens on the latest sensor (the file's other tests
+    # may have shown others): a request of the viewer's first, so that the gateway keeps it
+    assert fleet.client.get("/v1/view")[0] == 200
     points, _ = one_point_a_cell(7)
     labels = _scan(fleet, "van", 1, points)
     present = np.bincount(labels, minlength=5)
     assert (present > 0).sum() >= 3, present  # several classes to tell apart
+    page.goto(f"http://{fleet.client.http}/")
+    page.wait_for_function("document.getElementById('status').textContent.startsWith('live')")
     wait_for_frame(page, "van", 1)
     assert _legend(page) == _expected_legend(labels)
 
@@ -201,6 +203,9 @@ def test_with_the_token_on_the_page_asks_for_it_once(fleet, page, tmp_path):
         assert _legend(page) == _expected_legend(labels)
         downloaded, direct = _dropped_and_downloaded(page, fleet, tmp_path)  # ?show= needs the token: the page has it
         assert np.array_equal(downloaded, direct)
-        time.sleep(0.3)
+        # one scan more, and the page has the state that counts it (its stream, with the token)
+        latency = page.text_content("#m-latency")
+        _scan(fleet, "van", 101, one_point_a_cell(4)[0])
+        page.wait_for_function("(before) => document.getElementById('m-latency').textContent !== before", arg=latency)
         assert page.evaluate("document.documentElement.dataset.asked") == "2"  # the wrong token, then the right one: never again
         assert not page.is_visible("#token-dialog")

@@ -89,7 +89,7 @@ def test_block_sums_match_a_brute_force_cube():
     points = RNG.uniform(0, 4, (500, 3))
     grid = build_grid(points, 1.0)
     ours = block_sums(grid, np.ones((500, 1)))[grid.point_voxel, 0]
-    vox = np.floor((points - grid.origin) / 1.0).astype(int)
+    vox = np.floor(quantise(points) / 3000).astype(int)  # the grid's voxels, of the quantised coordinates (1 m: 3000 quanta)
     brute = (np.abs(vox[:, None, :] - vox[None, :, :]).max(axis=2) <= 1).sum(axis=1)
     assert np.array_equal(ours, brute)
     assert np.array_equal(block_counts(grid)[grid.point_voxel], brute)  # the counts from the voxels' runs

@@ -79,10 +79,13 @@ def test_unknown_suffix_lists_supported(tmp_path, name):
     assert all(s in str(info.value) for s in SUPPORTED_SUFFIXES)
 
 
-def test_every_supported_suffix_has_a_reader(tmp_path):
+def test_every_supported_suffix_has_a_reader_and_names_a_missing_file_or_a_directory(tmp_path):
     for suffix in SUPPORTED_SUFFIXES:
-        with pytest.raises(CloudFormatError, match="no such file"):
+        with pytest.raises(CloudFormatError, match=rf"missing{suffix}: no such file"):
             read_cloud(tmp_path / f"missing{suffix}")
+        (tmp_path / f"dir{suffix}").mkdir()
+        with pytest.raises(CloudFormatError, match=rf"dir{suffix}: is a directory"):
+            read_cloud(tmp_path / f"dir{suffix}")
 
 
 # --------------------------------------------------------------------------- PLY

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from stacklsh.io import SUPPORTED_SUFFIXES as CLOUD_SUFFIXES
 from stacklsh.io import CloudFormatError, PointCloud
 from trainer.oakland_files import SUPPORTED_SUFFIXES, read_cloud, read_node_features, read_oakland_raw
 
@@ -92,14 +93,9 @@ def test_empty_file(tmp_path, text):
         read_oakland_raw(path)
 
 
-def test_missing_file_and_directory(tmp_path):
+def test_missing_file(tmp_path):
     with pytest.raises(CloudFormatError, match=r"nope\.xyz_label_conf: no such file"):
         read_oakland_raw(tmp_path / "nope.xyz_label_conf")
-    with pytest.raises(CloudFormatError, match=r"nope\.pcd: no such file"):
-        read_cloud(tmp_path / "nope.pcd")
-    (tmp_path / "dir.npy").mkdir()
-    with pytest.raises(CloudFormatError, match="is a directory"):
-        read_cloud(tmp_path / "dir.npy")
 
 
 # --------------------------------------------------------------------------- node features
@@ -131,23 +127,20 @@ def test_node_features_wrong_columns(tmp_path):
 
 
 # --------------------------------------------------------------------------- dispatch
+# (the core's suffixes, and its refusals, are stacklsh.io.read_cloud's: tests/stacklsh/test_io.py)
 
 
-def test_read_cloud_dispatch(tmp_path):
-    raw = read_cloud(write(tmp_path, "x.XYZ_LABEL_CONF", raw_lines(3)))
+def test_read_cloud_adds_the_oakland_formats_to_the_cores(tmp_path):
+    assert SUPPORTED_SUFFIXES == (".xyz_label_conf", ".node_features", *CLOUD_SUFFIXES)
+    raw = read_cloud(write(tmp_path, "x.XYZ_LABEL_CONF", raw_lines(3)))  # in any case, as the core's
     assert raw.labels.tolist() == [1203] * 3
     nodes = read_cloud(write(tmp_path, "x.node_features", NODE_HEADER + node_line(0, 1100)))
     assert nodes.labels.tolist() == [1100]
-
-
-@pytest.mark.parametrize("name", ["cloud.obj", "cloud"])
-def test_unknown_suffix_lists_supported(tmp_path, name):
-    with pytest.raises(CloudFormatError, match="unknown suffix") as info:
-        read_cloud(tmp_path / name)
-    assert all(s in str(info.value) for s in SUPPORTED_SUFFIXES)
-
-
-def test_every_supported_suffix_has_a_reader(tmp_path):
-    for suffix in SUPPORTED_SUFFIXES:
+    np.save(tmp_path / "c.npy", np.ones((2, 3)))
+    assert read_cloud(tmp_path / "c.npy").points.tolist() == [[1.0] * 3] * 2  # and the core's formats still
+    for suffix in (".xyz_label_conf", ".node_features"):
         with pytest.raises(CloudFormatError, match="no such file"):
             read_cloud(tmp_path / f"missing{suffix}")
+    with pytest.raises(CloudFormatError, match="unknown suffix") as info:
+        read_cloud(tmp_path / "cloud.obj")
+    assert all(s in str(info.value) for s in SUPPORTED_SUFFIXES)  # its own listed with the core's

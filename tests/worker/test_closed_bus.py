@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from bench.rigs import child_pids, role_of
+from bench.rigs import child_pids, role_of, wait_until
 from worker.localfleet import free_port, free_port_range, running_fleet
 
 from stacklsh import parts
@@ -117,7 +117,6 @@ class Ears:
         self._lock = threading.Lock()
         self.handles = [sessions[role].declare_subscriber(key, lambda s, role=role: self._on(role, s))
                         for role, keys in self.SUBSCRIBE.items() for key in keys]
-        time.sleep(0.3)  # the declarations reach the router
 
     def _on(self, role, sample):
         with self._lock:
@@ -175,19 +174,27 @@ def test_each_role_puts_only_what_it_does(sessions):
 def heard_of_puts(publishers, listeners, wait: bool = True) -> dict[tuple[str, str], set[str]]:
     """Every put of :data:`PUTS`, made by ``publishers[role]``: which roles of ``listeners`` heard it
     (others than the putting role: a session's own subscribers hear its puts without the router).
-    Waits for the expected to arrive (``wait``), then a while longer for what should not."""
+
+    The puts go out in rounds, 0.1 s apart: until every role that should hear its put has
+    heard it (``wait``: a subscription may not have reached the routers when the first round
+    goes out, and a put before it is lost), then QUIET_S longer, every subscription known to
+    the routers by then, for what should not arrive (a refusal has no event to wait for)."""
     ears = Ears(listeners)
     try:
-        for i, (role, key, _) in enumerate(PUTS):
-            publishers[role].put(key, f"{i}".encode())
+        def put_all():
+            for i, (role, key, _) in enumerate(PUTS):
+                publishers[role].put(key, f"{i}".encode())
+            time.sleep(0.1)
 
         def heard():
             return {(role, key): ears.who(f"{i}".encode()) - {role} for i, (role, key, _) in enumerate(PUTS)}
 
         deadline = time.monotonic() + 10
         while wait and time.monotonic() < deadline and any(heard()[(role, key)] != hear for role, key, hear in PUTS if hear):
-            time.sleep(0.05)
-        time.sleep(QUIET_S)  # and what should not arrive has had its time
+            put_all()
+        quiet = time.monotonic() + QUIET_S
+        while time.monotonic() < quiet:
+            put_all()
         return heard()
     finally:
         undeclare(ears.handles)
@@ -259,8 +266,13 @@ def test_only_learners_answer_for_model_parts_and_only_hashers_propose_an_encodi
         sessions["hasher"].declare_queryable(KEYS.model("encoding"), lambda q: q.reply(KEYS.model("encoding"), b"poison")),
     ]
     try:
-        time.sleep(0.3)
         parts = [(KEYS.model("encoding"), b"the encoding"), (KEYS.model("shard/0"), b"shard 0")]
+        # the learners' queryables have reached the router once the gateway's query gets their
+        # answers; the poison's, once a query of each poisoning session's own has gone through
+        # it (the router takes a session's messages in order)
+        wait_until(lambda: set(parts) <= set(replies(sessions["gateway"], KEYS.model("**"))), "the learners' answers")
+        for role in ("client", "operator", "hasher"):
+            replies(sessions[role], KEYS.model("**"))
         assert replies(sessions["gateway"], KEYS.model("**")) == parts
         proposals.clear()
         assert (KEYS.model("encoding"), b"the encoding") in replies(sessions["hasher"], KEYS.model("encoding"), b"a proposal")
@@ -282,8 +294,10 @@ def test_status_and_liveliness(sessions):
     # poison: a client that says it is a learner
     fake = sessions["client"].liveliness().declare_token(KEYS.alive("learner", "fake"))
     try:
-        time.sleep(0.3)
         workers = [("gateway", "127.0.0.1:8000"), ("hasher", "0-of-1"), ("learner", "context"), ("learner", "shard-0-of-1")]
+        # every worker's queryable has reached the router once the client's query gets its
+        # answer; and the client's token, declared before that query, has too
+        wait_until(lambda: len(fleet_status(sessions["client"], KEYS, 1.5)) >= len(workers), "every worker's status")
         for role in ("client", "operator"):
             assert sorted((d["role"], d["id"]) for d in fleet_status(sessions[role], KEYS, 1.5)) == workers
         alive = sorted(str(r.ok.key_expr) for r in sessions["gateway"].liveliness().get(KEYS.alive("learner", "*"), timeout=1.5) if r.ok is not None)
@@ -355,8 +369,18 @@ def test_a_closed_fleet_learns_and_labels_and_listens_on_loopback_only(tmp_path)
         assert (labelled == truth).mean() > 0.7
         # the poison of the issue, a valid encoding on the model key, is dropped: the model stays the fleet's
         before = c.model_info()
+        assert c.get("/v1/view")[0] == 200  # a viewer watches: the gateway shows the scans it gets
         c.put_raw(Keys("closed").model("encoding"), poison(scan))
-        time.sleep(QUIET_S)
+        # then scans from the same session: once the gateway shows one, the router has passed on
+        # (or dropped) the poison put before it
+        marks = iter(range(1, 1000))
+
+        def marker_shown():
+            seq = next(marks)
+            c.scan("marker", seq, scan[:500], sensor="marker")
+            return c.labels("marker", seq, timeout=10) is not None and any(s["sensor"] == "marker" for s in c.get("/v1/view")[1]["sensors"])
+
+        c.wait_for(marker_shown, 60, f"a scan after the poison shown\n{fleet.log()}")
         after = c.model_info()
         assert after["encoding"] == before["encoding"] and after["version"] >= before["version"] and after["ready"], after
         assert c.post("/v1/classify", encode_cloud("scan", 2, scan[:500]), "application/msgpack")[0] == 200

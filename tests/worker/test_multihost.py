@@ -163,14 +163,14 @@ def run(tmp_path_factory):
             seq += 1
             time.sleep(0.1)
         if r.relinked_s is not None:
-            # what the cut's clouds left to learn is learned (nothing changes for a second): then
-            # what comes next is learned, or not, on its own
-            last, since = learned(c), time.monotonic()
-            while time.monotonic() - since < 1.0 and time.monotonic() < deadline:
-                time.sleep(0.1)
-                if (now := learned(c)) != last:
-                    last, since = now, time.monotonic()
-            r.learned_before_after = last
+            # what the cut's clouds left to learn is learned (no learner behind the training log,
+            # the gateway's model settled on their parts): then what comes next is learned, or
+            # not, on its own
+            try:
+                c.wait_caught_up(timeout=max(1.0, deadline - time.monotonic()))
+            except TimeoutError:
+                pass  # the recovery's test says what did not come back
+            r.learned_before_after = learned(c)
             sent = time.monotonic()
             for seq in range(200, 202):
                 r.after[f"after-{seq}"] = train(c, f"after-{seq}", seq)
@@ -278,9 +278,11 @@ def test_the_roles_access_control_holds_across_routers(run):
 
     before = refused_by_shard_0()
     c.put_raw(f"{PREFIX}/learn/0", b"not a learn message")
-    time.sleep(1.5)
-    assert refused_by_shard_0() == before, "a client's learn rows reached shard 0"
+    # then the same from a hasher's session, opened after the client's put left: it follows the
+    # client's across the routers to shard 0, so once it is counted the client's had arrived,
+    # had it passed c's router (and been counted first)
     hasher = zenoh_config(mode="client", connect=[fleet.router_endpoint(fleet.entry)], file=str(fleet.mesh.client("hasher", "router-c")))
     with zenoh.open(hasher) as session:
         session.put(f"{PREFIX}/learn/0", b"not a learn message")
         c.wait_for(lambda: refused_by_shard_0() > before, 10, "shard 0 to count the hasher's garbage")
+    assert refused_by_shard_0() == before + 1, "a client's learn rows reached shard 0"
