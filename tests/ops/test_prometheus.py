@@ -7,7 +7,6 @@ import json
 import math
 import shutil
 import subprocess
-import time
 import urllib.parse
 import urllib.request
 
@@ -72,7 +71,6 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
                 assert c.labels("prom", i, timeout=60) is not None, fleet.log()
                 if i % 5 == 0:
                     assert c.post("/v1/classify", encode_cloud("prom-http", i, points), "application/msgpack")[0] == 200
-                time.sleep(0.2)
 
             def p99():
                 result = query(port, P99)
