@@ -64,9 +64,21 @@ def lesson(fleet):
 
 @pytest.fixture
 def taught(fleet, lesson):
-    """The shared fleet with its model, every learner caught up with the training log (what a
-    test before trained included)."""
-    fleet.client.wait_caught_up()
+    """The shared fleet with its model: its code shards caught up with the training log (what
+    a test before trained included) and the gateway's model holding shard 0's last part. (Not
+    the context learner: once a test has taken its state away, what it had learned is gone for
+    good, the log having let go of the clouds every learner had.)"""
+    c = fleet.client
+
+    def shards_caught_up():
+        lag = c.model_info().get("learners") or {}
+        shards = [v for ident, v in lag.items() if ident.startswith("shard-")]
+        if len(shards) != 2 or not all(v["reported"] and v["points_behind"] == 0 for v in shards):
+            return False
+        shard_0 = by_id(c.status(), "shard-0-of-2")
+        return shard_0 is not None and c.model_info()["points_learned"] == shard_0["points_learned"]
+
+    c.wait_for(shards_caught_up, 120, f"the code shards to catch up\n{fleet.log()}")
     return fleet
 
 
