@@ -7,7 +7,6 @@ import json
 import math
 import shutil
 import subprocess
-import time
 import urllib.parse
 import urllib.request
 
@@ -18,6 +17,7 @@ from stacklsh.snapshot import save_model
 from stacklsh.synthetic import street_scene
 from worker.localfleet import free_port, free_port_range, running_fleet
 from worker.messages import encode_cloud
+from worker.metrics import LATENCY_BUCKETS
 
 PROMETHEUS = shutil.which("prometheus")
 pytestmark = pytest.mark.skipif(PROMETHEUS is None, reason="no prometheus binary (apt-get install prometheus; .ci/run does)")
@@ -71,7 +71,6 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
                 assert c.labels("prom", i, timeout=60) is not None, fleet.log()
                 if i % 5 == 0:
                     assert c.post("/v1/classify", encode_cloud("prom-http", i, points), "application/msgpack")[0] == 200
-                time.sleep(0.2)
 
             def p99():
                 result = query(port, P99)
@@ -79,7 +78,7 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
                 return value if math.isfinite(value) and value > 0 else None
 
             seconds = c.wait_for(p99, 30, "a p99 latency from Prometheus")
-            assert 0 < seconds < 30
+            assert 0 < seconds <= LATENCY_BUCKETS[-1]  # a quantile of the histogram's buckets, in seconds
             def classified():  # the next scrape brings the last scans in
                 result = query(port, 'sum(stacklsh_points_classified_total{role="hasher"})')
                 return result and float(result[0]["value"][1]) == 20 * len(points)
