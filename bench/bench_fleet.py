@@ -8,7 +8,9 @@ training throughput, on a local fleet (`stacklsh up`) on loopback.
    (``stacklsh up --model``), so that scans are labelled from the first one.
 2. Scans of ``--points`` points are published at ``--rate`` Hz for ``--seconds`` s; the
    latency of a scan is the time from its publication to its labels' arrival, both taken by
-   this client. A scan whose labels have not come 5 s after the last publication is dropped.
+   this client. A scan whose labels have not come 5 s after the last publication, or whose
+   answer carries no labels (the hasher found it too old, or had no model: ``unlabelled``,
+   by status), is dropped.
 3. ``POST /v1/classify`` of one such cloud, ``--http-repeat`` times, one after another.
 4. Training throughput: ``--train-clouds`` fully labelled clouds published as fast as the
    bus takes them (BLOCK congestion control), timed until ``points_learned`` counts them all.
@@ -89,16 +91,21 @@ def scan_latency(client, clouds, rate: float, seconds: float, fleet_pid: int | N
             time.sleep(delay)
         sent[i] = client.scan("bench", i, clouds[i % len(clouds)], sensor="bench")
     publish_seconds = time.perf_counter() - start
-    latencies, versions = [], set()
+    latencies, versions, unlabelled = [], set(), {}
     deadline = time.monotonic() + 5.0
     for i in range(n):
         got = client.labels("bench", i, timeout=max(0.0, deadline - time.monotonic()))
-        if got is not None:
-            doc, arrived = got
-            latencies.append(arrived - sent[i])
-            versions.add(doc["model_version"])
+        if got is None:
+            unlabelled["unanswered"] = unlabelled.get("unanswered", 0) + 1
+            continue
+        doc, arrived = got
+        if doc["status"] != "labelled":  # answered without labels (too old, no model): no latency of a labelling
+            unlabelled[doc["status"]] = unlabelled.get(doc["status"], 0) + 1
+            continue
+        latencies.append(arrived - sent[i])
+        versions.add(doc["model_version"])
     return {"rate_hz": rate, "points": len(clouds[0]), "published": n, "labelled": len(latencies), "dropped": n - len(latencies),
-            "publish_seconds": publish_seconds, "model_versions": sorted(versions), **percentiles(latencies),
+            "unlabelled": unlabelled, "publish_seconds": publish_seconds, "model_versions": sorted(versions), **percentiles(latencies),
             "cpu_seconds_by_role": cpu_delta(fleet_pid, cpu_before)}
 
 
