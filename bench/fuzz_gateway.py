@@ -36,7 +36,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from bench.rigs import rss_bytes, serving_model
+from bench.rigs import rss_bytes, serving_log, serving_model
 from service.schemas import FILES, MSGPACK
 from worker.localfleet import free_port
 
@@ -115,8 +115,11 @@ def fuzz(base_url: str, *, cases: int, token: str = TOKEN, seed: int = 0) -> dic
 # -- a served gateway ---------------------------------------------------------------------------
 @contextmanager
 def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TOKEN, timeout: float = 120):
-    """A Zenoh router here, ``model``'s parts on it, and ``stacklsh gateway`` in a child
-    process on a loopback port: yields ``(base url, pid)``."""
+    """A Zenoh router here, ``model``'s parts on it, a training log (the gateway acknowledges
+    a training cloud once the log holds it), and ``stacklsh gateway`` in a child process on a
+    loopback port: yields ``(base url, pid)``."""
+    import tempfile
+
     import httpx2
     import zenoh
 
@@ -125,7 +128,8 @@ def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TO
     endpoint, http = f"tcp/127.0.0.1:{free_port()}", free_port()
     env = {**os.environ, "STACKLSH_API_TOKEN": token, "STACKLSH_LOG_LEVEL": "WARNING"}
     argv = [sys.executable, "-m", "cli.main", "gateway", "--http", f"127.0.0.1:{http}", "--connect", endpoint, "--prefix", "fuzz", *gateway_args]
-    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])), serving_model(endpoint, "fuzz", model):
+    with (tempfile.TemporaryDirectory(prefix="stacklsh-fuzz-") as tmp, zenoh.open(zenoh_config(mode="router", listen=[endpoint])),
+          serving_model(endpoint, "fuzz", model), serving_log(endpoint, "fuzz", Path(tmp) / "log.sqlite")):
         child = subprocess.Popen(argv, env=env)
         base = f"http://127.0.0.1:{http}"
         try:
