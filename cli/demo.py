@@ -51,9 +51,10 @@ def _data(data_dir):
 
 
 def _print_scores(title, result, latency_ms, n):
-    print(f"\n{title}: overall accuracy {result['overall_accuracy']:.3f}, mean F1 {result['mean_f1']:.3f}, {n:,} points, scan-to-labels {latency_ms:.0f} ms")
+    print(f"\n{title}: overall accuracy {result['overall_accuracy']:.3f}, mean F1 {result['mean_f1']:.3f}, mean IoU {result['mean_iou']:.3f}, "
+          f"{n:,} points, scan-to-labels {latency_ms:.0f} ms")
     for name, c in result["per_class"].items():
-        print(f"  {name:<11} precision {c['precision']:.3f}  recall {c['recall']:.3f}  F1 {c['f1']:.3f}  ({c['support']:,} points)")
+        print(f"  {name:<11} precision {c['precision']:.3f}  recall {c['recall']:.3f}  F1 {c['f1']:.3f}  IoU {c['iou']:.3f}  ({c['support']:,} points)")
 
 
 def run(data_dir=None, once: bool | None = None) -> int:

@@ -390,7 +390,8 @@ def evaluate_files(model_path, inputs, *, progress: bool = True, scored_clouds: 
 
 
 def format_files_table(report: dict) -> str:
-    """A files report as text: each file and the pooled scores, then per-class scores pooled."""
+    """A files report as text: each file and the pooled scores, then per-class scores pooled and
+    the classes the mean IoU is over."""
     width = max([len("pooled")] + [len(f["file"]) for f in report["files"]])
     head = f"{'file':<{width}} {'points':>11} {'scored':>11} {'accuracy':>9} {'mean F1':>8} {'mean IoU':>9} {'pred s':>8}"
     lines = [head, "-" * len(head)]
@@ -403,6 +404,8 @@ def format_files_table(report: dict) -> str:
     for name in report["classes"]:
         c = report["pooled"]["per_class"][name]
         lines.append(f"{name:<{name_width}} {c['precision']:>9.4f} {c['recall']:>7.4f} {c['f1']:>7.4f} {c['iou']:>7.4f} {c['support']:>11,}")
+    lines.append(f"mean IoU over the {report['pooled']['iou_classes']} of {len(report['classes'])} classes in the scored truth or predicted; "
+                 "mean F1 over every class")
     return "\n".join(lines)
 
 
@@ -411,19 +414,19 @@ def _row_cells(r: dict) -> list[str]:
     return [
         r["method"], str(r["bits"]), r["features"],
         f"{r['paper_overall_accuracy']:.3f}" if r["paper_overall_accuracy"] is not None else "-",
-        f"{r['overall_accuracy']:.3f}", f"{r['mean_f1']:.3f}",
+        f"{r['overall_accuracy']:.3f}", f"{r['mean_f1']:.3f}", f"{r['mean_iou']:.3f}",
         f"{r['per_class']['wire']['recall']:.3f}", f"{r['per_class']['pole']['recall']:.3f}",
         f"{r['wider']['overall_accuracy']:.3f}" if "wider" in r else "-",
         f"{r['fit_seconds']:.1f}", f"{r['predict_seconds']:.2f}",
     ]
 
 
-_HEADS = ("method", "bits", "features", "paper", "ours", "mean F1", "wire R", "pole R", "wider", "fit s", "pred s")
-_WIDTHS = (18, 5, 9, 7, 8, 9, 8, 8, 8, 8, 8)
+_HEADS = ("method", "bits", "features", "paper", "ours", "mean F1", "mean IoU", "wire R", "pole R", "wider", "fit s", "pred s")
+_WIDTHS = (18, 5, 9, 7, 8, 9, 9, 8, 8, 8, 8, 8)
 
 
 def format_table(report: dict) -> str:
-    """Table 1 as text: ours beside the paper's, with mean F1, wire recall and the wider test."""
+    """Table 1 as text: ours beside the paper's, with mean F1, mean IoU, wire recall and the wider test."""
 
     def line(cells):
         method, *rest = cells
@@ -467,20 +470,20 @@ def _class_heads(classes) -> list[str]:
 
 def format_wider_table(report: dict) -> str:
     """The best row on the wider test set as text: a line per cloud and one pooled, overall
-    accuracy, mean F1 and each class's recall (R) and precision (P); "" when the best row or
+    accuracy, mean F1, mean IoU and each class's recall (R) and precision (P); "" when the best row or
     its wider scores are not in the report."""
     row = best_row(report)
     if row is None or "wider" not in row:
         return ""
     wide, classes = row["wider"], report["classes"]
-    heads = ["cloud", "points", "OA", "mean F1", *_class_heads(classes)]
-    widths = [max(6, *(len(k) for k in wide.get("per_cloud", {}))), 9, 6, 7, *(max(len(h), 5) for h in heads[4:])]
+    heads = ["cloud", "points", "OA", "mean F1", "mean IoU", *_class_heads(classes)]
+    widths = [max(6, *(len(k) for k in wide.get("per_cloud", {}))), 9, 6, 7, 8, *(max(len(h), 5) for h in heads[5:])]
 
     def line(cells):
         return " ".join(f"{c:<{w}}" if i == 0 else f"{c:>{w}}" for i, (c, w) in enumerate(zip(cells, widths)))
 
     def cells(name, s):
-        return [name, f"{s['points_scored']:,}", f"{s['overall_accuracy']:.3f}", f"{s['mean_f1']:.3f}",
+        return [name, f"{s['points_scored']:,}", f"{s['overall_accuracy']:.3f}", f"{s['mean_f1']:.3f}", f"{s['mean_iou']:.3f}",
                 *(f"{s['per_class'][c][k]:.3f}" for c in classes for k in ("recall", "precision"))]
 
     title = f"wider test set, {row['method']} b={row['bits']} {row['features']} (trained on an, the protocol's points):"
@@ -493,7 +496,7 @@ def format_wider_table(report: dict) -> str:
 
 def format_loco_table(report: dict) -> str:
     """The leave-one-cloud-out rows as text, beside the best row trained on an alone: per
-    cloud left out (and the wider clouds pooled) overall accuracy and mean F1 of each, the
+    cloud left out (and the wider clouds pooled) overall accuracy, mean F1 and mean IoU of each, the
     clouds trained on and the fit time; "" without them."""
     loco = report.get("leave_one_out")
     if not loco:
@@ -509,7 +512,8 @@ def format_loco_table(report: dict) -> str:
              f"(each fit on every other part3 cloud, at most {cap} labelled points; an: trained on an alone, at the protocol's "
              f"points; pooled: the wider clouds, each scored by its own fit):"]
     width = max(len("left out"), *(len(k) for k in loco["clouds"]))
-    head = (f"{'left out':<{width}} {'an OA':>7} {'LOO OA':>7} {'an F1':>7} {'LOO F1':>7} {'learned':>9} {'fit s':>8}  trained on")
+    head = (f"{'left out':<{width}} {'an OA':>7} {'LOO OA':>7} {'an F1':>7} {'LOO F1':>7} {'an IoU':>7} {'LOO IoU':>7} "
+            f"{'learned':>9} {'fit s':>8}  trained on")
     lines += [head, "-" * len(head)]
     entries = list(loco["clouds"].items())
     if loco.get("pooled_wider") is not None:
@@ -519,7 +523,7 @@ def format_loco_table(report: dict) -> str:
         learned = f"{s['points_learned']:,}" if "points_learned" in s else ""
         fit = f"{s['fit_seconds']:.1f}" if "fit_seconds" in s else ""
         lines.append(f"{part:<{width}} {num(base, 'overall_accuracy'):>7} {num(s, 'overall_accuracy'):>7} "
-                     f"{num(base, 'mean_f1'):>7} {num(s, 'mean_f1'):>7} {learned:>9} {fit:>8}  {' '.join(s.get('trained_on', s.get('clouds', [])))}")
+                     f"{num(base, 'mean_f1'):>7} {num(s, 'mean_f1'):>7} {num(base, 'mean_iou'):>7} {num(s, 'mean_iou'):>7} {learned:>9} {fit:>8}  {' '.join(s.get('trained_on', s.get('clouds', [])))}")
     return "\n".join(lines)
 
 
@@ -633,10 +637,12 @@ def write_plots(report: dict, out_dir, clouds=()) -> list[Path]:
     paths = []
     if "rows" not in report:
         pooled = report["pooled"]
-        paths.append(_confusion_figure(pooled["confusion"], classes, f"{len(report['files'])} file(s): OA {pooled['overall_accuracy']:.3f}, mean F1 {pooled['mean_f1']:.3f}", out_dir / "confusion.png"))
+        paths.append(_confusion_figure(pooled["confusion"], classes, f"{len(report['files'])} file(s): OA {pooled['overall_accuracy']:.3f}, "
+                                       f"mean F1 {pooled['mean_f1']:.3f}, mean IoU {pooled['mean_iou']:.3f}", out_dir / "confusion.png"))
         if len(report["files"]) > 1:
             for f in report["files"]:
-                paths.append(_confusion_figure(f["confusion"], classes, f"{f['file']}: OA {f['overall_accuracy']:.3f}", out_dir / f"confusion_{Path(f['file']).name}.png"))
+                paths.append(_confusion_figure(f["confusion"], classes, f"{f['file']}: OA {f['overall_accuracy']:.3f}, mean IoU {f['mean_iou']:.3f}",
+                                               out_dir / f"confusion_{Path(f['file']).name}.png"))
         scored_by = {f["file"]: f for f in report["files"]}
     else:
         paths += _table_plots(report, out_dir)
@@ -644,7 +650,7 @@ def write_plots(report: dict, out_dir, clouds=()) -> list[Path]:
     for cloud in clouds:
         s = scored_by[cloud.name]
         what = f"{s['method']} b={s['bits']} ({s['features']})" if "method" in s else "the model"
-        paths.append(_topdown_figure(cloud, classes, f"{cloud.name}, seen from above: {what}, OA {s['overall_accuracy']:.3f}",
+        paths.append(_topdown_figure(cloud, classes, f"{cloud.name}, seen from above: {what}, OA {s['overall_accuracy']:.3f}, mean IoU {s['mean_iou']:.3f}",
                                      out_dir / f"topdown_{Path(cloud.name).name}.png"))
     return paths
 
@@ -658,7 +664,8 @@ def _table_plots(report: dict, out_dir: Path) -> list[Path]:
 
     classes = report["classes"]
     best = most_accurate(report["rows"])
-    paths = [_confusion_figure(best["confusion"], classes, f"{best['method']} b={best['bits']} ({best['features']}): OA {best['overall_accuracy']:.3f}", out_dir / "confusion.png")]
+    paths = [_confusion_figure(best["confusion"], classes, f"{best['method']} b={best['bits']} ({best['features']}): OA {best['overall_accuracy']:.3f}, "
+                               f"mean IoU {best['mean_iou']:.3f}", out_dir / "confusion.png")]
 
     base = next((r for r in report["rows"] if r["method"] == "libsvm-global" and r["features"] == "paper"), None)
     if base is not None:
@@ -684,9 +691,9 @@ def _table_plots(report: dict, out_dir: Path) -> list[Path]:
         parts = list(loco["clouds"]) + (["pooled"] if loco.get("pooled_wider") is not None else [])
         mine = [loco["pooled_wider"] if p == "pooled" else loco["clouds"][p] for p in parts]
         base = [_an_only_scores(row, p) for p in parts]
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        fig, axes = plt.subplots(1, 3, figsize=(16, 4))
         x = np.arange(len(parts))
-        for ax, key, name in zip(axes, ("overall_accuracy", "mean_f1"), ("overall accuracy", "mean F1")):
+        for ax, key, name in zip(axes, ("overall_accuracy", "mean_f1", "mean_iou"), ("overall accuracy", "mean F1", "mean IoU")):
             ax.bar(x - 0.2, [b[key] if b is not None else 0 for b in base], 0.4, label="trained on an (the protocol)")
             ax.bar(x + 0.2, [m[key] for m in mine], 0.4, label="trained on every other cloud")
             ax.set_xticks(x, ["pooled wider" if p == "pooled" else p for p in parts])

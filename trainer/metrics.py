@@ -1,4 +1,10 @@
-"""Scores of a labelling: overall accuracy, per-class precision, recall, F1 and IoU, confusion."""
+"""Scores of a labelling: overall accuracy, per-class precision, recall, F1 and IoU, confusion.
+
+Mean IoU is as the street benchmarks score it (SemanticKITTI's ``README``: "mean IoU over the
+classes present"): the mean over the classes present in the scored truth or in the predictions
+of the scored points, so a class of the table that neither holds is not counted as 0. Mean
+recall and mean F1 are over every class of the table.
+"""
 
 from __future__ import annotations
 
@@ -23,13 +29,16 @@ def confusion(truth: np.ndarray, predicted: np.ndarray, n_classes: int) -> np.nd
 
 
 def scores(truth: np.ndarray, predicted: np.ndarray, classes) -> dict:
-    """Overall accuracy, mean recall, mean F1, per-class metrics and the confusion matrix.
+    """Overall accuracy, mean recall, mean F1, mean IoU, per-class metrics and the confusion matrix.
+
+    ``mean_iou`` is over the ``iou_classes`` classes present in the scored truth or predicted
+    for a scored point (see the module's docstring); an absent class's ``iou`` is 0.
 
     Examples
     --------
-    >>> s = scores(np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1]), ["a", "b"])
-    >>> s["overall_accuracy"], s["per_class"]["b"]["precision"]
-    (0.75, 0.6667)
+    >>> s = scores(np.array([0, 0, 1, 1]), np.array([0, 1, 1, 1]), ["a", "b", "c"])
+    >>> s["overall_accuracy"], s["per_class"]["b"]["precision"], s["mean_iou"], s["iou_classes"]
+    (0.75, 0.6667, 0.5833, 2)
     """
     cm = confusion(truth, predicted, len(classes))
     tp = np.diag(cm).astype(float)
@@ -41,6 +50,7 @@ def scores(truth: np.ndarray, predicted: np.ndarray, classes) -> dict:
     f1 = np.divide(2 * precision * recall, denom, out=np.zeros_like(tp), where=denom > 0)
     union = support + predicted_n - tp
     iou = np.divide(tp, union, out=np.zeros_like(tp), where=union > 0)
+    present = union > 0
     per_class = {
         name: {"precision": round(float(precision[i]), 4), "recall": round(float(recall[i]), 4),
                "f1": round(float(f1[i]), 4), "iou": round(float(iou[i]), 4), "support": int(support[i])}
@@ -50,7 +60,8 @@ def scores(truth: np.ndarray, predicted: np.ndarray, classes) -> dict:
         "overall_accuracy": round(float(tp.sum() / max(cm.sum(), 1)), 4),
         "mean_recall": round(float(recall.mean()), 4),
         "mean_f1": round(float(f1.mean()), 4),
-        "mean_iou": round(float(iou.mean()), 4),
+        "mean_iou": round(float(iou[present].mean()) if present.any() else 0.0, 4),
+        "iou_classes": int(present.sum()),
         "per_class": per_class,
         "confusion": cm.tolist(),
         "points_scored": int(cm.sum()),

@@ -164,5 +164,6 @@ def format_summary(summary: dict) -> str:
         lines.append(f"{c['index']:<4} {c['name']:<26} {' '.join(map(str, c['reads'])):<12} {c['writes']:>6} {c['labelled']:>11,} {c['learned']:>11,}")
     if "test" in summary:
         t = summary["test"]
-        lines.append(f"test ({t['cloud'].rsplit('_', 1)[-1]}): overall accuracy {t['overall_accuracy']:.4f}, mean F1 {t['mean_f1']:.4f}")
+        lines.append(f"test ({t['cloud'].rsplit('_', 1)[-1]}): overall accuracy {t['overall_accuracy']:.4f}, mean F1 {t['mean_f1']:.4f}, "
+                     f"mean IoU {t['mean_iou']:.4f}")
     return "\n".join(lines)

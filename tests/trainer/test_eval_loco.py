@@ -125,11 +125,15 @@ def test_the_report_is_json_and_its_tables_hold_a_line_per_cloud(run, tmp_path):
     aj = next(line for line in wider[3:] if line.startswith("aj "))
     assert f"{best['wider']['per_cloud']['aj']['overall_accuracy']:.3f}" in aj
 
+    assert f"{best['wider']['per_cloud']['aj']['mean_iou']:.3f}" == aj.split()[4]  # OA, mean F1, mean IoU
+
     loco = evaluate.format_loco_table(report).splitlines()
     assert [line.split()[0] for line in loco[3:]] == ["am", *oakland.WIDER_PARTS, "pooled"]
     am = loco[3].split()
     # an only (the best row on the test cloud) beside the leave-one-out score
     assert am[1] == f"{best['overall_accuracy']:.3f}" and am[2] == f"{report['leave_one_out']['clouds']['am']['overall_accuracy']:.3f}"
+    assert am[5:7] == [f"{best['mean_iou']:.3f}", f"{report['leave_one_out']['clouds']['am']['mean_iou']:.3f}"]
+    assert "mean IoU" in evaluate.format_table(report).splitlines()[0]
 
     text = evaluate.format_oakland(report)
     assert text.startswith(evaluate.format_table(report)) and "\n".join(wider) in text and "\n".join(loco) in text
