@@ -49,6 +49,10 @@ ASPRS_STANDARD_CLASSES = {
     15: "transmission tower", 16: "wire-structure connector", 17: "bridge deck", 18: "high noise",
 }
 
+#: The largest code a class reads or writes: the 16 bits of a SemanticKITTI label's semantic id
+#: (moving classes are 252-259). LAS keeps a classification in 8 bits (0-255; see :func:`stacklsh.io.write_las`).
+MAX_CODE = 0xFFFF
+
 #: ASPRS codes that mean "not labelled" unless a table says otherwise: never classified, unclassified
 ASPRS_UNLABELLED = (0, 1)
 
@@ -88,8 +92,8 @@ class ClassTable:
                 raise ValueError(f"class names must be distinct, non-empty strings; {spec.name!r} is not")
             names.add(spec.name)
             for code in (*spec.reads, spec.writes):
-                if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code <= 255:
-                    raise ValueError(f"class {spec.name!r}: codes are integers 0..255, got {code!r}")
+                if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code <= MAX_CODE:
+                    raise ValueError(f"class {spec.name!r}: codes are integers 0..{MAX_CODE}, got {code!r}")
             if not spec.reads:
                 raise ValueError(f"class {spec.name!r} reads no code")
             for code in spec.reads:
@@ -118,9 +122,9 @@ class ClassTable:
         """Class indices (uint8; 255 for ignored codes) of source ``codes``; ValueError, naming
         them, for codes the table neither reads nor ignores."""
         codes = np.asarray(codes)
-        if codes.size and (codes.min() < 0 or codes.max() > 255):
-            raise ValueError(f"codes must lie in 0..255, got {int(codes.min())}..{int(codes.max())}")
-        lookup = np.full(256, -1, np.int16)
+        if codes.size and (codes.min() < 0 or codes.max() > MAX_CODE):
+            raise ValueError(f"codes must lie in 0..{MAX_CODE}, got {int(codes.min())}..{int(codes.max())}")
+        lookup = np.full(max(self.top_code, int(codes.max()) if codes.size else 0) + 1, -1, np.int16)
         lookup[list(self.ignore)] = UNLABELLED
         for index, spec in enumerate(self.classes):
             lookup[list(spec.reads)] = index
@@ -130,14 +134,21 @@ class ClassTable:
             raise ValueError(f"codes {unknown} are neither read by a class nor ignored ({self.describe_codes(unknown)}); add them to the table or to ignore")
         return labels.astype(np.uint8)
 
+    @property
+    def top_code(self) -> int:
+        """The largest code the table reads, writes or ignores."""
+        return max(max(c for spec in self.classes for c in (*spec.reads, spec.writes)), *self.ignore, 0)
+
     def codes_of(self, labels) -> np.ndarray:
-        """The code written for each class index (uint8); 255 (not labelled) writes 1 (ASPRS
-        "unclassified") unless the table reads 1 as a class, then its first ignored code."""
+        """The code written for each class index (uint8, or uint16 where the table writes a code
+        over 255); 255 (not labelled) writes 1 (ASPRS "unclassified") unless the table reads 1 as
+        a class, then its first ignored code."""
         labels = np.asarray(labels)
         if labels.size and (labels.min() < 0 or (labels.max() >= len(self) and labels.max() != UNLABELLED)):
             raise ValueError(f"labels must be class indices 0..{len(self) - 1} or {UNLABELLED}")
         read = {c for spec in self.classes for c in spec.reads}
-        lookup = np.full(256, 1 if 1 not in read or not self.ignore else self.ignore[0], np.uint8)
+        unlabelled = 1 if 1 not in read or not self.ignore else self.ignore[0]
+        lookup = np.full(256, unlabelled, np.uint8 if max(*self.writes, unlabelled) <= 255 else np.uint16)
         lookup[: len(self)] = self.writes
         return lookup[labels.astype(np.int64)]
 
@@ -175,8 +186,8 @@ class ClassTable:
                 raise ValueError(f"class {c['name']!r}: reads must be a list of codes")
             specs.append(ClassSpec(c["name"], tuple(reads), c.get("writes", reads[0] if reads else None)))
         ignore = doc.get("ignore", list(ASPRS_UNLABELLED))
-        if not isinstance(ignore, list | tuple) or not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 255 for x in ignore):
-            raise ValueError(f"ignore must be a list of codes 0..255, got {ignore!r}")
+        if not isinstance(ignore, list | tuple) or not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= MAX_CODE for x in ignore):
+            raise ValueError(f"ignore must be a list of codes 0..{MAX_CODE}, got {ignore!r}")
         return cls(tuple(specs), tuple(ignore))
 
     @classmethod

@@ -4,8 +4,8 @@ touches files.
 Every reader returns a :class:`PointCloud` and raises :class:`CloudFormatError` (a
 ``ValueError``) for anything it cannot read: missing file, wrong column count, a
 token that is not a number, NaN/inf coordinates, an empty cloud, a truncated binary
-PCD, PLY or LAS. The message names the file, the 1-based line where one applies, and
-what was wrong, so that a user can fix the file without a debugger.
+PCD, PLY, LAS or KITTI scan. The message names the file, the 1-based line where one
+applies, and what was wrong, so that a user can fix the file without a debugger.
 
 Supported inputs (by suffix, see :func:`read_cloud`), one module each:
 
@@ -17,10 +17,15 @@ Supported inputs (by suffix, see :func:`read_cloud`), one module each:
 - ``.las``, ``.laz`` (:mod:`~stacklsh.io.las`): LAS 1.0-1.4 (laspy; LAZ through lazrs);
   labels are the classification field (raw ASPRS codes).
 - ``.npy`` (:mod:`~stacklsh.io.npy`): a numeric ``(N, >=3)`` array.
+- ``.bin`` (:mod:`~stacklsh.io.kitti`): a SemanticKITTI (KITTI Velodyne) scan of float32 x, y,
+  z, remission (``fields["intensity"]``), with its labels from ``../labels/NNNNNN.label``
+  beside the ``velodyne`` folder when that file exists (the raw semantic ids: the lower 16
+  bits of each uint32).
 
 The Oakland benchmark's text files are read beside the benchmark (``trainer.oakland_files``).
 
-Outputs: :func:`write_las` copies a LAS/LAZ file, chunk by chunk, with the classification
+Outputs: :func:`write_kitti_labels` writes a SemanticKITTI ``.label`` file of raw ids;
+:func:`write_las` copies a LAS/LAZ file, chunk by chunk, with the classification
 field set from class indices (the codes of a class table; Oakland's by default: vegetation 5,
 wire 14, pole 64, ground 2, facade 6); :class:`~stacklsh.io.las.LasChunks` and :class:`~stacklsh.io.las.LasChunkWriter` read
 and write a file of any size in chunks; :func:`write_ply` writes a
@@ -45,6 +50,7 @@ from stacklsh.io.classes import ClassTableError, read_class_table
 from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, centred_float32
 from stacklsh.io.dispatch import SUPPORTED_SUFFIXES, read_cloud
 from stacklsh.io.files import atomic_writer, read_file, write_atomic
+from stacklsh.io.kitti import read_kitti, write_kitti_labels
 from stacklsh.io.las import WIDE_POINT_FORMAT, las_bytes_with_classes, read_las, read_las_bytes, write_las
 from stacklsh.io.npy import read_npy
 from stacklsh.io.pcd import read_pcd
@@ -64,6 +70,7 @@ __all__ = [
     "las_bytes_with_classes",
     "ply_bytes",
     "read_file",
+    "read_kitti",
     "read_las",
     "read_las_bytes",
     "read_npy",
@@ -71,6 +78,7 @@ __all__ = [
     "read_ply",
     "read_ply_bytes",
     "write_atomic",
+    "write_kitti_labels",
     "write_las",
     "write_ply",
 ]

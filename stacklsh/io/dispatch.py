@@ -6,6 +6,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from stacklsh.io.common import CloudFormatError, PointCloud
+from stacklsh.io.kitti import read_kitti
 from stacklsh.io.las import read_las
 from stacklsh.io.npy import read_npy
 from stacklsh.io.pcd import read_pcd
@@ -17,6 +18,7 @@ _READERS = {
     ".las": read_las,
     ".laz": read_las,
     ".npy": read_npy,
+    ".bin": read_kitti,
 }
 
 #: File suffixes :func:`read_cloud` understands.

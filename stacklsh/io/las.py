@@ -345,9 +345,12 @@ class LasChunks:
 def wide_point_format(point_format: int, codes, requested: int | None = None) -> int:
     """The point format to write ``codes`` (ASPRS, the classes of one file) in: ``requested``
     when given (ValueError if it cannot hold them), else ``point_format`` where every code
-    fits, else its LAS 1.4 counterpart (:data:`WIDE_POINT_FORMAT`), which holds 0-255."""
+    fits, else its LAS 1.4 counterpart (:data:`WIDE_POINT_FORMAT`), which holds 0-255; ValueError
+    for a code over 255, which no point format holds."""
     codes = np.asarray(codes)
     top = int(codes.max()) if codes.size else 0
+    if top > 255:  # a class table of SemanticKITTI's raw ids may write them
+        raise ValueError(f"a LAS classification holds codes 0-255 and the model's class table writes code {top}; write .ply, .npy or .label")
     if requested is not None:
         if not 0 <= requested <= 10:
             raise ValueError(f"--point-format must be 0-10, got {requested}")

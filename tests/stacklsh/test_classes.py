@@ -42,7 +42,7 @@ def test_codes_the_table_does_not_know_are_named():
     ({"classes": [{"name": "a", "reads": [2]}, {"name": "b", "reads": [2]}]}, "code 2 is read by both 'a' and 'b'"),
     ({"classes": [{"name": "a", "reads": [1]}]}, "code 1 is both read by 'a' and ignored"),
     ({"classes": [{"name": "a", "reads": [2], "writes": 9}, {"name": "b", "reads": [3], "writes": 9}]}, "both write code 9"),
-    ({"classes": [{"name": "a", "reads": [300]}]}, "integers 0..255"),
+    ({"classes": [{"name": "a", "reads": [70000]}]}, "integers 0..65535"),
     ({"classes": ["ground"]}, "give its codes"),
     ({"classes": [{"name": "a"}]}, "needs a name and its codes"),
     ({"classes": [{"name": "a", "reads": [2], "colour": "red"}]}, "unknown fields"),
