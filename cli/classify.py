@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 #: ``--out`` suffixes of ``classify`` and what each writes.
-_CLASSIFY_OUTPUTS = {".npy": "npy", ".ply": "ply", ".las": "las", ".laz": "las"}
+_CLASSIFY_OUTPUTS = {".npy": "npy", ".ply": "ply", ".las": "las", ".laz": "las", ".label": "label"}
 
 
 def _classify_output(input_path: str, out_path: str) -> str:
@@ -18,7 +18,7 @@ def _classify_output(input_path: str, out_path: str) -> str:
     kind = _CLASSIFY_OUTPUTS.get(Path(out_path).suffix.lower())
     if kind is None:
         raise ValueError(f"--out {out_path}: the suffix must be .npy (labels), .ply (points and labels), "
-                         ".las or .laz (the input LAS with its classification set)")
+                         ".las or .laz (the input LAS with its classification set) or .label (SemanticKITTI: the codes the classes write)")
     if kind == "las" and Path(input_path).suffix.lower() not in (".las", ".laz"):
         raise ValueError(f"--out {out_path}: LAS/LAZ output copies the points and header of a LAS/LAZ input, "
                          f"and {Path(input_path).name} is not one; use --out with .ply or .npy")
@@ -44,7 +44,8 @@ def classify(args) -> int:
 
 
 def _classify(args) -> int:
-    from stacklsh.io import atomic_writer, write_ply
+    from stacklsh.classes import OAKLAND_TABLE
+    from stacklsh.io import atomic_writer, write_kitti_labels, write_ply
     from stacklsh.io.lastiles import TILE_POINTS, classify_las
     from stacklsh.snapshot import load_model
     from stacklsh.tiles import LABEL_TILE_POINTS, tiled_labels
@@ -57,7 +58,7 @@ def _classify(args) -> int:
     reuse_freed_memory()
     model = load_model(args.model, estimator=False)  # labels only: no scikit-learn to import
     t0 = time.perf_counter()
-    if Path(args.input).suffix.lower() in (".las", ".laz") and kind != "ply":
+    if Path(args.input).suffix.lower() in (".las", ".laz") and kind in ("las", "npy"):
         # any size: read in chunks, labelled in tiles, written as it goes
         summary = classify_las(model, args.input, args.out, tile_points=TILE_POINTS if args.tile_points is None else args.tile_points, point_format=args.point_format,
                                work_dir=args.work_dir, progress=point_progress(not args.quiet))
@@ -73,6 +74,10 @@ def _classify(args) -> int:
         if kind == "ply":
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"
+        elif kind == "label":
+            # a model without a table has Oakland's classes, as the LAS outputs write them
+            write_kitti_labels(args.out, (model.classes_table() or OAKLAND_TABLE).codes_of(labels))
+            what = "SemanticKITTI labels (codes of the model's class table)"
         else:
             with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
                 np.save(f, labels)

@@ -341,7 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "eval", help="score a model on labelled files (`eval oakland`: the paper's Table 1)",
         description="Label every point of each file with --model and score it against the file's own labels, "
-        "per file and pooled (overall accuracy, mean F1, mean IoU, per-class precision, recall, F1 and IoU, "
+        "per file and pooled (overall accuracy, mean F1, mean IoU over the classes present in the scored truth or "
+        "the predictions, per-class precision, recall, F1 and IoU, "
         "confusion), printed and written as JSON. The file's codes go through the model's class table (`stacklsh "
         "info`); points of a code it does not read are not scored. Formats and codes as for `stacklsh train`.",
         epilog="stacklsh eval oakland [--data DIR] ...: the benchmark's Table 1 instead (see `stacklsh eval oakland --help`).",
@@ -357,8 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
         "Inputs are labelled files or folders (every labelled file directly in a folder, sorted): .las/.laz (the "
         "classification field), .ply (a vertex property label, classification or class), .pcd (a field label, "
         "classification or class), .npy (X.npy: points (N, 3); X.labels.npy beside it: one integer code per point) "
-        "and Oakland raw .xyz_label_conf (the Oakland protocol's mapping and classes). Each point's label is a code "
-        "0..255, read as an ASPRS code (2 ground, 3/4/5 low/medium/high vegetation, 6 building, 14 wire, 64-255 user "
+        "SemanticKITTI .bin (sequences/SS/velodyne/NNNNNN.bin, its raw ids in sequences/SS/labels/NNNNNN.label; "
+        "give --classes semantic-kitti.yaml) and Oakland raw .xyz_label_conf (the Oakland protocol's mapping and "
+        "classes). Each point's label is a code 0..255, read as an ASPRS code (2 ground, 3/4/5 low/medium/high vegetation, 6 building, 14 wire, 64-255 user "
         "definable; 0 never classified and 1 unclassified mean not labelled) unless --classes gives a class table; "
         "without one the classes are the codes present. Points of a code the table does not read shape the features "
         "and context of their file but are not trained on; stderr says how many. Each file's features are computed "
@@ -366,7 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="stacklsh train oakland [--data DIR] ...: the benchmark's training set instead (see `stacklsh train oakland --help`).",
     )
     p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders")
-    p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored); default: the classes of the codes present")
+    p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored; or SemanticKITTI's semantic-kitti.yaml, "
+                   "its learning_map); default: the classes of the codes present")
     p.add_argument("--tile-points", type=int, default=TILE_POINTS, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: %(default)s)")
     _fit_args(p)
     p.set_defaults(func=cmd_train_files)
@@ -374,19 +377,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "classify", help="label every point of a file, of any size",
         description="Label every point of a cloud file: .las/.laz (LAS 1.0-1.4, LAZ via lazrs), .ply (ascii or "
-        "binary), .pcd (ascii, binary or binary_compressed), .xyz_label_conf, .node_features or .npy. The cloud is "
+        "binary), .pcd (ascii, binary or binary_compressed), .bin (a KITTI Velodyne scan), .xyz_label_conf, .node_features or .npy. The cloud is "
         "labelled in x-y tiles of at most --tile-points points, each with a halo as wide as the model's reach, so every point gets "
         "the label of the whole cloud; a LAS/LAZ input is read in chunks and its output written as it goes, in "
         "bounded memory whatever its size. The output follows the suffix of --out: .npy, one uint8 class index per "
         "input point in input order; .ply, binary PLY of double x y z and uchar label; .las/.laz (LAS/LAZ input "
         "only), the input points, header, scales, offsets and VLRs unchanged with the classification field set to "
-        "the codes of the model's class table (see `stacklsh info`). Where the input's point format (0-5) cannot "
+        "the codes of the model's class table (see `stacklsh info`); .label, a SemanticKITTI labels file, one uint32 a "
+        "point, the code its class writes (a raw id with semantic-kitti.yaml's table). Where the input's point format (0-5) cannot "
         "hold a code (above 31), the output moves to the LAS 1.4 format with the same fields (6, 7, 9 or 10) and "
         "says so on stderr; --point-format chooses it instead.",
     )
-    p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .xyz_label_conf .node_features .npy)")
+    p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .bin .xyz_label_conf .node_features .npy)")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
-    p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, or .las/.laz (LAS input only) (default: %(default)s)")
+    p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, .las/.laz (LAS input only), or .label (SemanticKITTI) (default: %(default)s)")
     p.add_argument("--tile-points", type=int, help="points a tile holds at most, before its halo: memory grows with it, about 1 KiB a point "
                    f"(default: {TILE_POINTS} for LAS/LAZ, read in chunks in bounded memory; {LABEL_TILE_POINTS} for the other formats, whose points are read whole anyway)")
     p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")

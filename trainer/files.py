@@ -3,13 +3,16 @@ table that reads the codes, and the files as the clouds a model learns from or i
 
 Codes
 -----
-Every supported file gives each point a *code*, an integer 0..255:
+Every supported file gives each point a *code*, an integer 0..255 (0..65535 for KITTI):
 
 - ``.las``, ``.laz``: the classification field (ASPRS codes: 2 ground, 6 building, ...).
 - ``.ply``: the vertex property ``label``, ``classification`` or ``class`` (the first present).
 - ``.pcd``: the field ``label``, ``classification`` or ``class`` (the first present).
 - ``.npy``: ``X.npy`` holds the points, (N, 3) (or (N, k > 3): its first three columns), and
   ``X.labels.npy`` beside it their N integer codes.
+- ``.bin`` (SemanticKITTI): ``sequences/SS/velodyne/NNNNNN.bin`` holds the points and
+  ``sequences/SS/labels/NNNNNN.label`` their raw semantic ids (10 car, 40 road, 252 moving car,
+  ...), read through the benchmark's ``semantic-kitti.yaml`` given as the class table.
 - ``.xyz_label_conf`` (Oakland 3-D raw): label ids mapped by the Oakland protocol
   (:func:`trainer.oakland.map_raw_labels`) to its five classes, coded as
   :data:`~stacklsh.classes.OAKLAND_TABLE` writes them (vegetation 5, wire 14, pole 64, ground 2,
@@ -19,8 +22,9 @@ A class table (:class:`~stacklsh.classes.ClassTable`) turns codes into classes. 
 given, it is made from the codes present in the training files: each ASPRS standard class
 present becomes a class, another code a class named after it ("code 64"), and ASPRS 0 (never
 classified) and 1 (unclassified) mean not labelled; files that are all Oakland raw get
-Oakland's table. A code the table does not read is not labelled (255): the point shapes the
-features and the context of its cloud but is neither trained on nor scored.
+Oakland's table; KITTI scans need a table (their ids are not ASPRS codes). A code the table
+does not read is not labelled (255): the point shapes the features and the context of its
+cloud but is neither trained on nor scored.
 """
 
 from __future__ import annotations
@@ -33,21 +37,22 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, OAKLAND_TABLE, UNLABELLED, ClassTable
+from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, MAX_CODE, OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.io import CloudFormatError, read_class_table
+from stacklsh.io import kitti
 from stacklsh.io.las import LasChunks
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles
 from trainer.oakland import map_raw_labels
 from trainer.oakland_files import read_cloud
 
 #: suffixes of the labelled clouds a model trains on and is scored on (lower case)
-LABELLED_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".npy", ".xyz_label_conf")
+LABELLED_SUFFIXES = (".las", ".laz", ".ply", ".pcd", ".npy", ".bin", ".xyz_label_conf")
 #: the name ending of the codes beside an ``.npy`` cloud: ``X.npy`` and ``X.labels.npy``
 LABELS_ENDING = ".labels.npy"
 #: the label fields of PLY and PCD files, in the order they are looked for
 LABEL_FIELDS = ("label", "classification", "class")
 _OAKLAND_RAW = ".xyz_label_conf"
-_FORMATS = ".las, .laz, .ply, .pcd, .npy (with X.labels.npy beside X.npy) or .xyz_label_conf"
+_FORMATS = ".las, .laz, .ply, .pcd, .npy (with X.labels.npy beside X.npy), .bin (SemanticKITTI, with ../labels/X.label) or .xyz_label_conf"
 
 
 def note(message: str) -> None:
@@ -70,12 +75,22 @@ def point_progress(shown: bool = True):
 
 
 def _is_labels(path: Path) -> bool:
-    return path.name.lower().endswith(LABELS_ENDING)
+    return path.name.lower().endswith(LABELS_ENDING) or path.suffix.lower() == kitti.LABEL_SUFFIX
+
+
+def _cloud_of_labels(path: Path) -> str:
+    """The cloud whose codes a labels file holds, as the user would name it."""
+    if path.suffix.lower() == kitti.LABEL_SUFFIX:
+        return f"../velodyne/{path.stem}.bin"
+    return path.name[: -len(LABELS_ENDING)] + ".npy"
 
 
 def labels_path(path) -> Path:
-    """The codes beside an ``.npy`` cloud: ``X.labels.npy`` for ``X.npy``."""
+    """The codes of a cloud in a file of their own: ``X.labels.npy`` beside ``X.npy``, the
+    ``sequences/SS/labels/NNNNNN.label`` of a KITTI scan ``sequences/SS/velodyne/NNNNNN.bin``."""
     path = Path(path)
+    if path.suffix.lower() == ".bin":
+        return kitti.labels_path(path)
     return path.with_name(path.name[: -len(".npy")] + LABELS_ENDING)
 
 
@@ -96,14 +111,14 @@ def expand_inputs(inputs) -> tuple[list[Path], list[str]]:
             if not clouds:
                 held = f" (it holds {len(entries)} file(s) of other kinds)" if entries else " (it is empty)"
                 raise ValueError(f"{path}: no labelled point-cloud file in this folder{held}; supported: {_FORMATS}")
-            companions = {labels_path(p) for p in clouds if p.suffix.lower() == ".npy"}
+            companions = {labels_path(p) for p in clouds if p.suffix.lower() in (".npy", ".bin")}
             skipped = [p.name for p in entries if p not in clouds and p not in companions]
             if skipped:
                 notes.append(f"{path}: {len(skipped)} file(s) of other kinds skipped ({', '.join(skipped[:3])}{', ...' if len(skipped) > 3 else ''})")
             found.extend(clouds)
         elif path.is_file():
             if _is_labels(path):
-                raise ValueError(f"{path.name}: holds the codes of {path.name[: -len(LABELS_ENDING)]}.npy; give that file")
+                raise ValueError(f"{path.name}: holds the codes of {_cloud_of_labels(path)}; give that file")
             if path.suffix.lower() not in LABELLED_SUFFIXES:
                 raise ValueError(f"{path.name}: unknown suffix {path.suffix or '(none)'!r}; a labelled cloud is {_FORMATS}")
             found.append(path)
@@ -126,22 +141,23 @@ def _integral_codes(path: Path, values, what: str) -> np.ndarray:
     elif values.dtype.kind not in "iub":
         raise CloudFormatError(path, f"{what} must be integer codes, found dtype {values.dtype}")
     codes = values.astype(np.int64)
-    if codes.size and (codes.min() < 0 or codes.max() > 255):
-        raise CloudFormatError(path, f"{what} must be codes 0..255 (what a class table reads), found {int(codes.min())}..{int(codes.max())}")
+    if codes.size and (codes.min() < 0 or codes.max() > MAX_CODE):
+        raise CloudFormatError(path, f"{what} must be codes 0..{MAX_CODE} (what a class table reads), found {int(codes.min())}..{int(codes.max())}")
     return codes
 
 
 def read_codes(path) -> tuple[np.ndarray, np.ndarray]:
     """A labelled file's points (float64, absolute, as the file has them) and the code of
-    each point (int64, 0..255); :class:`~stacklsh.io.CloudFormatError` naming the file."""
+    each point (int64, 0..65535); :class:`~stacklsh.io.CloudFormatError` naming the file."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in LABELLED_SUFFIXES or _is_labels(path):
         raise CloudFormatError(path, f"not a labelled cloud; supported: {_FORMATS}")
-    if suffix == ".npy":
+    if suffix in (".npy", ".bin"):
         beside = labels_path(path)
         if not beside.is_file():
-            raise CloudFormatError(path, f"no codes: expected {beside.name} beside it (one integer code per point)")
+            where = f"{beside.name} beside it" if suffix == ".npy" else f"../labels/{beside.name} beside its folder ({beside})"
+            raise CloudFormatError(path, f"no codes: expected {where}, one integer code per point")
     cloud = read_cloud(path)
     if suffix == _OAKLAND_RAW:
         return cloud.points, OAKLAND_TABLE.codes_of(map_raw_labels(cloud.labels)).astype(np.int64)
@@ -158,7 +174,7 @@ def read_codes(path) -> tuple[np.ndarray, np.ndarray]:
         if values.shape != (len(cloud.points),):
             raise CloudFormatError(beside, f"must hold one code per point of {path.name} ({len(cloud.points)},), found shape {values.shape}")
         return cloud.points, _integral_codes(beside, values, "codes")
-    if suffix in (".las", ".laz"):
+    if suffix in (".las", ".laz", ".bin"):
         return cloud.points, np.asarray(cloud.labels, np.int64)
     if suffix == ".ply":
         if cloud.labels is None:
@@ -179,7 +195,7 @@ def code_name(code: int) -> str:
 def label_codes(table: ClassTable | None, codes, n_classes: int | None = None) -> np.ndarray:
     """Class indices (uint8) of ``codes`` through ``table``; a code it does not read (ignored
     or unknown) gives 255. Without a table, codes below ``n_classes`` are the indices."""
-    lookup = np.full(256, UNLABELLED, np.uint8)
+    lookup = np.full(MAX_CODE + 1, UNLABELLED, np.uint8)
     if table is None:
         lookup[: n_classes or 0] = np.arange(n_classes or 0)
     else:
@@ -314,11 +330,15 @@ def _codes_text(codes: dict[int, int]) -> str:
 def training_table(scans: list[FileCodes], classes=None) -> ClassTable:
     """The class table of a training run: read from ``classes`` (a YAML or JSON file) when
     given, Oakland's when every file is Oakland raw, else the classes of the codes present
-    (:meth:`ClassTable.from_codes`). ValueError naming a file in which the table reads no code."""
+    (:meth:`ClassTable.from_codes`). ValueError naming a file in which the table reads no code,
+    or a KITTI scan without ``classes``."""
     if classes is not None:
         table = read_class_table(classes)
     elif all(s.path.suffix.lower() == _OAKLAND_RAW for s in scans):
         table = OAKLAND_TABLE
+    elif kitti_scan := next((s for s in scans if s.path.suffix.lower() == ".bin"), None):
+        raise ValueError(f"{kitti_scan.path.name}: a SemanticKITTI scan's ids are not ASPRS codes; give --classes with the "
+                         "benchmark's semantic-kitti.yaml (its learning_map) or a class table that reads them")
     else:
         for s in scans:
             if not set(s.codes) - set(ASPRS_UNLABELLED):

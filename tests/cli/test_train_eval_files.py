@@ -117,7 +117,7 @@ def test_train_on_ply_with_a_label_field_and_on_npy_pairs(tmp_path, asprs_street
     (["train", "{d}/none.las"], "none.las: no labelled point to train on: code 1 (unclassified) 500 points, and ASPRS 0 and 1 mean not labelled"),
     (["train", "{d}/a.las", "--classes", "{d}/water.yaml"], "a.las: no labelled point to train on: "),
     (["train", "{d}/notes.txt"], "notes.txt: unknown suffix '.txt'; a labelled cloud is .las, .laz, .ply, .pcd, .npy"),
-    (["train", "{d}/a.las", "--classes", "{d}/bad.yaml"], "bad.yaml: class 'x': codes are integers 0..255, got 300"),
+    (["train", "{d}/a.las", "--classes", "{d}/bad.yaml"], "bad.yaml: class 'x': codes are integers 0..65535, got 70000"),
     (["train", "{d}/empty"], "empty: no labelled point-cloud file in this folder (it is empty)"),
     (["train", "{d}/a.npy"], "a.npy: no codes: expected a.labels.npy beside it"),
     (["train", "{d}/a.las", "oakland"], "oakland names the benchmark: `stacklsh train oakland` or `stacklsh eval oakland`, alone"),
@@ -134,7 +134,7 @@ def test_bad_input_is_one_clear_line(tmp_path, asprs_street, capsys, argv, messa
     (tmp_path / "notes.txt").write_text("not a cloud")
     (tmp_path / "empty").mkdir()
     (tmp_path / "water.yaml").write_text("classes: [{name: water, reads: [9]}]")
-    (tmp_path / "bad.yaml").write_text("classes: [{name: x, reads: [300]}]")
+    (tmp_path / "bad.yaml").write_text("classes: [{name: x, reads: [70000]}]")
     if "m.slh" in " ".join(argv):
         save_model(model_for("stacked-lsh-svm", 2, "paper", folds=2, local="knn").fit(*street_scene(1000, seed=1)), tmp_path / "m.slh")
     argv = [a.format(d=tmp_path) for a in argv]

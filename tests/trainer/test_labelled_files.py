@@ -53,8 +53,8 @@ def test_bad_files_say_what_is_wrong(tmp_path, asprs_street):
     np.save(tmp_path / "a.labels.npy", codes[:-1])
     with pytest.raises(ValueError, match=r"a\.labels\.npy: must hold one code per point of a\.npy \(200,\)"):
         read_codes(tmp_path / "a.npy")
-    np.save(tmp_path / "a.labels.npy", codes + 1000)
-    with pytest.raises(ValueError, match=r"a\.labels\.npy: codes must be codes 0\.\.255"):
+    np.save(tmp_path / "a.labels.npy", codes + 70_000)
+    with pytest.raises(ValueError, match=r"a\.labels\.npy: codes must be codes 0\.\.65535"):
         read_codes(tmp_path / "a.npy")
     (tmp_path / "b.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n")
     with pytest.raises(ValueError, match=r"b\.ply: no label property in its vertices \(one of label, classification, class\)"):
@@ -105,8 +105,8 @@ def test_the_class_table_of_a_training_run(tmp_path, asprs_street):
         training_table(LabelledFiles([tmp_path / "a.las", tmp_path / "none.las"]).scan())
     with pytest.raises(ValueError, match=r"a\.las: no labelled point to train on: .*; the class table reads codes \[9\]"):
         training_table(scans, _yaml(tmp_path / "water.yaml", "classes: [{name: water, reads: [9]}]"))
-    with pytest.raises(ValueError, match=r"bad\.yaml: class 'x': codes are integers 0\.\.255, got 300"):
-        training_table(scans, _yaml(tmp_path / "bad.yaml", "classes: [{name: x, reads: [300]}]"))
+    with pytest.raises(ValueError, match=r"bad\.yaml: class 'x': codes are integers 0\.\.65535, got 70000"):
+        training_table(scans, _yaml(tmp_path / "bad.yaml", "classes: [{name: x, reads: [70000]}]"))
     with pytest.raises(ValueError, match=r"a\.las: no labelled point to score"):
         check_read(scans, ClassTable.from_doc({"classes": [{"name": "water", "reads": [9]}]}), "score")
     # Oakland raw files alone: Oakland's table
