@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
+from bench.rigs import run_stacklsh
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
 from stacklsh.io import atomic_writer
 
@@ -56,19 +55,9 @@ def write_coded_las(path, points, codes, *, scale: float = 0.001) -> None:
 
 
 def _run(command: list[str], log) -> tuple[str, float]:
-    """Run a stacklsh command (``python -m cli.main ...``); its stdout and wall seconds."""
-    line = "stacklsh " + " ".join(command)
-    print(f"$ {line}", flush=True)
-    t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "cli.main", *command], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
-    seconds = time.perf_counter() - t0
-    log.append({"command": line, "seconds": round(seconds, 1), "stdout": done.stdout, "stderr": done.stderr[-4000:]})
-    print(done.stdout, end="", flush=True)
-    if done.stderr.strip():
-        print(done.stderr.strip(), file=sys.stderr, flush=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"{line} exited with {done.returncode}")
-    return done.stdout, seconds
+    """Run a stacklsh command as a user would (:func:`bench.rigs.run_stacklsh`); its stdout and wall seconds."""
+    stdout, seconds, _ = run_stacklsh(command, log)
+    return stdout, seconds
 
 
 def run(data_dir, work: Path) -> dict:

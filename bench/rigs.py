@@ -1,9 +1,12 @@
 """Rigs of the benchmarks and the tests: a training log or a model's parts on the bus in this
-process, what the processes of a fleet are and use (from /proc), and a wait for a condition."""
+process, what the processes of a fleet are and use (from /proc), a wait for a condition, and a
+``stacklsh`` command run as a user runs it."""
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +21,34 @@ def wait_until(predicate, what: str, timeout: float = 10.0, poll_s: float = 0.02
             raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
         time.sleep(poll_s)
     return value
+
+
+def run_stacklsh(command: list[str], log: list) -> tuple[str, float, int]:
+    """Run a stacklsh command (``python -m cli.main ...``) in a process of its own, echoing it
+    and its output; its stdout, wall seconds and peak resident memory (bytes, the kernel's
+    ru_maxrss of that process). The command, its times and output are appended to ``log``;
+    RuntimeError when it fails."""
+    import tempfile
+
+    line = "stacklsh " + " ".join(command)
+    print(f"$ {line}", flush=True)
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        t0 = time.perf_counter()
+        child = subprocess.Popen([sys.executable, "-m", "cli.main", *command], stdout=out, stderr=err, cwd=Path(__file__).resolve().parents[1])
+        _, status, usage = os.wait4(child.pid, 0)  # this child's own peak, not the largest of every child so far
+        child.returncode = os.waitstatus_to_exitcode(status)
+        seconds = time.perf_counter() - t0
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    peak = usage.ru_maxrss * 1024  # kilobytes on Linux
+    log.append({"command": line, "seconds": round(seconds, 1), "peak_rss_bytes": peak, "stdout": stdout, "stderr": stderr[-4000:]})
+    print(stdout, end="", flush=True)
+    if stderr.strip():
+        print(stderr.strip(), file=sys.stderr, flush=True)
+    if child.returncode != 0:
+        raise RuntimeError(f"{line} exited with {child.returncode}")
+    return stdout, seconds, peak
 
 
 def child_pids(pid: int) -> set[int]:

@@ -5,7 +5,9 @@ import subprocess
 import sys
 import time
 
-from bench.rigs import cpu_seconds_by_role
+import pytest
+
+from bench.rigs import cpu_seconds_by_role, run_stacklsh
 
 BURN = "import time\nend = time.process_time() + 0.3\nwhile time.process_time() < end: pass\ntime.sleep(10)"
 
@@ -25,3 +27,15 @@ def test_cpu_seconds_are_summed_by_the_role_after_cli_main():
     finally:
         child.kill()
         child.wait(timeout=10)
+
+
+def test_a_stacklsh_command_runs_as_a_user_runs_it_with_its_peak_memory(capsys):
+    log = []
+    out, seconds, peak = run_stacklsh(["--help"], log)
+    assert "usage: stacklsh" in out and seconds > 0
+    assert 10 * 2**20 < peak < 4 * 2**30  # a Python process's own peak, in bytes
+    assert log[0]["command"] == "stacklsh --help" and log[0]["peak_rss_bytes"] == peak
+    with pytest.raises(RuntimeError, match="stacklsh info missing.slh exited with 2"):
+        run_stacklsh(["info", "missing.slh"], log)
+    assert "missing.slh" in log[1]["stderr"]
+    capsys.readouterr()
