@@ -14,6 +14,7 @@ from numbers import Integral, Real
 import numpy as np
 
 from stacklsh.classes import UNLABELLED
+from stacklsh.featureset import MAX_SCALE, MIN_SCALE, is_scale
 from stacklsh.hashing import AUTO
 
 
@@ -127,6 +128,21 @@ def check_int_or_auto(model, name: str, low: int, high: int) -> None:
         raise TypeError(f"{name} must be an int in [{low}, {high}] or {AUTO!r}, got {value!r}")
     if not low <= value <= high:
         raise ValueError(f"{name} must be in [{low}, {high}], got {value!r}; or {AUTO!r}, chosen by information gain")
+
+
+def check_scale(model, name: str) -> None:
+    """Parameter ``name`` of ``model`` is a power of two in [1, 16]
+    (:func:`~stacklsh.featureset.is_scale`) or exactly :data:`~stacklsh.hashing.AUTO` (from
+    the point spacing)."""
+    value = getattr(model, name)
+    if isinstance(value, str):
+        if value != AUTO:
+            raise ValueError(f"{name} must be a power of two or exactly {AUTO!r} (from the training clouds' point spacing), got {value!r}")
+        return
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a float (a power of two) or {AUTO!r}, got {value!r}")
+    if not is_scale(value):
+        raise ValueError(f"{name} must be a power of two in [{MIN_SCALE:g}, {MAX_SCALE:g}] (every grid on the lattice), got {value!r}; or {AUTO!r}, from the point spacing")
 
 
 def check_option(model, name: str, options) -> None:

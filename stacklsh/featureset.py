@@ -8,15 +8,58 @@ parser, a snapshot's revision check, the gateway's settings) does not load the J
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 #: Voxels of a spin image's neighbour grid per support radius: the grid's edge is radius / 2.
 SPIN_CELLS_PER_RADIUS = 2
 
-#: The lattice unit of the named feature sets with the default context radii (m).
+#: The lattice unit of the named feature sets with the default context radii (m), at scale 1.
 LATTICE_UNIT = 8.0
+
+#: The point spacing (m, :mod:`stacklsh.spacing`) of Oakland's training cloud (part3_an),
+#: where the named sets' lengths were chosen: a cloud of this spacing gets scale 1.
+REFERENCE_SPACING = 0.151
+
+#: The scales a model may take: powers of two from 1 to 16. Not below 1: a street's objects
+#: are as large whatever scans them, and the named sets' lengths are theirs; only data too
+#: sparse for them needs longer ones (Oakland's other clouds are at 0.29 to 0.82 times
+#: part3_an's spacing, a KITTI scan at 0.53, an airborne tile at 1.5 to 2.1).
+MIN_SCALE, MAX_SCALE = 1.0, 16.0
+
+
+def is_scale(value) -> bool:
+    """Whether ``value`` is a scale a model may take: a power of two (a float or an int, not a
+    bool) in [:data:`MIN_SCALE`, :data:`MAX_SCALE`].
+
+    >>> is_scale(4), is_scale(0.5), is_scale(3.0), is_scale(32.0)
+    (True, False, False, False)
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return False
+    value = float(value)
+    return MIN_SCALE <= value <= MAX_SCALE and math.frexp(value)[0] == 0.5
+
+
+def scale_for_spacing(spacing: float) -> float:
+    """The scale of a cloud of point spacing ``spacing`` (m): the power of two nearest (in
+    log2) ``spacing / REFERENCE_SPACING``, within [:data:`MIN_SCALE`, :data:`MAX_SCALE`]
+    (a cloud denser than part3_an keeps the named lengths).
+
+    Powers of two keep every voxel edge a whole number of lattice quanta and the doubling
+    eigen and context grids one ladder (:mod:`stacklsh.grid`), the lattice unit ``8 * scale``
+    m; and a survey a little denser or sparser than another gets the same scale, so the same
+    features. ValueError for a spacing that is not a finite number > 0.
+
+    >>> scale_for_spacing(0.5 * REFERENCE_SPACING), scale_for_spacing(1.6 * REFERENCE_SPACING), scale_for_spacing(3.2 * REFERENCE_SPACING)
+    (1.0, 2.0, 4.0)
+    """
+    if isinstance(spacing, bool) or not isinstance(spacing, (int, float, np.integer, np.floating)) or not (math.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"a point spacing must be a finite number of metres > 0, got {spacing!r}")
+    power = round(math.log2(float(spacing) / REFERENCE_SPACING))
+    return float(2.0 ** min(max(power, math.log2(MIN_SCALE)), math.log2(MAX_SCALE)))
 
 
 @dataclass(frozen=True)
@@ -76,10 +119,29 @@ class FeatureConfig:
         return cls(name="compact", spins=extended.spins[1:], eigen_scales=extended.eigen_scales, column_cells=extended.column_cells)
 
     @classmethod
-    def named(cls, name: str) -> FeatureConfig:
+    def named(cls, name: str, scale: float = 1.0) -> FeatureConfig:
+        """The named set ``name`` (:data:`FEATURE_SETS`), its lengths times ``scale``
+        (:meth:`scaled`)."""
         if name not in FEATURE_SETS:
             raise ValueError(f"unknown feature set {name!r}: expected one of {', '.join(FEATURE_SETS)}")
-        return getattr(cls, name.replace("-", "_"))()
+        return getattr(cls, name.replace("-", "_"))().scaled(scale)
+
+    def scaled(self, scale: float) -> FeatureConfig:
+        """This set with every length times ``scale`` (a power of two, :func:`is_scale`):
+        support radii, downsampling voxels, eigen scales, column cells. Counts (bins,
+        neighbour limits) stay: on a cloud ``scale`` times sparser, a support holds as many
+        points, and every feature (shares, ratios, heights in units of the scale) is the
+        same as at scale 1 on the cloud shrunk ``scale`` times.
+
+        >>> FeatureConfig.compact().scaled(2.0).eigen_scales
+        (0.5, 1.0, 2.0, 4.0, 8.0)
+        """
+        if not is_scale(scale):
+            raise ValueError(f"scale must be a power of two in [{MIN_SCALE:g}, {MAX_SCALE:g}], got {scale!r}")
+        if scale == 1:
+            return self
+        spins = tuple(replace(s, radius=s.radius * scale, source_cell=s.source_cell * scale) for s in self.spins)
+        return replace(self, spins=spins, eigen_scales=tuple(s * scale for s in self.eigen_scales), column_cells=tuple(c * scale for c in self.column_cells))
 
 
 #: The named feature sets, cheapest first ("paper-z": the paper's image spun about +z).

@@ -19,6 +19,7 @@ from stacklsh.local import assign_slots, expand_ball
 from stacklsh.online import TrainingRows, point_folds
 from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows
 from stacklsh.sgd import fold_moments
+from stacklsh.spacing import SpacingSample
 
 
 def _which(index, n_clouds):
@@ -43,7 +44,7 @@ def init_encoding(model, point_features) -> None:
 
 
 # -- in batch ---------------------------------------------------------------------------------
-def fit_clouds(model, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, on_step=None) -> None:
+def fit_clouds(model, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, point_spacing=None, on_step=None) -> None:
     """Fit ``model`` on ``clouds`` afresh (:meth:`StackedLSH.fit_clouds
     <stacklsh.stacked.StackedLSH.fit_clouds>`, which documents the arguments): the
     parameters and arguments checked, then the steps of :class:`CloudsFit`."""
@@ -56,12 +57,18 @@ def fit_clouds(model, clouds, *, max_points=None, encoding_points=ENCODING_POINT
         raise ValueError("no cloud to fit on")
     check_count("max_points", max_points, or_none=True)
     check_count("encoding_points", encoding_points)
-    CloudsFit(model, clouds, max_points, encoding_points, on_step).run()
+    fit = CloudsFit(model, clouds, max_points, encoding_points, on_step)
+    fit.fix_scale(point_spacing)
+    fit.run()
 
 
 class CloudsFit:
     """One batch fit of ``model`` on a sequence of ``clouds`` (checked by :func:`fit_clouds`),
-    step by step (:meth:`run`); ``on_step(step, index)`` is called before each.
+    step by step (:meth:`run`, after :meth:`fix_scale`); ``on_step(step, index)`` is called
+    before each.
+
+    0. :meth:`fix_scale`: the scale (an "auto" one from the clouds' point spacing, measured
+       by a pass of its own, ``"spacing"``, unless the caller measured it).
 
     1. :meth:`first_pass` (``"features"``, each cloud): its features; the raw rows of its
        labelled points kept, thinned per class over ``max_points``
@@ -87,6 +94,19 @@ class CloudsFit:
         self.sample = EncodingSample(encoding_points, model.random_state)
         self.single = None  # one cloud: its points and features, kept for the second pass
 
+    def fix_scale(self, point_spacing: float | None) -> None:
+        """Step 0: the model's scale (:meth:`StackedLSH.choose_scale
+        <stacklsh.stacked.StackedLSH.choose_scale>`); for an "auto" scale, from
+        ``point_spacing`` when given, else from the clouds' own, every cloud read once more
+        (``on_step("spacing", i)``)."""
+        if isinstance(self.model.scale, str) and point_spacing is None:
+            sample = SpacingSample(seed=self.model.random_state)
+            for i in range(self.n_clouds):
+                self.step("spacing", i)
+                sample.add(self.checked(i)[0])
+            point_spacing = sample.spacing()
+        self.model.choose_scale(point_spacing)
+
     def run(self) -> None:
         """Every step, in order."""
         self.first_pass()
@@ -96,9 +116,8 @@ class CloudsFit:
         if self.model.stacked:
             self.final_classifier(self.second_pass(), y)
 
-    def cloud(self, index: int):
-        """Cloud ``index``, checked: its float64 points, labels, float32 features and whether
-        those are ours (computed here, so they may be overwritten)."""
+    def checked(self, index: int):
+        """Cloud ``index``, checked: its float64 points, labels, and what follows them."""
         which = _which(index, self.n_clouds)
         try:
             points, labels, *rest = self.clouds[index]
@@ -112,6 +131,13 @@ class CloudsFit:
             if self.n_clouds == 1:
                 raise
             raise ValueError(f"{which}{exc}") from None
+        return points, labels, rest
+
+    def cloud(self, index: int):
+        """Cloud ``index``, checked: its float64 points, labels, float32 features and whether
+        those are ours (computed here, so they may be overwritten)."""
+        which = _which(index, self.n_clouds)
+        points, labels, rest = self.checked(index)
         if rest and rest[0] is not None:
             F = np.asarray(rest[0], np.float32)
             if F.ndim != 2 or len(F) != len(points):
@@ -238,6 +264,12 @@ def partial_fit(model, points, labels, classes=None, *, point_features=None) -> 
     points, labels = check_cloud(points, labels)
     if first:
         classes = _first_classes(model, classes)
+        spacing = None
+        if isinstance(model.scale, str):  # "auto": from the first cloud's points
+            sample = SpacingSample(seed=model.random_state)
+            sample.add(points)
+            spacing = sample.spacing()
+        model.choose_scale(spacing)
     if model.local != "svm":
         raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {model.local!r}: fit k-NN and majority tables in batch")
     F = model.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)

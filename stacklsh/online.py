@@ -54,7 +54,7 @@ def row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of a training row of ``encoding`` (float32, one per feature): the bounds
     every feature of its set has by construction (:func:`~stacklsh.featureset.feature_bounds`),
     standardised by its scaling."""
-    lo, hi = feature_bounds(FeatureConfig.named(encoding.params["features"]))
+    lo, hi = feature_bounds(FeatureConfig.named(encoding.params["features"], encoding.params.get("scale", 1.0)))
     mean, scale = encoding.feature_mean, encoding.feature_scale.astype(np.float64)
     return ((lo - mean) / scale).astype(np.float32), ((hi - mean) / scale).astype(np.float32)
 

@@ -63,6 +63,8 @@ def estimator_for(params: dict) -> StackedLSH:
     if model._auto():
         # a fleet fixes its encoding from one cloud's features, before it learns any label
         raise SnapshotError("a fleet's bits and hamming_radius are ints: 'auto' is chosen by a batch fit (the encoding of the model it fits records the ints chosen)")
+    if isinstance(model.scale, str):
+        raise SnapshotError("a fleet's scale is a number: 'auto' is measured by a batch fit (the encoding of the model it fits records the scale chosen)")
     return model
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from stacklsh.codec import ALLOWED_DTYPES, MAX_ARRAY_BYTES, decode_array, encode_array, pack, unpack
 from stacklsh.codec import CodecError as SnapshotError  # a snapshot's faults are the codec's
-from stacklsh.featureset import FEATURE_REVISIONS, check_revision
+from stacklsh.featureset import FEATURE_REVISIONS, check_revision, is_scale
 from stacklsh.io import read_file, write_atomic
 
 __all__ = [
@@ -31,14 +31,19 @@ _STACKED = ("context_moments_", "context_mean_", "context_scale_", "final_coef_"
 #: snapshot without them, from before "auto", has the int parameters)
 _SHAPE = ("bits_", "hamming_radius_")
 _CHOICE = "information_gains_"
+#: the scale in use and, for an "auto" scale, the point spacing it was chosen by (a snapshot
+#: without them, from before scales, has scale 1)
+_SCALE, _SPACING = "scale_", "point_spacing_"
 
 
 def model_to_bytes(model) -> bytes:
     """Serialise a fitted :class:`~stacklsh.stacked.StackedLSH` (or its scikit-learn estimator)."""
     model._check_fitted()
     fitted = {k: getattr(model, k) for k in _FITTED + _SHAPE}
-    if hasattr(model, _CHOICE):
-        fitted[_CHOICE] = model.information_gains_
+    fitted[_SCALE] = model._scale()
+    for name in (_CHOICE, _SPACING):
+        if hasattr(model, name):
+            fitted[name] = getattr(model, name)
     if model.serves_stacked:  # a stacked model before its first context rows has no final classifier
         fitted.update({k: getattr(model, k) for k in _STACKED})
     doc = {
@@ -88,6 +93,13 @@ def model_from_bytes(data: bytes, *, estimator: bool = True):
             raise SnapshotError(f"malformed snapshot: hyperplanes of shape {model.hyperplanes_.shape}, not ({model.bits_}, {model.n_point_features_})")
         if _CHOICE in fitted:
             model.information_gains_ = [dict(g) for g in fitted[_CHOICE]]
+        model.scale_ = fitted.get(_SCALE, 1.0)
+        if not is_scale(model.scale_) or (not isinstance(model.scale, str) and model.scale_ != model.scale):
+            raise SnapshotError(f"malformed snapshot: scale_ must be a power of two in [1, 16] (the scale parameter, unless 'auto'), got {model.scale_!r}")
+        if _SPACING in fitted:
+            model.point_spacing_ = fitted[_SPACING]
+            if isinstance(model.point_spacing_, bool) or not isinstance(model.point_spacing_, float) or not model.point_spacing_ > 0:
+                raise SnapshotError(f"malformed snapshot: point_spacing_ must be a float > 0, got {model.point_spacing_!r}")
         if doc["table"]["kind"] != model.local:
             raise SnapshotError(f"table kind {doc['table']['kind']!r} does not match local={model.local!r}")
         model.table_ = model._make_table().load_state(dict(doc["table"]["state"]))

@@ -22,7 +22,7 @@ import numpy as np
 
 from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
-from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive
+from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive, check_scale
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.encoding import Encoding
@@ -34,7 +34,7 @@ from stacklsh.features import (
     spin_scores,
     trailing_features,
 )
-from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, FeatureConfig, feature_cells, feature_reach
+from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, REFERENCE_SPACING, FeatureConfig, feature_cells, feature_reach, scale_for_spacing
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES
@@ -117,6 +117,17 @@ class StackedLSH:
         Half-widths (m) of the neighbourhoods (cubes) of the context.
     context_columns : tuple of float, default=(0.5, 1.0, 2.0, 4.0)
         Half-widths (m) of the x-y columns (all heights) of the context; may be empty.
+    scale : float or "auto", default=1.0
+        What every length of the model is multiplied by: the feature set's support radii,
+        voxels and eigen scales, the context's half-widths (``context_radii`` and
+        ``context_columns`` are those at scale 1). A power of two, 1 to 16
+        (:func:`~stacklsh.featureset.is_scale`), so that every grid stays on the lattice.
+        "auto": chosen at fit time from the training clouds' point spacing
+        (:mod:`stacklsh.spacing`), the power of two nearest its ratio to Oakland's training
+        cloud's (:func:`~stacklsh.featureset.scale_for_spacing`): a cloud k times sparser
+        gets lengths k times longer, and its supports and blocks hold as many points. The
+        choice is ``scale_``, the spacing ``point_spacing_`` (:meth:`choose_scale`); the
+        encoding records the number chosen.
     context_with_features : bool, default=False
         Give the final classifier the point's own features too.
     final : {"svm", "logistic"}, default="svm"
@@ -152,6 +163,10 @@ class StackedLSH:
         The hash bits in use: ``bits``, or the bits chosen for "auto".
     hamming_radius_ : int
         The Hamming radius in use: ``hamming_radius``, or the radius chosen for "auto".
+    scale_ : float
+        The scale in use: ``scale``, or the one chosen for "auto".
+    point_spacing_ : float
+        Only with ``scale="auto"``: the training clouds' point spacing (m) it was chosen by.
     information_gains_ : list of dict
         Only with an "auto" parameter: every candidate ``{"bits", "hamming_radius",
         "gain_bits", "stderr_bits", "best", "chosen"}``, fewer bits first: its held-out
@@ -182,6 +197,7 @@ class StackedLSH:
         stacked=True,
         context_radii=(0.5, 1.0, 2.0, 4.0),
         context_columns=(0.5, 1.0, 2.0, 4.0),
+        scale=1.0,
         context_with_features=False,
         final="svm",
         C=0.01,
@@ -203,6 +219,7 @@ class StackedLSH:
         self.stacked = stacked
         self.context_radii = context_radii
         self.context_columns = context_columns
+        self.scale = scale
         self.context_with_features = context_with_features
         self.final = final
         self.C = C
@@ -249,6 +266,7 @@ class StackedLSH:
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("C", "final_C", "online_alpha", "final_alpha"):
             check_positive(name, getattr(self, name))
+        check_scale(self, "scale")
         for name, what in (("context_radii", "context radius"), ("context_columns", "context column half-width")):
             radii = getattr(self, name)
             if not isinstance(radii, (tuple, list)):
@@ -261,10 +279,41 @@ class StackedLSH:
                         f"(1/{UNITS_PER_METRE} m), so its grid would not sit on the lattice; use a multiple of 0.0005 m (0.5, 1, 2, 4)"
                     )
 
-    # -- the lattice and the reach ---------------------------------------------------------
+    # -- the scale, the lattice and the reach -----------------------------------------------
+    def _scale(self) -> float:
+        """The scale in use: ``scale_`` once chosen, else ``scale``; ValueError for an "auto"
+        scale not chosen yet (nothing that depends on lengths is known before)."""
+        if hasattr(self, "scale_"):
+            return self.scale_
+        if isinstance(self.scale, str):
+            raise ValueError("scale 'auto' is chosen from the training clouds' point spacing (fit, partial_fit or choose_scale): no length is known before")
+        return float(self.scale)
+
+    def choose_scale(self, point_spacing: float) -> StackedLSH:
+        """Fix the scale: ``scale``, or for "auto" the scale of the training clouds' point
+        spacing ``point_spacing`` (m, :class:`~stacklsh.spacing.SpacingSample`;
+        :func:`~stacklsh.featureset.scale_for_spacing`), recorded as ``point_spacing_``.
+        Sets ``scale_``; returns self."""
+        self.__dict__.pop("point_spacing_", None)
+        if isinstance(self.scale, str):
+            self.scale_ = scale_for_spacing(point_spacing)
+            self.point_spacing_ = float(point_spacing)
+        else:
+            self.scale_ = float(self.scale)
+        return self
+
+    def feature_config(self) -> FeatureConfig:
+        """The configuration of the features this model computes: its set at its scale."""
+        return FeatureConfig.named(self.features, self._scale())
+
+    def scaled_context(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The half-widths (m) of the context's cubes and columns at this model's scale."""
+        scale = self._scale()
+        return tuple(r * scale for r in self.context_radii), tuple(r * scale for r in self.context_columns)
+
     def _cells(self) -> list[float]:
-        cells = feature_cells(FeatureConfig.named(self.features))
-        return cells + context_cells(self.context_radii, self.context_columns) if self.stacked else cells
+        cells = feature_cells(self.feature_config())
+        return cells + context_cells(*self.scaled_context()) if self.stacked else cells
 
     @property
     def lattice_unit(self) -> float:
@@ -292,8 +341,8 @@ class StackedLSH:
         own features). A tile classified with every point within ``reach`` of it gets the
         labels of the whole cloud, given in the same order (the thinning of dense spin image
         supports keeps neighbours by their order within a voxel)."""
-        reach = feature_reach(FeatureConfig.named(self.features))
-        return reach + context_reach(self.context_radii, self.context_columns) if self.stacked else reach
+        reach = feature_reach(self.feature_config())
+        return reach + context_reach(*self.scaled_context()) if self.stacked else reach
 
     # -- classes -------------------------------------------------------------------------
     def classes_table(self) -> ClassTable | None:
@@ -314,10 +363,12 @@ class StackedLSH:
         doc = {
             "method": {"local": self.local, "bits": bits, "hamming_radius": radius, "folds": self.folds, "stacked": self.stacked},
             "features": {"set": self.features, "revision": FEATURE_REVISIONS[self.features]},
-            "reach_m": self.reach, "lattice_unit_m": self.lattice_unit,
+            "scale": self._describe_scale(),
             "classes": [{"index": i, "name": name} for i, name in enumerate(self.class_names())],
             "ignore": list(table.ignore) if table is not None else [],
         }
+        if not isinstance(doc["scale"]["factor"], str):  # lengths are known
+            doc.update(reach_m=self.reach, lattice_unit_m=self.lattice_unit)
         if table is not None:
             for entry, spec in zip(doc["classes"], table.classes, strict=True):
                 entry.update(reads=list(spec.reads), writes=spec.writes)
@@ -337,12 +388,23 @@ class StackedLSH:
             }
         return doc
 
+    def _describe_scale(self) -> dict:
+        """The scale of :meth:`describe`: its factor (the parameter until an "auto" one is
+        chosen), how it was set, and for "auto" the spacing measured and the reference."""
+        auto = isinstance(self.scale, str)
+        scale = {"factor": getattr(self, "scale_", self.scale if auto else float(self.scale)), "by": "point spacing" if auto else "given"}
+        if hasattr(self, "point_spacing_"):
+            scale["point_spacing_m"] = self.point_spacing_
+        if auto:
+            scale["reference_spacing_m"] = REFERENCE_SPACING
+        return scale
+
     # -- features ------------------------------------------------------------------------
     def compute_features(self, points, *, grids: GridCache | None = None):
         """Raw (unscaled) features of every point of a cloud, and the feature report;
         ``grids``: the cloud's cache from :meth:`voxel_ordered_grids`, shared with the context."""
         points, _ = check_cloud(points)
-        return compute_features(points, FeatureConfig.named(self.features), grids=grids)  # which checks the two agree
+        return compute_features(points, self.feature_config(), grids=grids)  # which checks the two agree
 
     def voxel_ordered_grids(self, points, *, with_context: bool = True) -> tuple[np.ndarray, GridCache]:
         """The order in which a cloud's points are labelled or learned, voxel by voxel
@@ -350,11 +412,11 @@ class StackedLSH:
         rows in sequence), and the cloud's grid cache in that order, on the lattice, its
         eigen scales and (``with_context``) context cubes grouped in one doubling ladder: one
         set of grids that the features and the context share."""
-        config = FeatureConfig.named(self.features)
+        config = self.feature_config()
         grids = GridCache.centred(points, self.lattice_unit)
         order = locality_order(None, config, units=grids.units)
         grids = grids.take(order)
-        context = [2.0 * r / 3.0 for r in self.context_radii] if with_context and self.stacked else []
+        context = [2.0 * r / 3.0 for r in self.scaled_context()[0]] if with_context and self.stacked else []
         grids.prepare([2.0 * s / 3.0 for s in config.eigen_scales] + context)
         return order, grids
 
@@ -379,7 +441,7 @@ class StackedLSH:
         """
         return self.fit_clouds([(points, labels) if point_features is None else (points, labels, point_features)])
 
-    def fit_clouds(self, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, on_step=None):
+    def fit_clouds(self, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, point_spacing=None, on_step=None):
         """Fit on several clouds, each cloud's features and context computed within it.
 
         Parameters
@@ -397,8 +459,13 @@ class StackedLSH:
             With several clouds, the feature scaling and hyperplanes (:meth:`init_encoding`)
             come from this many points drawn evenly across every cloud (the same hash); with
             one cloud, from all of its points.
+        point_spacing : float or None
+            With ``scale="auto"``: the clouds' point spacing (m), when the caller measured it
+            (:class:`~stacklsh.spacing.SpacingSample`, as it read them); None: measured
+            here, by a pass that reads every cloud once more.
         on_step : callable, optional
-            Called as ``on_step(step, index)`` before each step: ``("features", i)`` for the
+            Called as ``on_step(step, index)`` before each step: ``("spacing", i)`` for the
+            pass that measures an "auto" scale's spacing, ``("features", i)`` for the
             first pass over cloud i, ``("choose", None)`` before an "auto" ``bits`` or
             ``hamming_radius`` is chosen, ``("local", None)`` before the local learners are fitted,
             ``("context", i)`` for the second pass, ``("final", None)`` before the final
@@ -410,7 +477,7 @@ class StackedLSH:
         context rows (one cloud alone keeps its features from the first pass). The steps:
         :class:`stacklsh.fitting.CloudsFit`.
         """
-        fitting.fit_clouds(self, clouds, max_points=max_points, encoding_points=encoding_points, on_step=on_step)
+        fitting.fit_clouds(self, clouds, max_points=max_points, encoding_points=encoding_points, point_spacing=point_spacing, on_step=on_step)
         return self
 
     def init_encoding(self, point_features):
@@ -462,7 +529,7 @@ class StackedLSH:
         An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the
         labelled points of its cloud (:meth:`choose_code_shape`), and kept from then on: a
         first cloud without labelled points is refused (ValueError), since nothing could be
-        chosen from it.
+        chosen from it. An "auto" ``scale`` too, from the point spacing of its points.
         """
         fitting.partial_fit(self, points, labels, classes, point_features=point_features)
         return self
@@ -494,17 +561,25 @@ class StackedLSH:
     def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
         # the context rows of the points ``rows``, picked before the point's own features join
         # them: one narrow copy, not a wide one then a selection
-        C = context_features(points, scores, self.context_radii, columns=self.context_columns, grids=grids)[rows]
+        radii, columns = self.scaled_context()
+        C = context_features(points, scores, radii, columns=columns, grids=grids)[rows]
         return np.hstack([C, Xs[rows]]) if self.context_with_features else C
 
     # -- the encoding and the model in parts (stacklsh.encoding, stacklsh.parts) ----------
     def _encoding_params(self) -> dict:
-        """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen."""
+        """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen, the
+        scale as the number in use; a scale of 1 is left out, so that an encoding of scale 1
+        has the parameters, and the id, of the encodings from before scales."""
         params = self.params()
         if self._auto():
             if not hasattr(self, "bits_"):
                 raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
             params.update(bits=int(self.bits_), hamming_radius=int(self.hamming_radius_))
+        scale = self._scale()
+        if scale == 1:
+            del params["scale"]
+        else:
+            params["scale"] = scale
         return params
 
     def encoding(self) -> Encoding:
@@ -545,6 +620,7 @@ class StackedLSH:
         model.hyperplanes_ = np.array(encoding.hyperplanes)
         model.masks_ = np.array(encoding.masks)
         model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
+        model.scale_ = float(model.scale)  # a number: encodings record the choice
         return model
 
     def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSH:
@@ -633,7 +709,7 @@ class StackedLSH:
             # on the lattice, then in voxel order: every kernel then writes the wide feature
             # rows in sequence, where input order scatters them over memory; the scores go
             # back at the end
-            config = FeatureConfig.named(self.features)
+            config = self.feature_config()
             order, grids = self.voxel_ordered_grids(points, with_context=stacked)
             # the rows are scored where they are made, never written out: in the kernel that
             # builds their first images, or put together from their voxels' blocks
@@ -660,7 +736,8 @@ class StackedLSH:
             scores, own_term = self.table_.fused_scores(F, feature_mean, inv_scale, self.hyperplanes_, self.slot_of_code_, own)
         clock("local")
         if stacked:
-            scores = context_scores(None if grids is not None else points, scores, self.context_radii, W[:, :k], b, columns=self.context_columns, grids=grids)
+            radii, columns = self.scaled_context()
+            scores = context_scores(None if grids is not None else points, scores, radii, W[:, :k], b, columns=columns, grids=grids)
             if own is not None:
                 scores += own_term
             clock("context")
@@ -683,7 +760,8 @@ class StackedLSH:
         if not self.serves_stacked:
             return scores
         clock = _Clock(timings)
-        ctx = context_features(np.asarray(points, np.float64), scores, self.context_radii, columns=self.context_columns)
+        radii, columns = self.scaled_context()
+        ctx = context_features(np.asarray(points, np.float64), scores, radii, columns=columns)
         W, b, k = self._final_weights()
         out = ctx @ W[:, :k].T + b
         if self.context_with_features:
