@@ -44,7 +44,7 @@ from stacklsh.features import (
     eigen_features,
     spin_images,
 )
-from stacklsh.featureset import FEATURE_SETS, FeatureConfig
+from stacklsh.featureset import FEATURE_SETS
 
 
 def _best(fn, repeat):
@@ -87,7 +87,7 @@ def core_scaling(model, points, repeat=3) -> dict:
 
 def stage_times(model, points, repeat=3) -> dict:
     """Seconds of each inference stage on one cloud (best of ``repeat``), and of ``predict``."""
-    config = FeatureConfig.named(model.features)
+    config = model.feature_config()
     pts = np.asarray(points, np.float64)
     pts = pts - pts.mean(axis=0)
     t = {}

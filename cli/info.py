@@ -10,14 +10,26 @@ def _gain(candidate: dict) -> str:
     return f"{candidate['gain_bits']:.3f}{stderr} bits"
 
 
+def _scale_line(scale: dict) -> str:
+    """The scale of the model's lengths and how it was set."""
+    if isinstance(scale["factor"], str):
+        return "scale: auto, from the training clouds' point spacing at fit time"
+    line = f"scale: {scale['factor']:g} (every length of the features and the context times this"
+    if "point_spacing_m" in scale:
+        return f"{line}; from the training clouds' point spacing, {scale['point_spacing_m']:.3f} m, against Oakland's {scale['reference_spacing_m']:.3f} m)"
+    return f"{line}; given)"
+
+
 def format_description(doc: dict) -> str:
     """The description as a few lines and a class table, for a terminal."""
     m, f = doc["method"], doc["features"]
     lines = [
         f"method: {'stacked ' if m['stacked'] else ''}LSH {m['local']}, b={m['bits']}, h={m['hamming_radius']}, {m['folds']} folds",
         f"features: {f['set']} (revision {f['revision']}" + (f", {f['per_point']} per point)" if "per_point" in f else ")"),
-        f"reach: {doc['reach_m']:.1f} m (a label depends on the points this near; the halo of a tile), lattice unit {doc['lattice_unit_m']:g} m",
+        _scale_line(doc["scale"]),
     ]
+    if "reach_m" in doc:
+        lines.append(f"reach: {doc['reach_m']:.1f} m (a label depends on the points this near; the halo of a tile), lattice unit {doc['lattice_unit_m']:g} m")
     if "code_choice" in doc:
         choice = doc["code_choice"]
         asked = f"bits={choice['bits']!r}, hamming_radius={choice['hamming_radius']!r}"

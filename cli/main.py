@@ -71,7 +71,7 @@ def cmd_eval_oakland(args) -> int:
 def _train_options(args) -> dict:
     if args.max_points < 1:
         raise ValueError(f"--max-points must be at least 1, got {args.max_points}")
-    return {"features": args.features, "bits": args.bits, "max_points": args.max_points, "progress": not args.quiet}
+    return {"features": args.features, "bits": args.bits, "scale": args.scale, "max_points": args.max_points, "progress": not args.quiet}
 
 
 def cmd_train_files(args) -> int:
@@ -506,10 +506,27 @@ def _report_args(p, *, plots: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _scale(value: str):
+    """``--scale``: "auto" or a power of two (as a float)."""
+    from stacklsh.featureset import MAX_SCALE, MIN_SCALE, is_scale
+
+    if value == "auto":
+        return value
+    try:
+        scale = float(value)
+    except ValueError:
+        scale = None
+    if scale is None or not is_scale(scale):
+        raise argparse.ArgumentTypeError(f"expected auto or a power of two from {MIN_SCALE:g} to {MAX_SCALE:g}, got {value!r}")
+    return scale
+
+
 def _fit_args(p) -> None:
     p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
     p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: compact)")
     p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
+    p.add_argument("--scale", type=_scale, default="auto", help="what every length of the features and the context is multiplied by: auto, the power of two "
+                   "nearest the training clouds' point spacing over Oakland's, at least 1 (1 on Oakland, 2 on an IGN airborne tile), or a power of two from 1 to 16 (default: %(default)s)")
     p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

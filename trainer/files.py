@@ -37,6 +37,7 @@ from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, OAKLAND_T
 from stacklsh.io import CloudFormatError, read_class_table
 from stacklsh.io.las import LasChunks
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles
+from stacklsh.spacing import SPACING_POINTS, SpacingSample, column_share, column_side
 from trainer.oakland import map_raw_labels
 from trainer.oakland_files import read_cloud
 
@@ -272,9 +273,11 @@ class LabelledFiles(Sequence):
         labels[~core] = UNLABELLED  # the halo: features and context only, learned in its own tile
         return points, labels
 
-    def scan(self, on_file=None) -> list[FileCodes]:
+    def scan(self, on_file=None, spacing: SpacingSample | None = None) -> list[FileCodes]:
         """Every file read once: its point count and codes (a bad file fails here, before
-        any training). ``on_file(i)`` is called before file i."""
+        any training), and its points measured into ``spacing`` when given (a file read in
+        chunks on an even share of its x-y columns, :func:`~stacklsh.spacing.column_share`).
+        ``on_file(i)`` is called before file i."""
         found = []
         for i, path in enumerate(self.paths):
             if on_file is not None:
@@ -282,12 +285,21 @@ class LabelledFiles(Sequence):
             if self._large(i) is not None:
                 counts = np.zeros(256, np.int64)
                 with LasChunks(path) as chunks:
+                    # the spacing of a large file, from the points of some of its x-y columns, whole
+                    side = column_side(chunks.point_count, chunks.header.mins, chunks.header.maxs)
+                    share, columns = SPACING_POINTS / chunks.point_count, []
                     for _, points in chunks:
-                        chunks.xyz(points)  # NaN coordinates are refused here, as read_codes does
+                        xyz = chunks.xyz(points)  # NaN coordinates are refused here, as read_codes does
+                        if spacing is not None:
+                            columns.append(xyz[column_share(xyz, side, share)])
                         counts += np.bincount(np.asarray(points.classification, np.int64), minlength=256)
+                if spacing is not None:
+                    spacing.add(np.concatenate(columns), represents=chunks.point_count)
                 found.append(FileCodes(path, int(counts.sum()), {int(c): int(counts[c]) for c in np.flatnonzero(counts)}))
                 continue
             points, codes = self.read(i)
+            if spacing is not None:
+                spacing.add(points)
             values, counts = np.unique(codes, return_counts=True)
             found.append(FileCodes(path, len(points), {int(c): int(n) for c, n in zip(values, counts, strict=True)}))
         return found

@@ -16,17 +16,20 @@ from stacklsh.configs import BEST, Config
 from stacklsh.io.lastiles import TILE_POINTS
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import save_model
+from stacklsh.spacing import SpacingSample
 from trainer import oakland
 from trainer.defaults import DEFAULT_MAX_POINTS
 from trainer.files import LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
 from trainer.metrics import scores
 
 
-def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None) -> StackedLSHClassifier:
-    """BEST's estimator for the classes of ``table`` (``features``, ``bits``: overrides)."""
+def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None, scale="auto") -> StackedLSHClassifier:
+    """BEST's estimator for the classes of ``table`` (``features``, ``bits``: overrides), its
+    lengths scaled by ``scale``: "auto" (from the training clouds' point spacing) or a power
+    of two."""
     config = Config(BEST.method, BEST.bits if bits is None else bits, features or BEST.features)
-    model = config.estimator(class_table=table.to_doc())
-    model.validate_params()  # a bad --bits is refused before any file is read
+    model = config.estimator(class_table=table.to_doc(), scale=scale)
+    model.validate_params()  # a bad --bits or --scale is refused before any file is read
     return model
 
 
@@ -48,26 +51,28 @@ class Steps:
         self.started = False
 
 
-def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS) -> float:
+def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS, point_spacing: float | None = None) -> float:
     """Fit ``model`` on ``clouds`` (see ``fit_clouds``; ``names`` name them in the bar); the
     seconds it took."""
 
     def on_step(step, index):
         where = f" of {names[index]} ({index + 1}/{len(names)})" if index is not None else ""
-        steps.start({"features": "features", "choose": "choosing b and h by information gain", "local": "fitting the local learners", "context": "context",
+        steps.start({"spacing": "point spacing", "features": "features", "choose": "choosing b and h by information gain", "local": "fitting the local learners", "context": "context",
                      "final": "fitting the final classifier"}[step] + where)
 
     t0 = time.perf_counter()
-    model.fit_clouds(clouds, max_points=max_points, on_step=on_step)
+    model.fit_clouds(clouds, max_points=max_points, point_spacing=point_spacing, on_step=on_step)
     return time.perf_counter() - t0
 
 
-def fit_step_count(model: StackedLSHClassifier, n_clouds: int) -> int:
-    """The steps :func:`fit_model` shows for ``n_clouds`` clouds: a pass over each cloud (two
+def fit_step_count(model: StackedLSHClassifier, n_clouds: int, *, measured: bool = False) -> int:
+    """The steps :func:`fit_model` shows for ``n_clouds`` clouds: for an "auto" scale not
+    ``measured`` by the caller, a pass that measures the spacing; a pass over each cloud (two
     when stacked), the choice of an "auto" bits or radius, then the local learners (and the
     final classifier)."""
     passes = 2 if model.stacked else 1
-    return n_clouds * passes + passes + (1 if "auto" in (model.bits, model.hamming_radius) else 0)
+    spacing = n_clouds if model.scale == "auto" and not measured else 0
+    return spacing + n_clouds * passes + passes + (1 if "auto" in (model.bits, model.hamming_radius) else 0)
 
 
 def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
@@ -75,7 +80,7 @@ def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
     learned = model.class_counts_
     return {
         "model": str(out), "bytes": Path(out).stat().st_size, "method": BEST.method, "bits": model.bits_,
-        "features": model.features, "fit_seconds": round(fit_seconds, 2), "files": list(names), "points": int(n_points),
+        "features": model.features, "scale": model.scale_, "point_spacing_m": getattr(model, "point_spacing_", None), "fit_seconds": round(fit_seconds, 2), "files": list(names), "points": int(n_points),
         "classes": [
             {"index": i, "name": spec.name, "reads": list(spec.reads), "writes": spec.writes,
              "labelled": int(labelled[i]), "learned": int(learned[i])}
@@ -85,9 +90,12 @@ def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
     }
 
 
-def train_files(inputs, out, *, classes=None, features=None, bits=None, max_points=DEFAULT_MAX_POINTS, tile_points=TILE_POINTS, progress=True) -> dict:
+def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="auto", max_points=DEFAULT_MAX_POINTS, tile_points=TILE_POINTS, progress=True) -> dict:
     """Train BEST on the labelled files and folders ``inputs`` (see :mod:`trainer.files`) and
     write the model to ``out``; a summary of what was learned.
+
+    ``scale``: "auto" scales the model's lengths by the files' point spacing, measured as
+    they are first read; a power of two fixes it.
 
     ``classes``: a class table file, else the table of the codes present. A LAS/LAZ file of
     more than ``tile_points`` points is read in chunks and learned tile by tile. Notes for the
@@ -99,12 +107,15 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, max_poin
         note(line)
     files = LabelledFiles(paths, tile_points=tile_points)
     names = [p.name for p in paths]
+    spacing = SpacingSample() if scale == "auto" else None
     with tqdm(total=len(paths), desc="reading", unit="file", disable=not progress) as bar:
         steps = Steps(bar)
-        scans = files.scan(lambda i: steps.start(names[i]))
+        scans = files.scan(lambda i: steps.start(names[i]), spacing)
         steps.finish()
     table = training_table(scans, classes)
-    model = best_estimator(table, features=features, bits=bits)
+    model = best_estimator(table, features=features, bits=bits, scale=scale)
+    point_spacing = spacing.spacing() if spacing is not None else None
+    model.choose_scale(point_spacing)  # the reach, and so the tiles' halo, follows the scale
     labelled = class_counts(scans, table, len(table))
     message = unread_note(scans, table, "geometry only (not trained on)")
     if message:
@@ -116,21 +127,22 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, max_poin
     with files:
         files.split(model.reach, progress=progress)  # large LAS/LAZ files: tiles with the model's halo
         clouds = [files.name(j) for j in range(len(files))]
-        total = fit_step_count(model, len(clouds)) + 1
+        total = fit_step_count(model, len(clouds), measured=True) + 1
         with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
             steps = Steps(bar)
-            fit_seconds = fit_model(model, files, clouds, steps, max_points=max_points)
+            fit_seconds = fit_model(model, files, clouds, steps, max_points=max_points, point_spacing=point_spacing)
             steps.start(f"writing {Path(out).name}")
             save_model(model, out)
             steps.finish()
     return _summary(model, out, fit_seconds, names, sum(s.points for s in scans), labelled)
 
 
-def train_oakland(data_dir, out, *, features=None, bits=None, max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
+def train_oakland(data_dir, out, *, features=None, bits=None, scale="auto", max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
     """Train BEST on Oakland's training set (part3_an, labelled at the protocol's 36,397
     points), write it to ``out`` and score it on the test cloud (part3_am); the summary of
-    :func:`train_files` with ``test``, the test cloud's scores."""
-    model = best_estimator(OAKLAND_TABLE, features=features, bits=bits)
+    :func:`train_files` with ``test``, the test cloud's scores. An "auto" ``scale`` is 1 on
+    part3_an: its spacing is the reference (:data:`~stacklsh.featureset.REFERENCE_SPACING`)."""
+    model = best_estimator(OAKLAND_TABLE, features=features, bits=bits, scale=scale)
     total = 1 + fit_step_count(model, 1) + 1 + 2
     with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
         steps = Steps(bar)
@@ -150,12 +162,18 @@ def train_oakland(data_dir, out, *, features=None, bits=None, max_points=DEFAULT
     return summary
 
 
+def _scale_text(summary: dict) -> str:
+    """The scale of a summary, with the point spacing it was chosen by."""
+    spacing = summary.get("point_spacing_m")
+    return f"{summary['scale']:g}" + (f" (point spacing {spacing:.3f} m)" if spacing is not None else "")
+
+
 def format_summary(summary: dict) -> str:
     """What ``stacklsh train`` prints: the model written, its classes and their point counts,
     the fit time (and, for Oakland, the test accuracy)."""
     n_files = len(summary["files"])
     lines = [
-        f"fitted {summary['method']} b={summary['bits']} ({summary['features']} features) in {summary['fit_seconds']:.1f} s "
+        f"fitted {summary['method']} b={summary['bits']} ({summary['features']} features) at scale {_scale_text(summary)} in {summary['fit_seconds']:.1f} s "
         f"on {n_files} {'cloud' if n_files == 1 else 'clouds'} ({summary['points']:,} points, {summary['points_learned']:,} labelled points learned); "
         f"model written to {summary['model']} ({summary['bytes'] / 1e6:.1f} MB)",
         f"{'class':<4} {'name':<26} {'reads':<12} {'writes':>6} {'labelled':>11} {'learned':>11}",

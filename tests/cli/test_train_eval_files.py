@@ -97,6 +97,25 @@ def test_train_with_the_table_of_the_codes_present(las_files, capsys):
     assert report["pooled"]["overall_accuracy"] > 0.85
 
 
+def test_train_measures_the_point_spacing_of_the_files_and_scales_unless_told(las_files, capsys):
+    from stacklsh.featureset import scale_for_spacing
+    from stacklsh.spacing import SpacingSample
+    from trainer.files import read_codes
+
+    sample = SpacingSample()
+    for name in ("a.las", "b.las"):
+        sample.add(read_codes(las_files / name)[0])
+    out = las_files / "auto.slh"
+    assert main(["train", str(las_files / "a.las"), str(las_files / "b.las"), "--out", str(out), *SMALL]) == 0
+    model = load_model(out)
+    assert model.point_spacing_ == pytest.approx(sample.spacing()) and model.scale_ == scale_for_spacing(sample.spacing())
+    assert f"at scale {model.scale_:g} (point spacing {model.point_spacing_:.3f} m)" in capsys.readouterr().out
+    assert main(["train", str(las_files / "a.las"), "--scale", "2", "--out", str(out), *SMALL]) == 0
+    model = load_model(out)
+    assert model.scale_ == 2.0 and not hasattr(model, "point_spacing_") and model.lattice_unit == 16.0
+    assert "at scale 2 in" in capsys.readouterr().out
+
+
 def test_train_on_ply_with_a_label_field_and_on_npy_pairs(tmp_path, asprs_street, capsys):
     for seed in (1, 2):
         points, codes = asprs_street(2000, seed)
@@ -149,6 +168,8 @@ def test_bad_input_is_one_clear_line(tmp_path, asprs_street, capsys, argv, messa
     (["train", "oakland", "{d}/a.las"], "stacklsh train oakland: error: unrecognized arguments: {d}/a.las"),
     (["train", "oakland", "--classes", "{d}/water.yaml"], "stacklsh train oakland: error: unrecognized arguments: --classes"),
     (["train", "{d}/a.las", "--data", "{d}"], "stacklsh: error: unrecognized arguments: --data"),
+    (["train", "{d}/a.las", "--scale", "3"], "argument --scale: expected auto or a power of two from 1 to 16, got '3'"),
+    (["train", "oakland", "--scale", "x"], "argument --scale: expected auto or a power of two from 1 to 16, got 'x'"),
     (["eval", "{d}/a.las"], "stacklsh eval: error: the following arguments are required: --model"),
     (["eval", "oakland", "--model", "{d}/m.slh"], "stacklsh eval oakland: error: unrecognized arguments: --model"),
     (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--no-loco"], "stacklsh: error: unrecognized arguments: --no-loco"),
@@ -192,6 +213,7 @@ def test_train_oakland_is_the_benchmark_as_before(oakland_dir, tmp_path, capsys)
 
     assert main(["train", "oakland", "--data", str(oakland_dir), "--out", str(tmp_path / "m.slh"), "--quiet"]) == 0
     out = capsys.readouterr().out
+    assert " at scale 1 (point spacing " in out  # measured on part3_an: Oakland's own lengths
     accuracy, mean_f1 = (float(v) for v in re.search(r"test \(am\): overall accuracy ([\d.]+), mean F1 ([\d.]+)", out).groups())
     # the benchmark's floor (the best configuration on the paper's split), and the figures are
     # those of the model written

@@ -170,3 +170,18 @@ def test_load_raw_labelled_matches_test_subset(oakland_dir):
     scored = test.labels != UNLABELLED
     # SOURCE.md: every am.pcd point's class agrees with its raw label's class.
     np.testing.assert_array_equal(raw.labels[scored], test.labels[scored])
+
+
+@pytest.mark.oakland
+def test_the_training_and_test_clouds_are_at_the_reference_spacing(oakland_dir):
+    from stacklsh.featureset import REFERENCE_SPACING, scale_for_spacing
+    from stacklsh.spacing import SpacingSample
+
+    spacings = {}
+    for cloud in (load_train(oakland_dir), load_test(oakland_dir)):
+        sample = SpacingSample()
+        sample.add(cloud.points)
+        spacings[cloud.name] = sample.spacing()
+    # the reference is part3_an's spacing, and the test cloud is near enough to share its scale
+    assert spacings["oakland_part3_an"] == pytest.approx(REFERENCE_SPACING, rel=1e-3)
+    assert scale_for_spacing(spacings["oakland_part3_am"]) == 1.0, spacings
