@@ -5,14 +5,16 @@ shape (:func:`init_encoding`).
 
 The estimator's public methods of the same names call these. They set the model's fitted
 attributes (trailing underscores) and use its own helpers (scaling, hashing, its table),
-which stay on the estimator since inference uses them too. scikit-learn is imported only by
-the fit of the final classifier.
+which stay on the estimator since inference uses them too. The linear SVMs are
+:mod:`stacklsh.batchsvm`'s; scikit-learn is imported only by the fit of a logistic final
+classifier.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from stacklsh.batchsvm import fit_svms
 from stacklsh.checks import check_cloud, check_count
 from stacklsh.classes import UNLABELLED
 from stacklsh.local import assign_slots, expand_ball
@@ -202,20 +204,27 @@ class CloudsFit:
         self.step("final", None)
         model.context_moments_ = np.zeros((3, C.shape[1]))
         model.context_mean_, model.context_scale_ = fold_moments(model.context_moments_, C)
-        _fit_final(model, (C - model.context_mean_) / model.context_scale_, y)
+        # in place, in float32: the rows are ours, and a float64 copy of them is the fit's largest array
+        np.subtract(C, model.context_mean_.astype(np.float32), out=C)
+        np.divide(C, model.context_scale_, out=C)
+        _fit_final(model, C, y)
 
 
 def _fit_final(model, C, y) -> None:
-    """Fit the final classifier of ``model`` (``final``: a linear SVM or a logistic
-    regression, scikit-learn's) on standardised context rows ``C`` and labels ``y``; a class
-    absent from ``y`` gets zero weights and an intercept of -10."""
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.svm import LinearSVC
-
+    """Fit the final classifier of ``model`` on standardised context rows ``C`` and labels
+    ``y``: a linear SVM (liblinear's problem, :func:`~stacklsh.batchsvm.fit_svms`, its classes
+    spread over ``n_jobs`` threads) or a logistic regression (scikit-learn's); a class absent
+    from ``y`` gets zero weights and an intercept of -10."""
     if model.final == "svm":
-        est = LinearSVC(C=model.final_C, class_weight=model.class_weight, max_iter=5000, dual="auto")
-    else:
-        est = LogisticRegression(C=model.final_C, class_weight=model.class_weight, max_iter=2000)
+        coef, intercept, _ = fit_svms(
+            C, y, np.array([0, len(y)]), np.arange(len(y)), len(model.classes_), model.final_C, class_weight=model.class_weight,
+            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True,
+        )
+        model.final_coef_, model.final_intercept_ = coef[0, 0], intercept[0, 0]
+        return
+    from sklearn.linear_model import LogisticRegression
+
+    est = LogisticRegression(C=model.final_C, class_weight=model.class_weight, max_iter=2000)
     est.fit(C, y)
     coef = np.zeros((len(model.classes_), C.shape[1]), dtype=np.float32)
     intercept = np.full(len(model.classes_), -10.0, dtype=np.float32)

@@ -12,13 +12,11 @@ majority and k-NN, decision values for the linear SVM. All learned state is plai
 
 from __future__ import annotations
 
-import warnings
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 from stacklsh.hashing import code_order
 from stacklsh.jit import njit, prange
 
+from stacklsh.batchsvm import MAX_EPOCHS, TOL, fit_svms
 from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass
 
@@ -145,7 +143,8 @@ def _fused_scores(F, mean, inv_scale, hyperplanes, learner_of_code, coef, interc
 
 
 class LinearTable:
-    """One linear SVM (one-vs-rest) per code and fold: liblinear in batch, SGD online.
+    """One linear SVM (one-vs-rest) per code and fold: liblinear's problem solved in bulk in
+    batch (:mod:`stacklsh.batchsvm`), SGD online.
 
     Parameters
     ----------
@@ -156,22 +155,23 @@ class LinearTable:
         liblinear's C for batch fits.
     alpha : float
         L2 regularisation of online fits (hinge-loss SGD, :mod:`stacklsh.sgd`).
-        rows of the first batch of that learner.
     class_weight : None or "balanced"
     n_jobs : int
-        Threads for batch fits (liblinear releases the GIL).
+        Threads for batch fits.
+    max_epochs, tol : int, float
+        When a batch fit's learner stops (:func:`~stacklsh.batchsvm.fit_svms`).
     """
 
     kind = "svm"
 
-    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_iter=100, tol=1e-2, **_):
+    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=MAX_EPOCHS, tol=TOL, **_):
         self.n_classes = n_classes
         self.alpha = alpha
         self.folds = folds
         self.C = C
         self.class_weight = class_weight
         self.n_jobs = n_jobs
-        self.max_iter = max_iter
+        self.max_epochs = max_epochs
         self.tol = tol
 
     # -- fitting ---------------------------------------------------------------------------
@@ -182,47 +182,18 @@ class LinearTable:
         self.intercept_ = np.full((n_slots * per, self.n_classes), -1.0, dtype=np.float32)
         self.n_seen_ = np.zeros(n_slots * per, dtype=np.int64)
 
-    def _store(self, index, classes, coef, intercept):
-        self.coef_[index] = 0.0
-        self.intercept_[index] = -1.0  # classes never seen by this learner: "surely not"
-        if len(classes) == 1:
-            self.intercept_[index, classes[0]] = 1.0
-        elif len(classes) == 2:
-            self.coef_[index, classes[1]], self.intercept_[index, classes[1]] = coef[0], intercept[0]
-            self.coef_[index, classes[0]], self.intercept_[index, classes[0]] = -coef[0], -intercept[0]
-        else:
-            self.coef_[index, classes] = coef
-            self.intercept_[index, classes] = intercept
-
-    def _fit_one(self, index, X, y):
-        classes = np.unique(y)
-        self.n_seen_[index] = len(y)
-        if len(classes) < 2:
-            self._store(index, classes, None, None)
-            return
-        from sklearn.svm import LinearSVC  # training only: labelling never imports scikit-learn
-
-        # the primal solver with a loose tolerance: as accurate here as the dual, 4x faster
-        svm = LinearSVC(C=self.C, class_weight=self.class_weight, max_iter=self.max_iter, tol=self.tol, dual=False)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # ConvergenceWarning at the loose tolerance
-            svm.fit(X, y)
-        self._store(index, svm.classes_, svm.coef_, svm.intercept_)
-
     def fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
         """Batch fit every learner on rows ``X`` of own ``codes``, sent to the Hamming ball ``masks``."""
         self.allocate(n_slots, X.shape[1])
-        tasks = []
-        groups = _groups(codes, masks, slot_of_code)
-        for slot, members in groups:
-            for f in range(self.folds + 1):
-                sel = members if f == self.folds else members[folds[members] != f]
-                if len(sel):
-                    tasks.append((slot * (self.folds + 1) + f, sel))
-        # biggest first, so the threads finish together
-        tasks.sort(key=lambda t: -len(t[1]))
-        with ThreadPoolExecutor(max_workers=max(1, self.n_jobs)) as pool:
-            list(pool.map(lambda t: self._fit_one(t[0], X[t[1]], y[t[1]]), tasks))
+        group_slot, starts, rows = slot_groups(codes, masks, slot_of_code)
+        coef, intercept, n_seen = fit_svms(
+            X, y, starts, rows, self.n_classes, self.C, row_fold=folds if self.folds else None, n_folds=self.folds,
+            class_weight=self.class_weight, tol=self.tol, max_epochs=self.max_epochs, n_threads=self.n_jobs,
+        )
+        per = self.folds + 1
+        index = (group_slot[:, None] * per + np.arange(per)).ravel()  # a slot's learners in the table's order
+        self.coef_[index] = coef.reshape(len(index), self.n_classes, -1)
+        self.intercept_[index], self.n_seen_[index] = intercept.reshape(len(index), -1), n_seen.ravel()
         return self
 
     def partial_fit(self, X, y, folds, codes, masks, slot_of_code, n_slots, *, seed=0, with_global=True):

@@ -1,8 +1,9 @@
 """The whole method as one estimator: :class:`StackedLSH`, which imports no scikit-learn.
 
-Training takes scikit-learn's linear models, imported when it needs them; loading a snapshot
-and labelling never do, so a process that only labels starts without them (importing
-scikit-learn takes about 0.7 s and 70 MiB here). :class:`stacklsh.model.StackedLSHClassifier`
+Training fits its linear SVMs with :mod:`stacklsh.batchsvm`, and takes scikit-learn only for
+a logistic final classifier, imported then; loading a snapshot and labelling never do, so a
+process that only labels starts without it (importing scikit-learn takes about 0.7 s and 70
+MiB here). :class:`stacklsh.model.StackedLSHClassifier`
 is the same estimator with scikit-learn's bases (``get_params``, ``clone``, ``score``,
 the estimator checks).
 
@@ -136,7 +137,7 @@ class StackedLSH:
     random_state : int, default=0
         Seeds the hyperplanes and the folds.
     n_jobs : int, default=2
-        Threads for the local fits.
+        Threads for the batch fits (the local learners and the final classifier).
     class_table : dict or None, default=None
         The classes, as a :class:`~stacklsh.classes.ClassTable` map (``to_doc()``): a name per
         class and the codes it reads and writes. Labels are indices into it. None: classes
