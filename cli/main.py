@@ -538,7 +538,7 @@ def _fit_args(p) -> None:
 def benchmark_parser(command: str) -> argparse.ArgumentParser:
     """The parser of ``stacklsh train oakland`` or ``stacklsh eval oakland``: the Oakland 3-D
     benchmark, with flags of its own."""
-    data = "the oakland3d folder (default: $STACKLSH_DATA/oakland3d, else ../shared/data/oakland3d beside the checkout)"
+    data = "the oakland3d folder, or the folder holding it (default: $STACKLSH_DATA)"
     if command == "train":
         p = argparse.ArgumentParser(prog="stacklsh train oakland", description="Train the best configuration on the Oakland 3-D "
                                     "protocol's training set (part3_an's labelled subset) and score it on the test cloud (am).")
