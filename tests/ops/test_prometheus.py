@@ -66,22 +66,34 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
 
             c.wait_for(targets_up, 60, f"Prometheus to scrape all six targets\n{(tmp_path / 'prometheus.log').read_text()}")
             points = street_scene(10_000, seed=5)[0]
+            scans = 0
+
+            def scan():
+                nonlocal scans
+                c.scan("prom", scans, points)
+                assert c.labels("prom", scans, timeout=60) is not None, fleet.log()
+                scans += 1
+
             for i in range(20):  # real traffic: scans over the bus, and classify over HTTP
-                c.scan("prom", i, points)
-                assert c.labels("prom", i, timeout=60) is not None, fleet.log()
+                scan()
                 if i % 5 == 0:
                     assert c.post("/v1/classify", encode_cloud("prom-http", i, points), "application/msgpack")[0] == 200
 
             def p99():
                 result = query(port, P99)
                 value = float(result[0]["value"][1]) if result else math.nan
-                return value if math.isfinite(value) and value > 0 else None
+                if math.isfinite(value) and value > 0:
+                    return value
+                # a rate needs the counts to grow between two scrapes: 20 quick scans may all
+                # land before the first scrape that holds the histogram
+                scan()
+                return None
 
             seconds = c.wait_for(p99, 30, "a p99 latency from Prometheus")
             assert 0 < seconds <= LATENCY_BUCKETS[-1]  # a quantile of the histogram's buckets, in seconds
             def classified():  # the next scrape brings the last scans in
                 result = query(port, 'sum(stacklsh_points_classified_total{role="hasher"})')
-                return result and float(result[0]["value"][1]) == 20 * len(points)
+                return result and float(result[0]["value"][1]) == scans * len(points)
 
             c.wait_for(classified, 10, "every labelled point to be counted")
             stages = {r["metric"]["stage"] for r in query(port, 'stacklsh_stage_seconds_count{role="hasher"}')}
