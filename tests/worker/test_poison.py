@@ -235,7 +235,10 @@ def run(tmp_path, model_path, train, test, *, poisoned: bool) -> dict:
     prefix = "poison" if poisoned else "clean"
     with running_fleet(tmp_path, prefix, features=None, bits=None, model=model_path, timeout=120, shards=2) as fleet:
         c = fleet.client
-        c.wait_for(lambda: c.get("/readyz")[0] == 200, 60, "the bootstrapped model")
+        try:  # a bound, not a timing: the fleet's processes start and load the model in turns with whatever else runs
+            c.wait_for(lambda: c.get("/readyz")[0] == 200, 120, "the bootstrapped model")
+        except TimeoutError as exc:
+            raise TimeoutError(f"{exc}\n{fleet.log()}") from None
         encoding = load_model(model_path).encoding()
         # the parts as served now: replayed later, once learning has moved every version on
         old_parts = c.wait_for(lambda: (p := current_parts(c)).keys() >= {c.keys.model(k) for k in ("shard/0", "shard/1", "context")} and p, 30, "the fleet's parts")
