@@ -27,6 +27,10 @@ every row, solved first, then fold learner ``f`` on the rows outside fold ``f``,
 from the full learner's answer less its fold's rows (their dual variables set to 0): a
 feasible point near its optimum, so it needs a few passes where a cold start needs many.
 
+A group's class of more than ``class_rows`` rows is thinned to an even sample of about that
+many, each row of it standing for ``count / kept`` rows by its cost (:func:`fit_svms`): the
+same problem in expectation, in a time that no longer grows with the rows.
+
 Work items (a group, or a group's single class for one large group: the final classifier)
 are spread over ``n_threads`` threads, the largest first, before the kernel starts; every
 learner shuffles by a generator of its own, so the answer is the same on any number of
@@ -45,9 +49,14 @@ from stacklsh.jit import get_num_threads, njit, prange, prefetch
 TOL = 0.1
 
 #: the most passes over a learner's rows: the labels settle long before liblinear's bound on the
-#: gradients does (KITTI's context: the same training labels after 20 passes as after 200; the
-#: local learners' out-of-fold labels 99.99% the same after 5 as after 30)
+#: gradients does (KITTI's context: the same training labels after 20 passes as after 200)
 MAX_EPOCHS = 30
+
+#: the most passes of a local learner (:class:`~stacklsh.local.LinearTable`), whose C is small
+#: (0.001-0.01), of its full learner and of its fold learners, which start from the full
+#: learner's answer less their fold's rows: Oakland's test cloud (0.981) and KITTI's held-out
+#: scan (0.762) are labelled as well as by 30 passes of each
+LOCAL_EPOCHS, FOLD_EPOCHS = 5, 2
 
 #: how many rows ahead of the one it steps the pass asks the cache for
 PREFETCH_AHEAD = 2
@@ -172,7 +181,7 @@ def _learner_state(seed, group, learner):
 
 
 @njit(cache=True, nogil=True)
-def _solve_group(X, y, group_starts, group_rows, row_fold, learner_C, g, lo, hi, absent, tol, max_epochs, seed, coef, intercept, n_seen):
+def _solve_group(X, y, group_starts, group_rows, row_fold, learner_C, g, lo, hi, absent, tol, max_epochs, fold_epochs, seed, coef, intercept, n_seen):
     # group g's learners, for its classes lo..hi-1: the full one (last), then each fold learner
     # from the full one's answer
     per, n_classes, d = coef.shape[1], coef.shape[2], coef.shape[3]
@@ -244,7 +253,7 @@ def _solve_group(X, y, group_starts, group_rows, row_fold, learner_C, g, lo, hi,
             for i in range(n):  # the squared hinge's dual: 1 / (2 C_i) on each row's own variable
                 diag[i] = 0.5 / learner_C[g, learner, y[rows[i]]]
                 qd[i] = sq[i] + diag[i]
-            _descend(X, y, rows, members, classes, diag, qd, alpha, W, b, tol, max_epochs, _learner_state(seed, g, learner))
+            _descend(X, y, rows, members, classes, diag, qd, alpha, W, b, tol, max_epochs if learner == n_folds else fold_epochs, _learner_state(seed, g, learner))
             for c in range(m):
                 for j in range(d):
                     coef[g, learner, classes[c], j] = W[c, j]
@@ -262,12 +271,12 @@ def _solve_group(X, y, group_starts, group_rows, row_fold, learner_C, g, lo, hi,
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _solve(X, y, group_starts, group_rows, row_fold, learner_C, item_group, item_lo, item_hi, bucket_starts, absent, tol, max_epochs, seed, coef, intercept, n_seen):
+def _solve(X, y, group_starts, group_rows, row_fold, learner_C, item_group, item_lo, item_hi, bucket_starts, absent, tol, max_epochs, fold_epochs, seed, coef, intercept, n_seen):
     # a bucket is one thread's work items, balanced before the call: as many buckets as threads
     for t in prange(bucket_starts.shape[0] - 1):
         for w in range(bucket_starts[t], bucket_starts[t + 1]):
             _solve_group(X, y, group_starts, group_rows, row_fold, learner_C, item_group[w], item_lo[w], item_hi[w],
-                         absent, tol, max_epochs, seed, coef, intercept, n_seen)
+                         absent, tol, max_epochs, fold_epochs, seed, coef, intercept, n_seen)
 
 
 def _buckets(costs: np.ndarray, n_buckets: int) -> tuple[np.ndarray, np.ndarray]:
@@ -280,6 +289,75 @@ def _buckets(costs: np.ndarray, n_buckets: int) -> tuple[np.ndarray, np.ndarray]
         load[b] += costs[w]
     order = np.argsort(bucket, kind="stable")
     return order, np.searchsorted(bucket[order], np.arange(n_buckets + 1))
+
+
+@njit(cache=True, inline="always")
+def _row_draw(seed, group, row):
+    # splitmix64 of the group and the row: a uniform draw in [0, 1), the same on every run
+    h = (np.uint64(group) << np.uint64(40)) ^ np.uint64(row) ^ (np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15))
+    h = h + np.uint64(0x9E3779B97F4A7C15)
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    h = h ^ (h >> np.uint64(31))
+    return np.float64(h >> np.uint64(11)) / 9007199254740992.0
+
+
+@njit(cache=True, nogil=True)
+def _thin_groups(y, group_starts, group_rows, row_fold, n_classes, n_folds, class_rows, seed):
+    n_groups = len(group_starts) - 1
+    counts = np.zeros((n_groups, n_classes), np.int64)
+    seen = np.zeros((n_groups, n_folds + 1), np.int64)
+    for g in range(n_groups):
+        size = group_starts[g + 1] - group_starts[g]
+        for k in range(group_starts[g], group_starts[g + 1]):
+            counts[g, y[group_rows[k]]] += 1
+            if n_folds:
+                seen[g, row_fold[group_rows[k]]] -= 1  # fold learner f: the group less fold f's rows
+        for f in range(n_folds + 1):
+            seen[g, f] += size
+    kept = np.zeros((n_groups, n_classes), np.int64)
+    starts = np.zeros(n_groups + 1, np.int64)
+    rows = np.empty(len(group_rows), np.int64)
+    n = 0
+    for g in range(n_groups):
+        for k in range(group_starts[g], group_starts[g + 1]):
+            r = group_rows[k]
+            c = y[r]
+            if counts[g, c] <= class_rows or _row_draw(seed, g, r) * counts[g, c] < class_rows:
+                rows[n] = r
+                n += 1
+                kept[g, c] += 1
+        starts[g + 1] = n
+    weights = np.ones((n_groups, n_classes))
+    for g in range(n_groups):
+        for c in range(n_classes):
+            if kept[g, c] > 0:
+                weights[g, c] = counts[g, c] / kept[g, c]
+    return starts, rows[:n].copy(), weights, seen
+
+
+def thin_groups(y, group_starts, group_rows, row_fold, n_classes: int, n_folds: int, class_rows: int, seed: int):
+    """Thin each group's rows of each class to about ``class_rows``: a class of ``count`` rows
+    in a group keeps each with probability ``class_rows / count`` (a seeded hash of the group
+    and the row), and its kept rows weigh ``count / kept``, so a cost summed over the sample
+    stands for the cost over every row of the group, in expectation.
+
+    Returns (starts, rows, weights, seen): group ``g`` keeps ``rows[starts[g]:starts[g + 1]]``
+    (in their order); ``weights[g, c]`` is the weight of its class ``c`` (1 where nothing was
+    thinned); ``seen[g, f]`` the rows, before thinning, of its learner ``f`` (fold learner
+    ``f < n_folds``: those outside fold ``f``; ``n_folds``: all of them).
+
+    Examples
+    --------
+    >>> y = np.array([0] * 1000 + [1] * 10)
+    >>> starts, rows, weights, seen = thin_groups(y, np.array([0, 1010]), np.arange(1010), np.zeros(1010, np.int64), 2, 0, 100, seed=0)
+    >>> 80 < int((y[rows] == 0).sum()) < 120, int((y[rows] == 1).sum()), float(weights[0, 1]), seen.tolist()
+    (True, 10, 1.0, [[1010]])
+    >>> round(float(weights[0, 0]) * int((y[rows] == 0).sum()))  # the weighted sample counts the class
+    1000
+    """
+    return _thin_groups(np.asarray(y, np.int64), np.asarray(group_starts, np.int64), np.asarray(group_rows, np.int64),
+                        np.asarray(row_fold, np.int64), n_classes, n_folds, class_rows, seed)
 
 
 def class_weights(y_learner: np.ndarray, n_classes: int, class_weight) -> np.ndarray:
@@ -297,7 +375,8 @@ def class_weights(y_learner: np.ndarray, n_classes: int, class_weight) -> np.nda
 
 
 def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None, n_folds: int = 0, class_weight=None,
-             absent: float = -1.0, tol: float = TOL, max_epochs: int = MAX_EPOCHS, seed: int = 0, n_threads: int = 1, split_classes: bool = False):
+             absent: float = -1.0, tol: float = TOL, max_epochs: int = MAX_EPOCHS, fold_epochs: int | None = None, seed: int = 0, n_threads: int = 1, split_classes: bool = False,
+             class_rows: int | None = None):
     """Fit the linear SVMs (one-vs-rest over the classes present in their rows) of every group
     of rows: group ``g`` is the rows ``group_rows[group_starts[g]:group_starts[g + 1]]``, and
     its learner ``f < n_folds`` learns those outside fold ``f`` (``row_fold``), learner
@@ -322,6 +401,9 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
         alone in a learner's rows gets an intercept of 1.
     tol, max_epochs : float, int
         When a class stops: see the module's docstring.
+    fold_epochs : int or None
+        The most passes of a fold learner, which starts near its optimum (the module's
+        docstring); None: ``max_epochs``.
     seed : int
         Seeds the shuffles (a generator per learner).
     n_threads : int
@@ -329,6 +411,11 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
     split_classes : bool
         Each class of each group a work item of its own, spread over the threads (a single
         group of many rows: the final classifier); else each group is one work item.
+    class_rows : int or None
+        Most rows of a class a group's learners solve on: above it, an even sample of about
+        that many, each costing ``count / kept`` times more (:func:`thin_groups`),
+        so the learner solves the problem of every row in expectation, in a time bounded by
+        the classes and the bound, not the rows. None: every row. ``n_seen`` counts them all.
 
     Returns
     -------
@@ -378,6 +465,11 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
             for f in range(per):
                 own = members if f == n_folds else members[row_fold[members] != f]
                 learner_C[g, f] *= class_weights(y[own], n_classes, class_weight)
+    if class_rows is not None:
+        if class_rows < 1:
+            raise ValueError(f"class_rows must be >= 1 or None, got {class_rows!r}")
+        group_starts, group_rows, weights, every_row_seen = thin_groups(y, group_starts, group_rows, row_fold, n_classes, n_folds, class_rows, seed)
+        learner_C *= weights[:, None, :]
     sizes = np.diff(group_starts).astype(np.float64)
     threads = max(1, min(int(n_threads), get_num_threads()))
     if split_classes:
@@ -398,5 +490,8 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
     n_seen = np.zeros((n_groups, per), np.int64)
     if n_groups:
         _solve(X, y, group_starts, group_rows, row_fold, learner_C, item_group[order], item_lo[order], item_hi[order], bucket_starts,
-               np.float32(absent), float(tol), int(max_epochs), int(seed), coef, intercept, n_seen)
+               np.float32(absent), float(tol), int(max_epochs), int(max_epochs if fold_epochs is None else fold_epochs), int(seed), coef, intercept, n_seen)
+    if class_rows is not None:  # a thinned learner stands for every row of its group
+        n_seen = every_row_seen
     return coef, intercept, n_seen
+

@@ -17,7 +17,7 @@ import numpy as np
 from stacklsh.batchsvm import fit_svms
 from stacklsh.checks import check_cloud, check_count
 from stacklsh.classes import UNLABELLED
-from stacklsh.local import assign_slots, expand_ball
+from stacklsh.local import assign_slots, ball_counts
 from stacklsh.online import TrainingRows, point_folds
 from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows
 from stacklsh.sgd import fold_moments
@@ -189,10 +189,8 @@ class CloudsFit:
         model = self.model
         train_codes = model._codes(X)
         self.step("local", None)
-        _, ball_codes = expand_ball(train_codes, model.masks_)
-        model.code_counts_ = np.bincount(ball_codes, minlength=1 << model.bits_).astype(np.int64)
-        model.slot_of_code_, populated = assign_slots(ball_codes, 1 << model.bits_, model.min_code_points)
-        del ball_codes
+        model.code_counts_ = ball_counts(train_codes, model.masks_, 1 << model.bits_)
+        model.slot_of_code_, populated = assign_slots(model.code_counts_, model.min_code_points)
         model.n_slots_ = len(populated) + 1
         model.table_ = model._make_table().fit(X, y, folds, train_codes, model.masks_, model.slot_of_code_, model.n_slots_)
         model.points_learned_ = len(y)
@@ -236,6 +234,13 @@ class CloudsFit:
         _fit_final(model, C, y)
 
 
+#: the most context rows of a class the final classifier solves on, the rest stood for by
+#: weight (:func:`~stacklsh.batchsvm.fit_svms`), and its most passes over them: its time
+#: bounded by the classes, not the rows, at the accuracy of every row and 30 passes (Oakland's
+#: test cloud 0.981 either way; KITTI's held-out scan 0.762)
+FINAL_CLASS_ROWS, FINAL_EPOCHS = 20_000, 5
+
+
 def _fit_final(model, C, y) -> None:
     """Fit the final classifier of ``model`` on standardised context rows ``C`` and labels
     ``y``: a linear SVM (liblinear's problem, :func:`~stacklsh.batchsvm.fit_svms`, its classes
@@ -244,7 +249,7 @@ def _fit_final(model, C, y) -> None:
     if model.final == "svm":
         coef, intercept, _ = fit_svms(
             C, y, np.array([0, len(y)]), np.arange(len(y)), len(model.classes_), model.final_C, class_weight=model.class_weight,
-            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True,
+            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True, class_rows=FINAL_CLASS_ROWS, max_epochs=FINAL_EPOCHS,
         )
         model.final_coef_, model.final_intercept_ = coef[0, 0], intercept[0, 0]
         return

@@ -13,31 +13,33 @@ majority and k-NN, decision values for the linear SVM. All learned state is plai
 from __future__ import annotations
 
 import numpy as np
-from stacklsh.hashing import code_order
 from stacklsh.jit import njit, prange
 
-from stacklsh.batchsvm import MAX_EPOCHS, TOL, fit_svms
+from stacklsh.batchsvm import FOLD_EPOCHS, LOCAL_EPOCHS, TOL, fit_svms
 from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass
 
 FULL = -1  # fold index meaning "the full learner"
 
 
-def expand_ball(codes: np.ndarray, masks: np.ndarray):
-    """Every (row, code) pair of the Hamming balls around ``codes``, sorted by code.
+def ball_counts(codes: np.ndarray, masks: np.ndarray, n_codes: int) -> np.ndarray:
+    """How many rows of ``codes`` lie in the Hamming ball (``masks``) of each of ``n_codes``
+    codes: each code's own count summed over its ball, never the (row, ball code) pairs.
 
-    Returns ``rows`` and ``ball_codes`` (both of length ``len(codes) * len(masks)``).
+    Examples
+    --------
+    >>> ball_counts(np.array([0, 0, 3]), np.array([0, 1, 2]), 4).tolist()  # 1 = 0 ^ 1, 2 = 0 ^ 2 = 3 ^ 1
+    [2, 3, 3, 1]
     """
-    ball = (codes[:, None] ^ masks[None, :]).ravel()
-    rows = np.repeat(np.arange(len(codes), dtype=np.int64), len(masks))
-    order = code_order(ball)
-    return rows[order], ball[order]
+    own = np.bincount(np.asarray(codes, np.int64), minlength=n_codes)
+    every = np.arange(n_codes)
+    return sum(own[every ^ m] for m in np.asarray(masks, np.int64)).astype(np.int64)
 
 
-def assign_slots(ball_codes: np.ndarray, n_codes: int, min_points: int):
-    """Slot of every code with at least ``min_points`` rows in its ball (slot 0: global)."""
-    counts = np.bincount(ball_codes, minlength=n_codes)
-    slot_of_code = np.full(n_codes, 0, dtype=np.int64)
+def assign_slots(counts: np.ndarray, min_points: int):
+    """Slot of every code with at least ``min_points`` rows in its ball (``counts``, by code;
+    slot 0: global)."""
+    slot_of_code = np.full(len(counts), 0, dtype=np.int64)
     populated = np.flatnonzero(counts >= min_points)
     slot_of_code[populated] = np.arange(1, len(populated) + 1)
     return slot_of_code, populated
@@ -158,21 +160,25 @@ class LinearTable:
     class_weight : None or "balanced"
     n_jobs : int
         Threads for batch fits.
-    max_epochs, tol : int, float
-        When a batch fit's learner stops (:func:`~stacklsh.batchsvm.fit_svms`).
+    max_epochs, fold_epochs, tol : int, int, float
+        When a batch fit's full and fold learners stop (:func:`~stacklsh.batchsvm.fit_svms`).
+    class_rows : int or None
+        Most rows of a class a code's batch learners solve on, the rest stood for by weight
+        (:func:`~stacklsh.batchsvm.fit_svms`); None: every row.
     """
 
     kind = "svm"
 
-    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=MAX_EPOCHS, tol=TOL, **_):
+    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=LOCAL_EPOCHS, fold_epochs=FOLD_EPOCHS, tol=TOL, class_rows=None, **_):
         self.n_classes = n_classes
         self.alpha = alpha
         self.folds = folds
         self.C = C
         self.class_weight = class_weight
         self.n_jobs = n_jobs
-        self.max_epochs = max_epochs
+        self.max_epochs, self.fold_epochs = max_epochs, fold_epochs
         self.tol = tol
+        self.class_rows = class_rows
 
     # -- fitting ---------------------------------------------------------------------------
     def allocate(self, n_slots, n_features):
@@ -188,7 +194,7 @@ class LinearTable:
         group_slot, starts, rows = slot_groups(codes, masks, slot_of_code)
         coef, intercept, n_seen = fit_svms(
             X, y, starts, rows, self.n_classes, self.C, row_fold=folds if self.folds else None, n_folds=self.folds,
-            class_weight=self.class_weight, tol=self.tol, max_epochs=self.max_epochs, n_threads=self.n_jobs,
+            class_weight=self.class_weight, tol=self.tol, max_epochs=self.max_epochs, fold_epochs=self.fold_epochs, n_threads=self.n_jobs, class_rows=self.class_rows,
         )
         per = self.folds + 1
         index = (group_slot[:, None] * per + np.arange(per)).ravel()  # a slot's learners in the table's order

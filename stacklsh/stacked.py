@@ -144,6 +144,11 @@ class StackedLSH:
     knn_k : int, default=5
     min_code_points : int, default=20
         A code with fewer training rows in its ball defers to the global learner.
+    learner_rows : int or None, default=None
+        Most rows of a class a local SVM of a batch fit solves on (its code's ball, or every
+        row for the global learner): above it an even sample of about that many, each row
+        of it costing as much as the rows it stands for (:func:`~stacklsh.batchsvm.thin_groups`),
+        so that a fit's time is bounded by codes x classes, not by the rows. None: every row.
     class_weight : None or "balanced", default=None
     random_state : int, default=0
         Seeds the hyperplanes and the folds.
@@ -207,6 +212,7 @@ class StackedLSH:
         final_alpha=1e-3,
         knn_k=5,
         min_code_points=20,
+        learner_rows=None,
         class_weight=None,
         random_state=0,
         n_jobs=2,
@@ -229,6 +235,7 @@ class StackedLSH:
         self.final_alpha = final_alpha
         self.knn_k = knn_k
         self.min_code_points = min_code_points
+        self.learner_rows = learner_rows
         self.class_weight = class_weight
         self.random_state = random_state
         self.n_jobs = n_jobs
@@ -252,6 +259,8 @@ class StackedLSH:
         check_int(self, "folds", 2)
         check_int(self, "knn_k", 1)
         check_int(self, "min_code_points", 1)
+        if self.learner_rows is not None:
+            check_int(self, "learner_rows", 1)
         check_int(self, "random_state", 0)
         check_int(self, "n_jobs", 1)
         if self.class_table is not None:
@@ -557,6 +566,7 @@ class StackedLSH:
         # an unstacked model never asks for out-of-fold scores: only the full learners
         return TABLES[self.local](
             len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
+            class_rows=self.learner_rows,
         )
 
     def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):

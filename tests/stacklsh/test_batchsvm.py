@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stacklsh import batchsvm
-from stacklsh.batchsvm import _buckets, class_weights, fit_svms
+from stacklsh.batchsvm import _buckets, class_weights, fit_svms, thin_groups
 from stacklsh.fitting import _fit_final
 
 RNG = np.random.default_rng(0)
@@ -101,6 +101,47 @@ def test_the_answer_is_the_same_on_any_number_of_threads():
         one = fit_svms(*args, row_fold=folds, n_folds=2, n_threads=1, split_classes=split)
         for a, b in zip(one, fit_svms(*args, row_fold=folds, n_folds=2, n_threads=2, split_classes=split), strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_thinning_keeps_small_classes_whole_and_weighs_the_sample_to_the_count():
+    y = np.repeat([0, 1, 2], [5000, 300, 40])
+    order = RNG.permutation(len(y))
+    starts, rows = np.array([0, len(y), len(y) + 2000]), np.concatenate([order, order[:2000]])
+    folds = RNG.integers(0, 3, len(y))
+    kept_starts, kept, weights, seen = thin_groups(y, starts, rows, folds, 4, 3, 400, seed=0)
+    for g in range(2):
+        members, sample = rows[starts[g]:starts[g + 1]], kept[kept_starts[g]:kept_starts[g + 1]]
+        assert np.isin(sample, members).all()
+        counts, sampled = np.bincount(y[members], minlength=4), np.bincount(y[sample], minlength=4)
+        for c in range(4):
+            if counts[c] <= 400:  # under the bound: every row, weight 1
+                assert sampled[c] == counts[c] and weights[g, c] == 1.0
+            else:  # about the bound, weighed up to the count
+                assert 300 < sampled[c] < 500 and weights[g, c] * sampled[c] == pytest.approx(counts[c])
+        assert seen[g].tolist() == [(folds[members] != f).sum() for f in range(3)] + [len(members)]
+    again = thin_groups(y, starts, rows, folds, 4, 3, 400, seed=0)
+    assert all(np.array_equal(a, b) for a, b in zip(again, (kept_starts, kept, weights, seen), strict=True))
+    assert not np.array_equal(thin_groups(y, starts, rows, folds, 4, 3, 400, seed=1)[1], kept)
+
+
+def test_a_thinned_fit_labels_as_the_fit_of_every_row():
+    # classes of 30,000 to 400 rows: a sample of 500 a class, unweighed, would be a balanced
+    # problem, and label the test rows worse
+    X, y = blobs(50_000, 4, 10, 2.0, seed=9)
+    X, y = X[np.argsort(y, kind="stable")], np.sort(y)
+    keep = np.concatenate([np.flatnonzero(y == c)[:n] for c, n in enumerate((30_000, 6000, 1500, 400))])
+    X, y = X[keep], y[keep]
+    X_test, y_test = X[::7], y[::7]
+    folds = RNG.integers(0, 2, len(y))
+    group = one_group(len(y))
+    every = fit_svms(X, y, *group, 4, 0.01, row_fold=folds, n_folds=2)
+    thinned = fit_svms(X, y, *group, 4, 0.01, row_fold=folds, n_folds=2, class_rows=500)
+    for f in range(3):
+        a, b = ((X_test @ fit[0][0, f].T + fit[1][0, f]).argmax(axis=1) for fit in (every, thinned))
+        assert (b == y_test).mean() >= (a == y_test).mean() - 0.01
+    np.testing.assert_array_equal(thinned[2], every[2])  # each learner stands for every row of its group
+    with pytest.raises(ValueError, match="class_rows"):
+        fit_svms(X, y, *group, 4, 0.01, class_rows=0)
 
 
 def test_buckets_balance_the_work_and_keep_every_item():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
-from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, expand_ball, slot_groups
+from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, ball_counts, slot_groups
 
 RNG = np.random.default_rng(0)
 N, D, CLASSES, FOLDS, BITS = 3000, 12, 4, 5, 3
@@ -16,9 +16,16 @@ def setup():
     folds = RNG.integers(0, FOLDS, N)
     codes = hash_codes(X, make_hyperplanes(D, BITS, seed=1))
     masks = ball_masks(BITS, 1)
-    _, ball = expand_ball(codes, masks)
-    slot_of_code, populated = assign_slots(ball, 1 << BITS, 20)
+    slot_of_code, populated = assign_slots(ball_counts(codes, masks, 1 << BITS), 20)
     return X, y, folds, codes, masks, slot_of_code, len(populated) + 1
+
+
+def test_ball_counts_count_the_rows_of_every_codes_ball():
+    codes = RNG.integers(0, 1 << BITS, 400)
+    masks = ball_masks(BITS, 1)
+    in_ball = codes[:, None] ^ masks[None, :]  # the ball codes each row lies in
+    expected = [(in_ball == code).any(axis=1).sum() for code in range(1 << BITS)]
+    assert ball_counts(codes, masks, 1 << BITS).tolist() == expected
 
 
 def test_no_point_is_labelled_by_a_learner_that_saw_it():
@@ -42,9 +49,8 @@ def test_fold_learners_are_trained_without_their_fold():
         assert table.n_seen_[f] == (folds != f).sum()
     assert table.n_seen_[FOLDS] == N
     # and a code's learners saw its Hamming ball's rows outside the fold
-    rows, ball = expand_ball(codes, masks)
     slot = 1
-    members = rows[slot_of_code[ball] == slot]
+    members = np.flatnonzero((slot_of_code[codes[:, None] ^ masks[None, :]] == slot).any(axis=1))
     for f in range(FOLDS):
         assert table.n_seen_[slot * per + f] == (folds[members] != f).sum()
 

@@ -70,8 +70,12 @@ def test_partial_fit_goes_on_from_a_batch_fit():
     more, more_labels = street_scene(6000, seed=5)
     model.partial_fit(more, more_labels)
     assert model.points_learned_ == len(labels) + len(more_labels)
-    # from the batch solution, not from zeros: one more cloud does not undo the fit
-    assert (model.predict(test_points) == test_labels).mean() > batch - 0.005
+    # from the batch solution, not from zeros: one more cloud does not undo the fit, which a
+    # model that learned that cloud alone, online, is far below
+    after = (model.predict(test_points) == test_labels).mean()
+    alone = StackedLSHClassifier(**PARAMS).partial_fit(more, more_labels, classes=model.classes_)
+    assert after > batch - 0.01
+    assert after > (alone.predict(test_points) == test_labels).mean() + 0.02
 
 
 def test_partial_fit_refuses_tables_it_cannot_learn_online():
