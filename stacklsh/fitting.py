@@ -198,13 +198,21 @@ class CloudsFit:
 
     def second_pass(self) -> np.ndarray:
         """Step 4: the context rows of the kept rows, cloud by cloud, in their order."""
-        parts = []
+        rows, at = None, 0
         for i in range(self.n_clouds):
             self.step("context", i)
             chosen = self.kept.chosen(i)
-            if chosen is not None:  # else no labelled point of this cloud is learned: not read again
-                parts.append(self.cloud_context_rows(i, chosen))
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+            if chosen is None:  # no labelled point of this cloud is learned: not read again
+                continue
+            part = self.cloud_context_rows(i, chosen)
+            if rows is None:
+                if len(part) == self.kept.total:  # the only cloud learned from
+                    return part
+                # filled in place: the clouds' rows and a concatenation of them would be twice the fit's largest array
+                rows = np.empty((self.kept.total, part.shape[1]), part.dtype)
+            rows[at:at + len(part)] = part
+            at += len(part)
+        return rows
 
     def cloud_context_rows(self, index: int, chosen) -> np.ndarray:
         """The context rows of the points ``chosen`` of cloud ``index``, scored out of fold."""

@@ -127,12 +127,16 @@ class LabelledRows:
         parts = [self.parts[c] for c in sorted(self.parts)]
         if len(parts) == 1:
             _, F, y, folds, _ = parts[0]
-        else:
-            F = np.concatenate([p[1] for p in parts])
-            y = np.concatenate([p[2] for p in parts])
-            folds = np.concatenate([p[3] for p in parts])
-        for p in parts:
-            p[1] = None  # the concatenated copy is the only one kept
+            parts[0][1] = None
+            return F, y, folds
+        y = np.concatenate([p[2] for p in parts])
+        folds = np.concatenate([p[3] for p in parts])
+        F = np.empty((len(y), parts[0][1].shape[1]), parts[0][1].dtype)
+        at = 0
+        for p in parts:  # each cloud's rows let go once copied: the copy is the only one kept
+            F[at:at + len(p[1])] = p[1]
+            at += len(p[1])
+            p[1] = None
         return F, y, folds
 
 
@@ -148,7 +152,11 @@ class EncodingSample:
 
     def add(self, cloud: int, F) -> None:
         """Draw from the raw features ``F`` of every point of cloud ``cloud``."""
-        keys, F = self._smallest(point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed), F)
+        keys = point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
+        if len(self.keys) >= self.size:  # full: a point enters only under the largest key kept
+            entering = np.flatnonzero(keys < self.keys.max())
+            keys, F = keys[entering], F[entering]
+        keys, F = self._smallest(keys, F)
         F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
         if self.F is None:
             self.keys, self.F = keys, F
