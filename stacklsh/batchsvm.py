@@ -52,11 +52,23 @@ TOL = 0.1
 #: gradients does (KITTI's context: the same training labels after 20 passes as after 200)
 MAX_EPOCHS = 30
 
-#: the most passes of a local learner (:class:`~stacklsh.local.LinearTable`), whose C is small
-#: (0.001-0.01), of its full learner and of its fold learners, which start from the full
-#: learner's answer less their fold's rows: Oakland's test cloud (0.981) and KITTI's held-out
-#: scan (0.762) are labelled as well as by 30 passes of each
-LOCAL_EPOCHS, FOLD_EPOCHS = 5, 2
+#: the most passes of a fold learner of a fit with a pass budget (``learner_passes`` of
+#: :class:`~stacklsh.stacked.StackedLSH`), which starts from the full learner's answer less its
+#: fold's rows: two pass as near as the full learner's five (Oakland's test cloud: 0.9805
+#: against 0.9807; KITTI's held-out scan 0.7605 against 0.7614)
+FOLD_EPOCHS = 2
+
+def batch_passes(learner_passes: int | None, *, fold: bool = False) -> int:
+    """The most passes of a batch fit's learner (``fold``: of a fold learner) under a model's
+    ``learner_passes`` (None: :data:`MAX_EPOCHS`).
+
+    >>> batch_passes(None), batch_passes(5), batch_passes(5, fold=True)
+    (30, 5, 2)
+    """
+    if learner_passes is None:
+        return MAX_EPOCHS
+    return min(learner_passes, FOLD_EPOCHS) if fold else learner_passes
+
 
 #: how many rows ahead of the one it steps the pass asks the cache for
 PREFETCH_AHEAD = 2

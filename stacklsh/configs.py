@@ -41,15 +41,16 @@ METHODS = {
 #: regularisation than with 256 spin-image cells; the final classifier reads the context
 #: alone: given the point's own features too it fits Oakland's training street better and
 #: the rest of the city worse (docs/BENCHMARKS.md, "Across the city").
-#: The compact set's learners solve on at most 1,000 rows of a class each (``learner_rows``):
-#: Oakland's test cloud 0.981 and KITTI's held-out scan 0.762 as with every row, and 2M KITTI
-#: rows learned in seconds; the paper's spin images, 256 of them under a 10x weaker
-#: regularisation, need every row (its LSH-4 row: 0.896 at 2,000 rows a class, 0.908 with all).
+#: The compact set's fits are bounded: its learners solve on at most 1,000 rows of a class
+#: each (``learner_rows``), in at most 5 passes (``learner_passes``): Oakland's test cloud 0.981
+#: and KITTI's held-out scan 0.762 as with every row and 30 passes, two KITTI scans learned in
+#: 7 s instead of 50, 2M rows in 25 s. The paper's spin images, 256 of them under a 10x weaker
+#: regularisation, need every row and pass (its LSH-4 row: 0.896 at 2,000 rows a class, 0.908 with all).
 TUNED = {
     "paper": {"C": 0.01, "final_C": 1.0},
     "paper-z": {"C": 0.01, "final_C": 1.0},
     "extended": {"C": 0.001, "final_C": 0.01},
-    "compact": {"C": 0.001, "final_C": 0.01, "learner_rows": 1_000},  # the extended set's: same structure, fewer features
+    "compact": {"C": 0.001, "final_C": 0.01, "learner_rows": 1_000, "learner_passes": 5},  # the extended set's: same structure, fewer features
 }
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stacklsh.batchsvm import fit_svms
+from stacklsh.batchsvm import batch_passes, fit_svms
 from stacklsh.checks import check_cloud, check_count
 from stacklsh.classes import UNLABELLED
 from stacklsh.local import assign_slots, ball_counts
@@ -243,10 +243,9 @@ class CloudsFit:
 
 
 #: the most context rows of a class the final classifier solves on, the rest stood for by
-#: weight (:func:`~stacklsh.batchsvm.fit_svms`), and its most passes over them: its time
-#: bounded by the classes, not the rows, at the accuracy of every row and 30 passes (Oakland's
-#: test cloud 0.981 either way; KITTI's held-out scan 0.762)
-FINAL_CLASS_ROWS, FINAL_EPOCHS = 20_000, 5
+#: weight (:func:`~stacklsh.batchsvm.fit_svms`): its time bounded by the classes, not the
+#: rows, at the accuracy of every row (KITTI's held-out scan: 0.761 either way; 5,000: 0.752)
+FINAL_CLASS_ROWS = 20_000
 
 
 def _fit_final(model, C, y) -> None:
@@ -257,7 +256,7 @@ def _fit_final(model, C, y) -> None:
     if model.final == "svm":
         coef, intercept, _ = fit_svms(
             C, y, np.array([0, len(y)]), np.arange(len(y)), len(model.classes_), model.final_C, class_weight=model.class_weight,
-            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True, class_rows=FINAL_CLASS_ROWS, max_epochs=FINAL_EPOCHS,
+            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True, class_rows=FINAL_CLASS_ROWS, max_epochs=batch_passes(model.learner_passes),
         )
         model.final_coef_, model.final_intercept_ = coef[0, 0], intercept[0, 0]
         return

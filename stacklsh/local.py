@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from stacklsh.jit import njit, prange
 
-from stacklsh.batchsvm import FOLD_EPOCHS, LOCAL_EPOCHS, TOL, fit_svms
+from stacklsh.batchsvm import MAX_EPOCHS, TOL, fit_svms
 from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass
 
@@ -160,8 +160,9 @@ class LinearTable:
     class_weight : None or "balanced"
     n_jobs : int
         Threads for batch fits.
-    max_epochs, fold_epochs, tol : int, int, float
-        When a batch fit's full and fold learners stop (:func:`~stacklsh.batchsvm.fit_svms`).
+    max_epochs, fold_epochs, tol : int, int or None, float
+        When a batch fit's full and fold learners stop (:func:`~stacklsh.batchsvm.fit_svms`;
+        ``fold_epochs`` None: ``max_epochs``).
     class_rows : int or None
         Most rows of a class a code's batch learners solve on, the rest stood for by weight
         (:func:`~stacklsh.batchsvm.fit_svms`); None: every row.
@@ -169,7 +170,7 @@ class LinearTable:
 
     kind = "svm"
 
-    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=LOCAL_EPOCHS, fold_epochs=FOLD_EPOCHS, tol=TOL, class_rows=None, **_):
+    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=MAX_EPOCHS, fold_epochs=None, tol=TOL, class_rows=None, **_):
         self.n_classes = n_classes
         self.alpha = alpha
         self.folds = folds

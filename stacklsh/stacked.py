@@ -38,6 +38,7 @@ from stacklsh.features import (
 from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, REFERENCE_SPACING, FeatureConfig, feature_cells, feature_reach, scale_for_spacing
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
+from stacklsh.batchsvm import batch_passes
 from stacklsh.local import FULL, TABLES
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
 from stacklsh.sampling import ENCODING_POINTS
@@ -149,6 +150,11 @@ class StackedLSH:
         row for the global learner): above it an even sample of about that many, each row
         of it costing as much as the rows it stands for (:func:`~stacklsh.batchsvm.thin_groups`),
         so that a fit's time is bounded by codes x classes, not by the rows. None: every row.
+    learner_passes : int or None, default=None
+        Most passes of a batch fit's local SVMs and final classifier over their rows (a fold
+        learner, which starts from its full learner's answer less its fold's rows: at most
+        :data:`~stacklsh.batchsvm.FOLD_EPOCHS`). None: up to
+        :data:`~stacklsh.batchsvm.MAX_EPOCHS` each, liblinear's tolerance first.
     class_weight : None or "balanced", default=None
     random_state : int, default=0
         Seeds the hyperplanes and the folds.
@@ -213,6 +219,7 @@ class StackedLSH:
         knn_k=5,
         min_code_points=20,
         learner_rows=None,
+        learner_passes=None,
         class_weight=None,
         random_state=0,
         n_jobs=2,
@@ -236,6 +243,7 @@ class StackedLSH:
         self.knn_k = knn_k
         self.min_code_points = min_code_points
         self.learner_rows = learner_rows
+        self.learner_passes = learner_passes
         self.class_weight = class_weight
         self.random_state = random_state
         self.n_jobs = n_jobs
@@ -259,8 +267,9 @@ class StackedLSH:
         check_int(self, "folds", 2)
         check_int(self, "knn_k", 1)
         check_int(self, "min_code_points", 1)
-        if self.learner_rows is not None:
-            check_int(self, "learner_rows", 1)
+        for name in ("learner_rows", "learner_passes"):
+            if getattr(self, name) is not None:
+                check_int(self, name, 1)
         check_int(self, "random_state", 0)
         check_int(self, "n_jobs", 1)
         if self.class_table is not None:
@@ -566,7 +575,7 @@ class StackedLSH:
         # an unstacked model never asks for out-of-fold scores: only the full learners
         return TABLES[self.local](
             len(self.classes_), self.folds if self.stacked else 0, C=self.C, alpha=self.online_alpha, class_weight=self.class_weight, n_jobs=self.n_jobs, k=self.knn_k,
-            class_rows=self.learner_rows,
+            class_rows=self.learner_rows, max_epochs=batch_passes(self.learner_passes), fold_epochs=batch_passes(self.learner_passes, fold=True),
         )
 
     def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):

@@ -167,14 +167,32 @@ def test_the_estimators_threads_reach_the_solvers(monkeypatch):
     X, y = blobs(400, 3, 4, 1.0, seed=7)
     codes = (X[:, 0] > 0).astype(np.int64)
     LinearTable(3, 2, n_jobs=1).fit(X, y, RNG.integers(0, 2, 400), codes, np.array([0]), np.array([0, 1]), 2)
-    model = SimpleNamespace(final="svm", classes_=np.arange(3), final_C=0.1, class_weight=None, random_state=0, n_jobs=2)
+    model = SimpleNamespace(final="svm", classes_=np.arange(3), final_C=0.1, class_weight=None, random_state=0, n_jobs=2, learner_passes=None)
     _fit_final(model, X, y)
     assert asked == [1, 2]
 
 
+@pytest.mark.parametrize("passes, expected", [(None, [(30, 30), (30, None)]), (3, [(3, 2), (3, None)])])
+def test_a_models_pass_budget_reaches_the_solvers(monkeypatch, passes, expected):
+    from stacklsh import StackedLSH
+    from stacklsh.synthetic import street_scene
+
+    asked = []
+    real = batchsvm.fit_svms
+
+    def spy(*args, **kwargs):
+        asked.append((kwargs["max_epochs"], kwargs.get("fold_epochs")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr("stacklsh.local.fit_svms", spy)
+    monkeypatch.setattr("stacklsh.fitting.fit_svms", spy)
+    StackedLSH(bits=3, folds=2, features="compact", learner_passes=passes).fit(*street_scene(3000, seed=2))
+    assert asked == expected  # the local table's (full, fold), then the final classifier's
+
+
 def test_the_final_classifier_gives_an_absent_class_minus_ten():
     X, y = blobs(1200, 3, 6, 0.8, seed=8)
-    model = SimpleNamespace(final="svm", classes_=np.arange(4), final_C=0.01, class_weight=None, random_state=0, n_jobs=2)
+    model = SimpleNamespace(final="svm", classes_=np.arange(4), final_C=0.01, class_weight=None, random_state=0, n_jobs=2, learner_passes=None)
     _fit_final(model, X, y)
     assert model.final_coef_.shape == (4, 6) and model.final_coef_.dtype == np.float32
     assert model.final_intercept_[3] == -10.0 and not model.final_coef_[3].any()

@@ -188,6 +188,7 @@ def test_partial_fit_refuses_points_of_another_shape():
     ("min_code_points", 0, ValueError, "min_code_points must be >= 1"),
     ("learner_rows", 0, ValueError, "learner_rows must be >= 1"),
     ("learner_rows", 1000.0, TypeError, "learner_rows must be an int"),
+    ("learner_passes", 0, ValueError, "learner_passes must be >= 1"),
     ("class_weight", {0: 1.0}, ValueError, "class_weight must be one of None, 'balanced'"),
     ("random_state", -1, ValueError, "random_state must be >= 0"),
     ("random_state", np.random.RandomState(0), TypeError, "random_state must be an int"),
