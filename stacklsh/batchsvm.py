@@ -54,9 +54,10 @@ MAX_EPOCHS = 30
 
 #: the most passes of a fold learner of a fit with a pass budget (``learner_passes`` of
 #: :class:`~stacklsh.stacked.StackedLSH`), which starts from the full learner's answer less its
-#: fold's rows: two pass as near as the full learner's five (Oakland's test cloud: 0.9805
-#: against 0.9807; KITTI's held-out scan 0.7605 against 0.7614)
+#: fold's rows: two passes label as well as the full learner's five (Oakland's test cloud and
+#: KITTI's held-out scan within 0.001), the local learners of two KITTI scans in 2/3 the time
 FOLD_EPOCHS = 2
+
 
 def batch_passes(learner_passes: int | None, *, fold: bool = False) -> int:
     """The most passes of a batch fit's learner (``fold``: of a fold learner) under a model's
@@ -506,4 +507,3 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
     if class_rows is not None:  # a thinned learner stands for every row of its group
         n_seen = every_row_seen
     return coef, intercept, n_seen
-

@@ -44,7 +44,7 @@ METHODS = {
 #: The compact set's fits are bounded: its learners solve on at most 1,000 rows of a class
 #: each (``learner_rows``), in at most 5 passes (``learner_passes``): Oakland's test cloud 0.981
 #: and KITTI's held-out scan 0.762 as with every row and 30 passes, two KITTI scans learned in
-#: 7 s instead of 50, 2M rows in 25 s. The paper's spin images, 256 of them under a 10x weaker
+#: 8 s instead of 49, 2M rows in 23 s. The paper's spin images, 256 of them under a 10x weaker
 #: regularisation, need every row and pass (its LSH-4 row: 0.896 at 2,000 rows a class, 0.908 with all).
 TUNED = {
     "paper": {"C": 0.01, "final_C": 1.0},

@@ -244,7 +244,7 @@ class CloudsFit:
 
 #: the most context rows of a class the final classifier solves on, the rest stood for by
 #: weight (:func:`~stacklsh.batchsvm.fit_svms`): its time bounded by the classes, not the
-#: rows, at the accuracy of every row (KITTI's held-out scan: 0.761 either way; 5,000: 0.752)
+#: rows, at the accuracy of every row (KITTI's held-out scan: 0.76 either way; at 5,000: 0.75)
 FINAL_CLASS_ROWS = 20_000
 
 

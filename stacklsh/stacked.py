@@ -23,6 +23,7 @@ import numpy as np
 
 from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
+from stacklsh.batchsvm import batch_passes
 from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive, check_scale
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
@@ -38,7 +39,6 @@ from stacklsh.features import (
 from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, REFERENCE_SPACING, FeatureConfig, feature_cells, feature_reach, scale_for_spacing
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
-from stacklsh.batchsvm import batch_passes
 from stacklsh.local import FULL, TABLES
 from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
 from stacklsh.sampling import ENCODING_POINTS
