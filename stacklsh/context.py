@@ -149,7 +149,7 @@ def context_scores(points: np.ndarray, scores: np.ndarray, radii, weights: np.nd
     return out
 
 
-def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=COLUMN_RADII, grids: GridCache | None = None) -> np.ndarray:
+def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=COLUMN_RADII, grids: GridCache | None = None, rows=None) -> np.ndarray:
     """Context rows: own scores, then the label shares of the cube of each radius, then those
     of the x-y column of each half-width of ``columns``.
 
@@ -164,6 +164,9 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=C
     grids : GridCache, optional
         Grids of the cloud on the lattice, shared with the feature stage (``points`` may
         then be None).
+    rows : int ndarray, optional
+        The points whose context rows are returned, in this order (every point's scores
+        still make the neighbourhoods); None: every point.
 
     Examples
     --------
@@ -176,9 +179,10 @@ def context_features(points: np.ndarray, scores: np.ndarray, radii, *, columns=C
     scores = np.asarray(scores)
     n, c = scores.shape
     labels = argmax_rows(scores)
-    # one float32 array, filled block by block: no wide float64 copy to stack and cast
-    out = np.empty((n, c * (1 + len(blocks))), dtype=np.float32)
-    out[:, :c] = scores
+    # one float32 array, filled block by block, of the rows asked for alone: no wide float64
+    # copy to stack and cast, nor rows to select after
+    out = np.empty((n if rows is None else len(rows), c * (1 + len(blocks))), dtype=np.float32)
+    out[:, :c] = scores if rows is None else scores[rows]
     for k, (grid, shares) in enumerate(_label_shares_by_grid(grids, blocks, labels, c), start=1):
-        gather_rows(out[:, k * c : (k + 1) * c], shares, grid.point_voxel)
+        gather_rows(out[:, k * c : (k + 1) * c], shares, grid.point_voxel if rows is None else grid.point_voxel[rows])
     return out

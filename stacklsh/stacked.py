@@ -569,7 +569,7 @@ class StackedLSH:
         cloud's cache from :meth:`voxel_ordered_grids`, shared with the features."""
         folds = np.where(rows.labelled, rows.folds, FULL)
         scores = self.table_.scores(rows.X, self.slot_of_code_[rows.codes], folds)
-        return self._context(np.asarray(points, np.float64), scores, rows.X, rows.labelled, grids=grids)  # which checks the two agree
+        return self._context(np.asarray(points, np.float64), scores, rows.X, np.flatnonzero(rows.labelled), grids=grids)  # which checks the two agree
 
     def _make_table(self):
         # an unstacked model never asks for out-of-fold scores: only the full learners
@@ -578,12 +578,14 @@ class StackedLSH:
             class_rows=self.learner_rows, max_epochs=batch_passes(self.learner_passes), fold_epochs=batch_passes(self.learner_passes, fold=True),
         )
 
-    def _context(self, points, scores, Xs, rows=slice(None), grids: GridCache | None = None):
-        # the context rows of the points ``rows``, picked before the point's own features join
-        # them: one narrow copy, not a wide one then a selection
+    def _context(self, points, scores, Xs, rows=None, grids: GridCache | None = None):
+        # the context rows of the points ``rows`` (indices; None: every point), the only ones
+        # made, before the point's own features join them
         radii, columns = self.scaled_context()
-        C = context_features(points, scores, radii, columns=columns, grids=grids)[rows]
-        return np.hstack([C, Xs[rows]]) if self.context_with_features else C
+        C = context_features(points, scores, radii, columns=columns, grids=grids, rows=rows)
+        if not self.context_with_features:
+            return C
+        return np.hstack([C, Xs if rows is None else Xs[rows]])
 
     # -- the encoding and the model in parts (stacklsh.encoding, stacklsh.parts) ----------
     def _encoding_params(self) -> dict:

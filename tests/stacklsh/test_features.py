@@ -282,6 +282,16 @@ def test_context_scores_are_the_context_rows_scored():
         context_scores(points, scores, radii[:2], W, b)
 
 
+def test_context_rows_of_some_points_are_those_rows_of_every_points():
+    from stacklsh.context import context_features
+
+    points, _ = street_scene(5000, seed=9)
+    scores = RNG.standard_normal((5000, 5)).astype(np.float32)
+    some = np.sort(RNG.choice(5000, 700, replace=False))[::-1]  # any order, the rows' order kept
+    every = context_features(points, scores, (0.5, 2.0))
+    np.testing.assert_array_equal(context_features(points, scores, (0.5, 2.0), rows=some), every[some])
+
+
 def test_a_shared_grid_cache_gives_the_features_and_context_of_fresh_grids():
     from stacklsh.context import context_features
     from stacklsh.grid import GridCache
