@@ -70,7 +70,7 @@ def _classify(args) -> int:
         detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
     else:
         cloud = read_cloud(args.input)
-        labels = tiled_labels(model, cloud.points, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points, progress=point_progress(not args.quiet))
+        labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points, progress=point_progress(not args.quiet))
         if kind == "ply":
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"

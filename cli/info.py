@@ -27,6 +27,7 @@ def format_description(doc: dict) -> str:
         f"method: {'stacked ' if m['stacked'] else ''}LSH {m['local']}, b={m['bits']}, h={m['hamming_radius']}, {m['folds']} folds",
         f"features: {f['set']} (revision {f['revision']}" + (f", {f['per_point']} per point)" if "per_point" in f else ")"),
         _scale_line(doc["scale"]),
+        "per-point attributes: " + (", ".join(doc["attributes"]) + " (a cloud to label must carry them)" if doc.get("attributes") else "none (geometry alone)"),
     ]
     if "reach_m" in doc:
         lines.append(f"reach: {doc['reach_m']:.1f} m (a label depends on the points this near; the halo of a tile), lattice unit {doc['lattice_unit_m']:g} m")

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from stacklsh.attributes import ATTRIBUTES, parse_attributes
 from stacklsh.featureset import FEATURE_SETS
 from stacklsh.io.lastiles import TILE_POINTS
 from stacklsh.tiles import LABEL_TILE_POINTS
@@ -68,6 +69,13 @@ def cmd_eval_oakland(args) -> int:
     return 0
 
 
+def _attributes_arg(text: str) -> tuple[str, ...]:
+    try:
+        return parse_attributes(text)
+    except (TypeError, ValueError) as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _train_options(args) -> dict:
     if args.max_points < 1:
         raise ValueError(f"--max-points must be at least 1, got {args.max_points}")
@@ -77,7 +85,7 @@ def _train_options(args) -> dict:
 def cmd_train_files(args) -> int:
     from trainer.train import format_summary, train_files
 
-    summary = train_files(_files(args.inputs), args.out, classes=args.classes, tile_points=args.tile_points, **_train_options(args))
+    summary = train_files(_files(args.inputs), args.out, classes=args.classes, tile_points=args.tile_points, attributes=args.attributes, **_train_options(args))
     print(format_summary(summary))
     return 0
 
@@ -304,6 +312,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_publish_model(args) -> int:
+    from stacklsh.parts import estimator_for
     from stacklsh.snapshot import model_from_bytes
     from worker.bus import BLOCK, Keys, open_session
     from worker.settings import BusSettings, from_args
@@ -311,6 +320,7 @@ def cmd_publish_model(args) -> int:
     s = from_args(BusSettings, args)
     data = Path(args.model).read_bytes()
     model = model_from_bytes(data)  # refuse a bad file here, not on every learner
+    estimator_for(model.encoding().params)  # and a model a fleet cannot learn (attributes, k-NN)
     keys = Keys(s.prefix)
     with open_session(s.connect, s.zenoh_config) as session:
         session.put(keys.model("bootstrap"), data, congestion_control=BLOCK)
@@ -371,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", help="the class table (YAML or JSON: classes with the codes each reads and writes, codes ignored; or SemanticKITTI's semantic-kitti.yaml, "
                    "its learning_map); default: the classes of the codes present")
     p.add_argument("--tile-points", type=int, default=TILE_POINTS, help="a LAS/LAZ file of more points is read in chunks and learned in x-y tiles of at most this many, each with a halo of the model's reach (default: %(default)s)")
+    p.add_argument("--attributes", type=_attributes_arg, metavar="LIST",
+                   help=f"the per-point attributes to learn from beside the geometry, comma-separated ({', '.join(ATTRIBUTES)}), or none "
+                   "(default: every one that all the training files carry; a file to classify must then carry them too)")
     _fit_args(p)
     p.set_defaults(func=cmd_train_files)
 

@@ -119,33 +119,40 @@ class CloudsFit:
             self.final_classifier(self.second_pass(), y)
 
     def checked(self, index: int):
-        """Cloud ``index``, checked: its float64 points, labels, and what follows them."""
+        """Cloud ``index``, checked: its float64 points, labels, and its point features, fields
+        and reference (each None where the cloud does not give it)."""
         which = _which(index, self.n_clouds)
+        shape = "a cloud is (points, labels[, point_features[, fields[, reference]]])"
         try:
             points, labels, *rest = self.clouds[index]
         except (TypeError, ValueError):
-            raise ValueError(f"{which}a cloud is (points, labels) or (points, labels, point_features)") from None
-        if len(rest) > 1:
-            raise ValueError(f"{which}a cloud is (points, labels) or (points, labels, point_features)")
+            raise ValueError(f"{which}{shape}") from None
+        if len(rest) > 3:
+            raise ValueError(f"{which}{shape}")
         try:
             points, labels = check_cloud(points, labels)
         except ValueError as exc:
             if self.n_clouds == 1:
                 raise
             raise ValueError(f"{which}{exc}") from None
-        return points, labels, rest
+        return points, labels, (*rest, None, None, None)[:3]
 
     def cloud(self, index: int):
         """Cloud ``index``, checked: its float64 points, labels, float32 features and whether
         those are ours (computed here, so they may be overwritten)."""
         which = _which(index, self.n_clouds)
-        points, labels, rest = self.checked(index)
-        if rest and rest[0] is not None:
-            F = np.asarray(rest[0], np.float32)
+        points, labels, (point_features, fields, reference) = self.checked(index)
+        if point_features is not None:
+            F = np.asarray(point_features, np.float32)
             if F.ndim != 2 or len(F) != len(points):
                 raise ValueError(f"{which}point_features must have one row per point ({len(points)}), got shape {F.shape}")
             return points, labels, F, False
-        return points, labels, self.model.compute_features(points)[0], True
+        try:
+            return points, labels, self.model.compute_features(points, fields=fields, reference=reference)[0], True
+        except ValueError as exc:
+            if self.n_clouds == 1:
+                raise
+            raise ValueError(f"{which}{exc}") from None
 
     def first_pass(self) -> None:
         """Step 1: every cloud's features; its labelled rows kept and its encoding sample drawn."""
@@ -276,7 +283,7 @@ def _fit_final(model, C, y) -> None:
 
 
 # -- online -----------------------------------------------------------------------------------
-def partial_fit(model, points, labels, classes=None, *, point_features=None) -> None:
+def partial_fit(model, points, labels, classes=None, *, point_features=None, fields=None) -> None:
     """Learn from one more labelled cloud, online (:meth:`StackedLSH.partial_fit
     <stacklsh.stacked.StackedLSH.partial_fit>`, which documents it): the cloud checked, on
     the first call the classes and the encoding fixed (:func:`_start_online`), then one pass
@@ -293,7 +300,7 @@ def partial_fit(model, points, labels, classes=None, *, point_features=None) -> 
         model.choose_scale(spacing)
     if model.local != "svm":
         raise ValueError(f"partial_fit learns linear local learners (local='svm'), not {model.local!r}: fit k-NN and majority tables in batch")
-    F = model.compute_features(points)[0] if point_features is None else np.asarray(point_features, np.float32)
+    F = model.compute_features(points, fields=fields)[0] if point_features is None else np.asarray(point_features, np.float32)
     if not first and F.shape[1] != model.n_point_features_:
         raise ValueError(f"{F.shape[1]} features per point, the model has {model.n_point_features_}")
     train = labels != UNLABELLED

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from stacklsh.arrays import all_finite, rows_outside
+from stacklsh.attributes import attribute_bounds
 from stacklsh.encoding import Encoding
 from stacklsh.featureset import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import LinearTable
@@ -53,8 +54,11 @@ class RowsRefused(ValueError):
 def row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of a training row of ``encoding`` (float32, one per feature): the bounds
     every feature of its set has by construction (:func:`~stacklsh.featureset.feature_bounds`),
-    standardised by its scaling."""
+    then its attributes' (:func:`~stacklsh.attributes.attribute_bounds`), standardised by its
+    scaling."""
     lo, hi = feature_bounds(FeatureConfig.named(encoding.params["features"], encoding.params.get("scale", 1.0)))
+    attribute_lo, attribute_hi = attribute_bounds(encoding.params.get("attributes", ()))
+    lo, hi = np.r_[lo, np.asarray(attribute_lo) - BOUND_SLACK], np.r_[hi, np.asarray(attribute_hi) + BOUND_SLACK]
     mean, scale = encoding.feature_mean, encoding.feature_scale.astype(np.float64)
     return ((lo - mean) / scale).astype(np.float32), ((hi - mean) / scale).astype(np.float32)
 

@@ -60,6 +60,10 @@ def estimator_for(params: dict) -> StackedLSH:
         raise SnapshotError(f"encoding: bad estimator parameters: {exc}") from None
     if model.local != "svm" or not model.stacked:
         raise SnapshotError("a fleet learns stacked linear SVMs (local='svm', stacked=True) only")
+    if model.attributes:
+        # a scan or labelled cloud on the bus is x y z (and labels): no per-point attributes
+        raise SnapshotError(f"a fleet learns and labels clouds of x y z alone, and this model learned from the per-point attributes "
+                            f"{', '.join(model.attributes)}: label files with it (stacklsh classify), or train one with --attributes none")
     if model._auto():
         # a fleet fixes its encoding from one cloud's features, before it learns any label
         raise SnapshotError("a fleet's bits and hamming_radius are ints: 'auto' is chosen by a batch fit (the encoding of the model it fits records the ints chosen)")

@@ -23,6 +23,7 @@ import numpy as np
 
 from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
+from stacklsh.attributes import attribute_columns, check_attributes
 from stacklsh.batchsvm import batch_passes
 from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive, check_scale
 from stacklsh.classes import UNLABELLED, ClassTable
@@ -164,6 +165,13 @@ class StackedLSH:
         The classes, as a :class:`~stacklsh.classes.ClassTable` map (``to_doc()``): a name per
         class and the codes it reads and writes. Labels are indices into it. None: classes
         are the indices 0 .. max label.
+    attributes : tuple of str, default=()
+        Per-point attributes learned from beside the geometry, some of
+        :data:`~stacklsh.attributes.ATTRIBUTES` ("intensity", "returns", "colour", "nir"):
+        their columns (:func:`~stacklsh.attributes.attribute_columns`, normalised within each
+        cloud) join every point's features. Every cloud given to fit or to label must then
+        carry their fields (``fields=``, a :class:`~stacklsh.io.PointCloud`'s); one without
+        them is refused with a ValueError naming what is missing.
 
     Attributes
     ----------
@@ -224,6 +232,7 @@ class StackedLSH:
         random_state=0,
         n_jobs=2,
         class_table=None,
+        attributes=(),
     ):
         self.bits = bits
         self.hamming_radius = hamming_radius
@@ -248,6 +257,7 @@ class StackedLSH:
         self.random_state = random_state
         self.n_jobs = n_jobs
         self.class_table = class_table
+        self.attributes = attributes
 
     def params(self) -> dict:
         """The constructor's parameters as they are set (scikit-learn's ``get_params``, for a
@@ -276,6 +286,7 @@ class StackedLSH:
             if not isinstance(self.class_table, dict):
                 raise TypeError(f"class_table must be a class table map (ClassTable.to_doc()) or None, got {type(self.class_table).__name__}")
             ClassTable.from_doc(self.class_table)  # ValueError saying what is wrong
+        check_attributes(self.attributes)
         check_option(self, "local", tuple(TABLES))
         check_option(self, "features", FEATURE_SETS)
         check_option(self, "final", ("svm", "logistic"))
@@ -388,6 +399,7 @@ class StackedLSH:
         }
         if not isinstance(doc["scale"]["factor"], str):  # lengths are known
             doc.update(reach_m=self.reach, lattice_unit_m=self.lattice_unit)
+        doc["attributes"] = list(self.attributes)
         if table is not None:
             for entry, spec in zip(doc["classes"], table.classes, strict=True):
                 entry.update(reads=list(spec.reads), writes=spec.writes)
@@ -419,11 +431,24 @@ class StackedLSH:
         return scale
 
     # -- features ------------------------------------------------------------------------
-    def compute_features(self, points, *, grids: GridCache | None = None):
+    def compute_features(self, points, *, fields=None, reference=None, grids: GridCache | None = None):
         """Raw (unscaled) features of every point of a cloud, and the feature report;
-        ``grids``: the cloud's cache from :meth:`voxel_ordered_grids`, shared with the context."""
+        ``grids``: the cloud's cache from :meth:`voxel_ordered_grids`, shared with the context.
+        With ``attributes``, the columns of the cloud's ``fields`` follow the geometry's
+        (:meth:`attribute_columns`; ``reference``: see there)."""
         points, _ = check_cloud(points)
-        return compute_features(points, self.feature_config(), grids=grids)  # which checks the two agree
+        # first: a cloud without the attributes' fields costs no features
+        columns = self.attribute_columns(fields, len(points), reference) if self.attributes else None
+        F, report = compute_features(points, self.feature_config(), grids=grids)  # which checks the two agree
+        return (F, report) if columns is None else (np.hstack([F, columns]), report)
+
+    def attribute_columns(self, fields, n_points: int, reference=None) -> np.ndarray:
+        """The columns of this model's ``attributes`` for a cloud of ``n_points`` points with
+        per-point ``fields`` (float32 (n_points, k); k = 0 without attributes).
+        ``reference``: the whole cloud's :func:`~stacklsh.attributes.rank_references`, when
+        the cloud is a tile of it, so that the tile's columns are the whole cloud's. ValueError
+        naming the fields missing."""
+        return attribute_columns(fields, self.attributes, n_points, reference)
 
     def voxel_ordered_grids(self, points, *, with_context: bool = True) -> tuple[np.ndarray, GridCache]:
         """The order in which a cloud's points are labelled or learned, voxel by voxel
@@ -452,23 +477,27 @@ class StackedLSH:
         return hash_codes(Xs, self.hyperplanes_)
 
     # -- fitting (stacklsh.fitting) ------------------------------------------------------
-    def fit(self, points, labels, *, point_features=None):
+    def fit(self, points, labels, *, point_features=None, fields=None):
         """Fit on one cloud. ``labels`` are class indices, 255 for geometry-only points.
 
-        ``point_features`` may pass precomputed :meth:`compute_features` output. The same as
-        ``fit_clouds([(points, labels)])`` (or ``[(points, labels, point_features)]``).
+        ``point_features`` may pass precomputed :meth:`compute_features` output; ``fields``,
+        the cloud's per-point fields, which a model with ``attributes`` needs. The same as
+        ``fit_clouds([(points, labels, point_features, fields)])``.
         """
-        return self.fit_clouds([(points, labels) if point_features is None else (points, labels, point_features)])
+        return self.fit_clouds([(points, labels, point_features, fields)])
 
     def fit_clouds(self, clouds, *, max_points=None, encoding_points=ENCODING_POINTS, point_spacing=None, on_step=None):
         """Fit on several clouds, each cloud's features and context computed within it.
 
         Parameters
         ----------
-        clouds : sequence of (points, labels) or (points, labels, point_features)
+        clouds : sequence of tuples (points, labels[, point_features[, fields[, reference]]])
             Read by index (``len(clouds)``, ``clouds[i]``), in two passes when ``stacked``: a
             lazy sequence (files read on access) keeps one cloud in memory at a time. Each
-            pass must give the same cloud.
+            pass must give the same cloud. ``point_features`` may be None (computed here);
+            ``fields``: the cloud's per-point fields (``PointCloud.fields``), which the
+            ``attributes`` read; ``reference``: the whole file's
+            :func:`~stacklsh.attributes.rank_references` when the cloud is a tile of it.
         max_points : int or None
             Most labelled points to learn from. Above it the classes with the most points are
             thinned, evenly (a seeded hash of each point's cloud and index picks them): each
@@ -534,7 +563,7 @@ class StackedLSH:
         self._set_code_shape(*shape)
         return self
 
-    def partial_fit(self, points, labels, classes=None, *, point_features=None):
+    def partial_fit(self, points, labels, classes=None, *, point_features=None, fields=None):
         """Learn from one more labelled cloud, online (one averaged-SGD pass of the linear
         learners), exactly as a fleet learns it (:mod:`stacklsh.online`).
 
@@ -550,15 +579,16 @@ class StackedLSH:
         first cloud without labelled points is refused (ValueError), since nothing could be
         chosen from it. An "auto" ``scale`` too, from the point spacing of its points.
         """
-        fitting.partial_fit(self, points, labels, classes, point_features=point_features)
+        fitting.partial_fit(self, points, labels, classes, point_features=point_features, fields=fields)
         return self
 
-    def training_rows(self, points, labels, *, point_features=None, overwrite: bool = False) -> TrainingRows:
+    def training_rows(self, points, labels, *, point_features=None, fields=None, overwrite: bool = False) -> TrainingRows:
         """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
         from a model with an encoding. ``overwrite``: standardise ``point_features`` (float32)
         in place, when the caller has no further use for them (a copy of a wide cloud costs
-        more than the arithmetic); features computed here are always standardised in place."""
-        F = self.compute_features(points)[0] if point_features is None else np.asarray(point_features)
+        more than the arithmetic); features computed here are always standardised in place.
+        ``fields``: the cloud's per-point fields, for a model with ``attributes``."""
+        F = self.compute_features(points, fields=fields)[0] if point_features is None else np.asarray(point_features)
         X = self._scaled(F, inplace=point_features is None or (overwrite and F.dtype == np.float32))
         folds = point_folds(points, self.folds, self.random_state)
         return TrainingRows(X, self._codes(X), folds, np.asarray(labels) != UNLABELLED)
@@ -590,9 +620,12 @@ class StackedLSH:
     # -- the encoding and the model in parts (stacklsh.encoding, stacklsh.parts) ----------
     def _encoding_params(self) -> dict:
         """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen, the
-        scale as the number in use; a scale of 1 is left out, so that an encoding of scale 1
-        has the parameters, and the id, of the encodings from before scales."""
+        scale as the number in use; a scale of 1 is left out, and no ``attributes`` entry is
+        written when there are none, so that such an encoding has the parameters, and the id,
+        of the encodings from before scales and attributes."""
         params = self.params()
+        if not params["attributes"]:
+            del params["attributes"]
         if self._auto():
             if not hasattr(self, "bits_"):
                 raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
@@ -620,9 +653,10 @@ class StackedLSH:
     @staticmethod
     def params_from_doc(params: dict) -> dict:
         """Parameters as a snapshot or an encoding stores them (msgpack gives tuples back as
-        lists) as the constructor takes them: a copy, the neighbourhood half-widths tuples."""
+        lists) as the constructor takes them: a copy, the neighbourhood half-widths and the
+        attributes tuples."""
         params = dict(params)
-        for name in ("context_radii", "context_columns"):
+        for name in ("context_radii", "context_columns", "attributes"):
             if isinstance(params.get(name), list):
                 params[name] = tuple(params[name])
         return params
@@ -692,16 +726,17 @@ class StackedLSH:
         fleet's model before its first context part labels by its local learners alone)."""
         return self.stacked and hasattr(self, "final_coef_")
 
-    def local_scores(self, points, *, point_features=None, timings=None):
+    def local_scores(self, points, *, point_features=None, fields=None, reference=None, timings=None):
         """Scores of the full local learners: step one of Algorithm 1.
 
-        ``timings``, a dict, receives the seconds of the stages "features", "hash", "local".
+        ``timings``, a dict, receives the seconds of the stages "features", "hash", "local";
+        ``fields`` and ``reference``: as :meth:`decision_function`.
         """
         self._check_fitted()
         points, _ = check_cloud(points)
         clock = _Clock(timings)
         if point_features is None:
-            Xs = self._scaled(self.compute_features(points)[0], inplace=True)
+            Xs = self._scaled(self.compute_features(points, fields=fields, reference=reference)[0], inplace=True)
         else:
             Xs = self._scaled(np.asarray(point_features, np.float32))
         clock("features")
@@ -711,10 +746,13 @@ class StackedLSH:
         clock("local")
         return scores, Xs
 
-    def decision_function(self, points, *, point_features=None, timings=None):
+    def decision_function(self, points, *, point_features=None, fields=None, reference=None, timings=None):
         """Final class scores of every point of a cloud, shape (n, n_classes).
 
-        ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
+        ``fields``: the cloud's per-point fields (``PointCloud.fields``), which a model with
+        ``attributes`` needs (ValueError naming what is missing without them); ``reference``:
+        the whole cloud's :func:`~stacklsh.attributes.rank_references` when this cloud is a
+        tile of it. ``timings``, a dict, receives the seconds of each stage: "features", "local" (the
         codes and the local scores; with k-NN and majority tables "hash" apart), "context"
         (the neighbourhood distributions and the final classifier). With the paper's and the
         extended features each row is scored as its first spin image is built: "local" then
@@ -722,7 +760,7 @@ class StackedLSH:
         """
         self._check_fitted()
         if not hasattr(self.table_, "fused_scores"):
-            return self._decision_by_stages(points, point_features, timings)
+            return self._decision_by_stages(points, point_features, fields, reference, timings)
         stacked = self.serves_stacked
         points, _ = check_cloud(points)
         clock = _Clock(timings)
@@ -732,11 +770,16 @@ class StackedLSH:
             # rows in sequence, where input order scatters them over memory; the scores go
             # back at the end
             config = self.feature_config()
+            # checked first: a cloud without the attributes' fields costs no features
+            columns = self.attribute_columns(fields, len(points), reference) if self.attributes else None
             order, grids = self.voxel_ordered_grids(points, with_context=stacked)
             # the rows are scored where they are made, never written out: in the kernel that
-            # builds their first images, or put together from their voxels' blocks
+            # builds their first images, or put together from their voxels' blocks; rows with
+            # attributes are written whole, the columns beside the geometry's
             F = None
-            if _spin_first(config):
+            if columns is not None:
+                F = np.hstack([compute_features(None, config, grids=grids)[0], columns[order]])
+            elif _spin_first(config):
                 tail = trailing_features(None, config, grids=grids)
             elif not scores_from_blocks(config):
                 F = compute_features(None, config, grids=grids)[0]
@@ -777,8 +820,8 @@ class StackedLSH:
         b = self.final_intercept_ - W @ self.context_mean_
         return W, b, len(self.classes_) * (1 + len(self.context_radii) + len(self.context_columns))
 
-    def _decision_by_stages(self, points, point_features, timings):
-        scores, Xs = self.local_scores(points, point_features=point_features, timings=timings)
+    def _decision_by_stages(self, points, point_features, fields, reference, timings):
+        scores, Xs = self.local_scores(points, point_features=point_features, fields=fields, reference=reference, timings=timings)
         if not self.serves_stacked:
             return scores
         clock = _Clock(timings)
@@ -791,10 +834,11 @@ class StackedLSH:
         clock("context")
         return out.astype(np.float32)
 
-    def predict_proba(self, points, *, point_features=None):
+    def predict_proba(self, points, *, point_features=None, fields=None, reference=None):
         """Class probabilities: vote fractions for unstacked k-NN and majority models, else the
-        softmax of the linear scores (ranked like the labels, not calibrated)."""
-        return self.proba_from_scores(self.decision_function(points, point_features=point_features))
+        softmax of the linear scores (ranked like the labels, not calibrated). ``fields``,
+        ``reference``: as :meth:`decision_function`."""
+        return self.proba_from_scores(self.decision_function(points, point_features=point_features, fields=fields, reference=reference))
 
     def proba_from_scores(self, scores):
         """:meth:`predict_proba` from :meth:`decision_function` output."""
@@ -802,6 +846,7 @@ class StackedLSH:
             return scores
         return _softmax(scores.astype(np.float64)).astype(np.float32)
 
-    def predict(self, points, *, point_features=None):
-        """One class index (uint8) per point of a cloud, in input order."""
-        return argmax_rows(self.decision_function(points, point_features=point_features), np.uint8)
+    def predict(self, points, *, point_features=None, fields=None, reference=None):
+        """One class index (uint8) per point of a cloud, in input order. ``fields``,
+        ``reference``: as :meth:`decision_function`."""
+        return argmax_rows(self.decision_function(points, point_features=point_features, fields=fields, reference=reference), np.uint8)

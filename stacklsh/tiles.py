@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stacklsh.attributes import fields_read, rank_references
+
 __all__ = [
     "LABEL_TILE_POINTS", "TILE_CELL", "TilePlan", "cell_counts", "cells_of", "keep_core", "merge_counts", "plan_points", "plan_tiles",
     "silent_progress", "tile_rows", "tiled_labels", "tiled_scores",
@@ -273,23 +275,29 @@ def keep_core(plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, valu
     return int(core.sum())
 
 
-def tiled_labels(model, points: np.ndarray, *, tile_points: int = LABEL_TILE_POINTS, halo: float | None = None,
+def tiled_labels(model, points: np.ndarray, *, fields=None, tile_points: int = LABEL_TILE_POINTS, halo: float | None = None,
                  cell: float = TILE_CELL, progress=silent_progress) -> np.ndarray:
     """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile
     with a halo (by default the model's reach, which gives ``model.predict(points)``'s labels);
-    a cloud of at most ``tile_points`` points is labelled whole. ``progress``: see
-    :func:`silent_progress`."""
+    a cloud of at most ``tile_points`` points is labelled whole. ``fields``: the cloud's
+    per-point fields, which a model with attributes reads (each tile's ranked against the
+    whole cloud's). ``progress``: see :func:`silent_progress`."""
     points = np.asarray(points, dtype=np.float64)
     with progress("label", len(points)) as bar:
         if len(points) <= tile_points:  # one tile, its halo empty: the cloud whole, without planning it
-            labels = model.predict(points)
+            labels = model.predict(points, fields=fields)
             bar.update(len(points))
             return labels
+        reference = None
+        if model.attributes:
+            model.attribute_columns(fields, len(points))  # a cloud without the fields is refused before any tile
+            reference = rank_references(fields, model.attributes)
         plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
         labels = np.full(len(points), 255, np.uint8)
         for t, rows in tile_rows(plan, points):
             xyz = points[rows]
-            bar.update(keep_core(plan, t, rows, xyz, model.predict(xyz), labels))
+            tile_fields = {name: np.asarray(fields[name])[rows] for name in fields_read(model.attributes)}
+            bar.update(keep_core(plan, t, rows, xyz, model.predict(xyz, fields=tile_fields, reference=reference), labels))
     return labels
 
 

@@ -359,10 +359,13 @@ def evaluate_files(model_path, inputs, *, progress: bool = True, scored_clouds: 
         per_file, truth, predicted, seconds = [], [], [], 0.0
         for i, path in enumerate(paths):
             bar.set_postfix_str(f"labelling {path.name}")
-            points, codes = files.read(i)
+            points, codes, fields = files.read(i)
             labels = label_codes(table, codes, len(names))
             t0 = time.perf_counter()
-            pred = model.predict(points)
+            try:
+                pred = model.predict(points, fields=fields)
+            except ValueError as exc:
+                raise ValueError(f"{path.name}: {exc}") from None
             took = time.perf_counter() - t0
             seconds += took
             if scored_clouds is not None:

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stacklsh.attributes import ATTRIBUTES, carried, fields_read
 from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, MAX_CODE, OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.io import CloudFormatError, read_class_table
 from stacklsh.io import kitti
@@ -147,9 +148,10 @@ def _integral_codes(path: Path, values, what: str) -> np.ndarray:
     return codes
 
 
-def read_codes(path) -> tuple[np.ndarray, np.ndarray]:
-    """A labelled file's points (float64, absolute, as the file has them) and the code of
-    each point (int64, 0..65535); :class:`~stacklsh.io.CloudFormatError` naming the file."""
+def read_codes(path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A labelled file's points (float64, absolute, as the file has them), the code of each
+    point (int64, 0..65535) and its other per-point fields (``PointCloud.fields``: intensity,
+    returns, colour, ...); :class:`~stacklsh.io.CloudFormatError` naming the file."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in LABELLED_SUFFIXES or _is_labels(path):
@@ -160,9 +162,15 @@ def read_codes(path) -> tuple[np.ndarray, np.ndarray]:
             where = f"{beside.name} beside it" if suffix == ".npy" else f"../labels/{beside.name} beside its folder ({beside})"
             raise CloudFormatError(path, f"no codes: expected {where}, one integer code per point")
     cloud = read_cloud(path)
+    return cloud.points, _codes_of(path, suffix, cloud), cloud.fields
+
+
+def _codes_of(path: Path, suffix: str, cloud) -> np.ndarray:
+    """The code of each point of ``cloud``, read from ``path`` (of ``suffix``)."""
     if suffix == _OAKLAND_RAW:
-        return cloud.points, OAKLAND_TABLE.codes_of(map_raw_labels(cloud.labels)).astype(np.int64)
+        return OAKLAND_TABLE.codes_of(map_raw_labels(cloud.labels)).astype(np.int64)
     if suffix == ".npy":
+        beside = labels_path(path)
         try:
             values = np.load(beside, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
@@ -174,17 +182,17 @@ def read_codes(path) -> tuple[np.ndarray, np.ndarray]:
             values = values[:, 0]
         if values.shape != (len(cloud.points),):
             raise CloudFormatError(beside, f"must hold one code per point of {path.name} ({len(cloud.points)},), found shape {values.shape}")
-        return cloud.points, _integral_codes(beside, values, "codes")
+        return _integral_codes(beside, values, "codes")
     if suffix in (".las", ".laz", ".bin"):
-        return cloud.points, np.asarray(cloud.labels, np.int64)
+        return np.asarray(cloud.labels, np.int64)
     if suffix == ".ply":
         if cloud.labels is None:
             raise CloudFormatError(path, f"no label property in its vertices (one of {', '.join(LABEL_FIELDS)})")
-        return cloud.points, _integral_codes(path, cloud.labels, "labels")
+        return _integral_codes(path, cloud.labels, "labels")
     name = next((n for n in LABEL_FIELDS if n in cloud.fields), None)  # .pcd
     if name is None:
         raise CloudFormatError(path, f"no label field (one of {', '.join(LABEL_FIELDS)}); it has {', '.join(cloud.fields) or 'x y z only'}")
-    return cloud.points, _integral_codes(path, np.asarray(cloud.fields[name]).reshape(len(cloud.points), -1)[:, 0], name)
+    return _integral_codes(path, np.asarray(cloud.fields[name]).reshape(len(cloud.points), -1)[:, 0], name)
 
 
 def code_name(code: int) -> str:
@@ -207,11 +215,13 @@ def label_codes(table: ClassTable | None, codes, n_classes: int | None = None) -
 
 @dataclass(frozen=True)
 class FileCodes:
-    """One file's point count and how many points carry each code."""
+    """One file's point count, how many points carry each code, and the per-point
+    attributes it carries (:func:`stacklsh.attributes.carried`)."""
 
     path: Path
     points: int
     codes: dict[int, int]
+    attributes: tuple[str, ...] = ()
 
     def read_by(self, table: ClassTable | None, n_classes: int | None = None) -> dict[int, int]:
         """The codes of this file that ``table`` reads, with their point counts."""
@@ -221,20 +231,23 @@ class FileCodes:
 
 class LabelledFiles(Sequence):
     """Labelled files as a sequence of clouds, each read on access (the last one kept):
-    ``files[i]`` is ``(points, labels)``, cloud i's float64 points and their class indices
-    through :attr:`table` (set it first), the clouds of
+    ``files[i]`` is ``(points, labels, None, fields, reference)``, cloud i's float64 points,
+    their class indices through :attr:`table` (set it first), its per-point fields and, for
+    a tile, its file's rank references (None for a whole file): the clouds of
     :meth:`~stacklsh.model.StackedLSHClassifier.fit_clouds`.
 
     A LAS/LAZ file of more than ``tile_points`` points is read in chunks (:meth:`scan`) and,
     once :meth:`split` knows the model's halo, is several clouds: its x-y tiles
     (:class:`trainer.tiled.LasTiles`), each with the points of its halo unlabelled, so memory
-    holds one tile whatever the file's size. Use as a context manager: the tiles' scratch
-    files live until the block ends.
+    holds one tile whatever the file's size; its tiles carry the fields of
+    :attr:`attributes` (set it before :meth:`split`). Use as a context manager: the tiles'
+    scratch files live until the block ends.
     """
 
     def __init__(self, paths, table: ClassTable | None = None, *, tile_points: int = TILE_POINTS):
         self.paths = [Path(p) for p in paths]
         self.table = table
+        self.attributes: tuple[str, ...] = ()
         self.tile_points = tile_points
         self._last = None
         self._tiles: dict[int, LasTiles] = {}
@@ -268,12 +281,12 @@ class LabelledFiles(Sequence):
         with LasChunks(self.paths[i]) as chunks:
             return chunks.point_count if chunks.point_count > self.tile_points else None
 
-    def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """File i's points and codes (:func:`read_codes`)."""
+    def read(self, i: int) -> tuple[np.ndarray, np.ndarray, dict]:
+        """File i's points, codes and fields (:func:`read_codes`)."""
         if self._last is None or self._last[0] != i:
             self._last = None  # let the last one go before the next is read
             self._last = (i, *read_codes(self.paths[i]))
-        return self._last[1], self._last[2]
+        return self._last[1:]
 
     def __getitem__(self, j):
         if isinstance(j, slice):
@@ -282,12 +295,13 @@ class LabelledFiles(Sequence):
             raise ValueError("no class table yet: set LabelledFiles.table")
         i, t = self._clouds[j]
         if t is None:
-            points, codes = self.read(i)
-            return points, label_codes(self.table, codes)
-        points, codes, core = self._tiles[i].tile(t)
+            points, codes, fields = self.read(i)
+            return points, label_codes(self.table, codes), None, fields, None
+        tiles = self._tiles[i]
+        points, codes, core = tiles.tile(t)
         labels = label_codes(self.table, codes)
         labels[~core] = UNLABELLED  # the halo: features and context only, learned in its own tile
-        return points, labels
+        return points, labels, None, tiles.fields(t), tiles.reference
 
     def scan(self, on_file=None, spacing: SpacingSample | None = None) -> list[FileCodes]:
         """Every file read once: its point count and codes (a bad file fails here, before
@@ -300,24 +314,30 @@ class LabelledFiles(Sequence):
                 on_file(i)
             if self._large(i) is not None:
                 counts = np.zeros(256, np.int64)
+                ranges = {}  # the least and greatest value of each attribute's field: whether it varies
                 with LasChunks(path) as chunks:
                     # the spacing of a large file, from the points of some of its x-y columns, whole
                     side = column_side(chunks.point_count, chunks.header.mins, chunks.header.maxs)
                     share, columns = SPACING_POINTS / chunks.point_count, []
+                    dimensions = set(chunks.header.point_format.dimension_names) & set(fields_read(tuple(ATTRIBUTES)))
                     for _, points in chunks:
                         xyz = chunks.xyz(points)  # NaN coordinates are refused here, as read_codes does
                         if spacing is not None:
                             columns.append(xyz[column_share(xyz, side, share)])
                         counts += np.bincount(np.asarray(points.classification, np.int64), minlength=256)
+                        for name in dimensions:
+                            values = np.asarray(points[name])
+                            low, high = ranges.get(name, (values.min(), values.max()))
+                            ranges[name] = np.array([min(low, values.min()), max(high, values.max())])
                 if spacing is not None:
                     spacing.add(np.concatenate(columns), represents=chunks.point_count)
-                found.append(FileCodes(path, int(counts.sum()), {int(c): int(counts[c]) for c in np.flatnonzero(counts)}))
+                found.append(FileCodes(path, int(counts.sum()), {int(c): int(counts[c]) for c in np.flatnonzero(counts)}, carried(ranges)))
                 continue
-            points, codes = self.read(i)
+            points, codes, fields = self.read(i)
             if spacing is not None:
                 spacing.add(points)
             values, counts = np.unique(codes, return_counts=True)
-            found.append(FileCodes(path, len(points), {int(c): int(n) for c, n in zip(values, counts, strict=True)}))
+            found.append(FileCodes(path, len(points), {int(c): int(n) for c, n in zip(values, counts, strict=True)}, carried(fields, len(points))))
         return found
 
     def split(self, halo: float, *, work_dir=None, progress: bool = False) -> None:
@@ -329,7 +349,8 @@ class LabelledFiles(Sequence):
             if self._large(i) is None:
                 clouds.append((i, None))
                 continue
-            tiles = self._scratch.enter_context(LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=point_progress(progress)))
+            tiles = self._scratch.enter_context(LasTiles(path, halo=halo, tile_points=self.tile_points, work_dir=work_dir, progress=point_progress(progress),
+                                                         attributes=self.attributes))
             self._tiles[i] = tiles
             clouds.extend((i, t) for t in range(len(tiles)))
         self._clouds = clouds

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from stacklsh.attributes import ATTRIBUTES
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.configs import BEST, Config
 from stacklsh.io.lastiles import TILE_POINTS
@@ -19,16 +20,17 @@ from stacklsh.snapshot import save_model
 from stacklsh.spacing import SpacingSample
 from trainer import oakland
 from trainer.defaults import DEFAULT_MAX_POINTS
-from trainer.files import LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
+from trainer.files import FileCodes, LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
 from trainer.metrics import scores
 
 
-def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None, scale="auto") -> StackedLSHClassifier:
+def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None, scale="auto",
+                   attributes: tuple[str, ...] = ()) -> StackedLSHClassifier:
     """BEST's estimator for the classes of ``table`` (``features``, ``bits``: overrides), its
     lengths scaled by ``scale``: "auto" (from the training clouds' point spacing) or a power
-    of two."""
+    of two; ``attributes``: the per-point attributes it learns from, none by default."""
     config = Config(BEST.method, BEST.bits if bits is None else bits, features or BEST.features)
-    model = config.estimator(class_table=table.to_doc(), scale=scale)
+    model = config.estimator(class_table=table.to_doc(), scale=scale, attributes=tuple(attributes))
     model.validate_params()  # a bad --bits or --scale is refused before any file is read
     return model
 
@@ -80,7 +82,8 @@ def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
     learned = model.class_counts_
     return {
         "model": str(out), "bytes": Path(out).stat().st_size, "method": BEST.method, "bits": model.bits_,
-        "features": model.features, "scale": model.scale_, "point_spacing_m": getattr(model, "point_spacing_", None), "fit_seconds": round(fit_seconds, 2), "files": list(names), "points": int(n_points),
+        "features": model.features, "attributes": list(model.attributes), "scale": model.scale_, "point_spacing_m": getattr(model, "point_spacing_", None),
+        "fit_seconds": round(fit_seconds, 2), "files": list(names), "points": int(n_points),
         "classes": [
             {"index": i, "name": spec.name, "reads": list(spec.reads), "writes": spec.writes,
              "labelled": int(labelled[i]), "learned": int(learned[i])}
@@ -90,14 +93,32 @@ def _summary(model, out, fit_seconds, names, n_points, labelled) -> dict:
     }
 
 
-def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="auto", max_points=DEFAULT_MAX_POINTS, tile_points=TILE_POINTS, progress=True) -> dict:
+def training_attributes(scans: list[FileCodes], attributes: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The per-point attributes a training run learns from: ``attributes`` when given
+    (ValueError naming the first file that does not carry one of them), else every attribute
+    that all the files carry."""
+    if attributes is None:
+        return tuple(a for a in ATTRIBUTES if all(a in s.attributes for s in scans))
+    for s in scans:
+        lacking = [a for a in attributes if a not in s.attributes]
+        if lacking:
+            raise ValueError(f"{s.path.name}: --attributes asks for {', '.join(lacking)}, and this file does not carry "
+                             f"{', '.join(f for a in lacking for f in ATTRIBUTES[a])} (it carries {', '.join(s.attributes) or 'no attribute'})")
+    return tuple(attributes)
+
+
+def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="auto", attributes=None, max_points=DEFAULT_MAX_POINTS,
+                tile_points=TILE_POINTS, progress=True) -> dict:
     """Train BEST on the labelled files and folders ``inputs`` (see :mod:`trainer.files`) and
     write the model to ``out``; a summary of what was learned.
 
     ``scale``: "auto" scales the model's lengths by the files' point spacing, measured as
     they are first read; a power of two fixes it.
 
-    ``classes``: a class table file, else the table of the codes present. A LAS/LAZ file of
+    ``classes``: a class table file, else the table of the codes present. ``attributes``:
+    the per-point attributes learned from (:data:`stacklsh.attributes.ATTRIBUTES`; ``()``:
+    geometry alone), else those every file carries (:func:`training_attributes`; stderr
+    says which). A LAS/LAZ file of
     more than ``tile_points`` points is read in chunks and learned tile by tile. Notes for the
     user (files skipped, codes not read, classes without a point) go to stderr. ValueError
     naming the file for bad input, before any training.
@@ -113,7 +134,11 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="a
         scans = files.scan(lambda i: steps.start(names[i]), spacing)
         steps.finish()
     table = training_table(scans, classes)
-    model = best_estimator(table, features=features, bits=bits, scale=scale)
+    chosen = training_attributes(scans, attributes)
+    model = best_estimator(table, features=features, bits=bits, scale=scale, attributes=chosen)
+    if attributes is None:
+        note(f"per-point attributes learned from: {', '.join(chosen)}, which every training file carries (--attributes to choose)" if chosen
+             else "per-point attributes learned from: none (no attribute is carried by every training file)")
     point_spacing = spacing.spacing() if spacing is not None else None
     model.choose_scale(point_spacing)  # the reach, and so the tiles' halo, follows the scale
     labelled = class_counts(scans, table, len(table))
@@ -123,7 +148,7 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="a
     for spec, n in zip(table.classes, labelled, strict=True):
         if n == 0:
             note(f"class {spec.name!r} (reads {', '.join(map(str, spec.reads))}): no labelled point in the training files; the model will not predict it")
-    files.table = table
+    files.table, files.attributes = table, model.attributes
     with files:
         files.split(model.reach, progress=progress)  # large LAS/LAZ files: tiles with the model's halo
         clouds = [files.name(j) for j in range(len(files))]
@@ -176,6 +201,7 @@ def format_summary(summary: dict) -> str:
         f"fitted {summary['method']} b={summary['bits']} ({summary['features']} features) at scale {_scale_text(summary)} in {summary['fit_seconds']:.1f} s "
         f"on {n_files} {'cloud' if n_files == 1 else 'clouds'} ({summary['points']:,} points, {summary['points_learned']:,} labelled points learned); "
         f"model written to {summary['model']} ({summary['bytes'] / 1e6:.1f} MB)",
+        f"per-point attributes: {', '.join(summary['attributes']) or 'none (geometry alone)'}",
         f"{'class':<4} {'name':<26} {'reads':<12} {'writes':>6} {'labelled':>11} {'learned':>11}",
     ]
     for c in summary["classes"]:

@@ -200,7 +200,9 @@ class LearnerWorker(ABC):
         self._progress_saved = progress.to_doc()
 
     def adopt_model(self, model) -> None:
-        """Take this learner's part of a batch-trained model (``stacklsh publish-model``)."""
+        """Take this learner's part of a batch-trained model (``stacklsh publish-model``);
+        :class:`SnapshotError` for one a fleet cannot learn (per-point attributes, k-NN)."""
+        parts.estimator_for(model.encoding().params)
         with self._lock:
             previous = self.learner.version if self.learner is not None else 0
             self.learner = self._learner_of_model(model)

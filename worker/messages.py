@@ -30,13 +30,14 @@ import math
 import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from stacklsh import codec
 from stacklsh.arrays import column_ranges
+from stacklsh.attributes import ATTRIBUTES, fields_read
 from stacklsh.classes import UNLABELLED
 from stacklsh.codec import CodecError, encode_array, pack
 
@@ -73,6 +74,8 @@ class Cloud:
     points: np.ndarray  # float32 (n, 3)
     labels: np.ndarray | None = None  # uint8 (n,), 255 = geometry only
     ros: RosSource | None = None  # set when the cloud came as a PointCloud2
+    #: per-point attributes of a PointCloud2 (``PointCloud.fields``' names), one value a point
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -284,7 +287,8 @@ def decode_pointcloud2(data, *, max_points: int = MAX_POINTS) -> Cloud:
         raise MessageError("truncated", f"data has {len(raw):,} bytes; height {height} x width {width} x point_step {step} (row_step {row_step}) needs {need:,}")
     itemsize = max(o + np.dtype(f).itemsize for o, f in zip(offsets, formats, strict=True))
     dt = np.dtype({"names": ["x", "y", "z"], "formats": formats, "offsets": offsets, "itemsize": itemsize})
-    grid = np.ndarray((height, width), dtype=dt, buffer=np.asarray(raw, np.uint8), strides=(row_step, step))
+    buffer = np.asarray(raw, np.uint8)
+    grid = np.ndarray((height, width), dtype=dt, buffer=buffer, strides=(row_step, step))
     xyz = np.empty((n, 3), np.float32)
     for i, axis in enumerate("xyz"):
         xyz[:, i] = grid[axis].reshape(-1)
@@ -296,8 +300,37 @@ def decode_pointcloud2(data, *, max_points: int = MAX_POINTS) -> Cloud:
     if len(frame) > 256:
         raise MessageError("schema", "frame_id must have at most 256 characters")
     points = xyz if keep.all() else xyz[keep]
+    attributes = {name: values if keep.all() else values[keep] for name, values in _pointcloud2_attributes(fields, buffer, order, height, width, row_step, step).items()}
     return Cloud(frame, ros_seq(stamp.sec, stamp.nanosec, data), stamp.sec + stamp.nanosec * 1e-9, points,
-                 ros=RosSource(msg.header, height, width, xyz, keep))
+                 ros=RosSource(msg.header, height, width, xyz, keep), fields=attributes)
+
+
+def _pointcloud2_attributes(fields: dict, raw: np.ndarray, order: str, height: int, width: int, row_step: int, step: int) -> dict[str, np.ndarray]:
+    """The per-point attributes of a PointCloud2's fields, under ``PointCloud.fields``' names:
+    each field of :func:`stacklsh.attributes.fields_read`'s names (``intensity``, ``red``,
+    ...) of one value a point and a known datatype, and a packed ``rgb`` or ``rgba`` (as PCL
+    packs it, 0x00RRGGBB in the bits of a FLOAT32 or UINT32) as ``red``, ``green``,
+    ``blue``. Fields that do not fit in ``point_step`` are left out."""
+    def column(f):
+        kind, size = POINTFIELD_TYPES.get(f.datatype, (None, 0))
+        if kind is None or int(f.count) != 1 or f.offset + size > step:
+            return None
+        dt = np.dtype({"names": ["v"], "formats": [order + kind], "offsets": [int(f.offset)], "itemsize": step})
+        return np.ndarray((height, width), dtype=dt, buffer=raw, strides=(row_step, step))["v"].reshape(-1).copy()
+
+    out = {}
+    packed = fields.get("rgb") or fields.get("rgba")
+    if packed is not None and packed.datatype in (6, 7):
+        bits = column(packed)
+        if bits is not None:
+            bits = bits.astype(np.float32).view(np.uint32) if bits.dtype.kind == "f" else bits.astype(np.uint32)
+            for name, shift in (("red", 16), ("green", 8), ("blue", 0)):
+                out[name] = ((bits >> shift) & 0xFF).astype(np.uint8)
+    for name in fields_read(tuple(ATTRIBUTES)):
+        values = column(fields[name]) if name in fields else None
+        if values is not None:
+            out[name] = values
+    return out
 
 
 def encode_pointcloud2(header, xyz, *, height: int = 1, width: int | None = None, labels=None, little_endian: bool = True) -> bytes:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.las import LasChunks, wide_point_format, write_las
@@ -53,21 +54,23 @@ class TiledSummary:
 
 
 class _TileSpill:
-    """Per-tile scratch files of (row, x, y, z, code) records, appended chunk by chunk."""
+    """Per-tile scratch files of (row, x, y, z, code) records, and of the points' ``fields``
+    (float64, one column each), appended chunk by chunk."""
 
     _RECORD = np.dtype([("row", "<i8"), ("xyz", "<f8", (3,)), ("code", "u1")])
 
-    def __init__(self, folder: Path):
-        self.folder = folder
+    def __init__(self, folder: Path, fields: tuple[str, ...] = ()):
+        self.folder, self.fields = folder, fields
         self.points = 0
 
-    def _path(self, tile: int) -> Path:
-        return self.folder / f"tile-{tile}.bin"
+    def _path(self, tile: int, what: str = "bin") -> Path:
+        return self.folder / f"tile-{tile}.{what}"
 
-    def add(self, rows: np.ndarray, tiles: np.ndarray, xyz: np.ndarray, codes: np.ndarray | None = None) -> None:
+    def add(self, rows: np.ndarray, tiles: np.ndarray, xyz: np.ndarray, codes: np.ndarray | None = None, values: np.ndarray | None = None) -> None:
         order = np.lexsort((rows, tiles))
         rows, tiles, xyz = rows[order], tiles[order], xyz[order]
         codes = None if codes is None else codes[order]
+        values = None if values is None else values[order]
         cuts = np.flatnonzero(np.diff(tiles)) + 1
         for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(tiles)]):
             rec = np.zeros(b - a, self._RECORD)
@@ -76,50 +79,81 @@ class _TileSpill:
                 rec["code"] = codes[a:b]
             with open(self._path(int(tiles[a])), "ab") as f:
                 rec.tofile(f)
+            if values is not None:
+                with open(self._path(int(tiles[a]), "fields"), "ab") as f:
+                    np.ascontiguousarray(values[a:b], np.float64).tofile(f)
         self.points += len(rows)
 
-    def read(self, tile: int, *, remove: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A tile's rows (ascending), coordinates and codes."""
-        path = self._path(tile)
+    def read(self, tile: int, *, remove: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """A tile's rows (ascending), coordinates, codes and fields."""
+        path, fields_path = self._path(tile), self._path(tile, "fields")
         if not path.exists():
-            return np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.uint8)
+            return np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.uint8), {name: np.empty(0) for name in self.fields}
         rec = np.fromfile(path, self._RECORD)
+        values = np.fromfile(fields_path, np.float64).reshape(len(rec), -1) if self.fields else None
         if remove:
             path.unlink()
-        return rec["row"].copy(), np.ascontiguousarray(rec["xyz"]), rec["code"].copy()
+            fields_path.unlink(missing_ok=True)
+        fields = {name: np.ascontiguousarray(values[:, k]) for k, name in enumerate(self.fields)}
+        return rec["row"].copy(), np.ascontiguousarray(rec["xyz"]), rec["code"].copy(), fields
 
 
-def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, with_codes: bool = False):
+def _las_fields(chunks: LasChunks, attributes) -> tuple[str, ...]:
+    """The fields that ``attributes`` read from the file of ``chunks``; ValueError naming those
+    its point format lacks."""
+    fields = fields_read(attributes)
+    present = set(chunks.header.point_format.dimension_names)
+    missing = [name for name in fields if name not in present]
+    if missing:
+        raise ValueError(f"{chunks.path.name}: the model learned from the per-point attributes {', '.join(attributes)} and point format "
+                         f"{chunks.header.point_format.id} has no {', '.join(missing)}: give a file that carries them, or use a model "
+                         "trained without them (stacklsh train --attributes none)")
+    return fields
+
+
+def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, with_codes: bool = False,
+               fields: tuple[str, ...] = ()):
     """Passes 1 and 2: the tile plan of a LAS/LAZ file, and every point in the scratch file of
-    each tile that holds it (with its classification code when ``with_codes``)."""
+    each tile that holds it (with its classification code when ``with_codes``, and the values
+    of ``fields``); and the rank references of the ranked ones among ``fields`` over the whole
+    file (:func:`stacklsh.attributes.rank_references`: the values at multiples of the step)."""
     n, chunk_points = chunks.point_count, chunks.chunk_points
     xyz_path = scratch / "xyz.f8"
     code_path = scratch / "codes.u1"
+    fields_path = scratch / "fields.f8"
+    step = rank_step(n)
+    samples = {name: [] for name in fields if name in RANKED_FIELDS}
     parts = []
     with open(xyz_path, "wb") as f, open(code_path, "wb") if with_codes else nullcontext() as fc, \
-            progress("read", n) as bar:
-        for _, points in chunks:
+            open(fields_path, "wb") if fields else nullcontext() as ff, progress("read", n) as bar:
+        for start, points in chunks:
             xyz = chunks.xyz(points)
             xyz.tofile(f)
             if with_codes:
                 np.asarray(points.classification, np.uint8).tofile(fc)
+            if fields:
+                np.column_stack([np.asarray(points[name], np.float64) for name in fields]).tofile(ff)
+            for name, sample in samples.items():
+                sample.append(np.asarray(points[name], np.float64)[(-start) % step :: step])
             parts.append(cell_counts(xyz, cell))
             if len(parts) > 16:  # keep the partial counts small
                 parts = [merge_counts(*parts)]
             bar.update(len(xyz))
     cells, counts = merge_counts(*parts)
     plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points)
-    spill = _TileSpill(scratch)
-    with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc:
+    spill = _TileSpill(scratch, fields)
+    with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc, \
+            open(fields_path, "rb") if fields else nullcontext() as ff:
         for start in range(0, n, chunk_points):
             count = min(chunk_points, n - start)
             xyz = np.fromfile(f, np.float64, count=3 * count).reshape(-1, 3)
             codes = np.fromfile(fc, np.uint8, count=count) if with_codes else None
+            values = np.fromfile(ff, np.float64, count=len(fields) * count).reshape(count, -1) if fields else None
             rows, tiles = plan.members(xyz)
-            spill.add(rows + start, tiles, xyz[rows], None if codes is None else codes[rows])
-    xyz_path.unlink()
-    code_path.unlink(missing_ok=True)
-    return plan, spill
+            spill.add(rows + start, tiles, xyz[rows], None if codes is None else codes[rows], None if values is None else values[rows])
+    for path in (xyz_path, code_path, fields_path):
+        path.unlink(missing_ok=True)
+    return plan, spill, {name: np.sort(np.concatenate(sample)) for name, sample in samples.items()}
 
 
 class LasTiles:
@@ -130,21 +164,25 @@ class LasTiles:
     labels only, from features computed with their whole neighbourhood, so every labelled
     point is learned once. Tiles can be read more than once (a fit takes two passes); the
     scratch files live until the block ends. ``progress``: the reading pass's, as
-    :func:`stacklsh.tiles.silent_progress` says.
+    :func:`stacklsh.tiles.silent_progress` says. ``attributes``: the per-point attributes
+    (:data:`stacklsh.attributes.ATTRIBUTES`) whose fields each tile carries too
+    (:meth:`fields`), ranked against the whole file's (:attr:`reference`).
     """
 
     def __init__(self, path, *, halo: float, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS,
-                 work_dir=None, progress=silent_progress, cell: float = TILE_CELL):
+                 work_dir=None, progress=silent_progress, cell: float = TILE_CELL, attributes: tuple[str, ...] = ()):
         self.path, self.halo = Path(path), float(halo)
         self.tile_points, self.chunk_points, self.work_dir, self.progress, self.cell = tile_points, chunk_points, work_dir, progress, cell
+        self.attributes = tuple(attributes)
 
     def __enter__(self) -> LasTiles:
         self._scratch = tempfile.TemporaryDirectory(prefix="stacklsh-tiles-", dir=self.work_dir)
         try:
             with LasChunks(self.path, self.chunk_points) as chunks:
                 self.points = chunks.point_count
-                self.plan, self._spill = _spill_las(chunks, Path(self._scratch.name), tile_points=self.tile_points, halo=self.halo,
-                                                    cell=self.cell, progress=self.progress, with_codes=True)
+                self.plan, self._spill, self.reference = _spill_las(
+                    chunks, Path(self._scratch.name), tile_points=self.tile_points, halo=self.halo, cell=self.cell, progress=self.progress,
+                    with_codes=True, fields=_las_fields(chunks, self.attributes))
         except BaseException:
             self._scratch.cleanup()
             raise
@@ -158,8 +196,13 @@ class LasTiles:
 
     def tile(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tile ``t``'s points, their codes, and a mask of its core points."""
-        _, xyz, codes = self._spill.read(t)
+        _, xyz, codes, _ = self._spill.read(t)
         return xyz, codes, self.plan.core_tile(xyz) == t
+
+    def fields(self, t: int) -> dict[str, np.ndarray]:
+        """The fields that the ``attributes`` read, of tile ``t``'s points (float64, in the
+        order of :meth:`tile`)."""
+        return self._spill.read(t)[3]
 
     def __iter__(self):
         for t in range(len(self.plan)):
@@ -213,15 +256,16 @@ def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, hal
     """Passes 1 to 3 of :func:`classify_las`: the labels of every point, a uint8 array mapped
     on a scratch file. Nothing here holds a value per point of the file in memory."""
     n = chunks.point_count
-    plan, spill = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
+    plan, spill, reference = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress,
+                                        fields=_las_fields(chunks, model.attributes))
     labels = np.lib.format.open_memmap(scratch / "labels.npy", mode="w+", dtype=np.uint8, shape=(n,))
     t_label = time.perf_counter()
     done = 0
     with progress("label", n) as bar:
         for t in range(len(plan)):
-            rows, xyz, _ = spill.read(t, remove=True)
+            rows, xyz, _, fields = spill.read(t, remove=True)
             if len(rows):  # rows ascending: the tile's points in input order, as the whole cloud has them
-                core = keep_core(plan, t, rows, xyz, model.predict(xyz), labels)
+                core = keep_core(plan, t, rows, xyz, model.predict(xyz, fields=fields, reference=reference), labels)
                 done += core
                 bar.update(core)
     if done != n:  # cannot happen: every point's cell is in one tile

@@ -191,7 +191,9 @@ def read_pcd(path) -> PointCloud:
     in turn, padding fields not stored). A field named ``rgb`` holds a packed colour
     and is decoded to uint32 in ``fields["rgb"]``: in binary files the float32 bits
     are the colour; in ascii files an integral value below 2**24 (e.g. ``65280``) is
-    the colour itself, anything else is a float whose bits are the colour. Fields
+    the colour itself, anything else is a float whose bits are the colour. Its channels,
+    as PCL packs them (0x00RRGGBB), also go to ``fields["red"]``, ``["green"]`` and
+    ``["blue"]`` (uint8), unless the file has fields of those names. Fields
     named ``_`` (padding) are dropped; all other fields go to ``fields`` by name,
     with their declared dtype, shape (N,) or (N, COUNT).
 
@@ -291,4 +293,6 @@ def read_pcd(path) -> PointCloud:
     }
     if rgb is not None:
         fields["rgb"] = rgb
+        for name, shift in (("red", 16), ("green", 8), ("blue", 0)):
+            fields.setdefault(name, ((rgb >> shift) & 0xFF).astype(np.uint8))
     return PointCloud(points=points, labels=None, fields=fields, source=str(path))

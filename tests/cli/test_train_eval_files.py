@@ -222,3 +222,50 @@ def test_train_oakland_is_the_benchmark_as_before(oakland_dir, tmp_path, capsys)
     got = scores(test.labels, load_model(tmp_path / "m.slh").predict(test.points), OAKLAND_CLASSES)
     assert (round(got["overall_accuracy"], 4), round(got["mean_f1"], 4)) == (accuracy, mean_f1)
     assert "on 1 cloud (100,000 points, 36,397 labelled points learned)" in out
+
+
+def _surveyed_las(path, points, codes, *, point_format=1):
+    """A LAS file whose intensity and returns follow the class, as an airborne survey's: high
+    vegetation (5) bright with several returns."""
+    import laspy
+
+    rng = np.random.default_rng(len(points))
+    header = laspy.LasHeader(point_format=point_format, version="1.2")
+    header.offsets, header.scales = np.floor(points.min(axis=0)), [0.001] * 3
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.classification = codes.astype(np.uint8)
+    las.intensity = np.where(codes == 5, 40_000, 12_000) + rng.integers(0, 3_000, len(points))
+    las.number_of_returns = np.where(codes == 5, 3, 1)
+    las.return_number = np.where(codes == 5, rng.integers(1, 4, len(points)), 1)
+    las.write(path)
+
+
+def test_train_learns_the_attributes_every_file_carries_and_classify_needs_them(tmp_path, asprs_street, capsys):
+    for seed in (1, 2):
+        points, codes = asprs_street(2000, seed)
+        _surveyed_las(tmp_path / f"s{seed}.las", points + [500_000.0, 4_200_000.0, 120.0], codes)
+    write_ply(tmp_path / "plain.ply", *asprs_street(2000, 3))  # x y z and a label: no attribute
+    assert main(["train", str(tmp_path / "s1.las"), "--out", str(tmp_path / "m.slh"), *SMALL]) == 0
+    printed, err = capsys.readouterr()
+    assert "per-point attributes learned from: intensity, returns, which every training file carries" in err
+    assert "per-point attributes: intensity, returns" in printed
+    model = load_model(tmp_path / "m.slh")
+    assert model.attributes == ("intensity", "returns")
+    assert main(["info", str(tmp_path / "m.slh")]) == 0
+    assert "per-point attributes: intensity, returns (a cloud to label must carry them)" in capsys.readouterr().out
+    assert main(["eval", "--model", str(tmp_path / "m.slh"), str(tmp_path / "s2.las"), "--out", str(tmp_path / "r.json"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["pooled"]["overall_accuracy"] > 0.85
+    capsys.readouterr()
+    # a file without them: one clear line naming what is missing
+    assert main(["classify", str(tmp_path / "plain.ply"), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "o.npy"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "has no intensity, return_number, number_of_returns" in err and len(err.strip().splitlines()) == 1, err
+    # with a file that carries none of them among the training files, none is learned; or choose
+    assert main(["train", str(tmp_path / "s1.las"), str(tmp_path / "plain.ply"), "--out", str(tmp_path / "n.slh"), *SMALL]) == 0
+    assert "per-point attributes learned from: none" in capsys.readouterr().err and load_model(tmp_path / "n.slh").attributes == ()
+    assert main(["train", str(tmp_path / "s1.las"), "--attributes", "returns", "--out", str(tmp_path / "r.slh"), *SMALL]) == 0
+    assert load_model(tmp_path / "r.slh").attributes == ("returns",)
+    capsys.readouterr()
+    assert main(["train", str(tmp_path / "plain.ply"), "--attributes", "intensity", "--out", str(tmp_path / "x.slh"), *SMALL]) == 2
+    assert "plain.ply: --attributes asks for intensity, and this file does not carry intensity" in capsys.readouterr().err

@@ -112,3 +112,40 @@ def test_training_tiles_give_every_point_to_one_core_with_its_neighbourhood(tmp_
     order, expected = np.lexsort(centimetres(core_xyz).T[::-1]), np.lexsort(centimetres(points).T[::-1])
     assert np.array_equal(centimetres(core_xyz)[order], centimetres(points)[expected])
     assert np.array_equal(core_codes[order], codes[expected])
+
+
+def test_a_model_with_attributes_labels_a_las_file_in_tiles_as_the_whole_cloud(tmp_path):
+    from stacklsh.attributes import rank_references
+    from stacklsh.stacked import StackedLSH
+
+    points, labels = street_scene(12_000, seed=3)
+    rng = np.random.default_rng(3)
+    intensity = (np.array([50_000, 9_000, 20_000, 5_000, 30_000])[labels] + rng.integers(0, 4_000, len(labels))).astype(np.uint16)
+    model = StackedLSH(bits=4, folds=3, features="compact", C=0.001, attributes=("intensity",)).fit(points, labels, fields={"intensity": intensity})
+    points = np.round(points * 100.0) / 100.0 + np.array([512_000.0, 4_400_000.0, 0.0])
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales, header.offsets = [0.01] * 3, [512_000.0, 4_400_000.0, 0.0]
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points.T
+    las.intensity = intensity
+    las.write(tmp_path / "in.laz")
+    fields = {"intensity": intensity}
+    summary = classify_las(model, tmp_path / "in.laz", tmp_path / "out.npy", tile_points=3_000, chunk_points=5_000)
+    assert summary.tiles > 2
+    np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), model.predict(points, fields=fields))
+    # the tiles to train on carry the field, and the whole file's references
+    with LasTiles(tmp_path / "in.laz", halo=6.0, tile_points=3_000, chunk_points=5_000, work_dir=tmp_path, attributes=("intensity",)) as tiles:
+        np.testing.assert_array_equal(tiles.reference["intensity"], rank_references(fields, ("intensity",))["intensity"])
+        key = lambda xyz: [tuple(c) for c in np.rint((xyz - header.offsets) * 100.0).astype(np.int64).tolist()]  # noqa: E731
+        of_point = {}
+        for k, v in zip(key(points), intensity.tolist(), strict=True):
+            of_point.setdefault(k, set()).add(v)  # points on one centimetre may differ
+        xyz, _, _ = tiles.tile(1)
+        got = tiles.fields(1)["intensity"]
+        assert len(got) == len(xyz) and all(v in of_point[k] for k, v in zip(key(xyz), got.tolist(), strict=True))
+    # a point format without a field the model reads is refused before any work, naming it
+    colour = StackedLSH(bits=4, folds=3, features="compact", attributes=("colour",))
+    rgb = {c: rng.integers(0, 256, len(labels)) for c in ("red", "green", "blue")}
+    colour.fit(points, labels, fields=rgb)
+    with pytest.raises(ValueError, match="in.laz: .*attributes colour and point format 1 has no red, green, blue"):
+        classify_las(colour, tmp_path / "in.laz", tmp_path / "out2.npy")

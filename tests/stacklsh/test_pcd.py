@@ -49,7 +49,10 @@ def test_pcd_ascii_with_rgb(tmp_path):
     np.testing.assert_array_equal(cloud.points[0], [221.12, 257.69, 8.31])  # no float32 rounding
     assert cloud.fields["rgb"].dtype == np.uint32
     assert cloud.fields["rgb"].tolist() == [65280, 16777215, 0xFF0000FF, 205]
-    assert cloud.labels is None and set(cloud.fields) == {"rgb"}
+    assert cloud.labels is None and set(cloud.fields) == {"rgb", "red", "green", "blue"}
+    # the channels as PCL packs them (0x00RRGGBB), under the names the attributes read
+    assert cloud.fields["red"].tolist() == [0, 255, 0, 0] and cloud.fields["green"].tolist() == [255, 255, 0, 0]
+    assert cloud.fields["blue"].tolist() == [0, 255, 255, 205] and cloud.fields["red"].dtype == np.uint8
 
 
 def test_pcd_ascii_other_fields(tmp_path):
@@ -187,7 +190,11 @@ def assert_read_back(cloud, columns):
     n = len(columns["x"])
     np.testing.assert_array_equal(cloud.points, np.column_stack([columns[a] for a in "xyz"]).astype(np.float64))
     assert cloud.points.dtype == np.float64 and cloud.labels is None
-    assert set(cloud.fields) == set(columns) - set("xyz")
+    packed = "rgb" in columns and np.ndim(columns["rgb"]) == 1
+    # and a packed rgb's channels, as the attributes read them
+    assert set(cloud.fields) == set(columns) - set("xyz") | ({"red", "green", "blue"} if packed else set())
+    if packed:
+        np.testing.assert_array_equal(cloud.fields["green"], (cloud.fields["rgb"] >> 8) & 0xFF)
     for name, values in columns.items():
         if name in ("x", "y", "z"):
             continue

@@ -36,7 +36,7 @@ def test_every_format_gives_points_and_codes(tmp_path, asprs_street):
     np.save(tmp_path / "a.npy", points)
     np.save(tmp_path / "a.labels.npy", codes.astype(np.int32))
     for name in ("a.las", "a.ply", "a.pcd", "a.npy"):
-        got_points, got_codes = read_codes(tmp_path / name)
+        got_points, got_codes, _ = read_codes(tmp_path / name)
         assert got_points.dtype == np.float64
         np.testing.assert_allclose(got_points, points, atol=5e-4 if name == "a.las" else 0, err_msg=name)
         np.testing.assert_array_equal(got_codes, codes, err_msg=name)

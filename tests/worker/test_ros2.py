@@ -158,3 +158,13 @@ def test_the_hasher_counts_a_bad_pointcloud2_and_queues_a_good_one():
     hasher._on_scan(sample(pointcloud2(POINTS, layout=SPREAD)))
     sensor, cloud, _ = hasher._scans.get_nowait()
     assert sensor == "lidar" and np.array_equal(cloud.points, POINTS)
+
+
+def test_a_pointcloud2s_intensity_comes_as_a_field_of_its_finite_points():
+    points = POINTS.copy()
+    points[3] = np.nan
+    cloud = decode_pointcloud2(pointcloud2(points, layout=SPREAD))
+    # the helper writes intensity 0, 1, 2, ...: the NaN point's is left out with it; "ring" is no attribute
+    assert set(cloud.fields) == {"intensity"}
+    np.testing.assert_array_equal(cloud.fields["intensity"], np.delete(np.arange(len(points)), 3).astype(np.float32))
+    assert decode_pointcloud2(pointcloud2(POINTS, layout=PACKED)).fields == {}
