@@ -224,13 +224,13 @@ def test_train_oakland_is_the_benchmark_as_before(oakland_dir, tmp_path, capsys)
     assert "on 1 cloud (100,000 points, 36,397 labelled points learned)" in out
 
 
-def _surveyed_las(path, points, codes, *, point_format=1):
+def _surveyed_las(path, points, codes):
     """A LAS file whose intensity and returns follow the class, as an airborne survey's: high
     vegetation (5) bright with several returns."""
     import laspy
 
     rng = np.random.default_rng(len(points))
-    header = laspy.LasHeader(point_format=point_format, version="1.2")
+    header = laspy.LasHeader(point_format=6, version="1.4")  # LAS 1.4: code 64 fits
     header.offsets, header.scales = np.floor(points.min(axis=0)), [0.001] * 3
     las = laspy.LasData(header)
     las.x, las.y, las.z = points.T
