@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from cli.main import main
+from stacklsh.io import read_cloud
 from stacklsh.io.kitti import labels_path
 from stacklsh.snapshot import load_model
 from stacklsh.synthetic import street_scene
@@ -78,7 +79,9 @@ def test_classify_writes_the_raw_ids_of_the_classes_as_a_label_file(kitti, capsy
     written = np.fromfile(out, "<u4")
     model = load_model(model_path)
     assert len(written) == len(points) and set(np.unique(written)) <= {18, 40, 50, 70, 80}
-    np.testing.assert_array_equal(written, model.classes_table().codes_of(model.predict(points)))
+    assert model.attributes == ("intensity",)  # the remission every training scan carries
+    fields = read_cloud(scan).fields
+    np.testing.assert_array_equal(written, model.classes_table().codes_of(model.predict(points, fields=fields)))
 
 
 @pytest.mark.parametrize(("argv", "message"), [

@@ -60,7 +60,7 @@ def test_two_clouds_keep_their_features_apart(two_streets, monkeypatch):
     context = model_module.context_features
     monkeypatch.setattr(model_module, "context_features", lambda points, *args, **kw: sizes.append(("context", len(points))) or context(points, *args, **kw))
     features = StackedLSHClassifier.compute_features
-    monkeypatch.setattr(StackedLSHClassifier, "compute_features", lambda self, points: sizes.append(("features", len(points))) or features(self, points))
+    monkeypatch.setattr(StackedLSHClassifier, "compute_features", lambda self, points, **kw: sizes.append(("features", len(points))) or features(self, points, **kw))
     StackedLSHClassifier(**_params()).fit_clouds([(a, la), (b, lb)])
     assert sizes == [("features", 3000)] * 2 + [("features", 3000), ("context", 3000)] * 2
 

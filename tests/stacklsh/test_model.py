@@ -172,7 +172,7 @@ def test_fused_inference_scores_as_the_stage_by_stage_path(fitted, features, wit
         model.partial_fit(points, labels, classes=np.arange(5))
     points, _ = street_scene(8000, seed=5)
     fused = model.decision_function(points)
-    staged = model._decision_by_stages(points, None, None)
+    staged = model._decision_by_stages(points, None, None, None, None)
     np.testing.assert_allclose(fused, staged, rtol=1e-4, atol=1e-4)
     assert (fused.argmax(axis=1) == staged.argmax(axis=1)).mean() > 0.999
 
