@@ -1,7 +1,7 @@
 """``stacklsh train``: the best configuration (:data:`stacklsh.configs.BEST`) fitted on
 labelled files of your own (:func:`train_files`) or on Oakland's training set
 (:func:`train_oakland`, the benchmark's shortcut), both through :func:`fit_model`:
-:meth:`~stacklsh.model.StackedLSHClassifier.fit_clouds` under a progress bar."""
+:meth:`~stacklsh.stacked.StackedLSH.fit_clouds` under a progress bar."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from stacklsh.attributes import ATTRIBUTES
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.configs import BEST, Config
 from stacklsh.io.lastiles import TILE_POINTS
-from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import save_model
 from stacklsh.spacing import SpacingSample
+from stacklsh.stacked import StackedLSH
 from trainer import oakland
 from trainer.defaults import DEFAULT_MAX_POINTS
 from trainer.files import FileCodes, LabelledFiles, class_counts, expand_inputs, note, training_table, unread_note
@@ -25,12 +25,14 @@ from trainer.metrics import scores
 
 
 def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None, scale="auto",
-                   attributes: tuple[str, ...] = ()) -> StackedLSHClassifier:
-    """BEST's estimator for the classes of ``table`` (``features``, ``bits``: overrides), its
+                   attributes: tuple[str, ...] = ()) -> StackedLSH:
+    """BEST's model for the classes of ``table`` (``features``, ``bits``: overrides), its
     lengths scaled by ``scale``: "auto" (from the training clouds' point spacing) or a power
-    of two; ``attributes``: the per-point attributes it learns from, none by default."""
+    of two; ``attributes``: the per-point attributes it learns from, none by default. The
+    core model, not scikit-learn's estimator: it fits and saves the same, and a training run
+    is spared scikit-learn's import (some 2 s of a command's start)."""
     config = Config(BEST.method, BEST.bits if bits is None else bits, features or BEST.features)
-    model = config.estimator(class_table=table.to_doc(), scale=scale, attributes=tuple(attributes))
+    model = StackedLSH(**config.params(class_table=table.to_doc(), scale=scale, attributes=tuple(attributes)))
     model.validate_params()  # a bad --bits or --scale is refused before any file is read
     return model
 
@@ -53,7 +55,7 @@ class Steps:
         self.started = False
 
 
-def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS, point_spacing: float | None = None) -> float:
+def fit_model(model: StackedLSH, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS, point_spacing: float | None = None) -> float:
     """Fit ``model`` on ``clouds`` (see ``fit_clouds``; ``names`` name them in the bar); the
     seconds it took."""
 
@@ -67,7 +69,7 @@ def fit_model(model: StackedLSHClassifier, clouds, names, steps: Steps, *, max_p
     return time.perf_counter() - t0
 
 
-def fit_step_count(model: StackedLSHClassifier, n_clouds: int, *, measured: bool = False) -> int:
+def fit_step_count(model: StackedLSH, n_clouds: int, *, measured: bool = False) -> int:
     """The steps :func:`fit_model` shows for ``n_clouds`` clouds: for an "auto" scale not
     ``measured`` by the caller, a pass that measures the spacing; a pass over each cloud (two
     when stacked), the choice of an "auto" bits or radius, then the local learners (and the

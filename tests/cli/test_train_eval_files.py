@@ -202,6 +202,13 @@ def test_the_command_line_is_parsed_without_the_kernels():
     assert out.strip() == "[]"
 
 
+def test_training_on_files_never_imports_scikit_learn():
+    # its import is some 2 s of a training run's start, and the core model fits and saves the same
+    code = "import sys\nimport trainer.train\nprint('sklearn' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=Path(__file__).resolve().parents[2]).stdout
+    assert out.strip() == "False"
+
+
 @pytest.mark.oakland
 def test_train_oakland_is_the_benchmark_as_before(oakland_dir, tmp_path, capsys):
     import re
