@@ -143,25 +143,34 @@ class LabelledRows:
 class EncodingSample:
     """An even sample of the points of several clouds (the ``size`` smallest keys over all,
     seeded by ``seed``), their raw features: what the encoding of a fit on several clouds
-    comes from."""
+    comes from. The clouds' candidates are gathered and cut to ``size`` only when they hold
+    twice as many: one cut per few clouds, not a copy of the whole sample per cloud."""
 
     def __init__(self, size: int, seed: int):
         self.size, self.seed = size, seed
-        self.keys = np.empty(0, np.uint64)
-        self.F = None
+        self.parts: list[tuple[np.ndarray, np.ndarray]] = []  # (keys, float32 features) of each cloud's candidates
+        self.count = 0
+        self.below = None  # once ``size`` keys are held, a point enters only under the size-th smallest
 
     def add(self, cloud: int, F) -> None:
         """Draw from the raw features ``F`` of every point of cloud ``cloud``."""
         keys = point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
-        if len(self.keys) >= self.size:  # full: a point enters only under the largest key kept
-            entering = np.flatnonzero(keys < self.keys.max())
+        if self.below is not None:
+            entering = np.flatnonzero(keys < self.below)
             keys, F = keys[entering], F[entering]
         keys, F = self._smallest(keys, F)
-        F = np.array(F, dtype=np.float32)  # a copy: the cloud's features are let go
-        if self.F is None:
-            self.keys, self.F = keys, F
-            return
-        self.keys, self.F = self._smallest(np.concatenate([self.keys, keys]), np.concatenate([self.F, F]))
+        self.parts.append((keys, np.array(F, dtype=np.float32)))  # a copy: the cloud's features are let go
+        self.count += len(keys)
+        if self.count >= self.size:
+            held = np.concatenate([k for k, _ in self.parts])
+            self.below = np.partition(held, self.size - 1)[self.size - 1]
+            if self.count >= 2 * self.size:
+                self._cut()
+
+    def _cut(self) -> None:
+        """The candidates cut to the ``size`` of the smallest keys, in their order."""
+        keys, F = self._smallest(np.concatenate([k for k, _ in self.parts]), np.concatenate([f for _, f in self.parts]))
+        self.parts, self.count = [(keys, F)], len(keys)
 
     def _smallest(self, keys, F):
         """The ``size`` rows of the smallest keys, in their order, and their keys."""
@@ -172,4 +181,7 @@ class EncodingSample:
 
     def rows(self):
         """The raw features of the points drawn."""
-        return self.F
+        if not self.parts:
+            return None
+        self._cut()
+        return self.parts[0][1]

@@ -57,7 +57,9 @@ def neighbour_distances(points: np.ndarray, queries: np.ndarray, k: int = SPACIN
     k = min(k, len(points) - 1)
     if k < 1 or len(queries) == 0:
         return np.empty(0)
-    distances, _ = cKDTree(points).query(points[queries], k=k + 1)  # the point itself first
+    # the same neighbours as a balanced tree finds, in half its build time; queried on every core
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    distances, _ = tree.query(points[queries], k=k + 1, workers=-1)  # the point itself first
     return distances[:, k]
 
 

@@ -80,14 +80,16 @@ def test_rows_are_the_kept_rows_in_cloud_then_point_order():
     assert thinned.chosen(0) is None
 
 
-def test_the_encoding_sample_is_the_smallest_keys_over_every_cloud():
-    data = clouds()
-    sample = EncodingSample(1000, SEED)
+@pytest.mark.parametrize(("sizes", "size"), [((700, 1200, 300), 1000), ((700, 1200, 300, 2500, 900, 1500, 400), 300)])
+def test_the_encoding_sample_is_the_smallest_keys_over_every_cloud(sizes, size):
+    # the second case cuts its candidates as clouds come (twice the sample held), the first only at the end
+    data = clouds(sizes)
+    sample = EncodingSample(size, SEED)
     for i, (_, F, _, _) in enumerate(data):
         sample.add(i, F.astype(np.float64))
     keys = np.concatenate([point_keys(i, np.arange(len(F)), _SAMPLE_SALT, SEED) for i, (_, F, _, _) in enumerate(data)])
     everything = np.concatenate([F for _, F, _, _ in data])
-    expected = everything[np.sort(np.argsort(keys)[:1000])]
+    expected = everything[np.sort(np.argsort(keys)[:size])]
     assert sample.rows().dtype == np.float32
     np.testing.assert_array_equal(sample.rows(), expected)
     whole = EncodingSample(10_000, SEED)
