@@ -31,6 +31,8 @@ from worker.messages import Cloud, MessageError, decode_cloud
 
 #: the file bodies ``POST /v1/classify`` answers in kind
 FILE_TYPES = (LAS, LAZ, PLY)
+#: the content types of a cloud (``_decode``), beside the files of FILE_TYPES
+CLOUD_TYPES = (MSGPACK, "application/x-msgpack", "application/json", "application/octet-stream")
 
 
 def cloud_from_json(doc) -> dict:
@@ -142,8 +144,11 @@ async def read_cloud(
 ) -> tuple[Cloud, FileBody | None]:
     """The checked cloud of a request, and with ``files`` the LAS/LAZ or PLY file it came in
     (None for the other bodies); ``frame`` and ``seq`` name a raw float32 or file body."""
-    body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
     kind = request.headers.get("content-type", MSGPACK).split(";")[0].strip().lower()
+    if kind not in CLOUD_TYPES and not (files and kind in FILE_TYPES):  # refused from the headers: no body read for nothing
+        listed = f"{MSGPACK}, application/json, application/octet-stream, {LAS}, {LAZ} or {PLY}" if files else f"{MSGPACK}, application/json or application/octet-stream"
+        raise MessageError("content_type", f"unsupported content type {kind!r}: use {listed}")
+    body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
     if files and kind in FILE_TYPES:
         return await run_in_threadpool(read_file_body, body, kind, settings, frame, seq)
     return _decode(body, kind, settings, require_labels=require_labels, frame=frame, seq=seq, files=files), None
@@ -167,7 +172,4 @@ def _decode(body: bytes, kind: str, settings: GatewaySettings, *, require_labels
             raise MessageError("shape", f"a raw body is float32 N x 3: {len(body)} bytes is not a multiple of 12")
         doc = {"frame": frame, "seq": seq, "points": {"dtype": "<f4", "shape": [len(body) // 12, 3], "data": body}}
         return decode_cloud(doc, max_points=settings.max_points)
-    if files:
-        raise MessageError("content_type", f"unsupported content type {kind!r}: use {MSGPACK}, application/json, "
-                           f"application/octet-stream, {LAS}, {LAZ} or {PLY}")
-    raise MessageError("content_type", f"unsupported content type {kind!r}: use {MSGPACK}, application/json or application/octet-stream")
+    raise AssertionError(f"read_cloud refuses content type {kind!r} before its body is read")

@@ -48,6 +48,10 @@ class GatewaySettings(BaseSettings):
     header_timeout_s: float = Field(default=10.0, gt=0)
     #: a request body not all in within this many seconds of its headers gets 408 and its connection is closed
     body_timeout_s: float = Field(default=60.0, gt=0)
+    #: a request refused before its body is all in (401, 413, 415, 429, 503) has the rest of its
+    #: body read and dropped, up to this many bytes (and within body_timeout_s), before its
+    #: connection closes: a client still sending then reads the refusal, not a reset
+    linger_bytes: int = Field(default=64 << 20, ge=0, description="bytes of a refused request's body read and dropped before its connection closes")
     query_timeout_s: float = 2.0
     #: how long POST /v1/train waits for the training log to commit a cloud (then 503: not acknowledged)
     log_timeout_s: float = Field(default=10.0, gt=0)

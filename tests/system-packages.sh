@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # What the tests need beyond the Python packages: Debian's Prometheus (a server, for the
-# metrics test) and Chromium (the viewer's browser test), installed when missing. Run by
+# metrics test), Chromium (the viewer's browser test) and curl (a client of the refusals test),
+# installed when missing. Run by
 # `make test` (and so by .ci/run); a machine where they cannot be installed gets a warning,
 # and those tests are skipped there.
 set -euo pipefail
@@ -20,3 +21,4 @@ debian_package() {  # debian_package COMMAND PACKAGE WHAT-IS-SKIPPED-WITHOUT-IT
 }
 debian_package prometheus prometheus "the Prometheus test"
 debian_package chromium chromium "the viewer's browser test"
+debian_package curl curl "curl's case of the refusals test"
