@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,19 @@ def _classify_output(input_path: str, out_path: str) -> str:
 #: run here (docs/BENCHMARKS.md). Collections this rare still bound what a long tiled run
 #: leaves in reference cycles.
 CLASSIFY_GC_THRESHOLD = 500_000
+
+
+@contextmanager
+def _naming_the_input(path):
+    """Labelling ``path``: a ValueError that does not name the file (a cloud the model cannot
+    take: coordinates too far apart for its voxel grids) named, as a file's faults are."""
+    name = Path(path).name
+    try:
+        yield
+    except ValueError as exc:
+        if str(exc).startswith(f"{name}: "):
+            raise
+        raise ValueError(f"{name}: cannot label it: {exc}") from None
 
 
 def classify(args) -> int:
@@ -60,8 +74,9 @@ def _classify(args) -> int:
     t0 = time.perf_counter()
     if Path(args.input).suffix.lower() in (".las", ".laz") and kind in ("las", "npy"):
         # any size: read in chunks, labelled in tiles, written as it goes
-        summary = classify_las(model, args.input, args.out, tile_points=TILE_POINTS if args.tile_points is None else args.tile_points, point_format=args.point_format,
-                               work_dir=args.work_dir, progress=point_progress(not args.quiet))
+        with _naming_the_input(args.input):
+            summary = classify_las(model, args.input, args.out, tile_points=TILE_POINTS if args.tile_points is None else args.tile_points, point_format=args.point_format,
+                                   work_dir=args.work_dir, progress=point_progress(not args.quiet))
         if summary.moved_from is not None:
             print(f"stacklsh classify: note: point format {summary.moved_from} keeps classes in 5 bits (0-31) and the model "
                   f"writes larger codes; {args.out} has point format {summary.point_format} (LAS 1.4) with the same fields",
@@ -69,8 +84,10 @@ def _classify(args) -> int:
         n, what = summary.points, ("labels" if kind == "npy" else f"LAS classification (codes of the model's class table, point format {summary.point_format})")
         detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
     else:
-        cloud = read_cloud(args.input)
-        labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points, progress=point_progress(not args.quiet))
+        with _naming_the_input(args.input):
+            cloud = read_cloud(args.input)
+            labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points,
+                                  progress=point_progress(not args.quiet))
         if kind == "ply":
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"

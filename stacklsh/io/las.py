@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -27,6 +28,40 @@ def _lazrs_error():
     return LazrsError
 
 
+#: bytes of a VLR's header and of an EVLR's (LAS 1.4): what each of the records a header counts takes at least
+_VLR_HEADER_BYTES, _EVLR_HEADER_BYTES = 54, 60
+
+
+def _check_record_counts(path: Path, source=None) -> None:
+    """CloudFormatError for a LAS header whose counts of VLRs or EVLRs cannot fit in the
+    file. laspy reads as many records as the header says, on past the end of the file, so a
+    count that lies (4 billion records) would hold the reader for hours."""
+    if source is None:
+        try:
+            with open(path, "rb") as f:
+                head, size = f.read(375), path.stat().st_size
+        except OSError:
+            return  # laspy names the fault
+    else:
+        start = source.tell()
+        head, size = source.read(375), source.seek(0, 2)
+        source.seek(start)
+    if len(head) < 104 or head[:4] != b"LASF":
+        return  # not a LAS header: laspy says so
+    header_size = int.from_bytes(head[94:96], "little")
+    point_data = int.from_bytes(head[96:100], "little")
+    n_vlrs = int.from_bytes(head[100:104], "little")
+    if n_vlrs * _VLR_HEADER_BYTES > max(point_data - header_size, 0):
+        raise CloudFormatError(path, f"the header counts {n_vlrs:,} VLRs, and {max(point_data - header_size, 0):,} bytes lie between "
+                                     f"the header ({header_size} bytes) and the point data: not a readable LAS/LAZ file")
+    if head[24:26] >= b"\x01\x04" and len(head) >= 247:  # LAS 1.4: extended VLRs at the end
+        evlr_start = int.from_bytes(head[235:243], "little")
+        n_evlrs = int.from_bytes(head[243:247], "little")
+        if n_evlrs and n_evlrs * _EVLR_HEADER_BYTES > max(size - evlr_start, 0):
+            raise CloudFormatError(path, f"the header counts {n_evlrs:,} extended VLRs from byte {evlr_start:,}, and the file has "
+                                         f"{size:,} bytes: not a readable LAS/LAZ file")
+
+
 def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     """The whole file as a ``laspy.LasData``, every failure a CloudFormatError.
 
@@ -36,16 +71,14 @@ def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     import laspy
 
     lazrs_error = _lazrs_error()
+    _check_record_counts(path, source)
     try:
         with laspy.open(path if source is None else source, closefd=source is None) as reader:
             declared = int(reader.header.point_count)
             if max_points is not None and declared > max_points:
                 raise TooManyPoints(path, declared, max_points)
-            try:
-                las = reader.read()
-            except (laspy.errors.LaspyException, ValueError, EOFError):
-                _raise_if_cut(path, source, reader.header)
-                raise
+            _check_point_count(path, source, reader.header)
+            las = reader.read()
     except (laspy.errors.LazError, lazrs_error) as exc:
         raise CloudFormatError(path, f"cannot decompress the LAZ points ({exc})") from None
     except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as exc:
@@ -60,16 +93,70 @@ def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     return las
 
 
-def _raise_if_cut(path: Path, source, header) -> None:
-    """CloudFormatError when uncompressed point data ends before the header's point count."""
-    if header.are_points_compressed:
+#: the most bytes of points a byte of LAZ unpacks to, far above what LASzip reaches (5-10 on
+#: real surveys): a header claiming more is a point count that lies
+LAZ_MOST_RATIO = 1000
+
+
+def _read_at(path: Path, source, offset: int, n: int) -> bytes:
+    """``n`` bytes at ``offset`` of the file (or of ``source``, whose position is kept)."""
+    if source is None:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            return f.read(n)
+    at = source.tell()
+    source.seek(offset)
+    data = source.read(n)
+    source.seek(at)
+    return data
+
+
+def _check_chunk_table(path: Path, source, header, size: int) -> None:
+    """CloudFormatError for a LAZ file whose chunk table cannot be its own: an offset outside
+    the file, or more chunks than it has points or bytes. lazrs allocates the table its
+    header counts before it reads a chunk, and a count that lies (4 billion chunks, 64 GB)
+    aborts the process, which no ``except`` can catch."""
+    start = int(header.offset_to_point_data)
+    table_at = int.from_bytes(_read_at(path, source, start, 8), "little", signed=True)
+    if table_at == -1:  # written as a stream: the table's offset is the file's last 8 bytes
+        table_at = int.from_bytes(_read_at(path, source, size - 8, 8), "little", signed=True) if size >= 8 else -1
+    if table_at > size - 8:
+        raise CloudFormatError(path, f"LAZ truncated or corrupt: its chunk table lies at byte {table_at:,}, past the end of the file ({size:,} bytes)")
+    if table_at < start + 8:
+        raise CloudFormatError(path, f"a corrupt LAZ file: its chunk table's offset ({table_at:,}) lies before its point data (byte {start + 8:,})")
+    table = _read_at(path, source, table_at, 8)
+    chunks = int.from_bytes(table[4:8], "little")
+    if chunks > max(1, min(int(header.point_count), size)):
+        raise CloudFormatError(path, f"the LAZ chunk table counts {chunks:,} chunks, more than the file's {int(header.point_count):,} points "
+                                     f"or {size:,} bytes: a corrupt LAZ file")
+
+
+def _check_point_count(path: Path, source, header) -> None:
+    """CloudFormatError, before any point is read, when the header's point count cannot be
+    the file's: uncompressed point data that ends before it, LAZ that would unpack over
+    :data:`LAZ_MOST_RATIO` times its size, or points that would not fit in this machine's
+    memory (laspy allocates them all at once: a count that lies would take the memory)."""
+    declared, each = int(header.point_count), header.point_format.size
+    if source is None:
+        size = path.stat().st_size
+    else:  # laspy reads the points on from where its header left the stream
+        start = source.tell()
+        size = source.seek(0, 2)
+        source.seek(start)
+    points_bytes = declared * each
+    if not header.are_points_compressed:
+        need = int(header.offset_to_point_data) + points_bytes
+        if size < need:
+            raise CloudFormatError(path, f"point data truncated: the header says {declared} points ({need:,} bytes with the header), the file has {size:,} bytes")
         return
-    size = path.stat().st_size if source is None else source.seek(0, 2)
-    need = int(header.offset_to_point_data) + int(header.point_count) * header.point_format.size
-    if size < need:
-        raise CloudFormatError(
-            path, f"point data truncated: the header says {int(header.point_count)} points "
-            f"({need:,} bytes with the header), the file has {size:,} bytes")
+    _check_chunk_table(path, source, header, size)
+    if points_bytes > LAZ_MOST_RATIO * size:
+        raise CloudFormatError(path, f"the header says {declared:,} points ({points_bytes:,} bytes unpacked) in {size:,} bytes of LAZ, "
+                                     f"over {LAZ_MOST_RATIO} times its size: a point count that cannot be the file's")
+    memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    if points_bytes > memory:
+        raise CloudFormatError(path, f"the header says {declared:,} points ({points_bytes / 2**30:.1f} GiB unpacked), more than this machine's "
+                                     f"memory ({memory / 2**30:.1f} GiB) holds at once: read it in tiles (stacklsh classify and stacklsh train do)")
 
 
 def _cloud_of_las(path: Path, las) -> PointCloud:
@@ -296,12 +383,19 @@ class LasChunks:
             raise ValueError(f"chunk_points must be positive, got {chunk_points}")
         self.path = as_path(path)
         self.chunk_points = int(chunk_points)
+        _check_record_counts(self.path)
         try:
             self._reader = laspy.open(self.path, laz_backend=_laz_backends())
         except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as exc:
             raise CloudFormatError(self.path, f"not a readable LAS/LAZ file ({exc})") from None
         self.header = self._reader.header
         self.point_count = int(self.header.point_count)
+        if self.header.are_points_compressed:
+            try:
+                _check_chunk_table(self.path, None, self.header, self.path.stat().st_size)
+            except CloudFormatError:
+                self.close()
+                raise
         if self.point_count == 0:
             self.close()
             raise CloudFormatError(self.path, "no points (the header's point count is 0)")

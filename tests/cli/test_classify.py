@@ -111,7 +111,7 @@ def test_a_corrupt_laz_is_one_clear_error(tiny_model, tmp_path, capsys):
     (tmp_path / "cut.laz").write_bytes(data[: len(data) // 2])
     assert main(["classify", str(tmp_path / "cut.laz"), "--model", str(model_path), "--out", str(tmp_path / "o.laz"), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "cut.laz: cannot decompress the LAZ points" in err and "Traceback" not in err
+    assert "cut.laz: LAZ truncated or corrupt: its chunk table lies at byte" in err and "Traceback" not in err
     assert not (tmp_path / "o.laz").exists()
 
 

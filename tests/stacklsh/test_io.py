@@ -308,18 +308,59 @@ def test_las_malformed(sample_las, tmp_path):
         "empty.las": (b"", r"not a readable LAS/LAZ file"),
         "short.las": (data[:100], r"not a readable LAS/LAZ file"),
         "half.las": (data[: len(data) // 2 + 7], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 381,828"),
-        "cut.las": (data[: header_size + 30 * 100], r"point data truncated: the header says 25408 points, the file holds 100"),
-        "none.las": (data[:header_size], r"the header says 25408 points, the file holds 0"),
+        "cut.las": (data[: header_size + 30 * 100], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 4,402"),
+        "none.las": (data[:header_size], r"the header says 25408 points \(763,642 bytes with the header\), the file has 1,402"),
         "broken.las": (data[:header_size] + b"\x00" * 64, r"point data truncated: the header says 25408 points"),
     }
     laz = tmp_path / "whole.laz"
     pytest.importorskip("laspy").read(sample_las).write(laz)
-    cases["cut.laz"] = (laz.read_bytes()[: laz.stat().st_size // 2], r"cannot decompress the LAZ points")
+    cases["cut.laz"] = (laz.read_bytes()[: laz.stat().st_size // 2], r"LAZ truncated or corrupt: its chunk table lies at byte")
     for name, (content, pattern) in cases.items():
         (tmp_path / name).write_bytes(content)
         with pytest.raises(CloudFormatError, match=pattern) as info:
             read_cloud(tmp_path / name)
         assert str(info.value).startswith(f"{name}: "), name
+
+
+def _with_number(data: bytes, offset: int, size: int, value: int) -> bytes:
+    out = bytearray(data)
+    out[offset:offset + size] = value.to_bytes(size, "little")
+    return bytes(out)
+
+
+def test_las_headers_whose_counts_lie_are_refused_before_any_point_is_read(sample_las, tmp_path):
+    # each of these once held the reader for hours (laspy reads 4 billion VLRs past the end of
+    # the file), took all memory (a point count allocated at once) or aborted the process
+    # (lazrs allocating a chunk table of 4 billion entries): now one clear error, at once
+    import laspy
+
+    from stacklsh.io.las import LasChunks
+
+    las_data = sample_las.read_bytes()
+    laz = tmp_path / "whole.laz"
+    laspy.read(sample_las).write(laz)
+    laz_data = laz.read_bytes()
+    point_data = int.from_bytes(laz_data[96:100], "little")
+    table_at = int.from_bytes(laz_data[point_data:point_data + 8], "little")
+    cases = {
+        "vlrs.las": (_with_number(las_data, 100, 4, 2**32 - 1), r"the header counts 4,294,967,295 VLRs, and 1,027 bytes lie between"),
+        "vlrs.laz": (_with_number(laz_data, 100, 4, 2**32 - 1), r"the header counts 4,294,967,295 VLRs"),
+        # LAS 1.4 (as the sample is): its point count is the 8 bytes at 247
+        "count.las": (_with_number(las_data, 247, 8, 2**40), r"point data truncated: the header says 1099511627776 points"),
+        "count.laz": (_with_number(laz_data, 247, 8, 2**40), r"the header says 1,099,511,627,776 points .* bytes of LAZ, over 1000 times its size"),
+        "chunks.laz": (_with_number(laz_data, table_at + 4, 4, 2**32 - 16), r"the LAZ chunk table counts 4,294,967,280 chunks"),
+        "table.laz": (_with_number(laz_data, point_data, 8, 2**62), r"LAZ truncated or corrupt: its chunk table lies at byte 4,611,686,018,427,387,904, past the end of the file"),
+    }
+    for name, (content, pattern) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(CloudFormatError, match=pattern):
+            read_cloud(tmp_path / name)
+        with pytest.raises(CloudFormatError, match=pattern):
+            read_las_bytes(content, name)
+        if name not in ("count.las", "count.laz"):  # read in chunks, a point count is checked as the chunks come
+            with pytest.raises(CloudFormatError, match=pattern), LasChunks(tmp_path / name) as chunks:
+                for _ in chunks:
+                    pass
 
 
 # --------------------------------------------------------------------------- LAS out
