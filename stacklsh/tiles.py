@@ -41,7 +41,10 @@ def cells_of(xy: np.ndarray, cell: float) -> np.ndarray:
     xy = np.asarray(xy, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] < 2:
         raise ValueError(f"points must have shape (n, 2) or (n, 3), got {xy.shape}")
-    return np.floor(xy[:, :2] / cell).astype(np.int64)
+    cells = np.floor(xy[:, :2] / cell)
+    if cells.size and not np.abs(cells).max() < _BIAS:  # the keys pack 31 bits an axis: beyond, two cells would share one
+        raise ValueError(f"cloud too large: a coordinate lies over {float(_BIAS) * cell:.3g} m from the origin, beyond the lattice of its tiles")
+    return cells.astype(np.int64)
 
 
 def _pack(cx: np.ndarray, cy: np.ndarray) -> np.ndarray:

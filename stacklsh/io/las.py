@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import struct
 import sys
 from pathlib import Path
 
@@ -28,14 +29,24 @@ def _lazrs_error():
     return LazrsError
 
 
+#: what laspy raises, beside its own errors, on a file whose header or records are not what
+#: they say (a header cut inside a field gives struct.error; a count past a table, IndexError)
+PARSER_FAULTS = (ValueError, OSError, EOFError, struct.error, IndexError, KeyError, OverflowError)
+
+#: how a written file's header text (system identifier, generating software, VLR
+#: descriptions) takes characters ASCII lacks, which a file read may carry: replaced with "?",
+#: not a failure to write the labelled file
+HEADER_TEXT_ERRORS = "replace"
+
 #: bytes of a VLR's header and of an EVLR's (LAS 1.4): what each of the records a header counts takes at least
 _VLR_HEADER_BYTES, _EVLR_HEADER_BYTES = 54, 60
 
 
 def _check_record_counts(path: Path, source=None) -> None:
     """CloudFormatError for a LAS header whose counts of VLRs or EVLRs cannot fit in the
-    file. laspy reads as many records as the header says, on past the end of the file, so a
-    count that lies (4 billion records) would hold the reader for hours."""
+    file, or an EVLR whose length runs past its end. laspy reads as many records as the
+    header says, on past the end of the file, so a count that lies (4 billion records) would
+    hold the reader for hours, and reads an EVLR's length at once (2**60 bytes: a MemoryError)."""
     if source is None:
         try:
             with open(path, "rb") as f:
@@ -60,6 +71,13 @@ def _check_record_counts(path: Path, source=None) -> None:
         if n_evlrs and n_evlrs * _EVLR_HEADER_BYTES > max(size - evlr_start, 0):
             raise CloudFormatError(path, f"the header counts {n_evlrs:,} extended VLRs from byte {evlr_start:,}, and the file has "
                                          f"{size:,} bytes: not a readable LAS/LAZ file")
+        at = evlr_start
+        for i in range(n_evlrs):  # each EVLR's length (8 bytes, read whole by laspy) within the file
+            length = int.from_bytes(_read_at(path, source, at + 20, 8), "little")
+            if at + _EVLR_HEADER_BYTES + length > size:
+                raise CloudFormatError(path, f"extended VLR {i + 1} of {n_evlrs} at byte {at:,} says it holds {length:,} bytes, and the file "
+                                             f"has {size:,}: not a readable LAS/LAZ file")
+            at += _EVLR_HEADER_BYTES + length
 
 
 def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
@@ -81,7 +99,7 @@ def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
             las = reader.read()
     except (laspy.errors.LazError, lazrs_error) as exc:
         raise CloudFormatError(path, f"cannot decompress the LAZ points ({exc})") from None
-    except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as exc:
+    except (laspy.errors.LaspyException, *PARSER_FAULTS) as exc:
         if isinstance(exc, CloudFormatError):
             raise
         raise CloudFormatError(path, f"not a readable LAS/LAZ file ({exc})") from None
@@ -351,8 +369,14 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) 
 
     before = las.point_format.id
     las = _with_classes(Path(name), las, labels, table=table)
+    import laspy
+
     out = io.BytesIO()
-    las.write(out, do_compress=bool(las.header.are_points_compressed))
+    # as LasData.write writes it, with the header's text written as it can be
+    with laspy.LasWriter(out, las.header, do_compress=bool(las.header.are_points_compressed), closefd=False, encoding_errors=HEADER_TEXT_ERRORS) as writer:
+        writer.write_points(las.points)
+        if las.header.version.minor >= 4 and las.evlrs is not None:
+            writer.write_evlrs(las.evlrs)
     after = las.point_format.id
     return out.getvalue(), (after if after != before else None)
 
@@ -386,7 +410,7 @@ class LasChunks:
         _check_record_counts(self.path)
         try:
             self._reader = laspy.open(self.path, laz_backend=_laz_backends())
-        except (laspy.errors.LaspyException, ValueError, OSError, EOFError) as exc:
+        except (laspy.errors.LaspyException, *PARSER_FAULTS) as exc:
             raise CloudFormatError(self.path, f"not a readable LAS/LAZ file ({exc})") from None
         self.header = self._reader.header
         self.point_count = int(self.header.point_count)
@@ -421,7 +445,7 @@ class LasChunks:
                 points = self._reader.read_points(want)
             except (laspy.errors.LazError, _lazrs_error()) as exc:
                 raise CloudFormatError(self.path, f"cannot decompress the LAZ points {start:,} to {start + want:,} ({exc})") from None
-            except (laspy.errors.LaspyException, ValueError, EOFError, OSError) as exc:
+            except (laspy.errors.LaspyException, *PARSER_FAULTS) as exc:
                 raise CloudFormatError(self.path, f"cannot read the points {start:,} to {start + want:,} ({exc})") from None
             if len(points) < want:
                 raise CloudFormatError(
@@ -486,8 +510,8 @@ class LasChunkWriter:
         self._atomic = atomic_writer(self.path)
         out = self._atomic.__enter__()
         try:
-            self._writer = laspy.open(out, mode="w", header=header, closefd=False,
-                                      do_compress=self.path.suffix.lower() == ".laz", laz_backend=_laz_backends())
+            self._writer = laspy.open(out, mode="w", header=header, closefd=False, do_compress=self.path.suffix.lower() == ".laz",
+                                      laz_backend=_laz_backends(), encoding_errors=HEADER_TEXT_ERRORS)
         except BaseException:
             self._atomic.__exit__(*sys.exc_info())
             raise

@@ -307,6 +307,8 @@ def test_las_malformed(sample_las, tmp_path):
         "text.las": (b"x y z\n1 2 3\n", r"not a readable LAS/LAZ file \(Invalid file signature"),
         "empty.las": (b"", r"not a readable LAS/LAZ file"),
         "short.las": (data[:100], r"not a readable LAS/LAZ file"),
+        # said to be LAS 1.5 and cut inside its header: laspy's struct.error, named
+        "header.las": (data[:24] + b"\x01\x05" + data[26:300], r"not a readable LAS/LAZ file \(unpack requires a buffer"),
         "half.las": (data[: len(data) // 2 + 7], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 381,828"),
         "cut.las": (data[: header_size + 30 * 100], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 4,402"),
         "none.las": (data[:header_size], r"the header says 25408 points \(763,642 bytes with the header\), the file has 1,402"),
@@ -349,6 +351,8 @@ def test_las_headers_whose_counts_lie_are_refused_before_any_point_is_read(sampl
         "count.las": (_with_number(las_data, 247, 8, 2**40), r"point data truncated: the header says 1099511627776 points"),
         "count.laz": (_with_number(laz_data, 247, 8, 2**40), r"the header says 1,099,511,627,776 points .* bytes of LAZ, over 1000 times its size"),
         "chunks.laz": (_with_number(laz_data, table_at + 4, 4, 2**32 - 16), r"the LAZ chunk table counts 4,294,967,280 chunks"),
+        "evlr.las": (_with_number(_with_number(_with_number(las_data, 235, 8, len(las_data) - 60), 243, 4, 1), len(las_data) - 40, 8, 2**60),
+                     r"extended VLR 1 of 1 at byte [\d,]+ says it holds 1,152,921,504,606,846,976 bytes"),
         "table.laz": (_with_number(laz_data, point_data, 8, 2**62), r"LAZ truncated or corrupt: its chunk table lies at byte 4,611,686,018,427,387,904, past the end of the file"),
     }
     for name, (content, pattern) in cases.items():
@@ -361,6 +365,16 @@ def test_las_headers_whose_counts_lie_are_refused_before_any_point_is_read(sampl
             with pytest.raises(CloudFormatError, match=pattern), LasChunks(tmp_path / name) as chunks:
                 for _ in chunks:
                     pass
+
+
+def test_a_las_header_text_ascii_lacks_is_written_back_replaced(sample_las):
+    # a file may carry bytes ASCII lacks in its system identifier; the labelled file is still written
+    data = bytearray(sample_las.read_bytes())
+    data[26:30] = b"\xb9\xbb\xde\x80"
+    cloud, las = read_las_bytes(bytes(data), "odd.las")
+    written, _ = las_bytes_with_classes(las, np.zeros(len(cloud.points), np.uint8))
+    again, _ = read_las_bytes(written, "again.las")
+    np.testing.assert_array_equal(again.points, cloud.points)
 
 
 # --------------------------------------------------------------------------- LAS out

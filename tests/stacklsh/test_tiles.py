@@ -67,6 +67,14 @@ def test_counts_merge_like_one_count():
     assert np.array_equal(whole[0], merged[0]) and np.array_equal(whole[1], merged[1])
 
 
+def test_a_cloud_beyond_the_lattice_of_its_tiles_is_refused():
+    # its cells' keys would wrap, two cells far apart sharing one: points in no tile, or in the wrong one
+    far = np.array([[0.0, 0.0], [8.0 * 2**30, 0.0]])
+    with pytest.raises(ValueError, match="cloud too large: a coordinate lies over 8.59e\\+09 m from the origin"):
+        cell_counts(far, 8.0)
+    assert len(cell_counts(far * 0.999, 8.0)[0]) == 2
+
+
 def test_bad_plans_are_refused():
     with pytest.raises(ValueError, match="power of two"):
         plan_tiles(np.zeros((1, 2), np.int64), np.ones(1), cell=8.0, halo=1.0, max_points=10, root_cells=12)
