@@ -802,3 +802,26 @@ def test_the_dockerfile_builds_a_non_root_stacklsh_image():
     assert {"bench", "tests"} <= ignored, "the benchmarks and tests are not shipped"
     needed = {"pyproject.toml", "README.md", *pyproject["tool"]["setuptools"]["packages"]["find"]["include"]}
     assert not {n.rstrip("*") for n in needed} & ignored, "the image needs what .dockerignore leaves out"
+
+
+def test_the_sensor_config_reconnects_as_the_fleets_clients_do_and_reaches_a_router():
+    # the README's "Connecting a sensor" gives this file to a sensor: the same retry as the
+    # project's own clients, no multicast, and it really reaches a router at its endpoint
+    from worker.bus import RECONNECT
+    from worker.localfleet import free_port
+
+    cfg = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "sensor.json5"))
+    assert json.loads(cfg.get_json("mode")) == "client"
+    assert json.loads(cfg.get_json("connect/retry")) == RECONNECT
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    got = []
+    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])) as router:
+        router.declare_subscriber("pcc/scan/**", lambda sample: got.append(sample.payload.to_bytes()))
+        with zenoh.open(cfg) as sensor:
+            deadline = time.monotonic() + 10
+            while not got and time.monotonic() < deadline:
+                sensor.put("pcc/scan/lidar", b"a scan")
+                time.sleep(0.05)
+    assert got and got[0] == b"a scan"
