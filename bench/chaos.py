@@ -1,7 +1,7 @@
 """Chaos: a fleet that is killed process by process while it labels scans and learns.
 
     python -m bench.chaos [--seconds 120] [--scan-hz 10] [--train-hz 1] [--kill-every 10]
-                            [--data DIR] [--no-baseline] [--out chaos.json]
+                            [--data DIR] [--no-baseline] [--sensor-configs] [--out chaos.json]
     python -m bench.chaos --soak [--seconds 600] [--warmup-s 60] [--out soak.json]
 
 A local fleet (`stacklsh up`, the fleet's default model, two hashers) labels scans of
@@ -23,6 +23,11 @@ At the end, with the kills stopped, the fleet is given time to catch up, then:
 - the final model's overall accuracy on the test cloud, against a run without faults
   (``--no-baseline`` skips that run).
 
+``--sensor-configs``: the scans are put by two sensors side by side, each its own Zenoh
+session (:class:`SensorClient`): one on Zenoh's default client config, one on
+``deploy/zenoh/sensor.json5`` (the README's), each at ``--scan-hz``; each sensor's figures
+(answered, recoveries, those after a router kill) come under ``sensors``.
+
 ``--soak``: no kills and no baseline; the resident memory of every process of the fleet
 (VmRSS) is sampled every 5 s, and its growth from the end of ``--warmup-s`` to the end of
 the run is reported.
@@ -33,6 +38,7 @@ Figures are printed and written as JSON.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -46,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.rigs import child_pids, role_of, rss_bytes
-from worker.client import strips
+from worker.client import FleetClient, strips
 from worker.localfleet import running_fleet
 from worker.trainlog import NotAcknowledged
 
@@ -80,12 +86,13 @@ def workload(data_dir, scan_points: int, seed: int = 0):
 class Run:
     """One run: scans, labelled clouds and (with ``kill_every``) kills, on one fleet."""
 
-    def __init__(self, fleet, scan, clouds, *, seconds: float, scan_hz: float, train_hz: float, kill_every: float | None, seed: int):
+    def __init__(self, fleet, scan, clouds, *, seconds: float, scan_hz: float, train_hz: float, kill_every: float | None, seed: int, scanners=None):
         self.fleet, self.client = fleet, fleet.client
+        self.scanners = scanners or {"chaos": fleet.client}  # who puts the scans, by the frame they put them as
         self.scan, self.clouds = scan, clouds
         self.seconds, self.scan_hz, self.train_hz, self.kill_every = seconds, scan_hz, train_hz, kill_every
         self.rng = random.Random(seed)
-        self.sent: dict[int, float] = {}  # scan seq -> when it left (monotonic)
+        self.sent: dict[str, dict[int, float]] = {name: {} for name in self.scanners}  # scanner -> scan seq -> when it left (monotonic)
         self.retries = 0
         self.kills: list[dict] = []
         self.stop = threading.Event()
@@ -93,11 +100,12 @@ class Run:
     def _scans(self) -> None:
         period, seq, t0 = 1.0 / self.scan_hz, 0, time.monotonic()
         while not self.stop.is_set():
-            try:
-                self.client.scan("chaos", seq, self.scan)
-                self.sent[seq] = time.monotonic()
-            except Exception:  # noqa: BLE001 - the router may be down: the scan is not sent, and not counted
-                pass
+            for name, scanner in self.scanners.items():
+                try:
+                    scanner.scan(name, seq, self.scan, sensor=name)
+                    self.sent[name][seq] = time.monotonic()
+                except Exception:  # noqa: BLE001 - the router may be down: the scan is not sent, and not counted
+                    pass
             seq += 1
             time.sleep(max(0.0, t0 + seq * period - time.monotonic()))
 
@@ -148,15 +156,16 @@ class Run:
         for t in threads:
             t.join(30)
 
-    def answers(self, wait_s: float = 10.0) -> dict[int, tuple[str, float]]:
-        """Every scan's answer: seq -> (status, arrival monotonic)."""
+    def answers(self, wait_s: float = 10.0) -> dict[str, dict[int, tuple[str, float]]]:
+        """Every scan's answer, by scanner: seq -> (status, arrival perf_counter)."""
         deadline = time.monotonic() + wait_s
-        out = {}
-        for seq in sorted(self.sent):
-            got = self.client.labels("chaos", seq, timeout=max(0.0, deadline - time.monotonic()))
-            if got is not None:
-                doc, arrived_perf = got
-                out[seq] = (doc.get("status", "labelled"), arrived_perf)
+        out = {name: {} for name in self.scanners}
+        for name, scanner in self.scanners.items():
+            for seq in sorted(self.sent[name]):
+                got = scanner.labels(name, seq, timeout=max(0.0, deadline - time.monotonic()))
+                if got is not None:
+                    doc, arrived_perf = got
+                    out[name][seq] = (doc.get("status", "labelled"), arrived_perf)
         return out
 
 
@@ -205,33 +214,72 @@ def caught_up(client, timeout: float) -> dict:
         time.sleep(1.0)
 
 
+def scanner_figures(kills, sent: dict[int, float], answered: dict[int, tuple[str, float]]) -> dict:
+    """One scanner's scans: sent, answered (any status) and how, and each kill's recovery."""
+    statuses: dict[str, int] = {}
+    for status, _ in answered.values():
+        statuses[status] = statuses.get(status, 0) + 1
+    rec = recoveries(kills, sent, answered)
+    return {
+        "scans_sent": len(sent), "scans_answered": len(answered), "scans_answered_share": len(answered) / max(1, len(sent)), "statuses": statuses,
+        "kills": rec, "worst_recovery_s": max((r["recovery_s"] for r in rec if r["recovery_s"] is not None), default=None),
+        "unrecovered": sum(1 for r in rec if r["recovery_s"] is None),
+    }
+
+
+class SensorClient(FleetClient):
+    """A scan client whose Zenoh session is a sensor's own: opened from ``config_file`` as the
+    file has it (None: Zenoh's defaults), only its mode, endpoint and multicast set, where
+    :class:`FleetClient` adds the fleet's own retry."""
+
+    def __init__(self, connect: str, prefix: str, config_file: str | None):
+        super().__init__(connect, prefix)
+        self.config_file = config_file
+
+    def __enter__(self) -> SensorClient:
+        import zenoh
+
+        cfg = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        cfg.insert_json5("mode", json.dumps("client"))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        cfg.insert_json5("connect/endpoints", json.dumps([self.connect]))
+        self.session = zenoh.open(cfg)
+        self._sub = self.session.declare_subscriber(self.keys.labels("**"), self._on_labels)
+        return self
+
+
+#: the sensors of ``--sensor-configs``: a scanner name and its Zenoh config file (None: Zenoh's defaults)
+SENSOR_CONFIGS = {"zenoh-default": None, "documented": str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "sensor.json5")}
+
+
 def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
-    with tempfile.TemporaryDirectory(prefix="stacklsh-chaos-") as tmp, running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="stacklsh-chaos-"))
+        fleet = stack.enter_context(running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, shards=2, timeout=120))
         c = fleet.client
+        scanners = None
+        if args.sensor_configs:  # each sensor on its own session, the same scans side by side
+            scanners = {name: stack.enter_context(SensorClient(c.connect, c.keys.prefix, path)) for name, path in SENSOR_CONFIGS.items()}
         # warm: a first labelled cloud learned and a scan labelled before the clock starts
         c.train("chaos-warm", 0, *clouds[0])
         c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")
         run = Run(fleet, scan, clouds, seconds=args.seconds, scan_hz=args.scan_hz, train_hz=args.train_hz,
-                  kill_every=args.kill_every if faults else None, seed=args.seed)
+                  kill_every=args.kill_every if faults else None, seed=args.seed, scanners=scanners)
         run.go()
         answered = run.answers()
         info = caught_up(c, args.catch_up_s)
         acknowledged = info.get("points_acknowledged")
         learned = info.get("points_learned")
-        statuses: dict[str, int] = {}
-        for status, _ in answered.values():
-            statuses[status] = statuses.get(status, 0) + 1
-        rec = recoveries(run.kills, run.sent, answered)
+        by_scanner = {name: scanner_figures(run.kills, run.sent[name], answered[name]) for name in run.scanners}
         doc = {
-            "faults": faults, "seconds": args.seconds, "scans_sent": len(run.sent), "scans_answered": len(answered),
-            "scans_answered_share": len(answered) / max(1, len(run.sent)), "statuses": statuses,
+            "faults": faults, "seconds": args.seconds, **next(iter(by_scanner.values())),
             "points_acknowledged": acknowledged, "points_learned": learned,
             "learned_equals_acknowledged": acknowledged is not None and learned == acknowledged,
-            "learners": info.get("learners"), "train_retries": run.retries, "kills": rec,
-            "worst_recovery_s": max((r["recovery_s"] for r in rec if r["recovery_s"] is not None), default=None),
-            "unrecovered": sum(1 for r in rec if r["recovery_s"] is None),
+            "learners": info.get("learners"), "train_retries": run.retries,
             "accuracy": accuracy(c, test),
         }
+        if scanners:
+            doc["sensors"] = by_scanner
         return doc
 
 
@@ -263,7 +311,7 @@ def soak(args, scan, clouds) -> dict:
             peak = max((s.get(pid, 0) for _, s in samples), default=0)
             processes.append({"role": role, "pid": pid, "rss_after_warmup_bytes": a, "rss_end_bytes": b, "rss_peak_bytes": peak,
                               "growth": (b - a) / a if a else None})
-        return {"seconds": args.seconds, "warmup_s": args.warmup_s, "scans_sent": len(run.sent), "scans_answered": len(answered),
+        return {"seconds": args.seconds, "warmup_s": args.warmup_s, "scans_sent": len(run.sent["chaos"]), "scans_answered": len(answered["chaos"]),
                 "processes": processes, "worst_growth": max((p["growth"] for p in processes if p["growth"] is not None), default=None),
                 "samples": [{"t": t, "rss": {str(p): v for p, v in s.items()}} for t, s in samples]}
 
@@ -281,6 +329,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-baseline", action="store_true", help="skip the run without faults")
     parser.add_argument("--soak", action="store_true", help="no faults: every process's memory over the run (default --seconds 600)")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="with --soak: memory growth is measured from here")
+    parser.add_argument("--sensor-configs", action="store_true",
+                        help="put the scans from two sensors side by side, one on Zenoh's default client config and one on deploy/zenoh/sensor.json5 (each at --scan-hz)")
     parser.add_argument("--out", help="write the figures as JSON here")
     args = parser.parse_args(argv)
     scan, clouds, test = workload(args.data, args.scan_points, args.seed)
@@ -306,6 +356,11 @@ def main(argv=None) -> int:
               f"accuracy {r['accuracy']}")
         for k in r["kills"]:
             print(f"  killed {k['role']}: labels again after {k['recovery_s']}")
+        for sensor, f in r.get("sensors", {}).items():
+            worst = "-" if f["worst_recovery_s"] is None else f"{f['worst_recovery_s']:.2f} s"
+            router = [k["recovery_s"] for k in f["kills"] if k["role"] == "router"]
+            print(f"  sensor {sensor}: {f['scans_answered']}/{f['scans_sent']} answered ({f['scans_answered_share']:.1%}; {f['statuses']}), "
+                  f"worst recovery {worst}, after router kills {router}, {f['unrecovered']} unrecovered")
     if "baseline" in runs and runs["chaos"]["accuracy"] is not None and runs["baseline"]["accuracy"] is not None:
         runs["accuracy_gap"] = runs["baseline"]["accuracy"] - runs["chaos"]["accuracy"]
         print(f"accuracy: {runs['chaos']['accuracy']:.4f} with faults, {runs['baseline']['accuracy']:.4f} without ({runs['accuracy_gap']:+.4f})")

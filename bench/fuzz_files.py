@@ -142,10 +142,11 @@ def command_outcome(path: Path, model: Path, out: Path) -> tuple[str, float]:
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
             code = main(["classify", str(path), "--model", str(model), "--out", str(out), "--quiet"])
-    except _Overdue:
-        return "hang", time.perf_counter() - t0
     except BaseException as exc:  # noqa: BLE001 - any exception that escapes the command is the finding
-        return f"crash: {type(exc).__name__}: {exc}"[:300], time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        if isinstance(exc, _Overdue) or seconds >= CASE_DEADLINE_S:  # the deadline, also when it fired inside a kernel (a SystemError then)
+            return "hang", seconds
+        return f"crash: {type(exc).__name__}: {exc}"[:300], seconds
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
     seconds = time.perf_counter() - t0

@@ -33,11 +33,16 @@ def _lazrs_error():
 #: they say (a header cut inside a field gives struct.error; a count past a table, IndexError)
 PARSER_FAULTS = (ValueError, OSError, EOFError, struct.error, IndexError, KeyError, OverflowError)
 
+#: the most bytes of points a chunk of :class:`LasChunks` reads at once
+CHUNK_BYTES = 256 << 20
+
 #: how a written file's header text (system identifier, generating software, VLR
 #: descriptions) takes characters ASCII lacks, which a file read may carry: replaced with "?",
 #: not a failure to write the labelled file
 HEADER_TEXT_ERRORS = "replace"
 
+#: LASzip's default chunk of points
+_LASZIP_CHUNK = 50_000
 #: bytes of a VLR's header and of an EVLR's (LAS 1.4): what each of the records a header counts takes at least
 _VLR_HEADER_BYTES, _EVLR_HEADER_BYTES = 54, 60
 
@@ -129,11 +134,22 @@ def _read_at(path: Path, source, offset: int, n: int) -> bytes:
     return data
 
 
-def _check_chunk_table(path: Path, source, header, size: int) -> None:
-    """CloudFormatError for a LAZ file whose chunk table cannot be its own: an offset outside
-    the file, or more chunks than it has points or bytes. lazrs allocates the table its
-    header counts before it reads a chunk, and a count that lies (4 billion chunks, 64 GB)
-    aborts the process, which no ``except`` can catch."""
+#: LASzip's chunk size of a file of variable chunks (its chunk table says where each ends)
+_VARIABLE_CHUNKS = 0xFFFFFFFF
+
+
+def _check_laz_tables(path: Path, source, header, size: int) -> None:
+    """CloudFormatError for a LAZ file whose chunk table cannot be its own (an offset outside
+    the file, more chunks than it has points or bytes), or whose fixed chunk size is over
+    its point count and LASzip's default. lazrs allocates the table its header counts before
+    it reads a chunk, so a count that lies (4 billion chunks, 64 GB) aborts the process,
+    which no ``except`` can catch; and its seek takes time in proportion to the chunk size
+    (20 s at 450 million points a chunk)."""
+    laszip = next((v for v in header.vlrs if getattr(v, "record_id", None) == 22204 and getattr(v, "user_id", "") == "laszip encoded"), None)
+    if laszip is not None and len(laszip.record_data) >= 16:
+        chunk_size = int.from_bytes(laszip.record_data[12:16], "little")
+        if chunk_size != _VARIABLE_CHUNKS and chunk_size > max(int(header.point_count), _LASZIP_CHUNK):
+            raise CloudFormatError(path, f"a corrupt LAZ file: its chunks of {chunk_size:,} points are larger than its {int(header.point_count):,} points")
     start = int(header.offset_to_point_data)
     table_at = int.from_bytes(_read_at(path, source, start, 8), "little", signed=True)
     if table_at == -1:  # written as a stream: the table's offset is the file's last 8 bytes
@@ -149,11 +165,13 @@ def _check_chunk_table(path: Path, source, header, size: int) -> None:
                                      f"or {size:,} bytes: a corrupt LAZ file")
 
 
-def _check_point_count(path: Path, source, header) -> None:
+def _check_point_count(path: Path, source, header, *, whole: bool = True) -> None:
     """CloudFormatError, before any point is read, when the header's point count cannot be
-    the file's: uncompressed point data that ends before it, LAZ that would unpack over
-    :data:`LAZ_MOST_RATIO` times its size, or points that would not fit in this machine's
-    memory (laspy allocates them all at once: a count that lies would take the memory)."""
+    the file's: uncompressed point data that ends before it; LAZ whose chunk table or chunk
+    size cannot be its own (:func:`_check_laz_tables`), or that would unpack over
+    :data:`LAZ_MOST_RATIO` times its size; and, ``whole`` (the file read at once), points
+    that would not fit in this machine's memory (laspy allocates them all at once: a count
+    that lies would take the memory)."""
     declared, each = int(header.point_count), header.point_format.size
     if source is None:
         size = path.stat().st_size
@@ -167,12 +185,12 @@ def _check_point_count(path: Path, source, header) -> None:
         if size < need:
             raise CloudFormatError(path, f"point data truncated: the header says {declared} points ({need:,} bytes with the header), the file has {size:,} bytes")
         return
-    _check_chunk_table(path, source, header, size)
+    _check_laz_tables(path, source, header, size)
     if points_bytes > LAZ_MOST_RATIO * size:
         raise CloudFormatError(path, f"the header says {declared:,} points ({points_bytes:,} bytes unpacked) in {size:,} bytes of LAZ, "
                                      f"over {LAZ_MOST_RATIO} times its size: a point count that cannot be the file's")
     memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    if points_bytes > memory:
+    if whole and points_bytes > memory:
         raise CloudFormatError(path, f"the header says {declared:,} points ({points_bytes / 2**30:.1f} GiB unpacked), more than this machine's "
                                      f"memory ({memory / 2**30:.1f} GiB) holds at once: read it in tiles (stacklsh classify and stacklsh train do)")
 
@@ -414,12 +432,13 @@ class LasChunks:
             raise CloudFormatError(self.path, f"not a readable LAS/LAZ file ({exc})") from None
         self.header = self._reader.header
         self.point_count = int(self.header.point_count)
-        if self.header.are_points_compressed:
-            try:
-                _check_chunk_table(self.path, None, self.header, self.path.stat().st_size)
-            except CloudFormatError:
-                self.close()
-                raise
+        try:
+            _check_point_count(self.path, None, self.header, whole=False)
+        except CloudFormatError:
+            self.close()
+            raise
+        # a chunk of at most CHUNK_BYTES: the record length is the header's word (up to 64 kB a point)
+        self.chunk_points = max(1, min(self.chunk_points, CHUNK_BYTES // max(1, self.header.point_format.size)))
         if self.point_count == 0:
             self.close()
             raise CloudFormatError(self.path, "no points (the header's point count is 0)")

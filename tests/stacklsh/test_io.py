@@ -353,6 +353,8 @@ def test_las_headers_whose_counts_lie_are_refused_before_any_point_is_read(sampl
         "chunks.laz": (_with_number(laz_data, table_at + 4, 4, 2**32 - 16), r"the LAZ chunk table counts 4,294,967,280 chunks"),
         "evlr.las": (_with_number(_with_number(_with_number(las_data, 235, 8, len(las_data) - 60), 243, 4, 1), len(las_data) - 40, 8, 2**60),
                      r"extended VLR 1 of 1 at byte [\d,]+ says it holds 1,152,921,504,606,846,976 bytes"),
+        "chunk.laz": (laz_data.replace(bytes.fromhex("50c30000"), (453_034_832).to_bytes(4, "little"), 1),
+                      r"a corrupt LAZ file: its chunks of 453,034,832 points are larger than its 25,408 points"),
         "table.laz": (_with_number(laz_data, point_data, 8, 2**62), r"LAZ truncated or corrupt: its chunk table lies at byte 4,611,686,018,427,387,904, past the end of the file"),
     }
     for name, (content, pattern) in cases.items():
@@ -361,10 +363,9 @@ def test_las_headers_whose_counts_lie_are_refused_before_any_point_is_read(sampl
             read_cloud(tmp_path / name)
         with pytest.raises(CloudFormatError, match=pattern):
             read_las_bytes(content, name)
-        if name not in ("count.las", "count.laz"):  # read in chunks, a point count is checked as the chunks come
-            with pytest.raises(CloudFormatError, match=pattern), LasChunks(tmp_path / name) as chunks:
-                for _ in chunks:
-                    pass
+        with pytest.raises(CloudFormatError, match=pattern), LasChunks(tmp_path / name) as chunks:  # a file of any size, in chunks
+            for _ in chunks:
+                pass
 
 
 def test_a_las_header_text_ascii_lacks_is_written_back_replaced(sample_las):
