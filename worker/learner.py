@@ -449,7 +449,14 @@ class LearnerWorker(ABC):
         if save:
             # the part and its progress saved before either goes out: nothing is published
             # that a restart would forget
-            self._save(saved, progress)
+            try:
+                self._save(saved, progress)
+            except OSError as exc:  # a full disk, say: what it learned stays in memory, saved at a next publication
+                self.stats.reject("learner", "store")
+                log.error("cannot save this learner's state (%s): its part is published once it can", exc)
+                with self._lock:
+                    self._pending_updates = max(self._pending_updates, 1)
+                return
             self._progress_saved = progress
             if saved is not None:
                 self.session.put(self.part_key, self._published, congestion_control=BLOCK)
