@@ -14,6 +14,7 @@ from service.deps import GatewayDep, LiveModel, ScanBody, classify_token, refuse
 from service.schemas import FILES, MSGPACK, ClassifyResult, errors, request_body
 from stacklsh.arrays import argmax_rows
 from stacklsh.codec import encode_array
+from stacklsh.io import CloudFormatError
 from stacklsh.tiles import tiled_scores
 from worker.messages import MessageError, pack
 
@@ -83,7 +84,10 @@ async def classify(
         cloud = body.cloud
         await run_in_threadpool(gateway.viewer.show, show, cloud.frame, cloud.seq, cloud.points, labels, live.version, timings["total"] * 1000.0)
     if body.file is not None:
-        data, media_type, note = await run_in_threadpool(body.file.answer, labels, live.model.classes_table())
+        try:
+            data, media_type, note = await run_in_threadpool(body.file.answer, labels, live.model.classes_table())
+        except CloudFormatError as exc:  # read and labelled, but laspy cannot write the file back as it came
+            raise refuse(gateway.stats, "http_classify", MessageError("bad_file", str(exc))) from None
         headers = {"X-Stacklsh-Model-Version": str(live.version), "X-Stacklsh-Latency-Ms": f"{(done - started) * 1000.0:.3f}"}
         if note:
             headers["X-Stacklsh-Note"] = note

@@ -48,8 +48,8 @@ _VLR_HEADER_BYTES, _EVLR_HEADER_BYTES = 54, 60
 
 
 def _check_record_counts(path: Path, source=None) -> None:
-    """CloudFormatError for a LAS header whose counts of VLRs or EVLRs cannot fit in the
-    file, or an EVLR whose length runs past its end. laspy reads as many records as the
+    """CloudFormatError for a LAS header of a version other than 1.0 to 1.4, whose counts of
+    VLRs or EVLRs cannot fit in the file, or an EVLR whose length runs past its end. laspy reads as many records as the
     header says, on past the end of the file, so a count that lies (4 billion records) would
     hold the reader for hours, and reads an EVLR's length at once (2**60 bytes: a MemoryError)."""
     if source is None:
@@ -64,6 +64,8 @@ def _check_record_counts(path: Path, source=None) -> None:
         source.seek(start)
     if len(head) < 104 or head[:4] != b"LASF":
         return  # not a LAS header: laspy says so
+    if head[24] != 1 or head[25] > 4:  # laspy reads other versions as far as it can, and cannot write them back
+        raise CloudFormatError(path, f"LAS version {head[24]}.{head[25]}: LAS 1.0 to 1.4 are read")
     header_size = int.from_bytes(head[94:96], "little")
     point_data = int.from_bytes(head[96:100], "little")
     n_vlrs = int.from_bytes(head[100:104], "little")
@@ -382,6 +384,8 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) 
     ------
     ValueError
         Not one label per point, or a label that is no class index.
+    CloudFormatError
+        A file laspy read and cannot write as it came.
     """
     import io
 
@@ -391,10 +395,13 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) 
 
     out = io.BytesIO()
     # as LasData.write writes it, with the header's text written as it can be
-    with laspy.LasWriter(out, las.header, do_compress=bool(las.header.are_points_compressed), closefd=False, encoding_errors=HEADER_TEXT_ERRORS) as writer:
-        writer.write_points(las.points)
-        if las.header.version.minor >= 4 and las.evlrs is not None:
-            writer.write_evlrs(las.evlrs)
+    try:
+        with laspy.LasWriter(out, las.header, do_compress=bool(las.header.are_points_compressed), closefd=False, encoding_errors=HEADER_TEXT_ERRORS) as writer:
+            writer.write_points(las.points)
+            if las.header.version.minor >= 4 and las.evlrs is not None:
+                writer.write_evlrs(las.evlrs)
+    except (laspy.errors.LaspyException, *PARSER_FAULTS) as exc:  # a header laspy read and cannot write
+        raise CloudFormatError(Path(name), f"read, but cannot be written back as it came ({exc})") from None
     after = las.point_format.id
     return out.getvalue(), (after if after != before else None)
 

@@ -307,8 +307,9 @@ def test_las_malformed(sample_las, tmp_path):
         "text.las": (b"x y z\n1 2 3\n", r"not a readable LAS/LAZ file \(Invalid file signature"),
         "empty.las": (b"", r"not a readable LAS/LAZ file"),
         "short.las": (data[:100], r"not a readable LAS/LAZ file"),
-        # said to be LAS 1.5 and cut inside its header: laspy's struct.error, named
-        "header.las": (data[:24] + b"\x01\x05" + data[26:300], r"not a readable LAS/LAZ file \(unpack requires a buffer"),
+        # versions laspy would read as far as it can (and then fail to write back, or fail in struct)
+        "version.las": (data[:24] + b"\x01\x05" + data[26:300], r"LAS version 1.5: LAS 1.0 to 1.4 are read"),
+        "major.las": (data[:24] + b"\x71\x04" + data[26:], r"LAS version 113.4: LAS 1.0 to 1.4 are read"),
         "half.las": (data[: len(data) // 2 + 7], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 381,828"),
         "cut.las": (data[: header_size + 30 * 100], r"point data truncated: the header says 25408 points \(763,642 bytes with the header\), the file has 4,402"),
         "none.las": (data[:header_size], r"the header says 25408 points \(763,642 bytes with the header\), the file has 1,402"),
@@ -376,6 +377,21 @@ def test_a_las_header_text_ascii_lacks_is_written_back_replaced(sample_las):
     written, _ = las_bytes_with_classes(las, np.zeros(len(cloud.points), np.uint8))
     again, _ = read_las_bytes(written, "again.las")
     np.testing.assert_array_equal(again.points, cloud.points)
+
+
+def test_a_las_laspy_cannot_write_back_is_a_cloud_format_error(sample_las, monkeypatch):
+    # what laspy reads and then cannot write (a header it half understands) is the file's
+    # fault, named, not an error of the caller (the gateway answers it 400, not 500)
+    import laspy
+
+    cloud, las = read_las_bytes(sample_las.read_bytes(), "odd.las")
+
+    def refuse(*args, **kwargs):
+        raise laspy.errors.LaspyException("cannot write this header")
+
+    monkeypatch.setattr(laspy, "LasWriter", refuse)
+    with pytest.raises(CloudFormatError, match=r"^odd\.las: read, but cannot be written back as it came \(cannot write this header\)"):
+        las_bytes_with_classes(las, np.zeros(len(cloud.points), np.uint8), name="odd.las")
 
 
 # --------------------------------------------------------------------------- LAS out
