@@ -159,7 +159,8 @@ def centred_float32(cloud, unit: float = LATTICE_UNIT) -> tuple[np.ndarray, np.n
         offset = declared.copy()
     else:
         offset = np.round((lo + hi) / 2.0 / unit) * unit
-    return (points - offset).astype(np.float32), offset
+    with np.errstate(over="ignore"):  # a cloud wider than float32 spans: inf, which the model's grid refuses ("cloud too large")
+        return (points - offset).astype(np.float32), offset
 
 
 

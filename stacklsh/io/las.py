@@ -69,9 +69,10 @@ def _check_record_counts(path: Path, source=None) -> None:
     header_size = int.from_bytes(head[94:96], "little")
     point_data = int.from_bytes(head[96:100], "little")
     n_vlrs = int.from_bytes(head[100:104], "little")
-    if n_vlrs * _VLR_HEADER_BYTES > max(point_data - header_size, 0):
-        raise CloudFormatError(path, f"the header counts {n_vlrs:,} VLRs, and {max(point_data - header_size, 0):,} bytes lie between "
-                                     f"the header ({header_size} bytes) and the point data: not a readable LAS/LAZ file")
+    room = max(min(point_data, size) - header_size, 0)  # the VLRs lie between the header and the points, in the file
+    if n_vlrs * _VLR_HEADER_BYTES > room:
+        raise CloudFormatError(path, f"the header counts {n_vlrs:,} VLRs, and {room:,} bytes lie between the header ({header_size} bytes) "
+                                     f"and the point data (at byte {point_data:,} of {size:,}): not a readable LAS/LAZ file")
     if head[24:26] >= b"\x01\x04" and len(head) >= 247:  # LAS 1.4: extended VLRs at the end
         evlr_start = int.from_bytes(head[235:243], "little")
         n_evlrs = int.from_bytes(head[243:247], "little")
@@ -198,8 +199,9 @@ def _check_point_count(path: Path, source, header, *, whole: bool = True) -> Non
 
 
 def _cloud_of_las(path: Path, las) -> PointCloud:
-    points = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
-                              np.asarray(las.z, dtype=np.float64)])
+    with np.errstate(over="ignore", invalid="ignore"):  # a scale that overflows gives inf, refused just below
+        points = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
+                                  np.asarray(las.z, dtype=np.float64)])
     check_points(path, points, lambda row: None)
     present = set(las.point_format.dimension_names)
     names = [nm for nm in _LAS_FIELDS if nm in present] + list(las.point_format.extra_dimension_names)
@@ -481,7 +483,8 @@ class LasChunks:
 
     def xyz(self, points) -> np.ndarray:
         """The scaled coordinates of a chunk, float64 (n, 3); CloudFormatError for NaN/inf."""
-        xyz = np.column_stack([np.asarray(points.x, np.float64), np.asarray(points.y, np.float64), np.asarray(points.z, np.float64)])
+        with np.errstate(over="ignore", invalid="ignore"):  # a scale that overflows gives inf, refused just below
+            xyz = np.column_stack([np.asarray(points.x, np.float64), np.asarray(points.y, np.float64), np.asarray(points.z, np.float64)])
         check_points(self.path, xyz, lambda row: None)
         return xyz
 

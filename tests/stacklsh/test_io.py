@@ -348,6 +348,8 @@ def test_las_headers_whose_counts_lie_are_refused_before_any_point_is_read(sampl
     cases = {
         "vlrs.las": (_with_number(las_data, 100, 4, 2**32 - 1), r"the header counts 4,294,967,295 VLRs, and 1,027 bytes lie between"),
         "vlrs.laz": (_with_number(laz_data, 100, 4, 2**32 - 1), r"the header counts 4,294,967,295 VLRs"),
+        # a count that fits the header's point data offset, and that offset past the end of the file
+        "offset.las": (_with_number(_with_number(las_data, 96, 4, 2**32 - 1), 100, 4, 15_925_248), r"the header counts 15,925,248 VLRs, and [\d,]+ bytes lie"),
         # LAS 1.4 (as the sample is): its point count is the 8 bytes at 247
         "count.las": (_with_number(las_data, 247, 8, 2**40), r"point data truncated: the header says 1099511627776 points"),
         "count.laz": (_with_number(laz_data, 247, 8, 2**40), r"the header says 1,099,511,627,776 points .* bytes of LAZ, over 1000 times its size"),
