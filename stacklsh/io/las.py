@@ -49,9 +49,10 @@ _VLR_HEADER_BYTES, _EVLR_HEADER_BYTES = 54, 60
 
 def _check_record_counts(path: Path, source=None) -> None:
     """CloudFormatError for a LAS header of a version other than 1.0 to 1.4, whose counts of
-    VLRs or EVLRs cannot fit in the file, or an EVLR whose length runs past its end. laspy reads as many records as the
-    header says, on past the end of the file, so a count that lies (4 billion records) would
-    hold the reader for hours, and reads an EVLR's length at once (2**60 bytes: a MemoryError)."""
+    VLRs or EVLRs cannot fit in the file, or an EVLR whose length runs past its end. laspy
+    reads as many records as the header says, on past the end of the file, so a count that
+    lies (4 billion records) would hold the reader for hours; and it reads an EVLR's length
+    at once (2**60 bytes: a MemoryError)."""
     if source is None:
         try:
             with open(path, "rb") as f:
