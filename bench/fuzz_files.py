@@ -10,9 +10,10 @@ faults drawn by hypothesis: the file cut short, bytes overwritten, a header numb
 record length and point counts, a LAZ file's chunk table offset; PLY and PCD: their header
 lines' counts, sizes, types and encodings). Every case is
 
-- read by ``stacklsh classify FILE --model M --out labels.npy`` (in this process, each case
-  under a deadline): it must label the file (the fault happened to leave it readable) or
-  exit 2 with one line naming the file;
+- read by ``stacklsh classify FILE --model M --out labels.npy`` (run by a child process that
+  takes case after case, each under a deadline; started again after a case that kills or
+  hangs it): it must label the file (the fault happened to leave it readable) or exit 2 with
+  one line naming the file;
 - posted to ``POST /v1/classify`` of a served gateway (``stacklsh gateway`` in a child
   process, a real model on a real Zenoh router) with the file's content type (PCD as
   ``application/octet-stream``, read as raw float32): it must be answered below 500 within
@@ -30,7 +31,8 @@ import argparse
 import contextlib
 import io
 import json
-import signal
+import select
+import subprocess
 import sys
 import tempfile
 import time
@@ -121,41 +123,78 @@ def faults(draw, data: bytes):
     return bytes(out)
 
 
-class _Overdue(Exception):
-    pass
-
-
-def _on_alarm(signum, frame):
-    raise _Overdue()
-
-
-def command_outcome(path: Path, model: Path, out: Path) -> tuple[str, float]:
-    """``stacklsh classify PATH``, in this process under :data:`CASE_DEADLINE_S`: ("labelled",
-    seconds), ("refused", seconds) for exit 2 with one line naming the file, else a failure
-    ("exit N: ...", "hang", "crash: ...")."""
-    from cli.main import main
-
+#: the child process that runs ``stacklsh classify`` for each case it reads (a JSON argv a
+#: line) and answers its exit code and stderr (a JSON line): the command as a user's process
+#: runs it, one process for every case (a start of each would cost more than the case), and
+#: a case that kills or hangs it kills no more than that child
+_COMMAND_CHILD = """
+import contextlib, io, json, sys
+from cli.main import main
+for line in sys.stdin:
     err = io.StringIO()
-    t0 = time.perf_counter()
-    signal.signal(signal.SIGALRM, _on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, CASE_DEADLINE_S)
     try:
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-            code = main(["classify", str(path), "--model", str(model), "--out", str(out), "--quiet"])
-    except BaseException as exc:  # noqa: BLE001 - any exception that escapes the command is the finding
-        seconds = time.perf_counter() - t0
-        if isinstance(exc, _Overdue) or seconds >= CASE_DEADLINE_S:  # the deadline, also when it fired inside a kernel (a SystemError then)
-            return "hang", seconds
-        return f"crash: {type(exc).__name__}: {exc}"[:300], seconds
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
+            code = main(json.loads(line))
+    except BaseException as exc:  # what escapes the command: the finding
+        code = None
+        err.write(f"{type(exc).__name__}: {exc}")
+    sys.stdout.write(json.dumps({"code": code, "stderr": err.getvalue()}) + "\\n")
+    sys.stdout.flush()
+"""
+
+
+class CommandChild:
+    """The child of :data:`_COMMAND_CHILD`, started again after a case that killed or hung it."""
+
+    def __init__(self):
+        self.process = None
+
+    def _start(self) -> None:
+        self.process = subprocess.Popen([sys.executable, "-c", _COMMAND_CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                        text=True, cwd=Path(__file__).resolve().parents[1])
+
+    def run(self, argv: list[str], deadline_s: float) -> dict | str:
+        """The command's ``{"code", "stderr"}``, or "hang" (past ``deadline_s``; the child is
+        killed) or "died: ..." (the child ended in the case)."""
+        if self.process is None or self.process.poll() is not None:
+            self._start()
+        self.process.stdin.write(json.dumps(argv) + "\n")
+        self.process.stdin.flush()
+        ready, _, _ = select.select([self.process.stdout], [], [], deadline_s)
+        line = self.process.stdout.readline() if ready else None
+        if line:
+            return json.loads(line)
+        if line is None:
+            self.close()
+            return "hang"
+        code = self.process.wait(10)
+        self.process = None
+        return f"died: exit {code}"
+
+    def close(self) -> None:
+        if self.process is not None:
+            self.process.kill()
+            self.process.wait(10)
+            self.process = None
+
+
+def command_outcome(child: CommandChild, path: Path, model: Path, out: Path) -> tuple[str, float]:
+    """``stacklsh classify PATH`` by ``child`` under :data:`CASE_DEADLINE_S`: ("labelled",
+    seconds), ("refused", seconds) for exit 2 with one line naming the file, else a failure
+    ("exit N: ...", "hang", "crash: ...", "died: ...")."""
+    t0 = time.perf_counter()
+    got = child.run(["classify", str(path), "--model", str(model), "--out", str(out), "--quiet"], CASE_DEADLINE_S)
     seconds = time.perf_counter() - t0
-    lines = [line for line in err.getvalue().splitlines() if line.strip()]
-    if code == 0:
+    if isinstance(got, str):
+        return got, seconds
+    lines = [line for line in got["stderr"].splitlines() if line.strip()]
+    if got["code"] is None:
+        return f"crash: {' | '.join(lines)}"[:300], seconds
+    if got["code"] == 0:
         return "labelled", seconds
-    if code == 2 and len(lines) == 1 and path.name in lines[0]:
+    if got["code"] == 2 and len(lines) == 1 and path.name in lines[0]:
         return "refused", seconds
-    return f"exit {code}: {' | '.join(lines)[:300]}", seconds
+    return f"exit {got['code']}: {' | '.join(lines)[:300]}", seconds
 
 
 def http_outcome(client, base: str, pid: int, data: bytes, suffix: str) -> tuple[str, float]:
@@ -190,12 +229,12 @@ class Tally:
         self.by_format, self.command, self.http, self.failures = Counter(), Counter(), Counter(), []
         self.slowest = {"command": (0.0, None), "http": (0.0, None)}
 
-    def check(self, name: str, suffix: str, data: bytes, work: Path, model_path: Path, client, base: str, pid: int) -> str:
+    def check(self, name: str, suffix: str, data: bytes, work: Path, model_path: Path, child: CommandChild, client, base: str, pid: int) -> str:
         """One case through the command and the gateway; the gateway's answer."""
         path = work / f"case{suffix}"
         path.write_bytes(data)
         self.by_format[name] += 1
-        got, seconds = command_outcome(path, model_path, work / "labels.npy")
+        got, seconds = command_outcome(child, path, model_path, work / "labels.npy")
         self.command[got if got in COMMAND_ANSWERS else "failed"] += 1
         self.slowest["command"] = max(self.slowest["command"], (seconds, name), key=lambda s: s[0])
         answer, http_seconds = http_outcome(client, base, pid, data, suffix)
@@ -221,7 +260,8 @@ class Tally:
 
 @contextlib.contextmanager
 def _rig():
-    """A model saved in a scratch folder and a gateway serving it: ``(work, model path, client, base, pid)``."""
+    """A model saved in a scratch folder, the command's child and a gateway serving the
+    model: ``(work, model path, command child, client, base, pid)``."""
     import httpx2
 
     from bench.fuzz_gateway import _street_model, served_gateway
@@ -231,7 +271,11 @@ def _rig():
     with tempfile.TemporaryDirectory(prefix="stacklsh-fuzz-files-") as tmp, served_gateway(model) as (base, pid), httpx2.Client() as client:
         work = Path(tmp)
         save_model(model, work / "model.slh")
-        yield work, work / "model.slh", client, base, pid
+        child = CommandChild()
+        try:
+            yield work, work / "model.slh", child, client, base, pid
+        finally:
+            child.close()
 
 
 def run(cases: int, *, seed_value: int = 0, keep: Path | None = None, progress: bool = True) -> dict:
