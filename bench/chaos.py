@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.rigs import child_pids, role_of, rss_bytes
-from worker.client import FleetClient, strips
+from worker.client import FleetClient, NotSent, strips
 from worker.localfleet import running_fleet
 from worker.trainlog import NotAcknowledged
 
@@ -104,7 +104,9 @@ class Run:
                 try:
                     scanner.scan(name, seq, self.scan, sensor=name)
                     self.sent[name][seq] = time.monotonic()
-                except Exception:  # noqa: BLE001 - the router may be down: the scan is not sent, and not counted
+                except NotSent:  # the router is away: the sensor tried, the client said it could not send
+                    self.sent[name][seq] = time.monotonic()
+                except Exception:  # noqa: BLE001 - a session cut by the router's death fails in Zenoh's own ways: not counted
                     pass
             seq += 1
             time.sleep(max(0.0, t0 + seq * period - time.monotonic()))
@@ -221,7 +223,7 @@ def scanner_figures(kills, sent: dict[int, float], answered: dict[int, tuple[str
         statuses[status] = statuses.get(status, 0) + 1
     rec = recoveries(kills, sent, answered)
     return {
-        "scans_sent": len(sent), "scans_answered": len(answered), "scans_answered_share": len(answered) / max(1, len(sent)), "statuses": statuses,
+        "scans_sent": len(sent),  # those the client refused to send (NotSent: no router) too "scans_answered": len(answered), "scans_answered_share": len(answered) / max(1, len(sent)), "statuses": statuses,
         "kills": rec, "worst_recovery_s": max((r["recovery_s"] for r in rec if r["recovery_s"] is not None), default=None),
         "unrecovered": sum(1 for r in rec if r["recovery_s"] is None),
     }
@@ -270,7 +272,8 @@ def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
         info = caught_up(c, args.catch_up_s)
         acknowledged = info.get("points_acknowledged")
         learned = info.get("points_learned")
-        by_scanner = {name: scanner_figures(run.kills, run.sent[name], answered[name]) for name in run.scanners}
+        by_scanner = {name: {**scanner_figures(run.kills, run.sent[name], answered[name]), "scans_not_sent": scanner.unsent}
+                      for name, scanner in run.scanners.items()}
         doc = {
             "faults": faults, "seconds": args.seconds, **next(iter(by_scanner.values())),
             "points_acknowledged": acknowledged, "points_learned": learned,
@@ -359,7 +362,8 @@ def main(argv=None) -> int:
         for sensor, f in r.get("sensors", {}).items():
             worst = "-" if f["worst_recovery_s"] is None else f"{f['worst_recovery_s']:.2f} s"
             router = [k["recovery_s"] for k in f["kills"] if k["role"] == "router"]
-            print(f"  sensor {sensor}: {f['scans_answered']}/{f['scans_sent']} answered ({f['scans_answered_share']:.1%}; {f['statuses']}), "
+            print(f"  sensor {sensor}: {f['scans_answered']}/{f['scans_sent']} answered ({f['scans_answered_share']:.1%}; {f['statuses']}; "
+                  f"{f['scans_not_sent']} refused by the client, no router), "
                   f"worst recovery {worst}, after router kills {router}, {f['unrecovered']} unrecovered")
     if "baseline" in runs and runs["chaos"]["accuracy"] is not None and runs["baseline"]["accuracy"] is not None:
         runs["accuracy_gap"] = runs["baseline"]["accuracy"] - runs["chaos"]["accuracy"]

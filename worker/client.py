@@ -18,6 +18,10 @@ from worker.messages import MessageError, decode_labels, encode_cloud
 from worker.trainlog import append
 
 
+class NotSent(ConnectionError):
+    """A scan not put on the bus: the session had no router (it is away, or restarting)."""
+
+
 class FleetClient:
     """A connection to a fleet: its Zenoh router (``connect``, e.g. ``tcp/127.0.0.1:7447``), under
     the bus's key ``prefix``, and its gateway (``http``, ``HOST:PORT``) when given.
@@ -33,6 +37,7 @@ class FleetClient:
         self._labels: dict[tuple[str, int], tuple[dict, float]] = {}
         self._arrived = threading.Condition()
         self.session = None
+        self.unsent = 0  # scans not sent: no router was connected (NotSent)
 
     def __enter__(self) -> FleetClient:
         self.session = open_session(self.connect, self.zenoh_config)
@@ -62,8 +67,13 @@ class FleetClient:
         return append(self.session, self.keys, sensor or self.sensor, encode_cloud(frame, seq, points, labels, time.time()), timeout)
 
     def scan(self, frame: str, seq: int, points, sensor: str | None = None) -> float:
-        """Publish a scan; returns the perf_counter time it left."""
+        """Publish a scan; returns the perf_counter time it left. :class:`NotSent` (counted in
+        ``unsent``) while the session has no router: Zenoh would drop the put without a word,
+        and no answer would ever come."""
         payload = encode_cloud(frame, seq, points, None, time.time())
+        if not any(True for _ in self.session.info.routers_zid()):
+            self.unsent += 1
+            raise NotSent(f"scan {frame}/{seq} not sent: no router is connected ({self.connect}); the session tries it again")
         sent = time.perf_counter()
         self.session.put(self.keys.scan(sensor or self.sensor), payload, congestion_control=BLOCK)
         return sent
