@@ -223,7 +223,8 @@ def scanner_figures(kills, sent: dict[int, float], answered: dict[int, tuple[str
         statuses[status] = statuses.get(status, 0) + 1
     rec = recoveries(kills, sent, answered)
     return {
-        "scans_sent": len(sent),  # those the client refused to send (NotSent: no router) too "scans_answered": len(answered), "scans_answered_share": len(answered) / max(1, len(sent)), "statuses": statuses,
+        # sent: those the client refused to send (NotSent: no router) too
+        "scans_sent": len(sent), "scans_answered": len(answered), "scans_answered_share": len(answered) / max(1, len(sent)), "statuses": statuses,
         "kills": rec, "worst_recovery_s": max((r["recovery_s"] for r in rec if r["recovery_s"] is not None), default=None),
         "unrecovered": sum(1 for r in rec if r["recovery_s"] is None),
     }
