@@ -53,16 +53,10 @@ def _check_record_counts(path: Path, source=None) -> None:
     reads as many records as the header says, on past the end of the file, so a count that
     lies (4 billion records) would hold the reader for hours; and it reads an EVLR's length
     at once (2**60 bytes: a MemoryError)."""
-    if source is None:
-        try:
-            with open(path, "rb") as f:
-                head, size = f.read(375), path.stat().st_size
-        except OSError:
-            return  # laspy names the fault
-    else:
-        start = source.tell()
-        head, size = source.read(375), source.seek(0, 2)
-        source.seek(start)
+    try:
+        head, size = _read_at(path, source, 0, 375), _size(path, source)
+    except OSError:
+        return  # laspy names the fault
     if len(head) < 104 or head[:4] != b"LASF":
         return  # not a LAS header: laspy says so
     if head[24] != 1 or head[25] > 4:  # laspy reads other versions as far as it can, and cannot write them back
@@ -125,6 +119,16 @@ def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
 LAZ_MOST_RATIO = 1000
 
 
+def _size(path: Path, source) -> int:
+    """Bytes of the file (or of ``source``, whose position is kept: laspy reads on from it)."""
+    if source is None:
+        return path.stat().st_size
+    at = source.tell()
+    size = source.seek(0, 2)
+    source.seek(at)
+    return size
+
+
 def _read_at(path: Path, source, offset: int, n: int) -> bytes:
     """``n`` bytes at ``offset`` of the file (or of ``source``, whose position is kept)."""
     if source is None:
@@ -177,12 +181,7 @@ def _check_point_count(path: Path, source, header, *, whole: bool = True) -> Non
     that would not fit in this machine's memory (laspy allocates them all at once: a count
     that lies would take the memory)."""
     declared, each = int(header.point_count), header.point_format.size
-    if source is None:
-        size = path.stat().st_size
-    else:  # laspy reads the points on from where its header left the stream
-        start = source.tell()
-        size = source.seek(0, 2)
-        source.seek(start)
+    size = _size(path, source)
     points_bytes = declared * each
     if not header.are_points_compressed:
         need = int(header.offset_to_point_data) + points_bytes
