@@ -138,7 +138,7 @@ def cmd_router(args) -> int:
 
 
 def cmd_learner(args) -> int:
-    from worker.bus import Keys, open_session, parse_fraction
+    from worker.bus import WATCHED_LEASE_S, Keys, open_session, parse_fraction
     from worker.context import ContextWorker
     from worker.runtime import setup_logging, share_cores, stop_on_signals
     from worker.settings import LearnerSettings, from_args
@@ -152,7 +152,9 @@ def cmd_learner(args) -> int:
         raise ValueError(f"unknown learner role {s.role!r}")
     options = dict(state_dir=s.state_dir, bootstrap=s.bootstrap, publish_period=s.publish_period, publish_updates=s.publish_updates,
                    metrics_port=s.metrics_port, metrics_host=s.metrics_host)
-    with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
+    # a learner stopped or hung is given up within a second: the hashers' learn rows, which
+    # the router was blocked sending it, go on to the others (the log sends its share again)
+    with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config, lease_s=WATCHED_LEASE_S) as session:
         if s.role == "codes":
             learner = CodeShardWorker(session, Keys(s.prefix), shard=shard, shards=shards, **options)
         else:
@@ -186,7 +188,7 @@ def cmd_hasher(args) -> int:
 
     from stacklsh.configs import FLEET
     from stacklsh.io import read_class_table
-    from worker.bus import Keys, open_session, parse_fraction
+    from worker.bus import WATCHED_LEASE_S, Keys, open_session, parse_fraction
     from worker.hasher import Hasher
     from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
     from worker.settings import HasherSettings, from_args
@@ -200,8 +202,12 @@ def cmd_hasher(args) -> int:
     config = replace(FLEET, bits=FLEET.bits if s.bits is None else s.bits, features=s.features or FLEET.features)
     overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
     params = config.params(**overrides)
-    with stop_on_signals() as stop, open_session(s.connect, s.zenoh_config) as session:
-        Hasher(session, Keys(s.prefix), member=member, members=members, params=params, metrics_port=s.metrics_port, metrics_host=s.metrics_host,
+    # two sessions: scans and labels on one the router gives up within a second of silence (a
+    # hasher stopped or hung: its token goes, and the other members take its share), learning
+    # on another, whose puts may wait on a slow learner without holding a scan's labels back
+    with (stop_on_signals() as stop, open_session(s.connect, s.zenoh_config, lease_s=WATCHED_LEASE_S) as session,
+          open_session(s.connect, s.zenoh_config) as learning):
+        Hasher(session, Keys(s.prefix), learning_session=learning, member=member, members=members, params=params, metrics_port=s.metrics_port, metrics_host=s.metrics_host,
                workers=s.workers, ros_labels=s.ros_labels, max_scan_age_s=s.max_scan_age_s).run(stop)
     return 0
 

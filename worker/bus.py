@@ -24,14 +24,24 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: how a client tries its router again once the link is gone
 RECONNECT = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}
 BLOCK = zenoh.CongestionControl.BLOCK
+DROP = zenoh.CongestionControl.DROP
+#: the lease of a session the router is to give up within a second of silence (a process
+#: stopped, hung or cut off): its liveliness tokens go with it, and whatever the router was
+#: blocked on sending it is freed. Zenoh's default, 10 s, stays on the sessions whose puts
+#: wait by design on a slow receiver (a hasher's learn rows, the training log's entries): the
+#: router, blocked forwarding them, reads nothing else of that session meanwhile, and a short
+#: lease would end a healthy session under load.
+WATCHED_LEASE_S = 1.0
 
 
-def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None, file: str | None = None) -> zenoh.Config:
+def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, connect: list[str] | None = None, file: str | None = None,
+                 lease_s: float | None = None) -> zenoh.Config:
     """A Zenoh config: multicast scouting off, the given endpoints and nothing else.
 
     ``file`` (JSON5, e.g. a router's or a role's file of ``stacklsh bus-credentials``) is the
     base; ``listen`` and ``connect`` replace its endpoints when given, and multicast
-    scouting is turned off whatever it says.
+    scouting is turned off whatever it says. ``lease_s``: the lease this session announces,
+    after which a silent session is given up (e.g. :data:`WATCHED_LEASE_S`).
     """
     if mode not in ("router", "client", "peer"):
         raise ValueError(f"unknown Zenoh mode {mode!r}")
@@ -52,6 +62,8 @@ def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, conne
         # back within a tenth of a second of the router's return (Zenoh's default first waits
         # 1 s, then 2 s, then 4 s: a router restarted in under a second cost its clients 3 s)
         cfg.insert_json5("connect/retry", json.dumps(RECONNECT))
+    if lease_s is not None:
+        cfg.insert_json5("transport/link/tx/lease", json.dumps(round(lease_s * 1000)))
     if listen or not file:
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     if connect or not file:
@@ -59,13 +71,13 @@ def zenoh_config(*, mode: str = "client", listen: list[str] | None = None, conne
     return cfg
 
 
-def open_session(connect: list[str] | str | None, config_file: str | None = None) -> zenoh.Session:
+def open_session(connect: list[str] | str | None, config_file: str | None = None, lease_s: float | None = None) -> zenoh.Session:
     """A client session to the router(s) (fails at once, clearly, when none answers)."""
     connect = [connect] if isinstance(connect, str) else list(connect or [])
     if not connect and not config_file:
         connect = [DEFAULT_ENDPOINT]
     try:
-        return zenoh.open(zenoh_config(mode="client", connect=connect, file=config_file))
+        return zenoh.open(zenoh_config(mode="client", connect=connect, file=config_file, lease_s=lease_s))
     except zenoh.ZError as exc:
         raise ConnectionError(f"cannot reach a Zenoh router at {', '.join(connect) or config_file}: {exc}") from None
 

@@ -16,6 +16,11 @@ coordinates. ``--ros-labels``: every answer also goes out as a PointCloud2 (x, y
 and a uint8 ``label`` field) on ``{prefix}/labels/{sensor}/ros``, for ROS 2 subscribers
 through zenoh-bridge-ros2dds or rmw_zenoh.
 
+``learning_session``: the session of the learning side (log entries in, learn rows out, the
+encoding asked for), apart from scans and labels (``stacklsh hasher`` opens two): a learn
+put waits while a learner lags or is stopped, and on one session with the labels (the
+router reading nothing else of it meanwhile) it held them back.
+
 ``--workers`` threads (default 2) label scans at once: the serial stretches of one scan's
 inference (sorts, numpy steps between the parallel kernels) leave cores idle that another
 scan's kernels then use. One of them also learns the labelled clouds, one at a time, scans
@@ -52,13 +57,14 @@ log = logging.getLogger(__name__)
 
 class Hasher:
     def __init__(
-        self, session: zenoh.Session, keys: Keys, *, member: int = 0, members: int = 1, params: dict | None = None,
-        n_classes: int | None = None, scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
+        self, session: zenoh.Session, keys: Keys, *, learning_session: zenoh.Session | None = None, member: int = 0, members: int = 1,
+        params: dict | None = None, n_classes: int | None = None, scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
         workers: int = 2, ros_labels: bool = False, metrics_host: str = "127.0.0.1", max_scan_age_s: float = 2.0,
     ):
         if workers < 1:
             raise ValueError(f"a hasher needs at least one worker thread, got {workers}")
         self.session, self.keys = session, keys
+        self.learning_session = learning_session or session
         self.member, self.members = member, members
         self.ident = f"{member}-of-{members}"
         self.params = params or FLEET.params()  # a fresh fleet's estimator parameters
@@ -114,15 +120,16 @@ class Hasher:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self._gone.add(int(i))
                 log.info("hasher %s is gone: this member takes its share", ident)
-            else:
+            elif int(i) in self._gone:
                 self._gone.discard(int(i))
+                log.info("hasher %s is back: its share is its own again", ident)
 
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
         s = self.session
         self._handles.append(self.assembler.subscribe(s))
         self._handles.append(s.declare_subscriber(self.keys.scan("**"), self._on_scan))
-        self._handles.append(s.declare_subscriber(self.keys.log_entry("*"), self._on_entry))
+        self._handles.append(self.learning_session.declare_subscriber(self.keys.log_entry("*"), self._on_entry))
         if self.members > 1:  # which members are alive, so a dead one's share is taken
             self._handles.append(s.liveliness().declare_subscriber(self.keys.alive("hasher", "*"), self._on_peer, history=True))
         self._presence = Presence(s, self.keys, "hasher", self.ident, self.stats, self._status)
@@ -289,7 +296,7 @@ class Hasher:
         if self.assembler.encoding is not None:
             return self.assembler.encoding
         proposal = parts.pack_part(parts.new_encoding(self.params, features, self.n_classes).to_doc())
-        for reply in self.session.get(self.keys.model("encoding"), payload=proposal, timeout=5.0):
+        for reply in self.learning_session.get(self.keys.model("encoding"), payload=proposal, timeout=5.0):
             if reply.ok is not None:
                 self.assembler.offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
         return self.assembler.encoding
@@ -374,13 +381,13 @@ class Hasher:
             msg = {**head, "rows": encode_array(X, copy=False), "labels": encode_array(y, copy=False), "folds": encode_array(folds, copy=False)}
             if lsn is not None:
                 msg.update(lsn=lsn, part=i, parts=len(code_rows))
-            self.session.put(self.keys.learn(code), pack(msg), congestion_control=BLOCK)
+            self.learning_session.put(self.keys.learn(code), pack(msg), congestion_control=BLOCK)
         if context is not None:
             C, y = context
             msg = {**head, "rows": encode_array(C, copy=False), "labels": encode_array(y, copy=False)}
             if lsn is not None:
                 msg.update(lsn=lsn, part=0, parts=1)
-            self.session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
+            self.learning_session.put(self.keys.learn_context, pack(msg), congestion_control=BLOCK)
             self.stats.add("context_rows_sent", len(y))
 
     def close(self) -> None:

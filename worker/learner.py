@@ -27,7 +27,7 @@ from stacklsh.encoding import Encoding
 from stacklsh.io import write_atomic
 from stacklsh.online import CodeLearners, ContextLearner, RowsRefused
 from stacklsh.snapshot import SnapshotError, load_model
-from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
+from worker.bus import BLOCK, DROP, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, read_array, unpack
 from worker.metrics import Metrics
 from worker.trainlog import LogProgress
@@ -465,7 +465,9 @@ class LearnerWorker(ABC):
                 self.metrics.version.labels("learner").set(saved["version"])
         elif now - self._progress_put < _PROGRESS_EVERY_S:
             return
-        self.session.put(self.keys.log_progress(self.ident), json.dumps(self._progress_saved), congestion_control=BLOCK)
+        # DROP: a training log stopped or hung must not hold this learner's session (the router
+        # would wait on it, reading nothing else of this session); a later put says the same
+        self.session.put(self.keys.log_progress(self.ident), json.dumps(self._progress_saved), congestion_control=DROP)
         self._progress_put = now
 
     def close(self) -> None:

@@ -368,7 +368,9 @@ def append(session: zenoh.Session, keys: Keys, sensor: str, payload: bytes, time
             return json.loads(reply.ok.payload.to_bytes())
         try:
             err = json.loads(reply.err.payload.to_bytes())
+        except ValueError:  # not the log's refusal but Zenoh's ("Timeout": a log that holds its queryable but does not answer)
+            break
+        if isinstance(err, dict):
             raise NotAcknowledged(err.get("reason", "refused"), err.get("message", "the training log refused the cloud"))
-        except (ValueError, AttributeError):
-            raise NotAcknowledged("refused", "the training log refused the cloud") from None
+        break
     raise NotAcknowledged("no_log", f"no training log answered within {timeout:g} s: the cloud is not acknowledged (retrying it is safe)")
