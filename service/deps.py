@@ -26,6 +26,7 @@ from worker.assembly import Assembler
 from worker.bus import Keys, Stats
 from worker.messages import Cloud, MessageError, check_cloud_fits
 from worker.metrics import Metrics
+from worker.roster import Roster
 from worker.runtime import return_freed_memory
 
 #: seconds a client refused for the point budget is asked to wait (Retry-After)
@@ -71,7 +72,8 @@ class PointBudget:
 
 @dataclass
 class Gateway:
-    """What the routes share: settings, bus keys, metrics, the live model, the bus session."""
+    """What the routes share: settings, bus keys, metrics, the live model, the fleet's roster,
+    the bus session."""
 
     settings: GatewaySettings
     keys: Keys
@@ -79,6 +81,7 @@ class Gateway:
     stats: Stats
     assembler: Assembler
     viewer: Viewer
+    roster: Roster
     session: zenoh.Session | None = None  # set by the lifespan
     class_table: dict | None = None  # the table the fleet was started with (settings.classes), until its encoding says
     budget: PointBudget = field(init=False)

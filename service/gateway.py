@@ -26,6 +26,7 @@ from service.view import Viewer
 from worker.assembly import Assembler
 from worker.bus import Keys, Presence, Stats, open_session, undeclare
 from worker.metrics import Metrics
+from worker.roster import Roster
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,7 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
     metrics = Metrics("gateway")
     stats = Stats(metrics)
     viewer = Viewer(keys, stats, view_points=settings.view_points, max_sensors=settings.view_sensors, max_points=settings.max_points)
-    gateway = Gateway(settings, keys, metrics, stats, Assembler(keys, stats), viewer)
+    gateway = Gateway(settings, keys, metrics, stats, Assembler(keys, stats), viewer, Roster(keys))
     if settings.classes is not None:
         from stacklsh.io import read_class_table
 
@@ -51,11 +52,13 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
         s = open_session(settings.connect, settings.zenoh_config) if own else session
         handles = [gateway.assembler.subscribe(s), *(viewer.subscribe(s) if settings.view else ())]
         presence = Presence(s, keys, "gateway", f"{settings.host}:{settings.port}", stats)
+        gateway.roster.start(s)
         gateway.session = s
         try:
             yield
         finally:
             gateway.stopping.set()
+            gateway.roster.close()
             presence.close()
             undeclare(handles)
             gateway.session = None

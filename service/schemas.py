@@ -77,6 +77,15 @@ class LearnerLag(BaseModel):
     reported: bool = Field(description="whether the log has heard from this learner since it started")
 
 
+class WorkerState(BaseModel):
+    role: str
+    state: Literal["answering", "silent", "gone"] = Field(description="answering: its status came within 3 s; silent: its liveliness token is up "
+                                                                      "but it has not answered for longer (stopped, hung); gone: its token went away (dead, cut off)")
+    silent_s: float = Field(description="seconds since it last answered (since it was first seen, if it never did)")
+    pid: int | None = Field(default=None, description="its process id, as its last status answer said")
+    host: str | None = Field(default=None, description="its host name, as its last status answer said")
+
+
 class ModelInfo(BaseModel):
     """The live model; the encoding's parameters appear once an encoding part has arrived."""
 
@@ -92,6 +101,7 @@ class ModelInfo(BaseModel):
     points_learned: int = Field(description="labelled points the model has learned, each once (with a published model's, learned in batch)")
     points_acknowledged: int | None = Field(default=None, description="labelled points in the training log: acknowledged to their senders (None: no log answered)")
     learners: dict[str, LearnerLag] | None = Field(default=None, description="each learner's lag behind the training log (None: no log answered)")
+    workers: dict[str, WorkerState] | None = Field(default=None, description="every worker of the fleet the gateway has seen ({role}/{id}), and whether it answers")
     stacked: bool
     parts: dict[str, PartAge] = Field(description="shard/<i> and context: version and age of each part")
     classes: list[str] = Field(description="the name of each class, by index: labels are indices into it")

@@ -24,7 +24,7 @@ GRANTS: dict[str, dict[str, list[str]]] = {
                 "query": ["model/encoding"], "answer": ["model/encoding", "model/context", "status/learner/*"], "token": ["alive/learner/*"]},
     "trainlog": {"put": ["log/entry/*"], "subscribe": ["train/**", "log/progress/*", "model/encoding"], "answer": ["log/append/*", "status/trainlog/*"],
                  "token": ["alive/trainlog/*"]},
-    "gateway": {"subscribe": ["model/**", "scan/**", "labels/**"], "query": ["model/**", "log/append/*", "status/trainlog/*"], "answer": ["status/gateway/*"],
+    "gateway": {"subscribe": ["model/**", "scan/**", "labels/**"], "query": ["model/**", "log/append/*", "status/**"], "answer": ["status/gateway/*"],
                 "token": ["alive/gateway/*"], "watch": ["alive/**"]},
     "client": _CLIENT,
     "operator": {**_CLIENT, "put": [*_CLIENT["put"], "model/bootstrap"]},

@@ -47,6 +47,8 @@ class Metrics:
         self.lag_points = Gauge("stacklsh_learning_lag_points", "Labelled points in the training log a learner has not learned yet", ["learner"], registry=r)
         self.lag_seconds = Gauge("stacklsh_learning_lag_seconds", "Age of the oldest entry of the training log a learner has not learned yet", ["learner"], registry=r)
         self.learners_alive = Gauge("stacklsh_learners_alive", "Learners whose liveliness token is up (seen by the gateway)", registry=r)
+        self.workers = Gauge("stacklsh_fleet_workers", "Workers of the fleet the gateway has seen, by role and state (answering, silent: its token up but no status answer for 3 s, gone: its token went away)",
+                             ["role", "state"], registry=r)
 
     def reject(self, key: str, reason: str) -> None:
         self.rejected.labels(self.role, key, reason).inc()

@@ -100,6 +100,27 @@ data:
             annotations:
               summary: "the training log {{ $labels.instance }} is gone"
               description: "Labelled clouds are not acknowledged (POST /v1/train answers 503) until it is back; what it committed is on its volume."
+
+          - alert: WorkerSilent
+            # its liveliness token is up but its status has not come for 3 s: stopped, hung or
+            # starved; a learner's or hasher's session is given up within a second, so this is
+            # most often the training log
+            expr: max by (role) (stacklsh_fleet_workers{state="silent"}) > 0
+            for: 30s
+            labels:
+              severity: warning
+            annotations:
+              summary: "{{ $value }} {{ $labels.role }} worker(s) of the fleet do not answer"
+              description: "The gateway has heard no status from them for over 3 s though they have not left the bus: a process stopped, hung or starved of CPU. GET /v1/model (workers) names them."
+
+          - alert: WorkerGone
+            expr: max by (role) (stacklsh_fleet_workers{state="gone"}) > 0
+            for: 1m
+            labels:
+              severity: warning
+            annotations:
+              summary: "{{ $value }} {{ $labels.role }} worker(s) of the fleet are gone"
+              description: "Their liveliness tokens went away and have not come back: dead, stopped past their lease, or their host is cut off. Scans go on being labelled by the model the fleet has; what they would learn waits in the training log. GET /v1/model (workers) names them."
 ---
 apiVersion: apps/v1
 kind: Deployment

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 import time
 
 from fastapi import APIRouter, Response
@@ -10,8 +9,6 @@ from fastapi.responses import PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.deps import GatewayDep
-
-log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["metrics"])
 
@@ -23,9 +20,8 @@ def metrics_endpoint(gateway: GatewayDep) -> Response:
     metrics.version.labels("gateway").set(version)
     if assembler.updated:
         metrics.snapshot_age.labels("gateway").set(time.time() - assembler.updated)
-    try:
-        alive = gateway.session.liveliness().get(gateway.keys.alive("learner", "*"), timeout=0.5)
-        metrics.learners_alive.set(sum(1 for reply in alive if reply.ok is not None))
-    except Exception:  # noqa: BLE001 - a metrics scrape never fails for the bus
-        log.exception("cannot count the learners")
+    counts = gateway.roster.counts()
+    for (role, state), n in counts.items():
+        metrics.workers.labels(role, state).set(n)
+    metrics.learners_alive.set(sum(n for (role, state), n in counts.items() if role == "learner" and state != "gone"))
     return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -24,6 +24,7 @@ def model_info(gateway: GatewayDep) -> dict:
     if log is not None:
         info["points_acknowledged"] = log["points_acknowledged"]
         info["learners"] = log["learners"]
+    info["workers"] = gateway.roster.report()
     return info
 
 

@@ -52,7 +52,7 @@ WORKLOAD_KINDS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
 #: the job each role is scraped under (the alerts name them)
 JOB_OF_ROLE = {"gateway": "gateway", "hasher": "hashers", "learner": "learners", "trainlog": "trainlog"}
 REQUIRED_SERVICES = {"router-0", "router-1", "router-2", "learner-0", "learner-1", "learner-context", "trainlog", "hasher-0", "hasher-1", "gateway", "prometheus", "grafana"}
-ALERTS = {"ScanLatencyP99OverBudget", "ScansDropped", "LearnerDown", "SnapshotStale", "LearningLag", "TrainingLogDown"}
+ALERTS = {"ScanLatencyP99OverBudget", "ScansDropped", "LearnerDown", "SnapshotStale", "LearningLag", "TrainingLogDown", "WorkerSilent", "WorkerGone"}
 #: the routers, the same names in compose and Kubernetes
 ROUTERS = sorted(name for name in STACKLSH_SERVICES if SERVICES[name]["command"][0] == "router")
 #: `stacklsh bus-credentials deploy/bus --mesh <ROUTERS>` writes the closed bus's files there;
@@ -469,6 +469,7 @@ def test_the_alert_rules():
     assert "stacklsh_scans_dropped_total" in rules["ScansDropped"]["expr"]
     assert re.search(r'up\{job="learners"\}\s*==\s*0', rules["LearnerDown"]["expr"])
     assert "stacklsh_snapshot_age_seconds" in rules["SnapshotStale"]["expr"]
+    assert 'stacklsh_fleet_workers{state="silent"}' in rules["WorkerSilent"]["expr"] and 'state="gone"' in rules["WorkerGone"]["expr"]
     scraped_jobs = {job["job_name"] for job in PROMETHEUS["scrape_configs"]}
     assert "learners" in scraped_jobs
 

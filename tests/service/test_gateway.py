@@ -224,13 +224,14 @@ def test_get_model_validates_against_its_model_with_and_without_a_model(bus, mon
         assert r.status_code == 200
         before = ModelInfo.model_validate(r.json())
         assert before.ready is False and before.encoding is None and "bits" not in r.json()
-        assert set(r.json()) == set(client.app.state.gateway.assembler.info()) | {"classes", "class_table"}
+        assert set(r.json()) == set(client.app.state.gateway.assembler.info()) | {"classes", "class_table", "workers"}
+        assert before.workers[f"gateway/{client.app.state.gateway.settings.host}:{client.app.state.gateway.settings.port}"].role == "gateway"  # itself, on the bus
         assert before.class_table.classes[2].name == "pole" and before.class_table.classes[2].writes == 64  # Oakland's before any encoding
         assembler = _with_stub_model(client, monkeypatch)
         r = client.get("/v1/model")
         doc = r.json()
         info = ModelInfo.model_validate(doc)
-        assert set(doc) == set(assembler.info()) | {"classes", "class_table"}  # nothing the assembler reports is dropped
+        assert set(doc) == set(assembler.info()) | {"classes", "class_table", "workers"}  # nothing the assembler reports is dropped
         assert info.ready and info.version == 3 and info.bits == 4 and info.encoding == f"{STUB_ENCODING.id:x}" and info.codes_populated == 2
         assert info.parts["shard/0"].version == 3 and info.classes[0] == "vegetation"
         assert client.get("/readyz").json() == {"ready": True, "model_version": 3}

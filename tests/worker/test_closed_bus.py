@@ -298,7 +298,7 @@ def test_status_and_liveliness(sessions):
         # every worker's queryable has reached the router once the client's query gets its
         # answer; and the client's token, declared before that query, has too
         wait_until(lambda: len(fleet_status(sessions["client"], KEYS, 1.5)) >= len(workers), "every worker's status")
-        for role in ("client", "operator"):
+        for role in ("client", "operator", "gateway"):  # the gateway: its roster
             assert sorted((d["role"], d["id"]) for d in fleet_status(sessions[role], KEYS, 1.5)) == workers
         alive = sorted(str(r.ok.key_expr) for r in sessions["gateway"].liveliness().get(KEYS.alive("learner", "*"), timeout=1.5) if r.ok is not None)
         assert alive == [KEYS.alive("learner", "context"), KEYS.alive("learner", "shard-0-of-1")]
