@@ -3,6 +3,7 @@
     python -m bench.chaos [--seconds 120] [--scan-hz 10] [--train-hz 1] [--kill-every 10]
                             [--data DIR] [--no-baseline] [--sensor-configs] [--out chaos.json]
     python -m bench.chaos --soak [--seconds 600] [--warmup-s 60] [--out soak.json]
+    python -m bench.chaos --hang [--hang-s 20] [--scan-hz 4] [--out hang.json]
 
 A local fleet (`stacklsh up`, the fleet's default model, two hashers) labels scans of
 ``--scan-points`` points published at ``--scan-hz`` Hz and learns labelled clouds sent at
@@ -27,6 +28,13 @@ At the end, with the kills stopped, the fleet is given time to catch up, then:
 session (:class:`SensorClient`): one on Zenoh's default client config, one on
 ``deploy/zenoh/sensor.json5`` (the README's), each at ``--scan-hz``; each sensor's figures
 (answered, recoveries, those after a router kill) come under ``sensors``.
+
+``--hang``: no kills and no baseline; a code shard, a hasher and the training log are each
+stopped (SIGSTOP) for ``--hang-s`` s in turn, then continued (SIGCONT), ``--settle-s`` s
+apart, while scans and labelled clouds come. For each stop: the scans sent in its first
+second and in the rest of it, answered (any status) and how late; when ``GET /v1/model``'s
+``workers`` first reported the stopped process (silent or gone); and, at the end, whether
+every acknowledged point was learned and whether any process of the fleet was restarted.
 
 ``--soak``: no kills and no baseline; the resident memory of every process of the fleet
 (VmRSS) is sampled every 5 s, and its growth from the end of ``--warmup-s`` to the end of
@@ -58,6 +66,8 @@ from worker.trainlog import NotAcknowledged
 
 #: the processes a kill picks from, by role_of (a code shard is any "learner")
 VICTIMS = ("router", "hasher", "learner", "learner-context", "trainlog", "gateway")
+#: what --hang stops, in turn, by role_of: a code shard, a hasher, the training log
+HUNG = ("learner", "hasher", "trainlog")
 
 
 def workload(data_dir, scan_points: int, seed: int = 0):
@@ -86,15 +96,18 @@ def workload(data_dir, scan_points: int, seed: int = 0):
 class Run:
     """One run: scans, labelled clouds and (with ``kill_every``) kills, on one fleet."""
 
-    def __init__(self, fleet, scan, clouds, *, seconds: float, scan_hz: float, train_hz: float, kill_every: float | None, seed: int, scanners=None):
+    def __init__(self, fleet, scan, clouds, *, seconds: float, scan_hz: float, train_hz: float, kill_every: float | None, seed: int, scanners=None,
+                 hang_s: float | None = None, settle_s: float = 5.0):
         self.fleet, self.client = fleet, fleet.client
         self.scanners = scanners or {"chaos": fleet.client}  # who puts the scans, by the frame they put them as
         self.scan, self.clouds = scan, clouds
         self.seconds, self.scan_hz, self.train_hz, self.kill_every = seconds, scan_hz, train_hz, kill_every
         self.rng = random.Random(seed)
-        self.sent: dict[str, dict[int, float]] = {name: {} for name in self.scanners}  # scanner -> scan seq -> when it left (monotonic)
+        self.sent: dict[str, dict[int, float]] = {name: {} for name in self.scanners}  # scanner -> scan seq -> when it left (perf_counter)
         self.retries = 0
         self.kills: list[dict] = []
+        self.hang_s, self.settle_s = hang_s, settle_s
+        self.stops: list[dict] = []
         self.stop = threading.Event()
 
     def _scans(self) -> None:
@@ -102,10 +115,9 @@ class Run:
         while not self.stop.is_set():
             for name, scanner in self.scanners.items():
                 try:
-                    scanner.scan(name, seq, self.scan, sensor=name)
-                    self.sent[name][seq] = time.monotonic()
+                    self.sent[name][seq] = scanner.scan(name, seq, self.scan, sensor=name)
                 except NotSent:  # the router is away: the sensor tried, the client said it could not send
-                    self.sent[name][seq] = time.monotonic()
+                    self.sent[name][seq] = time.perf_counter()
                 except Exception:  # noqa: BLE001 - a session cut by the router's death fails in Zenoh's own ways: not counted
                     pass
             seq += 1
@@ -140,17 +152,44 @@ class Run:
             if not chosen:
                 continue
             pid = self.rng.choice(chosen)
-            at = time.monotonic()
+            at = time.perf_counter()
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
                 continue
             self.kills.append({"role": role, "pid": pid, "at": at})
 
+    def _stops(self) -> None:
+        """Each role of HUNG stopped for ``hang_s`` in turn, ``settle_s`` apart; while one is
+        stopped, ``GET /v1/model`` is asked twice a second whether it reports it."""
+        for role in HUNG:
+            if self.stop.wait(self.settle_s):
+                return
+            chosen = sorted(p for p in child_pids(self.fleet.process.pid) if role_of(p) == role)
+            if not chosen:
+                continue
+            pid = self.rng.choice(chosen)
+            stopped = {"role": role, "pid": pid, "at": time.perf_counter(), "reported_s": None, "reported_as": None}
+            os.kill(pid, signal.SIGSTOP)
+            self.stops.append(stopped)
+            try:
+                while (left := stopped["at"] + self.hang_s - time.perf_counter()) > 0:
+                    if stopped["reported_s"] is None:
+                        with contextlib.suppress(RuntimeError, OSError):
+                            worker = next((w for w in (self.client.model_info().get("workers") or {}).values() if w.get("pid") == pid), None)
+                            if worker is not None and worker["state"] != "answering":
+                                stopped["reported_s"], stopped["reported_as"] = time.perf_counter() - stopped["at"], worker["state"]
+                    time.sleep(min(0.5, max(0.0, left)))
+            finally:
+                os.kill(pid, signal.SIGCONT)
+                stopped["continued"] = time.perf_counter()
+
     def go(self) -> None:
         threads = [threading.Thread(target=self._scans, daemon=True), threading.Thread(target=self._trains, daemon=True)]
         if self.kill_every:
             threads.append(threading.Thread(target=self._kills, daemon=True))
+        if self.hang_s:
+            threads.append(threading.Thread(target=self._stops, daemon=True))
         for t in threads:
             t.start()
         time.sleep(self.seconds)
@@ -182,6 +221,28 @@ def recoveries(kills, sent: dict[int, float], answered: dict[int, tuple[str, flo
         start = next((i for i, (t, _) in enumerate(order) if t >= k["at"]), len(order))
         back = next((i for i in range(start, len(order) - run_of + 1) if all(labelled[i:i + run_of])), None)
         out.append({"role": k["role"], "recovery_s": None if back is None else order[back][0] - k["at"]})
+    return out
+
+
+def stop_figures(stops, sent: dict[int, float], answered: dict[int, tuple[str, float]], grace_s: float = 1.0) -> list[dict]:
+    """For each stop: the scans sent in its first ``grace_s`` and in the rest of it (until
+    the process was continued), how many of each were answered (any status) and how, and
+    the latest answer of the rest (seconds from sending)."""
+    out = []
+    for s in stops:
+        first = [seq for seq, t in sent.items() if s["at"] <= t < s["at"] + grace_s]
+        rest = [seq for seq, t in sent.items() if s["at"] + grace_s <= t < s["continued"]]
+        statuses: dict[str, int] = {}
+        for seq in rest:
+            status = answered[seq][0] if seq in answered else "unanswered"
+            statuses[status] = statuses.get(status, 0) + 1
+        waits = [answered[seq][1] - sent[seq] for seq in rest if seq in answered]
+        out.append({
+            "role": s["role"], "stopped_s": s["continued"] - s["at"], "reported_s": s["reported_s"], "reported_as": s["reported_as"],
+            "first_second_sent": len(first), "first_second_answered": sum(seq in answered for seq in first),
+            "sent": len(rest), "answered": len(waits), "answered_share": len(waits) / max(1, len(rest)), "statuses": statuses,
+            "latest_answer_s": max(waits, default=None),
+        })
     return out
 
 
@@ -287,6 +348,31 @@ def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
         return doc
 
 
+def hang_run(scan, clouds, *, hang_s: float = 20.0, settle_s: float = 5.0, scan_hz: float = 4.0, train_hz: float = 1.0, catch_up_s: float = 120.0, seed: int = 0) -> dict:
+    """A fleet (two hashers, two code shards) whose processes of HUNG are stopped in turn
+    while it labels scans and learns: :func:`stop_figures` of each stop, and what it learned."""
+    with tempfile.TemporaryDirectory(prefix="stacklsh-hang-") as tmp, running_fleet(Path(tmp), "hang", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
+        c = fleet.client
+        c.train("hang-warm", 0, *clouds[0])
+        c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")
+        processes = child_pids(fleet.process.pid)
+        run = Run(fleet, scan, clouds, seconds=len(HUNG) * (settle_s + hang_s) + settle_s, scan_hz=scan_hz, train_hz=train_hz, kill_every=None,
+                  seed=seed, hang_s=hang_s, settle_s=settle_s)
+        run.go()
+        answered = run.answers()
+        info = caught_up(c, catch_up_s)
+        restarts = fleet.log_path.read_text(errors="replace").count("; restarting in ")
+        return {
+            "hang_s": hang_s, "scan_hz": scan_hz, "train_hz": train_hz, "scan_points": len(scan),
+            "stops": stop_figures(run.stops, run.sent["chaos"], answered["chaos"]),
+            "scans_sent": len(run.sent["chaos"]), "scans_answered": len(answered["chaos"]),
+            "points_acknowledged": info.get("points_acknowledged"), "points_learned": info.get("points_learned"),
+            "learned_equals_acknowledged": info.get("points_acknowledged") is not None and info.get("points_learned") == info.get("points_acknowledged"),
+            "learners": info.get("learners"), "train_retries": run.retries,
+            "restarts": restarts, "same_processes": child_pids(fleet.process.pid) == processes,
+        }
+
+
 def soak(args, scan, clouds) -> dict:
     """Scans and labelled clouds with no faults, every process's memory sampled."""
     with tempfile.TemporaryDirectory(prefix="stacklsh-soak-") as tmp, running_fleet(Path(tmp), "soak", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
@@ -333,6 +419,9 @@ def main(argv=None) -> int:
     parser.add_argument("--no-baseline", action="store_true", help="skip the run without faults")
     parser.add_argument("--soak", action="store_true", help="no faults: every process's memory over the run (default --seconds 600)")
     parser.add_argument("--warmup-s", type=float, default=60.0, help="with --soak: memory growth is measured from here")
+    parser.add_argument("--hang", action="store_true", help="no kills: a code shard, a hasher and the training log each stopped (SIGSTOP) for --hang-s in turn")
+    parser.add_argument("--hang-s", type=float, default=20.0, help="with --hang: how long each stays stopped")
+    parser.add_argument("--settle-s", type=float, default=5.0, help="with --hang: the time before each stop and after the last")
     parser.add_argument("--sensor-configs", action="store_true",
                         help="put the scans from two sensors side by side, one on Zenoh's default client config and one on deploy/zenoh/sensor.json5 (each at --scan-hz)")
     parser.add_argument("--out", help="write the figures as JSON here")
@@ -346,6 +435,21 @@ def main(argv=None) -> int:
         for p in doc["processes"]:
             growth = "-" if p["growth"] is None else f"{p['growth']:+.1%}"
             print(f"  {p['role']:16s} {p['rss_after_warmup_bytes'] / 2**20:7.0f} MiB -> {p['rss_end_bytes'] / 2**20:7.0f} MiB ({growth}), peak {p['rss_peak_bytes'] / 2**20:.0f} MiB")
+        if args.out:
+            Path(args.out).write_text(json.dumps(doc, indent=2))
+        return 0
+    if args.hang:
+        if "--scan-hz" not in (argv if argv is not None else sys.argv[1:]):
+            args.scan_hz = 4.0
+        doc = hang_run(scan, clouds, hang_s=args.hang_s, settle_s=args.settle_s, scan_hz=args.scan_hz, train_hz=args.train_hz, catch_up_s=args.catch_up_s, seed=args.seed)
+        print(f"hang: {doc['scan_points']:,}-point scans at {doc['scan_hz']:g} Hz, each process stopped {doc['hang_s']:g} s; "
+              f"acknowledged {doc['points_acknowledged']} learned {doc['points_learned']} (equal: {doc['learned_equals_acknowledged']}), "
+              f"restarts {doc['restarts']}, the same processes: {doc['same_processes']}")
+        for s in doc["stops"]:
+            late = "-" if s["latest_answer_s"] is None else f"{s['latest_answer_s']:.2f} s"
+            reported = "never" if s["reported_s"] is None else f"{s['reported_as']} after {s['reported_s']:.1f} s"
+            print(f"  {s['role']:9s} stopped {s['stopped_s']:.1f} s: first second {s['first_second_answered']}/{s['first_second_sent']} answered; "
+                  f"then {s['answered']}/{s['sent']} ({s['answered_share']:.1%}; {s['statuses']}), latest answer {late}; reported {reported}")
         if args.out:
             Path(args.out).write_text(json.dumps(doc, indent=2))
         return 0
