@@ -12,7 +12,8 @@ that the caller can talk to c's services, over HTTP and on the bus, without ente
 
 ``cut(a, b)`` sets both ends of the a-b pair down (the kernel then has no route between them:
 packets are not delivered, and nothing is reset, as when a cable is pulled), ``restore(a, b)``
-sets them up again. ``popen(host, argv)`` starts a process in the host's namespace (``ip netns
+sets them up again; ``isolate(host)`` and ``rejoin(host)`` do it to every link of a host at once
+(a host lost whole: its power, its switch). ``popen(host, argv)`` starts a process in the host's namespace (``ip netns
 exec``); :meth:`Hosts.close` (or leaving the ``with`` block) stops those, then every other
 process still in the namespaces, and deletes the namespaces, which deletes their veths.
 
@@ -196,6 +197,18 @@ class Hosts:
     def restore(self, a: str, b: str) -> None:
         """Bring the a-b link up again, both ends."""
         self._set(a, b, "up")
+
+    def isolate(self, host: str) -> list[str]:
+        """Take every link of ``host`` down; the peers it was linked to."""
+        peers = self.neighbours(host)
+        for peer in peers:
+            self.cut(host, peer)
+        return peers
+
+    def rejoin(self, host: str) -> None:
+        """Bring every link of ``host`` up again."""
+        for peer in self.neighbours(host):
+            self.restore(host, peer)
 
     def linked(self, a: str, b: str) -> bool:
         """Whether ``a`` holds an established TCP connection with ``b``'s address on their link."""

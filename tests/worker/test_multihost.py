@@ -6,9 +6,12 @@ its own: HTTP to the gateway, and the bus as the client role.
 
 The scenario runs once (the fixture): the fleet learns labelled clouds over HTTP and labels
 scans; the link between c and a is cut for 10 s while training clouds and scans keep coming,
-then restored. The tests then check that the fleet recovered by itself, that what was
-acknowledged while the link was up is learned, and that what was acknowledged during the cut
-is learned too (the training log sends again what the learners on host a lack); and that a
+then restored. Then host a is lost whole (every link of it down, its router and both its
+learners cut off) for 30 s, and comes back. The tests then check that the fleet recovered by
+itself, that what was acknowledged while the link was up is learned, and that what was
+acknowledged during the cut is learned too (the training log sends again what the learners
+on host a lack); that while host a was lost scans were labelled and the gateway reported its
+learners gone, and that once it was back every point acknowledged was learned; and that a
 router refuses a client or a router without the right password or with a certificate of
 another CA.
 
@@ -38,6 +41,8 @@ PREFIX = "mh"
 MSGPACK = "application/msgpack"
 CUT = ("c", "a")  # the hasher's and the gateway's host, and the host of shard 0 and the context learner
 CUT_S = 10.0
+LOST = "a"  # the host lost whole: shard 0 and the context learner, with their router
+LOST_S = 30.0
 POINTS = 6000  # a cloud's points: small, so that the two cores of a CI runner keep up
 RECOVER_S = 60.0  # the bound on every step of the recovery
 
@@ -67,6 +72,13 @@ class Run:
     learned_before_after: int = 0  # points learned once the cut's clouds were (learned or lost), before the clouds after it
     after_learned_s: float | None = None  # the clouds after the relink: sent -> learned
     model_after: dict = field(default_factory=dict)
+    # host a lost whole
+    lost_trained: dict[str, int] = field(default_factory=dict)  # clouds acknowledged while it was lost
+    lost_scans: list[bool] = field(default_factory=list)  # labelled or not, each scan while it was lost
+    lost_reported: dict[str, str] = field(default_factory=dict)  # worker -> the state GET /v1/model gave it last while a was lost
+    lost_reported_s: float | None = None  # loss -> both of a's learners reported gone
+    lost_learned_s: float | None = None  # its return -> every point acknowledged learned
+    lost_model: dict = field(default_factory=dict)
 
     def total(self, *windows: str) -> int:
         return sum(sum(getattr(self, w).values()) for w in windows)
@@ -187,13 +199,58 @@ def run(tmp_path_factory):
                     r.after_learned_s = time.monotonic() - sent
                 time.sleep(0.1)
         r.model_after = c.model_info()
+        lose_a_host(c, hosts, r)
         print(f"\nseveral hosts: cut {CUT[0]}-{CUT[1]} for {CUT_S:.0f} s; cut -> learning again through b {_s(r.rerouted_s)}; restore -> routers relinked {_s(r.relinked_s)}, "
               f"-> first scan labelled {_s(r.labelled_s)}, -> learning caught up {_s(r.caught_up_s)} (the clouds after the relink learned in {_s(r.after_learned_s)}); during the cut "
               f"{sum(r.scans_during)}/{len(r.scans_during)} bus scans labelled, {r.classified_during.count(200)}/{len(r.classified_during)} "
               f"HTTP classify answered, {len(r.during)}/{len(r.during) + r.refused_during} training clouds acknowledged; "
               f"points learned {r.model_after['points_learned']} of {r.total('before', 'during', 'after')} acknowledged "
-              f"({r.total('before', 'after')} while the link was up)")
+              f"({r.total('before', 'after')} while the link was up); host {LOST} lost for {LOST_S:.0f} s: {sum(r.lost_scans)}/{len(r.lost_scans)} scans labelled, "
+              f"{len(r.lost_trained)} clouds acknowledged, its learners reported gone after {_s(r.lost_reported_s)}, "
+              f"every acknowledged point learned {_s(r.lost_learned_s)} after its return")
         yield r
+
+
+#: the learners on host a, as the gateway's roster names them
+LOST_WORKERS = ("learner/shard-0-of-2", "learner/context")
+
+
+def lose_a_host(c, hosts, r: Run) -> None:
+    """Host a lost whole for LOST_S while training clouds and scans keep coming, then back."""
+    lost_at = time.monotonic()
+    hosts.isolate(LOST)
+    try:
+        seq = 3000
+        while time.monotonic() - lost_at < LOST_S:
+            tick = time.monotonic()
+            accepted = train(c, f"lost-{seq}", seq)
+            if accepted is not None:
+                r.lost_trained[f"lost-{seq}"] = accepted
+            r.lost_scans.append(scan_labelled(c, seq, 0.5) is not None)
+            try:
+                workers = c.model_info().get("workers") or {}
+            except (RuntimeError, OSError):
+                workers = {}
+            r.lost_reported = {w: workers[w]["state"] for w in LOST_WORKERS if w in workers}
+            if r.lost_reported_s is None and all(r.lost_reported.get(w) == "gone" for w in LOST_WORKERS):
+                r.lost_reported_s = time.monotonic() - lost_at
+            seq += 1
+            time.sleep(max(0.0, 1.0 - (time.monotonic() - tick)))
+    finally:
+        hosts.rejoin(LOST)
+    back = time.monotonic()
+    want = r.total("before", "during", "after", "lost_trained")
+    while time.monotonic() - back < RECOVER_S:
+        try:
+            r.lost_model = c.model_info()
+        except (RuntimeError, OSError):
+            r.lost_model = {}
+        if r.lost_learned_s is None and r.lost_model.get("points_learned") == want:
+            r.lost_learned_s = time.monotonic() - back
+        workers = r.lost_model.get("workers") or {}
+        if r.lost_learned_s is not None and all(workers.get(w, {}).get("state") == "answering" for w in LOST_WORKERS):
+            break  # the roster has heard them again (it asks every second)
+        time.sleep(0.5)
 
 
 def test_the_fleet_learns_and_labels_across_three_hosts(run):
@@ -219,11 +276,24 @@ def test_clouds_acknowledged_during_the_cut_are_learned(run):
     the learn rows the hasher sent towards host a before the routers gave the dead link up
     (the lease) were dropped with it, and the training log sends their entries again."""
     assert run.during, "no training cloud was acknowledged during the cut"
-    c, want = run.fleet.client, run.total("before", "during", "after")
+    c, want = run.fleet.client, run.total("before", "during", "after", "lost_trained")  # what host a's loss added, too
     deadline = time.monotonic() + 30
     while learned(c) < want and time.monotonic() < deadline:
         time.sleep(0.25)
     assert learned(c) == want
+
+
+def test_labelling_goes_on_while_a_host_is_lost_and_its_learners_are_reported_gone(run):
+    assert len(run.lost_scans) >= LOST_S * 0.5, run.lost_scans
+    assert sum(run.lost_scans) >= 0.8 * len(run.lost_scans), run.lost_scans  # the hasher is on c: the model it has labels
+    assert run.lost_trained, "no training cloud was acknowledged while host a was lost (the training log is on c)"
+    assert run.lost_reported_s is not None, f"the gateway never reported {LOST_WORKERS} gone: {run.lost_reported}"
+
+
+def test_every_point_acknowledged_is_learned_once_the_lost_host_is_back(run):
+    assert run.lost_learned_s is not None, f"{run.lost_model.get('points_learned')} learned of {run.total('before', 'during', 'after', 'lost_trained')} acknowledged\n{run.fleet.log()}"
+    workers = run.lost_model.get("workers") or {}
+    assert all(workers.get(w, {}).get("state") == "answering" for w in LOST_WORKERS), workers
 
 
 def _with(path, change) -> str:
