@@ -15,9 +15,8 @@ lines' counts, sizes, types and encodings). Every case is
   hangs it): it must label the file (the fault happened to leave it readable) or exit 2 with
   one line naming the file;
 - posted to ``POST /v1/classify`` of a served gateway (``stacklsh gateway`` in a child
-  process, a real model on a real Zenoh router) with the file's content type (PCD as
-  ``application/octet-stream``, read as raw float32): it must be answered below 500 within
-  the deadline, and the gateway must still be running.
+  process, a real model on a real Zenoh router) with the file's content type: it must be
+  answered below 500 within the deadline, and the gateway must still be running.
 
 A case that breaks either is a failure: its file is kept (``--keep``) and named in the JSON;
 ``--replay DIR`` checks such files again.
@@ -46,7 +45,7 @@ from hypothesis import strategies as st
 #: seconds a case may take, on the command line or over HTTP
 CASE_DEADLINE_S = 20.0
 #: the content type each format is posted with
-CONTENT_TYPES = {".las": "application/vnd.las", ".laz": "application/vnd.laszip", ".ply": "application/x-ply", ".pcd": "application/octet-stream"}
+CONTENT_TYPES = {".las": "application/vnd.las", ".laz": "application/vnd.laszip", ".ply": "application/x-ply", ".pcd": "application/x-pcd"}
 #: (offset, bytes) of the LAS header's numbers a fault may rewrite: header size, offset to the
 #: points, VLR count, point format, record length, legacy point count, EVLR start and count,
 #: the 1.4 point count

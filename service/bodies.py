@@ -1,5 +1,5 @@
-"""Clouds from HTTP bodies: msgpack, JSON, raw float32, or a LAS/LAZ or PLY file (kept to
-answer with itself), read within the size limit."""
+"""Clouds from HTTP bodies: msgpack, JSON, raw float32, or a LAS/LAZ, PLY or PCD file (kept
+to answer with itself), read within the size limit."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect, Request
 
-from service.schemas import LAS, LAZ, MSGPACK, PLY
+from service.schemas import LAS, LAZ, MSGPACK, PCD, PLY
 from service.settings import GatewaySettings
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.codec import encode_array
@@ -23,14 +23,16 @@ from stacklsh.io import (
     TooManyPoints,
     centred_float32,
     las_bytes_with_classes,
+    pcd_bytes,
     ply_bytes,
     read_las_bytes,
+    read_pcd_bytes,
     read_ply_bytes,
 )
 from worker.messages import Cloud, MessageError, decode_cloud
 
 #: the file bodies ``POST /v1/classify`` answers in kind
-FILE_TYPES = (LAS, LAZ, PLY)
+FILE_TYPES = (LAS, LAZ, PLY, PCD)
 #: the content types of a cloud (``_decode``), beside the files of FILE_TYPES
 CLOUD_TYPES = (MSGPACK, "application/x-msgpack", "application/json", "application/octet-stream")
 
@@ -100,7 +102,7 @@ async def read_body(request: Request, limit: int, timeout_s: float = math.inf) -
 
 @dataclass(frozen=True)
 class FileBody:
-    """A LAS/LAZ or PLY body, kept to answer with the same file, its points labelled."""
+    """A LAS/LAZ, PLY or PCD body, kept to answer with the same kind of file, its points labelled."""
 
     media_type: str
     points: np.ndarray  # float64 (n, 3), as in the file
@@ -110,7 +112,10 @@ class FileBody:
         """``(file, media type, note)``: a LAS/LAZ body with its classification set to the
         codes ``table`` (the model's class table; default Oakland's) writes for ``labels``
         (the rest of the file kept; the note says when the point format had to change to
-        hold a code), a PLY body as :func:`stacklsh.io.write_ply` writes its points and labels."""
+        hold a code), a PLY or PCD body as :func:`stacklsh.io.ply_bytes` or
+        :func:`stacklsh.io.pcd_bytes` writes its points and labels."""
+        if self.media_type == PCD:
+            return pcd_bytes(self.points, labels), PCD, None
         if self.las is None:
             return ply_bytes(self.points, labels), PLY, None
         before = self.las.point_format.id
@@ -125,10 +130,12 @@ class FileBody:
 
 
 def read_file_body(body: bytes, kind: str, settings: GatewaySettings, frame: str, seq: int) -> tuple[Cloud, FileBody]:
-    """The cloud of a LAS/LAZ or PLY body (blocking: run it in a thread) and the file to answer with."""
+    """The cloud of a LAS/LAZ, PLY or PCD body (blocking: run it in a thread) and the file to answer with."""
     try:
         if kind == PLY:
             cloud, las = read_ply_bytes(body, "body.ply", max_points=settings.max_points), None
+        elif kind == PCD:
+            cloud, las = read_pcd_bytes(body, "body.pcd", max_points=settings.max_points), None
         else:
             cloud, las = read_las_bytes(body, "body.laz" if kind == LAZ else "body.las", max_points=settings.max_points)
     except TooManyPoints as exc:
@@ -142,11 +149,11 @@ def read_file_body(body: bytes, kind: str, settings: GatewaySettings, frame: str
 async def read_cloud(
     request: Request, settings: GatewaySettings, *, require_labels: bool, frame: str = "http", seq: int = 0, files: bool = False,
 ) -> tuple[Cloud, FileBody | None]:
-    """The checked cloud of a request, and with ``files`` the LAS/LAZ or PLY file it came in
+    """The checked cloud of a request, and with ``files`` the LAS/LAZ, PLY or PCD file it came in
     (None for the other bodies); ``frame`` and ``seq`` name a raw float32 or file body."""
     kind = request.headers.get("content-type", MSGPACK).split(";")[0].strip().lower()
     if kind not in CLOUD_TYPES and not (files and kind in FILE_TYPES):  # refused from the headers: no body read for nothing
-        listed = f"{MSGPACK}, application/json, application/octet-stream, {LAS}, {LAZ} or {PLY}" if files else f"{MSGPACK}, application/json or application/octet-stream"
+        listed = f"{MSGPACK}, application/json, application/octet-stream, {LAS}, {LAZ}, {PLY} or {PCD}" if files else f"{MSGPACK}, application/json or application/octet-stream"
         raise MessageError("content_type", f"unsupported content type {kind!r}: use {listed}")
     body = await read_body(request, settings.max_body_bytes, settings.body_timeout_s)
     if files and kind in FILE_TYPES:

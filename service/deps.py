@@ -229,7 +229,7 @@ class Received:
     cloud: Cloud
     started: float
     decoded: float
-    file: FileBody | None = None  # the LAS/LAZ or PLY file the cloud came in, to answer with
+    file: FileBody | None = None  # the LAS/LAZ, PLY or PCD file the cloud came in, to answer with
 
 
 def check_fleet_can_take(gateway: Gateway, cloud: Cloud) -> None:
@@ -261,7 +261,7 @@ async def scan_body(
     frame: Annotated[str, Query(min_length=1, max_length=256, description="the frame of a raw float32 or file body")] = "http",
     seq: Seq = 0,
 ) -> Received:
-    """The cloud to label, from a msgpack, JSON, raw float32, LAS/LAZ or PLY body."""
+    """The cloud to label, from a msgpack, JSON, raw float32, LAS/LAZ, PLY or PCD body."""
     return await _received(request, gateway, "http_classify", held, require_labels=False, frame=frame, seq=seq, files=True)
 
 

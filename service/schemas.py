@@ -10,6 +10,7 @@ MSGPACK = "application/msgpack"
 LAS = "application/vnd.las"
 LAZ = "application/vnd.laszip"
 PLY = "application/x-ply"
+PCD = "application/x-pcd"
 
 
 # -- answers ------------------------------------------------------------------------------------
@@ -164,7 +165,7 @@ class NotReady(BaseModel):
 
 
 _DESCRIPTIONS = {
-    400: "a malformed body (bad_file: a corrupt or truncated LAS/LAZ or PLY file; extent: a cloud wider than the model's "
+    400: "a malformed body (bad_file: a corrupt or truncated LAS/LAZ, PLY or PCD file; extent: a cloud wider than the model's "
          "voxel grids span; label: a label outside the fleet's class table): the message names the field",
     401: "no valid bearer token (when STACKLSH_API_TOKEN is set)",
     408: "the body did not all come within body_timeout_s (the connection is closed)",
@@ -273,6 +274,8 @@ FILES = {
     LAS: {"type": "string", "format": "binary", "description": "a LAS file (1.0-1.4, any point format); answered with the same file, its classification set to ASPRS codes"},
     LAZ: {"type": "string", "format": "binary", "description": "a LAZ file; answered as LAZ, like a LAS file"},
     PLY: {"type": "string", "format": "binary", "description": "a PLY file (ascii or binary); answered with a binary PLY of double x, y, z and a uchar label (the class index)"},
+    PCD: {"type": "string", "format": "binary", "description": "a PCD v0.7 file (ascii, binary or binary_compressed); answered with a binary PCD of "
+                                                               "double x, y, z and a uint32 label (the class index, as PCL's PointXYZL)"},
 }
 
 

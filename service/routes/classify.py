@@ -1,5 +1,5 @@
-"""``POST /v1/classify``: label every point of a cloud; a LAS/LAZ or PLY body is answered
-with the same file, labelled."""
+"""``POST /v1/classify``: label every point of a cloud; a LAS/LAZ, PLY or PCD body is
+answered with the same kind of file, labelled."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def _label(model, points, tile_points: int, label, timings: dict):
     response_model=ClassifyResult, response_model_exclude_none=True,
     responses={
         200: {
-            "description": "the labels; for a LAS/LAZ or PLY body the same kind of file, labelled (X-Stacklsh-Note: a point format change)",
+            "description": "the labels; for a LAS/LAZ, PLY or PCD body the same kind of file, labelled (X-Stacklsh-Note: a point format change)",
             "content": {
                 MSGPACK: {"schema": {"type": "string", "format": "binary", "description": "the same map, arrays as msgpack array maps (Accept: application/msgpack)"}},
                 **{media: {"schema": schema} for media, schema in FILES.items()},
@@ -61,7 +61,8 @@ async def classify(
     """The labels of every point, as JSON or msgpack; a LAS/LAZ body comes back as the same
     file with its classification set (ASPRS codes; a point format 0-5 file that gets a pole
     moves to the matching format 6-10, said in ``X-Stacklsh-Note``), a PLY body as a binary
-    PLY of its points and a ``label`` property (the class index). ``proba`` applies to
+    PLY of its points and a ``label`` property (the class index), a PCD body as a binary PCD
+    of its points and a uint32 ``label`` field (PCL's ``PointXYZL``). ``proba`` applies to
     JSON and msgpack answers only; ``show`` puts the labelled cloud on the viewer."""
     timings = {}
     proba = proba and body.file is None

@@ -32,10 +32,11 @@ and write a file of any size in chunks; :func:`write_ply` writes a
 binary PLY of double x, y, z and a uchar label. Both, and every other file the project
 writes, go through :func:`atomic_writer` (:mod:`~stacklsh.io.files`).
 
-Files held in memory (an upload): :func:`read_las_bytes` and :func:`read_ply_bytes` read
-them as the path readers do, and refuse a declared point count over ``max_points``
-(:class:`TooManyPoints`) before reading the points; :func:`las_bytes_with_classes` and
-:func:`ply_bytes` give the written file as bytes. ``las_bytes_with_classes`` moves a file of
+Files held in memory (an upload): :func:`read_las_bytes`, :func:`read_ply_bytes` and
+:func:`read_pcd_bytes` read them as the path readers do, and refuse a declared point count
+over ``max_points`` (:class:`TooManyPoints`) before reading the points;
+:func:`las_bytes_with_classes`, :func:`ply_bytes` and :func:`pcd_bytes` (a binary PCD of
+double x, y, z and a uint32 ``label``, PCL's ``PointXYZL`` field) give a labelled file as bytes. ``las_bytes_with_classes`` moves a file of
 point format 0-5 to the LAS 1.4 format of :data:`WIDE_POINT_FORMAT` where a code does not
 fit in 5 bits, as :func:`write_las` does.
 
@@ -53,7 +54,7 @@ from stacklsh.io.files import atomic_writer, read_file, write_atomic
 from stacklsh.io.kitti import read_kitti, write_kitti_labels
 from stacklsh.io.las import WIDE_POINT_FORMAT, las_bytes_with_classes, read_las, read_las_bytes, write_las
 from stacklsh.io.npy import read_npy
-from stacklsh.io.pcd import read_pcd
+from stacklsh.io.pcd import pcd_bytes, read_pcd, read_pcd_bytes
 from stacklsh.io.ply import ply_bytes, read_ply, read_ply_bytes, write_ply
 
 __all__ = [
@@ -68,6 +69,7 @@ __all__ = [
     "read_class_table",
     "read_cloud",
     "las_bytes_with_classes",
+    "pcd_bytes",
     "ply_bytes",
     "read_file",
     "read_kitti",
@@ -75,6 +77,7 @@ __all__ = [
     "read_las_bytes",
     "read_npy",
     "read_pcd",
+    "read_pcd_bytes",
     "read_ply",
     "read_ply_bytes",
     "write_atomic",

@@ -194,6 +194,15 @@ def integral_column(path: Path, table: np.ndarray, col: int, name: str, line_of_
 
 
 
+def checked_labels(labels: np.ndarray, n: int) -> np.ndarray:
+    """Labels to write, as uint8, after checking their shape, type and range."""
+    if labels.shape != (n,):
+        raise ValueError(f"labels must have shape ({n},) (one per point), got {labels.shape}")
+    if n and (labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() > 255):
+        raise ValueError("labels must be integers in [0, 255]")
+    return labels.astype(np.uint8)
+
+
 def as_path(path) -> Path:
     p = Path(path)
     if not p.exists():

@@ -8,7 +8,7 @@ from pathlib import Path
 import lzf
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels
 from stacklsh.io.text import load_table, text_line_mapper
 
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
@@ -220,8 +220,21 @@ def read_pcd(path) -> PointCloud:
         data = path.read_bytes()
     except OSError as exc:
         raise CloudFormatError(path, f"cannot read file ({exc.strerror or exc})") from None
+    return _read_pcd_data(path, data)
+
+
+def read_pcd_bytes(data: bytes, name: str = "cloud.pcd", *, max_points: int | None = None) -> PointCloud:
+    """Read a PCD file held in memory, as :func:`read_pcd` reads one on disk (``source`` is
+    ``name``, which names it in messages); ``max_points`` refuses (:class:`TooManyPoints`)
+    a larger point count before the points are read."""
+    return _read_pcd_data(Path(name), bytes(data), max_points=max_points)
+
+
+def _read_pcd_data(path: Path, data: bytes, *, max_points: int | None = None) -> PointCloud:
     header, n_header_lines, body_start = _parse_pcd_header(path, data)
     names, types, sizes, counts, n_points = _pcd_layout(path, header)
+    if max_points is not None and n_points > max_points:
+        raise TooManyPoints(path, n_points, max_points)
     kind = (header["DATA"] or [""])[0].lower()
     data_line = header["_lines"]["DATA"]
 
@@ -296,3 +309,22 @@ def read_pcd(path) -> PointCloud:
         for name, shift in (("red", 16), ("green", 8), ("blue", 0)):
             fields.setdefault(name, ((rgb >> shift) & 0xFF).astype(np.uint8))
     return PointCloud(points=points, labels=None, fields=fields, source=str(path))
+
+
+def pcd_bytes(points, labels) -> bytes:
+    """A binary PCD v0.7 of ``points`` (float64 x, y, z) and their class indices in a
+    ``label`` field (uint32, as PCL's ``PointXYZL`` holds it), one row of N points."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    labels = checked_labels(np.asarray(labels), len(points))
+    records = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "<u4")])
+    for i, axis in enumerate("xyz"):
+        records[axis] = points[:, i]
+    records["label"] = labels
+    n = len(points)
+    header = (
+        "# .PCD v0.7 - written by stacklsh\nVERSION 0.7\nFIELDS x y z label\nSIZE 8 8 8 4\nTYPE F F F U\nCOUNT 1 1 1 1\n"
+        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
+    )
+    return header.encode("ascii") + records.tobytes()

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, integral_column
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels, integral_column
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.text import load_table, text_line_mapper
 
@@ -299,7 +299,7 @@ def ply_bytes(points, labels) -> bytes:
     labels = np.asarray(labels)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-    labels = _check_labels(labels, len(points))
+    labels = checked_labels(labels, len(points))
     records = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "u1")])
     for i, axis in enumerate("xyz"):
         records[axis] = points[:, i]
@@ -312,11 +312,3 @@ def ply_bytes(points, labels) -> bytes:
     )
     return header.encode("ascii") + records.tobytes()
 
-
-def _check_labels(labels: np.ndarray, n: int) -> np.ndarray:
-    """Labels as uint8 after checking their shape, type and range."""
-    if labels.shape != (n,):
-        raise ValueError(f"labels must have shape ({n},) (one per point), got {labels.shape}")
-    if n and (labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() > 255):
-        raise ValueError("labels must be integers in [0, 255]")
-    return labels.astype(np.uint8)

@@ -1,4 +1,4 @@
-"""``POST /v1/classify`` with LAS/LAZ and PLY bodies: answered with the same file, labelled."""
+"""``POST /v1/classify`` with LAS/LAZ, PLY and PCD bodies: answered with the same kind of file, labelled."""
 
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ from laspy.vlrs.known import WktCoordinateSystemVlr
 from service.gateway import create_app
 from service.settings import GatewaySettings
 from stacklsh.classes import ASPRS_CODE_OF_CLASS
-from stacklsh.io import read_ply_bytes, write_ply
+from stacklsh.io import read_pcd_bytes, read_ply_bytes, write_ply
 from stacklsh.synthetic import street_scene
 
-LAS, LAZ, PLY = "application/vnd.las", "application/vnd.laszip", "application/x-ply"
+LAS, LAZ, PLY, PCD = "application/vnd.las", "application/vnd.laszip", "application/x-ply", "application/x-pcd"
 TOKEN = "s3cret-token"
 CODES = np.asarray(ASPRS_CODE_OF_CLASS)
 WKT = 'PROJCS["ETRS89 / UTM zone 32N",GEOGCS["ETRS89",DATUM["European_Terrestrial_Reference_System_1989"]]]'
@@ -122,11 +122,34 @@ def test_a_ply_body_comes_back_as_the_projects_ply_with_labels(client, tmp_path)
     assert np.array_equal(got.labels, _json_labels(client, sent.points))
 
 
-@pytest.mark.parametrize("media", [LAS, LAZ, PLY])
+def _pcd(points: np.ndarray) -> bytes:
+    """An ascii PCD as a sensor's driver writes one: x y z, intensity and a packed rgb."""
+    n = len(points)
+    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity rgb\nSIZE 4 4 4 4 4\nTYPE F F F F U\nCOUNT 1 1 1 1 1\n"
+            f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA ascii\n")
+    rows = "".join(f"{x:.3f} {y:.3f} {z:.3f} {i % 100} {0x336699}\n" for i, (x, y, z) in enumerate(points))
+    return (head + rows).encode()
+
+
+def test_a_pcd_body_comes_back_as_a_binary_pcd_with_a_label_field(client):
+    points, _ = street_scene(400, seed=13)
+    body = _pcd(points + 1000.0)
+    r = client.post("/v1/classify", content=body, headers={"Content-Type": PCD})
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == PCD and r.content.split(b"DATA ")[1].startswith(b"binary\n")
+    sent, got = read_pcd_bytes(body), read_pcd_bytes(r.content)
+    assert np.array_equal(got.points, sent.points)  # double x, y, z: the file's coordinates, every digit
+    assert got.fields["label"].dtype == np.uint32
+    assert np.array_equal(got.fields["label"], _json_labels(client, sent.points))
+
+
+@pytest.mark.parametrize("media", [LAS, LAZ, PLY, PCD])
 def test_a_corrupt_or_truncated_file_gets_400_with_its_reason_and_is_counted(client, media, tmp_path):
     if media == PLY:
         write_ply(tmp_path / "in.ply", np.ones((100, 3)), np.zeros(100, np.uint8))
         body = (tmp_path / "in.ply").read_bytes()
+    elif media == PCD:
+        body = _pcd(street_scene(100, seed=14)[0])
     else:
         body = _las(6, compress=media == LAZ)
     for cut in (body[: len(body) - 100], b"not a point cloud at all"):
@@ -150,6 +173,10 @@ def test_files_over_the_limits_get_413(client):
     assert r.status_code == 413 and "2,500 points" in r.json()["detail"]["message"], r.text
     r = client.post("/v1/classify", content=b"\0" * 250_000, headers={"Content-Type": LAZ})
     assert r.status_code == 413 and "limit" in r.json()["detail"]["message"]
+    # a PCD whose header counts more points than max_points: refused before its points are read
+    r = client.post("/v1/classify", content=_pcd(np.zeros((10, 3))).replace(b"POINTS 10", b"POINTS 5000").replace(b"WIDTH 10", b"WIDTH 5000"),
+                    headers={"Content-Type": PCD})
+    assert r.status_code == 413 and "5,000 points" in r.json()["detail"]["message"], r.text
 
 
 def test_a_file_needs_the_token_when_classify_is_guarded_and_a_model_otherwise(bus):

@@ -8,7 +8,7 @@ from service.gateway import create_app
 from service.settings import GatewaySettings
 
 MSGPACK = "application/msgpack"
-FILES = {"application/vnd.las", "application/vnd.laszip", "application/x-ply"}
+FILES = {"application/vnd.las", "application/vnd.laszip", "application/x-ply", "application/x-pcd"}
 
 
 @pytest.fixture(scope="module")

@@ -370,3 +370,22 @@ def test_pcd_binary_compressed_random_files_read_right_or_raise_cloud_format_err
     else:
         theirs = pypcd4.PointCloud.from_path(path).pc_data
         assert_read_back(cloud, {name: theirs[name] for name in theirs.dtype.names})
+
+
+def test_pcd_bytes_is_a_pcd_pypcd4_reads_with_its_labels_and_read_pcd_bytes_reads_it_back(tmp_path):
+    from stacklsh.io import TooManyPoints, pcd_bytes, read_pcd_bytes
+
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-50, 50, (300, 3)) + [512_000.0, 5_400_000.0, 100.0]
+    labels = rng.integers(0, 19, 300)
+    data = pcd_bytes(points, labels)
+    (tmp_path / "out.pcd").write_bytes(data)
+    theirs = pypcd4.PointCloud.from_path(tmp_path / "out.pcd").pc_data  # another reader: PCL's own layout
+    assert np.array_equal(np.column_stack([theirs["x"], theirs["y"], theirs["z"]]), points)
+    assert np.array_equal(theirs["label"], labels) and theirs["label"].dtype == np.uint32
+    ours = read_pcd_bytes(data, "out.pcd")
+    assert np.array_equal(ours.points, points) and np.array_equal(ours.fields["label"], labels)
+    with pytest.raises(TooManyPoints):
+        read_pcd_bytes(data, "out.pcd", max_points=299)
+    with pytest.raises(ValueError, match="labels"):
+        pcd_bytes(points, np.full(300, 256))
