@@ -6,10 +6,12 @@ sensor's script, the demo, the benchmarks and the tests use alike."""
 from __future__ import annotations
 
 import json
+import logging
 import threading
 import time
 import urllib.error
 import urllib.request
+from collections import deque
 
 import numpy as np
 
@@ -17,9 +19,12 @@ from worker.bus import BLOCK, DEFAULT_PREFIX, Keys, fleet_status, open_session
 from worker.messages import MessageError, decode_labels, encode_cloud
 from worker.trainlog import append
 
+log = logging.getLogger(__name__)
+
 
 class NotSent(ConnectionError):
-    """A scan not put on the bus: the session had no router (it is away, or restarting)."""
+    """A scan not put on the bus: the session had no router (it is away, or restarting), and
+    the client holds none (``hold_s=0``)."""
 
 
 class FleetClient:
@@ -27,17 +32,24 @@ class FleetClient:
     the bus's key ``prefix``, and its gateway (``http``, ``HOST:PORT``) when given.
 
     ``zenoh_config``: a Zenoh client config to start from, e.g. a closed bus's ``client.json5``
-    (``connect`` replaces its endpoints). Use it as a context manager: the Zenoh session opens
-    on entry and closes on exit.
+    (``connect`` replaces its endpoints). ``hold_s``: a scan put while the session has no
+    router (away, restarting) is held, and put once one is, unless it is older than this by
+    then (0: not held, :class:`NotSent` at once). Use it as a context manager: the Zenoh
+    session opens on entry and closes on exit.
     """
 
-    def __init__(self, connect: str, prefix: str = DEFAULT_PREFIX, http: str | None = None, sensor: str = "client", zenoh_config: str | None = None):
+    def __init__(self, connect: str, prefix: str = DEFAULT_PREFIX, http: str | None = None, sensor: str = "client", zenoh_config: str | None = None,
+                 hold_s: float = 2.0):
         self.connect, self.keys, self.http, self.sensor = connect, Keys(prefix), http, sensor
         self.zenoh_config = zenoh_config
+        self.hold_s = hold_s
         self._labels: dict[tuple[str, int], tuple[dict, float]] = {}
         self._arrived = threading.Condition()
         self.session = None
-        self.unsent = 0  # scans not sent: no router was connected (NotSent)
+        self._held: deque = deque()  # (key, payload, held at, name) of the scans waiting for a router
+        self._held_lock = threading.Lock()
+        self.held = 0  # scans held for want of a router (then put, or unsent)
+        self.unsent = 0  # scans never put: no router within hold_s (or NotSent, without holding)
 
     def __enter__(self) -> FleetClient:
         self.session = open_session(self.connect, self.zenoh_config)
@@ -67,16 +79,50 @@ class FleetClient:
         return append(self.session, self.keys, sensor or self.sensor, encode_cloud(frame, seq, points, labels, time.time()), timeout)
 
     def scan(self, frame: str, seq: int, points, sensor: str | None = None) -> float:
-        """Publish a scan; returns the perf_counter time it left. :class:`NotSent` (counted in
-        ``unsent``) while the session has no router: Zenoh would drop the put without a word,
-        and no answer would ever come."""
+        """Publish a scan; returns the perf_counter time it was handed over. While the session
+        has no router, Zenoh would drop the put without a word and no answer would ever come:
+        the scan is held (counted in ``held``) and put, after those held before it, by the
+        first call that finds a router (or :meth:`flush`), unless it is older than ``hold_s``
+        by then (counted in ``unsent``, logged). With ``hold_s=0``: :class:`NotSent`, counted
+        in ``unsent``."""
         payload = encode_cloud(frame, seq, points, None, time.time())
-        if not any(True for _ in self.session.info.routers_zid()):
+        key = self.keys.scan(sensor or self.sensor)
+        now = time.perf_counter()
+        if not self._has_router():
+            if not self.hold_s:
+                self.unsent += 1
+                raise NotSent(f"scan {frame}/{seq} not sent: no router is connected ({self.connect}); the session tries it again")
+            with self._held_lock:
+                self._held.append((key, payload, now, f"{frame}/{seq}"))
+                self.held += 1
+                self._expire(now)
+            return now
+        self.flush()
+        self.session.put(key, payload, congestion_control=BLOCK)
+        return now
+
+    def _has_router(self) -> bool:
+        return any(True for _ in self.session.info.routers_zid())
+
+    def _expire(self, now: float) -> None:
+        while self._held and now - self._held[0][2] > self.hold_s:
+            _, _, _, name = self._held.popleft()
             self.unsent += 1
-            raise NotSent(f"scan {frame}/{seq} not sent: no router is connected ({self.connect}); the session tries it again")
-        sent = time.perf_counter()
-        self.session.put(self.keys.scan(sensor or self.sensor), payload, congestion_control=BLOCK)
-        return sent
+            log.warning("scan %s not sent: no router came within %.1f s (%s)", name, self.hold_s, self.connect)
+
+    def flush(self) -> int:
+        """Put the scans held for want of a router, in order, if one is connected now (those
+        older than ``hold_s`` are counted unsent); the number put."""
+        with self._held_lock:
+            if not self._held or not self._has_router():
+                return 0
+            self._expire(time.perf_counter())
+            put = 0
+            while self._held:
+                key, payload, _, _ = self._held.popleft()
+                self.session.put(key, payload, congestion_control=BLOCK)
+                put += 1
+            return put
 
     def put_raw(self, key: str, payload: bytes) -> None:
         self.session.put(key, payload, congestion_control=BLOCK)

@@ -1,6 +1,7 @@
 """The scan client (worker.client.FleetClient) against a real Zenoh router on loopback: a scan
-put while the router is away is refused and counted (NotSent), not dropped without a word,
-and scans go out again once the router is back."""
+put while the router is away is not dropped without a word. It is held and put once the
+router is back (or, older than ``hold_s`` by then, counted unsent); without holding, it is
+refused and counted (NotSent)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import zenoh
 from worker.bus import zenoh_config
 from worker.client import FleetClient, NotSent
 from worker.localfleet import free_port
+from worker.messages import decode_cloud
 
 
 def _until(predicate, what: str, timeout: float = 10.0) -> None:
@@ -26,7 +28,7 @@ def test_a_scan_while_the_router_is_away_is_refused_and_counted_and_sent_once_it
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     points = np.zeros((10, 3), np.float32)
     router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
-    with FleetClient(endpoint, prefix="client-test") as client:
+    with FleetClient(endpoint, prefix="client-test", hold_s=0) as client:
         try:
             heard = []
             router.declare_subscriber("client-test/scan/**", lambda sample: heard.append(str(sample.key_expr)))
@@ -43,3 +45,38 @@ def test_a_scan_while_the_router_is_away_is_refused_and_counted_and_sent_once_it
             assert client.unsent == 1
         finally:
             router.close()
+
+
+def test_scans_put_while_the_router_is_away_are_held_and_put_in_order_once_it_is_back():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    points = np.zeros((10, 3), np.float32)
+    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    with FleetClient(endpoint, prefix="client-test", hold_s=30.0) as client:
+        try:
+            router.close()
+            _until(lambda: not list(client.session.info.routers_zid()), "the client to see its router gone")
+            for seq in (1, 2, 3):
+                client.scan("lidar", seq, points, sensor="lidar")  # no error: held
+            assert client.held == 3 and client.unsent == 0
+            router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+            heard = []
+            router.declare_subscriber("client-test/scan/**", lambda sample: heard.append(decode_cloud(sample.payload.to_bytes()).seq))
+            _until(lambda: list(client.session.info.routers_zid()), "the client back on its router")
+            time.sleep(0.3)  # the router's subscriber declared to the client
+            client.scan("lidar", 4, points, sensor="lidar")
+            _until(lambda: len(heard) == 4, f"the held scans and the new one heard: {heard}")
+            assert heard == [1, 2, 3, 4] and client.unsent == 0
+        finally:
+            router.close()
+
+
+def test_a_held_scan_older_than_hold_s_is_counted_unsent_not_put():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    with FleetClient(endpoint, prefix="client-test", hold_s=0.2) as client:
+        router.close()
+        _until(lambda: not list(client.session.info.routers_zid()), "the client to see its router gone")
+        client.scan("lidar", 1, np.zeros((10, 3), np.float32), sensor="lidar")
+        time.sleep(0.3)
+        client.scan("lidar", 2, np.zeros((10, 3), np.float32), sensor="lidar")  # the first, held past 0.2 s, is given up
+        assert client.held == 2 and client.unsent == 1
