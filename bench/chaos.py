@@ -414,7 +414,7 @@ def main(argv=None) -> int:
     parser.add_argument("--train-hz", type=float, default=1.0)
     parser.add_argument("--kill-every", type=float, default=10.0)
     parser.add_argument("--catch-up-s", type=float, default=120.0, help="how long the fleet may take to learn what it lacks once the kills stop")
-    parser.add_argument("--data", help="the folder holding oakland3d/ (default: STACKLSH_DATA or ../shared/data); synthetic streets without it")
+    parser.add_argument("--data", help="the folder holding oakland3d/ (default: STACKLSH_DATA, which make sets to ../shared/data); synthetic streets without it")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-baseline", action="store_true", help="skip the run without faults")
     parser.add_argument("--soak", action="store_true", help="no faults: every process's memory over the run (default --seconds 600)")

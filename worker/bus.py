@@ -21,8 +21,10 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PREFIX = "pcc"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-#: how a client tries its router again once the link is gone
-RECONNECT = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}
+#: how a client tries its router again once the link is gone: 0.1 s after, then at most every
+#: half second (a router restarted in a second or so is found within half a second of it;
+#: a try on a closed port costs a refused connection)
+RECONNECT = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 BLOCK = zenoh.CongestionControl.BLOCK
 DROP = zenoh.CongestionControl.DROP
 #: the lease of a session the router is to give up within a second of silence (a process

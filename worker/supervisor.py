@@ -24,6 +24,10 @@ from worker.closedbus import ClosedBus
 log = logging.getLogger(__name__)
 
 STOP_ORDER = ("gateway", "hasher", "trainlog", "learner", "router")
+#: seconds a child must have run for its death to count as a fresh failure (its pause back to
+#: a quarter second): a child in a crash loop dies within seconds of its start, and one that
+#: ran a while (a router killed twice in a minute) should not wait longer each time
+FRESH_AFTER_S = 10.0
 
 
 def _die_with_parent() -> None:  # runs in the child, between fork and exec
@@ -129,7 +133,7 @@ class Supervisor:
             if p is not None and p.poll() is None:
                 continue
             if p is not None:
-                if now - child.started > 60:
+                if now - child.started > FRESH_AFTER_S:
                     child.restarts = 0  # it ran a good while: a fresh failure
                 # a quarter of a second first (a Ctrl-C reaches the children first and the
                 # supervisor a moment later, within it), doubling while it keeps dying
@@ -156,7 +160,7 @@ class Supervisor:
                     c.process.wait()
 
 
-def run(children: list[Child], stop: threading.Event, poll_s: float = 0.5) -> int:
+def run(children: list[Child], stop: threading.Event, poll_s: float = 0.1) -> int:
     """Start the children and restart those that die until ``stop`` is set; then stop them all.
 
     One thread does it all, so a signal never meets a restart half done."""

@@ -110,7 +110,7 @@ def test_a_child_that_keeps_dying_waits_twice_as_long_each_time_up_to_30_s(clock
     sup.stop()
 
 
-def test_the_pause_starts_again_from_a_quarter_second_once_a_child_stayed_up_a_minute(clock):
+def test_the_pause_starts_again_from_a_quarter_second_once_a_child_stayed_up_ten_seconds(clock):
     child = Child("gateway", "gateway", EXITS)
     sup = Supervisor([child])
     sup.start()
@@ -125,7 +125,7 @@ def test_the_pause_starts_again_from_a_quarter_second_once_a_child_stayed_up_a_m
     child.process.kill()
     _died(sup, child)
     delays.append(_restart_delay(sup, child, clock))
-    clock.now += 61.0  # up over a minute: a fresh failure
+    clock.now += 11.0  # up over FRESH_AFTER_S: a fresh failure
     child.process.kill()
     _died(sup, child)
     delays.append(_restart_delay(sup, child, clock))
