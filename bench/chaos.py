@@ -112,8 +112,10 @@ class Run:
 
     def _scans(self) -> None:
         period, seq, t0 = 1.0 / self.scan_hz, 0, time.monotonic()
+        scanners = list(self.scanners.items())
         while not self.stop.is_set():
-            for name, scanner in self.scanners.items():
+            # the sensors take turns going first: a scan put first reaches a busy hasher's queue first
+            for name, scanner in scanners[seq % len(scanners):] + scanners[:seq % len(scanners)]:
                 try:
                     self.sent[name][seq] = scanner.scan(name, seq, self.scan, sensor=name)
                 except NotSent:  # the router is away: the sensor tried, the client said it could not send
