@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import struct
 import sys
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +86,34 @@ def _check_record_counts(path: Path, source=None) -> None:
             at += _EVLR_HEADER_BYTES + length
 
 
+class _SaidByUs(logging.Filter):
+    """Drops laspy's reader's error lines while this thread reads through it here: laspy logs
+    an error (a LAZ backend that cannot read the file, points cut short) and then raises it or
+    hands back what it read, and the readers here turn either into a CloudFormatError that
+    names the file. The line would only repeat it, and a client uploading broken files could
+    fill a gateway's log with them."""
+
+    local = threading.local()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not getattr(self.local, "reading", False)
+
+
+_SAID_BY_US = _SaidByUs()
+logging.getLogger("laspy.lasreader").addFilter(_SAID_BY_US)
+
+
+@contextmanager
+def _reading():
+    """Within: laspy's reader logs nothing from this thread (:class:`_SaidByUs`)."""
+    before = getattr(_SAID_BY_US.local, "reading", False)
+    _SAID_BY_US.local.reading = True
+    try:
+        yield
+    finally:
+        _SAID_BY_US.local.reading = before
+
+
 def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     """The whole file as a ``laspy.LasData``, every failure a CloudFormatError.
 
@@ -94,7 +125,7 @@ def _read_las_data(path: Path, source=None, *, max_points: int | None = None):
     lazrs_error = _lazrs_error()
     _check_record_counts(path, source)
     try:
-        with laspy.open(path if source is None else source, closefd=source is None) as reader:
+        with _reading(), laspy.open(path if source is None else source, closefd=source is None) as reader:
             declared = int(reader.header.point_count)
             if max_points is not None and declared > max_points:
                 raise TooManyPoints(path, declared, max_points)
@@ -436,7 +467,8 @@ class LasChunks:
         self.chunk_points = int(chunk_points)
         _check_record_counts(self.path)
         try:
-            self._reader = laspy.open(self.path, laz_backend=_laz_backends())
+            with _reading():
+                self._reader = laspy.open(self.path, laz_backend=_laz_backends())
         except (laspy.errors.LaspyException, *PARSER_FAULTS) as exc:
             raise CloudFormatError(self.path, f"not a readable LAS/LAZ file ({exc})") from None
         self.header = self._reader.header
@@ -468,9 +500,10 @@ class LasChunks:
         while start < self.point_count:
             want = min(self.chunk_points, self.point_count - start)
             try:
-                if start == 0:  # a second pass starts over (LAZ: this reads the chunk table)
-                    self._reader.seek(0)
-                points = self._reader.read_points(want)
+                with _reading():
+                    if start == 0:  # a second pass starts over (LAZ: this reads the chunk table)
+                        self._reader.seek(0)
+                    points = self._reader.read_points(want)
             except (laspy.errors.LazError, _lazrs_error()) as exc:
                 raise CloudFormatError(self.path, f"cannot decompress the LAZ points {start:,} to {start + want:,} ({exc})") from None
             except (laspy.errors.LaspyException, *PARSER_FAULTS) as exc:

@@ -549,3 +549,30 @@ def test_centring_prefers_a_declared_offset_near_the_points():
     assert centred_float32(PointCloud(points=points), unit=40.0)[1].tolist() == [2445200.0, 604320.0, 1360.0]
     with pytest.raises(ValueError, match="shape"):
         centred_float32(np.zeros((0, 3)))
+
+
+def test_a_broken_laz_gives_one_clear_error_and_no_laspy_error_line_while_laspy_elsewhere_still_logs(caplog):
+    """laspy logs its LAZ backend's failure before it raises it: through our readers the
+    CloudFormatError says it, once, and a client cannot fill a log with the lines."""
+    import io
+    import logging
+
+    import laspy
+
+    from stacklsh.io import CloudFormatError
+    from stacklsh.io.las import read_las_bytes
+
+    las = laspy.LasData(laspy.LasHeader(point_format=3, version="1.2"))
+    las.x, las.y, las.z = np.arange(2000.0), np.arange(2000.0), np.zeros(2000)
+    out = io.BytesIO()
+    las.write(out, do_compress=True)
+    good = out.getvalue()
+    assert good.count(b"laszip encoded") == 1
+    broken = good.replace(b"laszip encoded", b"laszip_encoded")  # its LasZip VLR no longer found
+    with caplog.at_level(logging.DEBUG, logger="laspy"):
+        with pytest.raises(CloudFormatError, match="broken.laz"):
+            read_las_bytes(broken, "broken.laz")
+        assert not [r for r in caplog.records if r.name.startswith("laspy") and r.levelno >= logging.ERROR], caplog.text
+        with pytest.raises(Exception):  # noqa: B017 - laspy's own error, whatever its kind
+            laspy.read(io.BytesIO(broken)).points  # noqa: B018
+    assert [r for r in caplog.records if r.name.startswith("laspy") and r.levelno >= logging.ERROR], "laspy read directly should still log"
