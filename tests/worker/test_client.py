@@ -24,10 +24,22 @@ def _until(predicate, what: str, timeout: float = 10.0) -> None:
         time.sleep(0.05)
 
 
+def _router(endpoint: str):
+    return zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+
+
+def _gone(client: FleetClient) -> None:
+    _until(lambda: not list(client.session.info.routers_zid()), "the client to see its router gone")
+
+
+def _back(client: FleetClient) -> None:
+    _until(lambda: list(client.session.info.routers_zid()), "the client back on its router (its retry: 0.1 s, then every half second)")
+
+
 def test_a_scan_while_the_router_is_away_is_refused_and_counted_and_sent_once_it_is_back():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     points = np.zeros((10, 3), np.float32)
-    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    router = _router(endpoint)
     with FleetClient(endpoint, prefix="client-test", hold_s=0) as client:
         try:
             heard = []
@@ -35,12 +47,12 @@ def test_a_scan_while_the_router_is_away_is_refused_and_counted_and_sent_once_it
             client.scan("lidar", 1, points, sensor="lidar")
             _until(lambda: heard, "the scan heard by the router")
             router.close()
-            _until(lambda: not list(client.session.info.routers_zid()), "the client to see its router gone")
+            _gone(client)
             with pytest.raises(NotSent, match="scan lidar/2 not sent: no router is connected"):
                 client.scan("lidar", 2, points, sensor="lidar")
             assert client.unsent == 1
-            router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))  # back on the same endpoint
-            _until(lambda: list(client.session.info.routers_zid()), "the client back on its router (its retry: 0.1 s, then every second)")
+            router = _router(endpoint)  # back on the same endpoint
+            _back(client)
             client.scan("lidar", 3, points, sensor="lidar")
             assert client.unsent == 1
         finally:
@@ -50,19 +62,21 @@ def test_a_scan_while_the_router_is_away_is_refused_and_counted_and_sent_once_it
 def test_scans_put_while_the_router_is_away_are_held_and_put_in_order_once_it_is_back():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     points = np.zeros((10, 3), np.float32)
-    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    router = _router(endpoint)
     with FleetClient(endpoint, prefix="client-test", hold_s=30.0) as client:
         try:
             router.close()
-            _until(lambda: not list(client.session.info.routers_zid()), "the client to see its router gone")
+            _gone(client)
             for seq in (1, 2, 3):
                 client.scan("lidar", seq, points, sensor="lidar")  # no error: held
             assert client.held == 3 and client.unsent == 0
-            router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
-            heard = []
+            router = _router(endpoint)
+            heard, probes = [], []
             router.declare_subscriber("client-test/scan/**", lambda sample: heard.append(decode_cloud(sample.payload.to_bytes()).seq))
-            _until(lambda: list(client.session.info.routers_zid()), "the client back on its router")
-            time.sleep(0.3)  # the router's subscriber declared to the client
+            router.declare_subscriber("client-test/probe", lambda sample: probes.append(1))
+            _back(client)
+            # a probe on a key of its own until the router hears one: its subscribers have reached the client
+            _until(lambda: client.put_raw("client-test/probe", b"") or probes, "a probe heard by the router")
             client.scan("lidar", 4, points, sensor="lidar")
             _until(lambda: len(heard) == 4, f"the held scans and the new one heard: {heard}")
             assert heard == [1, 2, 3, 4] and client.unsent == 0
@@ -72,11 +86,11 @@ def test_scans_put_while_the_router_is_away_are_held_and_put_in_order_once_it_is
 
 def test_a_held_scan_older_than_hold_s_is_counted_unsent_not_put():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    router = _router(endpoint)
     with FleetClient(endpoint, prefix="client-test", hold_s=0.2) as client:
         router.close()
-        _until(lambda: not list(client.session.info.routers_zid()), "the client to see its router gone")
-        client.scan("lidar", 1, np.zeros((10, 3), np.float32), sensor="lidar")
-        time.sleep(0.3)
+        _gone(client)
+        held_at = client.scan("lidar", 1, np.zeros((10, 3), np.float32), sensor="lidar")
+        _until(lambda: time.perf_counter() - held_at > client.hold_s, "the held scan older than hold_s")
         client.scan("lidar", 2, np.zeros((10, 3), np.float32), sensor="lidar")  # the first, held past 0.2 s, is given up
         assert client.held == 2 and client.unsent == 1

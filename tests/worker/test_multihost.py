@@ -240,7 +240,8 @@ def lose_a_host(c, hosts, r: Run) -> None:
         hosts.rejoin(LOST)
     back = time.monotonic()
     want = r.total("before", "during", "after", "lost_trained")
-    while time.monotonic() - back < RECOVER_S:
+
+    def recovered() -> bool:
         try:
             r.lost_model = c.model_info()
         except (RuntimeError, OSError):
@@ -248,9 +249,13 @@ def lose_a_host(c, hosts, r: Run) -> None:
         if r.lost_learned_s is None and r.lost_model.get("points_learned") == want:
             r.lost_learned_s = time.monotonic() - back
         workers = r.lost_model.get("workers") or {}
-        if r.lost_learned_s is not None and all(workers.get(w, {}).get("state") == "answering" for w in LOST_WORKERS):
-            break  # the roster has heard them again (it asks every second)
-        time.sleep(0.5)
+        # and the roster has heard a's learners again (it asks every second)
+        return r.lost_learned_s is not None and all(workers.get(w, {}).get("state") == "answering" for w in LOST_WORKERS)
+
+    try:
+        c.wait_for(recovered, RECOVER_S, "host a's learners back and every acknowledged point learned", poll_s=0.5)
+    except TimeoutError:
+        pass  # the tests say what did not come back
 
 
 def test_the_fleet_learns_and_labels_across_three_hosts(run):
