@@ -47,14 +47,43 @@ def _naming_the_input(path):
         raise ValueError(f"{name}: cannot label it: {exc}") from None
 
 
+def _is_survey(args) -> bool:
+    """Whether ``classify`` was given a survey: several inputs, a folder, a folder to write to
+    or a Dask scheduler."""
+    return len(args.input) > 1 or any(Path(p).is_dir() for p in args.input) or Path(args.out).is_dir() or args.scheduler is not None
+
+
 def classify(args) -> int:
     """``stacklsh classify``: label every point of ``args.input`` with ``args.model``, written to ``args.out``."""
+    if _is_survey(args):
+        return _classify_survey(args)
+    args.input = args.input[0]
+    if args.workers is not None:
+        raise ValueError("--workers is for a survey (several tiles or a folder of them, --out a folder)")
     threshold = gc.get_threshold()
     gc.set_threshold(CLASSIFY_GC_THRESHOLD, *threshold[1:])
     try:
         return _classify(args)
     finally:
         gc.set_threshold(*threshold)
+
+
+def _classify_survey(args) -> int:
+    from trainer.survey import MANIFEST, classify_survey
+
+    if Path(args.out).suffix.lower() in _CLASSIFY_OUTPUTS and not Path(args.out).is_dir():
+        raise ValueError(f"--out {args.out}: a survey is written to a folder, one output a tile; give a folder")
+    if args.point_format is not None or args.work_dir is not None:
+        raise ValueError("--point-format and --work-dir are for one file; a survey's tiles keep their point formats")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    s = classify_survey(args.model, args.input, args.out, scheduler=args.scheduler, workers=args.workers, tile_points=args.tile_points, progress=not args.quiet)
+    rate = f" ({s.points / s.seconds:,.0f} points/s)" if s.labelled else ""
+    where = f" on {s.workers} Dask worker{'s' if s.workers != 1 else ''}" if s.labelled else ""
+    lost = f"; {s.written_before} written by a worker lost before it answered, not written again" if s.written_before else ""
+    print(f"{s.tiles} tiles: {s.labelled} labelled ({s.points:,} points, {s.halo_points:,} read as halo{lost}), {s.skipped} done before, in "
+          f"{s.seconds:.2f} s{rate}{where}; written to {args.out} (its manifest: {MANIFEST})")
+    return 0
 
 
 def _classify(args) -> int:

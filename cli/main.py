@@ -405,11 +405,20 @@ def build_parser() -> argparse.ArgumentParser:
         "the codes of the model's class table (see `stacklsh info`); .label, a SemanticKITTI labels file, one uint32 a "
         "point, the code its class writes (a raw id with semantic-kitti.yaml's table). Where the input's point format (0-5) cannot "
         "hold a code (above 31), the output moves to the LAS 1.4 format with the same fields (6, 7, 9 or 10) and "
-        "says so on stderr; --point-format chooses it instead.",
+        "says so on stderr; --point-format chooses it instead. A survey (several LAS/LAZ tiles, or a folder of them, "
+        "--out a folder) is labelled as one cloud on Dask: each tile with a halo of the model's reach read from the "
+        "tiles beside it, so there are no seams at their edges; one output a tile, the input LAS with its "
+        "classification set, written whole or not at all; the folder's manifest (stacklsh-survey.json) lets a rerun "
+        "skip the tiles done, and label again those changed since and the tiles beside them.",
     )
-    p.add_argument("input", help="the cloud file (.las .laz .ply .pcd .bin .xyz_label_conf .node_features .npy)")
+    p.add_argument("input", nargs="+", help="the cloud file (.las .laz .ply .pcd .bin .xyz_label_conf .node_features .npy); or a survey: "
+                   "folders and LAS/LAZ tiles, labelled as one cloud")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
-    p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, .las/.laz (LAS input only), or .label (SemanticKITTI) (default: %(default)s)")
+    p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, .las/.laz (LAS input only), or .label (SemanticKITTI); "
+                   "for a survey, a folder (default: %(default)s)")
+    p.add_argument("--scheduler", help="a survey: the address of a running Dask scheduler (e.g. tcp://10.0.0.5:8786), whose workers read "
+                   "the tiles, the model and --out at the same paths (default: a local Dask cluster)")
+    p.add_argument("--workers", type=int, help="a survey on a local Dask cluster: its worker processes (default: one a core)")
     p.add_argument("--tile-points", type=int, help="points a tile holds at most, before its halo: memory grows with it, about 1 KiB a point "
                    f"(default: {TILE_POINTS} for LAS/LAZ, read in chunks in bounded memory; {LABEL_TILE_POINTS} for the other formats, whose points are read whole anyway)")
     p.add_argument("--point-format", type=int, choices=range(11), metavar="{0..10}", help="point format of a LAS/LAZ output (default: the input's, or its LAS 1.4 counterpart where a code does not fit)")

@@ -279,22 +279,23 @@ def keep_core(plan: TilePlan, tile: int, rows: np.ndarray, xyz: np.ndarray, valu
 
 
 def tiled_labels(model, points: np.ndarray, *, fields=None, tile_points: int = LABEL_TILE_POINTS, halo: float | None = None,
-                 cell: float = TILE_CELL, progress=silent_progress) -> np.ndarray:
+                 cell: float = TILE_CELL, progress=silent_progress, reference=None) -> np.ndarray:
     """One class index (uint8) per point of ``points`` (float64 (n, 3)), labelled tile by tile
     with a halo (by default the model's reach, which gives ``model.predict(points)``'s labels);
     a cloud of at most ``tile_points`` points is labelled whole. ``fields``: the cloud's
     per-point fields, which a model with attributes reads (each tile's ranked against the
-    whole cloud's). ``progress``: see :func:`silent_progress`."""
+    whole cloud's, or against ``reference``: a larger cloud's, of which ``points`` is a part,
+    :func:`~stacklsh.attributes.rank_references`). ``progress``: see :func:`silent_progress`."""
     points = np.asarray(points, dtype=np.float64)
     with progress("label", len(points)) as bar:
         if len(points) <= tile_points:  # one tile, its halo empty: the cloud whole, without planning it
-            labels = model.predict(points, fields=fields)
+            labels = model.predict(points, fields=fields, reference=reference)
             bar.update(len(points))
             return labels
-        reference = None
         if model.attributes:
             model.attribute_columns(fields, len(points))  # a cloud without the fields is refused before any tile
-            reference = rank_references(fields, model.attributes)
+            if reference is None:
+                reference = rank_references(fields, model.attributes)
         plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
         labels = np.full(len(points), 255, np.uint8)
         for t, rows in tile_rows(plan, points):
