@@ -320,8 +320,8 @@ def classify_survey(model_path, inputs, out_dir, *, scheduler: str | None = None
     if manifest.get("model") != digest:
         manifest = {"version": MANIFEST_VERSION, "model": digest, "tiles": {}}
     todo = [i for i, t in enumerate(tiles) if not is_done(manifest, digest, t, sources[i], out)]
-    for name in [n for n in manifest["tiles"] if n not in {tiles[i].name for i in range(len(tiles))} or n in {tiles[i].name for i in todo}]:
-        del manifest["tiles"][name]
+    kept = {t.name for t in tiles} - {tiles[i].name for i in todo}  # the records of tiles gone or to be redone go
+    manifest["tiles"] = {name: entry for name, entry in manifest["tiles"].items() if name in kept}
     write_manifest(out, manifest)
     points = halo_points = rerun = 0
     n_workers = 0
