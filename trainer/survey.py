@@ -1,13 +1,13 @@
 """A survey: a folder of adjacent LAS/LAZ tiles labelled as one cloud, tile by tile, on Dask.
 
-Each tile is one task. It reads its own points and, from every tile whose x-y bounds come
-within the model's reach of its own, the points within that reach (the halo), and labels the
-two together (:func:`stacklsh.tiles.tiled_labels`): every feature and every context of a
-point reads only points within the reach (the lattice of :mod:`stacklsh.features`), so each
-point gets the label that one merged cloud of all the tiles would give it, at the tiles' edges
-too. The tile's output is the input LAS kept whole with its classification set
-(:func:`stacklsh.io.write_las`), written atomically under the output folder with the input's
-name.
+Each tile is one task: the one-file path (:func:`stacklsh.io.lastiles.classify_las`, in its
+bounded memory), with the points of every tile whose x-y bounds come within the model's reach
+of its own that lie within that reach (the halo) read beside its own, each at its row in the
+merged cloud. Every feature and every context of a point reads only points within the reach
+(the lattice of :mod:`stacklsh.features`), so each point gets the label that one merged cloud
+of all the tiles would give it, at the tiles' edges too. The tile's output is the input LAS
+kept whole with its classification set (:func:`stacklsh.io.write_las`), written atomically
+under the output folder with the input's name.
 
 A model that ranks a per-point attribute (intensity) ranks it against a sample of the whole
 survey, taken as one merged cloud of the tiles in survey order would take it (every
@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
-from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io import atomic_writer
-from stacklsh.io.las import LasChunks, write_las
+from stacklsh.io.las import LasChunks
+from stacklsh.io.lastiles import TILE_POINTS, classify_las
 
 #: The suffixes of a survey's tiles.
 SURVEY_SUFFIXES = (".las", ".laz")
@@ -158,25 +158,15 @@ def _model(path: str):
     return _MODELS[key]
 
 
-def _read(path: str, fields: tuple[str, ...], box=None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The points of a tile (float64 (n, 3)) and the values of ``fields``; with ``box``
-    (x0, y0, x1, y1), only the points inside it."""
-    xyzs, values = [], {name: [] for name in fields}
-    with LasChunks(path) as chunks:
-        for _, points in chunks:
-            xyz = chunks.xyz(points)
-            keep = slice(None) if box is None else np.flatnonzero((xyz[:, 0] >= box[0]) & (xyz[:, 0] <= box[2]) & (xyz[:, 1] >= box[1]) & (xyz[:, 1] <= box[3]))
-            xyzs.append(xyz[keep])
-            for name in fields:
-                values[name].append(np.asarray(points[name], np.float64)[keep])
-    return np.concatenate(xyzs), {name: np.concatenate(v) for name, v in values.items()}
-
-
 def rank_sample(tile: SurveyTile, fields: tuple[str, ...], step: int) -> dict[str, np.ndarray]:
     """The values of the ranked ``fields`` at the merged cloud's indices that are multiples of
-    ``step`` (:func:`stacklsh.attributes.rank_references`), from one tile."""
-    _, values = _read(tile.path, fields)
-    return {name: v[(-tile.first) % step :: step] for name, v in values.items()}
+    ``step`` (:func:`stacklsh.attributes.rank_references`), from one tile, read chunk by chunk."""
+    values = {name: [] for name in fields}
+    with LasChunks(tile.path) as chunks:
+        for start, points in chunks:
+            for name in fields:
+                values[name].append(np.asarray(points[name], np.float64)[(-(tile.first + start)) % step :: step])
+    return {name: np.concatenate(v) for name, v in values.items()}
 
 
 #: The folder, in a survey's output folder, of each tile's record of its output, written once the output is
@@ -190,8 +180,6 @@ def label_tile(model_path: str, tile: SurveyTile, sources: list[SurveyTile], out
     A task run again (Dask reschedules the tasks of a worker lost after it wrote a tile and
     before its answer came) finds the tile's record, written after its output, and writes
     nothing: a tile is written once."""
-    from stacklsh.tiles import tiled_labels
-
     t0 = time.perf_counter()
     record_path = Path(out_dir) / TILE_RECORDS / f"{tile.name}.json"
     want = {**_record(tile, sources), "model": model_digest}
@@ -204,22 +192,10 @@ def label_tile(model_path: str, tile: SurveyTile, sources: list[SurveyTile], out
 
         numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     model = _model(model_path)
-    fields = fields_read(model.attributes)
-    points, values = _read(tile.path, fields)
-    x0, y0, x1, y1 = tile.bounds
-    slack = 1e-6 * max(1.0, abs(x0), abs(y0), abs(x1), abs(y1))
-    if len(points) and not (points[:, 0].min() >= x0 - slack and points[:, 0].max() <= x1 + slack and points[:, 1].min() >= y0 - slack and points[:, 1].max() <= y1 + slack):
-        # the halos were chosen from the headers' bounds: a header that lies would leave seams
-        raise ValueError(f"{tile.name}: its points reach past the x-y bounds its header gives ({x0}, {y0}) to ({x1}, {y1}); rewrite its header (e.g. laspy's update_header)")
-    reach = model.reach
-    box = (x0 - reach, y0 - reach, x1 + reach, y1 + reach)
-    halo = [_read(s.path, fields, box) for s in sources]
-    cloud = np.concatenate([points, *(h[0] for h in halo)])
-    cloud_fields = {name: np.concatenate([values[name], *(h[1][name] for h in halo)]) for name in fields}
-    labels = tiled_labels(model, cloud, fields=cloud_fields, tile_points=tile_points, reference=reference)[: len(points)]
     out = Path(out_dir) / tile.name
-    write_las(out, tile.path, labels, table=model.classes_table() or OAKLAND_TABLE)
-    summary = {"name": tile.name, "points": len(points), "halo_points": len(cloud) - len(points), "seconds": time.perf_counter() - t0,
+    # the one-file path, in its bounded memory, with the points of the tiles beside as halo
+    done = classify_las(model, tile.path, out, tile_points=tile_points, halo_from=[(s.path, s.first - tile.first) for s in sources], reference=reference)
+    summary = {"name": tile.name, "points": done.points, "halo_points": done.halo_points, "seconds": time.perf_counter() - t0,
                "output_size": out.stat().st_size}
     with atomic_writer(record_path) as f:
         f.write(json.dumps({**want, "output_size": summary["output_size"], "summary": summary}).encode())
@@ -298,7 +274,6 @@ def classify_survey(model_path, inputs, out_dir, *, scheduler: str | None = None
     from tqdm import tqdm
 
     from stacklsh.snapshot import load_model
-    from stacklsh.tiles import LABEL_TILE_POINTS
 
     t0 = time.perf_counter()
     model_path = str(Path(model_path).resolve())
@@ -336,7 +311,7 @@ def classify_survey(model_path, inputs, out_dir, *, scheduler: str | None = None
                 step = rank_step(sum(t.points for t in tiles))
                 parts = client.gather(client.map(rank_sample, tiles, fields=ranked, step=step, pure=False))
                 reference = {name: np.sort(np.concatenate([p[name] for p in parts])) for name in ranked}
-            futures = {client.submit(label_tile, model_path, tiles[i], sources[i], str(out), reference, tile_points=tile_points or LABEL_TILE_POINTS,
+            futures = {client.submit(label_tile, model_path, tiles[i], sources[i], str(out), reference, tile_points=tile_points or TILE_POINTS,
                                      threads=threads, model_digest=digest, pure=False, key=f"stacklsh-tile-{i}-{tiles[i].name}-{time.time_ns()}"): i for i in todo}
             from dask.distributed import as_completed
 

@@ -14,6 +14,12 @@ labels a file in four passes (a cloud held in memory: :func:`stacklsh.tiles.tile
 
 Memory holds a chunk or a tile at a time, and one byte a point of the file (its label) on
 disk. With a halo of the model's reach every point gets the label the whole cloud would give it.
+
+A file may be one tile of a survey (:mod:`trainer.survey`): ``halo_from`` names the files beside
+it, whose points within the halo of its x-y bounds are read in pass 2 into the tiles they
+border, labelled with them and not written; each point keeps its row in the merged cloud (a
+file before this one gives negative rows), so every tile holds its points in the merged
+cloud's order and gets the merged cloud's labels.
 """
 
 from __future__ import annotations
@@ -59,8 +65,8 @@ class _TileSpill:
 
     _RECORD = np.dtype([("row", "<i8"), ("xyz", "<f8", (3,)), ("code", "u1")])
 
-    def __init__(self, folder: Path, fields: tuple[str, ...] = ()):
-        self.folder, self.fields = folder, fields
+    def __init__(self, folder: Path, fields: tuple[str, ...] = (), name: str = ""):
+        self.folder, self.fields, self.name = folder, fields, name  # name: the file's, for errors
         self.points = 0
 
     def _path(self, tile: int, what: str = "bin") -> Path:
@@ -91,6 +97,10 @@ class _TileSpill:
             return np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.uint8), {name: np.empty(0) for name in self.fields}
         rec = np.fromfile(path, self._RECORD)
         values = np.fromfile(fields_path, np.float64).reshape(len(rec), -1) if self.fields else None
+        if len(rec) > 1 and (np.diff(rec["row"]) < 0).any():  # the files beside a survey's tile come after its own points, in rows before and after
+            order = np.argsort(rec["row"], kind="stable")
+            rec = rec[order]
+            values = None if values is None else values[order]
         if remove:
             path.unlink()
             fields_path.unlink(missing_ok=True)
@@ -112,12 +122,15 @@ def _las_fields(chunks: LasChunks, attributes) -> tuple[str, ...]:
 
 
 def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, with_codes: bool = False,
-               fields: tuple[str, ...] = ()):
+               fields: tuple[str, ...] = (), halo_from=()):
     """Passes 1 and 2: the tile plan of a LAS/LAZ file, and every point in the scratch file of
     each tile that holds it (with its classification code when ``with_codes``, and the values
     of ``fields``); and the rank references of the ranked ones among ``fields`` over the whole
-    file (:func:`stacklsh.attributes.rank_references`: the values at multiples of the step)."""
+    file (:func:`stacklsh.attributes.rank_references`: the values at multiples of the step).
+    ``halo_from``: (path, first row) of the files beside it (see the module notes); the file's
+    points must then lie within its header's x-y bounds, from which its halo is taken."""
     n, chunk_points = chunks.point_count, chunks.chunk_points
+    bounds = _header_bounds(chunks) if halo_from else None
     xyz_path = scratch / "xyz.f8"
     code_path = scratch / "codes.u1"
     fields_path = scratch / "fields.f8"
@@ -128,6 +141,8 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             open(fields_path, "wb") if fields else nullcontext() as ff, progress("read", n) as bar:
         for start, points in chunks:
             xyz = chunks.xyz(points)
+            if bounds is not None:
+                _check_within(chunks, xyz, bounds)
             xyz.tofile(f)
             if with_codes:
                 np.asarray(points.classification, np.uint8).tofile(fc)
@@ -141,7 +156,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             bar.update(len(xyz))
     cells, counts = merge_counts(*parts)
     plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points)
-    spill = _TileSpill(scratch, fields)
+    spill = _TileSpill(scratch, fields, chunks.path.name)
     with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc, \
             open(fields_path, "rb") if fields else nullcontext() as ff:
         for start in range(0, n, chunk_points):
@@ -151,9 +166,47 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             values = np.fromfile(ff, np.float64, count=len(fields) * count).reshape(count, -1) if fields else None
             rows, tiles = plan.members(xyz)
             spill.add(rows + start, tiles, xyz[rows], None if codes is None else codes[rows], None if values is None else values[rows])
+    for path, first_row in halo_from:
+        _spill_halo(spill, plan, path, first_row, bounds, halo, chunk_points, with_codes, fields)
     for path in (xyz_path, code_path, fields_path):
         path.unlink(missing_ok=True)
     return plan, spill, {name: np.sort(np.concatenate(sample)) for name, sample in samples.items()}
+
+
+def _header_bounds(chunks: LasChunks) -> tuple[float, float, float, float]:
+    h = chunks.header
+    return float(h.mins[0]), float(h.mins[1]), float(h.maxs[0]), float(h.maxs[1])
+
+
+def _check_within(chunks: LasChunks, xyz: np.ndarray, bounds) -> None:
+    # the halos of a survey's tiles are chosen from their headers' bounds: a header that lies would leave seams
+    x0, y0, x1, y1 = bounds
+    # a writer may round the bounds to the grid of its coordinates; by more is a lie
+    slack = float(max(chunks.header.scales[:2])) + 1e-9 * max(1.0, abs(x0), abs(y0), abs(x1), abs(y1))
+    if len(xyz) and not (xyz[:, 0].min() >= x0 - slack and xyz[:, 0].max() <= x1 + slack and xyz[:, 1].min() >= y0 - slack and xyz[:, 1].max() <= y1 + slack):
+        raise ValueError(f"{chunks.path.name}: its points reach past the x-y bounds its header gives ({x0}, {y0}) to ({x1}, {y1}); "
+                         "rewrite its header (e.g. laspy's update_header)")
+
+
+def _spill_halo(spill: _TileSpill, plan, path, first_row: int, bounds, halo: float, chunk_points: int, with_codes: bool, fields) -> None:
+    """The points of the file at ``path`` within ``halo`` of ``bounds`` into the tiles whose
+    halo holds them, as rows ``first_row`` on (a file beside a survey's tile)."""
+    x0, y0, x1, y1 = bounds
+    with LasChunks(path, chunk_points) as chunks:
+        missing = [name for name in fields if name not in set(chunks.header.point_format.dimension_names)]
+        if missing:
+            raise ValueError(f"{chunks.path.name}: a tile beside {spill.name} and its point format {chunks.header.point_format.id} has no "
+                             f"{', '.join(missing)}, which the model reads: the tiles of a survey must all carry them")
+        for start, points in chunks:
+            xyz = chunks.xyz(points)
+            near = np.flatnonzero((xyz[:, 0] >= x0 - halo) & (xyz[:, 0] <= x1 + halo) & (xyz[:, 1] >= y0 - halo) & (xyz[:, 1] <= y1 + halo))
+            if not len(near):
+                continue
+            rows, tiles = plan.members(xyz[near])
+            keep = near[rows]
+            codes = np.asarray(points.classification, np.uint8)[keep] if with_codes else None
+            values = np.column_stack([np.asarray(points[name], np.float64)[keep] for name in fields]) if fields else None
+            spill.add(keep + first_row + start, tiles, xyz[keep], codes, values)
 
 
 class LasTiles:
@@ -210,7 +263,8 @@ class LasTiles:
 
 
 def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS, halo: float | None = None,
-                 point_format: int | None = None, work_dir=None, progress=silent_progress, cell: float = TILE_CELL) -> TiledSummary:
+                 point_format: int | None = None, work_dir=None, progress=silent_progress, cell: float = TILE_CELL, halo_from=(),
+                 reference: dict | None = None) -> TiledSummary:
     """Label every point of the LAS/LAZ file ``source`` and write ``out``: a LAS/LAZ copy of
     the source (LAZ when ``out`` ends in ``.laz``) with the classification set to the codes of
     ``model.classes_table()``, or, for a ``.npy`` ``out``, the class indices (uint8, file order).
@@ -220,6 +274,10 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
     (``moved_from`` then names the input's). Scratch files go to ``work_dir`` (default: the
     system's temporary folder), up to about 60 bytes a point (the halos included); they are removed at
     the end. ``progress``: the passes' (read, label, write), as :func:`stacklsh.tiles.silent_progress` says.
+    ``halo_from``: (path, first row) of the LAS/LAZ files beside the source when it is a tile
+    of a survey (see the module notes); ``reference``: the rank references of the ranked
+    attributes (:func:`~stacklsh.attributes.rank_references`) of the cloud the source is a part
+    of (by default the source's own).
 
     Raises
     ------
@@ -237,7 +295,8 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
         fmt = chunks.header.point_format.id
         if point_format is not None and not as_npy:
             wide_point_format(fmt, [], point_format)  # a bad --point-format is refused before any work
-        labels, plan, spill, label_seconds = _label_las(model, chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress)
+        labels, plan, spill, label_seconds = _label_las(model, chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress,
+                                                        halo_from=halo_from, reference=reference)
         moved_from = None
         if as_npy:
             with atomic_writer(out) as f:
@@ -252,12 +311,13 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
                         label_seconds=label_seconds, point_format=fmt, moved_from=moved_from)
 
 
-def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress):
+def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, halo_from=(), reference=None):
     """Passes 1 to 3 of :func:`classify_las`: the labels of every point, a uint8 array mapped
     on a scratch file. Nothing here holds a value per point of the file in memory."""
     n = chunks.point_count
-    plan, spill, reference = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress,
-                                        fields=_las_fields(chunks, model.attributes))
+    plan, spill, own_reference = _spill_las(chunks, scratch, tile_points=tile_points, halo=halo, cell=cell, progress=progress,
+                                            fields=_las_fields(chunks, model.attributes), halo_from=halo_from)
+    reference = own_reference if reference is None else reference
     labels = np.lib.format.open_memmap(scratch / "labels.npy", mode="w+", dtype=np.uint8, shape=(n,))
     t_label = time.perf_counter()
     done = 0
@@ -265,7 +325,9 @@ def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, hal
         for t in range(len(plan)):
             rows, xyz, _, fields = spill.read(t, remove=True)
             if len(rows):  # rows ascending: the tile's points in input order, as the whole cloud has them
-                core = keep_core(plan, t, rows, xyz, model.predict(xyz, fields=fields, reference=reference), labels)
+                predicted = model.predict(xyz, fields=fields, reference=reference)
+                own = slice(np.searchsorted(rows, 0), np.searchsorted(rows, n))  # the points of the files beside are halo only
+                core = keep_core(plan, t, rows[own], xyz[own], predicted[own], labels)
                 done += core
                 bar.update(core)
     if done != n:  # cannot happen: every point's cell is in one tile

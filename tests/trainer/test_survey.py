@@ -51,6 +51,14 @@ def _labels_of(folder, n_tiles, model):
     return np.concatenate([np.asarray(laspy.read(folder / f"tile_{i}.las").classification) for i in range(n_tiles)]), table
 
 
+def _copy_of(tiles, folder):
+    """A copy of the survey's tiles in ``folder``, to change."""
+    folder.mkdir()
+    for f in sorted(tiles.iterdir()):
+        (folder / f.name).write_bytes(f.read_bytes())
+    return folder
+
+
 def test_a_survey_is_labelled_as_its_merged_cloud_at_the_tile_edges_too(survey, tiled_model, tmp_path):
     root, tiles, merged, model_path = survey
     from stacklsh.snapshot import load_model
@@ -73,10 +81,7 @@ def test_a_survey_is_labelled_as_its_merged_cloud_at_the_tile_edges_too(survey, 
 
 def test_a_rerun_skips_the_tiles_done_and_redoes_a_changed_one_and_its_neighbours(survey, tmp_path):
     root, tiles, merged, model_path = survey
-    copy = tmp_path / "tiles"
-    copy.mkdir()
-    for f in sorted(tiles.iterdir()):
-        (copy / f.name).write_bytes(f.read_bytes())
+    copy = _copy_of(tiles, tmp_path / "tiles")
     out = tmp_path / "out"
     first = classify_survey(model_path, [copy], out, workers=1, progress=False)
     manifest = json.loads((out / MANIFEST).read_text())
@@ -149,3 +154,46 @@ def test_a_task_run_again_after_its_tile_was_written_writes_nothing(survey, tmp_
     # another model: labelled and written again
     third = label_tile(str(model_path), listed[0], listed[1:2], str(tmp_path), None, tile_points=1_000_000, model_digest="another")
     assert third["written_before"] is False and (tmp_path / listed[0].name).stat().st_mtime_ns != written
+
+
+def test_tiles_of_different_point_formats_scales_and_offsets_are_one_survey(survey, tmp_path):
+    """A survey's tiles need one CRS, not one record layout: formats 1, 3, 6 and 8 (LAS 1.2
+    and 1.4), 1 mm to 1 cm grids, offsets of their own; the halos read each as it is."""
+    from stacklsh.snapshot import load_model
+
+    root, tiles, merged, model_path = survey
+    layouts = [(1, "1.2", 0.001, (512_000.0, 4_400_000.0, 0.0)), (3, "1.2", 0.01, (511_000.0, 4_399_000.0, 100.0)),
+               (6, "1.4", 0.0025, (512_010.0, 4_400_020.0, 200.0)), (8, "1.4", 0.005, (0.0, 0.0, 0.0)), (1, "1.2", 0.002, (512_040.0, 4_400_000.0, 0.0))]
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    for i, (fmt, version, scale, offset) in enumerate(layouts):
+        source = laspy.read(tiles / f"tile_{i}.las")
+        header = laspy.LasHeader(point_format=fmt, version=version)
+        header.scales, header.offsets = [scale] * 3, list(offset)
+        header.vlrs.append(laspy.VLR(user_id="LASF_Projection", record_id=2112, description="WKT", record_data=b"EPSG:26910"))
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = source.x, source.y, source.z
+        las.write(mixed / f"tile_{i}.las")
+    model = load_model(model_path, estimator=False)
+    summary = classify_survey(model_path, [mixed], tmp_path / "out", workers=2, progress=False)
+    assert summary.labelled == 5 and summary.halo_points > 0
+    # the merged cloud: the tiles as their own grids hold them
+    want = model.classes_table().codes_of(model.predict(np.concatenate([laspy.read(mixed / f"tile_{i}.las").xyz for i in range(5)])))
+    got, _ = _labels_of(tmp_path / "out", 5, model)
+    assert np.array_equal(got, want)
+    # each output keeps its tile's fields: its point format, or the LAS 1.4 one with the same fields where a code needs more than 5 bits
+    same_fields = {1: {1, 6}, 3: {3, 7}, 6: {6}, 8: {8}}
+    assert all(laspy.read(tmp_path / "out" / f"tile_{i}.las").header.point_format.id in same_fields[fmt] for i, (fmt, *_) in enumerate(layouts))
+
+
+def test_a_tile_whose_header_bounds_lie_is_refused_naming_it(survey, tmp_path):
+    import struct
+
+    root, tiles, merged, model_path = survey
+    copy = _copy_of(tiles, tmp_path / "tiles")
+    raw = bytearray((copy / "tile_2.las").read_bytes())
+    max_x = struct.unpack_from("<d", raw, 179)[0]  # the LAS header's max x
+    struct.pack_into("<d", raw, 179, max_x - 3.0)
+    (copy / "tile_2.las").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="tile_2.las: its points reach past the x-y bounds its header gives"):
+        classify_survey(model_path, [copy], tmp_path / "out", workers=1, progress=False)
