@@ -11,6 +11,10 @@
 #   gateway           HTTP on :8000 (/docs, /v1/classify, /v1/train, /metrics); a client of router-2
 #   prometheus        :9090 (loopback), scrapes every process by service name
 #   grafana           :3000 (loopback), the provisioned stacklsh dashboard
+#   dask-scheduler,   a Dask cluster for surveys of many tiles (`stacklsh classify DIR --out DIR
+#   dask-worker       --scheduler tcp://dask-scheduler:8786`), started with `--profile survey`:
+#                     the same image, its ENTRYPOINT dask; the workers read and write the survey
+#                     at /survey, the host folder $STACKLSH_SURVEY_DIR (default ./survey)
 #
 # Every stacklsh service runs the same image, built from the Dockerfile; `command` is the
 # arguments of `stacklsh` (the image's ENTRYPOINT). The processes find each other by service
@@ -49,6 +53,14 @@ x-router: &router
     timeout: 3s
     retries: 12
     start_period: 5s
+
+x-dask: &dask
+  build: .
+  image: stacklsh:local
+  entrypoint: ["dask"]
+  profiles: ["survey"]
+  restart: unless-stopped
+  init: true
 
 services:
   router-0:
@@ -211,6 +223,32 @@ services:
       - "127.0.0.1:3000:3000"
     depends_on:
       - prometheus
+
+  # `docker compose --profile survey up -d --scale dask-worker=N`, then a survey labelled from
+  # any worker, which sees the tiles, the model and the output folder at the paths the others do:
+  #   docker compose exec dask-worker stacklsh classify /survey/tiles --model /survey/model.slh \
+  #     --out /survey/labelled --scheduler tcp://dask-scheduler:8786
+  dask-scheduler:
+    <<: *dask
+    command: ["scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    ports:
+      - "127.0.0.1:8786:8786"
+
+  dask-worker:
+    <<: *dask
+    # one task at a time, each tile's labelling on NUMBA_NUM_THREADS cores: a worker a core
+    # here, where the workers share one host
+    command: ["worker", "tcp://dask-scheduler:8786", "--nthreads", "1", "--no-dashboard"]
+    environment:
+      - NUMBA_NUM_THREADS=1
+    volumes:
+      - numba-cache:/var/cache/stacklsh/numba
+      # the survey: the tiles, the model and the output folder (writable by uid 10001)
+      - ${STACKLSH_SURVEY_DIR:-./survey}:/survey
+    depends_on:
+      - dask-scheduler
+    deploy:
+      replicas: 2
 
 volumes:
   # numba's JIT cache, shared by every worker: a kernel compiled once on this host is

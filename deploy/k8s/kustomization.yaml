@@ -11,6 +11,7 @@ resources:
   - hashers.yaml
   - gateway.yaml
   - prometheus.yaml
+  - survey.yaml
 images:
   - name: stacklsh
     newName: stacklsh

@@ -22,6 +22,7 @@ import shlex
 import shutil
 import socket
 import subprocess
+import sys
 import time
 import tomllib
 from pathlib import Path, PurePosixPath
@@ -44,8 +45,10 @@ K8S = DEPLOY / "k8s"
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES: dict = COMPOSE["services"]
-#: the services that run the stacklsh image (built from the repository)
-STACKLSH_SERVICES = sorted(name for name, svc in SERVICES.items() if "build" in svc)
+#: the services that run the stacklsh image (built from the repository) as stacklsh, its ENTRYPOINT
+STACKLSH_SERVICES = sorted(name for name, svc in SERVICES.items() if "build" in svc and "entrypoint" not in svc)
+#: the services that run the same image as a Dask cluster (the survey's)
+DASK_SERVICES = sorted(name for name, svc in SERVICES.items() if "build" in svc and svc.get("entrypoint") == ["dask"])
 K8S_DOCS = [doc for path in sorted(K8S.glob("*.yaml")) if path.name != "kustomization.yaml"
             for doc in yaml.safe_load_all(path.read_text()) if doc]
 WORKLOAD_KINDS = ("Deployment", "StatefulSet", "DaemonSet", "Job")
@@ -81,7 +84,8 @@ def is_stacklsh_image(image: str) -> bool:
     return image.rsplit("/", 1)[-1].split(":")[0].split("@")[0] == "stacklsh"
 
 
-STACKLSH_CONTAINERS = [(doc, c) for doc, c in k8s_containers() if is_stacklsh_image(c["image"])]
+STACKLSH_CONTAINERS = [(doc, c) for doc, c in k8s_containers() if is_stacklsh_image(c["image"]) and c.get("command") != ["dask"]]
+DASK_CONTAINERS = [(doc, c) for doc, c in k8s_containers() if is_stacklsh_image(c["image"]) and c.get("command") == ["dask"]]
 
 
 def parse(args: list[str], where: str):
@@ -155,8 +159,8 @@ def compose_mounts(service: str) -> list[tuple[str, str, str]]:
         if isinstance(entry, dict):
             kind, source, target = entry.get("type", "volume"), entry.get("source", ""), entry["target"]
         else:
-            source, target = entry.split(":")[:2]
-            kind = "bind" if source.startswith((".", "/", "~")) else "volume"
+            source, target = re.match(r"(\$\{[^}]*\}|[^:]*):([^:]*)", entry).groups()  # a source may be ${VAR:-default}
+            kind = "bind" if source.startswith((".", "/", "~", "$")) else "volume"
         out.append((kind, source, target))
     return out
 
@@ -376,6 +380,8 @@ def test_every_compose_mount_exists():
     declared = set(COMPOSE.get("volumes") or {})
     for service in SERVICES:
         for kind, source, target in compose_mounts(service):
+            if kind == "bind" and source.startswith("$"):
+                continue  # the user's folder, named by the environment
             if kind == "bind":
                 assert (REPO / source).exists() or generated(REPO / source), f"{service} mounts {source}, which does not exist"
             else:
@@ -429,6 +435,47 @@ def test_compose_validates_its_own_file():
     done = subprocess.run([*cli, "-f", str(REPO / "docker-compose.yml"), "config", "-q"], check=False, cwd=REPO,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+def dask_flags(subcommand: str) -> set[str]:
+    """The options of ``dask <subcommand>`` (scheduler, worker), from its --help."""
+    dask = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
+    assert dask, "no dask command: dask[distributed] is a dependency"
+    done = subprocess.run([dask, subcommand, "--help"], check=True, capture_output=True, text=True, timeout=120)
+    return set(re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", done.stdout))
+
+
+def check_dask_args(args: list[str], where: str) -> None:
+    assert args and args[0] in ("scheduler", "worker"), f"{where}: `dask {shlex.join(args)}` is neither a scheduler nor a worker"
+    unknown = {a.split("=")[0] for a in args[1:] if a.startswith("--")} - dask_flags(args[0])
+    assert not unknown, f"{where}: `dask {args[0]}` has no {sorted(unknown)}"
+
+
+def dask_endpoint(args: list[str]) -> tuple[str, int]:
+    """A worker's scheduler (host, port), or a scheduler's own listening port (host "")."""
+    if args[0] == "worker":
+        proto, host, port = endpoint(args[1].replace("://", "/"))
+        assert proto == "tcp"
+        return host, port
+    return "", int(args[args.index("--port") + 1])
+
+
+def test_compose_runs_a_dask_cluster_for_surveys_from_the_stacklsh_image():
+    assert DASK_SERVICES, "no Dask scheduler and workers in docker-compose.yml"
+    images = {SERVICES[name].get("image") for name in STACKLSH_SERVICES + DASK_SERVICES}
+    assert len(images) == 1, f"the Dask services should run the stacklsh image, not {images}"
+    roles = {name: [str(a) for a in SERVICES[name]["command"]] for name in DASK_SERVICES}
+    for name, args in roles.items():
+        check_dask_args(args, f"docker-compose.yml service {name}")
+        assert "survey" in SERVICES[name].get("profiles", []), f"{name} starts with the fleet: it belongs to the survey profile"
+    (scheduler,) = [n for n, a in roles.items() if a[0] == "scheduler"]
+    workers = [n for n, a in roles.items() if a[0] == "worker"]
+    assert workers
+    for name in workers:
+        assert dask_endpoint(roles[name]) == (scheduler, dask_endpoint(roles[scheduler])[1]), f"{name} does not reach the scheduler where it listens"
+        mounts = {target: source for _, source, target in compose_mounts(name)}
+        assert "/survey" in mounts and mounts.get(NUMBA_CACHE_DIR) == "numba-cache", f"{name} must mount the survey and the JIT cache"
+        assert "--nthreads" in roles[name] and roles[name][roles[name].index("--nthreads") + 1] == "1", "a worker labels one tile at a time"
 
 
 # -- Prometheus --------------------------------------------------------------------------------
@@ -762,6 +809,26 @@ def test_k8s_prometheus_scrapes_every_process():
             assert job["job_name"] == JOB_OF_ROLE[args.command]
             scraped.add((host, port))
     assert scraped == set(targets), f"scraped but no such process: {sorted(set(targets) - scraped)}"
+
+
+def test_k8s_runs_a_dask_cluster_for_surveys_on_a_shared_volume():
+    assert DASK_CONTAINERS, "no Dask scheduler and workers in the manifests"
+    by_role = {}
+    for doc, container in DASK_CONTAINERS:
+        args = [str(a) for a in container["args"]]
+        check_dask_args(args, container_id(doc, container))
+        by_role.setdefault(args[0], []).append((doc, container, args))
+    (scheduler,) = by_role["scheduler"]
+    for doc, container, args in by_role["worker"]:
+        host, port = dask_endpoint(args)
+        (service,) = k8s("Service", host)
+        assert port in [p["port"] for p in service["spec"]["ports"]]
+        assert service["spec"]["selector"].items() <= scheduler[0]["spec"]["template"]["metadata"]["labels"].items(), f"{host} is not the scheduler"
+        volumes = {v["name"]: v for v in doc["spec"]["template"]["spec"]["volumes"]}
+        (survey,) = [m for m in container["volumeMounts"] if m["mountPath"] == "/survey"]
+        (claim,) = k8s("PersistentVolumeClaim", volumes[survey["name"]]["persistentVolumeClaim"]["claimName"])
+        assert claim["spec"]["accessModes"] == ["ReadWriteMany"], "every worker reads and writes the survey at once"
+        assert doc["spec"]["replicas"] >= 2
 
 
 @needs_promtool
