@@ -155,7 +155,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
                 parts = [merge_counts(*parts)]
             bar.update(len(xyz))
     cells, counts = merge_counts(*parts)
-    plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points)
+    plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points, root_cells=_root_cells(cells, n, tile_points))
     spill = _TileSpill(scratch, fields, chunks.path.name)
     with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc, \
             open(fields_path, "rb") if fields else nullcontext() as ff:
@@ -171,6 +171,19 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     for path in (xyz_path, code_path, fields_path):
         path.unlink(missing_ok=True)
     return plan, spill, {name: np.sort(np.concatenate(sample)) for name, sample in samples.items()}
+
+
+def _root_cells(cells: np.ndarray, n: int, tile_points: int) -> int:
+    """The quadtree's root edge (cells) for a file of ``n`` points over ``cells``: for a file
+    of at most ``tile_points``, the least power of two whose aligned square holds every cell,
+    so the file is one tile, with no halo inside it (roots of the default edge would cut a
+    survey's tile where it crosses their lattice); else the default."""
+    if n > tile_points or not len(cells):
+        return 64
+    root = 1
+    while (np.floor_divide(cells, root) != np.floor_divide(cells[0], root)).any():
+        root *= 2
+    return root
 
 
 def _header_bounds(chunks: LasChunks) -> tuple[float, float, float, float]:
