@@ -23,25 +23,33 @@ def wait_until(predicate, what: str, timeout: float = 10.0, poll_s: float = 0.02
     return value
 
 
+#: A process that runs its arguments as a command and writes that child's peak resident memory
+#: (kilobytes) to the file named first. A child's ru_maxrss counts the memory of the process
+#: it was forked from, up to its exec: started from this small one, a command's peak is its own,
+#: not a benchmark's that holds clouds.
+_PEAK_OF_CHILD = ("import resource, subprocess, sys; rc = subprocess.call(sys.argv[2:]); "
+                  "open(sys.argv[1], 'w').write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)); sys.exit(rc)")
+
+
 def run_stacklsh(command: list[str], log: list) -> tuple[str, float, int]:
     """Run a stacklsh command (``python -m cli.main ...``) in a process of its own, echoing it
     and its output; its stdout, wall seconds and peak resident memory (bytes, the kernel's
-    ru_maxrss of that process). The command, its times and output are appended to ``log``;
-    RuntimeError when it fails."""
+    ru_maxrss of that process, started from a small one: :data:`_PEAK_OF_CHILD`). The
+    command, its times and output are appended to ``log``; RuntimeError when it fails."""
     import tempfile
 
     line = "stacklsh " + " ".join(command)
     print(f"$ {line}", flush=True)
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err, tempfile.NamedTemporaryFile("r") as peak_file:
         t0 = time.perf_counter()
-        child = subprocess.Popen([sys.executable, "-m", "cli.main", *command], stdout=out, stderr=err, cwd=Path(__file__).resolve().parents[1])
-        _, status, usage = os.wait4(child.pid, 0)  # this child's own peak, not the largest of every child so far
-        child.returncode = os.waitstatus_to_exitcode(status)
+        child = subprocess.Popen([sys.executable, "-c", _PEAK_OF_CHILD, peak_file.name, sys.executable, "-m", "cli.main", *command],
+                                 stdout=out, stderr=err, cwd=Path(__file__).resolve().parents[1])
+        child.wait()
         seconds = time.perf_counter() - t0
         out.seek(0)
         err.seek(0)
         stdout, stderr = out.read(), err.read()
-    peak = usage.ru_maxrss * 1024  # kilobytes on Linux
+        peak = int(peak_file.read() or 0) * 1024  # kilobytes on Linux
     log.append({"command": line, "seconds": round(seconds, 1), "peak_rss_bytes": peak, "stdout": stdout, "stderr": stderr[-4000:]})
     print(stdout, end="", flush=True)
     if stderr.strip():

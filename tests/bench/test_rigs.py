@@ -39,3 +39,12 @@ def test_a_stacklsh_command_runs_as_a_user_runs_it_with_its_peak_memory(capsys):
         run_stacklsh(["info", "missing.slh"], log)
     assert "missing.slh" in log[1]["stderr"]
     capsys.readouterr()
+
+
+def test_a_commands_peak_memory_is_its_own_not_the_callers():
+    """A child forked from a process that holds 600 MiB would report them as its own peak."""
+    import numpy as np
+
+    held = np.ones(600 * 2**20 // 8)  # touched: resident
+    _, _, peak = run_stacklsh(["--help"], [])
+    assert held.sum() > 0 and peak < 400 * 2**20, f"{peak / 2**20:.0f} MiB"
