@@ -1,23 +1,30 @@
 """A survey of adjacent tiles labelled on a Dask cluster of separate processes: labels against
-one process labelling the merged cloud, one worker against two, the engine's cost, a worker lost.
+one process labelling the merged cloud, one worker against two, the engine's cost, a worker lost,
+an interrupted run resumed.
 
-    python -m bench.bench_survey --data ../shared/data [--grid 8] [--out bench_survey.json] [--work DIR]
+    python -m bench.bench_survey --data ../shared/data [--grid 8] [--copies 5] [--out bench_survey.json] [--work DIR]
 
-Two surveys, each a cloud cut into ``--grid`` x ``--grid`` LAS tiles along x and y (64 by
+Two surveys, each a cloud cut into ``--grid`` x ``--grid`` LAS tiles of equal x-y extent (64 by
 default), every point in one tile, its neighbours' points really in other files:
 
-- ``airborne``: IGN LiDAR HD's ``st_barth_west.laz`` (intensity, returns), with a model that
-  ``stacklsh train`` fits on the whole tile (ground, vegetation, building), so the survey's
-  intensity is ranked against the survey's own sample;
-- ``oakland``: Oakland's test cloud (part3_am) on a LAS grid of 1 mm, with the model of
-  ``stacklsh train oakland``.
+- ``airborne``: IGN LiDAR HD's ``st_barth_west.laz`` (50 x 100 m; intensity, returns), with a
+  model that ``stacklsh train`` fits on the whole tile (ground, vegetation, building), so the
+  survey's intensity is ranked against the survey's own sample. Its tiles (6 x 12 m) are far
+  narrower than the model's reach (30 m): each point is read and labelled again in the halo of
+  some 30 tiles, which is what its seconds measure;
+- ``oakland``: Oakland's part3 drive (its seven clouds, 615k points over 300 x 360 m) laid
+  ``--copies`` x ``--copies`` times side by side, each copy moved by whole lattice units and
+  touching the next, as one LAS survey (1 cm grid, a UTM-like offset) cut into tiles of some
+  190 x 225 m (about 240k points), with the model of ``stacklsh train oakland`` (reach 15 m):
+  tiles as wide against the reach as a survey's.
 
 For each: the labels of ``stacklsh classify DIR --out DIR --scheduler ADDRESS`` (a ``dask
-scheduler`` and ``dask worker --nthreads 1 --no-nanny`` processes started here, each worker's numba on one
-thread) against one ``stacklsh classify`` of the merged cloud, tile by tile; its seconds with one
-worker and with two; the merged cloud's ``stacklsh classify`` (one process, both cores) on the
-same points; and a run with two workers where one is SIGKILLed once a tile is written: the
-tiles written, and their labels against the merged cloud's.
+scheduler`` and ``dask worker --nthreads 1 --no-nanny`` processes started here, each worker's
+numba on one thread) against ``stacklsh classify`` of the merged cloud as one LAS file (one
+process, both cores), tile by tile; its seconds with one worker and with two, and the workers'
+peak memory; a run with two workers where one is SIGKILLed once a tile is written: the tiles
+written, and their labels; and a run interrupted (SIGINT, as Ctrl-C) once a quarter of the tiles
+are written, then run again: the tiles the manifest held as done, skipped, and the labels.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -71,24 +79,39 @@ def cut_into_tiles(las, out: Path, grid: int) -> int:
     return written
 
 
-def _oakland_las(data: Path, path: Path) -> None:
+def _oakland_drive_las(data: Path, path: Path, copies: int) -> None:
+    """Oakland's part3 drive (its seven clouds) laid ``copies`` x ``copies`` times side by side
+    as one LAS file, each copy moved by whole lattice units (8 m) and touching the next."""
     import laspy
 
-    from trainer.oakland import load_test
+    from bench.bench_tiled import OFFSET, PARTS, _clouds
 
-    test = load_test(data)
-    header = laspy.LasHeader(point_format=1, version="1.2")
-    header.scales, header.offsets = [0.001, 0.001, 0.001], np.floor(test.points.min(axis=0))
+    clouds = _clouds(data)
+    drive = np.concatenate([clouds[p] for p in PARTS])
+    step = np.ceil((drive.max(axis=0) - drive.min(axis=0))[:2] / 8.0) * 8.0
+    xyz = np.concatenate([drive + np.array([step[0] * i, step[1] * j, 0.0]) for i in range(copies) for j in range(copies)]) + OFFSET
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales, header.offsets = [0.01, 0.01, 0.01], OFFSET.tolist()
     las = laspy.LasData(header)
-    las.x, las.y, las.z = np.asarray(test.points, np.float64).T
+    las.x, las.y, las.z = xyz.T
+    las.classification = np.ones(len(xyz), np.uint8)
     las.write(path)
 
 
+def _peak_mib(pid: int) -> float:
+    """A live process's peak resident memory (MiB; the kernel's VmHWM)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
 @contextlib.contextmanager
-def dask_cluster(workers: int):
+def dask_cluster(workers: int, peaks: list | None = None):
     """A ``dask scheduler`` and ``workers`` ``dask worker --nthreads 1 --no-nanny`` processes on loopback
     (each worker's numba on one thread); yields the scheduler's address and the workers'
-    processes."""
+    processes. ``peaks`` receives the peak memory (MiB) of each worker still running at the end."""
+    peaks = [] if peaks is None else peaks
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     dask = str(Path(sys.executable).with_name("dask"))
@@ -105,6 +128,7 @@ def dask_cluster(workers: int):
             client.wait_for_workers(workers, timeout=60)
         yield address, procs[1:]
     finally:
+        peaks.extend(_peak_mib(p.pid) for p in procs[1:] if p.poll() is None)
         for p in reversed(procs):
             p.terminate()
         for p in procs:
@@ -121,10 +145,53 @@ def _connects(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def _classes(folder: Path) -> dict[str, np.ndarray]:
+def _classification(path: Path) -> np.ndarray:
+    """The classification of a LAS file, read chunk by chunk (the points are not held)."""
     import laspy
 
-    return {p.name: np.asarray(laspy.read(p).classification) for p in sorted(folder.glob("*.las"))}
+    with laspy.open(path) as f:
+        return np.concatenate([np.asarray(c.classification) for c in f.chunk_iterator(1_000_000)] or [np.empty(0, np.uint8)])
+
+
+def _classes(folder: Path) -> dict[str, np.ndarray]:
+    return {p.name: _classification(p) for p in sorted(folder.glob("*.las"))}
+
+
+def _prepare(name: str, source: str, data: str, work: str, grid: int, copies: int) -> None:
+    """The survey's tiles and the merged file of them (its sizes in ``NAME_sizes.json``), made
+    in a process of its own: the children this script times then start from a small parent
+    (a child's peak memory counts the parent's pages it forked from)."""
+    import laspy
+
+    work_dir = Path(work)
+    if name == "oakland":
+        _oakland_drive_las(Path(data), Path(source), copies)
+    tiles = work_dir / f"{name}_tiles"
+    shutil.rmtree(tiles, ignore_errors=True)
+    n_tiles = cut_into_tiles(laspy.read(source), tiles, grid)
+    names = sorted(p.name for p in tiles.glob("*.las"))
+    sizes = []
+    with laspy.open(tiles / names[0]) as first:
+        header = first.header
+    with laspy.open(work_dir / f"{name}_merged.las", mode="w", header=laspy.LasHeader(point_format=header.point_format, version=header.version)) as out:
+        out.header.scales, out.header.offsets = header.scales, header.offsets
+        out.header.vlrs = header.vlrs
+        for n in names:
+            points = laspy.read(tiles / n).points
+            out.write_points(points)
+            sizes.append(len(points))
+    (work_dir / f"{name}_sizes.json").write_text(json.dumps({"tiles": n_tiles, "names": names, "sizes": sizes}))
+
+
+def prepare(name: str, source: Path, data: Path, work: Path, grid: int, copies: int) -> dict:
+    import multiprocessing
+
+    child = multiprocessing.get_context("spawn").Process(target=_prepare, args=(name, str(source), str(data), str(work), grid, copies))
+    child.start()
+    child.join()
+    if child.exitcode != 0:
+        raise RuntimeError(f"preparing the {name} survey failed ({child.exitcode})")
+    return json.loads((work / f"{name}_sizes.json").read_text())
 
 
 def _survey_seconds(tiles: Path, model: Path, out: Path, address: str, log: list) -> float:
@@ -133,50 +200,64 @@ def _survey_seconds(tiles: Path, model: Path, out: Path, address: str, log: list
     return seconds
 
 
-def one_survey(name: str, source: Path, model: Path, work: Path, grid: int, log: list) -> dict:
-    import laspy
+def _identical(got: dict, want: dict) -> bool:
+    return got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
 
-    from stacklsh.snapshot import load_model
-    from stacklsh.tiles import tiled_labels
 
-    tiles = work / f"{name}_tiles"
-    n_tiles = cut_into_tiles(laspy.read(source), tiles, grid)
-    # the merged cloud: the tiles in survey order, labelled in one process
-    parts = [laspy.read(p) for p in sorted(tiles.glob("*.las"))]
-    m = load_model(model, estimator=False)
-    xyz = np.concatenate([p.xyz for p in parts])
-    from stacklsh.attributes import fields_read
+def _written(out: Path) -> int:
+    from trainer.survey import MANIFEST
 
-    fields = {f: np.concatenate([np.asarray(p[f], np.float64) for p in parts]) for f in fields_read(m.attributes)}
-    merged_codes = (m.classes_table()).codes_of(tiled_labels(m, xyz, fields=fields))
-    sizes = [len(p.points) for p in parts]
-    want = dict(zip([p.name for p in sorted(tiles.glob("*.las"))], np.split(merged_codes, np.cumsum(sizes)[:-1]), strict=True))
-    # one process, both cores, on the same points as one file
-    merged_file = work / f"{name}_merged.las"
-    merged = laspy.LasData(parts[0].header)
-    merged.points = laspy.ScaleAwarePointRecord(np.concatenate([p.points.array for p in parts]), parts[0].header.point_format, parts[0].header.scales, parts[0].header.offsets)
-    merged.update_header()
-    merged.write(merged_file)
-    _, single_s, _ = run_stacklsh(["classify", str(merged_file), "--model", str(model), "--out", str(work / f"{name}_merged_out.las"), "--quiet"], log)
-    figures = {"tiles": n_tiles, "points": int(sum(sizes)), "single_process_s": single_s}
+    try:
+        return len(json.loads((out / MANIFEST).read_text())["tiles"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def _classify_child(tiles: Path, model: Path, out: Path, address: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "cli.main", "classify", str(tiles), "--model", str(model), "--out", str(out), "--scheduler", address, "--quiet"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def one_survey(name: str, source: Path, model: Path, work: Path, grid: int, copies: int, data: Path, log: list) -> dict:
+    made = prepare(name, source, data, work, grid, copies)
+    tiles, n_tiles, names, sizes = work / f"{name}_tiles", made["tiles"], made["names"], made["sizes"]
+    # the merged cloud: the tiles in survey order as one file, labelled by one process on both cores
+    merged_out = work / f"{name}_merged_out.las"
+    _, single_s, single_peak = run_stacklsh(["classify", str(work / f"{name}_merged.las"), "--model", str(model), "--out", str(merged_out), "--quiet"], log)
+    want = dict(zip(names, np.split(_classification(merged_out), np.cumsum(sizes)[:-1]), strict=True))
+    figures = {"tiles": n_tiles, "points": int(sum(sizes)), "single_process_s": single_s, "single_process_peak_mib": single_peak / 2**20}
     for workers in (1, 2):
-        with dask_cluster(workers) as (address, _):
+        peaks: list = []
+        with dask_cluster(workers, peaks) as (address, _):
             out = work / f"{name}_out_{workers}"
             figures[f"survey_{workers}_workers_s"] = _survey_seconds(tiles, model, out, address, log)
-            got = _classes(out)
-            figures[f"labels_identical_{workers}_workers"] = got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
+            figures[f"client_peak_mib_{workers}_workers"] = log[-1]["peak_rss_bytes"] / 2**20
+            figures[f"labels_identical_{workers}_workers"] = _identical(_classes(out), want)
+        figures[f"worker_peak_mib_{workers}_workers"] = max(peaks, default=float("nan"))
     # a worker SIGKILLed once the first tile is written: the run completes on the other
     with dask_cluster(2) as (address, workers):
         out = work / f"{name}_out_killed"
         shutil.rmtree(out, ignore_errors=True)
-        child = subprocess.Popen([sys.executable, "-m", "cli.main", "classify", str(tiles), "--model", str(model), "--out", str(out), "--scheduler", address, "--quiet"],
-                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        child = _classify_child(tiles, model, out, address)
         wait_until(lambda: out.is_dir() and any(out.glob("tile_*.las")), "a first tile written", timeout=300)
         workers[0].send_signal(signal.SIGKILL)
         stdout, stderr = child.communicate(timeout=600)
         got = _classes(out)
-        figures["killed_worker"] = {"rc": child.returncode, "tiles_written": len(got), "labels_identical": got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want),
+        figures["killed_worker"] = {"rc": child.returncode, "tiles_written": len(got), "labels_identical": _identical(got, want),
                                     "said": stdout.strip().splitlines()[-1:] + stderr.strip().splitlines()[-2:]}
+    # Ctrl-C once a quarter of the tiles are done, then the same command again
+    with dask_cluster(2) as (address, _):
+        out = work / f"{name}_out_interrupted"
+        shutil.rmtree(out, ignore_errors=True)
+        child = _classify_child(tiles, model, out, address)
+        wait_until(lambda: _written(out) >= n_tiles // 4, "a quarter of the tiles written", timeout=300)
+        child.send_signal(signal.SIGINT)
+        child.communicate(timeout=120)
+        done_before = _written(out)
+        rerun, _, _ = run_stacklsh(["classify", str(tiles), "--model", str(model), "--out", str(out), "--scheduler", address, "--quiet"], log)
+        figures["interrupted"] = {"rc": child.returncode, "manifest_tiles_after_interrupt": done_before, "rerun_said": rerun.strip(),
+                                  "rerun_skipped": int(re.search(r"(\d+) done before", rerun).group(1)),
+                                  "labels_identical": _identical(_classes(out), want)}
     figures["two_over_one_workers"] = figures["survey_1_workers_s"] / figures["survey_2_workers_s"]
     figures["survey_points_per_s_2_workers"] = figures["points"] / figures["survey_2_workers_s"]
     figures["single_process_points_per_s"] = figures["points"] / single_s
@@ -188,6 +269,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="../shared/data", help="the folder holding oakland3d/ and ign-lidarhd-sample/ (default: %(default)s)")
     parser.add_argument("--grid", type=int, default=8, help="tiles a side (default: %(default)s: 64 tiles)")
+    parser.add_argument("--copies", type=int, default=5, help="copies a side of Oakland's part3 drive in its survey (default: %(default)s: 15.4M points)")
     parser.add_argument("--out", default="bench_survey.json")
     parser.add_argument("--work", help="where the tiles, models and outputs go (default: a new folder under /tmp)")
     parser.add_argument("--only", nargs="+", choices=("airborne", "oakland"), default=["airborne", "oakland"])
@@ -196,23 +278,25 @@ def main(argv=None) -> int:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="stacklsh-survey-"))
     work.mkdir(parents=True, exist_ok=True)
     log: list = []
-    report = {"grid": args.grid, "cores": os.cpu_count(), "surveys": {}}
+    report = {"grid": args.grid, "copies": args.copies, "cores": os.cpu_count(), "surveys": {}}
     if "airborne" in args.only:
         source = data / "ign-lidarhd-sample" / "st_barth_west.laz"
         classes = work / "airborne_classes.json"
         classes.write_text(json.dumps(AIRBORNE_CLASSES))
         run_stacklsh(["train", str(source), "--classes", str(classes), "--out", str(work / "airborne.slh"), "--quiet"], log)
-        report["surveys"]["airborne"] = one_survey("airborne", source, work / "airborne.slh", work, args.grid, log)
+        report["surveys"]["airborne"] = one_survey("airborne", source, work / "airborne.slh", work, args.grid, args.copies, data, log)
     if "oakland" in args.only:
-        _oakland_las(data, work / "part3_am.las")
         run_stacklsh(["train", "oakland", "--data", str(data), "--out", str(work / "oakland.slh"), "--quiet"], log)
-        report["surveys"]["oakland"] = one_survey("oakland", work / "part3_am.las", work / "oakland.slh", work, args.grid, log)
+        report["surveys"]["oakland"] = one_survey("oakland", work / "oakland_drive.las", work / "oakland.slh", work, args.grid, args.copies, data, log)
     for name, f in report["surveys"].items():
         print(f"{name}: {f['tiles']} tiles, {f['points']:,} points; labels as the merged cloud's: 1 worker {f['labels_identical_1_workers']}, "
               f"2 workers {f['labels_identical_2_workers']}; 1 worker {f['survey_1_workers_s']:.1f} s, 2 workers {f['survey_2_workers_s']:.1f} s "
               f"({f['two_over_one_workers']:.2f}x); one process on the merged file {f['single_process_s']:.1f} s (survey at "
               f"{f['survey_share_of_single_process']:.0%} of its points/s); a worker killed: rc {f['killed_worker']['rc']}, "
-              f"{f['killed_worker']['tiles_written']} tiles written, labels identical {f['killed_worker']['labels_identical']}")
+              f"{f['killed_worker']['tiles_written']} tiles written, labels identical {f['killed_worker']['labels_identical']}; interrupted with "
+              f"{f['interrupted']['manifest_tiles_after_interrupt']} tiles in the manifest (rc {f['interrupted']['rc']}), the rerun skipped "
+              f"{f['interrupted']['rerun_skipped']}, labels identical {f['interrupted']['labels_identical']}; peak memory: a worker "
+              f"{f['worker_peak_mib_2_workers']:.0f} MiB, the client {f['client_peak_mib_2_workers']:.0f} MiB, one process {f['single_process_peak_mib']:.0f} MiB")
     Path(args.out).write_text(json.dumps(report, indent=1))
     print(f"figures written to {args.out}")
     return 0

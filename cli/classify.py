@@ -80,7 +80,8 @@ def _classify_survey(args) -> int:
     s = classify_survey(args.model, args.input, args.out, scheduler=args.scheduler, workers=args.workers, tile_points=args.tile_points, progress=not args.quiet)
     rate = f" ({s.points / s.seconds:,.0f} points/s)" if s.labelled else ""
     where = f" on {s.workers} Dask worker{'s' if s.workers != 1 else ''}" if s.labelled else ""
-    lost = f"; {s.written_before} written by a worker lost before it answered, not written again" if s.written_before else ""
+    # a task whose answer never came (its worker lost, or the last run interrupted) may have written its tile
+    lost = f"; {s.written_before} found written by a task whose answer never came, not written again" if s.written_before else ""
     print(f"{s.tiles} tiles: {s.labelled} labelled ({s.points:,} points, {s.halo_points:,} read as halo{lost}), {s.skipped} done before, in "
           f"{s.seconds:.2f} s{rate}{where}; written to {args.out} (its manifest: {MANIFEST})")
     return 0

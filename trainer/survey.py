@@ -244,7 +244,7 @@ class SurveySummary:
     halo_points: int
     seconds: float
     workers: int
-    written_before: int = 0  # tasks run again that found their tile written (a worker lost after writing it)
+    written_before: int = 0  # tasks that found their tile written (by a worker lost, or a run interrupted, after writing it)
 
     def to_doc(self) -> dict:
         return asdict(self)
