@@ -311,8 +311,10 @@ def classify_survey(model_path, inputs, out_dir, *, scheduler: str | None = None
                 step = rank_step(sum(t.points for t in tiles))
                 parts = client.gather(client.map(rank_sample, tiles, fields=ranked, step=step, pure=False))
                 reference = {name: np.sort(np.concatenate([p[name] for p in parts])) for name in ranked}
+            # the largest tiles first (their halos with them): the last tasks are the shortest, and no worker waits long for another at the end
             futures = {client.submit(label_tile, model_path, tiles[i], sources[i], str(out), reference, tile_points=tile_points or TILE_POINTS,
-                                     threads=threads, model_digest=digest, pure=False, key=f"stacklsh-tile-{i}-{tiles[i].name}-{time.time_ns()}"): i for i in todo}
+                                     threads=threads, model_digest=digest, pure=False, priority=tiles[i].points + sum(s.points for s in sources[i]) // 8,
+                                     key=f"stacklsh-tile-{i}-{tiles[i].name}-{time.time_ns()}"): i for i in todo}
             from dask.distributed import as_completed
 
             started = time.perf_counter()
