@@ -149,3 +149,17 @@ def test_a_model_with_attributes_labels_a_las_file_in_tiles_as_the_whole_cloud(t
     colour.fit(points, labels, fields=rgb)
     with pytest.raises(ValueError, match="in.laz: .*attributes colour and point format 1 has no red, green, blue"):
         classify_las(colour, tmp_path / "in.laz", tmp_path / "out2.npy")
+
+
+def test_a_small_file_is_one_tile_unless_it_spans_more_than_a_root_can():
+    from stacklsh.io.lastiles import _MAX_ROOT_CELLS, _root_cells
+
+    # a tile that crosses the default roots' 512 m lattice is still one square
+    cells = np.array([[63, 10], [64, 10], [70, 12]])
+    root = _root_cells(cells, 1_000, 400_000)
+    assert root >= 128 and len(np.unique(np.floor_divide(cells, root), axis=0)) == 1
+    assert _root_cells(cells, 500_000, 400_000) == 64  # too many points: split as always
+    # cells on both sides of zero, or far apart, fit no root that small: the default roots
+    assert _root_cells(np.array([[-1, 0], [0, 0]]), 10, 400_000) == 64
+    assert _root_cells(np.array([[0, 0], [5 * _MAX_ROOT_CELLS, 0]]), 10, 400_000) == 64
+    assert _root_cells(np.array([[-(2**30), 0], [2**30 - 1, 0]]), 10, 400_000) == 64
