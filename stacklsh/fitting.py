@@ -12,6 +12,8 @@ classifier.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from stacklsh.batchsvm import batch_passes, fit_svms
@@ -19,7 +21,7 @@ from stacklsh.checks import check_cloud, check_count
 from stacklsh.classes import UNLABELLED
 from stacklsh.local import assign_slots, ball_counts
 from stacklsh.online import TrainingRows, point_folds
-from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows
+from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows, sample_candidates, thinning_candidates
 from stacklsh.sgd import fold_moments
 from stacklsh.spacing import SpacingSample
 
@@ -50,18 +52,89 @@ def fit_clouds(model, clouds, *, max_points=None, encoding_points=ENCODING_POINT
     """Fit ``model`` on ``clouds`` afresh (:meth:`StackedLSH.fit_clouds
     <stacklsh.stacked.StackedLSH.fit_clouds>`, which documents the arguments): the
     parameters and arguments checked, then the steps of :class:`CloudsFit`."""
-    model.validate_params()
-    for name in [k for k in vars(model) if k.endswith("_") and not k.startswith("__")]:
-        delattr(model, name)  # what an earlier fit learned: fit starts afresh
     if not (hasattr(clouds, "__len__") and hasattr(clouds, "__getitem__")):
         raise TypeError(f"clouds must be a sequence (len and indexing, read in two passes), got {type(clouds).__name__}: make it a list, or a lazy sequence")
     if len(clouds) == 0:
         raise ValueError("no cloud to fit on")
-    check_count("max_points", max_points, or_none=True)
-    check_count("encoding_points", encoding_points)
+    start_fit(model, max_points, encoding_points)
     fit = CloudsFit(model, clouds, max_points, encoding_points, on_step)
     fit.fix_scale(point_spacing)
     fit.run()
+
+
+def start_fit(model, max_points, encoding_points) -> None:
+    """Before a batch fit: the parameters and counts checked, and what an earlier fit
+    learned forgotten (a fit starts afresh)."""
+    model.validate_params()
+    check_count("max_points", max_points, or_none=True)
+    check_count("encoding_points", encoding_points)
+    for name in [k for k in vars(model) if k.endswith("_") and not k.startswith("__")]:
+        delattr(model, name)
+
+
+@dataclass
+class CloudPart:
+    """What the first pass of a fit keeps of one cloud (:func:`cloud_part`): its size, the
+    labelled points the fit may learn from (``index``, ascending: the
+    :func:`~stacklsh.sampling.thinning_candidates`), their raw features, labels and folds,
+    its labelled points per class (``seen``), and the points it may give the encoding sample
+    (``sample_index``, with their features; None where the cloud is the fit's only one)."""
+
+    size: int
+    index: np.ndarray
+    F: np.ndarray
+    labels: np.ndarray
+    folds: np.ndarray
+    seen: np.ndarray
+    sample_index: np.ndarray | None = None
+    sample_F: np.ndarray | None = None
+
+
+def cloud_part(model, cloud: int, points, labels, F, *, cap: int | None, sample_size: int, rows=None, sample_from=None) -> CloudPart:
+    """The :class:`CloudPart` of cloud number ``cloud`` of a fit of ``model``: its float64
+    ``points``, class ``labels`` (255: not learned), raw features ``F``; ``cap``: the fit's
+    ``max_points``; ``sample_size``: its encoding sample's (0: none). ``rows``: the point's
+    number in the cloud, by default its position (a part of a cloud, a tile of a file,
+    numbers its points as the whole does); ``sample_from``: a mask of the points that may be
+    sampled (by default every one). A worker computes it where the cloud is; the fit gets
+    the same rows as from the cloud whole."""
+    rows = np.arange(len(points)) if rows is None else np.asarray(rows, np.int64)
+    train = np.flatnonzero(labels != UNLABELLED)
+    seen = np.bincount(labels[train], minlength=UNLABELLED + 1).astype(np.int64)
+    keep = train[thinning_candidates(cloud, rows[train], labels[train], cap, model.random_state)]
+    part = CloudPart(len(points), rows[keep], F[keep], labels[keep], point_folds(points[keep], model.folds, model.random_state), seen)
+    if sample_size:
+        pool = np.arange(len(points)) if sample_from is None else np.flatnonzero(sample_from)
+        pick = pool[sample_candidates(cloud, rows[pool], sample_size, model.random_state)]
+        part.sample_index, part.sample_F = rows[pick], np.array(F[pick], np.float32)
+    return part
+
+
+def merge_parts(model, cloud: int, parts: list[CloudPart], size: int, *, cap: int | None, sample_size: int) -> CloudPart:
+    """The :class:`CloudPart` of a cloud of ``size`` points from those of its pieces (each
+    numbering its points as the cloud does, each point learned in one piece)."""
+    names = ("index", "F", "labels", "folds")
+    cat = {name: np.concatenate([getattr(p, name) for p in parts]) for name in names}
+    order = np.argsort(cat["index"], kind="stable")
+    keep = order[thinning_candidates(cloud, cat["index"][order], cat["labels"][order], cap, model.random_state)]
+    merged = CloudPart(size, *(cat[name][keep] for name in names), np.sum([p.seen for p in parts], axis=0).astype(np.int64))
+    if sample_size:
+        s_index = np.concatenate([p.sample_index for p in parts])
+        s_F = np.concatenate([p.sample_F for p in parts])
+        pick = sample_candidates(cloud, s_index, sample_size, model.random_state)
+        by_row = pick[np.argsort(s_index[pick], kind="stable")]
+        merged.sample_index, merged.sample_F = s_index[by_row], s_F[by_row]
+    return merged
+
+
+def context_rows_of(model, points, F, chosen, *, inplace: bool = False) -> np.ndarray:
+    """The context rows of the points ``chosen`` (ascending positions) of a cloud, from its
+    raw features ``F`` (overwritten when ``inplace``), scored out of fold: the second pass of
+    a fit of ``model``, once its encoding and local learners are fitted."""
+    X = model._scaled(F, inplace=inplace)
+    mask = np.zeros(len(points), dtype=bool)
+    mask[chosen] = True
+    return model.context_rows(points, TrainingRows(X, model._codes(X), point_folds(points, model.folds, model.random_state), mask))
 
 
 class CloudsFit:
@@ -156,25 +229,34 @@ class CloudsFit:
 
     def first_pass(self) -> None:
         """Step 1: every cloud's features; its labelled rows kept and its encoding sample drawn."""
-        model, kept = self.model, self.kept
+        for i, part in self.first_parts():
+            self.take(i, part)
+        if self.kept.total == 0:
+            raise ValueError("no labelled point to train on (every label is 255)")
+
+    def first_parts(self):
+        """``(cloud, CloudPart)`` of every cloud, in order: here, each cloud's features computed
+        in turn (a fit elsewhere computes them where the clouds are)."""
         for i in range(self.n_clouds):
             self.step("features", i)
             points, labels, F, own = self.cloud(i)
-            train = np.flatnonzero(labels != UNLABELLED)
-            if train.size and self.n_table is not None and labels[train].max() >= self.n_table:
-                raise ValueError(f"{_which(i, self.n_clouds)}label {int(labels[train].max())} is not one of the {self.n_table} classes of the class table")
-            if kept.width is not None and F.shape[1] != kept.width:
-                raise ValueError(f"{_which(i, self.n_clouds)}{F.shape[1]} features per point, the clouds before had {kept.width}")
-            kept.width = F.shape[1]
             if self.n_clouds == 1:
                 self.single = (points, F, own)
-            else:
-                self.sample.add(i, F)
-            if train.size:
-                kept.add(i, len(points), train, F[train], labels[train], point_folds(points[train], model.folds, model.random_state))
+            yield i, cloud_part(self.model, i, points, labels, F, cap=self.kept.cap, sample_size=0 if self.n_clouds == 1 else self.sample.size)
             del points, labels, F
-        if kept.total == 0:
-            raise ValueError("no labelled point to train on (every label is 255)")
+
+    def take(self, i: int, part: CloudPart) -> None:
+        """The rows of cloud ``i``'s part kept, and its share of the encoding sample."""
+        kept, which = self.kept, _which(i, self.n_clouds)
+        if part.seen.any() and self.n_table is not None and np.flatnonzero(part.seen).max() >= self.n_table:
+            raise ValueError(f"{which}label {int(np.flatnonzero(part.seen).max())} is not one of the {self.n_table} classes of the class table")
+        if kept.width is not None and part.F.shape[1] != kept.width:
+            raise ValueError(f"{which}{part.F.shape[1]} features per point, the clouds before had {kept.width}")
+        kept.width = part.F.shape[1]
+        if part.sample_index is not None:
+            self.sample.add(i, part.sample_F, index=part.sample_index)
+        if part.seen.any():
+            kept.add(i, part.size, part.index, part.F, part.labels, part.folds, seen=part.seen)
 
     def fix_encoding(self):
         """Step 2: the classes and the encoding; the kept rows, standardised, with their
@@ -206,12 +288,7 @@ class CloudsFit:
     def second_pass(self) -> np.ndarray:
         """Step 4: the context rows of the kept rows, cloud by cloud, in their order."""
         rows, at = None, 0
-        for i in range(self.n_clouds):
-            self.step("context", i)
-            chosen = self.kept.chosen(i)
-            if chosen is None:  # no labelled point of this cloud is learned: not read again
-                continue
-            part = self.cloud_context_rows(i, chosen)
+        for _, part in self.context_parts():
             if rows is None:
                 if len(part) == self.kept.total:  # the only cloud learned from
                     return part
@@ -221,9 +298,18 @@ class CloudsFit:
             at += len(part)
         return rows
 
+    def context_parts(self):
+        """``(cloud, context rows)`` of every cloud with rows kept, in order: here, each
+        cloud's features computed again in turn."""
+        for i in range(self.n_clouds):
+            self.step("context", i)
+            chosen = self.kept.chosen(i)
+            if chosen is None:  # no labelled point of this cloud is learned: not read again
+                continue
+            yield i, self.cloud_context_rows(i, chosen)
+
     def cloud_context_rows(self, index: int, chosen) -> np.ndarray:
         """The context rows of the points ``chosen`` of cloud ``index``, scored out of fold."""
-        model = self.model
         if self.single is not None:
             points, F, own = self.single
             self.single = None
@@ -231,10 +317,7 @@ class CloudsFit:
             points, _, F, own = self.cloud(index)
             if len(points) != self.kept.sizes[index]:
                 raise ValueError(f"{_which(index, self.n_clouds)}{len(points)} points in the second pass, {self.kept.sizes[index]} in the first: each pass must give the same cloud")
-        X = model._scaled(F, inplace=own)
-        mask = np.zeros(len(points), dtype=bool)
-        mask[chosen] = True
-        return model.context_rows(points, TrainingRows(X, model._codes(X), point_folds(points, model.folds, model.random_state), mask))
+        return context_rows_of(self.model, points, F, chosen, inplace=own)
 
     def final_classifier(self, C, y) -> None:
         """Step 5: the final classifier, on the context rows ``C`` standardised by their

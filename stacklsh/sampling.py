@@ -91,13 +91,15 @@ class LabelledRows:
         """The largest class seen, kept or not."""
         return int(np.flatnonzero(self.seen).max())
 
-    def add(self, cloud: int, size: int, index, F, y, folds) -> None:
+    def add(self, cloud: int, size: int, index, F, y, folds, seen=None) -> None:
         """Add the labelled points ``index`` (ascending) of cloud ``cloud`` (of ``size``
-        points), their raw features ``F``, labels ``y`` and folds; thinned over the cap."""
+        points), their raw features ``F``, labels ``y`` and folds; thinned over the cap.
+        ``seen``: the cloud's labelled points per class when ``index`` holds only its
+        :func:`thinning_candidates` (by default, ``y``'s counts)."""
         self.sizes[cloud] = size
         keys = point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
         self.parts[cloud] = [index, F, y, folds, keys]
-        self.seen += np.bincount(y, minlength=len(self.seen))
+        self.seen += np.bincount(y, minlength=len(self.seen)) if seen is None else np.asarray(seen, np.int64)
         if self.cap is not None and self.total > self.cap:
             self._thin()
 
@@ -140,6 +142,34 @@ class LabelledRows:
         return F, y, folds
 
 
+def thinning_candidates(cloud: int, index, y, cap: int | None, seed: int) -> np.ndarray:
+    """The positions, among a cloud's labelled points ``index`` (labels ``y``), of those that
+    :class:`LabelledRows` of ``cap`` may keep: of each class, the ``cap`` of smallest keys
+    (every point without a cap). A class keeps at most ``cap`` points over all clouds, those of
+    the smallest keys, so these are all it can keep of this cloud: a worker that sends only
+    them sends what the fit needs."""
+    y = np.asarray(y)
+    if cap is None or len(y) <= cap:
+        return np.arange(len(y))
+    keys = point_keys(cloud, index, _THIN_SALT, seed)
+    keep = np.ones(len(y), bool)
+    for c in np.flatnonzero(np.bincount(y) > cap):
+        of_class = np.flatnonzero(y == c)
+        limit = np.partition(keys[of_class], cap - 1)[cap - 1]
+        keep[of_class[keys[of_class] > limit]] = False
+    return np.flatnonzero(keep)
+
+
+def sample_candidates(cloud: int, index, size: int, seed: int) -> np.ndarray:
+    """The positions, among the points ``index`` of a cloud, of the ``size`` that
+    :class:`EncodingSample` may draw from it (those of the smallest keys), ascending."""
+    index = np.asarray(index)
+    if len(index) <= size:
+        return np.arange(len(index))
+    keys = point_keys(cloud, index, _SAMPLE_SALT, seed)
+    return np.sort(np.argpartition(keys, size - 1)[:size])
+
+
 class EncodingSample:
     """An even sample of the points of several clouds (the ``size`` smallest keys over all,
     seeded by ``seed``), their raw features: what the encoding of a fit on several clouds
@@ -152,9 +182,10 @@ class EncodingSample:
         self.count = 0
         self.below = None  # once ``size`` keys are held, a point enters only under the size-th smallest
 
-    def add(self, cloud: int, F) -> None:
-        """Draw from the raw features ``F`` of every point of cloud ``cloud``."""
-        keys = point_keys(cloud, np.arange(len(F)), _SAMPLE_SALT, self.seed)
+    def add(self, cloud: int, F, index=None) -> None:
+        """Draw from the raw features ``F`` of every point of cloud ``cloud`` (or of its
+        points ``index``, when ``F`` holds their rows alone)."""
+        keys = point_keys(cloud, np.arange(len(F)) if index is None else np.asarray(index), _SAMPLE_SALT, self.seed)
         if self.below is not None:
             entering = np.flatnonzero(keys < self.below)
             keys, F = keys[entering], F[entering]

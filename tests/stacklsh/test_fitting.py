@@ -131,3 +131,26 @@ def test_bad_clouds_are_named(two_streets):
     lazy = _Changing([(a, la), (b, np.full(len(b), 255))])
     StackedLSHClassifier(**_params()).fit_clouds(lazy)
     assert lazy.reads == [2, 1]
+
+
+def test_a_clouds_part_from_its_pieces_is_the_part_of_the_cloud_whole():
+    """`cloud_part` of pieces of a cloud (a file's tiles, each numbering its points as the file
+    does), merged, is `cloud_part` of the cloud: the rows a worker sends per tile add up."""
+    import numpy as np
+
+    from stacklsh.configs import model_for
+    from stacklsh.fitting import cloud_part, merge_parts
+
+    rng = np.random.default_rng(5)
+    points = rng.uniform(0, 50, (3000, 3))
+    labels = rng.integers(0, 4, 3000).astype(np.uint8)
+    labels[::7] = 255
+    F = rng.standard_normal((3000, 6)).astype(np.float32)
+    model = model_for("stacked-lsh-svm", 4, "compact", folds=3)
+    whole = cloud_part(model, 2, points, labels, F, cap=400, sample_size=500)
+    pieces = [np.arange(0, 1000), np.arange(1000, 2200), np.arange(2200, 3000)]
+    parts = [cloud_part(model, 2, points[r], labels[r], F[r], cap=400, sample_size=500, rows=r) for r in pieces]
+    merged = merge_parts(model, 2, parts, 3000, cap=400, sample_size=500)
+    for name in ("index", "F", "labels", "folds", "seen", "sample_index", "sample_F"):
+        assert np.array_equal(getattr(whole, name), getattr(merged, name)), name
+    assert whole.size == merged.size == 3000 and len(whole.index) < (labels != 255).sum()

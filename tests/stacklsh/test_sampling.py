@@ -96,3 +96,30 @@ def test_the_encoding_sample_is_the_smallest_keys_over_every_cloud(sizes, size):
     whole.add(0, data[0][1])
     assert whole.rows() is not data[0][1]  # a copy: the cloud's features are let go
     np.testing.assert_array_equal(whole.rows(), data[0][1])
+
+
+def test_a_workers_candidates_keep_what_the_whole_rows_keep():
+    """Sending only each cloud's thinning and sample candidates (what a Dask worker sends) keeps
+    the rows and the sample that adding every labelled row keeps."""
+    import numpy as np
+
+    from stacklsh.sampling import EncodingSample, LabelledRows, sample_candidates, thinning_candidates
+
+    rng = np.random.default_rng(3)
+    clouds = [(rng.integers(0, 3, n).astype(np.int64), rng.standard_normal((n, 4)).astype(np.float32)) for n in (900, 1500, 400)]
+    whole, sent = LabelledRows(200, seed=7), LabelledRows(200, seed=7)
+    sample_whole, sample_sent = EncodingSample(300, seed=7), EncodingSample(300, seed=7)
+    for i, (y, F) in enumerate(clouds):
+        index = np.arange(len(y))
+        whole.add(i, len(y), index, F, y, np.zeros(len(y), np.int64))
+        keep = thinning_candidates(i, index, y, 200, seed=7)
+        assert len(keep) == np.minimum(np.bincount(y), 200).sum()
+        sent.add(i, len(y), index[keep], F[keep], y[keep], np.zeros(len(keep), np.int64), seen=np.bincount(y, minlength=256))
+        sample_whole.add(i, F)
+        pick = sample_candidates(i, index, 300, seed=7)
+        sample_sent.add(i, F[pick], index=index[pick])
+    for i in range(len(clouds)):
+        assert np.array_equal(whole.chosen(i), sent.chosen(i))
+    assert np.array_equal(whole.rows()[0], sent.rows()[0])
+    assert np.array_equal(sample_whole.rows(), sample_sent.rows())
+    assert whole.total < sum(len(y) for y, _ in clouds)  # the cap thinned: the test is of the thinning
