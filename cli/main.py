@@ -85,7 +85,10 @@ def _train_options(args) -> dict:
 def cmd_train_files(args) -> int:
     from trainer.train import format_summary, train_files
 
-    summary = train_files(_files(args.inputs), args.out, classes=args.classes, tile_points=args.tile_points, attributes=args.attributes, **_train_options(args))
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    summary = train_files(_files(args.inputs), args.out, classes=args.classes, tile_points=args.tile_points, attributes=args.attributes,
+                          scheduler=args.scheduler, workers=args.workers, **_train_options(args))
     print(format_summary(summary))
     return 0
 
@@ -380,7 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
         "definable; 0 never classified and 1 unclassified mean not labelled) unless --classes gives a class table; "
         "without one the classes are the codes present. Points of a code the table does not read shape the features "
         "and context of their file but are not trained on; stderr says how many. Each file's features are computed "
-        "within that file.",
+        "within that file; with --scheduler or --workers, the inputs are the LAS/LAZ tiles of one survey, each tile's features "
+        "computed on Dask with a halo from the tiles beside, as in their merged cloud.",
         epilog="stacklsh train oakland [--data DIR] ...: the benchmark's training set instead (see `stacklsh train oakland --help`).",
     )
     p.add_argument("inputs", nargs="+", metavar="FILE_OR_DIR", help="labelled files or folders")
@@ -390,6 +394,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attributes", type=_attributes_arg, metavar="LIST",
                    help=f"the per-point attributes to learn from beside the geometry, comma-separated ({', '.join(ATTRIBUTES)}), or none "
                    "(default: every one that all the training files carry; a file to classify must then carry them too)")
+    p.add_argument("--scheduler", help="the inputs are the LAS/LAZ tiles of one survey, learned as one merged cloud: each tile's features computed with a halo "
+                   "from the tiles beside, on the running Dask scheduler at this address (e.g. tcp://10.0.0.5:8786), whose workers read the tiles at the same paths")
+    p.add_argument("--workers", type=int, help="the same on a local Dask cluster of this many worker processes")
     _fit_args(p)
     p.set_defaults(func=cmd_train_files)
 

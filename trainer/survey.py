@@ -42,7 +42,10 @@ import numpy as np
 from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
 from stacklsh.io import atomic_writer
 from stacklsh.io.las import LasChunks
-from stacklsh.io.lastiles import TILE_POINTS, classify_las
+from stacklsh.classes import UNLABELLED
+from stacklsh.fitting import CloudPart, CloudsFit, cloud_part, context_rows_of, merge_parts, start_fit
+from stacklsh.io.lastiles import TILE_POINTS, LasTiles, classify_las
+from stacklsh.sampling import ENCODING_POINTS
 
 #: The suffixes of a survey's tiles.
 SURVEY_SUFFIXES = (".las", ".laz")
@@ -169,6 +172,14 @@ def rank_sample(tile: SurveyTile, fields: tuple[str, ...], step: int) -> dict[st
     return {name: np.concatenate(v) for name, v in values.items()}
 
 
+def _use_threads(threads: int | None) -> None:
+    """numba's threads in this worker: its share of the cores of a local cluster (None: as set)."""
+    if threads:
+        import numba
+
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
 #: The folder, in a survey's output folder, of each tile's record of its output, written once the output is
 TILE_RECORDS = ".stacklsh-tiles"
 
@@ -187,10 +198,7 @@ def label_tile(model_path: str, tile: SurveyTile, sources: list[SurveyTile], out
         done = json.loads(record_path.read_text())
         if {k: done.get(k) for k in want} == want and (Path(out_dir) / tile.name).stat().st_size == done.get("output_size"):
             return {**done["summary"], "written_before": True}
-    if threads:
-        import numba
-
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    _use_threads(threads)
     model = _model(model_path)
     out = Path(out_dir) / tile.name
     # the one-file path, in its bounded memory, with the points of the tiles beside as halo
@@ -250,6 +258,22 @@ class SurveySummary:
         return asdict(self)
 
 
+def survey_reference(client, tiles: list[SurveyTile], fields: tuple[str, ...]) -> dict | None:
+    """The merged cloud's rank references of the ranked ``fields`` (None without one), a part
+    from each tile on the cluster of ``client``."""
+    ranked = tuple(name for name in fields if name in RANKED_FIELDS)
+    if not ranked:
+        return None
+    step = rank_step(sum(t.points for t in tiles))
+    parts = client.gather(client.map(rank_sample, tiles, fields=ranked, step=step, pure=False))
+    return {name: np.sort(np.concatenate([p[name] for p in parts])) for name in ranked}
+
+
+def _threads_per_worker(client, cluster) -> int | None:
+    """numba's threads a worker of a local cluster takes (None on a cluster we did not start)."""
+    return max(1, (os.cpu_count() or 1) // max(1, len(client.scheduler_info()["workers"]))) if cluster is not None else None
+
+
 def _client(scheduler: str | None, workers: int | None):
     """A Dask client: of the cluster at ``scheduler``, else of a new local cluster of
     ``workers`` processes (default: a core each), one thread each; the cluster to close (None
@@ -304,13 +328,8 @@ def classify_survey(model_path, inputs, out_dir, *, scheduler: str | None = None
         client, cluster = _client(scheduler, workers)
         try:
             n_workers = len(client.scheduler_info()["workers"])
-            threads = max(1, (os.cpu_count() or 1) // max(1, n_workers)) if cluster is not None else None
-            reference = None
-            ranked = tuple(name for name in fields if name in RANKED_FIELDS)
-            if ranked:  # the merged cloud's sample of each ranked field, a part from each tile
-                step = rank_step(sum(t.points for t in tiles))
-                parts = client.gather(client.map(rank_sample, tiles, fields=ranked, step=step, pure=False))
-                reference = {name: np.sort(np.concatenate([p[name] for p in parts])) for name in ranked}
+            threads = _threads_per_worker(client, cluster)
+            reference = survey_reference(client, tiles, fields)
             # the largest tiles first (their halos with them): the last tasks are the shortest, and no worker waits long for another at the end
             futures = {client.submit(label_tile, model_path, tiles[i], sources[i], str(out), reference, tile_points=tile_points or TILE_POINTS,
                                      threads=threads, model_digest=digest, pure=False, priority=tiles[i].points + sum(s.points for s in sources[i]) // 8,
@@ -335,3 +354,106 @@ def classify_survey(model_path, inputs, out_dir, *, scheduler: str | None = None
                 cluster.close()
     return SurveySummary(tiles=len(tiles), labelled=len(todo), skipped=len(tiles) - len(todo), points=points, halo_points=halo_points,
                          seconds=time.perf_counter() - t0, workers=n_workers, written_before=rerun)
+
+
+# -- training on a survey ----------------------------------------------------------------------
+def _labelled_tiles(model, tile: SurveyTile, sources: list[SurveyTile], tile_points: int) -> LasTiles:
+    """The sub-tiles of a labelled survey tile, with their halo from the tiles beside."""
+    return LasTiles(tile.path, halo=model.reach, tile_points=tile_points, attributes=model.attributes,
+                    halo_from=[(s.path, s.first - tile.first) for s in sources])
+
+
+def tile_part(model, table, cloud: int, tile: SurveyTile, sources: list[SurveyTile], reference, *, cap: int | None, sample_size: int,
+              tile_points: int, threads: int | None = None) -> CloudPart:
+    """The first pass of a fit on one labelled tile, on a worker: the features of its points,
+    each with its halo, and what the fit keeps of them (:func:`stacklsh.fitting.cloud_part`,
+    the tile's rows numbered as in its file): the rows it may learn and its encoding sample."""
+    from trainer.files import label_codes
+
+    _use_threads(threads)
+    parts = []
+    with _labelled_tiles(model, tile, sources, tile_points) as tiles:
+        for t in range(len(tiles)):
+            rows, xyz, codes, core = tiles.tile_rows(t)
+            labels = label_codes(table, codes)
+            labels[~core] = UNLABELLED  # the halo: features and context only, learned in its own tile
+            F = model.compute_features(xyz, fields=tiles.fields(t), reference=reference)[0]
+            parts.append(cloud_part(model, cloud, xyz, labels, F, cap=cap, sample_size=sample_size, rows=rows, sample_from=core))
+    return merge_parts(model, cloud, parts, tile.points, cap=cap, sample_size=sample_size)
+
+
+def tile_context_rows(model, tile: SurveyTile, sources: list[SurveyTile], reference, chosen: np.ndarray, *, tile_points: int,
+                      threads: int | None = None) -> np.ndarray:
+    """The second pass on one tile, on a worker: the context rows of its rows ``chosen``
+    (ascending, numbered as in its file), in their order, from ``model``'s local learners."""
+    _use_threads(threads)
+    got_rows, got = [], []
+    with _labelled_tiles(model, tile, sources, tile_points) as tiles:
+        for t in range(len(tiles)):
+            rows, xyz, _, core = tiles.tile_rows(t)
+            at = np.minimum(np.searchsorted(chosen, rows), len(chosen) - 1)
+            pick = np.flatnonzero(core & (chosen[at] == rows))
+            if not len(pick):
+                continue
+            F = model.compute_features(xyz, fields=tiles.fields(t), reference=reference)[0]
+            got_rows.append(rows[pick])
+            got.append(context_rows_of(model, xyz, F, pick, inplace=True))
+    rows = np.concatenate(got_rows)
+    order = np.argsort(rows, kind="stable")
+    if not np.array_equal(rows[order], chosen):  # cannot happen: the sub-tiles are those of the first pass
+        raise RuntimeError(f"{tile.name}: the second pass met {len(rows)} of the {len(chosen)} points the first kept")
+    return np.concatenate(got)[order]
+
+
+class SurveyFit(CloudsFit):
+    """A batch fit on the labelled tiles of a survey, each tile a cloud whose features (with
+    the halo of the tiles beside) are computed on a Dask worker, twice: for its rows to learn
+    (:func:`tile_part`) and for their context rows (:func:`tile_context_rows`). The learners
+    are fitted here, on what the workers send: the kept rows (thinned by the same keys as a fit
+    in one process) and the encoding sample, never a tile's features whole."""
+
+    def __init__(self, model, tiles: list[SurveyTile], sources, table, client, reference, *, max_points, encoding_points, tile_points: int,
+                 threads: int | None, on_step=None):
+        super().__init__(model, tiles, max_points, encoding_points, on_step)
+        self.tiles, self.sources, self.table, self.client, self.reference = tiles, sources, table, client, reference
+        self.options = {"tile_points": tile_points, "threads": threads}
+
+    def first_parts(self):
+        model = self.client.scatter(self.model, broadcast=True)
+        futures = [self.client.submit(tile_part, model, self.table, k, tile, self.sources[k], self.reference, cap=self.kept.cap, sample_size=self.sample.size,
+                                      pure=False, **self.options) for k, tile in enumerate(self.tiles)]
+        for k, future in enumerate(futures):
+            self.step("features", k)
+            yield k, future.result()
+            futures[k] = None  # let the worker forget it
+
+    def context_parts(self):
+        model = self.client.scatter(self.model, broadcast=True)  # with its encoding and local learners now
+        futures = {k: self.client.submit(tile_context_rows, model, tile, self.sources[k], self.reference, self.kept.chosen(k), pure=False, **self.options)
+                   for k, tile in enumerate(self.tiles) if self.kept.chosen(k) is not None}
+        for k in sorted(futures):
+            self.step("context", k)
+            yield k, futures.pop(k).result()
+
+
+def fit_survey(model, inputs, table, *, scheduler: str | None = None, workers: int | None = None, max_points: int | None, point_spacing: float | None,
+               tile_points: int = TILE_POINTS, encoding_points: int = ENCODING_POINTS, on_step=None) -> int:
+    """Fit ``model`` (its class table ``table``, its attributes chosen) on the labelled survey
+    of ``inputs`` (see :func:`survey_tiles`) on Dask (as :func:`classify_survey`): each tile's
+    features with its halo, so each point's are those of the merged cloud; the tiles."""
+    tiles = survey_tiles(inputs)
+    start_fit(model, max_points, encoding_points)
+    model.choose_scale(point_spacing)  # the reach, and so the halos, follows the scale
+    sources = [[tiles[j] for j in js] for js in halo_sources(tiles, model.reach)]
+    client, cluster = _client(scheduler, workers)
+    try:
+        reference = survey_reference(client, tiles, fields_read(model.attributes))
+        fit = SurveyFit(model, tiles, sources, table, client, reference, max_points=max_points, encoding_points=encoding_points, tile_points=tile_points,
+                        threads=_threads_per_worker(client, cluster), on_step=on_step)
+        fit.fix_scale(point_spacing)
+        fit.run()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return len(tiles)

@@ -55,17 +55,22 @@ class Steps:
         self.started = False
 
 
-def fit_model(model: StackedLSH, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS, point_spacing: float | None = None) -> float:
-    """Fit ``model`` on ``clouds`` (see ``fit_clouds``; ``names`` name them in the bar); the
-    seconds it took."""
+def _step_names(names, steps: Steps):
+    """The ``on_step`` of a fit that shows its steps in the bar, ``names`` naming the clouds."""
 
     def on_step(step, index):
         where = f" of {names[index]} ({index + 1}/{len(names)})" if index is not None else ""
         steps.start({"spacing": "point spacing", "features": "features", "choose": "choosing b and h by information gain", "local": "fitting the local learners", "context": "context",
                      "final": "fitting the final classifier"}[step] + where)
 
+    return on_step
+
+
+def fit_model(model: StackedLSH, clouds, names, steps: Steps, *, max_points: int | None = DEFAULT_MAX_POINTS, point_spacing: float | None = None) -> float:
+    """Fit ``model`` on ``clouds`` (see ``fit_clouds``; ``names`` name them in the bar); the
+    seconds it took."""
     t0 = time.perf_counter()
-    model.fit_clouds(clouds, max_points=max_points, point_spacing=point_spacing, on_step=on_step)
+    model.fit_clouds(clouds, max_points=max_points, point_spacing=point_spacing, on_step=_step_names(names, steps))
     return time.perf_counter() - t0
 
 
@@ -110,7 +115,7 @@ def training_attributes(scans: list[FileCodes], attributes: tuple[str, ...] | No
 
 
 def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="auto", attributes=None, max_points=DEFAULT_MAX_POINTS,
-                tile_points=TILE_POINTS, progress=True) -> dict:
+                tile_points=TILE_POINTS, progress=True, scheduler: str | None = None, workers: int | None = None) -> dict:
     """Train BEST on the labelled files and folders ``inputs`` (see :mod:`trainer.files`) and
     write the model to ``out``; a summary of what was learned.
 
@@ -124,6 +129,11 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="a
     more than ``tile_points`` points is read in chunks and learned tile by tile. Notes for the
     user (files skipped, codes not read, classes without a point) go to stderr. ValueError
     naming the file for bad input, before any training.
+
+    ``scheduler`` (a Dask scheduler's address) or ``workers`` (a local Dask cluster's): the
+    inputs are the LAS/LAZ tiles of one survey, learned as one merged cloud, each tile's
+    features computed on the cluster with a halo from the tiles beside
+    (:func:`trainer.survey.fit_survey`).
     """
     paths, notes = expand_inputs(inputs)
     for line in notes:
@@ -151,6 +161,19 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="a
         if n == 0:
             note(f"class {spec.name!r} (reads {', '.join(map(str, spec.reads))}): no labelled point in the training files; the model will not predict it")
     files.table, files.attributes = table, model.attributes
+    if scheduler is not None or workers is not None:
+        from trainer.survey import fit_survey
+
+        with tqdm(total=fit_step_count(model, len(paths), measured=True) + 1, desc="train", unit="step", disable=not progress) as bar:
+            steps = Steps(bar)
+            t0 = time.perf_counter()
+            fit_survey(model, inputs, table, scheduler=scheduler, workers=workers, max_points=max_points, point_spacing=point_spacing, tile_points=tile_points,
+                       on_step=_step_names(names, steps))
+            fit_seconds = time.perf_counter() - t0
+            steps.start(f"writing {Path(out).name}")
+            save_model(model, out)
+            steps.finish()
+        return _summary(model, out, fit_seconds, names, sum(s.points for s in scans), labelled)
     with files:
         files.split(model.reach, progress=progress)  # large LAS/LAZ files: tiles with the model's halo
         clouds = [files.name(j) for j in range(len(files))]

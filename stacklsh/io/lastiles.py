@@ -242,10 +242,11 @@ class LasTiles:
     """
 
     def __init__(self, path, *, halo: float, tile_points: int = TILE_POINTS, chunk_points: int = CHUNK_POINTS,
-                 work_dir=None, progress=silent_progress, cell: float = TILE_CELL, attributes: tuple[str, ...] = ()):
+                 work_dir=None, progress=silent_progress, cell: float = TILE_CELL, attributes: tuple[str, ...] = (), halo_from=()):
         self.path, self.halo = Path(path), float(halo)
         self.tile_points, self.chunk_points, self.work_dir, self.progress, self.cell = tile_points, chunk_points, work_dir, progress, cell
         self.attributes = tuple(attributes)
+        self.halo_from = tuple(halo_from)  # (path, first row) of the files beside, for one tile of a survey (see the module notes)
 
     def __enter__(self) -> LasTiles:
         self._scratch = tempfile.TemporaryDirectory(prefix="stacklsh-tiles-", dir=self.work_dir)
@@ -254,7 +255,7 @@ class LasTiles:
                 self.points = chunks.point_count
                 self.plan, self._spill, self.reference = _spill_las(
                     chunks, Path(self._scratch.name), tile_points=self.tile_points, halo=self.halo, cell=self.cell, progress=self.progress,
-                    with_codes=True, fields=_las_fields(chunks, self.attributes))
+                    with_codes=True, fields=_las_fields(chunks, self.attributes), halo_from=self.halo_from)
         except BaseException:
             self._scratch.cleanup()
             raise
@@ -268,8 +269,13 @@ class LasTiles:
 
     def tile(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tile ``t``'s points, their codes, and a mask of its core points."""
-        _, xyz, codes, _ = self._spill.read(t)
-        return xyz, codes, self.plan.core_tile(xyz) == t
+        return self.tile_rows(t)[1:]
+
+    def tile_rows(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Tile ``t``'s rows in the file (ascending; those of the files beside before and
+        after it), points, codes, and a mask of its core points (the file's own)."""
+        rows, xyz, codes, _ = self._spill.read(t)
+        return rows, xyz, codes, (self.plan.core_tile(xyz) == t) & (rows >= 0) & (rows < self.points)
 
     def fields(self, t: int) -> dict[str, np.ndarray]:
         """The fields that the ``attributes`` read, of tile ``t``'s points (float64, in the

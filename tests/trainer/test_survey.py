@@ -197,3 +197,37 @@ def test_a_tile_whose_header_bounds_lie_is_refused_naming_it(survey, tmp_path):
     (copy / "tile_2.las").write_bytes(bytes(raw))
     with pytest.raises(ValueError, match="tile_2.las: its points reach past the x-y bounds its header gives"):
         classify_survey(model_path, [copy], tmp_path / "out", workers=1, progress=False)
+
+
+def test_training_on_a_survey_on_dask_learns_the_model_of_its_merged_cloud(tmp_path):
+    """`stacklsh train DIR --workers 2`: each tile's features with the halo of the tiles beside,
+    computed on the workers, the learners fitted from what they send; against `stacklsh train`
+    of the merged file in one process (one cloud, every labelled point kept: no row sampling)."""
+    from stacklsh.snapshot import load_model
+    from trainer.train import train_files
+
+    points, labels = street_scene(12_000, seed=5)
+    points = points.astype(np.float64) + np.array([512_000.0, 4_400_000.0, 200.0])
+    codes = np.array([2, 5, 6, 14, 17], np.uint8)[labels]
+    tiles = tmp_path / "tiles"
+    tiles.mkdir()
+    for i, (lo, hi) in enumerate(zip(X_EDGES, X_EDGES[1:], strict=False)):
+        inside = (points[:, 0] - 512_000.0 >= lo) & (points[:, 0] - 512_000.0 < hi)
+        _write_tile(tiles / f"tile_{i}.las", points[inside])
+        las = laspy.read(tiles / f"tile_{i}.las")
+        las.classification = codes[inside]
+        las.write(tiles / f"tile_{i}.las")
+    parts = [laspy.read(tiles / f"tile_{i}.las") for i in range(len(X_EDGES) - 1)]
+    merged = laspy.LasData(parts[0].header)
+    merged.points = laspy.ScaleAwarePointRecord(np.concatenate([p.points.array for p in parts]), parts[0].header.point_format, parts[0].header.scales, parts[0].header.offsets)
+    merged.write(tmp_path / "merged.las")
+    options = {"bits": 4, "max_points": None, "progress": False}
+    on_dask = train_files([tiles], tmp_path / "dask.slh", workers=2, **options)
+    whole = train_files([tmp_path / "merged.las"], tmp_path / "whole.slh", **options)
+    assert on_dask["points_learned"] == whole["points_learned"] == len(points)
+    a, b = load_model(tmp_path / "dask.slh", estimator=False), load_model(tmp_path / "whole.slh", estimator=False)
+    assert a.scale_ == b.scale_ and np.allclose(a.feature_mean_, b.feature_mean_, rtol=1e-4, atol=1e-5)
+    assert a.attributes == b.attributes == ("intensity",)  # ranked against the survey's sample, as in the merged file
+    xyz, fields = merged.xyz, {"intensity": np.asarray(merged.intensity, np.float64)}
+    agree = (a.predict(xyz, fields=fields) == b.predict(xyz, fields=fields)).mean()
+    assert agree > 0.99, agree
