@@ -25,6 +25,8 @@ process, both cores), tile by tile; its seconds with one worker and with two, an
 peak memory; a run with two workers where one is SIGKILLed once a tile is written: the tiles
 written, and their labels; and a run interrupted (SIGINT, as Ctrl-C) once a quarter of the tiles
 are written, then run again: the tiles the manifest held as done, skipped, and the labels.
+The airborne tiles are also trained on: ``stacklsh train DIR --scheduler ADDRESS`` (two
+workers) against ``stacklsh train`` of the merged file, and how the two models' labels agree.
 """
 
 from __future__ import annotations
@@ -265,6 +267,34 @@ def one_survey(name: str, source: Path, model: Path, work: Path, grid: int, copi
     return figures
 
 
+def survey_training(name: str, model: Path, classes: Path, work: Path, log: list) -> dict:
+    """``stacklsh train DIR --scheduler ADDRESS`` on the survey's labelled tiles (two workers)
+    against ``stacklsh train`` of the merged file in one process: seconds, the points learned,
+    and how the two models' labels of the merged cloud agree, and agree with its own labels."""
+    import laspy
+
+    from stacklsh.attributes import fields_read
+    from stacklsh.snapshot import load_model
+
+    tiles, merged = work / f"{name}_tiles", work / f"{name}_merged.las"
+    on_dask, whole = work / f"{name}_trained_on_dask.slh", work / f"{name}_trained_whole.slh"
+    with dask_cluster(2) as (address, _):
+        _, dask_s, _ = run_stacklsh(["train", str(tiles), "--classes", str(classes), "--scheduler", address, "--out", str(on_dask), "--quiet"], log)
+    _, whole_s, _ = run_stacklsh(["train", str(merged), "--classes", str(classes), "--out", str(whole), "--quiet"], log)
+    cloud = laspy.read(merged)
+    a, b = load_model(on_dask, estimator=False), load_model(whole, estimator=False)
+    fields = {f: np.asarray(cloud[f], np.float64) for f in fields_read(a.attributes)}
+    la, lb = a.predict(cloud.xyz, fields=fields), b.predict(cloud.xyz, fields=fields)
+    table = a.classes_table()
+    truth = table.labels_of(np.asarray(cloud.classification))
+    figures = {"dask_2_workers_s": dask_s, "one_process_s": whole_s, "points_learned": [int(a.points_learned_), int(b.points_learned_)],
+               "labels_agree": float((la == lb).mean())}
+    scored = truth != 255
+    if scored.any():
+        figures["accuracy_on_its_labels"] = [float((la[scored] == truth[scored]).mean()), float((lb[scored] == truth[scored]).mean())]
+    return figures
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="../shared/data", help="the folder holding oakland3d/ and ign-lidarhd-sample/ (default: %(default)s)")
@@ -285,6 +315,7 @@ def main(argv=None) -> int:
         classes.write_text(json.dumps(AIRBORNE_CLASSES))
         run_stacklsh(["train", str(source), "--classes", str(classes), "--out", str(work / "airborne.slh"), "--quiet"], log)
         report["surveys"]["airborne"] = one_survey("airborne", source, work / "airborne.slh", work, args.grid, args.copies, data, log)
+        report["surveys"]["airborne"]["training"] = survey_training("airborne", work / "airborne.slh", classes, work, log)
     if "oakland" in args.only:
         run_stacklsh(["train", "oakland", "--data", str(data), "--out", str(work / "oakland.slh"), "--quiet"], log)
         report["surveys"]["oakland"] = one_survey("oakland", work / "oakland_drive.las", work / "oakland.slh", work, args.grid, args.copies, data, log)
@@ -297,6 +328,11 @@ def main(argv=None) -> int:
               f"{f['interrupted']['manifest_tiles_after_interrupt']} tiles in the manifest (rc {f['interrupted']['rc']}), the rerun skipped "
               f"{f['interrupted']['rerun_skipped']}, labels identical {f['interrupted']['labels_identical']}; peak memory: a worker "
               f"{f['worker_peak_mib_2_workers']:.0f} MiB, the client {f['client_peak_mib_2_workers']:.0f} MiB, one process {f['single_process_peak_mib']:.0f} MiB")
+    if "airborne" in report["surveys"]:
+        t = report["surveys"]["airborne"]["training"]
+        print(f"airborne, trained: on Dask (2 workers) {t['dask_2_workers_s']:.1f} s, one process on the merged file {t['one_process_s']:.1f} s; points learned "
+              f"{t['points_learned'][0]:,} and {t['points_learned'][1]:,}; their labels of the merged cloud agree on {t['labels_agree']:.2%}"
+              + (f"; accuracy on its own labels {t['accuracy_on_its_labels'][0]:.3f} and {t['accuracy_on_its_labels'][1]:.3f}" if "accuracy_on_its_labels" in t else ""))
     Path(args.out).write_text(json.dumps(report, indent=1))
     print(f"figures written to {args.out}")
     return 0
