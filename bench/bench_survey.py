@@ -25,8 +25,9 @@ process, both cores), tile by tile; its seconds with one worker and with two, an
 peak memory; a run with two workers where one is SIGKILLed once a tile is written: the tiles
 written, and their labels; and a run interrupted (SIGINT, as Ctrl-C) once a quarter of the tiles
 are written, then run again: the tiles the manifest held as done, skipped, and the labels.
-The airborne tiles are also trained on: ``stacklsh train DIR --scheduler ADDRESS`` (two
-workers) against ``stacklsh train`` of the merged file, and how the two models' labels agree.
+Each survey is also trained on (Oakland's points coded as its table writes them):
+``stacklsh train DIR --classes C --scheduler ADDRESS`` (two workers) against ``stacklsh train``
+of the merged file in one process, and how the two models' labels agree.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_sensors import AIRBORNE_CLASSES
+from stacklsh.classes import OAKLAND_TABLE
 from bench.rigs import run_stacklsh, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,20 +85,27 @@ def cut_into_tiles(las, out: Path, grid: int) -> int:
 
 def _oakland_drive_las(data: Path, path: Path, copies: int) -> None:
     """Oakland's part3 drive (its seven clouds) laid ``copies`` x ``copies`` times side by side
-    as one LAS file, each copy moved by whole lattice units (8 m) and touching the next."""
+    as one LAS file (point format 6: its codes need 8 bits), each copy moved by whole lattice
+    units (8 m) and touching the next, every point's class coded as Oakland's table writes it
+    (1 for the points the protocol does not label)."""
     import laspy
 
     from bench.bench_tiled import OFFSET, PARTS, _clouds
+    from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
+    from trainer.oakland import load_raw_labelled
 
     clouds = _clouds(data)
     drive = np.concatenate([clouds[p] for p in PARTS])
+    labels = np.concatenate([load_raw_labelled(data, p).labels for p in PARTS])
+    codes = np.ones(len(labels), np.uint8)
+    codes[labels != UNLABELLED] = OAKLAND_TABLE.codes_of(labels[labels != UNLABELLED])
     step = np.ceil((drive.max(axis=0) - drive.min(axis=0))[:2] / 8.0) * 8.0
     xyz = np.concatenate([drive + np.array([step[0] * i, step[1] * j, 0.0]) for i in range(copies) for j in range(copies)]) + OFFSET
-    header = laspy.LasHeader(point_format=3, version="1.2")
+    header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales, header.offsets = [0.01, 0.01, 0.01], OFFSET.tolist()
     las = laspy.LasData(header)
     las.x, las.y, las.z = xyz.T
-    las.classification = np.ones(len(xyz), np.uint8)
+    las.classification = np.tile(codes, copies * copies)
     las.write(path)
 
 
@@ -275,6 +284,7 @@ def survey_training(name: str, model: Path, classes: Path, work: Path, log: list
 
     from stacklsh.attributes import fields_read
     from stacklsh.snapshot import load_model
+    from stacklsh.tiles import tiled_labels
 
     tiles, merged = work / f"{name}_tiles", work / f"{name}_merged.las"
     on_dask, whole = work / f"{name}_trained_on_dask.slh", work / f"{name}_trained_whole.slh"
@@ -284,7 +294,8 @@ def survey_training(name: str, model: Path, classes: Path, work: Path, log: list
     cloud = laspy.read(merged)
     a, b = load_model(on_dask, estimator=False), load_model(whole, estimator=False)
     fields = {f: np.asarray(cloud[f], np.float64) for f in fields_read(a.attributes)}
-    la, lb = a.predict(cloud.xyz, fields=fields), b.predict(cloud.xyz, fields=fields)
+    xyz = np.asarray(cloud.xyz)
+    la, lb = tiled_labels(a, xyz, fields=fields), tiled_labels(b, xyz, fields=fields)  # in tiles: a cloud of millions
     table = a.classes_table()
     truth = table.labels_of(np.asarray(cloud.classification))
     figures = {"dask_2_workers_s": dask_s, "one_process_s": whole_s, "points_learned": [int(a.points_learned_), int(b.points_learned_)],
@@ -319,6 +330,9 @@ def main(argv=None) -> int:
     if "oakland" in args.only:
         run_stacklsh(["train", "oakland", "--data", str(data), "--out", str(work / "oakland.slh"), "--quiet"], log)
         report["surveys"]["oakland"] = one_survey("oakland", work / "oakland_drive.las", work / "oakland.slh", work, args.grid, args.copies, data, log)
+        classes = work / "oakland_classes.json"
+        classes.write_text(json.dumps(OAKLAND_TABLE.to_doc()))
+        report["surveys"]["oakland"]["training"] = survey_training("oakland", work / "oakland.slh", classes, work, log)
     for name, f in report["surveys"].items():
         print(f"{name}: {f['tiles']} tiles, {f['points']:,} points; labels as the merged cloud's: 1 worker {f['labels_identical_1_workers']}, "
               f"2 workers {f['labels_identical_2_workers']}; 1 worker {f['survey_1_workers_s']:.1f} s, 2 workers {f['survey_2_workers_s']:.1f} s "
@@ -328,9 +342,9 @@ def main(argv=None) -> int:
               f"{f['interrupted']['manifest_tiles_after_interrupt']} tiles in the manifest (rc {f['interrupted']['rc']}), the rerun skipped "
               f"{f['interrupted']['rerun_skipped']}, labels identical {f['interrupted']['labels_identical']}; peak memory: a worker "
               f"{f['worker_peak_mib_2_workers']:.0f} MiB, the client {f['client_peak_mib_2_workers']:.0f} MiB, one process {f['single_process_peak_mib']:.0f} MiB")
-    if "airborne" in report["surveys"]:
-        t = report["surveys"]["airborne"]["training"]
-        print(f"airborne, trained: on Dask (2 workers) {t['dask_2_workers_s']:.1f} s, one process on the merged file {t['one_process_s']:.1f} s; points learned "
+    for name in [n for n in report["surveys"] if "training" in report["surveys"][n]]:
+        t = report["surveys"][name]["training"]
+        print(f"{name}, trained: on Dask (2 workers) {t['dask_2_workers_s']:.1f} s, one process on the merged file {t['one_process_s']:.1f} s; points learned "
               f"{t['points_learned'][0]:,} and {t['points_learned'][1]:,}; their labels of the merged cloud agree on {t['labels_agree']:.2%}"
               + (f"; accuracy on its own labels {t['accuracy_on_its_labels'][0]:.3f} and {t['accuracy_on_its_labels'][1]:.3f}" if "accuracy_on_its_labels" in t else ""))
     Path(args.out).write_text(json.dumps(report, indent=1))
