@@ -173,23 +173,23 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     return plan, spill, {name: np.sort(np.concatenate(sample)) for name, sample in samples.items()}
 
 
-#: The widest quadtree root (cells) a small file's plan takes: 8 km squares of 8 m cells, past
-#: the tiles of any survey, short of a width the model could not label whole.
-_MAX_ROOT_CELLS = 1024
+#: The widest span (cells) of a file that :func:`_root_cells` makes one tile: 8 km of 8 m cells,
+#: past the tiles of any survey, short of a width the model could not label whole.
+_MAX_SPAN_CELLS = 1024
 
 
 def _root_cells(cells: np.ndarray, n: int, tile_points: int) -> int:
     """The quadtree's root edge (cells) for a file of ``n`` points over ``cells``: for a file
-    of at most ``tile_points``, the least power of two whose aligned square holds every cell,
-    so the file is one tile, with no halo inside it (roots of the default edge would cut a
-    survey's tile where it crosses their lattice); else, or where no square of at most
-    :data:`_MAX_ROOT_CELLS` holds them, the default."""
-    if n > tile_points or not len(cells):
+    of at most ``tile_points`` points spanning at most :data:`_MAX_SPAN_CELLS`, the least power
+    of two whose aligned square holds every cell, so the file is one tile, with no halo inside
+    it (roots of the default edge would cut a survey's tile where it crosses their lattice);
+    else, or where no such square exists (cells on both sides of zero), the default."""
+    if n > tile_points or not len(cells) or (cells.max(axis=0) - cells.min(axis=0)).max() > _MAX_SPAN_CELLS:
         return 64
     root = 1
-    while root <= _MAX_ROOT_CELLS and (np.floor_divide(cells, root) != np.floor_divide(cells[0], root)).any():
+    while root < 1 << 31 and (np.floor_divide(cells, root) != np.floor_divide(cells[0], root)).any():  # cells lie within 2**30 of zero
         root *= 2
-    return root if root <= _MAX_ROOT_CELLS else 64
+    return root if root < 1 << 31 else 64
 
 
 def _header_bounds(chunks: LasChunks) -> tuple[float, float, float, float]:

@@ -152,7 +152,7 @@ def test_a_model_with_attributes_labels_a_las_file_in_tiles_as_the_whole_cloud(t
 
 
 def test_a_small_file_is_one_tile_unless_it_spans_more_than_a_root_can():
-    from stacklsh.io.lastiles import _MAX_ROOT_CELLS, _root_cells
+    from stacklsh.io.lastiles import _MAX_SPAN_CELLS, _root_cells
 
     # a tile that crosses the default roots' 512 m lattice is still one square
     cells = np.array([[63, 10], [64, 10], [70, 12]])
@@ -161,5 +161,9 @@ def test_a_small_file_is_one_tile_unless_it_spans_more_than_a_root_can():
     assert _root_cells(cells, 500_000, 400_000) == 64  # too many points: split as always
     # cells on both sides of zero, or far apart, fit no root that small: the default roots
     assert _root_cells(np.array([[-1, 0], [0, 0]]), 10, 400_000) == 64
-    assert _root_cells(np.array([[0, 0], [5 * _MAX_ROOT_CELLS, 0]]), 10, 400_000) == 64
+    assert _root_cells(np.array([[0, 0], [5 * _MAX_SPAN_CELLS, 0]]), 10, 400_000) == 64
     assert _root_cells(np.array([[-(2**30), 0], [2**30 - 1, 0]]), 10, 400_000) == 64
+    # a narrow file across a boundary of a large power of two: one square, however large
+    far = np.array([[(1 << 20) - 3, 5], [(1 << 20) + 2, 5]])
+    root = _root_cells(far, 10, 400_000)
+    assert root > 1 << 20 and len(np.unique(np.floor_divide(far, root), axis=0)) == 1
