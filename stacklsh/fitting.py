@@ -21,7 +21,7 @@ from stacklsh.checks import check_cloud, check_count
 from stacklsh.classes import UNLABELLED
 from stacklsh.local import assign_slots, ball_counts
 from stacklsh.online import TrainingRows, point_folds
-from stacklsh.sampling import ENCODING_POINTS, EncodingSample, LabelledRows, sample_candidates, thinning_candidates
+from stacklsh.sampling import ENCODING_POINTS, SAMPLE_SALT, THIN_SALT, EncodingSample, LabelledRows, point_keys, sample_candidates, thinning_candidates
 from stacklsh.sgd import fold_moments
 from stacklsh.spacing import SpacingSample
 
@@ -90,21 +90,28 @@ class CloudPart:
     sample_F: np.ndarray | None = None
 
 
-def cloud_part(model, cloud: int, points, labels, F, *, cap: int | None, sample_size: int, rows=None, sample_from=None) -> CloudPart:
+def cloud_part(model, cloud: int, points, labels, F, *, cap: int | None, sample_size: int, rows=None, sample_from=None, limits=None,
+               sample_below=None) -> CloudPart:
     """The :class:`CloudPart` of cloud number ``cloud`` of a fit of ``model``: its float64
     ``points``, class ``labels`` (255: not learned), raw features ``F``; ``cap``: the fit's
     ``max_points``; ``sample_size``: its encoding sample's (0: none). ``rows``: the point's
     number in the cloud, by default its position (a part of a cloud, a tile of a file,
     numbers its points as the whole does); ``sample_from``: a mask of the points that may be
-    sampled (by default every one). A worker computes it where the cloud is; the fit gets
-    the same rows as from the cloud whole."""
+    sampled (by default every one). ``limits`` (:func:`~stacklsh.sampling.thinning_limits`)
+    and ``sample_below`` (:func:`~stacklsh.sampling.sample_limit`): the keys the whole fit
+    keeps under, when known, so that only the rows it keeps are sent. A worker computes it
+    where the cloud is; the fit gets the same rows as from the cloud whole."""
     rows = np.arange(len(points)) if rows is None else np.asarray(rows, np.int64)
     train = np.flatnonzero(labels != UNLABELLED)
     seen = np.bincount(labels[train], minlength=UNLABELLED + 1).astype(np.int64)
     keep = train[thinning_candidates(cloud, rows[train], labels[train], cap, model.random_state)]
+    if limits is not None and len(keep):
+        keep = keep[point_keys(cloud, rows[keep], THIN_SALT, model.random_state) <= np.asarray(limits)[labels[keep]]]
     part = CloudPart(len(points), rows[keep], F[keep], labels[keep], point_folds(points[keep], model.folds, model.random_state), seen)
     if sample_size:
         pool = np.arange(len(points)) if sample_from is None else np.flatnonzero(sample_from)
+        if sample_below is not None:
+            pool = pool[point_keys(cloud, rows[pool], SAMPLE_SALT, model.random_state) <= sample_below]
         pick = pool[sample_candidates(cloud, rows[pool], sample_size, model.random_state)]
         part.sample_index, part.sample_F = rows[pick], np.array(F[pick], np.float32)
     return part

@@ -20,7 +20,7 @@ from stacklsh.classes import UNLABELLED
 ENCODING_POINTS = 100_000
 
 # salts of the point hashes: the encoding sample and the thinning of labelled points draw apart
-_SAMPLE_SALT, _THIN_SALT = 0x5A3C, 0xC3A5
+SAMPLE_SALT, THIN_SALT = 0x5A3C, 0xC3A5
 
 
 def point_keys(cloud: int, index, salt: int, seed: int) -> np.ndarray:
@@ -97,7 +97,7 @@ class LabelledRows:
         ``seen``: the cloud's labelled points per class when ``index`` holds only its
         :func:`thinning_candidates` (by default, ``y``'s counts)."""
         self.sizes[cloud] = size
-        keys = point_keys(cloud, index, _THIN_SALT, self.seed) if self.cap is not None else None
+        keys = point_keys(cloud, index, THIN_SALT, self.seed) if self.cap is not None else None
         self.parts[cloud] = [index, F, y, folds, keys]
         self.seen += np.bincount(y, minlength=len(self.seen)) if seen is None else np.asarray(seen, np.int64)
         if self.cap is not None and self.total > self.cap:
@@ -151,7 +151,7 @@ def thinning_candidates(cloud: int, index, y, cap: int | None, seed: int) -> np.
     y = np.asarray(y)
     if cap is None or len(y) <= cap:
         return np.arange(len(y))
-    keys = point_keys(cloud, index, _THIN_SALT, seed)
+    keys = point_keys(cloud, index, THIN_SALT, seed)
     keep = np.ones(len(y), bool)
     for c in np.flatnonzero(np.bincount(y) > cap):
         of_class = np.flatnonzero(y == c)
@@ -160,13 +160,42 @@ def thinning_candidates(cloud: int, index, y, cap: int | None, seed: int) -> np.
     return np.flatnonzero(keep)
 
 
+def thinning_limits(labelled, cap: int | None, seed: int) -> np.ndarray:
+    """The key under which :class:`LabelledRows` of ``cap`` keeps a point of each class
+    (uint64, one a label; the largest key where a class is not thinned), from the labelled
+    points of every cloud, ``labelled``: ``(cloud, index, y)`` each. Computed from the labels
+    alone, before any feature: a worker then sends only the rows the fit keeps."""
+    limits = np.full(UNLABELLED + 1, np.iinfo(np.uint64).max, np.uint64)
+    if cap is None:
+        return limits
+    labelled = list(labelled)
+    seen = np.zeros(UNLABELLED + 1, np.int64)
+    for _, _, y in labelled:
+        seen += np.bincount(y, minlength=len(seen))
+    if seen.sum() <= cap:
+        return limits
+    q = water_level(seen, cap)
+    for c in np.flatnonzero(seen > q):
+        keys = np.concatenate([point_keys(cloud, index[y == c], THIN_SALT, seed) for cloud, index, y in labelled])
+        limits[c] = np.partition(keys, q - 1)[q - 1]
+    return limits
+
+
+def sample_limit(sizes, size: int, seed: int):
+    """The largest key of the points :class:`EncodingSample` of ``size`` draws from clouds
+    whose points are all its candidates, ``sizes``: ``(cloud, points)`` each (None: it draws
+    every point). Computed from the sizes alone."""
+    keys = np.concatenate([point_keys(cloud, np.arange(n), SAMPLE_SALT, seed) for cloud, n in sizes] or [np.empty(0, np.uint64)])
+    return None if len(keys) <= size else np.partition(keys, size - 1)[size - 1]
+
+
 def sample_candidates(cloud: int, index, size: int, seed: int) -> np.ndarray:
     """The positions, among the points ``index`` of a cloud, of the ``size`` that
     :class:`EncodingSample` may draw from it (those of the smallest keys), ascending."""
     index = np.asarray(index)
     if len(index) <= size:
         return np.arange(len(index))
-    keys = point_keys(cloud, index, _SAMPLE_SALT, seed)
+    keys = point_keys(cloud, index, SAMPLE_SALT, seed)
     return np.sort(np.argpartition(keys, size - 1)[:size])
 
 
@@ -185,7 +214,7 @@ class EncodingSample:
     def add(self, cloud: int, F, index=None) -> None:
         """Draw from the raw features ``F`` of every point of cloud ``cloud`` (or of its
         points ``index``, when ``F`` holds their rows alone)."""
-        keys = point_keys(cloud, np.arange(len(F)) if index is None else np.asarray(index), _SAMPLE_SALT, self.seed)
+        keys = point_keys(cloud, np.arange(len(F)) if index is None else np.asarray(index), SAMPLE_SALT, self.seed)
         if self.below is not None:
             entering = np.flatnonzero(keys < self.below)
             keys, F = keys[entering], F[entering]

@@ -45,7 +45,7 @@ from stacklsh.io.las import LasChunks
 from stacklsh.classes import UNLABELLED
 from stacklsh.fitting import CloudPart, CloudsFit, cloud_part, context_rows_of, merge_parts, start_fit
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles, classify_las
-from stacklsh.sampling import ENCODING_POINTS
+from stacklsh.sampling import ENCODING_POINTS, sample_limit, thinning_limits
 
 #: The suffixes of a survey's tiles.
 SURVEY_SUFFIXES = (".las", ".laz")
@@ -363,11 +363,20 @@ def _labelled_tiles(model, tile: SurveyTile, sources: list[SurveyTile], tile_poi
                     halo_from=[(s.path, s.first - tile.first) for s in sources])
 
 
+def tile_labels(tile: SurveyTile, table) -> np.ndarray:
+    """The class index (uint8, 255 where none) of every point of a tile, read chunk by chunk."""
+    from trainer.files import label_codes
+
+    with LasChunks(tile.path) as chunks:
+        return np.concatenate([label_codes(table, np.asarray(points.classification)) for _, points in chunks] or [np.empty(0, np.uint8)])
+
+
 def tile_part(model, table, cloud: int, tile: SurveyTile, sources: list[SurveyTile], reference, *, cap: int | None, sample_size: int,
-              tile_points: int, threads: int | None = None) -> CloudPart:
+              tile_points: int, limits=None, sample_below=None, threads: int | None = None) -> CloudPart:
     """The first pass of a fit on one labelled tile, on a worker: the features of its points,
     each with its halo, and what the fit keeps of them (:func:`stacklsh.fitting.cloud_part`,
-    the tile's rows numbered as in its file): the rows it may learn and its encoding sample."""
+    the tile's rows numbered as in its file): the rows it learns and its encoding sample, cut
+    by the whole fit's key ``limits`` and ``sample_below``."""
     from trainer.files import label_codes
 
     _use_threads(threads)
@@ -378,7 +387,8 @@ def tile_part(model, table, cloud: int, tile: SurveyTile, sources: list[SurveyTi
             labels = label_codes(table, codes)
             labels[~core] = UNLABELLED  # the halo: features and context only, learned in its own tile
             F = model.compute_features(xyz, fields=tiles.fields(t), reference=reference)[0]
-            parts.append(cloud_part(model, cloud, xyz, labels, F, cap=cap, sample_size=sample_size, rows=rows, sample_from=core))
+            parts.append(cloud_part(model, cloud, xyz, labels, F, cap=cap, sample_size=sample_size, rows=rows, sample_from=core, limits=limits,
+                                    sample_below=sample_below))
     return merge_parts(model, cloud, parts, tile.points, cap=cap, sample_size=sample_size)
 
 
@@ -409,8 +419,9 @@ class SurveyFit(CloudsFit):
     """A batch fit on the labelled tiles of a survey, each tile a cloud whose features (with
     the halo of the tiles beside) are computed on a Dask worker, twice: for its rows to learn
     (:func:`tile_part`) and for their context rows (:func:`tile_context_rows`). The learners
-    are fitted here, on what the workers send: the kept rows (thinned by the same keys as a fit
-    in one process) and the encoding sample, never a tile's features whole."""
+    are fitted here, on what the workers send: the rows the fit keeps (thinned by the same keys
+    as a fit in one process, their limits found first from the tiles' labels) and the encoding
+    sample, never a tile's features whole."""
 
     def __init__(self, model, tiles: list[SurveyTile], sources, table, client, reference, *, max_points, encoding_points, tile_points: int,
                  threads: int | None, on_step=None):
@@ -419,9 +430,15 @@ class SurveyFit(CloudsFit):
         self.options = {"tile_points": tile_points, "threads": threads}
 
     def first_parts(self):
+        # the keys under which the fit keeps rows, from the labels and sizes alone: the workers send those rows, not every labelled one
+        labels = self.client.gather(self.client.map(tile_labels, self.tiles, table=self.table, pure=False))
+        seed = self.model.random_state
+        limits = thinning_limits([(k, np.flatnonzero(y != UNLABELLED), y[y != UNLABELLED]) for k, y in enumerate(labels)], self.kept.cap, seed)
+        del labels
+        below = sample_limit([(k, tile.points) for k, tile in enumerate(self.tiles)], self.sample.size, seed)
         model = self.client.scatter(self.model, broadcast=True)
         futures = [self.client.submit(tile_part, model, self.table, k, tile, self.sources[k], self.reference, cap=self.kept.cap, sample_size=self.sample.size,
-                                      pure=False, **self.options) for k, tile in enumerate(self.tiles)]
+                                      limits=limits, sample_below=below, pure=False, **self.options) for k, tile in enumerate(self.tiles)]
         for k, future in enumerate(futures):
             self.step("features", k)
             yield k, future.result()

@@ -4,7 +4,7 @@ over a cap, and the even sample the encoding comes from, the same however the cl
 import numpy as np
 import pytest
 
-from stacklsh.sampling import _SAMPLE_SALT, _THIN_SALT, EncodingSample, LabelledRows, point_keys, water_level
+from stacklsh.sampling import SAMPLE_SALT, THIN_SALT, EncodingSample, LabelledRows, point_keys, water_level
 
 SEED = 3
 
@@ -46,7 +46,7 @@ def test_thinning_as_clouds_come_keeps_what_thinning_all_at_once_would():
     # at once: each class keeps its q points of the smallest keys over every cloud
     everything = clouds()
     y_all = np.concatenate([y for _, _, y, _ in everything])
-    keys = np.concatenate([point_keys(i, index, _THIN_SALT, SEED) for i, (index, *_) in enumerate(everything)])
+    keys = np.concatenate([point_keys(i, index, THIN_SALT, SEED) for i, (index, *_) in enumerate(everything)])
     q = water_level(np.bincount(y_all), cap)
     chosen = np.zeros(len(y_all), bool)
     for c in np.unique(y_all):
@@ -87,7 +87,7 @@ def test_the_encoding_sample_is_the_smallest_keys_over_every_cloud(sizes, size):
     sample = EncodingSample(size, SEED)
     for i, (_, F, _, _) in enumerate(data):
         sample.add(i, F.astype(np.float64))
-    keys = np.concatenate([point_keys(i, np.arange(len(F)), _SAMPLE_SALT, SEED) for i, (_, F, _, _) in enumerate(data)])
+    keys = np.concatenate([point_keys(i, np.arange(len(F)), SAMPLE_SALT, SEED) for i, (_, F, _, _) in enumerate(data)])
     everything = np.concatenate([F for _, F, _, _ in data])
     expected = everything[np.sort(np.argsort(keys)[:size])]
     assert sample.rows().dtype == np.float32
@@ -123,3 +123,25 @@ def test_a_workers_candidates_keep_what_the_whole_rows_keep():
     assert np.array_equal(whole.rows()[0], sent.rows()[0])
     assert np.array_equal(sample_whole.rows(), sample_sent.rows())
     assert whole.total < sum(len(y) for y, _ in clouds)  # the cap thinned: the test is of the thinning
+
+
+def test_the_limits_from_the_labels_alone_keep_what_the_rows_keep():
+    """thinning_limits and sample_limit, from labels and sizes before any feature, keep under
+    them exactly the points LabelledRows and EncodingSample keep."""
+    from stacklsh.sampling import sample_limit, thinning_limits
+
+    rng = np.random.default_rng(4)
+    clouds = [rng.integers(0, 3, n).astype(np.int64) for n in (800, 1300, 500)]
+    rows, sample = LabelledRows(300, seed=SEED), EncodingSample(250, seed=SEED)
+    for i, y in enumerate(clouds):
+        F = np.arange(len(y), dtype=np.float32)[:, None]
+        rows.add(i, len(y), np.arange(len(y)), F, y, np.zeros(len(y), np.int64))
+        sample.add(i, F)
+    limits = thinning_limits([(i, np.arange(len(y)), y) for i, y in enumerate(clouds)], 300, SEED)
+    for i, y in enumerate(clouds):
+        under = np.flatnonzero(point_keys(i, np.arange(len(y)), THIN_SALT, SEED) <= limits[y])
+        assert np.array_equal(under, rows.chosen(i))
+    below = sample_limit([(i, len(y)) for i, y in enumerate(clouds)], 250, SEED)
+    drawn = np.concatenate([np.flatnonzero(point_keys(i, np.arange(len(y)), SAMPLE_SALT, SEED) <= below) for i, y in enumerate(clouds)])
+    assert len(drawn) == 250 and np.array_equal(np.sort(sample.rows()[:, 0]), np.sort(drawn.astype(np.float32)))
+    assert (limits == np.iinfo(np.uint64).max).sum() == 256 - 3  # only the classes present are cut
