@@ -217,15 +217,18 @@ def _spill_halo(spill: _TileSpill, plan, path, first_row: int, bounds, halo: flo
             raise ValueError(f"{chunks.path.name}: a tile beside {spill.name} and its point format {chunks.header.point_format.id} has no "
                              f"{', '.join(missing)}, which the model reads: the tiles of a survey must all carry them")
         for start, points in chunks:
-            xyz = chunks.xyz(points)
-            near = np.flatnonzero((xyz[:, 0] >= x0 - halo) & (xyz[:, 0] <= x1 + halo) & (xyz[:, 1] >= y0 - halo) & (xyz[:, 1] <= y1 + halo))
+            # x and y alone first, and the rest of the few points near: most of a file beside is far
+            with np.errstate(over="ignore", invalid="ignore"):  # a scale that overflows: refused by xyz() if such a point is near
+                x, y = np.asarray(points.x, np.float64), np.asarray(points.y, np.float64)
+            near = np.flatnonzero((x >= x0 - halo) & (x <= x1 + halo) & (y >= y0 - halo) & (y <= y1 + halo))
             if not len(near):
                 continue
-            rows, tiles = plan.members(xyz[near])
-            keep = near[rows]
-            codes = np.asarray(points.classification, np.uint8)[keep] if with_codes else None
-            values = np.column_stack([np.asarray(points[name], np.float64)[keep] for name in fields]) if fields else None
-            spill.add(keep + first_row + start, tiles, xyz[keep], codes, values)
+            points = points[near]
+            xyz = chunks.xyz(points)
+            rows, tiles = plan.members(xyz)
+            codes = np.asarray(points.classification, np.uint8)[rows] if with_codes else None
+            values = np.column_stack([np.asarray(points[name], np.float64)[rows] for name in fields]) if fields else None
+            spill.add(near[rows] + first_row + start, tiles, xyz[rows], codes, values)
 
 
 class LasTiles:
