@@ -104,9 +104,10 @@ def cloud_part(model, cloud: int, points, labels, F, *, cap: int | None, sample_
     rows = np.arange(len(points)) if rows is None else np.asarray(rows, np.int64)
     train = np.flatnonzero(labels != UNLABELLED)
     seen = np.bincount(labels[train], minlength=UNLABELLED + 1).astype(np.int64)
-    keep = train[thinning_candidates(cloud, rows[train], labels[train], cap, model.random_state)]
-    if limits is not None and len(keep):
-        keep = keep[point_keys(cloud, rows[keep], THIN_SALT, model.random_state) <= np.asarray(limits)[labels[keep]]]
+    if limits is None:
+        keep = train[thinning_candidates(cloud, rows[train], labels[train], cap, model.random_state)]
+    else:  # the whole fit's limits: the rows it keeps, fewer than the candidates
+        keep = train[point_keys(cloud, rows[train], THIN_SALT, model.random_state) <= np.asarray(limits)[labels[train]]]
     part = CloudPart(len(points), rows[keep], F[keep], labels[keep], point_folds(points[keep], model.folds, model.random_state), seen)
     if sample_size:
         pool = np.arange(len(points)) if sample_from is None else np.flatnonzero(sample_from)

@@ -164,27 +164,29 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="a
     if scheduler is not None or workers is not None:
         from trainer.survey import fit_survey
 
-        with tqdm(total=fit_step_count(model, len(paths), measured=True) + 1, desc="train", unit="step", disable=not progress) as bar:
-            steps = Steps(bar)
-            t0 = time.perf_counter()
-            fit_survey(model, inputs, table, scheduler=scheduler, workers=workers, max_points=max_points, point_spacing=point_spacing, tile_points=tile_points,
-                       on_step=_step_names(names, steps))
-            fit_seconds = time.perf_counter() - t0
-            steps.start(f"writing {Path(out).name}")
-            save_model(model, out)
-            steps.finish()
+        fit_seconds = _fit_and_write(model, out, len(paths), progress, lambda steps: fit_survey(
+            model, inputs, table, scheduler=scheduler, workers=workers, max_points=max_points, point_spacing=point_spacing, tile_points=tile_points,
+            on_step=_step_names(names, steps)))
         return _summary(model, out, fit_seconds, names, sum(s.points for s in scans), labelled)
     with files:
         files.split(model.reach, progress=progress)  # large LAS/LAZ files: tiles with the model's halo
         clouds = [files.name(j) for j in range(len(files))]
-        total = fit_step_count(model, len(clouds), measured=True) + 1
-        with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
-            steps = Steps(bar)
-            fit_seconds = fit_model(model, files, clouds, steps, max_points=max_points, point_spacing=point_spacing)
-            steps.start(f"writing {Path(out).name}")
-            save_model(model, out)
-            steps.finish()
+        fit_seconds = _fit_and_write(model, out, len(clouds), progress, lambda steps: fit_model(
+            model, files, clouds, steps, max_points=max_points, point_spacing=point_spacing))
     return _summary(model, out, fit_seconds, names, sum(s.points for s in scans), labelled)
+
+
+def _fit_and_write(model, out, n_clouds: int, progress: bool, fit) -> float:
+    """``fit(steps)`` under a bar of its steps, then the model written to ``out``; the fit's seconds."""
+    with tqdm(total=fit_step_count(model, n_clouds, measured=True) + 1, desc="train", unit="step", disable=not progress) as bar:
+        steps = Steps(bar)
+        t0 = time.perf_counter()
+        fit(steps)
+        fit_seconds = time.perf_counter() - t0
+        steps.start(f"writing {Path(out).name}")
+        save_model(model, out)
+        steps.finish()
+    return fit_seconds
 
 
 def train_oakland(data_dir, out, *, features=None, bits=None, scale="auto", max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
