@@ -4,6 +4,7 @@
                             [--data DIR] [--no-baseline] [--sensor-configs] [--out chaos.json]
     python -m bench.chaos --soak [--seconds 600] [--warmup-s 60] [--out soak.json]
     python -m bench.chaos --hang [--hang-s 20] [--scan-hz 4] [--out hang.json]
+    python -m bench.chaos --restart-cost [--out restarts.json]
 
 A local fleet (`stacklsh up`, the fleet's default model, two hashers) labels scans of
 ``--scan-points`` points published at ``--scan-hz`` Hz and learns labelled clouds sent at
@@ -36,6 +37,14 @@ second and in the rest of it, answered (any status) and how late; when ``GET /v1
 ``workers`` first reported the stopped process (silent or gone); and, at the end, whether
 every acknowledged point was learned and whether any process of the fleet was restarted.
 
+``--restart-cost``: no load; a fleet started with its processes forked from the supervisor
+(``stacklsh up``'s default, worker.supervisor.Preloaded) and one with each a fresh interpreter
+(``--no-preload``), side by side: the seconds from ``stacklsh up`` to its gateway's
+``/healthz``, and for each role one process SIGKILLed and the CPU seconds its successor uses in
+its first ``--window-s`` s (what a restart takes from the others' cores).
+
+``--no-preload``: the fleet of any run starts each process as a fresh interpreter.
+
 ``--soak``: no kills and no baseline; the resident memory of every process of the fleet
 (VmRSS) is sampled every 5 s, and its growth from the end of ``--warmup-s`` to the end of
 the run is reported.
@@ -59,7 +68,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.rigs import child_pids, role_of, rss_bytes
+from bench.rigs import child_pids, cpu_seconds, role_of, rss_bytes, wait_until
 from worker.client import FleetClient, NotSent, strips
 from worker.localfleet import running_fleet
 from worker.trainlog import NotAcknowledged
@@ -318,10 +327,43 @@ class SensorClient(FleetClient):
 SENSOR_CONFIGS = {"zenoh-default": None, "documented": str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "sensor.json5")}
 
 
+def fleet_env(args) -> dict:
+    """The environment of the fleet of a run: ``--no-preload`` starts each process afresh."""
+    return {"STACKLSH_PRELOAD": "false"} if args.no_preload else {}
+
+
+#: the roles ``--restart-cost`` kills, one process each
+RESTARTED = ("router", "learner", "learner-context", "trainlog", "hasher", "gateway")
+
+
+def restart_cost(window_s: float = 6.0) -> dict:
+    """``--restart-cost``: a fleet of forked processes and one of fresh interpreters, side by side."""
+    out = {}
+    for preload in (True, False):
+        with tempfile.TemporaryDirectory(prefix="stacklsh-restart-") as tmp:
+            began = time.monotonic()
+            env = {} if preload else {"STACKLSH_PRELOAD": "false"}
+            with running_fleet(Path(tmp), "restart", features=None, bits=None, hashers=2, shards=2, timeout=120, env=env) as fleet:
+                up_s = time.monotonic() - began
+                roles = {}
+                for role in RESTARTED:
+                    before = child_pids(fleet.process.pid)
+                    os.kill(min(p for p in before if role_of(p) == role), signal.SIGKILL)
+                    killed = time.monotonic()
+                    successor = wait_until(lambda: next((p for p in child_pids(fleet.process.pid) - before if role_of(p) == role), None),  # noqa: B023
+                                           f"a new {role}", timeout=60, poll_s=0.01)
+                    started_s = time.monotonic() - killed
+                    time.sleep(max(0.0, killed + started_s + window_s - time.monotonic()))  # the measuring window
+                    roles[role] = {"started_after_s": started_s, "cpu_s": cpu_seconds(successor)}
+            out["preloaded" if preload else "programs"] = {"up_s": up_s, "roles": roles}
+    out["window_s"] = window_s
+    return out
+
+
 def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
     with contextlib.ExitStack() as stack:
         tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="stacklsh-chaos-"))
-        fleet = stack.enter_context(running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, shards=2, timeout=120))
+        fleet = stack.enter_context(running_fleet(Path(tmp), "chaos", features=None, bits=None, hashers=2, shards=2, timeout=120, env=fleet_env(args)))
         c = fleet.client
         scanners = None
         if args.sensor_configs:  # each sensor on its own session, the same scans side by side
@@ -350,10 +392,11 @@ def one_run(args, scan, clouds, test, *, faults: bool) -> dict:
         return doc
 
 
-def hang_run(scan, clouds, *, hang_s: float = 20.0, settle_s: float = 5.0, scan_hz: float = 4.0, train_hz: float = 1.0, catch_up_s: float = 120.0, seed: int = 0) -> dict:
+def hang_run(scan, clouds, *, hang_s: float = 20.0, settle_s: float = 5.0, scan_hz: float = 4.0, train_hz: float = 1.0, catch_up_s: float = 120.0, seed: int = 0,
+             env: dict | None = None) -> dict:
     """A fleet (two hashers, two code shards) whose processes of HUNG are stopped in turn
     while it labels scans and learns: :func:`stop_figures` of each stop, and what it learned."""
-    with tempfile.TemporaryDirectory(prefix="stacklsh-hang-") as tmp, running_fleet(Path(tmp), "hang", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
+    with tempfile.TemporaryDirectory(prefix="stacklsh-hang-") as tmp, running_fleet(Path(tmp), "hang", features=None, bits=None, hashers=2, shards=2, timeout=120, env=env) as fleet:
         c = fleet.client
         c.train("hang-warm", 0, *clouds[0])
         c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")
@@ -377,7 +420,7 @@ def hang_run(scan, clouds, *, hang_s: float = 20.0, settle_s: float = 5.0, scan_
 
 def soak(args, scan, clouds) -> dict:
     """Scans and labelled clouds with no faults, every process's memory sampled."""
-    with tempfile.TemporaryDirectory(prefix="stacklsh-soak-") as tmp, running_fleet(Path(tmp), "soak", features=None, bits=None, hashers=2, shards=2, timeout=120) as fleet:
+    with tempfile.TemporaryDirectory(prefix="stacklsh-soak-") as tmp, running_fleet(Path(tmp), "soak", features=None, bits=None, hashers=2, shards=2, timeout=120, env=fleet_env(args)) as fleet:
         c = fleet.client
         c.train("soak-warm", 0, *clouds[0])
         c.wait_for(lambda: c.model_info()["points_learned"] > 0, 120, "the first cloud learned")
@@ -426,8 +469,20 @@ def main(argv=None) -> int:
     parser.add_argument("--settle-s", type=float, default=5.0, help="with --hang: the time before each stop and after the last")
     parser.add_argument("--sensor-configs", action="store_true",
                         help="put the scans from two sensors side by side, one on Zenoh's default client config and one on deploy/zenoh/sensor.json5 (each at --scan-hz)")
+    parser.add_argument("--restart-cost", action="store_true", help="no load: the start of a fleet and of each role's restarted process, forked and as programs, side by side")
+    parser.add_argument("--window-s", type=float, default=6.0, help="with --restart-cost: the CPU of a restarted process is counted over its first WINDOW_S s")
+    parser.add_argument("--no-preload", action="store_true", help="the fleet starts each process as a fresh interpreter (stacklsh up --no-preload)")
     parser.add_argument("--out", help="write the figures as JSON here")
     args = parser.parse_args(argv)
+    if args.restart_cost:
+        doc = restart_cost(args.window_s)
+        for name in ("preloaded", "programs"):
+            r = doc[name]
+            print(f"{name}: up in {r['up_s']:.2f} s; restarted, CPU in its first {args.window_s:g} s: "
+                  + ", ".join(f"{role} {v['cpu_s']:.2f} s" for role, v in r["roles"].items()))
+        if args.out:
+            Path(args.out).write_text(json.dumps(doc, indent=2))
+        return 0
     scan, clouds, test = workload(args.data, args.scan_points, args.seed)
     if args.soak:
         if "--seconds" not in (argv if argv is not None else sys.argv[1:]):
@@ -443,7 +498,8 @@ def main(argv=None) -> int:
     if args.hang:
         if "--scan-hz" not in (argv if argv is not None else sys.argv[1:]):
             args.scan_hz = 4.0
-        doc = hang_run(scan, clouds, hang_s=args.hang_s, settle_s=args.settle_s, scan_hz=args.scan_hz, train_hz=args.train_hz, catch_up_s=args.catch_up_s, seed=args.seed)
+        doc = hang_run(scan, clouds, hang_s=args.hang_s, settle_s=args.settle_s, scan_hz=args.scan_hz, train_hz=args.train_hz, catch_up_s=args.catch_up_s, seed=args.seed,
+                       env=fleet_env(args))
         print(f"hang: {doc['scan_points']:,}-point scans at {doc['scan_hz']:g} Hz, each process stopped {doc['hang_s']:g} s; "
               f"acknowledged {doc['points_acknowledged']} learned {doc['points_learned']} (equal: {doc['learned_equals_acknowledged']}), "
               f"restarts {doc['restarts']}, the same processes: {doc['same_processes']}")

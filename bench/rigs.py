@@ -5,6 +5,7 @@ process, what the processes of a fleet are and use (from /proc), a wait for a co
 from __future__ import annotations
 
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -95,24 +96,32 @@ def role_of(pid: int) -> str:
         words = [a.decode(errors="replace") for a in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") if a]
     except OSError:
         return "?"
+    if len(words) == 1:  # a child forked by `stacklsh up` (worker.supervisor.Preloaded): its argv as one line
+        words = shlex.split(words[0])
     role = words[words.index("cli.main") + 1] if "cli.main" in words[:-1] else Path(words[0]).name if words else "?"
     if role == "learner" and "--role" in words[:-1]:
         role = f"learner-{words[words.index('--role') + 1]}"
     return role
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """CPU seconds (user + system) used so far by process ``pid`` (None once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def cpu_seconds_by_role(pid: int) -> dict[str, float]:
     """CPU seconds (user + system) used so far by the descendants of ``pid``, summed by
     :func:`role_of`."""
-    tick = os.sysconf("SC_CLK_TCK")
     out: dict[str, float] = {}
     for child in child_pids(pid):
-        try:
-            fields = Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        role = role_of(child)
-        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        used = cpu_seconds(child)
+        if used is not None:
+            role = role_of(child)
+            out[role] = out.get(role, 0.0) + used
     return out
 
 

@@ -241,6 +241,11 @@ def cmd_gateway(args) -> int:
     return 0
 
 
+#: the modules the fleet's processes import (cmd_router, cmd_learner, cmd_trainlog, cmd_hasher, cmd_gateway)
+FLEET_MODULES = ("zenoh", "stacklsh.configs", "stacklsh.io", "worker.bus", "worker.runtime", "worker.settings", "worker.shard", "worker.context",
+                 "worker.trainlog", "worker.hasher", "service.gateway", "service.settings")
+
+
 def cmd_up(args) -> int:
     from worker import supervisor
     from worker.runtime import setup_logging, stop_on_signals
@@ -280,8 +285,10 @@ def cmd_up(args) -> int:
     if bus is not None:
         print(f"closed bus: connect with --zenoh-config {bus.client('client')} (scans, training clouds, labels), "
               f"{bus.client('operator')} for publish-model; a fresh password per role at every start", flush=True)
+    # the children import these (their cmd_* functions): imported once here, then forked
+    preloaded = supervisor.Preloaded(main, "cli.main", FLEET_MODULES) if s.preload else None
     with stop_on_signals() as stop:
-        return supervisor.run(children, stop)
+        return supervisor.run(children, stop, preloaded=preloaded)
 
 
 def cmd_bus_credentials(args) -> int:
@@ -449,6 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--closed-bus", action="store_true", default=None, help="close the bus: the router lets in only the fleet's roles, by user/password, and lets each do only what it does (access control); "
                    "the credentials, the router's config and a client config per role are written to STATE_DIR/bus (env STACKLSH_CLOSED_BUS)")
     p.add_argument("--guard-classify", action="store_true", help="the gateway's POST /v1/classify needs the token too (env STACKLSH_GATEWAY_GUARD_CLASSIFY)")
+    p.add_argument("--no-preload", dest="preload", action="store_false", default=None,
+                   help="start each process as a fresh interpreter; by default (on Linux) the supervisor imports the fleet's modules once and forks every process from itself, "
+                        "so a process starts, and a crashed one is back, without importing them again (env STACKLSH_PRELOAD=false)")
     _session_args(p, with_connect=False)
     p.set_defaults(func=cmd_up)
 

@@ -100,6 +100,9 @@ class UpSettings(_Settings):
     ros_labels: bool = False
     #: user/password and access control by role on the router (worker.closedbus), files under state_dir/bus
     closed_bus: bool = False
+    #: the children forked from the supervisor once it has imported their modules
+    #: (worker.supervisor.Preloaded); False: each child a fresh interpreter
+    preload: bool = True
 
 
 def from_args(cls, args, **extra):

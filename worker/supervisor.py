@@ -4,18 +4,29 @@ Children are ``stacklsh router|learner|hasher|gateway`` processes. One that dies
 again (after a pause that grows if it keeps dying); SIGINT or SIGTERM stops them all, the
 gateway and hashers first and the router last, and kills what has not stopped in time. On
 Linux every child also gets SIGTERM if the supervisor itself dies, so none is left behind.
+
+With :class:`Preloaded` (``stacklsh up``'s default on Linux), the supervisor imports the
+children's modules once and forks each child from itself, instead of starting a fresh
+interpreter: a child then starts without importing numba, FastAPI and the rest again (most of
+a second of CPU a child, on a host whose hashers already use most of its cores), so a
+restarted process is back sooner and slows the others less.
 """
 
 from __future__ import annotations
 
 import ctypes
+import importlib
 import logging
+import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
 import threading
 import time
+import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,12 +48,116 @@ def _die_with_parent() -> None:  # runs in the child, between fork and exec
         pass
 
 
+class ForkedChild:
+    """A child forked by :class:`Preloaded`, waited for and signalled as a
+    :class:`subprocess.Popen` is (the part of its interface the supervisor uses)."""
+
+    def __init__(self, pid: int, argv: list[str]):
+        self.pid, self.args = pid, argv
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        if timeout is None:
+            if self.returncode is None:
+                self.returncode = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+            return self.returncode
+        deadline = time.monotonic() + timeout
+        while self.poll() is None:
+            if time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+class Preloaded:
+    """Children started by forking this process once it has imported ``preload``: those
+    whose argv is ``python -m {module} ARGS`` run ``entry(ARGS)`` (an int, the exit status) in
+    the fork, with the command line (``ps``, ``/proc/PID/cmdline``) and the fresh logging and
+    signal handlers of the process that argv starts. Other children are started as programs.
+
+    Fork from one thread only (``stacklsh up``'s supervisor has one): a lock another thread
+    held at the fork stays held in the child. Linux only (:meth:`takes`)."""
+
+    def __init__(self, entry: Callable[[list[str]], int], module: str, preload: Sequence[str] = ()):
+        self.entry = entry
+        self.prefix = [sys.executable, "-m", module]
+        self.preload = tuple(preload)
+        self._loaded = False
+
+    def takes(self, argv: list[str]) -> bool:
+        return sys.platform.startswith("linux") and argv[:3] == self.prefix
+
+    def load(self) -> None:
+        """Import the modules the children need (once): every child forked after shares them."""
+        if not self._loaded:
+            # BLAS runs in the calling thread in every child (worker.runtime.share_cores): its
+            # pool is not started here, so the fork copies no thread of it
+            os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+            for name in self.preload:
+                importlib.import_module(name)
+            self._loaded = True
+
+    def start(self, argv: list[str]) -> ForkedChild:
+        self.load()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:
+            _run_forked(self.entry, argv)  # never returns
+        return ForkedChild(pid, argv)
+
+
+def _run_forked(entry: Callable[[list[str]], int], argv: list[str]) -> None:
+    """The forked child: as the program ``argv`` starts, then ``entry`` on its arguments;
+    it leaves by ``os._exit``, never back into the supervisor's stack."""
+    code = 1
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        _die_with_parent()
+        for handler in logging.root.handlers[:]:  # the child sets up its own (worker.runtime.setup_logging)
+            logging.root.removeHandler(handler)
+        import setproctitle
+
+        setproctitle.setproctitle(shlex.join(argv))
+        sys.argv = [argv[2], *argv[3:]]
+        code = entry(argv[3:])
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 1
+    except BaseException:  # noqa: BLE001 - whatever it is, the child ends here
+        traceback.print_exc()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code if isinstance(code, int) else 1)
+
+
 @dataclass
 class Child:
     name: str
     role: str
     argv: list[str]
-    process: subprocess.Popen | None = None
+    process: subprocess.Popen | ForkedChild | None = None
     restarts: int = 0
     next_start: float = 0.0
     started: float = field(default=0.0)
@@ -107,13 +222,17 @@ def fleet(
 
 
 class Supervisor:
-    def __init__(self, children: list[Child], *, grace_s: float = 10.0):
+    def __init__(self, children: list[Child], *, grace_s: float = 10.0, preloaded: Preloaded | None = None):
         self.children = children
         self.grace_s = grace_s
+        self.preloaded = preloaded
         self.stopping = threading.Event()
 
     def _start(self, child: Child) -> None:
-        child.process = subprocess.Popen(child.argv, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)  # noqa: PLW1509 (one thread)
+        if self.preloaded is not None and self.preloaded.takes(child.argv):
+            child.process = self.preloaded.start(child.argv)
+        else:
+            child.process = subprocess.Popen(child.argv, preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)  # noqa: PLW1509 (one thread)
         child.started = time.monotonic()
         log.info("started %s (pid %d)", child.name, child.process.pid)
 
@@ -160,11 +279,12 @@ class Supervisor:
                     c.process.wait()
 
 
-def run(children: list[Child], stop: threading.Event, poll_s: float = 0.1) -> int:
+def run(children: list[Child], stop: threading.Event, poll_s: float = 0.1, preloaded: Preloaded | None = None) -> int:
     """Start the children and restart those that die until ``stop`` is set; then stop them all.
+    ``preloaded``: the children it takes are forked from this process (:class:`Preloaded`).
 
     One thread does it all, so a signal never meets a restart half done."""
-    sup = Supervisor(children)
+    sup = Supervisor(children, preloaded=preloaded)
     try:
         sup.start()
         while not stop.wait(poll_s):

@@ -2,6 +2,9 @@
 are small ``python -c`` programs that write what happens to them to a file (their start, the
 SIGTERM they get), so what the supervisor does is seen from the children's side."""
 
+import json
+import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -11,11 +14,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from bench.rigs import wait_until
+from bench.rigs import alive, wait_until
 from worker import supervisor
 from worker.bus import Keys
 from worker.shard import CodeShardWorker
-from worker.supervisor import STOP_ORDER, Child, Supervisor, shards_of_state
+from worker.supervisor import STOP_ORDER, Child, Preloaded, Supervisor, shards_of_state
 
 #: a child that notes its start (the system's monotonic clock, the same in every process) and exits 3
 STARTS_AND_EXITS = "import sys, time\nwith open(sys.argv[1], 'a') as f: f.write(f'{time.monotonic()}\\n')\nsys.exit(3)"
@@ -159,17 +162,50 @@ def _assert_stopped_role_by_role(terms) -> None:
     assert order == sorted(order)
 
 
-def test_sigterm_stops_every_child_gateway_first_and_router_last(tmp_path):
-    """``stacklsh up``'s own loop (worker.runtime.stop_on_signals and supervisor.run) in a
-    process of its own, stopped by SIGTERM."""
+#: ``stacklsh up``'s own loop (worker.runtime.stop_on_signals and supervisor.run) in a process
+#: of its own, logging as ``up`` does; with ``preload``, the children whose argv is
+#: ``python -m snippet CODE ARGS`` are forked from it and run CODE with ARGS as their argv
+UP = """import json, logging, sys
+from worker import supervisor
+from worker.runtime import setup_logging, stop_on_signals
+def run_snippet(args):
+    sys.argv = ["-c", *args[1:]]
+    exec(args[0], {"__name__": "__main__"})
+    return 0
+setup_logging("up")
+children = [supervisor.Child(n, r, a) for n, r, a in json.loads(sys.argv[1])]
+preloaded = supervisor.Preloaded(run_snippet, "snippet", ["json"]) if sys.argv[2] == "preload" else None
+with stop_on_signals() as stop:
+    sys.exit(supervisor.run(children, stop, 0.05, preloaded=preloaded))
+"""
+
+
+def _program(code: str, *args: str, preload: bool) -> list[str]:
+    """The argv of a child running ``code`` with ``args``: forked by UP's Preloaded, or a program."""
+    return [sys.executable, "-m", "snippet", code, *args] if preload else [sys.executable, "-c", code, *args]
+
+
+def _up(children: list[Child], preload: bool) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", UP, json.dumps([(c.name, c.role, c.argv) for c in children]), "preload" if preload else "exec"],
+                            cwd=Path(supervisor.__file__).parents[1])
+
+
+def _term_aware_children(notes, preload: bool) -> list[Child]:
+    return [Child(c.name, c.role, _program(TERM_AWARE, *c.argv[3:], preload=preload)) for c in _term_aware_fleet(notes)]
+
+
+def _ready(notes) -> dict[str, int]:
+    """The pid of each child that said it was ready, by name (the last one's)."""
+    return {name: int(pid) for word, name, pid in map(str.split, lines(notes)) if word == "ready"}
+
+
+@pytest.mark.parametrize("preload", [False, True], ids=["programs", "preloaded"])
+def test_sigterm_stops_every_child_gateway_first_and_router_last(tmp_path, preload):
     notes = tmp_path / "notes"
-    children = _term_aware_fleet(notes)
-    program = ("import sys\nfrom worker import supervisor\nfrom worker.runtime import stop_on_signals\n"
-               f"children = [supervisor.Child(n, r, a) for n, r, a in {[(c.name, c.role, c.argv) for c in children]!r}]\n"
-               "with stop_on_signals() as stop:\n    sys.exit(supervisor.run(children, stop, 0.05))")
-    up = subprocess.Popen([sys.executable, "-c", program], cwd=Path(supervisor.__file__).parents[1])
+    children = _term_aware_children(notes, preload)
+    up = _up(children, preload)
     try:
-        wait_until(lambda: sum(line.startswith("ready") for line in lines(notes)) == len(children), "every child to be ready")
+        wait_until(lambda: len(_ready(notes)) == len(children), "every child to be ready", timeout=30)
         up.send_signal(signal.SIGTERM)
         assert up.wait(timeout=60) == 0
     finally:
@@ -179,6 +215,63 @@ def test_sigterm_stops_every_child_gateway_first_and_router_last(tmp_path):
     assert sorted(name for name, _ in terms) == sorted(c.name for c in children)  # each one SIGTERM, once
     _assert_stopped_role_by_role(terms)
     assert terms[-1] == ("router", set())  # last, alone
+
+
+@pytest.mark.parametrize("preload", [False, True], ids=["programs", "preloaded"])
+def test_every_child_gets_sigterm_when_the_supervisor_is_killed(tmp_path, preload):
+    notes = tmp_path / "notes"
+    children = _term_aware_children(notes, preload)[:3]
+    up = _up(children, preload)
+    try:
+        pids = wait_until(lambda: len(_ready(notes)) == len(children) and _ready(notes), "every child to be ready", timeout=30)
+        up.kill()
+        up.wait(timeout=10)
+        wait_until(lambda: len(_terms(notes)) == len(children), "every child's SIGTERM")
+        wait_until(lambda: not any(alive(pid) for pid in pids.values()), "every child to exit")
+    finally:
+        if up.poll() is None:
+            up.kill()
+
+
+#: a child that notes, as JSON, what it was started with, and waits to be killed
+NOTES_ITS_START = """import json, logging, os, signal, sys
+note = {"argv": sys.argv, "pid": os.getpid(), "ppid": os.getppid(), "root_handlers": len(logging.root.handlers),
+        "sigint": signal.getsignal(signal.SIGINT) is signal.default_int_handler, "sigterm": signal.getsignal(signal.SIGTERM) == signal.SIG_DFL}
+with open(sys.argv[1], "a") as f:
+    f.write(json.dumps(note) + "\\n")
+while True:
+    signal.pause()
+"""
+
+
+def test_a_preloaded_child_is_a_fork_of_the_supervisor_started_as_its_program_would_be(tmp_path):
+    notes = tmp_path / "notes"
+    child = Child("hasher-0", "hasher", _program(NOTES_ITS_START, str(notes), "--member", "0/1", preload=True))
+    up = _up([child], preload=True)
+    try:
+        first = wait_until(lambda: [json.loads(line) for line in lines(notes)], "the child's start", timeout=30)[0]
+        assert first["ppid"] == up.pid  # forked by the supervisor, not a program it started
+        assert first["argv"] == ["-c", str(notes), "--member", "0/1"]
+        # the signal handlers and logging of a fresh interpreter, not the supervisor's
+        assert first["sigint"] and first["sigterm"] and first["root_handlers"] == 0
+        # ps and /proc show the command line the child stands for
+        assert shlex.split(Path(f"/proc/{first['pid']}/cmdline").read_text().strip("\0")) == child.argv
+        os.kill(first["pid"], signal.SIGKILL)  # and one that dies is forked again
+        again = wait_until(lambda: len(lines(notes)) == 2 and json.loads(lines(notes)[1]), "the child's restart", timeout=30)
+        assert again["ppid"] == up.pid and again["pid"] != first["pid"]
+    finally:
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(timeout=60) == 0
+
+
+def test_the_supervisor_forks_only_the_children_of_its_module(monkeypatch):
+    preloaded = Preloaded(lambda args: 0, "cli.main")
+    monkeypatch.setattr(supervisor.sys, "platform", "linux")
+    assert preloaded.takes([sys.executable, "-m", "cli.main", "hasher"])
+    assert not preloaded.takes([sys.executable, "-m", "other", "hasher"])
+    assert not preloaded.takes(["/usr/bin/python3.9", "-m", "cli.main", "hasher"])  # another interpreter: its own program
+    monkeypatch.setattr(supervisor.sys, "platform", "darwin")
+    assert not preloaded.takes([sys.executable, "-m", "cli.main", "hasher"])  # no PR_SET_PDEATHSIG there
 
 
 def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period_before_the_next_role_stops(tmp_path):
