@@ -154,6 +154,11 @@ class Assembler:
         return n
 
     # -- the model ----------------------------------------------------------------------------
+    def has_parts(self) -> bool:
+        """Whether any learner's part has come (the fleet has learned something)."""
+        with self._lock:
+            return any(self._shards.values()) or bool(self._context)
+
     def model(self):
         """``(model, version)``: the assembled model, or ``(None, 0)`` while none can label."""
         with self._lock:

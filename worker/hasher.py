@@ -47,12 +47,18 @@ from stacklsh.encoding import Encoding
 from stacklsh.hashing import code_order
 from stacklsh.online import context_row_bounds
 from stacklsh.snapshot import SnapshotError
+from stacklsh.synthetic import street_scene
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
 from worker.messages import MessageError, check_cloud_fits, decode_cloud, decode_scan, encode_labels, encode_pointcloud2_labels, pack
 from worker.metrics import Metrics
 
 log = logging.getLogger(__name__)
+
+#: points of the synthetic street a hasher labels before it takes scans (Hasher.warm_up)
+WARM_UP_POINTS = 2_000
+#: how long a hasher waits for a model the fleet has parts of before it takes scans anyway
+READY_WAIT_S = 5.0
 
 
 class Hasher:
@@ -127,12 +133,37 @@ class Hasher:
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
         s = self.session
+        started = time.monotonic()
         self._handles.append(self.assembler.subscribe(s))
+        if self.members > 1:  # the others label its share until its token is up
+            self.warm_up()
         self._handles.append(s.declare_subscriber(self.keys.scan("**"), self._on_scan))
         self._handles.append(self.learning_session.declare_subscriber(self.keys.log_entry("*"), self._on_entry))
         if self.members > 1:  # which members are alive, so a dead one's share is taken
             self._handles.append(s.liveliness().declare_subscriber(self.keys.alive("hasher", "*"), self._on_peer, history=True))
+        else:  # its scans wait in the queue meanwhile
+            self.warm_up()
         self._presence = Presence(s, self.keys, "hasher", self.ident, self.stats, self._status)
+        log.info("hasher %s takes scans, %.2f s after its start (model version %d)", self.ident, time.monotonic() - started, self.assembler.model()[1])
+
+    def warm_up(self, wait_s: float = READY_WAIT_S) -> bool:
+        """Before it takes scans: wait (up to ``wait_s``) for the fleet's model, when the
+        fleet has parts of one, and label a small synthetic street with it, so that its
+        kernels are loaded (a quarter of a second) before the first scan rather than during
+        it, and a hasher back from a restart does not answer ``no_model`` while the others
+        could label. Whether it labelled."""
+        deadline = time.monotonic() + wait_s
+        while (model := self.assembler.model()[0]) is None:
+            if not self.assembler.has_parts() or time.monotonic() > deadline:
+                return False  # a fleet that has learned nothing yet: scans are answered no_model
+            time.sleep(0.02)
+        points, _ = street_scene(WARM_UP_POINTS, seed=0)
+        try:
+            model.decision_function(points.astype(np.float32))
+        except ValueError as exc:  # a model this fleet cannot serve: the scans will say so
+            log.warning("cannot label the warm-up street: %s", exc)
+            return False
+        return True
 
     def _status(self) -> dict:
         model, version = self.assembler.model()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from worker.bus import Keys
-from worker.hasher import Hasher
+from worker.hasher import WARM_UP_POINTS, Hasher
 from worker.messages import encode_cloud
 
 POINTS = np.random.default_rng(0).uniform(0, 5, (200, 3)).astype(np.float32)
@@ -88,3 +88,43 @@ def test_labelled_clouds_are_learned_one_at_a_time():
     stop.set()
     thread.join(5)
     assert sorted(learned) == [0, 1, 2, 3] and most[0] == 1
+
+
+class _Arriving:
+    """An assembler whose model arrives on the ``arrives``-th look (None: never), with parts
+    held or not; and the clouds the model labelled."""
+
+    def __init__(self, arrives: int | None, parts: bool = True):
+        self.arrives, self.parts, self.looks, self.labelled = arrives, parts, 0, []
+
+    def has_parts(self) -> bool:
+        return self.parts
+
+    def model(self):
+        self.looks += 1
+        if self.arrives is None or self.looks < self.arrives:
+            return None, 0
+        return SimpleNamespace(decision_function=lambda points: self.labelled.append(points.shape)), 7
+
+
+def test_a_hasher_waits_for_the_fleets_model_and_labels_a_street_before_it_takes_scans():
+    hasher = Hasher(None, Keys("unit"), members=2)
+    hasher.assembler = _Arriving(arrives=5)
+    assert hasher.warm_up(wait_s=30)
+    assert hasher.assembler.looks == 5
+    assert hasher.assembler.labelled == [(WARM_UP_POINTS, 3)]
+
+
+def test_a_hasher_of_a_fleet_that_has_learned_nothing_takes_scans_at_once():
+    hasher = Hasher(None, Keys("unit"), members=2)
+    hasher.assembler = _Arriving(arrives=None, parts=False)
+    assert not hasher.warm_up(wait_s=30)
+    assert hasher.assembler.looks == 1 and hasher.assembler.labelled == []
+
+
+def test_a_hasher_gives_up_waiting_for_a_model_it_cannot_assemble():
+    hasher = Hasher(None, Keys("unit"), members=2)
+    hasher.assembler = _Arriving(arrives=None)
+    began = time.monotonic()
+    assert not hasher.warm_up(wait_s=0.2)
+    assert time.monotonic() - began >= 0.2 and hasher.assembler.labelled == []
