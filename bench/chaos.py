@@ -68,6 +68,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.bench_inference import core_scaling
 from bench.rigs import child_pids, cpu_seconds, role_of, rss_bytes, wait_until
 from worker.client import FleetClient, NotSent, strips
 from worker.localfleet import running_fleet
@@ -327,6 +328,16 @@ class SensorClient(FleetClient):
 SENSOR_CONFIGS = {"zenoh-default": None, "documented": str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "sensor.json5")}
 
 
+def host_probe_model(clouds):
+    """The fleet's configuration fitted on the labelled clouds, for :func:`core_scaling`."""
+    from stacklsh.configs import FLEET
+    from stacklsh.stacked import StackedLSH
+
+    points = np.concatenate([p for p, _ in clouds])
+    labels = np.concatenate([lab for _, lab in clouds])
+    return StackedLSH(**FLEET.params()).fit(points, labels)
+
+
 def fleet_env(args) -> dict:
     """The environment of the fleet of a run: ``--no-preload`` starts each process afresh."""
     return {"STACKLSH_PRELOAD": "false"} if args.no_preload else {}
@@ -511,9 +522,14 @@ def main(argv=None) -> int:
         if args.out:
             Path(args.out).write_text(json.dumps(doc, indent=2))
         return 0
+    # what two cores gave over one before the runs and after them, as bench.bench_fleet
+    # reports it: a run on a host whose other tenants took a core is no figure of the code
+    model = host_probe_model(clouds)
+    cores = {"before": core_scaling(model, scan)}
     runs = {"chaos": one_run(args, scan, clouds, test, faults=True)}
     if not args.no_baseline:
         runs["baseline"] = one_run(args, scan, clouds, test, faults=False)
+    cores["after"] = core_scaling(model, scan)
     for name, r in runs.items():
         worst = "-" if r["worst_recovery_s"] is None else f"{r['worst_recovery_s']:.2f} s"
         print(f"{name}: {r['scans_answered']}/{r['scans_sent']} scans answered ({r['scans_answered_share']:.1%}; {r['statuses']}), "
@@ -531,6 +547,9 @@ def main(argv=None) -> int:
     if "baseline" in runs and runs["chaos"]["accuracy"] is not None and runs["baseline"]["accuracy"] is not None:
         runs["accuracy_gap"] = runs["baseline"]["accuracy"] - runs["chaos"]["accuracy"]
         print(f"accuracy: {runs['chaos']['accuracy']:.4f} with faults, {runs['baseline']['accuracy']:.4f} without ({runs['accuracy_gap']:+.4f})")
+    runs["two_cores"] = cores
+    print(f"two cores against one (2 on two free cores): {cores['before']['speedup']:.2f} before the runs, {cores['after']['speedup']:.2f} after; "
+          f"one single-threaded labelling of the scan alone {cores['before']['one_alone_seconds']:.3f} s, then {cores['after']['one_alone_seconds']:.3f} s")
     if args.out:
         Path(args.out).write_text(json.dumps(runs, indent=2))
     return 0
