@@ -211,7 +211,7 @@ def cmd_hasher(args) -> int:
     with (stop_on_signals() as stop, open_session(s.connect, s.zenoh_config, lease_s=WATCHED_LEASE_S) as session,
           open_session(s.connect, s.zenoh_config) as learning):
         Hasher(session, Keys(s.prefix), learning_session=learning, member=member, members=members, params=params, metrics_port=s.metrics_port, metrics_host=s.metrics_host,
-               workers=s.workers, ros_labels=s.ros_labels, max_scan_age_s=s.max_scan_age_s).run(stop)
+               workers=s.workers, ros_labels=s.ros_labels, max_scan_age_s=s.max_scan_age_s, order_hold_s=s.order_hold_s).run(stop)
     return 0
 
 
@@ -501,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--classes", help="the class table (YAML or JSON) if this hasher proposes the fleet's encoding (env STACKLSH_CLASSES)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="also answer every scan as a PointCloud2 (x, y, z float32, label uint8) on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--max-scan-age-s", type=float, help="a scan that waited longer is answered with status too_old, not labelled (env STACKLSH_MAX_SCAN_AGE_S; default: 2; 0: never)")
+    p.add_argument("--order-hold-s", type=float, help="each sensor's answers in the order of its scans: an answer waits at most this long for the earlier scans' "
+                   "of its sensor, labelled by this hasher or another (env STACKLSH_ORDER_HOLD_S; default: 0.3; 0: each answer as soon as it is done)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)

@@ -16,7 +16,7 @@ ROLES = ("hasher", "learner", "context", "trainlog", "gateway", "client", "opera
 #: and replies on their keys); ``token``: its liveliness tokens; ``watch``: liveliness it asks for
 _CLIENT = {"put": ["scan/**", "train/**"], "subscribe": ["labels/**", "model/**"], "query": ["status/**", "log/append/*"], "watch": ["alive/**"]}
 GRANTS: dict[str, dict[str, list[str]]] = {
-    "hasher": {"put": ["labels/**", "learn/*"], "subscribe": ["scan/**", "log/entry/*", "model/**"], "query": ["model/**"],
+    "hasher": {"put": ["labels/**", "learn/*"], "subscribe": ["scan/**", "labels/**", "log/entry/*", "model/**"], "query": ["model/**"],
                "answer": ["status/hasher/*"], "token": ["alive/hasher/*"], "watch": ["alive/hasher/*", "alive/learner/*"]},
     "learner": {"put": ["model/shard/*", "log/progress/*"], "subscribe": ["learn/*", "model/encoding", "model/bootstrap"], "query": ["model/encoding"],
                 "answer": ["model/shard/*", "model/encoding", "status/learner/*"], "token": ["alive/learner/*"]},

@@ -50,11 +50,14 @@ from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
-from worker.messages import MessageError, check_cloud_fits, decode_cloud, decode_scan, encode_labels, encode_pointcloud2_labels, pack
+from worker.messages import MessageError, check_cloud_fits, decode_cloud, decode_scan, encode_labels, encode_pointcloud2_labels, pack, unpack
 from worker.metrics import Metrics
+from worker.ordering import HOLD_S, SensorOrder
 
 log = logging.getLogger(__name__)
 
+#: the last level of the key of a scan's answer as a PointCloud2 (``labels/{sensor}/ros``)
+ROS_LABELS = "ros"
 #: points of the synthetic street a hasher labels before it takes scans (Hasher.warm_up)
 WARM_UP_POINTS = 2_000
 #: how long a hasher waits for a model the fleet has parts of before it takes scans anyway
@@ -66,6 +69,7 @@ class Hasher:
         self, session: zenoh.Session, keys: Keys, *, learning_session: zenoh.Session | None = None, member: int = 0, members: int = 1,
         params: dict | None = None, n_classes: int | None = None, scan_queue: int = 2, train_queue: int = 8, metrics_port: int | None = None,
         workers: int = 2, ros_labels: bool = False, metrics_host: str = "127.0.0.1", max_scan_age_s: float = 2.0,
+        order_hold_s: float = HOLD_S,
     ):
         if workers < 1:
             raise ValueError(f"a hasher needs at least one worker thread, got {workers}")
@@ -96,6 +100,8 @@ class Hasher:
         self._pending = threading.Semaphore(0)
         self._handles = []
         self._code_rows = KeptRows()  # a labelled cloud's rows by code (see learn)
+        # each sensor's answers in the order of its scans (worker.ordering); 0: as they are done
+        self._order = SensorOrder(self._put, order_hold_s) if order_hold_s > 0 else None
 
     def mine(self, frame: str, seq: int) -> bool:
         """Whether this member takes the cloud: the member ``crc32(frame:seq) % n``, or, while
@@ -137,6 +143,9 @@ class Hasher:
         self._handles.append(self.assembler.subscribe(s))
         if self.members > 1:  # the others label its share until its token is up
             self.warm_up()
+        if self._order is not None:  # every answer, this hasher's and the others', before the scans
+            self._order.start()
+            self._handles.append(s.declare_subscriber(self.keys.labels("**"), self._on_labels))
         self._handles.append(s.declare_subscriber(self.keys.scan("**"), self._on_scan))
         self._handles.append(self.learning_session.declare_subscriber(self.keys.log_entry("*"), self._on_entry))
         if self.members > 1:  # which members are alive, so a dead one's share is taken
@@ -187,6 +196,8 @@ class Hasher:
             self.stats.reject("scan", exc.reason)
             log.warning("dropped a scan on %s: %s", sample.key_expr, exc)
             return
+        if self._order is not None:
+            self._order.seen(sensor, cloud.frame, cloud.seq)
         if not self.mine(cloud.frame, cloud.seq):
             return
         while True:  # a full queue drops the oldest scan: the newest is the one worth labelling
@@ -318,9 +329,29 @@ class Hasher:
         if cloud.ros is not None:
             labels = cloud.ros.full_labels(labels)
         key = self.keys.labels(sensor)
-        self.session.put(key, encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms, status=status), congestion_control=BLOCK)
+        puts = [(key, encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms, status=status))]
         if self.ros_labels:
-            self.session.put(f"{key}/ros", encode_pointcloud2_labels(cloud, labels), congestion_control=BLOCK)
+            puts.append((f"{key}/{ROS_LABELS}", encode_pointcloud2_labels(cloud, labels)))
+        if self._order is None:
+            for k, payload in puts:
+                self._put(k, payload)
+        else:
+            self._order.ready(sensor, cloud.frame, cloud.seq, puts)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, congestion_control=BLOCK)
+
+    def _on_labels(self, sample) -> None:
+        """An answer on ``labels/{sensor}`` (any hasher's): the scan it answers is done."""
+        key = str(sample.key_expr)
+        if key.endswith(f"/{ROS_LABELS}"):
+            return
+        try:
+            doc = unpack(sample.payload.to_bytes())
+            frame, seq = doc["frame"], doc["seq"]
+        except (MessageError, KeyError, TypeError, ValueError):
+            return  # not an answer of this fleet's: nothing to order
+        self._order.answered(self.keys.sensor_of(key, "labels"), str(frame), int(seq))
 
     def encoding(self, features: np.ndarray) -> Encoding | None:
         """The fleet's encoding; proposes one, from this cloud, when the fleet has none."""
@@ -424,5 +455,7 @@ class Hasher:
     def close(self) -> None:
         undeclare(self._handles)
         self._handles.clear()
+        if self._order is not None:
+            self._order.close()
         if hasattr(self, "_presence"):
             self._presence.close()

@@ -160,6 +160,24 @@ def test_a_scan_comes_back_labelled(taught):
     assert (doc["labels"] == truth).mean() > 0.85
 
 
+def test_each_sensors_answers_come_in_the_order_of_its_scans(taught):
+    """Two hashers, each with two threads, share one sensor's scans: a large scan, then at
+    once a small one, whose labels are done first and wait for the large one's."""
+    c = taught.client
+    large, _ = street_scene(60_000, seed=300)
+    small = large[:2_000]
+    arrivals = {}
+    for first in range(100, 120, 2):
+        c.scan("ordered", first, large, sensor="ordered")
+        c.scan("ordered", first + 1, small, sensor="ordered")
+        for seq in (first, first + 1):
+            got = c.labels("ordered", seq, timeout=60)
+            assert got is not None, f"scan {seq} not answered\n{taught.log()}"
+            assert got[0]["status"] == "labelled", got[0]
+            arrivals[seq] = got[1]
+    assert sorted(arrivals, key=arrivals.get) == sorted(arrivals)
+
+
 def _settled_version(c, quiet_s=2.0, timeout=60):
     """Wait until the model version stops moving (the learners have published their last)."""
     deadline = time.monotonic() + timeout
