@@ -502,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ros-labels", action="store_true", default=None, help="also answer every scan as a PointCloud2 (x, y, z float32, label uint8) on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--max-scan-age-s", type=float, help="a scan that waited longer is answered with status too_old, not labelled (env STACKLSH_MAX_SCAN_AGE_S; default: 2; 0: never)")
     p.add_argument("--order-hold-s", type=float, help="each sensor's answers in the order of its scans: an answer waits at most this long for the earlier scans' "
-                   "of its sensor, labelled by this hasher or another (env STACKLSH_ORDER_HOLD_S; default: 0.3; 0: each answer as soon as it is done)")
+                   "of its sensor, labelled by this hasher or another whose token is up (env STACKLSH_ORDER_HOLD_S; default: 2.5; 0: each answer as soon as it is done)")
     _metrics_arg(p)
     _session_args(p)
     p.set_defaults(func=cmd_hasher)

@@ -107,20 +107,24 @@ class Hasher:
         """Whether this member takes the cloud: the member ``crc32(frame:seq) % n``, or, while
         that member's liveliness token is gone (killed, restarting), the next member alive
         after it, so its share of the scans goes on being labelled."""
+        return self.taker(frame, seq) == self.member
+
+    def taker(self, frame: str, seq: int) -> int | None:
+        """The member that takes the cloud, as :meth:`mine` decides it (None: every member is gone)."""
         if self.members == 1:
-            return True
+            return self.member
         owner = zlib.crc32(f"{frame}:{seq}".encode()) % self.members
         if owner == self.member:
-            return True
+            return owner
         with self._peers_lock:
             gone = set(self._gone)
         if owner not in gone:
-            return False
+            return owner
         for step in range(1, self.members):
             taker = (owner + step) % self.members
             if taker not in gone:
-                return taker == self.member
-        return False
+                return taker
+        return None
 
     def _on_peer(self, sample) -> None:
         """A hasher's liveliness token came or went (``alive/hasher/{i}-of-{n}``)."""
@@ -132,6 +136,8 @@ class Hasher:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self._gone.add(int(i))
                 log.info("hasher %s is gone: this member takes its share", ident)
+                if self._order is not None:  # the scans it took will not be answered
+                    self._order.gone(int(i))
             elif int(i) in self._gone:
                 self._gone.discard(int(i))
                 log.info("hasher %s is back: its share is its own again", ident)
@@ -196,9 +202,10 @@ class Hasher:
             self.stats.reject("scan", exc.reason)
             log.warning("dropped a scan on %s: %s", sample.key_expr, exc)
             return
+        taker = self.taker(cloud.frame, cloud.seq)
         if self._order is not None:
-            self._order.seen(sensor, cloud.frame, cloud.seq)
-        if not self.mine(cloud.frame, cloud.seq):
+            self._order.seen(sensor, cloud.frame, cloud.seq, taker)
+        if taker != self.member:
             return
         while True:  # a full queue drops the oldest scan: the newest is the one worth labelling
             try:

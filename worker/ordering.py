@@ -4,9 +4,10 @@ The hashers share a sensor's scans (``Hasher.mine``), so a scan's labels can be 
 those of the scan before it, on another hasher or on another thread of this one. Every hasher
 sees every scan (it decodes each to know whether it is its own) and every answer (it
 subscribes to ``labels/**``), so it knows which earlier scans of a stream are still being
-labelled somewhere. :class:`SensorOrder` holds an answer back until the fleet has answered
-every earlier scan of its stream (sensor and frame) that it saw, or until ``hold_s`` has
-passed since that scan came (its hasher died or hangs: the answer goes on without it).
+labelled somewhere, and by which member. :class:`SensorOrder` holds an answer back until the
+fleet has answered every earlier scan of its stream (sensor and frame) that it saw, until the
+member that took that scan is gone (its liveliness token went: it died, or hangs), or until
+``hold_s`` has passed since that scan came.
 
 One thread, :meth:`SensorOrder.run`, owns all the state and does every put, so answers
 leave in the order it releases them; the Zenoh callbacks and the labelling threads only hand
@@ -23,8 +24,10 @@ from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
-#: how long an answer waits at most for an earlier scan's answer, from when that scan came
-HOLD_S = 0.3
+#: how long an answer waits at most for an earlier scan's answer, from when that scan came: a
+#: little over the hasher's ``max_scan_age_s`` (2 s), by when a live hasher has answered every
+#: scan it took, labelled or ``too_old``
+HOLD_S = 2.5
 #: how long a stream's answered seqs are remembered: one that comes after its answer (a late
 #: callback) is not waited for
 _REMEMBERED_S = 10.0
@@ -39,7 +42,7 @@ class SensorOrder:
     def __init__(self, publish: Callable[[str, bytes], None], hold_s: float = HOLD_S, clock: Callable[[], float] = time.monotonic):
         self.publish, self.hold_s, self.clock = publish, hold_s, clock
         self._events: queue.SimpleQueue = queue.SimpleQueue()
-        self._pending: dict[Stream, dict[int, float]] = {}  # seen, not answered: seq -> when it stops being waited for
+        self._pending: dict[Stream, dict[int, tuple[float, int | None]]] = {}  # seen, not answered: seq -> (when it stops being waited for, its member)
         self._held: dict[Stream, dict[int, Puts]] = {}  # this hasher's answers waiting for earlier ones
         self._answered: dict[Stream, dict[int, float]] = {}  # seq -> when it was answered
         self.held_total = 0  # answers that waited for an earlier one (for the tests and the metrics)
@@ -47,9 +50,13 @@ class SensorOrder:
         self._thread: threading.Thread | None = None
 
     # -- events, from any thread ----------------------------------------------------------
-    def seen(self, sensor: str, frame: str, seq: int) -> None:
-        """A scan came (this hasher's or another's)."""
-        self._events.put(("seen", (sensor, frame), int(seq), self.clock()))
+    def seen(self, sensor: str, frame: str, seq: int, member: int | None = None) -> None:
+        """A scan came, taken by hasher ``member`` (this one or another)."""
+        self._events.put(("seen", (sensor, frame), int(seq), (self.clock(), member)))
+
+    def gone(self, member: int) -> None:
+        """Hasher ``member``'s token went: the scans it took are not waited for."""
+        self._events.put(("gone", None, 0, member))
 
     def answered(self, sensor: str, frame: str, seq: int) -> None:
         """A scan's answer went out on the bus (any hasher's)."""
@@ -92,7 +99,18 @@ class SensorOrder:
         """One event (what :meth:`run` does with it; called directly by tests)."""
         if kind == "seen":
             if seq not in self._answered.get(stream, {}):
-                self._pending.setdefault(stream, {})[seq] = extra + self.hold_s
+                came, member = extra
+                self._pending.setdefault(stream, {})[seq] = (came + self.hold_s, member)
+        elif kind == "gone":
+            for stream in list(self._pending):
+                lost = [seq for seq, (_, member) in self._pending[stream].items() if member == extra]
+                for seq in lost:
+                    del self._pending[stream][seq]
+                if not self._pending[stream]:
+                    del self._pending[stream]
+                if lost:
+                    self.gave_up += len(lost)
+                    self._release(stream)
         elif kind == "answered":
             self._answer(stream, seq)
             self._release(stream)
@@ -107,7 +125,7 @@ class SensorOrder:
         """Stop waiting for the scans seen ``hold_s`` ago and still not answered; forget old answers."""
         now = self.clock()
         for stream in list(self._pending):
-            late = [seq for seq, until in self._pending[stream].items() if until <= now]
+            late = [seq for seq, (until, _) in self._pending[stream].items() if until <= now]
             for seq in late:
                 del self._pending[stream][seq]
                 self.gave_up += 1
@@ -148,5 +166,5 @@ class SensorOrder:
         """Seconds until the next scan stops being waited for (None: nothing to wait for)."""
         if not self._pending and not self._answered:
             return None
-        soonest = min((until for p in self._pending.values() for until in p.values()), default=self.clock() + 1.0)
+        soonest = min((until for p in self._pending.values() for until, _ in p.values()), default=self.clock() + 1.0)
         return max(0.0, min(1.0, soonest - self.clock()))

@@ -78,7 +78,7 @@ class HasherSettings(BusSettings):
     metrics_host: str = "127.0.0.1"
     ros_labels: bool = Field(default=False, description="also answer every scan as a PointCloud2 on labels/{sensor}/ros")
     max_scan_age_s: float = Field(default=2.0, ge=0, description="a scan that waited longer is answered with status too_old, not labelled (0: never)")
-    order_hold_s: float = Field(default=0.3, ge=0, description="how long a scan's answer waits at most for the earlier scans' of its sensor, so that each sensor's answers come in order (0: as they are done)")
+    order_hold_s: float = Field(default=2.5, ge=0, description="how long a scan's answer waits at most for the earlier scans' of its sensor, so that each sensor's answers come in order (0: as they are done)")
 
 
 class UpSettings(_Settings):

@@ -28,7 +28,7 @@ def order(hold_s: float = 0.3):
 def test_an_answer_done_first_waits_for_the_earlier_scans_answer():
     o, out, _ = order()
     for seq in (1, 2, 3):
-        o.handle("seen", ("lidar", "f"), seq, o.clock())
+        o.handle("seen", ("lidar", "f"), seq, (o.clock(), 1))
     o.handle("ready", ("lidar", "f"), 2, [("k", b"2")])
     o.handle("ready", ("lidar", "f"), 3, [("k", b"3")])
     assert out == [] and o.held_total == 2
@@ -39,7 +39,7 @@ def test_an_answer_done_first_waits_for_the_earlier_scans_answer():
 def test_this_hashers_own_answers_leave_in_order_whichever_thread_finished_first():
     o, out, _ = order()
     for seq in (7, 8):
-        o.handle("seen", ("lidar", "f"), seq, o.clock())
+        o.handle("seen", ("lidar", "f"), seq, (o.clock(), 1))
     o.handle("ready", ("lidar", "f"), 8, [("k", b"8"), ("k/ros", b"8r")])
     o.handle("ready", ("lidar", "f"), 7, [("k", b"7")])
     assert out == [("k", b"7"), ("k", b"8"), ("k/ros", b"8r")]
@@ -47,19 +47,31 @@ def test_this_hashers_own_answers_leave_in_order_whichever_thread_finished_first
 
 def test_streams_do_not_wait_for_each_other():
     o, out, _ = order()
-    o.handle("seen", ("lidar", "f"), 1, o.clock())
-    o.handle("seen", ("radar", "f"), 5, o.clock())
-    o.handle("seen", ("lidar", "g"), 9, o.clock())
+    o.handle("seen", ("lidar", "f"), 1, (o.clock(), 1))
+    o.handle("seen", ("radar", "f"), 5, (o.clock(), 1))
+    o.handle("seen", ("lidar", "g"), 9, (o.clock(), 1))
     o.handle("ready", ("radar", "f"), 5, [("r", b"5")])
     o.handle("ready", ("lidar", "g"), 9, [("g", b"9")])
     assert out == [("r", b"5"), ("g", b"9")]  # lidar/f's scan 1 holds only lidar/f
 
 
+def test_the_scans_of_a_hasher_whose_token_went_are_not_waited_for():
+    o, out, _ = order()
+    o.handle("seen", ("lidar", "f"), 1, (o.clock(), 1))  # hasher 1 takes it, and dies
+    o.handle("seen", ("lidar", "f"), 2, (o.clock(), 0))
+    o.handle("seen", ("lidar", "f"), 3, (o.clock(), 0))
+    o.handle("ready", ("lidar", "f"), 3, [("k", b"3")])
+    o.handle("gone", None, 0, 1)
+    assert out == []  # scan 2, this hasher's own, is still to come
+    o.handle("ready", ("lidar", "f"), 2, [("k", b"2")])
+    assert out == [("k", b"2"), ("k", b"3")] and o.gave_up == 1
+
+
 def test_an_earlier_scan_never_answered_holds_the_next_for_hold_s_only():
     o, out, clock = order(hold_s=0.3)
-    o.handle("seen", ("lidar", "f"), 1, clock())  # its hasher dies with it
+    o.handle("seen", ("lidar", "f"), 1, (clock(), 1))  # its hasher dies with it
     clock.now += 0.1
-    o.handle("seen", ("lidar", "f"), 2, clock())
+    o.handle("seen", ("lidar", "f"), 2, (clock(), 1))
     o.handle("ready", ("lidar", "f"), 2, [("k", b"2")])
     clock.now += 0.19
     o.expire()
@@ -72,8 +84,8 @@ def test_an_earlier_scan_never_answered_holds_the_next_for_hold_s_only():
 def test_a_scan_seen_after_its_answer_is_not_waited_for():
     o, out, clock = order()
     o.handle("answered", ("lidar", "f"), 1, None)  # the callbacks came in the other order
-    o.handle("seen", ("lidar", "f"), 1, clock())
-    o.handle("seen", ("lidar", "f"), 2, clock())
+    o.handle("seen", ("lidar", "f"), 1, (clock(), 1))
+    o.handle("seen", ("lidar", "f"), 2, (clock(), 1))
     o.handle("ready", ("lidar", "f"), 2, [("k", b"2")])
     assert out == [("k", b"2")]
 
@@ -81,7 +93,7 @@ def test_a_scan_seen_after_its_answer_is_not_waited_for():
 def test_a_later_scan_answered_by_another_hasher_does_not_hold_an_earlier_one():
     o, out, _ = order()
     for seq in (1, 2):
-        o.handle("seen", ("lidar", "f"), seq, o.clock())
+        o.handle("seen", ("lidar", "f"), seq, (o.clock(), 1))
     o.handle("answered", ("lidar", "f"), 2, None)
     o.handle("ready", ("lidar", "f"), 1, [("k", b"1")])
     assert out == [("k", b"1")]
@@ -113,6 +125,7 @@ def test_the_hasher_orders_its_answers_by_the_scans_and_answers_it_sees():
     while not hasher._order._events.empty():
         hasher._order.handle(*hasher._order._events.get())
     assert [(kind, stream, seq) for kind, stream, seq, _ in events] == [("seen", ("car/front", "f"), 4), ("answered", ("car/front", "f"), 3)]
+    assert events[0][3][1] == hasher.taker("f", 4)  # and who takes it
 
 
 def test_a_hasher_without_ordering_puts_each_answer_at_once():
