@@ -86,8 +86,10 @@ def workload(data_dir, scan_points: int, seed: int = 0):
 
     try:
         found = resolve_data_dir(data_dir)
-    except FileNotFoundError:
+    except FileNotFoundError as exc:
         found = None
+        # said, not silent: these figures are not the documented ones (docs/BENCHMARKS.md)
+        print(f"{exc}: synthetic streets instead", file=sys.stderr, flush=True)
     if found is not None:
         train, test = load_train(found), load_test(found)
         rng = np.random.default_rng(seed)
