@@ -56,8 +56,6 @@ from worker.ordering import HOLD_S, SensorOrder
 
 log = logging.getLogger(__name__)
 
-#: the last level of the key of a scan's answer as a PointCloud2 (``labels/{sensor}/ros``)
-ROS_LABELS = "ros"
 #: points of the synthetic street a hasher labels before it takes scans (Hasher.warm_up)
 WARM_UP_POINTS = 2_000
 #: how long a hasher waits for a model the fleet has parts of before it takes scans anyway
@@ -338,7 +336,7 @@ class Hasher:
         key = self.keys.labels(sensor)
         puts = [(key, encode_labels(cloud.frame, cloud.seq, labels, version, latency_ms, status=status))]
         if self.ros_labels:
-            puts.append((f"{key}/{ROS_LABELS}", encode_pointcloud2_labels(cloud, labels)))
+            puts.append((f"{key}/ros", encode_pointcloud2_labels(cloud, labels)))
         if self._order is None:
             for k, payload in puts:
                 self._put(k, payload)
@@ -351,13 +349,11 @@ class Hasher:
     def _on_labels(self, sample) -> None:
         """An answer on ``labels/{sensor}`` (any hasher's): the scan it answers is done."""
         key = str(sample.key_expr)
-        if key.endswith(f"/{ROS_LABELS}"):
-            return
         try:
             doc = unpack(sample.payload.to_bytes())
             frame, seq = doc["frame"], doc["seq"]
         except (MessageError, KeyError, TypeError, ValueError):
-            return  # not an answer of this fleet's: nothing to order
+            return  # an answer as a PointCloud2 (labels/{sensor}/ros), or none of this fleet's
         self._order.answered(self.keys.sensor_of(key, "labels"), str(frame), int(seq))
 
     def encoding(self, features: np.ndarray) -> Encoding | None:

@@ -134,9 +134,12 @@ def _run_forked(entry: Callable[[list[str]], int], argv: list[str]) -> None:
         _die_with_parent()
         for handler in logging.root.handlers[:]:  # the child sets up its own (worker.runtime.setup_logging)
             logging.root.removeHandler(handler)
-        import setproctitle
-
-        setproctitle.setproctitle(shlex.join(argv))
+        try:
+            import setproctitle
+        except ImportError:  # a dependency of the package; without it the child shows the supervisor's command line
+            pass
+        else:
+            setproctitle.setproctitle(shlex.join(argv))
         sys.argv = [argv[2], *argv[3:]]
         code = entry(argv[3:])
     except SystemExit as exc:

@@ -7,7 +7,7 @@ import numpy as np
 
 from worker.bus import Keys
 from worker.hasher import Hasher
-from worker.messages import decode_labels, encode_cloud, encode_labels
+from worker.messages import decode_cloud, decode_labels, encode_cloud, encode_labels, encode_pointcloud2_labels
 from worker.ordering import SensorOrder
 
 
@@ -120,7 +120,8 @@ def test_the_hasher_orders_its_answers_by_the_scans_and_answers_it_sees():
     points = np.zeros((10, 3), np.float32)
     hasher._on_scan(_sample("unit/scan/car/front", encode_cloud("f", 4, points)))  # another member's or its own: seen either way
     hasher._on_labels(_sample("unit/labels/car/front", encode_labels("f", 3, np.zeros(10, np.uint8), 1, 5.0)))
-    hasher._on_labels(_sample("unit/labels/car/front/ros", b"a PointCloud2, not msgpack"))
+    as_pointcloud2 = encode_pointcloud2_labels(decode_cloud(encode_cloud("f", 3, points)), np.zeros(10, np.uint8))
+    hasher._on_labels(_sample("unit/labels/car/front/ros", as_pointcloud2))
     hasher._on_labels(_sample("unit/labels/car/front", b"\x00garbage"))
     while not hasher._order._events.empty():
         hasher._order.handle(*hasher._order._events.get())
