@@ -9,6 +9,8 @@ forwarding, so a host reaches only its direct neighbours, and whatever routes ar
 link is the fleet's (Zenoh's routers), not the kernel's. ``root="c"`` also joins this process's
 own namespace to ``c`` by one more pair (in 198.19.0.0/16, checked unused here), so
 that the caller can talk to c's services, over HTTP and on the bus, without entering a namespace.
+Those addresses are this machine's, so :class:`Hosts` with a root link take turns, across
+processes (two test workers), by a lock file in the temporary folder, held while they last.
 
 ``cut(a, b)`` sets both ends of the a-b pair down (the kernel then has no route between them:
 packets are not delivered, and nothing is reset, as when a cable is pulled), ``restore(a, b)``
@@ -24,6 +26,7 @@ they cannot be made here (a test then skips with that reason), and :class:`Hosts
 
 from __future__ import annotations
 
+import fcntl
 import ipaddress
 import os
 import secrets
@@ -31,6 +34,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -48,8 +52,28 @@ _LINK_NET = ipaddress.ip_network("198.18.0.0/16")  # the links between hosts: in
 _ROOT_NET = ipaddress.ip_network("198.19.0.0/16")  # the link from here: its end in this namespace
 
 
+#: how long :class:`Hosts` with a root link waits for another one to close
+ROOT_LINK_WAIT_S = 900.0
+
+
 class HostsUnavailable(RuntimeError):
     """Namespaces cannot be made here; the message says why."""
+
+
+def _hold_root_link(wait_s: float = ROOT_LINK_WAIT_S):
+    """The lock on this machine's link addresses (``_ROOT_NET``), an open file to close to let
+    it go: one :class:`Hosts` with a root link at a time, whatever process makes it."""
+    held = open(Path(tempfile.gettempdir()) / "stacklsh-netfleet-root-link.lock", "a+")  # noqa: SIM115 - held until Hosts.close
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return held
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                held.close()
+                raise HostsUnavailable(f"another process's hosts held the link from this namespace ({_ROOT_NET}) for {wait_s:.0f} s") from None
+            time.sleep(0.2)
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -101,7 +125,10 @@ class Hosts:
         self._processes: list[subprocess.Popen] = []
         self._made: list[str] = []
         self._veths: list[str] = []  # one end of every pair made, named as when it was made here
+        self._root_lock = None
         try:
+            if root is not None and not unavailable():
+                self._root_lock = _hold_root_link()
             self._make()
         except BaseException:
             self.close()
@@ -164,6 +191,9 @@ class Hosts:
                 _ip("link", "del", ifname, check=False)
         self._made.clear()
         self._veths.clear()
+        if self._root_lock is not None:  # the link's addresses are free again
+            self._root_lock.close()
+            self._root_lock = None
 
     def __enter__(self) -> Hosts:
         return self

@@ -38,9 +38,10 @@ CONNECT = "import socket, sys; socket.create_connection((sys.argv[1], 9000), tim
 
 @pytest.mark.skipif(REASON is not None, reason=REASON or "")
 def test_a_triangle_carries_tcp_until_cut_and_leaves_nothing_behind():
-    before_ns, before_links = namespaces(), links()
     with Hosts(["a", "b", "c"], root="c") as hosts:
-        assert len(namespaces() - before_ns) == 3 and len(links() - before_links) == 1  # the root's end of the pair into c
+        # its own, named after its tag (another test's hosts may come and go meanwhile)
+        assert len({n for n in namespaces() if hosts.tag in n}) == 3
+        assert len({n for n in links() if hosts.tag in n}) == 1  # the root's end of the pair into c
         assert sorted(hosts.neighbours("a")) == ["b", "c"] and sorted(hosts.neighbours("c")) == ["a", "b", ROOT]
         server = hosts.popen("a", [sys.executable, "-c", SERVE, hosts.address("a", "c")], stdout=subprocess.PIPE, text=True)
         assert server.stdout.readline().strip() == "ready"
@@ -54,5 +55,41 @@ def test_a_triangle_carries_tcp_until_cut_and_leaves_nothing_behind():
         assert not reaches("c", "c")
         hosts.restore("c", "a")
         assert reaches("c", "c")
-    assert namespaces() == before_ns and links() == before_links
+    assert not {n for n in namespaces() | links() if hosts.tag in n}
     assert server.poll() is not None  # stopped when the hosts closed
+
+
+HOLDS_A_ROOT_LINK = """import sys
+from bench.netfleet import Hosts
+with Hosts(["a"], root="a"):
+    print("made", flush=True)
+    sys.stdin.readline()
+"""
+
+
+@pytest.mark.skipif(REASON is not None, reason=REASON or "")
+def test_hosts_with_a_root_link_in_two_processes_take_turns():
+    import threading
+    from pathlib import Path
+
+    other = subprocess.Popen([sys.executable, "-c", HOLDS_A_ROOT_LINK], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                             cwd=Path(netfleet.__file__).parents[1])
+    try:
+        assert other.stdout.readline().strip() == "made"
+        made = threading.Event()
+
+        def make():
+            with Hosts(["b"], root="b"):
+                made.set()
+
+        mine = threading.Thread(target=make)
+        mine.start()
+        assert not made.wait(1.0)  # waiting for the other's addresses, not failing on them
+        other.stdin.write("\n")
+        other.stdin.flush()
+        assert other.wait(timeout=30) == 0
+        assert made.wait(30)
+        mine.join(30)
+    finally:
+        if other.poll() is None:
+            other.kill()
