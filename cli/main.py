@@ -204,6 +204,8 @@ def cmd_hasher(args) -> int:
     # the fleet's configuration, with the settings tuned for the feature set asked for
     config = replace(FLEET, bits=FLEET.bits if s.bits is None else s.bits, features=s.features or FLEET.features)
     overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
+    if s.scale is not None:  # STACKLSH_SCALE is not checked by the parser's type
+        overrides["scale"] = _scale_setting(s.scale)
     params = config.params(**overrides)
     # two sessions: scans and labels on one the router gives up within a second of silence (a
     # hasher stopped or hung: its token goes, and the other members take its share), learning
@@ -265,6 +267,8 @@ def cmd_up(args) -> int:
         extra += ["--bits", str(s.bits)]
     if s.features is not None:
         extra += ["--features", s.features]
+    if s.scale is not None:
+        extra += ["--scale", str(_scale_setting(s.scale))]
     if s.classes is not None:
         extra += ["--classes", str(Path(s.classes).resolve())]
     if s.ros_labels:
@@ -449,6 +453,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hashers", type=int, help="hashers (env STACKLSH_HASHERS; default: 1)")
     p.add_argument("--bits", type=int, help="hash bits of a fresh fleet (default: 8)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")
+    p.add_argument("--scale", type=_scale, help="the scale of a fresh fleet: auto, from the point spacing of the first labelled cloud it learns (a new sensor), "
+                   "or a power of two from 1 to 16 (env STACKLSH_SCALE; default: 1, Oakland's)")
     p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet (env STACKLSH_CLASSES; default: Oakland's five)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="the hashers also answer every scan as a PointCloud2 on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
@@ -499,6 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bits", type=int, help="hash bits if this hasher proposes the fleet's encoding (env STACKLSH_BITS)")
     p.add_argument("--features", choices=FEATURE_SETS, help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
     p.add_argument("--classes", help="the class table (YAML or JSON) if this hasher proposes the fleet's encoding (env STACKLSH_CLASSES)")
+    p.add_argument("--scale", type=_scale, help="the scale if this hasher proposes the fleet's encoding: auto (from the first labelled cloud's point spacing) or a power of two from 1 to 16 (env STACKLSH_SCALE; default: 1)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="also answer every scan as a PointCloud2 (x, y, z float32, label uint8) on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--max-scan-age-s", type=float, help="a scan that waited longer is answered with status too_old, not labelled (env STACKLSH_MAX_SCAN_AGE_S; default: 2; 0: never)")
     p.add_argument("--order-hold-s", type=float, help="each sensor's answers in the order of its scans: an answer waits at most this long for the earlier scans' "
@@ -570,6 +577,14 @@ def _scale(value: str):
     if scale is None or not is_scale(scale):
         raise argparse.ArgumentTypeError(f"expected auto or a power of two from {MIN_SCALE:g} to {MAX_SCALE:g}, got {value!r}")
     return scale
+
+
+def _scale_setting(value) -> str | float:
+    """A scale from the environment or a flag: :func:`_scale`'s, ValueError for another value."""
+    try:
+        return _scale(str(value))
+    except argparse.ArgumentTypeError as exc:
+        raise ValueError(f"scale: {exc}") from None
 
 
 def _fit_args(p) -> None:

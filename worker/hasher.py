@@ -46,7 +46,9 @@ from stacklsh.configs import FLEET
 from stacklsh.encoding import Encoding
 from stacklsh.hashing import code_order
 from stacklsh.online import context_row_bounds
+from stacklsh.featureset import scale_for_spacing
 from stacklsh.snapshot import SnapshotError
+from stacklsh.spacing import SpacingSample
 from stacklsh.synthetic import street_scene
 from worker.assembly import Assembler
 from worker.bus import BLOCK, Keys, Presence, Stats, undeclare
@@ -356,11 +358,25 @@ class Hasher:
             return  # an answer as a PointCloud2 (labels/{sensor}/ros), or none of this fleet's
         self._order.answered(self.keys.sensor_of(key, "labels"), str(frame), int(seq))
 
-    def encoding(self, features: np.ndarray) -> Encoding | None:
-        """The fleet's encoding; proposes one, from this cloud, when the fleet has none."""
+    def fresh_params(self, points: np.ndarray) -> dict:
+        """The estimator parameters of a fresh fleet's first encoding: the hasher's, a scale
+        "auto" fixed from this cloud's point spacing (:mod:`stacklsh.spacing`), as a batch fit
+        fixes it from its training clouds'. ValueError for a cloud without a spacing."""
+        if self.params.get("scale") != "auto":
+            return self.params
+        sample = SpacingSample()
+        sample.add(points)
+        spacing = sample.spacing()
+        scale = scale_for_spacing(spacing)
+        log.info("a fresh fleet's scale from this cloud's point spacing of %.3f m: %g", spacing, scale)
+        return {**self.params, "scale": scale}
+
+    def encoding(self, features: np.ndarray, params: dict | None = None) -> Encoding | None:
+        """The fleet's encoding; proposes one (of ``params``, default the hasher's), from this
+        cloud, when the fleet has none."""
         if self.assembler.encoding is not None:
             return self.assembler.encoding
-        proposal = parts.pack_part(parts.new_encoding(self.params, features, self.n_classes).to_doc())
+        proposal = parts.pack_part(parts.new_encoding(params or self.params, features, self.n_classes).to_doc())
         for reply in self.learning_session.get(self.keys.model("encoding"), payload=proposal, timeout=5.0):
             if reply.ok is not None:
                 self.assembler.offer(reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
@@ -374,8 +390,11 @@ class Hasher:
         an entry is complete, and learns it once, when all its parts are in."""
         started = time.perf_counter()
         known = self.assembler.encoding
-        base = parts.model_from_encoding(known) if known else parts.estimator_for(self.params)
+        params = None
         try:
+            if known is None:
+                params = self.fresh_params(cloud.points)
+            base = parts.model_from_encoding(known) if known else parts.estimator_for(params)
             # in voxel order, the feature kernels write their rows in sequence (the learners
             # shuffle rows anyway, and a point's fold follows its coordinates, not its index);
             # one grid cache for the features and the context rows, as labelling has
@@ -388,13 +407,13 @@ class Hasher:
             if lsn is not None and known is not None:
                 self._send_entry(known, cloud, lsn, [], None)  # it would fail again: the entry is done, with nothing learned
             return
-        enc = self.encoding(F)
+        enc = self.encoding(F, params)
         if enc is None:
             self.stats.reject("train", "no_encoding")
             log.warning("no context learner answered with an encoding: %s/%d not learned", cloud.frame, cloud.seq)
             return  # an entry of the log comes again
         fleet = parts.model_from_encoding(enc)
-        if fleet.features != base.features:  # the fleet adopted another hasher's proposal
+        if fleet.feature_config() != base.feature_config():  # the fleet adopted another hasher's proposal
             F = fleet.compute_features(points)[0]
             grids = None
         model, _ = self.assembler.model()

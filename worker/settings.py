@@ -73,6 +73,8 @@ class HasherSettings(BusSettings):
     workers: int = Field(default=2, ge=1, description="threads labelling scans at once; one also learns the labelled clouds")
     bits: int | None = None
     features: str | None = None
+    #: "auto" (from the first labelled cloud's point spacing) or a power of two; None: FLEET's
+    scale: str | float | None = None
     classes: str | None = None
     metrics_port: int | None = None
     metrics_host: str = "127.0.0.1"
@@ -94,6 +96,7 @@ class UpSettings(_Settings):
     hashers: int = Field(default=1, ge=1)
     bits: int | None = None
     features: str | None = None
+    scale: str | float | None = None
     classes: str | None = None
     metrics_base: int = 9101
     #: the workers' metrics endpoints listen here (default: the host of ``http``)

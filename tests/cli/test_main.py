@@ -63,6 +63,20 @@ def test_the_parser_offers_every_named_feature_set():
         assert build_parser().parse_args(["up", "--features", name]).features == name
 
 
+def test_a_fleets_scale_is_auto_or_a_power_of_two_from_its_flag_or_the_environment(capsys):
+    from cli.main import _scale_setting
+
+    assert build_parser().parse_args(["up", "--scale", "auto"]).scale == "auto"
+    assert build_parser().parse_args(["hasher", "--scale", "4"]).scale == 4.0
+    for command in ("up", "hasher"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([command, "--scale", "3"])
+        assert "expected auto or a power of two" in capsys.readouterr().err
+    assert _scale_setting("8") == 8.0  # STACKLSH_SCALE, which the parser does not see
+    with pytest.raises(ValueError, match="scale: expected auto or a power of two"):
+        _scale_setting("0.5")
+
+
 def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
     from stacklsh.configs import model_for
 

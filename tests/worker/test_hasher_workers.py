@@ -128,3 +128,18 @@ def test_a_hasher_gives_up_waiting_for_a_model_it_cannot_assemble():
     began = time.monotonic()
     assert not hasher.warm_up(wait_s=0.2)
     assert time.monotonic() - began >= 0.2 and hasher.assembler.labelled == []
+
+
+def test_a_fresh_fleet_of_scale_auto_takes_its_scale_from_the_first_clouds_spacing():
+    from stacklsh.configs import FLEET
+    from stacklsh.featureset import REFERENCE_SPACING
+
+    step = 4 * REFERENCE_SPACING  # a surface four times sparser than Oakland's training cloud
+    grid = np.stack(np.meshgrid(np.arange(150) * step, np.arange(150) * step, [0.0]), -1).reshape(-1, 3)
+    hasher = Hasher(None, Keys("unit"), params=FLEET.params(scale="auto"))
+    assert hasher.fresh_params(grid)["scale"] == 4.0
+    assert hasher.params["scale"] == "auto"  # every fresh encoding it proposes measures its own cloud
+    fixed = Hasher(None, Keys("unit"), params=FLEET.params(scale=2.0))
+    assert fixed.fresh_params(grid) is fixed.params
+    with pytest.raises(ValueError, match="no point spacing"):
+        hasher.fresh_params(np.zeros((50, 3)))  # every point on one: no spacing, the cloud is refused
