@@ -49,7 +49,7 @@ IGN = "ign-lidarhd-sample"
 PROTOCOLS = ("kitti", "airborne", "transfer")
 
 
-def _kitti_scan(work: Path, data: Path, frame: str, keep) -> Path:
+def kitti_scan_file(work: Path, data: Path, frame: str, keep) -> Path:
     """Scan ``frame`` of sequence 00 written under ``work`` in the benchmark's layout, its labels
     0 (unlabeled) where ``keep(points)`` is false; the path of its ``.bin``."""
     source = data / KITTI / "sequences" / "00"
@@ -108,8 +108,8 @@ def run(data: Path, work: Path, protocols=PROTOCOLS) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     results, log = {}, []
     if "kitti" in protocols:
-        train = _kitti_scan(work / "kitti", data, "000000", lambda p: p[:, 0] > 0)
-        scored = _kitti_scan(work / "kitti", data, "000001", lambda p: p[:, 0] < 0)
+        train = kitti_scan_file(work / "kitti", data, "000000", lambda p: p[:, 0] > 0)
+        scored = kitti_scan_file(work / "kitti", data, "000001", lambda p: p[:, 0] < 0)
         results["kitti"] = {"what": "SemanticKITTI 00: scan 000000 ahead of the car (x > 0) -> scan 000001 behind it (x < 0)",
                             **_figures(work, "kitti", [str(train)], data / KITTI / "semantic-kitti.yaml", [str(scored)], log)}
     if {"airborne", "transfer"} & set(protocols):

@@ -97,6 +97,7 @@ class ModelInfo(BaseModel):
     hamming_radius: int | None = None
     folds: int | None = None
     features: str | None = None
+    scale: float | None = Field(default=None, description="what every length of the features and the context is multiplied by (1: Oakland's; a fleet of --scale auto takes it from its first labelled cloud)")
     n_classes: int | None = None
     codes_populated: int
     points_learned: int = Field(description="labelled points the model has learned, each once (with a published model's, learned in batch)")

@@ -195,7 +195,8 @@ class Assembler:
         doc = {"version": version, "ready": model is not None, "encoding": f"{enc.id:x}" if enc else None}
         if enc:
             p = enc.params
-            doc.update(bits=p["bits"], hamming_radius=p["hamming_radius"], folds=p["folds"], features=p["features"], n_classes=enc.n_classes)
+            doc.update(bits=p["bits"], hamming_radius=p["hamming_radius"], folds=p["folds"], features=p["features"], scale=float(p.get("scale", 1.0)),
+                       n_classes=enc.n_classes)
             if p.get("class_table") is not None:
                 doc["class_table"] = p["class_table"]
         if model is not None:

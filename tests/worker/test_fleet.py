@@ -124,7 +124,7 @@ def test_labelled_clouds_are_learned(fleet, lesson):
     info = lesson.second
     assert info["points_learned"] == 2 * TOTAL
     assert info["version"] > 0 and info["codes_populated"] > 0
-    assert info["bits"] == 4 and info["folds"] == FLEET.folds and info["classes"][0] == "vegetation"
+    assert info["bits"] == 4 and info["folds"] == FLEET.folds and info["scale"] == 1.0 and info["classes"][0] == "vegetation"
     assert fleet.client.get("/readyz")[0] == 200
 
 
