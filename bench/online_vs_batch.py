@@ -82,8 +82,11 @@ def kitti_main(args) -> int:
 
     def figures(labels) -> dict:
         s = scores(test[1], labels, names)
+        cm = np.asarray(s["confusion"])
+        present = [c for c, truth, predicted in zip(names, cm.sum(axis=1), cm.sum(axis=0), strict=True) if truth or predicted]  # the mean's classes
         return {"overall_accuracy": s["overall_accuracy"], "mean_iou": s["mean_iou"], "mean_f1": s["mean_f1"], "iou_classes": s["iou_classes"],
-                "per_class_iou": {c: v["iou"] for c, v in s["per_class"].items() if v["support"] or v.get("predicted")}}
+                "per_class_iou": {c: s["per_class"][c]["iou"] for c in present},
+                "predicted_points": {c: int(n) for c, n in zip(names, cm.sum(axis=0), strict=True) if n}}
 
     env = {"STACKLSH_CLASSES": str(table_path.resolve()), "STACKLSH_SCALE": "auto"}
     with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "online-kitti", features=None, bits=None, env=env, timeout=120) as fleet:
