@@ -183,7 +183,10 @@ class Hasher:
     def _status(self) -> dict:
         model, version = self.assembler.model()
         self._gauge(version)
-        return {"model_version": version, "ready": model is not None, "scan_queue": self._scans.qsize(), "train_queue": self._trains.qsize()}
+        doc = {"model_version": version, "ready": model is not None, "scan_queue": self._scans.qsize(), "train_queue": self._trains.qsize()}
+        if self._order is not None:  # answers held for an earlier scan's, and earlier scans given up
+            doc.update(answers_held=self._order.held_total, earlier_scans_given_up=self._order.gave_up)
+        return doc
 
     def _gauge(self, version: int) -> None:
         m = self.metrics

@@ -45,8 +45,8 @@ class SensorOrder:
         self._pending: dict[Stream, dict[int, tuple[float, int | None]]] = {}  # seen, not answered: seq -> (when it stops being waited for, its member)
         self._held: dict[Stream, dict[int, Puts]] = {}  # this hasher's answers waiting for earlier ones
         self._answered: dict[Stream, dict[int, float]] = {}  # seq -> when it was answered
-        self.held_total = 0  # answers that waited for an earlier one (for the tests and the metrics)
-        self.gave_up = 0  # earlier scans that were never answered within hold_s
+        self.held_total = 0  # answers that waited for an earlier one (the hasher's status reports both)
+        self.gave_up = 0  # earlier scans not waited for any more: their member went, or hold_s passed
         self._thread: threading.Thread | None = None
 
     # -- events, from any thread ----------------------------------------------------------

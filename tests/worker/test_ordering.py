@@ -135,3 +135,15 @@ def test_a_hasher_without_ordering_puts_each_answer_at_once():
     cloud = SimpleNamespace(ros=None, frame="f", seq=2)
     hasher.answer("lidar", cloud, np.ones(3, np.uint8), 9, 1.0)
     assert len(puts) == 1 and puts[0][0] == "unit/labels/lidar" and decode_labels(puts[0][1])["seq"] == 2
+
+
+def test_a_hashers_status_reports_the_answers_it_held_and_the_scans_it_gave_up():
+    hasher = Hasher(None, Keys("unit"), members=2)
+    order = hasher._order
+    order.publish = lambda key, payload: None
+    for seq in (1, 2):
+        order.handle("seen", ("lidar", "f"), seq, (order.clock(), 1))
+    order.handle("ready", ("lidar", "f"), 2, [("k", b"2")])
+    order.handle("gone", None, 0, 1)
+    status = hasher._status()
+    assert status["answers_held"] == 1 and status["earlier_scans_given_up"] == 1
