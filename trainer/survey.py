@@ -467,8 +467,7 @@ def fit_survey(model, inputs, table, *, scheduler: str | None = None, workers: i
         reference = survey_reference(client, tiles, fields_read(model.attributes))
         fit = SurveyFit(model, tiles, sources, table, client, reference, max_points=max_points, encoding_points=encoding_points, tile_points=tile_points,
                         threads=_threads_per_worker(client, cluster), on_step=on_step)
-        fit.fix_scale(point_spacing)
-        fit.run()
+        fit.run()  # its scale chosen above (fix_scale's step), before the halos
     finally:
         client.close()
         if cluster is not None:

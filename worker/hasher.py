@@ -367,7 +367,7 @@ class Hasher:
         fixes it from its training clouds'. ValueError for a cloud without a spacing."""
         if self.params.get("scale") != "auto":
             return self.params
-        sample = SpacingSample()
+        sample = SpacingSample(seed=self.params.get("random_state", 0))  # as a batch fit of these parameters draws it
         sample.add(points)
         spacing = sample.spacing()
         scale = scale_for_spacing(spacing)
