@@ -36,7 +36,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from bench.rigs import rss_bytes, serving_log, serving_model
+from bench.rigs import rss_bytes, serving_context_learner, serving_log, serving_model
 from service.schemas import FILES, MSGPACK
 from worker.localfleet import free_port
 
@@ -129,7 +129,8 @@ def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TO
     env = {**os.environ, "STACKLSH_API_TOKEN": token, "STACKLSH_LOG_LEVEL": "WARNING"}
     argv = [sys.executable, "-m", "cli.main", "gateway", "--http", f"127.0.0.1:{http}", "--connect", endpoint, "--prefix", "fuzz", *gateway_args]
     with (tempfile.TemporaryDirectory(prefix="stacklsh-fuzz-") as tmp, zenoh.open(zenoh_config(mode="router", listen=[endpoint])),
-          serving_model(endpoint, "fuzz", model), serving_log(endpoint, "fuzz", Path(tmp) / "log.sqlite")):
+          serving_model(endpoint, "fuzz", model), serving_log(endpoint, "fuzz", Path(tmp) / "log.sqlite"),
+          serving_context_learner(endpoint, "fuzz", model, Path(tmp) / "state")):
         child = subprocess.Popen(argv, env=env)
         base = f"http://127.0.0.1:{http}"
         try:

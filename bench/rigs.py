@@ -135,30 +135,54 @@ def alive(pid: int) -> bool:
 
 
 @contextmanager
+def _in_thread(loop):
+    """``loop(stop)`` in a daemon thread while the block runs; then ``stop`` set and the thread joined."""
+    import threading
+
+    stop = threading.Event()
+    thread = threading.Thread(target=loop, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+
+
+@contextmanager
 def serving_log(endpoint: str, prefix: str, db, *, shards: int = 1, n_classes: int | None = None):
     """A training log (:class:`worker.trainlog.LogWorker`, in a thread) on the bus while the
     block runs, its entries in the SQLite file ``db``; yields the worker."""
-    import threading
-
     from worker.bus import Keys, open_session
     from worker.trainlog import LogWorker, TrainingLog, learner_idents
 
     store = TrainingLog(db)
-    stop = threading.Event()
     try:
         with open_session(endpoint) as session:
             worker = LogWorker(session, Keys(prefix), store, learners=learner_idents(shards), n_classes=n_classes)
             worker.start()
-            thread = threading.Thread(target=worker.serve, args=(stop,), daemon=True)
-            thread.start()
             try:
-                yield worker
+                with _in_thread(worker.serve):
+                    yield worker
             finally:
-                stop.set()
-                thread.join()
                 worker.close()
     finally:
         store.close()
+
+
+@contextmanager
+def serving_context_learner(endpoint: str, prefix: str, model, state_dir):
+    """A context learner (:class:`worker.context.ContextWorker`, in a thread) that took
+    ``model``'s final classifier, on the bus while the block runs: it answers for the class
+    table (``classes/change``) and changes it, its state in ``state_dir``."""
+    from worker.bus import Keys, open_session
+    from worker.context import ContextWorker
+
+    with open_session(endpoint) as session:
+        worker = ContextWorker(session, Keys(prefix), state_dir=Path(state_dir))
+        worker.adopt_model(model)
+        with _in_thread(worker.run):
+            yield worker
 
 
 @contextmanager

@@ -331,6 +331,43 @@ def cmd_info(args) -> int:
     return 0
 
 
+def format_class_table(answer: dict) -> str:
+    """The table of a class table answer (:func:`worker.client.change_classes`), one class a line."""
+    lines = [f"{'index':>5}  {'class':<20} {'reads':<20} writes"]
+    for i, c in enumerate(answer["class_table"]["classes"]):
+        reads = "(removed)" if c.get("retired") else ", ".join(map(str, c["reads"]))
+        lines.append(f"{i:>5}  {c['name']:<20} {reads:<20} {c['writes']}")
+    lines.append(f"ignored codes: {', '.join(map(str, answer['class_table'].get('ignore', []))) or 'none'}; encoding {answer['encoding']}, "
+                 f"{len(answer['class_changes'])} change(s) since the fleet started")
+    return "\n".join(lines)
+
+
+def cmd_classes(args) -> int:
+    import json
+
+    from stacklsh.classes import ClassChange
+    from worker.bus import Keys, open_session
+    from worker.client import change_classes
+    from worker.settings import BusSettings, from_args
+
+    change = None
+    if args.op != "show":
+        if not args.name:
+            raise ValueError(f"`stacklsh classes {args.op}` needs the class's name")
+        reads = tuple(int(c) for c in args.reads.split(",")) if args.reads else ()
+        change = ClassChange(args.op, args.name, to=args.to, reads=reads, writes=args.writes).to_doc()  # ValueError before the bus
+    s = from_args(BusSettings, args)
+    with open_session(s.connect, s.zenoh_config) as session:
+        answer = change_classes(session, Keys(s.prefix), change, timeout=args.timeout)
+    if args.json:
+        print(json.dumps(answer, indent=2))
+    else:
+        if "made" in answer:
+            print(f"{answer['made']}: the learners, hashers, training log and gateway take it from the bus")
+        print(format_class_table(answer))
+    return 0
+
+
 def cmd_publish_model(args) -> int:
     from stacklsh.parts import estimator_for
     from stacklsh.snapshot import model_from_bytes
@@ -545,6 +582,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="the model snapshot")
     _session_args(p)
     p.set_defaults(func=cmd_publish_model)
+
+    p = sub.add_parser("classes", help="show or change a running fleet's class table",
+                       description="Show the class table of a running fleet, or change it while it runs: add a class (reading "
+                       "codes no class reads), split codes off a class into a new one that starts as a copy of it, rename a "
+                       "class, or remove one (never predicted again; its codes are then read as not labelled). No class "
+                       "moves its index, so labels sent before a change mean what they meant; a new class is learned from "
+                       "the next labelled clouds that carry it. The context learner makes the change and saves it before it "
+                       "answers; on a closed bus, run it with the operator's config.")
+    p.add_argument("op", nargs="?", default="show", choices=["show", "add", "split", "rename", "remove"], help="what to do (default: show)")
+    p.add_argument("name", nargs="?", help="the class: the new one for add, the one split, renamed or removed otherwise")
+    p.add_argument("--reads", help="add, split: the codes the new class reads, comma-separated (e.g. 10 or 3,4)")
+    p.add_argument("--writes", type=int, help="add, split: the code written for the new class (default: the first it reads)")
+    p.add_argument("--to", help="rename: the new name; split: the new class's name")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the context learner (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print the answer as JSON")
+    _session_args(p)
+    p.set_defaults(func=cmd_classes)
 
     p = sub.add_parser("replay", help="stream a rosbag2 of PointCloud2 scans to a running fleet", description="Put the PointCloud2 messages of one topic of a rosbag2 (sqlite3 or MCAP) on {prefix}/scan/{sensor}, at the recorded rate or --rate, collect their labels from {prefix}/labels/{sensor} and print scans sent, scans labelled and the p50/p99 latency.")
     p.add_argument("bag", help="the bag folder (or an .mcap / .db3 file in it)")

@@ -154,6 +154,7 @@ def require_token(entry: str, *, only_if: str | Callable[[Request], bool] | None
 
 
 train_token = require_token("http_train")
+classes_token = require_token("http_classes")
 classify_token = require_token("http_classify", only_if="guard_classify")
 #: the viewer's clouds are the fleet's scans: the token guards them, and what classify adds to them (``?show=``)
 view_token = require_token("http_view")

@@ -44,7 +44,7 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
 
         gateway.class_table = read_class_table(settings.classes).to_doc()
     if not settings.api_token:
-        log.warning("STACKLSH_API_TOKEN is not set: POST /v1/train is open to anyone who can reach %s:%d", settings.host, settings.port)
+        log.warning("STACKLSH_API_TOKEN is not set: POST /v1/train and POST /v1/classes are open to anyone who can reach %s:%d", settings.host, settings.port)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -88,7 +88,7 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
 
 
 #: the key refusals are counted under, by path
-_ENTRIES = {"/v1/classify": "http_classify", "/v1/train": "http_train", "/v1/view": "http_view", "/v1/view/events": "http_view", "/v1/view/scan": "http_view"}
+_ENTRIES = {"/v1/classify": "http_classify", "/v1/train": "http_train", "/v1/classes": "http_classes", "/v1/view": "http_view", "/v1/view/events": "http_view", "/v1/view/scan": "http_view"}
 
 
 def serve(settings: GatewaySettings) -> None:

@@ -64,11 +64,36 @@ class ClassEntry(BaseModel):
     name: str
     reads: list[int]
     writes: int | None
+    retired: bool = Field(default=False, description="removed from the table: never predicted; its index stays")
 
 
 class ClassTableDoc(BaseModel):
     classes: list[ClassEntry]
     ignore: list[int]
+
+
+class ClassChangeRequest(BaseModel):
+    """A change of the live class table (``stacklsh classes``): no class moves its index."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    op: Literal["add", "split", "rename", "remove"] = Field(description="add: a new class, last; split: a new class, last, takes some of a class's "
+                                                                        "codes and starts as a copy of it; rename; remove: never predicted again, its codes ignored")
+    name: str = Field(description="the new class (add), else the class split, renamed or removed", examples=["car"])
+    to: str | None = Field(default=None, description="rename: the new name; split: the new class's name")
+    reads: list[int] = Field(default_factory=list, description="add, split: the codes the new class reads", examples=[[10]])
+    writes: int | None = Field(default=None, description="add, split: the code written for the new class (default: the first it reads)")
+    encoding: str | None = Field(default=None, description="the encoding id (hex, GET /v1/classes) of the table this change is for: "
+                                                           "409 if the table changed since; none: whatever the table is now")
+
+
+class ClassTableAnswer(BaseModel):
+    """The fleet's class table, as its context learner holds it."""
+
+    encoding: str = Field(description="the id (hex) of the encoding that carries this table")
+    class_table: ClassTableDoc
+    class_changes: list[dict] = Field(description="the changes made since the fleet started, in order")
+    made: str | None = Field(default=None, description="the change this answer made, in words")
 
 
 class LearnerLag(BaseModel):
@@ -167,15 +192,18 @@ class NotReady(BaseModel):
 
 _DESCRIPTIONS = {
     400: "a malformed body (bad_file: a corrupt or truncated LAS/LAZ, PLY or PCD file; extent: a cloud wider than the model's "
-         "voxel grids span; label: a label outside the fleet's class table): the message names the field",
+         "voxel grids span; label: a label outside the fleet's class table; bad_change: a class change the table cannot take): "
+         "the message names the field",
     401: "no valid bearer token (when STACKLSH_API_TOKEN is set)",
     408: "the body did not all come within body_timeout_s (the connection is closed)",
     413: "a body over max_body_bytes or a cloud over max_points",
     415: "a content type other than the declared ones",
     404: "no such sensor in the viewer (none of its scans has been labelled, or it was forgotten)",
+    409: "the class table is not the one the request was for (conflict: read it again), or the fleet has no model yet (no_model)",
     422: "a query parameter out of its range (reason invalid_query: the message names it)",
     429: "the points in flight are at max_points_in_flight: retry after Retry-After seconds",
-    503: "no model assembled yet (classify), no training log answered in time (train: not acknowledged, retry)",
+    503: "no model assembled yet (classify), no training log answered in time (train: not acknowledged, retry), no context learner "
+         "answered or it could not save (classes: unchanged, retry)",
 }
 
 #: the answers that carry a header a client acts on

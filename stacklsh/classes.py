@@ -59,11 +59,14 @@ ASPRS_UNLABELLED = (0, 1)
 
 @dataclass(frozen=True)
 class ClassSpec:
-    """One class: its name, the source codes read as it, the code written for it."""
+    """One class: its name, the source codes read as it, the code written for it; ``retired``:
+    removed from a live table (:class:`ClassChange`), it reads no code and is never predicted,
+    and keeps its index so that the indices after it do not move."""
 
     name: str
     reads: tuple[int, ...]
     writes: int
+    retired: bool = False
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,10 @@ class ClassTable:
             for code in (*spec.reads, spec.writes):
                 if not isinstance(code, int) or isinstance(code, bool) or not 0 <= code <= MAX_CODE:
                     raise ValueError(f"class {spec.name!r}: codes are integers 0..{MAX_CODE}, got {code!r}")
+            if spec.retired:
+                if spec.reads:
+                    raise ValueError(f"class {spec.name!r} is retired and reads no code, got {list(spec.reads)}")
+                continue  # its index stays; its written code is free for another class
             if not spec.reads:
                 raise ValueError(f"class {spec.name!r} reads no code")
             for code in spec.reads:
@@ -112,6 +119,18 @@ class ClassTable:
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(c.name for c in self.classes)
+
+    @property
+    def live(self) -> np.ndarray:
+        """Whether each class, in index order, may be predicted (not retired)."""
+        return np.array([not c.retired for c in self.classes])
+
+    def index(self, name: str) -> int:
+        """The index of class ``name``; ValueError naming the classes for another name."""
+        for i, spec in enumerate(self.classes):
+            if spec.name == name:
+                return i
+        raise ValueError(f"no class {name!r}: the classes are {', '.join(self.names)}")
 
     @property
     def writes(self) -> tuple[int, ...]:
@@ -158,7 +177,8 @@ class ClassTable:
 
     def to_doc(self) -> dict:
         """The table as a plain map (lists, ints, strings): what models and files carry."""
-        return {"classes": [{"name": c.name, "reads": list(c.reads), "writes": c.writes} for c in self.classes], "ignore": list(self.ignore)}
+        return {"classes": [{"name": c.name, "reads": list(c.reads), "writes": c.writes, **({"retired": True} if c.retired else {})} for c in self.classes],
+                "ignore": list(self.ignore)}
 
     @classmethod
     def from_doc(cls, doc) -> ClassTable:
@@ -177,14 +197,17 @@ class ClassTable:
                 raise ValueError(f"class {i} ({c!r}): give its codes, e.g. {{name: {c}, reads: [2]}}")
             if not isinstance(c, Mapping) or "name" not in c or not ({"reads", "writes"} & set(c)):
                 raise ValueError(f"class {i}: needs a name and its codes (reads and/or writes), got {c!r}")
-            extra = set(c) - {"name", "reads", "writes"}
+            extra = set(c) - {"name", "reads", "writes", "retired"}
             if extra:
                 raise ValueError(f"class {i} ({c.get('name')!r}): unknown fields {sorted(map(str, extra))}")
-            reads = c.get("reads", [c.get("writes")])
+            retired = c.get("retired", False)
+            if not isinstance(retired, bool):
+                raise ValueError(f"class {c['name']!r}: retired must be true or false")
+            reads = c.get("reads", [] if retired else [c.get("writes")])
             reads = [reads] if isinstance(reads, int) else reads
             if not isinstance(reads, list | tuple):
                 raise ValueError(f"class {c['name']!r}: reads must be a list of codes")
-            specs.append(ClassSpec(c["name"], tuple(reads), c.get("writes", reads[0] if reads else None)))
+            specs.append(ClassSpec(c["name"], tuple(reads), c.get("writes", reads[0] if reads else None), retired))
         ignore = doc.get("ignore", list(ASPRS_UNLABELLED))
         if not isinstance(ignore, list | tuple) or not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= MAX_CODE for x in ignore):
             raise ValueError(f"ignore must be a list of codes 0..{MAX_CODE}, got {ignore!r}")
@@ -199,6 +222,139 @@ class ClassTable:
         if not present:
             raise ValueError("no labelled point: every code is 0 (never classified) or 1 (unclassified)")
         return cls(tuple(ClassSpec(ASPRS_STANDARD_CLASSES.get(c, f"code {c}"), (c,), c) for c in present))
+
+
+#: What a :class:`ClassChange` may do to a live table.
+CLASS_CHANGES = ("add", "split", "rename", "remove")
+
+
+@dataclass(frozen=True)
+class ClassChange:
+    """A change of a live class table (a running fleet's) that moves no class's index, so that
+    labels given before it mean the same after it:
+
+    - ``add``: a new class ``name``, last, reading the codes ``reads`` (none read by another
+      class; an ignored one is read from then on) and writing ``writes`` (default: its first
+      read); it starts knowing nothing.
+    - ``split``: a new class ``to``, last, takes the codes ``reads`` from class ``name`` (some,
+      not all of them) and starts as a copy of it, which then learns the difference; ``name``
+      writes its first remaining code if it wrote one of those.
+    - ``rename``: class ``name`` becomes ``to``.
+    - ``remove``: class ``name`` is retired: never predicted again, its codes ignored (points
+      of them are geometry, not labels), its index kept.
+
+    Examples
+    --------
+    >>> table = ClassTable.from_doc({"classes": [{"name": "ground", "reads": [2]}, {"name": "vegetation", "reads": [3, 4, 5]}]})
+    >>> split = ClassChange("split", "vegetation", to="tree", reads=(5,))
+    >>> split.apply(table).to_doc()["classes"][1:], split.origin(table)
+    ([{'name': 'vegetation', 'reads': [3, 4], 'writes': 3}, {'name': 'tree', 'reads': [5], 'writes': 5}], 1)
+    """
+
+    op: str
+    name: str
+    to: str | None = None
+    reads: tuple[int, ...] = ()
+    writes: int | None = None
+
+    def __post_init__(self):
+        if self.op not in CLASS_CHANGES:
+            raise ValueError(f"a class change is one of {', '.join(CLASS_CHANGES)}, got {self.op!r}")
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError("a class change names its class: a non-empty string")
+        if self.op in ("split", "rename") and (not isinstance(self.to, str) or not self.to.strip()):
+            raise ValueError(f"a {self.op} names the new class: to must be a non-empty string")
+        if self.op not in ("split", "rename") and self.to is not None:
+            raise ValueError(f"an {self.op} takes no 'to'")
+        codes = (*self.reads, *(() if self.writes is None else (self.writes,)))
+        if any(not isinstance(c, int) or isinstance(c, bool) or not 0 <= c <= MAX_CODE for c in codes):
+            raise ValueError(f"codes are integers 0..{MAX_CODE}, got {list(codes)}")
+        if self.op in ("add", "split") and not self.reads:
+            raise ValueError(f"an {self.op} gives the codes the new class reads")
+        if self.op in ("rename", "remove") and codes:
+            raise ValueError(f"a {self.op} takes no codes")
+        if len(set(self.reads)) != len(self.reads):
+            raise ValueError(f"reads lists a code twice: {list(self.reads)}")
+
+    @property
+    def new_name(self) -> str | None:
+        """The name the change brings into the table (None for a removal)."""
+        return {"add": self.name, "split": self.to, "rename": self.to}.get(self.op)
+
+    def origin(self, table: ClassTable) -> int | None:
+        """For a change that adds a class (index ``len(table)``): the index of the class it
+        starts as a copy of, -1 for none; None for a change that adds no class."""
+        if self.op == "add":
+            return -1
+        return table.index(self.name) if self.op == "split" else None
+
+    def apply(self, table: ClassTable) -> ClassTable:
+        """The table after the change; ValueError saying why it cannot be made."""
+        specs = list(table.classes)
+        if self.new_name is not None and self.new_name in table.names:
+            raise ValueError(f"there is a class {self.new_name!r} already{' (retired)' if specs[table.index(self.new_name)].retired else ''}")
+        ignore = list(table.ignore)
+        if self.op == "add":
+            read = {c: spec.name for spec in specs for c in spec.reads}
+            taken = [c for c in self.reads if c in read]
+            if taken:
+                raise ValueError(f"code {taken[0]} is read by {read[taken[0]]!r}: split that class to give it a class of its own")
+            ignore = [c for c in ignore if c not in self.reads]
+            specs.append(ClassSpec(self.name, tuple(self.reads), self.reads[0] if self.writes is None else self.writes))
+            return ClassTable(tuple(specs), tuple(ignore))
+        i = table.index(self.name)
+        parent = specs[i]
+        if parent.retired:
+            raise ValueError(f"class {self.name!r} is retired")
+        if self.op == "rename":
+            specs[i] = ClassSpec(self.to, parent.reads, parent.writes)
+        elif self.op == "remove":
+            if int(table.live.sum()) <= 2:
+                raise ValueError("a table keeps two classes or more that may be predicted")
+            specs[i] = ClassSpec(parent.name, (), parent.writes, retired=True)
+            ignore += [c for c in parent.reads if c not in ignore]
+        else:  # split
+            moved = [c for c in self.reads if c not in parent.reads]
+            if moved:
+                raise ValueError(f"class {self.name!r} does not read code {moved[0]} (it reads {list(parent.reads)})")
+            kept = tuple(c for c in parent.reads if c not in self.reads)
+            if not kept:
+                raise ValueError(f"a split leaves class {self.name!r} some of its codes: rename it instead")
+            specs[i] = ClassSpec(parent.name, kept, parent.writes if parent.writes not in self.reads else kept[0])
+            specs.append(ClassSpec(self.to, tuple(self.reads), self.reads[0] if self.writes is None else self.writes))
+        return ClassTable(tuple(specs), tuple(ignore))
+
+    def describe(self) -> str:
+        """The change in words, for logs and answers."""
+        return {
+            "add": f"added class {self.name!r} (reads {list(self.reads)})",
+            "split": f"split class {self.to!r} (reads {list(self.reads)}) from {self.name!r}",
+            "rename": f"renamed class {self.name!r} to {self.to!r}",
+            "remove": f"removed class {self.name!r}",
+        }[self.op]
+
+    def to_doc(self) -> dict:
+        doc = {"op": self.op, "name": self.name}
+        if self.to is not None:
+            doc["to"] = self.to
+        if self.reads:
+            doc["reads"] = list(self.reads)
+        if self.writes is not None:
+            doc["writes"] = self.writes
+        return doc
+
+    @classmethod
+    def from_doc(cls, doc) -> ClassChange:
+        """A change from its map (:meth:`to_doc`); ValueError saying what is wrong."""
+        if not isinstance(doc, Mapping):
+            raise ValueError("a class change is a map: {op, name, to?, reads?, writes?}")
+        unknown = set(doc) - {"op", "name", "to", "reads", "writes"}
+        if unknown:
+            raise ValueError(f"unknown fields in the class change: {sorted(map(str, unknown))}")
+        reads = doc.get("reads", [])
+        if not isinstance(reads, list | tuple):
+            raise ValueError("reads must be a list of codes")
+        return cls(doc.get("op"), doc.get("name"), doc.get("to"), tuple(reads), doc.get("writes"))
 
 
 #: The five Oakland 3-D classes, in the index order the project uses everywhere; as written to

@@ -3,8 +3,11 @@
 A model's parameters, class count, feature width and revision, feature scaling, hyperplanes
 and Hamming ball, with ``id``, a digest of them (:func:`encoding_id`): every learner built on
 an encoding (:mod:`stacklsh.online`) is tagged with that id, and a fleet never changes its
-encoding once it has one (codes must not move). An encoding is a value: frozen, its arrays
-read-only, equal to another of the same content.
+encoding once it has one (codes must not move) but for its class table: an encoding after a
+class change (:meth:`Encoding.with_class_change`) has the same arrays and one class more (or
+one retired, or renamed), records the change in ``class_changes``, and the learners of the one
+before go on on it (:meth:`Encoding.changes_since`). An encoding is a value: frozen, its
+arrays read-only, equal to another of the same content.
 
 On the bus and in learner state files it travels as a plain map (:meth:`Encoding.to_doc`,
 packed by :func:`stacklsh.parts.pack_part`); :meth:`Encoding.from_doc` reads one back, checked
@@ -23,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from stacklsh.arrays import all_finite
+from stacklsh.classes import OAKLAND_TABLE, ClassChange, ClassTable
 from stacklsh.featureset import FEATURE_REVISIONS, check_revision
 from stacklsh.hashing import MAX_BITS, ball_masks
 from stacklsh.snapshot import SnapshotError
@@ -31,14 +35,16 @@ from stacklsh.snapshot import SnapshotError
 ENCODING_ARRAYS = {"feature_mean": np.float64, "feature_scale": np.float32, "hyperplanes": np.float32, "masks": np.int64}
 
 
-def encoding_id(params: Mapping[str, Any], *arrays: np.ndarray) -> int:
+def encoding_id(params: Mapping[str, Any], *arrays: np.ndarray, class_changes=()) -> int:
     """The digest of an encoding's parameters (as its document holds them: lists, not
-    tuples) and its arrays (those of :data:`ENCODING_ARRAYS`, in that order): a
-    non-negative int64."""
+    tuples), its arrays (those of :data:`ENCODING_ARRAYS`, in that order) and its class
+    changes (none: the digest of an encoding before them): a non-negative int64."""
     h = hashlib.blake2b(digest_size=8)
     h.update(repr(sorted(params.items())).encode())
     for a in arrays:
         h.update(np.ascontiguousarray(a).tobytes())
+    if class_changes:
+        h.update(repr([sorted(c.items()) for c in class_changes]).encode())
     return int.from_bytes(h.digest(), "little") >> 1
 
 
@@ -100,6 +106,10 @@ class Encoding:
     version : int, default=1
         The part's version (an encoding never changes: the versions of the parts built on
         it add to it).
+    class_changes : tuple of dict, default=()
+        The changes of the class table (:class:`~stacklsh.classes.ClassChange` documents, in
+        order) that made this encoding from the one it was first: the same codes, a table
+        that grew (:meth:`with_class_change`).
 
     Attributes
     ----------
@@ -117,6 +127,7 @@ class Encoding:
     hyperplanes: np.ndarray = field(repr=False)
     masks: np.ndarray = field(repr=False)
     version: int = 1
+    class_changes: tuple = ()
     id: int = field(init=False)
 
     def __post_init__(self):
@@ -125,7 +136,55 @@ class Encoding:
         set_(self, "params", copy.deepcopy({k: (list(v) if isinstance(v, tuple) else v) for k, v in self.params.items()}))
         for name, dtype in ENCODING_ARRAYS.items():
             set_(self, name, _read_only(getattr(self, name), dtype))
-        set_(self, "id", encoding_id(self.params, *self._arrays()))
+        set_(self, "class_changes", tuple(ClassChange.from_doc(c).to_doc() for c in self.class_changes))
+        set_(self, "id", encoding_id(self.params, *self._arrays(), class_changes=self.class_changes))
+
+    # -- the class table, and its changes ------------------------------------------------
+    def class_table(self) -> ClassTable:
+        """The table its classes are: its parameters', else Oakland's for five classes (what a
+        model made without a table learns); :class:`SnapshotError` for other counts without one."""
+        doc = self.params.get("class_table")
+        if doc is None and self.n_classes == len(OAKLAND_TABLE):
+            return OAKLAND_TABLE
+        if doc is None:
+            raise SnapshotError(f"encoding: {self.n_classes} classes and no class table to name them")
+        return ClassTable.from_doc(doc)
+
+    @property
+    def retired(self) -> np.ndarray:
+        """The indices (int64) of the classes of its table that were removed: never predicted,
+        their labels refused."""
+        table = self.params.get("class_table")
+        return np.array([i for i, c in enumerate(table["classes"]) if c.get("retired")] if table else [], np.int64)
+
+    def with_class_change(self, change: ClassChange) -> Encoding:
+        """This encoding after ``change`` to its class table: the same parameters otherwise and
+        the same arrays, so the same codes (nothing learned moves), one class more for a change
+        that adds one; ``change`` recorded in :attr:`class_changes`. ValueError saying why
+        the change cannot be made."""
+        table = change.apply(self.class_table())
+        params = {**self.params, "class_table": table.to_doc()}
+        return Encoding(params=params, n_classes=len(table), n_point_features=self.n_point_features, feature_revision=self.feature_revision,
+                        **{name: getattr(self, name) for name in ENCODING_ARRAYS}, version=self.version,
+                        class_changes=(*self.class_changes, change.to_doc()))
+
+    def changes_since(self, earlier: Encoding) -> list[ClassChange] | None:
+        """The class changes that make this encoding out of ``earlier`` (an empty list when
+        they are the same), or None when it is not ``earlier`` changed: other parameters or
+        arrays, or a history of changes that does not start with ``earlier``'s."""
+        if earlier.id == self.id:
+            return []
+        k = len(earlier.class_changes)
+        if len(self.class_changes) <= k or list(self.class_changes[:k]) != list(earlier.class_changes):
+            return None
+        changes = [ClassChange.from_doc(c) for c in self.class_changes[k:]]
+        replayed = earlier
+        try:
+            for change in changes:
+                replayed = replayed.with_class_change(change)
+        except (ValueError, SnapshotError):
+            return None
+        return changes if replayed.id == self.id else None
 
     def _arrays(self) -> list[np.ndarray]:
         return [getattr(self, name) for name in ENCODING_ARRAYS]
@@ -133,8 +192,8 @@ class Encoding:
     def __eq__(self, other):
         if not isinstance(other, Encoding):
             return NotImplemented
-        same = (self.id, self.version, self.n_classes, self.n_point_features, self.feature_revision) == (
-            other.id, other.version, other.n_classes, other.n_point_features, other.feature_revision)
+        same = (self.id, self.version, self.n_classes, self.n_point_features, self.feature_revision, self.class_changes) == (
+            other.id, other.version, other.n_classes, other.n_point_features, other.feature_revision, other.class_changes)
         return same and self.params == other.params and all(np.array_equal(a, b) for a, b in zip(self._arrays(), other._arrays(), strict=True))
 
     def __hash__(self):
@@ -147,6 +206,7 @@ class Encoding:
             "part": "encoding", "version": self.version, "params": copy.deepcopy(self.params), "n_classes": self.n_classes,
             "n_point_features": self.n_point_features, "feature_revision": self.feature_revision,
             **{name: getattr(self, name) for name in ENCODING_ARRAYS}, "id": self.id,
+            **({"class_changes": [copy.deepcopy(c) for c in self.class_changes]} if self.class_changes else {}),
         }
 
     @classmethod
@@ -187,10 +247,16 @@ class Encoding:
                 raise SnapshotError(f"encoding part: {name!r} must be {np.dtype(dtype)}, got {doc[name].dtype}")
         if not np.array_equal(doc["masks"], ball_masks(bits, radius)):  # the ball the params say, or codes would train other learners
             raise SnapshotError(f"encoding: masks must be the Hamming ball of radius {radius} in {bits} bits")
-        encoding = cls(
-            params=params, n_classes=doc["n_classes"], n_point_features=d, feature_revision=FEATURE_REVISIONS[features],
-            **{name: doc[name] for name in ENCODING_ARRAYS}, version=doc["version"],
-        )
+        changes = doc.get("class_changes", [])
+        if not isinstance(changes, list):
+            raise SnapshotError("encoding: class_changes must be a list of class changes")
+        try:
+            encoding = cls(
+                params=params, n_classes=doc["n_classes"], n_point_features=d, feature_revision=FEATURE_REVISIONS[features],
+                **{name: doc[name] for name in ENCODING_ARRAYS}, version=doc["version"], class_changes=tuple(changes),
+            )
+        except ValueError as exc:  # a class change that is not one
+            raise SnapshotError(f"encoding: {exc}") from None
         if encoding.id != doc["id"]:
             raise SnapshotError("encoding: id does not match its content")
         return encoding

@@ -442,6 +442,25 @@ def _learn_online(model, points, labels, F, *, overwrite: bool) -> None:
         model._serve_context(context_learner.part())
 
 
+def change_classes(model, change) -> None:
+    """:meth:`StackedLSH.change_classes <stacklsh.stacked.StackedLSH.change_classes>`: the
+    encoding after ``change``, the online learners (made from the model's own if need be)
+    changed with it, and the model served from them."""
+    model._check_fitted()
+    before = model.encoding()
+    after = before.with_class_change(change)  # ValueError for a change that cannot be made
+    codes_learner, context_learner = _online_learners(model)
+    codes_learner.change_classes(after)
+    if context_learner is not None:
+        context_learner.change_classes(after)
+    model.class_table = after.params["class_table"]
+    model.classes_ = np.arange(after.n_classes)
+    model.class_changes_ = after.class_changes
+    model._serve_codes({0: codes_learner.part()})
+    if model.stacked and context_learner is not None:
+        model._serve_context(context_learner.part())
+
+
 def _online_learners(model):
     """The learners ``partial_fit`` goes on with (made on its first call)."""
     if not hasattr(model, "online_codes_"):

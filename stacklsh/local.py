@@ -21,6 +21,10 @@ from stacklsh.sgd import hinge_sgd_pass
 
 FULL = -1  # fold index meaning "the full learner"
 
+#: the intercept of a retired class (:meth:`LinearTable.retire_class`), as a batch fit's classes
+#: absent from the final classifier's rows: far below any score a live class gets
+RETIRED_INTERCEPT = -10.0
+
 
 def ball_counts(codes: np.ndarray, masks: np.ndarray, n_codes: int) -> np.ndarray:
     """How many rows of ``codes`` lie in the Hamming ball (``masks``) of each of ``n_codes``
@@ -219,8 +223,40 @@ class LinearTable:
             self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
         hinge_sgd_pass(
             self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, folds,
-            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha,
+            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha, class_start=getattr(self, "class_start_", None),
         )
+        return self
+
+    # -- a live class table ----------------------------------------------------------------
+    def add_class(self, origin: int = -1):
+        """One class more, last, in every learner: a copy of class ``origin`` (a split), or
+        for -1 one that knows nothing (zero weights, the intercept of "surely not" that a
+        learner's unseen classes have). Every learner's steps so far are where the new class
+        starts counting its own (``class_start_``, :func:`~stacklsh.sgd.hinge_sgd_pass`), so
+        it learns at the pace of a fresh class, not at the slow end of a long schedule."""
+        if not hasattr(self, "coef_"):
+            self.n_classes += 1
+            return self
+
+        def widened(a, fill):
+            column = a[:, origin:origin + 1].copy() if origin >= 0 else np.full_like(a[:, :1], fill)
+            return np.concatenate([a, column], axis=1)
+
+        self.coef_, self.intercept_ = widened(self.coef_, 0.0), widened(self.intercept_, -1.0)
+        if hasattr(self, "sgd_coef_"):
+            self.sgd_coef_, self.sgd_intercept_ = widened(self.sgd_coef_, 0.0), widened(self.sgd_intercept_, -1.0)
+        start = getattr(self, "class_start_", np.zeros((len(self.n_seen_), self.n_classes), np.int64))
+        self.class_start_ = np.ascontiguousarray(np.concatenate([start, self.n_seen_[:, None]], axis=1))
+        self.n_classes += 1
+        return self
+
+    def retire_class(self, index: int):
+        """Class ``index`` never predicted again: zero weights and an intercept far below any
+        score in every learner, which the hinge's steps on other classes' rows never raise."""
+        if hasattr(self, "coef_"):
+            for coef, intercept in [(self.coef_, self.intercept_)] + ([(self.sgd_coef_, self.sgd_intercept_)] if hasattr(self, "sgd_coef_") else []):
+                coef[:, index] = 0.0
+                intercept[:, index] = RETIRED_INTERCEPT
         return self
 
     def _grow(self, n_slots):
@@ -234,6 +270,8 @@ class LinearTable:
             if hasattr(self, "sgd_coef_"):
                 self.sgd_coef_ = np.concatenate([self.sgd_coef_, np.zeros((missing, self.n_classes, d), np.float32)])
                 self.sgd_intercept_ = np.concatenate([self.sgd_intercept_, np.full((missing, self.n_classes), -1.0, np.float32)])
+            if hasattr(self, "class_start_"):  # a new learner's classes all start with it
+                self.class_start_ = np.concatenate([self.class_start_, np.zeros((missing, self.n_classes), np.int64)])
 
     # -- scoring ---------------------------------------------------------------------------
     def scores(self, X, slots, folds=None):
@@ -270,6 +308,8 @@ class LinearTable:
         state = {"coef": self.coef_, "intercept": self.intercept_, "n_seen": self.n_seen_}
         if hasattr(self, "sgd_coef_"):  # what online learning goes on from
             state.update(sgd_coef=self.sgd_coef_, sgd_intercept=self.sgd_intercept_)
+        if hasattr(self, "class_start_"):
+            state.update(class_start=self.class_start_)
         return state
 
     def load_state(self, state):
@@ -279,6 +319,8 @@ class LinearTable:
         if "sgd_coef" in state:
             self.sgd_coef_ = np.array(state["sgd_coef"], dtype=np.float32)
             self.sgd_intercept_ = np.array(state["sgd_intercept"], dtype=np.float32)
+        if "class_start" in state:
+            self.class_start_ = np.array(state["class_start"], dtype=np.int64)
         return self
 
 

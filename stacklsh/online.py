@@ -33,7 +33,7 @@ from stacklsh.arrays import all_finite, rows_outside
 from stacklsh.attributes import attribute_bounds
 from stacklsh.encoding import Encoding
 from stacklsh.featureset import BOUND_SLACK, FeatureConfig, feature_bounds
-from stacklsh.local import LinearTable
+from stacklsh.local import RETIRED_INTERCEPT, LinearTable
 from stacklsh.sgd import fold_moments, single_learner_pass
 
 #: The greatest local score a context row may carry. A linear learner's score of features
@@ -79,10 +79,29 @@ def context_row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(lo).astype(np.float32), np.concatenate(hi).astype(np.float32)
 
 
-def check_labels(y: np.ndarray, n_classes: int) -> None:
-    """:class:`RowsRefused` unless every label is a class index below ``n_classes``."""
+def check_labels(y: np.ndarray, n_classes: int, retired: np.ndarray | None = None) -> None:
+    """:class:`RowsRefused` unless every label is a class index below ``n_classes`` and none
+    of a class ``retired`` (class indices)."""
     if len(y) and (y.max() >= n_classes or y.min() < 0):
         raise RowsRefused("labels", f"labels must be class indices in 0..{n_classes - 1}")
+    if retired is not None and len(retired) and len(y) and np.isin(y, retired).any():
+        raise RowsRefused("labels", f"labels of a retired class ({', '.join(map(str, retired))})")
+
+
+def _context_columns(encoding: Encoding, n_classes: int) -> int:
+    """The width of a context row of ``encoding`` had it ``n_classes`` classes."""
+    params = encoding.params
+    blocks = 1 + len(params["context_radii"]) + len(params["context_columns"])
+    return n_classes * blocks + (encoding.n_point_features if params.get("context_with_features") else 0)
+
+
+def _class_change_step(learner, encoding: Encoding):
+    """The one change that takes ``learner``'s encoding to ``encoding`` (checked), and the
+    table before it."""
+    changes = encoding.changes_since(learner.encoding)
+    if changes is None or len(changes) != 1:
+        raise ValueError("the encoding is not this learner's changed by one class change")
+    return changes[0], learner.encoding.class_table()
 
 
 def check_within(X: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str) -> None:
@@ -165,6 +184,22 @@ class CodeLearners:
         self.version = 0
         self.updates = 0
         self._bounds = None  # row_bounds, made when first needed
+        self._retired = encoding.retired
+
+    def change_classes(self, encoding: Encoding) -> None:
+        """Go on on ``encoding``, this learner's own after one class change
+        (:meth:`Encoding.with_class_change <stacklsh.encoding.Encoding.with_class_change>`):
+        a class added or split off joins every learner
+        (:meth:`~stacklsh.local.LinearTable.add_class`), a removed one is retired, a renamed
+        one keeps its weights; every other class keeps what it learned. ValueError for an
+        encoding that is not one change away."""
+        change, before = _class_change_step(self, encoding)
+        origin = change.origin(before)
+        if origin is not None:
+            self.table.add_class(origin)
+        elif change.op == "remove":
+            self.table.retire_class(before.index(change.name))
+        self.encoding, self._retired = encoding, encoding.retired
 
     @property
     def owns_global(self) -> bool:
@@ -188,7 +223,7 @@ class CodeLearners:
         c, n_folds = self.encoding.n_classes, self.encoding.params["folds"]
         if len(y) != len(X) or len(folds) != len(X):
             raise RowsRefused("width", f"{len(X)} rows with {len(y)} labels and {len(folds)} folds")
-        check_labels(y, c)
+        check_labels(y, c, self._retired)
         if len(y) and (folds.max() >= n_folds or folds.min() < 0):
             raise RowsRefused("folds", f"folds must be in 0..{n_folds - 1}")
         if self._bounds is None:
@@ -224,6 +259,8 @@ class CodeLearners:
         }
         if with_sgd and hasattr(t, "sgd_coef_"):
             doc.update(sgd_coef=t.sgd_coef_, sgd_intercept=t.sgd_intercept_)
+        if with_sgd and hasattr(t, "class_start_"):
+            doc.update(class_start=t.class_start_)
         return doc
 
     @classmethod
@@ -233,6 +270,8 @@ class CodeLearners:
         state = {"coef": doc["coef"], "intercept": doc["intercept"], "n_seen": doc["n_seen"]}
         if "sgd_coef" in doc:
             state.update(sgd_coef=doc["sgd_coef"], sgd_intercept=doc["sgd_intercept"])
+        if "class_start" in doc:
+            state.update(class_start=doc["class_start"])
         self.table.load_state(state)
         self.points_learned, self.version, self.updates = doc["points_learned"], doc["version"], doc.get("updates", 0)
         return self
@@ -311,7 +350,7 @@ class ContextLearner:
         width, within :func:`context_row_bounds`) with ``y`` class indices below its count."""
         if len(y) != len(rows):
             raise RowsRefused("width", f"{len(rows)} context rows with {len(y)} labels")
-        check_labels(y, self.encoding.n_classes)
+        check_labels(y, self.encoding.n_classes, self.encoding.retired)
         if self._bounds is None:
             self._bounds = context_row_bounds(self.encoding)
         check_within(rows, *self._bounds, "context rows")
@@ -339,6 +378,57 @@ class ContextLearner:
         single_learner_pass(self.state, scaled, y.astype(np.int64), self.alpha, [self.seed, self.rows_learned])
         self.rows_learned += len(y)
 
+    def change_classes(self, encoding: Encoding) -> None:
+        """Go on on ``encoding``, this learner's own after one class change (as
+        :meth:`CodeLearners.change_classes`). A context row holds a block of one column per
+        class (the local scores, the label shares of each neighbourhood): a new class gets a
+        column at the end of every block, weighed 0 by every class until it learns (a copy
+        of its parent's would count the parent's local score twice) with the moments of a
+        column that was always 0, and a row of weights of its own: its parent's (the two tie,
+        and the parent, first, wins until they learn apart) or none and "surely not". It steps
+        on its own count (:func:`~stacklsh.sgd.hinge_sgd_pass`). A removed class is retired:
+        never predicted, its columns left as they are."""
+        change, before = _class_change_step(self, encoding)
+        origin, previous = change.origin(before), self.encoding
+        self.encoding, self._bounds = encoding, None
+        if self.state is None:
+            return
+        state, c = self.state, len(before)
+        if change.op == "remove":
+            i = before.index(change.name)
+            for coef, intercept in (("coef", "intercept"), ("sgd_coef", "sgd_intercept")):
+                state[coef][i] = 0.0
+                state[intercept][i] = RETIRED_INTERCEPT
+            return
+        if origin is None:  # a rename
+            return
+        k = state["coef"].shape[1]
+        if k != _context_columns(previous, c):
+            raise ValueError(f"a context row of {k} columns is not one of {c} classes")
+        blocks = 1 + len(previous.params["context_radii"]) + len(previous.params["context_columns"])
+        old_of_new = []  # for each column of the wider row: the column it was, -1 for a new one of zeros
+        for b in range(blocks):
+            old_of_new += [b * c + j for j in range(c)] + [-1]
+        old_of_new += list(range(blocks * c, k))  # the point's own features, after the blocks
+
+        def widen_columns(a, fill=0.0):
+            out = np.full((*a.shape[:-1], len(old_of_new)), fill, a.dtype)
+            have = np.array(old_of_new) >= 0
+            out[..., have] = a[..., np.array(old_of_new)[have]]
+            return out
+
+        for coef, intercept in (("coef", "intercept"), ("sgd_coef", "sgd_intercept")):
+            wide = widen_columns(state[coef])
+            row = wide[origin:origin + 1] if origin >= 0 else np.zeros((1, wide.shape[1]), np.float32)
+            state[coef] = np.ascontiguousarray(np.concatenate([wide, row]), np.float32)
+            state[intercept] = np.r_[state[intercept], state[intercept][origin] if origin >= 0 else -1.0].astype(np.float32)
+        # a new column was 0 in every row seen: its count as the others', no sum, no squares
+        moments = widen_columns(self.moments)
+        moments[0] = self.moments[0, 0]
+        self.moments = moments
+        start = np.asarray(state.get("class_start", np.zeros(c, np.int64)), np.int64)
+        state["class_start"] = np.r_[start, state["steps"]]
+
     def part(self, *, with_sgd: bool = False) -> dict | None:
         """The context part (``None`` before the first rows); ``with_sgd`` adds the iterates."""
         if self.state is None:
@@ -349,6 +439,8 @@ class ContextLearner:
         }
         if with_sgd:
             doc.update(sgd_coef=self.state["sgd_coef"], sgd_intercept=self.state["sgd_intercept"])
+            if "class_start" in self.state:
+                doc.update(class_start=self.state["class_start"])
         return doc
 
     @classmethod
@@ -361,6 +453,8 @@ class ContextLearner:
             "coef": coef, "intercept": intercept, "steps": int(doc["steps"]),
             "sgd_coef": np.array(doc.get("sgd_coef", coef), np.float32), "sgd_intercept": np.array(doc.get("sgd_intercept", intercept), np.float32),
         }
+        if "class_start" in doc:
+            self.state["class_start"] = np.array(doc["class_start"], np.int64)
         self.rows_learned, self.version = doc["rows_learned"], doc["version"]
         return self
 

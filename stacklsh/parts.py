@@ -95,6 +95,8 @@ def shard_learners(encoding: Encoding, doc: dict) -> CodeLearners:
     if "sgd_coef" in doc:
         part_field(doc, "sgd_coef", "array", doc["coef"].shape)
         part_field(doc, "sgd_intercept", "array", doc["intercept"].shape)
+    if "class_start" in doc:
+        part_field(doc, "class_start", "array", doc["intercept"].shape)
     return CodeLearners.from_part(encoding, doc)
 
 
@@ -141,6 +143,8 @@ def check_context(encoding: Encoding, doc: dict) -> dict:
     k, c = moments.shape[1], encoding.n_classes
     part_field(doc, "coef", "array", (c, k))
     part_field(doc, "intercept", "array", (c,))
+    if "class_start" in doc:
+        part_field(doc, "class_start", "array", (c,))
     check_finite_fields(doc, "moments", "coef", "intercept")
     if doc["rows_learned"] < 0 or doc["version"] < 0:
         raise SnapshotError("context part: negative counts")

@@ -9,6 +9,7 @@ version with a clear error. Arrays are tagged array maps (``{"__array__": {"dtyp
 
 from __future__ import annotations
 
+from stacklsh.classes import ClassChange
 from stacklsh.codec import ALLOWED_DTYPES, MAX_ARRAY_BYTES, decode_array, encode_array, pack, unpack
 from stacklsh.codec import CodecError as SnapshotError  # a snapshot's faults are the codec's
 from stacklsh.featureset import FEATURE_REVISIONS, check_revision, is_scale
@@ -34,6 +35,8 @@ _CHOICE = "information_gains_"
 #: the scale in use and, for an "auto" scale, the point spacing it was chosen by (a snapshot
 #: without them, from before scales, has scale 1)
 _SCALE, _SPACING = "scale_", "point_spacing_"
+#: the changes of a live class table the model's encoding went through (none: not written)
+_CHANGES = "class_changes_"
 
 
 def model_to_bytes(model) -> bytes:
@@ -41,8 +44,8 @@ def model_to_bytes(model) -> bytes:
     model._check_fitted()
     fitted = {k: getattr(model, k) for k in _FITTED + _SHAPE}
     fitted[_SCALE] = model._scale()
-    for name in (_CHOICE, _SPACING):
-        if hasattr(model, name):
+    for name in (_CHOICE, _SPACING, _CHANGES):
+        if getattr(model, name, None):
             fitted[name] = getattr(model, name)
     if model.serves_stacked:  # a stacked model before its first context rows has no final classifier
         fitted.update({k: getattr(model, k) for k in _STACKED})
@@ -100,6 +103,8 @@ def model_from_bytes(data: bytes, *, estimator: bool = True):
             model.point_spacing_ = fitted[_SPACING]
             if isinstance(model.point_spacing_, bool) or not isinstance(model.point_spacing_, float) or not model.point_spacing_ > 0:
                 raise SnapshotError(f"malformed snapshot: point_spacing_ must be a float > 0, got {model.point_spacing_!r}")
+        if _CHANGES in fitted:
+            model.class_changes_ = tuple(ClassChange.from_doc(c).to_doc() for c in fitted[_CHANGES])
         if doc["table"]["kind"] != model.local:
             raise SnapshotError(f"table kind {doc['table']['kind']!r} does not match local={model.local!r}")
         model.table_ = model._make_table().load_state(dict(doc["table"]["state"]))

@@ -402,7 +402,7 @@ class StackedLSH:
         doc["attributes"] = list(self.attributes)
         if table is not None:
             for entry, spec in zip(doc["classes"], table.classes, strict=True):
-                entry.update(reads=list(spec.reads), writes=spec.writes)
+                entry.update(reads=list(spec.reads), writes=spec.writes, **({"retired": True} if spec.retired else {}))
         if self._auto():
             # "method" holds the choice once made (the parameters until then)
             doc["code_choice"] = {"by": "held-out information gain", "rule": AUTO_RULE, "bits": self.bits, "hamming_radius": self.hamming_radius}
@@ -582,6 +582,16 @@ class StackedLSH:
         fitting.partial_fit(self, points, labels, classes, point_features=point_features, fields=fields)
         return self
 
+    def change_classes(self, change):
+        """Change the class table of a fitted model as a running fleet does
+        (:class:`~stacklsh.classes.ClassChange`: add, split, rename or remove a class): the
+        same codes, every class keeping what it learned and its index, a class added or split
+        off learning from the next labelled clouds given to :meth:`partial_fit` at the pace
+        of a fresh one. The model's learners become online ones (a batch fit's go on from
+        its solution). ValueError saying why the change cannot be made."""
+        fitting.change_classes(self, change)
+        return self
+
     def training_rows(self, points, labels, *, point_features=None, fields=None, overwrite: bool = False) -> TrainingRows:
         """What a labelled cloud gives the learners (:class:`~stacklsh.online.TrainingRows`),
         from a model with an encoding. ``overwrite``: standardise ``point_features`` (float32)
@@ -647,7 +657,7 @@ class StackedLSH:
         return Encoding(
             params=self._encoding_params(), n_classes=len(self.classes_), n_point_features=int(self.n_point_features_),
             feature_revision=FEATURE_REVISIONS[self.features], feature_mean=self.feature_mean_, feature_scale=self.feature_scale_,
-            hyperplanes=self.hyperplanes_, masks=self.masks_,
+            hyperplanes=self.hyperplanes_, masks=self.masks_, class_changes=getattr(self, "class_changes_", ()),
         )
 
     @staticmethod
@@ -677,6 +687,8 @@ class StackedLSH:
         model.masks_ = np.array(encoding.masks)
         model.bits_, model.hamming_radius_ = model.bits, model.hamming_radius  # ints: encodings record the choice
         model.scale_ = float(model.scale)  # a number: encodings record the choice
+        if encoding.class_changes:
+            model.class_changes_ = encoding.class_changes
         return model
 
     def serve_parts(self, shards: dict, context: dict | None = None) -> StackedLSH:

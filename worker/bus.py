@@ -113,6 +113,12 @@ class Keys:
     def model(self, part: str = "**") -> str:
         return f"{self.prefix}/model/{part}"
 
+    def classes(self) -> str:
+        """The context learner's queryable for the class table: a query without payload is
+        answered with the table, one with a class change (JSON) makes it
+        (:func:`worker.client.change_classes`)."""
+        return f"{self.prefix}/classes/change"
+
     def log_append(self, sensor: str = "*") -> str:
         """The training log's queryable: a labelled cloud in, its lsn back once committed."""
         return f"{self.prefix}/log/append/{sensor}"

@@ -21,13 +21,14 @@ GRANTS: dict[str, dict[str, list[str]]] = {
     "learner": {"put": ["model/shard/*", "log/progress/*"], "subscribe": ["learn/*", "model/encoding", "model/bootstrap"], "query": ["model/encoding"],
                 "answer": ["model/shard/*", "model/encoding", "status/learner/*"], "token": ["alive/learner/*"]},
     "context": {"put": ["model/encoding", "model/context", "log/progress/*"], "subscribe": ["learn/context", "model/encoding", "model/bootstrap"],
-                "query": ["model/encoding"], "answer": ["model/encoding", "model/context", "status/learner/*"], "token": ["alive/learner/*"]},
-    "trainlog": {"put": ["log/entry/*"], "subscribe": ["train/**", "log/progress/*", "model/encoding"], "answer": ["log/append/*", "status/trainlog/*"],
+                "query": ["model/encoding"], "answer": ["model/encoding", "model/context", "classes/change", "status/learner/*"], "token": ["alive/learner/*"]},
+    "trainlog": {"put": ["log/entry/*"], "subscribe": ["train/**", "log/progress/*", "model/encoding"], "query": ["model/encoding"],
+                 "answer": ["log/append/*", "status/trainlog/*"],
                  "token": ["alive/trainlog/*"]},
-    "gateway": {"subscribe": ["model/**", "scan/**", "labels/**"], "query": ["model/**", "log/append/*", "status/**"], "answer": ["status/gateway/*"],
+    "gateway": {"subscribe": ["model/**", "scan/**", "labels/**"], "query": ["model/**", "log/append/*", "classes/change", "status/**"], "answer": ["status/gateway/*"],
                 "token": ["alive/gateway/*"], "watch": ["alive/**"]},
     "client": _CLIENT,
-    "operator": {**_CLIENT, "put": [*_CLIENT["put"], "model/bootstrap"]},
+    "operator": {**_CLIENT, "put": [*_CLIENT["put"], "model/bootstrap"], "query": [*_CLIENT["query"], "classes/change"]},
 }
 #: the Zenoh messages, and their direction at the router, of each kind of grant (ingress: from
 #: the role's session; egress: to it)

@@ -27,6 +27,36 @@ class NotSent(ConnectionError):
     the client holds none (``hold_s=0``)."""
 
 
+class ClassChangeRefused(ValueError):
+    """A class change (or a read of the table) that the fleet's context learner refused, or
+    that no context learner answered (``reason`` ``no_learner``); ``reason`` as its answer's."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def change_classes(session, keys: Keys, change: dict | None = None, *, encoding: str | None = None, timeout: float = 10.0) -> dict:
+    """The fleet's class table (``change`` None) or, given a class change
+    (:class:`stacklsh.classes.ClassChange`'s document: ``{"op": "add", "name": "car", "reads":
+    [10]}``), the table once the change is made and saved by the context learner
+    (:mod:`worker.context`): ``{"encoding", "class_table", "class_changes"}`` (and ``made``).
+    ``encoding``: the id (hex) of the table the change was meant for; refused (``conflict``)
+    if the table changed since. :class:`ClassChangeRefused` saying why not."""
+    payload = None if change is None else json.dumps({"change": change, **({"encoding": encoding} if encoding else {})})
+    for reply in session.get(keys.classes(), payload=payload, timeout=timeout):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+        try:
+            err = json.loads(reply.err.payload.to_bytes())
+        except ValueError:  # Zenoh's own ("Timeout")
+            break
+        if isinstance(err, dict):
+            raise ClassChangeRefused(err.get("reason", "refused"), err.get("message", "the context learner refused the change"))
+        break
+    raise ClassChangeRefused("no_learner", f"no context learner answered within {timeout:g} s: the class table is unchanged (trying again is safe)")
+
+
 class FleetClient:
     """A connection to a fleet: its Zenoh router (``connect``, e.g. ``tcp/127.0.0.1:7447``), under
     the bus's key ``prefix``, and its gateway (``http``, ``HOST:PORT``) when given.
@@ -77,6 +107,10 @@ class FleetClient:
         """Send a labelled cloud to the training log and wait for it to be acknowledged (its
         lsn, committed); :class:`worker.trainlog.NotAcknowledged` when it is not."""
         return append(self.session, self.keys, sensor or self.sensor, encode_cloud(frame, seq, points, labels, time.time()), timeout)
+
+    def classes(self, change: dict | None = None, *, encoding: str | None = None, timeout: float = 10.0) -> dict:
+        """The fleet's class table, or a class change made (:func:`change_classes`)."""
+        return change_classes(self.session, self.keys, change, encoding=encoding, timeout=timeout)
 
     def scan(self, frame: str, seq: int, points, sensor: str | None = None) -> float:
         """Publish a scan; returns the perf_counter time it was handed over. While the session

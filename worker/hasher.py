@@ -403,6 +403,8 @@ class Hasher:
             # one grid cache for the features and the context rows, as labelling has
             order, grids = base.voxel_ordered_grids(cloud.points)
             points, labels = cloud.points[order], cloud.labels[order]
+            if known is not None and len(known.retired):  # a class removed since the log took the cloud: its points are geometry
+                labels = np.where(np.isin(labels, known.retired), UNLABELLED, labels).astype(labels.dtype)
             F = base.compute_features(points, grids=grids)[0]
         except ValueError as exc:
             self.stats.reject("train", "bad_cloud")

@@ -120,6 +120,7 @@ class LearnerWorker(ABC):
         self.metrics.serve(metrics_port, metrics_host)
         self.stats = Stats(self.metrics)
         self._lock = threading.Lock()  # guards the learner state against the queryable threads
+        self._publishing = threading.Lock()  # one save and publication at a time
         self.encoding: Encoding | None = None
         self.learner: CodeLearners | ContextLearner | None = None
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -211,17 +212,29 @@ class LearnerWorker(ABC):
             self._pending_updates = self.publish_updates  # publish at once
         log.info("adopted a model (encoding %x)", self.encoding.id)
 
+    def _other_encoding(self, encoding_id: int) -> Encoding | None:
+        """What a learn message of another encoding than this learner's makes it do before it
+        is refused: nothing here (a code shard asks, :class:`~worker.shard.CodeShardWorker`);
+        the encoding to check it against if that changed."""
+        return None
+
     def _has_learned(self) -> bool:
         return self.learner is not None and (self.learner.version > 0 or self._points_learned() > 0)
 
     def _adopt_encoding(self, encoding: Encoding) -> bool:
-        """Learn on ``encoding`` from now on, unless this learner has learned on another: what
-        it learned is kept (a new encoding comes with ``stacklsh publish-model``, by
-        ``model/bootstrap``), and the refusal is counted."""
+        """Learn on ``encoding`` from now on. A learner that has learned on another keeps
+        what it learned: it takes ``encoding`` only if it is its own after changes of the
+        class table (:meth:`~stacklsh.encoding.Encoding.changes_since`: the context learner
+        made them, :meth:`_change_classes`), else the refusal is counted (a new encoding
+        comes with ``stacklsh publish-model``, by ``model/bootstrap``)."""
         with self._lock:
             if self.encoding is not None and self.encoding.id == encoding.id:
                 return True
             if self._has_learned():
+                changes = encoding.changes_since(self.encoding)
+                if changes:
+                    self._change_classes(changes)
+                    return True
                 self.stats.reject("model", "encoding_conflict")
                 log.warning("refused encoding %x: this learner has learned on %x", encoding.id, self.encoding.id)
                 return False
@@ -229,11 +242,24 @@ class LearnerWorker(ABC):
             self.learner = self._new_learner(encoding)
             return True
 
-    def _save(self, part_doc: dict | None, progress: dict) -> None:
+    def _change_classes(self, changes) -> None:
+        """Make the class ``changes`` to the learner, one at a time (the lock held), and save
+        and publish it at the next turn of the loop. Parts of log entries waiting for the rest
+        are dropped: made on the encoding before, they come again from the log."""
+        for change in changes:
+            after = self.encoding.with_class_change(change)
+            self.learner.change_classes(after)
+            self.encoding = after
+            log.info("%s: %s (encoding %x)", self.ident, change.describe(), after.id)
+        self._pending.clear()
+        self._pending_updates = max(self._pending_updates, self.publish_updates)  # saved and published at once
+        self.stats.add("class_changes", len(changes))
+
+    def _save(self, part_doc: dict | None, progress: dict, encoding: Encoding | None = None) -> None:
         if self.state_path is not None:
             # the part and how far into the log it has learned, in one atomic write: a restart
             # learns again exactly what the saved part lacks
-            write_atomic(self.state_path, write_state(self.encoding, part_doc, progress), mode=0o600)  # the model: its owner only
+            write_atomic(self.state_path, write_state(encoding or self.encoding, part_doc, progress), mode=0o600)  # the model: its owner only
 
     # -- the bus ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -342,6 +368,8 @@ class LearnerWorker(ABC):
         (:class:`MessageError` naming the reason, else the message's map)."""
         doc = decode_rows(payload, with_folds=self.with_folds)
         enc = self._encoding_of_rows()
+        if enc is not None and doc["encoding"] != enc.id:
+            enc = self._other_encoding(doc["encoding"]) or enc
         if enc is None or doc["encoding"] != enc.id:
             raise MessageError("encoding", "rows of another encoding than this learner's" if enc else "no encoding yet")
         with self._lock:
@@ -425,7 +453,12 @@ class LearnerWorker(ABC):
 
     def _publish(self, force: bool = False) -> None:
         """Save and publish the part when it changed and is due, or when ``force``d; then put
-        how far into the log the saved state has learned (also every few seconds unchanged)."""
+        how far into the log the saved state has learned (also every few seconds unchanged).
+        One at a time: the loop publishes, and so does a change of the class table."""
+        with self._publishing:
+            self._publish_now(force)
+
+    def _publish_now(self, force: bool) -> None:
         now = time.monotonic()
         with self._lock:
             if self.learner is None:

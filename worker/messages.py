@@ -151,10 +151,11 @@ def decode_cloud(data: bytes, *, require_labels: bool = False, max_points: int =
     return Cloud(frame, seq, float(stamp), points, labels)
 
 
-def check_cloud_fits(cloud: Cloud, n_classes: int, max_extent: float | None = None, class_names=None) -> None:
+def check_cloud_fits(cloud: Cloud, n_classes: int, max_extent: float | None = None, class_names=None, retired=()) -> None:
     """:class:`MessageError` for what the fleet would drop: a cloud wider than ``max_extent``
     (m, any axis: its model's voxel grids number no more), labels outside a class table of
-    ``n_classes`` (``class_names`` name them in the message)."""
+    ``n_classes`` (``class_names`` name them in the message) or of a class ``retired``
+    (removed from the table: indices)."""
     if max_extent is not None:
         lo, hi = column_ranges(cloud.points)  # np.ptp(axis=0) took 7.7 ms of a 100k request
         extent = hi - lo
@@ -168,6 +169,12 @@ def check_cloud_fits(cloud: Cloud, n_classes: int, max_extent: float | None = No
             names = ", ".join(f"{i} {name}" for i, name in enumerate(class_names)) if class_names else f"0..{n_classes - 1}"
             raise MessageError("label", f"labels: {len(wrong):,} of them (e.g. {int(wrong[0])}) are not classes of the fleet's table "
                                f"({names}; {UNLABELLED}: not labelled)")
+        if len(retired):
+            removed = cloud.labels[np.isin(cloud.labels, retired)]
+            if len(removed):
+                name = f" ({class_names[int(removed[0])]})" if class_names else ""
+                raise MessageError("label", f"labels: {len(removed):,} of them are of class {int(removed[0])}{name}, which was removed from "
+                                   f"the fleet's table: label its points {UNLABELLED} (not labelled) or as another class")
 
 
 def encode_cloud(frame: str, seq: int, points, labels=None, stamp: float = 0.0) -> bytes:

@@ -31,6 +31,7 @@ class CodeShardWorker(LearnerWorker):
     def __init__(self, session: zenoh.Session, keys: Keys, *, shard: int = 0, shards: int = 1, **options):
         self.shard, self.shards = shard, shards
         self._rows = KeptRows()  # the batch's rows, kept between batches (see _stack_rows)
+        self._asked_about: set[int] = set()  # encodings of learn messages it asked the fleet for
         super().__init__(session, keys, ident=f"shard-{shard}-of-{shards}", part_key=keys.model(f"shard/{shard}"),
                          learn_key=keys.learn("*"), **options)
 
@@ -47,8 +48,8 @@ class CodeShardWorker(LearnerWorker):
         return self.learner.points_learned
 
     def _join(self) -> None:
-        if self.encoding is None:
-            self._ask_encoding()
+        # also with a state: the class table may have changed while this shard was down
+        self._ask_encoding()
 
     def _take_encoding(self, encoding: Encoding, *, asked: bool) -> None:
         self._adopt_encoding(encoding)
@@ -74,6 +75,15 @@ class CodeShardWorker(LearnerWorker):
             self._ask_encoding()
             enc = super()._encoding_of_rows()
         return enc
+
+    def _other_encoding(self, encoding_id: int) -> Encoding | None:
+        # rows of an encoding not seen: the class table may have changed while its put was on
+        # the way (or this shard was down): asked once per encoding
+        if encoding_id in self._asked_about:
+            return None
+        self._asked_about.add(encoding_id)
+        self._ask_encoding()
+        return super()._encoding_of_rows()
 
     def _check_rows(self, learner: CodeLearners, code: int, doc: dict) -> None:
         learner.check(code, doc["rows"], doc["labels"], doc["folds"])

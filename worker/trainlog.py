@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from stacklsh.classes import OAKLAND_CLASSES
@@ -176,6 +177,7 @@ class LogWorker:
         self.session, self.keys, self.store = session, keys, store
         self.learners = list(learners)
         self.n_classes = n_classes or len(OAKLAND_CLASSES)
+        self.retired = np.zeros(0, np.int64)  # classes removed from the fleet's table
         self.max_extent = max_extent
         self.redeliver_s, self.redeliver_batch = redeliver_s, redeliver_batch
         self.metrics = Metrics("trainlog")
@@ -194,14 +196,22 @@ class LogWorker:
         self._handles.append(s.declare_subscriber(self.keys.log_progress("*"), self._on_progress))
         self._handles.append(s.declare_subscriber(self.keys.model("encoding"), self._on_encoding))
         self._presence = Presence(s, self.keys, "trainlog", "log", self.stats, self.lag)
+        # the fleet's table now (its classes may have changed while this log was down): the
+        # newest answer, a shard that lags may answer the one before the last change
+        answers = [reply.ok.payload.to_bytes() for reply in s.get(self.keys.model("encoding"), timeout=2.0) if reply.ok is not None]
+        if answers:
+            self._take_encoding(max(answers, key=_class_changes_of))
 
     def _on_encoding(self, sample) -> None:
+        self._take_encoding(sample.payload.to_bytes())
+
+    def _take_encoding(self, payload: bytes) -> None:
         from stacklsh import parts
         from stacklsh.snapshot import SnapshotError
 
         try:
-            enc = parts.check_encoding(parts.unpack_part(sample.payload.to_bytes()))
-            self.n_classes = enc.n_classes
+            enc = parts.check_encoding(parts.unpack_part(payload))
+            self.n_classes, self.retired = enc.n_classes, enc.retired
             self.max_extent = parts.estimator_for(enc.params).max_extent
         except SnapshotError as exc:
             self.stats.reject("model", "bad_encoding")
@@ -210,7 +220,7 @@ class LogWorker:
     def _take(self, sensor: str, payload: bytes) -> dict:
         """Check and append one labelled cloud; the answer's JSON (MessageError when refused)."""
         cloud = decode_cloud(payload, require_labels=True)
-        check_cloud_fits(cloud, self.n_classes, self.max_extent)
+        check_cloud_fits(cloud, self.n_classes, self.max_extent, retired=self.retired)
         lsn, duplicate = self.store.append(sensor, cloud, payload)
         labelled = int((cloud.labels != 255).sum())
         if not duplicate:
@@ -357,6 +367,16 @@ class NotAcknowledged(Exception):
     def __init__(self, reason: str, message: str):
         super().__init__(message)
         self.reason = reason
+
+
+def _class_changes_of(payload: bytes) -> int:
+    """How many class changes an encoding put or answer went through (-1: not an encoding)."""
+    from stacklsh import parts
+
+    try:
+        return len(parts.unpack_part(payload).get("class_changes", []))
+    except Exception:  # noqa: BLE001 - whatever it is, _take_encoding says why it is refused
+        return -1
 
 
 def append(session: zenoh.Session, keys: Keys, sensor: str, payload: bytes, timeout: float = 10.0) -> dict:

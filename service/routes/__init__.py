@@ -2,8 +2,8 @@
 
 from fastapi import APIRouter
 
-from service.routes import classify, health, metrics, model, train, view
+from service.routes import classes, classify, health, metrics, model, train, view
 
 api_router = APIRouter()
-for _module in (classify, train, model, health, metrics, view):
+for _module in (classify, train, classes, model, health, metrics, view):
     api_router.include_router(_module.router)
