@@ -52,6 +52,8 @@ def format_description(doc: dict) -> str:
     lines.append(f"classes ({len(doc['classes'])}):")
     for c in doc["classes"]:
         codes = f"  reads {', '.join(map(str, c['reads']))}  writes {c['writes']}" if "reads" in c else ""
+        if c.get("retired"):
+            codes = "  (removed: never predicted)"
         lines.append(f"  {c['index']:>3}  {c['name']:<24}{codes}")
     if doc["ignore"]:
         lines.append(f"ignored codes (not labelled): {', '.join(map(str, doc['ignore']))}")

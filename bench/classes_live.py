@@ -1,0 +1,149 @@
+"""A sixth class added to a running Oakland fleet: learned from the next labelled clouds, the
+five it had kept, no process restarted, every scan answered.
+
+    python -m bench.classes_live --data DIR [--passes 3] [--tiles 4] [--scan-hz 2] [--out classes_live.json]
+
+A fleet from nothing (`stacklsh up`, Oakland's five classes) learns the training cloud
+(part3_an's labelled points) ``--passes`` times in ``--tiles`` strips, as
+``bench.online_vs_batch`` streams it; its model is scored on the test cloud (part3_am's
+89,822 points) over ``POST /v1/classify``. Meanwhile a sensor sends part3_am's 99,976 points
+as scans at ``--scan-hz``, from before the change to the end. Then ``POST /v1/classes`` adds
+``vehicle`` (reading the user-definable code 65), and the fleet learns part3_al, a cloud it has
+not seen, every point of it labelled by the protocol's mapping of its raw ids and its
+vehicles (raw id 1501, 21,166 points) as the new class, in ``--tiles`` strips, each once the
+one before is learned. After each strip: the test cloud's overall accuracy over its five
+classes, how many of part3_am's 1,649 vehicle points (not among the test points) are
+labelled vehicle, and how many points of part3_am are. At the end: whether any process of
+the fleet restarted (their pids) and every scan's answer (labelled, or why not).
+
+The figures are printed and written as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trainer import oakland
+from trainer.oakland_files import read_oakland_raw
+from worker.client import strips
+from worker.localfleet import running_fleet
+from worker.messages import decode_labels, encode_cloud
+
+#: the raw Oakland id of a vehicle, the class the benchmark adds
+VEHICLE_ID = 1501
+VEHICLE = {"op": "add", "name": "vehicle", "reads": [65]}
+
+
+def classify(fleet, points) -> tuple[np.ndarray, int]:
+    status, body = fleet.client.post("/v1/classify", encode_cloud("am", 0, points), "application/msgpack", accept="application/msgpack", timeout=300)
+    if status != 200:
+        raise RuntimeError(f"classify answered {status}: {body[:300]!r}")
+    doc = decode_labels(body)
+    return doc["labels"], doc["model_version"]
+
+
+def raw_with_vehicles(data, part: str):
+    """Part ``part``'s raw cloud: points, the protocol's class of each point with its vehicles
+    as class 5, and the raw ids."""
+    raw = read_oakland_raw(oakland._raw_path(oakland.resolve_data_dir(data), part))
+    labels = oakland.map_raw_labels(raw.labels)
+    labels[raw.labels == VEHICLE_ID] = 5
+    return raw.points.astype(np.float32), labels, raw.labels
+
+
+class Scans:
+    """A sensor sending ``points`` as scans at ``hz`` in a thread, and what came back."""
+
+    def __init__(self, client, points, hz: float):
+        self.client, self.points, self.period = client, points, 1.0 / hz
+        self.sent = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self.stop.is_set():
+            started = time.monotonic()
+            self.client.scan("am", self.sent, self.points, sensor="am")
+            self.sent += 1
+            self.stop.wait(max(0.0, self.period - (time.monotonic() - started)))
+
+    def answers(self) -> dict:
+        statuses: dict[str, int] = {}
+        for seq in range(self.sent):
+            got = self.client.labels("am", seq, timeout=10)
+            status = got[0]["status"] if got is not None else "no_answer"
+            statuses[status] = statuses.get(status, 0) + 1
+        return statuses
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="the oakland3d folder, or the folder holding it")
+    ap.add_argument("--passes", type=int, default=3)
+    ap.add_argument("--tiles", type=int, default=4)
+    ap.add_argument("--scan-hz", type=float, default=2.0)
+    ap.add_argument("--out", default="classes_live.json")
+    args = ap.parse_args(argv)
+    train, test = oakland.load_train(args.data), oakland.load_test(args.data)
+    am_points, _, am_raw = raw_with_vehicles(args.data, "am")
+    al_points, al_labels, _ = raw_with_vehicles(args.data, "al")
+    scored, am_vehicles = test.labels != 255, am_raw == VEHICLE_ID
+
+    def figures(fleet) -> dict:
+        labels, version = classify(fleet, test.points)
+        return {"model_version": version, "oa_five": round(float((labels[scored] == test.labels[scored]).mean()), 4),
+                "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
+
+    report = {"am_vehicle_points": int(am_vehicles.sum()), "al_vehicle_points": int((al_labels == 5).sum())}
+    with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "classes-live", features=None, bits=None, timeout=120) as fleet:
+        c = fleet.client
+        report["an_stream"] = fleet.teach(train.points, train.labels, passes=args.passes, strips=args.tiles, frame="an-strip")
+        report["before"] = figures(fleet)
+        print(f"before: {report['before']}", flush=True)
+        pids = {s["id"]: s["pid"] for s in c.status()}
+        scans = Scans(c, am_points, args.scan_hz)
+        scans.thread.start()
+        time.sleep(2.0)
+        started = time.perf_counter()
+        status, body = c.post("/v1/classes", json.dumps(VEHICLE).encode(), "application/json")
+        if status != 200:
+            raise RuntimeError(f"POST /v1/classes answered {status}: {body[:300]!r}")
+        report["change"] = {"answer": json.loads(body), "seconds": round(time.perf_counter() - started, 3)}
+        c.wait_for(lambda: c.model_info()["n_classes"] == 6, 30, f"the gateway's table\n{fleet.log()}")
+        report["change"]["seconds_to_gateway"] = round(time.perf_counter() - started, 3)
+        report["right_after"] = figures(fleet)
+        print(f"added vehicle in {report['change']['seconds']} s (the gateway's in {report['change']['seconds_to_gateway']} s): {report['right_after']}", flush=True)
+        learned, curve = c.model_info()["points_learned"], []
+        for i, (points, labels) in enumerate(strips(al_points, al_labels, args.tiles)):
+            c.train("al-strip", i, points, labels)
+            learned += int((labels != 255).sum())
+            c.wait_for(lambda n=learned: c.model_info()["points_learned"] >= n, 600, f"strip {i}\n{fleet.log()}")
+            c.wait_caught_up()
+            curve.append({"strip": i + 1, "vehicle_labels": int((labels == 5).sum()), **figures(fleet)})
+            print(f"al strip {i + 1}: {curve[-1]}", flush=True)
+        report["al_curve"] = curve
+        scans.stop.set()
+        scans.thread.join()
+        report["scans"] = {"sent": scans.sent, "hz": args.scan_hz, "answers": scans.answers()}
+        after = {s["id"]: s["pid"] for s in c.status()}
+        report["restarted"] = sorted(ident for ident, pid in pids.items() if after.get(ident) != pid)
+    last = report["al_curve"][-1]
+    report["oa_five_moved"] = round(last["oa_five"] - report["before"]["oa_five"], 4)
+    print(f"am OA over the five classes: {report['before']['oa_five']:.4f} before, {last['oa_five']:.4f} after al "
+          f"({report['oa_five_moved']:+.4f}); am's vehicle points labelled vehicle: {last['am_vehicle_points_labelled_vehicle']:,} of "
+          f"{report['am_vehicle_points']:,}; scans: {report['scans']}; restarted: {report['restarted'] or 'none'}")
+    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"figures written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
