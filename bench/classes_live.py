@@ -31,23 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.online_vs_batch import classify_over_http
 from trainer import oakland
 from trainer.oakland_files import read_oakland_raw
 from worker.client import strips
 from worker.localfleet import running_fleet
-from worker.messages import decode_labels, encode_cloud
 
 #: the raw Oakland id of a vehicle, the class the benchmark adds
 VEHICLE_ID = 1501
 VEHICLE = {"op": "add", "name": "vehicle", "reads": [65]}
-
-
-def classify(fleet, points) -> tuple[np.ndarray, int]:
-    status, body = fleet.client.post("/v1/classify", encode_cloud("am", 0, points), "application/msgpack", accept="application/msgpack", timeout=300)
-    if status != 200:
-        raise RuntimeError(f"classify answered {status}: {body[:300]!r}")
-    doc = decode_labels(body)
-    return doc["labels"], doc["model_version"]
 
 
 def raw_with_vehicles(data, part: str):
@@ -98,7 +90,7 @@ def main(argv=None) -> int:
     scored, am_vehicles = test.labels != 255, am_raw == VEHICLE_ID
 
     def figures(fleet) -> dict:
-        labels, version = classify(fleet, test.points)
+        labels, version = classify_over_http(fleet, test.points)
         return {"model_version": version, "oa_five": round(float((labels[scored] == test.labels[scored]).mean()), 4),
                 "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
 
