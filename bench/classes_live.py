@@ -1,7 +1,7 @@
 """A sixth class added to a running Oakland fleet: learned from the next labelled clouds, the
 five it had kept, no process restarted, every scan answered.
 
-    python -m bench.classes_live --data DIR [--passes 3] [--tiles 4] [--scan-hz 2] [--out classes_live.json]
+    python -m bench.classes_live --data DIR [--passes 3] [--tiles 4] [--scan-hz 2] [--control] [--in-process] [--out classes_live.json]
 
 A fleet from nothing (`stacklsh up`, Oakland's five classes) learns the training cloud
 (part3_an's labelled points) ``--passes`` times in ``--tiles`` strips, as
@@ -15,6 +15,13 @@ one before is learned. After each strip: the test cloud's overall accuracy over 
 classes, how many of part3_am's 1,649 vehicle points (not among the test points) are
 labelled vehicle, and how many points of part3_am are. At the end: whether any process of
 the fleet restarted (their pids) and every scan's answer (labelled, or why not).
+
+``--control``: the same stream without the change, al's vehicles not labelled (what learning
+al alone does to am). ``--in-process``: the same protocol on one ``StackedLSH`` in this
+process (``partial_fit``, ``change_classes``), where each cloud's context rows come from the
+code learners after they learned it; in a fleet they come from the model the hasher holds,
+from before the cloud, which for a class learned from nothing is a model that has barely
+seen it.
 
 The figures are printed and written as JSON.
 """
@@ -83,6 +90,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tiles", type=int, default=4)
     ap.add_argument("--scan-hz", type=float, default=2.0)
     ap.add_argument("--out", default="classes_live.json")
+    ap.add_argument("--control", action="store_true", help="the same stream with no class added, its vehicles not labelled")
+    ap.add_argument("--in-process", action="store_true", help="the same with StackedLSH.partial_fit and change_classes in this process, no fleet "
+                    "(each cloud's context rows from the code learners after they learned it; a fleet's come from the model before)")
     args = ap.parse_args(argv)
     train, test = oakland.load_train(args.data), oakland.load_test(args.data)
     am_points, _, am_raw = raw_with_vehicles(args.data, "am")
@@ -95,6 +105,8 @@ def main(argv=None) -> int:
                 "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
 
     report = {"am_vehicle_points": int(am_vehicles.sum()), "al_vehicle_points": int((al_labels == 5).sum())}
+    if args.in_process:
+        return in_process(args, report, train, test, al_points, al_labels, scored, am_vehicles)
     with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "classes-live", features=None, bits=None, timeout=120) as fleet:
         c = fleet.client
         report["an_stream"] = fleet.teach(train.points, train.labels, passes=args.passes, strips=args.tiles, frame="an-strip")
@@ -105,14 +117,17 @@ def main(argv=None) -> int:
         scans.thread.start()
         time.sleep(2.0)
         started = time.perf_counter()
-        status, body = c.post("/v1/classes", json.dumps(VEHICLE).encode(), "application/json")
-        if status != 200:
-            raise RuntimeError(f"POST /v1/classes answered {status}: {body[:300]!r}")
-        report["change"] = {"answer": json.loads(body), "seconds": round(time.perf_counter() - started, 3)}
-        c.wait_for(lambda: c.model_info()["n_classes"] == 6, 30, f"the gateway's table\n{fleet.log()}")
-        report["change"]["seconds_to_gateway"] = round(time.perf_counter() - started, 3)
-        report["right_after"] = figures(fleet)
-        print(f"added vehicle in {report['change']['seconds']} s (the gateway's in {report['change']['seconds_to_gateway']} s): {report['right_after']}", flush=True)
+        if args.control:
+            al_labels[al_labels == 5] = 255
+        else:
+            status, body = c.post("/v1/classes", json.dumps(VEHICLE).encode(), "application/json")
+            if status != 200:
+                raise RuntimeError(f"POST /v1/classes answered {status}: {body[:300]!r}")
+            report["change"] = {"answer": json.loads(body), "seconds": round(time.perf_counter() - started, 3)}
+            c.wait_for(lambda: c.model_info()["n_classes"] == 6, 30, f"the gateway's table\n{fleet.log()}")
+            report["change"]["seconds_to_gateway"] = round(time.perf_counter() - started, 3)
+            report["right_after"] = figures(fleet)
+            print(f"added vehicle in {report['change']['seconds']} s (the gateway's in {report['change']['seconds_to_gateway']} s): {report['right_after']}", flush=True)
         learned, curve = c.model_info()["points_learned"], []
         for i, (points, labels) in enumerate(strips(al_points, al_labels, args.tiles)):
             c.train("al-strip", i, points, labels)
@@ -127,11 +142,47 @@ def main(argv=None) -> int:
         report["scans"] = {"sent": scans.sent, "hz": args.scan_hz, "answers": scans.answers()}
         after = {s["id"]: s["pid"] for s in c.status()}
         report["restarted"] = sorted(ident for ident, pid in pids.items() if after.get(ident) != pid)
+    return finish(args, report)
+
+
+def in_process(args, report, train, test, al_points, al_labels, scored, am_vehicles) -> int:
+    """The protocol on one :class:`~stacklsh.stacked.StackedLSH` in this process."""
+    from stacklsh.classes import ClassChange
+    from stacklsh.configs import FLEET
+    from stacklsh.stacked import StackedLSH
+
+    model = StackedLSH(**FLEET.params())
+
+    def figures() -> dict:
+        labels = model.predict(test.points)
+        return {"oa_five": round(float((labels[scored] == test.labels[scored]).mean()), 4),
+                "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
+
+    for _ in range(args.passes):
+        for points, labels in strips(train.points, train.labels, args.tiles):
+            model.partial_fit(points, labels)
+    report["before"] = figures()
+    if args.control:
+        al_labels[al_labels == 5] = 255
+    else:
+        model.change_classes(ClassChange.from_doc(VEHICLE))
+        report["right_after"] = figures()
+    curve = []
+    for i, (points, labels) in enumerate(strips(al_points, al_labels, args.tiles)):
+        model.partial_fit(points, labels)
+        curve.append({"strip": i + 1, "vehicle_labels": int((labels == 5).sum()), **figures()})
+        print(f"al strip {i + 1}: {curve[-1]}", flush=True)
+    report["al_curve"] = curve
+    return finish(args, report)
+
+
+def finish(args, report) -> int:
     last = report["al_curve"][-1]
     report["oa_five_moved"] = round(last["oa_five"] - report["before"]["oa_five"], 4)
+    report["mode"] = ("in process" if args.in_process else "fleet") + (", control" if args.control else "")
     print(f"am OA over the five classes: {report['before']['oa_five']:.4f} before, {last['oa_five']:.4f} after al "
           f"({report['oa_five_moved']:+.4f}); am's vehicle points labelled vehicle: {last['am_vehicle_points_labelled_vehicle']:,} of "
-          f"{report['am_vehicle_points']:,}; scans: {report['scans']}; restarted: {report['restarted'] or 'none'}")
+          f"{report['am_vehicle_points']:,}" + (f"; scans: {report['scans']}; restarted: {report['restarted'] or 'none'}" if "scans" in report else ""))
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     print(f"figures written to {args.out}")
     return 0

@@ -34,7 +34,7 @@ from stacklsh.attributes import attribute_bounds
 from stacklsh.encoding import Encoding
 from stacklsh.featureset import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import RETIRED_INTERCEPT, LinearTable
-from stacklsh.sgd import fold_moments, single_learner_pass
+from stacklsh.sgd import fold_moments, moments_scaling, single_learner_pass
 
 #: The greatest local score a context row may carry. A linear learner's score of features
 #: within their bounds stays in the tens (Oakland: below 40); rows past this were not made
@@ -381,13 +381,19 @@ class ContextLearner:
     def change_classes(self, encoding: Encoding) -> None:
         """Go on on ``encoding``, this learner's own after one class change (as
         :meth:`CodeLearners.change_classes`). A context row holds a block of one column per
-        class (the local scores, the label shares of each neighbourhood): a new class gets a
-        column at the end of every block, weighed 0 by every class until it learns (a copy
-        of its parent's would count the parent's local score twice) with the moments of a
-        column that was always 0, and a row of weights of its own: its parent's (the two tie,
-        and the parent, first, wins until they learn apart) or none and "surely not". It steps
-        on its own count (:func:`~stacklsh.sgd.hinge_sgd_pass`). A removed class is retired:
-        never predicted, its columns left as they are."""
+        class (the local scores, the label shares of each neighbourhood), and a new class gets
+        a column at the end of every block, standardised as if it had its block's spread
+        until its own rows outweigh that. A class split off starts as a copy of its parent's
+        row, its columns weighed 0 (a copy of its parent's would count the parent's local
+        score twice): the two tie, and the parent, first, wins until they learn apart. An
+        added class starts as a typical class of the stack: its row weighs its own columns
+        as the other classes weigh theirs on average, and the others' as they weigh each
+        other's, and every other class weighs its columns so too, its intercept the mean of
+        theirs; so it is predicted where the local learners see it, once they do. It learns
+        at the pace of the others, not of a fresh class as the local learners do: the
+        context rows it learns from are made by local learners that barely know it yet (in
+        a fleet, by the model from before the cloud). A removed class is retired: never
+        predicted, its columns left as they are."""
         change, before = _class_change_step(self, encoding)
         origin, previous = change.origin(before), self.encoding
         self.encoding, self._bounds = encoding, None
@@ -418,16 +424,28 @@ class ContextLearner:
             return out
 
         for coef, intercept in (("coef", "intercept"), ("sgd_coef", "sgd_intercept")):
-            wide = widen_columns(state[coef])
+            old = state[coef]
+            wide = widen_columns(old)
             row = wide[origin:origin + 1] if origin >= 0 else np.zeros((1, wide.shape[1]), np.float32)
+            if origin < 0:  # a typical class: block by block, the mean weight on a class's own column and on the others'
+                for b in range(blocks):
+                    square = old[:, b * c:(b + 1) * c].astype(np.float64)
+                    own, others = np.trace(square) / c, (square.sum() - np.trace(square)) / (c * c - c)
+                    new = b * (c + 1) + c
+                    row[0, b * (c + 1):new], row[0, new] = others, own
+                    wide[:, new] = others
             state[coef] = np.ascontiguousarray(np.concatenate([wide, row]), np.float32)
-            state[intercept] = np.r_[state[intercept], state[intercept][origin] if origin >= 0 else -1.0].astype(np.float32)
-        # a new column was 0 in every row seen: its count as the others', no sum, no squares
-        moments = widen_columns(self.moments)
-        moments[0] = self.moments[0, 0]
-        self.moments = moments
-        start = np.asarray(state.get("class_start", np.zeros(c, np.int64)), np.int64)
-        state["class_start"] = np.r_[start, state["steps"]]
+            state[intercept] = np.r_[state[intercept], state[intercept][origin] if origin >= 0 else state[intercept].mean()].astype(np.float32)
+        # a new column's moments start as a column of its block's spread (mean 0), weighed as
+        # the rows seen: its first values (the local learners do not know the class yet) are
+        # no sample of what it will be, and a scale taken from them alone (a share almost
+        # always 0) would blow its later values up a hundredfold
+        old_moments, n = self.moments, self.moments[0, 0]
+        self.moments = widen_columns(old_moments)
+        mean, scale = moments_scaling(old_moments)
+        for b in range(blocks):
+            spread = float(np.mean(scale[b * c:(b + 1) * c].astype(np.float64) ** 2))
+            self.moments[:, b * (c + 1) + c] = (n, 0.0, n * spread)
 
     def part(self, *, with_sgd: bool = False) -> dict | None:
         """The context part (``None`` before the first rows); ``with_sgd`` adds the iterates."""
@@ -439,8 +457,6 @@ class ContextLearner:
         }
         if with_sgd:
             doc.update(sgd_coef=self.state["sgd_coef"], sgd_intercept=self.state["sgd_intercept"])
-            if "class_start" in self.state:
-                doc.update(class_start=self.state["class_start"])
         return doc
 
     @classmethod
@@ -453,8 +469,7 @@ class ContextLearner:
             "coef": coef, "intercept": intercept, "steps": int(doc["steps"]),
             "sgd_coef": np.array(doc.get("sgd_coef", coef), np.float32), "sgd_intercept": np.array(doc.get("sgd_intercept", intercept), np.float32),
         }
-        if "class_start" in doc:
-            self.state["class_start"] = np.array(doc["class_start"], np.int64)
+
         self.rows_learned, self.version = doc["rows_learned"], doc["version"]
         return self
 

@@ -143,8 +143,6 @@ def check_context(encoding: Encoding, doc: dict) -> dict:
     k, c = moments.shape[1], encoding.n_classes
     part_field(doc, "coef", "array", (c, k))
     part_field(doc, "intercept", "array", (c,))
-    if "class_start" in doc:
-        part_field(doc, "class_start", "array", (c,))
     check_finite_fields(doc, "moments", "coef", "intercept")
     if doc["rows_learned"] < 0 or doc["version"] < 0:
         raise SnapshotError("context part: negative counts")

@@ -197,14 +197,11 @@ def moments_scaling(moments: np.ndarray):
 
 def single_learner_pass(state: dict, X, y, alpha: float, seed) -> None:
     """One averaged-SGD pass of one learner over all of ``X`` (shuffled by ``seed``), in place on
-    ``state``: ``coef``/``intercept`` (served means), ``sgd_coef``/``sgd_intercept``, ``steps``,
-    and ``class_start`` if some class joined late (:func:`hinge_sgd_pass`)."""
+    ``state``: ``coef``/``intercept`` (served means), ``sgd_coef``/``sgd_intercept``, ``steps``."""
     sgd_coef, sgd_intercept = state["sgd_coef"][None].copy(), state["sgd_intercept"][None].copy()
     coef, intercept = state["coef"][None].copy(), state["intercept"][None].copy()
     steps = np.array([state["steps"]], np.int64)
-    class_start = state.get("class_start")
     order = np.random.default_rng(seed).permutation(len(y))
     one_group = np.zeros(1, np.int64), np.array([0, len(y)]), order
-    hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, X, y, np.zeros(len(y), np.int64), *one_group, 0, alpha,
-                   class_start=None if class_start is None else np.asarray(class_start, np.int64)[None])
+    hinge_sgd_pass(sgd_coef, sgd_intercept, coef, intercept, steps, X, y, np.zeros(len(y), np.int64), *one_group, 0, alpha)
     state.update(sgd_coef=sgd_coef[0], sgd_intercept=sgd_intercept[0], coef=coef[0], intercept=intercept[0], steps=int(steps[0]))

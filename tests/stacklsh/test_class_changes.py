@@ -155,16 +155,18 @@ def test_an_added_class_is_learned_from_the_next_clouds_and_the_others_keep_thei
     assert model.class_names() == ["vegetation", "wire", "pole", "ground", "facade"]
     assert model.encoding().changes_since(four_class_model().encoding()) == [FACADE]
     assert (model.predict(test_points) != before).mean() < 0.02  # a class that knows nothing is "surely not" nearly everywhere
-    points, labels = street(200, with_facades=True)
-    model.partial_fit(points, labels)
+    for seed in (200, 201, 202):
+        model.partial_fit(*street(seed, with_facades=True))
     predicted = model.predict(test_points)
-    # as well as by a model that had the class from the start and saw every facade since
+    # nearly as well as by a model that had the class from the start and saw every facade
+    # since (here the local learners never predict facades: the final classifier learns
+    # them, at the pace of its other classes)
     known = StackedLSH(class_table={"classes": FOUR["classes"] + [{"name": "facade", "reads": [6]}]}, **PARAMS)
-    for seed in (100, 101, 102, 200):
+    for seed in (100, 101, 102, 200, 201, 202):
         known.partial_fit(*street(seed, with_facades=True))
     facades = test_labels == 4
     recall, known_recall = (predicted[facades] == 4).mean(), (known.predict(test_points)[facades] == 4).mean()
-    assert recall > 0.25 and recall > known_recall - 0.1, (recall, known_recall)
+    assert recall > 0.25 and recall > known_recall - 0.2, (recall, known_recall)
     ground = test_labels == 3
     assert (predicted[ground] == 3).mean() > 0.95 and (before[ground] == 3).mean() > 0.95
 
@@ -211,3 +213,29 @@ def test_learners_take_one_change_at_a_time_and_only_of_their_own_encoding():
         context.change_classes(twice)
     codes.change_classes(encoding.with_class_change(FACADE))
     assert codes.table.coef_.shape[1] == 5 and codes.encoding.n_classes == 5
+
+
+def test_a_new_context_column_is_scaled_as_its_block_until_its_own_rows_outweigh_that():
+    from stacklsh.sgd import moments_scaling
+
+    model = four_class_model()
+    context = model.online_context_
+    _, before = moments_scaling(context.moments)
+    model.change_classes(FACADE)
+    mean, scale = moments_scaling(context.moments)
+    # rows of a cloud the local learners do not know facades in: its columns all but constant
+    rng = np.random.default_rng(0)
+    rows = (mean + scale * rng.standard_normal((5000, len(mean)))).astype(np.float32)
+    new = np.arange(len(mean)) % 5 == 4
+    rows[:, new] = 0.0
+    rows[0, new] = 0.01
+    context.learn(np.clip(rows, *context_bounds(context)), rng.integers(0, 5, 5000))
+    _, after = moments_scaling(context.moments)
+    for b in range(len(mean) // 5):
+        assert after[b * 5 + 4] > 0.25 * before[b * 4:(b + 1) * 4].mean(), b  # not the near-zero spread of its own rows
+
+
+def context_bounds(context):
+    from stacklsh.online import context_row_bounds
+
+    return context_row_bounds(context.encoding)
