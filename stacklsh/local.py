@@ -223,7 +223,7 @@ class LinearTable:
             self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
         hinge_sgd_pass(
             self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, folds,
-            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha, class_start=getattr(self, "class_start_", None),
+            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha,
         )
         return self
 
@@ -231,9 +231,13 @@ class LinearTable:
     def add_class(self, origin: int = -1):
         """One class more, last, in every learner: a copy of class ``origin`` (a split), or
         for -1 one that knows nothing (zero weights, the intercept of "surely not" that a
-        learner's unseen classes have). Every learner's steps so far are where the new class
-        starts counting its own (``class_start_``, :func:`~stacklsh.sgd.hinge_sgd_pass`), so
-        it learns at the pace of a fresh class, not at the slow end of a long schedule."""
+        learner's unseen classes have). It goes on at its learner's pace, as a class that was
+        there all along and had no rows until now: its served weights are the mean of the
+        learner's iterates, those from before it included. A class that stepped and averaged
+        on its own, as a fresh one, would learn its first clouds' mix of classes, not the
+        world's, and outscore the others (on Oakland: given 3-8x as many of a test cloud's
+        points as it has). The cost: in learners with a long past, a class added late is
+        slow to be predicted."""
         if not hasattr(self, "coef_"):
             self.n_classes += 1
             return self
@@ -245,8 +249,6 @@ class LinearTable:
         self.coef_, self.intercept_ = widened(self.coef_, 0.0), widened(self.intercept_, -1.0)
         if hasattr(self, "sgd_coef_"):
             self.sgd_coef_, self.sgd_intercept_ = widened(self.sgd_coef_, 0.0), widened(self.sgd_intercept_, -1.0)
-        start = getattr(self, "class_start_", np.zeros((len(self.n_seen_), self.n_classes), np.int64))
-        self.class_start_ = np.ascontiguousarray(np.concatenate([start, self.n_seen_[:, None]], axis=1))
         self.n_classes += 1
         return self
 
@@ -270,8 +272,6 @@ class LinearTable:
             if hasattr(self, "sgd_coef_"):
                 self.sgd_coef_ = np.concatenate([self.sgd_coef_, np.zeros((missing, self.n_classes, d), np.float32)])
                 self.sgd_intercept_ = np.concatenate([self.sgd_intercept_, np.full((missing, self.n_classes), -1.0, np.float32)])
-            if hasattr(self, "class_start_"):  # a new learner's classes all start with it
-                self.class_start_ = np.concatenate([self.class_start_, np.zeros((missing, self.n_classes), np.int64)])
 
     # -- scoring ---------------------------------------------------------------------------
     def scores(self, X, slots, folds=None):
@@ -308,8 +308,6 @@ class LinearTable:
         state = {"coef": self.coef_, "intercept": self.intercept_, "n_seen": self.n_seen_}
         if hasattr(self, "sgd_coef_"):  # what online learning goes on from
             state.update(sgd_coef=self.sgd_coef_, sgd_intercept=self.sgd_intercept_)
-        if hasattr(self, "class_start_"):
-            state.update(class_start=self.class_start_)
         return state
 
     def load_state(self, state):
@@ -319,8 +317,6 @@ class LinearTable:
         if "sgd_coef" in state:
             self.sgd_coef_ = np.array(state["sgd_coef"], dtype=np.float32)
             self.sgd_intercept_ = np.array(state["sgd_intercept"], dtype=np.float32)
-        if "class_start" in state:
-            self.class_start_ = np.array(state["class_start"], dtype=np.int64)
         return self
 
 

@@ -259,8 +259,6 @@ class CodeLearners:
         }
         if with_sgd and hasattr(t, "sgd_coef_"):
             doc.update(sgd_coef=t.sgd_coef_, sgd_intercept=t.sgd_intercept_)
-        if with_sgd and hasattr(t, "class_start_"):
-            doc.update(class_start=t.class_start_)
         return doc
 
     @classmethod
@@ -270,8 +268,6 @@ class CodeLearners:
         state = {"coef": doc["coef"], "intercept": doc["intercept"], "n_seen": doc["n_seen"]}
         if "sgd_coef" in doc:
             state.update(sgd_coef=doc["sgd_coef"], sgd_intercept=doc["sgd_intercept"])
-        if "class_start" in doc:
-            state.update(class_start=doc["class_start"])
         self.table.load_state(state)
         self.points_learned, self.version, self.updates = doc["points_learned"], doc["version"], doc.get("updates", 0)
         return self
@@ -390,9 +386,7 @@ class ContextLearner:
         as the other classes weigh theirs on average, and the others' as they weigh each
         other's, and every other class weighs its columns so too, its intercept the mean of
         theirs; so it is predicted where the local learners see it, once they do. It learns
-        at the pace of the others, not of a fresh class as the local learners do: the
-        context rows it learns from are made by local learners that barely know it yet (in
-        a fleet, by the model from before the cloud). A removed class is retired: never
+        at the pace of the others, as the local learners' new class does. A removed class is retired: never
         predicted, its columns left as they are."""
         change, before = _class_change_step(self, encoding)
         origin, previous = change.origin(before), self.encoding

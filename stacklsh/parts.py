@@ -95,8 +95,6 @@ def shard_learners(encoding: Encoding, doc: dict) -> CodeLearners:
     if "sgd_coef" in doc:
         part_field(doc, "sgd_coef", "array", doc["coef"].shape)
         part_field(doc, "sgd_intercept", "array", doc["intercept"].shape)
-    if "class_start" in doc:
-        part_field(doc, "class_start", "array", doc["intercept"].shape)
     return CodeLearners.from_part(encoding, doc)
 
 

@@ -41,13 +41,12 @@ def optimal_t0(alpha: float) -> float:
 
 
 @njit(cache=True, parallel=True, fastmath=True, nogil=True)
-def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, class_start, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, t0):
+def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, t0):
     # a group is one slot's rows: each row, read once, steps every fold learner of the slot
     # but its own fold's, and the full one, while it is hot in cache (a pass by learner reads
     # each row from memory once per learner, and is bound by memory, not by arithmetic)
     per = n_folds + 1
     n_classes, d = coef.shape[1], coef.shape[2]
-    late = class_start.shape[0] > 0  # some class joined after its learners' first steps
     for g in prange(group_slot.shape[0]):
         first = group_slot[g] * per
         scales = np.ones(per)
@@ -86,23 +85,18 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, class_start, X,
                 for c in range(n_classes):
                     sign = 1.0 if label == c else -1.0
                     if sign * (scale * margins[c] + b[c]) < 1.0:
-                        # a class that joined late steps by its own count of steps, so that it
-                        # learns as fast as the classes did when they were new
-                        eta_c = 1.0 / (alpha * (t0 + t - class_start[L, c])) if late else eta
-                        step = np.float32(eta_c * sign / scale)
+                        step = np.float32(eta * sign / scale)
                         for j in range(d):
                             W[c, j] += step * x[j]
-                        b[c] += eta_c * sign
+                        b[c] += eta * sign
                 t += 1
-                # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY
-                # steps (a late class's: since it joined, not the zeros before)
+                # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY steps
                 if t % AVERAGE_EVERY == 0:
                     A = avg_coef[L]
                     a = avg_intercept[L]
-                    scale32 = np.float32(scale)
+                    mix = 1.0 / (t // AVERAGE_EVERY)
+                    mix32, scale32 = np.float32(mix), np.float32(scale)
                     for c in range(n_classes):
-                        mix = 1.0 / (t // AVERAGE_EVERY - (class_start[L, c] // AVERAGE_EVERY if late else 0))
-                        mix32 = np.float32(mix)
                         for j in range(d):
                             A[c, j] += mix32 * (scale32 * W[c, j] - A[c, j])
                         a[c] += mix * (b[c] - a[c])
@@ -116,7 +110,7 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, class_start, X,
             steps[first + f] = ts[f]
 
 
-def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, *, class_start=None):
+def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha):
     """One SGD pass, in place, of the learners of the slots ``group_slot`` over their rows.
 
     Slot ``s`` has ``n_folds + 1`` learners, ``s * (n_folds + 1) + f``: fold learner ``f`` learns
@@ -142,11 +136,6 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fo
     n_folds : int
     alpha : float
         L2 regularisation (scikit-learn's ``alpha``).
-    class_start : int64 ndarray of shape (n_learners, n_classes), optional
-        The learner's step count when each class joined it (a class added to a live table,
-        :meth:`~stacklsh.local.LinearTable.add_class`): such a class steps by
-        ``1 / (alpha * (t0 + t - start))`` and its served weights average its iterates since
-        it joined. None: every class was there from the start.
 
     Examples
     --------
@@ -167,12 +156,8 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fo
         raise ValueError(f"slots must lie in 0..{coef.shape[0] // per - 1}")
     if len(np.unique(group_slot)) != len(group_slot):
         raise ValueError("a slot may be in one group only (its learners run in one thread)")
-    if class_start is None:
-        class_start = np.zeros((0, 0), np.int64)
-    elif class_start.shape != coef.shape[:2] or class_start.dtype != np.int64:
-        raise ValueError(f"class_start must be int64 of shape {coef.shape[:2]}, got {class_start.dtype} {class_start.shape}")
     _hinge_pass(
-        coef, intercept, avg_coef, avg_intercept, steps, class_start, np.ascontiguousarray(X, dtype=np.float32), np.asarray(y, dtype=np.int64),
+        coef, intercept, avg_coef, avg_intercept, steps, np.ascontiguousarray(X, dtype=np.float32), np.asarray(y, dtype=np.int64),
         np.asarray(row_fold, dtype=np.int64), group_slot, np.asarray(group_starts, dtype=np.int64), np.asarray(group_rows, dtype=np.int64),
         int(n_folds), float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha),
     )

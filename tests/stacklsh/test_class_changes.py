@@ -8,7 +8,6 @@ from stacklsh import parts
 from stacklsh.classes import UNLABELLED, ClassChange, ClassTable
 from stacklsh.encoding import Encoding
 from stacklsh.online import CodeLearners, ContextLearner, RowsRefused
-from stacklsh.sgd import hinge_sgd_pass
 from stacklsh.snapshot import model_from_bytes, model_to_bytes
 from stacklsh.stacked import StackedLSH
 from stacklsh.synthetic import street_scene
@@ -134,19 +133,6 @@ def test_an_encoding_without_changes_has_the_id_and_document_it_had():
 
 
 # -- the learners ------------------------------------------------------------------------------
-def test_a_class_start_of_zeros_steps_exactly_as_none():
-    rng = np.random.default_rng(0)
-    X, y = rng.standard_normal((300, 6)).astype(np.float32), rng.integers(0, 3, 300)
-    runs = []
-    for start in (None, np.zeros((2, 3), np.int64)):
-        state = [np.zeros((2, 3, 6), np.float32), np.full((2, 3), -1.0, np.float32), np.zeros((2, 3, 6), np.float32),
-                 np.full((2, 3), -1.0, np.float32), np.zeros(2, np.int64)]
-        hinge_sgd_pass(*state, X, y, rng.integers(0, 1, 300) * 0, [0], [0, 300], np.arange(300), 1, 0.1, class_start=start)
-        runs.append(state)
-    for a, b in zip(*runs, strict=True):
-        np.testing.assert_array_equal(a, b)
-
-
 def test_an_added_class_is_learned_from_the_next_clouds_and_the_others_keep_theirs():
     model = four_class_model()
     test_points, test_labels = street(900, with_facades=True)
@@ -169,6 +155,23 @@ def test_an_added_class_is_learned_from_the_next_clouds_and_the_others_keep_thei
     assert recall > 0.25 and recall > known_recall - 0.2, (recall, known_recall)
     ground = test_labels == 3
     assert (predicted[ground] == 3).mean() > 0.95 and (before[ground] == 3).mean() > 0.95
+
+
+def test_a_cloud_labelled_mostly_where_the_added_class_is_leaves_the_others_where_they_were():
+    # a class stepping and averaging as a fresh one learned this cloud's mix of classes (mostly
+    # facades) and labelled a fifth of the street facade, old classes' accuracy 0.09 down
+    model = four_class_model()
+    test_points, test_labels = street(900, with_facades=True)
+    old = (test_labels != 4) & (test_labels != UNLABELLED)
+    accuracy_before = (model.predict(test_points)[old] == test_labels[old]).mean()
+    model.change_classes(FACADE)
+    points, labels = street(200, with_facades=True)
+    others = (labels != 4) & (labels != UNLABELLED)
+    labels[others & (np.random.default_rng(0).random(len(labels)) > 0.1)] = UNLABELLED
+    model.partial_fit(points, labels)
+    predicted = model.predict(test_points)
+    assert (predicted[old] == test_labels[old]).mean() > accuracy_before - 0.02
+    assert (predicted == 4).sum() <= 2 * (test_labels == 4).sum()
 
 
 @pytest.mark.parametrize("change", [ClassChange("split", "vegetation", to="tree", reads=(5,)), ClassChange("rename", "wire", to="cable")])
