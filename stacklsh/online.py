@@ -386,8 +386,8 @@ class ContextLearner:
         as the other classes weigh theirs on average, and the others' as they weigh each
         other's, and every other class weighs its columns so too, its intercept the mean of
         theirs; so it is predicted where the local learners see it, once they do. It learns
-        at the pace of the others, as the local learners' new class does. A removed class is retired: never
-        predicted, its columns left as they are."""
+        at the pace of the others, as the local learners' new class does. A removed class is
+        retired: never predicted, its columns left as they are."""
         change, before = _class_change_step(self, encoding)
         origin, previous = change.origin(before), self.encoding
         self.encoding, self._bounds = encoding, None
