@@ -63,15 +63,21 @@ def row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     return ((lo - mean) / scale).astype(np.float32), ((hi - mean) / scale).astype(np.float32)
 
 
+def context_blocks(params: dict) -> int:
+    """How many blocks of one column per class a context row of an encoding of ``params``
+    holds: the local scores, then the label shares of each cube and column."""
+    return 1 + len(params["context_radii"]) + len(params["context_columns"])
+
+
 def context_row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of a context row of ``encoding``, in the order of the estimator's context
     rows: the point's local scores (within :data:`SCORE_BOUND`), the label shares of each
     cube and column (0..1), then, with ``context_with_features``, the point's row
     (:func:`row_bounds`)."""
     params, c = encoding.params, encoding.n_classes
-    blocks = len(params["context_radii"]) + len(params["context_columns"])
-    lo = [np.full(c, -SCORE_BOUND), np.full(c * blocks, -BOUND_SLACK)]
-    hi = [np.full(c, SCORE_BOUND), np.full(c * blocks, 1.0 + BOUND_SLACK)]
+    shares = context_blocks(params) - 1  # the blocks after the local scores'
+    lo = [np.full(c, -SCORE_BOUND), np.full(c * shares, -BOUND_SLACK)]
+    hi = [np.full(c, SCORE_BOUND), np.full(c * shares, 1.0 + BOUND_SLACK)]
     if params.get("context_with_features"):
         flo, fhi = row_bounds(encoding)
         lo.append(flo)
@@ -90,9 +96,7 @@ def check_labels(y: np.ndarray, n_classes: int, retired: np.ndarray | None = Non
 
 def _context_columns(encoding: Encoding, n_classes: int) -> int:
     """The width of a context row of ``encoding`` had it ``n_classes`` classes."""
-    params = encoding.params
-    blocks = 1 + len(params["context_radii"]) + len(params["context_columns"])
-    return n_classes * blocks + (encoding.n_point_features if params.get("context_with_features") else 0)
+    return n_classes * context_blocks(encoding.params) + (encoding.n_point_features if encoding.params.get("context_with_features") else 0)
 
 
 def _class_change_step(learner, encoding: Encoding):
@@ -405,7 +409,7 @@ class ContextLearner:
         k = state["coef"].shape[1]
         if k != _context_columns(previous, c):
             raise ValueError(f"a context row of {k} columns is not one of {c} classes")
-        blocks = 1 + len(previous.params["context_radii"]) + len(previous.params["context_columns"])
+        blocks = context_blocks(previous.params)
         old_of_new = []  # for each column of the wider row: the column it was, -1 for a new one of zeros
         for b in range(blocks):
             old_of_new += [b * c + j for j in range(c)] + [-1]
@@ -463,7 +467,6 @@ class ContextLearner:
             "coef": coef, "intercept": intercept, "steps": int(doc["steps"]),
             "sgd_coef": np.array(doc.get("sgd_coef", coef), np.float32), "sgd_intercept": np.array(doc.get("sgd_intercept", intercept), np.float32),
         }
-
         self.rows_learned, self.version = doc["rows_learned"], doc["version"]
         return self
 

@@ -587,7 +587,7 @@ class StackedLSH:
         (:class:`~stacklsh.classes.ClassChange`: add, split, rename or remove a class): the
         same codes, every class keeping what it learned and its index, a class added or split
         off learning from the next labelled clouds given to :meth:`partial_fit` at the pace
-        of a fresh one. The model's learners become online ones (a batch fit's go on from
+        of the others (:meth:`~stacklsh.local.LinearTable.add_class`). The model's learners become online ones (a batch fit's go on from
         its solution). ValueError saying why the change cannot be made."""
         fitting.change_classes(self, change)
         return self
