@@ -17,6 +17,10 @@ The protocols (``--only`` runs some of them):
   building 6, codes 1 and 7 (noise) not labels (:data:`AIRBORNE_CLASSES`).
 - ``transfer``: trained on all of st_barth_west, scored on the ground and building points of
   ``870000_6618000.subset.50mx100m.laz`` (a tile from elsewhere, its code 1 not scored).
+- the same splits the other way round, so that a change is not judged on one split of two
+  scans and a tile: ``kitti-back`` (scan 000001 behind the car -> scan 000000 ahead of it),
+  ``kitti-swap`` (scan 000000 behind -> scan 000001 ahead), ``airborne-back`` (the south half
+  -> the north half).
 
 For each: the wall seconds of ``stacklsh train`` (reading included) and the fit seconds it
 prints, the peak resident memory of the training process, and the scores of ``stacklsh eval``
@@ -46,7 +50,7 @@ AIRBORNE_CLASSES = {
 
 KITTI = "semantickitti-sample"
 IGN = "ign-lidarhd-sample"
-PROTOCOLS = ("kitti", "airborne", "transfer")
+PROTOCOLS = ("kitti", "airborne", "transfer", "kitti-back", "kitti-swap", "airborne-back")
 
 
 def kitti_scan_file(work: Path, data: Path, frame: str, keep) -> Path:
@@ -107,20 +111,30 @@ def run(data: Path, work: Path, protocols=PROTOCOLS) -> dict:
     """Write the protocols' files under ``work``, train and score each: the figures as a dict."""
     work.mkdir(parents=True, exist_ok=True)
     results, log = {}, []
-    if "kitti" in protocols:
-        train = kitti_scan_file(work / "kitti", data, "000000", lambda p: p[:, 0] > 0)
-        scored = kitti_scan_file(work / "kitti", data, "000001", lambda p: p[:, 0] < 0)
-        results["kitti"] = {"what": "SemanticKITTI 00: scan 000000 ahead of the car (x > 0) -> scan 000001 behind it (x < 0)",
-                            **_figures(work, "kitti", [str(train)], data / KITTI / "semantic-kitti.yaml", [str(scored)], log)}
-    if {"airborne", "transfer"} & set(protocols):
+    ahead, behind = (lambda p: p[:, 0] > 0), (lambda p: p[:, 0] < 0)
+    for name, (trained, trained_keep, scored_frame, scored_keep, what) in {
+        "kitti": ("000000", ahead, "000001", behind, "scan 000000 ahead of the car (x > 0) -> scan 000001 behind it (x < 0)"),
+        "kitti-back": ("000001", behind, "000000", ahead, "scan 000001 behind the car -> scan 000000 ahead of it"),
+        "kitti-swap": ("000000", behind, "000001", ahead, "scan 000000 behind the car -> scan 000001 ahead of it"),
+    }.items():
+        if name in protocols:
+            train = kitti_scan_file(work / name, data, trained, trained_keep)
+            scored = kitti_scan_file(work / name, data, scored_frame, scored_keep)
+            results[name] = {"what": f"SemanticKITTI 00: {what}",
+                             **_figures(work, name, [str(train)], data / KITTI / "semantic-kitti.yaml", [str(scored)], log)}
+    if {"airborne", "airborne-back", "transfer"} & set(protocols):
         table = work / "airborne_classes.json"
         table.write_text(json.dumps(AIRBORNE_CLASSES, indent=2) + "\n")
         west = data / IGN / "st_barth_west.laz"
-        if "airborne" in protocols:
+        if {"airborne", "airborne-back"} & set(protocols):
             north = _half_tile(west, work / "st_barth_west_north.las", lambda y, mid: y > mid)
             south = _half_tile(west, work / "st_barth_west_south.las", lambda y, mid: y <= mid)
+        if "airborne" in protocols:
             results["airborne"] = {"what": "IGN LiDAR HD st_barth_west: north half (y above the middle) -> south half",
                                    **_figures(work, "airborne", [str(north)], table, [str(south)], log)}
+        if "airborne-back" in protocols:
+            results["airborne-back"] = {"what": "IGN LiDAR HD st_barth_west: south half -> north half",
+                                        **_figures(work, "airborne-back", [str(south)], table, [str(north)], log)}
         if "transfer" in protocols:
             other = data / IGN / "870000_6618000.subset.50mx100m.laz"
             results["transfer"] = {"what": "IGN LiDAR HD st_barth_west, all of it -> 870000_6618000's ground and building",
@@ -131,13 +145,17 @@ def run(data: Path, work: Path, protocols=PROTOCOLS) -> dict:
 def format_figures(report: dict) -> str:
     """The figures as text: a line a protocol (mean IoU over the classes in the scored truth or
     predicted, and over those of the truth alone), then each protocol's per-class IoU."""
-    head = (f"{'protocol':<10} {'OA':>6} {'mean IoU':>9} {'truth IoU':>10} {'mean F1':>8} {'scored':>9} {'train s':>8} {'fit s':>7} "
+    head = (f"{'protocol':<13} {'OA':>6} {'mean IoU':>9} {'truth IoU':>10} {'mean F1':>8} {'scored':>9} {'train s':>8} {'fit s':>7} "
             f"{'peak MiB':>9}")
     lines = [head, "-" * len(head)]
     for name, r in report["protocols"].items():
         fit = f"{r['fit_seconds']:.1f}" if r["fit_seconds"] is not None else "-"
-        lines.append(f"{name:<10} {r['overall_accuracy']:>6.3f} {r['mean_iou']:>9.3f} {r['mean_iou_truth_classes']:>10.3f} {r['mean_f1']:>8.3f} {r['points_scored']:>9,} "
+        lines.append(f"{name:<13} {r['overall_accuracy']:>6.3f} {r['mean_iou']:>9.3f} {r['mean_iou_truth_classes']:>10.3f} {r['mean_f1']:>8.3f} {r['points_scored']:>9,} "
                      f"{r['train_seconds']:>8.1f} {fit:>7} {r['train_peak_rss_mib']:>9.0f}")
+    for sensor in ("kitti", "airborne"):
+        split = [r["mean_iou"] for name, r in report["protocols"].items() if name.startswith(sensor)]
+        if len(split) > 1:
+            lines.append(f"{sensor}: mean IoU {np.mean(split):.3f} over its {len(split)} splits")
     for name, r in report["protocols"].items():
         lines.append(f"{name} IoU ({r['iou_classes']} classes in the mean): " + ", ".join(f"{c} {v:.3f}" for c, v in r["per_class_iou"].items()))
     return "\n".join(lines)
@@ -151,7 +169,7 @@ def main(argv=None) -> int:
     parser.add_argument("--only", nargs="+", choices=PROTOCOLS, default=list(PROTOCOLS), help="the protocols to run (default: all)")
     args = parser.parse_args(argv)
     data = Path(args.data).resolve()
-    for folder in {KITTI if p == "kitti" else IGN for p in args.only}:
+    for folder in {KITTI if p.startswith("kitti") else IGN for p in args.only}:
         if not (data / folder).is_dir():
             parser.error(f"{data / folder}: no such folder (--data is the folder that holds {folder}/)")
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="stacklsh-sensors-", dir="/tmp"))

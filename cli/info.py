@@ -29,6 +29,8 @@ def format_description(doc: dict) -> str:
         _scale_line(doc["scale"]),
         "per-point attributes: " + (", ".join(doc["attributes"]) + " (a cloud to label must carry them)" if doc.get("attributes") else "none (geometry alone)"),
     ]
+    if doc.get("attribute_means_m"):
+        lines.append("their means around each point, over cubes of half-width " + ", ".join(f"{s:g}" for s in doc["attribute_means_m"]) + " m")
     if "reach_m" in doc:
         lines.append(f"reach: {doc['reach_m']:.1f} m (a label depends on the points this near; the halo of a tile), lattice unit {doc['lattice_unit_m']:g} m")
     if "code_choice" in doc:

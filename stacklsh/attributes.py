@@ -18,13 +18,22 @@ appends their columns to each point's features. Nothing here depends on a sensor
 - ``colour``: chromaticity, each channel over their sum, so neither 8- against 16-bit channels
   nor the brightness of the light changes it.
 - ``nir``: NDVI, (nir - red) / (nir + red), the vegetation index (both channels in one unit).
+
+Beside a point's own columns, a model's ``attribute_scales`` add their means over the cube of
+each half-width around it (:func:`neighbourhood_means`): what the point's neighbourhood
+returns, as the eigen features say how it is shaped. A canopy's single returns sit among
+pulses of several, a car's remission among the road's.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from stacklsh.grid import GridCache
 
 #: Each attribute a model can learn from, and the fields of ``PointCloud.fields`` it reads.
 ATTRIBUTES = {
@@ -47,6 +56,11 @@ RANKED_FIELDS = ("intensity",)
 
 #: Values of a ranked field sampled from a cloud (evenly, by index) to rank its points against.
 RANK_SAMPLE = 65_536
+
+#: The half-widths (m, at scale 1) of the cubes over which a model's attribute columns are
+#: averaged by default (:func:`neighbourhood_means`): three of the compact features' eigen
+#: scales, whose grids the features build anyway.
+ATTRIBUTE_SCALES = (0.5, 1.0, 2.0)
 
 #: Least and greatest value of each attribute's columns, by construction.
 _BOUNDS = {"intensity": (0.0, 1.0), "returns": (0.0, 1.0), "colour": (0.0, 1.0), "nir": (-1.0, 1.0)}
@@ -77,16 +91,76 @@ def parse_attributes(text: str) -> tuple[str, ...]:
     return () if names == ["none"] else check_attributes(names)
 
 
-def attribute_names(attributes: Sequence[str]) -> list[str]:
-    """The names of the columns ``attributes`` append, in order."""
-    return [name for a in attributes for name in ATTRIBUTE_COLUMNS[a]]
+def attribute_names(attributes: Sequence[str], scales: Sequence[float] = ()) -> list[str]:
+    """The names of the columns ``attributes`` append, in order: the point's own, then their
+    means over the cube of each half-width of ``scales`` (m, as the model uses them).
+
+    Examples
+    --------
+    >>> attribute_names(("intensity",), (0.5, 2.0))
+    ['intensity_rank', 'intensity_rank_mean_0.5m', 'intensity_rank_mean_2m']
+    """
+    own = [name for a in attributes for name in ATTRIBUTE_COLUMNS[a]]
+    return own + [f"{name}_mean_{s:g}m" for s in scales for name in own]
 
 
-def attribute_bounds(attributes: Sequence[str]) -> tuple[list[float], list[float]]:
-    """The least and greatest value of each column of ``attributes``, in order."""
+def attribute_bounds(attributes: Sequence[str], scales: Sequence[float] = ()) -> tuple[list[float], list[float]]:
+    """The least and greatest value of each column of ``attributes`` (and of their means over
+    ``scales``, which keep their bounds), in order."""
     low = [_BOUNDS[a][0] for a in attributes for _ in ATTRIBUTE_COLUMNS[a]]
     high = [_BOUNDS[a][1] for a in attributes for _ in ATTRIBUTE_COLUMNS[a]]
-    return low, high
+    return low * (1 + len(scales)), high * (1 + len(scales))
+
+
+def check_attribute_scales(scales) -> tuple[float, ...]:
+    """``scales`` as a tuple of floats, each positive and finite; TypeError or ValueError."""
+    if isinstance(scales, str) or not isinstance(scales, (tuple, list)):
+        raise TypeError(f"attribute_scales must be a tuple or list of half-widths (m), got {scales!r}")
+    values = []
+    for s in scales:
+        if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)):
+            raise TypeError(f"attribute_scales holds {s!r}: each must be a number (m)")
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"attribute_scales holds {s!r}: each must be a positive length (m)")
+        values.append(float(s))
+    return tuple(values)
+
+
+def attribute_cells(scales: Sequence[float]) -> list[float]:
+    """The voxel edge (m) of each half-width of ``scales``: a cube of half-width s is the
+    3 x 3 x 3 block of voxels of edge 2 s / 3 around the point's own, as an eigen scale's."""
+    return [2.0 * float(s) / 3.0 for s in scales]
+
+
+def neighbourhood_means(columns: np.ndarray, grids: GridCache, scales: Sequence[float]) -> np.ndarray:
+    """Every point's attribute ``columns`` (float32 (n, k), in the order of ``grids``' points)
+    followed by their means over the cube of each half-width of ``scales`` (m) around it
+    (:func:`attribute_cells`: every point of a voxel shares its block's mean, its own values
+    among them): float32 (n, k (1 + len(scales))), in :func:`attribute_names` order.
+
+    Examples
+    --------
+    >>> from stacklsh.grid import GridCache
+    >>> grids = GridCache.centred(np.array([[0.1, 0.1, 0.1], [0.2, 0.1, 0.1], [9.0, 9.0, 9.0]]), 1.0)
+    >>> neighbourhood_means(np.array([[1.0], [0.0], [1.0]], np.float32), grids, (0.75,))[:, 1].tolist()
+    [0.5, 0.5, 1.0]
+    """
+    # here: the command line parses attributes without the kernels
+    from stacklsh.arrays import gather_rows
+    from stacklsh.grid import block_sums
+
+    if len(columns) != len(grids):
+        raise ValueError(f"{len(columns)} rows of attribute columns for a cloud of {len(grids)} points")
+    n, k = columns.shape
+    out = np.empty((n, k * (1 + len(scales))), np.float32)
+    out[:, :k] = columns
+    # a column of ones beside the values: each block's count comes with its sums, in one pass
+    values = np.ones((n, k + 1))
+    values[:, :k] = columns
+    for j, grid in enumerate(grids.grids(attribute_cells(scales)), start=1):
+        sums = block_sums(grid, values, grids.neighbours(grid))  # a block holds its own voxel's points: no count is 0
+        gather_rows(out[:, j * k : (j + 1) * k], (sums[:, :k] / sums[:, k:]).astype(np.float32), grid.point_voxel)
+    return out
 
 
 def fields_read(attributes: Sequence[str]) -> tuple[str, ...]:

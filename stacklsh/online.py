@@ -57,7 +57,7 @@ def row_bounds(encoding: Encoding) -> tuple[np.ndarray, np.ndarray]:
     then its attributes' (:func:`~stacklsh.attributes.attribute_bounds`), standardised by its
     scaling."""
     lo, hi = feature_bounds(FeatureConfig.named(encoding.params["features"], encoding.params.get("scale", 1.0)))
-    attribute_lo, attribute_hi = attribute_bounds(encoding.params.get("attributes", ()))
+    attribute_lo, attribute_hi = attribute_bounds(encoding.params.get("attributes", ()), encoding.params.get("attribute_scales", ()))
     lo, hi = np.r_[lo, np.asarray(attribute_lo) - BOUND_SLACK], np.r_[hi, np.asarray(attribute_hi) + BOUND_SLACK]
     mean, scale = encoding.feature_mean, encoding.feature_scale.astype(np.float64)
     return ((lo - mean) / scale).astype(np.float32), ((hi - mean) / scale).astype(np.float32)

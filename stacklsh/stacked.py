@@ -23,7 +23,7 @@ import numpy as np
 
 from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
-from stacklsh.attributes import attribute_columns, check_attributes
+from stacklsh.attributes import ATTRIBUTE_SCALES, attribute_cells, attribute_columns, check_attribute_scales, check_attributes, neighbourhood_means
 from stacklsh.batchsvm import batch_passes
 from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive, check_scale
 from stacklsh.classes import UNLABELLED, ClassTable
@@ -172,6 +172,11 @@ class StackedLSH:
         cloud) join every point's features. Every cloud given to fit or to label must then
         carry their fields (``fields=``, a :class:`~stacklsh.io.PointCloud`'s); one without
         them is refused with a ValueError naming what is missing.
+    attribute_scales : tuple of float, default=(0.5, 1.0, 2.0)
+        Half-widths (m, at scale 1; multiplied by the scale, as every length) of the cubes
+        over which the ``attributes``' columns are averaged around each point, the means
+        joining the point's own columns (:func:`~stacklsh.attributes.neighbourhood_means`).
+        A snapshot or encoding that does not name them has none (it was made before them).
 
     Attributes
     ----------
@@ -233,6 +238,7 @@ class StackedLSH:
         n_jobs=2,
         class_table=None,
         attributes=(),
+        attribute_scales=ATTRIBUTE_SCALES,
     ):
         self.bits = bits
         self.hamming_radius = hamming_radius
@@ -258,6 +264,7 @@ class StackedLSH:
         self.n_jobs = n_jobs
         self.class_table = class_table
         self.attributes = attributes
+        self.attribute_scales = attribute_scales
 
     def params(self) -> dict:
         """The constructor's parameters as they are set (scikit-learn's ``get_params``, for a
@@ -287,6 +294,7 @@ class StackedLSH:
                 raise TypeError(f"class_table must be a class table map (ClassTable.to_doc()) or None, got {type(self.class_table).__name__}")
             ClassTable.from_doc(self.class_table)  # ValueError saying what is wrong
         check_attributes(self.attributes)
+        check_attribute_scales(self.attribute_scales)
         check_option(self, "local", tuple(TABLES))
         check_option(self, "features", FEATURE_SETS)
         check_option(self, "final", ("svm", "logistic"))
@@ -341,8 +349,14 @@ class StackedLSH:
         scale = self._scale()
         return tuple(r * scale for r in self.context_radii), tuple(r * scale for r in self.context_columns)
 
+    def scaled_attribute_scales(self) -> tuple[float, ...]:
+        """The half-widths (m) of the cubes the attributes are averaged over, at this model's
+        scale (none without attributes)."""
+        scale = self._scale()
+        return tuple(s * scale for s in self.attribute_scales) if self.attributes else ()
+
     def _cells(self) -> list[float]:
-        cells = feature_cells(self.feature_config())
+        cells = feature_cells(self.feature_config()) + attribute_cells(self.scaled_attribute_scales())
         return cells + context_cells(*self.scaled_context()) if self.stacked else cells
 
     @property
@@ -371,7 +385,8 @@ class StackedLSH:
         own features). A tile classified with every point within ``reach`` of it gets the
         labels of the whole cloud, given in the same order (the thinning of dense spin image
         supports keeps neighbours by their order within a voxel)."""
-        reach = feature_reach(self.feature_config())
+        # an attribute cube, a 3 x 3 x 3 block of its voxels, ends within 2 c sqrt 2 as an eigen one
+        reach = max([feature_reach(self.feature_config())] + [2.0 * float(np.sqrt(2.0)) * c for c in attribute_cells(self.scaled_attribute_scales())])
         return reach + context_reach(*self.scaled_context()) if self.stacked else reach
 
     # -- classes -------------------------------------------------------------------------
@@ -400,6 +415,8 @@ class StackedLSH:
         if not isinstance(doc["scale"]["factor"], str):  # lengths are known
             doc.update(reach_m=self.reach, lattice_unit_m=self.lattice_unit)
         doc["attributes"] = list(self.attributes)
+        if self.attributes and not isinstance(doc["scale"]["factor"], str):
+            doc["attribute_means_m"] = list(self.scaled_attribute_scales())  # the cubes' half-widths
         if table is not None:
             for entry, spec in zip(doc["classes"], table.classes, strict=True):
                 entry.update(reads=list(spec.reads), writes=spec.writes, **({"retired": True} if spec.retired else {}))
@@ -439,8 +456,10 @@ class StackedLSH:
         points, _ = check_cloud(points)
         # first: a cloud without the attributes' fields costs no features
         columns = self.attribute_columns(fields, len(points), reference) if self.attributes else None
+        if columns is not None and grids is None:  # one set of grids for the features and the attributes' means
+            grids = GridCache.centred(points, self.lattice_unit)
         F, report = compute_features(points, self.feature_config(), grids=grids)  # which checks the two agree
-        return (F, report) if columns is None else (np.hstack([F, columns]), report)
+        return (F, report) if columns is None else (np.hstack([F, self.attribute_means(columns, grids)]), report)
 
     def attribute_columns(self, fields, n_points: int, reference=None) -> np.ndarray:
         """The columns of this model's ``attributes`` for a cloud of ``n_points`` points with
@@ -449,6 +468,11 @@ class StackedLSH:
         the cloud is a tile of it, so that the tile's columns are the whole cloud's. ValueError
         naming the fields missing."""
         return attribute_columns(fields, self.attributes, n_points, reference)
+
+    def attribute_means(self, columns, grids: GridCache) -> np.ndarray:
+        """:meth:`attribute_columns` of a cloud (in the order of its ``grids``) followed by
+        their means over this model's attribute cubes: the attribute part of each row."""
+        return neighbourhood_means(columns, grids, self.scaled_attribute_scales())
 
     def voxel_ordered_grids(self, points, *, with_context: bool = True) -> tuple[np.ndarray, GridCache]:
         """The order in which a cloud's points are labelled or learned, voxel by voxel
@@ -630,12 +654,14 @@ class StackedLSH:
     # -- the encoding and the model in parts (stacklsh.encoding, stacklsh.parts) ----------
     def _encoding_params(self) -> dict:
         """The parameters, an "auto" ``bits`` or ``hamming_radius`` as the int chosen, the
-        scale as the number in use; a scale of 1 is left out, and no ``attributes`` entry is
-        written when there are none, so that such an encoding has the parameters, and the id,
-        of the encodings from before scales and attributes."""
+        scale as the number in use; a scale of 1 is left out, and no ``attributes`` (or
+        ``attribute_scales``) entry is written when there are none, so that such an encoding
+        has the parameters, and the id, of the encodings from before scales and attributes."""
         params = self.params()
         if not params["attributes"]:
             del params["attributes"]
+        if not self.attributes or not params["attribute_scales"]:
+            del params["attribute_scales"]  # none: what an encoding from before them reads
         if self._auto():
             if not hasattr(self, "bits_"):
                 raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
@@ -666,7 +692,10 @@ class StackedLSH:
         lists) as the constructor takes them: a copy, the neighbourhood half-widths and the
         attributes tuples."""
         params = dict(params)
-        for name in ("context_radii", "context_columns", "attributes"):
+        # without the key: a model with attributes from before their means averages none; one
+        # without attributes has nothing to average, and keeps the default as a new one
+        params.setdefault("attribute_scales", () if params.get("attributes") else ATTRIBUTE_SCALES)
+        for name in ("context_radii", "context_columns", "attributes", "attribute_scales"):
             if isinstance(params.get(name), list):
                 params[name] = tuple(params[name])
         return params
@@ -790,7 +819,7 @@ class StackedLSH:
             # attributes are written whole, the columns beside the geometry's
             F = None
             if columns is not None:
-                F = np.hstack([compute_features(None, config, grids=grids)[0], columns[order]])
+                F = np.hstack([compute_features(None, config, grids=grids)[0], self.attribute_means(columns[order], grids)])
             elif _spin_first(config):
                 tail = trailing_features(None, config, grids=grids)
             elif not scores_from_blocks(config):

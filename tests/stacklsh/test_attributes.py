@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stacklsh.attributes import ATTRIBUTES, attribute_columns, attribute_names, carried, parse_attributes, rank_references
+from stacklsh.attributes import ATTRIBUTE_SCALES, ATTRIBUTES, attribute_columns, attribute_names, carried, neighbourhood_means, parse_attributes, rank_references
+from stacklsh.grid import UNITS_PER_METRE, GridCache
 from stacklsh.parts import estimator_for
 from stacklsh.codec import pack, unpack
 from stacklsh.snapshot import SnapshotError, model_from_bytes, model_to_bytes
@@ -106,7 +107,8 @@ def test_a_model_with_attributes_learns_from_them_and_refuses_a_cloud_without_th
     points, labels, fields = street_with_attributes(6_000, 2)
     predicted = with_attributes.predict(points, fields=fields)
     assert (predicted == labels).mean() > 0.9
-    assert with_attributes.n_point_features_ == 124 + 5
+    # the five columns of the point, and their means over each of the default three cubes
+    assert with_attributes.n_point_features_ == 124 + 5 * (1 + len(ATTRIBUTE_SCALES))
     # the same survey in other units: the same labels
     rescaled = {**fields, "intensity": fields["intensity"].astype(np.float64) / 65535.0}
     np.testing.assert_array_equal(with_attributes.predict(points, fields=rescaled), predicted)
@@ -140,6 +142,40 @@ def test_a_model_saved_before_attributes_loads_and_labels_the_same():
     assert "attributes" not in old.encoding().params and old.encoding().id == model.encoding().id
 
 
+def test_each_mean_is_over_the_points_of_the_cube_around_the_point():
+    points = RNG.uniform(0, 6, size=(3_000, 3))
+    columns = RNG.uniform(0, 1, size=(3_000, 2)).astype(np.float32)
+    grids = GridCache.centred(points, 8.0)
+    got = neighbourhood_means(columns, grids, (0.75, 1.5))
+    np.testing.assert_array_equal(got[:, :2], columns)
+    for k, half_width in enumerate((0.75, 1.5)):
+        # the cube is the 3 x 3 x 3 block of lattice voxels of edge 2 s / 3 around the point's own
+        voxel = np.floor(grids.units / (2.0 * half_width / 3.0 * UNITS_PER_METRE))
+        for i in RNG.choice(len(points), 40, replace=False):
+            inside = (np.abs(voxel - voxel[i]) <= 1).all(axis=1)
+            np.testing.assert_allclose(got[i, 2 + 2 * k : 4 + 2 * k], columns[inside].mean(axis=0), rtol=1e-5)
+    assert attribute_names(("intensity",), (0.75, 1.5)) == ["intensity_rank", "intensity_rank_mean_0.75m", "intensity_rank_mean_1.5m"]
+    with pytest.raises(ValueError, match="3 rows of attribute columns for a cloud of 3000 points"):
+        neighbourhood_means(columns[:3], grids, (0.75,))
+
+
+def test_the_means_follow_the_scale_and_a_model_from_before_them_labels_the_same():
+    points, labels, fields = street_with_attributes(5_000, 4)
+    scaled = StackedLSH(bits=4, folds=3, features="compact", attributes=("intensity",), scale=2.0)
+    assert scaled.scaled_attribute_scales() == tuple(2.0 * s for s in ATTRIBUTE_SCALES)
+    with pytest.raises(ValueError, match="attribute_scales holds -1"):
+        StackedLSH(attributes=("intensity",), attribute_scales=(-1,)).validate_params()
+    model = StackedLSH(bits=4, folds=3, features="compact", C=0.001, attributes=("intensity",), attribute_scales=()).fit(points, labels, fields=fields)
+    assert model.n_point_features_ == 124 + 1
+    doc = unpack(model_to_bytes(model))
+    doc["params"].pop("attribute_scales")  # what a snapshot from before the means holds
+    old = model_from_bytes(pack(doc), estimator=False)
+    assert old.attribute_scales == ()
+    test_points, _, test_fields = street_with_attributes(4_000, 5)
+    np.testing.assert_array_equal(old.predict(test_points, fields=test_fields), model.predict(test_points, fields=test_fields))
+    assert "attribute_scales" not in old.encoding().params and old.encoding().id == model.encoding().id
+
+
 def test_tiles_of_a_cloud_get_the_whole_clouds_labels(with_attributes):
     points, _, fields = street_with_attributes(8_000, 6)
     whole = with_attributes.predict(points, fields=fields)
@@ -158,4 +194,4 @@ def test_several_clouds_and_online_learning_take_fields():
         StackedLSH(bits=4, folds=3, features="compact", attributes=("intensity",)).fit_clouds([(p, y, None, f) for p, y, f in clouds[:1]] + [clouds[1][:2]])
     online = StackedLSH(bits=4, folds=3, features="compact", attributes=("intensity",))
     online.partial_fit(points, labels, classes=range(5), fields=fields)
-    assert online.n_point_features_ == 125
+    assert online.n_point_features_ == 124 + 1 + len(ATTRIBUTE_SCALES)
