@@ -55,6 +55,10 @@ CREATE TABLE IF NOT EXISTS entries (
     payload BLOB,                 -- NULL once every learner has learned it
     UNIQUE (frame, seq)
 );
+CREATE TABLE IF NOT EXISTS fleet_table (
+    id INTEGER PRIMARY KEY CHECK (id = 1),
+    doc TEXT NOT NULL              -- JSON: the class count, the retired classes and the extent of the last encoding taken
+);
 """
 
 
@@ -152,6 +156,22 @@ class TrainingLog:
                 total += int(self._db.execute(f"SELECT COALESCE(SUM(labelled), 0) FROM entries WHERE lsn IN ({','.join('?' * len(chunk))})", chunk).fetchone()[0])
         return total
 
+    def save_table(self, doc: dict) -> None:
+        """Keep what the log checks clouds against (JSON-able ``doc``), committed: a log
+        restarted while no learner answers still knows the table it last took."""
+        with self._lock:
+            self._db.execute("INSERT OR REPLACE INTO fleet_table (id, doc) VALUES (1, ?)", (json.dumps(doc),))
+
+    def saved_table(self) -> dict | None:
+        """What :meth:`save_table` kept last (None: nothing yet, or not a map)."""
+        with self._lock:
+            row = self._db.execute("SELECT doc FROM fleet_table WHERE id = 1").fetchone()
+        try:
+            doc = json.loads(row[0]) if row is not None else None
+        except ValueError:
+            return None
+        return doc if isinstance(doc, dict) else None
+
     def forget_payloads(self, through: int) -> int:
         """Drop the clouds of the entries up to ``through`` (every learner has learned them),
         keeping what they were; returns how many."""
@@ -196,6 +216,11 @@ class LogWorker:
         self._handles.append(s.declare_subscriber(self.keys.log_progress("*"), self._on_progress))
         self._handles.append(s.declare_subscriber(self.keys.model("encoding"), self._on_encoding))
         self._presence = Presence(s, self.keys, "trainlog", "log", self.stats, self.lag)
+        # the table this log took last (its learners may all be restarting with it, none to
+        # answer below: a class added before they and the log were killed is the fleet's still)
+        saved = self.store.saved_table()
+        if saved is not None:
+            self._take_table(saved)
         # the fleet's table now (its classes may have changed while this log was down): the
         # newest answer, a shard that lags may answer the one before the last change
         answers = [reply.ok.payload.to_bytes() for reply in s.get(self.keys.model("encoding"), timeout=2.0) if reply.ok is not None]
@@ -211,11 +236,21 @@ class LogWorker:
 
         try:
             enc = parts.check_encoding(parts.unpack_part(payload))
-            self.n_classes, self.retired = enc.n_classes, enc.retired
-            self.max_extent = parts.estimator_for(enc.params).max_extent
+            table = {"n_classes": int(enc.n_classes), "retired": [int(c) for c in enc.retired], "max_extent": float(parts.estimator_for(enc.params).max_extent)}
         except SnapshotError as exc:
             self.stats.reject("model", "bad_encoding")
             log.warning("dropped an encoding: %s", exc)
+            return
+        self._take_table(table)
+        self.store.save_table(table)
+
+    def _take_table(self, table: dict) -> None:
+        try:
+            n_classes, retired, max_extent = int(table["n_classes"]), np.asarray(table["retired"], np.int64).reshape(-1), float(table["max_extent"])
+        except (KeyError, TypeError, ValueError) as exc:
+            log.warning("the saved table is not one: %s", exc)
+            return
+        self.n_classes, self.retired, self.max_extent = n_classes, retired, max_extent
 
     def _take(self, sensor: str, payload: bytes) -> dict:
         """Check and append one labelled cloud; the answer's JSON (MessageError when refused)."""

@@ -54,3 +54,46 @@ def test_progress_counts_entries_learned_out_of_order():
     assert LogProgress.from_doc(p.to_doc()) == p
     with pytest.raises(ValueError):
         LogProgress.from_doc({"through": 4, "done": [3]})  # done must lie above through
+
+
+def test_a_restarted_log_checks_clouds_against_the_table_it_took_last(tmp_path, street_rows):
+    # every learner and the log killed after a class was added: the log comes back before any
+    # learner answers for the encoding, and must not refuse the new class's labels
+    import zenoh
+
+    from stacklsh import parts
+    from stacklsh.classes import ClassChange
+    from worker.bus import Keys, open_session, zenoh_config
+    from worker.client import append
+    from worker.localfleet import free_port
+    from worker.trainlog import LogWorker, NotAcknowledged
+
+    enc, _, _ = street_rows
+    wider = enc.with_class_change(ClassChange("add", "extra", reads=(99,)))
+    db = tmp_path / "log.sqlite"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    labels = np.full(50, 255, np.uint8)
+    labels[:20] = enc.n_classes  # the added class's index
+    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])), open_session(endpoint) as session:
+        store = TrainingLog(db)
+        worker = LogWorker(session, Keys("restart"), store, learners=["shard-0-of-1", "context"], n_classes=enc.n_classes)
+        worker._take_encoding(parts.pack_part(wider.to_doc()))  # as its subscriber takes a put
+        store.close()
+        payload = encode_cloud("f", 1, np.zeros((50, 3), np.float32), labels)
+        for saved in (True, False):
+            store = TrainingLog(db)
+            if not saved:  # a log from before the change never took it: the class is refused
+                store._db.execute("DELETE FROM fleet_table")
+            worker = LogWorker(session, Keys("restart"), store, learners=["shard-0-of-1", "context"], n_classes=enc.n_classes)
+            worker.start()  # no learner on the bus to answer for the encoding
+            try:
+                if saved:
+                    assert store.saved_table() == {"n_classes": enc.n_classes + 1, "retired": [], "max_extent": parts.estimator_for(wider.params).max_extent}
+                    assert worker.n_classes == enc.n_classes + 1
+                    assert append(session, Keys("restart"), "van", payload, timeout=10)["accepted"] == 20
+                else:
+                    with pytest.raises(NotAcknowledged, match="not classes of the fleet's table"):
+                        append(session, Keys("restart"), "van", payload, timeout=10)
+            finally:
+                worker.close()
+                store.close()
