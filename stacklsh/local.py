@@ -170,12 +170,17 @@ class LinearTable:
     class_rows : int or None
         Most rows of a class a code's batch learners solve on, the rest stood for by weight
         (:func:`~stacklsh.batchsvm.fit_svms`); None: every row.
+    average_window : int
+        The online learners' served weights: the mean of their iterates' last this many
+        samples (``hinge_sgd_pass``'s ``window``); 0: of their whole past.
     """
 
     kind = "svm"
 
-    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=MAX_EPOCHS, fold_epochs=None, tol=TOL, class_rows=None, **_):
+    def __init__(self, n_classes, folds, *, C=0.1, alpha=1e-4, class_weight=None, n_jobs=1, max_epochs=MAX_EPOCHS, fold_epochs=None, tol=TOL, class_rows=None,
+                 average_window=0, **_):
         self.n_classes = n_classes
+        self.average_window = average_window
         self.alpha = alpha
         self.folds = folds
         self.C = C
@@ -223,7 +228,7 @@ class LinearTable:
             self.sgd_coef_, self.sgd_intercept_ = self.coef_.copy(), self.intercept_.copy()
         hinge_sgd_pass(
             self.sgd_coef_, self.sgd_intercept_, self.coef_, self.intercept_, self.n_seen_, X, y, folds,
-            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha,
+            group_slot, group_starts, shuffled[ranks], self.folds, self.alpha, window=self.average_window,
         )
         return self
 
@@ -236,8 +241,9 @@ class LinearTable:
         learner's iterates, those from before it included. A class that stepped and averaged
         on its own, as a fresh one, would learn its first clouds' mix of classes, not the
         world's, and outscore the others (on Oakland: given 3-8x as many of a test cloud's
-        points as it has). The cost: in learners with a long past, a class added late is
-        slow to be predicted."""
+        points as it has). With ``average_window`` (a fleet's code learners) that mean is of
+        the learner's recent iterates, so a learner with a long past also predicts the class
+        after the clouds that carry it."""
         if not hasattr(self, "coef_"):
             self.n_classes += 1
             return self

@@ -34,7 +34,7 @@ from stacklsh.attributes import attribute_bounds
 from stacklsh.encoding import Encoding
 from stacklsh.featureset import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import RETIRED_INTERCEPT, LinearTable
-from stacklsh.sgd import fold_moments, moments_scaling, single_learner_pass
+from stacklsh.sgd import AVERAGE_WINDOW, fold_moments, moments_scaling, single_learner_pass
 
 #: The greatest local score a context row may carry. A linear learner's score of features
 #: within their bounds stays in the tens (Oakland: below 40); rows past this were not made
@@ -182,7 +182,8 @@ class CodeLearners:
         self.codes = np.arange(shard, n_codes, shards, dtype=np.int64)
         self.slot_of_code = np.zeros(n_codes, np.int64)
         self.slot_of_code[self.codes] = np.arange(1, len(self.codes) + 1)
-        self.table = LinearTable(encoding.n_classes, self.per_code - 1, alpha=params["online_alpha"])
+        # served: the mean of each learner's recent iterates, not of its whole past (AVERAGE_WINDOW)
+        self.table = LinearTable(encoding.n_classes, self.per_code - 1, alpha=params["online_alpha"], average_window=AVERAGE_WINDOW)
         self.table.allocate(len(self.codes) + 1, encoding.n_point_features)
         self.points_learned = 0
         self.version = 0

@@ -30,6 +30,16 @@ from stacklsh.arrays import dots_into
 #: steps between two samples of the iterate into the average (every step would double the cost)
 AVERAGE_EVERY = 4
 
+#: samples of the iterate a code learner's served weights weigh once it has taken more (an
+#: exponential window of about AVERAGE_WINDOW * AVERAGE_EVERY steps; ``hinge_sgd_pass``'s
+#: ``window``). The mean of a long past moved too slowly for a world that changes: a class
+#: added after nine passes over Oakland's training cloud was the label of 8 of am's 1,649
+#: vehicle points after learning a cloud of them, 1,345 within this window, and am's old
+#: classes held as well (bench.classes_live, in process; the context learner keeps the mean
+#: of its whole past, which measured better). The steps still shrink as 1 / t: over a far
+#: longer past the iterate itself learns a new class slowly
+AVERAGE_WINDOW = 2000
+
 #: how many rows ahead of the one it learns the pass asks the cache for
 PREFETCH_AHEAD = 2
 
@@ -41,7 +51,7 @@ def optimal_t0(alpha: float) -> float:
 
 
 @njit(cache=True, parallel=True, fastmath=True, nogil=True)
-def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, t0):
+def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, t0, window):
     # a group is one slot's rows: each row, read once, steps every fold learner of the slot
     # but its own fold's, and the full one, while it is hot in cache (a pass by learner reads
     # each row from memory once per learner, and is bound by memory, not by arithmetic)
@@ -90,11 +100,13 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold,
                             W[c, j] += step * x[j]
                         b[c] += eta * sign
                 t += 1
-                # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY steps
+                # the served weights: the running mean of the iterates, sampled every AVERAGE_EVERY
+                # steps, over the last ``window`` samples (exponentially) once there are more
                 if t % AVERAGE_EVERY == 0:
                     A = avg_coef[L]
                     a = avg_intercept[L]
-                    mix = 1.0 / (t // AVERAGE_EVERY)
+                    samples = t // AVERAGE_EVERY
+                    mix = 1.0 / (min(samples, window) if window > 0 else samples)
                     mix32, scale32 = np.float32(mix), np.float32(scale)
                     for c in range(n_classes):
                         for j in range(d):
@@ -110,7 +122,7 @@ def _hinge_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold,
             steps[first + f] = ts[f]
 
 
-def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha):
+def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fold, group_slot, group_starts, group_rows, n_folds, alpha, window=0):
     """One SGD pass, in place, of the learners of the slots ``group_slot`` over their rows.
 
     Slot ``s`` has ``n_folds + 1`` learners, ``s * (n_folds + 1) + f``: fold learner ``f`` learns
@@ -136,6 +148,11 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fo
     n_folds : int
     alpha : float
         L2 regularisation (scikit-learn's ``alpha``).
+    window : int, default=0
+        The served weights are the mean of the iterates (sampled every
+        :data:`AVERAGE_EVERY` steps) of a learner's whole past (0), or, once it has taken
+        more than ``window`` samples, their exponential mean of weight ``1 / window`` each:
+        about the last ``window`` samples (:data:`AVERAGE_WINDOW`).
 
     Examples
     --------
@@ -159,7 +176,7 @@ def hinge_sgd_pass(coef, intercept, avg_coef, avg_intercept, steps, X, y, row_fo
     _hinge_pass(
         coef, intercept, avg_coef, avg_intercept, steps, np.ascontiguousarray(X, dtype=np.float32), np.asarray(y, dtype=np.int64),
         np.asarray(row_fold, dtype=np.int64), group_slot, np.asarray(group_starts, dtype=np.int64), np.asarray(group_rows, dtype=np.int64),
-        int(n_folds), float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha),
+        int(n_folds), float(alpha), max(optimal_t0(alpha), X.shape[1] / alpha), int(window),
     )
 
 

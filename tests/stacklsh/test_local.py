@@ -173,3 +173,28 @@ def test_sgd_pass_refuses_unknown_or_repeated_slots():
         hinge_sgd_pass(coef, b, coef.copy(), b.copy(), steps, X, y, fold, [2], [0, 1], [0], 0, 0.1)
     with pytest.raises(ValueError, match="one group only"):
         hinge_sgd_pass(coef, b, coef.copy(), b.copy(), steps, X, y, fold, [1, 1], [0, 1, 1], [0], 0, 0.1)
+
+
+def test_a_windowed_mean_follows_a_class_that_comes_late_where_the_whole_past_lags():
+    from stacklsh.sgd import AVERAGE_WINDOW, hinge_sgd_pass
+
+    rng = np.random.default_rng(0)
+    centres = np.array([[1, 0], [-1, 0], [0, 1]], np.float32)
+
+    def rows(n, classes):
+        y = rng.choice(classes, n)
+        return (centres[y] + rng.normal(0, 0.2, (n, 2))).astype(np.float32), y
+
+    recall = {}
+    for window in (0, AVERAGE_WINDOW):
+        rng = np.random.default_rng(0)  # the same rows for both
+        coef, b = np.zeros((1, 3, 2), np.float32), np.full((1, 3), -1.0, np.float32)  # class 2: "surely not" until it comes
+        avg, avg_b, steps = coef.copy(), b.copy(), np.zeros(1, np.int64)
+        for n, classes in ((8_000, [0, 1]), (8_000, [0, 1, 2])):  # a past of two classes, then the third among them
+            X, y = rows(n, classes)
+            hinge_sgd_pass(coef, b, avg, avg_b, steps, X, y, np.zeros(n, np.int64), np.array([0]), np.array([0, n]), np.arange(n), 0, 0.1, window=window)
+        X, y = rows(3_000, [0, 1, 2])
+        predicted = np.argmax(X @ avg[0].T + avg_b[0], axis=1)
+        recall[window] = [(predicted[y == c] == c).mean() for c in range(3)]
+    assert min(recall[AVERAGE_WINDOW][:2]) > 0.99 and min(recall[0][:2]) > 0.99  # the classes of the past hold either way
+    assert recall[AVERAGE_WINDOW][2] > 0.4 > 0.2 > recall[0][2], recall  # the new one: the past's zeros outweigh it in the whole mean
