@@ -101,10 +101,11 @@ def main(argv=None) -> int:
 
     def figures(fleet) -> dict:
         labels, version = classify_over_http(fleet, test.points)
-        return {"model_version": version, "oa_five": round(float((labels[scored] == test.labels[scored]).mean()), 4),
-                "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
+        return {"model_version": version, **am_figures(labels, test.labels, scored, am_vehicles)}
 
     report = {"am_vehicle_points": int(am_vehicles.sum()), "al_vehicle_points": int((al_labels == 5).sum())}
+    if args.control:  # al learned as it is, its vehicles geometry: no class to add
+        al_labels[al_labels == 5] = 255
     if args.in_process:
         return in_process(args, report, train, test, al_points, al_labels, scored, am_vehicles)
     with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "classes-live", features=None, bits=None, timeout=120) as fleet:
@@ -117,9 +118,7 @@ def main(argv=None) -> int:
         scans.thread.start()
         time.sleep(2.0)
         started = time.perf_counter()
-        if args.control:
-            al_labels[al_labels == 5] = 255
-        else:
+        if not args.control:
             status, body = c.post("/v1/classes", json.dumps(VEHICLE).encode(), "application/json")
             if status != 200:
                 raise RuntimeError(f"POST /v1/classes answered {status}: {body[:300]!r}")
@@ -145,6 +144,13 @@ def main(argv=None) -> int:
     return finish(args, report)
 
 
+def am_figures(labels, truth, scored, am_vehicles) -> dict:
+    """What one labelling of am says: OA over its five classes, and how many of its vehicle
+    points (and of all its points) it labels vehicle."""
+    return {"oa_five": round(float((labels[scored] == truth[scored]).mean()), 4),
+            "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
+
+
 def in_process(args, report, train, test, al_points, al_labels, scored, am_vehicles) -> int:
     """The protocol on one :class:`~stacklsh.stacked.StackedLSH` in this process."""
     from stacklsh.classes import ClassChange
@@ -154,17 +160,13 @@ def in_process(args, report, train, test, al_points, al_labels, scored, am_vehic
     model = StackedLSH(**FLEET.params())
 
     def figures() -> dict:
-        labels = model.predict(test.points)
-        return {"oa_five": round(float((labels[scored] == test.labels[scored]).mean()), 4),
-                "am_vehicle_points_labelled_vehicle": int((labels[am_vehicles] == 5).sum()), "am_points_labelled_vehicle": int((labels == 5).sum())}
+        return am_figures(model.predict(test.points), test.labels, scored, am_vehicles)
 
     for _ in range(args.passes):
         for points, labels in strips(train.points, train.labels, args.tiles):
             model.partial_fit(points, labels)
     report["before"] = figures()
-    if args.control:
-        al_labels[al_labels == 5] = 255
-    else:
+    if not args.control:
         model.change_classes(ClassChange.from_doc(VEHICLE))
         report["right_after"] = figures()
     curve = []
