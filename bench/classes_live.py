@@ -18,10 +18,9 @@ the fleet restarted (their pids) and every scan's answer (labelled, or why not).
 
 ``--control``: the same stream without the change, al's vehicles not labelled (what learning
 al alone does to am). ``--in-process``: the same protocol on one ``StackedLSH`` in this
-process (``partial_fit``, ``change_classes``), where each cloud's context rows come from the
-code learners after they learned it; in a fleet they come from the model the hasher holds,
-from before the cloud, which for a class learned from nothing is a model that has barely
-seen it.
+process (``partial_fit``, ``change_classes``): the same learners, each cloud's context rows
+from the model before it, as a hasher's, without the bus, the ordering of a fleet's parts
+and its 2 Hz of scans.
 
 The figures are printed and written as JSON.
 """
@@ -92,7 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="classes_live.json")
     ap.add_argument("--control", action="store_true", help="the same stream with no class added, its vehicles not labelled")
     ap.add_argument("--in-process", action="store_true", help="the same with StackedLSH.partial_fit and change_classes in this process, no fleet "
-                    "(each cloud's context rows from the code learners after they learned it; a fleet's come from the model before)")
+                    "(the same learners and order, no bus)")
     args = ap.parse_args(argv)
     train, test = oakland.load_train(args.data), oakland.load_test(args.data)
     am_points, _, am_raw = raw_with_vehicles(args.data, "am")

@@ -429,16 +429,22 @@ def _start_online(model, points, labels, F, n_classes: int) -> None:
 
 
 def _learn_online(model, points, labels, F, *, overwrite: bool) -> None:
-    """One pass of the online learners over the labelled points of a cloud, each served as
-    soon as it has learned (the context rows come from the code learners just updated)."""
+    """One pass of the online learners over the labelled points of a cloud, as a fleet learns
+    it: its context rows from the model before it (a hasher's), then the code learners, then
+    the context learner, each served as soon as it has learned. A model whose code learners
+    have not served yet has no context rows to give (a fleet's hashers then hold no model):
+    its first cloud teaches the code learners alone."""
     codes_learner, context_learner = _online_learners(model)
     rows = model.training_rows(points, labels, point_features=F, overwrite=overwrite)
     train = labels != UNLABELLED
     y = labels[train]
+    # from the model before this cloud, as a fleet's hasher holds it: one method online
+    # (tests/stacklsh/test_online.py), so that what this process measures is the fleet's
+    context = model.context_rows(points, rows).astype(np.float32, copy=False) if model.stacked and hasattr(model, "table_") else None
     codes_learner.learn(rows.codes[train], rows.X[train], y, rows.folds[train])
     model._serve_codes({0: codes_learner.part()})
-    if model.stacked:
-        context_learner.learn(model.context_rows(points, rows).astype(np.float32, copy=False), y, overwrite=True)
+    if context is not None:
+        context_learner.learn(context, y, overwrite=True)
         model._serve_context(context_learner.part())
 
 

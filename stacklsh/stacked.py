@@ -138,11 +138,14 @@ class StackedLSH:
     C : float, default=0.01
         Regularisation of the local linear SVMs (liblinear's C).
     final_C : float, default=1.0
-    online_alpha : float, default=0.1
+    online_alpha : float, default=0.01
         L2 regularisation of the online (averaged SGD) fits of the local learners in
-        :meth:`partial_fit` (strong, like the batch C).
-    final_alpha : float, default=1e-3
-        The same for the final classifier.
+        :meth:`partial_fit`.
+    final_alpha : float, default=0.01
+        The same for the final classifier. Weaker (1e-3), it fits its training clouds' context
+        rows: on SemanticKITTI's 19 classes a fleet from nothing fell 0.03 mean IoU short of
+        its configuration in batch; stronger (0.1), a class added to a young model is not
+        learned (docs/BENCHMARKS.md, "Online against batch").
     knn_k : int, default=5
     min_code_points : int, default=20
         A code with fewer training rows in its ball defers to the global learner.
@@ -227,8 +230,8 @@ class StackedLSH:
         final="svm",
         C=0.01,
         final_C=1.0,
-        online_alpha=0.1,
-        final_alpha=1e-3,
+        online_alpha=0.01,
+        final_alpha=0.01,
         knn_k=5,
         min_code_points=20,
         learner_rows=None,
@@ -594,8 +597,10 @@ class StackedLSH:
         The first call fixes what later calls build on: ``classes`` (required then), the
         feature scaling (from this cloud) and the hyperplanes, so that codes never move. A
         code serves once its ball has brought it ``min_code_points`` rows; until then the
-        global learner serves it. The final classifier learns from out-of-fold local scores
-        of the same cloud. After :meth:`fit`, learning goes on from the batch solution.
+        global learner serves it. The final classifier learns from the cloud's context rows
+        as the model before it gives them (out-of-fold local scores; a fleet's hashers hold
+        that model), so a first cloud teaches the local learners alone. After :meth:`fit`,
+        learning goes on from the batch solution.
         Linear local learners only (``local="svm"``).
 
         An "auto" ``bits`` or ``hamming_radius`` is chosen on the first call, from the

@@ -25,7 +25,8 @@ def test_partial_fit_is_the_fleets_online_method_with_one_shard():
     for points, labels in clouds():
         online.partial_fit(points, labels, classes=np.arange(5))
 
-    # the same clouds the way a fleet takes them: the hasher's rows, one shard's learners,
+    # the same clouds the way a fleet takes them: the hasher's rows and context rows from the
+    # model it holds (the one before the cloud; none before the first), one shard's learners,
     # the context learner, and the assembly of the parts
     model = StackedLSHClassifier(**PARAMS)
     codes = context = encoding = None
@@ -38,10 +39,11 @@ def test_partial_fit_is_the_fleets_online_method_with_one_shard():
         coder = parts.model_from_encoding(encoding) if not hasattr(model, "table_") else model
         rows = coder.training_rows(points, labels, point_features=F)
         y = labels[rows.labelled]
+        context_rows = model.context_rows(points, rows).astype(np.float32) if hasattr(model, "table_") else None
         codes.learn(rows.codes[rows.labelled], rows.X[rows.labelled], y, rows.folds[rows.labelled])
+        if context_rows is not None:
+            context.learn(context_rows, y)
         model = parts.model_from_encoding(encoding).serve_parts({0: codes.part()}, context.part())
-        context.learn(model.context_rows(points, rows).astype(np.float32), y)
-        model = model.serve_parts({0: codes.part()}, context.part())
 
     assert online.encoding().id == encoding.id
     assert online.points_learned_ == model.points_learned_ == sum(int((l != UNLABELLED).sum()) for _, l in clouds())
