@@ -81,7 +81,7 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
         # problem, in the shape of every other refusal, naming the parameter; counted
         first = exc.errors()[0]
         where = " ".join(str(part) for part in first.get("loc", ()))
-        gateway.stats.reject(_ENTRIES.get(request.url.path, "http"), "invalid_query")
+        gateway.stats.reject(http_entry(request.url.path), "invalid_query")
         return JSONResponse({"detail": {"reason": "invalid_query", "message": f"{where}: {first.get('msg', 'invalid')}"}}, status_code=422)
 
     return app
@@ -89,6 +89,11 @@ def create_app(settings: GatewaySettings | None = None, *, session: zenoh.Sessio
 
 #: the key refusals are counted under, by path
 _ENTRIES = {"/v1/classify": "http_classify", "/v1/train": "http_train", "/v1/classes": "http_classes", "/v1/view": "http_view", "/v1/view/events": "http_view", "/v1/view/scan": "http_view"}
+
+
+def http_entry(path: str) -> str:
+    """The key a refusal of a request to ``path`` is counted under."""
+    return _ENTRIES.get(path, "http")
 
 
 def serve(settings: GatewaySettings) -> None:

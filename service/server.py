@@ -7,7 +7,8 @@ headers have not all arrived ``header_timeout_s`` after the request's first byte
 the connection opened), and one whose body has not ended ``body_timeout_s`` after its
 headers. A route that reads its body answers 408 itself first (:func:`service.bodies.read_body`
 has the same deadline, from a moment later); the protocol's deadline is the backstop for the
-rest.
+rest, and answers the 408 itself when no response has begun (a host so loaded that the
+route's own came too late), so that a stalled client reads the refusal, not a bare close.
 
 A refusal sent before the body is read (401 from the headers, 413 from a Content-Length, 429
 from the point budget) ends the response while the client is still sending. When the
@@ -23,6 +24,8 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import json
+from collections.abc import Callable
 
 import h11
 import uvicorn
@@ -32,6 +35,14 @@ from service.settings import GatewaySettings
 
 #: seconds a route that reads its body has to answer its 408 before the protocol closes the connection
 _BACKSTOP_GRACE_S = 1.0
+
+
+def body_timeout_response(timeout_s: float) -> bytes:
+    """The 408 the protocol answers for a body that did not come in time, as a route's
+    (``{"detail": {"reason": "body_timeout", ...}}``), closing the connection."""
+    body = json.dumps({"detail": {"reason": "body_timeout", "message": f"the body did not all come within {timeout_s:g} s"}}, separators=(",", ":")).encode()
+    head = f"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\ncontent-length: {len(body)}\r\nconnection: close\r\n\r\n"
+    return head.encode() + body
 
 
 class _LingeringTransport:
@@ -56,9 +67,11 @@ class DeadlineH11Protocol(H11Protocol):
     """uvicorn's h11 protocol with a header deadline and a body deadline per request, and a
     lingering close after a refusal sent before the body was read."""
 
-    def __init__(self, *args, header_timeout_s: float, body_timeout_s: float, linger_bytes: int = 64 << 20, **kwargs):
+    def __init__(self, *args, header_timeout_s: float, body_timeout_s: float, linger_bytes: int = 64 << 20,
+                 on_body_timeout: Callable[[str], None] | None = None, **kwargs):
         super().__init__(*args, **kwargs)
         self.header_timeout_s, self.body_timeout_s, self.linger_bytes = header_timeout_s, body_timeout_s, linger_bytes
+        self.on_body_timeout = on_body_timeout  # called with the request's path when the protocol answers its 408
         self._deadline: asyncio.TimerHandle | None = None
         self._waiting_for: str | None = None  # "headers" or "body", while a deadline runs
         self.lingering = False
@@ -136,9 +149,15 @@ class DeadlineH11Protocol(H11Protocol):
     def _expired(self) -> None:
         what = self._waiting_for
         self._deadline = self._waiting_for = None
-        if not self._raw.is_closing():
-            self.logger.info("closed a connection from %s: its request %s did not arrive in time", self.client, what)
-            self._raw.close()
+        if self._raw.is_closing():
+            return
+        self.logger.info("closed a connection from %s: its request %s did not arrive in time", self.client, what)
+        cycle = self.cycle
+        if what == "body" and not self.lingering and cycle is not None and not cycle.response_started:
+            self._raw.write(body_timeout_response(self.body_timeout_s))
+            if self.on_body_timeout is not None:
+                self.on_body_timeout(cycle.scope["path"])
+        self._raw.close()
 
 
 class GatewayServer(uvicorn.Server):
@@ -156,7 +175,10 @@ class GatewayServer(uvicorn.Server):
 
 def http_server(app, settings: GatewaySettings) -> uvicorn.Server:
     """A uvicorn server of ``app`` (the gateway's) on the settings' host and port, with their deadlines."""
+    from service.gateway import http_entry
+
+    stats = app.state.gateway.stats
     protocol = functools.partial(DeadlineH11Protocol, header_timeout_s=settings.header_timeout_s, body_timeout_s=settings.body_timeout_s,
-                                 linger_bytes=settings.linger_bytes)
+                                 linger_bytes=settings.linger_bytes, on_body_timeout=lambda path: stats.reject(http_entry(path), "body_timeout"))
     config = uvicorn.Config(app, host=settings.host, port=settings.port, http=protocol, log_level="warning")
     return GatewayServer(config, app.state.gateway.stopping)

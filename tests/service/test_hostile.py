@@ -4,6 +4,7 @@ the point budget, tiled labelling, and the header and body deadlines of the serv
 
 from __future__ import annotations
 
+import functools
 import json
 import socket
 import threading
@@ -216,3 +217,40 @@ def test_stalled_headers_and_bodies_are_closed_by_the_server_within_their_deadli
         finally:
             for s in silent + bodies + unread:
                 s.close()
+
+
+def test_a_body_whose_route_answers_too_late_gets_the_servers_own_408_and_is_counted():
+    # a route that waits on its body with no deadline of its own: what a route's late 408 (a
+    # loaded host) leaves to the server's backstop, which must still answer the refusal
+    import uvicorn
+
+    from service.server import DeadlineH11Protocol
+    from worker.localfleet import free_port
+
+    async def app(scope, receive, send):
+        if scope["type"] != "http":
+            return
+        while (await receive())["type"] == "http.request":
+            pass
+
+    refused = []
+    port = free_port()
+    protocol = functools.partial(DeadlineH11Protocol, header_timeout_s=1.0, body_timeout_s=0.5, on_body_timeout=refused.append)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, http=protocol, log_level="warning", lifespan="off"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        wait_until(lambda: server.started, "uvicorn to start")
+        stalled = _partial_request(f"http://127.0.0.1:{port}", "/v1/classify", 12_000, 100)
+        try:
+            answer = _closed_by_server(stalled, 10.0)
+        finally:
+            stalled.close()
+        assert answer is not None and answer.startswith(b"HTTP/1.1 408"), answer
+        head, _, body = answer.partition(b"\r\n\r\n")
+        assert b"connection: close" in head.lower()
+        assert json.loads(body)["detail"]["reason"] == "body_timeout"
+        assert refused == ["/v1/classify"]
+    finally:
+        server.should_exit = True
+        thread.join(10)
