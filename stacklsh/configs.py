@@ -89,27 +89,32 @@ def model_for(method: str, bits: int, features: str, **overrides) -> StackedLSHC
 
 @dataclass(frozen=True)
 class Config:
-    """A named configuration: a method of Table 1, its hash bits, its feature set and its
-    stacking folds."""
+    """A named configuration: a method of Table 1, its hash bits, its feature set, its
+    stacking folds and its Hamming radius (the ball of codes whose rows a code's learners
+    learn)."""
 
     method: str
     bits: int
     features: str
     folds: int = 5
+    hamming_radius: int = 1
 
     def params(self, **overrides) -> dict:
         """The estimator parameters of this configuration (``overrides``: any of them)."""
-        return params_for(self.method, self.bits, self.features, **{"folds": self.folds, **overrides})
+        return params_for(self.method, self.bits, self.features, **{"folds": self.folds, "hamming_radius": self.hamming_radius, **overrides})
 
     def estimator(self, **overrides) -> StackedLSHClassifier:
         """A fresh estimator of this configuration (``overrides``: any estimator parameter)."""
-        return model_for(self.method, self.bits, self.features, **{"folds": self.folds, **overrides})
+        return model_for(self.method, self.bits, self.features, **{"folds": self.folds, "hamming_radius": self.hamming_radius, **overrides})
 
 
 #: the paper's best row of Table 1
 PAPER = Config("stacked-lsh-svm", 8, "paper")
 #: the tuned batch model (``stacklsh train oakland``)
-BEST = Config("stacked-lsh-svm", 8, "compact")
+#: (Hamming radius 2: each code's learners learn the rows of its 37 nearest codes, not 9; in
+#: batch, on every sensor measured, more accurate, on Oakland, SemanticKITTI and airborne
+#: LiDAR HD alike, for a fit some 40% longer: docs/BENCHMARKS.md)
+BEST = Config("stacked-lsh-svm", 8, "compact", hamming_radius=2)
 #: what a fresh fleet learns (``stacklsh up``)
 FLEET = Config("stacked-lsh-svm", 8, "compact", folds=2)
 

@@ -56,14 +56,16 @@ class ScoredCloud:
 
 @dataclass(frozen=True)
 class Row:
-    """One row of Table 1: a method, its bits (or ``"auto"``: the estimator picks them by
-    information gain), the paper's accuracy (None beyond the paper)."""
+    """One row of Table 1: a method, its bits (or ``"auto"``: the estimator picks them and
+    the radius by information gain), the paper's accuracy (None beyond the paper), its
+    feature set and its Hamming radius."""
 
     method: str
     bits: int | str
     paper: float | None
     title: str
     features: str = "paper"
+    hamming_radius: int = 1
 
 
 #: The paper's Table 1, in its order.
@@ -87,8 +89,12 @@ EXTENDED_ROWS = tuple(
     if r.method in ("majority", "linear-svm-global", "lsh-svm", "stacked-lsh-knn", "stacked-lsh-svm")
 )
 
-#: The compact set (the extended one without its 0.5 m image): the fleet's default.
-COMPACT_ROWS = tuple(Row(r.method, r.bits, r.paper, r.title, "compact") for r in PAPER_ROWS if (r.method, r.bits) == ("stacked-lsh-svm", 8))
+#: The compact set (the extended one without its 0.5 m image): the fleet's, and BEST's at
+#: BEST's Hamming radius.
+COMPACT_ROWS = tuple(
+    Row(r.method, r.bits, r.paper, r.title, "compact", hamming_radius=h) for r in PAPER_ROWS if (r.method, r.bits) == ("stacked-lsh-svm", 8)
+    for h in sorted({1, BEST.hamming_radius})
+)
 
 #: Our variant of the paper's features, the spin image about +z (feature set "paper-z"),
 #: beside the paper's rows: the global linear SVM and the stacked LSH SVMs.
@@ -177,7 +183,7 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
         model = LibsvmGlobal(row.features)
     else:
         # "auto": b and h both chosen, by held-out information gain
-        model = model_for(row.method, row.bits, row.features, **({"hamming_radius": "auto"} if row.bits == "auto" else {}))
+        model = model_for(row.method, row.bits, row.features, hamming_radius="auto" if row.bits == "auto" else row.hamming_radius)
     fit_labels = train.labels
     if row.method == "majority" and majority_train is not None:
         # the node_features subset was thinned per class (vegetation outnumbers ground in it
@@ -198,6 +204,7 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
         "method": row.method,
         "bits": row.bits,
         "features": row.features,
+        "hamming_radius": "auto" if row.bits == "auto" else row.hamming_radius,
         "title": row.title,
         "paper_overall_accuracy": row.paper,
         **scores(test.labels, predicted, OAKLAND_CLASSES),
@@ -225,7 +232,7 @@ def evaluate_row(row: Row, train, test, wider, cache: FeatureCache, majority_tra
 
 
 def _config_of(config: Config) -> dict:
-    return {"method": config.method, "bits": config.bits, "features": config.features}
+    return {"method": config.method, "bits": config.bits, "features": config.features, "hamming_radius": config.hamming_radius}
 
 
 def leave_one_out(clouds, scored, cache: FeatureCache, *, config: Config = BEST, max_points: int | None = DEFAULT_LOCO_MAX_POINTS,
@@ -307,7 +314,7 @@ def run_oakland(data_dir, rows=ALL_ROWS, *, wider: bool = True, loco: bool = Fal
     results, predictions = [], []
     bar = tqdm(rows, desc="Table 1", unit="row", disable=not progress)
     for row in bar:
-        bar.set_postfix_str(f"{row.method} b={row.bits} {row.features}")
+        bar.set_postfix_str(f"{row.method} b={row.bits} h={row.hamming_radius} {row.features}")
         results.append(evaluate_row(row, train, test, wider_clouds, cache, majority_train, predictions))
     if scored_clouds is not None and results:
         top = results.index(most_accurate(results))  # the row of the confusion matrix write_plots draws
@@ -415,13 +422,19 @@ def format_files_table(report: dict) -> str:
 def _row_cells(r: dict) -> list[str]:
     """The printed cells of one report row, in table order."""
     return [
-        r["method"], str(r["bits"]), r["features"],
+        r["method"], _bits_cell(r), r["features"],
         f"{r['paper_overall_accuracy']:.3f}" if r["paper_overall_accuracy"] is not None else "-",
         f"{r['overall_accuracy']:.3f}", f"{r['mean_f1']:.3f}", f"{r['mean_iou']:.3f}",
         f"{r['per_class']['wire']['recall']:.3f}", f"{r['per_class']['pole']['recall']:.3f}",
         f"{r['wider']['overall_accuracy']:.3f}" if "wider" in r else "-",
         f"{r['fit_seconds']:.1f}", f"{r['predict_seconds']:.2f}",
     ]
+
+
+def _bits_cell(r: dict) -> str:
+    """A row's bits, with its Hamming radius when it is not 1 ("8 h2")."""
+    h = r.get("hamming_radius", 1)
+    return str(r["bits"]) if h in (1, "auto") else f"{r['bits']} h{h}"
 
 
 _HEADS = ("method", "bits", "features", "paper", "ours", "mean F1", "mean IoU", "wire R", "pole R", "wider", "fit s", "pred s")
@@ -447,10 +460,12 @@ def most_accurate(rows: list[dict]) -> dict:
 
 
 def best_row(report: dict) -> dict | None:
-    """The row of a Table 1 report whose method, bits and features are the report's ``best``
-    (:data:`BEST` for a report without it); None when it was not run."""
+    """The row of a Table 1 report whose method, bits, features and Hamming radius are the
+    report's ``best`` (:data:`BEST` for a report without it; a report or a row without a
+    radius has radius 1); None when it was not run."""
     best = report.get("best") or _config_of(BEST)
-    return next((r for r in report["rows"] if all(r[k] == best[k] for k in ("method", "bits", "features"))), None)
+    return next((r for r in report["rows"] if all(r[k] == best[k] for k in ("method", "bits", "features"))
+                 and r.get("hamming_radius", 1) == best.get("hamming_radius", 1)), None)
 
 
 def _an_only_scores(row: dict | None, part: str) -> dict | None:
@@ -489,7 +504,7 @@ def format_wider_table(report: dict) -> str:
         return [name, f"{s['points_scored']:,}", f"{s['overall_accuracy']:.3f}", f"{s['mean_f1']:.3f}", f"{s['mean_iou']:.3f}",
                 *(f"{s['per_class'][c][k]:.3f}" for c in classes for k in ("recall", "precision"))]
 
-    title = f"wider test set, {row['method']} b={row['bits']} {row['features']} (trained on an, the protocol's points):"
+    title = f"wider test set, {row['method']} b={_bits_cell(row)} {row['features']} (trained on an, the protocol's points):"
     head = line(heads)
     lines = [title, head, "-" * len(head)]
     lines += [line(cells(name, s)) for name, s in wide.get("per_cloud", {}).items()]
@@ -511,7 +526,7 @@ def format_loco_table(report: dict) -> str:
 
     config = loco["configuration"]
     cap = f"{loco['max_points']:,}" if loco["max_points"] is not None else "every"
-    lines = [f"leave one cloud out, {config['method']} b={config['bits']} {config['features']} "
+    lines = [f"leave one cloud out, {config['method']} b={_bits_cell(config)} {config['features']} "
              f"(each fit on every other part3 cloud, at most {cap} labelled points; an: trained on an alone, at the protocol's "
              f"points; pooled: the wider clouds, each scored by its own fit):"]
     width = max(len("left out"), *(len(k) for k in loco["clouds"]))
@@ -667,7 +682,7 @@ def _table_plots(report: dict, out_dir: Path) -> list[Path]:
 
     classes = report["classes"]
     best = most_accurate(report["rows"])
-    paths = [_confusion_figure(best["confusion"], classes, f"{best['method']} b={best['bits']} ({best['features']}): OA {best['overall_accuracy']:.3f}, "
+    paths = [_confusion_figure(best["confusion"], classes, f"{best['method']} b={_bits_cell(best)} ({best['features']}): OA {best['overall_accuracy']:.3f}, "
                                f"mean IoU {best['mean_iou']:.3f}", out_dir / "confusion.png")]
 
     base = next((r for r in report["rows"] if r["method"] == "libsvm-global" and r["features"] == "paper"), None)
@@ -677,7 +692,7 @@ def _table_plots(report: dict, out_dir: Path) -> list[Path]:
         width = 0.8 / max(len(shown), 1)
         for k, r in enumerate(shown):
             gains = [100 * (r["per_class"][c]["recall"] - base["per_class"][c]["recall"]) / max(base["per_class"][c]["recall"], 1e-3) for c in classes]
-            ax.bar(np.arange(len(classes)) + k * width, gains, width, label=f"{r['method']} b={r['bits']} {r['features']}")
+            ax.bar(np.arange(len(classes)) + k * width, gains, width, label=f"{r['method']} b={_bits_cell(r)} {r['features']}")
         ax.axhline(0, color="black", linewidth=0.8)
         ax.set_xticks(np.arange(len(classes)) + 0.4, classes)
         ax.set_ylabel("recall gain over libsvm (%)")
@@ -704,7 +719,7 @@ def _table_plots(report: dict, out_dir: Path) -> list[Path]:
             ax.set_ylabel(name)
         axes[0].legend(fontsize=7, loc="lower left")
         config = loco["configuration"]
-        fig.suptitle(f"Leave one cloud out: {config['method']} b={config['bits']} {config['features']}, each cloud scored")
+        fig.suptitle(f"Leave one cloud out: {config['method']} b={_bits_cell(config)} {config['features']}, each cloud scored")
         fig.tight_layout()
         paths.append(out_dir / "leave_one_out.png")
         fig.savefig(paths[-1], dpi=120)

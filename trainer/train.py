@@ -6,6 +6,7 @@ labelled files of your own (:func:`train_files`) or on Oakland's training set
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from tqdm import tqdm
 
 from stacklsh.attributes import ATTRIBUTES
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, ClassTable
-from stacklsh.configs import BEST, Config
+from stacklsh.configs import BEST
 from stacklsh.io.lastiles import TILE_POINTS
 from stacklsh.snapshot import save_model
 from stacklsh.spacing import SpacingSample
@@ -31,7 +32,7 @@ def best_estimator(table: ClassTable, *, features: str | None = None, bits: int 
     of two; ``attributes``: the per-point attributes it learns from, none by default. The
     core model, not scikit-learn's estimator: it fits and saves the same, and a training run
     is spared scikit-learn's import (some 2 s of a command's start)."""
-    config = Config(BEST.method, BEST.bits if bits is None else bits, features or BEST.features)
+    config = replace(BEST, bits=BEST.bits if bits is None else bits, features=features or BEST.features)
     model = StackedLSH(**config.params(class_table=table.to_doc(), scale=scale, attributes=tuple(attributes)))
     model.validate_params()  # a bad --bits or --scale is refused before any file is read
     return model

@@ -28,7 +28,7 @@ def test_eval_report_has_the_promised_shape(oakland_dir, tmp_path):
     write_report(report, tmp_path / "r.json")
     loaded = json.loads((tmp_path / "r.json").read_text())
     assert loaded["dataset"] == "oakland3d" and loaded["classes"] == ["vegetation", "wire", "pole", "ground", "facade"]
-    assert loaded["best"] == {"method": BEST.method, "bits": BEST.bits, "features": BEST.features}
+    assert loaded["best"] == {"method": BEST.method, "bits": BEST.bits, "features": BEST.features, "hamming_radius": BEST.hamming_radius}
     assert "leave_one_out" not in loaded  # run_oakland adds them when asked (the command asks unless --no-loco)
     for row in loaded["rows"]:
         assert {"method", "bits", "overall_accuracy", "mean_recall", "per_class", "confusion", "fit_seconds",

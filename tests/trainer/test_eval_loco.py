@@ -89,7 +89,7 @@ def test_the_wider_scores_are_kept_pooled_and_given_per_cloud(run):
 def test_each_cloud_left_out_is_scored_by_a_model_of_the_others(run):
     report, fitted = run
     loo = report["leave_one_out"]
-    assert loo["max_points"] == MAX_POINTS and loo["configuration"] == {"method": CHEAP.method, "bits": CHEAP.bits, "features": CHEAP.features}
+    assert loo["max_points"] == MAX_POINTS and loo["configuration"] == {"method": CHEAP.method, "bits": CHEAP.bits, "features": CHEAP.features, "hamming_radius": CHEAP.hamming_radius}
     assert list(loo["clouds"]) == ["am", *oakland.WIDER_PARTS]
     # one fit per cloud left out, on what the report says; the arrays fitted on are those of
     # the other clouds, never the one scored
@@ -111,7 +111,7 @@ def test_the_report_is_json_and_its_tables_hold_a_line_per_cloud(run, tmp_path):
     report, _ = run
     evaluate.write_report(report, tmp_path / "r.json")
     loaded = json.loads((tmp_path / "r.json").read_text())
-    assert loaded["best"] == {"method": CHEAP.method, "bits": CHEAP.bits, "features": CHEAP.features}
+    assert loaded["best"] == {"method": CHEAP.method, "bits": CHEAP.bits, "features": CHEAP.features, "hamming_radius": CHEAP.hamming_radius}
     assert set(loaded["leave_one_out"]) == {"configuration", "max_points", "clouds", "pooled_wider"}
 
     wider = evaluate.format_wider_table(report).splitlines()
