@@ -113,7 +113,7 @@ PAPER = Config("stacked-lsh-svm", 8, "paper")
 #: the tuned batch model (``stacklsh train oakland``)
 #: (Hamming radius 2: each code's learners learn the rows of its 37 nearest codes, not 9; in
 #: batch, on every sensor measured, more accurate, on Oakland, SemanticKITTI and airborne
-#: LiDAR HD alike, for a fit some 40% longer: docs/BENCHMARKS.md)
+#: LiDAR HD alike, for a fit some 30% longer: docs/BENCHMARKS.md)
 BEST = Config("stacked-lsh-svm", 8, "compact", hamming_radius=2)
 #: what a fresh fleet learns (``stacklsh up``)
 FLEET = Config("stacked-lsh-svm", 8, "compact", folds=2)
