@@ -266,5 +266,11 @@ def feature_reach(config: FeatureConfig) -> float:
         else:
             reach = max(reach, s.radius + (2.0 if s.per_voxel else 1.0) * _ROOT2 * s.source_cell)
     for cell in [2.0 * s / 3.0 for s in config.eigen_scales] + list(config.column_cells):
-        reach = max(reach, 2.0 * _ROOT2 * cell)
+        reach = max(reach, block_reach(cell))
     return reach
+
+
+def block_reach(cell: float) -> float:
+    """The x-y reach (m) of a 3 x 3 x 3 block of voxels of edge ``cell`` around a point's own
+    (:func:`feature_reach`): the block ends within 2 ``cell`` along x and along y."""
+    return 2.0 * _ROOT2 * cell

@@ -37,7 +37,7 @@ from stacklsh.features import (
     spin_scores,
     trailing_features,
 )
-from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, REFERENCE_SPACING, FeatureConfig, feature_cells, feature_reach, scale_for_spacing
+from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, REFERENCE_SPACING, FeatureConfig, block_reach, feature_cells, feature_reach, scale_for_spacing
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES
@@ -388,8 +388,8 @@ class StackedLSH:
         own features). A tile classified with every point within ``reach`` of it gets the
         labels of the whole cloud, given in the same order (the thinning of dense spin image
         supports keeps neighbours by their order within a voxel)."""
-        # an attribute cube, a 3 x 3 x 3 block of its voxels, ends within 2 c sqrt 2 as an eigen one
-        reach = max([feature_reach(self.feature_config())] + [2.0 * float(np.sqrt(2.0)) * c for c in attribute_cells(self.scaled_attribute_scales())])
+        # an attribute cube is a 3 x 3 x 3 block of its voxels, as an eigen scale's
+        reach = max([feature_reach(self.feature_config())] + [block_reach(c) for c in attribute_cells(self.scaled_attribute_scales())])
         return reach + context_reach(*self.scaled_context()) if self.stacked else reach
 
     # -- classes -------------------------------------------------------------------------
