@@ -334,6 +334,18 @@ def serving_table(encoding: Encoding, shards: dict):
     return table, slot_of_code, code_counts, int(shards[0]["points_learned"])
 
 
+def served_intercept(context: dict) -> np.ndarray:
+    """The final intercept a context part serves: a class that no context row has carried yet
+    gets :data:`~stacklsh.local.RETIRED_INTERCEPT`, never predicted, as a batch fit's class
+    absent from the final classifier's rows. Its hinge steps on the other classes' rows only
+    push its scores under -1, and where every class learned scores lower (a point unlike any
+    row) it would win (a fleet learning KITTI predicted a bicycle it had never been shown)."""
+    intercept = np.asarray(context["intercept"], np.float32)
+    if "class_rows" not in context:
+        return intercept
+    return np.where(np.asarray(context["class_rows"]) > 0, intercept, np.float32(RETIRED_INTERCEPT)).astype(np.float32)
+
+
 class ContextLearner:
     """The final classifier of the stack, learning online from context rows."""
 
@@ -345,6 +357,9 @@ class ContextLearner:
         self.rows_learned = 0
         self.version = 0
         self._bounds = None  # context_row_bounds, made when first needed
+        # rows learned of each class (None: not counted, every class served as learned): a
+        # class no row has carried yet is not predicted (:func:`served_intercept`)
+        self.class_rows: np.ndarray | None = None
 
     def check(self, rows: np.ndarray, y: np.ndarray) -> None:
         """:class:`RowsRefused` unless ``rows`` are context rows of this encoding (n x its
@@ -371,6 +386,7 @@ class ContextLearner:
             zeros = np.zeros((c, k), np.float32)
             self.state = {"coef": zeros, "intercept": np.zeros(c, np.float32), "sgd_coef": zeros.copy(), "sgd_intercept": np.zeros(c, np.float32), "steps": 0}
             self.moments = np.zeros((3, k))
+            self.class_rows = np.zeros(c, np.int64)
         mean, scale = fold_moments(self.moments, rows)
         # in float32 throughout: float64 temporaries of a wide batch cost more than the SGD
         in_place = overwrite and rows.dtype == np.float32 and rows.flags.writeable and rows.flags.c_contiguous
@@ -378,6 +394,8 @@ class ContextLearner:
         scaled *= (1.0 / scale).astype(np.float32)
         single_learner_pass(self.state, scaled, y.astype(np.int64), self.alpha, [self.seed, self.rows_learned])
         self.rows_learned += len(y)
+        if self.class_rows is not None:
+            self.class_rows += np.bincount(y, minlength=c)[:c]
 
     def change_classes(self, encoding: Encoding) -> None:
         """Go on on ``encoding``, this learner's own after one class change (as
@@ -407,6 +425,8 @@ class ContextLearner:
             return
         if origin is None:  # a rename
             return
+        if self.class_rows is not None:  # an added class, or one split off, has carried no row yet
+            self.class_rows = np.r_[self.class_rows, 0]
         k = state["coef"].shape[1]
         if k != _context_columns(previous, c):
             raise ValueError(f"a context row of {k} columns is not one of {c} classes")
@@ -454,6 +474,8 @@ class ContextLearner:
             "part": "context", "encoding": self.encoding.id, "version": self.version, "rows_learned": self.rows_learned,
             "moments": self.moments, "coef": self.state["coef"], "intercept": self.state["intercept"], "steps": self.state["steps"],
         }
+        if self.class_rows is not None:
+            doc["class_rows"] = self.class_rows.copy()
         if with_sgd:
             doc.update(sgd_coef=self.state["sgd_coef"], sgd_intercept=self.state["sgd_intercept"])
         return doc
@@ -469,6 +491,7 @@ class ContextLearner:
             "sgd_coef": np.array(doc.get("sgd_coef", coef), np.float32), "sgd_intercept": np.array(doc.get("sgd_intercept", intercept), np.float32),
         }
         self.rows_learned, self.version = doc["rows_learned"], doc["version"]
+        self.class_rows = np.array(doc["class_rows"], np.int64) if "class_rows" in doc else None
         return self
 
     @classmethod

@@ -142,6 +142,8 @@ def check_context(encoding: Encoding, doc: dict) -> dict:
     part_field(doc, "coef", "array", (c, k))
     part_field(doc, "intercept", "array", (c,))
     check_finite_fields(doc, "moments", "coef", "intercept")
+    if "class_rows" in doc and (part_field(doc, "class_rows", "array", (c,)).dtype.kind not in "iu" or (doc["class_rows"] < 0).any()):
+        raise SnapshotError("context part: class_rows must be counts, one a class")
     if doc["rows_learned"] < 0 or doc["version"] < 0:
         raise SnapshotError("context part: negative counts")
     return doc

@@ -41,7 +41,7 @@ from stacklsh.featureset import FEATURE_REVISIONS, FEATURE_SETS, REFERENCE_SPACI
 from stacklsh.grid import MAX_AXIS_VOXELS, UNITS_PER_METRE, GridCache, cell_units, lattice_unit
 from stacklsh.hashing import AUTO, AUTO_RULE, ball_masks, choose_code_shape, hash_codes, make_hyperplanes
 from stacklsh.local import FULL, TABLES
-from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, serving_table
+from stacklsh.online import CodeLearners, ContextLearner, TrainingRows, point_folds, served_intercept, serving_table
 from stacklsh.sampling import ENCODING_POINTS
 from stacklsh.sgd import moments_scaling
 
@@ -744,7 +744,7 @@ class StackedLSH:
         if context is not None:
             self.context_moments_ = context["moments"]
             self.context_mean_, self.context_scale_ = moments_scaling(context["moments"])
-            self.final_coef_, self.final_intercept_ = context["coef"], context["intercept"]
+            self.final_coef_, self.final_intercept_ = context["coef"], served_intercept(context)
 
     def code_learners(self, shard: int = 0, shards: int = 1) -> CodeLearners:
         """The code learners of shard ``shard`` of ``shards``, going on from this model's

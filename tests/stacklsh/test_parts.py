@@ -391,6 +391,9 @@ def test_check_context_rejects_bad_parts(online, other_encoding):
         {"moments": good["moments"][0]},
         {"steps": 1.5},
         {"part": "shard"},
+        {"class_rows": good["class_rows"][:-1]},
+        {"class_rows": good["class_rows"] - good["class_rows"].max() - 1},
+        {"class_rows": good["class_rows"].astype(np.float64)},
     ):
         with pytest.raises(SnapshotError):
             parts.check_context(enc, {**good, **changes})
@@ -542,6 +545,29 @@ def test_a_restored_context_goes_on_learning_identically(online):
     original.learn(C2, y2)
     restored.learn(C2, y2)
     assert_same_part(original.part(with_sgd=True), restored.part(with_sgd=True))
+
+
+def test_classes_no_context_row_has_carried_are_never_predicted_until_one_does(online):
+    # their hinge steps on other classes' rows leave their scores just under -1; where every
+    # learned class scores lower one of them would win, as a batch fit's absent class never does
+    enc, shards = online["encoding"], {i: sh.part() for i, sh in enumerate(online["shards"])}
+    (C1, y1), (C2, y2) = online["context_batches"][:2]
+    points, _ = street_scene(3000, seed=7)
+    learned = np.isin(y1, [0, 1])  # the others, never in the rows
+    learner = ContextLearner(enc)
+    learner.learn(C1[learned], y1[learned])
+    part = learner.part()
+    assert part["class_rows"].tolist() == [int((y1 == c).sum()) if c < 2 else 0 for c in range(N_CLASSES)]
+    as_held, _ = parts.assemble(enc, shards, {k: v for k, v in part.items() if k != "class_rows"})
+    served, _ = parts.assemble(enc, shards, part)
+    held, scores = as_held.decision_function(points), served.decision_function(points)
+    assert np.array_equal(scores[:, :2], held[:, :2])
+    # as the learner holds them, they score near the learned classes (on a street of 19 classes, above all of them at some points)
+    assert (held[:, 2:].max(axis=1) > held[:, :2].max(axis=1) - 3).mean() > 0.5
+    assert (scores[:, 2:].max(axis=1) < scores[:, :2].max(axis=1) - 5).all()
+    learner.learn(C2, y2)  # rows of every class: each learned, and predicted
+    served, _ = parts.assemble(enc, shards, learner.part())
+    assert (served.predict(points) >= 2).any()
 
 
 # -- folds and groups -----------------------------------------------------------------------
