@@ -35,6 +35,15 @@ def oakland_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def kitti_sample() -> Path:
+    """The semantickitti-sample folder from STACKLSH_DATA or ``<repo>/../shared/data``; skips when missing."""
+    path = Path(os.environ.get("STACKLSH_DATA", REPO_ROOT.parent / "shared" / "data")) / "semantickitti-sample"
+    if not (path / "semantic-kitti.yaml").is_file():
+        pytest.skip(f"SemanticKITTI sample not found at {path} (set STACKLSH_DATA)")
+    return path
+
+
+@pytest.fixture(scope="session")
 def sample_las() -> Path:
     """The laspy ASPRS sample tile from STACKLSH_DATA or ``<repo>/../shared/data``; skips when missing."""
     base = Path(os.environ.get("STACKLSH_DATA", REPO_ROOT.parent / "shared" / "data"))

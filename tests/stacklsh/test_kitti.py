@@ -3,7 +3,6 @@ with clear messages, .label files written; the benchmark's yaml as a class table
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,6 @@ from stacklsh.classes import ClassTable
 from stacklsh.io import ClassTableError, CloudFormatError, read_class_table, read_cloud, read_kitti, write_kitti_labels, write_las
 from stacklsh.io.kitti import labels_path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 #: a few lines of the benchmark's semantic-kitti.yaml (its layout, ids and names)
 KITTI_YAML = """name: "kitti"
@@ -169,15 +167,6 @@ def test_codes_beyond_a_byte_are_read_and_written_but_never_into_las(tmp_path, s
     with pytest.raises(ValueError, match="LAS classification holds codes 0-255 and the model's class table writes code 259"):
         write_las(tmp_path / "out.las", sample_las, np.zeros(n, np.uint8), table=table)
     assert not (tmp_path / "out.las").exists()
-
-
-@pytest.fixture(scope="module")
-def kitti_sample() -> Path:
-    """The semantickitti-sample folder from STACKLSH_DATA or ``<repo>/../shared/data``; skips when missing."""
-    path = Path(os.environ.get("STACKLSH_DATA", REPO_ROOT.parent / "shared" / "data")) / "semantickitti-sample"
-    if not (path / "semantic-kitti.yaml").is_file():
-        pytest.skip(f"SemanticKITTI sample not found at {path} (set STACKLSH_DATA)")
-    return path
 
 
 def test_the_shared_sample_reads_with_the_benchmarks_classes(kitti_sample):
