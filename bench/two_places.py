@@ -2,7 +2,7 @@
 the second place costs the first.
 
     python -m bench.two_places --data DIR --kitti DIR [--seeds 0,1,2] [--passes 3] [--tiles 4]
-                               [--out two_places.json] [--plot two_places.png]
+                               [--out two_places.json] [--plot two_places.png] [--fleet]
 
 The fleet's configuration learns online as a fleet does (``partial_fit``, :mod:`stacklsh.online`):
 ``--passes`` passes over Oakland's training cloud (part3_an) in ``--tiles`` strips, then as many
@@ -26,6 +26,8 @@ classes present in either beside them.
 
 Each figure is the mean over ``--seeds`` (the model's ``random_state``), with every seed's
 curve in the JSON; ``--plot`` draws both places' accuracy against the labelled points learned.
+``--fleet`` also runs the two streams through a fleet (``stacklsh up``, over the bus, each
+strip once the last is learned), both places scored over HTTP after each stream.
 """
 
 from __future__ import annotations
@@ -33,11 +35,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from bench.online_vs_batch import kitti_scan
+from bench.online_vs_batch import classify_over_http, kitti_scan
 from stacklsh.classes import OAKLAND_CLASSES, OAKLAND_TABLE, UNLABELLED
 from stacklsh.configs import BEST, FLEET
 from trainer import oakland
@@ -76,9 +79,14 @@ def kitti_place(root: Path) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.nda
 
 
 def place_scores(model, points, truth) -> dict:
+    """:func:`labels_scores` of ``model``'s labels of ``points``."""
+    return labels_scores(truth, model.predict(points))
+
+
+def labels_scores(truth, predicted) -> dict:
     """Overall accuracy, the mean IoU over the classes present in truth or predicted, and over
     the classes of the truth alone."""
-    s = scores(truth, model.predict(points), OAKLAND_CLASSES)
+    s = scores(truth, predicted, OAKLAND_CLASSES)
     in_truth = [c for c in OAKLAND_CLASSES if s["per_class"][c]["support"] > 0]
     return {"overall_accuracy": s["overall_accuracy"], "mean_iou": s["mean_iou"],
             "mean_iou_truth_classes": round(float(np.mean([s["per_class"][c]["iou"] for c in in_truth])), 4)}
@@ -108,6 +116,26 @@ def one_seed(seed: int, oakland_train, places: dict, kitti_train, passes: int, t
     batch = BEST.estimator(random_state=seed, class_table=OAKLAND_TABLE.to_doc(), scale="auto")
     batch.fit(*kitti_train)
     return {"seed": seed, "curve": curve, "kitti_alone_curve": alone_curve, "kitti_batch": place_scores(batch, *places["kitti"])}
+
+
+def fleet_run(oakland_train, places: dict, kitti_train, passes: int, tiles: int) -> dict:
+    """The two streams through a fleet of FLEET's configuration, both places scored over HTTP
+    after Oakland's and after KITTI's."""
+    from worker.localfleet import running_fleet
+
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "two-places", features=FLEET.features, bits=FLEET.bits, timeout=120) as fleet:
+        for stage, (points, labels), frame in (("oakland", oakland_train, "an-strip"), ("kitti", kitti_train, "kitti-000000-strip")):
+            stream_report = fleet.teach(points, labels, passes=passes, strips=tiles, frame=frame)
+            scored = {}
+            for name, (test_points, truth) in places.items():
+                predicted, version = classify_over_http(fleet, test_points)
+                scored[name] = {**labels_scores(truth, predicted), "model_version": version}
+            out[f"after_{stage}"] = {"stream": stream_report, **scored}
+            print(f"fleet, after {stage}: Oakland am OA {scored['oakland']['overall_accuracy']:.4f}, KITTI OA {scored['kitti']['overall_accuracy']:.4f}, "
+                  f"mean IoU {scored['kitti']['mean_iou_truth_classes']:.4f} (model version {scored['kitti']['model_version']})", flush=True)
+    out["oakland_change"] = round(out["after_kitti"]["oakland"]["overall_accuracy"] - out["after_oakland"]["oakland"]["overall_accuracy"], 4)
+    return out
 
 
 def summary(runs: list[dict]) -> dict:
@@ -184,6 +212,7 @@ def main(argv=None) -> int:
     parser.add_argument("--tiles", type=int, default=4, help="strips along x a pass streams, one at a time (default: %(default)s)")
     parser.add_argument("--out", default="two_places.json")
     parser.add_argument("--plot", default="two_places.png", help="the curves as a PNG (default: %(default)s)")
+    parser.add_argument("--fleet", action="store_true", help="also stream both places through a fleet over the bus (its seed, 0)")
     args = parser.parse_args(argv)
     if args.passes < 1 or args.tiles < 1:
         parser.error("--passes and --tiles must be at least 1")
@@ -210,6 +239,9 @@ def main(argv=None) -> int:
     oa, iou = s["overall_accuracy"], s["mean_iou_truth_classes"]
     print(f"mean of {len(args.seeds)} seeds: Oakland am OA {oa['oakland_before_kitti']:.4f} before KITTI, {oa['oakland_after_kitti']:.4f} after ({s['oakland_change']:+.4f}); "
           f"KITTI mean IoU {iou['kitti_after_oakland']:.4f} after Oakland, {iou['kitti_alone']:.4f} from nothing, {iou['kitti_batch']:.4f} in batch ({s['kitti_against_batch']:+.4f})")
+    if args.fleet:
+        report["fleet"] = fleet_run((train.points, train.labels), places, kitti_train, args.passes, args.tiles)
+        print(f"fleet: Oakland am OA {report['fleet']['oakland_change']:+.4f} after KITTI")
     Path(args.out).write_text(json.dumps(report, indent=2))
     plot(report, Path(args.plot))
     print(f"report written to {args.out}, curves to {args.plot}")

@@ -61,12 +61,13 @@ class Fleet:
         from them. Returns the seconds it took, the labelled points and the clouds sent."""
         c = self.client
         pieces = list(strips_of(points, labels, strips))
+        before = c.model_info().get("points_learned", 0)  # a fleet that has learned already: what this stream adds
         learned, started = 0, time.perf_counter()
         for p in range(passes):
             for i, (strip_points, strip_labels) in enumerate(pieces):
                 c.train(f"{frame}-{i}", p * len(pieces) + i, strip_points, strip_labels)
                 learned += int((strip_labels != 255).sum())
-                c.wait_for(lambda n=learned: c.model_info()["points_learned"] >= n, 600, f"{learned} points learned\n{self.log()}")
+                c.wait_for(lambda n=before + learned: c.model_info()["points_learned"] >= n, 600, f"{before + learned} points learned\n{self.log()}")
             info = c.model_info()
             log(f"pass {p + 1}: {info['points_learned']:,} points learned, model version {info['version']}, {time.perf_counter() - started:.0f} s")
         seconds = time.perf_counter() - started

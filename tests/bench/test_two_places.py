@@ -26,9 +26,10 @@ def test_the_kitti_place_scores_behind_the_car_what_it_learns_ahead_of_it(kitti_
     assert OAKLAND_CLASSES.index("wire") not in np.unique(train_labels)
 
 
-def test_a_stream_over_both_places_scores_both_after_every_strip(oakland_dir, kitti_sample, tmp_path):
+def test_a_stream_over_both_places_scores_both_after_every_strip_in_process_and_over_a_fleet(oakland_dir, kitti_sample, tmp_path):
     out, png = tmp_path / "two.json", tmp_path / "two.png"
-    assert main(["--data", str(oakland_dir), "--kitti", str(kitti_sample), "--seeds", "0", "--passes", "1", "--tiles", "2", "--out", str(out), "--plot", str(png)]) == 0
+    argv = ["--data", str(oakland_dir), "--kitti", str(kitti_sample), "--seeds", "0", "--passes", "1", "--tiles", "2", "--out", str(out), "--plot", str(png), "--fleet"]
+    assert main(argv) == 0
     report = json.loads(out.read_text())
     (run,) = report["runs"]
     stages = [c["stage"] for c in run["curve"]]
@@ -41,3 +42,8 @@ def test_a_stream_over_both_places_scores_both_after_every_strip(oakland_dir, ki
     s = report["summary"]
     assert s["oakland_change"] == round(s["overall_accuracy"]["oakland_after_kitti"] - s["overall_accuracy"]["oakland_before_kitti"], 4)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fleet = report["fleet"]  # the second stream waited for: learned, on top of the first
+    first, second = fleet["after_oakland"], fleet["after_kitti"]
+    assert second["stream"]["points_streamed"] == report["kitti_points_labelled"]
+    assert second["kitti"]["model_version"] > first["kitti"]["model_version"]
+    assert second["kitti"]["overall_accuracy"] > first["kitti"]["overall_accuracy"]
