@@ -164,6 +164,10 @@ def centred_float32(cloud, unit: float = LATTICE_UNIT) -> tuple[np.ndarray, np.n
 
 
 
+def no_line(row: int) -> None:
+    """The ``line_of_row`` of a file without lines (binary data): no row has one."""
+
+
 def check_points(path: Path, points: np.ndarray, line_of_row) -> None:
     """Raise for NaN/inf coordinates, naming the line of the first bad point.
 

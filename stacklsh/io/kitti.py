@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points
+from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points, no_line
 from stacklsh.io.files import atomic_writer
 
 #: bytes of one point of a scan: little-endian float32 x, y, z, remission
@@ -87,7 +87,7 @@ def read_kitti(path) -> PointCloud:
     n = _whole_records(path, path.stat().st_size, POINT_BYTES, "float32 x, y, z, remission")
     data = np.fromfile(path, dtype="<f4").reshape(n, 4)
     points = data[:, :3].astype(np.float64)
-    check_points(path, points, lambda row: None)
+    check_points(path, points, no_line)
     remission = np.ascontiguousarray(data[:, 3], dtype=np.float32)
     bad = ~np.isfinite(remission)
     if bad.any():

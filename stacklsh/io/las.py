@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, no_line
 from stacklsh.io.files import atomic_writer
 
 #: Point dimensions :func:`read_las` copies to ``fields`` when the point format has them.
@@ -233,7 +233,7 @@ def _cloud_of_las(path: Path, las) -> PointCloud:
     with np.errstate(over="ignore", invalid="ignore"):  # a scale that overflows gives inf, refused just below
         points = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
                                   np.asarray(las.z, dtype=np.float64)])
-    check_points(path, points, lambda row: None)
+    check_points(path, points, no_line)
     present = set(las.point_format.dimension_names)
     names = [nm for nm in _LAS_FIELDS if nm in present] + list(las.point_format.extra_dimension_names)
     fields = {nm: np.array(las[nm]) for nm in names}
@@ -518,7 +518,7 @@ class LasChunks:
         """The scaled coordinates of a chunk, float64 (n, 3); CloudFormatError for NaN/inf."""
         with np.errstate(over="ignore", invalid="ignore"):  # a scale that overflows gives inf, refused just below
             xyz = np.column_stack([np.asarray(points.x, np.float64), np.asarray(points.y, np.float64), np.asarray(points.z, np.float64)])
-        check_points(self.path, xyz, lambda row: None)
+        check_points(self.path, xyz, no_line)
         return xyz
 
 

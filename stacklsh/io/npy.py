@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points
+from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points, no_line
 
 
 def read_npy(path) -> PointCloud:
@@ -51,6 +51,6 @@ def read_npy(path) -> PointCloud:
     if arr.shape[0] == 0:
         raise CloudFormatError(path, "no points (the array has 0 rows)")
     points = np.ascontiguousarray(arr[:, :3], dtype=np.float64)
-    check_points(path, points, lambda row: None)
+    check_points(path, points, no_line)
     fields = {"extra": np.ascontiguousarray(arr[:, 3:], dtype=np.float64)} if arr.shape[1] > 3 else {}
     return PointCloud(points=points, labels=None, fields=fields, source=str(path))

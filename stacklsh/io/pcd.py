@@ -8,7 +8,7 @@ from pathlib import Path
 import lzf
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels, no_line
 from stacklsh.io.text import load_table, text_line_mapper
 
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
@@ -285,7 +285,7 @@ def _read_pcd_data(path: Path, data: bytes, *, max_points: int | None = None) ->
             columns = _binary_columns(path, body, dtype, n_points)
         else:
             columns = _compressed_columns(path, body, names, dtype, n_points)
-        line_of_row = lambda row: None  # noqa: E731 - binary data has no lines
+        line_of_row = no_line
         rgb = None
         if "rgb" in columns and columns["rgb"].ndim == 1:
             raw = columns["rgb"]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels, integral_column
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels, integral_column, no_line
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.text import load_table, text_line_mapper
 
@@ -246,7 +246,7 @@ def _read_ply_data(path: Path, data: bytes, *, max_points: int | None = None) ->
             )
         records = np.frombuffer(body, dtype=dtype, count=n, offset=pos)
         columns = {name: records[name].astype(np.dtype(code)) for name, code, _ in vertex.props}
-        line_of_row = lambda row: None  # binary data has no lines
+        line_of_row = no_line
 
     points = np.column_stack([columns[a].astype(np.float64) for a in "xyz"])
     check_points(path, points, line_of_row)
