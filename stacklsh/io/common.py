@@ -163,7 +163,6 @@ def centred_float32(cloud, unit: float = LATTICE_UNIT) -> tuple[np.ndarray, np.n
         return (points - offset).astype(np.float32), offset
 
 
-
 def no_line(row: int) -> None:
     """The ``line_of_row`` of a file without lines (binary data): no row has one."""
 
