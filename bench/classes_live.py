@@ -31,13 +31,13 @@ import argparse
 import json
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from bench.online_vs_batch import classify_over_http
+from bench.rigs import Scans
 from trainer import oakland
 from trainer.oakland_files import read_oakland_raw
 from worker.client import strips
@@ -55,31 +55,6 @@ def raw_with_vehicles(data, part: str):
     labels = oakland.map_raw_labels(raw.labels)
     labels[raw.labels == VEHICLE_ID] = 5
     return raw.points.astype(np.float32), labels, raw.labels
-
-
-class Scans:
-    """A sensor sending ``points`` as scans at ``hz`` in a thread, and what came back."""
-
-    def __init__(self, client, points, hz: float):
-        self.client, self.points, self.period = client, points, 1.0 / hz
-        self.sent = 0
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self.stop.is_set():
-            started = time.monotonic()
-            self.client.scan("am", self.sent, self.points, sensor="am")
-            self.sent += 1
-            self.stop.wait(max(0.0, self.period - (time.monotonic() - started)))
-
-    def answers(self) -> dict:
-        statuses: dict[str, int] = {}
-        for seq in range(self.sent):
-            got = self.client.labels("am", seq, timeout=10)
-            status = got[0]["status"] if got is not None else "no_answer"
-            statuses[status] = statuses.get(status, 0) + 1
-        return statuses
 
 
 def main(argv=None) -> int:
@@ -113,8 +88,8 @@ def main(argv=None) -> int:
         report["before"] = figures(fleet)
         print(f"before: {report['before']}", flush=True)
         pids = {s["id"]: s["pid"] for s in c.status()}
-        scans = Scans(c, am_points, args.scan_hz)
-        scans.thread.start()
+        scans = Scans(c, am_points, args.scan_hz, sensor="am")
+        scans.start()
         time.sleep(2.0)
         started = time.perf_counter()
         if not args.control:
@@ -135,8 +110,7 @@ def main(argv=None) -> int:
             curve.append({"strip": i + 1, "vehicle_labels": int((labels == 5).sum()), **figures(fleet)})
             print(f"al strip {i + 1}: {curve[-1]}", flush=True)
         report["al_curve"] = curve
-        scans.stop.set()
-        scans.thread.join()
+        scans.stop()
         report["scans"] = {"sent": scans.sent, "hz": args.scan_hz, "answers": scans.answers()}
         after = {s["id"]: s["pid"] for s in c.status()}
         report["restarted"] = sorted(ident for ident, pid in pids.items() if after.get(ident) != pid)

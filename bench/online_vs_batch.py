@@ -15,8 +15,9 @@ the fleet's through ``POST /v1/classify``, the batch one in process.
 A new sensor, learned online from nothing: a fleet started with only the benchmark's class
 table (``semantic-kitti.yaml``: 19 classes) and ``--scale auto`` (its scale from the first
 labelled cloud's point spacing) streams scan 000000 of the SemanticKITTI sample, the points
-ahead of the car (x > 0) labelled and the others geometry, ``--passes`` times as one cloud;
-its model is scored on scan 000001's points behind the car (x < 0), as ``bench.bench_sensors``'
+ahead of the car (x > 0) labelled and the others geometry, ``--passes`` times as one cloud,
+while a sensor sends scan 000001 to be labelled at ``--scan-hz`` (every scan's answer is
+reported); its model is scored on scan 000001's points behind the car (x < 0), as ``bench.bench_sensors``'
 ``kitti`` protocol scores ``stacklsh train``: mean IoU over the classes present in the scored
 truth or predicted. Beside it, on the same points: ``stacklsh train`` (BEST, as a user runs
 it: ``--attributes none``, since a fleet learns x, y, z alone) and the fleet's configuration
@@ -66,7 +67,7 @@ def kitti_scan(root: Path, frame: str, table, keep) -> tuple[np.ndarray, np.ndar
 def kitti_main(args) -> int:
     """``--kitti``: a fleet from nothing on a new sensor (the module's docstring)."""
     from bench.bench_sensors import KITTI, kitti_scan_file
-    from bench.rigs import run_stacklsh
+    from bench.rigs import Scans, run_stacklsh
     from stacklsh.io import read_class_table
     from stacklsh.snapshot import load_model
 
@@ -90,8 +91,14 @@ def kitti_main(args) -> int:
 
     env = {"STACKLSH_CLASSES": str(table_path.resolve()), "STACKLSH_SCALE": "auto"}
     with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "online-kitti", features=None, bits=None, env=env, timeout=120) as fleet:
-        print(f"fleet up (19 classes, scale auto); streaming scan 000000 {args.passes} times")
-        report["stream"] = fleet.teach(*train, passes=args.passes, strips=1, frame="kitti-000000")
+        print(f"fleet up (19 classes, scale auto); streaming scan 000000 {args.passes} times, scan 000001 sent to be labelled at {args.scan_hz:g} Hz meanwhile")
+        scans = Scans(fleet.client, test[0], args.scan_hz, sensor="kitti").start()
+        try:
+            report["stream"] = fleet.teach(*train, passes=args.passes, strips=1, frame="kitti-000000")
+        finally:
+            scans.stop()
+        report["scans"] = {"sent": scans.sent, "hz": args.scan_hz, "answers": scans.answers()}
+        print(f"scans sent while it learned: {scans.sent}, answers {report['scans']['answers']}")
         report["fleet_model"] = fleet.client.model_info()
         labels, version = classify_over_http(fleet, test[0])
         report["online"] = {**figures(labels), "model_version": version}
@@ -125,6 +132,7 @@ def main(argv=None) -> int:
     parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
     parser.add_argument("--bits", type=int, default=FLEET.bits)
     parser.add_argument("--kitti", help="the semantickitti-sample folder: a fleet from nothing learns its scan 000000 online (the module's docstring)")
+    parser.add_argument("--scan-hz", type=float, default=2.0, help="with --kitti: scan 000001 sent to be labelled at this rate while the fleet learns (default: %(default)s)")
     parser.add_argument("--out", default="online.json")
     args = parser.parse_args(argv)
     if args.kitti:

@@ -1,6 +1,6 @@
 """Rigs of the benchmarks and the tests: a training log or a model's parts on the bus in this
-process, what the processes of a fleet are and use (from /proc), a wait for a condition, and a
-``stacklsh`` command run as a user runs it."""
+process, what the processes of a fleet are and use (from /proc), a wait for a condition, a
+sensor sending scans to a fleet in a thread, and a ``stacklsh`` command run as a user runs it."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import os
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,6 +23,42 @@ def wait_until(predicate, what: str, timeout: float = 10.0, poll_s: float = 0.02
             raise TimeoutError(f"timed out after {timeout:g} s waiting for {what}")
         time.sleep(poll_s)
     return value
+
+
+class Scans:
+    """A sensor named ``sensor`` sending ``points`` to a fleet as scans at ``hz`` (through
+    ``client``, a :class:`~worker.client.FleetClient`) in a thread: :meth:`start`, then
+    :meth:`stop` and :meth:`answers`, what came back for each scan sent."""
+
+    def __init__(self, client, points, hz: float, *, sensor: str):
+        self.client, self.points, self.period, self.sensor = client, points, 1.0 / hz, sensor
+        self.sent = 0
+        self.stopping = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> Scans:
+        self.thread.start()
+        return self
+
+    def stop(self) -> None:
+        self.stopping.set()
+        self.thread.join()
+
+    def _run(self):
+        while not self.stopping.is_set():
+            started = time.monotonic()
+            self.client.scan(self.sensor, self.sent, self.points, sensor=self.sensor)
+            self.sent += 1
+            self.stopping.wait(max(0.0, self.period - (time.monotonic() - started)))
+
+    def answers(self) -> dict:
+        """How many scans came back with each status (``no_answer``: none within 10 s)."""
+        statuses: dict[str, int] = {}
+        for seq in range(self.sent):
+            got = self.client.labels(self.sensor, seq, timeout=10)
+            status = got[0]["status"] if got is not None else "no_answer"
+            statuses[status] = statuses.get(status, 0) + 1
+        return statuses
 
 
 #: A process that runs its arguments as a command and writes that child's peak resident memory
