@@ -47,3 +47,21 @@ def test_a_stream_over_both_places_scores_both_after_every_strip_in_process_and_
     assert second["stream"]["points_streamed"] == report["kitti_points_labelled"]
     assert second["kitti"]["model_version"] > first["kitti"]["model_version"]
     assert second["kitti"]["overall_accuracy"] > first["kitti"]["overall_accuracy"]
+
+
+def test_replay_learns_an_oakland_strip_again_after_each_kitti_strip(oakland_dir, kitti_sample):
+    from bench.two_places import one_seed
+    from trainer import oakland
+    from worker.client import strips
+
+    train, test = oakland.load_train(oakland_dir), oakland.load_test(oakland_dir)
+    kitti_train, kitti_test = kitti_place(kitti_sample)
+    places = {"oakland": (test.points, test.labels), "kitti": kitti_test}
+    run = one_seed(0, (train.points, train.labels), places, kitti_train, 1, 2, 1, replay=1)
+    oakland_strips = [int((y != UNLABELLED).sum()) for _, y in strips(train.points, train.labels, 2)]
+    kitti_strips = [int((y != UNLABELLED).sum()) for _, y in strips(*kitti_train, 2)]
+    learned = [c["points_learned"] for c in run["curve"] if c["stage"] == "kitti"]
+    start = [c["points_learned"] for c in run["curve"] if c["stage"] == "oakland"][-1]
+    # each KITTI strip, then the next Oakland strip in turn
+    expected = np.cumsum([k + oakland_strips[i % len(oakland_strips)] for i, k in enumerate(kitti_strips)]) + start
+    assert learned == expected.tolist()
