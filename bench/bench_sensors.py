@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.rigs import run_stacklsh
+from trainer.metrics import mean_iou_truth_classes
 
 #: the class table of the airborne protocols: the ASPRS codes the IGN tiles label
 AIRBORNE_CLASSES = {
@@ -93,7 +94,6 @@ def _figures(work: Path, name: str, train: list[str], classes: Path, scored: lis
     pooled = report["pooled"]
     confusion = np.array(pooled["confusion"])
     present = [c for c, truth, predicted in zip(report["classes"], confusion.sum(axis=1), confusion.sum(axis=0)) if truth or predicted]
-    in_truth = [c for c in present if pooled["per_class"][c]["support"]]
     return {
         "trained_on": train, "scored": scored,
         "train_seconds": round(seconds, 1), "fit_seconds": float(fitted[1]) if fitted else None,
@@ -101,7 +101,7 @@ def _figures(work: Path, name: str, train: list[str], classes: Path, scored: lis
         "overall_accuracy": pooled["overall_accuracy"], "mean_iou": pooled["mean_iou"], "mean_f1": pooled["mean_f1"],
         "iou_classes": pooled["iou_classes"], "points_scored": pooled["points_scored"],
         # the mean over the classes of the scored truth alone, as the figures of today were taken
-        "mean_iou_truth_classes": round(float(np.mean([pooled["per_class"][c]["iou"] for c in in_truth])), 4),
+        "mean_iou_truth_classes": mean_iou_truth_classes(pooled),
         "per_class_iou": {c: pooled["per_class"][c]["iou"] for c in present},  # the classes of the mean
         "per_class_support": {c: pooled["per_class"][c]["support"] for c in present},
     }

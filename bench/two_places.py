@@ -47,7 +47,7 @@ from bench.online_vs_batch import classify_over_http, kitti_scan
 from stacklsh.classes import OAKLAND_CLASSES, OAKLAND_TABLE, UNLABELLED
 from stacklsh.configs import BEST, FLEET
 from trainer import oakland
-from trainer.metrics import scores
+from trainer.metrics import mean_iou_truth_classes, scores
 from worker.client import strips
 
 #: Each SemanticKITTI class that means one of Oakland's, by the raw ids of oakland3d's PROTOCOL.md.
@@ -90,9 +90,7 @@ def labels_scores(truth, predicted) -> dict:
     """Overall accuracy, the mean IoU over the classes present in truth or predicted, and over
     the classes of the truth alone."""
     s = scores(truth, predicted, OAKLAND_CLASSES)
-    in_truth = [c for c in OAKLAND_CLASSES if s["per_class"][c]["support"] > 0]
-    return {"overall_accuracy": s["overall_accuracy"], "mean_iou": s["mean_iou"],
-            "mean_iou_truth_classes": round(float(np.mean([s["per_class"][c]["iou"] for c in in_truth])), 4)}
+    return {"overall_accuracy": s["overall_accuracy"], "mean_iou": s["mean_iou"], "mean_iou_truth_classes": mean_iou_truth_classes(s)}
 
 
 def stream(model, clouds, places: dict, curve: list, stage: str, learned: int, replay=()) -> int:

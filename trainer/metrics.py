@@ -66,3 +66,16 @@ def scores(truth: np.ndarray, predicted: np.ndarray, classes) -> dict:
         "confusion": cm.tolist(),
         "points_scored": int(cm.sum()),
     }
+
+
+def mean_iou_truth_classes(s: dict) -> float:
+    """The mean IoU of a :func:`scores` result (or a report's ``pooled`` part) over the classes
+    of its scored truth alone: a class only predicted is left out, as on a test set that holds
+    every class, where no class is absent to count at 0. 0.0 without a scored point.
+
+    >>> s = scores(np.array([0, 0, 1, 1]), np.array([0, 0, 1, 2]), ["a", "b", "c"])  # c only predicted
+    >>> mean_iou_truth_classes(s), s["mean_iou"]
+    (0.75, 0.5)
+    """
+    ious = [c["iou"] for c in s["per_class"].values() if c["support"] > 0]
+    return round(float(np.mean(ious)), 4) if ious else 0.0
