@@ -152,6 +152,15 @@ def check_option(model, name: str, options) -> None:
         raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
 
 
+def check_share(model, name: str, high: float = 10.0) -> None:
+    """Parameter ``name`` of ``model`` is a real number in [0, high]: a share of a batch."""
+    value = getattr(model, name)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a float, got {value!r}")
+    if not (math.isfinite(value) and 0 <= value <= high):
+        raise ValueError(f"{name} must be a number in [0, {high:g}], got {value!r}")
+
+
 def check_positive(name: str, value) -> None:
     """``value`` (named ``name`` in the message) is a real number, finite and > 0."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):

@@ -34,6 +34,7 @@ from stacklsh.attributes import attribute_bounds
 from stacklsh.encoding import Encoding
 from stacklsh.featureset import BOUND_SLACK, FeatureConfig, feature_bounds
 from stacklsh.local import RETIRED_INTERCEPT, LinearTable
+from stacklsh.replay import ReplaySample, replay_count
 from stacklsh.sgd import AVERAGE_WINDOW, fold_moments, moments_scaling, single_learner_pass
 
 #: The greatest local score a context row may carry. A linear learner's score of features
@@ -168,6 +169,11 @@ def _learners_per_code(params: dict) -> int:
     return params["folds"] + 1 if params.get("stacked", True) else 1
 
 
+#: The fields of a shard part with its SGD iterates that hold its replay sample's rows
+#: (beside ``replay_seen`` and ``replay_draws``), in the order of the sample's columns.
+REPLAY_FIELDS = ("replay_codes", "replay_rows", "replay_labels", "replay_folds")
+
+
 class CodeLearners:
     """The code learners of shard ``shard`` of ``shards`` (and the global one on shard 0)."""
 
@@ -186,10 +192,15 @@ class CodeLearners:
         self.table = LinearTable(encoding.n_classes, self.per_code - 1, alpha=params["online_alpha"], average_window=AVERAGE_WINDOW)
         self.table.allocate(len(self.codes) + 1, encoding.n_point_features)
         self.points_learned = 0
+        self.rows_replayed = 0  # steps on rows of the replay sample, beside the points learned
         self.version = 0
         self.updates = 0
         self._bounds = None  # row_bounds, made when first needed
         self._retired = encoding.retired
+        # an even sample of the rows learned, a share of which each batch learns again (an
+        # encoding from before the replay has no share: it replays nothing)
+        self.replay_share = params.get("online_replay", 0.0)
+        self.replay = ReplaySample(seed=[params["random_state"], shard])
 
     def change_classes(self, encoding: Encoding) -> None:
         """Go on on ``encoding``, this learner's own after one class change
@@ -202,8 +213,13 @@ class CodeLearners:
         origin = change.origin(before)
         if origin is not None:
             self.table.add_class(origin)
+            # the sample holds a world without the class (its points were geometry, or the
+            # parent's): replayed, it would teach the learners the class is never there
+            self.replay.clear()
         elif change.op == "remove":
-            self.table.retire_class(before.index(change.name))
+            retired = before.index(change.name)
+            self.table.retire_class(retired)
+            self.replay.keep(lambda codes, X, y, folds: y != retired)
         self.encoding, self._retired = encoding, encoding.retired
 
     @property
@@ -244,10 +260,19 @@ class CodeLearners:
         message on its own), so it is not checked again."""
         codes = _code_per_row(codes, len(y)) if checked else self.check(codes, X, y, folds)
         before = int(self.table.n_seen_.sum())
-        self.table.partial_fit(
-            np.ascontiguousarray(X, np.float32), np.asarray(y, np.int64), np.asarray(folds, np.int64), np.ascontiguousarray(codes),
-            self.masks, self.slot_of_code, len(self.codes) + 1, seed=[self.shard, self.updates], with_global=self.owns_global,
-        )
+        past = self.replay.draw(replay_count(len(y), len(self.replay), self.replay_share))  # drawn before the new rows join
+        if self.replay_share:
+            self.replay.add(codes, X, y, folds)
+        batches = [(codes, X, y, folds)]
+        if past and len(past[0]):
+            batches.append(past)  # after the new rows: replayed rows are steps, not points learned
+            self.rows_replayed += len(past[0])
+        for k, (c, rows, labels, row_folds) in enumerate(batches):
+            seed = [self.shard, self.updates] if k == 0 else [self.shard, self.updates, k]
+            self.table.partial_fit(
+                np.ascontiguousarray(rows, np.float32), np.asarray(labels, np.int64), np.asarray(row_folds, np.int64), np.ascontiguousarray(c),
+                self.masks, self.slot_of_code, len(self.codes) + 1, seed=seed, with_global=self.owns_global,
+            )
         if self.owns_global:
             self.points_learned += len(y)
         made = int(self.table.n_seen_.sum()) - before
@@ -259,11 +284,14 @@ class CodeLearners:
         t = self.table
         doc = {
             "part": "shard", "encoding": self.encoding.id, "shard": self.shard, "shards": self.shards,
-            "version": self.version, "points_learned": self.points_learned, "updates": self.updates,
+            "version": self.version, "points_learned": self.points_learned, "rows_replayed": self.rows_replayed, "updates": self.updates,
             "coef": t.coef_, "intercept": t.intercept_, "n_seen": t.n_seen_,
         }
         if with_sgd and hasattr(t, "sgd_coef_"):
             doc.update(sgd_coef=t.sgd_coef_, sgd_intercept=t.sgd_intercept_)
+        if with_sgd and self.replay.seen:
+            codes, X, y, folds = self.replay.held()
+            doc.update(replay_seen=self.replay.seen, replay_draws=self.replay.draws, replay_codes=codes, replay_rows=X, replay_labels=y, replay_folds=folds)
         return doc
 
     @classmethod
@@ -275,6 +303,9 @@ class CodeLearners:
             state.update(sgd_coef=doc["sgd_coef"], sgd_intercept=doc["sgd_intercept"])
         self.table.load_state(state)
         self.points_learned, self.version, self.updates = doc["points_learned"], doc["version"], doc.get("updates", 0)
+        self.rows_replayed = doc.get("rows_replayed", 0)
+        if "replay_seen" in doc:
+            self.replay.restore(doc["replay_seen"], doc["replay_draws"], [doc[k] for k in REPLAY_FIELDS])
         return self
 
     @classmethod

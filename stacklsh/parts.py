@@ -23,7 +23,8 @@ import numpy as np
 
 from stacklsh.codec import pack, unpack
 from stacklsh.encoding import Encoding, check_finite_fields, part_field
-from stacklsh.online import CodeLearners, ContextLearner
+from stacklsh.online import REPLAY_FIELDS, CodeLearners, ContextLearner, RowsRefused
+from stacklsh.replay import REPLAY_ROWS
 from stacklsh.snapshot import SnapshotError
 from stacklsh.stacked import StackedLSH
 
@@ -95,7 +96,24 @@ def shard_learners(encoding: Encoding, doc: dict) -> CodeLearners:
     if "sgd_coef" in doc:
         part_field(doc, "sgd_coef", "array", doc["coef"].shape)
         part_field(doc, "sgd_intercept", "array", doc["intercept"].shape)
+    if "replay_seen" in doc:
+        check_replay(encoding, doc)
     return CodeLearners.from_part(encoding, doc)
+
+
+def check_replay(encoding: Encoding, doc: dict) -> None:
+    """:class:`SnapshotError` unless the replay sample of shard part ``doc`` holds rows a
+    learner of ``encoding`` takes (:meth:`CodeLearners.check <stacklsh.online.CodeLearners.check>`)."""
+    seen, draws = part_field(doc, "replay_seen", int), part_field(doc, "replay_draws", int)
+    held = min(seen, REPLAY_ROWS) if seen >= 0 else -1
+    if held < 0 or draws < 0:
+        raise SnapshotError("shard part: negative replay counts")
+    for key, shape in zip(REPLAY_FIELDS, [(held,), (held, encoding.n_point_features), (held,), (held,)], strict=True):
+        part_field(doc, key, "array", shape)
+    try:
+        CodeLearners(encoding, doc["shard"], doc["shards"]).check(*(doc[k] for k in REPLAY_FIELDS))
+    except RowsRefused as exc:
+        raise SnapshotError(f"shard part: its replay sample: {exc}", exc.reason) from None
 
 
 def check_shard(encoding: Encoding, doc: dict) -> dict:

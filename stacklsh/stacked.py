@@ -25,7 +25,7 @@ from stacklsh import fitting
 from stacklsh.arrays import argmax_rows, scatter_rows
 from stacklsh.attributes import ATTRIBUTE_SCALES, attribute_cells, attribute_columns, check_attribute_scales, check_attributes, neighbourhood_means
 from stacklsh.batchsvm import batch_passes
-from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive, check_scale
+from stacklsh.checks import check_cloud, check_int, check_int_or_auto, check_option, check_positive, check_scale, check_share
 from stacklsh.classes import UNLABELLED, ClassTable
 from stacklsh.context import context_cells, context_features, context_reach, context_scores
 from stacklsh.encoding import Encoding
@@ -146,6 +146,13 @@ class StackedLSH:
         rows: on SemanticKITTI's 19 classes a fleet from nothing fell 0.03 mean IoU short of
         its configuration in batch; stronger (0.1), a class added to a young model is not
         learned (docs/BENCHMARKS.md, "Online against batch").
+    online_replay : float, default=0.5
+        What the online local learners learn again of their past with each batch of new rows,
+        as a share of the batch: each keeps an even sample of the rows it has learned
+        (:mod:`stacklsh.replay`). A model that learns a second place keeps the first: ten
+        passes over a KITTI scan after Oakland cost Oakland's test cloud 0.025 of accuracy
+        without it, 0.006 with 0.5 (docs/BENCHMARKS.md, "Oakland, then a new city"). 0 learns
+        the new rows alone.
     knn_k : int, default=5
     min_code_points : int, default=20
         A code with fewer training rows in its ball defers to the global learner.
@@ -232,6 +239,7 @@ class StackedLSH:
         final_C=1.0,
         online_alpha=0.01,
         final_alpha=0.01,
+        online_replay=0.5,
         knn_k=5,
         min_code_points=20,
         learner_rows=None,
@@ -258,6 +266,7 @@ class StackedLSH:
         self.final_C = final_C
         self.online_alpha = online_alpha
         self.final_alpha = final_alpha
+        self.online_replay = online_replay
         self.knn_k = knn_k
         self.min_code_points = min_code_points
         self.learner_rows = learner_rows
@@ -307,6 +316,7 @@ class StackedLSH:
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("C", "final_C", "online_alpha", "final_alpha"):
             check_positive(name, getattr(self, name))
+        check_share(self, "online_replay")
         check_scale(self, "scale")
         for name, what in (("context_radii", "context radius"), ("context_columns", "context column half-width")):
             radii = getattr(self, name)
@@ -667,6 +677,8 @@ class StackedLSH:
             del params["attributes"]
         if not self.attributes or not params["attribute_scales"]:
             del params["attribute_scales"]  # none: what an encoding from before them reads
+        if not params["online_replay"]:
+            del params["online_replay"]  # none: what an encoding from before the replay reads
         if self._auto():
             if not hasattr(self, "bits_"):
                 raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
@@ -700,6 +712,9 @@ class StackedLSH:
         # without the key: a model with attributes from before their means averages none; one
         # without attributes has nothing to average, and keeps the default as a new one
         params.setdefault("attribute_scales", () if params.get("attributes") else ATTRIBUTE_SCALES)
+        # without the key: a model or encoding from before the replay replays nothing, and
+        # keeps its encoding's id
+        params.setdefault("online_replay", 0.0)
         for name in ("context_radii", "context_columns", "attributes", "attribute_scales"):
             if isinstance(params.get(name), list):
                 params[name] = tuple(params[name])

@@ -377,6 +377,29 @@ def test_from_part_rejects_misshapen_sgd_iterates(online):
         parts.shard_learners(enc, without)
 
 
+def test_from_part_rejects_a_bad_replay_sample(online):
+    enc = online["encoding"]
+    doc = online["shards"][0].part(with_sgd=True)
+    assert doc["replay_seen"] > len(doc["replay_rows"]) > 0  # the stream outgrew the sample
+    parts.shard_learners(enc, doc)
+    rows, labels = doc["replay_rows"], doc["replay_labels"]
+    nan_rows = rows.copy()
+    nan_rows[0, 0] = np.nan
+    for changes, match in (
+        ({"replay_rows": rows[:-1]}, "replay_rows"),
+        ({"replay_rows": rows[:, :-1]}, "replay_rows"),
+        ({"replay_labels": labels[:-1]}, "replay_labels"),
+        ({"replay_seen": 10}, "replay_codes"),  # 10 rows seen hold 10
+        ({"replay_seen": -1}, "negative"),
+        ({"replay_draws": "2"}, "replay_draws"),
+        ({"replay_rows": nan_rows}, "NaN"),
+        ({"replay_labels": np.full_like(labels, N_CLASSES)}, "labels"),
+        ({"replay_codes": np.full_like(doc["replay_codes"], 1 << PARAMS["bits"])}, "codes"),
+    ):
+        with pytest.raises(SnapshotError, match=match):
+            parts.shard_learners(enc, {**doc, **changes})
+
+
 def test_check_context_rejects_bad_parts(online, other_encoding):
     enc = online["encoding"]
     good = online["context"].part()
@@ -411,10 +434,11 @@ def test_a_fleet_learns_online(online):
     shard0, shard1 = online["shards"]
     assert shard0.points_learned == online["streamed"] and shard1.points_learned == 0
     per = PARAMS["folds"] + 1
-    folds = np.concatenate([b[3] for b in online["batches"]])
-    assert shard0.table.n_seen_[per - 1] == online["streamed"]  # the global full learner
-    for f in range(PARAMS["folds"]):  # a global fold learner learns the rows outside its fold
-        assert shard0.table.n_seen_[f] == int((folds != f).sum())
+    # the global full learner steps on every row once, and on the rows replayed beside them
+    replayed = shard0.rows_replayed
+    assert 0 < replayed < online["streamed"] and shard0.table.n_seen_[per - 1] == online["streamed"] + replayed
+    # a global fold learner steps on the rows outside its fold: each row outside all but one
+    assert shard0.table.n_seen_[:per - 1].sum() == (PARAMS["folds"] - 1) * shard0.table.n_seen_[per - 1]
     assert not shard1.table.n_seen_[:per].any()  # shard 1 leaves the global learner alone
     # the context learner saw the labelled rows of every cloud but the first (no model yet)
     assert online["context"].rows_learned == online["streamed"] - len(online["batches"][0][2])
@@ -534,6 +558,8 @@ def test_a_restored_shard_goes_on_learning_identically(online):
         assert np.array_equal(original.table.n_seen_, restored.table.n_seen_)
         assert original.points_learned == restored.points_learned
         assert original.updates == restored.updates
+        # the replay sample came back with it: the second batch replayed the same rows
+        assert original.rows_replayed == restored.rows_replayed > 0
 
 
 def test_a_restored_context_goes_on_learning_identically(online):
