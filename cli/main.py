@@ -206,6 +206,8 @@ def cmd_hasher(args) -> int:
     overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
     if s.scale is not None:  # STACKLSH_SCALE is not checked by the parser's type
         overrides["scale"] = _scale_setting(s.scale)
+    if s.online_replay is not None:
+        overrides["online_replay"] = s.online_replay
     params = config.params(**overrides)
     # two sessions: scans and labels on one the router gives up within a second of silence (a
     # hasher stopped or hung: its token goes, and the other members take its share), learning
@@ -269,6 +271,8 @@ def cmd_up(args) -> int:
         extra += ["--features", s.features]
     if s.scale is not None:
         extra += ["--scale", str(_scale_setting(s.scale))]
+    if s.online_replay is not None:
+        extra += ["--online-replay", str(s.online_replay)]
     if s.classes is not None:
         extra += ["--classes", str(Path(s.classes).resolve())]
     if s.ros_labels:
@@ -397,6 +401,11 @@ def cmd_replay(args) -> int:
     return 0
 
 
+#: What ``--online-replay`` sets, for ``up`` and ``hasher`` (:mod:`stacklsh.replay`).
+REPLAY_HELP = ("the share of each labelled batch that the code learners learn again from an even sample of the rows they learned before, "
+               "so that a new place does not erase the last")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stacklsh", description="Stacked locally hashed learning for point clouds.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -492,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=FEATURE_SETS, help="features of a fresh fleet (default: compact)")
     p.add_argument("--scale", type=_scale, help="the scale of a fresh fleet: auto, from the point spacing of the first labelled cloud it learns (a new sensor), "
                    "or a power of two from 1 to 16 (env STACKLSH_SCALE; default: 1, Oakland's)")
+    p.add_argument("--online-replay", type=float, help=f"of a fresh fleet: {REPLAY_HELP} (env STACKLSH_ONLINE_REPLAY; default: 0.5; 0: none)")
     p.add_argument("--classes", help="the class table (YAML or JSON) of a fresh fleet (env STACKLSH_CLASSES; default: Oakland's five)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="the hashers also answer every scan as a PointCloud2 on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--metrics-base", type=int, help="first port of the workers' metrics endpoints, one per worker (env STACKLSH_METRICS_BASE; default: 9101; 0: none)")
@@ -543,6 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--features", choices=FEATURE_SETS, help="features if this hasher proposes the fleet's encoding (env STACKLSH_FEATURES)")
     p.add_argument("--classes", help="the class table (YAML or JSON) if this hasher proposes the fleet's encoding (env STACKLSH_CLASSES)")
     p.add_argument("--scale", type=_scale, help="the scale if this hasher proposes the fleet's encoding: auto (from the first labelled cloud's point spacing) or a power of two from 1 to 16 (env STACKLSH_SCALE; default: 1)")
+    p.add_argument("--online-replay", type=float, help=f"if this hasher proposes the fleet's encoding: {REPLAY_HELP} (env STACKLSH_ONLINE_REPLAY; default: 0.5; 0: none)")
     p.add_argument("--ros-labels", action="store_true", default=None, help="also answer every scan as a PointCloud2 (x, y, z float32, label uint8) on {prefix}/labels/{sensor}/ros (env STACKLSH_ROS_LABELS)")
     p.add_argument("--max-scan-age-s", type=float, help="a scan that waited longer is answered with status too_old, not labelled (env STACKLSH_MAX_SCAN_AGE_S; default: 2; 0: never)")
     p.add_argument("--order-hold-s", type=float, help="each sensor's answers in the order of its scans: an answer waits at most this long for the earlier scans' "

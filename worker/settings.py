@@ -75,6 +75,8 @@ class HasherSettings(BusSettings):
     features: str | None = None
     #: "auto" (from the first labelled cloud's point spacing) or a power of two; None: FLEET's
     scale: str | float | None = None
+    #: the share of each batch the code learners learn again from their replay sample; None: FLEET's
+    online_replay: float | None = Field(default=None, ge=0, le=10)
     classes: str | None = None
     metrics_port: int | None = None
     metrics_host: str = "127.0.0.1"
@@ -97,6 +99,7 @@ class UpSettings(_Settings):
     bits: int | None = None
     features: str | None = None
     scale: str | float | None = None
+    online_replay: float | None = Field(default=None, ge=0, le=10)
     classes: str | None = None
     metrics_base: int = 9101
     #: the workers' metrics endpoints listen here (default: the host of ``http``)
