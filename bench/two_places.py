@@ -2,15 +2,15 @@
 the second place costs the first.
 
     python -m bench.two_places --data DIR --kitti DIR [--seeds 0,1,2] [--passes 3] [--tiles 4]
-                               [--kitti-passes N] [--replay R] [--out two_places.json]
+                               [--kitti-passes N] [--online-replay SHARE] [--out two_places.json]
                                [--plot two_places.png] [--fleet]
 
 The fleet's configuration learns online as a fleet does (``partial_fit``, :mod:`stacklsh.online`):
 ``--passes`` passes over Oakland's training cloud (part3_an) in ``--tiles`` strips, then
 ``--kitti-passes`` (by default as many) over SemanticKITTI's scan 000000, its points ahead of
-the car labelled (x > 0) and the others geometry, in strips too; with ``--replay R``, each
-KITTI strip is followed by R of Oakland's strips learned again, in turn (a replay of the
-first place). After every strip both places are scored: Oakland's test cloud
+the car labelled (x > 0) and the others geometry, in strips too; the code learners replay
+their past as the model's ``online_replay`` says (``--online-replay``: FLEET's 0.5 by
+default, 0 for none; :mod:`stacklsh.replay`). After every strip both places are scored: Oakland's test cloud
 (part3_am) and scan 000001's points behind the car (x < 0), the street the KITTI protocols score
 (``bench.bench_sensors``). Beside that stream, for the second place: the same KITTI stream
 learned from nothing, and ``stacklsh train``'s configuration (BEST, its scale from the scan's
@@ -29,8 +29,8 @@ classes present in either beside them.
 
 Each figure is the mean over ``--seeds`` (the model's ``random_state``), with every seed's
 curve in the JSON; ``--plot`` draws both places' accuracy against the labelled points learned.
-``--fleet`` also runs the two streams through a fleet (``stacklsh up``, over the bus, each
-strip once the last is learned; no replay), both places scored over HTTP after each stream.
+``--fleet`` also runs the two streams through a fleet (``stacklsh up --online-replay``, over
+the bus, each strip once the last is learned), both places scored over HTTP after each stream.
 """
 
 from __future__ import annotations
@@ -93,31 +93,27 @@ def labels_scores(truth, predicted) -> dict:
     return {"overall_accuracy": s["overall_accuracy"], "mean_iou": s["mean_iou"], "mean_iou_truth_classes": mean_iou_truth_classes(s)}
 
 
-def stream(model, clouds, places: dict, curve: list, stage: str, learned: int, replay=()) -> int:
-    """``model`` learns each of ``clouds`` in turn, then as many clouds of ``replay`` (a list
-    of lists, one a cloud: the clouds learned again after it), every place of ``places``
-    scored after each into ``curve``; returns the labelled points learned since the model's
-    start, those learned again included."""
-    for k, (points, labels) in enumerate(clouds):
-        for p, y in [(points, labels), *(replay[k] if replay else ())]:
-            model.partial_fit(p, y)
-            learned += int((y != UNLABELLED).sum())
-        curve.append({"stage": stage, "points_learned": learned, **{name: place_scores(model, *cloud) for name, cloud in places.items()}})
+def stream(model, clouds, places: dict, curve: list, stage: str, learned: int) -> int:
+    """``model`` learns each of ``clouds`` in turn, every place of ``places`` scored after each
+    into ``curve`` (with the rows its code learners replayed so far); returns the labelled
+    points learned since the model's start."""
+    for points, labels in clouds:
+        model.partial_fit(points, labels)
+        learned += int((labels != UNLABELLED).sum())
+        curve.append({"stage": stage, "points_learned": learned, "rows_replayed": model.online_codes_.rows_replayed, **{name: place_scores(model, *cloud) for name, cloud in places.items()}})
     return learned
 
 
-def one_seed(seed: int, oakland_train, places: dict, kitti_train, passes: int, tiles: int, kitti_passes: int, replay: int = 0) -> dict:
-    """Oakland then KITTI (each KITTI strip followed by ``replay`` of Oakland's, in turn),
-    KITTI alone, and KITTI in batch, at ``seed``."""
-    oakland_strips = list(strips(*oakland_train, tiles))
-    oakland_pieces = oakland_strips * passes
+def one_seed(seed: int, oakland_train, places: dict, kitti_train, passes: int, tiles: int, kitti_passes: int, online_replay: float) -> dict:
+    """Oakland then KITTI, KITTI alone, and KITTI in batch, at ``seed``, the online learners
+    replaying ``online_replay``."""
+    oakland_pieces = list(strips(*oakland_train, tiles)) * passes
     kitti_pieces = list(strips(*kitti_train, tiles)) * kitti_passes
-    replayed = [[oakland_strips[(k * replay + j) % len(oakland_strips)] for j in range(replay)] for k in range(len(kitti_pieces))]
-    model = FLEET.estimator(random_state=seed, class_table=OAKLAND_TABLE.to_doc())
+    model = FLEET.estimator(random_state=seed, class_table=OAKLAND_TABLE.to_doc(), online_replay=online_replay)
     curve: list = []
     learned = stream(model, oakland_pieces, places, curve, "oakland", 0)
-    stream(model, kitti_pieces, places, curve, "kitti", learned, replay=replayed if replay else ())
-    alone = FLEET.estimator(random_state=seed, class_table=OAKLAND_TABLE.to_doc())
+    stream(model, kitti_pieces, places, curve, "kitti", learned)
+    alone = FLEET.estimator(random_state=seed, class_table=OAKLAND_TABLE.to_doc(), online_replay=online_replay)
     alone_curve: list = []
     stream(alone, kitti_pieces, {"kitti": places["kitti"]}, alone_curve, "kitti", 0)
     batch = BEST.estimator(random_state=seed, class_table=OAKLAND_TABLE.to_doc(), scale="auto")
@@ -125,13 +121,14 @@ def one_seed(seed: int, oakland_train, places: dict, kitti_train, passes: int, t
     return {"seed": seed, "curve": curve, "kitti_alone_curve": alone_curve, "kitti_batch": place_scores(batch, *places["kitti"])}
 
 
-def fleet_run(oakland_train, places: dict, kitti_train, passes: int, kitti_passes: int, tiles: int) -> dict:
-    """The two streams through a fleet of FLEET's configuration (no replay), both places
-    scored over HTTP after Oakland's and after KITTI's."""
+def fleet_run(oakland_train, places: dict, kitti_train, passes: int, kitti_passes: int, tiles: int, online_replay: float) -> dict:
+    """The two streams through a fleet of FLEET's configuration replaying ``online_replay``,
+    both places scored over HTTP after Oakland's and after KITTI's."""
     from worker.localfleet import running_fleet
 
     out = {}
-    with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "two-places", features=FLEET.features, bits=FLEET.bits, timeout=120) as fleet:
+    env = {"STACKLSH_ONLINE_REPLAY": str(online_replay)}
+    with tempfile.TemporaryDirectory() as tmp, running_fleet(Path(tmp), "two-places", features=FLEET.features, bits=FLEET.bits, timeout=120, env=env) as fleet:
         for stage, (points, labels), frame, n in (("oakland", oakland_train, "an-strip", passes), ("kitti", kitti_train, "kitti-000000-strip", kitti_passes)):
             stream_report = fleet.teach(points, labels, passes=n, strips=tiles, frame=frame)
             scored = {}
@@ -218,7 +215,8 @@ def main(argv=None) -> int:
     parser.add_argument("--passes", type=int, default=3, help="passes over each place's training cloud (default: %(default)s)")
     parser.add_argument("--tiles", type=int, default=4, help="strips along x a pass streams, one at a time (default: %(default)s)")
     parser.add_argument("--kitti-passes", type=int, help="passes over the KITTI scan (default: --passes)")
-    parser.add_argument("--replay", type=int, default=0, help="Oakland strips learned again after each KITTI strip, in process (default: %(default)s)")
+    parser.add_argument("--online-replay", type=float, default=FLEET.params()["online_replay"],
+                        help="the share of each batch the code learners learn again from their past (the model's online_replay; default: %(default)s, 0: none)")
     parser.add_argument("--out", default="two_places.json")
     parser.add_argument("--plot", default="two_places.png", help="the curves as a PNG (default: %(default)s)")
     parser.add_argument("--fleet", action="store_true", help="also stream both places through a fleet over the bus (its seed, 0)")
@@ -226,8 +224,8 @@ def main(argv=None) -> int:
     args.kitti_passes = args.passes if args.kitti_passes is None else args.kitti_passes
     if args.passes < 1 or args.tiles < 1 or args.kitti_passes < 1:
         parser.error("--passes, --kitti-passes and --tiles must be at least 1")
-    if args.replay < 0:
-        parser.error("--replay must be 0 or more")
+    if not 0 <= args.online_replay <= 10:
+        parser.error("--online-replay must be in [0, 10]")
     root = Path(args.kitti)
     if not (root / "semantic-kitti.yaml").is_file() or not (root / "sequences" / "00").is_dir():
         parser.error(f"--kitti: expected the semantickitti-sample folder (sequences/00 and semantic-kitti.yaml), got {root}")
@@ -237,10 +235,10 @@ def main(argv=None) -> int:
     kitti_train, kitti_test = kitti_place(root)
     places = {"oakland": (test.points, test.labels), "kitti": kitti_test}
     report = {"config": {"method": FLEET.method, "bits": FLEET.bits, "features": FLEET.features, "folds": FLEET.folds},
-              "passes": args.passes, "kitti_passes": args.kitti_passes, "replay": args.replay, "tiles": args.tiles, "seeds": args.seeds, "class_map": KITTI_AS_OAKLAND,
+              "passes": args.passes, "kitti_passes": args.kitti_passes, "online_replay": args.online_replay, "tiles": args.tiles, "seeds": args.seeds, "class_map": KITTI_AS_OAKLAND,
               "kitti_points_labelled": int((kitti_train[1] != UNLABELLED).sum()), "kitti_points_scored": int((kitti_test[1] != UNLABELLED).sum()), "runs": []}
     for seed in args.seeds:
-        run = one_seed(seed, (train.points, train.labels), places, kitti_train, args.passes, args.tiles, args.kitti_passes, args.replay)
+        run = one_seed(seed, (train.points, train.labels), places, kitti_train, args.passes, args.tiles, args.kitti_passes, args.online_replay)
         report["runs"].append(run)
         end_oakland = [c for c in run["curve"] if c["stage"] == "oakland"][-1]
         end = run["curve"][-1]
@@ -252,7 +250,7 @@ def main(argv=None) -> int:
     print(f"mean of {len(args.seeds)} seeds: Oakland am OA {oa['oakland_before_kitti']:.4f} before KITTI, {oa['oakland_after_kitti']:.4f} after ({s['oakland_change']:+.4f}); "
           f"KITTI mean IoU {iou['kitti_after_oakland']:.4f} after Oakland, {iou['kitti_alone']:.4f} from nothing, {iou['kitti_batch']:.4f} in batch ({s['kitti_against_batch']:+.4f})")
     if args.fleet:
-        report["fleet"] = fleet_run((train.points, train.labels), places, kitti_train, args.passes, args.kitti_passes, args.tiles)
+        report["fleet"] = fleet_run((train.points, train.labels), places, kitti_train, args.passes, args.kitti_passes, args.tiles, args.online_replay)
         print(f"fleet: Oakland am OA {report['fleet']['oakland_change']:+.4f} after KITTI")
     Path(args.out).write_text(json.dumps(report, indent=2))
     plot(report, Path(args.plot))

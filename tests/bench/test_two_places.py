@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from bench.two_places import KITTI_AS_OAKLAND, kitti_lookup, kitti_place, main
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
@@ -49,7 +50,8 @@ def test_a_stream_over_both_places_scores_both_after_every_strip_in_process_and_
     assert second["kitti"]["overall_accuracy"] > first["kitti"]["overall_accuracy"]
 
 
-def test_replay_learns_an_oakland_strip_again_after_each_kitti_strip(oakland_dir, kitti_sample):
+@pytest.mark.parametrize("share", [0.0, 0.5])
+def test_the_online_replay_asked_for_is_what_the_learners_replay(oakland_dir, kitti_sample, share):
     from bench.two_places import one_seed
     from trainer import oakland
     from worker.client import strips
@@ -57,11 +59,9 @@ def test_replay_learns_an_oakland_strip_again_after_each_kitti_strip(oakland_dir
     train, test = oakland.load_train(oakland_dir), oakland.load_test(oakland_dir)
     kitti_train, kitti_test = kitti_place(kitti_sample)
     places = {"oakland": (test.points, test.labels), "kitti": kitti_test}
-    run = one_seed(0, (train.points, train.labels), places, kitti_train, 1, 2, 1, replay=1)
-    oakland_strips = [int((y != UNLABELLED).sum()) for _, y in strips(train.points, train.labels, 2)]
-    kitti_strips = [int((y != UNLABELLED).sum()) for _, y in strips(*kitti_train, 2)]
-    learned = [c["points_learned"] for c in run["curve"] if c["stage"] == "kitti"]
-    start = [c["points_learned"] for c in run["curve"] if c["stage"] == "oakland"][-1]
-    # each KITTI strip, then the next Oakland strip in turn
-    expected = np.cumsum([k + oakland_strips[i % len(oakland_strips)] for i, k in enumerate(kitti_strips)]) + start
-    assert learned == expected.tolist()
+    run = one_seed(0, (train.points, train.labels), places, kitti_train, 1, 2, 1, online_replay=share)
+    batches = [int((y != UNLABELLED).sum()) for _, y in [*strips(train.points, train.labels, 2), *strips(*kitti_train, 2)]]
+    # every strip after the first replays its share of rows beside its own
+    expected = np.cumsum([0] + [round(share * n) for n in batches[1:]])
+    assert [c["rows_replayed"] for c in run["curve"]] == expected.tolist()
+    assert [c["points_learned"] for c in run["curve"]] == np.cumsum(batches).tolist()  # replayed rows are not points learned
