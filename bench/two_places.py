@@ -135,7 +135,8 @@ def fleet_run(oakland_train, places: dict, kitti_train, passes: int, kitti_passe
             for name, (test_points, truth) in places.items():
                 predicted, version = classify_over_http(fleet, test_points)
                 scored[name] = {**labels_scores(truth, predicted), "model_version": version}
-            out[f"after_{stage}"] = {"stream": stream_report, **scored}
+            info = fleet.client.model_info()
+            out[f"after_{stage}"] = {"stream": stream_report, **scored, "model": {k: info.get(k) for k in ("online_replay", "rows_replayed", "points_learned")}}
             print(f"fleet, after {stage}: Oakland am OA {scored['oakland']['overall_accuracy']:.4f}, KITTI OA {scored['kitti']['overall_accuracy']:.4f}, "
                   f"mean IoU {scored['kitti']['mean_iou_truth_classes']:.4f} (model version {scored['kitti']['model_version']})", flush=True)
     out["oakland_change"] = round(out["after_kitti"]["oakland"]["overall_accuracy"] - out["after_oakland"]["oakland"]["overall_accuracy"], 4)

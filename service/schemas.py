@@ -123,10 +123,12 @@ class ModelInfo(BaseModel):
     folds: int | None = None
     features: str | None = None
     scale: float | None = Field(default=None, description="what every length of the features and the context is multiplied by (1: Oakland's; a fleet of --scale auto takes it from its first labelled cloud)")
+    online_replay: float | None = Field(default=None, description="the share of each labelled batch the code learners learn again from an even sample of their past (0: none)")
     n_classes: int | None = None
     codes_populated: int
     points_learned: int = Field(description="labelled points the model has learned, each once (with a published model's, learned in batch)")
     points_acknowledged: int | None = Field(default=None, description="labelled points in the training log: acknowledged to their senders (None: no log answered)")
+    rows_replayed: int | None = Field(default=None, description="rows the code learners learned again from their replay samples, beside the points learned")
     learners: dict[str, LearnerLag] | None = Field(default=None, description="each learner's lag behind the training log (None: no log answered)")
     workers: dict[str, WorkerState] | None = Field(default=None, description="every worker of the fleet the gateway has seen ({role}/{id}), and whether it answers")
     stacked: bool

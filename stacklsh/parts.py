@@ -128,6 +128,8 @@ def check_shard(encoding: Encoding, doc: dict) -> dict:
         raise SnapshotError(f"shard part: shard {shard} of {shards}")
     for k in ("version", "points_learned"):
         part_field(doc, k, int)
+    if "rows_replayed" in doc and (part_field(doc, "rows_replayed", int) < 0):
+        raise SnapshotError("shard part: negative counts")
     params = encoding.params
     n_learners = (len(range(shard, 1 << params["bits"], shards)) + 1) * (params["folds"] + 1)
     c, d = encoding.n_classes, encoding.n_point_features

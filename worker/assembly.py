@@ -196,7 +196,8 @@ class Assembler:
         if enc:
             p = enc.params
             doc.update(bits=p["bits"], hamming_radius=p["hamming_radius"], folds=p["folds"], features=p["features"], scale=float(p.get("scale", 1.0)),
-                       n_classes=enc.n_classes)
+                       online_replay=float(p.get("online_replay", 0.0)), n_classes=enc.n_classes)
+            doc["rows_replayed"] = sum(int(s.get("rows_replayed", 0)) for s in shards.values())
             if p.get("class_table") is not None:
                 doc["class_table"] = p["class_table"]
         if model is not None:

@@ -48,6 +48,8 @@ def test_a_stream_over_both_places_scores_both_after_every_strip_in_process_and_
     assert second["stream"]["points_streamed"] == report["kitti_points_labelled"]
     assert second["kitti"]["model_version"] > first["kitti"]["model_version"]
     assert second["kitti"]["overall_accuracy"] > first["kitti"]["overall_accuracy"]
+    # the fleet's code learners replayed their past, as --online-replay asked
+    assert first["model"]["online_replay"] == 0.5 and second["model"]["rows_replayed"] > first["model"]["rows_replayed"] > 0
 
 
 @pytest.mark.parametrize("share", [0.0, 0.5])

@@ -357,6 +357,8 @@ def test_check_shard_rejects_misshapen_parts(online):
         {"shards": 3},  # shard 1 of 3 owns another number of codes
         {"version": "1"},
         {"points_learned": True},
+        {"rows_replayed": "12"},
+        {"rows_replayed": -1},
         {"part": "context"},
     ):
         with pytest.raises(SnapshotError):

@@ -76,3 +76,13 @@ def test_a_part_on_another_key_older_or_not_finite_is_refused_and_counted(fleet_
     assert not offer(a, first["context"], coef=coef, version=first["context"]["version"] + 5)
     assert dict(a.stats.rejected) == {"model:wrong_key": 2, "model:stale": 1, "model:nan": 1}
     assert a.model()[1] == version + 1  # the newer shard 1 only
+
+
+def test_the_model_info_says_the_replay_share_and_the_rows_every_shard_replayed(fleet_parts):
+    first, _ = fleet_parts
+    a = serving(first)
+    assert a.info()["online_replay"] == first["encoding"]["params"]["online_replay"] == 0.5
+    assert a.info()["rows_replayed"] == 0  # a batch fit's learners have replayed nothing
+    assert offer(a, first["shard/0"], version=first["shard/0"]["version"] + 1, rows_replayed=300)
+    assert offer(a, first["shard/1"], version=first["shard/1"]["version"] + 1, rows_replayed=45)
+    assert a.info()["rows_replayed"] == 345
