@@ -273,6 +273,9 @@ def main(argv=None) -> int:
     parser.add_argument("--features", default=FLEET.features, choices=FEATURE_SETS, help="default: the fleet's, %(default)s")
     parser.add_argument("--bits", type=int, default=FLEET.bits)
     parser.add_argument("--folds", type=int, default=FLEET.folds, help="stacking folds of the model (default: the fleet's, %(default)s)")
+    parser.add_argument("--online-replay", type=float, default=FLEET.params()["online_replay"],
+                        help="the model's online_replay: the share of each labelled batch its code learners learn again from their past (default: %(default)s; "
+                             "0 gives a model that a revision from before the replay reads)")
     parser.add_argument("--rate", type=float, default=10.0, help="scans per second (default: %(default)s)")
     parser.add_argument("--points", type=int, default=100_000, help="points per scan (default: %(default)s)")
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds of scans (default: %(default)s)")
@@ -289,10 +292,10 @@ def main(argv=None) -> int:
     if args.rounds < 1:
         parser.error(f"--rounds must be at least 1, got {args.rounds}")
 
-    report = {"features": args.features, "bits": args.bits, "folds": args.folds, "hashers": args.hashers}
+    report = {"features": args.features, "bits": args.bits, "folds": args.folds, "online_replay": args.online_replay, "hashers": args.hashers}
     real = real_scans(args.data, args.points)
     with tempfile.TemporaryDirectory() as tmp:
-        model = model_for(FLEET.method, args.bits, args.features, folds=args.folds)
+        model = model_for(FLEET.method, args.bits, args.features, folds=args.folds, online_replay=args.online_replay)
         if real is not None:
             sensors, oakland_train = real
             print(f"training a {args.features} b={args.bits} model with {args.folds} folds on Oakland's training cloud for the fleet to start from; "

@@ -131,3 +131,15 @@ def test_online_replay_is_checked():
     for value, error in ((-0.1, ValueError), (float("nan"), ValueError), (11.0, ValueError), ("0.5", TypeError), (True, TypeError)):
         with pytest.raises(error, match="online_replay"):
             StackedLSH(online_replay=value).validate_params()
+
+
+def test_a_snapshot_of_a_model_without_replay_has_the_parameters_of_before_the_replay():
+    from stacklsh.codec import unpack
+    from stacklsh.snapshot import model_from_bytes, model_to_bytes
+
+    points, labels = street_scene(3000, seed=1)
+    for share in (0.0, 0.5):
+        model = StackedLSH(**PARAMS, online_replay=share).partial_fit(points, labels, classes=np.arange(5))
+        data = model_to_bytes(model)
+        assert ("online_replay" in unpack(data)["params"]) == (share > 0)
+        assert model_from_bytes(data, estimator=False).online_replay == share
