@@ -4,11 +4,11 @@ forgetting one place while it learns the next.
 An online learner's SGD steps follow the rows it is given now. A fleet that knew Oakland and
 then drives a new city for long learns only that city's rows, and its weights drift to them:
 ten passes over one KITTI scan cost Oakland's test cloud 0.025 of accuracy (docs/BENCHMARKS.md,
-"Oakland, then a new city"). So every learner keeps an even sample of every row it has learned
-(:class:`ReplaySample`, reservoir sampling: each row of the whole past has the same chance to
-be in it, whatever came first), and with each batch of new rows it learns a share of that
-many rows drawn from the sample (:data:`REPLAY_SHARE`): the past keeps a voice in proportion
-to the rows it had.
+"Oakland, then a new city"). So the code learners keep an even sample of every row they have
+learned (:class:`ReplaySample`, reservoir sampling: each row of the whole past has the same
+chance to be in it, whatever came first), and with each batch of new rows they learn a share
+of that many rows drawn from the sample (the model's ``online_replay``, 0.5:
+:func:`replay_count`): the past keeps a voice in proportion to the rows it had.
 
 The sample is saved with the learner's state (its part with the SGD iterates), so a learner
 restarted from it goes on as it would have. Replayed rows are SGD steps but not rows
@@ -18,10 +18,6 @@ learned: no count of learned points or rows includes them.
 from __future__ import annotations
 
 import numpy as np
-
-#: Rows replayed with each batch of new rows, as a share of the batch: 0.5 learns half as many
-#: past rows as new ones (half again the work of a batch).
-REPLAY_SHARE = 0.5
 
 #: The rows a learner's sample holds at most (of 124 features: 4 MB). Ten passes over a KITTI
 #: scan after Oakland lost Oakland's test cloud as much with 32,768 as with this.
@@ -125,14 +121,15 @@ class ReplaySample:
                 store[:held] = c
 
     def clear(self) -> None:
-        """An empty sample (rows of a width no learner takes any longer)."""
+        """An empty sample, for rows that no longer sample the world (a class was added)."""
         self.seen, self._columns = 0, None
 
 
-def replay_count(new_rows: int, held: int, share: float = REPLAY_SHARE) -> int:
-    """Rows to replay beside ``new_rows`` new ones from a sample holding ``held``.
+def replay_count(new_rows: int, held: int, share: float) -> int:
+    """Rows to replay beside ``new_rows`` new ones from a sample holding ``held``, at ``share``
+    (0.5: half as many past rows as new ones, half again the work of the batch).
 
-    >>> replay_count(1000, 50), replay_count(1000, 0), replay_count(0, 50)
+    >>> replay_count(1000, 50, 0.5), replay_count(1000, 0, 0.5), replay_count(0, 50, 0.5)
     (500, 0, 0)
     """
     return int(round(share * new_rows)) if held else 0

@@ -39,7 +39,7 @@ def test_a_sample_fills_before_it_replaces_and_draws_only_what_it_holds():
     assert len(index) == 1000 and set(index.tolist()) <= set(range(60))
     assert np.array_equal(rows[:, 0], index)
     assert len(ReplaySample(10).draw(5)) == 0  # nothing added: no columns to draw
-    assert replay_count(1000, 0) == 0 and replay_count(1000, 10, 0.5) == 500
+    assert replay_count(1000, 0, 0.5) == 0 and replay_count(1000, 10, 0.5) == 500 and replay_count(1000, 10, 0.0) == 0
 
 
 def test_a_sample_refuses_ragged_rows_and_holds_nothing_at_capacity_zero():
