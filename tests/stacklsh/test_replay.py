@@ -143,3 +143,29 @@ def test_a_snapshot_of_a_model_without_replay_has_the_parameters_of_before_the_r
         data = model_to_bytes(model)
         assert ("online_replay" in unpack(data)["params"]) == (share > 0)
         assert model_from_bytes(data, estimator=False).online_replay == share
+
+
+def test_a_class_change_leaves_no_row_in_the_sample_that_the_new_table_would_misread():
+    from stacklsh.classes import ClassChange
+
+    table = {"classes": [{"name": "vegetation", "reads": [3, 4, 5]}, {"name": "wire", "reads": [14]}, {"name": "pole", "reads": [64]},
+                         {"name": "ground", "reads": [2, 11]}, {"name": "facade", "reads": [6]}]}
+    model = StackedLSH(**PARAMS, class_table=table)
+    for seed in range(2):
+        model.partial_fit(*street_scene(6000, seed=100 + seed))
+    codes = model.online_codes_
+    held = codes.replay.held()[2].copy()  # held() gives views of the sample
+    assert set(np.unique(held)) == set(range(5))
+    # a removed class: its rows leave the sample, the others stay
+    model.change_classes(ClassChange("remove", "wire"))
+    left = codes.replay.held()[2].copy()
+    assert 1 not in left and len(left) == int((held != 1).sum())
+    # a rename changes what no row means
+    model.change_classes(ClassChange("rename", "pole", to="post"))
+    assert np.array_equal(codes.replay.held()[2], left)
+    # an added class (and a split): the old rows are of a world without it, and go
+    model.change_classes(ClassChange("add", "car", reads=(10,)))
+    assert len(codes.replay) == 0
+    points, labels = street_scene(6000, seed=102)
+    model.partial_fit(points, np.where(labels == 1, UNLABELLED, labels))  # no wire any more
+    assert len(codes.replay) > 0 and 1 not in codes.replay.held()[2]
