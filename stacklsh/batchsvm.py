@@ -43,6 +43,7 @@ import numpy as np
 
 from stacklsh.arrays import dot_one, dots_into
 from stacklsh.jit import get_num_threads, njit, prange, prefetch
+from stacklsh.sampling import GOLDEN_GAMMA, splitmix64
 
 #: liblinear's stopping tolerance on the span of the projected gradients of a pass (its default
 #: for the dual solvers; scikit-learn's 1e-4 solves far past what the labels need)
@@ -307,11 +308,7 @@ def _buckets(costs: np.ndarray, n_buckets: int) -> tuple[np.ndarray, np.ndarray]
 @njit(cache=True, inline="always")
 def _row_draw(seed, group, row):
     # splitmix64 of the group and the row: a uniform draw in [0, 1), the same on every run
-    h = (np.uint64(group) << np.uint64(40)) ^ np.uint64(row) ^ (np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15))
-    h = h + np.uint64(0x9E3779B97F4A7C15)
-    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    h = h ^ (h >> np.uint64(31))
+    h = splitmix64((np.uint64(group) << np.uint64(40)) ^ np.uint64(row) ^ (np.uint64(seed) * np.uint64(GOLDEN_GAMMA)))
     return np.float64(h >> np.uint64(11)) / 9007199254740992.0
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from stacklsh.classes import UNLABELLED
+from stacklsh.jit import njit
 
 #: points of several clouds from which :meth:`StackedLSH.fit_clouds
 #: <stacklsh.stacked.StackedLSH.fit_clouds>` fixes its encoding
@@ -33,13 +34,28 @@ def point_keys(cloud: int, index, salt: int, seed: int) -> np.ndarray:
     >>> len(np.unique(keys)), bool((keys == point_keys(0, np.arange(1000), salt=1, seed=0)).all())
     (1000, True)
     """
-    with np.errstate(over="ignore"):  # the multiplications wrap around (mod 2**64) on purpose
-        h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
-        h ^= np.uint64((seed * 0x9E3779B97F4A7C15 + salt) % (1 << 64))
-        h = h + np.uint64(0x9E3779B97F4A7C15)
-        h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return h ^ (h >> np.uint64(31))
+    h = (np.uint64(cloud) << np.uint64(40)) ^ np.asarray(index, np.uint64)
+    return splitmix64(h ^ np.uint64((seed * GOLDEN_GAMMA + salt) % (1 << 64)))
+
+
+#: splitmix64's increment, 2**64 over the golden ratio
+GOLDEN_GAMMA = 0x9E3779B97F4A7C15
+
+
+@njit(cache=True)
+def splitmix64(h):
+    """splitmix64's output for state ``h`` (Steele, Lea and Flood, OOPSLA 2014): the state moved
+    by :data:`GOLDEN_GAMMA`, then mixed; a bijection of the uint64s. ``h`` a uint64 or an array
+    of them (the arithmetic wraps around mod 2**64). Every seeded draw of a batch fit goes
+    through it (:func:`point_keys`, the thinning of :mod:`stacklsh.batchsvm`).
+
+    >>> hex(splitmix64(np.uint64(0)))  # the generator's first output from seed 0
+    '0xe220a8397b1dcdaf'
+    """
+    h = h + np.uint64(GOLDEN_GAMMA)
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return h ^ (h >> np.uint64(31))
 
 
 def water_level(counts, cap: int) -> int:

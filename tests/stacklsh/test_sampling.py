@@ -145,3 +145,19 @@ def test_the_limits_from_the_labels_alone_keep_what_the_rows_keep():
     drawn = np.concatenate([np.flatnonzero(point_keys(i, np.arange(len(y)), SAMPLE_SALT, SEED) <= below) for i, y in enumerate(clouds)])
     assert len(drawn) == 250 and np.array_equal(np.sort(sample.rows()[:, 0]), np.sort(drawn.astype(np.float32)))
     assert (limits == np.iinfo(np.uint64).max).sum() == 256 - 3  # only the classes present are cut
+
+
+def test_splitmix64_is_the_published_generator_on_scalars_and_arrays():
+    from stacklsh.sampling import GOLDEN_GAMMA, splitmix64
+
+    def reference(state):  # Steele, Lea and Flood's splitmix64, in Python's integers
+        z = (state + GOLDEN_GAMMA) % (1 << 64)
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) % (1 << 64)
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) % (1 << 64)
+        return z ^ (z >> 31)
+
+    # the generator's first outputs from seed 0: its state moves by the gamma each step
+    assert [int(splitmix64(np.uint64(k * GOLDEN_GAMMA % (1 << 64)))) for k in range(2)] == [0xE220A8397B1DCDAF, 0x6E789E6AA1B965F4]
+    states = np.random.default_rng(5).integers(0, 1 << 63, 1000, dtype=np.uint64) * np.uint64(2) + np.uint64(1)
+    assert splitmix64(states).tolist() == [reference(int(s)) for s in states]
+    assert int(splitmix64(states[3])) == reference(int(states[3]))
