@@ -47,6 +47,9 @@ def format_description(doc: dict) -> str:
             lines.append(f"code shape: {asked}, chosen by {by}: b={chosen['bits']}, h={chosen['hamming_radius']} (gain {_gain(chosen)}; {why})")
         else:
             lines.append(f"code shape: {asked}, chosen by {by} at fit time")
+    if "online" in doc:
+        replay = doc["online"]["replay"]
+        lines.append(f"online: replays {replay:g} of each labelled batch from an even sample of its past" if replay else "online: no replay (learns the new rows alone)")
     if "learned" in doc:
         learned = doc["learned"]
         lines.append(f"learned: {learned['points']:,} labelled points, {learned['codes_populated']} of {learned['codes']} codes populated"

@@ -428,6 +428,7 @@ class StackedLSH:
         if not isinstance(doc["scale"]["factor"], str):  # lengths are known
             doc.update(reach_m=self.reach, lattice_unit_m=self.lattice_unit)
         doc["attributes"] = list(self.attributes)
+        doc["online"] = {"replay": float(self.online_replay)}  # what a fleet started from it replays
         if self.attributes and not isinstance(doc["scale"]["factor"], str):
             doc["attribute_means_m"] = list(self.scaled_attribute_scales())  # the cubes' half-widths
         if table is not None:

@@ -142,7 +142,13 @@ def test_a_snapshot_of_a_model_without_replay_has_the_parameters_of_before_the_r
         model = StackedLSH(**PARAMS, online_replay=share).partial_fit(points, labels, classes=np.arange(5))
         data = model_to_bytes(model)
         assert ("online_replay" in unpack(data)["params"]) == (share > 0)
-        assert model_from_bytes(data, estimator=False).online_replay == share
+        loaded = model_from_bytes(data, estimator=False)
+        assert loaded.online_replay == share
+        # `stacklsh info` says what a fleet started from it replays
+        from cli.info import format_description
+
+        assert loaded.describe()["online"] == {"replay": share}
+        assert ("replays 0.5 of each labelled batch" if share else "no replay") in format_description(loaded.describe())
 
 
 def test_a_class_change_leaves_no_row_in_the_sample_that_the_new_table_would_misread():
