@@ -79,7 +79,8 @@ def _attributes_arg(text: str) -> tuple[str, ...]:
 def _train_options(args) -> dict:
     if args.max_points < 1:
         raise ValueError(f"--max-points must be at least 1, got {args.max_points}")
-    return {"features": args.features, "bits": args.bits, "scale": args.scale, "max_points": args.max_points, "progress": not args.quiet}
+    return {"features": args.features, "bits": args.bits, "scale": args.scale, "max_points": args.max_points, "progress": not args.quiet,
+            "online_replay": args.online_replay}
 
 
 def cmd_train_files(args) -> int:
@@ -186,11 +187,25 @@ def cmd_trainlog(args) -> int:
     return 0
 
 
-def cmd_hasher(args) -> int:
+def hasher_params(s) -> dict:
+    """The estimator parameters a hasher of settings ``s`` (:class:`~worker.settings.HasherSettings`)
+    proposes a fresh fleet's encoding with: the fleet's configuration, with the settings
+    tuned for the feature set asked for, and its bits, scale, class table and replay."""
     from dataclasses import replace
 
     from stacklsh.configs import FLEET
     from stacklsh.io import read_class_table
+
+    config = replace(FLEET, bits=FLEET.bits if s.bits is None else s.bits, features=s.features or FLEET.features)
+    overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
+    if s.scale is not None:  # STACKLSH_SCALE is not checked by the parser's type
+        overrides["scale"] = _scale_setting(s.scale)
+    if s.online_replay is not None:
+        overrides["online_replay"] = s.online_replay
+    return config.params(**overrides)
+
+
+def cmd_hasher(args) -> int:
     from worker.bus import WATCHED_LEASE_S, Keys, open_session, parse_fraction
     from worker.hasher import Hasher
     from worker.runtime import reuse_freed_memory, setup_logging, share_cores, stop_on_signals
@@ -201,14 +216,7 @@ def cmd_hasher(args) -> int:
     share_cores()
     reuse_freed_memory()
     member, members = parse_fraction(s.member, "--member")
-    # the fleet's configuration, with the settings tuned for the feature set asked for
-    config = replace(FLEET, bits=FLEET.bits if s.bits is None else s.bits, features=s.features or FLEET.features)
-    overrides = {} if s.classes is None else {"class_table": read_class_table(s.classes).to_doc()}
-    if s.scale is not None:  # STACKLSH_SCALE is not checked by the parser's type
-        overrides["scale"] = _scale_setting(s.scale)
-    if s.online_replay is not None:
-        overrides["online_replay"] = s.online_replay
-    params = config.params(**overrides)
+    params = hasher_params(s)
     # two sessions: scans and labels on one the router gives up within a second of silence (a
     # hasher stopped or hung: its token goes, and the other members take its share), learning
     # on another, whose puts may wait on a slow learner without holding a scan's labels back
@@ -659,6 +667,7 @@ def _fit_args(p) -> None:
     p.add_argument("--scale", type=_scale, default="auto", help="what every length of the features and the context is multiplied by: auto, the power of two "
                    "nearest the training clouds' point spacing over Oakland's, at least 1 (1 on Oakland, 2 on an IGN airborne tile), or a power of two from 1 to 16 (default: %(default)s)")
     p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, help="most labelled points to learn from; above it the biggest classes are thinned, evenly and deterministically, every class kept (default: %(default)s)")
+    p.add_argument("--online-replay", type=float, help=f"for a fleet started from the model (stacklsh up --model): {REPLAY_HELP} (default: 0.5; 0: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

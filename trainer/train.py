@@ -26,14 +26,16 @@ from trainer.metrics import scores
 
 
 def best_estimator(table: ClassTable, *, features: str | None = None, bits: int | None = None, scale="auto",
-                   attributes: tuple[str, ...] = ()) -> StackedLSH:
-    """BEST's model for the classes of ``table`` (``features``, ``bits``: overrides), its
+                   attributes: tuple[str, ...] = (), online_replay: float | None = None) -> StackedLSH:
+    """BEST's model for the classes of ``table`` (``features``, ``bits``, ``online_replay``:
+    overrides; the last is what a fleet started from the model replays), its
     lengths scaled by ``scale``: "auto" (from the training clouds' point spacing) or a power
     of two; ``attributes``: the per-point attributes it learns from, none by default. The
     core model, not scikit-learn's estimator: it fits and saves the same, and a training run
     is spared scikit-learn's import (some 2 s of a command's start)."""
     config = replace(BEST, bits=BEST.bits if bits is None else bits, features=features or BEST.features)
-    model = StackedLSH(**config.params(class_table=table.to_doc(), scale=scale, attributes=tuple(attributes)))
+    overrides = {} if online_replay is None else {"online_replay": online_replay}
+    model = StackedLSH(**config.params(class_table=table.to_doc(), scale=scale, attributes=tuple(attributes), **overrides))
     model.validate_params()  # a bad --bits or --scale is refused before any file is read
     return model
 
@@ -116,7 +118,8 @@ def training_attributes(scans: list[FileCodes], attributes: tuple[str, ...] | No
 
 
 def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="auto", attributes=None, max_points=DEFAULT_MAX_POINTS,
-                tile_points=TILE_POINTS, progress=True, scheduler: str | None = None, workers: int | None = None) -> dict:
+                tile_points=TILE_POINTS, progress=True, scheduler: str | None = None, workers: int | None = None,
+                online_replay: float | None = None) -> dict:
     """Train BEST on the labelled files and folders ``inputs`` (see :mod:`trainer.files`) and
     write the model to ``out``; a summary of what was learned.
 
@@ -148,7 +151,7 @@ def train_files(inputs, out, *, classes=None, features=None, bits=None, scale="a
         steps.finish()
     table = training_table(scans, classes)
     chosen = training_attributes(scans, attributes)
-    model = best_estimator(table, features=features, bits=bits, scale=scale, attributes=chosen)
+    model = best_estimator(table, features=features, bits=bits, scale=scale, attributes=chosen, online_replay=online_replay)
     if attributes is None:
         note(f"per-point attributes learned from: {', '.join(chosen)}, which every training file carries (--attributes to choose)" if chosen
              else "per-point attributes learned from: none (no attribute is carried by every training file)")
@@ -190,12 +193,13 @@ def _fit_and_write(model, out, n_clouds: int, progress: bool, fit) -> float:
     return fit_seconds
 
 
-def train_oakland(data_dir, out, *, features=None, bits=None, scale="auto", max_points=DEFAULT_MAX_POINTS, progress=True) -> dict:
+def train_oakland(data_dir, out, *, features=None, bits=None, scale="auto", max_points=DEFAULT_MAX_POINTS, progress=True,
+                  online_replay: float | None = None) -> dict:
     """Train BEST on Oakland's training set (part3_an, labelled at the protocol's 36,397
     points), write it to ``out`` and score it on the test cloud (part3_am); the summary of
     :func:`train_files` with ``test``, the test cloud's scores. An "auto" ``scale`` is 1 on
     part3_an: its spacing is the reference (:data:`~stacklsh.featureset.REFERENCE_SPACING`)."""
-    model = best_estimator(OAKLAND_TABLE, features=features, bits=bits, scale=scale)
+    model = best_estimator(OAKLAND_TABLE, features=features, bits=bits, scale=scale, online_replay=online_replay)
     total = 1 + fit_step_count(model, 1) + 1 + 2
     with tqdm(total=total, desc="train", unit="step", disable=not progress) as bar:
         steps = Steps(bar)

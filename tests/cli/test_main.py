@@ -77,6 +77,21 @@ def test_a_fleets_scale_is_auto_or_a_power_of_two_from_its_flag_or_the_environme
         _scale_setting("0.5")
 
 
+def test_the_online_replay_of_a_fresh_fleet_comes_from_its_flag_or_the_environment(monkeypatch):
+    from cli.main import hasher_params
+    from worker.settings import HasherSettings, from_args
+
+    for argv in (["up", "--online-replay", "0.25"], ["hasher", "--online-replay", "0.25"], ["train", "f.las", "--online-replay", "0.25"]):
+        assert build_parser().parse_args(argv).online_replay == 0.25
+    assert hasher_params(from_args(HasherSettings, build_parser().parse_args(["hasher", "--online-replay", "0"])))["online_replay"] == 0.0
+    assert hasher_params(from_args(HasherSettings, build_parser().parse_args(["hasher"])))["online_replay"] == 0.5  # FLEET's
+    monkeypatch.setenv("STACKLSH_ONLINE_REPLAY", "1.5")
+    assert hasher_params(from_args(HasherSettings, build_parser().parse_args(["hasher"])))["online_replay"] == 1.5
+    monkeypatch.setenv("STACKLSH_ONLINE_REPLAY", "-1")
+    with pytest.raises(Exception, match="online_replay"):
+        from_args(HasherSettings, build_parser().parse_args(["hasher"]))
+
+
 def test_info_shows_the_classes_and_codes_of_a_model(tmp_path, capsys):
     from stacklsh.configs import model_for
 

@@ -135,6 +135,9 @@ def test_train_and_eval_files_through_the_trainer(tmp_path, asprs_street):
     assert all(c["learned"] > 0 for c in summary["classes"]) and len(summary["classes"]) == 8
     model = load_model(tmp_path / "m.slh")
     assert model.class_names()[5] == "low point (noise)" and model.bits == 2
+    assert model.online_replay == 0.5  # what a fleet started from it replays, by default
+    train_files([tmp_path / "a.las"], tmp_path / "m0.slh", features="compact", bits=2, max_points=1000, progress=False, online_replay=0.0)
+    assert load_model(tmp_path / "m0.slh").online_replay == 0.0
     clouds = []
     report = evaluate_files(tmp_path / "m.slh", [tmp_path / "b.las", tmp_path / "a.las"], progress=False, scored_clouds=clouds)
     assert [f["file"] for f in report["files"]] == ["b.las", "a.las"]
