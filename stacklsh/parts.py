@@ -98,22 +98,25 @@ def shard_learners(encoding: Encoding, doc: dict) -> CodeLearners:
         part_field(doc, "sgd_intercept", "array", doc["intercept"].shape)
     if "replay_seen" in doc:
         check_replay(encoding, doc)
-    return CodeLearners.from_part(encoding, doc)
+    learners = CodeLearners.from_part(encoding, doc)
+    if len(learners.replay):
+        try:  # the sample's rows, as the learners check any rows they learn
+            learners.check(*learners.replay.held())
+        except RowsRefused as exc:
+            raise SnapshotError(f"shard part: its replay sample: {exc}", exc.reason) from None
+    return learners
 
 
 def check_replay(encoding: Encoding, doc: dict) -> None:
-    """:class:`SnapshotError` unless the replay sample of shard part ``doc`` holds rows a
-    learner of ``encoding`` takes (:meth:`CodeLearners.check <stacklsh.online.CodeLearners.check>`)."""
+    """:class:`SnapshotError` unless the replay sample of shard part ``doc`` has counts, and
+    arrays of the shapes they hold for ``encoding`` (its rows are checked by the learners
+    :func:`shard_learners` makes of it)."""
     seen, draws = part_field(doc, "replay_seen", int), part_field(doc, "replay_draws", int)
     held = min(seen, REPLAY_ROWS) if seen >= 0 else -1
     if held < 0 or draws < 0:
         raise SnapshotError("shard part: negative replay counts")
     for key, shape in zip(REPLAY_FIELDS, [(held,), (held, encoding.n_point_features), (held,), (held,)], strict=True):
         part_field(doc, key, "array", shape)
-    try:
-        CodeLearners(encoding, doc["shard"], doc["shards"]).check(*(doc[k] for k in REPLAY_FIELDS))
-    except RowsRefused as exc:
-        raise SnapshotError(f"shard part: its replay sample: {exc}", exc.reason) from None
 
 
 def check_shard(encoding: Encoding, doc: dict) -> dict:
