@@ -312,6 +312,14 @@ def _row_draw(seed, group, row):
     return np.float64(h >> np.uint64(11)) / 9007199254740992.0
 
 
+@njit(cache=True, inline="always")
+def thinning_keeps(seed, group, row, count, class_rows):
+    """Whether the thinning of :func:`thin_groups` keeps row ``row`` of group ``group``, its
+    class holding ``count`` rows there: every row of a class of ``class_rows`` or fewer, else
+    each with probability ``class_rows / count`` (a seeded draw of the group and the row)."""
+    return count <= class_rows or _row_draw(seed, group, row) * count < class_rows
+
+
 @njit(cache=True, nogil=True)
 def _thin_groups(y, group_starts, group_rows, row_fold, n_classes, n_folds, class_rows, seed):
     n_groups = len(group_starts) - 1
@@ -333,7 +341,7 @@ def _thin_groups(y, group_starts, group_rows, row_fold, n_classes, n_folds, clas
         for k in range(group_starts[g], group_starts[g + 1]):
             r = group_rows[k]
             c = y[r]
-            if counts[g, c] <= class_rows or _row_draw(seed, g, r) * counts[g, c] < class_rows:
+            if thinning_keeps(seed, g, r, counts[g, c], class_rows):
                 rows[n] = r
                 n += 1
                 kept[g, c] += 1
@@ -373,20 +381,25 @@ def thin_groups(y, group_starts, group_rows, row_fold, n_classes: int, n_folds: 
 def class_weights(y_learner: np.ndarray, n_classes: int, class_weight) -> np.ndarray:
     """The weight of each class in one learner's labels ``y_learner``: ones, or with
     ``"balanced"`` scikit-learn's ``n / (n_present * count)`` (1 for a class absent)."""
+    return count_weights(np.bincount(y_learner, minlength=n_classes), class_weight)
+
+
+def count_weights(counts: np.ndarray, class_weight) -> np.ndarray:
+    """:func:`class_weights` from a learner's rows of each class, ``counts``."""
+    counts = np.asarray(counts, np.float64)
     if class_weight is None:
-        return np.ones(n_classes)
+        return np.ones(len(counts))
     if class_weight != "balanced":
         raise ValueError(f"class_weight must be None or 'balanced', got {class_weight!r}")
-    counts = np.bincount(y_learner, minlength=n_classes).astype(np.float64)
     present = counts > 0
-    weights = np.ones(n_classes)
-    weights[present] = len(y_learner) / (present.sum() * counts[present])
+    weights = np.ones(len(counts))
+    weights[present] = counts.sum() / (present.sum() * counts[present])
     return weights
 
 
 def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None, n_folds: int = 0, class_weight=None,
              absent: float = -1.0, tol: float = TOL, max_epochs: int = MAX_EPOCHS, fold_epochs: int | None = None, seed: int = 0, n_threads: int = 1, split_classes: bool = False,
-             class_rows: int | None = None):
+             class_rows: int | None = None, thinned=None):
     """Fit the linear SVMs (one-vs-rest over the classes present in their rows) of every group
     of rows: group ``g`` is the rows ``group_rows[group_starts[g]:group_starts[g + 1]]``, and
     its learner ``f < n_folds`` learns those outside fold ``f`` (``row_fold``), learner
@@ -426,6 +439,11 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
         that many, each costing ``count / kept`` times more (:func:`thin_groups`),
         so the learner solves the problem of every row in expectation, in a time bounded by
         the classes and the bound, not the rows. None: every row. ``n_seen`` counts them all.
+    thinned : (weights, counts), optional
+        The groups come thinned already (:func:`~stacklsh.local.thinned_slot_groups`, which
+        never writes the rows of the groups whole): ``weights[g, c]`` is what each kept row
+        of group ``g``'s class ``c`` costs, ``counts[g, f, c]`` learner ``f``'s rows of
+        class ``c`` before the thinning. Not with ``class_rows``.
 
     Returns
     -------
@@ -469,7 +487,19 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
         raise ValueError(f"n_threads must be >= 1, got {n_threads!r}")
     per = n_folds + 1
     learner_C = np.full((n_groups, per, n_classes), float(C))
-    if class_weight is not None:
+    if thinned is not None:
+        if class_rows is not None:
+            raise ValueError("give class_rows or groups thinned already, not both")
+        weights, counts = (np.asarray(a) for a in thinned)
+        if weights.shape != (n_groups, n_classes) or counts.shape != (n_groups, per, n_classes):
+            raise ValueError(f"thinned groups need weights of shape {(n_groups, n_classes)} and counts of {(n_groups, per, n_classes)}, got {weights.shape} and {counts.shape}")
+        if class_weight is not None:
+            for g in range(n_groups):
+                for f in range(per):
+                    learner_C[g, f] *= count_weights(counts[g, f], class_weight)
+        learner_C *= weights[:, None, :]
+        every_row_seen = counts.sum(axis=2).astype(np.int64)
+    elif class_weight is not None:
         for g in range(n_groups):
             members = group_rows[group_starts[g]:group_starts[g + 1]]
             for f in range(per):
@@ -501,6 +531,6 @@ def fit_svms(X, y, group_starts, group_rows, n_classes: int, C, *, row_fold=None
     if n_groups:
         _solve(X, y, group_starts, group_rows, row_fold, learner_C, item_group[order], item_lo[order], item_hi[order], bucket_starts,
                np.float32(absent), float(tol), int(max_epochs), int(max_epochs if fold_epochs is None else fold_epochs), int(seed), coef, intercept, n_seen)
-    if class_rows is not None:  # a thinned learner stands for every row of its group
+    if class_rows is not None or thinned is not None:  # a thinned learner stands for every row of its group
         n_seen = every_row_seen
     return coef, intercept, n_seen

@@ -13,9 +13,9 @@ majority and k-NN, decision values for the linear SVM. All learned state is plai
 from __future__ import annotations
 
 import numpy as np
-from stacklsh.jit import njit, prange
 
-from stacklsh.batchsvm import MAX_EPOCHS, TOL, fit_svms
+from stacklsh.batchsvm import MAX_EPOCHS, TOL, fit_svms, thinning_keeps
+from stacklsh.jit import get_num_threads, njit, prange
 from stacklsh.rowscore import scale_row, score_row
 from stacklsh.sgd import hinge_sgd_pass
 
@@ -106,6 +106,116 @@ def _slot_groups(codes, masks, slot_of_code, with_global):
                 rows[at[slot]] = i
                 at[slot] += 1
     return group_slot, starts, rows
+
+
+def thinned_slot_groups(codes, masks, slot_of_code, y, row_fold, n_classes: int, n_folds: int, class_rows: int, seed: int, with_global=True):
+    """:func:`slot_groups`, each group's classes then thinned to about ``class_rows`` rows
+    as :func:`~stacklsh.batchsvm.thin_groups` thins them (the same rows, in the same order),
+    without the groups' whole rows ever written: a batch fit's balls hold each row as often as
+    they have codes (37 at Hamming radius 2), the largest array of the fit.
+
+    Returns (slots, starts, rows, weights, counts): ``slots``, ``starts`` and the kept
+    ``rows`` as :func:`slot_groups` gives them; ``weights[g, c]`` what each kept row of
+    group ``g``'s class ``c`` stands for (``count / kept``, 1 where nothing was thinned);
+    ``counts[g, f, c]`` the rows of class ``c`` of the group's learner ``f`` before the
+    thinning (fold learner ``f < n_folds``: those outside fold ``f``; ``n_folds``: all), what
+    :func:`~stacklsh.batchsvm.fit_svms` takes as ``thinned``.
+    """
+    codes = np.ascontiguousarray(codes, dtype=np.int64)
+    masks = np.ascontiguousarray(masks, dtype=np.int64)
+    slot_of_code = np.ascontiguousarray(slot_of_code, dtype=np.int64)
+    y = np.ascontiguousarray(y, dtype=np.int64)
+    row_fold = np.zeros(len(codes), np.int64) if row_fold is None or not n_folds else np.ascontiguousarray(row_fold, dtype=np.int64)
+    if len(codes) and (min(codes.min(), masks.min(initial=0)) < 0 or (codes | np.bitwise_or.reduce(masks)).max() >= len(slot_of_code)):
+        raise ValueError(f"codes and masks must lie in 0..{len(slot_of_code) - 1}")
+    if y.shape != codes.shape or row_fold.shape != codes.shape:
+        raise ValueError(f"one label and one fold a row: {len(codes)} codes, {len(y)} labels, {len(row_fold)} folds")
+    if len(y) and (y.min() < 0 or y.max() >= n_classes or row_fold.min() < 0 or row_fold.max() >= max(n_folds, 1)):
+        raise ValueError(f"labels must lie in 0..{n_classes - 1} and folds in 0..{max(n_folds, 1) - 1}")
+    if class_rows < 1:
+        raise ValueError(f"class_rows must be >= 1, got {class_rows!r}")
+    return _thinned_slot_groups(codes, masks, slot_of_code, y, row_fold, n_classes, n_folds, class_rows, seed, with_global, get_num_threads())
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _thin_chunk(k, lo, hi, codes, masks, slot_of_code, group_of_slot, counts, y, seed, class_rows, with_global, fill, kept, rows, at):
+    # chunk k's (row, group) pairs that the thinning keeps: counted in kept[k, group, class],
+    # or with ``fill`` written at at[k, group] on
+    for i in range(lo, hi):
+        c = y[i]
+        for j in range(-1 if with_global else 0, len(masks)):
+            s = 0 if j < 0 else slot_of_code[codes[i] ^ masks[j]]
+            if (j < 0 or s > 0) and thinning_keeps(seed, group_of_slot[s], i, counts[s, c], class_rows):
+                g = group_of_slot[s]
+                if fill:
+                    rows[at[k, g]] = i
+                    at[k, g] += 1
+                else:
+                    kept[k, g, c] += 1
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _thinned_slot_groups(codes, masks, slot_of_code, y, row_fold, n_classes, n_folds, class_rows, seed, with_global, n_chunks):
+    # three passes over the (row, ball code) pairs, each over chunks of rows in parallel: the
+    # slots' rows of each class (and fold), the rows each chunk keeps of each group, and the
+    # kept rows written where their chunk's share of the group starts: rows in order within a group
+    n = len(codes)
+    n_slots = slot_of_code.max() + 1 if len(slot_of_code) else 1
+    folds = max(n_folds, 1)
+    bounds = np.empty(n_chunks + 1, np.int64)
+    for k in range(n_chunks + 1):
+        bounds[k] = n * k // n_chunks
+    part = np.zeros((n_chunks, n_slots, folds, n_classes), np.int64)  # rows of each slot, fold and class
+    for k in prange(n_chunks):
+        for i in range(bounds[k], bounds[k + 1]):
+            c, f = y[i], row_fold[i]
+            if with_global:
+                part[k, 0, f, c] += 1
+            for m in masks:
+                s = slot_of_code[codes[i] ^ m]
+                if s > 0:
+                    part[k, s, f, c] += 1
+    by_fold = part.sum(axis=0)
+    counts = by_fold.sum(axis=1)  # (slot, class)
+    group_of_slot = np.full(n_slots, -1, np.int64)
+    n_groups = 0
+    for s in range(n_slots):
+        if counts[s].sum() > 0:
+            group_of_slot[s] = n_groups
+            n_groups += 1
+    group_slot = np.empty(n_groups, np.int64)
+    learner_counts = np.zeros((n_groups, n_folds + 1, n_classes), np.int64)
+    for s in range(n_slots):
+        g = group_of_slot[s]
+        if g >= 0:
+            group_slot[g] = s
+            for c in range(n_classes):
+                learner_counts[g, n_folds, c] = counts[s, c]
+                for f in range(n_folds):
+                    learner_counts[g, f, c] = counts[s, c] - by_fold[s, f, c]
+    kept = np.zeros((n_chunks, n_groups, n_classes), np.int64)
+    rows = np.empty(0, np.int64)
+    at = np.empty((n_chunks, n_groups), np.int64)
+    for k in prange(n_chunks):
+        _thin_chunk(k, bounds[k], bounds[k + 1], codes, masks, slot_of_code, group_of_slot, counts, y, seed, class_rows, with_global, False, kept, rows, at)
+    starts = np.zeros(n_groups + 1, np.int64)
+    total = 0
+    for g in range(n_groups):
+        starts[g] = total
+        for k in range(n_chunks):
+            at[k, g] = total
+            total += kept[k, g].sum()
+    starts[n_groups] = total
+    rows = np.empty(total, np.int64)
+    for k in prange(n_chunks):
+        _thin_chunk(k, bounds[k], bounds[k + 1], codes, masks, slot_of_code, group_of_slot, counts, y, seed, class_rows, with_global, True, kept, rows, at)
+    kept_by_group = kept.sum(axis=0)
+    weights = np.ones((n_groups, n_classes))
+    for g in range(n_groups):
+        for c in range(n_classes):
+            if kept_by_group[g, c] > 0:
+                weights[g, c] = learner_counts[g, n_folds, c] / kept_by_group[g, c]
+    return group_slot, starts, rows, weights, learner_counts
 
 
 def _groups(codes, masks, slot_of_code):
@@ -201,10 +311,14 @@ class LinearTable:
     def fit(self, X, y, folds, codes, masks, slot_of_code, n_slots):
         """Batch fit every learner on rows ``X`` of own ``codes``, sent to the Hamming ball ``masks``."""
         self.allocate(n_slots, X.shape[1])
-        group_slot, starts, rows = slot_groups(codes, masks, slot_of_code)
+        if self.class_rows is None:
+            group_slot, starts, rows = slot_groups(codes, masks, slot_of_code)
+            thinned = None
+        else:
+            group_slot, starts, rows, *thinned = thinned_slot_groups(codes, masks, slot_of_code, y, folds, self.n_classes, self.folds, self.class_rows, seed=0)
         coef, intercept, n_seen = fit_svms(
             X, y, starts, rows, self.n_classes, self.C, row_fold=folds if self.folds else None, n_folds=self.folds,
-            class_weight=self.class_weight, tol=self.tol, max_epochs=self.max_epochs, fold_epochs=self.fold_epochs, n_threads=self.n_jobs, class_rows=self.class_rows,
+            class_weight=self.class_weight, tol=self.tol, max_epochs=self.max_epochs, fold_epochs=self.fold_epochs, n_threads=self.n_jobs, thinned=thinned,
         )
         per = self.folds + 1
         index = (group_slot[:, None] * per + np.arange(per)).ravel()  # a slot's learners in the table's order

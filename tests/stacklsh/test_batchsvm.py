@@ -144,6 +144,28 @@ def test_a_thinned_fit_labels_as_the_fit_of_every_row():
         fit_svms(X, y, *group, 4, 0.01, class_rows=0)
 
 
+@pytest.mark.parametrize("class_weight", [None, "balanced"])
+def test_groups_thinned_before_the_solver_give_its_own_thinnings_answer(class_weight):
+    X, y = blobs(6000, 3, 5, 1.5, seed=4)
+    y = np.where(RNG.random(len(y)) < 0.6, 0, y)  # a large class 0
+    order = RNG.permutation(len(y))
+    starts, rows = np.array([0, len(y), len(y) + 2500]), np.concatenate([np.arange(len(y)), np.sort(order[:2500])])
+    folds = RNG.integers(0, 2, len(y))
+    solved = fit_svms(X, y, starts, rows, 4, 0.1, row_fold=folds, n_folds=2, class_weight=class_weight, class_rows=500)
+    kept_starts, kept, weights, _ = thin_groups(y, starts, rows, folds, 4, 2, 500, seed=0)
+    counts = np.zeros((2, 3, 4), np.int64)  # each learner's rows of each class, before the thinning
+    for g in range(2):
+        members = rows[starts[g]:starts[g + 1]]
+        counts[g] = [np.bincount(y[members[folds[members] != f]], minlength=4) for f in range(2)] + [np.bincount(y[members], minlength=4)]
+    given = fit_svms(X, y, kept_starts, kept, 4, 0.1, row_fold=folds, n_folds=2, class_weight=class_weight, thinned=(weights, counts))
+    for a, b in zip(solved, given, strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="not both"):
+        fit_svms(X, y, kept_starts, kept, 4, 0.1, row_fold=folds, n_folds=2, thinned=(weights, counts), class_rows=500)
+    with pytest.raises(ValueError, match="thinned groups need"):
+        fit_svms(X, y, kept_starts, kept, 4, 0.1, row_fold=folds, n_folds=2, thinned=(weights, counts[:, :2]))
+
+
 def test_buckets_balance_the_work_and_keep_every_item():
     costs = np.array([9.0, 1.0, 7.0, 3.0, 3.0, 5.0, 2.0])
     order, starts = _buckets(costs, 3)

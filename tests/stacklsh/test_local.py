@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
+from stacklsh.batchsvm import thin_groups
 from stacklsh.hashing import ball_masks, hash_codes, make_hyperplanes
-from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, ball_counts, slot_groups
+from stacklsh.local import FULL, KNNTable, LinearTable, MajorityTable, assign_slots, ball_counts, slot_groups, thinned_slot_groups
 
 RNG = np.random.default_rng(0)
 N, D, CLASSES, FOLDS, BITS = 3000, 12, 4, 5, 3
@@ -84,6 +85,54 @@ def test_slot_groups_of_no_rows_are_none_and_codes_beyond_the_table_are_refused(
         slot_groups(np.array([8]), masks, slot_of_code)
     with pytest.raises(ValueError, match="must lie in 0..2"):  # 2 ^ 1 is 3: past a table of 3
         slot_groups(np.array([2]), np.array([1, 2]), np.arange(3))
+
+
+@pytest.mark.parametrize("n_folds", [0, 3])
+@pytest.mark.parametrize("with_global", [True, False])
+def test_thinned_slot_groups_are_the_slot_groups_thinned(n_folds, with_global):
+    # the groups thinned as they are made: the rows, weights and counts of thinning them whole
+    bits = 5
+    share = 0.7 ** np.arange(1 << bits)
+    codes = RNG.choice(1 << bits, 20_000, p=share / share.sum())  # the high codes' balls rare
+    masks = ball_masks(bits, 2)
+    y = np.minimum(RNG.integers(0, 6, len(codes)), RNG.integers(0, 6, len(codes)))  # classes of 6,000 to 600 rows
+    folds = RNG.integers(0, max(n_folds, 1), len(codes))
+    slot_of_code, _ = assign_slots(ball_counts(codes, masks, 1 << bits), 3_000)  # some codes served by the global slot alone
+    assert (slot_of_code == 0).any() and (slot_of_code > 0).any()
+    slots, starts, rows = slot_groups(codes, masks, slot_of_code, with_global=with_global)
+    kept_starts, kept, weights, seen = thin_groups(y, starts, rows, folds, 6, n_folds, 300, seed=4)
+    assert len(kept) < len(rows) / 3  # the bound thins
+    got = thinned_slot_groups(codes, masks, slot_of_code, y, folds, 6, n_folds, 300, seed=4, with_global=with_global)
+    for a, b in zip(got[:4], (slots, kept_starts, kept, weights), strict=True):
+        np.testing.assert_array_equal(a, b)
+    counts = got[4]
+    assert counts.shape == (len(slots), n_folds + 1, 6)
+    np.testing.assert_array_equal(counts.sum(axis=2), seen)
+    for g in range(len(slots)):
+        members = rows[starts[g]:starts[g + 1]]
+        for f in range(n_folds + 1):
+            own = members if f == n_folds else members[folds[members] != f]
+            np.testing.assert_array_equal(counts[g, f], np.bincount(y[own], minlength=6))
+    with pytest.raises(ValueError, match="one label and one fold a row"):
+        thinned_slot_groups(codes, masks, slot_of_code, y[:-1], folds, 6, n_folds, 300, seed=4)
+    with pytest.raises(ValueError, match="labels must lie in 0..4"):
+        thinned_slot_groups(codes, masks, slot_of_code, y, folds, 5, n_folds, 300, seed=4)
+
+
+def test_a_linear_tables_bounded_fit_is_that_of_its_groups_thinned_whole():
+    from stacklsh.batchsvm import fit_svms
+
+    X, y, folds, codes, masks, slot_of_code, n_slots = setup()
+    bounded = LinearTable(CLASSES, FOLDS, C=0.1, class_rows=200).fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+    # the groups written whole, thinned inside the solver
+    slots, starts, rows = slot_groups(codes, masks, slot_of_code)
+    coef, intercept, n_seen = fit_svms(X, y, starts, rows, CLASSES, 0.1, row_fold=folds, n_folds=FOLDS, class_rows=200)
+    index = (slots[:, None] * (FOLDS + 1) + np.arange(FOLDS + 1)).ravel()
+    np.testing.assert_array_equal(bounded.coef_[index], coef.reshape(len(index), CLASSES, -1))
+    np.testing.assert_array_equal(bounded.intercept_[index], intercept.reshape(len(index), -1))
+    np.testing.assert_array_equal(bounded.n_seen_[index], n_seen.ravel())
+    every = LinearTable(CLASSES, FOLDS, C=0.1).fit(X, y, folds, codes, masks, slot_of_code, n_slots)
+    assert not np.array_equal(every.coef_, bounded.coef_)  # the bound thinned something
 
 
 def test_majority_counts_match_the_fold_protocol():
