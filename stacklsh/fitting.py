@@ -16,13 +16,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stacklsh.batchsvm import batch_passes, fit_svms
+from stacklsh.batchsvm import batch_passes, fit_svms, thin_groups
 from stacklsh.checks import check_cloud, check_count
 from stacklsh.classes import UNLABELLED
 from stacklsh.local import assign_slots, ball_counts
 from stacklsh.online import TrainingRows, point_folds
 from stacklsh.sampling import ENCODING_POINTS, SAMPLE_SALT, THIN_SALT, EncodingSample, LabelledRows, point_keys, sample_candidates, thinning_candidates
-from stacklsh.sgd import fold_moments
+from stacklsh.sgd import fold_moments, moments_scaling
 from stacklsh.spacing import SpacingSample
 
 
@@ -98,9 +98,10 @@ def cloud_part(model, cloud: int, points, labels, F, *, cap: int | None, sample_
     number in the cloud, by default its position (a part of a cloud, a tile of a file,
     numbers its points as the whole does); ``sample_from``: a mask of the points that may be
     sampled (by default every one). ``limits`` (:func:`~stacklsh.sampling.thinning_limits`)
-    and ``sample_below`` (:func:`~stacklsh.sampling.sample_limit`): the keys the whole fit
-    keeps under, when known, so that only the rows it keeps are sent. A worker computes it
-    where the cloud is; the fit gets the same rows as from the cloud whole."""
+    and ``sample_below`` (:func:`~stacklsh.sampling.sample_limit`, or the cut of the sample
+    so far): keys the whole fit keeps under, when known, so that only the rows it may keep
+    are sent. A worker computes it where the cloud is; the fit gets the same rows as from
+    the cloud whole."""
     rows = np.arange(len(points)) if rows is None else np.asarray(rows, np.int64)
     train = np.flatnonzero(labels != UNLABELLED)
     seen = np.bincount(labels[train], minlength=UNLABELLED + 1).astype(np.int64)
@@ -114,7 +115,7 @@ def cloud_part(model, cloud: int, points, labels, F, *, cap: int | None, sample_
         if sample_below is not None:
             pool = pool[point_keys(cloud, rows[pool], SAMPLE_SALT, model.random_state) <= sample_below]
         pick = pool[sample_candidates(cloud, rows[pool], sample_size, model.random_state)]
-        part.sample_index, part.sample_F = rows[pick], np.array(F[pick], np.float32)
+        part.sample_index, part.sample_F = rows[pick], np.asarray(F[pick], np.float32)  # F[pick] is a copy already
     return part
 
 
@@ -164,7 +165,8 @@ class CloudsFit:
        for each code whose ball holds ``min_code_points`` rows, and the table of local
        learners.
     4. :meth:`second_pass` (``"context"``, each cloud; stacked models only): each cloud
-       with rows kept, its features again, and the out-of-fold context rows of those rows.
+       with rows kept, its features again, and the out-of-fold context rows of those rows:
+       their moments from every row, and only the rows the final classifier solves on kept.
     5. :meth:`final_classifier` (``"final"``; stacked models only): the classifier of the
        standardised context rows.
     """
@@ -197,7 +199,8 @@ class CloudsFit:
         self.local_learners(X, y, folds)
         del X, folds  # the second pass needs the labels alone
         if self.model.stacked:
-            self.final_classifier(self.second_pass(), y)
+            solved, thinned = final_rows(self.model, y)
+            self.final_classifier(self.second_pass(solved), y if solved is None else y[solved], thinned)
 
     def checked(self, index: int):
         """Cloud ``index``, checked: its float64 points, labels, and its point features, fields
@@ -250,7 +253,9 @@ class CloudsFit:
             points, labels, F, own = self.cloud(i)
             if self.n_clouds == 1:
                 self.single = (points, F, own)
-            yield i, cloud_part(self.model, i, points, labels, F, cap=self.kept.cap, sample_size=0 if self.n_clouds == 1 else self.sample.size)
+            # sample_below: only the points that can still enter the sample are drawn (and copied)
+            yield i, cloud_part(self.model, i, points, labels, F, cap=self.kept.cap, sample_size=0 if self.n_clouds == 1 else self.sample.size,
+                                sample_below=self.sample.below)
             del points, labels, F
 
     def take(self, i: int, part: CloudPart) -> None:
@@ -293,17 +298,28 @@ class CloudsFit:
         model.points_learned_ = len(y)
         model.class_counts_ = np.bincount(y, minlength=len(model.classes_)).astype(np.int64)
 
-    def second_pass(self) -> np.ndarray:
-        """Step 4: the context rows of the kept rows, cloud by cloud, in their order."""
-        rows, at = None, 0
+    def second_pass(self, solved=None) -> np.ndarray:
+        """Step 4: the context rows of the kept rows, cloud by cloud, in their order, or of
+        those at the positions ``solved`` (ascending) among them alone; the model's context
+        moments (``context_moments_``) from every one of them."""
+        rows, at, filled, moments = None, 0, 0, None
+        total = self.kept.total if solved is None else len(solved)
         for _, part in self.context_parts():
+            if moments is None:
+                moments = np.zeros((3, part.shape[1]))
+            fold_moments(moments, part)
+            start, at = at, at + len(part)
+            if solved is not None:
+                part = part[solved[np.searchsorted(solved, start):np.searchsorted(solved, at)] - start]
             if rows is None:
-                if len(part) == self.kept.total:  # the only cloud learned from
-                    return part
+                if len(part) == total:  # the only cloud with rows solved on
+                    rows, filled = part, total
+                    continue
                 # filled in place: the clouds' rows and a concatenation of them would be twice the fit's largest array
-                rows = np.empty((self.kept.total, part.shape[1]), part.dtype)
-            rows[at:at + len(part)] = part
-            at += len(part)
+                rows = np.empty((total, part.shape[1]), part.dtype)
+            rows[filled:filled + len(part)] = part
+            filled += len(part)
+        self.model.context_moments_ = moments
         return rows
 
     def context_parts(self):
@@ -327,17 +343,17 @@ class CloudsFit:
                 raise ValueError(f"{_which(index, self.n_clouds)}{len(points)} points in the second pass, {self.kept.sizes[index]} in the first: each pass must give the same cloud")
         return context_rows_of(self.model, points, F, chosen, inplace=own)
 
-    def final_classifier(self, C, y) -> None:
-        """Step 5: the final classifier, on the context rows ``C`` standardised by their
-        moments, and their labels ``y``."""
+    def final_classifier(self, C, y, thinned=None) -> None:
+        """Step 5: the final classifier, on the context rows ``C`` standardised by the
+        model's context moments, and their labels ``y``; ``thinned``: of :func:`final_rows`,
+        when ``C`` holds the rows it keeps alone."""
         model = self.model
         self.step("final", None)
-        model.context_moments_ = np.zeros((3, C.shape[1]))
-        model.context_mean_, model.context_scale_ = fold_moments(model.context_moments_, C)
+        model.context_mean_, model.context_scale_ = moments_scaling(model.context_moments_)
         # in place, in float32: the rows are ours, and a float64 copy of them is the fit's largest array
         np.subtract(C, model.context_mean_.astype(np.float32), out=C)
         np.divide(C, model.context_scale_, out=C)
-        _fit_final(model, C, y)
+        _fit_final(model, C, y, thinned)
 
 
 #: the most context rows of a class the final classifier solves on, the rest stood for by
@@ -346,15 +362,31 @@ class CloudsFit:
 FINAL_CLASS_ROWS = 20_000
 
 
-def _fit_final(model, C, y) -> None:
+def final_rows(model, y):
+    """The positions, among a fit's kept rows of labels ``y``, of those its final SVM solves
+    on (of a class of more than :data:`FINAL_CLASS_ROWS` rows, an even sample of about that
+    many: :func:`~stacklsh.batchsvm.thin_groups`), and its ``thinned`` argument of
+    :func:`~stacklsh.batchsvm.fit_svms`; (None, None) when it solves on every row (a logistic
+    final classifier, or no class thinned). Known before the context rows are made, so that
+    only these are kept: the others count in the context moments alone."""
+    counts = np.bincount(y, minlength=len(model.classes_))
+    if model.final != "svm" or counts.max(initial=0) <= FINAL_CLASS_ROWS:
+        return None, None
+    _, solved, weights, _ = thin_groups(y, np.array([0, len(y)]), np.arange(len(y)), np.zeros(len(y), np.int64), len(counts), 0, FINAL_CLASS_ROWS, model.random_state)
+    return solved, (weights, counts[None, None, :])
+
+
+def _fit_final(model, C, y, thinned=None) -> None:
     """Fit the final classifier of ``model`` on standardised context rows ``C`` and labels
     ``y``: a linear SVM (liblinear's problem, :func:`~stacklsh.batchsvm.fit_svms`, its classes
-    spread over ``n_jobs`` threads) or a logistic regression (scikit-learn's); a class absent
-    from ``y`` gets zero weights and an intercept of -10."""
+    spread over ``n_jobs`` threads; ``thinned``: ``C`` holds the rows of :func:`final_rows`)
+    or a logistic regression (scikit-learn's); a class absent from ``y`` gets zero weights
+    and an intercept of -10."""
     if model.final == "svm":
         coef, intercept, _ = fit_svms(
             C, y, np.array([0, len(y)]), np.arange(len(y)), len(model.classes_), model.final_C, class_weight=model.class_weight,
-            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True, class_rows=FINAL_CLASS_ROWS, max_epochs=batch_passes(model.learner_passes),
+            absent=-10.0, seed=model.random_state, n_threads=model.n_jobs, split_classes=True, max_epochs=batch_passes(model.learner_passes),
+            **({"class_rows": FINAL_CLASS_ROWS} if thinned is None else {"thinned": thinned}),
         )
         model.final_coef_, model.final_intercept_ = coef[0, 0], intercept[0, 0]
         return

@@ -231,11 +231,14 @@ class EncodingSample:
         """Draw from the raw features ``F`` of every point of cloud ``cloud`` (or of its
         points ``index``, when ``F`` holds their rows alone)."""
         keys = point_keys(cloud, np.arange(len(F)) if index is None else np.asarray(index), SAMPLE_SALT, self.seed)
+        given = F
         if self.below is not None:
             entering = np.flatnonzero(keys < self.below)
-            keys, F = keys[entering], F[entering]
+            if len(entering) < len(keys):
+                keys, F = keys[entering], F[entering]
         keys, F = self._smallest(keys, F)
-        self.parts.append((keys, np.array(F, dtype=np.float32)))  # a copy: the cloud's features are let go
+        # the rows held are a copy (the cloud's features are let go), made once
+        self.parts.append((keys, np.array(F, dtype=np.float32) if F is given else np.asarray(F, np.float32)))
         self.count += len(keys)
         if self.count >= self.size:
             held = np.concatenate([k for k, _ in self.parts])

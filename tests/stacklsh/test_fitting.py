@@ -154,3 +154,24 @@ def test_a_clouds_part_from_its_pieces_is_the_part_of_the_cloud_whole():
     for name in ("index", "F", "labels", "folds", "seen", "sample_index", "sample_F"):
         assert np.array_equal(getattr(whole, name), getattr(merged, name)), name
     assert whole.size == merged.size == 3000 and len(whole.index) < (labels != 255).sum()
+
+
+def test_the_final_classifier_solves_on_the_context_rows_it_keeps_alone(two_streets, monkeypatch):
+    import stacklsh.fitting as fitting
+
+    # a bound every class passes: the rows the solver would thin away are never kept, and the
+    # model is the one whose second pass keeps every row for the solver to thin
+    monkeypatch.setattr(fitting, "FINAL_CLASS_ROWS", 150)
+    made = []
+    real = fitting.CloudsFit.second_pass
+    monkeypatch.setattr(fitting.CloudsFit, "second_pass", lambda self, solved=None: made.append(real(self, solved)) or made[-1])
+    kept_alone = StackedLSHClassifier(**_params()).fit_clouds(two_streets)
+    monkeypatch.setattr(fitting, "final_rows", lambda model, y: (None, None))
+    every_row = StackedLSHClassifier(**_params()).fit_clouds(two_streets)
+    assert len(made[0]) < len(made[1]) / 2 and len(made[1]) == every_row.points_learned_
+    np.testing.assert_array_equal(kept_alone.final_coef_, every_row.final_coef_)
+    np.testing.assert_array_equal(kept_alone.final_intercept_, every_row.final_intercept_)
+    np.testing.assert_allclose(kept_alone.context_moments_, every_row.context_moments_, rtol=1e-12)  # every row's, summed cloud by cloud
+    assert kept_alone.context_moments_[0, 0] == every_row.points_learned_
+    test_points, _ = street_scene(2000, seed=9)
+    np.testing.assert_array_equal(kept_alone.predict(test_points), every_row.predict(test_points))
