@@ -22,11 +22,15 @@ def by_id(statuses, ident):
 
 def caught_up(client, acknowledged: int):
     """``/v1/model`` once every learner has learned every acknowledged point and the gateway
-    holds the model of their parts, else None. (A restarted learner reports how far it has
-    learned to the log, and publishes its saved part to the gateway: either may come first.)"""
+    holds the model of their parts, else None. (A learner reports how far it has learned to
+    the log, and publishes its part to the gateway: either may come first. The model's count
+    is awaited up to the acknowledged points, so a point learned twice still shows above them,
+    and one lost keeps it below until the wait fails.)"""
     info = client.model_info()
     lag = info.get("learners") or {}
     if info.get("points_acknowledged") != acknowledged or set(lag) != set(LEARNERS) or not info.get("ready"):
+        return None
+    if info.get("points_learned", 0) < acknowledged:
         return None
     return info if all(v["points_behind"] == 0 and v["reported"] for v in lag.values()) else None
 
