@@ -136,6 +136,16 @@ def merge_parts(model, cloud: int, parts: list[CloudPart], size: int, *, cap: in
     return merged
 
 
+def context_part(rows: np.ndarray, solved=None):
+    """A cloud's share of the second pass, from the context rows of its kept rows: their
+    moments (count, sum and sum of squares of each column, :func:`~stacklsh.sgd.fold_moments`)
+    and the rows at the positions ``solved`` (every one for None), those the final classifier
+    solves on. A worker that makes a cloud's rows sends this, not every row."""
+    moments = np.zeros((3, rows.shape[1]))
+    fold_moments(moments, rows)
+    return moments, rows if solved is None else rows[solved]
+
+
 def context_rows_of(model, points, F, chosen, *, inplace: bool = False) -> np.ndarray:
     """The context rows of the points ``chosen`` (ascending positions) of a cloud, from its
     raw features ``F`` (overwritten when ``inplace``), scored out of fold: the second pass of
@@ -302,15 +312,10 @@ class CloudsFit:
         """Step 4: the context rows of the kept rows, cloud by cloud, in their order, or of
         those at the positions ``solved`` (ascending) among them alone; the model's context
         moments (``context_moments_``) from every one of them."""
-        rows, at, filled, moments = None, 0, 0, None
+        rows, filled, moments = None, 0, None
         total = self.kept.total if solved is None else len(solved)
-        for _, part in self.context_parts():
-            if moments is None:
-                moments = np.zeros((3, part.shape[1]))
-            fold_moments(moments, part)
-            start, at = at, at + len(part)
-            if solved is not None:
-                part = part[solved[np.searchsorted(solved, start):np.searchsorted(solved, at)] - start]
+        for _, part_moments, part in self.context_parts(self.solved_by_cloud(solved)):
+            moments = part_moments if moments is None else moments + part_moments
             if rows is None:
                 if len(part) == total:  # the only cloud with rows solved on
                     rows, filled = part, total
@@ -322,15 +327,28 @@ class CloudsFit:
         self.model.context_moments_ = moments
         return rows
 
-    def context_parts(self):
-        """``(cloud, context rows)`` of every cloud with rows kept, in order: here, each
-        cloud's features computed again in turn."""
+    def solved_by_cloud(self, solved) -> dict:
+        """``{cloud: positions}`` for every cloud with rows kept: the positions, among its kept
+        rows, of those at the positions ``solved`` among every kept row (None: all of them)."""
+        out, at = {}, 0
+        for i in range(self.n_clouds):
+            chosen = self.kept.chosen(i)
+            if chosen is None:
+                continue
+            out[i] = None if solved is None else solved[np.searchsorted(solved, at):np.searchsorted(solved, at + len(chosen))] - at
+            at += len(chosen)
+        return out
+
+    def context_parts(self, selection: dict):
+        """``(cloud, moments, rows)`` of every cloud with rows kept, in order
+        (:func:`context_part` of its context rows, ``selection[cloud]`` the positions of those
+        kept): here, each cloud's features computed again in turn."""
         for i in range(self.n_clouds):
             self.step("context", i)
             chosen = self.kept.chosen(i)
             if chosen is None:  # no labelled point of this cloud is learned: not read again
                 continue
-            yield i, self.cloud_context_rows(i, chosen)
+            yield (i, *context_part(self.cloud_context_rows(i, chosen), selection[i]))
 
     def cloud_context_rows(self, index: int, chosen) -> np.ndarray:
         """The context rows of the points ``chosen`` of cloud ``index``, scored out of fold."""

@@ -40,10 +40,10 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
+from stacklsh.classes import UNLABELLED
+from stacklsh.fitting import CloudPart, CloudsFit, cloud_part, context_part, context_rows_of, merge_parts, start_fit
 from stacklsh.io import atomic_writer
 from stacklsh.io.las import LasChunks
-from stacklsh.classes import UNLABELLED
-from stacklsh.fitting import CloudPart, CloudsFit, cloud_part, context_rows_of, merge_parts, start_fit
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles, classify_las
 from stacklsh.sampling import ENCODING_POINTS, sample_limit, thinning_limits
 
@@ -393,9 +393,11 @@ def tile_part(model, table, cloud: int, tile: SurveyTile, sources: list[SurveyTi
 
 
 def tile_context_rows(model, tile: SurveyTile, sources: list[SurveyTile], reference, chosen: np.ndarray, *, tile_points: int,
-                      threads: int | None = None) -> np.ndarray:
+                      threads: int | None = None, solved=None):
     """The second pass on one tile, on a worker: the context rows of its rows ``chosen``
-    (ascending, numbered as in its file), in their order, from ``model``'s local learners."""
+    (ascending, numbered as in its file), in their order, from ``model``'s local learners, as
+    :func:`~stacklsh.fitting.context_part` sends them: their moments, and the rows at the
+    positions ``solved`` among them (None: every one)."""
     _use_threads(threads)
     got_rows, got = [], []
     with _labelled_tiles(model, tile, sources, tile_points) as tiles:
@@ -412,7 +414,7 @@ def tile_context_rows(model, tile: SurveyTile, sources: list[SurveyTile], refere
     order = np.argsort(rows, kind="stable")
     if not np.array_equal(rows[order], chosen):  # cannot happen: the sub-tiles are those of the first pass
         raise RuntimeError(f"{tile.name}: the second pass met {len(rows)} of the {len(chosen)} points the first kept")
-    return np.concatenate(got)[order]
+    return context_part(np.concatenate(got)[order], solved)
 
 
 class SurveyFit(CloudsFit):
@@ -444,13 +446,13 @@ class SurveyFit(CloudsFit):
             yield k, future.result()
             futures[k] = None  # let the worker forget it
 
-    def context_parts(self):
+    def context_parts(self, selection: dict):
         model = self.client.scatter(self.model, broadcast=True)  # with its encoding and local learners now
-        futures = {k: self.client.submit(tile_context_rows, model, tile, self.sources[k], self.reference, self.kept.chosen(k), pure=False, **self.options)
+        futures = {k: self.client.submit(tile_context_rows, model, tile, self.sources[k], self.reference, self.kept.chosen(k), solved=selection[k], pure=False, **self.options)
                    for k, tile in enumerate(self.tiles) if self.kept.chosen(k) is not None}
         for k in sorted(futures):
             self.step("context", k)
-            yield k, futures.pop(k).result()
+            yield (k, *futures.pop(k).result())
 
 
 def fit_survey(model, inputs, table, *, scheduler: str | None = None, workers: int | None = None, max_points: int | None, point_spacing: float | None,

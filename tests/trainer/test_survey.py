@@ -199,12 +199,19 @@ def test_a_tile_whose_header_bounds_lie_is_refused_naming_it(survey, tmp_path):
         classify_survey(model_path, [copy], tmp_path / "out", workers=1, progress=False)
 
 
-def test_training_on_a_survey_on_dask_learns_the_model_of_its_merged_cloud(tmp_path):
+@pytest.mark.parametrize("final_rows", [None, 500])
+def test_training_on_a_survey_on_dask_learns_the_model_of_its_merged_cloud(tmp_path, monkeypatch, final_rows):
     """`stacklsh train DIR --workers 2`: each tile's features with the halo of the tiles beside,
     computed on the workers, the learners fitted from what they send; against `stacklsh train`
-    of the merged file in one process (one cloud, every labelled point kept: no row sampling)."""
+    of the merged file in one process (one cloud, every labelled point kept: no row sampling).
+    With a bound on the final classifier's rows a class that every class passes, the workers
+    send the moments of their context rows and the rows it solves on alone."""
+    import stacklsh.fitting
     from stacklsh.snapshot import load_model
     from trainer.train import train_files
+
+    if final_rows is not None:
+        monkeypatch.setattr(stacklsh.fitting, "FINAL_CLASS_ROWS", final_rows)
 
     points, labels = street_scene(12_000, seed=5)
     points = points.astype(np.float64) + np.array([512_000.0, 4_400_000.0, 200.0])
