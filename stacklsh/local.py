@@ -112,7 +112,7 @@ def thinned_slot_groups(codes, masks, slot_of_code, y, row_fold, n_classes: int,
     """:func:`slot_groups`, each group's classes then thinned to about ``class_rows`` rows
     as :func:`~stacklsh.batchsvm.thin_groups` thins them (the same rows, in the same order),
     without the groups' whole rows ever written: a batch fit's balls hold each row as often as
-    they have codes (37 at Hamming radius 2), the largest array of the fit.
+    they have codes (37 at Hamming radius 2; 0.6 GB of row numbers for 2M rows).
 
     Returns (slots, starts, rows, weights, counts): ``slots``, ``starts`` and the kept
     ``rows`` as :func:`slot_groups` gives them; ``weights[g, c]`` what each kept row of
@@ -315,6 +315,7 @@ class LinearTable:
             group_slot, starts, rows = slot_groups(codes, masks, slot_of_code)
             thinned = None
         else:
+            # seed 0: the draw fit_svms's own thinning takes by default
             group_slot, starts, rows, *thinned = thinned_slot_groups(codes, masks, slot_of_code, y, folds, self.n_classes, self.folds, self.class_rows, seed=0)
         coef, intercept, n_seen = fit_svms(
             X, y, starts, rows, self.n_classes, self.C, row_fold=folds if self.folds else None, n_folds=self.folds,
