@@ -113,6 +113,15 @@ def test_thinned_slot_groups_are_the_slot_groups_thinned(n_folds, with_global):
         for f in range(n_folds + 1):
             own = members if f == n_folds else members[folds[members] != f]
             np.testing.assert_array_equal(counts[g, f], np.bincount(y[own], minlength=6))
+    import numba
+
+    threads = numba.get_num_threads()
+    try:  # one chunk of rows, or as many as the threads: the same groups
+        numba.set_num_threads(1)
+        alone = thinned_slot_groups(codes, masks, slot_of_code, y, folds, 6, n_folds, 300, seed=4, with_global=with_global)
+    finally:
+        numba.set_num_threads(threads)
+    assert all(np.array_equal(a, b) for a, b in zip(alone, got, strict=True))
     with pytest.raises(ValueError, match="one label and one fold a row"):
         thinned_slot_groups(codes, masks, slot_of_code, y[:-1], folds, 6, n_folds, 300, seed=4)
     with pytest.raises(ValueError, match="labels must lie in 0..4"):
