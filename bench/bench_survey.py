@@ -48,8 +48,8 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_sensors import AIRBORNE_CLASSES
-from stacklsh.classes import OAKLAND_TABLE
 from bench.rigs import run_stacklsh, wait_until
+from stacklsh.classes import OAKLAND_TABLE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -312,12 +312,22 @@ def main(argv=None) -> int:
     parser.add_argument("--grid", type=int, default=8, help="tiles a side (default: %(default)s: 64 tiles)")
     parser.add_argument("--copies", type=int, default=5, help="copies a side of Oakland's part3 drive in its survey (default: %(default)s: 15.4M points)")
     parser.add_argument("--out", default="bench_survey.json")
-    parser.add_argument("--work", help="where the tiles, models and outputs go (default: a new folder under /tmp)")
+    parser.add_argument("--work", help="where the tiles, models and outputs go, kept (default: a new folder under /tmp, removed at the end)")
     parser.add_argument("--only", nargs="+", choices=("airborne", "oakland"), default=["airborne", "oakland"])
     args = parser.parse_args(argv)
     data = Path(args.data)
-    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="stacklsh-survey-"))
-    work.mkdir(parents=True, exist_ok=True)
+    if args.work:
+        work = Path(args.work)
+        work.mkdir(parents=True, exist_ok=True)
+        return _run(args, data, work)
+    work = Path(tempfile.mkdtemp(prefix="stacklsh-survey-"))
+    try:
+        return _run(args, data, work)
+    finally:  # Oakland's files alone are 3.5 GB: a folder of its own making goes with the run
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _run(args, data: Path, work: Path) -> int:
     log: list = []
     report = {"grid": args.grid, "copies": args.copies, "cores": os.cpu_count(), "surveys": {}}
     if "airborne" in args.only:
