@@ -49,14 +49,11 @@ def model_to_bytes(model) -> bytes:
             fitted[name] = getattr(model, name)
     if model.serves_stacked:  # a stacked model before its first context rows has no final classifier
         fitted.update({k: getattr(model, k) for k in _STACKED})
-    params = model.params()
-    if not params["online_replay"]:
-        del params["online_replay"]  # none: what a snapshot from before the replay reads, and the code of then
     doc = {
         "format": FORMAT,
         "version": VERSION,
         "feature_revision": FEATURE_REVISIONS[model.features],
-        "params": params,
+        "params": model.stored_params(),
         "fitted": fitted,
         "table": {"kind": model.table_.kind, "state": model.table_.state()},
     }

@@ -283,6 +283,14 @@ class StackedLSH:
         :class:`StackedLSH` without scikit-learn's bases)."""
         return {name: getattr(self, name) for name in inspect.signature(StackedLSH.__init__).parameters if name != "self"}
 
+    def stored_params(self) -> dict:
+        """:meth:`params` as a snapshot or an encoding writes them: without ``online_replay``
+        when it is 0, as the code from before the replay wrote them (and reads them)."""
+        params = self.params()
+        if not params["online_replay"]:
+            del params["online_replay"]
+        return params
+
     def _check_fitted(self) -> None:
         """AttributeError before :meth:`fit` (scikit-learn's NotFittedError in
         :class:`~stacklsh.model.StackedLSHClassifier`)."""
@@ -673,13 +681,11 @@ class StackedLSH:
         scale as the number in use; a scale of 1 is left out, and no ``attributes`` (or
         ``attribute_scales``) entry is written when there are none, so that such an encoding
         has the parameters, and the id, of the encodings from before scales and attributes."""
-        params = self.params()
+        params = self.stored_params()
         if not params["attributes"]:
             del params["attributes"]
         if not self.attributes or not params["attribute_scales"]:
             del params["attribute_scales"]  # none: what an encoding from before them reads
-        if not params["online_replay"]:
-            del params["online_replay"]  # none: what an encoding from before the replay reads
         if self._auto():
             if not hasattr(self, "bits_"):
                 raise ValueError("bits or hamming_radius 'auto' has no encoding before it is chosen from labelled rows (fit, partial_fit or choose_code_shape)")
