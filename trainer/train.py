@@ -229,15 +229,17 @@ def format_summary(summary: dict) -> str:
     """What ``stacklsh train`` prints: the model written, its classes and their point counts,
     the fit time (and, for Oakland, the test accuracy)."""
     n_files = len(summary["files"])
+    reads = [" ".join(map(str, c["reads"])) for c in summary["classes"]]
+    name_width, reads_width = max([26] + [len(c["name"]) for c in summary["classes"]]), max([12] + [len(r) for r in reads])  # a column as wide as its longest entry
     lines = [
         f"fitted {summary['method']} b={summary['bits']} ({summary['features']} features) at scale {_scale_text(summary)} in {summary['fit_seconds']:.1f} s "
         f"on {n_files} {'cloud' if n_files == 1 else 'clouds'} ({summary['points']:,} points, {summary['points_learned']:,} labelled points learned); "
         f"model written to {summary['model']} ({summary['bytes'] / 1e6:.1f} MB)",
         f"per-point attributes: {', '.join(summary['attributes']) or 'none (geometry alone)'}",
-        f"{'class':<4} {'name':<26} {'reads':<12} {'writes':>6} {'labelled':>11} {'learned':>11}",
+        f"{'class':<5} {'name':<{name_width}} {'reads':<{reads_width}} {'writes':>6} {'labelled':>11} {'learned':>11}",
     ]
-    for c in summary["classes"]:
-        lines.append(f"{c['index']:<4} {c['name']:<26} {' '.join(map(str, c['reads'])):<12} {c['writes']:>6} {c['labelled']:>11,} {c['learned']:>11,}")
+    for c, read in zip(summary["classes"], reads, strict=True):
+        lines.append(f"{c['index']:<5} {c['name']:<{name_width}} {read:<{reads_width}} {c['writes']:>6} {c['labelled']:>11,} {c['learned']:>11,}")
     if "test" in summary:
         t = summary["test"]
         lines.append(f"test ({t['cloud'].rsplit('_', 1)[-1]}): overall accuracy {t['overall_accuracy']:.4f}, mean F1 {t['mean_f1']:.4f}, "

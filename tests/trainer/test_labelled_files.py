@@ -221,3 +221,27 @@ def test_a_large_las_trains_tile_by_tile_each_labelled_point_once(tmp_path, aspr
     acc_tiled = (a.predict(test_points)[scored] == truth[scored]).mean()
     acc_whole = (b.predict(test_points)[scored] == truth[scored]).mean()
     assert acc_tiled > acc_whole - 0.03, (acc_tiled, acc_whole)
+
+
+def test_the_summary_table_columns_fit_their_longest_entry():
+    from trainer.train import format_summary
+
+    classes = [
+        {"index": 0, "name": "car", "reads": [10, 252], "writes": 10, "labelled": 8_621, "learned": 8_621},
+        {"index": 1, "name": "other-vehicle", "reads": [13, 16, 20, 256, 257, 259], "writes": 20, "labelled": 0, "learned": 0},
+        {"index": 2, "name": "vegetation of a name longer than the column", "reads": [70], "writes": 70, "labelled": 54_239, "learned": 54_239},
+    ]
+    summary = {"files": ["a.bin"], "method": "stacked-lsh-svm", "bits": 8, "features": "compact", "scale": 1.0, "fit_seconds": 1.0,
+               "points": 100, "points_learned": 62_860, "model": "m.slh", "bytes": 1e6, "attributes": [], "classes": classes}
+    table = [line for line in format_summary(summary).splitlines() if line.startswith(("class", "0", "1", "2"))]
+    assert len(table) == 4
+    # each column starts where its header does, on every row
+    header = table[0]
+    for column, values in (("reads", ["10 252", "13 16 20 256 257 259", "70"]), ("writes", ["10", "20", "70"])):
+        end = header.index(column) + len(column)
+        for line, value in zip(table[1:], values, strict=True):
+            if column == "reads":
+                assert line[header.index("reads"):].startswith(value)
+            else:
+                assert line[:end].endswith(value)
+    assert len({len(line) for line in table}) == 1
