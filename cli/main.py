@@ -720,6 +720,12 @@ def main(argv=None) -> int:
         # bad input (a malformed file, a missing folder): one clear line, no traceback
         print(f"stacklsh {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        # the host's refusal (a full disk, a forbidden folder): one line naming the file; a
+        # file written through stacklsh.io.atomic_writer is whole or left as it was
+        what = exc.strerror or str(exc)
+        print(f"stacklsh {args.command}: error: {what}" + (f": {exc.filename}" if exc.filename else ""), file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

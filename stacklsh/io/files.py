@@ -43,16 +43,39 @@ def atomic_writer(path, mode: int = 0o666) -> Iterator[BinaryIO]:
             break
         except FileExistsError:
             continue
+        except OSError as exc:
+            raise _write_error(exc, path, tmp) from exc
     try:
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        error = _write_error(exc, path, tmp)
+        if error is exc:
+            raise
+        raise error from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     _fsync_directory(path.parent)
+
+
+def _write_error(exc: OSError, path: Path, tmp: Path) -> OSError:
+    """An error of the write itself (a full disk, a read-only or forbidden folder, a quota) as
+    an OSError of the same kind that names the file being written (``path``), not the
+    temporary one, or none (a failed ``write`` names no file); any other error as it is.
+
+    >>> str(_write_error(OSError(28, "No space left on device"), Path("a/m.slh"), Path("a/.m.slh.1.tmp")))
+    '[Errno 28] cannot write a/m.slh: No space left on device'
+    >>> type(_write_error(PermissionError(13, "Permission denied", "a/.m.slh.1.tmp"), Path("a/m.slh"), Path("a/.m.slh.1.tmp"))).__name__
+    'PermissionError'
+    """
+    if exc.errno is None or exc.filename not in (None, str(tmp)):
+        return exc
+    return OSError(exc.errno, f"cannot write {path}: {exc.strerror}")  # OSError(errno, ...) is the errno's subclass
 
 
 def _fsync_directory(directory: Path) -> None:

@@ -45,6 +45,31 @@ def test_classify_collects_rarely_and_gives_the_collector_back_as_it_was(monkeyp
     assert "a malformed cloud" in capsys.readouterr().err
 
 
+def test_a_full_disk_is_one_line_naming_the_output_and_the_old_file_stays(sample_las, tiny_model, tmp_path, capsys, monkeypatch):
+    import errno
+    import os
+
+    _, model_path = tiny_model
+    real_fsync = os.fsync
+
+    def full(fd):
+        if not os.path.isdir(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(fd)
+
+    for name in ("out.las", "out.ply"):
+        out = tmp_path / name
+        out.write_bytes(b"an earlier run's labels")
+        monkeypatch.setattr(os, "fsync", full)
+        code = main(["classify", str(sample_las), "--model", str(model_path), "--out", str(out), "--quiet"])
+        monkeypatch.setattr(os, "fsync", real_fsync)
+        err = capsys.readouterr().err
+        assert code == 1, err
+        assert f"stacklsh classify: error: cannot write {out}: No space left on device" in err and "Traceback" not in err
+        assert out.read_bytes() == b"an earlier run's labels"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
 def test_classify_las_in_las_out(sample_las, tiny_model, tmp_path, capsys):
     laspy = pytest.importorskip("laspy")
     model, model_path = tiny_model

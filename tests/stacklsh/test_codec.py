@@ -135,6 +135,30 @@ def test_a_failed_write_leaves_the_old_file_intact(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["model.slh"]
 
 
+def test_a_full_disk_is_an_oserror_naming_the_file_being_written(tmp_path, monkeypatch):
+    import errno
+
+    target = tmp_path / "model.slh"
+    target.write_bytes(b"the old model")
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a filesystem that allocates late reports it
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match=f"cannot write {target}: No space left on device") as caught:
+        write_atomic(target, b"the new model")
+    assert caught.value.errno == errno.ENOSPC and isinstance(caught.value.__cause__, OSError)
+    assert target.read_bytes() == b"the old model"
+    assert [p.name for p in tmp_path.iterdir()] == ["model.slh"]
+    # an error of something else the block reads keeps its own file's name
+    monkeypatch.undo()
+    with pytest.raises(FileNotFoundError) as other:
+        with atomic_writer(target) as f:
+            f.write((tmp_path / "missing.bin").read_bytes())
+    assert other.value.filename == str(tmp_path / "missing.bin")
+    assert [p.name for p in tmp_path.iterdir()] == ["model.slh"]
+
+
 def test_the_writer_fsyncs_the_file_and_then_the_directory(tmp_path, monkeypatch):
     synced = []
     real = os.fsync
