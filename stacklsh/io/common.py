@@ -211,5 +211,5 @@ def as_path(path) -> Path:
     if not p.exists():
         raise CloudFormatError(p, "no such file")
     if p.is_dir():
-        raise CloudFormatError(p, "is a directory, not a point-cloud file")
+        raise CloudFormatError(p, "is a directory, not a file")  # a cloud's path or a model's
     return p

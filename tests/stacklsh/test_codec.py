@@ -113,6 +113,15 @@ def test_the_snapshot_and_part_readers_share_the_dtype_rule():
         parts.unpack_part(msgpack.packb({"part": "shard", "weights": bad}))
 
 
+def test_a_model_path_that_is_a_folder_or_missing_says_so(tmp_path):
+    from stacklsh.snapshot import load_model
+
+    with pytest.raises(ValueError, match="is a directory, not a file"):
+        load_model(tmp_path)
+    with pytest.raises(ValueError, match="no such file"):
+        load_model(tmp_path / "m.slh")
+
+
 # -- the atomic writer ------------------------------------------------------------------------
 def test_write_atomic_replaces_the_file_and_leaves_nothing_else(tmp_path):
     target = tmp_path / "sub" / "state.part"  # parent directories are made
