@@ -296,6 +296,9 @@ def cmd_up(args) -> int:
     children = supervisor.fleet(s.listen, s.http, s.prefix, s.state_dir, s.model, shards, s.hashers, extra, metrics_base=s.metrics_base,
                                 extra_gateway=gateway_extra, metrics_host=s.metrics_host, bus=bus,
                                 classes=str(Path(s.classes).resolve()) if s.classes is not None else None)
+    taken = supervisor.addresses_taken(children)
+    if taken:  # refused before anything starts: a child that cannot bind would be restarted forever
+        raise ValueError("cannot start the fleet: " + "; ".join(taken) + " (stop what holds it, or give another address)")
     host, _, port = s.http.rpartition(":")
     print(f"fleet on {s.listen}, prefix {s.prefix!r}: gateway http://{host}:{port}/docs, viewer http://{host}:{port}/, metrics http://{host}:{port}/metrics", flush=True)
     if bus is not None:

@@ -15,6 +15,7 @@ restarted process is back sooner and slows the others less.
 from __future__ import annotations
 
 import ctypes
+import errno
 import importlib
 import logging
 import os
@@ -222,6 +223,58 @@ def fleet(
         children.append(Child(f"hasher-{i}", "hasher", [*exe, "hasher", *common("hasher"), "--member", f"{i}/{hashers}", *(extra_hasher or []), *metrics()]))
     children.append(Child("gateway", "gateway", [*exe, "gateway", *common("gateway"), "--http", f"{host}:{port}", *(extra_gateway or [])]))
     return children
+
+
+def _flag(argv: Sequence[str], name: str) -> str | None:
+    return argv[argv.index(name) + 1] if name in argv[:-1] else None
+
+
+def listening_addresses(children: Sequence[Child]) -> list[tuple[str, str, str, int]]:
+    """The TCP addresses the ``children`` of :func:`fleet` will listen on, read from their
+    command lines: ``(child, flag, host, port)`` for the router's ``--listen`` (a tcp or tls
+    endpoint), each ``--metrics-port`` on its ``--metrics-host`` and the gateway's ``--http``.
+
+    >>> [a[1:] for a in listening_addresses(fleet("tcp/0.0.0.0:7447", "127.0.0.1:8000", "p", "s", None, 1, 1))]
+    [('--listen', '0.0.0.0', 7447), ('--http', '127.0.0.1', 8000)]
+    """
+    found = []
+    for child in children:
+        listen, http, metrics = _flag(child.argv, "--listen"), _flag(child.argv, "--http"), _flag(child.argv, "--metrics-port")
+        if listen is not None:
+            proto, _, rest = listen.partition("/")
+            host, _, port = re.split(r"[#?]", rest, maxsplit=1)[0].rpartition(":")
+            if proto in ("tcp", "tls") and port.isdigit():
+                found.append((child.name, "--listen", host.strip("[]"), int(port)))
+        if metrics is not None:
+            found.append((child.name, "--metrics-port", _flag(child.argv, "--metrics-host") or "127.0.0.1", int(metrics)))
+        if http is not None:
+            host, _, port = http.rpartition(":")
+            found.append((child.name, "--http", host.strip("[]") or "127.0.0.1", int(port)))
+    return found
+
+
+def addresses_taken(children: Sequence[Child]) -> list[str]:
+    """What stops a child of ``children`` from listening where it is told to, one line each
+    (none when every address is free): a port another process listens on, an address this
+    host does not have. Each is bound for a moment, as the child will (``SO_REUSEADDR``: a
+    port left in TIME_WAIT by a fleet just stopped is free)."""
+    import socket
+
+    problems, given = [], {}
+    for name, flag, host, port in listening_addresses(children):
+        if (host, port) in given:
+            problems.append(f"{name}'s {flag} {host}:{port} is also {given[host, port]}")
+            continue
+        given[host, port] = f"{name}'s {flag}"
+        try:
+            family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+            with socket.socket(family, socket.SOCK_STREAM) as probe:
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                probe.bind((host, port))
+        except OSError as exc:  # socket.gaierror too
+            why = "is in use by another process" if getattr(exc, "errno", None) == errno.EADDRINUSE else f"cannot be listened on ({exc.strerror or exc})"
+            problems.append(f"{name}'s {flag} {host}:{port} {why}")
+    return problems
 
 
 class Supervisor:

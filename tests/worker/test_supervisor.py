@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -312,3 +313,38 @@ def test_the_state_file_pattern_is_the_learners_own(tmp_path):
     learner = CodeShardWorker(None, Keys("unit"), shard=3, shards=4, state_dir=tmp_path)
     learner.state_path.write_bytes(b"")
     assert shards_of_state(tmp_path) == 4
+
+
+def test_up_refuses_an_address_in_use_before_it_starts_anything(tmp_path):
+    import socket
+
+    from worker.localfleet import free_port_range
+
+    base = free_port_range(8)
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", base))
+        holder.listen()
+        started = time.monotonic()
+        # a process of its own, bounded: were the check gone, the fleet would start and restart its gateway until killed
+        done = subprocess.run([sys.executable, "-m", "cli.main", "up", "--listen", f"tcp/127.0.0.1:{base + 1}", "--http", f"127.0.0.1:{base}",
+                               "--state-dir", str(tmp_path), "--metrics-base", "0", "--no-preload"],
+                              capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
+    assert done.returncode == 2, done.stderr
+    assert f"gateway's --http 127.0.0.1:{base} is in use by another process" in done.stderr
+    assert f"{base + 1}" not in done.stderr  # the router's port is free
+    assert "started" not in done.stderr and not list(tmp_path.glob("*.sqlite"))  # nothing started
+    assert time.monotonic() - started < 30
+
+
+def test_the_fleets_addresses_are_read_from_its_command_lines_and_checked_together():
+    from worker.localfleet import free_port_range
+
+    base = free_port_range(8)
+    children = supervisor.fleet(f"tcp/127.0.0.1:{base}#iface=lo", f"127.0.0.1:{base + 1}", "p", "state", None, 2, 1, metrics_base=base + 2)
+    addresses = supervisor.listening_addresses(children)
+    assert [(flag, port) for _, flag, _, port in addresses] == [
+        ("--listen", base), *[("--metrics-port", base + 2 + k) for k in range(5)], ("--http", base + 1)]
+    assert supervisor.addresses_taken(children) == []
+    clash = supervisor.fleet(f"tcp/127.0.0.1:{base}", f"127.0.0.1:{base + 3}", "p", "state", None, 1, 1, metrics_base=base + 2)
+    assert supervisor.addresses_taken(clash) == [f"gateway's --http 127.0.0.1:{base + 3} is also learner-context's --metrics-port"]
+    assert "cannot be listened on" in supervisor.addresses_taken(supervisor.fleet("tcp/192.0.2.1:7447", f"127.0.0.1:{base + 1}", "p", "s", None, 1, 1))[0]
