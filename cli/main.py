@@ -127,15 +127,13 @@ def _metrics_arg(p):
 
 
 def cmd_router(args) -> int:
-    import zenoh
-
-    from worker.bus import zenoh_config
+    from worker.bus import open_router
     from worker.runtime import setup_logging, stop_on_signals
     from worker.settings import RouterSettings, from_args
 
     settings = from_args(RouterSettings, args)
     setup_logging("router", settings.log_level)
-    with stop_on_signals() as stop, zenoh.open(zenoh_config(mode="router", listen=settings.listen, file=settings.config)):
+    with stop_on_signals() as stop, open_router(settings.listen, settings.config):
         print(f"Zenoh router listening on {', '.join(settings.listen or ['the endpoints of ' + str(settings.config)])}", flush=True)
         stop.wait()
     return 0

@@ -84,6 +84,16 @@ def open_session(connect: list[str] | str | None, config_file: str | None = None
         raise ConnectionError(f"cannot reach a Zenoh router at {', '.join(connect) or config_file}: {exc}") from None
 
 
+def open_router(listen: list[str] | None, config_file: str | None = None) -> zenoh.Session:
+    """A router's session on the ``listen`` endpoints (or its ``config_file``'s); ConnectionError,
+    clearly, when one cannot be listened on (a port another process holds, an address this host
+    does not have)."""
+    try:
+        return zenoh.open(zenoh_config(mode="router", listen=listen, file=config_file))
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"the router cannot listen on {', '.join(listen or []) or 'the endpoints of ' + str(config_file)}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class Keys:
     """The key expressions under one prefix (DESIGN.md, "The bus")."""

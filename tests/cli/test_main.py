@@ -133,3 +133,20 @@ def test_the_command_freezes_its_heap_as_it_ends_so_that_exit_does_not_walk_it(t
     finally:
         gc.unfreeze()  # this test process goes on collecting
     assert "classes" in capsys.readouterr().out
+
+
+def test_a_router_on_a_port_in_use_is_one_line_and_exit_2():
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "cli.main", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+                              capture_output=True, text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.startswith(f"stacklsh router: error: the router cannot listen on tcp/127.0.0.1:{port}: ")
+    assert "Address already in use" in done.stderr and "Traceback" not in done.stderr
