@@ -118,18 +118,23 @@ def _classify(args) -> int:
             cloud = read_cloud(args.input)
             labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points,
                                   progress=point_progress(not args.quiet))
+        # a file's rows that are no point (a PCD's NaN rows: no return): label 255 (KITTI code 0) where
+        # the output has a row for each of the file's, left out of a .ply, which holds its own points
         if kind == "ply":
             write_ply(args.out, cloud.points, labels)
             what = "points and labels"
         elif kind == "label":
             # a model without a table has Oakland's classes, as the LAS outputs write them
-            write_kitti_labels(args.out, (model.classes_table() or OAKLAND_TABLE).codes_of(labels))
+            write_kitti_labels(args.out, cloud.on_file_rows((model.classes_table() or OAKLAND_TABLE).codes_of(labels), 0))
             what = "SemanticKITTI labels (codes of the model's class table)"
         else:
             with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
-                np.save(f, labels)
+                np.save(f, cloud.on_file_rows(labels, 255))
             what = "labels"
         n, detail = len(labels), ""
+        if cloud.rows is not None:
+            skipped = cloud.file_rows - len(cloud.rows)
+            detail = f" ({skipped:,} rows of the file without a return: " + ("left out)" if kind == "ply" else f"label {0 if kind == 'label' else 255})")
     seconds = time.perf_counter() - t0
     print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
     return 0

@@ -107,6 +107,7 @@ class FileBody:
     media_type: str
     points: np.ndarray  # float64 (n, 3), as in the file
     las: Any = None  # the laspy.LasData of a LAS/LAZ body
+    cloud: Any = None  # the PointCloud read: a PCD's rows that are no point (NaN: no return) are answered as they came, label 255
 
     def answer(self, labels: np.ndarray, table=None) -> tuple[bytes, str, str | None]:
         """``(file, media type, note)``: a LAS/LAZ body with its classification set to the
@@ -115,7 +116,10 @@ class FileBody:
         hold a code), a PLY or PCD body as :func:`stacklsh.io.ply_bytes` or
         :func:`stacklsh.io.pcd_bytes` writes its points and labels."""
         if self.media_type == PCD:
-            return pcd_bytes(self.points, labels), PCD, None
+            read = self.cloud
+            if read is None or read.rows is None:
+                return pcd_bytes(self.points, labels), PCD, None
+            return pcd_bytes(read.on_file_rows(self.points, np.nan), read.on_file_rows(np.asarray(labels, np.uint8), 255)), PCD, None
         if self.las is None:
             return ply_bytes(self.points, labels), PLY, None
         before = self.las.point_format.id
@@ -143,7 +147,7 @@ def read_file_body(body: bytes, kind: str, settings: GatewaySettings, frame: str
     except CloudFormatError as exc:
         raise MessageError("bad_file", str(exc)) from None
     points, _centre = centred_float32(cloud)  # float32 without losing georeferenced digits; on the lattice (8 m), labels do not depend on it
-    return Cloud(frame, seq, 0.0, points), FileBody(kind, cloud.points, las)
+    return Cloud(frame, seq, 0.0, points), FileBody(kind, cloud.points, las, cloud)
 
 
 async def read_cloud(

@@ -78,6 +78,12 @@ class PointCloud:
         LAS header's x, y, z offset), zeros for formats that declare none. ``points``
         are absolute: the offset is already added. :func:`centred_float32` uses it as
         the centre when it lies close enough to the points.
+    rows : numpy.ndarray or None
+        int64, shape (N,): the file's row of each point, where the file also holds rows
+        that are no point (a PCD's x, y and z all NaN: an organised cloud's pixel without a
+        return), which are left out; None when every row is a point.
+    file_rows : int or None
+        With ``rows``, how many rows the file holds.
     """
 
     points: np.ndarray
@@ -85,9 +91,25 @@ class PointCloud:
     fields: dict[str, np.ndarray] = field(default_factory=dict)
     source: str = ""
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rows: np.ndarray | None = None
+    file_rows: int | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
+
+    def on_file_rows(self, values: np.ndarray, fill) -> np.ndarray:
+        """``values`` (one a point, first axis N) at the file's rows, ``fill`` at the rows that
+        are no point; ``values`` itself when every row is a point.
+
+        >>> cloud = PointCloud(np.zeros((2, 3)), rows=np.array([0, 2]), file_rows=3)
+        >>> cloud.on_file_rows(np.array([4, 5], np.uint8), 255).tolist()
+        [4, 255, 5]
+        """
+        if self.rows is None:
+            return values
+        out = np.full((self.file_rows, *values.shape[1:]), fill, dtype=values.dtype)
+        out[self.rows] = values
+        return out
 
     def centred_float32(self, unit: float = LATTICE_UNIT) -> tuple[np.ndarray, np.ndarray]:
         """``(points_f32, offset)``: see :func:`centred_float32`."""

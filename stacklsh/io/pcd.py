@@ -195,7 +195,9 @@ def read_pcd(path) -> PointCloud:
     as PCL packs them (0x00RRGGBB), also go to ``fields["red"]``, ``["green"]`` and
     ``["blue"]`` (uint8), unless the file has fields of those names. Fields
     named ``_`` (padding) are dropped; all other fields go to ``fields`` by name,
-    with their declared dtype, shape (N,) or (N, COUNT).
+    with their declared dtype, shape (N,) or (N, COUNT). A row whose x, y and z are all
+    NaN (PCL's invalid point: an organised cloud's pixel without a return) is no point:
+    it is left out, and ``rows`` gives the file's row of each point read.
 
     Parameters
     ----------
@@ -212,8 +214,8 @@ def read_pcd(path) -> PointCloud:
     CloudFormatError
         Malformed header, wrong column count or non-numeric token (ascii),
         truncated data (binary), truncated or corrupt LZF data or sizes that do
-        not match the header (binary_compressed), non-finite coordinates, or no
-        points.
+        not match the header (binary_compressed), an infinite or partly NaN
+        coordinate, or no points.
     """
     path = as_path(path)
     try:
@@ -300,7 +302,17 @@ def _read_pcd_data(path: Path, data: bytes, *, max_points: int | None = None) ->
 
     with np.errstate(invalid="ignore"):  # a signalling NaN warns as it is cast; check_points refuses it
         points = np.column_stack([record_cols[a].astype(np.float64) for a in "xyz"])
-    check_points(path, points, line_of_row)
+    rows = None
+    no_return = np.isnan(points).all(axis=1)  # PCL's invalid point: an organised cloud's pixel without a return
+    if no_return.any():
+        rows = np.flatnonzero(~no_return)
+        if len(rows) == 0:
+            raise CloudFormatError(path, f"no point has coordinates: x, y and z are NaN (no return) in all {n_points:,} rows")
+        points = points[rows]
+        record_cols = {nm: values[rows] for nm, values in record_cols.items()}
+        rgb = None if rgb is None else rgb[rows]
+        line_of_row = (lambda file_line: lambda row: file_line(int(rows[row])))(line_of_row)
+    check_points(path, points, line_of_row)  # an infinite or partly NaN coordinate is refused
     fields = {
         nm: arr for nm, arr in record_cols.items() if nm not in ("x", "y", "z") and not nm.startswith("_pad")
     }
@@ -308,7 +320,7 @@ def _read_pcd_data(path: Path, data: bytes, *, max_points: int | None = None) ->
         fields["rgb"] = rgb
         for name, shift in (("red", 16), ("green", 8), ("blue", 0)):
             fields.setdefault(name, ((rgb >> shift) & 0xFF).astype(np.uint8))
-    return PointCloud(points=points, labels=None, fields=fields, source=str(path))
+    return PointCloud(points=points, labels=None, fields=fields, source=str(path), rows=rows, file_rows=None if rows is None else n_points)
 
 
 def pcd_bytes(points, labels) -> bytes:

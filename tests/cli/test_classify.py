@@ -70,6 +70,25 @@ def test_a_full_disk_is_one_line_naming_the_output_and_the_old_file_stays(sample
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
+def test_a_pcds_rows_without_a_return_get_label_255_in_their_place(tiny_model, tmp_path, capsys):
+    from stacklsh.io import pcd_bytes
+
+    _, model_path = tiny_model
+    points, _ = street_scene(3_000, seed=8)
+    organised = np.full((4_000, 3), np.nan)
+    rows = np.sort(np.random.default_rng(2).choice(4_000, 3_000, replace=False))
+    organised[rows] = points  # an organised scan's pixels without a return are NaN
+    (tmp_path / "scan.pcd").write_bytes(pcd_bytes(organised, np.zeros(4_000, np.uint8)))
+    (tmp_path / "dense.pcd").write_bytes(pcd_bytes(points, np.zeros(3_000, np.uint8)))
+    for name in ("scan", "dense"):
+        assert main(["classify", str(tmp_path / f"{name}.pcd"), "--model", str(model_path), "--out", str(tmp_path / f"{name}.npy"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "3,000 points labelled (1,000 rows of the file without a return: label 255)" in out
+    scan, dense = np.load(tmp_path / "scan.npy"), np.load(tmp_path / "dense.npy")
+    assert scan.shape == (4_000,) and np.array_equal(scan[rows], dense)
+    assert (np.delete(scan, rows) == 255).all() and (dense != 255).all()
+
+
 def test_classify_las_in_las_out(sample_las, tiny_model, tmp_path, capsys):
     laspy = pytest.importorskip("laspy")
     model, model_path = tiny_model

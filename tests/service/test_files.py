@@ -143,6 +143,25 @@ def test_a_pcd_body_comes_back_as_a_binary_pcd_with_a_label_field(client):
     assert np.array_equal(got.fields["label"], _json_labels(client, sent.points))
 
 
+def test_a_pcds_rows_without_a_return_come_back_in_their_place_with_label_255(client, tmp_path):
+    import pypcd4
+
+    from stacklsh.io import pcd_bytes
+
+    points, _ = street_scene(400, seed=14)
+    organised = np.full((500, 3), np.nan)
+    organised[100:] = points + 1000.0  # an organised scan's first 100 pixels without a return
+    r = client.post("/v1/classify", content=pcd_bytes(organised, np.zeros(500, np.uint8)), headers={"Content-Type": PCD})
+    assert r.status_code == 200, r.text
+    got = read_pcd_bytes(r.content)
+    assert got.file_rows == 500 and got.rows.tolist() == list(range(100, 500))
+    assert np.array_equal(got.points, points + 1000.0)
+    (tmp_path / "answer.pcd").write_bytes(r.content)
+    every_row = pypcd4.PointCloud.from_path(tmp_path / "answer.pcd").pc_data  # each of the 500 rows, as PCL reads them
+    assert len(every_row) == 500 and np.isnan(every_row["x"][:100]).all()
+    assert (every_row["label"][:100] == 255).all() and np.array_equal(every_row["label"][100:], _json_labels(client, points + 1000.0))
+
+
 @pytest.mark.parametrize("media", [LAS, LAZ, PLY, PCD])
 def test_a_corrupt_or_truncated_file_gets_400_with_its_reason_and_is_counted(client, media, tmp_path):
     if media == PLY:

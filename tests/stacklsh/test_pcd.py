@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from stacklsh.io import CloudFormatError, read_cloud, read_pcd
+from stacklsh.io import CloudFormatError, pcd_bytes, read_cloud, read_pcd
 
 
 def write(tmp_path, name, text):
@@ -77,9 +77,28 @@ def test_pcd_points_mismatch(tmp_path):
 
 
 def test_pcd_nan_point(tmp_path):
-    header = pcd_header(["x", "y", "z"], [4] * 3, "FFF", [1] * 3, 2)
-    with pytest.raises(CloudFormatError, match=r"line 13: coordinate is not finite"):
-        read_pcd(write(tmp_path, "n.pcd", header + "1 2 3\nnan nan nan\n"))
+    # a partly NaN or an infinite coordinate is refused, at its line (past the rows without a return too)
+    header = pcd_header(["x", "y", "z"], [4] * 3, "FFF", [1] * 3, 3)
+    with pytest.raises(CloudFormatError, match=r"line 14: coordinate is not finite"):
+        read_pcd(write(tmp_path, "n.pcd", header + "nan nan nan\n1 2 3\n4 nan 6\n"))
+    with pytest.raises(CloudFormatError, match=r"line 12: coordinate is not finite \(inf"):
+        read_pcd(write(tmp_path, "i.pcd", header + "inf 2 3\n1 2 3\n4 5 6\n"))
+
+
+def test_pcd_rows_without_a_return_are_no_points(tmp_path):
+    # PCL's invalid point, x, y and z NaN: an organised cloud's pixel without a return
+    header = pcd_header(["x", "y", "z", "intensity"], [4] * 4, "FFFF", [1] * 4, 4)
+    cloud = read_pcd(write(tmp_path, "o.pcd", header + "nan nan nan 0\n1 2 3 10\nnan nan nan 0\n4 5 6 20\n"))
+    assert cloud.points.tolist() == [[1, 2, 3], [4, 5, 6]] and cloud.fields["intensity"].tolist() == [10, 20]
+    assert cloud.rows.tolist() == [1, 3] and cloud.file_rows == 4
+    assert cloud.on_file_rows(np.array([7, 8], np.uint8), 255).tolist() == [255, 7, 255, 8]
+    binary = tmp_path / "b.pcd"
+    binary.write_bytes(pcd_bytes(np.array([[np.nan] * 3, [1.0, 2.0, 3.0]]), np.array([0, 5])))
+    read = read_pcd(binary)
+    assert read.points.tolist() == [[1, 2, 3]] and read.fields["label"].tolist() == [5] and read.rows.tolist() == [1]
+    assert read_pcd(write(tmp_path, "d.pcd", header + "1 2 3 1\n4 5 6 2\n7 8 9 3\n1 1 1 4\n")).rows is None
+    with pytest.raises(CloudFormatError, match=r"no point has coordinates: x, y and z are NaN \(no return\) in all 4 rows"):
+        read_pcd(write(tmp_path, "e.pcd", header + "nan nan nan 0\n" * 4))
 
 
 @pytest.mark.parametrize(
@@ -186,7 +205,10 @@ def random_columns(n: int, xyz: str, seed: int = 0) -> dict:
 
 def assert_read_back(cloud, columns):
     """Every field of ``columns`` in ``cloud`` as read_pcd gives it: x y z as float64 points,
-    rgb as the uint32 bits of its float32, the rest with their declared dtype and shape."""
+    rgb as the uint32 bits of its float32, the rest with their declared dtype and shape; a row
+    whose x, y and z are NaN (no return) is no point."""
+    if cloud.rows is not None:
+        columns = {name: np.asarray(values)[cloud.rows] for name, values in columns.items()}
     n = len(columns["x"])
     np.testing.assert_array_equal(cloud.points, np.column_stack([columns[a] for a in "xyz"]).astype(np.float64))
     assert cloud.points.dtype == np.float64 and cloud.labels is None
