@@ -118,10 +118,10 @@ def _classify(args) -> int:
             cloud = read_cloud(args.input)
             labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points,
                                   progress=point_progress(not args.quiet))
-        # a file's rows that are no point (a PCD's NaN rows: no return): label 255 (KITTI code 0) where
-        # the output has a row for each of the file's, left out of a .ply, which holds its own points
+        # a file's rows that are no point (a PCD's or PLY's NaN rows: no return) keep their places, with
+        # label 255 (KITTI code 0)
         if kind == "ply":
-            write_ply(args.out, cloud.points, labels)
+            write_ply(args.out, cloud.on_file_rows(cloud.points, np.nan), cloud.on_file_rows(labels, 255))
             what = "points and labels"
         elif kind == "label":
             # a model without a table has Oakland's classes, as the LAS outputs write them
@@ -134,7 +134,7 @@ def _classify(args) -> int:
         n, detail = len(labels), ""
         if cloud.rows is not None:
             skipped = cloud.file_rows - len(cloud.rows)
-            detail = f" ({skipped:,} rows of the file without a return: " + ("left out)" if kind == "ply" else f"label {0 if kind == 'label' else 255})")
+            detail = f" ({skipped:,} rows of the file without a return: label {0 if kind == 'label' else 255})"
     seconds = time.perf_counter() - t0
     print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
     return 0

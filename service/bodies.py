@@ -107,7 +107,7 @@ class FileBody:
     media_type: str
     points: np.ndarray  # float64 (n, 3), as in the file
     las: Any = None  # the laspy.LasData of a LAS/LAZ body
-    cloud: Any = None  # the PointCloud read: a PCD's rows that are no point (NaN: no return) are answered as they came, label 255
+    cloud: Any = None  # the PointCloud read: a PLY's or PCD's rows that are no point (NaN: no return) are answered in their places, label 255
 
     def answer(self, labels: np.ndarray, table=None) -> tuple[bytes, str, str | None]:
         """``(file, media type, note)``: a LAS/LAZ body with its classification set to the
@@ -115,13 +115,13 @@ class FileBody:
         (the rest of the file kept; the note says when the point format had to change to
         hold a code), a PLY or PCD body as :func:`stacklsh.io.ply_bytes` or
         :func:`stacklsh.io.pcd_bytes` writes its points and labels."""
-        if self.media_type == PCD:
-            read = self.cloud
-            if read is None or read.rows is None:
-                return pcd_bytes(self.points, labels), PCD, None
-            return pcd_bytes(read.on_file_rows(self.points, np.nan), read.on_file_rows(np.asarray(labels, np.uint8), 255)), PCD, None
         if self.las is None:
-            return ply_bytes(self.points, labels), PLY, None
+            points = self.points
+            if self.cloud is not None and self.cloud.rows is not None:  # its rows without a return in their places
+                points, labels = self.cloud.on_file_rows(points, np.nan), self.cloud.on_file_rows(np.asarray(labels, np.uint8), 255)
+            if self.media_type == PCD:
+                return pcd_bytes(points, labels), PCD, None
+            return ply_bytes(points, labels), PLY, None
         before = self.las.point_format.id
         data, moved_to = las_bytes_with_classes(self.las, labels, table=table)
         note = None

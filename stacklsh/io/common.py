@@ -206,6 +206,25 @@ def check_points(path: Path, points: np.ndarray, line_of_row) -> None:
         )
 
 
+def points_with_returns(path: Path, points: np.ndarray, line_of_row):
+    """A file's rows that are points: ``(points, rows, line_of_row)``. A row whose x, y and z
+    are all NaN (PCL's invalid point: an organised cloud's pixel without a return) is no
+    point and is left out; ``rows`` is the file's row of each point kept (None when every row
+    is one), ``line_of_row`` numbers the points kept. The rest go through
+    :func:`check_points` (an infinite or partly NaN coordinate is refused).
+    """
+    no_return = np.isnan(points).all(axis=1)
+    if not no_return.any():
+        check_points(path, points, line_of_row)
+        return points, None, line_of_row
+    rows = np.flatnonzero(~no_return)
+    if len(rows) == 0:
+        raise CloudFormatError(path, f"no point has coordinates: x, y and z are NaN (no return) in all {len(points):,} rows")
+    kept_line = (lambda file_line: lambda row: file_line(int(rows[row])))(line_of_row)
+    check_points(path, points[rows], kept_line)
+    return points[rows], rows, kept_line
+
+
 def integral_column(path: Path, table: np.ndarray, col: int, name: str, line_of_row) -> np.ndarray:
     """Return ``table[:, col]`` as int64, raising if any value is not an integer."""
     values = table[:, col]

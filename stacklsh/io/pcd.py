@@ -8,7 +8,7 @@ from pathlib import Path
 import lzf
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels, no_line
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, checked_labels, no_line, points_with_returns
 from stacklsh.io.text import load_table, text_line_mapper
 
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
@@ -302,17 +302,10 @@ def _read_pcd_data(path: Path, data: bytes, *, max_points: int | None = None) ->
 
     with np.errstate(invalid="ignore"):  # a signalling NaN warns as it is cast; check_points refuses it
         points = np.column_stack([record_cols[a].astype(np.float64) for a in "xyz"])
-    rows = None
-    no_return = np.isnan(points).all(axis=1)  # PCL's invalid point: an organised cloud's pixel without a return
-    if no_return.any():
-        rows = np.flatnonzero(~no_return)
-        if len(rows) == 0:
-            raise CloudFormatError(path, f"no point has coordinates: x, y and z are NaN (no return) in all {n_points:,} rows")
-        points = points[rows]
+    points, rows, line_of_row = points_with_returns(path, points, line_of_row)
+    if rows is not None:
         record_cols = {nm: values[rows] for nm, values in record_cols.items()}
         rgb = None if rgb is None else rgb[rows]
-        line_of_row = (lambda file_line: lambda row: file_line(int(rows[row])))(line_of_row)
-    check_points(path, points, line_of_row)  # an infinite or partly NaN coordinate is refused
     fields = {
         nm: arr for nm, arr in record_cols.items() if nm not in ("x", "y", "z") and not nm.startswith("_pad")
     }

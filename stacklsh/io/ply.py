@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, checked_labels, integral_column, no_line
+from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, checked_labels, integral_column, no_line, points_with_returns
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.text import load_table, text_line_mapper
 
@@ -145,7 +145,9 @@ def read_ply(path) -> PointCloud:
     properties ``label``, ``classification``, ``class`` that is present becomes
     ``labels`` (a float property is accepted when every value is integral); every
     other vertex property (``red``, ``intensity``, ...) goes to ``fields`` by name
-    with its declared type in native byte order.
+    with its declared type in native byte order. A vertex whose x, y and z are all NaN
+    (what PCL writes for an organised cloud's pixel without a return) is no point: it is
+    left out, and ``rows`` gives the file's row of each point read.
 
     Parameters
     ----------
@@ -163,7 +165,7 @@ def read_ply(path) -> PointCloud:
         Not a PLY file, a malformed header (no format, unknown type, no vertex
         element, no x/y/z), list properties in the vertex element, wrong column
         count or non-numeric token (ascii), truncated data (binary), a non-integer
-        label, non-finite coordinates, or no points.
+        label, an infinite or partly NaN coordinate, or no points.
     """
     path = as_path(path)
     try:
@@ -249,7 +251,9 @@ def _read_ply_data(path: Path, data: bytes, *, max_points: int | None = None) ->
         line_of_row = no_line
 
     points = np.column_stack([columns[a].astype(np.float64) for a in "xyz"])
-    check_points(path, points, line_of_row)
+    points, rows, line_of_row = points_with_returns(path, points, line_of_row)
+    if rows is not None:
+        columns = {name: values[rows] for name, values in columns.items()}
     label_name = next((nm for nm in _PLY_LABEL_NAMES if nm in columns), None)
     labels = None
     if label_name is not None:
@@ -262,7 +266,7 @@ def _read_ply_data(path: Path, data: bytes, *, max_points: int | None = None) ->
                                        line=line_of_row(row))
         labels = values.astype(np.int64)
     fields = {nm: np.ascontiguousarray(v) for nm, v in columns.items() if nm not in ("x", "y", "z", label_name)}
-    return PointCloud(points=points, labels=labels, fields=fields, source=str(path))
+    return PointCloud(points=points, labels=labels, fields=fields, source=str(path), rows=rows, file_rows=None if rows is None else n)
 
 
 def write_ply(path, points, labels) -> None:

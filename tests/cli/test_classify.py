@@ -87,6 +87,9 @@ def test_a_pcds_rows_without_a_return_get_label_255_in_their_place(tiny_model, t
     scan, dense = np.load(tmp_path / "scan.npy"), np.load(tmp_path / "dense.npy")
     assert scan.shape == (4_000,) and np.array_equal(scan[rows], dense)
     assert (np.delete(scan, rows) == 255).all() and (dense != 255).all()
+    assert main(["classify", str(tmp_path / "scan.pcd"), "--model", str(model_path), "--out", str(tmp_path / "scan.ply"), "--quiet"]) == 0
+    written = read_ply(tmp_path / "scan.ply")  # the file's 4,000 rows, those without a return NaN again
+    assert written.file_rows == 4_000 and np.array_equal(written.rows, rows) and np.array_equal(written.labels, dense)
 
 
 def test_classify_las_in_las_out(sample_las, tiny_model, tmp_path, capsys):

@@ -143,23 +143,30 @@ def test_a_pcd_body_comes_back_as_a_binary_pcd_with_a_label_field(client):
     assert np.array_equal(got.fields["label"], _json_labels(client, sent.points))
 
 
-def test_a_pcds_rows_without_a_return_come_back_in_their_place_with_label_255(client, tmp_path):
+@pytest.mark.parametrize("media", [PLY, PCD])
+def test_rows_without_a_return_come_back_in_their_place_with_label_255(client, tmp_path, media):
     import pypcd4
 
-    from stacklsh.io import pcd_bytes
+    from stacklsh.io import pcd_bytes, ply_bytes
 
     points, _ = street_scene(400, seed=14)
     organised = np.full((500, 3), np.nan)
     organised[100:] = points + 1000.0  # an organised scan's first 100 pixels without a return
-    r = client.post("/v1/classify", content=pcd_bytes(organised, np.zeros(500, np.uint8)), headers={"Content-Type": PCD})
+    write = pcd_bytes if media == PCD else ply_bytes
+    r = client.post("/v1/classify", content=write(organised, np.zeros(500, np.uint8)), headers={"Content-Type": media})
     assert r.status_code == 200, r.text
-    got = read_pcd_bytes(r.content)
+    got = (read_pcd_bytes if media == PCD else read_ply_bytes)(r.content)
     assert got.file_rows == 500 and got.rows.tolist() == list(range(100, 500))
     assert np.array_equal(got.points, points + 1000.0)
-    (tmp_path / "answer.pcd").write_bytes(r.content)
-    every_row = pypcd4.PointCloud.from_path(tmp_path / "answer.pcd").pc_data  # each of the 500 rows, as PCL reads them
-    assert len(every_row) == 500 and np.isnan(every_row["x"][:100]).all()
-    assert (every_row["label"][:100] == 255).all() and np.array_equal(every_row["label"][100:], _json_labels(client, points + 1000.0))
+    if media == PCD:
+        (tmp_path / "answer.pcd").write_bytes(r.content)
+        every_row = pypcd4.PointCloud.from_path(tmp_path / "answer.pcd").pc_data  # each of the 500 rows, as PCL reads them
+        x, labels = every_row["x"], every_row["label"]
+    else:  # double x, y, z and a uchar label after the header, as write_ply writes them
+        every_row = np.frombuffer(r.content.split(b"end_header\n", 1)[1], dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "u1")])
+        x, labels = every_row["x"], every_row["label"]
+    assert len(labels) == 500 and np.isnan(x[:100]).all()
+    assert (labels[:100] == 255).all() and np.array_equal(labels[100:], _json_labels(client, points + 1000.0))
 
 
 @pytest.mark.parametrize("media", [LAS, LAZ, PLY, PCD])

@@ -259,6 +259,16 @@ def test_ply_malformed(tmp_path, content, pattern):
     assert str(info.value).startswith("bad.ply: ")
 
 
+def test_ply_vertices_without_a_return_are_no_points(tmp_path):
+    body = "nan nan nan 0\n1 2 3 4\nnan nan nan 0\n5 6 7 2\n"
+    path = tmp_path / "organised.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                     b"property uchar label\nend_header\n" + body.encode())
+    cloud = read_ply(path)
+    assert cloud.points.tolist() == [[1, 2, 3], [5, 6, 7]] and cloud.labels.tolist() == [4, 2]
+    assert cloud.rows.tolist() == [1, 3] and cloud.file_rows == 4
+
+
 def test_ply_unexpected_header_line(tmp_path):
     path = tmp_path / "odd.ply"
     path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nvertices follow\nend_header\n")
