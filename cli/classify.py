@@ -118,7 +118,7 @@ def _classify(args) -> int:
             cloud = read_cloud(args.input)
             labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points,
                                   progress=point_progress(not args.quiet))
-        # a file's rows that are no point (a PCD's or PLY's NaN rows: no return) keep their places, with
+        # a file's rows that are no point (NaN x, y, z in a PCD, PLY or npy: no return) keep their places, with
         # label 255 (KITTI code 0)
         if kind == "ply":
             write_ply(args.out, cloud.on_file_rows(cloud.points, np.nan), cloud.on_file_rows(labels, 255))

@@ -39,8 +39,7 @@ import numpy as np
 
 from stacklsh.attributes import ATTRIBUTES, carried, fields_read
 from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, MAX_CODE, OAKLAND_TABLE, UNLABELLED, ClassTable
-from stacklsh.io import CloudFormatError, read_class_table
-from stacklsh.io import kitti
+from stacklsh.io import CloudFormatError, kitti, read_class_table
 from stacklsh.io.las import LasChunks
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles
 from stacklsh.spacing import SPACING_POINTS, SpacingSample, column_share, column_side
@@ -180,9 +179,10 @@ def _codes_of(path: Path, suffix: str, cloud) -> np.ndarray:
             raise CloudFormatError(beside, "holds an .npz archive, not one array of codes")
         if values.ndim == 2 and values.shape[1] == 1:
             values = values[:, 0]
-        if values.shape != (len(cloud.points),):
-            raise CloudFormatError(beside, f"must hold one code per point of {path.name} ({len(cloud.points)},), found shape {values.shape}")
-        return _integral_codes(beside, values, "codes")
+        rows = len(cloud.points) if cloud.rows is None else cloud.file_rows
+        if values.shape != (rows,):
+            raise CloudFormatError(beside, f"must hold one code per row of {path.name} ({rows},), found shape {values.shape}")
+        return _integral_codes(beside, values if cloud.rows is None else values[cloud.rows], "codes")
     if suffix in (".las", ".laz", ".bin"):
         return np.asarray(cloud.labels, np.int64)
     if suffix == ".ply":

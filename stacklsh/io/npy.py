@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stacklsh.io.common import CloudFormatError, PointCloud, as_path, check_points, no_line
+from stacklsh.io.common import CloudFormatError, PointCloud, as_path, no_line, points_with_returns
 
 
 def read_npy(path) -> PointCloud:
@@ -19,12 +19,15 @@ def read_npy(path) -> PointCloud:
     -------
     PointCloud
         The first three columns as float64 points; further columns, if any, as
-        float64 ``fields["extra"]`` of shape (N, k-3). ``labels`` is None.
+        float64 ``fields["extra"]`` of shape (N, k-3). ``labels`` is None. A row whose x,
+        y and z are all NaN (an organised cloud's pixel without a return) is no point: it is
+        left out, and ``rows`` gives the array's row of each point read.
 
     Raises
     ------
     CloudFormatError
-        Not a plain numeric .npy array, wrong shape, non-finite coordinates, or no points.
+        Not a plain numeric .npy array, wrong shape, an infinite or partly NaN coordinate,
+        or no points.
 
     Examples
     --------
@@ -50,7 +53,7 @@ def read_npy(path) -> PointCloud:
         raise CloudFormatError(path, f"array must have shape (N, 3) or (N, k>3), found {arr.shape}")
     if arr.shape[0] == 0:
         raise CloudFormatError(path, "no points (the array has 0 rows)")
-    points = np.ascontiguousarray(arr[:, :3], dtype=np.float64)
-    check_points(path, points, no_line)
-    fields = {"extra": np.ascontiguousarray(arr[:, 3:], dtype=np.float64)} if arr.shape[1] > 3 else {}
-    return PointCloud(points=points, labels=None, fields=fields, source=str(path))
+    points, rows, _ = points_with_returns(path, np.ascontiguousarray(arr[:, :3], dtype=np.float64), no_line)
+    kept = arr if rows is None else arr[rows]
+    fields = {"extra": np.ascontiguousarray(kept[:, 3:], dtype=np.float64)} if arr.shape[1] > 3 else {}
+    return PointCloud(points=points, labels=None, fields=fields, source=str(path), rows=rows, file_rows=None if rows is None else len(arr))

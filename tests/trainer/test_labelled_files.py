@@ -45,13 +45,24 @@ def test_every_format_gives_points_and_codes(tmp_path, asprs_street):
     np.testing.assert_array_equal(read_codes(tmp_path / "o.xyz_label_conf")[1], [2, 5, 1])
 
 
+def test_an_npy_clouds_rows_without_a_return_and_their_codes_are_left_out(tmp_path, asprs_street):
+    points, codes = asprs_street(300, 1)
+    organised = np.full((400, 3), np.nan)
+    organised[100:] = points  # an organised scan's first 100 pixels without a return
+    np.save(tmp_path / "a.npy", organised)
+    np.save(tmp_path / "a.labels.npy", np.concatenate([np.full(100, 99), codes]).astype(np.int32))  # whatever the codes there
+    got_points, got_codes, _ = read_codes(tmp_path / "a.npy")
+    np.testing.assert_array_equal(got_points, points)
+    np.testing.assert_array_equal(got_codes, codes)
+
+
 def test_bad_files_say_what_is_wrong(tmp_path, asprs_street):
     points, codes = asprs_street(200, 1)
     np.save(tmp_path / "a.npy", points)
     with pytest.raises(ValueError, match=r"a\.npy: no codes: expected a\.labels\.npy beside it"):
         read_codes(tmp_path / "a.npy")
     np.save(tmp_path / "a.labels.npy", codes[:-1])
-    with pytest.raises(ValueError, match=r"a\.labels\.npy: must hold one code per point of a\.npy \(200,\)"):
+    with pytest.raises(ValueError, match=r"a\.labels\.npy: must hold one code per row of a\.npy \(200,\)"):
         read_codes(tmp_path / "a.npy")
     np.save(tmp_path / "a.labels.npy", codes + 70_000)
     with pytest.raises(ValueError, match=r"a\.labels\.npy: codes must be codes 0\.\.65535"):
