@@ -80,8 +80,9 @@ class PointCloud:
         the centre when it lies close enough to the points.
     rows : numpy.ndarray or None
         int64, shape (N,): the file's row of each point, where the file also holds rows
-        that are no point (a PCD's x, y and z all NaN: an organised cloud's pixel without a
-        return), which are left out; None when every row is a point.
+        that are no point (x, y and z all NaN in a PCD, PLY or npy: an organised cloud's
+        pixel without a return, :func:`points_with_returns`), which are left out; None when
+        every row is a point.
     file_rows : int or None
         With ``rows``, how many rows the file holds.
     """
