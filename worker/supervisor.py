@@ -225,6 +225,10 @@ def fleet(
     return children
 
 
+#: the hosts that listen on every interface
+_ANY_HOST = frozenset({"0.0.0.0", "::", ""})
+
+
 def _flag(argv: Sequence[str], name: str) -> str | None:
     return argv[argv.index(name) + 1] if name in argv[:-1] else None
 
@@ -262,8 +266,10 @@ def addresses_taken(children: Sequence[Child]) -> list[str]:
 
     problems, given = [], {}
     for name, flag, host, port in listening_addresses(children):
-        if (host, port) in given:
-            problems.append(f"{name}'s {flag} {host}:{port} is also {given[host, port]}")
+        # one port on two hosts of this machine clashes when either is every interface
+        clash = next((who for (h, p), who in given.items() if p == port and (h == host or _ANY_HOST & {h, host})), None)
+        if clash is not None:
+            problems.append(f"{name}'s {flag} {host}:{port} is also {clash}")
             continue
         given[host, port] = f"{name}'s {flag}"
         try:

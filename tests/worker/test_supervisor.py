@@ -348,3 +348,5 @@ def test_the_fleets_addresses_are_read_from_its_command_lines_and_checked_togeth
     clash = supervisor.fleet(f"tcp/127.0.0.1:{base}", f"127.0.0.1:{base + 3}", "p", "state", None, 1, 1, metrics_base=base + 2)
     assert supervisor.addresses_taken(clash) == [f"gateway's --http 127.0.0.1:{base + 3} is also learner-context's --metrics-port"]
     assert "cannot be listened on" in supervisor.addresses_taken(supervisor.fleet("tcp/192.0.2.1:7447", f"127.0.0.1:{base + 1}", "p", "s", None, 1, 1))[0]
+    every_interface = supervisor.fleet(f"tcp/0.0.0.0:{base + 1}", f"127.0.0.1:{base + 1}", "p", "state", None, 1, 1)
+    assert supervisor.addresses_taken(every_interface) == [f"gateway's --http 127.0.0.1:{base + 1} is also router's --listen"]
