@@ -121,14 +121,13 @@ def served_gateway(model, *, gateway_args: tuple[str, ...] = (), token: str = TO
     import tempfile
 
     import httpx2
-    import zenoh
 
-    from worker.bus import zenoh_config
+    from worker.bus import open_router
 
     endpoint, http = f"tcp/127.0.0.1:{free_port()}", free_port()
     env = {**os.environ, "STACKLSH_API_TOKEN": token, "STACKLSH_LOG_LEVEL": "WARNING"}
     argv = [sys.executable, "-m", "cli.main", "gateway", "--http", f"127.0.0.1:{http}", "--connect", endpoint, "--prefix", "fuzz", *gateway_args]
-    with (tempfile.TemporaryDirectory(prefix="stacklsh-fuzz-") as tmp, zenoh.open(zenoh_config(mode="router", listen=[endpoint])),
+    with (tempfile.TemporaryDirectory(prefix="stacklsh-fuzz-") as tmp, open_router([endpoint]),
           serving_model(endpoint, "fuzz", model), serving_log(endpoint, "fuzz", Path(tmp) / "log.sqlite"),
           serving_context_learner(endpoint, "fuzz", model, Path(tmp) / "state")):
         child = subprocess.Popen(argv, env=env)

@@ -34,7 +34,7 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from cli.main import build_parser, main
-from worker.bus import zenoh_config
+from worker.bus import open_router, zenoh_config
 from worker.buspolicy import ROLES, access_control
 from worker.mesh import CLIENT_CERTIFICATE, DeployMesh, write_deploy_mesh
 from worker.metrics import STAGES
@@ -885,7 +885,7 @@ def test_the_sensor_config_reconnects_as_the_fleets_clients_do_and_reaches_a_rou
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
     got = []
-    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])) as router:
+    with open_router([endpoint]) as router:
         router.declare_subscriber("pcc/scan/**", lambda sample: got.append(sample.payload.to_bytes()))
         with zenoh.open(cfg) as sensor:
             deadline = time.monotonic() + 10

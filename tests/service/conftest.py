@@ -2,16 +2,15 @@
 model (helpers to put it on the bus and to serve a gateway: gateway_helpers)."""
 
 import pytest
-import zenoh
 
-from worker.bus import zenoh_config
+from worker.bus import open_router
 from worker.localfleet import free_port
 
 
 @pytest.fixture(scope="module")
 def bus():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])):
+    with open_router([endpoint]):
         yield endpoint
 
 

@@ -9,9 +9,8 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
-from worker.bus import zenoh_config
+from worker.bus import open_router
 from worker.client import FleetClient, NotSent
 from worker.localfleet import free_port
 from worker.messages import decode_cloud
@@ -25,7 +24,7 @@ def _until(predicate, what: str, timeout: float = 10.0) -> None:
 
 
 def _router(endpoint: str):
-    return zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    return open_router([endpoint])
 
 
 def _gone(client: FleetClient) -> None:

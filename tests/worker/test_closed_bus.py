@@ -21,15 +21,15 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from bench.rigs import child_pids, role_of, wait_until
-from worker.localfleet import free_port, free_port_range, running_fleet
 
+from bench.rigs import child_pids, role_of, wait_until
 from stacklsh import parts
 from stacklsh.configs import FLEET, Config
 from stacklsh.synthetic import street_scene
-from worker.bus import Keys, Presence, Stats, fleet_status, open_session, undeclare, zenoh_config
+from worker.bus import Keys, Presence, Stats, fleet_status, open_router, open_session, undeclare
 from worker.buspolicy import GRANTS, ROLES
 from worker.closedbus import TLSFiles, write_closed_bus
+from worker.localfleet import free_port, free_port_range, running_fleet
 from worker.mesh import MeshRouter, write_mesh
 from worker.messages import encode_cloud
 from worker.tls import make_ca, make_certificate
@@ -44,7 +44,7 @@ def bus(tmp_path_factory):
     """(the closed bus's files, the router's endpoint), a router running with its config."""
     locator = f"tcp/127.0.0.1:{free_port()}"
     files = write_closed_bus(tmp_path_factory.mktemp("bus") / "bus", locator, prefix=PREFIX)
-    with zenoh.open(zenoh_config(mode="router", file=str(files.router))):
+    with open_router(None, str(files.router)):
         yield files, locator
 
 

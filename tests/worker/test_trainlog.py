@@ -59,11 +59,10 @@ def test_progress_counts_entries_learned_out_of_order():
 def test_a_restarted_log_checks_clouds_against_the_table_it_took_last(tmp_path, street_rows):
     # every learner and the log killed after a class was added: the log comes back before any
     # learner answers for the encoding, and must not refuse the new class's labels
-    import zenoh
 
     from stacklsh import parts
     from stacklsh.classes import ClassChange
-    from worker.bus import Keys, open_session, zenoh_config
+    from worker.bus import Keys, open_router, open_session
     from worker.client import append
     from worker.localfleet import free_port
     from worker.trainlog import LogWorker, NotAcknowledged
@@ -74,7 +73,7 @@ def test_a_restarted_log_checks_clouds_against_the_table_it_took_last(tmp_path, 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     labels = np.full(50, 255, np.uint8)
     labels[:20] = enc.n_classes  # the added class's index
-    with zenoh.open(zenoh_config(mode="router", listen=[endpoint])), open_session(endpoint) as session:
+    with open_router([endpoint]), open_session(endpoint) as session:
         store = TrainingLog(db)
         worker = LogWorker(session, Keys("restart"), store, learners=["shard-0-of-1", "context"], n_classes=enc.n_classes)
         worker._take_encoding(parts.pack_part(wider.to_doc()))  # as its subscriber takes a put
