@@ -105,9 +105,8 @@ class FileBody:
     """A LAS/LAZ, PLY or PCD body, kept to answer with the same kind of file, its points labelled."""
 
     media_type: str
-    points: np.ndarray  # float64 (n, 3), as in the file
+    cloud: Any  # the PointCloud read: float64 points as in the file, and a PLY's or PCD's rows without a return (PointCloud.rows)
     las: Any = None  # the laspy.LasData of a LAS/LAZ body
-    cloud: Any = None  # the PointCloud read: a PLY's or PCD's rows that are no point (NaN: no return) are answered in their places, label 255
 
     def answer(self, labels: np.ndarray, table=None) -> tuple[bytes, str, str | None]:
         """``(file, media type, note)``: a LAS/LAZ body with its classification set to the
@@ -116,9 +115,8 @@ class FileBody:
         hold a code), a PLY or PCD body as :func:`stacklsh.io.ply_bytes` or
         :func:`stacklsh.io.pcd_bytes` writes its points and labels."""
         if self.las is None:
-            points = self.points
-            if self.cloud is not None and self.cloud.rows is not None:  # its rows without a return in their places
-                points, labels = self.cloud.on_file_rows(points, np.nan), self.cloud.on_file_rows(np.asarray(labels, np.uint8), 255)
+            # its rows without a return in their places, label 255
+            points, labels = self.cloud.on_file_rows(self.cloud.points, np.nan), self.cloud.on_file_rows(np.asarray(labels), 255)
             if self.media_type == PCD:
                 return pcd_bytes(points, labels), PCD, None
             return ply_bytes(points, labels), PLY, None
@@ -147,7 +145,7 @@ def read_file_body(body: bytes, kind: str, settings: GatewaySettings, frame: str
     except CloudFormatError as exc:
         raise MessageError("bad_file", str(exc)) from None
     points, _centre = centred_float32(cloud)  # float32 without losing georeferenced digits; on the lattice (8 m), labels do not depend on it
-    return Cloud(frame, seq, 0.0, points), FileBody(kind, cloud.points, las, cloud)
+    return Cloud(frame, seq, 0.0, points), FileBody(kind, cloud, las)
 
 
 async def read_cloud(
