@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # the data beside the checkout, when it is there; override with STACKLSH_DATA=...
 export STACKLSH_DATA ?= $(abspath ../shared/data)
 
-.PHONY: demo test test-each test-system eval bench venv clean
+.PHONY: demo test test-each test-system lint eval bench venv clean
 
 venv: $(STAMP)
 
@@ -23,13 +23,17 @@ demo: $(STAMP)
 test-system:
 	tests/system-packages.sh
 
+# ruff's rules of pyproject.toml ([tool.ruff]) over the tree; `ruff check --fix .` mends the import order
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
 # the tests' random order (pytest-randomly): a fresh seed every run, printed; SEED=N replays one
 ifndef SEED
 SEED := $(shell od -An -N4 -tu4 /dev/urandom | tr -d ' ')
 endif
 
 # two workers (one per core here), a test file each at a time: a file's fleet stays in one worker
-test: $(STAMP) test-system
+test: $(STAMP) test-system lint
 	@echo "tests in a random order: seed $(SEED) (make test SEED=$(SEED) runs them in the same order)"
 	$(BIN)/python -m pytest -q -n auto --dist loadfile --randomly-seed=$(SEED)
 

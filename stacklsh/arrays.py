@@ -4,8 +4,8 @@ the array's size), and the dot products of one row with the rows of a small matr
 from __future__ import annotations
 
 import numpy as np
-from stacklsh.jit import njit, prange
 
+from stacklsh.jit import njit, prange
 
 #: values from which a check runs on every core: below, waking the idle threads (about 50 us
 #: each time, as the fleet's processes let them sleep) costs more than the pass

@@ -21,10 +21,10 @@ lost), shares apart for the layer below and the layer above (-0.04), log counts 
 from __future__ import annotations
 
 import numpy as np
-from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import argmax_rows, gather_rows
 from stacklsh.grid import GridCache, finer_sums, lattice_unit
+from stacklsh.jit import njit, prange
 
 #: Half-widths (m) of the column neighbourhoods read beside the cubes.
 COLUMN_RADII = (0.5, 1.0, 2.0, 4.0)

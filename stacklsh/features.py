@@ -63,7 +63,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import gather_rows
 from stacklsh.featureset import COLUMN_NAMES, EIGEN_NAMES, SPIN_CELLS_PER_RADIUS, FeatureConfig, SpinImageConfig, feature_cells, feature_names, locality_cell
@@ -81,6 +80,7 @@ from stacklsh.grid import (
     voxel_min_max,
     voxel_neighbours,
 )
+from stacklsh.jit import njit, prange
 from stacklsh.linalg3 import sym3_normal_and_axis
 from stacklsh.rowscore import scale_row, score_row
 

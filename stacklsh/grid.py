@@ -32,10 +32,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from stacklsh.jit import get_num_threads, njit, prange
 
 from stacklsh.arrays import gather_rows
 from stacklsh.featureset import LATTICE_UNIT
+from stacklsh.jit import get_num_threads, njit, prange
 
 _OFFSET = 1 << 20  # voxel indices are stored biased by this, 21 bits an axis
 

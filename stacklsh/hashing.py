@@ -12,9 +12,9 @@ from itertools import combinations
 from math import comb
 
 import numpy as np
-from stacklsh.jit import njit, prange
 
 from stacklsh.arrays import dot_four, dot_one
+from stacklsh.jit import njit, prange
 
 MAX_BITS = 16
 

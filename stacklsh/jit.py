@@ -109,6 +109,7 @@ def _load_without_registries_where_tested() -> None:
         f"numba {numba.__version__} is not one of the versions stacklsh's cache load is tested on "
         f"(>={first},<{past}): numba's own cache load is used (a process loads its kernels about 0.1 s slower)",
         RuntimeWarning,
+        stacklevel=2,
     )
 
 

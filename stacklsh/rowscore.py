@@ -7,10 +7,9 @@ whichever path computed it.
 
 from __future__ import annotations
 
-from stacklsh.jit import njit
-
 from stacklsh.arrays import dots_into
 from stacklsh.hashing import row_code
+from stacklsh.jit import njit
 
 
 @njit(cache=True, nogil=True)

@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from stacklsh.jit import njit, prange, prefetch
 
 from stacklsh.arrays import dots_into
+from stacklsh.jit import njit, prange, prefetch
 
 #: steps between two samples of the iterate into the average (every step would double the cost)
 AVERAGE_EVERY = 4

@@ -44,9 +44,9 @@ from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
 from stacklsh.codec import encode_array
 from stacklsh.configs import FLEET
 from stacklsh.encoding import Encoding
+from stacklsh.featureset import scale_for_spacing
 from stacklsh.hashing import code_order
 from stacklsh.online import context_row_bounds
-from stacklsh.featureset import scale_for_spacing
 from stacklsh.snapshot import SnapshotError
 from stacklsh.spacing import SpacingSample
 from stacklsh.synthetic import street_scene

@@ -43,7 +43,7 @@ def _signed(subject: x509.Name, key: ec.EllipticCurvePrivateKey, issuer: x509.Na
             days: int, extensions: list[tuple[x509.ExtensionType, bool]]) -> x509.Certificate:
     """A certificate of ``subject``'s ``key``, valid from now for ``days``, with ``extensions``
     (each with whether it is critical) and the key identifiers, signed by ``issuer_key``."""
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     builder = (x509.CertificateBuilder().subject_name(subject).issuer_name(issuer).public_key(key.public_key())
                .serial_number(x509.random_serial_number()).not_valid_before(now).not_valid_after(now + datetime.timedelta(days=days))
                .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)

@@ -379,7 +379,7 @@ def test_compose_shards_and_members_cover_the_codes_and_clouds():
 def test_every_compose_mount_exists():
     declared = set(COMPOSE.get("volumes") or {})
     for service in SERVICES:
-        for kind, source, target in compose_mounts(service):
+        for kind, source, _target in compose_mounts(service):
             if kind == "bind" and source.startswith("$"):
                 continue  # the user's folder, named by the environment
             if kind == "bind":
@@ -727,7 +727,7 @@ def test_every_k8s_container_args_is_a_real_stacklsh_command(doc, container, wri
     for path in named_files(config_of(args, written_bus, name)):
         assert mounted(str(path)) == path.name, f"{path}, which its bus config names, is not its file of the Secret"
     if args.command != "router":
-        for proto, host, port in map(endpoint, args.connect or []):
+        for _proto, host, port in map(endpoint, args.connect or []):
             (service,) = k8s("Service", host)
             assert port in [p["port"] for p in service["spec"]["ports"]]
             routers = [d for d in k8s("Deployment") if service["spec"]["selector"].items() <= d["spec"]["template"]["metadata"]["labels"].items()]

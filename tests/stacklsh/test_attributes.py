@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from stacklsh.attributes import ATTRIBUTE_SCALES, ATTRIBUTES, attribute_columns, attribute_names, carried, neighbourhood_means, parse_attributes, rank_references
+from stacklsh.codec import pack, unpack
 from stacklsh.grid import UNITS_PER_METRE, GridCache
 from stacklsh.parts import estimator_for
-from stacklsh.codec import pack, unpack
 from stacklsh.snapshot import SnapshotError, model_from_bytes, model_to_bytes
 from stacklsh.stacked import StackedLSH
 from stacklsh.synthetic import street_scene

@@ -4,6 +4,7 @@ the simplest within one standard error of the best."""
 import numpy as np
 import pytest
 
+from cli.info import format_description
 from stacklsh import StackedLSHClassifier, load_model, save_model
 from stacklsh.hashing import (
     AUTO_BITS,
@@ -19,7 +20,6 @@ from stacklsh.hashing import (
 from stacklsh.parts import estimator_for
 from stacklsh.snapshot import SnapshotError
 from stacklsh.synthetic import street_scene
-from cli.info import format_description
 
 TRAIN = street_scene(12_000, seed=21)
 TEST = street_scene(8_000, seed=22)

@@ -12,7 +12,6 @@ from stacklsh.classes import ClassTable
 from stacklsh.io import ClassTableError, CloudFormatError, read_class_table, read_cloud, read_kitti, write_kitti_labels, write_las
 from stacklsh.io.kitti import labels_path
 
-
 #: a few lines of the benchmark's semantic-kitti.yaml (its layout, ids and names)
 KITTI_YAML = """name: "kitti"
 labels:

@@ -21,8 +21,6 @@ from trainer.oakland import (
     match_subset,
 )
 
-
-
 # --------------------------------------------------------------------------- pure functions
 
 

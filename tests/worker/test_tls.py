@@ -71,7 +71,7 @@ def test_a_certificate_is_the_cas_and_names_its_hosts_for_tls_servers_and_client
     names = extension(end, x509.SubjectAlternativeName).value
     assert names.get_values_for_type(x509.DNSName) == ["localhost", "router-0"]
     assert names.get_values_for_type(x509.IPAddress) == [ipaddress.ip_address("127.0.0.1"), ipaddress.ip_address("::1")]
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     assert end.not_valid_before_utc <= now < end.not_valid_after_utc
     assert end.not_valid_after_utc - end.not_valid_before_utc == datetime.timedelta(days=5)
     constraints = extension(end, x509.BasicConstraints)
