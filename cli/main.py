@@ -418,6 +418,7 @@ REPLAY_HELP = ("the share of each labelled batch that the code learners learn ag
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stacklsh", description="Stacked locally hashed learning for point clouds.")
     sub = parser.add_subparsers(dest="command", required=True)
+    parser.set_defaults(commands=sub.choices)  # each command's parser, for errors in its own words (parse_args)
 
     p = sub.add_parser("demo", help="run the fleet, teach it over the bus, label scans", description="Start the fleet (stacklsh up) on loopback, stream labelled clouds to it (Oakland's training cloud when the data is found, else synthetic streets), publish scans it has not seen, and print accuracy and latency; serve until Ctrl-C (DEMO_ONCE=1: exit after the summary).")
     p.add_argument("--data", help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
@@ -487,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", nargs="+", help="the cloud file (.las .laz .ply .pcd .bin .xyz_label_conf .node_features .npy); or a survey: "
                    "folders and LAS/LAZ tiles, labelled as one cloud")
     p.add_argument("--model", required=True, help="a model snapshot from `stacklsh train`")
-    p.add_argument("--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, .las/.laz (LAS input only), or .label (SemanticKITTI); "
+    p.add_argument("-o", "--out", default="labels.npy", help="the output: .npy labels, .ply points and labels, .las/.laz (LAS input only), or .label (SemanticKITTI); "
                    "for a survey, a folder (default: %(default)s)")
     p.add_argument("--scheduler", help="a survey: the address of a running Dask scheduler (e.g. tcp://10.0.0.5:8786), whose workers read "
                    "the tiles, the model and --out at the same paths (default: a local Dask cluster)")
@@ -633,7 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _report_args(p, *, plots: str) -> None:
-    p.add_argument("--out", default="report.json", help="the JSON report (default: %(default)s)")
+    p.add_argument("-o", "--out", default="report.json", help="the JSON report (default: %(default)s)")
     p.add_argument("--plots", help=plots)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -662,7 +663,7 @@ def _scale_setting(value) -> str | float:
 
 
 def _fit_args(p) -> None:
-    p.add_argument("--out", default="model.slh", help="the model snapshot (default: %(default)s)")
+    p.add_argument("-o", "--out", default="model.slh", help="the model snapshot (default: %(default)s)")
     p.add_argument("--features", choices=FEATURE_SETS, help="override the feature set (default: compact)")
     p.add_argument("--bits", type=int, help="hash bits b, 0-16 (default: 8; fewer: coarser codes, a faster fit)")
     p.add_argument("--scale", type=_scale, default="auto", help="what every length of the features and the context is multiplied by: auto, the power of two "
@@ -710,7 +711,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     argv = list(sys.argv[1:] if argv is None else argv)
     if len(argv) >= 2 and argv[0] in ("train", "eval") and argv[1] == "oakland":
         return benchmark_parser(argv[0]).parse_args(argv[2:])
-    return build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        # what argparse says at the top, with the top's usage, said by the command's parser:
+        # "stacklsh train: error: ..." beside the usage of train
+        args.commands[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
+    del args.commands
+    return args
 
 
 def main(argv=None) -> int:

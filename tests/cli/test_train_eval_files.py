@@ -167,19 +167,32 @@ def test_bad_input_is_one_clear_line(tmp_path, asprs_street, capsys, argv, messa
 @pytest.mark.parametrize(("argv", "message"), [
     (["train", "oakland", "{d}/a.las"], "stacklsh train oakland: error: unrecognized arguments: {d}/a.las"),
     (["train", "oakland", "--classes", "{d}/water.yaml"], "stacklsh train oakland: error: unrecognized arguments: --classes"),
-    (["train", "{d}/a.las", "--data", "{d}"], "stacklsh: error: unrecognized arguments: --data"),
+    (["train", "{d}/a.las", "--data", "{d}"], "stacklsh train: error: unrecognized arguments: --data"),
     (["train", "{d}/a.las", "--scale", "3"], "argument --scale: expected auto or a power of two from 1 to 16, got '3'"),
     (["train", "oakland", "--scale", "x"], "argument --scale: expected auto or a power of two from 1 to 16, got 'x'"),
     (["eval", "{d}/a.las"], "stacklsh eval: error: the following arguments are required: --model"),
     (["eval", "oakland", "--model", "{d}/m.slh"], "stacklsh eval oakland: error: unrecognized arguments: --model"),
-    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--no-loco"], "stacklsh: error: unrecognized arguments: --no-loco"),
-    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--loco-max-points", "10"], "stacklsh: error: unrecognized arguments: --loco-max-points 10"),
+    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--no-loco"], "stacklsh eval: error: unrecognized arguments: --no-loco"),
+    (["eval", "{d}/a.npy", "--model", "{d}/m.slh", "--loco-max-points", "10"], "stacklsh eval: error: unrecognized arguments: --loco-max-points 10"),
 ])
 def test_each_command_has_its_own_flags(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as exit:
         main([a.format(d=tmp_path) for a in argv])
     assert exit.value.code == 2
-    assert message.format(d=tmp_path) in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message.format(d=tmp_path) in err
+    # the usage beside the error is the command's, not the list of every command
+    assert f"usage: stacklsh {' '.join(argv[:2]) if argv[1] == 'oakland' else argv[0]} " in err, err
+
+
+def test_out_has_a_short_form():
+    from cli.main import parse_args
+
+    assert parse_args(["train", "a.las", "-o", "m.slh"]).out == "m.slh"
+    assert parse_args(["classify", "a.las", "--model", "m.slh", "-o", "a.ply"]).out == "a.ply"
+    assert parse_args(["eval", "a.las", "--model", "m.slh", "-o", "r.json"]).out == "r.json"
+    assert parse_args(["train", "oakland", "-o", "m.slh"]).out == "m.slh"
+    assert not hasattr(parse_args(["train", "a.las"]), "commands")  # the parsers stay out of the namespace
 
 
 def test_train_and_eval_take_files_or_the_benchmark():
