@@ -56,6 +56,11 @@ MAX_CODE = 0xFFFF
 #: ASPRS codes that mean "not labelled" unless a table says otherwise: never classified, unclassified
 ASPRS_UNLABELLED = (0, 1)
 
+#: The code of a LAS point flagged withheld (ASPRS: not to be processed), whatever its
+#: classification: no class reads it, so such a point is neither learned nor scored
+#: (:func:`stacklsh.io.las.las_codes`).
+WITHHELD = -1
+
 
 @dataclass(frozen=True)
 class ClassSpec:
@@ -138,13 +143,15 @@ class ClassTable:
         return tuple(c.writes for c in self.classes)
 
     def labels_of(self, codes) -> np.ndarray:
-        """Class indices (uint8; 255 for ignored codes) of source ``codes``; ValueError, naming
-        them, for codes the table neither reads nor ignores."""
+        """Class indices (uint8; 255 for ignored codes and :data:`WITHHELD`) of source
+        ``codes``; ValueError, naming them, for codes the table neither reads nor ignores."""
         codes = np.asarray(codes)
-        if codes.size and (codes.min() < 0 or codes.max() > MAX_CODE):
+        if codes.size and (codes.min() < WITHHELD or codes.max() > MAX_CODE):
             raise ValueError(f"codes must lie in 0..{MAX_CODE}, got {int(codes.min())}..{int(codes.max())}")
-        lookup = np.full(max(self.top_code, int(codes.max()) if codes.size else 0) + 1, -1, np.int16)
+        # one slot more, last, for WITHHELD (-1 indexes it)
+        lookup = np.full(max(self.top_code, int(codes.max()) if codes.size else 0) + 2, -1, np.int16)
         lookup[list(self.ignore)] = UNLABELLED
+        lookup[WITHHELD] = UNLABELLED
         for index, spec in enumerate(self.classes):
             lookup[list(spec.reads)] = index
         labels = lookup[codes.astype(np.int64)]
@@ -217,8 +224,8 @@ class ClassTable:
     def from_codes(cls, codes) -> ClassTable:
         """The ASPRS standard classes present among ``codes`` (a user-definable or reserved
         code becomes a class named after it), each reading and writing its own code; ASPRS 0
-        and 1 are ignored."""
-        present = sorted(int(c) for c in np.unique(np.asarray(codes)) if int(c) not in ASPRS_UNLABELLED)
+        and 1 are ignored, and so is :data:`WITHHELD`."""
+        present = sorted(int(c) for c in np.unique(np.asarray(codes)) if int(c) not in (*ASPRS_UNLABELLED, WITHHELD))
         if not present:
             raise ValueError("no labelled point: every code is 0 (never classified) or 1 (unclassified)")
         return cls(tuple(ClassSpec(ASPRS_STANDARD_CLASSES.get(c, f"code {c}"), (c,), c) for c in present))

@@ -5,7 +5,9 @@ Codes
 -----
 Every supported file gives each point a *code*, an integer 0..255 (0..65535 for KITTI):
 
-- ``.las``, ``.laz``: the classification field (ASPRS codes: 2 ground, 6 building, ...).
+- ``.las``, ``.laz``: the classification field (ASPRS codes: 2 ground, 6 building, ...); a
+  point flagged withheld (ASPRS: not to be processed) has no code a class reads
+  (:data:`~stacklsh.classes.WITHHELD`), so it is neither trained on nor scored.
 - ``.ply``: the vertex property ``label``, ``classification`` or ``class`` (the first present).
 - ``.pcd``: the field ``label``, ``classification`` or ``class`` (the first present).
 - ``.npy``: ``X.npy`` holds the points, (N, 3) (or (N, k > 3): its first three columns), and
@@ -38,9 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.attributes import ATTRIBUTES, carried, fields_read
-from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, MAX_CODE, OAKLAND_TABLE, UNLABELLED, ClassTable
+from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, MAX_CODE, OAKLAND_TABLE, UNLABELLED, WITHHELD, ClassTable
 from stacklsh.io import CloudFormatError, kitti, read_class_table
-from stacklsh.io.las import LasChunks
+from stacklsh.io.las import LasChunks, las_codes
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles
 from stacklsh.spacing import SPACING_POINTS, SpacingSample, column_share, column_side
 from trainer.oakland import map_raw_labels
@@ -197,14 +199,17 @@ def _codes_of(path: Path, suffix: str, cloud) -> np.ndarray:
 
 def code_name(code: int) -> str:
     """An ASPRS code with its meaning: ``"code 7 (low point (noise))"``."""
+    if code == WITHHELD:
+        return "withheld (flagged not to be processed)"
     meaning = ASPRS_STANDARD_CLASSES.get(code, "user definable" if code >= 64 else "reserved")
     return f"code {code} ({meaning})"
 
 
 def label_codes(table: ClassTable | None, codes, n_classes: int | None = None) -> np.ndarray:
-    """Class indices (uint8) of ``codes`` through ``table``; a code it does not read (ignored
-    or unknown) gives 255. Without a table, codes below ``n_classes`` are the indices."""
-    lookup = np.full(MAX_CODE + 1, UNLABELLED, np.uint8)
+    """Class indices (uint8) of ``codes`` through ``table``; a code it does not read (ignored,
+    unknown or :data:`~stacklsh.classes.WITHHELD`) gives 255. Without a table, codes below
+    ``n_classes`` are the indices."""
+    lookup = np.full(MAX_CODE + 2, UNLABELLED, np.uint8)  # the last for WITHHELD (-1), read by no class
     if table is None:
         lookup[: n_classes or 0] = np.arange(n_classes or 0)
     else:
@@ -313,7 +318,7 @@ class LabelledFiles(Sequence):
             if on_file is not None:
                 on_file(i)
             if self._large(i) is not None:
-                counts = np.zeros(256, np.int64)
+                counts, withheld = np.zeros(256, np.int64), 0
                 ranges = {}  # the least and greatest value of each attribute's field: whether it varies
                 with LasChunks(path) as chunks:
                     # the spacing of a large file, from the points of some of its x-y columns, whole
@@ -324,14 +329,17 @@ class LabelledFiles(Sequence):
                         xyz = chunks.xyz(points)  # NaN coordinates are refused here, as read_codes does
                         if spacing is not None:
                             columns.append(xyz[column_share(xyz, side, share)])
-                        counts += np.bincount(np.asarray(points.classification, np.int64), minlength=256)
+                        codes = las_codes(points)
+                        withheld += int((codes == WITHHELD).sum())
+                        counts += np.bincount(codes[codes != WITHHELD], minlength=256)
                         for name in dimensions:
                             values = np.asarray(points[name])
                             low, high = ranges.get(name, (values.min(), values.max()))
                             ranges[name] = np.array([min(low, values.min()), max(high, values.max())])
                 if spacing is not None:
                     spacing.add(np.concatenate(columns), represents=chunks.point_count)
-                found.append(FileCodes(path, int(counts.sum()), {int(c): int(counts[c]) for c in np.flatnonzero(counts)}, carried(ranges)))
+                codes = {int(c): int(counts[c]) for c in np.flatnonzero(counts)} | ({WITHHELD: withheld} if withheld else {})
+                found.append(FileCodes(path, int(counts.sum()) + withheld, codes, carried(ranges)))
                 continue
             points, codes, fields = self.read(i)
             if spacing is not None:
@@ -374,7 +382,7 @@ def training_table(scans: list[FileCodes], classes=None) -> ClassTable:
                          "benchmark's semantic-kitti.yaml (its learning_map) or a class table that reads them")
     else:
         for s in scans:
-            if not set(s.codes) - set(ASPRS_UNLABELLED):
+            if not set(s.codes) - {*ASPRS_UNLABELLED, WITHHELD}:
                 raise ValueError(f"{s.path.name}: no labelled point to train on: {_codes_text(s.codes)}, and ASPRS 0 and 1 mean not labelled; "
                                  "give --classes with a class table that reads its codes")
         table = ClassTable.from_codes(sorted(set().union(*(s.codes for s in scans))))

@@ -43,7 +43,7 @@ from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
 from stacklsh.classes import UNLABELLED
 from stacklsh.fitting import CloudPart, CloudsFit, cloud_part, context_part, context_rows_of, merge_parts, start_fit
 from stacklsh.io import atomic_writer
-from stacklsh.io.las import LasChunks
+from stacklsh.io.las import LasChunks, las_codes
 from stacklsh.io.lastiles import TILE_POINTS, LasTiles, classify_las
 from stacklsh.sampling import ENCODING_POINTS, sample_limit, thinning_limits
 
@@ -368,7 +368,7 @@ def tile_labels(tile: SurveyTile, table) -> np.ndarray:
     from trainer.files import label_codes
 
     with LasChunks(tile.path) as chunks:
-        return np.concatenate([label_codes(table, np.asarray(points.classification)) for _, points in chunks] or [np.empty(0, np.uint8)])
+        return np.concatenate([label_codes(table, las_codes(points)) for _, points in chunks] or [np.empty(0, np.uint8)])
 
 
 def tile_part(model, table, cloud: int, tile: SurveyTile, sources: list[SurveyTile], reference, *, cap: int | None, sample_size: int,

@@ -67,8 +67,9 @@ class PointCloud:
     points : numpy.ndarray
         float64, shape (N, 3): x, y, z.
     labels : numpy.ndarray or None
-        int64, shape (N,): raw label ids as stored in the file, or None when the
-        format has no labels.
+        int64, shape (N,): raw label ids as stored in the file (-1,
+        :data:`~stacklsh.classes.WITHHELD`, for a LAS point flagged withheld), or None when
+        the format has no labels.
     fields : dict of str to numpy.ndarray
         Any other per-point columns (first axis N), e.g. ``"confidence"``, ``"rgb"``.
     source : str

@@ -229,6 +229,29 @@ def _check_point_count(path: Path, source, header, *, whole: bool = True) -> Non
                                      f"memory ({memory / 2**30:.1f} GiB) holds at once: read it in tiles (stacklsh classify and stacklsh train do)")
 
 
+def withheld_flags(points) -> np.ndarray | None:
+    """Which points of a LAS record (a ``laspy.LasData`` or a chunk of :class:`LasChunks`) are
+    flagged withheld (ASPRS: not to be processed, synonymous with deleted), bool; None where
+    none is."""
+    if "withheld" not in points.point_format.dimension_names:
+        return None
+    flags = np.asarray(points.withheld).astype(bool)
+    return flags if flags.any() else None
+
+
+def las_codes(points) -> np.ndarray:
+    """The code of every point of a LAS record (int64): its classification, and
+    :data:`~stacklsh.classes.WITHHELD` (which no class reads) where it is flagged withheld,
+    so that such a point is neither learned nor scored."""
+    from stacklsh.classes import WITHHELD
+
+    codes = np.asarray(points.classification).astype(np.int64)
+    flags = withheld_flags(points)
+    if flags is not None:
+        codes[flags] = WITHHELD
+    return codes
+
+
 def _cloud_of_las(path: Path, las) -> PointCloud:
     with np.errstate(over="ignore", invalid="ignore"):  # a scale that overflows gives inf, refused just below
         points = np.column_stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
@@ -239,7 +262,7 @@ def _cloud_of_las(path: Path, las) -> PointCloud:
     fields = {nm: np.array(las[nm]) for nm in names}
     return PointCloud(
         points=points,
-        labels=np.asarray(las.classification).astype(np.int64),
+        labels=las_codes(las),
         fields=fields,
         source=str(path),
         offset=np.asarray(las.header.offsets, dtype=np.float64).copy(),
@@ -259,7 +282,8 @@ def read_las(path) -> PointCloud:
     PointCloud
         ``points``: the scaled coordinates (integer record x scale + offset) in
         float64; ``labels``: the classification field as stored (raw ASPRS codes,
-        int64; 0-31 in point formats 0-5, 0-255 in 6-10); ``offset``: the header's
+        int64; 0-31 in point formats 0-5, 0-255 in 6-10), -1 (:data:`~stacklsh.classes.WITHHELD`)
+        for a point flagged withheld; ``offset``: the header's
         x, y, z offset; ``fields``: those of ``intensity``, ``return_number``,
         ``number_of_returns``, ``scan_angle`` / ``scan_angle_rank``, ``user_data``,
         ``point_source_id``, ``gps_time``, ``red``, ``green``, ``blue``, ``nir`` that
@@ -282,7 +306,8 @@ def write_las(path, source, labels, *, table=None, point_format: int | None = No
     header (version, scales, offsets, system and software ids), the VLRs (CRS included) and
     EVLRs are kept; only the classification field changes, to the code each point's class
     writes in ``table`` (a :class:`~stacklsh.classes.ClassTable`; default Oakland's:
-    vegetation 5, wire 14, pole 64, ground 2, facade 6). Where the point format (0-5, codes
+    vegetation 5, wire 14, pole 64, ground 2, facade 6); a point flagged withheld (ASPRS: not
+    to be processed) keeps its own. Where the point format (0-5, codes
     0-31) cannot hold a code written, the file moves to the LAS 1.4 format of
     :data:`WIDE_POINT_FORMAT` that carries the same fields, or to ``point_format`` when given.
     The output is LAZ when ``path`` ends in ``.laz``, whatever the source was.
@@ -345,6 +370,16 @@ def _class_indices(src: Path, labels, n: int, table) -> np.ndarray:
     return labels
 
 
+def _kept_where_withheld(points, codes) -> np.ndarray:
+    # a point flagged withheld is not to be processed: its classification is written as it was
+    flags = withheld_flags(points)
+    if flags is None:
+        return codes
+    codes = np.array(codes, copy=True)
+    codes[flags] = np.asarray(points.classification)[flags]
+    return codes
+
+
 #: The point format of LAS 1.4 (classification 0-255) that carries what each of 0-5 does.
 WIDE_POINT_FORMAT = {0: 6, 1: 6, 2: 7, 3: 7, 4: 9, 5: 10}
 
@@ -359,7 +394,7 @@ def _with_classes(src: Path, las, labels, *, table=None):
     from stacklsh.classes import OAKLAND_TABLE
 
     table = OAKLAND_TABLE if table is None else table
-    codes = table.codes_of(_class_indices(src, labels, len(las.points), table))
+    codes = _kept_where_withheld(las, table.codes_of(_class_indices(src, labels, len(las.points), table)))
     fmt = wide_point_format(las.point_format.id, codes)
     if fmt != las.point_format.id:
         las = laspy.convert(las, point_format_id=fmt)
@@ -402,7 +437,7 @@ def las_bytes_with_classes(las, labels, *, name: str = "cloud.las", table=None) 
 
     As :func:`write_las`: every point record, the header, scales, offsets, VLRs (CRS
     included) and EVLRs kept, only the classification set to the ASPRS code of each
-    point's class (in ``table``, default Oakland's); LAZ when the input was. Where the point format (0-5) cannot hold a code
+    point's class (in ``table``, default Oakland's; a withheld point keeps its own); LAZ when the input was. Where the point format (0-5) cannot hold a code
     (pole, 64), the file moves to the matching LAS 1.4 format of :data:`WIDE_POINT_FORMAT`
     (3 to 7, ...), every other field carried over.
 
@@ -580,9 +615,11 @@ class LasChunkWriter:
         return self
 
     def write(self, points, codes) -> None:
-        """Write a chunk of source points (``LasChunks``) with their classification set to ``codes``."""
+        """Write a chunk of source points (``LasChunks``) with their classification set to
+        ``codes``, but where a point is flagged withheld (not to be processed): it keeps its own."""
         from laspy import PackedPointRecord
 
+        codes = _kept_where_withheld(points, codes)
         if self.moved:
             points = PackedPointRecord.from_point_record(points, self.header.point_format)
         points.classification = np.asarray(codes, np.uint8)

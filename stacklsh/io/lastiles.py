@@ -35,7 +35,7 @@ import numpy as np
 from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
 from stacklsh.classes import OAKLAND_TABLE
 from stacklsh.io.files import atomic_writer
-from stacklsh.io.las import LasChunks, wide_point_format, write_las
+from stacklsh.io.las import LasChunks, las_codes, wide_point_format, write_las
 from stacklsh.tiles import TILE_CELL, cell_counts, keep_core, merge_counts, plan_tiles, silent_progress
 
 #: Points a tile of a LAS/LAZ file holds at most (its core; the halo comes on top), by default,
@@ -63,7 +63,7 @@ class _TileSpill:
     """Per-tile scratch files of (row, x, y, z, code) records, and of the points' ``fields``
     (float64, one column each), appended chunk by chunk."""
 
-    _RECORD = np.dtype([("row", "<i8"), ("xyz", "<f8", (3,)), ("code", "u1")])
+    _RECORD = np.dtype([("row", "<i8"), ("xyz", "<f8", (3,)), ("code", "<i2")])  # las_codes: WITHHELD is -1
 
     def __init__(self, folder: Path, fields: tuple[str, ...] = (), name: str = ""):
         self.folder, self.fields, self.name = folder, fields, name  # name: the file's, for errors
@@ -94,7 +94,7 @@ class _TileSpill:
         """A tile's rows (ascending), coordinates, codes and fields."""
         path, fields_path = self._path(tile), self._path(tile, "fields")
         if not path.exists():
-            return np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.uint8), {name: np.empty(0) for name in self.fields}
+            return np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.int16), {name: np.empty(0) for name in self.fields}
         rec = np.fromfile(path, self._RECORD)
         values = np.fromfile(fields_path, np.float64).reshape(len(rec), -1) if self.fields else None
         if len(rec) > 1 and (np.diff(rec["row"]) < 0).any():  # the files beside a survey's tile come after its own points, in rows before and after
@@ -132,7 +132,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     n, chunk_points = chunks.point_count, chunks.chunk_points
     bounds = _header_bounds(chunks) if halo_from else None
     xyz_path = scratch / "xyz.f8"
-    code_path = scratch / "codes.u1"
+    code_path = scratch / "codes.i2"
     fields_path = scratch / "fields.f8"
     step = rank_step(n)
     samples = {name: [] for name in fields if name in RANKED_FIELDS}
@@ -145,7 +145,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
                 _check_within(chunks, xyz, bounds)
             xyz.tofile(f)
             if with_codes:
-                np.asarray(points.classification, np.uint8).tofile(fc)
+                las_codes(points).astype("<i2").tofile(fc)
             if fields:
                 np.column_stack([np.asarray(points[name], np.float64) for name in fields]).tofile(ff)
             for name, sample in samples.items():
@@ -162,7 +162,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
         for start in range(0, n, chunk_points):
             count = min(chunk_points, n - start)
             xyz = np.fromfile(f, np.float64, count=3 * count).reshape(-1, 3)
-            codes = np.fromfile(fc, np.uint8, count=count) if with_codes else None
+            codes = np.fromfile(fc, "<i2", count=count) if with_codes else None
             values = np.fromfile(ff, np.float64, count=len(fields) * count).reshape(count, -1) if fields else None
             rows, tiles = plan.members(xyz)
             spill.add(rows + start, tiles, xyz[rows], None if codes is None else codes[rows], None if values is None else values[rows])
@@ -226,7 +226,7 @@ def _spill_halo(spill: _TileSpill, plan, path, first_row: int, bounds, halo: flo
             points = points[near]
             xyz = chunks.xyz(points)
             rows, tiles = plan.members(xyz)
-            codes = np.asarray(points.classification, np.uint8)[rows] if with_codes else None
+            codes = las_codes(points)[rows] if with_codes else None
             values = np.column_stack([np.asarray(points[name], np.float64)[rows] for name in fields]) if fields else None
             spill.add(near[rows] + first_row + start, tiles, xyz[rows], codes, values)
 

@@ -289,3 +289,35 @@ def test_train_learns_the_attributes_every_file_carries_and_classify_needs_them(
     capsys.readouterr()
     assert main(["train", str(tmp_path / "plain.ply"), "--attributes", "intensity", "--out", str(tmp_path / "x.slh"), *SMALL]) == 2
     assert "plain.ply: --attributes asks for intensity, and this file does not carry intensity" in capsys.readouterr().err
+
+
+def test_withheld_points_are_neither_learned_nor_scored_and_keep_their_classification(tmp_path, asprs_street, capsys):
+    import laspy
+
+    points, codes = asprs_street(2000, 5)
+    path = tmp_path / "w.las"
+    write_coded_las(path, points + [500_000.0, 4_200_000.0, 120.0], codes)
+    las = laspy.read(path)
+    withheld = np.zeros(len(points), bool)
+    withheld[(codes == 6).nonzero()[0][::3]] = True  # some building points are flagged not to be processed
+    withheld[(codes == 2).nonzero()[0][:5]] = True
+    las.withheld = withheld.astype(np.uint8)
+    las.write(path)
+    labelled = int(((codes != 1) & ~withheld).sum())
+    # whole, and in tiles (a file of more points than --tile-points is read in chunks)
+    for tile_points, out in ((None, tmp_path / "m.slh"), ("600", tmp_path / "tiled.slh")):
+        extra = [] if tile_points is None else ["--tile-points", tile_points]
+        assert main(["train", str(path), "--out", str(out), *extra, *SMALL]) == 0
+        err = capsys.readouterr().err
+        assert f"withheld (flagged not to be processed) {int(withheld.sum())} points" in err, err
+        assert load_model(out).points_learned_ == labelled
+    assert main(["eval", "--model", str(tmp_path / "m.slh"), str(path), "--out", str(tmp_path / "r.json"), "--quiet"]) == 0
+    assert "withheld (flagged not to be processed)" in capsys.readouterr().err
+    (only,) = json.loads((tmp_path / "r.json").read_text())["files"]
+    assert only["points_scored"] == labelled
+    assert main(["classify", str(path), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "out.las"), "--quiet"]) == 0
+    got = laspy.read(tmp_path / "out.las")
+    assert np.array_equal(np.asarray(got.withheld).astype(bool), withheld)
+    assert np.array_equal(np.asarray(got.classification)[withheld], codes[withheld])  # as they were
+    model = load_model(tmp_path / "m.slh")
+    assert np.array_equal(np.asarray(got.classification)[~withheld], model.classes_table().codes_of(model.predict(las.xyz))[~withheld])

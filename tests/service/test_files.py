@@ -45,7 +45,7 @@ def client(bus, monkeypatch):
         yield c
 
 
-def _las(point_format: int, n: int = 600, *, compress: bool = False) -> bytes:
+def _las(point_format: int, n: int = 600, *, compress: bool = False, withheld=None) -> bytes:
     """A georeferenced LAS/LAZ tile (a WKT CRS), with an extra VLR, its own scales and offsets, and some fields."""
     points, _ = street_scene(n, seed=11)
     header = laspy.LasHeader(point_format=point_format, version="1.4" if point_format >= 6 else "1.2")
@@ -58,6 +58,8 @@ def _las(point_format: int, n: int = 600, *, compress: bool = False) -> bytes:
     las.x, las.y, las.z = points[:, 0] + 512_010.0, points[:, 1] + 5_400_020.0, points[:, 2] + 101.0
     las.intensity = np.arange(n, dtype=np.uint16)
     las.classification = np.ones(n, dtype=np.uint8)
+    if withheld is not None:
+        las.withheld = np.asarray(withheld, np.uint8)
     out = io.BytesIO()
     las.write(out, do_compress=compress)
     return out.getvalue()
@@ -108,6 +110,20 @@ def test_a_point_format_3_file_with_poles_moves_to_7_and_says_so(client):
     assert np.array_equal(got.gps_time, sent.gps_time) and np.array_equal(got.red, sent.red)
     labels = _json_labels(client, np.column_stack([sent.x, sent.y, sent.z]))
     assert np.array_equal(got.classification, CODES[labels])
+
+
+@pytest.mark.parametrize("point_format", [3, 6])
+def test_a_withheld_point_keeps_its_classification(client, point_format):
+    withheld = np.arange(600) % 7 == 3  # flagged not to be processed
+    body = _las(point_format, withheld=withheld)
+    r = client.post("/v1/classify", content=body, headers={"Content-Type": LAS})
+    assert r.status_code == 200, r.text
+    sent, got = laspy.read(io.BytesIO(body)), laspy.read(io.BytesIO(r.content))
+    _same_but_classification(sent, got)
+    labels = _json_labels(client, np.column_stack([sent.x, sent.y, sent.z]))
+    assert np.array_equal(np.asarray(got.withheld).astype(bool), withheld)
+    assert (np.asarray(got.classification)[withheld] == 1).all()  # as sent
+    assert np.array_equal(np.asarray(got.classification)[~withheld], CODES[labels][~withheld])
 
 
 def test_a_ply_body_comes_back_as_the_projects_ply_with_labels(client, tmp_path):

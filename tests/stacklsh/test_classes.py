@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from stacklsh.classes import ASPRS_CODE_OF_CLASS, OAKLAND_CLASSES, OAKLAND_TABLE, ClassTable
+from stacklsh.classes import ASPRS_CODE_OF_CLASS, OAKLAND_CLASSES, OAKLAND_TABLE, UNLABELLED, ClassTable
 from stacklsh.io import ClassTableError, read_class_table
 from stacklsh.model import StackedLSHClassifier
 from stacklsh.snapshot import model_from_bytes, model_to_bytes
@@ -110,3 +110,13 @@ def test_partial_fit_takes_its_classes_from_the_table():
     points, labels = street_scene(4000, seed=3)
     model = StackedLSHClassifier(bits=2, folds=2, class_table=OAKLAND_TABLE.to_doc()).partial_fit(points, labels)
     assert model.class_names() == list(OAKLAND_CLASSES) and len(model.classes_) == 5
+
+
+def test_a_withheld_point_has_a_code_no_table_reads():
+    from stacklsh.classes import WITHHELD
+
+    table = ClassTable.from_codes([2, 6, WITHHELD, 1])
+    assert [spec.reads for spec in table.classes] == [(2,), (6,)]  # neither 1 nor WITHHELD makes a class
+    assert table.labels_of([2, WITHHELD, 6, 1]).tolist() == [0, UNLABELLED, 1, UNLABELLED]
+    with pytest.raises(ValueError, match="codes must lie in 0..65535"):
+        table.labels_of([-2])

@@ -114,6 +114,26 @@ def test_training_tiles_give_every_point_to_one_core_with_its_neighbourhood(tmp_
     assert np.array_equal(core_codes[order], codes[expected])
 
 
+def test_a_withheld_point_reads_as_no_code_in_tiles_and_whole(tmp_path):
+    from stacklsh.classes import WITHHELD
+    from stacklsh.io import read_las
+
+    points, _ = street_scene(6_000, seed=6)
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales, header.offsets = [0.01] * 3, [512_000.0, 4_400_000.0, 0.0]
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = (points + header.offsets).T
+    las.classification = np.full(len(points), 6, np.uint8)
+    withheld = np.arange(len(points)) % 5 == 0
+    las.withheld = withheld.astype(np.uint8)
+    las.write(tmp_path / "in.las")
+    assert np.array_equal(read_las(tmp_path / "in.las").labels, np.where(withheld, WITHHELD, 6))
+    with LasTiles(tmp_path / "in.las", halo=3.0, tile_points=1_500, chunk_points=2_000) as tiles:
+        assert len(tiles) > 2
+        core_codes = np.concatenate([codes[core] for _, codes, core in tiles])
+    assert np.array_equal(np.sort(core_codes), np.sort(np.where(withheld, WITHHELD, 6)))
+
+
 def test_a_model_with_attributes_labels_a_las_file_in_tiles_as_the_whole_cloud(tmp_path):
     from stacklsh.attributes import rank_references
     from stacklsh.stacked import StackedLSH
