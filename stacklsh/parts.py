@@ -53,9 +53,8 @@ def new_encoding(params: dict, point_features: np.ndarray, n_classes: int) -> En
 
 def estimator_for(params: dict) -> StackedLSH:
     """A fresh model of estimator ``params`` that a fleet can learn (stacked linear SVMs), checked."""
-    params = StackedLSH.params_from_doc(params)
     try:
-        model = StackedLSH(**params)
+        model = StackedLSH(**StackedLSH.params_from_doc(params))
         model.validate_params()
     except (TypeError, ValueError) as exc:
         raise SnapshotError(f"encoding: bad estimator parameters: {exc}") from None

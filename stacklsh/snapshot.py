@@ -77,7 +77,11 @@ def model_from_bytes(data: bytes, *, estimator: bool = True):
     if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
         raise SnapshotError(f"snapshot version {doc.get('version')!r} is newer than this reader ({VERSION})")
     try:
-        model = cls(**cls.params_from_doc(doc["params"]))
+        try:
+            params = cls.params_from_doc(doc["params"])
+        except ValueError as exc:  # a newer version's parameter
+            raise SnapshotError(str(exc)) from None
+        model = cls(**params)
         model.validate_params()
         try:
             check_revision(model.features, doc.get("feature_revision", 1))  # snapshots before revisions: 1

@@ -109,6 +109,10 @@ def test_hostile_snapshots_are_refused(fitted):
     with pytest.raises(SnapshotError, match="newer"):
         model_from_bytes(msgpack.packb(doc))
     doc = msgpack.unpackb(model_to_bytes(fitted))
+    doc["params"]["context_rounds"] = 2  # a parameter of a later version: named, not "malformed"
+    with pytest.raises(SnapshotError, match=r"^parameter 'context_rounds' unknown to this version of stacklsh: written by a newer one"):
+        model_from_bytes(msgpack.packb(doc))
+    doc = msgpack.unpackb(model_to_bytes(fitted))
     doc["fitted"]["hyperplanes_"]["__array__"]["dtype"] = "|O"
     with pytest.raises(SnapshotError, match="not allowed"):
         model_from_bytes(msgpack.packb(doc))

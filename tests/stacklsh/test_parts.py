@@ -218,6 +218,8 @@ def test_new_encoding_refuses_what_a_fleet_cannot_learn(online):
     for bad in ({"local": "knn"}, {"stacked": False}, {"bits": 99}, {"no_such_param": 1}):
         with pytest.raises(SnapshotError):
             parts.new_encoding({**online["params"], **bad}, F, N_CLASSES)
+    with pytest.raises(SnapshotError, match="parameter 'no_such_param' unknown to this version of stacklsh: written by a newer one"):
+        parts.check_encoding(tampered_encoding(online["encoding"], params={**online["params"], "no_such_param": 1}))
 
 
 def tampered_encoding(enc, **changes):
