@@ -88,7 +88,7 @@ def _classify_survey(args) -> int:
 
 
 def _classify(args) -> int:
-    from stacklsh.classes import OAKLAND_TABLE
+    from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, WITHHELD
     from stacklsh.io import atomic_writer, write_kitti_labels, write_ply
     from stacklsh.io.lastiles import TILE_POINTS, classify_las
     from stacklsh.snapshot import load_model
@@ -113,11 +113,16 @@ def _classify(args) -> int:
                   file=sys.stderr)
         n, what = summary.points, ("labels" if kind == "npy" else f"LAS classification (codes of the model's class table, point format {summary.point_format})")
         detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
+        if summary.withheld:
+            detail += f" ({summary.withheld:,} flagged withheld: " + ("label 255)" if kind == "npy" else "their classification kept)")
     else:
         with _naming_the_input(args.input):
             cloud = read_cloud(args.input)
             labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points,
                                   progress=point_progress(not args.quiet))
+        # a LAS point flagged withheld (its code WITHHELD): not to be processed, so no label (255, KITTI code 0)
+        withheld = (cloud.labels == WITHHELD) if Path(args.input).suffix.lower() in (".las", ".laz") else np.zeros(len(labels), bool)
+        labels[withheld] = UNLABELLED
         # a file's rows that are no point (NaN x, y, z in a PCD, PLY or npy: no return) keep their places, with
         # label 255 (KITTI code 0)
         if kind == "ply":
@@ -125,13 +130,15 @@ def _classify(args) -> int:
             what = "points and labels"
         elif kind == "label":
             # a model without a table has Oakland's classes, as the LAS outputs write them
-            write_kitti_labels(args.out, cloud.on_file_rows((model.classes_table() or OAKLAND_TABLE).codes_of(labels), 0))
+            codes = (model.classes_table() or OAKLAND_TABLE).codes_of(labels)
+            codes[withheld] = 0  # as a row without a return: SemanticKITTI's "unlabeled"
+            write_kitti_labels(args.out, cloud.on_file_rows(codes, 0))
             what = "SemanticKITTI labels (codes of the model's class table)"
         else:
             with atomic_writer(args.out) as f:  # like the .ply and .las outputs: whole or not at all
                 np.save(f, cloud.on_file_rows(labels, 255))
             what = "labels"
-        n, detail = len(labels), ""
+        n, detail = len(labels), (f" ({int(withheld.sum()):,} flagged withheld: label {0 if kind == 'label' else 255})" if withheld.any() else "")
         if cloud.rows is not None:
             skipped = cloud.file_rows - len(cloud.rows)
             detail = f" ({skipped:,} rows of the file without a return: label {0 if kind == 'label' else 255})"

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stacklsh.classes import UNLABELLED
 from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, no_line
 from stacklsh.io.files import atomic_writer
 
@@ -320,7 +321,9 @@ def write_las(path, source, labels, *, table=None, point_format: int | None = No
         The LAS/LAZ file the points came from, or a cloud read from one (its ``source``).
     labels : array_like
         One class index of ``table`` per point of the source, in file order, e.g.
-        ``model.predict(...)``; read a chunk at a time (a ``numpy.memmap`` of a file stays on disk).
+        ``model.predict(...)``, or 255 (not labelled: written as the table writes it, and a
+        withheld point's classification kept); read a chunk at a time (a ``numpy.memmap``
+        of a file stays on disk).
     table : ClassTable, optional
         The model's classes (``model.classes_table()``); default Oakland's.
     point_format : int, optional
@@ -349,9 +352,9 @@ def write_las(path, source, labels, *, table=None, point_format: int | None = No
         raise CloudFormatError(src, "LAS output needs a LAS/LAZ source file to copy the points and header from")
     with LasChunks(src, chunk_points) as chunks:
         labels = _class_indices(src, labels, chunks.point_count, table)
-        present = np.zeros(len(table), np.int64)
+        present = np.zeros(UNLABELLED + 1, np.int64)  # indices below len(table), and 255
         for start in range(0, len(labels), chunk_points):
-            present += np.bincount(labels[start : start + chunk_points], minlength=len(table))
+            present += np.bincount(labels[start : start + chunk_points], minlength=UNLABELLED + 1)
         fmt = wide_point_format(chunks.header.point_format.id, table.codes_of(np.flatnonzero(present)), point_format)
         with LasChunkWriter(path, chunks.header, point_format=fmt) as writer:
             for start, points in chunks:
@@ -365,8 +368,8 @@ def _class_indices(src: Path, labels, n: int, table) -> np.ndarray:
     labels = np.asarray(labels)  # a memmap's view, not a copy
     if labels.shape != (n,):
         raise ValueError(f"{src.name} has {n} points but {labels.shape} labels were given")
-    if labels.dtype.kind not in "iu" or labels.min() < 0 or labels.max() >= len(table):
-        raise ValueError(f"labels must be class indices 0..{len(table) - 1} ({', '.join(table.names)})")
+    if labels.dtype.kind not in "iu" or labels.min() < 0 or (labels.max() >= len(table) and np.any((labels >= len(table)) & (labels != UNLABELLED))):
+        raise ValueError(f"labels must be class indices 0..{len(table) - 1} ({', '.join(table.names)}), or {UNLABELLED} (not labelled)")
     return labels
 
 

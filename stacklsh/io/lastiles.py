@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
-from stacklsh.classes import OAKLAND_TABLE
+from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
 from stacklsh.io.files import atomic_writer
-from stacklsh.io.las import LasChunks, las_codes, wide_point_format, write_las
+from stacklsh.io.las import LasChunks, las_codes, wide_point_format, withheld_flags, write_las
 from stacklsh.tiles import TILE_CELL, cell_counts, keep_core, merge_counts, plan_tiles, silent_progress
 
 #: Points a tile of a LAS/LAZ file holds at most (its core; the halo comes on top), by default,
@@ -57,6 +57,7 @@ class TiledSummary:
     label_seconds: float
     point_format: int
     moved_from: int | None
+    withheld: int = 0  # points flagged withheld: label 255, their classification kept in a LAS output
 
 
 class _TileSpill:
@@ -68,6 +69,7 @@ class _TileSpill:
     def __init__(self, folder: Path, fields: tuple[str, ...] = (), name: str = ""):
         self.folder, self.fields, self.name = folder, fields, name  # name: the file's, for errors
         self.points = 0
+        self.withheld = np.empty(0, np.int64)  # the file's rows flagged withheld, ascending
 
     def _path(self, tile: int, what: str = "bin") -> Path:
         return self.folder / f"tile-{tile}.{what}"
@@ -136,11 +138,14 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     fields_path = scratch / "fields.f8"
     step = rank_step(n)
     samples = {name: [] for name in fields if name in RANKED_FIELDS}
-    parts = []
+    parts, withheld = [], []  # the rows flagged withheld (few, if any)
     with open(xyz_path, "wb") as f, open(code_path, "wb") if with_codes else nullcontext() as fc, \
             open(fields_path, "wb") if fields else nullcontext() as ff, progress("read", n) as bar:
         for start, points in chunks:
             xyz = chunks.xyz(points)
+            flags = withheld_flags(points)
+            if flags is not None:
+                withheld.append(np.flatnonzero(flags) + start)
             if bounds is not None:
                 _check_within(chunks, xyz, bounds)
             xyz.tofile(f)
@@ -157,6 +162,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     cells, counts = merge_counts(*parts)
     plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points, root_cells=_root_cells(cells, n, tile_points))
     spill = _TileSpill(scratch, fields, chunks.path.name)
+    spill.withheld = np.concatenate(withheld) if withheld else np.empty(0, np.int64)
     with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc, \
             open(fields_path, "rb") if fields else nullcontext() as ff:
         for start in range(0, n, chunk_points):
@@ -336,7 +342,7 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
                 moved_from, fmt = fmt, moved_to
         del labels  # the scratch folder goes with it
     return TiledSummary(points=chunks.point_count, tiles=len(plan), halo_points=spill.points - chunks.point_count, seconds=time.perf_counter() - t0,
-                        label_seconds=label_seconds, point_format=fmt, moved_from=moved_from)
+                        label_seconds=label_seconds, point_format=fmt, moved_from=moved_from, withheld=len(spill.withheld))
 
 
 def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, halo_from=(), reference=None):
@@ -360,4 +366,5 @@ def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, hal
                 bar.update(core)
     if done != n:  # cannot happen: every point's cell is in one tile
         raise RuntimeError(f"{n - done} points were in no tile")
+    labels[spill.withheld] = UNLABELLED  # not to be processed: no label (a LAS output keeps their classification)
     return labels, plan, spill, time.perf_counter() - t_label

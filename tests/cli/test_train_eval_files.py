@@ -320,4 +320,14 @@ def test_withheld_points_are_neither_learned_nor_scored_and_keep_their_classific
     assert np.array_equal(np.asarray(got.withheld).astype(bool), withheld)
     assert np.array_equal(np.asarray(got.classification)[withheld], codes[withheld])  # as they were
     model = load_model(tmp_path / "m.slh")
-    assert np.array_equal(np.asarray(got.classification)[~withheld], model.classes_table().codes_of(model.predict(las.xyz))[~withheld])
+    predicted = model.predict(las.xyz)
+    assert np.array_equal(np.asarray(got.classification)[~withheld], model.classes_table().codes_of(predicted)[~withheld])
+    assert f"({int(withheld.sum())} flagged withheld: their classification kept)" in capsys.readouterr().out
+    # the labels out: 255 where withheld, from the file in tiles (.npy) or whole (.ply)
+    assert main(["classify", str(path), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "out.npy"), "--quiet"]) == 0
+    assert "flagged withheld: label 255" in capsys.readouterr().out
+    assert np.array_equal(np.load(tmp_path / "out.npy"), np.where(withheld, 255, predicted))
+    assert main(["classify", str(path), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "out.ply"), "--quiet"]) == 0
+    from stacklsh.io import read_ply
+
+    assert np.array_equal(read_ply(tmp_path / "out.ply").labels, np.where(withheld, 255, predicted))
