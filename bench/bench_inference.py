@@ -3,7 +3,9 @@
     python -m bench.bench_inference --data DIR [--model model.slh] [--out bench.json] [--against REV]
 
 Trains the best configuration (or loads ``--model``), then times, on the am cloud and on the
-seven part3 clouds one after another: features (spin images, eigen and column features),
+seven part3 clouds one after another (and the whole ``predict`` of each scan of the
+SemanticKITTI sample, a spinning scanner's 125k points, when ``--kitti`` or
+``$STACKLSH_DATA/semantickitti-sample`` has it: the same model, timed, not scored): features (spin images, eigen and column features),
 hashing, local scores, context, the final classifier, and the whole ``predict`` call. JIT
 warm-up (the first call in a fresh process, kernels compiled or loaded from numba's cache) and
 peak memory are reported apart, and what two cores give here over one (two single-threaded
@@ -12,8 +14,8 @@ Then the command as a user runs it, each run a fresh process (start, imports, mo
 read, label, write): ``stacklsh classify`` of the am cloud and of the seven part3 clouds
 concatenated, as binary PLY files, its wall time and peak memory.
 Each figure is the best of ``--repeat`` runs: this machine is shared, and the best run is the
-least disturbed one. The report ends with the sensor-rate floors, met or not: 700k points/s
-over the seven clouds, and the command's 300 MiB peak, 0.8 s (am) and 1.5 s (part3).
+least disturbed one. The report ends with the floors, met or not: 2M points/s over the seven
+clouds, and the command's 300 MiB peak, 0.8 s (am) and 1.0 s (part3).
 
 A change is measured with ``--against REV``: the seven clouds' inference and the command are
 then also timed by a checkout of ``REV`` (the commit before, say), in turns with this tree for
@@ -194,10 +196,22 @@ def against_revision(revision: str, model_path, cloud_files: list[Path], inputs:
     return {"revision": commit, "part3_sequence": sequence, "classify_command": commands}
 
 
+def kitti_scans(folder=None) -> list[Path]:
+    """The scans (``sequences/*/velodyne/*.bin``) of the SemanticKITTI sample in ``folder``,
+    or in ``$STACKLSH_DATA/semantickitti-sample``; none where it is not there."""
+    if folder is None:
+        data = os.environ.get("STACKLSH_DATA")
+        if not data:
+            return []
+        folder = Path(data) / "semantickitti-sample"
+    return sorted(Path(folder).glob("sequences/*/velodyne/*.bin"))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.bench_inference", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=None, help="the oakland3d folder (default: $STACKLSH_DATA/oakland3d)")
     parser.add_argument("--model", help="a model snapshot (default: train the best configuration)")
+    parser.add_argument("--kitti", help="the SemanticKITTI sample's folder, whose scans are timed too (default: $STACKLSH_DATA/semantickitti-sample, when there)")
     parser.add_argument("--out", default="bench.json", help="JSON figures (default: %(default)s)")
     parser.add_argument("--features", choices=FEATURE_SETS, default="compact",
                         help="feature set of the trained model, when no --model (default: %(default)s)")
@@ -209,6 +223,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.rounds < 1:
         parser.error(f"--rounds must be at least 1, got {args.rounds}")
+    if args.kitti is not None and not kitti_scans(args.kitti):
+        parser.error(f"--kitti {args.kitti}: no scans there (sequences/*/velodyne/*.bin)")
 
     from stacklsh.configs import BEST, model_for
     from stacklsh.snapshot import load_model
@@ -259,6 +275,12 @@ def main(argv=None) -> int:
         best = min(best, time.perf_counter() - t1)
     report["clouds"]["part3_sequence"] = {"clouds": parts, "points": total_points, "seconds": round(best, 3),
                                           "points_per_second": round(total_points / best)}
+    for scan in kitti_scans(args.kitti):
+        from stacklsh.io import read_kitti
+
+        points = read_kitti(scan).points
+        seconds, _ = _best(lambda: model.predict(points), args.repeat)
+        report["clouds"][f"kitti_{scan.stem}"] = {"points": len(points), "seconds": round(seconds, 4), "points_per_second": round(len(points) / seconds)}
     report["peak_memory_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     with tempfile.TemporaryDirectory(prefix="stacklsh-bench-") as work:
         # absolute: the command runs in a tree of its own, which --against may make elsewhere
@@ -278,9 +300,9 @@ def main(argv=None) -> int:
             report["against"] = against_revision(args.against, model_path, cloud_files, inputs, args.rounds)
 
     command = report["classify_command"]
-    report["floors"] = {"part3_sequence>=700k/s": report["clouds"]["part3_sequence"]["points_per_second"] >= 700_000,
+    report["floors"] = {"part3_sequence>=2M/s": report["clouds"]["part3_sequence"]["points_per_second"] >= 2_000_000,
                         "classify_am_peak_mib<=300": command["am"]["peak_memory_mib"] <= 300,
-                        "classify_am_s<=0.8": command["am"]["seconds"] <= 0.8, "classify_part3_s<=1.5": command["part3"]["seconds"] <= 1.5}
+                        "classify_am_s<=0.8": command["am"]["seconds"] <= 0.8, "classify_part3_s<=1.0": command["part3"]["seconds"] <= 1.0}
     am = report["clouds"]["am"]
     print(f"model: {model.local} b={model.bits} features={model.features} stacked={model.stacked}")
     print(f"JIT warm-up: {report['jit_warm_up_seconds']:.2f} s    peak memory: {report['peak_memory_mib']:.0f} MiB    am loaded in {report['test_load_seconds']:.2f} s")
@@ -292,6 +314,9 @@ def main(argv=None) -> int:
         print(f"  {k:<22}{v * 1e3:9.1f} ms {am['points_per_second'][k]:>12,} points/s")
     seq = report["clouds"]["part3_sequence"]
     print(f"seven part3 clouds one after another: {seq['points']:,} points in {seq['seconds']:.2f} s = {seq['points_per_second']:,} points/s")
+    for name, run in report["clouds"].items():
+        if name.startswith("kitti_"):
+            print(f"SemanticKITTI scan {name[6:]}: {run['points']:,} points in {run['seconds'] * 1e3:.1f} ms = {run['points_per_second']:,} points/s (whole predict)")
     for name, run in report["classify_command"].items():
         print(f"`stacklsh classify` of {name} ({run['points']:,} points, binary PLY), a fresh process: {run['seconds']:.2f} s, peak memory {run['peak_memory_mib']:.0f} MiB")
     if "against" in report:

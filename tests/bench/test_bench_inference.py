@@ -51,3 +51,17 @@ def test_the_lone_labelling_runs_alone_and_the_two_of_a_pair_at_once_on_one_kern
         assert max(at["start", first], at["start", second]) < min(at["end", first], at["end", second])
         assert r == REPEAT - 1 or max(at["end", first], at["end", second]) < at["start", alone + 3]
     assert all(model.threads[call] == 1 for call in range(1, 1 + 3 * REPEAT))  # each timed call on one kernel thread
+
+
+def test_the_kitti_scans_are_found_where_the_data_is(tmp_path, monkeypatch):
+    from bench.bench_inference import kitti_scans
+
+    velodyne = tmp_path / "semantickitti-sample" / "sequences" / "00" / "velodyne"
+    velodyne.mkdir(parents=True)
+    for name in ("000001.bin", "000000.bin"):
+        (velodyne / name).write_bytes(b"")
+    monkeypatch.setenv("STACKLSH_DATA", str(tmp_path))
+    assert [p.name for p in kitti_scans()] == ["000000.bin", "000001.bin"]  # in order, from the default folder
+    assert kitti_scans(tmp_path / "semantickitti-sample") == kitti_scans()
+    monkeypatch.delenv("STACKLSH_DATA")
+    assert kitti_scans() == [] and kitti_scans(tmp_path / "nothing") == []
