@@ -76,10 +76,12 @@ def model_from_bytes(data: bytes, *, estimator: bool = True):
         raise SnapshotError(f"not a {FORMAT} snapshot")
     if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
         raise SnapshotError(f"snapshot version {doc.get('version')!r} is newer than this reader ({VERSION})")
+    from stacklsh.stacked import UnknownParameters
+
     try:
         try:
             params = cls.params_from_doc(doc["params"])
-        except ValueError as exc:  # a newer version's parameter
+        except UnknownParameters as exc:  # a newer version's: named, not "malformed"
             raise SnapshotError(str(exc)) from None
         model = cls(**params)
         model.validate_params()

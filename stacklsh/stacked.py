@@ -74,6 +74,10 @@ def _softmax(z):
     return e / e.sum(axis=1, keepdims=True)
 
 
+class UnknownParameters(ValueError):
+    """Estimator parameters this version does not know (:meth:`StackedLSH.params_from_doc`)."""
+
+
 class StackedLSH:
     """Stacked locally hashed learning for point clouds (the paper's method).
 
@@ -714,12 +718,13 @@ class StackedLSH:
     def params_from_doc(params: dict) -> dict:
         """Parameters as a snapshot or an encoding stores them (msgpack gives tuples back as
         lists) as the constructor takes them: a copy, the neighbourhood half-widths and the
-        attributes tuples. ValueError naming any parameter this code does not know: a model or
-        encoding of a newer version, which older code cannot serve as it was meant."""
+        attributes tuples. :class:`UnknownParameters` (a ValueError) naming any parameter this
+        code does not know: a model or encoding of a newer version, which older code cannot
+        serve as it was meant."""
         params = dict(params)
         unknown = sorted(set(params) - set(inspect.signature(StackedLSH.__init__).parameters) - {"self"})
         if unknown:
-            raise ValueError(f"parameter{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} unknown to this version of stacklsh: "
+            raise UnknownParameters(f"parameter{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} unknown to this version of stacklsh: "
                              "written by a newer one (upgrade stacklsh to read it)")
         # without the key: a model with attributes from before their means averages none; one
         # without attributes has nothing to average, and keeps the default as a new one
