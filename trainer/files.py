@@ -383,6 +383,9 @@ def training_table(scans: list[FileCodes], classes=None) -> ClassTable:
     else:
         for s in scans:
             if not set(s.codes) - {*ASPRS_UNLABELLED, WITHHELD}:
+                if not set(s.codes) - {WITHHELD}:
+                    raise ValueError(f"{s.path.name}: no labelled point to train on: every point is flagged withheld (not to be processed), "
+                                     "and such points are never trained on")
                 raise ValueError(f"{s.path.name}: no labelled point to train on: {_codes_text(s.codes)}, and ASPRS 0 and 1 mean not labelled; "
                                  "give --classes with a class table that reads its codes")
         table = ClassTable.from_codes(sorted(set().union(*(s.codes for s in scans))))

@@ -331,3 +331,7 @@ def test_withheld_points_are_neither_learned_nor_scored_and_keep_their_classific
     from stacklsh.io import read_ply
 
     assert np.array_equal(read_ply(tmp_path / "out.ply").labels, np.where(withheld, 255, predicted))
+    las.withheld = np.ones(len(points), np.uint8)  # every point: nothing to learn, said so
+    las.write(tmp_path / "all.las")
+    assert main(["train", str(tmp_path / "all.las"), "--out", str(tmp_path / "none.slh"), *SMALL]) == 2
+    assert "all.las: no labelled point to train on: every point is flagged withheld (not to be processed)" in capsys.readouterr().err
