@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.classes import UNLABELLED
+from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, WITHHELD
 from stacklsh.io.common import CloudFormatError, PointCloud, TooManyPoints, as_path, check_points, no_line
 from stacklsh.io.files import atomic_writer
 
@@ -244,8 +244,6 @@ def las_codes(points) -> np.ndarray:
     """The code of every point of a LAS record (int64): its classification, and
     :data:`~stacklsh.classes.WITHHELD` (which no class reads) where it is flagged withheld,
     so that such a point is neither learned nor scored."""
-    from stacklsh.classes import WITHHELD
-
     codes = np.asarray(points.classification).astype(np.int64)
     flags = withheld_flags(points)
     if flags is not None:
@@ -344,8 +342,6 @@ def write_las(path, source, labels, *, table=None, point_format: int | None = No
         Not one label per source point, a label that is no class index, or a
         ``point_format`` that cannot hold the codes.
     """
-    from stacklsh.classes import OAKLAND_TABLE
-
     table = OAKLAND_TABLE if table is None else table
     src = Path(source.source if isinstance(source, PointCloud) else source)
     if src.suffix.lower() not in (".las", ".laz"):
@@ -393,8 +389,6 @@ def _with_classes(src: Path, las, labels, *, table=None):
     its point format where a code does not fit in 5 bits (a new LasData; else ``las``
     itself, changed in place)."""
     import laspy
-
-    from stacklsh.classes import OAKLAND_TABLE
 
     table = OAKLAND_TABLE if table is None else table
     codes = _kept_where_withheld(las, table.codes_of(_class_indices(src, labels, len(las.points), table)))
