@@ -57,14 +57,20 @@ def test_prometheus_reads_the_p99_scan_latency_of_a_running_fleet(tmp_path):
             stdout=subprocess.DEVNULL, stderr=open(tmp_path / "prometheus.log", "wb"),
         )
         try:
+            last_up = []  # what Prometheus last said of its targets: the message names any not up
+
             def targets_up():
                 try:
                     result = query(port, "up")
                 except OSError:
                     return None
+                last_up[:] = [(r["metric"].get("instance"), r["value"][1]) for r in result]
                 return len(result) == 6 and all(r["value"][1] == "1" for r in result) and result
 
-            c.wait_for(targets_up, 60, f"Prometheus to scrape all six targets\n{(tmp_path / 'prometheus.log').read_text()}")
+            try:
+                c.wait_for(targets_up, 60, "Prometheus to scrape all six targets")
+            except TimeoutError as exc:
+                raise TimeoutError(f"{exc}: up was {last_up}\n{(tmp_path / 'prometheus.log').read_text()}\n{fleet.log()}") from None
             points = street_scene(10_000, seed=5)[0]
             scans = 0
 
