@@ -15,7 +15,7 @@ import numpy as np
 from sklearn.svm import SVC
 from tqdm import tqdm
 
-from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED
+from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED, WITHHELD
 from stacklsh.configs import BEST, Config, model_for
 from stacklsh.display import UNLABELLED_COLOUR, class_colours, rgb_bytes, thinned
 from stacklsh.features import compute_features
@@ -380,15 +380,18 @@ def evaluate_files(model_path, inputs, *, progress: bool = True, scored_clouds: 
             kept = labels != UNLABELLED
             truth.append(labels[kept])
             predicted.append(pred[kept])
-            unread = {str(c): n for c, n in sorted(scans[i].codes.items()) if c not in scans[i].read_by(table, len(names))}
+            read = scans[i].read_by(table, len(names))
+            unread = {str(c): n for c, n in sorted(scans[i].codes.items()) if c not in read and c != WITHHELD}
             per_file.append({"file": path.name, "path": str(path), "points": len(points), **scores(labels, pred, names),
-                             "codes_not_scored": unread, "predict_seconds": round(took, 3)})
+                             "codes_not_scored": unread, "withheld_points": scans[i].codes.get(WITHHELD, 0),
+                             "predict_seconds": round(took, 3)})
             bar.update()
     message = unread_note(scans, table, "not scored", len(names))
     if message:
         note(message)
     pooled = scores(np.concatenate(truth), np.concatenate(predicted), names)
-    pooled.update(files=len(paths), points=sum(f["points"] for f in per_file), predict_seconds=round(seconds, 3))
+    pooled.update(files=len(paths), points=sum(f["points"] for f in per_file), withheld_points=sum(f["withheld_points"] for f in per_file),
+                  predict_seconds=round(seconds, 3))
     return {
         "model": str(model_path),
         "configuration": {k: v for k, v in model.describe().items() if k != "classes"},

@@ -313,8 +313,12 @@ def test_withheld_points_are_neither_learned_nor_scored_and_keep_their_classific
         assert load_model(out).points_learned_ == labelled
     assert main(["eval", "--model", str(tmp_path / "m.slh"), str(path), "--out", str(tmp_path / "r.json"), "--quiet"]) == 0
     assert "withheld (flagged not to be processed)" in capsys.readouterr().err
-    (only,) = json.loads((tmp_path / "r.json").read_text())["files"]
+    report = json.loads((tmp_path / "r.json").read_text())
+    (only,) = report["files"]
+    assert report["pooled"]["withheld_points"] == int(withheld.sum())
     assert only["points_scored"] == labelled
+    assert only["withheld_points"] == int(withheld.sum())  # counted apart, not as a code
+    assert set(only["codes_not_scored"]) == {"1"}
     assert main(["classify", str(path), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "out.las"), "--quiet"]) == 0
     got = laspy.read(tmp_path / "out.las")
     assert np.array_equal(np.asarray(got.withheld).astype(bool), withheld)
