@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stacklsh.attributes import fields_read, rank_references
+from stacklsh.attributes import fields_read, missing_message, rank_references
 
 __all__ = [
     "LABEL_TILE_POINTS", "TILE_CELL", "TilePlan", "cell_counts", "cells_of", "keep_core", "merge_counts", "plan_points", "plan_tiles",
@@ -287,15 +287,17 @@ def tiled_labels(model, points: np.ndarray, *, fields=None, tile_points: int = L
     whole cloud's, or against ``reference``: a larger cloud's, of which ``points`` is a part,
     :func:`~stacklsh.attributes.rank_references`). ``progress``: see :func:`silent_progress`."""
     points = np.asarray(points, dtype=np.float64)
+    # a cloud without the fields the model reads is refused before any tile, and before the bar
+    missing = missing_message(model.attributes, fields, len(points)) if model.attributes else None
+    if missing is not None:
+        raise ValueError(missing)
     with progress("label", len(points)) as bar:
         if len(points) <= tile_points:  # one tile, its halo empty: the cloud whole, without planning it
             labels = model.predict(points, fields=fields, reference=reference)
             bar.update(len(points))
             return labels
-        if model.attributes:
-            model.attribute_columns(fields, len(points))  # a cloud without the fields is refused before any tile
-            if reference is None:
-                reference = rank_references(fields, model.attributes)
+        if model.attributes and reference is None:
+            reference = rank_references(fields, model.attributes)
         plan = plan_points(points, tile_points=tile_points, halo=model.reach if halo is None else float(halo), cell=cell)
         labels = np.full(len(points), 255, np.uint8)
         for t, rows in tile_rows(plan, points):

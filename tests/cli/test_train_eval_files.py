@@ -277,8 +277,8 @@ def test_train_learns_the_attributes_every_file_carries_and_classify_needs_them(
     assert main(["eval", "--model", str(tmp_path / "m.slh"), str(tmp_path / "s2.las"), "--out", str(tmp_path / "r.json"), "--quiet"]) == 0
     assert json.loads((tmp_path / "r.json").read_text())["pooled"]["overall_accuracy"] > 0.85
     capsys.readouterr()
-    # a file without them: one clear line naming what is missing
-    assert main(["classify", str(tmp_path / "plain.ply"), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "o.npy"), "--quiet"]) == 2
+    # a file without them: one clear line naming what is missing (refused before the progress bar starts)
+    assert main(["classify", str(tmp_path / "plain.ply"), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "o.npy")]) == 2
     err = capsys.readouterr().err
     assert "has no intensity, return_number, number_of_returns" in err and len(err.strip().splitlines()) == 1, err
     # with a file that carries none of them among the training files, none is learned; or choose
