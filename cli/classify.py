@@ -88,6 +88,7 @@ def _classify_survey(args) -> int:
 
 
 def _classify(args) -> int:
+    from stacklsh.attributes import uniform_attributes
     from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, WITHHELD
     from stacklsh.io import atomic_writer, write_kitti_labels, write_ply
     from stacklsh.io.lastiles import TILE_POINTS, classify_las
@@ -115,9 +116,11 @@ def _classify(args) -> int:
         detail = f" in {summary.tiles} tile{'s' if summary.tiles != 1 else ''}"
         if summary.withheld:
             detail += f" ({summary.withheld:,} flagged withheld: " + ("label 255)" if kind == "npy" else "their classification kept)")
+        uniform = summary.uniform_attributes
     else:
         with _naming_the_input(args.input):
             cloud = read_cloud(args.input)
+            uniform = uniform_attributes(model.attributes, cloud.fields, len(cloud.points))
             labels = tiled_labels(model, cloud.points, fields=cloud.fields, tile_points=LABEL_TILE_POINTS if args.tile_points is None else args.tile_points,
                                   progress=point_progress(not args.quiet))
         # a LAS point flagged withheld (its code WITHHELD): not to be processed, so no label (255, KITTI code 0)
@@ -143,5 +146,9 @@ def _classify(args) -> int:
             skipped = cloud.file_rows - len(cloud.rows)
             detail = f" ({skipped:,} rows of the file without a return: label {0 if kind == 'label' else 255})"
     seconds = time.perf_counter() - t0
+    if uniform:
+        print(f"stacklsh classify: note: {Path(args.input).name}: the fields of {', '.join(uniform)} hold one value for every point, so the "
+              "model's columns for them, learned where they varied, say nothing of its points: its labels may be less accurate than the model's",
+              file=sys.stderr)
     print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
     return 0

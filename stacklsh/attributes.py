@@ -190,6 +190,19 @@ def carried(fields: Mapping | None, n_points: int | None = None) -> tuple[str, .
     return tuple(a for a, needs in ATTRIBUTES.items() if all(has(f) for f in needs))
 
 
+def uniform_attributes(attributes: Sequence[str], fields: Mapping | None, n_points: int | None = None) -> tuple[str, ...]:
+    """Those of ``attributes`` that a cloud's ``fields`` do not :func:`carried`: a field they
+    read holds one value for every point (a LAS whose producer left intensity at 0). A model
+    that learned them labels such a cloud, but their columns say nothing of its points.
+    ``fields`` may be each field's (min, max) over a file read in chunks.
+
+    >>> uniform_attributes(("intensity", "returns"), {"intensity": np.zeros(3), "return_number": np.array([1, 2, 1]), "number_of_returns": np.array([1, 2, 2])})
+    ('intensity',)
+    """
+    kept = carried(fields, n_points)
+    return tuple(a for a in attributes if a not in kept)
+
+
 def missing_message(attributes: Sequence[str], fields: Mapping | None, n_points: int) -> str | None:
     """What a cloud of ``n_points`` points with ``fields`` lacks for a model of ``attributes``:
     a sentence naming the fields missing, or None when it has them all."""

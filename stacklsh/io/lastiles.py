@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step
+from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step, uniform_attributes
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.las import LasChunks, las_codes, wide_point_format, withheld_flags, write_las
@@ -58,6 +58,7 @@ class TiledSummary:
     point_format: int
     moved_from: int | None
     withheld: int = 0  # points flagged withheld: label 255, their classification kept in a LAS output
+    uniform_attributes: tuple[str, ...] = ()  # the model's attributes whose fields hold one value over the file
 
 
 class _TileSpill:
@@ -70,6 +71,7 @@ class _TileSpill:
         self.folder, self.fields, self.name = folder, fields, name  # name: the file's, for errors
         self.points = 0
         self.withheld = np.empty(0, np.int64)  # the file's rows flagged withheld, ascending
+        self.ranges: dict[str, np.ndarray] = {}  # each field's (min, max) over the file
 
     def _path(self, tile: int, what: str = "bin") -> Path:
         return self.folder / f"tile-{tile}.{what}"
@@ -138,6 +140,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     fields_path = scratch / "fields.f8"
     step = rank_step(n)
     samples = {name: [] for name in fields if name in RANKED_FIELDS}
+    ranges = {name: np.array([np.inf, -np.inf]) for name in fields}  # each field's (min, max) over the file
     parts, withheld = [], []  # the rows flagged withheld (few, if any)
     with open(xyz_path, "wb") as f, open(code_path, "wb") if with_codes else nullcontext() as fc, \
             open(fields_path, "wb") if fields else nullcontext() as ff, progress("read", n) as bar:
@@ -152,7 +155,11 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             if with_codes:
                 las_codes(points).astype("<i2").tofile(fc)
             if fields:
-                np.column_stack([np.asarray(points[name], np.float64) for name in fields]).tofile(ff)
+                values = np.column_stack([np.asarray(points[name], np.float64) for name in fields])
+                values.tofile(ff)
+                if len(values):
+                    for name, low, high in zip(fields, values.min(axis=0), values.max(axis=0), strict=True):
+                        ranges[name] = np.array([min(ranges[name][0], low), max(ranges[name][1], high)])
             for name, sample in samples.items():
                 sample.append(np.asarray(points[name], np.float64)[(-start) % step :: step])
             parts.append(cell_counts(xyz, cell))
@@ -163,6 +170,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     plan = plan_tiles(cells, counts, cell=cell, halo=halo, max_points=tile_points, root_cells=_root_cells(cells, n, tile_points))
     spill = _TileSpill(scratch, fields, chunks.path.name)
     spill.withheld = np.concatenate(withheld) if withheld else np.empty(0, np.int64)
+    spill.ranges = ranges
     with open(xyz_path, "rb") as f, open(code_path, "rb") if with_codes else nullcontext() as fc, \
             open(fields_path, "rb") if fields else nullcontext() as ff:
         for start in range(0, n, chunk_points):
@@ -342,7 +350,8 @@ def classify_las(model, source, out, *, tile_points: int = TILE_POINTS, chunk_po
                 moved_from, fmt = fmt, moved_to
         del labels  # the scratch folder goes with it
     return TiledSummary(points=chunks.point_count, tiles=len(plan), halo_points=spill.points - chunks.point_count, seconds=time.perf_counter() - t0,
-                        label_seconds=label_seconds, point_format=fmt, moved_from=moved_from, withheld=len(spill.withheld))
+                        label_seconds=label_seconds, point_format=fmt, moved_from=moved_from, withheld=len(spill.withheld),
+                        uniform_attributes=uniform_attributes(model.attributes, spill.ranges))
 
 
 def _label_las(model, chunks: LasChunks, scratch: Path, *, tile_points: int, halo: float, cell: float, progress, halo_from=(), reference=None):

@@ -277,6 +277,19 @@ def test_train_learns_the_attributes_every_file_carries_and_classify_needs_them(
     assert main(["eval", "--model", str(tmp_path / "m.slh"), str(tmp_path / "s2.las"), "--out", str(tmp_path / "r.json"), "--quiet"]) == 0
     assert json.loads((tmp_path / "r.json").read_text())["pooled"]["overall_accuracy"] > 0.85
     capsys.readouterr()
+    # a file whose intensity its producer left at 0 is labelled, with a note that says so: read in chunks, and whole
+    import laspy
+
+    dull = laspy.read(tmp_path / "s2.las")
+    dull.intensity = np.zeros(len(dull.points), np.uint16)
+    dull.write(tmp_path / "dull.las")
+    for source, out in (("s2.las", "o.las"), ("dull.las", "o.las"), ("dull.las", "o.ply")):
+        assert main(["classify", str(tmp_path / source), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / out), "--quiet"]) == 0
+        err = capsys.readouterr().err
+        if source == "s2.las":
+            assert "note" not in err, err
+        else:
+            assert "note: dull.las: the fields of intensity hold one value for every point" in err, err
     # a file without them: one clear line naming what is missing (refused before the progress bar starts)
     assert main(["classify", str(tmp_path / "plain.ply"), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "o.npy")]) == 2
     err = capsys.readouterr().err
