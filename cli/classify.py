@@ -88,7 +88,7 @@ def _classify_survey(args) -> int:
 
 
 def _classify(args) -> int:
-    from stacklsh.attributes import uniform_attributes
+    from stacklsh.attributes import uniform_attributes, uniform_note
     from stacklsh.classes import OAKLAND_TABLE, UNLABELLED, WITHHELD
     from stacklsh.io import atomic_writer, write_kitti_labels, write_ply
     from stacklsh.io.lastiles import TILE_POINTS, classify_las
@@ -147,8 +147,6 @@ def _classify(args) -> int:
             detail = f" ({skipped:,} rows of the file without a return: label {0 if kind == 'label' else 255})"
     seconds = time.perf_counter() - t0
     if uniform:
-        print(f"stacklsh classify: note: {Path(args.input).name}: the fields of {', '.join(uniform)} hold one value for every point, so the "
-              "model's columns for them, learned where they varied, say nothing of its points: its labels may be less accurate than the model's",
-              file=sys.stderr)
+        print(f"stacklsh classify: note: {uniform_note(Path(args.input).name, uniform)}", file=sys.stderr)
     print(f"{n:,} points labelled{detail} in {seconds:.2f} s ({n / seconds:,.0f} points/s, read to written); {what} written to {args.out}")
     return 0

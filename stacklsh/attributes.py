@@ -203,6 +203,12 @@ def uniform_attributes(attributes: Sequence[str], fields: Mapping | None, n_poin
     return tuple(a for a in attributes if a not in kept)
 
 
+def uniform_note(name: str, uniform: Sequence[str]) -> str:
+    """What a user is told of the file ``name`` whose :func:`uniform_attributes` are ``uniform``."""
+    return (f"{name}: the fields of {', '.join(uniform)} hold one value for every point, so the model's columns for them, "
+            "learned where they varied, say nothing of its points: its labels may be less accurate than the model's")
+
+
 def missing_message(attributes: Sequence[str], fields: Mapping | None, n_points: int) -> str | None:
     """What a cloud of ``n_points`` points with ``fields`` lacks for a model of ``attributes``:
     a sentence naming the fields missing, or None when it has them all."""

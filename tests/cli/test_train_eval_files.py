@@ -290,6 +290,9 @@ def test_train_learns_the_attributes_every_file_carries_and_classify_needs_them(
             assert "note" not in err, err
         else:
             assert "note: dull.las: the fields of intensity hold one value for every point" in err, err
+    assert main(["eval", "--model", str(tmp_path / "m.slh"), str(tmp_path / "dull.las"), str(tmp_path / "s2.las"), "--out", str(tmp_path / "r.json"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "dull.las: the fields of intensity hold one value for every point" in err and "s2.las: the fields" not in err, err
     # a file without them: one clear line naming what is missing (refused before the progress bar starts)
     assert main(["classify", str(tmp_path / "plain.ply"), "--model", str(tmp_path / "m.slh"), "--out", str(tmp_path / "o.npy")]) == 2
     err = capsys.readouterr().err
