@@ -191,10 +191,11 @@ def carried(fields: Mapping | None, n_points: int | None = None) -> tuple[str, .
 
 
 def uniform_attributes(attributes: Sequence[str], fields: Mapping | None, n_points: int | None = None) -> tuple[str, ...]:
-    """Those of ``attributes`` that a cloud's ``fields`` do not :func:`carried`: a field they
-    read holds one value for every point (a LAS whose producer left intensity at 0). A model
-    that learned them labels such a cloud, but their columns say nothing of its points.
-    ``fields`` may be each field's (min, max) over a file read in chunks.
+    """Those of ``attributes`` that ``fields`` do not carry (:func:`carried`). For a cloud
+    that holds every field they read (:func:`missing_message` None), those of which a field
+    holds one value for every point (a LAS whose producer left intensity at 0): a model that
+    learned them labels such a cloud, but their columns say nothing of its points. ``fields``
+    may be each field's (min, max) over a file read in chunks.
 
     >>> uniform_attributes(("intensity", "returns"), {"intensity": np.zeros(3), "return_number": np.array([1, 2, 1]), "number_of_returns": np.array([1, 2, 2])})
     ('intensity',)
