@@ -190,6 +190,24 @@ def carried(fields: Mapping | None, n_points: int | None = None) -> tuple[str, .
     return tuple(a for a, needs in ATTRIBUTES.items() if all(has(f) for f in needs))
 
 
+def widen_ranges(ranges: dict, fields: Mapping) -> None:
+    """Each field's least and greatest value so far, (min, max) in ``ranges``, widened in
+    place by a chunk's ``fields``: what :func:`carried` reads of a file read in chunks.
+
+    >>> ranges = {}
+    >>> widen_ranges(ranges, {"intensity": np.array([5, 9])}); widen_ranges(ranges, {"intensity": np.array([2])})
+    >>> ranges["intensity"].tolist()
+    [2, 9]
+    """
+    for name, values in fields.items():
+        values = np.asarray(values)
+        if values.size:
+            low, high = values.min(), values.max()
+            if name in ranges:
+                low, high = min(ranges[name][0], low), max(ranges[name][1], high)
+            ranges[name] = np.array([low, high])
+
+
 def uniform_attributes(attributes: Sequence[str], fields: Mapping | None, n_points: int | None = None) -> tuple[str, ...]:
     """Those of ``attributes`` that ``fields`` do not carry (:func:`carried`). For a cloud
     that holds every field they read (:func:`missing_message` None), those of which a field

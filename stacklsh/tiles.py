@@ -288,7 +288,7 @@ def tiled_labels(model, points: np.ndarray, *, fields=None, tile_points: int = L
     :func:`~stacklsh.attributes.rank_references`). ``progress``: see :func:`silent_progress`."""
     points = np.asarray(points, dtype=np.float64)
     # a cloud without the fields the model reads is refused before any tile, and before the bar
-    missing = missing_message(model.attributes, fields, len(points)) if model.attributes else None
+    missing = missing_message(model.attributes, fields, len(points))
     if missing is not None:
         raise ValueError(missing)
     with progress("label", len(points)) as bar:

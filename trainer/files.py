@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.attributes import ATTRIBUTES, carried, fields_read
+from stacklsh.attributes import ATTRIBUTES, carried, fields_read, widen_ranges
 from stacklsh.classes import ASPRS_STANDARD_CLASSES, ASPRS_UNLABELLED, MAX_CODE, OAKLAND_TABLE, UNLABELLED, WITHHELD, ClassTable
 from stacklsh.io import CloudFormatError, kitti, read_class_table
 from stacklsh.io.las import LasChunks, las_codes
@@ -332,10 +332,7 @@ class LabelledFiles(Sequence):
                         codes = las_codes(points)
                         withheld += int((codes == WITHHELD).sum())
                         counts += np.bincount(codes[codes != WITHHELD], minlength=256)
-                        for name in dimensions:
-                            values = np.asarray(points[name])
-                            low, high = ranges.get(name, (values.min(), values.max()))
-                            ranges[name] = np.array([min(low, values.min()), max(high, values.max())])
+                        widen_ranges(ranges, {name: points[name] for name in dimensions})
                 if spacing is not None:
                     spacing.add(np.concatenate(columns), represents=chunks.point_count)
                 codes = {int(c): int(counts[c]) for c in np.flatnonzero(counts)} | ({WITHHELD: withheld} if withheld else {})

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step, uniform_attributes
+from stacklsh.attributes import RANKED_FIELDS, fields_read, rank_step, uniform_attributes, widen_ranges
 from stacklsh.classes import OAKLAND_TABLE, UNLABELLED
 from stacklsh.io.files import atomic_writer
 from stacklsh.io.las import LasChunks, las_codes, wide_point_format, withheld_flags, write_las
@@ -140,7 +140,7 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
     fields_path = scratch / "fields.f8"
     step = rank_step(n)
     samples = {name: [] for name in fields if name in RANKED_FIELDS}
-    ranges = {name: np.array([np.inf, -np.inf]) for name in fields}  # each field's (min, max) over the file
+    ranges = {}  # each field's (min, max) over the file
     parts, withheld = [], []  # the rows flagged withheld (few, if any)
     with open(xyz_path, "wb") as f, open(code_path, "wb") if with_codes else nullcontext() as fc, \
             open(fields_path, "wb") if fields else nullcontext() as ff, progress("read", n) as bar:
@@ -155,11 +155,8 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             if with_codes:
                 las_codes(points).astype("<i2").tofile(fc)
             if fields:
-                values = np.column_stack([np.asarray(points[name], np.float64) for name in fields])
-                values.tofile(ff)
-                if len(values):
-                    for name, low, high in zip(fields, values.min(axis=0), values.max(axis=0), strict=True):
-                        ranges[name] = np.array([min(ranges[name][0], low), max(ranges[name][1], high)])
+                np.column_stack([np.asarray(points[name], np.float64) for name in fields]).tofile(ff)
+                widen_ranges(ranges, {name: points[name] for name in fields})
             for name, sample in samples.items():
                 sample.append(np.asarray(points[name], np.float64)[(-start) % step :: step])
             parts.append(cell_counts(xyz, cell))
