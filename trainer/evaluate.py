@@ -15,7 +15,7 @@ import numpy as np
 from sklearn.svm import SVC
 from tqdm import tqdm
 
-from stacklsh.attributes import missing_message, uniform_attributes, uniform_note
+from stacklsh.attributes import missing_message, uniform_note
 from stacklsh.classes import OAKLAND_CLASSES, UNLABELLED, WITHHELD
 from stacklsh.configs import BEST, Config, model_for
 from stacklsh.display import UNLABELLED_COLOUR, class_colours, rgb_bytes, thinned
@@ -368,7 +368,8 @@ def evaluate_files(model_path, inputs, *, progress: bool = True, scored_clouds: 
         for i, path in enumerate(paths):
             bar.set_postfix_str(f"labelling {path.name}")
             points, codes, fields = files.read(i)
-            uniform = uniform_attributes(model.attributes, fields, len(points)) if missing_message(model.attributes, fields, len(points)) is None else ()
+            # the scan found which attributes the file carries; one it holds but does not carry is uniform
+            uniform = () if missing_message(model.attributes, fields, len(points)) else tuple(a for a in model.attributes if a not in scans[i].attributes)
             if uniform:
                 note(uniform_note(path.name, uniform))
             labels = label_codes(table, codes, len(names))
