@@ -211,8 +211,9 @@ class Run:
         for t in threads:
             t.join(30)
 
-    def answers(self, wait_s: float = 10.0) -> dict[str, dict[int, tuple[str, float]]]:
-        """Every scan's answer, by scanner: seq -> (status, arrival perf_counter)."""
+    def answers(self, wait_s: float = 10.0) -> dict[str, dict[int, tuple[str, float, float]]]:
+        """Every scan's answer, by scanner: seq -> (status, arrival perf_counter, seconds it
+        spent at the hasher that answered it, from its arrival there)."""
         deadline = time.monotonic() + wait_s
         out = {name: {} for name in self.scanners}
         for name, scanner in self.scanners.items():
@@ -220,11 +221,11 @@ class Run:
                 got = scanner.labels(name, seq, timeout=max(0.0, deadline - time.monotonic()))
                 if got is not None:
                     doc, arrived_perf = got
-                    out[name][seq] = (doc.get("status", "labelled"), arrived_perf)
+                    out[name][seq] = (doc.get("status", "labelled"), arrived_perf, doc.get("latency_ms", 0.0) / 1000.0)
         return out
 
 
-def recoveries(kills, sent: dict[int, float], answered: dict[int, tuple[str, float]], run_of: int = 5) -> list[dict]:
+def recoveries(kills, sent: dict[int, float], answered: dict[int, tuple[str, float, float]], run_of: int = 5) -> list[dict]:
     """From each kill, the time until labels flow again: to the first scan sent after it that
     starts a run of ``run_of`` scans all labelled (one of two hashers alone would answer
     only half of them)."""
@@ -238,10 +239,11 @@ def recoveries(kills, sent: dict[int, float], answered: dict[int, tuple[str, flo
     return out
 
 
-def stop_figures(stops, sent: dict[int, float], answered: dict[int, tuple[str, float]], grace_s: float = 1.0) -> list[dict]:
+def stop_figures(stops, sent: dict[int, float], answered: dict[int, tuple[str, float, float]], grace_s: float = 1.0) -> list[dict]:
     """For each stop: the scans sent in its first ``grace_s`` and in the rest of it (until
     the process was continued), how many of each were answered (any status) and how, and
-    the latest answer of the rest (seconds from sending)."""
+    the latest answer of the rest (seconds from sending), with the part of it spent at the
+    hasher (the rest is the bus's and the gateway's)."""
     out = []
     for s in stops:
         first = [seq for seq, t in sent.items() if s["at"] <= t < s["at"] + grace_s]
@@ -250,12 +252,14 @@ def stop_figures(stops, sent: dict[int, float], answered: dict[int, tuple[str, f
         for seq in rest:
             status = answered[seq][0] if seq in answered else "unanswered"
             statuses[status] = statuses.get(status, 0) + 1
-        waits = [answered[seq][1] - sent[seq] for seq in rest if seq in answered]
+        waits = [(answered[seq][1] - sent[seq], answered[seq][2], answered[seq][0]) for seq in rest if seq in answered]
+        latest = max(waits, default=None)
         out.append({
             "role": s["role"], "stopped_s": s["continued"] - s["at"], "reported_s": s["reported_s"], "reported_as": s["reported_as"],
             "first_second_sent": len(first), "first_second_answered": sum(seq in answered for seq in first),
             "sent": len(rest), "answered": len(waits), "answered_share": len(waits) / max(1, len(rest)), "statuses": statuses,
-            "latest_answer_s": max(waits, default=None),
+            "latest_answer_s": None if latest is None else latest[0],
+            "latest_answer_at_hasher_s": None if latest is None else latest[1], "latest_answer_status": None if latest is None else latest[2],
         })
     return out
 
@@ -291,10 +295,10 @@ def caught_up(client, timeout: float) -> dict:
         time.sleep(1.0)
 
 
-def scanner_figures(kills, sent: dict[int, float], answered: dict[int, tuple[str, float]]) -> dict:
+def scanner_figures(kills, sent: dict[int, float], answered: dict[int, tuple[str, float, float]]) -> dict:
     """One scanner's scans: sent, answered (any status) and how, and each kill's recovery."""
     statuses: dict[str, int] = {}
-    for status, _ in answered.values():
+    for status, *_ in answered.values():
         statuses[status] = statuses.get(status, 0) + 1
     rec = recoveries(kills, sent, answered)
     return {
@@ -517,7 +521,7 @@ def main(argv=None) -> int:
               f"acknowledged {doc['points_acknowledged']} learned {doc['points_learned']} (equal: {doc['learned_equals_acknowledged']}), "
               f"restarts {doc['restarts']}, the same processes: {doc['same_processes']}")
         for s in doc["stops"]:
-            late = "-" if s["latest_answer_s"] is None else f"{s['latest_answer_s']:.2f} s"
+            late = "-" if s["latest_answer_s"] is None else f"{s['latest_answer_s']:.2f} s ({s['latest_answer_status']}, {s['latest_answer_at_hasher_s']:.2f} s of it at the hasher)"
             reported = "never" if s["reported_s"] is None else f"{s['reported_as']} after {s['reported_s']:.1f} s"
             print(f"  {s['role']:9s} stopped {s['stopped_s']:.1f} s: first second {s['first_second_answered']}/{s['first_second_sent']} answered; "
                   f"then {s['answered']}/{s['sent']} ({s['answered_share']:.1%}; {s['statuses']}), latest answer {late}; reported {reported}")

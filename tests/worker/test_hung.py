@@ -23,7 +23,7 @@ def run():
     scan = street_scene(20_000, seed=1)[0]
     clouds = [street_scene(20_000, seed=10 + i) for i in range(6)]
     doc = hang_run(scan, clouds, hang_s=HANG_S, settle_s=5.0, scan_hz=4.0, train_hz=1.0)
-    print("\nhung processes:", *(f"{s['role']}: {s['answered']}/{s['sent']} answered (latest {s['latest_answer_s']} s), reported {s['reported_as']} "
+    print("\nhung processes:", *(f"{s['role']}: {s['answered']}/{s['sent']} answered (latest {s['latest_answer_s']} s, {s['latest_answer_at_hasher_s']} s at the hasher), reported {s['reported_as']} "
                                  f"after {s['reported_s']} s" for s in doc["stops"]), sep="\n  ")
     return doc
 
@@ -36,9 +36,12 @@ def test_each_role_was_stopped_for_its_time(run):
 @pytest.mark.parametrize("role", HUNG)
 def test_scans_are_answered_while_a_process_is_stopped(run, role):
     stop = next(s for s in run["stops"] if s["role"] == role)
-    assert stop["sent"] >= 60, stop
-    assert stop["answered_share"] >= 0.95, stop
-    assert stop["latest_answer_s"] < 2.5, stop  # labelled, or answered too_old by a hasher after 2 s
+    assert stop["sent"] >= 60, str(stop)  # a str, which pytest does not shorten
+    assert stop["answered_share"] >= 0.95, str(stop)
+    # a scan held for the stopped process would be answered once it is continued, up to 19 s
+    # on; a hasher answers within its age limit (2 s: too_old after it) and the time to label
+    # one scan, which the other tests of a 2-core CI machine have stretched past a second
+    assert stop["latest_answer_s"] < HANG_S / 4, str(stop)
 
 
 @pytest.mark.parametrize("role", HUNG)
