@@ -154,11 +154,12 @@ def _spill_las(chunks: LasChunks, scratch: Path, *, tile_points: int, halo: floa
             xyz.tofile(f)
             if with_codes:
                 las_codes(points).astype("<i2").tofile(fc)
-            if fields:
-                np.column_stack([np.asarray(points[name], np.float64) for name in fields]).tofile(ff)
-                widen_ranges(ranges, {name: points[name] for name in fields})
+            if fields:  # each field unpacked from the records once, for the spill, the ranges and the samples
+                values = {name: np.asarray(points[name], np.float64) for name in fields}
+                np.column_stack(list(values.values())).tofile(ff)
+                widen_ranges(ranges, values)
             for name, sample in samples.items():
-                sample.append(np.asarray(points[name], np.float64)[(-start) % step :: step])
+                sample.append(values[name][(-start) % step :: step])
             parts.append(cell_counts(xyz, cell))
             if len(parts) > 16:  # keep the partial counts small
                 parts = [merge_counts(*parts)]
